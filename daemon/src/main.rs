@@ -1,1 +1,37 @@
-fn main(){}
+//! `allphotons`: the command-line entry point.
+//!
+//! Each subcommand lives in its own module under `cmd/`; this file only parses arguments,
+//! dispatches, and turns errors into a message on stderr and a non-zero exit code.
+
+mod cmd;
+
+use clap::{Parser, Subcommand};
+
+/// Imaging with scattered photons: reconstruction through scattering slabs and tag localisation.
+#[derive(Debug, Parser)]
+#[command(name = "allphotons", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Synthesise a measurement folder from a forward model with Poisson noise.
+    #[command(subcommand)]
+    Synth(cmd::synth::SynthCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Synth(c) => cmd::synth::run(c),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
