@@ -1,0 +1,13 @@
+//! Imaging through a scattering slab with a hidden mask (thesis chapter 2, DESIGN.md 4.1).
+//!
+//! Data flow: [`grid::Grid`] fixes the sampling; [`kernel`] evaluates slab Green's functions;
+//! [`transfer`] turns them into per-frequency time responses; [`model`] assembles the thesis
+//! forward model and the full-slab model as affine maps of the mask T; [`estimate`] fits mu_a and
+//! mu_s'; [`target`] solves for T; [`pipeline`] runs the alternating schedule and the
+//! streaming reconstructor.
+
+pub mod kernel;
+pub mod optics;
+
+pub use kernel::{Grad3, SlabGreen, SourceDepth};
+pub use optics::{boundary_factor_a, KernelKind, Optics, C0_MM_PER_PS};
