@@ -11,3 +11,11 @@ pub mod optics;
 
 pub use kernel::{Grad3, SlabGreen, SourceDepth};
 pub use optics::{boundary_factor_a, KernelKind, Optics, C0_MM_PER_PS};
+pub mod fft2;
+pub mod grid;
+pub mod model;
+pub mod transfer;
+
+pub use grid::{Grid, Irf, Lateral, Outside};
+pub use model::{Forward, ModelKind, Pieces, SlabScene};
+pub use transfer::Component;

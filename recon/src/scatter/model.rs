@@ -1,0 +1,466 @@
+//! Forward models of a slab with a thin mask T inside, as affine maps of T.
+//!
+//! Both models are written as `u(T) = base(t) + L[z(T)]`, where `L` is a lateral convolution
+//! per time bin with a transfer spectrum ([`Spectrum`]) and `z(T) = g + s * embed(T)` is an
+//! image on the lateral domain:
+//!
+//! - **Thesis** (eq. 2.8): `m = [(I * K1) . T] * K2 * irf`. The mask plane is the exit face of a
+//!   slab of thickness d1 and the entry face of a second slab d2. `base = 0`, `s = 1`, `g` = the
+//!   sheet beyond the field of view (1 if clear, 0 if opaque).
+//! - **Full slab**: `m = K_s * irf - alpha [(Phi_d1) . (1 - T)] * G_d1 * irf`, with `K_s` the
+//!   full-slab (thickness d1 + d2) exit flux, `Phi_d1` the full-slab fluence rate on the mask
+//!   plane and `G_d1` the full-slab exit flux of a point source on the mask plane: the opaque
+//!   parts of the mask act as an absorbing sheet removing a fraction `alpha` of the fluence
+//!   rate (first-order, Born-type), so the model equals the full slab exactly when T = 1
+//!   (DESIGN.md 4.1). `base = K_s`, `s = alpha`, `g = -alpha (1 - fill)`.
+//!
+//! Units: a plane wave of one photon per pixel area; responses are photons per ps per pixel
+//! (the unknown source amplitude multiplies them).
+
+use realfft::num_complex::Complex64;
+
+use super::fft2::Fft2;
+use super::grid::{Grid, Lateral, Outside};
+use super::kernel::{Grad3, SlabGreen, SourceDepth};
+use super::optics::{KernelKind, Optics};
+use super::transfer::{Component, SampledKernel, Spectrum, TimeFft};
+
+/// Which forward model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum ModelKind {
+    /// The thesis's two-half-slab model, eq. 2.8.
+    Thesis,
+    /// Full-slab Green's functions with the opaque mask as an absorbing sheet.
+    FullSlab,
+}
+
+impl ModelKind {
+    /// The name used in settings and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Thesis => "thesis",
+            ModelKind::FullSlab => "full-slab",
+        }
+    }
+}
+
+/// The physical scene: slab, mask plane and which model and kernel describe it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SlabScene {
+    /// Sampling.
+    pub grid: Grid,
+    /// Refractive index inside the slab.
+    pub n: f64,
+    /// Refractive index outside the faces.
+    pub n_outside: f64,
+    /// Entry face to mask, mm.
+    pub d1_mm: f64,
+    /// Mask to exit face, mm.
+    pub d2_mm: f64,
+    /// The sheet beyond the field of view.
+    pub outside: Outside,
+    /// Boundary condition of the kernels.
+    pub kernel: KernelKind,
+    /// Forward model.
+    pub model: ModelKind,
+    /// Fraction of the fluence rate an opaque sheet removes (full-slab model only).
+    pub sheet_absorption: f64,
+}
+
+/// A forward model with its FFT plans.
+#[derive(Debug)]
+pub struct Forward {
+    /// The scene.
+    pub scene: SlabScene,
+    time: TimeFft,
+    fft2: Fft2,
+}
+
+/// The model's pieces at one (mu_a, mu_s').
+#[derive(Clone, Debug)]
+pub struct Pieces {
+    /// mu_a, 1/mm.
+    pub mu_a: f64,
+    /// mu_s', 1/mm.
+    pub mu_s_prime: f64,
+    /// Laterally uniform part per bin (full slab), with derivatives.
+    pub base: Option<Vec<Grad3>>,
+    /// Transfer spectrum of L.
+    pub spectrum: Spectrum,
+}
+
+impl Forward {
+    /// Plans the model for `scene`.
+    pub fn new(scene: SlabScene) -> Self {
+        let time = TimeFft::new(&scene.grid);
+        let (ly, lx) = scene.grid.lateral_size();
+        Forward {
+            scene,
+            time,
+            fft2: Fft2::new(ly, lx),
+        }
+    }
+
+    /// The grid.
+    pub fn grid(&self) -> &Grid {
+        &self.scene.grid
+    }
+
+    /// Optics for the given coefficients.
+    pub fn optics(&self, mu_a: f64, mu_s_prime: f64) -> Optics {
+        Optics::new(mu_a, mu_s_prime, self.scene.n, self.scene.n_outside, self.scene.kernel)
+    }
+
+    /// Evaluates the kernels at (mu_a, mu_s').
+    pub fn pieces(&self, mu_a: f64, mu_s_prime: f64) -> Pieces {
+        let g = &self.scene.grid;
+        let o = self.optics(mu_a, mu_s_prime);
+        let nf = g.n_fine();
+        let dt = g.fine_step();
+        let t_end = g.fine_time(nf - 1) + dt;
+        let abs_t: Vec<f64> = (0..nf).map(|j| g.fine_time(j)).collect();
+        let lag_t: Vec<f64> = (0..nf).map(|j| j as f64 * dt).collect();
+        let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
+        match self.scene.model {
+            ModelKind::Thesis => {
+                let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
+                let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
+                let a: Vec<Grad3> = abs_t.iter().map(|&t| k1.exit_flux(t)).collect();
+                let kern = SampledKernel {
+                    f: lag_t.iter().map(|&t| k2.exit_flux(t)).collect(),
+                    q: Some(lag_t.iter().map(|&t| k2.q(t)).collect()),
+                };
+                Pieces {
+                    mu_a,
+                    mu_s_prime,
+                    base: None,
+                    spectrum: self.time.lateral(g, Some(&a), &kern),
+                }
+            }
+            ModelKind::FullSlab => {
+                let s = d1 + d2;
+                let full = SlabGreen::new(o, s, SourceDepth::Z0, t_end);
+                let inner = SlabGreen::new(o, s, SourceDepth::Fixed(d1), t_end);
+                let base_f: Vec<Grad3> = abs_t.iter().map(|&t| full.exit_flux(t)).collect();
+                let a: Vec<Grad3> = abs_t.iter().map(|&t| full.fluence(d1, t)).collect();
+                let kern = SampledKernel {
+                    f: lag_t.iter().map(|&t| inner.exit_flux(t)).collect(),
+                    q: Some(lag_t.iter().map(|&t| inner.q(t)).collect()),
+                };
+                Pieces {
+                    mu_a,
+                    mu_s_prime,
+                    base: Some(self.time.temporal(None, &base_f)),
+                    spectrum: self.time.lateral(g, Some(&a), &kern),
+                }
+            }
+        }
+    }
+
+    /// Scale s of T inside z(T) = g + s embed(T).
+    pub fn mask_scale(&self) -> f64 {
+        match self.scene.model {
+            ModelKind::Thesis => 1.0,
+            ModelKind::FullSlab => self.scene.sheet_absorption,
+        }
+    }
+
+    /// The lateral-domain image z(T) = g + s embed(T) for a mask `t` (ny x nx, row-major).
+    pub fn source_image(&self, t: &[f64]) -> Vec<f64> {
+        let g = &self.scene.grid;
+        let (ly, lx) = g.lateral_size();
+        let fill = match (g.lateral, self.scene.outside) {
+            (Lateral::Periodic, _) | (_, Outside::Opaque) => 0.0,
+            (_, Outside::Clear) => 1.0,
+        };
+        let s = self.mask_scale();
+        let mut z = vec![0.0; ly * lx];
+        for y in 0..ly {
+            for x in 0..lx {
+                let inside = y < g.ny && x < g.nx;
+                let tv = if inside { t[y * g.nx + x] } else { fill };
+                z[y * lx + x] = match self.scene.model {
+                    ModelKind::Thesis => tv,
+                    ModelKind::FullSlab => -s * (1.0 - tv),
+                };
+            }
+        }
+        z
+    }
+
+    /// `L[z]` for one component, written into `out` with layout `[t][y][x]` over the field of
+    /// view (overwrites).
+    pub fn apply_lateral(&self, p: &Pieces, which: Component, z: &[f64], out: &mut [f64]) {
+        let g = &self.scene.grid;
+        let (ly, lx) = (p.spectrum.ly, p.spectrum.lx);
+        let mut zh: Vec<Complex64> = z.iter().map(|&v| Complex64::new(v, 0.0)).collect();
+        let mut tmp = Vec::new();
+        self.fft2.forward(&mut zh, &mut tmp);
+        let mut buf = vec![Complex64::new(0.0, 0.0); ly * lx];
+        let npix = g.pixels();
+        for t in 0..g.nt {
+            let h = p.spectrum.bin(which, t);
+            for i in 0..ly * lx {
+                buf[i] = zh[i] * h[i];
+            }
+            self.fft2.inverse(&mut buf, &mut tmp);
+            let o = &mut out[t * npix..(t + 1) * npix];
+            for y in 0..g.ny {
+                for x in 0..g.nx {
+                    o[y * g.nx + x] = buf[y * lx + x].re;
+                }
+            }
+        }
+    }
+
+    /// Adjoint of `T -> L[embed T]`: `sum_t crop(L_t^T b_t)` (the spectra are real and even, so
+    /// L_t is self-adjoint on the domain).
+    pub fn adjoint_lateral(&self, p: &Pieces, which: Component, b: &[f64]) -> Vec<f64> {
+        let g = &self.scene.grid;
+        let (ly, lx) = (p.spectrum.ly, p.spectrum.lx);
+        let npix = g.pixels();
+        let mut acc = vec![Complex64::new(0.0, 0.0); ly * lx];
+        let mut buf = vec![Complex64::new(0.0, 0.0); ly * lx];
+        let mut tmp = Vec::new();
+        for t in 0..g.nt {
+            buf.iter_mut().for_each(|v| *v = Complex64::new(0.0, 0.0));
+            let bt = &b[t * npix..(t + 1) * npix];
+            for y in 0..g.ny {
+                for x in 0..g.nx {
+                    buf[y * lx + x] = Complex64::new(bt[y * g.nx + x], 0.0);
+                }
+            }
+            self.fft2.forward(&mut buf, &mut tmp);
+            let h = p.spectrum.bin(which, t);
+            for i in 0..ly * lx {
+                acc[i] += buf[i] * h[i];
+            }
+        }
+        self.fft2.inverse(&mut acc, &mut tmp);
+        let mut out = vec![0.0; npix];
+        for y in 0..g.ny {
+            for x in 0..g.nx {
+                out[y * g.nx + x] = acc[y * lx + x].re;
+            }
+        }
+        out
+    }
+
+    /// The model response u(T) (before the source amplitude), layout `[t][y][x]`.
+    pub fn response(&self, p: &Pieces, which: Component, t: &[f64]) -> Vec<f64> {
+        let g = &self.scene.grid;
+        let npix = g.pixels();
+        let mut out = vec![0.0; npix * g.nt];
+        let z = self.source_image(t);
+        self.apply_lateral(p, which, &z, &mut out);
+        if let Some(base) = &p.base {
+            for (tb, b) in base.iter().enumerate() {
+                let v = match which {
+                    Component::Value => b.v,
+                    Component::DMuSp => b.d_musp,
+                    Component::DMuA => b.d_mua,
+                };
+                out[tb * npix..(tb + 1) * npix]
+                    .iter_mut()
+                    .for_each(|o| *o += v);
+            }
+        }
+        out
+    }
+
+    /// The constant part of u for the linear T solve: u(T) = offset + s L[embed T].
+    pub fn offset(&self, p: &Pieces) -> Vec<f64> {
+        let zeros = vec![0.0; self.scene.grid.pixels()];
+        self.response(p, Component::Value, &zeros)
+    }
+
+    /// Linear part `s L[embed T]`.
+    pub fn apply_mask(&self, p: &Pieces, t: &[f64]) -> Vec<f64> {
+        let g = &self.scene.grid;
+        let (ly, lx) = g.lateral_size();
+        let s = self.mask_scale();
+        let mut z = vec![0.0; ly * lx];
+        for y in 0..g.ny {
+            for x in 0..g.nx {
+                z[y * lx + x] = s * t[y * g.nx + x];
+            }
+        }
+        let mut out = vec![0.0; g.pixels() * g.nt];
+        self.apply_lateral(p, Component::Value, &z, &mut out);
+        out
+    }
+
+    /// Adjoint of [`Forward::apply_mask`].
+    pub fn adjoint_mask(&self, p: &Pieces, b: &[f64]) -> Vec<f64> {
+        let s = self.mask_scale();
+        let mut v = self.adjoint_lateral(p, Component::Value, b);
+        v.iter_mut().for_each(|x| *x *= s);
+        v
+    }
+
+    /// Diagonal of (s L)^T (s L) in the lateral Fourier domain, if L is a circular convolution
+    /// on the field of view (periodic lateral mode); `None` otherwise.
+    pub fn normal_symbol(&self, p: &Pieces) -> Option<Vec<f64>> {
+        if self.scene.grid.lateral != Lateral::Periodic {
+            return None;
+        }
+        let s2 = self.mask_scale().powi(2);
+        let n = p.spectrum.ly * p.spectrum.lx;
+        let mut d = vec![0.0; n];
+        for t in 0..p.spectrum.nt {
+            for (di, h) in d.iter_mut().zip(p.spectrum.bin(Component::Value, t)) {
+                *di += s2 * h * h;
+            }
+        }
+        Some(d)
+    }
+
+    /// Upper bound of the largest eigenvalue of (s L)^T (s L) (exact in periodic mode).
+    pub fn normal_norm(&self, p: &Pieces) -> f64 {
+        let s2 = self.mask_scale().powi(2);
+        let n = p.spectrum.ly * p.spectrum.lx;
+        (0..n)
+            .map(|i| {
+                (0..p.spectrum.nt)
+                    .map(|t| p.spectrum.bin(Component::Value, t)[i].powi(2))
+                    .sum::<f64>()
+            })
+            .fold(0.0, f64::max)
+            * s2
+    }
+
+    /// The 2-D FFT plan of the lateral domain.
+    pub fn fft2(&self) -> &Fft2 {
+        &self.fft2
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::scatter::grid::Irf;
+
+    /// A small 2 x 8 mm slab case (mu_s' = 1/mm, n = 1.4) for fast tests.
+    pub(crate) fn small_scene(model: ModelKind, kernel: KernelKind, lateral: Lateral) -> SlabScene {
+        SlabScene {
+            grid: Grid {
+                ny: 10,
+                nx: 12,
+                nt: 40,
+                pitch_mm: 1.5,
+                bin_ps: 50.0,
+                t0_ps: 0.0,
+                tsub: 2,
+                lateral,
+                irf: Irf::Gaussian { fwhm_ps: 150.0 },
+            },
+            n: 1.4,
+            n_outside: 1.0,
+            d1_mm: 8.0,
+            d2_mm: 8.0,
+            outside: Outside::Opaque,
+            kernel,
+            model,
+            sheet_absorption: 0.5,
+        }
+    }
+
+    fn lcg(seed: &mut u64) -> f64 {
+        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((*seed >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+
+    fn all_cases() -> Vec<SlabScene> {
+        let mut v = Vec::new();
+        for m in [ModelKind::Thesis, ModelKind::FullSlab] {
+            for k in [KernelKind::Thesis, KernelKind::Extrapolated] {
+                for l in [Lateral::Periodic, Lateral::ZeroPadded] {
+                    v.push(small_scene(m, k, l));
+                }
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn adjoint_identity_holds_to_1e10() {
+        for scene in all_cases() {
+            let f = Forward::new(scene.clone());
+            let p = f.pieces(0.01, 1.0);
+            let g = f.grid().clone();
+            let mut seed = 7;
+            let x: Vec<f64> = (0..g.pixels()).map(|_| lcg(&mut seed)).collect();
+            let y: Vec<f64> = (0..g.pixels() * g.nt).map(|_| lcg(&mut seed) - 0.3).collect();
+            let ax = f.apply_mask(&p, &x);
+            let aty = f.adjoint_mask(&p, &y);
+            let lhs: f64 = ax.iter().zip(&y).map(|(a, b)| a * b).sum();
+            let rhs: f64 = x.iter().zip(&aty).map(|(a, b)| a * b).sum();
+            let rel = (lhs - rhs).abs() / lhs.abs().max(rhs.abs());
+            assert!(rel < 1e-10, "{:?} {:?} {:?}: {rel}", scene.model, scene.kernel, scene.grid.lateral);
+        }
+    }
+
+    #[test]
+    fn response_derivatives_match_finite_differences() {
+        for scene in all_cases() {
+            let f = Forward::new(scene.clone());
+            let g = f.grid().clone();
+            let mut seed = 11;
+            let t: Vec<f64> = (0..g.pixels()).map(|_| lcg(&mut seed)).collect();
+            let (mua, musp) = (0.01, 1.0);
+            let p = f.pieces(mua, musp);
+            let ds = f.response(&p, Component::DMuSp, &t);
+            let da = f.response(&p, Component::DMuA, &t);
+            let (hs, ha) = (1e-5, 1e-6);
+            let fd = |a: f64, s: f64| f.response(&f.pieces(a, s), Component::Value, &t);
+            let (sp, sm) = (fd(mua, musp + hs), fd(mua, musp - hs));
+            let (ap, am) = (fd(mua + ha, musp), fd(mua - ha, musp));
+            let scale = sp.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for i in 0..ds.len() {
+                let fds = (sp[i] - sm[i]) / (2.0 * hs);
+                let fda = (ap[i] - am[i]) / (2.0 * ha);
+                assert!((ds[i] - fds).abs() < 1e-5 * scale / 1e-0 + 1e-6 * fds.abs(), "{:?} dmusp {i}: {} vs {fds}", scene.model, ds[i]);
+                assert!((da[i] - fda).abs() < 1e-4 * scale + 1e-6 * fda.abs(), "{:?} dmua {i}: {} vs {fda}", scene.model, da[i]);
+            }
+        }
+    }
+
+    /// With T = 1 the full-slab model is the full-slab kernel: here compared against direct
+    /// quadrature of F(t) convolved with the Gaussian IRF and averaged over each bin.
+    #[test]
+    fn full_slab_model_at_t_one_is_the_full_slab_kernel() {
+        for lateral in [Lateral::Periodic, Lateral::ZeroPadded] {
+            let mut scene = small_scene(ModelKind::FullSlab, KernelKind::Extrapolated, lateral);
+            scene.outside = Outside::Clear;
+            let f = Forward::new(scene.clone());
+            let g = f.grid().clone();
+            let p = f.pieces(0.01, 1.0);
+            let ones = vec![1.0; g.pixels()];
+            let u = f.response(&p, Component::Value, &ones);
+            let o = f.optics(0.01, 1.0);
+            let k = SlabGreen::new(o, 16.0, SourceDepth::Z0, 5000.0);
+            let sigma = 150.0 / (8.0 * 2f64.ln()).sqrt();
+            for b in [6usize, 10, 20, 35] {
+                // bin average of (F * irf), by fine quadrature
+                let (lo, hi) = (b as f64 * 50.0, (b + 1) as f64 * 50.0);
+                let mut acc = 0.0;
+                let n = 200;
+                for i in 0..n {
+                    let t = lo + (i as f64 + 0.5) * (hi - lo) / n as f64;
+                    let mut c = 0.0;
+                    for j in -300..=300 {
+                        let s = j as f64 * 2.0;
+                        c += k.exit_flux(t - s).v * (-0.5 * s * s / (sigma * sigma)).exp();
+                    }
+                    acc += c / (sigma * (2.0 * std::f64::consts::PI).sqrt()) * 2.0;
+                }
+                let direct = acc / n as f64;
+                for pix in [0usize, 37, g.pixels() - 1] {
+                    let m = u[b * g.pixels() + pix];
+                    assert!((m - direct).abs() < 0.02 * direct, "{lateral:?} bin {b}: model {m}, direct {direct}");
+                }
+            }
+        }
+    }
+}

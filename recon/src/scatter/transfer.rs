@@ -1,0 +1,334 @@
+//! Time responses per lateral spatial frequency: `H(k, t) = [a *_t K(k, .) *_t irf](t)`
+//! averaged into bins, with derivatives in mu_s' and mu_a.
+//!
+//! A kernel `K(x, y, t) = F(t) w_x(x; q) w_y(y; q)` is separable laterally into 1-D pixel
+//! weights (the Gaussian integrated over each exit pixel, [`pixel_weight`]) whose discrete
+//! spectra are real and even. Time convolutions run by real FFTs, zero-padded so nothing wraps.
+
+use std::sync::Arc;
+
+use realfft::num_complex::Complex64;
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
+
+use super::grid::{Grid, Lateral};
+use super::kernel::{pixel_weight, Grad3};
+
+/// Real FFT plans and the IRF spectrum for one grid.
+pub struct TimeFft {
+    len: usize,
+    r2c: Arc<dyn RealToComplex<f64>>,
+    c2r: Arc<dyn ComplexToReal<f64>>,
+    irf_spec: Vec<Complex64>,
+    n_fine: usize,
+    pre: usize,
+    tsub: usize,
+    nt: usize,
+    dt: f64,
+}
+
+impl std::fmt::Debug for TimeFft {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TimeFft").field("len", &self.len).finish()
+    }
+}
+
+fn fast_len(n: usize) -> usize {
+    (n..)
+        .find(|&m| {
+            let mut m = m;
+            for p in [2, 3, 5] {
+                while m % p == 0 {
+                    m /= p;
+                }
+            }
+            m == 1
+        })
+        .unwrap_or(n)
+}
+
+/// One kernel sampled on the fine grid: the temporal factor F and the lateral width q, each with
+/// derivatives.
+#[derive(Clone, Debug)]
+pub struct SampledKernel {
+    /// Laterally integrated temporal factor per fine sample.
+    pub f: Vec<Grad3>,
+    /// q = 4 D c t per fine sample (absent for a laterally uniform response).
+    pub q: Option<Vec<Grad3>>,
+}
+
+/// Per-frequency binned response on the full lateral frequency grid, layout `[t][ky][kx]`.
+#[derive(Clone, Debug)]
+pub struct Spectrum {
+    /// Lateral domain rows.
+    pub ly: usize,
+    /// Lateral domain columns.
+    pub lx: usize,
+    /// Time bins.
+    pub nt: usize,
+    /// Value.
+    pub h: Vec<f64>,
+    /// Derivative in mu_s'.
+    pub d_musp: Vec<f64>,
+    /// Derivative in mu_a.
+    pub d_mua: Vec<f64>,
+}
+
+impl Spectrum {
+    /// The slice for bin `t` of the chosen component.
+    pub fn bin(&self, which: Component, t: usize) -> &[f64] {
+        let n = self.ly * self.lx;
+        let v = match which {
+            Component::Value => &self.h,
+            Component::DMuSp => &self.d_musp,
+            Component::DMuA => &self.d_mua,
+        };
+        &v[t * n..(t + 1) * n]
+    }
+}
+
+/// Which part of a response an operator applies.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Component {
+    /// The response itself.
+    Value,
+    /// Its derivative in mu_s'.
+    DMuSp,
+    /// Its derivative in mu_a.
+    DMuA,
+}
+
+impl TimeFft {
+    /// Plans for `grid`.
+    pub fn new(grid: &Grid) -> Self {
+        let n_fine = grid.n_fine();
+        let (half, taps) = grid.irf_taps();
+        let len = fast_len(2 * n_fine + 2 * half + 1);
+        let mut planner = RealFftPlanner::<f64>::new();
+        let r2c = planner.plan_fft_forward(len);
+        let c2r = planner.plan_fft_inverse(len);
+        let mut buf = vec![0.0; len];
+        for (i, v) in taps.iter().enumerate() {
+            // lag i - half, stored circularly
+            let lag = i as isize - half as isize;
+            buf[lag.rem_euclid(len as isize) as usize] = *v;
+        }
+        let mut irf_spec = r2c.make_output_vec();
+        r2c.process(&mut buf, &mut irf_spec).expect("planned length");
+        let (pre, _) = grid.padding_samples();
+        TimeFft {
+            len,
+            r2c,
+            c2r,
+            irf_spec,
+            n_fine,
+            pre,
+            tsub: grid.tsub,
+            nt: grid.nt,
+            dt: grid.fine_step(),
+        }
+    }
+
+    fn spectrum_of(&self, x: &[f64], scratch: &mut Vec<f64>) -> Vec<Complex64> {
+        scratch.clear();
+        scratch.extend_from_slice(x);
+        scratch.resize(self.len, 0.0);
+        let mut out = self.r2c.make_output_vec();
+        self.r2c.process(scratch, &mut out).expect("planned length");
+        out
+    }
+
+    /// Inverse transform and average into bins.
+    fn binned(&self, spec: &mut [Complex64], scratch: &mut Vec<f64>, out: &mut [f64]) {
+        scratch.resize(self.len, 0.0);
+        // the imaginary parts of DC and Nyquist must be zero for a real signal
+        spec[0].im = 0.0;
+        if let Some(last) = spec.last_mut() {
+            last.im = 0.0;
+        }
+        self.c2r.process(spec, scratch).expect("planned length");
+        let norm = 1.0 / (self.len as f64 * self.tsub as f64);
+        for (b, o) in out.iter_mut().enumerate().take(self.nt) {
+            let s = self.pre + b * self.tsub;
+            *o = scratch[s..s + self.tsub].iter().sum::<f64>() * norm;
+        }
+    }
+
+    /// Source spectra (value, d mu_s', d mu_a) including the IRF and the dt of the convolution.
+    fn source_spectra(&self, source: Option<&[Grad3]>) -> [Vec<Complex64>; 3] {
+        let mut scratch = Vec::new();
+        match source {
+            None => [
+                self.irf_spec.clone(),
+                vec![Complex64::new(0.0, 0.0); self.irf_spec.len()],
+                vec![Complex64::new(0.0, 0.0); self.irf_spec.len()],
+            ],
+            Some(a) => {
+                let parts: [Vec<f64>; 3] = [
+                    a.iter().map(|g| g.v * self.dt).collect(),
+                    a.iter().map(|g| g.d_musp * self.dt).collect(),
+                    a.iter().map(|g| g.d_mua * self.dt).collect(),
+                ];
+                parts.map(|p| {
+                    let mut s = self.spectrum_of(&p, &mut scratch);
+                    s.iter_mut()
+                        .zip(&self.irf_spec)
+                        .for_each(|(x, r)| *x *= r);
+                    s
+                })
+            }
+        }
+    }
+
+    /// Binned response of a laterally integrated chain `[source *] kernel * irf`.
+    ///
+    /// With a source, `kernel` is sampled at lags `j dt` and `source` at absolute times; without
+    /// one, `kernel` is sampled at absolute times.
+    pub fn temporal(&self, source: Option<&[Grad3]>, kernel: &[Grad3]) -> Vec<Grad3> {
+        let src = self.source_spectra(source);
+        let mut scratch = Vec::new();
+        let k: [Vec<f64>; 3] = [
+            kernel.iter().map(|g| g.v).collect(),
+            kernel.iter().map(|g| g.d_musp).collect(),
+            kernel.iter().map(|g| g.d_mua).collect(),
+        ];
+        let ks = k.map(|x| self.spectrum_of(&x, &mut scratch));
+        let mut out = [vec![0.0; self.nt], vec![0.0; self.nt], vec![0.0; self.nt]];
+        let combos: [Vec<Complex64>; 3] = [
+            ks[0].iter().zip(&src[0]).map(|(a, b)| a * b).collect(),
+            (0..ks[0].len())
+                .map(|i| ks[1][i] * src[0][i] + ks[0][i] * src[1][i])
+                .collect(),
+            (0..ks[0].len())
+                .map(|i| ks[2][i] * src[0][i] + ks[0][i] * src[2][i])
+                .collect(),
+        ];
+        for (mut c, o) in combos.into_iter().zip(out.iter_mut()) {
+            self.binned(&mut c, &mut scratch, o);
+        }
+        (0..self.nt)
+            .map(|b| Grad3 {
+                v: out[0][b],
+                d_musp: out[1][b],
+                d_mua: out[2][b],
+            })
+            .collect()
+    }
+
+    /// Full lateral spectrum of `[source *] kernel * irf` for a laterally Gaussian kernel.
+    ///
+    /// # Panics
+    /// If `kernel.q` is `None`.
+    pub fn lateral(&self, grid: &Grid, source: Option<&[Grad3]>, kernel: &SampledKernel) -> Spectrum {
+        let q = kernel.q.as_ref().expect("lateral kernel needs q");
+        let (ly, lx) = grid.lateral_size();
+        let wx = axis_spectra(grid.lateral, grid.nx, lx, grid.pitch_mm, q);
+        let wy = axis_spectra(grid.lateral, grid.ny, ly, grid.pitch_mm, q);
+        let src = self.source_spectra(source);
+        let nf = self.n_fine;
+        let (kx_n, ky_n) = (lx / 2 + 1, ly / 2 + 1);
+        let n = ly * lx;
+        let mut spec = Spectrum {
+            ly,
+            lx,
+            nt: self.nt,
+            h: vec![0.0; n * self.nt],
+            d_musp: vec![0.0; n * self.nt],
+            d_mua: vec![0.0; n * self.nt],
+        };
+        let mut scratch = Vec::new();
+        let mut col = [vec![0.0; nf], vec![0.0; nf], vec![0.0; nf]];
+        let mut binned = [vec![0.0; self.nt], vec![0.0; self.nt], vec![0.0; self.nt]];
+        for ky in 0..ky_n {
+            for kx in 0..kx_n {
+                for j in 0..nf {
+                    let (ax, dax) = wx[j * kx_n + kx];
+                    let (ay, day) = wy[j * ky_n + ky];
+                    let f = kernel.f[j];
+                    let w = ax * ay;
+                    let dw_dq = dax * ay + ax * day;
+                    col[0][j] = f.v * w;
+                    col[1][j] = f.d_musp * w + f.v * dw_dq * q[j].d_musp;
+                    col[2][j] = f.d_mua * w + f.v * dw_dq * q[j].d_mua;
+                }
+                let s0 = self.spectrum_of(&col[0], &mut scratch);
+                let s1 = self.spectrum_of(&col[1], &mut scratch);
+                let s2 = self.spectrum_of(&col[2], &mut scratch);
+                let mut c0: Vec<Complex64> = s0.iter().zip(&src[0]).map(|(a, b)| a * b).collect();
+                let mut c1: Vec<Complex64> = (0..s0.len())
+                    .map(|i| s1[i] * src[0][i] + s0[i] * src[1][i])
+                    .collect();
+                let mut c2: Vec<Complex64> = (0..s0.len())
+                    .map(|i| s2[i] * src[0][i] + s0[i] * src[2][i])
+                    .collect();
+                self.binned(&mut c0, &mut scratch, &mut binned[0]);
+                self.binned(&mut c1, &mut scratch, &mut binned[1]);
+                self.binned(&mut c2, &mut scratch, &mut binned[2]);
+                let ys = [ky, (ly - ky) % ly];
+                let xs = [kx, (lx - kx) % lx];
+                for t in 0..self.nt {
+                    for &y in &ys {
+                        for &x in &xs {
+                            let i = t * n + y * lx + x;
+                            spec.h[i] = binned[0][t];
+                            spec.d_musp[i] = binned[1][t];
+                            spec.d_mua[i] = binned[2][t];
+                        }
+                    }
+                }
+            }
+        }
+        spec
+    }
+}
+
+/// Real, even spectra of the 1-D pixel weights along one axis, `[j][k]` for k in 0..=L/2, with
+/// their derivatives in q.
+fn axis_spectra(mode: Lateral, n: usize, l: usize, pitch: f64, q: &[Grad3]) -> Vec<(f64, f64)> {
+    let kn = l / 2 + 1;
+    let cos: Vec<f64> = (0..kn * l)
+        .map(|i| {
+            let (k, x) = (i / l, i % l);
+            (2.0 * std::f64::consts::PI * (k * x) as f64 / l as f64).cos()
+        })
+        .collect();
+    let mut out = vec![(0.0, 0.0); q.len() * kn];
+    let mut w = vec![(0.0, 0.0); l];
+    for (j, qj) in q.iter().enumerate() {
+        if qj.v <= 0.0 {
+            continue; // no light yet: K = 0 there, its weights do not matter
+        }
+        for (x, wx) in w.iter_mut().enumerate() {
+            let lag = if x <= l / 2 { x as f64 } else { x as f64 - l as f64 };
+            *wx = match mode {
+                Lateral::Periodic => {
+                    // sum over periodic images until they vanish
+                    let mut acc = (0.0, 0.0);
+                    let reach = ((qj.v * 40.0).sqrt() / (pitch * l as f64)).ceil() as i64 + 1;
+                    for p in -reach..=reach {
+                        let (a, b) = pixel_weight(lag + (p * l as i64) as f64, pitch, qj.v);
+                        acc.0 += a;
+                        acc.1 += b;
+                    }
+                    acc
+                }
+                Lateral::ZeroPadded => {
+                    if lag.abs() <= (n - 1) as f64 {
+                        pixel_weight(lag, pitch, qj.v)
+                    } else {
+                        (0.0, 0.0)
+                    }
+                }
+            };
+        }
+        for k in 0..kn {
+            let row = &cos[k * l..(k + 1) * l];
+            let mut acc = (0.0, 0.0);
+            for x in 0..l {
+                acc.0 += w[x].0 * row[x];
+                acc.1 += w[x].1 * row[x];
+            }
+            out[j * kn + k] = acc;
+        }
+    }
+    out
+}
