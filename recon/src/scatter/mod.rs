@@ -19,3 +19,12 @@ pub mod transfer;
 pub use grid::{Grid, Irf, Lateral, Outside};
 pub use model::{Forward, ModelKind, Pieces, SlabScene};
 pub use transfer::Component;
+pub mod baseline;
+pub mod estimate;
+pub mod metrics;
+pub mod pipeline;
+pub mod target;
+
+pub use pipeline::{reconstruct, MediumSolver, MuAMode, RecError, Reconstruction, Settings, StreamEstimate, StreamState, Streaming, TargetSolver};
+pub use target::Weights;
+pub mod synth;

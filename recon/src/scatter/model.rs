@@ -2,17 +2,21 @@
 //!
 //! Both models are written as `u(T) = base(t) + L[z(T)]`, where `L` is a lateral convolution
 //! per time bin with a transfer spectrum ([`Spectrum`]) and `z(T) = g + s * embed(T)` is an
-//! image on the lateral domain:
+//! image on the lateral domain (`base = 0`, `s = 1` for both models here; the affine form is kept
+//! for models with a laterally uniform part):
 //!
 //! - **Thesis** (eq. 2.8): `m = [(I * K1) . T] * K2 * irf`. The mask plane is the exit face of a
-//!   slab of thickness d1 and the entry face of a second slab d2. `base = 0`, `s = 1`, `g` = the
-//!   sheet beyond the field of view (1 if clear, 0 if opaque).
-//! - **Full slab**: `m = K_s * irf - alpha [(Phi_d1) . (1 - T)] * G_d1 * irf`, with `K_s` the
-//!   full-slab (thickness d1 + d2) exit flux, `Phi_d1` the full-slab fluence rate on the mask
-//!   plane and `G_d1` the full-slab exit flux of a point source on the mask plane: the opaque
-//!   parts of the mask act as an absorbing sheet removing a fraction `alpha` of the fluence
-//!   rate (first-order, Born-type), so the model equals the full slab exactly when T = 1
-//!   (DESIGN.md 4.1). `base = K_s`, `s = alpha`, `g = -alpha (1 - fill)`.
+//!   slab of thickness d1 and the entry face of a second slab d2. `g` = the sheet beyond the
+//!   field of view (1 if clear, 0 if opaque).
+//! - **Full slab**: `m(k, t) = H_thesis(k, t) * M_s(t) / H_thesis(0, t)`: the thesis's lateral
+//!   transfer per time bin, with its temporal envelope replaced by the full-slab (thickness
+//!   d1 + d2) exit flux `M_s * irf`. With T = 1 it equals the full slab exactly (DESIGN.md 4.1);
+//!   with T = 0 it is dark; it stays linear in T and non-negative. The first-order
+//!   absorbing-sheet (Born) alternative `M_s - alpha [Phi_d1 . (1 - T)] * G_d1` was evaluated
+//!   and rejected: the time-integrated fluence on the mask plane grows relative to the exit flux
+//!   (Phi * G / M_s rises from 2 at 0 ns to 60 at 3 ns on the 2 x 8 mm slab, mu_s' = 1/mm), so
+//!   no single alpha keeps an opaque region dark without driving the model negative.
+//!   Which model a scene needs is decided on Monte Carlo data.
 //!
 //! Units: a plane wave of one photon per pixel area; responses are photons per ps per pixel
 //! (the unknown source amplitude multiplies them).
@@ -64,8 +68,6 @@ pub struct SlabScene {
     pub kernel: KernelKind,
     /// Forward model.
     pub model: ModelKind,
-    /// Fraction of the fluence rate an opaque sheet removes (full-slab model only).
-    pub sheet_absorption: f64,
 }
 
 /// A forward model with its FFT plans.
@@ -75,6 +77,31 @@ pub struct Forward {
     pub scene: SlabScene,
     time: TimeFft,
     fft2: Fft2,
+}
+
+/// `H(k, t) <- H(k, t) m0(t) / H(0, t)` with derivatives by the product rule.
+fn renormalise(spec: &mut Spectrum, m0: &[Grad3]) {
+    let n = spec.ly * spec.lx;
+    let smax = (0..spec.nt).map(|t| spec.h[t * n]).fold(0.0, f64::max);
+    for (t, m) in m0.iter().enumerate() {
+        let (s, ds, da) = (spec.h[t * n], spec.d_musp[t * n], spec.d_mua[t * n]);
+        let range = t * n..(t + 1) * n;
+        if !(s > 1e-30 * smax) {
+            spec.h[range.clone()].iter_mut().for_each(|v| *v = 0.0);
+            spec.d_musp[range.clone()].iter_mut().for_each(|v| *v = 0.0);
+            spec.d_mua[range].iter_mut().for_each(|v| *v = 0.0);
+            continue;
+        }
+        let r = m.v / s;
+        let dr_s = (m.d_musp * s - m.v * ds) / (s * s);
+        let dr_a = (m.d_mua * s - m.v * da) / (s * s);
+        for i in range {
+            let h = spec.h[i];
+            spec.d_musp[i] = spec.d_musp[i] * r + h * dr_s;
+            spec.d_mua[i] = spec.d_mua[i] * r + h * dr_a;
+            spec.h[i] = h * r;
+        }
+    }
 }
 
 /// The model's pieces at one (mu_a, mu_s').
@@ -123,47 +150,44 @@ impl Forward {
         let lag_t: Vec<f64> = (0..nf).map(|j| j as f64 * dt).collect();
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
         match self.scene.model {
-            ModelKind::Thesis => {
-                let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
-                let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
-                let a: Vec<Grad3> = abs_t.iter().map(|&t| k1.exit_flux(t)).collect();
-                let kern = SampledKernel {
-                    f: lag_t.iter().map(|&t| k2.exit_flux(t)).collect(),
-                    q: Some(lag_t.iter().map(|&t| k2.q(t)).collect()),
-                };
+            ModelKind::Thesis => Pieces {
+                mu_a,
+                mu_s_prime,
+                base: None,
+                spectrum: self.thesis_spectrum(o, &abs_t, &lag_t, t_end),
+            },
+            ModelKind::FullSlab => {
+                let full = SlabGreen::new(o, d1 + d2, SourceDepth::Z0, t_end);
+                let base_f: Vec<Grad3> = abs_t.iter().map(|&t| full.exit_flux(t)).collect();
+                let m0 = self.time.temporal(None, &base_f);
+                let mut spectrum = self.thesis_spectrum(o, &abs_t, &lag_t, t_end);
+                renormalise(&mut spectrum, &m0);
                 Pieces {
                     mu_a,
                     mu_s_prime,
                     base: None,
-                    spectrum: self.time.lateral(g, Some(&a), &kern),
-                }
-            }
-            ModelKind::FullSlab => {
-                let s = d1 + d2;
-                let full = SlabGreen::new(o, s, SourceDepth::Z0, t_end);
-                let inner = SlabGreen::new(o, s, SourceDepth::Fixed(d1), t_end);
-                let base_f: Vec<Grad3> = abs_t.iter().map(|&t| full.exit_flux(t)).collect();
-                let a: Vec<Grad3> = abs_t.iter().map(|&t| full.fluence(d1, t)).collect();
-                let kern = SampledKernel {
-                    f: lag_t.iter().map(|&t| inner.exit_flux(t)).collect(),
-                    q: Some(lag_t.iter().map(|&t| inner.q(t)).collect()),
-                };
-                Pieces {
-                    mu_a,
-                    mu_s_prime,
-                    base: Some(self.time.temporal(None, &base_f)),
-                    spectrum: self.time.lateral(g, Some(&a), &kern),
+                    spectrum,
                 }
             }
         }
     }
 
+    /// The thesis transfer [(I * K1) . T] * K2 * irf for a plane wave.
+    fn thesis_spectrum(&self, o: Optics, abs_t: &[f64], lag_t: &[f64], t_end: f64) -> Spectrum {
+        let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
+        let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
+        let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
+        let a: Vec<Grad3> = abs_t.iter().map(|&t| k1.exit_flux(t)).collect();
+        let kern = SampledKernel {
+            f: lag_t.iter().map(|&t| k2.exit_flux(t)).collect(),
+            q: Some(lag_t.iter().map(|&t| k2.q(t)).collect()),
+        };
+        self.time.lateral(&self.scene.grid, Some(&a), &kern)
+    }
+
     /// Scale s of T inside z(T) = g + s embed(T).
     pub fn mask_scale(&self) -> f64 {
-        match self.scene.model {
-            ModelKind::Thesis => 1.0,
-            ModelKind::FullSlab => self.scene.sheet_absorption,
-        }
+        1.0
     }
 
     /// The lateral-domain image z(T) = g + s embed(T) for a mask `t` (ny x nx, row-major).
@@ -180,10 +204,7 @@ impl Forward {
             for x in 0..lx {
                 let inside = y < g.ny && x < g.nx;
                 let tv = if inside { t[y * g.nx + x] } else { fill };
-                z[y * lx + x] = match self.scene.model {
-                    ModelKind::Thesis => tv,
-                    ModelKind::FullSlab => -s * (1.0 - tv),
-                };
+                z[y * lx + x] = s * tv;
             }
         }
         z
@@ -362,7 +383,6 @@ pub(crate) mod tests {
             outside: Outside::Opaque,
             kernel,
             model,
-            sheet_absorption: 0.5,
         }
     }
 

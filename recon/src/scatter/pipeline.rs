@@ -1,0 +1,471 @@
+//! The reconstruction schedule of thesis section 2.3.1 and the streaming reconstructor.
+//!
+//! Schedule: T starts as the time-averaged frame; then `alternations` rounds (thesis: 3) of
+//! (1) mu_s' (and optionally mu_a) with T fixed, (2) mu_a from the late slope, (3) T with the
+//! optical properties fixed.
+
+use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm};
+use super::estimate::{
+    fit_medium_lm, fit_mu_s_rmsprop, late_slope, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit, RmsProp,
+    SlopeFit,
+};
+use super::metrics::normalise;
+use super::model::Forward;
+use super::target::{admm, admm_weights, tikhonov, AdmmState, LinearProblem, Weights};
+
+/// Errors of the reconstruction.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[non_exhaustive]
+pub enum RecError {
+    /// The histogram does not have the grid's shape.
+    #[error("histogram has {got} values, the grid needs {expected} (rows x columns x time bins)")]
+    ShapeMismatch {
+        /// Values expected.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// A value is NaN, infinite or negative.
+    #[error("histogram value {index} is {value}: counts must be finite and non-negative")]
+    BadValue {
+        /// Flat index in the `[t][y][x]` layout.
+        index: usize,
+        /// The value.
+        value: f64,
+    },
+    /// No photons at all.
+    #[error("histogram holds no photons: nothing to reconstruct")]
+    Empty,
+}
+
+/// Which solver estimates mu_s'.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
+pub enum MediumSolver {
+    /// The thesis's RMSProp on mu_s' alone.
+    RmsProp(RmsProp),
+    /// Levenberg-Marquardt on mu_s' (and mu_a if asked) with the amplitude eliminated.
+    Lm(Lm),
+}
+
+/// Which estimate of mu_a the schedule uses between rounds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum MuAMode {
+    /// Thesis eq. 2.16: -slope/c (biased high by 20-30 % in finite slabs).
+    Naive,
+    /// -slope/c - pi^2 D/(d1 + d2 + 2 z_e)^2 (physics.md B.4).
+    ClosedFormCorrected,
+    /// Data slope minus the model's own slope at mu_a = 0 over the same bins.
+    ModelCorrected,
+}
+
+impl MuAMode {
+    /// Name for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            MuAMode::Naive => "naive",
+            MuAMode::ClosedFormCorrected => "closed-form-corrected",
+            MuAMode::ModelCorrected => "model-corrected",
+        }
+    }
+}
+
+/// Which solver estimates T.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum TargetSolver {
+    /// ADMM with L1 + TV (Algorithm 1).
+    Admm {
+        /// Iterations per update (thesis: 50).
+        iterations: usize,
+    },
+    /// Tikhonov (eq. 2.24).
+    Tikhonov,
+}
+
+/// Every parameter of the reconstruction.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Settings {
+    /// mu_s' solver.
+    pub medium: MediumSolver,
+    /// mu_a estimate between rounds (with a joint LM, the fit refines it further).
+    pub mu_a_mode: MuAMode,
+    /// T solver.
+    pub target: TargetSolver,
+    /// Regularisation weights.
+    pub weights: Weights,
+    /// Rounds of the alternation (thesis: 3).
+    pub alternations: usize,
+    /// Initial mu_s', 1/mm.
+    pub mu_s_initial: f64,
+    /// Late-slope window, fractions of the peak.
+    pub slope_window: (f64, f64),
+    /// Early-photon gate: fraction of the peak of the pixel-summed curve.
+    pub early_fraction: f64,
+    /// Below this many photons a result is flagged low-confidence.
+    pub min_photons: f64,
+}
+
+impl Settings {
+    /// The thesis's algorithm as printed: RMSProp, naive mu_a, ADMM with the thesis weights.
+    pub fn thesis() -> Self {
+        Settings {
+            medium: MediumSolver::RmsProp(RmsProp::default()),
+            mu_a_mode: MuAMode::Naive,
+            target: TargetSolver::Admm { iterations: 50 },
+            weights: Weights::Thesis,
+            alternations: 3,
+            mu_s_initial: 1.0,
+            slope_window: (0.01, 0.3),
+            early_fraction: 0.1,
+            min_photons: 1e4,
+        }
+    }
+}
+
+impl Default for Settings {
+    /// allphotons' choice: joint LM on (mu_s', mu_a) from the model-corrected slope, ADMM with
+    /// relative weights.
+    fn default() -> Self {
+        Settings {
+            medium: MediumSolver::Lm(Lm::default()),
+            mu_a_mode: MuAMode::ModelCorrected,
+            weights: Weights::relative_default(),
+            ..Settings::thesis()
+        }
+    }
+}
+
+/// Everything a reconstruction reports.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Reconstruction {
+    /// mu_a used by the final model, 1/mm.
+    pub mu_a: f64,
+    /// Thesis eq. 2.16 estimate, 1/mm.
+    pub mu_a_naive: f64,
+    /// Closed-form finite-slab correction of the naive estimate, 1/mm.
+    pub mu_a_closed_form_corrected: f64,
+    /// Model-corrected late-slope estimate, 1/mm.
+    pub mu_a_model_corrected: Option<f64>,
+    /// mu_s', 1/mm.
+    pub mu_s_prime: f64,
+    /// mu_s' after each round.
+    pub mu_s_history: Vec<f64>,
+    /// Source amplitude.
+    pub amplitude: f64,
+    /// ||b - m||^2/||b||^2 at the end.
+    pub relative_misfit: f64,
+    /// The same misfit expected from Poisson noise alone, sum(b)/sum(b^2).
+    pub poisson_misfit: f64,
+    /// Solver iterations per round.
+    pub iterations: Vec<usize>,
+    /// Reconstructed T normalised to [0, 1] (1st/99th percentiles).
+    pub target: Vec<f64>,
+    /// T in model units before normalisation.
+    pub target_raw: Vec<f64>,
+    /// Time-averaged frame, normalised.
+    pub time_averaged: Vec<f64>,
+    /// Early-photon frame, normalised, and its gate bin.
+    pub early: (Vec<f64>, usize),
+    /// Closed-form (Patterson) optical properties.
+    pub closed_form: Option<ClosedForm>,
+    /// Pixel-summed data and model curves.
+    pub curves: (Vec<f64>, Vec<f64>),
+    /// Total photons in the histogram.
+    pub photons: f64,
+    /// Why the result should not be trusted (empty when it can be).
+    pub low_confidence: Vec<String>,
+}
+
+/// Checks a `[t][y][x]` histogram against the grid.
+pub fn check_histogram(forward: &Forward, b: &[f64]) -> Result<f64, RecError> {
+    let g = forward.grid();
+    let expected = g.pixels() * g.nt;
+    if b.len() != expected {
+        return Err(RecError::ShapeMismatch { expected, got: b.len() });
+    }
+    if let Some((index, &value)) = b.iter().enumerate().find(|(_, v)| !v.is_finite() || **v < 0.0) {
+        return Err(RecError::BadValue { index, value });
+    }
+    let total: f64 = b.iter().sum();
+    if total <= 0.0 {
+        return Err(RecError::Empty);
+    }
+    Ok(total)
+}
+
+fn normalised_max(v: &[f64]) -> Vec<f64> {
+    let m = v.iter().cloned().fold(0.0, f64::max);
+    if m > 0.0 {
+        v.iter().map(|x| x / m).collect()
+    } else {
+        v.to_vec()
+    }
+}
+
+/// The mu_a estimates from a slope fit.
+fn mu_a_estimates(forward: &Forward, fit: &SlopeFit, mu_s: f64, t: &[f64], mode: MuAMode) -> (f64, f64, Option<f64>, f64) {
+    let s = &forward.scene;
+    let o = forward.optics(0.0, mu_s);
+    let naive = (-fit.slope_per_ps / o.c).max(0.0);
+    let o2 = forward.optics(naive, mu_s);
+    let closed = (naive - o2.slab_decay_rate(s.d1_mm + s.d2_mm) / o.c).max(0.0);
+    let model = mu_a_model_corrected(forward, t, mu_s, fit);
+    let chosen = match mode {
+        MuAMode::Naive => naive,
+        MuAMode::ClosedFormCorrected => closed,
+        MuAMode::ModelCorrected => model.unwrap_or(closed),
+    };
+    (naive, closed, model, chosen)
+}
+
+/// The T update for fixed optical properties.
+fn update_target(forward: &Forward, b: &[f64], fit: &MediumFit, t: &[f64], settings: &Settings, state: Option<AdmmState>, iterations: Option<usize>) -> (Vec<f64>, Option<AdmmState>) {
+    let p = forward.pieces(fit.mu_a, fit.mu_s_prime);
+    let offset = forward.offset(&p);
+    let a = if fit.amplitude.abs() > 0.0 { fit.amplitude } else { 1.0 };
+    let rhs: Vec<f64> = b.iter().zip(&offset).map(|(bi, oi)| bi / a - oi).collect();
+    let problem = LinearProblem::new(forward, &p, &rhs);
+    match settings.target {
+        TargetSolver::Tikhonov => (tikhonov(&problem, settings.weights), None),
+        TargetSolver::Admm { iterations: it } => {
+            let w = admm_weights(&problem, settings.weights);
+            let (v, st) = admm(&problem, w, t, state, iterations.unwrap_or(it));
+            (v, Some(st))
+        }
+    }
+}
+
+/// Runs the full schedule on a `[t][y][x]` histogram.
+pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<Reconstruction, RecError> {
+    let photons = check_histogram(forward, b)?;
+    let g = forward.grid().clone();
+    let npix = g.pixels();
+    let mut low = Vec::new();
+    let curve = pixel_sum(b, npix);
+    let tavg = normalised_max(&time_averaged(b, npix));
+    let (early, gate) = early_photons(b, npix, settings.early_fraction);
+    let early = normalised_max(&early);
+    let scene = &forward.scene;
+    let closed = closed_form(&curve, g.bin_ps, g.t0_ps, scene.d1_mm + scene.d2_mm, &forward.optics(0.0, 1.0));
+    let slope = late_slope(&curve, g.bin_ps, settings.slope_window.0, settings.slope_window.1);
+    if slope.as_ref().is_none_or(|s| s.bins_used < 4) {
+        low.push("too few late bins above the noise for the mu_a slope".to_string());
+    }
+    let mut t = tavg.clone();
+    let mut mu_s = settings.mu_s_initial;
+    let (mut naive, mut closed_corr, mut model_corr, mut mu_a) = match &slope {
+        Some(s) => mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode),
+        None => (0.0, 0.0, None, 0.0),
+    };
+    let mut history = Vec::new();
+    let mut iterations = Vec::new();
+    let mut fit = MediumFit {
+        mu_a,
+        mu_s_prime: mu_s,
+        amplitude: 0.0,
+        relative_misfit: 1.0,
+        iterations: 0,
+        converged: false,
+    };
+    let mut state = None;
+    for _ in 0..settings.alternations.max(1) {
+        fit = match settings.medium {
+            MediumSolver::RmsProp(o) => fit_mu_s_rmsprop(forward, &t, b, mu_a, mu_s, &o),
+            MediumSolver::Lm(o) => {
+                let mut fit = fit_medium_lm(forward, &t, b, mu_a, mu_s, &Lm { fit_mu_a: false, ..o });
+                if o.fit_mu_a {
+                    fit = fit_medium_lm(forward, &t, b, mu_a, fit.mu_s_prime, &o);
+                }
+                fit
+            }
+        };
+        mu_s = fit.mu_s_prime;
+        if let Some(s) = &slope {
+            (naive, closed_corr, model_corr, mu_a) = mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode);
+        }
+        if matches!(settings.medium, MediumSolver::Lm(Lm { fit_mu_a: true, .. })) {
+            mu_a = fit.mu_a;
+        }
+        fit.mu_a = mu_a;
+        let vp = varpro(forward, &t, b, mu_a, mu_s);
+        fit.amplitude = vp.amplitude;
+        history.push(mu_s);
+        iterations.push(fit.iterations);
+        let (nt, st) = update_target(forward, b, &fit, &t, settings, state, None);
+        t = nt;
+        state = st;
+    }
+    let vp = varpro(forward, &t, b, mu_a, mu_s);
+    let model_curve: Vec<f64> = pixel_sum(&vp.u, npix).iter().map(|v| v * vp.amplitude).collect();
+    let b2: f64 = b.iter().map(|v| v * v).sum();
+    let poisson_misfit = photons / b2.max(1e-300);
+    if photons < settings.min_photons {
+        low.push(format!("only {photons:.0} photons (< {:.0})", settings.min_photons));
+    }
+    if !fit.converged {
+        low.push("the mu_s' solver stopped at its iteration cap".to_string());
+    }
+    if !(0.03..=90.0).contains(&mu_s) {
+        low.push(format!("mu_s' = {mu_s:.3}/mm is at the edge of the search range"));
+    }
+    let target: Vec<f64> = if t.iter().all(|v| v.is_finite()) {
+        normalise(&t)
+    } else {
+        low.push("the target solve produced non-finite values; showing the time-averaged frame".to_string());
+        t = tavg.clone();
+        tavg.clone()
+    };
+    Ok(Reconstruction {
+        mu_a,
+        mu_a_naive: naive,
+        mu_a_closed_form_corrected: closed_corr,
+        mu_a_model_corrected: model_corr,
+        mu_s_prime: mu_s,
+        mu_s_history: history,
+        amplitude: vp.amplitude,
+        relative_misfit: vp.misfit,
+        poisson_misfit,
+        iterations,
+        target,
+        target_raw: t,
+        time_averaged: tavg,
+        early: (early, gate),
+        closed_form: closed,
+        curves: (curve, model_curve),
+        photons,
+        low_confidence: low,
+    })
+}
+
+/// State of the streaming reconstructor between photon batches.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StreamState {
+    /// Accumulated histogram, `[t][y][x]`.
+    pub histogram: Vec<f64>,
+    /// Current estimate of the medium (None before the first estimate).
+    pub fit: Option<MediumFit>,
+    /// Current T (physical units).
+    pub target: Vec<f64>,
+    /// ADMM state for warm starts.
+    admm: Option<AdmmState>,
+    /// Updates done.
+    pub updates: usize,
+}
+
+/// One published estimate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StreamEstimate {
+    /// mu_a, 1/mm.
+    pub mu_a: f64,
+    /// mu_s', 1/mm.
+    pub mu_s_prime: f64,
+    /// Normalised target.
+    pub target: Vec<f64>,
+    /// Photons so far.
+    pub photons: f64,
+    /// Relative misfit.
+    pub relative_misfit: f64,
+    /// Reasons for low confidence.
+    pub low_confidence: Vec<String>,
+}
+
+/// A reconstructor fed by a growing histogram: each [`Streaming::step`] adds new counts and
+/// refines the previous estimate by one LM step on the medium and a few warm-started ADMM
+/// iterations. The caller owns the loop (and can stop between steps).
+#[derive(Debug)]
+pub struct Streaming<'a> {
+    forward: &'a Forward,
+    settings: Settings,
+    /// ADMM iterations per step.
+    pub admm_per_step: usize,
+}
+
+impl<'a> Streaming<'a> {
+    /// A streaming reconstructor with the given settings.
+    pub fn new(forward: &'a Forward, settings: Settings) -> Self {
+        Streaming {
+            forward,
+            settings,
+            admm_per_step: 10,
+        }
+    }
+
+    /// The empty state.
+    pub fn start(&self) -> StreamState {
+        let g = self.forward.grid();
+        StreamState {
+            histogram: vec![0.0; g.pixels() * g.nt],
+            fit: None,
+            target: vec![],
+            admm: None,
+            updates: 0,
+        }
+    }
+
+    /// Adds `counts` (`[t][y][x]`, the photons since the last step) and refines the estimate.
+    /// Returns `None` for the estimate while there are too few photons to say anything.
+    pub fn step(&self, mut state: StreamState, counts: &[f64]) -> Result<(StreamState, Option<StreamEstimate>), RecError> {
+        let f = self.forward;
+        check_histogram(f, counts).or_else(|e| if e == RecError::Empty { Ok(0.0) } else { Err(e) })?;
+        state.histogram.iter_mut().zip(counts).for_each(|(h, c)| *h += c);
+        let photons: f64 = state.histogram.iter().sum();
+        if photons < 1.0 {
+            return Ok((state, None));
+        }
+        let npix = f.grid().pixels();
+        let b = &state.histogram;
+        if state.target.is_empty() {
+            state.target = normalised_max(&time_averaged(b, npix));
+        }
+        let curve = pixel_sum(b, npix);
+        let slope = late_slope(&curve, f.grid().bin_ps, self.settings.slope_window.0, self.settings.slope_window.1);
+        let prev = state.fit.clone();
+        let (mu_a0, mu_s0) = match &prev {
+            Some(p) => (p.mu_a, p.mu_s_prime),
+            None => {
+                let mu_s = self.settings.mu_s_initial;
+                let mu_a = slope
+                    .as_ref()
+                    .map(|s| mu_a_estimates(f, s, mu_s, &state.target, MuAMode::ModelCorrected).3)
+                    .unwrap_or(0.005);
+                (mu_a, mu_s)
+            }
+        };
+        let iters = if prev.is_none() { 3 } else { 1 };
+        let mut fit = fit_medium_lm(f, &state.target, b, mu_a0, mu_s0, &Lm { max_iterations: iters, ..Lm::default() });
+        let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime);
+        fit.amplitude = vp.amplitude;
+        let settings = Settings {
+            target: TargetSolver::Admm {
+                iterations: self.admm_per_step,
+            },
+            ..self.settings.clone()
+        };
+        let (t, st) = update_target(f, b, &fit, &state.target, &settings, state.admm.take(), Some(self.admm_per_step));
+        let mut low = Vec::new();
+        if photons < self.settings.min_photons {
+            low.push(format!("only {photons:.0} photons"));
+        }
+        if !t.iter().all(|v| v.is_finite()) {
+            low.push("target solve diverged; kept the previous target".to_string());
+        } else {
+            state.target = t;
+            state.admm = st;
+        }
+        state.updates += 1;
+        let misfit = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime).misfit;
+        let est = StreamEstimate {
+            mu_a: fit.mu_a,
+            mu_s_prime: fit.mu_s_prime,
+            target: normalise(&state.target),
+            photons,
+            relative_misfit: misfit,
+            low_confidence: low,
+        };
+        state.fit = Some(fit);
+        Ok((state, Some(est)))
+    }
+}
+
