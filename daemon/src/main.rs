@@ -4,6 +4,7 @@
 //! dispatches, and turns errors into a message on stderr and a non-zero exit code.
 
 mod cmd;
+mod io;
 
 use clap::{Parser, Subcommand};
 

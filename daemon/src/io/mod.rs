@@ -1,0 +1,20 @@
+#![allow(dead_code)] // reason: wired into subcommands on the main branch
+//! File I/O of the daemon: measurement folders, `.npy` arrays and report pictures.
+//!
+//! Everything that touches the file system for a measurement lives here, so `recon` stays
+//! pure and `config` only ever sees text. Arrays keep the NumPy axis order of the folder
+//! contract, (rows, columns, time bins) = (y, x, t).
+//!
+//! - [`folder`]: `load_measurement`, `write_measurement`, `load_mask`;
+//! - [`npy`]: `read_histogram`, `read_array2`, `read_array1`, `write_npy`;
+//! - [`png`]: `write_gray_png`, `write_panels_png`, `write_curves_png`.
+//!
+//! Errors are [`IoError`]s whose messages name the file (and the key, axis or index) and say
+//! what to do about it.
+
+mod error;
+pub mod folder;
+pub mod npy;
+pub mod png;
+
+pub use error::IoError;
