@@ -1,0 +1,311 @@
+//! Shared between `recon`, `synth scatter`, `demo` and `bench`: turning a measurement folder
+//! into the numerical scene, the histogram layout change, and the method flags.
+
+use allphotons_config::{Illumination, Irf as ConfigIrf, MaskOutsideFov, ScatterScene};
+use allphotons_recon::scatter::estimate::{Lm, RmsProp};
+use allphotons_recon::scatter::{
+    Grid, Irf, KernelKind, Lateral, MediumSolver, ModelKind, MuAMode, Outside, Settings, SlabScene, TargetSolver,
+    Weights,
+};
+use clap::{Args, ValueEnum};
+use ndarray::Array3;
+
+use crate::io::folder::Measurement;
+
+/// Forward model choice on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum ModelArg {
+    /// The thesis's two-half-slab model (eq. 2.8).
+    Thesis,
+    /// Thesis lateral transfer with the full-slab temporal envelope (equals the full slab at T = 1).
+    FullSlab,
+}
+
+/// Kernel boundary condition on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum KernelArg {
+    /// Zero boundary on the faces, four image terms (thesis eq. 2.7, lateral term corrected).
+    Thesis,
+    /// Extrapolated boundary (Contini 1997).
+    Extrapolated,
+}
+
+/// Lateral boundary treatment.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum LateralArg {
+    /// Periodic convolutions (exact Fourier solves).
+    Periodic,
+    /// Zero-padded (linear) convolutions.
+    Padded,
+}
+
+/// How the sample is modelled: shared by `recon` and `synth scatter`.
+#[derive(Clone, Debug, Args)]
+pub struct ModelFlags {
+    /// Forward model.
+    #[arg(long, value_enum, default_value_t = ModelArg::FullSlab)]
+    pub model: ModelArg,
+    /// Slab kernel boundary condition.
+    #[arg(long, value_enum, default_value_t = KernelArg::Extrapolated)]
+    pub kernel: KernelArg,
+    /// Lateral boundary treatment.
+    #[arg(long, value_enum, default_value_t = LateralArg::Periodic)]
+    pub lateral: LateralArg,
+    /// Fine time samples per bin in the model.
+    #[arg(long, default_value_t = 4)]
+    pub tsub: usize,
+}
+
+impl ModelFlags {
+    /// Names for reports.
+    pub fn names(&self) -> (&'static str, &'static str) {
+        (
+            model_kind(self.model).name(),
+            kernel_kind(self.kernel).name(),
+        )
+    }
+}
+
+fn model_kind(m: ModelArg) -> ModelKind {
+    match m {
+        ModelArg::Thesis => ModelKind::Thesis,
+        ModelArg::FullSlab => ModelKind::FullSlab,
+    }
+}
+
+fn kernel_kind(k: KernelArg) -> KernelKind {
+    match k {
+        KernelArg::Thesis => KernelKind::Thesis,
+        KernelArg::Extrapolated => KernelKind::Extrapolated,
+    }
+}
+
+/// Builds the numerical scene for a histogram of `(ny, nx, nt)`.
+pub fn slab_scene(scene: &ScatterScene, irf: Option<&[f64]>, shape: (usize, usize, usize), flags: &ModelFlags) -> anyhow::Result<SlabScene> {
+    if flags.tsub == 0 || flags.tsub > 64 {
+        anyhow::bail!("--tsub must be between 1 and 64, got {}", flags.tsub);
+    }
+    match &scene.illumination {
+        Illumination::Uniform => {}
+        other => anyhow::bail!(
+            "scene.toml [illumination] {other:?}: the reconstruction models a uniform plane wave only; \
+             set kind = \"uniform\" (non-uniform illumination needs the 3-D convolution model, not built yet)"
+        ),
+    }
+    let s = &scene.sensor;
+    let irf = match (&s.irf, irf) {
+        (ConfigIrf::None, _) => Irf::None,
+        (ConfigIrf::Gaussian { fwhm_ps }, _) => Irf::Gaussian { fwhm_ps: *fwhm_ps },
+        (ConfigIrf::File(_), Some(v)) => Irf::Sampled(v.to_vec()),
+        (ConfigIrf::File(p), None) => anyhow::bail!("scene.toml names sensor.irf = {p:?} but it was not loaded"),
+        (other, _) => anyhow::bail!("scene.toml sensor irf {other:?} is not supported"),
+    };
+    let (ny, nx, nt) = shape;
+    Ok(SlabScene {
+        grid: Grid {
+            ny,
+            nx,
+            nt,
+            pitch_mm: s.pixel_pitch_mm,
+            bin_ps: s.bin_width_ps,
+            t0_ps: s.t0_ps,
+            tsub: flags.tsub,
+            lateral: match flags.lateral {
+                LateralArg::Periodic => Lateral::Periodic,
+                LateralArg::Padded => Lateral::ZeroPadded,
+            },
+            irf,
+        },
+        n: scene.medium.n,
+        n_outside: scene.medium.n_outside,
+        d1_mm: scene.medium.d1_mm,
+        d2_mm: scene.medium.d2_mm,
+        outside: match scene.medium.mask_outside_fov {
+            MaskOutsideFov::Clear => Outside::Clear,
+            _ => Outside::Opaque,
+        },
+        kernel: kernel_kind(flags.kernel),
+        model: model_kind(flags.model),
+    })
+}
+
+/// The scene of a loaded measurement folder.
+pub fn measurement_scene(m: &Measurement, flags: &ModelFlags) -> anyhow::Result<SlabScene> {
+    let irf = m.irf.as_ref().map(|a| a.to_vec());
+    slab_scene(&m.scene, irf.as_deref(), m.histogram.dim(), flags)
+}
+
+/// (y, x, t) array to the `[t][y][x]` layout of `recon`.
+pub fn to_tyx(h: &Array3<f64>) -> Vec<f64> {
+    let (ny, nx, nt) = h.dim();
+    let mut out = vec![0.0; ny * nx * nt];
+    for ((y, x, t), v) in h.indexed_iter() {
+        out[(t * ny + y) * nx + x] = *v;
+    }
+    out
+}
+
+/// `[t][y][x]` back to a (y, x, t) array.
+pub fn from_tyx(v: &[f64], ny: usize, nx: usize, nt: usize) -> Array3<f64> {
+    Array3::from_shape_fn((ny, nx, nt), |(y, x, t)| v[(t * ny + y) * nx + x])
+}
+
+/// Which parts of the method to use.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum PresetArg {
+    /// allphotons' defaults: joint LM, model-corrected mu_a, ADMM with relative weights.
+    Default,
+    /// The thesis as printed: RMSProp, naive mu_a, ADMM with lambda1 = 8e-4, lambda2 = 1e-3 lambda1, rho = 1.
+    Thesis,
+}
+
+/// mu_s' solver.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum MediumArg {
+    /// Levenberg-Marquardt on (mu_s', mu_a) with the amplitude eliminated.
+    Lm,
+    /// The thesis's RMSProp on mu_s' (step 5e-2, <= 300 iterations, 0.01 % stop).
+    Rmsprop,
+}
+
+/// Target solver.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum TargetArg {
+    /// ADMM with L1 + TV priors (Algorithm 1).
+    Admm,
+    /// Tikhonov (eq. 2.24).
+    Tikhonov,
+}
+
+/// mu_a estimate between rounds.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum MuAArg {
+    /// -slope/c (eq. 2.16).
+    Naive,
+    /// -slope/c - pi^2 D/(d + 2 z_e)^2.
+    ClosedForm,
+    /// Data slope minus the model's own slope at mu_a = 0.
+    Model,
+}
+
+/// Weight rule.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum WeightsArg {
+    /// Fractions of ||P^T b||_inf and ||P^T P|| (scale-free).
+    Relative,
+    /// The thesis's absolute values in the JAX reference's normalisation.
+    Thesis,
+}
+
+/// Method settings on the command line; unset flags come from the preset.
+#[derive(Clone, Debug, Args)]
+pub struct MethodFlags {
+    /// Starting point for every other method flag.
+    #[arg(long, value_enum, default_value_t = PresetArg::Default)]
+    pub preset: PresetArg,
+    /// mu_s' solver.
+    #[arg(long, value_enum)]
+    pub medium_solver: Option<MediumArg>,
+    /// Target solver.
+    #[arg(long, value_enum)]
+    pub solver: Option<TargetArg>,
+    /// mu_a estimate.
+    #[arg(long, value_enum)]
+    pub mu_a: Option<MuAArg>,
+    /// Weight rule.
+    #[arg(long, value_enum)]
+    pub weights: Option<WeightsArg>,
+    /// L1 weight as a fraction of ||P^T b||_inf (relative weights).
+    #[arg(long)]
+    pub l1: Option<f64>,
+    /// TV weight as a fraction of ||P^T b||_inf (relative weights).
+    #[arg(long)]
+    pub tv: Option<f64>,
+    /// Tikhonov weight as a fraction of ||P^T P|| (relative weights).
+    #[arg(long)]
+    pub tikhonov: Option<f64>,
+    /// ADMM iterations per update.
+    #[arg(long)]
+    pub admm_iterations: Option<usize>,
+    /// Rounds of the mu_s' / T alternation.
+    #[arg(long)]
+    pub alternations: Option<usize>,
+    /// Initial mu_s', 1/mm.
+    #[arg(long)]
+    pub mu_s_initial: Option<f64>,
+}
+
+impl MethodFlags {
+    /// Resolves the flags into settings.
+    pub fn settings(&self) -> anyhow::Result<Settings> {
+        let mut s = match self.preset {
+            PresetArg::Default => Settings::default(),
+            PresetArg::Thesis => Settings::thesis(),
+        };
+        if let Some(m) = self.medium_solver {
+            s.medium = match m {
+                MediumArg::Lm => MediumSolver::Lm(Lm::default()),
+                MediumArg::Rmsprop => MediumSolver::RmsProp(RmsProp::default()),
+            };
+        }
+        let admm_it = match s.target {
+            TargetSolver::Admm { iterations } => iterations,
+            _ => 50,
+        };
+        let admm_it = self.admm_iterations.unwrap_or(admm_it);
+        if let Some(t) = self.solver {
+            s.target = match t {
+                TargetArg::Admm => TargetSolver::Admm { iterations: admm_it },
+                TargetArg::Tikhonov => TargetSolver::Tikhonov,
+            };
+        } else if let TargetSolver::Admm { .. } = s.target {
+            s.target = TargetSolver::Admm { iterations: admm_it };
+        }
+        if let Some(m) = self.mu_a {
+            s.mu_a_mode = match m {
+                MuAArg::Naive => MuAMode::Naive,
+                MuAArg::ClosedForm => MuAMode::ClosedFormCorrected,
+                MuAArg::Model => MuAMode::ModelCorrected,
+            };
+        }
+        if let Some(w) = self.weights {
+            s.weights = match w {
+                WeightsArg::Thesis => Weights::Thesis,
+                WeightsArg::Relative => Weights::relative_default(),
+            };
+        }
+        if self.l1.is_some() || self.tv.is_some() || self.tikhonov.is_some() {
+            let Weights::Relative { l1, tv, tikhonov } = (match s.weights {
+                Weights::Thesis => Weights::relative_default(),
+                w => w,
+            }) else {
+                anyhow::bail!("--l1/--tv/--tikhonov need relative weights");
+            };
+            s.weights = Weights::Relative {
+                l1: self.l1.unwrap_or(l1),
+                tv: self.tv.unwrap_or(tv),
+                tikhonov: self.tikhonov.unwrap_or(tikhonov),
+            };
+        }
+        for (name, v) in [("--l1", self.l1), ("--tv", self.tv), ("--tikhonov", self.tikhonov)] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v >= 0.0) {
+                    anyhow::bail!("{name} must be a finite number >= 0, got {v}");
+                }
+            }
+        }
+        if let Some(a) = self.alternations {
+            if a == 0 {
+                anyhow::bail!("--alternations must be at least 1");
+            }
+            s.alternations = a;
+        }
+        if let Some(m) = self.mu_s_initial {
+            if !(m.is_finite() && m > 0.0) {
+                anyhow::bail!("--mu-s-initial must be > 0 /mm, got {m}");
+            }
+            s.mu_s_initial = m;
+        }
+        Ok(s)
+    }
+}
