@@ -126,3 +126,14 @@ impl IoError {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn io_error_crosses_threads_for_anyhow() {
+        fn assert_send_sync<T: Send + Sync + 'static>() {}
+        assert_send_sync::<IoError>();
+    }
+}

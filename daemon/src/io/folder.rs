@@ -39,6 +39,15 @@ pub struct Measurement {
 /// names (relative to the folder). The illumination image must have the histogram's (rows,
 /// columns); the IRF must be 1-D, non-negative and have a positive sum.
 pub fn load_measurement(dir: &Path) -> Result<Measurement, IoError> {
+    if dir.is_file() {
+        return Err(IoError::Invalid {
+            path: dir.to_owned(),
+            message: format!(
+                "is a file; pass the measurement folder that holds {SCENE_FILE} and \
+                 {HISTOGRAM_FILE}"
+            ),
+        });
+    }
     if !dir.is_dir() {
         return Err(IoError::Missing {
             path: dir.to_owned(),

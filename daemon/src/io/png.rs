@@ -103,17 +103,14 @@ pub fn write_curves_png(
             &format!("a plot needs at least 160 x 100 pixels, got {width} x {height}"),
         ));
     }
-    let transform = |y: f64| {
-        let y = if log_y && y > 0.0 { y.log10() } else { y };
-        (y.is_finite() && (!log_y || y.is_finite())).then_some(y)
-    };
+    // A plottable point in axis coordinates (log10 of y on a log axis), or None to skip it.
     let point = |xv: f64, yv: f64| {
-        let valid_y = if log_y { yv > 0.0 } else { true };
-        if valid_y && xv.is_finite() {
-            transform(yv).map(|t| (xv, t))
-        } else {
-            None
-        }
+        let yv = match (log_y, yv > 0.0) {
+            (true, true) => yv.log10(),
+            (true, false) => return None,
+            (false, _) => yv,
+        };
+        (xv.is_finite() && yv.is_finite()).then_some((xv, yv))
     };
     let points = || {
         curves
@@ -197,7 +194,8 @@ pub fn write_curves_png(
         BLACK,
     );
     if log_y {
-        canvas.text(x0 + 4, label_y, "LOG Y", 1, GREY);
+        let centre = i64::from(left + plot_w / 2) - i64::from(font::text_width("LOG Y") / 2);
+        canvas.text(centre, label_y, "LOG Y", 1, GREY);
     }
     // Curves, broken at skipped values.
     for (_, ys, colour) in curves {
