@@ -18,15 +18,25 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Synthesise a slab measurement, reconstruct it and compare with the truth.
+    Demo(cmd::demo::DemoArgs),
+    /// Reconstruct a through-scattering measurement folder.
+    Recon(cmd::recon::ReconArgs),
     /// Synthesise a measurement folder from a forward model with Poisson noise.
     #[command(subcommand)]
     Synth(cmd::synth::SynthCommand),
+    /// Time the reconstruction and print figures.
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCommand),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
+        Command::Demo(a) => cmd::demo::run(a),
+        Command::Recon(a) => cmd::recon::run(a),
         Command::Synth(c) => cmd::synth::run(c),
+        Command::Bench(c) => cmd::bench::run(c),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

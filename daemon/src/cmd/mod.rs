@@ -1,3 +1,7 @@
 //! One module per subcommand.
 
+pub mod bench;
+pub mod demo;
+pub mod recon;
+pub mod scatter_setup;
 pub mod synth;

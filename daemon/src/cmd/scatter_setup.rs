@@ -131,6 +131,14 @@ pub fn slab_scene(scene: &ScatterScene, irf: Option<&[f64]>, shape: (usize, usiz
 
 /// The scene of a loaded measurement folder.
 pub fn measurement_scene(m: &Measurement, flags: &ModelFlags) -> anyhow::Result<SlabScene> {
+    if let Some(img) = &m.illumination_image {
+        anyhow::bail!(
+            "{}: illumination image of shape {:?} given, but the reconstruction models a uniform plane wave only; \
+             set [illumination] kind = \"uniform\"",
+            m.dir.join("scene.toml").display(),
+            img.dim()
+        );
+    }
     let irf = m.irf.as_ref().map(|a| a.to_vec());
     slab_scene(&m.scene, irf.as_deref(), m.histogram.dim(), flags)
 }

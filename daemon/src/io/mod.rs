@@ -1,4 +1,3 @@
-#![allow(dead_code)] // reason: wired into subcommands on the main branch
 //! File I/O of the daemon: measurement folders, `.npy` arrays and report pictures.
 //!
 //! Everything that touches the file system for a measurement lives here, so `recon` stays

@@ -1,0 +1,171 @@
+//! `allphotons bench ...`: timings printed as figures (never asserted in tests).
+//!
+//! `bench recon` times, on the same synthetic 32 x 32 x 64 case (2 x 8 mm slab, "A" mask):
+//! the thesis schedule in-process, allphotons' default schedule in-process, the whole
+//! `allphotons recon` process, one streaming update, and the peak memory. When the JAX
+//! reference (`../shared/reference/python/api_jax.py` by default) runs, it is timed on the same
+//! folder in the same run and the ratio printed.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use allphotons_recon::scatter::{reconstruct, Forward, Settings, Streaming};
+use clap::{Args, Subcommand};
+use serde_json::json;
+
+use super::scatter_setup::{measurement_scene, to_tyx};
+use super::synth::{write_scatter, ScatterArgs};
+use crate::io::folder;
+
+/// What to time.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Through-scattering reconstruction.
+    Recon(BenchReconArgs),
+}
+
+/// Arguments of `bench recon`.
+#[derive(Debug, Args)]
+pub struct BenchReconArgs {
+    /// Work folder for the synthetic case and outputs.
+    #[arg(long, default_value = "bench-out")]
+    pub out: PathBuf,
+    /// Repetitions per figure (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// Python interpreter with jax for the reference (env ALLPHOTONS_REF_PYTHON, else python3).
+    #[arg(long)]
+    pub reference_python: Option<String>,
+    /// The JAX reference script.
+    #[arg(long, default_value = "../shared/reference/python/api_jax.py")]
+    pub reference_script: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn time_it<F: FnMut()>(repeat: usize, mut f: F) -> f64 {
+    median(
+        (0..repeat.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn run_reference(python: &str, script: &Path, case: &Path, out: &Path, repeat: usize) -> Result<serde_json::Value, String> {
+    if !script.exists() {
+        return Err(format!("reference script {} not found", script.display()));
+    }
+    let o = Command::new(python)
+        .arg(script)
+        .arg(case)
+        .arg("--out")
+        .arg(out)
+        .arg("--repeat")
+        .arg(repeat.to_string())
+        .output()
+        .map_err(|e| format!("cannot run {python}: {e}"))?;
+    if !o.status.success() {
+        let err = String::from_utf8_lossy(&o.stderr);
+        return Err(format!("reference failed: {}", err.lines().last().unwrap_or("")));
+    }
+    serde_json::from_slice(&o.stdout).map_err(|e| format!("reference output is not JSON: {e}"))
+}
+
+fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
+    let case = a.out.join("case");
+    let synth = ScatterArgs::defaults(&case);
+    write_scatter(&synth)?;
+    let m = folder::load_measurement(&case)?;
+    let scene = measurement_scene(&m, &synth.model)?;
+    let b = to_tyx(&m.histogram);
+    let forward = Forward::new(scene);
+    let thesis = time_it(a.repeat, || {
+        reconstruct(&forward, &b, &Settings::thesis()).expect("valid case");
+    });
+    let default = time_it(a.repeat, || {
+        reconstruct(&forward, &b, &Settings::default()).expect("valid case");
+    });
+    // Streaming: warm up on half the photons, then time single updates adding 1 % more each.
+    let s = Streaming::new(&forward, Settings::default());
+    let half: Vec<f64> = b.iter().map(|v| (v * 0.5).floor()).collect();
+    let (mut st, _) = s.step(s.start(), &half)?;
+    let inc: Vec<f64> = b.iter().map(|v| (v * 0.01).floor()).collect();
+    let mut steps = Vec::new();
+    for _ in 0..(5 * a.repeat.max(1)) {
+        let t = Instant::now();
+        let (next, _) = s.step(st, &inc)?;
+        steps.push(t.elapsed().as_secs_f64());
+        st = next;
+    }
+    let stream = median(steps);
+    let exe = std::env::current_exe()?;
+    let rec_out = a.out.join("recon");
+    let process = time_it(a.repeat, || {
+        let st = Command::new(&exe).arg("recon").arg(&case).arg("--out").arg(&rec_out).arg("--json").output();
+        assert!(st.map(|o| o.status.success()).unwrap_or(false), "allphotons recon failed");
+    });
+    let python = a
+        .reference_python
+        .clone()
+        .or_else(|| std::env::var("ALLPHOTONS_REF_PYTHON").ok())
+        .unwrap_or_else(|| "python3".to_string());
+    let reference = run_reference(&python, &a.reference_script, &case, &a.out.join("ref-out"), a.repeat);
+    let ref_run = reference.as_ref().ok().and_then(|r| r["timing"]["run_s"].as_f64());
+    let report = json!({
+        "case": "32x32x64, 2 x 8 mm slab, mu_s' = 1/mm, n = 1.4, \"A\" mask, 1e7 photons",
+        "thesis_schedule_s": thesis,
+        "default_schedule_s": default,
+        "recon_process_s": process,
+        "streaming_update_s": stream,
+        "peak_rss_mib": peak_rss_mib(),
+        "reference": match &reference { Ok(r) => json!({"run_s": r["timing"]["run_s"], "compile_s": r["timing"]["compile_s"], "mu_s_prime_per_mm": r["mu_s_prime_per_mm"]}), Err(e) => json!({"unavailable": e}) },
+        "reference_run_over_recon_process": ref_run.map(|r| r / process),
+        "reference_run_over_thesis_schedule": ref_run.map(|r| r / thesis),
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("case: {}", report["case"].as_str().unwrap_or(""));
+        println!("thesis schedule (RMSProp + ADMM, 3 rounds), in-process: {:.3} s", thesis);
+        println!("default schedule (LM + ADMM, 3 rounds), in-process:     {:.3} s", default);
+        println!("whole `allphotons recon` process:                        {:.3} s", process);
+        println!("one streaming update:                                    {:.1} ms", stream * 1e3);
+        if let Some(p) = peak_rss_mib() {
+            println!("peak memory (this process):                              {:.0} MiB", p);
+        }
+        match (&reference, ref_run) {
+            (Ok(_), Some(r)) => {
+                println!("JAX reference compiled run:                              {:.3} s", r);
+                println!("reference / recon process: {:.1}x; reference / thesis schedule: {:.1}x", r / process, r / thesis);
+            }
+            (Err(e), _) => println!("JAX reference not run: {e}"),
+            _ => println!("JAX reference gave no timing"),
+        }
+    }
+    Ok(())
+}
+
+/// Runs a `bench` subcommand.
+pub fn run(command: BenchCommand) -> anyhow::Result<()> {
+    match command {
+        BenchCommand::Recon(a) => bench_recon(a),
+    }
+}

@@ -1,0 +1,135 @@
+//! `allphotons recon <folder> --out <dir>`: reconstruct a through-scattering measurement.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use allphotons_recon::scatter::{reconstruct, Forward, MediumSolver, Reconstruction, Settings, TargetSolver};
+use anyhow::Context;
+use clap::Args;
+use ndarray::Array2;
+use serde_json::json;
+
+use super::scatter_setup::{measurement_scene, to_tyx, MethodFlags, ModelFlags};
+use crate::io::{folder, npy, png};
+
+/// Arguments of `recon`.
+#[derive(Debug, Args)]
+pub struct ReconArgs {
+    /// Measurement folder (histogram.npy + scene.toml).
+    pub folder: PathBuf,
+    /// Output folder for result.json, target.npy and the PNGs.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub model: ModelFlags,
+    #[command(flatten)]
+    pub method: MethodFlags,
+    /// Print result.json to stdout instead of a summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What a finished reconstruction wrote.
+#[derive(Debug)]
+pub struct ReconOutput {
+    /// The result document.
+    pub result: serde_json::Value,
+    /// The reconstruction itself.
+    pub rec: Reconstruction,
+}
+
+fn describe_settings(s: &Settings) -> serde_json::Value {
+    json!({
+        "medium_solver": match s.medium { MediumSolver::Lm(_) => "lm", MediumSolver::RmsProp(_) => "rmsprop", _ => "other" },
+        "target_solver": match s.target { TargetSolver::Admm { .. } => "admm", TargetSolver::Tikhonov => "tikhonov", _ => "other" },
+        "admm_iterations": match s.target { TargetSolver::Admm { iterations } => Some(iterations), _ => None },
+        "mu_a_estimate": s.mu_a_mode.name(),
+        "weights": format!("{:?}", s.weights),
+        "alternations": s.alternations,
+        "mu_s_initial_per_mm": s.mu_s_initial,
+    })
+}
+
+/// Loads, reconstructs and writes the outputs.
+pub fn run_recon(folder_path: &Path, out: &Path, model: &ModelFlags, method: &MethodFlags) -> anyhow::Result<ReconOutput> {
+    let started = Instant::now();
+    let m = folder::load_measurement(folder_path)?;
+    let scene = measurement_scene(&m, model).with_context(|| format!("{}", folder_path.join("scene.toml").display()))?;
+    let settings = method.settings()?;
+    let (ny, nx, nt) = m.histogram.dim();
+    let b = to_tyx(&m.histogram);
+    let forward = Forward::new(scene);
+    let rec = reconstruct(&forward, &b, &settings).with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
+    let wall = started.elapsed().as_secs_f64();
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create the output folder {}", out.display()))?;
+    let img = |v: &[f64]| Array2::from_shape_vec((ny, nx), v.to_vec()).expect("grid shape");
+    npy::write_npy(&out.join("target.npy"), &img(&rec.target))?;
+    npy::write_npy(&out.join("target_raw.npy"), &img(&rec.target_raw))?;
+    npy::write_npy(&out.join("time_averaged.npy"), &img(&rec.time_averaged))?;
+    npy::write_npy(&out.join("early.npy"), &img(&rec.early.0))?;
+    let (t, ta, e) = (img(&rec.target), img(&rec.time_averaged), img(&rec.early.0));
+    png::write_gray_png(&out.join("target.png"), t.view(), 8)?;
+    png::write_panels_png(&out.join("comparison.png"), &[("target", t.view()), ("time-averaged", ta.view()), ("early photons", e.view())], 8)?;
+    let times: Vec<f64> = (0..nt).map(|i| forward.grid().bin_centre(i) / 1000.0).collect();
+    png::write_curves_png(
+        &out.join("curve.png"),
+        &times,
+        &[("data", &rec.curves.0, [30, 30, 30]), ("model fit", &rec.curves.1, [200, 40, 40])],
+        true,
+        640,
+        400,
+    )?;
+    let (model_name, kernel_name) = model.names();
+    let result = json!({
+        "folder": m.dir.display().to_string(),
+        "mu_a_per_mm": rec.mu_a,
+        "mu_s_prime_per_mm": rec.mu_s_prime,
+        "kernel": kernel_name,
+        "model": model_name,
+        "lateral": format!("{:?}", forward.grid().lateral).to_lowercase(),
+        "iterations": rec.iterations,
+        "misfit": rec.relative_misfit,
+        "misfit_poisson_expected": rec.poisson_misfit,
+        "wall_time_s": wall,
+        "mu_a_estimates_per_mm": {
+            "naive_slope": rec.mu_a_naive,
+            "closed_form_corrected": rec.mu_a_closed_form_corrected,
+            "model_corrected": rec.mu_a_model_corrected,
+        },
+        "mu_s_prime_history_per_mm": rec.mu_s_history,
+        "closed_form_patterson": rec.closed_form.map(|c| json!({"mu_a_per_mm": c.mu_a, "mu_s_prime_per_mm": c.mu_s_prime, "t_max_ps": c.t_max_ps})),
+        "amplitude": rec.amplitude,
+        "photons": rec.photons,
+        "early_gate_last_bin": rec.early.1,
+        "low_confidence": !rec.low_confidence.is_empty(),
+        "low_confidence_reasons": rec.low_confidence,
+        "settings": describe_settings(&settings),
+        "warnings": m.warnings,
+        "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png"],
+    });
+    let text = serde_json::to_string_pretty(&result)?;
+    std::fs::write(out.join("result.json"), text + "\n").with_context(|| format!("cannot write {}", out.join("result.json").display()))?;
+    Ok(ReconOutput { result, rec })
+}
+
+/// Runs `recon`.
+pub fn run(args: ReconArgs) -> anyhow::Result<()> {
+    let o = run_recon(&args.folder, &args.out, &args.model, &args.method)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&o.result)?);
+    } else {
+        let r = &o.rec;
+        println!(
+            "mu_a = {:.5}/mm, mu_s' = {:.4}/mm ({} model, {} kernel), misfit {:.3e}, {:.3} s{}",
+            r.mu_a,
+            r.mu_s_prime,
+            o.result["model"].as_str().unwrap_or(""),
+            o.result["kernel"].as_str().unwrap_or(""),
+            r.relative_misfit,
+            o.result["wall_time_s"].as_f64().unwrap_or(0.0),
+            if r.low_confidence.is_empty() { String::new() } else { format!(" [low confidence: {}]", r.low_confidence.join("; ")) }
+        );
+        println!("wrote {}", args.out.join("result.json").display());
+    }
+    Ok(())
+}
