@@ -3,7 +3,7 @@
 //! unknown source amplitude eliminated in closed form (variable projection).
 
 use super::model::{Forward, Pieces};
-use super::transfer::Component;
+use super::transfer::{Component, Need};
 
 /// A weighted least-squares fit of log(curve) against time over its late part.
 #[derive(Clone, Debug, PartialEq)]
@@ -119,8 +119,8 @@ pub(crate) struct VarPro {
     pub b_norm2: f64,
 }
 
-pub(crate) fn varpro(forward: &Forward, t: &[f64], b: &[f64], mu_a: f64, mu_s_prime: f64) -> VarPro {
-    let pieces = forward.pieces(mu_a, mu_s_prime);
+pub(crate) fn varpro(forward: &Forward, t: &[f64], b: &[f64], mu_a: f64, mu_s_prime: f64, need: Need) -> VarPro {
+    let pieces = forward.pieces_for(mu_a, mu_s_prime, need);
     let u = forward.response(&pieces, Component::Value, t);
     let ub: f64 = u.iter().zip(b).map(|(a, c)| a * c).sum();
     let uu: f64 = u.iter().map(|a| a * a).sum();
@@ -177,7 +177,7 @@ pub fn fit_mu_s_rmsprop(forward: &Forward, t: &[f64], b: &[f64], mu_a: f64, mu_s
     let mut it = 0;
     while it < opts.max_iterations {
         it += 1;
-        let vp = varpro(forward, t, b, mu_a, p);
+        let vp = varpro(forward, t, b, mu_a, p, Need::MU_S);
         let (g, _) = varpro_gradient(forward, &vp, t, Component::DMuSp);
         if !g.is_finite() {
             break;
@@ -191,7 +191,7 @@ pub fn fit_mu_s_rmsprop(forward: &Forward, t: &[f64], b: &[f64], mu_a: f64, mu_s
             break;
         }
     }
-    let vp = varpro(forward, t, b, mu_a, p);
+    let vp = varpro(forward, t, b, mu_a, p, Need::VALUE);
     MediumFit {
         mu_a,
         mu_s_prime: p,
@@ -217,8 +217,8 @@ impl Default for Lm {
     fn default() -> Self {
         Lm {
             max_iterations: 30,
-            tolerance: 1e-6,
-            fit_mu_a: true,
+            tolerance: 1e-5,
+            fit_mu_a: false,
         }
     }
 }
@@ -227,7 +227,8 @@ impl Default for Lm {
 /// (Kaufman's Jacobian of the projected residual).
 pub fn fit_medium_lm(forward: &Forward, t: &[f64], b: &[f64], mu_a0: f64, mu_s0: f64, opts: &Lm) -> MediumFit {
     let (mut mua, mut musp) = (mu_a0.max(1e-5), mu_s0);
-    let mut vp = varpro(forward, t, b, mua, musp);
+    let need = if opts.fit_mu_a { Need::ALL } else { Need::MU_S };
+    let mut vp = varpro(forward, t, b, mua, musp, need);
     let mut lambda = 1e-3;
     let mut converged = false;
     let mut it = 0;
@@ -275,7 +276,7 @@ pub fn fit_medium_lm(forward: &Forward, t: &[f64], b: &[f64], mu_a0: f64, mu_s0:
             step_s = step_s.clamp(-1.0, 1.0);
             step_a = step_a.clamp(-1.0, 1.0);
             let (ns, na) = ((musp * step_s.exp()).clamp(0.02, 100.0), (mua * step_a.exp()).clamp(1e-6, 10.0));
-            let trial = varpro(forward, t, b, na, ns);
+            let trial = varpro(forward, t, b, na, ns, need);
             if trial.misfit.is_finite() && trial.misfit <= vp.misfit {
                 let rel = ((ns - musp) / musp).abs().max(((na - mua) / mua).abs());
                 musp = ns;
@@ -311,7 +312,7 @@ pub fn fit_medium_lm(forward: &Forward, t: &[f64], b: &[f64], mu_a0: f64, mu_s0:
 /// mu_a = 0 over the same bins and weights (exact for these kernels, whose mu_a dependence is
 /// exp(-mu_a c t) up to the weak dependence of D on mu_a).
 pub fn mu_a_model_corrected(forward: &Forward, t: &[f64], mu_s_prime: f64, fit: &SlopeFit) -> Option<f64> {
-    let p = forward.pieces(0.0, mu_s_prime);
+    let p = forward.pieces_for(0.0, mu_s_prime, Need::VALUE);
     let u = forward.response(&p, Component::Value, t);
     let s = pixel_sum(&u, forward.grid().pixels());
     let model_slope = weighted_slope(&s, &fit.weights, forward.grid().bin_ps)?;

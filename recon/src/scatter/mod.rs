@@ -18,7 +18,7 @@ pub mod transfer;
 
 pub use grid::{Grid, Irf, Lateral, Outside};
 pub use model::{Forward, ModelKind, Pieces, SlabScene};
-pub use transfer::Component;
+pub use transfer::{Component, Need};
 pub mod baseline;
 pub mod estimate;
 pub mod metrics;

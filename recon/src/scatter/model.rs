@@ -27,7 +27,7 @@ use super::fft2::Fft2;
 use super::grid::{Grid, Lateral, Outside};
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::{KernelKind, Optics};
-use super::transfer::{Component, SampledKernel, Spectrum, TimeFft};
+use super::transfer::{Component, Need, SampledKernel, Spectrum, TimeFft};
 
 /// Which forward model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -139,8 +139,13 @@ impl Forward {
         Optics::new(mu_a, mu_s_prime, self.scene.n, self.scene.n_outside, self.scene.kernel)
     }
 
-    /// Evaluates the kernels at (mu_a, mu_s').
+    /// Evaluates the kernels at (mu_a, mu_s') with both derivatives.
     pub fn pieces(&self, mu_a: f64, mu_s_prime: f64) -> Pieces {
+        self.pieces_for(mu_a, mu_s_prime, Need::ALL)
+    }
+
+    /// Evaluates the kernels at (mu_a, mu_s'), with only the derivatives in `need`.
+    pub fn pieces_for(&self, mu_a: f64, mu_s_prime: f64, need: Need) -> Pieces {
         let g = &self.scene.grid;
         let o = self.optics(mu_a, mu_s_prime);
         let nf = g.n_fine();
@@ -154,13 +159,13 @@ impl Forward {
                 mu_a,
                 mu_s_prime,
                 base: None,
-                spectrum: self.thesis_spectrum(o, &abs_t, &lag_t, t_end),
+                spectrum: self.thesis_spectrum(o, &abs_t, &lag_t, t_end, need),
             },
             ModelKind::FullSlab => {
                 let full = SlabGreen::new(o, d1 + d2, SourceDepth::Z0, t_end);
                 let base_f: Vec<Grad3> = abs_t.iter().map(|&t| full.exit_flux(t)).collect();
                 let m0 = self.time.temporal(None, &base_f);
-                let mut spectrum = self.thesis_spectrum(o, &abs_t, &lag_t, t_end);
+                let mut spectrum = self.thesis_spectrum(o, &abs_t, &lag_t, t_end, need);
                 renormalise(&mut spectrum, &m0);
                 Pieces {
                     mu_a,
@@ -173,7 +178,7 @@ impl Forward {
     }
 
     /// The thesis transfer [(I * K1) . T] * K2 * irf for a plane wave.
-    fn thesis_spectrum(&self, o: Optics, abs_t: &[f64], lag_t: &[f64], t_end: f64) -> Spectrum {
+    fn thesis_spectrum(&self, o: Optics, abs_t: &[f64], lag_t: &[f64], t_end: f64, need: Need) -> Spectrum {
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
         let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
         let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
@@ -182,7 +187,7 @@ impl Forward {
             f: lag_t.iter().map(|&t| k2.exit_flux(t)).collect(),
             q: Some(lag_t.iter().map(|&t| k2.q(t)).collect()),
         };
-        self.time.lateral(&self.scene.grid, Some(&a), &kern)
+        self.time.lateral(&self.scene.grid, Some(&a), &kern, need)
     }
 
     /// Scale s of T inside z(T) = g + s embed(T).

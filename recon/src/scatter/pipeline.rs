@@ -11,6 +11,7 @@ use super::estimate::{
 };
 use super::metrics::normalise;
 use super::model::Forward;
+use super::transfer::Need;
 use super::target::{admm, admm_weights, tikhonov, AdmmState, LinearProblem, Weights};
 
 /// Errors of the reconstruction.
@@ -222,7 +223,7 @@ fn mu_a_estimates(forward: &Forward, fit: &SlopeFit, mu_s: f64, t: &[f64], mode:
 
 /// The T update for fixed optical properties.
 fn update_target(forward: &Forward, b: &[f64], fit: &MediumFit, t: &[f64], settings: &Settings, state: Option<AdmmState>, iterations: Option<usize>) -> (Vec<f64>, Option<AdmmState>) {
-    let p = forward.pieces(fit.mu_a, fit.mu_s_prime);
+    let p = forward.pieces_for(fit.mu_a, fit.mu_s_prime, Need::VALUE);
     let offset = forward.offset(&p);
     let a = if fit.amplitude.abs() > 0.0 { fit.amplitude } else { 1.0 };
     let rhs: Vec<f64> = b.iter().zip(&offset).map(|(bi, oi)| bi / a - oi).collect();
@@ -289,7 +290,7 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
             mu_a = fit.mu_a;
         }
         fit.mu_a = mu_a;
-        let vp = varpro(forward, &t, b, mu_a, mu_s);
+        let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
         fit.amplitude = vp.amplitude;
         history.push(mu_s);
         iterations.push(fit.iterations);
@@ -297,7 +298,7 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
         t = nt;
         state = st;
     }
-    let vp = varpro(forward, &t, b, mu_a, mu_s);
+    let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
     let model_curve: Vec<f64> = pixel_sum(&vp.u, npix).iter().map(|v| v * vp.amplitude).collect();
     let b2: f64 = b.iter().map(|v| v * v).sum();
     let poisson_misfit = photons / b2.max(1e-300);
@@ -435,7 +436,7 @@ impl<'a> Streaming<'a> {
         };
         let iters = if prev.is_none() { 3 } else { 1 };
         let mut fit = fit_medium_lm(f, &state.target, b, mu_a0, mu_s0, &Lm { max_iterations: iters, ..Lm::default() });
-        let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime);
+        let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE);
         fit.amplitude = vp.amplitude;
         let settings = Settings {
             target: TargetSolver::Admm {
@@ -455,7 +456,7 @@ impl<'a> Streaming<'a> {
             state.admm = st;
         }
         state.updates += 1;
-        let misfit = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime).misfit;
+        let misfit = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE).misfit;
         let est = StreamEstimate {
             mu_a: fit.mu_a,
             mu_s_prime: fit.mu_s_prime,

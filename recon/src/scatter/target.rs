@@ -36,7 +36,7 @@ impl Weights {
     pub fn relative_default() -> Self {
         Weights::Relative {
             l1: 1e-3,
-            tv: 2e-2,
+            tv: 1e-3,
             tikhonov: 1e-3,
         }
     }

@@ -215,17 +215,64 @@ impl TimeFft {
     }
 
     /// Full lateral spectrum of `[source *] kernel * irf` for a laterally Gaussian kernel.
+    /// Derivatives are computed only for the parameters in `need` (zeros otherwise). The
+    /// frequency columns are shared between the available cores.
     ///
     /// # Panics
     /// If `kernel.q` is `None`.
-    pub fn lateral(&self, grid: &Grid, source: Option<&[Grad3]>, kernel: &SampledKernel) -> Spectrum {
+    pub fn lateral(&self, grid: &Grid, source: Option<&[Grad3]>, kernel: &SampledKernel, need: Need) -> Spectrum {
         let q = kernel.q.as_ref().expect("lateral kernel needs q");
         let (ly, lx) = grid.lateral_size();
         let wx = axis_spectra(grid.lateral, grid.nx, lx, grid.pitch_mm, q);
         let wy = axis_spectra(grid.lateral, grid.ny, ly, grid.pitch_mm, q);
         let src = self.source_spectra(source);
-        let nf = self.n_fine;
         let (kx_n, ky_n) = (lx / 2 + 1, ly / 2 + 1);
+        let columns: Vec<(usize, usize)> = (0..ky_n).flat_map(|ky| (0..kx_n).map(move |kx| (ky, kx))).collect();
+        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).clamp(1, 8);
+        let chunk = columns.len().div_ceil(threads);
+        let work = |cols: &[(usize, usize)]| -> Vec<[Vec<f64>; 3]> {
+            let nf = self.n_fine;
+            let mut scratch = Vec::new();
+            let mut col = [vec![0.0; nf], vec![0.0; nf], vec![0.0; nf]];
+            cols.iter()
+                .map(|&(ky, kx)| {
+                    for j in 0..nf {
+                        let (ax, dax) = wx[j * kx_n + kx];
+                        let (ay, day) = wy[j * ky_n + ky];
+                        let f = kernel.f[j];
+                        let w = ax * ay;
+                        let dw_dq = dax * ay + ax * day;
+                        col[0][j] = f.v * w;
+                        col[1][j] = f.d_musp * w + f.v * dw_dq * q[j].d_musp;
+                        col[2][j] = f.d_mua * w + f.v * dw_dq * q[j].d_mua;
+                    }
+                    let s0 = self.spectrum_of(&col[0], &mut scratch);
+                    let mut out = [vec![0.0; self.nt], vec![0.0; self.nt], vec![0.0; self.nt]];
+                    let mut c0: Vec<Complex64> = s0.iter().zip(&src[0]).map(|(a, b)| a * b).collect();
+                    self.binned(&mut c0, &mut scratch, &mut out[0]);
+                    for (p, wanted) in [(1usize, need.mu_s_prime), (2, need.mu_a)] {
+                        if wanted {
+                            let sp = self.spectrum_of(&col[p], &mut scratch);
+                            let mut c: Vec<Complex64> =
+                                (0..s0.len()).map(|i| sp[i] * src[0][i] + s0[i] * src[p][i]).collect();
+                            self.binned(&mut c, &mut scratch, &mut out[p]);
+                        }
+                    }
+                    out
+                })
+                .collect()
+        };
+        let results: Vec<[Vec<f64>; 3]> = if threads == 1 {
+            work(&columns)
+        } else {
+            std::thread::scope(|sc| {
+                let handles: Vec<_> = columns.chunks(chunk).map(|c| sc.spawn(move || work(c))).collect();
+                handles
+                    .into_iter()
+                    .flat_map(|h| h.join().expect("transfer worker panicked"))
+                    .collect()
+            })
+        };
         let n = ly * lx;
         let mut spec = Spectrum {
             ly,
@@ -235,50 +282,40 @@ impl TimeFft {
             d_musp: vec![0.0; n * self.nt],
             d_mua: vec![0.0; n * self.nt],
         };
-        let mut scratch = Vec::new();
-        let mut col = [vec![0.0; nf], vec![0.0; nf], vec![0.0; nf]];
-        let mut binned = [vec![0.0; self.nt], vec![0.0; self.nt], vec![0.0; self.nt]];
-        for ky in 0..ky_n {
-            for kx in 0..kx_n {
-                for j in 0..nf {
-                    let (ax, dax) = wx[j * kx_n + kx];
-                    let (ay, day) = wy[j * ky_n + ky];
-                    let f = kernel.f[j];
-                    let w = ax * ay;
-                    let dw_dq = dax * ay + ax * day;
-                    col[0][j] = f.v * w;
-                    col[1][j] = f.d_musp * w + f.v * dw_dq * q[j].d_musp;
-                    col[2][j] = f.d_mua * w + f.v * dw_dq * q[j].d_mua;
-                }
-                let s0 = self.spectrum_of(&col[0], &mut scratch);
-                let s1 = self.spectrum_of(&col[1], &mut scratch);
-                let s2 = self.spectrum_of(&col[2], &mut scratch);
-                let mut c0: Vec<Complex64> = s0.iter().zip(&src[0]).map(|(a, b)| a * b).collect();
-                let mut c1: Vec<Complex64> = (0..s0.len())
-                    .map(|i| s1[i] * src[0][i] + s0[i] * src[1][i])
-                    .collect();
-                let mut c2: Vec<Complex64> = (0..s0.len())
-                    .map(|i| s2[i] * src[0][i] + s0[i] * src[2][i])
-                    .collect();
-                self.binned(&mut c0, &mut scratch, &mut binned[0]);
-                self.binned(&mut c1, &mut scratch, &mut binned[1]);
-                self.binned(&mut c2, &mut scratch, &mut binned[2]);
-                let ys = [ky, (ly - ky) % ly];
-                let xs = [kx, (lx - kx) % lx];
-                for t in 0..self.nt {
-                    for &y in &ys {
-                        for &x in &xs {
-                            let i = t * n + y * lx + x;
-                            spec.h[i] = binned[0][t];
-                            spec.d_musp[i] = binned[1][t];
-                            spec.d_mua[i] = binned[2][t];
-                        }
+        for (&(ky, kx), binned) in columns.iter().zip(&results) {
+            let ys = [ky, (ly - ky) % ly];
+            let xs = [kx, (lx - kx) % lx];
+            for t in 0..self.nt {
+                for &y in &ys {
+                    for &x in &xs {
+                        let i = t * n + y * lx + x;
+                        spec.h[i] = binned[0][t];
+                        spec.d_musp[i] = binned[1][t];
+                        spec.d_mua[i] = binned[2][t];
                     }
                 }
             }
         }
         spec
     }
+}
+
+/// Which derivatives a computation needs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Need {
+    /// d/d mu_s'.
+    pub mu_s_prime: bool,
+    /// d/d mu_a.
+    pub mu_a: bool,
+}
+
+impl Need {
+    /// Both derivatives.
+    pub const ALL: Need = Need { mu_s_prime: true, mu_a: true };
+    /// Values only.
+    pub const VALUE: Need = Need { mu_s_prime: false, mu_a: false };
+    /// Value and d/d mu_s'.
+    pub const MU_S: Need = Need { mu_s_prime: true, mu_a: false };
 }
 
 /// Real, even spectra of the 1-D pixel weights along one axis, `[j][k]` for k in 0..=L/2, with
