@@ -96,8 +96,11 @@ pub struct Settings {
     pub target: TargetSolver,
     /// Regularisation weights.
     pub weights: Weights,
-    /// Rounds of the alternation (thesis: 3).
+    /// Rounds of the alternation (thesis: 3); with a tolerance, the most rounds.
     pub alternations: usize,
+    /// Stop the alternation once mu_s' changes by less than this fraction between rounds
+    /// (0: always run `alternations` rounds, as the thesis does).
+    pub alternation_tolerance: f64,
     /// Initial mu_s', 1/mm.
     pub mu_s_initial: f64,
     /// Late-slope window, fractions of the peak.
@@ -117,6 +120,7 @@ impl Settings {
             target: TargetSolver::Admm { iterations: 50 },
             weights: Weights::Thesis,
             alternations: 3,
+            alternation_tolerance: 0.0,
             mu_s_initial: 1.0,
             slope_window: (0.01, 0.3),
             early_fraction: 0.1,
@@ -126,13 +130,15 @@ impl Settings {
 }
 
 impl Default for Settings {
-    /// allphotons' choice: joint LM on (mu_s', mu_a) from the model-corrected slope, ADMM with
-    /// relative weights.
+    /// allphotons' choice: LM on mu_s' with the model-corrected mu_a, ADMM with relative weights,
+    /// alternating until mu_s' moves by less than 0.1 % (at most 10 rounds).
     fn default() -> Self {
         Settings {
             medium: MediumSolver::Lm(Lm::default()),
             mu_a_mode: MuAMode::ModelCorrected,
             weights: Weights::relative_default(),
+            alternations: 10,
+            alternation_tolerance: 1e-3,
             ..Settings::thesis()
         }
     }
@@ -290,6 +296,9 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
             mu_a = fit.mu_a;
         }
         fit.mu_a = mu_a;
+        let settled = history
+            .last()
+            .is_some_and(|&prev: &f64| (mu_s - prev).abs() < settings.alternation_tolerance * prev);
         let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
         fit.amplitude = vp.amplitude;
         history.push(mu_s);
@@ -297,6 +306,9 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
         let (nt, st) = update_target(forward, b, &fit, &t, settings, state, None);
         t = nt;
         state = st;
+        if settled {
+            break;
+        }
     }
     let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
     let model_curve: Vec<f64> = pixel_sum(&vp.u, npix).iter().map(|v| v * vp.amplitude).collect();
@@ -436,6 +448,10 @@ impl<'a> Streaming<'a> {
         };
         let iters = if prev.is_none() { 3 } else { 1 };
         let mut fit = fit_medium_lm(f, &state.target, b, mu_a0, mu_s0, &Lm { max_iterations: iters, ..Lm::default() });
+        // mu_a follows the current mu_s' and T through the model-corrected slope
+        if let Some(s) = &slope {
+            fit.mu_a = mu_a_estimates(f, s, fit.mu_s_prime, &state.target, self.settings.mu_a_mode).3;
+        }
         let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE);
         fit.amplitude = vp.amplitude;
         let settings = Settings {
