@@ -4,7 +4,10 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn allphotons(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_allphotons")).args(args).output().expect("binary runs")
+    Command::new(env!("CARGO_BIN_EXE_allphotons"))
+        .args(args)
+        .output()
+        .expect("binary runs")
 }
 
 fn stderr(o: &Output) -> String {
@@ -12,7 +15,18 @@ fn stderr(o: &Output) -> String {
 }
 
 fn synth(dir: &Path, extra: &[&str]) {
-    let mut args = vec!["synth", "scatter", "--out", dir.to_str().unwrap(), "--pixels", "16", "--bins", "40", "--photons", "1e6"];
+    let mut args = vec![
+        "synth",
+        "scatter",
+        "--out",
+        dir.to_str().unwrap(),
+        "--pixels",
+        "16",
+        "--bins",
+        "40",
+        "--photons",
+        "1e6",
+    ];
     args.extend_from_slice(extra);
     let o = allphotons(&args);
     assert!(o.status.success(), "synth failed: {}", stderr(&o));
@@ -27,17 +41,37 @@ fn synth_then_recon_writes_the_documented_outputs() {
         assert!(meas.join(f).exists(), "{f} missing");
     }
     let out = tmp.path().join("r");
-    let o = allphotons(&["recon", meas.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json"]);
+    let o = allphotons(&[
+        "recon",
+        meas.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    for key in ["mu_a_per_mm", "mu_s_prime_per_mm", "kernel", "iterations", "misfit", "wall_time_s", "model"] {
+    for key in [
+        "mu_a_per_mm",
+        "mu_s_prime_per_mm",
+        "kernel",
+        "iterations",
+        "misfit",
+        "wall_time_s",
+        "model",
+    ] {
         assert!(!v[key].is_null(), "result.json lacks {key}");
     }
     assert_eq!(v["kernel"], "extrapolated");
     assert_eq!(v["model"], "full-slab");
     let musp = v["mu_s_prime_per_mm"].as_f64().unwrap();
     assert!((musp - 1.0).abs() < 0.05, "mu_s' {musp}");
-    for f in ["result.json", "target.npy", "target.png", "comparison.png", "curve.png"] {
+    for f in [
+        "result.json",
+        "target.npy",
+        "target.png",
+        "comparison.png",
+        "curve.png",
+    ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
 }
@@ -48,7 +82,19 @@ fn thesis_preset_and_kernel_are_reported() {
     let meas = tmp.path().join("m");
     synth(&meas, &["--model", "thesis", "--kernel", "thesis"]);
     let out = tmp.path().join("r");
-    let o = allphotons(&["recon", meas.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json", "--preset", "thesis", "--model", "thesis", "--kernel", "thesis"]);
+    let o = allphotons(&[
+        "recon",
+        meas.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+        "--preset",
+        "thesis",
+        "--model",
+        "thesis",
+        "--kernel",
+        "thesis",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["kernel"], "thesis");
@@ -66,7 +112,14 @@ fn replace_in(path: &Path, from: &str, to: &str) {
 fn bad_inputs_fail_with_a_message_naming_the_problem() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("r");
-    let run = |dir: &Path| allphotons(&["recon", dir.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let run = |dir: &Path| {
+        allphotons(&[
+            "recon",
+            dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
     // a folder that does not exist
     let o = run(&tmp.path().join("nowhere"));
     assert!(!o.status.success());
@@ -75,7 +128,11 @@ fn bad_inputs_fail_with_a_message_naming_the_problem() {
     let cases: &[(&str, &str, &str)] = &[
         ("d1_mm = 8.0", "d1_mm = -3.0", "medium.d1_mm"),
         ("n = 1.4", "n = 0.5", "medium.n"),
-        ("bin_width_ps = 50.0", "bin_width_ps = nan", "sensor.bin_width_ps"),
+        (
+            "bin_width_ps = 50.0",
+            "bin_width_ps = nan",
+            "sensor.bin_width_ps",
+        ),
         ("[medium]", "[medium]\ncolour = \"red\"", "medium.colour"),
     ];
     for (i, (from, to, key)) in cases.iter().enumerate() {
@@ -96,11 +153,19 @@ fn bad_inputs_fail_with_a_message_naming_the_problem() {
     std::fs::write(meas.join("histogram.npy"), bytes).unwrap();
     let o = run(&meas);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("histogram.npy") && stderr(&o).contains("int64"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("histogram.npy") && stderr(&o).contains("int64"),
+        "{}",
+        stderr(&o)
+    );
     // non-uniform illumination is refused, not silently treated as uniform
     let meas = tmp.path().join("illum");
     synth(&meas, &[]);
-    replace_in(&meas.join("scene.toml"), "kind = \"uniform\"", "kind = \"gaussian\"\nsigma_mm = 5.0");
+    replace_in(
+        &meas.join("scene.toml"),
+        "kind = \"uniform\"",
+        "kind = \"gaussian\"\nsigma_mm = 5.0",
+    );
     let o = run(&meas);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("uniform plane wave"), "{}", stderr(&o));
@@ -111,10 +176,22 @@ fn bad_flags_fail() {
     let tmp = tempfile::tempdir().unwrap();
     let meas = tmp.path().join("m");
     synth(&meas, &[]);
-    let o = allphotons(&["recon", meas.to_str().unwrap(), "--out", tmp.path().join("r").to_str().unwrap(), "--tv=-1"]);
+    let o = allphotons(&[
+        "recon",
+        meas.to_str().unwrap(),
+        "--out",
+        tmp.path().join("r").to_str().unwrap(),
+        "--tv=-1",
+    ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--tv"), "{}", stderr(&o));
-    let o = allphotons(&["synth", "scatter", "--out", tmp.path().join("x").to_str().unwrap(), "--photons=-5"]);
+    let o = allphotons(&[
+        "synth",
+        "scatter",
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+        "--photons=-5",
+    ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--photons"));
 }

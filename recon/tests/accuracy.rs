@@ -36,7 +36,12 @@ fn scene(model: ModelKind, d: f64, tsub: usize) -> SlabScene {
 fn case(model: ModelKind, d: f64, photons: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
     let truth = Forward::new(scene(model, d, 8));
     let m = mask(MaskShape::LetterA { stroke_mm: 6.0 }, 32, 32, 1.5);
-    let spec = SynthSpec { mu_a: MU_A, mu_s_prime: MU_S, photons, dark_per_bin: 0.0 };
+    let spec = SynthSpec {
+        mu_a: MU_A,
+        mu_s_prime: MU_S,
+        photons,
+        dark_per_bin: 0.0,
+    };
     let e = expected_counts(&truth, &m, &spec);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     (poisson_draw(&e, &mut rng), m)
@@ -49,7 +54,10 @@ fn each_model_recovers_medium_and_mask_at_1e7_photons() {
         let f = Forward::new(scene(model, 8.0, 4));
         let r = reconstruct(&f, &b, &Settings::default()).unwrap();
         let iou = iou_half_max(&r.target, &m);
-        let (iou_t, iou_e) = (iou_half_max(&r.time_averaged, &m), iou_half_max(&r.early.0, &m));
+        let (iou_t, iou_e) = (
+            iou_half_max(&r.time_averaged, &m),
+            iou_half_max(&r.early.0, &m),
+        );
         let mua = r.mu_a_model_corrected.unwrap();
         println!(
             "{model:?}: mu_s' {:.4} mu_a(corrected) {:.5} (naive {:.5}) IoU {iou:.3} vs time-averaged {iou_t:.3}, early {iou_e:.3}; corr {:.3}/{:.3}/{:.3}",
@@ -61,10 +69,17 @@ fn each_model_recovers_medium_and_mask_at_1e7_photons() {
             correlation(&r.early.0, &m)
         );
         // Issue bounds: mu_s' within 2 %, corrected mu_a within 5 %, IoU >= 0.8, beats baselines.
-        assert!((r.mu_s_prime - MU_S).abs() < 0.02 * MU_S, "{model:?} mu_s' {}", r.mu_s_prime);
+        assert!(
+            (r.mu_s_prime - MU_S).abs() < 0.02 * MU_S,
+            "{model:?} mu_s' {}",
+            r.mu_s_prime
+        );
         assert!((mua - MU_A).abs() < 0.05 * MU_A, "{model:?} mu_a {mua}");
         assert!(iou >= 0.8, "{model:?} IoU {iou}");
-        assert!(iou > iou_t && iou > iou_e, "{model:?} IoU {iou} not above baselines {iou_t}, {iou_e}");
+        assert!(
+            iou > iou_t && iou > iou_e,
+            "{model:?} IoU {iou} not above baselines {iou_t}, {iou_e}"
+        );
         // The naive slope is biased high in a finite slab (physics.md B.4): the correction matters.
         assert!(r.mu_a_naive > 1.2 * MU_A, "naive {}", r.mu_a_naive);
     }
@@ -77,9 +92,16 @@ fn thesis_slab_2x15_mm_iou_is_stated() {
     let r = reconstruct(&f, &b, &Settings::default()).unwrap();
     let iou = iou_half_max(&r.target, &m);
     let iou_t = iou_half_max(&r.time_averaged, &m);
-    println!("2 x 15 mm: IoU {iou:.3} (time-averaged {iou_t:.3}), mu_s' {:.4}", r.mu_s_prime);
+    println!(
+        "2 x 15 mm: IoU {iou:.3} (time-averaged {iou_t:.3}), mu_s' {:.4}",
+        r.mu_s_prime
+    );
     assert!(r.target.iter().all(|v| v.is_finite()));
-    assert!((r.mu_s_prime - MU_S).abs() < 0.05 * MU_S, "mu_s' {}", r.mu_s_prime);
+    assert!(
+        (r.mu_s_prime - MU_S).abs() < 0.05 * MU_S,
+        "mu_s' {}",
+        r.mu_s_prime
+    );
     assert!(iou > iou_t, "IoU {iou} vs time-averaged {iou_t}");
 }
 
@@ -91,12 +113,17 @@ fn converges_from_every_initial_mu_s() {
     let ends: Vec<f64> = [1.0, 1.5, 2.5, 3.0]
         .iter()
         .map(|&m0| {
-            let s = Settings { mu_s_initial: m0, ..Settings::default() };
+            let s = Settings {
+                mu_s_initial: m0,
+                ..Settings::default()
+            };
             reconstruct(&f, &b, &s).unwrap().mu_s_prime
         })
         .collect();
     println!("final mu_s' from 1.0/1.5/2.5/3.0: {ends:?}");
-    let (lo, hi) = ends.iter().fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    let (lo, hi) = ends
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
     assert!((hi - lo) / lo < 0.01, "spread {lo}..{hi}");
 }
 
@@ -105,21 +132,41 @@ fn converges_from_every_initial_mu_s() {
 fn quality_degrades_smoothly_with_photon_budget() {
     let f = Forward::new(scene(ModelKind::FullSlab, 8.0, 4));
     let mut prev_err: f64 = 0.0;
-    for (i, photons) in [1e7, 1e7 / 200.0, 1e7 / 667.0, 1e7 / 2000.0].into_iter().enumerate() {
+    for (i, photons) in [1e7, 1e7 / 200.0, 1e7 / 667.0, 1e7 / 2000.0]
+        .into_iter()
+        .enumerate()
+    {
         let (b, m) = case(ModelKind::FullSlab, 8.0, photons, 10 + i as u64);
         let r = reconstruct(&f, &b, &Settings::default()).unwrap();
         let err = (r.mu_s_prime - MU_S).abs() / MU_S;
         let iou = iou_half_max(&r.target, &m);
-        println!("{photons:.0} photons: mu_s' {:.4} (err {:.3}), IoU {iou:.3}, low confidence {:?}", r.mu_s_prime, err, r.low_confidence);
-        assert!(r.mu_s_prime.is_finite() && r.mu_a.is_finite() && r.target.iter().all(|v| v.is_finite()));
+        println!(
+            "{photons:.0} photons: mu_s' {:.4} (err {:.3}), IoU {iou:.3}, low confidence {:?}",
+            r.mu_s_prime, err, r.low_confidence
+        );
+        assert!(
+            r.mu_s_prime.is_finite()
+                && r.mu_a.is_finite()
+                && r.target.iter().all(|v| v.is_finite())
+        );
         assert!(r.relative_misfit.is_finite());
         if photons < 1e4 {
-            assert!(!r.low_confidence.is_empty(), "{photons} photons not flagged");
+            assert!(
+                !r.low_confidence.is_empty(),
+                "{photons} photons not flagged"
+            );
         } else {
-            assert!(r.low_confidence.is_empty(), "{photons} photons flagged: {:?}", r.low_confidence);
+            assert!(
+                r.low_confidence.is_empty(),
+                "{photons} photons flagged: {:?}",
+                r.low_confidence
+            );
         }
         // error may fluctuate but must not jump by more than an order of magnitude per step
-        assert!(err <= (10.0 * prev_err).max(0.05), "error jumped to {err} from {prev_err}");
+        assert!(
+            err <= (10.0 * prev_err).max(0.05),
+            "error jumped to {err} from {prev_err}"
+        );
         prev_err = err;
     }
 }
@@ -129,11 +176,19 @@ fn quality_degrades_smoothly_with_photon_budget() {
 fn relative_weights_survive_rescaling() {
     let (b, _) = case(ModelKind::Thesis, 8.0, 1e6, 4);
     let f = Forward::new(scene(ModelKind::Thesis, 8.0, 2));
-    let s = Settings { alternations: 1, ..Settings::default() };
+    let s = Settings {
+        alternations: 1,
+        ..Settings::default()
+    };
     let r1 = reconstruct(&f, &b, &s).unwrap();
     let b10: Vec<f64> = b.iter().map(|v| v * 10.0).collect();
     let r2 = reconstruct(&f, &b10, &s).unwrap();
-    let d = r1.target.iter().zip(&r2.target).map(|(a, c)| (a - c).abs()).fold(0.0, f64::max);
+    let d = r1
+        .target
+        .iter()
+        .zip(&r2.target)
+        .map(|(a, c)| (a - c).abs())
+        .fold(0.0, f64::max);
     assert!(d < 1e-6, "targets differ by {d}");
     assert!((r1.mu_s_prime - r2.mu_s_prime).abs() < 1e-6);
 }
@@ -150,7 +205,11 @@ fn streaming_refines_towards_the_batch_result() {
         // split the counts into batches as a photon stream would deliver them
         let batch: Vec<f64> = b
             .iter()
-            .map(|v| ((v * (k + 1) as f64 / parts as f64).floor() - (v * k as f64 / parts as f64).floor()).max(0.0))
+            .map(|v| {
+                ((v * (k + 1) as f64 / parts as f64).floor()
+                    - (v * k as f64 / parts as f64).floor())
+                .max(0.0)
+            })
             .collect();
         let (next, est) = s.step(st, &batch).unwrap();
         st = next;
@@ -166,8 +225,15 @@ fn streaming_refines_towards_the_batch_result() {
     }
     let est = last.unwrap();
     let iou = iou_half_max(&est.target, &m);
-    println!("streaming after {parts} steps: mu_s' {:.4}, mu_a {:.5}, IoU {iou:.3}", est.mu_s_prime, est.mu_a);
-    assert!((est.mu_s_prime - MU_S).abs() < 0.02, "mu_s' {}", est.mu_s_prime);
+    println!(
+        "streaming after {parts} steps: mu_s' {:.4}, mu_a {:.5}, IoU {iou:.3}",
+        est.mu_s_prime, est.mu_a
+    );
+    assert!(
+        (est.mu_s_prime - MU_S).abs() < 0.02,
+        "mu_s' {}",
+        est.mu_s_prime
+    );
     assert!(iou >= 0.8, "IoU {iou}");
     assert_eq!(st.updates, parts + 6);
 }
@@ -176,13 +242,28 @@ fn streaming_refines_towards_the_batch_result() {
 fn bad_histograms_are_rejected_with_values_not_panics() {
     let f = Forward::new(scene(ModelKind::Thesis, 8.0, 2));
     let n = 32 * 32 * 64;
-    assert_eq!(reconstruct(&f, &vec![1.0; n - 1], &Settings::default()).unwrap_err(), RecError::ShapeMismatch { expected: n, got: n - 1 });
+    assert_eq!(
+        reconstruct(&f, &vec![1.0; n - 1], &Settings::default()).unwrap_err(),
+        RecError::ShapeMismatch {
+            expected: n,
+            got: n - 1
+        }
+    );
     let mut b = vec![1.0; n];
     b[17] = f64::NAN;
-    assert!(matches!(reconstruct(&f, &b, &Settings::default()), Err(RecError::BadValue { index: 17, .. })));
+    assert!(matches!(
+        reconstruct(&f, &b, &Settings::default()),
+        Err(RecError::BadValue { index: 17, .. })
+    ));
     b[17] = -1.0;
-    assert!(matches!(reconstruct(&f, &b, &Settings::default()), Err(RecError::BadValue { index: 17, .. })));
-    assert_eq!(reconstruct(&f, &vec![0.0; n], &Settings::default()).unwrap_err(), RecError::Empty);
+    assert!(matches!(
+        reconstruct(&f, &b, &Settings::default()),
+        Err(RecError::BadValue { index: 17, .. })
+    ));
+    assert_eq!(
+        reconstruct(&f, &vec![0.0; n], &Settings::default()).unwrap_err(),
+        RecError::Empty
+    );
 }
 
 #[test]
