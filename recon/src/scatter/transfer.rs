@@ -344,56 +344,110 @@ impl Need {
 
 /// Real, even spectra of the 1-D pixel weights along one axis, `[j][k]` for k in 0..=L/2, with
 /// their derivatives in q.
+///
+/// Periodic mode uses, for wide kernels (q >= p^2 / 2), the Poisson-summed closed form
+/// `W(k) = sum_m sinc(pi (k + mL)/L) exp(-pi^2 (k + mL)^2 q / (L p)^2)` (the continuous Fourier
+/// transform of a pixel box times the Gaussian, aliased onto the DFT grid), and for narrow ones
+/// the direct sum of pixel-integrated weights over the few lags they reach; both are exact to
+/// rounding and a test checks them against the brute-force sum over periodic images.
 fn axis_spectra(mode: Lateral, n: usize, l: usize, pitch: f64, q: &[Grad3]) -> Vec<(f64, f64)> {
     let kn = l / 2 + 1;
-    let cos: Vec<f64> = (0..kn * l)
-        .map(|i| {
-            let (k, x) = (i / l, i % l);
-            (2.0 * std::f64::consts::PI * (k * x) as f64 / l as f64).cos()
-        })
-        .collect();
     let mut out = vec![(0.0, 0.0); q.len() * kn];
-    let mut w = vec![(0.0, 0.0); l];
     for (j, qj) in q.iter().enumerate() {
         if qj.v <= 0.0 {
             continue; // no light yet: K = 0 there, its weights do not matter
         }
-        for (x, wx) in w.iter_mut().enumerate() {
-            let lag = if x <= l / 2 {
-                x as f64
-            } else {
-                x as f64 - l as f64
-            };
-            *wx = match mode {
-                Lateral::Periodic => {
-                    // sum over periodic images until they vanish
-                    let mut acc = (0.0, 0.0);
-                    let reach = ((qj.v * 40.0).sqrt() / (pitch * l as f64)).ceil() as i64 + 1;
-                    for p in -reach..=reach {
-                        let (a, b) = pixel_weight(lag + (p * l as i64) as f64, pitch, qj.v);
-                        acc.0 += a;
-                        acc.1 += b;
-                    }
-                    acc
-                }
-                Lateral::ZeroPadded => {
-                    if lag.abs() <= (n - 1) as f64 {
-                        pixel_weight(lag, pitch, qj.v)
-                    } else {
-                        (0.0, 0.0)
-                    }
-                }
-            };
-        }
-        for k in 0..kn {
-            let row = &cos[k * l..(k + 1) * l];
-            let mut acc = (0.0, 0.0);
-            for x in 0..l {
-                acc.0 += w[x].0 * row[x];
-                acc.1 += w[x].1 * row[x];
-            }
-            out[j * kn + k] = acc;
-        }
+        let row = &mut out[j * kn..(j + 1) * kn];
+        axis_spectrum(mode, n, l, pitch, qj.v, row);
     }
     out
+}
+
+/// One sample of [`axis_spectra`].
+pub(crate) fn axis_spectrum(mode: Lateral, n: usize, l: usize, pitch: f64, q: f64, row: &mut [(f64, f64)]) {
+    let pi = std::f64::consts::PI;
+    let reach = ((40.0 * q).sqrt() / pitch).ceil() as usize + 2;
+    match mode {
+        Lateral::Periodic if q >= 0.5 * pitch * pitch => {
+            let m_max = (0.5 + (36.8 * pitch * pitch / (pi * pi * q)).sqrt()).ceil() as i64;
+            let c = pi * pi * q / (l as f64 * pitch).powi(2);
+            for (k, r) in row.iter_mut().enumerate() {
+                let mut acc = (0.0, 0.0);
+                for m in -m_max..=m_max {
+                    let kk = k as f64 + (m * l as i64) as f64;
+                    let x = pi * kk / l as f64;
+                    let sinc = if x == 0.0 { 1.0 } else { x.sin() / x };
+                    let e = sinc * (-c * kk * kk).exp();
+                    acc.0 += e;
+                    acc.1 -= c * kk * kk / q * e;
+                }
+                *r = acc;
+            }
+        }
+        Lateral::Periodic if 2 * reach < l => direct_spectrum(reach, l, pitch, q, row),
+        Lateral::Periodic => periodic_images_spectrum(l, pitch, q, row),
+        Lateral::ZeroPadded => direct_spectrum(reach.min(n - 1), l, pitch, q, row),
+    }
+}
+
+/// Spectrum of the pixel weights at lags |lag| <= `reach` (zero beyond), by symmetry and shared
+/// pixel edges.
+fn direct_spectrum(reach: usize, l: usize, pitch: f64, q: f64, row: &mut [(f64, f64)]) {
+    let w: Vec<(f64, f64)> = (0..=reach).map(|lag| pixel_weight(lag as f64, pitch, q)).collect();
+    for (k, r) in row.iter_mut().enumerate() {
+        let mut acc = w[0];
+        for (lag, wl) in w.iter().enumerate().skip(1) {
+            let c = 2.0 * (2.0 * std::f64::consts::PI * (k * lag) as f64 / l as f64).cos();
+            acc.0 += c * wl.0;
+            acc.1 += c * wl.1;
+        }
+        *r = acc;
+    }
+}
+
+/// Brute force: pixel weights summed over periodic images, then the DFT (reference and
+/// fallback for tiny grids).
+pub(crate) fn periodic_images_spectrum(l: usize, pitch: f64, q: f64, row: &mut [(f64, f64)]) {
+    let reach = ((q * 40.0).sqrt() / (pitch * l as f64)).ceil() as i64 + 1;
+    let w: Vec<(f64, f64)> = (0..l)
+        .map(|x| {
+            let lag = if x <= l / 2 { x as f64 } else { x as f64 - l as f64 };
+            let mut acc = (0.0, 0.0);
+            for p in -reach..=reach {
+                let (a, b) = pixel_weight(lag + (p * l as i64) as f64, pitch, q);
+                acc.0 += a;
+                acc.1 += b;
+            }
+            acc
+        })
+        .collect();
+    for (k, r) in row.iter_mut().enumerate() {
+        let mut acc = (0.0, 0.0);
+        for (x, wx) in w.iter().enumerate() {
+            let c = (2.0 * std::f64::consts::PI * (k * x) as f64 / l as f64).cos();
+            acc.0 += c * wx.0;
+            acc.1 += c * wx.1;
+        }
+        *r = acc;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_lateral_spectra_equal_the_sum_over_periodic_images() {
+        let (l, p) = (32, 1.5);
+        for q in [0.3, 1.0, 1.2, 5.0, 40.0, 900.0] {
+            let mut fast = vec![(0.0, 0.0); l / 2 + 1];
+            let mut slow = fast.clone();
+            axis_spectrum(Lateral::Periodic, l, l, p, q, &mut fast);
+            periodic_images_spectrum(l, p, q, &mut slow);
+            for (a, b) in fast.iter().zip(&slow) {
+                assert!((a.0 - b.0).abs() < 1e-12, "q={q}: {} vs {}", a.0, b.0);
+                assert!((a.1 - b.1).abs() < 1e-12 * (1.0 + b.1.abs()), "q={q}: d {} vs {}", a.1, b.1);
+            }
+        }
+    }
 }
