@@ -112,7 +112,7 @@ pub struct MediumFit {
 
 /// Value, amplitude and exact gradient of the variable-projection misfit, plus the model pieces.
 pub(crate) struct VarPro {
-    pub pieces: Pieces,
+    pub pieces: std::sync::Arc<Pieces>,
     pub amplitude: f64,
     pub misfit: f64,
     pub residual: Vec<f64>,
@@ -348,9 +348,7 @@ pub fn mu_a_model_corrected(
     mu_s_prime: f64,
     fit: &SlopeFit,
 ) -> Option<f64> {
-    let p = forward.pieces_for(0.0, mu_s_prime, Need::VALUE);
-    let u = forward.response(&p, Component::Value, t);
-    let s = pixel_sum(&u, forward.grid().pixels());
+    let s = forward.pixel_sum_curve(0.0, mu_s_prime, t);
     let model_slope = weighted_slope(&s, &fit.weights, forward.grid().bin_ps)?;
     let c = forward.optics(0.0, mu_s_prime).c;
     Some(((model_slope - fit.slope_per_ps) / c).max(0.0))

@@ -21,6 +21,8 @@
 //! Units: a plane wave of one photon per pixel area; responses are photons per ps per pixel
 //! (the unknown source amplitude multiplies them).
 
+use std::sync::{Arc, Mutex};
+
 use realfft::num_complex::Complex64;
 
 use super::fft2::Fft2;
@@ -77,7 +79,21 @@ pub struct Forward {
     pub scene: SlabScene,
     time: TimeFft,
     fft2: Fft2,
+    /// The last few evaluations: the schedule asks for the same (mu_a, mu_s') several times
+    /// (final LM trial, variable projection, target update).
+    cache: Mutex<Vec<CacheEntry>>,
 }
+
+type CacheEntry = ((u64, u64), Need, Arc<Pieces>);
+
+const CACHE_ENTRIES: usize = 4;
+
+fn covers(have: Need, want: Need) -> bool {
+    (have.mu_s_prime || !want.mu_s_prime) && (have.mu_a || !want.mu_a)
+}
+
+/// Below this fraction of its peak the thesis chain counts as empty (no light yet).
+const RENORMALISE_FLOOR: f64 = 1e-30;
 
 /// `H(k, t) <- H(k, t) m0(t) / H(0, t)` with derivatives by the product rule.
 fn renormalise(spec: &mut Spectrum, m0: &[Grad3]) {
@@ -86,7 +102,7 @@ fn renormalise(spec: &mut Spectrum, m0: &[Grad3]) {
     for (t, m) in m0.iter().enumerate() {
         let (s, ds, da) = (spec.h[t * n], spec.d_musp[t * n], spec.d_mua[t * n]);
         let range = t * n..(t + 1) * n;
-        if s.is_nan() || s <= 1e-30 * smax {
+        if s.is_nan() || s <= RENORMALISE_FLOOR * smax {
             spec.h[range.clone()].iter_mut().for_each(|v| *v = 0.0);
             spec.d_musp[range.clone()].iter_mut().for_each(|v| *v = 0.0);
             spec.d_mua[range].iter_mut().for_each(|v| *v = 0.0);
@@ -126,6 +142,7 @@ impl Forward {
             scene,
             time,
             fft2: Fft2::new(ly, lx),
+            cache: Mutex::new(Vec::new()),
         }
     }
 
@@ -146,12 +163,30 @@ impl Forward {
     }
 
     /// Evaluates the kernels at (mu_a, mu_s') with both derivatives.
-    pub fn pieces(&self, mu_a: f64, mu_s_prime: f64) -> Pieces {
+    pub fn pieces(&self, mu_a: f64, mu_s_prime: f64) -> Arc<Pieces> {
         self.pieces_for(mu_a, mu_s_prime, Need::ALL)
     }
 
-    /// Evaluates the kernels at (mu_a, mu_s'), with only the derivatives in `need`.
-    pub fn pieces_for(&self, mu_a: f64, mu_s_prime: f64, need: Need) -> Pieces {
+    /// Evaluates the kernels at (mu_a, mu_s'), with at least the derivatives in `need`
+    /// (recent evaluations are reused).
+    pub fn pieces_for(&self, mu_a: f64, mu_s_prime: f64, need: Need) -> Arc<Pieces> {
+        let key = (mu_a.to_bits(), mu_s_prime.to_bits());
+        if let Ok(cache) = self.cache.lock() {
+            if let Some((_, _, p)) = cache.iter().find(|(k, n, _)| *k == key && covers(*n, need)) {
+                return Arc::clone(p);
+            }
+        }
+        let p = Arc::new(self.evaluate(mu_a, mu_s_prime, need));
+        if let Ok(mut cache) = self.cache.lock() {
+            if cache.len() >= CACHE_ENTRIES {
+                cache.remove(0);
+            }
+            cache.push((key, need, Arc::clone(&p)));
+        }
+        p
+    }
+
+    fn evaluate(&self, mu_a: f64, mu_s_prime: f64, need: Need) -> Pieces {
         let g = &self.scene.grid;
         let o = self.optics(mu_a, mu_s_prime);
         let nf = g.n_fine();
@@ -201,6 +236,46 @@ impl Forward {
             q: Some(lag_t.iter().map(|&t| k2.q(t)).collect()),
         };
         self.time.lateral(&self.scene.grid, Some(&a), &kern, need)
+    }
+
+    /// The pixel-summed model curve u(T) summed over the field of view, per bin. In periodic
+    /// mode the lateral weights sum to one, so this is the k = 0 time chain times sum(T) and
+    /// needs no lateral spectrum; in zero-padded mode it is the sum of the full response.
+    pub fn pixel_sum_curve(&self, mu_a: f64, mu_s_prime: f64, t: &[f64]) -> Vec<f64> {
+        let g = &self.scene.grid;
+        if g.lateral != Lateral::Periodic {
+            let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
+            let u = self.response(&p, Component::Value, t);
+            return u.chunks(g.pixels()).map(|c| c.iter().sum()).collect();
+        }
+        let o = self.optics(mu_a, mu_s_prime);
+        let nf = g.n_fine();
+        let dt = g.fine_step();
+        let t_end = g.fine_time(nf - 1) + dt;
+        let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
+        let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
+        let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
+        let a: Vec<Grad3> = (0..nf).map(|j| k1.exit_flux(g.fine_time(j))).collect();
+        let k: Vec<Grad3> = (0..nf).map(|j| k2.exit_flux(j as f64 * dt)).collect();
+        let thesis = self.time.temporal(Some(&a), &k);
+        let curve = match self.scene.model {
+            ModelKind::Thesis => thesis,
+            ModelKind::FullSlab => {
+                let full = SlabGreen::new(o, d1 + d2, SourceDepth::Z0, t_end);
+                let k: Vec<Grad3> = (0..nf).map(|j| full.exit_flux(g.fine_time(j))).collect();
+                let mut m0 = self.time.temporal(None, &k);
+                // the same guard as `renormalise`: no envelope where the thesis chain is empty
+                let smax = thesis.iter().map(|s| s.v).fold(0.0, f64::max);
+                for (m, s) in m0.iter_mut().zip(&thesis) {
+                    if s.v.is_nan() || s.v <= RENORMALISE_FLOOR * smax {
+                        *m = Grad3::default();
+                    }
+                }
+                m0
+            }
+        };
+        let sum_t: f64 = t.iter().sum::<f64>() * self.mask_scale();
+        curve.iter().map(|c| c.v * sum_t).collect()
     }
 
     /// Scale s of T inside z(T) = g + s embed(T).
@@ -421,6 +496,29 @@ pub(crate) mod tests {
             }
         }
         v
+    }
+
+    #[test]
+    fn pixel_sum_curve_equals_the_summed_response() {
+        for scene in all_cases() {
+            let f = Forward::new(scene.clone());
+            let g = f.grid().clone();
+            let mut seed = 3;
+            let t: Vec<f64> = (0..g.pixels()).map(|_| lcg(&mut seed)).collect();
+            let p = f.pieces(0.0, 1.2);
+            let u = f.response(&p, Component::Value, &t);
+            let direct: Vec<f64> = u.chunks(g.pixels()).map(|c| c.iter().sum()).collect();
+            let fast = f.pixel_sum_curve(0.0, 1.2, &t);
+            let peak = direct.iter().cloned().fold(0.0, f64::max);
+            for (a, b) in fast.iter().zip(&direct) {
+                assert!(
+                    (a - b).abs() < 1e-9 * peak,
+                    "{:?} {:?}: {a} vs {b}",
+                    scene.model,
+                    scene.grid.lateral
+                );
+            }
+        }
     }
 
     #[test]

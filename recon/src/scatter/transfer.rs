@@ -364,7 +364,14 @@ fn axis_spectra(mode: Lateral, n: usize, l: usize, pitch: f64, q: &[Grad3]) -> V
 }
 
 /// One sample of [`axis_spectra`].
-pub(crate) fn axis_spectrum(mode: Lateral, n: usize, l: usize, pitch: f64, q: f64, row: &mut [(f64, f64)]) {
+pub(crate) fn axis_spectrum(
+    mode: Lateral,
+    n: usize,
+    l: usize,
+    pitch: f64,
+    q: f64,
+    row: &mut [(f64, f64)],
+) {
     let pi = std::f64::consts::PI;
     let reach = ((40.0 * q).sqrt() / pitch).ceil() as usize + 2;
     match mode {
@@ -393,7 +400,9 @@ pub(crate) fn axis_spectrum(mode: Lateral, n: usize, l: usize, pitch: f64, q: f6
 /// Spectrum of the pixel weights at lags |lag| <= `reach` (zero beyond), by symmetry and shared
 /// pixel edges.
 fn direct_spectrum(reach: usize, l: usize, pitch: f64, q: f64, row: &mut [(f64, f64)]) {
-    let w: Vec<(f64, f64)> = (0..=reach).map(|lag| pixel_weight(lag as f64, pitch, q)).collect();
+    let w: Vec<(f64, f64)> = (0..=reach)
+        .map(|lag| pixel_weight(lag as f64, pitch, q))
+        .collect();
     for (k, r) in row.iter_mut().enumerate() {
         let mut acc = w[0];
         for (lag, wl) in w.iter().enumerate().skip(1) {
@@ -411,7 +420,11 @@ pub(crate) fn periodic_images_spectrum(l: usize, pitch: f64, q: f64, row: &mut [
     let reach = ((q * 40.0).sqrt() / (pitch * l as f64)).ceil() as i64 + 1;
     let w: Vec<(f64, f64)> = (0..l)
         .map(|x| {
-            let lag = if x <= l / 2 { x as f64 } else { x as f64 - l as f64 };
+            let lag = if x <= l / 2 {
+                x as f64
+            } else {
+                x as f64 - l as f64
+            };
             let mut acc = (0.0, 0.0);
             for p in -reach..=reach {
                 let (a, b) = pixel_weight(lag + (p * l as i64) as f64, pitch, q);
@@ -446,7 +459,12 @@ mod tests {
             periodic_images_spectrum(l, p, q, &mut slow);
             for (a, b) in fast.iter().zip(&slow) {
                 assert!((a.0 - b.0).abs() < 1e-12, "q={q}: {} vs {}", a.0, b.0);
-                assert!((a.1 - b.1).abs() < 1e-12 * (1.0 + b.1.abs()), "q={q}: d {} vs {}", a.1, b.1);
+                assert!(
+                    (a.1 - b.1).abs() < 1e-12 * (1.0 + b.1.abs()),
+                    "q={q}: d {} vs {}",
+                    a.1,
+                    b.1
+                );
             }
         }
     }
