@@ -1,0 +1,83 @@
+//! The Cramer-Rao bound for a tag scene and photon budget.
+//!
+//! For independent Poisson pixel counts with means `mu_p(theta)` the Fisher information is
+//! `F_ab = sum_p (d mu_p/d theta_a)(d mu_p/d theta_b) / mu_p` and any unbiased estimator has
+//! `Cov(theta_hat) >= F^-1` (physics.md D.4; Ober, Ram, Ward 2004). The bound is computed from the
+//! same [`TagModel`] the fits use, including the nuisance parameters (intensities, background), so
+//! it is the bound for the estimator that does not know them.
+
+use super::linalg::inverse_spd;
+use super::model::{Background, Brightness, TagModel, Vec3, Wall};
+use super::order::fisher_information;
+use super::synth::Tag;
+use super::{LocalizeError, NoiseModel};
+
+/// The bound for every tag.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CramerRao {
+    /// Lower bound on the standard deviation per axis and tag, metres.
+    pub sigma: Vec<Vec3>,
+    /// Lower bound on the 3-D RMS error per tag, `sqrt(trace)` of its 3x3 position block, metres.
+    pub rms_3d: Vec<f64>,
+    /// Lower bound on the intensity standard deviation per tag (free brightness only; `None`
+    /// with a laser spot).
+    pub intensity_sigma: Option<Vec<f64>>,
+    /// The full inverse Fisher information (`n_params x n_params`, row-major).
+    pub covariance: Vec<f64>,
+}
+
+/// The Cramer-Rao bound for `tags` (intensities in image units, i.e. already at the photon
+/// budget) on `wall` with background `background` / `coefficients`, with Poisson noise.
+///
+/// Returns [`LocalizeError::InvalidOption`] when the Fisher information is singular (e.g. two tags
+/// at the same place).
+pub fn cramer_rao(
+    wall: &Wall,
+    tags: &[Tag],
+    background: Background,
+    coefficients: &[f64],
+    subpixel: usize,
+) -> Result<CramerRao, LocalizeError> {
+    if coefficients.len() != background.n_terms() {
+        return Err(LocalizeError::ShapeMismatch {
+            what: "background coefficients",
+            expected: background.n_terms(),
+            found: coefficients.len(),
+        });
+    }
+    let model = TagModel::new(wall, tags.len(), background, Brightness::Free, subpixel)?;
+    let mut theta = Vec::with_capacity(model.n_params());
+    for t in tags {
+        theta.extend_from_slice(&t.position);
+    }
+    theta.extend(tags.iter().map(|t| t.intensity));
+    theta.extend_from_slice(coefficients);
+    let np = model.n_params();
+    let f = fisher_information(&model, &theta, NoiseModel::Poisson, 1.0);
+    let cov = inverse_spd(&f, np).ok_or(LocalizeError::InvalidOption {
+        name: "scene",
+        reason: "the Fisher information is singular (tags coincide or see no pixel)".into(),
+    })?;
+    let k = tags.len();
+    let sigma: Vec<Vec3> = (0..k)
+        .map(|j| {
+            let s = |a: usize| cov[(3 * j + a) * np + 3 * j + a].sqrt();
+            [s(0), s(1), s(2)]
+        })
+        .collect();
+    let rms_3d = sigma
+        .iter()
+        .map(|s| (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt())
+        .collect();
+    let intensity_sigma = Some(
+        (0..k)
+            .map(|j| cov[(3 * k + j) * np + 3 * k + j].sqrt())
+            .collect(),
+    );
+    Ok(CramerRao {
+        sigma,
+        rms_3d,
+        intensity_sigma,
+        covariance: cov,
+    })
+}

@@ -1,0 +1,240 @@
+//! Levenberg-Marquardt for the tag model: Poisson maximum likelihood or least squares.
+//!
+//! Poisson: the cost is half the deviance, `sum_p mu_p - y_p + y_p ln(y_p / mu_p)`, minimised by
+//! Fisher scoring with Marquardt damping: gradient `J^T (1 - y/mu)`, curvature
+//! `F = J^T diag(1/mu) J` (the Poisson Fisher information, physics.md D.4). Least squares: cost
+//! `1/2 sum (mu - y)^2`, Gauss-Newton curvature `J^T J`. Box bounds (tag positions inside the
+//! hidden volume, intensities non-negative) are kept by projecting each trial point.
+
+use super::linalg::solve_spd;
+use super::model::TagModel;
+
+/// The noise model of the image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum NoiseModel {
+    /// Photon counts: Poisson maximum likelihood.
+    Poisson,
+    /// Calibrated float images: least squares (Gaussian noise of unknown, uniform variance).
+    Gaussian,
+}
+
+impl NoiseModel {
+    /// Name used in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            NoiseModel::Poisson => "poisson",
+            NoiseModel::Gaussian => "gaussian",
+        }
+    }
+}
+
+/// Means below this floor (counts) are treated as the floor in the Poisson likelihood, so a
+/// pixel the model leaves dark never makes the likelihood infinite.
+pub(crate) const MU_FLOOR: f64 = 1e-9;
+
+/// Stopping rules for one fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct LmSettings {
+    pub max_iterations: usize,
+    /// Stop when an accepted step lowers the cost by less than this (absolute, in
+    /// log-likelihood units for Poisson) ...
+    pub abs_tol: f64,
+    /// ... or by less than this fraction of the cost.
+    pub rel_tol: f64,
+}
+
+/// The outcome of one fit.
+#[derive(Debug, Clone)]
+pub(crate) struct Fit {
+    pub theta: Vec<f64>,
+    pub mu: Vec<f64>,
+    /// Half deviance (Poisson) or half the residual sum of squares (Gaussian).
+    pub cost: f64,
+    pub iterations: usize,
+    pub converged: bool,
+}
+
+/// The cost of a mean image against the data.
+pub(crate) fn cost(noise: NoiseModel, y: &[f64], mu: &[f64]) -> f64 {
+    match noise {
+        NoiseModel::Poisson => y
+            .iter()
+            .zip(mu)
+            .map(|(&y, &m)| {
+                let m = m.max(MU_FLOOR);
+                if y > 0.0 {
+                    m - y + y * (y / m).ln()
+                } else {
+                    m
+                }
+            })
+            .sum(),
+        NoiseModel::Gaussian => {
+            0.5 * y
+                .iter()
+                .zip(mu)
+                .map(|(y, m)| (m - y) * (m - y))
+                .sum::<f64>()
+        }
+    }
+}
+
+/// Gradient `g` and curvature `H` (upper and lower triangle) of the cost at `mu`, Jacobian `jac`.
+pub(crate) fn normal_equations(
+    noise: NoiseModel,
+    y: &[f64],
+    mu: &[f64],
+    jac: &[f64],
+    np: usize,
+    g: &mut [f64],
+    h: &mut [f64],
+) {
+    g.iter_mut().for_each(|v| *v = 0.0);
+    h.iter_mut().for_each(|v| *v = 0.0);
+    for p in 0..y.len() {
+        let (r, w) = match noise {
+            NoiseModel::Poisson => {
+                if mu[p] <= MU_FLOOR {
+                    continue;
+                }
+                (1.0 - y[p] / mu[p], 1.0 / mu[p])
+            }
+            NoiseModel::Gaussian => (mu[p] - y[p], 1.0),
+        };
+        let row = &jac[p * np..(p + 1) * np];
+        for a in 0..np {
+            let ja = row[a];
+            if ja == 0.0 {
+                continue;
+            }
+            g[a] += ja * r;
+            let wa = w * ja;
+            let ha = &mut h[a * np..(a + 1) * np];
+            for b in a..np {
+                ha[b] += wa * row[b];
+            }
+        }
+    }
+    for a in 0..np {
+        for b in 0..a {
+            h[a * np + b] = h[b * np + a];
+        }
+    }
+}
+
+/// Minimises the cost from `theta0` inside `[lower, upper]`.
+pub(crate) fn fit(
+    model: &TagModel,
+    y: &[f64],
+    noise: NoiseModel,
+    theta0: &[f64],
+    lower: &[f64],
+    upper: &[f64],
+    settings: LmSettings,
+) -> Fit {
+    let np = model.n_params();
+    let n = y.len();
+    let project = |t: &mut [f64]| {
+        for a in 0..np {
+            t[a] = t[a].clamp(lower[a], upper[a]);
+        }
+    };
+    let mut theta = theta0.to_vec();
+    project(&mut theta);
+    let mut mu = vec![0.0; n];
+    let mut jac = vec![0.0; n * np];
+    model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
+    let mut c = cost(noise, y, &mu);
+    let mut g = vec![0.0; np];
+    let mut h = vec![0.0; np * np];
+    normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
+    let mut trial = vec![0.0; np];
+    let mut mu_trial = vec![0.0; n];
+    let mut damped = vec![0.0; np * np];
+    let mut lambda = 1e-3;
+    let mut nu = 2.0;
+    let mut converged = false;
+    let mut iterations = 0;
+    while iterations < settings.max_iterations && c.is_finite() {
+        iterations += 1;
+        damped.copy_from_slice(&h);
+        let dmax = (0..np).map(|a| h[a * np + a]).fold(0.0, f64::max);
+        for a in 0..np {
+            // Marquardt's scale-invariant damping, floored for parameters the data ignores.
+            let d = h[a * np + a].max(1e-12 * dmax).max(f64::MIN_POSITIVE);
+            damped[a * np + a] = h[a * np + a] + lambda * d;
+            if h[a * np + a] <= 0.0 {
+                damped[a * np + a] = lambda * d + 1e-300;
+            }
+        }
+        let neg_g: Vec<f64> = g.iter().map(|v| -v).collect();
+        let Some(step) = solve_spd(&damped, np, &neg_g) else {
+            lambda *= nu;
+            nu *= 2.0;
+            if lambda > 1e16 {
+                break;
+            }
+            continue;
+        };
+        for a in 0..np {
+            trial[a] = theta[a] + step[a];
+        }
+        project(&mut trial);
+        let delta: Vec<f64> = (0..np).map(|a| trial[a] - theta[a]).collect();
+        if delta.iter().all(|d| *d == 0.0) {
+            // The step is blocked by the bounds or vanishingly small.
+            converged = true;
+            break;
+        }
+        model.evaluate(&trial, &mut mu_trial);
+        let c_trial = cost(noise, y, &mu_trial);
+        let mut hd = 0.0;
+        for a in 0..np {
+            let mut s = 0.0;
+            for b in 0..np {
+                s += h[a * np + b] * delta[b];
+            }
+            hd += delta[a] * s;
+        }
+        let predicted = -(g.iter().zip(&delta).map(|(g, d)| g * d).sum::<f64>() + 0.5 * hd);
+        let actual = c - c_trial;
+        if c_trial.is_finite() && actual > 0.0 {
+            let rho = if predicted > 0.0 {
+                actual / predicted
+            } else {
+                0.5
+            };
+            lambda *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
+            lambda = lambda.max(1e-12);
+            nu = 2.0;
+            theta.copy_from_slice(&trial);
+            model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
+            c = cost(noise, y, &mu);
+            normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
+            if actual <= settings.abs_tol || actual <= settings.rel_tol * c.abs() {
+                converged = true;
+                break;
+            }
+        } else {
+            if predicted.abs() <= settings.abs_tol * 1e-3 && lambda < 1.0 {
+                // Even the undamped model predicts no gain: at a minimum.
+                converged = true;
+                break;
+            }
+            lambda *= nu;
+            nu *= 2.0;
+            if lambda > 1e16 {
+                converged = predicted.abs() <= settings.abs_tol;
+                break;
+            }
+        }
+    }
+    Fit {
+        theta,
+        mu,
+        cost: c,
+        iterations,
+        converged,
+    }
+}

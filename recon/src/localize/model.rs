@@ -1,0 +1,751 @@
+//! Forward model for K tags seen on a relay wall, with its analytic Jacobian.
+//!
+//! Physics (DESIGN.md 4.2, physics.md D.1): a tag at `o` emits isotropically with radiant
+//! intensity `J`; a Lambertian wall point `d` with unit normal `n` receives the irradiance
+//! `E(d) = J n.(o - d) / |o - d|^3` (zero where `n.(o - d) <= 0`), and the camera pixel looking at
+//! `d` records `gain_d E(d)` (the albedo/pi and the camera's etendue are folded into the per-pixel
+//! gain), plus a background. Images of several tags add. Each pixel averages the kernel over its
+//! footprint on the wall with `S x S` Gauss-Legendre points, because the camera integrates over
+//! the footprint (this matters for tags within a few pixel pitches of the wall).
+//!
+//! With the optional laser spot ([`Brightness::LaserSpot`]) a tag's intensity is not free but
+//! follows its excitation: the spot is a small Lambertian patch of the same wall, so by the same
+//! kernel the tag receives `n_s.(o - s) / |o - s|^3` and `J_k = eta * n_s.(o_k - s)/|o_k - s|^3`
+//! with one efficiency `eta` shared by all tags.
+//!
+//! The parameter vector is laid out as `[o_1 (3), ..., o_K (3), brightness, background]`, where
+//! brightness is `J_1..J_K` (free) or `eta` (laser spot), and background holds the coefficients
+//! of [`Background`]'s polynomial basis in normalised pixel coordinates.
+
+use super::LocalizeError;
+
+/// A point or vector in the wall frame, metres.
+pub type Vec3 = [f64; 3];
+
+pub(crate) fn dot(a: Vec3, b: Vec3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+pub(crate) fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+pub(crate) fn norm(a: Vec3) -> f64 {
+    dot(a, a).sqrt()
+}
+
+fn normalised(n: Vec3) -> Option<Vec3> {
+    let l = norm(n);
+    (l.is_finite() && l > 1e-12).then(|| [n[0] / l, n[1] / l, n[2] / l])
+}
+
+/// Wall normals: one for the whole wall, or one per pixel.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum Normals {
+    /// The same normal for every pixel (a planar wall).
+    Uniform(Vec3),
+    /// One normal per pixel, row-major like the points.
+    PerPixel(Vec<Vec3>),
+}
+
+/// The relay wall as the camera sees it: one wall point, normal and gain per pixel.
+///
+/// Pixels are row-major, `rows x cols`, the same layout as the image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Wall {
+    rows: usize,
+    cols: usize,
+    points: Vec<Vec3>,
+    normals: Vec<Vec3>,
+    gain: Vec<f64>,
+    du: Vec<Vec3>,
+    dv: Vec<Vec3>,
+}
+
+impl Wall {
+    /// A wall from one point per pixel (e.g. `wall_points.npy`, `rows x cols x 3`, metres).
+    ///
+    /// Normals are normalised here; a zero-length or non-finite normal is an error naming the
+    /// pixel. The footprint of each pixel on the wall is taken from the steps to its neighbours.
+    pub fn new(
+        rows: usize,
+        cols: usize,
+        points: Vec<Vec3>,
+        normals: Normals,
+    ) -> Result<Self, LocalizeError> {
+        let n = rows * cols;
+        if n == 0 {
+            return Err(LocalizeError::ShapeMismatch {
+                what: "wall",
+                expected: 1,
+                found: 0,
+            });
+        }
+        if points.len() != n {
+            return Err(LocalizeError::ShapeMismatch {
+                what: "wall points",
+                expected: n,
+                found: points.len(),
+            });
+        }
+        if let Some(index) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(LocalizeError::NonFinite {
+                what: "wall points",
+                index,
+            });
+        }
+        let normals = match normals {
+            Normals::Uniform(v) => {
+                let u = normalised(v).ok_or(LocalizeError::InvalidNormal { index: None })?;
+                vec![u; n]
+            }
+            Normals::PerPixel(v) => {
+                if v.len() != n {
+                    return Err(LocalizeError::ShapeMismatch {
+                        what: "wall normals",
+                        expected: n,
+                        found: v.len(),
+                    });
+                }
+                v.into_iter()
+                    .enumerate()
+                    .map(|(i, x)| {
+                        normalised(x).ok_or(LocalizeError::InvalidNormal { index: Some(i) })
+                    })
+                    .collect::<Result<Vec<_>, _>>()?
+            }
+        };
+        let step = |a: usize, b: usize, span: f64| -> Vec3 {
+            let d = sub(points[b], points[a]);
+            [d[0] / span, d[1] / span, d[2] / span]
+        };
+        let mut du = vec![[0.0; 3]; n];
+        let mut dv = vec![[0.0; 3]; n];
+        for r in 0..rows {
+            for c in 0..cols {
+                let i = r * cols + c;
+                if cols > 1 {
+                    let (a, b) = (c.saturating_sub(1), (c + 1).min(cols - 1));
+                    du[i] = step(r * cols + a, r * cols + b, (b - a) as f64);
+                }
+                if rows > 1 {
+                    let (a, b) = (r.saturating_sub(1), (r + 1).min(rows - 1));
+                    dv[i] = step(a * cols + c, b * cols + c, (b - a) as f64);
+                }
+            }
+        }
+        Ok(Self {
+            rows,
+            cols,
+            points,
+            normals,
+            gain: vec![1.0; n],
+            du,
+            dv,
+        })
+    }
+
+    /// A planar wall grid: pixel `(r, c)` looks at `origin + c u_step + r v_step`.
+    pub fn planar(
+        rows: usize,
+        cols: usize,
+        origin: Vec3,
+        u_step: Vec3,
+        v_step: Vec3,
+        normal: Vec3,
+    ) -> Result<Self, LocalizeError> {
+        let cross = [
+            u_step[1] * v_step[2] - u_step[2] * v_step[1],
+            u_step[2] * v_step[0] - u_step[0] * v_step[2],
+            u_step[0] * v_step[1] - u_step[1] * v_step[0],
+        ];
+        if norm(cross) == 0.0 || !norm(cross).is_finite() {
+            return Err(LocalizeError::InvalidOption {
+                name: "wall grid steps",
+                reason: "u_step and v_step must be finite, non-zero and not parallel".into(),
+            });
+        }
+        let points = (0..rows)
+            .flat_map(|r| {
+                (0..cols).map(move |c| {
+                    let (r, c) = (r as f64, c as f64);
+                    [
+                        origin[0] + c * u_step[0] + r * v_step[0],
+                        origin[1] + c * u_step[1] + r * v_step[1],
+                        origin[2] + c * u_step[2] + r * v_step[2],
+                    ]
+                })
+            })
+            .collect();
+        Self::new(rows, cols, points, Normals::Uniform(normal))
+    }
+
+    /// Sets the per-pixel gain (albedo/pi times the camera's response; default 1).
+    pub fn with_gain(mut self, gain: Vec<f64>) -> Result<Self, LocalizeError> {
+        if gain.len() != self.len() {
+            return Err(LocalizeError::ShapeMismatch {
+                what: "wall gain",
+                expected: self.len(),
+                found: gain.len(),
+            });
+        }
+        if let Some(index) = gain.iter().position(|g| !g.is_finite() || *g < 0.0) {
+            return Err(LocalizeError::InvalidOption {
+                name: "wall gain",
+                reason: format!("pixel {index} is negative or not finite"),
+            });
+        }
+        self.gain = gain;
+        Ok(self)
+    }
+
+    /// Number of pixel rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Number of pixel columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Number of pixels.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Always false: a wall has at least one pixel.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Wall point per pixel, metres.
+    pub fn points(&self) -> &[Vec3] {
+        &self.points
+    }
+
+    /// Unit normal per pixel.
+    pub fn normals(&self) -> &[Vec3] {
+        &self.normals
+    }
+
+    /// Gain per pixel.
+    pub fn gain(&self) -> &[f64] {
+        &self.gain
+    }
+
+    /// The footprint steps (along columns, along rows) of pixel `i`, metres.
+    pub fn footprint(&self, i: usize) -> (Vec3, Vec3) {
+        (self.du[i], self.dv[i])
+    }
+
+    /// Mean of the pixel normals, normalised (the wall's "hidden side" direction).
+    pub fn mean_normal(&self) -> Vec3 {
+        let mut m = [0.0; 3];
+        for n in &self.normals {
+            for a in 0..3 {
+                m[a] += n[a];
+            }
+        }
+        normalised(m).unwrap_or(self.normals[0])
+    }
+
+    /// Distance of `o` in front of the wall along the mean normal, from the wall point that is
+    /// furthest out (positive on the hidden side).
+    pub fn clearance(&self, o: Vec3) -> f64 {
+        let n = self.mean_normal();
+        let front = self
+            .points
+            .iter()
+            .map(|p| dot(n, *p))
+            .fold(f64::NEG_INFINITY, f64::max);
+        dot(n, o) - front
+    }
+}
+
+/// An axis-aligned box in the wall frame where tags may be, metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HiddenVolume {
+    /// Lower corner.
+    pub min: Vec3,
+    /// Upper corner.
+    pub max: Vec3,
+}
+
+impl HiddenVolume {
+    /// Checks the box is finite, non-empty and entirely on the hidden side of the wall (in front
+    /// of every wall point along the wall's mean normal).
+    pub fn validate(&self, wall: &Wall) -> Result<(), LocalizeError> {
+        if self.min.iter().chain(&self.max).any(|v| !v.is_finite())
+            || (0..3).any(|a| self.min[a] >= self.max[a])
+        {
+            return Err(LocalizeError::InvalidOption {
+                name: "hidden volume",
+                reason: format!(
+                    "min {:?} must be finite and below max {:?} on every axis",
+                    self.min, self.max
+                ),
+            });
+        }
+        let clearance = self
+            .corners()
+            .iter()
+            .map(|c| wall.clearance(*c))
+            .fold(f64::INFINITY, f64::min);
+        if clearance <= 0.0 {
+            return Err(LocalizeError::HiddenVolumeWrongSide {
+                clearance_m: clearance,
+            });
+        }
+        Ok(())
+    }
+
+    /// The eight corners.
+    pub fn corners(&self) -> [Vec3; 8] {
+        let mut out = [[0.0; 3]; 8];
+        for (i, c) in out.iter_mut().enumerate() {
+            for a in 0..3 {
+                c[a] = if i >> a & 1 == 1 {
+                    self.max[a]
+                } else {
+                    self.min[a]
+                };
+            }
+        }
+        out
+    }
+
+    /// Clamps a point into the box.
+    pub fn clamp(&self, o: Vec3) -> Vec3 {
+        [
+            o[0].clamp(self.min[0], self.max[0]),
+            o[1].clamp(self.min[1], self.max[1]),
+            o[2].clamp(self.min[2], self.max[2]),
+        ]
+    }
+
+    /// Centre of the box.
+    pub fn centre(&self) -> Vec3 {
+        [
+            0.5 * (self.min[0] + self.max[0]),
+            0.5 * (self.min[1] + self.max[1]),
+            0.5 * (self.min[2] + self.max[2]),
+        ]
+    }
+}
+
+/// Smooth background: a low-order polynomial in normalised pixel coordinates
+/// `u = 2 c/(cols-1) - 1`, `v = 2 r/(rows-1) - 1`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[non_exhaustive]
+pub enum Background {
+    /// No background (0 terms).
+    None,
+    /// Constant (1 term: dark counts, stray light).
+    Constant,
+    /// Plane `c0 + c1 u + c2 v` (3 terms).
+    Linear,
+    /// Quadratic `... + c3 u^2 + c4 u v + c5 v^2` (6 terms).
+    Quadratic,
+}
+
+impl Background {
+    /// All levels, simplest first.
+    pub const ALL: [Background; 4] = [
+        Background::None,
+        Background::Constant,
+        Background::Linear,
+        Background::Quadratic,
+    ];
+
+    /// Number of coefficients.
+    pub fn n_terms(self) -> usize {
+        match self {
+            Background::None => 0,
+            Background::Constant => 1,
+            Background::Linear => 3,
+            Background::Quadratic => 6,
+        }
+    }
+
+    /// Name used in reports: "none", "constant", "linear", "quadratic".
+    pub fn name(self) -> &'static str {
+        match self {
+            Background::None => "none",
+            Background::Constant => "constant",
+            Background::Linear => "linear",
+            Background::Quadratic => "quadratic",
+        }
+    }
+
+    /// Basis values at normalised pixel coordinates, written into `out[..n_terms]`.
+    pub fn basis(self, u: f64, v: f64, out: &mut [f64]) {
+        let all = [1.0, u, v, u * u, u * v, v * v];
+        let n = self.n_terms();
+        out[..n].copy_from_slice(&all[..n]);
+    }
+
+    /// The basis for every pixel of a `rows x cols` image, pixel-major (`P x n_terms`).
+    pub fn basis_matrix(self, rows: usize, cols: usize) -> Vec<f64> {
+        let b = self.n_terms();
+        let mut out = vec![0.0; rows * cols * b];
+        let coord = |i: usize, n: usize| {
+            if n > 1 {
+                2.0 * i as f64 / (n - 1) as f64 - 1.0
+            } else {
+                0.0
+            }
+        };
+        for r in 0..rows {
+            for c in 0..cols {
+                let p = r * cols + c;
+                self.basis(coord(c, cols), coord(r, rows), &mut out[p * b..(p + 1) * b]);
+            }
+        }
+        out
+    }
+}
+
+/// How tag brightness is modelled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub enum Brightness {
+    /// Each tag has its own free intensity (the default).
+    Free,
+    /// Intensities follow the excitation by a laser spot at `position` on the wall with unit
+    /// `normal`: `J_k = eta n.(o_k - s)/|o_k - s|^3`, one shared efficiency `eta`.
+    LaserSpot {
+        /// Spot position, metres.
+        position: Vec3,
+        /// Wall normal at the spot.
+        normal: Vec3,
+    },
+}
+
+/// Kernel `g = n.(o-d)/|o-d|^3` (physics.md D.1) and its gradient with respect to `o`.
+#[inline]
+pub(crate) fn kernel_grad(o: Vec3, d: Vec3, n: Vec3) -> (f64, Vec3) {
+    let dx = o[0] - d[0];
+    let dy = o[1] - d[1];
+    let dz = o[2] - d[2];
+    let c = n[0] * dx + n[1] * dy + n[2] * dz;
+    if c <= 0.0 {
+        return (0.0, [0.0; 3]);
+    }
+    let r2 = dx * dx + dy * dy + dz * dz;
+    let inv_r = 1.0 / r2.sqrt();
+    let inv3 = inv_r * inv_r * inv_r;
+    let g = c * inv3;
+    let f = 3.0 * g / r2;
+    (
+        g,
+        [
+            n[0] * inv3 - f * dx,
+            n[1] * inv3 - f * dy,
+            n[2] * inv3 - f * dz,
+        ],
+    )
+}
+
+/// Kernel value only.
+#[inline]
+pub(crate) fn kernel(o: Vec3, d: Vec3, n: Vec3) -> f64 {
+    let dx = o[0] - d[0];
+    let dy = o[1] - d[1];
+    let dz = o[2] - d[2];
+    let c = n[0] * dx + n[1] * dy + n[2] * dz;
+    if c <= 0.0 {
+        return 0.0;
+    }
+    let r2 = dx * dx + dy * dy + dz * dz;
+    c / (r2 * r2.sqrt())
+}
+
+/// Gauss-Legendre nodes and weights on [-1/2, 1/2] (weights sum to 1), `s` = 1..=4.
+fn gauss_legendre(s: usize) -> Vec<(f64, f64)> {
+    let (x, w): (&[f64], &[f64]) = match s {
+        1 => (&[0.0], &[2.0]),
+        2 => (
+            &[-0.577_350_269_189_625_8, 0.577_350_269_189_625_8],
+            &[1.0, 1.0],
+        ),
+        3 => (
+            &[-0.774_596_669_241_483_4, 0.0, 0.774_596_669_241_483_4],
+            &[5.0 / 9.0, 8.0 / 9.0, 5.0 / 9.0],
+        ),
+        _ => (
+            &[
+                -0.861_136_311_594_052_6,
+                -0.339_981_043_584_856_3,
+                0.339_981_043_584_856_3,
+                0.861_136_311_594_052_6,
+            ],
+            &[
+                0.347_854_845_137_453_9,
+                0.652_145_154_862_546_1,
+                0.652_145_154_862_546_1,
+                0.347_854_845_137_453_9,
+            ],
+        ),
+    };
+    x.iter().zip(w).map(|(x, w)| (0.5 * x, 0.5 * w)).collect()
+}
+
+/// The forward model for a fixed number of tags, background and brightness model.
+///
+/// Precomputes the footprint sample points of every pixel and the background basis, so one
+/// model serves every evaluation of a fit.
+#[derive(Debug, Clone)]
+pub struct TagModel {
+    k: usize,
+    background: Background,
+    brightness: Brightness,
+    subpixel: usize,
+    n_pixels: usize,
+    /// Footprint sample points, pixel-major (`P x S^2`).
+    samples: Vec<Vec3>,
+    weights: Vec<f64>,
+    normals: Vec<Vec3>,
+    gain: Vec<f64>,
+    basis: Vec<f64>,
+}
+
+impl TagModel {
+    /// A model of `k` tags on `wall` with `subpixel x subpixel` footprint points per pixel
+    /// (1 = pixel centres; at most 4).
+    pub fn new(
+        wall: &Wall,
+        k: usize,
+        background: Background,
+        brightness: Brightness,
+        subpixel: usize,
+    ) -> Result<Self, LocalizeError> {
+        if !(1..=4).contains(&subpixel) {
+            return Err(LocalizeError::InvalidOption {
+                name: "subpixel",
+                reason: format!("{subpixel} footprint points per axis; use 1 to 4"),
+            });
+        }
+        if let Brightness::LaserSpot { position, normal } = brightness {
+            if position.iter().any(|v| !v.is_finite()) || normalised(normal).is_none() {
+                return Err(LocalizeError::InvalidOption {
+                    name: "laser spot",
+                    reason: "position must be finite and the normal non-zero".into(),
+                });
+            }
+        }
+        let brightness = match brightness {
+            Brightness::LaserSpot { position, normal } => Brightness::LaserSpot {
+                position,
+                normal: normalised(normal).unwrap_or(normal),
+            },
+            b => b,
+        };
+        let nodes = gauss_legendre(subpixel);
+        let mut offsets = Vec::with_capacity(subpixel * subpixel);
+        for &(a, wa) in &nodes {
+            for &(b, wb) in &nodes {
+                offsets.push((a, b, wa * wb));
+            }
+        }
+        let mut samples = Vec::with_capacity(wall.len() * offsets.len());
+        for i in 0..wall.len() {
+            let d = wall.points[i];
+            let (du, dv) = wall.footprint(i);
+            for &(a, b, _) in &offsets {
+                samples.push([
+                    d[0] + a * du[0] + b * dv[0],
+                    d[1] + a * du[1] + b * dv[1],
+                    d[2] + a * du[2] + b * dv[2],
+                ]);
+            }
+        }
+        Ok(Self {
+            k,
+            background,
+            brightness,
+            subpixel,
+            n_pixels: wall.len(),
+            samples,
+            weights: offsets.iter().map(|o| o.2).collect(),
+            normals: wall.normals.clone(),
+            gain: wall.gain.clone(),
+            basis: background.basis_matrix(wall.rows, wall.cols),
+        })
+    }
+
+    /// Number of tags.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Background model.
+    pub fn background(&self) -> Background {
+        self.background
+    }
+
+    /// Brightness model.
+    pub fn brightness(&self) -> Brightness {
+        self.brightness
+    }
+
+    /// Footprint points per axis.
+    pub fn subpixel(&self) -> usize {
+        self.subpixel
+    }
+
+    /// Number of pixels.
+    pub fn n_pixels(&self) -> usize {
+        self.n_pixels
+    }
+
+    /// Number of brightness parameters: `k` (free) or 1 (laser spot).
+    pub fn n_brightness(&self) -> usize {
+        match self.brightness {
+            Brightness::Free => self.k,
+            Brightness::LaserSpot { .. } => 1,
+        }
+    }
+
+    /// Total number of parameters.
+    pub fn n_params(&self) -> usize {
+        3 * self.k + self.n_brightness() + self.background.n_terms()
+    }
+
+    /// Index of the first background coefficient in the parameter vector.
+    pub fn background_offset(&self) -> usize {
+        3 * self.k + self.n_brightness()
+    }
+
+    /// Tag positions from a parameter vector.
+    pub fn positions(&self, theta: &[f64]) -> Vec<Vec3> {
+        (0..self.k)
+            .map(|j| [theta[3 * j], theta[3 * j + 1], theta[3 * j + 2]])
+            .collect()
+    }
+
+    /// Tag intensities `J_k` from a parameter vector (through the laser-spot excitation if set).
+    pub fn intensities(&self, theta: &[f64]) -> Vec<f64> {
+        let b0 = 3 * self.k;
+        match self.brightness {
+            Brightness::Free => theta[b0..b0 + self.k].to_vec(),
+            Brightness::LaserSpot { position, normal } => self
+                .positions(theta)
+                .iter()
+                .map(|o| theta[b0] * kernel(*o, position, normal))
+                .collect(),
+        }
+    }
+
+    /// Background coefficients from a parameter vector.
+    pub fn background_coefficients<'t>(&self, theta: &'t [f64]) -> &'t [f64] {
+        &theta[self.background_offset()..]
+    }
+
+    /// The mean image `mu` for parameters `theta` (length [`n_params`](Self::n_params)).
+    ///
+    /// # Panics
+    /// If `theta` or `mu` have the wrong length.
+    pub fn evaluate(&self, theta: &[f64], mu: &mut [f64]) {
+        self.eval_impl(theta, mu, None);
+    }
+
+    /// The mean image and its Jacobian `d mu_p / d theta_a`, row-major (`P x n_params`).
+    ///
+    /// # Panics
+    /// If a slice has the wrong length.
+    pub fn evaluate_with_jacobian(&self, theta: &[f64], mu: &mut [f64], jac: &mut [f64]) {
+        self.eval_impl(theta, mu, Some(jac));
+    }
+
+    fn eval_impl(&self, theta: &[f64], mu: &mut [f64], mut jac: Option<&mut [f64]>) {
+        let np = self.n_params();
+        assert_eq!(theta.len(), np, "parameter vector length");
+        assert_eq!(mu.len(), self.n_pixels, "image length");
+        if let Some(j) = jac.as_deref() {
+            assert_eq!(j.len(), self.n_pixels * np, "Jacobian length");
+        }
+        let k = self.k;
+        let b0 = 3 * k;
+        let bg0 = self.background_offset();
+        let nb = self.background.n_terms();
+        let positions = self.positions(theta);
+        // Per-tag intensity, its gradient with respect to the tag position and (laser spot) the
+        // excitation h_k = n_s.(o_k - s)/|o_k - s|^3, so that J_k = eta h_k.
+        let mut amp = vec![0.0; k];
+        let mut amp_grad = vec![[0.0; 3]; k];
+        let mut excitation = vec![0.0; k];
+        match self.brightness {
+            Brightness::Free => amp.copy_from_slice(&theta[b0..b0 + k]),
+            Brightness::LaserSpot { position, normal } => {
+                let eta = theta[b0];
+                for j in 0..k {
+                    let (h, gh) = kernel_grad(positions[j], position, normal);
+                    excitation[j] = h;
+                    amp[j] = eta * h;
+                    amp_grad[j] = [eta * gh[0], eta * gh[1], eta * gh[2]];
+                }
+            }
+        }
+        let s2 = self.weights.len();
+        let mut g = vec![0.0; k];
+        let mut gg = vec![[0.0; 3]; k];
+        for p in 0..self.n_pixels {
+            let n = self.normals[p];
+            let pts = &self.samples[p * s2..(p + 1) * s2];
+            for j in 0..k {
+                let o = positions[j];
+                if jac.is_some() {
+                    let mut acc = 0.0;
+                    let mut acc_g = [0.0; 3];
+                    for (d, w) in pts.iter().zip(&self.weights) {
+                        let (v, dv) = kernel_grad(o, *d, n);
+                        acc += w * v;
+                        acc_g[0] += w * dv[0];
+                        acc_g[1] += w * dv[1];
+                        acc_g[2] += w * dv[2];
+                    }
+                    g[j] = acc;
+                    gg[j] = acc_g;
+                } else {
+                    g[j] = pts
+                        .iter()
+                        .zip(&self.weights)
+                        .map(|(d, w)| w * kernel(o, *d, n))
+                        .sum();
+                }
+            }
+            let gain = self.gain[p];
+            let basis = &self.basis[p * nb..(p + 1) * nb];
+            let mut m = 0.0;
+            for j in 0..k {
+                m += amp[j] * g[j];
+            }
+            m *= gain;
+            for t in 0..nb {
+                m += theta[bg0 + t] * basis[t];
+            }
+            mu[p] = m;
+            if let Some(jac) = jac.as_deref_mut() {
+                let row = &mut jac[p * np..(p + 1) * np];
+                for j in 0..k {
+                    for a in 0..3 {
+                        row[3 * j + a] = gain * (amp[j] * gg[j][a] + g[j] * amp_grad[j][a]);
+                    }
+                }
+                match self.brightness {
+                    Brightness::Free => {
+                        for j in 0..k {
+                            row[b0 + j] = gain * g[j];
+                        }
+                    }
+                    Brightness::LaserSpot { .. } => {
+                        row[b0] = gain * (0..k).map(|j| excitation[j] * g[j]).sum::<f64>();
+                    }
+                }
+                row[bg0..bg0 + nb].copy_from_slice(basis);
+            }
+        }
+    }
+}

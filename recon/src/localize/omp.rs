@@ -1,0 +1,335 @@
+//! The linear baseline: a voxel-grid dictionary solved by orthogonal matching pursuit (OMP).
+//!
+//! This is the approach the thesis compares the parametric method against (DESIGN.md 4.2,
+//! physics.md D.2 last item): every voxel centre of the hidden volume is an atom, the image of a
+//! unit tag there (the D.1 kernel times the pixel gain), normalised to unit length. Greedy OMP adds
+//! the atom most correlated with the residual (positive correlations only, since tags emit light),
+//! refits all selected atoms and the background basis by least squares, and the number of atoms is
+//! chosen by the Gaussian BIC `N ln(RSS/N) + (4 k + B) ln N`. Selected atoms in neighbouring voxels
+//! are merged into one tag at their intensity-weighted centroid. Resolution is limited by the
+//! voxel pitch, which is the parametric method's advantage for off-grid tags.
+
+use super::linalg::solve_spd;
+use super::model::{Background, Brightness, HiddenVolume, TagModel, Vec3, Wall};
+use super::{check_image, LocalizeError, NoiseModel};
+
+/// Largest dictionary held in memory (atoms x pixels), about 200 MB of `f32`.
+const MAX_ENTRIES: usize = 50_000_000;
+
+/// The voxel grid: voxel centres from `volume.min` to `volume.max` in steps of `pitch`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VoxelGrid {
+    /// The hidden volume.
+    pub volume: HiddenVolume,
+    /// Voxel pitch per axis, metres.
+    pub pitch: Vec3,
+}
+
+impl VoxelGrid {
+    /// Number of voxels per axis.
+    pub fn shape(&self) -> [usize; 3] {
+        let mut s = [0; 3];
+        for a in 0..3 {
+            let span = self.volume.max[a] - self.volume.min[a];
+            s[a] = (span / self.pitch[a] + 1e-9).floor() as usize + 1;
+        }
+        s
+    }
+}
+
+/// Unit-norm atoms for every voxel of a grid, with the background basis.
+#[derive(Debug, Clone)]
+pub struct VoxelDictionary {
+    n_pixels: usize,
+    atoms: Vec<f32>,
+    norms: Vec<f64>,
+    centres: Vec<Vec3>,
+    index: Vec<[usize; 3]>,
+    background: Background,
+    basis: Vec<f64>,
+}
+
+impl VoxelDictionary {
+    /// Builds the dictionary (`subpixel` footprint points per axis, as in [`TagModel`]).
+    pub fn new(
+        wall: &Wall,
+        grid: &VoxelGrid,
+        background: Background,
+        subpixel: usize,
+    ) -> Result<Self, LocalizeError> {
+        grid.volume.validate(wall)?;
+        if grid.pitch.iter().any(|p| *p <= 0.0 || !p.is_finite()) {
+            return Err(LocalizeError::InvalidOption {
+                name: "voxel pitch",
+                reason: format!("{:?}: every axis must be > 0", grid.pitch),
+            });
+        }
+        let shape = grid.shape();
+        let n_atoms = shape[0] * shape[1] * shape[2];
+        let n = wall.len();
+        if n_atoms.saturating_mul(n) > MAX_ENTRIES {
+            return Err(LocalizeError::InvalidOption {
+                name: "voxel pitch",
+                reason: format!(
+                    "{n_atoms} voxels x {n} pixels is too large a dictionary; use a coarser pitch"
+                ),
+            });
+        }
+        let model = TagModel::new(wall, 1, Background::None, Brightness::Free, subpixel)?;
+        let mut atoms = Vec::with_capacity(n_atoms * n);
+        let mut norms = Vec::with_capacity(n_atoms);
+        let mut centres = Vec::with_capacity(n_atoms);
+        let mut index = Vec::with_capacity(n_atoms);
+        let mut col = vec![0.0; n];
+        for ix in 0..shape[0] {
+            for iy in 0..shape[1] {
+                for iz in 0..shape[2] {
+                    let c = [
+                        grid.volume.min[0] + ix as f64 * grid.pitch[0],
+                        grid.volume.min[1] + iy as f64 * grid.pitch[1],
+                        grid.volume.min[2] + iz as f64 * grid.pitch[2],
+                    ];
+                    model.evaluate(&[c[0], c[1], c[2], 1.0], &mut col);
+                    let l = col.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    let inv = if l > 0.0 { 1.0 / l } else { 0.0 };
+                    atoms.extend(col.iter().map(|v| (v * inv) as f32));
+                    norms.push(l);
+                    centres.push(c);
+                    index.push([ix, iy, iz]);
+                }
+            }
+        }
+        Ok(Self {
+            n_pixels: n,
+            atoms,
+            norms,
+            centres,
+            index,
+            background,
+            basis: background.basis_matrix(wall.rows(), wall.cols()),
+        })
+    }
+
+    /// Number of atoms (voxels).
+    pub fn len(&self) -> usize {
+        self.centres.len()
+    }
+
+    /// True when the grid has no voxels.
+    pub fn is_empty(&self) -> bool {
+        self.centres.is_empty()
+    }
+
+    /// Voxel centres, metres.
+    pub fn centres(&self) -> &[Vec3] {
+        &self.centres
+    }
+
+    fn atom(&self, j: usize) -> &[f32] {
+        &self.atoms[j * self.n_pixels..(j + 1) * self.n_pixels]
+    }
+}
+
+/// One tag found by OMP.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OmpTag {
+    /// Position (intensity-weighted centroid of the merged voxels), metres.
+    pub position: Vec3,
+    /// Intensity in image units (sum over the merged atoms).
+    pub intensity: f64,
+    /// Number of atoms merged into this tag.
+    pub atoms: usize,
+}
+
+/// The result of [`omp_localize`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct OmpResult {
+    /// Tags, brightest first.
+    pub tags: Vec<OmpTag>,
+    /// Number of atoms chosen by the criterion.
+    pub atoms: usize,
+    /// BIC for every number of atoms tried (`(atoms, value)`).
+    pub criteria: Vec<(usize, f64)>,
+    /// Background coefficients at the chosen solution.
+    pub background_coefficients: Vec<f64>,
+}
+
+/// Runs OMP with up to `max_atoms` atoms on `image`.
+pub fn omp_localize(
+    dict: &VoxelDictionary,
+    image: &[f64],
+    max_atoms: usize,
+) -> Result<OmpResult, LocalizeError> {
+    let n = dict.n_pixels;
+    if image.len() != n {
+        return Err(LocalizeError::ShapeMismatch {
+            what: "image vs dictionary pixels",
+            expected: n,
+            found: image.len(),
+        });
+    }
+    if let Some(index) = image.iter().position(|v| !v.is_finite()) {
+        return Err(LocalizeError::NonFinite {
+            what: "image",
+            index,
+        });
+    }
+    if max_atoms == 0 || dict.is_empty() {
+        return Err(LocalizeError::InvalidOption {
+            name: "max_atoms",
+            reason: "need at least one atom and a non-empty grid".into(),
+        });
+    }
+    let nb = dict.background.n_terms();
+    let mut selected: Vec<usize> = Vec::new();
+    let mut best: Option<(f64, Vec<usize>, Vec<f64>)> = None;
+    let mut criteria = Vec::new();
+    let (mut coef, mut resid) = refit(dict, image, &selected);
+    let n_f = n as f64;
+    for k in 1..=max_atoms.min(dict.len()) {
+        let mut pick = None;
+        let mut best_corr = 0.0;
+        for j in 0..dict.len() {
+            if selected.contains(&j) {
+                continue;
+            }
+            let c: f64 = dict
+                .atom(j)
+                .iter()
+                .zip(&resid)
+                .map(|(a, r)| f64::from(*a) * r)
+                .sum();
+            if c > best_corr {
+                best_corr = c;
+                pick = Some(j);
+            }
+        }
+        let Some(j) = pick else { break };
+        selected.push(j);
+        (coef, resid) = refit(dict, image, &selected);
+        let rss: f64 = resid
+            .iter()
+            .map(|r| r * r)
+            .sum::<f64>()
+            .max(f64::MIN_POSITIVE);
+        let bic = n_f * (rss / n_f).ln() + (4 * k + nb) as f64 * n_f.ln();
+        criteria.push((k, bic));
+        if best.as_ref().is_none_or(|b| bic < b.0) {
+            best = Some((bic, selected.clone(), coef.clone()));
+        }
+    }
+    let Some((_, sel, coef)) = best else {
+        return Ok(OmpResult {
+            tags: Vec::new(),
+            atoms: 0,
+            criteria,
+            background_coefficients: coef[..nb].to_vec(),
+        });
+    };
+    // Positive atoms only; merge those in neighbouring voxels (union-find).
+    let pos: Vec<(usize, f64)> = sel
+        .iter()
+        .zip(&coef[nb..])
+        .filter(|(_, c)| **c > 0.0)
+        .map(|(&j, &c)| (j, c / dict.norms[j]))
+        .collect();
+    let mut parent: Vec<usize> = (0..pos.len()).collect();
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    for a in 0..pos.len() {
+        for b in a + 1..pos.len() {
+            let (ia, ib) = (dict.index[pos[a].0], dict.index[pos[b].0]);
+            if (0..3).all(|x| ia[x].abs_diff(ib[x]) <= 1) {
+                let (ra, rb) = (root(&mut parent, a), root(&mut parent, b));
+                parent[rb] = ra;
+            }
+        }
+    }
+    let mut tags: Vec<OmpTag> = Vec::new();
+    let mut roots: Vec<usize> = Vec::new();
+    for a in 0..pos.len() {
+        let r = root(&mut parent, a);
+        let t = match roots.iter().position(|x| *x == r) {
+            Some(t) => t,
+            None => {
+                roots.push(r);
+                tags.push(OmpTag {
+                    position: [0.0; 3],
+                    intensity: 0.0,
+                    atoms: 0,
+                });
+                tags.len() - 1
+            }
+        };
+        let (j, w) = pos[a];
+        let c = dict.centres[j];
+        let tag = &mut tags[t];
+        for x in 0..3 {
+            tag.position[x] += w * c[x];
+        }
+        tag.intensity += w;
+        tag.atoms += 1;
+    }
+    for t in &mut tags {
+        for x in 0..3 {
+            t.position[x] /= t.intensity;
+        }
+    }
+    tags.sort_by(|a, b| b.intensity.total_cmp(&a.intensity));
+    Ok(OmpResult {
+        tags,
+        atoms: sel.len(),
+        criteria,
+        background_coefficients: coef[..nb].to_vec(),
+    })
+}
+
+/// Least squares over the background basis and the selected atoms; returns the coefficients
+/// (background first) and the residual.
+fn refit(dict: &VoxelDictionary, y: &[f64], selected: &[usize]) -> (Vec<f64>, Vec<f64>) {
+    let n = dict.n_pixels;
+    let nb = dict.background.n_terms();
+    let m = nb + selected.len();
+    let column = |c: usize, p: usize| -> f64 {
+        if c < nb {
+            dict.basis[p * nb + c]
+        } else {
+            f64::from(dict.atom(selected[c - nb])[p])
+        }
+    };
+    let mut ata = vec![0.0; m * m];
+    let mut aty = vec![0.0; m];
+    for p in 0..n {
+        for a in 0..m {
+            let va = column(a, p);
+            aty[a] += va * y[p];
+            for b in a..m {
+                ata[a * m + b] += va * column(b, p);
+            }
+        }
+    }
+    for a in 0..m {
+        for b in 0..a {
+            ata[a * m + b] = ata[b * m + a];
+        }
+    }
+    let coef = if m == 0 {
+        Vec::new()
+    } else {
+        solve_spd(&ata, m, &aty).unwrap_or_else(|| vec![0.0; m])
+    };
+    let resid = (0..n)
+        .map(|p| y[p] - (0..m).map(|c| coef[c] * column(c, p)).sum::<f64>())
+        .collect();
+    (coef, resid)
+}
+
+/// Checks an image for OMP the same way as the parametric fit does.
+pub fn check_omp_image(wall: &Wall, image: &[f64], noise: NoiseModel) -> Result<(), LocalizeError> {
+    check_image(wall, image, noise)
+}

@@ -1,0 +1,733 @@
+//! Parametric localization with model-order selection.
+//!
+//! For every K = 1..`max_tags` the tag model is fitted from several starts seeded from the image
+//! (local maxima of the smoothed image and of the residual of the K-1 fit, with the depth guessed
+//! from the spot width: FWHM ~ 1.533 h, DESIGN.md 4.2 / physics.md D.1), plus random starts in
+//! the hidden volume. The best start is then refitted with every candidate background, and every
+//! (K, background) pair is scored by the same criterion, BIC (physics.md D.3, Schwarz 1978):
+//! `-2 ln L + p ln N`, evaluated as the Poisson deviance `2 sum (mu - y + y ln(y/mu))` plus
+//! `p ln N` (the deviance differs from `-2 ln L` by a constant that does not depend on the model),
+//! or `N ln(RSS/N) + p ln N` for least squares. The pair with the smallest value wins, so a scene
+//! gets only the tags and background terms its image supports.
+//!
+//! Per-tag uncertainty is the square root of the diagonal of the inverse Fisher information at the
+//! estimate, `F = J^T diag(1/mu) J` for Poisson counts (physics.md D.4), `J^T J / sigma^2` with
+//! `sigma^2 = RSS/(N - p)` for least squares.
+
+use super::linalg::{inverse_spd, solve_spd};
+use super::lm::{self, Fit, LmSettings, NoiseModel};
+use super::model::{kernel_grad, norm, Background, Brightness, HiddenVolume, TagModel, Vec3, Wall};
+use super::{check_image, LocalizeError, SplitMix};
+
+/// Settings of [`localize`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct LocalizeOptions {
+    /// Largest number of tags tried (K = 1..=max_tags). Default 5.
+    pub max_tags: usize,
+    /// Noise model of the image. Default Poisson (photon counts).
+    pub noise: NoiseModel,
+    /// Background models competing with each other by the criterion. Default: all four levels.
+    pub backgrounds: Vec<Background>,
+    /// Brightness model. Default free intensities.
+    pub brightness: Brightness,
+    /// Where tags may be (wall frame, metres).
+    pub volume: HiddenVolume,
+    /// Footprint points per pixel axis in the final fits (1..=4). Default 2.
+    pub subpixel: usize,
+    /// Random starts per K in addition to the seeded ones. Default 1.
+    pub random_starts: usize,
+    /// Seed of the random starts.
+    pub seed: u64,
+    /// Iteration limit per Levenberg-Marquardt run. Default 200.
+    pub max_iterations: usize,
+    /// A tag is low-confidence when its 3-D standard deviation exceeds this fraction of its
+    /// distance to the wall. Default 0.1.
+    pub max_relative_sigma: f64,
+    /// A tag is low-confidence when its intensity is below this many standard deviations.
+    /// Default 5.
+    pub min_intensity_snr: f64,
+}
+
+impl LocalizeOptions {
+    /// Defaults for a given hidden volume.
+    pub fn new(volume: HiddenVolume) -> Self {
+        Self {
+            max_tags: 5,
+            noise: NoiseModel::Poisson,
+            backgrounds: Background::ALL.to_vec(),
+            brightness: Brightness::Free,
+            volume,
+            subpixel: 2,
+            random_starts: 1,
+            seed: 0,
+            max_iterations: 200,
+            max_relative_sigma: 0.1,
+            min_intensity_snr: 5.0,
+        }
+    }
+}
+
+/// Why a tag estimate is flagged low-confidence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ConfidenceIssue {
+    /// The Fisher information is singular: the data do not pin the tag down.
+    FisherSingular,
+    /// The fit ended on the boundary of the hidden volume.
+    AtVolumeBound,
+    /// The position uncertainty is large compared with the distance to the wall.
+    LargeUncertainty,
+    /// The intensity is not clearly above zero.
+    WeakIntensity,
+    /// The fit did not converge within the iteration limit.
+    NotConverged,
+}
+
+impl ConfidenceIssue {
+    /// Name used in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ConfidenceIssue::FisherSingular => "fisher_singular",
+            ConfidenceIssue::AtVolumeBound => "at_volume_bound",
+            ConfidenceIssue::LargeUncertainty => "large_uncertainty",
+            ConfidenceIssue::WeakIntensity => "weak_intensity",
+            ConfidenceIssue::NotConverged => "not_converged",
+        }
+    }
+}
+
+/// One localized tag.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TagEstimate {
+    /// Position, metres (wall frame).
+    pub position: Vec3,
+    /// Intensity `J` in image units: counts per unit gain times m^2 (the wall gain carries the
+    /// albedo/pi and the camera response).
+    pub intensity: f64,
+    /// Standard deviation per axis from the Fisher information, metres. When the information is
+    /// singular this is the size of the hidden volume (and the tag is low-confidence).
+    pub sigma: Vec3,
+    /// Standard deviation of the intensity.
+    pub intensity_sigma: f64,
+    /// Distance in front of the wall along its mean normal, metres.
+    pub clearance: f64,
+    /// True when any issue below is present.
+    pub low_confidence: bool,
+    /// What made the estimate low-confidence.
+    pub issues: Vec<ConfidenceIssue>,
+}
+
+/// The score of one (K, background) model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OrderCandidate {
+    /// Number of tags.
+    pub k: usize,
+    /// Background model.
+    pub background: Background,
+    /// Number of free parameters.
+    pub n_params: usize,
+    /// BIC (smaller is better); for Poisson up to a model-independent constant.
+    pub criterion: f64,
+    /// Poisson deviance, or residual sum of squares for least squares.
+    pub misfit: f64,
+    /// Whether the fit converged.
+    pub converged: bool,
+}
+
+/// The result of [`localize`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Localization {
+    /// Tags, brightest first.
+    pub tags: Vec<TagEstimate>,
+    /// Chosen background model.
+    pub background: Background,
+    /// Its coefficients (counts; basis of [`Background::basis`]).
+    pub background_coefficients: Vec<f64>,
+    /// Laser-spot efficiency `eta` when [`Brightness::LaserSpot`] is used.
+    pub spot_efficiency: Option<f64>,
+    /// Every model tried, in order of K then background.
+    pub candidates: Vec<OrderCandidate>,
+    /// Noise model used.
+    pub noise: NoiseModel,
+    /// The model image at the estimate.
+    pub model_image: Vec<f64>,
+    /// Number of Levenberg-Marquardt runs.
+    pub fits: usize,
+    /// Total Levenberg-Marquardt iterations.
+    pub iterations: usize,
+}
+
+impl Localization {
+    /// Chosen number of tags.
+    pub fn k(&self) -> usize {
+        self.tags.len()
+    }
+
+    /// The candidate with the smallest criterion for each K, in order of K.
+    pub fn best_per_k(&self) -> Vec<&OrderCandidate> {
+        let kmax = self.candidates.iter().map(|c| c.k).max().unwrap_or(0);
+        (1..=kmax)
+            .filter_map(|k| {
+                self.candidates
+                    .iter()
+                    .filter(|c| c.k == k)
+                    .min_by(|a, b| a.criterion.total_cmp(&b.criterion))
+            })
+            .collect()
+    }
+}
+
+fn criterion(noise: NoiseModel, cost: f64, n: usize, p: usize) -> (f64, f64) {
+    let n_f = n as f64;
+    match noise {
+        NoiseModel::Poisson => (2.0 * cost + p as f64 * n_f.ln(), 2.0 * cost),
+        NoiseModel::Gaussian => {
+            let rss = (2.0 * cost).max(f64::MIN_POSITIVE);
+            (n_f * (rss / n_f).ln() + p as f64 * n_f.ln(), rss)
+        }
+    }
+}
+
+/// The Fisher information of `model` at `theta` (`n_params x n_params`, row-major).
+///
+/// Poisson: `F = J^T diag(1/mu) J` (physics.md D.4); pixels with a vanishing mean carry no
+/// information. Gaussian: `J^T J / sigma2`.
+pub fn fisher_information(
+    model: &TagModel,
+    theta: &[f64],
+    noise: NoiseModel,
+    sigma2: f64,
+) -> Vec<f64> {
+    let np = model.n_params();
+    let n = model.n_pixels();
+    let mut mu = vec![0.0; n];
+    let mut jac = vec![0.0; n * np];
+    model.evaluate_with_jacobian(theta, &mut mu, &mut jac);
+    let mut f = vec![0.0; np * np];
+    for p in 0..n {
+        let w = match noise {
+            NoiseModel::Poisson => {
+                if mu[p] <= lm::MU_FLOOR {
+                    continue;
+                }
+                1.0 / mu[p]
+            }
+            NoiseModel::Gaussian => 1.0 / sigma2,
+        };
+        let row = &jac[p * np..(p + 1) * np];
+        for a in 0..np {
+            let wa = w * row[a];
+            for b in a..np {
+                f[a * np + b] += wa * row[b];
+            }
+        }
+    }
+    for a in 0..np {
+        for b in 0..a {
+            f[a * np + b] = f[b * np + a];
+        }
+    }
+    f
+}
+
+/// Localizes the tags in `image` (row-major, one value per wall pixel).
+///
+/// Tries K = 1..=`max_tags` with every background in `options.backgrounds`, and returns the
+/// model with the smallest BIC together with every candidate's score.
+pub fn localize(
+    wall: &Wall,
+    image: &[f64],
+    options: &LocalizeOptions,
+) -> Result<Localization, LocalizeError> {
+    check_image(wall, image, options.noise)?;
+    options.volume.validate(wall)?;
+    if !(1..=10).contains(&options.max_tags) {
+        return Err(LocalizeError::InvalidOption {
+            name: "max_tags",
+            reason: format!("{}; use 1 to 10", options.max_tags),
+        });
+    }
+    if options.backgrounds.is_empty() {
+        return Err(LocalizeError::InvalidOption {
+            name: "backgrounds",
+            reason: "give at least one background model".into(),
+        });
+    }
+    let mut backgrounds = options.backgrounds.clone();
+    backgrounds.sort();
+    backgrounds.dedup();
+    // Multi-start runs use the background most scenes need (dark counts), if offered.
+    let base_bg = if backgrounds.contains(&Background::Constant) {
+        Background::Constant
+    } else {
+        backgrounds[0]
+    };
+    let mut search = Search::new(wall, image, options)?;
+    let mut candidates = Vec::new();
+    let mut best: Option<(f64, TagModel, Fit)> = None;
+    let mut prev: Option<Vec<Vec3>> = None;
+    for k in 1..=options.max_tags {
+        let start_model = TagModel::new(wall, k, base_bg, options.brightness, 1)?;
+        let starts = search.starts(k, prev.as_deref(), &start_model);
+        let mut best_start: Option<Fit> = None;
+        for s in &starts {
+            let theta0 = search.linear_init(&start_model, s);
+            let fit = search.run(&start_model, &theta0, 40);
+            if fit.cost.is_finite() && best_start.as_ref().is_none_or(|b| fit.cost < b.cost) {
+                best_start = Some(fit);
+            }
+        }
+        let Some(start) = best_start else { continue };
+        let mut best_k: Option<(f64, TagModel, Fit)> = None;
+        for &bg in &backgrounds {
+            let model = TagModel::new(wall, k, bg, options.brightness, options.subpixel)?;
+            let theta0 = convert_background(&start_model, &start.theta, &model);
+            let fit = search.run(&model, &theta0, options.max_iterations);
+            if !fit.cost.is_finite() {
+                continue;
+            }
+            let (crit, misfit) = criterion(options.noise, fit.cost, image.len(), model.n_params());
+            candidates.push(OrderCandidate {
+                k,
+                background: bg,
+                n_params: model.n_params(),
+                criterion: crit,
+                misfit,
+                converged: fit.converged,
+            });
+            if best_k.as_ref().is_none_or(|b| crit < b.0) {
+                best_k = Some((crit, model, fit));
+            }
+        }
+        if let Some((crit, model, fit)) = best_k {
+            prev = Some(model.positions(&fit.theta));
+            if best.as_ref().is_none_or(|b| crit < b.0) {
+                best = Some((crit, model, fit));
+            }
+        }
+    }
+    let (_, model, fit) = best.ok_or(LocalizeError::NoFit)?;
+    let tags = tag_estimates(wall, &model, &fit, options);
+    let mut order: Vec<usize> = (0..tags.len()).collect();
+    order.sort_by(|&a, &b| tags[b].intensity.total_cmp(&tags[a].intensity));
+    let tags = order.into_iter().map(|i| tags[i].clone()).collect();
+    Ok(Localization {
+        tags,
+        background: model.background(),
+        background_coefficients: model.background_coefficients(&fit.theta).to_vec(),
+        spot_efficiency: match model.brightness() {
+            Brightness::LaserSpot { .. } => Some(fit.theta[3 * model.k()]),
+            _ => None,
+        },
+        candidates,
+        noise: options.noise,
+        model_image: fit.mu.clone(),
+        fits: search.fits,
+        iterations: search.iterations,
+    })
+}
+
+/// Per-tag estimates with Fisher uncertainties and confidence flags.
+fn tag_estimates(
+    wall: &Wall,
+    model: &TagModel,
+    fit: &Fit,
+    options: &LocalizeOptions,
+) -> Vec<TagEstimate> {
+    let np = model.n_params();
+    let n = model.n_pixels();
+    let sigma2 = (2.0 * fit.cost / (n.saturating_sub(np).max(1)) as f64).max(f64::MIN_POSITIVE);
+    let f = fisher_information(model, &fit.theta, options.noise, sigma2);
+    let cov = inverse_spd(&f, np);
+    let positions = model.positions(&fit.theta);
+    let intensities = model.intensities(&fit.theta);
+    let vol = options.volume;
+    let size = [
+        vol.max[0] - vol.min[0],
+        vol.max[1] - vol.min[1],
+        vol.max[2] - vol.min[2],
+    ];
+    let b0 = 3 * model.k();
+    (0..model.k())
+        .map(|j| {
+            let o = positions[j];
+            let mut issues = Vec::new();
+            if !fit.converged {
+                issues.push(ConfidenceIssue::NotConverged);
+            }
+            let tol = 1e-9;
+            if (0..3).any(|a| {
+                (o[a] - vol.min[a]).abs() <= tol * size[a].max(1.0)
+                    || (o[a] - vol.max[a]).abs() <= tol * size[a].max(1.0)
+            }) {
+                issues.push(ConfidenceIssue::AtVolumeBound);
+            }
+            // Gradient of J_j with respect to theta, to propagate the covariance.
+            let mut grad = vec![0.0; np];
+            match model.brightness() {
+                Brightness::Free => grad[b0 + j] = 1.0,
+                Brightness::LaserSpot { position, normal } => {
+                    let eta = fit.theta[b0];
+                    let (h, gh) = kernel_grad(o, position, normal);
+                    grad[b0] = h;
+                    for a in 0..3 {
+                        grad[3 * j + a] = eta * gh[a];
+                    }
+                }
+            }
+            let stats = cov.as_ref().and_then(|c| {
+                let s: Vec<f64> = (0..3)
+                    .map(|a| c[(3 * j + a) * np + 3 * j + a].sqrt())
+                    .collect();
+                let mut var_j = 0.0;
+                for a in 0..np {
+                    for b in 0..np {
+                        var_j += grad[a] * c[a * np + b] * grad[b];
+                    }
+                }
+                let out = ([s[0], s[1], s[2]], var_j.max(0.0).sqrt());
+                (out.0.iter().all(|v| v.is_finite()) && out.1.is_finite()).then_some(out)
+            });
+            let (sigma, intensity_sigma) = match stats {
+                Some(s) => s,
+                None => {
+                    issues.push(ConfidenceIssue::FisherSingular);
+                    (size, intensities[j].abs().max(f64::MIN_POSITIVE))
+                }
+            };
+            let clearance = wall.clearance(o);
+            if norm(sigma) > options.max_relative_sigma * clearance.max(0.0) {
+                issues.push(ConfidenceIssue::LargeUncertainty);
+            }
+            if intensities[j].is_nan()
+                || intensities[j] < options.min_intensity_snr * intensity_sigma
+            {
+                issues.push(ConfidenceIssue::WeakIntensity);
+            }
+            issues.dedup();
+            TagEstimate {
+                position: o,
+                intensity: intensities[j],
+                sigma,
+                intensity_sigma,
+                clearance,
+                low_confidence: !issues.is_empty(),
+                issues,
+            }
+        })
+        .collect()
+}
+
+/// Carries positions and brightness over to a model with another background; background
+/// coefficients shared by both bases are kept, new ones start at zero.
+fn convert_background(from: &TagModel, theta: &[f64], to: &TagModel) -> Vec<f64> {
+    let mut out = vec![0.0; to.n_params()];
+    let n0 = from.background_offset();
+    out[..n0].copy_from_slice(&theta[..n0]);
+    let shared = from.background().n_terms().min(to.background().n_terms());
+    let b_from = from.background_coefficients(theta);
+    out[n0..n0 + shared].copy_from_slice(&b_from[..shared]);
+    out
+}
+
+/// State shared by all fits of one image: the data, bounds and seeding helpers.
+struct Search<'a> {
+    wall: &'a Wall,
+    y: &'a [f64],
+    options: &'a LocalizeOptions,
+    rng: SplitMix,
+    fits: usize,
+    iterations: usize,
+    /// Default depth when the width of a spot cannot be read.
+    default_depth: f64,
+}
+
+impl<'a> Search<'a> {
+    fn new(
+        wall: &'a Wall,
+        y: &'a [f64],
+        options: &'a LocalizeOptions,
+    ) -> Result<Self, LocalizeError> {
+        let c = options.volume.centre();
+        Ok(Self {
+            wall,
+            y,
+            options,
+            rng: SplitMix::new(options.seed ^ 0x5EED_0F7A_6500),
+            fits: 0,
+            iterations: 0,
+            default_depth: wall.clearance(c).max(1e-3),
+        })
+    }
+
+    fn settings(&self, max_iterations: usize) -> LmSettings {
+        match self.options.noise {
+            NoiseModel::Poisson => LmSettings {
+                max_iterations,
+                abs_tol: 1e-6,
+                rel_tol: 1e-12,
+            },
+            NoiseModel::Gaussian => LmSettings {
+                max_iterations,
+                abs_tol: 0.0,
+                rel_tol: 1e-10,
+            },
+        }
+    }
+
+    fn bounds(&self, model: &TagModel) -> (Vec<f64>, Vec<f64>) {
+        let np = model.n_params();
+        let mut lo = vec![f64::NEG_INFINITY; np];
+        let mut hi = vec![f64::INFINITY; np];
+        for j in 0..model.k() {
+            for a in 0..3 {
+                lo[3 * j + a] = self.options.volume.min[a];
+                hi[3 * j + a] = self.options.volume.max[a];
+            }
+        }
+        for b in 0..model.n_brightness() {
+            lo[3 * model.k() + b] = 0.0;
+        }
+        (lo, hi)
+    }
+
+    fn run(&mut self, model: &TagModel, theta0: &[f64], max_iterations: usize) -> Fit {
+        let (lo, hi) = self.bounds(model);
+        let fit = lm::fit(
+            model,
+            self.y,
+            self.options.noise,
+            theta0,
+            &lo,
+            &hi,
+            self.settings(max_iterations),
+        );
+        self.fits += 1;
+        self.iterations += fit.iterations;
+        fit
+    }
+
+    /// Start positions for K tags: image peaks, residual peaks after the K-1 fit, random.
+    fn starts(&mut self, k: usize, prev: Option<&[Vec3]>, model: &TagModel) -> Vec<Vec<Vec3>> {
+        let (rows, cols) = (self.wall.rows(), self.wall.cols());
+        let vol = self.options.volume;
+        let mut starts: Vec<Vec<Vec3>> = Vec::new();
+        let smooth = smooth3(self.y, rows, cols);
+        let base = smooth.iter().copied().fold(f64::INFINITY, f64::min);
+        let peaks = local_maxima(&smooth, rows, cols, k.max(3));
+        match prev {
+            None => {
+                if let Some(&p) = peaks.first() {
+                    let h = self.depth_from_width(&smooth, p, base);
+                    for f in [1.0, 0.5, 2.0] {
+                        starts.push(vec![self.seed_point(p, h * f)]);
+                    }
+                }
+                for &p in peaks.iter().skip(1).take(1) {
+                    let h = self.depth_from_width(&smooth, p, base);
+                    starts.push(vec![self.seed_point(p, h)]);
+                }
+            }
+            Some(prev) => {
+                // Residual of the previous fit (with that fit's tags and a constant background).
+                let prev_model = TagModel::new(
+                    self.wall,
+                    k - 1,
+                    Background::Constant,
+                    model.brightness(),
+                    1,
+                );
+                if let Ok(prev_model) = prev_model {
+                    let theta = self.linear_init(&prev_model, prev);
+                    let mut mu = vec![0.0; self.y.len()];
+                    prev_model.evaluate(&theta, &mut mu);
+                    let resid: Vec<f64> = self.y.iter().zip(&mu).map(|(y, m)| y - m).collect();
+                    let rs = smooth3(&resid, rows, cols);
+                    for &p in local_maxima(&rs, rows, cols, 2).iter() {
+                        let h = self.depth_from_width(&rs, p, 0.0);
+                        for f in [1.0, 2.0] {
+                            let mut s = prev.to_vec();
+                            s.push(self.seed_point(p, h * f));
+                            starts.push(s);
+                        }
+                    }
+                }
+                if peaks.len() >= k {
+                    let s = peaks[..k]
+                        .iter()
+                        .map(|&p| {
+                            let h = self.depth_from_width(&smooth, p, base);
+                            self.seed_point(p, h)
+                        })
+                        .collect();
+                    starts.push(s);
+                }
+            }
+        }
+        for _ in 0..self.options.random_starts {
+            let mut s: Vec<Vec3> = prev.map(<[Vec3]>::to_vec).unwrap_or_default();
+            while s.len() < k {
+                let mut o = [0.0; 3];
+                for a in 0..3 {
+                    o[a] = vol.min[a] + (vol.max[a] - vol.min[a]) * self.rng.next_f64();
+                }
+                s.push(o);
+            }
+            starts.push(s);
+        }
+        starts
+    }
+
+    /// The point `h` in front of the wall point of pixel `p`, clamped into the hidden volume.
+    fn seed_point(&self, p: usize, h: f64) -> Vec3 {
+        let d = self.wall.points()[p];
+        let n = self.wall.normals()[p];
+        self.options
+            .volume
+            .clamp([d[0] + h * n[0], d[1] + h * n[1], d[2] + h * n[2]])
+    }
+
+    /// Depth from the half-width of the spot around pixel `p`: for `h/(rho^2 + h^2)^(3/2)` the
+    /// half maximum is at `rho = h sqrt(2^(2/3) - 1) = 0.7664 h` (physics.md D.1 (i)).
+    fn depth_from_width(&self, img: &[f64], p: usize, base: f64) -> f64 {
+        let (rows, cols) = (self.wall.rows() as isize, self.wall.cols() as isize);
+        let (r0, c0) = ((p as isize) / cols, (p as isize) % cols);
+        let peak = img[p] - base;
+        if peak.is_nan() || peak <= 0.0 {
+            return self.default_depth;
+        }
+        let half = base + 0.5 * peak;
+        let (du, dv) = self.wall.footprint(p);
+        let mut radii = Vec::new();
+        for (dr, dc, step) in [
+            (0, 1, norm(du)),
+            (0, -1, norm(du)),
+            (1, 0, norm(dv)),
+            (-1, 0, norm(dv)),
+        ] {
+            let mut prev_v = img[p];
+            let (mut r, mut c) = (r0, c0);
+            for i in 1.. {
+                r += dr;
+                c += dc;
+                if r < 0 || c < 0 || r >= rows || c >= cols {
+                    break;
+                }
+                let v = img[(r * cols + c) as usize];
+                if v <= half {
+                    let frac = if prev_v > v {
+                        (prev_v - half) / (prev_v - v)
+                    } else {
+                        1.0
+                    };
+                    radii.push((i as f64 - 1.0 + frac) * step);
+                    break;
+                }
+                prev_v = v;
+            }
+        }
+        if radii.is_empty() {
+            // The spot is wider than the image: the tag is far.
+            return 2.0 * self.default_depth;
+        }
+        let rho = radii.iter().sum::<f64>() / radii.len() as f64;
+        let h = rho / (2f64.powf(2.0 / 3.0) - 1.0).sqrt();
+        h.max(1e-3)
+    }
+
+    /// Parameters for given positions: brightness and background by linear least squares,
+    /// brightness clamped positive.
+    fn linear_init(&self, model: &TagModel, positions: &[Vec3]) -> Vec<f64> {
+        let np = model.n_params();
+        let n = self.y.len();
+        let nbr = model.n_brightness();
+        let nb = model.background().n_terms();
+        let nc = nbr + nb;
+        let b0 = 3 * model.k();
+        let mut theta = vec![0.0; np];
+        for (j, o) in positions.iter().enumerate() {
+            theta[3 * j..3 * j + 3].copy_from_slice(&self.options.volume.clamp(*o));
+        }
+        // Columns of the linear part: one model evaluation per unit coefficient.
+        let mut cols = vec![0.0; nc * n];
+        let mut unit = theta.clone();
+        for c in 0..nc {
+            unit[b0..].iter_mut().for_each(|v| *v = 0.0);
+            unit[b0 + c] = 1.0;
+            model.evaluate(&unit, &mut cols[c * n..(c + 1) * n]);
+        }
+        let mut ata = vec![0.0; nc * nc];
+        let mut aty = vec![0.0; nc];
+        for a in 0..nc {
+            let ca = &cols[a * n..(a + 1) * n];
+            aty[a] = ca.iter().zip(self.y).map(|(x, y)| x * y).sum();
+            for b in a..nc {
+                let v: f64 = ca
+                    .iter()
+                    .zip(&cols[b * n..(b + 1) * n])
+                    .map(|(x, y)| x * y)
+                    .sum();
+                ata[a * nc + b] = v;
+                ata[b * nc + a] = v;
+            }
+        }
+        let ymax = self.y.iter().copied().fold(0.0, f64::max).max(1e-300);
+        let coef = solve_spd(&ata, nc, &aty);
+        for c in 0..nbr {
+            let colmax = cols[c * n..(c + 1) * n]
+                .iter()
+                .copied()
+                .fold(0.0, f64::max)
+                .max(1e-300);
+            let fallback = 0.5 * ymax / colmax;
+            let v = coef.as_ref().map_or(fallback, |x| x[c]);
+            theta[b0 + c] = if v > 1e-3 * fallback { v } else { fallback };
+        }
+        if let Some(x) = coef {
+            theta[b0 + nbr..].copy_from_slice(&x[nbr..]);
+        }
+        theta
+    }
+}
+
+/// 3x3 box mean (edges use the available neighbours).
+fn smooth3(img: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+    let mut out = vec![0.0; img.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            let mut s = 0.0;
+            let mut n = 0.0;
+            for rr in r.saturating_sub(1)..(r + 2).min(rows) {
+                for cc in c.saturating_sub(1)..(c + 2).min(cols) {
+                    s += img[rr * cols + cc];
+                    n += 1.0;
+                }
+            }
+            out[r * cols + c] = s / n;
+        }
+    }
+    out
+}
+
+/// Up to `n` strict local maxima over the 3x3 neighbourhood, highest first.
+fn local_maxima(img: &[f64], rows: usize, cols: usize, n: usize) -> Vec<usize> {
+    let mut peaks: Vec<usize> = (0..rows * cols)
+        .filter(|&p| {
+            let (r, c) = (p / cols, p % cols);
+            let v = img[p];
+            let mut ok = true;
+            for rr in r.saturating_sub(1)..(r + 2).min(rows) {
+                for cc in c.saturating_sub(1)..(c + 2).min(cols) {
+                    let q = rr * cols + cc;
+                    if q != p && (img[q] > v || (img[q] == v && q < p)) {
+                        ok = false;
+                    }
+                }
+            }
+            ok
+        })
+        .collect();
+    peaks.sort_by(|&a, &b| img[b].total_cmp(&img[a]));
+    peaks.truncate(n);
+    peaks
+}
