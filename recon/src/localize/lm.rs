@@ -29,9 +29,31 @@ impl NoiseModel {
     }
 }
 
-/// Means below this floor (counts) are treated as the floor in the Poisson likelihood, so a
-/// pixel the model leaves dark never makes the likelihood infinite.
-pub(crate) const MU_FLOOR: f64 = 1e-9;
+/// Below `eps = MU_FLOOR_REL * mean(y)` the Poisson cost of a pixel is continued by its
+/// second-order Taylor expansion at `eps` with curvature `max(y, 1)/eps^2`: convex, finite for
+/// any mean (also negative ones a background polynomial may produce during a fit), and with a
+/// gradient that pulls the mean back into the physical range.
+pub(crate) const MU_FLOOR_REL: f64 = 1e-6;
+
+/// The floor `eps` for an image.
+pub(crate) fn floor(y: &[f64]) -> f64 {
+    let mean = y.iter().sum::<f64>() / y.len().max(1) as f64;
+    (MU_FLOOR_REL * mean).max(f64::MIN_POSITIVE)
+}
+
+/// Poisson cost of one pixel (half deviance), its derivative and curvature weight in `mu`.
+#[inline]
+fn poisson_terms(y: f64, m: f64, eps: f64) -> (f64, f64, f64) {
+    let f = |m: f64| if y > 0.0 { m - y + y * (y / m).ln() } else { m };
+    if m >= eps {
+        (f(m), 1.0 - y / m, 1.0 / m)
+    } else {
+        let c = y.max(1.0) / (eps * eps);
+        let d = m - eps;
+        let g0 = 1.0 - y / eps;
+        (f(eps) + g0 * d + 0.5 * c * d * d, g0 + c * d, c)
+    }
+}
 
 /// Stopping rules for one fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -42,6 +64,14 @@ pub(crate) struct LmSettings {
     pub abs_tol: f64,
     /// ... or by less than this fraction of the cost.
     pub rel_tol: f64,
+    /// Stop when the last `window` accepted steps together lowered the cost by less than
+    /// `window_tol` (absolute) plus `window_rel` times the cost: the fit only crawls along a flat
+    /// valley (e.g. a tag the data do not support fading out).
+    pub window: usize,
+    /// See `window`.
+    pub window_tol: f64,
+    /// See `window`.
+    pub window_rel: f64,
 }
 
 /// The outcome of one fit.
@@ -58,18 +88,13 @@ pub(crate) struct Fit {
 /// The cost of a mean image against the data.
 pub(crate) fn cost(noise: NoiseModel, y: &[f64], mu: &[f64]) -> f64 {
     match noise {
-        NoiseModel::Poisson => y
-            .iter()
-            .zip(mu)
-            .map(|(&y, &m)| {
-                let m = m.max(MU_FLOOR);
-                if y > 0.0 {
-                    m - y + y * (y / m).ln()
-                } else {
-                    m
-                }
-            })
-            .sum(),
+        NoiseModel::Poisson => {
+            let eps = floor(y);
+            y.iter()
+                .zip(mu)
+                .map(|(&y, &m)| poisson_terms(y, m, eps).0)
+                .sum()
+        }
         NoiseModel::Gaussian => {
             0.5 * y
                 .iter()
@@ -92,13 +117,12 @@ pub(crate) fn normal_equations(
 ) {
     g.iter_mut().for_each(|v| *v = 0.0);
     h.iter_mut().for_each(|v| *v = 0.0);
+    let eps = floor(y);
     for p in 0..y.len() {
         let (r, w) = match noise {
             NoiseModel::Poisson => {
-                if mu[p] <= MU_FLOOR {
-                    continue;
-                }
-                (1.0 - y[p] / mu[p], 1.0 / mu[p])
+                let (_, r, w) = poisson_terms(y[p], mu[p], eps);
+                (r, w)
             }
             NoiseModel::Gaussian => (mu[p] - y[p], 1.0),
         };
@@ -156,19 +180,33 @@ pub(crate) fn fit(
     let mut nu = 2.0;
     let mut converged = false;
     let mut iterations = 0;
+    let mut history: Vec<f64> = vec![c];
     while iterations < settings.max_iterations && c.is_finite() {
         iterations += 1;
         damped.copy_from_slice(&h);
-        let dmax = (0..np).map(|a| h[a * np + a]).fold(0.0, f64::max);
+        // Active set: a parameter on a bound whose gradient pushes it outwards is held fixed
+        // for this step (projected Newton), so steps along the free directions are not cut.
+        let mut free = vec![true; np];
         for a in 0..np {
-            // Marquardt's scale-invariant damping, floored for parameters the data ignores.
-            let d = h[a * np + a].max(1e-12 * dmax).max(f64::MIN_POSITIVE);
-            damped[a * np + a] = h[a * np + a] + lambda * d;
-            if h[a * np + a] <= 0.0 {
-                damped[a * np + a] = lambda * d + 1e-300;
+            if (theta[a] <= lower[a] && g[a] > 0.0) || (theta[a] >= upper[a] && g[a] < 0.0) {
+                free[a] = false;
             }
         }
-        let neg_g: Vec<f64> = g.iter().map(|v| -v).collect();
+        let dmax = (0..np).map(|a| h[a * np + a]).fold(0.0, f64::max);
+        for a in 0..np {
+            if !free[a] {
+                for b in 0..np {
+                    damped[a * np + b] = 0.0;
+                    damped[b * np + a] = 0.0;
+                }
+                damped[a * np + a] = 1.0;
+                continue;
+            }
+            // Marquardt's scale-invariant damping, floored for parameters the data ignores.
+            let d = h[a * np + a].max(1e-12 * dmax).max(f64::MIN_POSITIVE);
+            damped[a * np + a] = h[a * np + a].max(0.0) + lambda * d;
+        }
+        let neg_g: Vec<f64> = (0..np).map(|a| if free[a] { -g[a] } else { 0.0 }).collect();
         let Some(step) = solve_spd(&damped, np, &neg_g) else {
             lambda *= nu;
             nu *= 2.0;
@@ -212,9 +250,18 @@ pub(crate) fn fit(
             model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
             c = cost(noise, y, &mu);
             normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
+            history.push(c);
             if actual <= settings.abs_tol || actual <= settings.rel_tol * c.abs() {
                 converged = true;
                 break;
+            }
+            let w = settings.window;
+            if w > 0 && history.len() > w {
+                let gain = history[history.len() - 1 - w] - c;
+                if gain <= settings.window_tol + settings.window_rel * c.abs() {
+                    converged = true;
+                    break;
+                }
             }
         } else {
             if predicted.abs() <= settings.abs_tol * 1e-3 && lambda < 1.0 {

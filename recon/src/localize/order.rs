@@ -207,7 +207,7 @@ pub fn fisher_information(
     for p in 0..n {
         let w = match noise {
             NoiseModel::Poisson => {
-                if mu[p] <= lm::MU_FLOOR {
+                if mu[p] <= 0.0 {
                     continue;
                 }
                 1.0 / mu[p]
@@ -256,57 +256,102 @@ pub fn localize(
     let mut backgrounds = options.backgrounds.clone();
     backgrounds.sort();
     backgrounds.dedup();
-    // Multi-start runs use the background most scenes need (dark counts), if offered.
-    let base_bg = if backgrounds.contains(&Background::Constant) {
-        Background::Constant
-    } else {
-        backgrounds[0]
-    };
     let mut search = Search::new(wall, image, options)?;
-    let mut candidates = Vec::new();
-    let mut best: Option<(f64, TagModel, Fit)> = None;
-    let mut prev: Option<Vec<Vec3>> = None;
+    // Best polished fit per (K, background), and per K the best of them.
+    let mut table: Vec<Vec<Option<Scored>>> =
+        vec![vec![None; backgrounds.len()]; options.max_tags + 1];
+    // Forward pass: K = 1, 2, ... each seeded from the image and from the K-1 solution.
+    let mut prev: Option<Scored> = None;
     for k in 1..=options.max_tags {
-        let start_model = TagModel::new(wall, k, base_bg, options.brightness, 1)?;
-        let starts = search.starts(k, prev.as_deref(), &start_model);
+        // Multi-start runs use a constant background (dark counts) when it is offered: it is
+        // well conditioned, whereas a far tag and a quadratic background can trade off along a
+        // long valley.
+        let start_bg = if backgrounds.contains(&Background::Constant) {
+            Background::Constant
+        } else {
+            backgrounds[0]
+        };
+        let start_model = TagModel::new(wall, k, start_bg, options.brightness, 1)?;
         let mut best_start: Option<Fit> = None;
-        for s in &starts {
-            let theta0 = search.linear_init(&start_model, s);
+        for theta0 in search.starts(k, prev.as_ref(), &start_model) {
             let fit = search.run(&start_model, &theta0, 40);
             if fit.cost.is_finite() && best_start.as_ref().is_none_or(|b| fit.cost < b.cost) {
                 best_start = Some(fit);
             }
         }
         let Some(start) = best_start else { continue };
-        let mut best_k: Option<(f64, TagModel, Fit)> = None;
-        for &bg in &backgrounds {
+        // Polish with every background: the start's own first, then richer ones each from the
+        // previous polished fit (nested models, so the cost never rises along the chain), then
+        // poorer ones from the start.
+        let mut chain: Option<(TagModel, Vec<f64>)> = None;
+        let order: Vec<usize> = (0..backgrounds.len())
+            .filter(|&i| backgrounds[i] >= start_bg)
+            .chain(
+                (0..backgrounds.len())
+                    .filter(|&i| backgrounds[i] < start_bg)
+                    .rev(),
+            )
+            .collect();
+        for i in order {
+            let bg = backgrounds[i];
             let model = TagModel::new(wall, k, bg, options.brightness, options.subpixel)?;
-            let theta0 = convert_background(&start_model, &start.theta, &model);
+            let theta0 = match (&chain, bg > start_bg) {
+                (Some((from, theta)), true) => convert_background(from, theta, &model),
+                _ => search.refit_background(
+                    &model,
+                    &convert_background(&start_model, &start.theta, &model),
+                ),
+            };
             let fit = search.run(&model, &theta0, options.max_iterations);
-            if !fit.cost.is_finite() {
-                continue;
+            if bg >= start_bg && fit.cost.is_finite() {
+                chain = Some((model.clone(), fit.theta.clone()));
             }
-            let (crit, misfit) = criterion(options.noise, fit.cost, image.len(), model.n_params());
-            candidates.push(OrderCandidate {
-                k,
-                background: bg,
-                n_params: model.n_params(),
-                criterion: crit,
-                misfit,
-                converged: fit.converged,
-            });
-            if best_k.as_ref().is_none_or(|b| crit < b.0) {
-                best_k = Some((crit, model, fit));
-            }
+            table[k][i] = Scored::new(model, fit, options.noise, image.len());
         }
-        if let Some((crit, model, fit)) = best_k {
-            prev = Some(model.positions(&fit.theta));
-            if best.as_ref().is_none_or(|b| crit < b.0) {
-                best = Some((crit, model, fit));
+        prev = best_of(&table[k]);
+    }
+    // Backward pass: drop the tag of the best K solution that costs least, refit with K-1; this
+    // removes phantoms that the forward pass kept and finds K-1 solutions it missed.
+    for k in (2..=options.max_tags).rev() {
+        let Some(from) = best_of(&table[k]) else {
+            continue;
+        };
+        let Some(theta0) = search.best_drop(&from) else {
+            continue;
+        };
+        let bg = from.model.background();
+        let model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
+        let fit = search.run(&model, &theta0, options.max_iterations);
+        if let (Some(new), Some(i)) = (
+            Scored::new(model, fit, options.noise, image.len()),
+            backgrounds.iter().position(|b| *b == bg),
+        ) {
+            if table[k - 1][i]
+                .as_ref()
+                .is_none_or(|old| new.criterion < old.criterion)
+            {
+                table[k - 1][i] = Some(new);
             }
         }
     }
-    let (_, model, fit) = best.ok_or(LocalizeError::NoFit)?;
+    let mut candidates = Vec::new();
+    for row in &table {
+        for s in row.iter().flatten() {
+            candidates.push(OrderCandidate {
+                k: s.model.k(),
+                background: s.model.background(),
+                n_params: s.model.n_params(),
+                criterion: s.criterion,
+                misfit: s.misfit,
+                converged: s.fit.converged,
+            });
+        }
+    }
+    let best = table
+        .iter()
+        .filter_map(|row| best_of(row))
+        .min_by(|a, b| a.criterion.total_cmp(&b.criterion));
+    let Scored { model, fit, .. } = best.ok_or(LocalizeError::NoFit)?;
     let tags = tag_estimates(wall, &model, &fit, options);
     let mut order: Vec<usize> = (0..tags.len()).collect();
     order.sort_by(|&a, &b| tags[b].intensity.total_cmp(&tags[a].intensity));
@@ -325,6 +370,37 @@ pub fn localize(
         fits: search.fits,
         iterations: search.iterations,
     })
+}
+
+/// A polished fit with its criterion.
+#[derive(Debug, Clone)]
+struct Scored {
+    model: TagModel,
+    fit: Fit,
+    criterion: f64,
+    misfit: f64,
+}
+
+impl Scored {
+    fn new(model: TagModel, fit: Fit, noise: NoiseModel, n: usize) -> Option<Self> {
+        if !fit.cost.is_finite() {
+            return None;
+        }
+        let (criterion, misfit) = self::criterion(noise, fit.cost, n, model.n_params());
+        Some(Self {
+            model,
+            fit,
+            criterion,
+            misfit,
+        })
+    }
+}
+
+fn best_of(row: &[Option<Scored>]) -> Option<Scored> {
+    row.iter()
+        .flatten()
+        .min_by(|a, b| a.criterion.total_cmp(&b.criterion))
+        .cloned()
 }
 
 /// Per-tag estimates with Fisher uncertainties and confidence flags.
@@ -462,15 +538,23 @@ impl<'a> Search<'a> {
 
     fn settings(&self, max_iterations: usize) -> LmSettings {
         match self.options.noise {
+            // Poisson costs are log-likelihoods: 1e-4 is far below what BIC (ln N per
+            // parameter) or the statistical error (a cost change of 1/2 per sigma) resolve.
             NoiseModel::Poisson => LmSettings {
                 max_iterations,
-                abs_tol: 1e-6,
-                rel_tol: 1e-12,
+                abs_tol: 1e-4,
+                rel_tol: 1e-13,
+                window: 8,
+                window_tol: 0.05,
+                window_rel: 0.0,
             },
             NoiseModel::Gaussian => LmSettings {
                 max_iterations,
                 abs_tol: 0.0,
                 rel_tol: 1e-10,
+                window: 8,
+                window_tol: 0.0,
+                window_rel: 1e-7,
             },
         }
     }
@@ -507,65 +591,63 @@ impl<'a> Search<'a> {
         fit
     }
 
-    /// Start positions for K tags: image peaks, residual peaks after the K-1 fit, random.
-    fn starts(&mut self, k: usize, prev: Option<&[Vec3]>, model: &TagModel) -> Vec<Vec<Vec3>> {
+    /// Starting parameter vectors for K tags in `model`: the K-1 solution plus a tag at the
+    /// residual peak (so the K fit is never worse than the K-1 fit), the same with positions
+    /// only, the K brightest image peaks, and random starts.
+    fn starts(&mut self, k: usize, prev: Option<&Scored>, model: &TagModel) -> Vec<Vec<f64>> {
         let (rows, cols) = (self.wall.rows(), self.wall.cols());
         let vol = self.options.volume;
-        let mut starts: Vec<Vec<Vec3>> = Vec::new();
+        let mut starts: Vec<Vec<f64>> = Vec::new();
         let smooth = smooth3(self.y, rows, cols);
         let base = smooth.iter().copied().fold(f64::INFINITY, f64::min);
         let peaks = local_maxima(&smooth, rows, cols, k.max(3));
+        let prev_positions = prev.map(|p| p.model.positions(&p.fit.theta));
         match prev {
             None => {
                 if let Some(&p) = peaks.first() {
                     let h = self.depth_from_width(&smooth, p, base);
                     for f in [1.0, 0.5, 2.0] {
-                        starts.push(vec![self.seed_point(p, h * f)]);
+                        starts.push(self.linear_init(model, &[self.seed_point(p, h * f)]));
                     }
                 }
                 for &p in peaks.iter().skip(1).take(1) {
                     let h = self.depth_from_width(&smooth, p, base);
-                    starts.push(vec![self.seed_point(p, h)]);
+                    starts.push(self.linear_init(model, &[self.seed_point(p, h)]));
                 }
             }
             Some(prev) => {
-                // Residual of the previous fit (with that fit's tags and a constant background).
-                let prev_model = TagModel::new(
-                    self.wall,
-                    k - 1,
-                    Background::Constant,
-                    model.brightness(),
-                    1,
-                );
-                if let Ok(prev_model) = prev_model {
-                    let theta = self.linear_init(&prev_model, prev);
-                    let mut mu = vec![0.0; self.y.len()];
-                    prev_model.evaluate(&theta, &mut mu);
-                    let resid: Vec<f64> = self.y.iter().zip(&mu).map(|(y, m)| y - m).collect();
-                    let rs = smooth3(&resid, rows, cols);
-                    for &p in local_maxima(&rs, rows, cols, 2).iter() {
-                        let h = self.depth_from_width(&rs, p, 0.0);
-                        for f in [1.0, 2.0] {
-                            let mut s = prev.to_vec();
-                            s.push(self.seed_point(p, h * f));
-                            starts.push(s);
-                        }
+                let positions = prev_positions.clone().unwrap_or_default();
+                let resid: Vec<f64> = self
+                    .y
+                    .iter()
+                    .zip(&prev.fit.mu)
+                    .map(|(y, m)| y - m)
+                    .collect();
+                let rs = smooth3(&resid, rows, cols);
+                for (i, &p) in local_maxima(&rs, rows, cols, 2).iter().enumerate() {
+                    let h = self.depth_from_width(&rs, p, 0.0);
+                    let o = self.seed_point(p, h);
+                    if i == 0 {
+                        starts.push(self.extend(prev, model, o, rs[p].max(0.0), p));
                     }
+                    let mut s = positions.clone();
+                    s.push(o);
+                    starts.push(self.linear_init(model, &s));
                 }
                 if peaks.len() >= k {
-                    let s = peaks[..k]
+                    let s: Vec<Vec3> = peaks[..k]
                         .iter()
                         .map(|&p| {
                             let h = self.depth_from_width(&smooth, p, base);
                             self.seed_point(p, h)
                         })
                         .collect();
-                    starts.push(s);
+                    starts.push(self.linear_init(model, &s));
                 }
             }
         }
         for _ in 0..self.options.random_starts {
-            let mut s: Vec<Vec3> = prev.map(<[Vec3]>::to_vec).unwrap_or_default();
+            let mut s: Vec<Vec3> = prev_positions.clone().unwrap_or_default();
             while s.len() < k {
                 let mut o = [0.0; 3];
                 for a in 0..3 {
@@ -573,9 +655,113 @@ impl<'a> Search<'a> {
                 }
                 s.push(o);
             }
-            starts.push(s);
+            starts.push(self.linear_init(model, &s));
         }
         starts
+    }
+
+    /// The K-1 solution `prev` with one more tag at `o`, bright enough to explain a residual
+    /// peak of `peak` counts at pixel `p`; parameters in the layout of `model`.
+    fn extend(&self, prev: &Scored, model: &TagModel, o: Vec3, peak: f64, p: usize) -> Vec<f64> {
+        let pm = &prev.model;
+        let pt = &prev.fit.theta;
+        let k = model.k();
+        let mut theta = vec![0.0; model.n_params()];
+        theta[..3 * (k - 1)].copy_from_slice(&pt[..3 * (k - 1)]);
+        theta[3 * (k - 1)..3 * k].copy_from_slice(&o);
+        let unit = TagModel::new(self.wall, 1, Background::None, Brightness::Free, 1)
+            .map(|m| {
+                let mut mu = vec![0.0; self.y.len()];
+                m.evaluate(&[o[0], o[1], o[2], 1.0], &mut mu);
+                mu[p]
+            })
+            .unwrap_or(0.0);
+        let amp = if unit > 0.0 { peak / unit } else { 0.0 };
+        match model.brightness() {
+            Brightness::Free => {
+                theta[3 * k..4 * k - 1].copy_from_slice(&pt[3 * (k - 1)..4 * (k - 1)]);
+                theta[4 * k - 1] = amp;
+            }
+            Brightness::LaserSpot { .. } => theta[3 * k] = pt[3 * (k - 1)],
+        }
+        let shared = pm.background().n_terms().min(model.background().n_terms());
+        let off = model.background_offset();
+        theta[off..off + shared].copy_from_slice(&pm.background_coefficients(pt)[..shared]);
+        theta
+    }
+
+    /// Replaces the background coefficients of `theta` by the least-squares fit of the basis
+    /// to the image minus the tags' light; for counts, lifts the constant term if the model
+    /// would go non-positive somewhere.
+    fn refit_background(&self, model: &TagModel, theta: &[f64]) -> Vec<f64> {
+        let nb = model.background().n_terms();
+        let mut theta = theta.to_vec();
+        if nb == 0 {
+            return theta;
+        }
+        let off = model.background_offset();
+        theta[off..].iter_mut().for_each(|v| *v = 0.0);
+        let n = self.y.len();
+        let mut mu = vec![0.0; n];
+        model.evaluate(&theta, &mut mu);
+        let basis = model
+            .background()
+            .basis_matrix(self.wall.rows(), self.wall.cols());
+        let mut ata = vec![0.0; nb * nb];
+        let mut atr = vec![0.0; nb];
+        for p in 0..n {
+            let row = &basis[p * nb..(p + 1) * nb];
+            let r = self.y[p] - mu[p];
+            for a in 0..nb {
+                atr[a] += row[a] * r;
+                for b in 0..nb {
+                    ata[a * nb + b] += row[a] * row[b];
+                }
+            }
+        }
+        if let Some(c) = solve_spd(&ata, nb, &atr) {
+            theta[off..].copy_from_slice(&c);
+        }
+        if self.options.noise == NoiseModel::Poisson {
+            model.evaluate(&theta, &mut mu);
+            let mean = self.y.iter().sum::<f64>() / n as f64;
+            let floor = 1e-3 * mean.max(f64::MIN_POSITIVE);
+            let min = mu.iter().copied().fold(f64::INFINITY, f64::min);
+            if min < floor {
+                // basis[0] is the constant term.
+                theta[off] += floor - min;
+            }
+        }
+        theta
+    }
+
+    /// The parameters of `from` without the tag whose removal raises the cost least.
+    fn best_drop(&self, from: &Scored) -> Option<Vec<f64>> {
+        let m = &from.model;
+        let k = m.k();
+        let reduced = TagModel::new(self.wall, k - 1, m.background(), m.brightness(), 1).ok()?;
+        let mut mu = vec![0.0; self.y.len()];
+        let mut best: Option<(f64, Vec<f64>)> = None;
+        for drop in 0..k {
+            let t = &from.fit.theta;
+            let mut theta = Vec::with_capacity(reduced.n_params());
+            for j in (0..k).filter(|j| *j != drop) {
+                theta.extend_from_slice(&t[3 * j..3 * j + 3]);
+            }
+            match m.brightness() {
+                Brightness::Free => {
+                    theta.extend((0..k).filter(|j| *j != drop).map(|j| t[3 * k + j]));
+                }
+                Brightness::LaserSpot { .. } => theta.push(t[3 * k]),
+            }
+            theta.extend_from_slice(m.background_coefficients(t));
+            reduced.evaluate(&theta, &mut mu);
+            let c = lm::cost(self.options.noise, self.y, &mu);
+            if c.is_finite() && best.as_ref().is_none_or(|b| c < b.0) {
+                best = Some((c, theta));
+            }
+        }
+        best.map(|b| b.1)
     }
 
     /// The point `h` in front of the wall point of pixel `p`, clamped into the hidden volume.
