@@ -195,3 +195,407 @@ fn model_order_is_chosen_correctly_in_95_percent_of_scenes() {
     );
     assert!(correct >= 95, "{correct}/{scenes}");
 }
+
+fn kernel_direct(o: Vec3, d: Vec3, n: Vec3) -> f64 {
+    let v = [o[0] - d[0], o[1] - d[1], o[2] - d[2]];
+    let c = n[0] * v[0] + n[1] * v[1] + n[2] * v[2];
+    if c <= 0.0 {
+        return 0.0;
+    }
+    c / (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).powf(1.5)
+}
+
+/// A slightly curved wall (points bulge along z) with per-pixel normals and a non-uniform gain.
+fn curved_wall(rows: usize, cols: usize) -> Wall {
+    let mut pts = Vec::new();
+    let mut normals = Vec::new();
+    for r in 0..rows {
+        for c in 0..cols {
+            let x = -0.3 + 0.6 * c as f64 / (cols - 1) as f64;
+            let y = -0.25 + 0.5 * r as f64 / (rows - 1) as f64;
+            let z = 0.05 * x * x;
+            pts.push([x, y, z]);
+            normals.push([-0.1 * x, 0.0, 1.0]);
+        }
+    }
+    let gain = (0..rows * cols)
+        .map(|i| 0.5 + (i % 7) as f64 * 0.1)
+        .collect();
+    Wall::new(rows, cols, pts, Normals::PerPixel(normals))
+        .unwrap()
+        .with_gain(gain)
+        .unwrap()
+}
+
+#[test]
+fn forward_model_matches_direct_sum() {
+    let (rows, cols) = (9, 11);
+    let w = curved_wall(rows, cols);
+    let tags = [[0.05, -0.02, 0.2], [-0.1, 0.07, 0.35]];
+    let amps = [2.0, 0.7];
+    let bg = [3.0, 0.5, -0.2, 0.1, 0.05, -0.3];
+    let model = TagModel::new(&w, 2, Background::Quadratic, Brightness::Free, 2).unwrap();
+    let mut theta: Vec<f64> = tags.iter().flatten().copied().collect();
+    theta.extend_from_slice(&amps);
+    theta.extend_from_slice(&bg);
+    let mut mu = vec![0.0; w.len()];
+    model.evaluate(&theta, &mut mu);
+    // Direct sum: 2x2 Gauss-Legendre points at +-1/(2 sqrt 3) of the footprint steps, weight 1/4.
+    let g = 0.5 / 3f64.sqrt();
+    let mut worst = 0.0f64;
+    for r in 0..rows {
+        for c in 0..cols {
+            let p = r * cols + c;
+            let d = w.points()[p];
+            let (du, dv) = w.footprint(p);
+            let mut m = 0.0;
+            for (j, o) in tags.iter().enumerate() {
+                for a in [-g, g] {
+                    for b in [-g, g] {
+                        let q = [
+                            d[0] + a * du[0] + b * dv[0],
+                            d[1] + a * du[1] + b * dv[1],
+                            d[2] + a * du[2] + b * dv[2],
+                        ];
+                        m += 0.25 * amps[j] * w.gain()[p] * kernel_direct(*o, q, w.normals()[p]);
+                    }
+                }
+            }
+            let u = 2.0 * c as f64 / (cols - 1) as f64 - 1.0;
+            let v = 2.0 * r as f64 / (rows - 1) as f64 - 1.0;
+            m += bg[0] + bg[1] * u + bg[2] * v + bg[3] * u * u + bg[4] * u * v + bg[5] * v * v;
+            worst = worst.max((m - mu[p]).abs() / m.abs());
+        }
+    }
+    println!("forward model vs direct sum: worst relative difference {worst:.2e}");
+    assert!(worst < 1e-12, "{worst}");
+}
+
+#[test]
+fn jacobian_matches_finite_differences() {
+    let w = curved_wall(7, 8);
+    let spot = Brightness::LaserSpot {
+        position: [0.1, 0.0, 0.0],
+        normal: [0.0, 0.0, 1.0],
+    };
+    for (brightness, n_b) in [(Brightness::Free, 2), (spot, 1)] {
+        let model = TagModel::new(&w, 2, Background::Quadratic, brightness, 2).unwrap();
+        let mut theta = vec![0.05, -0.02, 0.12, -0.1, 0.07, 0.35];
+        theta.extend_from_slice(&[2.0, 0.7][..n_b]);
+        theta.extend_from_slice(&[3.0, 0.5, -0.2, 0.1, 0.05, -0.3]);
+        let np = model.n_params();
+        assert_eq!(theta.len(), np);
+        let n = w.len();
+        let mut mu = vec![0.0; n];
+        let mut jac = vec![0.0; n * np];
+        model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
+        let (mut plus, mut minus) = (vec![0.0; n], vec![0.0; n]);
+        let mut worst = 0.0f64;
+        for a in 0..np {
+            // Positions: 1 um; brightness and background enter linearly, so a large step only
+            // limits round-off.
+            let h = if a < 6 {
+                1e-6
+            } else {
+                1e-3 * theta[a].abs().max(1.0)
+            };
+            let mut t = theta.clone();
+            t[a] += h;
+            model.evaluate(&t, &mut plus);
+            t[a] -= 2.0 * h;
+            model.evaluate(&t, &mut minus);
+            let scale = (0..n).map(|p| jac[p * np + a].abs()).fold(0.0, f64::max);
+            let mut wa = 0.0f64;
+            for p in 0..n {
+                let fd = (plus[p] - minus[p]) / (2.0 * h);
+                wa = wa.max((fd - jac[p * np + a]).abs() / scale);
+            }
+            worst = worst.max(wa);
+        }
+        println!(
+            "{brightness:?}: Jacobian vs central differences, worst relative error {worst:.2e}"
+        );
+        assert!(worst < 1e-6, "{worst}");
+    }
+}
+
+/// Largest matching error between estimates and the truth (best assignment of two), or
+/// infinity when the counts differ.
+fn match_error(est: &[Vec3], truth: &[Vec3]) -> f64 {
+    if est.len() != truth.len() {
+        return f64::INFINITY;
+    }
+    match truth.len() {
+        2 => {
+            let a = dist(est[0], truth[0]).max(dist(est[1], truth[1]));
+            let b = dist(est[0], truth[1]).max(dist(est[1], truth[0]));
+            a.min(b)
+        }
+        1 => dist(est[0], truth[0]),
+        _ => unreachable!("only 1 or 2 tags here"),
+    }
+}
+
+/// Thesis fig. 3-6: two equal tags 0.3 m deep, moved closer laterally. A method resolves a
+/// spacing when it reports exactly two tags, each within a quarter of the spacing of a true tag,
+/// in at least 2 of 3 Poisson draws.
+#[test]
+fn parametric_resolves_closer_tags_than_omp() {
+    let w = wall(24);
+    let photons = 1e6;
+    let depth = 0.3;
+    let opts = LocalizeOptions::new(volume());
+    let grid = VoxelGrid {
+        volume: HiddenVolume {
+            min: [-0.3, -0.3, 0.05],
+            max: [0.3, 0.3, 0.6],
+        },
+        pitch: [0.03, 0.03, 0.05],
+    };
+    let dict = VoxelDictionary::new(&w, &grid, Background::Constant, 2).unwrap();
+    let spacings = [
+        0.5, 0.4, 0.3, 0.24, 0.18, 0.15, 0.12, 0.1, 0.08, 0.06, 0.05, 0.04, 0.03,
+    ];
+    let mut rng = StdRng::seed_from_u64(3);
+    let (mut par_min, mut omp_min) = (f64::INFINITY, f64::INFINITY);
+    let (mut par_done, mut omp_done) = (false, false);
+    for &s in &spacings {
+        let truth = [
+            Tag {
+                position: [-s / 2.0, 0.0, depth],
+                intensity: 1.0,
+            },
+            Tag {
+                position: [s / 2.0, 0.0, depth],
+                intensity: 1.0,
+            },
+        ];
+        let tp: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
+        let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, photons);
+        let (mut par_ok, mut omp_ok) = (0, 0);
+        let mut ks = Vec::new();
+        for _ in 0..3 {
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            let est: Vec<Vec3> = r.tags.iter().map(|t| t.position).collect();
+            par_ok += usize::from(match_error(&est, &tp) < s / 4.0);
+            let o = omp_localize(&dict, &y, 5, NoiseModel::Poisson).unwrap();
+            let est: Vec<Vec3> = o.tags.iter().map(|t| t.position).collect();
+            omp_ok += usize::from(match_error(&est, &tp) < s / 4.0);
+            ks.push((r.k(), o.tags.len()));
+        }
+        println!(
+            "spacing {s:.3} m: parametric {par_ok}/3, OMP {omp_ok}/3 (K parametric, OMP: {ks:?})"
+        );
+        if !par_done && par_ok >= 2 {
+            par_min = s;
+        } else {
+            par_done = true;
+        }
+        if !omp_done && omp_ok >= 2 {
+            omp_min = s;
+        } else {
+            omp_done = true;
+        }
+    }
+    println!(
+        "smallest spacing resolved at {photons:e} photons, depth {depth} m: parametric {par_min} m, OMP (pitch 0.03 m) {omp_min} m"
+    );
+    assert!(
+        par_min < omp_min,
+        "parametric {par_min} m vs OMP {omp_min} m"
+    );
+}
+
+#[test]
+fn stability_near_far_dim_and_cluttered_scenes_stay_finite_and_flagged() {
+    let w = wall(24);
+    let opts = LocalizeOptions::new(volume());
+    let mut rng = StdRng::seed_from_u64(99);
+    let floor = FloorClutter {
+        centre: [0.0, -0.35, 0.5],
+        normal: [0.0, 1.0, 0.0],
+        half_size: 0.5,
+        albedo: 0.5,
+        patches: 24,
+    };
+    // (position, photons, clutter, must be flagged low-confidence)
+    let cases: [(Vec3, f64, bool, Option<bool>); 6] = [
+        ([0.03, -0.02, 0.02], 1e6, false, Some(false)),
+        ([0.03, -0.02, 0.02], 1e3, false, None),
+        ([0.05, 0.0, 1.0], 1e3, false, Some(true)),
+        ([0.05, 0.0, 1.0], 1e6, true, None),
+        ([0.0, 0.05, 0.3], 1e3, true, None),
+        ([0.0, 0.05, 0.3], 1e7, true, Some(false)),
+    ];
+    for (pos, photons, clutter, flag) in cases {
+        let truth = [Tag {
+            position: pos,
+            intensity: 1.0,
+        }];
+        let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, clutter.then_some(floor), photons);
+        let y = poisson(&mean, &mut rng);
+        let r = localize(&w, &y, &opts).unwrap();
+        let finite = r.tags.iter().all(|t| {
+            t.position.iter().chain(&t.sigma).all(|v| v.is_finite())
+                && t.intensity.is_finite()
+                && t.intensity_sigma.is_finite()
+        }) && r.candidates.iter().all(|c| c.criterion.is_finite())
+            && r.model_image.iter().all(|v| v.is_finite());
+        let t = &r.tags[0];
+        println!(
+            "tag {pos:?}, {photons:e} photons, clutter {clutter}: K = {}, background {}, first tag {:?} sigma {:?} error {:.4} m, low confidence {} {:?}",
+            r.k(),
+            r.background.name(),
+            t.position,
+            t.sigma,
+            dist(t.position, pos),
+            t.low_confidence,
+            t.issues
+        );
+        for t in &r.tags[1..] {
+            println!(
+                "    also {:?} sigma {:?} {:?}",
+                t.position, t.sigma, t.issues
+            );
+        }
+        assert!(finite, "non-finite output");
+        if let Some(flag) = flag {
+            assert_eq!(
+                t.low_confidence, flag,
+                "low-confidence flag for {pos:?} at {photons:e}"
+            );
+        }
+    }
+}
+
+#[test]
+fn stage_calibration_recovers_rigid_transform() {
+    use allphotons_recon::localize::calibration::fit_rigid;
+    let mut rng = StdRng::seed_from_u64(5);
+    let (a, b) = (0.05f64, -0.03f64); // rotations about y and x, radians
+    let ry = [
+        [a.cos(), 0.0, a.sin()],
+        [0.0, 1.0, 0.0],
+        [-a.sin(), 0.0, a.cos()],
+    ];
+    let rx = [
+        [1.0, 0.0, 0.0],
+        [0.0, b.cos(), -b.sin()],
+        [0.0, b.sin(), b.cos()],
+    ];
+    let mut r = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            r[i][j] = (0..3).map(|k| rx[i][k] * ry[k][j]).sum();
+        }
+    }
+    let t = [0.02, -0.01, 0.25];
+    let noise = 1e-3;
+    let normal = rand_distr::Normal::new(0.0, noise).unwrap();
+    let mut stage = Vec::new();
+    let mut est = Vec::new();
+    for i in 0..5 {
+        for k in 0..5 {
+            let p = [-0.1 + 0.05 * i as f64, 0.0, -0.1 + 0.05 * k as f64];
+            let mut q = t;
+            for x in 0..3 {
+                q[x] += (0..3).map(|j| r[x][j] * p[j]).sum::<f64>() + normal.sample(&mut rng);
+            }
+            stage.push(p);
+            est.push(q);
+        }
+    }
+    let cal = fit_rigid(&stage, &est).unwrap();
+    let rot_err = (0..3)
+        .flat_map(|i| (0..3).map(move |j| (i, j)))
+        .map(|(i, j)| (cal.transform.rotation[i][j] - r[i][j]).abs())
+        .fold(0.0, f64::max);
+    let t_err = dist(cal.transform.translation, t);
+    println!(
+        "calibration: RMS {:.5} m (noise {noise} m per axis), rotation error {rot_err:.2e}, translation error {t_err:.2e} m",
+        cal.rms
+    );
+    // RMS of 3-D noise is sqrt(3) * noise, less the 6 fitted degrees of freedom.
+    assert!(cal.rms > 1.2 * noise && cal.rms < 2.2 * noise);
+    assert!(rot_err < 0.02 && t_err < 1e-3);
+    assert_eq!(cal.errors.len(), 25);
+    let collinear: Vec<Vec3> = (0..4).map(|i| [0.1 * i as f64, 0.0, 0.0]).collect();
+    assert!(matches!(
+        fit_rigid(&collinear, &collinear),
+        Err(LocalizeError::DegenerateCalibration { .. })
+    ));
+}
+
+#[test]
+fn bad_inputs_give_clear_errors() {
+    let w = wall(8);
+    let opts = LocalizeOptions::new(volume());
+    let good: Vec<f64> = (0..64).map(|i| 10.0 + i as f64).collect();
+    let e = localize(&w, &good[..63], &opts).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            LocalizeError::ShapeMismatch {
+                expected: 64,
+                found: 63,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    let mut nan = good.clone();
+    nan[5] = f64::NAN;
+    assert!(matches!(
+        localize(&w, &nan, &opts),
+        Err(LocalizeError::NonFinite { index: 5, .. })
+    ));
+    let mut neg = good.clone();
+    neg[7] = -1.0;
+    let e = localize(&w, &neg, &opts).unwrap_err();
+    assert!(matches!(e, LocalizeError::NegativeCounts { index: 7, .. }));
+    assert!(e.to_string().contains("pixel 7"));
+    let mut gauss = opts.clone();
+    gauss.noise = NoiseModel::Gaussian;
+    assert!(
+        localize(&w, &neg, &gauss).is_ok(),
+        "float images may be negative"
+    );
+    assert!(matches!(
+        localize(&w, &[3.0; 64], &opts),
+        Err(LocalizeError::EmptyImage)
+    ));
+    let mut normals = vec![[0.0, 0.0, 1.0]; 64];
+    normals[9] = [0.0, 0.0, 0.0];
+    let pts = w.points().to_vec();
+    assert!(matches!(
+        Wall::new(8, 8, pts.clone(), Normals::PerPixel(normals)),
+        Err(LocalizeError::InvalidNormal { index: Some(9) })
+    ));
+    assert!(matches!(
+        Wall::new(8, 8, pts[..60].to_vec(), Normals::Uniform([0.0, 0.0, 1.0])),
+        Err(LocalizeError::ShapeMismatch { .. })
+    ));
+    let mut behind = opts.clone();
+    behind.volume = HiddenVolume {
+        min: [-0.3, -0.3, -0.6],
+        max: [0.3, 0.3, -0.05],
+    };
+    let e = localize(&w, &good, &behind).unwrap_err();
+    assert!(
+        matches!(e, LocalizeError::HiddenVolumeWrongSide { .. }),
+        "{e}"
+    );
+    println!("{e}");
+}
+
+#[test]
+fn public_types_are_send_and_sync() {
+    fn check<T: Send + Sync>() {}
+    check::<Wall>();
+    check::<TagModel>();
+    check::<LocalizeOptions>();
+    check::<allphotons_recon::localize::Localization>();
+    check::<VoxelDictionary>();
+    check::<LocalizeError>();
+}

@@ -178,7 +178,9 @@ mod tests {
         for i in 0..3 {
             for j in 0..3 {
                 let e: f64 = (0..3).map(|k| a[i * 3 + k] * inv[k * 3 + j]).sum();
-                assert!((e - f64::from(u8::from(i == j))).abs() < 1e-10);
+                // Off-diagonal entries of A A^-1 carry the ratio of the row scales.
+                let tol = 1e-12 * (s[i] / s[j]).max(1.0);
+                assert!((e - f64::from(u8::from(i == j))).abs() < tol, "{i} {j} {e}");
             }
         }
         assert!(solve_spd(&[1.0, 1.0, 1.0, 1.0], 2, &[1.0, 1.0]).is_none());

@@ -5,7 +5,10 @@
 //! unit tag there (the D.1 kernel times the pixel gain), normalised to unit length. Greedy OMP adds
 //! the atom most correlated with the residual (positive correlations only, since tags emit light),
 //! refits all selected atoms and the background basis by least squares, and the number of atoms is
-//! chosen by the Gaussian BIC `N ln(RSS/N) + (4 k + B) ln N`. Selected atoms in neighbouring voxels
+//! chosen by BIC. For photon counts the pixels are weighted by `1/sqrt(max(y, 1))` (the Poisson
+//! variance), so the weighted residual sum of squares is a chi-square and BIC is
+//! `chi2 + (4 k + B) ln N` (physics.md D.3: stop when the residual reaches the noise level); for
+//! float images it is the Gaussian `N ln(RSS/N) + (4 k + B) ln N`. Selected atoms in neighbouring voxels
 //! are merged into one tag at their intensity-weighted centroid. Resolution is limited by the
 //! voxel pitch, which is the parametric method's advantage for off-grid tags.
 
@@ -159,6 +162,7 @@ pub fn omp_localize(
     dict: &VoxelDictionary,
     image: &[f64],
     max_atoms: usize,
+    noise: NoiseModel,
 ) -> Result<OmpResult, LocalizeError> {
     let n = dict.n_pixels;
     if image.len() != n {
@@ -181,12 +185,53 @@ pub fn omp_localize(
         });
     }
     let nb = dict.background.n_terms();
+    // Squared pixel weights (inverse variances).
+    let w2: Vec<f64> = match noise {
+        NoiseModel::Poisson => image.iter().map(|y| 1.0 / y.max(1.0)).collect(),
+        NoiseModel::Gaussian => vec![1.0; n],
+    };
+    // Weighted norms of the atoms with their background component removed: the residual is
+    // orthogonal to the background basis, so this is the part of an atom that can explain it
+    // (normalising by the full norm would penalise broad atoms, i.e. deep voxels).
+    let mut btb = vec![0.0; nb * nb];
+    for p in 0..n {
+        for a in 0..nb {
+            for b in 0..nb {
+                btb[a * nb + b] += dict.basis[p * nb + a] * dict.basis[p * nb + b] * w2[p];
+            }
+        }
+    }
+    let wnorm: Vec<f64> = (0..dict.len())
+        .map(|j| {
+            let atom = dict.atom(j);
+            let mut s = 0.0;
+            let mut bta = vec![0.0; nb];
+            for p in 0..n {
+                let v = f64::from(atom[p]) * w2[p];
+                s += v * f64::from(atom[p]);
+                for a in 0..nb {
+                    bta[a] += dict.basis[p * nb + a] * v;
+                }
+            }
+            if nb > 0 {
+                if let Some(x) = solve_spd(&btb, nb, &bta) {
+                    s -= x.iter().zip(&bta).map(|(x, b)| x * b).sum::<f64>();
+                }
+            }
+            if s > 0.0 {
+                1.0 / s.sqrt()
+            } else {
+                0.0
+            }
+        })
+        .collect();
     let mut selected: Vec<usize> = Vec::new();
     let mut best: Option<(f64, Vec<usize>, Vec<f64>)> = None;
     let mut criteria = Vec::new();
-    let (mut coef, mut resid) = refit(dict, image, &selected);
+    let (mut coef, mut resid) = refit(dict, image, &selected, &w2);
     let n_f = n as f64;
     for k in 1..=max_atoms.min(dict.len()) {
+        let wr: Vec<f64> = resid.iter().zip(&w2).map(|(r, w)| r * w).collect();
         let mut pick = None;
         let mut best_corr = 0.0;
         for j in 0..dict.len() {
@@ -196,9 +241,10 @@ pub fn omp_localize(
             let c: f64 = dict
                 .atom(j)
                 .iter()
-                .zip(&resid)
+                .zip(&wr)
                 .map(|(a, r)| f64::from(*a) * r)
                 .sum();
+            let c = c * wnorm[j];
             if c > best_corr {
                 best_corr = c;
                 pick = Some(j);
@@ -206,13 +252,18 @@ pub fn omp_localize(
         }
         let Some(j) = pick else { break };
         selected.push(j);
-        (coef, resid) = refit(dict, image, &selected);
+        (coef, resid) = refit(dict, image, &selected, &w2);
         let rss: f64 = resid
             .iter()
-            .map(|r| r * r)
+            .zip(&w2)
+            .map(|(r, w)| r * r * w)
             .sum::<f64>()
             .max(f64::MIN_POSITIVE);
-        let bic = n_f * (rss / n_f).ln() + (4 * k + nb) as f64 * n_f.ln();
+        let penalty = (4 * k + nb) as f64 * n_f.ln();
+        let bic = match noise {
+            NoiseModel::Poisson => rss + penalty,
+            NoiseModel::Gaussian => n_f * (rss / n_f).ln() + penalty,
+        };
         criteria.push((k, bic));
         if best.as_ref().is_none_or(|b| bic < b.0) {
             best = Some((bic, selected.clone(), coef.clone()));
@@ -289,9 +340,14 @@ pub fn omp_localize(
     })
 }
 
-/// Least squares over the background basis and the selected atoms; returns the coefficients
-/// (background first) and the residual.
-fn refit(dict: &VoxelDictionary, y: &[f64], selected: &[usize]) -> (Vec<f64>, Vec<f64>) {
+/// Weighted least squares (weights `w2`) over the background basis and the selected atoms;
+/// returns the coefficients (background first) and the residual.
+fn refit(
+    dict: &VoxelDictionary,
+    y: &[f64],
+    selected: &[usize],
+    w2: &[f64],
+) -> (Vec<f64>, Vec<f64>) {
     let n = dict.n_pixels;
     let nb = dict.background.n_terms();
     let m = nb + selected.len();
@@ -306,7 +362,7 @@ fn refit(dict: &VoxelDictionary, y: &[f64], selected: &[usize]) -> (Vec<f64>, Ve
     let mut aty = vec![0.0; m];
     for p in 0..n {
         for a in 0..m {
-            let va = column(a, p);
+            let va = column(a, p) * w2[p];
             aty[a] += va * y[p];
             for b in a..m {
                 ata[a * m + b] += va * column(b, p);

@@ -81,6 +81,10 @@ pub enum ConfidenceIssue {
     WeakIntensity,
     /// The fit did not converge within the iteration limit.
     NotConverged,
+    /// The model does not explain the image: the Poisson deviance exceeds its expectation
+    /// `N - p` by more than 5 standard deviations `sqrt(2 (N - p))`, a sign of light the model
+    /// lacks (e.g. a second bounce off a floor), which biases every tag.
+    PoorFit,
 }
 
 impl ConfidenceIssue {
@@ -92,6 +96,7 @@ impl ConfidenceIssue {
             ConfidenceIssue::LargeUncertainty => "large_uncertainty",
             ConfidenceIssue::WeakIntensity => "weak_intensity",
             ConfidenceIssue::NotConverged => "not_converged",
+            ConfidenceIssue::PoorFit => "poor_fit",
         }
     }
 }
@@ -424,12 +429,18 @@ fn tag_estimates(
         vol.max[2] - vol.min[2],
     ];
     let b0 = 3 * model.k();
+    let dof = n.saturating_sub(np).max(1) as f64;
+    let poor_fit =
+        options.noise == NoiseModel::Poisson && 2.0 * fit.cost > dof + 5.0 * (2.0 * dof).sqrt();
     (0..model.k())
         .map(|j| {
             let o = positions[j];
             let mut issues = Vec::new();
             if !fit.converged {
                 issues.push(ConfidenceIssue::NotConverged);
+            }
+            if poor_fit {
+                issues.push(ConfidenceIssue::PoorFit);
             }
             let tol = 1e-9;
             if (0..3).any(|a| {
