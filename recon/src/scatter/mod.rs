@@ -1,0 +1,30 @@
+//! Imaging through a scattering slab with a hidden mask (thesis chapter 2, DESIGN.md 4.1).
+//!
+//! Data flow: [`grid::Grid`] fixes the sampling; [`kernel`] evaluates slab Green's functions;
+//! [`transfer`] turns them into per-frequency time responses; [`model`] assembles the thesis
+//! forward model and the full-slab model as affine maps of the mask T; [`estimate`] fits mu_a and
+//! mu_s'; [`target`] solves for T; [`pipeline`] runs the alternating schedule and the
+//! streaming reconstructor.
+
+pub mod kernel;
+pub mod optics;
+
+pub use kernel::{Grad3, SlabGreen, SourceDepth};
+pub use optics::{boundary_factor_a, KernelKind, Optics, C0_MM_PER_PS};
+pub mod fft2;
+pub mod grid;
+pub mod model;
+pub mod transfer;
+
+pub use grid::{Grid, Irf, Lateral, Outside};
+pub use model::{Forward, ModelKind, Pieces, SlabScene};
+pub use transfer::{Component, Need};
+pub mod baseline;
+pub mod estimate;
+pub mod metrics;
+pub mod pipeline;
+pub mod target;
+
+pub use pipeline::{reconstruct, MediumSolver, MuAMode, RecError, Reconstruction, Settings, StreamEstimate, StreamState, Streaming, TargetSolver};
+pub use target::Weights;
+pub mod synth;
