@@ -12,8 +12,10 @@
 
 mod error;
 pub mod scene;
+pub mod tags;
 
 pub use error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
 pub use scene::{
     parse_scatter_scene, Illumination, Irf, MaskOutsideFov, Medium, ScatterScene, Sensor, Truth,
 };
+pub use tags::{parse_tag_scene, NoiseName, TagScene, TagSceneFile, WallGeometry};

@@ -1,0 +1,454 @@
+//! `scene.toml` of a tag-localization folder (DESIGN.md 5): the relay wall's geometry, optional
+//! localization settings, and the truth written by simulators.
+//!
+//! ```toml
+//! [wall]
+//! points = "wall_points.npy"   # rows x columns x 3, metres; or a planar grid:
+//! # origin_m = [-0.29, -0.29, 0.0]; u_step_m = [0.019, 0, 0]; v_step_m = [0, 0.019, 0]
+//! normal = [0, 0, 1]           # towards the hidden side
+//! gain = "gain.npy"            # optional, rows x columns
+//! [localize]                   # optional
+//! hidden_volume_min_m = [-0.4, -0.4, 0.01]
+//! hidden_volume_max_m = [0.4, 0.4, 1.5]
+//! voxel_pitch_m = [0.03, 0.03, 0.05]
+//! noise = "poisson"            # "poisson" (counts) | "gaussian" (calibrated float images)
+//! laser_spot_m = [0.0, 0.0, 0.0]   # optional: tag brightness follows the spot distance
+//! subpixel = 2
+//! [truth]                      # optional, written by simulators, never read by localization
+//! tags = [{ position_m = [0.05, -0.02, 0.3], intensity = 1.0 }]
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::{ConfigError, ConfigErrorKind, ConfigErrors};
+
+/// The file as written (serde layer).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TagSceneFile {
+    /// `[wall]`.
+    pub wall: WallFile,
+    /// `[localize]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub localize: Option<LocalizeFile>,
+    /// `[truth]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<TruthFile>,
+}
+
+/// `[wall]` as written.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WallFile {
+    /// `points`: `.npy` file of wall points, relative to the folder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub points: Option<String>,
+    /// `origin_m`: the wall point of pixel (0, 0) of a planar grid.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin_m: Option<[f64; 3]>,
+    /// `u_step_m`: step to the next column.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub u_step_m: Option<[f64; 3]>,
+    /// `v_step_m`: step to the next row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub v_step_m: Option<[f64; 3]>,
+    /// `normal`: wall normal towards the hidden side.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normal: Option<[f64; 3]>,
+    /// `gain`: optional `.npy` of per-pixel gain.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain: Option<String>,
+}
+
+/// `[localize]` as written.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LocalizeFile {
+    /// Lower corner of the hidden volume, metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hidden_volume_min_m: Option<[f64; 3]>,
+    /// Upper corner of the hidden volume, metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hidden_volume_max_m: Option<[f64; 3]>,
+    /// Voxel pitch of the OMP baseline, metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voxel_pitch_m: Option<[f64; 3]>,
+    /// `"poisson"` or `"gaussian"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise: Option<String>,
+    /// Laser spot on the wall, metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub laser_spot_m: Option<[f64; 3]>,
+    /// Footprint points per pixel axis, 1..=4.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subpixel: Option<usize>,
+}
+
+/// `[truth]` as written.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TruthFile {
+    /// The tags.
+    #[serde(default)]
+    pub tags: Vec<TagFile>,
+    /// Photons in the image (expected total), if drawn at a budget.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub photons: Option<f64>,
+    /// Background per pixel (counts), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub background: Option<f64>,
+    /// Whether a floor second bounce was added.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clutter: Option<bool>,
+}
+
+/// One true tag as written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TagFile {
+    /// Position, metres.
+    pub position_m: [f64; 3],
+    /// Intensity in image units.
+    pub intensity: f64,
+}
+
+/// Where the wall points come from.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum WallGeometry {
+    /// A `.npy` file of points (rows x columns x 3), path relative to the folder.
+    Points(PathBuf),
+    /// A planar grid.
+    Grid {
+        /// Wall point of pixel (0, 0).
+        origin_m: [f64; 3],
+        /// Step to the next column.
+        u_step_m: [f64; 3],
+        /// Step to the next row.
+        v_step_m: [f64; 3],
+    },
+}
+
+/// The noise model named in the file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum NoiseName {
+    /// Photon counts.
+    Poisson,
+    /// Calibrated float images.
+    Gaussian,
+}
+
+/// A validated tag scene.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TagScene {
+    /// Wall geometry.
+    pub geometry: WallGeometry,
+    /// Unit wall normal.
+    pub normal: [f64; 3],
+    /// Optional gain file.
+    pub gain: Option<PathBuf>,
+    /// Hidden volume `(min, max)`, if given.
+    pub hidden_volume: Option<([f64; 3], [f64; 3])>,
+    /// Voxel pitch of the OMP baseline, if given.
+    pub voxel_pitch_m: Option<[f64; 3]>,
+    /// Noise model, if given.
+    pub noise: Option<NoiseName>,
+    /// Laser spot, if given.
+    pub laser_spot_m: Option<[f64; 3]>,
+    /// Footprint points per pixel axis, if given.
+    pub subpixel: Option<usize>,
+    /// The truth, if written by a simulator.
+    pub truth: Option<TruthFile>,
+}
+
+fn finite3(v: &[f64; 3]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+/// Parses and validates `scene.toml` of a tag folder; `source` names the file in messages.
+pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErrors> {
+    let err = |key: &str, kind, msg: String| ConfigError::new(source, key, kind, msg);
+    let file: TagSceneFile = match toml::from_str(text) {
+        Ok(f) => f,
+        Err(e) => {
+            let msg = e.message().trim_end_matches('.').to_string();
+            let kind = if msg.contains("unknown field") {
+                ConfigErrorKind::UnknownKey
+            } else if msg.contains("missing field") {
+                ConfigErrorKind::MissingKey
+            } else {
+                ConfigErrorKind::Syntax
+            };
+            return Err(ConfigErrors(vec![err(
+                "",
+                kind,
+                format!("{msg}; see the [wall]/[localize]/[truth] keys in DESIGN.md section 5"),
+            )]));
+        }
+    };
+    let mut errors = Vec::new();
+    let w = &file.wall;
+    let grid_keys = [
+        w.origin_m.is_some(),
+        w.u_step_m.is_some(),
+        w.v_step_m.is_some(),
+    ];
+    let geometry = match (&w.points, grid_keys) {
+        (Some(p), [false, false, false]) => {
+            if p.trim().is_empty() {
+                errors.push(err(
+                    "wall.points",
+                    ConfigErrorKind::InvalidValue,
+                    "must name a .npy file of wall points".into(),
+                ));
+            }
+            Some(WallGeometry::Points(PathBuf::from(p)))
+        }
+        (Some(_), _) => {
+            errors.push(err(
+                "wall.points",
+                ConfigErrorKind::Conflict,
+                "give either `points` or the planar grid `origin_m`/`u_step_m`/`v_step_m`, not both".into(),
+            ));
+            None
+        }
+        (None, [true, true, true]) => {
+            let (o, u, v) = (
+                w.origin_m.unwrap_or_default(),
+                w.u_step_m.unwrap_or_default(),
+                w.v_step_m.unwrap_or_default(),
+            );
+            for (key, val) in [
+                ("wall.origin_m", o),
+                ("wall.u_step_m", u),
+                ("wall.v_step_m", v),
+            ] {
+                if !finite3(&val) {
+                    errors.push(err(
+                        key,
+                        ConfigErrorKind::InvalidValue,
+                        format!("must be finite, got {val:?}"),
+                    ));
+                }
+            }
+            let cross = [
+                u[1] * v[2] - u[2] * v[1],
+                u[2] * v[0] - u[0] * v[2],
+                u[0] * v[1] - u[1] * v[0],
+            ];
+            if cross.iter().all(|c| *c == 0.0) {
+                errors.push(err(
+                    "wall.u_step_m",
+                    ConfigErrorKind::InvalidValue,
+                    "u_step_m and v_step_m must be non-zero and not parallel".into(),
+                ));
+            }
+            Some(WallGeometry::Grid {
+                origin_m: o,
+                u_step_m: u,
+                v_step_m: v,
+            })
+        }
+        (None, [false, false, false]) => {
+            errors.push(err(
+                "wall.points",
+                ConfigErrorKind::MissingKey,
+                "give `points = \"wall_points.npy\"` or a planar grid (`origin_m`, `u_step_m`, `v_step_m`)".into(),
+            ));
+            None
+        }
+        (None, _) => {
+            for (key, present) in ["wall.origin_m", "wall.u_step_m", "wall.v_step_m"]
+                .iter()
+                .zip(grid_keys)
+            {
+                if !present {
+                    errors.push(err(
+                        key,
+                        ConfigErrorKind::MissingKey,
+                        "a planar grid needs origin_m, u_step_m and v_step_m".into(),
+                    ));
+                }
+            }
+            None
+        }
+    };
+    let normal = match w.normal {
+        None => {
+            errors.push(err(
+                "wall.normal",
+                ConfigErrorKind::MissingKey,
+                "give the wall normal towards the hidden side, e.g. [0, 0, 1]".into(),
+            ));
+            None
+        }
+        Some(n) => {
+            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            if !l.is_finite() || l == 0.0 {
+                errors.push(err(
+                    "wall.normal",
+                    ConfigErrorKind::InvalidValue,
+                    format!("must be a finite non-zero vector, got {n:?}"),
+                ));
+                None
+            } else {
+                Some([n[0] / l, n[1] / l, n[2] / l])
+            }
+        }
+    };
+    let loc = file.localize.clone().unwrap_or_default();
+    let hidden_volume = match (loc.hidden_volume_min_m, loc.hidden_volume_max_m) {
+        (None, None) => None,
+        (Some(a), Some(b)) => {
+            if !finite3(&a) || !finite3(&b) || (0..3).any(|i| a[i] >= b[i]) {
+                errors.push(err(
+                    "localize.hidden_volume_max_m",
+                    ConfigErrorKind::InvalidValue,
+                    format!("must be finite and above hidden_volume_min_m on every axis, got min {a:?}, max {b:?}"),
+                ));
+            }
+            Some((a, b))
+        }
+        (Some(_), None) | (None, Some(_)) => {
+            errors.push(err(
+                "localize.hidden_volume_min_m",
+                ConfigErrorKind::MissingKey,
+                "give both hidden_volume_min_m and hidden_volume_max_m".into(),
+            ));
+            None
+        }
+    };
+    if let Some(p) = loc.voxel_pitch_m {
+        if !finite3(&p) || p.iter().any(|x| *x <= 0.0) {
+            errors.push(err(
+                "localize.voxel_pitch_m",
+                ConfigErrorKind::InvalidValue,
+                format!("every axis must be > 0 m, got {p:?}"),
+            ));
+        }
+    }
+    let noise = match loc.noise.as_deref() {
+        None => None,
+        Some("poisson") => Some(NoiseName::Poisson),
+        Some("gaussian") => Some(NoiseName::Gaussian),
+        Some(other) => {
+            errors.push(err(
+                "localize.noise",
+                ConfigErrorKind::InvalidValue,
+                format!("unknown noise model {other:?}; use \"poisson\" or \"gaussian\""),
+            ));
+            None
+        }
+    };
+    if let Some(s) = loc.laser_spot_m {
+        if !finite3(&s) {
+            errors.push(err(
+                "localize.laser_spot_m",
+                ConfigErrorKind::InvalidValue,
+                format!("must be finite, got {s:?}"),
+            ));
+        }
+    }
+    if let Some(s) = loc.subpixel {
+        if !(1..=4).contains(&s) {
+            errors.push(err(
+                "localize.subpixel",
+                ConfigErrorKind::InvalidValue,
+                format!("must be 1 to 4, got {s}"),
+            ));
+        }
+    }
+    if let Some(t) = &file.truth {
+        for (i, tag) in t.tags.iter().enumerate() {
+            if !finite3(&tag.position_m) {
+                errors.push(err(
+                    &format!("truth.tags[{i}].position_m"),
+                    ConfigErrorKind::InvalidValue,
+                    "must be finite".into(),
+                ));
+            }
+            if !tag.intensity.is_finite() || tag.intensity < 0.0 {
+                errors.push(err(
+                    &format!("truth.tags[{i}].intensity"),
+                    ConfigErrorKind::InvalidValue,
+                    format!("must be >= 0, got {}", tag.intensity),
+                ));
+            }
+        }
+    }
+    match (geometry, normal) {
+        (Some(geometry), Some(normal)) if errors.is_empty() => Ok(TagScene {
+            geometry,
+            normal,
+            gain: w.gain.as_ref().map(PathBuf::from),
+            hidden_volume,
+            voxel_pitch_m: loc.voxel_pitch_m,
+            noise,
+            laser_spot_m: loc.laser_spot_m,
+            subpixel: loc.subpixel,
+            truth: file.truth.clone(),
+        }),
+        _ => Err(ConfigErrors(errors)),
+    }
+}
+
+/// Writes a scene file as TOML text.
+pub fn tag_scene_to_toml(file: &TagSceneFile) -> String {
+    toml::to_string(file).unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_points_and_grid_and_round_trips() {
+        let text = "[wall]\npoints = \"wall_points.npy\"\nnormal = [0, 0, 2]\n\n[truth]\ntags = [{ position_m = [0.1, 0.0, 0.3], intensity = 1.0 }]\n";
+        let s = parse_tag_scene(text, Path::new("scene.toml")).unwrap();
+        assert_eq!(s.geometry, WallGeometry::Points("wall_points.npy".into()));
+        assert_eq!(s.normal, [0.0, 0.0, 1.0]);
+        assert_eq!(s.truth.unwrap().tags.len(), 1);
+        let file = TagSceneFile {
+            wall: WallFile {
+                origin_m: Some([-0.3, -0.3, 0.0]),
+                u_step_m: Some([0.02, 0.0, 0.0]),
+                v_step_m: Some([0.0, 0.02, 0.0]),
+                normal: Some([0.0, 0.0, 1.0]),
+                ..WallFile::default()
+            },
+            localize: Some(LocalizeFile {
+                noise: Some("gaussian".into()),
+                ..LocalizeFile::default()
+            }),
+            truth: None,
+        };
+        let s = parse_tag_scene(&tag_scene_to_toml(&file), Path::new("x.toml")).unwrap();
+        assert!(matches!(s.geometry, WallGeometry::Grid { .. }));
+        assert_eq!(s.noise, Some(NoiseName::Gaussian));
+    }
+
+    #[test]
+    fn collects_every_problem_and_names_the_key() {
+        let text = "[wall]\norigin_m = [0, 0, 0]\nnormal = [0, 0, 0]\n[localize]\nnoise = \"laplace\"\nsubpixel = 9\nhidden_volume_min_m = [0, 0, 1]\nhidden_volume_max_m = [1, 1, 0]\n";
+        let e = parse_tag_scene(text, Path::new("scene.toml")).unwrap_err();
+        for key in [
+            "wall.normal",
+            "wall.u_step_m",
+            "wall.v_step_m",
+            "localize.noise",
+            "localize.subpixel",
+            "localize.hidden_volume_max_m",
+        ] {
+            assert!(e.mentions_key(key), "{key} missing in {e}");
+        }
+        let e = parse_tag_scene(
+            "[wall]\npoints = \"p.npy\"\nnormal = [0,0,1]\ncolour = 3\n",
+            Path::new("s.toml"),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("colour"), "{e}");
+    }
+}
