@@ -19,7 +19,10 @@ pub fn time_averaged(data: &[f64], pixels: usize) -> Vec<f64> {
 pub fn early_photons(data: &[f64], pixels: usize, fraction: f64) -> (Vec<f64>, usize) {
     let curve = pixel_sum(data, pixels);
     let peak = curve.iter().cloned().fold(0.0, f64::max);
-    let gate = curve.iter().position(|&v| v >= fraction * peak).unwrap_or(0);
+    let gate = curve
+        .iter()
+        .position(|&v| v >= fraction * peak)
+        .unwrap_or(0);
     let mut out = vec![0.0; pixels];
     for frame in data.chunks(pixels).take(gate + 1) {
         out.iter_mut().zip(frame).for_each(|(o, v)| *o += v);
@@ -41,7 +44,13 @@ pub struct ClosedForm {
 /// Patterson-style estimates: mu_a = -slope/c; the laterally integrated single-term
 /// transmittance F ~ t^(-3/2) exp(-mu_a c t - (s - z0)^2/(4 D c t)) peaks where
 /// D = (s - z0)^2 / (c t_max (6 + 4 mu_a c t_max)), so mu_s' = 1/(3D) - mu_a (iterated for z0).
-pub fn closed_form(curve: &[f64], bin_ps: f64, t0_ps: f64, thickness: f64, optics: &Optics) -> Option<ClosedForm> {
+pub fn closed_form(
+    curve: &[f64],
+    bin_ps: f64,
+    t0_ps: f64,
+    thickness: f64,
+    optics: &Optics,
+) -> Option<ClosedForm> {
     let fit = late_slope(curve, bin_ps, 0.01, 0.3)?;
     let c = optics.c;
     let mu_a = (-fit.slope_per_ps / c).max(0.0);

@@ -21,11 +21,12 @@ pub struct SlopeFit {
 /// variance of ln s is 1/s). Falls back to all positive bins below `hi_frac * peak` when fewer
 /// than 3 qualify. `None` if no slope can be fitted.
 pub fn late_slope(curve: &[f64], bin_ps: f64, lo_frac: f64, hi_frac: f64) -> Option<SlopeFit> {
-    let (peak_i, peak) = curve
-        .iter()
-        .enumerate()
-        .fold((0, f64::MIN), |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc });
-    if !(peak > 0.0) {
+    let (peak_i, peak) =
+        curve.iter().enumerate().fold(
+            (0, f64::MIN),
+            |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc },
+        );
+    if peak.is_nan() || peak <= 0.0 {
         return None;
     }
     let select = |lo: f64| -> Vec<f64> {
@@ -119,7 +120,14 @@ pub(crate) struct VarPro {
     pub b_norm2: f64,
 }
 
-pub(crate) fn varpro(forward: &Forward, t: &[f64], b: &[f64], mu_a: f64, mu_s_prime: f64, need: Need) -> VarPro {
+pub(crate) fn varpro(
+    forward: &Forward,
+    t: &[f64],
+    b: &[f64],
+    mu_a: f64,
+    mu_s_prime: f64,
+    need: Need,
+) -> VarPro {
     let pieces = forward.pieces_for(mu_a, mu_s_prime, need);
     let u = forward.response(&pieces, Component::Value, t);
     let ub: f64 = u.iter().zip(b).map(|(a, c)| a * c).sum();
@@ -139,9 +147,15 @@ pub(crate) fn varpro(forward: &Forward, t: &[f64], b: &[f64], mu_a: f64, mu_s_pr
 }
 
 /// d misfit / d p for the component `which` (exact for variable projection).
-pub(crate) fn varpro_gradient(forward: &Forward, vp: &VarPro, t: &[f64], which: Component) -> (f64, Vec<f64>) {
+pub(crate) fn varpro_gradient(
+    forward: &Forward,
+    vp: &VarPro,
+    t: &[f64],
+    which: Component,
+) -> (f64, Vec<f64>) {
     let du = forward.response(&vp.pieces, which, t);
-    let g = -2.0 * vp.amplitude * vp.residual.iter().zip(&du).map(|(r, d)| r * d).sum::<f64>() / vp.b_norm2;
+    let g = -2.0 * vp.amplitude * vp.residual.iter().zip(&du).map(|(r, d)| r * d).sum::<f64>()
+        / vp.b_norm2;
     (g, du)
 }
 
@@ -170,7 +184,14 @@ impl Default for RmsProp {
 }
 
 /// mu_s' by RMSProp on the L2 misfit with mu_a held (thesis section 2.2.2).
-pub fn fit_mu_s_rmsprop(forward: &Forward, t: &[f64], b: &[f64], mu_a: f64, mu_s0: f64, opts: &RmsProp) -> MediumFit {
+pub fn fit_mu_s_rmsprop(
+    forward: &Forward,
+    t: &[f64],
+    b: &[f64],
+    mu_a: f64,
+    mu_s0: f64,
+    opts: &RmsProp,
+) -> MediumFit {
     let mut p = mu_s0;
     let mut e = 0.0;
     let mut converged = false;
@@ -225,7 +246,14 @@ impl Default for Lm {
 
 /// Gauss-Newton / Levenberg-Marquardt on (ln mu_s', ln mu_a) with the amplitude eliminated
 /// (Kaufman's Jacobian of the projected residual).
-pub fn fit_medium_lm(forward: &Forward, t: &[f64], b: &[f64], mu_a0: f64, mu_s0: f64, opts: &Lm) -> MediumFit {
+pub fn fit_medium_lm(
+    forward: &Forward,
+    t: &[f64],
+    b: &[f64],
+    mu_a0: f64,
+    mu_s0: f64,
+    opts: &Lm,
+) -> MediumFit {
     let (mut mua, mut musp) = (mu_a0.max(1e-5), mu_s0);
     let need = if opts.fit_mu_a { Need::ALL } else { Need::MU_S };
     let mut vp = varpro(forward, t, b, mua, musp, need);
@@ -275,7 +303,10 @@ pub fn fit_medium_lm(forward: &Forward, t: &[f64], b: &[f64], mu_a0: f64, mu_s0:
             // keep each step within a factor e
             step_s = step_s.clamp(-1.0, 1.0);
             step_a = step_a.clamp(-1.0, 1.0);
-            let (ns, na) = ((musp * step_s.exp()).clamp(0.02, 100.0), (mua * step_a.exp()).clamp(1e-6, 10.0));
+            let (ns, na) = (
+                (musp * step_s.exp()).clamp(0.02, 100.0),
+                (mua * step_a.exp()).clamp(1e-6, 10.0),
+            );
             let trial = varpro(forward, t, b, na, ns, need);
             if trial.misfit.is_finite() && trial.misfit <= vp.misfit {
                 let rel = ((ns - musp) / musp).abs().max(((na - mua) / mua).abs());
@@ -311,7 +342,12 @@ pub fn fit_medium_lm(forward: &Forward, t: &[f64], b: &[f64], mu_a0: f64, mu_s0:
 /// mu_a corrected by the model's own decay: the data slope minus the slope of the model at
 /// mu_a = 0 over the same bins and weights (exact for these kernels, whose mu_a dependence is
 /// exp(-mu_a c t) up to the weak dependence of D on mu_a).
-pub fn mu_a_model_corrected(forward: &Forward, t: &[f64], mu_s_prime: f64, fit: &SlopeFit) -> Option<f64> {
+pub fn mu_a_model_corrected(
+    forward: &Forward,
+    t: &[f64],
+    mu_s_prime: f64,
+    fit: &SlopeFit,
+) -> Option<f64> {
     let p = forward.pieces_for(0.0, mu_s_prime, Need::VALUE);
     let u = forward.response(&p, Component::Value, t);
     let s = pixel_sum(&u, forward.grid().pixels());

@@ -190,7 +190,7 @@ impl SlabGreen {
         let mut term = |z: Grad3, sign: f64| {
             let u = z_obs - z.v;
             let e = (-u * u / q.v).exp();
-            let coef_u = e * (-2.0 * u / q.v) * -1.0;
+            let coef_u = -(e * (-2.0 * u / q.v));
             let coef_q = e * u * u / (q.v * q.v);
             b += sign * e;
             db_s += sign * (coef_u * z.d_musp + coef_q * q.d_musp);
@@ -261,8 +261,16 @@ mod tests {
                     let g = |o: Optics| SlabGreen::new(o, 16.0, src, 4000.0);
                     let f = g(o).exit_flux(t);
                     let (ds, da) = fd(o, |o| g(o).exit_flux(t).v);
-                    assert!(close(f.d_musp, ds, 1e-5), "{kind:?} {src:?} t={t}: {} vs {ds}", f.d_musp);
-                    assert!(close(f.d_mua, da, 1e-5), "{kind:?} {src:?} t={t}: {} vs {da}", f.d_mua);
+                    assert!(
+                        close(f.d_musp, ds, 1e-5),
+                        "{kind:?} {src:?} t={t}: {} vs {ds}",
+                        f.d_musp
+                    );
+                    assert!(
+                        close(f.d_mua, da, 1e-5),
+                        "{kind:?} {src:?} t={t}: {} vs {da}",
+                        f.d_mua
+                    );
                     let f = g(o).fluence(8.0, t);
                     let (ds, da) = fd(o, |o| g(o).fluence(8.0, t).v);
                     assert!(close(f.d_musp, ds, 1e-5), "fluence {kind:?} t={t}");
@@ -288,7 +296,10 @@ mod tests {
                     * (-mua * c * t).exp()
                     * (-rho * rho / q).exp()
                     * (e(d - z0) - e(d + z0) + e(3.0 * d - z0) - e(3.0 * d + z0));
-                assert!(close(g.exit_flux_at(rho, t), direct, 1e-12), "t={t} rho={rho}");
+                assert!(
+                    close(g.exit_flux_at(rho, t), direct, 1e-12),
+                    "t={t} rho={rho}"
+                );
             }
         }
     }
@@ -298,7 +309,10 @@ mod tests {
     /// extrapolated boundary (A = 1).
     #[test]
     fn peak_times_match_reference_values() {
-        for (kind, peak) in [(KernelKind::Thesis, 767.0), (KernelKind::Extrapolated, 789.0)] {
+        for (kind, peak) in [
+            (KernelKind::Thesis, 767.0),
+            (KernelKind::Extrapolated, 789.0),
+        ] {
             let o = Optics::new(0.01, 2.0, 1.0, 1.0, kind);
             let g = SlabGreen::new(o, 30.0, SourceDepth::Z0, 3000.0);
             let (mut best, mut tbest) = (0.0, 0.0);
@@ -310,7 +324,10 @@ mod tests {
                     tbest = t;
                 }
             }
-            assert!((tbest - peak).abs() < 1.5, "{kind:?}: peak {tbest} ps, reference {peak}");
+            assert!(
+                (tbest - peak).abs() < 1.5,
+                "{kind:?}: peak {tbest} ps, reference {peak}"
+            );
         }
     }
 
@@ -322,7 +339,9 @@ mod tests {
         let s = 16.0;
         let g = SlabGreen::new(o, s, SourceDepth::Z0, 400_000.0);
         let dt = 0.5;
-        let total: f64 = (1..800_000).map(|i| g.exit_flux(i as f64 * dt).v * dt).sum();
+        let total: f64 = (1..800_000)
+            .map(|i| g.exit_flux(i as f64 * dt).v * dt)
+            .sum();
         let expected = (o.z0() + o.z_e()) / (s + 2.0 * o.z_e());
         assert!(close(total, expected, 2e-3), "{total} vs {expected}");
     }

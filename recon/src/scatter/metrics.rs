@@ -11,7 +11,13 @@ pub fn normalise(t: &[f64]) -> Vec<f64> {
     let (lo, hi) = (q(0.01), q(0.99));
     let span = if hi > lo { hi - lo } else { 1.0 };
     t.iter()
-        .map(|v| if v.is_finite() { ((v - lo) / span).clamp(0.0, 1.0) } else { 0.0 })
+        .map(|v| {
+            if v.is_finite() {
+                ((v - lo) / span).clamp(0.0, 1.0)
+            } else {
+                0.0
+            }
+        })
         .collect()
 }
 

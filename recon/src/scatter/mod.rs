@@ -25,6 +25,9 @@ pub mod metrics;
 pub mod pipeline;
 pub mod target;
 
-pub use pipeline::{reconstruct, MediumSolver, MuAMode, RecError, Reconstruction, Settings, StreamEstimate, StreamState, Streaming, TargetSolver};
+pub use pipeline::{
+    reconstruct, MediumSolver, MuAMode, RecError, Reconstruction, Settings, StreamEstimate,
+    StreamState, Streaming, TargetSolver,
+};
 pub use target::Weights;
 pub mod synth;

@@ -86,7 +86,7 @@ fn renormalise(spec: &mut Spectrum, m0: &[Grad3]) {
     for (t, m) in m0.iter().enumerate() {
         let (s, ds, da) = (spec.h[t * n], spec.d_musp[t * n], spec.d_mua[t * n]);
         let range = t * n..(t + 1) * n;
-        if !(s > 1e-30 * smax) {
+        if s.is_nan() || s <= 1e-30 * smax {
             spec.h[range.clone()].iter_mut().for_each(|v| *v = 0.0);
             spec.d_musp[range.clone()].iter_mut().for_each(|v| *v = 0.0);
             spec.d_mua[range].iter_mut().for_each(|v| *v = 0.0);
@@ -136,7 +136,13 @@ impl Forward {
 
     /// Optics for the given coefficients.
     pub fn optics(&self, mu_a: f64, mu_s_prime: f64) -> Optics {
-        Optics::new(mu_a, mu_s_prime, self.scene.n, self.scene.n_outside, self.scene.kernel)
+        Optics::new(
+            mu_a,
+            mu_s_prime,
+            self.scene.n,
+            self.scene.n_outside,
+            self.scene.kernel,
+        )
     }
 
     /// Evaluates the kernels at (mu_a, mu_s') with both derivatives.
@@ -178,7 +184,14 @@ impl Forward {
     }
 
     /// The thesis transfer [(I * K1) . T] * K2 * irf for a plane wave.
-    fn thesis_spectrum(&self, o: Optics, abs_t: &[f64], lag_t: &[f64], t_end: f64, need: Need) -> Spectrum {
+    fn thesis_spectrum(
+        &self,
+        o: Optics,
+        abs_t: &[f64],
+        lag_t: &[f64],
+        t_end: f64,
+        need: Need,
+    ) -> Spectrum {
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
         let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
         let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
@@ -392,7 +405,9 @@ pub(crate) mod tests {
     }
 
     fn lcg(seed: &mut u64) -> f64 {
-        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((*seed >> 11) as f64) / ((1u64 << 53) as f64)
     }
 
@@ -416,13 +431,21 @@ pub(crate) mod tests {
             let g = f.grid().clone();
             let mut seed = 7;
             let x: Vec<f64> = (0..g.pixels()).map(|_| lcg(&mut seed)).collect();
-            let y: Vec<f64> = (0..g.pixels() * g.nt).map(|_| lcg(&mut seed) - 0.3).collect();
+            let y: Vec<f64> = (0..g.pixels() * g.nt)
+                .map(|_| lcg(&mut seed) - 0.3)
+                .collect();
             let ax = f.apply_mask(&p, &x);
             let aty = f.adjoint_mask(&p, &y);
             let lhs: f64 = ax.iter().zip(&y).map(|(a, b)| a * b).sum();
             let rhs: f64 = x.iter().zip(&aty).map(|(a, b)| a * b).sum();
             let rel = (lhs - rhs).abs() / lhs.abs().max(rhs.abs());
-            assert!(rel < 1e-10, "{:?} {:?} {:?}: {rel}", scene.model, scene.kernel, scene.grid.lateral);
+            assert!(
+                rel < 1e-10,
+                "{:?} {:?} {:?}: {rel}",
+                scene.model,
+                scene.kernel,
+                scene.grid.lateral
+            );
         }
     }
 
@@ -445,8 +468,18 @@ pub(crate) mod tests {
             for i in 0..ds.len() {
                 let fds = (sp[i] - sm[i]) / (2.0 * hs);
                 let fda = (ap[i] - am[i]) / (2.0 * ha);
-                assert!((ds[i] - fds).abs() < 1e-5 * scale / 1e-0 + 1e-6 * fds.abs(), "{:?} dmusp {i}: {} vs {fds}", scene.model, ds[i]);
-                assert!((da[i] - fda).abs() < 1e-4 * scale + 1e-6 * fda.abs(), "{:?} dmua {i}: {} vs {fda}", scene.model, da[i]);
+                assert!(
+                    (ds[i] - fds).abs() < 1e-5 * scale / 1e-0 + 1e-6 * fds.abs(),
+                    "{:?} dmusp {i}: {} vs {fds}",
+                    scene.model,
+                    ds[i]
+                );
+                assert!(
+                    (da[i] - fda).abs() < 1e-4 * scale + 1e-6 * fda.abs(),
+                    "{:?} dmua {i}: {} vs {fda}",
+                    scene.model,
+                    da[i]
+                );
             }
         }
     }
@@ -483,7 +516,10 @@ pub(crate) mod tests {
                 let direct = acc / n as f64;
                 for pix in [0usize, 37, g.pixels() - 1] {
                     let m = u[b * g.pixels() + pix];
-                    assert!((m - direct).abs() < 0.02 * direct, "{lateral:?} bin {b}: model {m}, direct {direct}");
+                    assert!(
+                        (m - direct).abs() < 0.02 * direct,
+                        "{lateral:?} bin {b}: model {m}, direct {direct}"
+                    );
                 }
             }
         }

@@ -6,13 +6,13 @@
 
 use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm};
 use super::estimate::{
-    fit_medium_lm, fit_mu_s_rmsprop, late_slope, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit, RmsProp,
-    SlopeFit,
+    fit_medium_lm, fit_mu_s_rmsprop, late_slope, mu_a_model_corrected, pixel_sum, varpro, Lm,
+    MediumFit, RmsProp, SlopeFit,
 };
 use super::metrics::normalise;
 use super::model::Forward;
-use super::transfer::Need;
 use super::target::{admm, admm_weights, tikhonov, AdmmState, LinearProblem, Weights};
+use super::transfer::Need;
 
 /// Errors of the reconstruction.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -184,9 +184,16 @@ pub fn check_histogram(forward: &Forward, b: &[f64]) -> Result<f64, RecError> {
     let g = forward.grid();
     let expected = g.pixels() * g.nt;
     if b.len() != expected {
-        return Err(RecError::ShapeMismatch { expected, got: b.len() });
+        return Err(RecError::ShapeMismatch {
+            expected,
+            got: b.len(),
+        });
     }
-    if let Some((index, &value)) = b.iter().enumerate().find(|(_, v)| !v.is_finite() || **v < 0.0) {
+    if let Some((index, &value)) = b
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !v.is_finite() || **v < 0.0)
+    {
         return Err(RecError::BadValue { index, value });
     }
     let total: f64 = b.iter().sum();
@@ -206,7 +213,13 @@ fn normalised_max(v: &[f64]) -> Vec<f64> {
 }
 
 /// The mu_a estimates from a slope fit.
-fn mu_a_estimates(forward: &Forward, fit: &SlopeFit, mu_s: f64, t: &[f64], mode: MuAMode) -> (f64, f64, Option<f64>, f64) {
+fn mu_a_estimates(
+    forward: &Forward,
+    fit: &SlopeFit,
+    mu_s: f64,
+    t: &[f64],
+    mode: MuAMode,
+) -> (f64, f64, Option<f64>, f64) {
     let s = &forward.scene;
     let o = forward.optics(0.0, mu_s);
     let naive = (-fit.slope_per_ps / o.c).max(0.0);
@@ -222,10 +235,22 @@ fn mu_a_estimates(forward: &Forward, fit: &SlopeFit, mu_s: f64, t: &[f64], mode:
 }
 
 /// The T update for fixed optical properties.
-fn update_target(forward: &Forward, b: &[f64], fit: &MediumFit, t: &[f64], settings: &Settings, state: Option<AdmmState>, iterations: Option<usize>) -> (Vec<f64>, Option<AdmmState>) {
+fn update_target(
+    forward: &Forward,
+    b: &[f64],
+    fit: &MediumFit,
+    t: &[f64],
+    settings: &Settings,
+    state: Option<AdmmState>,
+    iterations: Option<usize>,
+) -> (Vec<f64>, Option<AdmmState>) {
     let p = forward.pieces_for(fit.mu_a, fit.mu_s_prime, Need::VALUE);
     let offset = forward.offset(&p);
-    let a = if fit.amplitude.abs() > 0.0 { fit.amplitude } else { 1.0 };
+    let a = if fit.amplitude.abs() > 0.0 {
+        fit.amplitude
+    } else {
+        1.0
+    };
     let rhs: Vec<f64> = b.iter().zip(&offset).map(|(bi, oi)| bi / a - oi).collect();
     let problem = LinearProblem::new(forward, &p, &rhs);
     match settings.target {
@@ -239,7 +264,11 @@ fn update_target(forward: &Forward, b: &[f64], fit: &MediumFit, t: &[f64], setti
 }
 
 /// Runs the full schedule on a `[t][y][x]` histogram.
-pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<Reconstruction, RecError> {
+pub fn reconstruct(
+    forward: &Forward,
+    b: &[f64],
+    settings: &Settings,
+) -> Result<Reconstruction, RecError> {
     let photons = check_histogram(forward, b)?;
     let g = forward.grid().clone();
     let npix = g.pixels();
@@ -249,8 +278,19 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
     let (early, gate) = early_photons(b, npix, settings.early_fraction);
     let early = normalised_max(&early);
     let scene = &forward.scene;
-    let closed = closed_form(&curve, g.bin_ps, g.t0_ps, scene.d1_mm + scene.d2_mm, &forward.optics(0.0, 1.0));
-    let slope = late_slope(&curve, g.bin_ps, settings.slope_window.0, settings.slope_window.1);
+    let closed = closed_form(
+        &curve,
+        g.bin_ps,
+        g.t0_ps,
+        scene.d1_mm + scene.d2_mm,
+        &forward.optics(0.0, 1.0),
+    );
+    let slope = late_slope(
+        &curve,
+        g.bin_ps,
+        settings.slope_window.0,
+        settings.slope_window.1,
+    );
     if slope.as_ref().is_none_or(|s| s.bins_used < 4) {
         low.push("too few late bins above the noise for the mu_a slope".to_string());
     }
@@ -275,7 +315,17 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
         fit = match settings.medium {
             MediumSolver::RmsProp(o) => fit_mu_s_rmsprop(forward, &t, b, mu_a, mu_s, &o),
             MediumSolver::Lm(o) => {
-                let mut fit = fit_medium_lm(forward, &t, b, mu_a, mu_s, &Lm { fit_mu_a: false, ..o });
+                let mut fit = fit_medium_lm(
+                    forward,
+                    &t,
+                    b,
+                    mu_a,
+                    mu_s,
+                    &Lm {
+                        fit_mu_a: false,
+                        ..o
+                    },
+                );
                 if o.fit_mu_a {
                     fit = fit_medium_lm(forward, &t, b, mu_a, fit.mu_s_prime, &o);
                 }
@@ -284,7 +334,8 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
         };
         mu_s = fit.mu_s_prime;
         if let Some(s) = &slope {
-            (naive, closed_corr, model_corr, mu_a) = mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode);
+            (naive, closed_corr, model_corr, mu_a) =
+                mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode);
         }
         if matches!(settings.medium, MediumSolver::Lm(Lm { fit_mu_a: true, .. })) {
             mu_a = fit.mu_a;
@@ -299,22 +350,33 @@ pub fn reconstruct(forward: &Forward, b: &[f64], settings: &Settings) -> Result<
         state = st;
     }
     let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
-    let model_curve: Vec<f64> = pixel_sum(&vp.u, npix).iter().map(|v| v * vp.amplitude).collect();
+    let model_curve: Vec<f64> = pixel_sum(&vp.u, npix)
+        .iter()
+        .map(|v| v * vp.amplitude)
+        .collect();
     let b2: f64 = b.iter().map(|v| v * v).sum();
     let poisson_misfit = photons / b2.max(1e-300);
     if photons < settings.min_photons {
-        low.push(format!("only {photons:.0} photons (< {:.0})", settings.min_photons));
+        low.push(format!(
+            "only {photons:.0} photons (< {:.0})",
+            settings.min_photons
+        ));
     }
     if !fit.converged {
         low.push("the mu_s' solver stopped at its iteration cap".to_string());
     }
     if !(0.03..=90.0).contains(&mu_s) {
-        low.push(format!("mu_s' = {mu_s:.3}/mm is at the edge of the search range"));
+        low.push(format!(
+            "mu_s' = {mu_s:.3}/mm is at the edge of the search range"
+        ));
     }
     let target: Vec<f64> = if t.iter().all(|v| v.is_finite()) {
         normalise(&t)
     } else {
-        low.push("the target solve produced non-finite values; showing the time-averaged frame".to_string());
+        low.push(
+            "the target solve produced non-finite values; showing the time-averaged frame"
+                .to_string(),
+        );
         t = tavg.clone();
         tavg.clone()
     };
@@ -407,10 +469,24 @@ impl<'a> Streaming<'a> {
 
     /// Adds `counts` (`[t][y][x]`, the photons since the last step) and refines the estimate.
     /// Returns `None` for the estimate while there are too few photons to say anything.
-    pub fn step(&self, mut state: StreamState, counts: &[f64]) -> Result<(StreamState, Option<StreamEstimate>), RecError> {
+    pub fn step(
+        &self,
+        mut state: StreamState,
+        counts: &[f64],
+    ) -> Result<(StreamState, Option<StreamEstimate>), RecError> {
         let f = self.forward;
-        check_histogram(f, counts).or_else(|e| if e == RecError::Empty { Ok(0.0) } else { Err(e) })?;
-        state.histogram.iter_mut().zip(counts).for_each(|(h, c)| *h += c);
+        check_histogram(f, counts).or_else(|e| {
+            if e == RecError::Empty {
+                Ok(0.0)
+            } else {
+                Err(e)
+            }
+        })?;
+        state
+            .histogram
+            .iter_mut()
+            .zip(counts)
+            .for_each(|(h, c)| *h += c);
         let photons: f64 = state.histogram.iter().sum();
         if photons < 1.0 {
             return Ok((state, None));
@@ -421,7 +497,12 @@ impl<'a> Streaming<'a> {
             state.target = normalised_max(&time_averaged(b, npix));
         }
         let curve = pixel_sum(b, npix);
-        let slope = late_slope(&curve, f.grid().bin_ps, self.settings.slope_window.0, self.settings.slope_window.1);
+        let slope = late_slope(
+            &curve,
+            f.grid().bin_ps,
+            self.settings.slope_window.0,
+            self.settings.slope_window.1,
+        );
         let prev = state.fit.clone();
         let (mu_a0, mu_s0) = match &prev {
             Some(p) => (p.mu_a, p.mu_s_prime),
@@ -435,7 +516,17 @@ impl<'a> Streaming<'a> {
             }
         };
         let iters = if prev.is_none() { 3 } else { 1 };
-        let mut fit = fit_medium_lm(f, &state.target, b, mu_a0, mu_s0, &Lm { max_iterations: iters, ..Lm::default() });
+        let mut fit = fit_medium_lm(
+            f,
+            &state.target,
+            b,
+            mu_a0,
+            mu_s0,
+            &Lm {
+                max_iterations: iters,
+                ..Lm::default()
+            },
+        );
         let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE);
         fit.amplitude = vp.amplitude;
         let settings = Settings {
@@ -444,7 +535,15 @@ impl<'a> Streaming<'a> {
             },
             ..self.settings.clone()
         };
-        let (t, st) = update_target(f, b, &fit, &state.target, &settings, state.admm.take(), Some(self.admm_per_step));
+        let (t, st) = update_target(
+            f,
+            b,
+            &fit,
+            &state.target,
+            &settings,
+            state.admm.take(),
+            Some(self.admm_per_step),
+        );
         let mut low = Vec::new();
         if photons < self.settings.min_photons {
             low.push(format!("only {photons:.0} photons"));
@@ -469,4 +568,3 @@ impl<'a> Streaming<'a> {
         Ok((state, Some(est)))
     }
 }
-

@@ -117,8 +117,13 @@ pub fn expected_counts(forward: &Forward, mask: &[f64], spec: &SynthSpec) -> Vec
     let mut u = forward.response(&p, Component::Value, mask);
     u.iter_mut().for_each(|v| *v = v.max(0.0));
     let total: f64 = u.iter().sum();
-    let scale = if total > 0.0 { spec.photons / total } else { 0.0 };
-    u.iter_mut().for_each(|v| *v = *v * scale + spec.dark_per_bin);
+    let scale = if total > 0.0 {
+        spec.photons / total
+    } else {
+        0.0
+    };
+    u.iter_mut()
+        .for_each(|v| *v = *v * scale + spec.dark_per_bin);
     u
 }
 

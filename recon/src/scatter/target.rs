@@ -153,11 +153,15 @@ impl<'a> LinearProblem<'a> {
             }
             let alpha = rr / pap;
             x.iter_mut().zip(&p).for_each(|(xi, pi)| *xi += alpha * pi);
-            res.iter_mut().zip(&ap).for_each(|(ri, ai)| *ri -= alpha * ai);
+            res.iter_mut()
+                .zip(&ap)
+                .for_each(|(ri, ai)| *ri -= alpha * ai);
             let rr_new: f64 = res.iter().map(|v| v * v).sum();
             let beta = rr_new / rr;
             rr = rr_new;
-            p.iter_mut().zip(&res).for_each(|(pi, ri)| *pi = ri + beta * *pi);
+            p.iter_mut()
+                .zip(&res)
+                .for_each(|(pi, ri)| *pi = ri + beta * *pi);
         }
         x
     }
@@ -261,7 +265,13 @@ fn soft(x: f64, k: f64) -> f64 {
 
 /// Runs `iterations` of Algorithm 1 from `init` (physical T) or from a previous state.
 /// Returns T in physical units and the state.
-pub fn admm(problem: &LinearProblem<'_>, w: AdmmWeights, init: &[f64], state: Option<AdmmState>, iterations: usize) -> (Vec<f64>, AdmmState) {
+pub fn admm(
+    problem: &LinearProblem<'_>,
+    w: AdmmWeights,
+    init: &[f64],
+    state: Option<AdmmState>,
+    iterations: usize,
+) -> (Vec<f64>, AdmmState) {
     let (ny, nx) = problem.grid_dims();
     let n = ny * nx;
     let lap = laplacian_symbol(ny, nx);
@@ -288,7 +298,9 @@ pub fn admm(problem: &LinearProblem<'_>, w: AdmmWeights, init: &[f64], state: Op
                 let i = y * nx + x;
                 let xm = y * nx + (x + nx - 1) % nx;
                 let ym = ((y + ny - 1) % ny) * nx + x;
-                out[i] = w.lambda1 * z[i] + w.lambda2 * (z[n + xm] - z[n + i]) + w.lambda2 * (z[2 * n + ym] - z[2 * n + i]);
+                out[i] = w.lambda1 * z[i]
+                    + w.lambda2 * (z[n + xm] - z[n + i])
+                    + w.lambda2 * (z[2 * n + ym] - z[2 * n + i]);
             }
         }
         out

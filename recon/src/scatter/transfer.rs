@@ -113,7 +113,8 @@ impl TimeFft {
             buf[lag.rem_euclid(len as isize) as usize] = *v;
         }
         let mut irf_spec = r2c.make_output_vec();
-        r2c.process(&mut buf, &mut irf_spec).expect("planned length");
+        r2c.process(&mut buf, &mut irf_spec)
+            .expect("planned length");
         let (pre, _) = grid.padding_samples();
         TimeFft {
             len,
@@ -170,9 +171,7 @@ impl TimeFft {
                 ];
                 parts.map(|p| {
                     let mut s = self.spectrum_of(&p, &mut scratch);
-                    s.iter_mut()
-                        .zip(&self.irf_spec)
-                        .for_each(|(x, r)| *x *= r);
+                    s.iter_mut().zip(&self.irf_spec).for_each(|(x, r)| *x *= r);
                     s
                 })
             }
@@ -220,15 +219,26 @@ impl TimeFft {
     ///
     /// # Panics
     /// If `kernel.q` is `None`.
-    pub fn lateral(&self, grid: &Grid, source: Option<&[Grad3]>, kernel: &SampledKernel, need: Need) -> Spectrum {
+    pub fn lateral(
+        &self,
+        grid: &Grid,
+        source: Option<&[Grad3]>,
+        kernel: &SampledKernel,
+        need: Need,
+    ) -> Spectrum {
         let q = kernel.q.as_ref().expect("lateral kernel needs q");
         let (ly, lx) = grid.lateral_size();
         let wx = axis_spectra(grid.lateral, grid.nx, lx, grid.pitch_mm, q);
         let wy = axis_spectra(grid.lateral, grid.ny, ly, grid.pitch_mm, q);
         let src = self.source_spectra(source);
         let (kx_n, ky_n) = (lx / 2 + 1, ly / 2 + 1);
-        let columns: Vec<(usize, usize)> = (0..ky_n).flat_map(|ky| (0..kx_n).map(move |kx| (ky, kx))).collect();
-        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).clamp(1, 8);
+        let columns: Vec<(usize, usize)> = (0..ky_n)
+            .flat_map(|ky| (0..kx_n).map(move |kx| (ky, kx)))
+            .collect();
+        let threads = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+            .clamp(1, 8);
         let chunk = columns.len().div_ceil(threads);
         let work = |cols: &[(usize, usize)]| -> Vec<[Vec<f64>; 3]> {
             let nf = self.n_fine;
@@ -248,13 +258,15 @@ impl TimeFft {
                     }
                     let s0 = self.spectrum_of(&col[0], &mut scratch);
                     let mut out = [vec![0.0; self.nt], vec![0.0; self.nt], vec![0.0; self.nt]];
-                    let mut c0: Vec<Complex64> = s0.iter().zip(&src[0]).map(|(a, b)| a * b).collect();
+                    let mut c0: Vec<Complex64> =
+                        s0.iter().zip(&src[0]).map(|(a, b)| a * b).collect();
                     self.binned(&mut c0, &mut scratch, &mut out[0]);
                     for (p, wanted) in [(1usize, need.mu_s_prime), (2, need.mu_a)] {
                         if wanted {
                             let sp = self.spectrum_of(&col[p], &mut scratch);
-                            let mut c: Vec<Complex64> =
-                                (0..s0.len()).map(|i| sp[i] * src[0][i] + s0[i] * src[p][i]).collect();
+                            let mut c: Vec<Complex64> = (0..s0.len())
+                                .map(|i| sp[i] * src[0][i] + s0[i] * src[p][i])
+                                .collect();
                             self.binned(&mut c, &mut scratch, &mut out[p]);
                         }
                     }
@@ -266,7 +278,10 @@ impl TimeFft {
             work(&columns)
         } else {
             std::thread::scope(|sc| {
-                let handles: Vec<_> = columns.chunks(chunk).map(|c| sc.spawn(move || work(c))).collect();
+                let handles: Vec<_> = columns
+                    .chunks(chunk)
+                    .map(|c| sc.spawn(move || work(c)))
+                    .collect();
                 handles
                     .into_iter()
                     .flat_map(|h| h.join().expect("transfer worker panicked"))
@@ -311,11 +326,20 @@ pub struct Need {
 
 impl Need {
     /// Both derivatives.
-    pub const ALL: Need = Need { mu_s_prime: true, mu_a: true };
+    pub const ALL: Need = Need {
+        mu_s_prime: true,
+        mu_a: true,
+    };
     /// Values only.
-    pub const VALUE: Need = Need { mu_s_prime: false, mu_a: false };
+    pub const VALUE: Need = Need {
+        mu_s_prime: false,
+        mu_a: false,
+    };
     /// Value and d/d mu_s'.
-    pub const MU_S: Need = Need { mu_s_prime: true, mu_a: false };
+    pub const MU_S: Need = Need {
+        mu_s_prime: true,
+        mu_a: false,
+    };
 }
 
 /// Real, even spectra of the 1-D pixel weights along one axis, `[j][k]` for k in 0..=L/2, with
@@ -335,7 +359,11 @@ fn axis_spectra(mode: Lateral, n: usize, l: usize, pitch: f64, q: &[Grad3]) -> V
             continue; // no light yet: K = 0 there, its weights do not matter
         }
         for (x, wx) in w.iter_mut().enumerate() {
-            let lag = if x <= l / 2 { x as f64 } else { x as f64 - l as f64 };
+            let lag = if x <= l / 2 {
+                x as f64
+            } else {
+                x as f64 - l as f64
+            };
             *wx = match mode {
                 Lateral::Periodic => {
                     // sum over periodic images until they vanish
