@@ -57,15 +57,30 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        println!("simulated 2 x 8 mm slab, mu_a = {} /mm, mu_s' = {} /mm, {:.0e} photons, \"A\" mask", synth.mu_a, synth.mu_s_prime, synth.photons);
-        println!("reconstructed mu_a = {:.5} /mm, mu_s' = {:.4} /mm in {:.3} s", r.mu_a, r.mu_s_prime, o.result["wall_time_s"].as_f64().unwrap_or(0.0));
+        println!(
+            "simulated 2 x 8 mm slab, mu_a = {} /mm, mu_s' = {} /mm, {:.0e} photons, \"A\" mask",
+            synth.mu_a, synth.mu_s_prime, synth.photons
+        );
+        println!(
+            "reconstructed mu_a = {:.5} /mm, mu_s' = {:.4} /mm in {:.3} s",
+            r.mu_a,
+            r.mu_s_prime,
+            o.result["wall_time_s"].as_f64().unwrap_or(0.0)
+        );
         println!(
             "IoU against the mask: target {:.3}, time-averaged {:.3}, early photons {:.3}",
             summary["iou_half_max"]["target"].as_f64().unwrap_or(0.0),
-            summary["iou_half_max"]["time_averaged"].as_f64().unwrap_or(0.0),
-            summary["iou_half_max"]["early_photons"].as_f64().unwrap_or(0.0)
+            summary["iou_half_max"]["time_averaged"]
+                .as_f64()
+                .unwrap_or(0.0),
+            summary["iou_half_max"]["early_photons"]
+                .as_f64()
+                .unwrap_or(0.0)
         );
-        println!("pictures and result.json in {}", args.out.join("recon").display());
+        println!(
+            "pictures and result.json in {}",
+            args.out.join("recon").display()
+        );
     }
     Ok(())
 }

@@ -3,7 +3,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use allphotons_recon::scatter::{reconstruct, Forward, MediumSolver, Reconstruction, Settings, TargetSolver};
+use allphotons_recon::scatter::{
+    reconstruct, Forward, MediumSolver, Reconstruction, Settings, TargetSolver,
+};
 use anyhow::Context;
 use clap::Args;
 use ndarray::Array2;
@@ -51,17 +53,25 @@ fn describe_settings(s: &Settings) -> serde_json::Value {
 }
 
 /// Loads, reconstructs and writes the outputs.
-pub fn run_recon(folder_path: &Path, out: &Path, model: &ModelFlags, method: &MethodFlags) -> anyhow::Result<ReconOutput> {
+pub fn run_recon(
+    folder_path: &Path,
+    out: &Path,
+    model: &ModelFlags,
+    method: &MethodFlags,
+) -> anyhow::Result<ReconOutput> {
     let started = Instant::now();
     let m = folder::load_measurement(folder_path)?;
-    let scene = measurement_scene(&m, model).with_context(|| format!("{}", folder_path.join("scene.toml").display()))?;
+    let scene = measurement_scene(&m, model)
+        .with_context(|| format!("{}", folder_path.join("scene.toml").display()))?;
     let settings = method.settings()?;
     let (ny, nx, nt) = m.histogram.dim();
     let b = to_tyx(&m.histogram);
     let forward = Forward::new(scene);
-    let rec = reconstruct(&forward, &b, &settings).with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
+    let rec = reconstruct(&forward, &b, &settings)
+        .with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
     let wall = started.elapsed().as_secs_f64();
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create the output folder {}", out.display()))?;
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("cannot create the output folder {}", out.display()))?;
     let img = |v: &[f64]| Array2::from_shape_vec((ny, nx), v.to_vec()).expect("grid shape");
     npy::write_npy(&out.join("target.npy"), &img(&rec.target))?;
     npy::write_npy(&out.join("target_raw.npy"), &img(&rec.target_raw))?;
@@ -69,12 +79,25 @@ pub fn run_recon(folder_path: &Path, out: &Path, model: &ModelFlags, method: &Me
     npy::write_npy(&out.join("early.npy"), &img(&rec.early.0))?;
     let (t, ta, e) = (img(&rec.target), img(&rec.time_averaged), img(&rec.early.0));
     png::write_gray_png(&out.join("target.png"), t.view(), 8)?;
-    png::write_panels_png(&out.join("comparison.png"), &[("target", t.view()), ("time-averaged", ta.view()), ("early photons", e.view())], 8)?;
-    let times: Vec<f64> = (0..nt).map(|i| forward.grid().bin_centre(i) / 1000.0).collect();
+    png::write_panels_png(
+        &out.join("comparison.png"),
+        &[
+            ("target", t.view()),
+            ("time-averaged", ta.view()),
+            ("early photons", e.view()),
+        ],
+        8,
+    )?;
+    let times: Vec<f64> = (0..nt)
+        .map(|i| forward.grid().bin_centre(i) / 1000.0)
+        .collect();
     png::write_curves_png(
         &out.join("curve.png"),
         &times,
-        &[("data", &rec.curves.0, [30, 30, 30]), ("model fit", &rec.curves.1, [200, 40, 40])],
+        &[
+            ("data", &rec.curves.0, [30, 30, 30]),
+            ("model fit", &rec.curves.1, [200, 40, 40]),
+        ],
         true,
         640,
         400,
@@ -108,7 +131,8 @@ pub fn run_recon(folder_path: &Path, out: &Path, model: &ModelFlags, method: &Me
         "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png"],
     });
     let text = serde_json::to_string_pretty(&result)?;
-    std::fs::write(out.join("result.json"), text + "\n").with_context(|| format!("cannot write {}", out.join("result.json").display()))?;
+    std::fs::write(out.join("result.json"), text + "\n")
+        .with_context(|| format!("cannot write {}", out.join("result.json").display()))?;
     Ok(ReconOutput { result, rec })
 }
 
@@ -127,7 +151,11 @@ pub fn run(args: ReconArgs) -> anyhow::Result<()> {
             o.result["kernel"].as_str().unwrap_or(""),
             r.relative_misfit,
             o.result["wall_time_s"].as_f64().unwrap_or(0.0),
-            if r.low_confidence.is_empty() { String::new() } else { format!(" [low confidence: {}]", r.low_confidence.join("; ")) }
+            if r.low_confidence.is_empty() {
+                String::new()
+            } else {
+                format!(" [low confidence: {}]", r.low_confidence.join("; "))
+            }
         );
         println!("wrote {}", args.out.join("result.json").display());
     }

@@ -4,8 +4,8 @@
 use allphotons_config::{Illumination, Irf as ConfigIrf, MaskOutsideFov, ScatterScene};
 use allphotons_recon::scatter::estimate::{Lm, RmsProp};
 use allphotons_recon::scatter::{
-    Grid, Irf, KernelKind, Lateral, MediumSolver, ModelKind, MuAMode, Outside, Settings, SlabScene, TargetSolver,
-    Weights,
+    Grid, Irf, KernelKind, Lateral, MediumSolver, ModelKind, MuAMode, Outside, Settings, SlabScene,
+    TargetSolver, Weights,
 };
 use clap::{Args, ValueEnum};
 use ndarray::Array3;
@@ -81,7 +81,12 @@ fn kernel_kind(k: KernelArg) -> KernelKind {
 }
 
 /// Builds the numerical scene for a histogram of `(ny, nx, nt)`.
-pub fn slab_scene(scene: &ScatterScene, irf: Option<&[f64]>, shape: (usize, usize, usize), flags: &ModelFlags) -> anyhow::Result<SlabScene> {
+pub fn slab_scene(
+    scene: &ScatterScene,
+    irf: Option<&[f64]>,
+    shape: (usize, usize, usize),
+    flags: &ModelFlags,
+) -> anyhow::Result<SlabScene> {
     if flags.tsub == 0 || flags.tsub > 64 {
         anyhow::bail!("--tsub must be between 1 and 64, got {}", flags.tsub);
     }
@@ -97,7 +102,9 @@ pub fn slab_scene(scene: &ScatterScene, irf: Option<&[f64]>, shape: (usize, usiz
         (ConfigIrf::None, _) => Irf::None,
         (ConfigIrf::Gaussian { fwhm_ps }, _) => Irf::Gaussian { fwhm_ps: *fwhm_ps },
         (ConfigIrf::File(_), Some(v)) => Irf::Sampled(v.to_vec()),
-        (ConfigIrf::File(p), None) => anyhow::bail!("scene.toml names sensor.irf = {p:?} but it was not loaded"),
+        (ConfigIrf::File(p), None) => {
+            anyhow::bail!("scene.toml names sensor.irf = {p:?} but it was not loaded")
+        }
         (other, _) => anyhow::bail!("scene.toml sensor irf {other:?} is not supported"),
     };
     let (ny, nx, nt) = shape;
@@ -263,11 +270,15 @@ impl MethodFlags {
         let admm_it = self.admm_iterations.unwrap_or(admm_it);
         if let Some(t) = self.solver {
             s.target = match t {
-                TargetArg::Admm => TargetSolver::Admm { iterations: admm_it },
+                TargetArg::Admm => TargetSolver::Admm {
+                    iterations: admm_it,
+                },
                 TargetArg::Tikhonov => TargetSolver::Tikhonov,
             };
         } else if let TargetSolver::Admm { .. } = s.target {
-            s.target = TargetSolver::Admm { iterations: admm_it };
+            s.target = TargetSolver::Admm {
+                iterations: admm_it,
+            };
         }
         if let Some(m) = self.mu_a {
             s.mu_a_mode = match m {
@@ -295,7 +306,11 @@ impl MethodFlags {
                 tikhonov: self.tikhonov.unwrap_or(tikhonov),
             };
         }
-        for (name, v) in [("--l1", self.l1), ("--tv", self.tv), ("--tikhonov", self.tikhonov)] {
+        for (name, v) in [
+            ("--l1", self.l1),
+            ("--tv", self.tv),
+            ("--tikhonov", self.tikhonov),
+        ] {
             if let Some(v) = v {
                 if !(v.is_finite() && v >= 0.0) {
                     anyhow::bail!("{name} must be a finite number >= 0, got {v}");
