@@ -22,6 +22,8 @@ enum Command {
     Demo(cmd::demo::DemoArgs),
     /// Reconstruct a through-scattering measurement folder.
     Recon(cmd::recon::ReconArgs),
+    /// Localize hidden tags from a relay-wall image folder (image.npy, scene.toml).
+    Localize(cmd::localize::LocalizeArgs),
     /// Synthesise a measurement folder from a forward model with Poisson noise.
     #[command(subcommand)]
     Synth(cmd::synth::SynthCommand),
@@ -35,6 +37,7 @@ fn main() -> std::process::ExitCode {
     let result: anyhow::Result<()> = match cli.command {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Recon(a) => cmd::recon::run(a),
+        Command::Localize(a) => cmd::localize::run(a),
         Command::Synth(c) => cmd::synth::run(c),
         Command::Bench(c) => cmd::bench::run(c),
     };

@@ -23,6 +23,8 @@ use crate::io::folder;
 pub enum BenchCommand {
     /// Through-scattering reconstruction.
     Recon(BenchReconArgs),
+    /// Tag localization: one tag, and K selection up to 5, against the SciPy reference.
+    Localize(super::localize::BenchLocalizeArgs),
 }
 
 /// Arguments of `bench recon`.
@@ -69,7 +71,13 @@ fn peak_rss_mib() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-fn run_reference(python: &str, script: &Path, case: &Path, out: &Path, repeat: usize) -> Result<serde_json::Value, String> {
+fn run_reference(
+    python: &str,
+    script: &Path,
+    case: &Path,
+    out: &Path,
+    repeat: usize,
+) -> Result<serde_json::Value, String> {
     if !script.exists() {
         return Err(format!("reference script {} not found", script.display()));
     }
@@ -84,7 +92,10 @@ fn run_reference(python: &str, script: &Path, case: &Path, out: &Path, repeat: u
         .map_err(|e| format!("cannot run {python}: {e}"))?;
     if !o.status.success() {
         let err = String::from_utf8_lossy(&o.stderr);
-        return Err(format!("reference failed: {}", err.lines().last().unwrap_or("")));
+        return Err(format!(
+            "reference failed: {}",
+            err.lines().last().unwrap_or("")
+        ));
     }
     serde_json::from_slice(&o.stdout).map_err(|e| format!("reference output is not JSON: {e}"))
 }
@@ -119,16 +130,34 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
     let exe = std::env::current_exe()?;
     let rec_out = a.out.join("recon");
     let process = time_it(a.repeat, || {
-        let st = Command::new(&exe).arg("recon").arg(&case).arg("--out").arg(&rec_out).arg("--json").output();
-        assert!(st.map(|o| o.status.success()).unwrap_or(false), "allphotons recon failed");
+        let st = Command::new(&exe)
+            .arg("recon")
+            .arg(&case)
+            .arg("--out")
+            .arg(&rec_out)
+            .arg("--json")
+            .output();
+        assert!(
+            st.map(|o| o.status.success()).unwrap_or(false),
+            "allphotons recon failed"
+        );
     });
     let python = a
         .reference_python
         .clone()
         .or_else(|| std::env::var("ALLPHOTONS_REF_PYTHON").ok())
         .unwrap_or_else(|| "python3".to_string());
-    let reference = run_reference(&python, &a.reference_script, &case, &a.out.join("ref-out"), a.repeat);
-    let ref_run = reference.as_ref().ok().and_then(|r| r["timing"]["run_s"].as_f64());
+    let reference = run_reference(
+        &python,
+        &a.reference_script,
+        &case,
+        &a.out.join("ref-out"),
+        a.repeat,
+    );
+    let ref_run = reference
+        .as_ref()
+        .ok()
+        .and_then(|r| r["timing"]["run_s"].as_f64());
     let report = json!({
         "case": "32x32x64, 2 x 8 mm slab, mu_s' = 1/mm, n = 1.4, \"A\" mask, 1e7 photons",
         "thesis_schedule_s": thesis,
@@ -144,17 +173,39 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!("case: {}", report["case"].as_str().unwrap_or(""));
-        println!("thesis schedule (RMSProp + ADMM, 3 rounds), in-process: {:.3} s", thesis);
-        println!("default schedule (LM + ADMM, 3 rounds), in-process:     {:.3} s", default);
-        println!("whole `allphotons recon` process:                        {:.3} s", process);
-        println!("one streaming update:                                    {:.1} ms", stream * 1e3);
+        println!(
+            "thesis schedule (RMSProp + ADMM, 3 rounds), in-process: {:.3} s",
+            thesis
+        );
+        println!(
+            "default schedule (LM + ADMM, 3 rounds), in-process:     {:.3} s",
+            default
+        );
+        println!(
+            "whole `allphotons recon` process:                        {:.3} s",
+            process
+        );
+        println!(
+            "one streaming update:                                    {:.1} ms",
+            stream * 1e3
+        );
         if let Some(p) = peak_rss_mib() {
-            println!("peak memory (this process):                              {:.0} MiB", p);
+            println!(
+                "peak memory (this process):                              {:.0} MiB",
+                p
+            );
         }
         match (&reference, ref_run) {
             (Ok(_), Some(r)) => {
-                println!("JAX reference compiled run:                              {:.3} s", r);
-                println!("reference / recon process: {:.1}x; reference / thesis schedule: {:.1}x", r / process, r / thesis);
+                println!(
+                    "JAX reference compiled run:                              {:.3} s",
+                    r
+                );
+                println!(
+                    "reference / recon process: {:.1}x; reference / thesis schedule: {:.1}x",
+                    r / process,
+                    r / thesis
+                );
             }
             (Err(e), _) => println!("JAX reference not run: {e}"),
             _ => println!("JAX reference gave no timing"),
@@ -167,5 +218,6 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Recon(a) => bench_recon(a),
+        BenchCommand::Localize(a) => super::localize::bench(a),
     }
 }

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod demo;
+pub mod localize;
 pub mod recon;
 pub mod scatter_setup;
 pub mod synth;

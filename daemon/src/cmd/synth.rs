@@ -17,6 +17,9 @@ use crate::io::folder;
 pub enum SynthCommand {
     /// A through-scattering measurement folder (histogram.npy, scene.toml, mask.npy).
     Scatter(ScatterArgs),
+    /// A tag-localization folder (image.npy, wall_points.npy or a planar grid, scene.toml with
+    /// the truth), Poisson noise at a photon budget, optional background and floor clutter.
+    Tags(super::localize::SynthTagsArgs),
 }
 
 /// Arguments of `synth scatter`.
@@ -106,9 +109,19 @@ fn check(name: &str, v: f64, ok: bool, what: &str) -> anyhow::Result<()> {
 /// Writes a synthetic scatter folder; returns the mask.
 pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
     check("photons", a.photons, a.photons >= 0.0, "must be >= 0")?;
-    check("dark-per-bin", a.dark_per_bin, a.dark_per_bin >= 0.0, "must be >= 0")?;
+    check(
+        "dark-per-bin",
+        a.dark_per_bin,
+        a.dark_per_bin >= 0.0,
+        "must be >= 0",
+    )?;
     check("mu-a", a.mu_a, a.mu_a >= 0.0, "must be >= 0 /mm")?;
-    check("mu-s-prime", a.mu_s_prime, a.mu_s_prime > 0.0, "must be > 0 /mm")?;
+    check(
+        "mu-s-prime",
+        a.mu_s_prime,
+        a.mu_s_prime > 0.0,
+        "must be > 0 /mm",
+    )?;
     if a.pixels < 2 || a.bins < 4 {
         anyhow::bail!("--pixels must be >= 2 and --bins >= 4");
     }
@@ -117,7 +130,13 @@ pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
             pixel_pitch_mm: a.pitch_mm,
             bin_width_ps: a.bin_ps,
             t0_ps: a.t0_ps,
-            irf: if a.irf_fwhm_ps > 0.0 { Irf::Gaussian { fwhm_ps: a.irf_fwhm_ps } } else { Irf::None },
+            irf: if a.irf_fwhm_ps > 0.0 {
+                Irf::Gaussian {
+                    fwhm_ps: a.irf_fwhm_ps,
+                }
+            } else {
+                Irf::None
+            },
         },
         medium: Medium {
             n: a.n,
@@ -137,28 +156,67 @@ pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
     allphotons_config::parse_scatter_scene(&scene.to_toml_string(), Path::new("synth scene"))?;
     let (ny, nx) = (a.pixels, a.pixels);
     let m: Vec<f64> = match a.mask.as_str() {
-        "a" | "A" => mask(MaskShape::LetterA { stroke_mm: a.stroke_mm }, ny, nx, a.pitch_mm),
-        "wedge" => mask(MaskShape::Wedge { stroke_mm: a.stroke_mm }, ny, nx, a.pitch_mm),
-        "slits" => mask(MaskShape::TwoSlits { spacing_mm: a.slit_spacing_mm, width_mm: 2.0, length_mm: 10.0 }, ny, nx, a.pitch_mm),
+        "a" | "A" => mask(
+            MaskShape::LetterA {
+                stroke_mm: a.stroke_mm,
+            },
+            ny,
+            nx,
+            a.pitch_mm,
+        ),
+        "wedge" => mask(
+            MaskShape::Wedge {
+                stroke_mm: a.stroke_mm,
+            },
+            ny,
+            nx,
+            a.pitch_mm,
+        ),
+        "slits" => mask(
+            MaskShape::TwoSlits {
+                spacing_mm: a.slit_spacing_mm,
+                width_mm: 2.0,
+                length_mm: 10.0,
+            },
+            ny,
+            nx,
+            a.pitch_mm,
+        ),
         path => {
             let arr = folder::load_mask(Path::new(path))?;
             if arr.dim() != (ny, nx) {
-                anyhow::bail!("mask {path} has shape {:?}, expected ({ny}, {nx}) to match --pixels", arr.dim());
+                anyhow::bail!(
+                    "mask {path} has shape {:?}, expected ({ny}, {nx}) to match --pixels",
+                    arr.dim()
+                );
             }
             arr.iter().cloned().collect()
         }
     };
     // Synthesise on a finer time grid than reconstruction uses, to avoid the inverse crime.
-    let fine = ModelFlags { tsub: a.model.tsub.max(8), ..a.model.clone() };
+    let fine = ModelFlags {
+        tsub: a.model.tsub.max(8),
+        ..a.model.clone()
+    };
     let slab = slab_scene(&scene, None, (ny, nx, a.bins), &fine)?;
     let forward = Forward::new(slab);
-    let spec = SynthSpec { mu_a: a.mu_a, mu_s_prime: a.mu_s_prime, photons: a.photons, dark_per_bin: a.dark_per_bin };
+    let spec = SynthSpec {
+        mu_a: a.mu_a,
+        mu_s_prime: a.mu_s_prime,
+        photons: a.photons,
+        dark_per_bin: a.dark_per_bin,
+    };
     let expected = expected_counts(&forward, &m, &spec);
     let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
     let counts = poisson_draw(&expected, &mut rng);
     let hist = from_tyx(&counts, ny, nx, a.bins);
     let mask_arr = Array2::from_shape_vec((ny, nx), m.clone())?;
-    folder::write_measurement(&a.out, &scene, hist.view(), &[("mask.npy", mask_arr.view())])?;
+    folder::write_measurement(
+        &a.out,
+        &scene,
+        hist.view(),
+        &[("mask.npy", mask_arr.view())],
+    )?;
     Ok(m)
 }
 
@@ -167,6 +225,14 @@ pub fn run(command: SynthCommand) -> anyhow::Result<()> {
     match command {
         SynthCommand::Scatter(a) => {
             write_scatter(&a)?;
+            println!("wrote {}", a.out.display());
+            Ok(())
+        }
+        SynthCommand::Tags(a) => {
+            let truth = super::localize::write_synth_tags(&a)?;
+            for t in &truth {
+                println!("tag at {:?} m, intensity {:.4e}", t.position, t.intensity);
+            }
             println!("wrote {}", a.out.display());
             Ok(())
         }
