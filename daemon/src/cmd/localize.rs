@@ -785,3 +785,126 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn synth(dir: &Path, positions: &str, grid: bool) -> Vec<Tag> {
+        write_synth_tags(&SynthTagsArgs {
+            out: dir.to_owned(),
+            tags: 1,
+            positions: Some(positions.into()),
+            photons: 1e6,
+            seed: 2,
+            background: 0.01,
+            clutter: false,
+            clutter_albedo: 0.5,
+            floor_y: -0.35,
+            pixels: 16,
+            wall_size: 0.6,
+            grid,
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn synth_then_localize_writes_result_json() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        let truth = synth(&case, "0.05,-0.02,0.3", false);
+        let out = tmp.path().join("out");
+        run(LocalizeArgs {
+            folder: case.clone(),
+            out: out.clone(),
+            method: Method::Parametric,
+            max_tags: 3,
+            seed: 0,
+            json: false,
+        })
+        .unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap())
+                .unwrap();
+        assert_eq!(v["k"], 1);
+        let p: Vec<f64> = v["tags"][0]["position_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let sigma: Vec<f64> = v["tags"][0]["uncertainty_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let err = (0..3)
+            .map(|a| (p[a] - truth[0].position[a]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let s3 = sigma.iter().map(|s| s * s).sum::<f64>().sqrt();
+        // Within 5 standard deviations of the Fisher uncertainty.
+        assert!(err < 5.0 * s3, "error {err} vs sigma {s3}");
+        assert_eq!(v["best_per_k"].as_array().unwrap().len(), 3);
+        assert!(out.join("localize.png").exists());
+        let grid_case = tmp.path().join("grid");
+        synth(&grid_case, "0.0,0.0,0.2", true);
+        run(LocalizeArgs {
+            folder: grid_case,
+            out: tmp.path().join("o2"),
+            method: Method::Omp,
+            max_tags: 2,
+            seed: 0,
+            json: false,
+        })
+        .unwrap();
+    }
+
+    #[test]
+    fn bad_folders_name_the_problem() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        synth(&case, "0.05,-0.02,0.3", false);
+        // Wall points of the wrong shape.
+        npy::write_npy(
+            &case.join("wall_points.npy"),
+            &Array3::<f64>::zeros((8, 16, 3)),
+        )
+        .unwrap();
+        let e = load_case(&case).unwrap_err().to_string();
+        assert!(
+            e.contains("wall_points.npy") && e.contains("must match"),
+            "{e}"
+        );
+        // NaN in the wall points.
+        let mut pts = Array3::<f64>::zeros((16, 16, 3));
+        pts[[2, 3, 1]] = f64::NAN;
+        npy::write_npy(&case.join("wall_points.npy"), &pts).unwrap();
+        let e = load_case(&case).unwrap_err().to_string();
+        assert!(e.contains("not finite"), "{e}");
+        // A hidden volume behind the wall.
+        synth(&case, "0.05,-0.02,0.3", false);
+        let text = std::fs::read_to_string(case.join("scene.toml")).unwrap();
+        let text = text
+            .replace(
+                "hidden_volume_min_m = [-0.4, -0.4, 0.01]",
+                "hidden_volume_min_m = [-0.4, -0.4, -1.0]",
+            )
+            .replace(
+                "hidden_volume_max_m = [0.4, 0.4, 1.5]",
+                "hidden_volume_max_m = [0.4, 0.4, -0.1]",
+            );
+        std::fs::write(case.join("scene.toml"), text).unwrap();
+        let e = format!("{:#}", load_case(&case).unwrap_err());
+        assert!(e.contains("hidden side"), "{e}");
+        // A zero normal.
+        synth(&case, "0.05,-0.02,0.3", false);
+        let text = std::fs::read_to_string(case.join("scene.toml"))
+            .unwrap()
+            .replace("normal = [0.0, 0.0, 1.0]", "normal = [0.0, 0.0, 0.0]");
+        std::fs::write(case.join("scene.toml"), text).unwrap();
+        let e = load_case(&case).unwrap_err().to_string();
+        assert!(e.contains("wall.normal"), "{e}");
+    }
+}
