@@ -23,6 +23,8 @@ use crate::io::folder;
 pub enum BenchCommand {
     /// Through-scattering reconstruction.
     Recon(BenchReconArgs),
+    /// Tag localization: one tag, and K selection up to 5, against the SciPy reference.
+    Localize(super::localize::BenchLocalizeArgs),
 }
 
 /// Arguments of `bench recon`.
@@ -216,5 +218,6 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Recon(a) => bench_recon(a),
+        BenchCommand::Localize(a) => super::localize::bench(a),
     }
 }

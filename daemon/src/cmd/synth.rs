@@ -17,6 +17,9 @@ use crate::io::folder;
 pub enum SynthCommand {
     /// A through-scattering measurement folder (histogram.npy, scene.toml, mask.npy).
     Scatter(ScatterArgs),
+    /// A tag-localization folder (image.npy, wall_points.npy or a planar grid, scene.toml with
+    /// the truth), Poisson noise at a photon budget, optional background and floor clutter.
+    Tags(super::localize::SynthTagsArgs),
 }
 
 /// Arguments of `synth scatter`.
@@ -222,6 +225,14 @@ pub fn run(command: SynthCommand) -> anyhow::Result<()> {
     match command {
         SynthCommand::Scatter(a) => {
             write_scatter(&a)?;
+            println!("wrote {}", a.out.display());
+            Ok(())
+        }
+        SynthCommand::Tags(a) => {
+            let truth = super::localize::write_synth_tags(&a)?;
+            for t in &truth {
+                println!("tag at {:?} m, intensity {:.4e}", t.position, t.intensity);
+            }
             println!("wrote {}", a.out.display());
             Ok(())
         }
