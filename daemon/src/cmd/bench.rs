@@ -178,7 +178,7 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
             thesis
         );
         println!(
-            "default schedule (LM + ADMM, 3 rounds), in-process:     {:.3} s",
+            "default schedule (LM + ADMM until mu_s settles):        {:.3} s",
             default
         );
         println!(
