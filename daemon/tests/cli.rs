@@ -158,17 +158,40 @@ fn bad_inputs_fail_with_a_message_naming_the_problem() {
         "{}",
         stderr(&o)
     );
-    // non-uniform illumination is refused, not silently treated as uniform
+    // a Gaussian spot without its width is a scene error naming the key
     let meas = tmp.path().join("illum");
     synth(&meas, &[]);
     replace_in(
         &meas.join("scene.toml"),
         "kind = \"uniform\"",
-        "kind = \"gaussian\"\nsigma_mm = 5.0",
+        "kind = \"gaussian\"",
     );
     let o = run(&meas);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("uniform plane wave"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("illumination.sigma_mm"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn gaussian_spot_illumination_round_trips() {
+    let tmp = tempfile::tempdir().unwrap();
+    let meas = tmp.path().join("m");
+    synth(&meas, &["--spot-sigma-mm", "10", "--pitch-mm", "3"]);
+    let out = tmp.path().join("r");
+    let o = allphotons(&[
+        "recon",
+        meas.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let musp = v["mu_s_prime_per_mm"].as_f64().unwrap();
+    assert!((musp - 1.0).abs() < 0.05, "mu_s' {musp}");
 }
 
 #[test]

@@ -30,6 +30,7 @@ fn scene(model: ModelKind, d: f64, tsub: usize) -> SlabScene {
         outside: Outside::Opaque,
         kernel: KernelKind::Extrapolated,
         model,
+        illumination: Illumination::Uniform,
     }
 }
 
@@ -273,4 +274,53 @@ fn public_types_are_send_and_sync() {
     check::<Reconstruction>();
     check::<Settings>();
     check::<StreamState>();
+}
+
+/// A Gaussian spot on the entry face (the exact non-uniform operator, solved by CG).
+#[test]
+fn gaussian_spot_illumination_recovers_medium_and_mask() {
+    let mk = |tsub| SlabScene {
+        grid: Grid {
+            ny: 20,
+            nx: 20,
+            nt: 48,
+            pitch_mm: 2.0,
+            bin_ps: 50.0,
+            t0_ps: 0.0,
+            tsub,
+            lateral: Lateral::Periodic,
+            irf: Irf::Gaussian { fwhm_ps: 150.0 },
+        },
+        illumination: Illumination::Gaussian {
+            sigma_mm: 12.0,
+            center_mm: [20.0, 20.0],
+        },
+        ..scene(ModelKind::FullSlab, 8.0, tsub)
+    };
+    let m = mask(MaskShape::LetterA { stroke_mm: 7.0 }, 20, 20, 2.0);
+    let spec = SynthSpec {
+        mu_a: MU_A,
+        mu_s_prime: MU_S,
+        photons: 1e7,
+        dark_per_bin: 0.0,
+    };
+    let e = expected_counts(&Forward::new(mk(4)), &m, &spec);
+    let b = poisson_draw(&e, &mut rand::rngs::StdRng::seed_from_u64(21));
+    let f = Forward::new(mk(2));
+    let r = reconstruct(&f, &b, &Settings::default()).unwrap();
+    let iou = iou_half_max(&r.target, &m);
+    let (iou_t, iou_e) = (
+        iou_half_max(&r.time_averaged, &m),
+        iou_half_max(&r.early.0, &m),
+    );
+    println!(
+        "Gaussian spot: mu_s' {:.4}, IoU {iou:.3} (time-averaged {iou_t:.3}, early {iou_e:.3})",
+        r.mu_s_prime
+    );
+    assert!(
+        (r.mu_s_prime - MU_S).abs() < 0.02 * MU_S,
+        "mu_s' {}",
+        r.mu_s_prime
+    );
+    assert!(iou > iou_t && iou > iou_e, "IoU {iou} vs {iou_t}, {iou_e}");
 }

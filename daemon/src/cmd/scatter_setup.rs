@@ -4,8 +4,8 @@
 use allphotons_config::{Illumination, Irf as ConfigIrf, MaskOutsideFov, ScatterScene};
 use allphotons_recon::scatter::estimate::{Lm, RmsProp};
 use allphotons_recon::scatter::{
-    Grid, Irf, KernelKind, Lateral, MediumSolver, ModelKind, MuAMode, Outside, Settings, SlabScene,
-    TargetSolver, Weights,
+    Grid, Illumination as RecIllumination, Irf, KernelKind, Lateral, MediumSolver, ModelKind,
+    MuAMode, Outside, Settings, SlabScene, TargetSolver, Weights,
 };
 use clap::{Args, ValueEnum};
 use ndarray::Array3;
@@ -84,19 +84,32 @@ fn kernel_kind(k: KernelArg) -> KernelKind {
 pub fn slab_scene(
     scene: &ScatterScene,
     irf: Option<&[f64]>,
+    illumination_image: Option<&[f64]>,
     shape: (usize, usize, usize),
     flags: &ModelFlags,
 ) -> anyhow::Result<SlabScene> {
     if flags.tsub == 0 || flags.tsub > 64 {
         anyhow::bail!("--tsub must be between 1 and 64, got {}", flags.tsub);
     }
-    match &scene.illumination {
-        Illumination::Uniform => {}
-        other => anyhow::bail!(
-            "scene.toml [illumination] {other:?}: the reconstruction models a uniform plane wave only; \
-             set kind = \"uniform\" (non-uniform illumination needs the 3-D convolution model, not built yet)"
-        ),
-    }
+    let (ny, nx, nt) = shape;
+    let p = scene.sensor.pixel_pitch_mm;
+    let illumination = match &scene.illumination {
+        Illumination::Uniform => RecIllumination::Uniform,
+        Illumination::Gaussian {
+            sigma_mm,
+            center_mm,
+        } => RecIllumination::Gaussian {
+            sigma_mm: *sigma_mm,
+            center_mm: center_mm.unwrap_or([0.5 * nx as f64 * p, 0.5 * ny as f64 * p]),
+        },
+        Illumination::Image { file } => match illumination_image {
+            Some(img) => RecIllumination::Image(img.to_vec()),
+            None => {
+                anyhow::bail!("scene.toml names illumination.file = {file:?} but it was not loaded")
+            }
+        },
+        other => anyhow::bail!("scene.toml [illumination] {other:?} is not supported"),
+    };
     let s = &scene.sensor;
     let irf = match (&s.irf, irf) {
         (ConfigIrf::None, _) => Irf::None,
@@ -107,7 +120,6 @@ pub fn slab_scene(
         }
         (other, _) => anyhow::bail!("scene.toml sensor irf {other:?} is not supported"),
     };
-    let (ny, nx, nt) = shape;
     Ok(SlabScene {
         grid: Grid {
             ny,
@@ -133,21 +145,24 @@ pub fn slab_scene(
         },
         kernel: kernel_kind(flags.kernel),
         model: model_kind(flags.model),
+        illumination,
     })
 }
 
 /// The scene of a loaded measurement folder.
 pub fn measurement_scene(m: &Measurement, flags: &ModelFlags) -> anyhow::Result<SlabScene> {
-    if let Some(img) = &m.illumination_image {
-        anyhow::bail!(
-            "{}: illumination image of shape {:?} given, but the reconstruction models a uniform plane wave only; \
-             set [illumination] kind = \"uniform\"",
-            m.dir.join("scene.toml").display(),
-            img.dim()
-        );
-    }
     let irf = m.irf.as_ref().map(|a| a.to_vec());
-    slab_scene(&m.scene, irf.as_deref(), m.histogram.dim(), flags)
+    let img = m
+        .illumination_image
+        .as_ref()
+        .map(|a| a.iter().cloned().collect::<Vec<f64>>());
+    slab_scene(
+        &m.scene,
+        irf.as_deref(),
+        img.as_deref(),
+        m.histogram.dim(),
+        flags,
+    )
 }
 
 /// (y, x, t) array to the `[t][y][x]` layout of `recon`.

@@ -79,6 +79,10 @@ pub struct ScatterArgs {
     /// Gaussian IRF FWHM, ps (0 = none).
     #[arg(long, default_value_t = 150.0)]
     pub irf_fwhm_ps: f64,
+    /// Gaussian spot illumination of this standard deviation (mm), centred on the field of
+    /// view; uniform illumination when absent.
+    #[arg(long)]
+    pub spot_sigma_mm: Option<f64>,
     /// Random seed of the Poisson draw.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -145,7 +149,13 @@ pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
             d2_mm: a.d2_mm,
             mask_outside_fov: MaskOutsideFov::Opaque,
         },
-        illumination: Illumination::Uniform,
+        illumination: match a.spot_sigma_mm {
+            None => Illumination::Uniform,
+            Some(sigma_mm) => Illumination::Gaussian {
+                sigma_mm,
+                center_mm: None,
+            },
+        },
         truth: Some(Truth {
             mu_a_per_mm: Some(a.mu_a),
             mu_s_prime_per_mm: Some(a.mu_s_prime),
@@ -198,7 +208,7 @@ pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
         tsub: a.model.tsub.max(8),
         ..a.model.clone()
     };
-    let slab = slab_scene(&scene, None, (ny, nx, a.bins), &fine)?;
+    let slab = slab_scene(&scene, None, None, (ny, nx, a.bins), &fine)?;
     let forward = Forward::new(slab);
     let spec = SynthSpec {
         mu_a: a.mu_a,

@@ -17,6 +17,7 @@ pub mod model;
 pub mod transfer;
 
 pub use grid::{Grid, Irf, Lateral, Outside};
+pub use illum::Illumination;
 pub use model::{Forward, ModelKind, Pieces, SlabScene};
 pub use transfer::{Component, Need};
 pub mod baseline;
@@ -30,4 +31,5 @@ pub use pipeline::{
     StreamState, Streaming, TargetSolver,
 };
 pub use target::Weights;
+pub mod illum;
 pub mod synth;

@@ -27,6 +27,7 @@ use realfft::num_complex::Complex64;
 
 use super::fft2::Fft2;
 use super::grid::{Grid, Lateral, Outside};
+use super::illum::{self, IllumPieces, Illumination};
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::{KernelKind, Optics};
 use super::transfer::{Component, Need, SampledKernel, Spectrum, TimeFft};
@@ -70,6 +71,8 @@ pub struct SlabScene {
     pub kernel: KernelKind,
     /// Forward model.
     pub model: ModelKind,
+    /// Light on the entry face.
+    pub illumination: Illumination,
 }
 
 /// A forward model with its FFT plans.
@@ -129,8 +132,10 @@ pub struct Pieces {
     pub mu_s_prime: f64,
     /// Laterally uniform part per bin (full slab), with derivatives.
     pub base: Option<Vec<Grad3>>,
-    /// Transfer spectrum of L.
+    /// Transfer spectrum of L (plane-wave illumination).
     pub spectrum: Spectrum,
+    /// The exact operator for non-uniform illumination (then `spectrum` is empty).
+    pub illuminated: Option<Arc<IllumPieces>>,
 }
 
 impl Forward {
@@ -189,6 +194,35 @@ impl Forward {
     fn evaluate(&self, mu_a: f64, mu_s_prime: f64, need: Need) -> Pieces {
         let g = &self.scene.grid;
         let o = self.optics(mu_a, mu_s_prime);
+        if self.scene.illumination != Illumination::Uniform {
+            let full = self.scene.model == ModelKind::FullSlab;
+            let ip = illum::build(
+                g,
+                &self.time,
+                &self.fft2,
+                o,
+                self.scene.d1_mm,
+                self.scene.d2_mm,
+                &self.scene.illumination,
+                full,
+                need,
+            );
+            let (ly, lx) = g.lateral_size();
+            return Pieces {
+                mu_a,
+                mu_s_prime,
+                base: None,
+                spectrum: Spectrum {
+                    ly,
+                    lx,
+                    nt: g.nt,
+                    h: Vec::new(),
+                    d_musp: Vec::new(),
+                    d_mua: Vec::new(),
+                },
+                illuminated: Some(Arc::new(ip)),
+            };
+        }
         let nf = g.n_fine();
         let dt = g.fine_step();
         let t_end = g.fine_time(nf - 1) + dt;
@@ -201,6 +235,7 @@ impl Forward {
                 mu_s_prime,
                 base: None,
                 spectrum: self.thesis_spectrum(o, &abs_t, &lag_t, t_end, need),
+                illuminated: None,
             },
             ModelKind::FullSlab => {
                 let full = SlabGreen::new(o, d1 + d2, SourceDepth::Z0, t_end);
@@ -213,6 +248,7 @@ impl Forward {
                     mu_s_prime,
                     base: None,
                     spectrum,
+                    illuminated: None,
                 }
             }
         }
@@ -243,7 +279,7 @@ impl Forward {
     /// needs no lateral spectrum; in zero-padded mode it is the sum of the full response.
     pub fn pixel_sum_curve(&self, mu_a: f64, mu_s_prime: f64, t: &[f64]) -> Vec<f64> {
         let g = &self.scene.grid;
-        if g.lateral != Lateral::Periodic {
+        if g.lateral != Lateral::Periodic || self.scene.illumination != Illumination::Uniform {
             let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
             let u = self.response(&p, Component::Value, t);
             return u.chunks(g.pixels()).map(|c| c.iter().sum()).collect();
@@ -307,6 +343,10 @@ impl Forward {
     /// view (overwrites).
     pub fn apply_lateral(&self, p: &Pieces, which: Component, z: &[f64], out: &mut [f64]) {
         let g = &self.scene.grid;
+        if let Some(ip) = &p.illuminated {
+            ip.apply(&self.fft2, g, which, z, out);
+            return;
+        }
         let (ly, lx) = (p.spectrum.ly, p.spectrum.lx);
         let mut zh: Vec<Complex64> = z.iter().map(|&v| Complex64::new(v, 0.0)).collect();
         let mut tmp = Vec::new();
@@ -330,8 +370,20 @@ impl Forward {
 
     /// Adjoint of `T -> L[embed T]`: `sum_t crop(L_t^T b_t)` (the spectra are real and even, so
     /// L_t is self-adjoint on the domain).
+    ///
+    /// # Panics
+    /// For a derivative component under non-uniform illumination (only the value's adjoint is
+    /// needed by the solvers).
     pub fn adjoint_lateral(&self, p: &Pieces, which: Component, b: &[f64]) -> Vec<f64> {
         let g = &self.scene.grid;
+        if let Some(ip) = &p.illuminated {
+            assert_eq!(
+                which,
+                Component::Value,
+                "illuminated adjoint exists for the value only"
+            );
+            return ip.adjoint(&self.fft2, g, b);
+        }
         let (ly, lx) = (p.spectrum.ly, p.spectrum.lx);
         let npix = g.pixels();
         let mut acc = vec![Complex64::new(0.0, 0.0); ly * lx];
@@ -416,7 +468,7 @@ impl Forward {
     /// Diagonal of (s L)^T (s L) in the lateral Fourier domain, if L is a circular convolution
     /// on the field of view (periodic lateral mode); `None` otherwise.
     pub fn normal_symbol(&self, p: &Pieces) -> Option<Vec<f64>> {
-        if self.scene.grid.lateral != Lateral::Periodic {
+        if self.scene.grid.lateral != Lateral::Periodic || p.illuminated.is_some() {
             return None;
         }
         let s2 = self.mask_scale().powi(2);
@@ -433,6 +485,9 @@ impl Forward {
     /// Upper bound of the largest eigenvalue of (s L)^T (s L) (exact in periodic mode).
     pub fn normal_norm(&self, p: &Pieces) -> f64 {
         let s2 = self.mask_scale().powi(2);
+        if let Some(ip) = &p.illuminated {
+            return ip.norm_bound * s2;
+        }
         let n = p.spectrum.ly * p.spectrum.lx;
         (0..n)
             .map(|i| {
@@ -476,6 +531,7 @@ pub(crate) mod tests {
             outside: Outside::Opaque,
             kernel,
             model,
+            illumination: Illumination::Uniform,
         }
     }
 
@@ -494,8 +550,38 @@ pub(crate) mod tests {
                     v.push(small_scene(m, k, l));
                 }
             }
+            for l in [Lateral::Periodic, Lateral::ZeroPadded] {
+                let mut s = small_scene(m, KernelKind::Extrapolated, l);
+                s.illumination = Illumination::Gaussian {
+                    sigma_mm: 4.0,
+                    center_mm: [7.0, 8.0],
+                };
+                v.push(s);
+            }
         }
         v
+    }
+
+    /// An all-ones illumination image is the plane wave: the exact illuminated operator must
+    /// reproduce the plane-wave transfer (periodic mode, where both are exact).
+    #[test]
+    fn uniform_image_illumination_equals_the_plane_wave() {
+        for m in [ModelKind::Thesis, ModelKind::FullSlab] {
+            let plane = small_scene(m, KernelKind::Extrapolated, Lateral::Periodic);
+            let mut img = plane.clone();
+            img.illumination = Illumination::Image(vec![1.0; plane.grid.pixels()]);
+            let (fp, fi) = (Forward::new(plane), Forward::new(img));
+            let mut seed = 5;
+            let t: Vec<f64> = (0..fp.grid().pixels()).map(|_| lcg(&mut seed)).collect();
+            for which in [Component::Value, Component::DMuSp, Component::DMuA] {
+                let a = fp.response(&fp.pieces(0.01, 1.0), which, &t);
+                let b = fi.response(&fi.pieces(0.01, 1.0), which, &t);
+                let peak = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                for (x, y) in a.iter().zip(&b) {
+                    assert!((x - y).abs() < 1e-9 * peak, "{m:?} {which:?}: {x} vs {y}");
+                }
+            }
+        }
     }
 
     #[test]

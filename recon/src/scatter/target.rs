@@ -259,6 +259,10 @@ pub fn admm_weights(problem: &LinearProblem<'_>, weights: Weights) -> AdmmWeight
     }
 }
 
+/// Conjugate-gradient steps per ADMM v-update when the normal operator is not circulant
+/// (warm-started from the previous v, so a few suffice).
+const ADMM_CG_ITERATIONS: usize = 3;
+
 fn soft(x: f64, k: f64) -> f64 {
     x.signum() * (x.abs() - k).max(0.0)
 }
@@ -319,7 +323,7 @@ pub fn admm(
         let zu: Vec<f64> = st.z.iter().zip(&st.u).map(|(a, b)| a - b).collect();
         let gtzu = gt_apply(&zu);
         let rhs: Vec<f64> = ptb.iter().zip(&gtzu).map(|(a, b)| a + w.rho * b).collect();
-        st.v = problem.solve_normal(&rhs, &gtg, &st.v, 8);
+        st.v = problem.solve_normal(&rhs, &gtg, &st.v, ADMM_CG_ITERATIONS);
         let gv = g_apply(&st.v);
         for i in 0..3 * n {
             let x = gv[i] + st.u[i];

@@ -129,6 +129,11 @@ impl TimeFft {
         }
     }
 
+    /// Length of the time FFTs.
+    pub fn fft_len(&self) -> usize {
+        self.len
+    }
+
     fn spectrum_of(&self, x: &[f64], scratch: &mut Vec<f64>) -> Vec<Complex64> {
         scratch.clear();
         scratch.extend_from_slice(x);
@@ -350,7 +355,13 @@ impl Need {
 /// transform of a pixel box times the Gaussian, aliased onto the DFT grid), and for narrow ones
 /// the direct sum of pixel-integrated weights over the few lags they reach; both are exact to
 /// rounding and a test checks them against the brute-force sum over periodic images.
-fn axis_spectra(mode: Lateral, n: usize, l: usize, pitch: f64, q: &[Grad3]) -> Vec<(f64, f64)> {
+pub(crate) fn axis_spectra(
+    mode: Lateral,
+    n: usize,
+    l: usize,
+    pitch: f64,
+    q: &[Grad3],
+) -> Vec<(f64, f64)> {
     let kn = l / 2 + 1;
     let mut out = vec![(0.0, 0.0); q.len() * kn];
     for (j, qj) in q.iter().enumerate() {
