@@ -1,0 +1,1 @@
+//! Replay data (to come).
