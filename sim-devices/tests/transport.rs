@@ -67,3 +67,45 @@ fn mcml_slab_matches_van_de_hulst() {
         o.absorbed.value, o.absorbed.stderr, o.scattering_events
     );
 }
+
+#[test]
+fn white_run_reweighted_equals_direct_absorption_for_several_mu_a() {
+    use allphotons_sim_devices::replay::Replay;
+    // One white run of the MCML slab (mu_a = 0 walk) serves every mu_a.
+    let mut s = Settings::new(2_000_000, 11);
+    s.absorption = Absorption::White;
+    s.record_transmitted = true;
+    let white = run(&MCML_SLAB, None, Source::Pencil, &s).unwrap();
+    // Its own tallies carry exp(-mu_a L) at the slab's mu_a = 1/mm: the MCML reference holds.
+    within("white R_d", white.reflectance, MCML_R_D, 3.0);
+    within("white T_t", white.transmittance, MCML_T_T, 3.0);
+    let replay = Replay::from_run(&MCML_SLAB, None, Source::Pencil, &s, white.clone());
+    for mu_a in [0.3, 1.0, 3.0] {
+        let slab = Slab { mu_a, ..MCML_SLAB };
+        let direct = mcml(
+            Absorption::ImplicitCapture,
+            &slab,
+            1_000_000,
+            12 + mu_a as u64,
+        );
+        agree(
+            &format!("T_t at mu_a = {mu_a}: white vs direct"),
+            replay.transmittance(mu_a).unwrap(),
+            direct.transmittance,
+            3.0,
+        );
+    }
+    let direct = mcml(Absorption::ImplicitCapture, &MCML_SLAB, 1_000_000, 99);
+    agree(
+        "R_d white vs direct",
+        white.reflectance,
+        direct.reflectance,
+        3.0,
+    );
+    agree(
+        "absorbed white vs direct",
+        white.absorbed,
+        direct.absorbed,
+        3.0,
+    );
+}
