@@ -25,6 +25,9 @@ enum Command {
     /// Synthesise a measurement folder from a forward model with Poisson noise.
     #[command(subcommand)]
     Synth(cmd::synth::SynthCommand),
+    /// Run simulations (Monte Carlo photon transport).
+    #[command(subcommand)]
+    Simulate(cmd::simulate::SimulateCommand),
     /// Time the reconstruction and print figures.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -36,6 +39,7 @@ fn main() -> std::process::ExitCode {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Recon(a) => cmd::recon::run(a),
         Command::Synth(c) => cmd::synth::run(c),
+        Command::Simulate(c) => cmd::simulate::run(c),
         Command::Bench(c) => cmd::bench::run(c),
     };
     match result {

@@ -4,4 +4,5 @@ pub mod bench;
 pub mod demo;
 pub mod recon;
 pub mod scatter_setup;
+pub mod simulate;
 pub mod synth;
