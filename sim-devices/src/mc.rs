@@ -33,7 +33,7 @@
 //! (physics.md C, "similarity principle").
 //!
 //! Determinism and parallelism: photons are split into chunks of [`CHUNK_PHOTONS`]; chunk `k`
-//! draws from its own PCG-64 stream (stream number `k`, state from the seed), chunks are
+//! draws from its own PCG-64 MCG generator whose 128-bit state mixes the seed and `k` (SplitMix64), chunks are
 //! handed to worker threads in any order and their tallies summed in chunk order. The result
 //! is therefore the same, bit for bit, for any number of threads.
 
@@ -41,6 +41,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use rand_core_shim::next_u64;
+use rand_distr::Distribution;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -567,6 +568,7 @@ struct Walker<'a> {
     mu_a: f64,
     mu_s: f64,
     mu_t: f64,
+    inv_mu_t: f64,
     albedo: f64,
     g: f64,
     n: f64,
@@ -589,9 +591,12 @@ fn splitmix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The generator of one chunk: PCG-64 MCG (O'Neill 2014), 128-bit state.
+type Rng = rand_pcg::Pcg64Mcg;
+
 /// A uniform double in [0, 1) from the top 53 bits.
 #[inline(always)]
-fn uniform(rng: &mut rand_pcg::Pcg64) -> f64 {
+fn uniform(rng: &mut Rng) -> f64 {
     (next_u64(rng) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
@@ -606,6 +611,7 @@ impl<'a> Walker<'a> {
             mu_a: slab.mu_a,
             mu_s: slab.mu_s,
             mu_t,
+            inv_mu_t: if mu_t > 0.0 { 1.0 / mu_t } else { f64::MAX },
             albedo: if mu_t > 0.0 { slab.mu_s / mu_t } else { 1.0 },
             g: slab.g,
             n: slab.n,
@@ -621,7 +627,7 @@ impl<'a> Walker<'a> {
         }
     }
 
-    fn launch(&self, rng: &mut rand_pcg::Pcg64) -> (f64, f64) {
+    fn launch(&self, rng: &mut Rng) -> (f64, f64) {
         match self.source {
             Source::Pencil => (0.0, 0.0),
             Source::Gaussian { sigma_mm } => {
@@ -643,7 +649,9 @@ impl<'a> Walker<'a> {
     fn chunk(&self, k: u64, photons: u64) -> Tally {
         let state = ((splitmix(self.seed) as u128) << 64)
             | splitmix(self.seed ^ 0x5DEE_CE66_D1CE_4E5B) as u128;
-        let mut rng = rand_pcg::Pcg64::new(state, k as u128);
+        let mut rng = rand_pcg::Pcg64Mcg::new(
+            state ^ ((splitmix(k) as u128) << 64 | splitmix(!k) as u128) | 1,
+        );
         let mut tally = Tally::default();
         for _ in 0..photons {
             let per = self.photon(&mut rng, &mut tally);
@@ -653,7 +661,7 @@ impl<'a> Walker<'a> {
     }
 
     /// Follows one photon; returns its [R, T, mask, absorbed, truncated] contributions.
-    fn photon(&self, rng: &mut rand_pcg::Pcg64, tally: &mut Tally) -> [f64; 5] {
+    fn photon(&self, rng: &mut Rng, tally: &mut Tally) -> [f64; 5] {
         let w0 = 1.0 - self.specular;
         let (mut x, mut y) = self.launch(rng);
         let mut z = 0.0f64;
@@ -672,9 +680,23 @@ impl<'a> Walker<'a> {
         };
         'photon: loop {
             // Optical depth to the next interaction.
-            let mut tau = -(1.0 - uniform(rng)).ln();
+            let mut tau: f64 = rand_distr::Exp1.sample(rng);
             loop {
-                let s = tau / self.mu_t;
+                let s = tau * self.inv_mu_t;
+                // Fast path: the flight ends strictly inside and does not reach the mask plane
+                // (no divisions; NaN mask depth compares false).
+                let zn = z + s * uz;
+                if zn > 0.0
+                    && zn < self.thickness
+                    && !((z < mask_z) != (zn < mask_z) || zn == mask_z)
+                    && path + s <= self.max_path
+                {
+                    x += s * ux;
+                    y += s * uy;
+                    z = zn;
+                    path += s;
+                    break;
+                }
                 let d_face = if uz > 0.0 {
                     (self.thickness - z) / uz
                 } else if uz < 0.0 {
@@ -763,31 +785,30 @@ impl<'a> Walker<'a> {
             if self.mu_s == 0.0 {
                 continue;
             }
-            // Azimuth by rejection on the unit disc: no trigonometric calls.
-            let (cos_p, sin_p) = loop {
-                let a = 2.0 * uniform(rng) - 1.0;
-                let b = 2.0 * uniform(rng) - 1.0;
-                let r2 = a * a + b * b;
-                if r2 <= 1.0 && r2 > 1e-300 {
-                    break ((a * a - b * b) / r2, 2.0 * a * b / r2);
-                }
-            };
-            let xi = uniform(rng);
             let g = self.g;
-            let cos_t = if g == 0.0 {
-                2.0 * xi - 1.0
-            } else {
-                // Henyey-Greenstein inverse CDF (MCML eq. 3.28).
-                let f = (1.0 - g * g) / (1.0 - g + 2.0 * g * xi);
-                ((1.0 + g * g - f * f) / (2.0 * g)).clamp(-1.0, 1.0)
-            };
+            if g == 0.0 {
+                // Isotropic: a uniform direction by Marsaglia's disc method (Ann. Math. Stat.
+                // 43, 645, 1972); it does not depend on the old direction.
+                let (a, b, r2) = disc(rng);
+                let f = 2.0 * (1.0 - r2).sqrt();
+                ux = a * f;
+                uy = b * f;
+                uz = 1.0 - 2.0 * r2;
+                continue;
+            }
+            // Azimuth from a point in the unit disc: no trigonometric calls.
+            let (a, b, r2) = disc(rng);
+            let (cos_p, sin_p) = ((a * a - b * b) / r2, 2.0 * a * b / r2);
+            // Henyey-Greenstein inverse CDF (MCML eq. 3.28).
+            let xi = uniform(rng);
+            let f = (1.0 - g * g) / (1.0 - g + 2.0 * g * xi);
+            let cos_t = ((1.0 + g * g - f * f) / (2.0 * g)).clamp(-1.0, 1.0);
             let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
-            if g == 0.0 || uz.abs() > 0.99999 {
-                // Isotropic: the new direction does not depend on the old one; near the pole
-                // MCML eq. 3.31 takes the same form.
+            if uz.abs() > 0.99999 {
+                // Near the pole (MCML eq. 3.31).
                 ux = sin_t * cos_p;
                 uy = sin_t * sin_p;
-                uz = if g == 0.0 { cos_t } else { cos_t * uz.signum() };
+                uz = cos_t * uz.signum();
             } else {
                 // MCML eq. 3.30.
                 let tmp = (1.0 - uz * uz).sqrt();
@@ -805,12 +826,27 @@ impl<'a> Walker<'a> {
     }
 }
 
+/// A uniform point (a, b) in the unit disc (r2 = a^2 + b^2 in (0, 1)) by rejection from the
+/// square, both coordinates from one 64-bit draw (32 bits each).
+#[inline(always)]
+fn disc(rng: &mut Rng) -> (f64, f64, f64) {
+    loop {
+        let u = next_u64(rng);
+        let a = (u >> 32) as f64 * (2.0 / 4_294_967_296.0) - 1.0;
+        let b = (u & 0xFFFF_FFFF) as f64 * (2.0 / 4_294_967_296.0) - 1.0;
+        let r2 = a * a + b * b;
+        if r2 < 1.0 && r2 > 0.0 {
+            return (a, b, r2);
+        }
+    }
+}
+
 /// `next_u64` without importing the rand traits into every caller.
 mod rand_core_shim {
     use rand::RngCore;
 
     #[inline(always)]
-    pub fn next_u64(rng: &mut rand_pcg::Pcg64) -> u64 {
+    pub fn next_u64(rng: &mut super::Rng) -> u64 {
         rng.next_u64()
     }
 }
