@@ -23,6 +23,25 @@ use crate::io::folder;
 pub enum BenchCommand {
     /// Through-scattering reconstruction.
     Recon(BenchReconArgs),
+    /// Monte Carlo photon transport: scattering events/s per core and photons/s.
+    Mc(BenchMcArgs),
+}
+
+/// Arguments of `bench mc`.
+#[derive(Debug, Args)]
+pub struct BenchMcArgs {
+    /// Photons for the 2 x 8 mm slab on all cores (a quarter of them on one core).
+    #[arg(long, default_value_t = 2_000_000)]
+    pub photons: u64,
+    /// Photons for the thesis geometry (30 mm, mu_s = 20/mm, g = 0.9) on all cores.
+    #[arg(long, default_value_t = 20_000)]
+    pub thesis_photons: u64,
+    /// Worker threads for the all-core runs (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `bench recon`.
@@ -216,5 +235,112 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Recon(a) => bench_recon(a),
+        BenchCommand::Mc(a) => bench_mc(a),
     }
+}
+
+/// Reported, not rerun: MCX-CL on the PoCL CPU device of the 2-core development machine pushed
+/// 4e7 photons through the 2 x 8 mm slab (mu_s' = 1/mm isotropic, n = 1.4, plane wave) in
+/// about 270 s (issue 4, physics.md C).
+const MCXCL_PHOTONS_PER_S: f64 = 4e7 / 270.0;
+
+fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
+    use allphotons_sim_devices::mc::{run, Absorption, Settings, Slab, Source};
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let time = |slab: &Slab, source: Source, photons: u64, threads: usize, similarity: bool| {
+        let mut s = Settings::new(photons, 1);
+        s.threads = threads;
+        s.absorption = Absorption::White;
+        s.similarity = similarity;
+        let t = Instant::now();
+        let o = run(slab, None, source, &s)?;
+        let wall = t.elapsed().as_secs_f64();
+        let used = if threads == 0 {
+            cores
+        } else {
+            threads.min(cores)
+        };
+        anyhow::Ok(json!({
+            "photons": photons,
+            "threads": used,
+            "wall_s": wall,
+            "photons_per_s": photons as f64 / wall,
+            "scattering_events_per_s": o.scattering_events as f64 / wall,
+            "scattering_events_per_s_per_core": o.scattering_events as f64 / wall / used as f64,
+            "events_per_photon": o.scattering_events as f64 / photons as f64,
+            "transmittance": o.transmittance.value,
+        }))
+    };
+    // The 2 x 8 mm slab of the issue: 16 mm, mu_s' = 1/mm isotropic, n = 1.4, plane wave.
+    let small = Slab {
+        thickness_mm: 16.0,
+        mu_a: 0.0,
+        mu_s: 1.0,
+        g: 0.0,
+        n: 1.4,
+        n_outside: 1.0,
+    };
+    let plane = Source::Uniform {
+        half_width_mm: 40.0,
+    };
+    // The thesis simulation case (physics.md F): 30 mm, mu_s = 20/mm, g = 0.9, mu_a = 0.01/mm, n = 1.
+    let thesis = Slab {
+        thickness_mm: 30.0,
+        mu_a: 0.01,
+        mu_s: 20.0,
+        g: 0.9,
+        n: 1.0,
+        n_outside: 1.0,
+    };
+    let quarter = (a.photons / 4).max(1);
+    let report = json!({
+        "cores": cores,
+        "slab_2x8mm": {
+            "one_core": time(&small, plane, quarter, 1, false)?,
+            "all_cores": time(&small, plane, a.photons, a.threads, false)?,
+            "mcx_cl_reported_photons_per_s": MCXCL_PHOTONS_PER_S,
+        },
+        "thesis_30mm_g0.9": {
+            "one_core": time(&thesis, plane, (a.thesis_photons / 4).max(1), 1, false)?,
+            "all_cores": time(&thesis, plane, a.thesis_photons, a.threads, false)?,
+            "similarity_all_cores": time(&thesis, plane, a.thesis_photons * 10, a.threads, true)?,
+        },
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let line = |name: &str, v: &serde_json::Value| {
+        println!(
+            "{name:<44} {:>9.3e} photons/s  {:>9.3e} events/s/core  {:>7.1} events/photon  ({} threads, {:.2} s)",
+            v["photons_per_s"].as_f64().unwrap_or(0.0),
+            v["scattering_events_per_s_per_core"].as_f64().unwrap_or(0.0),
+            v["events_per_photon"].as_f64().unwrap_or(0.0),
+            v["threads"],
+            v["wall_s"].as_f64().unwrap_or(0.0),
+        )
+    };
+    let s = &report["slab_2x8mm"];
+    line(
+        "2 x 8 mm slab, mu_s' = 1/mm, n = 1.4: 1 core",
+        &s["one_core"],
+    );
+    line("2 x 8 mm slab: all cores", &s["all_cores"]);
+    println!(
+        "{:<44} {:>9.3e} photons/s  (reported in issue 4, not rerun; ratio {:.1}x)",
+        "MCX-CL on PoCL, same slab, 2 cores",
+        MCXCL_PHOTONS_PER_S,
+        s["all_cores"]["photons_per_s"].as_f64().unwrap_or(0.0) / MCXCL_PHOTONS_PER_S
+    );
+    let t = &report["thesis_30mm_g0.9"];
+    line(
+        "thesis 30 mm, mu_s = 20/mm, g = 0.9: 1 core",
+        &t["one_core"],
+    );
+    line("thesis: all cores", &t["all_cores"]);
+    line(
+        "thesis, similarity (mu_s = 2/mm, g = 0)",
+        &t["similarity_all_cores"],
+    );
+    Ok(())
 }
