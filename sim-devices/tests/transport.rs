@@ -192,7 +192,7 @@ fn thick_slab_time_resolved_transmittance_follows_extrapolated_diffusion() {
     let centres: Vec<f64> = (0..bins).map(|b| (b as f64 + 0.5) * width).collect();
     // Peak: kernel on a 1 ps grid; MC from a parabola through ln(counts) of the 5 bins around
     // the largest one.
-    let t_kernel = (1..(bins as usize * width as usize))
+    let t_kernel = (1..(bins * width as usize))
         .map(|t| t as f64)
         .max_by(|a, b| green.exit_flux(*a).v.total_cmp(&green.exit_flux(*b).v))
         .unwrap();

@@ -27,6 +27,45 @@ use crate::io::folder;
 pub enum SimulateCommand {
     /// Monte Carlo photon transport through a slab, optionally with a mask sheet inside.
     Mc(McArgs),
+    /// Draw a measurement folder from replay data (any mu_a, photon budget, IRF, bins).
+    Replay(ReplayArgs),
+}
+
+/// Arguments of `simulate replay`.
+#[derive(Debug, Clone, Args)]
+pub struct ReplayArgs {
+    /// The replay data (photons.replay written by `simulate mc --out`).
+    pub file: PathBuf,
+    /// Output measurement folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Absorption coefficient, 1/mm (default: the run's; any value after a white run).
+    #[arg(long)]
+    pub mu_a: Option<f64>,
+    /// Pixels per side (default: the mask's, else 32).
+    #[arg(long)]
+    pub pixels: Option<usize>,
+    /// Pixel pitch, mm (default: the mask's, else 1.5).
+    #[arg(long)]
+    pub pitch_mm: Option<f64>,
+    /// Time bins.
+    #[arg(long, default_value_t = 64)]
+    pub bins: usize,
+    /// Bin width, ps.
+    #[arg(long, default_value_t = 50.0)]
+    pub bin_ps: f64,
+    /// Leading edge of bin 0, ps.
+    #[arg(long, default_value_t = 0.0)]
+    pub t0_ps: f64,
+    /// Gaussian IRF FWHM, ps (0 = none).
+    #[arg(long, default_value_t = 150.0)]
+    pub irf_fwhm_ps: f64,
+    /// Expected counts in the whole histogram, Poisson (0 = noise-free expectation).
+    #[arg(long, default_value_t = 1e7)]
+    pub counts: f64,
+    /// Seed of the Poisson draw.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 /// The light source on the entry face.
@@ -300,7 +339,7 @@ fn est(e: Estimate) -> serde_json::Value {
 }
 
 /// Writes photons.replay and the measurement folder.
-fn write_out(dir: &Path, a: &McArgs, p: &Prepared, replay: &Replay) -> anyhow::Result<()> {
+fn write_out(dir: &Path, a: &McArgs, replay: &Replay) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let replay_path = dir.join("photons.replay");
     let file = std::fs::File::create(&replay_path)
@@ -320,36 +359,44 @@ fn write_out(dir: &Path, a: &McArgs, p: &Prepared, replay: &Replay) -> anyhow::R
         counts: (a.counts > 0.0).then_some(a.counts),
         seed: a.seed,
     };
-    let cube = replay.histogram(&spec)?;
-    let (d1, d2) = match &p.mask {
-        Some(m) => (m.depth_mm, a.slab_mm - m.depth_mm),
-        None => (0.5 * a.slab_mm, 0.5 * a.slab_mm),
+    write_folder(dir, replay, &spec)
+}
+
+/// Draws a histogram from `replay` and writes histogram.npy, scene.toml (and mask.npy).
+fn write_folder(dir: &Path, replay: &Replay, spec: &HistogramSpec) -> anyhow::Result<()> {
+    let cube = replay.histogram(spec)?;
+    let h = &replay.header;
+    let slab_mm = h.slab.thickness_mm;
+    let (d1, d2) = match &h.mask {
+        Some(m) => (m.depth_mm, slab_mm - m.depth_mm),
+        None => (0.5 * slab_mm, 0.5 * slab_mm),
     };
+    let outside_clear = h.mask.as_ref().is_some_and(|m| m.outside == Outside::Clear);
     let scene = ScatterScene {
         sensor: Sensor {
-            pixel_pitch_mm: a.pitch_mm,
-            bin_width_ps: a.bin_ps,
-            t0_ps: a.t0_ps,
-            irf: if a.irf_fwhm_ps > 0.0 {
+            pixel_pitch_mm: spec.pitch_mm,
+            bin_width_ps: spec.bin_width_ps,
+            t0_ps: spec.t0_ps,
+            irf: if spec.irf_fwhm_ps > 0.0 {
                 Irf::Gaussian {
-                    fwhm_ps: a.irf_fwhm_ps,
+                    fwhm_ps: spec.irf_fwhm_ps,
                 }
             } else {
                 Irf::None
             },
         },
         medium: Medium {
-            n: a.n,
-            n_outside: a.n_outside,
+            n: h.slab.n,
+            n_outside: h.slab.n_outside,
             d1_mm: d1,
             d2_mm: d2,
-            mask_outside_fov: if a.mask_outside_clear {
+            mask_outside_fov: if outside_clear {
                 MaskOutsideFov::Clear
             } else {
                 MaskOutsideFov::Opaque
             },
         },
-        illumination: match p.source {
+        illumination: match h.source {
             Source::Gaussian { sigma_mm } => Illumination::Gaussian {
                 sigma_mm,
                 center_mm: None,
@@ -362,13 +409,13 @@ fn write_out(dir: &Path, a: &McArgs, p: &Prepared, replay: &Replay) -> anyhow::R
             _ => Illumination::Uniform,
         },
         truth: Some(Truth {
-            mu_a_per_mm: Some(a.mu_a),
-            mu_s_prime_per_mm: Some(p.slab.mu_s_prime()),
-            mask: p.mask.as_ref().map(|_| PathBuf::from("mask.npy")),
+            mu_a_per_mm: Some(spec.mu_a),
+            mu_s_prime_per_mm: Some(h.slab.mu_s_prime()),
+            mask: h.mask.as_ref().map(|_| PathBuf::from("mask.npy")),
         }),
     };
     allphotons_config::parse_scatter_scene(&scene.to_toml_string(), Path::new("simulated scene"))?;
-    let mask_arr = p
+    let mask_arr = h
         .mask
         .as_ref()
         .map(|m| Array2::from_shape_vec((m.rows, m.cols), m.transmission.clone()))
@@ -409,7 +456,7 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
                     &p.settings,
                     outcome.clone(),
                 );
-                write_out(dir, &a, &p, &replay)?;
+                write_out(dir, &a, &replay)?;
                 std::fs::write(
                     dir.join("mc.json"),
                     serde_json::to_string_pretty(&summary)? + "\n",
@@ -442,6 +489,48 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
                     );
                 }
             }
+            Ok(())
+        }
+        SimulateCommand::Replay(r) => {
+            let file = std::fs::File::open(&r.file)
+                .with_context(|| format!("opening {}", r.file.display()))?;
+            let replay = Replay::read_from(std::io::BufReader::new(file))
+                .with_context(|| format!("reading {}", r.file.display()))?;
+            let h = &replay.header;
+            let (pixels, pitch) = match &h.mask {
+                Some(m) => (r.pixels.unwrap_or(m.rows), r.pitch_mm.unwrap_or(m.pitch_mm)),
+                None => (r.pixels.unwrap_or(32), r.pitch_mm.unwrap_or(1.5)),
+            };
+            if let Some(m) = &h.mask {
+                if (pixels, pixels) != (m.rows, m.cols) || pitch != m.pitch_mm {
+                    anyhow::bail!(
+                        "--pixels {pixels} --pitch-mm {pitch} differ from the run's mask grid ({} x {} of {} mm), \
+                         which mask.npy and scene.toml must match; leave them out",
+                        m.rows, m.cols, m.pitch_mm
+                    );
+                }
+            }
+            let spec = HistogramSpec {
+                rows: pixels,
+                cols: pixels,
+                pitch_mm: pitch,
+                bins: r.bins,
+                bin_width_ps: r.bin_ps,
+                t0_ps: r.t0_ps,
+                mu_a: r.mu_a.unwrap_or(h.slab.mu_a),
+                irf_fwhm_ps: r.irf_fwhm_ps,
+                counts: (r.counts > 0.0).then_some(r.counts),
+                seed: r.seed,
+            };
+            write_folder(&r.out, &replay, &spec)
+                .with_context(|| format!("drawing from {}", r.file.display()))?;
+            println!(
+                "wrote {} from {} detected of {} launched photons (mu_a = {} /mm)",
+                r.out.display(),
+                replay.detected.len(),
+                h.photons,
+                spec.mu_a
+            );
             Ok(())
         }
     }
