@@ -1,0 +1,450 @@
+//! A simulated SPAD camera (PF32-like), laser and AOTF, drawing photons from replay data.
+//!
+//! These are plain structs for now: the `drivers` crate is defining the camera, laser and stage
+//! traits, and these models will implement them once they exist (nothing here does I/O).
+//!
+//! Camera model, per pixel and frame (time-correlated single-photon counting):
+//! - the frame integrates `pulses_per_frame` laser pulses; a pixel records at most one photon per
+//!   frame (it is then dead until read-out), so the recorded fraction saturates as
+//!   `1 - exp(-lambda)` with `lambda` the mean number of detections per frame (pile-up);
+//! - within a pulse the recorded photon is the earliest of all detections in it (classic
+//!   TCSPC pile-up: O'Connor and Phillips, "Time-correlated single photon counting", 1984);
+//! - signal detections per pulse are Poisson with mean `power x AOTF transmission x
+//!   detected_per_pulse_per_mw x` the pixel's share from the replay cube; dark counts are
+//!   Poisson at `dark_count_rate_hz`, uniform in time;
+//! - the recorded time gets Gaussian jitter (IRF) and is digitised in reverse start-stop as in
+//!   the PF32: the TDC starts on the photon and stops on the next laser pulse, so
+//!   `code = bins - 1 - floor(t / bin_width)`;
+//! - photon-counting mode returns detections per pixel per frame with a non-paralysable dead
+//!   time, rate `r / (1 + r tau)`;
+//! - every frame carries a counter that increases by one per frame read out, so a consumer sees
+//!   a gap where frames were dropped ([`SimSpad::drop_frames`] simulates that).
+
+use ndarray::Array3;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal, Poisson};
+use thiserror::Error;
+
+/// TDC code of a pixel that recorded nothing in a frame.
+pub const NO_PHOTON: u16 = u16::MAX;
+
+/// Problems with a camera configuration or its photon source.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[non_exhaustive]
+pub enum SpadError {
+    /// A number is out of range.
+    #[error("{name}: {expected}, got {value}")]
+    BadParameter {
+        /// Which parameter.
+        name: &'static str,
+        /// The value.
+        value: f64,
+        /// What is allowed.
+        expected: &'static str,
+    },
+}
+
+/// The simulated laser (will implement the drivers' laser trait).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Laser {
+    /// Emission on.
+    pub emission: bool,
+    /// Average power, mW.
+    pub power_mw: f64,
+}
+
+/// The simulated AOTF: a Gaussian pass band (will implement the drivers' trait).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Aotf {
+    /// Centre wavelength, nm.
+    pub wavelength_nm: f64,
+    /// Peak transmission in [0, 1].
+    pub peak: f64,
+    /// Full width at half maximum of the pass band, nm.
+    pub fwhm_nm: f64,
+}
+
+impl Aotf {
+    /// Transmission at `wavelength_nm`.
+    pub fn transmission(&self, wavelength_nm: f64) -> f64 {
+        let s = self.fwhm_nm / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
+        self.peak * (-0.5 * ((wavelength_nm - self.wavelength_nm) / s).powi(2)).exp()
+    }
+}
+
+/// How the camera reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Mode {
+    /// One TDC code per pixel per frame.
+    Tcspc,
+    /// Detections per pixel per frame (intensity image).
+    PhotonCounting,
+}
+
+/// Camera parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpadConfig {
+    /// TDC bin width, ps (PF32: about 55 ps).
+    pub bin_width_ps: f64,
+    /// TDC codes per period (PF32: 10 bits, 1024).
+    pub bins: usize,
+    /// Laser pulses integrated per frame.
+    pub pulses_per_frame: u64,
+    /// Laser repetition rate, Hz.
+    pub rep_rate_hz: f64,
+    /// Dark count rate per pixel, Hz.
+    pub dark_count_rate_hz: f64,
+    /// Timing jitter FWHM, ps (Gaussian).
+    pub jitter_fwhm_ps: f64,
+    /// Dead time after a detection in photon-counting mode, ns.
+    pub dead_time_ns: f64,
+    /// Detected signal photons per pulse per mW at full AOTF transmission, per unit of the
+    /// replay cube (launch photons per pulse per mW times collection and detection efficiency).
+    pub detected_per_pulse_per_mw: f64,
+    /// Laser wavelength, nm.
+    pub wavelength_nm: f64,
+}
+
+/// One frame read out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Increases by one per frame read out; gaps mean dropped frames.
+    pub counter: u64,
+    /// How `data` is to be read.
+    pub mode: Mode,
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// Row-major: TDC codes ([`NO_PHOTON`] = none) or counts.
+    pub data: Vec<u16>,
+}
+
+/// The simulated camera.
+#[derive(Debug, Clone)]
+pub struct SimSpad {
+    config: SpadConfig,
+    rows: usize,
+    cols: usize,
+    /// Per pixel: signal share per pulse at 1 mW and full transmission.
+    share: Vec<f64>,
+    /// Per pixel: cumulative distribution over the cube's time bins.
+    cdf: Vec<Vec<f64>>,
+    cube_bin_ps: f64,
+    counter: u64,
+    rng: rand_pcg::Pcg64Mcg,
+}
+
+impl SimSpad {
+    /// A camera seeing `cube` (rows, cols, bins of `cube_bin_ps`, expected detections per
+    /// launched photon, e.g. [`crate::replay::Replay::histogram`] without noise or IRF).
+    pub fn new(
+        config: SpadConfig,
+        cube: &Array3<f64>,
+        cube_bin_ps: f64,
+        seed: u64,
+    ) -> Result<Self, SpadError> {
+        let bad = |name, value: f64, expected| {
+            Err(SpadError::BadParameter {
+                name,
+                value,
+                expected,
+            })
+        };
+        if !(config.bin_width_ps > 0.0 && config.bin_width_ps.is_finite()) {
+            return bad("bin_width_ps", config.bin_width_ps, "must be > 0 ps");
+        }
+        if config.bins == 0 || config.bins >= NO_PHOTON as usize {
+            return bad("bins", config.bins as f64, "must be in 1..65535");
+        }
+        if config.pulses_per_frame == 0 {
+            return bad("pulses_per_frame", 0.0, "must be > 0");
+        }
+        if !(config.rep_rate_hz > 0.0 && config.rep_rate_hz.is_finite()) {
+            return bad("rep_rate_hz", config.rep_rate_hz, "must be > 0 Hz");
+        }
+        for (name, v) in [
+            ("dark_count_rate_hz", config.dark_count_rate_hz),
+            ("jitter_fwhm_ps", config.jitter_fwhm_ps),
+            ("dead_time_ns", config.dead_time_ns),
+            (
+                "detected_per_pulse_per_mw",
+                config.detected_per_pulse_per_mw,
+            ),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(name, v, "must be >= 0 and finite");
+            }
+        }
+        if !(cube_bin_ps > 0.0 && cube_bin_ps.is_finite()) {
+            return bad("cube_bin_ps", cube_bin_ps, "must be > 0 ps");
+        }
+        let (rows, cols, bins) = cube.dim();
+        let mut share = Vec::with_capacity(rows * cols);
+        let mut cdf = Vec::with_capacity(rows * cols);
+        for r in 0..rows {
+            for c in 0..cols {
+                let mut acc = 0.0;
+                let mut v = Vec::with_capacity(bins);
+                for b in 0..bins {
+                    acc += cube[[r, c, b]].max(0.0);
+                    v.push(acc);
+                }
+                share.push(acc);
+                cdf.push(v);
+            }
+        }
+        Ok(SimSpad {
+            config,
+            rows,
+            cols,
+            share,
+            cdf,
+            cube_bin_ps,
+            counter: 0,
+            rng: rand_pcg::Pcg64Mcg::seed_from_u64(seed),
+        })
+    }
+
+    /// Mean signal detections per pulse in pixel `i` under `laser` and `aotf`.
+    pub fn signal_per_pulse(&self, i: usize, laser: &Laser, aotf: &Aotf) -> f64 {
+        if !laser.emission {
+            return 0.0;
+        }
+        laser.power_mw
+            * aotf.transmission(self.config.wavelength_nm)
+            * self.config.detected_per_pulse_per_mw
+            * self.share[i]
+    }
+
+    /// Mean dark counts per pulse period.
+    pub fn dark_per_pulse(&self) -> f64 {
+        self.config.dark_count_rate_hz / self.config.rep_rate_hz
+    }
+
+    /// Expected fraction of frames in which pixel `i` records a photon (TCSPC mode).
+    pub fn expected_fill(&self, i: usize, laser: &Laser, aotf: &Aotf) -> f64 {
+        let lambda = self.config.pulses_per_frame as f64
+            * (self.signal_per_pulse(i, laser, aotf) + self.dark_per_pulse());
+        1.0 - (-lambda).exp()
+    }
+
+    /// Skips `n` frame counter values, as a camera does when frames are lost on the link.
+    pub fn drop_frames(&mut self, n: u64) {
+        self.counter += n;
+    }
+
+    /// Reads out the next frame.
+    pub fn frame(&mut self, mode: Mode, laser: &Laser, aotf: &Aotf) -> Frame {
+        let n = self.rows * self.cols;
+        let period_ps = 1e12 / self.config.rep_rate_hz;
+        let dark = self.dark_per_pulse();
+        let sigma = self.config.jitter_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
+        let jitter = Normal::new(0.0, sigma.max(0.0)).ok();
+        let pulses = self.config.pulses_per_frame as f64;
+        let mut data = vec![if mode == Mode::Tcspc { NO_PHOTON } else { 0 }; n];
+        for (i, out) in data.iter_mut().enumerate() {
+            let mu = self.signal_per_pulse(i, laser, aotf);
+            let per_pulse = mu + dark;
+            if per_pulse <= 0.0 {
+                continue;
+            }
+            match mode {
+                Mode::PhotonCounting => {
+                    let r = per_pulse * self.config.rep_rate_hz;
+                    let tau = self.config.dead_time_ns * 1e-9;
+                    let mean = pulses / self.config.rep_rate_hz * r / (1.0 + r * tau);
+                    let k = Poisson::new(mean).map_or(0.0, |d| d.sample(&mut self.rng));
+                    *out = k.min(u16::MAX as f64) as u16;
+                }
+                Mode::Tcspc => {
+                    // Does any pulse of the frame carry a detection?
+                    let p_pulse = 1.0 - (-per_pulse).exp();
+                    if self.rng.gen::<f64>() >= 1.0 - (1.0 - p_pulse).powf(pulses) {
+                        continue;
+                    }
+                    // Detections in that pulse: Poisson conditioned on >= 1 (by rejection).
+                    let poisson = Poisson::new(per_pulse).ok();
+                    let k = loop {
+                        let k = poisson.map_or(1.0, |d| d.sample(&mut self.rng));
+                        if k >= 1.0 {
+                            break k as u64;
+                        }
+                    };
+                    let mut t_min = f64::INFINITY;
+                    for _ in 0..k {
+                        let t = if self.rng.gen::<f64>() * per_pulse < mu {
+                            self.signal_time(i)
+                        } else {
+                            self.rng.gen::<f64>() * period_ps
+                        };
+                        t_min = t_min.min(t);
+                    }
+                    let t = t_min + jitter.map_or(0.0, |j| j.sample(&mut self.rng));
+                    let b = (t.rem_euclid(period_ps) / self.config.bin_width_ps).floor() as usize;
+                    if b < self.config.bins {
+                        // Reverse start-stop (PF32): the TDC runs from the photon to the next pulse.
+                        *out = (self.config.bins - 1 - b) as u16;
+                    }
+                }
+            }
+        }
+        let frame = Frame {
+            counter: self.counter,
+            mode,
+            rows: self.rows,
+            cols: self.cols,
+            data,
+        };
+        self.counter += 1;
+        frame
+    }
+
+    fn signal_time(&mut self, i: usize) -> f64 {
+        let cdf = &self.cdf[i];
+        let total = *cdf.last().unwrap_or(&0.0);
+        let u = self.rng.gen::<f64>() * total;
+        let b = cdf
+            .partition_point(|&c| c <= u)
+            .min(cdf.len().saturating_sub(1));
+        (b as f64 + self.rng.gen::<f64>()) * self.cube_bin_ps
+    }
+
+    /// The TDC code's arrival time, ps after the pulse (the centre of its bin).
+    pub fn code_to_time_ps(&self, code: u16) -> f64 {
+        (self.config.bins as f64 - 1.0 - code as f64 + 0.5) * self.config.bin_width_ps
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 4 x 4 camera seeing a Gaussian pulse at 2 ns (sigma 200 ps) in every pixel, with
+    /// per-launch expectation 1e-3 per pixel.
+    fn camera(dark_hz: f64) -> SimSpad {
+        let mut cube = Array3::zeros((4, 4, 100));
+        for r in 0..4 {
+            for c in 0..4 {
+                for b in 0..100 {
+                    let t = (b as f64 + 0.5) * 50.0;
+                    cube[[r, c, b]] = (-0.5 * ((t - 2000.0) / 200.0f64).powi(2)).exp();
+                }
+                let s: f64 = (0..100).map(|b| cube[[r, c, b]]).sum();
+                for b in 0..100 {
+                    cube[[r, c, b]] *= 1e-3 / s;
+                }
+            }
+        }
+        let config = SpadConfig {
+            bin_width_ps: 55.0,
+            bins: 1024,
+            pulses_per_frame: 1000,
+            rep_rate_hz: 20e6,
+            dark_count_rate_hz: dark_hz,
+            jitter_fwhm_ps: 150.0,
+            dead_time_ns: 50.0,
+            detected_per_pulse_per_mw: 1.0,
+            wavelength_nm: 700.0,
+        };
+        SimSpad::new(config, &cube, 50.0, 7).unwrap()
+    }
+
+    const AOTF: Aotf = Aotf {
+        wavelength_nm: 700.0,
+        peak: 0.8,
+        fwhm_nm: 4.0,
+    };
+
+    fn fill_and_mean_time(cam: &mut SimSpad, laser: &Laser, frames: usize) -> (f64, f64) {
+        let (mut hits, mut t, mut n) = (0usize, 0.0, 0usize);
+        for _ in 0..frames {
+            let f = cam.frame(Mode::Tcspc, laser, &AOTF);
+            for &code in &f.data {
+                n += 1;
+                if code != NO_PHOTON {
+                    hits += 1;
+                    t += cam.code_to_time_ps(code);
+                }
+            }
+        }
+        (hits as f64 / n as f64, t / hits.max(1) as f64)
+    }
+
+    #[test]
+    fn counts_follow_the_laser_power_and_pile_up_at_high_rates() {
+        let mut cam = camera(0.0);
+        // 0.5 mW x 0.8 x 1e-3 x 1000 pulses = 0.4 detections per frame: fill 1 - e^-0.4 = 0.33.
+        let low = Laser {
+            emission: true,
+            power_mw: 0.5,
+        };
+        let want = cam.expected_fill(0, &low, &AOTF);
+        assert!((want - (1.0 - (-0.4f64).exp())).abs() < 1e-12);
+        let (fill, t_low) = fill_and_mean_time(&mut cam, &low, 2000);
+        let se = (want * (1.0 - want) / 32000.0).sqrt();
+        assert!((fill - want).abs() < 4.0 * se, "fill {fill} vs {want}");
+        // At low rate the recorded times are the pulse's: mean 2000 ps (+ half a 50 ps sample bin).
+        assert!((t_low - 2000.0).abs() < 30.0, "mean time {t_low}");
+        // 20 W: 16 detections per pulse, every frame fills and the earliest photon of the pulse
+        // wins: the minimum of 16 normal samples lies about 1.77 sigma (350 ps) early (expected
+        // order statistics of the normal distribution), so the mean moves early (pile-up).
+        let high = Laser {
+            emission: true,
+            power_mw: 20_000.0,
+        };
+        let (fill, t_high) = fill_and_mean_time(&mut cam, &high, 200);
+        assert!(fill > 0.999, "fill {fill}");
+        assert!(
+            t_high < t_low - 250.0,
+            "pile-up should shift early: {t_high} vs {t_low}"
+        );
+    }
+
+    #[test]
+    fn emission_off_gives_only_dark_counts() {
+        let mut cam = camera(2000.0);
+        let off = Laser {
+            emission: false,
+            power_mw: 5.0,
+        };
+        // 2 kHz x 1000 pulses / 20 MHz = 0.1 dark counts per frame: fill 1 - e^-0.1.
+        let want = 1.0 - (-0.1f64).exp();
+        assert!((cam.expected_fill(3, &off, &AOTF) - want).abs() < 1e-12);
+        let (fill, t) = fill_and_mean_time(&mut cam, &off, 3000);
+        let se = (want * (1.0 - want) / 48000.0).sqrt();
+        assert!((fill - want).abs() < 4.0 * se, "dark fill {fill} vs {want}");
+        // Dark counts are uniform over the 50 ns period; codes cover 1024 x 55 ps = 56.3 ns, so
+        // the recorded mean is 25 ns.
+        assert!((t - 25_000.0).abs() < 1000.0, "dark mean time {t}");
+    }
+
+    #[test]
+    fn frame_counter_reveals_dropped_frames_and_counting_mode_has_dead_time() {
+        let mut cam = camera(0.0);
+        let on = Laser {
+            emission: true,
+            power_mw: 0.5,
+        };
+        let a = cam.frame(Mode::Tcspc, &on, &AOTF).counter;
+        let b = cam.frame(Mode::Tcspc, &on, &AOTF).counter;
+        assert_eq!(b, a + 1);
+        cam.drop_frames(2);
+        let c = cam.frame(Mode::PhotonCounting, &on, &AOTF);
+        assert_eq!(c.counter - b - 1, 2, "two frames missing");
+        // Photon counting at 2000 mW: r = 1.6 x 20 MHz = 32 MHz, dead time 50 ns:
+        // r / (1 + r tau) = 12.3 MHz x 50 us = 615 counts per pixel per frame.
+        let hot = Laser {
+            emission: true,
+            power_mw: 2000.0,
+        };
+        let f = cam.frame(Mode::PhotonCounting, &hot, &AOTF);
+        let mean = f.data.iter().map(|&k| k as f64).sum::<f64>() / f.data.len() as f64;
+        let want = 32e6 / (1.0 + 32e6 * 50e-9) * 1000.0 / 20e6;
+        assert!(
+            (mean - want).abs() < 4.0 * (want / 16.0).sqrt(),
+            "{mean} vs {want}"
+        );
+    }
+}
