@@ -33,9 +33,9 @@
 //! (physics.md C, "similarity principle").
 //!
 //! Determinism and parallelism: photons are split into chunks of [`CHUNK_PHOTONS`]; chunk `k`
-//! draws from its own PCG-64 MCG generator whose 128-bit state mixes the seed and `k` (SplitMix64), chunks are
-//! handed to worker threads in any order and their tallies summed in chunk order. The result
-//! is therefore the same, bit for bit, for any number of threads.
+//! draws from its own PCG-64 MCG generator whose 128-bit state mixes the seed and `k`
+//! (SplitMix64); chunks are handed to worker threads in any order and their tallies summed in
+//! chunk order. The result is therefore the same, bit for bit, for any number of threads.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;

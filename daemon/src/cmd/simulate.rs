@@ -3,6 +3,10 @@
 //! `simulate mc` runs a slab (optionally with a mask sheet), prints the totals with their
 //! standard errors, and with `--out DIR` writes the replay data (`photons.replay`) and a
 //! measurement folder (`histogram.npy`, `scene.toml`, `mask.npy`) drawn from it.
+//! `--json` keys: `reflectance` is the diffuse reflectance (the deterministic specular part is
+//! `specular`), `transmittance` includes ballistic light, `absorbed` is the medium only (the mask
+//! is `mask_absorbed`, photons stopped at the path cap `truncated`); the six sum to 1.
+//! `simulate replay` draws further measurement folders from a `photons.replay`.
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
