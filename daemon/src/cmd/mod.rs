@@ -5,4 +5,5 @@ pub mod demo;
 pub mod localize;
 pub mod recon;
 pub mod scatter_setup;
+pub mod simulate;
 pub mod synth;
