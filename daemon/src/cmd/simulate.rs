@@ -375,7 +375,8 @@ fn write_folder(dir: &Path, replay: &Replay, spec: &HistogramSpec) -> anyhow::Re
         Some(m) => (m.depth_mm, slab_mm - m.depth_mm),
         None => (0.5 * slab_mm, 0.5 * slab_mm),
     };
-    let outside_clear = h.mask.as_ref().is_some_and(|m| m.outside == Outside::Clear);
+    // no mask at all: the mask plane is clear everywhere
+    let outside_clear = h.mask.as_ref().is_none_or(|m| m.outside == Outside::Clear);
     let scene = ScatterScene {
         sensor: Sensor {
             pixel_pitch_mm: spec.pitch_mm,
