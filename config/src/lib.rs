@@ -11,10 +11,12 @@
 #![warn(missing_docs)]
 
 mod error;
+pub mod rig;
 pub mod scene;
 pub mod tags;
 
 pub use error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
+pub use rig::{parse_rig, RigConfig};
 pub use scene::{
     parse_scatter_scene, Illumination, Irf, MaskOutsideFov, Medium, ScatterScene, Sensor, Truth,
 };

@@ -5,7 +5,7 @@
 //! same keys back, for simulators that create measurement folders. Optional keys take their
 //! defaults from the checked-in `config/default.toml`.
 
-mod file;
+pub(crate) mod file;
 
 use std::path::{Path, PathBuf};
 
@@ -249,7 +249,7 @@ fn default_scene_file() -> SceneFile {
     toml::from_str(DEFAULT_TOML).expect("config/default.toml is valid")
 }
 
-fn line_column(text: &str, offset: usize) -> (usize, usize) {
+pub(crate) fn line_column(text: &str, offset: usize) -> (usize, usize) {
     let before = &text[..offset.min(text.len())];
     let line = before.matches('\n').count() + 1;
     let column = before.chars().rev().take_while(|&c| c != '\n').count() + 1;
@@ -657,12 +657,12 @@ fn optional<T>(present: bool, value: Option<T>) -> Option<Option<T>> {
 }
 
 /// `string "abc"`, `integer 3`, ... for messages.
-fn describe(value: &toml::Value) -> String {
+pub(crate) fn describe(value: &toml::Value) -> String {
     format!("{} {value}", value.type_str())
 }
 
 /// Picks the key and the expectation out of serde's "unknown field `k`, expected ..." message.
-fn unknown_field(message: &str) -> Option<(String, String)> {
+pub(crate) fn unknown_field(message: &str) -> Option<(String, String)> {
     let rest = message.strip_prefix("unknown field `")?;
     let (key, rest) = rest.split_once('`')?;
     let expected = rest.trim_start_matches(',').trim();

@@ -1,0 +1,945 @@
+//! The rig: `rig.toml` (DESIGN.md sections 2 and 6): which driver and connection each device
+//! uses, stage soft limits, laser limits, storage, the control API and live-recon settings.
+//!
+//! [`parse_rig`] turns the file's text into a validated [`RigConfig`] or into [`ConfigErrors`]
+//! listing every problem, each naming its key; [`RigConfig::warnings`] lists legal but unusual
+//! settings. Checks beyond single values: two devices on one serial port or one USB address
+//! are a conflict, and an API bound to a non-loopback address needs a token. Optional keys
+//! take their defaults from the checked-in `config/rig-default.toml`. [`RigConfig::sim`] is
+//! the built-in all-simulated rig of `--sim`.
+//!
+//! ```toml
+//! [devices.spad]
+//! driver = "pf32"          # "pf32" (usb) | "sim"
+//! usb = "1:4"              # bus:address
+//! [devices.laser]
+//! driver = "superk"        # "superk" (port) | "sim"
+//! port = "/dev/ttyUSB0"
+//! [devices.aotf]           # optional
+//! driver = "superk-select" # "superk-select" (port, or bus = "laser") | "lmm5" (usb) | "sim"
+//! bus = "laser"            # addressed through the laser's own Interbus link
+//! [devices.stage]          # optional
+//! driver = "apt"           # "apt" | "zaber" (port) | "sim"
+//! port = "/dev/ttyUSB1"
+//! [stage]                  # required with a stage device
+//! units = "mm"             # "mm" | "um": the unit of the limits below
+//! x_limits = [0.0, 50.0]
+//! z_limits = [0.0, 25.0]
+//! [laser]
+//! max_power_percent = 60.0
+//! wavelength_nm = [500.0, 800.0]
+//! [storage]
+//! folder = "runs"
+//! flush_interval_ms = 200
+//! writer_capacity = 1024
+//! [api]
+//! listen = "127.0.0.1:7878"
+//! token = "..."            # required when listen is not a loopback address
+//! [recon]
+//! kernel = "extrapolated"  # "extrapolated" | "thesis"
+//! model = "full-slab"      # "full-slab" | "thesis"
+//! refresh_hz = 5.0
+//! ```
+
+mod file;
+
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+
+use crate::error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
+use crate::scene::file::Field;
+use crate::scene::{describe, line_column, unknown_field};
+use file::{
+    ApiFile, DeviceFile, DevicesFile, LaserFile, ReconFile, RigFile, StageFile, StorageFile,
+};
+
+/// Defaults for optional keys, compiled in from the checked-in file.
+const DEFAULT_TOML: &str = include_str!("../rig-default.toml");
+
+/// A validated `rig.toml`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RigConfig {
+    /// The devices and how to reach them.
+    pub devices: Devices,
+    /// Stage soft limits, in mm; present whenever a stage device is.
+    pub stage: Option<StageLimits>,
+    /// Laser limits.
+    pub laser: LaserLimits,
+    /// Where runs are stored and how often the writer flushes.
+    pub storage: Storage,
+    /// The control API.
+    pub api: Api,
+    /// Live reconstruction settings.
+    pub recon: ReconSettings,
+}
+
+/// The rig's devices.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Devices {
+    /// The SPAD camera.
+    pub spad: Device,
+    /// The pulsed laser.
+    pub laser: Device,
+    /// The AOTF, if separate from the laser's own configuration.
+    pub aotf: Option<Device>,
+    /// The translation stage.
+    pub stage: Option<Device>,
+}
+
+/// One device: which driver and how it is reached.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Device {
+    /// Driver name, e.g. `pf32`, `superk`, `apt`, or `sim`.
+    pub driver: String,
+    /// The connection.
+    pub connection: Connection,
+}
+
+/// How a device is reached.
+#[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Connection {
+    /// A simulated device; no hardware.
+    Sim,
+    /// A serial port, e.g. `/dev/ttyUSB0`.
+    Serial(String),
+    /// A USB device by bus number and address.
+    Usb {
+        /// Bus number.
+        bus: u8,
+        /// Device address on the bus.
+        address: u8,
+    },
+    /// Through the laser's own link (NKT Interbus), no port of its own.
+    LaserBus,
+}
+
+/// The unit stage limits are written in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum LengthUnit {
+    /// Millimetres.
+    Mm,
+    /// Micrometres.
+    Um,
+}
+
+/// Stage soft limits, enforced before any move is sent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageLimits {
+    /// The unit the file used (limits here are always mm).
+    pub units: LengthUnit,
+    /// `[min, max]` of x, mm.
+    pub x_mm: [f64; 2],
+    /// `[min, max]` of z, mm.
+    pub z_mm: [f64; 2],
+}
+
+impl StageLimits {
+    /// Whether `(x, z)` in mm lies inside the limits.
+    pub fn contains(&self, x_mm: f64, z_mm: f64) -> bool {
+        (self.x_mm[0]..=self.x_mm[1]).contains(&x_mm)
+            && (self.z_mm[0]..=self.z_mm[1]).contains(&z_mm)
+    }
+}
+
+/// Laser limits, enforced on every request.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LaserLimits {
+    /// Highest power setting allowed, percent (0, 100].
+    pub max_power_percent: f64,
+    /// `[min, max]` wavelength allowed, nm.
+    pub wavelength_nm: [f64; 2],
+}
+
+/// Run storage.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Storage {
+    /// The run store folder.
+    pub folder: PathBuf,
+    /// Longest time a record waits before it is fsynced, ms (1..=10000).
+    pub flush_interval_ms: u64,
+    /// Records queued before a run fails as "writer fell behind" (>= 1).
+    pub writer_capacity: usize,
+}
+
+/// The control API.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Api {
+    /// Listen address.
+    pub listen: SocketAddr,
+    /// Bearer token; required unless `listen` is loopback.
+    pub token: Option<String>,
+}
+
+/// The forward kernel of the live reconstruction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum KernelName {
+    /// Extrapolated boundary (Contini 1997).
+    Extrapolated,
+    /// The thesis kernel (eq. 2.7, corrected).
+    Thesis,
+}
+
+/// The forward model of the live reconstruction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ModelName {
+    /// Full-slab model (T = 1 is the full slab).
+    FullSlab,
+    /// The thesis's two-slab model.
+    Thesis,
+}
+
+/// Live reconstruction settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReconSettings {
+    /// Kernel.
+    pub kernel: KernelName,
+    /// Model.
+    pub model: ModelName,
+    /// Snapshots per second, (0, 100].
+    pub refresh_hz: f64,
+}
+
+impl RigConfig {
+    /// The built-in rig of `--sim`: every device simulated, loopback API, defaults elsewhere.
+    pub fn sim() -> Self {
+        let text = "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"sim\"\n\
+                    [devices.aotf]\ndriver = \"sim\"\n[devices.stage]\ndriver = \"sim\"\n\
+                    [stage]\nx_limits = [-25.0, 25.0]\nz_limits = [0.0, 50.0]\n";
+        // Tested in `the_sim_rig_is_valid_and_simulated`.
+        parse_rig(text, Path::new("<built-in sim rig>")).expect("the built-in sim rig is valid")
+    }
+
+    /// Legal but unusual settings, one entry per finding.
+    pub fn warnings(&self) -> Vec<ConfigWarning> {
+        let mut warnings = Vec::new();
+        if self.devices.stage.is_none() && self.stage.is_some() {
+            warnings.push(ConfigWarning {
+                key: "stage".to_owned(),
+                message: "soft limits given but there is no [devices.stage]; they are unused"
+                    .to_owned(),
+            });
+        }
+        if let Some(token) = &self.api.token {
+            if token.len() < 16 {
+                warnings.push(ConfigWarning {
+                    key: "api.token".to_owned(),
+                    message: format!(
+                        "only {} characters; use at least 16 random characters",
+                        token.len()
+                    ),
+                });
+            }
+        }
+        warnings
+    }
+}
+
+/// Which drivers each device role accepts and the transport each needs.
+const DRIVERS: [(&str, &[(&str, Transport)]); 4] = [
+    ("spad", &[("pf32", Transport::Usb), ("sim", Transport::Sim)]),
+    (
+        "laser",
+        &[("superk", Transport::Serial), ("sim", Transport::Sim)],
+    ),
+    (
+        "aotf",
+        &[
+            ("superk-select", Transport::SerialOrLaserBus),
+            ("lmm5", Transport::Usb),
+            ("sim", Transport::Sim),
+        ],
+    ),
+    (
+        "stage",
+        &[
+            ("apt", Transport::Serial),
+            ("zaber", Transport::Serial),
+            ("sim", Transport::Sim),
+        ],
+    ),
+];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Transport {
+    Sim,
+    Serial,
+    Usb,
+    SerialOrLaserBus,
+}
+
+/// Parses and validates the text of a `rig.toml`; `source` names the file in messages.
+///
+/// Every problem is reported at once: TOML syntax (which stops everything else), unknown
+/// keys, missing keys, wrong types, bad values, connection conflicts and an unprotected
+/// non-loopback API.
+pub fn parse_rig(text: &str, source: &Path) -> Result<RigConfig, ConfigErrors> {
+    let mut check = Check {
+        file: source,
+        errors: Vec::new(),
+    };
+    let table: toml::Table = match text.parse() {
+        Ok(table) => table,
+        Err(error) => {
+            let error: toml::de::Error = error;
+            let location = error.span().map_or(String::new(), |span| {
+                let (line, column) = line_column(text, span.start);
+                format!("line {line}, column {column}: ")
+            });
+            check.push(
+                "",
+                ConfigErrorKind::Syntax,
+                format!(
+                    "{location}not valid TOML: {}; fix the syntax",
+                    error.message().trim_end_matches('.')
+                ),
+            );
+            return Err(ConfigErrors(check.errors));
+        }
+    };
+    let file = check.rig_file(table);
+    let defaults: RigFile = {
+        let mut d = Check {
+            file: Path::new("config/rig-default.toml"),
+            errors: Vec::new(),
+        };
+        let table = DEFAULT_TOML
+            .parse()
+            .expect("config/rig-default.toml is TOML");
+        let f = d.rig_file(table);
+        assert!(
+            d.errors.is_empty(),
+            "config/rig-default.toml: {:?}",
+            d.errors
+        );
+        f
+    };
+    match check.rig(file, defaults) {
+        Some(rig) if check.errors.is_empty() => Ok(rig),
+        _ => Err(ConfigErrors(check.errors)),
+    }
+}
+
+struct Check<'a> {
+    file: &'a Path,
+    errors: Vec<ConfigError>,
+}
+
+impl Check<'_> {
+    fn push(&mut self, key: &str, kind: ConfigErrorKind, message: impl Into<String>) {
+        self.errors
+            .push(ConfigError::new(self.file, key, kind, message));
+    }
+
+    fn table(&mut self, key: &str, value: toml::Value) -> Option<toml::Table> {
+        match value {
+            toml::Value::Table(t) => Some(t),
+            other => {
+                self.push(
+                    key,
+                    ConfigErrorKind::WrongType,
+                    format!("expected a table [{key}], got {}", describe(&other)),
+                );
+                None
+            }
+        }
+    }
+
+    fn rig_file(&mut self, mut table: toml::Table) -> RigFile {
+        let mut file = RigFile::default();
+        for name in file::SECTIONS {
+            let Some(value) = table.remove(name) else {
+                continue;
+            };
+            let Some(section) = self.table(name, value) else {
+                continue;
+            };
+            match name {
+                "devices" => file.devices = Some(self.devices_file(section)),
+                "stage" => file.stage = self.section(section, name),
+                "laser" => file.laser = self.section(section, name),
+                "storage" => file.storage = self.section(section, name),
+                "api" => file.api = self.section(section, name),
+                _ => file.recon = self.section(section, name),
+            }
+        }
+        for key in table.keys() {
+            self.push(
+                key,
+                ConfigErrorKind::UnknownKey,
+                "unknown section; expected only [devices.*], [stage], [laser], [storage], \
+                 [api] and [recon] (check the spelling)",
+            );
+        }
+        file
+    }
+
+    fn devices_file(&mut self, mut table: toml::Table) -> DevicesFile {
+        let mut devices = DevicesFile::default();
+        for (role, _) in DRIVERS {
+            let key = format!("devices.{role}");
+            let Some(value) = table.remove(role) else {
+                continue;
+            };
+            let Some(section) = self.table(&key, value) else {
+                continue;
+            };
+            let device: Option<DeviceFile> = self.section(section, &key);
+            devices.0.insert(role, device);
+        }
+        for key in table.keys() {
+            self.push(
+                &format!("devices.{key}"),
+                ConfigErrorKind::UnknownKey,
+                "unknown device; expected spad, laser, aotf or stage (check the spelling)",
+            );
+        }
+        devices
+    }
+
+    /// Deserialises one section, removing and reporting unknown keys one at a time.
+    fn section<T: DeserializeOwned>(&mut self, mut table: toml::Table, name: &str) -> Option<T> {
+        loop {
+            let error = match T::deserialize(toml::Value::Table(table.clone())) {
+                Ok(section) => return Some(section),
+                Err(error) => error,
+            };
+            let message = error.message().to_owned();
+            if let Some((key, expected)) = unknown_field(&message) {
+                if table.remove(&key).is_some() {
+                    self.push(
+                        &format!("{name}.{key}"),
+                        ConfigErrorKind::UnknownKey,
+                        format!("unknown key; {expected} (check the spelling)"),
+                    );
+                    continue;
+                }
+            }
+            self.push(name, ConfigErrorKind::InvalidValue, message);
+            return None;
+        }
+    }
+
+    fn value<T: Clone>(&mut self, key: &str, field: Option<Field<T>>, what: &str) -> Option<T> {
+        match field {
+            None => None,
+            Some(Field::Value(v)) => Some(v),
+            Some(Field::WrongType(raw)) => {
+                self.push(
+                    key,
+                    ConfigErrorKind::WrongType,
+                    format!("expected {what}, got {}", describe(&raw)),
+                );
+                None
+            }
+        }
+    }
+
+    fn required<T: Clone>(
+        &mut self,
+        key: &str,
+        field: Option<Field<T>>,
+        what: &str,
+        hint: &str,
+    ) -> Option<T> {
+        if field.is_none() {
+            self.push(key, ConfigErrorKind::MissingKey, format!("missing; {hint}"));
+            return None;
+        }
+        self.value(key, field, what)
+    }
+
+    fn invalid(&mut self, key: &str, message: impl Into<String>) {
+        self.push(key, ConfigErrorKind::InvalidValue, message);
+    }
+
+    fn range(&mut self, key: &str, r: [f64; 2], unit: &str) -> Option<[f64; 2]> {
+        if !(r[0].is_finite() && r[1].is_finite()) {
+            self.invalid(
+                key,
+                format!("must be finite, got [{}, {}] {unit}", r[0], r[1]),
+            );
+            None
+        } else if r[0] >= r[1] {
+            self.invalid(
+                key,
+                format!(
+                    "must be [min, max] with min < max, got [{}, {}] {unit}",
+                    r[0], r[1]
+                ),
+            );
+            None
+        } else {
+            Some(r)
+        }
+    }
+
+    fn rig(&mut self, file: RigFile, defaults: RigFile) -> Option<RigConfig> {
+        let mut devices = file.devices.unwrap_or_default().0;
+        let mut device =
+            |check: &mut Self, role: &'static str, required: bool| match devices.remove(role) {
+                None if required => {
+                    check.push(
+                        &format!("devices.{role}"),
+                        ConfigErrorKind::MissingKey,
+                        format!(
+                            "missing; add [devices.{role}] with a driver (driver = \"sim\" for a \
+                             simulated one)"
+                        ),
+                    );
+                    Err(())
+                }
+                None => Ok(None),
+                Some(None) => Err(()),
+                Some(Some(d)) => check.device(role, d).map(Some).ok_or(()),
+            };
+        let spad = device(self, "spad", true);
+        let laser = device(self, "laser", true);
+        let aotf = device(self, "aotf", false);
+        let stage_device = device(self, "stage", false);
+        if let (Ok(Some(aotf)), Ok(Some(laser))) = (&aotf, &laser) {
+            if aotf.connection == Connection::LaserBus && laser.driver != "superk" {
+                self.push(
+                    "devices.aotf.bus",
+                    ConfigErrorKind::Conflict,
+                    "bus = \"laser\" needs a SuperK laser (devices.laser.driver = \"superk\")",
+                );
+            }
+        }
+        let all = [
+            ("spad", &spad),
+            ("laser", &laser),
+            ("aotf", &aotf),
+            ("stage", &stage_device),
+        ];
+        self.conflicts(&all);
+
+        let d_stage = defaults.stage.unwrap_or_default();
+        let stage = match (&stage_device, file.stage) {
+            (_, Some(s)) => self.stage(s, d_stage).map(Some),
+            // A broken [devices.stage] still declares a stage, so its limits are missing too.
+            (Ok(Some(_)) | Err(()), None) => {
+                self.push(
+                    "stage",
+                    ConfigErrorKind::MissingKey,
+                    "missing; a stage device needs soft limits: [stage] x_limits = [min, max], \
+                     z_limits = [min, max]",
+                );
+                None
+            }
+            _ => Some(None),
+        };
+        let laser_limits = self.laser(
+            file.laser.unwrap_or_default(),
+            defaults.laser.unwrap_or_default(),
+        );
+        let storage = self.storage(
+            file.storage.unwrap_or_default(),
+            defaults.storage.unwrap_or_default(),
+        );
+        let api = self.api(
+            file.api.unwrap_or_default(),
+            defaults.api.unwrap_or_default(),
+        );
+        let recon = self.recon(
+            file.recon.unwrap_or_default(),
+            defaults.recon.unwrap_or_default(),
+        );
+        Some(RigConfig {
+            devices: Devices {
+                spad: spad.ok()??,
+                laser: laser.ok()??,
+                aotf: aotf.ok()?,
+                stage: stage_device.ok()?,
+            },
+            stage: stage?,
+            laser: laser_limits?,
+            storage: storage?,
+            api: api?,
+            recon: recon?,
+        })
+    }
+
+    fn device(&mut self, role: &'static str, d: DeviceFile) -> Option<Device> {
+        let prefix = format!("devices.{role}");
+        let drivers = DRIVERS
+            .iter()
+            .find(|(r, _)| *r == role)
+            .expect("every role has drivers")
+            .1;
+        let names = drivers
+            .iter()
+            .map(|(n, _)| format!("\"{n}\""))
+            .collect::<Vec<_>>()
+            .join(", ");
+        let name = self.required(
+            &format!("{prefix}.driver"),
+            d.driver,
+            "a string",
+            &format!("name the driver: one of {names}"),
+        );
+        let port = self.value(
+            &format!("{prefix}.port"),
+            d.port,
+            "a string such as \"/dev/ttyUSB0\"",
+        );
+        let usb = self.value(&format!("{prefix}.usb"), d.usb, "a string \"bus:address\"");
+        let bus = self.value(&format!("{prefix}.bus"), d.bus, "the string \"laser\"");
+        let name = name?;
+        let Some(&(_, transport)) = drivers.iter().find(|(n, _)| *n == name) else {
+            self.invalid(
+                &format!("{prefix}.driver"),
+                format!("unknown driver \"{name}\"; expected one of {names}"),
+            );
+            return None;
+        };
+        let given: Vec<&str> = [
+            ("port", port.is_some()),
+            ("usb", usb.is_some()),
+            ("bus", bus.is_some()),
+        ]
+        .iter()
+        .filter(|(_, g)| *g)
+        .map(|(k, _)| *k)
+        .collect();
+        let allowed: &[&str] = match transport {
+            Transport::Sim => &[],
+            Transport::Serial => &["port"],
+            Transport::Usb => &["usb"],
+            Transport::SerialOrLaserBus => &["port", "bus"],
+        };
+        let mut ok = true;
+        for key in &given {
+            if !allowed.contains(key) {
+                ok = false;
+                let expected = match transport {
+                    Transport::Sim => "a simulated device takes no connection".to_owned(),
+                    _ => format!("driver \"{name}\" is reached by {}", allowed.join(" or ")),
+                };
+                self.push(
+                    &format!("{prefix}.{key}"),
+                    ConfigErrorKind::Conflict,
+                    format!("not used with driver \"{name}\"; {expected}"),
+                );
+            }
+        }
+        if !ok {
+            return None;
+        }
+        if given.len() > 1 {
+            self.push(
+                &format!("{prefix}.{}", given[1]),
+                ConfigErrorKind::Conflict,
+                format!("give either {} or {}, not both", given[0], given[1]),
+            );
+            return None;
+        }
+        let connection = match transport {
+            Transport::Sim => Connection::Sim,
+            _ if given.is_empty() => {
+                let key = allowed[0];
+                let example = if key == "usb" {
+                    "usb = \"1:4\" (bus:address, see lsusb)"
+                } else {
+                    "port = \"/dev/ttyUSB0\""
+                };
+                self.push(
+                    &format!("{prefix}.{key}"),
+                    ConfigErrorKind::MissingKey,
+                    format!("missing; driver \"{name}\" needs {example}"),
+                );
+                return None;
+            }
+            _ => match given[0] {
+                "port" => {
+                    let port = port.expect("given").trim().to_owned();
+                    if port.is_empty() {
+                        self.invalid(&format!("{prefix}.port"), "must not be empty");
+                        return None;
+                    }
+                    Connection::Serial(port)
+                }
+                "usb" => {
+                    let text = usb.expect("given");
+                    let parsed = text.split_once(':').and_then(|(b, a)| {
+                        Some((b.trim().parse::<u8>().ok()?, a.trim().parse::<u8>().ok()?))
+                    });
+                    match parsed {
+                        Some((bus, address)) => Connection::Usb { bus, address },
+                        None => {
+                            self.invalid(
+                                &format!("{prefix}.usb"),
+                                format!(
+                                    "expected \"bus:address\" with numbers 0-255 as lsusb \
+                                     shows them (e.g. \"1:4\"), got \"{text}\""
+                                ),
+                            );
+                            return None;
+                        }
+                    }
+                }
+                _ => {
+                    let text = bus.expect("given");
+                    if text != "laser" {
+                        self.invalid(
+                            &format!("{prefix}.bus"),
+                            format!("expected \"laser\", got \"{text}\""),
+                        );
+                        return None;
+                    }
+                    Connection::LaserBus
+                }
+            },
+        };
+        Some(Device {
+            driver: name,
+            connection,
+        })
+    }
+
+    /// Two devices on one serial port or one USB address.
+    fn conflicts(&mut self, all: &[(&str, &Result<Option<Device>, ()>)]) {
+        let mut seen: BTreeMap<String, &str> = BTreeMap::new();
+        for (role, device) in all {
+            let Ok(Some(device)) = device else { continue };
+            let (resource, key) = match &device.connection {
+                Connection::Serial(port) => (format!("serial port {port}"), "port"),
+                Connection::Usb { bus, address } => {
+                    (format!("USB bus {bus} address {address}"), "usb")
+                }
+                _ => continue,
+            };
+            match seen.get(&resource) {
+                Some(first) => self.push(
+                    &format!("devices.{role}.{key}"),
+                    ConfigErrorKind::Conflict,
+                    format!(
+                        "{resource} is already used by devices.{first}; each device needs its own"
+                    ),
+                ),
+                None => {
+                    seen.insert(resource, role);
+                }
+            }
+        }
+    }
+
+    fn stage(&mut self, s: StageFile, d: StageFile) -> Option<StageLimits> {
+        let units = self.value("stage.units", s.units.or(d.units), "a string");
+        let units = match units.as_deref() {
+            Some("mm") => Some(LengthUnit::Mm),
+            Some("um") => Some(LengthUnit::Um),
+            Some(other) => {
+                self.invalid(
+                    "stage.units",
+                    format!("expected \"mm\" or \"um\", got \"{other}\""),
+                );
+                None
+            }
+            None => None,
+        };
+        let hint = "soft limits [min, max] in stage.units, e.g. [0.0, 50.0]";
+        let x = self.required("stage.x_limits", s.x_limits, "an array [min, max]", hint);
+        let z = self.required("stage.z_limits", s.z_limits, "an array [min, max]", hint);
+        let unit = units.map_or("", |u| if u == LengthUnit::Mm { "mm" } else { "um" });
+        let x = x.and_then(|x| self.range("stage.x_limits", x, unit));
+        let z = z.and_then(|z| self.range("stage.z_limits", z, unit));
+        let units = units?;
+        let scale = if units == LengthUnit::Mm { 1.0 } else { 1e-3 };
+        Some(StageLimits {
+            units,
+            x_mm: x?.map(|v| v * scale),
+            z_mm: z?.map(|v| v * scale),
+        })
+    }
+
+    fn laser(&mut self, l: LaserFile, d: LaserFile) -> Option<LaserLimits> {
+        let power = self.value(
+            "laser.max_power_percent",
+            l.max_power_percent.or(d.max_power_percent),
+            "a number",
+        );
+        let power = power.filter(|&p| {
+            let ok = p > 0.0 && p <= 100.0;
+            if !ok {
+                self.invalid(
+                    "laser.max_power_percent",
+                    format!("must be in (0, 100] %, got {p}"),
+                );
+            }
+            ok
+        });
+        let wl = self.value(
+            "laser.wavelength_nm",
+            l.wavelength_nm.or(d.wavelength_nm),
+            "an array [min, max]",
+        );
+        let wl = wl.and_then(|w| self.range("laser.wavelength_nm", w, "nm"));
+        let wl = wl.filter(|w| {
+            let ok = w[0] >= 200.0 && w[1] <= 2500.0;
+            if !ok {
+                self.invalid(
+                    "laser.wavelength_nm",
+                    format!(
+                        "must lie within [200, 2500] nm (a supercontinuum's range), got [{}, {}]",
+                        w[0], w[1]
+                    ),
+                );
+            }
+            ok
+        });
+        Some(LaserLimits {
+            max_power_percent: power?,
+            wavelength_nm: wl?,
+        })
+    }
+
+    fn storage(&mut self, s: StorageFile, d: StorageFile) -> Option<Storage> {
+        let folder = self.value("storage.folder", s.folder.or(d.folder), "a string");
+        let folder = folder.filter(|f| {
+            let ok = !f.trim().is_empty();
+            if !ok {
+                self.invalid(
+                    "storage.folder",
+                    "must not be empty; e.g. folder = \"runs\"",
+                );
+            }
+            ok
+        });
+        let flush = self.value(
+            "storage.flush_interval_ms",
+            s.flush_interval_ms.or(d.flush_interval_ms),
+            "an integer",
+        );
+        let flush = flush.filter(|&f| {
+            let ok = (1..=10_000).contains(&f);
+            if !ok {
+                self.invalid(
+                    "storage.flush_interval_ms",
+                    format!(
+                        "must be in 1..=10000 ms (it bounds the data a crash can lose), got {f}"
+                    ),
+                );
+            }
+            ok
+        });
+        let capacity = self.value(
+            "storage.writer_capacity",
+            s.writer_capacity.or(d.writer_capacity),
+            "an integer",
+        );
+        let capacity = capacity.filter(|&c| {
+            let ok = (1..=1_000_000).contains(&c);
+            if !ok {
+                self.invalid(
+                    "storage.writer_capacity",
+                    format!("must be in 1..=1000000 records, got {c}"),
+                );
+            }
+            ok
+        });
+        Some(Storage {
+            folder: PathBuf::from(folder?),
+            flush_interval_ms: flush? as u64,
+            writer_capacity: capacity? as usize,
+        })
+    }
+
+    fn api(&mut self, a: ApiFile, d: ApiFile) -> Option<Api> {
+        let listen = self.value("api.listen", a.listen.or(d.listen), "a string");
+        let token = self.value("api.token", a.token, "a string");
+        let token = token.filter(|t| {
+            let ok = !t.is_empty();
+            if !ok {
+                self.invalid(
+                    "api.token",
+                    "must not be empty; remove the key or set a token",
+                );
+            }
+            ok
+        });
+        let listen = listen.and_then(|l| match l.parse::<SocketAddr>() {
+            Ok(addr) => Some(addr),
+            Err(_) => {
+                self.invalid(
+                    "api.listen",
+                    format!("expected \"ip:port\" such as \"127.0.0.1:7878\", got \"{l}\""),
+                );
+                None
+            }
+        });
+        if let Some(addr) = listen {
+            if !addr.ip().is_loopback() && token.is_none() {
+                self.push(
+                    "api.token",
+                    ConfigErrorKind::MissingKey,
+                    format!(
+                        "missing; api.listen = \"{addr}\" is not a loopback address, so a \
+                         bearer token is required (or listen on 127.0.0.1)"
+                    ),
+                );
+                return None;
+            }
+        }
+        Some(Api {
+            listen: listen?,
+            token,
+        })
+    }
+
+    fn recon(&mut self, r: ReconFile, d: ReconFile) -> Option<ReconSettings> {
+        let kernel = self.value("recon.kernel", r.kernel.or(d.kernel), "a string");
+        let kernel = kernel.and_then(|k| match k.as_str() {
+            "extrapolated" => Some(KernelName::Extrapolated),
+            "thesis" => Some(KernelName::Thesis),
+            _ => {
+                self.invalid(
+                    "recon.kernel",
+                    format!("expected \"extrapolated\" or \"thesis\", got \"{k}\""),
+                );
+                None
+            }
+        });
+        let model = self.value("recon.model", r.model.or(d.model), "a string");
+        let model = model.and_then(|m| match m.as_str() {
+            "full-slab" => Some(ModelName::FullSlab),
+            "thesis" => Some(ModelName::Thesis),
+            _ => {
+                self.invalid(
+                    "recon.model",
+                    format!("expected \"full-slab\" or \"thesis\", got \"{m}\""),
+                );
+                None
+            }
+        });
+        let hz = self.value(
+            "recon.refresh_hz",
+            r.refresh_hz.or(d.refresh_hz),
+            "a number",
+        );
+        let hz = hz.filter(|&h| {
+            let ok = h > 0.0 && h <= 100.0;
+            if !ok {
+                self.invalid(
+                    "recon.refresh_hz",
+                    format!("must be in (0, 100] Hz, got {h}"),
+                );
+            }
+            ok
+        });
+        Some(ReconSettings {
+            kernel: kernel?,
+            model: model?,
+            refresh_hz: hz?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,356 @@
+//! `rig.toml` validation: every bad key named, conflicts, the API token rule, the sim rig.
+
+use std::path::Path;
+
+use super::*;
+
+const LAB: &str = r#"
+[devices.spad]
+driver = "pf32"
+usb = "1:4"
+[devices.laser]
+driver = "superk"
+port = "/dev/ttyUSB0"
+[devices.aotf]
+driver = "superk-select"
+bus = "laser"
+[devices.stage]
+driver = "apt"
+port = "/dev/ttyUSB1"
+[stage]
+units = "um"
+x_limits = [0.0, 50000.0]
+z_limits = [-1000.0, 25000.0]
+[laser]
+max_power_percent = 60.0
+wavelength_nm = [500.0, 800.0]
+[storage]
+folder = "/data/runs"
+flush_interval_ms = 100
+[api]
+listen = "0.0.0.0:7878"
+token = "0123456789abcdef0123"
+[recon]
+kernel = "thesis"
+refresh_hz = 10.0
+"#;
+
+fn parse(text: &str) -> Result<RigConfig, ConfigErrors> {
+    parse_rig(text, Path::new("rig.toml"))
+}
+
+/// (key, message) of every error.
+fn problems(text: &str) -> Vec<(String, String)> {
+    parse(text)
+        .unwrap_err()
+        .0
+        .into_iter()
+        .map(|e| (e.key, e.message))
+        .collect()
+}
+
+#[test]
+fn a_lab_rig_parses_into_domain_types_with_units_converted() {
+    let rig = parse(LAB).unwrap();
+    assert_eq!(
+        rig.devices.spad,
+        Device {
+            driver: "pf32".into(),
+            connection: Connection::Usb { bus: 1, address: 4 }
+        }
+    );
+    assert_eq!(
+        rig.devices.laser.connection,
+        Connection::Serial("/dev/ttyUSB0".into())
+    );
+    assert_eq!(
+        rig.devices.aotf.clone().unwrap().connection,
+        Connection::LaserBus
+    );
+    let stage = rig.stage.clone().unwrap();
+    assert_eq!(stage.units, LengthUnit::Um);
+    assert_eq!(stage.x_mm, [0.0, 50.0]);
+    assert_eq!(stage.z_mm, [-1.0, 25.0]);
+    assert!(stage.contains(10.0, -0.5) && !stage.contains(50.5, 0.0));
+    assert_eq!(
+        rig.laser,
+        LaserLimits {
+            max_power_percent: 60.0,
+            wavelength_nm: [500.0, 800.0]
+        }
+    );
+    assert_eq!(
+        rig.storage,
+        Storage {
+            folder: "/data/runs".into(),
+            flush_interval_ms: 100,
+            writer_capacity: 1024
+        }
+    );
+    assert_eq!(rig.api.listen, "0.0.0.0:7878".parse().unwrap());
+    assert_eq!(
+        rig.recon,
+        ReconSettings {
+            kernel: KernelName::Thesis,
+            model: ModelName::FullSlab,
+            refresh_hz: 10.0
+        }
+    );
+    assert!(rig.warnings().is_empty());
+}
+
+#[test]
+fn the_sim_rig_is_valid_and_simulated() {
+    let rig = RigConfig::sim();
+    for d in [
+        &rig.devices.spad,
+        &rig.devices.laser,
+        rig.devices.aotf.as_ref().unwrap(),
+        rig.devices.stage.as_ref().unwrap(),
+    ] {
+        assert_eq!(d.connection, Connection::Sim);
+        assert_eq!(d.driver, "sim");
+    }
+    assert!(rig.api.listen.ip().is_loopback());
+    assert_eq!(rig.api.token, None);
+    assert_eq!(rig.storage.flush_interval_ms, 200);
+    assert_eq!(rig.laser.max_power_percent, 100.0);
+    assert_eq!(rig.stage.unwrap().x_mm, [-25.0, 25.0]);
+}
+
+#[test]
+fn the_default_file_holds_only_known_optional_keys() {
+    // Devices and stage limits are required, so the defaults alone (whose [stage] holds only
+    // the units) report exactly those.
+    assert_eq!(
+        problems(DEFAULT_TOML)
+            .into_iter()
+            .map(|(k, _)| k)
+            .collect::<Vec<_>>(),
+        [
+            "devices.spad",
+            "devices.laser",
+            "stage.x_limits",
+            "stage.z_limits"
+        ]
+    );
+}
+
+#[test]
+fn every_bad_key_is_named_at_once() {
+    let text = r#"
+[devices.spad]
+driver = "pf33"
+usb = "1:4"
+[devices.laser]
+driver = "superk"
+prot = "/dev/ttyUSB0"
+[devices.camera]
+driver = "sim"
+[devices.stage]
+driver = "apt"
+port = "/dev/ttyUSB1"
+[stage]
+units = "inch"
+x_limits = [10.0, 5.0]
+z_limit = [0.0, 1.0]
+[laser]
+max_power_percent = 140.0
+wavelength_nm = "628"
+[storage]
+flush_interval_ms = 0
+writer_capacity = "many"
+[api]
+listen = "localhost"
+[recon]
+kernel = "gauss"
+model = "two-slab"
+refresh_hz = -1.0
+[extra]
+"#;
+    let found = problems(text);
+    let keys: Vec<&str> = found.iter().map(|(k, _)| k.as_str()).collect();
+    assert_eq!(
+        keys,
+        [
+            "devices.laser.prot",
+            "devices.camera",
+            "stage.z_limit",
+            "extra",
+            "devices.spad.driver",
+            "devices.laser.port",
+            "stage.units",
+            "stage.z_limits",
+            "stage.x_limits",
+            "laser.max_power_percent",
+            "laser.wavelength_nm",
+            "storage.flush_interval_ms",
+            "storage.writer_capacity",
+            "api.listen",
+            "recon.kernel",
+            "recon.model",
+            "recon.refresh_hz",
+        ]
+    );
+    let message = |key: &str| {
+        found
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, m)| m.clone())
+            .unwrap()
+    };
+    assert_eq!(
+        message("devices.spad.driver"),
+        "unknown driver \"pf33\"; expected one of \"pf32\", \"sim\""
+    );
+    assert_eq!(
+        message("devices.laser.port"),
+        "missing; driver \"superk\" needs port = \"/dev/ttyUSB0\""
+    );
+    assert_eq!(
+        message("stage.x_limits"),
+        "must be [min, max] with min < max, got [10, 5] "
+    );
+    assert_eq!(
+        message("laser.max_power_percent"),
+        "must be in (0, 100] %, got 140"
+    );
+    assert_eq!(
+        message("laser.wavelength_nm"),
+        "expected an array [min, max], got string \"628\""
+    );
+    assert_eq!(
+        message("api.listen"),
+        "expected \"ip:port\" such as \"127.0.0.1:7878\", got \"localhost\""
+    );
+    let shown = parse(text).unwrap_err().to_string();
+    assert!(
+        shown.starts_with("rig.toml: devices.laser.prot: unknown key;"),
+        "{shown}"
+    );
+    assert_eq!(shown.lines().count(), 17);
+}
+
+#[test]
+fn two_devices_on_one_port_or_usb_address_conflict() {
+    let text = r#"
+[devices.spad]
+driver = "pf32"
+usb = "2:7"
+[devices.laser]
+driver = "superk"
+port = "/dev/ttyUSB0"
+[devices.aotf]
+driver = "lmm5"
+usb = "2:7"
+[devices.stage]
+driver = "zaber"
+port = "/dev/ttyUSB0"
+[stage]
+x_limits = [0.0, 1.0]
+z_limits = [0.0, 1.0]
+"#;
+    assert_eq!(
+        problems(text),
+        [
+            (
+                "devices.aotf.usb".to_owned(),
+                "USB bus 2 address 7 is already used by devices.spad; each device needs its own"
+                    .to_owned()
+            ),
+            (
+                "devices.stage.port".to_owned(),
+                "serial port /dev/ttyUSB0 is already used by devices.laser; each device needs \
+                 its own"
+                    .to_owned()
+            ),
+        ]
+    );
+}
+
+#[test]
+fn connections_must_fit_the_driver() {
+    let text = r#"
+[devices.spad]
+driver = "sim"
+usb = "1:4"
+[devices.laser]
+driver = "sim"
+[devices.aotf]
+driver = "superk-select"
+bus = "laser"
+[devices.stage]
+driver = "apt"
+"#;
+    assert_eq!(
+        problems(text),
+        [
+            (
+                "devices.spad.usb".to_owned(),
+                "not used with driver \"sim\"; a simulated device takes no connection".to_owned()
+            ),
+            (
+                "devices.stage.port".to_owned(),
+                "missing; driver \"apt\" needs port = \"/dev/ttyUSB0\"".to_owned()
+            ),
+            (
+                "devices.aotf.bus".to_owned(),
+                "bus = \"laser\" needs a SuperK laser (devices.laser.driver = \"superk\")"
+                    .to_owned()
+            ),
+            (
+                "stage".to_owned(),
+                "missing; a stage device needs soft limits: [stage] x_limits = [min, max], \
+                 z_limits = [min, max]"
+                    .to_owned()
+            ),
+        ]
+    );
+    let bad_usb = "[devices.spad]\ndriver = \"pf32\"\nusb = \"1-4\"\n\
+                   [devices.laser]\ndriver = \"sim\"\n";
+    assert_eq!(
+        problems(bad_usb),
+        [(
+            "devices.spad.usb".to_owned(),
+            "expected \"bus:address\" with numbers 0-255 as lsusb shows them (e.g. \"1:4\"), \
+             got \"1-4\""
+                .to_owned()
+        )]
+    );
+}
+
+#[test]
+fn a_non_loopback_api_needs_a_token() {
+    let base = "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"sim\"\n";
+    let open = format!("{base}[api]\nlisten = \"192.168.1.20:7878\"\n");
+    assert_eq!(
+        problems(&open),
+        [(
+            "api.token".to_owned(),
+            "missing; api.listen = \"192.168.1.20:7878\" is not a loopback address, so a \
+             bearer token is required (or listen on 127.0.0.1)"
+                .to_owned()
+        )]
+    );
+    let ipv6_loopback = format!("{base}[api]\nlisten = \"[::1]:7878\"\n");
+    assert!(parse(&ipv6_loopback).is_ok());
+    let short = format!("{base}[api]\nlisten = \"10.0.0.2:80\"\ntoken = \"abc\"\n");
+    let rig = parse(&short).unwrap();
+    assert_eq!(rig.api.token.as_deref(), Some("abc"));
+    assert_eq!(
+        rig.warnings()
+            .iter()
+            .map(ToString::to_string)
+            .collect::<Vec<_>>(),
+        ["api.token: only 3 characters; use at least 16 random characters"]
+    );
+}
+
+#[test]
+fn syntax_errors_give_line_and_column() {
+    let shown = parse("[devices.spad\ndriver = 1").unwrap_err().to_string();
+    assert!(
+        shown.starts_with("rig.toml: line 1, column 14: not valid TOML:"),
+        "{shown}"
+    );
+}
