@@ -5,6 +5,7 @@
 
 mod cmd;
 mod io;
+mod runstore;
 
 use clap::{Parser, Subcommand};
 
@@ -30,6 +31,8 @@ enum Command {
     /// Time the reconstruction and print figures.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// List, show, export and recover recorded runs (the run store).
+    Runs(cmd::runs::RunsArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -40,6 +43,7 @@ fn main() -> std::process::ExitCode {
         Command::Localize(a) => cmd::localize::run(a),
         Command::Synth(c) => cmd::synth::run(c),
         Command::Bench(c) => cmd::bench::run(c),
+        Command::Runs(a) => cmd::runs::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

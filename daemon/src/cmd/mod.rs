@@ -4,5 +4,6 @@ pub mod bench;
 pub mod demo;
 pub mod localize;
 pub mod recon;
+pub mod runs;
 pub mod scatter_setup;
 pub mod synth;

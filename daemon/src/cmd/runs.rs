@@ -1,0 +1,267 @@
+//! `allphotons runs list|show|export|recover`: the run store on disk (DESIGN.md section 6).
+//!
+//! Works on the folder given by `--store` (default `runs/`) without a running daemon. The
+//! hidden `fault-append` subcommand is a writer for crash tests: it appends histogram records
+//! and prints `durable N` each time the count of fsynced records grows, so a test can SIGKILL
+//! it and check that recovery keeps every record it was told is durable.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use serde_json::json;
+
+use crate::runstore::record::{Counts, HistogramIncrement};
+use crate::runstore::{Manifest, Record, RunSpec, RunStore, ScanReport, WriterSettings};
+
+/// Arguments of `runs`.
+#[derive(Debug, Clone, Args)]
+pub struct RunsArgs {
+    /// The run store folder.
+    #[arg(long, global = true, default_value = "runs")]
+    pub store: PathBuf,
+    /// Machine-readable output.
+    #[arg(long, global = true)]
+    pub json: bool,
+    /// What to do.
+    #[command(subcommand)]
+    pub command: RunsCommand,
+}
+
+/// `runs` subcommands.
+#[derive(Debug, Clone, Subcommand)]
+pub enum RunsCommand {
+    /// List the runs in the store.
+    List,
+    /// Show one run's manifest.
+    Show {
+        /// The run id.
+        id: String,
+    },
+    /// Write a run as a measurement folder (histogram.npy + scene.toml).
+    Export {
+        /// The run id.
+        id: String,
+        /// The measurement folder to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// A scene.toml to use instead of the one recorded in the manifest.
+        #[arg(long)]
+        scene: Option<PathBuf>,
+    },
+    /// Rebuild the manifest of a run whose writer was killed, from its valid records.
+    Recover {
+        /// The run id.
+        id: String,
+    },
+    /// Crash-test writer: append records until killed (hidden).
+    #[command(hide = true)]
+    FaultAppend {
+        /// Records to append before finishing normally.
+        #[arg(long, default_value_t = 1_000_000)]
+        records: u64,
+        /// Flush interval, ms.
+        #[arg(long, default_value_t = 10)]
+        flush_ms: u64,
+    },
+}
+
+/// Runs a `runs` subcommand.
+pub fn run(args: RunsArgs) -> anyhow::Result<()> {
+    let store = RunStore::new(&args.store);
+    match args.command {
+        RunsCommand::List => list(&store, args.json),
+        RunsCommand::Show { id } => {
+            let m = store.show(&id)?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&m)?);
+            } else {
+                print_manifest(&m);
+            }
+            Ok(())
+        }
+        RunsCommand::Export { id, out, scene } => {
+            let text = match &scene {
+                Some(path) => Some(
+                    std::fs::read_to_string(path)
+                        .with_context(|| format!("cannot read the scene {}", path.display()))?,
+                ),
+                None => None,
+            };
+            let override_scene = text.as_deref().zip(scene.as_deref());
+            let report = store.export(&id, &out, override_scene)?;
+            let (rows, cols, bins) = report.shape;
+            if args.json {
+                let v = json!({
+                    "run_id": id,
+                    "out": report.out,
+                    "shape": [rows, cols, bins],
+                    "photons": report.photons,
+                    "histogram_records": report.histogram_records,
+                    "scan": scan_json(&report.scan),
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "exported run {id} to {}: histogram ({rows}, {cols}, {bins}), {} photons \
+                     from {} records",
+                    report.out.display(),
+                    report.photons,
+                    report.histogram_records
+                );
+                print_scan(&report.scan);
+            }
+            Ok(())
+        }
+        RunsCommand::Recover { id } => {
+            let report = store.recover(&id)?;
+            let m = &report.manifest;
+            if args.json {
+                let v = json!({
+                    "run_id": m.run_id,
+                    "state": m.state,
+                    "counters": m.counters,
+                    "scan": scan_json(&report.scan),
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "recovered run {}: state {}, {} records, {} frames, {} photons, {} dropped \
+                     frames",
+                    m.run_id,
+                    m.state.as_str(),
+                    m.counters.records,
+                    m.counters.frames,
+                    m.counters.photons,
+                    m.counters.dropped_frames
+                );
+                print_scan(&report.scan);
+            }
+            Ok(())
+        }
+        RunsCommand::FaultAppend { records, flush_ms } => fault_append(&store, records, flush_ms),
+    }
+}
+
+fn scan_json(scan: &ScanReport) -> serde_json::Value {
+    json!({
+        "records": scan.records,
+        "valid_bytes": scan.valid_bytes,
+        "discarded_bytes": scan.discarded_bytes(),
+        "torn_tail": scan.stop.as_ref().map(|s| s.is_torn_tail()),
+        "stop": scan.stop.as_ref().map(ToString::to_string),
+    })
+}
+
+fn print_scan(scan: &ScanReport) {
+    match &scan.stop {
+        None => println!(
+            "log: {} valid records, {} bytes",
+            scan.records, scan.valid_bytes
+        ),
+        Some(stop) => println!(
+            "log: {} valid records ({} bytes); {} bytes after them discarded: {stop}",
+            scan.records,
+            scan.valid_bytes,
+            scan.discarded_bytes()
+        ),
+    }
+}
+
+fn list(store: &RunStore, json: bool) -> anyhow::Result<()> {
+    let (runs, problems) = store.list()?;
+    if json {
+        let v = json!({
+            "runs": runs,
+            "problems": problems.iter().map(ToString::to_string).collect::<Vec<_>>(),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "{:<24} {:<12} {:>10} {:>14} {:>8}",
+            "run", "state", "frames", "photons", "dropped"
+        );
+        for m in &runs {
+            println!(
+                "{:<24} {:<12} {:>10} {:>14} {:>8}",
+                m.run_id,
+                m.state.as_str(),
+                m.counters.frames,
+                m.counters.photons,
+                m.counters.dropped_frames
+            );
+        }
+        for p in &problems {
+            eprintln!("warning: {p}");
+        }
+    }
+    Ok(())
+}
+
+fn print_manifest(m: &Manifest) {
+    println!("run {}", m.run_id);
+    println!("state: {}", m.state.as_str());
+    if let Some(reason) = &m.reason {
+        println!("reason: {reason}");
+    }
+    println!("software version: {}", m.software_version);
+    println!("started (unix ms): {}", m.started_unix_ms);
+    match m.stopped_unix_ms {
+        Some(t) => println!("stopped (unix ms): {t}"),
+        None => println!("stopped: not yet"),
+    }
+    for (role, identity) in &m.devices {
+        println!("device {role}: {identity}");
+    }
+    println!("parameters: {}", m.parameters);
+    let c = &m.counters;
+    println!(
+        "counters: {} records, {} frames, {} photons, {} dropped frames",
+        c.records, c.frames, c.photons, c.dropped_frames
+    );
+}
+
+fn fault_append(store: &RunStore, records: u64, flush_ms: u64) -> anyhow::Result<()> {
+    let settings = WriterSettings {
+        flush_interval: Duration::from_millis(flush_ms),
+        capacity: 4096,
+    };
+    let scene = "[sensor]\npixel_pitch_mm = 1.5\nbin_width_ps = 50.0\n\
+                 [medium]\nn = 1.4\nd1_mm = 15.0\nd2_mm = 15.0\n";
+    let spec = RunSpec {
+        parameters: json!({ "fault_append": records }),
+        scene_toml: Some(scene.to_owned()),
+        ..RunSpec::default()
+    };
+    let mut writer = store.create(spec, settings)?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "run {}", writer.run_id())?;
+    out.flush()?;
+    let mut reported = 0;
+    for i in 0..records {
+        writer.append(fault_record(i))?;
+        let durable = writer.durable_records();
+        if durable > reported {
+            reported = durable;
+            writeln!(out, "durable {durable}")?;
+            out.flush()?;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    writer.finish(crate::runstore::RunState::Finished, None)?;
+    Ok(())
+}
+
+/// Record `i` of `fault-append`: one cell of a (2, 3, 4) histogram with `1 + i % 7` photons.
+pub fn fault_record(i: u64) -> Record {
+    Record::Histogram(HistogramIncrement {
+        first_frame: i,
+        frames: 1,
+        rows: 2,
+        cols: 3,
+        bins: 4,
+        counts: Counts::Sparse(vec![((i % 24) as u32, 1 + (i % 7) as u32)]),
+    })
+}

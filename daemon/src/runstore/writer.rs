@@ -1,0 +1,250 @@
+//! The run writer: a dedicated thread that appends framed records to `records.log`, behind a
+//! bounded channel, flushing (write + fsync) at a bounded interval and on finish.
+//!
+//! Durability promise: a record accepted by [`RunWriter::append`] is on disk (fsynced) no later
+//! than `flush_interval` after it was accepted (plus the time of the write itself), or when
+//! [`RunWriter::finish`] returns. [`RunWriter::durable_records`] tells how many are durable.
+//!
+//! Backpressure policy: lossless. When the channel is full the writer does not keep up, and
+//! `append` returns [`RunStoreError::WriterBehind`]; the run is then marked failed at finish.
+//! The caller must stop the acquisition; nothing is ever dropped silently.
+
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use super::manifest::{self, Counters, Manifest, RunState};
+use super::record::{Record, StateChange};
+use super::{unix_ms, RunStoreError};
+
+/// Flush early once this many encoded bytes are buffered.
+const MAX_BUFFER: usize = 8 << 20;
+
+/// The writer side of one run; see the module docs.
+#[derive(Debug)]
+pub struct RunWriter {
+    dir: PathBuf,
+    manifest: Manifest,
+    capacity: usize,
+    tx: Option<SyncSender<Record>>,
+    thread: Option<JoinHandle<Result<Counters, RunStoreError>>>,
+    durable: Arc<AtomicU64>,
+    failure: Option<String>,
+}
+
+impl RunWriter {
+    /// Starts the writer thread on a fresh run folder whose manifest is already written.
+    pub(super) fn start(
+        dir: PathBuf,
+        manifest: Manifest,
+        log: File,
+        flush_interval: Duration,
+        capacity: usize,
+        gate: Option<mpsc::Receiver<()>>,
+    ) -> Self {
+        let (tx, rx) = mpsc::sync_channel::<Record>(capacity);
+        let durable = Arc::new(AtomicU64::new(0));
+        let thread_durable = Arc::clone(&durable);
+        let log_path = dir.join(super::LOG_FILE);
+        let thread = std::thread::Builder::new()
+            .name(format!("run-writer {}", manifest.run_id))
+            .spawn(move || {
+                // Tests hold the thread here to fill the channel deterministically.
+                if let Some(gate) = gate {
+                    let _ = gate.recv();
+                }
+                write_loop(log, &log_path, rx, flush_interval, &thread_durable)
+            })
+            .expect("the OS can start a thread");
+        Self {
+            dir,
+            manifest,
+            capacity,
+            tx: Some(tx),
+            thread: Some(thread),
+            durable,
+            failure: None,
+        }
+    }
+
+    /// The run id.
+    pub fn run_id(&self) -> &str {
+        &self.manifest.run_id
+    }
+
+    /// The run folder.
+    #[cfg(test)]
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Records written and fsynced so far.
+    pub fn durable_records(&self) -> u64 {
+        self.durable.load(Ordering::Acquire)
+    }
+
+    /// Queues a record for the log without blocking.
+    ///
+    /// Fails with [`RunStoreError::WriterBehind`] when the queue is full and with
+    /// [`RunStoreError::WriterFailed`] when the writer thread stopped (disk error); after
+    /// either, the run is failed and every later append fails too.
+    pub fn append(&mut self, record: Record) -> Result<(), RunStoreError> {
+        let run_id = self.manifest.run_id.clone();
+        if let Some(reason) = &self.failure {
+            return Err(RunStoreError::WriterFailed {
+                run_id,
+                reason: reason.clone(),
+            });
+        }
+        record.check().map_err(|error| RunStoreError::Record {
+            run_id: run_id.clone(),
+            error,
+        })?;
+        let tx = self.tx.as_ref().expect("the sender lives until finish");
+        match tx.try_send(record) {
+            Ok(()) => Ok(()),
+            Err(TrySendError::Full(_)) => {
+                let error = RunStoreError::WriterBehind {
+                    run_id,
+                    capacity: self.capacity,
+                };
+                self.failure = Some(error.to_string());
+                Err(error)
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                let reason = match self.join() {
+                    Err(e) => e.to_string(),
+                    Ok(_) => "the writer thread ended early".to_owned(),
+                };
+                self.failure = Some(reason.clone());
+                Err(RunStoreError::WriterFailed { run_id, reason })
+            }
+        }
+    }
+
+    fn join(&mut self) -> Result<Counters, RunStoreError> {
+        self.tx = None;
+        match self.thread.take() {
+            Some(thread) => thread.join().unwrap_or_else(|_| {
+                Err(RunStoreError::WriterFailed {
+                    run_id: self.manifest.run_id.clone(),
+                    reason: "the writer thread panicked".to_owned(),
+                })
+            }),
+            None => Err(RunStoreError::WriterFailed {
+                run_id: self.manifest.run_id.clone(),
+                reason: self.failure.clone().unwrap_or_default(),
+            }),
+        }
+    }
+
+    /// Ends the run: appends the final state change, flushes, and writes the manifest.
+    ///
+    /// `state` is the state asked for (finished, aborted or failed); a run whose writer fell
+    /// behind or failed ends as failed regardless, with the reason in the manifest.
+    pub fn finish(
+        mut self,
+        state: RunState,
+        reason: Option<String>,
+    ) -> Result<Manifest, RunStoreError> {
+        let (state, reason) = match self.failure.clone() {
+            Some(why) => (RunState::Failed, Some(why)),
+            None => (state, reason),
+        };
+        let now = unix_ms();
+        if let Some(tx) = &self.tx {
+            // Blocking send: finishing may wait for the disk.
+            let _ = tx.send(Record::State(StateChange {
+                state,
+                unix_ms: now,
+                reason: reason.clone(),
+            }));
+        }
+        let counters = self.join();
+        let mut manifest = self.manifest.clone();
+        manifest.stopped_unix_ms = Some(now);
+        match counters {
+            Ok(counters) => {
+                manifest.state = state;
+                manifest.reason = reason;
+                manifest.counters = counters;
+            }
+            Err(error) => {
+                manifest.state = RunState::Failed;
+                manifest.reason = Some(error.to_string());
+                manifest::write(&self.dir, &manifest)?;
+                return Err(error);
+            }
+        }
+        manifest::write(&self.dir, &manifest)?;
+        Ok(manifest)
+    }
+}
+
+impl Drop for RunWriter {
+    fn drop(&mut self) {
+        // Not finished: let the thread flush what it holds; the manifest stays `running`, and
+        // `recover` rebuilds it from the log.
+        if self.thread.is_some() {
+            let _ = self.join();
+        }
+    }
+}
+
+fn write_loop(
+    mut log: File,
+    path: &Path,
+    rx: mpsc::Receiver<Record>,
+    flush_interval: Duration,
+    durable: &AtomicU64,
+) -> Result<Counters, RunStoreError> {
+    let mut counters = Counters::default();
+    let mut buffer = Vec::new();
+    let mut pending = 0u64;
+    let mut deadline: Option<Instant> = None;
+    let mut flush = |buffer: &mut Vec<u8>, pending: &mut u64| -> Result<(), RunStoreError> {
+        if buffer.is_empty() {
+            return Ok(());
+        }
+        log.write_all(buffer)
+            .and_then(|()| log.sync_data())
+            .map_err(|e| RunStoreError::write(path, e))?;
+        buffer.clear();
+        durable.fetch_add(*pending, Ordering::Release);
+        *pending = 0;
+        Ok(())
+    };
+    loop {
+        if deadline.is_some_and(|d| Instant::now() >= d) || buffer.len() >= MAX_BUFFER {
+            flush(&mut buffer, &mut pending)?;
+            deadline = None;
+        }
+        let received = match deadline {
+            None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
+            Some(d) => rx.recv_timeout(d.saturating_duration_since(Instant::now())),
+        };
+        match received {
+            Ok(record) => {
+                record
+                    .encode_into(&mut buffer)
+                    .map_err(|e| RunStoreError::WriterFailed {
+                        run_id: String::new(),
+                        reason: e.to_string(),
+                    })?;
+                counters.add(&record);
+                pending += 1;
+                deadline.get_or_insert_with(|| Instant::now() + flush_interval);
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => {
+                flush(&mut buffer, &mut pending)?;
+                return Ok(counters);
+            }
+        }
+    }
+}
