@@ -31,6 +31,8 @@ enum Command {
     /// Time the reconstruction and print figures.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// Validate a rig file (rig.toml) without touching hardware.
+    CheckConfig(cmd::check_config::CheckConfigArgs),
     /// List, show, export and recover recorded runs (the run store).
     Runs(cmd::runs::RunsArgs),
 }
@@ -43,6 +45,7 @@ fn main() -> std::process::ExitCode {
         Command::Localize(a) => cmd::localize::run(a),
         Command::Synth(c) => cmd::synth::run(c),
         Command::Bench(c) => cmd::bench::run(c),
+        Command::CheckConfig(a) => cmd::check_config::run(a),
         Command::Runs(a) => cmd::runs::run(a),
     };
     match result {

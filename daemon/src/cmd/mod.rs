@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod bench;
+pub mod check_config;
 pub mod demo;
 pub mod localize;
 pub mod recon;
