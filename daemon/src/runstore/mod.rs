@@ -272,8 +272,10 @@ impl RunStore {
 
     /// Rebuilds the manifest of a run left `running` by a killed writer.
     ///
-    /// The counters come from the valid records, the state becomes `interrupted` and the stop
-    /// time the time of the last state or stage record, or now. The log is left untouched.
+    /// The counters come from the valid records. The state becomes `interrupted`, unless the
+    /// last valid record is the writer's final state change (the crash came after the log was
+    /// complete but before the manifest was replaced): then that state and its time are kept.
+    /// The log is left untouched.
     pub fn recover(&self, id: &str) -> Result<RecoverReport, RunStoreError> {
         let dir = self.run_dir(id)?;
         let mut manifest = manifest::read(&dir)?;
@@ -284,14 +286,38 @@ impl RunStore {
             });
         }
         let mut counters = Counters::default();
-        let scan = self.scan(id, |r| counters.add(&r))?;
+        let mut last_state = None;
+        let scan = self.scan(id, |r| {
+            counters.add(&r);
+            last_state = match r {
+                Record::State(change) => Some(change),
+                _ => None,
+            };
+        })?;
         let now = unix_ms();
-        manifest.state = RunState::Interrupted;
-        manifest.reason = Some(match &scan.stop {
-            None => "the writer stopped without finishing the run".to_owned(),
-            Some(stop) => format!("the writer stopped without finishing the run; {stop}"),
+        let final_change = last_state.filter(|c| {
+            matches!(
+                c.state,
+                RunState::Finished | RunState::Aborted | RunState::Failed
+            )
         });
-        manifest.stopped_unix_ms = Some(now);
+        match final_change {
+            Some(change) => {
+                manifest.state = change.state;
+                manifest.reason = change.reason;
+                manifest.stopped_unix_ms = Some(change.unix_ms);
+            }
+            None => {
+                manifest.state = RunState::Interrupted;
+                manifest.reason = Some(match &scan.stop {
+                    None => "the writer stopped without finishing the run".to_owned(),
+                    Some(stop) => {
+                        format!("the writer stopped without finishing the run; {stop}")
+                    }
+                });
+                manifest.stopped_unix_ms = Some(now);
+            }
+        }
         manifest.counters = counters;
         manifest.recovery = Some(manifest::Recovery {
             recovered_unix_ms: now,

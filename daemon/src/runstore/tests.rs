@@ -371,3 +371,30 @@ fn ids_are_plain_names_and_missing_runs_are_named() {
     assert_eq!(utc_stamp(0), "19700101-000000-000");
     assert_eq!(utc_stamp(1_781_284_658_123), "20260612-171738-123");
 }
+
+#[test]
+fn recover_keeps_a_final_state_that_reached_the_log_before_the_manifest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path());
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let id = writer.run_id().to_owned();
+    let dir = writer.dir().to_owned();
+    writer.append(histogram(1)).unwrap();
+    let finished = writer
+        .finish(RunState::Aborted, Some("operator".into()))
+        .unwrap();
+    // Put back the `running` manifest: a crash after the last flush, before the rename.
+    let mut running = finished.clone();
+    running.state = RunState::Running;
+    running.reason = None;
+    running.stopped_unix_ms = None;
+    running.counters = Counters::default();
+    manifest::write(&dir, &running).unwrap();
+
+    let m = store.recover(&id).unwrap().manifest;
+    assert_eq!(m.state, RunState::Aborted);
+    assert_eq!(m.reason.as_deref(), Some("operator"));
+    assert_eq!(m.stopped_unix_ms, finished.stopped_unix_ms);
+    assert_eq!(m.counters, finished.counters);
+    assert_eq!(m.recovery.unwrap().discarded_bytes, 0);
+}

@@ -51,6 +51,7 @@ impl RunWriter {
         let durable = Arc::new(AtomicU64::new(0));
         let thread_durable = Arc::clone(&durable);
         let log_path = dir.join(super::LOG_FILE);
+        let run_id = manifest.run_id.clone();
         let thread = std::thread::Builder::new()
             .name(format!("run-writer {}", manifest.run_id))
             .spawn(move || {
@@ -58,7 +59,7 @@ impl RunWriter {
                 if let Some(gate) = gate {
                     let _ = gate.recv();
                 }
-                write_loop(log, &log_path, rx, flush_interval, &thread_durable)
+                write_loop(log, &log_path, &run_id, rx, flush_interval, &thread_durable)
             })
             .expect("the OS can start a thread");
         Self {
@@ -199,6 +200,7 @@ impl Drop for RunWriter {
 fn write_loop(
     mut log: File,
     path: &Path,
+    run_id: &str,
     rx: mpsc::Receiver<Record>,
     flush_interval: Duration,
     durable: &AtomicU64,
@@ -233,7 +235,7 @@ fn write_loop(
                 record
                     .encode_into(&mut buffer)
                     .map_err(|e| RunStoreError::WriterFailed {
-                        run_id: String::new(),
+                        run_id: run_id.to_owned(),
                         reason: e.to_string(),
                     })?;
                 counters.add(&record);
