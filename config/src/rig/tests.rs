@@ -354,3 +354,14 @@ fn syntax_errors_give_line_and_column() {
         "{shown}"
     );
 }
+
+#[test]
+fn the_example_file_is_valid() {
+    let rig = parse_rig(
+        include_str!("../../rig-example.toml"),
+        Path::new("rig-example.toml"),
+    )
+    .unwrap();
+    assert_eq!(rig.stage.unwrap().z_mm, [0.0, 25.0]);
+    assert_eq!(rig.devices.aotf.unwrap().connection, Connection::LaserBus);
+}
