@@ -5,6 +5,7 @@
 
 mod cmd;
 mod io;
+mod runstore;
 
 use clap::{Parser, Subcommand};
 
@@ -33,6 +34,10 @@ enum Command {
     /// Time the reconstruction and print figures.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// Validate a rig file (rig.toml) without touching hardware.
+    CheckConfig(cmd::check_config::CheckConfigArgs),
+    /// List, show, export and recover recorded runs (the run store).
+    Runs(cmd::runs::RunsArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -44,6 +49,8 @@ fn main() -> std::process::ExitCode {
         Command::Synth(c) => cmd::synth::run(c),
         Command::Simulate(c) => cmd::simulate::run(c),
         Command::Bench(c) => cmd::bench::run(c),
+        Command::CheckConfig(a) => cmd::check_config::run(a),
+        Command::Runs(a) => cmd::runs::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

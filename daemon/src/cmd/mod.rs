@@ -1,9 +1,11 @@
 //! One module per subcommand.
 
 pub mod bench;
+pub mod check_config;
 pub mod demo;
 pub mod localize;
 pub mod recon;
+pub mod runs;
 pub mod scatter_setup;
 pub mod simulate;
 pub mod synth;
