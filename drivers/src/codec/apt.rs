@@ -1,0 +1,428 @@
+//! Thorlabs APT / Kinesis binary protocol: the 6-byte header, long messages, and the motion
+//! messages a stage needs (`reference/hardware.md` section B).
+
+use super::{Command, DecodeError, Framer, Scan};
+use crate::error::{Error, Result};
+
+/// Host endpoint (B.3 [C2]).
+pub const HOST: u8 = 0x01;
+/// Generic USB unit: standalone T-/K-cubes and LTS (B.3 [C2]).
+pub const USB_UNIT: u8 = 0x50;
+/// Bit 7 of the destination byte: a payload follows (B.2 [C2]).
+pub const LONG_FLAG: u8 = 0x80;
+
+/// Message IDs used here (B.4 [C2]).
+pub mod id {
+    /// Request hardware information (short).
+    pub const HW_REQ_INFO: u16 = 0x0005;
+    /// Hardware information (long, 84 bytes).
+    pub const HW_GET_INFO: u16 = 0x0006;
+    /// Start periodic status updates.
+    pub const HW_START_UPDATEMSGS: u16 = 0x0011;
+    /// Stop periodic status updates.
+    pub const HW_STOP_UPDATEMSGS: u16 = 0x0012;
+    /// Error report (short).
+    pub const HW_RESPONSE: u16 = 0x0080;
+    /// Error report with notes (long).
+    pub const HW_RICHRESPONSE: u16 = 0x0081;
+    /// Home (short, p1 = channel).
+    pub const MOT_MOVE_HOME: u16 = 0x0443;
+    /// Homed (short, unsolicited on completion).
+    pub const MOT_MOVE_HOMED: u16 = 0x0444;
+    /// Move relative (long(6): chan u16, distance i32).
+    pub const MOT_MOVE_RELATIVE: u16 = 0x0448;
+    /// Move absolute (long(6): chan u16, position i32).
+    pub const MOT_MOVE_ABSOLUTE: u16 = 0x0453;
+    /// Move completed (short or long(14) with a DC status payload).
+    pub const MOT_MOVE_COMPLETED: u16 = 0x0464;
+    /// Stop (short, p2 = 1 immediate / 2 profiled).
+    pub const MOT_MOVE_STOP: u16 = 0x0465;
+    /// Stopped (short or long(14)).
+    pub const MOT_MOVE_STOPPED: u16 = 0x0466;
+    /// Request DC status (short).
+    pub const MOT_REQ_DCSTATUSUPDATE: u16 = 0x0490;
+    /// DC status (long(14)).
+    pub const MOT_GET_DCSTATUSUPDATE: u16 = 0x0491;
+    /// Status keepalive acknowledgement (short).
+    pub const MOT_ACK_DCSTATUSUPDATE: u16 = 0x0492;
+}
+
+/// Status bits (B.6 [C]): any hardware limit switch (the direction naming disagrees between
+/// sources, so only "any limit" is used, B.6 [I]).
+pub const STATUS_HW_LIMIT: u32 = 0x1 | 0x2;
+/// Moving forward or reverse.
+pub const STATUS_MOVING: u32 = 0x10 | 0x20;
+/// Homing.
+pub const STATUS_HOMING: u32 = 0x200;
+/// Homed.
+pub const STATUS_HOMED: u32 = 0x400;
+/// Motion error.
+pub const STATUS_MOTION_ERROR: u32 = 0x4000;
+
+/// A message body: two parameter bytes, or a payload.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Body {
+    /// Short message: header bytes 2 and 3.
+    Short(u8, u8),
+    /// Long message: the payload after the header.
+    Long(Vec<u8>),
+}
+
+/// One APT message.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Message {
+    /// Message ID.
+    pub id: u16,
+    /// Destination (without the long-message flag).
+    pub dest: u8,
+    /// Source.
+    pub src: u8,
+    /// Parameters or payload.
+    pub body: Body,
+}
+
+impl Message {
+    /// A short message to a standalone unit.
+    pub fn short(id: u16, p1: u8, p2: u8) -> Self {
+        Message {
+            id,
+            dest: USB_UNIT,
+            src: HOST,
+            body: Body::Short(p1, p2),
+        }
+    }
+
+    /// A long message to a standalone unit.
+    pub fn long(id: u16, payload: Vec<u8>) -> Self {
+        Message {
+            id,
+            dest: USB_UNIT,
+            src: HOST,
+            body: Body::Long(payload),
+        }
+    }
+
+    /// Appends the header (and payload) to `out` (B.2 [C2]); returns the bytes appended.
+    pub fn encode(&self, out: &mut Vec<u8>) -> Result<usize> {
+        let start = out.len();
+        out.extend_from_slice(&self.id.to_le_bytes());
+        match &self.body {
+            Body::Short(p1, p2) => {
+                out.extend_from_slice(&[*p1, *p2, self.dest & !LONG_FLAG, self.src]);
+            }
+            Body::Long(p) => {
+                let n = u16::try_from(p.len()).map_err(|_| {
+                    Error::out_of_range("APT payload length (bytes)", p.len() as f64, 0.0, 65535.0)
+                })?;
+                out.extend_from_slice(&n.to_le_bytes());
+                out.extend_from_slice(&[self.dest | LONG_FLAG, self.src]);
+                out.extend_from_slice(p);
+            }
+        }
+        Ok(out.len() - start)
+    }
+
+    /// The encoded bytes.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut v = Vec::new();
+        // Only payloads over 64 KiB fail, and none of the constructors here build one.
+        self.encode(&mut v).map(|_| v).unwrap_or_default()
+    }
+
+    /// Decodes one complete message (as cut by [`AptFramer`]).
+    pub fn decode(frame: &[u8]) -> Result<Message> {
+        if frame.len() < 6 {
+            return Err(Error::protocol(
+                "APT message shorter than its 6-byte header",
+                frame,
+            ));
+        }
+        let id = u16::from_le_bytes([frame[0], frame[1]]);
+        let dest = frame[4];
+        let src = frame[5];
+        if dest & LONG_FLAG != 0 {
+            let n = usize::from(u16::from_le_bytes([frame[2], frame[3]]));
+            if frame.len() != 6 + n {
+                return Err(Error::protocol("APT long message length mismatch", frame));
+            }
+            Ok(Message {
+                id,
+                dest: dest & !LONG_FLAG,
+                src,
+                body: Body::Long(frame[6..].to_vec()),
+            })
+        } else {
+            if frame.len() != 6 {
+                return Err(Error::protocol(
+                    "APT short message with trailing bytes",
+                    frame,
+                ));
+            }
+            Ok(Message {
+                id,
+                dest,
+                src,
+                body: Body::Short(frame[2], frame[3]),
+            })
+        }
+    }
+}
+
+/// Longest payload accepted from a device: HW_GET_INFO's 84 bytes with margin. APT has no sync
+/// byte, so a length beyond this means the stream is out of step.
+pub const MAX_PAYLOAD: usize = 255;
+
+/// APT framing: read 6 bytes; if byte 4 has bit 7 set, N more (B.2 [C] S-PLK).
+#[derive(Debug, Clone, Copy)]
+pub struct AptFramer;
+
+impl Framer for AptFramer {
+    fn scan(buf: &[u8]) -> Scan {
+        if buf.len() < 6 {
+            return Scan::Incomplete { discard: 0 };
+        }
+        let n = if buf[4] & LONG_FLAG != 0 {
+            usize::from(u16::from_le_bytes([buf[2], buf[3]]))
+        } else {
+            0
+        };
+        if n > MAX_PAYLOAD {
+            // Out of step: drop one byte and try to resynchronise.
+            return Scan::Incomplete { discard: 1 };
+        }
+        if buf.len() < 6 + n {
+            return Scan::Incomplete { discard: 0 };
+        }
+        Scan::Frame {
+            start: 0,
+            end: 6 + n,
+        }
+    }
+}
+
+/// DC status (MOT_GET_DCSTATUSUPDATE payload, 14 bytes; also the long MOVE_COMPLETED/STOPPED
+/// payload) (B.4 [C2]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DcStatus {
+    /// Channel.
+    pub channel: u16,
+    /// Position in encoder counts.
+    pub position: i32,
+    /// Velocity, signed (S-YAQ: "documentation is wrong", B.4 [C]).
+    pub velocity: i16,
+    /// Status bits (B.6).
+    pub status: u32,
+}
+
+impl DcStatus {
+    /// Encodes the 14-byte payload.
+    pub fn to_payload(&self) -> Vec<u8> {
+        let mut p = Vec::with_capacity(14);
+        p.extend_from_slice(&self.channel.to_le_bytes());
+        p.extend_from_slice(&self.position.to_le_bytes());
+        p.extend_from_slice(&self.velocity.to_le_bytes());
+        p.extend_from_slice(&0u16.to_le_bytes());
+        p.extend_from_slice(&self.status.to_le_bytes());
+        p
+    }
+
+    /// Decodes the 14-byte payload.
+    pub fn from_payload(p: &[u8]) -> Result<Self> {
+        if p.len() != 14 {
+            return Err(Error::protocol("APT DC status payload is not 14 bytes", p));
+        }
+        Ok(DcStatus {
+            channel: u16::from_le_bytes([p[0], p[1]]),
+            position: i32::from_le_bytes([p[2], p[3], p[4], p[5]]),
+            velocity: i16::from_le_bytes([p[6], p[7]]),
+            status: u32::from_le_bytes([p[10], p[11], p[12], p[13]]),
+        })
+    }
+}
+
+/// HW_GET_INFO payload, 84 bytes (B.5 [C2]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct HwInfo {
+    /// Serial number.
+    pub serial: u32,
+    /// Model number (ASCII, NUL padding removed).
+    pub model: String,
+    /// Hardware type.
+    pub hw_type: u16,
+    /// Firmware version (major, interim, minor).
+    pub firmware: (u8, u8, u8),
+    /// Notes (ASCII, NUL padding removed).
+    pub notes: String,
+    /// Hardware version.
+    pub hw_version: u16,
+    /// Modification state.
+    pub mod_state: u16,
+    /// Number of channels.
+    pub channels: u16,
+}
+
+fn ascii(b: &[u8]) -> String {
+    let end = b.iter().position(|&c| c == 0).unwrap_or(b.len());
+    String::from_utf8_lossy(&b[..end]).into_owned()
+}
+
+fn padded(s: &str, n: usize) -> Vec<u8> {
+    let mut v: Vec<u8> = s.bytes().take(n).collect();
+    v.resize(n, 0);
+    v
+}
+
+impl HwInfo {
+    /// Decodes the 84-byte payload.
+    pub fn from_payload(p: &[u8]) -> Result<Self> {
+        if p.len() != 84 {
+            return Err(Error::protocol(
+                "APT HW_GET_INFO payload is not 84 bytes",
+                p,
+            ));
+        }
+        let u16_at = |i: usize| u16::from_le_bytes([p[i], p[i + 1]]);
+        Ok(HwInfo {
+            serial: u32::from_le_bytes([p[0], p[1], p[2], p[3]]),
+            model: ascii(&p[4..12]),
+            hw_type: u16_at(12),
+            // Stored reversed: minor, interim, major, unused (B.5 [C2]).
+            firmware: (p[16], p[15], p[14]),
+            notes: ascii(&p[18..66]),
+            hw_version: u16_at(78),
+            mod_state: u16_at(80),
+            channels: u16_at(82),
+        })
+    }
+
+    /// Encodes the 84-byte payload (for fakes and round trips).
+    pub fn to_payload(&self) -> Vec<u8> {
+        let mut p = Vec::with_capacity(84);
+        p.extend_from_slice(&self.serial.to_le_bytes());
+        p.extend_from_slice(&padded(&self.model, 8));
+        p.extend_from_slice(&self.hw_type.to_le_bytes());
+        p.extend_from_slice(&[self.firmware.2, self.firmware.1, self.firmware.0, 0]);
+        p.extend_from_slice(&padded(&self.notes, 48));
+        p.extend_from_slice(&[0; 12]);
+        p.extend_from_slice(&self.hw_version.to_le_bytes());
+        p.extend_from_slice(&self.mod_state.to_le_bytes());
+        p.extend_from_slice(&self.channels.to_le_bytes());
+        p
+    }
+}
+
+/// HW_REQ_INFO (B.4): the reply is HW_GET_INFO.
+pub fn req_info() -> Message {
+    Message::short(id::HW_REQ_INFO, 0, 0)
+}
+
+/// MOT_MOVE_HOME on `channel` (B.4); completion is an unsolicited MOT_MOVE_HOMED.
+pub fn home(channel: u8) -> Message {
+    Message::short(id::MOT_MOVE_HOME, channel, 0)
+}
+
+fn chan_i32(channel: u16, v: i32) -> Vec<u8> {
+    let mut p = Vec::with_capacity(6);
+    p.extend_from_slice(&channel.to_le_bytes());
+    p.extend_from_slice(&v.to_le_bytes());
+    p
+}
+
+/// MOT_MOVE_ABSOLUTE, long form (B.4); completion is MOT_MOVE_COMPLETED.
+pub fn move_absolute(channel: u16, counts: i32) -> Message {
+    Message::long(id::MOT_MOVE_ABSOLUTE, chan_i32(channel, counts))
+}
+
+/// MOT_MOVE_RELATIVE, long form (B.4).
+pub fn move_relative(channel: u16, counts: i32) -> Message {
+    Message::long(id::MOT_MOVE_RELATIVE, chan_i32(channel, counts))
+}
+
+/// MOT_MOVE_STOP: `immediate` sends p2 = 1, else 2 (profiled) (B.4 [C] S-PLK, F.6).
+pub fn stop(channel: u8, immediate: bool) -> Message {
+    Message::short(id::MOT_MOVE_STOP, channel, if immediate { 1 } else { 2 })
+}
+
+/// MOT_REQ_DCSTATUSUPDATE (B.4); the reply is MOT_GET_DCSTATUSUPDATE.
+pub fn req_status(channel: u8) -> Message {
+    Message::short(id::MOT_REQ_DCSTATUSUPDATE, channel, 0)
+}
+
+/// Counts-per-mm and velocity/acceleration scaling of one axis (B.8).
+///
+/// The counts per mm are a configuration value per axis: the sources disagree by ~0.7 % for
+/// Z8 motors (34 304 vs 34 554.96) [I].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scale {
+    /// Encoder counts (or microsteps) per mm.
+    pub counts_per_mm: f64,
+    /// Device velocity units per mm/s.
+    pub velocity_per_mm_s: f64,
+    /// Device acceleration units per mm/s^2.
+    pub accel_per_mm_s2: f64,
+}
+
+impl Scale {
+    /// KDC101 / TDC001 DC servo: T = 2048 / 6e6 s, velocity = counts x T x 65536, acceleration
+    /// = counts x T^2 x 65536 (B.8 [C] S-PLK).
+    pub fn kdc101(counts_per_mm: f64) -> Self {
+        let t = 2048.0 / 6e6;
+        Scale {
+            counts_per_mm,
+            velocity_per_mm_s: counts_per_mm * t * 65536.0,
+            accel_per_mm_s2: counts_per_mm * t * t * 65536.0,
+        }
+    }
+
+    /// TST101 / KST101 / BSC20x stepper family: velocity = counts x 53.68, acceleration =
+    /// counts x 53.68 x 204.94e-6 (B.8 [C] S-PLK).
+    pub fn kst101(counts_per_mm: f64) -> Self {
+        Scale {
+            counts_per_mm,
+            velocity_per_mm_s: counts_per_mm * 53.68,
+            accel_per_mm_s2: counts_per_mm * 53.68 * 204.94e-6,
+        }
+    }
+
+    /// Millimetres to counts, rounded to the nearest count; `None` beyond i32.
+    pub fn to_counts(&self, mm: f64) -> Option<i32> {
+        let c = (mm * self.counts_per_mm).round();
+        (c.is_finite() && c >= f64::from(i32::MIN) && c <= f64::from(i32::MAX)).then_some(c as i32)
+    }
+
+    /// Counts to millimetres.
+    pub fn to_mm(&self, counts: i32) -> f64 {
+        f64::from(counts) / self.counts_per_mm
+    }
+}
+
+/// A request answered by one message with a known ID (REQ n -> GET n+1, B.4 [C] S-PLK).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Request {
+    /// The request.
+    pub message: Message,
+    /// The reply's ID.
+    pub reply_id: u16,
+}
+
+impl Command for Request {
+    type Framer = AptFramer;
+    type Response = Message;
+
+    fn encode(&self, buf: &mut Vec<u8>) -> Result<usize> {
+        self.message.encode(buf)
+    }
+
+    fn decode(&self, frame: &[u8]) -> Result<Message, DecodeError> {
+        let m = Message::decode(frame).map_err(DecodeError::Corrupt)?;
+        if m.id == id::HW_RESPONSE || m.id == id::HW_RICHRESPONSE {
+            return Err(DecodeError::Fatal(Error::Rejected {
+                reason: format!("APT controller error report (message 0x{:04X})", m.id),
+            }));
+        }
+        if m.id != self.reply_id || m.dest != self.message.src {
+            return Err(DecodeError::Unrelated);
+        }
+        Ok(m)
+    }
+}
