@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod codec;
+pub mod device;
 pub mod error;
 pub mod link;
 

@@ -1,0 +1,175 @@
+//! Object-safe device traits and the drivers implementing them over the links.
+//!
+//! Every call is blocking and bounded by an explicit timeout (a [`RetryPolicy`] or a
+//! `Duration` argument); the daemon runs each device on its own thread.
+//!
+//! [`RetryPolicy`]: crate::codec::RetryPolicy
+
+pub mod apt;
+pub mod lmm5;
+pub mod spad;
+pub mod superk;
+pub mod zaber;
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use crate::codec::spad::{Frame, FrameFormat, Mode, RowMask};
+use crate::error::{Error, Result};
+
+/// Any connected device; capabilities are reached through the accessors, which return `None`
+/// for what the device cannot do.
+pub trait Instrument: Send + Debug {
+    /// A one-line description (model, address) for logs.
+    fn describe(&self) -> String;
+    /// The laser, if this device is one.
+    fn as_laser(&mut self) -> Option<&mut dyn Laser> {
+        None
+    }
+    /// The AOTF, if this device has one.
+    fn as_aotf(&mut self) -> Option<&mut dyn Aotf> {
+        None
+    }
+    /// The stage, if this device is one.
+    fn as_stage(&mut self) -> Option<&mut dyn Stage> {
+        None
+    }
+    /// The SPAD camera, if this device is one.
+    fn as_spad_camera(&mut self) -> Option<&mut dyn SpadCamera> {
+        None
+    }
+}
+
+/// Interlock state in device-neutral terms.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Interlock {
+    /// Closed and reset: emission may be switched on.
+    Ok,
+    /// Closed but waiting for an operator reset.
+    NeedsReset,
+    /// Open; the text says where.
+    Open {
+        /// The laser's reason.
+        reason: String,
+    },
+}
+
+/// A laser status snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LaserStatus {
+    /// Emission as the laser reports it (the ground truth, not the last command; F [I]).
+    pub emission: bool,
+    /// Interlock state.
+    pub interlock: Interlock,
+    /// The device's error flag.
+    pub error: bool,
+    /// Raw status bits for logs.
+    pub raw: u32,
+}
+
+/// A pulsed laser with emission control, interlock and watchdog.
+pub trait Laser: Send {
+    /// Switches emission on (refused with `Error::Interlock` unless the interlock is OK) or off.
+    fn set_emission(&mut self, on: bool) -> Result<()>;
+    /// Sets the power setpoint in percent (0-100); out-of-range requests change nothing.
+    fn set_power(&mut self, percent: f64) -> Result<()>;
+    /// The power setpoint in percent.
+    fn power(&mut self) -> Result<f64>;
+    /// The interlock state.
+    fn interlock(&mut self) -> Result<Interlock>;
+    /// Resets a closed interlock: an explicit operator action, never automatic (F [I]).
+    fn reset_interlock(&mut self) -> Result<()>;
+    /// Arms the laser's communication watchdog; traffic must arrive within `interval`.
+    fn set_watchdog(&mut self, interval: Duration) -> Result<()>;
+    /// The watchdog interval (zero = disabled).
+    fn watchdog(&mut self) -> Result<Duration>;
+    /// Reads the status; calling it regularly also keeps the watchdog fed.
+    fn status(&mut self) -> Result<LaserStatus>;
+}
+
+/// An acousto-optic tunable filter: wavelength and amplitude per channel, RF on/off.
+pub trait Aotf: Send {
+    /// Number of channels.
+    fn channels(&self) -> usize;
+    /// Sets a channel's wavelength in nm.
+    fn set_wavelength(&mut self, channel: usize, nm: f64) -> Result<()>;
+    /// Sets a channel's amplitude in percent (0 switches the channel off).
+    fn set_amplitude(&mut self, channel: usize, percent: f64) -> Result<()>;
+    /// Switches RF (or the combiner's shutter) on or off.
+    fn set_rf(&mut self, on: bool) -> Result<()>;
+}
+
+/// Soft travel limits of one axis, in mm, checked before any move is sent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SoftLimits {
+    /// Lowest allowed position.
+    pub min_mm: f64,
+    /// Highest allowed position.
+    pub max_mm: f64,
+}
+
+impl SoftLimits {
+    /// `Ok` if `mm` lies within the limits, else `OutOfRange` naming the axis.
+    pub fn check(&self, axis: usize, mm: f64) -> Result<()> {
+        if mm.is_finite() && mm >= self.min_mm && mm <= self.max_mm {
+            Ok(())
+        } else {
+            Err(Error::out_of_range(
+                format!("stage axis {axis} target (mm)"),
+                mm,
+                self.min_mm,
+                self.max_mm,
+            ))
+        }
+    }
+}
+
+/// A multi-axis translation stage; positions in mm.
+pub trait Stage: Send {
+    /// Number of axes.
+    fn axes(&self) -> usize;
+    /// The soft limits of `axis`.
+    fn limits(&self, axis: usize) -> Result<SoftLimits>;
+    /// Homes `axis` and waits until it reports homed.
+    fn home(&mut self, axis: usize, timeout: Duration) -> Result<()>;
+    /// Starts a move to `mm` after checking the soft limits.
+    fn move_absolute(&mut self, axis: usize, mm: f64) -> Result<()>;
+    /// Starts a move by `mm` after checking the target against the soft limits.
+    fn move_relative(&mut self, axis: usize, mm: f64) -> Result<()>;
+    /// Waits until the last move of `axis` completes; returns the position reached.
+    fn wait_move_complete(&mut self, axis: usize, timeout: Duration) -> Result<f64>;
+    /// The current position of `axis`.
+    fn position(&mut self, axis: usize) -> Result<f64>;
+    /// Stops `axis` at once.
+    fn stop(&mut self, axis: usize) -> Result<()>;
+}
+
+/// A 32 x 32 SPAD camera streaming frames.
+pub trait SpadCamera: Send {
+    /// Timing (TCSPC) or counting mode; only while not streaming.
+    fn set_mode(&mut self, mode: Mode) -> Result<()>;
+    /// Frame period; only while not streaming.
+    fn set_exposure(&mut self, exposure: Duration) -> Result<()>;
+    /// Enabled rows; only while not streaming.
+    fn set_roi(&mut self, rows: RowMask) -> Result<()>;
+    /// The layout frames arrive in.
+    fn format(&self) -> FrameFormat;
+    /// Starts streaming.
+    fn start(&mut self) -> Result<()>;
+    /// Stops streaming.
+    fn stop(&mut self) -> Result<()>;
+    /// Waits at most `timeout` for each of up to `max` frames; returns those received (at
+    /// least one, or the error).
+    fn next_frames(&mut self, max: usize, timeout: Duration) -> Result<Vec<Frame>>;
+    /// Frames lost so far, from gaps in the frame counter.
+    fn dropped_frames(&self) -> u64;
+}
+
+/// Checks `0 <= v <= max` (and finite) for a named quantity.
+pub(crate) fn check_range(what: &str, v: f64, min: f64, max: f64) -> Result<()> {
+    if v.is_finite() && v >= min && v <= max {
+        Ok(())
+    } else {
+        Err(Error::out_of_range(what, v, min, max))
+    }
+}
