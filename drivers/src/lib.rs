@@ -11,5 +11,7 @@ pub mod codec;
 pub mod device;
 pub mod error;
 pub mod link;
+#[cfg(feature = "testing")]
+pub mod testing;
 
 pub use error::{Error, Result};

@@ -96,6 +96,11 @@ impl RxBuffer {
         Self::default()
     }
 
+    /// Appends received bytes.
+    pub fn push(&mut self, bytes: &[u8]) {
+        self.buf.extend_from_slice(bytes);
+    }
+
     /// Drops everything buffered.
     pub fn clear(&mut self) {
         self.buf.clear();
@@ -156,7 +161,8 @@ pub fn receive<F: Framer, T>(
             return Ok(None);
         }
         link.set_timeout(left)?;
-        if !rx.fill(link)? && Instant::now() >= deadline {
+        // A read timeout means the link waited all of `left`.
+        if !rx.fill(link)? {
             return Ok(None);
         }
     }

@@ -61,7 +61,11 @@ fn completion_key(m: &Message) -> Option<(u8, u8, u16)> {
 
 impl AptStage {
     /// Opens the stage: asks the first axis's controller for its hardware info.
-    pub fn connect(link: Box<dyn SerialLink>, axes: Vec<AptAxis>, policy: RetryPolicy) -> Result<Self> {
+    pub fn connect(
+        link: Box<dyn SerialLink>,
+        axes: Vec<AptAxis>,
+        policy: RetryPolicy,
+    ) -> Result<Self> {
         if axes.is_empty() {
             return Err(Error::Unsupported {
                 what: "APT stage with no axes".into(),
@@ -79,7 +83,10 @@ impl AptStage {
         req.dest = me.axes[0].dest;
         let reply = me.request(req, id::HW_GET_INFO)?;
         let Body::Long(p) = &reply.body else {
-            return Err(Error::protocol("APT HW_GET_INFO is not a long message", &reply.to_bytes()));
+            return Err(Error::protocol(
+                "APT HW_GET_INFO is not a long message",
+                &reply.to_bytes(),
+            ));
         };
         me.info = Some(HwInfo::from_payload(p)?);
         Ok(me)
@@ -104,7 +111,11 @@ impl AptStage {
             &Request { message, reply_id },
             self.policy,
             &mut |frame| {
-                if let Some(k) = Message::decode(frame).ok().as_ref().and_then(completion_key) {
+                if let Some(k) = Message::decode(frame)
+                    .ok()
+                    .as_ref()
+                    .and_then(completion_key)
+                {
                     seen.insert(k);
                 }
             },
@@ -120,7 +131,12 @@ impl AptStage {
         Ok(())
     }
 
-    fn wait_for(&mut self, ax: &AptAxis, ids: &[u16], timeout: Duration) -> Result<Option<Message>> {
+    fn wait_for(
+        &mut self,
+        ax: &AptAxis,
+        ids: &[u16],
+        timeout: Duration,
+    ) -> Result<Option<Message>> {
         for &i in ids {
             if self.seen.remove(&(ax.dest, ax.channel, i)) {
                 return Ok(None);
@@ -161,9 +177,14 @@ impl AptStage {
 
     fn target_counts(ax: &AptAxis, axis: usize, mm: f64) -> Result<i32> {
         ax.limits.check(axis, mm)?;
-        ax.scale
-            .to_counts(mm)
-            .ok_or_else(|| Error::out_of_range("APT target (counts)", mm, f64::from(i32::MIN), f64::from(i32::MAX)))
+        ax.scale.to_counts(mm).ok_or_else(|| {
+            Error::out_of_range(
+                "APT target (counts)",
+                mm,
+                f64::from(i32::MIN),
+                f64::from(i32::MAX),
+            )
+        })
     }
 }
 
@@ -187,7 +208,8 @@ impl Stage for AptStage {
     fn move_absolute(&mut self, axis: usize, mm: f64) -> Result<()> {
         let ax = self.axis(axis)?;
         let counts = Self::target_counts(&ax, axis, mm)?;
-        self.seen.remove(&(ax.dest, ax.channel, id::MOT_MOVE_COMPLETED));
+        self.seen
+            .remove(&(ax.dest, ax.channel, id::MOT_MOVE_COMPLETED));
         self.send(apt::move_absolute(u16::from(ax.channel), counts), &ax)
     }
 
@@ -196,9 +218,15 @@ impl Stage for AptStage {
         let here = ax.scale.to_mm(self.status(&ax)?.position);
         Self::target_counts(&ax, axis, here + mm)?;
         let step = ax.scale.to_counts(mm).ok_or_else(|| {
-            Error::out_of_range("APT relative move (mm)", mm, ax.limits.min_mm, ax.limits.max_mm)
+            Error::out_of_range(
+                "APT relative move (mm)",
+                mm,
+                ax.limits.min_mm,
+                ax.limits.max_mm,
+            )
         })?;
-        self.seen.remove(&(ax.dest, ax.channel, id::MOT_MOVE_COMPLETED));
+        self.seen
+            .remove(&(ax.dest, ax.channel, id::MOT_MOVE_COMPLETED));
         self.send(apt::move_relative(u16::from(ax.channel), step), &ax)
     }
 
@@ -216,7 +244,10 @@ impl Stage for AptStage {
         };
         if st.status & apt::STATUS_MOTION_ERROR != 0 {
             return Err(Error::Rejected {
-                reason: format!("APT axis {axis} reports a motion error (status 0x{:08X})", st.status),
+                reason: format!(
+                    "APT axis {axis} reports a motion error (status 0x{:08X})",
+                    st.status
+                ),
             });
         }
         Ok(ax.scale.to_mm(st.position))
@@ -236,7 +267,12 @@ impl Stage for AptStage {
 impl Instrument for AptStage {
     fn describe(&self) -> String {
         match &self.info {
-            Some(i) => format!("Thorlabs {} s/n {} ({} axes)", i.model, i.serial, self.axes.len()),
+            Some(i) => format!(
+                "Thorlabs {} s/n {} ({} axes)",
+                i.model,
+                i.serial,
+                self.axes.len()
+            ),
             None => format!("Thorlabs APT stage ({} axes)", self.axes.len()),
         }
     }

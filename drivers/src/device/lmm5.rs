@@ -97,7 +97,12 @@ impl Aotf for Lmm5 {
 
     fn set_amplitude(&mut self, channel: usize, percent: f64) -> Result<()> {
         let line = self.line(channel)?;
-        check_range(&format!("LMM5 line {line} transmission (%)"), percent, 0.0, 100.0)?;
+        check_range(
+            &format!("LMM5 line {line} transmission (%)"),
+            percent,
+            0.0,
+            100.0,
+        )?;
         let permille = (percent * 10.0).round() as i16;
         self.exchange(Lmm5Command::SetTransmission { line, permille })?;
         Ok(())

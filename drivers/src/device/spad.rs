@@ -60,7 +60,10 @@ impl SpadUsb {
         let b = c.to_bytes();
         let n = self.link.bulk_write(EP_OUT, &b, CONTROL_TIMEOUT)?;
         if n != b.len() {
-            return Err(Error::protocol("SPAD control packet written short", &b[..n.min(b.len())]));
+            return Err(Error::protocol(
+                "SPAD control packet written short",
+                &b[..n.min(b.len())],
+            ));
         }
         Ok(())
     }

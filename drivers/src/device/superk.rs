@@ -71,7 +71,12 @@ impl SuperK {
     /// Checks the module type, arms the watchdog (and reads it back), and reads the SELECT
     /// crystal's wavelength range. Emission is not touched.
     pub fn connect(link: Box<dyn SerialLink>, cfg: SuperKConfig) -> Result<Self> {
-        check_range("SuperK watchdog interval (s)", f64::from(cfg.watchdog_s), 1.0, 255.0)?;
+        check_range(
+            "SuperK watchdog interval (s)",
+            f64::from(cfg.watchdog_s),
+            1.0,
+            255.0,
+        )?;
         let mut me = SuperK {
             link,
             rx: RxBuffer::new(),
@@ -158,7 +163,12 @@ impl SuperK {
             };
             transact(link, rx, &cmd, once, &mut |_| {})
         };
-        let _ = off(&mut *self.link, &mut self.rx, self.cfg.laser, superk::EMISSION);
+        let _ = off(
+            &mut *self.link,
+            &mut self.rx,
+            self.cfg.laser,
+            superk::EMISSION,
+        );
         if let Some(rf_addr) = self.cfg.rf {
             let _ = off(&mut *self.link, &mut self.rx, rf_addr, rf::RF_POWER);
         }
@@ -172,8 +182,14 @@ impl SuperK {
             host: self.cfg.host,
             register,
         };
-        transact(&mut *self.link, &mut self.rx, &cmd, self.cfg.policy, &mut |_| {})
-            .map_err(|e| self.on_error(e))
+        transact(
+            &mut *self.link,
+            &mut self.rx,
+            &cmd,
+            self.cfg.policy,
+            &mut |_| {},
+        )
+        .map_err(|e| self.on_error(e))
     }
 
     /// WRITE `register` of `module`.
@@ -185,8 +201,14 @@ impl SuperK {
             register,
             data,
         };
-        transact(&mut *self.link, &mut self.rx, &cmd, self.cfg.policy, &mut |_| {})
-            .map_err(|e| self.on_error(e))
+        transact(
+            &mut *self.link,
+            &mut self.rx,
+            &cmd,
+            self.cfg.policy,
+            &mut |_| {},
+        )
+        .map_err(|e| self.on_error(e))
     }
 
     fn read_u16(&mut self, module: u8, register: u8) -> Result<u16> {
@@ -238,7 +260,11 @@ impl Laser for SuperK {
     fn set_power(&mut self, percent: f64) -> Result<()> {
         check_range("SuperK power setpoint (%)", percent, 0.0, 100.0)?;
         let permille = (percent * 10.0).round() as u16;
-        self.write(self.cfg.laser, superk::POWER, permille.to_le_bytes().to_vec())
+        self.write(
+            self.cfg.laser,
+            superk::POWER,
+            permille.to_le_bytes().to_vec(),
+        )
     }
 
     fn power(&mut self) -> Result<f64> {
@@ -257,7 +283,11 @@ impl Laser for SuperK {
 
     fn reset_interlock(&mut self) -> Result<()> {
         // Write > 0 resets; only works with the chain closed (A.9 [C]).
-        self.write(self.cfg.laser, superk::INTERLOCK, 1u16.to_le_bytes().to_vec())
+        self.write(
+            self.cfg.laser,
+            superk::INTERLOCK,
+            1u16.to_le_bytes().to_vec(),
+        )
     }
 
     fn set_watchdog(&mut self, interval: Duration) -> Result<()> {
@@ -299,7 +329,9 @@ impl Aotf for SuperK {
     fn set_wavelength(&mut self, channel: usize, nm: f64) -> Result<()> {
         let addr = self.rf_address()?;
         let ch = Self::check_channel(channel)?;
-        let (lo, hi) = self.crystal_range_nm().unwrap_or((0.0, f64::from(u32::MAX) / 1e3));
+        let (lo, hi) = self
+            .crystal_range_nm()
+            .unwrap_or((0.0, f64::from(u32::MAX) / 1e3));
         check_range(&format!("SELECT channel {ch} wavelength (nm)"), nm, lo, hi)?;
         // Wavelength registers hold pm (A.10 [C2]: 628 nm -> 628000).
         let pm = (nm * 1000.0).round() as u32;
@@ -309,7 +341,12 @@ impl Aotf for SuperK {
     fn set_amplitude(&mut self, channel: usize, percent: f64) -> Result<()> {
         let addr = self.rf_address()?;
         let ch = Self::check_channel(channel)?;
-        check_range(&format!("SELECT channel {ch} amplitude (%)"), percent, 0.0, 100.0)?;
+        check_range(
+            &format!("SELECT channel {ch} amplitude (%)"),
+            percent,
+            0.0,
+            100.0,
+        )?;
         let permille = (percent * 10.0).round() as u16;
         self.write(addr, rf::AMPLITUDE_0 + ch, permille.to_le_bytes().to_vec())
     }

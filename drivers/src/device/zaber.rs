@@ -45,7 +45,11 @@ impl fmt::Debug for ZaberStage {
 
 impl ZaberStage {
     /// Opens the stage: polls each axis once.
-    pub fn connect(link: Box<dyn SerialLink>, axes: Vec<ZaberAxis>, policy: RetryPolicy) -> Result<Self> {
+    pub fn connect(
+        link: Box<dyn SerialLink>,
+        axes: Vec<ZaberAxis>,
+        policy: RetryPolicy,
+    ) -> Result<Self> {
         let mut me = ZaberStage {
             link,
             rx: RxBuffer::new(),
@@ -61,7 +65,12 @@ impl ZaberStage {
 
     fn axis(&self, axis: usize) -> Result<ZaberAxis> {
         self.axes.get(axis).copied().ok_or_else(|| {
-            Error::out_of_range("stage axis", axis as f64, 0.0, self.axes.len().saturating_sub(1) as f64)
+            Error::out_of_range(
+                "stage axis",
+                axis as f64,
+                0.0,
+                self.axes.len().saturating_sub(1) as f64,
+            )
         })
     }
 
@@ -69,7 +78,13 @@ impl ZaberStage {
     pub fn command(&mut self, axis: usize, text: &str) -> Result<Reply> {
         let ax = self.axis(axis)?;
         let cmd = ZCommand::new(ax.device, ax.axis, text);
-        let r = transact(&mut *self.link, &mut self.rx, &cmd, self.policy, &mut |_| {})?;
+        let r = transact(
+            &mut *self.link,
+            &mut self.rx,
+            &cmd,
+            self.policy,
+            &mut |_| {},
+        )?;
         if let Some(w) = r.warning.filter(|w| w.is_fault()) {
             return Err(Error::Rejected {
                 reason: format!("Zaber axis {axis} reports fault flag {}", w.as_str()),
@@ -136,11 +151,10 @@ impl Stage for ZaberStage {
     fn position(&mut self, axis: usize) -> Result<f64> {
         let ax = self.axis(axis)?;
         let r = self.command(axis, "get pos")?;
-        let counts: f64 = r
-            .data
-            .trim()
-            .parse()
-            .map_err(|_| Error::protocol("Zaber position is not a number", r.data.as_bytes()))?;
+        let counts: f64 =
+            r.data.trim().parse().map_err(|_| {
+                Error::protocol("Zaber position is not a number", r.data.as_bytes())
+            })?;
         Ok(counts / ax.counts_per_mm)
     }
 
