@@ -69,6 +69,12 @@ pub enum Error {
         /// The operation.
         what: String,
     },
+    /// No device of the kind could be found or the transport cannot start here.
+    #[error("{what}")]
+    Unavailable {
+        /// What is missing and what to check.
+        what: String,
+    },
     /// Any other transport failure.
     #[error("I/O error: {message}")]
     Io {

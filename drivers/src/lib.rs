@@ -13,5 +13,6 @@ pub mod error;
 pub mod link;
 #[cfg(feature = "testing")]
 pub mod testing;
+pub mod transport;
 
 pub use error::{Error, Result};

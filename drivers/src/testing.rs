@@ -785,3 +785,79 @@ impl HidLink for ScriptedHidLink {
         }
     }
 }
+
+// ------------------------------------------------------------------------------ pty
+
+/// A device model served on the master side of a pseudo-terminal, so drivers can talk to it
+/// through the real serial transport.
+#[cfg(all(unix, feature = "serial"))]
+#[derive(Debug)]
+pub struct PtyServer {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    /// The slave side's path (what a client opens).
+    pub path: String,
+}
+
+/// Serves `device` on a new pty; returns the server and a link opened on the slave side.
+///
+/// When the model reports itself unplugged the server closes the master, so the client sees
+/// the port vanish.
+#[cfg(all(unix, feature = "serial"))]
+pub fn serve_on_pty<D: SerialDevice>(
+    device: Arc<Mutex<D>>,
+) -> Result<(PtyServer, crate::transport::serial::SerialPortLink)> {
+    use serialport::SerialPort;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    let (mut master, slave) = serialport::TTYPort::pair().map_err(|e| Error::Io {
+        kind: io::ErrorKind::Other,
+        message: format!("cannot create a pty pair: {e}"),
+    })?;
+    let path = slave.name().unwrap_or_default();
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    master
+        .set_timeout(Duration::from_millis(5))
+        .map_err(|e| Error::Io {
+            kind: io::ErrorKind::Other,
+            message: e.to_string(),
+        })?;
+    let thread = std::thread::spawn(move || {
+        let mut buf = [0u8; 1024];
+        while !flag.load(Ordering::Relaxed) {
+            match master.read(&mut buf) {
+                Ok(n) if n > 0 => {
+                    let (reply, up) = {
+                        let mut d = lock(&device);
+                        (d.receive(&buf[..n]), d.connected())
+                    };
+                    if !up || master.write_all(&reply).is_err() {
+                        return;
+                    }
+                }
+                Ok(_) => {}
+                Err(e) if e.kind() == io::ErrorKind::TimedOut => {}
+                Err(_) => return,
+            }
+        }
+    });
+    Ok((
+        PtyServer {
+            stop,
+            thread: Some(thread),
+            path,
+        },
+        crate::transport::serial::SerialPortLink::new(Box::new(slave)),
+    ))
+}
+
+#[cfg(all(unix, feature = "serial"))]
+impl Drop for PtyServer {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -680,3 +680,61 @@ fn lmm5_transmission_shutter_and_drop_closes_shutter() {
     drop(lmm5);
     assert_eq!(script.remaining(), 0);
 }
+
+// ------------------------------------------------------------------------------ pty
+
+/// The real serial transport against the SuperK model on a pseudo-terminal.
+#[cfg(all(unix, feature = "serial"))]
+#[test]
+fn superk_over_a_pty_end_to_end() {
+    use allphotons_drivers::testing::serve_on_pty;
+    let dev = std::sync::Arc::new(std::sync::Mutex::new(FakeSuperK::new()));
+    let (server, link) = serve_on_pty(dev.clone()).unwrap();
+    assert!(server.path.starts_with("/dev/"));
+    let mut laser = SuperK::connect(Box::new(link), SuperKConfig::default()).unwrap();
+    assert_eq!(
+        dev.lock().unwrap().register(0x0F, superk::WATCHDOG),
+        Some(&[3u8][..])
+    );
+    laser.set_wavelength(0, 628.0).unwrap();
+    dev.lock().unwrap().faults.push_back(Fault::CorruptReply);
+    laser.set_power(25.0).unwrap();
+    laser.set_emission(true).unwrap();
+    assert!(dev.lock().unwrap().emission());
+    assert_eq!(laser.power().unwrap(), 25.0);
+    drop(laser);
+    let d = dev.lock().unwrap();
+    assert!(!d.emission());
+    assert_eq!(d.register(0x10, 0x90), Some(&628_000u32.to_le_bytes()[..]));
+    drop(d);
+    drop(server);
+}
+
+/// A pty whose device end disappears mid-session reads as `Disconnected`.
+#[cfg(all(unix, feature = "serial"))]
+#[test]
+fn superk_pty_unplugged_is_disconnected() {
+    use allphotons_drivers::testing::serve_on_pty;
+    let dev = std::sync::Arc::new(std::sync::Mutex::new(FakeSuperK::new()));
+    let (_server, link) = serve_on_pty(dev.clone()).unwrap();
+    let mut laser = SuperK::connect(Box::new(link), SuperKConfig::default()).unwrap();
+    laser.set_emission(true).unwrap();
+    dev.lock().unwrap().faults.push_back(Fault::Disconnect);
+    assert!(matches!(laser.status(), Err(Error::Disconnected { .. })));
+    // The watchdog armed on connect switches emission off on the device's own clock.
+    dev.lock().unwrap().advance(Duration::from_secs(4));
+    assert!(!dev.lock().unwrap().emission());
+}
+
+#[cfg(feature = "usb")]
+#[test]
+fn usb_listing_never_panics_without_usb_access() {
+    use allphotons_drivers::transport::usb;
+    match usb::list() {
+        Ok(_) => {}
+        Err(Error::Unavailable { what }) => {
+            assert!(what.starts_with("no USB devices available"), "{what}")
+        }
+        Err(e) => panic!("unexpected error {e}"),
+    }
+}

@@ -1,0 +1,151 @@
+//! Serial ports (and pseudo-terminals) via serialport, built without libudev.
+
+use std::io::{self, Read, Write};
+use std::thread;
+use std::time::Duration;
+
+use serialport::{ClearBuffer, DataBits, FlowControl, Parity, SerialPort, StopBits};
+
+use super::{driver_for_usb, Candidate};
+use crate::error::{Error, Result};
+use crate::link::SerialLink;
+
+/// A serial port as a [`SerialLink`].
+pub struct SerialPortLink {
+    port: Box<dyn SerialPort>,
+}
+
+impl std::fmt::Debug for SerialPortLink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SerialPortLink")
+            .field("name", &self.port.name())
+            .finish()
+    }
+}
+
+fn port_error(path: &str, e: serialport::Error) -> Error {
+    match e.kind() {
+        serialport::ErrorKind::NoDevice => Error::Disconnected {
+            reason: format!("{path}: {e}"),
+        },
+        serialport::ErrorKind::Io(kind) => Error::Io {
+            kind,
+            message: format!("{path}: {e}"),
+        },
+        _ => Error::Io {
+            kind: io::ErrorKind::Other,
+            message: format!("{path}: {e}"),
+        },
+    }
+}
+
+impl SerialPortLink {
+    /// Wraps an open port.
+    pub fn new(port: Box<dyn SerialPort>) -> Self {
+        SerialPortLink { port }
+    }
+
+    /// Opens `path` at `baud`, 8N1, with `flow` control.
+    pub fn open(path: &str, baud: u32, rts_cts: bool) -> Result<Self> {
+        let port = serialport::new(path, baud)
+            .data_bits(DataBits::Eight)
+            .parity(Parity::None)
+            .stop_bits(StopBits::One)
+            .flow_control(if rts_cts {
+                FlowControl::Hardware
+            } else {
+                FlowControl::None
+            })
+            .timeout(Duration::from_millis(100))
+            .open()
+            .map_err(|e| port_error(path, e))?;
+        Ok(SerialPortLink { port })
+    }
+
+    /// NKT Interbus: 115200 baud (A.2 [C2]), 8N1 without flow control (A.2 [I]).
+    pub fn open_nkt(path: &str) -> Result<Self> {
+        Self::open(path, 115_200, false)
+    }
+
+    /// Zaber ASCII: 115200 baud, 8N1, no flow control (C [C]).
+    pub fn open_zaber(path: &str) -> Result<Self> {
+        Self::open(path, 115_200, false)
+    }
+
+    /// Thorlabs APT on an FTDI port: 115200 8N1 (B.7 [C2]), then the FTDI set-up sequence of
+    /// B.7 [C] (S-THM): wait 50 ms, purge RX and TX, wait 50 ms, RTS/CTS flow control, assert
+    /// RTS.
+    pub fn open_apt(path: &str) -> Result<Self> {
+        let mut me = Self::open(path, 115_200, false)?;
+        let err = |e| port_error(path, e);
+        thread::sleep(Duration::from_millis(50));
+        me.port.clear(ClearBuffer::All).map_err(err)?;
+        thread::sleep(Duration::from_millis(50));
+        me.port
+            .set_flow_control(FlowControl::Hardware)
+            .map_err(err)?;
+        me.port.write_request_to_send(true).map_err(err)?;
+        Ok(me)
+    }
+}
+
+/// EIO: what Linux returns for a tty whose other end (USB adapter, pty master) has gone;
+/// reported as `BrokenPipe`, i.e. `Disconnected`.
+fn gone(e: io::Error) -> io::Error {
+    #[cfg(target_os = "linux")]
+    if e.raw_os_error() == Some(5) {
+        return io::Error::new(io::ErrorKind::BrokenPipe, e);
+    }
+    e
+}
+
+impl Read for SerialPortLink {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        self.port.read(buf).map_err(gone)
+    }
+}
+
+impl Write for SerialPortLink {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        self.port.write(buf).map_err(gone)
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        self.port.flush().map_err(gone)
+    }
+}
+
+impl SerialLink for SerialPortLink {
+    fn set_timeout(&mut self, timeout: Duration) -> Result<()> {
+        let name = self.port.name().unwrap_or_default();
+        self.port
+            .set_timeout(timeout.max(Duration::from_millis(1)))
+            .map_err(|e| port_error(&name, e))
+    }
+
+    fn clear_input(&mut self) -> Result<()> {
+        let name = self.port.name().unwrap_or_default();
+        self.port
+            .clear(ClearBuffer::Input)
+            .map_err(|e| port_error(&name, e))
+    }
+}
+
+/// Serial ports present, with the USB VID:PID where the port is a USB bridge.
+pub fn list() -> Result<Vec<Candidate>> {
+    let ports = serialport::available_ports().map_err(|e| port_error("serial ports", e))?;
+    Ok(ports
+        .into_iter()
+        .map(|p| {
+            let usb_id = match &p.port_type {
+                serialport::SerialPortType::UsbPort(u) => Some((u.vid, u.pid)),
+                _ => None,
+            };
+            Candidate {
+                transport: "serial",
+                location: p.port_name,
+                usb_id,
+                driver: usb_id.and_then(|(v, p)| driver_for_usb(v, p)),
+            }
+        })
+        .collect())
+}
