@@ -657,11 +657,11 @@ fn spad_frame_errors() {
     );
     let mut hist = Histogram::default();
     assert!(hist.add_raw16(&wire).is_err());
-    assert_eq!((hist.photons, hist.counts.iter().sum::<u32>()), (0, 0));
+    assert_eq!((hist.photons, hist.total()), (0, 0));
 }
 
 #[test]
-fn spad_histogram_skips_no_photon() {
+fn spad_histogram_counts_photons_and_empty_frames() {
     let mut f = Frame::empty();
     f.pixels[5] = 100;
     f.pixels[6] = 0;
@@ -669,13 +669,20 @@ fn spad_histogram_skips_no_photon() {
     a.add(&f);
     a.add(&f);
     assert_eq!(a.photons, 2);
-    assert_eq!(a.counts[5 * TDC_CODES + 100], 2);
+    assert_eq!(a.get(5, 100), 2);
+    // Bin 0 counts the frames without a photon: pixel 6 twice, pixel 5 never.
+    assert_eq!((a.get(6, 0), a.get(5, 0)), (2, 0));
+    assert_eq!(a.total(), 2 * PIXELS as u64);
+    assert_eq!(a.pixel(5).len(), TDC_CODES);
     let mut wire = Vec::new();
     f.encode(&FrameFormat::FULL16, &mut wire);
     let mut b = Histogram::default();
     b.add_raw16(&wire).unwrap();
     b.add_raw16(&wire).unwrap();
-    assert_eq!((b.photons, &b.counts), (a.photons, &a.counts));
+    assert_eq!(b.photons, a.photons);
+    for p in 0..PIXELS {
+        assert_eq!(b.pixel(p), a.pixel(p), "pixel {p}");
+    }
 }
 
 #[test]

@@ -23,6 +23,8 @@ use crate::io::folder;
 pub enum BenchCommand {
     /// Through-scattering reconstruction.
     Recon(BenchReconArgs),
+    /// SPAD frame decoding + histogramming, timestamps per second on one core.
+    Spad(super::bench_spad::BenchSpadArgs),
 }
 
 /// Arguments of `bench recon`.
@@ -216,5 +218,6 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Recon(a) => bench_recon(a),
+        BenchCommand::Spad(a) => super::bench_spad::bench_spad(a),
     }
 }

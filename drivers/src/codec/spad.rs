@@ -244,11 +244,18 @@ impl Frame {
     }
 }
 
-/// Per-pixel histograms of TDC codes: `counts[pixel * TDC_CODES + code]`.
+/// Distance between two pixels' histograms in the storage: 1024 bins plus one cache line of
+/// padding. With a 4 KiB stride every pixel's bin k would map to the same cache set, and
+/// sparse frames (all hitting bin 0) ran 2x slower in `bench spad`.
+const STRIDE: usize = TDC_CODES + 16;
+
+/// Per-pixel histograms of TDC codes, read with [`Histogram::get`] / [`Histogram::pixel`].
+///
+/// Bin 0 of each pixel counts the frames in which that pixel saw no photon (code 0), which
+/// pile-up correction needs; `photons` counts only the non-zero codes.
 #[derive(Debug, Clone)]
 pub struct Histogram {
-    /// Counts, pixel-major.
-    pub counts: Vec<u32>,
+    counts: Vec<u32>,
     /// Photons added (non-zero pixel values).
     pub photons: u64,
 }
@@ -256,25 +263,56 @@ pub struct Histogram {
 impl Default for Histogram {
     fn default() -> Self {
         Histogram {
-            counts: vec![0; PIXELS * TDC_CODES],
+            counts: vec![0; PIXELS * STRIDE],
             photons: 0,
         }
     }
 }
 
+/// Adds one code per pixel, branch-free: `codes` yields one code per pixel in order.
+fn accumulate(counts: &mut [u32], codes: impl Iterator<Item = u16>) -> u64 {
+    let mut photons = 0u64;
+    for (bins, c) in counts.chunks_exact_mut(STRIDE).zip(codes) {
+        // A fixed-size view lets the masked index go without a bounds check.
+        let bins: &mut [u32; STRIDE] = bins.try_into().expect("chunks are STRIDE long");
+        let c = usize::from(c) & (TDC_CODES - 1);
+        bins[c] += 1;
+        photons += u64::from(c != 0);
+    }
+    photons
+}
+
 impl Histogram {
-    /// Adds one decoded frame; code 0 is "no photon" and is not counted.
-    pub fn add(&mut self, frame: &Frame) {
-        for (p, &c) in frame.pixels.iter().enumerate() {
-            if c != 0 {
-                self.counts[p * TDC_CODES + usize::from(c) % TDC_CODES] += 1;
-                self.photons += 1;
-            }
-        }
+    /// The count of `code` at `pixel` (row x 32 + column).
+    ///
+    /// # Panics
+    /// If `pixel >= PIXELS` or `code >= TDC_CODES`.
+    pub fn get(&self, pixel: usize, code: usize) -> u32 {
+        assert!(code < TDC_CODES, "TDC code {code} out of range");
+        self.counts[pixel * STRIDE + code]
     }
 
-    /// Decodes a full-frame 16-bit transfer straight into the histogram (the hot path: no
-    /// intermediate frame). Checks length and range like [`Frame::decode`].
+    /// The 1024 bins of `pixel`.
+    ///
+    /// # Panics
+    /// If `pixel >= PIXELS`.
+    pub fn pixel(&self, pixel: usize) -> &[u32] {
+        &self.counts[pixel * STRIDE..pixel * STRIDE + TDC_CODES]
+    }
+
+    /// Sum over all bins (photons plus empty pixel-frames).
+    pub fn total(&self) -> u64 {
+        self.counts.iter().map(|&c| u64::from(c)).sum()
+    }
+
+    /// Adds one decoded frame (values are taken modulo [`TDC_CODES`]).
+    pub fn add(&mut self, frame: &Frame) {
+        self.photons += accumulate(&mut self.counts, frame.pixels.iter().copied());
+    }
+
+    /// Decodes a full-frame 16-bit transfer (footer optional) straight into the histogram:
+    /// the hot path, no intermediate frame. Length and range are checked first, so a bad
+    /// frame changes nothing.
     pub fn add_raw16(&mut self, bytes: &[u8]) -> Result<()> {
         let need = PIXELS * 2;
         if bytes.len() != need && bytes.len() != need + FOOTER_LEN {
@@ -284,7 +322,7 @@ impl Histogram {
             ));
         }
         let words = &bytes[..need];
-        // Range check first (a cheap OR reduction), so a bad frame changes nothing.
+        // Range check (a cheap OR reduction over 2 KiB).
         let or = words
             .chunks_exact(2)
             .fold(0u16, |acc, w| acc | u16::from_le_bytes([w[0], w[1]]));
@@ -294,19 +332,12 @@ impl Histogram {
                 &bytes[..32],
             ));
         }
-        let mut photons = 0u64;
-        for (bins, w) in self
-            .counts
-            .chunks_exact_mut(TDC_CODES)
-            .zip(words.chunks_exact(2))
-        {
-            let c = usize::from(u16::from_le_bytes([w[0], w[1]])) & (TDC_CODES - 1);
-            if c != 0 {
-                bins[c] += 1;
-                photons += 1;
-            }
-        }
-        self.photons += photons;
+        self.photons += accumulate(
+            &mut self.counts,
+            words
+                .chunks_exact(2)
+                .map(|w| u16::from_le_bytes([w[0], w[1]])),
+        );
         Ok(())
     }
 }
