@@ -195,3 +195,20 @@ fn bad_flags_fail() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--photons"));
 }
+
+#[test]
+fn bench_spad_prints_figures_and_rejects_bad_flags() {
+    let o = allphotons(&["bench", "spad", "--frames", "8", "--repeat", "1", "--json"]);
+    assert!(o.status.success(), "bench spad failed: {}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["frames"], 8);
+    assert_eq!(v["timestamps_per_pass"], 8 * 1024);
+    assert!(v["fused_histogram"]["timestamps_per_s"].as_f64().unwrap() > 0.0);
+    let o = allphotons(&["bench", "spad", "--codes", "gamma"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--codes must be uniform or pulse, got gamma"),
+        "{}",
+        stderr(&o)
+    );
+}

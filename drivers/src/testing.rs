@@ -30,6 +30,8 @@ use crate::link::{HidLink, SerialLink, UsbLink};
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[non_exhaustive]
 pub enum Fault {
+    /// No fault for this request (to aim a later fault at a later request).
+    Pass,
     /// Carry out the request but lose the reply.
     DropReply,
     /// Carry out the request and damage one byte of the reply (the CRC for Interbus).
@@ -248,7 +250,7 @@ impl FakeSuperK {
                 let r = self.execute(t, reply);
                 return (f == Fault::CorruptReply).then_some((r, true));
             }
-            None => {}
+            Some(Fault::Pass) | None => {}
         }
         Some((self.execute(t, reply), false))
     }

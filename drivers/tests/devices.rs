@@ -503,6 +503,25 @@ fn zaber_home_move_wait() {
             "/1 2 get pos\n",
         ]
     );
+    // Relative moves go out as absolute targets, so a resend cannot move twice.
+    dev.lock()
+        .unwrap()
+        .faults
+        .extend([Fault::Pass, Fault::DropReply]);
+    stage.move_relative(1, -2.5).unwrap();
+    assert_eq!(
+        stage.wait_move_complete(1, Duration::from_secs(1)).unwrap(),
+        7.5
+    );
+    let sent = zaber_sent(&dev);
+    assert_eq!(
+        sent[11..14],
+        [
+            "/1 2 get pos\n",
+            "/1 2 move abs 150000\n",
+            "/1 2 move abs 150000\n"
+        ]
+    );
 }
 
 #[test]

@@ -93,6 +93,15 @@ impl ZaberStage {
         Ok(r)
     }
 
+    /// The position of `axis` in device units (`get pos`).
+    pub fn position_counts(&mut self, axis: usize) -> Result<i64> {
+        let r = self.command(axis, "get pos")?;
+        r.data
+            .trim()
+            .parse()
+            .map_err(|_| Error::protocol("Zaber position is not a number", r.data.as_bytes()))
+    }
+
     fn counts(ax: &ZaberAxis, mm: f64) -> i64 {
         (mm * ax.counts_per_mm).round() as i64
     }
@@ -135,11 +144,14 @@ impl Stage for ZaberStage {
         Ok(())
     }
 
+    /// Sent as `move abs` to the target computed from the current position: a resend after a
+    /// lost reply must not move the axis twice.
     fn move_relative(&mut self, axis: usize, mm: f64) -> Result<()> {
         let ax = self.axis(axis)?;
-        let here = self.position(axis)?;
-        ax.limits.check(axis, here + mm)?;
-        self.command(axis, &format!("move rel {}", Self::counts(&ax, mm)))?;
+        let here = self.position_counts(axis)?;
+        let target = here + Self::counts(&ax, mm);
+        ax.limits.check(axis, target as f64 / ax.counts_per_mm)?;
+        self.command(axis, &format!("move abs {target}"))?;
         Ok(())
     }
 
@@ -150,12 +162,7 @@ impl Stage for ZaberStage {
 
     fn position(&mut self, axis: usize) -> Result<f64> {
         let ax = self.axis(axis)?;
-        let r = self.command(axis, "get pos")?;
-        let counts: f64 =
-            r.data.trim().parse().map_err(|_| {
-                Error::protocol("Zaber position is not a number", r.data.as_bytes())
-            })?;
-        Ok(counts / ax.counts_per_mm)
+        Ok(self.position_counts(axis)? as f64 / ax.counts_per_mm)
     }
 
     fn stop(&mut self, axis: usize) -> Result<()> {
