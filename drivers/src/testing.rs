@@ -812,7 +812,13 @@ pub fn serve_on_pty<D: SerialDevice>(
     use serialport::SerialPort;
     use std::sync::atomic::{AtomicBool, Ordering};
 
-    let (mut master, slave) = serialport::TTYPort::pair().map_err(|e| Error::Io {
+    // serialport notes that pair creation is not thread-safe; tests run in parallel threads.
+    static PAIR: Mutex<()> = Mutex::new(());
+    let pair = {
+        let _guard = lock(&PAIR);
+        serialport::TTYPort::pair()
+    };
+    let (mut master, slave) = pair.map_err(|e| Error::Io {
         kind: io::ErrorKind::Other,
         message: format!("cannot create a pty pair: {e}"),
     })?;

@@ -739,7 +739,8 @@ fn superk_pty_unplugged_is_disconnected() {
     let mut laser = SuperK::connect(Box::new(link), SuperKConfig::default()).unwrap();
     laser.set_emission(true).unwrap();
     dev.lock().unwrap().faults.push_back(Fault::Disconnect);
-    assert!(matches!(laser.status(), Err(Error::Disconnected { .. })));
+    let e = laser.status().unwrap_err();
+    assert!(matches!(e, Error::Disconnected { .. }), "{e:?}");
     // The watchdog armed on connect switches emission off on the device's own clock.
     dev.lock().unwrap().advance(Duration::from_secs(4));
     assert!(!dev.lock().unwrap().emission());

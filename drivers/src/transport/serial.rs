@@ -109,8 +109,15 @@ impl Write for SerialPortLink {
     fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
         self.port.write(buf).map_err(gone)
     }
+    /// serialport reports a failed `tcdrain` as "flush failed" without the errno; on a tty
+    /// that means the other end has gone, so it reads as `Disconnected` too.
     fn flush(&mut self) -> io::Result<()> {
-        self.port.flush().map_err(gone)
+        self.port.flush().map_err(|e| match e.kind() {
+            io::ErrorKind::Other if e.raw_os_error().is_none() => {
+                io::Error::new(io::ErrorKind::BrokenPipe, e)
+            }
+            _ => gone(e),
+        })
     }
 }
 
