@@ -27,6 +27,8 @@ pub enum BenchCommand {
     Localize(super::localize::BenchLocalizeArgs),
     /// Monte Carlo photon transport: scattering events/s per core and photons/s.
     Mc(BenchMcArgs),
+    /// SPAD frame decoding + histogramming, timestamps per second on one core.
+    Spad(super::bench_spad::BenchSpadArgs),
 }
 
 /// Arguments of `bench mc`.
@@ -239,6 +241,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Recon(a) => bench_recon(a),
         BenchCommand::Localize(a) => super::localize::bench(a),
         BenchCommand::Mc(a) => bench_mc(a),
+        BenchCommand::Spad(a) => super::bench_spad::bench_spad(a),
     }
 }
 

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod check_config;
+pub mod bench_spad;
 pub mod demo;
 pub mod localize;
 pub mod recon;
