@@ -72,7 +72,18 @@ pub(crate) struct LmSettings {
     pub window_tol: f64,
     /// See `window`.
     pub window_rel: f64,
+    /// Give up on a fit that cannot get below this cost: after a few accepted steps, stop when
+    /// the gap `cost - give_up` exceeds both [`GIVE_UP_DECREMENTS`] times the Newton decrement
+    /// (the decrease the undamped quadratic model still predicts) and [`GIVE_UP_STEPS`] times the
+    /// last step's decrease. Used to cut short starts and candidates that already lose to a
+    /// better fit (their outcome is known long before they converge); `INFINITY` never gives up.
+    pub give_up: f64,
 }
+
+/// See [`LmSettings::give_up`].
+pub(crate) const GIVE_UP_DECREMENTS: f64 = 10.0;
+/// See [`LmSettings::give_up`].
+pub(crate) const GIVE_UP_STEPS: f64 = 20.0;
 
 /// The outcome of one fit.
 #[derive(Debug, Clone)]
@@ -83,6 +94,9 @@ pub(crate) struct Fit {
     pub cost: f64,
     pub iterations: usize,
     pub converged: bool,
+    /// Stopped by [`LmSettings::give_up`]: the cost is an upper bound, not a minimum.
+    #[allow(dead_code)]
+    pub gave_up: bool,
 }
 
 /// The cost of a mean image against the data.
@@ -179,6 +193,7 @@ pub(crate) fn fit(
     let mut lambda = 1e-3;
     let mut nu = 2.0;
     let mut converged = false;
+    let mut gave_up = false;
     let mut iterations = 0;
     let mut history: Vec<f64> = vec![c];
     while iterations < settings.max_iterations && c.is_finite() {
@@ -255,6 +270,17 @@ pub(crate) fn fit(
                 converged = true;
                 break;
             }
+            let gap = c - settings.give_up;
+            if gap > 0.0 && history.len() > 3 && gap > GIVE_UP_STEPS * actual {
+                let neg: Vec<f64> = g.iter().map(|v| -v).collect();
+                let decrement = solve_spd(&h, np, &neg).map_or(f64::INFINITY, |x| {
+                    0.5 * x.iter().zip(&neg).map(|(a, b)| a * b).sum::<f64>()
+                });
+                if gap > GIVE_UP_DECREMENTS * decrement {
+                    gave_up = true;
+                    break;
+                }
+            }
             let w = settings.window;
             if w > 0 && history.len() > w {
                 let gain = history[history.len() - 1 - w] - c;
@@ -283,5 +309,6 @@ pub(crate) fn fit(
         cost: c,
         iterations,
         converged,
+        gave_up,
     }
 }

@@ -265,32 +265,51 @@ pub fn localize(
     // Best polished fit per (K, background), and per K the best of them.
     let mut table: Vec<Vec<Option<Scored>>> =
         vec![vec![None; backgrounds.len()]; options.max_tags + 1];
-    // Forward pass: K = 1, 2, ... each seeded from the image and from the K-1 solution.
+    // Multi-start runs use a constant background (dark counts) when it is offered: it is well
+    // conditioned, whereas a far tag and a quadratic background can trade off along a long
+    // valley.
+    let start_bg = if backgrounds.contains(&Background::Constant) {
+        Background::Constant
+    } else {
+        backgrounds[0]
+    };
+    let start_i = backgrounds.iter().position(|b| *b == start_bg).unwrap_or(0);
+    // Forward pass: K = 1, 2, ... each seeded from the image and from the K-1 solution, polished
+    // with the start background only.
     let mut prev: Option<Scored> = None;
+    let mut starts: Vec<Option<Fit>> = vec![None; options.max_tags + 1];
     for k in 1..=options.max_tags {
-        // Multi-start runs use a constant background (dark counts) when it is offered: it is
-        // well conditioned, whereas a far tag and a quadratic background can trade off along a
-        // long valley.
-        let start_bg = if backgrounds.contains(&Background::Constant) {
-            Background::Constant
-        } else {
-            backgrounds[0]
-        };
         let start_model = TagModel::new(wall, k, start_bg, options.brightness, 1)?;
         let mut best_start: Option<Fit> = None;
         for theta0 in search.starts(k, prev.as_ref(), &start_model) {
-            let fit = search.run(&start_model, &theta0, 40);
+            // A start that cannot reach the best start's cost is not followed to its end.
+            let give_up = best_start.as_ref().map_or(f64::INFINITY, |b| b.cost);
+            let fit = search.run(&start_model, &theta0, 40, give_up);
             if fit.cost.is_finite() && best_start.as_ref().is_none_or(|b| fit.cost < b.cost) {
                 best_start = Some(fit);
             }
         }
         let Some(start) = best_start else { continue };
-        // Polish with every background: the start's own first, then richer ones each from the
-        // previous polished fit (nested models, so the cost never rises along the chain), then
-        // poorer ones from the start.
-        let mut chain: Option<(TagModel, Vec<f64>)> = None;
+        let model = TagModel::new(wall, k, start_bg, options.brightness, options.subpixel)?;
+        let theta0 = convert_background(&start_model, &start.theta, &model);
+        let fit = search.run(&model, &theta0, options.max_iterations, f64::INFINITY);
+        table[k][start_i] = Scored::new(model, fit, options.noise, image.len());
+        starts[k] = Some(start);
+        prev = table[k][start_i].clone();
+    }
+    // Background pass: every other background for every K, richer ones each from the previous
+    // polished fit (nested models, so the cost never rises along the chain), then poorer ones
+    // from the start. A candidate that cannot beat the best criterion found so far is given up
+    // once that is clear (see `LmSettings::give_up`).
+    let n_f = image.len() as f64;
+    for k in 1..=options.max_tags {
+        let (Some(start), Some(first)) = (starts[k].clone(), table[k][start_i].clone()) else {
+            continue;
+        };
+        let start_model = TagModel::new(wall, k, start_bg, options.brightness, 1)?;
+        let mut chain: Option<(TagModel, Vec<f64>)> = Some((first.model, first.fit.theta));
         let order: Vec<usize> = (0..backgrounds.len())
-            .filter(|&i| backgrounds[i] >= start_bg)
+            .filter(|&i| backgrounds[i] > start_bg)
             .chain(
                 (0..backgrounds.len())
                     .filter(|&i| backgrounds[i] < start_bg)
@@ -307,13 +326,13 @@ pub fn localize(
                     &convert_background(&start_model, &start.theta, &model),
                 ),
             };
-            let fit = search.run(&model, &theta0, options.max_iterations);
-            if bg >= start_bg && fit.cost.is_finite() {
+            let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
+            let fit = search.run(&model, &theta0, options.max_iterations, give_up);
+            if bg > start_bg && fit.cost.is_finite() {
                 chain = Some((model.clone(), fit.theta.clone()));
             }
             table[k][i] = Scored::new(model, fit, options.noise, image.len());
         }
-        prev = best_of(&table[k]);
     }
     // Backward pass: drop the tag of the best K solution that costs least, refit with K-1; this
     // removes phantoms that the forward pass kept and finds K-1 solutions it missed.
@@ -326,7 +345,8 @@ pub fn localize(
         };
         let bg = from.model.background();
         let model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
-        let fit = search.run(&model, &theta0, options.max_iterations);
+        let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
+        let fit = search.run(&model, &theta0, options.max_iterations, give_up);
         if let (Some(new), Some(i)) = (
             Scored::new(model, fit, options.noise, image.len()),
             backgrounds.iter().position(|b| *b == bg),
@@ -398,6 +418,22 @@ impl Scored {
             criterion,
             misfit,
         })
+    }
+}
+
+/// The cost above which a model with `p` parameters cannot beat the best criterion in `table`
+/// (infinity while the table is empty).
+fn give_up_cost(table: &[Vec<Option<Scored>>], noise: NoiseModel, n: f64, p: usize) -> f64 {
+    let best = table
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|s| s.criterion)
+        .fold(f64::INFINITY, f64::min);
+    match noise {
+        NoiseModel::Poisson => 0.5 * (best - p as f64 * n.ln()),
+        // N ln(RSS/N) + p ln N < best  <=>  RSS < N exp((best - p ln N)/N); cost = RSS/2.
+        NoiseModel::Gaussian => 0.5 * n * ((best - p as f64 * n.ln()) / n).exp(),
     }
 }
 
@@ -547,7 +583,7 @@ impl<'a> Search<'a> {
         })
     }
 
-    fn settings(&self, max_iterations: usize) -> LmSettings {
+    fn settings(&self, max_iterations: usize, give_up: f64) -> LmSettings {
         match self.options.noise {
             // Poisson costs are log-likelihoods: 1e-4 is far below what BIC (ln N per
             // parameter) or the statistical error (a cost change of 1/2 per sigma) resolve.
@@ -558,6 +594,7 @@ impl<'a> Search<'a> {
                 window: 8,
                 window_tol: 0.05,
                 window_rel: 0.0,
+                give_up,
             },
             NoiseModel::Gaussian => LmSettings {
                 max_iterations,
@@ -566,6 +603,7 @@ impl<'a> Search<'a> {
                 window: 8,
                 window_tol: 0.0,
                 window_rel: 1e-7,
+                give_up,
             },
         }
     }
@@ -586,7 +624,13 @@ impl<'a> Search<'a> {
         (lo, hi)
     }
 
-    fn run(&mut self, model: &TagModel, theta0: &[f64], max_iterations: usize) -> Fit {
+    fn run(
+        &mut self,
+        model: &TagModel,
+        theta0: &[f64],
+        max_iterations: usize,
+        give_up: f64,
+    ) -> Fit {
         let (lo, hi) = self.bounds(model);
         let fit = lm::fit(
             model,
@@ -595,7 +639,7 @@ impl<'a> Search<'a> {
             theta0,
             &lo,
             &hi,
-            self.settings(max_iterations),
+            self.settings(max_iterations, give_up),
         );
         self.fits += 1;
         self.iterations += fit.iterations;
