@@ -67,35 +67,13 @@ pub struct TagCase {
 }
 
 /// Reads `wall_points.npy`: rows x columns x 3 float64, metres (may be negative).
-///
-/// `crate::io::npy` only reads non-negative arrays (counts); wall coordinates are signed, so
-/// this small reader stays here until `io` grows a signed 3-axis reader.
 fn read_wall_points(path: &Path) -> anyhow::Result<Array3<f64>> {
-    let file = std::fs::File::open(path).with_context(|| {
-        format!(
-            "{}: cannot open the wall points file; [wall] points names it",
-            path.display()
-        )
-    })?;
-    let a: Array3<f64> = ndarray_npy::ReadNpyExt::read_npy(file).with_context(|| {
-        format!(
-            "{}: wall points must be a float64 array of shape (rows, columns, 3)",
-            path.display()
-        )
-    })?;
+    let a = npy::read_signed_array3(path, "wall points")?;
     if a.dim().2 != 3 {
         anyhow::bail!(
             "{}: last axis has {} entries; wall points need 3 (x, y, z in metres)",
             path.display(),
             a.dim().2
-        );
-    }
-    if let Some((i, _)) = a.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        anyhow::bail!(
-            "{}: entry {} (pixel {}) is not finite; every pixel needs a wall point",
-            path.display(),
-            i,
-            i / 3
         );
     }
     Ok(a)
@@ -882,7 +860,10 @@ mod tests {
         pts[[2, 3, 1]] = f64::NAN;
         npy::write_npy(&case.join("wall_points.npy"), &pts).unwrap();
         let e = load_case(&case).unwrap_err().to_string();
-        assert!(e.contains("not finite"), "{e}");
+        assert!(
+            e.contains("wall points: value NaN at [row 2, column 3, component 1]"),
+            "{e}"
+        );
         // A hidden volume behind the wall.
         synth(&case, "0.05,-0.02,0.3", false);
         let text = std::fs::read_to_string(case.join("scene.toml")).unwrap();

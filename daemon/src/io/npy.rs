@@ -47,6 +47,44 @@ pub fn read_array1(path: &Path, what: &str) -> Result<Array1<f64>, IoError> {
     Ok(array)
 }
 
+/// Reads a 3-D float64 array of finite values that may be negative (coordinates, e.g. wall
+/// points in metres); `what` names it in messages. Unlike the count readers it accepts only
+/// float64: an integer dtype here is almost certainly the wrong file.
+pub fn read_signed_array3(path: &Path, what: &str) -> Result<Array3<f64>, IoError> {
+    let bytes = fs::read(path).map_err(|e| {
+        IoError::reading(
+            path.to_owned(),
+            e,
+            &format!("expected the {what} as a NumPy .npy file (numpy.save)"),
+        )
+    })?;
+    let array = match ArrayD::<f64>::read_npy(&bytes[..]) {
+        Ok(array) => array,
+        Err(ReadNpyError::WrongDescriptor(descriptor)) => {
+            let descriptor = descriptor.to_string();
+            return Err(IoError::Dtype {
+                path: path.to_owned(),
+                what: what.to_owned(),
+                found: dtype_name(descriptor.trim_matches(|c| c == '\'' || c == '"')),
+                expected: "float64",
+            });
+        }
+        Err(error) => return Err(format_error(path, error)),
+    };
+    let array: Array3<f64> = with_ndim(path, what, array, "3 axes")?;
+    if let Some((index, &value)) = array.indexed_iter().find(|(_, v)| !v.is_finite()) {
+        let (a, b, c) = index;
+        return Err(IoError::BadValue {
+            path: path.to_owned(),
+            what: what.to_owned(),
+            index: index_name(&[a, b, c], &["row", "column", "component"]),
+            value,
+            expected: "values must be finite numbers".to_owned(),
+        });
+    }
+    Ok(array)
+}
+
 /// Writes a float64 `.npy` of any dimensionality (C order), readable by `numpy.load`.
 pub fn write_npy<S, D>(path: &Path, array: &ArrayBase<S, D>) -> Result<(), IoError>
 where
@@ -307,6 +345,48 @@ mod tests {
             shown.contains("value -1 at [row 2, column 0, bin 0]; values must be >= 0"),
             "{shown}"
         );
+    }
+
+    #[test]
+    fn signed_reader_keeps_negatives_and_rejects_nan_and_other_dtypes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.npy");
+        let mut a =
+            Array3::from_shape_fn((2, 3, 3), |(r, c, k)| r as f64 - c as f64 - 0.5 * k as f64);
+        write_npy(&path, &a).unwrap();
+        assert_eq!(read_signed_array3(&path, "wall points").unwrap(), a);
+        a[[1, 2, 0]] = f64::NAN;
+        write_npy(&path, &a).unwrap();
+        let shown = read_signed_array3(&path, "wall points")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            shown.contains("wall points: value NaN at [row 1, column 2, component 0]; values must be finite numbers"),
+            "{shown}"
+        );
+        a[[1, 2, 0]] = f64::NEG_INFINITY;
+        write_npy(&path, &a).unwrap();
+        let shown = read_signed_array3(&path, "wall points")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            shown.contains("value -inf at [row 1, column 2, component 0]"),
+            "{shown}"
+        );
+        let u16s = write(dir.path(), "u16.npy", &ramp(&[1u16]));
+        let shown = read_signed_array3(&u16s, "wall points")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            shown.contains("uint16 ('<u2')") && shown.contains("float64"),
+            "{shown}"
+        );
+        let flat = dir.path().join("flat.npy");
+        write_npy(&flat, &Array2::<f64>::zeros((4, 3))).unwrap();
+        let shown = read_signed_array3(&flat, "wall points")
+            .unwrap_err()
+            .to_string();
+        assert!(shown.contains("expected 3 axes"), "{shown}");
     }
 
     #[test]
