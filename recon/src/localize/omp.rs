@@ -14,7 +14,7 @@
 
 use super::linalg::solve_spd;
 use super::model::{Background, Brightness, HiddenVolume, TagModel, Vec3, Wall};
-use super::{check_image, LocalizeError, NoiseModel};
+use super::{LocalizeError, NoiseModel};
 
 /// Largest dictionary held in memory (atoms x pixels), about 200 MB of `f32`.
 const MAX_ENTRIES: usize = 50_000_000;
@@ -383,9 +383,4 @@ fn refit(
         .map(|p| y[p] - (0..m).map(|c| coef[c] * column(c, p)).sum::<f64>())
         .collect();
     (coef, resid)
-}
-
-/// Checks an image for OMP the same way as the parametric fit does.
-pub fn check_omp_image(wall: &Wall, image: &[f64], noise: NoiseModel) -> Result<(), LocalizeError> {
-    check_image(wall, image, noise)
 }
