@@ -617,6 +617,14 @@ pub struct BenchLocalizeArgs {
     pub json: bool,
 }
 
+/// CPU time of the calling thread, seconds (Linux `/proc/thread-self/schedstat`; `None`
+/// elsewhere). On shared machines wall time is noisy; CPU time is what a fit costs on one core.
+fn thread_cpu_s() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
+}
+
 /// RMS over the true tags of the distance to the nearest estimate.
 fn rms_error(truth: &[Tag], est: &[Vec3]) -> f64 {
     if est.is_empty() {
@@ -718,15 +726,23 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
         let case = load_case(&dir)?;
         let opts = options_for(&case, kmax, 0);
         let mut times = Vec::new();
+        let mut cpu = Vec::new();
         let mut result = None;
         for _ in 0..a.repeat.max(1) {
+            let c0 = thread_cpu_s();
             let t = Instant::now();
             let r = localize(&case.wall, &case.image, &opts)?;
             times.push(t.elapsed().as_secs_f64());
+            if let (Some(c0), Some(c1)) = (c0, thread_cpu_s()) {
+                cpu.push(c1 - c0);
+            }
             result = Some(r);
         }
         times.sort_by(f64::total_cmp);
+        cpu.sort_by(f64::total_cmp);
         let ours_t = times[times.len() / 2];
+        let ours_cpu = cpu.get(cpu.len() / 2).copied();
+        let cpu_text = ours_cpu.map_or(String::new(), |c| format!(" ({:.2} ms CPU)", c * 1e3));
         let r = result.context("no run")?;
         let ours_err = rms_error(
             &truth,
@@ -737,18 +753,18 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
             Ok((rt, rtags, rk)) => {
                 let rerr = rms_error(&truth, rtags);
                 format!(
-                    "{name}: {}x{} px, {photons:e} photons, K true {} / ours {} / SciPy {rk}: allphotons {:.2} ms, RMS error {:.3e} m; SciPy {:.1} ms, RMS error {:.3e} m; time ratio SciPy/allphotons {:.1}x, error ratio allphotons/SciPy {:.2}",
+                    "{name}: {}x{} px, {photons:e} photons, K true {} / ours {} / SciPy {rk}: allphotons {:.2} ms{cpu_text}, RMS error {:.3e} m; SciPy {:.1} ms, RMS error {:.3e} m; time ratio SciPy/allphotons {:.1}x, error ratio allphotons/SciPy {:.2}",
                     a.pixels, a.pixels, truth.len(), r.k(), ours_t * 1e3, ours_err, rt * 1e3, rerr, rt / ours_t, ours_err / rerr
                 )
             }
             Err(e) => format!(
-                "{name}: {}x{} px, {photons:e} photons, K true {} / ours {}: allphotons {:.2} ms, RMS error {:.3e} m; SciPy reference unavailable ({e})",
+                "{name}: {}x{} px, {photons:e} photons, K true {} / ours {}: allphotons {:.2} ms{cpu_text}, RMS error {:.3e} m; SciPy reference unavailable ({e})",
                 a.pixels, a.pixels, truth.len(), r.k(), ours_t * 1e3, ours_err
             ),
         };
         report.push(json!({
             "case": name, "pixels": a.pixels, "photons": photons, "k_true": truth.len(), "k": r.k(),
-            "time_s": ours_t, "rms_error_m": ours_err, "fits": r.fits, "iterations": r.iterations,
+            "time_s": ours_t, "cpu_s": ours_cpu, "rms_error_m": ours_err, "fits": r.fits, "iterations": r.iterations,
             "reference": match &reference {
                 Ok((rt, rtags, rk)) => json!({"time_s": rt, "k": rk, "rms_error_m": rms_error(&truth, rtags)}),
                 Err(e) => json!({"unavailable": e}),
