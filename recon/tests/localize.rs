@@ -4,10 +4,12 @@
 use allphotons_recon::localize::crb::cramer_rao;
 use allphotons_recon::localize::model::TagModel;
 use allphotons_recon::localize::omp::{omp_localize, VoxelDictionary, VoxelGrid};
-use allphotons_recon::localize::synth::{render, scale_to_photons, FloorClutter, Scene, Tag};
+use allphotons_recon::localize::synth::{
+    render, scale_to_photons, second_bounce, FloorClutter, Scene, Tag,
+};
 use allphotons_recon::localize::{
-    localize, Background, Brightness, HiddenVolume, LocalizeError, LocalizeOptions, NoiseModel,
-    Normals, Vec3, Wall,
+    localize, Background, Brightness, FloorPlane, HiddenVolume, LocalizeError, LocalizeOptions,
+    NoiseModel, Normals, Vec3, Wall,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -598,4 +600,209 @@ fn public_types_are_send_and_sync() {
     check::<allphotons_recon::localize::Localization>();
     check::<VoxelDictionary>();
     check::<LocalizeError>();
+}
+
+/// Images of 48 x 48 pixels or more run their multi-starts on the 2x2-binned image; the
+/// full-resolution polish must still find the right K and land within the Fisher uncertainty.
+#[test]
+fn large_images_with_binned_starts_find_k_and_stay_within_fisher_sigma() {
+    let w = wall(64);
+    let opts = LocalizeOptions::new(volume());
+    let mut rng = StdRng::seed_from_u64(21);
+    for k in 1..=3 {
+        for _ in 0..2 {
+            let truth = random_scene(k, &mut rng);
+            let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, 1e7);
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            assert_eq!(r.k(), k, "64x64, true K = {k}");
+            for t in &truth {
+                let e = r
+                    .tags
+                    .iter()
+                    .min_by(|a, b| {
+                        dist(a.position, t.position).total_cmp(&dist(b.position, t.position))
+                    })
+                    .unwrap();
+                let s3 = (e.sigma[0].powi(2) + e.sigma[1].powi(2) + e.sigma[2].powi(2)).sqrt();
+                let err = dist(e.position, t.position);
+                println!("64x64 K = {k}: error {err:.2e} m, Fisher sigma {s3:.2e} m");
+                assert!(err < 5.0 * s3, "error {err} vs sigma {s3}");
+            }
+        }
+    }
+}
+
+/// The floor of the clutter scenes: 0.35 m below the wall centre, 1 m square.
+fn floor_clutter() -> FloorClutter {
+    FloorClutter {
+        centre: [0.0, -0.35, 0.5],
+        normal: [0.0, 1.0, 0.0],
+        half_size: 0.5,
+        albedo: 0.5,
+        patches: 24,
+    }
+}
+
+fn floor_plane(patches: usize) -> FloorPlane {
+    let c = floor_clutter();
+    FloorPlane {
+        centre: c.centre,
+        normal: c.normal,
+        half_size: c.half_size,
+        patches,
+    }
+}
+
+#[test]
+fn floor_term_matches_the_rendered_second_bounce_and_its_jacobian_finite_differences() {
+    let w = curved_wall(7, 8);
+    let tags = [
+        Tag {
+            position: [0.05, -0.02, 0.12],
+            intensity: 2.0,
+        },
+        Tag {
+            position: [-0.1, 0.07, 0.35],
+            intensity: 0.7,
+        },
+    ];
+    // The floor term alone (no direct light: subtract the floorless model) equals the renderer's
+    // second bounce for the same floor discretisation.
+    let albedo = 0.4;
+    let with = TagModel::new(&w, 2, Background::None, Brightness::Free, 1)
+        .unwrap()
+        .with_floor(&w, &floor_plane(24))
+        .unwrap();
+    let without = TagModel::new(&w, 2, Background::None, Brightness::Free, 1).unwrap();
+    let mut theta: Vec<f64> = tags.iter().flat_map(|t| t.position).collect();
+    theta.extend(tags.iter().map(|t| t.intensity));
+    let mut direct = vec![0.0; w.len()];
+    without.evaluate(&theta, &mut direct);
+    theta.push(albedo);
+    let mut total = vec![0.0; w.len()];
+    with.evaluate(&theta, &mut total);
+    let mut clutter = floor_clutter();
+    clutter.albedo = albedo;
+    let rendered = second_bounce(&w, &tags, &clutter).unwrap();
+    let scale = rendered.iter().copied().fold(0.0, f64::max);
+    assert!(scale > 0.0);
+    let worst = (0..w.len())
+        .map(|p| (total[p] - direct[p] - rendered[p]).abs() / scale)
+        .fold(0.0, f64::max);
+    println!("floor term vs rendered second bounce: worst relative difference {worst:.2e}");
+    assert!(worst < 1e-12, "{worst}");
+
+    let spot = Brightness::LaserSpot {
+        position: [0.1, 0.0, 0.0],
+        normal: [0.0, 0.0, 1.0],
+    };
+    for (brightness, n_b) in [(Brightness::Free, 2), (spot, 1)] {
+        let model = TagModel::new(&w, 2, Background::Linear, brightness, 2)
+            .unwrap()
+            .with_floor(&w, &floor_plane(6))
+            .unwrap();
+        let mut theta = vec![0.05, -0.02, 0.12, -0.1, 0.07, 0.35];
+        theta.extend_from_slice(&[2.0, 0.7][..n_b]);
+        theta.push(0.4);
+        theta.extend_from_slice(&[3.0, 0.5, -0.2]);
+        let np = model.n_params();
+        assert_eq!(theta.len(), np);
+        assert_eq!(model.floor_offset(), Some(6 + n_b));
+        let n = w.len();
+        let mut mu = vec![0.0; n];
+        let mut jac = vec![0.0; n * np];
+        model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
+        let mut check = vec![0.0; n];
+        model.evaluate(&theta, &mut check);
+        for p in 0..n {
+            assert!(
+                (mu[p] - check[p]).abs() <= 1e-13 * mu[p].abs(),
+                "evaluate and evaluate_with_jacobian agree"
+            );
+        }
+        let (mut plus, mut minus) = (vec![0.0; n], vec![0.0; n]);
+        let mut worst = 0.0f64;
+        for a in 0..np {
+            let h = if a < 6 {
+                1e-6
+            } else {
+                1e-3 * theta[a].abs().max(1.0)
+            };
+            let mut t = theta.clone();
+            t[a] += h;
+            model.evaluate(&t, &mut plus);
+            t[a] -= 2.0 * h;
+            model.evaluate(&t, &mut minus);
+            let scale = (0..n).map(|p| jac[p * np + a].abs()).fold(0.0, f64::max);
+            assert!(scale > 0.0, "parameter {a} has an all-zero Jacobian column");
+            for p in 0..n {
+                let fd = (plus[p] - minus[p]) / (2.0 * h);
+                worst = worst.max((fd - jac[p * np + a]).abs() / scale);
+            }
+        }
+        println!("{brightness:?} with floor: Jacobian vs central differences, worst relative error {worst:.2e}");
+        assert!(worst < 1e-6, "{worst}");
+    }
+}
+
+/// The cluttered scene of the stability test at 1e7 photons: without the floor term the second
+/// bounce is explained by a phantom tag next to the floor; with the floor geometry known (its
+/// albedo is fitted) the criterion picks one tag plus the floor term.
+///
+/// The fit discretises the floor as the renderer does (24 x 24 cells). With 12 x 12 cells the
+/// discretisation error next to the wall-floor edge is itself visible at this photon budget and
+/// the phantom still wins, by about 0.5 in BIC: the floor must be discretised finely where it
+/// comes close to the wall.
+#[test]
+fn floor_term_explains_second_bounce_instead_of_a_phantom_tag() {
+    let w = wall(24);
+    let mut rng = StdRng::seed_from_u64(99);
+    let pos = [0.0, 0.05, 0.3];
+    let truth = [Tag {
+        position: pos,
+        intensity: 1.0,
+    }];
+    let opts = LocalizeOptions::new(volume());
+    let mut with_floor = opts.clone();
+    with_floor.floor = Some(floor_plane(24));
+    let mut phantom_free = 0;
+    let draws = 2;
+    for _ in 0..draws {
+        let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, Some(floor_clutter()), 1e7);
+        let y = poisson(&mean, &mut rng);
+        let plain = localize(&w, &y, &opts).unwrap();
+        let r = localize(&w, &y, &with_floor).unwrap();
+        let t = &r.tags[0];
+        let s3 = (t.sigma[0].powi(2) + t.sigma[1].powi(2) + t.sigma[2].powi(2)).sqrt();
+        println!(
+            "clutter 1e7: without floor term K = {} ({:?}); with it K = {}, floor {:?} (albedo {:?}), tag error {:.2e} m, sigma {s3:.2e} m, issues {:?}",
+            plain.k(),
+            plain.tags.iter().map(|t| t.position).collect::<Vec<_>>(),
+            r.k(),
+            r.candidates
+                .iter()
+                .filter(|c| c.k == r.k() && c.background == r.background)
+                .map(|c| (c.floor, c.criterion))
+                .collect::<Vec<_>>(),
+            r.floor_albedo,
+            dist(t.position, pos),
+            t.issues
+        );
+        for c in &r.candidates {
+            println!(
+                "    K={} {} floor {} crit {:.1} conv {}",
+                c.k,
+                c.background.name(),
+                c.floor,
+                c.criterion,
+                c.converged
+            );
+        }
+        assert_eq!(r.k(), 1);
+        assert!(r.floor_albedo.is_some_and(|a| a > 0.0));
+        assert!(dist(t.position, pos) < 5.0 * s3);
+        phantom_free += usize::from(r.k() == 1);
+    }
+    assert_eq!(phantom_free, draws);
 }

@@ -31,7 +31,7 @@ mod order;
 pub mod synth;
 
 pub use lm::NoiseModel;
-pub use model::{Background, Brightness, HiddenVolume, Normals, TagModel, Vec3, Wall};
+pub use model::{Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3, Wall};
 pub use order::{
     fisher_information, localize, ConfidenceIssue, Localization, LocalizeOptions, OrderCandidate,
     TagEstimate,

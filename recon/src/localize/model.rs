@@ -423,6 +423,109 @@ pub enum Brightness {
     },
 }
 
+/// A Lambertian floor (or side wall) of known geometry that relays tag light to the wall: the
+/// explicit second-bounce term. Its albedo is a free parameter of the fit; the plane is a square
+/// patch discretised into `patches x patches` cells.
+///
+/// Each cell `q` (area `A`, normal `n_f`) receives `E_q = sum_k J_k n_f.(o_k - q)/|o_k - q|^3`,
+/// re-emits radiance `albedo E_q / pi`, and the wall pixel `d` (normal `n`, gain `g`) records
+/// `g albedo/pi sum_q E_q A cos_f(q -> d) n.(q - d)/|q - d|^3`: the kernel of physics.md D.1
+/// applied twice (light from the floor cell is evaluated at pixel centres; it is smooth on the
+/// wall).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FloorPlane {
+    /// Centre of the patch, metres.
+    pub centre: Vec3,
+    /// Normal pointing into the room (towards the tags).
+    pub normal: Vec3,
+    /// Half the side of the square patch, metres.
+    pub half_size: f64,
+    /// Cells per side.
+    pub patches: usize,
+}
+
+impl FloorPlane {
+    /// The cell centres, the unit normal and the cell area, or an error for a bad plane.
+    pub fn cells(&self) -> Result<(Vec<Vec3>, Vec3, f64), LocalizeError> {
+        let nf = normalised(self.normal).ok_or(LocalizeError::InvalidNormal { index: None })?;
+        if self.patches == 0
+            || !self.half_size.is_finite()
+            || self.half_size <= 0.0
+            || self.centre.iter().any(|v| !v.is_finite())
+        {
+            return Err(LocalizeError::InvalidOption {
+                name: "floor",
+                reason: "needs patches >= 1, a finite centre and half_size > 0".into(),
+            });
+        }
+        let helper = if nf[0].abs() < 0.9 {
+            [1.0, 0.0, 0.0]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
+        let t1 = normalised(cross(nf, helper)).unwrap_or([1.0, 0.0, 0.0]);
+        let t2 = cross(nf, t1);
+        let m = self.patches;
+        let step = 2.0 * self.half_size / m as f64;
+        let mut cells = Vec::with_capacity(m * m);
+        for i in 0..m {
+            for j in 0..m {
+                let a = -self.half_size + (i as f64 + 0.5) * step;
+                let b = -self.half_size + (j as f64 + 0.5) * step;
+                cells.push([
+                    self.centre[0] + a * t1[0] + b * t2[0],
+                    self.centre[1] + a * t1[1] + b * t2[1],
+                    self.centre[2] + a * t1[2] + b * t2[2],
+                ]);
+            }
+        }
+        Ok((cells, nf, step * step))
+    }
+}
+
+pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// The floor term precomputed for a wall: transfer `T[p][q]` from floor cell `q` to pixel `p`
+/// per unit albedo and unit floor irradiance (gain, `A cos_f / pi` and the wall kernel folded in).
+#[derive(Debug, Clone)]
+struct FloorTransfer {
+    cells: Vec<Vec3>,
+    normal: Vec3,
+    /// Pixel-major, `P x Q`.
+    transfer: Vec<f64>,
+}
+
+impl FloorTransfer {
+    fn new(wall: &Wall, floor: &FloorPlane) -> Result<Self, LocalizeError> {
+        let (cells, nf, area) = floor.cells()?;
+        let q = cells.len();
+        let mut transfer = vec![0.0; wall.len() * q];
+        for p in 0..wall.len() {
+            let d = wall.points[p];
+            for (c, cell) in cells.iter().enumerate() {
+                let v = sub(d, *cell);
+                let r = norm(v);
+                let cos_f = dot(nf, v) / r;
+                if cos_f > 0.0 {
+                    transfer[p * q + c] = wall.gain[p] * area * cos_f / std::f64::consts::PI
+                        * kernel(*cell, d, wall.normals[p]);
+                }
+            }
+        }
+        Ok(Self {
+            cells,
+            normal: nf,
+            transfer,
+        })
+    }
+}
+
 /// Kernel `g = n.(o-d)/|o-d|^3` (physics.md D.1) and its gradient with respect to `o`.
 #[inline]
 pub(crate) fn kernel_grad(o: Vec3, d: Vec3, n: Vec3) -> (f64, Vec3) {
@@ -509,6 +612,7 @@ pub struct TagModel {
     normals: Vec<Vec3>,
     gain: Vec<f64>,
     basis: Vec<f64>,
+    floor: Option<FloorTransfer>,
 }
 
 impl TagModel {
@@ -572,7 +676,34 @@ impl TagModel {
             normals: wall.normals.clone(),
             gain: wall.gain.clone(),
             basis: background.basis_matrix(wall.rows, wall.cols),
+            floor: None,
         })
+    }
+
+    /// Adds the explicit second-bounce term of `floor`, with its albedo as one more parameter
+    /// (placed after the brightness, before the background coefficients).
+    pub fn with_floor(mut self, wall: &Wall, floor: &FloorPlane) -> Result<Self, LocalizeError> {
+        if wall.len() != self.n_pixels {
+            return Err(LocalizeError::ShapeMismatch {
+                what: "floor wall",
+                expected: self.n_pixels,
+                found: wall.len(),
+            });
+        }
+        self.floor = Some(FloorTransfer::new(wall, floor)?);
+        Ok(self)
+    }
+
+    /// Whether the model has the second-bounce floor term.
+    pub fn has_floor(&self) -> bool {
+        self.floor.is_some()
+    }
+
+    /// Index of the floor albedo in the parameter vector, if the model has the floor term.
+    pub fn floor_offset(&self) -> Option<usize> {
+        self.floor
+            .as_ref()
+            .map(|_| 3 * self.k + self.n_brightness())
     }
 
     /// Number of tags.
@@ -610,12 +741,12 @@ impl TagModel {
 
     /// Total number of parameters.
     pub fn n_params(&self) -> usize {
-        3 * self.k + self.n_brightness() + self.background.n_terms()
+        self.background_offset() + self.background.n_terms()
     }
 
     /// Index of the first background coefficient in the parameter vector.
     pub fn background_offset(&self) -> usize {
-        3 * self.k + self.n_brightness()
+        3 * self.k + self.n_brightness() + usize::from(self.floor.is_some())
     }
 
     /// Tag positions from a parameter vector.
@@ -691,6 +822,22 @@ impl TagModel {
         let s2 = self.weights.len();
         let mut g = vec![0.0; k];
         let mut gg = vec![[0.0; 3]; k];
+        // Floor term: per tag the irradiance of every floor cell (and its gradient), so that
+        // pixel p sees albedo * sum_q T[p][q] (sum_k amp_k kern_kq).
+        let floor = self.floor.as_ref().map(|f| {
+            let q = f.cells.len();
+            let mut kern = vec![0.0; k * q];
+            let mut kern_g = vec![[0.0; 3]; k * q];
+            for j in 0..k {
+                for (c, cell) in f.cells.iter().enumerate() {
+                    let (v, dv) = kernel_grad(positions[j], *cell, f.normal);
+                    kern[j * q + c] = v;
+                    kern_g[j * q + c] = dv;
+                }
+            }
+            (f, q, theta[3 * k + self.n_brightness()], kern, kern_g)
+        });
+        let mut fl = vec![0.0; k];
         for p in 0..self.n_pixels {
             let n = self.normals[p];
             let pts = &self.samples[p * s2..(p + 1) * s2];
@@ -717,12 +864,39 @@ impl TagModel {
                 }
             }
             let gain = self.gain[p];
+            // Per tag the direct light per unit intensity (gain folded in), plus the floor's.
+            for j in 0..k {
+                g[j] *= gain;
+                for a in 0..3 {
+                    gg[j][a] *= gain;
+                }
+            }
+            if let Some((f, q, albedo, kern, kern_g)) = &floor {
+                let t = &f.transfer[p * q..(p + 1) * q];
+                for j in 0..k {
+                    let (kj, kgj) = (&kern[j * q..(j + 1) * q], &kern_g[j * q..(j + 1) * q]);
+                    let mut acc = 0.0;
+                    let mut acc_g = [0.0; 3];
+                    for c in 0..*q {
+                        acc += t[c] * kj[c];
+                        if jac.is_some() {
+                            acc_g[0] += t[c] * kgj[c][0];
+                            acc_g[1] += t[c] * kgj[c][1];
+                            acc_g[2] += t[c] * kgj[c][2];
+                        }
+                    }
+                    fl[j] = acc;
+                    g[j] += albedo * acc;
+                    for a in 0..3 {
+                        gg[j][a] += albedo * acc_g[a];
+                    }
+                }
+            }
             let basis = &self.basis[p * nb..(p + 1) * nb];
             let mut m = 0.0;
             for j in 0..k {
                 m += amp[j] * g[j];
             }
-            m *= gain;
             for t in 0..nb {
                 m += theta[bg0 + t] * basis[t];
             }
@@ -731,18 +905,21 @@ impl TagModel {
                 let row = &mut jac[p * np..(p + 1) * np];
                 for j in 0..k {
                     for a in 0..3 {
-                        row[3 * j + a] = gain * (amp[j] * gg[j][a] + g[j] * amp_grad[j][a]);
+                        row[3 * j + a] = amp[j] * gg[j][a] + g[j] * amp_grad[j][a];
                     }
                 }
                 match self.brightness {
                     Brightness::Free => {
                         for j in 0..k {
-                            row[b0 + j] = gain * g[j];
+                            row[b0 + j] = g[j];
                         }
                     }
                     Brightness::LaserSpot { .. } => {
-                        row[b0] = gain * (0..k).map(|j| excitation[j] * g[j]).sum::<f64>();
+                        row[b0] = (0..k).map(|j| excitation[j] * g[j]).sum::<f64>();
                     }
+                }
+                if floor.is_some() {
+                    row[bg0 - 1] = (0..k).map(|j| amp[j] * fl[j]).sum::<f64>();
                 }
                 row[bg0..bg0 + nb].copy_from_slice(basis);
             }

@@ -16,7 +16,10 @@
 
 use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel};
-use super::model::{kernel_grad, norm, Background, Brightness, HiddenVolume, TagModel, Vec3, Wall};
+use super::model::{
+    kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3,
+    Wall,
+};
 use super::{check_image, LocalizeError, SplitMix};
 
 /// Settings of [`localize`].
@@ -46,6 +49,10 @@ pub struct LocalizeOptions {
     /// A tag is low-confidence when its intensity is below this many standard deviations.
     /// Default 5.
     pub min_intensity_snr: f64,
+    /// A floor (or side wall) of known geometry whose second bounce may light the wall. When
+    /// set, every (K, background) model is also tried with the floor term (albedo free, >= 0),
+    /// and the criterion decides whether the image supports it. Default none.
+    pub floor: Option<FloorPlane>,
 }
 
 impl LocalizeOptions {
@@ -63,6 +70,7 @@ impl LocalizeOptions {
             max_iterations: 200,
             max_relative_sigma: 0.1,
             min_intensity_snr: 5.0,
+            floor: None,
         }
     }
 }
@@ -129,6 +137,8 @@ pub struct OrderCandidate {
     pub k: usize,
     /// Background model.
     pub background: Background,
+    /// Whether the model has the second-bounce floor term.
+    pub floor: bool,
     /// Number of free parameters.
     pub n_params: usize,
     /// BIC (smaller is better); for Poisson up to a model-independent constant.
@@ -150,6 +160,8 @@ pub struct Localization {
     pub background_coefficients: Vec<f64>,
     /// Laser-spot efficiency `eta` when [`Brightness::LaserSpot`] is used.
     pub spot_efficiency: Option<f64>,
+    /// Floor albedo when the chosen model has the second-bounce floor term.
+    pub floor_albedo: Option<f64>,
     /// Every model tried, in order of K then background.
     pub candidates: Vec<OrderCandidate>,
     /// Noise model used.
@@ -262,9 +274,22 @@ pub fn localize(
     backgrounds.sort();
     backgrounds.dedup();
     let mut search = Search::new(wall, image, options)?;
+    // Multi-starts on large images run on the 2x2-binned image (a quarter of the pixels, sums of
+    // Poisson counts are Poisson counts); the best start is then polished at full resolution.
+    let coarse = (wall.rows() >= BIN_MIN_PIXELS && wall.cols() >= BIN_MIN_PIXELS)
+        .then(|| bin2(wall, image))
+        .transpose()?;
+    let (seed_wall, seed_image) = match &coarse {
+        Some((w, y)) => (w, y.as_slice()),
+        None => (wall, image),
+    };
+    let mut seeder = Search::new(seed_wall, seed_image, options)?;
     // Best polished fit per (K, background), and per K the best of them.
+    // Columns: backgrounds, then the same backgrounds with the floor term.
+    let nbg = backgrounds.len();
+    let floor_variants = usize::from(options.floor.is_some());
     let mut table: Vec<Vec<Option<Scored>>> =
-        vec![vec![None; backgrounds.len()]; options.max_tags + 1];
+        vec![vec![None; nbg * (1 + floor_variants)]; options.max_tags + 1];
     // Multi-start runs use a constant background (dark counts) when it is offered: it is well
     // conditioned, whereas a far tag and a quadratic background can trade off along a long
     // valley.
@@ -277,25 +302,55 @@ pub fn localize(
     // Forward pass: K = 1, 2, ... each seeded from the image and from the K-1 solution, polished
     // with the start background only.
     let mut prev: Option<Scored> = None;
-    let mut starts: Vec<Option<Fit>> = vec![None; options.max_tags + 1];
+    // Per K, the fit poorer backgrounds start from (the best start, or its full-resolution
+    // polish when the starts ran on the binned image).
+    let mut starts: Vec<Option<(TagModel, Fit)>> = vec![None; options.max_tags + 1];
     for k in 1..=options.max_tags {
-        let start_model = TagModel::new(wall, k, start_bg, options.brightness, 1)?;
+        let start_model = TagModel::new(seed_wall, k, start_bg, options.brightness, 1)?;
         let mut best_start: Option<Fit> = None;
-        for theta0 in search.starts(k, prev.as_ref(), &start_model) {
+        for theta0 in seeder.starts(k, prev.as_ref(), &start_model) {
             // A start that cannot reach the best start's cost is not followed to its end.
             let give_up = best_start.as_ref().map_or(f64::INFINITY, |b| b.cost);
-            let fit = search.run(&start_model, &theta0, 40, give_up);
+            let fit = seeder.run(&start_model, &theta0, 40, give_up);
             if fit.cost.is_finite() && best_start.as_ref().is_none_or(|b| fit.cost < b.cost) {
                 best_start = Some(fit);
             }
         }
         let Some(start) = best_start else { continue };
         let model = TagModel::new(wall, k, start_bg, options.brightness, options.subpixel)?;
-        let theta0 = convert_background(&start_model, &start.theta, &model);
+        let mut theta0 = convert_background(&start_model, &start.theta, &model);
+        if coarse.is_some() {
+            // Binned background coefficients are sums over four pixels.
+            theta0 = search.refit_background(&model, &theta0);
+        }
         let fit = search.run(&model, &theta0, options.max_iterations, f64::INFINITY);
         table[k][start_i] = Scored::new(model, fit, options.noise, image.len());
-        starts[k] = Some(start);
-        prev = table[k][start_i].clone();
+        let Some(polished) = table[k][start_i].clone() else {
+            continue;
+        };
+        if coarse.is_some() {
+            // The K+1 starts are seeded on the binned image from this solution.
+            let theta = seeder.refit_background(
+                &start_model,
+                &convert_background(&polished.model, &polished.fit.theta, &start_model),
+            );
+            let mut mu = vec![0.0; seed_image.len()];
+            start_model.evaluate(&theta, &mut mu);
+            let cost = lm::cost(options.noise, seed_image, &mu);
+            let fit = Fit {
+                theta,
+                mu,
+                cost,
+                iterations: 0,
+                converged: true,
+                gave_up: false,
+            };
+            prev = Scored::new(start_model, fit, options.noise, seed_image.len());
+            starts[k] = Some((polished.model, polished.fit));
+        } else {
+            prev = Some(polished);
+            starts[k] = Some((start_model, start));
+        }
     }
     // Background pass: every other background for every K, richer ones each from the previous
     // polished fit (nested models, so the cost never rises along the chain), then poorer ones
@@ -303,10 +358,11 @@ pub fn localize(
     // once that is clear (see `LmSettings::give_up`).
     let n_f = image.len() as f64;
     for k in 1..=options.max_tags {
-        let (Some(start), Some(first)) = (starts[k].clone(), table[k][start_i].clone()) else {
+        let (Some((start_model, start)), Some(first)) =
+            (starts[k].clone(), table[k][start_i].clone())
+        else {
             continue;
         };
-        let start_model = TagModel::new(wall, k, start_bg, options.brightness, 1)?;
         let mut chain: Option<(TagModel, Vec<f64>)> = Some((first.model, first.fit.theta));
         let order: Vec<usize> = (0..backgrounds.len())
             .filter(|&i| backgrounds[i] > start_bg)
@@ -334,6 +390,29 @@ pub fn localize(
             table[k][i] = Scored::new(model, fit, options.noise, image.len());
         }
     }
+    // Floor pass: every (K, background) model again with the second-bounce floor term, from
+    // its fit with the floor albedo at its least-squares value.
+    if let Some(floor) = &options.floor {
+        for k in 1..=options.max_tags {
+            for i in 0..nbg {
+                let Some(from) = table[k][i].clone() else {
+                    continue;
+                };
+                let model = TagModel::new(
+                    wall,
+                    k,
+                    from.model.background(),
+                    options.brightness,
+                    options.subpixel,
+                )?
+                .with_floor(wall, floor)?;
+                let theta0 = search.add_floor(&from, &model);
+                let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
+                let fit = search.run(&model, &theta0, options.max_iterations, give_up);
+                table[k][nbg + i] = Scored::new(model, fit, options.noise, image.len());
+            }
+        }
+    }
     // Backward pass: drop the tag of the best K solution that costs least, refit with K-1; this
     // removes phantoms that the forward pass kept and finds K-1 solutions it missed.
     for k in (2..=options.max_tags).rev() {
@@ -344,12 +423,19 @@ pub fn localize(
             continue;
         };
         let bg = from.model.background();
-        let model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
+        let mut model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
+        let column = nbg * usize::from(from.model.has_floor());
+        if let (Some(floor), true) = (&options.floor, from.model.has_floor()) {
+            model = model.with_floor(wall, floor)?;
+        }
         let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
         let fit = search.run(&model, &theta0, options.max_iterations, give_up);
         if let (Some(new), Some(i)) = (
             Scored::new(model, fit, options.noise, image.len()),
-            backgrounds.iter().position(|b| *b == bg),
+            backgrounds
+                .iter()
+                .position(|b| *b == bg)
+                .map(|i| i + column),
         ) {
             if table[k - 1][i]
                 .as_ref()
@@ -365,6 +451,7 @@ pub fn localize(
             candidates.push(OrderCandidate {
                 k: s.model.k(),
                 background: s.model.background(),
+                floor: s.model.has_floor(),
                 n_params: s.model.n_params(),
                 criterion: s.criterion,
                 misfit: s.misfit,
@@ -389,11 +476,12 @@ pub fn localize(
             Brightness::LaserSpot { .. } => Some(fit.theta[3 * model.k()]),
             _ => None,
         },
+        floor_albedo: model.floor_offset().map(|f| fit.theta[f]),
         candidates,
         noise: options.noise,
         model_image: fit.mu.clone(),
-        fits: search.fits,
-        iterations: search.iterations,
+        fits: search.fits + seeder.fits,
+        iterations: search.iterations + seeder.iterations,
     })
 }
 
@@ -419,6 +507,46 @@ impl Scored {
             misfit,
         })
     }
+}
+
+/// Images at least this many pixels on both sides run their multi-starts on the 2x2-binned
+/// image.
+const BIN_MIN_PIXELS: usize = 48;
+
+/// The 2x2-binned wall and image (an odd last row or column is left out): wall points and
+/// normals are averaged, gains and counts summed, so a tag's intensity keeps its units.
+fn bin2(wall: &Wall, image: &[f64]) -> Result<(Wall, Vec<f64>), LocalizeError> {
+    let (rows, cols) = (wall.rows() / 2, wall.cols() / 2);
+    let wc = wall.cols();
+    let n = rows * cols;
+    let mut points = Vec::with_capacity(n);
+    let mut normals = Vec::with_capacity(n);
+    let mut gain = Vec::with_capacity(n);
+    let mut y = Vec::with_capacity(n);
+    for r in 0..rows {
+        for c in 0..cols {
+            let idx = [
+                2 * r * wc + 2 * c,
+                2 * r * wc + 2 * c + 1,
+                (2 * r + 1) * wc + 2 * c,
+                (2 * r + 1) * wc + 2 * c + 1,
+            ];
+            let mut p = [0.0; 3];
+            let mut nrm = [0.0; 3];
+            for &i in &idx {
+                for a in 0..3 {
+                    p[a] += 0.25 * wall.points()[i][a];
+                    nrm[a] += wall.normals()[i][a];
+                }
+            }
+            points.push(p);
+            normals.push(nrm);
+            gain.push(idx.iter().map(|&i| wall.gain()[i]).sum());
+            y.push(idx.iter().map(|&i| image[i]).sum());
+        }
+    }
+    let binned = Wall::new(rows, cols, points, Normals::PerPixel(normals))?.with_gain(gain)?;
+    Ok((binned, y))
 }
 
 /// The cost above which a model with `p` parameters cannot beat the best criterion in `table`
@@ -621,6 +749,9 @@ impl<'a> Search<'a> {
         for b in 0..model.n_brightness() {
             lo[3 * model.k() + b] = 0.0;
         }
+        if let Some(f) = model.floor_offset() {
+            lo[f] = 0.0;
+        }
         (lo, hi)
     }
 
@@ -790,11 +921,42 @@ impl<'a> Search<'a> {
         theta
     }
 
+    /// The parameters of `from` (a model without the floor term) in the layout of `model` (the
+    /// same with it), the floor albedo at its weighted least-squares value (>= 0) against the
+    /// residual of `from`.
+    fn add_floor(&self, from: &Scored, model: &TagModel) -> Vec<f64> {
+        let t = &from.fit.theta;
+        let off = from.model.background_offset();
+        let mut theta = Vec::with_capacity(model.n_params());
+        theta.extend_from_slice(&t[..off]);
+        theta.push(1.0);
+        theta.extend_from_slice(&t[off..]);
+        let n = self.y.len();
+        let mut with = vec![0.0; n];
+        model.evaluate(&theta, &mut with);
+        let (mut num, mut den) = (0.0, 0.0);
+        for p in 0..n {
+            let f = with[p] - from.fit.mu[p];
+            let w = match self.options.noise {
+                NoiseModel::Poisson => 1.0 / self.y[p].max(1.0),
+                NoiseModel::Gaussian => 1.0,
+            };
+            num += w * f * (self.y[p] - from.fit.mu[p]);
+            den += w * f * f;
+        }
+        theta[off] = if den > 0.0 { (num / den).max(0.0) } else { 0.0 };
+        theta
+    }
+
     /// The parameters of `from` without the tag whose removal raises the cost least.
     fn best_drop(&self, from: &Scored) -> Option<Vec<f64>> {
         let m = &from.model;
         let k = m.k();
-        let reduced = TagModel::new(self.wall, k - 1, m.background(), m.brightness(), 1).ok()?;
+        let mut reduced =
+            TagModel::new(self.wall, k - 1, m.background(), m.brightness(), 1).ok()?;
+        if let (Some(floor), true) = (&self.options.floor, m.has_floor()) {
+            reduced = reduced.with_floor(self.wall, floor).ok()?;
+        }
         let mut mu = vec![0.0; self.y.len()];
         let mut best: Option<(f64, Vec<f64>)> = None;
         for drop in 0..k {
@@ -808,6 +970,9 @@ impl<'a> Search<'a> {
                     theta.extend((0..k).filter(|j| *j != drop).map(|j| t[3 * k + j]));
                 }
                 Brightness::LaserSpot { .. } => theta.push(t[3 * k]),
+            }
+            if let Some(f) = m.floor_offset() {
+                theta.push(t[f]);
             }
             theta.extend_from_slice(m.background_coefficients(t));
             reduced.evaluate(&theta, &mut mu);
