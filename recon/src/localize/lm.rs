@@ -95,7 +95,6 @@ pub(crate) struct Fit {
     pub iterations: usize,
     pub converged: bool,
     /// Stopped by [`LmSettings::give_up`]: the cost is an upper bound, not a minimum.
-    #[allow(dead_code)]
     pub gave_up: bool,
 }
 
@@ -189,6 +188,9 @@ pub(crate) fn fit(
     normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
     let mut trial = vec![0.0; np];
     let mut mu_trial = vec![0.0; n];
+    // The trial is evaluated with its Jacobian: most steps are accepted, and an accepted trial
+    // then needs no second evaluation.
+    let mut jac_trial = vec![0.0; n * np];
     let mut damped = vec![0.0; np * np];
     let mut lambda = 1e-3;
     let mut nu = 2.0;
@@ -240,7 +242,7 @@ pub(crate) fn fit(
             converged = true;
             break;
         }
-        model.evaluate(&trial, &mut mu_trial);
+        model.evaluate_with_jacobian(&trial, &mut mu_trial, &mut jac_trial);
         let c_trial = cost(noise, y, &mu_trial);
         let mut hd = 0.0;
         for a in 0..np {
@@ -262,8 +264,9 @@ pub(crate) fn fit(
             lambda = lambda.max(1e-12);
             nu = 2.0;
             theta.copy_from_slice(&trial);
-            model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
-            c = cost(noise, y, &mu);
+            std::mem::swap(&mut mu, &mut mu_trial);
+            std::mem::swap(&mut jac, &mut jac_trial);
+            c = c_trial;
             normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
             history.push(c);
             if actual <= settings.abs_tol || actual <= settings.rel_tol * c.abs() {
