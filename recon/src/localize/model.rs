@@ -909,11 +909,7 @@ impl TagModel {
                     }
                 }
                 match self.brightness {
-                    Brightness::Free => {
-                        for j in 0..k {
-                            row[b0 + j] = g[j];
-                        }
-                    }
+                    Brightness::Free => row[b0..b0 + k].copy_from_slice(&g[..k]),
                     Brightness::LaserSpot { .. } => {
                         row[b0] = (0..k).map(|j| excitation[j] * g[j]).sum::<f64>();
                     }

@@ -3,12 +3,17 @@
 //! For every K = 1..`max_tags` the tag model is fitted from several starts seeded from the image
 //! (local maxima of the smoothed image and of the residual of the K-1 fit, with the depth guessed
 //! from the spot width: FWHM ~ 1.533 h, DESIGN.md 4.2 / physics.md D.1), plus random starts in
-//! the hidden volume. The best start is then refitted with every candidate background, and every
-//! (K, background) pair is scored by the same criterion, BIC (physics.md D.3, Schwarz 1978):
+//! the hidden volume; on images of 48 x 48 pixels or more the starts run on the 2x2-binned image.
+//! The best start is polished at full resolution with the start background, then (after all K)
+//! refitted with every other candidate background and, when a floor of known geometry is given,
+//! once more with the explicit second-bounce floor term. Every (K, background, floor) model is
+//! scored by the same criterion, BIC (physics.md D.3, Schwarz 1978):
 //! `-2 ln L + p ln N`, evaluated as the Poisson deviance `2 sum (mu - y + y ln(y/mu))` plus
 //! `p ln N` (the deviance differs from `-2 ln L` by a constant that does not depend on the model),
 //! or `N ln(RSS/N) + p ln N` for least squares. The pair with the smallest value wins, so a scene
-//! gets only the tags and background terms its image supports.
+//! gets only the tags, background and floor terms its image supports. Starts and candidates that
+//! clearly cannot beat the best start or the best criterion so far are given up early
+//! (`LmSettings::give_up`); they are reported as not converged.
 //!
 //! Per-tag uncertainty is the square root of the diagonal of the inverse Fisher information at the
 //! estimate, `F = J^T diag(1/mu) J` for Poisson counts (physics.md D.4), `J^T J / sigma^2` with
@@ -147,6 +152,9 @@ pub struct OrderCandidate {
     pub misfit: f64,
     /// Whether the fit converged.
     pub converged: bool,
+    /// Whether the fit was stopped early because it could not beat the best model found so far
+    /// (its criterion is then an upper bound).
+    pub given_up: bool,
 }
 
 /// The result of [`localize`].
@@ -456,6 +464,7 @@ pub fn localize(
                 criterion: s.criterion,
                 misfit: s.misfit,
                 converged: s.fit.converged,
+                given_up: s.fit.gave_up,
             });
         }
     }
