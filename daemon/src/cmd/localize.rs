@@ -67,35 +67,13 @@ pub struct TagCase {
 }
 
 /// Reads `wall_points.npy`: rows x columns x 3 float64, metres (may be negative).
-///
-/// `crate::io::npy` only reads non-negative arrays (counts); wall coordinates are signed, so
-/// this small reader stays here until `io` grows a signed 3-axis reader.
 fn read_wall_points(path: &Path) -> anyhow::Result<Array3<f64>> {
-    let file = std::fs::File::open(path).with_context(|| {
-        format!(
-            "{}: cannot open the wall points file; [wall] points names it",
-            path.display()
-        )
-    })?;
-    let a: Array3<f64> = ndarray_npy::ReadNpyExt::read_npy(file).with_context(|| {
-        format!(
-            "{}: wall points must be a float64 array of shape (rows, columns, 3)",
-            path.display()
-        )
-    })?;
+    let a = npy::read_signed_array3(path, "wall points")?;
     if a.dim().2 != 3 {
         anyhow::bail!(
             "{}: last axis has {} entries; wall points need 3 (x, y, z in metres)",
             path.display(),
             a.dim().2
-        );
-    }
-    if let Some((i, _)) = a.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        anyhow::bail!(
-            "{}: entry {} (pixel {}) is not finite; every pixel needs a wall point",
-            path.display(),
-            i,
-            i / 3
         );
     }
     Ok(a)
@@ -639,6 +617,14 @@ pub struct BenchLocalizeArgs {
     pub json: bool,
 }
 
+/// CPU time of the calling thread, seconds (Linux `/proc/thread-self/schedstat`; `None`
+/// elsewhere). On shared machines wall time is noisy; CPU time is what a fit costs on one core.
+fn thread_cpu_s() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
+}
+
 /// RMS over the true tags of the distance to the nearest estimate.
 fn rms_error(truth: &[Tag], est: &[Vec3]) -> f64 {
     if est.is_empty() {
@@ -740,15 +726,23 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
         let case = load_case(&dir)?;
         let opts = options_for(&case, kmax, 0);
         let mut times = Vec::new();
+        let mut cpu = Vec::new();
         let mut result = None;
         for _ in 0..a.repeat.max(1) {
+            let c0 = thread_cpu_s();
             let t = Instant::now();
             let r = localize(&case.wall, &case.image, &opts)?;
             times.push(t.elapsed().as_secs_f64());
+            if let (Some(c0), Some(c1)) = (c0, thread_cpu_s()) {
+                cpu.push(c1 - c0);
+            }
             result = Some(r);
         }
         times.sort_by(f64::total_cmp);
+        cpu.sort_by(f64::total_cmp);
         let ours_t = times[times.len() / 2];
+        let ours_cpu = cpu.get(cpu.len() / 2).copied();
+        let cpu_text = ours_cpu.map_or(String::new(), |c| format!(" ({:.2} ms CPU)", c * 1e3));
         let r = result.context("no run")?;
         let ours_err = rms_error(
             &truth,
@@ -759,18 +753,18 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
             Ok((rt, rtags, rk)) => {
                 let rerr = rms_error(&truth, rtags);
                 format!(
-                    "{name}: {}x{} px, {photons:e} photons, K true {} / ours {} / SciPy {rk}: allphotons {:.2} ms, RMS error {:.3e} m; SciPy {:.1} ms, RMS error {:.3e} m; time ratio SciPy/allphotons {:.1}x, error ratio allphotons/SciPy {:.2}",
+                    "{name}: {}x{} px, {photons:e} photons, K true {} / ours {} / SciPy {rk}: allphotons {:.2} ms{cpu_text}, RMS error {:.3e} m; SciPy {:.1} ms, RMS error {:.3e} m; time ratio SciPy/allphotons {:.1}x, error ratio allphotons/SciPy {:.2}",
                     a.pixels, a.pixels, truth.len(), r.k(), ours_t * 1e3, ours_err, rt * 1e3, rerr, rt / ours_t, ours_err / rerr
                 )
             }
             Err(e) => format!(
-                "{name}: {}x{} px, {photons:e} photons, K true {} / ours {}: allphotons {:.2} ms, RMS error {:.3e} m; SciPy reference unavailable ({e})",
+                "{name}: {}x{} px, {photons:e} photons, K true {} / ours {}: allphotons {:.2} ms{cpu_text}, RMS error {:.3e} m; SciPy reference unavailable ({e})",
                 a.pixels, a.pixels, truth.len(), r.k(), ours_t * 1e3, ours_err
             ),
         };
         report.push(json!({
             "case": name, "pixels": a.pixels, "photons": photons, "k_true": truth.len(), "k": r.k(),
-            "time_s": ours_t, "rms_error_m": ours_err, "fits": r.fits, "iterations": r.iterations,
+            "time_s": ours_t, "cpu_s": ours_cpu, "rms_error_m": ours_err, "fits": r.fits, "iterations": r.iterations,
             "reference": match &reference {
                 Ok((rt, rtags, rk)) => json!({"time_s": rt, "k": rk, "rms_error_m": rms_error(&truth, rtags)}),
                 Err(e) => json!({"unavailable": e}),
@@ -882,7 +876,10 @@ mod tests {
         pts[[2, 3, 1]] = f64::NAN;
         npy::write_npy(&case.join("wall_points.npy"), &pts).unwrap();
         let e = load_case(&case).unwrap_err().to_string();
-        assert!(e.contains("not finite"), "{e}");
+        assert!(
+            e.contains("wall points: value NaN at [row 2, column 3, component 1]"),
+            "{e}"
+        );
         // A hidden volume behind the wall.
         synth(&case, "0.05,-0.02,0.3", false);
         let text = std::fs::read_to_string(case.join("scene.toml")).unwrap();

@@ -72,7 +72,18 @@ pub(crate) struct LmSettings {
     pub window_tol: f64,
     /// See `window`.
     pub window_rel: f64,
+    /// Give up on a fit that cannot get below this cost: after a few accepted steps, stop when
+    /// the gap `cost - give_up` exceeds both [`GIVE_UP_DECREMENTS`] times the Newton decrement
+    /// (the decrease the undamped quadratic model still predicts) and [`GIVE_UP_STEPS`] times the
+    /// last step's decrease. Used to cut short starts and candidates that already lose to a
+    /// better fit (their outcome is known long before they converge); `INFINITY` never gives up.
+    pub give_up: f64,
 }
+
+/// See [`LmSettings::give_up`].
+pub(crate) const GIVE_UP_DECREMENTS: f64 = 10.0;
+/// See [`LmSettings::give_up`].
+pub(crate) const GIVE_UP_STEPS: f64 = 20.0;
 
 /// The outcome of one fit.
 #[derive(Debug, Clone)]
@@ -83,6 +94,8 @@ pub(crate) struct Fit {
     pub cost: f64,
     pub iterations: usize,
     pub converged: bool,
+    /// Stopped by [`LmSettings::give_up`]: the cost is an upper bound, not a minimum.
+    pub gave_up: bool,
 }
 
 /// The cost of a mean image against the data.
@@ -175,10 +188,14 @@ pub(crate) fn fit(
     normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
     let mut trial = vec![0.0; np];
     let mut mu_trial = vec![0.0; n];
+    // The trial is evaluated with its Jacobian: most steps are accepted, and an accepted trial
+    // then needs no second evaluation.
+    let mut jac_trial = vec![0.0; n * np];
     let mut damped = vec![0.0; np * np];
     let mut lambda = 1e-3;
     let mut nu = 2.0;
     let mut converged = false;
+    let mut gave_up = false;
     let mut iterations = 0;
     let mut history: Vec<f64> = vec![c];
     while iterations < settings.max_iterations && c.is_finite() {
@@ -225,7 +242,7 @@ pub(crate) fn fit(
             converged = true;
             break;
         }
-        model.evaluate(&trial, &mut mu_trial);
+        model.evaluate_with_jacobian(&trial, &mut mu_trial, &mut jac_trial);
         let c_trial = cost(noise, y, &mu_trial);
         let mut hd = 0.0;
         for a in 0..np {
@@ -247,13 +264,25 @@ pub(crate) fn fit(
             lambda = lambda.max(1e-12);
             nu = 2.0;
             theta.copy_from_slice(&trial);
-            model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
-            c = cost(noise, y, &mu);
+            std::mem::swap(&mut mu, &mut mu_trial);
+            std::mem::swap(&mut jac, &mut jac_trial);
+            c = c_trial;
             normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
             history.push(c);
             if actual <= settings.abs_tol || actual <= settings.rel_tol * c.abs() {
                 converged = true;
                 break;
+            }
+            let gap = c - settings.give_up;
+            if gap > 0.0 && history.len() > 3 && gap > GIVE_UP_STEPS * actual {
+                let neg: Vec<f64> = g.iter().map(|v| -v).collect();
+                let decrement = solve_spd(&h, np, &neg).map_or(f64::INFINITY, |x| {
+                    0.5 * x.iter().zip(&neg).map(|(a, b)| a * b).sum::<f64>()
+                });
+                if gap > GIVE_UP_DECREMENTS * decrement {
+                    gave_up = true;
+                    break;
+                }
             }
             let w = settings.window;
             if w > 0 && history.len() > w {
@@ -283,5 +312,6 @@ pub(crate) fn fit(
         cost: c,
         iterations,
         converged,
+        gave_up,
     }
 }

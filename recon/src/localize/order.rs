@@ -3,12 +3,17 @@
 //! For every K = 1..`max_tags` the tag model is fitted from several starts seeded from the image
 //! (local maxima of the smoothed image and of the residual of the K-1 fit, with the depth guessed
 //! from the spot width: FWHM ~ 1.533 h, DESIGN.md 4.2 / physics.md D.1), plus random starts in
-//! the hidden volume. The best start is then refitted with every candidate background, and every
-//! (K, background) pair is scored by the same criterion, BIC (physics.md D.3, Schwarz 1978):
+//! the hidden volume; on images of 48 x 48 pixels or more the starts run on the 2x2-binned image.
+//! The best start is polished at full resolution with the start background, then (after all K)
+//! refitted with every other candidate background and, when a floor of known geometry is given,
+//! once more with the explicit second-bounce floor term. Every (K, background, floor) model is
+//! scored by the same criterion, BIC (physics.md D.3, Schwarz 1978):
 //! `-2 ln L + p ln N`, evaluated as the Poisson deviance `2 sum (mu - y + y ln(y/mu))` plus
 //! `p ln N` (the deviance differs from `-2 ln L` by a constant that does not depend on the model),
 //! or `N ln(RSS/N) + p ln N` for least squares. The pair with the smallest value wins, so a scene
-//! gets only the tags and background terms its image supports.
+//! gets only the tags, background and floor terms its image supports. Starts and candidates that
+//! clearly cannot beat the best start or the best criterion so far are given up early
+//! (`LmSettings::give_up`); they are reported as not converged.
 //!
 //! Per-tag uncertainty is the square root of the diagonal of the inverse Fisher information at the
 //! estimate, `F = J^T diag(1/mu) J` for Poisson counts (physics.md D.4), `J^T J / sigma^2` with
@@ -16,7 +21,10 @@
 
 use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel};
-use super::model::{kernel_grad, norm, Background, Brightness, HiddenVolume, TagModel, Vec3, Wall};
+use super::model::{
+    kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3,
+    Wall,
+};
 use super::{check_image, LocalizeError, SplitMix};
 
 /// Settings of [`localize`].
@@ -46,6 +54,10 @@ pub struct LocalizeOptions {
     /// A tag is low-confidence when its intensity is below this many standard deviations.
     /// Default 5.
     pub min_intensity_snr: f64,
+    /// A floor (or side wall) of known geometry whose second bounce may light the wall. When
+    /// set, every (K, background) model is also tried with the floor term (albedo free, >= 0),
+    /// and the criterion decides whether the image supports it. Default none.
+    pub floor: Option<FloorPlane>,
 }
 
 impl LocalizeOptions {
@@ -63,6 +75,7 @@ impl LocalizeOptions {
             max_iterations: 200,
             max_relative_sigma: 0.1,
             min_intensity_snr: 5.0,
+            floor: None,
         }
     }
 }
@@ -129,6 +142,8 @@ pub struct OrderCandidate {
     pub k: usize,
     /// Background model.
     pub background: Background,
+    /// Whether the model has the second-bounce floor term.
+    pub floor: bool,
     /// Number of free parameters.
     pub n_params: usize,
     /// BIC (smaller is better); for Poisson up to a model-independent constant.
@@ -137,6 +152,9 @@ pub struct OrderCandidate {
     pub misfit: f64,
     /// Whether the fit converged.
     pub converged: bool,
+    /// Whether the fit was stopped early because it could not beat the best model found so far
+    /// (its criterion is then an upper bound).
+    pub given_up: bool,
 }
 
 /// The result of [`localize`].
@@ -150,6 +168,8 @@ pub struct Localization {
     pub background_coefficients: Vec<f64>,
     /// Laser-spot efficiency `eta` when [`Brightness::LaserSpot`] is used.
     pub spot_efficiency: Option<f64>,
+    /// Floor albedo when the chosen model has the second-bounce floor term.
+    pub floor_albedo: Option<f64>,
     /// Every model tried, in order of K then background.
     pub candidates: Vec<OrderCandidate>,
     /// Noise model used.
@@ -262,35 +282,98 @@ pub fn localize(
     backgrounds.sort();
     backgrounds.dedup();
     let mut search = Search::new(wall, image, options)?;
+    // Multi-starts on large images run on the 2x2-binned image (a quarter of the pixels, sums of
+    // Poisson counts are Poisson counts); the best start is then polished at full resolution.
+    let coarse = (wall.rows() >= BIN_MIN_PIXELS && wall.cols() >= BIN_MIN_PIXELS)
+        .then(|| bin2(wall, image))
+        .transpose()?;
+    let (seed_wall, seed_image) = match &coarse {
+        Some((w, y)) => (w, y.as_slice()),
+        None => (wall, image),
+    };
+    let mut seeder = Search::new(seed_wall, seed_image, options)?;
     // Best polished fit per (K, background), and per K the best of them.
+    // Columns: backgrounds, then the same backgrounds with the floor term.
+    let nbg = backgrounds.len();
+    let floor_variants = usize::from(options.floor.is_some());
     let mut table: Vec<Vec<Option<Scored>>> =
-        vec![vec![None; backgrounds.len()]; options.max_tags + 1];
-    // Forward pass: K = 1, 2, ... each seeded from the image and from the K-1 solution.
+        vec![vec![None; nbg * (1 + floor_variants)]; options.max_tags + 1];
+    // Multi-start runs use a constant background (dark counts) when it is offered: it is well
+    // conditioned, whereas a far tag and a quadratic background can trade off along a long
+    // valley.
+    let start_bg = if backgrounds.contains(&Background::Constant) {
+        Background::Constant
+    } else {
+        backgrounds[0]
+    };
+    let start_i = backgrounds.iter().position(|b| *b == start_bg).unwrap_or(0);
+    // Forward pass: K = 1, 2, ... each seeded from the image and from the K-1 solution, polished
+    // with the start background only.
     let mut prev: Option<Scored> = None;
+    // Per K, the fit poorer backgrounds start from (the best start, or its full-resolution
+    // polish when the starts ran on the binned image).
+    let mut starts: Vec<Option<(TagModel, Fit)>> = vec![None; options.max_tags + 1];
     for k in 1..=options.max_tags {
-        // Multi-start runs use a constant background (dark counts) when it is offered: it is
-        // well conditioned, whereas a far tag and a quadratic background can trade off along a
-        // long valley.
-        let start_bg = if backgrounds.contains(&Background::Constant) {
-            Background::Constant
-        } else {
-            backgrounds[0]
-        };
-        let start_model = TagModel::new(wall, k, start_bg, options.brightness, 1)?;
+        let start_model = TagModel::new(seed_wall, k, start_bg, options.brightness, 1)?;
         let mut best_start: Option<Fit> = None;
-        for theta0 in search.starts(k, prev.as_ref(), &start_model) {
-            let fit = search.run(&start_model, &theta0, 40);
+        for theta0 in seeder.starts(k, prev.as_ref(), &start_model) {
+            // A start that cannot reach the best start's cost is not followed to its end.
+            let give_up = best_start.as_ref().map_or(f64::INFINITY, |b| b.cost);
+            let fit = seeder.run(&start_model, &theta0, 40, give_up);
             if fit.cost.is_finite() && best_start.as_ref().is_none_or(|b| fit.cost < b.cost) {
                 best_start = Some(fit);
             }
         }
         let Some(start) = best_start else { continue };
-        // Polish with every background: the start's own first, then richer ones each from the
-        // previous polished fit (nested models, so the cost never rises along the chain), then
-        // poorer ones from the start.
-        let mut chain: Option<(TagModel, Vec<f64>)> = None;
+        let model = TagModel::new(wall, k, start_bg, options.brightness, options.subpixel)?;
+        let mut theta0 = convert_background(&start_model, &start.theta, &model);
+        if coarse.is_some() {
+            // Binned background coefficients are sums over four pixels.
+            theta0 = search.refit_background(&model, &theta0);
+        }
+        let fit = search.run(&model, &theta0, options.max_iterations, f64::INFINITY);
+        table[k][start_i] = Scored::new(model, fit, options.noise, image.len());
+        let Some(polished) = table[k][start_i].clone() else {
+            continue;
+        };
+        if coarse.is_some() {
+            // The K+1 starts are seeded on the binned image from this solution.
+            let theta = seeder.refit_background(
+                &start_model,
+                &convert_background(&polished.model, &polished.fit.theta, &start_model),
+            );
+            let mut mu = vec![0.0; seed_image.len()];
+            start_model.evaluate(&theta, &mut mu);
+            let cost = lm::cost(options.noise, seed_image, &mu);
+            let fit = Fit {
+                theta,
+                mu,
+                cost,
+                iterations: 0,
+                converged: true,
+                gave_up: false,
+            };
+            prev = Scored::new(start_model, fit, options.noise, seed_image.len());
+            starts[k] = Some((polished.model, polished.fit));
+        } else {
+            prev = Some(polished);
+            starts[k] = Some((start_model, start));
+        }
+    }
+    // Background pass: every other background for every K, richer ones each from the previous
+    // polished fit (nested models, so the cost never rises along the chain), then poorer ones
+    // from the start. A candidate that cannot beat the best criterion found so far is given up
+    // once that is clear (see `LmSettings::give_up`).
+    let n_f = image.len() as f64;
+    for k in 1..=options.max_tags {
+        let (Some((start_model, start)), Some(first)) =
+            (starts[k].clone(), table[k][start_i].clone())
+        else {
+            continue;
+        };
+        let mut chain: Option<(TagModel, Vec<f64>)> = Some((first.model, first.fit.theta));
         let order: Vec<usize> = (0..backgrounds.len())
-            .filter(|&i| backgrounds[i] >= start_bg)
+            .filter(|&i| backgrounds[i] > start_bg)
             .chain(
                 (0..backgrounds.len())
                     .filter(|&i| backgrounds[i] < start_bg)
@@ -307,13 +390,36 @@ pub fn localize(
                     &convert_background(&start_model, &start.theta, &model),
                 ),
             };
-            let fit = search.run(&model, &theta0, options.max_iterations);
-            if bg >= start_bg && fit.cost.is_finite() {
+            let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
+            let fit = search.run(&model, &theta0, options.max_iterations, give_up);
+            if bg > start_bg && fit.cost.is_finite() {
                 chain = Some((model.clone(), fit.theta.clone()));
             }
             table[k][i] = Scored::new(model, fit, options.noise, image.len());
         }
-        prev = best_of(&table[k]);
+    }
+    // Floor pass: every (K, background) model again with the second-bounce floor term, from
+    // its fit with the floor albedo at its least-squares value.
+    if let Some(floor) = &options.floor {
+        for k in 1..=options.max_tags {
+            for i in 0..nbg {
+                let Some(from) = table[k][i].clone() else {
+                    continue;
+                };
+                let model = TagModel::new(
+                    wall,
+                    k,
+                    from.model.background(),
+                    options.brightness,
+                    options.subpixel,
+                )?
+                .with_floor(wall, floor)?;
+                let theta0 = search.add_floor(&from, &model);
+                let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
+                let fit = search.run(&model, &theta0, options.max_iterations, give_up);
+                table[k][nbg + i] = Scored::new(model, fit, options.noise, image.len());
+            }
+        }
     }
     // Backward pass: drop the tag of the best K solution that costs least, refit with K-1; this
     // removes phantoms that the forward pass kept and finds K-1 solutions it missed.
@@ -325,11 +431,19 @@ pub fn localize(
             continue;
         };
         let bg = from.model.background();
-        let model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
-        let fit = search.run(&model, &theta0, options.max_iterations);
+        let mut model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
+        let column = nbg * usize::from(from.model.has_floor());
+        if let (Some(floor), true) = (&options.floor, from.model.has_floor()) {
+            model = model.with_floor(wall, floor)?;
+        }
+        let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
+        let fit = search.run(&model, &theta0, options.max_iterations, give_up);
         if let (Some(new), Some(i)) = (
             Scored::new(model, fit, options.noise, image.len()),
-            backgrounds.iter().position(|b| *b == bg),
+            backgrounds
+                .iter()
+                .position(|b| *b == bg)
+                .map(|i| i + column),
         ) {
             if table[k - 1][i]
                 .as_ref()
@@ -345,10 +459,12 @@ pub fn localize(
             candidates.push(OrderCandidate {
                 k: s.model.k(),
                 background: s.model.background(),
+                floor: s.model.has_floor(),
                 n_params: s.model.n_params(),
                 criterion: s.criterion,
                 misfit: s.misfit,
                 converged: s.fit.converged,
+                given_up: s.fit.gave_up,
             });
         }
     }
@@ -369,11 +485,12 @@ pub fn localize(
             Brightness::LaserSpot { .. } => Some(fit.theta[3 * model.k()]),
             _ => None,
         },
+        floor_albedo: model.floor_offset().map(|f| fit.theta[f]),
         candidates,
         noise: options.noise,
         model_image: fit.mu.clone(),
-        fits: search.fits,
-        iterations: search.iterations,
+        fits: search.fits + seeder.fits,
+        iterations: search.iterations + seeder.iterations,
     })
 }
 
@@ -398,6 +515,62 @@ impl Scored {
             criterion,
             misfit,
         })
+    }
+}
+
+/// Images at least this many pixels on both sides run their multi-starts on the 2x2-binned
+/// image.
+const BIN_MIN_PIXELS: usize = 48;
+
+/// The 2x2-binned wall and image (an odd last row or column is left out): wall points and
+/// normals are averaged, gains and counts summed, so a tag's intensity keeps its units.
+fn bin2(wall: &Wall, image: &[f64]) -> Result<(Wall, Vec<f64>), LocalizeError> {
+    let (rows, cols) = (wall.rows() / 2, wall.cols() / 2);
+    let wc = wall.cols();
+    let n = rows * cols;
+    let mut points = Vec::with_capacity(n);
+    let mut normals = Vec::with_capacity(n);
+    let mut gain = Vec::with_capacity(n);
+    let mut y = Vec::with_capacity(n);
+    for r in 0..rows {
+        for c in 0..cols {
+            let idx = [
+                2 * r * wc + 2 * c,
+                2 * r * wc + 2 * c + 1,
+                (2 * r + 1) * wc + 2 * c,
+                (2 * r + 1) * wc + 2 * c + 1,
+            ];
+            let mut p = [0.0; 3];
+            let mut nrm = [0.0; 3];
+            for &i in &idx {
+                for a in 0..3 {
+                    p[a] += 0.25 * wall.points()[i][a];
+                    nrm[a] += wall.normals()[i][a];
+                }
+            }
+            points.push(p);
+            normals.push(nrm);
+            gain.push(idx.iter().map(|&i| wall.gain()[i]).sum());
+            y.push(idx.iter().map(|&i| image[i]).sum());
+        }
+    }
+    let binned = Wall::new(rows, cols, points, Normals::PerPixel(normals))?.with_gain(gain)?;
+    Ok((binned, y))
+}
+
+/// The cost above which a model with `p` parameters cannot beat the best criterion in `table`
+/// (infinity while the table is empty).
+fn give_up_cost(table: &[Vec<Option<Scored>>], noise: NoiseModel, n: f64, p: usize) -> f64 {
+    let best = table
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|s| s.criterion)
+        .fold(f64::INFINITY, f64::min);
+    match noise {
+        NoiseModel::Poisson => 0.5 * (best - p as f64 * n.ln()),
+        // N ln(RSS/N) + p ln N < best  <=>  RSS < N exp((best - p ln N)/N); cost = RSS/2.
+        NoiseModel::Gaussian => 0.5 * n * ((best - p as f64 * n.ln()) / n).exp(),
     }
 }
 
@@ -547,7 +720,7 @@ impl<'a> Search<'a> {
         })
     }
 
-    fn settings(&self, max_iterations: usize) -> LmSettings {
+    fn settings(&self, max_iterations: usize, give_up: f64) -> LmSettings {
         match self.options.noise {
             // Poisson costs are log-likelihoods: 1e-4 is far below what BIC (ln N per
             // parameter) or the statistical error (a cost change of 1/2 per sigma) resolve.
@@ -558,6 +731,7 @@ impl<'a> Search<'a> {
                 window: 8,
                 window_tol: 0.05,
                 window_rel: 0.0,
+                give_up,
             },
             NoiseModel::Gaussian => LmSettings {
                 max_iterations,
@@ -566,6 +740,7 @@ impl<'a> Search<'a> {
                 window: 8,
                 window_tol: 0.0,
                 window_rel: 1e-7,
+                give_up,
             },
         }
     }
@@ -583,10 +758,19 @@ impl<'a> Search<'a> {
         for b in 0..model.n_brightness() {
             lo[3 * model.k() + b] = 0.0;
         }
+        if let Some(f) = model.floor_offset() {
+            lo[f] = 0.0;
+        }
         (lo, hi)
     }
 
-    fn run(&mut self, model: &TagModel, theta0: &[f64], max_iterations: usize) -> Fit {
+    fn run(
+        &mut self,
+        model: &TagModel,
+        theta0: &[f64],
+        max_iterations: usize,
+        give_up: f64,
+    ) -> Fit {
         let (lo, hi) = self.bounds(model);
         let fit = lm::fit(
             model,
@@ -595,7 +779,7 @@ impl<'a> Search<'a> {
             theta0,
             &lo,
             &hi,
-            self.settings(max_iterations),
+            self.settings(max_iterations, give_up),
         );
         self.fits += 1;
         self.iterations += fit.iterations;
@@ -746,11 +930,42 @@ impl<'a> Search<'a> {
         theta
     }
 
+    /// The parameters of `from` (a model without the floor term) in the layout of `model` (the
+    /// same with it), the floor albedo at its weighted least-squares value (>= 0) against the
+    /// residual of `from`.
+    fn add_floor(&self, from: &Scored, model: &TagModel) -> Vec<f64> {
+        let t = &from.fit.theta;
+        let off = from.model.background_offset();
+        let mut theta = Vec::with_capacity(model.n_params());
+        theta.extend_from_slice(&t[..off]);
+        theta.push(1.0);
+        theta.extend_from_slice(&t[off..]);
+        let n = self.y.len();
+        let mut with = vec![0.0; n];
+        model.evaluate(&theta, &mut with);
+        let (mut num, mut den) = (0.0, 0.0);
+        for p in 0..n {
+            let f = with[p] - from.fit.mu[p];
+            let w = match self.options.noise {
+                NoiseModel::Poisson => 1.0 / self.y[p].max(1.0),
+                NoiseModel::Gaussian => 1.0,
+            };
+            num += w * f * (self.y[p] - from.fit.mu[p]);
+            den += w * f * f;
+        }
+        theta[off] = if den > 0.0 { (num / den).max(0.0) } else { 0.0 };
+        theta
+    }
+
     /// The parameters of `from` without the tag whose removal raises the cost least.
     fn best_drop(&self, from: &Scored) -> Option<Vec<f64>> {
         let m = &from.model;
         let k = m.k();
-        let reduced = TagModel::new(self.wall, k - 1, m.background(), m.brightness(), 1).ok()?;
+        let mut reduced =
+            TagModel::new(self.wall, k - 1, m.background(), m.brightness(), 1).ok()?;
+        if let (Some(floor), true) = (&self.options.floor, m.has_floor()) {
+            reduced = reduced.with_floor(self.wall, floor).ok()?;
+        }
         let mut mu = vec![0.0; self.y.len()];
         let mut best: Option<(f64, Vec<f64>)> = None;
         for drop in 0..k {
@@ -764,6 +979,9 @@ impl<'a> Search<'a> {
                     theta.extend((0..k).filter(|j| *j != drop).map(|j| t[3 * k + j]));
                 }
                 Brightness::LaserSpot { .. } => theta.push(t[3 * k]),
+            }
+            if let Some(f) = m.floor_offset() {
+                theta.push(t[f]);
             }
             theta.extend_from_slice(m.background_coefficients(t));
             reduced.evaluate(&theta, &mut mu);
