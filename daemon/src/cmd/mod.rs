@@ -1,8 +1,8 @@
 //! One module per subcommand.
 
 pub mod bench;
-pub mod check_config;
 pub mod bench_spad;
+pub mod check_config;
 pub mod demo;
 pub mod localize;
 pub mod recon;
