@@ -99,26 +99,18 @@ fn run_reference(
     out: &Path,
     repeat: usize,
 ) -> Result<serde_json::Value, String> {
-    if !script.exists() {
-        return Err(format!("reference script {} not found", script.display()));
-    }
-    let o = Command::new(python)
-        .arg(script)
-        .arg(case)
-        .arg("--out")
-        .arg(out)
-        .arg("--repeat")
-        .arg(repeat.to_string())
-        .output()
-        .map_err(|e| format!("cannot run {python}: {e}"))?;
-    if !o.status.success() {
-        let err = String::from_utf8_lossy(&o.stderr);
-        return Err(format!(
-            "reference failed: {}",
-            err.lines().last().unwrap_or("")
-        ));
-    }
-    serde_json::from_slice(&o.stdout).map_err(|e| format!("reference output is not JSON: {e}"))
+    let repeat = repeat.to_string();
+    super::reference::run_json(
+        python,
+        script,
+        [
+            case.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+            "--repeat".as_ref(),
+            repeat.as_ref(),
+        ],
+    )
 }
 
 fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
@@ -163,11 +155,7 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
             "allphotons recon failed"
         );
     });
-    let python = a
-        .reference_python
-        .clone()
-        .or_else(|| std::env::var("ALLPHOTONS_REF_PYTHON").ok())
-        .unwrap_or_else(|| "python3".to_string());
+    let python = super::reference::python(a.reference_python.as_deref());
     let reference = run_reference(
         &python,
         &a.reference_script,

@@ -647,27 +647,22 @@ fn run_reference(
     case: &Path,
     kmax: usize,
 ) -> Result<(f64, Vec<Vec3>, usize), String> {
-    if !script.exists() {
-        return Err(format!("reference script {} not found", script.display()));
-    }
-    let o = std::process::Command::new(python)
-        .arg(script)
-        .arg(case)
-        .args([
-            "--method", "nls", "--noise", "poisson", "--bic", "poisson", "--kmax",
-        ])
-        .arg(kmax.to_string())
-        .output()
-        .map_err(|e| format!("cannot run {python}: {e}"))?;
-    if !o.status.success() {
-        let err = String::from_utf8_lossy(&o.stderr);
-        return Err(format!(
-            "reference failed: {}",
-            err.lines().last().unwrap_or("")
-        ));
-    }
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout)
-        .map_err(|e| format!("reference output is not JSON: {e}"))?;
+    let kmax = kmax.to_string();
+    let v = super::reference::run_json(
+        python,
+        script,
+        [
+            case.as_os_str(),
+            "--method".as_ref(),
+            "nls".as_ref(),
+            "--noise".as_ref(),
+            "poisson".as_ref(),
+            "--bic".as_ref(),
+            "poisson".as_ref(),
+            "--kmax".as_ref(),
+            kmax.as_ref(),
+        ],
+    )?;
     let time = v["nls"]["time_s"]
         .as_f64()
         .ok_or("reference JSON lacks nls.time_s")?;
@@ -691,11 +686,7 @@ fn run_reference(
 /// Runs `bench localize`: one tag, and K selection up to 5, on the same folders for allphotons
 /// and the SciPy reference.
 pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
-    let python = a
-        .reference_python
-        .clone()
-        .or_else(|| std::env::var("ALLPHOTONS_REF_PYTHON").ok())
-        .unwrap_or_else(|| "python3".into());
+    let python = super::reference::python(a.reference_python.as_deref());
     let cases = [
         ("one_tag", 1usize, 1usize, 1e6, "0.05,-0.03,0.3"),
         (

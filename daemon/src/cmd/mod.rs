@@ -6,6 +6,7 @@ pub mod check_config;
 pub mod demo;
 pub mod localize;
 pub mod recon;
+pub mod reference;
 pub mod runs;
 pub mod scatter_setup;
 pub mod simulate;
