@@ -1,7 +1,7 @@
 //! A simulated SPAD camera (PF32-like), laser and AOTF, drawing photons from replay data.
 //!
-//! These are plain structs for now: the `drivers` crate is defining the camera, laser and stage
-//! traits, and these models will implement them once they exist (nothing here does I/O).
+//! These are plain structs (nothing here does I/O); [`crate::rig`] wraps them behind the
+//! `drivers` crate's `SpadCamera`, `Laser`, `Aotf` and `Instrument` traits.
 //!
 //! Camera model, per pixel and frame (time-correlated single-photon counting):
 //! - the frame integrates `pulses_per_frame` laser pulses; a pixel records at most one photon per
@@ -44,7 +44,7 @@ pub enum SpadError {
     },
 }
 
-/// The simulated laser (will implement the drivers' laser trait).
+/// The simulated laser's optical state (behind the drivers' laser trait in [`crate::rig`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Laser {
     /// Emission on.
@@ -53,7 +53,7 @@ pub struct Laser {
     pub power_mw: f64,
 }
 
-/// The simulated AOTF: a Gaussian pass band (will implement the drivers' trait).
+/// The simulated AOTF: a Gaussian pass band (behind the drivers' trait in [`crate::rig`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Aotf {
     /// Centre wavelength, nm.
@@ -134,6 +134,19 @@ pub struct SimSpad {
     cube_bin_ps: f64,
     counter: u64,
     rng: rand_pcg::Pcg64Mcg,
+    /// Per-pixel rates for the last (signal scale, pulses per frame): recomputed only when the
+    /// laser, the AOTF or the exposure change, so a frame costs one draw per pixel.
+    rates: Option<Rates>,
+}
+
+/// Per-pixel rates under one optical state.
+#[derive(Debug, Clone)]
+struct Rates {
+    key: (u64, u64),
+    /// Signal detections per pulse.
+    mu: Vec<f64>,
+    /// Probability that a frame records a photon (TCSPC).
+    p_frame: Vec<f64>,
 }
 
 impl SimSpad {
@@ -204,7 +217,61 @@ impl SimSpad {
             cube_bin_ps,
             counter: 0,
             rng: rand_pcg::Pcg64Mcg::seed_from_u64(seed),
+            rates: None,
         })
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &SpadConfig {
+        &self.config
+    }
+
+    /// Rows and columns of the sensor (those of the cube).
+    pub fn shape(&self) -> (usize, usize) {
+        (self.rows, self.cols)
+    }
+
+    /// Sets the laser pulses integrated per frame (the exposure); at least 1.
+    pub fn set_pulses_per_frame(&mut self, pulses: u64) {
+        self.config.pulses_per_frame = pulses.max(1);
+    }
+
+    /// Sets the wavelength of the light reaching the camera, nm (what the AOTF selects).
+    pub fn set_wavelength_nm(&mut self, nm: f64) {
+        self.config.wavelength_nm = nm;
+    }
+
+    /// The largest per-pixel signal share of the cube (per pulse at 1 mW, full transmission,
+    /// `detected_per_pulse_per_mw` = 1), for scaling a configuration to a wanted fill.
+    pub fn max_share(&self) -> f64 {
+        self.share.iter().cloned().fold(0.0, f64::max)
+    }
+
+    /// The frame counter of the next frame.
+    pub fn counter(&self) -> u64 {
+        self.counter
+    }
+
+    fn rates(&mut self, laser: &Laser, aotf: &Aotf) -> &Rates {
+        let scale = if laser.emission {
+            laser.power_mw
+                * aotf.transmission(self.config.wavelength_nm)
+                * self.config.detected_per_pulse_per_mw
+        } else {
+            0.0
+        };
+        let key = (scale.to_bits(), self.config.pulses_per_frame);
+        if self.rates.as_ref().map(|r| r.key) != Some(key) {
+            let dark = self.dark_per_pulse();
+            let pulses = self.config.pulses_per_frame as f64;
+            let mu: Vec<f64> = self.share.iter().map(|s| scale * s).collect();
+            let p_frame = mu
+                .iter()
+                .map(|m| 1.0 - (-(m + dark) * pulses).exp())
+                .collect();
+            self.rates = Some(Rates { key, mu, p_frame });
+        }
+        self.rates.as_ref().expect("just computed")
     }
 
     /// Mean signal detections per pulse in pixel `i` under `laser` and `aotf`.
@@ -243,9 +310,12 @@ impl SimSpad {
         let sigma = self.config.jitter_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
         let jitter = Normal::new(0.0, sigma.max(0.0)).ok();
         let pulses = self.config.pulses_per_frame as f64;
+        // Taken out of `self` for the loop (the draws below borrow the generator).
+        self.rates(laser, aotf);
+        let rates = self.rates.take().expect("computed above");
         let mut data = vec![if mode == Mode::Tcspc { NO_PHOTON } else { 0 }; n];
         for (i, out) in data.iter_mut().enumerate() {
-            let mu = self.signal_per_pulse(i, laser, aotf);
+            let mu = rates.mu[i];
             let per_pulse = mu + dark;
             if per_pulse <= 0.0 {
                 continue;
@@ -260,8 +330,7 @@ impl SimSpad {
                 }
                 Mode::Tcspc => {
                     // Does any pulse of the frame carry a detection?
-                    let p_pulse = 1.0 - (-per_pulse).exp();
-                    if self.rng.gen::<f64>() >= 1.0 - (1.0 - p_pulse).powf(pulses) {
+                    if self.rng.gen::<f64>() >= rates.p_frame[i] {
                         continue;
                     }
                     // Detections in that pulse: Poisson conditioned on >= 1 (by rejection).
@@ -290,6 +359,7 @@ impl SimSpad {
                 }
             }
         }
+        self.rates = Some(rates);
         let frame = Frame {
             counter: self.counter,
             mode,

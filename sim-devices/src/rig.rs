@@ -1,0 +1,614 @@
+//! The simulated rig behind the `drivers` traits: a supercontinuum laser with its AOTF
+//! ([`SimSource`]: `Instrument` + `Laser` + `Aotf`, like the SuperK with its SELECT on one link)
+//! and the SPAD camera ([`SimCamera`]: `Instrument` + `SpadCamera`) wrapping [`SimSpad`].
+//!
+//! Both share one optical state ([`SimOptics`]) so that the camera sees what the source emits:
+//! signal photons arrive at a rate set by the laser's emission and power and the AOTF's
+//! transmission at the selected wavelength (amplitude, RF on/off); with emission off, RF off or
+//! the wavelength outside the supercontinuum the camera records dark counts only.
+//!
+//! Test hooks, shared handles that stay with the test while the devices move to the daemon's
+//! device thread:
+//! - [`SimOptics`]: the laser's real emission state (what a safety test asserts on), the
+//!   interlock (open it to test the pre-flight);
+//! - [`CameraFaults`]: make the camera fail with `Disconnected` at a given frame, or lose frames
+//!   (the frame counter then jumps, as on a real link).
+//!
+//! Frames are paced in real time: `next_frames` hands out the frames due since `start` at one
+//! per exposure, and sleeps (at most the timeout) when none is due. When frame generation is
+//! slower than the exposure, frames arrive late but none is lost.
+//!
+//! Pixel values follow the drivers' SPAD format: 0 = no photon, otherwise the reverse
+//! start-stop TDC code, so a photon at time `t` after the pulse has code
+//! `1023 - floor(t / bin_width)` (the simulated TDC has 1023 bins, codes 1..=1023).
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use allphotons_drivers::codec::spad::{Footer, Frame, FrameFormat, Mode, RowMask, TDC_CODES};
+use allphotons_drivers::device::{Aotf, Instrument, Interlock, Laser, LaserStatus, SpadCamera};
+use allphotons_drivers::{Error, Result};
+
+use crate::spad::{self, SimSpad, NO_PHOTON};
+
+/// The supercontinuum's spectral range, nm: the AOTF passes nothing outside it.
+pub const SPECTRUM_NM: (f64, f64) = (450.0, 2000.0);
+
+/// Source parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SourceConfig {
+    /// Output power at 100 % setpoint, mW.
+    pub max_power_mw: f64,
+    /// AOTF peak transmission at full amplitude, in [0, 1].
+    pub aotf_peak: f64,
+    /// AOTF pass band FWHM, nm.
+    pub aotf_fwhm_nm: f64,
+}
+
+impl Default for SourceConfig {
+    fn default() -> Self {
+        Self {
+            max_power_mw: 100.0,
+            aotf_peak: 0.9,
+            aotf_fwhm_nm: 4.0,
+        }
+    }
+}
+
+#[derive(Debug)]
+struct OpticsState {
+    config: SourceConfig,
+    emission: bool,
+    power_percent: f64,
+    interlock: Interlock,
+    watchdog: Duration,
+    wavelength_nm: f64,
+    amplitude_percent: f64,
+    rf: bool,
+    /// Times emission was switched on (for tests).
+    emission_on_count: u64,
+}
+
+/// The shared optical state of the simulated source; cloning shares it.
+#[derive(Debug, Clone)]
+pub struct SimOptics(Arc<Mutex<OpticsState>>);
+
+impl SimOptics {
+    /// A source that is off, interlock OK, AOTF at 700 nm, amplitude 0, RF off.
+    pub fn new(config: SourceConfig) -> Self {
+        Self(Arc::new(Mutex::new(OpticsState {
+            config,
+            emission: false,
+            power_percent: 0.0,
+            interlock: Interlock::Ok,
+            watchdog: Duration::ZERO,
+            wavelength_nm: 700.0,
+            amplitude_percent: 0.0,
+            rf: false,
+            emission_on_count: 0,
+        })))
+    }
+
+    fn lock(&self) -> MutexGuard<'_, OpticsState> {
+        // A panicked holder leaves plain numbers behind; they are still the state.
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Whether the laser is emitting now.
+    pub fn emission(&self) -> bool {
+        self.lock().emission
+    }
+
+    /// How many times emission has been switched on.
+    pub fn emission_on_count(&self) -> u64 {
+        self.lock().emission_on_count
+    }
+
+    /// Sets the interlock (an open interlock also stops emission, as on the laser).
+    pub fn set_interlock(&self, interlock: Interlock) {
+        let mut s = self.lock();
+        if interlock != Interlock::Ok {
+            s.emission = false;
+        }
+        s.interlock = interlock;
+    }
+
+    /// The power setpoint, percent.
+    pub fn power_percent(&self) -> f64 {
+        self.lock().power_percent
+    }
+
+    /// The laser and AOTF as the camera model sees them, and the selected wavelength.
+    fn optics(&self) -> (spad::Laser, spad::Aotf, f64) {
+        let s = self.lock();
+        let in_spectrum = s.wavelength_nm >= SPECTRUM_NM.0 && s.wavelength_nm <= SPECTRUM_NM.1;
+        let laser = spad::Laser {
+            emission: s.emission,
+            power_mw: s.config.max_power_mw * s.power_percent / 100.0,
+        };
+        let peak = if s.rf && in_spectrum {
+            s.config.aotf_peak * s.amplitude_percent / 100.0
+        } else {
+            0.0
+        };
+        let aotf = spad::Aotf {
+            wavelength_nm: s.wavelength_nm,
+            peak,
+            fwhm_nm: s.config.aotf_fwhm_nm,
+        };
+        (laser, aotf, s.wavelength_nm)
+    }
+}
+
+/// The simulated laser and AOTF as one instrument.
+#[derive(Debug)]
+pub struct SimSource {
+    optics: SimOptics,
+}
+
+impl SimSource {
+    /// The source over `optics` (keep a clone to watch it).
+    pub fn new(optics: SimOptics) -> Self {
+        Self { optics }
+    }
+}
+
+impl Instrument for SimSource {
+    fn describe(&self) -> String {
+        "simulated supercontinuum laser with AOTF".into()
+    }
+    fn as_laser(&mut self) -> Option<&mut dyn Laser> {
+        Some(self)
+    }
+    fn as_aotf(&mut self) -> Option<&mut dyn Aotf> {
+        Some(self)
+    }
+}
+
+fn check_range(what: &str, v: f64, min: f64, max: f64) -> Result<()> {
+    if v.is_finite() && v >= min && v <= max {
+        Ok(())
+    } else {
+        Err(Error::out_of_range(what, v, min, max))
+    }
+}
+
+impl Laser for SimSource {
+    fn set_emission(&mut self, on: bool) -> Result<()> {
+        let mut s = self.optics.lock();
+        if on {
+            if s.interlock != Interlock::Ok {
+                return Err(Error::Interlock {
+                    state: format!("{:?}", s.interlock),
+                });
+            }
+            s.emission_on_count += 1;
+        }
+        s.emission = on;
+        Ok(())
+    }
+    fn set_power(&mut self, percent: f64) -> Result<()> {
+        check_range("laser power (%)", percent, 0.0, 100.0)?;
+        self.optics.lock().power_percent = percent;
+        Ok(())
+    }
+    fn power(&mut self) -> Result<f64> {
+        Ok(self.optics.lock().power_percent)
+    }
+    fn interlock(&mut self) -> Result<Interlock> {
+        Ok(self.optics.lock().interlock.clone())
+    }
+    fn reset_interlock(&mut self) -> Result<()> {
+        let mut s = self.optics.lock();
+        if s.interlock == Interlock::NeedsReset {
+            s.interlock = Interlock::Ok;
+        }
+        Ok(())
+    }
+    fn set_watchdog(&mut self, interval: Duration) -> Result<()> {
+        self.optics.lock().watchdog = interval;
+        Ok(())
+    }
+    fn watchdog(&mut self) -> Result<Duration> {
+        Ok(self.optics.lock().watchdog)
+    }
+    fn status(&mut self) -> Result<LaserStatus> {
+        let s = self.optics.lock();
+        Ok(LaserStatus {
+            emission: s.emission,
+            interlock: s.interlock.clone(),
+            error: false,
+            raw: u32::from(s.emission),
+        })
+    }
+}
+
+impl Aotf for SimSource {
+    fn channels(&self) -> usize {
+        1
+    }
+    fn set_wavelength(&mut self, channel: usize, nm: f64) -> Result<()> {
+        check_range("AOTF channel", channel as f64, 0.0, 0.0)?;
+        check_range("AOTF wavelength (nm)", nm, SPECTRUM_NM.0, SPECTRUM_NM.1)?;
+        self.optics.lock().wavelength_nm = nm;
+        Ok(())
+    }
+    fn set_amplitude(&mut self, channel: usize, percent: f64) -> Result<()> {
+        check_range("AOTF channel", channel as f64, 0.0, 0.0)?;
+        check_range("AOTF amplitude (%)", percent, 0.0, 100.0)?;
+        self.optics.lock().amplitude_percent = percent;
+        Ok(())
+    }
+    fn set_rf(&mut self, on: bool) -> Result<()> {
+        self.optics.lock().rf = on;
+        Ok(())
+    }
+}
+
+/// Faults to inject into a [`SimCamera`]; cloning shares them.
+#[derive(Debug, Clone, Default)]
+pub struct CameraFaults(Arc<FaultState>);
+
+#[derive(Debug)]
+struct FaultState {
+    /// Frame counter at which `next_frames` fails with `Disconnected` (u64::MAX = never).
+    fail_at: AtomicU64,
+    /// Frames to lose before the next one read out.
+    drop_pending: AtomicU64,
+    /// Drop `drop_burst` frames each time the counter passes a multiple of this (0 = never).
+    drop_every: AtomicU64,
+    drop_burst: AtomicU64,
+}
+
+impl Default for FaultState {
+    fn default() -> Self {
+        Self {
+            fail_at: AtomicU64::new(u64::MAX),
+            drop_pending: AtomicU64::new(0),
+            drop_every: AtomicU64::new(0),
+            drop_burst: AtomicU64::new(0),
+        }
+    }
+}
+
+impl CameraFaults {
+    /// The camera disconnects when its frame counter reaches `frame`.
+    pub fn disconnect_at_frame(&self, frame: u64) {
+        self.0.fail_at.store(frame, Ordering::SeqCst);
+    }
+
+    /// Loses `n` frames before the next one read out.
+    pub fn drop_frames(&self, n: u64) {
+        self.0.drop_pending.fetch_add(n, Ordering::SeqCst);
+    }
+
+    /// Loses `burst` frames after every `every` frames read out.
+    pub fn drop_periodically(&self, every: u64, burst: u64) {
+        self.0.drop_burst.store(burst, Ordering::SeqCst);
+        self.0.drop_every.store(every, Ordering::SeqCst);
+    }
+}
+
+/// The simulated SPAD camera behind the drivers' trait.
+#[derive(Debug)]
+pub struct SimCamera {
+    spad: SimSpad,
+    optics: SimOptics,
+    faults: CameraFaults,
+    mode: Mode,
+    exposure: Duration,
+    rows: RowMask,
+    streaming: Option<Instant>,
+    read_out: u64,
+    last_counter: Option<u64>,
+    dropped: u64,
+    disconnected: bool,
+}
+
+impl SimCamera {
+    /// A camera around `spad` (its TDC must have 1023 bins for the drivers' 10-bit codes; the
+    /// cube 32 x 32), seeing the light of `optics`.
+    pub fn new(spad: SimSpad, optics: SimOptics, faults: CameraFaults) -> Result<Self> {
+        let (rows, cols) = spad.shape();
+        if (rows, cols) != (32, 32) || spad.config().bins != TDC_CODES - 1 {
+            return Err(Error::Unsupported {
+                what: format!(
+                    "a simulated camera of {rows} x {cols} pixels and {} TDC bins (needs 32 x 32 and {})",
+                    spad.config().bins,
+                    TDC_CODES - 1
+                ),
+            });
+        }
+        let exposure = Duration::from_secs_f64(
+            spad.config().pulses_per_frame as f64 / spad.config().rep_rate_hz,
+        );
+        Ok(Self {
+            spad,
+            optics,
+            faults,
+            mode: Mode::Timing,
+            exposure,
+            rows: RowMask::ALL,
+            streaming: None,
+            read_out: 0,
+            last_counter: None,
+            dropped: 0,
+            disconnected: false,
+        })
+    }
+
+    fn not_while_streaming(&self, what: &str) -> Result<()> {
+        if self.streaming.is_some() {
+            return Err(Error::Rejected {
+                reason: format!("{what} while streaming; stop first"),
+            });
+        }
+        Ok(())
+    }
+
+    fn one_frame(&mut self) -> Result<Frame> {
+        let f = &self.faults.0;
+        let counter = self.spad.counter();
+        if counter >= f.fail_at.load(Ordering::SeqCst) {
+            self.disconnected = true;
+            self.streaming = None;
+        }
+        if self.disconnected {
+            return Err(Error::Disconnected {
+                reason: "simulated SPAD camera unplugged (injected fault)".into(),
+            });
+        }
+        let mut lose = f.drop_pending.swap(0, Ordering::SeqCst);
+        let every = f.drop_every.load(Ordering::SeqCst);
+        if every > 0 && self.read_out > 0 && self.read_out % every == 0 {
+            lose += f.drop_burst.load(Ordering::SeqCst);
+        }
+        self.spad.drop_frames(lose);
+        let (laser, aotf, nm) = self.optics.optics();
+        self.spad.set_wavelength_nm(nm);
+        let mode = match self.mode {
+            Mode::Timing => spad::Mode::Tcspc,
+            Mode::Counting => spad::Mode::PhotonCounting,
+        };
+        let sim = self.spad.frame(mode, &laser, &aotf);
+        self.read_out += 1;
+        if let Some(last) = self.last_counter {
+            self.dropped += sim.counter - last - 1;
+        }
+        self.last_counter = Some(sim.counter);
+        let mut pixels: Vec<u16> = match mode {
+            // Sim codes 0..=1022 become 1..=1023; "no photon" becomes 0.
+            spad::Mode::Tcspc => sim
+                .data
+                .iter()
+                .map(|&c| if c == NO_PHOTON { 0 } else { c + 1 })
+                .collect(),
+            _ => sim.data,
+        };
+        for r in 0..32 {
+            if !self.rows.contains(r) {
+                pixels[r * 32..(r + 1) * 32].fill(0);
+            }
+        }
+        Ok(Frame {
+            pixels,
+            footer: Some(Footer {
+                frame_count: sim.counter as u32,
+                ..Footer::default()
+            }),
+        })
+    }
+}
+
+impl Instrument for SimCamera {
+    fn describe(&self) -> String {
+        "simulated SPAD 32x32 camera (Monte Carlo replay)".into()
+    }
+    fn as_spad_camera(&mut self) -> Option<&mut dyn SpadCamera> {
+        Some(self)
+    }
+}
+
+impl SpadCamera for SimCamera {
+    fn set_mode(&mut self, mode: Mode) -> Result<()> {
+        self.not_while_streaming("changing the mode")?;
+        self.mode = mode;
+        Ok(())
+    }
+    fn set_exposure(&mut self, exposure: Duration) -> Result<()> {
+        self.not_while_streaming("changing the exposure")?;
+        let s = exposure.as_secs_f64();
+        check_range("SPAD exposure (s)", s, 1e-6, 10.0)?;
+        self.exposure = exposure;
+        let pulses = (s * self.spad.config().rep_rate_hz).round() as u64;
+        self.spad.set_pulses_per_frame(pulses);
+        Ok(())
+    }
+    fn set_roi(&mut self, rows: RowMask) -> Result<()> {
+        self.not_while_streaming("changing the rows")?;
+        self.rows = rows;
+        Ok(())
+    }
+    fn format(&self) -> FrameFormat {
+        FrameFormat {
+            rows: self.rows,
+            ..FrameFormat::FULL16
+        }
+    }
+    fn start(&mut self) -> Result<()> {
+        if self.disconnected {
+            return Err(Error::Disconnected {
+                reason: "simulated SPAD camera unplugged (injected fault)".into(),
+            });
+        }
+        self.streaming = Some(Instant::now());
+        self.read_out = 0;
+        Ok(())
+    }
+    fn stop(&mut self) -> Result<()> {
+        self.streaming = None;
+        Ok(())
+    }
+    fn next_frames(&mut self, max: usize, timeout: Duration) -> Result<Vec<Frame>> {
+        let Some(started) = self.streaming else {
+            return Err(if self.disconnected {
+                Error::Disconnected {
+                    reason: "simulated SPAD camera unplugged (injected fault)".into(),
+                }
+            } else {
+                Error::Unsupported {
+                    what: "reading frames while not streaming; start first".into(),
+                }
+            });
+        };
+        let period = self.exposure.as_secs_f64();
+        let due_at = |n: u64| started + Duration::from_secs_f64(n as f64 * period);
+        // The first frame is due one exposure after start.
+        let next = due_at(self.read_out + 1);
+        let now = Instant::now();
+        if next > now {
+            let wait = next - now;
+            if wait > timeout {
+                std::thread::sleep(timeout);
+                return Err(Error::Timeout {
+                    waited_ms: timeout.as_millis() as u64,
+                    attempts: 1,
+                });
+            }
+            std::thread::sleep(wait);
+        }
+        let elapsed = started.elapsed().as_secs_f64();
+        let due = ((elapsed / period).floor() as u64).saturating_sub(self.read_out);
+        let n = (due.max(1) as usize).min(max.max(1));
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            match self.one_frame() {
+                Ok(f) => out.push(f),
+                // Frames already read are handed over; the fault shows on the next call.
+                Err(_) if !out.is_empty() => break,
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(out)
+    }
+    fn dropped_frames(&self) -> u64 {
+        self.dropped
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spad::SpadConfig;
+    use ndarray::Array3;
+
+    fn rig() -> (SimSource, SimCamera, SimOptics, CameraFaults) {
+        // Every pixel: 1e-3 detections per pulse at 1 mW, full transmission, all at 1 ns.
+        let mut cube = Array3::zeros((32, 32, 100));
+        for r in 0..32 {
+            for c in 0..32 {
+                cube[[r, c, 20]] = 1e-3;
+            }
+        }
+        let config = SpadConfig {
+            bin_width_ps: 50.0,
+            bins: 1023,
+            pulses_per_frame: 1000,
+            rep_rate_hz: 20e6,
+            dark_count_rate_hz: 1000.0,
+            jitter_fwhm_ps: 0.0,
+            dead_time_ns: 50.0,
+            detected_per_pulse_per_mw: 1e-3,
+            wavelength_nm: 700.0,
+        };
+        let spad = SimSpad::new(config, &cube, 50.0, 3).unwrap();
+        let optics = SimOptics::new(SourceConfig::default());
+        let faults = CameraFaults::default();
+        let cam = SimCamera::new(spad, optics.clone(), faults.clone()).unwrap();
+        (SimSource::new(optics.clone()), cam, optics, faults)
+    }
+
+    fn photons(frames: &[Frame]) -> usize {
+        frames
+            .iter()
+            .map(|f| f.pixels.iter().filter(|&&p| p != 0).count())
+            .sum()
+    }
+
+    #[test]
+    fn the_camera_sees_the_source_and_only_dark_counts_when_it_is_off() {
+        let (mut src, mut cam, optics, _) = rig();
+        cam.set_exposure(Duration::from_micros(50)).unwrap();
+        cam.start().unwrap();
+        // Off: dark 1 kHz x 50 us = 0.05 per pixel-frame.
+        let mut dark = Vec::new();
+        while dark.len() < 200 {
+            dark.extend(cam.next_frames(200 - dark.len(), Duration::from_secs(1)).unwrap());
+        }
+        let dark_fill = photons(&dark) as f64 / (200.0 * 1024.0);
+        let want = 1.0 - (-0.05f64).exp();
+        assert!((dark_fill - want).abs() < 0.006, "dark fill {dark_fill}");
+        let l = src.as_laser().unwrap();
+        l.set_power(50.0).unwrap();
+        l.set_emission(true).unwrap();
+        let a = src.as_aotf().unwrap();
+        a.set_wavelength(0, 628.0).unwrap();
+        a.set_amplitude(0, 100.0).unwrap();
+        a.set_rf(true).unwrap();
+        assert!(optics.emission());
+        let mut lit = Vec::new();
+        while lit.len() < 200 {
+            lit.extend(cam.next_frames(200 - lit.len(), Duration::from_secs(1)).unwrap());
+        }
+        // 50 mW x 0.9 x 1e-3 x 1e-3 x 1000 pulses = 0.045 signal + 0.05 dark per pixel-frame.
+        let fill = photons(&lit) as f64 / (200.0 * 1024.0);
+        let want = 1.0 - (-0.095f64).exp();
+        assert!((fill - want).abs() < 0.008, "fill {fill} vs {want}");
+        // Signal photons at 1 ns: code 1023 - 20 = 1003.
+        let at_1ns = lit
+            .iter()
+            .flat_map(|f| &f.pixels)
+            .filter(|&&p| p == 1003)
+            .count();
+        assert!(at_1ns as f64 > 0.8 * 0.045 * 200.0 * 1024.0, "{at_1ns}");
+    }
+
+    #[test]
+    fn injected_drops_show_as_counter_gaps_and_a_disconnect_fails_reads() {
+        let (_, mut cam, _, faults) = rig();
+        cam.set_exposure(Duration::from_micros(20)).unwrap();
+        cam.start().unwrap();
+        let a = cam.next_frames(1, Duration::from_secs(1)).unwrap();
+        faults.drop_frames(3);
+        let b = cam.next_frames(1, Duration::from_secs(1)).unwrap();
+        let (ca, cb) = (
+            a[0].footer.unwrap().frame_count,
+            b[0].footer.unwrap().frame_count,
+        );
+        assert_eq!(cb - ca, 4);
+        assert_eq!(cam.dropped_frames(), 3);
+        faults.disconnect_at_frame(10);
+        let mut got = 0;
+        let err = loop {
+            match cam.next_frames(4, Duration::from_secs(1)) {
+                Ok(f) => got += f.len(),
+                Err(e) => break e,
+            }
+        };
+        assert!(err.is_disconnect(), "{err}");
+        assert_eq!(got, 10 - 5, "frames 5..9 before the fault at 10");
+        assert!(cam.start().is_err());
+    }
+
+    #[test]
+    fn emission_is_refused_with_the_interlock_open() {
+        let (mut src, _, optics, _) = rig();
+        optics.set_interlock(Interlock::Open {
+            reason: "door".into(),
+        });
+        let e = src.as_laser().unwrap().set_emission(true).unwrap_err();
+        assert!(matches!(e, Error::Interlock { .. }), "{e}");
+        assert!(!optics.emission());
+    }
+}
