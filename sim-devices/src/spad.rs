@@ -333,13 +333,19 @@ impl SimSpad {
                     if self.rng.gen::<f64>() >= rates.p_frame[i] {
                         continue;
                     }
-                    // Detections in that pulse: Poisson conditioned on >= 1 (by rejection).
-                    let poisson = Poisson::new(per_pulse).ok();
-                    let k = loop {
-                        let k = poisson.map_or(1.0, |d| d.sample(&mut self.rng));
-                        if k >= 1.0 {
-                            break k as u64;
+                    // Detections in that pulse: Poisson conditioned on >= 1, by inversion
+                    // (rejection would need ~1 / per_pulse draws at low rates).
+                    let k = {
+                        let u = self.rng.gen::<f64>();
+                        let mut k = 1u64;
+                        let mut p = per_pulse * (-per_pulse).exp() / -(-per_pulse).exp_m1();
+                        let mut cum = p;
+                        while u > cum && k < 10_000 {
+                            k += 1;
+                            p *= per_pulse / k as f64;
+                            cum += p;
                         }
+                        k
                     };
                     let mut t_min = f64::INFINITY;
                     for _ in 0..k {
