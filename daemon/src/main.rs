@@ -3,6 +3,7 @@
 //! Each subcommand lives in its own module under `cmd/`; this file only parses arguments,
 //! dispatches, and turns errors into a message on stderr and a non-zero exit code.
 
+mod acquire;
 mod cmd;
 mod io;
 mod runstore;
@@ -21,6 +22,8 @@ struct Cli {
 enum Command {
     /// Synthesise a slab measurement, reconstruct it and compare with the truth.
     Demo(cmd::demo::DemoArgs),
+    /// Run a timed acquisition (`--sim`: on the built-in simulated rig, in-process).
+    Acquire(cmd::acquire::AcquireArgs),
     /// Reconstruct a through-scattering measurement folder.
     Recon(cmd::recon::ReconArgs),
     /// Localize hidden tags from a relay-wall image folder (image.npy, scene.toml).
@@ -44,6 +47,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
         Command::Demo(a) => cmd::demo::run(a),
+        Command::Acquire(a) => cmd::acquire::run(a),
         Command::Recon(a) => cmd::recon::run(a),
         Command::Localize(a) => cmd::localize::run(a),
         Command::Synth(c) => cmd::synth::run(c),

@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
+pub mod acquire;
 pub mod bench;
 pub mod check_config;
 pub mod bench_spad;

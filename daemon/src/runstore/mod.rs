@@ -139,6 +139,11 @@ impl RunStore {
         Self { root: root.into() }
     }
 
+    /// The folder holding the run folders.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
     fn run_dir(&self, id: &str) -> Result<PathBuf, RunStoreError> {
         let plain = !id.is_empty()
             && id != "."

@@ -1,0 +1,894 @@
+//! The acquisition engine: a timed acquisition on the rig's devices, written to the run store
+//! as it arrives, with a live reconstruction beside it (issue 6, items 2-4).
+//!
+//! States: `idle -> preparing -> acquiring -> finishing -> finished | aborted | failed`
+//! ([`State`]). [`Acquisition::start`] checks the request (refused without touching anything)
+//! and starts the device session on its own thread, which
+//! 1. *prepares*: reads the interlock (must be OK) and the laser status, switches emission off,
+//!    sets power, arms the laser watchdog, tunes the AOTF, configures the camera, creates the run
+//!    and starts the camera;
+//! 2. *acquires*: switches emission on through an [`EmissionGuard`] and reads frames until the
+//!    duration or the photon target is reached, an abort is asked for
+//!    ([`Acquisition::abort`], a cancellation flag checked between frame batches) or a device or
+//!    the run writer fails;
+//! 3. *finishes*: switches emission (and the AOTF's RF) off **first**, stops the camera, appends
+//!    the last histogram increment, and finishes the run as `finished`, `aborted`, `failed`, or
+//!    `interrupted` when the camera's link was lost (the data up to the fault are kept).
+//!
+//! Laser safety (DESIGN.md 6): emission is switched on only inside step 2, and the guard
+//! switches it off when the loop ends for any reason, including an unwinding panic or an early
+//! return (its `Drop`). The laser's own watchdog (armed in step 1 and fed by status reads every
+//! [`STATUS_EVERY`]) covers a killed process.
+//!
+//! Data paths, each with its own policy:
+//! - run writer: lossless. Frames are summed into a dense (rows, columns, bins) increment that
+//!   is appended every [`Setup::increment_interval`] as a histogram record (sparse when that is
+//!   smaller). If the writer's queue is full the run fails loudly ([`crate::runstore`]).
+//! - dropped frames: gaps in the frame counter become `FrameGap` records, summed in the
+//!   manifest's `dropped_frames`.
+//! - live reconstruction: the cumulative histogram goes to [`live`]'s newest-only mailbox after
+//!   every increment; the worker thread never blocks the device session.
+//!
+//! TDC codes to time bins: pixel value `k` (0 = no photon) is the reverse start-stop code, so
+//! the photon's bin in the run's histogram is `zero_code - k` ([`TimeWindow`]); codes of photons
+//! before bin 0 or after the last bin are counted as outside the window.
+
+mod error;
+pub mod live;
+pub mod sim;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use allphotons_drivers::codec::spad::{Frame, Mode, RowMask, PIXELS, SIZE};
+use allphotons_drivers::device::{Instrument, Interlock};
+use allphotons_drivers::Error as DeviceError;
+use serde::Serialize;
+
+pub use error::AcquireError;
+use live::{Cumulative, Latest, LiveCounters, LiveSetup, Mailbox, Snapshot};
+
+use crate::runstore::record::{Counts, FrameGap, HistogramIncrement};
+use crate::runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSettings};
+
+/// How often the laser status is read during acquisition (also feeds its watchdog).
+pub const STATUS_EVERY: Duration = Duration::from_millis(250);
+/// The laser watchdog armed for the acquisition.
+pub const WATCHDOG: Duration = Duration::from_secs(2);
+/// Frames asked for per camera read.
+const BATCH: usize = 256;
+/// Wait per camera read.
+const READ_TIMEOUT: Duration = Duration::from_millis(100);
+/// Consecutive read timeouts (while the camera should be streaming) before the run fails.
+const MAX_TIMEOUTS: u32 = 20;
+
+/// Where an acquisition stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum State {
+    /// Not started.
+    Idle,
+    /// Pre-flight and device set-up; emission off.
+    Preparing,
+    /// Emission on, frames arriving.
+    Acquiring,
+    /// Emission off, writing the last records.
+    Finishing,
+    /// Ended as planned.
+    Finished,
+    /// Stopped on request.
+    Aborted,
+    /// Stopped by a fault.
+    Failed,
+}
+
+impl State {
+    /// The lowercase name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            State::Idle => "idle",
+            State::Preparing => "preparing",
+            State::Acquiring => "acquiring",
+            State::Finishing => "finishing",
+            State::Finished => "finished",
+            State::Aborted => "aborted",
+            State::Failed => "failed",
+        }
+    }
+}
+
+/// A timed acquisition.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Request {
+    /// Longest acquisition time (emission on).
+    pub duration: Duration,
+    /// Stop early once this many photons are in the window.
+    pub photon_target: Option<u64>,
+    /// AOTF wavelength, nm.
+    pub wavelength_nm: f64,
+    /// Laser power setpoint, percent.
+    pub power_percent: f64,
+    /// Camera frame period.
+    pub exposure: Duration,
+    /// TCSPC (timing) or photon counting.
+    pub mode: Mode,
+}
+
+/// The rig's devices for one acquisition: the source has the laser (and the AOTF), the camera
+/// the SPAD camera.
+#[derive(Debug)]
+pub struct Rig {
+    /// Laser with AOTF (one instrument, as the SuperK with its SELECT).
+    pub source: Box<dyn Instrument>,
+    /// The SPAD camera.
+    pub camera: Box<dyn Instrument>,
+}
+
+/// Maps TDC codes to the run histogram's time bins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TimeWindow {
+    /// The code of a photon at the leading edge of bin 0.
+    pub zero_code: u16,
+    /// Bins kept.
+    pub bins: usize,
+}
+
+/// Everything about the acquisition that is not the request.
+#[derive(Debug)]
+pub struct Setup {
+    /// Where the run goes.
+    pub store: RunStore,
+    /// Writer flush interval and queue.
+    pub writer: WriterSettings,
+    /// What the manifest records (the request is added to its parameters).
+    pub spec: RunSpec,
+    /// TDC codes to bins.
+    pub window: TimeWindow,
+    /// How often a histogram increment is appended (and posted to the live worker).
+    pub increment_interval: Duration,
+    /// Allowed power, percent (upper bound).
+    pub max_power_percent: f64,
+    /// Allowed wavelengths, nm.
+    pub wavelength_nm: [f64; 2],
+    /// The live reconstruction, if wanted (timing mode only).
+    pub live: Option<LiveSetup>,
+}
+
+/// What the engine reports while running.
+#[derive(Debug, Clone, Serialize)]
+pub struct Progress {
+    /// The state.
+    pub state: State,
+    /// The run id, once created.
+    pub run_id: Option<String>,
+    /// Seconds since emission went on.
+    pub elapsed_s: f64,
+    /// Frames received.
+    pub frames: u64,
+    /// Photons in the window.
+    pub photons: u64,
+    /// Photons outside the window.
+    pub photons_outside: u64,
+    /// Frames lost (frame counter gaps).
+    pub dropped_frames: u64,
+    /// Photons per second so far.
+    pub photons_per_s: f64,
+}
+
+/// How an acquisition ended.
+#[derive(Debug)]
+pub struct Outcome {
+    /// Finished, aborted or failed.
+    pub state: State,
+    /// Why it was aborted or failed.
+    pub reason: Option<String>,
+    /// The run's final manifest (absent when the pre-flight failed before the run existed).
+    pub manifest: Option<Manifest>,
+    /// The run folder.
+    pub folder: Option<std::path::PathBuf>,
+    /// Final counters.
+    pub progress: Progress,
+    /// The last live estimate.
+    pub snapshot: Option<Snapshot>,
+    /// Live worker counters.
+    pub live: LiveCounters,
+    /// Live histograms replaced before the worker took them.
+    pub live_merged: u64,
+    /// Emission as the laser reported it after the end (None if it could not be read).
+    pub laser_emitting_after: Option<bool>,
+    /// The devices, handed back for the next acquisition.
+    pub rig: Rig,
+}
+
+/// Switches emission off when dropped; the only way the engine switches emission on.
+#[derive(Debug)]
+pub struct EmissionGuard<'a> {
+    source: &'a mut dyn Instrument,
+    on: bool,
+}
+
+impl<'a> EmissionGuard<'a> {
+    /// Switches emission on (and the AOTF's RF, if the source has one).
+    pub fn switch_on(source: &'a mut dyn Instrument) -> Result<Self, AcquireError> {
+        let guard = Self { source, on: true };
+        if let Some(aotf) = guard.source.as_aotf() {
+            aotf.set_rf(true)
+                .map_err(|e| AcquireError::device("aotf", "switching RF on", e))?;
+        }
+        let laser = guard.source.as_laser().expect("checked in pre-flight");
+        laser
+            .set_emission(true)
+            .map_err(|e| AcquireError::device("laser", "switching emission on", e))?;
+        Ok(guard)
+    }
+
+    /// The source while emitting.
+    pub fn source(&mut self) -> &mut dyn Instrument {
+        self.source
+    }
+
+    /// Switches emission off, then the AOTF's RF; an error is returned but the guard keeps
+    /// trying on drop.
+    pub fn off(&mut self) -> Result<(), AcquireError> {
+        if !self.on {
+            return Ok(());
+        }
+        let laser = self.source.as_laser().expect("checked in pre-flight");
+        laser
+            .set_emission(false)
+            .map_err(|e| AcquireError::device("laser", "switching emission off", e))?;
+        self.on = false;
+        if let Some(aotf) = self.source.as_aotf() {
+            if let Err(error) = aotf.set_rf(false) {
+                tracing::warn!(message = "AOTF RF off failed after emission off.", %error);
+            }
+        }
+        tracing::info!(message = "Laser emission off.");
+        Ok(())
+    }
+}
+
+impl Drop for EmissionGuard<'_> {
+    fn drop(&mut self) {
+        if self.on {
+            if let Err(error) = self.off() {
+                tracing::error!(message = "Laser emission off failed; the watchdog must switch it off.", %error);
+            }
+        }
+    }
+}
+
+struct Shared {
+    progress: Mutex<Progress>,
+    latest: Latest,
+    cancel: AtomicBool,
+}
+
+impl Shared {
+    fn update(&self, f: impl FnOnce(&mut Progress)) {
+        f(&mut self.progress.lock().unwrap_or_else(|p| p.into_inner()));
+    }
+}
+
+/// A running acquisition.
+#[derive(Debug)]
+pub struct Acquisition {
+    shared: Arc<SharedDebug>,
+    thread: Option<JoinHandle<Outcome>>,
+}
+
+/// `Shared` with a Debug that does not print the histogram.
+struct SharedDebug(Shared);
+
+impl std::fmt::Debug for SharedDebug {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Shared").finish_non_exhaustive()
+    }
+}
+
+fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
+    let bad = |what, value, expected: String| {
+        Err(AcquireError::BadRequest {
+            what,
+            value,
+            expected,
+        })
+    };
+    let max = setup.max_power_percent;
+    if !(r.power_percent.is_finite() && r.power_percent > 0.0 && r.power_percent <= max) {
+        return bad("power (%)", r.power_percent, format!("must be in (0, {max}]"));
+    }
+    let [lo, hi] = setup.wavelength_nm;
+    if !(r.wavelength_nm.is_finite() && r.wavelength_nm >= lo && r.wavelength_nm <= hi) {
+        return bad(
+            "wavelength (nm)",
+            r.wavelength_nm,
+            format!("must be in [{lo}, {hi}]"),
+        );
+    }
+    let d = r.duration.as_secs_f64();
+    if !(d > 0.0 && d <= 86_400.0) {
+        return bad("duration (s)", d, "must be in (0, 86400]".into());
+    }
+    let e = r.exposure.as_secs_f64();
+    if !(e > 0.0 && e <= d) {
+        return bad("exposure (s)", e, format!("must be in (0, {d}] (the duration)"));
+    }
+    if r.photon_target == Some(0) {
+        return bad("photon target", 0.0, "must be at least 1".into());
+    }
+    if setup.window.bins == 0 || usize::from(setup.window.zero_code) >= 1024 {
+        return bad(
+            "time window zero code",
+            f64::from(setup.window.zero_code),
+            "must be below 1024 with at least one bin".into(),
+        );
+    }
+    Ok(())
+}
+
+impl Acquisition {
+    /// Checks the request and starts the device session thread (and the live worker).
+    ///
+    /// A bad request is refused here and touches no device; the rig is then handed back.
+    pub fn start(rig: Rig, request: Request, setup: Setup) -> Result<Self, (AcquireError, Rig)> {
+        if let Err(e) = check_request(&request, &setup) {
+            return Err((e, rig));
+        }
+        let shared = Arc::new(SharedDebug(Shared {
+            progress: Mutex::new(Progress {
+                state: State::Idle,
+                run_id: None,
+                elapsed_s: 0.0,
+                frames: 0,
+                photons: 0,
+                photons_outside: 0,
+                dropped_frames: 0,
+                photons_per_s: 0.0,
+            }),
+            latest: Arc::new(Mutex::new(None)),
+            cancel: AtomicBool::new(false),
+        }));
+        let s = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name("acquisition".into())
+            .spawn(move || session(rig, request, setup, &s.0))
+            .expect("the OS can start a thread");
+        Ok(Self {
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// Asks the session to stop; emission goes off within one frame batch.
+    pub fn abort(&self) {
+        self.shared.0.cancel.store(true, Ordering::SeqCst);
+    }
+
+    /// The current counters.
+    pub fn progress(&self) -> Progress {
+        self.shared
+            .0
+            .progress
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// The latest live estimate.
+    pub fn snapshot(&self) -> Option<Snapshot> {
+        self.shared
+            .0
+            .latest
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// Whether the session has ended.
+    pub fn is_done(&self) -> bool {
+        self.thread.as_ref().map_or(true, JoinHandle::is_finished)
+    }
+
+    /// Waits for the end.
+    pub fn wait(mut self) -> Outcome {
+        let thread = self.thread.take().expect("waited once");
+        match thread.join() {
+            Ok(outcome) => outcome,
+            // The guard has switched emission off while unwinding; the devices went with it.
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
+    }
+}
+
+impl Drop for Acquisition {
+    fn drop(&mut self) {
+        // Dropping a running acquisition aborts it and waits: emission must not outlive it.
+        if let Some(thread) = self.thread.take() {
+            self.shared.0.cancel.store(true, Ordering::SeqCst);
+            let _ = thread.join();
+        }
+    }
+}
+
+/// The histogram being built and where it goes.
+struct Accumulator {
+    window: TimeWindow,
+    rows: usize,
+    cols: usize,
+    increment: Vec<u32>,
+    increment_frames: u64,
+    first_frame: Option<u64>,
+    cumulative: Vec<f64>,
+    photons: u64,
+    outside: u64,
+    frames: u64,
+    last_counter: Option<u32>,
+    dropped: u64,
+}
+
+impl Accumulator {
+    fn new(window: TimeWindow, mode: Mode) -> Self {
+        let bins = match mode {
+            Mode::Timing => window.bins,
+            _ => 1,
+        };
+        let cells = SIZE * SIZE * bins;
+        Self {
+            window: TimeWindow { bins, ..window },
+            rows: SIZE,
+            cols: SIZE,
+            increment: vec![0; cells],
+            increment_frames: 0,
+            first_frame: None,
+            cumulative: vec![0.0; cells],
+            photons: 0,
+            outside: 0,
+            frames: 0,
+            last_counter: None,
+            dropped: 0,
+        }
+    }
+
+    /// Adds a frame; returns a frame gap record if the counter jumped.
+    fn add(&mut self, frame: &Frame, mode: Mode, rows: RowMask) -> Option<FrameGap> {
+        let mut gap = None;
+        let counter = frame.footer.map(|f| f.frame_count);
+        if let (Some(c), Some(last)) = (counter, self.last_counter) {
+            let missing = u64::from(c.wrapping_sub(last).wrapping_sub(1));
+            if missing > 0 {
+                self.dropped += missing;
+                gap = Some(FrameGap {
+                    after_frame: u64::from(last),
+                    missing,
+                });
+            }
+        }
+        if counter.is_some() {
+            self.last_counter = counter;
+        }
+        let first = counter.map_or(self.frames, u64::from);
+        self.first_frame.get_or_insert(first);
+        let bins = self.window.bins;
+        let zero = i32::from(self.window.zero_code);
+        for (p, &v) in frame.pixels.iter().enumerate().take(PIXELS) {
+            if v == 0 || !rows.contains(p / SIZE) {
+                continue;
+            }
+            match mode {
+                Mode::Timing => {
+                    let b = zero - i32::from(v);
+                    if b >= 0 && (b as usize) < bins {
+                        self.increment[p * bins + b as usize] += 1;
+                        self.photons += 1;
+                    } else {
+                        self.outside += 1;
+                    }
+                }
+                _ => {
+                    self.increment[p] += u32::from(v);
+                    self.photons += u64::from(v);
+                }
+            }
+        }
+        self.frames += 1;
+        self.increment_frames += 1;
+        gap
+    }
+
+    /// Takes the pending increment as a record (None if no frame since the last one).
+    fn take(&mut self) -> Option<HistogramIncrement> {
+        if self.increment_frames == 0 {
+            return None;
+        }
+        let nonzero = self.increment.iter().filter(|&&c| c > 0).count();
+        for (c, &v) in self.cumulative.iter_mut().zip(&self.increment) {
+            *c += f64::from(v);
+        }
+        // A sparse pair costs about twice a dense cell.
+        let counts = if nonzero * 2 < self.increment.len() {
+            let pairs = self
+                .increment
+                .iter()
+                .enumerate()
+                .filter(|(_, &c)| c > 0)
+                .map(|(i, &c)| (i as u32, c))
+                .collect();
+            self.increment.fill(0);
+            Counts::Sparse(pairs)
+        } else {
+            Counts::Dense(std::mem::replace(
+                &mut self.increment,
+                vec![0; self.cumulative.len()],
+            ))
+        };
+        let inc = HistogramIncrement {
+            first_frame: self.first_frame.take().unwrap_or(0),
+            frames: self.increment_frames,
+            rows: self.rows as u32,
+            cols: self.cols as u32,
+            bins: self.window.bins as u32,
+            counts,
+        };
+        self.increment_frames = 0;
+        Some(inc)
+    }
+}
+
+/// Why the acquiring loop ended.
+enum End {
+    Done,
+    Aborted,
+    Fault(AcquireError),
+}
+
+fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Outcome {
+    shared.update(|p| p.state = State::Preparing);
+    let Setup {
+        store,
+        writer: writer_settings,
+        mut spec,
+        window,
+        increment_interval,
+        live,
+        ..
+    } = setup;
+    let mailbox: Arc<Mailbox<Cumulative>> = Arc::new(Mailbox::default());
+    let live_mode = request.mode == Mode::Timing;
+    let live_thread = live.filter(|_| live_mode).map(|l| {
+        let (m, latest) = (Arc::clone(&mailbox), Arc::clone(&shared.latest));
+        std::thread::Builder::new()
+            .name("live-recon".into())
+            .spawn(move || live::run(l, &m, &latest))
+            .expect("the OS can start a thread")
+    });
+    let mut acc = Accumulator::new(window, request.mode);
+    let mut run_writer = None;
+    let result = (|| -> Result<End, AcquireError> {
+        preflight(&mut rig)?;
+        configure(&mut rig, &request)?;
+        let devices = [
+            ("source".to_owned(), rig.source.describe()),
+            ("camera".to_owned(), rig.camera.describe()),
+        ];
+        spec.devices.extend(devices);
+        let mut params = serde_json::json!({
+            "duration_s": request.duration.as_secs_f64(),
+            "photon_target": request.photon_target,
+            "wavelength_nm": request.wavelength_nm,
+            "power_percent": request.power_percent,
+            "exposure_s": request.exposure.as_secs_f64(),
+            "mode": match request.mode { Mode::Timing => "tcspc", _ => "counting" },
+            "time_window": {"zero_code": window.zero_code, "bins": acc.window.bins},
+        });
+        if let (Some(obj), serde_json::Value::Object(extra)) =
+            (params.as_object_mut(), spec.parameters.take())
+        {
+            obj.extend(extra);
+        }
+        spec.parameters = params;
+        let writer = run_writer.insert(store.create(spec.clone(), writer_settings)?);
+        let run_id = writer.run_id().to_owned();
+        shared.update(|p| p.run_id = Some(run_id.clone()));
+        tracing::info!(message = "Run created.", run_id = %run_id);
+        let camera = rig.camera.as_spad_camera().expect("checked in pre-flight");
+        camera
+            .start()
+            .map_err(|e| AcquireError::device("camera", "starting the stream", e))?;
+        let rows = camera.format().rows;
+        let end = acquire_loop(
+            &mut *rig.source,
+            &mut *rig.camera,
+            &request,
+            rows,
+            &mut acc,
+            writer,
+            &mailbox,
+            increment_interval,
+            shared,
+        );
+        Ok(end)
+    })();
+    // The guard inside the loop has already switched emission off; belt and braces here.
+    let laser_emitting_after = safe_off(&mut rig);
+    shared.update(|p| p.state = State::Finishing);
+    if let Some(camera) = rig.camera.as_spad_camera() {
+        if let Err(error) = camera.stop() {
+            tracing::warn!(message = "Camera stop failed.", %error);
+        }
+    }
+    let (mut state, mut run_state, mut reason) = match result {
+        Ok(End::Done) => (State::Finished, RunState::Finished, None),
+        Ok(End::Aborted) => (
+            State::Aborted,
+            RunState::Aborted,
+            Some("aborted on request".to_owned()),
+        ),
+        Ok(End::Fault(e)) | Err(e) => {
+            tracing::error!(message = "Acquisition failed.", error = %e);
+            let run_state = if e.is_disconnect() {
+                RunState::Interrupted
+            } else {
+                RunState::Failed
+            };
+            (State::Failed, run_state, Some(e.to_string()))
+        }
+    };
+    let mut manifest = None;
+    let mut folder = None;
+    if let Some(mut writer) = run_writer {
+        // Data up to the end or the fault are kept.
+        if let Some(inc) = acc.take() {
+            if let Err(e) = writer.append(Record::Histogram(inc)) {
+                state = State::Failed;
+                run_state = RunState::Failed;
+                reason = Some(e.to_string());
+            }
+        }
+        folder = Some(store.root().join(writer.run_id()));
+        match writer.finish(run_state, reason.clone()) {
+            Ok(m) => {
+                if m.state == RunState::Failed && state != State::Failed {
+                    state = State::Failed;
+                    reason.clone_from(&m.reason);
+                }
+                manifest = Some(m);
+            }
+            Err(e) => {
+                state = State::Failed;
+                reason = Some(e.to_string());
+            }
+        }
+    }
+    mailbox.post(Cumulative {
+        histogram: Arc::new(acc.cumulative.clone()),
+        photons: acc.photons,
+        posted: Instant::now(),
+    });
+    mailbox.close();
+    let live_counters = live_thread
+        .map(|t| t.join().unwrap_or_default())
+        .unwrap_or_default();
+    shared.update(|p| p.state = state);
+    let progress = shared
+        .progress
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .clone();
+    let snapshot = shared
+        .latest
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .clone();
+    Outcome {
+        state,
+        reason,
+        manifest,
+        folder,
+        progress,
+        snapshot,
+        live: live_counters,
+        live_merged: mailbox.counters().1,
+        laser_emitting_after,
+        rig,
+    }
+}
+
+/// Switches emission off whatever happened, and reads it back.
+fn safe_off(rig: &mut Rig) -> Option<bool> {
+    let laser = rig.source.as_laser()?;
+    if let Err(error) = laser.set_emission(false) {
+        tracing::error!(message = "Laser emission off failed.", %error);
+    }
+    match laser.status() {
+        Ok(s) => Some(s.emission),
+        Err(error) => {
+            tracing::error!(message = "Laser status read failed after emission off.", %error);
+            None
+        }
+    }
+}
+
+fn preflight(rig: &mut Rig) -> Result<(), AcquireError> {
+    let describe = rig.source.describe();
+    let Some(laser) = rig.source.as_laser() else {
+        return Err(AcquireError::Missing {
+            role: "source",
+            describe,
+            capability: "laser",
+        });
+    };
+    let interlock = laser
+        .interlock()
+        .map_err(|e| AcquireError::device("laser", "reading the interlock", e))?;
+    if interlock != Interlock::Ok {
+        return Err(AcquireError::Interlock {
+            state: format!("{interlock:?}"),
+        });
+    }
+    let status = laser
+        .status()
+        .map_err(|e| AcquireError::device("laser", "reading the status", e))?;
+    if status.error {
+        return Err(AcquireError::device(
+            "laser",
+            "pre-flight",
+            DeviceError::Rejected {
+                reason: format!("the laser reports an error (status 0x{:X})", status.raw),
+            },
+        ));
+    }
+    let describe = rig.camera.describe();
+    if rig.camera.as_spad_camera().is_none() {
+        return Err(AcquireError::Missing {
+            role: "camera",
+            describe,
+            capability: "SPAD camera",
+        });
+    }
+    Ok(())
+}
+
+fn configure(rig: &mut Rig, r: &Request) -> Result<(), AcquireError> {
+    let laser = rig.source.as_laser().expect("checked in pre-flight");
+    let dev = |action| move |e| AcquireError::device("laser", action, e);
+    laser
+        .set_emission(false)
+        .map_err(dev("switching emission off"))?;
+    laser
+        .set_watchdog(WATCHDOG)
+        .map_err(dev("arming the watchdog"))?;
+    laser
+        .set_power(r.power_percent)
+        .map_err(dev("setting the power"))?;
+    if let Some(aotf) = rig.source.as_aotf() {
+        let dev = |action| move |e| AcquireError::device("aotf", action, e);
+        aotf.set_wavelength(0, r.wavelength_nm)
+            .map_err(dev("setting the wavelength"))?;
+        aotf.set_amplitude(0, 100.0)
+            .map_err(dev("setting the amplitude"))?;
+    }
+    let camera = rig.camera.as_spad_camera().expect("checked in pre-flight");
+    let dev = |action| move |e| AcquireError::device("camera", action, e);
+    camera.stop().map_err(dev("stopping a previous stream"))?;
+    camera.set_mode(r.mode).map_err(dev("setting the mode"))?;
+    camera
+        .set_exposure(r.exposure)
+        .map_err(dev("setting the exposure"))?;
+    Ok(())
+}
+
+fn acquire_loop(
+    source: &mut dyn Instrument,
+    camera: &mut dyn Instrument,
+    request: &Request,
+    rows: RowMask,
+    acc: &mut Accumulator,
+    writer: &mut crate::runstore::RunWriter,
+    mailbox: &Mailbox<Cumulative>,
+    increment_interval: Duration,
+    shared: &Shared,
+) -> End {
+    let camera = camera.as_spad_camera().expect("checked in pre-flight");
+    let mut guard = match EmissionGuard::switch_on(source) {
+        Ok(g) => g,
+        Err(e) => return End::Fault(e),
+    };
+    let started = Instant::now();
+    shared.update(|p| p.state = State::Acquiring);
+    tracing::info!(message = "Acquiring.", wavelength_nm = request.wavelength_nm, power_percent = request.power_percent);
+    let mut last_increment = started;
+    let mut last_status = started;
+    let mut timeouts = 0u32;
+    let end = loop {
+        if shared.cancel.load(Ordering::SeqCst) {
+            break End::Aborted;
+        }
+        if started.elapsed() >= request.duration
+            || request.photon_target.is_some_and(|t| acc.photons >= t)
+        {
+            break End::Done;
+        }
+        match camera.next_frames(BATCH, READ_TIMEOUT) {
+            Ok(frames) => {
+                timeouts = 0;
+                let mut fault = None;
+                for f in &frames {
+                    if let Some(gap) = acc.add(f, request.mode, rows) {
+                        tracing::warn!(message = "Frames dropped.", missing = gap.missing, after_frame = gap.after_frame);
+                        if let Err(e) = writer.append(Record::FrameGap(gap)) {
+                            fault = Some(e);
+                            break;
+                        }
+                    }
+                }
+                if let Some(e) = fault {
+                    break End::Fault(e.into());
+                }
+            }
+            Err(DeviceError::Timeout { .. }) if timeouts < MAX_TIMEOUTS => timeouts += 1,
+            Err(e) => break End::Fault(AcquireError::device("camera", "reading frames", e)),
+        }
+        if last_status.elapsed() >= STATUS_EVERY {
+            last_status = Instant::now();
+            let laser = guard.source().as_laser().expect("checked in pre-flight");
+            match laser.status() {
+                Ok(s) if !s.emission => {
+                    break End::Fault(AcquireError::device(
+                        "laser",
+                        "acquiring",
+                        DeviceError::Rejected {
+                            reason: format!(
+                                "emission went off by itself (interlock {:?})",
+                                s.interlock
+                            ),
+                        },
+                    ))
+                }
+                Ok(_) => {}
+                Err(e) => break End::Fault(AcquireError::device("laser", "reading the status", e)),
+            }
+        }
+        if last_increment.elapsed() >= increment_interval {
+            last_increment = Instant::now();
+            if let Some(inc) = acc.take() {
+                if let Err(e) = writer.append(Record::Histogram(inc)) {
+                    break End::Fault(e.into());
+                }
+                mailbox.post(Cumulative {
+                    histogram: Arc::new(acc.cumulative.clone()),
+                    photons: acc.photons,
+                    posted: Instant::now(),
+                });
+            }
+        }
+        let elapsed = started.elapsed().as_secs_f64();
+        shared.update(|p| {
+            p.elapsed_s = elapsed;
+            p.frames = acc.frames;
+            p.photons = acc.photons;
+            p.photons_outside = acc.outside;
+            p.dropped_frames = acc.dropped;
+            p.photons_per_s = acc.photons as f64 / elapsed.max(1e-9);
+        });
+    };
+    // Emission off first, before anything else can fail.
+    if let Err(e) = guard.off() {
+        return End::Fault(e);
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    shared.update(|p| {
+        p.elapsed_s = elapsed;
+        p.frames = acc.frames;
+        p.photons = acc.photons;
+        p.photons_outside = acc.outside;
+        p.dropped_frames = acc.dropped;
+        p.photons_per_s = acc.photons as f64 / elapsed.max(1e-9);
+    });
+    end
+}
+
+#[cfg(test)]
+mod tests;

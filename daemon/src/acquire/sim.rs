@@ -1,0 +1,112 @@
+//! The built-in simulated rig of `--sim`: the shipped Monte Carlo replay data (a 2 x 8 mm slab,
+//! mu_s' = 1/mm, mu_a = 0.01/mm, an "A" mask 8 mm deep, 32 x 32 pixels of 1.5 mm) seen by the
+//! simulated SPAD camera, lit by the simulated supercontinuum laser and AOTF.
+//!
+//! The camera's TDC has 1023 bins of the scene's 50 ps, so the run's 64-bin window starts at code
+//! 1023 ([`TimeWindow`]); the jitter is the scene's 150 ps IRF. The photon detection efficiency
+//! is scaled so that the brightest pixel records a photon in [`BRIGHTEST_FILL`] of its frames at
+//! full power and full AOTF transmission (low enough that per-frame pile-up stays small).
+
+use allphotons_sim_devices::replay::{HistogramSpec, Replay};
+use allphotons_sim_devices::rig::{CameraFaults, SimCamera, SimOptics, SimSource, SourceConfig};
+use allphotons_sim_devices::spad::{SimSpad, SpadConfig};
+
+use super::{AcquireError, Rig, TimeWindow};
+
+/// The shipped replay data.
+const REPLAY: &[u8] = include_bytes!("../../../sim-devices/data/slab2x8-a/photons.replay");
+/// Its measurement scene.
+const SCENE: &str = include_str!("../../../sim-devices/data/slab2x8-a/scene.toml");
+
+/// Mean detections per frame in the brightest pixel at 100 % power (1 - e^-0.3 = 26 % fill).
+pub const BRIGHTEST_FILL: f64 = 0.3;
+/// The default exposure the efficiency is scaled for, s.
+pub const DEFAULT_EXPOSURE_S: f64 = 50e-6;
+/// Repetition rate, Hz.
+const REP_RATE_HZ: f64 = 20e6;
+
+/// The simulated rig and its test handles.
+#[derive(Debug)]
+pub struct SimRig {
+    /// The devices.
+    pub rig: Rig,
+    /// The source's optical state (emission, interlock).
+    pub optics: SimOptics,
+    /// Camera fault injection.
+    pub faults: CameraFaults,
+    /// The run's `scene.toml` (the shipped scene without the truth mask file).
+    pub scene_toml: String,
+    /// TDC codes to the scene's bins.
+    pub window: TimeWindow,
+}
+
+/// Decodes the shipped replay data.
+pub fn shipped_replay() -> Result<Replay, AcquireError> {
+    Replay::decode(REPLAY).map_err(|e| AcquireError::Sim(format!("the built-in replay data: {e}")))
+}
+
+/// Builds the rig on `replay` with the camera's random seed.
+pub fn build(replay: &Replay, seed: u64) -> Result<SimRig, AcquireError> {
+    let sim = |e: String| AcquireError::Sim(e);
+    let pitch = replay.header.mask.as_ref().map_or(1.5, |m| m.pitch_mm);
+    // 10 ps cube bins: finer than the camera's 50 ps, so the arrival times keep their shape.
+    let cube_bin_ps = 10.0;
+    let cube = replay
+        .histogram(&HistogramSpec {
+            rows: 32,
+            cols: 32,
+            pitch_mm: pitch,
+            bins: 400,
+            bin_width_ps: cube_bin_ps,
+            t0_ps: 0.0,
+            mu_a: replay.header.slab.mu_a,
+            irf_fwhm_ps: 0.0,
+            counts: None,
+            seed: 0,
+        })
+        .map_err(|e| sim(e.to_string()))?;
+    let source = SourceConfig::default();
+    let pulses = (DEFAULT_EXPOSURE_S * REP_RATE_HZ).round() as u64;
+    let mut config = SpadConfig {
+        bin_width_ps: 50.0,
+        bins: 1023,
+        pulses_per_frame: pulses,
+        rep_rate_hz: REP_RATE_HZ,
+        dark_count_rate_hz: 100.0,
+        jitter_fwhm_ps: 150.0,
+        dead_time_ns: 50.0,
+        detected_per_pulse_per_mw: 1.0,
+        wavelength_nm: 700.0,
+    };
+    let probe = SimSpad::new(config.clone(), &cube, cube_bin_ps, seed).map_err(|e| sim(e.to_string()))?;
+    let max_share = probe.max_share();
+    if max_share <= 0.0 {
+        return Err(sim("the replay data put no photons on the 32 x 32 grid".into()));
+    }
+    config.detected_per_pulse_per_mw =
+        BRIGHTEST_FILL / (pulses as f64 * max_share * source.max_power_mw * source.aotf_peak);
+    let spad = SimSpad::new(config, &cube, cube_bin_ps, seed).map_err(|e| sim(e.to_string()))?;
+    let optics = SimOptics::new(source);
+    let faults = CameraFaults::default();
+    let camera = SimCamera::new(spad, optics.clone(), faults.clone())
+        .map_err(|e| sim(e.to_string()))?;
+    let scene_toml = SCENE
+        .lines()
+        .filter(|l| !l.trim_start().starts_with("mask ="))
+        .collect::<Vec<_>>()
+        .join("\n")
+        + "\n";
+    Ok(SimRig {
+        rig: Rig {
+            source: Box::new(SimSource::new(optics.clone())),
+            camera: Box::new(camera),
+        },
+        optics,
+        faults,
+        scene_toml,
+        window: TimeWindow {
+            zero_code: 1023,
+            bins: 64,
+        },
+    })
+}

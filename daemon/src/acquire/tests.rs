@@ -1,0 +1,226 @@
+//! The engine on the simulated rig with injected faults: laser state asserted on the simulated
+//! source after every way an acquisition can end, runs marked accordingly, data kept.
+
+use std::time::{Duration, Instant};
+
+use allphotons_drivers::codec::spad::Mode;
+use allphotons_drivers::device::Interlock;
+use allphotons_sim_devices::replay::Replay;
+
+use super::sim::{self, SimRig};
+use super::*;
+use crate::runstore::{RunSpec, RunState, RunStore, WriterSettings};
+
+fn replay() -> &'static Replay {
+    static REPLAY: std::sync::OnceLock<Replay> = std::sync::OnceLock::new();
+    REPLAY.get_or_init(|| sim::shipped_replay().unwrap())
+}
+
+fn rig() -> SimRig {
+    sim::build(replay(), 5).unwrap()
+}
+
+fn setup(store: &std::path::Path, r: &SimRig) -> Setup {
+    Setup {
+        store: RunStore::new(store),
+        writer: WriterSettings {
+            flush_interval: Duration::from_millis(50),
+            capacity: 1024,
+        },
+        spec: RunSpec {
+            scene_toml: Some(r.scene_toml.clone()),
+            ..RunSpec::default()
+        },
+        window: r.window,
+        increment_interval: Duration::from_millis(50),
+        max_power_percent: 100.0,
+        wavelength_nm: [450.0, 2000.0],
+        live: None,
+    }
+}
+
+fn request(seconds: f64) -> Request {
+    Request {
+        duration: Duration::from_secs_f64(seconds),
+        photon_target: None,
+        wavelength_nm: 628.0,
+        power_percent: 100.0,
+        exposure: Duration::from_micros(50),
+        mode: Mode::Timing,
+    }
+}
+
+/// Waits (at most 10 s) until the laser is emitting and photons arrive.
+fn wait_for_photons(a: &Acquisition, optics: &allphotons_sim_devices::rig::SimOptics) {
+    let t = Instant::now();
+    while !(optics.emission() && a.progress().photons > 0) {
+        assert!(t.elapsed() < Duration::from_secs(10), "{:?}", a.progress());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert_eq!(a.progress().state, State::Acquiring);
+}
+
+#[test]
+fn a_photon_target_ends_the_run_finished_with_emission_off() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let optics = r.optics.clone();
+    let s = setup(tmp.path(), &r);
+    let mut req = request(10.0);
+    req.photon_target = Some(50_000);
+    let o = Acquisition::start(r.rig, req, s).unwrap().wait();
+    assert_eq!(o.state, State::Finished, "{:?}", o.reason);
+    assert!(!optics.emission());
+    assert_eq!(optics.emission_on_count(), 1);
+    assert_eq!(o.laser_emitting_after, Some(false));
+    let m = o.manifest.unwrap();
+    assert_eq!(m.state, RunState::Finished);
+    assert!(o.progress.photons >= 50_000, "{}", o.progress.photons);
+    assert_eq!(m.counters.photons, o.progress.photons);
+    assert_eq!(m.counters.frames, o.progress.frames);
+    assert_eq!(m.counters.dropped_frames, 0);
+    assert!(o.progress.elapsed_s < 10.0);
+    // The export holds exactly the run's photons.
+    let out = tmp.path().join("export");
+    let e = RunStore::new(tmp.path())
+        .export(&m.run_id, &out, None)
+        .unwrap();
+    assert_eq!(e.shape, (32, 32, 64));
+    assert_eq!(e.photons, o.progress.photons);
+}
+
+#[test]
+fn abort_switches_emission_off_and_marks_the_run_aborted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let optics = r.optics.clone();
+    let s = setup(tmp.path(), &r);
+    let a = Acquisition::start(r.rig, request(30.0), s).unwrap();
+    wait_for_photons(&a, &optics);
+    let t = Instant::now();
+    a.abort();
+    let o = a.wait();
+    assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+    assert!(!optics.emission());
+    assert_eq!(o.state, State::Aborted);
+    let m = o.manifest.unwrap();
+    assert_eq!(m.state, RunState::Aborted);
+    assert!(m.counters.photons > 0);
+    assert_eq!(m.counters.photons, o.progress.photons);
+}
+
+#[test]
+fn dropping_a_running_acquisition_aborts_it_and_switches_emission_off() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let optics = r.optics.clone();
+    let s = setup(tmp.path(), &r);
+    let a = Acquisition::start(r.rig, request(30.0), s).unwrap();
+    wait_for_photons(&a, &optics);
+    drop(a);
+    assert!(!optics.emission());
+    let (runs, _) = RunStore::new(tmp.path()).list().unwrap();
+    assert_eq!(runs.len(), 1);
+    assert_eq!(runs[0].state, RunState::Aborted);
+}
+
+#[test]
+fn a_camera_disconnect_mid_run_switches_emission_off_and_keeps_the_data() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let optics = r.optics.clone();
+    r.faults.disconnect_at_frame(3000);
+    let s = setup(tmp.path(), &r);
+    let o = Acquisition::start(r.rig, request(30.0), s).unwrap().wait();
+    assert!(!optics.emission());
+    assert_eq!(o.laser_emitting_after, Some(false));
+    assert_eq!(o.state, State::Failed);
+    assert!(o.reason.as_deref().unwrap().contains("disconnected"), "{:?}", o.reason);
+    let m = o.manifest.unwrap();
+    assert_eq!(m.state, RunState::Interrupted);
+    // Every frame before the fault (counters 0..2999) is in the run.
+    assert_eq!(m.counters.frames, 3000);
+    assert_eq!(m.counters.photons, o.progress.photons);
+    assert!(m.counters.photons > 10_000, "{}", m.counters.photons);
+    let e = RunStore::new(tmp.path())
+        .export(&m.run_id, &tmp.path().join("export"), None)
+        .unwrap();
+    assert_eq!(e.photons, m.counters.photons);
+}
+
+#[test]
+fn dropped_frames_are_counted_and_recorded_in_the_manifest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    r.faults.drop_periodically(1000, 7);
+    let s = setup(tmp.path(), &r);
+    let mut req = request(10.0);
+    req.photon_target = Some(100_000);
+    let o = Acquisition::start(r.rig, req, s).unwrap().wait();
+    assert_eq!(o.state, State::Finished, "{:?}", o.reason);
+    let m = o.manifest.unwrap();
+    // A burst of 7 after every 1000 frames read out.
+    let bursts = (o.progress.frames - 1) / 1000;
+    assert!(bursts >= 1, "{} frames", o.progress.frames);
+    assert_eq!(m.counters.dropped_frames, 7 * bursts);
+    assert_eq!(o.progress.dropped_frames, 7 * bursts);
+    let mut gaps = Vec::new();
+    RunStore::new(tmp.path())
+        .scan(&m.run_id, |rec| {
+            if let Record::FrameGap(g) = rec {
+                gaps.push(g);
+            }
+        })
+        .unwrap();
+    assert_eq!(gaps.len() as u64, bursts);
+    assert!(gaps.iter().all(|g| g.missing == 7));
+    // The first burst comes after frames 0..999: the gap follows frame counter 999.
+    assert_eq!(gaps[0].after_frame, 999);
+}
+
+#[test]
+fn an_open_interlock_fails_the_pre_flight_before_any_emission() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let optics = r.optics.clone();
+    optics.set_interlock(Interlock::Open {
+        reason: "door open".into(),
+    });
+    let s = setup(tmp.path(), &r);
+    let o = Acquisition::start(r.rig, request(1.0), s).unwrap().wait();
+    assert_eq!(o.state, State::Failed);
+    assert!(o.reason.as_deref().unwrap().contains("interlock"), "{:?}", o.reason);
+    assert_eq!(optics.emission_on_count(), 0);
+    assert!(o.manifest.is_none(), "no run before the pre-flight passes");
+    assert_eq!(RunStore::new(tmp.path()).list().unwrap().0.len(), 0);
+}
+
+#[test]
+fn bad_requests_are_refused_and_touch_no_device() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut r = rig();
+    for (power, nm) in [(150.0, 628.0), (0.0, 628.0), (50.0, 300.0), (f64::NAN, 628.0)] {
+        let s = setup(tmp.path(), &r);
+        let mut req = request(1.0);
+        req.power_percent = power;
+        req.wavelength_nm = nm;
+        let (e, rig) = Acquisition::start(r.rig, req, s).unwrap_err();
+        assert!(matches!(e, AcquireError::BadRequest { .. }), "{e}");
+        r.rig = rig;
+    }
+    assert_eq!(r.optics.power_percent(), 0.0);
+    assert_eq!(r.optics.emission_on_count(), 0);
+    assert!(!tmp.path().join("x").exists());
+    assert_eq!(RunStore::new(tmp.path()).list().unwrap().0.len(), 0);
+}
+
+#[test]
+fn the_emission_guard_switches_off_when_dropped() {
+    let mut r = rig();
+    {
+        let _guard = EmissionGuard::switch_on(&mut *r.rig.source).unwrap();
+        assert!(r.optics.emission());
+    }
+    assert!(!r.optics.emission());
+}
+
