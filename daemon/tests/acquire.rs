@@ -1,0 +1,109 @@
+//! `allphotons acquire --sim` end to end: a timed acquisition on the shipped Monte Carlo replay
+//! data (sim-devices/data/slab2x8-a: mu_s' = 1.0/mm, "A" mask) through the engine and the run
+//! store, exported with `runs export` and reconstructed with `recon --model thesis --lateral
+//! padded` (the model issue 2 found right for this mostly opaque mask).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn run(args: &[&str]) -> serde_json::Value {
+    let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+fn mask() -> Vec<f64> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../sim-devices/data/slab2x8-a/mask.npy");
+    read_f64_npy(&path)
+}
+
+fn read_f64_npy(path: &Path) -> Vec<f64> {
+    let bytes = std::fs::read(path).unwrap();
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = String::from_utf8_lossy(&bytes[10..10 + header_len]);
+    assert!(header.contains("'<f8'"), "{header}");
+    bytes[10 + header_len..]
+        .chunks(8)
+        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+/// IoU of the estimate above half its maximum against the mask's clear part (as the
+/// Monte Carlo reconstruction test of issue 2).
+fn iou(estimate: &[f64], truth: &[f64]) -> f64 {
+    let m = estimate.iter().cloned().fold(f64::MIN, f64::max);
+    let (mut i, mut u) = (0, 0);
+    for (&e, &t) in estimate.iter().zip(truth) {
+        i += (e > 0.5 * m && t > 0.5) as usize;
+        u += (e > 0.5 * m || t > 0.5) as usize;
+    }
+    i as f64 / u as f64
+}
+
+#[test]
+fn a_simulated_acquisition_on_monte_carlo_data_reconstructs_mu_s_and_the_mask() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("runs");
+    let store_s = store.to_str().unwrap();
+    let v = run(&[
+        "acquire", "--sim", "--seconds", "20", "--photons", "3e6", "--wavelength-nm", "628",
+        "--power", "100", "--store", store_s, "--model", "thesis", "--lateral", "padded",
+        "--json",
+    ]);
+    assert_eq!(v["state"], "finished", "{v}");
+    assert_eq!(v["run_state"], "finished");
+    assert_eq!(v["laser_emitting_after"], false);
+    assert_eq!(v["dropped_frames"], 0);
+    let photons = v["photons"].as_u64().unwrap();
+    assert!(photons >= 3_000_000, "{photons}");
+    let live = v["mu_s_prime_per_mm"].as_f64().unwrap();
+    let id = v["run_id"].as_str().unwrap();
+    assert!(Path::new(v["folder"].as_str().unwrap()).join("manifest.json").is_file());
+    let manifest = run(&["runs", "--store", store_s, "show", id, "--json"]);
+    assert_eq!(manifest["counters"]["photons"].as_u64(), Some(photons));
+    assert_eq!(manifest["state"], "finished");
+
+    let meas = tmp.path().join("meas");
+    let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
+        .args(["runs", "--store", store_s, "export", id, "--out", meas.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("recon");
+    let r = run(&[
+        "recon", meas.to_str().unwrap(), "--out", out.to_str().unwrap(), "--model", "thesis",
+        "--lateral", "padded", "--json",
+    ]);
+    let musp = r["mu_s_prime_per_mm"].as_f64().unwrap();
+    let target = read_f64_npy(&out.join("target.npy"));
+    let truth = mask();
+    let i = iou(&target, &truth);
+    let it = iou(&read_f64_npy(&out.join("time_averaged.npy")), &truth);
+    println!(
+        "acquire --sim: {photons} photons in {:.2} s ({} frames), live mu_s' {live:.4}; export recon mu_s' {musp:.4} (truth 1.0), mu_a {:.5} (truth 0.01), IoU {i:.3} vs time-averaged {it:.3}",
+        v["elapsed_s"].as_f64().unwrap(),
+        v["frames"],
+        r["mu_a_per_mm"].as_f64().unwrap()
+    );
+    // issue 6: the run's export reconstructs to the simulation's mu_s' within 10 %
+    assert!((musp - 1.0).abs() < 0.10, "mu_s' {musp}");
+    assert!((live - 1.0).abs() < 0.15, "live mu_s' {live}");
+    assert!(i >= 0.7 && i > it, "IoU {i} vs time-averaged {it}");
+}
+
+#[test]
+fn acquire_without_sim_is_refused_with_a_message() {
+    let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
+        .args(["acquire", "--seconds", "1", "--wavelength-nm", "628", "--power", "40"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--sim"));
+}
