@@ -20,7 +20,8 @@ fn run(args: &[&str]) -> serde_json::Value {
 }
 
 fn mask() -> Vec<f64> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../sim-devices/data/slab2x8-a/mask.npy");
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../sim-devices/data/slab2x8-a/mask.npy");
     read_f64_npy(&path)
 }
 
@@ -53,8 +54,22 @@ fn a_simulated_acquisition_on_monte_carlo_data_reconstructs_mu_s_and_the_mask() 
     let store = tmp.path().join("runs");
     let store_s = store.to_str().unwrap();
     let v = run(&[
-        "acquire", "--sim", "--seconds", "20", "--photons", "3e6", "--wavelength-nm", "628",
-        "--power", "100", "--store", store_s, "--model", "thesis", "--lateral", "padded",
+        "acquire",
+        "--sim",
+        "--seconds",
+        "20",
+        "--photons",
+        "3e6",
+        "--wavelength-nm",
+        "628",
+        "--power",
+        "100",
+        "--store",
+        store_s,
+        "--model",
+        "thesis",
+        "--lateral",
+        "padded",
         "--json",
     ]);
     assert_eq!(v["state"], "finished", "{v}");
@@ -65,21 +80,38 @@ fn a_simulated_acquisition_on_monte_carlo_data_reconstructs_mu_s_and_the_mask() 
     assert!(photons >= 3_000_000, "{photons}");
     let live = v["mu_s_prime_per_mm"].as_f64().unwrap();
     let id = v["run_id"].as_str().unwrap();
-    assert!(Path::new(v["folder"].as_str().unwrap()).join("manifest.json").is_file());
+    assert!(Path::new(v["folder"].as_str().unwrap())
+        .join("manifest.json")
+        .is_file());
     let manifest = run(&["runs", "--store", store_s, "show", id, "--json"]);
     assert_eq!(manifest["counters"]["photons"].as_u64(), Some(photons));
     assert_eq!(manifest["state"], "finished");
 
     let meas = tmp.path().join("meas");
     let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
-        .args(["runs", "--store", store_s, "export", id, "--out", meas.to_str().unwrap()])
+        .args([
+            "runs",
+            "--store",
+            store_s,
+            "export",
+            id,
+            "--out",
+            meas.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = tmp.path().join("recon");
     let r = run(&[
-        "recon", meas.to_str().unwrap(), "--out", out.to_str().unwrap(), "--model", "thesis",
-        "--lateral", "padded", "--json",
+        "recon",
+        meas.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        "thesis",
+        "--lateral",
+        "padded",
+        "--json",
     ]);
     let musp = r["mu_s_prime_per_mm"].as_f64().unwrap();
     let target = read_f64_npy(&out.join("target.npy"));
@@ -101,7 +133,15 @@ fn a_simulated_acquisition_on_monte_carlo_data_reconstructs_mu_s_and_the_mask() 
 #[test]
 fn acquire_without_sim_is_refused_with_a_message() {
     let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
-        .args(["acquire", "--seconds", "1", "--wavelength-nm", "628", "--power", "40"])
+        .args([
+            "acquire",
+            "--seconds",
+            "1",
+            "--wavelength-nm",
+            "628",
+            "--power",
+            "40",
+        ])
         .output()
         .unwrap();
     assert!(!o.status.success());

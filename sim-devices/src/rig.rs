@@ -361,7 +361,7 @@ impl SimCamera {
         }
         let mut lose = f.drop_pending.swap(0, Ordering::SeqCst);
         let every = f.drop_every.load(Ordering::SeqCst);
-        if every > 0 && self.read_out > 0 && self.read_out % every == 0 {
+        if self.read_out > 0 && self.read_out.checked_rem(every) == Some(0) {
             lose += f.drop_burst.load(Ordering::SeqCst);
         }
         self.spad.drop_frames(lose);
@@ -544,7 +544,10 @@ mod tests {
         // Off: dark 1 kHz x 50 us = 0.05 per pixel-frame.
         let mut dark = Vec::new();
         while dark.len() < 200 {
-            dark.extend(cam.next_frames(200 - dark.len(), Duration::from_secs(1)).unwrap());
+            dark.extend(
+                cam.next_frames(200 - dark.len(), Duration::from_secs(1))
+                    .unwrap(),
+            );
         }
         let dark_fill = photons(&dark) as f64 / (200.0 * 1024.0);
         let want = 1.0 - (-0.05f64).exp();
@@ -559,7 +562,10 @@ mod tests {
         assert!(optics.emission());
         let mut lit = Vec::new();
         while lit.len() < 200 {
-            lit.extend(cam.next_frames(200 - lit.len(), Duration::from_secs(1)).unwrap());
+            lit.extend(
+                cam.next_frames(200 - lit.len(), Duration::from_secs(1))
+                    .unwrap(),
+            );
         }
         // 50 mW x 0.9 x 1e-3 x 1e-3 x 1000 pulses = 0.045 signal + 0.05 dark per pixel-frame.
         let fill = photons(&lit) as f64 / (200.0 * 1024.0);

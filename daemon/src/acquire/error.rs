@@ -29,7 +29,9 @@ pub enum AcquireError {
         capability: &'static str,
     },
     /// The pre-flight check found the interlock not OK; emission was never switched on.
-    #[error("pre-flight: laser interlock is {state}; close the door/key switch and reset the interlock")]
+    #[error(
+        "pre-flight: laser interlock is {state}; close the door/key switch and reset the interlock"
+    )]
     Interlock {
         /// The interlock state as read.
         state: String,

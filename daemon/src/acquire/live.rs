@@ -171,9 +171,9 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
     let mut last: Option<Cumulative> = None;
     let mut delta = vec![0.0; ny * nx * nt];
     let step = |state: &mut allphotons_recon::scatter::StreamState,
-                    c: &Cumulative,
-                    counts: &[f64],
-                    counters: &mut LiveCounters| {
+                c: &Cumulative,
+                counts: &[f64],
+                counters: &mut LiveCounters| {
         match streaming.step(std::mem::replace(state, streaming.start()), counts) {
             Ok((next, estimate)) => {
                 *state = next;

@@ -272,6 +272,15 @@ impl Shared {
     }
 }
 
+/// A request refused by [`Acquisition::start`], with the untouched devices.
+#[derive(Debug)]
+pub struct Refused {
+    /// Why.
+    pub error: AcquireError,
+    /// The devices, handed back.
+    pub rig: Rig,
+}
+
 /// A running acquisition.
 #[derive(Debug)]
 pub struct Acquisition {
@@ -298,7 +307,11 @@ fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
     };
     let max = setup.max_power_percent;
     if !(r.power_percent.is_finite() && r.power_percent > 0.0 && r.power_percent <= max) {
-        return bad("power (%)", r.power_percent, format!("must be in (0, {max}]"));
+        return bad(
+            "power (%)",
+            r.power_percent,
+            format!("must be in (0, {max}]"),
+        );
     }
     let [lo, hi] = setup.wavelength_nm;
     if !(r.wavelength_nm.is_finite() && r.wavelength_nm >= lo && r.wavelength_nm <= hi) {
@@ -314,7 +327,11 @@ fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
     }
     let e = r.exposure.as_secs_f64();
     if !(e > 0.0 && e <= d) {
-        return bad("exposure (s)", e, format!("must be in (0, {d}] (the duration)"));
+        return bad(
+            "exposure (s)",
+            e,
+            format!("must be in (0, {d}] (the duration)"),
+        );
     }
     if r.photon_target == Some(0) {
         return bad("photon target", 0.0, "must be at least 1".into());
@@ -333,9 +350,9 @@ impl Acquisition {
     /// Checks the request and starts the device session thread (and the live worker).
     ///
     /// A bad request is refused here and touches no device; the rig is then handed back.
-    pub fn start(rig: Rig, request: Request, setup: Setup) -> Result<Self, (AcquireError, Rig)> {
-        if let Err(e) = check_request(&request, &setup) {
-            return Err((e, rig));
+    pub fn start(rig: Rig, request: Request, setup: Setup) -> Result<Self, Box<Refused>> {
+        if let Err(error) = check_request(&request, &setup) {
+            return Err(Box::new(Refused { error, rig }));
         }
         let shared = Arc::new(SharedDebug(Shared {
             progress: Mutex::new(Progress {
@@ -363,6 +380,8 @@ impl Acquisition {
     }
 
     /// Asks the session to stop; emission goes off within one frame batch.
+    // The CLI has no signal handling yet; the tests and (next) the API abort through this.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn abort(&self) {
         self.shared.0.cancel.store(true, Ordering::SeqCst);
     }
@@ -389,7 +408,10 @@ impl Acquisition {
 
     /// Whether the session has ended.
     pub fn is_done(&self) -> bool {
-        self.thread.as_ref().map_or(true, JoinHandle::is_finished)
+        match &self.thread {
+            Some(t) => t.is_finished(),
+            None => true,
+        }
     }
 
     /// Waits for the end.
@@ -798,7 +820,11 @@ fn acquire_loop(
     };
     let started = Instant::now();
     shared.update(|p| p.state = State::Acquiring);
-    tracing::info!(message = "Acquiring.", wavelength_nm = request.wavelength_nm, power_percent = request.power_percent);
+    tracing::info!(
+        message = "Acquiring.",
+        wavelength_nm = request.wavelength_nm,
+        power_percent = request.power_percent
+    );
     let mut last_increment = started;
     let mut last_status = started;
     let mut timeouts = 0u32;
@@ -817,7 +843,11 @@ fn acquire_loop(
                 let mut fault = None;
                 for f in &frames {
                     if let Some(gap) = acc.add(f, request.mode, rows) {
-                        tracing::warn!(message = "Frames dropped.", missing = gap.missing, after_frame = gap.after_frame);
+                        tracing::warn!(
+                            message = "Frames dropped.",
+                            missing = gap.missing,
+                            after_frame = gap.after_frame
+                        );
                         if let Err(e) = writer.append(Record::FrameGap(gap)) {
                             fault = Some(e);
                             break;

@@ -78,18 +78,21 @@ pub fn build(replay: &Replay, seed: u64) -> Result<SimRig, AcquireError> {
         detected_per_pulse_per_mw: 1.0,
         wavelength_nm: 700.0,
     };
-    let probe = SimSpad::new(config.clone(), &cube, cube_bin_ps, seed).map_err(|e| sim(e.to_string()))?;
+    let probe =
+        SimSpad::new(config.clone(), &cube, cube_bin_ps, seed).map_err(|e| sim(e.to_string()))?;
     let max_share = probe.max_share();
     if max_share <= 0.0 {
-        return Err(sim("the replay data put no photons on the 32 x 32 grid".into()));
+        return Err(sim(
+            "the replay data put no photons on the 32 x 32 grid".into()
+        ));
     }
     config.detected_per_pulse_per_mw =
         BRIGHTEST_FILL / (pulses as f64 * max_share * source.max_power_mw * source.aotf_peak);
     let spad = SimSpad::new(config, &cube, cube_bin_ps, seed).map_err(|e| sim(e.to_string()))?;
     let optics = SimOptics::new(source);
     let faults = CameraFaults::default();
-    let camera = SimCamera::new(spad, optics.clone(), faults.clone())
-        .map_err(|e| sim(e.to_string()))?;
+    let camera =
+        SimCamera::new(spad, optics.clone(), faults.clone()).map_err(|e| sim(e.to_string()))?;
     let scene_toml = SCENE
         .lines()
         .filter(|l| !l.trim_start().starts_with("mask ="))

@@ -135,7 +135,11 @@ fn a_camera_disconnect_mid_run_switches_emission_off_and_keeps_the_data() {
     assert!(!optics.emission());
     assert_eq!(o.laser_emitting_after, Some(false));
     assert_eq!(o.state, State::Failed);
-    assert!(o.reason.as_deref().unwrap().contains("disconnected"), "{:?}", o.reason);
+    assert!(
+        o.reason.as_deref().unwrap().contains("disconnected"),
+        "{:?}",
+        o.reason
+    );
     let m = o.manifest.unwrap();
     assert_eq!(m.state, RunState::Interrupted);
     // Every frame before the fault (counters 0..2999) is in the run.
@@ -189,7 +193,11 @@ fn an_open_interlock_fails_the_pre_flight_before_any_emission() {
     let s = setup(tmp.path(), &r);
     let o = Acquisition::start(r.rig, request(1.0), s).unwrap().wait();
     assert_eq!(o.state, State::Failed);
-    assert!(o.reason.as_deref().unwrap().contains("interlock"), "{:?}", o.reason);
+    assert!(
+        o.reason.as_deref().unwrap().contains("interlock"),
+        "{:?}",
+        o.reason
+    );
     assert_eq!(optics.emission_on_count(), 0);
     assert!(o.manifest.is_none(), "no run before the pre-flight passes");
     assert_eq!(RunStore::new(tmp.path()).list().unwrap().0.len(), 0);
@@ -199,14 +207,20 @@ fn an_open_interlock_fails_the_pre_flight_before_any_emission() {
 fn bad_requests_are_refused_and_touch_no_device() {
     let tmp = tempfile::tempdir().unwrap();
     let mut r = rig();
-    for (power, nm) in [(150.0, 628.0), (0.0, 628.0), (50.0, 300.0), (f64::NAN, 628.0)] {
+    for (power, nm) in [
+        (150.0, 628.0),
+        (0.0, 628.0),
+        (50.0, 300.0),
+        (f64::NAN, 628.0),
+    ] {
         let s = setup(tmp.path(), &r);
         let mut req = request(1.0);
         req.power_percent = power;
         req.wavelength_nm = nm;
-        let (e, rig) = Acquisition::start(r.rig, req, s).unwrap_err();
+        let refused = *Acquisition::start(r.rig, req, s).unwrap_err();
+        let e = refused.error;
         assert!(matches!(e, AcquireError::BadRequest { .. }), "{e}");
-        r.rig = rig;
+        r.rig = refused.rig;
     }
     assert_eq!(r.optics.power_percent(), 0.0);
     assert_eq!(r.optics.emission_on_count(), 0);
@@ -223,4 +237,3 @@ fn the_emission_guard_switches_off_when_dropped() {
     }
     assert!(!r.optics.emission());
 }
-

@@ -49,6 +49,10 @@ pub struct AcquireArgs {
     /// Seed of the simulated camera.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Simulated camera fault: lose one frame after every N frames read out (the run counts
+    /// and records the gaps).
+    #[arg(long, value_name = "N")]
+    pub sim_drop_every: Option<u64>,
     /// No live reconstruction.
     #[arg(long)]
     pub no_live: bool,
@@ -71,8 +75,15 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
     let rig_config = RigConfig::sim();
     let replay = sim::shipped_replay()?;
     let sim_rig = sim::build(&replay, args.seed)?;
-    let scene = parse_scatter_scene(&sim_rig.scene_toml, std::path::Path::new("<built-in sim scene>"))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    if let Some(n) = args.sim_drop_every {
+        sim_rig.faults.drop_periodically(n, 1);
+    }
+    let optics = sim_rig.optics.clone();
+    let scene = parse_scatter_scene(
+        &sim_rig.scene_toml,
+        std::path::Path::new("<built-in sim scene>"),
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
     let window = sim_rig.window;
     let live = if args.no_live {
         None
@@ -133,7 +144,15 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
         exposure: Duration::from_secs_f64(args.exposure_us * 1e-6),
         mode: Mode::Timing,
     };
-    let acq = Acquisition::start(sim_rig.rig, request, setup).map_err(|(e, _)| e)?;
+    let acq = match Acquisition::start(sim_rig.rig, request, setup) {
+        Ok(a) => a,
+        Err(r) => {
+            let untouched = r.rig.source.describe();
+            return Err(anyhow::Error::new(r.error).context(format!(
+                "request refused; nothing was sent to the {untouched}"
+            )));
+        }
+    };
     let tty = std::io::stderr().is_terminal();
     let mut last_line = std::time::Instant::now();
     while !acq.is_done() {
@@ -143,9 +162,9 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
         }
         last_line = std::time::Instant::now();
         let p = acq.progress();
-        let live = acq
-            .snapshot()
-            .map_or("-".to_owned(), |s| format!("{:.3} /mm", s.mu_s_prime_per_mm));
+        let live = acq.snapshot().map_or("-".to_owned(), |s| {
+            format!("{:.3} /mm", s.mu_s_prime_per_mm)
+        });
         let line = format!(
             "{:<10} {:6.2} s  {:.3e} photons  {:.3e} photons/s  {} frames  {} dropped  live mu_s' {live}",
             p.state.as_str(),
@@ -184,7 +203,8 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
         "misfit": o.snapshot.as_ref().map(|s| s.misfit),
         "live_updates": o.live.steps,
         "live_merged": o.live_merged,
-        "laser_emitting_after": o.laser_emitting_after.unwrap_or(true),
+        // The laser's report, and the simulated laser's own state.
+        "laser_emitting_after": o.laser_emitting_after.unwrap_or(true) || optics.emission(),
         "devices": {"source": o.rig.source.describe(), "camera": o.rig.camera.describe()},
     });
     if args.json {

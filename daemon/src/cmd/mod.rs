@@ -2,8 +2,8 @@
 
 pub mod acquire;
 pub mod bench;
-pub mod check_config;
 pub mod bench_spad;
+pub mod check_config;
 pub mod demo;
 pub mod localize;
 pub mod recon;
