@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
+pub mod acquire;
 pub mod bench;
 pub mod bench_spad;
 pub mod check_config;
