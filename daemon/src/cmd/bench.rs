@@ -29,6 +29,14 @@ pub enum BenchCommand {
     Mc(BenchMcArgs),
     /// SPAD frame decoding + histogramming, timestamps per second on one core.
     Spad(super::bench_spad::BenchSpadArgs),
+    /// Scattering study: error in mu_s', mu_a and the target against compute time (Pareto).
+    ScatterPareto(super::bench_study::ParetoArgs),
+    /// Scattering study: accuracy against photon budget on Monte Carlo replay data.
+    ScatterPhotons(super::bench_study::PhotonsArgs),
+    /// Scattering study: model choice (kernel, model, lateral, mu_a) on Monte Carlo data.
+    ScatterModels(super::bench_study::ModelsArgs),
+    /// All three scattering studies into one folder (docs/bench).
+    AllScatter(super::bench_study::AllArgs),
 }
 
 /// Arguments of `bench mc`.
@@ -242,6 +250,10 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Localize(a) => super::localize::bench(a),
         BenchCommand::Mc(a) => bench_mc(a),
         BenchCommand::Spad(a) => super::bench_spad::bench_spad(a),
+        BenchCommand::ScatterPareto(a) => super::bench_study::pareto(a),
+        BenchCommand::ScatterPhotons(a) => super::bench_study::photons(a),
+        BenchCommand::ScatterModels(a) => super::bench_study::models(a),
+        BenchCommand::AllScatter(a) => super::bench_study::all(a),
     }
 }
 

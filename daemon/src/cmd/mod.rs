@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_spad;
+pub mod bench_study;
 pub mod check_config;
 pub mod demo;
 pub mod localize;

@@ -234,6 +234,157 @@ pub fn write_curves_png(
     canvas.save(path, false)
 }
 
+/// One series of a scatter plot: name, (x, y) points, colour, and whether the points are
+/// drawn as filled squares (marked) rather than crosses.
+pub type PointSeries<'a> = (&'a str, &'a [(f64, f64)], [u8; 3], bool);
+
+/// Writes a scatter plot as an RGB PNG: each point a cross (or a filled square when its
+/// series is marked) with its index in the series written beside it when `numbered`; with
+/// `log_x` / `log_y` an axis is logarithmic and non-positive values are skipped. The axis
+/// ranges are written at the ends of each axis and `x_title` / `y_title` below and above.
+#[allow(clippy::too_many_arguments)]
+pub fn write_points_png(
+    path: &Path,
+    series: &[PointSeries<'_>],
+    log_x: bool,
+    log_y: bool,
+    x_title: &str,
+    y_title: &str,
+    numbered: bool,
+    width: u32,
+    height: u32,
+) -> Result<(), IoError> {
+    if width < 160 || height < 100 {
+        return Err(invalid(
+            path,
+            &format!("a plot needs at least 160 x 100 pixels, got {width} x {height}"),
+        ));
+    }
+    let tr = |v: f64, log: bool| match (log, v > 0.0) {
+        (true, true) => Some(v.log10()),
+        (true, false) => None,
+        (false, _) => v.is_finite().then_some(v),
+    };
+    let point = |(x, y): (f64, f64)| Some((tr(x, log_x)?, tr(y, log_y)?));
+    let (mut xr, mut yr) = (Range::default(), Range::default());
+    for (_, pts, _, _) in series {
+        for p in pts.iter().filter_map(|&p| point(p)) {
+            xr.add(p.0);
+            yr.add(p.1);
+        }
+    }
+    let (x_range, y_range) = (xr.finish(0.05), yr.finish(0.05));
+    let un = |v: f64, log: bool| if log { 10f64.powf(v) } else { v };
+    let y_labels = [
+        format_tick(un(y_range.1, log_y)),
+        format_tick(un(y_range.0, log_y)),
+    ];
+    let label_width = y_labels
+        .iter()
+        .map(|l| font::text_width(l))
+        .max()
+        .unwrap_or(0);
+    let left = GAP + label_width + 4;
+    let right = GAP + 2;
+    let top = GAP + font::HEIGHT + 4;
+    let bottom = 2 * font::HEIGHT + 3 * GAP;
+    let plot_w = width.saturating_sub(left + right).max(2);
+    let plot_h = height.saturating_sub(top + bottom).max(2);
+    let mut canvas = Canvas::new(path, width, height, WHITE)?;
+    let to_px = |(xv, yv): (f64, f64)| {
+        let fx = (xv - x_range.0) / (x_range.1 - x_range.0);
+        let fy = (yv - y_range.0) / (y_range.1 - y_range.0);
+        (
+            i64::from(left) + (fx * f64::from(plot_w - 1)).round() as i64,
+            i64::from(top + plot_h - 1) - (fy * f64::from(plot_h - 1)).round() as i64,
+        )
+    };
+    let (x0, y0) = (i64::from(left) - 1, i64::from(top + plot_h));
+    canvas.line(x0, i64::from(top), x0, y0, BLACK);
+    canvas.line(x0, y0, i64::from(left + plot_w), y0, BLACK);
+    let label_x = |l: &str| x0 - 4 - i64::from(font::text_width(l));
+    canvas.text(
+        label_x(&y_labels[0]),
+        i64::from(top),
+        &y_labels[0],
+        1,
+        BLACK,
+    );
+    canvas.text(
+        label_x(&y_labels[1]),
+        y0 - i64::from(font::HEIGHT),
+        &y_labels[1],
+        1,
+        BLACK,
+    );
+    let x_labels = [
+        format_tick(un(x_range.0, log_x)),
+        format_tick(un(x_range.1, log_x)),
+    ];
+    let label_y = y0 + 6;
+    canvas.text(i64::from(left), label_y, &x_labels[0], 1, BLACK);
+    canvas.text(
+        i64::from(left + plot_w) - i64::from(font::text_width(&x_labels[1])),
+        label_y,
+        &x_labels[1],
+        1,
+        BLACK,
+    );
+    let x_title = if log_x {
+        format!("{x_title} (LOG)")
+    } else {
+        x_title.to_owned()
+    };
+    let y_title = if log_y {
+        format!("{y_title} (LOG)")
+    } else {
+        y_title.to_owned()
+    };
+    canvas.text(
+        i64::from(left + plot_w / 2) - i64::from(font::text_width(&x_title) / 2),
+        label_y + i64::from(font::HEIGHT) + 4,
+        &x_title,
+        1,
+        BLACK,
+    );
+    canvas.text(i64::from(left), i64::from(GAP / 2), &y_title, 1, BLACK);
+    for (_, pts, colour, marked) in series {
+        for (k, p) in pts.iter().enumerate() {
+            let Some(q) = point(*p) else { continue };
+            let (px, py) = to_px(q);
+            if *marked {
+                canvas.fill_rect(px - 3, py - 3, 7, 7, *colour);
+            } else {
+                canvas.line(px - 3, py - 3, px + 3, py + 3, *colour);
+                canvas.line(px - 3, py + 3, px + 3, py - 3, *colour);
+            }
+            if numbered {
+                canvas.text(px + 5, py - 3, &k.to_string(), 1, *colour);
+            }
+        }
+    }
+    if !series.is_empty() {
+        let row = font::HEIGHT + 4;
+        let text_w = series
+            .iter()
+            .map(|(n, _, _, _)| font::text_width(n))
+            .max()
+            .unwrap_or(0);
+        let box_w = 4 + 12 + 4 + text_w + 4;
+        let box_h = 4 + row * series.len() as u32;
+        let bx = i64::from(left + plot_w) - i64::from(box_w) - 2;
+        let by = i64::from(top) + 2;
+        canvas.fill_rect(bx, by, box_w, box_h, WHITE);
+        canvas.rect(bx, by, box_w, box_h, GREY);
+        for (k, (name, _, colour, _)) in series.iter().enumerate() {
+            let ry = by + 4 + i64::from(row) * k as i64;
+            canvas.fill_rect(bx + 6, ry, 7, 7, *colour);
+            canvas.text(bx + 20, ry, name, 1, BLACK);
+        }
+    }
+    canvas.save(path, false)
+}
+
 /// Running min and max of finite values.
 #[derive(Debug, Default)]
 struct Range {

@@ -1,0 +1,918 @@
+//! `allphotons bench scatter-pareto | scatter-photons | scatter-models | all-scatter`: the
+//! scattering half of the speed / accuracy / model-choice study (issue 8). Each study writes a
+//! CSV, PNG charts and a markdown summary into `--out`.
+//!
+//! - `scatter-pareto`: error in mu_s', mu_a and the target (IoU at half maximum, correlation
+//!   against the mask) against wall time for each method and setting, on a synthetic case drawn
+//!   from the full-slab model and on the shipped Monte Carlo folder.
+//! - `scatter-photons`: accuracy against photon budget, drawn from the Monte Carlo replay data
+//!   (not from any reconstruction model), with the low-confidence flags the code reports.
+//! - `scatter-models`: kernel, forward model, lateral treatment and mu_a fitted or fixed, on
+//!   Monte Carlo data (the "A" mask and the clear slab), and which is the simplest model whose
+//!   misfit is within the noise.
+//!
+//! Times are wall times of in-process `reconstruct` calls (median of `--repeat`); the numbers
+//! are figures, never asserted in tests.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use allphotons_recon::scatter::baseline::{closed_form, early_photons, time_averaged};
+use allphotons_recon::scatter::estimate::{pixel_sum, Lm, RmsProp};
+use allphotons_recon::scatter::metrics::{correlation, iou_half_max};
+use allphotons_recon::scatter::{reconstruct, Forward, MediumSolver, Settings, TargetSolver};
+use allphotons_sim_devices::replay::{HistogramSpec, Replay};
+use anyhow::Context;
+use clap::Args;
+
+use super::scatter_setup::{
+    measurement_scene, to_tyx, KernelArg, LateralArg, ModelArg, ModelFlags,
+};
+use super::synth::{write_scatter, ScatterArgs};
+use crate::io::folder::{self, Measurement};
+use crate::io::png::{write_curves_png, write_points_png, PointSeries};
+
+const BLUE: [u8; 3] = [30, 70, 200];
+const RED: [u8; 3] = [210, 40, 40];
+const GREEN: [u8; 3] = [20, 150, 60];
+const ORANGE: [u8; 3] = [230, 130, 0];
+const PURPLE: [u8; 3] = [140, 50, 170];
+const GREY: [u8; 3] = [110, 110, 110];
+
+/// The lab's count rate used to turn photon budgets into acquisition times (1e7 counts =
+/// 100 s, 5e3 counts = 50 ms).
+const COUNTS_PER_S: f64 = 1e5;
+
+/// Arguments of `bench scatter-pareto`.
+#[derive(Debug, Args, Clone)]
+pub struct ParetoArgs {
+    /// Output folder (CSV, PNG, markdown; the synthetic case goes to `case/` inside it).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Repetitions per timing (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// Photons of the synthetic case.
+    #[arg(long, default_value_t = 1e7)]
+    pub photons: f64,
+    /// Pixels per side of the synthetic case.
+    #[arg(long, default_value_t = 32)]
+    pub pixels: usize,
+    /// Time bins of the synthetic case.
+    #[arg(long, default_value_t = 64)]
+    pub bins: usize,
+    /// Monte Carlo measurement folder (with mask.npy and a [truth] table).
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
+    pub mc_folder: PathBuf,
+    /// Leave out the Monte Carlo folder.
+    #[arg(long)]
+    pub no_mc: bool,
+    /// Only these methods (comma-separated names from the table; default all).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+}
+
+/// Arguments of `bench scatter-photons`.
+#[derive(Debug, Args, Clone)]
+pub struct PhotonsArgs {
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Monte Carlo replay data.
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a/photons.replay")]
+    pub replay: PathBuf,
+    /// Measurement folder whose scene.toml and mask.npy describe the replay data.
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
+    pub folder: PathBuf,
+    /// Expected counts in the whole cube (comma-separated).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "1e7,3e6,1e6,3e5,1e5,3e4,1e4,5e3"
+    )]
+    pub budgets: Vec<f64>,
+    /// Poisson draws per budget (seeds 1..=N).
+    #[arg(long, default_value_t = 1)]
+    pub draws: u64,
+    /// Only these methods (comma-separated; default all).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+}
+
+/// Arguments of `bench scatter-models`.
+#[derive(Debug, Args, Clone)]
+pub struct ModelsArgs {
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Monte Carlo folder with the "A" mask.
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
+    pub mask_folder: PathBuf,
+    /// Monte Carlo folder of the clear slab (no mask).
+    #[arg(long, default_value = "sim-devices/data/slab2x8-clear")]
+    pub clear_folder: PathBuf,
+}
+
+/// Arguments of `bench all-scatter`.
+#[derive(Debug, Args, Clone)]
+pub struct AllArgs {
+    /// Output folder (docs/bench in the repository).
+    #[arg(long, default_value = "docs/bench")]
+    pub out: PathBuf,
+    /// Repetitions per timing in the Pareto study.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+}
+
+/// What a method computes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kind {
+    Recon,
+    TimeAveraged,
+    Early,
+}
+
+#[derive(Clone, Debug)]
+struct Method {
+    name: &'static str,
+    what: &'static str,
+    kind: Kind,
+    flags: ModelFlags,
+    settings: Settings,
+    thesis: bool,
+}
+
+fn flags(model: ModelArg, kernel: KernelArg, lateral: LateralArg) -> ModelFlags {
+    ModelFlags {
+        model,
+        kernel,
+        lateral,
+        tsub: 4,
+    }
+}
+
+fn default_flags() -> ModelFlags {
+    flags(
+        ModelArg::FullSlab,
+        KernelArg::Extrapolated,
+        LateralArg::Periodic,
+    )
+}
+
+fn thesis_flags() -> ModelFlags {
+    flags(ModelArg::Thesis, KernelArg::Thesis, LateralArg::Periodic)
+}
+
+fn with_admm(iterations: usize) -> Settings {
+    Settings {
+        target: TargetSolver::Admm { iterations },
+        ..Settings::default()
+    }
+}
+
+fn method(
+    name: &'static str,
+    what: &'static str,
+    flags: ModelFlags,
+    settings: Settings,
+    thesis: bool,
+) -> Method {
+    Method {
+        name,
+        what,
+        kind: Kind::Recon,
+        flags,
+        settings,
+        thesis,
+    }
+}
+
+fn pareto_methods() -> Vec<Method> {
+    use KernelArg as K;
+    use LateralArg as L;
+    use ModelArg as M;
+    let d = Settings::default;
+    vec![
+        method("thesis", "thesis as printed: RMSProp, naive mu_a, thesis weights, ADMM 50, 3 rounds; thesis model + kernel", thesis_flags(), Settings::thesis(), true),
+        method("thesis-settings-default-model", "thesis preset on the default full-slab model, extrapolated kernel", default_flags(), Settings::thesis(), true),
+        method("default", "LM, model-corrected mu_a, relative weights, ADMM 50 until mu_s' settles; full-slab, extrapolated, periodic", default_flags(), d(), false),
+        method("default-rmsprop", "default with the thesis's RMSProp for mu_s'", default_flags(), Settings { medium: MediumSolver::RmsProp(RmsProp::default()), ..d() }, false),
+        method("default-fit-mu-a", "default with LM fitting mu_a jointly", default_flags(), Settings { medium: MediumSolver::Lm(Lm { fit_mu_a: true, ..Lm::default() }), ..d() }, false),
+        method("kernel-thesis", "default with the thesis kernel (zero boundary, 4 image terms)", flags(M::FullSlab, K::Thesis, L::Periodic), d(), false),
+        method("model-thesis", "default with the thesis two-half-slab model", flags(M::Thesis, K::Extrapolated, L::Periodic), d(), false),
+        method("model-thesis-padded", "default, thesis model, zero-padded lateral", flags(M::Thesis, K::Extrapolated, L::Padded), d(), false),
+        method("padded", "default, zero-padded lateral convolutions", flags(M::FullSlab, K::Extrapolated, L::Padded), d(), false),
+        method("admm-10", "default with 10 ADMM iterations per update", default_flags(), with_admm(10), false),
+        method("admm-200", "default with 200 ADMM iterations per update", default_flags(), with_admm(200), false),
+        method("tikhonov", "default with Tikhonov for T", default_flags(), Settings { target: TargetSolver::Tikhonov, ..d() }, false),
+        method("thesis-tikhonov", "thesis as printed, Tikhonov for T", thesis_flags(), Settings { target: TargetSolver::Tikhonov, ..Settings::thesis() }, true),
+        Method { kind: Kind::TimeAveraged, ..method("time-averaged", "time-averaged frame; mu_s', mu_a from the closed form (Patterson)", default_flags(), d(), false) },
+        Method { kind: Kind::Early, ..method("early-photons", "early-photon gate at 10 % of the peak; mu_s', mu_a from the closed form", default_flags(), d(), false) },
+    ]
+}
+
+/// A measurement with its truth.
+struct Case {
+    name: String,
+    m: Measurement,
+    b: Vec<f64>,
+    mask: Option<Vec<f64>>,
+    mu_s: f64,
+    mu_a: f64,
+}
+
+fn load_case(name: &str, dir: &Path) -> anyhow::Result<Case> {
+    let m = folder::load_measurement(dir)?;
+    let truth = m
+        .scene
+        .truth
+        .clone()
+        .with_context(|| format!("{}: scene.toml has no [truth] table", dir.display()))?;
+    let mask = match &truth.mask {
+        Some(p) => Some(folder::load_mask(&dir.join(p))?.iter().cloned().collect()),
+        None => None,
+    };
+    let b = to_tyx(&m.histogram);
+    Ok(Case {
+        name: name.to_string(),
+        b,
+        mask,
+        mu_s: truth.mu_s_prime_per_mm.unwrap_or(f64::NAN),
+        mu_a: truth.mu_a_per_mm.unwrap_or(f64::NAN),
+        m,
+    })
+}
+
+/// One evaluated method on one case.
+#[derive(Clone, Debug)]
+struct Row {
+    case: String,
+    method: String,
+    photons: f64,
+    wall_s: f64,
+    mu_s: f64,
+    mu_a: f64,
+    mu_s_err: f64,
+    mu_a_err: f64,
+    iou: f64,
+    corr: f64,
+    misfit_ratio: f64,
+    misfit_noise: f64,
+    flags: String,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn rel(est: f64, truth: f64) -> f64 {
+    ((est - truth) / truth).abs()
+}
+
+/// Relative spread of the misfit ratio expected from Poisson noise alone: for Poisson counts
+/// var((b - m)^2) = 2 m^2 + m, so the misfit / Poisson-misfit ratio scatters by
+/// sqrt(sum(2 b^2 + b)) / sum(b).
+fn misfit_noise(b: &[f64]) -> f64 {
+    let s: f64 = b.iter().sum();
+    b.iter().map(|v| 2.0 * v * v + v).sum::<f64>().sqrt() / s.max(1e-300)
+}
+
+fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result<Row> {
+    let scene = measurement_scene(&case.m, &m.flags)?;
+    let npix = scene.grid.ny * scene.grid.nx;
+    let (bin_ps, t0_ps) = (scene.grid.bin_ps, scene.grid.t0_ps);
+    let thick = scene.d1_mm + scene.d2_mm;
+    let photons: f64 = b.iter().sum();
+    let mut times = Vec::new();
+    let mut row = Row {
+        case: case.name.clone(),
+        method: m.name.to_string(),
+        photons,
+        wall_s: 0.0,
+        mu_s: f64::NAN,
+        mu_a: f64::NAN,
+        mu_s_err: f64::NAN,
+        mu_a_err: f64::NAN,
+        iou: f64::NAN,
+        corr: f64::NAN,
+        misfit_ratio: f64::NAN,
+        misfit_noise: misfit_noise(b),
+        flags: String::new(),
+    };
+    let mut image = Vec::new();
+    for _ in 0..repeat.max(1) {
+        let t = Instant::now();
+        match m.kind {
+            Kind::Recon => {
+                // The forward model is built inside the timing: its kernel cache is part of the cost.
+                let forward = Forward::new(scene.clone());
+                let r = reconstruct(&forward, b, &m.settings)?;
+                times.push(t.elapsed().as_secs_f64());
+                row.mu_s = r.mu_s_prime;
+                row.mu_a = r.mu_a;
+                row.misfit_ratio = r.relative_misfit / r.poisson_misfit;
+                row.flags = r.low_confidence.join("; ");
+                image = r.target;
+            }
+            Kind::TimeAveraged | Kind::Early => {
+                let forward = Forward::new(scene.clone());
+                let img = if m.kind == Kind::TimeAveraged {
+                    time_averaged(b, npix)
+                } else {
+                    early_photons(b, npix, m.settings.early_fraction).0
+                };
+                let cf = closed_form(
+                    &pixel_sum(b, npix),
+                    bin_ps,
+                    t0_ps,
+                    thick,
+                    &forward.optics(0.0, 1.0),
+                );
+                times.push(t.elapsed().as_secs_f64());
+                if let Some(cf) = cf {
+                    row.mu_s = cf.mu_s_prime;
+                    row.mu_a = cf.mu_a;
+                } else {
+                    row.flags = "closed form found no peak".to_string();
+                }
+                image = img;
+            }
+        }
+    }
+    row.wall_s = median(times);
+    row.mu_s_err = rel(row.mu_s, case.mu_s);
+    row.mu_a_err = rel(row.mu_a, case.mu_a);
+    if let Some(mask) = &case.mask {
+        row.iou = iou_half_max(&image, mask);
+        row.corr = correlation(&image, mask);
+    }
+    Ok(row)
+}
+
+const CSV_HEADER: &str = "case,method,photons,wall_s,mu_s_prime,mu_a,mu_s_prime_rel_err,mu_a_rel_err,iou,correlation,misfit_over_poisson,misfit_noise,low_confidence";
+
+fn csv(rows: &[Row]) -> String {
+    let mut s = String::from(CSV_HEADER);
+    s.push('\n');
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "{},{},{:.0},{:.4},{:.5},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},\"{}\"",
+            r.case,
+            r.method,
+            r.photons,
+            r.wall_s,
+            r.mu_s,
+            r.mu_a,
+            r.mu_s_err,
+            r.mu_a_err,
+            r.iou,
+            r.corr,
+            r.misfit_ratio,
+            r.misfit_noise,
+            r.flags.replace('"', "'")
+        );
+    }
+    s
+}
+
+fn f(v: f64, digits: usize) -> String {
+    if v.is_finite() {
+        format!("{v:.digits$}")
+    } else {
+        "-".to_string()
+    }
+}
+
+fn pct(v: f64) -> String {
+    if v.is_finite() {
+        format!("{:.1} %", 100.0 * v)
+    } else {
+        "-".to_string()
+    }
+}
+
+fn write(path: &Path, text: &str) -> anyhow::Result<()> {
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+fn machine_note() -> String {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!(
+        "Wall times of in-process reconstructions on this machine ({cores} cores, shared with \
+         other work while the study ran, so times are indicative to perhaps +-30 %)."
+    )
+}
+
+fn keep(only: &[String], name: &str) -> bool {
+    only.is_empty() || only.iter().any(|o| o == name)
+}
+
+/// `bench scatter-pareto`.
+pub fn pareto(a: ParetoArgs) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let case_dir = a.out.join("case");
+    let mut synth = ScatterArgs::defaults(&case_dir);
+    synth.photons = a.photons;
+    synth.pixels = a.pixels;
+    synth.bins = a.bins;
+    write_scatter(&synth)?;
+    let mut cases = vec![load_case("synthetic", &case_dir)?];
+    if !a.no_mc {
+        cases.push(load_case("monte-carlo", &a.mc_folder)?);
+    }
+    let methods: Vec<Method> = pareto_methods()
+        .into_iter()
+        .filter(|m| keep(&a.only, m.name))
+        .collect();
+    let mut rows = Vec::new();
+    for c in &cases {
+        for m in &methods {
+            let r = evaluate(c, &c.b, m, a.repeat)?;
+            eprintln!(
+                "{:<12} {:<30} {:>8.3} s  mu_s' err {:>6}  IoU {}",
+                r.case,
+                r.method,
+                r.wall_s,
+                pct(r.mu_s_err),
+                f(r.iou, 3)
+            );
+            rows.push(r);
+        }
+    }
+    std::fs::remove_dir_all(&case_dir).ok();
+    write(&a.out.join("pareto.csv"), &csv(&rows))?;
+    // Charts: error vs time per case; thesis settings as filled squares.
+    let chart = |file: &str, metric: &dyn Fn(&Row) -> f64, title: &str| -> anyhow::Result<()> {
+        let mut pts: Vec<(String, Vec<(f64, f64)>, [u8; 3], bool)> = Vec::new();
+        for (c, colour) in cases.iter().zip([BLUE, RED]) {
+            for thesis in [false, true] {
+                let v: Vec<(f64, f64)> = rows
+                    .iter()
+                    .zip(methods.iter().cycle())
+                    .filter(|(r, m)| r.case == c.name && m.thesis == thesis)
+                    .map(|(r, _)| (r.wall_s, metric(r)))
+                    .collect();
+                let name = format!("{}{}", c.name, if thesis { " thesis" } else { "" });
+                pts.push((
+                    name,
+                    v,
+                    if thesis { darker(colour) } else { colour },
+                    thesis,
+                ));
+            }
+        }
+        let series: Vec<PointSeries<'_>> = pts
+            .iter()
+            .map(|(n, v, c, t)| (n.as_str(), v.as_slice(), *c, *t))
+            .collect();
+        write_points_png(
+            &a.out.join(file),
+            &series,
+            true,
+            true,
+            "wall time s",
+            title,
+            false,
+            640,
+            400,
+        )?;
+        Ok(())
+    };
+    chart(
+        "pareto_mu_s.png",
+        &|r| r.mu_s_err.max(1e-4),
+        "mu_s' relative error",
+    )?;
+    chart(
+        "pareto_target.png",
+        &|r| (1.0 - r.iou).max(1e-3),
+        "1 - IoU (target)",
+    )?;
+    // Markdown.
+    let mut md = String::from(
+        "# Speed against accuracy, scattering (`allphotons bench scatter-pareto`)\n\n",
+    );
+    let _ = writeln!(
+        md,
+        "Cases: **synthetic** = {}x{}x{} cube drawn from the full-slab model (2 x 8 mm slab, mu_s' = 1/mm, mu_a = 0.01/mm, n = 1.4, \"A\" mask, {:.0e} photons, Poisson); \
+         **monte-carlo** = `{}` (Monte Carlo photons through the same slab and mask, 1e7 counts). {} Median of {} runs.\n",
+        a.pixels, a.pixels, a.bins, a.photons, a.mc_folder.display(), machine_note(), a.repeat.max(1)
+    );
+    md.push_str("![mu_s' error against time](pareto_mu_s.png)\n![target error against time](pareto_target.png)\n\n");
+    md.push_str("Charts: log-log, x = wall time (s); blue = synthetic, red = Monte Carlo; filled squares = thesis settings, crosses = the others. ");
+    md.push_str("Bottom left is better; a point is on the Pareto front when no other point on the same case is both faster and more accurate.\n\n");
+    md.push_str("| case | method | time s | mu_s' | mu_s' err | mu_a | mu_a err | IoU | corr | front | flags |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in &rows {
+        let front = !rows.iter().any(|o| {
+            o.case == r.case
+                && o.wall_s < r.wall_s
+                && (o.mu_s_err <= r.mu_s_err || !r.mu_s_err.is_finite())
+                && o.iou >= r.iou
+        });
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.case,
+            r.method,
+            f(r.wall_s, 3),
+            f(r.mu_s, 3),
+            pct(r.mu_s_err),
+            f(r.mu_a, 4),
+            pct(r.mu_a_err),
+            f(r.iou, 3),
+            f(r.corr, 3),
+            if front { "yes" } else { "" },
+            r.flags
+        );
+    }
+    md.push_str("\nMethods:\n\n");
+    for m in &methods {
+        let _ = writeln!(
+            md,
+            "- `{}`{}: {}",
+            m.name,
+            if m.thesis { " (thesis)" } else { "" },
+            m.what
+        );
+    }
+    md.push_str("\n\"front\": no other method on the same case is faster with both a smaller (or equal) mu_s' error and a larger (or equal) IoU.\n");
+    write(&a.out.join("pareto.md"), &md)?;
+    println!(
+        "wrote {} (pareto.csv, pareto_mu_s.png, pareto_target.png, pareto.md)",
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn darker(c: [u8; 3]) -> [u8; 3] {
+    [c[0] / 2, c[1] / 2, c[2] / 2]
+}
+
+fn photon_methods() -> Vec<Method> {
+    let all = pareto_methods();
+    let pick = |n: &str| {
+        all.iter()
+            .find(|m| m.name == n)
+            .cloned()
+            .expect("known method")
+    };
+    vec![
+        pick("default"),
+        pick("model-thesis-padded"),
+        pick("thesis"),
+        pick("time-averaged"),
+        pick("early-photons"),
+    ]
+}
+
+/// `bench scatter-photons`.
+pub fn photons(a: PhotonsArgs) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let file = std::fs::File::open(&a.replay)
+        .with_context(|| format!("opening {}", a.replay.display()))?;
+    let replay = Replay::read_from(std::io::BufReader::new(file))
+        .with_context(|| format!("reading {}", a.replay.display()))?;
+    let mut case = load_case("monte-carlo", &a.folder)?;
+    let s = &case.m.scene.sensor;
+    let irf_fwhm_ps = match s.irf {
+        allphotons_config::Irf::Gaussian { fwhm_ps } => fwhm_ps,
+        _ => 0.0,
+    };
+    let (ny, nx, nt) = case.m.histogram.dim();
+    let methods: Vec<Method> = photon_methods()
+        .into_iter()
+        .filter(|m| keep(&a.only, m.name))
+        .collect();
+    let mut rows = Vec::new();
+    for &budget in &a.budgets {
+        for seed in 1..=a.draws.max(1) {
+            let spec = HistogramSpec {
+                rows: ny,
+                cols: nx,
+                pitch_mm: s.pixel_pitch_mm,
+                bins: nt,
+                bin_width_ps: s.bin_width_ps,
+                t0_ps: s.t0_ps,
+                mu_a: case.mu_a,
+                irf_fwhm_ps,
+                counts: Some(budget),
+                seed,
+            };
+            let cube = replay.histogram(&spec)?;
+            let b = to_tyx(&cube);
+            case.name = format!("mc-seed{seed}");
+            for m in &methods {
+                let mut r = evaluate(&case, &b, m, 1)?;
+                r.photons = budget;
+                eprintln!(
+                    "{:>9.0e} {:<22} mu_s' err {:>7}  IoU {}  {}",
+                    budget,
+                    r.method,
+                    pct(r.mu_s_err),
+                    f(r.iou, 3),
+                    r.flags
+                );
+                rows.push(r);
+            }
+        }
+    }
+    write(&a.out.join("photons.csv"), &csv(&rows))?;
+    let x: Vec<f64> = a
+        .budgets
+        .iter()
+        .map(|b| (b / COUNTS_PER_S).log10())
+        .collect();
+    let colours = [BLUE, GREEN, RED, GREY, ORANGE, PURPLE];
+    let series = |metric: &dyn Fn(&Row) -> f64| -> Vec<(String, Vec<f64>, [u8; 3])> {
+        methods
+            .iter()
+            .zip(colours)
+            .map(|(m, c)| {
+                let ys = a
+                    .budgets
+                    .iter()
+                    .map(|&bud| {
+                        let v: Vec<f64> = rows
+                            .iter()
+                            .filter(|r| r.method == m.name && r.photons == bud)
+                            .map(metric)
+                            .collect();
+                        if v.is_empty() {
+                            f64::NAN
+                        } else {
+                            median(v)
+                        }
+                    })
+                    .collect();
+                (m.name.to_string(), ys, c)
+            })
+            .collect()
+    };
+    let draw =
+        |file: &str, s: Vec<(String, Vec<f64>, [u8; 3])>, log_y: bool| -> anyhow::Result<()> {
+            let curves: Vec<(&str, &[f64], [u8; 3])> = s
+                .iter()
+                .map(|(n, v, c)| (n.as_str(), v.as_slice(), *c))
+                .collect();
+            write_curves_png(&a.out.join(file), &x, &curves, log_y, 640, 360)?;
+            Ok(())
+        };
+    draw("photons_mu_s.png", series(&|r| r.mu_s_err.max(1e-4)), true)?;
+    draw("photons_iou.png", series(&|r| r.iou), false)?;
+    let mut md =
+        String::from("# Accuracy against photons (`allphotons bench scatter-photons`)\n\n");
+    let _ = writeln!(
+        md,
+        "Monte Carlo replay data `{}` (3e7 launched photons through the 2 x 8 mm slab with the \"A\" mask; \
+         not drawn from any reconstruction model), redrawn at mu_a = {} /mm with Poisson noise at each budget, {} draw(s) each. \
+         Acquisition time equivalent at {:.0e} counts/s: 1e7 counts = 100 s, 5e3 = 50 ms. \
+         Note: the replay file holds 2.7e5 detected photons, so budgets above ~3e5 counts reuse each Monte Carlo photon \
+         several times (the Monte Carlo's own noise then dominates the Poisson noise of the draw).\n",
+        a.replay.display(),
+        case.mu_a,
+        a.draws.max(1),
+        COUNTS_PER_S
+    );
+    md.push_str("![mu_s' error against photons](photons_mu_s.png)\n![IoU against photons](photons_iou.png)\n\n");
+    md.push_str("Charts: x = log10 of the acquisition time in seconds (-1.3 = 50 ms, 2 = 100 s); top: mu_s' relative error (log), bottom: IoU at half maximum against the mask. ");
+    md.push_str("Baselines get mu_s' from the closed form (Patterson peak time).\n\n");
+    md.push_str("| counts | time | method | mu_s' | mu_s' err | mu_a err | IoU | corr | low-confidence flags |\n|---|---|---|---|---|---|---|---|---|\n");
+    for r in &rows {
+        let _ = writeln!(
+            md,
+            "| {:.0e} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.photons,
+            secs(r.photons / COUNTS_PER_S),
+            r.method,
+            f(r.mu_s, 3),
+            pct(r.mu_s_err),
+            pct(r.mu_a_err),
+            f(r.iou, 3),
+            f(r.corr, 3),
+            r.flags
+        );
+    }
+    write(&a.out.join("photons.md"), &md)?;
+    println!(
+        "wrote {} (photons.csv, photons_mu_s.png, photons_iou.png, photons.md)",
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn secs(s: f64) -> String {
+    if s < 1.0 {
+        format!("{:.0} ms", s * 1e3)
+    } else {
+        format!("{s:.0} s")
+    }
+}
+
+/// One model variant of the model-choice study, with its complexity (departures from the
+/// simplest: the thesis model and kernel, periodic lateral, mu_a fixed).
+fn model_variants() -> Vec<(String, ModelFlags, bool, usize)> {
+    use KernelArg as K;
+    use LateralArg as L;
+    use ModelArg as M;
+    let mut v = Vec::new();
+    for (model, kernel, lateral) in [
+        (M::Thesis, K::Thesis, L::Periodic),
+        (M::Thesis, K::Extrapolated, L::Periodic),
+        (M::FullSlab, K::Thesis, L::Periodic),
+        (M::FullSlab, K::Extrapolated, L::Periodic),
+        (M::Thesis, K::Extrapolated, L::Padded),
+        (M::FullSlab, K::Extrapolated, L::Padded),
+    ] {
+        for fit_mu_a in [false, true] {
+            let complexity = usize::from(model == M::FullSlab)
+                + usize::from(kernel == K::Extrapolated)
+                + usize::from(lateral == L::Padded)
+                + usize::from(fit_mu_a);
+            let name = format!(
+                "{}/{}/{}/{}",
+                match model {
+                    M::Thesis => "thesis-model",
+                    M::FullSlab => "full-slab",
+                },
+                match kernel {
+                    K::Thesis => "thesis-kernel",
+                    K::Extrapolated => "extrapolated",
+                },
+                match lateral {
+                    L::Periodic => "periodic",
+                    L::Padded => "padded",
+                },
+                if fit_mu_a {
+                    "mu_a-fitted"
+                } else {
+                    "mu_a-fixed"
+                }
+            );
+            v.push((name, flags(model, kernel, lateral), fit_mu_a, complexity));
+        }
+    }
+    v
+}
+
+/// `bench scatter-models`.
+pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let cases = [
+        load_case("mc-a-mask", &a.mask_folder)?,
+        load_case("mc-clear", &a.clear_folder)?,
+    ];
+    let variants = model_variants();
+    let mut rows = Vec::new();
+    let mut complexity = Vec::new();
+    for c in &cases {
+        for (name, fl, fit_mu_a, cx) in &variants {
+            let m = Method {
+                name: "x",
+                what: "",
+                kind: Kind::Recon,
+                flags: fl.clone(),
+                settings: Settings {
+                    medium: MediumSolver::Lm(Lm {
+                        fit_mu_a: *fit_mu_a,
+                        ..Lm::default()
+                    }),
+                    ..Settings::default()
+                },
+                thesis: false,
+            };
+            let mut r = evaluate(c, &c.b, &m, 1)?;
+            r.method = name.clone();
+            eprintln!(
+                "{:<10} {:<50} mu_s' err {:>7} mu_a err {:>7} misfit/poisson {:.4} IoU {}",
+                r.case,
+                r.method,
+                pct(r.mu_s_err),
+                pct(r.mu_a_err),
+                r.misfit_ratio,
+                f(r.iou, 3)
+            );
+            rows.push(r);
+            complexity.push(*cx);
+        }
+    }
+    write(&a.out.join("models.csv"), &csv(&rows))?;
+    let mut md =
+        String::from("# Model choice on Monte Carlo data (`allphotons bench scatter-models`)\n\n");
+    md.push_str("Cases: **mc-a-mask** = `sim-devices/data/slab2x8-a` (\"A\" mask, 25 % clear), **mc-clear** = `sim-devices/data/slab2x8-clear` (no mask); both 2 x 8 mm, mu_s' = 1/mm, mu_a = 0.01/mm, n = 1.4 in air (index mismatch), 1e7 counts. ");
+    md.push_str("Every variant uses the default schedule (LM, relative weights, ADMM); \"mu_a-fixed\" takes mu_a from the model-corrected late slope, \"mu_a-fitted\" lets LM fit it jointly.\n\n");
+    md.push_str("**Within the noise**: the misfit ||b - m||^2 / ||b||^2 divided by the misfit Poisson noise alone gives (sum b / sum b^2) is 1 for a perfect model; ");
+    md.push_str("a variant is within the noise of the best one when its ratio exceeds the best ratio by less than 2 sigma, sigma = sqrt(sum(2 b^2 + b)) / sum(b) (the spread of that ratio under Poisson noise). ");
+    md.push_str("Complexity = departures from the simplest variant (thesis model, thesis kernel, periodic lateral, mu_a fixed).\n\n");
+    let mut pts: Vec<(String, Vec<(f64, f64)>, [u8; 3], bool)> = Vec::new();
+    for (c, colour) in cases.iter().zip([BLUE, RED]) {
+        let idx: Vec<usize> = (0..rows.len())
+            .filter(|&i| rows[i].case == c.name)
+            .collect();
+        let best = idx
+            .iter()
+            .map(|&i| rows[i].misfit_ratio)
+            .fold(f64::INFINITY, f64::min);
+        let sigma = rows[idx[0]].misfit_noise;
+        let within: Vec<usize> = idx
+            .iter()
+            .copied()
+            .filter(|&i| rows[i].misfit_ratio - best <= 2.0 * sigma)
+            .collect();
+        let simplest = within.iter().copied().min_by_key(|&i| (complexity[i], i));
+        let _ = writeln!(
+            md,
+            "## {}\n\nbest misfit / Poisson = {:.4}, sigma = {:.4}\n",
+            c.name, best, sigma
+        );
+        md.push_str("| variant | complexity | mu_s' | mu_s' err | mu_a | mu_a err | IoU | misfit / Poisson | within noise |\n|---|---|---|---|---|---|---|---|---|\n");
+        for &i in &idx {
+            let r = &rows[i];
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {} | {} | {} | {:.4} | {} |",
+                r.method,
+                complexity[i],
+                f(r.mu_s, 3),
+                pct(r.mu_s_err),
+                f(r.mu_a, 4),
+                pct(r.mu_a_err),
+                f(r.iou, 3),
+                r.misfit_ratio,
+                if within.contains(&i) { "yes" } else { "" }
+            );
+        }
+        match simplest {
+            Some(i) => {
+                let _ = writeln!(
+                    md,
+                    "\nSimplest variant within the noise: **{}** (mu_s' error {}, mu_a error {}).\n",
+                    rows[i].method,
+                    pct(rows[i].mu_s_err),
+                    pct(rows[i].mu_a_err)
+                );
+            }
+            None => md.push_str("\nNo variant is within the noise.\n\n"),
+        }
+        let v: Vec<(f64, f64)> = idx
+            .iter()
+            .map(|&i| (rows[i].misfit_ratio, rows[i].mu_s_err.max(1e-4)))
+            .collect();
+        pts.push((c.name.clone(), v, colour, false));
+    }
+    let series: Vec<PointSeries<'_>> = pts
+        .iter()
+        .map(|(n, v, c, t)| (n.as_str(), v.as_slice(), *c, *t))
+        .collect();
+    write_points_png(
+        &a.out.join("models.png"),
+        &series,
+        true,
+        true,
+        "misfit / Poisson misfit",
+        "mu_s' relative error",
+        true,
+        640,
+        400,
+    )?;
+    md.push_str("![mu_s' error against misfit](models.png)\n\nChart: each point is one variant (number = its row in the case's table, counting from 0); x = misfit over the Poisson misfit, y = mu_s' relative error; blue = A mask, red = clear slab. ");
+    md.push_str("A model whose misfit is within the noise but whose mu_s' is far off means the data cannot tell the models apart at this photon count; a model far from the noise floor is missing physics.\n");
+    write(&a.out.join("models.md"), &md)?;
+    println!(
+        "wrote {} (models.csv, models.png, models.md)",
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// `bench all-scatter`: the three studies into one folder.
+pub fn all(a: AllArgs) -> anyhow::Result<()> {
+    let t = Instant::now();
+    pareto(ParetoArgs {
+        out: a.out.clone(),
+        repeat: a.repeat,
+        photons: 1e7,
+        pixels: 32,
+        bins: 64,
+        mc_folder: PathBuf::from("sim-devices/data/slab2x8-a"),
+        no_mc: false,
+        only: vec![],
+    })?;
+    photons(PhotonsArgs {
+        out: a.out.clone(),
+        replay: PathBuf::from("sim-devices/data/slab2x8-a/photons.replay"),
+        folder: PathBuf::from("sim-devices/data/slab2x8-a"),
+        budgets: vec![1e7, 3e6, 1e6, 3e5, 1e5, 3e4, 1e4, 5e3],
+        draws: 1,
+        only: vec![],
+    })?;
+    models(ModelsArgs {
+        out: a.out.clone(),
+        mask_folder: PathBuf::from("sim-devices/data/slab2x8-a"),
+        clear_folder: PathBuf::from("sim-devices/data/slab2x8-clear"),
+    })?;
+    println!("all-scatter took {:.0} s", t.elapsed().as_secs_f64());
+    Ok(())
+}
