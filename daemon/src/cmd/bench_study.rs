@@ -220,6 +220,8 @@ struct Case {
     mask: Option<Vec<f64>>,
     mu_s: f64,
     mu_a: f64,
+    /// Detected Monte Carlo photons behind the histogram (`mc.json`), when it came from a replay.
+    mc_detected: Option<f64>,
 }
 
 fn load_case(name: &str, dir: &Path) -> anyhow::Result<Case> {
@@ -234,7 +236,12 @@ fn load_case(name: &str, dir: &Path) -> anyhow::Result<Case> {
         None => None,
     };
     let b = to_tyx(&m.histogram);
+    let mc_detected = std::fs::read_to_string(dir.join("mc.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["detected"].as_f64());
     Ok(Case {
+        mc_detected,
         name: name.to_string(),
         b,
         mask,
@@ -804,7 +811,7 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
     md.push_str("Cases: **mc-a-mask** = `sim-devices/data/slab2x8-a` (\"A\" mask, 25 % clear), **mc-clear** = `sim-devices/data/slab2x8-clear` (no mask); both 2 x 8 mm, mu_s' = 1/mm, mu_a = 0.01/mm, n = 1.4 in air (index mismatch), 1e7 counts. ");
     md.push_str("Every variant uses the default schedule (LM, relative weights, ADMM); \"mu_a-fixed\" takes mu_a from the model-corrected late slope, \"mu_a-fitted\" lets LM fit it jointly.\n\n");
     md.push_str("**Within the noise**: the misfit ||b - m||^2 / ||b||^2 divided by the misfit Poisson noise alone gives (sum b / sum b^2) is 1 for a perfect model; ");
-    md.push_str("a variant is within the noise of the best one when its ratio exceeds the best ratio by less than 2 sigma, sigma = sqrt(sum(2 b^2 + b)) / sum(b) (the spread of that ratio under Poisson noise). ");
+    md.push_str("a variant is within the noise of the best one when its ratio exceeds the best ratio by less than 2 sigma, sigma = sqrt(sum(2 b^2 + b)) / sum(b) (the spread of that ratio under Poisson noise), widened by the factor k by which the draw reuses each Monte Carlo photon (a perfect model then has a ratio of about k, less what the free target T absorbs). Ties in complexity go to the smaller misfit. ");
     md.push_str("Complexity = departures from the simplest variant (thesis model, thesis kernel, periodic lateral, mu_a fixed).\n\n");
     let mut pts: Vec<(String, Vec<(f64, f64)>, [u8; 3], bool)> = Vec::new();
     for (c, colour) in cases.iter().zip([BLUE, RED]) {
@@ -815,17 +822,25 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
             .iter()
             .map(|&i| rows[i].misfit_ratio)
             .fold(f64::INFINITY, f64::min);
-        let sigma = rows[idx[0]].misfit_noise;
+        // Counts drawn from a replay reuse each Monte Carlo photon `counts / detected` times,
+        // so the noise is that much larger than the Poisson noise of the counts alone.
+        let photons: f64 = c.b.iter().sum();
+        let k = 1.0 + c.mc_detected.map_or(0.0, |d| photons / d);
+        let sigma = k * rows[idx[0]].misfit_noise;
         let within: Vec<usize> = idx
             .iter()
             .copied()
             .filter(|&i| rows[i].misfit_ratio - best <= 2.0 * sigma)
             .collect();
-        let simplest = within.iter().copied().min_by_key(|&i| (complexity[i], i));
+        let simplest = within.iter().copied().min_by(|&i, &j| {
+            (complexity[i], rows[i].misfit_ratio)
+                .partial_cmp(&(complexity[j], rows[j].misfit_ratio))
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
         let _ = writeln!(
             md,
-            "## {}\n\nbest misfit / Poisson = {:.4}, sigma = {:.4}\n",
-            c.name, best, sigma
+            "## {}\n\nbest misfit / Poisson = {:.4}; Monte Carlo reuse factor k = 1 + counts / detected photons = {:.1}; sigma = k x {:.4} = {:.4}\n",
+            c.name, best, k, rows[idx[0]].misfit_noise, sigma
         );
         md.push_str("| variant | complexity | mu_s' | mu_s' err | mu_a | mu_a err | IoU | misfit / Poisson | within noise |\n|---|---|---|---|---|---|---|---|---|\n");
         for &i in &idx {
