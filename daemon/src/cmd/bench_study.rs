@@ -125,6 +125,9 @@ pub struct AllArgs {
     pub repeat: usize,
 }
 
+/// A scatter-plot series before it is borrowed as a [`PointSeries`].
+type OwnedSeries = (String, Vec<(f64, f64)>, [u8; 3], bool);
+
 /// What a method computes.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Kind {
@@ -453,7 +456,7 @@ pub fn pareto(a: ParetoArgs) -> anyhow::Result<()> {
     write(&a.out.join("pareto.csv"), &csv(&rows))?;
     // Charts: error vs time per case; thesis settings as filled squares.
     let chart = |file: &str, metric: &dyn Fn(&Row) -> f64, title: &str| -> anyhow::Result<()> {
-        let mut pts: Vec<(String, Vec<(f64, f64)>, [u8; 3], bool)> = Vec::new();
+        let mut pts: Vec<OwnedSeries> = Vec::new();
         for (c, colour) in cases.iter().zip([BLUE, RED]) {
             for thesis in [false, true] {
                 let v: Vec<(f64, f64)> = rows
@@ -813,7 +816,7 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
     md.push_str("**Within the noise**: the misfit ||b - m||^2 / ||b||^2 divided by the misfit Poisson noise alone gives (sum b / sum b^2) is 1 for a perfect model; ");
     md.push_str("a variant is within the noise of the best one when its ratio exceeds the best ratio by less than 2 sigma, sigma = sqrt(sum(2 b^2 + b)) / sum(b) (the spread of that ratio under Poisson noise), widened by the factor k by which the draw reuses each Monte Carlo photon (a perfect model then has a ratio of about k, less what the free target T absorbs). Ties in complexity go to the smaller misfit. ");
     md.push_str("Complexity = departures from the simplest variant (thesis model, thesis kernel, periodic lateral, mu_a fixed).\n\n");
-    let mut pts: Vec<(String, Vec<(f64, f64)>, [u8; 3], bool)> = Vec::new();
+    let mut pts: Vec<OwnedSeries> = Vec::new();
     for (c, colour) in cases.iter().zip([BLUE, RED]) {
         let idx: Vec<usize> = (0..rows.len())
             .filter(|&i| rows[i].case == c.name)
