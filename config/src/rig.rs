@@ -51,7 +51,7 @@ use serde::de::DeserializeOwned;
 
 use crate::error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
 use crate::scene::file::Field;
-use crate::scene::{describe, line_column, unknown_field};
+use crate::scene::{describe, line_column};
 use file::{
     ApiFile, DeviceFile, DevicesFile, LaserFile, ReconFile, RigFile, StageFile, StorageFile,
 };
@@ -404,26 +404,8 @@ impl Check<'_> {
     }
 
     /// Deserialises one section, removing and reporting unknown keys one at a time.
-    fn section<T: DeserializeOwned>(&mut self, mut table: toml::Table, name: &str) -> Option<T> {
-        loop {
-            let error = match T::deserialize(toml::Value::Table(table.clone())) {
-                Ok(section) => return Some(section),
-                Err(error) => error,
-            };
-            let message = error.message().to_owned();
-            if let Some((key, expected)) = unknown_field(&message) {
-                if table.remove(&key).is_some() {
-                    self.push(
-                        &format!("{name}.{key}"),
-                        ConfigErrorKind::UnknownKey,
-                        format!("unknown key; {expected} (check the spelling)"),
-                    );
-                    continue;
-                }
-            }
-            self.push(name, ConfigErrorKind::InvalidValue, message);
-            return None;
-        }
+    fn section<T: DeserializeOwned>(&mut self, table: toml::Table, name: &str) -> Option<T> {
+        crate::scene::deserialize_section(table, name, self.file, &mut self.errors)
     }
 
     fn value<T: Clone>(&mut self, key: &str, field: Option<Field<T>>, what: &str) -> Option<T> {

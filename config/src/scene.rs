@@ -311,26 +311,8 @@ impl Check<'_> {
     }
 
     /// Deserialises one section, removing and reporting unknown keys one at a time.
-    fn section<T: DeserializeOwned>(&mut self, mut table: toml::Table, name: &str) -> Option<T> {
-        loop {
-            let error = match T::deserialize(toml::Value::Table(table.clone())) {
-                Ok(section) => return Some(section),
-                Err(error) => error,
-            };
-            let message = error.message().to_owned();
-            if let Some((key, expected)) = unknown_field(&message) {
-                if table.remove(&key).is_some() {
-                    self.push(
-                        &format!("{name}.{key}"),
-                        ConfigErrorKind::UnknownKey,
-                        format!("unknown key; {expected} (check the spelling)"),
-                    );
-                    continue;
-                }
-            }
-            self.push(name, ConfigErrorKind::InvalidValue, message);
-            return None;
-        }
+    fn section<T: DeserializeOwned>(&mut self, table: toml::Table, name: &str) -> Option<T> {
+        deserialize_section(table, name, self.file, &mut self.errors)
     }
 
     fn scene(&mut self, file: SceneFile, defaults: SceneFile) -> Option<ScatterScene> {
@@ -662,6 +644,42 @@ pub(crate) fn describe(value: &toml::Value) -> String {
 }
 
 /// Picks the key and the expectation out of serde's "unknown field `k`, expected ..." message.
+/// Deserialises one section of a file, removing and reporting unknown keys one at a time so
+/// that every unknown key is named (serde's `deny_unknown_fields` stops at the first). Shared by
+/// every file parser of this crate.
+pub(crate) fn deserialize_section<T: DeserializeOwned>(
+    mut table: toml::Table,
+    name: &str,
+    file: &Path,
+    errors: &mut Vec<ConfigError>,
+) -> Option<T> {
+    loop {
+        let error = match T::deserialize(toml::Value::Table(table.clone())) {
+            Ok(section) => return Some(section),
+            Err(error) => error,
+        };
+        let message = error.message().to_owned();
+        if let Some((key, expected)) = unknown_field(&message) {
+            if table.remove(&key).is_some() {
+                errors.push(ConfigError::new(
+                    file,
+                    &format!("{name}.{key}"),
+                    ConfigErrorKind::UnknownKey,
+                    format!("unknown key; {expected} (check the spelling)"),
+                ));
+                continue;
+            }
+        }
+        errors.push(ConfigError::new(
+            file,
+            name,
+            ConfigErrorKind::InvalidValue,
+            message,
+        ));
+        return None;
+    }
+}
+
 pub(crate) fn unknown_field(message: &str) -> Option<(String, String)> {
     let rest = message.strip_prefix("unknown field `")?;
     let (key, rest) = rest.split_once('`')?;
