@@ -663,7 +663,7 @@ pub(crate) fn deserialize_section<T: DeserializeOwned>(
             if table.remove(&key).is_some() {
                 errors.push(ConfigError::new(
                     file,
-                    &format!("{name}.{key}"),
+                    format!("{name}.{key}"),
                     ConfigErrorKind::UnknownKey,
                     format!("unknown key; {expected} (check the spelling)"),
                 ));
