@@ -24,6 +24,8 @@ enum Command {
     Demo(cmd::demo::DemoArgs),
     /// Run a timed acquisition (`--sim`: on the built-in simulated rig, in-process).
     Acquire(cmd::acquire::AcquireArgs),
+    /// List candidate serial, USB and HID devices and the driver that would claim each.
+    Devices(cmd::devices::DevicesArgs),
     /// Reconstruct a through-scattering measurement folder.
     Recon(cmd::recon::ReconArgs),
     /// Localize hidden tags from a relay-wall image folder (image.npy, scene.toml).
@@ -47,6 +49,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
         Command::Demo(a) => cmd::demo::run(a),
+        Command::Devices(a) => cmd::devices::run(a),
         Command::Acquire(a) => cmd::acquire::run(a),
         Command::Recon(a) => cmd::recon::run(a),
         Command::Localize(a) => cmd::localize::run(a),

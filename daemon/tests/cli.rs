@@ -372,3 +372,19 @@ fn bench_spad_prints_figures_and_rejects_bad_flags() {
         stderr(&o)
     );
 }
+
+/// Discovery lists what it can and reports what it cannot (no USB access in containers) without
+/// failing or panicking (DESIGN.md 3: rusb's global helpers panic there).
+#[test]
+fn devices_lists_without_panicking() {
+    let o = allphotons(&["devices", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["devices"].is_array() && v["problems"].is_array(), "{v}");
+    for d in v["devices"].as_array().unwrap() {
+        assert!(
+            ["serial", "usb", "hid"].contains(&d["transport"].as_str().unwrap()),
+            "{d}"
+        );
+    }
+}

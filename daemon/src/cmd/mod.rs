@@ -6,6 +6,7 @@ pub mod bench_spad;
 pub mod bench_study;
 pub mod check_config;
 pub mod demo;
+pub mod devices;
 pub mod localize;
 pub mod recon;
 pub mod reference;
