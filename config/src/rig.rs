@@ -50,8 +50,8 @@ use std::path::{Path, PathBuf};
 use serde::de::DeserializeOwned;
 
 use crate::error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
+use crate::scene::describe;
 use crate::scene::file::Field;
-use crate::scene::{describe, line_column};
 use file::{
     ApiFile, DeviceFile, DevicesFile, LaserFile, ReconFile, RigFile, StageFile, StorageFile,
 };
@@ -284,24 +284,9 @@ pub fn parse_rig(text: &str, source: &Path) -> Result<RigConfig, ConfigErrors> {
         file: source,
         errors: Vec::new(),
     };
-    let table: toml::Table = match text.parse() {
+    let table = match crate::scene::parse_table(text, source) {
         Ok(table) => table,
-        Err(error) => {
-            let error: toml::de::Error = error;
-            let location = error.span().map_or(String::new(), |span| {
-                let (line, column) = line_column(text, span.start);
-                format!("line {line}, column {column}: ")
-            });
-            check.push(
-                "",
-                ConfigErrorKind::Syntax,
-                format!(
-                    "{location}not valid TOML: {}; fix the syntax",
-                    error.message().trim_end_matches('.')
-                ),
-            );
-            return Err(ConfigErrors(check.errors));
-        }
+        Err(error) => return Err(ConfigErrors(vec![error])),
     };
     let file = check.rig_file(table);
     let defaults: RigFile = {

@@ -213,27 +213,9 @@ pub fn parse_scatter_scene(text: &str, source: &Path) -> Result<ScatterScene, Co
         file: source,
         errors: Vec::new(),
     };
-    let table: toml::Table = match text.parse() {
+    let table = match parse_table(text, source) {
         Ok(table) => table,
-        Err(error) => {
-            let error: toml::de::Error = error;
-            let location = match error.span() {
-                Some(span) => {
-                    let (line, column) = line_column(text, span.start);
-                    format!("line {line}, column {column}: ")
-                }
-                None => String::new(),
-            };
-            check.push(
-                "",
-                ConfigErrorKind::Syntax,
-                format!(
-                    "{location}not valid TOML: {}; fix the syntax",
-                    error.message().trim_end_matches('.')
-                ),
-            );
-            return Err(ConfigErrors(check.errors));
-        }
+        Err(error) => return Err(ConfigErrors(vec![error])),
     };
     let file = check.scene_file(table);
     let defaults = default_scene_file();
@@ -644,6 +626,26 @@ pub(crate) fn describe(value: &toml::Value) -> String {
 }
 
 /// Picks the key and the expectation out of serde's "unknown field `k`, expected ..." message.
+/// Parses TOML text into a table, or one syntax error naming line and column. Shared by every
+/// file parser of this crate.
+pub(crate) fn parse_table(text: &str, file: &Path) -> Result<toml::Table, ConfigError> {
+    text.parse().map_err(|error: toml::de::Error| {
+        let location = error.span().map_or(String::new(), |span| {
+            let (line, column) = line_column(text, span.start);
+            format!("line {line}, column {column}: ")
+        });
+        ConfigError::new(
+            file,
+            "",
+            ConfigErrorKind::Syntax,
+            format!(
+                "{location}not valid TOML: {}; fix the syntax",
+                error.message().trim_end_matches('.')
+            ),
+        )
+    })
+}
+
 /// Deserialises one section of a file, removing and reporting unknown keys one at a time so
 /// that every unknown key is named (serde's `deny_unknown_fields` stops at the first). Shared by
 /// every file parser of this crate.

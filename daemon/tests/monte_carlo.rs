@@ -7,6 +7,16 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use allphotons_recon::scatter::metrics::iou_half_max as iou;
+use ndarray::Array2;
+use ndarray_npy::read_npy;
+
+/// A 2-D float64 `.npy` (mask, target, baseline frames), flattened row-major.
+fn read_f64_npy(path: &Path) -> Vec<f64> {
+    let a: Array2<f64> = read_npy(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    a.iter().copied().collect()
+}
+
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../sim-devices/data")
@@ -28,27 +38,6 @@ fn recon(folder: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_slice(&o.stdout).unwrap()
-}
-
-fn read_f64_npy(path: &Path) -> Vec<f64> {
-    let bytes = std::fs::read(path).unwrap();
-    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    let header = String::from_utf8_lossy(&bytes[10..10 + header_len]);
-    assert!(header.contains("'<f8'"), "{header}");
-    bytes[10 + header_len..]
-        .chunks(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
-
-fn iou(estimate: &[f64], truth: &[f64]) -> f64 {
-    let m = estimate.iter().cloned().fold(f64::MIN, f64::max);
-    let (mut i, mut u) = (0, 0);
-    for (&e, &t) in estimate.iter().zip(truth) {
-        i += (e > 0.5 * m && t > 0.5) as usize;
-        u += (e > 0.5 * m || t > 0.5) as usize;
-    }
-    i as f64 / u as f64
 }
 
 #[test]
