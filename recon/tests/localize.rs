@@ -306,11 +306,11 @@ fn jacobian_matches_finite_differences() {
             model.evaluate(&t, &mut plus);
             t[a] -= 2.0 * h;
             model.evaluate(&t, &mut minus);
-            let scale = (0..n).map(|p| jac[p * np + a].abs()).fold(0.0, f64::max);
+            let scale = (0..n).map(|p| jac[a * n + p].abs()).fold(0.0, f64::max);
             let mut wa = 0.0f64;
             for p in 0..n {
                 let fd = (plus[p] - minus[p]) / (2.0 * h);
-                wa = wa.max((fd - jac[p * np + a]).abs() / scale);
+                wa = wa.max((fd - jac[a * n + p]).abs() / scale);
             }
             worst = worst.max(wa);
         }
@@ -734,11 +734,11 @@ fn floor_term_matches_the_rendered_second_bounce_and_its_jacobian_finite_differe
             model.evaluate(&t, &mut plus);
             t[a] -= 2.0 * h;
             model.evaluate(&t, &mut minus);
-            let scale = (0..n).map(|p| jac[p * np + a].abs()).fold(0.0, f64::max);
+            let scale = (0..n).map(|p| jac[a * n + p].abs()).fold(0.0, f64::max);
             assert!(scale > 0.0, "parameter {a} has an all-zero Jacobian column");
             for p in 0..n {
                 let fd = (plus[p] - minus[p]) / (2.0 * h);
-                worst = worst.max((fd - jac[p * np + a]).abs() / scale);
+                worst = worst.max((fd - jac[a * n + p]).abs() / scale);
             }
         }
         println!("{brightness:?} with floor: Jacobian vs central differences, worst relative error {worst:.2e}");

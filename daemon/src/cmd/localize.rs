@@ -612,6 +612,9 @@ pub struct BenchLocalizeArgs {
     /// The SciPy reference script.
     #[arg(long, default_value = "../shared/reference/python/localize_scipy.py")]
     pub reference_script: PathBuf,
+    /// Run only this case.
+    #[arg(long, value_parser = ["one_tag", "k_up_to_5"])]
+    pub case: Option<String>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -698,7 +701,10 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
         ),
     ];
     let mut report = Vec::new();
-    for (name, _k, kmax, photons, positions) in cases {
+    for (name, _k, kmax, photons, positions) in cases
+        .into_iter()
+        .filter(|c| a.case.as_deref().is_none_or(|only| only == c.0))
+    {
         let dir = a.out.join(name);
         let truth = write_synth_tags(&SynthTagsArgs {
             out: dir.clone(),
@@ -717,23 +723,24 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
         let case = load_case(&dir)?;
         let opts = options_for(&case, kmax, 0);
         let mut times = Vec::new();
-        let mut cpu = Vec::new();
         let mut result = None;
-        for _ in 0..a.repeat.max(1) {
-            let c0 = thread_cpu_s();
+        // The thread's CPU time advances in scheduler ticks, so it is taken over all
+        // repetitions together; on a shared machine it is the steadier of the two figures.
+        let repeats = a.repeat.max(1);
+        let c0 = thread_cpu_s();
+        for _ in 0..repeats {
             let t = Instant::now();
             let r = localize(&case.wall, &case.image, &opts)?;
             times.push(t.elapsed().as_secs_f64());
-            if let (Some(c0), Some(c1)) = (c0, thread_cpu_s()) {
-                cpu.push(c1 - c0);
-            }
             result = Some(r);
         }
+        let ours_cpu = c0
+            .zip(thread_cpu_s())
+            .map(|(c0, c1)| (c1 - c0) / repeats as f64);
         times.sort_by(f64::total_cmp);
-        cpu.sort_by(f64::total_cmp);
         let ours_t = times[times.len() / 2];
-        let ours_cpu = cpu.get(cpu.len() / 2).copied();
-        let cpu_text = ours_cpu.map_or(String::new(), |c| format!(" ({:.2} ms CPU)", c * 1e3));
+        let cpu_text =
+            ours_cpu.map_or(String::new(), |c| format!(" ({:.2} ms CPU, mean)", c * 1e3));
         let r = result.context("no run")?;
         let ours_err = rms_error(
             &truth,

@@ -56,7 +56,7 @@ fn poisson_terms(y: f64, m: f64, eps: f64) -> (f64, f64, f64) {
 }
 
 /// Stopping rules for one fit.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct LmSettings {
     pub max_iterations: usize,
     /// Stop when an accepted step lowers the cost by less than this (absolute, in
@@ -78,6 +78,41 @@ pub(crate) struct LmSettings {
     /// last step's decrease. Used to cut short starts and candidates that already lose to a
     /// better fit (their outcome is known long before they converge); `INFINITY` never gives up.
     pub give_up: f64,
+    /// Stop a start that has fallen into the basin of an earlier start's minimum: it would only
+    /// find that minimum again. See [`SameBasin`].
+    pub same_basin: Option<SameBasin>,
+}
+
+/// An earlier start's minimum. A fit is in its basin once its cost is within `cost_tol` of
+/// `cost` and every tag position is within [`SAME_BASIN_M`] of a tag position of that minimum;
+/// it then stops with `gave_up` set (its cost is not lower, so it never replaces the minimum).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct SameBasin {
+    /// Tag positions of the minimum, `[x, y, z]` per tag (the first `3 K` parameters).
+    pub positions: Vec<f64>,
+    /// Its cost.
+    pub cost: f64,
+    /// See the type.
+    pub cost_tol: f64,
+}
+
+/// See [`SameBasin`]: far below the spacing of two distinct minima of a tag image, which are
+/// separated by at least the size of a tag's footprint on the wall.
+pub(crate) const SAME_BASIN_M: f64 = 2e-3;
+
+impl SameBasin {
+    fn contains(&self, theta: &[f64], k: usize, cost: f64) -> bool {
+        if cost - self.cost > self.cost_tol || self.positions.len() != 3 * k {
+            return false;
+        }
+        (0..k).all(|j| {
+            let o = &theta[3 * j..3 * j + 3];
+            self.positions.chunks_exact(3).any(|q| {
+                let d2: f64 = o.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum();
+                d2 <= SAME_BASIN_M * SAME_BASIN_M
+            })
+        })
+    }
 }
 
 /// See [`LmSettings::give_up`].
@@ -118,7 +153,8 @@ pub(crate) fn cost(noise: NoiseModel, y: &[f64], mu: &[f64]) -> f64 {
     }
 }
 
-/// Gradient `g` and curvature `H` (upper and lower triangle) of the cost at `mu`, Jacobian `jac`.
+/// Gradient `g` and curvature `H` (upper and lower triangle) of the cost at `mu`, Jacobian `jac`
+/// (parameter-major, see [`TagModel::evaluate_with_jacobian`]).
 pub(crate) fn normal_equations(
     noise: NoiseModel,
     y: &[f64],
@@ -128,36 +164,65 @@ pub(crate) fn normal_equations(
     g: &mut [f64],
     h: &mut [f64],
 ) {
-    g.iter_mut().for_each(|v| *v = 0.0);
-    h.iter_mut().for_each(|v| *v = 0.0);
+    let n = y.len();
     let eps = floor(y);
-    for p in 0..y.len() {
-        let (r, w) = match noise {
-            NoiseModel::Poisson => {
-                let (_, r, w) = poisson_terms(y[p], mu[p], eps);
-                (r, w)
+    let mut r = vec![0.0; n];
+    let mut w = vec![0.0; n];
+    match noise {
+        NoiseModel::Poisson => {
+            for (((r, w), &y), &m) in r.iter_mut().zip(&mut w).zip(y).zip(&mu[..n]) {
+                (_, *r, *w) = poisson_terms(y, m, eps);
             }
-            NoiseModel::Gaussian => (mu[p] - y[p], 1.0),
-        };
-        let row = &jac[p * np..(p + 1) * np];
-        for a in 0..np {
-            let ja = row[a];
-            if ja == 0.0 {
-                continue;
-            }
-            g[a] += ja * r;
-            let wa = w * ja;
-            let ha = &mut h[a * np..(a + 1) * np];
-            for b in a..np {
-                ha[b] += wa * row[b];
+        }
+        NoiseModel::Gaussian => {
+            for (((r, w), &y), &m) in r.iter_mut().zip(&mut w).zip(y).zip(&mu[..n]) {
+                (*r, *w) = (m - y, 1.0);
             }
         }
     }
+    weighted_gram(jac, n, np, &w, h);
     for a in 0..np {
-        for b in 0..a {
-            h[a * np + b] = h[b * np + a];
+        g[a] = dot(&jac[a * n..(a + 1) * n], &r);
+    }
+}
+
+/// `H = J^T diag(w) J` for a parameter-major Jacobian (`np` columns of length `n`), both
+/// triangles filled.
+pub(crate) fn weighted_gram(jac: &[f64], n: usize, np: usize, w: &[f64], h: &mut [f64]) {
+    let mut wcol = vec![0.0; n];
+    for a in 0..np {
+        let ca = &jac[a * n..(a + 1) * n];
+        for ((o, c), w) in wcol.iter_mut().zip(ca).zip(w) {
+            *o = c * w;
+        }
+        for b in a..np {
+            let v = dot(&wcol, &jac[b * n..(b + 1) * n]);
+            h[a * np + b] = v;
+            h[b * np + a] = v;
         }
     }
+}
+
+/// Dot product with eight partial sums, so that it vectorises.
+#[inline]
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0; 8];
+    let mut ca = a.chunks_exact(8);
+    let mut cb = b.chunks_exact(8);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    acc.iter().sum::<f64>() + tail
 }
 
 /// Minimises the cost from `theta0` inside `[lower, upper]`.
@@ -269,7 +334,18 @@ pub(crate) fn fit(
             c = c_trial;
             normal_equations(noise, y, &mu, &jac, np, &mut g, &mut h);
             history.push(c);
-            if actual <= settings.abs_tol || actual <= settings.rel_tol * c.abs() {
+            let tol = settings.abs_tol.max(settings.rel_tol * c.abs());
+            if actual <= tol {
+                converged = true;
+                break;
+            }
+            // Converged when the undamped quadratic model predicts no gain worth a further
+            // evaluation: the Newton decrement `g^T H^-1 g / 2` bounds the gain of the next step
+            // (inside the bounds it can only be smaller).
+            let neg: Vec<f64> = g.iter().map(|v| -v).collect();
+            if solve_spd(&h, np, &neg)
+                .is_some_and(|x| 0.5 * x.iter().zip(&neg).map(|(a, b)| a * b).sum::<f64>() <= tol)
+            {
                 converged = true;
                 break;
             }
@@ -283,6 +359,14 @@ pub(crate) fn fit(
                     gave_up = true;
                     break;
                 }
+            }
+            if settings
+                .same_basin
+                .as_ref()
+                .is_some_and(|b| b.contains(&theta, model.k(), c))
+            {
+                gave_up = true;
+                break;
             }
             let w = settings.window;
             if w > 0 && history.len() > w {

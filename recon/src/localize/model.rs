@@ -17,6 +17,8 @@
 //! brightness is `J_1..J_K` (free) or `eta` (laser spot), and background holds the coefficients
 //! of [`Background`]'s polynomial basis in normalised pixel coordinates.
 
+use std::sync::{Arc, OnceLock};
+
 use super::LocalizeError;
 
 /// A point or vector in the wall frame, metres.
@@ -61,6 +63,25 @@ pub struct Wall {
     gain: Vec<f64>,
     du: Vec<Vec3>,
     dv: Vec<Vec3>,
+    /// Footprint samples per subpixel count, built on first use and shared by every model of
+    /// this wall.
+    footprints: FootprintCache,
+}
+
+/// See [`Wall::footprints`]; derived data, so it takes no part in equality.
+#[derive(Clone, Default)]
+struct FootprintCache([OnceLock<Arc<Footprints>>; 4]);
+
+impl PartialEq for FootprintCache {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for FootprintCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("FootprintCache")
+    }
 }
 
 impl Wall {
@@ -143,6 +164,7 @@ impl Wall {
             gain: vec![1.0; n],
             du,
             dv,
+            footprints: FootprintCache::default(),
         })
     }
 
@@ -197,6 +219,7 @@ impl Wall {
             });
         }
         self.gain = gain;
+        self.footprints = FootprintCache::default();
         Ok(self)
     }
 
@@ -233,6 +256,35 @@ impl Wall {
     /// Gain per pixel.
     pub fn gain(&self) -> &[f64] {
         &self.gain
+    }
+
+    /// The `subpixel x subpixel` Gauss-Legendre footprint samples of every pixel (1..=4), with
+    /// quadrature weight times gain.
+    fn footprints(&self, subpixel: usize) -> Arc<Footprints> {
+        self.footprints.0[subpixel - 1]
+            .get_or_init(|| {
+                let nodes = gauss_legendre(subpixel);
+                let mut samples = Footprints::with_capacity(self.len() * subpixel * subpixel);
+                for i in 0..self.len() {
+                    let d = self.points[i];
+                    let (du, dv) = self.footprint(i);
+                    for &(a, wa) in &nodes {
+                        for &(b, wb) in &nodes {
+                            samples.push(
+                                [
+                                    d[0] + a * du[0] + b * dv[0],
+                                    d[1] + a * du[1] + b * dv[1],
+                                    d[2] + a * du[2] + b * dv[2],
+                                ],
+                                self.normals[i],
+                                wa * wb * self.gain[i],
+                            );
+                        }
+                    }
+                }
+                Arc::new(samples)
+            })
+            .clone()
     }
 
     /// The footprint steps (along columns, along rows) of pixel `i`, metres.
@@ -606,11 +658,9 @@ pub struct TagModel {
     brightness: Brightness,
     subpixel: usize,
     n_pixels: usize,
-    /// Footprint sample points, pixel-major (`P x S^2`).
-    samples: Vec<Vec3>,
-    weights: Vec<f64>,
-    normals: Vec<Vec3>,
-    gain: Vec<f64>,
+    /// Footprint sample points with their pixel's normal and weight, pixel-major (`P x S^2`).
+    samples: Arc<Footprints>,
+    /// Background basis, term-major (`n_terms x P`).
     basis: Vec<f64>,
     floor: Option<FloorTransfer>,
 }
@@ -646,36 +696,17 @@ impl TagModel {
             },
             b => b,
         };
-        let nodes = gauss_legendre(subpixel);
-        let mut offsets = Vec::with_capacity(subpixel * subpixel);
-        for &(a, wa) in &nodes {
-            for &(b, wb) in &nodes {
-                offsets.push((a, b, wa * wb));
-            }
-        }
-        let mut samples = Vec::with_capacity(wall.len() * offsets.len());
-        for i in 0..wall.len() {
-            let d = wall.points[i];
-            let (du, dv) = wall.footprint(i);
-            for &(a, b, _) in &offsets {
-                samples.push([
-                    d[0] + a * du[0] + b * dv[0],
-                    d[1] + a * du[1] + b * dv[1],
-                    d[2] + a * du[2] + b * dv[2],
-                ]);
-            }
-        }
         Ok(Self {
             k,
             background,
             brightness,
             subpixel,
             n_pixels: wall.len(),
-            samples,
-            weights: offsets.iter().map(|o| o.2).collect(),
-            normals: wall.normals.clone(),
-            gain: wall.gain.clone(),
-            basis: background.basis_matrix(wall.rows, wall.cols),
+            samples: wall.footprints(subpixel),
+            basis: column_major(
+                &background.basis_matrix(wall.rows, wall.cols),
+                background.n_terms(),
+            ),
             floor: None,
         })
     }
@@ -782,7 +813,9 @@ impl TagModel {
         self.eval_impl(theta, mu, None);
     }
 
-    /// The mean image and its Jacobian `d mu_p / d theta_a`, row-major (`P x n_params`).
+    /// The mean image and its Jacobian `d mu_p / d theta_a`, parameter-major
+    /// (`n_params x P`: `jac[a * P + p]`), so that the normal equations are dot products of
+    /// contiguous columns.
     ///
     /// # Panics
     /// If a slice has the wrong length.
@@ -792,10 +825,11 @@ impl TagModel {
 
     fn eval_impl(&self, theta: &[f64], mu: &mut [f64], mut jac: Option<&mut [f64]>) {
         let np = self.n_params();
+        let n = self.n_pixels;
         assert_eq!(theta.len(), np, "parameter vector length");
-        assert_eq!(mu.len(), self.n_pixels, "image length");
+        assert_eq!(mu.len(), n, "image length");
         if let Some(j) = jac.as_deref() {
-            assert_eq!(j.len(), self.n_pixels * np, "Jacobian length");
+            assert_eq!(j.len(), n * np, "Jacobian length");
         }
         let k = self.k;
         let b0 = 3 * k;
@@ -819,9 +853,7 @@ impl TagModel {
                 }
             }
         }
-        let s2 = self.weights.len();
-        let mut g = vec![0.0; k];
-        let mut gg = vec![[0.0; 3]; k];
+        let with_grad = jac.is_some();
         // Floor term: per tag the irradiance of every floor cell (and its gradient), so that
         // pixel p sees albedo * sum_q T[p][q] (sum_k amp_k kern_kq).
         let floor = self.floor.as_ref().map(|f| {
@@ -837,88 +869,254 @@ impl TagModel {
             }
             (f, q, theta[3 * k + self.n_brightness()], kern, kern_g)
         });
-        let mut fl = vec![0.0; k];
-        for p in 0..self.n_pixels {
-            let n = self.normals[p];
-            let pts = &self.samples[p * s2..(p + 1) * s2];
+        let s2 = self.subpixel * self.subpixel;
+        // Pixels are processed in chunks: per tag the weighted footprint kernel of every sample
+        // of the chunk in one vectorisable loop and its sum per pixel, then the floor light, the
+        // mean and the Jacobian columns of the chunk. The buffers stay in cache and are
+        // allocated once per call.
+        let chunk = EVAL_CHUNK_PIXELS.min(n.max(1));
+        let mut buf = SampleBuffers::new(chunk * s2, with_grad);
+        let mut direct = vec![0.0; k * chunk];
+        let mut direct_grad = [
+            vec![0.0; if with_grad { k * chunk } else { 0 }],
+            vec![0.0; if with_grad { k * chunk } else { 0 }],
+            vec![0.0; if with_grad { k * chunk } else { 0 }],
+        ];
+        let mut floor_light = vec![0.0; if floor.is_some() { k * chunk } else { 0 }];
+        let mut p0 = 0;
+        while p0 < n {
+            let p1 = (p0 + chunk).min(n);
+            let m = p1 - p0;
             for j in 0..k {
-                let o = positions[j];
-                if jac.is_some() {
-                    let mut acc = 0.0;
-                    let mut acc_g = [0.0; 3];
-                    for (d, w) in pts.iter().zip(&self.weights) {
-                        let (v, dv) = kernel_grad(o, *d, n);
-                        acc += w * v;
-                        acc_g[0] += w * dv[0];
-                        acc_g[1] += w * dv[1];
-                        acc_g[2] += w * dv[2];
-                    }
-                    g[j] = acc;
-                    gg[j] = acc_g;
-                } else {
-                    g[j] = pts
-                        .iter()
-                        .zip(&self.weights)
-                        .map(|(d, w)| w * kernel(o, *d, n))
-                        .sum();
-                }
-            }
-            let gain = self.gain[p];
-            // Per tag the direct light per unit intensity (gain folded in), plus the floor's.
-            for j in 0..k {
-                g[j] *= gain;
-                for a in 0..3 {
-                    gg[j][a] *= gain;
+                self.samples
+                    .kernels(positions[j], p0 * s2..p1 * s2, &mut buf);
+                let c = j * chunk..j * chunk + m;
+                sum_groups(&buf.v[..m * s2], s2, &mut direct[c.clone()]);
+                if with_grad {
+                    sum_groups(&buf.gx[..m * s2], s2, &mut direct_grad[0][c.clone()]);
+                    sum_groups(&buf.gy[..m * s2], s2, &mut direct_grad[1][c.clone()]);
+                    sum_groups(&buf.gz[..m * s2], s2, &mut direct_grad[2][c]);
                 }
             }
             if let Some((f, q, albedo, kern, kern_g)) = &floor {
-                let t = &f.transfer[p * q..(p + 1) * q];
-                for j in 0..k {
-                    let (kj, kgj) = (&kern[j * q..(j + 1) * q], &kern_g[j * q..(j + 1) * q]);
-                    let mut acc = 0.0;
-                    let mut acc_g = [0.0; 3];
-                    for c in 0..*q {
-                        acc += t[c] * kj[c];
-                        if jac.is_some() {
-                            acc_g[0] += t[c] * kgj[c][0];
-                            acc_g[1] += t[c] * kgj[c][1];
-                            acc_g[2] += t[c] * kgj[c][2];
+                for i in 0..m {
+                    let p = p0 + i;
+                    let t = &f.transfer[p * q..(p + 1) * q];
+                    for j in 0..k {
+                        let (kj, kgj) = (&kern[j * q..(j + 1) * q], &kern_g[j * q..(j + 1) * q]);
+                        let mut acc = 0.0;
+                        let mut acc_g = [0.0; 3];
+                        for c in 0..*q {
+                            acc += t[c] * kj[c];
+                            if with_grad {
+                                acc_g[0] += t[c] * kgj[c][0];
+                                acc_g[1] += t[c] * kgj[c][1];
+                                acc_g[2] += t[c] * kgj[c][2];
+                            }
+                        }
+                        floor_light[j * chunk + i] = acc;
+                        direct[j * chunk + i] += albedo * acc;
+                        if with_grad {
+                            for a in 0..3 {
+                                direct_grad[a][j * chunk + i] += albedo * acc_g[a];
+                            }
                         }
                     }
-                    fl[j] = acc;
-                    g[j] += albedo * acc;
-                    for a in 0..3 {
-                        gg[j][a] += albedo * acc_g[a];
-                    }
                 }
             }
-            let basis = &self.basis[p * nb..(p + 1) * nb];
-            let mut m = 0.0;
+            let out = &mut mu[p0..p1];
+            out.iter_mut().for_each(|v| *v = 0.0);
             for j in 0..k {
-                m += amp[j] * g[j];
+                axpy(amp[j], &direct[j * chunk..j * chunk + m], out);
             }
             for t in 0..nb {
-                m += theta[bg0 + t] * basis[t];
+                axpy(theta[bg0 + t], &self.basis[t * n + p0..t * n + p1], out);
             }
-            mu[p] = m;
-            if let Some(jac) = jac.as_deref_mut() {
-                let row = &mut jac[p * np..(p + 1) * np];
+            let Some(jac) = jac.as_deref_mut() else {
+                p0 = p1;
+                continue;
+            };
+            let column = |a: usize| a * n + p0..a * n + p1;
+            for j in 0..k {
+                let g = &direct[j * chunk..j * chunk + m];
+                for a in 0..3 {
+                    let gg = &direct_grad[a][j * chunk..j * chunk + m];
+                    let (s, t) = (amp[j], amp_grad[j][a]);
+                    for ((o, gg), g) in jac[column(3 * j + a)].iter_mut().zip(gg).zip(g) {
+                        *o = s * gg + t * g;
+                    }
+                }
+            }
+            match self.brightness {
+                Brightness::Free => {
+                    for j in 0..k {
+                        jac[column(b0 + j)].copy_from_slice(&direct[j * chunk..j * chunk + m]);
+                    }
+                }
+                Brightness::LaserSpot { .. } => {
+                    let o = &mut jac[column(b0)];
+                    o.iter_mut().for_each(|v| *v = 0.0);
+                    for j in 0..k {
+                        axpy(excitation[j], &direct[j * chunk..j * chunk + m], o);
+                    }
+                }
+            }
+            if floor.is_some() {
+                let o = &mut jac[column(bg0 - 1)];
+                o.iter_mut().for_each(|v| *v = 0.0);
                 for j in 0..k {
-                    for a in 0..3 {
-                        row[3 * j + a] = amp[j] * gg[j][a] + g[j] * amp_grad[j][a];
-                    }
+                    axpy(amp[j], &floor_light[j * chunk..j * chunk + m], o);
                 }
-                match self.brightness {
-                    Brightness::Free => row[b0..b0 + k].copy_from_slice(&g[..k]),
-                    Brightness::LaserSpot { .. } => {
-                        row[b0] = (0..k).map(|j| excitation[j] * g[j]).sum::<f64>();
-                    }
-                }
-                if floor.is_some() {
-                    row[bg0 - 1] = (0..k).map(|j| amp[j] * fl[j]).sum::<f64>();
-                }
-                row[bg0..bg0 + nb].copy_from_slice(basis);
             }
+            for t in 0..nb {
+                jac[column(bg0 + t)].copy_from_slice(&self.basis[t * n + p0..t * n + p1]);
+            }
+            p0 = p1;
+        }
+    }
+}
+
+/// `out += a x`.
+fn axpy(a: f64, x: &[f64], out: &mut [f64]) {
+    for (o, x) in out.iter_mut().zip(x) {
+        *o += a * x;
+    }
+}
+
+/// Sums of consecutive groups of `s` values: `out[i] = sum(v[i s..(i + 1) s])`.
+fn sum_groups(v: &[f64], s: usize, out: &mut [f64]) {
+    match s {
+        1 => out.copy_from_slice(v),
+        4 => {
+            for (o, g) in out.iter_mut().zip(v.chunks_exact(4)) {
+                *o = (g[0] + g[1]) + (g[2] + g[3]);
+            }
+        }
+        _ => {
+            for (o, g) in out.iter_mut().zip(v.chunks_exact(s)) {
+                *o = g.iter().sum();
+            }
+        }
+    }
+}
+
+/// A pixel-major matrix (`P x t`) as term-major (`t x P`).
+fn column_major(pixel_major: &[f64], t: usize) -> Vec<f64> {
+    let n = pixel_major.len() / t.max(1);
+    let mut out = vec![0.0; pixel_major.len()];
+    for p in 0..n {
+        for c in 0..t {
+            out[c * n + p] = pixel_major[p * t + c];
+        }
+    }
+    out
+}
+
+/// Pixels per chunk of [`TagModel::evaluate`]: the sample buffers (up to 16 samples per pixel,
+/// four arrays) stay in the L1/L2 cache.
+const EVAL_CHUNK_PIXELS: usize = 128;
+
+/// Footprint sample points and their wall normals, as separate coordinate arrays so that the
+/// kernel over all samples is one vectorisable loop.
+#[derive(Debug, Clone, Default)]
+struct Footprints {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    nx: Vec<f64>,
+    ny: Vec<f64>,
+    nz: Vec<f64>,
+    /// Quadrature weight times pixel gain.
+    w: Vec<f64>,
+}
+
+/// Kernel values (and gradients) of one tag at every footprint sample.
+#[derive(Debug)]
+struct SampleBuffers {
+    v: Vec<f64>,
+    gx: Vec<f64>,
+    gy: Vec<f64>,
+    gz: Vec<f64>,
+}
+
+impl SampleBuffers {
+    fn new(len: usize, with_grad: bool) -> Self {
+        let g = if with_grad { len } else { 0 };
+        Self {
+            v: vec![0.0; len],
+            gx: vec![0.0; g],
+            gy: vec![0.0; g],
+            gz: vec![0.0; g],
+        }
+    }
+}
+
+impl Footprints {
+    fn with_capacity(n: usize) -> Self {
+        let v = || Vec::with_capacity(n);
+        Self {
+            x: v(),
+            y: v(),
+            z: v(),
+            nx: v(),
+            ny: v(),
+            nz: v(),
+            w: v(),
+        }
+    }
+
+    fn push(&mut self, d: Vec3, n: Vec3, w: f64) {
+        self.w.push(w);
+        self.x.push(d[0]);
+        self.y.push(d[1]);
+        self.z.push(d[2]);
+        self.nx.push(n[0]);
+        self.ny.push(n[1]);
+        self.nz.push(n[2]);
+    }
+
+    /// The weighted [`kernel`] (and, when `out` has gradient buffers, [`kernel_grad`]) of a tag
+    /// at `o` for the samples in `range`, into the start of `out`. Written branch-free over equal-length slices so that it compiles to SIMD.
+    fn kernels(&self, o: Vec3, range: std::ops::Range<usize>, out: &mut SampleBuffers) {
+        let len = range.len();
+        let (x, y, z) = (
+            &self.x[range.clone()],
+            &self.y[range.clone()],
+            &self.z[range.clone()],
+        );
+        let (nx, ny, nz) = (
+            &self.nx[range.clone()],
+            &self.ny[range.clone()],
+            &self.nz[range.clone()],
+        );
+        let w = &self.w[range];
+        let v = &mut out.v[..len];
+        if out.gx.is_empty() {
+            for i in 0..len {
+                let (dx, dy, dz) = (o[0] - x[i], o[1] - y[i], o[2] - z[i]);
+                let c = nx[i] * dx + ny[i] * dy + nz[i] * dz;
+                let r2 = dx * dx + dy * dy + dz * dz;
+                let inv_r = 1.0 / r2.sqrt();
+                let g = w[i] * c * inv_r * inv_r * inv_r;
+                v[i] = if c > 0.0 { g } else { 0.0 };
+            }
+            return;
+        }
+        let (gx, gy, gz) = (&mut out.gx[..len], &mut out.gy[..len], &mut out.gz[..len]);
+        for i in 0..len {
+            let (dx, dy, dz) = (o[0] - x[i], o[1] - y[i], o[2] - z[i]);
+            let c = nx[i] * dx + ny[i] * dy + nz[i] * dz;
+            let r2 = dx * dx + dy * dy + dz * dz;
+            let inv_r = 1.0 / r2.sqrt();
+            let inv_r2 = inv_r * inv_r;
+            // Zero on the wall's back side (c <= 0), as in `kernel_grad`.
+            let inv3 = if c > 0.0 { w[i] * inv_r2 * inv_r } else { 0.0 };
+            let g = c * inv3;
+            let f = 3.0 * g * inv_r2;
+            v[i] = g;
+            gx[i] = nx[i] * inv3 - f * dx;
+            gy[i] = ny[i] * inv3 - f * dy;
+            gz[i] = nz[i] * inv3 - f * dz;
         }
     }
 }

@@ -20,7 +20,7 @@
 //! `sigma^2 = RSS/(N - p)` for least squares.
 
 use super::linalg::{inverse_spd, solve_spd};
-use super::lm::{self, Fit, LmSettings, NoiseModel};
+use super::lm::{self, Fit, LmSettings, NoiseModel, SameBasin};
 use super::model::{
     kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3,
     Wall,
@@ -228,30 +228,16 @@ pub fn fisher_information(
     let mut mu = vec![0.0; n];
     let mut jac = vec![0.0; n * np];
     model.evaluate_with_jacobian(theta, &mut mu, &mut jac);
-    let mut f = vec![0.0; np * np];
-    for p in 0..n {
-        let w = match noise {
-            NoiseModel::Poisson => {
-                if mu[p] <= 0.0 {
-                    continue;
-                }
-                1.0 / mu[p]
-            }
+    let w: Vec<f64> = mu
+        .iter()
+        .map(|&m| match noise {
+            NoiseModel::Poisson if m > 0.0 => 1.0 / m,
+            NoiseModel::Poisson => 0.0,
             NoiseModel::Gaussian => 1.0 / sigma2,
-        };
-        let row = &jac[p * np..(p + 1) * np];
-        for a in 0..np {
-            let wa = w * row[a];
-            for b in a..np {
-                f[a * np + b] += wa * row[b];
-            }
-        }
-    }
-    for a in 0..np {
-        for b in 0..a {
-            f[a * np + b] = f[b * np + a];
-        }
-    }
+        })
+        .collect();
+    let mut f = vec![0.0; np * np];
+    lm::weighted_gram(&jac, n, np, &w, &mut f);
     f
 }
 
@@ -319,7 +305,8 @@ pub fn localize(
         for theta0 in seeder.starts(k, prev.as_ref(), &start_model) {
             // A start that cannot reach the best start's cost is not followed to its end.
             let give_up = best_start.as_ref().map_or(f64::INFINITY, |b| b.cost);
-            let fit = seeder.run(&start_model, &theta0, 40, give_up);
+            let fit =
+                seeder.run_unless_seen(&start_model, &theta0, 40, give_up, best_start.as_ref());
             if fit.cost.is_finite() && best_start.as_ref().is_none_or(|b| fit.cost < b.cost) {
                 best_start = Some(fit);
             }
@@ -720,7 +707,12 @@ impl<'a> Search<'a> {
         })
     }
 
-    fn settings(&self, max_iterations: usize, give_up: f64) -> LmSettings {
+    fn settings(
+        &self,
+        max_iterations: usize,
+        give_up: f64,
+        same_basin: Option<SameBasin>,
+    ) -> LmSettings {
         match self.options.noise {
             // Poisson costs are log-likelihoods: 1e-4 is far below what BIC (ln N per
             // parameter) or the statistical error (a cost change of 1/2 per sigma) resolve.
@@ -732,6 +724,7 @@ impl<'a> Search<'a> {
                 window_tol: 0.05,
                 window_rel: 0.0,
                 give_up,
+                same_basin,
             },
             NoiseModel::Gaussian => LmSettings {
                 max_iterations,
@@ -741,6 +734,7 @@ impl<'a> Search<'a> {
                 window_tol: 0.0,
                 window_rel: 1e-7,
                 give_up,
+                same_basin,
             },
         }
     }
@@ -771,6 +765,29 @@ impl<'a> Search<'a> {
         max_iterations: usize,
         give_up: f64,
     ) -> Fit {
+        self.run_unless_seen(model, theta0, max_iterations, give_up, None)
+    }
+
+    /// [`run`](Self::run), stopping early once the fit falls into the basin of `seen` (an
+    /// earlier start's minimum for the same model).
+    fn run_unless_seen(
+        &mut self,
+        model: &TagModel,
+        theta0: &[f64],
+        max_iterations: usize,
+        give_up: f64,
+        seen: Option<&Fit>,
+    ) -> Fit {
+        let same_basin = seen.map(|f| SameBasin {
+            positions: f.theta[..3 * model.k()].to_vec(),
+            cost: f.cost,
+            // Half a unit of log-likelihood is one standard deviation of a single parameter;
+            // for least squares the same in units of the residual variance.
+            cost_tol: match self.options.noise {
+                NoiseModel::Poisson => 0.5,
+                NoiseModel::Gaussian => f.cost / self.y.len().max(1) as f64,
+            },
+        });
         let (lo, hi) = self.bounds(model);
         let fit = lm::fit(
             model,
@@ -779,7 +796,7 @@ impl<'a> Search<'a> {
             theta0,
             &lo,
             &hi,
-            self.settings(max_iterations, give_up),
+            self.settings(max_iterations, give_up, same_basin),
         );
         self.fits += 1;
         self.iterations += fit.iterations;
