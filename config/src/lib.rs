@@ -20,4 +20,4 @@ pub use rig::{parse_rig, RigConfig};
 pub use scene::{
     parse_scatter_scene, Illumination, Irf, MaskOutsideFov, Medium, ScatterScene, Sensor, Truth,
 };
-pub use tags::{parse_tag_scene, NoiseName, TagScene, TagSceneFile, WallGeometry};
+pub use tags::{parse_tag_scene, FloorFile, NoiseName, TagScene, TagSceneFile, WallGeometry};

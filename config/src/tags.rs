@@ -14,6 +14,11 @@
 //! noise = "poisson"            # "poisson" (counts) | "gaussian" (calibrated float images)
 //! laser_spot_m = [0.0, 0.0, 0.0]   # optional: tag brightness follows the spot distance
 //! subpixel = 2
+//! [localize.floor]             # optional: a floor or side wall whose second bounce may light
+//! centre_m = [0.0, -0.35, 0.5] # the wall; the fit tries it and keeps it only if the image
+//! normal = [0, 1, 0]           # supports it (same criterion as the number of tags)
+//! half_size_m = 0.5
+//! patches = 32
 //! [truth]                      # optional, written by simulators, never read by localization
 //! tags = [{ position_m = [0.05, -0.02, 0.3], intensity = 1.0 }]
 //! ```
@@ -84,6 +89,29 @@ pub struct LocalizeFile {
     /// Footprint points per pixel axis, 1..=4.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub subpixel: Option<usize>,
+    /// `[localize.floor]`: a floor (or side wall) of known geometry.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub floor: Option<FloorFile>,
+}
+
+/// `[localize.floor]`: a square patch of floor or side wall that may send a second bounce to the
+/// relay wall.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FloorFile {
+    /// Centre of the patch, metres (wall frame).
+    pub centre_m: [f64; 3],
+    /// Normal pointing into the room (towards the tags).
+    pub normal: [f64; 3],
+    /// Half the side of the square patch, metres.
+    pub half_size_m: f64,
+    /// Cells per side of the patch in the model (default 32).
+    #[serde(default = "default_floor_patches")]
+    pub patches: usize,
+}
+
+fn default_floor_patches() -> usize {
+    32
 }
 
 /// `[truth]` as written.
@@ -160,6 +188,8 @@ pub struct TagScene {
     pub laser_spot_m: Option<[f64; 3]>,
     /// Footprint points per pixel axis, if given.
     pub subpixel: Option<usize>,
+    /// The floor whose second bounce the model may include, if given.
+    pub floor: Option<FloorFile>,
     /// The truth, if written by a simulator.
     pub truth: Option<TruthFile>,
 }
@@ -361,6 +391,37 @@ pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErro
             ));
         }
     }
+    if let Some(f) = &loc.floor {
+        let l = f.normal.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !finite3(&f.centre_m) {
+            errors.push(err(
+                "localize.floor.centre_m",
+                ConfigErrorKind::InvalidValue,
+                format!("must be finite, got {:?}", f.centre_m),
+            ));
+        }
+        if !l.is_finite() || l == 0.0 {
+            errors.push(err(
+                "localize.floor.normal",
+                ConfigErrorKind::InvalidValue,
+                format!("must be a finite non-zero vector, got {:?}", f.normal),
+            ));
+        }
+        if !f.half_size_m.is_finite() || f.half_size_m <= 0.0 {
+            errors.push(err(
+                "localize.floor.half_size_m",
+                ConfigErrorKind::InvalidValue,
+                format!("must be > 0 m, got {}", f.half_size_m),
+            ));
+        }
+        if !(1..=256).contains(&f.patches) {
+            errors.push(err(
+                "localize.floor.patches",
+                ConfigErrorKind::InvalidValue,
+                format!("must be 1 to 256 cells per side, got {}", f.patches),
+            ));
+        }
+    }
     if let Some(t) = &file.truth {
         for (i, tag) in t.tags.iter().enumerate() {
             if !finite3(&tag.position_m) {
@@ -389,6 +450,7 @@ pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErro
             noise,
             laser_spot_m: loc.laser_spot_m,
             subpixel: loc.subpixel,
+            floor: loc.floor,
             truth: file.truth.clone(),
         }),
         _ => Err(ConfigErrors(errors)),
@@ -403,6 +465,36 @@ pub fn tag_scene_to_toml(file: &TagSceneFile) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn floor_section_is_parsed_and_bad_values_are_named() {
+        let base = "[wall]\npoints = \"w.npy\"\nnormal = [0, 0, 1]\n[localize.floor]\n";
+        let ok =
+            format!("{base}centre_m = [0, -0.35, 0.5]\nnormal = [0, 1, 0]\nhalf_size_m = 0.5\n");
+        let s = parse_tag_scene(&ok, Path::new("scene.toml")).unwrap();
+        let f = s.floor.unwrap();
+        assert_eq!((f.centre_m, f.patches), ([0.0, -0.35, 0.5], 32));
+        let bad = format!(
+            "{base}centre_m = [0, -0.35, 0.5]\nnormal = [0, 0, 0]\nhalf_size_m = -1\npatches = 0\n"
+        );
+        let e = parse_tag_scene(&bad, Path::new("scene.toml"))
+            .unwrap_err()
+            .to_string();
+        for key in [
+            "localize.floor.normal",
+            "localize.floor.half_size_m",
+            "localize.floor.patches",
+        ] {
+            assert!(e.contains(key), "{key} missing in: {e}");
+        }
+        let unknown = format!(
+            "{base}centre_m = [0, 0, 0]\nnormal = [0, 1, 0]\nhalf_size_m = 1\nalbedo = 0.5\n"
+        );
+        let e = parse_tag_scene(&unknown, Path::new("scene.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("albedo"), "{e}");
+    }
 
     #[test]
     fn parses_points_and_grid_and_round_trips() {

@@ -12,8 +12,8 @@ use allphotons_config::{parse_tag_scene, NoiseName, TagScene, WallGeometry};
 use allphotons_recon::localize::omp::{omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{render, FloorClutter, Scene, Tag};
 use allphotons_recon::localize::{
-    localize, Background, Brightness, HiddenVolume, Localization, LocalizeOptions, NoiseModel,
-    Normals, Vec3, Wall,
+    localize, Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeOptions,
+    NoiseModel, Normals, Vec3, Wall,
 };
 use anyhow::Context;
 use clap::{Args, ValueEnum};
@@ -205,6 +205,12 @@ pub fn options_for(case: &TagCase, max_tags: usize, seed: u64) -> LocalizeOption
     if let Some(s) = case.scene.subpixel {
         o.subpixel = s;
     }
+    o.floor = case.scene.floor.map(|f| FloorPlane {
+        centre: f.centre_m,
+        normal: f.normal,
+        half_size: f.half_size_m,
+        patches: f.patches,
+    });
     if let Some(s) = case.scene.laser_spot_m {
         o.brightness = Brightness::LaserSpot {
             position: s,
@@ -252,9 +258,10 @@ pub fn parametric_json(r: &Localization, wall_time_s: f64) -> serde_json::Value 
         "tags": r.tags.iter().map(tag_json).collect::<Vec<_>>(),
         "background": { "model": r.background.name(), "coefficients": r.background_coefficients },
         "spot_efficiency": r.spot_efficiency,
+        "floor_albedo": r.floor_albedo,
         "criterion": "bic",
         "criteria": r.candidates.iter().map(|c| json!({
-            "k": c.k, "background": c.background.name(), "n_params": c.n_params,
+            "k": c.k, "background": c.background.name(), "floor": c.floor, "n_params": c.n_params,
             "bic": c.criterion, "misfit": c.misfit, "converged": c.converged,
         })).collect::<Vec<_>>(),
         "best_per_k": r.best_per_k().iter().map(|c| json!({"k": c.k, "background": c.background.name(), "bic": c.criterion})).collect::<Vec<_>>(),
@@ -565,6 +572,14 @@ pub fn write_synth_tags(a: &SynthTagsArgs) -> anyhow::Result<Vec<Tag>> {
         localize: Some(allphotons_config::tags::LocalizeFile {
             hidden_volume_min_m: Some(volume.min),
             hidden_volume_max_m: Some(volume.max),
+            // The lab knows its room: the floor that adds the clutter is described, and the
+            // fit decides whether the image supports its second bounce.
+            floor: clutter.map(|c| allphotons_config::FloorFile {
+                centre_m: c.centre,
+                normal: c.normal,
+                half_size_m: c.half_size,
+                patches: c.patches,
+            }),
             ..Default::default()
         }),
         truth: Some(allphotons_config::tags::TruthFile {
@@ -798,6 +813,62 @@ mod tests {
             grid,
         })
         .unwrap()
+    }
+
+    #[test]
+    fn clutter_case_describes_its_floor_and_the_fit_keeps_one_tag() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        let truth = write_synth_tags(&SynthTagsArgs {
+            out: case.clone(),
+            tags: 1,
+            positions: Some("0.0,0.05,0.3".into()),
+            photons: 1e7,
+            seed: 4,
+            background: 0.01,
+            clutter: true,
+            clutter_albedo: 0.5,
+            floor_y: -0.35,
+            pixels: 16,
+            wall_size: 0.6,
+            grid: false,
+        })
+        .unwrap();
+        let scene = std::fs::read_to_string(case.join("scene.toml")).unwrap();
+        assert!(scene.contains("[localize.floor]"), "{scene}");
+        let out = tmp.path().join("out");
+        run(LocalizeArgs {
+            folder: case.clone(),
+            out: out.clone(),
+            method: Method::Parametric,
+            max_tags: 3,
+            seed: 0,
+            json: false,
+        })
+        .unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap())
+                .unwrap();
+        // The second bounce is explained by the floor term, not by a phantom tag.
+        assert_eq!(v["k"], 1, "{v}");
+        let albedo = v["floor_albedo"].as_f64().expect("floor term chosen");
+        assert!((albedo - 0.5).abs() < 0.1, "albedo {albedo}");
+        assert!(v["criteria"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c["floor"] == false));
+        let p: Vec<f64> = v["tags"][0]["position_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let err = (0..3)
+            .map(|a| (p[a] - truth[0].position[a]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(err < 0.01, "tag error {err} m");
     }
 
     #[test]
