@@ -3,7 +3,7 @@
 
 use allphotons_recon::localize::crb::cramer_rao;
 use allphotons_recon::localize::model::TagModel;
-use allphotons_recon::localize::omp::{omp_localize, VoxelDictionary, VoxelGrid};
+use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{
     render, scale_to_photons, second_bounce, FloorClutter, Scene, Tag,
 };
@@ -359,8 +359,10 @@ fn parametric_resolves_closer_tags_than_omp() {
         0.5, 0.4, 0.3, 0.24, 0.18, 0.15, 0.12, 0.1, 0.08, 0.06, 0.05, 0.04, 0.03,
     ];
     let mut rng = StdRng::seed_from_u64(3);
-    let (mut par_min, mut omp_min) = (f64::INFINITY, f64::INFINITY);
-    let (mut par_done, mut omp_done) = (false, false);
+    // Per method: the smallest spacing of the unbroken run from the widest one that it
+    // resolves, and whether that run has ended (then the method is no longer run).
+    let mut min = [f64::INFINITY; 3];
+    let mut done = [false; 3];
     for &s in &spacings {
         let truth = [
             Tag {
@@ -374,39 +376,66 @@ fn parametric_resolves_closer_tags_than_omp() {
         ];
         let tp: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
         let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, photons);
-        let (mut par_ok, mut omp_ok) = (0, 0);
+        let mut ok = [0; 3];
         let mut ks = Vec::new();
         for _ in 0..3 {
             let y = poisson(&mean, &mut rng);
-            let r = localize(&w, &y, &opts).unwrap();
-            let est: Vec<Vec3> = r.tags.iter().map(|t| t.position).collect();
-            par_ok += usize::from(match_error(&est, &tp) < s / 4.0);
-            let o = omp_localize(&dict, &y, 5, NoiseModel::Poisson).unwrap();
-            let est: Vec<Vec3> = o.tags.iter().map(|t| t.position).collect();
-            omp_ok += usize::from(match_error(&est, &tp) < s / 4.0);
-            ks.push((r.k(), o.tags.len()));
+            let mut k = [0; 3];
+            for (m, ok) in ok.iter_mut().enumerate() {
+                if done[m] {
+                    continue;
+                }
+                let est: Vec<Vec3> = match m {
+                    0 => localize(&w, &y, &opts)
+                        .unwrap()
+                        .tags
+                        .iter()
+                        .map(|t| t.position)
+                        .collect(),
+                    1 => omp_localize(&dict, &y, 5, NoiseModel::Poisson)
+                        .unwrap()
+                        .tags
+                        .iter()
+                        .map(|t| t.position)
+                        .collect(),
+                    _ => nnls_localize(&dict, &y, 5, NoiseModel::Poisson)
+                        .unwrap()
+                        .tags
+                        .iter()
+                        .map(|t| t.position)
+                        .collect(),
+                };
+                k[m] = est.len();
+                *ok += usize::from(match_error(&est, &tp) < s / 4.0);
+            }
+            ks.push(k);
         }
         println!(
-            "spacing {s:.3} m: parametric {par_ok}/3, OMP {omp_ok}/3 (K parametric, OMP: {ks:?})"
+            "spacing {s:.3} m: parametric {}/3, OMP {}/3, NNLS {}/3 (tags found per draw, 0 = not run: {ks:?})",
+            ok[0], ok[1], ok[2]
         );
-        if !par_done && par_ok >= 2 {
-            par_min = s;
-        } else {
-            par_done = true;
-        }
-        if !omp_done && omp_ok >= 2 {
-            omp_min = s;
-        } else {
-            omp_done = true;
+        for m in 0..3 {
+            if !done[m] && ok[m] >= 2 {
+                min[m] = s;
+            } else {
+                done[m] = true;
+            }
         }
     }
+    let [par_min, omp_min, nnls_min] = min;
     println!(
-        "smallest spacing resolved at {photons:e} photons, depth {depth} m: parametric {par_min} m, OMP (pitch 0.03 m) {omp_min} m"
+        "smallest spacing resolved at {photons:e} photons, depth {depth} m: parametric {par_min} m, OMP {omp_min} m, NNLS {nnls_min} m (voxel pitch 0.03 m)"
     );
     assert!(
         par_min < omp_min,
         "parametric {par_min} m vs OMP {omp_min} m"
     );
+    assert!(
+        par_min < nnls_min,
+        "parametric {par_min} m vs NNLS {nnls_min} m"
+    );
+    // The parametric method resolves tags a third of their depth apart at this budget.
+    assert!(par_min <= 0.12, "parametric resolves only {par_min} m");
 }
 
 #[test]

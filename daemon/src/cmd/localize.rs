@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use allphotons_config::{parse_tag_scene, NoiseName, TagScene, WallGeometry};
-use allphotons_recon::localize::omp::{omp_localize, VoxelDictionary, VoxelGrid};
+use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{render, FloorClutter, Scene, Tag};
 use allphotons_recon::localize::{
     localize, Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeOptions,
@@ -29,6 +29,9 @@ pub enum Method {
     Parametric,
     /// Voxel dictionary with orthogonal matching pursuit (the linear baseline).
     Omp,
+    /// Voxel dictionary with non-negative least squares, neighbouring voxels merged into tags
+    /// and their number chosen by BIC (a second linear baseline).
+    Nnls,
 }
 
 /// Arguments of `localize`.
@@ -304,11 +307,14 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
                 r.model_image.clone(),
             )
         }
-        Method::Omp => {
+        Method::Omp | Method::Nnls => {
             let grid = omp_grid(&case);
             let dict = VoxelDictionary::new(&case.wall, &grid, Background::Constant, 1)?;
             let noise = options_for(&case, a.max_tags, a.seed).noise;
-            let r = omp_localize(&dict, &case.image, a.max_tags, noise)?;
+            let r = match a.method {
+                Method::Omp => omp_localize(&dict, &case.image, a.max_tags, noise)?,
+                _ => nnls_localize(&dict, &case.image, a.max_tags, noise)?,
+            };
             let model = render(
                 &case.wall,
                 &Scene {
@@ -326,14 +332,18 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
                     subpixel: 1,
                 },
             )?;
+            let (method, counted) = match a.method {
+                Method::Omp => ("omp", "atoms"),
+                _ => ("nnls", "tags"),
+            };
             let j = json!({
-                "method": "omp",
+                "method": method,
                 "k": r.tags.len(),
                 "atoms": r.atoms,
                 "voxel_pitch_m": grid.pitch,
                 "tags": r.tags.iter().map(|t| json!({"position_m": t.position, "intensity": t.intensity, "atoms": t.atoms, "uncertainty_m": grid.pitch.map(|p| p / 12f64.sqrt()), "low_confidence": false})).collect::<Vec<_>>(),
                 "criterion": "bic",
-                "criteria": r.criteria.iter().map(|(k, b)| json!({"atoms": k, "bic": b})).collect::<Vec<_>>(),
+                "criteria": r.criteria.iter().map(|(k, b)| json!({counted: k, "bic": b})).collect::<Vec<_>>(),
                 "background": { "model": "constant", "coefficients": r.background_coefficients },
                 "wall_time_s": t0.elapsed().as_secs_f64(),
             });
@@ -913,15 +923,31 @@ mod tests {
         assert!(out.join("localize.png").exists());
         let grid_case = tmp.path().join("grid");
         synth(&grid_case, "0.0,0.0,0.2", true);
-        run(LocalizeArgs {
-            folder: grid_case,
-            out: tmp.path().join("o2"),
-            method: Method::Omp,
-            max_tags: 2,
-            seed: 0,
-            json: false,
-        })
-        .unwrap();
+        for (method, name) in [(Method::Omp, "omp"), (Method::Nnls, "nnls")] {
+            let out = tmp.path().join(name);
+            run(LocalizeArgs {
+                folder: grid_case.clone(),
+                out: out.clone(),
+                method,
+                max_tags: 2,
+                seed: 0,
+                json: false,
+            })
+            .unwrap();
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap())
+                    .unwrap();
+            assert_eq!(v["method"], name);
+            // One tag at a voxel centre: found within half a voxel pitch.
+            let p: Vec<f64> = v["tags"][0]["position_m"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
+            let err = (p[0].powi(2) + p[1].powi(2) + (p[2] - 0.2).powi(2)).sqrt();
+            assert!(err < 0.025, "{name}: tag at {p:?}, error {err} m");
+        }
     }
 
     #[test]

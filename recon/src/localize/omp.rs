@@ -1,4 +1,5 @@
-//! The linear baseline: a voxel-grid dictionary solved by orthogonal matching pursuit (OMP).
+//! The linear baselines: a voxel-grid dictionary solved by orthogonal matching pursuit (OMP), or
+//! by non-negative least squares ([`nnls_localize`]).
 //!
 //! This is the approach the thesis compares the parametric method against (DESIGN.md 4.2,
 //! physics.md D.2 last item): every voxel centre of the hidden volume is an atom, the image of a
@@ -11,6 +12,12 @@
 //! float images it is the Gaussian `N ln(RSS/N) + (4 k + B) ln N`. Selected atoms in neighbouring voxels
 //! are merged into one tag at their intensity-weighted centroid. Resolution is limited by the
 //! voxel pitch, which is the parametric method's advantage for off-grid tags.
+//!
+//! Both share a weakness the tests show: the atoms are so alike that one deep voxel between two
+//! tags explains most of their light, and at 1e6 photons neither resolves two tags 0.3 m deep at
+//! any spacing up to 0.5 m, where the parametric fit resolves 0.1 m. NNLS can drop an atom once
+//! chosen, but its minimum-chi-square solution still keeps the deep voxel and spreads the rest
+//! over many shallow ones.
 
 use super::linalg::solve_spd;
 use super::model::{Background, Brightness, HiddenVolume, TagModel, Vec3, Wall};
@@ -164,6 +171,86 @@ pub fn omp_localize(
     max_atoms: usize,
     noise: NoiseModel,
 ) -> Result<OmpResult, LocalizeError> {
+    let (w2, wnorm) = prepare(dict, image, max_atoms, noise)?;
+    let n = dict.n_pixels;
+    let nb = dict.background.n_terms();
+    let mut selected: Vec<usize> = Vec::new();
+    let mut best: Option<(f64, Vec<usize>, Vec<f64>)> = None;
+    let mut criteria = Vec::new();
+    let (mut coef, mut resid) = refit(dict, image, &selected, &w2);
+    let n_f = n as f64;
+    for k in 1..=max_atoms.min(dict.len()) {
+        let wr: Vec<f64> = resid.iter().zip(&w2).map(|(r, w)| r * w).collect();
+        let mut pick = None;
+        let mut best_corr = 0.0;
+        for j in 0..dict.len() {
+            if selected.contains(&j) {
+                continue;
+            }
+            let c: f64 = dict
+                .atom(j)
+                .iter()
+                .zip(&wr)
+                .map(|(a, r)| f64::from(*a) * r)
+                .sum();
+            let c = c * wnorm[j];
+            if c > best_corr {
+                best_corr = c;
+                pick = Some(j);
+            }
+        }
+        let Some(j) = pick else { break };
+        selected.push(j);
+        (coef, resid) = refit(dict, image, &selected, &w2);
+        let rss: f64 = resid
+            .iter()
+            .zip(&w2)
+            .map(|(r, w)| r * r * w)
+            .sum::<f64>()
+            .max(f64::MIN_POSITIVE);
+        let penalty = (4 * k + nb) as f64 * n_f.ln();
+        let bic = match noise {
+            NoiseModel::Poisson => rss + penalty,
+            NoiseModel::Gaussian => n_f * (rss / n_f).ln() + penalty,
+        };
+        criteria.push((k, bic));
+        if best.as_ref().is_none_or(|b| bic < b.0) {
+            best = Some((bic, selected.clone(), coef.clone()));
+        }
+    }
+    let Some((_, sel, coef)) = best else {
+        return Ok(OmpResult {
+            tags: Vec::new(),
+            atoms: 0,
+            criteria,
+            background_coefficients: coef[..nb].to_vec(),
+        });
+    };
+    // Positive atoms only, merged where they sit in neighbouring voxels.
+    let pos: Vec<(usize, f64)> = sel
+        .iter()
+        .zip(&coef[nb..])
+        .filter(|(_, c)| **c > 0.0)
+        .map(|(&j, &c)| (j, c / dict.norms[j]))
+        .collect();
+    let mut tags = merge_neighbours(dict, &pos);
+    tags.sort_by(|a, b| b.intensity.total_cmp(&a.intensity));
+    Ok(OmpResult {
+        tags,
+        atoms: sel.len(),
+        criteria,
+        background_coefficients: coef[..nb].to_vec(),
+    })
+}
+
+/// Checks the inputs and returns the squared pixel weights and, per atom, the inverse of its
+/// weighted norm with the background component removed.
+fn prepare(
+    dict: &VoxelDictionary,
+    image: &[f64],
+    max_atoms: usize,
+    noise: NoiseModel,
+) -> Result<(Vec<f64>, Vec<f64>), LocalizeError> {
     let n = dict.n_pixels;
     if image.len() != n {
         return Err(LocalizeError::ShapeMismatch {
@@ -225,17 +312,45 @@ pub fn omp_localize(
             }
         })
         .collect();
-    let mut selected: Vec<usize> = Vec::new();
-    let mut best: Option<(f64, Vec<usize>, Vec<f64>)> = None;
-    let mut criteria = Vec::new();
-    let (mut coef, mut resid) = refit(dict, image, &selected, &w2);
-    let n_f = n as f64;
-    for k in 1..=max_atoms.min(dict.len()) {
-        let wr: Vec<f64> = resid.iter().zip(&w2).map(|(r, w)| r * w).collect();
+    Ok((w2, wnorm))
+}
+
+/// Weighted residual sum of squares.
+fn chi2(resid: &[f64], w2: &[f64]) -> f64 {
+    resid
+        .iter()
+        .zip(w2)
+        .map(|(r, w)| r * r * w)
+        .sum::<f64>()
+        .max(f64::MIN_POSITIVE)
+}
+
+/// Outer iterations of [`nnls`] at most.
+const NNLS_MAX_ITERATIONS: usize = 400;
+
+/// Weighted non-negative least squares over the atoms in `allowed` (the background free), by
+/// Lawson and Hanson's active-set method. An atom enters while it could lower the chi-square by
+/// more than one (normalised correlation with the residual above 1), so noise is not fitted
+/// atom by atom. Returns the atoms with positive coefficients, the coefficients (background
+/// first) and the residual.
+fn nnls(
+    dict: &VoxelDictionary,
+    y: &[f64],
+    w2: &[f64],
+    wnorm: &[f64],
+    allowed: &[usize],
+) -> (Vec<usize>, Vec<f64>, Vec<f64>) {
+    let nb = dict.background.n_terms();
+    let mut passive: Vec<usize> = Vec::new();
+    let mut in_set = vec![false; dict.len()];
+    let mut barred = vec![false; dict.len()];
+    let (mut coef, mut resid) = refit(dict, y, &passive, w2);
+    for _ in 0..NNLS_MAX_ITERATIONS {
+        let wr: Vec<f64> = resid.iter().zip(w2).map(|(r, w)| r * w).collect();
         let mut pick = None;
-        let mut best_corr = 0.0;
-        for j in 0..dict.len() {
-            if selected.contains(&j) {
+        let mut best = 1.0;
+        for &j in allowed {
+            if in_set[j] || barred[j] {
                 continue;
             }
             let c: f64 = dict
@@ -243,47 +358,142 @@ pub fn omp_localize(
                 .iter()
                 .zip(&wr)
                 .map(|(a, r)| f64::from(*a) * r)
-                .sum();
-            let c = c * wnorm[j];
-            if c > best_corr {
-                best_corr = c;
+                .sum::<f64>()
+                * wnorm[j];
+            if c > best {
+                best = c;
                 pick = Some(j);
             }
         }
         let Some(j) = pick else { break };
-        selected.push(j);
-        (coef, resid) = refit(dict, image, &selected, &w2);
-        let rss: f64 = resid
-            .iter()
-            .zip(&w2)
-            .map(|(r, w)| r * r * w)
-            .sum::<f64>()
-            .max(f64::MIN_POSITIVE);
-        let penalty = (4 * k + nb) as f64 * n_f.ln();
-        let bic = match noise {
-            NoiseModel::Poisson => rss + penalty,
-            NoiseModel::Gaussian => n_f * (rss / n_f).ln() + penalty,
-        };
-        criteria.push((k, bic));
-        if best.as_ref().is_none_or(|b| bic < b.0) {
-            best = Some((bic, selected.clone(), coef.clone()));
+        passive.push(j);
+        in_set[j] = true;
+        let mut x: Vec<f64> = coef[nb..].to_vec();
+        x.push(0.0);
+        loop {
+            let (z, r) = refit(dict, y, &passive, w2);
+            if z[nb..].iter().all(|v| *v > 0.0) {
+                (coef, resid) = (z, r);
+                break;
+            }
+            // Move from x towards z until the first coefficient reaches zero; drop it.
+            let mut alpha: f64 = 1.0;
+            for (xi, zi) in x.iter().zip(&z[nb..]) {
+                if *zi <= 0.0 {
+                    alpha = alpha.min(xi / (xi - zi));
+                }
+            }
+            let scale = x.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+            let mut keep_p = Vec::new();
+            let mut keep_x = Vec::new();
+            for (i, (&atom, zi)) in passive.iter().zip(&z[nb..]).enumerate() {
+                let v = x[i] + alpha * (zi - x[i]);
+                if v > 1e-12 * scale {
+                    keep_p.push(atom);
+                    keep_x.push(v);
+                } else {
+                    in_set[atom] = false;
+                    if atom == j {
+                        // Entered and left at once (rounding): never try it again.
+                        barred[atom] = true;
+                    }
+                }
+            }
+            passive = keep_p;
+            x = keep_x;
+            if passive.is_empty() {
+                (coef, resid) = refit(dict, y, &passive, w2);
+                break;
+            }
         }
     }
-    let Some((_, sel, coef)) = best else {
-        return Ok(OmpResult {
-            tags: Vec::new(),
-            atoms: 0,
-            criteria,
-            background_coefficients: coef[..nb].to_vec(),
-        });
+    (passive, coef, resid)
+}
+
+/// The voxel baseline by non-negative least squares: NNLS over the whole dictionary, positive
+/// atoms in neighbouring voxels merged into candidate tags, and the number of tags (1 to
+/// `max_tags`, brightest candidates first, each refit by NNLS on its own atoms) chosen by the
+/// same BIC as [`omp_localize`] with four parameters per tag. Unlike greedy OMP it can drop an
+/// atom chosen early (e.g. one deep voxel between two tags) once better ones explain its light.
+///
+/// `criteria` holds `(tags, BIC)` for every number of tags tried.
+pub fn nnls_localize(
+    dict: &VoxelDictionary,
+    image: &[f64],
+    max_tags: usize,
+    noise: NoiseModel,
+) -> Result<OmpResult, LocalizeError> {
+    let (w2, wnorm) = prepare(dict, image, max_tags, noise)?;
+    let nb = dict.background.n_terms();
+    let n_f = dict.n_pixels as f64;
+    let all: Vec<usize> = (0..dict.len()).collect();
+    let (sel, coef, resid) = nnls(dict, image, &w2, &wnorm, &all);
+    let intensities = |sel: &[usize], coef: &[f64]| -> Vec<(usize, f64)> {
+        sel.iter()
+            .zip(&coef[nb..])
+            .map(|(&j, &c)| (j, c / dict.norms[j]))
+            .collect()
     };
-    // Positive atoms only; merge those in neighbouring voxels (union-find).
-    let pos: Vec<(usize, f64)> = sel
+    // Candidates ranked by the light they put on the wall (the coefficient of a unit-norm
+    // atom), not by intensity, which favours deep, dim voxels.
+    let contribution: std::collections::HashMap<usize, f64> = sel
         .iter()
-        .zip(&coef[nb..])
-        .filter(|(_, c)| **c > 0.0)
-        .map(|(&j, &c)| (j, c / dict.norms[j]))
+        .copied()
+        .zip(coef[nb..].iter().copied())
         .collect();
+    let mut candidates: Vec<(f64, Vec<usize>)> = clusters(dict, &intensities(&sel, &coef))
+        .into_iter()
+        .map(|(_, atoms)| (atoms.iter().map(|j| contribution[j]).sum::<f64>(), atoms))
+        .collect();
+    candidates.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let bic = |tags: usize, resid: &[f64]| {
+        let penalty = (4 * tags + nb) as f64 * n_f.ln();
+        match noise {
+            NoiseModel::Poisson => chi2(resid, &w2) + penalty,
+            NoiseModel::Gaussian => n_f * (chi2(resid, &w2) / n_f).ln() + penalty,
+        }
+    };
+    let (_, bg_coef, bg_resid) = nnls(dict, image, &w2, &wnorm, &[]);
+    let mut criteria = vec![(0, bic(0, &bg_resid))];
+    let mut best: (f64, Vec<OmpTag>, usize, Vec<f64>) =
+        (criteria[0].1, Vec::new(), 0, bg_coef[..nb].to_vec());
+    for m in 1..=max_tags.min(candidates.len()) {
+        let allowed: Vec<usize> = candidates[..m]
+            .iter()
+            .flat_map(|(_, atoms)| atoms.iter().copied())
+            .collect();
+        let (sel, coef, resid) = if m == candidates.len() {
+            (sel.clone(), coef.clone(), resid.clone())
+        } else {
+            nnls(dict, image, &w2, &wnorm, &allowed)
+        };
+        let mut tags: Vec<OmpTag> = clusters(dict, &intensities(&sel, &coef))
+            .into_iter()
+            .map(|(t, _)| t)
+            .collect();
+        tags.sort_by(|a, b| b.intensity.total_cmp(&a.intensity));
+        let value = bic(tags.len(), &resid);
+        criteria.push((m, value));
+        if value < best.0 {
+            best = (value, tags, sel.len(), coef[..nb].to_vec());
+        }
+    }
+    Ok(OmpResult {
+        tags: best.1,
+        atoms: best.2,
+        criteria,
+        background_coefficients: best.3,
+    })
+}
+
+/// Groups atoms `(index, intensity)` that sit in neighbouring voxels (26-connectivity, by
+/// union-find) into tags at their intensity-weighted centroids.
+fn merge_neighbours(dict: &VoxelDictionary, pos: &[(usize, f64)]) -> Vec<OmpTag> {
+    clusters(dict, pos).into_iter().map(|(t, _)| t).collect()
+}
+
+/// [`merge_neighbours`] with the atoms of each tag.
+fn clusters(dict: &VoxelDictionary, pos: &[(usize, f64)]) -> Vec<(OmpTag, Vec<usize>)> {
     let mut parent: Vec<usize> = (0..pos.len()).collect();
     fn root(parent: &mut [usize], mut i: usize) -> usize {
         while parent[i] != i {
@@ -302,6 +512,7 @@ pub fn omp_localize(
         }
     }
     let mut tags: Vec<OmpTag> = Vec::new();
+    let mut members: Vec<Vec<usize>> = Vec::new();
     let mut roots: Vec<usize> = Vec::new();
     for a in 0..pos.len() {
         let r = root(&mut parent, a);
@@ -314,6 +525,7 @@ pub fn omp_localize(
                     intensity: 0.0,
                     atoms: 0,
                 });
+                members.push(Vec::new());
                 tags.len() - 1
             }
         };
@@ -325,19 +537,14 @@ pub fn omp_localize(
         }
         tag.intensity += w;
         tag.atoms += 1;
+        members[t].push(j);
     }
     for t in &mut tags {
         for x in 0..3 {
             t.position[x] /= t.intensity;
         }
     }
-    tags.sort_by(|a, b| b.intensity.total_cmp(&a.intensity));
-    Ok(OmpResult {
-        tags,
-        atoms: sel.len(),
-        criteria,
-        background_coefficients: coef[..nb].to_vec(),
-    })
+    tags.into_iter().zip(members).collect()
 }
 
 /// Weighted least squares (weights `w2`) over the background basis and the selected atoms;
