@@ -30,7 +30,9 @@ use allphotons_drivers::codec::spad::{Footer, Frame, FrameFormat, Mode, RowMask,
 use allphotons_drivers::device::{Aotf, Instrument, Interlock, Laser, LaserStatus, SpadCamera};
 use allphotons_drivers::{Error, Result};
 
+use crate::scene::{HiddenScene, TagScene};
 use crate::spad::{self, SimSpad, NO_PHOTON};
+use crate::stage::{AxisConfig, SimStage, StageHandle};
 
 /// The supercontinuum's spectral range, nm: the AOTF passes nothing outside it.
 pub const SPECTRUM_NM: (f64, f64) = (450.0, 2000.0);
@@ -290,10 +292,35 @@ impl CameraFaults {
     }
 }
 
+/// Where a camera's photons come from (one per camera, so the variants' sizes do not matter).
+#[derive(Debug)]
+#[allow(clippy::large_enum_variant)]
+enum Photons {
+    /// Monte Carlo replay through the slab (timing and counting modes).
+    Replay(SimSpad),
+    /// The hidden tag scene on the stage (counting mode only: intensity images).
+    Tags(HiddenScene),
+}
+
+impl Photons {
+    fn counter(&self) -> u64 {
+        match self {
+            Photons::Replay(s) => s.counter(),
+            Photons::Tags(t) => t.counter(),
+        }
+    }
+    fn drop_frames(&mut self, n: u64) {
+        match self {
+            Photons::Replay(s) => s.drop_frames(n),
+            Photons::Tags(t) => t.drop_frames(n),
+        }
+    }
+}
+
 /// The simulated SPAD camera behind the drivers' trait.
 #[derive(Debug)]
 pub struct SimCamera {
-    spad: SimSpad,
+    photons: Photons,
     optics: SimOptics,
     faults: CameraFaults,
     mode: Mode,
@@ -324,11 +351,40 @@ impl SimCamera {
             spad.config().pulses_per_frame as f64 / spad.config().rep_rate_hz,
         );
         Ok(Self {
-            spad,
+            photons: Photons::Replay(spad),
             optics,
             faults,
             mode: Mode::Timing,
             exposure,
+            rows: RowMask::ALL,
+            streaming: None,
+            read_out: 0,
+            last_counter: None,
+            dropped: 0,
+            disconnected: false,
+        })
+    }
+
+    /// A camera in photon-counting mode looking at the hidden tag scene ([`crate::scene`]) on
+    /// the relay wall (32 x 32 pixels), its tags excited by the light of `optics`. Timing mode
+    /// is refused (the scene gives intensity images only).
+    pub fn hidden_scene(
+        scene: HiddenScene,
+        optics: SimOptics,
+        faults: CameraFaults,
+    ) -> Result<Self> {
+        let (rows, cols) = scene.shape();
+        if (rows, cols) != (32, 32) {
+            return Err(Error::Unsupported {
+                what: format!("a simulated camera of {rows} x {cols} pixels (needs 32 x 32)"),
+            });
+        }
+        Ok(Self {
+            photons: Photons::Tags(scene),
+            optics,
+            faults,
+            mode: Mode::Counting,
+            exposure: Duration::from_millis(10),
             rows: RowMask::ALL,
             streaming: None,
             read_out: 0,
@@ -349,7 +405,7 @@ impl SimCamera {
 
     fn one_frame(&mut self) -> Result<Frame> {
         let f = &self.faults.0;
-        let counter = self.spad.counter();
+        let counter = self.photons.counter();
         if counter >= f.fail_at.load(Ordering::SeqCst) {
             self.disconnected = true;
             self.streaming = None;
@@ -364,14 +420,32 @@ impl SimCamera {
         if self.read_out > 0 && self.read_out.checked_rem(every) == Some(0) {
             lose += f.drop_burst.load(Ordering::SeqCst);
         }
-        self.spad.drop_frames(lose);
+        self.photons.drop_frames(lose);
         let (laser, aotf, nm) = self.optics.optics();
-        self.spad.set_wavelength_nm(nm);
         let mode = match self.mode {
             Mode::Timing => spad::Mode::Tcspc,
             Mode::Counting => spad::Mode::PhotonCounting,
         };
-        let sim = self.spad.frame(mode, &laser, &aotf);
+        let sim = match &mut self.photons {
+            Photons::Replay(spad) => {
+                spad.set_wavelength_nm(nm);
+                spad.frame(mode, &laser, &aotf)
+            }
+            Photons::Tags(scene) => {
+                // The tags glow with the excitation reaching them: the laser's power through
+                // the AOTF at the selected wavelength.
+                let excitation = if laser.emission {
+                    laser.power_mw * aotf.transmission(nm)
+                } else {
+                    0.0
+                };
+                scene
+                    .frame(excitation, self.exposure.as_secs_f64())
+                    .map_err(|e| Error::Unsupported {
+                        what: format!("simulated hidden scene: {e}"),
+                    })?
+            }
+        };
         self.read_out += 1;
         if let Some(last) = self.last_counter {
             self.dropped += sim.counter - last - 1;
@@ -403,7 +477,10 @@ impl SimCamera {
 
 impl Instrument for SimCamera {
     fn describe(&self) -> String {
-        "simulated SPAD 32x32 camera (Monte Carlo replay)".into()
+        match self.photons {
+            Photons::Replay(_) => "simulated SPAD 32x32 camera (Monte Carlo replay)".into(),
+            Photons::Tags(_) => "simulated SPAD 32x32 camera (hidden tag scene)".into(),
+        }
     }
     fn as_spad_camera(&mut self) -> Option<&mut dyn SpadCamera> {
         Some(self)
@@ -413,6 +490,11 @@ impl Instrument for SimCamera {
 impl SpadCamera for SimCamera {
     fn set_mode(&mut self, mode: Mode) -> Result<()> {
         self.not_while_streaming("changing the mode")?;
+        if mode == Mode::Timing && matches!(self.photons, Photons::Tags(_)) {
+            return Err(Error::Unsupported {
+                what: "timing mode on the hidden tag scene (it gives intensity images only; use counting mode)".into(),
+            });
+        }
         self.mode = mode;
         Ok(())
     }
@@ -421,8 +503,10 @@ impl SpadCamera for SimCamera {
         let s = exposure.as_secs_f64();
         check_range("SPAD exposure (s)", s, 1e-6, 10.0)?;
         self.exposure = exposure;
-        let pulses = (s * self.spad.config().rep_rate_hz).round() as u64;
-        self.spad.set_pulses_per_frame(pulses);
+        if let Photons::Replay(spad) = &mut self.photons {
+            let pulses = (s * spad.config().rep_rate_hz).round() as u64;
+            spad.set_pulses_per_frame(pulses);
+        }
         Ok(())
     }
     fn set_roi(&mut self, rows: RowMask) -> Result<()> {
@@ -495,6 +579,46 @@ impl SpadCamera for SimCamera {
     fn dropped_frames(&self) -> u64 {
         self.dropped
     }
+}
+
+/// The simulated rig of the tag experiments ([`hidden_tag_rig`]).
+#[derive(Debug)]
+pub struct TagRig {
+    /// Laser and AOTF.
+    pub source: SimSource,
+    /// The camera in counting mode, looking at the wall.
+    pub camera: SimCamera,
+    /// The stage carrying the tags.
+    pub stage: SimStage,
+    /// The shared optical state (test hook).
+    pub optics: SimOptics,
+    /// The shared stage state (test hook).
+    pub stage_state: StageHandle,
+}
+
+/// Builds the tag rig: the source, a stage with `axes` carrying the tags of `scene`, and the
+/// camera seeing the wall, with one optical state shared by source and camera.
+pub fn hidden_tag_rig(
+    scene: TagScene,
+    axes: Vec<AxisConfig>,
+    source: SourceConfig,
+    seed: u64,
+) -> Result<TagRig> {
+    let stage = SimStage::new(axes)?;
+    let stage_state = stage.handle();
+    let hidden =
+        HiddenScene::new(scene, stage_state.clone(), seed).map_err(|e| Error::Unsupported {
+            what: format!("simulated hidden scene: {e}"),
+        })?;
+    let optics = SimOptics::new(source);
+    let camera = SimCamera::hidden_scene(hidden, optics.clone(), CameraFaults::default())?;
+    Ok(TagRig {
+        source: SimSource::new(optics.clone()),
+        camera,
+        stage,
+        optics,
+        stage_state,
+    })
 }
 
 #[cfg(test)]

@@ -1,0 +1,431 @@
+//! A simulated multi-axis translation stage behind the `drivers` crate's `Stage` trait.
+//!
+//! Each axis has soft limits, a homing requirement, and a trapezoidal velocity profile
+//! (acceleration `a` up to the velocity `v`, cruise, deceleration), so a move of `D` mm takes
+//! `D / v + v / a` seconds when it reaches cruise speed (`D >= v^2 / a`) and `2 sqrt(D / a)`
+//! otherwise. Moves run in real time: [`Stage::position`] reports where the carriage is now,
+//! [`Stage::wait_move_complete`] sleeps until the move ends (or fails with `Timeout`, the move
+//! going on), a new move started during a move starts from where the carriage is, and
+//! [`Stage::stop`] halts it where it is.
+//!
+//! Soft limits are checked before a move starts (nothing moves on an out-of-range target), as
+//! the drivers do. Moves are refused with `Rejected` until the axis has been homed, as on the
+//! APT and Zaber controllers after power-up.
+//!
+//! [`StageHandle`] shares the state: the hidden tag scene ([`crate::scene`]) reads the
+//! carriage position through it at the time of every frame, and tests read it while the stage
+//! itself has moved to the daemon's device thread.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use allphotons_drivers::device::{Instrument, SoftLimits, Stage};
+use allphotons_drivers::{Error, Result};
+
+/// One axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisConfig {
+    /// Soft travel limits, mm.
+    pub limits: SoftLimits,
+    /// Cruise velocity, mm/s (> 0).
+    pub velocity_mm_s: f64,
+    /// Acceleration and deceleration, mm/s^2 (> 0).
+    pub acceleration_mm_s2: f64,
+    /// Where homing leaves the carriage, mm (within the limits).
+    pub home_mm: f64,
+    /// Where the carriage is at power-up (not yet homed), mm.
+    pub power_up_mm: f64,
+}
+
+impl AxisConfig {
+    /// A 50 mm axis (0..50 mm) at 10 mm/s and 100 mm/s^2, homing to 0, powered up at 0.
+    pub fn travel_50mm() -> Self {
+        Self {
+            limits: SoftLimits {
+                min_mm: 0.0,
+                max_mm: 50.0,
+            },
+            velocity_mm_s: 10.0,
+            acceleration_mm_s2: 100.0,
+            home_mm: 0.0,
+            power_up_mm: 0.0,
+        }
+    }
+
+    /// Duration of a move of `distance_mm` (trapezoidal profile; see the module docs), s.
+    pub fn move_time_s(&self, distance_mm: f64) -> f64 {
+        let d = distance_mm.abs();
+        let (v, a) = (self.velocity_mm_s, self.acceleration_mm_s2);
+        if d >= v * v / a {
+            d / v + v / a
+        } else {
+            2.0 * (d / a).sqrt()
+        }
+    }
+
+    /// Distance covered `t` seconds into a move of `distance_mm` (clamped to the move).
+    fn covered(&self, distance_mm: f64, t: f64) -> f64 {
+        let d = distance_mm.abs();
+        let a = self.acceleration_mm_s2;
+        let total = self.move_time_s(d);
+        let t = t.clamp(0.0, total);
+        // Peak speed: the cruise velocity, or lower on a short (triangular) move.
+        let vp = self.velocity_mm_s.min((d * a).sqrt());
+        let ta = vp / a;
+        let s = if t <= ta {
+            0.5 * a * t * t
+        } else if t <= total - ta {
+            0.5 * a * ta * ta + vp * (t - ta)
+        } else {
+            let r = total - t;
+            d - 0.5 * a * r * r
+        };
+        s.min(d) * distance_mm.signum()
+    }
+
+    fn validate(&self, axis: usize) -> Result<()> {
+        let l = self.limits;
+        let bad = |what: &str, v: f64| {
+            Err(Error::Unsupported {
+                what: format!("simulated stage axis {axis}: {what} = {v}"),
+            })
+        };
+        if !(l.min_mm.is_finite() && l.max_mm.is_finite() && l.min_mm < l.max_mm) {
+            return bad("soft limits min_mm (must be below max_mm)", l.min_mm);
+        }
+        if !(self.velocity_mm_s > 0.0 && self.velocity_mm_s.is_finite()) {
+            return bad("velocity_mm_s", self.velocity_mm_s);
+        }
+        if !(self.acceleration_mm_s2 > 0.0 && self.acceleration_mm_s2.is_finite()) {
+            return bad("acceleration_mm_s2", self.acceleration_mm_s2);
+        }
+        if !(self.home_mm >= l.min_mm && self.home_mm <= l.max_mm) {
+            return bad("home_mm (must lie within the soft limits)", self.home_mm);
+        }
+        if !self.power_up_mm.is_finite() {
+            return bad("power_up_mm", self.power_up_mm);
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Motion {
+    from: f64,
+    to: f64,
+    started: Instant,
+    duration: Duration,
+}
+
+#[derive(Debug)]
+struct AxisState {
+    config: AxisConfig,
+    homed: bool,
+    /// Position when idle (or where the current move started from).
+    position: f64,
+    motion: Option<Motion>,
+}
+
+impl AxisState {
+    /// Where the carriage is at `now`; finishes a move that has ended.
+    fn settle(&mut self, now: Instant) -> f64 {
+        if let Some(m) = self.motion {
+            let t = now.saturating_duration_since(m.started);
+            if t >= m.duration {
+                self.position = m.to;
+                self.motion = None;
+            } else {
+                return m.from + self.config.covered(m.to - m.from, t.as_secs_f64());
+            }
+        }
+        self.position
+    }
+
+    fn start(&mut self, target: f64) {
+        let now = Instant::now();
+        let here = self.settle(now);
+        self.position = here;
+        self.motion = Some(Motion {
+            from: here,
+            to: target,
+            started: now,
+            duration: Duration::from_secs_f64(self.config.move_time_s(target - here)),
+        });
+    }
+}
+
+#[derive(Debug)]
+struct StageState {
+    axes: Vec<AxisState>,
+    moves_started: u64,
+}
+
+/// Shared view of a simulated stage's state; cloning shares it.
+#[derive(Debug, Clone)]
+pub struct StageHandle(Arc<Mutex<StageState>>);
+
+impl StageHandle {
+    fn lock(&self) -> MutexGuard<'_, StageState> {
+        // A panicked holder leaves plain numbers behind; they are still the state.
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Where every axis is now, mm.
+    pub fn positions(&self) -> Vec<f64> {
+        let now = Instant::now();
+        self.lock().axes.iter_mut().map(|a| a.settle(now)).collect()
+    }
+
+    /// Whether any axis is moving now.
+    pub fn moving(&self) -> bool {
+        let now = Instant::now();
+        let mut s = self.lock();
+        s.axes.iter_mut().any(|a| {
+            a.settle(now);
+            a.motion.is_some()
+        })
+    }
+
+    /// Moves started so far (homing included), for tests that check nothing was sent.
+    pub fn moves_started(&self) -> u64 {
+        self.lock().moves_started
+    }
+}
+
+/// The simulated stage.
+#[derive(Debug)]
+pub struct SimStage {
+    state: StageHandle,
+}
+
+impl SimStage {
+    /// A stage with the given axes (each checked), not homed, at their power-up positions.
+    pub fn new(axes: Vec<AxisConfig>) -> Result<Self> {
+        if axes.is_empty() {
+            return Err(Error::Unsupported {
+                what: "a simulated stage without axes".into(),
+            });
+        }
+        for (i, a) in axes.iter().enumerate() {
+            a.validate(i)?;
+        }
+        let axes = axes
+            .into_iter()
+            .map(|config| AxisState {
+                config,
+                homed: false,
+                position: config.power_up_mm,
+                motion: None,
+            })
+            .collect();
+        Ok(Self {
+            state: StageHandle(Arc::new(Mutex::new(StageState {
+                axes,
+                moves_started: 0,
+            }))),
+        })
+    }
+
+    /// The two-axis scan stage of the tag experiments: two [`AxisConfig::travel_50mm`] axes.
+    pub fn two_axis() -> Self {
+        Self::new(vec![AxisConfig::travel_50mm(); 2]).expect("valid built-in axes")
+    }
+
+    /// A handle on the state (keep a clone to watch the stage).
+    pub fn handle(&self) -> StageHandle {
+        self.state.clone()
+    }
+
+    fn check_axis(&self, s: &StageState, axis: usize) -> Result<()> {
+        if axis < s.axes.len() {
+            Ok(())
+        } else {
+            Err(Error::out_of_range(
+                "stage axis",
+                axis as f64,
+                0.0,
+                (s.axes.len() - 1) as f64,
+            ))
+        }
+    }
+
+    fn start_move(&mut self, axis: usize, target: impl FnOnce(f64) -> f64) -> Result<()> {
+        let mut s = self.state.lock();
+        self.check_axis(&s, axis)?;
+        let ax = &mut s.axes[axis];
+        if !ax.homed {
+            return Err(Error::Rejected {
+                reason: format!("stage axis {axis} is not homed; home it first"),
+            });
+        }
+        let here = ax.settle(Instant::now());
+        let to = target(here);
+        ax.config.limits.check(axis, to)?;
+        ax.start(to);
+        s.moves_started += 1;
+        Ok(())
+    }
+
+    /// Waits for the motion of `axis` to end (at most `timeout`); returns the position.
+    fn wait(&mut self, axis: usize, timeout: Duration) -> Result<f64> {
+        let remaining = {
+            let mut s = self.state.lock();
+            self.check_axis(&s, axis)?;
+            let now = Instant::now();
+            let ax = &mut s.axes[axis];
+            ax.settle(now);
+            ax.motion
+                .map(|m| (m.started + m.duration).saturating_duration_since(now))
+        };
+        if let Some(r) = remaining {
+            if r > timeout {
+                std::thread::sleep(timeout);
+                return Err(Error::Timeout {
+                    waited_ms: timeout.as_millis() as u64,
+                    attempts: 1,
+                });
+            }
+            std::thread::sleep(r);
+        }
+        let mut s = self.state.lock();
+        let ax = &mut s.axes[axis];
+        // The sleep may end a hair early on some clocks: the move is over, settle it.
+        if let Some(m) = ax.motion.take() {
+            ax.position = m.to;
+        }
+        Ok(ax.position)
+    }
+}
+
+impl Stage for SimStage {
+    fn axes(&self) -> usize {
+        self.state.lock().axes.len()
+    }
+
+    fn limits(&self, axis: usize) -> Result<SoftLimits> {
+        let s = self.state.lock();
+        self.check_axis(&s, axis)?;
+        Ok(s.axes[axis].config.limits)
+    }
+
+    fn home(&mut self, axis: usize, timeout: Duration) -> Result<()> {
+        {
+            let mut s = self.state.lock();
+            self.check_axis(&s, axis)?;
+            let ax = &mut s.axes[axis];
+            let home = ax.config.home_mm;
+            ax.start(home);
+            ax.homed = true;
+            s.moves_started += 1;
+        }
+        self.wait(axis, timeout).map(|_| ())
+    }
+
+    fn move_absolute(&mut self, axis: usize, mm: f64) -> Result<()> {
+        self.start_move(axis, |_| mm)
+    }
+
+    fn move_relative(&mut self, axis: usize, mm: f64) -> Result<()> {
+        self.start_move(axis, |here| here + mm)
+    }
+
+    fn wait_move_complete(&mut self, axis: usize, timeout: Duration) -> Result<f64> {
+        self.wait(axis, timeout)
+    }
+
+    fn position(&mut self, axis: usize) -> Result<f64> {
+        let mut s = self.state.lock();
+        self.check_axis(&s, axis)?;
+        Ok(s.axes[axis].settle(Instant::now()))
+    }
+
+    fn stop(&mut self, axis: usize) -> Result<()> {
+        let mut s = self.state.lock();
+        self.check_axis(&s, axis)?;
+        let ax = &mut s.axes[axis];
+        ax.position = ax.settle(Instant::now());
+        ax.motion = None;
+        Ok(())
+    }
+}
+
+impl Instrument for SimStage {
+    fn describe(&self) -> String {
+        format!("simulated {}-axis translation stage", self.axes())
+    }
+    fn as_stage(&mut self) -> Option<&mut dyn Stage> {
+        Some(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fast() -> AxisConfig {
+        AxisConfig {
+            velocity_mm_s: 200.0,
+            acceleration_mm_s2: 4000.0,
+            ..AxisConfig::travel_50mm()
+        }
+    }
+
+    #[test]
+    fn move_time_follows_the_trapezoidal_profile() {
+        let a = AxisConfig::travel_50mm();
+        // 10 mm at 10 mm/s, 100 mm/s^2: cruise reached (1 mm < 10 mm), 1 s + 0.1 s.
+        assert!((a.move_time_s(10.0) - 1.1).abs() < 1e-12);
+        // 0.25 mm: triangular, 2 sqrt(0.25 / 100) = 0.1 s.
+        assert!((a.move_time_s(-0.25) - 0.1).abs() < 1e-12);
+        // The profile covers the whole distance, half of it at half time (symmetry).
+        assert!((a.covered(10.0, 1.1) - 10.0).abs() < 1e-12);
+        assert!((a.covered(10.0, 0.55) - 5.0).abs() < 1e-12);
+        assert!((a.covered(-0.25, 0.05) + 0.125).abs() < 1e-12);
+    }
+
+    #[test]
+    fn homing_limits_moves_and_move_complete() {
+        let mut st = SimStage::new(vec![fast(); 2]).unwrap();
+        let h = st.handle();
+        // Not homed: refused, nothing moves.
+        let e = st.move_absolute(0, 5.0).unwrap_err();
+        assert!(matches!(e, Error::Rejected { .. }), "{e}");
+        st.home(0, Duration::from_secs(1)).unwrap();
+        st.home(1, Duration::from_secs(1)).unwrap();
+        let before = h.moves_started();
+        // Soft limits: checked before anything moves.
+        let e = st.move_absolute(1, 50.5).unwrap_err();
+        assert!(matches!(e, Error::OutOfRange { .. }), "{e}");
+        let e = st.move_relative(0, -0.1).unwrap_err();
+        assert!(matches!(e, Error::OutOfRange { .. }), "{e}");
+        assert_eq!(h.moves_started(), before);
+        assert!(st.move_absolute(2, 1.0).is_err());
+        // 20 mm at 200 mm/s, 4000 mm/s^2: 0.1 s + 0.05 s.
+        let t = Instant::now();
+        st.move_absolute(0, 20.0).unwrap();
+        assert!(h.moving());
+        let mid = st.position(0).unwrap();
+        assert!((0.0..20.0).contains(&mid), "{mid}");
+        // A timeout shorter than the move fails and leaves it going.
+        let e = st
+            .wait_move_complete(0, Duration::from_millis(10))
+            .unwrap_err();
+        assert!(matches!(e, Error::Timeout { .. }), "{e}");
+        let end = st.wait_move_complete(0, Duration::from_secs(1)).unwrap();
+        assert_eq!(end, 20.0);
+        assert!(t.elapsed() >= Duration::from_secs_f64(0.15));
+        st.move_relative(1, 2.5).unwrap();
+        assert_eq!(
+            st.wait_move_complete(1, Duration::from_secs(1)).unwrap(),
+            2.5
+        );
+        assert_eq!(h.positions(), vec![20.0, 2.5]);
+        // Stop halts the carriage where it is.
+        st.move_absolute(0, 0.0).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        st.stop(0).unwrap();
+        let p = st.position(0).unwrap();
+        assert!(p > 0.0 && p < 20.0, "{p}");
+        assert_eq!(st.wait_move_complete(0, Duration::ZERO).unwrap(), p);
+    }
+}
