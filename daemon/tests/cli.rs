@@ -388,3 +388,97 @@ fn devices_lists_without_panicking() {
         );
     }
 }
+
+#[test]
+fn simulate_mc_two_layers_and_a_reflectance_histogram_from_the_replay() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("mc");
+    let o = allphotons(&[
+        "simulate",
+        "mc",
+        "--slab-mm",
+        "1",
+        "--mu-a",
+        "0.05",
+        "--mu-s",
+        "2",
+        "--g",
+        "0.5",
+        "--n",
+        "1.4",
+        "--layer2-mm",
+        "1",
+        "--layer2-mu-s",
+        "4",
+        "--layer2-n",
+        "1.33",
+        "--photons",
+        "20000",
+        "--seed",
+        "4",
+        "--white",
+        "--pixels",
+        "16",
+        "--pitch-mm",
+        "1",
+        "--bins",
+        "40",
+        "--irf-fwhm-ps",
+        "0",
+        "--counts",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "simulate failed: {}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["layers"].as_u64(), Some(2));
+    let rd = v["reflectance"]["value"].as_f64().unwrap();
+    let sum: f64 = [
+        "reflectance",
+        "transmittance",
+        "absorbed",
+        "mask_absorbed",
+        "truncated",
+    ]
+    .iter()
+    .map(|k| v[k]["value"].as_f64().unwrap())
+    .sum::<f64>()
+        + v["specular"].as_f64().unwrap();
+    assert!((sum - 1.0).abs() < 1e-9, "balance {sum}");
+    // The stack is 2 mm thick: the measurement folder's mask plane defaults to its middle.
+    let scene = std::fs::read_to_string(out.join("scene.toml")).unwrap();
+    assert!(scene.contains("d1_mm = 1.0"), "{scene}");
+    let refl = tmp.path().join("refl");
+    let o = allphotons(&[
+        "simulate",
+        "replay",
+        out.join("photons.replay").to_str().unwrap(),
+        "--out",
+        refl.to_str().unwrap(),
+        "--face",
+        "entry",
+        "--pixels",
+        "64",
+        "--pitch-mm",
+        "1",
+        "--bins",
+        "400",
+        "--t0-ps=-100",
+        "--irf-fwhm-ps",
+        "0",
+        "--counts",
+        "0",
+    ]);
+    assert!(o.status.success(), "replay failed: {}", stderr(&o));
+    let cube: ndarray::Array3<f64> = ndarray_npy::read_npy(refl.join("reflectance.npy")).unwrap();
+    // The photons that left through the entry face within the 64 mm field and 20 ns window:
+    // (nearly) all of the diffuse reflectance of the run, at the run's mu_a per layer.
+    let drawn = cube.sum();
+    assert!(
+        drawn <= rd * (1.0 + 1e-6) && drawn > 0.99 * rd,
+        "{drawn} vs R_d {rd}"
+    );
+}

@@ -164,6 +164,53 @@ impl Slab {
     }
 }
 
+impl Slab {
+    /// The slab as the single layer of a stack (its `n_outside` goes to the stack).
+    pub fn layer(&self) -> Layer {
+        Layer {
+            thickness_mm: self.thickness_mm,
+            mu_a: self.mu_a,
+            mu_s: self.mu_s,
+            g: self.g,
+            n: self.n,
+        }
+    }
+}
+
+/// One layer of a stack (see [`run_stack`]). Lengths in mm, coefficients in 1/mm.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Layer {
+    /// Thickness, mm (> 0).
+    pub thickness_mm: f64,
+    /// Absorption coefficient, 1/mm (>= 0).
+    pub mu_a: f64,
+    /// Scattering coefficient, 1/mm (>= 0).
+    pub mu_s: f64,
+    /// Henyey-Greenstein anisotropy (-1 < g < 1).
+    pub g: f64,
+    /// Refractive index (>= 1).
+    pub n: f64,
+}
+
+impl Layer {
+    /// This layer as a slab with `n_outside` on both faces.
+    pub fn slab(&self, n_outside: f64) -> Slab {
+        Slab {
+            thickness_mm: self.thickness_mm,
+            mu_a: self.mu_a,
+            mu_s: self.mu_s,
+            g: self.g,
+            n: self.n,
+            n_outside,
+        }
+    }
+
+    /// Checks every field (as [`Slab::validate`]).
+    pub fn validate(&self) -> Result<(), McError> {
+        self.slab(1.0).validate()
+    }
+}
+
 fn check(name: &'static str, value: f64, ok: bool, expected: &'static str) -> Result<(), McError> {
     if ok {
         Ok(())
@@ -301,8 +348,10 @@ pub struct Settings {
     pub similarity: bool,
     /// Keep every photon leaving through the exit face (for replay data).
     pub record_transmitted: bool,
-    /// Keep the exit directions too (only with `record_transmitted`).
+    /// Keep the exit directions too (with `record_transmitted` or `record_reflected`).
     pub record_directions: bool,
+    /// Keep every photon leaving through the entry face (reflectance geometry).
+    pub record_reflected: bool,
     /// Stop following a photon once its path exceeds this length, mm: it is counted as
     /// truncated (lost weight). Photons beyond a time window are of no use to replay data.
     pub max_path_mm: Option<f64>,
@@ -319,12 +368,14 @@ impl Settings {
             similarity: false,
             record_transmitted: false,
             record_directions: false,
+            record_reflected: false,
             max_path_mm: None,
         }
     }
 }
 
-/// One photon that left through the exit face.
+/// One photon that left the stack (through the exit face, or the entry face for reflected
+/// photons).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detected {
     /// Exit position x, mm.
@@ -339,6 +390,10 @@ pub struct Detected {
     pub ux: f32,
     /// Exit direction cosine along y (outside, after refraction); 0 when not recorded.
     pub uy: f32,
+    /// The part of `path_mm` inside the second layer of a stack, mm (0 for one layer): time of
+    /// flight is `((path - path2) n_1 + path2 n_2) / c0`, a white run's absorption
+    /// `exp(-mu_a1 (path - path2) - mu_a2 path2)`.
+    pub path2_mm: f32,
 }
 
 /// A mean over photons with its standard error.
@@ -355,8 +410,11 @@ pub struct Estimate {
 pub struct Outcome {
     /// Photons launched.
     pub photons: u64,
-    /// The medium the walk actually used (after the similarity relation; mu_a as given).
+    /// The medium the walk actually used (after the similarity relation; mu_a as given); for
+    /// a stack, the first layer with the stack's total thickness.
     pub transport: Slab,
+    /// Every layer the walk used (after the similarity relation).
+    pub layers: Vec<Layer>,
     /// Specular reflectance at the entry face (deterministic).
     pub specular: f64,
     /// Diffuse reflectance: weight leaving through the entry face.
@@ -373,6 +431,8 @@ pub struct Outcome {
     pub scattering_events: u64,
     /// Photons that left through the exit face, in chunk order (if recorded).
     pub detected: Vec<Detected>,
+    /// Photons that left through the entry face, in chunk order (if recorded).
+    pub reflected: Vec<Detected>,
 }
 
 /// Progress callback argument.
@@ -392,6 +452,7 @@ struct Tally {
     squares: [f64; 5],
     events: u64,
     detected: Vec<Detected>,
+    reflected: Vec<Detected>,
 }
 
 const R: usize = 0;
@@ -414,6 +475,7 @@ impl Tally {
         }
         self.events += other.events;
         self.detected.extend(other.detected);
+        self.reflected.extend(other.reflected);
     }
 }
 
@@ -436,8 +498,56 @@ pub fn run_with_progress(
     progress: &(dyn Fn(Progress) + Sync),
 ) -> Result<Outcome, McError> {
     slab.validate()?;
+    run_stack_with_progress(
+        &[slab.layer()],
+        slab.n_outside,
+        mask,
+        source,
+        settings,
+        progress,
+    )
+}
+
+/// Runs the Monte Carlo through a stack of one or two layers (the first is entered first);
+/// see [`run_stack_with_progress`].
+pub fn run_stack(
+    layers: &[Layer],
+    n_outside: f64,
+    mask: Option<&Mask>,
+    source: Source,
+    settings: &Settings,
+) -> Result<Outcome, McError> {
+    run_stack_with_progress(layers, n_outside, mask, source, settings, &|_| {})
+}
+
+/// Runs the Monte Carlo through a stack of one or two layers, calling `progress` after every
+/// chunk (from worker threads). The mask depth counts from the entry face of the stack.
+pub fn run_stack_with_progress(
+    layers: &[Layer],
+    n_outside: f64,
+    mask: Option<&Mask>,
+    source: Source,
+    settings: &Settings,
+    progress: &(dyn Fn(Progress) + Sync),
+) -> Result<Outcome, McError> {
+    if layers.is_empty() || layers.len() > MAX_LAYERS {
+        return Err(McError::BadParameter {
+            name: "layers",
+            value: layers.len() as f64,
+            expected: "one or two layers",
+        });
+    }
+    for l in layers {
+        l.validate()?;
+    }
+    let total = Slab {
+        thickness_mm: layers.iter().map(|l| l.thickness_mm).sum(),
+        n_outside,
+        ..layers[0].slab(n_outside)
+    };
+    total.validate()?;
     if let Some(m) = mask {
-        m.validate(slab)?;
+        m.validate(&total)?;
     }
     match source {
         Source::Pencil => {}
@@ -464,12 +574,21 @@ pub fn run_with_progress(
         check("max_path_mm", l, l > 0.0, "must be > 0 mm")?;
     }
 
-    let mut transport = *slab;
-    if settings.similarity {
-        transport.mu_s = slab.mu_s_prime();
-        transport.g = 0.0;
-    }
-    let walker = Walker::new(&transport, mask, source, settings);
+    let transport: Vec<Layer> = layers
+        .iter()
+        .map(|l| {
+            if settings.similarity {
+                Layer {
+                    mu_s: l.mu_s * (1.0 - l.g),
+                    g: 0.0,
+                    ..*l
+                }
+            } else {
+                *l
+            }
+        })
+        .collect();
+    let walker = Walker::new(&transport, n_outside, mask, source, settings);
     let chunks = settings.photons.div_ceil(CHUNK_PHOTONS);
     let threads = if settings.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -503,19 +622,19 @@ pub fn run_with_progress(
             });
         }
     });
-    let mut total = Tally::default();
+    let mut total_tally = Tally::default();
     for t in results
         .into_inner()
         .unwrap_or_else(|e| e.into_inner())
         .into_iter()
         .flatten()
     {
-        total.merge(t);
+        total_tally.merge(t);
     }
     let n = settings.photons as f64;
     let estimate = |i: usize| {
-        let mean = total.sums[i] / n;
-        let var = (total.squares[i] / n - mean * mean).max(0.0);
+        let mean = total_tally.sums[i] / n;
+        let var = (total_tally.squares[i] / n - mean * mean).max(0.0);
         Estimate {
             value: mean,
             stderr: (var / (n - 1.0).max(1.0)).sqrt(),
@@ -523,15 +642,20 @@ pub fn run_with_progress(
     };
     Ok(Outcome {
         photons: settings.photons,
-        transport,
+        transport: Slab {
+            thickness_mm: total.thickness_mm,
+            ..transport[0].slab(n_outside)
+        },
+        layers: transport,
         specular: walker.specular,
         reflectance: estimate(R),
         transmittance: estimate(T),
         mask_absorbed: estimate(M),
         absorbed: estimate(A),
         truncated: estimate(X),
-        scattering_events: total.events,
-        detected: total.detected,
+        scattering_events: total_tally.events,
+        detected: total_tally.detected,
+        reflected: total_tally.reflected,
     })
 }
 
@@ -562,16 +686,38 @@ pub fn fresnel(n1: f64, n2: f64, cos_i: f64) -> (f64, f64) {
     (r, cos_t)
 }
 
-/// Everything a worker needs, read-only.
-struct Walker<'a> {
-    thickness: f64,
+/// At most this many layers: replay data keep the path in the second layer.
+pub const MAX_LAYERS: usize = 2;
+
+/// One layer as the walk needs it, with the Henyey-Greenstein constants precomputed.
+#[derive(Debug, Clone, Copy, Default)]
+struct Lw {
+    top: f64,
+    bottom: f64,
     mu_a: f64,
-    mu_s: f64,
     mu_t: f64,
     inv_mu_t: f64,
     albedo: f64,
-    g: f64,
     n: f64,
+    /// g (0 = isotropic).
+    g: f64,
+    /// 1 + g^2.
+    hg_a: f64,
+    /// 1 - g^2.
+    hg_b: f64,
+    /// 1 - g.
+    hg_c: f64,
+    /// 2 g.
+    hg_d: f64,
+    /// 1 / (2 g).
+    hg_e: f64,
+    scatters: bool,
+}
+
+/// Everything a worker needs, read-only.
+struct Walker<'a> {
+    layers: [Lw; MAX_LAYERS],
+    count: usize,
     n_out: f64,
     white: bool,
     mask: Option<&'a Mask>,
@@ -580,6 +726,7 @@ struct Walker<'a> {
     specular: f64,
     record: bool,
     record_dir: bool,
+    record_reflected: bool,
     max_path: f64,
 }
 
@@ -600,22 +747,62 @@ fn uniform(rng: &mut Rng) -> f64 {
     (next_u64(rng) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
+/// The photon being followed.
+#[derive(Debug, Clone, Copy)]
+struct State {
+    x: f64,
+    y: f64,
+    z: f64,
+    ux: f64,
+    uy: f64,
+    uz: f64,
+    w: f64,
+    /// Total path, mm.
+    path: f64,
+    /// Path inside the second layer, mm.
+    path2: f64,
+    /// Current layer.
+    layer: usize,
+}
+
 impl<'a> Walker<'a> {
-    fn new(slab: &Slab, mask: Option<&'a Mask>, source: Source, settings: &Settings) -> Self {
+    fn new(
+        layers: &[Layer],
+        n_outside: f64,
+        mask: Option<&'a Mask>,
+        source: Source,
+        settings: &Settings,
+    ) -> Self {
         let white = settings.absorption == Absorption::White;
-        let mu_a_walk = if white { 0.0 } else { slab.mu_a };
-        let mu_t = mu_a_walk + slab.mu_s;
-        let r = (slab.n - slab.n_outside) / (slab.n + slab.n_outside);
+        let mut lw = [Lw::default(); MAX_LAYERS];
+        let mut top = 0.0;
+        for (i, l) in layers.iter().enumerate() {
+            let mu_a_walk = if white { 0.0 } else { l.mu_a };
+            let mu_t = mu_a_walk + l.mu_s;
+            let g = l.g;
+            lw[i] = Lw {
+                top,
+                bottom: top + l.thickness_mm,
+                mu_a: l.mu_a,
+                mu_t,
+                inv_mu_t: if mu_t > 0.0 { 1.0 / mu_t } else { f64::MAX },
+                albedo: if mu_t > 0.0 { l.mu_s / mu_t } else { 1.0 },
+                n: l.n,
+                g,
+                hg_a: 1.0 + g * g,
+                hg_b: 1.0 - g * g,
+                hg_c: 1.0 - g,
+                hg_d: 2.0 * g,
+                hg_e: if g != 0.0 { 0.5 / g } else { 0.0 },
+                scatters: l.mu_s > 0.0,
+            };
+            top += l.thickness_mm;
+        }
+        let r = (layers[0].n - n_outside) / (layers[0].n + n_outside);
         Walker {
-            thickness: slab.thickness_mm,
-            mu_a: slab.mu_a,
-            mu_s: slab.mu_s,
-            mu_t,
-            inv_mu_t: if mu_t > 0.0 { 1.0 / mu_t } else { f64::MAX },
-            albedo: if mu_t > 0.0 { slab.mu_s / mu_t } else { 1.0 },
-            g: slab.g,
-            n: slab.n,
-            n_out: slab.n_outside,
+            layers: lw,
+            count: layers.len(),
+            n_out: n_outside,
             white,
             mask,
             source,
@@ -623,6 +810,7 @@ impl<'a> Walker<'a> {
             specular: r * r,
             record: settings.record_transmitted,
             record_dir: settings.record_directions,
+            record_reflected: settings.record_reflected,
             max_path: settings.max_path_mm.unwrap_or(f64::INFINITY),
         }
     }
@@ -653,176 +841,296 @@ impl<'a> Walker<'a> {
             state ^ ((splitmix(k) as u128) << 64 | splitmix(!k) as u128) | 1,
         );
         let mut tally = Tally::default();
-        for _ in 0..photons {
-            let per = self.photon(&mut rng, &mut tally);
-            tally.add_photon(per);
+        // LANES photons are followed at once, one scattering event of each in turn: their
+        // dependency chains (the direction update is a chain of a division and a square root
+        // per event) overlap in the processor. The order of the draws is fixed by the code,
+        // so the result is still the same for any thread count.
+        let mut lanes: [Option<Lane>; LANES] = [None; LANES];
+        let mut launched = 0u64;
+        for lane in lanes.iter_mut() {
+            if launched < photons {
+                *lane = Some(self.launch_lane(&mut rng));
+                launched += 1;
+            }
+        }
+        loop {
+            let mut active = false;
+            for slot in lanes.iter_mut() {
+                let Some(lane) = slot else { continue };
+                active = true;
+                if self.step(lane, &mut rng, &mut tally) {
+                    let out = lane.finish();
+                    tally.events += lane.events;
+                    tally.add_photon(out);
+                    *slot = if launched < photons {
+                        launched += 1;
+                        Some(self.launch_lane(&mut rng))
+                    } else {
+                        None
+                    };
+                }
+            }
+            if !active {
+                break;
+            }
         }
         tally
     }
 
-    /// Follows one photon; returns its [R, T, mask, absorbed, truncated] contributions.
-    fn photon(&self, rng: &mut Rng, tally: &mut Tally) -> [f64; 5] {
-        let w0 = 1.0 - self.specular;
-        let (mut x, mut y) = self.launch(rng);
-        let mut z = 0.0f64;
-        let (mut ux, mut uy, mut uz) = (0.0f64, 0.0f64, 1.0f64);
-        let mut w = w0;
-        let mut path = 0.0f64;
-        let mut events = 0u64;
-        let mut out = [0.0; 5];
-        let mask_z = self.mask.map_or(f64::NAN, |m| m.depth_mm);
-        let absorb = |path: f64| {
-            if self.white {
-                (-self.mu_a * path).exp()
-            } else {
-                1.0
-            }
+    /// exp(-sum mu_a L) of the path so far in a white run, else 1.
+    #[inline]
+    fn absorb(&self, p: &State) -> f64 {
+        if self.white {
+            let l0 = &self.layers[0];
+            let l1 = &self.layers[1];
+            (-(l0.mu_a * (p.path - p.path2) + l1.mu_a * p.path2)).exp()
+        } else {
+            1.0
+        }
+    }
+
+    fn record(&self, p: &State, n_inside: f64) -> Detected {
+        let ratio = n_inside / self.n_out;
+        let (dx, dy) = if self.record_dir {
+            (p.ux * ratio, p.uy * ratio)
+        } else {
+            (0.0, 0.0)
         };
-        'photon: loop {
-            // Optical depth to the next interaction.
-            let mut tau: f64 = rand_distr::Exp1.sample(rng);
-            loop {
-                let s = tau * self.inv_mu_t;
-                // Fast path: the flight ends strictly inside and does not reach the mask plane
-                // (no divisions; NaN mask depth compares false).
-                let zn = z + s * uz;
-                if zn > 0.0
-                    && zn < self.thickness
-                    && !((z < mask_z) != (zn < mask_z) || zn == mask_z)
-                    && path + s <= self.max_path
-                {
-                    x += s * ux;
-                    y += s * uy;
-                    z = zn;
-                    path += s;
-                    break;
+        Detected {
+            x: p.x as f32,
+            y: p.y as f32,
+            path_mm: p.path as f32,
+            weight: p.w as f32,
+            ux: dx as f32,
+            uy: dy as f32,
+            path2_mm: p.path2 as f32,
+        }
+    }
+
+    /// A photon entering at z = 0 along +z with the launch weight.
+    #[inline]
+    fn launch_lane(&self, rng: &mut Rng) -> Lane {
+        let (x, y) = self.launch(rng);
+        Lane {
+            p: State {
+                x,
+                y,
+                z: 0.0,
+                ux: 0.0,
+                uy: 0.0,
+                uz: 1.0,
+                w: 1.0 - self.specular,
+                path: 0.0,
+                path2: 0.0,
+                layer: 0,
+            },
+            w0: 1.0 - self.specular,
+            events: 0,
+            out: [0.0; 5],
+        }
+    }
+
+    /// Follows a photon to its next scattering event (and scatters it), or to its end; returns
+    /// true when the photon is finished (its tallies are then in `lane.out`).
+    #[inline(always)]
+    fn step(&self, lane: &mut Lane, rng: &mut Rng, tally: &mut Tally) -> bool {
+        let p = &mut lane.p;
+        let out = &mut lane.out;
+        let mask_z = self.mask.map_or(f64::NAN, |m| m.depth_mm);
+        let last = self.count - 1;
+        let mut l = self.layers[p.layer];
+        // Optical depth to the next interaction.
+        let mut tau: f64 = rand_distr::Exp1.sample(rng);
+        loop {
+            let s = tau * l.inv_mu_t;
+            // Fast path: the flight ends strictly inside the layer and does not reach the
+            // mask plane (no divisions; NaN mask depth compares false).
+            let zn = p.z + s * p.uz;
+            if zn > l.top
+                && zn < l.bottom
+                && !((p.z < mask_z) != (zn < mask_z) || zn == mask_z)
+                && p.path + s <= self.max_path
+            {
+                p.x += s * p.ux;
+                p.y += s * p.uy;
+                p.z = zn;
+                p.path += s;
+                if p.layer == 1 {
+                    p.path2 += s;
                 }
-                let d_face = if uz > 0.0 {
-                    (self.thickness - z) / uz
-                } else if uz < 0.0 {
-                    -z / uz
-                } else {
-                    f64::INFINITY
-                };
-                // Distance to the mask plane if this flight crosses it (NaN compares false).
-                let d_mask = if (uz > 0.0 && z < mask_z) || (uz < 0.0 && z > mask_z) {
-                    (mask_z - z) / uz
-                } else {
-                    f64::INFINITY
-                };
-                if s < d_face && s < d_mask {
-                    if path + s > self.max_path {
-                        out[X] = w * absorb(path);
-                        break 'photon;
-                    }
-                    x += s * ux;
-                    y += s * uy;
-                    z += s * uz;
-                    path += s;
-                    break;
-                }
-                let d = d_face.min(d_mask);
-                if path + d > self.max_path {
-                    out[X] = w * absorb(path);
-                    break 'photon;
-                }
-                x += d * ux;
-                y += d * uy;
-                path += d;
-                tau -= d * self.mu_t;
-                if d_mask <= d_face {
-                    z = mask_z;
-                    let m = self.mask.map_or(1.0, |m| m.at(x, y));
-                    if m < 1.0 && (m <= 0.0 || uniform(rng) >= m) {
-                        out[M] = w * absorb(path);
-                        break 'photon;
-                    }
-                    continue;
-                }
-                let exit_face = uz > 0.0;
-                z = if exit_face { self.thickness } else { 0.0 };
-                let (r, _) = fresnel(self.n, self.n_out, uz.abs());
-                if r > 0.0 && (r >= 1.0 || uniform(rng) < r) {
-                    uz = -uz;
-                    continue;
-                }
-                let wf = w * absorb(path);
-                if exit_face {
-                    out[T] = wf;
-                    if self.record {
-                        let ratio = self.n / self.n_out;
-                        let (dx, dy) = if self.record_dir {
-                            (ux * ratio, uy * ratio)
-                        } else {
-                            (0.0, 0.0)
-                        };
-                        tally.detected.push(Detected {
-                            x: x as f32,
-                            y: y as f32,
-                            path_mm: path as f32,
-                            weight: w as f32,
-                            ux: dx as f32,
-                            uy: dy as f32,
-                        });
-                    }
-                } else {
-                    out[R] = wf;
-                }
-                break 'photon;
+                break;
             }
-            // Interaction.
-            events += 1;
-            if !self.white {
-                w *= self.albedo;
-                if w < ROULETTE_THRESHOLD {
-                    if uniform(rng) < ROULETTE_CHANCE {
-                        w /= ROULETTE_CHANCE;
-                    } else {
-                        break 'photon;
-                    }
-                }
-            }
-            if self.mu_s == 0.0 {
-                continue;
-            }
-            let g = self.g;
-            if g == 0.0 {
-                // Isotropic: a uniform direction by Marsaglia's disc method (Ann. Math. Stat.
-                // 43, 645, 1972); it does not depend on the old direction.
-                let (a, b, r2) = disc(rng);
-                let f = 2.0 * (1.0 - r2).sqrt();
-                ux = a * f;
-                uy = b * f;
-                uz = 1.0 - 2.0 * r2;
-                continue;
-            }
-            // Azimuth from a point in the unit disc: no trigonometric calls.
-            let (a, b, r2) = disc(rng);
-            let (cos_p, sin_p) = ((a * a - b * b) / r2, 2.0 * a * b / r2);
-            // Henyey-Greenstein inverse CDF (MCML eq. 3.28).
-            let xi = uniform(rng);
-            let f = (1.0 - g * g) / (1.0 - g + 2.0 * g * xi);
-            let cos_t = ((1.0 + g * g - f * f) / (2.0 * g)).clamp(-1.0, 1.0);
-            let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
-            if uz.abs() > 0.99999 {
-                // Near the pole (MCML eq. 3.31).
-                ux = sin_t * cos_p;
-                uy = sin_t * sin_p;
-                uz = cos_t * uz.signum();
+            let d_face = if p.uz > 0.0 {
+                (l.bottom - p.z) / p.uz
+            } else if p.uz < 0.0 {
+                (l.top - p.z) / p.uz
             } else {
-                // MCML eq. 3.30.
-                let tmp = (1.0 - uz * uz).sqrt();
-                let nux = sin_t * (ux * uz * cos_p - uy * sin_p) / tmp + ux * cos_t;
-                let nuy = sin_t * (uy * uz * cos_p + ux * sin_p) / tmp + uy * cos_t;
-                let nuz = -sin_t * cos_p * tmp + uz * cos_t;
-                ux = nux;
-                uy = nuy;
-                uz = nuz;
+                f64::INFINITY
+            };
+            // Distance to the mask plane if this flight crosses it (NaN compares false).
+            let d_mask = if (p.uz > 0.0 && p.z < mask_z) || (p.uz < 0.0 && p.z > mask_z) {
+                (mask_z - p.z) / p.uz
+            } else {
+                f64::INFINITY
+            };
+            if s < d_face && s < d_mask {
+                if p.path + s > self.max_path {
+                    out[X] = p.w * self.absorb(p);
+                    return true;
+                }
+                p.x += s * p.ux;
+                p.y += s * p.uy;
+                p.z += s * p.uz;
+                p.path += s;
+                if p.layer == 1 {
+                    p.path2 += s;
+                }
+                break;
+            }
+            let d = d_face.min(d_mask);
+            if p.path + d > self.max_path {
+                out[X] = p.w * self.absorb(p);
+                return true;
+            }
+            p.x += d * p.ux;
+            p.y += d * p.uy;
+            p.path += d;
+            if p.layer == 1 {
+                p.path2 += d;
+            }
+            tau -= d * l.mu_t;
+            if d_mask <= d_face {
+                p.z = mask_z;
+                let m = self.mask.map_or(1.0, |m| m.at(p.x, p.y));
+                if m < 1.0 && (m <= 0.0 || uniform(rng) >= m) {
+                    out[M] = p.w * self.absorb(p);
+                    return true;
+                }
+                continue;
+            }
+            // A boundary of the layer: a face of the stack or the internal interface.
+            let down = p.uz > 0.0;
+            p.z = if down { l.bottom } else { l.top };
+            let leaves = if down { p.layer == last } else { p.layer == 0 };
+            let n_next = if leaves {
+                self.n_out
+            } else if down {
+                self.layers[p.layer + 1].n
+            } else {
+                self.layers[p.layer - 1].n
+            };
+            let (r, cos_t) = fresnel(l.n, n_next, p.uz.abs());
+            if r > 0.0 && (r >= 1.0 || uniform(rng) < r) {
+                p.uz = -p.uz;
+                continue;
+            }
+            if !leaves {
+                // Refraction into the next layer (Snell's law, MCML section 3.7).
+                if l.n != n_next {
+                    let ratio = l.n / n_next;
+                    p.ux *= ratio;
+                    p.uy *= ratio;
+                    p.uz = if down { cos_t } else { -cos_t };
+                }
+                p.layer = if down { p.layer + 1 } else { p.layer - 1 };
+                l = self.layers[p.layer];
+                continue;
+            }
+            let wf = p.w * self.absorb(p);
+            if down {
+                out[T] = wf;
+                if self.record {
+                    tally.detected.push(self.record(p, l.n));
+                }
+            } else {
+                out[R] = wf;
+                if self.record_reflected {
+                    tally.reflected.push(self.record(p, l.n));
+                }
+            }
+            return true;
+        }
+        // Interaction.
+        lane.events += 1;
+        if !self.white {
+            p.w *= l.albedo;
+            if p.w < ROULETTE_THRESHOLD {
+                if uniform(rng) < ROULETTE_CHANCE {
+                    p.w /= ROULETTE_CHANCE;
+                } else {
+                    return true;
+                }
             }
         }
-        tally.events += events;
-        out[A] = w0 - out[R] - out[T] - out[M] - out[X];
+        if l.scatters {
+            scatter(&l, rng, p);
+        }
+        false
+    }
+}
+
+/// Photons followed at once by one worker (see [`Walker::chunk`]).
+const LANES: usize = 2;
+
+/// One photon in flight and its tallies so far.
+#[derive(Debug, Clone, Copy)]
+struct Lane {
+    p: State,
+    w0: f64,
+    events: u64,
+    out: [f64; 5],
+}
+
+impl Lane {
+    /// The [R, T, mask, absorbed, truncated] contributions of the finished photon.
+    fn finish(&self) -> [f64; 5] {
+        let mut out = self.out;
+        out[A] = self.w0 - out[R] - out[T] - out[M] - out[X];
         out
+    }
+}
+
+/// A new direction after a scattering event in layer `l`.
+#[inline(always)]
+fn scatter(l: &Lw, rng: &mut Rng, p: &mut State) {
+    if l.g == 0.0 {
+        // Isotropic: a uniform direction by Marsaglia's disc method (Ann. Math. Stat. 43, 645,
+        // 1972); it does not depend on the old direction.
+        let (a, b, r2) = disc(rng);
+        let f = 2.0 * (1.0 - r2).sqrt();
+        p.ux = a * f;
+        p.uy = b * f;
+        p.uz = 1.0 - 2.0 * r2;
+        return;
+    }
+    // Azimuth from a point in the unit disc: cos(phi) = (a^2 - b^2) / r2, sin(phi) = 2ab / r2
+    // (the double angle of the point's polar angle): no trigonometric calls.
+    let (a, b, r2) = disc(rng);
+    let inv_r2 = 1.0 / r2;
+    let cos_p = (a * a - b * b) * inv_r2;
+    let sin_p = 2.0 * a * b * inv_r2;
+    // Henyey-Greenstein inverse CDF (MCML eq. 3.28).
+    let xi = uniform(rng);
+    let f = l.hg_b / (l.hg_c + l.hg_d * xi);
+    let cos_t = ((l.hg_a - f * f) * l.hg_e).clamp(-1.0, 1.0);
+    let sin2_t = (1.0 - cos_t * cos_t).max(0.0);
+    let (ux, uy, uz) = (p.ux, p.uy, p.uz);
+    let tmp2 = 1.0 - uz * uz;
+    if tmp2 < 1e-10 {
+        // Near the pole (MCML eq. 3.31).
+        let sin_t = sin2_t.sqrt();
+        p.ux = sin_t * cos_p;
+        p.uy = sin_t * sin_p;
+        p.uz = cos_t * uz.signum();
+    } else {
+        // MCML eq. 3.30 with sin(theta) / sqrt(1 - uz^2) from one square root and one
+        // division, and sin(theta) sqrt(1 - uz^2) = q tmp2.
+        let q = (sin2_t / tmp2).sqrt();
+        let c = q * cos_p;
+        let s = q * sin_p;
+        p.ux = c * ux * uz - s * uy + ux * cos_t;
+        p.uy = c * uy * uz + s * ux + uy * cos_t;
+        p.uz = -c * tmp2 + uz * cos_t;
     }
 }
 

@@ -6,7 +6,13 @@
 //! (microscopic Beer-Lambert law, see [`crate::mc`]), then convolved with a Gaussian IRF and,
 //! if asked, scaled to a photon budget and drawn with Poisson noise.
 //!
-//! File layout (all little-endian), version 1:
+//! Photons that left through the entry face (reflectance geometry) are kept too when the run
+//! recorded them ([`Settings::record_reflected`]); [`Replay::histogram_of`] draws either face.
+//! For a stack of two layers every photon also carries its path inside the second layer, so
+//! that time of flight and absorption can be split by layer.
+//!
+//! File layout (all little-endian), version 2 (version 1, written before reflected photons
+//! and layers existed, is still read: flags bit 0 only, no reflected block):
 //!
 //! | bytes | content |
 //! |---|---|
@@ -14,9 +20,11 @@
 //! | 4 | format version (u32) |
 //! | 4 | header length `h` (u32) |
 //! | h | header, UTF-8 JSON ([`Header`]: geometry, medium, source, seed, photon count) |
-//! | 8 | number of photons `k` (u64) |
-//! | 4 | flags (u32): bit 0 = exit directions stored |
-//! | k x 16 (or 24) | per photon f32: x mm, y mm, path mm, weight (, ux, uy) |
+//! | 8 | number of transmitted photons `k` (u64) |
+//! | 4 | flags (u32): bit 0 = exit directions stored, bit 1 = path in layer 2 stored, bit 2 = reflected photons stored |
+//! | k x p | per photon f32: x mm, y mm, path mm, weight (, path in layer 2 mm) (, ux, uy); p = 16, 20, 24 or 28 |
+//! | 8 | (bit 2 only) number of reflected photons `j` (u64) |
+//! | j x p | (bit 2 only) the reflected photons, same record |
 //! | 4 | CRC-32 (IEEE) of every byte before it |
 
 use std::io::{Read, Write};
@@ -28,14 +36,16 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::mc::{
-    Absorption, Detected, Estimate, Mask, Outcome, Settings, Slab, Source, C0_MM_PER_PS,
+    Absorption, Detected, Estimate, Layer, Mask, Outcome, Settings, Slab, Source, C0_MM_PER_PS,
 };
 
 /// First bytes of every replay file.
 pub const MAGIC: [u8; 8] = *b"APREPLAY";
 /// The format version written.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 const FLAG_DIRECTIONS: u32 = 1;
+const FLAG_PATH2: u32 = 2;
+const FLAG_REFLECTED: u32 = 4;
 /// Largest header accepted, bytes (a 256 x 256 mask in JSON is well below this).
 const MAX_HEADER: usize = 64 << 20;
 
@@ -56,7 +66,7 @@ pub enum ReplayError {
     #[error("not allphotons replay data (the file does not start with APREPLAY)")]
     BadMagic,
     /// Written by a newer version.
-    #[error("replay format version {0} is not supported (this build reads version 1); regenerate it with `allphotons simulate mc --out`")]
+    #[error("replay format version {0} is not supported (this build reads versions 1 and 2); regenerate it with `allphotons simulate mc --out`")]
     Version(u32),
     /// The file ends early.
     #[error("replay data is truncated: {0}")]
@@ -80,6 +90,9 @@ pub enum ReplayError {
         /// Of the run.
         run: f64,
     },
+    /// Entry-face photons asked of replay data that did not keep them.
+    #[error("these replay data kept no photons leaving through the entry face (written by an older version, or not with `allphotons simulate mc --out`); rerun the Monte Carlo with --out to draw reflectance histograms")]
+    NoReflected,
     /// A histogram parameter is out of range.
     #[error("{name}: {expected}, got {value}")]
     BadSpec {
@@ -118,6 +131,23 @@ pub struct Header {
     pub max_path_mm: Option<f64>,
     /// Specular reflectance at entry (already taken off every weight).
     pub specular: f64,
+    /// For a stack of two layers: the layers as given, entry side first (`slab` is then the
+    /// first layer with the stack's thickness). Empty for one slab.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub layers: Vec<Layer>,
+    /// For a stack: the layers the walk used (similarity relation applied).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub transport_layers: Vec<Layer>,
+}
+
+/// Which face photons left through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Face {
+    /// The exit face (transmittance geometry).
+    Exit,
+    /// The entry face, where the light came in (reflectance geometry).
+    Entry,
 }
 
 /// The detected photons of one run and its header.
@@ -127,8 +157,12 @@ pub struct Replay {
     pub header: Header,
     /// Whether exit directions are stored.
     pub directions: bool,
-    /// The photons, in the run's chunk order.
+    /// The photons that left through the exit face, in the run's chunk order.
     pub detected: Vec<Detected>,
+    /// Whether the run kept the photons that left through the entry face.
+    pub reflected_recorded: bool,
+    /// Those photons, in the run's chunk order (empty unless recorded).
+    pub reflected: Vec<Detected>,
 }
 
 /// How to draw a histogram cube.
@@ -158,7 +192,8 @@ pub struct HistogramSpec {
 }
 
 impl Replay {
-    /// Collects a run's photons (the run must have had `record_transmitted`).
+    /// Collects a run's photons (the run must have had `record_transmitted`, and
+    /// `record_reflected` for the reflected ones).
     pub fn from_run(
         slab: &Slab,
         mask: Option<&Mask>,
@@ -166,10 +201,40 @@ impl Replay {
         settings: &Settings,
         outcome: Outcome,
     ) -> Self {
+        Self::from_stack_run(
+            &[slab.layer()],
+            slab.n_outside,
+            mask,
+            source,
+            settings,
+            outcome,
+        )
+    }
+
+    /// Collects the photons of a run through a stack ([`crate::mc::run_stack`]).
+    pub fn from_stack_run(
+        layers: &[Layer],
+        n_outside: f64,
+        mask: Option<&Mask>,
+        source: Source,
+        settings: &Settings,
+        outcome: Outcome,
+    ) -> Self {
+        let stacked = layers.len() > 1;
+        let slab = Slab {
+            thickness_mm: layers.iter().map(|l| l.thickness_mm).sum(),
+            ..layers[0].slab(n_outside)
+        };
         Replay {
             header: Header {
                 generator: concat!("allphotons-sim-devices ", env!("CARGO_PKG_VERSION")).to_owned(),
-                slab: *slab,
+                slab,
+                layers: if stacked { layers.to_vec() } else { Vec::new() },
+                transport_layers: if stacked {
+                    outcome.layers.clone()
+                } else {
+                    Vec::new()
+                },
                 transport: outcome.transport,
                 absorption: settings.absorption,
                 similarity: settings.similarity,
@@ -182,6 +247,22 @@ impl Replay {
             },
             directions: settings.record_directions,
             detected: outcome.detected,
+            reflected_recorded: settings.record_reflected,
+            reflected: outcome.reflected,
+        }
+    }
+
+    /// Whether the run was through a stack of two layers.
+    pub fn stacked(&self) -> bool {
+        self.header.transport_layers.len() > 1
+    }
+
+    /// The run's absorption coefficient per layer, 1/mm (one entry for one slab).
+    pub fn run_mu_a(&self) -> Vec<f64> {
+        if self.stacked() {
+            self.header.layers.iter().map(|l| l.mu_a).collect()
+        } else {
+            vec![self.header.slab.mu_a]
         }
     }
 
@@ -189,22 +270,41 @@ impl Replay {
     pub fn write_to<W: Write>(&self, mut w: W) -> Result<(), ReplayError> {
         let header =
             serde_json::to_vec(&self.header).map_err(|e| ReplayError::Header(e.to_string()))?;
-        let per = if self.directions { 24 } else { 16 };
-        let mut buf = Vec::with_capacity(32 + header.len() + per * self.detected.len());
+        let path2 = self.stacked();
+        let per = 16 + if path2 { 4 } else { 0 } + if self.directions { 8 } else { 0 };
+        let n = self.detected.len() + self.reflected.len();
+        let mut buf = Vec::with_capacity(40 + header.len() + per * n);
         buf.extend_from_slice(&MAGIC);
         buf.extend_from_slice(&VERSION.to_le_bytes());
         buf.extend_from_slice(&(header.len() as u32).to_le_bytes());
         buf.extend_from_slice(&header);
         buf.extend_from_slice(&(self.detected.len() as u64).to_le_bytes());
-        buf.extend_from_slice(&(if self.directions { FLAG_DIRECTIONS } else { 0 }).to_le_bytes());
-        for p in &self.detected {
-            let mut fields = vec![p.x, p.y, p.path_mm, p.weight];
-            if self.directions {
-                fields.extend([p.ux, p.uy]);
+        let flags = if self.directions { FLAG_DIRECTIONS } else { 0 }
+            | if path2 { FLAG_PATH2 } else { 0 }
+            | if self.reflected_recorded {
+                FLAG_REFLECTED
+            } else {
+                0
+            };
+        buf.extend_from_slice(&flags.to_le_bytes());
+        let put = |buf: &mut Vec<u8>, photons: &[Detected]| {
+            for p in photons {
+                let mut fields = vec![p.x, p.y, p.path_mm, p.weight];
+                if path2 {
+                    fields.push(p.path2_mm);
+                }
+                if self.directions {
+                    fields.extend([p.ux, p.uy]);
+                }
+                for f in fields {
+                    buf.extend_from_slice(&f.to_le_bytes());
+                }
             }
-            for f in fields {
-                buf.extend_from_slice(&f.to_le_bytes());
-            }
+        };
+        put(&mut buf, &self.detected);
+        if self.reflected_recorded {
+            buf.extend_from_slice(&(self.reflected.len() as u64).to_le_bytes());
+            put(&mut buf, &self.reflected);
         }
         let crc = crc32fast::hash(&buf);
         buf.extend_from_slice(&crc.to_le_bytes());
@@ -239,7 +339,7 @@ impl Replay {
             Ok(s)
         };
         let version = u32::from_le_bytes(take(4, "no version")?.try_into().unwrap_or_default());
-        if version != VERSION {
+        if version != 1 && version != VERSION {
             return Err(ReplayError::Version(version));
         }
         let h = u32::from_le_bytes(take(4, "no header length")?.try_into().unwrap_or_default())
@@ -254,15 +354,57 @@ impl Replay {
             serde_json::from_slice(header_bytes).map_err(|e| ReplayError::Header(e.to_string()))?;
         let k = u64::from_le_bytes(take(8, "no photon count")?.try_into().unwrap_or_default());
         let flags = u32::from_le_bytes(take(4, "no flags")?.try_into().unwrap_or_default());
-        if flags & !FLAG_DIRECTIONS != 0 {
+        let known = if version == 1 {
+            FLAG_DIRECTIONS
+        } else {
+            FLAG_DIRECTIONS | FLAG_PATH2 | FLAG_REFLECTED
+        };
+        if flags & !known != 0 {
             return Err(ReplayError::Header(format!("unknown flags {flags:#x}")));
         }
         let directions = flags & FLAG_DIRECTIONS != 0;
-        let per = if directions { 24 } else { 16 };
+        let path2 = flags & FLAG_PATH2 != 0;
+        if path2 != (header.transport_layers.len() > 1) {
+            return Err(ReplayError::Header(
+                "the layer-2 path flag does not match the header's layers".into(),
+            ));
+        }
+        let per = 16 + if path2 { 4 } else { 0 } + if directions { 8 } else { 0 };
+        let records = |body: &[u8]| -> Vec<Detected> {
+            let f = |c: &[u8], i: usize| {
+                f32::from_le_bytes([c[4 * i], c[4 * i + 1], c[4 * i + 2], c[4 * i + 3]])
+            };
+            let d = if path2 { 5 } else { 4 };
+            body.chunks_exact(per)
+                .map(|c| Detected {
+                    x: f(c, 0),
+                    y: f(c, 1),
+                    path_mm: f(c, 2),
+                    weight: f(c, 3),
+                    path2_mm: if path2 { f(c, 4) } else { 0.0 },
+                    ux: if directions { f(c, d) } else { 0.0 },
+                    uy: if directions { f(c, d + 1) } else { 0.0 },
+                })
+                .collect()
+        };
         let body_len = (k as usize)
             .checked_mul(per)
             .ok_or(ReplayError::Truncated("photon count too large"))?;
-        let body = take(body_len, "photon records cut short")?;
+        let detected = records(take(body_len, "photon records cut short")?);
+        let reflected_recorded = flags & FLAG_REFLECTED != 0;
+        let reflected = if reflected_recorded {
+            let j = u64::from_le_bytes(
+                take(8, "no reflected photon count")?
+                    .try_into()
+                    .unwrap_or_default(),
+            );
+            let len = (j as usize)
+                .checked_mul(per)
+                .ok_or(ReplayError::Truncated("reflected photon count too large"))?;
+            records(take(len, "reflected photon records cut short")?)
+        } else {
+            Vec::new()
+        };
         let crc_bytes = take(4, "no checksum")?;
         let stored = u32::from_le_bytes(crc_bytes.try_into().unwrap_or_default());
         let computed = crc32fast::hash(&bytes[..bytes.len() - 4]);
@@ -275,53 +417,78 @@ impl Replay {
         if stored != computed {
             return Err(ReplayError::Checksum { stored, computed });
         }
-        let f = |c: &[u8], i: usize| {
-            f32::from_le_bytes([c[4 * i], c[4 * i + 1], c[4 * i + 2], c[4 * i + 3]])
-        };
-        let detected = body
-            .chunks_exact(per)
-            .map(|c| Detected {
-                x: f(c, 0),
-                y: f(c, 1),
-                path_mm: f(c, 2),
-                weight: f(c, 3),
-                ux: if directions { f(c, 4) } else { 0.0 },
-                uy: if directions { f(c, 5) } else { 0.0 },
-            })
-            .collect();
         Ok(Replay {
             header,
             directions,
             detected,
+            reflected_recorded,
+            reflected,
         })
     }
 
-    /// The factor that turns stored weights into weights at `mu_a`, as a function of path.
-    fn absorber(&self, mu_a: f64) -> Result<impl Fn(f64) -> f64, ReplayError> {
-        if !(mu_a >= 0.0 && mu_a.is_finite()) {
+    /// The factor that turns a stored weight into the weight at `mu_a` (one value per layer,
+    /// or one value for every layer).
+    fn absorber(&self, mu_a: &[f64]) -> Result<impl Fn(&Detected) -> f64, ReplayError> {
+        let run = self.run_mu_a();
+        let layers = run.len();
+        if mu_a.len() != 1 && mu_a.len() != layers {
+            return Err(ReplayError::BadSpec {
+                name: "mu_a per layer",
+                value: mu_a.len() as f64,
+                expected: "one value, or one per layer of the run",
+            });
+        }
+        let want: Vec<f64> = (0..layers).map(|i| mu_a[i.min(mu_a.len() - 1)]).collect();
+        if let Some(&m) = want.iter().find(|m| !(**m >= 0.0 && m.is_finite())) {
             return Err(ReplayError::BadSpec {
                 name: "mu_a",
-                value: mu_a,
+                value: m,
                 expected: "must be >= 0 /mm and finite",
             });
         }
         let white = self.header.absorption == Absorption::White;
-        if !white && mu_a != self.header.slab.mu_a {
-            return Err(ReplayError::NotWhite {
-                asked: mu_a,
-                run: self.header.slab.mu_a,
-            });
+        if !white {
+            if let Some(i) = (0..layers).find(|&i| want[i] != run[i]) {
+                return Err(ReplayError::NotWhite {
+                    asked: want[i],
+                    run: run[i],
+                });
+            }
         }
-        Ok(move |path: f64| if white { (-mu_a * path).exp() } else { 1.0 })
+        let (a1, a2) = (want[0], want[layers - 1]);
+        Ok(move |p: &Detected| {
+            if white {
+                let (l, l2) = (p.path_mm as f64, p.path2_mm as f64);
+                (-(a1 * (l - l2) + a2 * l2)).exp()
+            } else {
+                1.0
+            }
+        })
+    }
+
+    /// The photons that left through `face`.
+    pub fn photons(&self, face: Face) -> &[Detected] {
+        match face {
+            Face::Exit => &self.detected,
+            Face::Entry => &self.reflected,
+        }
     }
 
     /// Total transmittance at `mu_a` with its standard error (per launched photon).
     pub fn transmittance(&self, mu_a: f64) -> Result<Estimate, ReplayError> {
+        self.total(Face::Exit, &[mu_a])
+    }
+
+    /// Weight leaving through `face` at `mu_a` (one value, or one per layer) with its standard
+    /// error (per launched photon). For the entry face the run must have kept reflected
+    /// photons.
+    pub fn total(&self, face: Face, mu_a: &[f64]) -> Result<Estimate, ReplayError> {
+        self.check_face(face)?;
         let f = self.absorber(mu_a)?;
         let n = self.header.photons as f64;
         let (mut s, mut s2) = (0.0, 0.0);
-        for p in &self.detected {
-            let w = p.weight as f64 * f(p.path_mm as f64);
+        for p in self.photons(face) {
+            let w = p.weight as f64 * f(p);
             s += w;
             s2 += w * w;
         }
@@ -333,13 +500,44 @@ impl Replay {
         })
     }
 
-    /// Time of flight of a stored path, ps (physics.md B.3: v = c0 / n).
+    fn check_face(&self, face: Face) -> Result<(), ReplayError> {
+        if face == Face::Entry && !self.reflected_recorded {
+            return Err(ReplayError::NoReflected);
+        }
+        Ok(())
+    }
+
+    /// Time of flight of a stored path through one slab, ps (physics.md B.3: v = c0 / n).
     pub fn time_ps(&self, path_mm: f64) -> f64 {
         path_mm * self.header.transport.n / C0_MM_PER_PS
     }
 
-    /// Draws a histogram cube, shape (rows, cols, bins) = (y, x, t) as in DESIGN.md 5.
+    /// Time of flight of a stored photon, ps: each layer's path at its own speed c0 / n.
+    pub fn photon_time_ps(&self, p: &Detected) -> f64 {
+        if self.stacked() {
+            let l = &self.header.transport_layers;
+            let (path, path2) = (p.path_mm as f64, p.path2_mm as f64);
+            ((path - path2) * l[0].n + path2 * l[1].n) / C0_MM_PER_PS
+        } else {
+            self.time_ps(p.path_mm as f64)
+        }
+    }
+
+    /// Draws a histogram cube of the transmitted photons at `spec.mu_a` (in every layer),
+    /// shape (rows, cols, bins) = (y, x, t) as in DESIGN.md 5.
     pub fn histogram(&self, spec: &HistogramSpec) -> Result<Array3<f64>, ReplayError> {
+        self.histogram_of(spec, Face::Exit, &[spec.mu_a])
+    }
+
+    /// Draws a histogram cube of the photons that left through `face` (pixels on that face,
+    /// centred on the source axis), with `mu_a` per layer (or one value for every layer;
+    /// `spec.mu_a` is not used).
+    pub fn histogram_of(
+        &self,
+        spec: &HistogramSpec,
+        face: Face,
+        mu_a: &[f64],
+    ) -> Result<Array3<f64>, ReplayError> {
         let bad = |name, value: f64, expected| {
             Err(ReplayError::BadSpec {
                 name,
@@ -347,6 +545,7 @@ impl Replay {
                 expected,
             })
         };
+        self.check_face(face)?;
         if spec.rows == 0 || spec.cols == 0 || spec.bins == 0 {
             return bad("rows/cols/bins", 0.0, "must all be > 0");
         }
@@ -375,22 +574,21 @@ impl Replay {
                 return bad("counts", c, "must be >= 0 and finite");
             }
         }
-        let absorb = self.absorber(spec.mu_a)?;
+        let absorb = self.absorber(mu_a)?;
         let mut cube = Array3::<f64>::zeros((spec.rows, spec.cols, spec.bins));
         let norm = 1.0 / self.header.photons as f64;
         // Gaussian sigma = FWHM / (2 sqrt(2 ln 2)).
         let sigma = spec.irf_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
         let reach = (5.0 * sigma / spec.bin_width_ps).ceil() as i64 + 1;
-        for p in &self.detected {
+        for p in self.photons(face) {
             let c = (p.x as f64 / spec.pitch_mm + 0.5 * spec.cols as f64).floor();
             let r = (p.y as f64 / spec.pitch_mm + 0.5 * spec.rows as f64).floor();
             if c < 0.0 || r < 0.0 || c >= spec.cols as f64 || r >= spec.rows as f64 {
                 continue;
             }
             let (r, c) = (r as usize, c as usize);
-            let path = p.path_mm as f64;
-            let w = p.weight as f64 * absorb(path) * norm;
-            let t = (self.time_ps(path) - spec.t0_ps) / spec.bin_width_ps;
+            let w = p.weight as f64 * absorb(p) * norm;
+            let t = (self.photon_time_ps(p) - spec.t0_ps) / spec.bin_width_ps;
             if sigma == 0.0 {
                 if t >= 0.0 && t < spec.bins as f64 {
                     cube[[r, c, t as usize]] += w;

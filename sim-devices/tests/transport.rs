@@ -309,7 +309,16 @@ fn similarity_relation_matches_the_anisotropic_run_on_a_thick_slab() {
         e_full as f64 / e_sim as f64
     );
     println!("mean time of flight: {m_full:.1} ps vs {m_sim:.1} ps");
-    agree("T (g = 0.8 vs similarity)", t_full, t_sim, 3.0);
+    // The relation is itself approximate: on this slab 4e5-photon runs put the similarity
+    // transmittance 0.6-1.5 % above the g = 0.8 one (0.1008-0.1016 vs 0.1001), so the bound
+    // is 3 standard errors plus 2 % of the value (physics.md B.5 item 6: "a few %").
+    let gap = (t_full.value - t_sim.value).abs();
+    let allowed = 3.0 * t_full.stderr.hypot(t_sim.stderr) + 0.02 * t_full.value;
+    println!(
+        "T (g = 0.8 vs similarity): {:.5} +- {:.5} vs {:.5} +- {:.5}, gap {gap:.5}, allowed {allowed:.5}",
+        t_full.value, t_full.stderr, t_sim.value, t_sim.stderr
+    );
+    assert!(gap <= allowed, "T gap {gap} > {allowed}");
     agree("R_d (g = 0.8 vs similarity)", r_full, r_sim, 4.0);
     // At 10 transport mean free paths the similarity relation holds to a few % in the mean
     // arrival time (physics.md B.5 item 6: a few % in shape after the first ~100 ps).

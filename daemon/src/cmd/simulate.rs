@@ -6,6 +6,10 @@
 //! `--json` keys: `reflectance` is the diffuse reflectance (the deterministic specular part is
 //! `specular`), `transmittance` includes ballistic light, `absorbed` is the medium only (the mask
 //! is `mask_absorbed`, photons stopped at the path cap `truncated`); the six sum to 1.
+//! With `--layer2-mm` the slab is the first of two stacked layers (the second's coefficients
+//! default to the first's); `--mask-depth-mm` then counts from the entry face of the stack.
+//! `--out` keeps the photons leaving through both faces, so `simulate replay --face entry`
+//! draws reflectance-geometry histograms.
 //! `simulate replay` draws further measurement folders from a `photons.replay`.
 
 use std::io::IsTerminal;
@@ -16,9 +20,9 @@ use std::time::Instant;
 use allphotons_config::{Illumination, Irf, MaskOutsideFov, Medium, ScatterScene, Sensor, Truth};
 use allphotons_recon::scatter::synth::{mask, MaskShape};
 use allphotons_sim_devices::mc::{
-    self, Absorption, Estimate, Mask, Outcome, Outside, Settings, Slab, Source,
+    self, Absorption, Estimate, Layer, Mask, Outcome, Outside, Settings, Slab, Source,
 };
-use allphotons_sim_devices::replay::{HistogramSpec, Replay};
+use allphotons_sim_devices::replay::{Face, HistogramSpec, Replay};
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use ndarray::Array2;
@@ -43,9 +47,15 @@ pub struct ReplayArgs {
     /// Output measurement folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Absorption coefficient, 1/mm (default: the run's; any value after a white run).
+    /// Absorption coefficient, 1/mm, in every layer (default: the run's, per layer; any value
+    /// after a white run).
     #[arg(long)]
     pub mu_a: Option<f64>,
+    /// Which face's photons: "exit" (transmittance, a measurement folder) or "entry"
+    /// (reflectance geometry: reflectance.npy, shape (y, x, t), pixels centred on the source
+    /// axis; needs replay data written by this version's `simulate mc --out`).
+    #[arg(long, value_enum, default_value_t = FaceArg::Exit)]
+    pub face: FaceArg,
     /// Pixels per side (default: the mask's, else 32).
     #[arg(long)]
     pub pixels: Option<usize>,
@@ -70,6 +80,15 @@ pub struct ReplayArgs {
     /// Seed of the Poisson draw.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+}
+
+/// A face of the slab.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FaceArg {
+    /// The exit face (transmittance).
+    Exit,
+    /// The entry face (reflectance).
+    Entry,
 }
 
 /// The light source on the entry face.
@@ -104,6 +123,22 @@ pub struct McArgs {
     /// Refractive index outside the faces.
     #[arg(long, default_value_t = 1.0)]
     pub n_outside: f64,
+    /// Thickness of a second layer stacked behind the slab (the light enters the slab
+    /// first), mm. Fresnel reflection and refraction at the interface where the indices differ.
+    #[arg(long)]
+    pub layer2_mm: Option<f64>,
+    /// Absorption coefficient of the second layer, 1/mm (default: --mu-a).
+    #[arg(long, requires = "layer2_mm")]
+    pub layer2_mu_a: Option<f64>,
+    /// Scattering coefficient of the second layer, 1/mm (default: --mu-s).
+    #[arg(long, requires = "layer2_mm")]
+    pub layer2_mu_s: Option<f64>,
+    /// Henyey-Greenstein anisotropy of the second layer (default: --g).
+    #[arg(long, requires = "layer2_mm")]
+    pub layer2_g: Option<f64>,
+    /// Refractive index of the second layer (default: --n).
+    #[arg(long, requires = "layer2_mm")]
+    pub layer2_n: Option<f64>,
     /// Mask sheet: "a", "wedge", "slits", or a .npy / .png file (0 = opaque, 1 = clear) of
     /// --pixels x --pixels.
     #[arg(long, requires = "mask_depth_mm")]
@@ -184,8 +219,10 @@ pub struct McArgs {
 
 /// The run's inputs, checked and converted.
 pub struct Prepared {
-    /// The medium.
+    /// The medium (for a stack: the first layer with the stack's total thickness).
     pub slab: Slab,
+    /// The layers, entry side first (one for a plain slab).
+    pub layers: Vec<Layer>,
     /// The mask, if any.
     pub mask: Option<Mask>,
     /// The source.
@@ -254,6 +291,24 @@ pub fn prepare(a: &McArgs) -> anyhow::Result<Prepared> {
     };
     slab.validate()
         .context("check --slab-mm, --mu-a, --mu-s, --g, --n, --n-outside")?;
+    let mut layers = vec![slab.layer()];
+    if let Some(t) = a.layer2_mm {
+        let second = Layer {
+            thickness_mm: t,
+            mu_a: a.layer2_mu_a.unwrap_or(a.mu_a),
+            mu_s: a.layer2_mu_s.unwrap_or(a.mu_s),
+            g: a.layer2_g.unwrap_or(a.g),
+            n: a.layer2_n.unwrap_or(a.n),
+        };
+        second
+            .validate()
+            .context("check --layer2-mm, --layer2-mu-a, --layer2-mu-s, --layer2-g, --layer2-n")?;
+        layers.push(second);
+    }
+    let slab = Slab {
+        thickness_mm: layers.iter().map(|l| l.thickness_mm).sum(),
+        ..slab
+    };
     let mask = match &a.mask {
         None => None,
         Some(name) => Some(Mask {
@@ -288,13 +343,18 @@ pub fn prepare(a: &McArgs) -> anyhow::Result<Prepared> {
     };
     settings.similarity = a.similarity;
     settings.record_transmitted = a.out.is_some();
+    settings.record_reflected = a.out.is_some();
+    // The window's end at the fastest layer's speed (lowest n): no photon inside the window
+    // is cut.
+    let n_min = layers.iter().map(|l| l.n).fold(f64::INFINITY, f64::min);
     settings.max_path_mm = a.max_path_mm.or_else(|| {
         a.out.as_ref().map(|_| {
-            (a.t0_ps + a.bins as f64 * a.bin_ps + 3.0 * a.irf_fwhm_ps) * mc::C0_MM_PER_PS / a.n
+            (a.t0_ps + a.bins as f64 * a.bin_ps + 3.0 * a.irf_fwhm_ps) * mc::C0_MM_PER_PS / n_min
         })
     });
     Ok(Prepared {
         slab,
+        layers,
         mask,
         source,
         settings,
@@ -333,8 +393,14 @@ pub fn run_mc(p: &Prepared, quiet: bool) -> anyhow::Result<(Outcome, f64)> {
             eprintln!("{line}");
         }
     };
-    let outcome =
-        mc::run_with_progress(&p.slab, p.mask.as_ref(), p.source, &p.settings, &progress)?;
+    let outcome = mc::run_stack_with_progress(
+        &p.layers,
+        p.slab.n_outside,
+        p.mask.as_ref(),
+        p.source,
+        &p.settings,
+        &progress,
+    )?;
     Ok((outcome, start.elapsed().as_secs_f64()))
 }
 
@@ -363,12 +429,19 @@ fn write_out(dir: &Path, a: &McArgs, replay: &Replay) -> anyhow::Result<()> {
         counts: (a.counts > 0.0).then_some(a.counts),
         seed: a.seed,
     };
-    write_folder(dir, replay, &spec)
+    write_folder(dir, replay, &spec, &replay.run_mu_a())
 }
 
-/// Draws a histogram from `replay` and writes histogram.npy, scene.toml (and mask.npy).
-fn write_folder(dir: &Path, replay: &Replay, spec: &HistogramSpec) -> anyhow::Result<()> {
-    let cube = replay.histogram(spec)?;
+/// Draws a histogram of the exit face from `replay` at `mu_a` (per layer, or one for all) and
+/// writes histogram.npy, scene.toml (and mask.npy). For a stack, scene.toml holds the first
+/// layer's n and coefficients (the measurement folder describes one medium).
+fn write_folder(
+    dir: &Path,
+    replay: &Replay,
+    spec: &HistogramSpec,
+    mu_a: &[f64],
+) -> anyhow::Result<()> {
+    let cube = replay.histogram_of(spec, Face::Exit, mu_a)?;
     let h = &replay.header;
     let slab_mm = h.slab.thickness_mm;
     let (d1, d2) = match &h.mask {
@@ -414,7 +487,7 @@ fn write_folder(dir: &Path, replay: &Replay, spec: &HistogramSpec) -> anyhow::Re
             _ => Illumination::Uniform,
         },
         truth: Some(Truth {
-            mu_a_per_mm: Some(spec.mu_a),
+            mu_a_per_mm: Some(mu_a[0]),
             mu_s_prime_per_mm: Some(h.slab.mu_s_prime()),
             mask: h.mask.as_ref().map(|_| PathBuf::from("mask.npy")),
         }),
@@ -449,13 +522,16 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
                 "scattering_events_per_s": outcome.scattering_events as f64 / wall,
                 "photons_per_s": outcome.photons as f64 / wall,
                 "detected": outcome.detected.len(),
+                "reflected_recorded": outcome.reflected.len(),
+                "layers": outcome.layers.len(),
                 "wall_s": wall,
                 "absorption": if a.white { "white" } else { "implicit-capture" },
                 "similarity": a.similarity,
             });
             if let Some(dir) = &a.out {
-                let replay = Replay::from_run(
-                    &p.slab,
+                let replay = Replay::from_stack_run(
+                    &p.layers,
+                    p.slab.n_outside,
                     p.mask.as_ref(),
                     p.source,
                     &p.settings,
@@ -515,6 +591,7 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
                     );
                 }
             }
+            let mu_a = r.mu_a.map_or_else(|| replay.run_mu_a(), |m| vec![m]);
             let spec = HistogramSpec {
                 rows: pixels,
                 cols: pixels,
@@ -522,19 +599,31 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
                 bins: r.bins,
                 bin_width_ps: r.bin_ps,
                 t0_ps: r.t0_ps,
-                mu_a: r.mu_a.unwrap_or(h.slab.mu_a),
+                mu_a: mu_a[0],
                 irf_fwhm_ps: r.irf_fwhm_ps,
                 counts: (r.counts > 0.0).then_some(r.counts),
                 seed: r.seed,
             };
-            write_folder(&r.out, &replay, &spec)
-                .with_context(|| format!("drawing from {}", r.file.display()))?;
+            let (face, photons) = match r.face {
+                FaceArg::Exit => {
+                    write_folder(&r.out, &replay, &spec, &mu_a)
+                        .with_context(|| format!("drawing from {}", r.file.display()))?;
+                    ("exit-face", replay.detected.len())
+                }
+                FaceArg::Entry => {
+                    let cube = replay
+                        .histogram_of(&spec, Face::Entry, &mu_a)
+                        .with_context(|| format!("drawing from {}", r.file.display()))?;
+                    std::fs::create_dir_all(&r.out)
+                        .with_context(|| format!("creating {}", r.out.display()))?;
+                    crate::io::npy::write_npy(&r.out.join("reflectance.npy"), &cube)?;
+                    ("entry-face", replay.reflected.len())
+                }
+            };
             println!(
-                "wrote {} from {} detected of {} launched photons (mu_a = {} /mm)",
+                "wrote {} from {photons} {face} of {} launched photons (mu_a = {mu_a:?} /mm)",
                 r.out.display(),
-                replay.detected.len(),
                 h.photons,
-                spec.mu_a
             );
             Ok(())
         }
