@@ -40,7 +40,6 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
-use rand_core_shim::next_u64;
 use rand_distr::Distribution;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -738,8 +737,65 @@ fn splitmix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The generator of one chunk: PCG-64 MCG (O'Neill 2014), 128-bit state.
-type Rng = rand_pcg::Pcg64Mcg;
+/// The generator of one chunk: xoshiro256++ (Blackman and Vigna, "Scrambled linear
+/// pseudorandom number generators", ACM TOMS 47, 36, 2021), 256-bit state seeded by SplitMix64
+/// from the run's seed and the chunk index. Its state update is shifts, rotations and xors, a
+/// shorter dependency chain between draws than PCG-64's 128-bit multiply; every draw of a
+/// chunk goes through it, so it is on the walk's critical path.
+#[derive(Debug, Clone)]
+struct Rng {
+    s: [u64; 4],
+}
+
+impl Rng {
+    fn for_chunk(seed: u64, k: u64) -> Self {
+        // Four SplitMix64 outputs of a stream keyed by (seed, k); never all zero.
+        let mut z = splitmix(seed) ^ splitmix(k ^ 0x5DEE_CE66_D1CE_4E5B).rotate_left(17);
+        let mut next = || {
+            z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            splitmix(z)
+        };
+        let s = [next(), next(), next(), next()];
+        Rng {
+            s: if s == [0; 4] { [1, 2, 3, 4] } else { s },
+        }
+    }
+
+    #[inline(always)]
+    fn next(&mut self) -> u64 {
+        let s = &mut self.s;
+        let out = s[0].wrapping_add(s[3]).rotate_left(23).wrapping_add(s[0]);
+        let t = s[1] << 17;
+        s[2] ^= s[0];
+        s[3] ^= s[1];
+        s[1] ^= s[2];
+        s[0] ^= s[3];
+        s[2] ^= t;
+        s[3] = s[3].rotate_left(45);
+        out
+    }
+}
+
+impl rand::RngCore for Rng {
+    #[inline(always)]
+    fn next_u32(&mut self) -> u32 {
+        (self.next() >> 32) as u32
+    }
+    #[inline(always)]
+    fn next_u64(&mut self) -> u64 {
+        self.next()
+    }
+    fn fill_bytes(&mut self, dest: &mut [u8]) {
+        for c in dest.chunks_mut(8) {
+            let v = self.next().to_le_bytes();
+            c.copy_from_slice(&v[..c.len()]);
+        }
+    }
+    fn try_fill_bytes(&mut self, dest: &mut [u8]) -> Result<(), rand::Error> {
+        self.fill_bytes(dest);
+        Ok(())
+    }
+}
 
 /// A uniform double in [0, 1) from the top 53 bits.
 #[inline(always)]
@@ -835,11 +891,7 @@ impl<'a> Walker<'a> {
     }
 
     fn chunk(&self, k: u64, photons: u64) -> Tally {
-        let state = ((splitmix(self.seed) as u128) << 64)
-            | splitmix(self.seed ^ 0x5DEE_CE66_D1CE_4E5B) as u128;
-        let mut rng = rand_pcg::Pcg64Mcg::new(
-            state ^ ((splitmix(k) as u128) << 64 | splitmix(!k) as u128) | 1,
-        );
+        let mut rng = Rng::for_chunk(self.seed, k);
         let mut tally = Tally::default();
         // LANES photons are followed at once, one scattering event of each in turn: their
         // dependency chains (the direction update is a chain of a division and a square root
@@ -938,7 +990,8 @@ impl<'a> Walker<'a> {
         let out = &mut lane.out;
         let mask_z = self.mask.map_or(f64::NAN, |m| m.depth_mm);
         let last = self.count - 1;
-        let mut l = self.layers[p.layer];
+        // A reference, not a copy: this runs once per scattering event.
+        let mut l = &self.layers[p.layer];
         // Optical depth to the next interaction.
         let mut tau: f64 = rand_distr::Exp1.sample(rng);
         loop {
@@ -1033,7 +1086,7 @@ impl<'a> Walker<'a> {
                     p.uz = if down { cos_t } else { -cos_t };
                 }
                 p.layer = if down { p.layer + 1 } else { p.layer - 1 };
-                l = self.layers[p.layer];
+                l = &self.layers[p.layer];
                 continue;
             }
             let wf = p.w * self.absorb(p);
@@ -1063,7 +1116,7 @@ impl<'a> Walker<'a> {
             }
         }
         if l.scatters {
-            scatter(&l, rng, p);
+            scatter(l, rng, p);
         }
         false
     }
@@ -1109,8 +1162,10 @@ fn scatter(l: &Lw, rng: &mut Rng, p: &mut State) {
     let inv_r2 = 1.0 / r2;
     let cos_p = (a * a - b * b) * inv_r2;
     let sin_p = 2.0 * a * b * inv_r2;
-    // Henyey-Greenstein inverse CDF (MCML eq. 3.28).
-    let xi = uniform(rng);
+    // Henyey-Greenstein inverse CDF (MCML eq. 3.28). The uniform variate is the point's r2:
+    // for a uniform point in the unit disc r^2 is uniform on (0, 1) and independent of its
+    // angle (as in Marsaglia's polar method), so one draw serves both.
+    let xi = r2;
     let f = l.hg_b / (l.hg_c + l.hg_d * xi);
     let cos_t = ((l.hg_a - f * f) * l.hg_e).clamp(-1.0, 1.0);
     let sin2_t = (1.0 - cos_t * cos_t).max(0.0);
@@ -1149,14 +1204,9 @@ fn disc(rng: &mut Rng) -> (f64, f64, f64) {
     }
 }
 
-/// `next_u64` without importing the rand traits into every caller.
-mod rand_core_shim {
-    use rand::RngCore;
-
-    #[inline(always)]
-    pub fn next_u64(rng: &mut super::Rng) -> u64 {
-        rng.next_u64()
-    }
+#[inline(always)]
+fn next_u64(rng: &mut Rng) -> u64 {
+    rng.next()
 }
 
 #[cfg(test)]
