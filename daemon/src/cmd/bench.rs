@@ -250,6 +250,18 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
 /// about 270 s (issue 4, physics.md C).
 const MCXCL_PHOTONS_PER_S: f64 = 4e7 / 270.0;
 
+/// User + system CPU time of this process, s, from `/proc/self/stat` (Linux; clock ticks of
+/// 1/100 s, the kernel's USER_HZ on every Linux platform we build for); `None` elsewhere.
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name, which is in parentheses and may hold spaces.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i)?.parse::<f64>().ok();
+    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name.
+    Some((ticks(11)? + ticks(12)?) / 100.0)
+}
+
 fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
     use allphotons_sim_devices::mc::{run, Absorption, Settings, Slab, Source};
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -258,9 +270,12 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
         s.threads = threads;
         s.absorption = Absorption::White;
         s.similarity = similarity;
-        let t = Instant::now();
+        let (t, cpu0) = (Instant::now(), process_cpu_s());
         let o = run(slab, None, source, &s)?;
         let wall = t.elapsed().as_secs_f64();
+        // CPU time of the process over the run: on a shared machine the wall clock also
+        // counts the time other jobs held the cores, CPU time does not.
+        let cpu = process_cpu_s().zip(cpu0).map(|(b, a)| b - a);
         let used = if threads == 0 {
             cores
         } else {
@@ -274,6 +289,10 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
             "scattering_events_per_s": o.scattering_events as f64 / wall,
             "scattering_events_per_s_per_core": o.scattering_events as f64 / wall / used as f64,
             "events_per_photon": o.scattering_events as f64 / photons as f64,
+            "cpu_s": cpu,
+            "scattering_events_per_cpu_s": cpu
+                .filter(|c| *c > 0.0)
+                .map(|c| o.scattering_events as f64 / c),
             "transmittance": o.transmittance.value,
         }))
     };
@@ -318,9 +337,10 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
     }
     let line = |name: &str, v: &serde_json::Value| {
         println!(
-            "{name:<44} {:>9.3e} photons/s  {:>9.3e} events/s/core  {:>7.1} events/photon  ({} threads, {:.2} s)",
+            "{name:<44} {:>9.3e} photons/s  {:>9.3e} events/s/core  {:>9.3e} events/CPU-s  {:>7.1} events/photon  ({} threads, {:.2} s)",
             v["photons_per_s"].as_f64().unwrap_or(0.0),
             v["scattering_events_per_s_per_core"].as_f64().unwrap_or(0.0),
+            v["scattering_events_per_cpu_s"].as_f64().unwrap_or(f64::NAN),
             v["events_per_photon"].as_f64().unwrap_or(0.0),
             v["threads"],
             v["wall_s"].as_f64().unwrap_or(0.0),
