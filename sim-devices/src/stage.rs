@@ -400,32 +400,36 @@ mod tests {
         assert!(matches!(e, Error::OutOfRange { .. }), "{e}");
         assert_eq!(h.moves_started(), before);
         assert!(st.move_absolute(2, 1.0).is_err());
-        // 20 mm at 200 mm/s, 4000 mm/s^2: 0.1 s + 0.05 s.
+        // 20 mm at 200 mm/s, 4000 mm/s^2: 0.1 s + 0.05 s; the wait ends after it.
         let t = Instant::now();
         st.move_absolute(0, 20.0).unwrap();
-        assert!(h.moving());
-        let mid = st.position(0).unwrap();
-        assert!((0.0..20.0).contains(&mid), "{mid}");
-        // A timeout shorter than the move fails and leaves it going.
-        let e = st
-            .wait_move_complete(0, Duration::from_millis(10))
-            .unwrap_err();
-        assert!(matches!(e, Error::Timeout { .. }), "{e}");
-        let end = st.wait_move_complete(0, Duration::from_secs(1)).unwrap();
+        let end = st.wait_move_complete(0, Duration::from_secs(5)).unwrap();
         assert_eq!(end, 20.0);
         assert!(t.elapsed() >= Duration::from_secs_f64(0.15));
+        assert!(!h.moving());
         st.move_relative(1, 2.5).unwrap();
         assert_eq!(
-            st.wait_move_complete(1, Duration::from_secs(1)).unwrap(),
+            st.wait_move_complete(1, Duration::from_secs(5)).unwrap(),
             2.5
         );
         assert_eq!(h.positions(), vec![20.0, 2.5]);
-        // Stop halts the carriage where it is.
-        st.move_absolute(0, 0.0).unwrap();
-        std::thread::sleep(Duration::from_millis(20));
-        st.stop(0).unwrap();
-        let p = st.position(0).unwrap();
-        assert!(p > 0.0 && p < 20.0, "{p}");
-        assert_eq!(st.wait_move_complete(0, Duration::ZERO).unwrap(), p);
+
+        // A slow axis (10 mm/s): 40 mm take 4.1 s, so the checks below see it moving even on
+        // a loaded machine.
+        let mut slow = SimStage::new(vec![AxisConfig::travel_50mm()]).unwrap();
+        slow.home(0, Duration::from_secs(1)).unwrap();
+        slow.move_absolute(0, 40.0).unwrap();
+        assert!(slow.handle().moving());
+        // A timeout shorter than the move fails and leaves it going.
+        let e = slow
+            .wait_move_complete(0, Duration::from_millis(20))
+            .unwrap_err();
+        assert!(matches!(e, Error::Timeout { .. }), "{e}");
+        // Stop halts the carriage where it is: past the start (20 ms slept), short of 40 mm.
+        slow.stop(0).unwrap();
+        let p = slow.position(0).unwrap();
+        assert!(p > 0.0 && p < 40.0, "{p}");
+        assert!(!slow.handle().moving());
+        assert_eq!(slow.wait_move_complete(0, Duration::ZERO).unwrap(), p);
     }
 }
