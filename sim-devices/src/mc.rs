@@ -1,4 +1,11 @@
-//! Monte Carlo photon transport through a homogeneous slab with an embedded thin mask.
+//! Monte Carlo photon transport through a homogeneous slab, or a stack of two layers, with an
+//! embedded thin mask.
+//!
+//! Stacks ([`run_stack`]): layer 1 fills `0 <= z <= t1`, layer 2 `t1 <= z <= t1 + t2`, each with
+//! its own `mu_a`, `mu_s`, `g` and `n`; at the interface the photon is reflected or refracted
+//! exactly as at a face (Fresnel draw, Snell's law, MCML section 3.7), and the optical depth of
+//! a flight carries over into the next layer at its `mu_t` (MCML section 3.6). The mask depth
+//! counts from the entry face; everything below about "the slab" applies to the stack.
 //!
 //! Geometry: the slab fills `0 <= z <= thickness` (mm) and is laterally infinite; light enters
 //! at `z = 0` travelling along +z. An optional thin mask lies in the plane `z = d1` inside the
@@ -16,7 +23,8 @@
 //!   by a random draw whether the photon is reflected internally or leaves, refracted by Snell's
 //!   law (no splitting); the specular reflection at normal incidence on entry,
 //!   `((n - n_outside) / (n + n_outside))^2`, is taken off the launch weight deterministically;
-//! - time of flight is the path inside the slab divided by `c0 / n` (physics.md B.3).
+//! - time of flight is the path inside the slab divided by `c0 / n` (physics.md B.3), per layer
+//!   for a stack.
 //!
 //! Absorption, selected by [`Absorption`]:
 //! - [`Absorption::ImplicitCapture`] (the MCML scheme): every interaction deposits the fraction
@@ -32,10 +40,15 @@
 //! scattering, `1 / (1 - g)` times fewer events; valid deep in the diffusive regime
 //! (physics.md C, "similarity principle").
 //!
+//! Photons leaving through the exit face are kept with [`Settings::record_transmitted`], those
+//! leaving through the entry face with [`Settings::record_reflected`].
+//!
 //! Determinism and parallelism: photons are split into chunks of [`CHUNK_PHOTONS`]; chunk `k`
-//! draws from its own PCG-64 MCG generator whose 128-bit state mixes the seed and `k`
-//! (SplitMix64); chunks are handed to worker threads in any order and their tallies summed in
-//! chunk order. The result is therefore the same, bit for bit, for any number of threads.
+//! draws from its own xoshiro256++ generator seeded by SplitMix64 from the seed and `k`; a
+//! worker follows two photons of its chunk at once, one scattering event of each in turn, in an
+//! order fixed by the code; chunks are handed to worker threads in any order and their tallies
+//! summed in chunk order. The result is therefore the same, bit for bit, for any number of
+//! threads.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
