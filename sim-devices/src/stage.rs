@@ -9,8 +9,9 @@
 //! [`Stage::stop`] halts it where it is.
 //!
 //! Soft limits are checked before a move starts (nothing moves on an out-of-range target), as
-//! the drivers do. Moves are refused with `Rejected` until the axis has been homed, as on the
-//! APT and Zaber controllers after power-up.
+//! the drivers do. Moves are refused with `Rejected` until the axis has been homed (its homing
+//! move has ended; a stopped homing leaves it un-homed), as on the APT and Zaber controllers
+//! after power-up.
 //!
 //! [`StageHandle`] shares the state: the hidden tag scene ([`crate::scene`]) reads the
 //! carriage position through it at the time of every frame, and tests read it while the stage
@@ -115,6 +116,8 @@ struct Motion {
     to: f64,
     started: Instant,
     duration: Duration,
+    /// A homing move: the axis counts as homed once it ends.
+    homing: bool,
 }
 
 #[derive(Debug)]
@@ -132,8 +135,7 @@ impl AxisState {
         if let Some(m) = self.motion {
             let t = now.saturating_duration_since(m.started);
             if t >= m.duration {
-                self.position = m.to;
-                self.motion = None;
+                self.finish(m);
             } else {
                 return m.from + self.config.covered(m.to - m.from, t.as_secs_f64());
             }
@@ -141,7 +143,13 @@ impl AxisState {
         self.position
     }
 
-    fn start(&mut self, target: f64) {
+    fn finish(&mut self, m: Motion) {
+        self.position = m.to;
+        self.motion = None;
+        self.homed |= m.homing;
+    }
+
+    fn start(&mut self, target: f64, homing: bool) {
         let now = Instant::now();
         let here = self.settle(now);
         self.position = here;
@@ -150,6 +158,7 @@ impl AxisState {
             to: target,
             started: now,
             duration: Duration::from_secs_f64(self.config.move_time_s(target - here)),
+            homing,
         });
     }
 }
@@ -253,15 +262,15 @@ impl SimStage {
         let mut s = self.state.lock();
         self.check_axis(&s, axis)?;
         let ax = &mut s.axes[axis];
+        let here = ax.settle(Instant::now());
         if !ax.homed {
             return Err(Error::Rejected {
-                reason: format!("stage axis {axis} is not homed; home it first"),
+                reason: format!("stage axis {axis} is not homed; home it first (and wait for the homing move to end)"),
             });
         }
-        let here = ax.settle(Instant::now());
         let to = target(here);
         ax.config.limits.check(axis, to)?;
-        ax.start(to);
+        ax.start(to, false);
         s.moves_started += 1;
         Ok(())
     }
@@ -290,8 +299,8 @@ impl SimStage {
         let mut s = self.state.lock();
         let ax = &mut s.axes[axis];
         // The sleep may end a hair early on some clocks: the move is over, settle it.
-        if let Some(m) = ax.motion.take() {
-            ax.position = m.to;
+        if let Some(m) = ax.motion {
+            ax.finish(m);
         }
         Ok(ax.position)
     }
@@ -314,8 +323,8 @@ impl Stage for SimStage {
             self.check_axis(&s, axis)?;
             let ax = &mut s.axes[axis];
             let home = ax.config.home_mm;
-            ax.start(home);
-            ax.homed = true;
+            ax.homed = false;
+            ax.start(home, true);
             s.moves_started += 1;
         }
         self.wait(axis, timeout).map(|_| ())
@@ -343,6 +352,7 @@ impl Stage for SimStage {
         let mut s = self.state.lock();
         self.check_axis(&s, axis)?;
         let ax = &mut s.axes[axis];
+        // A stopped homing move leaves the axis un-homed.
         ax.position = ax.settle(Instant::now());
         ax.motion = None;
         Ok(())
@@ -416,6 +426,22 @@ mod tests {
 
         // A slow axis (10 mm/s): 40 mm take 4.1 s, so the checks below see it moving even on
         // a loaded machine.
+        // Homing from 40 mm takes 4.1 s: a short timeout fails, and until the homing move
+        // ends the axis is not homed.
+        let mut far = SimStage::new(vec![AxisConfig {
+            power_up_mm: 40.0,
+            ..AxisConfig::travel_50mm()
+        }])
+        .unwrap();
+        let e = far.home(0, Duration::from_millis(20)).unwrap_err();
+        assert!(matches!(e, Error::Timeout { .. }), "{e}");
+        let e = far.move_absolute(0, 1.0).unwrap_err();
+        assert!(matches!(e, Error::Rejected { .. }), "{e}");
+        far.stop(0).unwrap();
+        assert!(
+            far.move_absolute(0, 1.0).is_err(),
+            "a stopped homing leaves it un-homed"
+        );
         let mut slow = SimStage::new(vec![AxisConfig::travel_50mm()]).unwrap();
         slow.home(0, Duration::from_secs(1)).unwrap();
         slow.move_absolute(0, 40.0).unwrap();
