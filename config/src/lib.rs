@@ -12,11 +12,13 @@
 
 mod error;
 pub mod rig;
+pub mod scan;
 pub mod scene;
 pub mod tags;
 
 pub use error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
 pub use rig::{parse_rig, RigConfig};
+pub use scan::{parse_scan_plan, ScanPlan};
 pub use scene::{
     parse_scatter_scene, Illumination, Irf, MaskOutsideFov, Medium, ScatterScene, Sensor, Truth,
 };

@@ -7,6 +7,7 @@ mod acquire;
 mod cmd;
 mod io;
 mod runstore;
+mod scan;
 
 use clap::{Parser, Subcommand};
 
@@ -43,6 +44,8 @@ enum Command {
     CheckConfig(cmd::check_config::CheckConfigArgs),
     /// List, show, export and recover recorded runs (the run store).
     Runs(cmd::runs::RunsArgs),
+    /// Run (or resume) a stage scan on the simulated tag rig and report the stage calibration.
+    Scan(cmd::scan::ScanArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -58,6 +61,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::CheckConfig(a) => cmd::check_config::run(a),
         Command::Runs(a) => cmd::runs::run(a),
+        Command::Scan(a) => cmd::scan::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

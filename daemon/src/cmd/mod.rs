@@ -11,6 +11,7 @@ pub mod localize;
 pub mod recon;
 pub mod reference;
 pub mod runs;
+pub mod scan;
 pub mod scatter_setup;
 pub mod simulate;
 pub mod synth;

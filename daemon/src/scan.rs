@@ -1,0 +1,632 @@
+//! Stage scans (issue: the daemon, item 5): at each point of a [`ScanPlan`] move the stage, wait
+//! for move-complete and settle, count photons with emission on, localize the tags, record.
+//!
+//! A scan folder holds `scan.json` (the plan, the devices, the localization setup), one
+//! `points/PPPP-RR.json` per finished point and repeat (with its image in
+//! `points/PPPP-RR.npy`), and at the end `report.json`, `report.md` and `report.png`. A point's
+//! JSON is written last, atomically (temp file, fsync, rename), so it is the commit marker: a
+//! scan killed at any moment is resumed by [`run_scan`] on the same folder at the first point
+//! without one, and no finished point is acquired twice.
+//!
+//! Emission is on only while a point is counting, through [`EmissionGuard`]: off at the end of
+//! every point, on cancel, on any error (the guard's drop), so a stage move never happens with
+//! the laser on.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use allphotons_config::ScanPlan;
+use allphotons_drivers::codec::spad::Mode;
+use allphotons_drivers::device::Instrument;
+use allphotons_recon::localize::calibration::{fit_rigid, Calibration};
+use allphotons_recon::localize::{localize, Background, HiddenVolume, LocalizeOptions, Vec3, Wall};
+use anyhow::{bail, Context};
+use ndarray::Array2;
+use serde::{Deserialize, Serialize};
+
+use crate::acquire::EmissionGuard;
+use crate::io::npy::write_npy;
+use crate::io::png::write_points_png;
+use crate::runstore::manifest::write_atomic;
+use crate::runstore::unix_ms;
+
+/// The devices a scan drives.
+#[derive(Debug)]
+pub struct ScanDevices {
+    /// Laser with AOTF.
+    pub source: Box<dyn Instrument>,
+    /// The SPAD camera (counting mode).
+    pub camera: Box<dyn Instrument>,
+    /// The two-axis stage carrying the tags.
+    pub stage: Box<dyn Instrument>,
+}
+
+/// How a scan localizes and what it records about itself.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ScanSetup {
+    /// The plan.
+    pub plan: ScanPlan,
+    /// Wall pixels (rows, columns) and points (metres, wall frame, row-major).
+    pub wall_shape: (usize, usize),
+    /// Wall point per pixel.
+    pub wall_points_m: Vec<Vec3>,
+    /// Wall normal towards the hidden side.
+    pub wall_normal: Vec3,
+    /// Where tags may be.
+    pub hidden_volume_m: (Vec3, Vec3),
+    /// Device descriptions (role -> identity).
+    pub devices: Vec<(String, String)>,
+    /// Longest wait for one move, seconds.
+    pub move_timeout_s: f64,
+    /// Background models the localization chooses among (by BIC, with the number of tags),
+    /// by name (`none`, `constant`, `linear`, `quadratic`).
+    pub backgrounds: Vec<String>,
+}
+
+impl ScanSetup {
+    fn backgrounds(&self) -> anyhow::Result<Vec<Background>> {
+        self.backgrounds
+            .iter()
+            .map(|name| {
+                Background::ALL
+                    .into_iter()
+                    .find(|b| b.name() == name)
+                    .with_context(|| {
+                        format!("scan.json: unknown background model {name:?}; use none, constant, linear or quadratic")
+                    })
+            })
+            .collect()
+    }
+
+    fn wall(&self) -> anyhow::Result<Wall> {
+        Ok(Wall::new(
+            self.wall_shape.0,
+            self.wall_shape.1,
+            self.wall_points_m.clone(),
+            allphotons_recon::localize::Normals::Uniform(self.wall_normal),
+        )?)
+    }
+}
+
+/// One estimated tag of a point.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointTag {
+    /// Position, metres (wall frame).
+    pub position_m: Vec3,
+    /// Intensity, counts in the point's image.
+    pub intensity: f64,
+    /// One-sigma uncertainty per axis from the Fisher information, metres.
+    pub uncertainty_m: Vec3,
+    /// Whether the estimate is flagged low-confidence.
+    pub low_confidence: bool,
+}
+
+/// What one point and repeat recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointRecord {
+    /// Index in the plan.
+    pub point: usize,
+    /// Repeat, from 0.
+    pub repeat: usize,
+    /// Commanded stage position (axis 0, axis 1), mm.
+    pub commanded_mm: [f64; 2],
+    /// Position the stage reported after the move, mm.
+    pub reached_mm: [f64; 2],
+    /// Frames summed.
+    pub frames: u64,
+    /// Frames the camera lost (frame counter gaps) while counting.
+    pub dropped_frames: u64,
+    /// Counts in the image.
+    pub photons: u64,
+    /// The tags found, brightest first.
+    pub tags: Vec<PointTag>,
+    /// Start and end, milliseconds since the Unix epoch.
+    pub unix_ms: (u64, u64),
+}
+
+/// How a call of [`run_scan`] ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum ScanEnd {
+    /// Every point is recorded.
+    Complete,
+    /// Cancelled; the folder resumes where it stopped.
+    Cancelled,
+}
+
+/// Progress of a scan, for the caller's display.
+#[derive(Debug, Clone, Copy)]
+pub struct ScanProgress {
+    /// Points (times repeats) recorded, including earlier runs of the folder.
+    pub done: usize,
+    /// Points times repeats in the plan.
+    pub total: usize,
+    /// Recorded before this call (skipped on resume).
+    pub resumed_from: usize,
+}
+
+const SCAN_FILE: &str = "scan.json";
+const POINTS_DIR: &str = "points";
+
+fn point_name(point: usize, repeat: usize) -> String {
+    format!("{point:04}-{repeat:02}")
+}
+
+/// Creates a scan folder with its `scan.json`; refuses a folder that already holds a scan.
+pub fn create_scan(dir: &Path, setup: &ScanSetup) -> anyhow::Result<()> {
+    if dir.join(SCAN_FILE).exists() {
+        bail!(
+            "{}: already holds a scan; resume it with `allphotons scan --resume {}` or choose another --out",
+            dir.display(),
+            dir.display()
+        );
+    }
+    std::fs::create_dir_all(dir.join(POINTS_DIR))
+        .with_context(|| format!("{}: cannot create the scan folder", dir.display()))?;
+    let bytes = serde_json::to_vec_pretty(setup)?;
+    write_atomic(dir, SCAN_FILE, &bytes)?;
+    Ok(())
+}
+
+/// Reads the setup of a scan folder.
+pub fn read_setup(dir: &Path) -> anyhow::Result<ScanSetup> {
+    let path = dir.join(SCAN_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "{}: cannot read; is {} a scan folder?",
+            path.display(),
+            dir.display()
+        )
+    })?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a valid scan file", path.display()))
+}
+
+/// The recorded points of a scan folder, in plan order. A JSON that does not parse is an error
+/// naming it (points are written atomically, so it is not a torn write).
+pub fn read_points(dir: &Path) -> anyhow::Result<Vec<PointRecord>> {
+    let mut out = Vec::new();
+    let points = dir.join(POINTS_DIR);
+    let entries =
+        std::fs::read_dir(&points).with_context(|| format!("{}: cannot list", points.display()))?;
+    for e in entries {
+        let path = e?.path();
+        if path.extension().is_some_and(|x| x == "json") {
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("{}: cannot read", path.display()))?;
+            out.push(
+                serde_json::from_str::<PointRecord>(&text)
+                    .with_context(|| format!("{}: not a valid point record", path.display()))?,
+            );
+        }
+    }
+    out.sort_by_key(|p| (p.point, p.repeat));
+    Ok(out)
+}
+
+/// Runs (or resumes) the scan in `dir` on `devices` until every point is recorded or `cancel`
+/// is set. `progress` is called after each recorded point.
+pub fn run_scan(
+    dir: &Path,
+    devices: &mut ScanDevices,
+    cancel: &AtomicBool,
+    mut progress: impl FnMut(ScanProgress, &PointRecord),
+) -> anyhow::Result<ScanEnd> {
+    let setup = read_setup(dir)?;
+    let plan = &setup.plan;
+    let wall = setup.wall()?;
+    setup.backgrounds()?;
+    let done: std::collections::HashSet<(usize, usize)> = read_points(dir)?
+        .iter()
+        .map(|p| (p.point, p.repeat))
+        .collect();
+    let total = plan.points_mm.len() * plan.repeats;
+    let resumed_from = done.len();
+    let mut count = resumed_from;
+    if resumed_from > 0 {
+        tracing::info!(message = "Resuming scan.", folder = %dir.display(), recorded = resumed_from, total);
+    }
+    check_limits(devices, plan)?;
+    let timeout = Duration::from_secs_f64(setup.move_timeout_s);
+    prepare(devices, plan, timeout)?;
+    let mut options = LocalizeOptions::new(HiddenVolume {
+        min: setup.hidden_volume_m.0,
+        max: setup.hidden_volume_m.1,
+    });
+    options.max_tags = plan.max_tags;
+    options.backgrounds = setup.backgrounds()?;
+    for (point, &target) in plan.points_mm.iter().enumerate() {
+        if (0..plan.repeats).all(|r| done.contains(&(point, r))) {
+            continue;
+        }
+        if cancel.load(Ordering::SeqCst) {
+            return Ok(ScanEnd::Cancelled);
+        }
+        let reached = move_to(devices, target, timeout)?;
+        std::thread::sleep(Duration::from_secs_f64(plan.settle_s));
+        for repeat in 0..plan.repeats {
+            if done.contains(&(point, repeat)) {
+                continue;
+            }
+            let started = unix_ms();
+            let Some(counted) = count_photons(devices, plan, cancel)? else {
+                return Ok(ScanEnd::Cancelled);
+            };
+            let image: Vec<f64> = counted.image.iter().map(|&c| c as f64).collect();
+            let tags = match localize(&wall, &image, &options) {
+                Ok(r) => r
+                    .tags
+                    .iter()
+                    .map(|t| PointTag {
+                        position_m: t.position,
+                        intensity: t.intensity,
+                        uncertainty_m: t.sigma,
+                        low_confidence: t.low_confidence,
+                    })
+                    .collect(),
+                Err(e) => {
+                    tracing::warn!(message = "No localization at this point.", point, repeat, error = %e);
+                    Vec::new()
+                }
+            };
+            let record = PointRecord {
+                point,
+                repeat,
+                commanded_mm: target,
+                reached_mm: reached,
+                frames: counted.frames,
+                dropped_frames: counted.dropped,
+                photons: counted.image.iter().sum(),
+                tags,
+                unix_ms: (started, unix_ms()),
+            };
+            let name = point_name(point, repeat);
+            let (rows, cols) = setup.wall_shape;
+            let img = Array2::from_shape_vec((rows, cols), image)?;
+            write_npy(&dir.join(POINTS_DIR).join(format!("{name}.npy")), &img)?;
+            write_atomic(
+                &dir.join(POINTS_DIR),
+                &format!("{name}.json"),
+                &serde_json::to_vec_pretty(&record)?,
+            )?;
+            count += 1;
+            progress(
+                ScanProgress {
+                    done: count,
+                    total,
+                    resumed_from,
+                },
+                &record,
+            );
+        }
+    }
+    Ok(ScanEnd::Complete)
+}
+
+/// Pre-flight: every point inside the stage's soft limits, before anything moves or emits.
+fn check_limits(devices: &mut ScanDevices, plan: &ScanPlan) -> anyhow::Result<()> {
+    let stage = devices
+        .stage
+        .as_stage()
+        .context("the stage device is not a stage")?;
+    anyhow::ensure!(
+        stage.axes() >= 2,
+        "the stage has {} axis; a scan needs 2",
+        stage.axes()
+    );
+    for axis in 0..2 {
+        let l = stage
+            .limits(axis)
+            .with_context(|| format!("stage axis {axis}: reading the soft limits"))?;
+        if let Some((i, p)) = plan
+            .points_mm
+            .iter()
+            .enumerate()
+            .find(|(_, p)| !(l.min_mm..=l.max_mm).contains(&p[axis]))
+        {
+            bail!(
+                "scan point {i} ({:.3}, {:.3}) mm: axis {axis} target {:.3} mm is outside the stage's soft limits [{}, {}] mm; nothing was moved",
+                p[0],
+                p[1],
+                p[axis],
+                l.min_mm,
+                l.max_mm
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Laser power and wavelength, camera mode and exposure, before the first point.
+fn prepare(
+    devices: &mut ScanDevices,
+    plan: &ScanPlan,
+    home_timeout: Duration,
+) -> anyhow::Result<()> {
+    let laser = devices
+        .source
+        .as_laser()
+        .context("the source is not a laser")?;
+    laser
+        .set_power(plan.power_percent)
+        .context("laser: setting power")?;
+    if let Some(aotf) = devices.source.as_aotf() {
+        aotf.set_wavelength(0, plan.wavelength_nm)
+            .context("aotf: setting the wavelength")?;
+        aotf.set_amplitude(0, 100.0)
+            .context("aotf: setting the amplitude")?;
+    }
+    let camera = devices
+        .camera
+        .as_spad_camera()
+        .context("the camera device is not a SPAD camera")?;
+    camera
+        .set_mode(Mode::Counting)
+        .context("camera: counting mode")?;
+    camera
+        .set_exposure(Duration::from_secs_f64(plan.exposure_ms * 1e-3))
+        .context("camera: exposure")?;
+    // Home every axis used: after a start or a crash the stage's position is not known.
+    let stage = devices
+        .stage
+        .as_stage()
+        .context("the stage device is not a stage")?;
+    for axis in 0..2 {
+        stage
+            .home(axis, home_timeout)
+            .with_context(|| format!("stage axis {axis}: homing"))?;
+    }
+    Ok(())
+}
+
+/// Moves both axes and waits for move-complete; returns the positions reached.
+fn move_to(
+    devices: &mut ScanDevices,
+    target: [f64; 2],
+    timeout: Duration,
+) -> anyhow::Result<[f64; 2]> {
+    let stage = devices.stage.as_stage().context("not a stage")?;
+    for (axis, mm) in target.iter().enumerate() {
+        stage
+            .move_absolute(axis, *mm)
+            .with_context(|| format!("stage axis {axis}: move to {mm} mm"))?;
+    }
+    let mut reached = [0.0; 2];
+    for (axis, r) in reached.iter_mut().enumerate() {
+        *r = stage
+            .wait_move_complete(axis, timeout)
+            .with_context(|| format!("stage axis {axis}: waiting for move-complete"))?;
+    }
+    Ok(reached)
+}
+
+struct Counted {
+    image: Vec<u64>,
+    frames: u64,
+    dropped: u64,
+}
+
+/// Counts for the plan's dwell with emission on; `None` when cancelled (emission is off again
+/// either way).
+fn count_photons(
+    devices: &mut ScanDevices,
+    plan: &ScanPlan,
+    cancel: &AtomicBool,
+) -> anyhow::Result<Option<Counted>> {
+    let wanted = (plan.dwell_s / (plan.exposure_ms * 1e-3)).round().max(1.0) as u64;
+    let frame_timeout = Duration::from_secs_f64((plan.exposure_ms * 1e-3 * 20.0).max(1.0));
+    let camera = devices.camera.as_spad_camera().context("not a camera")?;
+    let dropped_before = camera.dropped_frames();
+    let mut guard = EmissionGuard::switch_on(devices.source.as_mut())?;
+    let camera = devices.camera.as_spad_camera().context("not a camera")?;
+    camera.start().context("camera: start")?;
+    let mut image = vec![0u64; 0];
+    let mut frames = 0;
+    let deadline = Instant::now() + frame_timeout * (wanted as u32).max(1);
+    let result = (|| -> anyhow::Result<bool> {
+        while frames < wanted {
+            if cancel.load(Ordering::SeqCst) {
+                return Ok(false);
+            }
+            if Instant::now() > deadline {
+                bail!("camera: {frames} of {wanted} frames before the deadline");
+            }
+            let batch = camera
+                .next_frames((wanted - frames) as usize, frame_timeout)
+                .context("camera: reading frames")?;
+            for f in batch.iter().take((wanted - frames) as usize) {
+                if image.is_empty() {
+                    image = vec![0; f.pixels.len()];
+                }
+                for (a, &v) in image.iter_mut().zip(&f.pixels) {
+                    *a += u64::from(v);
+                }
+                frames += 1;
+            }
+        }
+        Ok(true)
+    })();
+    // Emission off first, then the camera, whatever happened.
+    let off = guard.off();
+    drop(guard);
+    let camera = devices.camera.as_spad_camera().context("not a camera")?;
+    let stopped = camera.stop();
+    let dropped = camera.dropped_frames() - dropped_before;
+    off?;
+    let finished = result?;
+    stopped.context("camera: stop")?;
+    Ok(finished.then_some(Counted {
+        image,
+        frames,
+        dropped,
+    }))
+}
+
+/// The scan report: per-point estimate against commanded position and the fitted stage -> wall
+/// transform (recon's rigid calibration).
+#[derive(Debug, Clone, Serialize)]
+pub struct ScanReport {
+    /// Points with a localization (the brightest tag, averaged over repeats).
+    pub points: Vec<ReportPoint>,
+    /// Points without any tag found.
+    pub missing: Vec<usize>,
+    /// Stage -> wall rotation (row-major) and translation (metres).
+    pub rotation: [[f64; 3]; 3],
+    /// See `rotation`.
+    pub translation_m: Vec3,
+    /// RMS of the 3-D residuals, metres.
+    pub rms_error_m: f64,
+    /// Largest 3-D residual, metres.
+    pub max_error_m: f64,
+    /// RMS of the per-point Fisher uncertainty (3-D), metres: what the RMS error should be near.
+    pub rms_uncertainty_m: f64,
+}
+
+/// One row of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReportPoint {
+    /// Plan index.
+    pub point: usize,
+    /// Commanded stage position, mm.
+    pub commanded_mm: [f64; 2],
+    /// Mean estimate, metres (wall frame).
+    pub estimate_m: Vec3,
+    /// The commanded position through the fitted transform, metres.
+    pub predicted_m: Vec3,
+    /// Estimate minus prediction, 3-D norm, metres.
+    pub error_m: f64,
+    /// 3-D Fisher uncertainty of the mean estimate, metres.
+    pub uncertainty_m: f64,
+}
+
+/// Stage coordinates of a commanded position as a 3-D point in metres (axis 0 along x, axis 1
+/// along z; the rigid fit finds the real orientation).
+fn stage_point(mm: [f64; 2]) -> Vec3 {
+    [mm[0] * 1e-3, 0.0, mm[1] * 1e-3]
+}
+
+/// Builds the report from the recorded points.
+pub fn report(dir: &Path) -> anyhow::Result<ScanReport> {
+    let records = read_points(dir)?;
+    let mut by_point: std::collections::BTreeMap<usize, Vec<&PointRecord>> = Default::default();
+    for r in &records {
+        by_point.entry(r.point).or_default().push(r);
+    }
+    let mut missing = Vec::new();
+    let mut rows = Vec::new();
+    for (point, recs) in &by_point {
+        let found: Vec<&PointTag> = recs.iter().filter_map(|r| r.tags.first()).collect();
+        if found.is_empty() {
+            missing.push(*point);
+            continue;
+        }
+        let n = found.len() as f64;
+        let mut mean = [0.0; 3];
+        let mut var = 0.0;
+        for t in &found {
+            for a in 0..3 {
+                mean[a] += t.position_m[a] / n;
+            }
+            var += t.uncertainty_m.iter().map(|s| s * s).sum::<f64>() / (n * n);
+        }
+        rows.push((*point, recs[0].commanded_mm, mean, var.sqrt()));
+    }
+    if rows.len() < 3 {
+        bail!(
+            "{}: {} points with a localization; the stage calibration needs at least 3",
+            dir.display(),
+            rows.len()
+        );
+    }
+    let stage: Vec<Vec3> = rows.iter().map(|r| stage_point(r.1)).collect();
+    let est: Vec<Vec3> = rows.iter().map(|r| r.2).collect();
+    let Calibration {
+        transform,
+        errors,
+        rms,
+        ..
+    } = fit_rigid(&stage, &est).context("stage calibration")?;
+    let points: Vec<ReportPoint> = rows
+        .iter()
+        .zip(&errors)
+        .map(|(r, e)| ReportPoint {
+            point: r.0,
+            commanded_mm: r.1,
+            estimate_m: r.2,
+            predicted_m: transform.apply(stage_point(r.1)),
+            error_m: *e,
+            uncertainty_m: r.3,
+        })
+        .collect();
+    let rms_uncertainty_m =
+        (points.iter().map(|p| p.uncertainty_m.powi(2)).sum::<f64>() / points.len() as f64).sqrt();
+    Ok(ScanReport {
+        max_error_m: errors.iter().copied().fold(0.0, f64::max),
+        points,
+        missing,
+        rotation: transform.rotation,
+        translation_m: transform.translation,
+        rms_error_m: rms,
+        rms_uncertainty_m,
+    })
+}
+
+/// Writes `report.json`, `report.md` (a table) and `report.png` (estimates and commanded
+/// positions through the fitted transform, x against z, like thesis fig. 3-10).
+pub fn write_report(dir: &Path, report: &ScanReport) -> anyhow::Result<Vec<PathBuf>> {
+    let json = dir.join("report.json");
+    std::fs::write(&json, serde_json::to_vec_pretty(report)?)
+        .with_context(|| format!("{}: cannot write", json.display()))?;
+    let mut md = String::from(
+        "| point | commanded x, z (mm) | estimate x, y, z (mm) | predicted x, y, z (mm) | error (mm) | sigma (mm) |\n|---:|---|---|---|---:|---:|\n",
+    );
+    let mm = |v: Vec3| format!("{:.2}, {:.2}, {:.2}", v[0] * 1e3, v[1] * 1e3, v[2] * 1e3);
+    for p in &report.points {
+        md.push_str(&format!(
+            "| {} | {:.2}, {:.2} | {} | {} | {:.3} | {:.3} |\n",
+            p.point,
+            p.commanded_mm[0],
+            p.commanded_mm[1],
+            mm(p.estimate_m),
+            mm(p.predicted_m),
+            p.error_m * 1e3,
+            p.uncertainty_m * 1e3
+        ));
+    }
+    md.push_str(&format!(
+        "\nRMS error {:.3} mm (largest {:.3} mm) after the rigid stage -> wall fit; RMS Fisher uncertainty {:.3} mm; {} of {} points without a tag.\n",
+        report.rms_error_m * 1e3,
+        report.max_error_m * 1e3,
+        report.rms_uncertainty_m * 1e3,
+        report.missing.len(),
+        report.points.len() + report.missing.len()
+    ));
+    let md_path = dir.join("report.md");
+    std::fs::write(&md_path, md).with_context(|| format!("{}: cannot write", md_path.display()))?;
+    let est: Vec<(f64, f64)> = report
+        .points
+        .iter()
+        .map(|p| (p.estimate_m[0] * 1e3, p.estimate_m[2] * 1e3))
+        .collect();
+    let pred: Vec<(f64, f64)> = report
+        .points
+        .iter()
+        .map(|p| (p.predicted_m[0] * 1e3, p.predicted_m[2] * 1e3))
+        .collect();
+    let png = dir.join("report.png");
+    write_points_png(
+        &png,
+        &[
+            ("commanded (fitted transform)", &pred, [40, 90, 200], true),
+            ("estimated", &est, [210, 60, 40], false),
+        ],
+        false,
+        false,
+        "x (mm, wall frame)",
+        "z, depth (mm)",
+        true,
+        640,
+        480,
+    )?;
+    Ok(vec![json, md_path, png])
+}

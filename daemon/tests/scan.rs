@@ -1,0 +1,200 @@
+//! `allphotons scan --sim` end to end: a 4 x 4 stage scan of the simulated tag, killed mid-way
+//! with SIGKILL and resumed, against the Cramer-Rao bound of the same scene; and the pre-flight
+//! refusals.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use allphotons_recon::localize::crb::cramer_rao;
+use allphotons_recon::localize::synth::Tag;
+use allphotons_recon::localize::Background;
+use allphotons_sim_devices::scene::{TagScene, TagSceneConfig};
+
+const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
+
+/// Plan of the test: 4 x 4 points, 50 ms of counting each at 40 % of 100 mW through the AOTF's
+/// 0.9 peak transmission.
+const GRID: [&str; 4] = ["--x-mm", "10,40,4", "--z-mm", "10,40,4"];
+const DWELL_S: f64 = 0.05;
+const EXCITATION_MW: f64 = 0.4 * 100.0 * 0.9;
+
+fn points_recorded(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir.join("points"))
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.ends_with(".json"))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[test]
+fn killed_scan_resumes_without_repeats_and_its_error_is_within_the_cramer_rao_bound() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("scan");
+    let dwell = DWELL_S.to_string();
+    let mut child = Command::new(BIN)
+        .args(["scan", "--sim"])
+        .args(GRID)
+        .args(["--dwell-s", &dwell, "--settle-s", "0.02", "--out"])
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once 5 points are on disk.
+    let t0 = Instant::now();
+    while points_recorded(&dir).len() < 5 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "scan did not record 5 points"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "scan ended before it was killed"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = points_recorded(&dir);
+    assert!(
+        (5..16).contains(&before.len()),
+        "{} points at the kill",
+        before.len()
+    );
+    let kept: Vec<Vec<u8>> = before
+        .iter()
+        .map(|n| std::fs::read(dir.join("points").join(n)).unwrap())
+        .collect();
+    let out = Command::new(BIN)
+        .args(["scan", "--sim", "--json", "--resume"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "resume failed: {stderr}");
+    // The resumed process starts at the first unfinished point and records each point once.
+    let first = stderr.lines().next().unwrap_or_default();
+    assert!(
+        first.contains(&format!(
+            "point {}/16 (resumed after {})",
+            before.len() + 1,
+            before.len()
+        )),
+        "first progress line: {first}"
+    );
+    let after = points_recorded(&dir);
+    assert_eq!(after.len(), 16, "{after:?}");
+    for (name, bytes) in before.iter().zip(&kept) {
+        assert_eq!(
+            &std::fs::read(dir.join("points").join(name)).unwrap(),
+            bytes,
+            "{name} was rewritten"
+        );
+    }
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["points"].as_array().unwrap().len(), 16);
+    for f in ["report.json", "report.md", "report.png"] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    // The bound: the Cramer-Rao 3-D RMS error of the simulated tag at each commanded point at
+    // this photon budget (constant background: dark counts plus ambient light).
+    let scene = TagScene::new(TagSceneConfig::example()).unwrap();
+    let mut crb2 = Vec::new();
+    for p in report["points"].as_array().unwrap() {
+        let mm: Vec<f64> = p["commanded_mm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let tags: Vec<Tag> = scene
+            .tags_at(&mm, EXCITATION_MW)
+            .into_iter()
+            .map(|t| Tag {
+                position: t.position,
+                intensity: t.intensity * DWELL_S,
+            })
+            .collect();
+        let b = cramer_rao(
+            scene.wall(),
+            &tags,
+            Background::Constant,
+            &[scene.background_rate() * DWELL_S],
+            2,
+        )
+        .unwrap();
+        crb2.push(b.rms_3d[0].powi(2));
+    }
+    let crb_rms = (crb2.iter().sum::<f64>() / crb2.len() as f64).sqrt();
+    let rms = report["rms_error_m"].as_f64().unwrap();
+    println!(
+        "scan RMS error after the rigid fit {:.3} mm, Cramer-Rao RMS {:.3} mm, Fisher RMS at the estimates {:.3} mm",
+        rms * 1e3,
+        crb_rms * 1e3,
+        report["rms_uncertainty_m"].as_f64().unwrap() * 1e3
+    );
+    // An efficient estimator reaches the bound; the rigid fit (6 parameters from 48
+    // coordinates) lowers the residual RMS by sqrt(1 - 6/48). Twice the bound leaves room for
+    // the spread of a 16-point RMS (about 18 % at one sigma) and nothing else.
+    assert!(
+        rms < 2.0 * crb_rms,
+        "RMS error {rms} m vs Cramer-Rao {crb_rms} m"
+    );
+    // The fitted transform: stage x runs along the wall's x, stage z along the depth.
+    let r = &report["rotation"];
+    assert!(r[0][0].as_f64().unwrap() > 0.99, "rotation {r}");
+    assert!(r[2][2].as_f64().unwrap() > 0.99, "rotation {r}");
+}
+
+#[test]
+fn plans_outside_the_stage_limits_or_with_bad_values_are_refused_before_anything_moves() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = Command::new(BIN)
+        .args([
+            "scan", "--sim", "--x-mm", "10,60,2", "--z-mm", "10,20,2", "--out",
+        ])
+        .arg(tmp.path().join("a"))
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        e.contains("scan point 1 (60.000, 10.000) mm: axis 0 target 60.000 mm is outside the stage's soft limits [0, 50] mm; nothing was moved"),
+        "{e}"
+    );
+    assert!(points_recorded(&tmp.path().join("a")).is_empty());
+    let plan = tmp.path().join("plan.toml");
+    std::fs::write(
+        &plan,
+        "[scan]\nx_mm = [10.0, 20.0, 2]\nz_mm = [10.0, 20.0, 2]\npower_percent = 140\nrepeat = 2\n",
+    )
+    .unwrap();
+    let out = Command::new(BIN)
+        .args(["scan", "--sim", "--plan"])
+        .arg(&plan)
+        .arg("--out")
+        .arg(tmp.path().join("b"))
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    for key in ["scan.power_percent", "scan.repeat", "plan.toml"] {
+        assert!(e.contains(key), "{key} not named: {e}");
+    }
+    assert!(!tmp.path().join("b").exists());
+    // A second scan into the same folder is refused; resuming a folder without a scan names it.
+    let out = Command::new(BIN)
+        .args(["scan", "--sim", "--resume"])
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(e.contains("scan.json: cannot read"), "{e}");
+}
