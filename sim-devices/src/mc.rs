@@ -1172,30 +1172,28 @@ fn scatter(l: &Lw, rng: &mut Rng, p: &mut State) {
     // Azimuth from a point in the unit disc: cos(phi) = (a^2 - b^2) / r2, sin(phi) = 2ab / r2
     // (the double angle of the point's polar angle): no trigonometric calls.
     let (a, b, r2) = disc(rng);
-    let inv_r2 = 1.0 / r2;
-    let cos_p = (a * a - b * b) * inv_r2;
-    let sin_p = 2.0 * a * b * inv_r2;
     // Henyey-Greenstein inverse CDF (MCML eq. 3.28). The uniform variate is the point's r2:
     // for a uniform point in the unit disc r^2 is uniform on (0, 1) and independent of its
-    // angle (as in Marsaglia's polar method), so one draw serves both.
-    let xi = r2;
-    let f = l.hg_b / (l.hg_c + l.hg_d * xi);
+    // angle (as in Marsaglia's polar method), so one draw serves both. This part does not
+    // depend on the old direction, so it runs beside the previous event's update.
+    let f = l.hg_b / (l.hg_c + l.hg_d * r2);
     let cos_t = ((l.hg_a - f * f) * l.hg_e).clamp(-1.0, 1.0);
     let sin2_t = (1.0 - cos_t * cos_t).max(0.0);
     let (ux, uy, uz) = (p.ux, p.uy, p.uz);
     let tmp2 = 1.0 - uz * uz;
     if tmp2 < 1e-10 {
         // Near the pole (MCML eq. 3.31).
-        let sin_t = sin2_t.sqrt();
-        p.ux = sin_t * cos_p;
-        p.uy = sin_t * sin_p;
+        let sin_t = sin2_t.sqrt() / r2;
+        p.ux = sin_t * (a * a - b * b);
+        p.uy = sin_t * (2.0 * a * b);
         p.uz = cos_t * uz.signum();
     } else {
-        // MCML eq. 3.30 with sin(theta) / sqrt(1 - uz^2) from one square root and one
-        // division, and sin(theta) sqrt(1 - uz^2) = q tmp2.
-        let q = (sin2_t / tmp2).sqrt();
-        let c = q * cos_p;
-        let s = q * sin_p;
+        // MCML eq. 3.30 with sin(theta) cos(phi) / sqrt(1 - uz^2) = q (a^2 - b^2) and
+        // q = sqrt(sin^2(theta) / (tmp2 r2^2)): one division and one square root on the
+        // direction's dependency chain, and the azimuth needs no division of its own.
+        let q = (sin2_t / (tmp2 * (r2 * r2))).sqrt();
+        let c = q * (a * a - b * b);
+        let s = q * (2.0 * a * b);
         p.ux = c * ux * uz - s * uy + ux * cos_t;
         p.uy = c * uy * uz + s * ux + uy * cos_t;
         p.uz = -c * tmp2 + uz * cos_t;
