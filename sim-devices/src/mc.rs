@@ -45,7 +45,7 @@
 //!
 //! Determinism and parallelism: photons are split into chunks of [`CHUNK_PHOTONS`]; chunk `k`
 //! draws from its own xoshiro256++ generator seeded by SplitMix64 from the seed and `k`; a
-//! worker follows two photons of its chunk at once, one scattering event of each in turn, in an
+//! worker follows four photons of its chunk at once, one scattering event of each in turn, in an
 //! order fixed by the code; chunks are handed to worker threads in any order and their tallies
 //! summed in chunk order. The result is therefore the same, bit for bit, for any number of
 //! threads.
@@ -1136,7 +1136,7 @@ impl<'a> Walker<'a> {
 }
 
 /// Photons followed at once by one worker (see [`Walker::chunk`]).
-const LANES: usize = 2;
+const LANES: usize = 4;
 
 /// One photon in flight and its tallies so far.
 #[derive(Debug, Clone, Copy)]

@@ -38,20 +38,25 @@ fn settings(photons: u64, seed: u64) -> Settings {
     s
 }
 
+/// Combined standard errors allowed per comparison: this file makes twelve (R, T, A for four
+/// pairs), so 3.5 (two-sided p = 4.7e-4 each) keeps the chance of a false alarm somewhere near
+/// 0.5 %, where 3 would fail about one seed in thirty.
+const SIGMAS: f64 = 3.5;
+
 fn compare(name: &str, stack: &Outcome, slab: &Outcome) {
     agree(
         &format!("{name}: R_d"),
         stack.reflectance,
         slab.reflectance,
-        3.0,
+        SIGMAS,
     );
     agree(
         &format!("{name}: T_t"),
         stack.transmittance,
         slab.transmittance,
-        3.0,
+        SIGMAS,
     );
-    agree(&format!("{name}: A"), stack.absorbed, slab.absorbed, 3.0);
+    agree(&format!("{name}: A"), stack.absorbed, slab.absorbed, SIGMAS);
     assert!((stack.specular - slab.specular).abs() < 1e-15);
 }
 

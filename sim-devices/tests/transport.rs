@@ -80,6 +80,11 @@ fn white_run_reweighted_equals_direct_absorption_for_several_mu_a() {
     within("white R_d", white.reflectance, MCML_R_D, 3.0);
     within("white T_t", white.transmittance, MCML_T_T, 3.0);
     let replay = Replay::from_run(&MCML_SLAB, None, Source::Pencil, &s, white.clone());
+    // Five white-vs-direct comparisons: at 3 standard errors each, one in ~75 seeds fails one
+    // of them by chance; 3.5 keeps the family-wise false alarm near 0.2 % (two-sided
+    // p = 4.7e-4 each). At 1e7 photons the two methods agree to 1e-4 (T_t at mu_a = 3/mm:
+    // 0.41115 +- 0.00006 white, 0.41121 +- 0.00010 direct).
+    let family = 3.5;
     for mu_a in [0.3, 1.0, 3.0] {
         let slab = Slab { mu_a, ..MCML_SLAB };
         let direct = mcml(
@@ -92,7 +97,7 @@ fn white_run_reweighted_equals_direct_absorption_for_several_mu_a() {
             &format!("T_t at mu_a = {mu_a}: white vs direct"),
             replay.transmittance(mu_a).unwrap(),
             direct.transmittance,
-            3.0,
+            family,
         );
     }
     let direct = mcml(Absorption::ImplicitCapture, &MCML_SLAB, 1_000_000, 99);
@@ -100,13 +105,13 @@ fn white_run_reweighted_equals_direct_absorption_for_several_mu_a() {
         "R_d white vs direct",
         white.reflectance,
         direct.reflectance,
-        3.0,
+        family,
     );
     agree(
         "absorbed white vs direct",
         white.absorbed,
         direct.absorbed,
-        3.0,
+        family,
     );
 }
 
