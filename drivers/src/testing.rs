@@ -809,28 +809,12 @@ pub struct PtyServer {
 pub fn serve_on_pty<D: SerialDevice>(
     device: Arc<Mutex<D>>,
 ) -> Result<(PtyServer, crate::transport::serial::SerialPortLink)> {
-    use serialport::SerialPort;
     use std::sync::atomic::{AtomicBool, Ordering};
 
-    // serialport notes that pair creation is not thread-safe; tests run in parallel threads.
-    static PAIR: Mutex<()> = Mutex::new(());
-    let pair = {
-        let _guard = lock(&PAIR);
-        serialport::TTYPort::pair()
-    };
-    let (mut master, slave) = pair.map_err(|e| Error::Io {
-        kind: io::ErrorKind::Other,
-        message: format!("cannot create a pty pair: {e}"),
-    })?;
-    let path = slave.name().unwrap_or_default();
+    let (mut master, slave, path) = crate::transport::serial::pty_pair()?;
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
-    master
-        .set_timeout(Duration::from_millis(5))
-        .map_err(|e| Error::Io {
-            kind: io::ErrorKind::Other,
-            message: e.to_string(),
-        })?;
+    master.set_timeout(Duration::from_millis(5))?;
     let thread = std::thread::spawn(move || {
         let mut buf = [0u8; 1024];
         while !flag.load(Ordering::Relaxed) {
@@ -856,7 +840,7 @@ pub fn serve_on_pty<D: SerialDevice>(
             thread: Some(thread),
             path,
         },
-        crate::transport::serial::SerialPortLink::new(Box::new(slave)),
+        slave,
     ))
 }
 

@@ -532,6 +532,10 @@ fn zaber_checksum_and_rejection() {
         }))
     );
     assert_eq!(
+        cmd.decode(b"@01 1 RJ BUSY -- AGAIN\r\n"),
+        Err(DecodeError::Retry(Error::Busy { attempts: 1 }))
+    );
+    assert_eq!(
         cmd.decode(b"@02 1 OK IDLE -- 0\r\n"),
         Err(DecodeError::Unrelated)
     );

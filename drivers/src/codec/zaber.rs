@@ -236,7 +236,8 @@ impl Command for ZCommand {
     }
 
     /// Info (`#`) and alert (`!`) lines and replies from other addresses are unrelated;
-    /// `RJ` is a fatal rejection carrying the reason word.
+    /// `RJ AGAIN` is busy (resend); any other `RJ` is a fatal rejection carrying the reason
+    /// word.
     fn decode(&self, frame: &[u8]) -> Result<Reply, DecodeError> {
         if matches!(frame.first(), Some(b'#' | b'!')) {
             return Err(DecodeError::Unrelated);
@@ -245,6 +246,10 @@ impl Command for ZCommand {
         if (self.device != 0 && r.device != self.device) || (self.axis != 0 && r.axis != self.axis)
         {
             return Err(DecodeError::Unrelated);
+        }
+        // `AGAIN`: "the command cannot be processed right now; send it again" (C [I]).
+        if r.flag == ReplyFlag::Rejected && r.data == "AGAIN" {
+            return Err(DecodeError::Retry(Error::Busy { attempts: 1 }));
         }
         if r.flag == ReplyFlag::Rejected {
             return Err(DecodeError::Fatal(Error::Rejected {

@@ -11,8 +11,14 @@ use crate::error::{Error, Result};
 use crate::link::SerialLink;
 
 /// A serial port as a [`SerialLink`].
+///
+/// Ports are opened exclusively (TIOCEXCL). A pseudo-terminal's tty outlives its client, so
+/// the flag would stay set after close and refuse the next (non-root) opener with EBUSY; the
+/// link therefore clears it again when dropped.
 pub struct SerialPortLink {
     port: Box<dyn SerialPort>,
+    #[cfg(unix)]
+    release: Option<serialport::TTYPort>,
 }
 
 impl std::fmt::Debug for SerialPortLink {
@@ -42,12 +48,17 @@ fn port_error(path: &str, e: serialport::Error) -> Error {
 impl SerialPortLink {
     /// Wraps an open port.
     pub fn new(port: Box<dyn SerialPort>) -> Self {
-        SerialPortLink { port }
+        SerialPortLink {
+            port,
+            #[cfg(unix)]
+            release: None,
+        }
     }
 
-    /// Opens `path` at `baud`, 8N1, with `flow` control.
+    /// Opens `path` at `baud`, 8N1, with `flow` control, and discards any bytes already
+    /// waiting (left over from an earlier session on the same port).
     pub fn open(path: &str, baud: u32, rts_cts: bool) -> Result<Self> {
-        let port = serialport::new(path, baud)
+        let builder = serialport::new(path, baud)
             .data_bits(DataBits::Eight)
             .parity(Parity::None)
             .stop_bits(StopBits::One)
@@ -56,10 +67,22 @@ impl SerialPortLink {
             } else {
                 FlowControl::None
             })
-            .timeout(Duration::from_millis(100))
-            .open()
+            .timeout(Duration::from_millis(100));
+        #[cfg(unix)]
+        let me = {
+            let tty = builder.open_native().map_err(|e| port_error(path, e))?;
+            let release = tty.try_clone_native().ok();
+            SerialPortLink {
+                port: Box::new(tty),
+                release,
+            }
+        };
+        #[cfg(not(unix))]
+        let me = SerialPortLink::new(builder.open().map_err(|e| port_error(path, e))?);
+        me.port
+            .clear(ClearBuffer::Input)
             .map_err(|e| port_error(path, e))?;
-        Ok(SerialPortLink { port })
+        Ok(me)
     }
 
     /// NKT Interbus: 115200 baud (A.2 [C2]), 8N1 without flow control (A.2 [I]).
@@ -84,9 +107,53 @@ impl SerialPortLink {
         me.port
             .set_flow_control(FlowControl::Hardware)
             .map_err(err)?;
-        me.port.write_request_to_send(true).map_err(err)?;
+        // A pseudo-terminal (an emulator) has no modem-control lines: asserting RTS fails there
+        // with ENOTTY and means nothing, so it is skipped.
+        if !is_pty(path) {
+            me.port.write_request_to_send(true).map_err(err)?;
+        }
         Ok(me)
     }
+}
+
+#[cfg(unix)]
+impl Drop for SerialPortLink {
+    fn drop(&mut self) {
+        if let Some(tty) = &mut self.release {
+            // Best effort: a port that has gone cannot be released and needs no release.
+            let _ = tty.set_exclusive(false);
+        }
+    }
+}
+
+/// A new pseudo-terminal pair: the master side as a link (what an emulator serves on) and the
+/// slave side's path (what a client opens, like any serial port), with the slave side itself
+/// kept open so that the master never reads EIO between clients.
+///
+/// Pair creation is serialised through a process-wide lock: serialport notes that it is not
+/// thread-safe.
+#[cfg(unix)]
+pub fn pty_pair() -> Result<(SerialPortLink, SerialPortLink, String)> {
+    static PAIR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let pair = {
+        let _guard = PAIR.lock().unwrap_or_else(|p| p.into_inner());
+        serialport::TTYPort::pair()
+    };
+    let (master, slave) = pair.map_err(|e| Error::Io {
+        kind: io::ErrorKind::Other,
+        message: format!("cannot create a pseudo-terminal pair: {e}"),
+    })?;
+    let path = slave.name().unwrap_or_default();
+    Ok((
+        SerialPortLink::new(Box::new(master)),
+        SerialPortLink::new(Box::new(slave)),
+        path,
+    ))
+}
+
+/// Whether `path` names a pseudo-terminal's slave side (Linux devpts).
+fn is_pty(path: &str) -> bool {
+    cfg!(target_os = "linux") && path.starts_with("/dev/pts/")
 }
 
 /// EIO: what Linux returns for a tty whose other end (USB adapter, pty master) has gone;
