@@ -68,6 +68,34 @@ struct OpticsState {
     rf: bool,
     /// Times emission was switched on (for tests).
     emission_on_count: u64,
+    /// When the watchdog was last fed, on the caller's clock (see [`SimOptics::feed_watchdog`]).
+    last_fed: Duration,
+    /// Times the watchdog switched emission off.
+    watchdog_trips: u64,
+}
+
+/// A copy of the simulated source's state at one moment (what an emulator's status reports
+/// and what a test asserts on).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OpticsSnapshot {
+    /// The laser is emitting.
+    pub emission: bool,
+    /// Power setpoint, percent.
+    pub power_percent: f64,
+    /// Interlock state.
+    pub interlock: Interlock,
+    /// Watchdog interval (zero = disabled).
+    pub watchdog: Duration,
+    /// AOTF wavelength, nm.
+    pub wavelength_nm: f64,
+    /// AOTF amplitude, percent.
+    pub amplitude_percent: f64,
+    /// AOTF RF on.
+    pub rf: bool,
+    /// Times emission was switched on.
+    pub emission_on_count: u64,
+    /// Times the watchdog switched emission off.
+    pub watchdog_trips: u64,
 }
 
 /// The shared optical state of the simulated source; cloning shares it.
@@ -87,7 +115,51 @@ impl SimOptics {
             amplitude_percent: 0.0,
             rf: false,
             emission_on_count: 0,
+            last_fed: Duration::ZERO,
+            watchdog_trips: 0,
         })))
+    }
+
+    /// The whole state at once.
+    pub fn snapshot(&self) -> OpticsSnapshot {
+        let s = self.lock();
+        OpticsSnapshot {
+            emission: s.emission,
+            power_percent: s.power_percent,
+            interlock: s.interlock.clone(),
+            watchdog: s.watchdog,
+            wavelength_nm: s.wavelength_nm,
+            amplitude_percent: s.amplitude_percent,
+            rf: s.rf,
+            emission_on_count: s.emission_on_count,
+            watchdog_trips: s.watchdog_trips,
+        }
+    }
+
+    /// Communication reached the laser at `now` (any clock that only moves forward, shared
+    /// with [`SimOptics::tick`]): the watchdog starts counting again.
+    pub fn feed_watchdog(&self, now: Duration) {
+        self.lock().last_fed = now;
+    }
+
+    /// Time has reached `now`: an armed watchdog (interval > 0) that has not been fed for
+    /// longer than its interval switches emission off, as the SuperK does (hardware.md F.1).
+    /// Returns whether it did so now.
+    pub fn tick(&self, now: Duration) -> bool {
+        let mut s = self.lock();
+        let starved = !s.watchdog.is_zero() && now.saturating_sub(s.last_fed) > s.watchdog;
+        if starved && s.emission {
+            s.emission = false;
+            s.watchdog_trips += 1;
+            return true;
+        }
+        false
+    }
+
+    /// Switches the interlock relays off, as a write of 0 to the SuperK's interlock register
+    /// does: emission stops and the interlock waits for a reset.
+    pub fn interlock_relays_off(&self) {
+        self.set_interlock(Interlock::NeedsReset);
     }
 
     fn lock(&self) -> MutexGuard<'_, OpticsState> {
