@@ -1,10 +1,9 @@
 //! The simulated side of the rig: Monte Carlo photon transport through scattering slabs
 //! ([`mc`]), the replay data drawn from it ([`replay`]) and a simulated SPAD camera, laser and
 //! AOTF ([`spad`]), and [`rig`], which puts them behind the `drivers` crate's `Instrument`,
-//! `Laser`, `Aotf` and `SpadCamera` traits. [`stage`] is a simulated translation stage, and
-//! [`emu`] serves the simulated source and stage on a pseudo-terminal in the real wire
-//! protocols (NKT Interbus, Thorlabs APT, Zaber ASCII), so the real serial drivers can be
-//! tested against them.
+//! `Laser`, `Aotf` and `SpadCamera` traits. [`emu`] serves the simulated source and a stage
+//! model on a pseudo-terminal in the real wire protocols (NKT Interbus, Thorlabs APT, Zaber
+//! ASCII), so the real serial drivers can be tested against them.
 //!
 //! This crate does no file I/O: replay data go through `std::io::{Read, Write}`, and the
 //! emulators' pty is opened through the `drivers` crate's serial transport. No hidden-scene
@@ -17,4 +16,3 @@ pub mod mc;
 pub mod replay;
 pub mod rig;
 pub mod spad;
-pub mod stage;

@@ -18,10 +18,10 @@ use allphotons_drivers::transport::serial::SerialPortLink;
 use allphotons_drivers::Error;
 use allphotons_sim_devices::emu::apt::{self as apt_emu, AptConfig, AptEmulator};
 use allphotons_sim_devices::emu::nkt::{NktConfig, SuperKEmulator};
+use allphotons_sim_devices::emu::stage::{StageModel, StageModelConfig};
 use allphotons_sim_devices::emu::zaber::{ZaberConfig, ZaberEmulator};
 use allphotons_sim_devices::emu::{Emulator, Fault, Faults};
 use allphotons_sim_devices::rig::{SimOptics, SourceConfig};
-use allphotons_sim_devices::stage::{SimStage, StageConfig};
 
 static PTY: Mutex<()> = Mutex::new(());
 
@@ -206,10 +206,10 @@ fn faults_planned_by_request_number_hit_those_requests() {
     drop(sk);
 }
 
-fn apt_rig(faults: &Faults) -> (Emulator, SimStage) {
-    let stage = SimStage::new(StageConfig {
+fn apt_rig(faults: &Faults) -> (Emulator, StageModel) {
+    let stage = StageModel::new(StageModelConfig {
         velocity_mm_s: 20.0,
-        ..StageConfig::default()
+        ..StageModelConfig::default()
     });
     let emu = AptEmulator::new(AptConfig::default(), stage.clone(), faults.clone());
     (Emulator::spawn(emu).unwrap(), stage)
@@ -316,10 +316,10 @@ fn apt_faults_give_timeout_retry_rejection_and_disconnect() {
     assert_eq!(stage.position_mm(1, Duration::ZERO).unwrap(), 5.0);
 }
 
-fn zaber_rig(faults: &Faults) -> (Emulator, SimStage, ZaberStage) {
-    let stage = SimStage::new(StageConfig {
+fn zaber_rig(faults: &Faults) -> (Emulator, StageModel, ZaberStage) {
+    let stage = StageModel::new(StageModelConfig {
         velocity_mm_s: 25.0,
-        ..StageConfig::default()
+        ..StageModelConfig::default()
     });
     let emu = ZaberEmulator::new(ZaberConfig::default(), stage.clone(), faults.clone());
     let emu = Emulator::spawn(emu).unwrap();

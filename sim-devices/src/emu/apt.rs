@@ -1,4 +1,4 @@
-//! Thorlabs APT emulator over the simulated stage ([`crate::stage::SimStage`])
+//! Thorlabs APT emulator over the simulated stage ([`super::stage::StageModel`])
 //! (`reference/hardware.md` B).
 //!
 //! One axis is a standalone unit at 0x50 (KDC101-like); more axes are bays 0x21, 0x22, ... of
@@ -15,8 +15,8 @@ use std::time::Duration;
 use allphotons_drivers::codec::apt::{self, id, AptFramer, Body, DcStatus, HwInfo, Message};
 use allphotons_drivers::codec::RxBuffer;
 
+use super::stage::{Completion, StageModel};
 use super::{Fault, Faults, Output, Protocol};
-use crate::stage::{Completion, SimStage};
 
 /// Controller parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,7 +52,7 @@ const STATUS_ENABLED: u32 = 0x8000_0000;
 #[derive(Debug)]
 pub struct AptEmulator {
     cfg: AptConfig,
-    stage: SimStage,
+    stage: StageModel,
     faults: Faults,
     /// A fault to apply to each axis's next completion message.
     completion_fault: Vec<Option<Fault>>,
@@ -61,7 +61,7 @@ pub struct AptEmulator {
 
 impl AptEmulator {
     /// An emulator driving `stage` (keep a clone to watch it), with `faults`.
-    pub fn new(cfg: AptConfig, stage: SimStage, faults: Faults) -> Self {
+    pub fn new(cfg: AptConfig, stage: StageModel, faults: Faults) -> Self {
         let n = stage.axes();
         AptEmulator {
             cfg,
@@ -258,14 +258,14 @@ impl Protocol for AptEmulator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stage::StageConfig;
+    use crate::emu::stage::StageModelConfig;
 
     const S: fn(f64) -> Duration = Duration::from_secs_f64;
 
-    fn emu(axes: usize) -> (AptEmulator, SimStage, Faults) {
-        let stage = SimStage::new(StageConfig {
+    fn emu(axes: usize) -> (AptEmulator, StageModel, Faults) {
+        let stage = StageModel::new(StageModelConfig {
             axes,
-            ..StageConfig::default()
+            ..StageModelConfig::default()
         });
         let faults = Faults::none();
         (

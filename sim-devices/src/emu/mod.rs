@@ -6,7 +6,7 @@
 //! [`nkt::SuperKEmulator`] (NKT Interbus: SuperK EXTREME + SELECT RF driver) over
 //! [`crate::rig::SimOptics`], the shared optical state the simulated camera sees;
 //! [`apt::AptEmulator`] (Thorlabs APT) and [`zaber::ZaberEmulator`] (Zaber ASCII) over
-//! [`crate::stage::SimStage`]. Framing and message encoding come from the `drivers` crate's
+//! [`stage::StageModel`] (a stage model with an injected clock and completion events). Framing and message encoding come from the `drivers` crate's
 //! sans-IO codecs; nothing here re-implements a codec.
 //!
 //! [`Emulator::spawn`] serves a front end on a new pty from a thread with its own clock (the
@@ -23,6 +23,7 @@
 
 pub mod apt;
 pub mod nkt;
+pub mod stage;
 pub mod zaber;
 
 use std::collections::{BTreeMap, VecDeque};

@@ -1,4 +1,4 @@
-//! Zaber ASCII emulator over the simulated stage ([`crate::stage::SimStage`])
+//! Zaber ASCII emulator over the simulated stage ([`super::stage::StageModel`])
 //! (`reference/hardware.md` C).
 //!
 //! Device 1 (or the broadcast address 0) with axes 1..=n; axis 0 addresses the whole device.
@@ -15,8 +15,8 @@ use allphotons_drivers::codec::zaber::{
 };
 use allphotons_drivers::codec::RxBuffer;
 
+use super::stage::StageModel;
 use super::{Fault, Faults, Output, Protocol};
-use crate::stage::SimStage;
 
 /// Device parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,14 +45,14 @@ fn reject(why: &str, reply: &mut Reply) {
 #[derive(Debug)]
 pub struct ZaberEmulator {
     cfg: ZaberConfig,
-    stage: SimStage,
+    stage: StageModel,
     faults: Faults,
     rx: RxBuffer,
 }
 
 impl ZaberEmulator {
     /// An emulator driving `stage` (keep a clone to watch it), with `faults`.
-    pub fn new(cfg: ZaberConfig, stage: SimStage, faults: Faults) -> Self {
+    pub fn new(cfg: ZaberConfig, stage: StageModel, faults: Faults) -> Self {
         ZaberEmulator {
             cfg,
             stage,
@@ -204,12 +204,12 @@ impl Protocol for ZaberEmulator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stage::StageConfig;
+    use crate::emu::stage::StageModelConfig;
 
     const S: fn(f64) -> Duration = Duration::from_secs_f64;
 
-    fn emu() -> (ZaberEmulator, SimStage, Faults) {
-        let stage = SimStage::new(StageConfig::default());
+    fn emu() -> (ZaberEmulator, StageModel, Faults) {
+        let stage = StageModel::new(StageModelConfig::default());
         let faults = Faults::none();
         (
             ZaberEmulator::new(ZaberConfig::default(), stage.clone(), faults.clone()),

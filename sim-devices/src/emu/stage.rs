@@ -1,13 +1,13 @@
-//! A simulated multi-axis translation stage: positions in mm, moves that take time at a set
+//! The stage state the emulators drive: positions in mm, moves that take time at a set
 //! velocity, homing, stop, and the completion events a controller reports when a motion ends.
 //!
 //! The model has no clock of its own: every call takes `now`, a time on any clock that only
 //! moves forward (the emulators pass the time since they started, unit tests pass plain
 //! values), so nothing here sleeps and tests of the model are not timed. Cloning a
-//! [`SimStage`] shares it, so a test can watch the stage an emulator drives.
+//! [`StageModel`] shares it, so a test can watch the stage an emulator drives.
 //!
-//! Protocol front ends ([`crate::emu::apt`], [`crate::emu::zaber`]) convert mm to their
-//! device units; the model knows only mm.
+//! Protocol front ends ([`super::apt`], [`super::zaber`]) convert mm to their device units;
+//! the model knows only mm.
 
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -16,7 +16,7 @@ use allphotons_drivers::{Error, Result};
 
 /// Stage parameters.
 #[derive(Debug, Clone, PartialEq)]
-pub struct StageConfig {
+pub struct StageModelConfig {
     /// Number of axes.
     pub axes: usize,
     /// Mechanical travel of every axis, mm: moves beyond it stop at the end (limit switch).
@@ -27,10 +27,10 @@ pub struct StageConfig {
     pub start_mm: f64,
 }
 
-impl Default for StageConfig {
+impl Default for StageModelConfig {
     /// Two axes, 0-50 mm travel (an MTS50-like stage), 10 mm/s, powered up at 5 mm.
     fn default() -> Self {
-        StageConfig {
+        StageModelConfig {
             axes: 2,
             travel_mm: (0.0, 50.0),
             velocity_mm_s: 10.0,
@@ -94,23 +94,23 @@ struct Axis {
 
 #[derive(Debug)]
 struct StageState {
-    config: StageConfig,
+    config: StageModelConfig,
     axes: Vec<Axis>,
 }
 
 /// The shared stage model; cloning shares it.
 #[derive(Debug, Clone)]
-pub struct SimStage(Arc<Mutex<StageState>>);
+pub struct StageModel(Arc<Mutex<StageState>>);
 
-impl SimStage {
+impl StageModel {
     /// A stage at `config.start_mm` on every axis, not homed.
-    pub fn new(config: StageConfig) -> Self {
+    pub fn new(config: StageModelConfig) -> Self {
         let axis = Axis {
             rest: config.start_mm,
             homed: false,
             motion: None,
         };
-        SimStage(Arc::new(Mutex::new(StageState {
+        StageModel(Arc::new(Mutex::new(StageState {
             axes: vec![axis; config.axes],
             config,
         })))
@@ -127,7 +127,7 @@ impl SimStage {
     }
 
     /// The configuration.
-    pub fn config(&self) -> StageConfig {
+    pub fn config(&self) -> StageModelConfig {
         self.lock().config.clone()
     }
 
@@ -267,7 +267,7 @@ mod tests {
 
     #[test]
     fn a_move_takes_distance_over_velocity_and_completes_once() {
-        let st = SimStage::new(StageConfig::default());
+        let st = StageModel::new(StageModelConfig::default());
         st.move_to(0, 25.0, S(1.0)).unwrap();
         // 20 mm at 10 mm/s: 2 s; halfway after 1 s.
         assert!((st.position_mm(0, S(2.0)).unwrap() - 15.0).abs() < 1e-9);
@@ -291,7 +291,7 @@ mod tests {
 
     #[test]
     fn homing_sets_the_reference_and_stop_ends_a_move_where_it_is() {
-        let st = SimStage::new(StageConfig::default());
+        let st = StageModel::new(StageModelConfig::default());
         st.home(1, S(0.0)).unwrap();
         assert!(!st.homed(1).unwrap());
         let done = st.completions(S(0.5));
@@ -308,7 +308,7 @@ mod tests {
 
     #[test]
     fn a_target_beyond_the_travel_stops_at_the_limit_and_bad_axes_are_refused() {
-        let st = SimStage::new(StageConfig::default());
+        let st = StageModel::new(StageModelConfig::default());
         st.move_to(0, 80.0, S(0.0)).unwrap();
         let done = st.completions(S(10.0));
         assert_eq!(done[0].position_mm, 50.0);
