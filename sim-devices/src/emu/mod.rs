@@ -260,6 +260,7 @@ struct RunState {
 /// pty.
 pub struct Emulator {
     path: String,
+    started: Instant,
     name: &'static str,
     stop: Arc<AtomicBool>,
     state: Arc<Mutex<RunState>>,
@@ -287,15 +288,17 @@ impl Emulator {
         let stop = Arc::new(AtomicBool::new(false));
         let state = Arc::new(Mutex::new(RunState::default()));
         let (flag, st) = (stop.clone(), state.clone());
+        let started = Instant::now();
         let thread = std::thread::Builder::new()
             .name(format!("emulate-{name}"))
-            .spawn(move || serve(master, slave, &mut protocol, &flag, &st))
+            .spawn(move || serve(master, slave, &mut protocol, started, &flag, &st))
             .map_err(|e| allphotons_drivers::Error::Io {
                 kind: e.kind(),
                 message: format!("cannot start the {name} emulator thread: {e}"),
             })?;
         Ok(Emulator {
             path,
+            started,
             name,
             stop,
             state,
@@ -306,6 +309,11 @@ impl Emulator {
     /// The pty's path: what a client opens as its serial port.
     pub fn path(&self) -> &str {
         &self.path
+    }
+
+    /// The emulator's clock: the time since it started, the `now` its device state runs on.
+    pub fn now(&self) -> Duration {
+        self.started.elapsed()
     }
 
     fn lock(&self) -> MutexGuard<'_, RunState> {
@@ -355,11 +363,11 @@ fn serve(
     mut master: SerialPortLink,
     slave: SerialPortLink,
     protocol: &mut dyn Protocol,
+    start: Instant,
     stop: &AtomicBool,
     state: &Mutex<RunState>,
 ) {
     let lock = || state.lock().unwrap_or_else(|p| p.into_inner());
-    let start = Instant::now();
     let mut stalled_until = Duration::ZERO;
     let mut buf = [0u8; 1024];
     while !stop.load(Ordering::Relaxed) {
