@@ -43,6 +43,14 @@ enum Command {
     CheckConfig(cmd::check_config::CheckConfigArgs),
     /// List, show, export and recover recorded runs (the run store).
     Runs(cmd::runs::RunsArgs),
+    /// Manual control of an NKT SuperK laser on a serial port: status, on for a time, off, power.
+    Laser(cmd::laser::LaserArgs),
+    /// Manual control of the SuperK SELECT AOTF on a serial port: wavelength and amplitude.
+    Aotf(cmd::laser::AotfArgs),
+    /// Manual control of a 2-axis stage (APT or Zaber) on a serial port: home, move, where.
+    Stage(cmd::stage::StageArgs),
+    /// Serve an emulated device (nkt, apt, zaber) on a new pty until SIGTERM; prints the path.
+    Emulate(cmd::emulate::EmulateArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -58,6 +66,10 @@ fn main() -> std::process::ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::CheckConfig(a) => cmd::check_config::run(a),
         Command::Runs(a) => cmd::runs::run(a),
+        Command::Laser(a) => cmd::laser::run_laser(a),
+        Command::Aotf(a) => cmd::laser::run_aotf(a),
+        Command::Stage(a) => cmd::stage::run(a),
+        Command::Emulate(a) => cmd::emulate::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
