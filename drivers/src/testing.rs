@@ -9,8 +9,10 @@
 //! - [`UsbScript`] / [`HidScript`] are expected-operation queues: the link panics on any
 //!   operation it was not told to expect.
 //!
-//! Full emulators (pty, simulated physics) belong in the sim-devices crate; these models do
-//! just enough of each protocol to test the drivers.
+//! These models do just enough of each protocol to test the drivers, on their own clock and
+//! without sleeping. The full emulators (real-time watchdog and move times, driven by the
+//! simulated devices' state, served on a pty, `allphotons emulate`) are
+//! `allphotons_sim_devices::emu`; `drivers` cannot use them, since sim-devices depends on it.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::{self, Read, Write};
