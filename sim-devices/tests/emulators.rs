@@ -44,10 +44,18 @@ fn nkt(faults: &Faults) -> (Emulator, SimOptics) {
     (Emulator::spawn(emu).unwrap(), optics)
 }
 
+/// Per-attempt wait of the tests' drivers: long enough that a busy machine never makes an
+/// answered request look lost (the exact resend counts below depend on it).
+const ATTEMPT: Duration = Duration::from_millis(300);
+
 fn superk(emu: &Emulator, watchdog_s: u8) -> SuperK {
     let link = SerialPortLink::open_nkt(emu.path()).unwrap();
     let cfg = SuperKConfig {
         watchdog_s,
+        policy: RetryPolicy {
+            timeout: ATTEMPT,
+            attempts: 5,
+        },
         ..SuperKConfig::default()
     };
     SuperK::connect(Box::new(link), cfg).unwrap()
@@ -154,11 +162,11 @@ fn superk_stall_gives_timeout_and_the_watchdog_switches_emission_off() {
     let mut sk = superk(&emu, 1);
     sk.set_emission(true).unwrap();
     faults.next(Fault::Stall(Duration::from_secs(3)));
-    // 5 attempts x 100 ms, all inside the stall; the driver's emission-off is lost too.
+    // 5 attempts x 300 ms, all inside the stall; the driver's emission-off is lost too.
     assert_eq!(
         sk.status().unwrap_err(),
         Error::Timeout {
-            waited_ms: 100,
+            waited_ms: 300,
             attempts: 5
         }
     );
@@ -229,7 +237,7 @@ fn apt_driver(emu: &Emulator) -> AptStage {
         })
         .collect();
     let policy = RetryPolicy {
-        timeout: Duration::from_millis(150),
+        timeout: ATTEMPT,
         attempts: 3,
     };
     AptStage::connect(Box::new(link), axes, policy).unwrap()
@@ -298,11 +306,11 @@ fn apt_faults_give_timeout_retry_rejection_and_disconnect() {
     let e = st.position(1).unwrap_err();
     assert!(matches!(e, Error::Rejected { .. }), "{e}");
     // Stall: the status request times out after every attempt.
-    faults.next(Fault::Stall(Duration::from_secs(1)));
+    faults.next(Fault::Stall(Duration::from_secs(2)));
     assert_eq!(
         st.position(1).unwrap_err(),
         Error::Timeout {
-            waited_ms: 150,
+            waited_ms: 300,
             attempts: 3
         }
     );
@@ -336,7 +344,7 @@ fn zaber_rig(faults: &Faults) -> (Emulator, StageModel, ZaberStage) {
         })
         .collect();
     let policy = RetryPolicy {
-        timeout: Duration::from_millis(150),
+        timeout: ATTEMPT,
         attempts: 3,
     };
     let drv = ZaberStage::connect(Box::new(link), axes, policy).unwrap();
@@ -377,11 +385,11 @@ fn zaber_faults_give_retries_busy_timeout_and_disconnect() {
         faults.next(Fault::Busy);
     }
     assert_eq!(z.position_counts(1), Err(Error::Busy { attempts: 3 }));
-    faults.next(Fault::Stall(Duration::from_secs(1)));
+    faults.next(Fault::Stall(Duration::from_secs(2)));
     assert_eq!(
         z.position_counts(1),
         Err(Error::Timeout {
-            waited_ms: 150,
+            waited_ms: 300,
             attempts: 3
         })
     );

@@ -403,12 +403,13 @@ fn serve(
             lock().stalls += 1;
         }
     }
-    drop(master);
-    drop(slave);
     if stop.load(Ordering::Relaxed) {
         return;
     }
+    // Marked before the pty closes, so a client that sees the port vanish sees the flag too.
     lock().disconnected = true;
+    drop(master);
+    drop(slave);
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(POLL);
         protocol.tick(start.elapsed());
