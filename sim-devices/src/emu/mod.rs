@@ -14,6 +14,9 @@
 //! when no telegram reaches the main module for longer than its interval, and stage moves
 //! take distance / velocity and then report completion.
 //!
+//! [`spad_usb::SpadUsbEmulator`] is the simulated camera behind the drivers' `UsbLink` (no pty:
+//! USB has no pseudo-device), serving [`crate::rig::SimCamera`] frames in the SPAD wire format.
+//!
 //! Faults ([`Faults`]) are aimed at requests by number (the n-th request the device
 //! receives) or at "the next request"; each front end applies them the way its protocol
 //! allows (see [`Fault`]).
@@ -23,6 +26,7 @@
 
 pub mod apt;
 pub mod nkt;
+pub mod spad_usb;
 pub mod stage;
 pub mod zaber;
 
