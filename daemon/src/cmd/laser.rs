@@ -110,7 +110,8 @@ fn interlock_text(i: &Interlock) -> String {
     match i {
         Interlock::Ok => "ok".into(),
         Interlock::NeedsReset => "needs reset".into(),
-        Interlock::Open { reason } => format!("open ({reason})"),
+        // The driver's text already starts with "open: ..." and names the reason code.
+        Interlock::Open { reason } => reason.clone(),
     }
 }
 

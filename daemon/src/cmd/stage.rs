@@ -35,9 +35,9 @@ pub struct StageArgs {
     /// Serial port of the stage controller.
     #[arg(long, global = true, default_value = "")]
     pub port: String,
-    /// The controller's protocol.
-    #[arg(long, global = true, value_enum, default_value_t = Dialect::Apt)]
-    pub dialect: Dialect,
+    /// The controller's protocol (required: nothing is sent before it is known).
+    #[arg(long, global = true, value_enum)]
+    pub dialect: Option<Dialect>,
     /// Axes on the port (1 or 2).
     #[arg(long, global = true, default_value_t = 2)]
     pub axes: usize,
@@ -89,7 +89,7 @@ pub enum StageAction {
     Where,
 }
 
-fn open(a: &StageArgs) -> anyhow::Result<Box<dyn Stage>> {
+fn open(a: &StageArgs, dialect: Dialect) -> anyhow::Result<Box<dyn Stage>> {
     if a.port.is_empty() {
         bail!("--port is required: the serial port of the stage (see `allphotons devices`)");
     }
@@ -112,7 +112,7 @@ fn open(a: &StageArgs) -> anyhow::Result<Box<dyn Stage>> {
         attempts: 3,
     };
     let port = a.port.as_str();
-    Ok(match a.dialect {
+    Ok(match dialect {
         Dialect::Apt => {
             let cpm = a.counts_per_mm.unwrap_or(34_554.96);
             let link = SerialPortLink::open_apt(port)
@@ -166,9 +166,12 @@ pub fn run(a: StageArgs) -> anyhow::Result<()> {
         );
     }
     let timeout = Duration::from_secs_f64(a.timeout_s);
-    let mut st = open(&a)?;
+    let Some(d) = a.dialect else {
+        bail!("--dialect is required: apt (Thorlabs) or zaber (Zaber ASCII)");
+    };
+    let mut st = open(&a, d)?;
     let port = a.port.as_str();
-    let dialect = format!("{:?}", a.dialect).to_lowercase();
+    let dialect = format!("{d:?}").to_lowercase();
     let ctx = |axis: usize, what: &str| {
         format!("{dialect} stage on {port}, axis {}: {what}", NAMES[axis])
     };
