@@ -265,3 +265,28 @@ fn bad_fault_specifications_and_missing_ports_are_named() {
         "{err}"
     );
 }
+
+#[test]
+fn the_emulator_keeps_serving_after_its_reader_closes_stdout() {
+    let _g = serial();
+    let mut child = Command::new(BIN)
+        .args(["emulate", "nkt"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut path = String::new();
+    {
+        let mut out = BufReader::new(child.stdout.take().unwrap());
+        out.read_line(&mut path).unwrap();
+    } // the read end closes here: the emulator's state lines now fail to write
+    let path = path.trim().to_string();
+    let v = json(&allphotons(&[
+        "laser", "--port", &path, "on", "--for", "0.3", "--json",
+    ]));
+    assert_eq!(v["emission"], false);
+    let st = json(&allphotons(&["laser", "--port", &path, "status", "--json"]));
+    assert_eq!(st["emission"], false);
+    signal(child.id(), "-TERM");
+    assert!(child.wait().unwrap().success());
+}

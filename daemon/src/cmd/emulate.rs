@@ -6,7 +6,8 @@
 //! device state as it changes: for `nkt`, `emission on` / `emission off` (with `(watchdog)`
 //! when the watchdog switched it off); for the stages, `x = .. mm, y = .. mm` when a motion
 //! ends; and `disconnected` after an injected disconnect (the device state runs on without a
-//! link until the signal). On the signal the pty is closed and the exit code is 0.
+//! link until the signal). A reader may close stdout after the first line: the emulator goes
+//! on serving. On the signal the pty is closed and the exit code is 0.
 
 use std::io::Write;
 use std::time::Duration;
@@ -66,11 +67,23 @@ pub struct EmulateArgs {
     pub interlock: InterlockArg,
 }
 
-fn line(s: &str) -> anyhow::Result<()> {
+fn line(s: &str) -> std::io::Result<()> {
     let mut out = std::io::stdout().lock();
     writeln!(out, "{s}")?;
-    out.flush()?;
-    Ok(())
+    out.flush()
+}
+
+/// State lines are a courtesy: a reader that took the path and closed its end of stdout must
+/// not end the emulator, so after the first failed write they are no longer printed.
+#[derive(Debug)]
+struct Report(bool);
+
+impl Report {
+    fn line(&mut self, s: &str) {
+        if self.0 && line(s).is_err() {
+            self.0 = false;
+        }
+    }
 }
 
 /// How often the state is looked at for changes to report.
@@ -118,7 +131,8 @@ pub fn run(a: EmulateArgs) -> anyhow::Result<()> {
         )),
     }
     .context("cannot start the emulator on a new pseudo-terminal")?;
-    line(emu.path())?;
+    line(emu.path()).context("cannot print the pty path on stdout")?;
+    let mut report = Report(true);
     let mut emission = false;
     let mut trips = 0;
     let mut moving = false;
@@ -134,10 +148,10 @@ pub fn run(a: EmulateArgs) -> anyhow::Result<()> {
                     } else {
                         ""
                     };
-                    line(&format!(
+                    report.line(&format!(
                         "emission {}{why}",
                         if s.emission { "on" } else { "off" }
-                    ))?;
+                    ));
                     emission = s.emission;
                 }
                 trips = s.watchdog_trips;
@@ -155,13 +169,13 @@ pub fn run(a: EmulateArgs) -> anyhow::Result<()> {
                             )
                         })
                         .collect();
-                    line(&pos.join(", "))?;
+                    report.line(&pos.join(", "));
                 }
                 moving = any;
             }
         }
         if emu.disconnected() && !reported_disconnect {
-            line("disconnected")?;
+            report.line("disconnected");
             reported_disconnect = true;
         }
     }
