@@ -126,9 +126,9 @@ impl Drop for SerialPortLink {
     }
 }
 
-/// A new pseudo-terminal pair: the master side as a link (what an emulator serves on) and the
-/// slave side's path (what a client opens, like any serial port), with the slave side itself
-/// kept open so that the master never reads EIO between clients.
+/// A new pseudo-terminal pair, as `(master, slave, path)`: the master side (what an emulator
+/// serves on), the slave side (keep it open while serving, so that the master never reads EIO
+/// between clients) and the slave's path (what a client opens, like any serial port).
 ///
 /// Pair creation is serialised through a process-wide lock: serialport notes that it is not
 /// thread-safe.
