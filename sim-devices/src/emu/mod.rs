@@ -6,8 +6,9 @@
 //! [`nkt::SuperKEmulator`] (NKT Interbus: SuperK EXTREME + SELECT RF driver) over
 //! [`crate::rig::SimOptics`], the shared optical state the simulated camera sees;
 //! [`apt::AptEmulator`] (Thorlabs APT) and [`zaber::ZaberEmulator`] (Zaber ASCII) over
-//! [`stage::StageModel`] (a stage model with an injected clock and completion events). Framing and message encoding come from the `drivers` crate's
-//! sans-IO codecs; nothing here re-implements a codec.
+//! [`stage::StageModel`] (a stage model with an injected clock and completion events).
+//! Framing and message encoding come from the `drivers` crate's sans-IO codecs; nothing here
+//! re-implements a codec.
 //!
 //! [`Emulator::spawn`] serves a front end on a new pty from a thread with its own clock (the
 //! time since it started), which drives the state: the laser's watchdog switches emission off
