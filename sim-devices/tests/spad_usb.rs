@@ -1,6 +1,8 @@
 //! The real `SpadUsb` driver against the simulated camera behind a USB bulk link: frames
 //! decoded in the format the driver sets, photons from the simulated source, dropped frames
-//! counted from the frame counter, a corrupted transfer, a stall and a mid-stream disconnect.
+//! counted from the frame counter, a corrupted transfer, a stall and a mid-stream disconnect;
+//! and the whole simulated rig through real drivers: the SuperK driver over the NKT emulator's
+//! pty switches the light the SPAD driver sees.
 
 use std::time::Duration;
 
@@ -17,6 +19,12 @@ use ndarray::Array3;
 /// Every pixel: 1e-3 detections per pulse at 1 mW and full transmission, all at 1 ns (bin
 /// 20 of 50 ps), so a signal photon reads code 1023 - 20 = 1003.
 fn rig(faults: &Faults) -> (SpadUsbEmulator, SimSource, CameraFaults) {
+    let optics = SimOptics::new(SourceConfig::default());
+    let (emu, cam_faults) = camera(&optics, faults);
+    (emu, SimSource::new(optics), cam_faults)
+}
+
+fn camera(optics: &SimOptics, faults: &Faults) -> (SpadUsbEmulator, CameraFaults) {
     let mut cube = Array3::zeros((32, 32, 100));
     for r in 0..32 {
         for c in 0..32 {
@@ -35,14 +43,9 @@ fn rig(faults: &Faults) -> (SpadUsbEmulator, SimSource, CameraFaults) {
         wavelength_nm: 700.0,
     };
     let spad = SimSpad::new(config, &cube, 50.0, 7).unwrap();
-    let optics = SimOptics::new(SourceConfig::default());
     let cam_faults = CameraFaults::default();
     let cam = SimCamera::new(spad, optics.clone(), cam_faults.clone()).unwrap();
-    (
-        SpadUsbEmulator::new(cam, faults.clone()),
-        SimSource::new(optics),
-        cam_faults,
-    )
+    (SpadUsbEmulator::new(cam, faults.clone()), cam_faults)
 }
 
 fn frames(cam: &mut SpadUsb, n: usize) -> Vec<allphotons_drivers::codec::spad::Frame> {
@@ -166,4 +169,52 @@ fn dropped_corrupt_stalled_and_unplugged_transfers_give_the_documented_errors() 
         Err(Error::Unsupported { .. })
     ));
     assert!(cam.start().unwrap_err().is_disconnect());
+}
+
+#[test]
+fn the_superk_driver_over_the_nkt_emulator_switches_the_light_the_spad_driver_sees() {
+    use allphotons_drivers::device::superk::{SuperK, SuperKConfig};
+    use allphotons_drivers::transport::serial::SerialPortLink;
+    use allphotons_sim_devices::emu::nkt::{NktConfig, SuperKEmulator};
+    use allphotons_sim_devices::emu::Emulator;
+
+    let optics = SimOptics::new(SourceConfig::default());
+    let nkt = Emulator::spawn(SuperKEmulator::new(
+        NktConfig::default(),
+        optics.clone(),
+        Faults::none(),
+    ))
+    .unwrap();
+    let link = SerialPortLink::open_nkt(nkt.path()).unwrap();
+    let mut laser = SuperK::connect(Box::new(link), SuperKConfig::default()).unwrap();
+    let (usb, _) = camera(&optics, &Faults::none());
+    let mut cam = SpadUsb::connect(Box::new(usb), FrameFormat::FULL16).unwrap();
+    cam.set_exposure(Duration::from_micros(50)).unwrap();
+    cam.start().unwrap();
+    let signal = |f: &[allphotons_drivers::codec::spad::Frame]| {
+        f.iter()
+            .flat_map(|f| &f.pixels)
+            .filter(|&&p| p == 1003)
+            .count()
+    };
+    let n = 200;
+    assert!(
+        signal(&frames(&mut cam, n)) < 60,
+        "dark before the laser is on"
+    );
+    laser.set_power(50.0).unwrap();
+    laser.set_wavelength(0, 700.0).unwrap();
+    laser.set_amplitude(0, 100.0).unwrap();
+    laser.set_rf(true).unwrap();
+    laser.set_emission(true).unwrap();
+    let lit = signal(&frames(&mut cam, n));
+    let want = 0.045 * (n * 1024) as f64;
+    assert!(lit as f64 > 0.8 * want, "{lit} vs {want}");
+    // Dropping the driver switches emission and RF off: dark again.
+    drop(laser);
+    assert!(!optics.emission());
+    assert!(
+        signal(&frames(&mut cam, n)) < 60,
+        "dark after the driver let go"
+    );
 }
