@@ -3,13 +3,16 @@
 //! AOTF ([`spad`]), and [`rig`], which puts them behind the `drivers` crate's `Instrument`,
 //! `Laser`, `Aotf` and `SpadCamera` traits; a simulated translation stage ([`stage`], behind
 //! `Stage`) and the hidden tag scene it carries ([`scene`]), whose wall image the simulated
-//! camera serves in photon-counting mode.
+//! camera serves in photon-counting mode. [`emu`] serves the simulated source and a stage
+//! model on a pseudo-terminal in the real wire protocols (NKT Interbus, Thorlabs APT, Zaber
+//! ASCII), so the real serial drivers can be tested against them.
 //!
-//! This crate does no I/O beyond encoding and decoding replay data through
-//! `std::io::{Read, Write}`.
+//! This crate does no file I/O: replay data go through `std::io::{Read, Write}`, and the
+//! emulators' pty is opened through the `drivers` crate's serial transport.
 
 #![warn(missing_docs)]
 
+pub mod emu;
 pub mod mc;
 pub mod replay;
 pub mod rig;
