@@ -4,9 +4,12 @@
 //! dispatches, and turns errors into a message on stderr and a non-zero exit code.
 
 mod acquire;
+mod client;
 mod cmd;
 mod io;
 mod runstore;
+mod serve;
+mod signal;
 
 use clap::{Parser, Subcommand};
 
@@ -22,8 +25,13 @@ struct Cli {
 enum Command {
     /// Synthesise a slab measurement, reconstruct it and compare with the truth.
     Demo(cmd::demo::DemoArgs),
-    /// Run a timed acquisition (`--sim`: on the built-in simulated rig, in-process).
+    /// Run a timed acquisition (`--server URL`: on a running daemon; `--sim`: on the built-in
+    /// simulated rig, in-process).
     Acquire(cmd::acquire::AcquireArgs),
+    /// Run the lab daemon: the HTTP JSON API on the rig (`--sim` or `--config rig.toml`).
+    Serve(cmd::serve::ServeArgs),
+    /// Show a running daemon's status: devices, laser emission, the current acquisition.
+    Status(cmd::status::StatusArgs),
     /// List candidate serial, USB and HID devices and the driver that would claim each.
     Devices(cmd::devices::DevicesArgs),
     /// Reconstruct a through-scattering measurement folder.
@@ -51,6 +59,8 @@ fn main() -> std::process::ExitCode {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Devices(a) => cmd::devices::run(a),
         Command::Acquire(a) => cmd::acquire::run(a),
+        Command::Serve(a) => cmd::serve::run(a),
+        Command::Status(a) => cmd::status::run(a),
         Command::Recon(a) => cmd::recon::run(a),
         Command::Localize(a) => cmd::localize::run(a),
         Command::Synth(c) => cmd::synth::run(c),

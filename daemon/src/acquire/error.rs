@@ -11,6 +11,9 @@ pub enum AcquireError {
     /// The request is out of range or inconsistent; nothing was touched.
     #[error("bad acquisition request: {what} = {value} ({expected})")]
     BadRequest {
+        /// The [`super::Request`] field (`power_percent`, `wavelength_nm`, `duration`,
+        /// `exposure`, `photon_target`) or `window` for the rig's time window.
+        field: &'static str,
         /// The parameter, with its unit.
         what: &'static str,
         /// The value asked for.

@@ -125,6 +125,10 @@ pub struct Snapshot {
     pub mu_a_per_mm: f64,
     /// mu_s', 1/mm.
     pub mu_s_prime_per_mm: f64,
+    /// Rows of the target image.
+    pub rows: usize,
+    /// Columns of the target image.
+    pub cols: usize,
     /// Normalised target image, rows x columns row-major.
     pub target: Vec<f64>,
     /// Relative misfit.
@@ -183,6 +187,8 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
                         photons: c.photons,
                         mu_a_per_mm: e.mu_a,
                         mu_s_prime_per_mm: e.mu_s_prime,
+                        rows: ny,
+                        cols: nx,
                         target: e.target,
                         misfit: e.relative_misfit,
                         updates: state.updates,

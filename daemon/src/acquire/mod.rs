@@ -298,8 +298,9 @@ impl std::fmt::Debug for SharedDebug {
 }
 
 fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
-    let bad = |what, value, expected: String| {
+    let bad = |field, what, value, expected: String| {
         Err(AcquireError::BadRequest {
+            field,
             what,
             value,
             expected,
@@ -308,6 +309,7 @@ fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
     let max = setup.max_power_percent;
     if !(r.power_percent.is_finite() && r.power_percent > 0.0 && r.power_percent <= max) {
         return bad(
+            "power_percent",
             "power (%)",
             r.power_percent,
             format!("must be in (0, {max}]"),
@@ -316,6 +318,7 @@ fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
     let [lo, hi] = setup.wavelength_nm;
     if !(r.wavelength_nm.is_finite() && r.wavelength_nm >= lo && r.wavelength_nm <= hi) {
         return bad(
+            "wavelength_nm",
             "wavelength (nm)",
             r.wavelength_nm,
             format!("must be in [{lo}, {hi}]"),
@@ -323,21 +326,33 @@ fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
     }
     let d = r.duration.as_secs_f64();
     if !(d > 0.0 && d <= 86_400.0) {
-        return bad("duration (s)", d, "must be in (0, 86400]".into());
+        return bad(
+            "duration",
+            "duration (s)",
+            d,
+            "must be in (0, 86400]".into(),
+        );
     }
     let e = r.exposure.as_secs_f64();
     if !(e > 0.0 && e <= d) {
         return bad(
+            "exposure",
             "exposure (s)",
             e,
             format!("must be in (0, {d}] (the duration)"),
         );
     }
     if r.photon_target == Some(0) {
-        return bad("photon target", 0.0, "must be at least 1".into());
+        return bad(
+            "photon_target",
+            "photon target",
+            0.0,
+            "must be at least 1".into(),
+        );
     }
     if setup.window.bins == 0 || usize::from(setup.window.zero_code) >= 1024 {
         return bad(
+            "window",
             "time window zero code",
             f64::from(setup.window.zero_code),
             "must be below 1024 with at least one bin".into(),
@@ -380,8 +395,6 @@ impl Acquisition {
     }
 
     /// Asks the session to stop; emission goes off within one frame batch.
-    // The CLI has no signal handling yet; the tests and (next) the API abort through this.
-    #[cfg_attr(not(test), allow(dead_code))]
     pub fn abort(&self) {
         self.shared.0.cancel.store(true, Ordering::SeqCst);
     }
@@ -670,6 +683,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             }
         }
         folder = Some(store.root().join(writer.run_id()));
+        writer.set_laser_emitting_after(laser_emitting_after);
         match writer.finish(run_state, reason.clone()) {
             Ok(m) => {
                 if m.state == RunState::Failed && state != State::Failed {

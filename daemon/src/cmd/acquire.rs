@@ -25,9 +25,15 @@ use crate::runstore::{RunSpec, RunStore, WriterSettings};
 /// Arguments of `acquire`.
 #[derive(Debug, Args)]
 pub struct AcquireArgs {
-    /// Run on the built-in simulated rig, in-process (the only mode in this version).
+    /// Run on the built-in simulated rig, in-process.
     #[arg(long)]
     pub sim: bool,
+    /// Talk to a running daemon (`allphotons serve`) at this URL, e.g. http://127.0.0.1:7878.
+    #[arg(long, value_name = "URL")]
+    pub server: Option<String>,
+    /// Bearer token for --server.
+    #[arg(long, value_name = "T")]
+    pub token: Option<String>,
     /// Acquisition time, s (emission on).
     #[arg(long)]
     pub seconds: f64,
@@ -43,7 +49,7 @@ pub struct AcquireArgs {
     /// Camera frame period, microseconds.
     #[arg(long, default_value_t = 50.0)]
     pub exposure_us: f64,
-    /// Run store folder (default: the rig's storage folder).
+    /// Run store folder (default: the rig's storage folder; --sim only).
     #[arg(long)]
     pub store: Option<PathBuf>,
     /// Seed of the simulated camera.
@@ -64,67 +70,131 @@ pub struct AcquireArgs {
     pub json: bool,
 }
 
-/// Runs `acquire`.
-pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
-    if !args.sim {
-        anyhow::bail!(
-            "acquire without --sim talks to a running daemon, which this version does not have yet; \
-             pass --sim to run the simulated rig in-process"
-        );
-    }
-    let rig_config = RigConfig::sim();
+/// What every acquisition on the built-in simulated rig needs besides the devices: shared by
+/// `acquire --sim` (one acquisition) and `serve --sim` (one [`Setup`] per acquisition).
+#[derive(Debug, Clone)]
+pub struct SimTemplate {
+    rig_config: RigConfig,
+    store: PathBuf,
+    scene: allphotons_config::ScatterScene,
+    scene_toml: String,
+    window: crate::acquire::TimeWindow,
+    model: ModelFlags,
+    live: bool,
+    seed: u64,
+}
+
+/// Builds the simulated rig (camera seed `seed`) and the template of its acquisitions.
+pub fn sim_rig(
+    rig_config: &RigConfig,
+    seed: u64,
+    model: ModelFlags,
+    live: bool,
+    store: PathBuf,
+) -> anyhow::Result<(sim::SimRig, SimTemplate)> {
     let replay = sim::shipped_replay()?;
-    let sim_rig = sim::build(&replay, args.seed)?;
-    if let Some(n) = args.sim_drop_every {
-        sim_rig.faults.drop_periodically(n, 1);
-    }
-    let optics = sim_rig.optics.clone();
+    let sim_rig = sim::build(&replay, seed)?;
     let scene = parse_scatter_scene(
         &sim_rig.scene_toml,
         std::path::Path::new("<built-in sim scene>"),
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let window = sim_rig.window;
-    let live = if args.no_live {
-        None
-    } else {
-        let slab = slab_scene(&scene, None, None, (32, 32, window.bins), &args.model)?;
-        Some(LiveSetup {
-            forward: Forward::new(slab),
-            settings: Settings::default(),
-            final_steps: 5,
-        })
-    };
-    let store = RunStore::new(
-        args.store
-            .clone()
-            .unwrap_or_else(|| rig_config.storage.folder.clone()),
-    );
-    let (model, kernel) = args.model.names();
-    let setup = Setup {
+    let template = SimTemplate {
+        rig_config: rig_config.clone(),
         store,
-        writer: WriterSettings {
-            flush_interval: Duration::from_millis(rig_config.storage.flush_interval_ms),
-            capacity: rig_config.storage.writer_capacity,
-        },
-        spec: RunSpec {
-            config: json!({
-                "rig": "built-in sim",
-                "storage": {"flush_interval_ms": rig_config.storage.flush_interval_ms, "writer_capacity": rig_config.storage.writer_capacity},
-                "laser": {"max_power_percent": rig_config.laser.max_power_percent, "wavelength_nm": rig_config.laser.wavelength_nm},
-                "live_recon": {"model": model, "kernel": kernel},
-                "sim": {"replay": "slab2x8-a", "seed": args.seed},
-            }),
-            devices: Default::default(),
-            parameters: json!({}),
-            scene_toml: Some(sim_rig.scene_toml.clone()),
-        },
-        window,
-        increment_interval: Duration::from_millis(100),
-        max_power_percent: rig_config.laser.max_power_percent,
-        wavelength_nm: rig_config.laser.wavelength_nm,
+        scene,
+        scene_toml: sim_rig.scene_toml.clone(),
+        window: sim_rig.window,
+        model,
         live,
+        seed,
     };
+    Ok((sim_rig, template))
+}
+
+impl SimTemplate {
+    /// The run store.
+    pub fn store(&self) -> RunStore {
+        RunStore::new(&self.store)
+    }
+
+    /// The setup of one acquisition (a fresh live reconstruction each time).
+    pub fn setup(&self) -> anyhow::Result<Setup> {
+        let live = if self.live {
+            let slab = slab_scene(
+                &self.scene,
+                None,
+                None,
+                (32, 32, self.window.bins),
+                &self.model,
+            )?;
+            Some(LiveSetup {
+                forward: Forward::new(slab),
+                settings: Settings::default(),
+                final_steps: 5,
+            })
+        } else {
+            None
+        };
+        let rig_config = &self.rig_config;
+        let (model, kernel) = self.model.names();
+        Ok(Setup {
+            store: self.store(),
+            writer: WriterSettings {
+                flush_interval: Duration::from_millis(rig_config.storage.flush_interval_ms),
+                capacity: rig_config.storage.writer_capacity,
+            },
+            spec: RunSpec {
+                config: json!({
+                    "rig": "built-in sim",
+                    "storage": {"flush_interval_ms": rig_config.storage.flush_interval_ms, "writer_capacity": rig_config.storage.writer_capacity},
+                    "laser": {"max_power_percent": rig_config.laser.max_power_percent, "wavelength_nm": rig_config.laser.wavelength_nm},
+                    "live_recon": {"model": model, "kernel": kernel},
+                    "sim": {"replay": "slab2x8-a", "seed": self.seed},
+                }),
+                devices: Default::default(),
+                parameters: json!({}),
+                scene_toml: Some(self.scene_toml.clone()),
+            },
+            window: self.window,
+            increment_interval: Duration::from_millis(100),
+            max_power_percent: rig_config.laser.max_power_percent,
+            wavelength_nm: rig_config.laser.wavelength_nm,
+            live,
+        })
+    }
+}
+
+/// Runs `acquire`.
+pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
+    if let Some(server) = &args.server {
+        if args.sim {
+            anyhow::bail!("--sim runs the rig in-process and --server talks to a running daemon; pass one of them");
+        }
+        return remote(server, &args);
+    }
+    if !args.sim {
+        anyhow::bail!(
+            "acquire needs --server URL (a running `allphotons serve`) or --sim (the simulated rig, in-process)"
+        );
+    }
+    let rig_config = RigConfig::sim();
+    let store = args
+        .store
+        .clone()
+        .unwrap_or_else(|| rig_config.storage.folder.clone());
+    let (sim_rig, template) = sim_rig(
+        &rig_config,
+        args.seed,
+        args.model.clone(),
+        !args.no_live,
+        store,
+    )?;
+    if let Some(n) = args.sim_drop_every {
+        sim_rig.faults.drop_periodically(n, 1);
+    }
+    let optics = sim_rig.optics.clone();
+    let setup = template.setup()?;
     let bad = |what: &str, v: f64| anyhow::anyhow!("--{what} = {v} must be positive and finite");
     if !(args.seconds.is_finite() && args.seconds > 0.0) {
         return Err(bad("seconds", args.seconds));
@@ -233,6 +303,107 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
             o.reason.unwrap_or_default()
         ))
         .context("the run keeps the data acquired so far");
+    }
+    Ok(())
+}
+
+/// `acquire --server URL`: starts the acquisition on a running daemon, follows it through
+/// `GET /api/status` and prints the same summary as the in-process path.
+fn remote(server: &str, args: &AcquireArgs) -> anyhow::Result<()> {
+    if args.store.is_some() || args.sim_drop_every.is_some() {
+        anyhow::bail!(
+            "--store and --sim-drop-every apply to --sim only; the daemon uses its own rig and store"
+        );
+    }
+    let client = crate::client::Client::new(server, args.token.clone())?;
+    let mut body = json!({
+        "duration_s": args.seconds,
+        "wavelength_nm": args.wavelength_nm,
+        "power_percent": args.power,
+        "exposure_us": args.exposure_us,
+    });
+    if let Some(p) = args.photons {
+        body["photon_target"] = json!(p);
+    }
+    let started = client
+        .post("/api/acquisitions", &body)
+        .context("starting the acquisition")?;
+    let run_id = started["run_id"].as_str().unwrap_or_default().to_owned();
+    let tty = std::io::stderr().is_terminal();
+    let mut last_line: Option<std::time::Instant> = None;
+    let a = loop {
+        let status = client.get("/api/status")?;
+        let a = status["acquisition"].clone();
+        if a["run_id"].as_str() != Some(run_id.as_str()) {
+            anyhow::bail!(
+                "the daemon's current acquisition is no longer run {run_id} (now {}); see `allphotons runs` on the daemon's store",
+                a["run_id"]
+            );
+        }
+        let state = a["state"].as_str().unwrap_or_default();
+        let done = matches!(state, "finished" | "aborted" | "failed");
+        if done || !last_line.is_some_and(|t| t.elapsed() < Duration::from_secs(1) && !tty) {
+            last_line = Some(std::time::Instant::now());
+            let live = a["live"]["mu_s_prime_per_mm"]
+                .as_f64()
+                .map_or("-".to_owned(), |m| format!("{m:.3} /mm"));
+            let line = format!(
+                "{:<10} {:6.2} s  {:.3e} photons  {:.3e} photons/s  {} frames  {} dropped  live mu_s' {live}",
+                state,
+                a["elapsed_s"].as_f64().unwrap_or(0.0),
+                a["photons"].as_f64().unwrap_or(0.0),
+                a["photons_per_s"].as_f64().unwrap_or(0.0),
+                a["frames"],
+                a["dropped_frames"]
+            );
+            if tty {
+                eprint!("\r{line}   ");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+        if done {
+            break a;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    if tty {
+        eprintln!();
+    }
+    let state = a["state"].as_str().unwrap_or_default().to_owned();
+    let summary = json!({
+        "run_id": run_id,
+        "folder": a["folder"],
+        "state": state,
+        "reason": a["reason"],
+        "photons": a["photons"],
+        "photons_outside_window": a["photons_outside_window"],
+        "frames": a["frames"],
+        "dropped_frames": a["dropped_frames"],
+        "elapsed_s": a["elapsed_s"],
+        "photons_per_s": a["photons_per_s"],
+        "mu_s_prime_per_mm": a["live"]["mu_s_prime_per_mm"],
+        "mu_a_per_mm": a["live"]["mu_a_per_mm"],
+        "misfit": a["live"]["misfit"],
+        "laser_emitting_after": a["laser_emitting_after"],
+        "server": server,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "run {run_id} {state} ({:.3e} photons, {} frames, {} dropped) in {}",
+            a["photons"].as_f64().unwrap_or(0.0),
+            a["frames"],
+            a["dropped_frames"],
+            a["folder"].as_str().unwrap_or("-")
+        );
+    }
+    if state != "finished" {
+        anyhow::bail!(
+            "acquisition {state}: {}; the run keeps the data acquired so far",
+            a["reason"].as_str().unwrap_or_default()
+        );
     }
     Ok(())
 }

@@ -12,5 +12,7 @@ pub mod recon;
 pub mod reference;
 pub mod runs;
 pub mod scatter_setup;
+pub mod serve;
 pub mod simulate;
+pub mod status;
 pub mod synth;

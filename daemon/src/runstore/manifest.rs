@@ -124,6 +124,10 @@ pub struct Manifest {
     pub counters: Counters,
     /// Set by `recover`.
     pub recovery: Option<Recovery>,
+    /// Whether the laser reported emission after the acquisition switched it off (`false`:
+    /// confirmed off; `None`: not read, or not an acquisition run, or recovered after a crash).
+    #[serde(default)]
+    pub laser_emitting_after: Option<bool>,
 }
 
 /// Reads a run folder's manifest.

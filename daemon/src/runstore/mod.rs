@@ -210,6 +210,7 @@ impl RunStore {
             scene_toml: spec.scene_toml,
             counters: Counters::default(),
             recovery: None,
+            laser_emitting_after: None,
         };
         manifest::write(&dir, &manifest)?;
         let log_path = dir.join(LOG_FILE);

@@ -144,6 +144,11 @@ impl RunWriter {
         }
     }
 
+    /// Notes in the final manifest what the laser reported after emission was switched off.
+    pub fn set_laser_emitting_after(&mut self, emitting: Option<bool>) {
+        self.manifest.laser_emitting_after = emitting;
+    }
+
     /// Ends the run: appends the final state change, flushes, and writes the manifest.
     ///
     /// `state` is the state asked for (finished, aborted or failed); a run whose writer fell

@@ -1,0 +1,154 @@
+//! `allphotons serve [--config rig.toml | --sim] [--listen ADDR] [--token T]`: the lab daemon
+//! (`crate::serve`) on a rig.
+//!
+//! The first line on stdout is `listening on http://ADDR` with the bound address (so
+//! `--listen 127.0.0.1:0` can be used and read back); everything else is tracing logs on
+//! stderr, human-readable or one JSON object per line (`--log-format json`), filtered by
+//! `RUST_LOG` (default `info`).
+//!
+//! This version drives simulated devices only: `--sim`, or a rig file whose spad, laser and
+//! aotf devices are `driver = "sim"`. A rig file naming hardware drivers is refused with the
+//! devices named, before anything is opened.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use allphotons_config::rig::{KernelName, ModelName};
+use allphotons_config::{parse_rig, RigConfig};
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+
+use super::acquire::sim_rig;
+use super::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
+use crate::runstore::RunStore;
+use crate::serve::{check_listen, controller::Parts, Options};
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// One human-readable line per event.
+    Human,
+    /// One JSON object per event.
+    Json,
+}
+
+/// Arguments of `serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// The rig file (devices, limits, storage, API address and token, live-recon settings).
+    #[arg(long, value_name = "rig.toml", conflicts_with = "sim")]
+    pub config: Option<PathBuf>,
+    /// Serve the built-in simulated rig.
+    #[arg(long)]
+    pub sim: bool,
+    /// Listen address (default: the rig's `api.listen`, 127.0.0.1:7878); port 0 picks a free one.
+    #[arg(long, value_name = "ADDR")]
+    pub listen: Option<SocketAddr>,
+    /// Bearer token required on every request (default: the rig's `api.token`); needed to
+    /// listen on a non-loopback address.
+    #[arg(long, value_name = "T")]
+    pub token: Option<String>,
+    /// Run store folder (default: the rig's `storage.folder`).
+    #[arg(long, value_name = "DIR")]
+    pub store: Option<PathBuf>,
+    /// Longest graceful shutdown on SIGINT/SIGTERM, s: abort, laser off, run finalized.
+    #[arg(long, default_value_t = 10.0, value_name = "S")]
+    pub shutdown_deadline_s: f64,
+    /// Log format on stderr.
+    #[arg(long, value_enum, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
+    /// Seed of the simulated camera.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+fn init_logging(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    // A second subscriber (tests calling `run` twice) is not an error worth stopping for.
+    let _ = match format {
+        LogFormat::Human => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+}
+
+fn load_rig(args: &ServeArgs) -> anyhow::Result<(RigConfig, String)> {
+    match (&args.config, args.sim) {
+        (Some(path), false) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read the rig file {}", path.display()))?;
+            let rig = parse_rig(&text, path).map_err(|e| anyhow::anyhow!("{e}"))?;
+            Ok((rig, path.display().to_string()))
+        }
+        (None, true) => Ok((RigConfig::sim(), "built-in sim".to_owned())),
+        _ => anyhow::bail!("serve needs a rig: pass --sim or --config rig.toml"),
+    }
+}
+
+/// Runs `serve`.
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    init_logging(args.log_format);
+    let (rig_config, rig_name) = load_rig(&args)?;
+    let listen = args.listen.unwrap_or(rig_config.api.listen);
+    let token = args.token.clone().or_else(|| rig_config.api.token.clone());
+    check_listen(listen, token.as_deref())?;
+    if !(args.shutdown_deadline_s.is_finite() && args.shutdown_deadline_s > 0.0) {
+        anyhow::bail!(
+            "--shutdown-deadline-s = {} must be positive",
+            args.shutdown_deadline_s
+        );
+    }
+    let d = &rig_config.devices;
+    let mut hardware: Vec<String> = [("spad", Some(&d.spad)), ("laser", Some(&d.laser))]
+        .into_iter()
+        .chain([("aotf", d.aotf.as_ref())])
+        .filter_map(|(role, dev)| {
+            dev.filter(|dev| dev.driver != "sim")
+                .map(|dev| format!("devices.{role} (driver \"{}\")", dev.driver))
+        })
+        .collect();
+    if !hardware.is_empty() {
+        hardware.sort();
+        anyhow::bail!(
+            "{rig_name}: this version of `serve` drives simulated devices only, and the rig names \
+             hardware drivers for {}; set driver = \"sim\" there, or use --sim",
+            hardware.join(", ")
+        );
+    }
+    let model = ModelFlags {
+        model: match rig_config.recon.model {
+            ModelName::Thesis => ModelArg::Thesis,
+            _ => ModelArg::FullSlab,
+        },
+        kernel: match rig_config.recon.kernel {
+            KernelName::Thesis => KernelArg::Thesis,
+            _ => KernelArg::Extrapolated,
+        },
+        lateral: LateralArg::Periodic,
+        tsub: 4,
+    };
+    let store_root = args
+        .store
+        .clone()
+        .unwrap_or_else(|| rig_config.storage.folder.clone());
+    let (sim, template) = sim_rig(&rig_config, args.seed, model, true, store_root.clone())?;
+    let optics = sim.optics.clone();
+    let parts = Parts {
+        rig: sim.rig,
+        rig_name,
+        setup: Box::new(move || template.setup().map_err(|e| format!("{e:#}"))),
+        store_root: store_root.clone(),
+        emission_probe: Some(Box::new(move || optics.emission())),
+    };
+    let options = Options {
+        listen,
+        token,
+        deadline: Duration::from_secs_f64(args.shutdown_deadline_s),
+        store: RunStore::new(store_root),
+    };
+    crate::serve::run(options, parts)
+}

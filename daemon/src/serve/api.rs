@@ -1,0 +1,420 @@
+//! The HTTP JSON API under `/api` (and `/metrics`): routes, the bearer-token check, request
+//! parsing, the event stream.
+//!
+//! Handlers never touch a device: reads come from the controller's watch channels (newest
+//! value only), commands go to the controller thread over its bounded queue and are answered
+//! on a oneshot channel, and run-store reads run on `spawn_blocking`. The browser live view
+//! (issue 7) will be mounted beside `/api` on the same router.
+
+use std::convert::Infallible;
+use std::sync::mpsc::{SyncSender, TrySendError};
+use std::sync::Arc;
+use std::time::Duration;
+
+use allphotons_drivers::codec::spad::Mode;
+use axum::body::Bytes;
+use axum::extract::{Path, Request as HttpRequest, State};
+use axum::http::{header, HeaderValue, Method, StatusCode, Uri};
+use axum::middleware::Next;
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use futures_util::Stream;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use tokio::sync::{oneshot, watch};
+
+use super::controller::{Command, Published, SnapshotView, Status};
+use super::error::ApiError;
+use super::metrics;
+use crate::acquire::Request;
+use crate::runstore::RunStore;
+
+/// What every handler shares.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// The controller's queue.
+    pub commands: SyncSender<Command>,
+    /// The status, newest only.
+    pub status: watch::Receiver<Arc<Status>>,
+    /// The latest live snapshot, newest only.
+    pub snapshot: watch::Receiver<Option<Arc<SnapshotView>>>,
+    /// The run store.
+    pub store: RunStore,
+    /// Bearer token every request must carry, if set.
+    pub token: Option<Arc<str>>,
+    /// Becomes true when the service shuts down (ends event streams).
+    pub stopping: watch::Receiver<bool>,
+}
+
+impl AppState {
+    /// State over the controller's channels.
+    pub fn new(
+        commands: SyncSender<Command>,
+        published: Published,
+        store: RunStore,
+        token: Option<String>,
+        stopping: watch::Receiver<bool>,
+    ) -> Self {
+        Self {
+            commands,
+            status: published.status,
+            snapshot: published.snapshot,
+            store,
+            token: token.map(Into::into),
+            stopping,
+        }
+    }
+}
+
+/// The router: `/api/...`, `/metrics`, a JSON 404 for everything else, all behind the token
+/// check when a token is set.
+pub fn router(state: AppState) -> Router {
+    Router::new()
+        .route("/api/status", get(status))
+        .route("/api/devices", get(devices))
+        .route("/api/acquisitions", post(start))
+        .route("/api/acquisitions/current", get(current))
+        .route("/api/acquisitions/current/abort", post(abort))
+        .route("/api/runs", get(runs))
+        .route("/api/runs/{id}", get(run))
+        .route("/api/snapshot", get(snapshot))
+        .route("/api/events", get(events))
+        .route("/metrics", get(metrics_text))
+        .fallback(not_found)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            require_token,
+        ))
+        .with_state(state)
+}
+
+/// Compares in time independent of where the first difference is.
+fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn require_token(
+    State(state): State<AppState>,
+    request: HttpRequest,
+    next: Next,
+) -> Response {
+    let Some(token) = &state.token else {
+        return next.run(request).await;
+    };
+    let given = request
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    match given {
+        Some(t) if same_secret(t.as_bytes(), token.as_bytes()) => next.run(request).await,
+        _ => {
+            tracing::warn!(
+                message = "Request refused: missing or wrong bearer token.",
+                method = %request.method(),
+                path = %request.uri().path()
+            );
+            let mut response = ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "missing or wrong bearer token; send the header `Authorization: Bearer <token>` \
+                 with the token the daemon was started with",
+            )
+            .into_response();
+            response
+                .headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            response
+        }
+    }
+}
+
+async fn not_found(method: Method, uri: Uri) -> ApiError {
+    ApiError::not_found(format!(
+        "no such endpoint: {method} {}; the endpoints are listed in the README (API section)",
+        uri.path()
+    ))
+}
+
+/// Parses a JSON body strictly (unknown fields refused), naming the field at fault.
+fn parse_body<T: DeserializeOwned>(bytes: &Bytes) -> Result<T, ApiError> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let inner = e.inner().to_string();
+        let quoted = |prefix: &str| {
+            inner
+                .strip_prefix(prefix)
+                .and_then(|rest| rest.split('`').next())
+                .map(str::to_owned)
+        };
+        let path = e.path().to_string();
+        let field = quoted("unknown field `")
+            .or_else(|| quoted("missing field `"))
+            .or_else(|| (path != ".").then_some(path));
+        let what = match &field {
+            Some(f) => format!("field `{f}`: {inner}"),
+            None => inner.clone(),
+        };
+        let error = ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("bad JSON body: {what}; nothing was changed"),
+        );
+        match field {
+            Some(f) => error.field(f),
+            None => error,
+        }
+    })
+}
+
+/// Sends a command to the controller without waiting for queue space; awaits its answer.
+async fn ask<T>(
+    state: &AppState,
+    make: impl FnOnce(oneshot::Sender<T>) -> Command,
+) -> Result<T, ApiError> {
+    let (tx, rx) = oneshot::channel();
+    match state.commands.try_send(make(tx)) {
+        Ok(()) => {}
+        Err(TrySendError::Full(_)) => {
+            return Err(ApiError::unavailable(
+                "the device thread is busy with earlier requests; try again shortly",
+            ))
+        }
+        Err(TrySendError::Disconnected(_)) => {
+            return Err(ApiError::unavailable("the service is shutting down"))
+        }
+    }
+    rx.await
+        .map_err(|_| ApiError::unavailable("the service is shutting down"))
+}
+
+async fn status(State(state): State<AppState>) -> Json<Status> {
+    Json(Status::clone(&state.status.borrow()))
+}
+
+async fn devices(State(state): State<AppState>) -> Json<serde_json::Value> {
+    let s = state.status.borrow().clone();
+    Json(json!({ "devices": s.devices, "laser": s.laser }))
+}
+
+/// `POST /api/acquisitions`.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+struct StartBody {
+    /// Longest acquisition time (emission on), s.
+    duration_s: f64,
+    /// Stop early at this many photons in the time window.
+    #[serde(default)]
+    photon_target: Option<f64>,
+    /// AOTF wavelength, nm.
+    wavelength_nm: f64,
+    /// Laser power, percent.
+    power_percent: f64,
+    /// Camera frame period, us.
+    #[serde(default = "default_exposure_us")]
+    exposure_us: f64,
+    /// `tcspc` (timing) or `counting` (photon counting).
+    #[serde(default)]
+    mode: ModeName,
+}
+
+fn default_exposure_us() -> f64 {
+    crate::acquire::sim::DEFAULT_EXPOSURE_S * 1e6
+}
+
+#[derive(Debug, Clone, Copy, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+enum ModeName {
+    #[default]
+    Tcspc,
+    Counting,
+}
+
+fn bad(field: &str, message: String) -> ApiError {
+    ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, message).field(field)
+}
+
+impl StartBody {
+    fn request(&self) -> Result<Request, ApiError> {
+        let d = self.duration_s;
+        if !(d.is_finite() && d > 0.0 && d <= 86_400.0) {
+            return Err(bad(
+                "duration_s",
+                format!("duration_s = {d} must be in (0, 86400] s; nothing was changed"),
+            ));
+        }
+        let e = self.exposure_us;
+        if !(e.is_finite() && e > 0.0) {
+            return Err(bad(
+                "exposure_us",
+                format!("exposure_us = {e} must be positive; nothing was changed"),
+            ));
+        }
+        let photon_target = match self.photon_target {
+            None => None,
+            Some(p) if (1.0..=1e18).contains(&p) && p.fract() == 0.0 => Some(p as u64),
+            Some(p) => {
+                return Err(bad(
+                    "photon_target",
+                    format!(
+                        "photon_target = {p} must be a whole number of photons >= 1; nothing was \
+                         changed"
+                    ),
+                ))
+            }
+        };
+        Ok(Request {
+            duration: Duration::from_secs_f64(d),
+            photon_target,
+            wavelength_nm: self.wavelength_nm,
+            power_percent: self.power_percent,
+            exposure: Duration::from_secs_f64(e * 1e-6),
+            mode: match self.mode {
+                ModeName::Tcspc => Mode::Timing,
+                ModeName::Counting => Mode::Counting,
+            },
+        })
+    }
+}
+
+async fn start(State(state): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
+    let body: StartBody = parse_body(&body)?;
+    let request = body.request()?;
+    let echo = serde_json::to_value(&body).expect("the request serialises");
+    let started = ask(&state, |reply| Command::Start {
+        request,
+        echo,
+        reply,
+    })
+    .await??;
+    Ok((StatusCode::CREATED, Json(started)).into_response())
+}
+
+async fn current(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let s = state.status.borrow().clone();
+    match &s.acquisition {
+        Some(a) => Ok(Json(a.clone()).into_response()),
+        None => Err(ApiError::not_found(
+            "no acquisition since the service started; start one with POST /api/acquisitions",
+        )),
+    }
+}
+
+async fn abort(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let ended = ask(&state, |reply| Command::Abort { reply }).await??;
+    Ok(Json(ended).into_response())
+}
+
+async fn runs(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let store = state.store.clone();
+    let (runs, problems) = tokio::task::spawn_blocking(move || store.list())
+        .await
+        .map_err(|e| ApiError::internal(format!("listing runs: {e}")))?
+        .map_err(|e| ApiError::from_store(&e))?;
+    let problems: Vec<String> = problems.iter().map(ToString::to_string).collect();
+    Ok(Json(json!({ "runs": runs, "problems": problems })).into_response())
+}
+
+async fn run(State(state): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let store = state.store.clone();
+    let manifest = tokio::task::spawn_blocking(move || store.show(&id))
+        .await
+        .map_err(|e| ApiError::internal(format!("reading the run: {e}")))?
+        .map_err(|e| ApiError::from_store(&e))?;
+    Ok(Json(manifest).into_response())
+}
+
+async fn snapshot(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let snap = state.snapshot.borrow().clone();
+    match snap {
+        Some(s) => Ok(Json(SnapshotView::clone(&s)).into_response()),
+        None => Err(ApiError::not_found(
+            "no live snapshot yet; it appears a few hundred ms into a TCSPC acquisition",
+        )),
+    }
+}
+
+async fn metrics_text(State(state): State<AppState>) -> Response {
+    let s = state.status.borrow().clone();
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
+        )],
+        metrics::render(&s),
+    )
+        .into_response()
+}
+
+struct EventStream {
+    status: watch::Receiver<Arc<Status>>,
+    snapshot: watch::Receiver<Option<Arc<SnapshotView>>>,
+    stopping: watch::Receiver<bool>,
+    first: bool,
+}
+
+fn status_event(s: &Status) -> Event {
+    Event::default()
+        .event("status")
+        .json_data(s)
+        .expect("the status serialises")
+}
+
+fn snapshot_event(s: &SnapshotView) -> Event {
+    Event::default()
+        .event("snapshot")
+        .json_data(s)
+        .expect("the snapshot serialises")
+}
+
+/// `GET /api/events`: server-sent events `status` (the status JSON, whenever it changes) and
+/// `snapshot` (each new live snapshot); the current values first. A slow client skips to the
+/// newest values; the stream ends when the service shuts down.
+async fn events(
+    State(state): State<AppState>,
+) -> Sse<impl Stream<Item = Result<Event, Infallible>>> {
+    let stream = EventStream {
+        status: state.status.clone(),
+        snapshot: state.snapshot.clone(),
+        stopping: state.stopping.clone(),
+        first: true,
+    };
+    let stream = futures_util::stream::unfold(stream, |mut s| async move {
+        if s.first {
+            s.first = false;
+            let status = s.status.borrow_and_update().clone();
+            // The current snapshot counts as unseen, so it follows the status at once.
+            if s.snapshot.borrow().is_some() {
+                s.snapshot.mark_changed();
+            }
+            return Some((Ok(status_event(&status)), s));
+        }
+        enum Next {
+            Status,
+            Snapshot,
+            Stop,
+        }
+        loop {
+            let next = tokio::select! {
+                changed = s.status.changed() => if changed.is_ok() { Next::Status } else { Next::Stop },
+                changed = s.snapshot.changed() => if changed.is_ok() { Next::Snapshot } else { Next::Stop },
+                _ = s.stopping.wait_for(|stop| *stop) => Next::Stop,
+            };
+            match next {
+                Next::Status => {
+                    let status = s.status.borrow_and_update().clone();
+                    return Some((Ok(status_event(&status)), s));
+                }
+                Next::Snapshot => {
+                    let snap = s.snapshot.borrow_and_update().clone();
+                    if let Some(snap) = snap {
+                        return Some((Ok(snapshot_event(&snap)), s));
+                    }
+                }
+                Next::Stop => return None,
+            }
+        }
+    });
+    Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10)))
+}

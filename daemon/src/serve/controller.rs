@@ -1,0 +1,744 @@
+//! The rig's owner inside the service: one dedicated thread (`rig-controller`) holds the
+//! devices between acquisitions and the running [`Acquisition`] during one.
+//!
+//! The API talks to it over a bounded queue of [`Command`]s ([`QUEUE`] deep; a full queue is
+//! answered 503 at once, never waited for) and gets each answer on a oneshot channel. What
+//! viewers read goes the other way through `tokio::sync::watch` channels, which hold only the
+//! newest value: the [`Status`] (published when it changes, at most every [`TICK`]) and the
+//! latest live [`SnapshotView`]. A slow or stalled viewer therefore never holds up the
+//! controller, and the controller never holds up the acquisition thread (it only reads the
+//! engine's progress and snapshot under their short locks).
+//!
+//! Between acquisitions the controller reads the laser's status and interlock every
+//! [`LASER_POLL`], so the status reports the laser's own word; during an acquisition the engine
+//! owns the laser and emission is on exactly while the engine's state is `acquiring`
+//! (`EmissionGuard`). On the simulated rig the simulated optics are read directly.
+
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::sync::{oneshot, watch};
+
+use super::error::ApiError;
+use crate::acquire::live::Snapshot;
+use crate::acquire::{Acquisition, Progress, Request, Rig, Setup, State};
+
+/// How often the controller looks at a running acquisition (and publishes what changed).
+pub const TICK: Duration = Duration::from_millis(50);
+/// Commands queued for the controller before the API answers 503.
+pub const QUEUE: usize = 8;
+/// How often the idle controller reads the laser's status.
+pub const LASER_POLL: Duration = Duration::from_secs(1);
+/// Longest wait for a started acquisition to create its run (pre-flight and device set-up).
+const START_WAIT: Duration = Duration::from_secs(10);
+/// Longest wait for an aborted acquisition to end before the abort is answered.
+const ABORT_WAIT: Duration = Duration::from_secs(10);
+
+/// Makes the [`Setup`] of the next acquisition (store, run spec, live reconstruction).
+pub type SetupFactory = Box<dyn FnMut() -> Result<Setup, String> + Send>;
+/// Reads emission from the hardware itself where the rig allows (the simulated optics).
+pub type EmissionProbe = Box<dyn Fn() -> bool + Send>;
+
+/// What the controller is asked to do.
+#[derive(Debug)]
+pub enum Command {
+    /// Start an acquisition; `echo` is the request as the API received it.
+    Start {
+        /// The engine's request.
+        request: Request,
+        /// The request as JSON, reported back in the status.
+        echo: serde_json::Value,
+        /// The answer.
+        reply: oneshot::Sender<Result<Started, ApiError>>,
+    },
+    /// Abort the running acquisition and wait for it to end.
+    Abort {
+        /// The answer: the ended acquisition.
+        reply: oneshot::Sender<Result<AcquisitionView, ApiError>>,
+    },
+    /// Abort whatever runs, switch emission off, finalize the run, and stop.
+    Shutdown {
+        /// Give up waiting for the acquisition thread at this instant.
+        deadline: Instant,
+        /// The answer.
+        reply: oneshot::Sender<ShutdownReport>,
+    },
+}
+
+/// The answer to a start.
+#[derive(Debug, Clone, Serialize)]
+pub struct Started {
+    /// The new run's id.
+    pub run_id: String,
+    /// Its folder.
+    pub folder: String,
+    /// The engine's state when answered.
+    pub state: &'static str,
+}
+
+/// What the shutdown did.
+#[derive(Debug, Clone, Serialize)]
+pub struct ShutdownReport {
+    /// Whether every acquisition ended and its run was finalized before the deadline.
+    pub finalized: bool,
+    /// The acquisition that was running, as it ended (or as it stood at the deadline).
+    pub acquisition: Option<AcquisitionView>,
+    /// Emission as read after switching it off (None if it could not be read).
+    pub laser_emitting_after: Option<bool>,
+}
+
+/// One device as the status reports it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DeviceView {
+    /// `source` (laser + AOTF) or `camera`.
+    pub role: &'static str,
+    /// The driver's description (model, link, serial number).
+    pub identity: String,
+    /// `ready`, `busy` (pre-flight or finishing), `emitting` / `streaming` (acquiring),
+    /// `off` (shutting down), `lost` (the devices did not come back from a fault).
+    pub state: &'static str,
+}
+
+/// The laser as the status reports it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LaserView {
+    /// Whether emission is on (null when it could not be read).
+    pub emitting: Option<bool>,
+    /// Where `emitting` comes from: `simulated optics`, `laser status` (read every second
+    /// between acquisitions) or `acquisition engine` (on exactly while acquiring).
+    pub reported_by: &'static str,
+    /// The interlock as last read between acquisitions.
+    pub interlock: Option<String>,
+}
+
+/// The latest live estimate, summarised for the status.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LiveView {
+    /// Photons the estimate used.
+    pub photons: u64,
+    /// mu_s', 1/mm.
+    pub mu_s_prime_per_mm: f64,
+    /// mu_a, 1/mm.
+    pub mu_a_per_mm: f64,
+    /// Relative misfit.
+    pub misfit: f64,
+    /// Streaming updates so far.
+    pub updates: usize,
+}
+
+/// The current (or, when none runs, the last) acquisition.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AcquisitionView {
+    /// Run id, once the run exists.
+    pub run_id: Option<String>,
+    /// Run folder, once the run exists.
+    pub folder: Option<String>,
+    /// Engine state: idle, preparing, acquiring, finishing, finished, aborted, failed.
+    pub state: &'static str,
+    /// Why it was aborted or failed.
+    pub reason: Option<String>,
+    /// Seconds since emission went on.
+    pub elapsed_s: f64,
+    /// Frames received.
+    pub frames: u64,
+    /// Photons in the time window.
+    pub photons: u64,
+    /// Photons outside the time window.
+    pub photons_outside_window: u64,
+    /// Frames lost (frame-counter gaps).
+    pub dropped_frames: u64,
+    /// Photons per second so far.
+    pub photons_per_s: f64,
+    /// The request as received.
+    pub request: serde_json::Value,
+    /// The latest live estimate.
+    pub live: Option<LiveView>,
+    /// Emission as the laser reported it after the end (null while running or unread).
+    pub laser_emitting_after: Option<bool>,
+}
+
+/// Counters since the service started (the Prometheus metrics).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Totals {
+    /// Acquisitions started.
+    pub acquisitions_started: u64,
+    /// Acquisitions that ended finished.
+    pub acquisitions_finished: u64,
+    /// Acquisitions that ended aborted.
+    pub acquisitions_aborted: u64,
+    /// Acquisitions that ended failed.
+    pub acquisitions_failed: u64,
+    /// Frames received.
+    pub frames: u64,
+    /// Photons in the time window.
+    pub photons: u64,
+    /// Frames lost.
+    pub dropped_frames: u64,
+    /// Live reconstruction updates.
+    pub recon_updates: u64,
+    /// Live snapshots published to viewers.
+    pub snapshots_published: u64,
+    /// Latency of the newest snapshot (histogram posted -> estimate published), s.
+    pub recon_latency_s: Option<f64>,
+    /// Sum of the published snapshots' latencies, s.
+    pub recon_latency_sum_s: f64,
+}
+
+/// Everything `GET /api/status` reports.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Status {
+    /// `running`, `shutting down` or `stopped`.
+    pub service: &'static str,
+    /// Which rig: `built-in sim` or the rig file.
+    pub rig: String,
+    /// Whether the laser is emitting (the same as `laser.emitting`).
+    pub laser_emitting: Option<bool>,
+    /// The laser.
+    pub laser: LaserView,
+    /// Each device and its state.
+    pub devices: Vec<DeviceView>,
+    /// Whether an acquisition is in progress (preparing, acquiring or finishing).
+    pub acquiring: bool,
+    /// The current acquisition, or the last one when none runs.
+    pub acquisition: Option<AcquisitionView>,
+    /// Counters since the service started.
+    pub totals: Totals,
+}
+
+/// The latest live estimate with its image, as `GET /api/snapshot` and the event stream send it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SnapshotView {
+    /// The run it belongs to.
+    pub run_id: Option<String>,
+    /// Photons in the histogram the estimate used.
+    pub photons: u64,
+    /// mu_a, 1/mm.
+    pub mu_a_per_mm: f64,
+    /// mu_s', 1/mm.
+    pub mu_s_prime_per_mm: f64,
+    /// Relative misfit.
+    pub misfit: f64,
+    /// Streaming updates so far.
+    pub updates: usize,
+    /// Histogram posted -> estimate published, ms.
+    pub latency_ms: f64,
+    /// Reasons for low confidence.
+    pub low_confidence: Vec<String>,
+    /// Target image rows.
+    pub rows: usize,
+    /// Target image columns.
+    pub cols: usize,
+    /// Normalised target image, `rows` arrays of `cols` values.
+    pub target: Vec<Vec<f64>>,
+}
+
+impl SnapshotView {
+    fn new(run_id: Option<String>, s: &Snapshot) -> Self {
+        let cols = s.cols.max(1);
+        Self {
+            run_id,
+            photons: s.photons,
+            mu_a_per_mm: s.mu_a_per_mm,
+            mu_s_prime_per_mm: s.mu_s_prime_per_mm,
+            misfit: s.misfit,
+            updates: s.updates,
+            latency_ms: s.latency_ms,
+            low_confidence: s.low_confidence.clone(),
+            rows: s.rows,
+            cols: s.cols,
+            target: s.target.chunks(cols).map(<[f64]>::to_vec).collect(),
+        }
+    }
+}
+
+/// What the controller starts with.
+pub struct Parts {
+    /// The devices.
+    pub rig: Rig,
+    /// Names the rig in the status.
+    pub rig_name: String,
+    /// Makes each acquisition's setup.
+    pub setup: SetupFactory,
+    /// The store the setups write to (for the run folder in answers).
+    pub store_root: PathBuf,
+    /// Emission read from the hardware itself, where the rig has a way.
+    pub emission_probe: Option<EmissionProbe>,
+}
+
+impl std::fmt::Debug for Parts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Parts")
+            .field("rig", &self.rig)
+            .field("rig_name", &self.rig_name)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The watch channels the controller publishes to.
+#[derive(Debug)]
+pub struct Published {
+    /// The status.
+    pub status: watch::Receiver<Arc<Status>>,
+    /// The latest live snapshot.
+    pub snapshot: watch::Receiver<Option<Arc<SnapshotView>>>,
+}
+
+struct Current {
+    acq: Acquisition,
+    echo: serde_json::Value,
+}
+
+struct Controller {
+    rig: Option<Rig>,
+    identities: [String; 2],
+    parts_setup: SetupFactory,
+    store_root: PathBuf,
+    probe: Option<EmissionProbe>,
+    current: Option<Current>,
+    last: Option<AcquisitionView>,
+    totals: Totals,
+    done_totals: Totals,
+    laser: LaserView,
+    last_laser_poll: Option<Instant>,
+    service: &'static str,
+    rig_name: String,
+    status_tx: watch::Sender<Arc<Status>>,
+    snapshot_tx: watch::Sender<Option<Arc<SnapshotView>>>,
+    snapshot_seen: Option<(usize, u64)>,
+}
+
+/// Starts the controller thread; it ends after a [`Command::Shutdown`] or when every sender
+/// of `commands` is gone, dropping the watch senders (so event streams end).
+pub fn spawn(
+    parts: Parts,
+    commands: Receiver<Command>,
+) -> std::io::Result<(Published, std::thread::JoinHandle<()>)> {
+    let identities = [parts.rig.source.describe(), parts.rig.camera.describe()];
+    let laser = LaserView {
+        emitting: None,
+        reported_by: "laser status",
+        interlock: None,
+    };
+    let mut c = Controller {
+        rig: Some(parts.rig),
+        identities,
+        parts_setup: parts.setup,
+        store_root: parts.store_root,
+        probe: parts.emission_probe,
+        current: None,
+        last: None,
+        totals: Totals::default(),
+        done_totals: Totals::default(),
+        laser,
+        last_laser_poll: None,
+        service: "running",
+        rig_name: parts.rig_name,
+        status_tx: watch::Sender::new(Arc::new(placeholder_status())),
+        snapshot_tx: watch::Sender::new(None),
+        snapshot_seen: None,
+    };
+    c.poll_laser();
+    c.publish();
+    let published = Published {
+        status: c.status_tx.subscribe(),
+        snapshot: c.snapshot_tx.subscribe(),
+    };
+    let thread = std::thread::Builder::new()
+        .name("rig-controller".into())
+        .spawn(move || {
+            let span = tracing::info_span!("rig_controller");
+            let _enter = span.enter();
+            c.run(&commands);
+        })?;
+    Ok((published, thread))
+}
+
+fn placeholder_status() -> Status {
+    Status {
+        service: "running",
+        rig: String::new(),
+        laser_emitting: None,
+        laser: LaserView {
+            emitting: None,
+            reported_by: "laser status",
+            interlock: None,
+        },
+        devices: Vec::new(),
+        acquiring: false,
+        acquisition: None,
+        totals: Totals::default(),
+    }
+}
+
+fn view(p: &Progress, folder: Option<String>, echo: &serde_json::Value) -> AcquisitionView {
+    AcquisitionView {
+        run_id: p.run_id.clone(),
+        folder,
+        state: p.state.as_str(),
+        reason: None,
+        elapsed_s: p.elapsed_s,
+        frames: p.frames,
+        photons: p.photons,
+        photons_outside_window: p.photons_outside,
+        dropped_frames: p.dropped_frames,
+        photons_per_s: p.photons_per_s,
+        request: echo.clone(),
+        live: None,
+        laser_emitting_after: None,
+    }
+}
+
+fn live_view(s: &Snapshot) -> LiveView {
+    LiveView {
+        photons: s.photons,
+        mu_s_prime_per_mm: s.mu_s_prime_per_mm,
+        mu_a_per_mm: s.mu_a_per_mm,
+        misfit: s.misfit,
+        updates: s.updates,
+    }
+}
+
+impl Controller {
+    fn run(&mut self, commands: &Receiver<Command>) {
+        loop {
+            match commands.recv_timeout(TICK) {
+                Ok(Command::Start {
+                    request,
+                    echo,
+                    reply,
+                }) => {
+                    let answer = self.start(request, echo);
+                    let _ = reply.send(answer);
+                }
+                Ok(Command::Abort { reply }) => {
+                    let answer = self.abort();
+                    let _ = reply.send(answer);
+                }
+                Ok(Command::Shutdown { deadline, reply }) => {
+                    let report = self.shutdown(deadline);
+                    let _ = reply.send(report);
+                    return;
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => {
+                    // The API is gone without a shutdown: end safely all the same.
+                    self.shutdown(Instant::now() + ABORT_WAIT);
+                    return;
+                }
+            }
+            self.poll();
+        }
+    }
+
+    fn folder(&self, run_id: &Option<String>) -> Option<String> {
+        run_id
+            .as_ref()
+            .map(|id| self.store_root.join(id).display().to_string())
+    }
+
+    fn start(&mut self, request: Request, echo: serde_json::Value) -> Result<Started, ApiError> {
+        if self.service != "running" {
+            return Err(ApiError::unavailable(
+                "the service is shutting down; nothing was started",
+            ));
+        }
+        if let Some(cur) = &self.current {
+            let p = cur.acq.progress();
+            return Err(ApiError::conflict(format!(
+                "an acquisition is already running (run {}, {}); abort it first with \
+                 POST /api/acquisitions/current/abort; nothing was changed",
+                p.run_id.as_deref().unwrap_or("not yet created"),
+                p.state.as_str()
+            )));
+        }
+        let Some(rig) = self.rig.take() else {
+            return Err(ApiError::unavailable(
+                "the devices did not come back from an earlier fault; restart the service",
+            ));
+        };
+        let setup = match (self.parts_setup)() {
+            Ok(s) => s,
+            Err(e) => {
+                self.rig = Some(rig);
+                return Err(ApiError::internal(format!(
+                    "cannot set up the acquisition: {e}"
+                )));
+            }
+        };
+        let acq = match Acquisition::start(rig, request, setup) {
+            Ok(a) => a,
+            Err(refused) => {
+                self.rig = Some(refused.rig);
+                tracing::info!(message = "Acquisition request refused.", error = %refused.error);
+                return Err(ApiError::from_acquire(&refused.error));
+            }
+        };
+        let waited = Instant::now();
+        while acq.progress().run_id.is_none() && !acq.is_done() && waited.elapsed() < START_WAIT {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        self.totals.acquisitions_started += 1;
+        self.done_totals.acquisitions_started += 1;
+        self.snapshot_seen = None;
+        self.current = Some(Current { acq, echo });
+        self.poll();
+        // It may have ended already (a pre-flight failure ends before the run exists).
+        let (run_id, state, reason) = match (&self.current, &self.last) {
+            (Some(cur), _) => {
+                let p = cur.acq.progress();
+                (p.run_id, p.state.as_str(), None)
+            }
+            (None, Some(last)) => (last.run_id.clone(), last.state, last.reason.clone()),
+            (None, None) => (None, "failed", None),
+        };
+        match run_id {
+            Some(run_id) => {
+                tracing::info!(message = "Acquisition started.", run_id = %run_id);
+                Ok(Started {
+                    folder: self.store_root.join(&run_id).display().to_string(),
+                    run_id,
+                    state,
+                })
+            }
+            None => Err(ApiError::unavailable(format!(
+                "the acquisition did not start: {}",
+                reason.unwrap_or_else(|| "pre-flight and device set-up took too long".into())
+            ))),
+        }
+    }
+
+    fn abort(&mut self) -> Result<AcquisitionView, ApiError> {
+        let Some(cur) = &self.current else {
+            return Err(ApiError::conflict(
+                "no acquisition is running; nothing was changed",
+            ));
+        };
+        cur.acq.abort();
+        tracing::info!(message = "Abort requested.");
+        let waited = Instant::now();
+        while self.current.is_some() && waited.elapsed() < ABORT_WAIT {
+            std::thread::sleep(Duration::from_millis(5));
+            self.poll();
+        }
+        match (&self.current, &self.last) {
+            (None, Some(last)) => Ok(last.clone()),
+            _ => Err(ApiError::unavailable(format!(
+                "the acquisition has not ended {} s after the abort; the laser watchdog switches \
+                 emission off if the device thread is stuck",
+                ABORT_WAIT.as_secs()
+            ))),
+        }
+    }
+
+    fn shutdown(&mut self, deadline: Instant) -> ShutdownReport {
+        self.service = "shutting down";
+        if let Some(cur) = &self.current {
+            tracing::info!(message = "Aborting the acquisition for shutdown.");
+            cur.acq.abort();
+        }
+        self.publish();
+        let aborted = self.current.is_some();
+        while self.current.is_some() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+            self.poll();
+        }
+        if let Some(cur) = &self.current {
+            let p = cur.acq.progress();
+            let folder = self.folder(&p.run_id);
+            return ShutdownReport {
+                finalized: false,
+                acquisition: Some(view(&p, folder, &cur.echo)),
+                laser_emitting_after: None,
+            };
+        }
+        // Belt and braces: emission off on the idle rig, read back.
+        let laser_emitting_after = self.rig.as_mut().and_then(|rig| {
+            let laser = rig.source.as_laser()?;
+            if let Err(error) = laser.set_emission(false) {
+                tracing::error!(message = "Laser emission off failed at shutdown.", %error);
+            }
+            laser.status().ok().map(|s| s.emission)
+        });
+        let laser_emitting_after = match &self.probe {
+            Some(probe) => Some(probe() || laser_emitting_after.unwrap_or(false)),
+            None => laser_emitting_after,
+        };
+        self.laser.emitting = laser_emitting_after;
+        self.service = "stopped";
+        self.publish();
+        ShutdownReport {
+            finalized: true,
+            acquisition: if aborted { self.last.clone() } else { None },
+            laser_emitting_after,
+        }
+    }
+
+    fn laser_poll_due(&self) -> bool {
+        match self.last_laser_poll {
+            Some(t) => t.elapsed() >= LASER_POLL,
+            None => true,
+        }
+    }
+
+    fn poll_laser(&mut self) {
+        let Some(rig) = self.rig.as_mut() else {
+            return;
+        };
+        self.last_laser_poll = Some(Instant::now());
+        let Some(laser) = rig.source.as_laser() else {
+            return;
+        };
+        match laser.status() {
+            Ok(s) => {
+                self.laser.emitting = Some(s.emission);
+                self.laser.interlock = Some(format!("{:?}", s.interlock).to_lowercase());
+            }
+            Err(error) => {
+                tracing::warn!(message = "Laser status read failed.", %error);
+                self.laser.emitting = None;
+            }
+        }
+    }
+
+    /// Looks at the running acquisition (collecting it when it has ended) and publishes.
+    fn poll(&mut self) {
+        if let Some(cur) = &self.current {
+            let p = cur.acq.progress();
+            let snap = cur.acq.snapshot();
+            if cur.acq.is_done() {
+                let cur = self.current.take().expect("checked");
+                self.collect(cur);
+            } else {
+                let mut v = view(&p, self.folder(&p.run_id), &cur.echo);
+                v.live = snap.as_ref().map(live_view);
+                self.totals.frames = self.done_totals.frames + p.frames;
+                self.totals.photons = self.done_totals.photons + p.photons;
+                self.totals.dropped_frames = self.done_totals.dropped_frames + p.dropped_frames;
+                if let Some(s) = &snap {
+                    self.totals.recon_updates = self.done_totals.recon_updates + s.updates as u64;
+                    self.offer_snapshot(p.run_id.clone(), s);
+                }
+                self.last = Some(v);
+            }
+        } else if self.laser_poll_due() {
+            self.poll_laser();
+        }
+        self.publish();
+    }
+
+    fn offer_snapshot(&mut self, run_id: Option<String>, s: &Snapshot) {
+        let key = (s.updates, s.photons);
+        if self.snapshot_seen == Some(key) {
+            return;
+        }
+        self.snapshot_seen = Some(key);
+        self.totals.snapshots_published += 1;
+        self.totals.recon_latency_s = Some(s.latency_ms / 1e3);
+        self.totals.recon_latency_sum_s += s.latency_ms / 1e3;
+        self.done_totals.snapshots_published = self.totals.snapshots_published;
+        self.done_totals.recon_latency_s = self.totals.recon_latency_s;
+        self.done_totals.recon_latency_sum_s = self.totals.recon_latency_sum_s;
+        self.snapshot_tx
+            .send_replace(Some(Arc::new(SnapshotView::new(run_id, s))));
+    }
+
+    fn collect(&mut self, cur: Current) {
+        let o = cur.acq.wait();
+        let run_id = o
+            .manifest
+            .as_ref()
+            .map(|m| m.run_id.clone())
+            .or(o.progress.run_id.clone());
+        let mut v = view(&o.progress, self.folder(&run_id), &cur.echo);
+        v.run_id = run_id.clone();
+        v.state = o.state.as_str();
+        v.reason.clone_from(&o.reason);
+        v.laser_emitting_after = match &self.probe {
+            Some(probe) => Some(probe() || o.laser_emitting_after.unwrap_or(false)),
+            None => o.laser_emitting_after,
+        };
+        v.live = o.snapshot.as_ref().map(live_view);
+        if let Some(s) = &o.snapshot {
+            self.offer_snapshot(run_id.clone(), s);
+        }
+        let d = &mut self.done_totals;
+        d.frames += o.progress.frames;
+        d.photons += o.progress.photons;
+        d.dropped_frames += o.progress.dropped_frames;
+        d.recon_updates += o.live.steps;
+        match o.state {
+            State::Finished => d.acquisitions_finished += 1,
+            State::Aborted => d.acquisitions_aborted += 1,
+            _ => d.acquisitions_failed += 1,
+        }
+        self.totals = self.done_totals.clone();
+        tracing::info!(
+            message = "Acquisition ended.",
+            run_id = run_id.as_deref().unwrap_or("-"),
+            state = o.state.as_str(),
+            photons = o.progress.photons,
+            frames = o.progress.frames,
+            dropped_frames = o.progress.dropped_frames,
+            laser_emitting_after = ?v.laser_emitting_after,
+            reason = o.reason.as_deref().unwrap_or("")
+        );
+        self.laser.emitting = v.laser_emitting_after;
+        self.last = Some(v);
+        self.rig = Some(o.rig);
+        self.last_laser_poll = None;
+    }
+
+    fn publish(&mut self) {
+        let running = self.current.as_ref().map(|c| c.acq.progress().state);
+        let acquiring = running.is_some();
+        let (emitting, reported_by) = match (&self.probe, running) {
+            (Some(probe), _) => (Some(probe()), "simulated optics"),
+            (None, Some(state)) => (Some(state == State::Acquiring), "acquisition engine"),
+            (None, None) => (self.laser.emitting, "laser status"),
+        };
+        let (source_state, camera_state) = match (self.service, running) {
+            ("stopped", _) => ("off", "off"),
+            (_, Some(State::Acquiring)) => ("emitting", "streaming"),
+            (_, Some(_)) => ("busy", "busy"),
+            (_, None) if self.rig.is_none() => ("lost", "lost"),
+            (_, None) => ("ready", "ready"),
+        };
+        let laser = LaserView {
+            emitting,
+            reported_by,
+            interlock: self.laser.interlock.clone(),
+        };
+        let status = Status {
+            service: self.service,
+            rig: self.rig_name.clone(),
+            laser_emitting: emitting,
+            laser,
+            devices: vec![
+                DeviceView {
+                    role: "source",
+                    identity: self.identities[0].clone(),
+                    state: source_state,
+                },
+                DeviceView {
+                    role: "camera",
+                    identity: self.identities[1].clone(),
+                    state: camera_state,
+                },
+            ],
+            acquiring,
+            acquisition: self.last.clone(),
+            totals: self.totals.clone(),
+        };
+        self.status_tx.send_if_modified(|old| {
+            if **old == status {
+                false
+            } else {
+                *old = Arc::new(status);
+                true
+            }
+        });
+    }
+}

@@ -1,0 +1,201 @@
+//! `allphotons serve`: the lab daemon's HTTP JSON API on the acquisition engine and the run
+//! store (issue 6, item 7).
+//!
+//! ```text
+//! axum handlers (current-thread tokio runtime)
+//!   | reads: watch channels (newest status, newest snapshot)
+//!   | commands: bounded queue -> rig-controller thread (owns the devices between acquisitions)
+//!   |                              -> acquisition thread + live-recon thread (crate::acquire)
+//!   | run-store reads: spawn_blocking
+//! ```
+//!
+//! - [`controller`]: the thread that owns the rig and the running acquisition;
+//! - [`api`]: routes under `/api` plus `/metrics`, the bearer-token check, the event stream;
+//! - [`metrics`]: Prometheus text;
+//! - [`error`]: refusals as JSON `{"error", "field"}` with a 4xx/5xx status.
+//!
+//! Security (DESIGN.md 6): the service listens on loopback unless told otherwise, and
+//! [`check_listen`] refuses to start on any other address without a token. With a token every
+//! request (including `/metrics` and the event stream) needs `Authorization: Bearer <token>`.
+//!
+//! Shutdown order on SIGINT/SIGTERM, within [`Options::deadline`]: the controller aborts the
+//! acquisition (emission off first, inside the engine), waits for the run to be finalized,
+//! switches emission off once more on the idle rig and reads it back, and stops; then the HTTP
+//! server stops accepting, event streams end and open connections get what remains of the
+//! deadline. If the acquisition thread has not ended by the deadline the process exits with an
+//! error naming it, and the laser's armed watchdog switches emission off.
+
+pub mod api;
+pub mod controller;
+pub mod error;
+pub mod metrics;
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use tokio::sync::{oneshot, watch};
+
+use crate::runstore::RunStore;
+use crate::signal::Signals;
+
+/// What `serve` needs beyond the rig.
+#[derive(Debug)]
+pub struct Options {
+    /// Where to listen.
+    pub listen: SocketAddr,
+    /// Bearer token, if any.
+    pub token: Option<String>,
+    /// Longest graceful shutdown.
+    pub deadline: Duration,
+    /// The run store the API lists.
+    pub store: RunStore,
+}
+
+/// Refuses a non-loopback address without a token, and an empty token.
+pub fn check_listen(listen: SocketAddr, token: Option<&str>) -> anyhow::Result<()> {
+    if token.is_some_and(|t| t.trim().is_empty()) {
+        anyhow::bail!("--token is empty; give a token of at least 16 random characters");
+    }
+    if !listen.ip().is_loopback() && token.is_none() {
+        anyhow::bail!(
+            "refusing to listen on {listen} without a token: a non-loopback address exposes \
+             laser control to the network; pass --token T (or set api.token in rig.toml), or \
+             listen on a loopback address such as 127.0.0.1:7878"
+        );
+    }
+    Ok(())
+}
+
+/// Runs the service until SIGINT/SIGTERM; `parts` become the controller.
+pub fn run(options: Options, parts: controller::Parts) -> anyhow::Result<()> {
+    check_listen(options.listen, options.token.as_deref())?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    runtime.block_on(serve(options, parts))
+}
+
+async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()> {
+    let mut signals = Signals::install().context("cannot install the SIGINT/SIGTERM handlers")?;
+    let listener = tokio::net::TcpListener::bind(options.listen)
+        .await
+        .with_context(|| {
+            format!(
+                "cannot listen on {}; is another daemon running there? (choose --listen)",
+                options.listen
+            )
+        })?;
+    let bound = listener.local_addr().context("reading the bound address")?;
+    let (commands, queue) = std::sync::mpsc::sync_channel(controller::QUEUE);
+    let (published, controller_thread) =
+        controller::spawn(parts, queue).context("cannot start the rig controller thread")?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let state = api::AppState::new(
+        commands.clone(),
+        published,
+        options.store.clone(),
+        options.token.clone(),
+        stop_rx.clone(),
+    );
+    let app = api::router(state);
+    let mut server_stop = stop_rx;
+    let server = axum::serve(listener, app).with_graceful_shutdown(async move {
+        let _ = server_stop.wait_for(|stop| *stop).await;
+    });
+    let mut server = tokio::spawn(async move { server.await });
+    {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "listening on http://{bound}")?;
+        out.flush()?;
+    }
+    tracing::info!(
+        message = "Listening.",
+        address = %bound,
+        token_required = options.token.is_some(),
+        store = %options.store.root().display()
+    );
+    let signal = tokio::select! {
+        s = signals.recv() => s,
+        ended = &mut server => {
+            let _ = stop_tx.send(true);
+            ended.context("the HTTP server task")?.context("the HTTP server")?;
+            anyhow::bail!("the HTTP server stopped by itself");
+        }
+    };
+    let deadline = Instant::now() + options.deadline;
+    tracing::info!(
+        message = "Shutting down.",
+        signal,
+        deadline_s = options.deadline.as_secs_f64()
+    );
+    let (reply, answer) = oneshot::channel();
+    let sent = commands.try_send(controller::Command::Shutdown { deadline, reply });
+    drop(commands);
+    let report = match sent {
+        Ok(()) => tokio::select! {
+            r = tokio::time::timeout_at(deadline.into(), answer) => r.ok().and_then(Result::ok),
+            s = signals.recv() => {
+                tracing::error!(message = "Second signal during shutdown; exiting now.", signal = s);
+                std::process::exit(130);
+            }
+        },
+        Err(_) => None,
+    };
+    let _ = stop_tx.send(true);
+    match &report {
+        Some(r) if r.finalized => tracing::info!(
+            message = "Rig stopped.",
+            run_id = r
+                .acquisition
+                .as_ref()
+                .and_then(|a| a.run_id.as_deref())
+                .unwrap_or("-"),
+            run_state = r.acquisition.as_ref().map_or("-", |a| a.state),
+            laser_emitting_after = ?r.laser_emitting_after
+        ),
+        other => {
+            let stuck =
+                other
+                    .as_ref()
+                    .and_then(|r| r.acquisition.as_ref())
+                    .map_or("-".to_owned(), |a| {
+                        format!(
+                            "run {} in state {}",
+                            a.run_id.as_deref().unwrap_or("-"),
+                            a.state
+                        )
+                    });
+            tracing::error!(
+                message = "Shutdown deadline passed with the acquisition thread still running; \
+                           the laser watchdog switches emission off.",
+                stuck = %stuck,
+                deadline_s = options.deadline.as_secs_f64()
+            );
+            anyhow::bail!(
+                "shutdown: the acquisition thread ({stuck}) did not end within {} s; exiting \
+                 without it (the laser's armed watchdog switches emission off; `allphotons runs \
+                 recover` rebuilds the run)",
+                options.deadline.as_secs_f64()
+            );
+        }
+    }
+    if report.as_ref().and_then(|r| r.laser_emitting_after) == Some(true) {
+        anyhow::bail!(
+            "shutdown: the laser still reports emission after switching it off; check it now"
+        );
+    }
+    match tokio::time::timeout_at(deadline.into(), &mut server).await {
+        Ok(ended) => ended
+            .context("the HTTP server task")?
+            .context("the HTTP server")?,
+        Err(_) => tracing::warn!(
+            message = "Connections still open at the shutdown deadline; closing them."
+        ),
+    }
+    let _ = tokio::task::spawn_blocking(move || controller_thread.join()).await;
+    tracing::info!(message = "Stopped.");
+    Ok(())
+}
