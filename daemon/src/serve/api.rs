@@ -92,7 +92,7 @@ pub fn router(state: AppState) -> Router {
 }
 
 /// Compares in time independent of where the first difference is.
-fn same_secret(a: &[u8], b: &[u8]) -> bool {
+pub(crate) fn same_secret(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
@@ -152,7 +152,10 @@ fn parse_body<T: DeserializeOwned>(bytes: &Bytes) -> Result<T, ApiError> {
         let path = e.path().to_string();
         let field = quoted("unknown field `")
             .or_else(|| quoted("missing field `"))
-            .or_else(|| (path != ".").then_some(path));
+            // Syntax errors have no field ("?" or the root ".").
+            .or_else(|| {
+                (e.inner().is_data() && path != "." && !path.contains('?')).then_some(path)
+            });
         let what = match &field {
             Some(f) => format!("field `{f}`: {inner}"),
             None => inner.clone(),
@@ -417,4 +420,17 @@ async fn events(
         }
     });
     Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10)))
+}
+
+/// The parsing and token comparison, for the unit tests.
+#[cfg(test)]
+pub mod tests_support {
+    use super::{parse_body, ApiError, Request, StartBody};
+
+    pub(crate) use super::same_secret;
+
+    /// Parses a `POST /api/acquisitions` body into the engine's request.
+    pub fn parse_start(body: &[u8]) -> Result<Request, ApiError> {
+        parse_body::<StartBody>(&axum::body::Bytes::copy_from_slice(body))?.request()
+    }
 }

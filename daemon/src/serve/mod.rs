@@ -199,3 +199,6 @@ async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()>
     tracing::info!(message = "Stopped.");
     Ok(())
 }
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,170 @@
+//! Unit tests of the service's pure parts: the listen check, request parsing and refusals,
+//! the metrics text. The service as a whole is tested end to end in `daemon/tests/serve.rs`.
+
+use axum::http::StatusCode;
+
+use super::api::tests_support::{parse_start, same_secret};
+use super::check_listen;
+use super::controller::{AcquisitionView, LaserView, Status, Totals};
+use super::error::ApiError;
+use super::metrics;
+use crate::acquire::AcquireError;
+
+#[test]
+fn only_loopback_may_listen_without_a_token() {
+    for ok in ["127.0.0.1:7878", "127.0.0.2:0", "[::1]:7878"] {
+        assert!(check_listen(ok.parse().unwrap(), None).is_ok(), "{ok}");
+    }
+    for bad in ["0.0.0.0:7878", "192.0.2.1:80", "[::]:7878"] {
+        let e = check_listen(bad.parse().unwrap(), None).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with(&format!("refusing to listen on {bad} without a token")),
+            "{e}"
+        );
+        assert!(check_listen(bad.parse().unwrap(), Some("0123456789abcdef")).is_ok());
+    }
+    let e = check_listen("127.0.0.1:0".parse().unwrap(), Some("  ")).unwrap_err();
+    assert!(e.to_string().contains("--token is empty"));
+}
+
+#[test]
+fn tokens_compare_whole() {
+    assert!(same_secret(b"abc", b"abc"));
+    assert!(!same_secret(b"abc", b"abd"));
+    assert!(!same_secret(b"abc", b"abcd"));
+    assert!(!same_secret(b"", b"a"));
+}
+
+#[test]
+fn request_bodies_are_parsed_strictly_and_name_the_field() {
+    let r =
+        parse_start(br#"{"duration_s": 0.5, "wavelength_nm": 628, "power_percent": 40}"#).unwrap();
+    assert_eq!(r.duration.as_secs_f64(), 0.5);
+    assert_eq!(r.exposure.as_secs_f64(), 50e-6);
+    assert_eq!(r.photon_target, None);
+    assert_eq!(r.mode, allphotons_drivers::codec::spad::Mode::Timing);
+    let r = parse_start(
+        br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "photon_target": 3e6,
+            "exposure_us": 100, "mode": "counting"}"#,
+    )
+    .unwrap();
+    assert_eq!(r.photon_target, Some(3_000_000));
+    assert_eq!(r.exposure.as_secs_f64(), 100e-6);
+    assert_eq!(r.mode, allphotons_drivers::codec::spad::Mode::Counting);
+    let cases: [(&[u8], StatusCode, Option<&str>); 7] = [
+        (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "x": 1}"#, StatusCode::BAD_REQUEST, Some("x")),
+        (br#"{"duration_s": 1, "wavelength_nm": 628}"#, StatusCode::BAD_REQUEST, Some("power_percent")),
+        (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "mode": "fast"}"#, StatusCode::BAD_REQUEST, Some("mode")),
+        (br#"{"duration_s": 0, "wavelength_nm": 628, "power_percent": 40}"#, StatusCode::UNPROCESSABLE_ENTITY, Some("duration_s")),
+        (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "photon_target": 2.5}"#, StatusCode::UNPROCESSABLE_ENTITY, Some("photon_target")),
+        (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "exposure_us": -5}"#, StatusCode::UNPROCESSABLE_ENTITY, Some("exposure_us")),
+        (b"[1, 2]", StatusCode::BAD_REQUEST, None),
+    ];
+    for (body, status, field) in cases {
+        let e = parse_start(body).unwrap_err();
+        assert_eq!(e.status, status, "{}: {e}", String::from_utf8_lossy(body));
+        assert_eq!(
+            e.field.as_deref(),
+            field,
+            "{}: {e}",
+            String::from_utf8_lossy(body)
+        );
+        assert!(e.message.ends_with("nothing was changed"), "{e}");
+    }
+}
+
+#[test]
+fn engine_refusals_name_the_api_field() {
+    let e = ApiError::from_acquire(&AcquireError::BadRequest {
+        field: "exposure",
+        what: "exposure (s)",
+        value: 2.0,
+        expected: "must be in (0, 1] (the duration)".into(),
+    });
+    assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(e.field.as_deref(), Some("exposure_us"));
+    assert_eq!(
+        e.message,
+        "exposure_us = 2000000 is out of range: exposure (s) must be in (0, 1] (the duration); \
+         nothing was changed"
+    );
+    let e = ApiError::from_acquire(&AcquireError::Interlock {
+        state: "Open".into(),
+    });
+    assert_eq!(e.status, StatusCode::CONFLICT);
+    assert!(e.message.contains("interlock is Open"));
+}
+
+#[test]
+fn metrics_are_prometheus_text() {
+    let status = Status {
+        service: "running",
+        rig: "built-in sim".into(),
+        laser_emitting: Some(true),
+        laser: LaserView {
+            emitting: Some(true),
+            reported_by: "simulated optics",
+            interlock: Some("ok".into()),
+        },
+        devices: Vec::new(),
+        acquiring: true,
+        acquisition: Some(AcquisitionView {
+            run_id: Some("r".into()),
+            folder: None,
+            state: "acquiring",
+            reason: None,
+            elapsed_s: 1.0,
+            frames: 20_000,
+            photons: 700_000,
+            photons_outside_window: 0,
+            dropped_frames: 3,
+            photons_per_s: 7.5e5,
+            request: serde_json::Value::Null,
+            live: None,
+            laser_emitting_after: None,
+        }),
+        totals: Totals {
+            acquisitions_started: 2,
+            acquisitions_finished: 1,
+            frames: 30_000,
+            photons: 900_000,
+            dropped_frames: 3,
+            recon_updates: 12,
+            snapshots_published: 4,
+            recon_latency_s: Some(0.05),
+            recon_latency_sum_s: 0.25,
+            ..Totals::default()
+        },
+    };
+    let text = metrics::render(&status);
+    for line in [
+        "# TYPE allphotons_frames_total counter",
+        "allphotons_frames_total 30000",
+        "allphotons_photons_total 900000",
+        "allphotons_photons_per_second 750000",
+        "allphotons_dropped_frames_total 3",
+        "allphotons_acquisitions_total{result=\"started\"} 2",
+        "allphotons_acquisitions_total{result=\"finished\"} 1",
+        "allphotons_acquisitions_total{result=\"aborted\"} 0",
+        "allphotons_laser_emitting 1",
+        "allphotons_acquiring 1",
+        "# TYPE allphotons_recon_latency_seconds summary",
+        "allphotons_recon_latency_seconds_sum 0.25",
+        "allphotons_recon_latency_seconds_count 4",
+        "allphotons_recon_last_latency_seconds 0.05",
+    ] {
+        assert!(text.lines().any(|l| l == line), "no {line:?} in\n{text}");
+    }
+    // Every sample line is `name[{labels}] value` with a HELP and TYPE before its family.
+    for l in text.lines().filter(|l| !l.starts_with('#')) {
+        let (name, value) = l.rsplit_once(' ').unwrap();
+        assert!(value.parse::<f64>().is_ok(), "{l}");
+        let family = name.split('{').next().unwrap();
+        let family = family
+            .strip_suffix("_sum")
+            .or_else(|| family.strip_suffix("_count"))
+            .unwrap_or(family);
+        assert!(text.contains(&format!("# TYPE {family} ")), "{l}");
+    }
+}
