@@ -33,19 +33,21 @@ impl Daemon {
     fn start(extra: &[&str]) -> Self {
         let tmp = tempfile::tempdir().unwrap();
         let store = tmp.path().join("runs");
+        let mut args: Vec<std::ffi::OsString> = ["serve", "--sim", "--listen", "127.0.0.1:0"]
+            .iter()
+            .map(Into::into)
+            .collect();
+        args.extend(["--store".into(), store.clone().into()]);
+        args.extend(extra.iter().map(Into::into));
+        Self::launch(&args, tmp, store)
+    }
+
+    /// Starts `allphotons ARGS --log-format json` and reads the bound address.
+    fn launch(args: &[std::ffi::OsString], tmp: tempfile::TempDir, store: PathBuf) -> Self {
         let log = tmp.path().join("serve.log");
         let mut child = Command::new(BIN)
-            .args([
-                "serve",
-                "--sim",
-                "--listen",
-                "127.0.0.1:0",
-                "--log-format",
-                "json",
-            ])
-            .arg("--store")
-            .arg(&store)
-            .args(extra)
+            .args(args)
+            .args(["--log-format", "json"])
             .stdout(Stdio::piped())
             .stderr(File::create(&log).unwrap())
             .spawn()
@@ -656,10 +658,8 @@ fn sigterm_during_an_acquisition_finalizes_the_run_with_the_laser_off_within_the
         "{events:?}"
     );
     assert_eq!(events[ended]["fields"]["state"], "aborted");
-    assert_eq!(
-        events[stopped]["fields"]["laser_emitting_after"],
-        "Some(false)"
-    );
+    assert_eq!(events[stopped]["fields"]["laser_after"], "off");
+    assert_eq!(events[ended]["fields"]["laser_after"], "off");
     assert!(at("Stopped.") > stopped);
 
     // The run store agrees through the command line.
@@ -672,4 +672,105 @@ fn sigterm_during_an_acquisition_finalizes_the_run_with_the_laser_off_within_the
     assert!(o.status.success());
     let shown: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(shown["state"], "aborted");
+}
+
+#[test]
+fn a_rig_file_sets_the_address_store_and_limits_and_hardware_drivers_are_refused() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("lab-runs");
+    let rig = tmp.path().join("rig.toml");
+    std::fs::write(
+        &rig,
+        format!(
+            "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"sim\"\n\
+             [laser]\nmax_power_percent = 60.0\nwavelength_nm = [500.0, 800.0]\n\
+             [storage]\nfolder = {:?}\n[api]\nlisten = \"127.0.0.1:0\"\n",
+            store.display().to_string()
+        ),
+    )
+    .unwrap();
+    let args = [
+        "serve".into(),
+        "--config".into(),
+        rig.clone().into_os_string(),
+    ];
+    let d = Daemon::launch(&args, tmp, store.clone());
+    assert_eq!(d.status()["rig"], rig.display().to_string());
+    let (code, v) = d.post(
+        "/api/acquisitions",
+        &start_body(0.3).replace("40.0", "70.0"),
+    );
+    assert_eq!(code, 422, "{v}");
+    assert!(
+        v["error"].as_str().unwrap().contains("must be in (0, 60]"),
+        "{v}"
+    );
+    let (code, v) = d.post(
+        "/api/acquisitions",
+        r#"{"duration_s": 0.3, "wavelength_nm": 850, "power_percent": 40}"#,
+    );
+    assert_eq!(code, 422, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("[500, 800]"), "{v}");
+    let (code, started) = d.post("/api/acquisitions", &start_body(0.3));
+    assert_eq!(code, 201, "{started}");
+    let run_id = started["run_id"].as_str().unwrap();
+    d.wait_status(Duration::from_secs(20), |s| {
+        s["acquisition"]["state"] == "finished"
+    });
+    assert_eq!(manifest(&store.join(run_id))["state"], "finished");
+    d.stop();
+
+    let example = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../config/rig-example.toml");
+    let o = Command::new(BIN)
+        .args(["serve", "--config"])
+        .arg(&example)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(o.stdout.is_empty());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(
+            "drives simulated devices only, and the rig names hardware drivers for \
+             devices.aotf (driver \"superk-select\"), devices.laser (driver \"superk\"), \
+             devices.spad (driver \"pf32\")"
+        ),
+        "{err}"
+    );
+}
+
+#[test]
+fn ctrl_c_on_the_client_aborts_the_acquisition_on_the_daemon() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let d = Daemon::start(&[]);
+    let client = Command::new(BIN)
+        .args(["acquire", "--server", &d.base, "--seconds", "20"])
+        .args(["--wavelength-nm", "628", "--power", "40"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let s = d.wait_status(Duration::from_secs(20), |s| {
+        s["acquisition"]["photons"].as_u64().unwrap_or(0) > 0
+    });
+    assert_eq!(s["laser_emitting"], true);
+    let ok = Command::new("kill")
+        .args(["-INT", &client.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    let o = client.wait_with_output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("interrupted: aborting run"), "{err}");
+    assert!(
+        err.contains("acquisition aborted: aborted on request"),
+        "{err}"
+    );
+    let s = d.status();
+    assert_eq!(s["acquisition"]["state"], "aborted");
+    assert_eq!(s["acquisition"]["laser_emitting_after"], false);
+    assert_eq!(s["laser_emitting"], false);
+    d.stop();
 }

@@ -8,6 +8,8 @@
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use allphotons_config::{parse_scatter_scene, RigConfig};
@@ -325,9 +327,13 @@ fn remote(server: &str, args: &AcquireArgs) -> anyhow::Result<()> {
     if let Some(p) = args.photons {
         body["photon_target"] = json!(p);
     }
+    // SIGINT/SIGTERM while following the acquisition abort it on the daemon: the operator's
+    // Ctrl-C stops the laser, not only the client. Installed before the start request.
+    let interrupted = watch_signals()?;
     let started = client
         .post("/api/acquisitions", &body)
         .context("starting the acquisition")?;
+    let mut abort_sent = false;
     let run_id = started["run_id"].as_str().unwrap_or_default().to_owned();
     let tty = std::io::stderr().is_terminal();
     let mut last_line: Option<std::time::Instant> = None;
@@ -342,6 +348,14 @@ fn remote(server: &str, args: &AcquireArgs) -> anyhow::Result<()> {
         }
         let state = a["state"].as_str().unwrap_or_default();
         let done = matches!(state, "finished" | "aborted" | "failed");
+        if !done && !abort_sent && interrupted.load(Ordering::SeqCst) {
+            abort_sent = true;
+            eprintln!("interrupted: aborting run {run_id} on the daemon");
+            if let Err(e) = client.post("/api/acquisitions/current/abort", &json!({})) {
+                eprintln!("warning: {e:#}");
+            }
+            continue;
+        }
         if done || !last_line.is_some_and(|t| t.elapsed() < Duration::from_secs(1) && !tty) {
             last_line = Some(std::time::Instant::now());
             let live = a["live"]["mu_s_prime_per_mm"]
@@ -406,4 +420,25 @@ fn remote(server: &str, args: &AcquireArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Sets the returned flag on the first SIGINT or SIGTERM (handlers installed before return).
+fn watch_signals() -> anyhow::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the signal runtime")?;
+    let mut signals = runtime
+        .block_on(async { crate::signal::Signals::install() })
+        .context("cannot install the SIGINT/SIGTERM handlers")?;
+    let set = Arc::clone(&flag);
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            runtime.block_on(signals.recv());
+            set.store(true, Ordering::SeqCst);
+        })
+        .context("cannot start the signal thread")?;
+    Ok(flag)
 }

@@ -391,6 +391,15 @@ fn view(p: &Progress, folder: Option<String>, echo: &serde_json::Value) -> Acqui
     }
 }
 
+/// `off`, `EMITTING` or `unread`, for logs.
+pub fn emission_word(emitting: Option<bool>) -> &'static str {
+    match emitting {
+        Some(false) => "off",
+        Some(true) => "EMITTING",
+        None => "unread",
+    }
+}
+
 fn live_view(s: &Snapshot) -> LiveView {
     LiveView {
         photons: s.photons,
@@ -682,7 +691,7 @@ impl Controller {
             photons = o.progress.photons,
             frames = o.progress.frames,
             dropped_frames = o.progress.dropped_frames,
-            laser_emitting_after = ?v.laser_emitting_after,
+            laser_after = emission_word(v.laser_emitting_after),
             reason = o.reason.as_deref().unwrap_or("")
         );
         self.laser.emitting = v.laser_emitting_after;

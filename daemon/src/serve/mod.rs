@@ -154,7 +154,7 @@ async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()>
                 .and_then(|a| a.run_id.as_deref())
                 .unwrap_or("-"),
             run_state = r.acquisition.as_ref().map_or("-", |a| a.state),
-            laser_emitting_after = ?r.laser_emitting_after
+            laser_after = controller::emission_word(r.laser_emitting_after)
         ),
         other => {
             let stuck =
