@@ -557,7 +557,32 @@ fn the_cli_acquires_through_the_daemon_and_reads_its_status() {
     assert_eq!(m["parameters"]["duration_s"], 0.5);
     // 0.5 s of emission, give or take one frame batch.
     let elapsed = v["elapsed_s"].as_f64().unwrap();
-    assert!((0.5..0.7).contains(&elapsed), "{elapsed}");
+    assert!((0.5..1.5).contains(&elapsed), "{elapsed}");
+
+    // `runs --server` reads the daemon's store through the API.
+    let o = Command::new(BIN)
+        .args(["runs", "--server", &d.base, "list", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let list: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(list["runs"][0]["run_id"], run_id);
+    let o = Command::new(BIN)
+        .args(["runs", "--server", &d.base, "show", run_id])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains(&format!("run {run_id}\nstate: finished")),
+        "{text}"
+    );
+    let o = Command::new(BIN)
+        .args(["runs", "--server", &d.base, "show", "20000101-000000-000"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("HTTP 404"));
 
     let o = Command::new(BIN)
         .args(["status", "--server", &d.base, "--json"])

@@ -25,6 +25,12 @@ pub struct RunsArgs {
     /// Machine-readable output.
     #[arg(long, global = true)]
     pub json: bool,
+    /// Ask a running daemon (`list` and `show` only) instead of reading --store.
+    #[arg(long, global = true, value_name = "URL", conflicts_with = "store")]
+    pub server: Option<String>,
+    /// Bearer token for --server.
+    #[arg(long, global = true, value_name = "T")]
+    pub token: Option<String>,
     /// What to do.
     #[command(subcommand)]
     pub command: RunsCommand,
@@ -70,6 +76,9 @@ pub enum RunsCommand {
 
 /// Runs a `runs` subcommand.
 pub fn run(args: RunsArgs) -> anyhow::Result<()> {
+    if let Some(server) = &args.server {
+        return remote(server, &args);
+    }
     let store = RunStore::new(&args.store);
     match args.command {
         RunsCommand::List => list(&store, args.json),
@@ -170,12 +179,47 @@ fn print_scan(scan: &ScanReport) {
     }
 }
 
+/// `runs --server URL list|show ID`: the daemon's `GET /api/runs` and `GET /api/runs/{id}`.
+fn remote(server: &str, args: &RunsArgs) -> anyhow::Result<()> {
+    let client = crate::client::Client::new(server, args.token.clone())?;
+    match &args.command {
+        RunsCommand::List => {
+            let v = client.get("/api/runs")?;
+            let runs: Vec<Manifest> = serde_json::from_value(v["runs"].clone())
+                .context("the daemon's run list is not a list of manifests")?;
+            let problems: Vec<String> =
+                serde_json::from_value(v["problems"].clone()).unwrap_or_default();
+            print_list(&runs, &problems, args.json)
+        }
+        RunsCommand::Show { id } => {
+            let v = client.get(&format!("/api/runs/{id}"))?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                let m: Manifest = serde_json::from_value(v)
+                    .context("the daemon's answer is not a run manifest")?;
+                print_manifest(&m);
+            }
+            Ok(())
+        }
+        _ => anyhow::bail!(
+            "--server works with `runs list` and `runs show ID`; export and recover read the run \
+             folder itself: run them where the daemon's store is, with --store DIR"
+        ),
+    }
+}
+
 fn list(store: &RunStore, json: bool) -> anyhow::Result<()> {
     let (runs, problems) = store.list()?;
+    let problems: Vec<String> = problems.iter().map(ToString::to_string).collect();
+    print_list(&runs, &problems, json)
+}
+
+fn print_list(runs: &[Manifest], problems: &[String], json: bool) -> anyhow::Result<()> {
     if json {
         let v = json!({
             "runs": runs,
-            "problems": problems.iter().map(ToString::to_string).collect::<Vec<_>>(),
+            "problems": problems,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
@@ -183,7 +227,7 @@ fn list(store: &RunStore, json: bool) -> anyhow::Result<()> {
             "{:<24} {:<12} {:>10} {:>14} {:>8}",
             "run", "state", "frames", "photons", "dropped"
         );
-        for m in &runs {
+        for m in runs {
             println!(
                 "{:<24} {:<12} {:>10} {:>14} {:>8}",
                 m.run_id,
@@ -193,7 +237,7 @@ fn list(store: &RunStore, json: bool) -> anyhow::Result<()> {
                 m.counters.dropped_frames
             );
         }
-        for p in &problems {
+        for p in problems {
             eprintln!("warning: {p}");
         }
     }
