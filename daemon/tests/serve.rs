@@ -447,6 +447,13 @@ fn bad_requests_are_refused_with_4xx_naming_the_field_and_change_nothing() {
         .as_str()
         .unwrap()
         .contains("GET /api/nothing-here"));
+    let (code, v) = d.get("/api/acquisitions");
+    assert_eq!(code, 405, "{v}");
+    let error = v["error"].as_str().unwrap();
+    assert!(
+        error.contains("GET is not allowed on /api/acquisitions"),
+        "{error}"
+    );
     d.stop();
 }
 
@@ -506,6 +513,15 @@ fn with_a_token_every_request_without_it_gets_401() {
     let (code, s) = d.get_with("/api/status", TOKEN);
     assert_eq!(code, 200);
     assert_eq!(s["totals"]["acquisitions_started"], 0);
+    // The scheme is case-insensitive (RFC 7235); the token is not.
+    let r = agent()
+        .get(&d.url("/api/status"))
+        .header("authorization", format!("bearer {TOKEN}"))
+        .call()
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let (code, _) = d.get_with("/api/status", &TOKEN.to_uppercase());
+    assert_eq!(code, 401);
 
     // The command-line client with and without the token.
     let o = Command::new(BIN)

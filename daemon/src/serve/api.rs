@@ -84,6 +84,7 @@ pub fn router(state: AppState) -> Router {
         .route("/api/events", get(events))
         .route("/metrics", get(metrics_text))
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             require_token,
@@ -108,7 +109,9 @@ async fn require_token(
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "));
+        .and_then(|v| v.split_once(' '))
+        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+        .map(|(_, t)| t.trim());
     match given {
         Some(t) if same_secret(t.as_bytes(), token.as_bytes()) => next.run(request).await,
         _ => {
@@ -136,6 +139,17 @@ async fn not_found(method: Method, uri: Uri) -> ApiError {
         "no such endpoint: {method} {}; the endpoints are listed in the README (API section)",
         uri.path()
     ))
+}
+
+async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        format!(
+            "{method} is not allowed on {}; the endpoints and their methods are listed in the \
+             README (API section)",
+            uri.path()
+        ),
+    )
 }
 
 /// Parses a JSON body strictly (unknown fields refused), naming the field at fault.

@@ -655,13 +655,51 @@ impl Controller {
     }
 
     fn collect(&mut self, cur: Current) {
-        let o = cur.acq.wait();
+        let echo = cur.echo;
+        let waited = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| cur.acq.wait()));
+        let o = match waited {
+            Ok(o) => o,
+            Err(panic) => {
+                // The engine's guard switched emission off while unwinding; the devices went
+                // down with the thread, so the service refuses further acquisitions.
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| (*s).to_owned())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".to_owned());
+                tracing::error!(
+                    message = "The acquisition thread panicked; the devices are lost until restart.",
+                    error = %what
+                );
+                let mut v = self.last.clone().unwrap_or(AcquisitionView {
+                    run_id: None,
+                    folder: None,
+                    state: State::Failed.as_str(),
+                    reason: None,
+                    elapsed_s: 0.0,
+                    frames: 0,
+                    photons: 0,
+                    photons_outside_window: 0,
+                    dropped_frames: 0,
+                    photons_per_s: 0.0,
+                    request: echo,
+                    live: None,
+                    laser_emitting_after: None,
+                });
+                v.state = State::Failed.as_str();
+                v.reason = Some(format!("the acquisition thread panicked: {what}"));
+                self.done_totals.acquisitions_failed += 1;
+                self.totals = self.done_totals.clone();
+                self.last = Some(v);
+                return;
+            }
+        };
         let run_id = o
             .manifest
             .as_ref()
             .map(|m| m.run_id.clone())
             .or(o.progress.run_id.clone());
-        let mut v = view(&o.progress, self.folder(&run_id), &cur.echo);
+        let mut v = view(&o.progress, self.folder(&run_id), &echo);
         v.run_id = run_id.clone();
         v.state = o.state.as_str();
         v.reason.clone_from(&o.reason);

@@ -132,17 +132,16 @@ async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()>
         deadline_s = options.deadline.as_secs_f64()
     );
     let (reply, answer) = oneshot::channel();
-    let sent = commands.try_send(controller::Command::Shutdown { deadline, reply });
-    drop(commands);
-    let report = match sent {
-        Ok(()) => tokio::select! {
-            r = tokio::time::timeout_at(deadline.into(), answer) => r.ok().and_then(Result::ok),
-            s = signals.recv() => {
-                tracing::error!(message = "Second signal during shutdown; exiting now.", signal = s);
-                std::process::exit(130);
-            }
-        },
-        Err(_) => None,
+    // Behind whatever commands are already queued (a blocking send, off the runtime).
+    let _sending = tokio::task::spawn_blocking(move || {
+        commands.send(controller::Command::Shutdown { deadline, reply })
+    });
+    let report = tokio::select! {
+        r = tokio::time::timeout_at(deadline.into(), answer) => r.ok().and_then(Result::ok),
+        s = signals.recv() => {
+            tracing::error!(message = "Second signal during shutdown; exiting now.", signal = s);
+            std::process::exit(130);
+        }
     };
     let _ = stop_tx.send(true);
     match &report {
