@@ -5,6 +5,7 @@
 //! Every error says which URL was tried and what to do; a refusal by the daemon (4xx/5xx)
 //! carries the daemon's own JSON `error` message and the HTTP status.
 
+use std::path::Path;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -21,7 +22,40 @@ pub struct Client {
     agent: ureq::Agent,
 }
 
+/// The daemon's URL when none is given: the rig's default API address.
+pub const DEFAULT_SERVER: &str = "http://127.0.0.1:7878";
+
 impl Client {
+    /// A client for `--server URL`, else the `[api]` address and token of `--config rig.toml`,
+    /// else [`DEFAULT_SERVER`]; `--token` overrides the rig file's token.
+    pub fn resolve(
+        server: Option<&str>,
+        config: Option<&Path>,
+        token: Option<String>,
+    ) -> anyhow::Result<Self> {
+        match (server, config) {
+            (Some(server), _) => Self::new(server, token),
+            (None, Some(path)) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("cannot read the rig file {}", path.display()))?;
+                let rig = allphotons_config::parse_rig(&text, path)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                let mut addr = rig.api.listen;
+                // A daemon listening on every interface is reached on loopback from here.
+                if addr.ip().is_unspecified() {
+                    let loopback: std::net::IpAddr = if addr.is_ipv4() {
+                        std::net::Ipv4Addr::LOCALHOST.into()
+                    } else {
+                        std::net::Ipv6Addr::LOCALHOST.into()
+                    };
+                    addr.set_ip(loopback);
+                }
+                Self::new(&format!("http://{addr}"), token.or(rig.api.token))
+            }
+            (None, None) => Self::new(DEFAULT_SERVER, token),
+        }
+    }
+
     /// A client for `server` (`http://HOST:PORT`), sending `token` as a bearer token if given.
     pub fn new(server: &str, token: Option<String>) -> anyhow::Result<Self> {
         let base = server.trim_end_matches('/').to_owned();
@@ -40,6 +74,11 @@ impl Client {
             .build()
             .into();
         Ok(Self { base, token, agent })
+    }
+
+    /// The daemon's base URL.
+    pub fn base(&self) -> &str {
+        &self.base
     }
 
     /// `GET path`, the JSON answer of a 2xx response.

@@ -760,6 +760,25 @@ fn a_rig_file_sets_the_address_store_and_limits_and_hardware_drivers_are_refused
         s["acquisition"]["state"] == "finished"
     });
     assert_eq!(manifest(&store.join(run_id))["state"], "finished");
+    // The clients find the daemon through a rig file's [api] address.
+    let client_rig = store.with_file_name("client-rig.toml");
+    let addr = d.base.strip_prefix("http://").unwrap();
+    std::fs::write(
+        &client_rig,
+        format!(
+            "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"sim\"\n\
+             [api]\nlisten = \"{addr}\"\n"
+        ),
+    )
+    .unwrap();
+    let o = Command::new(BIN)
+        .args(["status", "--json", "--config"])
+        .arg(&client_rig)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(s["acquisition"]["run_id"], run_id);
     d.stop();
 
     let example = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../config/rig-example.toml");

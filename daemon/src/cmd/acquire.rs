@@ -33,7 +33,10 @@ pub struct AcquireArgs {
     /// Talk to a running daemon (`allphotons serve`) at this URL, e.g. http://127.0.0.1:7878.
     #[arg(long, value_name = "URL")]
     pub server: Option<String>,
-    /// Bearer token for --server.
+    /// Talk to the daemon at this rig file's `[api]` address (and token) instead of --server.
+    #[arg(long, value_name = "rig.toml", conflicts_with_all = ["server", "sim"])]
+    pub config: Option<PathBuf>,
+    /// Bearer token for the daemon.
     #[arg(long, value_name = "T")]
     pub token: Option<String>,
     /// Acquisition time, s (emission on).
@@ -169,15 +172,16 @@ impl SimTemplate {
 
 /// Runs `acquire`.
 pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
-    if let Some(server) = &args.server {
+    if args.server.is_some() || args.config.is_some() {
         if args.sim {
             anyhow::bail!("--sim runs the rig in-process and --server talks to a running daemon; pass one of them");
         }
-        return remote(server, &args);
+        return remote(&args);
     }
     if !args.sim {
         anyhow::bail!(
-            "acquire needs --server URL (a running `allphotons serve`) or --sim (the simulated rig, in-process)"
+            "acquire needs --server URL or --config rig.toml (a running `allphotons serve`), or \
+             --sim (the simulated rig, in-process)"
         );
     }
     let rig_config = RigConfig::sim();
@@ -311,13 +315,18 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
 
 /// `acquire --server URL`: starts the acquisition on a running daemon, follows it through
 /// `GET /api/status` and prints the same summary as the in-process path.
-fn remote(server: &str, args: &AcquireArgs) -> anyhow::Result<()> {
+fn remote(args: &AcquireArgs) -> anyhow::Result<()> {
     if args.store.is_some() || args.sim_drop_every.is_some() {
         anyhow::bail!(
             "--store and --sim-drop-every apply to --sim only; the daemon uses its own rig and store"
         );
     }
-    let client = crate::client::Client::new(server, args.token.clone())?;
+    let client = crate::client::Client::resolve(
+        args.server.as_deref(),
+        args.config.as_deref(),
+        args.token.clone(),
+    )?;
+    let server = client.base().to_owned();
     let mut body = json!({
         "duration_s": args.seconds,
         "wavelength_nm": args.wavelength_nm,

@@ -9,9 +9,12 @@ use crate::client::Client;
 /// Arguments of `status`.
 #[derive(Debug, Args)]
 pub struct StatusArgs {
-    /// The daemon's URL.
-    #[arg(long, value_name = "URL", default_value = "http://127.0.0.1:7878")]
-    pub server: String,
+    /// The daemon's URL (default: the rig file's `[api] listen`, else http://127.0.0.1:7878).
+    #[arg(long, value_name = "URL")]
+    pub server: Option<String>,
+    /// Take the daemon's address and token from this rig file's `[api]` section.
+    #[arg(long, value_name = "rig.toml")]
+    pub config: Option<std::path::PathBuf>,
     /// Bearer token, if the daemon requires one.
     #[arg(long, value_name = "T")]
     pub token: Option<String>,
@@ -22,7 +25,11 @@ pub struct StatusArgs {
 
 /// Runs `status`.
 pub fn run(args: StatusArgs) -> anyhow::Result<()> {
-    let client = Client::new(&args.server, args.token.clone())?;
+    let client = Client::resolve(
+        args.server.as_deref(),
+        args.config.as_deref(),
+        args.token.clone(),
+    )?;
     let s = client.get("/api/status")?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
