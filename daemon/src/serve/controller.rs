@@ -4,8 +4,9 @@
 //! The API talks to it over a bounded queue of [`Command`]s ([`QUEUE`] deep; a full queue is
 //! answered 503 at once, never waited for) and gets each answer on a oneshot channel. What
 //! viewers read goes the other way through `tokio::sync::watch` channels, which hold only the
-//! newest value: the [`Status`] (published when it changes, at most every [`TICK`]) and the
-//! latest live [`SnapshotView`]. A slow or stalled viewer therefore never holds up the
+//! newest value: the [`Status`] (published when it changes, at most every [`STATUS_EVERY`]
+//! unless an acquisition starts or ends) and the latest live [`SnapshotView`] (looked for every
+//! [`TICK`]). A slow or stalled viewer therefore never holds up the
 //! controller, and the controller never holds up the acquisition thread (it only reads the
 //! engine's progress and snapshot under their short locks).
 //!
@@ -26,8 +27,10 @@ use super::error::ApiError;
 use crate::acquire::live::Snapshot;
 use crate::acquire::{Acquisition, Progress, Request, Rig, Setup, State};
 
-/// How often the controller looks at a running acquisition (and publishes what changed).
-pub const TICK: Duration = Duration::from_millis(50);
+/// How often the controller looks at a running acquisition for a new live snapshot.
+pub const TICK: Duration = Duration::from_millis(10);
+/// How often a changing status is published (20 per second).
+pub const STATUS_EVERY: Duration = Duration::from_millis(50);
 /// Commands queued for the controller before the API answers 503.
 pub const QUEUE: usize = 8;
 /// How often the idle controller reads the laser's status.
@@ -308,6 +311,7 @@ struct Controller {
     status_tx: watch::Sender<Arc<Status>>,
     snapshot_tx: watch::Sender<Option<Arc<SnapshotView>>>,
     snapshot_seen: Option<(usize, u64)>,
+    last_status: Option<Instant>,
 }
 
 /// Starts the controller thread; it ends after a [`Command::Shutdown`] or when every sender
@@ -339,6 +343,7 @@ pub fn spawn(
         status_tx: watch::Sender::new(Arc::new(placeholder_status())),
         snapshot_tx: watch::Sender::new(None),
         snapshot_seen: None,
+        last_status: None,
     };
     c.poll_laser();
     c.publish();
@@ -494,6 +499,7 @@ impl Controller {
         self.snapshot_seen = None;
         self.current = Some(Current { acq, echo });
         self.poll();
+        self.publish();
         // It may have ended already (a pre-flight failure ends before the run exists).
         let (run_id, state, reason) = match (&self.current, &self.last) {
             (Some(cur), _) => {
@@ -635,7 +641,13 @@ impl Controller {
         } else if self.laser_poll_due() {
             self.poll_laser();
         }
-        self.publish();
+        let due = match self.last_status {
+            Some(t) => t.elapsed() >= STATUS_EVERY,
+            None => true,
+        };
+        if due {
+            self.publish();
+        }
     }
 
     fn offer_snapshot(&mut self, run_id: Option<String>, s: &Snapshot) {
@@ -736,9 +748,11 @@ impl Controller {
         self.last = Some(v);
         self.rig = Some(o.rig);
         self.last_laser_poll = None;
+        self.publish();
     }
 
     fn publish(&mut self) {
+        self.last_status = Some(Instant::now());
         let running = self.current.as_ref().map(|c| c.acq.progress().state);
         let acquiring = running.is_some();
         let (emitting, reported_by) = match (&self.probe, running) {
