@@ -48,6 +48,7 @@ impl Daemon {
         let mut child = Command::new(BIN)
             .args(args)
             .args(["--log-format", "json"])
+            .env_remove("ALLPHOTONS_TOKEN")
             .stdout(Stdio::piped())
             .stderr(File::create(&log).unwrap())
             .spawn()
@@ -461,6 +462,7 @@ fn bad_requests_are_refused_with_4xx_naming_the_field_and_change_nothing() {
 fn a_non_loopback_address_without_a_token_refuses_to_start() {
     let o = Command::new(BIN)
         .args(["serve", "--sim", "--listen", "0.0.0.0:0"])
+        .env_remove("ALLPHOTONS_TOKEN")
         .output()
         .unwrap();
     assert!(!o.status.success());
@@ -533,6 +535,13 @@ fn with_a_token_every_request_without_it_gets_401() {
     assert_eq!(v["laser_emitting"], false);
     let o = Command::new(BIN)
         .args(["status", "--server", &d.base, "--json"])
+        .env("ALLPHOTONS_TOKEN", TOKEN)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = Command::new(BIN)
+        .args(["status", "--server", &d.base, "--json"])
+        .env_remove("ALLPHOTONS_TOKEN")
         .output()
         .unwrap();
     assert!(!o.status.success());

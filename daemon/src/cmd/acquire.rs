@@ -37,7 +37,12 @@ pub struct AcquireArgs {
     #[arg(long, value_name = "rig.toml", conflicts_with_all = ["server", "sim"])]
     pub config: Option<PathBuf>,
     /// Bearer token for the daemon.
-    #[arg(long, value_name = "T")]
+    #[arg(
+        long,
+        value_name = "T",
+        env = "ALLPHOTONS_TOKEN",
+        hide_env_values = true
+    )]
     pub token: Option<String>,
     /// Acquisition time, s (emission on).
     #[arg(long)]

@@ -29,7 +29,13 @@ pub struct RunsArgs {
     #[arg(long, global = true, value_name = "URL", conflicts_with = "store")]
     pub server: Option<String>,
     /// Bearer token for --server.
-    #[arg(long, global = true, value_name = "T")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "T",
+        env = "ALLPHOTONS_TOKEN",
+        hide_env_values = true
+    )]
     pub token: Option<String>,
     /// What to do.
     #[command(subcommand)]

@@ -47,7 +47,12 @@ pub struct ServeArgs {
     pub listen: Option<SocketAddr>,
     /// Bearer token required on every request (default: the rig's `api.token`); needed to
     /// listen on a non-loopback address.
-    #[arg(long, value_name = "T")]
+    #[arg(
+        long,
+        value_name = "T",
+        env = "ALLPHOTONS_TOKEN",
+        hide_env_values = true
+    )]
     pub token: Option<String>,
     /// Run store folder (default: the rig's `storage.folder`).
     #[arg(long, value_name = "DIR")]

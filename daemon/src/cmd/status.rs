@@ -16,7 +16,12 @@ pub struct StatusArgs {
     #[arg(long, value_name = "rig.toml")]
     pub config: Option<std::path::PathBuf>,
     /// Bearer token, if the daemon requires one.
-    #[arg(long, value_name = "T")]
+    #[arg(
+        long,
+        value_name = "T",
+        env = "ALLPHOTONS_TOKEN",
+        hide_env_values = true
+    )]
     pub token: Option<String>,
     /// Print the status JSON as the daemon sent it.
     #[arg(long)]
