@@ -168,3 +168,117 @@ fn metrics_are_prometheus_text() {
         assert!(text.contains(&format!("# TYPE {family} ")), "{l}");
     }
 }
+
+/// The controller on the simulated rig without its optics probe, as it runs on hardware: the
+/// laser's state comes from the laser's status between acquisitions and from the engine
+/// during one.
+#[test]
+fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_down_safely() {
+    use std::time::{Duration, Instant};
+
+    use allphotons_config::RigConfig;
+    use allphotons_drivers::codec::spad::Mode;
+    use tokio::sync::oneshot;
+
+    use super::controller::{spawn, Command, Parts, QUEUE};
+    use crate::acquire::Request;
+    use crate::cmd::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("runs");
+    let model = ModelFlags {
+        model: ModelArg::FullSlab,
+        kernel: KernelArg::Extrapolated,
+        lateral: LateralArg::Periodic,
+        tsub: 4,
+    };
+    let (sim, template) =
+        crate::cmd::acquire::sim_rig(&RigConfig::sim(), 1, model, false, store.clone()).unwrap();
+    let optics = sim.optics.clone();
+    let parts = Parts {
+        rig: sim.rig,
+        rig_name: "test".into(),
+        setup: Box::new(move || template.setup().map_err(|e| e.to_string())),
+        store_root: store.clone(),
+        emission_probe: None,
+    };
+    let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
+    let (published, thread) = spawn(parts, rx).unwrap();
+    let status = || published.status.borrow().clone();
+    let wait = |what: &str, pred: &dyn Fn(&Status) -> bool| {
+        let t = Instant::now();
+        loop {
+            let s = status();
+            if pred(&s) {
+                return s;
+            }
+            assert!(t.elapsed() < Duration::from_secs(20), "{what}: {s:?}");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    let s = status();
+    assert_eq!(s.laser.reported_by, "laser status");
+    assert_eq!(s.laser_emitting, Some(false));
+    assert_eq!(s.laser.interlock.as_deref(), Some("ok"));
+
+    let request = Request {
+        duration: Duration::from_secs(20),
+        photon_target: None,
+        wavelength_nm: 628.0,
+        power_percent: 40.0,
+        exposure: Duration::from_micros(50),
+        mode: Mode::Timing,
+    };
+    let start = |request: Request| {
+        let (reply, answer) = oneshot::channel();
+        tx.send(Command::Start {
+            request,
+            echo: serde_json::json!({}),
+            reply,
+        })
+        .unwrap();
+        answer.blocking_recv().unwrap()
+    };
+    let started = start(request.clone()).unwrap();
+    assert_eq!(
+        std::path::PathBuf::from(&started.folder),
+        store.join(&started.run_id)
+    );
+    let s = wait("acquiring", &|s| {
+        s.acquisition.as_ref().is_some_and(|a| a.frames > 0)
+    });
+    assert_eq!(s.laser.reported_by, "acquisition engine");
+    assert_eq!(s.laser_emitting, Some(true));
+    assert!(optics.emission());
+    assert_eq!(s.devices[0].state, "emitting");
+    assert_eq!(s.devices[1].state, "streaming");
+    let e = start(request).unwrap_err();
+    assert_eq!(e.status, StatusCode::CONFLICT);
+
+    let (reply, answer) = oneshot::channel();
+    tx.send(Command::Abort { reply }).unwrap();
+    let ended = answer.blocking_recv().unwrap().unwrap();
+    assert_eq!(ended.state, "aborted");
+    assert_eq!(ended.laser_emitting_after, Some(false));
+    assert!(!optics.emission());
+    let s = status();
+    assert_eq!(s.laser.reported_by, "laser status");
+    assert_eq!(s.laser_emitting, Some(false));
+    assert!(!s.acquiring);
+    assert_eq!(s.totals.acquisitions_aborted, 1);
+    assert_eq!(s.totals.frames, ended.frames);
+
+    let (reply, answer) = oneshot::channel();
+    tx.send(Command::Shutdown {
+        deadline: Instant::now() + Duration::from_secs(10),
+        reply,
+    })
+    .unwrap();
+    let report = answer.blocking_recv().unwrap();
+    assert!(report.finalized);
+    assert_eq!(report.laser_emitting_after, Some(false));
+    thread.join().unwrap();
+    assert_eq!(status().service, "stopped");
+    // The controller is gone: its watch senders with it (event streams end).
+    assert!(published.status.has_changed().is_err());
+}
