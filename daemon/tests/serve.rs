@@ -843,3 +843,64 @@ fn ctrl_c_on_the_client_aborts_the_acquisition_on_the_daemon() {
     assert_eq!(s["laser_emitting"], false);
     d.stop();
 }
+
+#[test]
+fn a_camera_disconnect_mid_run_keeps_the_data_and_the_daemon_reconnects_for_the_next_run() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    // 4000 frames of 50 us: the camera is unplugged 0.2 s into the first acquisition.
+    let d = Daemon::start(&["--sim-disconnect-at-frame", "4000"]);
+    let (code, first) = d.post("/api/acquisitions", &start_body(20.0));
+    assert_eq!(code, 201, "{first}");
+    let s = d.wait_status(Duration::from_secs(20), |s| {
+        s["acquisition"]["state"] == "failed"
+    });
+    let a = &s["acquisition"];
+    assert!(
+        a["reason"]
+            .as_str()
+            .unwrap()
+            .contains("camera: reading frames"),
+        "{a}"
+    );
+    assert_eq!(a["laser_emitting_after"], false);
+    assert_eq!(s["laser_emitting"], false);
+    let m = manifest(Path::new(first["folder"].as_str().unwrap()));
+    assert_eq!(m["state"], "interrupted");
+    assert_eq!(m["laser_emitting_after"], false);
+    let photons = m["counters"]["photons"].as_u64().unwrap();
+    assert!(photons > 0);
+    assert_eq!(a["photons"].as_u64(), Some(photons));
+    assert_eq!(m["counters"]["frames"].as_u64(), Some(4000));
+
+    // The daemon stays up and reopens the camera; the next acquisition works.
+    let s = d.wait_status(Duration::from_secs(20), |s| {
+        s["devices"][1]["state"] == "ready"
+    });
+    assert_eq!(s["service"], "running");
+    let (code, second) = d.post("/api/acquisitions", &start_body(0.3));
+    assert_eq!(code, 201, "{second}");
+    d.wait_status(Duration::from_secs(20), |s| {
+        s["acquisition"]["run_id"] == second["run_id"] && s["acquisition"]["state"] == "finished"
+    });
+    let m = manifest(Path::new(second["folder"].as_str().unwrap()));
+    assert_eq!(m["state"], "finished");
+    assert!(m["counters"]["photons"].as_u64().unwrap() > 0);
+    assert_eq!(m["counters"]["dropped_frames"], 0);
+    let events = d.log_events();
+    let has = |text: &str| events.iter().any(|e| e["fields"]["message"] == text);
+    assert!(has(
+        "Camera link lost; the run keeps its data and the camera will be reopened."
+    ));
+    assert!(has("Camera reconnected."));
+    let (_, metrics) = call(agent().get(&d.url("/metrics")).call());
+    let text = metrics.as_str().unwrap().to_owned();
+    assert_eq!(
+        metric(&text, "allphotons_acquisitions_total{result=\"failed\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(&text, "allphotons_acquisitions_total{result=\"finished\"}"),
+        1.0
+    );
+    d.stop();
+}

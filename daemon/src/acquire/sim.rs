@@ -7,9 +7,12 @@
 //! is scaled so that the brightest pixel records a photon in [`BRIGHTEST_FILL`] of its frames at
 //! full power and full AOTF transmission (low enough that per-frame pile-up stays small).
 
+use std::sync::Arc;
+
 use allphotons_sim_devices::replay::{HistogramSpec, Replay};
 use allphotons_sim_devices::rig::{CameraFaults, SimCamera, SimOptics, SimSource, SourceConfig};
 use allphotons_sim_devices::spad::{SimSpad, SpadConfig};
+use ndarray::Array3;
 
 use super::{AcquireError, Rig, TimeWindow};
 
@@ -25,6 +28,35 @@ pub const DEFAULT_EXPOSURE_S: f64 = 50e-6;
 /// Repetition rate, Hz.
 const REP_RATE_HZ: f64 = 20e6;
 
+/// What a fresh simulated camera is built from: a "replugged" camera after a disconnect.
+#[derive(Debug, Clone)]
+pub struct CameraSpec {
+    cube: Arc<Array3<f64>>,
+    cube_bin_ps: f64,
+    config: SpadConfig,
+    seed: u64,
+}
+
+impl CameraSpec {
+    /// A new camera on `optics`, with `faults` cleared of any pending disconnect; its random
+    /// stream continues from a seed derived from the original and `attempt`.
+    pub fn reopen(
+        &self,
+        optics: &SimOptics,
+        faults: &CameraFaults,
+        attempt: u64,
+    ) -> Result<SimCamera, AcquireError> {
+        let sim = |e: String| AcquireError::Sim(e);
+        faults.disconnect_at_frame(u64::MAX);
+        let seed = self
+            .seed
+            .wrapping_add(attempt.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let spad = SimSpad::new(self.config.clone(), &self.cube, self.cube_bin_ps, seed)
+            .map_err(|e| sim(e.to_string()))?;
+        SimCamera::new(spad, optics.clone(), faults.clone()).map_err(|e| sim(e.to_string()))
+    }
+}
+
 /// The simulated rig and its test handles.
 #[derive(Debug)]
 pub struct SimRig {
@@ -38,6 +70,8 @@ pub struct SimRig {
     pub scene_toml: String,
     /// TDC codes to the scene's bins.
     pub window: TimeWindow,
+    /// Builds a fresh camera (reconnect after a disconnect).
+    pub camera_spec: CameraSpec,
 }
 
 /// Decodes the shipped replay data.
@@ -88,6 +122,13 @@ pub fn build(replay: &Replay, seed: u64) -> Result<SimRig, AcquireError> {
     }
     config.detected_per_pulse_per_mw =
         BRIGHTEST_FILL / (pulses as f64 * max_share * source.max_power_mw * source.aotf_peak);
+    let cube = Arc::new(cube);
+    let camera_spec = CameraSpec {
+        cube: Arc::clone(&cube),
+        cube_bin_ps,
+        config: config.clone(),
+        seed,
+    };
     let spad = SimSpad::new(config, &cube, cube_bin_ps, seed).map_err(|e| sim(e.to_string()))?;
     let optics = SimOptics::new(source);
     let faults = CameraFaults::default();
@@ -111,5 +152,6 @@ pub fn build(replay: &Replay, seed: u64) -> Result<SimRig, AcquireError> {
             zero_code: 1023,
             bins: 64,
         },
+        camera_spec,
     })
 }

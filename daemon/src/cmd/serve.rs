@@ -66,6 +66,10 @@ pub struct ServeArgs {
     /// Seed of the simulated camera.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Simulated camera fault: unplug the camera when its frame counter reaches N (the
+    /// service then reopens it, as it would a real camera that was replugged).
+    #[arg(long, value_name = "N", hide = true)]
+    pub sim_disconnect_at_frame: Option<u64>,
 }
 
 fn init_logging(format: LogFormat) {
@@ -142,12 +146,25 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| rig_config.storage.folder.clone());
     let (sim, template) = sim_rig(&rig_config, args.seed, model, true, store_root.clone())?;
     let optics = sim.optics.clone();
+    if let Some(n) = args.sim_disconnect_at_frame {
+        sim.faults.disconnect_at_frame(n);
+    }
+    let (spec, reopen_optics, faults) = (
+        sim.camera_spec.clone(),
+        sim.optics.clone(),
+        sim.faults.clone(),
+    );
     let parts = Parts {
         rig: sim.rig,
         rig_name,
         setup: Box::new(move || template.setup().map_err(|e| format!("{e:#}"))),
         store_root: store_root.clone(),
         emission_probe: Some(Box::new(move || optics.emission())),
+        reopen_camera: Some(Box::new(move |attempt| {
+            spec.reopen(&reopen_optics, &faults, attempt)
+                .map(|c| Box::new(c) as Box<dyn allphotons_drivers::device::Instrument>)
+                .map_err(|e| e.to_string())
+        })),
     };
     let options = Options {
         listen,

@@ -20,12 +20,14 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use allphotons_drivers::device::Instrument;
 use serde::Serialize;
 use tokio::sync::{oneshot, watch};
 
 use super::error::ApiError;
 use crate::acquire::live::Snapshot;
 use crate::acquire::{Acquisition, Progress, Request, Rig, Setup, State};
+use crate::runstore::RunState;
 
 /// How often the controller looks at a running acquisition for a new live snapshot.
 pub const TICK: Duration = Duration::from_millis(10);
@@ -44,6 +46,10 @@ const ABORT_WAIT: Duration = Duration::from_secs(10);
 pub type SetupFactory = Box<dyn FnMut() -> Result<Setup, String> + Send>;
 /// Reads emission from the hardware itself where the rig allows (the simulated optics).
 pub type EmissionProbe = Box<dyn Fn() -> bool + Send>;
+/// Opens the camera again after its link was lost (the argument counts the attempts).
+pub type ReopenCamera = Box<dyn FnMut(u64) -> Result<Box<dyn Instrument>, String> + Send>;
+/// How often the idle controller tries to reopen a lost camera.
+pub const RECONNECT_EVERY: Duration = Duration::from_secs(1);
 
 /// What the controller is asked to do.
 #[derive(Debug)]
@@ -101,7 +107,8 @@ pub struct DeviceView {
     /// The driver's description (model, link, serial number).
     pub identity: String,
     /// `ready`, `busy` (pre-flight or finishing), `emitting` / `streaming` (acquiring),
-    /// `off` (shutting down), `lost` (the devices did not come back from a fault).
+    /// `off` (shutting down), `lost` (the devices did not come back from a fault), `reconnecting`
+    /// (the camera's link went down; it is being reopened every second).
     pub state: &'static str,
 }
 
@@ -269,6 +276,8 @@ pub struct Parts {
     pub store_root: PathBuf,
     /// Emission read from the hardware itself, where the rig has a way.
     pub emission_probe: Option<EmissionProbe>,
+    /// Reopens the camera after a disconnect, where the rig has a way.
+    pub reopen_camera: Option<ReopenCamera>,
 }
 
 impl std::fmt::Debug for Parts {
@@ -312,6 +321,11 @@ struct Controller {
     snapshot_tx: watch::Sender<Option<Arc<SnapshotView>>>,
     snapshot_seen: Option<(usize, u64)>,
     last_status: Option<Instant>,
+    reopen_camera: Option<ReopenCamera>,
+    /// Why the camera is lost (its link went down in a run), until it is reopened.
+    camera_lost: Option<String>,
+    reconnect_attempts: u64,
+    last_reconnect: Option<Instant>,
 }
 
 /// Starts the controller thread; it ends after a [`Command::Shutdown`] or when every sender
@@ -344,6 +358,10 @@ pub fn spawn(
         snapshot_tx: watch::Sender::new(None),
         snapshot_seen: None,
         last_status: None,
+        reopen_camera: parts.reopen_camera,
+        camera_lost: None,
+        reconnect_attempts: 0,
+        last_reconnect: None,
     };
     c.poll_laser();
     c.publish();
@@ -466,6 +484,13 @@ impl Controller {
                  POST /api/acquisitions/current/abort; nothing was changed",
                 p.run_id.as_deref().unwrap_or("not yet created"),
                 p.state.as_str()
+            )));
+        }
+        if let Some(why) = &self.camera_lost {
+            return Err(ApiError::unavailable(format!(
+                "the camera is disconnected ({why}); the service is reopening it ({} attempts \
+                 so far); try again shortly; nothing was started",
+                self.reconnect_attempts
             )));
         }
         let Some(rig) = self.rig.take() else {
@@ -591,6 +616,45 @@ impl Controller {
         }
     }
 
+    /// Reopens a lost camera, at most every [`RECONNECT_EVERY`].
+    fn try_reconnect(&mut self) {
+        if self.camera_lost.is_none() || self.rig.is_none() {
+            return;
+        }
+        if let Some(t) = self.last_reconnect {
+            if t.elapsed() < RECONNECT_EVERY {
+                return;
+            }
+        }
+        let Some(reopen) = self.reopen_camera.as_mut() else {
+            return;
+        };
+        self.last_reconnect = Some(Instant::now());
+        self.reconnect_attempts += 1;
+        match reopen(self.reconnect_attempts) {
+            Ok(camera) => {
+                let identity = camera.describe();
+                tracing::info!(
+                    message = "Camera reconnected.",
+                    attempts = self.reconnect_attempts,
+                    device = %identity
+                );
+                if let Some(rig) = self.rig.as_mut() {
+                    rig.camera = camera;
+                }
+                self.identities[1] = identity;
+                self.camera_lost = None;
+                self.reconnect_attempts = 0;
+                self.publish();
+            }
+            Err(error) => tracing::warn!(
+                message = "Camera reconnect failed; trying again.",
+                attempt = self.reconnect_attempts,
+                %error
+            ),
+        }
+    }
+
     fn laser_poll_due(&self) -> bool {
         match self.last_laser_poll {
             Some(t) => t.elapsed() >= LASER_POLL,
@@ -638,8 +702,11 @@ impl Controller {
                 }
                 self.last = Some(v);
             }
-        } else if self.laser_poll_due() {
-            self.poll_laser();
+        } else {
+            if self.laser_poll_due() {
+                self.poll_laser();
+            }
+            self.try_reconnect();
         }
         let due = match self.last_status {
             Some(t) => t.elapsed() >= STATUS_EVERY,
@@ -744,6 +811,18 @@ impl Controller {
             laser_after = emission_word(v.laser_emitting_after),
             reason = o.reason.as_deref().unwrap_or("")
         );
+        if o.manifest.as_ref().map(|m| m.state) == Some(RunState::Interrupted) {
+            tracing::warn!(
+                message =
+                    "Camera link lost; the run keeps its data and the camera will be reopened.",
+                run_id = run_id.as_deref().unwrap_or("-")
+            );
+            self.camera_lost = Some(format!(
+                "its link was lost in run {}",
+                run_id.as_deref().unwrap_or("-")
+            ));
+            self.last_reconnect = None;
+        }
         self.laser.emitting = v.laser_emitting_after;
         self.last = Some(v);
         self.rig = Some(o.rig);
@@ -765,6 +844,7 @@ impl Controller {
             (_, Some(State::Acquiring)) => ("emitting", "streaming"),
             (_, Some(_)) => ("busy", "busy"),
             (_, None) if self.rig.is_none() => ("lost", "lost"),
+            (_, None) if self.camera_lost.is_some() => ("ready", "reconnecting"),
             (_, None) => ("ready", "ready"),
         };
         let laser = LaserView {

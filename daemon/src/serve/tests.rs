@@ -201,6 +201,7 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
         setup: Box::new(move || template.setup().map_err(|e| e.to_string())),
         store_root: store.clone(),
         emission_probe: None,
+        reopen_camera: None,
     };
     let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
     let (published, thread) = spawn(parts, rx).unwrap();
@@ -281,4 +282,106 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
     assert_eq!(status().service, "stopped");
     // The controller is gone: its watch senders with it (event streams end).
     assert!(published.status.has_changed().is_err());
+}
+
+/// A camera whose link goes down mid-run: the run fails (interrupted, data kept), starts are
+/// refused with 503 while the controller reopens the camera, and it is ready again after a
+/// failed and a successful reopen.
+#[test]
+fn a_lost_camera_is_reopened_before_the_next_acquisition() {
+    use std::time::{Duration, Instant};
+
+    use allphotons_config::RigConfig;
+    use allphotons_drivers::codec::spad::Mode;
+    use allphotons_drivers::device::Instrument;
+    use tokio::sync::oneshot;
+
+    use super::controller::{spawn, Command, Parts, QUEUE, RECONNECT_EVERY};
+    use crate::acquire::Request;
+    use crate::cmd::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("runs");
+    let model = ModelFlags {
+        model: ModelArg::FullSlab,
+        kernel: KernelArg::Extrapolated,
+        lateral: LateralArg::Periodic,
+        tsub: 4,
+    };
+    let (sim, template) =
+        crate::cmd::acquire::sim_rig(&RigConfig::sim(), 1, model, false, store.clone()).unwrap();
+    sim.faults.disconnect_at_frame(2000);
+    let (spec, optics, faults) = (
+        sim.camera_spec.clone(),
+        sim.optics.clone(),
+        sim.faults.clone(),
+    );
+    let parts = Parts {
+        rig: sim.rig,
+        rig_name: "test".into(),
+        setup: Box::new(move || template.setup().map_err(|e| e.to_string())),
+        store_root: store.clone(),
+        emission_probe: None,
+        reopen_camera: Some(Box::new(move |attempt| {
+            if attempt == 1 {
+                return Err("still unplugged".into());
+            }
+            spec.reopen(&optics, &faults, attempt)
+                .map(|c| Box::new(c) as Box<dyn Instrument>)
+                .map_err(|e| e.to_string())
+        })),
+    };
+    let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
+    let (published, thread) = spawn(parts, rx).unwrap();
+    let status = || published.status.borrow().clone();
+    let start = || {
+        let (reply, answer) = oneshot::channel();
+        tx.send(Command::Start {
+            request: Request {
+                duration: Duration::from_secs(20),
+                photon_target: None,
+                wavelength_nm: 628.0,
+                power_percent: 40.0,
+                exposure: Duration::from_micros(50),
+                mode: Mode::Timing,
+            },
+            echo: serde_json::json!({}),
+            reply,
+        })
+        .unwrap();
+        answer.blocking_recv().unwrap()
+    };
+    start().unwrap();
+    let t = Instant::now();
+    while status().acquiring {
+        assert!(t.elapsed() < Duration::from_secs(20));
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let s = status();
+    let a = s.acquisition.clone().unwrap();
+    assert_eq!(a.state, "failed");
+    assert_eq!(a.frames, 2000);
+    assert_eq!(a.laser_emitting_after, Some(false));
+    assert_eq!(s.devices[1].state, "reconnecting");
+    let e = start().unwrap_err();
+    assert_eq!(e.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert!(e.message.contains("the camera is disconnected"), "{e}");
+    // The first reopen fails, the second (one RECONNECT_EVERY later) succeeds.
+    while status().devices[1].state != "ready" {
+        assert!(t.elapsed() < RECONNECT_EVERY * 10, "{:?}", status());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let started = start().unwrap();
+    assert_ne!(Some(started.run_id), a.run_id);
+    let (reply, answer) = oneshot::channel();
+    tx.send(Command::Shutdown {
+        deadline: Instant::now() + Duration::from_secs(10),
+        reply,
+    })
+    .unwrap();
+    let report = answer.blocking_recv().unwrap();
+    assert!(report.finalized);
+    assert_eq!(report.acquisition.unwrap().state, "aborted");
+    assert_eq!(report.laser_emitting_after, Some(false));
+    thread.join().unwrap();
 }
