@@ -768,7 +768,10 @@ fn a_rig_file_sets_the_address_store_and_limits_and_hardware_drivers_are_refused
     d.wait_status(Duration::from_secs(20), |s| {
         s["acquisition"]["state"] == "finished"
     });
-    assert_eq!(manifest(&store.join(run_id))["state"], "finished");
+    let m = manifest(&store.join(run_id));
+    assert_eq!(m["state"], "finished");
+    assert_eq!(m["config"]["rig"], rig.display().to_string());
+    assert_eq!(m["config"]["laser"]["max_power_percent"], 60.0);
     // The clients find the daemon through a rig file's [api] address.
     let client_rig = store.with_file_name("client-rig.toml");
     let addr = d.base.strip_prefix("http://").unwrap();

@@ -92,6 +92,7 @@ pub struct SimTemplate {
     model: ModelFlags,
     live: bool,
     seed: u64,
+    rig_name: String,
 }
 
 /// Builds the simulated rig (camera seed `seed`) and the template of its acquisitions.
@@ -118,11 +119,18 @@ pub fn sim_rig(
         model,
         live,
         seed,
+        rig_name: "built-in sim".to_owned(),
     };
     Ok((sim_rig, template))
 }
 
 impl SimTemplate {
+    /// Names the rig (the rig file) in each run's manifest instead of "built-in sim".
+    pub fn with_rig_name(mut self, name: impl Into<String>) -> Self {
+        self.rig_name = name.into();
+        self
+    }
+
     /// The run store.
     pub fn store(&self) -> RunStore {
         RunStore::new(&self.store)
@@ -156,7 +164,7 @@ impl SimTemplate {
             },
             spec: RunSpec {
                 config: json!({
-                    "rig": "built-in sim",
+                    "rig": self.rig_name,
                     "storage": {"flush_interval_ms": rig_config.storage.flush_interval_ms, "writer_capacity": rig_config.storage.writer_capacity},
                     "laser": {"max_power_percent": rig_config.laser.max_power_percent, "wavelength_nm": rig_config.laser.wavelength_nm},
                     "live_recon": {"model": model, "kernel": kernel},

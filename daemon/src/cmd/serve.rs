@@ -145,6 +145,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| rig_config.storage.folder.clone());
     let (sim, template) = sim_rig(&rig_config, args.seed, model, true, store_root.clone())?;
+    let template = template.with_rig_name(rig_name.clone());
     let optics = sim.optics.clone();
     if let Some(n) = args.sim_disconnect_at_frame {
         sim.faults.disconnect_at_frame(n);
