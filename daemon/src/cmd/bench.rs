@@ -51,6 +51,17 @@ pub struct BenchMcArgs {
     /// Worker threads for the all-core runs (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Python interpreter with `pmcxcl` (and an OpenCL CPU device) for the MCX-CL peer run on
+    /// the same slab (env ALLPHOTONS_REF_PYTHON, else python3); without it the peer column says
+    /// why it did not run.
+    #[arg(long)]
+    pub reference_python: Option<String>,
+    /// The MCX-CL peer script.
+    #[arg(long, default_value = "tools/reference/mcxcl_slab.py")]
+    pub reference_script: PathBuf,
+    /// Photons for the MCX-CL peer run.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub reference_photons: u64,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -245,9 +256,9 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     }
 }
 
-/// Reported, not rerun: MCX-CL on the PoCL CPU device of the 2-core development machine pushed
-/// 4e7 photons through the 2 x 8 mm slab (mu_s' = 1/mm isotropic, n = 1.4, plane wave) in
-/// about 270 s (issue 4, physics.md C).
+/// The figure issue 4 quotes for MCX-CL on the PoCL CPU device of the 2-core development
+/// machine: 4e7 photons through the 2 x 8 mm slab (mu_s' = 1/mm isotropic, n = 1.4, plane
+/// wave) in about 270 s. Printed beside the peer run of the same session.
 const MCXCL_PHOTONS_PER_S: f64 = 4e7 / 270.0;
 
 /// User + system CPU time of this process, s, from `/proc/self/stat` (Linux; clock ticks of
@@ -318,12 +329,23 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
         n_outside: 1.0,
     };
     let quarter = (a.photons / 4).max(1);
+    // The peer first, on the idle machine's cores, then ours: the same slab in the same run.
+    let python = super::reference::python(a.reference_python.as_deref());
+    let peer = super::reference::run_json(
+        &python,
+        &a.reference_script,
+        ["--photons".to_string(), a.reference_photons.to_string()],
+    );
     let report = json!({
         "cores": cores,
         "slab_2x8mm": {
             "one_core": time(&small, plane, quarter, 1, false)?,
             "all_cores": time(&small, plane, a.photons, a.threads, false)?,
             "mcx_cl_reported_photons_per_s": MCXCL_PHOTONS_PER_S,
+            "mcx_cl_same_run": match &peer {
+                Ok(v) => v.clone(),
+                Err(e) => json!({"unavailable": e}),
+            },
         },
         "thesis_30mm_g0.9": {
             "one_core": time(&thesis, plane, (a.thesis_photons / 4).max(1), 1, false)?,
@@ -352,11 +374,26 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
         &s["one_core"],
     );
     line("2 x 8 mm slab: all cores", &s["all_cores"]);
+    let ours = s["all_cores"]["photons_per_s"].as_f64().unwrap_or(0.0);
+    match &peer {
+        Ok(v) => {
+            let theirs = v["photons_per_s"].as_f64().unwrap_or(f64::NAN);
+            println!(
+                "{:<44} {:>9.3e} photons/s  (this run, {} photons on {}; allphotons/MCX-CL {:.1}x)",
+                "MCX-CL, same slab, all cores",
+                theirs,
+                v["photons"],
+                v["device"].as_str().unwrap_or("?"),
+                ours / theirs
+            );
+        }
+        Err(e) => println!("{:<44} not run here: {e}", "MCX-CL, same slab"),
+    }
     println!(
-        "{:<44} {:>9.3e} photons/s  (reported in issue 4, not rerun; ratio {:.1}x)",
-        "MCX-CL on PoCL, same slab, 2 cores",
+        "{:<44} {:>9.3e} photons/s  (figure quoted in issue 4; allphotons/quoted {:.1}x)",
+        "MCX-CL as quoted, same slab, 2 cores",
         MCXCL_PHOTONS_PER_S,
-        s["all_cores"]["photons_per_s"].as_f64().unwrap_or(0.0) / MCXCL_PHOTONS_PER_S
+        ours / MCXCL_PHOTONS_PER_S
     );
     let t = &report["thesis_30mm_g0.9"];
     line(
