@@ -825,6 +825,34 @@ mod tests {
         .unwrap()
     }
 
+    /// Parametric localization of `case` into `out`; the parsed `result.json`.
+    fn localize_case(case: &Path, out: &Path) -> serde_json::Value {
+        run(LocalizeArgs {
+            folder: case.to_owned(),
+            out: out.to_owned(),
+            method: Method::Parametric,
+            max_tags: 3,
+            seed: 0,
+            json: false,
+        })
+        .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap()).unwrap()
+    }
+
+    /// 3-D distance of the first reported tag from `truth`, metres.
+    fn first_tag_error(v: &serde_json::Value, truth: Vec3) -> f64 {
+        let p: Vec<f64> = v["tags"][0]["position_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        (0..3)
+            .map(|a| (p[a] - truth[a]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
     #[test]
     fn clutter_case_describes_its_floor_and_the_fit_keeps_one_tag() {
         let tmp = tempfile::tempdir().unwrap();
@@ -846,19 +874,7 @@ mod tests {
         .unwrap();
         let scene = std::fs::read_to_string(case.join("scene.toml")).unwrap();
         assert!(scene.contains("[localize.floor]"), "{scene}");
-        let out = tmp.path().join("out");
-        run(LocalizeArgs {
-            folder: case.clone(),
-            out: out.clone(),
-            method: Method::Parametric,
-            max_tags: 3,
-            seed: 0,
-            json: false,
-        })
-        .unwrap();
-        let v: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap())
-                .unwrap();
+        let v = localize_case(&case, &tmp.path().join("out"));
         // The second bounce is explained by the floor term, not by a phantom tag.
         assert_eq!(v["k"], 1, "{v}");
         let albedo = v["floor_albedo"].as_f64().expect("floor term chosen");
@@ -868,16 +884,7 @@ mod tests {
             .unwrap()
             .iter()
             .any(|c| c["floor"] == false));
-        let p: Vec<f64> = v["tags"][0]["position_m"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_f64().unwrap())
-            .collect();
-        let err = (0..3)
-            .map(|a| (p[a] - truth[0].position[a]).powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let err = first_tag_error(&v, truth[0].position);
         assert!(err < 0.01, "tag error {err} m");
     }
 
@@ -887,35 +894,15 @@ mod tests {
         let case = tmp.path().join("case");
         let truth = synth(&case, "0.05,-0.02,0.3", false);
         let out = tmp.path().join("out");
-        run(LocalizeArgs {
-            folder: case.clone(),
-            out: out.clone(),
-            method: Method::Parametric,
-            max_tags: 3,
-            seed: 0,
-            json: false,
-        })
-        .unwrap();
-        let v: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap())
-                .unwrap();
+        let v = localize_case(&case, &out);
         assert_eq!(v["k"], 1);
-        let p: Vec<f64> = v["tags"][0]["position_m"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_f64().unwrap())
-            .collect();
         let sigma: Vec<f64> = v["tags"][0]["uncertainty_m"]
             .as_array()
             .unwrap()
             .iter()
             .map(|x| x.as_f64().unwrap())
             .collect();
-        let err = (0..3)
-            .map(|a| (p[a] - truth[0].position[a]).powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let err = first_tag_error(&v, truth[0].position);
         let s3 = sigma.iter().map(|s| s * s).sum::<f64>().sqrt();
         // Within 5 standard deviations of the Fisher uncertainty.
         assert!(err < 5.0 * s3, "error {err} vs sigma {s3}");

@@ -138,6 +138,15 @@ impl VoxelDictionary {
     fn atom(&self, j: usize) -> &[f32] {
         &self.atoms[j * self.n_pixels..(j + 1) * self.n_pixels]
     }
+
+    /// The unit atom `j` dotted with a (weighted) residual.
+    fn correlation(&self, j: usize, weighted_residual: &[f64]) -> f64 {
+        self.atom(j)
+            .iter()
+            .zip(weighted_residual)
+            .map(|(a, r)| f64::from(*a) * r)
+            .sum()
+    }
 }
 
 /// One tag found by OMP.
@@ -187,13 +196,7 @@ pub fn omp_localize(
             if selected.contains(&j) {
                 continue;
             }
-            let c: f64 = dict
-                .atom(j)
-                .iter()
-                .zip(&wr)
-                .map(|(a, r)| f64::from(*a) * r)
-                .sum();
-            let c = c * wnorm[j];
+            let c = dict.correlation(j, &wr) * wnorm[j];
             if c > best_corr {
                 best_corr = c;
                 pick = Some(j);
@@ -353,13 +356,7 @@ fn nnls(
             if in_set[j] || barred[j] {
                 continue;
             }
-            let c: f64 = dict
-                .atom(j)
-                .iter()
-                .zip(&wr)
-                .map(|(a, r)| f64::from(*a) * r)
-                .sum::<f64>()
-                * wnorm[j];
+            let c = dict.correlation(j, &wr) * wnorm[j];
             if c > best {
                 best = c;
                 pick = Some(j);
