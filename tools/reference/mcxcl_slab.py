@@ -14,9 +14,15 @@ import argparse
 import ctypes
 import json
 import os
+import sys
 import time
 
 ctypes.CDLL("libstdc++.so.6", mode=ctypes.RTLD_GLOBAL)
+
+# MCX prints notes, progress and its device table on stdout: everything goes to stderr until
+# the result, so stdout holds only the JSON line.
+STDOUT = os.dup(1)
+os.dup2(2, 1)
 
 import numpy as np  # noqa: E402
 import pmcxcl  # noqa: E402
@@ -48,17 +54,12 @@ def main():
         "seed": a.seed,
         "autopilot": 1,
     }
-    # MCX prints its progress and device table on stdout: send it to stderr, so stdout holds
-    # only the JSON line.
-    stdout = os.dup(1)
-    os.dup2(2, 1)
-    try:
-        t0 = time.perf_counter()
-        res = pmcxcl.run(cfg)
-        wall = time.perf_counter() - t0
-        dev = pmcxcl.gpuinfo()
-    finally:
-        os.dup2(stdout, 1)
+    t0 = time.perf_counter()
+    res = pmcxcl.run(cfg)
+    wall = time.perf_counter() - t0
+    dev = pmcxcl.gpuinfo()
+    sys.stdout.flush()
+    os.dup2(STDOUT, 1)
     stat = res.get("stat", {}) if isinstance(res, dict) else {}
     runtime_s = float(stat.get("runtime", wall * 1e3)) / 1e3
     print(json.dumps({
