@@ -7,6 +7,7 @@ mod acquire;
 mod client;
 mod cmd;
 mod io;
+mod rig;
 mod runstore;
 mod scan;
 mod serve;

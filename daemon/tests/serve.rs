@@ -725,7 +725,7 @@ fn sigterm_during_an_acquisition_finalizes_the_run_with_the_laser_off_within_the
 }
 
 #[test]
-fn a_rig_file_sets_the_address_store_and_limits_and_hardware_drivers_are_refused() {
+fn a_rig_file_sets_the_address_store_and_limits_and_a_pf32_camera_is_refused() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("lab-runs");
@@ -804,9 +804,9 @@ fn a_rig_file_sets_the_address_store_and_limits_and_hardware_drivers_are_refused
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains(
-            "drives simulated devices only, and the rig names hardware drivers for \
-             devices.aotf (driver \"superk-select\"), devices.laser (driver \"superk\"), \
-             devices.spad (driver \"pf32\")"
+            "the service cannot drive devices.spad (driver \"pf32\"): the PF32's link is the \
+             vendor's Opal Kelly FrontPanel library, which this build does not link; use driver \
+             = \"sim\"; nothing was opened"
         ),
         "{err}"
     );

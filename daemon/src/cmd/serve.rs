@@ -6,8 +6,10 @@
 //! stderr, human-readable or one JSON object per line (`--log-format json`), filtered by
 //! `RUST_LOG` (default `info`).
 //!
-//! This version drives simulated devices only: `--sim`, or a rig file whose spad, laser and
-//! aotf devices are `driver = "sim"`. A rig file naming hardware drivers is refused with the
+//! Devices come from the rig file (`crate::rig`): the SuperK (+ SELECT on its bus) and an APT
+//! or Zaber stage through the real drivers on their serial ports (a lab port or an emulator's
+//! pty), the camera simulated (`driver = "sim"`; beside a real laser it sees the laser's
+//! acknowledged state). What the service cannot drive (the PF32, an LMM5) is refused with the
 //! devices named, before anything is opened.
 
 use std::net::SocketAddr;
@@ -16,6 +18,7 @@ use std::time::Duration;
 
 use allphotons_config::rig::{KernelName, ModelName};
 use allphotons_config::{parse_rig, RigConfig};
+use allphotons_drivers::device::Instrument;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
@@ -111,21 +114,11 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             args.shutdown_deadline_s
         );
     }
-    let d = &rig_config.devices;
-    let mut hardware: Vec<String> = [("spad", Some(&d.spad)), ("laser", Some(&d.laser))]
-        .into_iter()
-        .chain([("aotf", d.aotf.as_ref())])
-        .filter_map(|(role, dev)| {
-            dev.filter(|dev| dev.driver != "sim")
-                .map(|dev| format!("devices.{role} (driver \"{}\")", dev.driver))
-        })
-        .collect();
-    if !hardware.is_empty() {
-        hardware.sort();
+    let refused = crate::rig::unsupported(&rig_config);
+    if !refused.is_empty() {
         anyhow::bail!(
-            "{rig_name}: this version of `serve` drives simulated devices only, and the rig names \
-             hardware drivers for {}; set driver = \"sim\" there, or use --sim",
-            hardware.join(", ")
+            "{rig_name}: the service cannot drive {}; nothing was opened",
+            refused.join("; ")
         );
     }
     let model = ModelFlags {
@@ -144,12 +137,29 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .store
         .clone()
         .unwrap_or_else(|| rig_config.storage.folder.clone());
-    let (sim, template) = sim_rig(&rig_config, args.seed, model, true, store_root.clone())?;
+    let (mut sim, template) = sim_rig(&rig_config, args.seed, model, true, store_root.clone())?;
     let template = template.with_rig_name(rig_name.clone());
-    let optics = sim.optics.clone();
     if let Some(n) = args.sim_disconnect_at_frame {
         sim.faults.disconnect_at_frame(n);
     }
+    let real_laser = rig_config.devices.laser.driver != "sim";
+    if real_laser {
+        // A real-protocol laser beside the simulated camera: the camera sees the laser's
+        // acknowledged state (crate::rig::MirroredSource).
+        let superk = crate::rig::open_superk(&rig_config)?;
+        tracing::info!(message = "Laser connected.", device = %superk.describe(), watchdog_armed = true);
+        let mirror = allphotons_sim_devices::rig::SimSource::new(sim.optics.clone());
+        sim.rig.source = Box::new(crate::rig::MirroredSource::new(Box::new(superk), mirror));
+    }
+    let stage = match (&rig_config.devices.stage, &rig_config.stage) {
+        (Some(dev), Some(limits)) if dev.driver != "sim" => {
+            let stage = crate::rig::open_stage(dev, limits)?;
+            tracing::info!(message = "Stage connected.", device = %stage.describe());
+            Some(stage)
+        }
+        _ => None,
+    };
+    let optics = sim.optics.clone();
     let (spec, reopen_optics, faults) = (
         sim.camera_spec.clone(),
         sim.optics.clone(),
@@ -160,12 +170,16 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         rig_name,
         setup: Box::new(move || template.setup().map_err(|e| format!("{e:#}"))),
         store_root: store_root.clone(),
-        emission_probe: Some(Box::new(move || optics.emission())),
+        // With a real laser its own status is the word on emission, not the mirror.
+        emission_probe: (!real_laser).then(|| {
+            Box::new(move || optics.emission()) as crate::serve::controller::EmissionProbe
+        }),
         reopen_camera: Some(Box::new(move |attempt| {
             spec.reopen(&reopen_optics, &faults, attempt)
                 .map(|c| Box::new(c) as Box<dyn allphotons_drivers::device::Instrument>)
                 .map_err(|e| e.to_string())
         })),
+        stage,
     };
     let options = Options {
         listen,

@@ -278,6 +278,8 @@ pub struct Parts {
     pub emission_probe: Option<EmissionProbe>,
     /// Reopens the camera after a disconnect, where the rig has a way.
     pub reopen_camera: Option<ReopenCamera>,
+    /// A hardware stage (APT or Zaber through its driver), reported with the devices.
+    pub stage: Option<Box<dyn Instrument>>,
 }
 
 impl std::fmt::Debug for Parts {
@@ -326,6 +328,8 @@ struct Controller {
     camera_lost: Option<String>,
     reconnect_attempts: u64,
     last_reconnect: Option<Instant>,
+    stage: Option<Box<dyn Instrument>>,
+    stage_identity: Option<String>,
 }
 
 /// Starts the controller thread; it ends after a [`Command::Shutdown`] or when every sender
@@ -362,6 +366,8 @@ pub fn spawn(
         camera_lost: None,
         reconnect_attempts: 0,
         last_reconnect: None,
+        stage_identity: parts.stage.as_ref().map(|s| s.describe()),
+        stage: parts.stage,
     };
     c.poll_laser();
     c.publish();
@@ -593,6 +599,14 @@ impl Controller {
                 acquisition: Some(view(&p, folder, &cur.echo)),
                 laser_emitting_after: None,
             };
+        }
+        // A hardware stage stops where it is (a move left running outlives the service).
+        if let Some(stage) = self.stage.as_mut().and_then(|s| s.as_stage()) {
+            for axis in 0..stage.axes() {
+                if let Err(error) = stage.stop(axis) {
+                    tracing::warn!(message = "Stage stop failed at shutdown.", axis, %error);
+                }
+            }
         }
         // Belt and braces: emission off on the idle rig, read back.
         let laser_emitting_after = self.rig.as_mut().and_then(|rig| {
@@ -857,18 +871,30 @@ impl Controller {
             rig: self.rig_name.clone(),
             laser_emitting: emitting,
             laser,
-            devices: vec![
-                DeviceView {
+            devices: [
+                Some(DeviceView {
                     role: "source",
                     identity: self.identities[0].clone(),
                     state: source_state,
-                },
-                DeviceView {
+                }),
+                Some(DeviceView {
                     role: "camera",
                     identity: self.identities[1].clone(),
                     state: camera_state,
-                },
-            ],
+                }),
+                self.stage_identity.clone().map(|identity| DeviceView {
+                    role: "stage",
+                    identity,
+                    state: if self.service == "stopped" {
+                        "off"
+                    } else {
+                        "ready"
+                    },
+                }),
+            ]
+            .into_iter()
+            .flatten()
+            .collect(),
             acquiring,
             acquisition: self.last.clone(),
             totals: self.totals.clone(),

@@ -202,6 +202,7 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
         store_root: store.clone(),
         emission_probe: None,
         reopen_camera: None,
+        stage: None,
     };
     let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
     let (published, thread) = spawn(parts, rx).unwrap();
@@ -330,6 +331,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
                 .map(|c| Box::new(c) as Box<dyn Instrument>)
                 .map_err(|e| e.to_string())
         })),
+        stage: None,
     };
     let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
     let (published, thread) = spawn(parts, rx).unwrap();

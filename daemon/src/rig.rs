@@ -1,0 +1,285 @@
+//! The devices a `rig.toml` names, opened through the real drivers: the NKT SuperK (with its
+//! SELECT RF driver when `[devices.aotf]` is `superk-select` on `bus = "laser"`) on its serial
+//! port, and the stage (Thorlabs APT or Zaber ASCII) on its serial port with the rig's soft
+//! limits. `driver = "sim"` devices are built by the callers (`cmd::serve`).
+//!
+//! A mixed rig, a real-protocol laser (a lab SuperK, or the NKT emulator's pty) beside the
+//! simulated camera, is a [`MirroredSource`]: every laser and AOTF command goes to the real
+//! driver first and, once the laser has acknowledged it, to a simulated source whose optical
+//! state the simulated camera sees; every status read copies the laser's own emission bit into
+//! it (so a watchdog trip or an interlock on the real laser darkens the simulated camera too).
+//! The emulator (`allphotons emulate nkt`) runs in its own process, so the camera cannot share
+//! its state directly; the mirror is the laser's state as the laser reports it over the wire.
+//!
+//! The PF32 camera (`driver = "pf32"`) is refused here: its link is an Opal Kelly FrontPanel
+//! module driven only through the vendor's library (hardware.md E.1), which this build does
+//! not link. See ARCHITECTURE.md ("USB addressing") for how the camera is addressed.
+
+use std::time::Duration;
+
+use allphotons_config::rig::{Connection, Device, StageLimits};
+use allphotons_config::RigConfig;
+use allphotons_drivers::codec::apt::Scale;
+use allphotons_drivers::codec::interbus::rf;
+use allphotons_drivers::codec::RetryPolicy;
+use allphotons_drivers::device::apt::{AptAxis, AptStage};
+use allphotons_drivers::device::superk::{SuperK, SuperKConfig};
+use allphotons_drivers::device::zaber::{ZaberAxis, ZaberStage};
+use allphotons_drivers::device::{Aotf, Instrument, Interlock, Laser, LaserStatus, SoftLimits};
+use allphotons_drivers::transport::serial::SerialPortLink;
+use allphotons_drivers::Result as DeviceResult;
+use allphotons_sim_devices::rig::SimSource;
+use anyhow::Context;
+
+/// Encoder counts per mm of a KDC101 with a Z8 motor (hardware.md B.8, S-THM).
+pub const APT_COUNTS_PER_MM: f64 = 34_554.96;
+/// Microsteps per mm of the Zaber default (as `allphotons stage`).
+pub const ZABER_COUNTS_PER_MM: f64 = 20_997.375;
+
+/// The devices `serve` cannot drive, each with the reason, before anything is opened.
+pub fn unsupported(rig: &RigConfig) -> Vec<String> {
+    let d = &rig.devices;
+    let mut out = Vec::new();
+    if d.spad.driver == "pf32" {
+        out.push(
+            "devices.spad (driver \"pf32\"): the PF32's link is the vendor's Opal Kelly \
+             FrontPanel library, which this build does not link; use driver = \"sim\""
+                .to_owned(),
+        );
+    }
+    if let Some(aotf) = &d.aotf {
+        match (aotf.driver.as_str(), &aotf.connection) {
+            ("superk-select", Connection::LaserBus) | ("sim", _) => {}
+            ("superk-select", _) => out.push(
+                "devices.aotf (driver \"superk-select\"): a SELECT on a port of its own is not \
+                 supported; address it through the laser with bus = \"laser\""
+                    .to_owned(),
+            ),
+            (other, _) => out.push(format!(
+                "devices.aotf (driver \"{other}\"): not wired into the service yet; use \
+                 \"superk-select\" with bus = \"laser\" or \"sim\""
+            )),
+        }
+        if aotf.driver != "sim" && d.laser.driver == "sim" {
+            out.push(
+                "devices.aotf: a real AOTF beside a simulated laser; make both sim or both \
+                 SuperK"
+                    .to_owned(),
+            );
+        }
+    }
+    out
+}
+
+fn port(device: &Device, role: &str) -> anyhow::Result<String> {
+    match &device.connection {
+        Connection::Serial(p) => Ok(p.clone()),
+        other => anyhow::bail!("devices.{role}: expected a serial port, got {other:?}"),
+    }
+}
+
+/// Opens the SuperK on its port (arming its watchdog; the RF driver too when the rig's AOTF is
+/// the SELECT on the laser's bus).
+pub fn open_superk(rig: &RigConfig) -> anyhow::Result<SuperK> {
+    let path = port(&rig.devices.laser, "laser")?;
+    let select = rig
+        .devices
+        .aotf
+        .as_ref()
+        .is_some_and(|a| a.driver == "superk-select");
+    let link = SerialPortLink::open_nkt(&path).with_context(|| {
+        format!("devices.laser: cannot open the SuperK's port {path}; check rig.toml's port")
+    })?;
+    let cfg = SuperKConfig {
+        rf: select.then_some(rf::ADDRESS),
+        ..SuperKConfig::default()
+    };
+    SuperK::connect(Box::new(link), cfg).with_context(|| {
+        format!("devices.laser: no NKT SuperK answering on {path}; is it powered and connected?")
+    })
+}
+
+/// Opens the stage on its port with the rig's soft limits (axis 0 = x, axis 1 = z).
+pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<dyn Instrument>> {
+    let path = port(device, "stage")?;
+    let lim = |r: [f64; 2]| SoftLimits {
+        min_mm: r[0],
+        max_mm: r[1],
+    };
+    let limits = [lim(limits.x_mm), lim(limits.z_mm)];
+    let policy = RetryPolicy {
+        timeout: Duration::from_millis(300),
+        attempts: 3,
+    };
+    Ok(match device.driver.as_str() {
+        "apt" => {
+            let link = SerialPortLink::open_apt(&path)
+                .with_context(|| format!("devices.stage: cannot open the APT port {path}"))?;
+            // Two bays of a rack controller (hardware.md B.3), channel 1 each.
+            let axes = (0..2)
+                .map(|i| AptAxis {
+                    dest: 0x21 + i as u8,
+                    channel: 1,
+                    scale: Scale::kdc101(APT_COUNTS_PER_MM),
+                    limits: limits[i],
+                })
+                .collect();
+            Box::new(
+                AptStage::connect(Box::new(link), axes, policy)
+                    .with_context(|| format!("devices.stage: no APT controller on {path}"))?,
+            )
+        }
+        "zaber" => {
+            let link = SerialPortLink::open_zaber(&path)
+                .with_context(|| format!("devices.stage: cannot open the Zaber port {path}"))?;
+            let axes = (0..2)
+                .map(|i| ZaberAxis {
+                    device: 1,
+                    axis: i as u8 + 1,
+                    counts_per_mm: ZABER_COUNTS_PER_MM,
+                    limits: limits[i],
+                })
+                .collect();
+            Box::new(
+                ZaberStage::connect(Box::new(link), axes, policy)
+                    .with_context(|| format!("devices.stage: no Zaber device on {path}"))?,
+            )
+        }
+        other => anyhow::bail!("devices.stage: driver \"{other}\" is not a serial stage"),
+    })
+}
+
+/// A real laser (and AOTF) whose acknowledged state is mirrored into a simulated source, so a
+/// simulated camera sees the real laser's light (see the module doc).
+#[derive(Debug)]
+pub struct MirroredSource {
+    real: Box<dyn Instrument>,
+    mirror: SimSource,
+    channels: usize,
+}
+
+impl MirroredSource {
+    /// Mirrors `real` into `mirror`. Without an AOTF on the real source the mirror's AOTF is
+    /// left fully open at 700 nm (a laser line straight onto the scene).
+    pub fn new(mut real: Box<dyn Instrument>, mut mirror: SimSource) -> Self {
+        let channels = real.as_aotf().map_or(0, |a| a.channels());
+        if channels == 0 {
+            let a = mirror.as_aotf().expect("the simulated source has an AOTF");
+            let _ = a.set_wavelength(0, 700.0);
+            let _ = a.set_amplitude(0, 100.0);
+            let _ = a.set_rf(true);
+        }
+        Self {
+            real,
+            mirror,
+            channels,
+        }
+    }
+
+    fn real_laser(&mut self) -> &mut dyn Laser {
+        self.real.as_laser().expect("checked when built")
+    }
+
+    fn mirror_laser(&mut self) -> &mut dyn Laser {
+        self.mirror
+            .as_laser()
+            .expect("the simulated source is a laser")
+    }
+}
+
+impl Instrument for MirroredSource {
+    fn describe(&self) -> String {
+        format!(
+            "{} (mirrored into the simulated camera's optics)",
+            self.real.describe()
+        )
+    }
+    fn as_laser(&mut self) -> Option<&mut dyn Laser> {
+        self.real.as_laser()?;
+        Some(self)
+    }
+    fn as_aotf(&mut self) -> Option<&mut dyn Aotf> {
+        self.real.as_aotf()?;
+        Some(self)
+    }
+}
+
+impl Laser for MirroredSource {
+    fn set_emission(&mut self, on: bool) -> DeviceResult<()> {
+        let result = self.real_laser().set_emission(on);
+        // Off is mirrored even when the command failed: the camera must never see light the
+        // laser may not be giving.
+        if result.is_ok() || !on {
+            let _ = self.mirror_laser().set_emission(on && result.is_ok());
+        }
+        result
+    }
+    fn set_power(&mut self, percent: f64) -> DeviceResult<()> {
+        self.real_laser().set_power(percent)?;
+        self.mirror_laser().set_power(percent)
+    }
+    fn power(&mut self) -> DeviceResult<f64> {
+        self.real_laser().power()
+    }
+    fn interlock(&mut self) -> DeviceResult<Interlock> {
+        self.real_laser().interlock()
+    }
+    fn reset_interlock(&mut self) -> DeviceResult<()> {
+        self.real_laser().reset_interlock()
+    }
+    fn set_watchdog(&mut self, interval: Duration) -> DeviceResult<()> {
+        self.real_laser().set_watchdog(interval)
+    }
+    fn watchdog(&mut self) -> DeviceResult<Duration> {
+        self.real_laser().watchdog()
+    }
+    fn status(&mut self) -> DeviceResult<LaserStatus> {
+        let s = self.real_laser().status();
+        match &s {
+            Ok(st) if !st.emission => {
+                let _ = self.mirror_laser().set_emission(false);
+            }
+            Ok(_) => {}
+            Err(_) => {
+                let _ = self.mirror_laser().set_emission(false);
+            }
+        }
+        s
+    }
+}
+
+impl Aotf for MirroredSource {
+    fn channels(&self) -> usize {
+        self.channels
+    }
+    fn set_wavelength(&mut self, channel: usize, nm: f64) -> DeviceResult<()> {
+        self.real
+            .as_aotf()
+            .expect("checked in as_aotf")
+            .set_wavelength(channel, nm)?;
+        if channel == 0 {
+            let _ = self.mirror.as_aotf().map(|a| a.set_wavelength(0, nm));
+        }
+        Ok(())
+    }
+    fn set_amplitude(&mut self, channel: usize, percent: f64) -> DeviceResult<()> {
+        self.real
+            .as_aotf()
+            .expect("checked in as_aotf")
+            .set_amplitude(channel, percent)?;
+        if channel == 0 {
+            let _ = self.mirror.as_aotf().map(|a| a.set_amplitude(0, percent));
+        }
+        Ok(())
+    }
+    fn set_rf(&mut self, on: bool) -> DeviceResult<()> {
+        let result = self.real.as_aotf().expect("checked in as_aotf").set_rf(on);
+        if result.is_ok() || !on {
+            let _ = self
+                .mirror
+                .as_aotf()
+                .map(|a| a.set_rf(on && result.is_ok()));
+        }
+        result
+    }
+}
