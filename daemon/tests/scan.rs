@@ -198,3 +198,192 @@ fn plans_outside_the_stage_limits_or_with_bad_values_are_refused_before_anything
     assert!(!out.status.success());
     assert!(e.contains("scan.json: cannot read"), "{e}");
 }
+
+/// `serve --sim` on `127.0.0.1:0` with its store in `store`; returns the process and base URL.
+fn serve(store: &Path) -> (std::process::Child, String) {
+    use std::io::BufRead;
+    let mut child = Command::new(BIN)
+        .args(["serve", "--sim", "--listen", "127.0.0.1:0", "--store"])
+        .arg(store)
+        .env_remove("ALLPHOTONS_TOKEN")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let base = line
+        .trim()
+        .strip_prefix("listening on ")
+        .unwrap()
+        .to_owned();
+    (child, base)
+}
+
+fn http(method: &str, url: &str, body: Option<serde_json::Value>) -> (u16, serde_json::Value) {
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_secs(30)))
+        .build()
+        .into();
+    let r = match method {
+        "GET" => agent.get(url).call(),
+        _ => agent
+            .post(url)
+            .header("Content-Type", "application/json")
+            .send(body.unwrap_or(serde_json::json!({})).to_string()),
+    };
+    let mut r = r.unwrap();
+    let code = r.status().as_u16();
+    let text = r.body_mut().read_to_string().unwrap();
+    (code, serde_json::from_str(&text).unwrap())
+}
+
+#[test]
+fn scans_through_the_service_refuse_bad_plans_report_progress_abort_and_finish() {
+    use serde_json::json;
+    let tmp = tempfile::tempdir().unwrap();
+    let (mut child, base) = serve(&tmp.path().join("runs"));
+    let url = |p: &str| format!("{base}{p}");
+    // Refusals change nothing.
+    let (code, v) = http(
+        "POST",
+        &url("/api/scans"),
+        Some(json!({"x_mm": [10, 20, 2], "z_mm": [10, 20, 2], "dwel_s": 1})),
+    );
+    assert_eq!((code, v["field"].as_str()), (400, Some("dwel_s")), "{v}");
+    let (code, v) = http(
+        "POST",
+        &url("/api/scans"),
+        Some(json!({"x_mm": [10, 20, 2], "z_mm": [10, 20, 2], "power_percent": 140})),
+    );
+    assert_eq!(
+        (code, v["field"].as_str()),
+        (422, Some("power_percent")),
+        "{v}"
+    );
+    assert!(
+        v["error"]
+            .as_str()
+            .unwrap()
+            .contains("must be between 0 and 100, got 140"),
+        "{v}"
+    );
+    let (code, v) = http(
+        "POST",
+        &url("/api/scans"),
+        Some(json!({"x_mm": [10, 60, 2], "z_mm": [10, 20, 2]})),
+    );
+    assert_eq!((code, v["field"].as_str()), (422, Some("x_mm")), "{v}");
+    assert_eq!(
+        v["error"],
+        "scan point 1 (60, 10) mm: axis 0 target 60 mm is outside the stage's soft limits [0, 50] mm; nothing was changed"
+    );
+    let (code, v) = http("GET", &url("/api/scans"), None);
+    assert_eq!(
+        (code, v["scans"].as_array().unwrap().len()),
+        (200, 0),
+        "{v}"
+    );
+    let (code, _) = http("POST", &url("/api/scans/current/abort"), None);
+    assert_eq!(code, 409);
+
+    // A 4 x 4 scan, aborted after its first point; an acquisition meanwhile is refused.
+    let (code, long) = http(
+        "POST",
+        &url("/api/scans"),
+        Some(json!({"x_mm": [10, 40, 4], "z_mm": [10, 40, 4], "dwell_s": 0.3})),
+    );
+    assert_eq!(code, 201, "{long}");
+    assert_eq!(
+        (long["state"].as_str(), long["total"].as_u64()),
+        (Some("running"), Some(16))
+    );
+    let id = long["id"].as_str().unwrap().to_owned();
+    let t = Instant::now();
+    loop {
+        let (_, v) = http("GET", &url(&format!("/api/scans/{id}")), None);
+        if v["done"].as_u64().unwrap() >= 1 {
+            assert_eq!(
+                v["points"].as_array().unwrap().len() as u64,
+                v["done"].as_u64().unwrap()
+            );
+            assert_eq!(v["plan"]["points_mm"].as_array().unwrap().len(), 16);
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "{v}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let (code, v) = http(
+        "POST",
+        &url("/api/acquisitions"),
+        Some(json!({"duration_s": 0.2, "wavelength_nm": 628, "power_percent": 40})),
+    );
+    assert_eq!(code, 409, "{v}");
+    let (code, v) = http("POST", &url("/api/scans/current/abort"), None);
+    assert_eq!((code, v["state"].as_str()), (200, Some("cancelled")), "{v}");
+    let done = v["done"].as_u64().unwrap();
+    assert!((1..16).contains(&done), "{v}");
+
+    // A 2 x 2 scan through the command line client, to the end.
+    let out = Command::new(BIN)
+        .args([
+            "scan", "--server", &base, "--x-mm", "10,40,2", "--z-mm", "10,40,2",
+        ])
+        .args(["--dwell-s", "0.05", "--settle-s", "0.01", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (v["state"].as_str(), v["done"].as_u64(), v["total"].as_u64()),
+        (Some("complete"), Some(4), Some(4)),
+        "{v}"
+    );
+    assert_eq!(v["report"]["points"].as_array().unwrap().len(), 4);
+    let rms = v["rms_error_m"].as_f64().unwrap();
+    assert!(rms.is_finite() && rms < 0.01, "RMS error {rms} m");
+    let folder = Path::new(v["folder"].as_str().unwrap());
+    for f in ["report.json", "report.md", "report.png"] {
+        assert!(folder.join(f).exists(), "{f}");
+    }
+    let (_, v) = http("GET", &url("/api/scans"), None);
+    let states: Vec<&str> = v["scans"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["state"].as_str().unwrap())
+        .collect();
+    assert_eq!(states, ["incomplete", "complete"], "{v}");
+
+    // The event stream starts with the status, then the last scan.
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .timeout_global(Some(Duration::from_secs(10)))
+        .build()
+        .into();
+    let mut r = agent.get(&url("/api/events")).call().unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(r.body_mut().as_reader()));
+    let mut event = String::new();
+    let scan = loop {
+        let l = lines.next().unwrap().unwrap();
+        if let Some(e) = l.strip_prefix("event: ") {
+            event = e.to_owned();
+        } else if let Some(d) = l.strip_prefix("data: ") {
+            if event == "scan" {
+                break serde_json::from_str::<serde_json::Value>(d).unwrap();
+            }
+        }
+    };
+    assert_eq!(scan["state"], "complete");
+    assert_eq!(scan["done"], 4);
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    assert!(child.wait().unwrap().success());
+}

@@ -445,7 +445,7 @@ fn remote(args: &AcquireArgs) -> anyhow::Result<()> {
 }
 
 /// Sets the returned flag on the first SIGINT or SIGTERM (handlers installed before return).
-fn watch_signals() -> anyhow::Result<Arc<AtomicBool>> {
+pub fn watch_signals() -> anyhow::Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()

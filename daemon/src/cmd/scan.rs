@@ -29,8 +29,19 @@ use crate::scan::{
 #[derive(Debug, Args)]
 pub struct ScanArgs {
     /// Run on the built-in simulated tag rig (a tag on a 2-axis stage, 32 x 32 counting camera).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "server")]
     pub sim: bool,
+    /// Run the scan on a running daemon (`allphotons serve`) at this URL and follow it.
+    #[arg(long, value_name = "URL", conflicts_with = "resume")]
+    pub server: Option<String>,
+    /// Bearer token for the daemon.
+    #[arg(
+        long,
+        value_name = "T",
+        env = "ALLPHOTONS_TOKEN",
+        hide_env_values = true
+    )]
+    pub token: Option<String>,
     /// Plan file (`[scan]` section); the flags below override nothing when it is given.
     #[arg(long, conflicts_with_all = ["x_mm", "z_mm", "resume"])]
     pub plan: Option<PathBuf>,
@@ -61,8 +72,8 @@ pub struct ScanArgs {
     /// Most tags per localization.
     #[arg(long)]
     pub max_tags: Option<usize>,
-    /// New scan folder.
-    #[arg(long, required_unless_present = "resume")]
+    /// New scan folder (in-process; the daemon chooses its own under its store).
+    #[arg(long, required_unless_present_any = ["resume", "server"])]
     pub out: Option<PathBuf>,
     /// Continue the scan in this folder at its first unfinished point.
     #[arg(long, conflicts_with = "out")]
@@ -126,7 +137,8 @@ pub fn sim_axes() -> Vec<AxisConfig> {
     vec![axis, axis]
 }
 
-fn sim_devices(seed: u64) -> anyhow::Result<ScanDevices> {
+/// The simulated tag rig's devices (the camera's random seed `seed`).
+pub fn sim_devices(seed: u64) -> anyhow::Result<ScanDevices> {
     let rig = hidden_tag_rig(sim_scene()?, sim_axes(), SourceConfig::default(), seed)?;
     Ok(ScanDevices {
         source: Box::new(rig.source),
@@ -135,11 +147,121 @@ fn sim_devices(seed: u64) -> anyhow::Result<ScanDevices> {
     })
 }
 
+/// Turns a plan into the setup of a scan on the simulated tag rig (its wall, hidden volume and
+/// `devices`' identities).
+pub fn sim_setup(
+    scene: &TagScene,
+    devices: &ScanDevices,
+) -> impl Fn(ScanPlan) -> ScanSetup + Send + 'static {
+    let wall = scene.wall();
+    let (shape, points, normal) = (
+        (wall.rows(), wall.cols()),
+        wall.points().to_vec(),
+        wall.normals()[0],
+    );
+    let identities = vec![
+        (
+            "source".to_owned(),
+            format!("{:?}", devices.source.describe()),
+        ),
+        ("camera".to_owned(), devices.camera.describe()),
+        ("stage".to_owned(), devices.stage.describe()),
+    ];
+    move |plan| ScanSetup {
+        plan,
+        wall_shape: shape,
+        wall_points_m: points.clone(),
+        wall_normal: normal,
+        hidden_volume_m: ([-0.4, -0.4, 0.01], [0.4, 0.4, 1.0]),
+        devices: identities.clone(),
+        move_timeout_s: 30.0,
+        // Dark counts and ambient light are constant over the wall in the simulated room; a
+        // lab with a window or a lamp would add the linear and quadratic terms.
+        backgrounds: vec![Background::Constant.name().to_string()],
+    }
+}
+
+/// `scan --server URL`: posts the plan to the daemon, follows `GET /api/scans/{id}` and prints
+/// the same result as the in-process scan; Ctrl-C cancels the scan on the daemon.
+fn remote(a: &ScanArgs, server: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.out.is_none(),
+        "--out applies to the in-process scan; the daemon writes under its store (scans/ID)"
+    );
+    let plan = plan_of(a)?;
+    let client = crate::client::Client::new(server, a.token.clone())?;
+    let body = serde_json::json!({
+        "points_mm": plan.points_mm,
+        "dwell_s": plan.dwell_s,
+        "settle_s": plan.settle_s,
+        "exposure_ms": plan.exposure_ms,
+        "repeats": plan.repeats,
+        "wavelength_nm": plan.wavelength_nm,
+        "power_percent": plan.power_percent,
+        "max_tags": plan.max_tags,
+    });
+    let interrupted = super::acquire::watch_signals()?;
+    let started = client
+        .post("/api/scans", &body)
+        .context("starting the scan")?;
+    let id = started["id"].as_str().unwrap_or_default().to_owned();
+    let mut abort_sent = false;
+    let mut shown = 0;
+    let v = loop {
+        let v = client.get(&format!("/api/scans/{id}"))?;
+        let state = v["state"].as_str().unwrap_or_default();
+        let done = v["done"].as_u64().unwrap_or(0);
+        if done > shown {
+            shown = done;
+            eprintln!(
+                "point {done}/{}: {} photons",
+                v["total"], v["last_point"]["photons"]
+            );
+        }
+        if state != "running" {
+            break v;
+        }
+        if !abort_sent && interrupted.load(std::sync::atomic::Ordering::SeqCst) {
+            abort_sent = true;
+            eprintln!("interrupted: cancelling scan {id} on the daemon");
+            if let Err(e) = client.post("/api/scans/current/abort", &serde_json::json!({})) {
+                eprintln!("warning: {e:#}");
+            }
+            continue;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    };
+    let state = v["state"].as_str().unwrap_or_default();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "scan {id} {state}: {}/{} points in {}, RMS error {} mm after the stage -> wall fit",
+            v["done"],
+            v["total"],
+            v["folder"].as_str().unwrap_or("-"),
+            v["rms_error_m"]
+                .as_f64()
+                .map_or("-".to_owned(), |r| format!("{:.3}", r * 1e3))
+        );
+    }
+    anyhow::ensure!(
+        state == "complete",
+        "scan {state}: {}; the folder keeps the recorded points",
+        v["reason"].as_str().unwrap_or("cancelled")
+    );
+    Ok(())
+}
+
 /// Runs `scan`.
 pub fn run(a: ScanArgs) -> anyhow::Result<()> {
+    if let Some(server) = a.server.clone() {
+        return remote(&a, &server);
+    }
     anyhow::ensure!(
         a.sim,
-        "only the simulated rig is available to `scan` in this version: add --sim"
+        "scan needs --sim (the simulated tag rig, in-process) or --server URL (a running \
+         `allphotons serve`)"
     );
     let dir = match (&a.resume, &a.out) {
         (Some(dir), _) => {
@@ -148,25 +270,8 @@ pub fn run(a: ScanArgs) -> anyhow::Result<()> {
         }
         (None, Some(out)) => {
             let plan = plan_of(&a)?;
-            let scene = sim_scene()?;
-            let wall = scene.wall();
             let devices = sim_devices(a.seed)?;
-            let setup = ScanSetup {
-                plan,
-                wall_shape: (wall.rows(), wall.cols()),
-                wall_points_m: wall.points().to_vec(),
-                wall_normal: wall.normals()[0],
-                hidden_volume_m: ([-0.4, -0.4, 0.01], [0.4, 0.4, 1.0]),
-                devices: vec![
-                    ("source".into(), format!("{:?}", devices.source.describe())),
-                    ("camera".into(), devices.camera.describe()),
-                    ("stage".into(), devices.stage.describe()),
-                ],
-                move_timeout_s: 30.0,
-                // Dark counts and ambient light are constant over the wall in the simulated
-                // room; a lab with a window or a lamp would add the linear and quadratic terms.
-                backgrounds: vec![Background::Constant.name().to_string()],
-            };
+            let setup = sim_setup(&sim_scene()?, &devices)(plan);
             create_scan(out, &setup)?;
             out.clone()
         }

@@ -159,6 +159,30 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         }
         _ => None,
     };
+    // Scans run on the simulated tag rig (its own source, counting camera and stage, which
+    // carries the tag) when the rig's stage is simulated. A hardware stage needs the relay
+    // wall's geometry, which rig.toml does not describe yet.
+    let (scan, no_scan) = match &rig_config.devices.stage {
+        Some(dev) if dev.driver == "sim" => {
+            let devices = super::scan::sim_devices(args.seed)?;
+            let make = super::scan::sim_setup(&super::scan::sim_scene()?, &devices);
+            let parts = crate::serve::scans::ScanParts {
+                devices,
+                make_setup: Box::new(make),
+            };
+            (Some(parts), String::new())
+        }
+        Some(dev) => (
+            None,
+            format!(
+                "devices.stage is a {} stage, and a scan also needs the relay wall's geometry, \
+                 which rig.toml does not describe yet; scans run on the simulated tag rig \
+                 (devices.stage driver = \"sim\", or --sim)",
+                dev.driver
+            ),
+        ),
+        None => (None, "the rig has no [devices.stage]".to_owned()),
+    };
     let optics = sim.optics.clone();
     let (spec, reopen_optics, faults) = (
         sim.camera_spec.clone(),
@@ -180,6 +204,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
                 .map_err(|e| e.to_string())
         })),
         stage,
+        scan,
+        no_scan,
     };
     let options = Options {
         listen,

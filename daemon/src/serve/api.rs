@@ -29,6 +29,7 @@ use tokio::sync::{oneshot, watch};
 use super::controller::{Command, Published, SnapshotView, Status};
 use super::error::ApiError;
 use super::metrics;
+use super::scans::{self, ScanView};
 use crate::acquire::Request;
 use crate::runstore::RunStore;
 
@@ -41,6 +42,8 @@ pub struct AppState {
     pub status: watch::Receiver<Arc<Status>>,
     /// The latest live snapshot, newest only.
     pub snapshot: watch::Receiver<Option<Arc<SnapshotView>>>,
+    /// The current (or last) scan, newest only.
+    pub scan: watch::Receiver<Option<Arc<ScanView>>>,
     /// The run store.
     pub store: RunStore,
     /// Bearer token every request must carry, if set.
@@ -62,6 +65,7 @@ impl AppState {
             commands,
             status: published.status,
             snapshot: published.snapshot,
+            scan: published.scan,
             store,
             token: token.map(Into::into),
             stopping,
@@ -80,6 +84,9 @@ pub fn router(state: AppState) -> Router {
         .route("/api/acquisitions/current/abort", post(abort))
         .route("/api/runs", get(runs))
         .route("/api/runs/{id}", get(run))
+        .route("/api/scans", post(start_scan).get(list_scans))
+        .route("/api/scans/current/abort", post(abort_scan))
+        .route("/api/scans/{id}", get(scan_detail))
         .route("/api/snapshot", get(snapshot))
         .route("/api/events", get(events))
         .route("/metrics", get(metrics_text))
@@ -342,6 +349,67 @@ async fn run(State(state): State<AppState>, Path(id): Path<String>) -> Result<Re
     Ok(Json(manifest).into_response())
 }
 
+/// `POST /api/scans`: the body has the fields of scan.toml's `[scan]` (unknown ones refused).
+async fn start_scan(State(state): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
+    let file: allphotons_config::scan::ScanFile = parse_body(&body)?;
+    let plan = allphotons_config::ScanPlan::validate(file, std::path::Path::new("request body"))
+        .map_err(|errors| {
+            let field = errors
+                .0
+                .first()
+                .map(|e| e.key.trim_start_matches("scan.").to_owned());
+            let text = errors
+                .0
+                .iter()
+                .map(|e| format!("{}: {}", e.key.trim_start_matches("scan."), e.message))
+                .collect::<Vec<_>>()
+                .join("; ");
+            let e = ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                format!("bad scan plan: {text}; nothing was changed"),
+            );
+            match field {
+                Some(f) => e.field(f),
+                None => e,
+            }
+        })?;
+    let started = ask(&state, |reply| Command::StartScan { plan, reply }).await??;
+    Ok((StatusCode::CREATED, Json(started)).into_response())
+}
+
+fn running_scan(state: &AppState) -> Option<ScanView> {
+    state
+        .scan
+        .borrow()
+        .as_deref()
+        .filter(|v| v.state == "running")
+        .cloned()
+}
+
+async fn list_scans(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let (store, running) = (state.store.root().to_owned(), running_scan(&state));
+    let list = tokio::task::spawn_blocking(move || scans::list(&store, running))
+        .await
+        .map_err(|e| ApiError::internal(format!("listing scans: {e}")))??;
+    Ok(Json(json!({ "scans": list })).into_response())
+}
+
+async fn scan_detail(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let (store, running) = (state.store.root().to_owned(), running_scan(&state));
+    let v = tokio::task::spawn_blocking(move || scans::detail(&store, &id, running))
+        .await
+        .map_err(|e| ApiError::internal(format!("reading the scan: {e}")))??;
+    Ok(Json(v).into_response())
+}
+
+async fn abort_scan(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let ended = ask(&state, |reply| Command::AbortScan { reply }).await??;
+    Ok(Json(ended).into_response())
+}
+
 async fn snapshot(State(state): State<AppState>) -> Result<Response, ApiError> {
     let snap = state.snapshot.borrow().clone();
     match snap {
@@ -367,6 +435,7 @@ async fn metrics_text(State(state): State<AppState>) -> Response {
 struct EventStream {
     status: watch::Receiver<Arc<Status>>,
     snapshot: watch::Receiver<Option<Arc<SnapshotView>>>,
+    scan: watch::Receiver<Option<Arc<ScanView>>>,
     stopping: watch::Receiver<bool>,
     first: bool,
 }
@@ -394,6 +463,7 @@ async fn events(
     let stream = EventStream {
         status: state.status.clone(),
         snapshot: state.snapshot.clone(),
+        scan: state.scan.clone(),
         stopping: state.stopping.clone(),
         first: true,
     };
@@ -405,17 +475,22 @@ async fn events(
             if s.snapshot.borrow().is_some() {
                 s.snapshot.mark_changed();
             }
+            if s.scan.borrow().is_some() {
+                s.scan.mark_changed();
+            }
             return Some((Ok(status_event(&status)), s));
         }
         enum Next {
             Status,
             Snapshot,
+            Scan,
             Stop,
         }
         loop {
             let next = tokio::select! {
                 changed = s.status.changed() => if changed.is_ok() { Next::Status } else { Next::Stop },
                 changed = s.snapshot.changed() => if changed.is_ok() { Next::Snapshot } else { Next::Stop },
+                changed = s.scan.changed() => if changed.is_ok() { Next::Scan } else { Next::Stop },
                 _ = s.stopping.wait_for(|stop| *stop) => Next::Stop,
             };
             match next {
@@ -427,6 +502,16 @@ async fn events(
                     let snap = s.snapshot.borrow_and_update().clone();
                     if let Some(snap) = snap {
                         return Some((Ok(snapshot_event(&snap)), s));
+                    }
+                }
+                Next::Scan => {
+                    let scan = s.scan.borrow_and_update().clone();
+                    if let Some(scan) = scan {
+                        let event = Event::default()
+                            .event("scan")
+                            .json_data(&*scan)
+                            .expect("the scan view serialises");
+                        return Some((Ok(event), s));
                     }
                 }
                 Next::Stop => return None,

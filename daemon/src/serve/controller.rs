@@ -25,9 +25,11 @@ use serde::Serialize;
 use tokio::sync::{oneshot, watch};
 
 use super::error::ApiError;
+use super::scans::{self, MakeScanSetup, ScanParts, ScanView};
 use crate::acquire::live::Snapshot;
 use crate::acquire::{Acquisition, Progress, Request, Rig, Setup, State};
 use crate::runstore::RunState;
+use crate::scan::ScanDevices;
 
 /// How often the controller looks at a running acquisition for a new live snapshot.
 pub const TICK: Duration = Duration::from_millis(10);
@@ -67,6 +69,18 @@ pub enum Command {
     Abort {
         /// The answer: the ended acquisition.
         reply: oneshot::Sender<Result<AcquisitionView, ApiError>>,
+    },
+    /// Start a stage scan of `plan` (soft limits checked first).
+    StartScan {
+        /// The validated plan.
+        plan: allphotons_config::ScanPlan,
+        /// The answer: the scan as started.
+        reply: oneshot::Sender<Result<ScanView, ApiError>>,
+    },
+    /// Cancel the running scan and wait for it to end.
+    AbortScan {
+        /// The answer: the scan as it ended.
+        reply: oneshot::Sender<Result<ScanView, ApiError>>,
     },
     /// Abort whatever runs, switch emission off, finalize the run, and stop.
     Shutdown {
@@ -280,6 +294,10 @@ pub struct Parts {
     pub reopen_camera: Option<ReopenCamera>,
     /// A hardware stage (APT or Zaber through its driver), reported with the devices.
     pub stage: Option<Box<dyn Instrument>>,
+    /// What scans run on (None: scans are refused with the reason in `no_scan`).
+    pub scan: Option<ScanParts>,
+    /// Why the rig cannot scan, when `scan` is None.
+    pub no_scan: String,
 }
 
 impl std::fmt::Debug for Parts {
@@ -298,6 +316,8 @@ pub struct Published {
     pub status: watch::Receiver<Arc<Status>>,
     /// The latest live snapshot.
     pub snapshot: watch::Receiver<Option<Arc<SnapshotView>>>,
+    /// The current (or last) scan.
+    pub scan: watch::Receiver<Option<Arc<ScanView>>>,
 }
 
 struct Current {
@@ -330,6 +350,11 @@ struct Controller {
     last_reconnect: Option<Instant>,
     stage: Option<Box<dyn Instrument>>,
     stage_identity: Option<String>,
+    scan_devices: Option<ScanDevices>,
+    make_scan_setup: Option<MakeScanSetup>,
+    no_scan: String,
+    scan_running: Option<scans::Running>,
+    scan_tx: watch::Sender<Option<Arc<ScanView>>>,
 }
 
 /// Starts the controller thread; it ends after a [`Command::Shutdown`] or when every sender
@@ -368,12 +393,22 @@ pub fn spawn(
         last_reconnect: None,
         stage_identity: parts.stage.as_ref().map(|s| s.describe()),
         stage: parts.stage,
+        make_scan_setup: None,
+        scan_devices: None,
+        no_scan: parts.no_scan,
+        scan_running: None,
+        scan_tx: watch::Sender::new(None),
     };
+    if let Some(sp) = parts.scan {
+        c.scan_devices = Some(sp.devices);
+        c.make_scan_setup = Some(sp.make_setup);
+    }
     c.poll_laser();
     c.publish();
     let published = Published {
         status: c.status_tx.subscribe(),
         snapshot: c.snapshot_tx.subscribe(),
+        scan: c.scan_tx.subscribe(),
     };
     let thread = std::thread::Builder::new()
         .name("rig-controller".into())
@@ -455,6 +490,14 @@ impl Controller {
                     let answer = self.abort();
                     let _ = reply.send(answer);
                 }
+                Ok(Command::StartScan { plan, reply }) => {
+                    let answer = self.start_scan(plan);
+                    let _ = reply.send(answer);
+                }
+                Ok(Command::AbortScan { reply }) => {
+                    let answer = self.abort_scan();
+                    let _ = reply.send(answer);
+                }
                 Ok(Command::Shutdown { deadline, reply }) => {
                     let report = self.shutdown(deadline);
                     let _ = reply.send(report);
@@ -490,6 +533,13 @@ impl Controller {
                  POST /api/acquisitions/current/abort; nothing was changed",
                 p.run_id.as_deref().unwrap_or("not yet created"),
                 p.state.as_str()
+            )));
+        }
+        if let Some(scan) = &self.scan_running {
+            return Err(ApiError::conflict(format!(
+                "scan {} is running; abort it first with POST /api/scans/current/abort; nothing \
+                 was changed",
+                scan.view().id
             )));
         }
         if let Some(why) = &self.camera_lost {
@@ -585,7 +635,16 @@ impl Controller {
             tracing::info!(message = "Aborting the acquisition for shutdown.");
             cur.acq.abort();
         }
+        if let Some(scan) = &self.scan_running {
+            tracing::info!(message = "Cancelling the scan for shutdown.");
+            scan.cancel();
+        }
         self.publish();
+        while self.scan_running.as_ref().is_some_and(|s| !s.is_done()) && Instant::now() < deadline
+        {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.poll_scan();
         let aborted = self.current.is_some();
         while self.current.is_some() && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(5));
@@ -696,8 +755,103 @@ impl Controller {
         }
     }
 
+    /// Publishes the running scan's progress; collects it (devices back, report) when it ends.
+    fn poll_scan(&mut self) {
+        let Some(running) = &self.scan_running else {
+            return;
+        };
+        let view = if running.is_done() {
+            let running = self.scan_running.take().expect("checked");
+            let (devices, view) = running.finish();
+            self.scan_devices = devices;
+            tracing::info!(
+                message = "Scan ended.",
+                scan_id = %view.id,
+                state = view.state,
+                done = view.done,
+                total = view.total,
+                reason = view.reason.as_deref().unwrap_or("")
+            );
+            view
+        } else {
+            running.view()
+        };
+        self.scan_tx.send_if_modified(|old| {
+            if old.as_deref() == Some(&view) {
+                false
+            } else {
+                *old = Some(Arc::new(view));
+                true
+            }
+        });
+    }
+
+    fn start_scan(&mut self, plan: allphotons_config::ScanPlan) -> Result<ScanView, ApiError> {
+        if self.service != "running" {
+            return Err(ApiError::unavailable(
+                "the service is shutting down; nothing was started",
+            ));
+        }
+        if let Some(s) = &self.scan_running {
+            return Err(ApiError::conflict(format!(
+                "scan {} is already running; abort it first with POST /api/scans/current/abort; \
+                 nothing was changed",
+                s.view().id
+            )));
+        }
+        if self.current.is_some() {
+            return Err(ApiError::conflict(
+                "an acquisition is running; a scan starts once it has ended; nothing was changed",
+            ));
+        }
+        let (Some(make), Some(devices)) = (&self.make_scan_setup, self.scan_devices.take()) else {
+            return Err(ApiError::unavailable(format!(
+                "this rig cannot scan: {}; nothing was changed",
+                self.no_scan
+            )));
+        };
+        let setup = make(plan);
+        match scans::start(devices, setup, &self.store_root) {
+            Ok(running) => {
+                let view = running.view();
+                tracing::info!(message = "Scan started.", scan_id = %view.id, points = view.total);
+                self.scan_running = Some(running);
+                self.poll_scan();
+                Ok(view)
+            }
+            Err((devices, e)) => {
+                self.scan_devices = Some(devices);
+                tracing::info!(message = "Scan request refused.", error = %e.message);
+                Err(e)
+            }
+        }
+    }
+
+    fn abort_scan(&mut self) -> Result<ScanView, ApiError> {
+        let Some(s) = &self.scan_running else {
+            return Err(ApiError::conflict(
+                "no scan is running; nothing was changed",
+            ));
+        };
+        s.cancel();
+        tracing::info!(message = "Scan abort requested.");
+        let waited = Instant::now();
+        while self.scan_running.is_some() && waited.elapsed() < ABORT_WAIT {
+            std::thread::sleep(Duration::from_millis(5));
+            self.poll_scan();
+        }
+        match (&self.scan_running, self.scan_tx.borrow().as_deref()) {
+            (None, Some(v)) => Ok(v.clone()),
+            _ => Err(ApiError::unavailable(format!(
+                "the scan has not ended {} s after the abort",
+                ABORT_WAIT.as_secs()
+            ))),
+        }
+    }
+
     /// Looks at the running acquisition (collecting it when it has ended) and publishes.
     fn poll(&mut self) {
+        self.poll_scan();
         if let Some(cur) = &self.current {
             let p = cur.acq.progress();
             let snap = cur.acq.snapshot();

@@ -29,6 +29,7 @@ pub mod api;
 pub mod controller;
 pub mod error;
 pub mod metrics;
+pub mod scans;
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};

@@ -203,6 +203,8 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
         emission_probe: None,
         reopen_camera: None,
         stage: None,
+        scan: None,
+        no_scan: "no stage".into(),
     };
     let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
     let (published, thread) = spawn(parts, rx).unwrap();
@@ -332,6 +334,8 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
                 .map_err(|e| e.to_string())
         })),
         stage: None,
+        scan: None,
+        no_scan: "no stage".into(),
     };
     let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
     let (published, thread) = spawn(parts, rx).unwrap();
