@@ -134,3 +134,31 @@ fn acquire_without_sim_is_refused_with_a_message() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--sim"));
 }
+
+#[test]
+fn the_demo_acquires_with_live_reconstruction_and_reconstructs_the_exported_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let v = run(&[
+        "demo",
+        "--out",
+        out.to_str().unwrap(),
+        "--photons",
+        "3e5",
+        "--json",
+    ]);
+    assert_eq!(v["laser_emitting_after"], false);
+    assert_eq!(v["dropped_frames"], 0);
+    assert!(v["photons"].as_u64().unwrap() >= 300_000, "{v}");
+    assert!(v["live"]["updates"].as_u64().unwrap() >= 1, "{v}");
+    // 3e5 photons: mu_s' is bias-limited near +8 % with the thesis model (README), the mask's
+    // IoU about 0.85 (docs/bench/photons.md).
+    let musp = v["estimate"]["mu_s_prime_per_mm"].as_f64().unwrap();
+    assert!((musp - 1.0).abs() < 0.15, "mu_s' {musp}");
+    let iou = v["iou_half_max"].as_f64().unwrap();
+    assert!(iou > 0.75, "IoU {iou}");
+    assert!(Path::new(v["png"].as_str().unwrap()).is_file());
+    assert!(out.join("measurement/histogram.npy").is_file());
+    let run = Path::new(v["run_folder"].as_str().unwrap());
+    assert!(run.join("manifest.json").is_file());
+}

@@ -1,25 +1,47 @@
-//! `allphotons demo`: the main job end to end on simulated data: synthesise a 2 x 8 mm slab
-//! with an "A" mask, reconstruct it, and compare with the truth and the baselines.
+//! `allphotons demo`: the main job on the simulated rig (issue 6, item 8). A timed acquisition
+//! on the built-in simulated rig (the SPAD camera, laser and AOTF behind the real driver traits,
+//! photons from the shipped Monte Carlo replay of a 2 x 8 mm slab with an "A" mask) with the live
+//! reconstruction beside it, printing the photons and the live mu_s' as they arrive; then the
+//! run is exported from the run store as a measurement folder and reconstructed in full, and
+//! the result is compared with the simulation's truth (mu_s' and the mask, by IoU at half
+//! maximum).
+//!
+//! Writes `OUT/runs/<run>` (the crash-safe run), `OUT/measurement` (the export) and
+//! `OUT/recon` (`result.json`, `target.png`, `comparison.png`, `curve.png`, the arrays).
+//! The reconstruction uses the thesis model with zero-padded lateral convolutions, the model
+//! the Monte Carlo evidence picks for this mostly opaque mask (ARCHITECTURE.md).
 
 use std::path::PathBuf;
+use std::time::Duration;
 
-use allphotons_recon::scatter::metrics::{correlation, iou_half_max};
+use allphotons_config::RigConfig;
+use allphotons_drivers::codec::spad::Mode;
+use allphotons_recon::scatter::metrics::iou_half_max;
+use anyhow::Context;
 use clap::Args;
 use serde_json::json;
 
+use super::acquire::sim_rig;
 use super::recon::run_recon;
-use super::scatter_setup::{MethodFlags, PresetArg};
-use super::synth::{write_scatter, ScatterArgs};
+use super::scatter_setup::{KernelArg, LateralArg, MethodFlags, ModelArg, ModelFlags, PresetArg};
+use crate::acquire::{sim, Acquisition, Request, State};
 
 /// Arguments of `demo`.
 #[derive(Debug, Args)]
 pub struct DemoArgs {
-    /// Output folder (the measurement goes to OUT/measurement, the result to OUT/recon).
+    /// Output folder (the run under OUT/runs, its export in OUT/measurement, the result in
+    /// OUT/recon).
     #[arg(long, default_value = "demo-out")]
     pub out: PathBuf,
-    /// Expected photons.
-    #[arg(long, default_value_t = 1e7)]
+    /// Longest acquisition, s (emission on).
+    #[arg(long, default_value_t = 20.0)]
+    pub seconds: f64,
+    /// Stop the acquisition at this many photons in the time window.
+    #[arg(long, default_value_t = 3e6)]
     pub photons: f64,
+    /// Laser power, percent.
+    #[arg(long, default_value_t = 100.0)]
+    pub power: f64,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -27,10 +49,70 @@ pub struct DemoArgs {
 
 /// Runs the demo.
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.seconds.is_finite() && args.seconds > 0.0,
+        "--seconds {} must be positive",
+        args.seconds
+    );
+    anyhow::ensure!(
+        args.photons.is_finite() && args.photons >= 1.0,
+        "--photons {} must be at least 1",
+        args.photons
+    );
+    let model = ModelFlags {
+        model: ModelArg::Thesis,
+        kernel: KernelArg::Extrapolated,
+        lateral: LateralArg::Padded,
+        tsub: 4,
+    };
+    let store = args.out.join("runs");
+    let rig_config = RigConfig::sim();
+    let (rig, template) = sim_rig(&rig_config, 1, model.clone(), true, store.clone())?;
+    let optics = rig.optics.clone();
+    let request = Request {
+        duration: Duration::from_secs_f64(args.seconds),
+        photon_target: Some(args.photons as u64),
+        wavelength_nm: 628.0,
+        power_percent: args.power,
+        exposure: Duration::from_secs_f64(sim::DEFAULT_EXPOSURE_S),
+        mode: Mode::Timing,
+    };
+    if !args.json {
+        println!(
+            "acquiring on the simulated rig: 628 nm, {} % power, until {:.1e} photons or {} s",
+            args.power, args.photons, args.seconds
+        );
+    }
+    let acq = Acquisition::start(rig.rig, request, template.setup()?)
+        .map_err(|r| anyhow::Error::new(r.error).context("the demo's request was refused"))?;
+    let mut last_updates = 0;
+    while !acq.is_done() {
+        std::thread::sleep(Duration::from_millis(100));
+        if let Some(s) = acq.snapshot() {
+            let p = acq.progress();
+            if s.updates > last_updates && p.state == State::Acquiring && !args.json {
+                last_updates = s.updates;
+                println!(
+                    "  {:5.2} s  {:.3e} photons  live mu_s' = {:.3} /mm  misfit {:.2e}",
+                    p.elapsed_s, s.photons as f64, s.mu_s_prime_per_mm, s.misfit
+                );
+            }
+        }
+    }
+    let o = acq.wait();
+    anyhow::ensure!(
+        o.state == State::Finished,
+        "the demo's acquisition {}: {}",
+        o.state.as_str(),
+        o.reason.unwrap_or_default()
+    );
+    let manifest = o.manifest.context("the finished run has a manifest")?;
+    let emitting_after = o.laser_emitting_after.unwrap_or(true) || optics.emission();
     let meas = args.out.join("measurement");
-    let mut synth = ScatterArgs::defaults(&meas);
-    synth.photons = args.photons;
-    let truth = write_scatter(&synth)?;
+    template
+        .store()
+        .export(&manifest.run_id, &meas, None)
+        .with_context(|| format!("exporting run {}", manifest.run_id))?;
     let method = MethodFlags {
         preset: PresetArg::Default,
         medium_solver: None,
@@ -44,43 +126,59 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         alternations: None,
         mu_s_initial: None,
     };
-    let o = run_recon(&meas, &args.out.join("recon"), &synth.model, &method)?;
-    let r = &o.rec;
+    let recon_dir = args.out.join("recon");
+    let r = run_recon(&meas, &recon_dir, &model, &method)?;
+    let replay = sim::shipped_replay()?;
+    let truth_mu_s = replay.header.slab.mu_s_prime();
+    let iou = replay
+        .header
+        .mask
+        .as_ref()
+        .filter(|m| m.transmission.len() == r.rec.target.len())
+        .map(|m| iou_half_max(&r.rec.target, &m.transmission));
+    let live = o.snapshot.as_ref().map(|s| s.mu_s_prime_per_mm);
     let summary = json!({
-        "truth": {"mu_a_per_mm": synth.mu_a, "mu_s_prime_per_mm": synth.mu_s_prime},
-        "estimate": {"mu_a_per_mm": r.mu_a, "mu_s_prime_per_mm": r.mu_s_prime},
-        "iou_half_max": {"target": iou_half_max(&r.target, &truth), "time_averaged": iou_half_max(&r.time_averaged, &truth), "early_photons": iou_half_max(&r.early.0, &truth)},
-        "correlation": {"target": correlation(&r.target, &truth), "time_averaged": correlation(&r.time_averaged, &truth), "early_photons": correlation(&r.early.0, &truth)},
-        "wall_time_s": o.result["wall_time_s"],
-        "out": args.out.display().to_string(),
+        "run_id": manifest.run_id,
+        "run_folder": store.join(&manifest.run_id).display().to_string(),
+        "photons": o.progress.photons,
+        "frames": o.progress.frames,
+        "dropped_frames": o.progress.dropped_frames,
+        "acquisition_s": o.progress.elapsed_s,
+        "laser_emitting_after": emitting_after,
+        "live": {"mu_s_prime_per_mm": live, "updates": o.live.steps},
+        "truth": {"mu_s_prime_per_mm": truth_mu_s},
+        "estimate": {"mu_a_per_mm": r.rec.mu_a, "mu_s_prime_per_mm": r.rec.mu_s_prime},
+        "iou_half_max": iou,
+        "recon_wall_time_s": r.result["wall_time_s"],
+        "png": recon_dir.join("comparison.png").display().to_string(),
     });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "simulated 2 x 8 mm slab, mu_a = {} /mm, mu_s' = {} /mm, {:.0e} photons, \"A\" mask",
-            synth.mu_a, synth.mu_s_prime, synth.photons
+            "run {} finished: {:.3e} photons in {:.2} s, {} frames, {} dropped, final live \
+             mu_s' = {}, laser {}",
+            manifest.run_id,
+            o.progress.photons as f64,
+            o.progress.elapsed_s,
+            o.progress.frames,
+            o.progress.dropped_frames,
+            live.map_or("-".to_owned(), |m| format!("{m:.3} /mm")),
+            if emitting_after {
+                "STILL EMITTING"
+            } else {
+                "off"
+            }
         );
         println!(
-            "reconstructed mu_a = {:.5} /mm, mu_s' = {:.4} /mm in {:.3} s",
-            r.mu_a,
-            r.mu_s_prime,
-            o.result["wall_time_s"].as_f64().unwrap_or(0.0)
+            "reconstructed from the exported run: mu_s' = {:.4} /mm (truth {truth_mu_s}, {:+.1} %), \
+             mu_a = {:.5} /mm, IoU with the mask {}",
+            r.rec.mu_s_prime,
+            (r.rec.mu_s_prime / truth_mu_s - 1.0) * 100.0,
+            r.rec.mu_a,
+            iou.map_or("-".to_owned(), |v| format!("{v:.3}"))
         );
-        println!(
-            "IoU against the mask: target {:.3}, time-averaged {:.3}, early photons {:.3}",
-            summary["iou_half_max"]["target"].as_f64().unwrap_or(0.0),
-            summary["iou_half_max"]["time_averaged"]
-                .as_f64()
-                .unwrap_or(0.0),
-            summary["iou_half_max"]["early_photons"]
-                .as_f64()
-                .unwrap_or(0.0)
-        );
-        println!(
-            "pictures and result.json in {}",
-            args.out.join("recon").display()
-        );
+        println!("pictures and result.json in {}", recon_dir.display());
     }
     Ok(())
 }
