@@ -53,7 +53,8 @@ enum Command {
     CheckConfig(cmd::check_config::CheckConfigArgs),
     /// List, show, export and recover recorded runs (the run store).
     Runs(cmd::runs::RunsArgs),
-    /// Run (or resume) a stage scan on the simulated tag rig and report the stage calibration.
+    /// Run (or resume) a stage scan on the simulated tag rig (`--sim`) or on a running daemon
+    /// (`--server URL`) and report the stage calibration.
     Scan(cmd::scan::ScanArgs),
     /// Manual control of an NKT SuperK laser on a serial port: status, on for a time, off, power.
     Laser(cmd::laser::LaserArgs),
