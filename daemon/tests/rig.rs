@@ -32,8 +32,12 @@ struct Emulate {
 
 impl Emulate {
     fn start() -> Self {
+        Self::device("nkt")
+    }
+
+    fn device(name: &str) -> Self {
         let mut child = Command::new(BIN)
-            .args(["emulate", "nkt"])
+            .args(["emulate", name])
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
             .spawn()
@@ -74,11 +78,16 @@ struct Daemon {
 
 impl Daemon {
     fn start(dir: &Path, laser_port: &str) -> Self {
+        Self::with(dir, laser_port, "")
+    }
+
+    /// `extra` is appended to the rig file (a stage, say).
+    fn with(dir: &Path, laser_port: &str, extra: &str) -> Self {
         let rig = dir.join("rig.toml");
         std::fs::write(
             &rig,
             format!(
-                "[devices.spad]\ndriver = \"sim\"\n\
+                "{extra}[devices.spad]\ndriver = \"sim\"\n\
                  [devices.laser]\ndriver = \"superk\"\nport = \"{laser_port}\"\n\
                  [devices.aotf]\ndriver = \"superk-select\"\nbus = \"laser\"\n\
                  [laser]\nwavelength_nm = [500.0, 800.0]\n\
@@ -261,4 +270,40 @@ fn normal_end_abort_and_sigterm_leave_the_emulated_laser_off_without_the_watchdo
     // Nothing more from the emulator: no watchdog trip follows.
     std::thread::sleep(Duration::from_secs_f64(WATCHDOG_S + 0.5));
     assert!(emu.lines.try_recv().is_err(), "a line after {t:?}");
+}
+
+#[test]
+fn an_apt_stage_on_its_port_is_opened_through_the_driver_and_scans_with_it_are_refused() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let laser = Emulate::start();
+    let stage = Emulate::device("apt");
+    let stage_rig = format!(
+        "[devices.stage]\ndriver = \"apt\"\nport = \"{}\"\n\
+         [stage]\nx_limits = [0.0, 50.0]\nz_limits = [0.0, 25.0]\n",
+        stage.path
+    );
+    let d = Daemon::with(tmp.path(), &laser.path, &stage_rig);
+    let s = d.status();
+    assert_eq!(s["devices"][2]["role"], "stage");
+    assert_eq!(s["devices"][2]["state"], "ready");
+    let identity = s["devices"][2]["identity"].as_str().unwrap();
+    assert!(
+        identity.starts_with("Thorlabs ") && identity.ends_with("(2 axes)"),
+        "{identity}"
+    );
+    let (code, v) = d.call(
+        "POST",
+        "/api/scans",
+        Some(json!({"x_mm": [10, 20, 2], "z_mm": [5, 10, 2]})),
+    );
+    assert_eq!(code, 503, "{v}");
+    assert!(
+        v["error"].as_str().unwrap().starts_with(
+            "this rig cannot scan: devices.stage (driver \"apt\") is a hardware stage"
+        ),
+        "{v}"
+    );
+    let (_, v) = d.call("GET", "/api/scans", None);
+    assert_eq!(v["scans"], json!([]));
 }

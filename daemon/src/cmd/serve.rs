@@ -175,7 +175,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         Some(dev) => (
             None,
             format!(
-                "devices.stage is a {} stage, and a scan also needs the relay wall's geometry, \
+                "devices.stage (driver \"{}\") is a hardware stage, and a scan also needs the relay wall's geometry, \
                  which rig.toml does not describe yet; scans run on the simulated tag rig \
                  (devices.stage driver = \"sim\", or --sim)",
                 dev.driver
