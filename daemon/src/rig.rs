@@ -283,3 +283,52 @@ impl Aotf for MirroredSource {
         result
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use allphotons_sim_devices::rig::{SimOptics, SourceConfig};
+
+    use super::*;
+
+    /// A simulated source standing in for the real laser (its optics are the "laser's" state),
+    /// mirrored into a second set of optics (the camera's).
+    fn pair() -> (MirroredSource, SimOptics, SimOptics) {
+        let real = SimOptics::new(SourceConfig::default());
+        let seen = SimOptics::new(SourceConfig::default());
+        let m = MirroredSource::new(
+            Box::new(SimSource::new(real.clone())),
+            SimSource::new(seen.clone()),
+        );
+        (m, real, seen)
+    }
+
+    #[test]
+    fn acknowledged_commands_reach_the_camera_and_a_laser_that_went_off_darkens_it() {
+        let (mut m, real, seen) = pair();
+        m.as_laser().unwrap().set_power(40.0).unwrap();
+        let a = m.as_aotf().unwrap();
+        a.set_wavelength(0, 628.0).unwrap();
+        a.set_amplitude(0, 80.0).unwrap();
+        a.set_rf(true).unwrap();
+        m.as_laser().unwrap().set_emission(true).unwrap();
+        let (r, s) = (real.snapshot(), seen.snapshot());
+        assert!(r.emission && s.emission);
+        assert_eq!(
+            (s.power_percent, s.wavelength_nm, s.amplitude_percent, s.rf),
+            (40.0, 628.0, 80.0, true)
+        );
+        // The laser switches itself off (its watchdog, say): the next status read darkens the
+        // camera's optics too.
+        real.set_interlock(Interlock::NeedsReset);
+        let st = m.as_laser().unwrap().status().unwrap();
+        assert!(!st.emission);
+        assert!(!seen.emission());
+        // A refused "on" (interlock) leaves the camera dark; a refused wavelength changes
+        // neither side.
+        let e = m.as_laser().unwrap().set_emission(true).unwrap_err();
+        assert!(e.to_string().contains("interlock"), "{e}");
+        assert!(!seen.emission());
+        assert!(m.as_aotf().unwrap().set_wavelength(0, 100.0).is_err());
+        assert_eq!(seen.snapshot().wavelength_nm, 628.0);
+    }
+}
