@@ -59,9 +59,20 @@ impl<T> Mailbox<T> {
     }
 
     /// Posts `value` without blocking; returns whether it replaced an untaken one.
+    #[cfg(test)]
     pub fn post(&self, value: T) -> bool {
+        self.post_merging(value, |_, new| new)
+    }
+
+    /// Posts `value` without blocking; an untaken value is replaced by `merge(old, value)`.
+    /// Returns whether one was replaced.
+    pub fn post_merging(&self, value: T, merge: impl FnOnce(T, T) -> T) -> bool {
         let mut s = self.lock();
-        let replaced = s.value.replace(value).is_some();
+        let (value, replaced) = match s.value.take() {
+            Some(old) => (merge(old, value), true),
+            None => (value, false),
+        };
+        s.value = Some(value);
         s.posted += 1;
         s.replaced += u64::from(replaced);
         drop(s);
@@ -114,6 +125,22 @@ pub struct Cumulative {
     pub photons: u64,
     /// When it was posted.
     pub posted: Instant,
+    /// When the oldest frame not in any earlier posted histogram arrived from the camera
+    /// (`None` when no frame arrived since).
+    pub oldest_frame: Option<Instant>,
+    /// When the newest frame in it arrived.
+    pub newest_frame: Option<Instant>,
+}
+
+impl Cumulative {
+    /// For [`Mailbox::post_merging`]: the newer histogram contains the older one, and the
+    /// older one's first unposted frame is the oldest of both.
+    pub fn merge(old: Cumulative, new: Cumulative) -> Cumulative {
+        Cumulative {
+            oldest_frame: old.oldest_frame.or(new.oldest_frame),
+            ..new
+        }
+    }
 }
 
 /// One published live estimate.
@@ -137,6 +164,13 @@ pub struct Snapshot {
     pub updates: usize,
     /// From posting the histogram to publishing this estimate, ms.
     pub latency_ms: f64,
+    /// From the arrival of the oldest frame first included in this estimate to publishing it,
+    /// ms: the worst photon's frame-to-snapshot latency (None when no new frame was in it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frame_latency_ms: Option<f64>,
+    /// From the arrival of the newest frame in this estimate to publishing it, ms.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub newest_frame_latency_ms: Option<f64>,
     /// Reasons for low confidence.
     pub low_confidence: Vec<String>,
 }
@@ -193,6 +227,10 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
                         misfit: e.relative_misfit,
                         updates: state.updates,
                         latency_ms: c.posted.elapsed().as_secs_f64() * 1e3,
+                        frame_latency_ms: c.oldest_frame.map(|t| t.elapsed().as_secs_f64() * 1e3),
+                        newest_frame_latency_ms: c
+                            .newest_frame
+                            .map(|t| t.elapsed().as_secs_f64() * 1e3),
                         low_confidence: e.low_confidence,
                     };
                     *latest.lock().unwrap_or_else(|p| p.into_inner()) = Some(snap);
@@ -223,7 +261,12 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
                     // A failed step loses its state; start again from the full histogram.
                     state = streaming.start();
                 }
-                last = Some(c);
+                // Final steps add no frames: no frame latency to report for them.
+                last = Some(Cumulative {
+                    oldest_frame: None,
+                    newest_frame: None,
+                    ..c
+                });
             }
             Taken::Empty => {}
             Taken::Closed => break,
@@ -257,5 +300,28 @@ mod tests {
         assert_eq!(m.take(Duration::ZERO), Taken::Value(4));
         assert_eq!(m.take(Duration::ZERO), Taken::Closed);
         assert_eq!(m.counters(), (4, 2));
+    }
+
+    #[test]
+    fn a_merged_histogram_keeps_the_oldest_unposted_frame() {
+        let m = Mailbox::default();
+        let t0 = Instant::now();
+        let t1 = t0 + Duration::from_millis(10);
+        let c = |photons, at| Cumulative {
+            histogram: Arc::new(vec![]),
+            photons,
+            posted: at,
+            oldest_frame: Some(at),
+            newest_frame: Some(at),
+        };
+        m.post_merging(c(1, t0), Cumulative::merge);
+        assert!(m.post_merging(c(2, t1), Cumulative::merge));
+        let Taken::Value(v) = m.take(Duration::ZERO) else {
+            panic!("a value was posted")
+        };
+        assert_eq!(
+            (v.photons, v.oldest_frame, v.newest_frame),
+            (2, Some(t0), Some(t1))
+        );
     }
 }

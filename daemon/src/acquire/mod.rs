@@ -462,6 +462,10 @@ struct Accumulator {
     frames: u64,
     last_counter: Option<u32>,
     dropped: u64,
+    /// When the oldest frame not yet posted to the live worker arrived.
+    oldest_unposted: Option<Instant>,
+    /// When the newest frame arrived.
+    newest_frame: Option<Instant>,
 }
 
 impl Accumulator {
@@ -484,6 +488,8 @@ impl Accumulator {
             frames: 0,
             last_counter: None,
             dropped: 0,
+            oldest_unposted: None,
+            newest_frame: None,
         }
     }
 
@@ -698,11 +704,16 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             }
         }
     }
-    mailbox.post(Cumulative {
-        histogram: Arc::new(acc.cumulative.clone()),
-        photons: acc.photons,
-        posted: Instant::now(),
-    });
+    mailbox.post_merging(
+        Cumulative {
+            histogram: Arc::new(acc.cumulative.clone()),
+            photons: acc.photons,
+            posted: Instant::now(),
+            oldest_frame: acc.oldest_unposted.take(),
+            newest_frame: acc.newest_frame,
+        },
+        Cumulative::merge,
+    );
     mailbox.close();
     let live_counters = live_thread
         .map(|t| t.join().unwrap_or_default())
@@ -854,6 +865,9 @@ fn acquire_loop(
         match camera.next_frames(BATCH, READ_TIMEOUT) {
             Ok(frames) => {
                 timeouts = 0;
+                let arrived = Instant::now();
+                acc.oldest_unposted.get_or_insert(arrived);
+                acc.newest_frame = Some(arrived);
                 let mut fault = None;
                 for f in &frames {
                     if let Some(gap) = acc.add(f, request.mode, rows) {
@@ -901,11 +915,16 @@ fn acquire_loop(
                 if let Err(e) = writer.append(Record::Histogram(inc)) {
                     break End::Fault(e.into());
                 }
-                mailbox.post(Cumulative {
-                    histogram: Arc::new(acc.cumulative.clone()),
-                    photons: acc.photons,
-                    posted: Instant::now(),
-                });
+                mailbox.post_merging(
+                    Cumulative {
+                        histogram: Arc::new(acc.cumulative.clone()),
+                        photons: acc.photons,
+                        posted: Instant::now(),
+                        oldest_frame: acc.oldest_unposted.take(),
+                        newest_frame: acc.newest_frame,
+                    },
+                    Cumulative::merge,
+                );
             }
         }
         let elapsed = started.elapsed().as_secs_f64();
