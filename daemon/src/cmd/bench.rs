@@ -27,6 +27,8 @@ pub enum BenchCommand {
     Localize(super::localize::BenchLocalizeArgs),
     /// Monte Carlo photon transport: scattering events/s per core and photons/s.
     Mc(BenchMcArgs),
+    /// Acquisition engine ingest (frames/s, photons/s, zero drops) and live snapshot latency.
+    Ingest(super::bench_ingest::BenchIngestArgs),
     /// SPAD frame decoding + histogramming, timestamps per second on one core.
     Spad(super::bench_spad::BenchSpadArgs),
     /// Scattering study: error in mu_s', mu_a and the target against compute time (Pareto).
@@ -35,8 +37,16 @@ pub enum BenchCommand {
     ScatterPhotons(super::bench_study::PhotonsArgs),
     /// Scattering study: model choice (kernel, model, lateral, mu_a) on Monte Carlo data.
     ScatterModels(super::bench_study::ModelsArgs),
+    /// Tag study: parametric vs OMP vs NNLS against time, photons (with the CRB), spacing of
+    /// two tags, K selection for 1-5 tags and floor clutter (`--only` picks parts).
+    Tags(super::bench_tags::TagsArgs),
     /// All three scattering studies into one folder (docs/bench).
     AllScatter(super::bench_study::AllArgs),
+    /// One table of ingest, Monte Carlo, reconstruction and localization speed, each next to
+    /// its reference measured in the same run.
+    Throughput(super::bench_throughput::ThroughputArgs),
+    /// Every study (scattering, tags, throughput) into one folder (docs/bench).
+    All(super::bench_throughput::BenchAllArgs),
 }
 
 /// Arguments of `bench mc`.
@@ -121,7 +131,8 @@ fn run_reference(
     )
 }
 
-fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
+/// Measures `bench recon`'s figures; the JSON report.
+pub fn measure_recon(a: &BenchReconArgs) -> anyhow::Result<serde_json::Value> {
     let case = a.out.join("case");
     let synth = ScatterArgs::defaults(&case);
     write_scatter(&synth)?;
@@ -186,6 +197,23 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
         "reference_run_over_recon_process": ref_run.map(|r| r / process),
         "reference_run_over_thesis_schedule": ref_run.map(|r| r / thesis),
     });
+    Ok(report)
+}
+
+fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
+    let report = measure_recon(&a)?;
+    let g = |k: &str| report[k].as_f64().unwrap_or(f64::NAN);
+    let (thesis, default, process, stream) = (
+        g("thesis_schedule_s"),
+        g("default_schedule_s"),
+        g("recon_process_s"),
+        g("streaming_update_s"),
+    );
+    let ref_run = report["reference"]["run_s"].as_f64();
+    let reference: Result<(), String> = match report["reference"]["unavailable"].as_str() {
+        Some(e) => Err(e.to_owned()),
+        None => Ok(()),
+    };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -206,7 +234,7 @@ fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
             "one streaming update:                                    {:.1} ms",
             stream * 1e3
         );
-        if let Some(p) = peak_rss_mib() {
+        if let Some(p) = report["peak_rss_mib"].as_f64() {
             println!(
                 "peak memory (this process):                              {:.0} MiB",
                 p
@@ -237,11 +265,15 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Recon(a) => bench_recon(a),
         BenchCommand::Localize(a) => super::localize::bench(a),
         BenchCommand::Mc(a) => bench_mc(a),
+        BenchCommand::Ingest(a) => super::bench_ingest::run(a),
         BenchCommand::Spad(a) => super::bench_spad::bench_spad(a),
         BenchCommand::ScatterPareto(a) => super::bench_study::pareto(a),
         BenchCommand::ScatterPhotons(a) => super::bench_study::photons(a),
         BenchCommand::ScatterModels(a) => super::bench_study::models(a),
+        BenchCommand::Tags(a) => super::bench_tags::tags(a),
         BenchCommand::AllScatter(a) => super::bench_study::all(a),
+        BenchCommand::Throughput(a) => super::bench_throughput::throughput(a),
+        BenchCommand::All(a) => super::bench_throughput::all(a),
     }
 }
 
@@ -262,7 +294,8 @@ fn process_cpu_s() -> Option<f64> {
     Some((ticks(11)? + ticks(12)?) / 100.0)
 }
 
-fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
+/// Measures `bench mc`'s figures; the JSON report.
+pub fn measure_mc(a: &BenchMcArgs) -> anyhow::Result<serde_json::Value> {
     use allphotons_sim_devices::mc::{run, Absorption, Settings, Slab, Source};
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let time = |slab: &Slab, source: Source, photons: u64, threads: usize, similarity: bool| {
@@ -331,6 +364,11 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
             "similarity_all_cores": time(&thesis, plane, a.thesis_photons * 10, a.threads, true)?,
         },
     });
+    Ok(report)
+}
+
+fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
+    let report = measure_mc(&a)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());

@@ -155,7 +155,7 @@ fn flags(model: ModelArg, kernel: KernelArg, lateral: LateralArg) -> ModelFlags 
     }
 }
 
-fn default_flags() -> ModelFlags {
+pub(crate) fn default_flags() -> ModelFlags {
     flags(
         ModelArg::FullSlab,
         KernelArg::Extrapolated,

@@ -714,6 +714,22 @@ fn run_reference(
 /// Runs `bench localize`: one tag, and K selection up to 5, on the same folders for allphotons
 /// and the SciPy reference.
 pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
+    let (report, lines) = measure_localize(&a)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for l in lines {
+            println!("{l}");
+        }
+    }
+    Ok(())
+}
+
+/// Measures `bench localize`'s figures: the JSON report and the printed lines.
+pub fn measure_localize(
+    a: &BenchLocalizeArgs,
+) -> anyhow::Result<(Vec<serde_json::Value>, Vec<String>)> {
+    let mut lines = Vec::new();
     let python = super::reference::python(a.reference_python.as_deref());
     let cases = [
         ("one_tag", 1usize, 1usize, 1e6, "0.05,-0.03,0.3"),
@@ -793,14 +809,9 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
                 Err(e) => json!({"unavailable": e}),
             },
         }));
-        if !a.json {
-            println!("{line}");
-        }
+        lines.push(line);
     }
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    }
-    Ok(())
+    Ok((report, lines))
 }
 
 #[cfg(test)]

@@ -2,8 +2,11 @@
 
 pub mod acquire;
 pub mod bench;
+pub mod bench_ingest;
 pub mod bench_spad;
 pub mod bench_study;
+pub mod bench_tags;
+pub mod bench_throughput;
 pub mod check_config;
 pub mod demo;
 pub mod devices;
@@ -18,6 +21,6 @@ pub mod scatter_setup;
 pub mod serve;
 pub mod simulate;
 pub mod stage;
-pub mod stop_signal;
 pub mod status;
+pub mod stop_signal;
 pub mod synth;

@@ -1,0 +1,399 @@
+//! `allphotons bench ingest`: sustained ingest of the acquisition engine (issue 6, "speed").
+//!
+//! Three runs of the real engine ([`crate::acquire::Acquisition`]: accumulation, lossless run
+//! writer, live reconstruction at 10 Hz), each checked for zero dropped frames and a finished
+//! run whose manifest holds every photon:
+//! 1. the simulated camera alone (no engine) at 1 us exposure, where its real-time pacing never
+//!    waits: the most frames the simulated rig can deliver, the baseline of run 2;
+//! 2. the engine on that camera: ingest as fast as the simulated camera delivers;
+//! 3. the engine on pre-generated frames (drawn once from the simulated camera at the default
+//!    50 us exposure, then handed out without pacing, with consecutive frame counters), and on
+//!    full frames (a photon in every pixel, the PF32's worst case): the engine's own limit.
+//!
+//! Latency: each live snapshot records when the oldest and the newest frame first included in
+//! it arrived from the camera ([`crate::acquire::live::Snapshot::frame_latency_ms`]); the
+//! histogram goes to the live worker every 100 ms (10 Hz refresh).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use allphotons_config::RigConfig;
+use allphotons_drivers::codec::spad::{Footer, Frame, FrameFormat, Mode, RowMask, PIXELS};
+use allphotons_drivers::device::{Instrument, SpadCamera};
+use allphotons_drivers::Result as DeviceResult;
+use anyhow::Context;
+use clap::Args;
+use serde_json::{json, Value};
+
+use super::acquire::sim_rig;
+use crate::acquire::{Acquisition, Request, Rig, State};
+
+/// The PF32's full-frame rate, frames/s (hardware.md E.4).
+pub const PF32_FRAMES_PER_S: f64 = 250e3;
+/// Goal: at least this many times the PF32's full-frame rate.
+pub const GOAL_FACTOR: f64 = 5.0;
+/// Goal: snapshot latency, ms.
+pub const GOAL_LATENCY_MS: f64 = 100.0;
+
+/// Arguments of `bench ingest`.
+#[derive(Debug, Args, Clone)]
+pub struct BenchIngestArgs {
+    /// Seconds per engine run.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Work folder (run store of the benchmark's runs; removed afterwards).
+    #[arg(long, default_value = "bench-out/ingest")]
+    pub out: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A camera that hands out pre-generated frames as fast as they are asked for, with
+/// consecutive frame counters (so a lost frame would show as a gap).
+#[derive(Debug)]
+struct PregenCamera {
+    pool: Vec<Frame>,
+    next: usize,
+    counter: u32,
+    streaming: bool,
+}
+
+impl Instrument for PregenCamera {
+    fn describe(&self) -> String {
+        format!("pre-generated frames ({} in the pool)", self.pool.len())
+    }
+    fn as_spad_camera(&mut self) -> Option<&mut dyn SpadCamera> {
+        Some(self)
+    }
+}
+
+impl SpadCamera for PregenCamera {
+    fn set_mode(&mut self, _: Mode) -> DeviceResult<()> {
+        Ok(())
+    }
+    fn set_exposure(&mut self, _: Duration) -> DeviceResult<()> {
+        Ok(())
+    }
+    fn set_roi(&mut self, _: RowMask) -> DeviceResult<()> {
+        Ok(())
+    }
+    fn format(&self) -> FrameFormat {
+        FrameFormat::FULL16
+    }
+    fn start(&mut self) -> DeviceResult<()> {
+        self.streaming = true;
+        Ok(())
+    }
+    fn stop(&mut self) -> DeviceResult<()> {
+        self.streaming = false;
+        Ok(())
+    }
+    fn next_frames(&mut self, max: usize, _: Duration) -> DeviceResult<Vec<Frame>> {
+        let n = max.max(1);
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            let mut f = self.pool[self.next].clone();
+            self.next = (self.next + 1) % self.pool.len();
+            f.footer = Some(Footer {
+                frame_count: self.counter,
+                ..Footer::default()
+            });
+            self.counter = self.counter.wrapping_add(1);
+            out.push(f);
+        }
+        Ok(out)
+    }
+    fn dropped_frames(&self) -> u64 {
+        0
+    }
+}
+
+fn store_dir(a: &BenchIngestArgs, name: &str) -> PathBuf {
+    a.out.join(name)
+}
+
+fn request(seconds: f64, exposure: Duration) -> Request {
+    Request {
+        duration: Duration::from_secs_f64(seconds),
+        photon_target: None,
+        wavelength_nm: 628.0,
+        power_percent: 100.0,
+        exposure,
+        mode: Mode::Timing,
+    }
+}
+
+fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+/// One engine run; `camera` replaces the simulated camera when given.
+fn engine_run(
+    a: &BenchIngestArgs,
+    name: &str,
+    camera: Option<Box<dyn Instrument>>,
+    exposure: Duration,
+) -> anyhow::Result<Value> {
+    let store = store_dir(a, name);
+    let (sim, template) = sim_rig(
+        &RigConfig::sim(),
+        1,
+        super::bench_study::default_flags(),
+        true,
+        store.clone(),
+    )?;
+    let rig = Rig {
+        source: sim.rig.source,
+        camera: camera.unwrap_or(sim.rig.camera),
+    };
+    let setup = template.setup()?;
+    let acq = Acquisition::start(rig, request(a.seconds, exposure), setup)
+        .map_err(|r| anyhow::Error::new(r.error))?;
+    // Every snapshot published (polled every 2 ms; `updates` tells them apart).
+    let mut seen = None;
+    let (mut oldest, mut newest, mut post) = (Vec::new(), Vec::new(), Vec::new());
+    let mut record = |s: &crate::acquire::live::Snapshot| {
+        if seen != Some(s.updates) {
+            seen = Some(s.updates);
+            if let (Some(o), Some(n)) = (s.frame_latency_ms, s.newest_frame_latency_ms) {
+                oldest.push(o);
+                newest.push(n);
+                post.push(s.latency_ms);
+            }
+        }
+    };
+    while !acq.is_done() {
+        if let Some(s) = acq.snapshot() {
+            record(&s);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let out = acq.wait();
+    let p = &out.progress;
+    let manifest_photons = out
+        .manifest
+        .as_ref()
+        .map(|m| serde_json::to_value(m).unwrap_or_default())
+        .and_then(|m| m["counters"]["photons"].as_u64());
+    std::fs::remove_dir_all(&store).ok();
+    let mean_photon: Vec<f64> = oldest
+        .iter()
+        .zip(&newest)
+        .map(|(o, n)| 0.5 * (o + n))
+        .collect();
+    Ok(json!({
+        "run": name,
+        "state": out.state.as_str(),
+        "reason": out.reason,
+        "seconds": p.elapsed_s,
+        "frames": p.frames,
+        "photons": p.photons,
+        "photons_outside_window": p.photons_outside,
+        "dropped_frames": p.dropped_frames,
+        "manifest_photons": manifest_photons,
+        "frames_per_s": p.frames as f64 / p.elapsed_s.max(1e-9),
+        "photons_per_s": (p.photons + p.photons_outside) as f64 / p.elapsed_s.max(1e-9),
+        "photons_in_window_per_s": p.photons as f64 / p.elapsed_s.max(1e-9),
+        "photons_per_frame": (p.photons + p.photons_outside) as f64 / (p.frames.max(1)) as f64,
+        "live_steps": out.live.steps,
+        "live_merged": out.live_merged,
+        "snapshots_sampled": oldest.len(),
+        "latency_ms": {
+            "newest_frame_median": quantile(&newest, 0.5),
+            "newest_frame_p95": quantile(&newest, 0.95),
+            "mean_photon_median": quantile(&mean_photon, 0.5),
+            "oldest_frame_median": quantile(&oldest, 0.5),
+            "oldest_frame_max": quantile(&oldest, 1.0),
+            "post_to_publish_median": quantile(&post, 0.5),
+        },
+        "zero_drops": out.state == State::Finished && p.dropped_frames == 0 && manifest_photons.is_none_or(|m| m == p.photons),
+    }))
+}
+
+/// The simulated camera alone at 1 us exposure (laser on through the simulated source).
+fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
+    let (mut sim, _) = sim_rig(
+        &RigConfig::sim(),
+        1,
+        super::bench_study::default_flags(),
+        false,
+        std::env::temp_dir(),
+    )?;
+    let on = |source: &mut dyn Instrument, on: bool| -> anyhow::Result<()> {
+        if let Some(aotf) = source.as_aotf() {
+            aotf.set_wavelength(0, 628.0)?;
+            aotf.set_amplitude(0, 100.0)?;
+            aotf.set_rf(on)?;
+        }
+        let laser = source
+            .as_laser()
+            .context("the simulated source is a laser")?;
+        laser.set_power(100.0)?;
+        laser.set_emission(on)?;
+        Ok(())
+    };
+    on(&mut *sim.rig.source, true)?;
+    let cam = sim
+        .rig
+        .camera
+        .as_spad_camera()
+        .context("the simulated camera")?;
+    // The pool for the pre-generated runs: 2048 frames at the default 50 us exposure.
+    cam.set_mode(Mode::Timing)?;
+    cam.set_exposure(Duration::from_micros(50))?;
+    cam.start()?;
+    let mut pool = Vec::new();
+    while pool.len() < 2048 {
+        pool.extend(cam.next_frames(256, Duration::from_millis(100))?);
+    }
+    cam.stop()?;
+    cam.set_exposure(Duration::from_micros(1))?;
+    cam.start()?;
+    let (t, mut frames, mut photons) = (Instant::now(), 0u64, 0u64);
+    while t.elapsed().as_secs_f64() < seconds {
+        for f in cam.next_frames(256, Duration::from_millis(100))? {
+            frames += 1;
+            photons += f.pixels.iter().filter(|&&v| v != 0).count() as u64;
+        }
+    }
+    let wall = t.elapsed().as_secs_f64();
+    cam.stop()?;
+    let dropped = cam.dropped_frames();
+    on(&mut *sim.rig.source, false)?;
+    Ok((
+        json!({
+            "run": "sim camera alone, 1 us exposure",
+            "frames_per_s": frames as f64 / wall,
+            "photons_per_s": photons as f64 / wall,
+            "photons_per_frame": photons as f64 / frames.max(1) as f64,
+            "dropped_frames": dropped,
+        }),
+        pool,
+    ))
+}
+
+/// Measures everything; the JSON report.
+pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
+    if !(a.seconds.is_finite() && a.seconds > 0.0) {
+        anyhow::bail!("--seconds must be > 0, got {}", a.seconds);
+    }
+    let (alone, pool) = camera_alone(a.seconds.min(2.0))?;
+    let on_sim = engine_run(a, "sim", None, Duration::from_micros(1))?;
+    let pregen = |pool: Vec<Frame>| -> Box<dyn Instrument> {
+        Box::new(PregenCamera {
+            pool,
+            next: 0,
+            counter: 0,
+            streaming: false,
+        })
+    };
+    let sim_frames = engine_run(
+        a,
+        "pregen",
+        Some(pregen(pool.clone())),
+        Duration::from_micros(50),
+    )?;
+    // Full frames: a photon in every pixel, codes spread over the 64-bin window.
+    let full: Vec<Frame> = pool
+        .iter()
+        .enumerate()
+        .map(|(i, f)| Frame {
+            pixels: (0..PIXELS)
+                .map(|p| match f.pixels[p] {
+                    0 => 1023 - ((p * 7 + i) % 64) as u16,
+                    v => v,
+                })
+                .collect(),
+            footer: None,
+        })
+        .collect();
+    let full_frames = engine_run(a, "full", Some(pregen(full)), Duration::from_micros(50))?;
+    let goal_fps = GOAL_FACTOR * PF32_FRAMES_PER_S;
+    let goal_pps = goal_fps * PIXELS as f64;
+    let ratio = |v: &Value, key: &str, base: f64| v[key].as_f64().unwrap_or(0.0) / base;
+    Ok(json!({
+        "pf32_frames_per_s": PF32_FRAMES_PER_S,
+        "goal_frames_per_s": goal_fps,
+        "goal_photons_per_s": goal_pps,
+        "goal_latency_ms": GOAL_LATENCY_MS,
+        "refresh_hz": 10.0,
+        "camera_alone": alone,
+        "engine_on_sim_camera": on_sim,
+        "engine_on_sim_camera_over_camera_alone": ratio(&on_sim, "frames_per_s", alone["frames_per_s"].as_f64().unwrap_or(f64::NAN)),
+        "engine_on_pregenerated": sim_frames,
+        "engine_on_full_frames": full_frames,
+        "pregenerated_over_goal_frames": ratio(&sim_frames, "frames_per_s", goal_fps),
+        "full_frames_over_goal_frames": ratio(&full_frames, "frames_per_s", goal_fps),
+        "full_frames_over_goal_photons": ratio(&full_frames, "photons_per_s", goal_pps),
+    }))
+}
+
+/// Runs `bench ingest`.
+pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
+    let r = measure(&a)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    let g = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "goal: ingest >= {GOAL_FACTOR}x the PF32 full-frame rate ({:.3e} frames/s x 1024 px) = {:.3e} frames/s, {:.3e} photons/s; snapshot latency < {GOAL_LATENCY_MS} ms at 10 Hz",
+        PF32_FRAMES_PER_S,
+        g(&r, "goal_frames_per_s"),
+        g(&r, "goal_photons_per_s")
+    );
+    let alone = &r["camera_alone"];
+    println!(
+        "{:<46} {:>10.3e} frames/s {:>10.3e} photons/s ({:.1} photons/frame)",
+        "simulated camera alone, 1 us exposure",
+        g(alone, "frames_per_s"),
+        g(alone, "photons_per_s"),
+        g(alone, "photons_per_frame")
+    );
+    for (key, name) in [
+        (
+            "engine_on_sim_camera",
+            "engine on the simulated camera, 1 us",
+        ),
+        (
+            "engine_on_pregenerated",
+            "engine on pre-generated sim frames",
+        ),
+        (
+            "engine_on_full_frames",
+            "engine on full frames (1024 photons)",
+        ),
+    ] {
+        let v = &r[key];
+        let l = &v["latency_ms"];
+        println!(
+            "{name:<46} {:>10.3e} frames/s {:>10.3e} photons/s ({:.1} photons/frame), {:.2}x goal frames, {:.2}x goal photons; dropped {}, {} ({}), zero drops: {}; latency newest frame {:.1} ms (p95 {:.1}), mean photon {:.1} ms, oldest frame {:.1} ms (max {:.1}); {} live steps",
+            g(v, "frames_per_s"),
+            g(v, "photons_per_s"),
+            g(v, "photons_per_frame"),
+            g(v, "frames_per_s") / g(&r, "goal_frames_per_s"),
+            g(v, "photons_per_s") / g(&r, "goal_photons_per_s"),
+            v["dropped_frames"],
+            v["state"].as_str().unwrap_or("?"),
+            v["reason"].as_str().unwrap_or("-"),
+            v["zero_drops"],
+            g(l, "newest_frame_median"),
+            g(l, "newest_frame_p95"),
+            g(l, "mean_photon_median"),
+            g(l, "oldest_frame_median"),
+            g(l, "oldest_frame_max"),
+            v["live_steps"],
+        );
+    }
+    println!(
+        "engine on the simulated camera / camera alone: {:.2}x",
+        g(&r, "engine_on_sim_camera_over_camera_alone")
+    );
+    Ok(())
+}

@@ -1,0 +1,932 @@
+//! `allphotons bench tags`: speed against accuracy for hidden-tag localization (issue 8, item 3).
+//!
+//! Every scene is the synthetic relay wall of `synth tags` (32 x 32 pixels over 0.6 m, normal
+//! +z), tags of intensity z^2 (about the same peak irradiance at any depth), a constant
+//! background of 1 % of the mean tag signal, Poisson counts at the stated photon budget. Five
+//! parts, each a CSV and a PNG, with one markdown summary `tags.md`:
+//! - `pareto`: parametric (LM, K <= 1 and K <= 3) vs OMP and NNLS on voxel grids of pitch
+//!   10 / 6 / 4 / 2 cm laterally (1.5x that in depth): error against time;
+//! - `photons`: one-tag error against photons beside sqrt(CRB) (`recon::localize::crb`);
+//! - `spacing`: two equal tags at 0.3 m depth, separation 2-45 cm: error and the fraction of
+//!   draws that resolve both (K = 2 and each within half the separation);
+//! - `order`: K selection for 1-5 tags, with every K's BIC;
+//! - `clutter`: a floor's second bounce at albedo 0-0.8, fitted without and with the floor term.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use allphotons_recon::localize::crb::cramer_rao;
+use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
+use allphotons_recon::localize::synth::{render, scale_to_photons, FloorClutter, Scene, Tag};
+use allphotons_recon::localize::{
+    localize, Background, FloorPlane, HiddenVolume, LocalizeOptions, NoiseModel, Vec3, Wall,
+};
+use anyhow::Context;
+use clap::Args;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Poisson};
+
+use crate::io::png::{write_points_png, PointSeries};
+
+const BLUE: [u8; 3] = [30, 70, 200];
+const RED: [u8; 3] = [210, 40, 40];
+const GREEN: [u8; 3] = [20, 150, 60];
+const ORANGE: [u8; 3] = [230, 130, 0];
+const PURPLE: [u8; 3] = [140, 50, 170];
+const GREY: [u8; 3] = [110, 110, 110];
+
+/// Arguments of `bench tags`.
+#[derive(Debug, Args, Clone)]
+pub struct TagsArgs {
+    /// Output folder (docs/bench in the repository).
+    #[arg(long, default_value = "docs/bench")]
+    pub out: PathBuf,
+    /// Poisson draws per point (the photons part uses 4x as many).
+    #[arg(long, default_value_t = 5)]
+    pub draws: usize,
+    /// Parts to run (default all): pareto, photons, spacing, order, clutter.
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+    /// The small, fast subset the CI regression test runs: fewer methods, budgets, spacings
+    /// and scenes (a few seconds).
+    #[arg(long)]
+    pub ci: bool,
+}
+
+fn wall() -> anyhow::Result<Wall> {
+    let (n, size) = (32usize, 0.6);
+    let pitch = size / n as f64;
+    let o = [-0.5 * size + 0.5 * pitch, -0.5 * size + 0.5 * pitch, 0.0];
+    Ok(Wall::planar(
+        n,
+        n,
+        o,
+        [pitch, 0.0, 0.0],
+        [0.0, pitch, 0.0],
+        [0.0, 0.0, 1.0],
+    )?)
+}
+
+fn volume() -> HiddenVolume {
+    HiddenVolume {
+        min: [-0.4, -0.4, 0.01],
+        max: [0.4, 0.4, 1.0],
+    }
+}
+
+/// The voxel methods' volume: where the tags are placed, so the grids stay small.
+fn voxel_volume() -> HiddenVolume {
+    HiddenVolume {
+        min: [-0.3, -0.3, 0.05],
+        max: [0.3, 0.3, 0.65],
+    }
+}
+
+/// A scene at a photon budget: the mean image and the true tags and background (image units).
+struct Case {
+    mean: Vec<f64>,
+    tags: Vec<Tag>,
+    background: f64,
+}
+
+fn case(
+    wall: &Wall,
+    positions: &[Vec3],
+    photons: f64,
+    clutter: Option<FloorClutter>,
+) -> anyhow::Result<Case> {
+    let tags: Vec<Tag> = positions
+        .iter()
+        .map(|p| Tag {
+            position: *p,
+            intensity: p[2] * p[2],
+        })
+        .collect();
+    let signal = render(
+        wall,
+        &Scene {
+            tags: tags.clone(),
+            background: Background::None,
+            background_coefficients: vec![],
+            clutter,
+            subpixel: 4,
+        },
+    )?;
+    let bg = 0.01 * signal.iter().sum::<f64>() / signal.len() as f64;
+    let mut mean: Vec<f64> = signal.iter().map(|s| s + bg).collect();
+    let scale = scale_to_photons(&mut mean, photons)?;
+    Ok(Case {
+        mean,
+        tags: tags
+            .iter()
+            .map(|t| Tag {
+                position: t.position,
+                intensity: t.intensity * scale,
+            })
+            .collect(),
+        background: bg * scale,
+    })
+}
+
+fn draw(mean: &[f64], rng: &mut rand::rngs::StdRng) -> Vec<f64> {
+    mean.iter()
+        .map(|&m| {
+            if m > 0.0 {
+                Poisson::new(m).map(|p| p.sample(rng)).unwrap_or(m.round())
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+/// Squared distances from each true tag to its nearest estimate.
+fn nearest_d2(truth: &[Tag], est: &[Vec3]) -> Vec<f64> {
+    truth
+        .iter()
+        .map(|t| {
+            est.iter()
+                .map(|e| (0..3).map(|a| (e[a] - t.position[a]).powi(2)).sum::<f64>())
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect()
+}
+
+fn rms(d2: &[f64]) -> f64 {
+    if d2.is_empty() {
+        return f64::NAN;
+    }
+    (d2.iter().sum::<f64>() / d2.len() as f64).sqrt()
+}
+
+/// A localizer under test.
+#[derive(Clone)]
+enum Method {
+    Parametric { max_tags: usize, floor: bool },
+    Omp { lateral_m: f64, max: usize },
+    Nnls { lateral_m: f64, max: usize },
+}
+
+impl Method {
+    fn name(&self) -> String {
+        match self {
+            Method::Parametric { max_tags, floor } => format!(
+                "parametric K<={max_tags}{}",
+                if *floor { " +floor" } else { "" }
+            ),
+            Method::Omp { lateral_m, .. } => format!("OMP {:.0} cm", lateral_m * 100.0),
+            Method::Nnls { lateral_m, .. } => format!("NNLS {:.0} cm", lateral_m * 100.0),
+        }
+    }
+}
+
+/// A method bound to a wall (the voxel dictionary is built once, its time kept apart).
+struct Bound {
+    method: Method,
+    dict: Option<VoxelDictionary>,
+    build_s: f64,
+    options: LocalizeOptions,
+}
+
+fn bind(wall: &Wall, m: &Method, floor: Option<FloorPlane>) -> anyhow::Result<Bound> {
+    let mut options = LocalizeOptions::new(volume());
+    let (mut dict, mut build_s) = (None, 0.0);
+    match m {
+        Method::Parametric { max_tags, floor: f } => {
+            options.max_tags = *max_tags;
+            if *f {
+                options.floor = floor;
+            }
+        }
+        Method::Omp { lateral_m, .. } | Method::Nnls { lateral_m, .. } => {
+            let t = Instant::now();
+            let grid = VoxelGrid {
+                volume: voxel_volume(),
+                pitch: [*lateral_m, *lateral_m, 1.5 * lateral_m],
+            };
+            dict = Some(VoxelDictionary::new(wall, &grid, Background::Constant, 1)?);
+            build_s = t.elapsed().as_secs_f64();
+        }
+    }
+    Ok(Bound {
+        method: m.clone(),
+        dict,
+        build_s,
+        options,
+    })
+}
+
+/// One localization: estimates, chosen K, BIC per K, seconds.
+struct Found {
+    positions: Vec<Vec3>,
+    k: usize,
+    criteria: Vec<(usize, f64)>,
+    seconds: f64,
+}
+
+fn run(b: &Bound, wall: &Wall, image: &[f64], seed: u64) -> anyhow::Result<Found> {
+    let t = Instant::now();
+    let found = match (&b.method, &b.dict) {
+        (Method::Parametric { .. }, _) => {
+            let mut o = b.options.clone();
+            o.seed = seed;
+            let r = localize(wall, image, &o)?;
+            Found {
+                positions: r.tags.iter().map(|t| t.position).collect(),
+                k: r.k(),
+                criteria: r.best_per_k().iter().map(|c| (c.k, c.criterion)).collect(),
+                seconds: 0.0,
+            }
+        }
+        (Method::Omp { max, .. }, Some(d)) | (Method::Nnls { max, .. }, Some(d)) => {
+            let r = if matches!(b.method, Method::Omp { .. }) {
+                omp_localize(d, image, *max, NoiseModel::Poisson)?
+            } else {
+                nnls_localize(d, image, *max, NoiseModel::Poisson)?
+            };
+            Found {
+                positions: r.tags.iter().map(|t| t.position).collect(),
+                k: r.tags.len(),
+                criteria: r.criteria.clone(),
+                seconds: 0.0,
+            }
+        }
+        _ => anyhow::bail!("a voxel method without its dictionary"),
+    };
+    Ok(Found {
+        seconds: t.elapsed().as_secs_f64(),
+        ..found
+    })
+}
+
+fn write(path: &Path, text: &str) -> anyhow::Result<()> {
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// A chart series: name, points, colour, filled markers.
+type Series = (String, Vec<(f64, f64)>, [u8; 3], bool);
+
+fn points_png(path: &Path, series: &[Series], log_x: bool, x: &str, y: &str) -> anyhow::Result<()> {
+    let s: Vec<PointSeries<'_>> = series
+        .iter()
+        .map(|(n, v, c, f)| (n.as_str(), v.as_slice(), *c, *f))
+        .collect();
+    write_points_png(path, &s, log_x, true, x, y, false, 640, 400)?;
+    Ok(())
+}
+
+fn mm(v: f64) -> String {
+    if v.is_finite() {
+        format!("{:.2}", v * 1e3)
+    } else {
+        "-".into()
+    }
+}
+
+fn keep(a: &TagsArgs, part: &str) -> bool {
+    a.only.is_empty() || a.only.iter().any(|o| o == part)
+}
+
+const ONE_TAG: Vec3 = [0.05, -0.03, 0.3];
+
+/// The whole study; returns the markdown summary.
+pub fn tags(a: TagsArgs) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let wall = wall()?;
+    let draws = a.draws.max(1);
+    let t0 = Instant::now();
+    let mut md =
+        String::from("# Speed against accuracy, hidden tags (`allphotons bench tags`)\n\n");
+    let _ = writeln!(
+        md,
+        "Scenes: relay wall of 32 x 32 pixels over 0.6 m (normal +z), tags of intensity z^2, a constant background of 1 % of the mean tag signal, Poisson counts; \
+         {draws} draws per point unless stated. Errors are 3-D RMS distances from each true tag to its nearest estimate, in mm. \
+         Times are wall times on a shared 2-core machine (indicative, +-30 %); voxel methods' times exclude building the dictionary (reported apart, built once per rig).\n"
+    );
+    if keep(&a, "pareto") {
+        pareto(&a, &wall, draws, &mut md)?;
+    }
+    if keep(&a, "photons") {
+        photons(&a, &wall, 4 * draws, &mut md)?;
+    }
+    if keep(&a, "spacing") {
+        spacing(&a, &wall, draws, &mut md)?;
+    }
+    if keep(&a, "order") {
+        order(&a, &wall, draws, &mut md)?;
+    }
+    if keep(&a, "clutter") {
+        clutter(&a, &wall, draws, &mut md)?;
+    }
+    let _ = writeln!(md, "\nThe study took {:.0} s.", t0.elapsed().as_secs_f64());
+    write(&a.out.join("tags.md"), &md)?;
+    println!(
+        "wrote {} (tags.md and tags_*.csv / tags_*.png) in {:.0} s",
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn pareto(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+    let mut methods = vec![
+        Method::Parametric {
+            max_tags: 1,
+            floor: false,
+        },
+        Method::Parametric {
+            max_tags: 3,
+            floor: false,
+        },
+    ];
+    let pitches: &[f64] = if a.ci {
+        &[0.06]
+    } else {
+        &[0.10, 0.06, 0.04, 0.02]
+    };
+    if a.ci {
+        methods.truncate(1);
+    }
+    for &p in pitches {
+        methods.push(Method::Omp {
+            lateral_m: p,
+            max: 3,
+        });
+        methods.push(Method::Nnls {
+            lateral_m: p,
+            max: 3,
+        });
+    }
+    let c = case(wall, &[ONE_TAG], 1e6, None)?;
+    let crb = cramer_rao(wall, &c.tags, Background::Constant, &[c.background], 2)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let images: Vec<Vec<f64>> = (0..draws).map(|_| draw(&c.mean, &mut rng)).collect();
+    let mut csv = String::from("method,build_s,time_s,rms_error_m,k_correct_fraction\n");
+    let mut rows = Vec::new();
+    for m in &methods {
+        let b = bind(wall, m, None)?;
+        let (mut d2, mut times, mut kok) = (Vec::new(), Vec::new(), 0);
+        for (i, img) in images.iter().enumerate() {
+            let f = run(&b, wall, img, i as u64)?;
+            d2.extend(nearest_d2(&c.tags, &f.positions));
+            times.push(f.seconds);
+            kok += usize::from(f.k == 1);
+        }
+        times.sort_by(f64::total_cmp);
+        let t = times[times.len() / 2];
+        let e = rms(&d2);
+        eprintln!(
+            "tags pareto {:<22} {:>8.4} s  RMS {} mm",
+            m.name(),
+            t,
+            mm(e)
+        );
+        let _ = writeln!(
+            csv,
+            "{},{:.4},{:.5},{:.6e},{:.2}",
+            m.name(),
+            b.build_s,
+            t,
+            e,
+            kok as f64 / draws as f64
+        );
+        rows.push((m.clone(), b.build_s, t, e, kok));
+    }
+    write(&a.out.join("tags_pareto.csv"), &csv)?;
+    let series = |pick: &dyn Fn(&Method) -> bool, name: &str, colour, filled| {
+        (
+            name.to_owned(),
+            rows.iter()
+                .filter(|r| pick(&r.0))
+                .map(|r| (r.2.max(1e-5), r.3.max(1e-5)))
+                .collect::<Vec<_>>(),
+            colour,
+            filled,
+        )
+    };
+    let crb_pts: Vec<(f64, f64)> = rows
+        .iter()
+        .map(|r| (r.2.max(1e-5), crb.rms_3d[0]))
+        .collect();
+    points_png(
+        &a.out.join("tags_pareto.png"),
+        &[
+            series(
+                &|m| matches!(m, Method::Parametric { .. }),
+                "parametric",
+                BLUE,
+                true,
+            ),
+            series(
+                &|m| matches!(m, Method::Omp { .. }),
+                "OMP (pitch 10/6/4/2 cm)",
+                RED,
+                false,
+            ),
+            series(
+                &|m| matches!(m, Method::Nnls { .. }),
+                "NNLS (pitch 10/6/4/2 cm)",
+                GREEN,
+                false,
+            ),
+            ("sqrt(CRB)".into(), crb_pts, GREY, false),
+        ],
+        true,
+        "time s",
+        "3-D RMS error m",
+    )?;
+    let _ = writeln!(
+        md,
+        "## Error against time (`tags_pareto.csv`, `tags_pareto.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons; sqrt(CRB) = {} mm (3-D). The voxel methods choose up to 3 atoms/tags by BIC.\n\n![tags: error against time](tags_pareto.png)\n\n| method | dictionary s | time s | RMS error mm | K = 1 |\n|---|---|---|---|---|",
+        ONE_TAG[0], ONE_TAG[1], ONE_TAG[2], mm(crb.rms_3d[0])
+    );
+    for (m, bs, t, e, k) in &rows {
+        let _ = writeln!(
+            md,
+            "| {} | {:.3} | {:.4} | {} | {}/{} |",
+            m.name(),
+            bs,
+            t,
+            mm(*e),
+            k,
+            draws
+        );
+    }
+    md.push('\n');
+    Ok(())
+}
+
+fn photons(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+    let budgets: &[f64] = if a.ci {
+        &[1e6]
+    } else {
+        &[1e3, 3e3, 1e4, 1e5, 1e6, 1e7]
+    };
+    let methods = [
+        Method::Parametric {
+            max_tags: 1,
+            floor: false,
+        },
+        Method::Omp {
+            lateral_m: 0.04,
+            max: 3,
+        },
+    ];
+    let bound: Vec<Bound> = methods
+        .iter()
+        .map(|m| bind(wall, m, None))
+        .collect::<anyhow::Result<_>>()?;
+    let mut csv =
+        String::from("photons,method,rms_error_m,sqrt_crb_m,ratio_to_crb,k_correct_fraction\n");
+    let mut table = Vec::new();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(12);
+    for &p in budgets {
+        let c = case(wall, &[ONE_TAG], p, None)?;
+        let crb = cramer_rao(wall, &c.tags, Background::Constant, &[c.background], 2)?.rms_3d[0];
+        let images: Vec<Vec<f64>> = (0..draws).map(|_| draw(&c.mean, &mut rng)).collect();
+        for b in &bound {
+            let (mut d2, mut kok) = (Vec::new(), 0);
+            for (i, img) in images.iter().enumerate() {
+                let f = run(b, wall, img, i as u64)?;
+                d2.extend(nearest_d2(&c.tags, &f.positions));
+                kok += usize::from(f.k == 1);
+            }
+            let e = rms(&d2);
+            eprintln!(
+                "tags photons {p:>8.0e} {:<16} RMS {} mm, sqrt(CRB) {} mm",
+                b.method.name(),
+                mm(e),
+                mm(crb)
+            );
+            let _ = writeln!(
+                csv,
+                "{p:e},{},{e:.6e},{crb:.6e},{:.3},{:.2}",
+                b.method.name(),
+                e / crb,
+                kok as f64 / draws as f64
+            );
+            table.push((p, b.method.name(), e, crb, kok));
+        }
+    }
+    write(&a.out.join("tags_photons.csv"), &csv)?;
+    let pick = |name: &str| -> Vec<(f64, f64)> {
+        table
+            .iter()
+            .filter(|r| r.1 == name)
+            .map(|r| (r.0, r.2.max(1e-6)))
+            .collect()
+    };
+    let crb_pts: Vec<(f64, f64)> = table
+        .iter()
+        .filter(|r| r.1 == methods[0].name())
+        .map(|r| (r.0, r.3))
+        .collect();
+    let two: Vec<(f64, f64)> = crb_pts.iter().map(|(x, y)| (*x, 2.0 * y)).collect();
+    points_png(
+        &a.out.join("tags_photons.png"),
+        &[
+            ("parametric".into(), pick(&methods[0].name()), BLUE, true),
+            ("OMP 4 cm".into(), pick(&methods[1].name()), RED, false),
+            ("sqrt(CRB)".into(), crb_pts, GREY, true),
+            ("2 sqrt(CRB)".into(), two, GREY, false),
+        ],
+        true,
+        "photons",
+        "3-D RMS error m",
+    )?;
+    let _ = writeln!(
+        md,
+        "## Error against photons (`tags_photons.csv`, `tags_photons.png`)\n\nOne tag at ({}, {}, {}) m, {draws} draws per budget.\n\n![tags: error against photons](tags_photons.png)\n\n| photons | method | RMS error mm | sqrt(CRB) mm | ratio | K = 1 |\n|---|---|---|---|---|---|",
+        ONE_TAG[0], ONE_TAG[1], ONE_TAG[2]
+    );
+    for (p, n, e, c, k) in &table {
+        let _ = writeln!(
+            md,
+            "| {p:.0e} | {n} | {} | {} | {:.2} | {k}/{draws} |",
+            mm(*e),
+            mm(*c),
+            e / c
+        );
+    }
+    md.push('\n');
+    Ok(())
+}
+
+fn spacing(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+    let seps: &[f64] = if a.ci {
+        &[0.2]
+    } else {
+        &[0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.45]
+    };
+    let methods = [
+        Method::Parametric {
+            max_tags: 3,
+            floor: false,
+        },
+        Method::Omp {
+            lateral_m: 0.04,
+            max: 3,
+        },
+        Method::Nnls {
+            lateral_m: 0.04,
+            max: 3,
+        },
+    ];
+    let bound: Vec<Bound> = methods
+        .iter()
+        .map(|m| bind(wall, m, None))
+        .collect::<anyhow::Result<_>>()?;
+    let mut csv =
+        String::from("separation_m,method,rms_error_m,sqrt_crb_m,resolved_fraction,k_mean\n");
+    let mut table = Vec::new();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(13);
+    for &s in seps {
+        let pos = [[-0.5 * s, 0.0, 0.3], [0.5 * s, 0.0, 0.3]];
+        let c = case(wall, &pos, 1e6, None)?;
+        let crb = cramer_rao(wall, &c.tags, Background::Constant, &[c.background], 2)
+            .map(|r| rms(&r.rms_3d.iter().map(|v| v * v).collect::<Vec<_>>()))
+            .unwrap_or(f64::INFINITY);
+        let images: Vec<Vec<f64>> = (0..draws).map(|_| draw(&c.mean, &mut rng)).collect();
+        for b in &bound {
+            let (mut d2, mut resolved, mut ks) = (Vec::new(), 0, 0);
+            for (i, img) in images.iter().enumerate() {
+                let f = run(b, wall, img, i as u64)?;
+                let near = nearest_d2(&c.tags, &f.positions);
+                // Both found, each by its own estimate, within half the separation.
+                let distinct = f.positions.len() >= 2 && {
+                    let nearest = |t: &Tag| {
+                        (0..f.positions.len())
+                            .min_by(|&x, &y| {
+                                let d = |e: &Vec3| {
+                                    (0..3)
+                                        .map(|ax| (e[ax] - t.position[ax]).powi(2))
+                                        .sum::<f64>()
+                                };
+                                d(&f.positions[x]).total_cmp(&d(&f.positions[y]))
+                            })
+                            .unwrap_or(0)
+                    };
+                    nearest(&c.tags[0]) != nearest(&c.tags[1])
+                };
+                if f.k == 2 && distinct && near.iter().all(|d| d.sqrt() < 0.5 * s) {
+                    resolved += 1;
+                }
+                ks += f.k;
+                d2.extend(near);
+            }
+            let e = rms(&d2);
+            eprintln!(
+                "tags spacing {s:.2} m {:<16} RMS {} mm, resolved {resolved}/{draws}",
+                b.method.name(),
+                mm(e)
+            );
+            let _ = writeln!(
+                csv,
+                "{s},{},{e:.6e},{crb:.6e},{:.2},{:.2}",
+                b.method.name(),
+                resolved as f64 / draws as f64,
+                ks as f64 / draws as f64
+            );
+            table.push((
+                s,
+                b.method.name(),
+                e,
+                crb,
+                resolved,
+                ks as f64 / draws as f64,
+            ));
+        }
+    }
+    write(&a.out.join("tags_spacing.csv"), &csv)?;
+    let pick = |name: &str| -> Vec<(f64, f64)> {
+        table
+            .iter()
+            .filter(|r| r.1 == name)
+            .map(|r| (r.0, r.2.max(1e-5)))
+            .collect()
+    };
+    let crb_pts: Vec<(f64, f64)> = table
+        .iter()
+        .filter(|r| r.1 == methods[0].name() && r.3.is_finite())
+        .map(|r| (r.0, r.3))
+        .collect();
+    points_png(
+        &a.out.join("tags_spacing.png"),
+        &[
+            (
+                "parametric K<=3".into(),
+                pick(&methods[0].name()),
+                BLUE,
+                true,
+            ),
+            ("OMP 4 cm".into(), pick(&methods[1].name()), RED, false),
+            ("NNLS 4 cm".into(), pick(&methods[2].name()), GREEN, false),
+            ("sqrt(CRB), two tags".into(), crb_pts, GREY, false),
+        ],
+        true,
+        "separation m",
+        "3-D RMS error m",
+    )?;
+    let _ = writeln!(
+        md,
+        "## Two tags against their spacing (`tags_spacing.csv`, `tags_spacing.png`)\n\nTwo equal tags at 0.3 m depth, separated along x, 1e6 photons. Resolved = K = 2 and each true tag has its own estimate within half the separation.\n\n![tags: error against spacing](tags_spacing.png)\n\n| separation cm | method | RMS error mm | sqrt(CRB) mm | resolved | mean K |\n|---|---|---|---|---|---|"
+    );
+    for (s, n, e, c, r, k) in &table {
+        let _ = writeln!(
+            md,
+            "| {:.0} | {n} | {} | {} | {r}/{draws} | {k:.1} |",
+            s * 100.0,
+            mm(*e),
+            mm(*c)
+        );
+    }
+    md.push('\n');
+    Ok(())
+}
+
+fn placements(k: usize, rng: &mut rand::rngs::StdRng) -> Vec<Vec3> {
+    let mut v: Vec<Vec3> = Vec::new();
+    while v.len() < k {
+        let p = [
+            rng.gen_range(-0.2..0.2),
+            rng.gen_range(-0.2..0.2),
+            rng.gen_range(0.15..0.5),
+        ];
+        if v.iter()
+            .all(|q| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f64>().sqrt() >= 0.15)
+        {
+            v.push(p);
+        }
+    }
+    v
+}
+
+fn order(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+    let kmax = if a.ci { 3 } else { 5 };
+    let methods = [
+        Method::Parametric {
+            max_tags: kmax,
+            floor: false,
+        },
+        Method::Omp {
+            lateral_m: 0.04,
+            max: kmax,
+        },
+        Method::Nnls {
+            lateral_m: 0.04,
+            max: kmax,
+        },
+    ];
+    // The CI subset leaves out the slow NNLS and runs two scenes per K.
+    let methods: Vec<Method> = methods
+        .into_iter()
+        .filter(|m| !(a.ci && matches!(m, Method::Nnls { .. })))
+        .collect();
+    let draws = if a.ci { draws.min(2) } else { draws };
+    let bound: Vec<Bound> = methods
+        .iter()
+        .map(|m| bind(wall, m, None))
+        .collect::<anyhow::Result<_>>()?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(14);
+    let mut csv = String::from(
+        "k_true,draw,method,k_chosen,rms_error_m,time_s,bic_k1,bic_k2,bic_k3,bic_k4,bic_k5\n",
+    );
+    let mut summary = Vec::new();
+    let mut example = Vec::new();
+    for k in 1..=kmax {
+        let mut correct = vec![0usize; bound.len()];
+        let mut chosen = vec![Vec::new(); bound.len()];
+        for d in 0..draws {
+            let c = case(wall, &placements(k, &mut rng), 1e7, None)?;
+            let img = draw(&c.mean, &mut rng);
+            for (j, b) in bound.iter().enumerate() {
+                let f = run(b, wall, &img, d as u64)?;
+                let e = rms(&nearest_d2(&c.tags, &f.positions));
+                correct[j] += usize::from(f.k == k);
+                chosen[j].push(f.k);
+                let bic: Vec<String> = (1..=5)
+                    .map(|kk| {
+                        f.criteria
+                            .iter()
+                            .find(|c| c.0 == kk)
+                            .map_or(String::new(), |c| format!("{:.1}", c.1))
+                    })
+                    .collect();
+                let _ = writeln!(
+                    csv,
+                    "{k},{d},{},{},{e:.6e},{:.4},{}",
+                    b.method.name(),
+                    f.k,
+                    f.seconds,
+                    bic.join(",")
+                );
+                if d == 0 && j == 0 {
+                    example.push((k, f.criteria.clone()));
+                }
+            }
+        }
+        for (j, b) in bound.iter().enumerate() {
+            eprintln!(
+                "tags order K={k} {:<16} correct {}/{draws} chose {:?}",
+                b.method.name(),
+                correct[j],
+                chosen[j]
+            );
+            summary.push((k, b.method.name(), correct[j], chosen[j].clone()));
+        }
+    }
+    write(&a.out.join("tags_order.csv"), &csv)?;
+    let pts = |j: usize| -> Vec<(f64, f64)> {
+        summary
+            .iter()
+            .filter(|s| s.1 == methods[j].name())
+            .map(|s| (s.0 as f64, (s.2 as f64 / draws as f64).max(0.01)))
+            .collect()
+    };
+    points_png(
+        &a.out.join("tags_order.png"),
+        &[
+            ("parametric + BIC".into(), pts(0), BLUE, true),
+            ("OMP 4 cm + BIC".into(), pts(1), RED, false),
+        ]
+        .into_iter()
+        .chain((methods.len() > 2).then(|| ("NNLS 4 cm + BIC".to_owned(), pts(2), GREEN, false)))
+        .collect::<Vec<_>>(),
+        false,
+        "true number of tags",
+        "fraction with K chosen right",
+    )?;
+    let _ = writeln!(
+        md,
+        "## K selection for 1-5 tags (`tags_order.csv`, `tags_order.png`)\n\nTags placed at random (|x|, |y| < 0.2 m, depth 0.15-0.5 m, at least 0.15 m apart), 1e7 photons, {draws} scenes per K, K chosen by BIC from 1 to {kmax}.\n\n![tags: K selection](tags_order.png)\n\n| true K | method | right | chosen K per scene |\n|---|---|---|---|"
+    );
+    for (k, n, c, ch) in &summary {
+        let _ = writeln!(md, "| {k} | {n} | {c}/{draws} | {ch:?} |");
+    }
+    md.push_str("\nBIC (Poisson deviance + p ln N, smaller is better) of the parametric fit per K, first scene of each true K:\n\n| true K | K=1 | K=2 | K=3 | K=4 | K=5 |\n|---|---|---|---|---|---|\n");
+    for (k, crit) in &example {
+        let cells: Vec<String> = (1..=5)
+            .map(|kk| {
+                crit.iter()
+                    .find(|c| c.0 == kk)
+                    .map_or("-".into(), |c| format!("{:.1}", c.1))
+            })
+            .collect();
+        let _ = writeln!(md, "| {k} | {} |", cells.join(" | "));
+    }
+    md.push('\n');
+    Ok(())
+}
+
+fn clutter(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+    let albedos: &[f64] = if a.ci { &[0.5] } else { &[0.0, 0.25, 0.5, 0.8] };
+    let floor = |albedo| FloorClutter {
+        centre: [0.0, -0.35, 0.5],
+        normal: [0.0, 1.0, 0.0],
+        half_size: 0.5,
+        albedo,
+        patches: 32,
+    };
+    let plane = FloorPlane {
+        centre: [0.0, -0.35, 0.5],
+        normal: [0.0, 1.0, 0.0],
+        half_size: 0.5,
+        patches: 32,
+    };
+    let methods = [
+        Method::Parametric {
+            max_tags: 3,
+            floor: false,
+        },
+        Method::Parametric {
+            max_tags: 3,
+            floor: true,
+        },
+    ];
+    let bound: Vec<Bound> = methods
+        .iter()
+        .map(|m| bind(wall, m, Some(plane)))
+        .collect::<anyhow::Result<_>>()?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(15);
+    let mut csv = String::from("albedo,method,rms_error_m,sqrt_crb_m,k_correct_fraction,time_s\n");
+    let mut table = Vec::new();
+    for &al in albedos {
+        let c = case(wall, &[ONE_TAG], 1e6, (al > 0.0).then(|| floor(al)))?;
+        let crb = cramer_rao(wall, &c.tags, Background::Constant, &[c.background], 2)?.rms_3d[0];
+        let images: Vec<Vec<f64>> = (0..draws).map(|_| draw(&c.mean, &mut rng)).collect();
+        for b in &bound {
+            let (mut d2, mut kok, mut times) = (Vec::new(), 0, Vec::new());
+            for (i, img) in images.iter().enumerate() {
+                let f = run(b, wall, img, i as u64)?;
+                d2.extend(nearest_d2(&c.tags, &f.positions));
+                kok += usize::from(f.k == 1);
+                times.push(f.seconds);
+            }
+            times.sort_by(f64::total_cmp);
+            let (e, t) = (rms(&d2), times[times.len() / 2]);
+            eprintln!(
+                "tags clutter {al:.2} {:<24} RMS {} mm, K=1 {kok}/{draws}",
+                b.method.name(),
+                mm(e)
+            );
+            let _ = writeln!(
+                csv,
+                "{al},{},{e:.6e},{crb:.6e},{:.2},{t:.4}",
+                b.method.name(),
+                kok as f64 / draws as f64
+            );
+            table.push((al, b.method.name(), e, crb, kok, t));
+        }
+    }
+    write(&a.out.join("tags_clutter.csv"), &csv)?;
+    let pick = |name: &str| -> Vec<(f64, f64)> {
+        table
+            .iter()
+            .filter(|r| r.1 == name)
+            .map(|r| (r.0, r.2.max(1e-5)))
+            .collect()
+    };
+    let crb_pts: Vec<(f64, f64)> = table
+        .iter()
+        .filter(|r| r.1 == methods[0].name())
+        .map(|r| (r.0, r.3))
+        .collect();
+    points_png(
+        &a.out.join("tags_clutter.png"),
+        &[
+            (
+                "without floor term".into(),
+                pick(&methods[0].name()),
+                RED,
+                false,
+            ),
+            (
+                "with floor term".into(),
+                pick(&methods[1].name()),
+                BLUE,
+                true,
+            ),
+            ("sqrt(CRB), no clutter model".into(), crb_pts, GREY, false),
+        ],
+        false,
+        "floor albedo",
+        "3-D RMS error m",
+    )?;
+    let _ = writeln!(
+        md,
+        "## Clutter: a floor's second bounce (`tags_clutter.csv`, `tags_clutter.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons, a floor plane y = -0.35 m (1 m square, 32 x 32 patches) lighting the wall by a second bounce; fitted with K <= 3 without and with the floor term (known geometry, albedo fitted).\n\n![tags: clutter](tags_clutter.png)\n\n| floor albedo | method | RMS error mm | sqrt(CRB) mm | K = 1 | time s |\n|---|---|---|---|---|---|",
+        ONE_TAG[0], ONE_TAG[1], ONE_TAG[2]
+    );
+    for (al, n, e, c, k, t) in &table {
+        let _ = writeln!(
+            md,
+            "| {al:.2} | {n} | {} | {} | {k}/{draws} | {t:.3} |",
+            mm(*e),
+            mm(*c)
+        );
+    }
+    md.push('\n');
+    let _ = (ORANGE, PURPLE);
+    Ok(())
+}
