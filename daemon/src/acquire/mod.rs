@@ -514,29 +514,49 @@ impl Accumulator {
         self.first_frame.get_or_insert(first);
         let bins = self.window.bins;
         let zero = i32::from(self.window.zero_code);
-        for (p, &v) in frame.pixels.iter().enumerate().take(PIXELS) {
-            if v == 0 || !rows.contains(p / SIZE) {
+        // Row by row, skipping disabled rows and runs of 8 empty pixels at once (most pixels
+        // of a frame are empty at the rates the pile-up limit allows).
+        let pixels = &frame.pixels[..frame.pixels.len().min(PIXELS)];
+        for (r, row) in pixels.chunks(SIZE).enumerate() {
+            if !rows.contains(r) {
                 continue;
             }
-            match mode {
-                Mode::Timing => {
-                    let b = zero - i32::from(v);
-                    if b >= 0 && (b as usize) < bins {
-                        self.increment[p * bins + b as usize] += 1;
-                        self.photons += 1;
-                    } else {
-                        self.outside += 1;
-                    }
+            for (c8, run) in row.chunks(8).enumerate() {
+                if run.iter().fold(0u16, |a, &v| a | v) == 0 {
+                    continue;
                 }
-                _ => {
-                    self.increment[p] += u32::from(v);
-                    self.photons += u64::from(v);
+                for (j, &v) in run.iter().enumerate() {
+                    if v == 0 {
+                        continue;
+                    }
+                    let p = r * SIZE + c8 * 8 + j;
+                    self.count(p, v, mode, bins, zero);
                 }
             }
         }
         self.frames += 1;
         self.increment_frames += 1;
         gap
+    }
+
+    /// Adds one pixel's value `v` (non-zero) at pixel `p`.
+    #[inline]
+    fn count(&mut self, p: usize, v: u16, mode: Mode, bins: usize, zero: i32) {
+        match mode {
+            Mode::Timing => {
+                let b = zero - i32::from(v);
+                if b >= 0 && (b as usize) < bins {
+                    self.increment[p * bins + b as usize] += 1;
+                    self.photons += 1;
+                } else {
+                    self.outside += 1;
+                }
+            }
+            _ => {
+                self.increment[p] += u32::from(v);
+                self.photons += u64::from(v);
+            }
+        }
     }
 
     /// Takes the pending increment as a record (None if no frame since the last one).

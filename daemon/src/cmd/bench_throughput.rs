@@ -56,6 +56,13 @@ fn sci(v: f64) -> String {
 pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let t0 = Instant::now();
+    let load = || {
+        std::fs::read_to_string("/proc/loadavg")
+            .ok()
+            .and_then(|l| l.split_whitespace().next().map(str::to_owned))
+            .unwrap_or_else(|| "?".into())
+    };
+    let load_start = load();
     let ingest = measure_ingest(&BenchIngestArgs {
         seconds: a.ingest_seconds,
         out: a.work.join("ingest"),
@@ -88,7 +95,8 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let _ = writeln!(
         md,
-        "Every figure next to the reference it is compared with, measured in the same run on this machine ({cores} cores, shared with other work: indicative, +-30 %). \
+        "Every figure next to the reference it is compared with, measured in the same run on this machine ({cores} cores, shared with other work: indicative, +-30 %; \
+         1-minute load average {load_start} at the start, {{LOAD_END}} at the end: above {cores} the figures are slowed by other jobs). \
          Ratio > 1 means allphotons is faster (or above the goal).\n"
     );
     md.push_str("| what | allphotons | reference (same run unless noted) | reference value | ratio |\n|---|---|---|---|---|\n");
@@ -256,6 +264,7 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         "\nThe table took {:.0} s to measure. Raw figures: `throughput.json`.",
         t0.elapsed().as_secs_f64()
     );
+    let md = md.replace("{LOAD_END}", &load());
     std::fs::write(a.out.join("throughput.md"), &md)?;
     std::fs::write(
         a.out.join("throughput.json"),
