@@ -462,6 +462,10 @@ struct Accumulator {
     frames: u64,
     last_counter: Option<u32>,
     dropped: u64,
+    /// When the oldest frame not yet posted to the live worker arrived.
+    oldest_unposted: Option<Instant>,
+    /// When the newest frame arrived.
+    newest_frame: Option<Instant>,
 }
 
 impl Accumulator {
@@ -484,6 +488,8 @@ impl Accumulator {
             frames: 0,
             last_counter: None,
             dropped: 0,
+            oldest_unposted: None,
+            newest_frame: None,
         }
     }
 
@@ -508,29 +514,49 @@ impl Accumulator {
         self.first_frame.get_or_insert(first);
         let bins = self.window.bins;
         let zero = i32::from(self.window.zero_code);
-        for (p, &v) in frame.pixels.iter().enumerate().take(PIXELS) {
-            if v == 0 || !rows.contains(p / SIZE) {
+        // Row by row, skipping disabled rows and runs of 8 empty pixels at once (most pixels
+        // of a frame are empty at the rates the pile-up limit allows).
+        let pixels = &frame.pixels[..frame.pixels.len().min(PIXELS)];
+        for (r, row) in pixels.chunks(SIZE).enumerate() {
+            if !rows.contains(r) {
                 continue;
             }
-            match mode {
-                Mode::Timing => {
-                    let b = zero - i32::from(v);
-                    if b >= 0 && (b as usize) < bins {
-                        self.increment[p * bins + b as usize] += 1;
-                        self.photons += 1;
-                    } else {
-                        self.outside += 1;
-                    }
+            for (c8, run) in row.chunks(8).enumerate() {
+                if run.iter().fold(0u16, |a, &v| a | v) == 0 {
+                    continue;
                 }
-                _ => {
-                    self.increment[p] += u32::from(v);
-                    self.photons += u64::from(v);
+                for (j, &v) in run.iter().enumerate() {
+                    if v == 0 {
+                        continue;
+                    }
+                    let p = r * SIZE + c8 * 8 + j;
+                    self.count(p, v, mode, bins, zero);
                 }
             }
         }
         self.frames += 1;
         self.increment_frames += 1;
         gap
+    }
+
+    /// Adds one pixel's value `v` (non-zero) at pixel `p`.
+    #[inline]
+    fn count(&mut self, p: usize, v: u16, mode: Mode, bins: usize, zero: i32) {
+        match mode {
+            Mode::Timing => {
+                let b = zero - i32::from(v);
+                if b >= 0 && (b as usize) < bins {
+                    self.increment[p * bins + b as usize] += 1;
+                    self.photons += 1;
+                } else {
+                    self.outside += 1;
+                }
+            }
+            _ => {
+                self.increment[p] += u32::from(v);
+                self.photons += u64::from(v);
+            }
+        }
     }
 
     /// Takes the pending increment as a record (None if no frame since the last one).
@@ -698,11 +724,16 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             }
         }
     }
-    mailbox.post(Cumulative {
-        histogram: Arc::new(acc.cumulative.clone()),
-        photons: acc.photons,
-        posted: Instant::now(),
-    });
+    mailbox.post_merging(
+        Cumulative {
+            histogram: Arc::new(acc.cumulative.clone()),
+            photons: acc.photons,
+            posted: Instant::now(),
+            oldest_frame: acc.oldest_unposted.take(),
+            newest_frame: acc.newest_frame,
+        },
+        Cumulative::merge,
+    );
     mailbox.close();
     let live_counters = live_thread
         .map(|t| t.join().unwrap_or_default())
@@ -854,6 +885,9 @@ fn acquire_loop(
         match camera.next_frames(BATCH, READ_TIMEOUT) {
             Ok(frames) => {
                 timeouts = 0;
+                let arrived = Instant::now();
+                acc.oldest_unposted.get_or_insert(arrived);
+                acc.newest_frame = Some(arrived);
                 let mut fault = None;
                 for f in &frames {
                     if let Some(gap) = acc.add(f, request.mode, rows) {
@@ -901,11 +935,16 @@ fn acquire_loop(
                 if let Err(e) = writer.append(Record::Histogram(inc)) {
                     break End::Fault(e.into());
                 }
-                mailbox.post(Cumulative {
-                    histogram: Arc::new(acc.cumulative.clone()),
-                    photons: acc.photons,
-                    posted: Instant::now(),
-                });
+                mailbox.post_merging(
+                    Cumulative {
+                        histogram: Arc::new(acc.cumulative.clone()),
+                        photons: acc.photons,
+                        posted: Instant::now(),
+                        oldest_frame: acc.oldest_unposted.take(),
+                        newest_frame: acc.newest_frame,
+                    },
+                    Cumulative::merge,
+                );
             }
         }
         let elapsed = started.elapsed().as_secs_f64();
