@@ -413,8 +413,10 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
     );
     line("2 x 8 mm slab: all cores", &s["all_cores"]);
     let ours = s["all_cores"]["photons_per_s"].as_f64().unwrap_or(0.0);
-    match &peer {
-        Ok(v) => {
+    let peer = &s["mcx_cl_same_run"];
+    match peer.get("unavailable") {
+        None => {
+            let v = peer;
             let theirs = v["photons_per_s"].as_f64().unwrap_or(f64::NAN);
             println!(
                 "{:<44} {:>9.3e} photons/s  (this run, {} photons on {}; allphotons/MCX-CL {:.1}x)",
@@ -425,7 +427,11 @@ fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
                 ours / theirs
             );
         }
-        Err(e) => println!("{:<44} not run here: {e}", "MCX-CL, same slab"),
+        Some(e) => println!(
+            "{:<44} not run here: {}",
+            "MCX-CL, same slab",
+            e.as_str().unwrap_or("?")
+        ),
     }
     println!(
         "{:<44} {:>9.3e} photons/s  (figure quoted in issue 4; allphotons/quoted {:.1}x)",

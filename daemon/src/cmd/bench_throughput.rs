@@ -1,6 +1,7 @@
 //! `allphotons bench throughput`: one table of the speed figures (issue 8, item 5), each next
 //! to its reference measured in the same run: ingest against the simulated camera alone and the
-//! goal, Monte Carlo against one core (MCX-CL only as reported), reconstruction against the JAX
+//! goal, Monte Carlo against one core and MCX-CL (run in the same session when pmcxcl is
+//! installed, else only the figure quoted in issue 4), reconstruction against the JAX
 //! reference and localization against the SciPy reference (both skipped, with the reason, when
 //! their Python is not installed).
 
@@ -72,6 +73,9 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         photons: a.mc_photons,
         thesis_photons: 20_000,
         threads: 0,
+        reference_python: a.reference_python.clone(),
+        reference_script: PathBuf::from("tools/reference/mcxcl_slab.py"),
+        reference_photons: 1_000_000,
         json: true,
     })?;
     let recon = measure_recon(&BenchReconArgs {
@@ -182,11 +186,22 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         sci(num(&one["scattering_events_per_s"])),
         num(&all["scattering_events_per_s"]) / num(&one["scattering_events_per_s"]),
     );
+    let peer = &mc["slab_2x8mm"]["mcx_cl_same_run"];
+    if peer.get("unavailable").is_none() {
+        row(
+            &mut md,
+            "Monte Carlo, 2 x 8 mm slab, photons/s, all cores",
+            sci(num(&all["photons_per_s"])),
+            "MCX-CL on PoCL, same slab, same run",
+            sci(num(&peer["photons_per_s"])),
+            num(&all["photons_per_s"]) / num(&peer["photons_per_s"]),
+        );
+    }
     row(
         &mut md,
         "Monte Carlo, 2 x 8 mm slab, photons/s, all cores",
         sci(num(&all["photons_per_s"])),
-        "MCX-CL on PoCL, 2 cores (reported in issue 4, not rerun)",
+        "MCX-CL on PoCL, 2 cores (the figure quoted in issue 4)",
         sci(num(&mc["slab_2x8mm"]["mcx_cl_reported_photons_per_s"])),
         num(&all["photons_per_s"]) / num(&mc["slab_2x8mm"]["mcx_cl_reported_photons_per_s"]),
     );
