@@ -139,6 +139,15 @@ pub struct Snapshot {
     pub latency_ms: f64,
     /// Reasons for low confidence.
     pub low_confidence: Vec<String>,
+    /// Centre of each time bin, ps (the time axis of `curve` and `model_curve`).
+    pub time_ps: Vec<f64>,
+    /// Pixel-summed photons per time bin.
+    pub curve: Vec<f64>,
+    /// The current model fit summed over the pixels per time bin, on the data's scale.
+    pub model_curve: Vec<f64>,
+    /// Photons per pixel summed over time (the time-averaged frame, unnormalised), rows x
+    /// columns row-major.
+    pub time_averaged: Vec<f64>,
 }
 
 /// What the live worker does.
@@ -169,6 +178,7 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
     let f = &setup.forward;
     let g = f.grid();
     let (ny, nx, nt) = (g.ny, g.nx, g.nt);
+    let time_ps: Vec<f64> = (0..nt).map(|i| g.bin_centre(i)).collect();
     let streaming = Streaming::new(f, setup.settings.clone());
     let mut state = streaming.start();
     let mut counters = LiveCounters::default();
@@ -194,6 +204,14 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
                         updates: state.updates,
                         latency_ms: c.posted.elapsed().as_secs_f64() * 1e3,
                         low_confidence: e.low_confidence,
+                        time_ps: time_ps.clone(),
+                        curve: e.curve,
+                        model_curve: e.model_curve,
+                        time_averaged: c
+                            .histogram
+                            .chunks(nt.max(1))
+                            .map(|p| p.iter().sum())
+                            .collect(),
                     };
                     *latest.lock().unwrap_or_else(|p| p.into_inner()) = Some(snap);
                 }

@@ -243,10 +243,62 @@ pub struct SnapshotView {
     pub cols: usize,
     /// Normalised target image, `rows` arrays of `cols` values.
     pub target: Vec<Vec<f64>>,
+    /// Centre of each time bin, ps: the time axis of `curve` and `model_curve`.
+    pub time_ps: Vec<f64>,
+    /// Pixel-summed photons per time bin.
+    pub curve: Vec<f64>,
+    /// The current model fit summed over the pixels per time bin, on the data's scale (five
+    /// significant digits).
+    pub model_curve: Vec<f64>,
+    /// Photons per pixel summed over the time bins (the time-averaged frame, not normalised),
+    /// `rows` arrays of `cols` values.
+    pub time_averaged: Vec<Vec<f64>>,
+    /// Every estimate of this run so far (thinned to at most [`HISTORY_POINTS`]), oldest
+    /// first: mu_s' and mu_a against photons.
+    pub history: History,
+}
+
+/// Most estimates a snapshot's [`History`] holds; beyond it every other point is dropped.
+pub const HISTORY_POINTS: usize = 512;
+
+/// The run's estimates so far, as parallel arrays.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct History {
+    /// Photons each estimate used.
+    pub photons: Vec<u64>,
+    /// mu_s', 1/mm.
+    pub mu_s_prime_per_mm: Vec<f64>,
+    /// mu_a, 1/mm.
+    pub mu_a_per_mm: Vec<f64>,
+}
+
+impl History {
+    fn push(&mut self, s: &Snapshot) {
+        if self.photons.len() >= HISTORY_POINTS {
+            fn every_other<T: Copy>(v: &mut Vec<T>) {
+                *v = v.iter().copied().step_by(2).collect();
+            }
+            every_other(&mut self.photons);
+            every_other(&mut self.mu_s_prime_per_mm);
+            every_other(&mut self.mu_a_per_mm);
+        }
+        self.photons.push(s.photons);
+        self.mu_s_prime_per_mm.push(s.mu_s_prime_per_mm);
+        self.mu_a_per_mm.push(s.mu_a_per_mm);
+    }
+}
+
+/// `v` to five significant digits (keeps the event stream small at 10 updates per second).
+fn five_digits(v: f64) -> f64 {
+    if v == 0.0 || !v.is_finite() {
+        return v;
+    }
+    let scale = 10f64.powi(4 - v.abs().log10().floor() as i32);
+    (v * scale).round() / scale
 }
 
 impl SnapshotView {
-    fn new(run_id: Option<String>, s: &Snapshot) -> Self {
+    fn new(run_id: Option<String>, s: &Snapshot, history: History) -> Self {
         let cols = s.cols.max(1);
         Self {
             run_id,
@@ -260,6 +312,11 @@ impl SnapshotView {
             rows: s.rows,
             cols: s.cols,
             target: s.target.chunks(cols).map(<[f64]>::to_vec).collect(),
+            time_ps: s.time_ps.clone(),
+            curve: s.curve.clone(),
+            model_curve: s.model_curve.iter().copied().map(five_digits).collect(),
+            time_averaged: s.time_averaged.chunks(cols).map(<[f64]>::to_vec).collect(),
+            history,
         }
     }
 }
@@ -320,6 +377,7 @@ struct Controller {
     status_tx: watch::Sender<Arc<Status>>,
     snapshot_tx: watch::Sender<Option<Arc<SnapshotView>>>,
     snapshot_seen: Option<(usize, u64)>,
+    history: History,
     last_status: Option<Instant>,
     reopen_camera: Option<ReopenCamera>,
     /// Why the camera is lost (its link went down in a run), until it is reopened.
@@ -357,6 +415,7 @@ pub fn spawn(
         status_tx: watch::Sender::new(Arc::new(placeholder_status())),
         snapshot_tx: watch::Sender::new(None),
         snapshot_seen: None,
+        history: History::default(),
         last_status: None,
         reopen_camera: parts.reopen_camera,
         camera_lost: None,
@@ -522,6 +581,7 @@ impl Controller {
         self.totals.acquisitions_started += 1;
         self.done_totals.acquisitions_started += 1;
         self.snapshot_seen = None;
+        self.history = History::default();
         self.current = Some(Current { acq, echo });
         self.poll();
         self.publish();
@@ -723,6 +783,7 @@ impl Controller {
             return;
         }
         self.snapshot_seen = Some(key);
+        self.history.push(s);
         self.totals.snapshots_published += 1;
         self.totals.recon_latency_s = Some(s.latency_ms / 1e3);
         self.totals.recon_latency_sum_s += s.latency_ms / 1e3;
@@ -730,7 +791,11 @@ impl Controller {
         self.done_totals.recon_latency_s = self.totals.recon_latency_s;
         self.done_totals.recon_latency_sum_s = self.totals.recon_latency_sum_s;
         self.snapshot_tx
-            .send_replace(Some(Arc::new(SnapshotView::new(run_id, s))));
+            .send_replace(Some(Arc::new(SnapshotView::new(
+                run_id,
+                s,
+                self.history.clone(),
+            ))));
     }
 
     fn collect(&mut self, cur: Current) {

@@ -444,6 +444,10 @@ pub struct StreamEstimate {
     pub relative_misfit: f64,
     /// Reasons for low confidence.
     pub low_confidence: Vec<String>,
+    /// Pixel-summed data per time bin (photons).
+    pub curve: Vec<f64>,
+    /// The fitted model summed over the pixels per time bin, on the data's scale.
+    pub model_curve: Vec<f64>,
 }
 
 /// A reconstructor fed by a growing histogram: each [`Streaming::step`] adds new counts and
@@ -572,14 +576,20 @@ impl<'a> Streaming<'a> {
             state.admm = st;
         }
         state.updates += 1;
-        let misfit = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE).misfit;
+        let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE);
+        let model_curve = pixel_sum(&vp.u, npix)
+            .iter()
+            .map(|v| v * vp.amplitude)
+            .collect();
         let est = StreamEstimate {
             mu_a: fit.mu_a,
             mu_s_prime: fit.mu_s_prime,
             target: normalise(&state.target),
             photons,
-            relative_misfit: misfit,
+            relative_misfit: vp.misfit,
             low_confidence: low,
+            curve,
+            model_curve,
         };
         state.fit = Some(fit);
         Ok((state, Some(est)))
