@@ -296,6 +296,47 @@ fn an_acquisition_over_http_streams_growing_photon_counts_and_abort_switches_the
     assert!(mu_s > 0.1 && mu_s < 10.0, "{mu_s}");
     assert!(snap["misfit"].as_f64().unwrap().is_finite());
     assert!(snap["photons"].as_u64().unwrap() >= snaps[0]);
+    // The live view's fields: the pixel-summed curve with its model fit on one time axis,
+    // the time-averaged frame holding the snapshot's photons, and the estimates so far.
+    let floats = |v: &Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let time_ps = floats(&snap["time_ps"]);
+    let curve = floats(&snap["curve"]);
+    let model = floats(&snap["model_curve"]);
+    assert!(time_ps.len() > 10, "{}", time_ps.len());
+    assert!(time_ps.windows(2).all(|w| w[1] > w[0]));
+    assert_eq!((curve.len(), model.len()), (time_ps.len(), time_ps.len()));
+    let curve_sum: f64 = curve.iter().sum();
+    assert_eq!(curve_sum, snap["photons"].as_f64().unwrap());
+    let model_sum: f64 = model.iter().sum();
+    assert!(
+        model.iter().all(|v| v.is_finite() && *v >= 0.0)
+            && (model_sum / curve_sum - 1.0).abs() < 0.5,
+        "model {model_sum} vs data {curve_sum}"
+    );
+    let tavg = snap["time_averaged"].as_array().unwrap();
+    assert_eq!(tavg.len(), 32);
+    let tavg_sum: f64 = tavg.iter().flat_map(floats).sum();
+    assert_eq!(tavg_sum, curve_sum);
+    let history = &snap["history"];
+    let hp: Vec<u64> = history["photons"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert!(
+        hp.len() >= 3 && hp.windows(2).all(|w| w[1] >= w[0]),
+        "{hp:?}"
+    );
+    assert_eq!(hp.last().copied(), snap["photons"].as_u64());
+    assert_eq!(floats(&history["mu_s_prime_per_mm"]).last(), Some(&mu_s));
+    assert_eq!(floats(&history["mu_a_per_mm"]).len(), hp.len());
 
     let (code, ended) = d.post("/api/acquisitions/current/abort", "");
     assert_eq!(code, 200, "{ended}");
@@ -554,6 +595,88 @@ fn with_a_token_every_request_without_it_gets_401() {
     assert!(events.iter().any(|e| e["fields"]["message"]
         == "Request refused: missing or wrong bearer token."
         && e["fields"]["path"] == "/api/status"));
+    d.stop();
+}
+
+#[test]
+fn the_live_page_is_served_and_a_browser_carries_the_token_by_query_or_cookie() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    // Without a token the page and its assets are served as they are.
+    let d = Daemon::start(&[]);
+    for (path, kind, needle) in [
+        ("/", "text/html", "id=\"emission\""),
+        ("/live/app.js", "text/javascript", "new EventSource"),
+        ("/live/style.css", "text/css", ".emission.on"),
+    ] {
+        let mut r = agent().get(&d.url(path)).call().unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{path}");
+        let ct = r.headers()["content-type"].to_str().unwrap().to_owned();
+        assert!(ct.starts_with(kind), "{path}: {ct}");
+        assert!(
+            r.body_mut().read_to_string().unwrap().contains(needle),
+            "{path}"
+        );
+    }
+    d.stop();
+
+    let d = Daemon::start(&["--token", TOKEN]);
+    let no_redirects: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .max_redirects(0)
+        .timeout_global(Some(Duration::from_secs(60)))
+        .build()
+        .into();
+    let code = |path: &str, cookie: Option<&str>| {
+        let mut req = no_redirects.get(&d.url(path));
+        if let Some(c) = cookie {
+            req = req.header("Cookie", c);
+        }
+        req.call().unwrap().status().as_u16()
+    };
+    let wrong = "wrong-token-0123456789abcdef";
+    for path in ["/", "/live/app.js", "/live/style.css", "/api/events"] {
+        assert_eq!(code(path, None), 401, "{path}");
+        assert_eq!(code(&format!("{path}?token={wrong}"), None), 401, "{path}");
+        let cookie = format!("allphotons_token={wrong}");
+        assert_eq!(code(path, Some(&cookie)), 401, "{path}");
+    }
+    // `?token=` on any route, percent-encoded or not; a wrong one next to a right one is
+    // still judged by the first `token` parameter.
+    assert_eq!(code(&format!("/api/status?token={TOKEN}"), None), 200);
+    let encoded = TOKEN.replace('-', "%2D");
+    assert_eq!(code(&format!("/api/status?token={encoded}"), None), 200);
+    assert_eq!(
+        code(&format!("/api/status?token={wrong}&token={TOKEN}"), None),
+        401
+    );
+    // The event stream with the token in the query (what an EventSource can do).
+    let r = agent()
+        .get(&d.url(&format!("/api/events?token={TOKEN}")))
+        .call()
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(r.headers()["content-type"], "text/event-stream");
+    let mut lines = BufReader::new(r.into_body().into_reader()).lines();
+    assert_eq!(lines.next().unwrap().unwrap(), "event: status");
+    // Opening `/?token=T` sets the cookie and sends the browser to `/` without the token.
+    let r = no_redirects
+        .get(&d.url(&format!("/?token={TOKEN}")))
+        .call()
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 303);
+    assert_eq!(r.headers()["location"], "/");
+    let set = r.headers()["set-cookie"].to_str().unwrap().to_owned();
+    assert_eq!(
+        set,
+        format!("allphotons_token={TOKEN}; Path=/; HttpOnly; SameSite=Strict")
+    );
+    let cookie = format!("theme=dark; allphotons_token={TOKEN}");
+    for path in ["/", "/live/app.js", "/api/status", "/api/events"] {
+        assert_eq!(code(path, Some(&cookie)), 200, "{path}");
+    }
+    // The bearer header still takes precedence and still works.
+    let (status, _) = d.get_with("/api/status", TOKEN);
+    assert_eq!(status, 200);
     d.stop();
 }
 

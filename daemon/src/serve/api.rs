@@ -83,6 +83,7 @@ pub fn router(state: AppState) -> Router {
         .route("/api/snapshot", get(snapshot))
         .route("/api/events", get(events))
         .route("/metrics", get(metrics_text))
+        .merge(super::live::routes())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(
@@ -105,15 +106,38 @@ async fn require_token(
     let Some(token) = &state.token else {
         return next.run(request).await;
     };
-    let given = request
+    let header_token = request
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.split_once(' '))
         .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
-        .map(|(_, t)| t.trim());
-    match given {
-        Some(t) if same_secret(t.as_bytes(), token.as_bytes()) => next.run(request).await,
+        .map(|(_, t)| t.trim().to_owned());
+    // A browser cannot put a header on a link, an asset or an EventSource, so the token may
+    // also come as `?token=` or as the cookie the live page's address sets (below).
+    let from_query = query_token(request.uri());
+    let given = header_token
+        .or_else(|| from_query.clone())
+        .or_else(|| cookie_token(request.headers()));
+    match given.as_deref() {
+        Some(t) if same_secret(t.as_bytes(), token.as_bytes()) => {
+            // `/?token=T` (the address an operator opens): set the cookie and drop the token
+            // from the address bar, so the page, its assets and its event stream carry it.
+            if request.uri().path() == "/" && from_query.is_some() && cookie_safe(token) {
+                return (
+                    StatusCode::SEE_OTHER,
+                    [
+                        (header::LOCATION, "/".to_owned()),
+                        (
+                            header::SET_COOKIE,
+                            format!("{TOKEN_COOKIE}={token}; Path=/; HttpOnly; SameSite=Strict"),
+                        ),
+                    ],
+                )
+                    .into_response();
+            }
+            next.run(request).await
+        }
         _ => {
             tracing::warn!(
                 message = "Request refused: missing or wrong bearer token.",
@@ -123,7 +147,8 @@ async fn require_token(
             let mut response = ApiError::new(
                 StatusCode::UNAUTHORIZED,
                 "missing or wrong bearer token; send the header `Authorization: Bearer <token>` \
-                 with the token the daemon was started with",
+                 (from a browser: open `/?token=<token>` once, or add `?token=<token>` to the \
+                 address) with the token the daemon was started with",
             )
             .into_response();
             response
@@ -132,6 +157,61 @@ async fn require_token(
             response
         }
     }
+}
+
+/// The cookie that carries the token for a browser (set by opening `/?token=T`).
+pub const TOKEN_COOKIE: &str = "allphotons_token";
+
+/// Whether `token` can be a cookie value as it is (RFC 6265 cookie-octets).
+fn cookie_safe(token: &str) -> bool {
+    token
+        .bytes()
+        .all(|b| (0x21..=0x7e).contains(&b) && !matches!(b, b'"' | b',' | b';' | b'\\'))
+}
+
+/// The token cookie's value, if the request has one.
+pub(crate) fn cookie_token(headers: &axum::http::HeaderMap) -> Option<String> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|pair| pair.trim().split_once('='))
+        .find(|(k, _)| *k == TOKEN_COOKIE)
+        .map(|(_, v)| v.to_owned())
+}
+
+/// The `token` query parameter, percent-decoded.
+pub(crate) fn query_token(uri: &Uri) -> Option<String> {
+    uri.query()?
+        .split('&')
+        .filter_map(|pair| pair.split_once('='))
+        .find(|(k, _)| *k == "token")
+        .map(|(_, v)| percent_decode(v))
+}
+
+/// Decodes `%XX` escapes and `+` (a space); a malformed escape is kept as it is.
+fn percent_decode(s: &str) -> String {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |c: u8| (c as char).to_digit(16);
+        match b[i] {
+            b'%' if i + 2 < b.len() => match (hex(b[i + 1]), hex(b[i + 2])) {
+                (Some(h), Some(l)) => {
+                    out.push((h * 16 + l) as u8);
+                    i += 3;
+                    continue;
+                }
+                _ => out.push(b'%'),
+            },
+            b'+' => out.push(b' '),
+            c => out.push(c),
+        }
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
 }
 
 async fn not_found(method: Method, uri: Uri) -> ApiError {
@@ -441,7 +521,7 @@ async fn events(
 pub mod tests_support {
     use super::{parse_body, ApiError, Request, StartBody};
 
-    pub(crate) use super::same_secret;
+    pub(crate) use super::{cookie_token, query_token, same_secret};
 
     /// Parses a `POST /api/acquisitions` body into the engine's request.
     pub fn parse_start(body: &[u8]) -> Result<Request, ApiError> {

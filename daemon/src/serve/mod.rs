@@ -28,6 +28,7 @@
 pub mod api;
 pub mod controller;
 pub mod error;
+pub mod live;
 pub mod metrics;
 
 use std::net::SocketAddr;

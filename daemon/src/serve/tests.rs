@@ -3,7 +3,7 @@
 
 use axum::http::StatusCode;
 
-use super::api::tests_support::{parse_start, same_secret};
+use super::api::tests_support::{cookie_token, parse_start, query_token, same_secret};
 use super::check_listen;
 use super::controller::{AcquisitionView, LaserView, Status, Totals};
 use super::error::ApiError;
@@ -34,6 +34,33 @@ fn tokens_compare_whole() {
     assert!(!same_secret(b"abc", b"abd"));
     assert!(!same_secret(b"abc", b"abcd"));
     assert!(!same_secret(b"", b"a"));
+}
+
+#[test]
+fn a_browser_token_comes_from_the_query_or_the_cookie() {
+    let q = |uri: &str| query_token(&uri.parse().unwrap());
+    assert_eq!(q("/api/events?token=abc"), Some("abc".into()));
+    assert_eq!(
+        q("/api/events?x=1&token=a%2Db%20c+d"),
+        Some("a-b c d".into())
+    );
+    // A malformed escape is kept as it is (and then fails the comparison).
+    assert_eq!(q("/?token=ab%2"), Some("ab%2".into()));
+    assert_eq!(q("/?token=ab%zz"), Some("ab%zz".into()));
+    assert_eq!(q("/?tokens=abc"), None);
+    assert_eq!(q("/?token"), None);
+    assert_eq!(q("/api/status"), None);
+    let mut h = axum::http::HeaderMap::new();
+    assert_eq!(cookie_token(&h), None);
+    h.append(
+        "cookie",
+        "a=1; allphotons_token=secret; b=2".parse().unwrap(),
+    );
+    assert_eq!(cookie_token(&h), Some("secret".into()));
+    let mut h = axum::http::HeaderMap::new();
+    h.append("cookie", "x_allphotons_token=no".parse().unwrap());
+    h.append("cookie", "allphotons_token=yes".parse().unwrap());
+    assert_eq!(cookie_token(&h), Some("yes".into()));
 }
 
 #[test]
