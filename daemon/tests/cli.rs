@@ -71,9 +71,15 @@ fn synth_then_recon_writes_the_documented_outputs() {
         "target.png",
         "comparison.png",
         "curve.png",
+        "convergence.png",
     ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
+    assert!(v["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|f| f == "convergence.png"));
 }
 
 #[test]

@@ -368,6 +368,26 @@ fn an_acquisition_over_http_streams_growing_photon_counts_and_abort_switches_the
     assert_eq!(runs["runs"][0]["run_id"], run_id.as_str());
     let (code, v) = d.get("/api/runs/20000101-000000-000");
     assert_eq!(code, 404, "{v}");
+    // The run's report, made on first request: the reconstruction and its figures.
+    let (code, report) = d.get(&format!("/api/runs/{run_id}/report/result.json"));
+    assert_eq!(code, 200, "{report}");
+    assert_eq!(report["run_id"], run_id.as_str());
+    assert_eq!(report["photons"].as_f64(), Some(photons as f64));
+    let report_mu_s = report["mu_s_prime_per_mm"].as_f64().unwrap();
+    assert!(report_mu_s > 0.1 && report_mu_s < 10.0, "{report_mu_s}");
+    for figure in ["curve.png", "convergence.png", "comparison.png"] {
+        let mut r = agent()
+            .get(&d.url(&format!("/api/runs/{run_id}/report/{figure}")))
+            .call()
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{figure}");
+        assert_eq!(r.headers()["content-type"], "image/png");
+        let bytes = r.body_mut().read_to_vec().unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{figure}");
+        assert!(folder.join("report").join(figure).is_file());
+    }
+    let (code, v) = d.get(&format!("/api/runs/{run_id}/report/records.log"));
+    assert_eq!(code, 404, "{v}");
 
     // Abort with nothing running changes nothing.
     let (code, v) = d.post("/api/acquisitions/current/abort", "");

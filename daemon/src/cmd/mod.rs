@@ -18,6 +18,6 @@ pub mod scatter_setup;
 pub mod serve;
 pub mod simulate;
 pub mod stage;
-pub mod stop_signal;
 pub mod status;
+pub mod stop_signal;
 pub mod synth;

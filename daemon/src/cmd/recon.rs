@@ -102,6 +102,28 @@ pub fn run_recon(
         640,
         400,
     )?;
+    // mu_s' convergence: the estimate after each mu_s' / T alternation round.
+    let rounds: Vec<f64> = (1..=rec.mu_s_history.len()).map(|r| r as f64).collect();
+    png::write_points_png(
+        &out.join("convergence.png"),
+        &[(
+            "mu_s' (1/mm) per round",
+            &rounds
+                .iter()
+                .copied()
+                .zip(rec.mu_s_history.iter().copied())
+                .collect::<Vec<_>>(),
+            [40, 80, 190],
+            true,
+        )],
+        false,
+        false,
+        "alternation round",
+        "mu_s', 1/mm",
+        false,
+        640,
+        400,
+    )?;
     let (model_name, kernel_name) = model.names();
     let result = json!({
         "folder": m.dir.display().to_string(),
@@ -128,7 +150,7 @@ pub fn run_recon(
         "low_confidence_reasons": rec.low_confidence,
         "settings": describe_settings(&settings),
         "warnings": m.warnings,
-        "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png"],
+        "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png", "convergence.png"],
     });
     let text = serde_json::to_string_pretty(&result)?;
     std::fs::write(out.join("result.json"), text + "\n")

@@ -1,4 +1,4 @@
-//! `allphotons runs list|show|export|recover`: the run store on disk (DESIGN.md section 6).
+//! `allphotons runs list|show|export|report|recover`: the run store on disk (DESIGN.md section 6).
 //!
 //! Works on the folder given by `--store` (default `runs/`) without a running daemon. The
 //! hidden `fault-append` subcommand is a writer for crash tests: it appends histogram records
@@ -6,12 +6,15 @@
 //! it and check that recovery keeps every record it was told is durable.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::{Args, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use serde_json::json;
+
+use super::recon::run_recon;
+use super::scatter_setup::{MethodFlags, ModelFlags};
 
 use crate::runstore::record::{Counts, HistogramIncrement};
 use crate::runstore::{Manifest, Record, RunSpec, RunStore, ScanReport, WriterSettings};
@@ -63,6 +66,20 @@ pub enum RunsCommand {
         #[arg(long)]
         scene: Option<PathBuf>,
     },
+    /// Write a run's report: the run exported as a measurement folder and reconstructed, with
+    /// result.json and the figures (curve.png: the pixel-summed time curve with the model fit;
+    /// convergence.png: mu_s' per round; comparison.png: target and baselines).
+    Report {
+        /// The run id.
+        id: String,
+        /// The report folder (default: `report/` inside the run's folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelFlags,
+        #[command(flatten)]
+        method: MethodFlags,
+    },
     /// Rebuild the manifest of a run whose writer was killed, from its valid records.
     Recover {
         /// The run id.
@@ -78,6 +95,42 @@ pub enum RunsCommand {
         #[arg(long, default_value_t = 10)]
         flush_ms: u64,
     },
+}
+
+/// The report folder inside a run's folder.
+pub const REPORT_DIR: &str = "report";
+
+/// Exports run `id` into `out` and reconstructs it there (result.json, PNGs); returns the
+/// result document with the run id added.
+pub fn write_report(
+    store: &RunStore,
+    id: &str,
+    out: &Path,
+    model: &ModelFlags,
+    method: &MethodFlags,
+) -> anyhow::Result<serde_json::Value> {
+    store.export(id, out, None)?;
+    let o = run_recon(out, out, model, method)
+        .with_context(|| format!("reconstructing run {id} for its report"))?;
+    let mut result = o.result;
+    result["run_id"] = json!(id);
+    let path = out.join("result.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&result)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(result)
+}
+
+/// The default model and method flags (what `runs report ID` uses with no flags).
+pub fn default_report_flags() -> (ModelFlags, MethodFlags) {
+    #[derive(Parser)]
+    struct Defaults {
+        #[command(flatten)]
+        model: ModelFlags,
+        #[command(flatten)]
+        method: MethodFlags,
+    }
+    let d = Defaults::parse_from(["report"]);
+    (d.model, d.method)
 }
 
 /// Runs a `runs` subcommand.
@@ -127,6 +180,27 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                     report.histogram_records
                 );
                 print_scan(&report.scan);
+            }
+            Ok(())
+        }
+        RunsCommand::Report {
+            id,
+            out,
+            model,
+            method,
+        } => {
+            let out = out.unwrap_or_else(|| store.root().join(&id).join(REPORT_DIR));
+            let o = write_report(&store, &id, &out, &model, &method)?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&o)?);
+            } else {
+                println!(
+                    "report of run {id} in {}: mu_s' = {:.4}/mm, mu_a = {:.5}/mm; figures \
+                     curve.png, convergence.png, comparison.png",
+                    out.display(),
+                    o["mu_s_prime_per_mm"].as_f64().unwrap_or(f64::NAN),
+                    o["mu_a_per_mm"].as_f64().unwrap_or(f64::NAN),
+                );
             }
             Ok(())
         }

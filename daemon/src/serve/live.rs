@@ -22,9 +22,10 @@ pub const APP_JS: &str = include_str!("live/app.js");
 /// Its style sheet.
 pub const STYLE_CSS: &str = include_str!("live/style.css");
 
-/// `/`, `/live/app.js`, `/live/style.css`.
+/// `/`, `/live/app.js`, `/live/style.css`, and the run reports the page links to.
 pub fn routes() -> Router<AppState> {
     Router::new()
+        .merge(super::reports::routes())
         .route(
             "/",
             get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }),

@@ -30,6 +30,7 @@ pub mod controller;
 pub mod error;
 pub mod live;
 pub mod metrics;
+pub mod reports;
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};

@@ -358,10 +358,16 @@ async function loadRuns() {
       td.textContent = v;
       tr.appendChild(td);
     });
+    const run = "/api/runs/" + encodeURIComponent(m.run_id);
     const links = document.createElement("td");
-    [["manifest", "/api/runs/" + encodeURIComponent(m.run_id)],
-     ["report", "/api/runs/" + encodeURIComponent(m.run_id) + "/report"],
-     ["export", "/api/runs/" + encodeURIComponent(m.run_id) + "/export"]].forEach(([name, href]) => {
+    const items = [["manifest", run]];
+    // A report is made on first request once the run has ended (a full reconstruction).
+    if (m.state !== "running") {
+      items.push(["report", run + "/report/result.json"], ["fit", run + "/report/curve.png"],
+        ["mu_s'", run + "/report/convergence.png"], ["target", run + "/report/comparison.png"],
+        ["export", run + "/report/histogram.npy"]);
+    }
+    items.forEach(([name, href]) => {
       const a = document.createElement("a");
       a.href = withToken(href);
       a.textContent = name;
