@@ -4,16 +4,16 @@
 //! It asserts that the page loads with no console errors, that live updates arrive during an
 //! acquisition started from the page's form, and that the page's abort button stops it and the
 //! emission indicator turns off; screenshots go to `target/ci-artifacts/`. The daemon runs with
-//! a token, so the page's `?token=` path (headers on `fetch`, the query on `EventSource`) is
-//! exercised too.
+//! a token and the browser opens `/?token=T`, so the browser's way of carrying it (the cookie
+//! that address sets, sent with the page's requests and its `EventSource`) is exercised too.
 //!
 //! Without `chromedriver` and a Chromium on the machine the test prints a loud SKIPPED message
 //! and passes, so `cargo test` needs only Rust and a C compiler; `.ci/run` installs both
-//! (Debian packages `chromium` and `chromium-driver`). `CHROMEDRIVER` and `CHROME_BIN` name
-//! them explicitly.
+//! (Debian packages `chromium` and `chromium-driver`) and then sets `ALLPHOTONS_REQUIRE_BROWSER`,
+//! which turns a skip into a failure. `CHROMEDRIVER` and `CHROME_BIN` name them explicitly.
 
 use std::fs::File;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -49,8 +49,14 @@ fn find_program(env: &str, names: &[&str], extra: &[&str]) -> Option<PathBuf> {
 }
 
 fn skip(why: &str) {
+    assert!(
+        std::env::var_os("ALLPHOTONS_REQUIRE_BROWSER").is_none(),
+        "ALLPHOTONS_REQUIRE_BROWSER is set (by .ci/run after installing Chromium) but {why}"
+    );
     let bar = "=".repeat(78);
-    eprintln!(
+    // Straight to stderr, past the test harness's capture, so `cargo test` shows it.
+    let _ = writeln!(
+        std::io::stderr(),
         "\n{bar}\nSKIPPED: the browser test of the live page did not run: {why}.\nInstall \
          Chromium and its WebDriver (Debian: apt-get install -y chromium chromium-driver; .ci/run \
          does this) or set CHROMEDRIVER and CHROME_BIN.\n{bar}\n"
@@ -222,14 +228,14 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
         &["chromedriver", "chromium-driver"],
         &["/usr/lib/chromium/chromedriver"],
     ) else {
-        return skip("no chromedriver found on PATH");
+        return skip("no chromedriver found (CHROMEDRIVER, PATH)");
     };
     let Some(chrome) = find_program(
         "CHROME_BIN",
         &["chromium", "chromium-browser", "google-chrome"],
         &["/usr/lib/chromium/chromium"],
     ) else {
-        return skip("no Chromium found on PATH");
+        return skip("no Chromium found (CHROME_BIN, PATH)");
     };
 
     // The daemon, with a token (the page must carry it).
