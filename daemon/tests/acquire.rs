@@ -134,3 +134,68 @@ fn acquire_without_sim_is_refused_with_a_message() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--sim"));
 }
+
+#[test]
+fn runs_report_writes_the_fit_and_convergence_figures_of_a_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("runs");
+    let store_s = store.to_str().unwrap();
+    let v = run(&[
+        "acquire",
+        "--sim",
+        "--seconds",
+        "5",
+        "--photons",
+        "3e5",
+        "--wavelength-nm",
+        "628",
+        "--power",
+        "100",
+        "--store",
+        store_s,
+        "--json",
+    ]);
+    let id = v["run_id"].as_str().unwrap();
+    let photons = v["photons"].as_f64().unwrap();
+    let r = run(&["runs", "--store", store_s, "report", id, "--json"]);
+    assert_eq!(r["run_id"], id);
+    assert_eq!(r["photons"].as_f64(), Some(photons));
+    let mu_s = r["mu_s_prime_per_mm"].as_f64().unwrap();
+    assert!(mu_s > 0.1 && mu_s < 10.0, "{mu_s}");
+    let dir = store.join(id).join("report");
+    let on_disk: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("result.json")).unwrap()).unwrap();
+    assert_eq!(on_disk, r);
+    for f in [
+        "curve.png",
+        "convergence.png",
+        "comparison.png",
+        "histogram.npy",
+    ] {
+        let bytes = std::fs::read(dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(bytes.len() > 100, "{f}");
+    }
+    // Another folder, and a run that does not exist.
+    let out = tmp.path().join("elsewhere");
+    run(&[
+        "runs",
+        "--store",
+        store_s,
+        "report",
+        id,
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.join("curve.png").is_file());
+    let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
+        .args(["runs", "--store", store_s, "report", "20000101-000000-000"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("20000101-000000-000"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
