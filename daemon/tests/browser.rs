@@ -429,6 +429,34 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
         errors(&console).is_empty(),
         "console errors during the run: {console:?}"
     );
+    // The scan panel draws the documented shape (this daemon runs no scans, so the points
+    // are synthetic: a 3 x 3 grid with 5 points done, fed through the page's scan handler).
+    let points: Vec<Value> = (0..9)
+        .map(|i| {
+            let c = [10.0 + 10.0 * (i % 3) as f64, 10.0 + 10.0 * (i / 3) as f64];
+            let done = i < 5;
+            json!({
+                "point": i,
+                "commanded_mm": c,
+                "estimate_mm": done.then(|| [c[0] + 0.6 * ((i % 2) as f64 - 0.5), c[1] + 0.4]),
+                "uncertainty_mm": done.then_some([0.8, 1.1]),
+                "low_confidence": i == 4,
+            })
+        })
+        .collect();
+    let scan = json!({"state": "running", "done": 5, "total": 9, "points": points});
+    browser.run_js(&format!("onScan({scan}); return true"));
+    browser.wait_js(
+        Duration::from_secs(5),
+        "return document.getElementById('scan-text').textContent",
+        |v| v == "running 5 / 9 points",
+    );
+    browser.screenshot(&out.join("live-scan-panel.png"));
+    let console = browser.console();
+    assert!(
+        errors(&console).is_empty(),
+        "console errors drawing the scan: {console:?}"
+    );
     browser.cmd("DELETE", "", None);
     drop(daemon);
 }

@@ -396,7 +396,13 @@ function connect() {
     $("updates").textContent = String(snapshotsSeen);
     markDirty("snapshot");
   });
-  es.addEventListener("scan", (e) => { view.scan = JSON.parse(e.data); markDirty("scan"); });
+  es.addEventListener("scan", (e) => onScan(JSON.parse(e.data)));
+}
+
+// One scan update in the shape documented in the README (from the event or the endpoint).
+function onScan(scan) {
+  view.scan = scan;
+  markDirty("scan");
 }
 
 // Only a daemon that says it runs scans (a `scan` key in its status) is asked for the current
@@ -406,7 +412,7 @@ async function loadScan() {
   scanAsked = true;
   try {
     const r = await call("GET", "/api/scans/current");
-    if (r.ok && r.json) { view.scan = r.json; markDirty("scan"); }
+    if (r.ok && r.json) onScan(r.json);
   } catch (_) { /* the scan endpoint went away; the event stream still feeds the panel */ }
 }
 
