@@ -273,7 +273,8 @@ pub struct History {
 }
 
 impl History {
-    fn push(&mut self, s: &Snapshot) {
+    /// Appends the estimate of `s`, first dropping every other point when full.
+    pub(crate) fn push(&mut self, s: &Snapshot) {
         if self.photons.len() >= HISTORY_POINTS {
             fn every_other<T: Copy>(v: &mut Vec<T>) {
                 *v = v.iter().copied().step_by(2).collect();
@@ -289,11 +290,14 @@ impl History {
 }
 
 /// `v` to five significant digits (keeps the event stream small at 10 updates per second).
-fn five_digits(v: f64) -> f64 {
+pub(crate) fn five_digits(v: f64) -> f64 {
     if v == 0.0 || !v.is_finite() {
         return v;
     }
     let scale = 10f64.powi(4 - v.abs().log10().floor() as i32);
+    if !scale.is_finite() || scale == 0.0 {
+        return v;
+    }
     (v * scale).round() / scale
 }
 

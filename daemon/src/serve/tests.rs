@@ -64,6 +64,46 @@ fn a_browser_token_comes_from_the_query_or_the_cookie() {
 }
 
 #[test]
+fn the_snapshot_history_keeps_its_ends_and_stays_bounded() {
+    use super::controller::{five_digits, History, HISTORY_POINTS};
+    let snap = |photons: u64| crate::acquire::live::Snapshot {
+        photons,
+        mu_a_per_mm: 0.01,
+        mu_s_prime_per_mm: 1.0 + photons as f64 * 1e-6,
+        rows: 0,
+        cols: 0,
+        target: vec![],
+        misfit: 0.0,
+        updates: 0,
+        latency_ms: 0.0,
+        low_confidence: vec![],
+        time_ps: vec![],
+        curve: vec![],
+        model_curve: vec![],
+        time_averaged: vec![],
+    };
+    let mut h = History::default();
+    for p in 1..=2000u64 {
+        h.push(&snap(p));
+        assert!(h.photons.len() <= HISTORY_POINTS, "{}", h.photons.len());
+        assert_eq!(h.photons.len(), h.mu_s_prime_per_mm.len());
+        assert_eq!(h.photons.len(), h.mu_a_per_mm.len());
+    }
+    assert_eq!(h.photons.first(), Some(&1));
+    assert_eq!(h.photons.last(), Some(&2000));
+    assert!(h.photons.windows(2).all(|w| w[1] > w[0]));
+    assert!(h.photons.len() > HISTORY_POINTS / 2);
+    assert_eq!(h.mu_s_prime_per_mm.last(), Some(&(1.0 + 2000.0 * 1e-6)));
+
+    assert_eq!(five_digits(123_456.7), 123_460.0);
+    assert_eq!(five_digits(0.000_123_456_7), 0.000_123_46);
+    assert_eq!(five_digits(-4.567_891_2), -4.5679);
+    assert_eq!(five_digits(0.0), 0.0);
+    assert_eq!(five_digits(5e-324), 5e-324);
+    assert!(five_digits(f64::NAN).is_nan());
+}
+
+#[test]
 fn request_bodies_are_parsed_strictly_and_name_the_field() {
     let r =
         parse_start(br#"{"duration_s": 0.5, "wavelength_nm": 628, "power_percent": 40}"#).unwrap();
