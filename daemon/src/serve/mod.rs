@@ -28,7 +28,9 @@
 pub mod api;
 pub mod controller;
 pub mod error;
+pub mod live;
 pub mod metrics;
+pub mod reports;
 pub mod scans;
 
 use std::net::SocketAddr;

@@ -3,7 +3,7 @@
 
 use axum::http::StatusCode;
 
-use super::api::tests_support::{parse_start, same_secret};
+use super::api::tests_support::{cookie_token, parse_start, query_token, same_secret};
 use super::check_listen;
 use super::controller::{AcquisitionView, LaserView, Status, Totals};
 use super::error::ApiError;
@@ -34,6 +34,73 @@ fn tokens_compare_whole() {
     assert!(!same_secret(b"abc", b"abd"));
     assert!(!same_secret(b"abc", b"abcd"));
     assert!(!same_secret(b"", b"a"));
+}
+
+#[test]
+fn a_browser_token_comes_from_the_query_or_the_cookie() {
+    let q = |uri: &str| query_token(&uri.parse().unwrap());
+    assert_eq!(q("/api/events?token=abc"), Some("abc".into()));
+    assert_eq!(
+        q("/api/events?x=1&token=a%2Db%20c+d"),
+        Some("a-b c d".into())
+    );
+    // A malformed escape is kept as it is (and then fails the comparison).
+    assert_eq!(q("/?token=ab%2"), Some("ab%2".into()));
+    assert_eq!(q("/?token=ab%zz"), Some("ab%zz".into()));
+    assert_eq!(q("/?tokens=abc"), None);
+    assert_eq!(q("/?token"), None);
+    assert_eq!(q("/api/status"), None);
+    let mut h = axum::http::HeaderMap::new();
+    assert_eq!(cookie_token(&h), None);
+    h.append(
+        "cookie",
+        "a=1; allphotons_token=secret; b=2".parse().unwrap(),
+    );
+    assert_eq!(cookie_token(&h), Some("secret".into()));
+    let mut h = axum::http::HeaderMap::new();
+    h.append("cookie", "x_allphotons_token=no".parse().unwrap());
+    h.append("cookie", "allphotons_token=yes".parse().unwrap());
+    assert_eq!(cookie_token(&h), Some("yes".into()));
+}
+
+#[test]
+fn the_snapshot_history_keeps_its_ends_and_stays_bounded() {
+    use super::controller::{five_digits, History, HISTORY_POINTS};
+    let snap = |photons: u64| crate::acquire::live::Snapshot {
+        photons,
+        mu_a_per_mm: 0.01,
+        mu_s_prime_per_mm: 1.0 + photons as f64 * 1e-6,
+        rows: 0,
+        cols: 0,
+        target: vec![],
+        misfit: 0.0,
+        updates: 0,
+        latency_ms: 0.0,
+        low_confidence: vec![],
+        time_ps: vec![],
+        curve: vec![],
+        model_curve: vec![],
+        time_averaged: vec![],
+    };
+    let mut h = History::default();
+    for p in 1..=2000u64 {
+        h.push(&snap(p));
+        assert!(h.photons.len() <= HISTORY_POINTS, "{}", h.photons.len());
+        assert_eq!(h.photons.len(), h.mu_s_prime_per_mm.len());
+        assert_eq!(h.photons.len(), h.mu_a_per_mm.len());
+    }
+    assert_eq!(h.photons.first(), Some(&1));
+    assert_eq!(h.photons.last(), Some(&2000));
+    assert!(h.photons.windows(2).all(|w| w[1] > w[0]));
+    assert!(h.photons.len() > HISTORY_POINTS / 2);
+    assert_eq!(h.mu_s_prime_per_mm.last(), Some(&(1.0 + 2000.0 * 1e-6)));
+
+    assert_eq!(five_digits(123_456.7), 123_460.0);
+    assert_eq!(five_digits(0.000_123_456_7), 0.000_123_46);
+    assert_eq!(five_digits(-4.567_891_2), -4.5679);
+    assert_eq!(five_digits(0.0), 0.0);
+    assert_eq!(five_digits(5e-324), 5e-324);
+    assert!(five_digits(f64::NAN).is_nan());
 }
 
 #[test]
