@@ -399,8 +399,30 @@ function connect() {
   es.addEventListener("scan", (e) => onScan(JSON.parse(e.data)));
 }
 
-// One scan update in the shape documented in the README (from the event or the endpoint).
+// One scan update. The panel's shape (see drawScan) is taken as is; the service's scan object
+// (README: `id`, `state`, `done`, `total`, `last_point` with wall-frame tag positions in metres)
+// is accumulated point by point, each estimate drawn as the displacement of the tag from its
+// first estimate, placed at the first commanded point, so the estimated grid lies over the
+// commanded one without the stage -> wall calibration.
+const scanAcc = { id: null, points: new Map(), origin: null };
 function onScan(scan) {
+  if (!scan.points && scan.last_point !== undefined) {
+    if (scanAcc.id !== scan.id) { scanAcc.id = scan.id; scanAcc.points = new Map(); scanAcc.origin = null; }
+    const p = scan.last_point;
+    if (p && p.commanded_mm) {
+      const t = p.tags && p.tags[0];
+      let est = null, unc = null;
+      if (t) {
+        if (!scanAcc.origin) scanAcc.origin = { cmd: p.commanded_mm, pos: t.position_m };
+        const o = scanAcc.origin;
+        est = [o.cmd[0] + 1e3 * (t.position_m[0] - o.pos[0]), o.cmd[1] + 1e3 * (t.position_m[2] - o.pos[2])];
+        unc = [1e3 * t.uncertainty_m[0], 1e3 * t.uncertainty_m[2]];
+      }
+      scanAcc.points.set(p.point, { point: p.point, commanded_mm: p.commanded_mm, estimate_mm: est,
+        uncertainty_mm: unc, low_confidence: !!(t && t.low_confidence) });
+    }
+    scan = { state: scan.state, done: scan.done, total: scan.total, points: [...scanAcc.points.values()] };
+  }
   view.scan = scan;
   markDirty("scan");
 }
