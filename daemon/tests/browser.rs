@@ -429,27 +429,24 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
         errors(&console).is_empty(),
         "console errors during the run: {console:?}"
     );
-    // The scan panel draws the documented shape (this daemon runs no scans, so the points
-    // are synthetic: a 3 x 3 grid with 5 points done, fed through the page's scan handler).
-    let points: Vec<Value> = (0..9)
-        .map(|i| {
-            let c = [10.0 + 10.0 * (i % 3) as f64, 10.0 + 10.0 * (i / 3) as f64];
-            let done = i < 5;
-            json!({
-                "point": i,
-                "commanded_mm": c,
-                "estimate_mm": done.then(|| [c[0] + 0.6 * ((i % 2) as f64 - 0.5), c[1] + 0.4]),
-                "uncertainty_mm": done.then_some([0.8, 1.1]),
-                "low_confidence": i == 4,
-            })
-        })
-        .collect();
-    let scan = json!({"state": "running", "done": 5, "total": 9, "points": points});
-    browser.run_js(&format!("onScan({scan}); return true"));
+    // A real scan through the service (3 x 3 points on the simulated tag rig): the panel
+    // fills in from the `scan` events while it runs.
+    let mut r = agent()
+        .post(&format!("{base}/api/scans"))
+        .header("Authorization", format!("Bearer {TOKEN}"))
+        .send_json(json!({"x_mm": [10.0, 40.0, 3], "z_mm": [10.0, 30.0, 3], "dwell_s": 0.1, "settle_s": 0.02}))
+        .unwrap();
+    let body = r.body_mut().read_to_string().unwrap();
+    assert_eq!(r.status().as_u16(), 201, "{body}");
     browser.wait_js(
-        Duration::from_secs(5),
+        Duration::from_secs(60),
         "return document.getElementById('scan-text').textContent",
-        |v| v == "running 5 / 9 points",
+        |v| {
+            v.as_str()
+                .and_then(|t| t.split_whitespace().nth(1))
+                .and_then(|d| d.parse::<u32>().ok())
+                .is_some_and(|d| d >= 5)
+        },
     );
     browser.screenshot(&out.join("live-scan-panel.png"));
     let console = browser.console();
@@ -457,6 +454,16 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
         errors(&console).is_empty(),
         "console errors drawing the scan: {console:?}"
     );
+    // Let the scan finish so the daemon shuts down idle.
+    let t0 = Instant::now();
+    while api("/api/scans")["scans"]
+        .as_array()
+        .and_then(|v| v.last())
+        .is_some_and(|s| s["state"] == "running")
+    {
+        assert!(t0.elapsed() < Duration::from_secs(60), "scan did not end");
+        std::thread::sleep(Duration::from_millis(200));
+    }
     browser.cmd("DELETE", "", None);
     drop(daemon);
 }
