@@ -81,6 +81,8 @@ fn the_snapshot_history_keeps_its_ends_and_stays_bounded() {
         curve: vec![],
         model_curve: vec![],
         time_averaged: vec![],
+        frame_latency_ms: None,
+        newest_frame_latency_ms: None,
     };
     let mut h = History::default();
     for p in 1..=2000u64 {
