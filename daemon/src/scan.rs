@@ -215,7 +215,13 @@ pub fn run_scan(
     let setup = read_setup(dir)?;
     let plan = &setup.plan;
     let wall = setup.wall()?;
-    setup.backgrounds()?;
+    // Everything the folder says is checked before a device is touched.
+    let mut options = LocalizeOptions::new(HiddenVolume {
+        min: setup.hidden_volume_m.0,
+        max: setup.hidden_volume_m.1,
+    });
+    options.max_tags = plan.max_tags;
+    options.backgrounds = setup.backgrounds()?;
     let done: std::collections::HashSet<(usize, usize)> = read_points(dir)?
         .iter()
         .map(|p| (p.point, p.repeat))
@@ -229,12 +235,6 @@ pub fn run_scan(
     check_limits(devices, plan)?;
     let timeout = Duration::from_secs_f64(setup.move_timeout_s);
     prepare(devices, plan, timeout)?;
-    let mut options = LocalizeOptions::new(HiddenVolume {
-        min: setup.hidden_volume_m.0,
-        max: setup.hidden_volume_m.1,
-    });
-    options.max_tags = plan.max_tags;
-    options.backgrounds = setup.backgrounds()?;
     for (point, &target) in plan.points_mm.iter().enumerate() {
         if (0..plan.repeats).all(|r| done.contains(&(point, r))) {
             continue;
@@ -415,10 +415,10 @@ fn count_photons(
 ) -> anyhow::Result<Option<Counted>> {
     let wanted = (plan.dwell_s / (plan.exposure_ms * 1e-3)).round().max(1.0) as u64;
     let frame_timeout = Duration::from_secs_f64((plan.exposure_ms * 1e-3 * 20.0).max(1.0));
+    // Source and camera are separate fields: the guard holds the one, the loop the other.
     let camera = devices.camera.as_spad_camera().context("not a camera")?;
     let dropped_before = camera.dropped_frames();
     let mut guard = EmissionGuard::switch_on(devices.source.as_mut())?;
-    let camera = devices.camera.as_spad_camera().context("not a camera")?;
     camera.start().context("camera: start")?;
     let mut image = vec![0u64; 0];
     let mut frames = 0;
@@ -449,7 +449,6 @@ fn count_photons(
     // Emission off first, then the camera, whatever happened.
     let off = guard.off();
     drop(guard);
-    let camera = devices.camera.as_spad_camera().context("not a camera")?;
     let stopped = camera.stop();
     let dropped = camera.dropped_frames() - dropped_before;
     off?;

@@ -144,18 +144,17 @@ pub fn write_curves_png(
     let plot_h = height.saturating_sub(top + bottom).max(2);
 
     let mut canvas = Canvas::new(path, width, height, WHITE)?;
-    let to_px = |xv: f64, yv: f64| {
-        let fx = (xv - x_range.0) / (x_range.1 - x_range.0);
-        let fy = (yv - y_range.0) / (y_range.1 - y_range.0);
-        (
-            i64::from(left) + (fx * f64::from(plot_w - 1)).round() as i64,
-            i64::from(top + plot_h - 1) - (fy * f64::from(plot_h - 1)).round() as i64,
-        )
+    let plot = PlotArea {
+        left,
+        top,
+        width: plot_w,
+        height: plot_h,
+        x_range,
+        y_range,
     };
+    let to_px = |xv: f64, yv: f64| plot.to_px((xv, yv));
     // Axes, with a tick at each end.
-    let (x0, y0) = (i64::from(left) - 1, i64::from(top + plot_h));
-    canvas.line(x0, i64::from(top), x0, y0, BLACK);
-    canvas.line(x0, y0, i64::from(left + plot_w), y0, BLACK);
+    let (x0, y0) = plot.axes(&mut canvas);
     canvas.line(x0 - 3, i64::from(top), x0, i64::from(top), BLACK);
     canvas.line(x0 - 3, y0 - 1, x0, y0 - 1, BLACK);
     canvas.line(
@@ -291,17 +290,16 @@ pub fn write_points_png(
     let plot_w = width.saturating_sub(left + right).max(2);
     let plot_h = height.saturating_sub(top + bottom).max(2);
     let mut canvas = Canvas::new(path, width, height, WHITE)?;
-    let to_px = |(xv, yv): (f64, f64)| {
-        let fx = (xv - x_range.0) / (x_range.1 - x_range.0);
-        let fy = (yv - y_range.0) / (y_range.1 - y_range.0);
-        (
-            i64::from(left) + (fx * f64::from(plot_w - 1)).round() as i64,
-            i64::from(top + plot_h - 1) - (fy * f64::from(plot_h - 1)).round() as i64,
-        )
+    let plot = PlotArea {
+        left,
+        top,
+        width: plot_w,
+        height: plot_h,
+        x_range,
+        y_range,
     };
-    let (x0, y0) = (i64::from(left) - 1, i64::from(top + plot_h));
-    canvas.line(x0, i64::from(top), x0, y0, BLACK);
-    canvas.line(x0, y0, i64::from(left + plot_w), y0, BLACK);
+    let to_px = |q: (f64, f64)| plot.to_px(q);
+    let (x0, y0) = plot.axes(&mut canvas);
     let label_x = |l: &str| x0 - 4 - i64::from(font::text_width(l));
     canvas.text(
         label_x(&y_labels[0]),
@@ -383,6 +381,38 @@ pub fn write_points_png(
         }
     }
     canvas.save(path, false)
+}
+
+/// The plotting rectangle of a chart (pixels) and the data ranges it shows.
+#[derive(Debug)]
+struct PlotArea {
+    left: u32,
+    top: u32,
+    width: u32,
+    height: u32,
+    x_range: (f64, f64),
+    y_range: (f64, f64),
+}
+
+impl PlotArea {
+    /// Pixel of a data point (y grows upwards).
+    fn to_px(&self, (xv, yv): (f64, f64)) -> (i64, i64) {
+        let fx = (xv - self.x_range.0) / (self.x_range.1 - self.x_range.0);
+        let fy = (yv - self.y_range.0) / (self.y_range.1 - self.y_range.0);
+        (
+            i64::from(self.left) + (fx * f64::from(self.width - 1)).round() as i64,
+            i64::from(self.top + self.height - 1)
+                - (fy * f64::from(self.height - 1)).round() as i64,
+        )
+    }
+
+    /// Draws the left and bottom axes; returns their corner.
+    fn axes(&self, canvas: &mut Canvas) -> (i64, i64) {
+        let (x0, y0) = (i64::from(self.left) - 1, i64::from(self.top + self.height));
+        canvas.line(x0, i64::from(self.top), x0, y0, BLACK);
+        canvas.line(x0, y0, i64::from(self.left + self.width), y0, BLACK);
+        (x0, y0)
+    }
 }
 
 /// Running min and max of finite values.

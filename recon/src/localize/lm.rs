@@ -341,24 +341,23 @@ pub(crate) fn fit(
             }
             // Converged when the undamped quadratic model predicts no gain worth a further
             // evaluation: the Newton decrement `g^T H^-1 g / 2` bounds the gain of the next step
-            // (inside the bounds it can only be smaller).
+            // (inside the bounds it can only be smaller). The same decrement decides give-up.
             let neg: Vec<f64> = g.iter().map(|v| -v).collect();
-            if solve_spd(&h, np, &neg)
-                .is_some_and(|x| 0.5 * x.iter().zip(&neg).map(|(a, b)| a * b).sum::<f64>() <= tol)
-            {
+            let decrement = solve_spd(&h, np, &neg).map_or(f64::INFINITY, |x| {
+                0.5 * x.iter().zip(&neg).map(|(a, b)| a * b).sum::<f64>()
+            });
+            if decrement <= tol {
                 converged = true;
                 break;
             }
             let gap = c - settings.give_up;
-            if gap > 0.0 && history.len() > 3 && gap > GIVE_UP_STEPS * actual {
-                let neg: Vec<f64> = g.iter().map(|v| -v).collect();
-                let decrement = solve_spd(&h, np, &neg).map_or(f64::INFINITY, |x| {
-                    0.5 * x.iter().zip(&neg).map(|(a, b)| a * b).sum::<f64>()
-                });
-                if gap > GIVE_UP_DECREMENTS * decrement {
-                    gave_up = true;
-                    break;
-                }
+            if gap > 0.0
+                && history.len() > 3
+                && gap > GIVE_UP_STEPS * actual
+                && gap > GIVE_UP_DECREMENTS * decrement
+            {
+                gave_up = true;
+                break;
             }
             if settings
                 .same_basin

@@ -332,7 +332,8 @@ fn chi2(resid: &[f64], w2: &[f64]) -> f64 {
 const NNLS_MAX_ITERATIONS: usize = 400;
 
 /// Weighted non-negative least squares over the atoms in `allowed` (the background free), by
-/// Lawson and Hanson's active-set method. An atom enters while it could lower the chi-square by
+/// Lawson and Hanson's active-set method (C. L. Lawson, R. J. Hanson, *Solving Least Squares
+/// Problems*, 1974, ch. 23, algorithm NNLS). An atom enters while it could lower the chi-square by
 /// more than one (normalised correlation with the residual above 1), so noise is not fitted
 /// atom by atom. Returns the atoms with positive coefficients, the coefficients (background
 /// first) and the residual.
