@@ -26,7 +26,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use allphotons_drivers::codec::spad::{Footer, Frame, FrameFormat, Mode, RowMask, TDC_CODES};
+use allphotons_drivers::codec::spad::{Footer, FrameBatch, FrameFormat, Mode, RowMask, TDC_CODES};
 use allphotons_drivers::device::{Aotf, Instrument, Interlock, Laser, LaserStatus, SpadCamera};
 use allphotons_drivers::{Error, Result};
 
@@ -475,7 +475,8 @@ impl SimCamera {
         Ok(())
     }
 
-    fn one_frame(&mut self) -> Result<Frame> {
+    /// Reads out one frame and appends it to `batch`.
+    fn one_frame(&mut self, batch: &mut FrameBatch) -> Result<()> {
         let f = &self.faults.0;
         let counter = self.photons.counter();
         if counter >= f.fail_at.load(Ordering::SeqCst) {
@@ -498,10 +499,18 @@ impl SimCamera {
             Mode::Timing => spad::Mode::Tcspc,
             Mode::Counting => spad::Mode::PhotonCounting,
         };
-        let sim = match &mut self.photons {
+        let counter = match &mut self.photons {
             Photons::Replay(spad) => {
                 spad.set_wavelength_nm(nm);
-                spad.frame(mode, &laser, &aotf)
+                let pixels = batch.push_zeroed(None);
+                let counter = spad.frame_into(mode, &laser, &aotf, pixels);
+                if mode == spad::Mode::Tcspc {
+                    // Sim codes 0..=1022 become 1..=1023; "no photon" becomes 0.
+                    for c in pixels.iter_mut() {
+                        *c = if *c == NO_PHOTON { 0 } else { *c + 1 };
+                    }
+                }
+                counter
             }
             Photons::Tags(scene) => {
                 // The tags glow with the excitation reaching them: the laser's power through
@@ -511,39 +520,31 @@ impl SimCamera {
                 } else {
                     0.0
                 };
-                scene
+                let sim = scene
                     .frame(excitation, self.exposure.as_secs_f64())
                     .map_err(|e| Error::Unsupported {
                         what: format!("simulated hidden scene: {e}"),
-                    })?
+                    })?;
+                batch.push(&sim.data, None);
+                sim.counter
             }
         };
         self.read_out += 1;
         if let Some(last) = self.last_counter {
-            self.dropped += sim.counter - last - 1;
+            self.dropped += counter - last - 1;
         }
-        self.last_counter = Some(sim.counter);
-        let mut pixels: Vec<u16> = match mode {
-            // Sim codes 0..=1022 become 1..=1023; "no photon" becomes 0.
-            spad::Mode::Tcspc => sim
-                .data
-                .iter()
-                .map(|&c| if c == NO_PHOTON { 0 } else { c + 1 })
-                .collect(),
-            _ => sim.data,
-        };
+        self.last_counter = Some(counter);
+        let pixels = batch.last_mut();
         for r in 0..32 {
             if !self.rows.contains(r) {
                 pixels[r * 32..(r + 1) * 32].fill(0);
             }
         }
-        Ok(Frame {
-            pixels,
-            footer: Some(Footer {
-                frame_count: sim.counter as u32,
-                ..Footer::default()
-            }),
-        })
+        batch.set_last_footer(Some(Footer {
+            frame_count: counter as u32,
+            ..Footer::default()
+        }));
+        Ok(())
     }
 }
 
@@ -606,7 +607,13 @@ impl SpadCamera for SimCamera {
         self.streaming = None;
         Ok(())
     }
-    fn next_frames(&mut self, max: usize, timeout: Duration) -> Result<Vec<Frame>> {
+    fn read_frames(
+        &mut self,
+        batch: &mut FrameBatch,
+        max: usize,
+        timeout: Duration,
+    ) -> Result<usize> {
+        batch.clear();
         let Some(started) = self.streaming else {
             return Err(if self.disconnected {
                 Error::Disconnected {
@@ -637,16 +644,15 @@ impl SpadCamera for SimCamera {
         let elapsed = started.elapsed().as_secs_f64();
         let due = ((elapsed / period).floor() as u64).saturating_sub(self.read_out);
         let n = (due.max(1) as usize).min(max.max(1));
-        let mut out = Vec::with_capacity(n);
         for _ in 0..n {
-            match self.one_frame() {
-                Ok(f) => out.push(f),
+            match self.one_frame(batch) {
+                Ok(()) => {}
                 // Frames already read are handed over; the fault shows on the next call.
-                Err(_) if !out.is_empty() => break,
+                Err(_) if !batch.is_empty() => break,
                 Err(e) => return Err(e),
             }
         }
-        Ok(out)
+        Ok(batch.len())
     }
     fn dropped_frames(&self) -> u64 {
         self.dropped
@@ -697,6 +703,7 @@ pub fn hidden_tag_rig(
 mod tests {
     use super::*;
     use crate::spad::SpadConfig;
+    use allphotons_drivers::codec::spad::Frame;
     use ndarray::Array3;
 
     fn rig() -> (SimSource, SimCamera, SimOptics, CameraFaults) {

@@ -147,6 +147,10 @@ struct Rates {
     mu: Vec<f64>,
     /// Probability that a frame records a photon (TCSPC).
     p_frame: Vec<f64>,
+    /// The largest of `p_frame`.
+    p_max: f64,
+    /// The timing jitter (None when its width is zero or invalid).
+    jitter: Option<Normal<f64>>,
 }
 
 impl SimSpad {
@@ -265,11 +269,20 @@ impl SimSpad {
             let dark = self.dark_per_pulse();
             let pulses = self.config.pulses_per_frame as f64;
             let mu: Vec<f64> = self.share.iter().map(|s| scale * s).collect();
-            let p_frame = mu
+            let p_frame: Vec<f64> = mu
                 .iter()
-                .map(|m| 1.0 - (-(m + dark) * pulses).exp())
+                .map(|m| -(-(m + dark) * pulses).exp_m1())
                 .collect();
-            self.rates = Some(Rates { key, mu, p_frame });
+            let p_max = p_frame.iter().copied().fold(0.0, f64::max);
+            let sigma = self.config.jitter_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
+            let jitter = Normal::new(0.0, sigma.max(0.0)).ok();
+            self.rates = Some(Rates {
+                key,
+                mu,
+                p_frame,
+                p_max,
+                jitter,
+            });
         }
         self.rates.as_ref().expect("just computed")
     }
@@ -304,77 +317,135 @@ impl SimSpad {
 
     /// Reads out the next frame.
     pub fn frame(&mut self, mode: Mode, laser: &Laser, aotf: &Aotf) -> Frame {
+        let mut data = vec![0; self.rows * self.cols];
+        let counter = self.frame_into(mode, laser, aotf, &mut data);
+        Frame {
+            counter,
+            mode,
+            rows: self.rows,
+            cols: self.cols,
+            data,
+        }
+    }
+
+    /// Reads out the next frame into `out` (rows x cols values, row-major, overwritten: TDC
+    /// codes with [`NO_PHOTON`] for none, or counts) and returns its frame counter. The
+    /// allocation-free form of [`SimSpad::frame`], for cameras that reuse their buffers.
+    ///
+    /// # Panics
+    /// If `out` is shorter than rows x cols.
+    pub fn frame_into(&mut self, mode: Mode, laser: &Laser, aotf: &Aotf, out: &mut [u16]) -> u64 {
         let n = self.rows * self.cols;
-        let period_ps = 1e12 / self.config.rep_rate_hz;
-        let dark = self.dark_per_pulse();
-        let sigma = self.config.jitter_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
-        let jitter = Normal::new(0.0, sigma.max(0.0)).ok();
-        let pulses = self.config.pulses_per_frame as f64;
+        let out = &mut out[..n];
         // Taken out of `self` for the loop (the draws below borrow the generator).
         self.rates(laser, aotf);
         let rates = self.rates.take().expect("computed above");
-        let mut data = vec![if mode == Mode::Tcspc { NO_PHOTON } else { 0 }; n];
-        for (i, out) in data.iter_mut().enumerate() {
-            let mu = rates.mu[i];
-            let per_pulse = mu + dark;
-            if per_pulse <= 0.0 {
-                continue;
-            }
-            match mode {
-                Mode::PhotonCounting => {
+        match mode {
+            Mode::PhotonCounting => {
+                out.fill(0);
+                let dark = self.dark_per_pulse();
+                let pulses = self.config.pulses_per_frame as f64;
+                for (i, out) in out.iter_mut().enumerate() {
+                    let per_pulse = rates.mu[i] + dark;
+                    if per_pulse <= 0.0 {
+                        continue;
+                    }
                     let r = per_pulse * self.config.rep_rate_hz;
                     let tau = self.config.dead_time_ns * 1e-9;
                     let mean = pulses / self.config.rep_rate_hz * r / (1.0 + r * tau);
                     let k = Poisson::new(mean).map_or(0.0, |d| d.sample(&mut self.rng));
                     *out = k.min(u16::MAX as f64) as u16;
                 }
-                Mode::Tcspc => {
-                    // Does any pulse of the frame carry a detection?
-                    if self.rng.gen::<f64>() >= rates.p_frame[i] {
-                        continue;
-                    }
-                    // Detections in that pulse: Poisson conditioned on >= 1, by inversion
-                    // (rejection would need ~1 / per_pulse draws at low rates).
-                    let k = {
-                        let u = self.rng.gen::<f64>();
-                        let mut k = 1u64;
-                        let mut p = per_pulse * (-per_pulse).exp() / -(-per_pulse).exp_m1();
-                        let mut cum = p;
-                        while u > cum && k < 10_000 {
-                            k += 1;
-                            p *= per_pulse / k as f64;
-                            cum += p;
-                        }
-                        k
-                    };
-                    let mut t_min = f64::INFINITY;
-                    for _ in 0..k {
-                        let t = if self.rng.gen::<f64>() * per_pulse < mu {
-                            self.signal_time(i)
-                        } else {
-                            self.rng.gen::<f64>() * period_ps
-                        };
-                        t_min = t_min.min(t);
-                    }
-                    let t = t_min + jitter.map_or(0.0, |j| j.sample(&mut self.rng));
-                    let b = (t.rem_euclid(period_ps) / self.config.bin_width_ps).floor() as usize;
-                    if b < self.config.bins {
-                        // Reverse start-stop (PF32): the TDC runs from the photon to the next pulse.
-                        *out = (self.config.bins - 1 - b) as u16;
-                    }
-                }
+            }
+            Mode::Tcspc => {
+                out.fill(NO_PHOTON);
+                self.tcspc_frame(&rates, out);
             }
         }
         self.rates = Some(rates);
-        let frame = Frame {
-            counter: self.counter,
-            mode,
-            rows: self.rows,
-            cols: self.cols,
-            data,
-        };
         self.counter += 1;
-        frame
+        self.counter - 1
+    }
+
+    /// Fills one TCSPC frame: which pixels record a photon, then each one's TDC code.
+    ///
+    /// Pixel i records a photon with probability `p_frame[i]`, independently. Drawing one
+    /// uniform per pixel costs ~2 us per frame; instead candidates are drawn as a Bernoulli
+    /// process of the largest probability `p_max` (geometric gaps between candidates) and each
+    /// candidate is kept with probability `p_frame[i] / p_max` (thinning): the kept pixels are
+    /// exactly independent Bernoulli(p_frame[i]) draws, at a cost proportional to
+    /// `p_max x pixels` (a few candidates per frame at the low fill TCSPC works at).
+    fn tcspc_frame(&mut self, rates: &Rates, out: &mut [u16]) {
+        let n = out.len();
+        let p_max = rates.p_max;
+        if p_max <= 0.0 {
+            return;
+        }
+        if p_max > 0.5 {
+            // Dense frames: geometric gaps would be short; one draw per pixel is cheaper.
+            for i in 0..n {
+                if self.rng.gen::<f64>() < rates.p_frame[i] {
+                    out[i] = self.tcspc_code(rates, i);
+                }
+            }
+            return;
+        }
+        let log_q = (-p_max).ln_1p();
+        let mut i = 0usize;
+        loop {
+            // Failures before the next candidate: floor(ln U / ln(1 - p_max)), U in (0, 1].
+            let gap = ((1.0 - self.rng.gen::<f64>()).ln() / log_q).floor();
+            if gap >= (n - i) as f64 {
+                break;
+            }
+            i += gap as usize;
+            if self.rng.gen::<f64>() * p_max < rates.p_frame[i] {
+                out[i] = self.tcspc_code(rates, i);
+            }
+            i += 1;
+            if i >= n {
+                break;
+            }
+        }
+    }
+
+    /// The TDC code of pixel `i` in a frame known to record a photon there ([`NO_PHOTON`] if
+    /// the photon falls outside the TDC range).
+    fn tcspc_code(&mut self, rates: &Rates, i: usize) -> u16 {
+        let period_ps = 1e12 / self.config.rep_rate_hz;
+        let mu = rates.mu[i];
+        let per_pulse = mu + self.dark_per_pulse();
+        // Detections in that pulse: Poisson conditioned on >= 1, by inversion
+        // (rejection would need ~1 / per_pulse draws at low rates).
+        let k = {
+            let u = self.rng.gen::<f64>();
+            let mut k = 1u64;
+            let mut p = per_pulse * (-per_pulse).exp() / -(-per_pulse).exp_m1();
+            let mut cum = p;
+            while u > cum && k < 10_000 {
+                k += 1;
+                p *= per_pulse / k as f64;
+                cum += p;
+            }
+            k
+        };
+        let mut t_min = f64::INFINITY;
+        for _ in 0..k {
+            let t = if self.rng.gen::<f64>() * per_pulse < mu {
+                self.signal_time(i)
+            } else {
+                self.rng.gen::<f64>() * period_ps
+            };
+            t_min = t_min.min(t);
+        }
+        let t = t_min + rates.jitter.map_or(0.0, |j| j.sample(&mut self.rng));
+        let b = (t.rem_euclid(period_ps) / self.config.bin_width_ps).floor() as usize;
+        if b < self.config.bins {
+            // Reverse start-stop (PF32): the TDC runs from the photon to the next pulse.
+            (self.config.bins - 1 - b) as u16
+        } else {
+            NO_PHOTON
+        }
     }
 
     fn signal_time(&mut self, i: usize) -> f64 {
@@ -446,6 +517,57 @@ mod tests {
             }
         }
         (hits as f64 / n as f64, t / hits.max(1) as f64)
+    }
+
+    #[test]
+    fn thinned_candidates_give_each_pixel_its_own_fill() {
+        // Pixel 0 gets 25x the light of the others: the candidate process runs at pixel 0's
+        // probability and the others are kept with 1/25 of the candidates, so a wrong
+        // acceptance ratio (or a correlation between neighbours from the geometric gaps)
+        // would show as a fill off its expectation 1 - exp(-pulses x mu) per pixel.
+        let mut cam = camera(0.0);
+        for b in 0..cam.cdf[0].len() {
+            cam.cdf[0][b] *= 25.0;
+        }
+        cam.share[0] *= 25.0;
+        // 0.02 mW: pixel 0 fills 1 - e^-0.4 = 0.33 of the frames (below the dense-path
+        // threshold 0.5, so the candidates are thinned), the others 0.016.
+        let laser = Laser {
+            emission: true,
+            power_mw: 0.02,
+        };
+        assert!(cam.expected_fill(0, &laser, &AOTF) < 0.5);
+        let frames = 40_000;
+        let (mut hits, mut pairs) = (vec![0usize; 16], 0usize);
+        for _ in 0..frames {
+            let f = cam.frame(Mode::Tcspc, &laser, &AOTF);
+            for (h, &c) in hits.iter_mut().zip(&f.data) {
+                *h += usize::from(c != NO_PHOTON);
+            }
+            pairs += usize::from(f.data[1] != NO_PHOTON && f.data[2] != NO_PHOTON);
+        }
+        for (i, &h) in hits.iter().enumerate() {
+            let want = cam.expected_fill(i, &laser, &AOTF);
+            let got = h as f64 / frames as f64;
+            let se = (want * (1.0 - want) / frames as f64).sqrt();
+            // 16 pixels at 4 sigma: family-wise false alarm ~1e-3.
+            assert!(
+                (got - want).abs() < 4.0 * se,
+                "pixel {i}: fill {got} vs {want}"
+            );
+        }
+        // Neighbours are independent: P(both) = p1 p2 within 4 sigma.
+        let (p1, p2) = (
+            cam.expected_fill(1, &laser, &AOTF),
+            cam.expected_fill(2, &laser, &AOTF),
+        );
+        let both = pairs as f64 / frames as f64;
+        let se = (p1 * p2 * (1.0 - p1 * p2) / frames as f64).sqrt();
+        assert!(
+            (both - p1 * p2).abs() < 4.0 * se,
+            "P(both) {both} vs {}",
+            p1 * p2
+        );
     }
 
     #[test]

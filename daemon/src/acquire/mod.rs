@@ -33,8 +33,10 @@
 //! the photon's bin in the run's histogram is `zero_code - k` ([`TimeWindow`]); codes of photons
 //! before bin 0 or after the last bin are counted as outside the window.
 
+mod accumulate;
 mod error;
 pub mod live;
+mod reader;
 pub mod sim;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -42,15 +44,15 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use allphotons_drivers::codec::spad::{Frame, Mode, RowMask, PIXELS, SIZE};
+use allphotons_drivers::codec::spad::{Mode, RowMask};
 use allphotons_drivers::device::{Instrument, Interlock};
 use allphotons_drivers::Error as DeviceError;
 use serde::Serialize;
 
+use accumulate::Accumulator;
 pub use error::AcquireError;
 use live::{Cumulative, Latest, LiveCounters, LiveSetup, Mailbox, Snapshot};
 
-use crate::runstore::record::{Counts, FrameGap, HistogramIncrement};
 use crate::runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSettings};
 
 /// How often the laser status is read during acquisition (also feeds its watchdog).
@@ -61,6 +63,9 @@ pub const WATCHDOG: Duration = Duration::from_secs(2);
 const BATCH: usize = 256;
 /// Wait per camera read.
 const READ_TIMEOUT: Duration = Duration::from_millis(100);
+/// Longest wait of the session for the reader's next batch (bounds how late an abort, the
+/// laser status read or an increment can be).
+const RECV_WAIT: Duration = Duration::from_millis(10);
 /// Consecutive read timeouts (while the camera should be streaming) before the run fails.
 const MAX_TIMEOUTS: u32 = 20;
 
@@ -448,156 +453,6 @@ impl Drop for Acquisition {
     }
 }
 
-/// The histogram being built and where it goes.
-struct Accumulator {
-    window: TimeWindow,
-    rows: usize,
-    cols: usize,
-    increment: Vec<u32>,
-    increment_frames: u64,
-    first_frame: Option<u64>,
-    cumulative: Vec<f64>,
-    photons: u64,
-    outside: u64,
-    frames: u64,
-    last_counter: Option<u32>,
-    dropped: u64,
-    /// When the oldest frame not yet posted to the live worker arrived.
-    oldest_unposted: Option<Instant>,
-    /// When the newest frame arrived.
-    newest_frame: Option<Instant>,
-}
-
-impl Accumulator {
-    fn new(window: TimeWindow, mode: Mode) -> Self {
-        let bins = match mode {
-            Mode::Timing => window.bins,
-            _ => 1,
-        };
-        let cells = SIZE * SIZE * bins;
-        Self {
-            window: TimeWindow { bins, ..window },
-            rows: SIZE,
-            cols: SIZE,
-            increment: vec![0; cells],
-            increment_frames: 0,
-            first_frame: None,
-            cumulative: vec![0.0; cells],
-            photons: 0,
-            outside: 0,
-            frames: 0,
-            last_counter: None,
-            dropped: 0,
-            oldest_unposted: None,
-            newest_frame: None,
-        }
-    }
-
-    /// Adds a frame; returns a frame gap record if the counter jumped.
-    fn add(&mut self, frame: &Frame, mode: Mode, rows: RowMask) -> Option<FrameGap> {
-        let mut gap = None;
-        let counter = frame.footer.map(|f| f.frame_count);
-        if let (Some(c), Some(last)) = (counter, self.last_counter) {
-            let missing = u64::from(c.wrapping_sub(last).wrapping_sub(1));
-            if missing > 0 {
-                self.dropped += missing;
-                gap = Some(FrameGap {
-                    after_frame: u64::from(last),
-                    missing,
-                });
-            }
-        }
-        if counter.is_some() {
-            self.last_counter = counter;
-        }
-        let first = counter.map_or(self.frames, u64::from);
-        self.first_frame.get_or_insert(first);
-        let bins = self.window.bins;
-        let zero = i32::from(self.window.zero_code);
-        // Row by row, skipping disabled rows and runs of 8 empty pixels at once (most pixels
-        // of a frame are empty at the rates the pile-up limit allows).
-        let pixels = &frame.pixels[..frame.pixels.len().min(PIXELS)];
-        for (r, row) in pixels.chunks(SIZE).enumerate() {
-            if !rows.contains(r) {
-                continue;
-            }
-            for (c8, run) in row.chunks(8).enumerate() {
-                if run.iter().fold(0u16, |a, &v| a | v) == 0 {
-                    continue;
-                }
-                for (j, &v) in run.iter().enumerate() {
-                    if v == 0 {
-                        continue;
-                    }
-                    let p = r * SIZE + c8 * 8 + j;
-                    self.count(p, v, mode, bins, zero);
-                }
-            }
-        }
-        self.frames += 1;
-        self.increment_frames += 1;
-        gap
-    }
-
-    /// Adds one pixel's value `v` (non-zero) at pixel `p`.
-    #[inline]
-    fn count(&mut self, p: usize, v: u16, mode: Mode, bins: usize, zero: i32) {
-        match mode {
-            Mode::Timing => {
-                let b = zero - i32::from(v);
-                if b >= 0 && (b as usize) < bins {
-                    self.increment[p * bins + b as usize] += 1;
-                    self.photons += 1;
-                } else {
-                    self.outside += 1;
-                }
-            }
-            _ => {
-                self.increment[p] += u32::from(v);
-                self.photons += u64::from(v);
-            }
-        }
-    }
-
-    /// Takes the pending increment as a record (None if no frame since the last one).
-    fn take(&mut self) -> Option<HistogramIncrement> {
-        if self.increment_frames == 0 {
-            return None;
-        }
-        let nonzero = self.increment.iter().filter(|&&c| c > 0).count();
-        for (c, &v) in self.cumulative.iter_mut().zip(&self.increment) {
-            *c += f64::from(v);
-        }
-        // A sparse pair costs about twice a dense cell.
-        let counts = if nonzero * 2 < self.increment.len() {
-            let pairs = self
-                .increment
-                .iter()
-                .enumerate()
-                .filter(|(_, &c)| c > 0)
-                .map(|(i, &c)| (i as u32, c))
-                .collect();
-            self.increment.fill(0);
-            Counts::Sparse(pairs)
-        } else {
-            Counts::Dense(std::mem::replace(
-                &mut self.increment,
-                vec![0; self.cumulative.len()],
-            ))
-        };
-        let inc = HistogramIncrement {
-            first_frame: self.first_frame.take().unwrap_or(0),
-            frames: self.increment_frames,
-            rows: self.rows as u32,
-            cols: self.cols as u32,
-            bins: self.window.bins as u32,
-            counts,
-        };
-        self.increment_frames = 0;
-        Some(inc)
-    }
-}
-
 /// Why the acquiring loop ended.
 enum End {
     Done,
@@ -870,97 +725,124 @@ fn acquire_loop(
         wavelength_nm = request.wavelength_nm,
         power_percent = request.power_percent
     );
-    let mut last_increment = started;
-    let mut last_status = started;
-    let mut timeouts = 0u32;
-    let end = loop {
-        if shared.cancel.load(Ordering::SeqCst) {
-            break End::Aborted;
-        }
-        if started.elapsed() >= request.duration
-            || request.photon_target.is_some_and(|t| acc.photons >= t)
-        {
-            break End::Done;
-        }
-        match camera.next_frames(BATCH, READ_TIMEOUT) {
-            Ok(frames) => {
-                timeouts = 0;
-                let arrived = Instant::now();
-                acc.oldest_unposted.get_or_insert(arrived);
-                acc.newest_frame = Some(arrived);
-                let mut fault = None;
-                for f in &frames {
-                    if let Some(gap) = acc.add(f, request.mode, rows) {
-                        tracing::warn!(
-                            message = "Frames dropped.",
-                            missing = gap.missing,
-                            after_frame = gap.after_frame
-                        );
-                        if let Err(e) = writer.append(Record::FrameGap(gap)) {
-                            fault = Some(e);
-                            break;
-                        }
+    std::thread::scope(|scope| {
+        let reader = reader::Reader::start(scope, camera, BATCH, READ_TIMEOUT);
+        let mut last_increment = started;
+        let mut last_status = started;
+        let mut timeouts = 0u32;
+        let end = loop {
+            if shared.cancel.load(Ordering::SeqCst) {
+                break End::Aborted;
+            }
+            if started.elapsed() >= request.duration
+                || request.photon_target.is_some_and(|t| acc.photons >= t)
+            {
+                break End::Done;
+            }
+            match reader.next(RECV_WAIT) {
+                Some(Ok(batch)) => {
+                    timeouts = 0;
+                    let added = add_batch(acc, &batch, request.mode, rows, writer);
+                    reader.recycle(batch);
+                    if let Err(e) = added {
+                        break End::Fault(e.into());
                     }
                 }
-                if let Some(e) = fault {
-                    break End::Fault(e.into());
+                Some(Err(DeviceError::Timeout { .. })) if timeouts < MAX_TIMEOUTS => {
+                    timeouts += 1;
+                }
+                Some(Err(e)) => {
+                    break End::Fault(AcquireError::device("camera", "reading frames", e))
+                }
+                None => {}
+            }
+            if last_status.elapsed() >= STATUS_EVERY {
+                last_status = Instant::now();
+                let laser = guard.source().as_laser().expect("checked in pre-flight");
+                match laser.status() {
+                    Ok(s) if !s.emission => {
+                        break End::Fault(AcquireError::device(
+                            "laser",
+                            "acquiring",
+                            DeviceError::Rejected {
+                                reason: format!(
+                                    "emission went off by itself (interlock {:?})",
+                                    s.interlock
+                                ),
+                            },
+                        ))
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        break End::Fault(AcquireError::device("laser", "reading the status", e))
+                    }
                 }
             }
-            Err(DeviceError::Timeout { .. }) if timeouts < MAX_TIMEOUTS => timeouts += 1,
-            Err(e) => break End::Fault(AcquireError::device("camera", "reading frames", e)),
-        }
-        if last_status.elapsed() >= STATUS_EVERY {
-            last_status = Instant::now();
-            let laser = guard.source().as_laser().expect("checked in pre-flight");
-            match laser.status() {
-                Ok(s) if !s.emission => {
-                    break End::Fault(AcquireError::device(
-                        "laser",
-                        "acquiring",
-                        DeviceError::Rejected {
-                            reason: format!(
-                                "emission went off by itself (interlock {:?})",
-                                s.interlock
-                            ),
+            if last_increment.elapsed() >= increment_interval {
+                last_increment = Instant::now();
+                if let Some(inc) = acc.take() {
+                    if let Err(e) = writer.append(Record::Histogram(inc)) {
+                        break End::Fault(e.into());
+                    }
+                    mailbox.post_merging(
+                        Cumulative {
+                            histogram: Arc::new(acc.cumulative.clone()),
+                            photons: acc.photons,
+                            posted: Instant::now(),
+                            oldest_frame: acc.oldest_unposted.take(),
+                            newest_frame: acc.newest_frame,
                         },
-                    ))
+                        Cumulative::merge,
+                    );
                 }
-                Ok(_) => {}
-                Err(e) => break End::Fault(AcquireError::device("laser", "reading the status", e)),
+            }
+            publish_progress(shared, acc, started);
+        };
+        // Emission off first, before anything else can fail or wait.
+        let off = guard.off();
+        // Frames the camera had already delivered are data: keep them.
+        let mut end = end;
+        for batch in reader.stop() {
+            if let Err(e) = add_batch(acc, &batch, request.mode, rows, writer) {
+                if matches!(end, End::Done | End::Aborted) {
+                    end = End::Fault(e.into());
+                }
+                break;
             }
         }
-        if last_increment.elapsed() >= increment_interval {
-            last_increment = Instant::now();
-            if let Some(inc) = acc.take() {
-                if let Err(e) = writer.append(Record::Histogram(inc)) {
-                    break End::Fault(e.into());
-                }
-                mailbox.post_merging(
-                    Cumulative {
-                        histogram: Arc::new(acc.cumulative.clone()),
-                        photons: acc.photons,
-                        posted: Instant::now(),
-                        oldest_frame: acc.oldest_unposted.take(),
-                        newest_frame: acc.newest_frame,
-                    },
-                    Cumulative::merge,
-                );
-            }
+        publish_progress(shared, acc, started);
+        match off {
+            Err(e) => End::Fault(e),
+            Ok(()) => end,
         }
-        let elapsed = started.elapsed().as_secs_f64();
-        shared.update(|p| {
-            p.elapsed_s = elapsed;
-            p.frames = acc.frames;
-            p.photons = acc.photons;
-            p.photons_outside = acc.outside;
-            p.dropped_frames = acc.dropped;
-            p.photons_per_s = acc.photons as f64 / elapsed.max(1e-9);
-        });
-    };
-    // Emission off first, before anything else can fail.
-    if let Err(e) = guard.off() {
-        return End::Fault(e);
+    })
+}
+
+/// Sums a batch into the accumulator; counter gaps become `FrameGap` records.
+fn add_batch(
+    acc: &mut Accumulator,
+    batch: &reader::Batch,
+    mode: Mode,
+    rows: RowMask,
+    writer: &mut crate::runstore::RunWriter,
+) -> Result<(), crate::runstore::RunStoreError> {
+    acc.oldest_unposted.get_or_insert(batch.arrived);
+    acc.newest_frame = Some(batch.arrived);
+    for f in batch.frames.iter() {
+        if let Some(gap) = acc.add(f, mode, rows) {
+            tracing::warn!(
+                message = "Frames dropped.",
+                missing = gap.missing,
+                after_frame = gap.after_frame
+            );
+            writer.append(Record::FrameGap(gap))?;
+        }
     }
+    Ok(())
+}
+
+/// Copies the accumulator's counters into the shared progress.
+fn publish_progress(shared: &Shared, acc: &Accumulator, started: Instant) {
     let elapsed = started.elapsed().as_secs_f64();
     shared.update(|p| {
         p.elapsed_s = elapsed;
@@ -970,7 +852,6 @@ fn acquire_loop(
         p.dropped_frames = acc.dropped;
         p.photons_per_s = acc.photons as f64 / elapsed.max(1e-9);
     });
-    end
 }
 
 #[cfg(test)]

@@ -18,7 +18,9 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use allphotons_config::RigConfig;
-use allphotons_drivers::codec::spad::{Footer, Frame, FrameFormat, Mode, RowMask, PIXELS};
+use allphotons_drivers::codec::spad::{
+    Footer, Frame, FrameBatch, FrameFormat, Mode, RowMask, PIXELS,
+};
 use allphotons_drivers::device::{Instrument, SpadCamera};
 use allphotons_drivers::Result as DeviceResult;
 use anyhow::Context;
@@ -89,20 +91,25 @@ impl SpadCamera for PregenCamera {
         self.streaming = false;
         Ok(())
     }
-    fn next_frames(&mut self, max: usize, _: Duration) -> DeviceResult<Vec<Frame>> {
-        let n = max.max(1);
-        let mut out = Vec::with_capacity(n);
-        for _ in 0..n {
-            let mut f = self.pool[self.next].clone();
+    fn read_frames(
+        &mut self,
+        batch: &mut FrameBatch,
+        max: usize,
+        _: Duration,
+    ) -> DeviceResult<usize> {
+        batch.clear();
+        for _ in 0..max.max(1) {
+            batch.push(
+                &self.pool[self.next].pixels,
+                Some(Footer {
+                    frame_count: self.counter,
+                    ..Footer::default()
+                }),
+            );
             self.next = (self.next + 1) % self.pool.len();
-            f.footer = Some(Footer {
-                frame_count: self.counter,
-                ..Footer::default()
-            });
             self.counter = self.counter.wrapping_add(1);
-            out.push(f);
         }
-        Ok(out)
+        Ok(batch.len())
     }
     fn dropped_frames(&self) -> u64 {
         0

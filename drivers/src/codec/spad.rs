@@ -189,59 +189,200 @@ impl Frame {
         Ok(frame)
     }
 
-    /// As [`Frame::decode`], reusing this frame's storage (the hot path).
+    /// As [`Frame::decode`], reusing this frame's storage.
     pub fn decode_into(&mut self, format: &FrameFormat, bytes: &[u8]) -> Result<()> {
-        let head = || bytes[..bytes.len().min(32)].to_vec();
-        if bytes.len() != format.frame_len() {
-            return Err(Error::Protocol {
-                reason: format!(
-                    "SPAD frame is {} bytes, the format needs {}",
-                    bytes.len(),
-                    format.frame_len()
-                ),
-                bytes: head(),
-            });
-        }
         self.pixels.resize(PIXELS, 0);
-        let bpp = format.packing.bytes();
-        let mut at = 0;
-        let mut bad = 0u16;
-        for r in 0..SIZE {
-            let dst = &mut self.pixels[r * SIZE..(r + 1) * SIZE];
-            if !format.rows.contains(r) {
-                dst.fill(0);
-                continue;
-            }
-            let src = &bytes[at..at + SIZE * bpp];
-            at += SIZE * bpp;
-            match format.packing {
-                Packing::Bits8 => {
-                    for (d, &s) in dst.iter_mut().zip(src) {
-                        *d = u16::from(s);
-                    }
-                }
-                Packing::Bits16 => {
-                    for (d, s) in dst.iter_mut().zip(src.chunks_exact(2)) {
-                        let v = u16::from_le_bytes([s[0], s[1]]);
-                        bad |= v;
-                        *d = v;
-                    }
-                }
-            }
-        }
-        if format.packing == Packing::Bits16 && bad >= TDC_CODES as u16 {
-            return Err(Error::Protocol {
-                reason: "SPAD 16-bit word above the 10-bit TDC range".into(),
-                bytes: head(),
-            });
-        }
-        self.footer = format.footer.then(|| {
-            let mut f = [0u8; FOOTER_LEN];
-            f.copy_from_slice(&bytes[at..at + FOOTER_LEN]);
-            Footer::from_bytes(&f)
-        });
+        self.footer = decode_pixels(format, bytes, &mut self.pixels)?;
         Ok(())
     }
+}
+
+/// Frames read together, stored back to back in one buffer that is reused from read to read
+/// (the ingest hot path allocates nothing per frame).
+///
+/// Frame `i` occupies `pixels()[i * PIXELS..(i + 1) * PIXELS]`, row-major, disabled rows zero,
+/// exactly as [`Frame::pixels`].
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct FrameBatch {
+    pixels: Vec<u16>,
+    footers: Vec<Option<Footer>>,
+}
+
+/// One frame of a [`FrameBatch`], borrowed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameRef<'a> {
+    /// Pixel values (TDC code or count; 0 = no photon), index = row x 32 + column.
+    pub pixels: &'a [u16],
+    /// The footer, when the format has one.
+    pub footer: Option<Footer>,
+}
+
+impl FrameBatch {
+    /// An empty batch with room for `frames` frames.
+    pub fn with_capacity(frames: usize) -> FrameBatch {
+        FrameBatch {
+            pixels: Vec::with_capacity(frames * PIXELS),
+            footers: Vec::with_capacity(frames),
+        }
+    }
+
+    /// Frames in the batch.
+    pub fn len(&self) -> usize {
+        self.footers.len()
+    }
+
+    /// Whether the batch holds no frame.
+    pub fn is_empty(&self) -> bool {
+        self.footers.is_empty()
+    }
+
+    /// Empties the batch, keeping its storage.
+    pub fn clear(&mut self) {
+        self.pixels.clear();
+        self.footers.clear();
+    }
+
+    /// Appends an all-zero frame with `footer` and returns its pixels to be filled.
+    pub fn push_zeroed(&mut self, footer: Option<Footer>) -> &mut [u16] {
+        let at = self.pixels.len();
+        self.pixels.resize(at + PIXELS, 0);
+        self.footers.push(footer);
+        &mut self.pixels[at..]
+    }
+
+    /// Appends a copy of `pixels` (at most [`PIXELS`] values; missing ones are zero).
+    pub fn push(&mut self, pixels: &[u16], footer: Option<Footer>) {
+        let n = pixels.len().min(PIXELS);
+        let at = self.pixels.len();
+        self.pixels.extend_from_slice(&pixels[..n]);
+        self.pixels.resize(at + PIXELS, 0);
+        self.footers.push(footer);
+    }
+
+    /// Removes the last frame (a frame whose filling failed).
+    pub fn pop(&mut self) {
+        if self.footers.pop().is_some() {
+            self.pixels.truncate(self.footers.len() * PIXELS);
+        }
+    }
+
+    /// The pixels of the last frame.
+    ///
+    /// # Panics
+    /// If the batch is empty.
+    pub fn last_mut(&mut self) -> &mut [u16] {
+        let at = (self.len() - 1) * PIXELS;
+        &mut self.pixels[at..]
+    }
+
+    /// Sets the footer of the last frame.
+    pub fn set_last_footer(&mut self, footer: Option<Footer>) {
+        if let Some(f) = self.footers.last_mut() {
+            *f = footer;
+        }
+    }
+
+    /// Frame `i`.
+    ///
+    /// # Panics
+    /// If `i >= len()`.
+    pub fn frame(&self, i: usize) -> FrameRef<'_> {
+        FrameRef {
+            pixels: &self.pixels[i * PIXELS..(i + 1) * PIXELS],
+            footer: self.footers[i],
+        }
+    }
+
+    /// The frames in order.
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = FrameRef<'_>> + '_ {
+        self.pixels
+            .chunks_exact(PIXELS)
+            .zip(&self.footers)
+            .map(|(pixels, &footer)| FrameRef { pixels, footer })
+    }
+
+    /// Every frame's pixels, back to back.
+    pub fn pixels(&self) -> &[u16] {
+        &self.pixels
+    }
+
+    /// The frames as owned [`Frame`]s (allocates; not for the hot path).
+    pub fn to_frames(&self) -> Vec<Frame> {
+        self.iter()
+            .map(|f| Frame {
+                pixels: f.pixels.to_vec(),
+                footer: f.footer,
+            })
+            .collect()
+    }
+
+    /// Decodes one bulk transfer in `format` and appends it; a bad transfer (see
+    /// [`Frame::decode`]) appends nothing.
+    pub fn push_decoded(&mut self, format: &FrameFormat, bytes: &[u8]) -> Result<()> {
+        let footer = decode_pixels(format, bytes, self.push_zeroed(None));
+        match footer {
+            Ok(f) => {
+                self.set_last_footer(f);
+                Ok(())
+            }
+            Err(e) => {
+                self.pop();
+                Err(e)
+            }
+        }
+    }
+}
+
+/// Decodes one bulk transfer's pixels into `dst` (the [`PIXELS`] values of a full frame,
+/// disabled rows set to zero) and returns its footer. See [`Frame::decode`] for the errors.
+fn decode_pixels(format: &FrameFormat, bytes: &[u8], dst: &mut [u16]) -> Result<Option<Footer>> {
+    let head = || bytes[..bytes.len().min(32)].to_vec();
+    if bytes.len() != format.frame_len() {
+        return Err(Error::Protocol {
+            reason: format!(
+                "SPAD frame is {} bytes, the format needs {}",
+                bytes.len(),
+                format.frame_len()
+            ),
+            bytes: head(),
+        });
+    }
+    let bpp = format.packing.bytes();
+    let mut at = 0;
+    let mut bad = 0u16;
+    for (r, dst) in dst.chunks_exact_mut(SIZE).take(SIZE).enumerate() {
+        if !format.rows.contains(r) {
+            dst.fill(0);
+            continue;
+        }
+        let src = &bytes[at..at + SIZE * bpp];
+        at += SIZE * bpp;
+        match format.packing {
+            Packing::Bits8 => {
+                for (d, &s) in dst.iter_mut().zip(src) {
+                    *d = u16::from(s);
+                }
+            }
+            Packing::Bits16 => {
+                for (d, s) in dst.iter_mut().zip(src.chunks_exact(2)) {
+                    let v = u16::from_le_bytes([s[0], s[1]]);
+                    bad |= v;
+                    *d = v;
+                }
+            }
+        }
+    }
+    if format.packing == Packing::Bits16 && bad >= TDC_CODES as u16 {
+        return Err(Error::Protocol {
+            reason: "SPAD 16-bit word above the 10-bit TDC range".into(),
+            bytes: head(),
+        });
+    }
+    Ok(format.footer.then(|| {
+        let mut f = [0u8; FOOTER_LEN];
+        f.copy_from_slice(&bytes[at..at + FOOTER_LEN]);
+        Footer::from_bytes(&f)
+    }))
 }
 
 /// Distance between two pixels' histograms in the storage: 1024 bins plus one cache line of

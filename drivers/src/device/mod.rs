@@ -14,7 +14,7 @@ pub mod zaber;
 use std::fmt::Debug;
 use std::time::Duration;
 
-use crate::codec::spad::{Frame, FrameFormat, Mode, RowMask};
+use crate::codec::spad::{Frame, FrameBatch, FrameFormat, Mode, RowMask};
 use crate::error::{Error, Result};
 
 /// Any connected device; capabilities are reached through the accessors, which return `None`
@@ -158,9 +158,22 @@ pub trait SpadCamera: Send {
     fn start(&mut self) -> Result<()>;
     /// Stops streaming.
     fn stop(&mut self) -> Result<()>;
-    /// Waits at most `timeout` for each of up to `max` frames; returns those received (at
-    /// least one, or the error).
-    fn next_frames(&mut self, max: usize, timeout: Duration) -> Result<Vec<Frame>>;
+    /// Empties `batch` and fills it with up to `max` frames, waiting at most `timeout` for
+    /// each; returns how many it holds (at least one, or the error). The batch's storage is
+    /// reused, so a reader that keeps its batches allocates nothing per frame.
+    fn read_frames(
+        &mut self,
+        batch: &mut FrameBatch,
+        max: usize,
+        timeout: Duration,
+    ) -> Result<usize>;
+    /// As [`SpadCamera::read_frames`], into owned frames (allocates per frame: for tests and
+    /// tools, not the ingest path).
+    fn next_frames(&mut self, max: usize, timeout: Duration) -> Result<Vec<Frame>> {
+        let mut batch = FrameBatch::with_capacity(max.max(1));
+        self.read_frames(&mut batch, max, timeout)?;
+        Ok(batch.to_frames())
+    }
     /// Frames lost so far, from gaps in the frame counter.
     fn dropped_frames(&self) -> u64;
 }

@@ -10,7 +10,7 @@ use std::fmt;
 use std::time::Duration;
 
 use super::{Instrument, SpadCamera};
-use crate::codec::spad::{Control, Frame, FrameFormat, Mode, RowMask, EP_IN, EP_OUT};
+use crate::codec::spad::{Control, FrameBatch, FrameFormat, Mode, RowMask, EP_IN, EP_OUT};
 use crate::error::{Error, Result};
 use crate::link::UsbLink;
 
@@ -78,7 +78,8 @@ impl SpadUsb {
         }
     }
 
-    fn next_frame(&mut self, timeout: Duration) -> Result<Frame> {
+    /// Reads one transfer and appends its frame to `batch`.
+    fn next_frame(&mut self, batch: &mut FrameBatch, timeout: Duration) -> Result<()> {
         let len = self.format.frame_len();
         self.buf.resize(len, 0);
         let n = match self.link.bulk_read(EP_IN, &mut self.buf, timeout) {
@@ -90,15 +91,15 @@ impl SpadUsb {
                 return Err(e);
             }
         };
-        let frame = Frame::decode(&self.format, &self.buf[..n])?;
-        if let Some(f) = frame.footer {
+        batch.push_decoded(&self.format, &self.buf[..n])?;
+        if let Some(f) = batch.frame(batch.len() - 1).footer {
             if let Some(prev) = self.last_count {
                 // Counter gaps are lost frames; u32 wrap-around is handled.
                 self.dropped += u64::from(f.frame_count.wrapping_sub(prev).wrapping_sub(1));
             }
             self.last_count = Some(f.frame_count);
         }
-        Ok(frame)
+        Ok(())
     }
 }
 
@@ -155,22 +156,27 @@ impl SpadCamera for SpadUsb {
         self.control(Control::Stop)
     }
 
-    fn next_frames(&mut self, max: usize, timeout: Duration) -> Result<Vec<Frame>> {
+    fn read_frames(
+        &mut self,
+        batch: &mut FrameBatch,
+        max: usize,
+        timeout: Duration,
+    ) -> Result<usize> {
         if !self.streaming {
             return Err(Error::Unsupported {
                 what: "reading frames while not streaming; start first".into(),
             });
         }
-        let mut out = Vec::with_capacity(max);
-        while out.len() < max.max(1) {
-            match self.next_frame(timeout) {
-                Ok(f) => out.push(f),
+        batch.clear();
+        while batch.len() < max.max(1) {
+            match self.next_frame(batch, timeout) {
+                Ok(()) => {}
                 // Frames already received are handed over; the timeout shows on the next call.
-                Err(Error::Timeout { .. }) if !out.is_empty() => break,
+                Err(Error::Timeout { .. }) if !batch.is_empty() => break,
                 Err(e) => return Err(e),
             }
         }
-        Ok(out)
+        Ok(batch.len())
     }
 
     fn dropped_frames(&self) -> u64 {
