@@ -403,6 +403,8 @@ pub struct SimCamera {
     last_counter: Option<u64>,
     dropped: u64,
     disconnected: bool,
+    /// Frames as fast as they are asked for, without real-time pacing.
+    free_running: bool,
 }
 
 impl SimCamera {
@@ -434,6 +436,7 @@ impl SimCamera {
             last_counter: None,
             dropped: 0,
             disconnected: false,
+            free_running: false,
         })
     }
 
@@ -463,6 +466,7 @@ impl SimCamera {
             last_counter: None,
             dropped: 0,
             disconnected: false,
+            free_running: false,
         })
     }
 
@@ -625,6 +629,37 @@ impl SpadCamera for SimCamera {
                 }
             });
         };
+        let n = if self.free_running {
+            max.max(1)
+        } else {
+            self.wait_for_due(started, max, timeout)?
+        };
+        for _ in 0..n {
+            match self.one_frame(batch) {
+                Ok(()) => {}
+                // Frames already read are handed over; the fault shows on the next call.
+                Err(_) if !batch.is_empty() => break,
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(batch.len())
+    }
+    fn dropped_frames(&self) -> u64 {
+        self.dropped
+    }
+}
+
+impl SimCamera {
+    /// Hands out frames as fast as they are asked for (consecutive frame counters, each frame
+    /// drawn for the set exposure's pulses) instead of one per exposure in real time: for
+    /// benchmarks that measure how fast a reader keeps up with the simulated camera.
+    pub fn set_free_running(&mut self, on: bool) {
+        self.free_running = on;
+    }
+
+    /// Waits (at most `timeout`) for the next frame due in real time since `started`; returns
+    /// how many frames are due (at most `max`).
+    fn wait_for_due(&self, started: Instant, max: usize, timeout: Duration) -> Result<usize> {
         let period = self.exposure.as_secs_f64();
         let due_at = |n: u64| started + Duration::from_secs_f64(n as f64 * period);
         // The first frame is due one exposure after start.
@@ -643,19 +678,7 @@ impl SpadCamera for SimCamera {
         }
         let elapsed = started.elapsed().as_secs_f64();
         let due = ((elapsed / period).floor() as u64).saturating_sub(self.read_out);
-        let n = (due.max(1) as usize).min(max.max(1));
-        for _ in 0..n {
-            match self.one_frame(batch) {
-                Ok(()) => {}
-                // Frames already read are handed over; the fault shows on the next call.
-                Err(_) if !batch.is_empty() => break,
-                Err(e) => return Err(e),
-            }
-        }
-        Ok(batch.len())
-    }
-    fn dropped_frames(&self) -> u64 {
-        self.dropped
+        Ok((due.max(1) as usize).min(max.max(1)))
     }
 }
 
@@ -781,6 +804,36 @@ mod tests {
             .filter(|&&p| p == 1003)
             .count();
         assert!(at_1ns as f64 > 0.8 * 0.045 * 200.0 * 1024.0, "{at_1ns}");
+    }
+
+    #[test]
+    fn a_free_running_camera_hands_out_every_frame_asked_for_at_once() {
+        let (_src, mut cam, _, _) = rig();
+        // One frame per 10 s in real time: a paced read of 100 frames would time out.
+        cam.set_exposure(Duration::from_secs(10)).unwrap();
+        cam.set_free_running(true);
+        cam.start().unwrap();
+        let t = Instant::now();
+        let mut batch = FrameBatch::with_capacity(100);
+        assert_eq!(
+            cam.read_frames(&mut batch, 100, Duration::from_millis(50))
+                .unwrap(),
+            100
+        );
+        assert!(t.elapsed() < Duration::from_secs(5));
+        let counters: Vec<u32> = batch
+            .iter()
+            .map(|f| f.footer.expect("the sim camera writes footers").frame_count)
+            .collect();
+        assert_eq!(counters, (0..100).collect::<Vec<u32>>());
+        assert_eq!(cam.dropped_frames(), 0);
+        cam.stop().unwrap();
+        cam.set_free_running(false);
+        cam.start().unwrap();
+        assert!(matches!(
+            cam.read_frames(&mut batch, 1, Duration::from_millis(50)),
+            Err(Error::Timeout { .. })
+        ));
     }
 
     #[test]

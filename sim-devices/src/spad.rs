@@ -129,8 +129,11 @@ pub struct SimSpad {
     cols: usize,
     /// Per pixel: signal share per pulse at 1 mW and full transmission.
     share: Vec<f64>,
-    /// Per pixel: cumulative distribution over the cube's time bins.
-    cdf: Vec<Vec<f64>>,
+    /// Per pixel, `bins` entries: the alias table (Walker 1977) of its distribution over the
+    /// cube's time bins, so an arrival time costs one table entry, not a search.
+    time_bins: Vec<AliasEntry>,
+    /// Time bins of the cube.
+    bins: usize,
     cube_bin_ps: f64,
     counter: u64,
     rng: rand_pcg::Pcg64Mcg,
@@ -151,6 +154,55 @@ struct Rates {
     p_max: f64,
     /// The timing jitter (None when its width is zero or invalid).
     jitter: Option<Normal<f64>>,
+}
+
+/// One column of an alias table: keep the column's own bin with probability `keep`, else take
+/// bin `alias`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct AliasEntry {
+    keep: f32,
+    alias: u32,
+}
+
+/// The alias table of non-negative `weights` (Vose's construction of Walker's method): column
+/// j keeps bin j with probability `keep[j]` and gives bin `alias[j]` otherwise, so a uniform
+/// column and a uniform fraction draw bin b with probability weights[b] / sum. All-zero weights
+/// give a uniform table (never drawn: such a pixel has no signal).
+fn alias_table(weights: &[f64]) -> Vec<AliasEntry> {
+    let n = weights.len();
+    let total: f64 = weights.iter().sum();
+    let mut table = vec![
+        AliasEntry {
+            keep: 1.0,
+            alias: 0
+        };
+        n
+    ];
+    if !(total > 0.0) {
+        return table;
+    }
+    let mut scaled: Vec<f64> = weights.iter().map(|w| w * n as f64 / total).collect();
+    let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..n).partition(|&j| scaled[j] < 1.0);
+    while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
+        small.pop();
+        table[s] = AliasEntry {
+            keep: scaled[s] as f32,
+            alias: l as u32,
+        };
+        scaled[l] -= 1.0 - scaled[s];
+        if scaled[l] < 1.0 {
+            large.pop();
+            small.push(l);
+        }
+    }
+    // What is left is 1 up to rounding: keep it whole.
+    for j in small.into_iter().chain(large) {
+        table[j] = AliasEntry {
+            keep: 1.0,
+            alias: j as u32,
+        };
+    }
+    table
 }
 
 impl SimSpad {
@@ -199,17 +251,14 @@ impl SimSpad {
         }
         let (rows, cols, bins) = cube.dim();
         let mut share = Vec::with_capacity(rows * cols);
-        let mut cdf = Vec::with_capacity(rows * cols);
+        let mut time_bins = Vec::with_capacity(rows * cols * bins);
+        let mut weights = Vec::with_capacity(bins);
         for r in 0..rows {
             for c in 0..cols {
-                let mut acc = 0.0;
-                let mut v = Vec::with_capacity(bins);
-                for b in 0..bins {
-                    acc += cube[[r, c, b]].max(0.0);
-                    v.push(acc);
-                }
-                share.push(acc);
-                cdf.push(v);
+                weights.clear();
+                weights.extend((0..bins).map(|b| cube[[r, c, b]].max(0.0)));
+                share.push(weights.iter().sum());
+                time_bins.extend(alias_table(&weights));
             }
         }
         Ok(SimSpad {
@@ -217,7 +266,8 @@ impl SimSpad {
             rows,
             cols,
             share,
-            cdf,
+            time_bins,
+            bins,
             cube_bin_ps,
             counter: 0,
             rng: rand_pcg::Pcg64Mcg::seed_from_u64(seed),
@@ -449,12 +499,17 @@ impl SimSpad {
     }
 
     fn signal_time(&mut self, i: usize) -> f64 {
-        let cdf = &self.cdf[i];
-        let total = *cdf.last().unwrap_or(&0.0);
-        let u = self.rng.gen::<f64>() * total;
-        let b = cdf
-            .partition_point(|&c| c <= u)
-            .min(cdf.len().saturating_sub(1));
+        let table = &self.time_bins[i * self.bins..(i + 1) * self.bins];
+        // One uniform picks the column and, from its fraction, the column's own bin or its
+        // alias; a second places the time within the bin.
+        let u = self.rng.gen::<f64>() * self.bins as f64;
+        let col = (u as usize).min(self.bins - 1);
+        let e = table[col];
+        let b = if u - (col as f64) < f64::from(e.keep) {
+            col
+        } else {
+            e.alias as usize
+        };
         (b as f64 + self.rng.gen::<f64>()) * self.cube_bin_ps
     }
 
@@ -520,15 +575,43 @@ mod tests {
     }
 
     #[test]
+    fn alias_tables_give_each_bin_its_weight() {
+        // P(bin b) = (keep[b] + sum over columns j aliased to b of (1 - keep[j])) / n, exactly;
+        // it must equal w_b / sum(w) to f32 rounding (the keep values are stored as f32).
+        let cases: Vec<Vec<f64>> = vec![
+            vec![1.0, 2.0, 3.0, 4.0],
+            vec![0.0, 0.0, 5.0, 0.0, 1e-9],
+            (0..400)
+                .map(|b| (-0.5 * ((b as f64 - 120.0) / 15.0).powi(2)).exp())
+                .collect(),
+            vec![7.0],
+        ];
+        for w in cases {
+            let table = alias_table(&w);
+            let n = w.len() as f64;
+            let total: f64 = w.iter().sum();
+            let mut p = vec![0.0; w.len()];
+            for (j, e) in table.iter().enumerate() {
+                p[j] += f64::from(e.keep) / n;
+                p[e.alias as usize] += (1.0 - f64::from(e.keep)) / n;
+            }
+            for (b, (&pb, &wb)) in p.iter().zip(&w).enumerate() {
+                assert!(
+                    (pb - wb / total).abs() < 1e-6,
+                    "bin {b}: {pb} vs {}",
+                    wb / total
+                );
+            }
+        }
+    }
+
+    #[test]
     fn thinned_candidates_give_each_pixel_its_own_fill() {
         // Pixel 0 gets 25x the light of the others: the candidate process runs at pixel 0's
         // probability and the others are kept with 1/25 of the candidates, so a wrong
         // acceptance ratio (or a correlation between neighbours from the geometric gaps)
         // would show as a fill off its expectation 1 - exp(-pulses x mu) per pixel.
         let mut cam = camera(0.0);
-        for b in 0..cam.cdf[0].len() {
-            cam.cdf[0][b] *= 25.0;
-        }
         cam.share[0] *= 25.0;
         // 0.02 mW: pixel 0 fills 1 - e^-0.4 = 0.33 of the frames (below the dense-path
         // threshold 0.5, so the candidates are thinned), the others 0.016.

@@ -199,12 +199,14 @@ pub struct LiveSetup {
 pub type Latest = Arc<Mutex<Option<Snapshot>>>;
 
 /// Worker counters.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct LiveCounters {
     /// Steps run.
     pub steps: u64,
     /// Steps that failed (logged, skipped).
     pub errors: u64,
+    /// CPU seconds the worker spent (None where not measurable).
+    pub cpu_s: Option<f64>,
 }
 
 /// Runs the worker until the mailbox is closed and drained.
@@ -215,6 +217,7 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
     let time_ps: Vec<f64> = (0..nt).map(|i| g.bin_centre(i)).collect();
     let streaming = Streaming::new(f, setup.settings.clone());
     let mut state = streaming.start();
+    let cpu_start = super::cpu::thread_cpu_s();
     let mut counters = LiveCounters::default();
     let mut last: Option<Cumulative> = None;
     let mut delta = vec![0.0; ny * nx * nt];
@@ -298,6 +301,7 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
             }
         }
     }
+    counters.cpu_s = super::cpu::since(cpu_start);
     counters
 }
 

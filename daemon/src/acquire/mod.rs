@@ -34,6 +34,7 @@
 //! before bin 0 or after the last bin are counted as outside the window.
 
 mod accumulate;
+pub mod cpu;
 mod error;
 pub mod live;
 mod reader;
@@ -201,6 +202,8 @@ pub struct Outcome {
     pub live: LiveCounters,
     /// Live histograms replaced before the worker took them.
     pub live_merged: u64,
+    /// CPU time of the acquisition's threads while acquiring.
+    pub cpu: cpu::ThreadCpu,
     /// Emission as the laser reported it after the end (None if it could not be read).
     pub laser_emitting_after: Option<bool>,
     /// The devices, handed back for the next acquisition.
@@ -482,6 +485,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
     });
     let mut acc = Accumulator::new(window, request.mode);
     let mut run_writer = None;
+    let mut cpu = cpu::ThreadCpu::default();
     let result = (|| -> Result<End, AcquireError> {
         preflight(&mut rig)?;
         configure(&mut rig, &request)?;
@@ -514,7 +518,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             .start()
             .map_err(|e| AcquireError::device("camera", "starting the stream", e))?;
         let rows = camera.format().rows;
-        let end = acquire_loop(
+        let (end, loop_cpu) = acquire_loop(
             &mut *rig.source,
             &mut *rig.camera,
             &request,
@@ -525,6 +529,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             increment_interval,
             shared,
         );
+        cpu = loop_cpu;
         Ok(end)
     })();
     // The guard inside the loop has already switched emission off; belt and braces here.
@@ -611,6 +616,10 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         folder,
         progress,
         snapshot,
+        cpu: cpu::ThreadCpu {
+            live_s: live_counters.cpu_s,
+            ..cpu
+        },
         live: live_counters,
         live_merged: mailbox.counters().1,
         laser_emitting_after,
@@ -712,12 +721,13 @@ fn acquire_loop(
     mailbox: &Mailbox<Cumulative>,
     increment_interval: Duration,
     shared: &Shared,
-) -> End {
+) -> (End, cpu::ThreadCpu) {
     let camera = camera.as_spad_camera().expect("checked in pre-flight");
     let mut guard = match EmissionGuard::switch_on(source) {
         Ok(g) => g,
-        Err(e) => return End::Fault(e),
+        Err(e) => return (End::Fault(e), cpu::ThreadCpu::default()),
     };
+    let cpu_start = cpu::thread_cpu_s();
     let started = Instant::now();
     shared.update(|p| p.state = State::Acquiring);
     tracing::info!(
@@ -802,7 +812,8 @@ fn acquire_loop(
         let off = guard.off();
         // Frames the camera had already delivered are data: keep them.
         let mut end = end;
-        for batch in reader.stop() {
+        let (left, reader_cpu) = reader.stop();
+        for batch in left {
             if let Err(e) = add_batch(acc, &batch, request.mode, rows, writer) {
                 if matches!(end, End::Done | End::Aborted) {
                     end = End::Fault(e.into());
@@ -811,10 +822,16 @@ fn acquire_loop(
             }
         }
         publish_progress(shared, acc, started);
-        match off {
+        let end = match off {
             Err(e) => End::Fault(e),
             Ok(()) => end,
-        }
+        };
+        let cpu = cpu::ThreadCpu {
+            session_s: cpu::since(cpu_start),
+            reader_s: reader_cpu,
+            live_s: None,
+        };
+        (end, cpu)
     })
 }
 

@@ -35,7 +35,7 @@ pub(super) struct Reader<'scope> {
     full: Receiver<Message>,
     free: SyncSender<FrameBatch>,
     stop: Arc<AtomicBool>,
-    thread: ScopedJoinHandle<'scope, ()>,
+    thread: ScopedJoinHandle<'scope, Option<f64>>,
 }
 
 impl<'scope> Reader<'scope> {
@@ -58,7 +58,9 @@ impl<'scope> Reader<'scope> {
         let thread = std::thread::Builder::new()
             .name("camera-reader".into())
             .spawn_scoped(scope, move || {
+                let start = super::cpu::thread_cpu_s();
                 read(camera, batch, timeout, &flag, &free_rx, &full_tx);
+                super::cpu::since(start)
             })
             .expect("the OS can start a thread");
         Reader {
@@ -88,8 +90,8 @@ impl<'scope> Reader<'scope> {
     }
 
     /// Stops the reader (after its read in progress) and returns the batches it had already
-    /// read: frames the camera delivered are data.
-    pub(super) fn stop(self) -> Vec<Batch> {
+    /// read (frames the camera delivered are data) and the reader thread's CPU seconds.
+    pub(super) fn stop(self) -> (Vec<Batch>, Option<f64>) {
         self.stop.store(true, Ordering::SeqCst);
         // Keep the free channel open while draining so a reader waiting for a batch wakes.
         let mut left = Vec::new();
@@ -98,10 +100,11 @@ impl<'scope> Reader<'scope> {
                 left.push(b);
             }
         }
-        if self.thread.join().is_err() {
+        let cpu = self.thread.join().unwrap_or_else(|_| {
             tracing::error!(message = "The camera reader panicked.");
-        }
-        left
+            None
+        });
+        (left, cpu)
     }
 }
 

@@ -140,11 +140,21 @@ fn quantile(v: &[f64], q: f64) -> f64 {
     s[((s.len() - 1) as f64 * q).round() as usize]
 }
 
-/// One engine run; `camera` replaces the simulated camera when given.
+/// The camera of an engine run.
+enum Camera {
+    /// The simulated rig's camera, paced in real time.
+    Paced,
+    /// The simulated rig's camera (same scene, same optics), free-running.
+    FreeRunning,
+    /// Another camera on the simulated rig's source.
+    Given(Box<dyn Instrument>),
+}
+
+/// One engine run on the simulated rig with `camera`.
 fn engine_run(
     a: &BenchIngestArgs,
     name: &str,
-    camera: Option<Box<dyn Instrument>>,
+    camera: Camera,
     exposure: Duration,
 ) -> anyhow::Result<Value> {
     let store = store_dir(a, name);
@@ -155,9 +165,18 @@ fn engine_run(
         true,
         store.clone(),
     )?;
+    let camera = match camera {
+        Camera::Paced => sim.rig.camera,
+        Camera::FreeRunning => {
+            let mut cam = sim.camera_spec.reopen(&sim.optics, &sim.faults, 0)?;
+            cam.set_free_running(true);
+            Box::new(cam)
+        }
+        Camera::Given(c) => c,
+    };
     let rig = Rig {
         source: sim.rig.source,
-        camera: camera.unwrap_or(sim.rig.camera),
+        camera,
     };
     let setup = template.setup()?;
     let acq = Acquisition::start(rig, request(a.seconds, exposure), setup)
@@ -219,6 +238,12 @@ fn engine_run(
             "oldest_frame_max": quantile(&oldest, 1.0),
             "post_to_publish_median": quantile(&post, 0.5),
         },
+        "cpu_s": out.cpu,
+        "cpu_ns_per_frame": {
+            "session": out.cpu.session_s.map(|c| c * 1e9 / p.frames.max(1) as f64),
+            "reader": out.cpu.reader_s.map(|c| c * 1e9 / p.frames.max(1) as f64),
+        },
+        "live_cpu_share": out.cpu.live_s.map(|c| c / p.elapsed_s.max(1e-9)),
         "zero_drops": out.state == State::Finished && p.dropped_frames == 0 && manifest_photons.is_none_or(|m| m == p.photons),
     }))
 }
@@ -263,11 +288,10 @@ fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
     cam.set_exposure(Duration::from_micros(1))?;
     cam.start()?;
     let (t, mut frames, mut photons) = (Instant::now(), 0u64, 0u64);
+    let mut batch = FrameBatch::with_capacity(256);
     while t.elapsed().as_secs_f64() < seconds {
-        for f in cam.next_frames(256, Duration::from_millis(100))? {
-            frames += 1;
-            photons += f.pixels.iter().filter(|&&v| v != 0).count() as u64;
-        }
+        frames += cam.read_frames(&mut batch, 256, Duration::from_millis(100))? as u64;
+        photons += batch.pixels().iter().filter(|&&v| v != 0).count() as u64;
     }
     let wall = t.elapsed().as_secs_f64();
     cam.stop()?;
@@ -291,7 +315,13 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
         anyhow::bail!("--seconds must be > 0, got {}", a.seconds);
     }
     let (alone, pool) = camera_alone(a.seconds.min(2.0))?;
-    let on_sim = engine_run(a, "sim", None, Duration::from_micros(1))?;
+    let on_sim = engine_run(a, "sim", Camera::Paced, Duration::from_micros(1))?;
+    let free_running = engine_run(
+        a,
+        "free-running",
+        Camera::FreeRunning,
+        Duration::from_secs_f64(1.0 / PF32_FRAMES_PER_S),
+    )?;
     let pregen = |pool: Vec<Frame>| -> Box<dyn Instrument> {
         Box::new(PregenCamera {
             pool,
@@ -303,7 +333,7 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
     let sim_frames = engine_run(
         a,
         "pregen",
-        Some(pregen(pool.clone())),
+        Camera::Given(pregen(pool.clone())),
         Duration::from_micros(50),
     )?;
     // Full frames: a photon in every pixel, codes spread over the 64-bin window.
@@ -320,7 +350,12 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
             footer: None,
         })
         .collect();
-    let full_frames = engine_run(a, "full", Some(pregen(full)), Duration::from_micros(50))?;
+    let full_frames = engine_run(
+        a,
+        "full",
+        Camera::Given(pregen(full)),
+        Duration::from_micros(50),
+    )?;
     let goal_fps = GOAL_FACTOR * PF32_FRAMES_PER_S;
     let goal_pps = goal_fps * PIXELS as f64;
     let ratio = |v: &Value, key: &str, base: f64| v[key].as_f64().unwrap_or(0.0) / base;
@@ -332,6 +367,8 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
         "refresh_hz": 10.0,
         "camera_alone": alone,
         "engine_on_sim_camera": on_sim,
+        "engine_on_free_running_sim_camera": free_running,
+        "free_running_over_goal_frames": ratio(&free_running, "frames_per_s", goal_fps),
         "engine_on_sim_camera_over_camera_alone": ratio(&on_sim, "frames_per_s", alone["frames_per_s"].as_f64().unwrap_or(f64::NAN)),
         "engine_on_pregenerated": sim_frames,
         "engine_on_full_frames": full_frames,
@@ -369,6 +406,10 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
             "engine on the simulated camera, 1 us",
         ),
         (
+            "engine_on_free_running_sim_camera",
+            "engine on the free-running sim camera, 4 us",
+        ),
+        (
             "engine_on_pregenerated",
             "engine on pre-generated sim frames",
         ),
@@ -396,6 +437,15 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
             g(l, "oldest_frame_median"),
             g(l, "oldest_frame_max"),
             v["live_steps"],
+        );
+        let c = &v["cpu_ns_per_frame"];
+        println!(
+            "{:<46} CPU per frame: session thread {:.0} ns (one-core ceiling {:.3e} frames/s), camera reader {:.0} ns; live reconstruction {:.0} % of a core",
+            "",
+            g(c, "session"),
+            1e9 / g(c, "session"),
+            g(c, "reader"),
+            100.0 * g(v, "live_cpu_share"),
         );
     }
     println!(
