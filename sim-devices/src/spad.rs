@@ -156,29 +156,37 @@ struct Rates {
     jitter: Option<Normal<f64>>,
 }
 
-/// One column of an alias table: keep the column's own bin with probability `keep`, else take
-/// bin `alias`.
+/// One column of an alias table, 4 bytes so a 32 x 32 x 400-bin camera's tables (1.6 MB) stay
+/// in a core's cache: keep the column's own bin when a 16-bit uniform is below `keep`, else
+/// take bin `alias`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct AliasEntry {
-    keep: f32,
-    alias: u32,
+    keep: u16,
+    alias: u16,
 }
 
-/// The alias table of non-negative `weights` (Vose's construction of Walker's method): column
-/// j keeps bin j with probability `keep[j]` and gives bin `alias[j]` otherwise, so a uniform
-/// column and a uniform fraction draw bin b with probability weights[b] / sum. All-zero weights
-/// give a uniform table (never drawn: such a pixel has no signal).
+/// Most time bins an alias table can index.
+const ALIAS_MAX_BINS: usize = 1 << 16;
+
+/// The alias table of non-negative `weights` (Vose's construction of Walker's method): a
+/// uniform column j keeps bin j with probability `keep[j] / 2^16` and gives bin `alias[j]`
+/// otherwise, so bin b is drawn with probability weights[b] / sum, each column's split rounded
+/// to 2^-16 (a bin's probability is off by at most 2^-17 per column that can give it, over
+/// the number of columns). All-zero weights give a uniform table (never drawn: such a pixel
+/// has no signal). At most [`ALIAS_MAX_BINS`] weights.
 fn alias_table(weights: &[f64]) -> Vec<AliasEntry> {
     let n = weights.len();
+    assert!(
+        n <= ALIAS_MAX_BINS,
+        "{n} bins exceed the alias table's 16-bit index"
+    );
+    let whole = |j: usize| AliasEntry {
+        keep: u16::MAX,
+        alias: j as u16,
+    };
+    let mut table: Vec<AliasEntry> = (0..n).map(whole).collect();
     let total: f64 = weights.iter().sum();
-    let mut table = vec![
-        AliasEntry {
-            keep: 1.0,
-            alias: 0
-        };
-        n
-    ];
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return table;
     }
     let mut scaled: Vec<f64> = weights.iter().map(|w| w * n as f64 / total).collect();
@@ -186,8 +194,8 @@ fn alias_table(weights: &[f64]) -> Vec<AliasEntry> {
     while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
         small.pop();
         table[s] = AliasEntry {
-            keep: scaled[s] as f32,
-            alias: l as u32,
+            keep: (scaled[s] * 65536.0).round().min(65535.0) as u16,
+            alias: l as u16,
         };
         scaled[l] -= 1.0 - scaled[s];
         if scaled[l] < 1.0 {
@@ -195,12 +203,9 @@ fn alias_table(weights: &[f64]) -> Vec<AliasEntry> {
             small.push(l);
         }
     }
-    // What is left is 1 up to rounding: keep it whole.
+    // What is left is 1 up to rounding: the column gives its own bin either way.
     for j in small.into_iter().chain(large) {
-        table[j] = AliasEntry {
-            keep: 1.0,
-            alias: j as u32,
-        };
+        table[j] = whole(j);
     }
     table
 }
@@ -250,6 +255,9 @@ impl SimSpad {
             return bad("cube_bin_ps", cube_bin_ps, "must be > 0 ps");
         }
         let (rows, cols, bins) = cube.dim();
+        if bins == 0 || bins > ALIAS_MAX_BINS {
+            return bad("cube time bins", bins as f64, "must be in 1..=65536");
+        }
         let mut share = Vec::with_capacity(rows * cols);
         let mut time_bins = Vec::with_capacity(rows * cols * bins);
         let mut weights = Vec::with_capacity(bins);
@@ -500,12 +508,12 @@ impl SimSpad {
 
     fn signal_time(&mut self, i: usize) -> f64 {
         let table = &self.time_bins[i * self.bins..(i + 1) * self.bins];
-        // One uniform picks the column and, from its fraction, the column's own bin or its
-        // alias; a second places the time within the bin.
-        let u = self.rng.gen::<f64>() * self.bins as f64;
-        let col = (u as usize).min(self.bins - 1);
+        // One 64-bit draw: the high half picks the column (multiply-shift), the low 16 bits
+        // choose between its own bin and its alias; a second draw places the time in the bin.
+        let r: u64 = self.rng.gen();
+        let col = (((r >> 32) * self.bins as u64) >> 32) as usize;
         let e = table[col];
-        let b = if u - (col as f64) < f64::from(e.keep) {
+        let b = if (r & 0xFFFF) < u64::from(e.keep) {
             col
         } else {
             e.alias as usize
@@ -590,14 +598,18 @@ mod tests {
             let table = alias_table(&w);
             let n = w.len() as f64;
             let total: f64 = w.iter().sum();
-            let mut p = vec![0.0; w.len()];
+            let (mut p, mut givers) = (vec![0.0; w.len()], vec![1.0; w.len()]);
             for (j, e) in table.iter().enumerate() {
-                p[j] += f64::from(e.keep) / n;
-                p[e.alias as usize] += (1.0 - f64::from(e.keep)) / n;
+                let keep = f64::from(e.keep) / 65536.0;
+                p[j] += keep / n;
+                p[e.alias as usize] += (1.0 - keep) / n;
+                givers[e.alias as usize] += 1.0;
             }
             for (b, (&pb, &wb)) in p.iter().zip(&w).enumerate() {
+                // Each column that can give bin b rounds its split by at most 2^-17.
+                let bound = givers[b] * 0.5 / 65536.0 / n + 1e-12;
                 assert!(
-                    (pb - wb / total).abs() < 1e-6,
+                    (pb - wb / total).abs() <= bound,
                     "bin {b}: {pb} vs {}",
                     wb / total
                 );

@@ -12,10 +12,10 @@ pub fn thread_cpu_s() -> Option<f64> {
 /// CPU seconds spent by each thread of one acquisition (None where not measurable).
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct ThreadCpu {
-    /// The session thread: batches to histograms, run records, laser status.
+    /// The session thread: run records, live posts, laser status.
     pub session_s: Option<f64>,
-    /// The camera reader thread.
-    pub reader_s: Option<f64>,
+    /// The ingest thread: camera reads and histograms.
+    pub ingest_s: Option<f64>,
     /// The live reconstruction worker.
     pub live_s: Option<f64>,
 }

@@ -36,8 +36,8 @@
 mod accumulate;
 pub mod cpu;
 mod error;
+mod ingest;
 pub mod live;
-mod reader;
 pub mod sim;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -735,34 +735,40 @@ fn acquire_loop(
         wavelength_nm = request.wavelength_nm,
         power_percent = request.power_percent
     );
-    std::thread::scope(|scope| {
-        let reader = reader::Reader::start(scope, camera, BATCH, READ_TIMEOUT);
-        let mut last_increment = started;
+    let plan = ingest::Plan {
+        mode: request.mode,
+        rows,
+        batch: BATCH,
+        read_timeout: READ_TIMEOUT,
+        max_timeouts: MAX_TIMEOUTS,
+        increment_interval,
+        photon_target: request.photon_target,
+    };
+    let target_reached = |c: &ingest::Counters| {
+        request
+            .photon_target
+            .is_some_and(|t| c.photons.load(Ordering::SeqCst) >= t)
+    };
+    let (end, ingest_cpu, counters) = std::thread::scope(|scope| {
+        let ingest = ingest::Ingest::start(scope, camera, acc, plan);
+        let counters = Arc::clone(&ingest.counters);
         let mut last_status = started;
-        let mut timeouts = 0u32;
         let end = loop {
             if shared.cancel.load(Ordering::SeqCst) {
                 break End::Aborted;
             }
-            if started.elapsed() >= request.duration
-                || request.photon_target.is_some_and(|t| acc.photons >= t)
-            {
+            if started.elapsed() >= request.duration || target_reached(&counters) {
                 break End::Done;
             }
-            match reader.next(RECV_WAIT) {
-                Some(Ok(batch)) => {
-                    timeouts = 0;
-                    let added = add_batch(acc, &batch, request.mode, rows, writer);
-                    reader.recycle(batch);
-                    if let Err(e) = added {
+            match ingest.next(RECV_WAIT) {
+                Some(ingest::Message::Failed(_)) if target_reached(&counters) => break End::Done,
+                Some(ingest::Message::Failed(e)) => {
+                    break End::Fault(AcquireError::device("camera", "reading frames", e))
+                }
+                Some(m) => {
+                    if let Err(e) = deliver(m, writer, mailbox) {
                         break End::Fault(e.into());
                     }
-                }
-                Some(Err(DeviceError::Timeout { .. })) if timeouts < MAX_TIMEOUTS => {
-                    timeouts += 1;
-                }
-                Some(Err(e)) => {
-                    break End::Fault(AcquireError::device("camera", "reading frames", e))
                 }
                 None => {}
             }
@@ -788,86 +794,71 @@ fn acquire_loop(
                     }
                 }
             }
-            if last_increment.elapsed() >= increment_interval {
-                last_increment = Instant::now();
-                if let Some(inc) = acc.take() {
-                    if let Err(e) = writer.append(Record::Histogram(inc)) {
-                        break End::Fault(e.into());
-                    }
-                    mailbox.post_merging(
-                        Cumulative {
-                            histogram: Arc::new(acc.cumulative.clone()),
-                            photons: acc.photons,
-                            posted: Instant::now(),
-                            oldest_frame: acc.oldest_unposted.take(),
-                            newest_frame: acc.newest_frame,
-                        },
-                        Cumulative::merge,
-                    );
-                }
-            }
-            publish_progress(shared, acc, started);
+            publish_progress(shared, &counters, started);
         };
         // Emission off first, before anything else can fail or wait.
-        let off = guard.off();
-        // Frames the camera had already delivered are data: keep them.
-        let mut end = end;
-        let (left, reader_cpu) = reader.stop();
-        for batch in left {
-            if let Err(e) = add_batch(acc, &batch, request.mode, rows, writer) {
-                if matches!(end, End::Done | End::Aborted) {
-                    end = End::Fault(e.into());
-                }
-                break;
-            }
-        }
-        publish_progress(shared, acc, started);
-        let end = match off {
+        let end = match guard.off() {
             Err(e) => End::Fault(e),
             Ok(()) => end,
         };
-        let cpu = cpu::ThreadCpu {
-            session_s: cpu::since(cpu_start),
-            reader_s: reader_cpu,
-            live_s: None,
-        };
-        (end, cpu)
-    })
+        // What the camera had already delivered is data: it reaches the run.
+        let (left, ingest_cpu) = ingest.stop();
+        let mut end = end;
+        for m in left {
+            if let ingest::Message::Failed(e) = m {
+                tracing::warn!(message = "Camera error after the end.", error = %e);
+            } else if let Err(e) = deliver(m, writer, mailbox) {
+                if matches!(end, End::Done | End::Aborted) {
+                    end = End::Fault(e.into());
+                }
+            }
+        }
+        (end, ingest_cpu, counters)
+    });
+    publish_progress(shared, &counters, started);
+    let cpu = cpu::ThreadCpu {
+        session_s: cpu::since(cpu_start),
+        ingest_s: ingest_cpu,
+        live_s: None,
+    };
+    (end, cpu)
 }
 
-/// Sums a batch into the accumulator; counter gaps become `FrameGap` records.
-fn add_batch(
-    acc: &mut Accumulator,
-    batch: &reader::Batch,
-    mode: Mode,
-    rows: RowMask,
+/// Hands an ingest message to the run (and the live worker).
+fn deliver(
+    m: ingest::Message,
     writer: &mut crate::runstore::RunWriter,
+    mailbox: &Mailbox<Cumulative>,
 ) -> Result<(), crate::runstore::RunStoreError> {
-    acc.oldest_unposted.get_or_insert(batch.arrived);
-    acc.newest_frame = Some(batch.arrived);
-    for f in batch.frames.iter() {
-        if let Some(gap) = acc.add(f, mode, rows) {
+    match m {
+        ingest::Message::Gap(gap) => {
             tracing::warn!(
                 message = "Frames dropped.",
                 missing = gap.missing,
                 after_frame = gap.after_frame
             );
-            writer.append(Record::FrameGap(gap))?;
+            writer.append(Record::FrameGap(gap))
         }
+        ingest::Message::Increment(inc, cumulative) => {
+            writer.append(Record::Histogram(inc))?;
+            mailbox.post_merging(cumulative, Cumulative::merge);
+            Ok(())
+        }
+        ingest::Message::Failed(_) => Ok(()),
     }
-    Ok(())
 }
 
-/// Copies the accumulator's counters into the shared progress.
-fn publish_progress(shared: &Shared, acc: &Accumulator, started: Instant) {
+/// Copies the ingest counters into the shared progress.
+fn publish_progress(shared: &Shared, c: &ingest::Counters, started: Instant) {
     let elapsed = started.elapsed().as_secs_f64();
+    let photons = c.photons.load(Ordering::SeqCst);
     shared.update(|p| {
         p.elapsed_s = elapsed;
-        p.frames = acc.frames;
-        p.photons = acc.photons;
-        p.photons_outside = acc.outside;
-        p.dropped_frames = acc.dropped;
-        p.photons_per_s = acc.photons as f64 / elapsed.max(1e-9);
+        p.frames = c.frames.load(Ordering::SeqCst);
+        p.photons = photons;
+        p.photons_outside = c.outside.load(Ordering::SeqCst);
+        p.dropped_frames = c.dropped.load(Ordering::SeqCst);
+        p.photons_per_s = photons as f64 / elapsed.max(1e-9);
     });
 }
 

@@ -241,7 +241,7 @@ fn engine_run(
         "cpu_s": out.cpu,
         "cpu_ns_per_frame": {
             "session": out.cpu.session_s.map(|c| c * 1e9 / p.frames.max(1) as f64),
-            "reader": out.cpu.reader_s.map(|c| c * 1e9 / p.frames.max(1) as f64),
+            "ingest": out.cpu.ingest_s.map(|c| c * 1e9 / p.frames.max(1) as f64),
         },
         "live_cpu_share": out.cpu.live_s.map(|c| c / p.elapsed_s.max(1e-9)),
         "zero_drops": out.state == State::Finished && p.dropped_frames == 0 && manifest_photons.is_none_or(|m| m == p.photons),
@@ -440,11 +440,11 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         );
         let c = &v["cpu_ns_per_frame"];
         println!(
-            "{:<46} CPU per frame: session thread {:.0} ns (one-core ceiling {:.3e} frames/s), camera reader {:.0} ns; live reconstruction {:.0} % of a core",
+            "{:<46} CPU per frame: ingest thread {:.0} ns (one-core ceiling {:.3e} frames/s), session thread {:.0} ns; live reconstruction {:.0} % of a core",
             "",
+            g(c, "ingest"),
+            1e9 / g(c, "ingest"),
             g(c, "session"),
-            1e9 / g(c, "session"),
-            g(c, "reader"),
             100.0 * g(v, "live_cpu_share"),
         );
     }
