@@ -7,10 +7,10 @@
 //! 1. *prepares*: reads the interlock (must be OK) and the laser status, switches emission off,
 //!    sets power, arms the laser watchdog, tunes the AOTF, configures the camera, creates the run
 //!    and starts the camera;
-//! 2. *acquires*: switches emission on through an [`EmissionGuard`] and reads frames until the
-//!    duration or the photon target is reached, an abort is asked for
-//!    ([`Acquisition::abort`], a cancellation flag checked between frame batches) or a device or
-//!    the run writer fails;
+//! 2. *acquires*: switches emission on through an [`EmissionGuard`] and starts the [`ingest`]
+//!    thread, which reads the camera and sums its frames, until the duration or the photon
+//!    target is reached, an abort is asked for ([`Acquisition::abort`], a cancellation flag the
+//!    session checks every 10 ms) or a device or the run writer fails;
 //! 3. *finishes*: switches emission (and the AOTF's RF) off **first**, stops the camera, appends
 //!    the last histogram increment, and finishes the run as `finished`, `aborted`, `failed`, or
 //!    `interrupted` when the camera's link was lost (the data up to the fault are kept).
