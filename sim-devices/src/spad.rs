@@ -22,7 +22,7 @@
 
 use ndarray::Array3;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Normal, Poisson};
+use rand_distr::{Distribution, Exp1, Normal, Poisson};
 use thiserror::Error;
 
 /// TDC code of a pixel that recorded nothing in a frame.
@@ -152,6 +152,9 @@ struct Rates {
     p_frame: Vec<f64>,
     /// The largest of `p_frame`.
     p_max: f64,
+    /// Probability of exactly one detection in a pulse that has at least one:
+    /// m e^-m / (1 - e^-m) with m the pulse's mean detections (signal + dark).
+    p_one: Vec<f64>,
     /// The timing jitter (None when its width is zero or invalid).
     jitter: Option<Normal<f64>>,
 }
@@ -332,6 +335,17 @@ impl SimSpad {
                 .map(|m| -(-(m + dark) * pulses).exp_m1())
                 .collect();
             let p_max = p_frame.iter().copied().fold(0.0, f64::max);
+            let p_one = mu
+                .iter()
+                .map(|m| {
+                    let m = m + dark;
+                    if m > 0.0 {
+                        m * (-m).exp() / -(-m).exp_m1()
+                    } else {
+                        1.0
+                    }
+                })
+                .collect();
             let sigma = self.config.jitter_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
             let jitter = Normal::new(0.0, sigma.max(0.0)).ok();
             self.rates = Some(Rates {
@@ -339,6 +353,7 @@ impl SimSpad {
                 mu,
                 p_frame,
                 p_max,
+                p_one,
                 jitter,
             });
         }
@@ -448,11 +463,13 @@ impl SimSpad {
             }
             return;
         }
-        let log_q = (-p_max).ln_1p();
+        // Failures before the next candidate: floor(E / -ln(1 - p_max)) with E ~ Exp(1) (the
+        // geometric law, as -ln U is Exp(1); the ziggurat draw is cheaper than a logarithm).
+        let per_exp = -1.0 / (-p_max).ln_1p();
         let mut i = 0usize;
         loop {
-            // Failures before the next candidate: floor(ln U / ln(1 - p_max)), U in (0, 1].
-            let gap = ((1.0 - self.rng.gen::<f64>()).ln() / log_q).floor();
+            let e: f64 = Exp1.sample(&mut self.rng);
+            let gap = (e * per_exp).floor();
             if gap >= (n - i) as f64 {
                 break;
             }
@@ -478,7 +495,7 @@ impl SimSpad {
         let k = {
             let u = self.rng.gen::<f64>();
             let mut k = 1u64;
-            let mut p = per_pulse * (-per_pulse).exp() / -(-per_pulse).exp_m1();
+            let mut p = rates.p_one[i];
             let mut cum = p;
             while u > cum && k < 10_000 {
                 k += 1;

@@ -10,8 +10,9 @@
 //!   is added without a branch, empty or out-of-window pixels into one sink cell per lane (16
 //!   sinks, so consecutive misses do not wait on each other's store). Fastest for nearly empty
 //!   frames and for nearly full ones.
-//! - [`add_set_bits`]: per 16-pixel chunk a bit mask of the pixels with a photon, then one add
-//!   per set bit. Fastest in between (a few to a few tens of percent of the pixels fire).
+//! - [`add_set_bits`]: a bit mask of the pixels with a photon, then one add per set bit of
+//!   each 64-pixel word. Fastest in between (about 1 % to 50 % of the pixels fire: at 10 %
+//!   ~400 ns per frame against ~950 ns for the branch-free kernel).
 //!
 //! Both give the same histogram and counters (tested against a plain reference loop below).
 
@@ -24,8 +25,9 @@ use crate::runstore::record::{Counts, FrameGap, HistogramIncrement};
 
 /// Pixels per kernel chunk (32 bytes of 16-bit values).
 const LANES: usize = 16;
-/// Between these fills (fraction of pixels with a photon) the set-bit kernel is used.
-const SET_BITS_FILL: [usize; 2] = [PIXELS / 100, PIXELS * 3 / 10];
+/// Between these fills (pixels with a photon in the last frame) the set-bit kernel is used:
+/// measured crossovers near 0.8 % and 50 % of the pixels.
+const SET_BITS_FILL: [usize; 2] = [PIXELS / 128, PIXELS / 2];
 
 /// The histogram being built and where it goes.
 #[derive(Debug)]
@@ -213,30 +215,48 @@ fn add_lanes(increment: &mut [u32], pixels: &[u16], rows: RowMask, window: TimeW
 
 /// The set-bit kernel (see the module docs). `increment` ends with [`LANES`] sinks.
 fn add_set_bits(increment: &mut [u32], pixels: &[u16], rows: RowMask, window: TimeWindow) -> Sums {
+    const WORD: usize = 64;
     let bins = window.bins;
     let zero = i32::from(window.zero_code);
     let sink = increment.len() - LANES;
-    let (mut fired, mut inside) = (0usize, 0u64);
+    // One bit per pixel with a photon, built 16 pixels at a time (that loop vectorises), then
+    // one pass over the set bits of each 64-pixel word: one unpredictable loop exit per word
+    // instead of one per chunk.
+    let mut words = [0u64; PIXELS / WORD];
     for (c, chunk) in pixels.chunks_exact(LANES).enumerate() {
         let chunk: &[u16; LANES] = chunk.try_into().expect("chunks are LANES long");
-        let mut mask = 0u32;
+        let mut m = 0u64;
         for (j, &v) in chunk.iter().enumerate() {
-            mask |= u32::from(v != 0) << j;
+            m |= u64::from(v != 0) << j;
         }
-        if mask == 0 || !chunk_enabled(rows, c) {
-            continue;
+        words[c * LANES / WORD] |= m << (c * LANES % WORD);
+    }
+    if rows != RowMask::ALL {
+        // A word covers two rows: row 2w in its low half, row 2w + 1 in its high half.
+        for (w, word) in words.iter_mut().enumerate() {
+            let half = |r: usize| {
+                if rows.contains(r) {
+                    u64::from(u32::MAX)
+                } else {
+                    0
+                }
+            };
+            *word &= half(2 * w) | half(2 * w + 1) << 32;
         }
-        fired += mask.count_ones() as usize;
-        let base = c * LANES;
-        while mask != 0 {
-            let j = mask.trailing_zeros() as usize;
-            mask &= mask - 1;
-            let b = zero - i32::from(chunk[j]);
+    }
+    let (mut fired, mut inside) = (0usize, 0u64);
+    for (w, &word) in words.iter().enumerate() {
+        fired += word.count_ones() as usize;
+        let mut m = word;
+        while m != 0 {
+            let p = w * WORD + m.trailing_zeros() as usize;
+            m &= m - 1;
+            let b = zero - i32::from(pixels[p]);
             let kept = (b as u32) < bins as u32;
             let cell = if kept {
-                (base + j) * bins + b as usize
+                p * bins + b as usize
             } else {
-                sink + j
+                sink + p % LANES
             };
             increment[cell] += 1;
             inside += u64::from(kept);
