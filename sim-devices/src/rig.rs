@@ -31,7 +31,7 @@ use allphotons_drivers::device::{Aotf, Instrument, Interlock, Laser, LaserStatus
 use allphotons_drivers::{Error, Result};
 
 use crate::scene::{HiddenScene, TagScene};
-use crate::spad::{self, SimSpad, NO_PHOTON};
+use crate::spad::{self, SimSpad};
 use crate::stage::{AxisConfig, SimStage, StageHandle};
 
 /// The supercontinuum's spectral range, nm: the AOTF passes nothing outside it.
@@ -506,15 +506,9 @@ impl SimCamera {
         let counter = match &mut self.photons {
             Photons::Replay(spad) => {
                 spad.set_wavelength_nm(nm);
+                // Sim codes 0..=1022 are written as the camera's 1..=1023, "no photon" as 0.
                 let pixels = batch.push_zeroed(None);
-                let counter = spad.frame_into(mode, &laser, &aotf, pixels);
-                if mode == spad::Mode::Tcspc {
-                    // Sim codes 0..=1022 become 1..=1023; "no photon" becomes 0.
-                    for c in pixels.iter_mut() {
-                        *c = if *c == NO_PHOTON { 0 } else { *c + 1 };
-                    }
-                }
-                counter
+                spad.frame_into(mode, &laser, &aotf, pixels, spad::Encoding::Camera)
             }
             Photons::Tags(scene) => {
                 // The tags glow with the excitation reaching them: the laser's power through

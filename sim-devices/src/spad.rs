@@ -152,11 +152,22 @@ struct Rates {
     p_frame: Vec<f64>,
     /// The largest of `p_frame`.
     p_max: f64,
+    /// 1 / -ln(1 - p_max): Exp(1) draws times this are the geometric gaps of the candidates.
+    per_exp: f64,
     /// Probability of exactly one detection in a pulse that has at least one:
     /// m e^-m / (1 - e^-m) with m the pulse's mean detections (signal + dark).
     p_one: Vec<f64>,
     /// The timing jitter (None when its width is zero or invalid).
     jitter: Option<Normal<f64>>,
+}
+
+/// How [`SimSpad::frame_into`] writes TCSPC codes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Encoding {
+    /// Codes `0..bins`, [`NO_PHOTON`] for none (as in [`Frame`]).
+    Sim,
+    /// Codes `1..=bins`, 0 for none (the camera's frame format).
+    Camera,
 }
 
 /// One column of an alias table, 4 bytes so a 32 x 32 x 400-bin camera's tables (1.6 MB) stay
@@ -353,6 +364,7 @@ impl SimSpad {
                 mu,
                 p_frame,
                 p_max,
+                per_exp: -1.0 / (-p_max).ln_1p(),
                 p_one,
                 jitter,
             });
@@ -391,7 +403,7 @@ impl SimSpad {
     /// Reads out the next frame.
     pub fn frame(&mut self, mode: Mode, laser: &Laser, aotf: &Aotf) -> Frame {
         let mut data = vec![0; self.rows * self.cols];
-        let counter = self.frame_into(mode, laser, aotf, &mut data);
+        let counter = self.frame_into(mode, laser, aotf, &mut data, Encoding::Sim);
         Frame {
             counter,
             mode,
@@ -402,12 +414,19 @@ impl SimSpad {
     }
 
     /// Reads out the next frame into `out` (rows x cols values, row-major, overwritten: TDC
-    /// codes with [`NO_PHOTON`] for none, or counts) and returns its frame counter. The
-    /// allocation-free form of [`SimSpad::frame`], for cameras that reuse their buffers.
+    /// codes in `encoding`, or counts) and returns its frame counter. The allocation-free form
+    /// of [`SimSpad::frame`], for cameras that reuse their buffers.
     ///
     /// # Panics
     /// If `out` is shorter than rows x cols.
-    pub fn frame_into(&mut self, mode: Mode, laser: &Laser, aotf: &Aotf, out: &mut [u16]) -> u64 {
+    pub fn frame_into(
+        &mut self,
+        mode: Mode,
+        laser: &Laser,
+        aotf: &Aotf,
+        out: &mut [u16],
+        encoding: Encoding,
+    ) -> u64 {
         let n = self.rows * self.cols;
         let out = &mut out[..n];
         // Taken out of `self` for the loop (the draws below borrow the generator).
@@ -431,8 +450,12 @@ impl SimSpad {
                 }
             }
             Mode::Tcspc => {
-                out.fill(NO_PHOTON);
-                self.tcspc_frame(&rates, out);
+                let (empty, offset) = match encoding {
+                    Encoding::Sim => (NO_PHOTON, 0),
+                    Encoding::Camera => (0, 1),
+                };
+                out.fill(empty);
+                self.tcspc_frame(&rates, out, empty, offset);
             }
         }
         self.rates = Some(rates);
@@ -448,7 +471,8 @@ impl SimSpad {
     /// candidate is kept with probability `p_frame[i] / p_max` (thinning): the kept pixels are
     /// exactly independent Bernoulli(p_frame[i]) draws, at a cost proportional to
     /// `p_max x pixels` (a few candidates per frame at the low fill TCSPC works at).
-    fn tcspc_frame(&mut self, rates: &Rates, out: &mut [u16]) {
+    fn tcspc_frame(&mut self, rates: &Rates, out: &mut [u16], empty: u16, offset: u16) {
+        let encode = |c: u16| if c == NO_PHOTON { empty } else { c + offset };
         let n = out.len();
         let p_max = rates.p_max;
         if p_max <= 0.0 {
@@ -458,24 +482,24 @@ impl SimSpad {
             // Dense frames: geometric gaps would be short; one draw per pixel is cheaper.
             for i in 0..n {
                 if self.rng.gen::<f64>() < rates.p_frame[i] {
-                    out[i] = self.tcspc_code(rates, i);
+                    out[i] = encode(self.tcspc_code(rates, i));
                 }
             }
             return;
         }
         // Failures before the next candidate: floor(E / -ln(1 - p_max)) with E ~ Exp(1) (the
         // geometric law, as -ln U is Exp(1); the ziggurat draw is cheaper than a logarithm).
-        let per_exp = -1.0 / (-p_max).ln_1p();
         let mut i = 0usize;
         loop {
             let e: f64 = Exp1.sample(&mut self.rng);
-            let gap = (e * per_exp).floor();
+            let gap = e * rates.per_exp;
             if gap >= (n - i) as f64 {
                 break;
             }
+            // Truncation is the floor: the gap is >= 0.
             i += gap as usize;
             if self.rng.gen::<f64>() * p_max < rates.p_frame[i] {
-                out[i] = self.tcspc_code(rates, i);
+                out[i] = encode(self.tcspc_code(rates, i));
             }
             i += 1;
             if i >= n {
@@ -514,7 +538,13 @@ impl SimSpad {
             t_min = t_min.min(t);
         }
         let t = t_min + rates.jitter.map_or(0.0, |j| j.sample(&mut self.rng));
-        let b = (t.rem_euclid(period_ps) / self.config.bin_width_ps).floor() as usize;
+        let t = if (0.0..period_ps).contains(&t) {
+            t
+        } else {
+            t.rem_euclid(period_ps)
+        };
+        // Truncation is the floor: t >= 0.
+        let b = (t / self.config.bin_width_ps) as usize;
         if b < self.config.bins {
             // Reverse start-stop (PF32): the TDC runs from the photon to the next pulse.
             (self.config.bins - 1 - b) as u16
