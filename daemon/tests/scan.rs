@@ -303,9 +303,19 @@ fn scans_through_the_service_refuse_bad_plans_report_progress_abort_and_finish()
     );
     let id = long["id"].as_str().unwrap().to_owned();
     let t = Instant::now();
+    // The status reports the scan source's emission while a point is being counted.
+    let mut seen_emitting = false;
     loop {
+        let (_, st) = http("GET", &url("/api/status"), None);
+        if st["laser_emitting"] == true {
+            assert_eq!(
+                st["laser"]["reported_by"], "scan source (simulated optics)",
+                "{st}"
+            );
+            seen_emitting = true;
+        }
         let (_, v) = http("GET", &url(&format!("/api/scans/{id}")), None);
-        if v["done"].as_u64().unwrap() >= 1 {
+        if v["done"].as_u64().unwrap() >= 1 && seen_emitting {
             assert_eq!(
                 v["points"].as_array().unwrap().len() as u64,
                 v["done"].as_u64().unwrap()
@@ -326,6 +336,18 @@ fn scans_through_the_service_refuse_bad_plans_report_progress_abort_and_finish()
     assert_eq!((code, v["state"].as_str()), (200, Some("cancelled")), "{v}");
     let done = v["done"].as_u64().unwrap();
     assert!((1..16).contains(&done), "{v}");
+    let t = Instant::now();
+    loop {
+        let (_, st) = http("GET", &url("/api/status"), None);
+        if st["laser_emitting"] == false {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(2),
+            "emission still reported on: {st}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 
     // A 2 x 2 scan through the command line client, to the end.
     let out = Command::new(BIN)

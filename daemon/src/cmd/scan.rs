@@ -15,7 +15,7 @@ use std::sync::atomic::AtomicBool;
 use allphotons_config::scan::ScanFile;
 use allphotons_config::{parse_scan_plan, ScanPlan};
 use allphotons_recon::localize::Background;
-use allphotons_sim_devices::rig::{hidden_tag_rig, SourceConfig};
+use allphotons_sim_devices::rig::{hidden_tag_rig, SimOptics, SourceConfig};
 use allphotons_sim_devices::scene::{TagScene, TagSceneConfig};
 use allphotons_sim_devices::stage::AxisConfig;
 use anyhow::Context;
@@ -139,12 +139,18 @@ pub fn sim_axes() -> Vec<AxisConfig> {
 
 /// The simulated tag rig's devices (the camera's random seed `seed`).
 pub fn sim_devices(seed: u64) -> anyhow::Result<ScanDevices> {
+    Ok(sim_devices_and_optics(seed)?.0)
+}
+
+/// As [`sim_devices`], with the tag rig's optical state (whether its laser is emitting).
+pub fn sim_devices_and_optics(seed: u64) -> anyhow::Result<(ScanDevices, SimOptics)> {
     let rig = hidden_tag_rig(sim_scene()?, sim_axes(), SourceConfig::default(), seed)?;
-    Ok(ScanDevices {
+    let devices = ScanDevices {
         source: Box::new(rig.source),
         camera: Box::new(rig.camera),
         stage: Box::new(rig.stage),
-    })
+    };
+    Ok((devices, rig.optics))
 }
 
 /// Turns a plan into the setup of a scan on the simulated tag rig (its wall, hidden volume and

@@ -164,11 +164,12 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     // wall's geometry, which rig.toml does not describe yet.
     let (scan, no_scan) = match &rig_config.devices.stage {
         Some(dev) if dev.driver == "sim" => {
-            let devices = super::scan::sim_devices(args.seed)?;
+            let (devices, optics) = super::scan::sim_devices_and_optics(args.seed)?;
             let make = super::scan::sim_setup(&super::scan::sim_scene()?, &devices);
             let parts = crate::serve::scans::ScanParts {
                 devices,
                 make_setup: Box::new(make),
+                emission_probe: Some(Box::new(move || optics.emission())),
             };
             (Some(parts), String::new())
         }

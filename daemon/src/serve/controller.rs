@@ -416,6 +416,7 @@ struct Controller {
     make_scan_setup: Option<MakeScanSetup>,
     no_scan: String,
     scan_running: Option<scans::Running>,
+    scan_probe: Option<EmissionProbe>,
     scan_tx: watch::Sender<Option<Arc<ScanView>>>,
 }
 
@@ -460,11 +461,13 @@ pub fn spawn(
         scan_devices: None,
         no_scan: parts.no_scan,
         scan_running: None,
+        scan_probe: None,
         scan_tx: watch::Sender::new(None),
     };
     if let Some(sp) = parts.scan {
         c.scan_devices = Some(sp.devices);
         c.make_scan_setup = Some(sp.make_setup);
+        c.scan_probe = sp.emission_probe;
     }
     c.poll_laser();
     c.publish();
@@ -1075,6 +1078,15 @@ impl Controller {
             (Some(probe), _) => (Some(probe()), "simulated optics"),
             (None, Some(state)) => (Some(state == State::Acquiring), "acquisition engine"),
             (None, None) => (self.laser.emitting, "laser status"),
+        };
+        // While a scan runs its own source is the one that can emit: report it (or'ed with
+        // the acquisition source, which is idle then: acquisitions are refused during scans).
+        let (emitting, reported_by) = match (&self.scan_running, &self.scan_probe) {
+            (Some(_), Some(probe)) => (
+                Some(probe() || emitting.unwrap_or(false)),
+                "scan source (simulated optics)",
+            ),
+            _ => (emitting, reported_by),
         };
         let (source_state, camera_state) = match (self.service, running) {
             ("stopped", _) => ("off", "off"),

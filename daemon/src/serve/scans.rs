@@ -31,6 +31,9 @@ pub struct ScanParts {
     pub devices: ScanDevices,
     /// Plan -> setup.
     pub make_setup: MakeScanSetup,
+    /// Whether the scan's own source is emitting (simulated optics); None: the scan's
+    /// emission is reported from its engine (on while a point is being counted).
+    pub emission_probe: Option<super::controller::EmissionProbe>,
 }
 
 impl std::fmt::Debug for ScanParts {
