@@ -5,7 +5,9 @@
 //! run whose manifest holds every photon:
 //! 1. the simulated camera alone (no engine) at 1 us exposure, where its real-time pacing never
 //!    waits: the most frames the simulated rig can deliver, the baseline of run 2;
-//! 2. the engine on that camera: ingest as fast as the simulated camera delivers;
+//! 2. the engine on that camera: ingest as fast as the simulated camera delivers; and the engine
+//!    on the same camera free-running (frames as fast as they are asked for) at the PF32's
+//!    full-frame period, beside the free-running camera alone;
 //! 3. the engine on pre-generated frames (drawn once from the simulated camera at the default
 //!    50 us exposure, then handed out without pacing, with consecutive frame counters), and on
 //!    full frames (a photon in every pixel, the PF32's worst case): the engine's own limit.
@@ -296,17 +298,36 @@ fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
     let wall = t.elapsed().as_secs_f64();
     cam.stop()?;
     let dropped = cam.dropped_frames();
+    let paced = json!({
+        "run": "sim camera alone, 1 us exposure",
+        "frames_per_s": frames as f64 / wall,
+        "photons_per_s": photons as f64 / wall,
+        "photons_per_frame": photons as f64 / frames.max(1) as f64,
+        "dropped_frames": dropped,
+    });
+    // The same scene free-running at the PF32's full-frame period: the baseline of the
+    // engine's free-running run (what drawing the frames alone costs).
+    let mut free = sim.camera_spec.reopen(&sim.optics, &sim.faults, 0)?;
+    free.set_free_running(true);
+    free.set_mode(Mode::Timing)?;
+    free.set_exposure(Duration::from_secs_f64(1.0 / PF32_FRAMES_PER_S))?;
+    free.start()?;
+    let (t, mut frames, mut photons) = (Instant::now(), 0u64, 0u64);
+    while t.elapsed().as_secs_f64() < seconds {
+        frames += free.read_frames(&mut batch, 256, Duration::from_millis(100))? as u64;
+        photons += batch.pixels().iter().filter(|&&v| v != 0).count() as u64;
+    }
+    let wall = t.elapsed().as_secs_f64();
+    free.stop()?;
     on(&mut *sim.rig.source, false)?;
-    Ok((
-        json!({
-            "run": "sim camera alone, 1 us exposure",
-            "frames_per_s": frames as f64 / wall,
-            "photons_per_s": photons as f64 / wall,
-            "photons_per_frame": photons as f64 / frames.max(1) as f64,
-            "dropped_frames": dropped,
-        }),
-        pool,
-    ))
+    let free_running = json!({
+        "run": "sim camera alone, free-running, 4 us frames",
+        "frames_per_s": frames as f64 / wall,
+        "photons_per_s": photons as f64 / wall,
+        "photons_per_frame": photons as f64 / frames.max(1) as f64,
+        "dropped_frames": free.dropped_frames(),
+    });
+    Ok((json!({"paced": paced, "free_running": free_running}), pool))
 }
 
 /// Measures everything; the JSON report.
@@ -365,11 +386,13 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
         "goal_photons_per_s": goal_pps,
         "goal_latency_ms": GOAL_LATENCY_MS,
         "refresh_hz": 10.0,
-        "camera_alone": alone,
+        "camera_alone": alone["paced"],
+        "camera_alone_free_running": alone["free_running"],
+        "free_running_over_camera_alone": ratio(&free_running, "frames_per_s", alone["free_running"]["frames_per_s"].as_f64().unwrap_or(f64::NAN)),
         "engine_on_sim_camera": on_sim,
         "engine_on_free_running_sim_camera": free_running,
         "free_running_over_goal_frames": ratio(&free_running, "frames_per_s", goal_fps),
-        "engine_on_sim_camera_over_camera_alone": ratio(&on_sim, "frames_per_s", alone["frames_per_s"].as_f64().unwrap_or(f64::NAN)),
+        "engine_on_sim_camera_over_camera_alone": ratio(&on_sim, "frames_per_s", alone["paced"]["frames_per_s"].as_f64().unwrap_or(f64::NAN)),
         "engine_on_pregenerated": sim_frames,
         "engine_on_full_frames": full_frames,
         "pregenerated_over_goal_frames": ratio(&sim_frames, "frames_per_s", goal_fps),
@@ -392,14 +415,21 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         g(&r, "goal_frames_per_s"),
         g(&r, "goal_photons_per_s")
     );
-    let alone = &r["camera_alone"];
-    println!(
-        "{:<46} {:>10.3e} frames/s {:>10.3e} photons/s ({:.1} photons/frame)",
-        "simulated camera alone, 1 us exposure",
-        g(alone, "frames_per_s"),
-        g(alone, "photons_per_s"),
-        g(alone, "photons_per_frame")
-    );
+    for (key, name) in [
+        ("camera_alone", "simulated camera alone, 1 us exposure"),
+        (
+            "camera_alone_free_running",
+            "simulated camera alone, free-running, 4 us",
+        ),
+    ] {
+        let alone = &r[key];
+        println!(
+            "{name:<46} {:>10.3e} frames/s {:>10.3e} photons/s ({:.1} photons/frame)",
+            g(alone, "frames_per_s"),
+            g(alone, "photons_per_s"),
+            g(alone, "photons_per_frame")
+        );
+    }
     for (key, name) in [
         (
             "engine_on_sim_camera",
@@ -449,8 +479,9 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         );
     }
     println!(
-        "engine on the simulated camera / camera alone: {:.2}x",
-        g(&r, "engine_on_sim_camera_over_camera_alone")
+        "engine on the simulated camera / camera alone: {:.2}x (paced, 1 us), {:.2}x (free-running, 4 us)",
+        g(&r, "engine_on_sim_camera_over_camera_alone"),
+        g(&r, "free_running_over_camera_alone")
     );
     Ok(())
 }

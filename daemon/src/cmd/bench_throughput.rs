@@ -153,7 +153,20 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         sci(num(&alone["frames_per_s"])),
         num(&sim["frames_per_s"]) / num(&alone["frames_per_s"]),
     );
-    let drops = [sim, pregen, full]
+    let free = &ingest["engine_on_free_running_sim_camera"];
+    let free_alone = &ingest["camera_alone_free_running"];
+    row(
+        &mut md,
+        &format!(
+            "ingest, engine on the free-running simulated camera (4 us frames, {:.1} photons/frame), frames/s",
+            num(&free["photons_per_frame"])
+        ),
+        sci(num(&free["frames_per_s"])),
+        "the free-running simulated camera alone, no engine",
+        sci(num(&free_alone["frames_per_s"])),
+        num(&free["frames_per_s"]) / num(&free_alone["frames_per_s"]),
+    );
+    let drops = [sim, free, pregen, full]
         .iter()
         .map(|v| {
             format!(
@@ -166,7 +179,7 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         .join(", ");
     row(
         &mut md,
-        "dropped frames in the three ingest runs (run state)",
+        "dropped frames in the four ingest runs (run state)",
         drops,
         "must be 0",
         "0".into(),
