@@ -2,14 +2,15 @@
 //! evaluation of the forward model (physics.md D.1).
 
 use allphotons_recon::localize::crb::cramer_rao;
+use allphotons_recon::localize::merge::{unresolved_within, Z_MERGED};
 use allphotons_recon::localize::model::TagModel;
 use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{
     render, scale_to_photons, second_bounce, FloorClutter, Scene, Tag,
 };
 use allphotons_recon::localize::{
-    localize, Background, Brightness, FloorPlane, HiddenVolume, LocalizeError, LocalizeOptions,
-    NoiseModel, Normals, Vec3, Wall,
+    localize, Background, Brightness, ConfidenceIssue, FloorPlane, HiddenVolume, LocalizeError,
+    LocalizeOptions, NoiseModel, Normals, Vec3, Wall,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -834,4 +835,200 @@ fn floor_term_explains_second_bounce_instead_of_a_phantom_tag() {
         phantom_free += usize::from(r.k() == 1);
     }
     assert_eq!(phantom_free, draws);
+}
+
+/// The resolution figure (`recon::localize::merge`) of what a fit sees of two equal tags 0.3 m
+/// deep when it cannot separate them: one tag of their total intensity at their centroid, with
+/// the scene's constant background of 1 % of the signal, at `photons`, split along
+/// `direction`; the defaults of `localize` otherwise.
+fn merged_figure(w: &Wall, photons: f64, direction: Vec3) -> f64 {
+    let merged = [Tag {
+        position: [0.0, 0.0, 0.3],
+        intensity: 2.0,
+    }];
+    let (_, tags, bg) = scene_at_budget(w, &merged, 0.01, None, photons);
+    unresolved_within(
+        w,
+        &tags,
+        Background::Constant,
+        &[bg],
+        &LocalizeOptions::new(volume()),
+        Some(direction),
+    )
+    .unwrap()[0]
+        .expect("a tag of 1e6 photons has a figure")
+}
+
+/// Two equal tags (intensity 1 each, like the scene of the figure) around [0, 0, 0.3] m,
+/// `s` apart along `direction`.
+fn pair(direction: Vec3, s: f64) -> [Tag; 2] {
+    let at = |f: f64| Tag {
+        position: [
+            f * s * direction[0],
+            f * s * direction[1],
+            0.3 + f * s * direction[2],
+        ],
+        intensity: 1.0,
+    };
+    [at(-0.5), at(0.5)]
+}
+
+const X: Vec3 = [1.0, 0.0, 0.0];
+const Z: Vec3 = [0.0, 0.0, 1.0];
+
+/// Issue 8 (tags), test (a): a pair half its figure apart stays one tag, and that tag reports a
+/// figure above the pair's spacing.
+///
+/// Bound: the figure `d_f` is where the split's expected deviance gain `D` reaches the BIC
+/// penalty of the extra tag, `P = 4 ln 576 = 25.4`. `D ~ d^4`, so at `d_f / 2` the expected gain
+/// is `P / 16 = 1.6`; the noise adds about one unit per extra parameter (4), so K = 2 needs a
+/// fluctuation of ~20 deviance units (`P(chi2_4 > 20) ~ 5e-4` per draw). Both the lateral
+/// direction (x) and the line of sight (z, the direction the data constrain least) are tried.
+/// The reported figure is along the weakest direction, at least the x figure (about twice the
+/// spacing by construction) and about the z figure; it must exceed the spacing.
+#[test]
+fn a_pair_half_its_figure_apart_stays_one_tag_whose_figure_covers_it() {
+    let w = wall(24);
+    let photons = 1e6;
+    let opts = LocalizeOptions::new(volume());
+    let mut rng = StdRng::seed_from_u64(21);
+    for direction in [X, Z] {
+        let figure = merged_figure(&w, photons, direction);
+        let s = 0.5 * figure;
+        let (mean, _, _) = scene_at_budget(&w, &pair(direction, s), 0.01, None, photons);
+        for _ in 0..3 {
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            let reported = r.tags.first().and_then(|t| t.unresolved_within);
+            println!(
+                "pair along {direction:?} {s:.4} m apart (figure {figure:.4} m): K = {}, reported unresolved_within {reported:?} along {:?}, merge z {:?}",
+                r.k(),
+                r.tags.first().and_then(|t| t.unresolved_direction),
+                r.tags.first().and_then(|t| t.merge_z)
+            );
+            assert_eq!(r.k(), 1, "a pair {s} m apart along {direction:?}");
+            let reported = reported.expect("one tag at 1e6 photons has a figure");
+            assert!(reported > s, "reported {reported} m vs spacing {s} m");
+        }
+    }
+}
+
+/// Issue 8 (tags), test (b): a pair twice its figure apart is resolved: K = 2 and each true tag
+/// has its own estimate within a quarter of the spacing (the criterion of
+/// `parametric_resolves_closer_tags_than_omp`).
+///
+/// Bound: at `2 d_f` the expected gain is `2^n P` with `n` the local exponent of `D(d)`, 4 for a
+/// lateral split and 3.6 along the line of sight (from the figures at 1e6 and 4e6 photons,
+/// 0.1856 and 0.1270 m: `n = ln 4 / ln(0.1856 / 0.1270)`), so at least `12 P = 300` deviance
+/// units against the penalty `P = 25.4`; the statistic's noise is `sqrt(2 (4 + 2 D)) ~ 35`, so
+/// K = 2 wins by about 8 standard deviations.
+#[test]
+fn a_pair_twice_its_figure_apart_is_resolved() {
+    let w = wall(24);
+    let photons = 1e6;
+    let opts = LocalizeOptions::new(volume());
+    let mut rng = StdRng::seed_from_u64(22);
+    for direction in [X, Z] {
+        let figure = merged_figure(&w, photons, direction);
+        let s = 2.0 * figure;
+        let truth = pair(direction, s);
+        let tp: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
+        let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, photons);
+        for _ in 0..3 {
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            let est: Vec<Vec3> = r.tags.iter().map(|t| t.position).collect();
+            let err = match_error(&est, &tp);
+            println!(
+                "pair along {direction:?} {s:.4} m apart (figure {figure:.4} m): K = {}, {est:?}, worst error {err:.4} m",
+                r.k()
+            );
+            assert_eq!(r.k(), 2, "a pair {s} m apart along {direction:?}");
+            assert!(err < s / 4.0, "error {err} m at spacing {s} m");
+        }
+    }
+}
+
+/// Issue 8 (tags), test (c): quadrupling the photons shrinks the figure by `4^(1/4)`.
+///
+/// Bound: at a fixed image shape `D` is proportional to the photon count, and the penalty is
+/// fixed, so `D(d) = c d^4` would give a ratio of exactly `4^(1/4) = 1.414`. The split is even
+/// in `d`, so the first correction is the `d^6` term: `D = c d^4 (1 + b d^2)`, and with
+/// `d_2^2 = d_1^2 / 2` the ratio becomes `4^(1/4) (1 - b d_1^2 / 8)`. For the kernel's on-axis
+/// profile `(1 + x^2/h^2)^(-3/2)` the even expansion gives `b h^2 = 2 (45/384)/(3/8) = 0.625`;
+/// allowing `|b| h^2 <= 2` for the projection and the off-axis pixels, the ratio is within
+/// `(d_1/h)^2 / 4` of `4^(1/4)`, plus twice the root search's relative precision (1e-3). The
+/// lateral split (x) is in the `d^4` regime (`d/h = 0.2`); along the line of sight (z) the
+/// figure is 0.6 of the depth and the correction is larger, but still within its bound. A law
+/// of `d^2` or `d^8` would give 2 or 1.19.
+#[test]
+fn the_figure_shrinks_as_the_fourth_root_of_the_photons() {
+    let w = wall(24);
+    let depth = 0.3;
+    for direction in [X, Z] {
+        let d1 = merged_figure(&w, 1e6, direction);
+        let d2 = merged_figure(&w, 4e6, direction);
+        let ratio = d1 / d2;
+        let law = 4f64.powf(0.25);
+        let tol = (d1 / depth).powi(2) / 4.0 + 2e-3;
+        println!(
+            "figure along {direction:?}: {d1:.5} m at 1e6 photons, {d2:.5} m at 4e6: ratio {ratio:.4} (d^4 law {law:.4}, tolerance {:.2} %)",
+            tol * 100.0
+        );
+        assert!(
+            (ratio / law - 1.0).abs() <= tol,
+            "ratio {ratio} vs {law} +- {tol}"
+        );
+    }
+}
+
+/// Issue 8 (tags): the `possibly_merged` flag. With K capped at one tag, a lateral pair twice
+/// its figure apart is flagged in every draw; single tags are not flagged.
+///
+/// Bounds: the merge statistic is a standard normal for a single tag (module docs of
+/// `recon::localize::merge`), so with the family-wise false-alarm rate of [`Z_MERGED`]
+/// (1.35e-3 per tag) 20 single tags give 0.03 false alarms on average. For the pair the
+/// matched filter's mean is `(s / d_u)^2 sqrt(P)` with `d_u` the leading-order figure of the
+/// check's template (projected off the richest background, quadratic, which absorbs part of a
+/// lateral split): measured 8-9 at `s = 2 d_f`, against the threshold 3.64.
+#[test]
+fn possibly_merged_flags_a_capped_pair_and_no_single_tag() {
+    let w = wall(24);
+    let photons = 1e6;
+    let mut rng = StdRng::seed_from_u64(23);
+    let mut capped = LocalizeOptions::new(volume());
+    capped.max_tags = 1;
+    let s = 2.0 * merged_figure(&w, photons, X);
+    let (mean, _, _) = scene_at_budget(&w, &pair(X, s), 0.01, None, photons);
+    for _ in 0..3 {
+        let y = poisson(&mean, &mut rng);
+        let t = localize(&w, &y, &capped).unwrap().tags[0].clone();
+        println!(
+            "pair {s:.4} m apart, K <= 1: merge z {:?}, issues {:?}",
+            t.merge_z, t.issues
+        );
+        assert!(t.merge_z.is_some_and(|z| z > Z_MERGED));
+        assert!(t.issues.contains(&ConfidenceIssue::PossiblyMerged));
+        assert!(t.low_confidence);
+    }
+    let single = [Tag {
+        position: [0.05, -0.03, 0.3],
+        intensity: 1.0,
+    }];
+    let (mean, _, _) = scene_at_budget(&w, &single, 0.01, None, photons);
+    let opts = LocalizeOptions::new(volume());
+    let mut largest = f64::NEG_INFINITY;
+    for _ in 0..20 {
+        let y = poisson(&mean, &mut rng);
+        let r = localize(&w, &y, &opts).unwrap();
+        assert_eq!(r.k(), 1);
+        let t = &r.tags[0];
+        largest = largest.max(t.merge_z.unwrap_or(f64::NEG_INFINITY));
+        assert!(
+            !t.issues.contains(&ConfidenceIssue::PossiblyMerged),
+            "single tag flagged: z {:?}",
+            t.merge_z
+        );
+    }
+    println!("single tag, 20 draws: largest merge z {largest:.2}");
 }

@@ -12,6 +12,8 @@
 //!   background chosen together by BIC, and per-tag uncertainty from the Fisher information;
 //! - [`omp`]: the linear baseline, a voxel dictionary solved by orthogonal matching pursuit;
 //! - [`crb`]: the Cramer-Rao bound for a scene and photon budget from the same model;
+//! - [`merge`]: how close a second tag could hide inside each fitted one (the resolution figure
+//!   every [`TagEstimate`] carries) and the `possibly_merged` check;
 //! - [`calibration`]: the rigid stage-to-wall transform from a stage scan;
 //! - [`synth`]: noiseless scene rendering (tags, background, floor second-bounce clutter) for
 //!   tests and the `synth` command; noise is drawn by the caller.
@@ -25,6 +27,7 @@ pub mod calibration;
 pub mod crb;
 mod linalg;
 mod lm;
+pub mod merge;
 pub mod model;
 pub mod omp;
 mod order;

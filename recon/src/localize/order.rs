@@ -21,6 +21,7 @@
 
 use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel, SameBasin};
+use super::merge::{SplitProbe, Z_MERGED};
 use super::model::{
     kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3,
     Wall,
@@ -98,6 +99,12 @@ pub enum ConfidenceIssue {
     /// `N - p` by more than 5 standard deviations `sqrt(2 (N - p))`, a sign of light the model
     /// lacks (e.g. a second bounce off a floor), which biases every tag.
     PoorFit,
+    /// The residual carries the shape of this tag split in two: the matched filter of a split
+    /// (its leading-order image change, less what the fit and any richer background offered
+    /// could absorb) exceeds [`Z_MERGED`](super::merge::Z_MERGED) standard deviations along one
+    /// of the check's directions (the `merge` module docs). A second tag may hide inside this
+    /// one; [`TagEstimate::unresolved_within`] says how close.
+    PossiblyMerged,
 }
 
 impl ConfidenceIssue {
@@ -110,6 +117,7 @@ impl ConfidenceIssue {
             ConfidenceIssue::WeakIntensity => "weak_intensity",
             ConfidenceIssue::NotConverged => "not_converged",
             ConfidenceIssue::PoorFit => "poor_fit",
+            ConfidenceIssue::PossiblyMerged => "possibly_merged",
         }
     }
 }
@@ -129,6 +137,23 @@ pub struct TagEstimate {
     pub intensity_sigma: f64,
     /// Distance in front of the wall along its mean normal, metres.
     pub clearance: f64,
+    /// How close a second tag could hide inside this one, metres: the separation below which a
+    /// pair of equal tags sharing this tag's light is not expected to be separated by K
+    /// selection at this photon budget and background (the expected deviance of the split stays
+    /// below the BIC penalty of the extra tag, against every background offered; the `merge`
+    /// module docs), along the direction the data constrain least for a split. `None` when the
+    /// split along it never reaches the penalty in front of the wall and within the hidden
+    /// volume's diagonal (the tag is too faint to say), or the Fisher information is singular.
+    pub unresolved_within: Option<f64>,
+    /// The split direction (unit, wall frame, largest component positive) of
+    /// [`unresolved_within`](Self::unresolved_within): for a tag in front of a planar wall about
+    /// the wall normal, the line of sight.
+    pub unresolved_direction: Option<Vec3>,
+    /// The merge statistic: the largest one-sided z of the residual against this tag's split
+    /// templates (a standard normal for a single tag); above
+    /// [`Z_MERGED`](super::merge::Z_MERGED) the tag is flagged
+    /// [`ConfidenceIssue::PossiblyMerged`]. `None` when the information is singular.
+    pub merge_z: Option<f64>,
     /// True when any issue below is present.
     pub low_confidence: bool,
     /// What made the estimate low-confidence.
@@ -460,7 +485,7 @@ pub fn localize(
         .filter_map(|row| best_of(row))
         .min_by(|a, b| a.criterion.total_cmp(&b.criterion));
     let Scored { model, fit, .. } = best.ok_or(LocalizeError::NoFit)?;
-    let tags = tag_estimates(wall, &model, &fit, options);
+    let tags = tag_estimates(wall, image, &model, &fit, options)?;
     let mut order: Vec<usize> = (0..tags.len()).collect();
     order.sort_by(|&a, &b| tags[b].intensity.total_cmp(&tags[a].intensity));
     let tags = order.into_iter().map(|i| tags[i].clone()).collect();
@@ -568,18 +593,21 @@ fn best_of(row: &[Option<Scored>]) -> Option<Scored> {
         .cloned()
 }
 
-/// Per-tag estimates with Fisher uncertainties and confidence flags.
+/// Per-tag estimates with Fisher uncertainties, resolution figures and confidence flags.
 fn tag_estimates(
     wall: &Wall,
+    image: &[f64],
     model: &TagModel,
     fit: &Fit,
     options: &LocalizeOptions,
-) -> Vec<TagEstimate> {
+) -> Result<Vec<TagEstimate>, LocalizeError> {
     let np = model.n_params();
     let n = model.n_pixels();
     let sigma2 = (2.0 * fit.cost / (n.saturating_sub(np).max(1)) as f64).max(f64::MIN_POSITIVE);
-    let f = fisher_information(model, &fit.theta, options.noise, sigma2);
-    let cov = inverse_spd(&f, np);
+    // The split probe linearises the model at the fit; its Fisher information is
+    // `fisher_information`'s.
+    let probe = SplitProbe::new(wall, model, &fit.theta, sigma2, options)?;
+    let cov = inverse_spd(probe.fisher(), np);
     let positions = model.positions(&fit.theta);
     let intensities = model.intensities(&fit.theta);
     let vol = options.volume;
@@ -592,7 +620,8 @@ fn tag_estimates(
     let dof = n.saturating_sub(np).max(1) as f64;
     let poor_fit =
         options.noise == NoiseModel::Poisson && 2.0 * fit.cost > dof + 5.0 * (2.0 * dof).sqrt();
-    (0..model.k())
+    let residual: Vec<f64> = image.iter().zip(&fit.mu).map(|(y, m)| y - m).collect();
+    Ok((0..model.k())
         .map(|j| {
             let o = positions[j];
             let mut issues = Vec::new();
@@ -651,6 +680,10 @@ fn tag_estimates(
             {
                 issues.push(ConfidenceIssue::WeakIntensity);
             }
+            let resolution = probe.assess(j, Some(&residual));
+            if resolution.merge_z.is_some_and(|z| z > Z_MERGED) {
+                issues.push(ConfidenceIssue::PossiblyMerged);
+            }
             issues.dedup();
             TagEstimate {
                 position: o,
@@ -658,11 +691,14 @@ fn tag_estimates(
                 sigma,
                 intensity_sigma,
                 clearance,
+                unresolved_within: resolution.within,
+                unresolved_direction: resolution.direction,
+                merge_z: resolution.merge_z,
                 low_confidence: !issues.is_empty(),
                 issues,
             }
         })
-        .collect()
+        .collect())
 }
 
 /// Carries positions and brightness over to a model with another background; background
