@@ -5,6 +5,7 @@
 //! runs the parametric method (Poisson maximum likelihood, K and background by BIC) or the OMP
 //! baseline, and writes `result.json` and `localize.png` (image | model | residual).
 
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -249,7 +250,44 @@ fn tag_json(t: &allphotons_recon::localize::TagEstimate) -> serde_json::Value {
         "intensity_uncertainty": t.intensity_sigma,
         "low_confidence": t.low_confidence,
         "issues": t.issues.iter().map(|i| i.name()).collect::<Vec<_>>(),
+        // How close a second tag could hide inside this one (recon::localize::merge): null
+        // when the tag is too faint to say.
+        "unresolved_within_m": t.unresolved_within,
+        "unresolved_direction": t.unresolved_direction,
+        "merge_z": t.merge_z,
     })
+}
+
+/// The human line's account of a tag's resolution figure and issues (parametric results only).
+fn unresolved_text(t: &serde_json::Value) -> String {
+    let mut out = String::new();
+    if t.get("unresolved_within_m").is_some() {
+        match t["unresolved_within_m"].as_f64() {
+            Some(d) => {
+                let along: Vec<String> = t["unresolved_direction"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    // Rounded first, so that -0.00004 prints as 0.00.
+                    .map(|v| {
+                        let r = (v.as_f64().unwrap_or(f64::NAN) * 100.0).round() / 100.0;
+                        format!("{:.2}", r + 0.0)
+                    })
+                    .collect();
+                let _ = write!(
+                    out,
+                    "; a second tag closer than {d:.3} m (along [{}]) would not be resolved",
+                    along.join(", ")
+                );
+            }
+            None => out.push_str("; too faint to say how close a second tag could hide"),
+        }
+    }
+    if let Some(issues) = t["issues"].as_array().filter(|i| !i.is_empty()) {
+        let names: Vec<&str> = issues.iter().filter_map(|i| i.as_str()).collect();
+        let _ = write!(out, " [{}]", names.join(", "));
+    }
+    out
 }
 
 /// The result.json of a parametric run.
@@ -368,11 +406,12 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
         );
         for t in result["tags"].as_array().into_iter().flatten() {
             println!(
-                "  tag at {} m, intensity {:.4e}, uncertainty {} m, low confidence {}",
+                "  tag at {} m, intensity {:.4e}, uncertainty {} m, low confidence {}{}",
                 t["position_m"],
                 t["intensity"].as_f64().unwrap_or(0.0),
                 t["uncertainty_m"],
-                t["low_confidence"]
+                t["low_confidence"],
+                unresolved_text(t)
             );
         }
         if let Some(b) = result["best_per_k"].as_array() {
@@ -900,6 +939,26 @@ mod tests {
     }
 
     #[test]
+    fn the_human_line_names_the_figure_and_the_issues() {
+        let t = json!({
+            "unresolved_within_m": 0.1234,
+            "unresolved_direction": [0.0, -4e-5, 1.0],
+            "issues": ["possibly_merged"],
+        });
+        assert_eq!(
+            unresolved_text(&t),
+            "; a second tag closer than 0.123 m (along [0.00, 0.00, 1.00]) would not be resolved [possibly_merged]"
+        );
+        let faint = json!({"unresolved_within_m": null, "issues": []});
+        assert_eq!(
+            unresolved_text(&faint),
+            "; too faint to say how close a second tag could hide"
+        );
+        // Voxel methods have no figure.
+        assert_eq!(unresolved_text(&json!({"low_confidence": false})), "");
+    }
+
+    #[test]
     fn synth_then_localize_writes_result_json() {
         let tmp = tempfile::tempdir().unwrap();
         let case = tmp.path().join("case");
@@ -918,6 +977,26 @@ mod tests {
         // Within 5 standard deviations of the Fisher uncertainty.
         assert!(err < 5.0 * s3, "error {err} vs sigma {s3}");
         assert_eq!(v["best_per_k"].as_array().unwrap().len(), 3);
+        // The resolution figure: a separation inside the hidden volume, along a unit direction;
+        // a single tag is not flagged as merged (false-alarm rate 1.35e-3 per tag).
+        let t = &v["tags"][0];
+        let within = t["unresolved_within_m"]
+            .as_f64()
+            .expect("a figure at 1e6 photons");
+        assert!(within > 0.0 && within < 2.0, "unresolved_within_m {within}");
+        let u: Vec<f64> = t["unresolved_direction"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert!((u.iter().map(|x| x * x).sum::<f64>().sqrt() - 1.0).abs() < 1e-9);
+        assert!(t["merge_z"].as_f64().is_some_and(f64::is_finite));
+        assert!(!t["issues"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|i| i == "possibly_merged"));
         assert!(out.join("localize.png").exists());
         let grid_case = tmp.path().join("grid");
         synth(&grid_case, "0.0,0.0,0.2", true);
