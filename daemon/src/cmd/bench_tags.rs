@@ -8,7 +8,8 @@
 //!   10 / 6 / 4 / 2 cm laterally (1.5x that in depth): error against time;
 //! - `photons`: one-tag error against photons beside sqrt(CRB) (`recon::localize::crb`);
 //! - `spacing`: two equal tags at 0.3 m depth, separation 2-45 cm: error and the fraction of
-//!   draws that resolve both (K = 2 and each within half the separation);
+//!   draws that resolve both (K = 2 and each within half the separation), beside the computed
+//!   resolution figure (`recon::localize::merge`) of the merged pair;
 //! - `order`: K selection for 1-5 tags, with every K's BIC;
 //! - `clutter`: a floor's second bounce at albedo 0-0.8, fitted without and with the floor term.
 
@@ -17,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use allphotons_recon::localize::crb::cramer_rao;
+use allphotons_recon::localize::merge::unresolved_within;
 use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{render, scale_to_photons, FloorClutter, Scene, Tag};
 use allphotons_recon::localize::{
@@ -217,12 +219,14 @@ fn bind(wall: &Wall, m: &Method, floor: Option<FloorPlane>) -> anyhow::Result<Bo
     })
 }
 
-/// One localization: estimates, chosen K, BIC per K, seconds.
+/// One localization: estimates, chosen K, BIC per K, seconds, and (parametric) the brightest
+/// tag's resolution figure as `result.json` reports it.
 struct Found {
     positions: Vec<Vec3>,
     k: usize,
     criteria: Vec<(usize, f64)>,
     seconds: f64,
+    unresolved: Option<f64>,
 }
 
 fn run(b: &Bound, wall: &Wall, image: &[f64], seed: u64) -> anyhow::Result<Found> {
@@ -237,6 +241,7 @@ fn run(b: &Bound, wall: &Wall, image: &[f64], seed: u64) -> anyhow::Result<Found
                 k: r.k(),
                 criteria: r.best_per_k().iter().map(|c| (c.k, c.criterion)).collect(),
                 seconds: 0.0,
+                unresolved: r.tags.first().and_then(|t| t.unresolved_within),
             }
         }
         (Method::Omp { max, .. }, Some(d)) | (Method::Nnls { max, .. }, Some(d)) => {
@@ -250,6 +255,7 @@ fn run(b: &Bound, wall: &Wall, image: &[f64], seed: u64) -> anyhow::Result<Found
                 k: r.tags.len(),
                 criteria: r.criteria.clone(),
                 seconds: 0.0,
+                unresolved: None,
             }
         }
         _ => anyhow::bail!("a voxel method without its dictionary"),
@@ -553,11 +559,47 @@ fn photons(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::
     Ok(())
 }
 
+/// The resolution figure (`recon::localize::merge`) of what a fit sees of a pair too close to
+/// separate: one tag of the pair's light at its centroid, with the scene's background at the
+/// photon budget; along `direction`, or (`None`) along the direction the data constrain least,
+/// as `result.json` reports it.
+fn merged_figure(
+    wall: &Wall,
+    centre: Vec3,
+    photons: f64,
+    direction: Option<Vec3>,
+) -> anyhow::Result<Option<f64>> {
+    let c = case(wall, &[centre, centre], photons, None)?;
+    let merged = Tag {
+        position: centre,
+        intensity: c.tags.iter().map(|t| t.intensity).sum(),
+    };
+    Ok(unresolved_within(
+        wall,
+        &[merged],
+        Background::Constant,
+        &[c.background],
+        &LocalizeOptions::new(volume()),
+        direction,
+    )?[0])
+}
+
+/// The parametric draws at one separation of the spacing study.
+struct SpacingCounts {
+    separation: f64,
+    /// With K = 1.
+    one: usize,
+    /// With K = 2.
+    two: usize,
+    /// Resolved (K = 2, each tag within half the separation).
+    resolved: usize,
+}
+
 fn spacing(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
     let seps: &[f64] = if a.ci {
         &[0.2]
     } else {
-        &[0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.45]
+        &[0.02, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.45]
     };
     let methods = [
         Method::Parametric {
@@ -577,19 +619,28 @@ fn spacing(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::
         .iter()
         .map(|m| bind(wall, m, None))
         .collect::<anyhow::Result<_>>()?;
-    let mut csv =
-        String::from("separation_m,method,rms_error_m,sqrt_crb_m,resolved_fraction,k_mean\n");
+    let photons = 1e6;
+    let centre = [0.0, 0.0, 0.3];
+    // The computed figure along the separation axis, and along the weakest direction.
+    let figure_x = merged_figure(wall, centre, photons, Some([1.0, 0.0, 0.0]))?;
+    let figure_weakest = merged_figure(wall, centre, photons, None)?;
+    let mut csv = String::from(
+        "separation_m,method,rms_error_m,sqrt_crb_m,resolved_fraction,k_mean,unresolved_within_x_m,reported_unresolved_within_m\n",
+    );
     let mut table = Vec::new();
+    // Per separation, the parametric draws with K = 1, with K = 2 and resolved.
+    let mut k_counts: Vec<SpacingCounts> = Vec::new();
     let mut rng = rand::rngs::StdRng::seed_from_u64(13);
     for &s in seps {
         let pos = [[-0.5 * s, 0.0, 0.3], [0.5 * s, 0.0, 0.3]];
-        let c = case(wall, &pos, 1e6, None)?;
+        let c = case(wall, &pos, photons, None)?;
         let crb = cramer_rao(wall, &c.tags, Background::Constant, &[c.background], 2)
             .map(|r| rms(&r.rms_3d.iter().map(|v| v * v).collect::<Vec<_>>()))
             .unwrap_or(f64::INFINITY);
         let images: Vec<Vec<f64>> = (0..draws).map(|_| draw(&c.mean, &mut rng)).collect();
         for b in &bound {
             let (mut d2, mut resolved, mut ks) = (Vec::new(), 0, 0);
+            let (mut k1, mut k2, mut reported) = (0, 0, Vec::new());
             for (i, img) in images.iter().enumerate() {
                 let f = run(b, wall, img, i as u64)?;
                 let near = nearest_d2(&c.tags, &f.positions);
@@ -613,21 +664,36 @@ fn spacing(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::
                     resolved += 1;
                 }
                 ks += f.k;
+                k1 += usize::from(f.k == 1);
+                k2 += usize::from(f.k == 2);
+                reported.extend(f.unresolved);
                 d2.extend(near);
             }
             let e = rms(&d2);
+            reported.sort_by(f64::total_cmp);
+            let reported = reported.get(reported.len() / 2).copied();
             eprintln!(
-                "tags spacing {s:.2} m {:<16} RMS {} mm, resolved {resolved}/{draws}",
+                "tags spacing {s:.3} m {:<16} RMS {} mm, resolved {resolved}/{draws}",
                 b.method.name(),
                 mm(e)
             );
             let _ = writeln!(
                 csv,
-                "{s},{},{e:.6e},{crb:.6e},{:.2},{:.2}",
+                "{s},{},{e:.6e},{crb:.6e},{:.2},{:.2},{},{}",
                 b.method.name(),
                 resolved as f64 / draws as f64,
-                ks as f64 / draws as f64
+                ks as f64 / draws as f64,
+                figure_x.map_or(String::new(), |v| format!("{v:.6e}")),
+                reported.map_or(String::new(), |v| format!("{v:.6e}")),
             );
+            if matches!(b.method, Method::Parametric { .. }) {
+                k_counts.push(SpacingCounts {
+                    separation: s,
+                    one: k1,
+                    two: k2,
+                    resolved,
+                });
+            }
             table.push((
                 s,
                 b.method.name(),
@@ -670,17 +736,49 @@ fn spacing(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::
     )?;
     let _ = writeln!(
         md,
-        "## Two tags against their spacing (`tags_spacing.csv`, `tags_spacing.png`)\n\nTwo equal tags at 0.3 m depth, separated along x, 1e6 photons. Resolved = K = 2 and each true tag has its own estimate within half the separation.\n\n![tags: error against spacing](tags_spacing.png)\n\n| separation cm | method | RMS error mm | sqrt(CRB) mm | resolved | mean K |\n|---|---|---|---|---|---|"
+        "## Two tags against their spacing (`tags_spacing.csv`, `tags_spacing.png`)\n\nTwo equal tags at 0.3 m depth, separated along x, {photons:e} photons. Resolved = K = 2 and each true tag has its own estimate within half the separation. `unresolved_within_x_m` is the computed figure below; `reported_unresolved_within_m` the median over draws of the brightest tag's `unresolved_within_m` in `result.json` (along the direction the data constrain least).\n\n![tags: error against spacing](tags_spacing.png)\n\n| separation cm | method | RMS error mm | sqrt(CRB) mm | resolved | mean K |\n|---|---|---|---|---|---|"
     );
     for (s, n, e, c, r, k) in &table {
         let _ = writeln!(
             md,
-            "| {:.0} | {n} | {} | {} | {r}/{draws} | {k:.1} |",
+            "| {:.1} | {n} | {} | {} | {r}/{draws} | {k:.1} |",
             s * 100.0,
             mm(*e),
             mm(*c)
         );
     }
+    let cm =
+        |v: Option<f64>, none: &str| v.map_or(none.to_owned(), |v| format!("{:.1} cm", v * 100.0));
+    let faint = "no figure (too faint to say)";
+    let never = "no separation tried";
+    // Measured: the widest separation with K = 1 in every draw, and the narrowest from which on
+    // every draw has K = 2 (and is resolved).
+    let all_one = k_counts
+        .iter()
+        .filter(|c| c.one == draws)
+        .map(|c| c.separation)
+        .fold(None, |m: Option<f64>, s| Some(m.map_or(s, |m| m.max(s))));
+    let from = |ok: &dyn Fn(&SpacingCounts) -> bool| {
+        let mut first = None;
+        for c in k_counts.iter().rev() {
+            if !ok(c) {
+                break;
+            }
+            first = Some(c.separation);
+        }
+        first
+    };
+    let all_two = from(&|c| c.two == draws);
+    let all_resolved = from(&|c| c.resolved == draws);
+    let _ = writeln!(
+        md,
+        "\nResolution figure (`recon::localize::merge`: where the expected deviance of splitting one tag of the pair's light at its centroid into two equal halves reaches the BIC penalty of the extra tag, at this photon budget and background): a second tag is not expected to be separated closer than **{}** along x (the separation axis), **{}** along the line of sight (the direction the data constrain least, the `unresolved_within_m` of `result.json`). Measured (parametric, separations as in the table): the widest separation with one tag in every draw {}; two tags in every draw from {} on; resolved in every draw from {} on.",
+        cm(figure_x, faint),
+        cm(figure_weakest, faint),
+        cm(all_one, never),
+        cm(all_two, never),
+        cm(all_resolved, never),
+    );
     md.push('\n');
     Ok(())
 }
