@@ -21,6 +21,7 @@ use clap::{Args, ValueEnum};
 use ndarray::{Array2, Array3};
 use serde_json::json;
 
+use crate::acquire::cpu::thread_cpu_s;
 use crate::io::{npy, png};
 
 /// Which method localizes.
@@ -684,12 +685,28 @@ pub struct BenchLocalizeArgs {
     pub json: bool,
 }
 
-/// CPU time of the calling thread, seconds (Linux `/proc/thread-self/schedstat`; `None`
-/// elsewhere). On shared machines wall time is noisy; CPU time is what a fit costs on one core.
-fn thread_cpu_s() -> Option<f64> {
-    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
-    Some(ns * 1e-9)
+/// Median wall time and mean CPU time of `repeats` localizations of `case`, and the last result.
+/// The thread's CPU time advances in scheduler ticks, so it is taken over all repetitions
+/// together; on a shared machine it is the steadier of the two figures.
+fn time_localize(
+    case: &TagCase,
+    opts: &LocalizeOptions,
+    repeats: usize,
+) -> anyhow::Result<(f64, Option<f64>, Localization)> {
+    let mut times = Vec::new();
+    let mut result = None;
+    let c0 = thread_cpu_s();
+    for _ in 0..repeats {
+        let t = Instant::now();
+        let r = localize(&case.wall, &case.image, opts)?;
+        times.push(t.elapsed().as_secs_f64());
+        result = Some(r);
+    }
+    let cpu = c0
+        .zip(thread_cpu_s())
+        .map(|(c0, c1)| (c1 - c0) / repeats as f64);
+    times.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], cpu, result.context("no run")?))
 }
 
 /// RMS over the true tags of the distance to the nearest estimate.
@@ -801,27 +818,27 @@ pub fn measure_localize(
             grid: false,
         })?;
         let case = load_case(&dir)?;
-        let opts = options_for(&case, kmax, 0);
-        let mut times = Vec::new();
-        let mut result = None;
-        // The thread's CPU time advances in scheduler ticks, so it is taken over all
-        // repetitions together; on a shared machine it is the steadier of the two figures.
+        // The SciPy reference fits, selects K and gives Fisher uncertainties: timed against it
+        // without the resolution figure, which is timed on its own after.
+        let opts = LocalizeOptions {
+            resolution: false,
+            ..options_for(&case, kmax, 0)
+        };
         let repeats = a.repeat.max(1);
-        let c0 = thread_cpu_s();
-        for _ in 0..repeats {
-            let t = Instant::now();
-            let r = localize(&case.wall, &case.image, &opts)?;
-            times.push(t.elapsed().as_secs_f64());
-            result = Some(r);
-        }
-        let ours_cpu = c0
-            .zip(thread_cpu_s())
-            .map(|(c0, c1)| (c1 - c0) / repeats as f64);
-        times.sort_by(f64::total_cmp);
-        let ours_t = times[times.len() / 2];
-        let cpu_text =
-            ours_cpu.map_or(String::new(), |c| format!(" ({:.2} ms CPU, mean)", c * 1e3));
-        let r = result.context("no run")?;
+        let (ours_t, ours_cpu, r) = time_localize(&case, &opts, repeats)?;
+        let with_resolution = LocalizeOptions {
+            resolution: true,
+            ..opts.clone()
+        };
+        let (res_t, res_cpu, _) = time_localize(&case, &with_resolution, repeats)?;
+        let cpu_text = ours_cpu.map_or(String::new(), |c| {
+            format!(
+                " ({:.2} ms CPU, mean; with the per-tag resolution figure {:.2} ms, {:.2} ms CPU)",
+                c * 1e3,
+                res_t * 1e3,
+                res_cpu.unwrap_or(f64::NAN) * 1e3
+            )
+        });
         let ours_err = rms_error(
             &truth,
             &r.tags.iter().map(|t| t.position).collect::<Vec<_>>(),
@@ -842,7 +859,8 @@ pub fn measure_localize(
         };
         report.push(json!({
             "case": name, "pixels": a.pixels, "photons": photons, "k_true": truth.len(), "k": r.k(),
-            "time_s": ours_t, "cpu_s": ours_cpu, "rms_error_m": ours_err, "fits": r.fits, "iterations": r.iterations,
+            "time_s": ours_t, "cpu_s": ours_cpu, "rms_error_m": ours_err,
+            "with_resolution_time_s": res_t, "with_resolution_cpu_s": res_cpu, "fits": r.fits, "iterations": r.iterations,
             "reference": match &reference {
                 Ok((rt, rtags, rk)) => json!({"time_s": rt, "k": rk, "rms_error_m": rms_error(&truth, rtags)}),
                 Err(e) => json!({"unavailable": e}),

@@ -21,7 +21,7 @@
 
 use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel, SameBasin};
-use super::merge::{SplitProbe, Z_MERGED};
+use super::merge::{Resolution, SplitProbe, Z_MERGED};
 use super::model::{
     kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3,
     Wall,
@@ -59,6 +59,10 @@ pub struct LocalizeOptions {
     /// set, every (K, background) model is also tried with the floor term (albedo free, >= 0),
     /// and the criterion decides whether the image supports it. Default none.
     pub floor: Option<FloorPlane>,
+    /// Whether each tag gets its resolution figure and the merged-tag check
+    /// ([`TagEstimate::unresolved_within`], [`ConfidenceIssue::PossiblyMerged`]); they cost a
+    /// few refits per tag. Default true.
+    pub resolution: bool,
 }
 
 impl LocalizeOptions {
@@ -77,6 +81,7 @@ impl LocalizeOptions {
             max_relative_sigma: 0.1,
             min_intensity_snr: 5.0,
             floor: None,
+            resolution: true,
         }
     }
 }
@@ -680,7 +685,15 @@ fn tag_estimates(
             {
                 issues.push(ConfidenceIssue::WeakIntensity);
             }
-            let resolution = probe.assess(j, Some(&residual));
+            let resolution = if options.resolution {
+                probe.assess(j, Some(&residual))
+            } else {
+                Resolution {
+                    within: None,
+                    direction: None,
+                    merge_z: None,
+                }
+            };
             if resolution.merge_z.is_some_and(|z| z > Z_MERGED) {
                 issues.push(ConfidenceIssue::PossiblyMerged);
             }
