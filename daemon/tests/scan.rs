@@ -199,8 +199,33 @@ fn plans_outside_the_stage_limits_or_with_bad_values_are_refused_before_anything
     assert!(e.contains("scan.json: cannot read"), "{e}");
 }
 
+/// A daemon process that is killed when dropped (a failing test leaves no daemon behind).
+struct Daemon(std::process::Child);
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+impl std::ops::Deref for Daemon {
+    type Target = std::process::Child;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Daemon {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}
+
 /// `serve --sim` on `127.0.0.1:0` with its store in `store`; returns the process and base URL.
-fn serve(store: &Path) -> (std::process::Child, String) {
+fn serve(store: &Path) -> (Daemon, String) {
     use std::io::BufRead;
     let mut child = Command::new(BIN)
         .args(["serve", "--sim", "--listen", "127.0.0.1:0", "--store"])
@@ -219,7 +244,7 @@ fn serve(store: &Path) -> (std::process::Child, String) {
         .strip_prefix("listening on ")
         .unwrap()
         .to_owned();
-    (child, base)
+    (Daemon(child), base)
 }
 
 fn http(method: &str, url: &str, body: Option<serde_json::Value>) -> (u16, serde_json::Value) {
