@@ -41,6 +41,24 @@ pub struct Sensor {
     pub t0_ps: f64,
     /// The instrument response.
     pub irf: Irf,
+    /// Counts redrawn from Monte Carlo replay data: the effective number of independent
+    /// photons behind their expectation (`sensor.replay_effective_photons`, written by the
+    /// simulators). Each photon is then reused `counts / N_eff` times on average and the counts
+    /// are over-dispersed by `1 + counts / N_eff` against the exact expectation. `None` for a
+    /// camera: Poisson counts, dispersion 1.
+    pub replay_effective_photons: Option<f64>,
+}
+
+impl Sensor {
+    /// Variance over mean of `counts` photon counts recorded this way against their exact
+    /// expectation: 1 for a camera (Poisson), `1 + counts / N_eff` for counts redrawn from
+    /// replay data (see [`Sensor::replay_effective_photons`]).
+    pub fn count_dispersion(&self, counts: f64) -> f64 {
+        match self.replay_effective_photons {
+            Some(n) if n > 0.0 => 1.0 + counts.max(0.0) / n,
+            _ => 1.0,
+        }
+    }
 }
 
 /// The instrument response function convolved with the model in time.
@@ -138,6 +156,7 @@ impl ScatterScene {
             t0_ps: Some(Field::Value(s.t0_ps)),
             irf_fwhm_ps: irf_fwhm_ps.map(Field::Value),
             irf: irf.map(Field::Value),
+            replay_effective_photons: s.replay_effective_photons.map(Field::Value),
         };
         let m = &self.medium;
         let medium = MediumFile {
@@ -359,11 +378,18 @@ impl Check<'_> {
                 })
             }
         };
+        let replay_present = file.replay_effective_photons.is_some();
+        let replay = self.number(
+            "sensor.replay_effective_photons",
+            file.replay_effective_photons,
+            Rule::Positive("photons"),
+        );
         Some(Sensor {
             pixel_pitch_mm: pitch?,
             bin_width_ps: bin?,
             t0_ps: t0?,
             irf: irf?,
+            replay_effective_photons: optional(replay_present, replay)?,
         })
     }
 

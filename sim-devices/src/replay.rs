@@ -538,6 +538,61 @@ impl Replay {
         face: Face,
         mu_a: &[f64],
     ) -> Result<Array3<f64>, ReplayError> {
+        let mut cube = Array3::<f64>::zeros((spec.rows, spec.cols, spec.bins));
+        self.deposit(spec, face, mu_a, |r, c, b, w| cube[[r, c, b]] += w)?;
+        if let Some(counts) = spec.counts {
+            let total: f64 = cube.sum();
+            let scale = if total > 0.0 { counts / total } else { 0.0 };
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(spec.seed);
+            for v in cube.iter_mut() {
+                let mean = *v * scale;
+                *v = if mean > 0.0 {
+                    Poisson::new(mean).map_or(0.0, |d| d.sample(&mut rng))
+                } else {
+                    0.0
+                };
+            }
+        }
+        Ok(cube)
+    }
+
+    /// The effective number of independent photons behind the cube that
+    /// [`Replay::histogram_of`] draws with the same `spec`, `face` and `mu_a` (`spec.counts`
+    /// and `spec.seed` do not matter): `N_eff = (sum w)^2 / sum w^2` over every (photon, voxel)
+    /// deposit `w` = weight x absorption x IRF share (Kish's effective sample size).
+    ///
+    /// Why it matters: the expected cube is itself a Monte Carlo sample. With the detected
+    /// photons a Poisson process, the sample's variance in voxel i is `sum_j w_ij^2`; a draw
+    /// of N counts scales the cube by `s = N / sum w`, so the counts have variance
+    /// `m_i + s^2 sum_j w_ij^2` about the exact expectation m_i, and summed over the cube
+    /// `sum var / sum mean = 1 + N / N_eff`. That ratio is the over-dispersion a misfit test
+    /// against the exact (infinite Monte Carlo) expectation must allow for; `N / N_eff` is the
+    /// number of times the draw reuses each photon. Without an IRF and with equal weights
+    /// `N_eff` is the number of photons in the field of view and time window.
+    pub fn effective_photons(
+        &self,
+        spec: &HistogramSpec,
+        face: Face,
+        mu_a: &[f64],
+    ) -> Result<f64, ReplayError> {
+        let (mut s, mut s2) = (0.0, 0.0);
+        self.deposit(spec, face, mu_a, |_, _, _, w| {
+            s += w;
+            s2 += w * w;
+        })?;
+        Ok(if s2 > 0.0 { s * s / s2 } else { 0.0 })
+    }
+
+    /// Checks `spec` and hands every (row, column, bin, weight) deposit of the photons that
+    /// left through `face` to `each`: weight x absorption at `mu_a` / launched photons, spread
+    /// over the bins by the Gaussian IRF.
+    fn deposit(
+        &self,
+        spec: &HistogramSpec,
+        face: Face,
+        mu_a: &[f64],
+        mut each: impl FnMut(usize, usize, usize, f64),
+    ) -> Result<(), ReplayError> {
         let bad = |name, value: f64, expected| {
             Err(ReplayError::BadSpec {
                 name,
@@ -575,7 +630,6 @@ impl Replay {
             }
         }
         let absorb = self.absorber(mu_a)?;
-        let mut cube = Array3::<f64>::zeros((spec.rows, spec.cols, spec.bins));
         let norm = 1.0 / self.header.photons as f64;
         // Gaussian sigma = FWHM / (2 sqrt(2 ln 2)).
         let sigma = spec.irf_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
@@ -591,7 +645,7 @@ impl Replay {
             let t = (self.photon_time_ps(p) - spec.t0_ps) / spec.bin_width_ps;
             if sigma == 0.0 {
                 if t >= 0.0 && t < spec.bins as f64 {
-                    cube[[r, c, t as usize]] += w;
+                    each(r, c, t as usize, w);
                 }
                 continue;
             }
@@ -604,23 +658,10 @@ impl Replay {
             };
             for b in (centre - reach).max(0)..=(centre + reach).min(spec.bins as i64 - 1) {
                 let share = cdf(b as f64 + 1.0) - cdf(b as f64);
-                cube[[r, c, b as usize]] += w * share;
+                each(r, c, b as usize, w * share);
             }
         }
-        if let Some(counts) = spec.counts {
-            let total: f64 = cube.sum();
-            let scale = if total > 0.0 { counts / total } else { 0.0 };
-            let mut rng = rand_pcg::Pcg64::seed_from_u64(spec.seed);
-            for v in cube.iter_mut() {
-                let mean = *v * scale;
-                *v = if mean > 0.0 {
-                    Poisson::new(mean).map_or(0.0, |d| d.sample(&mut rng))
-                } else {
-                    0.0
-                };
-            }
-        }
-        Ok(cube)
+        Ok(())
     }
 }
 
@@ -630,6 +671,11 @@ mod tests {
     use crate::mc::run;
 
     fn small() -> Replay {
+        white_run(5000, 3)
+    }
+
+    /// A white run of `photons` through a 2 mm slab (mu_s = 2/mm, n = 1.4), uniform 6 mm field.
+    fn white_run(photons: u64, seed: u64) -> Replay {
         let slab = Slab {
             thickness_mm: 2.0,
             mu_a: 0.0,
@@ -638,7 +684,7 @@ mod tests {
             n: 1.4,
             n_outside: 1.0,
         };
-        let mut s = Settings::new(5000, 3);
+        let mut s = Settings::new(photons, seed);
         s.absorption = Absorption::White;
         s.record_transmitted = true;
         s.record_directions = true;
@@ -702,6 +748,84 @@ mod tests {
             (noisy.sum() - 1e4).abs() < 5.0 * 100.0,
             "Poisson total {}",
             noisy.sum()
+        );
+    }
+
+    /// The dispersion that `effective_photons` predicts is the one the counts show against an
+    /// independent, 40x larger run of the same slab (the best available "exact" expectation).
+    ///
+    /// For counts N drawn from a sample with N_eff effective photons, scored against a reference
+    /// with N_ref effective photons scaled to the same N, `sum (b - m_ref)^2 / N` has mean
+    /// `1 + N / N_eff + N / N_ref` (Poisson, the sample's and the reference's Monte Carlo
+    /// variance). The IRF (20 ps FWHM on 10 ps bins) shares every photon between two or three
+    /// bins, and mu_a = 0.1/mm spreads the weights, so the naive reuse factor N / (photons in
+    /// the window) overstates the dispersion 2-3 fold; the test checks it is off. 64 samples;
+    /// the band is 4 standard errors of their mean plus 2 % for what scaling both cubes to N
+    /// counts removes (the total's fluctuation: about one of the cube's ~100 effective bins).
+    #[test]
+    fn effective_photons_predict_the_dispersion_of_redrawn_counts() {
+        let spec = HistogramSpec {
+            rows: 6,
+            cols: 6,
+            pitch_mm: 1.0,
+            bins: 16,
+            bin_width_ps: 10.0,
+            t0_ps: 0.0,
+            mu_a: 0.1,
+            irf_fwhm_ps: 20.0,
+            counts: None,
+            seed: 0,
+        };
+        let mu_a = [spec.mu_a];
+        let reference = white_run(400_000, 100);
+        let n_ref = reference
+            .effective_photons(&spec, Face::Exit, &mu_a)
+            .unwrap();
+        let expected_ref = reference.histogram(&spec).unwrap();
+        let counts = 2e5;
+        let m_ref = &expected_ref * (counts / expected_ref.sum());
+        let mut ratios = Vec::new();
+        let mut naive = Vec::new();
+        for seed in 1..=64 {
+            let r = white_run(10_000, seed);
+            let n_eff = r.effective_photons(&spec, Face::Exit, &mu_a).unwrap();
+            let b = r
+                .histogram(&HistogramSpec {
+                    counts: Some(counts),
+                    seed,
+                    ..spec.clone()
+                })
+                .unwrap();
+            let s: f64 = b
+                .iter()
+                .zip(m_ref.iter())
+                .map(|(b, m)| (b - m).powi(2))
+                .sum::<f64>()
+                / counts;
+            let predicted = 1.0 + counts / n_eff + counts / n_ref;
+            ratios.push(s / predicted);
+            let in_window = r
+                .detected
+                .iter()
+                .filter(|p| {
+                    let t = r.photon_time_ps(p) / spec.bin_width_ps;
+                    p.x.abs() < 3.0 && p.y.abs() < 3.0 && (0.0..16.0).contains(&t)
+                })
+                .count();
+            naive.push(s / (1.0 + counts / in_window as f64 + counts / n_ref));
+        }
+        let k = ratios.len() as f64;
+        let mean = ratios.iter().sum::<f64>() / k;
+        let se =
+            (ratios.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (k - 1.0)).sqrt() / k.sqrt();
+        let naive_mean = naive.iter().sum::<f64>() / k;
+        assert!(
+            (mean - 1.0).abs() < 4.0 * se + 0.02,
+            "observed / predicted dispersion {mean} +- {se}"
+        );
+        assert!(
+            naive_mean < 0.6,
+            "the naive reuse factor fits too: {naive_mean}"
         );
     }
 }

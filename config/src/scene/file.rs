@@ -63,6 +63,8 @@ pub(crate) struct SensorFile {
     pub irf_fwhm_ps: Option<Field<f64>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub irf: Option<Field<String>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replay_effective_photons: Option<Field<f64>>,
 }
 
 /// `[medium]`.

@@ -19,6 +19,7 @@ pixel_pitch_mm = 1.5
 bin_width_ps = 50.0
 t0_ps = -100.0
 irf_fwhm_ps = 120.0
+replay_effective_photons = 2.5e5
 
 [medium]
 n = 1.4
@@ -79,6 +80,7 @@ fn minimal_scene_takes_defaults() {
                 bin_width_ps: 50.0,
                 t0_ps: 0.0,
                 irf: Irf::Gaussian { fwhm_ps: 150.0 },
+                replay_effective_photons: None,
             },
             medium: Medium {
                 n: 1.4,
@@ -92,6 +94,8 @@ fn minimal_scene_takes_defaults() {
         }
     );
     assert!(scene.warnings().is_empty());
+    // A camera's counts are Poisson.
+    assert_eq!(scene.sensor.count_dispersion(1e7), 1.0);
 }
 
 #[test]
@@ -99,6 +103,9 @@ fn full_scene_reads_every_key() {
     let scene = parse(FULL).unwrap();
     assert_eq!(scene.sensor.t0_ps, -100.0);
     assert_eq!(scene.sensor.irf, Irf::Gaussian { fwhm_ps: 120.0 });
+    assert_eq!(scene.sensor.replay_effective_photons, Some(2.5e5));
+    // 1e7 counts from 2.5e5 effective photons reuse each 40 times: dispersion 41.
+    assert_eq!(scene.sensor.count_dispersion(1e7), 41.0);
     assert_eq!(scene.medium.n_outside, 1.33);
     assert_eq!(scene.medium.d2_mm, 10.0);
     assert_eq!(scene.medium.mask_outside_fov, MaskOutsideFov::Clear);
@@ -194,6 +201,15 @@ fn every_bad_input_names_its_key() {
             with_line("irf_fwhm_ps", "irf_fwhm_ps = -1.0", "sensor"),
             "sensor.irf_fwhm_ps",
             "must be >= 0 ps, got -1",
+        ),
+        (
+            with_line(
+                "replay_effective_photons",
+                "replay_effective_photons = 0",
+                "sensor",
+            ),
+            "sensor.replay_effective_photons",
+            "must be > 0 photons, got 0",
         ),
         (
             with_line("irf", "irf = \"\"", "sensor"),
@@ -480,6 +496,7 @@ fn written_toml_names_every_key() {
         "bin_width_ps",
         "t0_ps",
         "irf_fwhm_ps",
+        "replay_effective_photons",
         "[medium]",
         "n_outside",
         "d1_mm",
@@ -502,6 +519,7 @@ fn default_toml_is_valid_and_holds_only_optional_keys() {
     assert!(sensor.pixel_pitch_mm.is_none() && sensor.bin_width_ps.is_none());
     assert_eq!(sensor.t0_ps, Some(Field::Value(0.0)));
     assert_eq!(sensor.irf_fwhm_ps, Some(Field::Value(150.0)));
+    assert!(sensor.replay_effective_photons.is_none());
     let medium = defaults.medium.unwrap();
     assert!(medium.n.is_none() && medium.d1_mm.is_none() && medium.d2_mm.is_none());
     assert!(defaults.truth.is_none());

@@ -429,19 +429,22 @@ fn write_out(dir: &Path, a: &McArgs, replay: &Replay) -> anyhow::Result<()> {
         counts: (a.counts > 0.0).then_some(a.counts),
         seed: a.seed,
     };
-    write_folder(dir, replay, &spec, &replay.run_mu_a())
+    write_folder(dir, replay, &spec, &replay.run_mu_a()).map(|_| ())
 }
 
 /// Draws a histogram of the exit face from `replay` at `mu_a` (per layer, or one for all) and
 /// writes histogram.npy, scene.toml (and mask.npy). For a stack, scene.toml holds the first
-/// layer's n and coefficients (the measurement folder describes one medium).
+/// layer's n and coefficients (the measurement folder describes one medium). Returns the
+/// effective number of independent photons behind the histogram
+/// ([`Replay::effective_photons`], recorded as `sensor.replay_effective_photons`).
 fn write_folder(
     dir: &Path,
     replay: &Replay,
     spec: &HistogramSpec,
     mu_a: &[f64],
-) -> anyhow::Result<()> {
+) -> anyhow::Result<f64> {
     let cube = replay.histogram_of(spec, Face::Exit, mu_a)?;
+    let effective = replay.effective_photons(spec, Face::Exit, mu_a)?;
     let h = &replay.header;
     let slab_mm = h.slab.thickness_mm;
     let (d1, d2) = match &h.mask {
@@ -462,6 +465,9 @@ fn write_folder(
             } else {
                 Irf::None
             },
+            // The cube's expectation is a Monte Carlo sample: record how many independent
+            // photons stand behind it, so a reconstruction knows the counts' dispersion.
+            replay_effective_photons: (effective > 0.0).then_some(effective),
         },
         medium: Medium {
             n: h.slab.n,
@@ -501,7 +507,7 @@ fn write_folder(
     let extra: Vec<(&str, ndarray::ArrayView2<'_, f64>)> =
         mask_arr.iter().map(|m| ("mask.npy", m.view())).collect();
     folder::write_measurement(dir, &scene, cube.view(), &extra)?;
-    Ok(())
+    Ok(effective)
 }
 
 /// Runs a `simulate` subcommand.
@@ -606,8 +612,17 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
             };
             let (face, photons) = match r.face {
                 FaceArg::Exit => {
-                    write_folder(&r.out, &replay, &spec, &mu_a)
+                    let effective = write_folder(&r.out, &replay, &spec, &mu_a)
                         .with_context(|| format!("drawing from {}", r.file.display()))?;
+                    if r.counts > 0.0 {
+                        println!(
+                            "{effective:.0} effective independent photons behind the histogram: \
+                             {:.0} counts reuse each {:.1} times (dispersion {:.1})",
+                            r.counts,
+                            r.counts / effective,
+                            1.0 + r.counts / effective
+                        );
+                    }
                     ("exit-face", replay.detected.len())
                 }
                 FaceArg::Entry => {

@@ -141,6 +141,8 @@ pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
             } else {
                 Irf::None
             },
+            // drawn from the model itself: Poisson counts about the exact expectation
+            replay_effective_photons: None,
         },
         medium: Medium {
             n: a.n,

@@ -522,6 +522,7 @@ mod tests {
                 bin_width_ps: 50.0,
                 t0_ps: 0.0,
                 irf: Irf::None,
+                replay_effective_photons: None,
             },
             medium: Medium {
                 n: 1.4,
