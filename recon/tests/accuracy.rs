@@ -29,6 +29,7 @@ fn scene(model: ModelKind, d: f64, tsub: usize) -> SlabScene {
         d2_mm: d,
         outside: Outside::Opaque,
         kernel: KernelKind::Extrapolated,
+        images: ImageTerms::Converged,
         model,
         illumination: Illumination::Uniform,
     }

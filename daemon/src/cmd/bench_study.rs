@@ -152,6 +152,7 @@ fn flags(model: ModelArg, kernel: KernelArg, lateral: LateralArg) -> ModelFlags 
         kernel,
         lateral,
         tsub: 4,
+        image_pairs: None,
     }
 }
 

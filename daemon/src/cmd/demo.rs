@@ -64,6 +64,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         kernel: KernelArg::Extrapolated,
         lateral: LateralArg::Padded,
         tsub: 4,
+        image_pairs: None,
     };
     let store = args.out.join("runs");
     let rig_config = RigConfig::sim();

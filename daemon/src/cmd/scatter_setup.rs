@@ -4,8 +4,8 @@
 use allphotons_config::{Illumination, Irf as ConfigIrf, MaskOutsideFov, ScatterScene};
 use allphotons_recon::scatter::estimate::{Lm, RmsProp};
 use allphotons_recon::scatter::{
-    Grid, Illumination as RecIllumination, Irf, KernelKind, Lateral, MediumSolver, ModelKind,
-    MuAMode, Outside, Settings, SlabScene, TargetSolver, Weights,
+    Grid, Illumination as RecIllumination, ImageTerms, Irf, KernelKind, Lateral, MediumSolver,
+    ModelKind, MuAMode, Outside, Settings, SlabScene, TargetSolver, Weights,
 };
 use clap::{Args, ValueEnum};
 use ndarray::Array3;
@@ -54,9 +54,28 @@ pub struct ModelFlags {
     /// Fine time samples per bin in the model.
     #[arg(long, default_value_t = 4)]
     pub tsub: usize,
+    /// Image-source pairs the extrapolated kernel sums (taken in the order m = 0, 1, -1, 2,
+    /// ...); default: as many as converge to 1e-12 over the time window. The thesis kernel has
+    /// its printed two pairs (four image terms) and takes no count.
+    #[arg(long)]
+    pub image_pairs: Option<usize>,
 }
 
 impl ModelFlags {
+    /// The image-sum setting, checked.
+    pub fn images(&self) -> anyhow::Result<ImageTerms> {
+        match (self.image_pairs, self.kernel) {
+            (None, _) => Ok(ImageTerms::Converged),
+            (Some(_), KernelArg::Thesis) => anyhow::bail!(
+                "--image-pairs applies to the extrapolated kernel; the thesis kernel is defined \
+                 by its four image terms (m = 0, -1): leave --image-pairs out or use \
+                 --kernel extrapolated"
+            ),
+            (Some(0), _) => anyhow::bail!("--image-pairs must be at least 1, got 0"),
+            (Some(p), _) => Ok(ImageTerms::Pairs(p)),
+        }
+    }
+
     /// Names for reports.
     pub fn names(&self) -> (&'static str, &'static str) {
         (
@@ -144,6 +163,7 @@ pub fn slab_scene(
             _ => Outside::Opaque,
         },
         kernel: kernel_kind(flags.kernel),
+        images: flags.images()?,
         model: model_kind(flags.model),
         illumination,
     })

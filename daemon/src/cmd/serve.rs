@@ -132,6 +132,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         },
         lateral: LateralArg::Periodic,
         tsub: 4,
+        image_pairs: None,
     };
     let store_root = args
         .store

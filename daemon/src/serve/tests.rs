@@ -260,6 +260,7 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
         kernel: KernelArg::Extrapolated,
         lateral: LateralArg::Periodic,
         tsub: 4,
+        image_pairs: None,
     };
     let (sim, template) =
         crate::cmd::acquire::sim_rig(&RigConfig::sim(), 1, model, false, store.clone()).unwrap();
@@ -379,6 +380,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
         kernel: KernelArg::Extrapolated,
         lateral: LateralArg::Periodic,
         tsub: 4,
+        image_pairs: None,
     };
     let (sim, template) =
         crate::cmd::acquire::sim_rig(&RigConfig::sim(), 1, model, false, store.clone()).unwrap();

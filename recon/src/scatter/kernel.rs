@@ -18,7 +18,7 @@
 //! The fluence (times c) inside the slab at depth `z` is
 //! `Phi(t) = c (4 pi D c t)^(-1/2) exp(-mu_a c t) sum_m [e^(-(z - z+_m)^2/q) - e^(-(z - z-_m)^2/q)]`.
 
-use super::optics::{KernelKind, Optics};
+use super::optics::{ImageTerms, KernelKind, Optics};
 
 /// A value with its derivatives in mu_s' and mu_a (1/mm).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -51,8 +51,8 @@ pub enum SourceDepth {
     Fixed(f64),
 }
 
-/// Relative size below which image terms are dropped.
-const IMAGE_TOLERANCE: f64 = 1e-12;
+/// Relative size below which image terms are dropped ([`ImageTerms::Converged`]).
+pub const IMAGE_TOLERANCE: f64 = 1e-12;
 
 /// A slab Green's function: thickness, source depth and medium.
 #[derive(Clone, Debug)]
@@ -68,11 +68,18 @@ pub struct SlabGreen {
 }
 
 impl SlabGreen {
-    /// A Green's function valid (image sum converged) up to time `t_max_ps`.
+    /// A Green's function for times up to `t_max_ps`: with [`ImageTerms::Converged`] the
+    /// image sum is converged (pairs below [`IMAGE_TOLERANCE`] dropped) over that window; with
+    /// [`ImageTerms::Pairs`] it holds exactly that many pairs (extrapolated kernel only; the
+    /// thesis kernel is its printed m = 0, -1).
     pub fn new(optics: Optics, thickness: f64, source: SourceDepth, t_max_ps: f64) -> Self {
-        let (m_lo, m_hi, flux_factor) = match optics.kind {
-            KernelKind::Thesis => (-1, 0, 1.0),
-            KernelKind::Extrapolated => {
+        let (m_lo, m_hi, flux_factor) = match (optics.kind, optics.images) {
+            (KernelKind::Thesis, _) => (-1, 0, 1.0),
+            (KernelKind::Extrapolated, ImageTerms::Pairs(p)) => {
+                let p = p.clamp(1, 1 << 20) as i32;
+                (-((p - 1) / 2), p / 2, 0.5)
+            }
+            (KernelKind::Extrapolated, _) => {
                 let q_max = 4.0 * optics.diffusion() * optics.c * t_max_ps.max(1.0);
                 let period = thickness + 2.0 * optics.z_e();
                 let reach = (thickness * thickness + q_max * (1.0 / IMAGE_TOLERANCE).ln()).sqrt();
@@ -360,6 +367,107 @@ mod tests {
             })
             .sum();
         assert!(close(integral, g.exit_flux(t).v, 1e-6));
+    }
+
+    /// Exit flux of the extrapolated-boundary slab from its eigenmode series, independent of
+    /// the image sum (the two are Poisson-summation duals): with zero fluence at z = -z_e and
+    /// z = s + z_e, L = s + 2 z_e and k_n = n pi / L,
+    /// `Phi(z, t) = c e^(-mu_a c t) (2/L) sum_n sin(k_n (z_s + z_e)) sin(k_n (z + z_e)) e^(-k_n^2 D c t)`
+    /// and the flux is `F = -D dPhi/dz` at z = s.
+    fn eigen_exit_flux(o: &Optics, s: f64, zs: f64, t: f64) -> f64 {
+        let (d, ze) = (o.diffusion(), o.z_e());
+        let l = s + 2.0 * ze;
+        let sum: f64 = (1..=400)
+            .map(|n| {
+                let k = n as f64 * std::f64::consts::PI / l;
+                k * (k * (zs + ze)).sin() * (k * (s + ze)).cos() * (-k * k * d * o.c * t).exp()
+            })
+            .sum();
+        -d * o.c * (2.0 / l) * (-o.mu_a * o.c * t).exp() * sum
+    }
+
+    /// The contribution of image pair m to the exit flux, written out from Contini et al.
+    /// (1997) eq. 36 for a source at z0: `p [u+ e^(-u+^2/q) - u- e^(-u-^2/q)]` with
+    /// `u+ = s (1 - 2m) - 4 m z_e - z0`, `u- = s (1 - 2m) - (4m - 2) z_e + z0` and
+    /// `p = (1/2) (4 pi D c)^(-1/2) t^(-3/2) e^(-mu_a c t)`.
+    fn pair(o: &Optics, s: f64, m: f64, t: f64) -> f64 {
+        let (d, ze, z0) = (o.diffusion(), o.z_e(), o.z0());
+        let q = 4.0 * d * o.c * t;
+        let p = 0.5
+            * (4.0 * std::f64::consts::PI * d * o.c).powf(-0.5)
+            * t.powf(-1.5)
+            * (-o.mu_a * o.c * t).exp();
+        let up = s * (1.0 - 2.0 * m) - 4.0 * m * ze - z0;
+        let um = s * (1.0 - 2.0 * m) - (4.0 * m - 2.0) * ze + z0;
+        p * (up * (-up * up / q).exp() - um * (-um * um / q).exp())
+    }
+
+    /// The image-pair count: converged and generous truncations equal the eigenmode series;
+    /// each added pair is the next one in the order m = 0, 1, -1, 2, ...; one pair fails at
+    /// late times by a derived amount; and the count a Green's function reports is the one it
+    /// summed. Thin slab (4 mm, mu_s' = 1/mm, n = 1.4 in air: z_e = 1.95 mm, L = 7.9 mm), where
+    /// the late-time image sum converges slowest.
+    #[test]
+    fn truncated_image_sums_against_the_eigenmode_series() {
+        let o = Optics::new(0.01, 1.0, 1.4, 1.0, KernelKind::Extrapolated);
+        let s = 4.0;
+        let g = |images| SlabGreen::new(o.with_images(images), s, SourceDepth::Z0, 4000.0);
+        let converged = g(ImageTerms::Converged);
+        assert!(converged.image_pairs() > 20, "{}", converged.image_pairs());
+        for p in [1, 2, 3, 7, 41] {
+            assert_eq!(g(ImageTerms::Pairs(p)).image_pairs(), p);
+        }
+        // Enough pairs: the image sum is the eigenmode series. Image terms of size ~p * L
+        // cancel to F, which at 1 ns is ~1e-4 of them, so double precision leaves ~1e-12.
+        for t in [100.0, 300.0, 1000.0] {
+            let e = eigen_exit_flux(&o, s, o.z0(), t);
+            for f in [
+                converged.exit_flux(t).v,
+                g(ImageTerms::Pairs(41)).exit_flux(t).v,
+            ] {
+                assert!(close(f, e, 1e-9), "t={t}: {f} vs eigenmodes {e}");
+            }
+        }
+        // Each added pair is the next in the order m = 0, 1, -1, 2, -2 (differences of sums
+        // are exact to the sums' rounding, ~1e-15 of them).
+        for t in [150.0, 600.0] {
+            let mut prev = 0.0_f64;
+            for (p, m) in [(1, 0.0), (2, 1.0), (3, -1.0), (4, 2.0), (5, -2.0)] {
+                let f = g(ImageTerms::Pairs(p)).exit_flux(t).v;
+                let want = pair(&o, s, m, t);
+                let tol = 1e-9 * want.abs() + 1e-13 * f.abs().max(prev.abs());
+                assert!(
+                    (f - prev - want).abs() <= tol,
+                    "t={t} P={p}: {} vs {want}",
+                    f - prev
+                );
+                prev = f;
+            }
+        }
+        // One pair at a late time (t = 2 ns, q = 4 D c t = 566 mm^2 > u^2): the pair m = 0 is a
+        // dipole of separation u- - u+ = 2 (z_e + z0), which only the omitted images cancel.
+        // Expanding u e^(-u^2/q) = u - u^3/q + u^5/(2 q^2) - ... (alternating and decreasing
+        // for u^2 < q), F_1 / p = (u+ - u-) - (u+^3 - u-^3)/q to within (u+^5 + u-^5)/(2 q^2):
+        // here -5.9 + 1.20 = -4.7 (+- 0.09), a negative flux, while the true flux is e^-22 of
+        // the early one (slowest mode k_1^2 D c t = 22). So one pair is off by +4.7 p.
+        let t = 2000.0;
+        let (d, ze, z0) = (o.diffusion(), o.z_e(), o.z0());
+        let q = 4.0 * d * o.c * t;
+        let p = 0.5
+            * (4.0 * std::f64::consts::PI * d * o.c).powf(-0.5)
+            * t.powf(-1.5)
+            * (-o.mu_a * o.c * t).exp();
+        let (up, um) = (s - z0, s + 2.0 * ze + z0);
+        let series = (up - um) - (up.powi(3) - um.powi(3)) / q;
+        let bound = (up.powi(5) + um.powi(5)) / (2.0 * q * q);
+        let one = g(ImageTerms::Pairs(1)).exit_flux(t).v;
+        let full = converged.exit_flux(t).v;
+        assert!(
+            ((one - full) / p - series).abs() < bound + 1e-6,
+            "{} vs {series} +- {bound}",
+            (one - full) / p
+        );
+        assert!(one < 0.0 && full > 0.0 && full < 1e-6 * one.abs());
     }
 
     #[test]

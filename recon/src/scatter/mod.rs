@@ -10,7 +10,7 @@ pub mod kernel;
 pub mod optics;
 
 pub use kernel::{Grad3, SlabGreen, SourceDepth};
-pub use optics::{boundary_factor_a, KernelKind, Optics, C0_MM_PER_PS};
+pub use optics::{boundary_factor_a, ImageTerms, KernelKind, Optics, C0_MM_PER_PS};
 pub mod fft2;
 pub mod grid;
 pub mod model;
@@ -23,9 +23,11 @@ pub use transfer::{Component, Need};
 pub mod baseline;
 pub mod estimate;
 pub mod metrics;
+pub mod misfit;
 pub mod pipeline;
 pub mod target;
 
+pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
     reconstruct, MediumSolver, MuAMode, RecError, Reconstruction, Settings, StreamEstimate,
     StreamState, Streaming, TargetSolver,

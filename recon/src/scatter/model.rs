@@ -29,7 +29,7 @@ use super::fft2::Fft2;
 use super::grid::{Grid, Lateral, Outside};
 use super::illum::{self, IllumPieces, Illumination};
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
-use super::optics::{KernelKind, Optics};
+use super::optics::{ImageTerms, KernelKind, Optics};
 use super::transfer::{Component, Need, SampledKernel, Spectrum, TimeFft};
 
 /// Which forward model.
@@ -69,6 +69,8 @@ pub struct SlabScene {
     pub outside: Outside,
     /// Boundary condition of the kernels.
     pub kernel: KernelKind,
+    /// Image pairs the slab Green's functions sum (extrapolated kernel).
+    pub images: ImageTerms,
     /// Forward model.
     pub model: ModelKind,
     /// Light on the entry face.
@@ -165,6 +167,36 @@ impl Forward {
             self.scene.n_outside,
             self.scene.kernel,
         )
+        .with_images(self.scene.images)
+    }
+
+    /// The end of the model's fine time axis, ps: every slab Green's function is built for
+    /// times up to here.
+    fn t_end(&self) -> f64 {
+        let g = &self.scene.grid;
+        g.fine_time(g.n_fine() - 1) + g.fine_step()
+    }
+
+    /// The slab Green's function of `thickness` the model uses at optics `o`.
+    fn green(&self, o: Optics, thickness: f64) -> SlabGreen {
+        SlabGreen::new(o, thickness, SourceDepth::Z0, self.t_end())
+    }
+
+    /// The largest number of image pairs any of the model's slab Green's functions sums at
+    /// (mu_a, mu_s'): the slabs d1 and d2 and, for the full-slab model, d1 + d2. With
+    /// [`ImageTerms::Converged`] the count depends on D and so on the coefficients.
+    pub fn image_pairs(&self, mu_a: f64, mu_s_prime: f64) -> usize {
+        let o = self.optics(mu_a, mu_s_prime);
+        let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
+        let mut slabs = vec![d1, d2];
+        if self.scene.model == ModelKind::FullSlab {
+            slabs.push(d1 + d2);
+        }
+        slabs
+            .into_iter()
+            .map(|s| self.green(o, s).image_pairs())
+            .max()
+            .unwrap_or(0)
     }
 
     /// Evaluates the kernels at (mu_a, mu_s') with both derivatives.
@@ -225,7 +257,6 @@ impl Forward {
         }
         let nf = g.n_fine();
         let dt = g.fine_step();
-        let t_end = g.fine_time(nf - 1) + dt;
         let abs_t: Vec<f64> = (0..nf).map(|j| g.fine_time(j)).collect();
         let lag_t: Vec<f64> = (0..nf).map(|j| j as f64 * dt).collect();
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
@@ -234,14 +265,14 @@ impl Forward {
                 mu_a,
                 mu_s_prime,
                 base: None,
-                spectrum: self.thesis_spectrum(o, &abs_t, &lag_t, t_end, need),
+                spectrum: self.thesis_spectrum(o, &abs_t, &lag_t, need),
                 illuminated: None,
             },
             ModelKind::FullSlab => {
-                let full = SlabGreen::new(o, d1 + d2, SourceDepth::Z0, t_end);
+                let full = self.green(o, d1 + d2);
                 let base_f: Vec<Grad3> = abs_t.iter().map(|&t| full.exit_flux(t)).collect();
                 let m0 = self.time.temporal(None, &base_f);
-                let mut spectrum = self.thesis_spectrum(o, &abs_t, &lag_t, t_end, need);
+                let mut spectrum = self.thesis_spectrum(o, &abs_t, &lag_t, need);
                 renormalise(&mut spectrum, &m0);
                 Pieces {
                     mu_a,
@@ -255,17 +286,9 @@ impl Forward {
     }
 
     /// The thesis transfer [(I * K1) . T] * K2 * irf for a plane wave.
-    fn thesis_spectrum(
-        &self,
-        o: Optics,
-        abs_t: &[f64],
-        lag_t: &[f64],
-        t_end: f64,
-        need: Need,
-    ) -> Spectrum {
+    fn thesis_spectrum(&self, o: Optics, abs_t: &[f64], lag_t: &[f64], need: Need) -> Spectrum {
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
-        let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
-        let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
+        let (k1, k2) = (self.green(o, d1), self.green(o, d2));
         let a: Vec<Grad3> = abs_t.iter().map(|&t| k1.exit_flux(t)).collect();
         let kern = SampledKernel {
             f: lag_t.iter().map(|&t| k2.exit_flux(t)).collect(),
@@ -287,17 +310,15 @@ impl Forward {
         let o = self.optics(mu_a, mu_s_prime);
         let nf = g.n_fine();
         let dt = g.fine_step();
-        let t_end = g.fine_time(nf - 1) + dt;
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
-        let k1 = SlabGreen::new(o, d1, SourceDepth::Z0, t_end);
-        let k2 = SlabGreen::new(o, d2, SourceDepth::Z0, t_end);
+        let (k1, k2) = (self.green(o, d1), self.green(o, d2));
         let a: Vec<Grad3> = (0..nf).map(|j| k1.exit_flux(g.fine_time(j))).collect();
         let k: Vec<Grad3> = (0..nf).map(|j| k2.exit_flux(j as f64 * dt)).collect();
         let thesis = self.time.temporal(Some(&a), &k);
         let curve = match self.scene.model {
             ModelKind::Thesis => thesis,
             ModelKind::FullSlab => {
-                let full = SlabGreen::new(o, d1 + d2, SourceDepth::Z0, t_end);
+                let full = self.green(o, d1 + d2);
                 let k: Vec<Grad3> = (0..nf).map(|j| full.exit_flux(g.fine_time(j))).collect();
                 let mut m0 = self.time.temporal(None, &k);
                 // the same guard as `renormalise`: no envelope where the thesis chain is empty
@@ -530,6 +551,7 @@ pub(crate) mod tests {
             d2_mm: 8.0,
             outside: Outside::Opaque,
             kernel,
+            images: ImageTerms::Converged,
             model,
             illumination: Illumination::Uniform,
         }

@@ -18,6 +18,35 @@ pub enum KernelKind {
     Extrapolated,
 }
 
+/// How many image-source pairs the slab Green's functions sum.
+///
+/// Pair `m` holds the images at `z+_m = 2m (s + 2 z_e) + z_s` and `z-_m = z+_m - 2 (z_e + z_s)`
+/// (see [`super::kernel`]). Seen from the exit face their nearest images lie at distances
+/// `s - z_s`, `s + 2 z_e - z_s`, `3 s + 4 z_e - z_s`, `3 s + 6 z_e - z_s`, ... for
+/// m = 0, 1, -1, 2, -2, ..., so a truncated sum takes the pairs in that order: P pairs are
+/// `m = -((P - 1)/2) ..= P/2`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+#[non_exhaustive]
+pub enum ImageTerms {
+    /// Pairs are added until they fall below 1e-12 of the leading term over the whole time
+    /// window (the number then depends on D, the thickness and the window).
+    #[default]
+    Converged,
+    /// Exactly this many pairs, in the order above (values below 1 count as 1). Used by the
+    /// extrapolated kernel; the thesis kernel always has its printed two pairs (m = 0, -1).
+    Pairs(usize),
+}
+
+impl ImageTerms {
+    /// "converged" or the number of pairs, for reports.
+    pub fn describe(self) -> String {
+        match self {
+            ImageTerms::Converged => "converged".to_string(),
+            ImageTerms::Pairs(p) => p.max(1).to_string(),
+        }
+    }
+}
+
 impl KernelKind {
     /// The name used in settings and reports.
     pub fn name(self) -> &'static str {
@@ -89,6 +118,8 @@ pub struct Optics {
     pub a_factor: f64,
     /// Boundary condition.
     pub kind: KernelKind,
+    /// How many image pairs the slab Green's functions sum.
+    pub images: ImageTerms,
 }
 
 impl Optics {
@@ -104,7 +135,13 @@ impl Optics {
             c: C0_MM_PER_PS / n,
             a_factor,
             kind,
+            images: ImageTerms::Converged,
         }
+    }
+
+    /// The same medium with the image sum truncated (or converged) as `images` says.
+    pub fn with_images(self, images: ImageTerms) -> Self {
+        Optics { images, ..self }
     }
 
     /// The same medium with other coefficients (the boundary factor does not depend on them).

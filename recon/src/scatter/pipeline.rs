@@ -10,6 +10,7 @@ use super::estimate::{
     MediumFit, RmsProp, SlopeFit,
 };
 use super::metrics::normalise;
+use super::misfit::{misfit_test, MisfitTest};
 use super::model::Forward;
 use super::target::{admm, admm_weights, tikhonov, AdmmState, LinearProblem, Weights};
 use super::transfer::Need;
@@ -109,6 +110,14 @@ pub struct Settings {
     pub early_fraction: f64,
     /// Below this many photons a result is flagged low-confidence.
     pub min_photons: f64,
+    /// Variance over mean of the counts about their exact expectation: 1 for a photon-counting
+    /// camera (Poisson), `1 + counts / N_eff` for counts redrawn from Monte Carlo replay data
+    /// that hold `N_eff` effective photons. A property of the data, not a tuning knob: the
+    /// caller takes it from the measurement (scene.toml `sensor.replay_effective_photons`).
+    pub count_dispersion: f64,
+    /// False-alarm rate of the model-bias flag ([`misfit_test`]): the chance that a right
+    /// model is flagged because of counting noise alone.
+    pub misfit_false_alarm: f64,
 }
 
 impl Settings {
@@ -125,6 +134,8 @@ impl Settings {
             slope_window: (0.01, 0.3),
             early_fraction: 0.1,
             min_photons: 1e4,
+            count_dispersion: 1.0,
+            misfit_false_alarm: 1e-3,
         }
     }
 }
@@ -165,6 +176,13 @@ pub struct Reconstruction {
     pub relative_misfit: f64,
     /// The same misfit expected from Poisson noise alone, sum(b)/sum(b^2).
     pub poisson_misfit: f64,
+    /// The model-bias test of the final forward model (mask profiled out, see
+    /// [`misfit_test`]) against the counts, at the settings' dispersion: `biased` puts a reason
+    /// in `low_confidence`.
+    pub misfit_test: MisfitTest,
+    /// The most image pairs any of the final model's slab Green's functions summed
+    /// ([`Forward::image_pairs`]).
+    pub image_pairs: usize,
     /// Solver iterations per round.
     pub iterations: Vec<usize>,
     /// Reconstructed T normalised to [0, 1] (1st/99th percentiles).
@@ -269,6 +287,56 @@ fn update_target(
     }
 }
 
+/// Ridge of the least-squares mask solve behind the model-bias test, as a fraction of
+/// ||P^T P||: caps the condition number at 1e6 and changes the misfit by far less than noise.
+const PROFILE_RIDGE: f64 = 1e-6;
+
+/// The model the bias test judges: the forward model at (mu_a, mu_s') with the mask T profiled
+/// out, i.e. the better of the fitted T and a least-squares T (ridge [`PROFILE_RIDGE`], no L1 or
+/// TV prior), on the data's scale. The prior's pull on T is a choice of the method, not a
+/// defect of the forward model: at 1e7 Poisson counts the default weights alone leave a misfit
+/// about 6 % (4-5 sigma) above the noise on data drawn from the very model being fitted.
+fn profiled_model(
+    forward: &Forward,
+    b: &[f64],
+    mu_a: f64,
+    mu_s: f64,
+    t: &[f64],
+    misfit: f64,
+    u: &[f64],
+    amplitude: f64,
+) -> Vec<f64> {
+    let fitted = || u.iter().map(|v| v * amplitude).collect::<Vec<f64>>();
+    if amplitude.abs() == 0.0 || !t.iter().all(|v| v.is_finite()) {
+        return fitted();
+    }
+    let p = forward.pieces_for(mu_a, mu_s, Need::VALUE);
+    let offset = forward.offset(&p);
+    let rhs: Vec<f64> = b
+        .iter()
+        .zip(&offset)
+        .map(|(bi, oi)| bi / amplitude - oi)
+        .collect();
+    let problem = LinearProblem::new(forward, &p, &rhs);
+    let free = tikhonov(
+        &problem,
+        Weights::Relative {
+            l1: 0.0,
+            tv: 0.0,
+            tikhonov: PROFILE_RIDGE,
+        },
+    );
+    if !free.iter().all(|v| v.is_finite()) {
+        return fitted();
+    }
+    let vp = varpro(forward, &free, b, mu_a, mu_s, Need::VALUE);
+    if vp.misfit < misfit {
+        vp.u.iter().map(|v| v * vp.amplitude).collect()
+    } else {
+        fitted()
+    }
+}
+
 /// Runs the full schedule on a `[t][y][x]` histogram.
 pub fn reconstruct(
     forward: &Forward,
@@ -368,6 +436,20 @@ pub fn reconstruct(
         .collect();
     let b2: f64 = b.iter().map(|v| v * v).sum();
     let poisson_misfit = photons / b2.max(1e-300);
+    let m = profiled_model(forward, b, mu_a, mu_s, &t, vp.misfit, &vp.u, vp.amplitude);
+    let test = misfit_test(
+        b,
+        &m,
+        settings.count_dispersion,
+        settings.misfit_false_alarm,
+    );
+    if test.biased {
+        low.push(format!(
+            "model bias: misfit {:.3} x the counting noise (dispersion {:.2}), {:.1} sigma above \
+             a right model (false-alarm rate {:.0e})",
+            test.statistic, test.dispersion, test.z, test.false_alarm
+        ));
+    }
     if photons < settings.min_photons {
         low.push(format!(
             "only {photons:.0} photons (< {:.0})",
@@ -402,6 +484,8 @@ pub fn reconstruct(
         amplitude: vp.amplitude,
         relative_misfit: vp.misfit,
         poisson_misfit,
+        misfit_test: test,
+        image_pairs: forward.image_pairs(mu_a, mu_s),
         iterations,
         target,
         target_raw: t,
