@@ -91,10 +91,11 @@ fn data(seed: u64) -> Vec<f64> {
 ///
 /// False-alarm rate: the default 1e-3 (its calibration over 2000 draws is checked in
 /// `misfit::tests`). Expected statistics, derived:
-/// - right model, dispersion 11: sum (b - m)^2 / (11 sum m) has mean 1 less what the fitted
-///   parameters absorb, chiefly the 1024 mask values, about 1024 / 65536 = 1.6 % of the
-///   noise; its null sd here is sqrt(2 sum m^2 + ...) / sum m = 0.014. So it lies in
-///   1 - 0.016 +- 4 sd, inside [0.93, 1.06], and is not flagged;
+/// - right model, dispersion 11: sum (b - m)^2 / (11 sum m) has mean 1, less what the fitted
+///   parameters absorb (chiefly the 1024 mask values: at most ~1024 / 65536 = 1.6 % of the
+///   noise), plus the mask prior's pull (~6 % of the Poisson noise at 1e7 counts, so ~0.5 %
+///   of noise 11 times larger); its null sd here is sqrt(2 sum m^2 + ...) / sum m = 0.014. So
+///   it lies within 1 +- (0.016 + 4 sd), inside [0.93, 1.06], and is not flagged;
 /// - the same fit tested as Poisson: the same misfit over 1 x sum m, i.e. 11 x that, ~10.8,
 ///   hundreds of sd above 1: flagged;
 /// - wrong models must exceed the scaled noise by more than z(1e-3) = 3.09 sd.

@@ -176,9 +176,13 @@ pub struct Reconstruction {
     pub relative_misfit: f64,
     /// The same misfit expected from Poisson noise alone, sum(b)/sum(b^2).
     pub poisson_misfit: f64,
-    /// The model-bias test of the final forward model (mask profiled out, see
-    /// [`misfit_test`]) against the counts, at the settings' dispersion: `biased` puts a reason
-    /// in `low_confidence`.
+    /// The model-bias test of the final fit (forward model, coefficients and mask as
+    /// reconstructed, see [`misfit_test`]) against the counts, at the settings' dispersion:
+    /// `biased` puts a reason in `low_confidence`. The mask's prior is part of the fit: with
+    /// the default relative weights it alone leaves ~6 % excess misfit on 1e7 Poisson counts
+    /// drawn from the very model fitted (z ~ 4.6; 0.6 % at 1e6, since that excess grows like
+    /// the counts while the noise grows like their square root), so above ~5e6 camera counts
+    /// the flag also fires when the prior, not the physics, limits the fit.
     pub misfit_test: MisfitTest,
     /// The most image pairs any of the final model's slab Green's functions summed
     /// ([`Forward::image_pairs`]).
@@ -287,56 +291,6 @@ fn update_target(
     }
 }
 
-/// Ridge of the least-squares mask solve behind the model-bias test, as a fraction of
-/// ||P^T P||: caps the condition number at 1e6 and changes the misfit by far less than noise.
-const PROFILE_RIDGE: f64 = 1e-6;
-
-/// The model the bias test judges: the forward model at (mu_a, mu_s') with the mask T profiled
-/// out, i.e. the better of the fitted T and a least-squares T (ridge [`PROFILE_RIDGE`], no L1 or
-/// TV prior), on the data's scale. The prior's pull on T is a choice of the method, not a
-/// defect of the forward model: at 1e7 Poisson counts the default weights alone leave a misfit
-/// about 6 % (4-5 sigma) above the noise on data drawn from the very model being fitted.
-fn profiled_model(
-    forward: &Forward,
-    b: &[f64],
-    mu_a: f64,
-    mu_s: f64,
-    t: &[f64],
-    misfit: f64,
-    u: &[f64],
-    amplitude: f64,
-) -> Vec<f64> {
-    let fitted = || u.iter().map(|v| v * amplitude).collect::<Vec<f64>>();
-    if amplitude.abs() == 0.0 || !t.iter().all(|v| v.is_finite()) {
-        return fitted();
-    }
-    let p = forward.pieces_for(mu_a, mu_s, Need::VALUE);
-    let offset = forward.offset(&p);
-    let rhs: Vec<f64> = b
-        .iter()
-        .zip(&offset)
-        .map(|(bi, oi)| bi / amplitude - oi)
-        .collect();
-    let problem = LinearProblem::new(forward, &p, &rhs);
-    let free = tikhonov(
-        &problem,
-        Weights::Relative {
-            l1: 0.0,
-            tv: 0.0,
-            tikhonov: PROFILE_RIDGE,
-        },
-    );
-    if !free.iter().all(|v| v.is_finite()) {
-        return fitted();
-    }
-    let vp = varpro(forward, &free, b, mu_a, mu_s, Need::VALUE);
-    if vp.misfit < misfit {
-        vp.u.iter().map(|v| v * vp.amplitude).collect()
-    } else {
-        fitted()
-    }
-}
-
 /// Runs the full schedule on a `[t][y][x]` histogram.
 pub fn reconstruct(
     forward: &Forward,
@@ -436,7 +390,7 @@ pub fn reconstruct(
         .collect();
     let b2: f64 = b.iter().map(|v| v * v).sum();
     let poisson_misfit = photons / b2.max(1e-300);
-    let m = profiled_model(forward, b, mu_a, mu_s, &t, vp.misfit, &vp.u, vp.amplitude);
+    let m: Vec<f64> = vp.u.iter().map(|v| v * vp.amplitude).collect();
     let test = misfit_test(
         b,
         &m,
@@ -446,7 +400,8 @@ pub fn reconstruct(
     if test.biased {
         low.push(format!(
             "model bias: misfit {:.3} x the counting noise (dispersion {:.2}), {:.1} sigma above \
-             a right model (false-alarm rate {:.0e})",
+             a right model (false-alarm rate {:.0e}); the model or the mask prior misses \
+             structure the counts show",
             test.statistic, test.dispersion, test.z, test.false_alarm
         ));
     }
