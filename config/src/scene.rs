@@ -47,6 +47,12 @@ pub struct Sensor {
     /// are over-dispersed by `1 + counts / N_eff` against the exact expectation. `None` for a
     /// camera: Poisson counts, dispersion 1.
     pub replay_effective_photons: Option<f64>,
+    /// Counts redrawn from replay data: `[a1, a2]` in the variance of a least-squares misfit
+    /// about the exact expectation m, `2 sum m^2 (1 + 2 a1 x + a2 x^2)` with
+    /// `x = counts / N_eff` (`sensor.replay_variance_coefficients`). Unequal photon weights
+    /// and the IRF's sharing of each photon between neighbouring bins make them exceed 1.
+    /// `None`: `[1, 1]`, independent bins of one dispersion.
+    pub replay_variance_coefficients: Option<[f64; 2]>,
 }
 
 impl Sensor {
@@ -157,6 +163,7 @@ impl ScatterScene {
             irf_fwhm_ps: irf_fwhm_ps.map(Field::Value),
             irf: irf.map(Field::Value),
             replay_effective_photons: s.replay_effective_photons.map(Field::Value),
+            replay_variance_coefficients: s.replay_variance_coefficients.map(Field::Value),
         };
         let m = &self.medium;
         let medium = MediumFile {
@@ -384,12 +391,33 @@ impl Check<'_> {
             file.replay_effective_photons,
             Rule::Positive("photons"),
         );
+        let coefficients = match file.replay_variance_coefficients {
+            None => Some(None),
+            Some(Field::Value(c)) if c.iter().all(|v| v.is_finite() && *v > 0.0) => Some(Some(c)),
+            Some(Field::Value(c)) => {
+                self.push(
+                    "sensor.replay_variance_coefficients",
+                    ConfigErrorKind::InvalidValue,
+                    format!("must be two finite numbers > 0 [a1, a2], got {c:?}"),
+                );
+                None
+            }
+            Some(Field::WrongType(raw)) => {
+                self.push(
+                    "sensor.replay_variance_coefficients",
+                    ConfigErrorKind::WrongType,
+                    format!("expected [a1, a2], got {}", describe(&raw)),
+                );
+                None
+            }
+        };
         Some(Sensor {
             pixel_pitch_mm: pitch?,
             bin_width_ps: bin?,
             t0_ps: t0?,
             irf: irf?,
             replay_effective_photons: optional(replay_present, replay)?,
+            replay_variance_coefficients: coefficients?,
         })
     }
 

@@ -191,6 +191,23 @@ pub struct HistogramSpec {
     pub seed: u64,
 }
 
+/// How a cube drawn from replay data scatters about the exact expectation
+/// ([`Replay::noise`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReplayNoise {
+    /// Kish's effective number of independent photons behind the cube: N counts drawn from it
+    /// are over-dispersed by `1 + N / effective_photons`.
+    pub effective_photons: f64,
+    /// `sum_{i != j} S_ij^2 / sum_i S_ii^2` of the sample covariance S (bins of one pixel
+    /// share photons through the IRF); 0 without an IRF. About
+    /// `sum_{k != 0} exp(-k^2 / (2 sigma^2))` for a Gaussian IRF of sigma bins (2.2 for
+    /// 150 ps FWHM on 50 ps bins).
+    pub bin_correlation: f64,
+    /// `[a1, a2]`: the variance of a misfit sum is `2 sum m^2 (1 + 2 a1 x + a2 x^2)` with
+    /// `x = N / effective_photons` (see [`Replay::noise`]).
+    pub variance_coefficients: [f64; 2],
+}
+
 impl Replay {
     /// Collects a run's photons (the run must have had `record_transmitted`, and
     /// `record_reflected` for the reflected ones).
@@ -539,7 +556,7 @@ impl Replay {
         mu_a: &[f64],
     ) -> Result<Array3<f64>, ReplayError> {
         let mut cube = Array3::<f64>::zeros((spec.rows, spec.cols, spec.bins));
-        self.deposit(spec, face, mu_a, |r, c, b, w| cube[[r, c, b]] += w)?;
+        self.deposit(spec, face, mu_a, |_, r, c, b, w| cube[[r, c, b]] += w)?;
         if let Some(counts) = spec.counts {
             let total: f64 = cube.sum();
             let scale = if total > 0.0 { counts / total } else { 0.0 };
@@ -557,41 +574,120 @@ impl Replay {
     }
 
     /// The effective number of independent photons behind the cube that
-    /// [`Replay::histogram_of`] draws with the same `spec`, `face` and `mu_a` (`spec.counts`
-    /// and `spec.seed` do not matter): `N_eff = (sum w)^2 / sum w^2` over every (photon, voxel)
-    /// deposit `w` = weight x absorption x IRF share (Kish's effective sample size).
-    ///
-    /// Why it matters: the expected cube is itself a Monte Carlo sample. With the detected
-    /// photons a Poisson process, the sample's variance in voxel i is `sum_j w_ij^2`; a draw
-    /// of N counts scales the cube by `s = N / sum w`, so the counts have variance
-    /// `m_i + s^2 sum_j w_ij^2` about the exact expectation m_i, and summed over the cube
-    /// `sum var / sum mean = 1 + N / N_eff`. That ratio is the over-dispersion a misfit test
-    /// against the exact (infinite Monte Carlo) expectation must allow for; `N / N_eff` is the
-    /// number of times the draw reuses each photon. Without an IRF and with equal weights
-    /// `N_eff` is the number of photons in the field of view and time window.
+    /// [`Replay::histogram_of`] draws with the same `spec`, `face` and `mu_a`; see
+    /// [`Replay::noise`].
     pub fn effective_photons(
         &self,
         spec: &HistogramSpec,
         face: Face,
         mu_a: &[f64],
     ) -> Result<f64, ReplayError> {
-        let (mut s, mut s2) = (0.0, 0.0);
-        self.deposit(spec, face, mu_a, |_, _, _, w| {
-            s += w;
-            s2 += w * w;
-        })?;
-        Ok(if s2 > 0.0 { s * s / s2 } else { 0.0 })
+        Ok(self.noise(spec, face, mu_a)?.effective_photons)
     }
 
-    /// Checks `spec` and hands every (row, column, bin, weight) deposit of the photons that
-    /// left through `face` to `each`: weight x absorption at `mu_a` / launched photons, spread
-    /// over the bins by the Gaussian IRF.
+    /// How the cube that [`Replay::histogram_of`] draws with the same `spec`, `face` and
+    /// `mu_a` (`spec.counts` and `spec.seed` do not matter) scatters about the exact
+    /// expectation, as a Monte Carlo sample of the photons that made it.
+    ///
+    /// With the detected photons a Poisson process and `d_pi` = weight x absorption x IRF share
+    /// of photon p in voxel i, the sample cube is `l_i = sum_p d_pi` and its covariance
+    /// `S_ij = sum_p d_pi d_pj` (nonzero only for bins of one pixel, which share photons through
+    /// the IRF). A draw of N counts scales the cube by `s = N / sum l`, so about the exact
+    /// expectation `m = s l` the counts have covariance `C = diag(m) + s^2 S`. Hence:
+    /// - summed variance over summed mean is `1 + N / N_eff`,
+    ///   `N_eff = (sum l)^2 / sum_pi d_pi^2` (Kish's effective sample size): the dispersion a
+    ///   misfit test must allow for; `N / N_eff` is how often the draw reuses each photon;
+    /// - a least-squares misfit `sum (b - m)^2` has variance `2 tr(C^2)` (Gaussian part)
+    ///   `= 2 sum m^2 (1 + 2 a1 x + a2 x^2)`, `x = N / N_eff`, with the scale-free
+    ///   `a1 = sum l_i S_ii sum l / (sum l^2 sum S_ii)` and
+    ///   `a2 = sum_ij S_ij^2 (sum l)^2 / ((sum S_ii)^2 sum l^2)`. Independent bins of one
+    ///   dispersion give a1 = a2 = 1; unequal weights (absorption) raise both, and the IRF's
+    ///   sharing of photons between bins raises a2 by the factor `1 + bin_correlation`.
+    pub fn noise(
+        &self,
+        spec: &HistogramSpec,
+        face: Face,
+        mu_a: &[f64],
+    ) -> Result<ReplayNoise, ReplayError> {
+        let n = spec.rows * spec.cols * spec.bins;
+        let mut l = vec![0.0; n];
+        // Banded per-pixel S: band[(pixel * bins + b) * width + k] = S_{b, b + k}.
+        let width = 2 * self.irf_reach(spec) as usize + 1;
+        let mut band = vec![0.0; n * width];
+        let mut photon: Vec<(usize, f64)> = Vec::new();
+        let mut current = (usize::MAX, 0usize);
+        let mut flush = |pixel: usize, photon: &mut Vec<(usize, f64)>| {
+            for (x, &(b, d)) in photon.iter().enumerate() {
+                for &(b2, d2) in &photon[x..] {
+                    let k = b2 - b;
+                    if k < width {
+                        band[(pixel * spec.bins + b) * width + k] += d * d2;
+                    }
+                }
+            }
+            photon.clear();
+        };
+        self.deposit(spec, face, mu_a, |p, r, c, b, w| {
+            let pixel = r * spec.cols + c;
+            l[pixel * spec.bins + b] += w;
+            if current.0 != p {
+                flush(current.1, &mut photon);
+                current = (p, pixel);
+            }
+            photon.push((b, w));
+        })?;
+        flush(current.1, &mut photon);
+        let (mut sum_l, mut sum_l2, mut sum_ls, mut sum_s) = (0.0, 0.0, 0.0, 0.0);
+        let (mut diag2, mut off2) = (0.0, 0.0);
+        for (i, &li) in l.iter().enumerate() {
+            let sii = band[i * width];
+            sum_l += li;
+            sum_l2 += li * li;
+            sum_ls += li * sii;
+            sum_s += sii;
+            diag2 += sii * sii;
+            off2 += 2.0
+                * band[i * width + 1..(i + 1) * width]
+                    .iter()
+                    .map(|v| v * v)
+                    .sum::<f64>();
+        }
+        if sum_s <= 0.0 || sum_l2 <= 0.0 {
+            return Ok(ReplayNoise {
+                effective_photons: 0.0,
+                bin_correlation: 0.0,
+                variance_coefficients: [1.0, 1.0],
+            });
+        }
+        Ok(ReplayNoise {
+            effective_photons: sum_l * sum_l / sum_s,
+            bin_correlation: off2 / diag2,
+            variance_coefficients: [
+                sum_ls * sum_l / (sum_l2 * sum_s),
+                (diag2 + off2) * sum_l * sum_l / (sum_s * sum_s * sum_l2),
+            ],
+        })
+    }
+
+    /// Bins an IRF share reaches on either side of a photon's bin.
+    fn irf_reach(&self, spec: &HistogramSpec) -> i64 {
+        let sigma = spec.irf_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
+        if sigma > 0.0 {
+            (5.0 * sigma / spec.bin_width_ps).ceil() as i64 + 1
+        } else {
+            0
+        }
+    }
+
+    /// Checks `spec` and hands every (photon index, row, column, bin, weight) deposit of the
+    /// photons that left through `face` to `each`, photon by photon: weight x absorption at
+    /// `mu_a` / launched photons, spread over the bins by the Gaussian IRF.
     fn deposit(
         &self,
         spec: &HistogramSpec,
         face: Face,
         mu_a: &[f64],
-        mut each: impl FnMut(usize, usize, usize, f64),
+        mut each: impl FnMut(usize, usize, usize, usize, f64),
     ) -> Result<(), ReplayError> {
         let bad = |name, value: f64, expected| {
             Err(ReplayError::BadSpec {
@@ -633,8 +729,8 @@ impl Replay {
         let norm = 1.0 / self.header.photons as f64;
         // Gaussian sigma = FWHM / (2 sqrt(2 ln 2)).
         let sigma = spec.irf_fwhm_ps / (2.0 * (2.0 * std::f64::consts::LN_2).sqrt());
-        let reach = (5.0 * sigma / spec.bin_width_ps).ceil() as i64 + 1;
-        for p in self.photons(face) {
+        let reach = self.irf_reach(spec);
+        for (i, p) in self.photons(face).iter().enumerate() {
             let c = (p.x as f64 / spec.pitch_mm + 0.5 * spec.cols as f64).floor();
             let r = (p.y as f64 / spec.pitch_mm + 0.5 * spec.rows as f64).floor();
             if c < 0.0 || r < 0.0 || c >= spec.cols as f64 || r >= spec.rows as f64 {
@@ -645,7 +741,7 @@ impl Replay {
             let t = (self.photon_time_ps(p) - spec.t0_ps) / spec.bin_width_ps;
             if sigma == 0.0 {
                 if t >= 0.0 && t < spec.bins as f64 {
-                    each(r, c, t as usize, w);
+                    each(i, r, c, t as usize, w);
                 }
                 continue;
             }
@@ -658,7 +754,7 @@ impl Replay {
             };
             for b in (centre - reach).max(0)..=(centre + reach).min(spec.bins as i64 - 1) {
                 let share = cdf(b as f64 + 1.0) - cdf(b as f64);
-                each(r, c, b as usize, w * share);
+                each(i, r, c, b as usize, w * share);
             }
         }
         Ok(())
@@ -751,8 +847,9 @@ mod tests {
         );
     }
 
-    /// The dispersion that `effective_photons` predicts is the one the counts show against an
-    /// independent, 40x larger run of the same slab (the best available "exact" expectation).
+    /// The dispersion and the spread that `noise` predicts are the ones the counts show against
+    /// an independent, 40x larger run of the same slab (the best available "exact"
+    /// expectation).
     ///
     /// For counts N drawn from a sample with N_eff effective photons, scored against a reference
     /// with N_ref effective photons scaled to the same N, `sum (b - m_ref)^2 / N` has mean
@@ -762,6 +859,12 @@ mod tests {
     /// the window) overstates the dispersion 2-3 fold; the test checks it is off. 64 samples;
     /// the band is 4 standard errors of their mean plus 2 % for what scaling both cubes to N
     /// counts removes (the total's fluctuation: about one of the cube's ~100 effective bins).
+    ///
+    /// Spread: across samples, `Var[sum r^2] = 2 sum m^2 (1 + 2 a1 x + a2 x^2)`, x = N / N_eff
+    /// (the reference is the same for every sample; fourth-cumulant terms, ~1 / photons per
+    /// bin, left out). The sd of 64 samples' S is known to sqrt(1 / 126) = 9 %, so the
+    /// observed sd must be 0.75-1.3 times the prediction; independent bins of one dispersion
+    /// (a1 = a2 = 1) predict a spread well below the observed one, which the test checks too.
     #[test]
     fn effective_photons_predict_the_dispersion_of_redrawn_counts() {
         let spec = HistogramSpec {
@@ -786,9 +889,14 @@ mod tests {
         let m_ref = &expected_ref * (counts / expected_ref.sum());
         let mut ratios = Vec::new();
         let mut naive = Vec::new();
+        let mut samples = Vec::new();
+        let mut predicted_var = Vec::new();
+        let mut predicted_var_independent = Vec::new();
+        let sum_m2: f64 = m_ref.iter().map(|m| m * m).sum();
         for seed in 1..=64 {
             let r = white_run(10_000, seed);
-            let n_eff = r.effective_photons(&spec, Face::Exit, &mu_a).unwrap();
+            let noise = r.noise(&spec, Face::Exit, &mu_a).unwrap();
+            let n_eff = noise.effective_photons;
             let b = r
                 .histogram(&HistogramSpec {
                     counts: Some(counts),
@@ -804,6 +912,11 @@ mod tests {
                 / counts;
             let predicted = 1.0 + counts / n_eff + counts / n_ref;
             ratios.push(s / predicted);
+            samples.push(s);
+            let x = counts / n_eff;
+            let [a1, a2] = noise.variance_coefficients;
+            predicted_var.push(2.0 * sum_m2 * (1.0 + 2.0 * a1 * x + a2 * x * x));
+            predicted_var_independent.push(2.0 * sum_m2 * (1.0 + x).powi(2));
             let in_window = r
                 .detected
                 .iter()
@@ -827,5 +940,17 @@ mod tests {
             naive_mean < 0.6,
             "the naive reuse factor fits too: {naive_mean}"
         );
+        let s_mean = samples.iter().sum::<f64>() / k;
+        let sd = (samples.iter().map(|s| (s - s_mean).powi(2)).sum::<f64>() / (k - 1.0)).sqrt();
+        let pred = |v: &[f64]| (v.iter().sum::<f64>() / k).sqrt() / counts;
+        let (with, without) = (
+            sd / pred(&predicted_var),
+            sd / pred(&predicted_var_independent),
+        );
+        assert!(
+            (0.75..=1.3).contains(&with),
+            "observed / predicted sd {with}"
+        );
+        assert!(without > 1.3, "observed / independent-bin sd {without}");
     }
 }

@@ -65,6 +65,8 @@ pub(crate) struct SensorFile {
     pub irf: Option<Field<String>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replay_effective_photons: Option<Field<f64>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replay_variance_coefficients: Option<Field<[f64; 2]>>,
 }
 
 /// `[medium]`.

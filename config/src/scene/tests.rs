@@ -20,6 +20,7 @@ bin_width_ps = 50.0
 t0_ps = -100.0
 irf_fwhm_ps = 120.0
 replay_effective_photons = 2.5e5
+replay_variance_coefficients = [1.2, 3.5]
 
 [medium]
 n = 1.4
@@ -81,6 +82,7 @@ fn minimal_scene_takes_defaults() {
                 t0_ps: 0.0,
                 irf: Irf::Gaussian { fwhm_ps: 150.0 },
                 replay_effective_photons: None,
+                replay_variance_coefficients: None,
             },
             medium: Medium {
                 n: 1.4,
@@ -104,6 +106,7 @@ fn full_scene_reads_every_key() {
     assert_eq!(scene.sensor.t0_ps, -100.0);
     assert_eq!(scene.sensor.irf, Irf::Gaussian { fwhm_ps: 120.0 });
     assert_eq!(scene.sensor.replay_effective_photons, Some(2.5e5));
+    assert_eq!(scene.sensor.replay_variance_coefficients, Some([1.2, 3.5]));
     // 1e7 counts from 2.5e5 effective photons reuse each 40 times: dispersion 41.
     assert_eq!(scene.sensor.count_dispersion(1e7), 41.0);
     assert_eq!(scene.medium.n_outside, 1.33);
@@ -210,6 +213,15 @@ fn every_bad_input_names_its_key() {
             ),
             "sensor.replay_effective_photons",
             "must be > 0 photons, got 0",
+        ),
+        (
+            with_line(
+                "replay_variance_coefficients",
+                "replay_variance_coefficients = [1.0, 0.0]",
+                "sensor",
+            ),
+            "sensor.replay_variance_coefficients",
+            "must be two finite numbers > 0 [a1, a2], got [1.0, 0.0]",
         ),
         (
             with_line("irf", "irf = \"\"", "sensor"),
@@ -497,6 +509,7 @@ fn written_toml_names_every_key() {
         "t0_ps",
         "irf_fwhm_ps",
         "replay_effective_photons",
+        "replay_variance_coefficients",
         "[medium]",
         "n_outside",
         "d1_mm",
@@ -519,7 +532,9 @@ fn default_toml_is_valid_and_holds_only_optional_keys() {
     assert!(sensor.pixel_pitch_mm.is_none() && sensor.bin_width_ps.is_none());
     assert_eq!(sensor.t0_ps, Some(Field::Value(0.0)));
     assert_eq!(sensor.irf_fwhm_ps, Some(Field::Value(150.0)));
-    assert!(sensor.replay_effective_photons.is_none());
+    assert!(
+        sensor.replay_effective_photons.is_none() && sensor.replay_variance_coefficients.is_none()
+    );
     let medium = defaults.medium.unwrap();
     assert!(medium.n.is_none() && medium.d1_mm.is_none() && medium.d2_mm.is_none());
     assert!(defaults.truth.is_none());

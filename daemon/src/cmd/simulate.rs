@@ -22,7 +22,7 @@ use allphotons_recon::scatter::synth::{mask, MaskShape};
 use allphotons_sim_devices::mc::{
     self, Absorption, Estimate, Layer, Mask, Outcome, Outside, Settings, Slab, Source,
 };
-use allphotons_sim_devices::replay::{Face, HistogramSpec, Replay};
+use allphotons_sim_devices::replay::{Face, HistogramSpec, Replay, ReplayNoise};
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use ndarray::Array2;
@@ -434,17 +434,17 @@ fn write_out(dir: &Path, a: &McArgs, replay: &Replay) -> anyhow::Result<()> {
 
 /// Draws a histogram of the exit face from `replay` at `mu_a` (per layer, or one for all) and
 /// writes histogram.npy, scene.toml (and mask.npy). For a stack, scene.toml holds the first
-/// layer's n and coefficients (the measurement folder describes one medium). Returns the
-/// effective number of independent photons behind the histogram
-/// ([`Replay::effective_photons`], recorded as `sensor.replay_effective_photons`).
+/// layer's n and coefficients (the measurement folder describes one medium). Returns how the
+/// histogram scatters as a Monte Carlo sample ([`Replay::noise`], recorded as
+/// `sensor.replay_effective_photons` and `sensor.replay_variance_coefficients`).
 fn write_folder(
     dir: &Path,
     replay: &Replay,
     spec: &HistogramSpec,
     mu_a: &[f64],
-) -> anyhow::Result<f64> {
+) -> anyhow::Result<ReplayNoise> {
     let cube = replay.histogram_of(spec, Face::Exit, mu_a)?;
-    let effective = replay.effective_photons(spec, Face::Exit, mu_a)?;
+    let noise = replay.noise(spec, Face::Exit, mu_a)?;
     let h = &replay.header;
     let slab_mm = h.slab.thickness_mm;
     let (d1, d2) = match &h.mask {
@@ -467,7 +467,10 @@ fn write_folder(
             },
             // The cube's expectation is a Monte Carlo sample: record how many independent
             // photons stand behind it, so a reconstruction knows the counts' dispersion.
-            replay_effective_photons: (effective > 0.0).then_some(effective),
+            replay_effective_photons: (noise.effective_photons > 0.0)
+                .then_some(noise.effective_photons),
+            replay_variance_coefficients: (noise.effective_photons > 0.0)
+                .then_some(noise.variance_coefficients),
         },
         medium: Medium {
             n: h.slab.n,
@@ -507,7 +510,7 @@ fn write_folder(
     let extra: Vec<(&str, ndarray::ArrayView2<'_, f64>)> =
         mask_arr.iter().map(|m| ("mask.npy", m.view())).collect();
     folder::write_measurement(dir, &scene, cube.view(), &extra)?;
-    Ok(effective)
+    Ok(noise)
 }
 
 /// Runs a `simulate` subcommand.
@@ -612,15 +615,19 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
             };
             let (face, photons) = match r.face {
                 FaceArg::Exit => {
-                    let effective = write_folder(&r.out, &replay, &spec, &mu_a)
+                    let noise = write_folder(&r.out, &replay, &spec, &mu_a)
                         .with_context(|| format!("drawing from {}", r.file.display()))?;
                     if r.counts > 0.0 {
+                        let effective = noise.effective_photons;
                         println!(
                             "{effective:.0} effective independent photons behind the histogram: \
-                             {:.0} counts reuse each {:.1} times (dispersion {:.1})",
+                             {:.0} counts reuse each {:.1} times (dispersion {:.2}; bin \
+                             correlation {:.3}, misfit variance coefficients {:.3?})",
                             r.counts,
                             r.counts / effective,
-                            1.0 + r.counts / effective
+                            1.0 + r.counts / effective,
+                            noise.bin_correlation,
+                            noise.variance_coefficients
                         );
                     }
                     ("exit-face", replay.detected.len())

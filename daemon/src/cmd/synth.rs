@@ -143,6 +143,7 @@ pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
             },
             // drawn from the model itself: Poisson counts about the exact expectation
             replay_effective_photons: None,
+            replay_variance_coefficients: None,
         },
         medium: Medium {
             n: a.n,

@@ -523,6 +523,7 @@ mod tests {
                 t0_ps: 0.0,
                 irf: Irf::None,
                 replay_effective_photons: None,
+                replay_variance_coefficients: None,
             },
             medium: Medium {
                 n: 1.4,

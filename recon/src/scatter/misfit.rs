@@ -11,22 +11,32 @@
 //! Null distribution (the model is the expectation): each residual has variance `phi m_i`, so
 //! `E[X] = sum m`. For compound-Poisson counts (a Poisson number of photons, each worth a
 //! Poisson(f) number of counts) the residual's fourth cumulant is
-//! `kappa4 = m (phi^3 + 3 phi^2 - 2 phi - 1)` (1 x m for Poisson), hence
-//! `Var[X] = sum (2 m_i^2 + kappa4_i / phi^2)`. X is a weighted sum of many chi-square(1)
+//! `kappa4 = m (phi^3 + 3 phi^2 - 2 phi - 1)` (1 x m for Poisson). With the counts'
+//! covariance `C = diag(m) + E` (E the excess, `sum E_ii = (phi - 1) sum m`),
+//! `Var[sum r^2] = 2 tr(C^2) + sum kappa4 = 2 sum m^2 (1 + 2 a1 x + a2 x^2) + sum kappa4`,
+//! `x = phi - 1`, where `a1 = sum m_i E_ii / (x sum m^2)` and `a2 = sum_ij E_ij^2 / (x^2 sum m^2)`
+//! are 1 for independent bins of one dispersion; replay data, whose photons carry unequal
+//! weights and are shared between neighbouring bins by the IRF, have larger ones, which the
+//! replay source computes (`Replay::noise`). So
+//! `Var[X] = (2 sum m^2 (1 + 2 a1 x + a2 x^2) + sum kappa4) / phi^2`.
+//! X is a weighted sum of many chi-square(1)
 //! variables; it is taken as a scaled chi-square `a chi2_nu` with the same mean and variance
 //! (Satterthwaite, 1946): `nu = 2 (sum m)^2 / Var[X]`, and its upper tail is evaluated with the
 //! Wilson-Hilferty cube-root normal approximation, accurate to well under 1 % in the tail for
 //! `nu` above a few tens. Fitted parameters only absorb residual, so a right model's X is
 //! smaller than this null says: the false-alarm rate is at most the stated one.
 //!
-//! Not modelled: correlations between neighbouring time bins (replay photons shared between bins
-//! by the IRF) widen the null spread; the test treats bins as independent.
+//! Not modelled: the fourth-order cross terms of bin-correlated counts (they scale like
+//! `1 / photons per bin` against the terms kept).
 
 /// The outcome of [`misfit_test`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct MisfitTest {
     /// Dispersion phi the counts were assumed to have (1 = Poisson).
     pub dispersion: f64,
+    /// Variance coefficients `[a1, a2]` of the excess noise assumed (`[1, 1]` = independent
+    /// bins of one dispersion).
+    pub coefficients: [f64; 2],
     /// `sum (b - m)^2 / (phi sum m)`: 1 expected for a right model.
     pub statistic: f64,
     /// Standard deviation of `statistic` under the null, `sqrt(Var[X]) / sum m`.
@@ -65,11 +75,19 @@ pub fn normal_upper_quantile(p: f64) -> f64 {
 }
 
 /// Tests the counts `b` against the model `m` (same layout and scale) for counts of dispersion
-/// `dispersion` (values below 1 count as 1), flagging at the false-alarm rate `false_alarm`.
+/// `dispersion` (values below 1 count as 1) whose excess noise has the variance coefficients
+/// `coefficients = [a1, a2]` (see the module docs; `[1, 1]` for independent bins of one
+/// dispersion), flagging at the false-alarm rate `false_alarm`.
 ///
 /// # Panics
 /// If `b` and `m` differ in length.
-pub fn misfit_test(b: &[f64], m: &[f64], dispersion: f64, false_alarm: f64) -> MisfitTest {
+pub fn misfit_test(
+    b: &[f64],
+    m: &[f64],
+    dispersion: f64,
+    coefficients: [f64; 2],
+    false_alarm: f64,
+) -> MisfitTest {
     assert_eq!(
         b.len(),
         m.len(),
@@ -88,8 +106,10 @@ pub fn misfit_test(b: &[f64], m: &[f64], dispersion: f64, false_alarm: f64) -> M
         sum_m += mi;
         sum_m2 += mi * mi;
     }
-    let kappa4_over_phi2 = (phi.powi(3) + 3.0 * phi * phi - 2.0 * phi - 1.0) / (phi * phi);
-    let var = 2.0 * sum_m2 + kappa4_over_phi2 * sum_m;
+    let [a1, a2] = coefficients.map(|a| if a.is_finite() { a.max(0.0) } else { 1.0 });
+    let x = phi - 1.0;
+    let kappa4 = (phi.powi(3) + 3.0 * phi * phi - 2.0 * phi - 1.0) * sum_m;
+    let var = (2.0 * sum_m2 * (1.0 + 2.0 * a1 * x + a2 * x * x) + kappa4) / (phi * phi);
     let x = s / phi;
     let (statistic, sigma, dof, z) = if sum_m > 0.0 && var > 0.0 {
         let nu = 2.0 * sum_m * sum_m / var;
@@ -107,6 +127,7 @@ pub fn misfit_test(b: &[f64], m: &[f64], dispersion: f64, false_alarm: f64) -> M
     };
     MisfitTest {
         dispersion: phi,
+        coefficients: [a1, a2],
         statistic,
         sigma,
         dof,
@@ -192,7 +213,7 @@ mod tests {
                 .iter()
                 .map(|&v| Poisson::new(v).unwrap().sample(&mut rng))
                 .collect();
-            flags += usize::from(misfit_test(&b, &m, 1.0, alpha).biased);
+            flags += usize::from(misfit_test(&b, &m, 1.0, [1.0, 1.0], alpha).biased);
         }
         assert!(
             (61..=139).contains(&flags),
@@ -207,10 +228,10 @@ mod tests {
         let mut stats = Vec::new();
         for _ in 0..2000 {
             let b = replay_like(&m10, photons, counts, &mut rng);
-            let t = misfit_test(&b, &m10, 1.0 + f, alpha);
+            let t = misfit_test(&b, &m10, 1.0 + f, [1.0, 1.0], alpha);
             scaled += usize::from(t.biased);
             stats.push(t.statistic);
-            unscaled += usize::from(misfit_test(&b, &m10, 1.0, alpha).biased);
+            unscaled += usize::from(misfit_test(&b, &m10, 1.0, [1.0, 1.0], alpha).biased);
         }
         assert!(
             (61..=139).contains(&scaled),
@@ -224,5 +245,90 @@ mod tests {
             (mean - 1.0).abs() < 4.0 * sd / 2000f64.sqrt(),
             "mean {mean} sd {sd}"
         );
+    }
+
+    /// Replay photons shared between neighbouring bins (an IRF of shares 1/4, 1/2, 1/4)
+    /// correlate the excess noise. With the dispersion and variance coefficients the replay
+    /// source reports (computed here as `Replay::noise` computes them, from the sample
+    /// covariance's expectation `S_ij = sum_o n_o s_(i-o) s_(j-o)`), the false-alarm rate is
+    /// what it says. Taken as independent bins (a1 = a2 = 1) the spread is underestimated by
+    /// about sqrt(1 + rho) = 1.4, rho = sum_(k != 0) (autocorrelation of the shares)^2 =
+    /// 2 ((1/2 / 3/4)^2 + (1/8 / 3/4)^2) = 0.94, and a nominal 5 % becomes ~10 %. Same binomial
+    /// band as above: [61, 139] of 2000.
+    #[test]
+    fn false_alarm_rate_holds_for_bin_correlated_replay_counts() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let alpha = 0.05;
+        let share = [0.25, 0.5, 0.25];
+        // Photon origins: a smooth density over 4000 bins; bins i = o - 1, o, o + 1.
+        let origin = expectation(4000, 1.0);
+        let n = origin.len();
+        let photons = 20_000usize;
+        let counts = 4e5;
+        let s = counts / photons as f64;
+        let total: f64 = origin.iter().sum();
+        let p: Vec<f64> = origin.iter().map(|v| v / total).collect();
+        let mut m = vec![0.0; n];
+        let mut band = vec![[0.0; 3]; n]; // band[i][k] = E S_(i, i + k)
+        for o in 0..n {
+            for (a, sa) in share.iter().enumerate() {
+                let Some(i) = (o + a).checked_sub(1).filter(|&i| i < n) else {
+                    continue;
+                };
+                m[i] += s * photons as f64 * p[o] * sa;
+                for (b2, sb) in share.iter().enumerate().skip(a) {
+                    if let Some(j) = (o + b2).checked_sub(1).filter(|&j| j < n) {
+                        band[i][j - i] += photons as f64 * p[o] * sa * sb;
+                    }
+                }
+            }
+        }
+        let sum_m: f64 = m.iter().sum();
+        let diag: f64 = band.iter().map(|b| b[0] * b[0]).sum();
+        let off: f64 = band.iter().map(|b| 2.0 * (b[1] * b[1] + b[2] * b[2])).sum();
+        let sum_s: f64 = band.iter().map(|b| b[0]).sum();
+        let phi = 1.0 + s * s * sum_s / sum_m;
+        let rho = off / diag;
+        assert!((0.9..1.0).contains(&rho), "rho {rho}");
+        // a1, a2 as Replay::noise defines them, with l = m / s the sample cube's expectation.
+        let l: Vec<f64> = m.iter().map(|v| v / s).collect();
+        let (sum_l, sum_l2) = (l.iter().sum::<f64>(), l.iter().map(|v| v * v).sum::<f64>());
+        let sum_ls: f64 = l.iter().zip(&band).map(|(li, b)| li * b[0]).sum();
+        let a1 = sum_ls * sum_l / (sum_l2 * sum_s);
+        let a2 = (diag + off) * sum_l * sum_l / (sum_s * sum_s * sum_l2);
+        let cdf: Vec<f64> = p
+            .iter()
+            .scan(0.0, |acc, v| {
+                *acc += v;
+                Some(*acc)
+            })
+            .collect();
+        let (mut with, mut without) = (0, 0);
+        for _ in 0..2000 {
+            let mut lambda = vec![0.0; n];
+            for _ in 0..photons {
+                let u: f64 = rng.gen();
+                let o = cdf.partition_point(|&c| c < u).min(n - 1);
+                for (a, sa) in share.iter().enumerate() {
+                    if let Some(i) = (o + a).checked_sub(1).filter(|&i| i < n) {
+                        lambda[i] += sa;
+                    }
+                }
+            }
+            let b: Vec<f64> = lambda
+                .iter()
+                .map(|&l| {
+                    if l > 0.0 {
+                        Poisson::new(s * l).unwrap().sample(&mut rng)
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            with += usize::from(misfit_test(&b, &m, phi, [a1, a2], alpha).biased);
+            without += usize::from(misfit_test(&b, &m, phi, [1.0, 1.0], alpha).biased);
+        }
+        assert!((61..=139).contains(&with), "with rho: {with} of 2000");
+        assert!(without > 139, "without rho: {without} of 2000");
     }
 }

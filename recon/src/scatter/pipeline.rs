@@ -115,6 +115,11 @@ pub struct Settings {
     /// that hold `N_eff` effective photons. A property of the data, not a tuning knob: the
     /// caller takes it from the measurement (scene.toml `sensor.replay_effective_photons`).
     pub count_dispersion: f64,
+    /// Variance coefficients `[a1, a2]` of the counts' excess noise ([`misfit_test`]): counts
+    /// redrawn from replay data carry unequal photon weights shared between neighbouring bins
+    /// by the IRF, which widens the misfit's spread (scene.toml
+    /// `sensor.replay_variance_coefficients`). `[1, 1]` for a camera.
+    pub count_variance_coefficients: [f64; 2],
     /// False-alarm rate of the model-bias flag ([`misfit_test`]): the chance that a right
     /// model is flagged because of counting noise alone.
     pub misfit_false_alarm: f64,
@@ -135,6 +140,7 @@ impl Settings {
             early_fraction: 0.1,
             min_photons: 1e4,
             count_dispersion: 1.0,
+            count_variance_coefficients: [1.0, 1.0],
             misfit_false_alarm: 1e-3,
         }
     }
@@ -395,6 +401,7 @@ pub fn reconstruct(
         b,
         &m,
         settings.count_dispersion,
+        settings.count_variance_coefficients,
         settings.misfit_false_alarm,
     );
     if test.biased {
