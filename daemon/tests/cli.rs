@@ -63,6 +63,19 @@ fn synth_then_recon_writes_the_documented_outputs() {
     }
     assert_eq!(v["kernel"], "extrapolated");
     assert_eq!(v["model"], "full-slab");
+    // the image sum it used, and the Poisson noise of a model-drawn folder
+    assert!(
+        v["image_pairs"].as_u64().unwrap() > 4,
+        "{}",
+        v["image_pairs"]
+    );
+    assert_eq!(v["image_pairs_setting"], "converged");
+    assert_eq!(v["count_dispersion"], 1.0);
+    assert!(v["replay_effective_photons"].is_null());
+    assert!(v["model_bias_test"]["statistic"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
     let musp = v["mu_s_prime_per_mm"].as_f64().unwrap();
     assert!((musp - 1.0).abs() < 0.05, "mu_s' {musp}");
     for f in [
@@ -106,6 +119,41 @@ fn thesis_preset_and_kernel_are_reported() {
     assert_eq!(v["kernel"], "thesis");
     assert_eq!(v["settings"]["medium_solver"], "rmsprop");
     assert_eq!(v["settings"]["mu_a_estimate"], "naive");
+}
+
+/// The shipped replay folder: the dispersion comes from its scene.toml (1e7 counts from
+/// 999 392 effective photons: 1 + 1e7 / 999 392 = 11.006), the image-pair count is the one
+/// asked for, and --image-pairs is refused with the thesis kernel, whose four terms define it.
+#[test]
+fn replay_folder_reports_its_dispersion_and_the_image_pairs_used() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim-devices/data/slab2x8-a");
+    let out = tmp.path().join("r");
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "recon",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        allphotons(&args)
+    };
+    let o = run(&["--image-pairs", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["image_pairs"], 3);
+    assert_eq!(v["image_pairs_setting"], "3");
+    let d = v["count_dispersion"].as_f64().unwrap();
+    assert!(
+        (d - (1.0 + 1e7 / 999_392.18)).abs() < 1e-3,
+        "dispersion {d}"
+    );
+    assert_eq!(v["model_bias_test"]["dispersion"], v["count_dispersion"]);
+    let o = run(&["--kernel", "thesis", "--image-pairs", "3"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--image-pairs"), "{}", stderr(&o));
 }
 
 fn replace_in(path: &Path, from: &str, to: &str) {

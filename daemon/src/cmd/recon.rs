@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use allphotons_recon::scatter::{
-    reconstruct, Forward, MediumSolver, Reconstruction, Settings, TargetSolver,
+    reconstruct, Forward, MediumSolver, MisfitTest, Reconstruction, Settings, TargetSolver,
 };
 use anyhow::Context;
 use clap::Args;
@@ -49,6 +49,23 @@ fn describe_settings(s: &Settings) -> serde_json::Value {
         "weights": format!("{:?}", s.weights),
         "alternations": s.alternations,
         "mu_s_initial_per_mm": s.mu_s_initial,
+        "misfit_false_alarm": s.misfit_false_alarm,
+    })
+}
+
+/// The model-bias test for result.json.
+pub fn describe_misfit_test(t: &MisfitTest) -> serde_json::Value {
+    let finite = |v: f64| v.is_finite().then_some(v);
+    json!({
+        "statistic": finite(t.statistic),
+        "sigma": finite(t.sigma),
+        "dof": t.dof,
+        "z": finite(t.z),
+        "p_value": t.p_value,
+        "false_alarm": t.false_alarm,
+        "dispersion": t.dispersion,
+        "variance_coefficients": t.coefficients,
+        "biased": t.biased,
     })
 }
 
@@ -63,9 +80,17 @@ pub fn run_recon(
     let m = folder::load_measurement(folder_path)?;
     let scene = measurement_scene(&m, model)
         .with_context(|| format!("{}", folder_path.join("scene.toml").display()))?;
-    let settings = method.settings()?;
+    let mut settings = method.settings()?;
     let (ny, nx, nt) = m.histogram.dim();
     let b = to_tyx(&m.histogram);
+    // The counts' dispersion is a property of the data: 1 for a camera, 1 + counts / N_eff for
+    // a histogram redrawn from replay data (scene.toml sensor.replay_effective_photons).
+    settings.count_dispersion = m.scene.sensor.count_dispersion(b.iter().sum());
+    settings.count_variance_coefficients = m
+        .scene
+        .sensor
+        .replay_variance_coefficients
+        .unwrap_or([1.0, 1.0]);
     let forward = Forward::new(scene);
     let rec = reconstruct(&forward, &b, &settings)
         .with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
@@ -131,10 +156,16 @@ pub fn run_recon(
         "mu_s_prime_per_mm": rec.mu_s_prime,
         "kernel": kernel_name,
         "model": model_name,
+        "image_pairs": rec.image_pairs,
+        "image_pairs_setting": model.images()?.describe(),
         "lateral": format!("{:?}", forward.grid().lateral).to_lowercase(),
         "iterations": rec.iterations,
         "misfit": rec.relative_misfit,
         "misfit_poisson_expected": rec.poisson_misfit,
+        "count_dispersion": rec.misfit_test.dispersion,
+        "replay_effective_photons": m.scene.sensor.replay_effective_photons,
+        "replay_variance_coefficients": m.scene.sensor.replay_variance_coefficients,
+        "model_bias_test": describe_misfit_test(&rec.misfit_test),
         "wall_time_s": wall,
         "mu_a_estimates_per_mm": {
             "naive_slope": rec.mu_a_naive,
@@ -166,11 +197,12 @@ pub fn run(args: ReconArgs) -> anyhow::Result<()> {
     } else {
         let r = &o.rec;
         println!(
-            "mu_a = {:.5}/mm, mu_s' = {:.4}/mm ({} model, {} kernel), misfit {:.3e}, {:.3} s{}",
+            "mu_a = {:.5}/mm, mu_s' = {:.4}/mm ({} model, {} kernel, {} image pairs), misfit {:.3e}, {:.3} s{}",
             r.mu_a,
             r.mu_s_prime,
             o.result["model"].as_str().unwrap_or(""),
             o.result["kernel"].as_str().unwrap_or(""),
+            r.image_pairs,
             r.relative_misfit,
             o.result["wall_time_s"].as_f64().unwrap_or(0.0),
             if r.low_confidence.is_empty() {
