@@ -31,7 +31,7 @@ fn scatter_pareto_writes_csv_png_and_markdown() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "case,method,photons,wall_s,mu_s_prime,mu_a,mu_s_prime_rel_err,mu_a_rel_err,iou,correlation,misfit_over_poisson,misfit_noise,low_confidence"
+        "case,method,photons,wall_s,mu_s_prime,mu_a,mu_s_prime_rel_err,mu_a_rel_err,iou,correlation,misfit_over_poisson,misfit_noise,low_confidence,image_pairs,count_dispersion,bias_statistic,bias_sigma,bias_z,model_bias"
     );
     assert_eq!(lines.count(), 2, "{csv}");
     for png in ["pareto_mu_s.png", "pareto_target.png"] {

@@ -22,7 +22,7 @@ use allphotons_recon::scatter::baseline::{closed_form, early_photons, time_avera
 use allphotons_recon::scatter::estimate::{pixel_sum, Lm, RmsProp};
 use allphotons_recon::scatter::metrics::{correlation, iou_half_max};
 use allphotons_recon::scatter::{reconstruct, Forward, MediumSolver, Settings, TargetSolver};
-use allphotons_sim_devices::replay::{HistogramSpec, Replay};
+use allphotons_sim_devices::replay::{Face, HistogramSpec, Replay};
 use anyhow::Context;
 use clap::Args;
 
@@ -156,6 +156,14 @@ fn flags(model: ModelArg, kernel: KernelArg, lateral: LateralArg) -> ModelFlags 
     }
 }
 
+/// The default model with the extrapolated kernel's image sum cut to `pairs` pairs.
+fn pairs_flags(pairs: usize) -> ModelFlags {
+    ModelFlags {
+        image_pairs: Some(pairs),
+        ..default_flags()
+    }
+}
+
 pub(crate) fn default_flags() -> ModelFlags {
     flags(
         ModelArg::FullSlab,
@@ -207,6 +215,11 @@ fn pareto_methods() -> Vec<Method> {
         method("model-thesis", "default with the thesis two-half-slab model", flags(M::Thesis, K::Extrapolated, L::Periodic), d(), false),
         method("model-thesis-padded", "default, thesis model, zero-padded lateral", flags(M::Thesis, K::Extrapolated, L::Padded), d(), false),
         method("padded", "default, zero-padded lateral convolutions", flags(M::FullSlab, K::Extrapolated, L::Padded), d(), false),
+        method("pairs-1", "default with the extrapolated kernel's image sum cut to 1 pair (m = 0)", pairs_flags(1), d(), false),
+        method("pairs-2", "default, 2 image pairs (m = 0, 1)", pairs_flags(2), d(), false),
+        method("pairs-3", "default, 3 image pairs (m = -1..1)", pairs_flags(3), d(), false),
+        method("pairs-4", "default, 4 image pairs (m = -1..2; the thesis kernel's count, here with the extrapolated boundary)", pairs_flags(4), d(), false),
+        method("pairs-6", "default, 6 image pairs (m = -2..3)", pairs_flags(6), d(), false),
         method("admm-10", "default with 10 ADMM iterations per update", default_flags(), with_admm(10), false),
         method("admm-200", "default with 200 ADMM iterations per update", default_flags(), with_admm(200), false),
         method("tikhonov", "default with Tikhonov for T", default_flags(), Settings { target: TargetSolver::Tikhonov, ..d() }, false),
@@ -226,6 +239,15 @@ struct Case {
     mu_a: f64,
     /// Detected Monte Carlo photons behind the histogram (`mc.json`), when it came from a replay.
     mc_detected: Option<f64>,
+    /// Effective independent photons behind the histogram (scene.toml
+    /// `sensor.replay_effective_photons`), when it came from a replay.
+    effective_photons: Option<f64>,
+    /// Variance over mean of the counts about their exact expectation (1 + counts / N_eff for
+    /// replay data, 1 for Poisson draws from a model).
+    dispersion: f64,
+    /// Variance coefficients of the replay noise (scene.toml
+    /// `sensor.replay_variance_coefficients`; [1, 1] for Poisson draws).
+    coefficients: [f64; 2],
 }
 
 fn load_case(name: &str, dir: &Path) -> anyhow::Result<Case> {
@@ -244,8 +266,16 @@ fn load_case(name: &str, dir: &Path) -> anyhow::Result<Case> {
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .and_then(|v| v["detected"].as_f64());
+    let dispersion = m.scene.sensor.count_dispersion(b.iter().sum());
     Ok(Case {
         mc_detected,
+        effective_photons: m.scene.sensor.replay_effective_photons,
+        dispersion,
+        coefficients: m
+            .scene
+            .sensor
+            .replay_variance_coefficients
+            .unwrap_or([1.0, 1.0]),
         name: name.to_string(),
         b,
         mask,
@@ -271,6 +301,18 @@ struct Row {
     misfit_ratio: f64,
     misfit_noise: f64,
     flags: String,
+    /// Image pairs the model summed (0 for the baselines).
+    image_pairs: usize,
+    /// The counts' dispersion the model-bias test assumed.
+    dispersion: f64,
+    /// The model-bias statistic, sum (b - m)^2 / (dispersion sum m): 1 for a right model.
+    bias_statistic: f64,
+    /// Its standard deviation under a right model.
+    bias_sigma: f64,
+    /// Its normal score.
+    bias_z: f64,
+    /// Whether the reconstruction flagged model bias.
+    biased: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -311,6 +353,17 @@ fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result
         misfit_ratio: f64::NAN,
         misfit_noise: misfit_noise(b),
         flags: String::new(),
+        image_pairs: 0,
+        dispersion: case.dispersion,
+        bias_statistic: f64::NAN,
+        bias_sigma: f64::NAN,
+        bias_z: f64::NAN,
+        biased: false,
+    };
+    let settings = Settings {
+        count_dispersion: case.dispersion,
+        count_variance_coefficients: case.coefficients,
+        ..m.settings.clone()
     };
     let mut image = Vec::new();
     for _ in 0..repeat.max(1) {
@@ -319,12 +372,17 @@ fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result
             Kind::Recon => {
                 // The forward model is built inside the timing: its kernel cache is part of the cost.
                 let forward = Forward::new(scene.clone());
-                let r = reconstruct(&forward, b, &m.settings)?;
+                let r = reconstruct(&forward, b, &settings)?;
                 times.push(t.elapsed().as_secs_f64());
                 row.mu_s = r.mu_s_prime;
                 row.mu_a = r.mu_a;
                 row.misfit_ratio = r.relative_misfit / r.poisson_misfit;
                 row.flags = r.low_confidence.join("; ");
+                row.image_pairs = r.image_pairs;
+                row.bias_statistic = r.misfit_test.statistic;
+                row.bias_sigma = r.misfit_test.sigma;
+                row.bias_z = r.misfit_test.z;
+                row.biased = r.misfit_test.biased;
                 image = r.target;
             }
             Kind::TimeAveraged | Kind::Early => {
@@ -362,7 +420,7 @@ fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result
     Ok(row)
 }
 
-const CSV_HEADER: &str = "case,method,photons,wall_s,mu_s_prime,mu_a,mu_s_prime_rel_err,mu_a_rel_err,iou,correlation,misfit_over_poisson,misfit_noise,low_confidence";
+const CSV_HEADER: &str = "case,method,photons,wall_s,mu_s_prime,mu_a,mu_s_prime_rel_err,mu_a_rel_err,iou,correlation,misfit_over_poisson,misfit_noise,low_confidence,image_pairs,count_dispersion,bias_statistic,bias_sigma,bias_z,model_bias";
 
 fn csv(rows: &[Row]) -> String {
     let mut s = String::from(CSV_HEADER);
@@ -370,7 +428,7 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{:.0},{:.4},{:.5},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},\"{}\"",
+            "{},{},{:.0},{:.4},{:.5},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},\"{}\",{},{:.3},{:.5},{:.5},{:.2},{}",
             r.case,
             r.method,
             r.photons,
@@ -383,10 +441,25 @@ fn csv(rows: &[Row]) -> String {
             r.corr,
             r.misfit_ratio,
             r.misfit_noise,
-            r.flags.replace('"', "'")
+            r.flags.replace('"', "'"),
+            r.image_pairs,
+            r.dispersion,
+            r.bias_statistic,
+            r.bias_sigma,
+            r.bias_z,
+            r.biased
         );
     }
     s
+}
+
+/// "statistic (z)" of the model-bias test, or "-" for the baselines.
+fn bias(r: &Row) -> String {
+    if r.bias_statistic.is_finite() {
+        format!("{:.3} ({:.1})", r.bias_statistic, r.bias_z)
+    } else {
+        "-".to_string()
+    }
 }
 
 fn f(v: f64, digits: usize) -> String {
@@ -515,7 +588,8 @@ pub fn pareto(a: ParetoArgs) -> anyhow::Result<()> {
     md.push_str("![mu_s' error against time](pareto_mu_s.png)\n![target error against time](pareto_target.png)\n\n");
     md.push_str("Charts: log-log, x = wall time (s); blue = synthetic, red = Monte Carlo; filled squares = thesis settings, crosses = the others. ");
     md.push_str("Bottom left is better; a point is on the Pareto front when no other point on the same case is both faster and more accurate.\n\n");
-    md.push_str("| case | method | time s | mu_s' | mu_s' err | mu_a | mu_a err | IoU | corr | front | flags |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str("Model-bias test: each reconstruction's misfit sum (b - m)^2 over what counting noise gives a right model, dispersion x sum m, with the counts' dispersion 1 for the synthetic Poisson draw and 1 + counts / N_eff for the Monte Carlo replay data (N_eff, the effective photons behind the histogram, and the variance coefficients of its noise are recorded in its scene.toml); z is its normal score and the flag (in \"flags\") is raised at z > 3.09 (false-alarm rate 1e-3). \"pairs\" = image-source pairs the model's slab Green's functions summed (the most over d1, d2 and d1 + d2; converged to 1e-12 unless the method cuts it).\n\n");
+    md.push_str("| case | method | time s | mu_s' | mu_s' err | mu_a | mu_a err | IoU | corr | front | pairs | misfit / noise (z) | flags |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &rows {
         let front = !rows.iter().any(|o| {
             o.case == r.case
@@ -525,7 +599,7 @@ pub fn pareto(a: ParetoArgs) -> anyhow::Result<()> {
         });
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.case,
             r.method,
             f(r.wall_s, 3),
@@ -536,6 +610,12 @@ pub fn pareto(a: ParetoArgs) -> anyhow::Result<()> {
             f(r.iou, 3),
             f(r.corr, 3),
             if front { "yes" } else { "" },
+            if r.image_pairs > 0 {
+                r.image_pairs.to_string()
+            } else {
+                "-".to_string()
+            },
+            bias(r),
             r.flags
         );
     }
@@ -593,6 +673,23 @@ pub fn photons(a: PhotonsArgs) -> anyhow::Result<()> {
         _ => 0.0,
     };
     let (ny, nx, nt) = case.m.histogram.dim();
+    let spec_at = |counts: Option<f64>, seed: u64| HistogramSpec {
+        rows: ny,
+        cols: nx,
+        pitch_mm: s.pixel_pitch_mm,
+        bins: nt,
+        bin_width_ps: s.bin_width_ps,
+        t0_ps: s.t0_ps,
+        mu_a: case.mu_a,
+        irf_fwhm_ps,
+        counts,
+        seed,
+    };
+    // The cube's expectation is a Monte Carlo sample of this many effective photons: N counts
+    // drawn from it have dispersion 1 + N / N_eff about the exact expectation.
+    let noise = replay.noise(&spec_at(None, 0), Face::Exit, &[case.mu_a])?;
+    let effective = noise.effective_photons;
+    case.coefficients = noise.variance_coefficients;
     let methods: Vec<Method> = photon_methods()
         .into_iter()
         .filter(|m| keep(&a.only, m.name))
@@ -600,21 +697,10 @@ pub fn photons(a: PhotonsArgs) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for &budget in &a.budgets {
         for seed in 1..=a.draws.max(1) {
-            let spec = HistogramSpec {
-                rows: ny,
-                cols: nx,
-                pitch_mm: s.pixel_pitch_mm,
-                bins: nt,
-                bin_width_ps: s.bin_width_ps,
-                t0_ps: s.t0_ps,
-                mu_a: case.mu_a,
-                irf_fwhm_ps,
-                counts: Some(budget),
-                seed,
-            };
-            let cube = replay.histogram(&spec)?;
+            let cube = replay.histogram(&spec_at(Some(budget), seed))?;
             let b = to_tyx(&cube);
             case.name = format!("mc-seed{seed}");
+            case.dispersion = 1.0 + b.iter().sum::<f64>() / effective;
             for m in &methods {
                 let mut r = evaluate(&case, &b, m, 1)?;
                 r.photons = budget;
@@ -680,21 +766,28 @@ pub fn photons(a: PhotonsArgs) -> anyhow::Result<()> {
         "Monte Carlo replay data `{}` (3e7 launched photons through the 2 x 8 mm slab with the \"A\" mask; \
          not drawn from any reconstruction model), redrawn at mu_a = {} /mm with Poisson noise at each budget, {} draw(s) each. \
          Acquisition time equivalent at {:.0e} counts/s: 1e7 counts = 100 s, 5e3 = 50 ms. \
-         Note: the replay file holds 2.7e5 detected photons, so budgets above ~3e5 counts reuse each Monte Carlo photon \
-         several times (the Monte Carlo's own noise then dominates the Poisson noise of the draw).\n",
+         Note: the replay file holds {} detected photons, worth {:.3e} effective independent photons in this cube \
+         (the IRF shares each photon between neighbouring bins, and absorption weights them unequally), so a budget of N counts \
+         reuses each N / N_eff times and the counts vary about the exact expectation with dispersion 1 + N / N_eff \
+         ({:.2} at 1e7 counts, {:.3} at 5e3): above ~1e6 counts the Monte Carlo's own noise dominates the Poisson noise of the draw. \
+         The model-bias flag is tested at that dispersion.\n",
         a.replay.display(),
         case.mu_a,
         a.draws.max(1),
-        COUNTS_PER_S
+        COUNTS_PER_S,
+        replay.detected.len(),
+        effective,
+        1.0 + 1e7 / effective,
+        1.0 + 5e3 / effective
     );
     md.push_str("![mu_s' error against photons](photons_mu_s.png)\n![IoU against photons](photons_iou.png)\n\n");
     md.push_str("Charts: x = log10 of the acquisition time in seconds (-1.3 = 50 ms, 2 = 100 s); top: mu_s' relative error (log), bottom: IoU at half maximum against the mask. ");
     md.push_str("Baselines get mu_s' from the closed form (Patterson peak time).\n\n");
-    md.push_str("| counts | time | method | mu_s' | mu_s' err | mu_a err | IoU | corr | low-confidence flags |\n|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str("| counts | time | method | mu_s' | mu_s' err | mu_a err | IoU | corr | dispersion | misfit / noise (z) | low-confidence flags |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &rows {
         let _ = writeln!(
             md,
-            "| {:.0e} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {:.0e} | {} | {} | {} | {} | {} | {} | {} | {:.3} | {} | {} |",
             r.photons,
             secs(r.photons / COUNTS_PER_S),
             r.method,
@@ -703,6 +796,8 @@ pub fn photons(a: PhotonsArgs) -> anyhow::Result<()> {
             pct(r.mu_a_err),
             f(r.iou, 3),
             f(r.corr, 3),
+            r.dispersion,
+            bias(r),
             r.flags
         );
     }
@@ -768,6 +863,27 @@ fn model_variants() -> Vec<(String, ModelFlags, bool, usize)> {
     v
 }
 
+/// Image-pair counts swept in the model-choice study (plus the converged sum).
+const PAIR_SWEEP: [usize; 8] = [1, 2, 3, 4, 5, 6, 8, 10];
+
+/// The model-choice settings of one variant: the default schedule, mu_a fitted by LM or not.
+fn variant_method(fl: &ModelFlags, fit_mu_a: bool) -> Method {
+    Method {
+        name: "x",
+        what: "",
+        kind: Kind::Recon,
+        flags: fl.clone(),
+        settings: Settings {
+            medium: MediumSolver::Lm(Lm {
+                fit_mu_a,
+                ..Lm::default()
+            }),
+            ..Settings::default()
+        },
+        thesis: false,
+    }
+}
+
 /// `bench scatter-models`.
 pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -780,78 +896,96 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
     let mut complexity = Vec::new();
     for c in &cases {
         for (name, fl, fit_mu_a, cx) in &variants {
-            let m = Method {
-                name: "x",
-                what: "",
-                kind: Kind::Recon,
-                flags: fl.clone(),
-                settings: Settings {
-                    medium: MediumSolver::Lm(Lm {
-                        fit_mu_a: *fit_mu_a,
-                        ..Lm::default()
-                    }),
-                    ..Settings::default()
-                },
-                thesis: false,
-            };
-            let mut r = evaluate(c, &c.b, &m, 1)?;
+            let mut r = evaluate(c, &c.b, &variant_method(fl, *fit_mu_a), 1)?;
             r.method = name.clone();
             eprintln!(
-                "{:<10} {:<50} mu_s' err {:>7} mu_a err {:>7} misfit/poisson {:.4} IoU {}",
+                "{:<10} {:<50} mu_s' err {:>7} mu_a err {:>7} misfit/noise {}",
                 r.case,
                 r.method,
                 pct(r.mu_s_err),
                 pct(r.mu_a_err),
-                r.misfit_ratio,
-                f(r.iou, 3)
+                bias(&r)
             );
             rows.push(r);
             complexity.push(*cx);
         }
     }
-    write(&a.out.join("models.csv"), &csv(&rows))?;
+    // Image-pair sweep on the default model (full slab, extrapolated, periodic, mu_a fixed).
+    let mut sweep = Vec::new();
+    for c in &cases {
+        for pairs in PAIR_SWEEP.iter().map(|&p| Some(p)).chain([None]) {
+            let fl = ModelFlags {
+                image_pairs: pairs,
+                ..default_flags()
+            };
+            let mut r = evaluate(c, &c.b, &variant_method(&fl, false), 1)?;
+            r.method = format!(
+                "full-slab/extrapolated/periodic/mu_a-fixed/pairs-{}",
+                pairs.map_or("converged".to_string(), |p| p.to_string())
+            );
+            eprintln!(
+                "{:<10} {:<60} mu_s' err {:>7} misfit/noise {}",
+                r.case,
+                r.method,
+                pct(r.mu_s_err),
+                bias(&r)
+            );
+            sweep.push(r);
+        }
+    }
+    let all: Vec<Row> = rows.iter().chain(&sweep).cloned().collect();
+    write(&a.out.join("models.csv"), &csv(&all))?;
     let mut md =
         String::from("# Model choice on Monte Carlo data (`allphotons bench scatter-models`)\n\n");
     md.push_str("Cases: **mc-a-mask** = `sim-devices/data/slab2x8-a` (\"A\" mask, 25 % clear), **mc-clear** = `sim-devices/data/slab2x8-clear` (no mask); both 2 x 8 mm, mu_s' = 1/mm, mu_a = 0.01/mm, n = 1.4 in air (index mismatch), 1e7 counts. ");
     md.push_str("Every variant uses the default schedule (LM, relative weights, ADMM); \"mu_a-fixed\" takes mu_a from the model-corrected late slope, \"mu_a-fitted\" lets LM fit it jointly.\n\n");
-    md.push_str("**Within the noise**: the misfit ||b - m||^2 / ||b||^2 divided by the misfit Poisson noise alone gives (sum b / sum b^2) is 1 for a perfect model; ");
-    md.push_str("a variant is within the noise of the best one when its ratio exceeds the best ratio by less than 2 sigma, sigma = sqrt(sum(2 b^2 + b)) / sum(b) (the spread of that ratio under Poisson noise), widened by the factor k by which the draw reuses each Monte Carlo photon (a perfect model then has a ratio of about k, less what the free target T absorbs). Ties in complexity go to the smaller misfit. ");
-    md.push_str("Complexity = departures from the simplest variant (thesis model, thesis kernel, periodic lateral, mu_a fixed).\n\n");
+    md.push_str("**Within the noise** = the reconstruction's own model-bias flag is not raised. The flag compares the fit's misfit sum (b - m)^2 with what counting noise gives a right model, dispersion x sum m, ");
+    md.push_str("and raises at z > 3.09 (false-alarm rate 1e-3; Satterthwaite chi-square, Wilson-Hilferty tail). ");
+    md.push_str("The noise is what the replay data say: both histograms were redrawn from Monte Carlo photons, so they vary about the exact expectation with dispersion 1 + x, x = counts / N_eff, N_eff the effective independent photons behind the histogram, and the misfit's null variance is 2 sum m^2 (1 + 2 a1 x + a2 x^2) (plus a fourth-cumulant term), where a1, a2 > 1 because the photons carry unequal absorption weights and the IRF shares each between neighbouring bins; all three are recorded in the folder's scene.toml (`sensor.replay_effective_photons`, `sensor.replay_variance_coefficients`). ");
+    md.push_str("A Poisson test (dispersion 1) would flag every model here, the exact expectation included. ");
+    md.push_str("The chosen model is the simplest (fewest departures from thesis model, thesis kernel, periodic lateral, mu_a fixed) that is not flagged; ties go to the smaller misfit. ");
+    md.push_str("The statistic judges the fit as made, mask prior included: on 1e7 Poisson counts drawn from the fitted model itself the default L1/TV weights leave about 5 % excess (0.5 % of the noise here, dispersion 5-11).\n\n");
     let mut pts: Vec<OwnedSeries> = Vec::new();
+    let mut verdicts = Vec::new();
     for (c, colour) in cases.iter().zip([BLUE, RED]) {
         let idx: Vec<usize> = (0..rows.len())
             .filter(|&i| rows[i].case == c.name)
             .collect();
-        let best = idx
-            .iter()
-            .map(|&i| rows[i].misfit_ratio)
-            .fold(f64::INFINITY, f64::min);
-        // Counts drawn from a replay reuse each Monte Carlo photon `counts / detected` times,
-        // so the noise is that much larger than the Poisson noise of the counts alone.
-        let photons: f64 = c.b.iter().sum();
-        let k = 1.0 + c.mc_detected.map_or(0.0, |d| photons / d);
-        let sigma = k * rows[idx[0]].misfit_noise;
         let within: Vec<usize> = idx
             .iter()
             .copied()
-            .filter(|&i| rows[i].misfit_ratio - best <= 2.0 * sigma)
+            .filter(|&i| rows[i].bias_statistic.is_finite() && !rows[i].biased)
             .collect();
         let simplest = within.iter().copied().min_by(|&i, &j| {
-            (complexity[i], rows[i].misfit_ratio)
-                .partial_cmp(&(complexity[j], rows[j].misfit_ratio))
+            (complexity[i], rows[i].bias_statistic)
+                .partial_cmp(&(complexity[j], rows[j].bias_statistic))
                 .unwrap_or(std::cmp::Ordering::Equal)
         });
+        let best = idx.iter().copied().min_by(|&i, &j| {
+            rows[i]
+                .bias_statistic
+                .partial_cmp(&rows[j].bias_statistic)
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
+        let photons: f64 = c.b.iter().sum();
         let _ = writeln!(
             md,
-            "## {}\n\nbest misfit / Poisson = {:.4}; Monte Carlo reuse factor k = 1 + counts / detected photons = {:.1}; sigma = k x {:.4} = {:.4}\n",
-            c.name, best, k, rows[idx[0]].misfit_noise, sigma
+            "## {}\n\n{:.3e} counts from {} effective photons: dispersion {:.2}, variance coefficients a1 = {:.3}, a2 = {:.3} (the earlier estimate 1 + counts / detected photons = {} ignored the IRF's sharing of each photon between bins and the unequal weights); sd of the statistic under a right model {:.4}.\n",
+            c.name,
+            photons,
+            c.effective_photons.map_or("-".to_string(), |n| format!("{n:.3e}")),
+            c.dispersion,
+            c.coefficients[0],
+            c.coefficients[1],
+            c.mc_detected.map_or("-".to_string(), |d| format!("{:.1}", 1.0 + photons / d)),
+            rows[idx[0]].bias_sigma,
         );
-        md.push_str("| variant | complexity | mu_s' | mu_s' err | mu_a | mu_a err | IoU | misfit / Poisson | within noise |\n|---|---|---|---|---|---|---|---|---|\n");
+        md.push_str("| variant | complexity | mu_s' | mu_s' err | mu_a | mu_a err | IoU | misfit / noise (z) | within noise |\n|---|---|---|---|---|---|---|---|---|\n");
         for &i in &idx {
             let r = &rows[i];
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {} | {} | {} | {:.4} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 r.method,
                 complexity[i],
                 f(r.mu_s, 3),
@@ -859,27 +993,76 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
                 f(r.mu_a, 4),
                 pct(r.mu_a_err),
                 f(r.iou, 3),
-                r.misfit_ratio,
+                bias(r),
                 if within.contains(&i) { "yes" } else { "" }
             );
         }
-        match simplest {
-            Some(i) => {
-                let _ = writeln!(
-                    md,
-                    "\nSimplest variant within the noise: **{}** (mu_s' error {}, mu_a error {}).\n",
-                    rows[i].method,
-                    pct(rows[i].mu_s_err),
-                    pct(rows[i].mu_a_err)
-                );
-            }
-            None => md.push_str("\nNo variant is within the noise.\n\n"),
-        }
+        let verdict = match (simplest, best) {
+            (Some(i), _) => format!(
+                "Simplest variant within the noise: **{}** (misfit / noise {}, mu_s' error {}, mu_a error {}).",
+                rows[i].method,
+                bias(&rows[i]),
+                pct(rows[i].mu_s_err),
+                pct(rows[i].mu_a_err)
+            ),
+            (None, Some(i)) => format!(
+                "No variant is within the noise (all flagged at z > 3.09). Closest: **{}** (misfit / noise {}, mu_s' error {}, mu_a error {}).",
+                rows[i].method,
+                bias(&rows[i]),
+                pct(rows[i].mu_s_err),
+                pct(rows[i].mu_a_err)
+            ),
+            (None, None) => "No variant produced a misfit.".to_string(),
+        };
+        let _ = writeln!(md, "\n{verdict}\n");
+        verdicts.push(format!("{}: {verdict}", c.name));
         let v: Vec<(f64, f64)> = idx
             .iter()
-            .map(|&i| (rows[i].misfit_ratio, rows[i].mu_s_err.max(1e-4)))
+            .map(|&i| (rows[i].bias_statistic, rows[i].mu_s_err.max(1e-4)))
             .collect();
         pts.push((c.name.clone(), v, colour, false));
+    }
+    // The image-pair table.
+    md.push_str("## Number of image pairs\n\n");
+    md.push_str("The default model (full slab, extrapolated kernel, periodic, mu_a fixed) with its slab Green's functions cut to P image pairs, taken nearest image first (m = 0, 1, -1, 2, ...), against the converged sum (pairs added until they fall below 1e-12 of the leading term over the 3.2 ns window; its row shows the largest count among the d1, d2 and d1 + d2 Green's functions). ");
+    md.push_str("P pairs are enough when the fit no longer moves by more than the noise: the misfit statistic within one null sd of the converged one (|delta| <= sd), and so for every larger P in the sweep.\n\n");
+    for c in &cases {
+        let idx: Vec<usize> = (0..sweep.len())
+            .filter(|&i| sweep[i].case == c.name)
+            .collect();
+        let conv = &sweep[*idx.last().expect("the converged row")];
+        let close = |r: &Row| (r.bias_statistic - conv.bias_statistic).abs() <= conv.bias_sigma;
+        // the first P from which every larger P in the sweep stays within the noise
+        let enough = (0..idx.len())
+            .find(|&k| idx[k..].iter().all(|&j| close(&sweep[j])))
+            .map(|k| &sweep[idx[k]]);
+        let _ = writeln!(md, "### {}\n", c.name);
+        md.push_str("| image pairs | mu_s' | mu_s' err | mu_a | mu_a err | IoU | misfit / noise (z) | delta vs converged | within noise |\n|---|---|---|---|---|---|---|---|---|\n");
+        for &i in &idx {
+            let r = &sweep[i];
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {} | {} | {} | {:+.4} | {} |",
+                r.image_pairs,
+                f(r.mu_s, 3),
+                pct(r.mu_s_err),
+                f(r.mu_a, 4),
+                pct(r.mu_a_err),
+                f(r.iou, 3),
+                bias(r),
+                r.bias_statistic - conv.bias_statistic,
+                if r.biased { "" } else { "yes" }
+            );
+        }
+        let line = match enough {
+            Some(r) if r.image_pairs < conv.image_pairs => format!(
+                "{} image pairs are enough here (sd of the statistic {:.4}); fewer move the fit by more than the noise.",
+                r.image_pairs, conv.bias_sigma
+            ),
+            _ => "Only the converged sum is within the noise of itself here.".to_string(),
+        };
+        let _ = writeln!(md, "\n{line}\n");
+        verdicts.push(format!("{}: {line}", c.name));
     }
     let series: Vec<PointSeries<'_>> = pts
         .iter()
@@ -890,14 +1073,18 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
         &series,
         true,
         true,
-        "misfit / Poisson misfit",
+        "misfit / counting noise",
         "mu_s' relative error",
         true,
         640,
         400,
     )?;
-    md.push_str("![mu_s' error against misfit](models.png)\n\nChart: each point is one variant (number = its row in the case's table, counting from 0); x = misfit over the Poisson misfit, y = mu_s' relative error; blue = A mask, red = clear slab. ");
-    md.push_str("A model whose misfit is within the noise but whose mu_s' is far off means the data cannot tell the models apart at this photon count; a model far from the noise floor is missing physics.\n");
+    md.push_str("![mu_s' error against misfit](models.png)\n\nChart: each point is one variant (number = its row in the case's table, counting from 0); x = misfit over the counting noise (1 = a right model), y = mu_s' relative error; blue = A mask, red = clear slab. ");
+    md.push_str("A model within the noise but with mu_s' far off means the data cannot tell the models apart at this photon count; a model far from 1 is missing physics.\n\n");
+    md.push_str("## Summary\n\n");
+    for v in &verdicts {
+        let _ = writeln!(md, "- {v}");
+    }
     write(&a.out.join("models.md"), &md)?;
     println!(
         "wrote {} (models.csv, models.png, models.md)",
