@@ -41,6 +41,30 @@ pub struct Sensor {
     pub t0_ps: f64,
     /// The instrument response.
     pub irf: Irf,
+    /// Counts redrawn from Monte Carlo replay data: the effective number of independent
+    /// photons behind their expectation (`sensor.replay_effective_photons`, written by the
+    /// simulators). Each photon is then reused `counts / N_eff` times on average and the counts
+    /// are over-dispersed by `1 + counts / N_eff` against the exact expectation. `None` for a
+    /// camera: Poisson counts, dispersion 1.
+    pub replay_effective_photons: Option<f64>,
+    /// Counts redrawn from replay data: `[a1, a2]` in the variance of a least-squares misfit
+    /// about the exact expectation m, `2 sum m^2 (1 + 2 a1 x + a2 x^2)` with
+    /// `x = counts / N_eff` (`sensor.replay_variance_coefficients`). Unequal photon weights
+    /// and the IRF's sharing of each photon between neighbouring bins make them exceed 1.
+    /// `None`: `[1, 1]`, independent bins of one dispersion.
+    pub replay_variance_coefficients: Option<[f64; 2]>,
+}
+
+impl Sensor {
+    /// Variance over mean of `counts` photon counts recorded this way against their exact
+    /// expectation: 1 for a camera (Poisson), `1 + counts / N_eff` for counts redrawn from
+    /// replay data (see [`Sensor::replay_effective_photons`]).
+    pub fn count_dispersion(&self, counts: f64) -> f64 {
+        match self.replay_effective_photons {
+            Some(n) if n > 0.0 => 1.0 + counts.max(0.0) / n,
+            _ => 1.0,
+        }
+    }
 }
 
 /// The instrument response function convolved with the model in time.
@@ -138,6 +162,8 @@ impl ScatterScene {
             t0_ps: Some(Field::Value(s.t0_ps)),
             irf_fwhm_ps: irf_fwhm_ps.map(Field::Value),
             irf: irf.map(Field::Value),
+            replay_effective_photons: s.replay_effective_photons.map(Field::Value),
+            replay_variance_coefficients: s.replay_variance_coefficients.map(Field::Value),
         };
         let m = &self.medium;
         let medium = MediumFile {
@@ -359,11 +385,39 @@ impl Check<'_> {
                 })
             }
         };
+        let replay_present = file.replay_effective_photons.is_some();
+        let replay = self.number(
+            "sensor.replay_effective_photons",
+            file.replay_effective_photons,
+            Rule::Positive("photons"),
+        );
+        let coefficients = match file.replay_variance_coefficients {
+            None => Some(None),
+            Some(Field::Value(c)) if c.iter().all(|v| v.is_finite() && *v > 0.0) => Some(Some(c)),
+            Some(Field::Value(c)) => {
+                self.push(
+                    "sensor.replay_variance_coefficients",
+                    ConfigErrorKind::InvalidValue,
+                    format!("must be two finite numbers > 0 [a1, a2], got {c:?}"),
+                );
+                None
+            }
+            Some(Field::WrongType(raw)) => {
+                self.push(
+                    "sensor.replay_variance_coefficients",
+                    ConfigErrorKind::WrongType,
+                    format!("expected [a1, a2], got {}", describe(&raw)),
+                );
+                None
+            }
+        };
         Some(Sensor {
             pixel_pitch_mm: pitch?,
             bin_width_ps: bin?,
             t0_ps: t0?,
             irf: irf?,
+            replay_effective_photons: optional(replay_present, replay)?,
+            replay_variance_coefficients: coefficients?,
         })
     }
 

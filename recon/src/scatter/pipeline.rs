@@ -10,6 +10,7 @@ use super::estimate::{
     MediumFit, RmsProp, SlopeFit,
 };
 use super::metrics::normalise;
+use super::misfit::{misfit_test, MisfitTest};
 use super::model::Forward;
 use super::target::{admm, admm_weights, tikhonov, AdmmState, LinearProblem, Weights};
 use super::transfer::Need;
@@ -109,6 +110,19 @@ pub struct Settings {
     pub early_fraction: f64,
     /// Below this many photons a result is flagged low-confidence.
     pub min_photons: f64,
+    /// Variance over mean of the counts about their exact expectation: 1 for a photon-counting
+    /// camera (Poisson), `1 + counts / N_eff` for counts redrawn from Monte Carlo replay data
+    /// that hold `N_eff` effective photons. A property of the data, not a tuning knob: the
+    /// caller takes it from the measurement (scene.toml `sensor.replay_effective_photons`).
+    pub count_dispersion: f64,
+    /// Variance coefficients `[a1, a2]` of the counts' excess noise ([`misfit_test`]): counts
+    /// redrawn from replay data carry unequal photon weights shared between neighbouring bins
+    /// by the IRF, which widens the misfit's spread (scene.toml
+    /// `sensor.replay_variance_coefficients`). `[1, 1]` for a camera.
+    pub count_variance_coefficients: [f64; 2],
+    /// False-alarm rate of the model-bias flag ([`misfit_test`]): the chance that a right
+    /// model is flagged because of counting noise alone.
+    pub misfit_false_alarm: f64,
 }
 
 impl Settings {
@@ -125,6 +139,9 @@ impl Settings {
             slope_window: (0.01, 0.3),
             early_fraction: 0.1,
             min_photons: 1e4,
+            count_dispersion: 1.0,
+            count_variance_coefficients: [1.0, 1.0],
+            misfit_false_alarm: 1e-3,
         }
     }
 }
@@ -165,6 +182,17 @@ pub struct Reconstruction {
     pub relative_misfit: f64,
     /// The same misfit expected from Poisson noise alone, sum(b)/sum(b^2).
     pub poisson_misfit: f64,
+    /// The model-bias test of the final fit (forward model, coefficients and mask as
+    /// reconstructed, see [`misfit_test`]) against the counts, at the settings' dispersion:
+    /// `biased` puts a reason in `low_confidence`. The mask's prior is part of the fit: with
+    /// the default relative weights it alone leaves ~6 % excess misfit on 1e7 Poisson counts
+    /// drawn from the very model fitted (z ~ 4.6; 0.6 % at 1e6, since that excess grows like
+    /// the counts while the noise grows like their square root), so above ~5e6 camera counts
+    /// the flag also fires when the prior, not the physics, limits the fit.
+    pub misfit_test: MisfitTest,
+    /// The most image pairs any of the final model's slab Green's functions summed
+    /// ([`Forward::image_pairs`]).
+    pub image_pairs: usize,
     /// Solver iterations per round.
     pub iterations: Vec<usize>,
     /// Reconstructed T normalised to [0, 1] (1st/99th percentiles).
@@ -368,6 +396,22 @@ pub fn reconstruct(
         .collect();
     let b2: f64 = b.iter().map(|v| v * v).sum();
     let poisson_misfit = photons / b2.max(1e-300);
+    let m: Vec<f64> = vp.u.iter().map(|v| v * vp.amplitude).collect();
+    let test = misfit_test(
+        b,
+        &m,
+        settings.count_dispersion,
+        settings.count_variance_coefficients,
+        settings.misfit_false_alarm,
+    );
+    if test.biased {
+        low.push(format!(
+            "model bias: misfit {:.3} x the counting noise (dispersion {:.2}), {:.1} sigma above \
+             a right model (false-alarm rate {:.0e}); the model or the mask prior misses \
+             structure the counts show",
+            test.statistic, test.dispersion, test.z, test.false_alarm
+        ));
+    }
     if photons < settings.min_photons {
         low.push(format!(
             "only {photons:.0} photons (< {:.0})",
@@ -402,6 +446,8 @@ pub fn reconstruct(
         amplitude: vp.amplitude,
         relative_misfit: vp.misfit,
         poisson_misfit,
+        misfit_test: test,
+        image_pairs: forward.image_pairs(mu_a, mu_s),
         iterations,
         target,
         target_raw: t,
