@@ -60,8 +60,9 @@ use crate::runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSetti
 pub const STATUS_EVERY: Duration = Duration::from_millis(250);
 /// The laser watchdog armed for the acquisition.
 pub const WATCHDOG: Duration = Duration::from_secs(2);
-/// Frames asked for per camera read.
-const BATCH: usize = 256;
+/// Frames asked for per camera read: 64 KiB of pixels, so a batch is still in the ingest core's
+/// cache when it is summed (256-frame batches ran 25-40 % slower in `bench ingest`).
+const BATCH: usize = 32;
 /// Wait per camera read.
 const READ_TIMEOUT: Duration = Duration::from_millis(100);
 /// Longest wait of the session for the reader's next batch (bounds how late an abort, the
