@@ -255,14 +255,7 @@ impl<'a> SplitProbe<'a> {
         let mut mu = vec![0.0; n];
         let mut jac = vec![0.0; n * np];
         model.evaluate_with_jacobian(theta, &mut mu, &mut jac);
-        let w: Vec<f64> = mu
-            .iter()
-            .map(|&m| match noise {
-                NoiseModel::Poisson if m > 0.0 => 1.0 / m,
-                NoiseModel::Poisson => 0.0,
-                NoiseModel::Gaussian => 1.0 / sigma2,
-            })
-            .collect();
+        let w = super::order::fisher_weights(&mu, noise, sigma2);
         let mut fisher = vec![0.0; np * np];
         lm::weighted_gram(&jac, n, np, &w, &mut fisher);
         let mut alternatives = vec![Alternative {

@@ -258,17 +258,22 @@ pub fn fisher_information(
     let mut mu = vec![0.0; n];
     let mut jac = vec![0.0; n * np];
     model.evaluate_with_jacobian(theta, &mut mu, &mut jac);
-    let w: Vec<f64> = mu
-        .iter()
+    let w = fisher_weights(&mu, noise, sigma2);
+    let mut f = vec![0.0; np * np];
+    lm::weighted_gram(&jac, n, np, &w, &mut f);
+    f
+}
+
+/// The per-pixel weights of the Fisher information at means `mu`: `1/mu` (Poisson; 0 where the
+/// mean vanishes) or `1/sigma2` (Gaussian).
+pub(crate) fn fisher_weights(mu: &[f64], noise: NoiseModel, sigma2: f64) -> Vec<f64> {
+    mu.iter()
         .map(|&m| match noise {
             NoiseModel::Poisson if m > 0.0 => 1.0 / m,
             NoiseModel::Poisson => 0.0,
             NoiseModel::Gaussian => 1.0 / sigma2,
         })
-        .collect();
-    let mut f = vec![0.0; np * np];
-    lm::weighted_gram(&jac, n, np, &w, &mut f);
-    f
+        .collect()
 }
 
 /// Localizes the tags in `image` (row-major, one value per wall pixel).
