@@ -12,14 +12,15 @@
 //! (Debian packages `chromium` and `chromium-driver`) and then sets `ALLPHOTONS_REQUIRE_BROWSER`,
 //! which turns a skip into a failure. `CHROMEDRIVER` and `CHROME_BIN` name them explicitly.
 
-use std::fs::File;
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 const TOKEN: &str = "browser-token-0123456789abcdef";
@@ -241,32 +242,19 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
     // The daemon, with a token (the page must carry it).
     let tmp = tempfile::tempdir().unwrap();
     let log = tmp.path().join("serve.log");
-    let mut daemon = Command::new(BIN)
-        .args([
-            "serve",
-            "--sim",
-            "--listen",
-            "127.0.0.1:0",
-            "--token",
-            TOKEN,
-        ])
-        .arg("--store")
-        .arg(tmp.path().join("runs"))
-        .env_remove("ALLPHOTONS_TOKEN")
-        .stdout(Stdio::piped())
-        .stderr(File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(daemon.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
+    let mut cmd = Command::new(BIN);
+    cmd.args([
+        "serve",
+        "--sim",
+        "--listen",
+        "127.0.0.1:0",
+        "--token",
+        TOKEN,
+    ])
+    .arg("--store")
+    .arg(tmp.path().join("runs"));
+    let (daemon, base) = common::spawn_listening(cmd, &log);
     let daemon = Proc(daemon);
-    let base = line
-        .trim()
-        .strip_prefix("listening on ")
-        .unwrap_or_else(|| panic!("first line {line:?}"))
-        .to_owned();
     let api = |path: &str| -> Value {
         let mut r = agent()
             .get(&format!("{base}{path}"))

@@ -8,7 +8,6 @@
 //!
 //! One lock serialises the tests: each starts an emulator and a daemon with a paced camera.
 
-use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -19,6 +18,8 @@ use std::time::{Duration, Instant};
 use serde_json::{json, Value};
 
 static SERIAL: Mutex<()> = Mutex::new(());
+mod common;
+
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 /// The watchdog the acquisition engine arms (`acquire::WATCHDOG`).
 const WATCHDOG_S: f64 = 2.0;
@@ -97,24 +98,11 @@ impl Daemon {
         )
         .unwrap();
         let log = dir.join("serve.log");
-        let mut child = Command::new(BIN)
-            .args(["serve", "--config"])
+        let mut cmd = Command::new(BIN);
+        cmd.args(["serve", "--config"])
             .arg(&rig)
-            .args(["--log-format", "json"])
-            .env_remove("ALLPHOTONS_TOKEN")
-            .stdout(Stdio::piped())
-            .stderr(File::create(&log).unwrap())
-            .spawn()
-            .unwrap();
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
-        let base = line
-            .trim()
-            .strip_prefix("listening on ")
-            .unwrap_or_else(|| panic!("{line:?}; log: {}", std::fs::read_to_string(&log).unwrap()))
-            .to_owned();
+            .args(["--log-format", "json"]);
+        let (child, base) = common::spawn_listening(cmd, &log);
         Daemon { child, base, log }
     }
 

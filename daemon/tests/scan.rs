@@ -11,6 +11,8 @@ use allphotons_recon::localize::synth::Tag;
 use allphotons_recon::localize::Background;
 use allphotons_sim_devices::scene::{TagScene, TagSceneConfig};
 
+mod common;
+
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 
 /// Plan of the test: 4 x 4 points, 50 ms of counting each at 40 % of 100 mW through the AOTF's
@@ -226,24 +228,11 @@ impl std::ops::DerefMut for Daemon {
 
 /// `serve --sim` on `127.0.0.1:0` with its store in `store`; returns the process and base URL.
 fn serve(store: &Path) -> (Daemon, String) {
-    use std::io::BufRead;
-    let mut child = Command::new(BIN)
-        .args(["serve", "--sim", "--listen", "127.0.0.1:0", "--store"])
-        .arg(store)
-        .env_remove("ALLPHOTONS_TOKEN")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let base = line
-        .trim()
-        .strip_prefix("listening on ")
-        .unwrap()
-        .to_owned();
+    let mut cmd = Command::new(BIN);
+    cmd.args(["serve", "--sim", "--listen", "127.0.0.1:0", "--store"])
+        .arg(store);
+    let log = store.with_extension("serve.log");
+    let (child, base) = common::spawn_listening(cmd, &log);
     (Daemon(child), base)
 }
 

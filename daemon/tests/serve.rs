@@ -6,7 +6,6 @@
 //! with a live reconstruction beside it, and two at once on a 2-core machine only slow both.
 //! Acquisitions are short (<= 20 s asked for, aborted after a few live snapshots).
 
-use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -14,6 +13,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
+
+mod common;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -45,28 +46,9 @@ impl Daemon {
     /// Starts `allphotons ARGS --log-format json` and reads the bound address.
     fn launch(args: &[std::ffi::OsString], tmp: tempfile::TempDir, store: PathBuf) -> Self {
         let log = tmp.path().join("serve.log");
-        let mut child = Command::new(BIN)
-            .args(args)
-            .args(["--log-format", "json"])
-            .env_remove("ALLPHOTONS_TOKEN")
-            .stdout(Stdio::piped())
-            .stderr(File::create(&log).unwrap())
-            .spawn()
-            .unwrap();
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
-        let base = line
-            .trim()
-            .strip_prefix("listening on ")
-            .unwrap_or_else(|| {
-                panic!(
-                    "first stdout line {line:?}; log: {}",
-                    std::fs::read_to_string(&log).unwrap_or_default()
-                )
-            })
-            .to_owned();
+        let mut cmd = Command::new(BIN);
+        cmd.args(args).args(["--log-format", "json"]);
+        let (child, base) = common::spawn_listening(cmd, &log);
         assert!(base.starts_with("http://127.0.0.1:"), "{base}");
         Self {
             child,
