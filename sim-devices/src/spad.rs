@@ -470,7 +470,8 @@ impl SimSpad {
     /// process of the largest probability `p_max` (geometric gaps between candidates) and each
     /// candidate is kept with probability `p_frame[i] / p_max` (thinning): the kept pixels are
     /// exactly independent Bernoulli(p_frame[i]) draws, at a cost proportional to
-    /// `p_max x pixels` (a few candidates per frame at the low fill TCSPC works at).
+    /// `p_max x pixels` (a few candidates per frame at the low fill TCSPC works at). This is
+    /// thinning (Lewis & Shedler 1979) applied to a Bernoulli sequence.
     fn tcspc_frame(&mut self, rates: &Rates, out: &mut [u16], empty: u16, offset: u16) {
         let encode = |c: u16| if c == NO_PHOTON { empty } else { c + offset };
         let n = out.len();

@@ -288,6 +288,25 @@ fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
     }
     cam.stop()?;
     cam.set_exposure(Duration::from_micros(1))?;
+    let paced = read_for(cam, seconds, "sim camera alone, 1 us exposure")?;
+    // The same scene free-running at the PF32's full-frame period: the baseline of the
+    // engine's free-running run (what drawing the frames alone costs).
+    let mut free = sim.camera_spec.reopen(&sim.optics, &sim.faults, 0)?;
+    free.set_free_running(true);
+    free.set_mode(Mode::Timing)?;
+    free.set_exposure(Duration::from_secs_f64(1.0 / PF32_FRAMES_PER_S))?;
+    let free_running = read_for(
+        &mut free,
+        seconds,
+        "sim camera alone, free-running, 4 us frames",
+    )?;
+    on(&mut *sim.rig.source, false)?;
+    Ok((json!({"paced": paced, "free_running": free_running}), pool))
+}
+
+/// Streams `cam` for `seconds` with no engine behind it (one reused batch); frames, photons
+/// and drops per second as a JSON row named `run`.
+fn read_for(cam: &mut dyn SpadCamera, seconds: f64, run: &str) -> anyhow::Result<Value> {
     cam.start()?;
     let (t, mut frames, mut photons) = (Instant::now(), 0u64, 0u64);
     let mut batch = FrameBatch::with_capacity(256);
@@ -297,37 +316,13 @@ fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
     }
     let wall = t.elapsed().as_secs_f64();
     cam.stop()?;
-    let dropped = cam.dropped_frames();
-    let paced = json!({
-        "run": "sim camera alone, 1 us exposure",
+    Ok(json!({
+        "run": run,
         "frames_per_s": frames as f64 / wall,
         "photons_per_s": photons as f64 / wall,
         "photons_per_frame": photons as f64 / frames.max(1) as f64,
-        "dropped_frames": dropped,
-    });
-    // The same scene free-running at the PF32's full-frame period: the baseline of the
-    // engine's free-running run (what drawing the frames alone costs).
-    let mut free = sim.camera_spec.reopen(&sim.optics, &sim.faults, 0)?;
-    free.set_free_running(true);
-    free.set_mode(Mode::Timing)?;
-    free.set_exposure(Duration::from_secs_f64(1.0 / PF32_FRAMES_PER_S))?;
-    free.start()?;
-    let (t, mut frames, mut photons) = (Instant::now(), 0u64, 0u64);
-    while t.elapsed().as_secs_f64() < seconds {
-        frames += free.read_frames(&mut batch, 256, Duration::from_millis(100))? as u64;
-        photons += batch.pixels().iter().filter(|&&v| v != 0).count() as u64;
-    }
-    let wall = t.elapsed().as_secs_f64();
-    free.stop()?;
-    on(&mut *sim.rig.source, false)?;
-    let free_running = json!({
-        "run": "sim camera alone, free-running, 4 us frames",
-        "frames_per_s": frames as f64 / wall,
-        "photons_per_s": photons as f64 / wall,
-        "photons_per_frame": photons as f64 / frames.max(1) as f64,
-        "dropped_frames": free.dropped_frames(),
-    });
-    Ok((json!({"paced": paced, "free_running": free_running}), pool))
+        "dropped_frames": cam.dropped_frames(),
+    }))
 }
 
 /// Measures everything; the JSON report.
