@@ -33,8 +33,6 @@ const SET_BITS_FILL: [usize; 2] = [PIXELS / 128, PIXELS / 2];
 #[derive(Debug)]
 pub(super) struct Accumulator {
     pub(super) window: TimeWindow,
-    rows: usize,
-    cols: usize,
     /// The pending increment: `cells()` counts, then [`LANES`] sink cells.
     increment: Vec<u32>,
     increment_frames: u64,
@@ -62,8 +60,6 @@ impl Accumulator {
         let cells = SIZE * SIZE * bins;
         Self {
             window: TimeWindow { bins, ..window },
-            rows: SIZE,
-            cols: SIZE,
             increment: vec![0; cells + LANES],
             increment_frames: 0,
             first_frame: None,
@@ -160,8 +156,8 @@ impl Accumulator {
         let inc = HistogramIncrement {
             first_frame: self.first_frame.take().unwrap_or(0),
             frames: self.increment_frames,
-            rows: self.rows as u32,
-            cols: self.cols as u32,
+            rows: SIZE as u32,
+            cols: SIZE as u32,
             bins: self.window.bins as u32,
             counts,
         };
