@@ -11,6 +11,7 @@
 #![warn(missing_docs)]
 
 mod error;
+pub mod limits;
 pub mod rig;
 pub mod scan;
 pub mod scene;
