@@ -42,14 +42,13 @@ pub const MAX_CONNECTIONS: usize = 64;
 /// are taken.
 pub const RESERVED_CONNECTIONS: usize = 8;
 
-/// Longest time a client may take to send a request's headers, seconds.
+/// Longest time a connection may wait for a complete request head, seconds, counted from when
+/// it opened or its previous response ended: it bounds slow senders and idle kept-alive
+/// connections alike (a browser simply reconnects).
 pub const HEADER_TIMEOUT_S: f64 = 10.0;
 
 /// Longest time a client may take to send a request's body, seconds.
 pub const BODY_TIMEOUT_S: f64 = 10.0;
-
-/// Longest a kept-alive connection may stay idle between requests, seconds.
-pub const IDLE_TIMEOUT_S: f64 = 30.0;
 
 /// Shortest token accepted for a non-loopback listen address, characters.
 pub const MIN_TOKEN_CHARS: usize = 16;
@@ -59,3 +58,77 @@ pub const MIN_TOKEN_BITS: f64 = 64.0;
 
 /// Wrong-token attempts allowed per client address per minute before 429.
 pub const MAX_BAD_TOKENS_PER_MINUTE: u32 = 10;
+
+/// Why `token` is too weak to guard a non-loopback address, or `None` when it is strong enough.
+///
+/// The estimate is deliberately pessimistic: the token's length times the smaller of the bits
+/// per character its character classes allow (lower, upper, digits, others: log2 of their
+/// sizes summed) and the empirical Shannon entropy of its characters. A random hex string of 32
+/// characters scores about 120 bits; `aaaaaaaaaaaaaaaa` scores 0; 16 random letters and digits
+/// about 60, which is refused.
+pub fn token_weakness(token: &str) -> Option<String> {
+    let chars: Vec<char> = token.chars().collect();
+    if chars.len() < MIN_TOKEN_CHARS {
+        return Some(format!(
+            "the token has {} characters; a token for a non-loopback address needs at least \
+             {MIN_TOKEN_CHARS} random characters (e.g. `openssl rand -hex 32`)",
+            chars.len()
+        ));
+    }
+    let bits = token_bits(token);
+    if bits < MIN_TOKEN_BITS {
+        return Some(format!(
+            "the token carries about {bits:.0} bits of entropy; a token for a non-loopback \
+             address needs at least {MIN_TOKEN_BITS:.0} (use more random characters, e.g. \
+             `openssl rand -hex 32`)"
+        ));
+    }
+    None
+}
+
+/// The pessimistic entropy estimate of [`token_weakness`], bits.
+pub fn token_bits(token: &str) -> f64 {
+    let chars: Vec<char> = token.chars().collect();
+    if chars.is_empty() {
+        return 0.0;
+    }
+    let classes = [
+        (chars.iter().any(char::is_ascii_lowercase), 26.0),
+        (chars.iter().any(char::is_ascii_uppercase), 26.0),
+        (chars.iter().any(char::is_ascii_digit), 10.0),
+        (chars.iter().any(|c| !c.is_ascii_alphanumeric()), 32.0),
+    ];
+    let alphabet: f64 = classes.iter().filter(|(any, _)| *any).map(|(_, n)| n).sum();
+    let mut counts = std::collections::BTreeMap::new();
+    for c in &chars {
+        *counts.entry(*c).or_insert(0usize) += 1;
+    }
+    let n = chars.len() as f64;
+    let shannon: f64 = counts
+        .values()
+        .map(|&k| {
+            let p = k as f64 / n;
+            -p * p.log2()
+        })
+        .sum();
+    n * alphabet.log2().min(shannon)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weak_tokens_are_named_and_random_ones_pass() {
+        assert!(token_weakness("a").unwrap().contains("1 characters"));
+        assert!(token_weakness("aaaaaaaaaaaaaaaaaaaaaaaa")
+            .unwrap()
+            .contains("0 bits"));
+        assert!(token_weakness("abababababababababababab").is_some());
+        // 32 hex characters (128 random bits) pass; so does the test suite's token.
+        assert_eq!(token_weakness("3f9a1c07e4b2d85b6a0e91c4f27d3b58"), None);
+        assert_eq!(token_weakness("test-token-0123456789abcdef"), None);
+        let bits = token_bits("3f9a1c07e4b2d85b6a0e91c4f27d3b58");
+        assert!((100.0..=128.0).contains(&bits), "{bits}");
+    }
+}

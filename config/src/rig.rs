@@ -34,7 +34,8 @@
 //! writer_capacity = 1024
 //! [api]
 //! listen = "127.0.0.1:7878"
-//! token = "..."            # required when listen is not a loopback address
+//! token = "..."            # required when listen is not a loopback address (>= 64 bits)
+//! allowed_hosts = ["lab-pc.local"]   # Host names besides IP literals and localhost
 //! [recon]
 //! kernel = "extrapolated"  # "extrapolated" | "thesis"
 //! model = "full-slab"      # "full-slab" | "thesis"
@@ -173,6 +174,9 @@ pub struct Api {
     pub listen: SocketAddr,
     /// Bearer token; required unless `listen` is loopback.
     pub token: Option<String>,
+    /// Host names (optionally `name:port`) the service answers to besides IP literals and
+    /// `localhost`; any other `Host` header is refused (DNS rebinding).
+    pub allowed_hosts: Vec<String>,
 }
 
 /// The forward kernel of the live reconstruction.
@@ -227,13 +231,12 @@ impl RigConfig {
             });
         }
         if let Some(token) = &self.api.token {
-            if token.len() < 16 {
+            // A non-loopback address with a weak token is an error (above); on loopback a
+            // weak token is legal but worth saying.
+            if let Some(why) = crate::limits::token_weakness(token) {
                 warnings.push(ConfigWarning {
                     key: "api.token".to_owned(),
-                    message: format!(
-                        "only {} characters; use at least 16 random characters",
-                        token.len()
-                    ),
+                    message: why,
                 });
             }
         }
@@ -841,6 +844,33 @@ impl Check<'_> {
                 None
             }
         });
+        let allowed_hosts = self
+            .value("api.allowed_hosts", a.allowed_hosts, "a list of host names")
+            .unwrap_or_default();
+        for h in &allowed_hosts {
+            let name = h.rsplit_once(':').map_or(h.as_str(), |(n, _)| n);
+            let ok = !name.is_empty()
+                && name.len() <= 253
+                && name
+                    .bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'.');
+            if !ok {
+                self.invalid(
+                    "api.allowed_hosts",
+                    format!(
+                        "\"{h}\" is not a host name (letters, digits, '-', '.', optionally \
+                         :port)"
+                    ),
+                );
+            }
+        }
+        if let (Some(addr), Some(t)) = (listen, &token) {
+            if !addr.ip().is_loopback() {
+                if let Some(why) = crate::limits::token_weakness(t) {
+                    self.invalid("api.token", why);
+                }
+            }
+        }
         if let Some(addr) = listen {
             if !addr.ip().is_loopback() && token.is_none() {
                 self.push(
@@ -857,6 +887,10 @@ impl Check<'_> {
         Some(Api {
             listen: listen?,
             token,
+            allowed_hosts: allowed_hosts
+                .into_iter()
+                .map(|h| h.to_ascii_lowercase())
+                .collect(),
         })
     }
 

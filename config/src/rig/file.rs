@@ -69,6 +69,7 @@ pub(crate) struct StorageFile {
 pub(crate) struct ApiFile {
     pub listen: Option<Field<String>>,
     pub token: Option<Field<String>>,
+    pub allowed_hosts: Option<Field<Vec<String>>>,
 }
 
 /// `[recon]`.

@@ -334,15 +334,35 @@ fn a_non_loopback_api_needs_a_token() {
     );
     let ipv6_loopback = format!("{base}[api]\nlisten = \"[::1]:7878\"\n");
     assert!(parse(&ipv6_loopback).is_ok());
+    // A weak token cannot guard a non-loopback address (issue 13): an error, not a warning.
     let short = format!("{base}[api]\nlisten = \"10.0.0.2:80\"\ntoken = \"abc\"\n");
-    let rig = parse(&short).unwrap();
+    let p = problems(&short);
+    assert_eq!(p.len(), 1, "{p:?}");
+    assert_eq!(p[0].0, "api.token");
+    assert!(p[0].1.contains("3 characters"), "{p:?}");
+    let repeated = format!(
+        "{base}[api]\nlisten = \"10.0.0.2:80\"\ntoken = \"{}\"\n",
+        "a".repeat(40)
+    );
+    assert!(problems(&repeated)[0].1.contains("bits of entropy"));
+    let strong = format!(
+        "{base}[api]\nlisten = \"10.0.0.2:80\"\ntoken = \"3f9a1c07e4b2d85b6a0e91c4f27d3b58\"\n\
+         allowed_hosts = [\"Lab-PC.local\", \"rig2:8080\"]\n"
+    );
+    let rig = parse(&strong).unwrap();
+    assert_eq!(rig.api.allowed_hosts, ["lab-pc.local", "rig2:8080"]);
+    assert!(rig.warnings().is_empty());
+    let bad_host = format!("{base}[api]\nallowed_hosts = [\"evil/x\"]\n");
+    assert_eq!(problems(&bad_host)[0].0, "api.allowed_hosts");
+    // On loopback a weak token is legal but said.
+    let weak_loopback = format!("{base}[api]\nlisten = \"127.0.0.1:80\"\ntoken = \"abc\"\n");
+    let rig = parse(&weak_loopback).unwrap();
     assert_eq!(rig.api.token.as_deref(), Some("abc"));
-    assert_eq!(
-        rig.warnings()
-            .iter()
-            .map(ToString::to_string)
-            .collect::<Vec<_>>(),
-        ["api.token: only 3 characters; use at least 16 random characters"]
+    let w: Vec<String> = rig.warnings().iter().map(ToString::to_string).collect();
+    assert_eq!(w.len(), 1);
+    assert!(
+        w[0].starts_with("api.token: the token has 3 characters"),
+        "{w:?}"
     );
 }
 
