@@ -71,4 +71,12 @@ impl AcquireError {
     pub fn is_disconnect(&self) -> bool {
         matches!(self, Self::Device { error, .. } if error.is_disconnect())
     }
+
+    /// The device (`laser`, `camera`, ...) whose link was lost, when that is the fault.
+    pub fn lost_device(&self) -> Option<&'static str> {
+        match self {
+            Self::Device { device, error, .. } if error.is_disconnect() => Some(device),
+            _ => None,
+        }
+    }
 }

@@ -89,6 +89,9 @@ pub enum State {
     Aborted,
     /// Stopped by a fault.
     Failed,
+    /// Stopped because a device's link was lost (the run keeps the data up to the fault; the
+    /// manifest says `interrupted` too).
+    Interrupted,
 }
 
 impl State {
@@ -102,6 +105,7 @@ impl State {
             State::Finished => "finished",
             State::Aborted => "aborted",
             State::Failed => "failed",
+            State::Interrupted => "interrupted",
         }
     }
 }
@@ -207,6 +211,8 @@ pub struct Outcome {
     pub cpu: cpu::ThreadCpu,
     /// Emission as the laser reported it after the end (None if it could not be read).
     pub laser_emitting_after: Option<bool>,
+    /// The device whose lost link ended the run (`laser`, `aotf`, `camera`), if one did.
+    pub lost_device: Option<&'static str>,
     /// The devices, handed back for the next acquisition.
     pub rig: Rig,
 }
@@ -273,6 +279,8 @@ struct Shared {
     progress: Mutex<Progress>,
     latest: Latest,
     cancel: AtomicBool,
+    /// Why the session was asked to stop (recorded in the run), when not simply on request.
+    cancel_reason: Mutex<Option<String>>,
 }
 
 impl Shared {
@@ -391,6 +399,7 @@ impl Acquisition {
             }),
             latest: Arc::new(Mutex::new(None)),
             cancel: AtomicBool::new(false),
+            cancel_reason: Mutex::new(None),
         }));
         let s = Arc::clone(&shared);
         let thread = std::thread::Builder::new()
@@ -403,9 +412,21 @@ impl Acquisition {
         })
     }
 
-    /// Asks the session to stop; emission goes off within one frame batch.
+    /// Asks the session to stop; emission goes off within one frame batch. The run records
+    /// "aborted on request".
     pub fn abort(&self) {
         self.shared.0.cancel.store(true, Ordering::SeqCst);
+    }
+
+    /// As [`Self::abort`], with the reason the run records (e.g. "the service shut down").
+    pub fn abort_because(&self, reason: impl Into<String>) {
+        *self
+            .shared
+            .0
+            .cancel_reason
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = Some(reason.into());
+        self.abort();
     }
 
     /// The current counters.
@@ -541,21 +562,29 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             tracing::warn!(message = "Camera stop failed.", %error);
         }
     }
+    let mut lost_device = None;
     let (mut state, mut run_state, mut reason) = match result {
         Ok(End::Done) => (State::Finished, RunState::Finished, None),
         Ok(End::Aborted) => (
             State::Aborted,
             RunState::Aborted,
-            Some("aborted on request".to_owned()),
+            Some(
+                shared
+                    .cancel_reason
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .clone()
+                    .unwrap_or_else(|| "aborted on request".to_owned()),
+            ),
         ),
         Ok(End::Fault(e)) | Err(e) => {
             tracing::error!(message = "Acquisition failed.", error = %e);
-            let run_state = if e.is_disconnect() {
-                RunState::Interrupted
+            lost_device = e.lost_device();
+            if e.is_disconnect() {
+                (State::Interrupted, RunState::Interrupted, Some(e.to_string()))
             } else {
-                RunState::Failed
-            };
-            (State::Failed, run_state, Some(e.to_string()))
+                (State::Failed, RunState::Failed, Some(e.to_string()))
+            }
         }
     };
     let mut manifest = None;
@@ -624,6 +653,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         live: live_counters,
         live_merged: mailbox.counters().1,
         laser_emitting_after,
+        lost_device,
         rig,
     }
 }

@@ -144,13 +144,26 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         sim.faults.disconnect_at_frame(n);
     }
     let real_laser = rig_config.devices.laser.driver != "sim";
+    let mut reopen_source = None;
     if real_laser {
         // A real-protocol laser beside the simulated camera: the camera sees the laser's
         // acknowledged state (crate::rig::MirroredSource).
-        let superk = crate::rig::open_superk(&rig_config)?;
-        tracing::info!(message = "Laser connected.", device = %superk.describe(), watchdog_armed = true);
-        let mirror = allphotons_sim_devices::rig::SimSource::new(sim.optics.clone());
-        sim.rig.source = Box::new(crate::rig::MirroredSource::new(Box::new(superk), mirror));
+        let open = {
+            let (rig_config, optics) = (rig_config.clone(), sim.optics.clone());
+            move || -> anyhow::Result<Box<dyn Instrument>> {
+                let superk = crate::rig::open_superk(&rig_config)?;
+                let mirror = allphotons_sim_devices::rig::SimSource::new(optics.clone());
+                Ok(Box::new(crate::rig::MirroredSource::new(
+                    Box::new(superk),
+                    mirror,
+                )))
+            }
+        };
+        let source = open()?;
+        tracing::info!(message = "Laser connected.", device = %source.describe(), watchdog_armed = true);
+        sim.rig.source = source;
+        reopen_source = Some(Box::new(move |_attempt: u64| open().map_err(|e| format!("{e:#}")))
+            as crate::serve::controller::ReopenSource);
     }
     let stage = match (&rig_config.devices.stage, &rig_config.stage) {
         (Some(dev), Some(limits)) if dev.driver != "sim" => {
@@ -205,6 +218,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
                 .map(|c| Box::new(c) as Box<dyn allphotons_drivers::device::Instrument>)
                 .map_err(|e| e.to_string())
         })),
+        reopen_source,
         stage,
         scan,
         no_scan,
@@ -212,6 +226,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let options = Options {
         listen,
         token,
+        allowed_hosts: rig_config.api.allowed_hosts.clone(),
         deadline: Duration::from_secs_f64(args.shutdown_deadline_s),
         store: RunStore::new(store_root),
     };

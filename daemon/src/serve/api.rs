@@ -8,8 +8,11 @@
 
 use std::convert::Infallible;
 use std::sync::mpsc::{SyncSender, TrySendError};
-use std::sync::Arc;
-use std::time::Duration;
+use std::net::IpAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use allphotons_config::limits;
 
 use allphotons_drivers::codec::spad::Mode;
 use axum::body::Bytes;
@@ -28,6 +31,8 @@ use tokio::sync::{oneshot, watch};
 
 use super::controller::{Command, Published, SnapshotView, Status};
 use super::error::ApiError;
+use super::guard::{self, AllowedHosts};
+use super::listener::Peer;
 use super::metrics;
 use super::scans::{self, ScanView};
 use crate::acquire::Request;
@@ -50,6 +55,77 @@ pub struct AppState {
     pub token: Option<Arc<str>>,
     /// Becomes true when the service shuts down (ends event streams).
     pub stopping: watch::Receiver<bool>,
+    /// The names besides IP literals and `localhost` that `Host` may carry.
+    pub allowed_hosts: AllowedHosts,
+    /// Wrong-token attempts per client address (rate limit).
+    pub token_failures: Arc<Mutex<TokenFailures>>,
+}
+
+/// Wrong-token attempts per client address in the current one-minute window: at most
+/// [`limits::MAX_BAD_TOKENS_PER_MINUTE`] are answered 401, the rest (and every other request
+/// from that address, right token or not, so the answers are no oracle) 429 until the window
+/// ends. One log line per address and window, and one summary of the rest.
+#[derive(Debug, Default)]
+pub struct TokenFailures {
+    by_peer: std::collections::HashMap<IpAddr, Failures>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Failures {
+    since: Instant,
+    count: u32,
+}
+
+/// One minute.
+const FAILURE_WINDOW: Duration = Duration::from_secs(60);
+
+impl TokenFailures {
+    /// Seconds until `peer` may try again, if it is locked out now.
+    fn locked_out(&mut self, peer: IpAddr, now: Instant) -> Option<u64> {
+        self.expire(now);
+        let f = self.by_peer.get(&peer)?;
+        (f.count >= limits::MAX_BAD_TOKENS_PER_MINUTE)
+            .then(|| (FAILURE_WINDOW.saturating_sub(now - f.since)).as_secs() + 1)
+    }
+
+    /// Counts a wrong token from `peer`; returns the count in this window.
+    fn fail(&mut self, peer: IpAddr, now: Instant) -> u32 {
+        self.expire(now);
+        let f = self.by_peer.entry(peer).or_insert(Failures {
+            since: now,
+            count: 0,
+        });
+        f.count = f.count.saturating_add(1);
+        f.count
+    }
+
+    /// Ends windows older than a minute, with one summary line for each that saw more than
+    /// one attempt; the map never holds more than the addresses of the last minute (and at
+    /// most 4096 of them: the oldest go first).
+    fn expire(&mut self, now: Instant) {
+        let before = self.by_peer.len();
+        self.by_peer.retain(|peer, f| {
+            let keep = now - f.since < FAILURE_WINDOW;
+            if !keep && f.count > 1 {
+                tracing::warn!(
+                    message = "Wrong bearer tokens in the last minute (summary).",
+                    peer = %peer,
+                    attempts = f.count,
+                    refused_with_429 = f.count.saturating_sub(limits::MAX_BAD_TOKENS_PER_MINUTE)
+                );
+            }
+            keep
+        });
+        if self.by_peer.len() > 4096 {
+            let mut oldest: Vec<(IpAddr, Instant)> =
+                self.by_peer.iter().map(|(p, f)| (*p, f.since)).collect();
+            oldest.sort_by_key(|(_, t)| *t);
+            for (p, _) in oldest.into_iter().take(self.by_peer.len() - 4096) {
+                self.by_peer.remove(&p);
+            }
+        }
+        let _ = before;
+    }
 }
 
 impl AppState {
@@ -60,6 +136,7 @@ impl AppState {
         store: RunStore,
         token: Option<String>,
         stopping: watch::Receiver<bool>,
+        allowed_hosts: AllowedHosts,
     ) -> Self {
         Self {
             commands,
@@ -69,6 +146,8 @@ impl AppState {
             store,
             token: token.map(Into::into),
             stopping,
+            allowed_hosts,
+            token_failures: Arc::default(),
         }
     }
 }
@@ -82,6 +161,7 @@ pub fn router(state: AppState) -> Router {
         .route("/api/acquisitions", post(start))
         .route("/api/acquisitions/current", get(current))
         .route("/api/acquisitions/current/abort", post(abort))
+        .route("/api/stop", post(stop_emission))
         .route("/api/runs", get(runs))
         .route("/api/runs/{id}", get(run))
         .route("/api/scans", post(start_scan).get(list_scans))
@@ -96,6 +176,10 @@ pub fn router(state: AppState) -> Router {
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             require_token,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.allowed_hosts.clone(),
+            guard::check_request,
         ))
         .with_state(state)
 }
@@ -113,6 +197,29 @@ async fn require_token(
     let Some(token) = &state.token else {
         return next.run(request).await;
     };
+    let peer = request
+        .extensions()
+        .get::<Peer>()
+        .map_or(IpAddr::from([0, 0, 0, 0]), |p| p.addr.ip());
+    let locked = state
+        .token_failures
+        .lock()
+        .map_or(None, |mut f| f.locked_out(peer, Instant::now()));
+    if let Some(retry_s) = locked {
+        let mut response = ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            format!(
+                "more than {} wrong tokens from {peer} in a minute; every request from there is \
+                 refused for {retry_s} s",
+                limits::MAX_BAD_TOKENS_PER_MINUTE
+            ),
+        )
+        .into_response();
+        if let Ok(v) = HeaderValue::from_str(&retry_s.to_string()) {
+            response.headers_mut().insert(header::RETRY_AFTER, v);
+        }
+        return response;
+    }
     let header_token = request
         .headers()
         .get(header::AUTHORIZATION)
@@ -146,11 +253,19 @@ async fn require_token(
             next.run(request).await
         }
         _ => {
-            tracing::warn!(
-                message = "Request refused: missing or wrong bearer token.",
-                method = %request.method(),
-                path = %request.uri().path()
-            );
+            let count = state
+                .token_failures
+                .lock()
+                .map_or(1, |mut f| f.fail(peer, Instant::now()));
+            if count == 1 {
+                tracing::warn!(
+                    message = "Request refused: missing or wrong bearer token (further \
+                               attempts from this address in the next minute are summarised).",
+                    peer = %peer,
+                    method = %request.method(),
+                    path = %request.uri().path()
+                );
+            }
             let mut response = ApiError::new(
                 StatusCode::UNAUTHORIZED,
                 "missing or wrong bearer token; send the header `Authorization: Bearer <token>` \
@@ -342,17 +457,24 @@ fn bad(field: &str, message: String) -> ApiError {
 impl StartBody {
     fn request(&self) -> Result<Request, ApiError> {
         let d = self.duration_s;
-        if !(d.is_finite() && d > 0.0 && d <= 86_400.0) {
+        if !(d.is_finite() && d > 0.0 && d <= limits::MAX_ACQUISITION_S) {
             return Err(bad(
                 "duration_s",
-                format!("duration_s = {d} must be in (0, 86400] s; nothing was changed"),
+                format!(
+                    "duration_s = {d} must be in (0, {}] s; nothing was changed",
+                    limits::MAX_ACQUISITION_S
+                ),
             ));
         }
         let e = self.exposure_us;
-        if !(e.is_finite() && e > 0.0) {
+        if !(limits::MIN_EXPOSURE_US..=limits::MAX_EXPOSURE_US).contains(&e) {
             return Err(bad(
                 "exposure_us",
-                format!("exposure_us = {e} must be positive; nothing was changed"),
+                format!(
+                    "exposure_us = {e} must be in [{}, {}] us; nothing was changed",
+                    limits::MIN_EXPOSURE_US,
+                    limits::MAX_EXPOSURE_US
+                ),
             ));
         }
         let photon_target = match self.photon_target {
@@ -408,6 +530,14 @@ async fn current(State(state): State<AppState>) -> Result<Response, ApiError> {
 async fn abort(State(state): State<AppState>) -> Result<Response, ApiError> {
     let ended = ask(&state, |reply| Command::Abort { reply }).await??;
     Ok(Json(ended).into_response())
+}
+
+/// `POST /api/stop`: whatever emits stops: the running acquisition is aborted, the running
+/// scan cancelled, and emission is switched off on the idle rig and read back. Answers what
+/// was stopped and the laser's state after.
+async fn stop_emission(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let stopped = ask(&state, |reply| Command::Stop { reply }).await?;
+    Ok(Json(stopped).into_response())
 }
 
 async fn runs(State(state): State<AppState>) -> Result<Response, ApiError> {

@@ -50,7 +50,10 @@ pub type SetupFactory = Box<dyn FnMut() -> Result<Setup, String> + Send>;
 pub type EmissionProbe = Box<dyn Fn() -> bool + Send>;
 /// Opens the camera again after its link was lost (the argument counts the attempts).
 pub type ReopenCamera = Box<dyn FnMut(u64) -> Result<Box<dyn Instrument>, String> + Send>;
-/// How often the idle controller tries to reopen a lost camera.
+/// Opens the light source (laser + AOTF) again after its link was lost (the argument counts
+/// the attempts).
+pub type ReopenSource = Box<dyn FnMut(u64) -> Result<Box<dyn Instrument>, String> + Send>;
+/// How often the idle controller tries to reopen a lost camera or laser.
 pub const RECONNECT_EVERY: Duration = Duration::from_secs(1);
 
 /// What the controller is asked to do.
@@ -82,6 +85,12 @@ pub enum Command {
         /// The answer: the scan as it ended.
         reply: oneshot::Sender<Result<ScanView, ApiError>>,
     },
+    /// Stop whatever emits: abort the acquisition, cancel the scan, switch emission off on the
+    /// idle rig and read it back.
+    Stop {
+        /// The answer.
+        reply: oneshot::Sender<StopReport>,
+    },
     /// Abort whatever runs, switch emission off, finalize the run, and stop.
     Shutdown {
         /// Give up waiting for the acquisition thread at this instant.
@@ -100,6 +109,22 @@ pub struct Started {
     pub folder: String,
     /// The engine's state when answered.
     pub state: &'static str,
+}
+
+/// What `POST /api/stop` did.
+#[derive(Debug, Clone, Serialize)]
+pub struct StopReport {
+    /// What was stopped: `acquisition`, `scan` (empty when nothing ran).
+    pub stopped: Vec<&'static str>,
+    /// The aborted acquisition as it ended.
+    pub acquisition: Option<AcquisitionView>,
+    /// The cancelled scan as it ended.
+    pub scan: Option<ScanView>,
+    /// Emission as read after switching it off (null when it could not be read).
+    pub laser_emitting_after: Option<bool>,
+    /// What did not go as asked (an abort that did not end in time, a laser that did not
+    /// answer); empty when everything stopped.
+    pub problems: Vec<String>,
 }
 
 /// What the shutdown did.
@@ -136,6 +161,8 @@ pub struct LaserView {
     pub reported_by: &'static str,
     /// The interlock as last read between acquisitions.
     pub interlock: Option<String>,
+    /// `ok`, or `lost` while the laser's link is down (the service reopens it every second).
+    pub link: &'static str,
 }
 
 /// The latest live estimate, summarised for the status.
@@ -226,6 +253,8 @@ pub struct Status {
     pub devices: Vec<DeviceView>,
     /// Whether an acquisition is in progress (preparing, acquiring or finishing).
     pub acquiring: bool,
+    /// Whether a stage scan is in progress (its source may emit while `acquiring` is false).
+    pub scanning: bool,
     /// The current acquisition, or the last one when none runs.
     pub acquisition: Option<AcquisitionView>,
     /// Counters since the service started.
@@ -353,6 +382,8 @@ pub struct Parts {
     pub emission_probe: Option<EmissionProbe>,
     /// Reopens the camera after a disconnect, where the rig has a way.
     pub reopen_camera: Option<ReopenCamera>,
+    /// Reopens the light source after its link was lost, where the rig has a way.
+    pub reopen_source: Option<ReopenSource>,
     /// A hardware stage (APT or Zaber through its driver), reported with the devices.
     pub stage: Option<Box<dyn Instrument>>,
     /// What scans run on (None: scans are refused with the reason in `no_scan`).
@@ -410,6 +441,11 @@ struct Controller {
     camera_lost: Option<String>,
     reconnect_attempts: u64,
     last_reconnect: Option<Instant>,
+    reopen_source: Option<ReopenSource>,
+    /// Why the laser is lost (its link went down), until it is reopened.
+    laser_lost: Option<String>,
+    laser_reconnect_attempts: u64,
+    last_laser_reconnect: Option<Instant>,
     stage: Option<Box<dyn Instrument>>,
     stage_identity: Option<String>,
     scan_devices: Option<ScanDevices>,
@@ -431,6 +467,7 @@ pub fn spawn(
         emitting: None,
         reported_by: "laser status",
         interlock: None,
+        link: "ok",
     };
     let mut c = Controller {
         rig: Some(parts.rig),
@@ -455,6 +492,10 @@ pub fn spawn(
         camera_lost: None,
         reconnect_attempts: 0,
         last_reconnect: None,
+        reopen_source: parts.reopen_source,
+        laser_lost: None,
+        laser_reconnect_attempts: 0,
+        last_laser_reconnect: None,
         stage_identity: parts.stage.as_ref().map(|s| s.describe()),
         stage: parts.stage,
         make_scan_setup: None,
@@ -495,9 +536,11 @@ fn placeholder_status() -> Status {
             emitting: None,
             reported_by: "laser status",
             interlock: None,
+            link: "ok",
         },
         devices: Vec::new(),
         acquiring: false,
+        scanning: false,
         acquisition: None,
         totals: Totals::default(),
     }
@@ -564,6 +607,10 @@ impl Controller {
                     let answer = self.abort_scan();
                     let _ = reply.send(answer);
                 }
+                Ok(Command::Stop { reply }) => {
+                    let report = self.stop_emission();
+                    let _ = reply.send(report);
+                }
                 Ok(Command::Shutdown { deadline, reply }) => {
                     let report = self.shutdown(deadline);
                     let _ = reply.send(report);
@@ -606,6 +653,13 @@ impl Controller {
                 "scan {} is running; abort it first with POST /api/scans/current/abort; nothing \
                  was changed",
                 scan.view().id
+            )));
+        }
+        if let Some(why) = &self.laser_lost {
+            return Err(ApiError::unavailable(format!(
+                "the laser is disconnected ({why}); the service is reopening it ({} attempts so \
+                 far); try again shortly; nothing was started",
+                self.laser_reconnect_attempts
             )));
         }
         if let Some(why) = &self.camera_lost {
@@ -696,11 +750,65 @@ impl Controller {
         }
     }
 
+    /// `POST /api/stop`: whatever emits stops, then emission off on the idle rig, read back.
+    fn stop_emission(&mut self) -> StopReport {
+        let mut report = StopReport {
+            stopped: Vec::new(),
+            acquisition: None,
+            scan: None,
+            laser_emitting_after: None,
+            problems: Vec::new(),
+        };
+        tracing::info!(message = "Stop emission requested.");
+        if self.current.is_some() {
+            report.stopped.push("acquisition");
+            match self.abort() {
+                Ok(v) => report.acquisition = Some(v),
+                Err(e) => report.problems.push(e.message),
+            }
+        }
+        if self.scan_running.is_some() {
+            report.stopped.push("scan");
+            match self.abort_scan() {
+                Ok(v) => report.scan = Some(v),
+                Err(e) => report.problems.push(e.message),
+            }
+        }
+        if let Some(laser) = self.rig.as_mut().and_then(|r| r.source.as_laser()) {
+            if let Err(e) = laser.set_emission(false) {
+                report
+                    .problems
+                    .push(format!("laser: switching emission off: {e}"));
+            }
+            match laser.status() {
+                Ok(s) => report.laser_emitting_after = Some(s.emission),
+                Err(e) => report.problems.push(format!("laser: reading the status: {e}")),
+            }
+        }
+        if let Some(probe) = &self.probe {
+            report.laser_emitting_after =
+                Some(probe() || report.laser_emitting_after.unwrap_or(false));
+        }
+        if let Some(probe) = &self.scan_probe {
+            report.laser_emitting_after =
+                Some(probe() || report.laser_emitting_after.unwrap_or(false));
+        }
+        if report.laser_emitting_after == Some(true) {
+            report
+                .problems
+                .push("the laser still reports emission after switching it off; check it now".into());
+        }
+        self.laser.emitting = report.laser_emitting_after;
+        self.publish();
+        report
+    }
+
     fn shutdown(&mut self, deadline: Instant) -> ShutdownReport {
         self.service = "shutting down";
         if let Some(cur) = &self.current {
             tracing::info!(message = "Aborting the acquisition for shutdown.");
-            cur.acq.abort();
+            cur.acq
+                .abort_because("the service shut down (SIGINT/SIGTERM) during the acquisition");
         }
         if let Some(scan) = &self.scan_running {
             tracing::info!(message = "Cancelling the scan for shutdown.");
@@ -756,6 +864,66 @@ impl Controller {
         }
     }
 
+    /// Reopens a lost light source, at most every [`RECONNECT_EVERY`].
+    fn try_reconnect_laser(&mut self) {
+        if self.laser_lost.is_none() || self.rig.is_none() {
+            return;
+        }
+        if self
+            .last_laser_reconnect
+            .is_some_and(|t| t.elapsed() < RECONNECT_EVERY)
+        {
+            return;
+        }
+        let Some(reopen) = self.reopen_source.as_mut() else {
+            return;
+        };
+        self.last_laser_reconnect = Some(Instant::now());
+        self.laser_reconnect_attempts += 1;
+        match reopen(self.laser_reconnect_attempts) {
+            Ok(source) => {
+                let identity = source.describe();
+                tracing::info!(
+                    message = "Laser reconnected.",
+                    attempts = self.laser_reconnect_attempts,
+                    device = %identity
+                );
+                if let Some(rig) = self.rig.as_mut() {
+                    rig.source = source;
+                }
+                self.identities[0] = identity;
+                self.laser_lost = None;
+                self.laser_reconnect_attempts = 0;
+                self.last_laser_poll = None;
+                self.poll_laser();
+                self.publish();
+            }
+            Err(error) => {
+                // One line at the first failure and then every 30 attempts, not every second.
+                if self.laser_reconnect_attempts % 30 == 1 {
+                    tracing::warn!(
+                        message = "Laser reconnect failed; trying again every second.",
+                        attempt = self.laser_reconnect_attempts,
+                        %error
+                    );
+                }
+            }
+        }
+    }
+
+    /// Marks the laser lost (its link is down): the status says so, starts are refused and the
+    /// controller reopens it.
+    fn lose_laser(&mut self, why: String) {
+        tracing::error!(
+            message = "Laser link lost; the service will reopen it every second.",
+            why = %why
+        );
+        self.laser_lost = Some(why);
+        self.laser.emitting = None;
+        self.laser.interlock = None;
+        self.last_laser_reconnect = None;
+    }
+
     /// Reopens a lost camera, at most every [`RECONNECT_EVERY`].
     fn try_reconnect(&mut self) {
         if self.camera_lost.is_none() || self.rig.is_none() {
@@ -807,6 +975,9 @@ impl Controller {
             return;
         };
         self.last_laser_poll = Some(Instant::now());
+        if self.laser_lost.is_some() {
+            return;
+        }
         let Some(laser) = rig.source.as_laser() else {
             return;
         };
@@ -814,6 +985,9 @@ impl Controller {
             Ok(s) => {
                 self.laser.emitting = Some(s.emission);
                 self.laser.interlock = Some(format!("{:?}", s.interlock).to_lowercase());
+            }
+            Err(error) if error.is_disconnect() => {
+                self.lose_laser(format!("its link went down while idle: {error}"));
             }
             Err(error) => {
                 tracing::warn!(message = "Laser status read failed.", %error);
@@ -942,6 +1116,7 @@ impl Controller {
                 self.poll_laser();
             }
             self.try_reconnect();
+            self.try_reconnect_laser();
         }
         let due = match self.last_status {
             Some(t) => t.elapsed() >= STATUS_EVERY,
@@ -1051,19 +1226,27 @@ impl Controller {
             laser_after = emission_word(v.laser_emitting_after),
             reason = o.reason.as_deref().unwrap_or("")
         );
-        if o.manifest.as_ref().map(|m| m.state) == Some(RunState::Interrupted) {
-            tracing::warn!(
-                message =
-                    "Camera link lost; the run keeps its data and the camera will be reopened.",
-                run_id = run_id.as_deref().unwrap_or("-")
-            );
-            self.camera_lost = Some(format!(
-                "its link was lost in run {}",
-                run_id.as_deref().unwrap_or("-")
-            ));
-            self.last_reconnect = None;
+        let interrupted = o.state == State::Interrupted
+            || o.manifest.as_ref().map(|m| m.state) == Some(RunState::Interrupted);
+        let run = run_id.as_deref().unwrap_or("-");
+        match (interrupted, o.lost_device) {
+            (true, Some("laser" | "aotf")) => {
+                self.lose_laser(format!("its link was lost in run {run}"));
+            }
+            (true, _) => {
+                tracing::warn!(
+                    message =
+                        "Camera link lost; the run keeps its data and the camera will be reopened.",
+                    run_id = run
+                );
+                self.camera_lost = Some(format!("its link was lost in run {run}"));
+                self.last_reconnect = None;
+            }
+            (false, _) => {}
         }
-        self.laser.emitting = v.laser_emitting_after;
+        if self.laser_lost.is_none() {
+            self.laser.emitting = v.laser_emitting_after;
+        }
         self.last = Some(v);
         self.rig = Some(o.rig);
         self.last_laser_poll = None;
@@ -1093,6 +1276,14 @@ impl Controller {
             (_, Some(State::Acquiring)) => ("emitting", "streaming"),
             (_, Some(_)) => ("busy", "busy"),
             (_, None) if self.rig.is_none() => ("lost", "lost"),
+            (_, None) if self.laser_lost.is_some() => (
+                "lost",
+                if self.camera_lost.is_some() {
+                    "reconnecting"
+                } else {
+                    "ready"
+                },
+            ),
             (_, None) if self.camera_lost.is_some() => ("ready", "reconnecting"),
             (_, None) => ("ready", "ready"),
         };
@@ -1100,6 +1291,11 @@ impl Controller {
             emitting,
             reported_by,
             interlock: self.laser.interlock.clone(),
+            link: if self.laser_lost.is_some() {
+                "lost"
+            } else {
+                "ok"
+            },
         };
         let status = Status {
             service: self.service,
@@ -1131,6 +1327,7 @@ impl Controller {
             .flatten()
             .collect(),
             acquiring,
+            scanning: self.scan_running.is_some(),
             acquisition: self.last.clone(),
             totals: self.totals.clone(),
         };

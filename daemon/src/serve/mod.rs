@@ -28,6 +28,8 @@
 pub mod api;
 pub mod controller;
 pub mod error;
+pub mod guard;
+pub mod listener;
 pub mod live;
 pub mod metrics;
 pub mod reports;
@@ -49,25 +51,36 @@ pub struct Options {
     pub listen: SocketAddr,
     /// Bearer token, if any.
     pub token: Option<String>,
+    /// Host names the service answers to besides IP literals and `localhost`.
+    pub allowed_hosts: Vec<String>,
     /// Longest graceful shutdown.
     pub deadline: Duration,
     /// The run store the API lists.
     pub store: RunStore,
 }
 
-/// Refuses a non-loopback address without a token, and an empty token.
+/// Refuses a non-loopback address without a strong token, and an empty token.
 pub fn check_listen(listen: SocketAddr, token: Option<&str>) -> anyhow::Result<()> {
     if token.is_some_and(|t| t.trim().is_empty()) {
         anyhow::bail!("--token is empty; give a token of at least 16 random characters");
     }
-    if !listen.ip().is_loopback() && token.is_none() {
-        anyhow::bail!(
+    if listen.ip().is_loopback() {
+        return Ok(());
+    }
+    match token {
+        None => anyhow::bail!(
             "refusing to listen on {listen} without a token: a non-loopback address exposes \
              laser control to the network; pass --token T (or set api.token in rig.toml), or \
              listen on a loopback address such as 127.0.0.1:7878"
-        );
+        ),
+        Some(t) => match allphotons_config::limits::token_weakness(t) {
+            Some(why) => anyhow::bail!(
+                "refusing to listen on {listen} with a weak token: {why}; anyone on the \
+                 network could guess it and switch the laser on"
+            ),
+            None => Ok(()),
+        },
     }
-    Ok(())
 }
 
 /// Runs the service until SIGINT/SIGTERM; `parts` become the controller.
@@ -101,13 +114,10 @@ async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()>
         options.store.clone(),
         options.token.clone(),
         stop_rx.clone(),
+        guard::AllowedHosts::new(options.allowed_hosts.clone()),
     );
     let app = api::router(state);
-    let mut server_stop = stop_rx;
-    let server = axum::serve(listener, app).with_graceful_shutdown(async move {
-        let _ = server_stop.wait_for(|stop| *stop).await;
-    });
-    let mut server = tokio::spawn(async move { server.await });
+    let mut server = tokio::spawn(listener::serve(listener, app, stop_rx));
     {
         use std::io::Write;
         let mut out = std::io::stdout().lock();

@@ -47,8 +47,10 @@ function renderStatus(s) {
   const word = on === true ? "true" : on === false ? "false" : "unknown";
   e.dataset.emitting = word;
   e.className = "emission " + (on === true ? "on" : on === false ? "off" : "unknown");
+  const lost = s.laser && s.laser.link === "lost";
   $("emission-text").textContent =
-    on === true ? "LASER EMITTING" : on === false ? "LASER OFF" : "LASER STATE UNKNOWN";
+    on === true ? "LASER EMITTING" : on === false ? "LASER OFF" :
+      lost ? "LASER LINK LOST (reconnecting)" : "LASER STATE UNKNOWN";
   const il = s.laser && s.laser.interlock ? s.laser.interlock : "unknown";
   $("interlock").textContent = il;
   $("interlock").dataset.interlock = il;
@@ -80,8 +82,10 @@ function renderStatus(s) {
     $("mua").textContent = fmt(a.live.mu_a_per_mm, 5) + " /mm";
     $("misfit").textContent = fmt(a.live.misfit, 4);
   }
-  $("start").disabled = s.acquiring || s.service !== "running";
-  $("abort").disabled = !s.acquiring;
+  $("start").disabled = s.acquiring || s.scanning || s.service !== "running";
+  // Stop emission works on whatever emits: an acquisition, a scan, or a laser left on. It is
+  // disabled only when the laser is known to be off and nothing runs.
+  $("abort").disabled = !s.acquiring && !s.scanning && s.laser_emitting === false;
   const lat = s.totals && s.totals.recon_latency_s;
   $("latency").textContent = Number.isFinite(lat) ? fmt(lat * 1e3, 1) + " ms" : "-";
   // The run list changes when an acquisition starts or ends.
@@ -336,11 +340,18 @@ $("start-form").addEventListener("submit", async (ev) => {
 });
 
 $("abort").addEventListener("click", async () => {
-  say("aborting...", true);
-  const r = await call("POST", "/api/acquisitions/current/abort");
-  if (r.ok) say("aborted run " + r.json.run_id + "; laser after: " +
-    (r.json.laser_emitting_after === false ? "off" : String(r.json.laser_emitting_after)), true);
-  else say((r.json && r.json.error) || "abort refused: HTTP " + r.status, false);
+  say("stopping emission...", true);
+  const r = await call("POST", "/api/stop", {});
+  if (r.ok) {
+    const what = [];
+    if (r.json.acquisition) what.push("aborted run " + r.json.acquisition.run_id);
+    if (r.json.scan) what.push("cancelled scan " + r.json.scan.id);
+    if (what.length === 0) what.push("nothing was running");
+    const after = r.json.laser_emitting_after === false ? "off" : String(r.json.laser_emitting_after);
+    const problems = (r.json.problems || []).join("; ");
+    say(what.join(", ") + "; laser after: " + after + (problems ? "; " + problems : ""),
+      r.json.laser_emitting_after === false && !problems);
+  } else say((r.json && r.json.error) || "stop refused: HTTP " + r.status, false);
 });
 
 async function loadRuns() {
