@@ -979,8 +979,9 @@ fn a_camera_disconnect_mid_run_keeps_the_data_and_the_daemon_reconnects_for_the_
     let d = Daemon::start(&["--sim-disconnect-at-frame", "4000"]);
     let (code, first) = d.post("/api/acquisitions", &start_body(20.0));
     assert_eq!(code, 201, "{first}");
+    // The API and the manifest agree: the run was interrupted (issue 13).
     let s = d.wait_status(Duration::from_secs(20), |s| {
-        s["acquisition"]["state"] == "failed"
+        s["acquisition"]["state"] == "interrupted"
     });
     let a = &s["acquisition"];
     assert!(

@@ -1,11 +1,14 @@
 //! The service's accept loop (issue 13): no client, however many sockets it opens or however
 //! slowly it sends, can take the API (and with it abort) away from the operator.
 //!
-//! - At most [`limits::MAX_CONNECTIONS`] connections are served at once. The last
-//!   [`limits::RESERVED_CONNECTIONS`] of them serve only the requests that stop emission or
-//!   say what the rig is doing ([`is_reserved`]): abort, stop and status; anything else on such
-//!   a connection gets 503 and the connection is closed. Beyond that a new connection is closed
-//!   at once, so its file descriptor is free again.
+//! - At most [`limits::MAX_CONNECTIONS`] connections are served at once. A new connection
+//!   beyond that closes the oldest *idle* one (no handler running for it: kept alive between
+//!   requests, still sending its request head, or streaming events), so sockets left open by a
+//!   client cannot keep a new one out. Only when every connection has a handler running does a
+//!   new one get one of [`limits::RESERVED_CONNECTIONS`] reserved slots, which serve only the
+//!   requests that stop emission or say what the rig is doing ([`is_reserved`]: abort, stop,
+//!   status) and must send their head within a second; anything else there gets 503. Beyond
+//!   that a new connection is closed at once, so its file descriptor is free again.
 //! - A connection must deliver a complete request head within [`limits::HEADER_TIMEOUT_S`] of
 //!   opening or of its previous response, so idle and half-sent connections are closed (the
 //!   body has its own limit in [`super::guard`]).
@@ -27,7 +30,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Router;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::net::TcpListener;
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::watch;
 use tokio::task::JoinSet;
 
 use super::error::ApiError;
@@ -63,6 +66,62 @@ fn connections_exhausted() -> Response {
     super::guard::with_security_headers(r)
 }
 
+/// One served connection, as the accept loop sees it.
+struct Slot {
+    opened: Instant,
+    /// Handlers running for it (0: idle, may be closed to make room).
+    busy: Arc<std::sync::atomic::AtomicUsize>,
+    /// Closes it.
+    close: Arc<tokio::sync::Notify>,
+    reserved: bool,
+}
+
+/// The live connections.
+#[derive(Default)]
+struct Slots {
+    next_id: u64,
+    open: std::collections::BTreeMap<u64, Slot>,
+}
+
+impl Slots {
+    fn count(&self, reserved: bool) -> usize {
+        self.open.values().filter(|s| s.reserved == reserved).count()
+    }
+
+    /// Closes the oldest idle general connection; whether there was one.
+    fn evict_idle(&mut self) -> bool {
+        let oldest = self
+            .open
+            .iter()
+            .filter(|(_, s)| !s.reserved && s.busy.load(std::sync::atomic::Ordering::SeqCst) == 0)
+            .min_by_key(|(_, s)| s.opened)
+            .map(|(id, _)| *id);
+        match oldest.and_then(|id| self.open.remove(&id)) {
+            Some(slot) => {
+                slot.close.notify_one();
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+/// Counts a running handler while alive.
+struct Busy(Arc<std::sync::atomic::AtomicUsize>);
+
+impl Busy {
+    fn new(counter: &Arc<std::sync::atomic::AtomicUsize>) -> Self {
+        counter.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Self(Arc::clone(counter))
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
 /// Serves `app` on `listener` until `stop` becomes true; then waits for open connections to
 /// finish their requests.
 pub async fn serve(
@@ -70,14 +129,12 @@ pub async fn serve(
     app: Router,
     mut stop: watch::Receiver<bool>,
 ) -> std::io::Result<()> {
-    let general = Arc::new(Semaphore::new(
-        limits::MAX_CONNECTIONS - limits::RESERVED_CONNECTIONS,
-    ));
-    let reserved = Arc::new(Semaphore::new(limits::RESERVED_CONNECTIONS));
+    let slots = Arc::new(std::sync::Mutex::new(Slots::default()));
     let mut connections = JoinSet::new();
     let mut last_accept_error: Option<Instant> = None;
     let mut refused_since_log = 0u64;
-    let mut last_refused_log: Option<Instant> = None;
+    let mut evicted_since_log = 0u64;
+    let mut last_limit_log: Option<Instant> = None;
     loop {
         let accepted = tokio::select! {
             a = listener.accept() => a,
@@ -96,35 +153,64 @@ pub async fn serve(
                 continue;
             }
         };
-        let (permit, reserved_only) = match general.clone().try_acquire_owned() {
-            Ok(p) => (p, false),
-            Err(_) => match reserved.clone().try_acquire_owned() {
-                Ok(p) => (p, true),
-                Err(_) => {
-                    drop(stream);
-                    refused_since_log += 1;
-                    if last_refused_log.is_none_or(|t| t.elapsed() >= Duration::from_secs(10)) {
-                        last_refused_log = Some(Instant::now());
-                        tracing::warn!(
-                            message = "Connection limit reached; closing new connections.",
-                            limit = limits::MAX_CONNECTIONS,
-                            closed = refused_since_log,
-                            last_peer = %addr
-                        );
-                        refused_since_log = 0;
-                    }
-                    continue;
-                }
-            },
+        let busy = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let close = Arc::new(tokio::sync::Notify::new());
+        let admitted = {
+            let mut s = slots.lock().unwrap_or_else(|p| p.into_inner());
+            let reserved = if s.count(false) < limits::MAX_CONNECTIONS {
+                Some(false)
+            } else if s.evict_idle() {
+                evicted_since_log += 1;
+                Some(false)
+            } else if s.count(true) < limits::RESERVED_CONNECTIONS {
+                Some(true)
+            } else {
+                None
+            };
+            reserved.map(|reserved| {
+                let id = s.next_id;
+                s.next_id += 1;
+                s.open.insert(
+                    id,
+                    Slot {
+                        opened: Instant::now(),
+                        busy: Arc::clone(&busy),
+                        close: Arc::clone(&close),
+                        reserved,
+                    },
+                );
+                (id, reserved)
+            })
+        };
+        if (admitted.is_none() || evicted_since_log > 0)
+            && last_limit_log.is_none_or(|t| t.elapsed() >= Duration::from_secs(10))
+        {
+            last_limit_log = Some(Instant::now());
+            tracing::warn!(
+                message = "Connection limit reached (summary of the last 10 s).",
+                limit = limits::MAX_CONNECTIONS,
+                idle_closed = evicted_since_log,
+                refused = refused_since_log + u64::from(admitted.is_none()),
+                last_peer = %addr
+            );
+            refused_since_log = 0;
+            evicted_since_log = 0;
+        }
+        let Some((id, reserved_only)) = admitted else {
+            refused_since_log += 1;
+            drop(stream);
+            continue;
         };
         let _ = stream.set_nodelay(true);
         let app = app.clone();
         let mut stop = stop.clone();
+        let slots = Arc::clone(&slots);
         connections.spawn(async move {
-            let _permit = permit;
             let service = hyper::service::service_fn(move |mut request: hyper::Request<_>| {
                 let mut app = app.clone();
+                let busy = Busy::new(&busy);
                 async move {
+                    let _busy = busy;
                     if reserved_only && !is_reserved(request.method(), request.uri().path()) {
                         return Ok::<_, std::convert::Infallible>(connections_exhausted());
                     }
@@ -133,10 +219,15 @@ pub async fn serve(
                     tower_service::Service::call(&mut app, request).await
                 }
             });
+            let header_timeout = if reserved_only {
+                Duration::from_secs(1)
+            } else {
+                Duration::from_secs_f64(limits::HEADER_TIMEOUT_S)
+            };
             let mut builder = hyper::server::conn::http1::Builder::new();
             builder
                 .timer(TokioTimer::new())
-                .header_read_timeout(Duration::from_secs_f64(limits::HEADER_TIMEOUT_S))
+                .header_read_timeout(header_timeout)
                 .max_buf_size(64 * 1024);
             let connection = builder.serve_connection(TokioIo::new(stream), service);
             tokio::pin!(connection);
@@ -150,7 +241,18 @@ pub async fn serve(
                     connection.as_mut().graceful_shutdown();
                     let _ = connection.await;
                 }
+                _ = close.notified() => {
+                    // Closed to make room: an idle connection ends at once; one whose head is
+                    // half-sent gets no more time than a second.
+                    connection.as_mut().graceful_shutdown();
+                    let _ = tokio::time::timeout(Duration::from_secs(1), connection).await;
+                }
             }
+            slots
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .open
+                .remove(&id);
         });
     }
     drop(listener);

@@ -175,9 +175,11 @@ fn metrics_are_prometheus_text() {
             emitting: Some(true),
             reported_by: "simulated optics",
             interlock: Some("ok".into()),
+            link: "ok",
         },
         devices: Vec::new(),
         acquiring: true,
+        scanning: false,
         acquisition: Some(AcquisitionView {
             run_id: Some("r".into()),
             folder: None,
@@ -272,6 +274,7 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
         store_root: store.clone(),
         emission_probe: None,
         reopen_camera: None,
+        reopen_source: None,
         stage: None,
         scan: None,
         no_scan: "no stage".into(),
@@ -396,6 +399,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
         setup: Box::new(move || template.setup().map_err(|e| e.to_string())),
         store_root: store.clone(),
         emission_probe: None,
+        reopen_source: None,
         reopen_camera: Some(Box::new(move |attempt| {
             if attempt == 1 {
                 return Err("still unplugged".into());
@@ -436,7 +440,8 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
     }
     let s = status();
     let a = s.acquisition.clone().unwrap();
-    assert_eq!(a.state, "failed");
+    // The API says what the manifest says (issue 13): the run was interrupted, not failed.
+    assert_eq!(a.state, "interrupted");
     assert_eq!(a.frames, 2000);
     assert_eq!(a.laser_emitting_after, Some(false));
     assert_eq!(s.devices[1].state, "reconnecting");
