@@ -19,6 +19,27 @@ pub const MAX_SCAN_REPEATS: usize = 1_000;
 /// Most acquisitions one scan may run in all (points x repeats).
 pub const MAX_SCAN_ACQUISITIONS: usize = 100_000;
 
+/// Most tags one scan localization may report.
+pub const MAX_SCAN_TAGS: usize = 10;
+
+/// Shortest counting time per scan point and repeat, seconds.
+pub const MIN_SCAN_DWELL_S: f64 = 1e-3;
+
+/// Longest counting time per scan point and repeat, seconds: one hour.
+pub const MAX_SCAN_DWELL_S: f64 = 3_600.0;
+
+/// Longest settling time after a scan move, seconds.
+pub const MAX_SCAN_SETTLE_S: f64 = 60.0;
+
+/// Longest planned scan, points x repeats x (dwell + settle), seconds: seven days.
+pub const MAX_SCAN_S: f64 = 7.0 * 86_400.0;
+
+/// Shortest laser wavelength any plan or rig may ask for, nm (a supercontinuum's blue end).
+pub const MIN_WAVELENGTH_NM: f64 = 200.0;
+
+/// Longest laser wavelength any plan or rig may ask for, nm (a supercontinuum's red end).
+pub const MAX_WAVELENGTH_NM: f64 = 2_500.0;
+
 /// Longest acquisition (emission on), seconds: one day.
 pub const MAX_ACQUISITION_S: f64 = 86_400.0;
 
@@ -27,6 +48,27 @@ pub const MIN_EXPOSURE_US: f64 = 1.0;
 
 /// Longest camera frame period, microseconds (one second).
 pub const MAX_EXPOSURE_US: f64 = 1e6;
+
+/// Longest length a `scene.toml` may state (slab depths, pixel pitch, spot size and centre), mm.
+pub const MAX_SCENE_LENGTH_MM: f64 = 1_000.0;
+
+/// Longest time a `scene.toml` may state (bin width, |t0|, IRF width), ps: one microsecond.
+pub const MAX_SCENE_TIME_PS: f64 = 1e6;
+
+/// Highest refractive index a `scene.toml` may state (inside or outside the slab).
+pub const MAX_REFRACTIVE_INDEX: f64 = 3.0;
+
+/// Highest reduced scattering coefficient mu_s' a scene may state, 1/mm.
+pub const MAX_MU_S_PRIME_PER_MM: f64 = 100.0;
+
+/// Highest absorption coefficient mu_a a scene may state, 1/mm.
+pub const MAX_MU_A_PER_MM: f64 = 10.0;
+
+/// Most effective replay photons a scene may state (`sensor.replay_effective_photons`).
+pub const MAX_REPLAY_EFFECTIVE_PHOTONS: f64 = 1e15;
+
+/// Largest replay variance coefficient a scene may state (`sensor.replay_variance_coefficients`).
+pub const MAX_REPLAY_VARIANCE_COEFFICIENT: f64 = 1e3;
 
 /// Most elements an array file (`.npy`) or a run record may declare.
 pub const MAX_ARRAY_ELEMENTS: usize = 1 << 26;

@@ -749,12 +749,16 @@ impl Check<'_> {
         );
         let wl = wl.and_then(|w| self.range("laser.wavelength_nm", w, "nm"));
         let wl = wl.filter(|w| {
-            let ok = w[0] >= 200.0 && w[1] <= 2500.0;
+            let (lo, hi) = (
+                crate::limits::MIN_WAVELENGTH_NM,
+                crate::limits::MAX_WAVELENGTH_NM,
+            );
+            let ok = w[0] >= lo && w[1] <= hi;
             if !ok {
                 self.invalid(
                     "laser.wavelength_nm",
                     format!(
-                        "must lie within [200, 2500] nm (a supercontinuum's range), got [{}, {}]",
+                        "must lie within [{lo}, {hi}] nm (a supercontinuum's range), got [{}, {}]",
                         w[0], w[1]
                     ),
                 );

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use serde::de::DeserializeOwned;
 
 use crate::error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
+use crate::limits;
 use file::{Field, IlluminationFile, MediumFile, SceneFile, SensorFile, TruthFile, SECTIONS};
 
 /// Defaults for optional keys, compiled in from the checked-in file.
@@ -264,14 +265,23 @@ pub(crate) fn line_column(text: &str, offset: usize) -> (usize, usize) {
     (line, column)
 }
 
-/// What a number must satisfy, with its unit for messages.
+/// What a number must satisfy, with its unit for messages. Every rule has an upper bound
+/// (`config::limits`): a finite but unphysical value (`d1_mm = 1e300`) is refused like a
+/// negative one.
 #[derive(Debug, Clone, Copy)]
 enum Rule {
-    Finite(&'static str),
-    Positive(&'static str),
-    NonNegative(&'static str),
+    /// `|v| <= bound`.
+    Finite(&'static str, f64),
+    /// `0 < v <= max`.
+    Positive(&'static str, f64),
+    /// `0 <= v <= max`.
+    NonNegative(&'static str, f64),
+    /// `1 <= n <= limits::MAX_REFRACTIVE_INDEX`.
     RefractiveIndex,
 }
+
+const LENGTH: Rule = Rule::Positive("mm", limits::MAX_SCENE_LENGTH_MM);
+const TIME: Rule = Rule::Positive("ps", limits::MAX_SCENE_TIME_PS);
 
 /// Collects errors while building the domain types.
 struct Check<'a> {
@@ -346,19 +356,19 @@ impl Check<'_> {
         let pitch = self.required_number(
             "sensor.pixel_pitch_mm",
             file.pixel_pitch_mm,
-            Rule::Positive("mm"),
+            LENGTH,
             "the pixel pitch on the exit face in mm, e.g. pixel_pitch_mm = 1.5",
         );
         let bin = self.required_number(
             "sensor.bin_width_ps",
             file.bin_width_ps,
-            Rule::Positive("ps"),
+            TIME,
             "the time bin width in ps, e.g. bin_width_ps = 50.0",
         );
         let t0 = self.number(
             "sensor.t0_ps",
             file.t0_ps.or(defaults.t0_ps),
-            Rule::Finite("ps"),
+            Rule::Finite("ps", limits::MAX_SCENE_TIME_PS),
         );
         let irf = match (file.irf_fwhm_ps, file.irf) {
             (Some(_), Some(_)) => {
@@ -374,7 +384,7 @@ impl Check<'_> {
                 let fwhm = self.number(
                     "sensor.irf_fwhm_ps",
                     fwhm.or(defaults.irf_fwhm_ps),
-                    Rule::NonNegative("ps"),
+                    Rule::NonNegative("ps", limits::MAX_SCENE_TIME_PS),
                 );
                 fwhm.map(|f| {
                     if f == 0.0 {
@@ -389,16 +399,25 @@ impl Check<'_> {
         let replay = self.number(
             "sensor.replay_effective_photons",
             file.replay_effective_photons,
-            Rule::Positive("photons"),
+            Rule::Positive("photons", limits::MAX_REPLAY_EFFECTIVE_PHOTONS),
         );
         let coefficients = match file.replay_variance_coefficients {
             None => Some(None),
-            Some(Field::Value(c)) if c.iter().all(|v| v.is_finite() && *v > 0.0) => Some(Some(c)),
+            Some(Field::Value(c))
+                if c.iter().all(|v| {
+                    v.is_finite() && *v > 0.0 && *v <= limits::MAX_REPLAY_VARIANCE_COEFFICIENT
+                }) =>
+            {
+                Some(Some(c))
+            }
             Some(Field::Value(c)) => {
                 self.push(
                     "sensor.replay_variance_coefficients",
                     ConfigErrorKind::InvalidValue,
-                    format!("must be two finite numbers > 0 [a1, a2], got {c:?}"),
+                    format!(
+                        "must be two finite numbers > 0 [a1, a2], got {c:?} (each at most {})",
+                        limits::MAX_REPLAY_VARIANCE_COEFFICIENT
+                    ),
                 );
                 None
             }
@@ -436,13 +455,13 @@ impl Check<'_> {
         let d1 = self.required_number(
             "medium.d1_mm",
             file.d1_mm,
-            Rule::Positive("mm"),
+            LENGTH,
             "the distance from the entry face to the mask in mm, e.g. d1_mm = 15.0",
         );
         let d2 = self.required_number(
             "medium.d2_mm",
             file.d2_mm,
-            Rule::Positive("mm"),
+            LENGTH,
             "the distance from the mask to the exit face in mm, e.g. d2_mm = 15.0",
         );
         let outside = file.mask_outside_fov.or(defaults.mask_outside_fov);
@@ -497,18 +516,27 @@ impl Check<'_> {
                 let sigma = self.required_number(
                     "illumination.sigma_mm",
                     file.sigma_mm,
-                    Rule::Positive("mm"),
+                    LENGTH,
                     "the spot's standard deviation in mm with kind = \"gaussian\", \
                      e.g. sigma_mm = 5.0",
                 );
                 let center = match file.center_mm {
                     None => Some(None),
-                    Some(Field::Value(c)) if c.iter().all(|v| v.is_finite()) => Some(Some(c)),
+                    Some(Field::Value(c))
+                        if c.iter()
+                            .all(|v| v.is_finite() && v.abs() <= limits::MAX_SCENE_LENGTH_MM) =>
+                    {
+                        Some(Some(c))
+                    }
                     Some(Field::Value(c)) => {
                         self.push(
                             "illumination.center_mm",
                             ConfigErrorKind::InvalidValue,
-                            format!("must be two finite numbers [x, y] in mm, got {c:?}"),
+                            format!(
+                                "must be two finite numbers [x, y] in mm, got {c:?} (each within \
+                                 +-{} mm)",
+                                limits::MAX_SCENE_LENGTH_MM
+                            ),
                         );
                         None
                     }
@@ -557,13 +585,13 @@ impl Check<'_> {
         let mu_a = self.number(
             "truth.mu_a_per_mm",
             file.mu_a_per_mm,
-            Rule::NonNegative("1/mm"),
+            Rule::NonNegative("1/mm", limits::MAX_MU_A_PER_MM),
         );
         let mu_s_present = file.mu_s_prime_per_mm.is_some();
         let mu_s = self.number(
             "truth.mu_s_prime_per_mm",
             file.mu_s_prime_per_mm,
-            Rule::NonNegative("1/mm"),
+            Rule::Positive("1/mm", limits::MAX_MU_S_PRIME_PER_MM),
         );
         let mask_present = file.mask.is_some();
         let mask = file.mask.and_then(|f| self.file_name("truth.mask", f));
@@ -596,7 +624,9 @@ impl Check<'_> {
     /// An optional number already merged with its default; `None` (silently) if absent.
     fn number(&mut self, key: &str, field: Option<Field<f64>>, rule: Rule) -> Option<f64> {
         let (unit, kind_of_number) = match rule {
-            Rule::Finite(u) | Rule::Positive(u) | Rule::NonNegative(u) => (u, format!("in {u}")),
+            Rule::Finite(u, _) | Rule::Positive(u, _) | Rule::NonNegative(u, _) => {
+                (u, format!("in {u}"))
+            }
             Rule::RefractiveIndex => ("(a refractive index)", "(a refractive index)".to_owned()),
         };
         let value = match field? {
@@ -610,22 +640,26 @@ impl Check<'_> {
                 return None;
             }
         };
+        let got = number_text(value);
         let problem = if !value.is_finite() {
             Some(format!(
-                "must be a finite number {kind_of_number}, got {value}"
+                "must be a finite number {kind_of_number}, got {got}"
             ))
         } else {
+            let above =
+                |max: f64| (value > max).then(|| format!("must be <= {max} {unit}, got {got}"));
             match rule {
-                Rule::Finite(_) => None,
-                Rule::Positive(_) => {
-                    (value <= 0.0).then(|| format!("must be > 0 {unit}, got {value}"))
-                }
-                Rule::NonNegative(_) => {
-                    (value < 0.0).then(|| format!("must be >= 0 {unit}, got {value}"))
-                }
-                Rule::RefractiveIndex => {
-                    (value < 1.0).then(|| format!("must be >= 1 {unit}, got {value}"))
-                }
+                Rule::Finite(_, b) => (value.abs() > b)
+                    .then(|| format!("must be between -{b} and {b} {unit}, got {got}")),
+                Rule::Positive(_, max) => (value <= 0.0)
+                    .then(|| format!("must be > 0 {unit}, got {got}"))
+                    .or_else(|| above(max)),
+                Rule::NonNegative(_, max) => (value < 0.0)
+                    .then(|| format!("must be >= 0 {unit}, got {got}"))
+                    .or_else(|| above(max)),
+                Rule::RefractiveIndex => (value < 1.0)
+                    .then(|| format!("must be >= 1 {unit}, got {got}"))
+                    .or_else(|| above(limits::MAX_REFRACTIVE_INDEX)),
             }
         };
         match problem {
@@ -662,6 +696,16 @@ impl Check<'_> {
             return None;
         }
         Some(PathBuf::from(name))
+    }
+}
+
+/// A number for a message: as written for ordinary magnitudes (`-3`, `0.5`), in exponent form
+/// for huge or tiny ones (`1e300`, not three hundred digits).
+fn number_text(v: f64) -> String {
+    if v != 0.0 && v.is_finite() && !(1e-6..1e15).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        v.to_string()
     }
 }
 

@@ -181,6 +181,9 @@ fn bad_inputs_fail_with_a_message_naming_the_problem() {
     // non-physical and unknown keys
     let cases: &[(&str, &str, &str)] = &[
         ("d1_mm = 8.0", "d1_mm = -3.0", "medium.d1_mm"),
+        // Finite but not physical (exited 0 with no flag before issue 13).
+        ("d1_mm = 8.0", "d1_mm = 1e300", "medium.d1_mm"),
+        ("n = 1.4", "n = 40.0", "medium.n"),
         ("n = 1.4", "n = 0.5", "medium.n"),
         (
             "bin_width_ps = 50.0",

@@ -282,7 +282,7 @@ fn scans_through_the_service_refuse_bad_plans_report_progress_abort_and_finish()
         v["error"]
             .as_str()
             .unwrap()
-            .contains("must be between 0 and 100, got 140"),
+            .contains("must be in (0, 100] %, got 140"),
         "{v}"
     );
     let (code, v) = http(

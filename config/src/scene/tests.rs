@@ -309,7 +309,7 @@ fn every_bad_input_names_its_key() {
         (
             with_line("mu_s_prime_per_mm", "mu_s_prime_per_mm = -2", "truth"),
             "truth.mu_s_prime_per_mm",
-            ">= 0",
+            "> 0",
         ),
         (
             with_line("mask", "mask = false", "truth"),
@@ -538,4 +538,131 @@ fn default_toml_is_valid_and_holds_only_optional_keys() {
     let medium = defaults.medium.unwrap();
     assert!(medium.n.is_none() && medium.d1_mm.is_none() && medium.d2_mm.is_none());
     assert!(defaults.truth.is_none());
+}
+
+#[test]
+fn every_length_and_optical_property_is_bounded() {
+    // Finite but not physical: each must be refused naming its key and the bound.
+    let cases: Vec<(String, &str, &str)> = vec![
+        (
+            with_line("d1_mm", "d1_mm = 1e300", "medium"),
+            "medium.d1_mm",
+            "must be <= 1000 mm, got 1e300",
+        ),
+        (
+            with_line("d2_mm", "d2_mm = 1000.5", "medium"),
+            "medium.d2_mm",
+            "<= 1000 mm",
+        ),
+        (
+            with_line("pixel_pitch_mm", "pixel_pitch_mm = 5e3", "sensor"),
+            "sensor.pixel_pitch_mm",
+            "<= 1000 mm",
+        ),
+        (
+            with_line("bin_width_ps", "bin_width_ps = 1e12", "sensor"),
+            "sensor.bin_width_ps",
+            "<= 1000000 ps",
+        ),
+        (
+            with_line("t0_ps", "t0_ps = -1e9", "sensor"),
+            "sensor.t0_ps",
+            "between -1000000 and 1000000 ps",
+        ),
+        (
+            with_line("irf_fwhm_ps", "irf_fwhm_ps = 1e300", "sensor"),
+            "sensor.irf_fwhm_ps",
+            "<= 1000000 ps",
+        ),
+        (
+            with_line(
+                "replay_effective_photons",
+                "replay_effective_photons = 1e300",
+                "sensor",
+            ),
+            "sensor.replay_effective_photons",
+            "<=",
+        ),
+        (
+            with_line(
+                "replay_variance_coefficients",
+                "replay_variance_coefficients = [1.0, 1e300]",
+                "sensor",
+            ),
+            "sensor.replay_variance_coefficients",
+            "at most 1000",
+        ),
+        (
+            with_line("n", "n = 3.5", "medium"),
+            "medium.n",
+            "must be <= 3 (a refractive index), got 3.5",
+        ),
+        (
+            with_line("n_outside", "n_outside = 1e300", "medium"),
+            "medium.n_outside",
+            "<= 3",
+        ),
+        (
+            MINIMAL.to_owned() + "[illumination]\nkind = \"gaussian\"\nsigma_mm = 1e300\n",
+            "illumination.sigma_mm",
+            "<= 1000 mm",
+        ),
+        (
+            MINIMAL.to_owned()
+                + "[illumination]\nkind = \"gaussian\"\nsigma_mm = 2\ncenter_mm = [1e300, 0]\n",
+            "illumination.center_mm",
+            "1000",
+        ),
+        (
+            with_line("mu_a_per_mm", "mu_a_per_mm = 11", "truth"),
+            "truth.mu_a_per_mm",
+            "must be <= 10 1/mm, got 11",
+        ),
+        (
+            with_line("mu_s_prime_per_mm", "mu_s_prime_per_mm = 1e300", "truth"),
+            "truth.mu_s_prime_per_mm",
+            "<= 100 1/mm",
+        ),
+        (
+            with_line("mu_s_prime_per_mm", "mu_s_prime_per_mm = 0", "truth"),
+            "truth.mu_s_prime_per_mm",
+            "must be > 0 1/mm, got 0",
+        ),
+    ];
+    for (text, key, message) in cases {
+        let e = parse(&text).unwrap_err();
+        assert!(e.mentions_key(key), "{key} not named in: {e}");
+        let s = e.to_string();
+        assert!(s.contains("run7/scene.toml"), "{s}");
+        assert!(
+            s.contains(&format!("{key}: ")) && s.contains(message),
+            "{key}: want {message:?} in: {s}"
+        );
+    }
+    // The bounds themselves are accepted.
+    let edge = MINIMAL
+        .replace("d1_mm = 15.0", "d1_mm = 1000.0")
+        .replace("n = 1.4", "n = 3.0")
+        + "[truth]\nmu_a_per_mm = 10.0\nmu_s_prime_per_mm = 100.0\n";
+    parse(&edge).unwrap();
+}
+
+#[test]
+fn every_shipped_scene_stays_valid() {
+    for (name, text) in [
+        (
+            "slab2x8-a",
+            include_str!("../../../sim-devices/data/slab2x8-a/scene.toml"),
+        ),
+        (
+            "slab2x8-clear",
+            include_str!("../../../sim-devices/data/slab2x8-clear/scene.toml"),
+        ),
+        ("MINIMAL", MINIMAL),
+        ("FULL", FULL),
+    ] {
+        if let Err(e) = parse_scatter_scene(text, Path::new(name)) {
+            panic!("{name}: {e}");
+        }
+    }
 }
