@@ -63,6 +63,20 @@ pub enum Error {
         /// Highest allowed value.
         max: f64,
     },
+    /// A move completed, but the position read back after move-complete is not the target
+    /// (an obstruction, a hardware limit switch, a wrong counts-per-mm scale); a NaN position
+    /// is reported here too, never as a success.
+    #[error("stage axis {axis} reached {reached_mm:.4} mm, commanded {target_mm:.4} mm (tolerance {tolerance_mm} mm)")]
+    MissedTarget {
+        /// The axis, from 0.
+        axis: usize,
+        /// The position read back, mm.
+        reached_mm: f64,
+        /// The commanded target (as rounded to whole counts), mm.
+        target_mm: f64,
+        /// How far from the target the axis may end, mm.
+        tolerance_mm: f64,
+    },
     /// The device or driver does not offer this operation.
     #[error("not supported by this device: {what}")]
     Unsupported {

@@ -353,6 +353,9 @@ pub struct FakeApt {
     pub channels: BTreeMap<u8, FakeAptChannel>,
     /// Hardware info returned for HW_REQ_INFO.
     pub info: HwInfo,
+    /// End of travel in counts (a hardware limit switch): a move beyond it stops there and
+    /// still reports MOT_MOVE_COMPLETED, as a real controller does. `None`: no end.
+    pub max_position: Option<i32>,
     /// Faults for the next requests ([`Fault::DropReply`] also drops completion messages).
     pub faults: VecDeque<Fault>,
     /// Cable in.
@@ -384,6 +387,7 @@ impl FakeApt {
                 mod_state: 0,
                 channels: 1,
             },
+            max_position: None,
             faults: VecDeque::new(),
             connected: true,
             requests: Vec::new(),
@@ -427,12 +431,14 @@ impl FakeApt {
             }
             (id::MOT_MOVE_ABSOLUTE | id::MOT_MOVE_RELATIVE, b) => match chan_pos(b) {
                 Some((ch, v)) => {
+                    let end = self.max_position.unwrap_or(i32::MAX);
                     let c = self.channels.entry(ch).or_default();
                     c.position = if m.id == id::MOT_MOVE_ABSOLUTE {
                         v
                     } else {
                         c.position.wrapping_add(v)
-                    };
+                    }
+                    .min(end);
                     vec![to_host(
                         id::MOT_MOVE_COMPLETED,
                         Body::Long(self.status(ch).to_payload()),
@@ -510,6 +516,9 @@ pub struct FakeZaber {
     pub axes: Vec<FakeZaberAxis>,
     /// BUSY polls after each motion command.
     pub busy_polls_per_move: u32,
+    /// End of travel in microsteps (every axis): a move beyond it stops there and the axis
+    /// goes IDLE, as at a limit. `None`: no end.
+    pub max_position: Option<i64>,
     /// Faults for the next requests.
     pub faults: VecDeque<Fault>,
     /// Cable in.
@@ -526,6 +535,7 @@ impl FakeZaber {
             device: 1,
             axes: vec![FakeZaberAxis::default(); axes],
             busy_polls_per_move: 2,
+            max_position: None,
             faults: VecDeque::new(),
             connected: true,
             requests: Vec::new(),
@@ -549,6 +559,7 @@ impl FakeZaber {
             return reply;
         };
         let busy = self.busy_polls_per_move;
+        let end = self.max_position.unwrap_or(i64::MAX);
         let a = &mut self.axes[ax];
         let words: Vec<&str> = c.text.split_whitespace().collect();
         let arg = |i: usize| words.get(i).and_then(|w| w.parse::<i64>().ok());
@@ -561,7 +572,7 @@ impl FakeZaber {
             }
             ["move", "abs", _] | ["move", "rel", _] => match arg(2) {
                 Some(v) => {
-                    a.position = if words[1] == "abs" { v } else { a.position + v };
+                    a.position = if words[1] == "abs" { v } else { a.position + v }.min(end);
                     a.busy_polls = busy;
                 }
                 None => {

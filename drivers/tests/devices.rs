@@ -16,7 +16,8 @@ use allphotons_drivers::device::spad::SpadUsb;
 use allphotons_drivers::device::superk::{SuperK, SuperKConfig};
 use allphotons_drivers::device::zaber::{ZaberAxis, ZaberStage};
 use allphotons_drivers::device::{
-    Aotf, Instrument, Interlock, Laser, SoftLimits, SpadCamera, Stage,
+    check_reached, position_tolerance_mm, Aotf, Instrument, Interlock, Laser, SoftLimits,
+    SpadCamera, Stage,
 };
 use allphotons_drivers::testing::{
     fake_serial, FakeApt, FakeSuperK, FakeZaber, Fault, HidScript, UsbScript,
@@ -553,6 +554,161 @@ fn zaber_rejection_limits_and_faults() {
             attempts: 3
         }
     );
+}
+
+// --------------------------------------------------------- stage scales and read-back (issue 13)
+
+fn apt_axis(scale: Scale) -> AptAxis {
+    AptAxis {
+        dest: apt::USB_UNIT,
+        channel: 1,
+        scale,
+        limits: SoftLimits {
+            min_mm: 0.0,
+            max_mm: 50.0,
+        },
+    }
+}
+
+const POLICY: RetryPolicy = RetryPolicy {
+    timeout: Duration::from_millis(100),
+    attempts: 3,
+};
+
+#[test]
+fn an_implausible_apt_scale_is_refused_before_anything_is_sent() {
+    for (scale, name) in [
+        (Scale::kdc101(0.0), "KDC101"),
+        (Scale::kdc101(f64::NAN), "KDC101"),
+        (Scale::kdc101(-34_554.96), "KDC101"),
+        // counts per micrometre and per metre: unit slips.
+        (Scale::kdc101(34.554_96), "KDC101"),
+        (Scale::kdc101(34_554_960.0), "KDC101"),
+        (Scale::kst101(0.0), "KST101"),
+        (Scale::kst101(1e9), "KST101"),
+    ] {
+        let (link, dev) = fake_serial(FakeApt::new());
+        let e = AptStage::connect(Box::new(link), vec![apt_axis(scale)], POLICY).unwrap_err();
+        assert!(
+            matches!(e, Error::OutOfRange { .. }) && e.to_string().contains(name),
+            "{scale:?}: {e}"
+        );
+        assert!(e.to_string().contains("counts/mm"), "{e}");
+        assert!(dev.lock().unwrap().requests.is_empty(), "{scale:?}: sent");
+        assert!(scale.check().is_err());
+    }
+    // Every documented scale is plausible (hardware.md B.8; KST101 with ZFS actuators).
+    for scale in [
+        Scale::kdc101(34_554.96),
+        Scale::kdc101(34_304.0),
+        Scale::kdc101(24_600.0),
+        Scale::kst101(409_600.0),
+        Scale::kst101(25_600.0),
+        Scale::kst101(2_008_645.63),
+    ] {
+        scale.check().unwrap();
+    }
+}
+
+#[test]
+fn an_implausible_zaber_scale_is_refused_before_anything_is_sent() {
+    for cpm in [0.0, f64::NAN, f64::INFINITY, -20_997.375, 1e12] {
+        let (link, dev) = fake_serial(FakeZaber::new(1));
+        let axis = ZaberAxis {
+            device: 1,
+            axis: 1,
+            counts_per_mm: cpm,
+            limits: SoftLimits {
+                min_mm: 0.0,
+                max_mm: 25.0,
+            },
+        };
+        let e = ZaberStage::connect(Box::new(link), vec![axis], POLICY).unwrap_err();
+        assert!(
+            matches!(e, Error::OutOfRange { .. }) && e.to_string().contains("Zaber"),
+            "{cpm}: {e}"
+        );
+        assert!(dev.lock().unwrap().requests.is_empty(), "{cpm}: sent");
+    }
+}
+
+#[test]
+fn an_apt_move_that_stops_short_is_an_error_naming_reached_and_commanded() {
+    let mut fake = FakeApt::new();
+    // A hardware limit switch at 10 mm.
+    fake.max_position = Some(345_550);
+    let (mut stage, dev) = apt_stage(fake);
+    stage.move_absolute(0, 5.0).unwrap();
+    stage.wait_move_complete(0, Duration::from_secs(1)).unwrap();
+    stage.move_absolute(0, 20.0).unwrap();
+    let e = stage
+        .wait_move_complete(0, Duration::from_secs(1))
+        .unwrap_err();
+    let Error::MissedTarget {
+        axis,
+        reached_mm,
+        target_mm,
+        tolerance_mm,
+    } = e
+    else {
+        panic!("{e}");
+    };
+    assert_eq!(axis, 0);
+    assert_eq!(reached_mm, 345_550.0 / KDC_COUNTS);
+    assert_eq!(target_mm, 691_099.0 / KDC_COUNTS);
+    // Two counts are 58 nm on a Z8; the floor of 5 um applies.
+    assert_eq!(tolerance_mm, 0.005);
+    assert_eq!(
+        e.to_string(),
+        "stage axis 0 reached 10.0000 mm, commanded 20.0000 mm (tolerance 0.005 mm)"
+    );
+    assert_eq!(dev.lock().unwrap().channels[&1].position, 345_550);
+    // A move within the tolerance is fine.
+    dev.lock().unwrap().max_position = None;
+    stage.move_absolute(0, 12.0).unwrap();
+    assert_eq!(
+        stage.wait_move_complete(0, Duration::from_secs(1)).unwrap(),
+        f64::from(Scale::kdc101(KDC_COUNTS).to_counts(12.0).unwrap()) / KDC_COUNTS
+    );
+}
+
+#[test]
+fn a_zaber_move_that_stops_short_is_an_error_naming_reached_and_commanded() {
+    let mut fake = FakeZaber::new(2);
+    fake.max_position = Some(100_000);
+    let (mut stage, _dev) = zaber(fake);
+    stage.move_absolute(1, 20.0).unwrap();
+    let e = stage
+        .wait_move_complete(1, Duration::from_secs(1))
+        .unwrap_err();
+    assert_eq!(
+        e,
+        Error::MissedTarget {
+            axis: 1,
+            reached_mm: 5.0,
+            target_mm: 20.0,
+            tolerance_mm: 0.005
+        }
+    );
+    assert!(
+        e.to_string()
+            .contains("reached 5.0000 mm, commanded 20.0000 mm"),
+        "{e}"
+    );
+    stage.move_relative(1, -1.0).unwrap();
+    assert_eq!(
+        stage.wait_move_complete(1, Duration::from_secs(1)).unwrap(),
+        4.0
+    );
+}
+
+#[test]
+fn the_position_tolerance_is_two_counts_or_five_micrometres() {
+    assert_eq!(position_tolerance_mm(34_554.96), 0.005);
+    assert_eq!(position_tolerance_mm(100.0), 0.02);
+    assert!(check_reached(0, f64::NAN, 1.0, 0.005).is_err());
+    assert!(check_reached(0, 1.004, 1.0, 0.005).is_ok());
+    assert!(check_reached(0, 1.006, 1.0, 0.005).is_err());
 }
 
 // ------------------------------------------------------------------------------ SPAD

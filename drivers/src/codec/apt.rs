@@ -348,12 +348,49 @@ pub fn req_status(channel: u8) -> Message {
     Message::short(id::MOT_REQ_DCSTATUSUPDATE, channel, 0)
 }
 
+/// The APT controller family an axis's scale belongs to (B.8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Controller {
+    /// KDC101 / TDC001 DC servo.
+    Kdc101,
+    /// TST101 / KST101 / BSC20x stepper.
+    Kst101,
+}
+
+impl Controller {
+    /// The family's name for messages.
+    pub fn name(self) -> &'static str {
+        match self {
+            Controller::Kdc101 => "KDC101 (DC servo)",
+            Controller::Kst101 => "KST101 (stepper)",
+        }
+    }
+
+    /// Plausible encoder counts (microsteps) per mm, `[min, max]`.
+    ///
+    /// KDC101: Z6 actuators 24 600, Z8 34 304 or 34 554.96 (B.8 [C] S-PLK, S-THM); the range
+    /// is ~30x either way, so it refuses 0, negative and non-finite scales and the unit slips
+    /// (counts per um: 34.6; per m: 3.5e7) without refusing an actuator B.8 does not list.
+    /// KST101: the old stepper family 25 600, the new 409 600 (B.8 [C]), ZFS actuators
+    /// 2 008 645.63 (Thorlabs' KST101 manual [I]); same margin.
+    pub fn counts_per_mm_range(self) -> [f64; 2] {
+        match self {
+            Controller::Kdc101 => [1e3, 1e6],
+            Controller::Kst101 => [1e4, 1e7],
+        }
+    }
+}
+
 /// Counts-per-mm and velocity/acceleration scaling of one axis (B.8).
 ///
 /// The counts per mm are a configuration value per axis: the sources disagree by ~0.7 % for
-/// Z8 motors (34 304 vs 34 554.96) [I].
+/// Z8 motors (34 304 vs 34 554.96) [I]. [`Scale::check`] (which `AptStage::connect` runs for
+/// every axis before sending anything) refuses a scale outside the controller's plausible
+/// range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scale {
+    /// The controller family the scaling is for.
+    pub controller: Controller,
     /// Encoder counts (or microsteps) per mm.
     pub counts_per_mm: f64,
     /// Device velocity units per mm/s.
@@ -368,6 +405,7 @@ impl Scale {
     pub fn kdc101(counts_per_mm: f64) -> Self {
         let t = 2048.0 / 6e6;
         Scale {
+            controller: Controller::Kdc101,
             counts_per_mm,
             velocity_per_mm_s: counts_per_mm * t * 65536.0,
             accel_per_mm_s2: counts_per_mm * t * t * 65536.0,
@@ -378,9 +416,27 @@ impl Scale {
     /// counts x 53.68 x 204.94e-6 (B.8 [C] S-PLK).
     pub fn kst101(counts_per_mm: f64) -> Self {
         Scale {
+            controller: Controller::Kst101,
             counts_per_mm,
             velocity_per_mm_s: counts_per_mm * 53.68,
             accel_per_mm_s2: counts_per_mm * 53.68 * 204.94e-6,
+        }
+    }
+
+    /// `Ok` if the counts per mm are finite and within the controller's plausible range
+    /// ([`Controller::counts_per_mm_range`]), else `OutOfRange` naming the controller.
+    pub fn check(&self) -> Result<()> {
+        let [min, max] = self.controller.counts_per_mm_range();
+        let c = self.counts_per_mm;
+        if c.is_finite() && c >= min && c <= max {
+            Ok(())
+        } else {
+            Err(Error::out_of_range(
+                format!("APT {} scale (counts/mm)", self.controller.name()),
+                c,
+                min,
+                max,
+            ))
         }
     }
 

@@ -8,7 +8,7 @@ use std::collections::HashSet;
 use std::fmt;
 use std::time::Duration;
 
-use super::{Instrument, SoftLimits, Stage};
+use super::{check_reached, position_tolerance_mm, Instrument, SoftLimits, Stage};
 use crate::codec::apt::{self, id, AptFramer, Body, DcStatus, HwInfo, Message, Request, Scale};
 use crate::codec::{receive, transact, RetryPolicy, RxBuffer};
 use crate::error::{Error, Result};
@@ -36,6 +36,8 @@ pub struct AptStage {
     /// (dest, channel, message id) of completion messages seen and not yet consumed.
     seen: HashSet<(u8, u8, u16)>,
     info: Option<HwInfo>,
+    /// Per axis, the counts of the last move not yet confirmed by move-complete.
+    targets: Vec<Option<i32>>,
 }
 
 impl fmt::Debug for AptStage {
@@ -60,7 +62,8 @@ fn completion_key(m: &Message) -> Option<(u8, u8, u16)> {
 }
 
 impl AptStage {
-    /// Opens the stage: asks the first axis's controller for its hardware info.
+    /// Opens the stage: checks every axis's scale ([`Scale::check`]; nothing is sent for an
+    /// implausible one), then asks the first axis's controller for its hardware info.
     pub fn connect(
         link: Box<dyn SerialLink>,
         axes: Vec<AptAxis>,
@@ -71,6 +74,10 @@ impl AptStage {
                 what: "APT stage with no axes".into(),
             });
         }
+        for ax in &axes {
+            ax.scale.check()?;
+        }
+        let targets = vec![None; axes.len()];
         let mut me = AptStage {
             link,
             rx: RxBuffer::new(),
@@ -78,6 +85,7 @@ impl AptStage {
             policy,
             seen: HashSet::new(),
             info: None,
+            targets,
         };
         let mut req = apt::req_info();
         req.dest = me.axes[0].dest;
@@ -200,6 +208,7 @@ impl Stage for AptStage {
     fn home(&mut self, axis: usize, timeout: Duration) -> Result<()> {
         let ax = self.axis(axis)?;
         self.seen.remove(&(ax.dest, ax.channel, id::MOT_MOVE_HOMED));
+        self.targets[axis] = None;
         self.send(apt::home(ax.channel), &ax)?;
         self.wait_for(&ax, &[id::MOT_MOVE_HOMED], timeout)?;
         Ok(())
@@ -210,12 +219,14 @@ impl Stage for AptStage {
         let counts = Self::target_counts(&ax, axis, mm)?;
         self.seen
             .remove(&(ax.dest, ax.channel, id::MOT_MOVE_COMPLETED));
+        self.targets[axis] = Some(counts);
         self.send(apt::move_absolute(u16::from(ax.channel), counts), &ax)
     }
 
     fn move_relative(&mut self, axis: usize, mm: f64) -> Result<()> {
         let ax = self.axis(axis)?;
-        let here = ax.scale.to_mm(self.status(&ax)?.position);
+        let here_counts = self.status(&ax)?.position;
+        let here = ax.scale.to_mm(here_counts);
         Self::target_counts(&ax, axis, here + mm)?;
         let step = ax.scale.to_counts(mm).ok_or_else(|| {
             Error::out_of_range(
@@ -227,6 +238,7 @@ impl Stage for AptStage {
         })?;
         self.seen
             .remove(&(ax.dest, ax.channel, id::MOT_MOVE_COMPLETED));
+        self.targets[axis] = here_counts.checked_add(step);
         self.send(apt::move_relative(u16::from(ax.channel), step), &ax)
     }
 
@@ -250,7 +262,16 @@ impl Stage for AptStage {
                 ),
             });
         }
-        Ok(ax.scale.to_mm(st.position))
+        let reached = ax.scale.to_mm(st.position);
+        match self.targets[axis].take() {
+            Some(t) => check_reached(
+                axis,
+                reached,
+                ax.scale.to_mm(t),
+                position_tolerance_mm(ax.scale.counts_per_mm),
+            ),
+            None => Ok(reached),
+        }
     }
 
     fn position(&mut self, axis: usize) -> Result<f64> {

@@ -124,6 +124,43 @@ impl SoftLimits {
     }
 }
 
+/// The least position tolerance of a completed move, mm (5 um).
+///
+/// A DC servo (KDC101 + Z8) reports move-complete once the axis is inside its settle window,
+/// not on the exact count, and reads back with servo dither at rest; a few micrometres are far
+/// below anything a scan resolves (its points are millimetres apart) and far above that
+/// settling [I]. A stage that stopped at a limit switch, an obstruction or the wrong end of a
+/// wrong scale misses by much more.
+pub const MIN_POSITION_TOLERANCE_MM: f64 = 0.005;
+
+/// How far from its target a completed move may end, mm, for a stage with `counts_per_mm`:
+/// two counts (half a count from rounding the target to a whole count, one count of encoder
+/// quantisation or microstep read-back, half a count of margin), never less than
+/// [`MIN_POSITION_TOLERANCE_MM`].
+pub fn position_tolerance_mm(counts_per_mm: f64) -> f64 {
+    (2.0 / counts_per_mm).max(MIN_POSITION_TOLERANCE_MM)
+}
+
+/// `Ok(reached_mm)` if the position read back after move-complete lies within `tolerance_mm`
+/// of the target, else [`Error::MissedTarget`] (a NaN position is always a miss).
+pub fn check_reached(
+    axis: usize,
+    reached_mm: f64,
+    target_mm: f64,
+    tolerance_mm: f64,
+) -> Result<f64> {
+    if reached_mm.is_finite() && (reached_mm - target_mm).abs() <= tolerance_mm {
+        Ok(reached_mm)
+    } else {
+        Err(Error::MissedTarget {
+            axis,
+            reached_mm,
+            target_mm,
+            tolerance_mm,
+        })
+    }
+}
+
 /// A multi-axis translation stage; positions in mm.
 pub trait Stage: Send {
     /// Number of axes.
@@ -136,7 +173,9 @@ pub trait Stage: Send {
     fn move_absolute(&mut self, axis: usize, mm: f64) -> Result<()>;
     /// Starts a move by `mm` after checking the target against the soft limits.
     fn move_relative(&mut self, axis: usize, mm: f64) -> Result<()>;
-    /// Waits until the last move of `axis` completes; returns the position reached.
+    /// Waits until the last move of `axis` completes; returns the position reached. Drivers
+    /// compare it with the last commanded target ([`check_reached`]) and return
+    /// [`Error::MissedTarget`] when the axis stopped elsewhere.
     fn wait_move_complete(&mut self, axis: usize, timeout: Duration) -> Result<f64>;
     /// The current position of `axis`.
     fn position(&mut self, axis: usize) -> Result<f64>;

@@ -6,7 +6,7 @@ use std::fmt;
 use std::thread;
 use std::time::{Duration, Instant};
 
-use super::{Instrument, SoftLimits, Stage};
+use super::{check_reached, position_tolerance_mm, Instrument, SoftLimits, Stage};
 use crate::codec::zaber::{AxisStatus, Reply, ZCommand};
 use crate::codec::{transact, RetryPolicy, RxBuffer};
 use crate::error::{Error, Result};
@@ -25,6 +25,33 @@ pub struct ZaberAxis {
     pub limits: SoftLimits,
 }
 
+impl ZaberAxis {
+    /// Plausible microsteps (or encoder counts) per mm, `[min, max]`: Zaber's linear stages
+    /// have microsteps of 0.047625 um (20 997.375 per mm, hardware.md C and our rig) to tens
+    /// of nm or a few um; 100 .. 1e7 per mm (10 um .. 0.1 nm) refuses 0, negative and
+    /// non-finite scales and unit slips of 1000x [I].
+    pub const COUNTS_PER_MM_RANGE: [f64; 2] = [1e2, 1e7];
+
+    /// `Ok` if `counts_per_mm` is finite and within [`ZaberAxis::COUNTS_PER_MM_RANGE`].
+    pub fn check(&self) -> Result<()> {
+        let [min, max] = Self::COUNTS_PER_MM_RANGE;
+        let c = self.counts_per_mm;
+        if c.is_finite() && c >= min && c <= max {
+            Ok(())
+        } else {
+            Err(Error::out_of_range(
+                format!(
+                    "Zaber device {} axis {} scale (microsteps/mm)",
+                    self.device, self.axis
+                ),
+                c,
+                min,
+                max,
+            ))
+        }
+    }
+}
+
 /// The Zaber stage driver.
 pub struct ZaberStage {
     link: Box<dyn SerialLink>,
@@ -33,6 +60,8 @@ pub struct ZaberStage {
     policy: RetryPolicy,
     /// Pause between completion polls.
     pub poll_interval: Duration,
+    /// Per axis, the microsteps of the last move not yet confirmed by move-complete.
+    targets: Vec<Option<i64>>,
 }
 
 impl fmt::Debug for ZaberStage {
@@ -44,18 +73,24 @@ impl fmt::Debug for ZaberStage {
 }
 
 impl ZaberStage {
-    /// Opens the stage: polls each axis once.
+    /// Opens the stage: checks every axis's scale ([`ZaberAxis::check`]; nothing is sent for
+    /// an implausible one), then polls each axis once.
     pub fn connect(
         link: Box<dyn SerialLink>,
         axes: Vec<ZaberAxis>,
         policy: RetryPolicy,
     ) -> Result<Self> {
+        for ax in &axes {
+            ax.check()?;
+        }
+        let targets = vec![None; axes.len()];
         let mut me = ZaberStage {
             link,
             rx: RxBuffer::new(),
             axes,
             policy,
             poll_interval: Duration::from_millis(10),
+            targets,
         };
         for i in 0..me.axes.len() {
             me.command(i, "")?;
@@ -133,6 +168,8 @@ impl Stage for ZaberStage {
     }
 
     fn home(&mut self, axis: usize, timeout: Duration) -> Result<()> {
+        self.axis(axis)?;
+        self.targets[axis] = None;
         self.command(axis, "home")?;
         self.wait_idle(axis, timeout)
     }
@@ -140,7 +177,9 @@ impl Stage for ZaberStage {
     fn move_absolute(&mut self, axis: usize, mm: f64) -> Result<()> {
         let ax = self.axis(axis)?;
         ax.limits.check(axis, mm)?;
-        self.command(axis, &format!("move abs {}", Self::counts(&ax, mm)))?;
+        let target = Self::counts(&ax, mm);
+        self.targets[axis] = Some(target);
+        self.command(axis, &format!("move abs {target}"))?;
         Ok(())
     }
 
@@ -151,13 +190,24 @@ impl Stage for ZaberStage {
         let here = self.position_counts(axis)?;
         let target = here + Self::counts(&ax, mm);
         ax.limits.check(axis, target as f64 / ax.counts_per_mm)?;
+        self.targets[axis] = Some(target);
         self.command(axis, &format!("move abs {target}"))?;
         Ok(())
     }
 
     fn wait_move_complete(&mut self, axis: usize, timeout: Duration) -> Result<f64> {
         self.wait_idle(axis, timeout)?;
-        self.position(axis)
+        let reached = self.position(axis)?;
+        let ax = self.axis(axis)?;
+        match self.targets[axis].take() {
+            Some(t) => check_reached(
+                axis,
+                reached,
+                t as f64 / ax.counts_per_mm,
+                position_tolerance_mm(ax.counts_per_mm),
+            ),
+            None => Ok(reached),
+        }
     }
 
     fn position(&mut self, axis: usize) -> Result<f64> {
