@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use allphotons_config::rig::LaserLimits;
 use allphotons_config::ScanPlan;
 use allphotons_drivers::codec::spad::Mode;
 use allphotons_drivers::device::Instrument;
@@ -178,8 +179,37 @@ pub fn read_setup(dir: &Path) -> anyhow::Result<ScanSetup> {
             dir.display()
         )
     })?;
-    serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a valid scan file", path.display()))
+    let setup: ScanSetup = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a valid scan file", path.display()))?;
+    // A folder's plan is checked like a new one: every count, time and setting bounded.
+    setup.plan.check(&path)?;
+    let t = setup.move_timeout_s;
+    anyhow::ensure!(
+        t.is_finite() && t > 0.0 && t <= 3_600.0,
+        "{}: move_timeout_s must be in (0, 3600] s, got {t}",
+        path.display()
+    );
+    Ok(setup)
+}
+
+/// Seconds as a `Duration`, refusing what `Duration::from_secs_f64` would panic on
+/// (negative, non-finite, beyond `Duration::MAX`).
+fn seconds(what: &str, s: f64) -> anyhow::Result<Duration> {
+    Duration::try_from_secs_f64(s).map_err(|e| anyhow::anyhow!("{what} = {s} s: {e}"))
+}
+
+/// Pre-flight of a new scan, before its folder is created and before anything moves or emits:
+/// the plan's power and wavelength within the rig's `[laser]` limits (`source` names the plan
+/// in messages) and every point inside the stage's soft limits.
+pub fn preflight(
+    devices: &mut ScanDevices,
+    plan: &ScanPlan,
+    laser: &LaserLimits,
+    source: &Path,
+) -> anyhow::Result<()> {
+    plan.check_laser(laser, source)
+        .map_err(|e| anyhow::anyhow!("{e}; nothing was created"))?;
+    check_limits(devices, plan)
 }
 
 /// The recorded points of a scan folder, in plan order. A JSON that does not parse is an error
@@ -233,7 +263,8 @@ pub fn run_scan(
         tracing::info!(message = "Resuming scan.", folder = %dir.display(), recorded = resumed_from, total);
     }
     check_limits(devices, plan)?;
-    let timeout = Duration::from_secs_f64(setup.move_timeout_s);
+    let timeout = seconds("move_timeout_s", setup.move_timeout_s)?;
+    let settle = seconds("scan.settle_s", plan.settle_s)?;
     prepare(devices, plan, timeout)?;
     for (point, &target) in plan.points_mm.iter().enumerate() {
         if (0..plan.repeats).all(|r| done.contains(&(point, r))) {
@@ -243,7 +274,7 @@ pub fn run_scan(
             return Ok(ScanEnd::Cancelled);
         }
         let reached = move_to(devices, target, timeout)?;
-        std::thread::sleep(Duration::from_secs_f64(plan.settle_s));
+        std::thread::sleep(settle);
         for repeat in 0..plan.repeats {
             if done.contains(&(point, repeat)) {
                 continue;
@@ -364,7 +395,7 @@ fn prepare(
         .set_mode(Mode::Counting)
         .context("camera: counting mode")?;
     camera
-        .set_exposure(Duration::from_secs_f64(plan.exposure_ms * 1e-3))
+        .set_exposure(seconds("scan.exposure_ms / 1000", plan.exposure_ms * 1e-3)?)
         .context("camera: exposure")?;
     // Home every axis used: after a start or a crash the stage's position is not known.
     let stage = devices
@@ -414,7 +445,10 @@ fn count_photons(
     cancel: &AtomicBool,
 ) -> anyhow::Result<Option<Counted>> {
     let wanted = (plan.dwell_s / (plan.exposure_ms * 1e-3)).round().max(1.0) as u64;
-    let frame_timeout = Duration::from_secs_f64((plan.exposure_ms * 1e-3 * 20.0).max(1.0));
+    let frame_timeout = seconds(
+        "frame timeout (20 frame periods)",
+        (plan.exposure_ms * 1e-3 * 20.0).max(1.0),
+    )?;
     // Source and camera are separate fields: the guard holds the one, the loop the other.
     let camera = devices.camera.as_spad_camera().context("not a camera")?;
     let dropped_before = camera.dropped_frames();
@@ -422,7 +456,8 @@ fn count_photons(
     camera.start().context("camera: start")?;
     let mut image = vec![0u64; 0];
     let mut frames = 0;
-    let deadline = Instant::now() + frame_timeout * (wanted as u32).max(1);
+    let deadline = Instant::now()
+        + frame_timeout.saturating_mul(u32::try_from(wanted).unwrap_or(u32::MAX).max(1));
     let result = (|| -> anyhow::Result<bool> {
         while frames < wanted {
             if cancel.load(Ordering::SeqCst) {

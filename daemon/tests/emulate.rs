@@ -195,6 +195,32 @@ fn power_aotf_and_stage_commands_read_back_what_they_set() {
             err.contains("refused before sending") && err.contains("= 60 is outside [0, 50]"),
             "{dialect}: {err}"
         );
+        // A scale of 0 is refused before the port is opened (it moved to 0 and printed
+        // `x = NaN mm` with exit 0 before issue 13).
+        let o = allphotons(&args(&["--counts-per-mm", "0", "move", "10"]));
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        let controller = if dialect == "apt" { "KDC101" } else { "Zaber" };
+        assert!(
+            err.contains("--counts-per-mm 0") && err.contains(controller) && !err.contains("NaN"),
+            "{dialect}: {err}"
+        );
+        // Twice the true scale drives the axis into the end of travel at 50 mm, where it
+        // reads back 25 mm of the commanded 30: a non-zero exit naming both.
+        let cpm = if dialect == "apt" {
+            "69109.92"
+        } else {
+            "41994.75"
+        };
+        let o = allphotons(&args(&["--counts-per-mm", cpm, "move", "30"]));
+        assert!(!o.status.success(), "{dialect}: exit 0");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("axis x")
+                && err.contains("reached 25.0000 mm, commanded 30.0000 mm (tolerance 0.005 mm)"),
+            "{dialect}: {err}"
+        );
+        assert!(o.stdout.is_empty(), "{dialect}: printed a position");
         emu.terminate();
     }
 }

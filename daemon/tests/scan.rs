@@ -190,6 +190,50 @@ fn plans_outside_the_stage_limits_or_with_bad_values_are_refused_before_anything
         assert!(e.contains(key), "{key} not named: {e}");
     }
     assert!(!tmp.path().join("b").exists());
+    // Implausible light is refused before the folder exists (issue 13: the folder was created
+    // and the scan failed at the AOTF); 2100 nm is physical but beyond the rig's [laser] range.
+    for (i, (flag, value, key)) in [
+        ("--wavelength-nm", "100", "scan.wavelength_nm"),
+        ("--power", "0", "scan.power_percent"),
+        ("--wavelength-nm", "2100", "scan.wavelength_nm"),
+        ("--dwell-s", "1e300", "scan.dwell_s"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let dir = tmp.path().join(format!("light{i}"));
+        let out = Command::new(BIN)
+            .args(["scan", "--sim", "--x-mm", "10,20,2", "--z-mm", "10,20,2"])
+            .args([flag, value, "--out"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flag} {value}: exit 0");
+        assert!(e.contains(key), "{flag} {value}: {e}");
+        assert!(!dir.exists(), "{flag} {value}: created {}", dir.display());
+    }
+    // 1000 x 1000 points is refused at once, naming the bound, with no folder.
+    let out = Command::new(BIN)
+        .args([
+            "scan",
+            "--sim",
+            "--x-mm",
+            "10,20,1000",
+            "--z-mm",
+            "10,20,1000",
+            "--out",
+        ])
+        .arg(tmp.path().join("huge"))
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        e.contains("1000 x 1000 = 1000000 points") && e.contains("10000"),
+        "{e}"
+    );
+    assert!(!tmp.path().join("huge").exists());
     // A second scan into the same folder is refused; resuming a folder without a scan names it.
     let out = Command::new(BIN)
         .args(["scan", "--sim", "--resume"])

@@ -22,7 +22,8 @@ use anyhow::Context;
 use clap::Args;
 
 use crate::scan::{
-    create_scan, read_setup, report, run_scan, write_report, ScanDevices, ScanEnd, ScanSetup,
+    create_scan, preflight, read_setup, report, run_scan, write_report, ScanDevices, ScanEnd,
+    ScanSetup,
 };
 
 /// Arguments of `scan`.
@@ -276,7 +277,16 @@ pub fn run(a: ScanArgs) -> anyhow::Result<()> {
         }
         (None, Some(out)) => {
             let plan = plan_of(&a)?;
-            let devices = sim_devices(a.seed)?;
+            let mut devices = sim_devices(a.seed)?;
+            // Everything is checked before the folder exists: the rig's laser limits (the
+            // built-in sim rig's `[laser]`) and the stage's soft limits.
+            let source = a.plan.clone().unwrap_or_else(|| "command line".into());
+            preflight(
+                &mut devices,
+                &plan,
+                &allphotons_config::RigConfig::sim().laser,
+                &source,
+            )?;
             let setup = sim_setup(&sim_scene()?, &devices)(plan);
             create_scan(out, &setup)?;
             out.clone()

@@ -170,6 +170,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             let parts = crate::serve::scans::ScanParts {
                 devices,
                 make_setup: Box::new(make),
+                laser: rig_config.laser.clone(),
                 emission_probe: Some(Box::new(move || optics.emission())),
             };
             (Some(parts), String::new())

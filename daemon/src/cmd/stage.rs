@@ -115,6 +115,10 @@ fn open(a: &StageArgs, dialect: Dialect) -> anyhow::Result<Box<dyn Stage>> {
     Ok(match dialect {
         Dialect::Apt => {
             let cpm = a.counts_per_mm.unwrap_or(34_554.96);
+            // Checked before the port is opened (AptStage::connect checks it again).
+            Scale::kdc101(cpm)
+                .check()
+                .with_context(|| format!("--counts-per-mm {cpm}: not a plausible scale"))?;
             let link = SerialPortLink::open_apt(port)
                 .with_context(|| format!("cannot open the APT stage's port {port}"))?;
             let axes = (0..a.axes)
@@ -137,9 +141,7 @@ fn open(a: &StageArgs, dialect: Dialect) -> anyhow::Result<Box<dyn Stage>> {
         }
         Dialect::Zaber => {
             let cpm = a.counts_per_mm.unwrap_or(20_997.375);
-            let link = SerialPortLink::open_zaber(port)
-                .with_context(|| format!("cannot open the Zaber stage's port {port}"))?;
-            let axes = (1..=a.axes as u8)
+            let axes: Vec<ZaberAxis> = (1..=a.axes as u8)
                 .map(|axis| ZaberAxis {
                     device: 1,
                     axis,
@@ -147,6 +149,13 @@ fn open(a: &StageArgs, dialect: Dialect) -> anyhow::Result<Box<dyn Stage>> {
                     limits,
                 })
                 .collect();
+            // Checked before the port is opened (ZaberStage::connect checks it again).
+            for ax in &axes {
+                ax.check()
+                    .with_context(|| format!("--counts-per-mm {cpm}: not a plausible scale"))?;
+            }
+            let link = SerialPortLink::open_zaber(port)
+                .with_context(|| format!("cannot open the Zaber stage's port {port}"))?;
             Box::new(
                 ZaberStage::connect(Box::new(link), axes, policy)
                     .with_context(|| format!("no Zaber device answering on {port}"))?,
@@ -202,6 +211,7 @@ pub fn run(a: StageArgs) -> anyhow::Result<()> {
                 st.move_absolute(axis, t)
                     .with_context(|| ctx(axis, "starting the move"))?;
             }
+            // The drivers compare the position read back with the target (MissedTarget).
             for &(axis, _) in &targets {
                 st.wait_move_complete(axis, timeout)
                     .with_context(|| ctx(axis, "waiting for move-complete"))?;
@@ -212,10 +222,19 @@ pub fn run(a: StageArgs) -> anyhow::Result<()> {
     };
     let mut pos = Vec::new();
     for axis in 0..st.axes() {
-        pos.push(
-            st.position(axis)
-                .with_context(|| ctx(axis, "reading the position"))?,
-        );
+        let p = st
+            .position(axis)
+            .with_context(|| ctx(axis, "reading the position"))?;
+        if !p.is_finite() {
+            bail!(
+                "{}",
+                ctx(
+                    axis,
+                    &format!("the position reads {p} mm; check --counts-per-mm")
+                )
+            );
+        }
+        pos.push(p);
     }
     if a.json {
         let v = json!({

@@ -414,6 +414,7 @@ struct Controller {
     stage_identity: Option<String>,
     scan_devices: Option<ScanDevices>,
     make_scan_setup: Option<MakeScanSetup>,
+    scan_laser: Option<allphotons_config::rig::LaserLimits>,
     no_scan: String,
     scan_running: Option<scans::Running>,
     scan_probe: Option<EmissionProbe>,
@@ -458,6 +459,7 @@ pub fn spawn(
         stage_identity: parts.stage.as_ref().map(|s| s.describe()),
         stage: parts.stage,
         make_scan_setup: None,
+        scan_laser: None,
         scan_devices: None,
         no_scan: parts.no_scan,
         scan_running: None,
@@ -467,6 +469,7 @@ pub fn spawn(
     if let Some(sp) = parts.scan {
         c.scan_devices = Some(sp.devices);
         c.make_scan_setup = Some(sp.make_setup);
+        c.scan_laser = Some(sp.laser);
         c.scan_probe = sp.emission_probe;
     }
     c.poll_laser();
@@ -871,14 +874,18 @@ impl Controller {
                 "an acquisition is running; a scan starts once it has ended; nothing was changed",
             ));
         }
-        let (Some(make), Some(devices)) = (&self.make_scan_setup, self.scan_devices.take()) else {
+        let (Some(make), Some(laser), Some(devices)) = (
+            &self.make_scan_setup,
+            &self.scan_laser,
+            self.scan_devices.take(),
+        ) else {
             return Err(ApiError::unavailable(format!(
                 "this rig cannot scan: {}; nothing was changed",
                 self.no_scan
             )));
         };
         let setup = make(plan);
-        match scans::start(devices, setup, &self.store_root) {
+        match scans::start(devices, setup, &self.store_root, laser) {
             Ok(running) => {
                 let view = running.view();
                 tracing::info!(message = "Scan started.", scan_id = %view.id, points = view.total);

@@ -13,6 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
+use allphotons_config::rig::LaserLimits;
 use allphotons_config::ScanPlan;
 use serde::Serialize;
 
@@ -31,6 +32,8 @@ pub struct ScanParts {
     pub devices: ScanDevices,
     /// Plan -> setup.
     pub make_setup: MakeScanSetup,
+    /// The rig's `[laser]` limits, which every plan's power and wavelength must respect.
+    pub laser: LaserLimits,
     /// Whether the scan's own source is emitting (simulated optics); None: the scan's
     /// emission is reported from its engine (on while a point is being counted).
     pub emission_probe: Option<super::controller::EmissionProbe>,
@@ -140,13 +143,36 @@ impl Running {
     }
 }
 
-/// Checks every point against the stage's soft limits (nothing is created or moved on a
-/// refusal), creates the scan folder and starts the scan thread.
+/// Checks the plan's power and wavelength against the rig's laser limits and every point
+/// against the stage's soft limits (nothing is created or moved on a refusal), creates the scan
+/// folder and starts the scan thread.
 pub fn start(
     mut devices: ScanDevices,
     setup: ScanSetup,
     store: &Path,
+    laser: &LaserLimits,
 ) -> Result<Running, (ScanDevices, ApiError)> {
+    if let Err(errors) = setup.plan.check_laser(laser, Path::new("request body")) {
+        let field = errors
+            .errors()
+            .first()
+            .map(|e| e.key.trim_start_matches("scan.").to_owned());
+        let text = errors
+            .errors()
+            .iter()
+            .map(|e| format!("{}: {}", e.key.trim_start_matches("scan."), e.message))
+            .collect::<Vec<_>>()
+            .join("; ");
+        let e = ApiError::new(
+            axum::http::StatusCode::UNPROCESSABLE_ENTITY,
+            format!("bad scan plan for this rig: {text}; nothing was changed"),
+        );
+        let e = match field {
+            Some(f) => e.field(f),
+            None => e,
+        };
+        return Err((devices, e));
+    }
     if let Err(e) = check_limits(&mut devices, &setup.plan) {
         return Err((devices, e));
     }
