@@ -6,7 +6,10 @@
 //! (rows, columns, time bins) = (y, x, t).
 
 use std::fs;
+use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
+
+use allphotons_config::limits::{MAX_ARRAY_ELEMENTS, MAX_NPY_HEADER_BYTES};
 
 use ndarray::{Array1, Array2, Array3, ArrayBase, ArrayD, ArrayViewD, Data, Dimension};
 use ndarray_npy::{ReadNpyError, ReadNpyExt, ReadableElement};
@@ -51,13 +54,7 @@ pub fn read_array1(path: &Path, what: &str) -> Result<Array1<f64>, IoError> {
 /// points in metres); `what` names it in messages. Unlike the count readers it accepts only
 /// float64: an integer dtype here is almost certainly the wrong file.
 pub fn read_signed_array3(path: &Path, what: &str) -> Result<Array3<f64>, IoError> {
-    let bytes = fs::read(path).map_err(|e| {
-        IoError::reading(
-            path.to_owned(),
-            e,
-            &format!("expected the {what} as a NumPy .npy file (numpy.save)"),
-        )
-    })?;
+    let bytes = read_checked(path, what)?;
     let array = match ArrayD::<f64>::read_npy(&bytes[..]) {
         Ok(array) => array,
         Err(ReadNpyError::WrongDescriptor(descriptor)) => {
@@ -96,13 +93,7 @@ where
 
 /// Reads any `.npy` of an accepted dtype as `f64`, whatever its number of axes.
 fn read_f64(path: &Path, what: &str) -> Result<ArrayD<f64>, IoError> {
-    let bytes = fs::read(path).map_err(|e| {
-        IoError::reading(
-            path.to_owned(),
-            e,
-            &format!("expected the {what} as a NumPy .npy file (numpy.save)"),
-        )
-    })?;
+    let bytes = read_checked(path, what)?;
     let descriptor = match ArrayD::<f64>::read_npy(&bytes[..]) {
         Ok(array) => return Ok(array),
         Err(ReadNpyError::WrongDescriptor(descriptor)) => descriptor.to_string(),
@@ -122,6 +113,129 @@ fn read_f64(path: &Path, what: &str) -> Result<ArrayD<f64>, IoError> {
             expected: ACCEPTED_DTYPES,
         }),
     }
+}
+
+/// The `.npy` magic.
+const NPY_MAGIC: &[u8; 6] = b"\x93NUMPY";
+
+/// Reads an `.npy` file after checking its header against the file: the shape's element count
+/// must be at most [`MAX_ARRAY_ELEMENTS`] and its data must fit in the bytes after the header,
+/// so nothing the header claims is allocated before the file is known to hold it (issue 13).
+/// Reads at most the header and the data it declares, plus one byte for the decoder to report
+/// extra bytes.
+fn read_checked(path: &Path, what: &str) -> Result<Vec<u8>, IoError> {
+    let reading = |e| {
+        IoError::reading(
+            path.to_owned(),
+            e,
+            &format!("expected the {what} as a NumPy .npy file (numpy.save)"),
+        )
+    };
+    let not_npy = |reason: String| IoError::Format {
+        path: path.to_owned(),
+        format: ".npy",
+        reason,
+        hint: "write it with numpy.save (not numpy.savez or pickle)",
+    };
+    let mut file = fs::File::open(path).map_err(reading)?;
+    let file_len = file.metadata().map_err(reading)?.len();
+    let mut preamble = Vec::with_capacity(12);
+    (&mut file)
+        .take(12)
+        .read_to_end(&mut preamble)
+        .map_err(reading)?;
+    if preamble.len() < 10 || preamble[..6] != NPY_MAGIC[..] {
+        return Err(not_npy(
+            "it does not start with the .npy magic \\x93NUMPY".to_owned(),
+        ));
+    }
+    let (header_len, header_start) = match preamble[6] {
+        1 => (
+            usize::from(u16::from_le_bytes([preamble[8], preamble[9]])),
+            10,
+        ),
+        2 | 3 if preamble.len() == 12 => {
+            let len = u32::from_le_bytes([preamble[8], preamble[9], preamble[10], preamble[11]]);
+            (usize::try_from(len).unwrap_or(usize::MAX), 12)
+        }
+        major => return Err(not_npy(format!("unsupported .npy format version {major}"))),
+    };
+    if header_len > MAX_NPY_HEADER_BYTES {
+        return Err(not_npy(format!(
+            "its header claims {header_len} bytes, above the {MAX_NPY_HEADER_BYTES}-byte limit"
+        )));
+    }
+    let data_start = (header_start + header_len) as u64;
+    let mut bytes = Vec::with_capacity(header_start + header_len);
+    file.seek(SeekFrom::Start(0)).map_err(reading)?;
+    (&mut file)
+        .take(data_start)
+        .read_to_end(&mut bytes)
+        .map_err(reading)?;
+    if (bytes.len() as u64) < data_start {
+        return Err(not_npy(format!(
+            "the file ends inside its header ({} of {data_start} bytes)",
+            bytes.len()
+        )));
+    }
+    let header = String::from_utf8_lossy(&bytes[header_start..]);
+    let (shape, item_bytes) = header_shape(&header)
+        .ok_or_else(|| not_npy("its header has no readable 'shape' and 'descr'".to_owned()))?;
+    let claim = |message: String| IoError::Invalid {
+        path: path.to_owned(),
+        message: format!("{what}: {message}; the file is damaged or not what it claims"),
+    };
+    let elements = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .filter(|&n| n <= MAX_ARRAY_ELEMENTS)
+        .ok_or_else(|| {
+            claim(format!(
+                "the header claims shape {shape:?}, more than the {MAX_ARRAY_ELEMENTS} elements \
+                 an array may have"
+            ))
+        })?;
+    let needed = elements as u64 * item_bytes;
+    let present = file_len.saturating_sub(data_start);
+    if present < needed {
+        return Err(claim(format!(
+            "the header claims shape {shape:?} ({elements} elements, {needed} bytes of data) \
+             but only {present} bytes follow the header"
+        )));
+    }
+    (&mut file)
+        .take(needed + 1)
+        .read_to_end(&mut bytes)
+        .map_err(reading)?;
+    Ok(bytes)
+}
+
+/// The shape and the item size (a lower bound: the descriptor's digits, else 1) from an
+/// `.npy` header dictionary such as `{'descr': '<u2', 'fortran_order': False, 'shape': (2, 3), }`.
+fn header_shape(header: &str) -> Option<(Vec<usize>, u64)> {
+    let after = |key: &str| header.find(key).map(|at| &header[at + key.len()..]);
+    let shape_text = after("'shape'")?
+        .trim_start()
+        .strip_prefix(':')?
+        .trim_start();
+    let inner = shape_text.strip_prefix('(')?;
+    let inner = &inner[..inner.find(')')?];
+    let shape = inner
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(|p| p.trim_end_matches('L').parse::<usize>().ok())
+        .collect::<Option<Vec<_>>>()?;
+    let descr = after("'descr'")?
+        .trim_start()
+        .strip_prefix(':')?
+        .trim_start();
+    let quote = descr.chars().next().filter(|c| *c == '\'' || *c == '"')?;
+    let descr = &descr[1..];
+    let descr = &descr[..descr.find(quote)?];
+    let digits: String = descr.chars().filter(char::is_ascii_digit).collect();
+    let item_bytes = digits.parse::<u64>().ok().filter(|&b| b > 0).unwrap_or(1);
+    Some((shape, item_bytes))
 }
 
 fn read_as<T: ReadableElement + Clone>(
@@ -403,6 +517,70 @@ mod tests {
         let shown = read_array1(&garbage, "IRF").unwrap_err().to_string();
         assert!(shown.contains("not a valid .npy file"), "{shown}");
         assert!(shown.contains("numpy.save"), "{shown}");
+    }
+
+    /// A valid `.npy` preamble and header for `shape` of `descr`, padded as numpy.save does.
+    fn npy_header(descr: &str, shape: &str) -> Vec<u8> {
+        let mut dict =
+            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+        while (10 + dict.len() + 1) % 64 != 0 {
+            dict.push(' ');
+        }
+        dict.push('\n');
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(dict.as_bytes());
+        bytes
+    }
+
+    #[test]
+    fn a_header_claiming_more_than_the_file_holds_is_refused_before_allocating() {
+        let dir = tempfile::tempdir().unwrap();
+        // 1 KB on disk claiming 2048^3 float64 values (64 GiB): refused, not allocated.
+        let path = dir.path().join("histogram.npy");
+        let mut bytes = npy_header("<f8", "(2048, 2048, 2048)");
+        bytes.resize(1024, 0);
+        fs::write(&path, &bytes).unwrap();
+        let shown = read_histogram(&path).unwrap_err().to_string();
+        assert!(shown.starts_with(&path.display().to_string()), "{shown}");
+        assert!(
+            shown.contains(
+                "the header claims shape [2048, 2048, 2048], more than the 67108864 elements"
+            ),
+            "{shown}"
+        );
+        // Within the element limit but longer than the file: claimed and present bytes named.
+        let mut bytes = npy_header("<u4", "(64, 64, 1024)");
+        bytes.resize(1024, 0);
+        fs::write(&path, &bytes).unwrap();
+        let shown = read_histogram(&path).unwrap_err().to_string();
+        assert!(
+            shown.contains(
+                "histogram: the header claims shape [64, 64, 1024] (4194304 elements, 16777216 \
+                 bytes of data) but only 896 bytes follow the header"
+            ),
+            "{shown}"
+        );
+        let shown = read_signed_array3(&path, "wall points")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            shown.contains("only 896 bytes follow the header"),
+            "{shown}"
+        );
+        // A product that overflows usize.
+        let bytes = npy_header("|u1", "(18446744073709551615, 2)");
+        fs::write(&path, &bytes).unwrap();
+        let shown = read_array2(&path, "mask").unwrap_err().to_string();
+        assert!(shown.contains("more than the 67108864 elements"), "{shown}");
+        // The exact size still reads.
+        let mut bytes = npy_header("|u1", "(2, 3, 4)");
+        bytes.extend(0..24u8);
+        fs::write(&path, &bytes).unwrap();
+        assert_eq!(
+            read_histogram(&path).unwrap().sum(),
+            (0..24).sum::<u32>() as f64
+        );
     }
 
     #[test]
