@@ -34,6 +34,19 @@ pub const MAX_ARRAY_ELEMENTS: usize = 1 << 26;
 /// Most bytes of a run's manifest or a small JSON/TOML file read whole.
 pub const MAX_SMALL_FILE_BYTES: u64 = 16 << 20;
 
+/// Largest payload one run record may declare, bytes; a larger length field is corruption.
+pub const MAX_RECORD_PAYLOAD_BYTES: u32 = 64 << 20;
+
+/// Most bytes a damaged run log's resynchronisation may checksum while it looks for the next
+/// valid record; past this the rest of the log is reported damaged without further search.
+pub const MAX_RESYNC_CHECKED_BYTES: u64 = 1 << 32;
+
+/// Longest run id (a run folder's name), characters.
+pub const MAX_RUN_ID_CHARS: usize = 64;
+
+/// Longest `.npy` header (the dictionary after the magic and length), bytes.
+pub const MAX_NPY_HEADER_BYTES: usize = 1 << 16;
+
 /// Most simultaneous HTTP connections; one more is closed at once. Abort and status keep
 /// [`RESERVED_CONNECTIONS`] of these for themselves.
 pub const MAX_CONNECTIONS: usize = 64;

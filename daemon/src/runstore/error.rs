@@ -1,7 +1,12 @@
 //! The error type of the run store.
+//!
+//! Messages name the run and the file relative to the store (`<run id>/records.log`), never
+//! the store's absolute path: they reach HTTP clients through the API (issue 13). The full
+//! path stays in the variant for callers that need it.
 
 use std::path::{Path, PathBuf};
 
+use allphotons_config::limits::MAX_RUN_ID_CHARS;
 use allphotons_config::ConfigErrors;
 
 use super::record::RecordError;
@@ -12,42 +17,82 @@ use crate::io::IoError;
 #[non_exhaustive]
 pub enum RunStoreError {
     /// Reading a run file failed.
-    #[error("cannot read {}: {error}; check the run store folder (--store)", path.display())]
+    #[error("cannot read {file}: {error}; check the run store folder (--store)")]
     Read {
-        /// The file.
+        /// The file relative to the store, `<run id>/<name>` (see [`in_store`]).
+        file: String,
+        /// The full path.
         path: PathBuf,
         /// The operating system's reason.
         error: std::io::Error,
     },
     /// Writing a run file failed.
     #[error(
-        "cannot write {}: {error}; check that the store folder is writable and the disk not full",
-        path.display()
+        "cannot write {file}: {error}; check that the store folder is writable and the disk \
+         not full"
     )]
     Write {
-        /// The file.
+        /// The file relative to the store (see [`in_store`]).
+        file: String,
+        /// The full path.
         path: PathBuf,
         /// The operating system's reason.
         error: std::io::Error,
     },
     /// No run folder with this id.
-    #[error("no run {id} in {}; `allphotons runs list --store DIR` shows the runs", store.display())]
+    #[error("no run {id} in the run store; `allphotons runs list --store DIR` shows the runs")]
     NoSuchRun {
         /// The id asked for.
         id: String,
         /// The store searched.
         store: PathBuf,
     },
-    /// A run id that is not a plain folder name.
-    #[error("run id {0:?} is not a plain folder name; use an id from `allphotons runs list`")]
+    /// A run id that is not a plain name of the form the store makes.
+    #[error(
+        "run id {0:?} is not a plain folder name (letters, digits, '.', '_' and '-', no \
+         leading dot, no '..', at most {MAX_RUN_ID_CHARS} characters); use an id from \
+         `allphotons runs list`"
+    )]
     BadId(String),
     /// `manifest.json` is not a valid manifest.
-    #[error("{}: not a valid run manifest ({reason}); run `allphotons runs recover ID`", path.display())]
+    #[error(
+        "{file}: not a valid run manifest ({reason}); `allphotons runs recover {run_id}` \
+         rebuilds it from the run's log"
+    )]
     BadManifest {
-        /// The file.
+        /// The run (its folder name).
+        run_id: String,
+        /// The file relative to the store.
+        file: String,
+        /// The full path.
         path: PathBuf,
-        /// What the parser said.
+        /// What is wrong with it.
         reason: String,
+    },
+    /// Another process holds the run's writer lock.
+    #[error(
+        "run {run_id} is being written by a live process ({}); let it finish or stop it, then \
+         try again",
+        pid_text(.pid)
+    )]
+    Locked {
+        /// The run.
+        run_id: String,
+        /// The writer's process id, as it recorded it in `writer.lock`.
+        pid: Option<u32>,
+    },
+    /// Neither the manifest nor the log of a run can be read: nothing to rebuild from.
+    #[error(
+        "run {run_id} cannot be rebuilt: its manifest is unusable ({manifest}) and its log \
+         cannot be read ({log}); restore the run folder from a backup or remove it"
+    )]
+    Unrecoverable {
+        /// The run.
+        run_id: String,
+        /// What is wrong with the manifest.
+        manifest: String,
+        /// Why the log cannot be read.
+        log: String,
     },
     /// A record that cannot be appended.
     #[error("run {run_id}: {error}")]
@@ -115,10 +160,41 @@ pub enum RunStoreError {
 }
 
 impl RunStoreError {
-    pub(crate) fn write(path: &Path, error: std::io::Error) -> Self {
+    /// A failed write of `path`, a file of the store at `root`.
+    pub(crate) fn write(root: &Path, path: &Path, error: std::io::Error) -> Self {
         RunStoreError::Write {
+            file: in_store(root, path),
             path: path.to_owned(),
             error,
         }
+    }
+
+    /// A failed read of `path`, a file of the store at `root`.
+    pub(crate) fn read(root: &Path, path: &Path, error: std::io::Error) -> Self {
+        RunStoreError::Read {
+            file: in_store(root, path),
+            path: path.to_owned(),
+            error,
+        }
+    }
+}
+
+fn pid_text(pid: &Option<u32>) -> String {
+    match pid {
+        Some(pid) => format!("pid {pid}"),
+        None => "pid unknown".to_owned(),
+    }
+}
+
+/// `path` as messages show it: relative to the store `root` (`<run id>/records.log`), `the
+/// run store folder` for the root itself, and only the file name for a path outside it.
+pub fn in_store(root: &Path, path: &Path) -> String {
+    match path.strip_prefix(root) {
+        Ok(rel) if rel.as_os_str().is_empty() => "the run store folder".to_owned(),
+        Ok(rel) => rel.display().to_string(),
+        Err(_) => path.file_name().map_or_else(
+            || "a run store file".to_owned(),
+            |n| n.to_string_lossy().into_owned(),
+        ),
     }
 }

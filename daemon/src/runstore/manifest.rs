@@ -7,11 +7,13 @@
 
 use std::collections::BTreeMap;
 use std::fs;
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::Path;
 
+use allphotons_config::limits::MAX_SMALL_FILE_BYTES;
 use serde::{Deserialize, Serialize};
 
+use super::error::in_store;
 use super::RunStoreError;
 
 /// The manifest's file name inside a run folder.
@@ -89,8 +91,40 @@ pub struct Recovery {
     pub valid_bytes: u64,
     /// Log bytes after the last valid record, not accepted.
     pub discarded_bytes: u64,
-    /// Why the reader stopped early, if it did.
+    /// What the reader did not accept (damaged spans, torn tail), if anything.
     pub stop: Option<String>,
+    /// Bytes in damaged spans (not counting a torn tail).
+    #[serde(default)]
+    pub damaged_bytes: u64,
+    /// Set when `manifest.json` was unusable and this manifest was rebuilt from the log: what
+    /// was wrong with the old one (kept beside it as `manifest.json.damaged`).
+    #[serde(default)]
+    pub rebuilt_because: Option<String>,
+    /// Fields a rebuilt manifest could not know (their values are placeholders).
+    #[serde(default)]
+    pub unknown_fields: Vec<String>,
+}
+
+/// What `RunStore::list` found by scanning a run's log; never stored in `manifest.json`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Verified {
+    /// Totals over the records that validate.
+    pub counters: Counters,
+    /// Spans of the log that hold no valid record (mid-log damage).
+    pub damaged_spans: u64,
+    /// Bytes in those spans.
+    pub damaged_bytes: u64,
+    /// Bytes of an incomplete last record.
+    pub torn_tail_bytes: u64,
+    /// Whether the manifest's counters equal these (always `false` while running).
+    pub matches_manifest: bool,
+    /// For a run in state `running`: whether a live process holds its writer lock.
+    pub writer_alive: Option<bool>,
+    /// The state as lists show it: the manifest's, `interrupted (writer gone)` for a run left
+    /// `running` by a dead writer, with `, log damaged` when the log holds damage.
+    pub status: String,
+    /// Why the log could not be scanned, if it could not.
+    pub problem: Option<String>,
 }
 
 /// The contents of `manifest.json`.
@@ -128,19 +162,66 @@ pub struct Manifest {
     /// confirmed off; `None`: not read, or not an acquisition run, or recovered after a crash).
     #[serde(default)]
     pub laser_emitting_after: Option<bool>,
+    /// Filled by `RunStore::list` from a scan of the log; never written to `manifest.json`
+    /// (ignored when read from it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub verified: Option<Verified>,
+}
+
+/// The store folder of a run folder (its parent), for messages relative to the store.
+pub(super) fn store_of(dir: &Path) -> &Path {
+    dir.parent().unwrap_or(dir)
+}
+
+/// The folder's name, which is the run id.
+pub(super) fn folder_name(dir: &Path) -> String {
+    dir.file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
 }
 
 /// Reads a run folder's manifest.
+///
+/// Refuses a file above [`MAX_SMALL_FILE_BYTES`] before reading it, and a manifest whose
+/// `run_id` is not a valid run id equal to the folder's name (a run id is never a path).
 pub fn read(dir: &Path) -> Result<Manifest, RunStoreError> {
     let path = dir.join(MANIFEST_FILE);
-    let text = fs::read_to_string(&path).map_err(|error| RunStoreError::Read {
+    let root = store_of(dir);
+    let run_id = folder_name(dir);
+    let bad = |reason: String| RunStoreError::BadManifest {
+        run_id: run_id.clone(),
+        file: in_store(root, &path),
         path: path.clone(),
-        error,
-    })?;
-    serde_json::from_str(&text).map_err(|e| RunStoreError::BadManifest {
-        path,
-        reason: e.to_string(),
-    })
+        reason,
+    };
+    let mut text = String::new();
+    let read = fs::File::open(&path).and_then(|file| {
+        file.take(MAX_SMALL_FILE_BYTES + 1)
+            .read_to_string(&mut text)
+    });
+    match read {
+        Ok(n) if n as u64 > MAX_SMALL_FILE_BYTES => {
+            return Err(bad(format!(
+                "larger than the {MAX_SMALL_FILE_BYTES}-byte limit of a manifest"
+            )))
+        }
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(bad("the file is missing".to_owned()))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::InvalidData => {
+            return Err(bad("not UTF-8 text".to_owned()))
+        }
+        Err(e) => return Err(RunStoreError::read(root, &path, e)),
+    }
+    let mut manifest: Manifest = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    manifest.verified = None;
+    if manifest.run_id != run_id || super::validate_run_id(&manifest.run_id).is_err() {
+        return Err(bad(format!(
+            "its run_id {:?} is not its folder's name {run_id:?}",
+            manifest.run_id
+        )));
+    }
+    Ok(manifest)
 }
 
 /// Writes `manifest` into `dir` atomically (temp file, fsync, rename, fsync of the folder).
@@ -153,7 +234,7 @@ pub fn write(dir: &Path, manifest: &Manifest) -> Result<(), RunStoreError> {
 pub fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), RunStoreError> {
     let tmp = write_temp(dir, name, bytes)?;
     let path = dir.join(name);
-    fs::rename(&tmp, &path).map_err(|e| RunStoreError::write(&path, e))?;
+    fs::rename(&tmp, &path).map_err(|e| RunStoreError::write(store_of(dir), &path, e))?;
     sync_dir(dir)
 }
 
@@ -164,10 +245,11 @@ pub(super) fn write_temp(
     bytes: &[u8],
 ) -> Result<std::path::PathBuf, RunStoreError> {
     let tmp = dir.join(format!("{name}.tmp"));
-    let mut file = fs::File::create(&tmp).map_err(|e| RunStoreError::write(&tmp, e))?;
+    let root = store_of(dir);
+    let mut file = fs::File::create(&tmp).map_err(|e| RunStoreError::write(root, &tmp, e))?;
     file.write_all(bytes)
         .and_then(|()| file.sync_all())
-        .map_err(|e| RunStoreError::write(&tmp, e))?;
+        .map_err(|e| RunStoreError::write(root, &tmp, e))?;
     Ok(tmp)
 }
 
@@ -175,5 +257,5 @@ pub(super) fn write_temp(
 pub(super) fn sync_dir(dir: &Path) -> Result<(), RunStoreError> {
     fs::File::open(dir)
         .and_then(|d| d.sync_all())
-        .map_err(|e| RunStoreError::write(dir, e))
+        .map_err(|e| RunStoreError::write(store_of(dir), dir, e))
 }

@@ -8,12 +8,21 @@
 //!
 //! - [`RunStore::create`] makes the folder, writes the first manifest (state `running`) and
 //!   starts a [`RunWriter`], whose thread flushes the log at a bounded interval;
-//! - [`record::scan`] validates every record and stops at the first torn or corrupt one;
+//! - [`record::scan`] validates every record, resynchronises after a damaged one and reports
+//!   each damaged span apart from a torn tail;
 //! - [`RunStore::recover`] rebuilds the manifest of a run whose writer was killed (state
-//!   `interrupted`, counters from the valid records); the log is never modified;
+//!   `interrupted`, counters from the valid records), also when `manifest.json` is unusable;
+//!   it refuses while a live writer holds the run's `writer.lock`; the log is never modified;
+//! - [`RunStore::mark_interrupted_runs`] recovers every run left `running` by a dead writer
+//!   (the daemon calls it at start-up);
 //! - [`RunStore::export`] sums the histogram increments into the measurement-folder layout of
 //!   DESIGN.md section 5 (`histogram.npy` + `scene.toml`), so `allphotons recon` and NumPy read
-//!   any run, finished or recovered.
+//!   any run, finished or recovered, and writes `export.json`: photons exported against the
+//!   manifest's count, the log's damage, and low-confidence reasons that `recon` carries into
+//!   `result.json`.
+//!
+//! Run ids are names, never paths: [`validate_run_id`] checks every id an entry point is given,
+//! and a manifest whose `run_id` is not its folder's name is refused (issue 13).
 //!
 //! This is a module of the daemon rather than its own crate: export writes measurement folders
 //! through `crate::io::folder`, and the writer is driven by the daemon's acquisition engine, so
@@ -21,6 +30,7 @@
 //! devices; identities and the rig configuration arrive as strings and JSON snapshots.
 
 mod error;
+pub mod lock;
 pub mod manifest;
 pub mod record;
 mod writer;
@@ -30,16 +40,68 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+use allphotons_config::limits::{MAX_ARRAY_ELEMENTS, MAX_RUN_ID_CHARS, MAX_SMALL_FILE_BYTES};
 use allphotons_config::parse_scatter_scene;
 use ndarray::Array3;
+use serde::{Deserialize, Serialize};
 
-pub use error::RunStoreError;
-pub use manifest::{Counters, Manifest, RunState};
+pub use error::{in_store, RunStoreError};
+pub use manifest::{Counters, Manifest, RunState, Verified};
 pub use record::{Record, ScanReport};
 pub use writer::RunWriter;
 
 /// The log's file name inside a run folder.
 pub const LOG_FILE: &str = "records.log";
+
+/// The note `export` writes beside `histogram.npy` and `scene.toml`.
+pub const EXPORT_NOTE_FILE: &str = "export.json";
+
+/// Where `recover` keeps an unusable `manifest.json` it replaced with one rebuilt from the log.
+pub const DAMAGED_MANIFEST_FILE: &str = "manifest.json.damaged";
+
+/// Checks that `id` is a run id: a plain name of the form the store makes
+/// (`YYYYMMDD-HHMMSS-mmm`, maybe with a `-N` suffix), in general 1 to [`MAX_RUN_ID_CHARS`]
+/// characters of `[A-Za-z0-9._-]`, not starting with a dot and without `..`. Every entry point
+/// that takes an id checks it before the id meets a path.
+pub fn validate_run_id(id: &str) -> Result<(), RunStoreError> {
+    let ok = !id.is_empty()
+        && id.len() <= MAX_RUN_ID_CHARS
+        && !id.starts_with('.')
+        && !id.contains("..")
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+    if ok {
+        Ok(())
+    } else {
+        Err(RunStoreError::BadId(id.to_owned()))
+    }
+}
+
+/// The start time encoded in a store-made run id (`YYYYMMDD-HHMMSS-mmm...`), ms since the
+/// Unix epoch.
+fn stamp_unix_ms(id: &str) -> Option<u64> {
+    let b = id.as_bytes();
+    if b.len() < 19 || b[8] != b'-' || b[15] != b'-' {
+        return None;
+    }
+    let num = |r: std::ops::Range<usize>| id.get(r)?.parse::<i64>().ok();
+    let (year, month, day) = (num(0..4)?, num(4..6)?, num(6..8)?);
+    let (h, m, s, ms) = (num(9..11)?, num(11..13)?, num(13..15)?, num(16..19)?);
+    if !(1..=12).contains(&month) || !(1..=31).contains(&day) || h > 23 || m > 59 || s > 60 {
+        return None;
+    }
+    // Howard Hinnant's days_from_civil.
+    let y = if month <= 2 { year - 1 } else { year };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let mp = (month + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + day - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    let days = era * 146_097 + doe - 719_468;
+    let secs = days * 86_400 + h * 3600 + m * 60 + s;
+    u64::try_from(secs * 1000 + ms).ok()
+}
 
 /// Milliseconds since the Unix epoch, now.
 pub fn unix_ms() -> u64 {
@@ -125,6 +187,85 @@ pub struct ExportReport {
     pub histogram_records: u64,
     /// The scan of the log.
     pub scan: ScanReport,
+    /// What `export.json` says.
+    pub note: ExportNote,
+}
+
+/// `export.json` in an exported folder: how the histogram compares with what the run claims.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ExportNote {
+    /// The run.
+    pub run_id: String,
+    /// Its state in the manifest.
+    pub state: String,
+    /// Photons in the exported histogram (the valid histogram records).
+    pub photons: u64,
+    /// Photons the manifest claims; `None` while it has no final count (state `running`).
+    pub manifest_photons: Option<u64>,
+    /// Histogram records summed.
+    pub histogram_records: u64,
+    /// Valid records in the log.
+    pub log_records: u64,
+    /// Bytes in the log.
+    pub log_bytes: u64,
+    /// Each damaged span of the log (offset, length, why, what was lost).
+    pub damaged: Vec<String>,
+    /// The torn tail, if the log has one (normal after a crash).
+    pub torn_tail: Option<String>,
+    /// Why a reconstruction of this folder is low-confidence; `recon` copies these into
+    /// `result.json`'s `low_confidence_reasons`.
+    pub low_confidence_reasons: Vec<String>,
+}
+
+impl ExportNote {
+    /// Reads `export.json` from a measurement folder: `Ok(None)` when there is none.
+    pub fn read(dir: &Path) -> Result<Option<ExportNote>, String> {
+        let path = dir.join(EXPORT_NOTE_FILE);
+        let mut text = String::new();
+        let read = fs::File::open(&path).and_then(|f| {
+            use std::io::Read;
+            f.take(MAX_SMALL_FILE_BYTES).read_to_string(&mut text)
+        });
+        match read {
+            Ok(_) => serde_json::from_str(&text)
+                .map(Some)
+                .map_err(|e| format!("{EXPORT_NOTE_FILE}: not a valid export note ({e})")),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(format!("cannot read {EXPORT_NOTE_FILE}: {e}")),
+        }
+    }
+}
+
+/// What [`RunStore::mark_interrupted_runs`] changed.
+#[derive(Debug, Default)]
+pub struct MarkedRuns {
+    /// Runs left `running` by a dead writer, now recovered (to `interrupted`, or to the final
+    /// state their log holds).
+    pub recovered: Vec<RecoverReport>,
+    /// Runs that could not be looked at or recovered.
+    pub problems: Vec<RunStoreError>,
+}
+
+impl MarkedRuns {
+    /// Whether nothing was changed and nothing went wrong.
+    pub fn is_empty(&self) -> bool {
+        self.recovered.is_empty() && self.problems.is_empty()
+    }
+}
+
+impl std::fmt::Display for MarkedRuns {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let ids: Vec<String> = self
+            .recovered
+            .iter()
+            .map(|r| format!("{} -> {}", r.manifest.run_id, r.manifest.state.as_str()))
+            .collect();
+        write!(f, "recovered [{}]", ids.join(", "))?;
+        for p in &self.problems {
+            write!(f, "; {p}")?;
+        }
+        Ok(())
+    }
 }
 
 /// A folder of run folders.
@@ -144,16 +285,12 @@ impl RunStore {
         &self.root
     }
 
+    /// The folder of run `id`: a valid id whose folder holds a manifest or a log.
     fn run_dir(&self, id: &str) -> Result<PathBuf, RunStoreError> {
-        let plain = !id.is_empty()
-            && id != "."
-            && id != ".."
-            && Path::new(id).file_name() == Some(id.as_ref());
-        if !plain {
-            return Err(RunStoreError::BadId(id.to_owned()));
-        }
+        validate_run_id(id)?;
         let dir = self.root.join(id);
-        if !dir.join(manifest::MANIFEST_FILE).is_file() {
+        let is_run = dir.join(manifest::MANIFEST_FILE).is_file() || dir.join(LOG_FILE).is_file();
+        if !dir.is_dir() || !is_run {
             return Err(RunStoreError::NoSuchRun {
                 id: id.to_owned(),
                 store: self.root.clone(),
@@ -178,7 +315,8 @@ impl RunStore {
         settings: WriterSettings,
         gate: Option<std::sync::mpsc::Receiver<()>>,
     ) -> Result<RunWriter, RunStoreError> {
-        fs::create_dir_all(&self.root).map_err(|e| RunStoreError::write(&self.root, e))?;
+        let root = &self.root;
+        fs::create_dir_all(root).map_err(|e| RunStoreError::write(root, root, e))?;
         let started = unix_ms();
         let stamp = utc_stamp(started);
         let mut attempt = 1u32;
@@ -192,9 +330,11 @@ impl RunStore {
             match fs::create_dir(&dir) {
                 Ok(()) => break (id, dir),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => attempt += 1,
-                Err(e) => return Err(RunStoreError::write(&dir, e)),
+                Err(e) => return Err(RunStoreError::write(root, &dir, e)),
             }
         };
+        // The lock comes first: from the manifest on, the run is never without its writer.
+        let lock = lock::hold_for_writer(&dir)?;
         let manifest = Manifest {
             format: manifest::FORMAT_VERSION,
             run_id,
@@ -211,6 +351,7 @@ impl RunStore {
             counters: Counters::default(),
             recovery: None,
             laser_emitting_after: None,
+            verified: None,
         };
         manifest::write(&dir, &manifest)?;
         let log_path = dir.join(LOG_FILE);
@@ -218,11 +359,12 @@ impl RunStore {
             .create_new(true)
             .append(true)
             .open(&log_path)
-            .map_err(|e| RunStoreError::write(&log_path, e))?;
+            .map_err(|e| RunStoreError::write(root, &log_path, e))?;
         manifest::sync_dir(&dir)?;
         Ok(RunWriter::start(
             dir,
             manifest,
+            lock,
             log,
             settings.flush_interval,
             settings.capacity.max(1),
@@ -230,34 +372,88 @@ impl RunStore {
         ))
     }
 
-    /// Every run's manifest, oldest first; folders without a readable manifest are reported
-    /// as errors in the second list.
-    pub fn list(&self) -> Result<(Vec<Manifest>, Vec<RunStoreError>), RunStoreError> {
+    /// The run folders of the store with valid ids (a folder holding a manifest or a log),
+    /// and a problem for each such folder whose name is not a valid id.
+    fn run_folders(&self) -> Result<(Vec<(String, PathBuf)>, Vec<RunStoreError>), RunStoreError> {
         let entries = match fs::read_dir(&self.root) {
             Ok(entries) => entries,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 return Ok((Vec::new(), Vec::new()))
             }
-            Err(error) => {
-                return Err(RunStoreError::Read {
-                    path: self.root.clone(),
-                    error,
-                })
-            }
+            Err(error) => return Err(RunStoreError::read(&self.root, &self.root, error)),
         };
         let mut runs = Vec::new();
         let mut problems = Vec::new();
         for entry in entries.flatten() {
             let path = entry.path();
-            if path.is_dir() && path.join(manifest::MANIFEST_FILE).exists() {
-                match manifest::read(&path) {
-                    Ok(m) => runs.push(m),
-                    Err(e) => problems.push(e),
-                }
+            let is_run = path.is_dir()
+                && (path.join(manifest::MANIFEST_FILE).exists() || path.join(LOG_FILE).exists());
+            if !is_run {
+                continue;
+            }
+            let name = entry.file_name().to_string_lossy().into_owned();
+            match validate_run_id(&name) {
+                Ok(()) => runs.push((name, path)),
+                Err(e) => problems.push(e),
             }
         }
-        runs.sort_by(|a, b| a.run_id.cmp(&b.run_id));
+        runs.sort();
         Ok((runs, problems))
+    }
+
+    /// Every run's manifest, oldest first, each with [`Manifest::verified`] filled from a scan
+    /// of its log (totals of the valid records, damage, whether a `running` run's writer is
+    /// alive); folders without a readable manifest are reported as errors in the second list.
+    pub fn list(&self) -> Result<(Vec<Manifest>, Vec<RunStoreError>), RunStoreError> {
+        let (folders, mut problems) = self.run_folders()?;
+        let mut runs = Vec::new();
+        for (_, dir) in folders {
+            match manifest::read(&dir) {
+                Ok(mut m) => {
+                    m.verified = Some(self.verify(&dir, &m));
+                    runs.push(m);
+                }
+                Err(e) => problems.push(e),
+            }
+        }
+        Ok((runs, problems))
+    }
+
+    /// Scans the log of the run in `dir` against its manifest.
+    fn verify(&self, dir: &Path, m: &Manifest) -> Verified {
+        let mut counters = Counters::default();
+        let scanned = self.scan_dir(dir, |r| counters.add(&r));
+        let writer_alive = (m.state == RunState::Running).then(|| lock::writer_alive(dir));
+        let mut status = match writer_alive {
+            Some(false) => "interrupted (writer gone)".to_owned(),
+            _ => m.state.as_str().to_owned(),
+        };
+        let (damaged_spans, damaged_bytes, torn_tail_bytes, problem) = match &scanned {
+            Ok(scan) => (
+                scan.damaged.len() as u64,
+                scan.damaged_bytes(),
+                scan.torn_tail.as_ref().map_or(0, |t| t.length),
+                None,
+            ),
+            Err(e) => (0, 0, 0, Some(e.to_string())),
+        };
+        if damaged_spans > 0 {
+            status.push_str(", log damaged");
+        } else if problem.is_some() {
+            status.push_str(", log unreadable");
+        }
+        Verified {
+            counters,
+            damaged_spans,
+            damaged_bytes,
+            torn_tail_bytes,
+            matches_manifest: m.state != RunState::Running
+                && problem.is_none()
+                && counters == m.counters,
+            writer_alive,
+            status,
+            problem,
+        }
     }
 
     /// One run's manifest.
@@ -267,13 +463,44 @@ impl RunStore {
 
     /// Scans a run's log, calling `each` for every valid record.
     pub fn scan(&self, id: &str, each: impl FnMut(Record)) -> Result<ScanReport, RunStoreError> {
-        let path = self.run_dir(id)?.join(LOG_FILE);
-        let read_error = |error| RunStoreError::Read {
-            path: path.clone(),
-            error,
-        };
+        self.scan_dir(&self.run_dir(id)?, each)
+    }
+
+    fn scan_dir(&self, dir: &Path, each: impl FnMut(Record)) -> Result<ScanReport, RunStoreError> {
+        let path = dir.join(LOG_FILE);
+        let read_error = |error| RunStoreError::read(&self.root, &path, error);
         let file = fs::File::open(&path).map_err(read_error)?;
         record::scan(std::io::BufReader::new(file), each).map_err(read_error)
+    }
+
+    /// Recovers every run left `running` whose writer lock no live process holds (a writer
+    /// that died: crash, SIGKILL, power loss), as [`Self::recover`] does; runs being written
+    /// are left alone. Returns what it changed and what it could not look at.
+    pub fn mark_interrupted_runs(&self) -> MarkedRuns {
+        let mut marked = MarkedRuns::default();
+        let folders = match self.run_folders() {
+            Ok((folders, _)) => folders,
+            Err(e) => {
+                marked.problems.push(e);
+                return marked;
+            }
+        };
+        for (id, dir) in folders {
+            // Unreadable manifests are for `runs recover`, which says what it rebuilt.
+            let Ok(m) = manifest::read(&dir) else {
+                continue;
+            };
+            if m.state != RunState::Running || lock::writer_alive(&dir) {
+                continue;
+            }
+            match self.recover(&id) {
+                Ok(report) => marked.recovered.push(report),
+                // The writer came back to life in between, or the run ended meanwhile.
+                Err(RunStoreError::Locked { .. } | RunStoreError::NotRunning { .. }) => {}
+                Err(e) => marked.problems.push(e),
+            }
+        }
+        marked
     }
 
     /// Rebuilds the manifest of a run left `running` by a killed writer.
@@ -281,25 +508,52 @@ impl RunStore {
     /// The counters come from the valid records. The state becomes `interrupted`, unless the
     /// last valid record is the writer's final state change (the crash came after the log was
     /// complete but before the manifest was replaced): then that state and its time are kept.
-    /// The log is left untouched.
+    /// A run whose `writer.lock` a live process holds is refused ([`RunStoreError::Locked`]).
+    ///
+    /// When `manifest.json` is missing or unusable, a manifest is rebuilt from the log and the
+    /// folder name (the run id): the start time from the id, everything the log does not hold
+    /// as placeholders named in `recovery.unknown_fields`; the old file is kept as
+    /// `manifest.json.damaged`. The log is left untouched.
     pub fn recover(&self, id: &str) -> Result<RecoverReport, RunStoreError> {
         let dir = self.run_dir(id)?;
-        let mut manifest = manifest::read(&dir)?;
-        if manifest.state != RunState::Running {
-            return Err(RunStoreError::NotRunning {
-                run_id: manifest.run_id,
-                state: manifest.state.as_str(),
-            });
-        }
+        let _lock = lock::hold_for_repair(&dir)?;
+        let (mut manifest, rebuilt_because) = match manifest::read(&dir) {
+            Ok(m) if m.state != RunState::Running => {
+                return Err(RunStoreError::NotRunning {
+                    run_id: m.run_id,
+                    state: m.state.as_str(),
+                })
+            }
+            Ok(m) => (m, None),
+            Err(e @ (RunStoreError::BadManifest { .. } | RunStoreError::Read { .. })) => {
+                (skeleton_manifest(id), Some(e.to_string()))
+            }
+            Err(e) => return Err(e),
+        };
         let mut counters = Counters::default();
         let mut last_state = None;
-        let scan = self.scan(id, |r| {
+        let mut first_time = None;
+        let scan = self.scan_dir(&dir, |r| {
             counters.add(&r);
+            if let Record::State(change) = &r {
+                first_time.get_or_insert(change.unix_ms);
+            }
             last_state = match r {
                 Record::State(change) => Some(change),
                 _ => None,
             };
-        })?;
+        });
+        let scan = match (scan, &rebuilt_because) {
+            (Ok(scan), _) => scan,
+            (Err(log), Some(manifest)) => {
+                return Err(RunStoreError::Unrecoverable {
+                    run_id: id.to_owned(),
+                    manifest: manifest.clone(),
+                    log: log.to_string(),
+                })
+            }
+            (Err(e), None) => return Err(e),
+        };
         let now = unix_ms();
         let final_change = last_state.filter(|c| {
             matches!(
@@ -315,13 +569,40 @@ impl RunStore {
             }
             None => {
                 manifest.state = RunState::Interrupted;
-                manifest.reason = Some(match &scan.stop {
+                manifest.reason = Some(match scan.summary() {
                     None => "the writer stopped without finishing the run".to_owned(),
-                    Some(stop) => {
-                        format!("the writer stopped without finishing the run; {stop}")
+                    Some(what) => {
+                        format!("the writer stopped without finishing the run; {what}")
                     }
                 });
                 manifest.stopped_unix_ms = Some(now);
+            }
+        }
+        let mut unknown_fields = Vec::new();
+        if rebuilt_because.is_some() {
+            manifest.started_unix_ms = match stamp_unix_ms(id).or(first_time) {
+                Some(t) => t,
+                None => {
+                    unknown_fields.push("started_unix_ms".to_owned());
+                    0
+                }
+            };
+            unknown_fields.extend(
+                [
+                    "software_version",
+                    "flush_interval_ms",
+                    "config",
+                    "devices",
+                    "parameters",
+                    "scene_toml",
+                    "laser_emitting_after",
+                ]
+                .map(str::to_owned),
+            );
+            let old = dir.join(manifest::MANIFEST_FILE);
+            if old.exists() {
+                let keep = dir.join(DAMAGED_MANIFEST_FILE);
+                fs::rename(&old, &keep).map_err(|e| RunStoreError::write(&self.root, &keep, e))?;
             }
         }
         manifest.counters = counters;
@@ -329,13 +610,18 @@ impl RunStore {
             recovered_unix_ms: now,
             valid_bytes: scan.valid_bytes,
             discarded_bytes: scan.discarded_bytes(),
-            stop: scan.stop.as_ref().map(ToString::to_string),
+            stop: scan.summary(),
+            damaged_bytes: scan.damaged_bytes(),
+            rebuilt_because,
+            unknown_fields,
         });
         manifest::write(&dir, &manifest)?;
         Ok(RecoverReport { manifest, scan })
     }
 
-    /// Writes the run's summed histogram and scene as a measurement folder in `out`.
+    /// Writes the run's summed histogram and scene as a measurement folder in `out`, with
+    /// `export.json` ([`ExportNote`]): the photons exported against the manifest's count, the
+    /// log's damage, and the low-confidence reasons that follow from them.
     ///
     /// The scene is the manifest's `scene_toml` unless `scene_toml` is given.
     pub fn export(
@@ -349,9 +635,13 @@ impl RunStore {
         let scene = match scene_toml {
             Some((text, source)) => parse_scatter_scene(text, source),
             None => match &manifest.scene_toml {
-                Some(text) => {
-                    parse_scatter_scene(text, &dir.join(manifest::MANIFEST_FILE).join("scene_toml"))
-                }
+                // Named relative to the store: messages reach HTTP clients.
+                Some(text) => parse_scatter_scene(
+                    text,
+                    &Path::new(&manifest.run_id)
+                        .join(manifest::MANIFEST_FILE)
+                        .join("scene_toml"),
+                ),
                 None => return Err(RunStoreError::NoScene(manifest.run_id)),
             },
         }
@@ -366,10 +656,13 @@ impl RunStore {
             if let Record::Histogram(h) = &r {
                 let this = (h.rows, h.cols, h.bins);
                 match shape {
-                    None => {
+                    // The scan has checked the shape against the limit; checked again here,
+                    // before the buffer is allocated.
+                    None if h.cells() <= MAX_ARRAY_ELEMENTS as u64 && h.check().is_ok() => {
                         shape = Some(this);
                         flat = vec![0.0; h.cells() as usize];
                     }
+                    None => {}
                     Some(s) if s != this => {
                         mismatch.get_or_insert((index, s, this));
                     }
@@ -397,14 +690,85 @@ impl RunStore {
         let dims = (rows as usize, cols as usize, bins as usize);
         let histogram =
             Array3::from_shape_vec(dims, flat).expect("the buffer has rows * cols * bins cells");
+        let note = export_note(&manifest, &scan, photons, histogram_records);
         crate::io::folder::write_measurement(out, &scene, histogram.view(), &[])?;
+        let note_path = out.join(EXPORT_NOTE_FILE);
+        let text = serde_json::to_string_pretty(&note).expect("the note serialises") + "\n";
+        fs::write(&note_path, text).map_err(|e| RunStoreError::write(out, &note_path, e))?;
         Ok(ExportReport {
             out: out.to_owned(),
             shape: dims,
             photons,
             histogram_records,
             scan,
+            note,
         })
+    }
+}
+
+/// A manifest for a run whose `manifest.json` is unusable: the id, placeholders for the rest.
+fn skeleton_manifest(id: &str) -> Manifest {
+    Manifest {
+        format: manifest::FORMAT_VERSION,
+        run_id: id.to_owned(),
+        state: RunState::Running,
+        reason: None,
+        software_version: "unknown".to_owned(),
+        started_unix_ms: 0,
+        stopped_unix_ms: None,
+        flush_interval_ms: 0,
+        config: serde_json::Value::Null,
+        devices: BTreeMap::new(),
+        parameters: serde_json::Value::Null,
+        scene_toml: None,
+        counters: Counters::default(),
+        recovery: None,
+        laser_emitting_after: None,
+        verified: None,
+    }
+}
+
+/// The export note: what was exported against what the manifest claims.
+fn export_note(
+    m: &Manifest,
+    scan: &ScanReport,
+    photons: u64,
+    histogram_records: u64,
+) -> ExportNote {
+    let manifest_photons = (m.state != RunState::Running).then_some(m.counters.photons);
+    let mut reasons = Vec::new();
+    if scan.is_damaged() {
+        let lost = format!(
+            "{} bytes in {} damaged span(s) of the log were skipped",
+            scan.damaged_bytes(),
+            scan.damaged.len()
+        );
+        reasons.push(match manifest_photons {
+            Some(claimed) => {
+                format!("run log damaged: {photons} of {claimed} photons recovered; {lost}")
+            }
+            None => format!(
+                "run log damaged: {photons} photons recovered (the manifest has no final \
+                 count); {lost}"
+            ),
+        });
+    } else if let Some(claimed) = manifest_photons.filter(|&c| c != photons) {
+        reasons.push(format!(
+            "run log and manifest disagree: {photons} photons in the log's valid records, \
+             {claimed} in the manifest"
+        ));
+    }
+    ExportNote {
+        run_id: m.run_id.clone(),
+        state: m.state.as_str().to_owned(),
+        photons,
+        manifest_photons,
+        histogram_records,
+        log_records: scan.records,
+        log_bytes: scan.total_bytes,
+        damaged: scan.damaged.iter().map(ToString::to_string).collect(),
+        torn_tail: scan.torn_tail.as_ref().map(ToString::to_string),
+        low_confidence_reasons: reasons,
     }
 }
 

@@ -8,12 +8,22 @@
 //!
 //! The payload is the kind's struct in MessagePack (`rmp-serde`, named fields); the CRC-32
 //! (IEEE, as zlib) covers everything before it, header included, so a flipped byte anywhere in a
-//! record is caught. The reader ([`scan`]) validates every record in order and stops at the first
-//! one that is incomplete or corrupt; nothing after that point is ever accepted, because a record
-//! boundary past a damaged length field cannot be trusted.
+//! record is caught. The reader ([`scan`]) validates every record in order. At a record that is
+//! incomplete or corrupt it resynchronises: it searches for the next offset holding the magic
+//! where a whole record (length bound, CRC-32, payload decode and shape) validates, and goes on
+//! from there, so one damaged record costs that record and not the rest of the log. Each span
+//! of bytes that holds no valid record is reported with its offset, length and why (a
+//! [`Damage`]); an incomplete last record, the normal result of a crash mid-write, is reported
+//! apart as the torn tail (issue 13).
+//!
+//! A histogram record's declared shape is bounded by [`MAX_ARRAY_ELEMENTS`] cells and must
+//! agree with its counts before anything of that shape is allocated.
 
 use std::io::Read;
 
+use allphotons_config::limits::{
+    MAX_ARRAY_ELEMENTS, MAX_RECORD_PAYLOAD_BYTES, MAX_RESYNC_CHECKED_BYTES,
+};
 use serde::{Deserialize, Serialize};
 
 use super::manifest::RunState;
@@ -25,7 +35,7 @@ pub const HEADER_LEN: usize = 10;
 /// The CRC-32 after the payload.
 pub const TRAILER_LEN: usize = 4;
 /// The largest payload accepted (64 MiB); a larger length field is corruption.
-pub const MAX_PAYLOAD: u32 = 64 << 20;
+pub const MAX_PAYLOAD: u32 = MAX_RECORD_PAYLOAD_BYTES;
 
 /// One entry of a run's log.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -173,6 +183,11 @@ impl HistogramIncrement {
         if cells == 0 {
             return Err(bad("every axis must be at least 1".to_owned()));
         }
+        if cells > MAX_ARRAY_ELEMENTS as u64 {
+            return Err(bad(format!(
+                "{cells} cells, more than the {MAX_ARRAY_ELEMENTS} a histogram may have"
+            )));
+        }
         match &self.counts {
             Counts::Dense(v) if v.len() as u64 != cells => {
                 Err(bad(format!("{} dense counts, expected {cells}", v.len())))
@@ -273,11 +288,12 @@ impl Record {
     }
 }
 
-/// Why the reader stopped before the end of the log.
+/// Why bytes of the log are not a valid record.
 #[derive(Debug, Clone, PartialEq, Eq)]
 #[non_exhaustive]
 pub enum StopReason {
-    /// The log ends inside a record (a write torn by a crash).
+    /// The record needs more bytes than the log holds after its start (a write torn by a
+    /// crash when it is the last thing in the log).
     Torn {
         /// Bytes the record needs (header, or header + payload + CRC).
         needed: u64,
@@ -299,164 +315,360 @@ pub enum StopReason {
     Decode(String),
 }
 
-/// Where and why the reader stopped.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Stop {
-    /// Byte offset of the record that was rejected.
-    pub offset: u64,
-    /// Index of that record (the number of records accepted before it).
-    pub index: u64,
-    /// Why.
-    pub reason: StopReason,
-}
-
-impl Stop {
-    /// Whether this is an incomplete last record, the expected result of a crash mid-write.
-    pub fn is_torn_tail(&self) -> bool {
-        matches!(self.reason, StopReason::Torn { .. })
+impl std::fmt::Display for StopReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StopReason::Torn { needed, available } => {
+                write!(f, "is torn: needs {needed} bytes, {available} present")
+            }
+            StopReason::BadMagic => write!(f, "has no record magic"),
+            StopReason::BadLength(len) => {
+                write!(f, "claims a {len}-byte payload, above the limit")
+            }
+            StopReason::Checksum { stored, computed } => write!(
+                f,
+                "fails its checksum (stored {stored:08x}, computed {computed:08x})"
+            ),
+            StopReason::Decode(why) => write!(f, "does not decode: {why}"),
+        }
     }
 }
 
-impl std::fmt::Display for Stop {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let (offset, index) = (self.offset, self.index);
-        match &self.reason {
-            StopReason::Torn { needed, available } => write!(
-                f,
-                "record {index} at byte {offset} is torn: needs {needed} bytes, {available} present"
-            ),
-            StopReason::BadMagic => {
-                write!(f, "record {index} at byte {offset} has no record magic")
-            }
-            StopReason::BadLength(len) => write!(
-                f,
-                "record {index} at byte {offset} claims a {len}-byte payload, above the limit"
-            ),
-            StopReason::Checksum { stored, computed } => write!(
-                f,
-                "record {index} at byte {offset} fails its checksum (stored {stored:08x}, \
-                 computed {computed:08x})"
-            ),
-            StopReason::Decode(why) => {
-                write!(f, "record {index} at byte {offset} does not decode: {why}")
-            }
+/// A span of the log that holds no valid record.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Damage {
+    /// Byte offset where the span starts (where a record was expected).
+    pub offset: u64,
+    /// Bytes in the span, none of them accepted.
+    pub length: u64,
+    /// Index the next accepted record gets (the number of records accepted before the span).
+    pub index: u64,
+    /// Why the bytes at its start are not a record.
+    pub reason: StopReason,
+    /// The record kind named by the span's first header, when its magic is intact.
+    pub kind: Option<u16>,
+}
+
+impl Damage {
+    /// What the span probably held, for messages.
+    pub fn lost(&self) -> &'static str {
+        match self.kind {
+            Some(1) => "a histogram increment (its photons are lost)",
+            Some(2) => "a frame-gap record",
+            Some(3) => "a state change",
+            Some(4) => "a stage position",
+            Some(5) => "a localization result",
+            _ => "records of unknown kind",
         }
+    }
+}
+
+impl std::fmt::Display for Damage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "bytes {}..{} ({} bytes) before record {}: the record at byte {} {}; lost: {}",
+            self.offset,
+            self.offset + self.length,
+            self.length,
+            self.index,
+            self.offset,
+            self.reason,
+            self.lost()
+        )
     }
 }
 
 /// What a scan of a log found.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct ScanReport {
     /// Records accepted.
     pub records: u64,
-    /// Bytes up to the end of the last accepted record.
+    /// Bytes of the accepted records.
     pub valid_bytes: u64,
     /// Bytes in the log.
     pub total_bytes: u64,
-    /// Where and why the scan stopped early, if it did.
-    pub stop: Option<Stop>,
+    /// Spans in the log, before its end or before a later valid record, that hold no valid
+    /// record: damage, not the expected result of a crash.
+    pub damaged: Vec<Damage>,
+    /// An incomplete last record with nothing valid after it: the expected result of a crash
+    /// mid-write.
+    pub torn_tail: Option<Damage>,
 }
 
 impl ScanReport {
-    /// Bytes after the last accepted record, never read as records.
+    /// Bytes not accepted as records (damaged spans and the torn tail).
     pub fn discarded_bytes(&self) -> u64 {
         self.total_bytes - self.valid_bytes
     }
+
+    /// Bytes in damaged spans (not counting a torn tail).
+    pub fn damaged_bytes(&self) -> u64 {
+        self.damaged.iter().map(|d| d.length).sum()
+    }
+
+    /// Whether the log holds damage beyond a torn tail.
+    pub fn is_damaged(&self) -> bool {
+        !self.damaged.is_empty()
+    }
+
+    /// One line on what was not accepted, if anything: the damaged spans, then the torn tail.
+    pub fn summary(&self) -> Option<String> {
+        let mut parts = Vec::new();
+        if !self.damaged.is_empty() {
+            let shown: Vec<String> = self
+                .damaged
+                .iter()
+                .take(3)
+                .map(ToString::to_string)
+                .collect();
+            let more = self.damaged.len().saturating_sub(3);
+            parts.push(format!(
+                "log damaged: {} span(s), {} bytes: {}{}",
+                self.damaged.len(),
+                self.damaged_bytes(),
+                shown.join("; "),
+                if more > 0 {
+                    format!("; and {more} more")
+                } else {
+                    String::new()
+                }
+            ));
+        }
+        if let Some(t) = &self.torn_tail {
+            parts.push(format!(
+                "torn tail: the last record at byte {} {} ({} bytes discarded)",
+                t.offset, t.reason, t.length
+            ));
+        }
+        (!parts.is_empty()).then(|| parts.join("; "))
+    }
 }
 
-/// Reads until `buf` is full or the input ends; returns the bytes read.
-fn read_full(input: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
-    let mut filled = 0;
-    while filled < buf.len() {
-        match input.read(&mut buf[filled..]) {
-            Ok(0) => break,
-            Ok(n) => filled += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
+/// A sliding window over the input: the bytes from file offset `start` on, read on demand.
+struct Window<R> {
+    input: R,
+    buf: Vec<u8>,
+    start: u64,
+    eof: bool,
+}
+
+impl<R: Read> Window<R> {
+    /// Reads until the window reaches file offset `end` or the input ends.
+    fn fill_to(&mut self, end: u64) -> std::io::Result<()> {
+        let mut chunk = [0u8; 64 << 10];
+        while !self.eof && self.start + (self.buf.len() as u64) < end {
+            match self.input.read(&mut chunk) {
+                Ok(0) => self.eof = true,
+                Ok(n) => self.buf.extend_from_slice(&chunk[..n]),
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
+    }
+
+    /// The bytes from `offset` to the end of the window.
+    fn at(&self, offset: u64) -> &[u8] {
+        let at = (offset - self.start) as usize;
+        self.buf.get(at..).unwrap_or(&[])
+    }
+
+    /// The offset of the end of the input, read through without keeping it.
+    fn end(&mut self) -> std::io::Result<u64> {
+        let rest = std::io::copy(&mut self.input, &mut std::io::sink())?;
+        Ok(self.start + self.buf.len() as u64 + rest)
+    }
+
+    /// Forgets the bytes before `offset`.
+    fn drop_before(&mut self, offset: u64) {
+        let at = ((offset - self.start) as usize).min(self.buf.len());
+        if at > 0 && at >= self.buf.len() / 2 {
+            self.buf.drain(..at);
+            self.start += at as u64;
         }
     }
-    Ok(filled)
+
+    /// The first offset at or after `offset` where the magic starts, reading on as needed;
+    /// `None` when the input ends first.
+    fn find_magic(&mut self, mut offset: u64) -> std::io::Result<Option<u64>> {
+        loop {
+            self.fill_to(offset + (64 << 10))?;
+            let window = self.at(offset);
+            if let Some(at) = window.windows(MAGIC.len()).position(|w| w == MAGIC) {
+                return Ok(Some(offset + at as u64));
+            }
+            if self.eof {
+                return Ok(None);
+            }
+            // Keep the last three bytes: the magic may straddle the chunk boundary.
+            offset += window.len().saturating_sub(MAGIC.len() - 1) as u64;
+            self.drop_before(offset);
+        }
+    }
+}
+
+/// What the bytes at one offset are.
+enum Parsed {
+    /// The end of the log.
+    End,
+    /// A valid record of this many bytes.
+    Record(Record, u64),
+    /// Not a record; `skip` is its length when its frame is trustworthy (the CRC matched).
+    Bad {
+        reason: StopReason,
+        kind: Option<u16>,
+        skip: Option<u64>,
+    },
+}
+
+/// Parses the record at `offset`; `checked` counts the bytes checksummed.
+fn parse_at<R: Read>(w: &mut Window<R>, offset: u64, checked: &mut u64) -> std::io::Result<Parsed> {
+    w.fill_to(offset + HEADER_LEN as u64)?;
+    let head = w.at(offset);
+    if head.is_empty() {
+        return Ok(Parsed::End);
+    }
+    let bad = |reason, kind| Parsed::Bad {
+        reason,
+        kind,
+        skip: None,
+    };
+    let prefix = head.len().min(MAGIC.len());
+    if head[..prefix] != MAGIC[..prefix] {
+        return Ok(bad(StopReason::BadMagic, None));
+    }
+    if head.len() < HEADER_LEN {
+        let available = head.len() as u64;
+        return Ok(bad(
+            StopReason::Torn {
+                needed: HEADER_LEN as u64,
+                available,
+            },
+            None,
+        ));
+    }
+    let kind = u16::from_le_bytes([head[4], head[5]]);
+    let len = u32::from_le_bytes([head[6], head[7], head[8], head[9]]);
+    if len > MAX_PAYLOAD {
+        return Ok(bad(StopReason::BadLength(len), Some(kind)));
+    }
+    let total = (HEADER_LEN + len as usize + TRAILER_LEN) as u64;
+    // The window grows only as far as the log really holds bytes.
+    w.fill_to(offset + total)?;
+    let bytes = w.at(offset);
+    if (bytes.len() as u64) < total {
+        let available = bytes.len() as u64;
+        return Ok(bad(
+            StopReason::Torn {
+                needed: total,
+                available,
+            },
+            Some(kind),
+        ));
+    }
+    let crc_at = HEADER_LEN + len as usize;
+    let stored = u32::from_le_bytes(
+        bytes[crc_at..crc_at + TRAILER_LEN]
+            .try_into()
+            .expect("the trailer is 4 bytes"),
+    );
+    *checked += crc_at as u64;
+    let computed = crc32fast::hash(&bytes[..crc_at]);
+    if stored != computed {
+        return Ok(bad(StopReason::Checksum { stored, computed }, Some(kind)));
+    }
+    Ok(match Record::decode(kind, &bytes[HEADER_LEN..crc_at]) {
+        Ok(record) => Parsed::Record(record, total),
+        Err(why) => Parsed::Bad {
+            reason: StopReason::Decode(why),
+            kind: Some(kind),
+            skip: Some(total),
+        },
+    })
 }
 
 /// Reads and validates records from `input`, calling `each(record)` for every valid one in
-/// order, and stops at the end or at the first incomplete or corrupt record.
+/// order.
 ///
-/// Only records whose every byte has been validated reach `each`; the report says how many
-/// bytes after the last of them were discarded and why.
-pub fn scan(mut input: impl Read, mut each: impl FnMut(Record)) -> std::io::Result<ScanReport> {
+/// Only records whose every byte has been validated reach `each`. After bytes that are not a
+/// valid record the reader searches for the next offset where the magic starts a record that
+/// validates whole, and reports the span in between as a [`Damage`]; a span that reaches the
+/// end of the log and starts with a record that needs more bytes than are left is the torn
+/// tail instead. The search checksums at most [`MAX_RESYNC_CHECKED_BYTES`]; past that the rest
+/// of the log is one damaged span.
+pub fn scan(input: impl Read, mut each: impl FnMut(Record)) -> std::io::Result<ScanReport> {
+    let mut w = Window {
+        input,
+        buf: Vec::new(),
+        start: 0,
+        eof: false,
+    };
+    let mut report = ScanReport::default();
     let mut offset = 0u64;
-    let mut records = 0u64;
-    let mut header = [0u8; HEADER_LEN];
-    let mut record_bytes = Vec::new();
-    let stop = loop {
-        let got = read_full(&mut input, &mut header)?;
-        if got == 0 {
-            break None;
-        }
-        let stop = |reason| Stop {
-            offset,
-            index: records,
-            reason,
+    // The damaged span being crossed: its start, index, reason and kind.
+    let mut open: Option<(u64, u64, StopReason, Option<u16>)> = None;
+    // Bytes checksummed while resynchronising.
+    let mut resync_checked = 0u64;
+    let mut ordinary_checked = 0u64;
+    loop {
+        let checked = if open.is_some() {
+            &mut resync_checked
+        } else {
+            &mut ordinary_checked
         };
-        if got < HEADER_LEN {
-            break Some(stop(StopReason::Torn {
-                needed: HEADER_LEN as u64,
-                available: got as u64,
-            }));
+        match parse_at(&mut w, offset, checked)? {
+            Parsed::End => break,
+            Parsed::Record(record, len) => {
+                if let Some((start, index, reason, kind)) = open.take() {
+                    report.damaged.push(Damage {
+                        offset: start,
+                        length: offset - start,
+                        index,
+                        reason,
+                        kind,
+                    });
+                }
+                each(record);
+                report.records += 1;
+                report.valid_bytes += len;
+                offset += len;
+            }
+            Parsed::Bad { reason, kind, skip } => {
+                if open.is_none() {
+                    open = Some((offset, report.records, reason, kind));
+                }
+                let next = match skip {
+                    Some(len) => Some(offset + len),
+                    None if resync_checked > MAX_RESYNC_CHECKED_BYTES => None,
+                    None => w.find_magic(offset + 1)?,
+                };
+                match next {
+                    Some(next) => offset = next,
+                    // Nothing valid follows: the span runs to the end of the log.
+                    None => break,
+                }
+            }
         }
-        if header[..4] != MAGIC {
-            // The rest of the file is counted as discarded below.
-            break Some(stop(StopReason::BadMagic));
+        w.drop_before(offset);
+    }
+    // Count what is left without interpreting it (nothing, unless the search gave up).
+    report.total_bytes = w.end()?.max(offset);
+    if let Some((start, index, reason, kind)) = open {
+        let damage = Damage {
+            offset: start,
+            length: report.total_bytes - start,
+            index,
+            reason,
+            kind,
+        };
+        if matches!(damage.reason, StopReason::Torn { .. }) {
+            report.torn_tail = Some(damage);
+        } else {
+            report.damaged.push(damage);
         }
-        let kind = u16::from_le_bytes([header[4], header[5]]);
-        let len = u32::from_le_bytes([header[6], header[7], header[8], header[9]]);
-        if len > MAX_PAYLOAD {
-            break Some(stop(StopReason::BadLength(len)));
-        }
-        let body = len as usize + TRAILER_LEN;
-        record_bytes.clear();
-        record_bytes.extend_from_slice(&header);
-        record_bytes.resize(HEADER_LEN + body, 0);
-        let got = read_full(&mut input, &mut record_bytes[HEADER_LEN..])?;
-        if got < body {
-            break Some(stop(StopReason::Torn {
-                needed: (HEADER_LEN + body) as u64,
-                available: (HEADER_LEN + got) as u64,
-            }));
-        }
-        let crc_at = HEADER_LEN + len as usize;
-        let stored = u32::from_le_bytes(
-            record_bytes[crc_at..]
-                .try_into()
-                .expect("the trailer is 4 bytes"),
-        );
-        let computed = crc32fast::hash(&record_bytes[..crc_at]);
-        if stored != computed {
-            break Some(stop(StopReason::Checksum { stored, computed }));
-        }
-        match Record::decode(kind, &record_bytes[HEADER_LEN..crc_at]) {
-            Ok(record) => each(record),
-            Err(why) => break Some(stop(StopReason::Decode(why))),
-        }
-        offset += record_bytes.len() as u64;
-        records += 1;
-    };
-    // Count what is left without interpreting it.
-    let rest = std::io::copy(&mut input, &mut std::io::sink())?;
-    let consumed_in_stop = match &stop {
-        None => 0,
-        Some(s) => match &s.reason {
-            StopReason::Torn { available, .. } => *available,
-            StopReason::BadMagic | StopReason::BadLength(_) => HEADER_LEN as u64,
-            StopReason::Checksum { .. } | StopReason::Decode(_) => record_bytes.len() as u64,
-        },
-    };
-    Ok(ScanReport {
-        records,
-        valid_bytes: offset,
-        total_bytes: offset + consumed_in_stop + rest,
-        stop,
-    })
+    }
+    Ok(report)
 }
 
 /// Scans a byte slice, returning the valid records and the report.

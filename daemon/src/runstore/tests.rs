@@ -89,7 +89,7 @@ fn every_kind_round_trips_and_scans_clean() {
     assert_eq!(report.records, 7);
     assert_eq!(report.valid_bytes, bytes.len() as u64);
     assert_eq!(report.discarded_bytes(), 0);
-    assert_eq!(report.stop, None);
+    assert_eq!((report.damaged.len(), report.torn_tail.clone()), (0, None));
 }
 
 #[test]
@@ -106,12 +106,20 @@ fn truncation_at_every_offset_inside_the_last_record_keeps_exactly_the_complete_
             (cut - last) as u64,
             "cut at {cut}"
         );
-        match &report.stop {
-            None => assert_eq!(cut, last, "a cut inside a record must stop the scan"),
-            Some(stop) => {
-                assert_eq!(stop.offset, last as u64);
-                assert_eq!(stop.index, all.len() as u64 - 1);
-                assert!(stop.is_torn_tail(), "cut at {cut}: {stop}");
+        assert!(
+            report.damaged.is_empty(),
+            "cut at {cut}: a torn tail is not damage"
+        );
+        match &report.torn_tail {
+            None => assert_eq!(cut, last, "a cut inside a record must be reported"),
+            Some(tail) => {
+                assert_eq!(tail.offset, last as u64);
+                assert_eq!(tail.length, (cut - last) as u64);
+                assert_eq!(tail.index, all.len() as u64 - 1);
+                assert!(
+                    matches!(tail.reason, StopReason::Torn { .. }),
+                    "cut at {cut}"
+                );
             }
         }
     }
@@ -128,38 +136,146 @@ fn truncation_at_every_offset_inside_the_last_record_keeps_exactly_the_complete_
 }
 
 #[test]
-fn a_flipped_byte_in_a_middle_record_stops_the_reader_there() {
+fn a_flipped_byte_in_a_middle_record_loses_that_record_only_and_is_reported_as_damage() {
     let all = records(4);
     let (bytes, starts) = encode_all(&all);
     let middle = 4;
     let (start, end) = (starts[middle], starts[middle + 1]);
+    let mut expected = all.clone();
+    expected.remove(middle);
     for at in start..end {
         let mut damaged = bytes.clone();
         damaged[at] ^= 0x20;
         let (read, report) = scan_bytes(&damaged);
-        assert_eq!(read, all[..middle], "flip at {at}");
-        let stop = report.stop.clone().expect("a flipped byte is caught");
-        assert_eq!((stop.offset, stop.index), (start as u64, middle as u64));
-        assert!(
-            !stop.is_torn_tail() || at >= start + 6,
-            "flip at {at}: {stop}"
+        assert_eq!(
+            read, expected,
+            "flip at {at}: every later record resynchronised"
         );
-        assert_eq!(report.valid_bytes, start as u64);
-        assert_eq!(report.discarded_bytes(), (bytes.len() - start) as u64);
+        assert_eq!(
+            report.torn_tail, None,
+            "flip at {at}: damage is not a torn tail"
+        );
+        assert_eq!(report.damaged.len(), 1, "flip at {at}");
+        let d = &report.damaged[0];
+        assert_eq!(
+            (d.offset, d.length, d.index),
+            (start as u64, (end - start) as u64, middle as u64),
+            "flip at {at}: {d}"
+        );
+        assert_eq!(report.valid_bytes, (bytes.len() - (end - start)) as u64);
+        assert_eq!(report.discarded_bytes(), (end - start) as u64);
         if (start..start + 4).contains(&at) {
-            assert_eq!(stop.reason, StopReason::BadMagic);
+            assert_eq!(d.reason, StopReason::BadMagic);
         }
     }
-    // A payload byte: the checksum catches it, and the message says where.
+    // A payload byte: the checksum catches it, and the message says where and what was lost.
     let mut damaged = bytes.clone();
     damaged[start + 12] ^= 0x01;
     let (_, report) = scan_bytes(&damaged);
-    let stop = report.stop.unwrap();
-    assert!(matches!(stop.reason, StopReason::Checksum { .. }), "{stop}");
+    let d = &report.damaged[0];
+    assert!(matches!(d.reason, StopReason::Checksum { .. }), "{d}");
+    let shown = d.to_string();
     assert!(
-        stop.to_string()
-            .starts_with(&format!("record 4 at byte {start} fails its checksum")),
-        "{stop}"
+        shown.starts_with(&format!(
+            "bytes {start}..{end} ({} bytes) before record 4: the record at byte {start} fails \
+             its checksum",
+            end - start
+        )),
+        "{shown}"
+    );
+    assert!(
+        shown.ends_with("lost: a histogram increment (its photons are lost)"),
+        "{shown}"
+    );
+    // The last record damaged (not cut): damage at the end, still not a torn tail.
+    let last = *starts.last().unwrap();
+    let mut damaged = bytes.clone();
+    damaged[last + 12] ^= 0x01;
+    let (read, report) = scan_bytes(&damaged);
+    assert_eq!(read, all[..all.len() - 1]);
+    assert_eq!(report.torn_tail, None);
+    assert_eq!(report.damaged[0].offset, last as u64);
+}
+
+#[test]
+fn garbage_between_records_and_a_torn_tail_are_told_apart() {
+    let all = records(3);
+    let (bytes, starts) = encode_all(&all);
+    // Garbage (with a false magic) inserted before record 2, and the last record cut short.
+    let mut log = bytes[..starts[2]].to_vec();
+    log.extend_from_slice(b"xxAPR1\x01\x00\x05\x00\x00\x00zz");
+    let garbage = log.len() - starts[2];
+    log.extend_from_slice(&bytes[starts[2]..bytes.len() - 3]);
+    let (read, report) = scan_bytes(&log);
+    assert_eq!(read, all[..all.len() - 1]);
+    assert_eq!(report.damaged.len(), 1);
+    assert_eq!(
+        (report.damaged[0].offset, report.damaged[0].length),
+        (starts[2] as u64, garbage as u64)
+    );
+    let tail = report
+        .torn_tail
+        .clone()
+        .expect("the cut record is a torn tail");
+    assert_eq!(tail.offset, (starts[all.len() - 1] + garbage) as u64);
+    let summary = report.summary().unwrap();
+    assert!(
+        summary.starts_with("log damaged: 1 span(s), 14 bytes: bytes "),
+        "{summary}"
+    );
+    assert!(
+        summary.contains("; torn tail: the last record at byte"),
+        "{summary}"
+    );
+}
+
+#[test]
+fn a_record_claiming_a_huge_shape_is_refused_before_anything_is_allocated() {
+    // 2048^3 cells with one sparse count: 109 bytes on disk with a valid CRC.
+    let mut payload = Vec::new();
+    let huge = HistogramIncrement {
+        first_frame: 0,
+        frames: 1,
+        rows: 2048,
+        cols: 2048,
+        bins: 2048,
+        counts: Counts::Sparse(vec![(5, 1)]),
+    };
+    payload.extend(rmp_serde::to_vec_named(&huge).unwrap());
+    let mut bytes = record::MAGIC.to_vec();
+    bytes.extend_from_slice(&1u16.to_le_bytes());
+    bytes.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    bytes.extend_from_slice(&payload);
+    let crc = crc32fast::hash(&bytes);
+    bytes.extend_from_slice(&crc.to_le_bytes());
+    let (read, report) = scan_bytes(&bytes);
+    assert!(read.is_empty());
+    let shown = report.damaged[0].to_string();
+    assert!(
+        shown.contains(
+            "does not decode: histogram increment of shape (2048, 2048, 2048): \
+                        8589934592 cells, more than the 67108864 a histogram may have"
+        ),
+        "{shown}"
+    );
+    assert_eq!(
+        Record::Histogram(huge).encode().unwrap_err().to_string(),
+        "histogram increment of shape (2048, 2048, 2048): 8589934592 cells, more than the \
+         67108864 a histogram may have"
+    );
+    // In a run: export and its report refuse with a message, they do not abort.
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
+    writer.finish(RunState::Finished, None).unwrap();
+    fs::write(dir.join(LOG_FILE), &bytes).unwrap();
+    let err = store
+        .export(&id, &tmp.path().join("out"), None)
+        .unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        format!("run {id} holds no histogram records; there is nothing to export")
     );
 }
 
@@ -169,7 +285,7 @@ fn a_length_above_the_limit_is_corruption_not_an_allocation() {
     bytes[6..10].copy_from_slice(&u32::MAX.to_le_bytes());
     let (read, report) = scan_bytes(&bytes);
     assert!(read.is_empty());
-    assert_eq!(report.stop.unwrap().reason, StopReason::BadLength(u32::MAX));
+    assert_eq!(report.damaged[0].reason, StopReason::BadLength(u32::MAX));
 }
 
 #[test]
@@ -359,14 +475,12 @@ fn ids_are_plain_names_and_missing_runs_are_named() {
     let store = RunStore::new(tmp.path());
     assert_eq!(
         store.show("../etc").unwrap_err().to_string(),
-        "run id \"../etc\" is not a plain folder name; use an id from `allphotons runs list`"
+        "run id \"../etc\" is not a plain folder name (letters, digits, '.', '_' and '-', no \
+         leading dot, no '..', at most 64 characters); use an id from `allphotons runs list`"
     );
     assert_eq!(
         store.show("nope").unwrap_err().to_string(),
-        format!(
-            "no run nope in {}; `allphotons runs list --store DIR` shows the runs",
-            tmp.path().display()
-        )
+        "no run nope in the run store; `allphotons runs list --store DIR` shows the runs"
     );
     assert_eq!(utc_stamp(0), "19700101-000000-000");
     assert_eq!(utc_stamp(1_781_284_658_123), "20260612-171738-123");
@@ -398,3 +512,391 @@ fn recover_keeps_a_final_state_that_reached_the_log_before_the_manifest() {
     assert_eq!(m.counters, finished.counters);
     assert_eq!(m.recovery.unwrap().discarded_bytes, 0);
 }
+
+/// A finished run of `n` histogram records (after the four of other kinds); its id, folder and
+/// the photons of each histogram record in log order.
+fn finished_run(store: &RunStore, n: u64) -> (String, std::path::PathBuf, Vec<u64>) {
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
+    let mut photons = Vec::new();
+    for r in records(n) {
+        if let Record::Histogram(h) = &r {
+            photons.push(h.photons());
+        }
+        writer.append(r).unwrap();
+    }
+    writer.finish(RunState::Finished, None).unwrap();
+    (id, dir, photons)
+}
+
+/// Names in `dir`, sorted.
+fn listing(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+#[test]
+fn run_ids_are_names_and_a_manifest_must_carry_its_folders_name() {
+    for good in ["20260612-171738-123", "20260612-171738-123-2", "a.b_c-D9"] {
+        assert!(validate_run_id(good).is_ok(), "{good}");
+    }
+    let long = "a".repeat(65);
+    for bad in [
+        "", ".", "..", "../x", "a/b", ".hidden", "a..b", "a b", "a\\b", &long,
+    ] {
+        assert!(
+            matches!(validate_run_id(bad), Err(RunStoreError::BadId(_))),
+            "{bad:?}"
+        );
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let (id, dir, _) = finished_run(&store, 2);
+    let mut m = store.show(&id).unwrap();
+    m.run_id = "../x".to_owned();
+    manifest::write(&dir, &m).unwrap();
+    let before = listing(tmp.path());
+    let err = store.show(&id).unwrap_err().to_string();
+    assert_eq!(
+        err,
+        format!(
+            "{id}/manifest.json: not a valid run manifest (its run_id \"../x\" is not its \
+             folder's name \"{id}\"); `allphotons runs recover {id}` rebuilds it from the run's log"
+        )
+    );
+    assert!(store.export(&id, &dir.join("out"), None).is_err());
+    let (runs, problems) = store.list().unwrap();
+    assert_eq!((runs.len(), problems.len()), (0, 1));
+    for bad in ["../x", "..", "a/../b"] {
+        assert!(matches!(store.show(bad), Err(RunStoreError::BadId(_))));
+        assert!(matches!(store.recover(bad), Err(RunStoreError::BadId(_))));
+        assert!(matches!(
+            store.export(bad, &tmp.path().join("o"), None),
+            Err(RunStoreError::BadId(_))
+        ));
+    }
+    assert_eq!(
+        listing(tmp.path()),
+        before,
+        "nothing was written beside the store"
+    );
+}
+
+#[test]
+fn one_flipped_byte_costs_one_record_and_export_and_list_say_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let (id, dir, photons) = finished_run(&store, 10);
+    let total: u64 = photons.iter().sum();
+    let log = dir.join(LOG_FILE);
+    let mut bytes = fs::read(&log).unwrap();
+    let (_, starts) = encode_all(&records(10));
+    // Record 6 is histogram 2 (dense); flip a payload byte.
+    bytes[starts[6] + 20] ^= 0x40;
+    fs::write(&log, &bytes).unwrap();
+
+    let out = tmp.path().join("exported");
+    let exported = store.export(&id, &out, None).unwrap();
+    let recovered = total - photons[2];
+    assert_eq!(exported.photons, recovered);
+    assert_eq!(exported.histogram_records, 9);
+    assert_eq!(exported.scan.damaged.len(), 1);
+    assert_eq!(exported.scan.damaged[0].offset, starts[6] as u64);
+    let m = crate::io::folder::load_measurement(&out).unwrap();
+    assert_eq!(m.histogram.sum(), recovered as f64);
+    let note = ExportNote::read(&out).unwrap().unwrap();
+    assert_eq!(note, exported.note);
+    assert_eq!(
+        (note.photons, note.manifest_photons),
+        (recovered, Some(total))
+    );
+    assert_eq!(note.low_confidence_reasons.len(), 1);
+    let reason = &note.low_confidence_reasons[0];
+    assert!(
+        reason.starts_with(&format!(
+            "run log damaged: {recovered} of {total} photons recovered; {} bytes in 1 damaged \
+             span(s) of the log were skipped",
+            starts[7] - starts[6]
+        )),
+        "{reason}"
+    );
+
+    let (runs, problems) = store.list().unwrap();
+    assert!(problems.is_empty());
+    let v = runs[0].verified.clone().unwrap();
+    assert_eq!(v.counters.photons, recovered);
+    assert_eq!(
+        runs[0].counters.photons, total,
+        "the manifest itself is not rewritten"
+    );
+    assert_eq!(v.status, "finished, log damaged");
+    assert!(!v.matches_manifest);
+    assert_eq!((v.damaged_spans, v.torn_tail_bytes), (1, 0));
+    // `show` reads the file as it is, without the list's verification.
+    assert_eq!(store.show(&id).unwrap().verified, None);
+}
+
+#[test]
+fn a_clean_export_is_not_low_confidence() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let (id, _, photons) = finished_run(&store, 3);
+    let out = tmp.path().join("exported");
+    let note = store.export(&id, &out, None).unwrap().note;
+    assert_eq!(note.photons, photons.iter().sum::<u64>());
+    assert!(note.low_confidence_reasons.is_empty(), "{note:?}");
+    let (runs, _) = store.list().unwrap();
+    let v = runs[0].verified.clone().unwrap();
+    assert!(v.matches_manifest);
+    assert_eq!(v.status, "finished");
+}
+
+#[test]
+fn recover_rebuilds_an_unreadable_manifest_from_the_log() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let (id, dir, photons) = finished_run(&store, 4);
+    let original = store.show(&id).unwrap();
+    fs::write(dir.join(MANIFEST_FILE), b"{\"format\": 1, \"run_i").unwrap();
+    let err = store.show(&id).unwrap_err().to_string();
+    assert!(
+        err.starts_with(&format!("{id}/manifest.json: not a valid run manifest (")),
+        "{err}"
+    );
+    assert!(err.ends_with(&format!(
+        "`allphotons runs recover {id}` rebuilds it from the run's log"
+    )));
+
+    let m = store.recover(&id).unwrap().manifest;
+    assert_eq!(m.run_id, id);
+    // The writer's final state change is the last record: the run stays finished.
+    assert_eq!(m.state, RunState::Finished);
+    assert_eq!(m.counters, original.counters);
+    assert_eq!(m.counters.photons, photons.iter().sum::<u64>());
+    assert_eq!(m.started_unix_ms / 1000, original.started_unix_ms / 1000);
+    let recovery = m.recovery.clone().unwrap();
+    assert!(recovery
+        .rebuilt_because
+        .unwrap()
+        .contains("not a valid run manifest"));
+    assert!(recovery.unknown_fields.contains(&"config".to_owned()));
+    assert_eq!(m.software_version, "unknown");
+    assert_eq!(store.show(&id).unwrap(), m);
+    assert_eq!(
+        fs::read(dir.join(DAMAGED_MANIFEST_FILE)).unwrap(),
+        b"{\"format\": 1, \"run_i"
+    );
+    // A missing manifest too; and with no log either, a different message.
+    fs::remove_file(dir.join(MANIFEST_FILE)).unwrap();
+    assert_eq!(
+        store.recover(&id).unwrap().manifest.counters,
+        original.counters
+    );
+    fs::write(dir.join(MANIFEST_FILE), b"not json").unwrap();
+    fs::remove_file(dir.join(LOG_FILE)).unwrap();
+    let err = store.recover(&id).unwrap_err().to_string();
+    assert!(
+        err.starts_with(&format!(
+            "run {id} cannot be rebuilt: its manifest is unusable ("
+        )),
+        "{err}"
+    );
+    assert!(err.contains(&format!(
+        "its log cannot be read (cannot read {id}/records.log: "
+    )));
+    assert!(!err.contains(&tmp.path().display().to_string()), "{err}");
+}
+
+#[test]
+fn a_live_writer_locks_its_run_against_recovery() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let id = writer.run_id().to_owned();
+    writer.append(histogram(0)).unwrap();
+    let err = store.recover(&id).unwrap_err().to_string();
+    assert_eq!(
+        err,
+        format!(
+            "run {id} is being written by a live process (pid {}); let it finish or stop it, \
+             then try again",
+            std::process::id()
+        )
+    );
+    let (runs, _) = store.list().unwrap();
+    let v = runs[0].verified.clone().unwrap();
+    assert_eq!((v.writer_alive, v.status.as_str()), (Some(true), "running"));
+    // mark_interrupted_runs leaves a live run alone.
+    assert!(store.mark_interrupted_runs().is_empty());
+    assert_eq!(store.show(&id).unwrap().state, RunState::Running);
+    // The writer dies without finishing: the run shows as interrupted, unchanged on disk.
+    drop(writer);
+    let (runs, _) = store.list().unwrap();
+    assert_eq!(runs[0].state, RunState::Running);
+    let v = runs[0].verified.clone().unwrap();
+    assert_eq!(
+        (v.writer_alive, v.status.as_str()),
+        (Some(false), "interrupted (writer gone)")
+    );
+    assert_eq!(v.counters.records, 1);
+    let marked = store.mark_interrupted_runs();
+    assert!(marked.problems.is_empty());
+    assert_eq!(marked.recovered.len(), 1);
+    assert_eq!(marked.recovered[0].manifest.state, RunState::Interrupted);
+    assert_eq!(store.show(&id).unwrap().state, RunState::Interrupted);
+    assert_eq!(store.show(&id).unwrap().counters.records, 1);
+    assert!(
+        store.mark_interrupted_runs().is_empty(),
+        "nothing left to mark"
+    );
+}
+
+#[test]
+fn messages_name_files_relative_to_the_store() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let (id, dir, _) = finished_run(&store, 1);
+    fs::remove_file(dir.join(LOG_FILE)).unwrap();
+    let err = store.scan(&id, |_| {}).unwrap_err().to_string();
+    assert!(
+        err.starts_with(&format!("cannot read {id}/records.log: ")),
+        "{err}"
+    );
+    assert!(!err.contains(&tmp.path().display().to_string()), "{err}");
+    assert_eq!(in_store(store.root(), store.root()), "the run store folder");
+}
+
+/// One change to a run file: which file (0 the log, 1 the manifest), truncate or flip, where.
+#[derive(Debug, Clone)]
+struct Mutation {
+    manifest: bool,
+    truncate: bool,
+    at: usize,
+    bit: u8,
+}
+
+fn mutation() -> impl proptest::strategy::Strategy<Value = Mutation> {
+    use proptest::prelude::*;
+    (
+        any::<bool>(),
+        prop::bool::weighted(0.25),
+        any::<usize>(),
+        0..8u8,
+    )
+        .prop_map(|(manifest, truncate, at, bit)| Mutation {
+            manifest,
+            truncate,
+            at,
+            bit,
+        })
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::test_runner::Config {
+        cases: 200,
+        failure_persistence: None,
+        ..proptest::test_runner::Config::default()
+    })]
+
+    /// Truncations and bit flips of a real run's log and manifest: nothing panics, no photon
+    /// is reported that a valid record does not hold, nothing is written outside the store,
+    /// and every outcome is honest counts or an error naming the file.
+    #[test]
+    fn damaged_runs_are_read_honestly(mutations in proptest::collection::vec(mutation(), 1..4)) {
+        let (id, original_log, original_manifest, all) = &*SMALL_RUN;
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().join("runs");
+        let dir = root.join(id);
+        fs::create_dir_all(&dir).unwrap();
+        let (mut log, mut manifest_bytes) = (original_log.clone(), original_manifest.clone());
+        for m in &mutations {
+            let bytes = if m.manifest { &mut manifest_bytes } else { &mut log };
+            if bytes.is_empty() {
+                continue;
+            }
+            let at = m.at % bytes.len();
+            if m.truncate {
+                bytes.truncate(at);
+            } else {
+                bytes[at] ^= 1 << m.bit;
+            }
+        }
+        fs::write(dir.join(LOG_FILE), &log).unwrap();
+        fs::write(dir.join(MANIFEST_FILE), &manifest_bytes).unwrap();
+        let exports = tmp.path().join("exports");
+        fs::create_dir(&exports).unwrap();
+        let before = listing(tmp.path());
+
+        // The valid records are records the writer wrote, in order.
+        let (valid, report) = scan_bytes(&log);
+        let mut rest = all.iter();
+        for r in &valid {
+            proptest::prop_assert!(rest.any(|o| o == r), "a record the writer never wrote: {r:?}");
+        }
+        let valid_photons: u64 = valid
+            .iter()
+            .map(|r| match r { Record::Histogram(h) => h.photons(), _ => 0 })
+            .sum();
+        proptest::prop_assert_eq!(report.total_bytes, log.len() as u64);
+
+        let store = RunStore::new(&root);
+        let names_file = |e: &RunStoreError| {
+            let s = e.to_string();
+            s.contains(MANIFEST_FILE) || s.contains(LOG_FILE) || s.contains(&format!("run {id} "))
+        };
+        match store.export(id, &exports.join("out"), None) {
+            Ok(exported) => {
+                let m = crate::io::folder::load_measurement(&exports.join("out")).unwrap();
+                proptest::prop_assert_eq!(exported.photons, valid_photons);
+                proptest::prop_assert_eq!(m.histogram.sum(), valid_photons as f64);
+                let note = &exported.note;
+                if note.low_confidence_reasons.is_empty() {
+                    if let Some(claimed) = note.manifest_photons {
+                        proptest::prop_assert_eq!(claimed, valid_photons);
+                    }
+                    proptest::prop_assert!(report.damaged.is_empty());
+                }
+            }
+            Err(e) => proptest::prop_assert!(names_file(&e), "{}", e),
+        }
+        let (runs, problems) = store.list().unwrap();
+        for m in &runs {
+            let v = m.verified.as_ref().unwrap();
+            proptest::prop_assert_eq!(v.counters.photons, valid_photons);
+        }
+        for p in &problems {
+            proptest::prop_assert!(names_file(p), "{}", p);
+        }
+        match store.recover(id) {
+            Ok(r) => proptest::prop_assert_eq!(r.manifest.counters.photons, valid_photons),
+            Err(e) => proptest::prop_assert!(names_file(&e), "{}", e),
+        }
+        proptest::prop_assert_eq!(listing(tmp.path()), before);
+        let mut inside = listing(&root);
+        inside.retain(|n| n != id);
+        proptest::prop_assert!(inside.is_empty(), "{:?}", inside);
+    }
+}
+
+/// A small finished run, made once: its id, log, manifest and the records written.
+static SMALL_RUN: std::sync::LazyLock<(String, Vec<u8>, Vec<u8>, Vec<Record>)> =
+    std::sync::LazyLock::new(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let store = RunStore::new(tmp.path());
+        let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+        let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
+        let written = records(6);
+        for r in &written {
+            writer.append(r.clone()).unwrap();
+        }
+        writer.finish(RunState::Finished, None).unwrap();
+        let log = fs::read(dir.join(LOG_FILE)).unwrap();
+        let mut all = written;
+        all.extend(scan_bytes(&log).0.into_iter().skip(all.len()));
+        let manifest = fs::read(dir.join(MANIFEST_FILE)).unwrap();
+        (id, log, manifest, all)
+    });

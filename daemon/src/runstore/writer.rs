@@ -35,6 +35,8 @@ pub struct RunWriter {
     thread: Option<JoinHandle<Result<Counters, RunStoreError>>>,
     durable: Arc<AtomicU64>,
     failure: Option<String>,
+    /// `writer.lock`, locked while this writer lives (see `lock.rs`).
+    _lock: File,
 }
 
 impl RunWriter {
@@ -42,6 +44,7 @@ impl RunWriter {
     pub(super) fn start(
         dir: PathBuf,
         manifest: Manifest,
+        lock: File,
         log: File,
         flush_interval: Duration,
         capacity: usize,
@@ -70,6 +73,7 @@ impl RunWriter {
             thread: Some(thread),
             durable,
             failure: None,
+            _lock: lock,
         }
     }
 
@@ -220,7 +224,10 @@ fn write_loop(
         }
         log.write_all(buffer)
             .and_then(|()| log.sync_data())
-            .map_err(|e| RunStoreError::write(path, e))?;
+            .map_err(|e| {
+                let dir = path.parent().unwrap_or(path);
+                RunStoreError::write(manifest::store_of(dir), path, e)
+            })?;
         buffer.clear();
         durable.fetch_add(*pending, Ordering::Release);
         *pending = 0;
