@@ -144,8 +144,97 @@ fn unknown_runs_are_named() {
     assert!(!o.status.success());
     assert_eq!(
         String::from_utf8_lossy(&o.stderr).trim_end(),
+        "error: no run missing in the run store; `allphotons runs list --store DIR` shows the runs"
+    );
+    // An id that is a path is refused before it meets one, by every subcommand.
+    for args in [
+        &["show", "../x"][..],
+        &["export", "../x", "--out", "o"],
+        &["recover", "../x"],
+        &["report", "../x"],
+    ] {
+        let o = allphotons(&[&["runs", "--store", store][..], args].concat());
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.starts_with("error: run id \"../x\" is not a plain folder name"),
+            "{args:?}: {err}"
+        );
+    }
+}
+
+#[test]
+fn a_flipped_byte_in_a_finished_run_is_reported_by_list_and_export() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("runs");
+    let store_arg = store.to_str().unwrap();
+    let o = allphotons(&[
+        "runs",
+        "--store",
+        store_arg,
+        "fault-append",
+        "--records",
+        "30",
+    ]);
+    assert!(o.status.success());
+    let id = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .next()
+        .unwrap()
+        .strip_prefix("run ")
+        .unwrap()
+        .to_owned();
+    let log = store.join(&id).join("records.log");
+    let mut bytes = std::fs::read(&log).unwrap();
+    // Every fault record has the same length (header 10 + payload + CRC 4); damage record 5.
+    let record_len = u32::from_le_bytes(bytes[6..10].try_into().unwrap()) as usize + 14;
+    bytes[5 * record_len + 14] ^= 0x01;
+    std::fs::write(&log, &bytes).unwrap();
+    let recovered = fault_photons(30) - (1 + 5 % 7);
+
+    let listed = json(&allphotons(&[
+        "runs", "--store", store_arg, "list", "--json",
+    ]));
+    let run = &listed["runs"][0];
+    assert_eq!(
+        run["counters"]["photons"],
+        fault_photons(30),
+        "the manifest's claim"
+    );
+    assert_eq!(run["verified"]["counters"]["photons"], recovered);
+    assert_eq!(run["verified"]["status"], "finished, log damaged");
+    let text = allphotons(&["runs", "--store", store_arg, "list"]);
+    let shown = String::from_utf8_lossy(&text.stdout);
+    assert!(shown.contains("finished, log damaged"), "{shown}");
+    assert!(shown.contains(&recovered.to_string()), "{shown}");
+    assert!(String::from_utf8_lossy(&text.stderr).contains("damaged span"));
+
+    let out = tmp.path().join("exported");
+    let exported = json(&allphotons(&[
+        "runs",
+        "--store",
+        store_arg,
+        "export",
+        &id,
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(exported["photons"], recovered);
+    assert_eq!(exported["manifest_photons"], fault_photons(30));
+    assert_eq!(exported["scan"]["damaged"][0]["offset"], 5 * record_len);
+    assert_eq!(
+        exported["low_confidence_reasons"][0],
         format!(
-            "error: no run missing in {store}; `allphotons runs list --store DIR` shows the runs"
+            "run log damaged: {recovered} of {} photons recovered; {record_len} bytes in 1 \
+             damaged span(s) of the log were skipped",
+            fault_photons(30)
         )
+    );
+    let note: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("export.json")).unwrap()).unwrap();
+    assert_eq!(
+        note["low_confidence_reasons"],
+        exported["low_confidence_reasons"]
     );
 }

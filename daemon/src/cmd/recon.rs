@@ -95,6 +95,14 @@ pub fn run_recon(
     let rec = reconstruct(&forward, &b, &settings)
         .with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
     let wall = started.elapsed().as_secs_f64();
+    // A folder exported from a run carries export.json: a damaged run log makes the result
+    // low-confidence, whatever the fit says.
+    let mut low_confidence = rec.low_confidence.clone();
+    match crate::runstore::ExportNote::read(folder_path) {
+        Ok(Some(note)) => low_confidence.extend(note.low_confidence_reasons),
+        Ok(None) => {}
+        Err(why) => low_confidence.push(format!("the run's export note is unusable: {why}")),
+    }
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create the output folder {}", out.display()))?;
     let img = |v: &[f64]| Array2::from_shape_vec((ny, nx), v.to_vec()).expect("grid shape");
@@ -177,8 +185,8 @@ pub fn run_recon(
         "amplitude": rec.amplitude,
         "photons": rec.photons,
         "early_gate_last_bin": rec.early.1,
-        "low_confidence": !rec.low_confidence.is_empty(),
-        "low_confidence_reasons": rec.low_confidence,
+        "low_confidence": !low_confidence.is_empty(),
+        "low_confidence_reasons": low_confidence,
         "settings": describe_settings(&settings),
         "warnings": m.warnings,
         "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png", "convergence.png"],
@@ -205,10 +213,16 @@ pub fn run(args: ReconArgs) -> anyhow::Result<()> {
             r.image_pairs,
             r.relative_misfit,
             o.result["wall_time_s"].as_f64().unwrap_or(0.0),
-            if r.low_confidence.is_empty() {
-                String::new()
-            } else {
-                format!(" [low confidence: {}]", r.low_confidence.join("; "))
+            match o.result["low_confidence_reasons"].as_array() {
+                Some(reasons) if !reasons.is_empty() => format!(
+                    " [low confidence: {}]",
+                    reasons
+                        .iter()
+                        .filter_map(|v| v.as_str())
+                        .collect::<Vec<_>>()
+                        .join("; ")
+                ),
+                _ => String::new(),
             }
         );
         println!("wrote {}", args.out.join("result.json").display());

@@ -17,7 +17,7 @@ use super::recon::run_recon;
 use super::scatter_setup::{MethodFlags, ModelFlags};
 
 use crate::runstore::record::{Counts, HistogramIncrement};
-use crate::runstore::{Manifest, Record, RunSpec, RunStore, ScanReport, WriterSettings};
+use crate::runstore::{Manifest, Record, RunSpec, RunState, RunStore, ScanReport, WriterSettings};
 
 /// Arguments of `runs`.
 #[derive(Debug, Clone, Args)]
@@ -167,7 +167,9 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                     "out": report.out,
                     "shape": [rows, cols, bins],
                     "photons": report.photons,
+                    "manifest_photons": report.note.manifest_photons,
                     "histogram_records": report.histogram_records,
+                    "low_confidence_reasons": report.note.low_confidence_reasons,
                     "scan": scan_json(&report.scan),
                 });
                 println!("{}", serde_json::to_string_pretty(&v)?);
@@ -180,6 +182,9 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                     report.histogram_records
                 );
                 print_scan(&report.scan);
+                for reason in &report.note.low_confidence_reasons {
+                    println!("warning: {reason}");
+                }
             }
             Ok(())
         }
@@ -189,6 +194,8 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
             model,
             method,
         } => {
+            // The id is a name, never a path: checked before it builds the default folder.
+            crate::runstore::validate_run_id(&id)?;
             let out = out.unwrap_or_else(|| store.root().join(&id).join(REPORT_DIR));
             let o = write_report(&store, &id, &out, &model, &method)?;
             if args.json {
@@ -239,23 +246,36 @@ fn scan_json(scan: &ScanReport) -> serde_json::Value {
         "records": scan.records,
         "valid_bytes": scan.valid_bytes,
         "discarded_bytes": scan.discarded_bytes(),
-        "torn_tail": scan.stop.as_ref().map(|s| s.is_torn_tail()),
-        "stop": scan.stop.as_ref().map(ToString::to_string),
+        "damaged_bytes": scan.damaged_bytes(),
+        "damaged": scan.damaged.iter().map(|d| json!({
+            "offset": d.offset,
+            "length": d.length,
+            "before_record": d.index,
+            "why": d.reason.to_string(),
+            "lost": d.lost(),
+        })).collect::<Vec<_>>(),
+        "torn_tail": scan.torn_tail.as_ref().map(|t| json!({
+            "offset": t.offset,
+            "length": t.length,
+            "why": t.reason.to_string(),
+        })),
+        "summary": scan.summary(),
     })
 }
 
 fn print_scan(scan: &ScanReport) {
-    match &scan.stop {
-        None => println!(
-            "log: {} valid records, {} bytes",
-            scan.records, scan.valid_bytes
-        ),
-        Some(stop) => println!(
-            "log: {} valid records ({} bytes); {} bytes after them discarded: {stop}",
-            scan.records,
-            scan.valid_bytes,
-            scan.discarded_bytes()
-        ),
+    println!(
+        "log: {} valid records, {} bytes of {}",
+        scan.records, scan.valid_bytes, scan.total_bytes
+    );
+    for d in &scan.damaged {
+        println!("log damaged: {d}");
+    }
+    if let Some(t) = &scan.torn_tail {
+        println!(
+            "torn tail (normal after a crash): the last record at byte {} {}; {} bytes discarded",
+            t.offset, t.reason, t.length
+        );
     }
 }
 
@@ -272,6 +292,7 @@ fn remote(server: &str, args: &RunsArgs) -> anyhow::Result<()> {
             print_list(&runs, &problems, args.json)
         }
         RunsCommand::Show { id } => {
+            crate::runstore::validate_run_id(id)?;
             let v = client.get(&format!("/api/runs/{id}"))?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&v)?);
@@ -295,6 +316,8 @@ fn list(store: &RunStore, json: bool) -> anyhow::Result<()> {
     print_list(&runs, &problems, json)
 }
 
+/// Prints the runs with their verified totals (from a scan of each log, see
+/// `RunStore::list`); a run whose log disagrees with its manifest is marked and explained.
 fn print_list(runs: &[Manifest], problems: &[String], json: bool) -> anyhow::Result<()> {
     if json {
         let v = json!({
@@ -304,18 +327,39 @@ fn print_list(runs: &[Manifest], problems: &[String], json: bool) -> anyhow::Res
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!(
-            "{:<24} {:<12} {:>10} {:>14} {:>8}",
+            "{:<24} {:<38} {:>10} {:>14} {:>8}",
             "run", "state", "frames", "photons", "dropped"
         );
+        let mut notes = Vec::new();
         for m in runs {
+            let (state, c) = match &m.verified {
+                Some(v) => (v.status.clone(), v.counters),
+                None => (m.state.as_str().to_owned(), m.counters),
+            };
             println!(
-                "{:<24} {:<12} {:>10} {:>14} {:>8}",
-                m.run_id,
-                m.state.as_str(),
-                m.counters.frames,
-                m.counters.photons,
-                m.counters.dropped_frames
+                "{:<24} {:<38} {:>10} {:>14} {:>8}",
+                m.run_id, state, c.frames, c.photons, c.dropped_frames
             );
+            if let Some(v) = &m.verified {
+                if let Some(problem) = &v.problem {
+                    notes.push(format!("run {}: {problem}", m.run_id));
+                } else if v.damaged_spans > 0
+                    || (m.state != RunState::Running && !v.matches_manifest)
+                {
+                    notes.push(format!(
+                        "run {}: the log's valid records hold {} photons, the manifest claims \
+                         {}; {} damaged span(s), {} bytes",
+                        m.run_id,
+                        v.counters.photons,
+                        m.counters.photons,
+                        v.damaged_spans,
+                        v.damaged_bytes
+                    ));
+                }
+            }
+        }
+        for n in notes {
+            eprintln!("warning: {n}");
         }
         for p in problems {
             eprintln!("warning: {p}");
@@ -374,7 +418,7 @@ fn fault_append(store: &RunStore, records: u64, flush_ms: u64) -> anyhow::Result
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    writer.finish(crate::runstore::RunState::Finished, None)?;
+    writer.finish(RunState::Finished, None)?;
     Ok(())
 }
 

@@ -209,11 +209,16 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         scan,
         no_scan,
     };
+    let store = RunStore::new(store_root);
+    let marked = store.mark_interrupted_runs();
+    if !marked.is_empty() {
+        tracing::warn!(message = "Runs left running by a dead writer marked interrupted.", runs = %marked);
+    }
     let options = Options {
         listen,
         token,
         deadline: Duration::from_secs_f64(args.shutdown_deadline_s),
-        store: RunStore::new(store_root),
+        store,
     };
     crate::serve::run(options, parts)
 }
