@@ -224,12 +224,17 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         scan,
         no_scan,
     };
+    let store = RunStore::new(store_root);
+    let marked = store.mark_interrupted_runs();
+    if !marked.is_empty() {
+        tracing::warn!(message = "Runs left running by a dead writer marked interrupted.", runs = %marked);
+    }
     let options = Options {
         listen,
         token,
         allowed_hosts: rig_config.api.allowed_hosts.clone(),
         deadline: Duration::from_secs_f64(args.shutdown_deadline_s),
-        store: RunStore::new(store_root),
+        store,
     };
     crate::serve::run(options, parts)
 }
