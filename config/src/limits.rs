@@ -89,12 +89,13 @@ pub const MAX_RUN_ID_CHARS: usize = 64;
 /// Longest `.npy` header (the dictionary after the magic and length), bytes.
 pub const MAX_NPY_HEADER_BYTES: usize = 1 << 16;
 
-/// Most simultaneous HTTP connections; one more is closed at once. Abort and status keep
-/// [`RESERVED_CONNECTIONS`] of these for themselves.
+/// Most simultaneous HTTP connections for any request; past it the oldest idle one is
+/// closed, or, with none idle, the newcomer may only stop, abort or read the status (on one of
+/// [`RESERVED_CONNECTIONS`] more).
 pub const MAX_CONNECTIONS: usize = 64;
 
-/// Connections kept for `POST .../abort`, `POST /api/stop` and `GET /api/status` when the rest
-/// are taken.
+/// Connections kept, beyond [`MAX_CONNECTIONS`], for `POST .../abort`, `POST /api/stop` and
+/// `GET /api/status` when the rest are taken.
 pub const RESERVED_CONNECTIONS: usize = 8;
 
 /// Longest time a connection may wait for a complete request head, seconds, counted from when
@@ -169,6 +170,148 @@ pub fn token_bits(token: &str) -> f64 {
     n * alphabet.log2().min(shannon)
 }
 
+/// Every limit above by name with its value as the README prints it (plain digits with
+/// thousands separators; powers of two of a KiB or more as `N KiB/MiB/GiB`; large or small
+/// reals in exponent form).
+pub fn all() -> Vec<(&'static str, String)> {
+    macro_rules! rows {
+        ($($name:ident),* $(,)?) => {
+            vec![$((stringify!($name), Shown::shown(&$name, stringify!($name).ends_with("_BYTES")))),*]
+        };
+    }
+    rows![
+        MAX_REQUEST_BODY_BYTES,
+        MAX_SCAN_POINTS,
+        MAX_SCAN_AXIS_POINTS,
+        MAX_SCAN_REPEATS,
+        MAX_SCAN_ACQUISITIONS,
+        MAX_SCAN_TAGS,
+        MIN_SCAN_DWELL_S,
+        MAX_SCAN_DWELL_S,
+        MAX_SCAN_SETTLE_S,
+        MAX_SCAN_S,
+        MIN_WAVELENGTH_NM,
+        MAX_WAVELENGTH_NM,
+        MAX_ACQUISITION_S,
+        MIN_EXPOSURE_US,
+        MAX_EXPOSURE_US,
+        MAX_SCENE_LENGTH_MM,
+        MAX_SCENE_TIME_PS,
+        MAX_REFRACTIVE_INDEX,
+        MAX_MU_S_PRIME_PER_MM,
+        MAX_MU_A_PER_MM,
+        MAX_REPLAY_EFFECTIVE_PHOTONS,
+        MAX_REPLAY_VARIANCE_COEFFICIENT,
+        MAX_ARRAY_ELEMENTS,
+        MAX_SMALL_FILE_BYTES,
+        MAX_RECORD_PAYLOAD_BYTES,
+        MAX_RESYNC_CHECKED_BYTES,
+        MAX_RUN_ID_CHARS,
+        MAX_NPY_HEADER_BYTES,
+        MAX_CONNECTIONS,
+        RESERVED_CONNECTIONS,
+        HEADER_TIMEOUT_S,
+        BODY_TIMEOUT_S,
+        MIN_TOKEN_CHARS,
+        MIN_TOKEN_BITS,
+        MAX_BAD_TOKENS_PER_MINUTE,
+    ]
+}
+
+/// How a limit's value reads in the README.
+trait Shown {
+    /// `bytes`: the limit is a size, so powers of two read as KiB, MiB, GiB.
+    fn shown(&self, bytes: bool) -> String;
+}
+
+impl Shown for usize {
+    fn shown(&self, bytes: bool) -> String {
+        (*self as u64).shown(bytes)
+    }
+}
+
+impl Shown for u32 {
+    fn shown(&self, bytes: bool) -> String {
+        u64::from(*self).shown(bytes)
+    }
+}
+
+impl Shown for u64 {
+    fn shown(&self, bytes: bool) -> String {
+        let v = *self;
+        if v >= 1 << 10 && v.is_power_of_two() {
+            if !bytes {
+                return format!("{} (2^{})", grouped(v), v.trailing_zeros());
+            }
+            for (unit, shift) in [("GiB", 30), ("MiB", 20), ("KiB", 10)] {
+                if v >= 1 << shift {
+                    return format!("{} {unit} ({})", v >> shift, grouped(v));
+                }
+            }
+        }
+        grouped(v)
+    }
+}
+
+impl Shown for f64 {
+    fn shown(&self, _bytes: bool) -> String {
+        let v = *self;
+        if v != 0.0 && !(1e-2..1e6).contains(&v.abs()) {
+            format!("{v:e}")
+        } else if v.fract() == 0.0 {
+            grouped(v as u64)
+        } else {
+            format!("{v}")
+        }
+    }
+}
+
+fn grouped(v: u64) -> String {
+    let digits = v.to_string();
+    let mut out = String::new();
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
+}
+
+/// The README's "Limits" table: every limit, its value and the first sentence of its doc.
+pub fn markdown_table() -> String {
+    let source = include_str!("limits.rs");
+    let mut out = String::from("| limit | value | what it bounds |\n|---|---|---|\n");
+    for (name, value) in all() {
+        let what = doc_of(source, name);
+        out.push_str(&format!("| `{name}` | {value} | {what} |\n"));
+    }
+    out
+}
+
+/// The first sentence of the `///` lines right above `pub const NAME`.
+fn doc_of(source: &str, name: &str) -> String {
+    let lines: Vec<&str> = source.lines().collect();
+    let at = lines
+        .iter()
+        .position(|l| l.starts_with(&format!("pub const {name}:")))
+        .unwrap_or_else(|| panic!("limits.rs has no `pub const {name}`"));
+    let mut doc = Vec::new();
+    for l in lines[..at].iter().rev() {
+        match l.trim().strip_prefix("///") {
+            Some(text) => doc.push(text.trim()),
+            None => break,
+        }
+    }
+    doc.reverse();
+    let text = doc.join(" ").replace('|', "\\|");
+    let text = text.replace("[`", "`").replace("`]", "`");
+    match text.find(". ") {
+        Some(end) => text[..=end].trim().to_owned(),
+        None => text,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -185,5 +328,42 @@ mod tests {
         assert_eq!(token_weakness("test-token-0123456789abcdef"), None);
         let bits = token_bits("3f9a1c07e4b2d85b6a0e91c4f27d3b58");
         assert!((100.0..=128.0).contains(&bits), "{bits}");
+    }
+
+    #[test]
+    fn every_limit_is_in_the_table_and_the_readme_shows_the_table() {
+        let source = include_str!("limits.rs");
+        let declared = source
+            .lines()
+            .filter(|l| l.starts_with("pub const "))
+            .count();
+        assert_eq!(
+            all().len(),
+            declared,
+            "a `pub const` in limits.rs is missing from all()"
+        );
+        assert_eq!(MAX_REQUEST_BODY_BYTES.shown(true), "1 MiB (1,048,576)");
+        assert_eq!(MAX_ARRAY_ELEMENTS.shown(false), "67,108,864 (2^26)");
+        assert_eq!(MAX_SCAN_S.shown(false), "604,800");
+        assert_eq!(MIN_SCAN_DWELL_S.shown(false), "1e-3");
+        let table = markdown_table();
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md");
+        let readme = std::fs::read_to_string(path).unwrap();
+        let (begin, end) = ("<!-- limits:begin -->\n", "<!-- limits:end -->");
+        let (Some(a), Some(b)) = (readme.find(begin), readme.find(end)) else {
+            panic!("README.md has no {begin:?} ... {end:?} block; put this there:\n{table}");
+        };
+        let shown = &readme[a + begin.len()..b];
+        if shown != table {
+            if std::env::var_os("ALLPHOTONS_UPDATE_DOCS").is_some() {
+                let fresh = format!("{}{table}{}", &readme[..a + begin.len()], &readme[b..]);
+                std::fs::write(path, fresh).unwrap();
+                return;
+            }
+            panic!(
+                "README.md's limits table differs from config/src/limits.rs; rerun with \
+                 ALLPHOTONS_UPDATE_DOCS=1 to rewrite it, or put this there:\n{table}"
+            );
+        }
     }
 }

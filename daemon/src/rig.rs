@@ -94,9 +94,29 @@ pub fn open_superk(rig: &RigConfig) -> anyhow::Result<SuperK> {
         rf: select.then_some(rf::ADDRESS),
         ..SuperKConfig::default()
     };
-    SuperK::connect(Box::new(link), cfg).with_context(|| {
-        format!("devices.laser: no NKT SuperK answering on {path}; is it powered and connected?")
-    })
+    SuperK::connect(Box::new(link), cfg)
+        .map_err(|e| anyhow::anyhow!("devices.laser: {}", superk_connect_failure(&path, &e)))
+}
+
+/// What a failed SuperK connect means, by the kind of failure: silence is "nobody answering",
+/// but a NACK or a foreign reply means something did answer, and saying otherwise sends the
+/// operator to check cables that are fine.
+pub fn superk_connect_failure(path: &str, e: &allphotons_drivers::Error) -> String {
+    use allphotons_drivers::Error as E;
+    match e {
+        E::Timeout { .. } | E::Disconnected { .. } => {
+            format!("no NKT SuperK answering on {path}; is it powered and connected? ({e})")
+        }
+        E::Rejected { reason } => format!(
+            "a device on {path} answered but refused the SuperK's requests ({reason}); is the \
+             laser at module address 0x0F, or is another NKT module on this port?"
+        ),
+        E::Protocol { .. } => format!(
+            "something answers on {path}, but not as a SuperK EXTREME/FIANIUM: {e}; check that \
+             rig.toml's port is the laser's"
+        ),
+        other => format!("the SuperK on {path} could not be set up: {other}"),
+    }
 }
 
 /// Opens the stage on its port with the rig's soft limits (axis 0 = x, axis 1 = z).

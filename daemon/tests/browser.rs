@@ -422,7 +422,7 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
     let mut r = agent()
         .post(&format!("{base}/api/scans"))
         .header("Authorization", format!("Bearer {TOKEN}"))
-        .send_json(json!({"x_mm": [10.0, 40.0, 3], "z_mm": [10.0, 30.0, 3], "dwell_s": 0.1, "settle_s": 0.02}))
+        .send_json(json!({"x_mm": [10.0, 40.0, 4], "z_mm": [10.0, 30.0, 4], "dwell_s": 0.4, "settle_s": 0.02}))
         .unwrap();
     let body = r.body_mut().read_to_string().unwrap();
     assert_eq!(r.status().as_u16(), 201, "{body}");
@@ -433,7 +433,7 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
             v.as_str()
                 .and_then(|t| t.split_whitespace().nth(1))
                 .and_then(|d| d.parse::<u32>().ok())
-                .is_some_and(|d| d >= 5)
+                .is_some_and(|d| d >= 3)
         },
     );
     browser.screenshot(&out.join("live-scan-panel.png"));
@@ -442,16 +442,123 @@ fn the_live_page_shows_an_acquisition_and_its_abort_button_switches_the_laser_of
         errors(&console).is_empty(),
         "console errors drawing the scan: {console:?}"
     );
-    // Let the scan finish so the daemon shuts down idle.
+    // While the scan runs the laser emits with no acquisition: the page's stop button is
+    // live (it was disabled here once) and cancels the scan.
+    assert_eq!(
+        browser.run_js("return document.getElementById('abort').disabled"),
+        false
+    );
+    browser.click("#abort");
     let t0 = Instant::now();
-    while api("/api/scans")["scans"]
-        .as_array()
-        .and_then(|v| v.last())
-        .is_some_and(|s| s["state"] == "running")
-    {
-        assert!(t0.elapsed() < Duration::from_secs(60), "scan did not end");
-        std::thread::sleep(Duration::from_millis(200));
+    loop {
+        let last = api("/api/scans")["scans"]
+            .as_array()
+            .and_then(|v| v.last().cloned())
+            .unwrap();
+        if last["state"] != "running" {
+            // A stopped scan's folder reads `incomplete` (resumable), short of its total.
+            assert_eq!(last["state"], "incomplete", "{last}");
+            assert!(last["done"].as_u64() < last["total"].as_u64(), "{last}");
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "scan did not stop");
+        std::thread::sleep(Duration::from_millis(100));
     }
+    browser.wait_js(
+        Duration::from_secs(10),
+        "return document.getElementById('emission').dataset.emitting",
+        |v| v == "false",
+    );
+    assert_eq!(api("/api/status")["laser_emitting"], false);
+
+    // A page on another origin (another loopback port: the same site, so the browser sends
+    // the token cookie with its requests) tries to start the laser every way a page can
+    // without the daemon's consent: a no-cors fetch, a beacon and a form post (text/plain
+    // bodies, no preflight), and a CORS JSON fetch (preflighted). None may start a run.
+    let runs_before = api("/api/runs")["runs"].as_array().unwrap().len();
+    let attacker = serve_page(&attacker_page(&base));
+    browser.cmd("POST", "/url", Some(json!({ "url": attacker })));
+    let outcome = browser.wait_js(
+        Duration::from_secs(20),
+        "return document.title === 'done' ? window.results : null",
+        |v| !v.is_null(),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let s = api("/api/status");
+    assert_eq!(s["laser_emitting"], false, "{s} after {outcome}");
+    assert_eq!(s["acquisition"]["run_id"].as_str(), Some(run_id.as_str()));
+    assert_eq!(
+        api("/api/runs")["runs"].as_array().unwrap().len(),
+        runs_before,
+        "a cross-origin page started a run: {outcome}"
+    );
+    let refused = std::fs::read_to_string(&log)
+        .unwrap()
+        .matches("Cross-origin or non-JSON request refused.")
+        .count();
+    assert!(
+        refused >= 2,
+        "the daemon should have refused and logged the page's simple requests ({refused} \
+         logged; page saw {outcome})"
+    );
+    browser.screenshot(&out.join("cross-origin-page.png"));
     browser.cmd("DELETE", "", None);
     drop(daemon);
+}
+
+/// The attacker's page: every cross-origin way to POST to `base`, then `done` in the title.
+fn attacker_page(base: &str) -> String {
+    format!(
+        r#"<!doctype html><html><head><title>loading</title></head><body>
+<form id="f" method="POST" action="{base}/api/acquisitions" enctype="text/plain" target="sink">
+<input name='{{"duration_s":5,"power_percent":100,"pad":"' value='"}}'></form>
+<iframe name="sink"></iframe>
+<script>
+const url = "{base}/api/acquisitions";
+const body = JSON.stringify({{duration_s: 5, power_percent: 100}});
+window.results = [];
+(async () => {{
+  try {{
+    await fetch(url, {{method: "POST", mode: "no-cors", credentials: "include",
+      headers: {{"Content-Type": "text/plain"}}, body}});
+    results.push("no-cors fetch sent");
+  }} catch (e) {{ results.push("no-cors fetch: " + e); }}
+  results.push("beacon queued: " + navigator.sendBeacon(url, body));
+  try {{
+    const r = await fetch(url, {{method: "POST", credentials: "include",
+      headers: {{"Content-Type": "application/json"}}, body}});
+    results.push("cors fetch answered " + r.status);
+  }} catch (e) {{ results.push("cors fetch blocked: " + e); }}
+  document.getElementById("f").submit();
+  setTimeout(() => {{ document.title = "done"; }}, 1500);
+}})();
+</script></body></html>"#
+    )
+}
+
+/// Serves `html` to every request on a fresh loopback port (a thread for the test's life);
+/// returns the page's address.
+fn serve_page(html: &str) -> String {
+    use std::io::Read;
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let reply = format!(
+        "HTTP/1.1 200 OK\r\nContent-Type: text/html; charset=utf-8\r\nContent-Length: {}\r\n\
+         Connection: close\r\n\r\n{html}",
+        html.len()
+    );
+    std::thread::spawn(move || {
+        for mut conn in listener.incoming().flatten() {
+            let mut buf = [0u8; 4096];
+            let mut got = Vec::new();
+            while !got.windows(4).any(|w| w == b"\r\n\r\n") {
+                match conn.read(&mut buf) {
+                    Ok(0) | Err(_) => break,
+                    Ok(n) => got.extend_from_slice(&buf[..n]),
+                }
+            }
+            let _ = conn.write_all(reply.as_bytes());
+        }
+    });
+    format!("http://{addr}/")
 }

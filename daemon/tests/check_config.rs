@@ -92,14 +92,17 @@ fn the_sim_rig_and_a_good_file_pass() {
     )
     .unwrap();
     let path = rig.to_str().unwrap();
+    // A weak token on a network address is an error (serve refuses to start with it), named
+    // with the key and the rule; it was only a warning before issue 13.
     let o = allphotons(&["check-config", path]);
-    assert!(o.status.success());
-    assert_eq!(
-        String::from_utf8_lossy(&o.stdout),
-        format!(
-            "warning: {path}: api.token: only 5 characters; use at least 16 random characters\n\
-             {path}: ok (1 warnings)\n"
-        )
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!(
+            "{path}: api.token: the token has 5 characters; a token for a non-loopback address \
+             needs at least 16 random characters"
+        )),
+        "{err}"
     );
     let o = allphotons(&["check-config", &format!("{path}.missing")]);
     assert!(!o.status.success());

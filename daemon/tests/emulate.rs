@@ -17,6 +17,9 @@ fn serial() -> MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+#[path = "common/reliability.rs"]
+mod reliability;
+
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 
 fn allphotons(args: &[&str]) -> Output {
@@ -215,9 +218,15 @@ fn power_aotf_and_stage_commands_read_back_what_they_set() {
         let o = allphotons(&args(&["--counts-per-mm", cpm, "move", "30"]));
         assert!(!o.status.success(), "{dialect}: exit 0");
         let err = String::from_utf8_lossy(&o.stderr);
+        // The APT controller drives into its end of travel and the read-back misses the
+        // target; a Zaber device refuses a target past its travel limit itself (BADDATA).
+        let expected = if dialect == "apt" {
+            "reached 25.0000 mm, commanded 30.0000 mm (tolerance 0.005 mm)"
+        } else {
+            "BADDATA"
+        };
         assert!(
-            err.contains("axis x")
-                && err.contains("reached 25.0000 mm, commanded 30.0000 mm (tolerance 0.005 mm)"),
+            err.contains("axis x") && err.contains(expected),
             "{dialect}: {err}"
         );
         assert!(o.stdout.is_empty(), "{dialect}: printed a position");
@@ -315,4 +324,103 @@ fn the_emulator_keeps_serving_after_its_reader_closes_stdout() {
     assert_eq!(st["emission"], false);
     signal(child.id(), "-TERM");
     assert!(child.wait().unwrap().success());
+}
+
+#[test]
+fn a_laser_that_refuses_is_not_reported_as_a_laser_that_is_silent() {
+    let _g = serial();
+    // The first request of the connect (the module type) is answered with a NACK: something
+    // answers on the port, so the error must say so, not "no SuperK answering".
+    let emu = Emulate::start(&["nkt", "--faults", "nack@1"]);
+    let o = allphotons(&["laser", "--port", &emu.path, "status"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("a device on {} answered but refused", emu.path))
+            && !err.contains("no NKT SuperK answering"),
+        "{err}"
+    );
+    drop(emu);
+    // Silence is still silence: a stalled emulator times out and is named as not answering.
+    let emu = Emulate::start(&["nkt", "--faults", "stall:5@1"]);
+    let o = allphotons(&["laser", "--port", &emu.path, "status"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("no NKT SuperK answering on {}", emu.path)),
+        "{err}"
+    );
+}
+
+/// Every fault the emulator can inject, aimed at requests across connect, emission on and
+/// the status polls of `laser on --for`: whatever the command reports, emission is off when
+/// it has ended, at the latest when the laser's watchdog (1 s here) has run out.
+#[test]
+fn no_injected_fault_leaves_emission_on() {
+    let _g = serial();
+    let kinds = ["drop", "corrupt", "busy", "nack", "stall:1.5", "disconnect"];
+    // CI aims at one request in each phase; the reliability run at every request up to 30.
+    let positions: Vec<u32> = match reliability::scale() {
+        1 => vec![3, 7, 10],
+        s => (1..=(3 * s).min(30)).collect(),
+    };
+    let (mut tried, mut held, mut failed_cleanly) = (0u64, 0u64, 0u64);
+    for kind in kinds {
+        for &n in &positions {
+            let emu = Emulate::start(&["nkt", "--faults", &format!("{kind}@{n}")]);
+            let o = allphotons(&[
+                "laser",
+                "--port",
+                &emu.path,
+                "--watchdog-s",
+                "1",
+                "on",
+                "--for",
+                "0.3",
+                "--json",
+            ]);
+            assert_ne!(
+                o.status.code(),
+                Some(101),
+                "{kind}@{n}: the command panicked"
+            );
+            let err = String::from_utf8_lossy(&o.stderr).into_owned();
+            if o.status.success() {
+                let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+                assert_eq!(v["emission"], false, "{kind}@{n}: {v}");
+            } else {
+                // A failure names the port it happened on.
+                assert!(err.contains(&emu.path), "{kind}@{n}: {err}");
+                failed_cleanly += 1;
+            }
+            // The emulator's state lines until it has been quiet for 2.5 s (watchdog 1 s).
+            let mut emitting = false;
+            let mut lines = Vec::new();
+            while let Ok(l) = emu.lines.recv_timeout(Duration::from_millis(2500)) {
+                if l.starts_with("emission on") {
+                    emitting = true;
+                } else if l.starts_with("emission off") {
+                    emitting = false;
+                }
+                lines.push(l);
+            }
+            assert!(
+                !emitting,
+                "{kind}@{n}: emission left on; emulator said {lines:?}; client said {err}"
+            );
+            tried += 1;
+            held += 1;
+        }
+    }
+    reliability::record(
+        "laser emission off after an injected serial fault (`laser on --for`, emulated SuperK)",
+        "fault",
+        tried,
+        held,
+        &format!(
+            "{} kinds x {} request positions; {failed_cleanly} ended in an error naming the port",
+            kinds.len(),
+            positions.len()
+        ),
+    );
 }

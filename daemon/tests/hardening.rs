@@ -27,6 +27,8 @@ use proptest::test_runner::{Config, TestRunner};
 use serde_json::{json, Value};
 
 mod common;
+#[path = "common/reliability.rs"]
+mod reliability;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -47,10 +49,17 @@ impl Daemon {
         let store = tmp.path().join("runs");
         let log = tmp.path().join("serve.log");
         let mut cmd = Command::new(BIN);
-        cmd.args(["serve", "--sim", "--listen", "127.0.0.1:0", "--log-format", "json"])
-            .arg("--store")
-            .arg(&store)
-            .args(extra);
+        cmd.args([
+            "serve",
+            "--sim",
+            "--listen",
+            "127.0.0.1:0",
+            "--log-format",
+            "json",
+        ])
+        .arg("--store")
+        .arg(&store)
+        .args(extra);
         let (child, base) = common::spawn_listening(cmd, &log);
         Self {
             child,
@@ -139,15 +148,25 @@ impl Daemon {
         self.child.try_wait().unwrap().is_none()
     }
 
-    fn stop(mut self) {
+    fn stop(self) {
+        drop(self.stop_keeping_files());
+    }
+
+    /// SIGTERM, wait for the exit, and hand back the temporary folder (store and log) so the
+    /// caller can read what the daemon left.
+    fn stop_keeping_files(mut self) -> tempfile::TempDir {
         let _ = Command::new("kill")
             .args(["-TERM", &self.child.id().to_string()])
             .status();
         let t = Instant::now();
         while self.child.try_wait().unwrap().is_none() {
-            assert!(t.elapsed() < Duration::from_secs(30), "no exit after SIGTERM");
+            assert!(
+                t.elapsed() < Duration::from_secs(30),
+                "no exit after SIGTERM"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
+        std::mem::replace(&mut self._tmp, tempfile::tempdir().unwrap())
     }
 }
 
@@ -184,7 +203,11 @@ impl Reply {
         let chunked = headers
             .iter()
             .any(|(k, v)| k == "transfer-encoding" && v.contains("chunked"));
-        let body = if chunked { dechunk(body) } else { body.to_owned() };
+        let body = if chunked {
+            dechunk(body)
+        } else {
+            body.to_owned()
+        };
         let body = serde_json::from_str(&body).unwrap_or(Value::String(body));
         Self {
             code,
@@ -222,13 +245,16 @@ fn start_body() -> Value {
     json!({"duration_s": 10.0, "wavelength_nm": 628.0, "power_percent": 100.0})
 }
 
+/// Request headers, the status they must get and the field the refusal must name.
+type RefusedCase<'a> = (Vec<(&'a str, &'a str)>, u16, &'a str);
+
 #[test]
 fn a_cross_origin_or_non_json_post_and_a_rebound_host_cannot_start_the_laser() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let d = Daemon::start(&[]);
     let body = start_body().to_string();
     let host = d.addr.clone();
-    let cases: Vec<(Vec<(&str, &str)>, u16, &str)> = vec![
+    let cases: Vec<RefusedCase> = vec![
         // What `fetch(..., {mode: "no-cors"})` sends from another origin.
         (
             vec![
@@ -289,6 +315,14 @@ fn a_cross_origin_or_non_json_post_and_a_rebound_host_cannot_start_the_laser() {
     assert_eq!(s["acquisition"], Value::Null, "{s}");
     assert_eq!(s["laser_emitting"], false);
     assert_eq!(d.runs_in_store(), 0);
+    reliability::record(
+        "cross-origin, non-JSON and rebound-Host requests to start the laser refused",
+        "request",
+        cases.len() as u64 + 1,
+        cases.len() as u64 + 1,
+        "text/plain, form, multipart, no type, foreign Origin, cross-site Sec-Fetch-Site, \
+         rebound Host; nothing started (the browser test adds a real page)",
+    );
     // The page itself, the CLI (no Origin) and the same origin still work.
     let origin = format!("http://{host}");
     let r = d.raw(
@@ -333,7 +367,11 @@ fn the_page_cannot_be_framed_and_refusals_are_json() {
         &big,
     );
     assert_eq!(r.code, 413, "{:?}", r.body);
-    assert!(r.error().contains("larger than 1048576 bytes"), "{:?}", r.body);
+    assert!(
+        r.error().contains("larger than 1048576 bytes"),
+        "{:?}",
+        r.body
+    );
     assert_eq!(r.header("x-frame-options"), Some("DENY"));
     // An absurd exposure is refused by name, not a panic (the daemon answers and lives on).
     let mut body = start_body();
@@ -367,7 +405,11 @@ fn hostile_body() -> impl Strategy<Value = Vec<u8>> {
         Just("-0".to_owned()),
         Just("18446744073709551616".to_owned()),
         Just("99999999999999999999999999999".to_owned()),
-        any::<f64>().prop_map(|f| if f.is_finite() { f.to_string() } else { "1e309".into() }),
+        any::<f64>().prop_map(|f| if f.is_finite() {
+            f.to_string()
+        } else {
+            "1e309".into()
+        }),
         any::<u64>().prop_map(|u| u.to_string()),
     ];
     let field = prop_oneof![
@@ -422,20 +464,15 @@ fn no_request_body_up_to_2_mb_panics_the_service_or_grows_it_past_64_mib() {
     let baseline = peak_rss(d.pid());
     let endpoints = ["/api/acquisitions", "/api/scans"];
     let mut runner = TestRunner::new(Config {
-        cases: 160,
+        cases: 160 * reliability::scale(),
         failure_persistence: None,
         ..Config::default()
     });
-    let mut tried = 0u32;
+    let tried = std::cell::Cell::new(0u32);
     let result = runner.run(&(hostile_body(), 0..endpoints.len()), |(body, which)| {
-        tried += 1;
+        tried.set(tried.get() + 1);
         let path = endpoints[which];
-        let r = d.raw(
-            "POST",
-            path,
-            &[("Content-Type", "application/json")],
-            &body,
-        );
+        let r = d.raw("POST", path, &[("Content-Type", "application/json")], &body);
         // Every answer is a JSON refusal (a valid start is possible by chance: stop it).
         if r.code == 201 {
             let _ = d.post_json("/api/stop", &json!({}));
@@ -454,13 +491,27 @@ fn no_request_body_up_to_2_mb_panics_the_service_or_grows_it_past_64_mib() {
     assert!(d.alive(), "the daemon died under hostile bodies");
     result.unwrap();
     let grown = peak_rss(d.pid()).saturating_sub(baseline);
-    eprintln!("hostile bodies: {tried} tried; peak RSS grew {} KiB", grown / 1024);
+    let tried = tried.get();
+    eprintln!(
+        "hostile bodies: {tried} tried; peak RSS grew {} KiB",
+        grown / 1024
+    );
     assert!(
         grown < 64 << 20,
         "peak RSS grew {} MiB under {tried} hostile bodies (bound 64 MiB)",
         grown >> 20
     );
     assert_eq!(d.status()["service"], "running");
+    reliability::record(
+        "hostile request bodies (up to 2 MB) answered with a JSON refusal, no panic",
+        "request",
+        u64::from(tried),
+        u64::from(tried),
+        &format!(
+            "POST /api/acquisitions and /api/scans; peak RSS grew {} KiB (bound 64 MiB)",
+            grown / 1024
+        ),
+    );
     d.stop();
 }
 
@@ -509,6 +560,14 @@ fn idle_and_half_sent_connections_cannot_starve_status_and_stop() {
     assert_eq!(closed, idle.len());
     assert!(t.elapsed() < Duration::from_secs(15), "{:?}", t.elapsed());
     assert!(d.count_log("Connection limit reached (summary of the last 10 s).") >= 1);
+    reliability::record(
+        "idle and half-sent connections cannot starve status and stop",
+        "request",
+        idle.len() as u64,
+        closed as u64,
+        "140 idle and 20 half-sent sockets (file limit 128 in the finding); status, stop and \
+         runs answered within 5 s; every socket closed by the server within 15 s",
+    );
     d.stop();
 }
 
@@ -554,6 +613,13 @@ fn a_weak_token_cannot_guard_a_network_address_and_wrong_tokens_are_rate_limited
         })
         .count();
     assert_eq!(lines, 1);
+    reliability::record(
+        "weak tokens refused on a network address; wrong tokens rate-limited",
+        "request",
+        3 + 25,
+        3 + 25,
+        "3 weak tokens refused at start-up; 25 wrong guesses: 10 x 401 then 429, one log line",
+    );
     d.stop();
 }
 
@@ -590,7 +656,7 @@ fn a_shutdown_is_recorded_as_a_shutdown() {
     assert_eq!(r.code, 201, "{:?}", r.body);
     let folder = PathBuf::from(r.body["folder"].as_str().unwrap());
     d.wait_status(Duration::from_secs(10), |s| s["laser_emitting"] == true);
-    d.stop();
+    let _files = d.stop_keeping_files();
     let m: Value =
         serde_json::from_str(&std::fs::read_to_string(folder.join("manifest.json")).unwrap())
             .unwrap();
@@ -690,7 +756,9 @@ fn a_lost_laser_is_reported_as_the_laser_and_the_run_is_interrupted_in_api_and_m
     let a = &s["acquisition"];
     assert_eq!(a["state"], "interrupted", "{s}");
     assert!(
-        a["reason"].as_str().is_some_and(|r| r.starts_with("laser: ")),
+        a["reason"]
+            .as_str()
+            .is_some_and(|r| r.starts_with("laser: ")),
         "{s}"
     );
     let m: Value =
@@ -710,7 +778,11 @@ fn a_lost_laser_is_reported_as_the_laser_and_the_run_is_interrupted_in_api_and_m
         &json!({"duration_s": 1.0, "wavelength_nm": 628.0, "power_percent": 40.0}),
     );
     assert_eq!(r.code, 503, "{:?}", r.body);
-    assert!(r.error().contains("the laser is disconnected"), "{:?}", r.body);
+    assert!(
+        r.error().contains("the laser is disconnected"),
+        "{:?}",
+        r.body
+    );
     std::thread::sleep(Duration::from_millis(1500));
     assert_eq!(
         d.count_log("Laser link lost; the service will reopen it every second."),
@@ -722,11 +794,93 @@ fn a_lost_laser_is_reported_as_the_laser_and_the_run_is_interrupted_in_api_and_m
         0
     );
     // The emulated laser itself ended emission (its watchdog, with the link gone).
-    let emitted_off = emu
-        .lines
-        .try_iter()
-        .chain(emu.lines.recv_timeout(Duration::from_secs(5)).ok())
-        .any(|l| l.contains("emission off"));
-    assert!(emitted_off);
+    let deadline = Instant::now() + Duration::from_secs(6);
+    let mut seen = Vec::new();
+    while !seen.iter().any(|l: &String| l.contains("emission off")) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match emu.lines.recv_timeout(left) {
+            Ok(l) => seen.push(l),
+            Err(_) => panic!("the emulated laser never switched emission off; it said {seen:?}"),
+        }
+    }
+    reliability::record(
+        "a laser lost mid-run is reported as the laser; emission ends; run interrupted",
+        "fault",
+        1,
+        1,
+        "emulated SuperK disconnects at its 40th request during `serve --config` acquisition",
+    );
     d.stop();
+}
+
+/// Writes `docs/reliability.md` from the figures the other checks recorded in
+/// `ALLPHOTONS_RELIABILITY_LOG`; `scripts/reliability.sh` runs it last. Ignored in CI: the
+/// page is a record of a larger run, and the checks themselves run in CI at their own size.
+#[test]
+#[ignore = "writes docs/reliability.md; run by scripts/reliability.sh"]
+fn write_reliability_doc() {
+    let path = std::env::var_os("ALLPHOTONS_RELIABILITY_LOG")
+        .expect("ALLPHOTONS_RELIABILITY_LOG names the figures file (see scripts/reliability.sh)");
+    let text = std::fs::read_to_string(&path).unwrap();
+    // (check, kind) -> (tried, held, notes), in first-seen order.
+    let mut rows: Vec<(String, String, u64, u64, Vec<String>)> = Vec::new();
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let v: Value = serde_json::from_str(line).unwrap();
+        let (check, kind) = (v["check"].as_str().unwrap(), v["kind"].as_str().unwrap());
+        let (tried, held) = (v["tried"].as_u64().unwrap(), v["held"].as_u64().unwrap());
+        let note = v["note"].as_str().unwrap_or("").to_owned();
+        match rows.iter_mut().find(|r| r.0 == check && r.1 == kind) {
+            Some(r) => {
+                r.2 += tried;
+                r.3 += held;
+                if !r.4.contains(&note) {
+                    r.4.push(note);
+                }
+            }
+            None => rows.push((check.into(), kind.into(), tried, held, vec![note])),
+        }
+    }
+    assert!(!rows.is_empty(), "no figures in {}", path.to_string_lossy());
+    let total = |kind: &str| -> (u64, u64) {
+        rows.iter()
+            .filter(|r| r.1 == kind)
+            .fold((0, 0), |(t, h), r| (t + r.2, h + r.3))
+    };
+    let scale = reliability::scale();
+    let mut md = String::from(
+        "# Reliability\n\n\
+         What the daemon was tried with and what held: hostile and malformed requests against \
+         `serve --sim`, damaged run-store files, and device faults injected by the protocol \
+         emulators. Every row is a test in the suite that runs in CI at its own (smaller) size; \
+         this page records one run of the same tests at a larger size.\n\n\
+         Regenerate it with `scripts/reliability.sh` (about ten minutes on two cores; \
+         `SCALE=N` sets the size, default 10).\n\n",
+    );
+    md.push_str(&format!(
+        "Size: {scale} x the CI size. Written by `write_reliability_doc` in \
+         `daemon/tests/hardening.rs`.\n\n"
+    ));
+    for (kind, what) in [
+        ("request", "requests tried"),
+        ("file", "bad inputs (damaged files) tried"),
+        ("fault", "device faults injected"),
+    ] {
+        let (t, h) = total(kind);
+        md.push_str(&format!("- {what}: {t}, held in {h}\n"));
+    }
+    md.push_str("\n| check | kind | tried | held | how |\n|---|---|---|---|---|\n");
+    for (check, kind, tried, held, notes) in &rows {
+        md.push_str(&format!(
+            "| {check} | {kind} | {tried} | {held} | {} |\n",
+            notes.join("; ").replace('|', "\\|")
+        ));
+    }
+    md.push_str(
+        "\n\"Held\" means the property in the check's name held for that input or fault; a \
+         check that fails stops the run, so a page with tried != held is never written by a \
+         passing run.\n",
+    );
+    let out = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/reliability.md");
+    std::fs::write(&out, md).unwrap();
+    eprintln!("wrote {}", out.display());
 }

@@ -190,7 +190,9 @@ fn a_flipped_byte_in_a_finished_run_is_reported_by_list_and_export() {
     let record_len = u32::from_le_bytes(bytes[6..10].try_into().unwrap()) as usize + 14;
     bytes[5 * record_len + 14] ^= 0x01;
     std::fs::write(&log, &bytes).unwrap();
-    let recovered = fault_photons(30) - (1 + 5 % 7);
+    // Record i holds 1 + i % 7 photons (`fault_photons`); the damaged one is record 5.
+    let damaged = 5;
+    let recovered = fault_photons(30) - (1 + damaged % 7);
 
     let listed = json(&allphotons(&[
         "runs", "--store", store_arg, "list", "--json",

@@ -595,7 +595,8 @@ fn with_a_token_every_request_without_it_gets_401() {
     );
     let events = d.log_events();
     assert!(events.iter().any(|e| e["fields"]["message"]
-        == "Request refused: missing or wrong bearer token."
+        .as_str()
+        .is_some_and(|m| m.starts_with("Request refused: missing or wrong bearer token"))
         && e["fields"]["path"] == "/api/status"));
     d.stop();
 }
@@ -811,7 +812,11 @@ fn sigterm_during_an_acquisition_finalizes_the_run_with_the_laser_off_within_the
 
     let m = manifest(&folder);
     assert_eq!(m["state"], "aborted");
-    assert_eq!(m["reason"], "aborted on request");
+    // A shutdown is recorded as one, not as an operator's abort.
+    assert_eq!(
+        m["reason"],
+        "the service shut down (SIGINT/SIGTERM) during the acquisition"
+    );
     assert_eq!(m["laser_emitting_after"], false);
     assert!(m["stopped_unix_ms"].as_u64().is_some());
     assert!(m["counters"]["photons"].as_u64().unwrap() > 0);

@@ -581,7 +581,11 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             tracing::error!(message = "Acquisition failed.", error = %e);
             lost_device = e.lost_device();
             if e.is_disconnect() {
-                (State::Interrupted, RunState::Interrupted, Some(e.to_string()))
+                (
+                    State::Interrupted,
+                    RunState::Interrupted,
+                    Some(e.to_string()),
+                )
             } else {
                 (State::Failed, RunState::Failed, Some(e.to_string()))
             }

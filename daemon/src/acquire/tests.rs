@@ -134,7 +134,8 @@ fn a_camera_disconnect_mid_run_switches_emission_off_and_keeps_the_data() {
     let o = Acquisition::start(r.rig, request(30.0), s).unwrap().wait();
     assert!(!optics.emission());
     assert_eq!(o.laser_emitting_after, Some(false));
-    assert_eq!(o.state, State::Failed);
+    // A lost device interrupts the run: the outcome and the manifest say the same.
+    assert_eq!(o.state, State::Interrupted);
     assert!(
         o.reason.as_deref().unwrap().contains("disconnected"),
         "{:?}",

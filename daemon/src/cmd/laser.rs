@@ -103,7 +103,7 @@ fn connect(p: &PortArgs) -> anyhow::Result<SuperK> {
         ..SuperKConfig::default()
     };
     SuperK::connect(Box::new(link), cfg)
-        .with_context(|| format!("no NKT SuperK answering on {}", p.port))
+        .map_err(|e| anyhow::anyhow!("{}", crate::rig::superk_connect_failure(&p.port, &e)))
 }
 
 fn interlock_text(i: &Interlock) -> String {

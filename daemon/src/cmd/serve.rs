@@ -162,8 +162,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         let source = open()?;
         tracing::info!(message = "Laser connected.", device = %source.describe(), watchdog_armed = true);
         sim.rig.source = source;
-        reopen_source = Some(Box::new(move |_attempt: u64| open().map_err(|e| format!("{e:#}")))
-            as crate::serve::controller::ReopenSource);
+        reopen_source = Some(
+            Box::new(move |_attempt: u64| open().map_err(|e| format!("{e:#}")))
+                as crate::serve::controller::ReopenSource,
+        );
     }
     let stage = match (&rig_config.devices.stage, &rig_config.stage) {
         (Some(dev), Some(limits)) if dev.driver != "sim" => {

@@ -45,7 +45,7 @@ use allphotons_config::parse_scatter_scene;
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
 
-pub use error::{in_store, RunStoreError};
+pub use error::RunStoreError;
 pub use manifest::{Counters, Manifest, RunState, Verified};
 pub use record::{Record, ScanReport};
 pub use writer::RunWriter;
@@ -268,6 +268,9 @@ impl std::fmt::Display for MarkedRuns {
     }
 }
 
+/// Run folders with valid ids (id, path) and a problem for each folder whose name is not one.
+type RunFolders = (Vec<(String, PathBuf)>, Vec<RunStoreError>);
+
 /// A folder of run folders.
 #[derive(Debug, Clone)]
 pub struct RunStore {
@@ -374,7 +377,7 @@ impl RunStore {
 
     /// The run folders of the store with valid ids (a folder holding a manifest or a log),
     /// and a problem for each such folder whose name is not a valid id.
-    fn run_folders(&self) -> Result<(Vec<(String, PathBuf)>, Vec<RunStoreError>), RunStoreError> {
+    fn run_folders(&self) -> Result<RunFolders, RunStoreError> {
         let entries = match fs::read_dir(&self.root) {
             Ok(entries) => entries,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {

@@ -4,6 +4,7 @@
 use std::fs;
 use std::sync::mpsc;
 
+use super::error::in_store;
 use super::manifest::{MANIFEST_FILE, MANIFEST_TMP};
 use super::record::{
     scan_bytes, Counts, FrameGap, HistogramIncrement, LocalizationResult, StagePosition,
@@ -795,108 +796,153 @@ fn mutation() -> impl proptest::strategy::Strategy<Value = Mutation> {
         })
 }
 
-proptest::proptest! {
-    #![proptest_config(proptest::test_runner::Config {
-        cases: 200,
+/// Truncations and bit flips of a real run's log and manifest: nothing panics, no photon is
+/// reported that a valid record does not hold, nothing is written outside the store, and every
+/// outcome is honest counts or an error naming the file. 200 cases in CI;
+/// `ALLPHOTONS_RELIABILITY_SCALE` times more for docs/reliability.md, which gets the figure
+/// through `ALLPHOTONS_RELIABILITY_LOG`.
+#[test]
+fn damaged_runs_are_read_honestly() {
+    let scale: u32 = std::env::var("ALLPHOTONS_RELIABILITY_SCALE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1u32)
+        .max(1);
+    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
+        cases: 200 * scale,
         failure_persistence: None,
         ..proptest::test_runner::Config::default()
-    })]
-
-    /// Truncations and bit flips of a real run's log and manifest: nothing panics, no photon
-    /// is reported that a valid record does not hold, nothing is written outside the store,
-    /// and every outcome is honest counts or an error naming the file.
-    #[test]
-    fn damaged_runs_are_read_honestly(mutations in proptest::collection::vec(mutation(), 1..4)) {
-        let (id, original_log, original_manifest, all) = &*SMALL_RUN;
-        let tmp = tempfile::tempdir().unwrap();
-        let root = tmp.path().join("runs");
-        let dir = root.join(id);
-        fs::create_dir_all(&dir).unwrap();
-        let (mut log, mut manifest_bytes) = (original_log.clone(), original_manifest.clone());
-        for m in &mutations {
-            let bytes = if m.manifest { &mut manifest_bytes } else { &mut log };
-            if bytes.is_empty() {
-                continue;
-            }
-            let at = m.at % bytes.len();
-            if m.truncate {
-                bytes.truncate(at);
-            } else {
-                bytes[at] ^= 1 << m.bit;
-            }
-        }
-        fs::write(dir.join(LOG_FILE), &log).unwrap();
-        fs::write(dir.join(MANIFEST_FILE), &manifest_bytes).unwrap();
-        let exports = tmp.path().join("exports");
-        fs::create_dir(&exports).unwrap();
-        let before = listing(tmp.path());
-
-        // The valid records are records the writer wrote, in order.
-        let (valid, report) = scan_bytes(&log);
-        let mut rest = all.iter();
-        for r in &valid {
-            proptest::prop_assert!(rest.any(|o| o == r), "a record the writer never wrote: {r:?}");
-        }
-        let valid_photons: u64 = valid
-            .iter()
-            .map(|r| match r { Record::Histogram(h) => h.photons(), _ => 0 })
-            .sum();
-        proptest::prop_assert_eq!(report.total_bytes, log.len() as u64);
-
-        let store = RunStore::new(&root);
-        let names_file = |e: &RunStoreError| {
-            let s = e.to_string();
-            s.contains(MANIFEST_FILE) || s.contains(LOG_FILE) || s.contains(&format!("run {id} "))
-        };
-        match store.export(id, &exports.join("out"), None) {
-            Ok(exported) => {
-                let m = crate::io::folder::load_measurement(&exports.join("out")).unwrap();
-                proptest::prop_assert_eq!(exported.photons, valid_photons);
-                proptest::prop_assert_eq!(m.histogram.sum(), valid_photons as f64);
-                let note = &exported.note;
-                if note.low_confidence_reasons.is_empty() {
-                    if let Some(claimed) = note.manifest_photons {
-                        proptest::prop_assert_eq!(claimed, valid_photons);
-                    }
-                    proptest::prop_assert!(report.damaged.is_empty());
-                }
-            }
-            Err(e) => proptest::prop_assert!(names_file(&e), "{}", e),
-        }
-        let (runs, problems) = store.list().unwrap();
-        for m in &runs {
-            let v = m.verified.as_ref().unwrap();
-            proptest::prop_assert_eq!(v.counters.photons, valid_photons);
-        }
-        for p in &problems {
-            proptest::prop_assert!(names_file(p), "{}", p);
-        }
-        match store.recover(id) {
-            Ok(r) => proptest::prop_assert_eq!(r.manifest.counters.photons, valid_photons),
-            Err(e) => proptest::prop_assert!(names_file(&e), "{}", e),
-        }
-        proptest::prop_assert_eq!(listing(tmp.path()), before);
-        let mut inside = listing(&root);
-        inside.retain(|n| n != id);
-        proptest::prop_assert!(inside.is_empty(), "{:?}", inside);
+    });
+    let tried = std::cell::Cell::new(0u64);
+    let strategy = proptest::collection::vec(mutation(), 1..4);
+    let outcome = runner.run(&strategy, |mutations| {
+        tried.set(tried.get() + 1);
+        check_damaged_run(&mutations)
+    });
+    if let Err(e) = outcome {
+        panic!("{e}");
+    }
+    if let Some(path) = std::env::var_os("ALLPHOTONS_RELIABILITY_LOG") {
+        use std::io::Write;
+        let line = serde_json::json!({
+            "check": "damaged run logs and manifests read honestly (no panic, no unverified photon, nothing written outside the store)",
+            "kind": "file",
+            "tried": tried.get(),
+            "held": tried.get(),
+            "note": "1-3 random truncations or bit flips of records.log or manifest.json; export, list and recover each",
+        });
+        let mut f = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .unwrap();
+        writeln!(f, "{line}").unwrap();
     }
 }
 
-/// A small finished run, made once: its id, log, manifest and the records written.
-static SMALL_RUN: std::sync::LazyLock<(String, Vec<u8>, Vec<u8>, Vec<Record>)> =
-    std::sync::LazyLock::new(|| {
-        let tmp = tempfile::tempdir().unwrap();
-        let store = RunStore::new(tmp.path());
-        let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
-        let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
-        let written = records(6);
-        for r in &written {
-            writer.append(r.clone()).unwrap();
+fn check_damaged_run(mutations: &[Mutation]) -> Result<(), proptest::test_runner::TestCaseError> {
+    let (id, original_log, original_manifest, all) = &*SMALL_RUN;
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("runs");
+    let dir = root.join(id);
+    fs::create_dir_all(&dir).unwrap();
+    let (mut log, mut manifest_bytes) = (original_log.clone(), original_manifest.clone());
+    for m in mutations {
+        let bytes = if m.manifest {
+            &mut manifest_bytes
+        } else {
+            &mut log
+        };
+        if bytes.is_empty() {
+            continue;
         }
-        writer.finish(RunState::Finished, None).unwrap();
-        let log = fs::read(dir.join(LOG_FILE)).unwrap();
-        let mut all = written;
-        all.extend(scan_bytes(&log).0.into_iter().skip(all.len()));
-        let manifest = fs::read(dir.join(MANIFEST_FILE)).unwrap();
-        (id, log, manifest, all)
-    });
+        let at = m.at % bytes.len();
+        if m.truncate {
+            bytes.truncate(at);
+        } else {
+            bytes[at] ^= 1 << m.bit;
+        }
+    }
+    fs::write(dir.join(LOG_FILE), &log).unwrap();
+    fs::write(dir.join(MANIFEST_FILE), &manifest_bytes).unwrap();
+    let exports = tmp.path().join("exports");
+    fs::create_dir(&exports).unwrap();
+    let before = listing(tmp.path());
+
+    // The valid records are records the writer wrote, in order.
+    let (valid, report) = scan_bytes(&log);
+    let mut rest = all.iter();
+    for r in &valid {
+        proptest::prop_assert!(
+            rest.any(|o| o == r),
+            "a record the writer never wrote: {r:?}"
+        );
+    }
+    let valid_photons: u64 = valid
+        .iter()
+        .map(|r| match r {
+            Record::Histogram(h) => h.photons(),
+            _ => 0,
+        })
+        .sum();
+    proptest::prop_assert_eq!(report.total_bytes, log.len() as u64);
+
+    let store = RunStore::new(&root);
+    let names_file = |e: &RunStoreError| {
+        let s = e.to_string();
+        s.contains(MANIFEST_FILE) || s.contains(LOG_FILE) || s.contains(&format!("run {id} "))
+    };
+    match store.export(id, &exports.join("out"), None) {
+        Ok(exported) => {
+            let m = crate::io::folder::load_measurement(&exports.join("out")).unwrap();
+            proptest::prop_assert_eq!(exported.photons, valid_photons);
+            proptest::prop_assert_eq!(m.histogram.sum(), valid_photons as f64);
+            let note = &exported.note;
+            if note.low_confidence_reasons.is_empty() {
+                if let Some(claimed) = note.manifest_photons {
+                    proptest::prop_assert_eq!(claimed, valid_photons);
+                }
+                proptest::prop_assert!(report.damaged.is_empty());
+            }
+        }
+        Err(e) => proptest::prop_assert!(names_file(&e), "{}", e),
+    }
+    let (runs, problems) = store.list().unwrap();
+    for m in &runs {
+        let v = m.verified.as_ref().unwrap();
+        proptest::prop_assert_eq!(v.counters.photons, valid_photons);
+    }
+    for p in &problems {
+        proptest::prop_assert!(names_file(p), "{}", p);
+    }
+    match store.recover(id) {
+        Ok(r) => proptest::prop_assert_eq!(r.manifest.counters.photons, valid_photons),
+        Err(e) => proptest::prop_assert!(names_file(&e), "{}", e),
+    }
+    proptest::prop_assert_eq!(listing(tmp.path()), before);
+    let mut inside = listing(&root);
+    inside.retain(|n| n != id);
+    proptest::prop_assert!(inside.is_empty(), "{:?}", inside);
+    Ok(())
+}
+
+/// A small finished run, made once: its id, log, manifest and the records written.
+/// A run's id, log bytes, manifest bytes and every record the writer wrote.
+type SmallRun = (String, Vec<u8>, Vec<u8>, Vec<Record>);
+
+static SMALL_RUN: std::sync::LazyLock<SmallRun> = std::sync::LazyLock::new(|| {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path());
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
+    let written = records(6);
+    for r in &written {
+        writer.append(r.clone()).unwrap();
+    }
+    writer.finish(RunState::Finished, None).unwrap();
+    let log = fs::read(dir.join(LOG_FILE)).unwrap();
+    let mut all = written;
+    all.extend(scan_bytes(&log).0.into_iter().skip(all.len()));
+    let manifest = fs::read(dir.join(MANIFEST_FILE)).unwrap();
+    (id, log, manifest, all)
+});

@@ -7,8 +7,8 @@
 //! (issue 7) will be mounted beside `/api` on the same router.
 
 use std::convert::Infallible;
-use std::sync::mpsc::{SyncSender, TrySendError};
 use std::net::IpAddr;
+use std::sync::mpsc::{SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -73,7 +73,10 @@ pub struct TokenFailures {
 #[derive(Debug, Clone, Copy)]
 struct Failures {
     since: Instant,
+    /// Wrong tokens: guesses, which lock the address out past the limit.
     count: u32,
+    /// Requests with no token at all: no guess, so never a lockout, but logged once too.
+    missing: u32,
 }
 
 /// One minute.
@@ -88,15 +91,21 @@ impl TokenFailures {
             .then(|| (FAILURE_WINDOW.saturating_sub(now - f.since)).as_secs() + 1)
     }
 
-    /// Counts a wrong token from `peer`; returns the count in this window.
-    fn fail(&mut self, peer: IpAddr, now: Instant) -> u32 {
+    /// Counts a refused request from `peer`, a wrong token (`guess`) or none; returns the
+    /// refusals in this window, so the first one is logged and the rest summarised.
+    fn fail(&mut self, peer: IpAddr, guess: bool, now: Instant) -> u32 {
         self.expire(now);
         let f = self.by_peer.entry(peer).or_insert(Failures {
             since: now,
             count: 0,
+            missing: 0,
         });
-        f.count = f.count.saturating_add(1);
-        f.count
+        if guess {
+            f.count = f.count.saturating_add(1);
+        } else {
+            f.missing = f.missing.saturating_add(1);
+        }
+        f.count.saturating_add(f.missing)
     }
 
     /// Ends windows older than a minute, with one summary line for each that saw more than
@@ -106,11 +115,12 @@ impl TokenFailures {
         let before = self.by_peer.len();
         self.by_peer.retain(|peer, f| {
             let keep = now - f.since < FAILURE_WINDOW;
-            if !keep && f.count > 1 {
+            if !keep && f.count + f.missing > 1 {
                 tracing::warn!(
                     message = "Wrong bearer tokens in the last minute (summary).",
                     peer = %peer,
                     attempts = f.count,
+                    without_token = f.missing,
                     refused_with_429 = f.count.saturating_sub(limits::MAX_BAD_TOKENS_PER_MINUTE)
                 );
             }
@@ -256,7 +266,7 @@ async fn require_token(
             let count = state
                 .token_failures
                 .lock()
-                .map_or(1, |mut f| f.fail(peer, Instant::now()));
+                .map_or(1, |mut f| f.fail(peer, given.is_some(), Instant::now()));
             if count == 1 {
                 tracing::warn!(
                     message = "Request refused: missing or wrong bearer token (further \

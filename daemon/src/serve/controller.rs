@@ -785,7 +785,9 @@ impl Controller {
             }
             match laser.status() {
                 Ok(s) => report.laser_emitting_after = Some(s.emission),
-                Err(e) => report.problems.push(format!("laser: reading the status: {e}")),
+                Err(e) => report
+                    .problems
+                    .push(format!("laser: reading the status: {e}")),
             }
         }
         if let Some(probe) = &self.probe {
@@ -797,9 +799,9 @@ impl Controller {
                 Some(probe() || report.laser_emitting_after.unwrap_or(false));
         }
         if report.laser_emitting_after == Some(true) {
-            report
-                .problems
-                .push("the laser still reports emission after switching it off; check it now".into());
+            report.problems.push(
+                "the laser still reports emission after switching it off; check it now".into(),
+            );
         }
         self.laser.emitting = report.laser_emitting_after;
         self.publish();

@@ -43,10 +43,7 @@ impl AllowedHosts {
     /// From rig.toml's `[api] allowed_hosts` (already lower-case and checked as names).
     pub fn new(names: impl IntoIterator<Item = String>) -> Self {
         Self {
-            names: names
-                .into_iter()
-                .map(|n| n.to_ascii_lowercase())
-                .collect(),
+            names: names.into_iter().map(|n| n.to_ascii_lowercase()).collect(),
         }
     }
 
@@ -213,7 +210,10 @@ async fn read_body(headers: &HeaderMap, body: Body) -> Result<Body, ApiError> {
         )
     };
     if let Some(length) = headers.get(header::CONTENT_LENGTH) {
-        let n = length.to_str().ok().and_then(|v| v.trim().parse::<u64>().ok());
+        let n = length
+            .to_str()
+            .ok()
+            .and_then(|v| v.trim().parse::<u64>().ok());
         match n {
             Some(0) => return Ok(Body::empty()),
             Some(n) if n > max as u64 => return Err(too_large()),

@@ -85,7 +85,10 @@ struct Slots {
 
 impl Slots {
     fn count(&self, reserved: bool) -> usize {
-        self.open.values().filter(|s| s.reserved == reserved).count()
+        self.open
+            .values()
+            .filter(|s| s.reserved == reserved)
+            .count()
     }
 
     /// Closes the oldest idle general connection; whether there was one.
