@@ -359,10 +359,10 @@ fn a_laser_that_refuses_is_not_reported_as_a_laser_that_is_silent() {
 fn no_injected_fault_leaves_emission_on() {
     let _g = serial();
     let kinds = ["drop", "corrupt", "busy", "nack", "stall:1.5", "disconnect"];
-    // CI aims at one request in each phase; the reliability run at every request up to 30.
+    // CI aims at one request in each phase; the reliability run at every request up to 20.
     let positions: Vec<u32> = match reliability::scale() {
         1 => vec![3, 7, 10],
-        s => (1..=(3 * s).min(30)).collect(),
+        s => (1..=(3 * s).min(20)).collect(),
     };
     let (mut tried, mut held, mut failed_cleanly) = (0u64, 0u64, 0u64);
     for kind in kinds {

@@ -516,6 +516,41 @@ fn no_request_body_up_to_2_mb_panics_the_service_or_grows_it_past_64_mib() {
 }
 
 #[test]
+fn a_scan_claiming_ten_billion_points_is_refused_before_it_is_built_even_mid_acquisition() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let mut d = Daemon::start(&[]);
+    let r = d.post_json(
+        "/api/acquisitions",
+        &json!({"duration_s": 20.0, "wavelength_nm": 628.0, "power_percent": 40.0}),
+    );
+    assert_eq!(r.code, 201, "{:?}", r.body);
+    d.wait_status(Duration::from_secs(10), |s| s["laser_emitting"] == true);
+    let baseline = peak_rss(d.pid());
+    // The finding's body: it grew the daemon to 24 GB until the kernel killed it.
+    for body in [
+        json!({"x_mm": [10, 20, 100000], "z_mm": [10, 20, 100000]}),
+        json!({"x_mm": [10, 20, 1000], "z_mm": [10, 20, 1000]}),
+    ] {
+        let r = d.post_json("/api/scans", &body);
+        assert_eq!(r.code, 422, "{body}: {:?}", r.body);
+        assert!(
+            r.error().contains("points") && r.error().contains("10000"),
+            "{:?}",
+            r.body
+        );
+    }
+    assert!(d.alive());
+    let grown = peak_rss(d.pid()).saturating_sub(baseline);
+    assert!(grown < 16 << 20, "peak RSS grew {} KiB", grown / 1024);
+    // The acquisition goes on and ends as asked.
+    let s = d.status();
+    assert_eq!(s["acquiring"], true, "{s}");
+    let r = d.post_json("/api/stop", &json!({}));
+    assert_eq!(r.body["stopped"], json!(["acquisition"]), "{:?}", r.body);
+    d.stop();
+}
+
+#[test]
 fn idle_and_half_sent_connections_cannot_starve_status_and_stop() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let d = Daemon::start(&[]);
