@@ -3,13 +3,8 @@
 //! Each subcommand lives in its own module under `cmd/`; this file only parses arguments,
 //! dispatches, and turns errors into a message on stderr and a non-zero exit code.
 
-mod acquire;
 mod client;
 mod cmd;
-mod io;
-mod rig;
-mod runstore;
-mod scan;
 mod serve;
 mod signal;
 

@@ -1,5 +1,5 @@
 //! `allphotons acquire --sim`: a timed acquisition on the built-in simulated rig, in-process,
-//! through the acquisition engine (`crate::acquire`) and the run store.
+//! through the acquisition engine (`allphotons_engine::acquire`) and the run store.
 //!
 //! Progress goes to stderr (elapsed time, photons/s, the live mu_s'); the result to stdout: the
 //! run id and folder, or with `--json` an object with `run_id`, `folder`, `photons`, `frames`,
@@ -20,9 +20,9 @@ use clap::Args;
 use serde_json::json;
 
 use super::scatter_setup::{slab_scene, ModelFlags};
-use crate::acquire::live::LiveSetup;
-use crate::acquire::{sim, Acquisition, Request, Setup, State};
-use crate::runstore::{RunSpec, RunStore, WriterSettings};
+use allphotons_engine::acquire::live::LiveSetup;
+use allphotons_engine::acquire::{sim, Acquisition, Request, Setup, State};
+use allphotons_runstore::{RunSpec, RunStore, WriterSettings};
 
 /// Arguments of `acquire`.
 #[derive(Debug, Args)]
@@ -88,7 +88,7 @@ pub struct SimTemplate {
     store: PathBuf,
     scene: allphotons_config::ScatterScene,
     scene_toml: String,
-    window: crate::acquire::TimeWindow,
+    window: allphotons_engine::acquire::TimeWindow,
     model: ModelFlags,
     live: bool,
     seed: u64,

@@ -16,7 +16,7 @@ use serde_json::json;
 
 use super::scatter_setup::{measurement_scene, to_tyx};
 use super::synth::{write_scatter, ScatterArgs};
-use crate::io::folder;
+use allphotons_files::folder;
 
 /// What to time.
 #[derive(Debug, Subcommand)]

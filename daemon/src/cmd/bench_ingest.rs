@@ -1,6 +1,6 @@
 //! `allphotons bench ingest`: sustained ingest of the acquisition engine (issue 6, "speed").
 //!
-//! Three runs of the real engine ([`crate::acquire::Acquisition`]: accumulation, lossless run
+//! Three runs of the real engine ([`allphotons_engine::acquire::Acquisition`]: accumulation, lossless run
 //! writer, live reconstruction at 10 Hz), each checked for zero dropped frames and a finished
 //! run whose manifest holds every photon:
 //! 1. the simulated camera alone (no engine) at 1 us exposure, where its real-time pacing never
@@ -13,7 +13,7 @@
 //!    full frames (a photon in every pixel, the PF32's worst case): the engine's own limit.
 //!
 //! Latency: each live snapshot records when the oldest and the newest frame first included in
-//! it arrived from the camera ([`crate::acquire::live::Snapshot::frame_latency_ms`]); the
+//! it arrived from the camera ([`allphotons_engine::acquire::live::Snapshot::frame_latency_ms`]); the
 //! histogram goes to the live worker every 100 ms (10 Hz refresh).
 
 use std::path::PathBuf;
@@ -30,7 +30,7 @@ use clap::Args;
 use serde_json::{json, Value};
 
 use super::acquire::sim_rig;
-use crate::acquire::{Acquisition, Request, Rig, State};
+use allphotons_engine::acquire::{Acquisition, Request, Rig, State};
 
 /// The PF32's full-frame rate, frames/s (hardware.md E.4).
 pub const PF32_FRAMES_PER_S: f64 = 250e3;
@@ -186,7 +186,7 @@ fn engine_run(
     // Every snapshot published (polled every 2 ms; `updates` tells them apart).
     let mut seen = None;
     let (mut oldest, mut newest, mut post) = (Vec::new(), Vec::new(), Vec::new());
-    let mut record = |s: &crate::acquire::live::Snapshot| {
+    let mut record = |s: &allphotons_engine::acquire::live::Snapshot| {
         if seen != Some(s.updates) {
             seen = Some(s.updates);
             if let (Some(o), Some(n)) = (s.frame_latency_ms, s.newest_frame_latency_ms) {

@@ -30,8 +30,8 @@ use super::scatter_setup::{
     measurement_scene, to_tyx, KernelArg, LateralArg, ModelArg, ModelFlags,
 };
 use super::synth::{write_scatter, ScatterArgs};
-use crate::io::folder::{self, Measurement};
-use crate::io::png::{write_curves_png, write_points_png, PointSeries};
+use allphotons_files::folder::{self, Measurement};
+use allphotons_files::png::{write_curves_png, write_points_png, PointSeries};
 
 const BLUE: [u8; 3] = [30, 70, 200];
 const RED: [u8; 3] = [210, 40, 40];

@@ -29,7 +29,7 @@ use clap::Args;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Poisson};
 
-use crate::io::png::{write_points_png, PointSeries};
+use allphotons_files::png::{write_points_png, PointSeries};
 
 const BLUE: [u8; 3] = [30, 70, 200];
 const RED: [u8; 3] = [210, 40, 40];

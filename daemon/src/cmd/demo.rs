@@ -24,7 +24,7 @@ use serde_json::json;
 use super::acquire::sim_rig;
 use super::recon::run_recon;
 use super::scatter_setup::{KernelArg, LateralArg, MethodFlags, ModelArg, ModelFlags, PresetArg};
-use crate::acquire::{sim, Acquisition, Request, State};
+use allphotons_engine::acquire::{sim, Acquisition, Request, State};
 
 /// Arguments of `demo`.
 #[derive(Debug, Args)]

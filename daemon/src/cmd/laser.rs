@@ -102,8 +102,12 @@ fn connect(p: &PortArgs) -> anyhow::Result<SuperK> {
         watchdog_s: p.watchdog_s,
         ..SuperKConfig::default()
     };
-    SuperK::connect(Box::new(link), cfg)
-        .map_err(|e| anyhow::anyhow!("{}", crate::rig::superk_connect_failure(&p.port, &e)))
+    SuperK::connect(Box::new(link), cfg).map_err(|e| {
+        anyhow::anyhow!(
+            "{}",
+            allphotons_engine::rig::superk_connect_failure(&p.port, &e)
+        )
+    })
 }
 
 fn interlock_text(i: &Interlock) -> String {

@@ -21,8 +21,8 @@ use clap::{Args, ValueEnum};
 use ndarray::{Array2, Array3};
 use serde_json::json;
 
-use crate::acquire::cpu::thread_cpu_s;
-use crate::io::{npy, png};
+use allphotons_engine::acquire::cpu::thread_cpu_s;
+use allphotons_files::{npy, png};
 
 /// Which method localizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -12,7 +12,7 @@ use ndarray::Array2;
 use serde_json::json;
 
 use super::scatter_setup::{measurement_scene, to_tyx, MethodFlags, ModelFlags};
-use crate::io::{folder, npy, png};
+use allphotons_files::{folder, npy, png};
 
 /// Arguments of `recon`.
 #[derive(Debug, Args)]
@@ -98,7 +98,7 @@ pub fn run_recon(
     // A folder exported from a run carries export.json: a damaged run log makes the result
     // low-confidence, whatever the fit says.
     let mut low_confidence = rec.low_confidence.clone();
-    match crate::runstore::ExportNote::read(folder_path) {
+    match allphotons_runstore::ExportNote::read(folder_path) {
         Ok(Some(note)) => low_confidence.extend(note.low_confidence_reasons),
         Ok(None) => {}
         Err(why) => low_confidence.push(format!("the run's export note is unusable: {why}")),

@@ -16,8 +16,10 @@ use serde_json::json;
 use super::recon::run_recon;
 use super::scatter_setup::{MethodFlags, ModelFlags};
 
-use crate::runstore::record::{Counts, HistogramIncrement};
-use crate::runstore::{Manifest, Record, RunSpec, RunState, RunStore, ScanReport, WriterSettings};
+use allphotons_runstore::record::{Counts, HistogramIncrement};
+use allphotons_runstore::{
+    Manifest, Record, RunSpec, RunState, RunStore, ScanReport, WriterSettings,
+};
 
 /// Arguments of `runs`.
 #[derive(Debug, Clone, Args)]
@@ -195,7 +197,7 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
             method,
         } => {
             // The id is a name, never a path: checked before it builds the default folder.
-            crate::runstore::validate_run_id(&id)?;
+            allphotons_runstore::validate_run_id(&id)?;
             let out = out.unwrap_or_else(|| store.root().join(&id).join(REPORT_DIR));
             let o = write_report(&store, &id, &out, &model, &method)?;
             if args.json {
@@ -292,7 +294,7 @@ fn remote(server: &str, args: &RunsArgs) -> anyhow::Result<()> {
             print_list(&runs, &problems, args.json)
         }
         RunsCommand::Show { id } => {
-            crate::runstore::validate_run_id(id)?;
+            allphotons_runstore::validate_run_id(id)?;
             let v = client.get(&format!("/api/runs/{id}"))?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&v)?);

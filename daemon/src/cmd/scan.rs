@@ -1,5 +1,5 @@
 //! `allphotons scan --sim`: a stage scan on the built-in simulated tag rig, in-process
-//! (`crate::scan`): at each point move, wait for move-complete, settle, count with emission on,
+//! (`allphotons_engine::scan`): at each point move, wait for move-complete, settle, count with emission on,
 //! localize, record; then the report (per-point estimate against the commanded position, the
 //! fitted stage -> wall transform and its RMS error) as JSON, a markdown table and a PNG.
 //!
@@ -21,7 +21,7 @@ use allphotons_sim_devices::stage::AxisConfig;
 use anyhow::Context;
 use clap::Args;
 
-use crate::scan::{
+use allphotons_engine::scan::{
     create_scan, preflight, read_setup, report, run_scan, write_report, ScanDevices, ScanEnd,
     ScanSetup,
 };

@@ -10,7 +10,7 @@ use allphotons_recon::scatter::{
 use clap::{Args, ValueEnum};
 use ndarray::Array3;
 
-use crate::io::folder::Measurement;
+use allphotons_files::folder::Measurement;
 
 /// Forward model choice on the command line.
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]

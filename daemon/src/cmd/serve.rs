@@ -6,7 +6,7 @@
 //! stderr, human-readable or one JSON object per line (`--log-format json`), filtered by
 //! `RUST_LOG` (default `info`).
 //!
-//! Devices come from the rig file (`crate::rig`): the SuperK (+ SELECT on its bus) and an APT
+//! Devices come from the rig file (`allphotons_engine::rig`): the SuperK (+ SELECT on its bus) and an APT
 //! or Zaber stage through the real drivers on their serial ports (a lab port or an emulator's
 //! pty), the camera simulated (`driver = "sim"`; beside a real laser it sees the laser's
 //! acknowledged state). What the service cannot drive (the PF32, an LMM5) is refused with the
@@ -24,8 +24,8 @@ use clap::{Args, ValueEnum};
 
 use super::acquire::sim_rig;
 use super::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
-use crate::runstore::RunStore;
 use crate::serve::{check_listen, controller::Parts, Options};
+use allphotons_runstore::RunStore;
 
 /// Log output format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -114,7 +114,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             args.shutdown_deadline_s
         );
     }
-    let refused = crate::rig::unsupported(&rig_config);
+    let refused = allphotons_engine::rig::unsupported(&rig_config);
     if !refused.is_empty() {
         anyhow::bail!(
             "{rig_name}: the service cannot drive {}; nothing was opened",
@@ -147,13 +147,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let mut reopen_source = None;
     if real_laser {
         // A real-protocol laser beside the simulated camera: the camera sees the laser's
-        // acknowledged state (crate::rig::MirroredSource).
+        // acknowledged state (allphotons_engine::rig::MirroredSource).
         let open = {
             let (rig_config, optics) = (rig_config.clone(), sim.optics.clone());
             move || -> anyhow::Result<Box<dyn Instrument>> {
-                let superk = crate::rig::open_superk(&rig_config)?;
+                let superk = allphotons_engine::rig::open_superk(&rig_config)?;
                 let mirror = allphotons_sim_devices::rig::SimSource::new(optics.clone());
-                Ok(Box::new(crate::rig::MirroredSource::new(
+                Ok(Box::new(allphotons_engine::rig::MirroredSource::new(
                     Box::new(superk),
                     mirror,
                 )))
@@ -169,7 +169,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     let stage = match (&rig_config.devices.stage, &rig_config.stage) {
         (Some(dev), Some(limits)) if dev.driver != "sim" => {
-            let stage = crate::rig::open_stage(dev, limits)?;
+            let stage = allphotons_engine::rig::open_stage(dev, limits)?;
             tracing::info!(message = "Stage connected.", device = %stage.describe());
             Some(stage)
         }

@@ -28,7 +28,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use ndarray::Array2;
 use serde_json::json;
 
-use crate::io::folder;
+use allphotons_files::folder;
 
 /// What to simulate.
 #[derive(Debug, Subcommand)]
@@ -638,7 +638,7 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
                         .with_context(|| format!("drawing from {}", r.file.display()))?;
                     std::fs::create_dir_all(&r.out)
                         .with_context(|| format!("creating {}", r.out.display()))?;
-                    crate::io::npy::write_npy(&r.out.join("reflectance.npy"), &cube)?;
+                    allphotons_files::npy::write_npy(&r.out.join("reflectance.npy"), &cube)?;
                     ("entry-face", replay.reflected.len())
                 }
             };

@@ -10,7 +10,7 @@ use ndarray::Array2;
 use rand::SeedableRng;
 
 use super::scatter_setup::{from_tyx, slab_scene, ModelFlags};
-use crate::io::folder;
+use allphotons_files::folder;
 
 /// What to synthesise.
 #[derive(Debug, Subcommand)]

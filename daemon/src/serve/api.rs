@@ -35,8 +35,8 @@ use super::guard::{self, AllowedHosts};
 use super::listener::Peer;
 use super::metrics;
 use super::scans::{self, ScanView};
-use crate::acquire::Request;
-use crate::runstore::RunStore;
+use allphotons_engine::acquire::Request;
+use allphotons_runstore::RunStore;
 
 /// What every handler shares.
 #[derive(Debug, Clone)]
@@ -449,7 +449,7 @@ struct StartBody {
 }
 
 fn default_exposure_us() -> f64 {
-    crate::acquire::sim::DEFAULT_EXPOSURE_S * 1e6
+    allphotons_engine::acquire::sim::DEFAULT_EXPOSURE_S * 1e6
 }
 
 #[derive(Debug, Clone, Copy, Default, Deserialize, Serialize)]

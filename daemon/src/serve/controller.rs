@@ -26,10 +26,10 @@ use tokio::sync::{oneshot, watch};
 
 use super::error::ApiError;
 use super::scans::{self, MakeScanSetup, ScanParts, ScanView};
-use crate::acquire::live::Snapshot;
-use crate::acquire::{Acquisition, Progress, Request, Rig, Setup, State};
-use crate::runstore::RunState;
-use crate::scan::ScanDevices;
+use allphotons_engine::acquire::live::Snapshot;
+use allphotons_engine::acquire::{Acquisition, Progress, Request, Rig, Setup, State};
+use allphotons_engine::scan::ScanDevices;
+use allphotons_runstore::RunState;
 
 /// How often the controller looks at a running acquisition for a new live snapshot.
 pub const TICK: Duration = Duration::from_millis(10);

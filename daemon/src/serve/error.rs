@@ -7,8 +7,8 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde_json::json;
 
-use crate::acquire::AcquireError;
-use crate::runstore::RunStoreError;
+use allphotons_engine::acquire::AcquireError;
+use allphotons_runstore::RunStoreError;
 
 /// A refused request.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -5,7 +5,7 @@
 //! axum handlers (current-thread tokio runtime)
 //!   | reads: watch channels (newest status, newest snapshot)
 //!   | commands: bounded queue -> rig-controller thread (owns the devices between acquisitions)
-//!   |                              -> acquisition thread + live-recon thread (crate::acquire)
+//!   |                              -> acquisition thread + live-recon thread (allphotons_engine::acquire)
 //!   | run-store reads: spawn_blocking
 //! ```
 //!
@@ -41,8 +41,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use tokio::sync::{oneshot, watch};
 
-use crate::runstore::RunStore;
 use crate::signal::Signals;
+use allphotons_runstore::RunStore;
 
 /// What `serve` needs beyond the rig.
 #[derive(Debug)]

@@ -20,7 +20,7 @@ use axum::Router;
 use super::api::AppState;
 use super::error::ApiError;
 use crate::cmd::runs::{default_report_flags, write_report, REPORT_DIR};
-use crate::runstore::{RunState, RunStore};
+use allphotons_runstore::{RunState, RunStore};
 
 /// The files a report folder serves, with their content types.
 pub const FILES: [(&str, &str); 7] = [

@@ -1,9 +1,9 @@
-//! Stage scans inside the service: the rig controller starts [`crate::scan::run_scan`] on a
+//! Stage scans inside the service: the rig controller starts [`allphotons_engine::scan::run_scan`] on a
 //! `scan` thread that owns the scan devices while it runs (the controller keeps serving
 //! commands and can cancel it through the scan's flag), collects the devices when it ends and
 //! writes the report.
 //!
-//! Scan folders live in `<store>/scans/<id>` (the layout of [`crate::scan`]): a scan the
+//! Scan folders live in `<store>/scans/<id>` (the layout of [`allphotons_engine::scan`]): a scan the
 //! service did not finish (a kill, a cancel) keeps its points and is resumed by
 //! `allphotons scan --sim --resume <folder>`. `GET /api/scans/{id}` reads the folder, so it
 //! answers for earlier scans too.
@@ -18,7 +18,7 @@ use allphotons_config::ScanPlan;
 use serde::Serialize;
 
 use super::error::ApiError;
-use crate::scan::{
+use allphotons_engine::scan::{
     create_scan, read_points, read_setup, report, run_scan, write_report, PointRecord, ScanDevices,
     ScanEnd, ScanSetup,
 };
@@ -176,7 +176,7 @@ pub fn start(
     if let Err(e) = check_limits(&mut devices, &setup.plan) {
         return Err((devices, e));
     }
-    let id = format!("scan-{}", crate::runstore::unix_ms());
+    let id = format!("scan-{}", allphotons_runstore::unix_ms());
     let dir = scans_root(store).join(&id);
     if let Err(e) = create_scan(&dir, &setup) {
         return Err((

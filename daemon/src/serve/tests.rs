@@ -8,7 +8,7 @@ use super::check_listen;
 use super::controller::{AcquisitionView, LaserView, Status, Totals};
 use super::error::ApiError;
 use super::metrics;
-use crate::acquire::AcquireError;
+use allphotons_engine::acquire::AcquireError;
 
 #[test]
 fn only_loopback_may_listen_without_a_token() {
@@ -66,7 +66,7 @@ fn a_browser_token_comes_from_the_query_or_the_cookie() {
 #[test]
 fn the_snapshot_history_keeps_its_ends_and_stays_bounded() {
     use super::controller::{five_digits, History, HISTORY_POINTS};
-    let snap = |photons: u64| crate::acquire::live::Snapshot {
+    let snap = |photons: u64| allphotons_engine::acquire::live::Snapshot {
         photons,
         mu_a_per_mm: 0.01,
         mu_s_prime_per_mm: 1.0 + photons as f64 * 1e-6,
@@ -252,8 +252,8 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
     use tokio::sync::oneshot;
 
     use super::controller::{spawn, Command, Parts, QUEUE};
-    use crate::acquire::Request;
     use crate::cmd::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
+    use allphotons_engine::acquire::Request;
 
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("runs");
@@ -373,8 +373,8 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
     use tokio::sync::oneshot;
 
     use super::controller::{spawn, Command, Parts, QUEUE, RECONNECT_EVERY};
-    use crate::acquire::Request;
     use crate::cmd::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
+    use allphotons_engine::acquire::Request;
 
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("runs");

@@ -2,7 +2,7 @@
 
 use allphotons_drivers::Error as DeviceError;
 
-use crate::runstore::RunStoreError;
+use allphotons_runstore::RunStoreError;
 
 /// What can stop an acquisition from starting or make it fail.
 #[derive(Debug, thiserror::Error)]

@@ -26,7 +26,7 @@ use allphotons_drivers::Error as DeviceError;
 
 use super::accumulate::Accumulator;
 use super::live::Cumulative;
-use crate::runstore::record::{FrameGap, HistogramIncrement};
+use allphotons_runstore::record::{FrameGap, HistogramIncrement};
 
 /// Messages in flight from the ingest thread to the session.
 const QUEUE: usize = 64;

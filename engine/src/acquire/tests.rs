@@ -9,7 +9,7 @@ use allphotons_sim_devices::replay::Replay;
 
 use super::sim::{self, SimRig};
 use super::*;
-use crate::runstore::{RunSpec, RunState, RunStore, WriterSettings};
+use allphotons_runstore::{RunSpec, RunState, RunStore, WriterSettings};
 
 fn replay() -> &'static Replay {
     static REPLAY: std::sync::OnceLock<Replay> = std::sync::OnceLock::new();

@@ -27,10 +27,10 @@ use ndarray::Array2;
 use serde::{Deserialize, Serialize};
 
 use crate::acquire::EmissionGuard;
-use crate::io::npy::write_npy;
-use crate::io::png::write_points_png;
-use crate::runstore::manifest::write_atomic;
-use crate::runstore::unix_ms;
+use allphotons_files::npy::write_npy;
+use allphotons_files::png::write_points_png;
+use allphotons_runstore::manifest::write_atomic;
+use allphotons_runstore::unix_ms;
 
 /// The devices a scan drives.
 #[derive(Debug)]

@@ -21,7 +21,7 @@ use std::time::Instant;
 use allphotons_drivers::codec::spad::{FrameRef, Mode, RowMask, PIXELS, SIZE};
 
 use super::TimeWindow;
-use crate::runstore::record::{Counts, FrameGap, HistogramIncrement};
+use allphotons_runstore::record::{Counts, FrameGap, HistogramIncrement};
 
 /// Pixels per kernel chunk (32 bytes of 16-bit values).
 const LANES: usize = 16;

@@ -1,8 +1,14 @@
-//! File I/O of the daemon: measurement folders, `.npy` arrays and report pictures.
+//! allphotons' file formats: measurement folders, `.npy` arrays and report pictures.
 //!
 //! Everything that touches the file system for a measurement lives here, so `recon` stays
-//! pure and `config` only ever sees text. Arrays keep the NumPy axis order of the folder
-//! contract, (rows, columns, time bins) = (y, x, t).
+//! pure and `config` only ever sees text.
+//!
+//! **Architecture invariant:** this crate knows files and nothing else: no devices, no
+//! threads, no service, no command line; it depends only on `config` (for `scene.toml`) and
+//! the array and picture codecs.
+//!
+//! Arrays keep the NumPy axis order of the folder contract, (rows, columns, time bins) =
+//! (y, x, t).
 //!
 //! - [`folder`]: `load_measurement`, `write_measurement`, `load_mask`;
 //! - [`npy`]: `read_histogram`, `read_array2`, `read_array1`, `write_npy`;

@@ -10,7 +10,7 @@ use allphotons_config::limits::MAX_RUN_ID_CHARS;
 use allphotons_config::ConfigErrors;
 
 use super::record::RecordError;
-use crate::io::IoError;
+use allphotons_files::IoError;
 
 /// A run could not be created, written, read, recovered or exported; Display says what to do.
 #[derive(Debug, thiserror::Error)]

@@ -23,7 +23,7 @@
 //! Data paths, each with its own policy:
 //! - run writer: lossless. Frames are summed into a dense (rows, columns, bins) increment that
 //!   is appended every [`Setup::increment_interval`] as a histogram record (sparse when that is
-//!   smaller). If the writer's queue is full the run fails loudly ([`crate::runstore`]).
+//!   smaller). If the writer's queue is full the run fails loudly ([`allphotons_runstore`]).
 //! - dropped frames: gaps in the frame counter become `FrameGap` records, summed in the
 //!   manifest's `dropped_frames`.
 //! - live reconstruction: the cumulative histogram goes to [`live`]'s newest-only mailbox after
@@ -54,7 +54,7 @@ use accumulate::Accumulator;
 pub use error::AcquireError;
 use live::{Cumulative, Latest, LiveCounters, LiveSetup, Mailbox, Snapshot};
 
-use crate::runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSettings};
+use allphotons_runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSettings};
 
 /// How often the laser status is read during acquisition (also feeds its watchdog).
 pub const STATUS_EVERY: Duration = Duration::from_millis(250);
@@ -752,7 +752,7 @@ fn acquire_loop(
     request: &Request,
     rows: RowMask,
     acc: &mut Accumulator,
-    writer: &mut crate::runstore::RunWriter,
+    writer: &mut allphotons_runstore::RunWriter,
     mailbox: &Mailbox<Cumulative>,
     increment_interval: Duration,
     shared: &Shared,
@@ -862,9 +862,9 @@ fn acquire_loop(
 /// Hands an ingest message to the run (and the live worker).
 fn deliver(
     m: ingest::Message,
-    writer: &mut crate::runstore::RunWriter,
+    writer: &mut allphotons_runstore::RunWriter,
     mailbox: &Mailbox<Cumulative>,
-) -> Result<(), crate::runstore::RunStoreError> {
+) -> Result<(), allphotons_runstore::RunStoreError> {
     match m {
         ingest::Message::Gap(gap) => {
             tracing::warn!(

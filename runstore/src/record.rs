@@ -71,8 +71,8 @@ pub struct HistogramIncrement {
 }
 
 /// Histogram counts, dense or as (flat index, count) pairs.
+/// Exhaustive on purpose: a new layout is a new record format, and every reader must handle it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[non_exhaustive]
 pub enum Counts {
     /// Every cell, `rows * cols * bins` values.
     Dense(Vec<u32>),

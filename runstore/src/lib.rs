@@ -1,4 +1,4 @@
-//! The run store (DESIGN.md section 6, "No data loss"): one folder per run that survives a
+//! The run store ("no data loss"): one folder per run that survives a
 //! crash, and the tools to list, recover and export runs.
 //!
 //! ```text
@@ -16,7 +16,7 @@
 //! - [`RunStore::mark_interrupted_runs`] recovers every run left `running` by a dead writer
 //!   (the daemon calls it at start-up);
 //! - [`RunStore::export`] sums the histogram increments into the measurement-folder layout of
-//!   DESIGN.md section 5 (`histogram.npy` + `scene.toml`), so `allphotons recon` and NumPy read
+//!   the README's "Measurement folder" (`histogram.npy` + `scene.toml`), so `allphotons recon` and NumPy read
 //!   any run, finished or recovered, and writes `export.json`: photons exported against the
 //!   manifest's count, the log's damage, and low-confidence reasons that `recon` carries into
 //!   `result.json`.
@@ -24,10 +24,11 @@
 //! Run ids are names, never paths: [`validate_run_id`] checks every id an entry point is given,
 //! and a manifest whose `run_id` is not its folder's name is refused (issue 13).
 //!
-//! This is a module of the daemon rather than its own crate: export writes measurement folders
-//! through `crate::io::folder`, and the writer is driven by the daemon's acquisition engine, so
-//! a separate crate would have to take the daemon's file I/O with it. Nothing here knows about
-//! devices; identities and the rig configuration arrive as strings and JSON snapshots.
+//! **Architecture invariant:** the store knows files, records and manifests, never devices,
+//! threads of the engine or the service: export writes measurement folders through
+//! `allphotons_files::folder`, identities and the rig configuration arrive as strings and JSON
+//! snapshots, and the writer's only thread is its own flusher. Nothing here writes outside the
+//! store's folder or the export destination it is given.
 
 mod error;
 pub mod lock;
@@ -694,7 +695,7 @@ impl RunStore {
         let histogram =
             Array3::from_shape_vec(dims, flat).expect("the buffer has rows * cols * bins cells");
         let note = export_note(&manifest, &scan, photons, histogram_records);
-        crate::io::folder::write_measurement(out, &scene, histogram.view(), &[])?;
+        allphotons_files::folder::write_measurement(out, &scene, histogram.view(), &[])?;
         let note_path = out.join(EXPORT_NOTE_FILE);
         let text = serde_json::to_string_pretty(&note).expect("the note serialises") + "\n";
         fs::write(&note_path, text).map_err(|e| RunStoreError::write(out, &note_path, e))?;

@@ -429,7 +429,7 @@ fn recover_after_a_torn_write_then_export_reconstructs_the_sums() {
 
     let out = tmp.path().join("exported");
     let exported = store.export(&id, &out, None).unwrap();
-    let m = crate::io::folder::load_measurement(&out).unwrap();
+    let m = allphotons_files::folder::load_measurement(&out).unwrap();
     let mut sum = vec![0.0; 24];
     for r in kept {
         if let Record::Histogram(h) = r {
@@ -607,7 +607,7 @@ fn one_flipped_byte_costs_one_record_and_export_and_list_say_so() {
     assert_eq!(exported.histogram_records, 9);
     assert_eq!(exported.scan.damaged.len(), 1);
     assert_eq!(exported.scan.damaged[0].offset, starts[6] as u64);
-    let m = crate::io::folder::load_measurement(&out).unwrap();
+    let m = allphotons_files::folder::load_measurement(&out).unwrap();
     assert_eq!(m.histogram.sum(), recovered as f64);
     let note = ExportNote::read(&out).unwrap().unwrap();
     assert_eq!(note, exported.note);
@@ -894,7 +894,7 @@ fn check_damaged_run(mutations: &[Mutation]) -> Result<(), proptest::test_runner
     };
     match store.export(id, &exports.join("out"), None) {
         Ok(exported) => {
-            let m = crate::io::folder::load_measurement(&exports.join("out")).unwrap();
+            let m = allphotons_files::folder::load_measurement(&exports.join("out")).unwrap();
             proptest::prop_assert_eq!(exported.photons, valid_photons);
             proptest::prop_assert_eq!(m.histogram.sum(), valid_photons as f64);
             let note = &exported.note;

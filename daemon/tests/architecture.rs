@@ -1,0 +1,178 @@
+//! The crate map's direction, checked from `cargo metadata`: each crate knows less than the one
+//! above it (ARCHITECTURE.md). A dependency that points the wrong way fails here, naming the
+//! crate, the dependency and the path it came by.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::process::Command;
+
+use serde_json::Value;
+
+/// Normal (non-dev, non-build) dependencies of every package in the lock file's graph, by
+/// package name.
+fn graph() -> BTreeMap<String, BTreeSet<String>> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    // This machine's platform only, so nothing that the build did not download is needed.
+    let rustc = Command::new(std::env::var("RUSTC").unwrap_or_else(|_| "rustc".into()))
+        .arg("-vV")
+        .output()
+        .expect("rustc -vV runs");
+    let host = String::from_utf8_lossy(&rustc.stdout)
+        .lines()
+        .find_map(|l| l.strip_prefix("host: ").map(str::to_owned))
+        .expect("rustc -vV names the host");
+    let out = Command::new(cargo)
+        .args(["metadata", "--format-version", "1", "--offline", "--locked"])
+        .args(["--filter-platform", &host])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("cargo metadata runs");
+    assert!(
+        out.status.success(),
+        "cargo metadata: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let name_of: BTreeMap<&str, &str> = v["packages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p["id"].as_str().unwrap(), p["name"].as_str().unwrap()))
+        .collect();
+    let mut g = BTreeMap::new();
+    for node in v["resolve"]["nodes"].as_array().unwrap() {
+        let from = name_of[node["id"].as_str().unwrap()].to_owned();
+        let deps: BTreeSet<String> = node["deps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|d| {
+                d["dep_kinds"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|k| k["kind"].is_null())
+            })
+            .map(|d| name_of[d["pkg"].as_str().unwrap()].to_owned())
+            .collect();
+        g.entry(from).or_insert_with(BTreeSet::new).extend(deps);
+    }
+    g
+}
+
+/// The path from `from` to `to` through normal dependencies, if there is one.
+fn path(g: &BTreeMap<String, BTreeSet<String>>, from: &str, to: &str) -> Option<Vec<String>> {
+    let mut seen = BTreeSet::new();
+    let mut stack = vec![vec![from.to_owned()]];
+    while let Some(p) = stack.pop() {
+        let last = p.last().unwrap();
+        if last == to {
+            return Some(p);
+        }
+        if !seen.insert(last.clone()) {
+            continue;
+        }
+        for d in g.get(last).into_iter().flatten() {
+            let mut next = p.clone();
+            next.push(d.clone());
+            stack.push(next);
+        }
+    }
+    None
+}
+
+#[test]
+fn each_crate_knows_less_than_the_one_above_it() {
+    let g = graph();
+    let forbidden: &[(&str, &[&str])] = &[
+        // Pure crates: no file system formats, no devices, no service.
+        (
+            "allphotons-config",
+            &[
+                "allphotons-recon",
+                "allphotons-drivers",
+                "allphotons-sim-devices",
+                "allphotons-files",
+                "allphotons-runstore",
+                "allphotons-engine",
+            ],
+        ),
+        (
+            "allphotons-recon",
+            &[
+                "allphotons-drivers",
+                "allphotons-files",
+                "allphotons-runstore",
+                "allphotons-engine",
+                "tokio",
+                "clap",
+            ],
+        ),
+        (
+            "allphotons-drivers",
+            &[
+                "allphotons-recon",
+                "allphotons-files",
+                "allphotons-runstore",
+                "allphotons-engine",
+                "tokio",
+                "clap",
+            ],
+        ),
+        (
+            "allphotons-files",
+            &[
+                "allphotons-drivers",
+                "allphotons-recon",
+                "allphotons-sim-devices",
+                "allphotons-runstore",
+                "allphotons-engine",
+                "tokio",
+                "clap",
+            ],
+        ),
+        (
+            "allphotons-runstore",
+            &[
+                "allphotons-drivers",
+                "allphotons-recon",
+                "allphotons-sim-devices",
+                "allphotons-engine",
+                "tokio",
+                "clap",
+            ],
+        ),
+        // The engine runs the rig: no HTTP, no async runtime, no command line.
+        (
+            "allphotons-engine",
+            &["axum", "hyper", "tokio", "clap", "ureq", "tower"],
+        ),
+    ];
+    let mut wrong = Vec::new();
+    for (krate, not) in forbidden {
+        assert!(
+            g.contains_key(*krate),
+            "{krate} is not in the workspace graph"
+        );
+        for dep in *not {
+            if let Some(p) = path(&g, krate, dep) {
+                wrong.push(format!("{krate} depends on {dep}: {}", p.join(" -> ")));
+            }
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "crate direction broken:\n{}",
+        wrong.join("\n")
+    );
+    // And the daemon binary is built on the engine and the store, not beside them.
+    for dep in [
+        "allphotons-engine",
+        "allphotons-runstore",
+        "allphotons-files",
+    ] {
+        assert!(
+            g["allphotons-daemon"].contains(dep),
+            "daemon does not use {dep}"
+        );
+    }
+}

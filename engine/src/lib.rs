@@ -1,0 +1,17 @@
+//! The acquisition engine: what runs the rig, below any service or command line.
+//!
+//! - [`acquire`]: one timed acquisition (laser pre-flight and emission guard, camera ingest
+//!   into the histogram kernels, the lossless run writer, the live reconstruction beside it);
+//! - [`scan`]: stage scans (plan, pre-flight against the soft limits, per-point acquisition and
+//!   localisation, resume, the calibration report);
+//! - [`rig`]: the devices of a `rig.toml` opened through the real drivers (SuperK with its
+//!   SELECT, APT and Zaber stages) and the laser mirrored into the simulated optics.
+//!
+//! **Architecture invariant:** the engine knows devices through the `drivers` traits, data
+//! through `runstore` and `files`, physics through `recon`; it knows no HTTP, no async runtime
+//! and no command line (no axum, tokio or clap in its dependencies; a test checks this).
+//! Emission is on only inside an `EmissionGuard`, which switches it off on every path out.
+
+pub mod acquire;
+pub mod rig;
+pub mod scan;
