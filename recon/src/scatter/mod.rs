@@ -14,6 +14,7 @@ pub use optics::{boundary_factor_a, ImageTerms, KernelKind, Optics, C0_MM_PER_PS
 pub mod fft2;
 pub mod grid;
 pub mod model;
+pub mod sheet;
 pub mod transfer;
 
 pub use grid::{Grid, Irf, Lateral, Outside};

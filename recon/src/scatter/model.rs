@@ -21,6 +21,7 @@
 //! Units: a plane wave of one photon per pixel area; responses are photons per ps per pixel
 //! (the unknown source amplitude multiplies them).
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use realfft::num_complex::Complex64;
@@ -30,6 +31,7 @@ use super::grid::{Grid, Lateral, Outside};
 use super::illum::{self, IllumPieces, Illumination};
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::{ImageTerms, KernelKind, Optics};
+use super::sheet;
 use super::transfer::{Component, Need, SampledKernel, Spectrum, TimeFft};
 
 /// Which forward model.
@@ -40,15 +42,32 @@ pub enum ModelKind {
     Thesis,
     /// Full-slab Green's functions with the opaque mask as an absorbing sheet.
     FullSlab,
+    /// A thin absorbing sheet with holes inside the full slab, every crossing of the sheet
+    /// plane counted ([`super::sheet`]): the mean sheet exactly, the mask's departure from it
+    /// to first order.
+    PerforatedSheet,
 }
 
 impl ModelKind {
+    /// Every model, simplest first.
+    pub const ALL: [ModelKind; 3] = [
+        ModelKind::FullSlab,
+        ModelKind::Thesis,
+        ModelKind::PerforatedSheet,
+    ];
+
     /// The name used in settings and reports.
     pub fn name(self) -> &'static str {
         match self {
             ModelKind::Thesis => "thesis",
             ModelKind::FullSlab => "full-slab",
+            ModelKind::PerforatedSheet => "perforated-sheet",
         }
+    }
+
+    /// The model of a name given by [`ModelKind::name`].
+    pub fn from_name(name: &str) -> Option<ModelKind> {
+        ModelKind::ALL.into_iter().find(|m| m.name() == name)
     }
 }
 
@@ -87,9 +106,11 @@ pub struct Forward {
     /// The last few evaluations: the schedule asks for the same (mu_a, mu_s') several times
     /// (final LM trial, variable projection, target update).
     cache: Mutex<Vec<CacheEntry>>,
+    /// The perforated-sheet model's mean sheet Tm (f64 bits; 1 until set).
+    sheet_reference: AtomicU64,
 }
 
-type CacheEntry = ((u64, u64), Need, Arc<Pieces>);
+type CacheEntry = ((u64, u64, u64), Need, Arc<Pieces>);
 
 const CACHE_ENTRIES: usize = 4;
 
@@ -150,6 +171,37 @@ impl Forward {
             time,
             fft2: Fft2::new(ly, lx),
             cache: Mutex::new(Vec::new()),
+            sheet_reference: AtomicU64::new(1f64.to_bits()),
+        }
+    }
+
+    /// The mean sheet Tm about which the perforated-sheet model is expanded (1 until set;
+    /// other models ignore it).
+    pub fn sheet_reference(&self) -> f64 {
+        f64::from_bits(self.sheet_reference.load(Ordering::Relaxed))
+    }
+
+    /// Sets the mean sheet Tm (clamped to [0, 1]) of the perforated-sheet model. Pieces
+    /// evaluated afterwards use it; the cache keeps pieces per Tm.
+    pub fn set_sheet_reference(&self, tm: f64) {
+        let tm = if tm.is_finite() {
+            tm.clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        self.sheet_reference.store(tm.to_bits(), Ordering::Relaxed);
+    }
+
+    /// The mean of the lateral-domain image z(T) (the sheet beyond the field of view
+    /// included), clamped to [0, 1]: the mean sheet that makes the perforated-sheet model
+    /// exact for a uniform T.
+    pub fn mean_sheet(&self, t: &[f64]) -> f64 {
+        let z = self.source_image(t);
+        let m = z.iter().sum::<f64>() / z.len().max(1) as f64;
+        if m.is_finite() {
+            m.clamp(0.0, 1.0)
+        } else {
+            1.0
         }
     }
 
@@ -189,7 +241,7 @@ impl Forward {
         let o = self.optics(mu_a, mu_s_prime);
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
         let mut slabs = vec![d1, d2];
-        if self.scene.model == ModelKind::FullSlab {
+        if self.scene.model != ModelKind::Thesis {
             slabs.push(d1 + d2);
         }
         slabs
@@ -207,7 +259,11 @@ impl Forward {
     /// Evaluates the kernels at (mu_a, mu_s'), with at least the derivatives in `need`
     /// (recent evaluations are reused).
     pub fn pieces_for(&self, mu_a: f64, mu_s_prime: f64, need: Need) -> Arc<Pieces> {
-        let key = (mu_a.to_bits(), mu_s_prime.to_bits());
+        let reference = match self.scene.model {
+            ModelKind::PerforatedSheet => self.sheet_reference.load(Ordering::Relaxed),
+            _ => 0,
+        };
+        let key = (mu_a.to_bits(), mu_s_prime.to_bits(), reference);
         if let Ok(cache) = self.cache.lock() {
             if let Some((_, _, p)) = cache.iter().find(|(k, n, _)| *k == key && covers(*n, need)) {
                 return Arc::clone(p);
@@ -227,7 +283,8 @@ impl Forward {
         let g = &self.scene.grid;
         let o = self.optics(mu_a, mu_s_prime);
         if self.scene.illumination != Illumination::Uniform {
-            let full = self.scene.model == ModelKind::FullSlab;
+            // the perforated sheet under non-uniform light: the full-slab operator (documented)
+            let full = self.scene.model != ModelKind::Thesis;
             let ip = illum::build(
                 g,
                 &self.time,
@@ -282,6 +339,25 @@ impl Forward {
                     illuminated: None,
                 }
             }
+            ModelKind::PerforatedSheet => {
+                let (base, spectrum) = sheet::pieces(
+                    g,
+                    &self.time,
+                    o,
+                    d1,
+                    d2,
+                    self.sheet_reference(),
+                    self.t_end(),
+                    need,
+                );
+                Pieces {
+                    mu_a,
+                    mu_s_prime,
+                    base: Some(base),
+                    spectrum,
+                    illuminated: None,
+                }
+            }
         }
     }
 
@@ -302,7 +378,10 @@ impl Forward {
     /// needs no lateral spectrum; in zero-padded mode it is the sum of the full response.
     pub fn pixel_sum_curve(&self, mu_a: f64, mu_s_prime: f64, t: &[f64]) -> Vec<f64> {
         let g = &self.scene.grid;
-        if g.lateral != Lateral::Periodic || self.scene.illumination != Illumination::Uniform {
+        if g.lateral != Lateral::Periodic
+            || self.scene.illumination != Illumination::Uniform
+            || self.scene.model == ModelKind::PerforatedSheet
+        {
             let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
             let u = self.response(&p, Component::Value, t);
             return u.chunks(g.pixels()).map(|c| c.iter().sum()).collect();
@@ -316,7 +395,6 @@ impl Forward {
         let k: Vec<Grad3> = (0..nf).map(|j| k2.exit_flux(j as f64 * dt)).collect();
         let thesis = self.time.temporal(Some(&a), &k);
         let curve = match self.scene.model {
-            ModelKind::Thesis => thesis,
             ModelKind::FullSlab => {
                 let full = self.green(o, d1 + d2);
                 let k: Vec<Grad3> = (0..nf).map(|j| full.exit_flux(g.fine_time(j))).collect();
@@ -330,6 +408,7 @@ impl Forward {
                 }
                 m0
             }
+            _ => thesis,
         };
         let sum_t: f64 = t.iter().sum::<f64>() * self.mask_scale();
         curve.iter().map(|c| c.v * sum_t).collect()
