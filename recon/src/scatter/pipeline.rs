@@ -11,7 +11,7 @@ use super::estimate::{
 };
 use super::metrics::normalise;
 use super::misfit::{misfit_test, MisfitTest};
-use super::model::Forward;
+use super::model::{Forward, ModelKind};
 use super::target::{admm, admm_weights, tikhonov, AdmmState, LinearProblem, Weights};
 use super::transfer::Need;
 
@@ -297,6 +297,28 @@ fn update_target(
     }
 }
 
+/// Models expanded about a mean mask (the perforated sheet) see T as "fraction clear": T is
+/// rescaled so that its 99th percentile is 1 (the amplitude is refitted, so the linear models
+/// would not notice; the ADMM warm start is dropped since its variables are in the old scale)
+/// and the model takes the mean of T clamped to [0, 1] as its reference.
+fn follow_the_mask(forward: &Forward, t: &mut [f64], state: &mut Option<AdmmState>) {
+    if forward.scene.model != ModelKind::PerforatedSheet {
+        return;
+    }
+    let mut s: Vec<f64> = t.iter().cloned().filter(|v| v.is_finite()).collect();
+    if s.is_empty() {
+        return;
+    }
+    s.sort_by(|a, b| a.total_cmp(b));
+    let hi = s[((s.len() - 1) as f64 * 0.99).round() as usize];
+    if hi > 0.0 {
+        t.iter_mut().for_each(|v| *v /= hi);
+        *state = None;
+    }
+    let clamped: Vec<f64> = t.iter().map(|v| v.clamp(0.0, 1.0)).collect();
+    forward.set_sheet_reference(forward.mean_sheet(&clamped));
+}
+
 /// Runs the full schedule on a `[t][y][x]` histogram.
 pub fn reconstruct(
     forward: &Forward,
@@ -346,6 +368,7 @@ pub fn reconstruct(
     };
     let mut state = None;
     for _ in 0..settings.alternations.max(1) {
+        follow_the_mask(forward, &mut t, &mut state);
         fit = match settings.medium {
             MediumSolver::RmsProp(o) => fit_mu_s_rmsprop(forward, &t, b, mu_a, mu_s, &o),
             MediumSolver::Lm(o) => {
@@ -389,6 +412,7 @@ pub fn reconstruct(
             break;
         }
     }
+    follow_the_mask(forward, &mut t, &mut state);
     let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
     let model_curve: Vec<f64> = pixel_sum(&vp.u, npix)
         .iter()
@@ -558,6 +582,7 @@ impl<'a> Streaming<'a> {
         if state.target.is_empty() {
             state.target = normalised_max(&time_averaged(b, npix));
         }
+        follow_the_mask(f, &mut state.target, &mut state.admm);
         let curve = pixel_sum(b, npix);
         let slope = late_slope(
             &curve,
