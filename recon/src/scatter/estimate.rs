@@ -102,6 +102,9 @@ pub struct MediumFit {
     pub mu_s_prime: f64,
     /// Source amplitude multiplying the model response.
     pub amplitude: f64,
+    /// Constant floor fitted beside the amplitude, counts per pixel per bin (0 when the fit
+    /// has no background term).
+    pub background_per_bin: f64,
     /// ||b - A u||^2 / ||b||^2 at the estimate.
     pub relative_misfit: f64,
     /// Iterations used.
@@ -114,10 +117,100 @@ pub struct MediumFit {
 pub(crate) struct VarPro {
     pub pieces: std::sync::Arc<Pieces>,
     pub amplitude: f64,
+    /// The floor (0 without a background term or where non-negativity holds it at 0).
+    pub background: f64,
+    /// Whether the floor is a least-squares parameter at this solution.
+    pub floor_free: bool,
+    /// Samples before the first arrivals that gave the floor.
+    pub evidence: usize,
     pub misfit: f64,
     pub residual: Vec<f64>,
     pub u: Vec<f64>,
     pub b_norm2: f64,
+}
+
+/// Below this fraction of its peak the pixel-summed model counts as "before the first
+/// arrivals": those bins hold the floor alone.
+pub const ARRIVAL_FRACTION: f64 = 1e-4;
+
+/// The linear parameters of a fit: amplitude and floor.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LinearFit {
+    /// Source amplitude.
+    pub amplitude: f64,
+    /// Floor, counts per pixel per bin.
+    pub floor: f64,
+    /// Whether the floor is a least-squares parameter beside the amplitude (no bins before the
+    /// first arrivals, so the tail decides it jointly).
+    pub floor_free: bool,
+    /// Samples (pixel x bin) before the first arrivals that gave the floor (0: least squares).
+    pub evidence: usize,
+}
+
+/// The linear parameters for a model response `u` (`[t][y][x]`, `pixels` per bin): the
+/// amplitude alone, or with `background` the amplitude and a non-negative floor. Where the
+/// window starts before the light arrives (bins whose pixel-summed model is below
+/// [`ARRIVAL_FRACTION`] of its peak, counted from the first bin), the floor is the mean count
+/// of those bins, which hold nothing else, and the amplitude is the least-squares one for the
+/// rest; otherwise both come from least squares with non-negativity (the active-set solution
+/// of the 2 x 2 problem), where the late tail decides the floor.
+pub fn linear_parameters(u: &[f64], b: &[f64], pixels: usize, background: bool) -> LinearFit {
+    let amplitude_for = |floor: f64| {
+        let ub: f64 = u.iter().zip(b).map(|(a, c)| a * (c - floor)).sum();
+        let uu: f64 = u.iter().map(|a| a * a).sum();
+        if uu > 0.0 {
+            ub / uu
+        } else {
+            0.0
+        }
+    };
+    let plain = LinearFit {
+        amplitude: amplitude_for(0.0),
+        floor: 0.0,
+        floor_free: false,
+        evidence: 0,
+    };
+    if !background || pixels == 0 || u.len() != b.len() {
+        return plain;
+    }
+    let curve: Vec<f64> = u.chunks(pixels).map(|c| c.iter().sum()).collect();
+    let peak = curve.iter().cloned().fold(0.0, f64::max);
+    let early = curve
+        .iter()
+        .take_while(|&&c| c <= ARRIVAL_FRACTION * peak)
+        .count();
+    if early > 0 && early < curve.len() {
+        let n = early * pixels;
+        let floor = (b[..n].iter().sum::<f64>() / n as f64).max(0.0);
+        return LinearFit {
+            amplitude: amplitude_for(floor),
+            floor,
+            floor_free: false,
+            evidence: n,
+        };
+    }
+    let ub: f64 = u.iter().zip(b).map(|(a, c)| a * c).sum();
+    let uu: f64 = u.iter().map(|a| a * a).sum();
+    let n = b.len() as f64;
+    let u1: f64 = u.iter().sum();
+    let b1: f64 = b.iter().sum();
+    let det = uu * n - u1 * u1;
+    if det > 1e-12 * uu * n {
+        let a = (n * ub - u1 * b1) / det;
+        let beta = (uu * b1 - u1 * ub) / det;
+        if a >= 0.0 && beta > 0.0 {
+            return LinearFit {
+                amplitude: a,
+                floor: beta,
+                floor_free: true,
+                evidence: 0,
+            };
+        }
+    }
+    LinearFit {
+        amplitude: plain.amplitude.max(0.0),
+        ..plain
+    }
 }
 
 pub(crate) fn varpro(
@@ -127,23 +220,74 @@ pub(crate) fn varpro(
     mu_a: f64,
     mu_s_prime: f64,
     need: Need,
+    background: bool,
 ) -> VarPro {
     let pieces = forward.pieces_for(mu_a, mu_s_prime, need);
     let u = forward.response(&pieces, Component::Value, t);
-    let ub: f64 = u.iter().zip(b).map(|(a, c)| a * c).sum();
-    let uu: f64 = u.iter().map(|a| a * a).sum();
-    let amplitude = if uu > 0.0 { ub / uu } else { 0.0 };
-    let residual: Vec<f64> = b.iter().zip(&u).map(|(c, a)| c - amplitude * a).collect();
+    let lin = linear_parameters(&u, b, forward.grid().pixels(), background);
+    let (amplitude, floor, floor_free) = (lin.amplitude, lin.floor, lin.floor_free);
+    let residual: Vec<f64> = b
+        .iter()
+        .zip(&u)
+        .map(|(c, a)| c - amplitude * a - floor)
+        .collect();
     let b_norm2: f64 = b.iter().map(|v| v * v).sum::<f64>().max(1e-300);
     let misfit = residual.iter().map(|r| r * r).sum::<f64>() / b_norm2;
     VarPro {
         pieces,
         amplitude,
+        background: floor,
+        floor_free,
+        evidence: lin.evidence,
         misfit,
         residual,
         u,
         b_norm2,
     }
+}
+
+/// 1-sigma uncertainty of a floor taken as the mean of `evidence` samples before the first
+/// arrivals, counts of dispersion `dispersion`: `sqrt(phi floor / evidence)`.
+pub fn evidence_sigma(floor: f64, evidence: usize, dispersion: f64) -> f64 {
+    let phi = if dispersion.is_finite() {
+        dispersion.max(1.0)
+    } else {
+        1.0
+    };
+    (phi * floor.max(0.0) / evidence.max(1) as f64).sqrt()
+}
+
+/// 1-sigma uncertainties of the amplitude and the floor of [`linear_parameters`] (both free),
+/// for counts of dispersion `dispersion` about the fitted model: the least-squares sandwich
+/// `G^-1 X^T diag(phi m) X G^-1` with `X = [u, 1]`, `G = X^T X`, `m = a u + floor`. The
+/// medium and the mask are held at their estimates.
+pub fn linear_sigmas(u: &[f64], amplitude: f64, floor: f64, dispersion: f64) -> (f64, f64) {
+    let phi = if dispersion.is_finite() {
+        dispersion.max(1.0)
+    } else {
+        1.0
+    };
+    let (mut g11, mut g12, mut g22) = (0.0, 0.0, 0.0);
+    let (mut m11, mut m12, mut m22) = (0.0, 0.0, 0.0);
+    for &ui in u {
+        let var = phi * (amplitude * ui + floor).max(0.0);
+        g11 += ui * ui;
+        g12 += ui;
+        g22 += 1.0;
+        m11 += var * ui * ui;
+        m12 += var * ui;
+        m22 += var;
+    }
+    let det = g11 * g22 - g12 * g12;
+    if det <= 0.0 {
+        return (f64::NAN, f64::NAN);
+    }
+    // G^-1 = [g22 -g12; -g12 g11] / det
+    let (i11, i12, i22) = (g22 / det, -g12 / det, g11 / det);
+    // C = Gi M Gi
+    let c11 = i11 * (m11 * i11 + m12 * i12) + i12 * (m12 * i11 + m22 * i12);
+    let c22 = i12 * (m11 * i12 + m12 * i22) + i22 * (m12 * i12 + m22 * i22);
+    (c11.max(0.0).sqrt(), c22.max(0.0).sqrt())
 }
 
 /// d misfit / d p for the component `which` (exact for variable projection).
@@ -192,13 +336,27 @@ pub fn fit_mu_s_rmsprop(
     mu_s0: f64,
     opts: &RmsProp,
 ) -> MediumFit {
+    fit_mu_s_rmsprop_with_floor(forward, t, b, mu_a, mu_s0, opts, false)
+}
+
+/// [`fit_mu_s_rmsprop`] with, if `background`, a non-negative constant floor eliminated
+/// beside the amplitude.
+pub fn fit_mu_s_rmsprop_with_floor(
+    forward: &Forward,
+    t: &[f64],
+    b: &[f64],
+    mu_a: f64,
+    mu_s0: f64,
+    opts: &RmsProp,
+    background: bool,
+) -> MediumFit {
     let mut p = mu_s0;
     let mut e = 0.0;
     let mut converged = false;
     let mut it = 0;
     while it < opts.max_iterations {
         it += 1;
-        let vp = varpro(forward, t, b, mu_a, p, Need::MU_S);
+        let vp = varpro(forward, t, b, mu_a, p, Need::MU_S, background);
         let (g, _) = varpro_gradient(forward, &vp, t, Component::DMuSp);
         if !g.is_finite() {
             break;
@@ -212,11 +370,12 @@ pub fn fit_mu_s_rmsprop(
             break;
         }
     }
-    let vp = varpro(forward, t, b, mu_a, p, Need::VALUE);
+    let vp = varpro(forward, t, b, mu_a, p, Need::VALUE, background);
     MediumFit {
         mu_a,
         mu_s_prime: p,
         amplitude: vp.amplitude,
+        background_per_bin: vp.background,
         relative_misfit: vp.misfit,
         iterations: it,
         converged,
@@ -254,21 +413,45 @@ pub fn fit_medium_lm(
     mu_s0: f64,
     opts: &Lm,
 ) -> MediumFit {
+    fit_medium_lm_with_floor(forward, t, b, mu_a0, mu_s0, opts, false)
+}
+
+/// [`fit_medium_lm`] with, if `background`, a non-negative constant floor per pixel and bin
+/// eliminated beside the amplitude (the projection is then onto the model response and the
+/// constant; bins before the first arrivals, where the model is ~0, pin the floor).
+pub fn fit_medium_lm_with_floor(
+    forward: &Forward,
+    t: &[f64],
+    b: &[f64],
+    mu_a0: f64,
+    mu_s0: f64,
+    opts: &Lm,
+    background: bool,
+) -> MediumFit {
     let (mut mua, mut musp) = (mu_a0.max(1e-5), mu_s0);
     let need = if opts.fit_mu_a { Need::ALL } else { Need::MU_S };
-    let mut vp = varpro(forward, t, b, mua, musp, need);
+    let mut vp = varpro(forward, t, b, mua, musp, need, background);
     let mut lambda = 1e-3;
     let mut converged = false;
     let mut it = 0;
     while it < opts.max_iterations {
         it += 1;
         let uu: f64 = vp.u.iter().map(|x| x * x).sum::<f64>().max(1e-300);
+        let (u1, nb) = (vp.u.iter().sum::<f64>(), vp.u.len() as f64);
+        let floor_free = vp.floor_free;
         let project = |du: Vec<f64>, scale: f64| -> Vec<f64> {
-            // J = -(I - u u^T/|u|^2) A du * scale
-            let c: f64 = vp.u.iter().zip(&du).map(|(a, d)| a * d).sum::<f64>() / uu;
+            // J = -(I - P) A du * scale, P the projector onto u (and the constant, if free)
+            let ud: f64 = vp.u.iter().zip(&du).map(|(a, d)| a * d).sum::<f64>();
+            let (c, c1) = if floor_free {
+                let d1: f64 = du.iter().sum();
+                let det = (uu * nb - u1 * u1).max(1e-300);
+                ((nb * ud - u1 * d1) / det, (uu * d1 - u1 * ud) / det)
+            } else {
+                (ud / uu, 0.0)
+            };
             du.iter()
                 .zip(&vp.u)
-                .map(|(d, a)| -vp.amplitude * (d - c * a) * scale)
+                .map(|(d, a)| -vp.amplitude * (d - c * a - c1) * scale)
                 .collect()
         };
         let (_, ds) = varpro_gradient(forward, &vp, t, Component::DMuSp);
@@ -307,7 +490,7 @@ pub fn fit_medium_lm(
                 (musp * step_s.exp()).clamp(0.02, 100.0),
                 (mua * step_a.exp()).clamp(1e-6, 10.0),
             );
-            let trial = varpro(forward, t, b, na, ns, need);
+            let trial = varpro(forward, t, b, na, ns, need, background);
             if trial.misfit.is_finite() && trial.misfit <= vp.misfit {
                 let rel = ((ns - musp) / musp).abs().max(((na - mua) / mua).abs());
                 musp = ns;
@@ -333,6 +516,7 @@ pub fn fit_medium_lm(
         mu_a: mua,
         mu_s_prime: musp,
         amplitude: vp.amplitude,
+        background_per_bin: vp.background,
         relative_misfit: vp.misfit,
         iterations: it,
         converged,

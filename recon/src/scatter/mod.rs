@@ -30,8 +30,8 @@ pub mod target;
 
 pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
-    reconstruct, MediumSolver, MuAMode, RecError, Reconstruction, Settings, StreamEstimate,
-    StreamState, Streaming, TargetSolver,
+    reconstruct, Background, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
+    StreamEstimate, StreamState, Streaming, TargetSolver,
 };
 pub use target::Weights;
 pub mod illum;

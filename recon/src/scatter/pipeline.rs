@@ -6,8 +6,8 @@
 
 use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm};
 use super::estimate::{
-    fit_medium_lm, fit_mu_s_rmsprop, late_slope, mu_a_model_corrected, pixel_sum, varpro, Lm,
-    MediumFit, RmsProp, SlopeFit,
+    evidence_sigma, fit_medium_lm_with_floor, fit_mu_s_rmsprop_with_floor, late_slope,
+    linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit, RmsProp, SlopeFit,
 };
 use super::metrics::normalise;
 use super::misfit::{misfit_test, MisfitTest};
@@ -86,6 +86,39 @@ pub enum TargetSolver {
     Tikhonov,
 }
 
+/// Whether the model carries a constant floor (dark counts, ambient light) beside the
+/// scattered light.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Background {
+    /// No floor: the counts are the scattered light alone.
+    Off,
+    /// One non-negative floor, the same in every pixel and bin, fitted jointly with the
+    /// amplitude (a second linear parameter of the variable projection), mu_s', mu_a and T.
+    Uniform,
+}
+
+impl Background {
+    /// The name used in settings and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Background::Off => "off",
+            Background::Uniform => "uniform",
+        }
+    }
+
+    /// The setting of a name given by [`Background::name`].
+    pub fn from_name(name: &str) -> Option<Background> {
+        [Background::Off, Background::Uniform]
+            .into_iter()
+            .find(|b| b.name() == name)
+    }
+
+    fn on(self) -> bool {
+        self == Background::Uniform
+    }
+}
+
 /// Every parameter of the reconstruction.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Settings {
@@ -123,6 +156,9 @@ pub struct Settings {
     /// False-alarm rate of the model-bias flag ([`misfit_test`]): the chance that a right
     /// model is flagged because of counting noise alone.
     pub misfit_false_alarm: f64,
+    /// The constant floor beside the scattered light (off in the thesis's algorithm and, for
+    /// now, by default).
+    pub background: Background,
 }
 
 impl Settings {
@@ -142,6 +178,7 @@ impl Settings {
             count_dispersion: 1.0,
             count_variance_coefficients: [1.0, 1.0],
             misfit_false_alarm: 1e-3,
+            background: Background::Off,
         }
     }
 }
@@ -178,6 +215,11 @@ pub struct Reconstruction {
     pub mu_s_history: Vec<f64>,
     /// Source amplitude.
     pub amplitude: f64,
+    /// The fitted floor, counts per pixel per bin (0 with [`Background::Off`]).
+    pub background_per_bin: f64,
+    /// Its 1-sigma uncertainty from the counting noise (least-squares sandwich at the counts'
+    /// dispersion, the medium and mask held; 0 with [`Background::Off`]).
+    pub background_sigma_per_bin: f64,
     /// ||b - m||^2/||b||^2 at the end.
     pub relative_misfit: f64,
     /// The same misfit expected from Poisson noise alone, sum(b)/sum(b^2).
@@ -285,7 +327,12 @@ fn update_target(
     } else {
         1.0
     };
-    let rhs: Vec<f64> = b.iter().zip(&offset).map(|(bi, oi)| bi / a - oi).collect();
+    let floor = fit.background_per_bin;
+    let rhs: Vec<f64> = b
+        .iter()
+        .zip(&offset)
+        .map(|(bi, oi)| (bi - floor) / a - oi)
+        .collect();
     let problem = LinearProblem::new(forward, &p, &rhs);
     match settings.target {
         TargetSolver::Tikhonov => (tikhonov(&problem, settings.weights), None),
@@ -295,6 +342,18 @@ fn update_target(
             (v, Some(st))
         }
     }
+}
+
+/// The late slope of the pixel-summed curve with the floor taken off.
+fn floor_slope(
+    curve: &[f64],
+    floor: f64,
+    npix: usize,
+    bin_ps: f64,
+    settings: &Settings,
+) -> Option<SlopeFit> {
+    let c: Vec<f64> = curve.iter().map(|v| v - floor * npix as f64).collect();
+    late_slope(&c, bin_ps, settings.slope_window.0, settings.slope_window.1)
 }
 
 /// Models expanded about a mean mask (the perforated sheet) see T as "fraction clear": T is
@@ -341,16 +400,25 @@ pub fn reconstruct(
         scene.d1_mm + scene.d2_mm,
         &forward.optics(0.0, 1.0),
     );
-    let slope = late_slope(
-        &curve,
-        g.bin_ps,
-        settings.slope_window.0,
-        settings.slope_window.1,
-    );
+    let bg = settings.background.on();
+    // the floor before any fit: the lowest bin of the pixel-summed curve (a bin before the
+    // first arrivals where t0 leaves one, else the late tail); the joint fits refine it
+    let mut floor = if bg {
+        (curve.iter().cloned().fold(f64::MAX, f64::min) / npix as f64).max(0.0)
+    } else {
+        0.0
+    };
+    let mut slope = floor_slope(&curve, floor, npix, g.bin_ps, settings);
     if slope.as_ref().is_none_or(|s| s.bins_used < 4) {
         low.push("too few late bins above the noise for the mu_a slope".to_string());
     }
-    let mut t = tavg.clone();
+    // T starts as the time-averaged frame of the light (the floor's first estimate taken off)
+    let mut t = if bg {
+        let light: Vec<f64> = b.iter().map(|v| (v - floor).max(0.0)).collect();
+        normalised_max(&time_averaged(&light, npix))
+    } else {
+        tavg.clone()
+    };
     let mut mu_s = settings.mu_s_initial;
     let (mut naive, mut closed_corr, mut model_corr, mut mu_a) = match &slope {
         Some(s) => mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode),
@@ -362,6 +430,7 @@ pub fn reconstruct(
         mu_a,
         mu_s_prime: mu_s,
         amplitude: 0.0,
+        background_per_bin: floor,
         relative_misfit: 1.0,
         iterations: 0,
         converged: false,
@@ -370,9 +439,11 @@ pub fn reconstruct(
     for _ in 0..settings.alternations.max(1) {
         follow_the_mask(forward, &mut t, &mut state);
         fit = match settings.medium {
-            MediumSolver::RmsProp(o) => fit_mu_s_rmsprop(forward, &t, b, mu_a, mu_s, &o),
+            MediumSolver::RmsProp(o) => {
+                fit_mu_s_rmsprop_with_floor(forward, &t, b, mu_a, mu_s, &o, bg)
+            }
             MediumSolver::Lm(o) => {
-                let mut fit = fit_medium_lm(
+                let mut fit = fit_medium_lm_with_floor(
                     forward,
                     &t,
                     b,
@@ -382,14 +453,19 @@ pub fn reconstruct(
                         fit_mu_a: false,
                         ..o
                     },
+                    bg,
                 );
                 if o.fit_mu_a {
-                    fit = fit_medium_lm(forward, &t, b, mu_a, fit.mu_s_prime, &o);
+                    fit = fit_medium_lm_with_floor(forward, &t, b, mu_a, fit.mu_s_prime, &o, bg);
                 }
                 fit
             }
         };
         mu_s = fit.mu_s_prime;
+        if bg {
+            floor = fit.background_per_bin;
+            slope = floor_slope(&curve, floor, npix, g.bin_ps, settings);
+        }
         if let Some(s) = &slope {
             (naive, closed_corr, model_corr, mu_a) =
                 mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode);
@@ -401,8 +477,9 @@ pub fn reconstruct(
         let settled = history
             .last()
             .is_some_and(|&prev: &f64| (mu_s - prev).abs() < settings.alternation_tolerance * prev);
-        let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
+        let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE, bg);
         fit.amplitude = vp.amplitude;
+        fit.background_per_bin = vp.background;
         history.push(mu_s);
         iterations.push(fit.iterations);
         let (nt, st) = update_target(forward, b, &fit, &t, settings, state, None);
@@ -413,14 +490,29 @@ pub fn reconstruct(
         }
     }
     follow_the_mask(forward, &mut t, &mut state);
-    let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE);
+    let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE, bg);
+    // the curve the result shows is the model plus the floor
     let model_curve: Vec<f64> = pixel_sum(&vp.u, npix)
         .iter()
-        .map(|v| v * vp.amplitude)
+        .map(|v| v * vp.amplitude + vp.background * npix as f64)
         .collect();
+    let background_sigma = if bg {
+        linear_sigmas(
+            &vp.u,
+            vp.amplitude,
+            vp.background,
+            settings.count_dispersion,
+        )
+        .1
+    } else {
+        0.0
+    };
     let b2: f64 = b.iter().map(|v| v * v).sum();
     let poisson_misfit = photons / b2.max(1e-300);
-    let m: Vec<f64> = vp.u.iter().map(|v| v * vp.amplitude).collect();
+    let m: Vec<f64> =
+        vp.u.iter()
+            .map(|v| v * vp.amplitude + vp.background)
+            .collect();
     let test = misfit_test(
         b,
         &m,
@@ -435,6 +527,13 @@ pub fn reconstruct(
              structure the counts show",
             test.statistic, test.dispersion, test.z, test.false_alarm
         ));
+    }
+    if bg && vp.evidence == 0 {
+        low.push(
+            "background: the window has no bins before the first arrivals, so the floor rests \
+             on the late tail, where a model that misses the curve's shape also biases it"
+                .to_string(),
+        );
     }
     if photons < settings.min_photons {
         low.push(format!(
@@ -468,6 +567,8 @@ pub fn reconstruct(
         mu_s_prime: mu_s,
         mu_s_history: history,
         amplitude: vp.amplitude,
+        background_per_bin: vp.background,
+        background_sigma_per_bin: background_sigma,
         relative_misfit: vp.misfit,
         poisson_misfit,
         misfit_test: test,
@@ -516,8 +617,11 @@ pub struct StreamEstimate {
     pub low_confidence: Vec<String>,
     /// Pixel-summed data per time bin (photons).
     pub curve: Vec<f64>,
-    /// The fitted model summed over the pixels per time bin, on the data's scale.
+    /// The fitted model plus the floor, summed over the pixels per time bin, on the data's
+    /// scale.
     pub model_curve: Vec<f64>,
+    /// The fitted floor, counts per pixel per bin (0 with [`Background::Off`]).
+    pub background_per_bin: f64,
 }
 
 /// A reconstructor fed by a growing histogram: each [`Streaming::step`] adds new counts and
@@ -579,18 +683,21 @@ impl<'a> Streaming<'a> {
         }
         let npix = f.grid().pixels();
         let b = &state.histogram;
+        let curve = pixel_sum(b, npix);
+        let bg = self.settings.background.on();
+        let prev = state.fit.clone();
+        let floor0 = match (&prev, bg) {
+            (_, false) => 0.0,
+            (Some(p), true) => p.background_per_bin,
+            (None, true) => (curve.iter().cloned().fold(f64::MAX, f64::min) / npix as f64).max(0.0),
+        };
         if state.target.is_empty() {
-            state.target = normalised_max(&time_averaged(b, npix));
+            let light: Vec<f64> = b.iter().map(|v| (v - floor0).max(0.0)).collect();
+            state.target = normalised_max(&time_averaged(&light, npix));
         }
         follow_the_mask(f, &mut state.target, &mut state.admm);
-        let curve = pixel_sum(b, npix);
-        let slope = late_slope(
-            &curve,
-            f.grid().bin_ps,
-            self.settings.slope_window.0,
-            self.settings.slope_window.1,
-        );
-        let prev = state.fit.clone();
+        let bin_ps = f.grid().bin_ps;
+        let slope = floor_slope(&curve, floor0, npix, bin_ps, &self.settings);
         let (mu_a0, mu_s0) = match &prev {
             Some(p) => (p.mu_a, p.mu_s_prime),
             None => {
@@ -603,7 +710,7 @@ impl<'a> Streaming<'a> {
             }
         };
         let iters = if prev.is_none() { 3 } else { 1 };
-        let mut fit = fit_medium_lm(
+        let mut fit = fit_medium_lm_with_floor(
             f,
             &state.target,
             b,
@@ -613,14 +720,29 @@ impl<'a> Streaming<'a> {
                 max_iterations: iters,
                 ..Lm::default()
             },
+            bg,
         );
+        let slope = if bg {
+            floor_slope(&curve, fit.background_per_bin, npix, bin_ps, &self.settings)
+        } else {
+            slope
+        };
         // mu_a follows the current mu_s' and T through the model-corrected slope
         if let Some(s) = &slope {
             fit.mu_a =
                 mu_a_estimates(f, s, fit.mu_s_prime, &state.target, self.settings.mu_a_mode).3;
         }
-        let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE);
+        let vp = varpro(
+            f,
+            &state.target,
+            b,
+            fit.mu_a,
+            fit.mu_s_prime,
+            Need::VALUE,
+            bg,
+        );
         fit.amplitude = vp.amplitude;
+        fit.background_per_bin = vp.background;
         let settings = Settings {
             target: TargetSolver::Admm {
                 iterations: self.admm_per_step,
@@ -647,10 +769,18 @@ impl<'a> Streaming<'a> {
             state.admm = st;
         }
         state.updates += 1;
-        let vp = varpro(f, &state.target, b, fit.mu_a, fit.mu_s_prime, Need::VALUE);
+        let vp = varpro(
+            f,
+            &state.target,
+            b,
+            fit.mu_a,
+            fit.mu_s_prime,
+            Need::VALUE,
+            bg,
+        );
         let model_curve = pixel_sum(&vp.u, npix)
             .iter()
-            .map(|v| v * vp.amplitude)
+            .map(|v| v * vp.amplitude + vp.background * npix as f64)
             .collect();
         let est = StreamEstimate {
             mu_a: fit.mu_a,
@@ -661,6 +791,7 @@ impl<'a> Streaming<'a> {
             low_confidence: low,
             curve,
             model_curve,
+            background_per_bin: vp.background,
         };
         state.fit = Some(fit);
         Ok((state, Some(est)))
