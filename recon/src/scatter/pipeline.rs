@@ -496,16 +496,20 @@ pub fn reconstruct(
         .iter()
         .map(|v| v * vp.amplitude + vp.background * npix as f64)
         .collect();
-    let background_sigma = if bg {
-        linear_sigmas(
-            &vp.u,
-            vp.amplitude,
-            vp.background,
-            settings.count_dispersion,
-        )
-        .1
-    } else {
-        0.0
+    let background_sigma = match (bg, vp.evidence) {
+        (false, _) => 0.0,
+        // the mean of the samples before the arrivals; a floor's counts are Poisson (dark counts
+        // and ambient photons are not replayed Monte Carlo photons)
+        (true, n) if n > 0 => evidence_sigma(vp.background, n, 1.0),
+        (true, _) => {
+            linear_sigmas(
+                &vp.u,
+                vp.amplitude,
+                vp.background,
+                settings.count_dispersion,
+            )
+            .1
+        }
     };
     let b2: f64 = b.iter().map(|v| v * v).sum();
     let poisson_misfit = photons / b2.max(1e-300);
