@@ -1,6 +1,6 @@
 //! Forward models of a slab with a thin mask T inside, as affine maps of T.
 //!
-//! Both models are written as `u(T) = base(t) + L[z(T)]`, where `L` is a lateral convolution
+//! Every model is written as `u(T) = base(t) + L[z(T)]`, where `L` is a lateral convolution
 //! per time bin with a transfer spectrum ([`Spectrum`]) and `z(T) = g + s * embed(T)` is an
 //! image on the lateral domain (`base = 0`, `s = 1` for both models here; the affine form is kept
 //! for models with a laterally uniform part):
@@ -17,6 +17,10 @@
 //!   (Phi * G / M_s rises from 2 at 0 ns to 60 at 3 ns on the 2 x 8 mm slab, mu_s' = 1/mm), so
 //!   no single alpha keeps an opaque region dark without driving the model negative.
 //!   Which model a scene needs is decided on Monte Carlo data.
+//! - **Perforated sheet** ([`super::sheet`]): the sheet as a sink on the plane z = d1 of the full
+//!   slab, every crossing counted; exact for every uniform sheet (T = 1 the full slab, T = 0
+//!   dark), first order in the mask's departure from its mean Tm, which the [`Forward`] holds
+//!   (`base` is then the mean sheet's response less Tm times the k = 0 transfer).
 //!
 //! Units: a plane wave of one photon per pixel area; responses are photons per ps per pixel
 //! (the unknown source amplitude multiplies them).
