@@ -14,6 +14,7 @@ pub use optics::{boundary_factor_a, ImageTerms, KernelKind, Optics, C0_MM_PER_PS
 pub mod fft2;
 pub mod grid;
 pub mod model;
+pub mod sheet;
 pub mod transfer;
 
 pub use grid::{Grid, Irf, Lateral, Outside};
@@ -29,8 +30,8 @@ pub mod target;
 
 pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
-    reconstruct, MediumSolver, MuAMode, RecError, Reconstruction, Settings, StreamEstimate,
-    StreamState, Streaming, TargetSolver,
+    reconstruct, Background, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
+    StreamEstimate, StreamState, Streaming, TargetSolver,
 };
 pub use target::Weights;
 pub mod illum;
