@@ -38,7 +38,7 @@
 //! allowed_hosts = ["lab-pc.local"]   # Host names besides IP literals and localhost
 //! [recon]
 //! kernel = "extrapolated"  # "extrapolated" | "thesis"
-//! model = "full-slab"      # "full-slab" | "thesis"
+//! model = "full-slab"      # "full-slab" | "thesis" | "perforated-sheet"
 //! refresh_hz = 5.0
 //! ```
 
@@ -197,6 +197,9 @@ pub enum ModelName {
     FullSlab,
     /// The thesis's two-slab model.
     Thesis,
+    /// The perforated sheet: a thin absorbing sheet with holes inside the full slab, every
+    /// re-crossing of the sheet plane counted.
+    PerforatedSheet,
 }
 
 /// Live reconstruction settings.
@@ -915,10 +918,13 @@ impl Check<'_> {
         let model = model.and_then(|m| match m.as_str() {
             "full-slab" => Some(ModelName::FullSlab),
             "thesis" => Some(ModelName::Thesis),
+            "perforated-sheet" => Some(ModelName::PerforatedSheet),
             _ => {
                 self.invalid(
                     "recon.model",
-                    format!("expected \"full-slab\" or \"thesis\", got \"{m}\""),
+                    format!(
+                        "expected \"full-slab\", \"thesis\" or \"perforated-sheet\", got \"{m}\""
+                    ),
                 );
                 None
             }

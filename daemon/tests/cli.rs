@@ -539,3 +539,64 @@ fn simulate_mc_two_layers_and_a_reflectance_histogram_from_the_replay() {
         "{drawn} vs R_d {rd}"
     );
 }
+
+/// `--background uniform` and `--model perforated-sheet` reach the reconstruction and
+/// result.json: a floor added to a synthetic folder is estimated (within 5 %, the issue's
+/// bound) and mu_s' stays within 3 % of the floor-free fit; without the flag the floor is
+/// reported as off and zero.
+#[test]
+fn a_background_floor_is_fitted_and_reported_when_asked() {
+    use ndarray::Array3;
+    use ndarray_npy::{ReadNpyExt, WriteNpyExt};
+    let tmp = tempfile::tempdir().unwrap();
+    let meas = tmp.path().join("m");
+    synth(&meas, &["--mask", "wedge"]);
+    let recon = |dir: &Path, extra: &[&str]| -> serde_json::Value {
+        let out = tmp.path().join(format!("r{}", extra.len()));
+        let mut args = vec![
+            "recon",
+            dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let o = allphotons(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let clean = recon(&meas, &[]);
+    assert_eq!(clean["background"], "off");
+    assert_eq!(clean["background_per_bin"], 0.0);
+    // A floor of 20 % of the signal's total, spread evenly over every pixel and bin.
+    let path = meas.join("histogram.npy");
+    let h: Array3<f64> =
+        Array3::read_npy(std::fs::File::open(&path).unwrap()).expect("synth writes float64");
+    let floor = 0.2 * h.sum() / h.len() as f64;
+    let floored = tmp.path().join("floored");
+    std::fs::create_dir(&floored).unwrap();
+    for f in ["scene.toml", "mask.npy"] {
+        std::fs::copy(meas.join(f), floored.join(f)).unwrap();
+    }
+    (&h + floor)
+        .write_npy(std::fs::File::create(floored.join("histogram.npy")).unwrap())
+        .unwrap();
+    let v = recon(&floored, &["--background", "uniform"]);
+    assert_eq!(v["background"], "uniform");
+    let got = v["background_per_bin"].as_f64().unwrap();
+    assert!(
+        (got - floor).abs() <= 0.05 * floor,
+        "floor {got} per bin, added {floor}"
+    );
+    assert!(v["background_sigma_per_bin"].as_f64().unwrap() > 0.0);
+    let (a, b) = (
+        clean["mu_s_prime_per_mm"].as_f64().unwrap(),
+        v["mu_s_prime_per_mm"].as_f64().unwrap(),
+    );
+    assert!((b - a).abs() <= 0.03 * a, "mu_s' {b} with the floor, {a} without");
+    let v = recon(&meas, &["--model", "perforated-sheet", "--lateral", "periodic"]);
+    assert_eq!(v["model"], "perforated-sheet");
+    let o = allphotons(&["recon", meas.to_str().unwrap(), "--background", "grey"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--background"), "{}", stderr(&o));
+}

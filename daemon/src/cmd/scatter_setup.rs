@@ -4,7 +4,8 @@
 use allphotons_config::{Illumination, Irf as ConfigIrf, MaskOutsideFov, ScatterScene};
 use allphotons_recon::scatter::estimate::{Lm, RmsProp};
 use allphotons_recon::scatter::{
-    Grid, Illumination as RecIllumination, ImageTerms, Irf, KernelKind, Lateral, MediumSolver,
+    Background, Grid, Illumination as RecIllumination, ImageTerms, Irf, KernelKind, Lateral,
+    MediumSolver,
     ModelKind, MuAMode, Outside, Settings, SlabScene, TargetSolver, Weights,
 };
 use clap::{Args, ValueEnum};
@@ -19,6 +20,9 @@ pub enum ModelArg {
     Thesis,
     /// Thesis lateral transfer with the full-slab temporal envelope (equals the full slab at T = 1).
     FullSlab,
+    /// A thin absorbing sheet with holes inside the full slab, every re-crossing of the sheet
+    /// plane counted (the mean sheet exactly, the mask's departure from it to first order).
+    PerforatedSheet,
 }
 
 /// Kernel boundary condition on the command line.
@@ -89,6 +93,7 @@ fn model_kind(m: ModelArg) -> ModelKind {
     match m {
         ModelArg::Thesis => ModelKind::Thesis,
         ModelArg::FullSlab => ModelKind::FullSlab,
+        ModelArg::PerforatedSheet => ModelKind::PerforatedSheet,
     }
 }
 
@@ -283,6 +288,19 @@ pub struct MethodFlags {
     /// Initial mu_s', 1/mm.
     #[arg(long)]
     pub mu_s_initial: Option<f64>,
+    /// A constant floor beside the scattered light (dark counts, ambient light), fitted with
+    /// the medium and the target: `off` or `uniform` (one floor for every pixel and bin).
+    #[arg(long, value_enum)]
+    pub background: Option<BackgroundArg>,
+}
+
+/// The background floor on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum BackgroundArg {
+    /// No floor: the counts are the scattered light alone.
+    Off,
+    /// One non-negative floor in every pixel and bin, fitted jointly.
+    Uniform,
 }
 
 impl MethodFlags {
@@ -363,6 +381,12 @@ impl MethodFlags {
                 anyhow::bail!("--mu-s-initial must be > 0 /mm, got {m}");
             }
             s.mu_s_initial = m;
+        }
+        if let Some(b) = self.background {
+            s.background = match b {
+                BackgroundArg::Off => Background::Off,
+                BackgroundArg::Uniform => Background::Uniform,
+            };
         }
         Ok(s)
     }

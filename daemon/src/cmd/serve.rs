@@ -124,6 +124,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let model = ModelFlags {
         model: match rig_config.recon.model {
             ModelName::Thesis => ModelArg::Thesis,
+            ModelName::PerforatedSheet => ModelArg::PerforatedSheet,
             _ => ModelArg::FullSlab,
         },
         kernel: match rig_config.recon.kernel {
