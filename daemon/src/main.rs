@@ -5,8 +5,6 @@
 
 mod client;
 mod cmd;
-mod serve;
-mod signal;
 
 use clap::{Parser, Subcommand};
 

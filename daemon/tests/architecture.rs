@@ -144,8 +144,18 @@ fn each_crate_knows_less_than_the_one_above_it() {
         // The engine runs the rig: no HTTP, no async runtime, no command line.
         (
             "allphotons-engine",
-            &["axum", "hyper", "tokio", "clap", "ureq", "tower"],
+            &[
+                "axum",
+                "hyper",
+                "tokio",
+                "clap",
+                "ureq",
+                "tower",
+                "allphotons-service",
+            ],
         ),
+        // The service serves the engine: no command line.
+        ("allphotons-service", &["clap", "allphotons-daemon"]),
     ];
     let mut wrong = Vec::new();
     for (krate, not) in forbidden {
@@ -167,6 +177,7 @@ fn each_crate_knows_less_than_the_one_above_it() {
     // And the daemon binary is built on the engine and the store, not beside them.
     for dep in [
         "allphotons-engine",
+        "allphotons-service",
         "allphotons-runstore",
         "allphotons-files",
     ] {

@@ -593,8 +593,14 @@ fn a_background_floor_is_fitted_and_reported_when_asked() {
         clean["mu_s_prime_per_mm"].as_f64().unwrap(),
         v["mu_s_prime_per_mm"].as_f64().unwrap(),
     );
-    assert!((b - a).abs() <= 0.03 * a, "mu_s' {b} with the floor, {a} without");
-    let v = recon(&meas, &["--model", "perforated-sheet", "--lateral", "periodic"]);
+    assert!(
+        (b - a).abs() <= 0.03 * a,
+        "mu_s' {b} with the floor, {a} without"
+    );
+    let v = recon(
+        &meas,
+        &["--model", "perforated-sheet", "--lateral", "periodic"],
+    );
     assert_eq!(v["model"], "perforated-sheet");
     let o = allphotons(&["recon", meas.to_str().unwrap(), "--background", "grey"]);
     assert!(!o.status.success());

@@ -5,7 +5,11 @@
 //! - [`scan`]: stage scans (plan, pre-flight against the soft limits, per-point acquisition and
 //!   localisation, resume, the calibration report);
 //! - [`rig`]: the devices of a `rig.toml` opened through the real drivers (SuperK with its
-//!   SELECT, APT and Zaber stages) and the laser mirrored into the simulated optics.
+//!   SELECT, APT and Zaber stages) and the laser mirrored into the simulated optics;
+//! - [`scatter_setup`]: a measurement folder and a [`scatter_setup::ReconModel`] to `recon`'s
+//!   numerical scene;
+//! - [`report`]: a reconstruction of a measurement folder with its `result.json` and PNGs, and
+//!   a run's report (export, then reconstruct).
 //!
 //! **Architecture invariant:** the engine knows devices through the `drivers` traits, data
 //! through `runstore` and `files`, physics through `recon`; it knows no HTTP, no async runtime
@@ -13,5 +17,7 @@
 //! Emission is on only inside an `EmissionGuard`, which switches it off on every path out.
 
 pub mod acquire;
+pub mod report;
 pub mod rig;
 pub mod scan;
+pub mod scatter_setup;

@@ -12,17 +12,15 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use allphotons_config::{parse_scatter_scene, RigConfig};
+use allphotons_config::RigConfig;
 use allphotons_drivers::codec::spad::Mode;
-use allphotons_recon::scatter::{Forward, Settings};
 use anyhow::Context;
 use clap::Args;
 use serde_json::json;
 
-use super::scatter_setup::{slab_scene, ModelFlags};
-use allphotons_engine::acquire::live::LiveSetup;
-use allphotons_engine::acquire::{sim, Acquisition, Request, Setup, State};
-use allphotons_runstore::{RunSpec, RunStore, WriterSettings};
+use super::scatter_setup::ModelFlags;
+use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::acquire::{Acquisition, Request, State};
 
 /// Arguments of `acquire`.
 #[derive(Debug, Args)]
@@ -80,109 +78,6 @@ pub struct AcquireArgs {
     pub json: bool,
 }
 
-/// What every acquisition on the built-in simulated rig needs besides the devices: shared by
-/// `acquire --sim` (one acquisition) and `serve --sim` (one [`Setup`] per acquisition).
-#[derive(Debug, Clone)]
-pub struct SimTemplate {
-    rig_config: RigConfig,
-    store: PathBuf,
-    scene: allphotons_config::ScatterScene,
-    scene_toml: String,
-    window: allphotons_engine::acquire::TimeWindow,
-    model: ModelFlags,
-    live: bool,
-    seed: u64,
-    rig_name: String,
-}
-
-/// Builds the simulated rig (camera seed `seed`) and the template of its acquisitions.
-pub fn sim_rig(
-    rig_config: &RigConfig,
-    seed: u64,
-    model: ModelFlags,
-    live: bool,
-    store: PathBuf,
-) -> anyhow::Result<(sim::SimRig, SimTemplate)> {
-    let replay = sim::shipped_replay()?;
-    let sim_rig = sim::build(&replay, seed)?;
-    let scene = parse_scatter_scene(
-        &sim_rig.scene_toml,
-        std::path::Path::new("<built-in sim scene>"),
-    )
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let template = SimTemplate {
-        rig_config: rig_config.clone(),
-        store,
-        scene,
-        scene_toml: sim_rig.scene_toml.clone(),
-        window: sim_rig.window,
-        model,
-        live,
-        seed,
-        rig_name: "built-in sim".to_owned(),
-    };
-    Ok((sim_rig, template))
-}
-
-impl SimTemplate {
-    /// Names the rig (the rig file) in each run's manifest instead of "built-in sim".
-    pub fn with_rig_name(mut self, name: impl Into<String>) -> Self {
-        self.rig_name = name.into();
-        self
-    }
-
-    /// The run store.
-    pub fn store(&self) -> RunStore {
-        RunStore::new(&self.store)
-    }
-
-    /// The setup of one acquisition (a fresh live reconstruction each time).
-    pub fn setup(&self) -> anyhow::Result<Setup> {
-        let live = if self.live {
-            let slab = slab_scene(
-                &self.scene,
-                None,
-                None,
-                (32, 32, self.window.bins),
-                &self.model,
-            )?;
-            Some(LiveSetup {
-                forward: Forward::new(slab),
-                settings: Settings::default(),
-                final_steps: 5,
-            })
-        } else {
-            None
-        };
-        let rig_config = &self.rig_config;
-        let (model, kernel) = self.model.names();
-        Ok(Setup {
-            store: self.store(),
-            writer: WriterSettings {
-                flush_interval: Duration::from_millis(rig_config.storage.flush_interval_ms),
-                capacity: rig_config.storage.writer_capacity,
-            },
-            spec: RunSpec {
-                config: json!({
-                    "rig": self.rig_name,
-                    "storage": {"flush_interval_ms": rig_config.storage.flush_interval_ms, "writer_capacity": rig_config.storage.writer_capacity},
-                    "laser": {"max_power_percent": rig_config.laser.max_power_percent, "wavelength_nm": rig_config.laser.wavelength_nm},
-                    "live_recon": {"model": model, "kernel": kernel},
-                    "sim": {"replay": "slab2x8-a", "seed": self.seed},
-                }),
-                devices: Default::default(),
-                parameters: json!({}),
-                scene_toml: Some(self.scene_toml.clone()),
-            },
-            window: self.window,
-            increment_interval: Duration::from_millis(100),
-            max_power_percent: rig_config.laser.max_power_percent,
-            wavelength_nm: rig_config.laser.wavelength_nm,
-            live,
-        })
-    }
-}
-
 /// Runs `acquire`.
 pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
     if args.server.is_some() || args.config.is_some() {
@@ -205,7 +100,7 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
     let (sim_rig, template) = sim_rig(
         &rig_config,
         args.seed,
-        args.model.clone(),
+        args.model.to_model()?,
         !args.no_live,
         store,
     )?;
@@ -452,7 +347,7 @@ pub fn watch_signals() -> anyhow::Result<Arc<AtomicBool>> {
         .build()
         .context("cannot start the signal runtime")?;
     let mut signals = runtime
-        .block_on(async { crate::signal::Signals::install() })
+        .block_on(async { allphotons_service::signal::Signals::install() })
         .context("cannot install the SIGINT/SIGTERM handlers")?;
     let set = Arc::clone(&flag);
     std::thread::Builder::new()

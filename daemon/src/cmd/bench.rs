@@ -14,8 +14,8 @@ use allphotons_recon::scatter::{reconstruct, Forward, Settings, Streaming};
 use clap::{Args, Subcommand};
 use serde_json::json;
 
-use super::scatter_setup::{measurement_scene, to_tyx};
 use super::synth::{write_scatter, ScatterArgs};
+use allphotons_engine::scatter_setup::{measurement_scene, to_tyx};
 use allphotons_files::folder;
 
 /// What to time.
@@ -148,7 +148,7 @@ pub fn measure_recon(a: &BenchReconArgs) -> anyhow::Result<serde_json::Value> {
     let synth = ScatterArgs::defaults(&case);
     write_scatter(&synth)?;
     let m = folder::load_measurement(&case)?;
-    let scene = measurement_scene(&m, &synth.model)?;
+    let scene = measurement_scene(&m, &synth.model.to_model()?)?;
     let b = to_tyx(&m.histogram);
     let forward = Forward::new(scene);
     let thesis = time_it(a.repeat, || {

@@ -29,7 +29,7 @@ use anyhow::Context;
 use clap::Args;
 use serde_json::{json, Value};
 
-use super::acquire::sim_rig;
+use allphotons_engine::acquire::sim::sim_rig;
 use allphotons_engine::acquire::{Acquisition, Request, Rig, State};
 
 /// The PF32's full-frame rate, frames/s (hardware.md E.4).
@@ -163,7 +163,7 @@ fn engine_run(
     let (sim, template) = sim_rig(
         &RigConfig::sim(),
         1,
-        super::bench_study::default_flags(),
+        super::bench_study::default_flags().to_model()?,
         true,
         store.clone(),
     )?;
@@ -255,7 +255,7 @@ fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
     let (mut sim, _) = sim_rig(
         &RigConfig::sim(),
         1,
-        super::bench_study::default_flags(),
+        super::bench_study::default_flags().to_model()?,
         false,
         std::env::temp_dir(),
     )?;

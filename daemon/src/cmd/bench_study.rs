@@ -26,10 +26,9 @@ use allphotons_sim_devices::replay::{Face, HistogramSpec, Replay};
 use anyhow::Context;
 use clap::Args;
 
-use super::scatter_setup::{
-    measurement_scene, to_tyx, KernelArg, LateralArg, ModelArg, ModelFlags,
-};
+use super::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
 use super::synth::{write_scatter, ScatterArgs};
+use allphotons_engine::scatter_setup::{measurement_scene, to_tyx};
 use allphotons_files::folder::{self, Measurement};
 use allphotons_files::png::{write_curves_png, write_points_png, PointSeries};
 
@@ -333,7 +332,7 @@ fn misfit_noise(b: &[f64]) -> f64 {
 }
 
 fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result<Row> {
-    let scene = measurement_scene(&case.m, &m.flags)?;
+    let scene = measurement_scene(&case.m, &m.flags.to_model()?)?;
     let npix = scene.grid.ny * scene.grid.nx;
     let (bin_ps, t0_ps) = (scene.grid.bin_ps, scene.grid.t0_ps);
     let thick = scene.d1_mm + scene.d2_mm;
@@ -842,6 +841,7 @@ fn model_variants() -> Vec<(String, ModelFlags, bool, usize)> {
                 match model {
                     M::Thesis => "thesis-model",
                     M::FullSlab => "full-slab",
+                    M::PerforatedSheet => "perforated-sheet",
                 },
                 match kernel {
                     K::Thesis => "thesis-kernel",

@@ -21,10 +21,11 @@ use anyhow::Context;
 use clap::Args;
 use serde_json::json;
 
-use super::acquire::sim_rig;
-use super::recon::run_recon;
-use super::scatter_setup::{KernelArg, LateralArg, MethodFlags, ModelArg, ModelFlags, PresetArg};
+use allphotons_engine::acquire::sim::sim_rig;
 use allphotons_engine::acquire::{sim, Acquisition, Request, State};
+use allphotons_engine::report::run_recon;
+use allphotons_engine::scatter_setup::ReconModel;
+use allphotons_recon::scatter::{KernelKind, Lateral, ModelKind, Settings};
 
 /// Arguments of `demo`.
 #[derive(Debug, Args)]
@@ -59,16 +60,16 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "--photons {} must be at least 1",
         args.photons
     );
-    let model = ModelFlags {
-        model: ModelArg::Thesis,
-        kernel: KernelArg::Extrapolated,
-        lateral: LateralArg::Padded,
+    let model = ReconModel {
+        model: ModelKind::Thesis,
+        kernel: KernelKind::Extrapolated,
+        lateral: Lateral::ZeroPadded,
         tsub: 4,
         image_pairs: None,
     };
     let store = args.out.join("runs");
     let rig_config = RigConfig::sim();
-    let (rig, template) = sim_rig(&rig_config, 1, model.clone(), true, store.clone())?;
+    let (rig, template) = sim_rig(&rig_config, 1, model, true, store.clone())?;
     let optics = rig.optics.clone();
     let request = Request {
         duration: Duration::from_secs_f64(args.seconds),
@@ -114,21 +115,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .store()
         .export(&manifest.run_id, &meas, None)
         .with_context(|| format!("exporting run {}", manifest.run_id))?;
-    let method = MethodFlags {
-        preset: PresetArg::Default,
-        medium_solver: None,
-        solver: None,
-        mu_a: None,
-        weights: None,
-        l1: None,
-        tv: None,
-        tikhonov: None,
-        admm_iterations: None,
-        alternations: None,
-        mu_s_initial: None,
-    };
     let recon_dir = args.out.join("recon");
-    let r = run_recon(&meas, &recon_dir, &model, &method)?;
+    let r = run_recon(&meas, &recon_dir, &model, &Settings::default())?;
     let replay = sim::shipped_replay()?;
     let truth_mu_s = replay.header.slab.mu_s_prime();
     let iou = replay

@@ -1,18 +1,11 @@
 //! `allphotons recon <folder> --out <dir>`: reconstruct a through-scattering measurement.
 
-use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::path::PathBuf;
 
-use allphotons_recon::scatter::{
-    reconstruct, Forward, MediumSolver, MisfitTest, Reconstruction, Settings, TargetSolver,
-};
-use anyhow::Context;
 use clap::Args;
-use ndarray::Array2;
-use serde_json::json;
 
-use super::scatter_setup::{measurement_scene, to_tyx, MethodFlags, ModelFlags};
-use allphotons_files::{folder, npy, png};
+use super::scatter_setup::{MethodFlags, ModelFlags};
+use allphotons_engine::report::run_recon;
 
 /// Arguments of `recon`.
 #[derive(Debug, Args)]
@@ -31,178 +24,14 @@ pub struct ReconArgs {
     pub json: bool,
 }
 
-/// What a finished reconstruction wrote.
-#[derive(Debug)]
-pub struct ReconOutput {
-    /// The result document.
-    pub result: serde_json::Value,
-    /// The reconstruction itself.
-    pub rec: Reconstruction,
-}
-
-fn describe_settings(s: &Settings) -> serde_json::Value {
-    json!({
-        "medium_solver": match s.medium { MediumSolver::Lm(_) => "lm", MediumSolver::RmsProp(_) => "rmsprop", _ => "other" },
-        "target_solver": match s.target { TargetSolver::Admm { .. } => "admm", TargetSolver::Tikhonov => "tikhonov", _ => "other" },
-        "admm_iterations": match s.target { TargetSolver::Admm { iterations } => Some(iterations), _ => None },
-        "mu_a_estimate": s.mu_a_mode.name(),
-        "weights": format!("{:?}", s.weights),
-        "alternations": s.alternations,
-        "mu_s_initial_per_mm": s.mu_s_initial,
-        "misfit_false_alarm": s.misfit_false_alarm,
-    })
-}
-
-/// The model-bias test for result.json.
-pub fn describe_misfit_test(t: &MisfitTest) -> serde_json::Value {
-    let finite = |v: f64| v.is_finite().then_some(v);
-    json!({
-        "statistic": finite(t.statistic),
-        "sigma": finite(t.sigma),
-        "dof": t.dof,
-        "z": finite(t.z),
-        "p_value": t.p_value,
-        "false_alarm": t.false_alarm,
-        "dispersion": t.dispersion,
-        "variance_coefficients": t.coefficients,
-        "biased": t.biased,
-    })
-}
-
-/// Loads, reconstructs and writes the outputs.
-pub fn run_recon(
-    folder_path: &Path,
-    out: &Path,
-    model: &ModelFlags,
-    method: &MethodFlags,
-) -> anyhow::Result<ReconOutput> {
-    let started = Instant::now();
-    let m = folder::load_measurement(folder_path)?;
-    let scene = measurement_scene(&m, model)
-        .with_context(|| format!("{}", folder_path.join("scene.toml").display()))?;
-    let mut settings = method.settings()?;
-    let (ny, nx, nt) = m.histogram.dim();
-    let b = to_tyx(&m.histogram);
-    // The counts' dispersion is a property of the data: 1 for a camera, 1 + counts / N_eff for
-    // a histogram redrawn from replay data (scene.toml sensor.replay_effective_photons).
-    settings.count_dispersion = m.scene.sensor.count_dispersion(b.iter().sum());
-    settings.count_variance_coefficients = m
-        .scene
-        .sensor
-        .replay_variance_coefficients
-        .unwrap_or([1.0, 1.0]);
-    let forward = Forward::new(scene);
-    let rec = reconstruct(&forward, &b, &settings)
-        .with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
-    let wall = started.elapsed().as_secs_f64();
-    // A folder exported from a run carries export.json: a damaged run log makes the result
-    // low-confidence, whatever the fit says.
-    let mut low_confidence = rec.low_confidence.clone();
-    match allphotons_runstore::ExportNote::read(folder_path) {
-        Ok(Some(note)) => low_confidence.extend(note.low_confidence_reasons),
-        Ok(None) => {}
-        Err(why) => low_confidence.push(format!("the run's export note is unusable: {why}")),
-    }
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("cannot create the output folder {}", out.display()))?;
-    let img = |v: &[f64]| Array2::from_shape_vec((ny, nx), v.to_vec()).expect("grid shape");
-    npy::write_npy(&out.join("target.npy"), &img(&rec.target))?;
-    npy::write_npy(&out.join("target_raw.npy"), &img(&rec.target_raw))?;
-    npy::write_npy(&out.join("time_averaged.npy"), &img(&rec.time_averaged))?;
-    npy::write_npy(&out.join("early.npy"), &img(&rec.early.0))?;
-    let (t, ta, e) = (img(&rec.target), img(&rec.time_averaged), img(&rec.early.0));
-    png::write_gray_png(&out.join("target.png"), t.view(), 8)?;
-    png::write_panels_png(
-        &out.join("comparison.png"),
-        &[
-            ("target", t.view()),
-            ("time-averaged", ta.view()),
-            ("early photons", e.view()),
-        ],
-        8,
-    )?;
-    let times: Vec<f64> = (0..nt)
-        .map(|i| forward.grid().bin_centre(i) / 1000.0)
-        .collect();
-    png::write_curves_png(
-        &out.join("curve.png"),
-        &times,
-        &[
-            ("data", &rec.curves.0, [30, 30, 30]),
-            ("model fit", &rec.curves.1, [200, 40, 40]),
-        ],
-        true,
-        640,
-        400,
-    )?;
-    // mu_s' convergence: the estimate after each mu_s' / T alternation round.
-    let rounds: Vec<f64> = (1..=rec.mu_s_history.len()).map(|r| r as f64).collect();
-    png::write_points_png(
-        &out.join("convergence.png"),
-        &[(
-            "mu_s' (1/mm) per round",
-            &rounds
-                .iter()
-                .copied()
-                .zip(rec.mu_s_history.iter().copied())
-                .collect::<Vec<_>>(),
-            [40, 80, 190],
-            true,
-        )],
-        false,
-        false,
-        "alternation round",
-        "mu_s', 1/mm",
-        false,
-        640,
-        400,
-    )?;
-    let (model_name, kernel_name) = model.names();
-    let result = json!({
-        "folder": m.dir.display().to_string(),
-        "mu_a_per_mm": rec.mu_a,
-        "mu_s_prime_per_mm": rec.mu_s_prime,
-        "kernel": kernel_name,
-        "model": model_name,
-        "image_pairs": rec.image_pairs,
-        "image_pairs_setting": model.images()?.describe(),
-        "lateral": format!("{:?}", forward.grid().lateral).to_lowercase(),
-        "iterations": rec.iterations,
-        "misfit": rec.relative_misfit,
-        "misfit_poisson_expected": rec.poisson_misfit,
-        "count_dispersion": rec.misfit_test.dispersion,
-        "replay_effective_photons": m.scene.sensor.replay_effective_photons,
-        "replay_variance_coefficients": m.scene.sensor.replay_variance_coefficients,
-        "model_bias_test": describe_misfit_test(&rec.misfit_test),
-        "wall_time_s": wall,
-        "mu_a_estimates_per_mm": {
-            "naive_slope": rec.mu_a_naive,
-            "closed_form_corrected": rec.mu_a_closed_form_corrected,
-            "model_corrected": rec.mu_a_model_corrected,
-        },
-        "mu_s_prime_history_per_mm": rec.mu_s_history,
-        "closed_form_patterson": rec.closed_form.map(|c| json!({"mu_a_per_mm": c.mu_a, "mu_s_prime_per_mm": c.mu_s_prime, "t_max_ps": c.t_max_ps})),
-        "amplitude": rec.amplitude,
-        "background": settings.background.name(),
-        "background_per_bin": rec.background_per_bin,
-        "background_sigma_per_bin": rec.background_sigma_per_bin,
-        "photons": rec.photons,
-        "early_gate_last_bin": rec.early.1,
-        "low_confidence": !low_confidence.is_empty(),
-        "low_confidence_reasons": low_confidence,
-        "settings": describe_settings(&settings),
-        "warnings": m.warnings,
-        "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png", "convergence.png"],
-    });
-    let text = serde_json::to_string_pretty(&result)?;
-    std::fs::write(out.join("result.json"), text + "\n")
-        .with_context(|| format!("cannot write {}", out.join("result.json").display()))?;
-    Ok(ReconOutput { result, rec })
-}
-
 /// Runs `recon`.
 pub fn run(args: ReconArgs) -> anyhow::Result<()> {
-    let o = run_recon(&args.folder, &args.out, &args.model, &args.method)?;
+    let o = run_recon(
+        &args.folder,
+        &args.out,
+        &args.model.to_model()?,
+        &args.method.settings()?,
+    )?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&o.result)?);
     } else {

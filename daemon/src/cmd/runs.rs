@@ -6,15 +6,15 @@
 //! it and check that recovery keeps every record it was told is durable.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, Subcommand};
 use serde_json::json;
 
-use super::recon::run_recon;
 use super::scatter_setup::{MethodFlags, ModelFlags};
+use allphotons_engine::report::{write_report, REPORT_DIR};
 
 use allphotons_runstore::record::{Counts, HistogramIncrement};
 use allphotons_runstore::{
@@ -99,42 +99,6 @@ pub enum RunsCommand {
     },
 }
 
-/// The report folder inside a run's folder.
-pub const REPORT_DIR: &str = "report";
-
-/// Exports run `id` into `out` and reconstructs it there (result.json, PNGs); returns the
-/// result document with the run id added.
-pub fn write_report(
-    store: &RunStore,
-    id: &str,
-    out: &Path,
-    model: &ModelFlags,
-    method: &MethodFlags,
-) -> anyhow::Result<serde_json::Value> {
-    store.export(id, out, None)?;
-    let o = run_recon(out, out, model, method)
-        .with_context(|| format!("reconstructing run {id} for its report"))?;
-    let mut result = o.result;
-    result["run_id"] = json!(id);
-    let path = out.join("result.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&result)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(result)
-}
-
-/// The default model and method flags (what `runs report ID` uses with no flags).
-pub fn default_report_flags() -> (ModelFlags, MethodFlags) {
-    #[derive(Parser)]
-    struct Defaults {
-        #[command(flatten)]
-        model: ModelFlags,
-        #[command(flatten)]
-        method: MethodFlags,
-    }
-    let d = Defaults::parse_from(["report"]);
-    (d.model, d.method)
-}
-
 /// Runs a `runs` subcommand.
 pub fn run(args: RunsArgs) -> anyhow::Result<()> {
     if let Some(server) = &args.server {
@@ -199,7 +163,7 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
             // The id is a name, never a path: checked before it builds the default folder.
             allphotons_runstore::validate_run_id(&id)?;
             let out = out.unwrap_or_else(|| store.root().join(&id).join(REPORT_DIR));
-            let o = write_report(&store, &id, &out, &model, &method)?;
+            let o = write_report(&store, &id, &out, &model.to_model()?, &method.settings()?)?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&o)?);
             } else {

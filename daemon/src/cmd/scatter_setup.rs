@@ -1,17 +1,14 @@
-//! Shared between `recon`, `synth scatter`, `demo` and `bench`: turning a measurement folder
-//! into the numerical scene, the histogram layout change, and the method flags.
+//! The model and method flags shared by `recon`, `synth scatter`, `demo`, `runs report` and
+//! `bench`: clap's view of a reconstruction, turned into the engine's plain
+//! [`ReconModel`] and `recon`'s [`Settings`].
 
-use allphotons_config::{Illumination, Irf as ConfigIrf, MaskOutsideFov, ScatterScene};
+use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_recon::scatter::estimate::{Lm, RmsProp};
 use allphotons_recon::scatter::{
-    Background, Grid, Illumination as RecIllumination, ImageTerms, Irf, KernelKind, Lateral,
-    MediumSolver,
-    ModelKind, MuAMode, Outside, Settings, SlabScene, TargetSolver, Weights,
+    Background, KernelKind, Lateral, MediumSolver, ModelKind, MuAMode, Settings, TargetSolver,
+    Weights,
 };
 use clap::{Args, ValueEnum};
-use ndarray::Array3;
-
-use allphotons_files::folder::Measurement;
 
 /// Forward model choice on the command line.
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -66,26 +63,30 @@ pub struct ModelFlags {
 }
 
 impl ModelFlags {
-    /// The image-sum setting, checked.
-    pub fn images(&self) -> anyhow::Result<ImageTerms> {
+    /// The model these flags choose, checked with the flags' names in the messages.
+    pub fn to_model(&self) -> anyhow::Result<ReconModel> {
         match (self.image_pairs, self.kernel) {
-            (None, _) => Ok(ImageTerms::Converged),
             (Some(_), KernelArg::Thesis) => anyhow::bail!(
                 "--image-pairs applies to the extrapolated kernel; the thesis kernel is defined \
                  by its four image terms (m = 0, -1): leave --image-pairs out or use \
                  --kernel extrapolated"
             ),
             (Some(0), _) => anyhow::bail!("--image-pairs must be at least 1, got 0"),
-            (Some(p), _) => Ok(ImageTerms::Pairs(p)),
+            _ => {}
         }
-    }
-
-    /// Names for reports.
-    pub fn names(&self) -> (&'static str, &'static str) {
-        (
-            model_kind(self.model).name(),
-            kernel_kind(self.kernel).name(),
-        )
+        if self.tsub == 0 || self.tsub > 64 {
+            anyhow::bail!("--tsub must be between 1 and 64, got {}", self.tsub);
+        }
+        Ok(ReconModel {
+            model: model_kind(self.model),
+            kernel: kernel_kind(self.kernel),
+            lateral: match self.lateral {
+                LateralArg::Periodic => Lateral::Periodic,
+                LateralArg::Padded => Lateral::ZeroPadded,
+            },
+            tsub: self.tsub,
+            image_pairs: self.image_pairs,
+        })
     }
 }
 
@@ -102,107 +103,6 @@ fn kernel_kind(k: KernelArg) -> KernelKind {
         KernelArg::Thesis => KernelKind::Thesis,
         KernelArg::Extrapolated => KernelKind::Extrapolated,
     }
-}
-
-/// Builds the numerical scene for a histogram of `(ny, nx, nt)`.
-pub fn slab_scene(
-    scene: &ScatterScene,
-    irf: Option<&[f64]>,
-    illumination_image: Option<&[f64]>,
-    shape: (usize, usize, usize),
-    flags: &ModelFlags,
-) -> anyhow::Result<SlabScene> {
-    if flags.tsub == 0 || flags.tsub > 64 {
-        anyhow::bail!("--tsub must be between 1 and 64, got {}", flags.tsub);
-    }
-    let (ny, nx, nt) = shape;
-    let p = scene.sensor.pixel_pitch_mm;
-    let illumination = match &scene.illumination {
-        Illumination::Uniform => RecIllumination::Uniform,
-        Illumination::Gaussian {
-            sigma_mm,
-            center_mm,
-        } => RecIllumination::Gaussian {
-            sigma_mm: *sigma_mm,
-            center_mm: center_mm.unwrap_or([0.5 * nx as f64 * p, 0.5 * ny as f64 * p]),
-        },
-        Illumination::Image { file } => match illumination_image {
-            Some(img) => RecIllumination::Image(img.to_vec()),
-            None => {
-                anyhow::bail!("scene.toml names illumination.file = {file:?} but it was not loaded")
-            }
-        },
-        other => anyhow::bail!("scene.toml [illumination] {other:?} is not supported"),
-    };
-    let s = &scene.sensor;
-    let irf = match (&s.irf, irf) {
-        (ConfigIrf::None, _) => Irf::None,
-        (ConfigIrf::Gaussian { fwhm_ps }, _) => Irf::Gaussian { fwhm_ps: *fwhm_ps },
-        (ConfigIrf::File(_), Some(v)) => Irf::Sampled(v.to_vec()),
-        (ConfigIrf::File(p), None) => {
-            anyhow::bail!("scene.toml names sensor.irf = {p:?} but it was not loaded")
-        }
-        (other, _) => anyhow::bail!("scene.toml sensor irf {other:?} is not supported"),
-    };
-    Ok(SlabScene {
-        grid: Grid {
-            ny,
-            nx,
-            nt,
-            pitch_mm: s.pixel_pitch_mm,
-            bin_ps: s.bin_width_ps,
-            t0_ps: s.t0_ps,
-            tsub: flags.tsub,
-            lateral: match flags.lateral {
-                LateralArg::Periodic => Lateral::Periodic,
-                LateralArg::Padded => Lateral::ZeroPadded,
-            },
-            irf,
-        },
-        n: scene.medium.n,
-        n_outside: scene.medium.n_outside,
-        d1_mm: scene.medium.d1_mm,
-        d2_mm: scene.medium.d2_mm,
-        outside: match scene.medium.mask_outside_fov {
-            MaskOutsideFov::Clear => Outside::Clear,
-            _ => Outside::Opaque,
-        },
-        kernel: kernel_kind(flags.kernel),
-        images: flags.images()?,
-        model: model_kind(flags.model),
-        illumination,
-    })
-}
-
-/// The scene of a loaded measurement folder.
-pub fn measurement_scene(m: &Measurement, flags: &ModelFlags) -> anyhow::Result<SlabScene> {
-    let irf = m.irf.as_ref().map(|a| a.to_vec());
-    let img = m
-        .illumination_image
-        .as_ref()
-        .map(|a| a.iter().cloned().collect::<Vec<f64>>());
-    slab_scene(
-        &m.scene,
-        irf.as_deref(),
-        img.as_deref(),
-        m.histogram.dim(),
-        flags,
-    )
-}
-
-/// (y, x, t) array to the `[t][y][x]` layout of `recon`.
-pub fn to_tyx(h: &Array3<f64>) -> Vec<f64> {
-    let (ny, nx, nt) = h.dim();
-    let mut out = vec![0.0; ny * nx * nt];
-    for ((y, x, t), v) in h.indexed_iter() {
-        out[(t * ny + y) * nx + x] = *v;
-    }
-    out
-}
-
-/// `[t][y][x]` back to a (y, x, t) array.
-pub fn from_tyx(v: &[f64], ny: usize, nx: usize, nt: usize) -> Array3<f64> {
-    Array3::from_shape_fn((ny, nx, nt), |(y, x, t)| v[(t * ny + y) * nx + x])
 }
 
 /// Which parts of the method to use.

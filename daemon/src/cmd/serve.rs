@@ -1,5 +1,5 @@
 //! `allphotons serve [--config rig.toml | --sim] [--listen ADDR] [--token T]`: the lab daemon
-//! (`crate::serve`) on a rig.
+//! (`allphotons_service`) on a rig.
 //!
 //! The first line on stdout is `listening on http://ADDR` with the bound address (so
 //! `--listen 127.0.0.1:0` can be used and read back); everything else is tracing logs on
@@ -16,16 +16,15 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use allphotons_config::rig::{KernelName, ModelName};
 use allphotons_config::{parse_rig, RigConfig};
 use allphotons_drivers::device::Instrument;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
-use super::acquire::sim_rig;
-use super::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
-use crate::serve::{check_listen, controller::Parts, Options};
+use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_runstore::RunStore;
+use allphotons_service::{check_listen, controller::Parts, Options};
 
 /// Log output format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -121,20 +120,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             refused.join("; ")
         );
     }
-    let model = ModelFlags {
-        model: match rig_config.recon.model {
-            ModelName::Thesis => ModelArg::Thesis,
-            ModelName::PerforatedSheet => ModelArg::PerforatedSheet,
-            _ => ModelArg::FullSlab,
-        },
-        kernel: match rig_config.recon.kernel {
-            KernelName::Thesis => KernelArg::Thesis,
-            _ => KernelArg::Extrapolated,
-        },
-        lateral: LateralArg::Periodic,
-        tsub: 4,
-        image_pairs: None,
-    };
+    let model = ReconModel::live(&rig_config.recon);
     let store_root = args
         .store
         .clone()
@@ -165,7 +151,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         sim.rig.source = source;
         reopen_source = Some(
             Box::new(move |_attempt: u64| open().map_err(|e| format!("{e:#}")))
-                as crate::serve::controller::ReopenSource,
+                as allphotons_service::controller::ReopenSource,
         );
     }
     let stage = match (&rig_config.devices.stage, &rig_config.stage) {
@@ -183,7 +169,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         Some(dev) if dev.driver == "sim" => {
             let (devices, optics) = super::scan::sim_devices_and_optics(args.seed)?;
             let make = super::scan::sim_setup(&super::scan::sim_scene()?, &devices);
-            let parts = crate::serve::scans::ScanParts {
+            let parts = allphotons_service::scans::ScanParts {
                 devices,
                 make_setup: Box::new(make),
                 laser: rig_config.laser.clone(),
@@ -215,7 +201,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         store_root: store_root.clone(),
         // With a real laser its own status is the word on emission, not the mirror.
         emission_probe: (!real_laser).then(|| {
-            Box::new(move || optics.emission()) as crate::serve::controller::EmissionProbe
+            Box::new(move || optics.emission()) as allphotons_service::controller::EmissionProbe
         }),
         reopen_camera: Some(Box::new(move |attempt| {
             spec.reopen(&reopen_optics, &faults, attempt)
@@ -239,5 +225,5 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         deadline: Duration::from_secs_f64(args.shutdown_deadline_s),
         store,
     };
-    crate::serve::run(options, parts)
+    allphotons_service::run(options, parts)
 }

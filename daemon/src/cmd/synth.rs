@@ -9,7 +9,8 @@ use clap::{Args, Subcommand};
 use ndarray::Array2;
 use rand::SeedableRng;
 
-use super::scatter_setup::{from_tyx, slab_scene, ModelFlags};
+use super::scatter_setup::ModelFlags;
+use allphotons_engine::scatter_setup::{from_tyx, slab_scene, ReconModel};
 use allphotons_files::folder;
 
 /// What to synthesise.
@@ -207,9 +208,10 @@ pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
         }
     };
     // Synthesise on a finer time grid than reconstruction uses, to avoid the inverse crime.
-    let fine = ModelFlags {
-        tsub: a.model.tsub.max(8),
-        ..a.model.clone()
+    let model = a.model.to_model()?;
+    let fine = ReconModel {
+        tsub: model.tsub.max(8),
+        ..model
     };
     let slab = slab_scene(&scene, None, None, (ny, nx, a.bins), &fine)?;
     let forward = Forward::new(slab);

@@ -7,14 +7,23 @@
 //! is scaled so that the brightest pixel records a photon in [`BRIGHTEST_FILL`] of its frames at
 //! full power and full AOTF transmission (low enough that per-frame pile-up stays small).
 
+use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
+use allphotons_config::{parse_scatter_scene, RigConfig};
+use allphotons_recon::scatter::{Forward, Settings};
+use allphotons_runstore::{RunSpec, RunStore, WriterSettings};
 use allphotons_sim_devices::replay::{HistogramSpec, Replay};
 use allphotons_sim_devices::rig::{CameraFaults, SimCamera, SimOptics, SimSource, SourceConfig};
 use allphotons_sim_devices::spad::{SimSpad, SpadConfig};
 use ndarray::Array3;
 
-use super::{AcquireError, Rig, TimeWindow};
+use serde_json::json;
+
+use super::live::LiveSetup;
+use super::{AcquireError, Rig, Setup, TimeWindow};
+use crate::scatter_setup::{slab_scene, ReconModel};
 
 /// The shipped replay data.
 const REPLAY: &[u8] = include_bytes!("../../../sim-devices/data/slab2x8-a/photons.replay");
@@ -154,4 +163,107 @@ pub fn build(replay: &Replay, seed: u64) -> Result<SimRig, AcquireError> {
         },
         camera_spec,
     })
+}
+
+/// What every acquisition on the built-in simulated rig needs besides the devices: shared by
+/// `acquire --sim` (one acquisition) and `serve --sim` (one [`Setup`] per acquisition).
+#[derive(Debug, Clone)]
+pub struct SimTemplate {
+    rig_config: RigConfig,
+    store: PathBuf,
+    scene: allphotons_config::ScatterScene,
+    scene_toml: String,
+    window: TimeWindow,
+    model: ReconModel,
+    live: bool,
+    seed: u64,
+    rig_name: String,
+}
+
+/// Builds the simulated rig (camera seed `seed`) and the template of its acquisitions.
+pub fn sim_rig(
+    rig_config: &RigConfig,
+    seed: u64,
+    model: ReconModel,
+    live: bool,
+    store: PathBuf,
+) -> anyhow::Result<(SimRig, SimTemplate)> {
+    let replay = shipped_replay()?;
+    let sim_rig = build(&replay, seed)?;
+    let scene = parse_scatter_scene(
+        &sim_rig.scene_toml,
+        std::path::Path::new("<built-in sim scene>"),
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let template = SimTemplate {
+        rig_config: rig_config.clone(),
+        store,
+        scene,
+        scene_toml: sim_rig.scene_toml.clone(),
+        window: sim_rig.window,
+        model,
+        live,
+        seed,
+        rig_name: "built-in sim".to_owned(),
+    };
+    Ok((sim_rig, template))
+}
+
+impl SimTemplate {
+    /// Names the rig (the rig file) in each run's manifest instead of "built-in sim".
+    pub fn with_rig_name(mut self, name: impl Into<String>) -> Self {
+        self.rig_name = name.into();
+        self
+    }
+
+    /// The run store.
+    pub fn store(&self) -> RunStore {
+        RunStore::new(&self.store)
+    }
+
+    /// The setup of one acquisition (a fresh live reconstruction each time).
+    pub fn setup(&self) -> anyhow::Result<Setup> {
+        let live = if self.live {
+            let slab = slab_scene(
+                &self.scene,
+                None,
+                None,
+                (32, 32, self.window.bins),
+                &self.model,
+            )?;
+            Some(LiveSetup {
+                forward: Forward::new(slab),
+                settings: Settings::default(),
+                final_steps: 5,
+            })
+        } else {
+            None
+        };
+        let rig_config = &self.rig_config;
+        let (model, kernel) = self.model.names();
+        Ok(Setup {
+            store: self.store(),
+            writer: WriterSettings {
+                flush_interval: Duration::from_millis(rig_config.storage.flush_interval_ms),
+                capacity: rig_config.storage.writer_capacity,
+            },
+            spec: RunSpec {
+                config: json!({
+                    "rig": self.rig_name,
+                    "storage": {"flush_interval_ms": rig_config.storage.flush_interval_ms, "writer_capacity": rig_config.storage.writer_capacity},
+                    "laser": {"max_power_percent": rig_config.laser.max_power_percent, "wavelength_nm": rig_config.laser.wavelength_nm},
+                    "live_recon": {"model": model, "kernel": kernel},
+                    "sim": {"replay": "slab2x8-a", "seed": self.seed},
+                }),
+                devices: Default::default(),
+                parameters: json!({}),
+                scene_toml: Some(self.scene_toml.clone()),
+            },
+            window: self.window,
+            increment_interval: Duration::from_millis(100),
+            max_power_percent: rig_config.laser.max_power_percent,
+            wavelength_nm: rig_config.laser.wavelength_nm,
+            live,
+        })
+    }
 }

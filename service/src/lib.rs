@@ -1,5 +1,5 @@
-//! `allphotons serve`: the lab daemon's HTTP JSON API on the acquisition engine and the run
-//! store (issue 6, item 7).
+//! The lab daemon's service (`allphotons serve`): the HTTP JSON API and the live view on the
+//! acquisition engine and the run store.
 //!
 //! ```text
 //! axum handlers (current-thread tokio runtime)
@@ -12,9 +12,16 @@
 //! - [`controller`]: the thread that owns the rig and the running acquisition;
 //! - [`api`]: routes under `/api` plus `/metrics`, the bearer-token check, the event stream;
 //! - [`metrics`]: Prometheus text;
-//! - [`error`]: refusals as JSON `{"error", "field"}` with a 4xx/5xx status.
+//! - [`error`]: refusals as JSON `{"error", "field"}` with a 4xx/5xx status;
+//! - [`guard`] and [`listener`]: what every request and connection passes (Host, origin,
+//!   body and connection bounds);
+//! - [`signal`]: SIGINT/SIGTERM as a future.
 //!
-//! Security (DESIGN.md 6): the service listens on loopback unless told otherwise, and
+//! **Architecture invariant:** the service never touches a device from an async task (the
+//! controller thread owns them), never imports the command line, and every state-changing
+//! request passes [`guard::check_request`].
+//!
+//! Security: the service listens on loopback unless told otherwise, and
 //! [`check_listen`] refuses to start on any other address without a token. With a token every
 //! request (including `/metrics` and the event stream) needs `Authorization: Bearer <token>`.
 //!
@@ -34,6 +41,7 @@ pub mod live;
 pub mod metrics;
 pub mod reports;
 pub mod scans;
+pub mod signal;
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};

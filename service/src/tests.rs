@@ -252,20 +252,15 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
     use tokio::sync::oneshot;
 
     use super::controller::{spawn, Command, Parts, QUEUE};
-    use crate::cmd::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
     use allphotons_engine::acquire::Request;
+    use allphotons_engine::scatter_setup::ReconModel;
 
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("runs");
-    let model = ModelFlags {
-        model: ModelArg::FullSlab,
-        kernel: KernelArg::Extrapolated,
-        lateral: LateralArg::Periodic,
-        tsub: 4,
-        image_pairs: None,
-    };
+    let model = ReconModel::default();
     let (sim, template) =
-        crate::cmd::acquire::sim_rig(&RigConfig::sim(), 1, model, false, store.clone()).unwrap();
+        allphotons_engine::acquire::sim::sim_rig(&RigConfig::sim(), 1, model, false, store.clone())
+            .unwrap();
     let optics = sim.optics.clone();
     let parts = Parts {
         rig: sim.rig,
@@ -373,20 +368,15 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
     use tokio::sync::oneshot;
 
     use super::controller::{spawn, Command, Parts, QUEUE, RECONNECT_EVERY};
-    use crate::cmd::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
     use allphotons_engine::acquire::Request;
+    use allphotons_engine::scatter_setup::ReconModel;
 
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("runs");
-    let model = ModelFlags {
-        model: ModelArg::FullSlab,
-        kernel: KernelArg::Extrapolated,
-        lateral: LateralArg::Periodic,
-        tsub: 4,
-        image_pairs: None,
-    };
+    let model = ReconModel::default();
     let (sim, template) =
-        crate::cmd::acquire::sim_rig(&RigConfig::sim(), 1, model, false, store.clone()).unwrap();
+        allphotons_engine::acquire::sim::sim_rig(&RigConfig::sim(), 1, model, false, store.clone())
+            .unwrap();
     sim.faults.disconnect_at_frame(2000);
     let (spec, optics, faults) = (
         sim.camera_spec.clone(),

@@ -19,7 +19,7 @@ use axum::Router;
 
 use super::api::AppState;
 use super::error::ApiError;
-use crate::cmd::runs::{default_report_flags, write_report, REPORT_DIR};
+use allphotons_engine::report::{default_report, write_report, REPORT_DIR};
 use allphotons_runstore::{RunState, RunStore};
 
 /// The files a report folder serves, with their content types.
@@ -84,8 +84,8 @@ fn build(run_dir: &Path, id: &str, store: &RunStore) -> Result<(), ApiError> {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.subsec_nanos());
     let tmp = run_dir.join(format!(".{REPORT_DIR}.tmp-{}-{nanos}", std::process::id()));
-    let (model, method) = default_report_flags();
-    let built = write_report(store, id, &tmp, &model, &method);
+    let (model, settings) = default_report();
+    let built = write_report(store, id, &tmp, &model, &settings);
     if let Err(e) = built {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(ApiError::new(
