@@ -5,11 +5,55 @@
 //! Every error says which URL was tried and what to do; a refusal by the daemon (4xx/5xx)
 //! carries the daemon's own JSON `error` message and the HTTP status.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
+use clap::Args;
 use serde_json::Value;
+
+/// Which daemon a client command talks to: the one flag group of `acquire`, `status`, `scan`
+/// and `runs`.
+#[derive(Debug, Clone, Default, Args)]
+pub struct DaemonTarget {
+    /// The daemon's URL (`allphotons serve`), e.g. http://127.0.0.1:7878 (default: the rig
+    /// file's `[api] listen` with --config, else http://127.0.0.1:7878).
+    #[arg(long, global = true, value_name = "URL")]
+    pub server: Option<String>,
+    /// Take the daemon's address and token from this rig file's `[api]` section.
+    #[arg(
+        long,
+        global = true,
+        value_name = "rig.toml",
+        conflicts_with = "server"
+    )]
+    pub config: Option<PathBuf>,
+    /// Bearer token, if the daemon requires one (overrides the rig file's).
+    #[arg(
+        long,
+        global = true,
+        value_name = "T",
+        env = "ALLPHOTONS_TOKEN",
+        hide_env_values = true
+    )]
+    pub token: Option<String>,
+}
+
+impl DaemonTarget {
+    /// Whether a daemon was named (`--server` or `--config`), rather than in-process work.
+    pub fn named(&self) -> bool {
+        self.server.is_some() || self.config.is_some()
+    }
+
+    /// The client for the named daemon (or the default address).
+    pub fn client(&self) -> anyhow::Result<Client> {
+        Client::resolve(
+            self.server.as_deref(),
+            self.config.as_deref(),
+            self.token.clone(),
+        )
+    }
+}
 
 /// How long one request may take, connect to last byte.
 const TIMEOUT: Duration = Duration::from_secs(30);

@@ -88,3 +88,81 @@ fn main() -> std::process::ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::{CommandFactory, Parser};
+
+    use super::{Cli, Command};
+
+    #[test]
+    fn the_command_line_is_consistent_and_every_client_takes_the_same_daemon_flags() {
+        // clap's own checks: argument ids, conflicts and defaults that name real arguments.
+        Cli::command().debug_assert();
+        let parse = |args: &[&str]| Cli::try_parse_from(args.iter().copied());
+        // `--server`, `--config` and `--token` are one group on every client command.
+        for cmd in [
+            vec!["allphotons", "status", "--config", "rig.toml"],
+            vec!["allphotons", "runs", "--config", "rig.toml", "list"],
+            vec![
+                "allphotons",
+                "runs",
+                "list",
+                "--server",
+                "http://127.0.0.1:1",
+            ],
+            vec!["allphotons", "scan", "--config", "rig.toml"],
+            vec![
+                "allphotons",
+                "acquire",
+                "--config",
+                "rig.toml",
+                "--seconds",
+                "1",
+                "--wavelength-nm",
+                "628",
+                "--power",
+                "10",
+            ],
+        ] {
+            let cli = parse(&cmd).unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
+            let target = match cli.command {
+                Command::Status(a) => a.daemon,
+                Command::Runs(a) => a.daemon,
+                Command::Scan(a) => a.daemon,
+                Command::Acquire(a) => a.daemon,
+                _ => unreachable!(),
+            };
+            assert!(target.named(), "{cmd:?}");
+        }
+        // In-process work and a daemon exclude each other.
+        for cmd in [
+            vec!["allphotons", "scan", "--sim", "--config", "rig.toml"],
+            vec![
+                "allphotons",
+                "runs",
+                "--store",
+                "x",
+                "--server",
+                "http://h:1",
+                "list",
+            ],
+            vec![
+                "allphotons",
+                "status",
+                "--server",
+                "http://h:1",
+                "--config",
+                "r.toml",
+            ],
+        ] {
+            let e = parse(&cmd)
+                .err()
+                .unwrap_or_else(|| panic!("{cmd:?} parsed"));
+            assert!(
+                e.to_string().contains("cannot be used with"),
+                "{cmd:?}: {e}"
+            );
+        }
+    }
+}

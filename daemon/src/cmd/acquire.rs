@@ -26,22 +26,10 @@ use allphotons_engine::acquire::{Acquisition, Request, State};
 #[derive(Debug, Args)]
 pub struct AcquireArgs {
     /// Run on the built-in simulated rig, in-process.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["server", "config"])]
     pub sim: bool,
-    /// Talk to a running daemon (`allphotons serve`) at this URL, e.g. http://127.0.0.1:7878.
-    #[arg(long, value_name = "URL")]
-    pub server: Option<String>,
-    /// Talk to the daemon at this rig file's `[api]` address (and token) instead of --server.
-    #[arg(long, value_name = "rig.toml", conflicts_with_all = ["server", "sim"])]
-    pub config: Option<PathBuf>,
-    /// Bearer token for the daemon.
-    #[arg(
-        long,
-        value_name = "T",
-        env = "ALLPHOTONS_TOKEN",
-        hide_env_values = true
-    )]
-    pub token: Option<String>,
+    #[command(flatten)]
+    pub daemon: crate::client::DaemonTarget,
     /// Acquisition time, s (emission on).
     #[arg(long)]
     pub seconds: f64,
@@ -80,7 +68,7 @@ pub struct AcquireArgs {
 
 /// Runs `acquire`.
 pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
-    if args.server.is_some() || args.config.is_some() {
+    if args.daemon.named() {
         if args.sim {
             anyhow::bail!("--sim runs the rig in-process and --server talks to a running daemon; pass one of them");
         }
@@ -229,11 +217,7 @@ fn remote(args: &AcquireArgs) -> anyhow::Result<()> {
             "--store and --sim-drop-every apply to --sim only; the daemon uses its own rig and store"
         );
     }
-    let client = crate::client::Client::resolve(
-        args.server.as_deref(),
-        args.config.as_deref(),
-        args.token.clone(),
-    )?;
+    let client = args.daemon.client()?;
     let server = client.base().to_owned();
     let mut body = json!({
         "duration_s": args.seconds,

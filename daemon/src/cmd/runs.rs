@@ -25,23 +25,14 @@ use allphotons_runstore::{
 #[derive(Debug, Clone, Args)]
 pub struct RunsArgs {
     /// The run store folder.
-    #[arg(long, global = true, default_value = "runs")]
+    #[arg(long, global = true, default_value = "runs", conflicts_with_all = ["server", "config"])]
     pub store: PathBuf,
     /// Machine-readable output.
     #[arg(long, global = true)]
     pub json: bool,
-    /// Ask a running daemon (`list` and `show` only) instead of reading --store.
-    #[arg(long, global = true, value_name = "URL", conflicts_with = "store")]
-    pub server: Option<String>,
-    /// Bearer token for --server.
-    #[arg(
-        long,
-        global = true,
-        value_name = "T",
-        env = "ALLPHOTONS_TOKEN",
-        hide_env_values = true
-    )]
-    pub token: Option<String>,
+    /// A running daemon to ask instead of reading --store (`list` and `show` only).
+    #[command(flatten)]
+    pub daemon: crate::client::DaemonTarget,
     /// What to do.
     #[command(subcommand)]
     pub command: RunsCommand,
@@ -101,8 +92,8 @@ pub enum RunsCommand {
 
 /// Runs a `runs` subcommand.
 pub fn run(args: RunsArgs) -> anyhow::Result<()> {
-    if let Some(server) = &args.server {
-        return remote(server, &args);
+    if args.daemon.named() {
+        return remote(&args);
     }
     let store = RunStore::new(&args.store);
     match args.command {
@@ -246,8 +237,8 @@ fn print_scan(scan: &ScanReport) {
 }
 
 /// `runs --server URL list|show ID`: the daemon's `GET /api/runs` and `GET /api/runs/{id}`.
-fn remote(server: &str, args: &RunsArgs) -> anyhow::Result<()> {
-    let client = crate::client::Client::new(server, args.token.clone())?;
+fn remote(args: &RunsArgs) -> anyhow::Result<()> {
+    let client = args.daemon.client()?;
     match &args.command {
         RunsCommand::List => {
             let v = client.get("/api/runs")?;

@@ -30,19 +30,11 @@ use allphotons_engine::scan::{
 #[derive(Debug, Args)]
 pub struct ScanArgs {
     /// Run on the built-in simulated tag rig (a tag on a 2-axis stage, 32 x 32 counting camera).
-    #[arg(long, conflicts_with = "server")]
+    #[arg(long, conflicts_with_all = ["server", "config"])]
     pub sim: bool,
-    /// Run the scan on a running daemon (`allphotons serve`) at this URL and follow it.
-    #[arg(long, value_name = "URL", conflicts_with = "resume")]
-    pub server: Option<String>,
-    /// Bearer token for the daemon.
-    #[arg(
-        long,
-        value_name = "T",
-        env = "ALLPHOTONS_TOKEN",
-        hide_env_values = true
-    )]
-    pub token: Option<String>,
+    /// The daemon to run the scan on and follow (instead of --sim).
+    #[command(flatten)]
+    pub daemon: crate::client::DaemonTarget,
     /// Plan file (`[scan]` section); the flags below override nothing when it is given.
     #[arg(long, conflicts_with_all = ["x_mm", "z_mm", "resume"])]
     pub plan: Option<PathBuf>,
@@ -74,10 +66,10 @@ pub struct ScanArgs {
     #[arg(long)]
     pub max_tags: Option<usize>,
     /// New scan folder (in-process; the daemon chooses its own under its store).
-    #[arg(long, required_unless_present_any = ["resume", "server"])]
+    #[arg(long, required_unless_present_any = ["resume", "server", "config"])]
     pub out: Option<PathBuf>,
     /// Continue the scan in this folder at its first unfinished point.
-    #[arg(long, conflicts_with = "out")]
+    #[arg(long, conflicts_with_all = ["out", "server", "config"])]
     pub resume: Option<PathBuf>,
     /// Seed of the simulated camera.
     #[arg(long, default_value_t = 1)]
@@ -190,13 +182,13 @@ pub fn sim_setup(
 
 /// `scan --server URL`: posts the plan to the daemon, follows `GET /api/scans/{id}` and prints
 /// the same result as the in-process scan; Ctrl-C cancels the scan on the daemon.
-fn remote(a: &ScanArgs, server: &str) -> anyhow::Result<()> {
+fn remote(a: &ScanArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
         a.out.is_none(),
         "--out applies to the in-process scan; the daemon writes under its store (scans/ID)"
     );
     let plan = plan_of(a)?;
-    let client = crate::client::Client::new(server, a.token.clone())?;
+    let client = a.daemon.client()?;
     let body = serde_json::json!({
         "points_mm": plan.points_mm,
         "dwell_s": plan.dwell_s,
@@ -262,8 +254,8 @@ fn remote(a: &ScanArgs, server: &str) -> anyhow::Result<()> {
 
 /// Runs `scan`.
 pub fn run(a: ScanArgs) -> anyhow::Result<()> {
-    if let Some(server) = a.server.clone() {
-        return remote(&a, &server);
+    if a.daemon.named() {
+        return remote(&a);
     }
     anyhow::ensure!(
         a.sim,

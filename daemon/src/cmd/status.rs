@@ -4,25 +4,11 @@
 use clap::Args;
 use serde_json::Value;
 
-use crate::client::Client;
-
 /// Arguments of `status`.
 #[derive(Debug, Args)]
 pub struct StatusArgs {
-    /// The daemon's URL (default: the rig file's `[api] listen`, else http://127.0.0.1:7878).
-    #[arg(long, value_name = "URL")]
-    pub server: Option<String>,
-    /// Take the daemon's address and token from this rig file's `[api]` section.
-    #[arg(long, value_name = "rig.toml")]
-    pub config: Option<std::path::PathBuf>,
-    /// Bearer token, if the daemon requires one.
-    #[arg(
-        long,
-        value_name = "T",
-        env = "ALLPHOTONS_TOKEN",
-        hide_env_values = true
-    )]
-    pub token: Option<String>,
+    #[command(flatten)]
+    pub daemon: crate::client::DaemonTarget,
     /// Print the status JSON as the daemon sent it.
     #[arg(long)]
     pub json: bool,
@@ -30,11 +16,7 @@ pub struct StatusArgs {
 
 /// Runs `status`.
 pub fn run(args: StatusArgs) -> anyhow::Result<()> {
-    let client = Client::resolve(
-        args.server.as_deref(),
-        args.config.as_deref(),
-        args.token.clone(),
-    )?;
+    let client = args.daemon.client()?;
     let s = client.get("/api/status")?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
