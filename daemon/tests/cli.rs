@@ -541,18 +541,15 @@ fn simulate_mc_two_layers_and_a_reflectance_histogram_from_the_replay() {
 }
 
 /// `--background uniform` and `--model perforated-sheet` reach the reconstruction and
-/// result.json: a floor added to a synthetic folder is estimated (within 5 %, the issue's
-/// bound) and mu_s' stays within 3 % of the floor-free fit; without the flag the floor is
-/// reported as off and zero.
+/// result.json. A floor of 20 % of the signal (synth's Poisson dark counts) in a window that
+/// starts 400 ps before the light is estimated within 5 % and leaves mu_s' within 3 % of the
+/// floor-free twin (the bounds); in a window with no bins before the light the floor
+/// rests on the tail, and the result must say so rather than pass as a good one.
 #[test]
 fn a_background_floor_is_fitted_and_reported_when_asked() {
-    use ndarray::Array3;
-    use ndarray_npy::{ReadNpyExt, WriteNpyExt};
     let tmp = tempfile::tempdir().unwrap();
-    let meas = tmp.path().join("m");
-    synth(&meas, &["--mask", "wedge"]);
     let recon = |dir: &Path, extra: &[&str]| -> serde_json::Value {
-        let out = tmp.path().join(format!("r{}", extra.len()));
+        let out = dir.with_extension("out");
         let mut args = vec![
             "recon",
             dir.to_str().unwrap(),
@@ -565,44 +562,61 @@ fn a_background_floor_is_fitted_and_reported_when_asked() {
         assert!(o.status.success(), "{}", stderr(&o));
         serde_json::from_slice(&o.stdout).unwrap()
     };
-    let clean = recon(&meas, &[]);
-    assert_eq!(clean["background"], "off");
-    assert_eq!(clean["background_per_bin"], 0.0);
-    // A floor of 20 % of the signal's total, spread evenly over every pixel and bin.
-    let path = meas.join("histogram.npy");
-    let h: Array3<f64> =
-        Array3::read_npy(std::fs::File::open(&path).unwrap()).expect("synth writes float64");
-    let floor = 0.2 * h.sum() / h.len() as f64;
-    let floored = tmp.path().join("floored");
-    std::fs::create_dir(&floored).unwrap();
-    for f in ["scene.toml", "mask.npy"] {
-        std::fs::copy(meas.join(f), floored.join(f)).unwrap();
-    }
-    (&h + floor)
-        .write_npy(std::fs::File::create(floored.join("histogram.npy")).unwrap())
-        .unwrap();
+    // 1e6 photons over 16 x 16 pixels x 40 bins: 20 % of that per pixel and bin.
+    let floor = 0.2 * 1e6 / (16.0 * 16.0 * 40.0);
+    let floor_arg = format!("{floor}");
+    let (clean, floored) = (tmp.path().join("clean"), tmp.path().join("floored"));
+    synth(&clean, &["--mask", "wedge", "--t0-ps=-400"]);
+    synth(
+        &floored,
+        &[
+            "--mask",
+            "wedge",
+            "--t0-ps=-400",
+            "--dark-per-bin",
+            &floor_arg,
+        ],
+    );
+    let c = recon(&clean, &[]);
+    assert_eq!(c["background"], "off");
+    assert_eq!(c["background_per_bin"], 0.0);
     let v = recon(&floored, &["--background", "uniform"]);
     assert_eq!(v["background"], "uniform");
     let got = v["background_per_bin"].as_f64().unwrap();
     assert!(
         (got - floor).abs() <= 0.05 * floor,
-        "floor {got} per bin, added {floor}"
+        "floor {got} per bin, synthesised {floor}"
     );
-    assert!(v["background_sigma_per_bin"].as_f64().unwrap() > 0.0);
+    let sigma = v["background_sigma_per_bin"].as_f64().unwrap();
+    assert!(sigma > 0.0 && sigma < 0.05 * floor, "sigma {sigma}");
     let (a, b) = (
-        clean["mu_s_prime_per_mm"].as_f64().unwrap(),
+        c["mu_s_prime_per_mm"].as_f64().unwrap(),
         v["mu_s_prime_per_mm"].as_f64().unwrap(),
     );
     assert!(
         (b - a).abs() <= 0.03 * a,
         "mu_s' {b} with the floor, {a} without"
     );
-    let v = recon(
-        &meas,
-        &["--model", "perforated-sheet", "--lateral", "periodic"],
+    // No bins before the light: the floor is a tail fit, flagged as such.
+    let late = tmp.path().join("late");
+    synth(&late, &["--mask", "wedge", "--dark-per-bin", &floor_arg]);
+    let v = recon(&late, &["--background", "uniform"]);
+    assert_eq!(v["low_confidence"], true, "{v}");
+    assert!(
+        v["low_confidence_reasons"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|r| r
+                .as_str()
+                .unwrap()
+                .starts_with("background: the window has no bins")),
+        "{}",
+        v["low_confidence_reasons"]
     );
+    let v = recon(&clean, &["--model", "perforated-sheet"]);
     assert_eq!(v["model"], "perforated-sheet");
-    let o = allphotons(&["recon", meas.to_str().unwrap(), "--background", "grey"]);
+    let o = allphotons(&["recon", clean.to_str().unwrap(), "--background", "grey"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--background"), "{}", stderr(&o));
 }

@@ -4,6 +4,7 @@
 //!   kernels, forward models with adjoints and derivatives, estimators of the optical
 //!   properties and of the hidden mask, baselines, and a streaming reconstructor.
 //! - [`localize`]: hidden tags around a corner from a relay-wall intensity image (DESIGN.md 4.2).
+//! - [`stats`]: the statistics helpers everything shares (a Poisson draw safe for any mean).
 //!
 //! Numerical trouble is reported as values ([`scatter::RecError`], low-confidence flags), never
 //! as panics; preconditions that do panic are listed in `# Panics` sections.
@@ -11,3 +12,4 @@
 
 pub mod localize;
 pub mod scatter;
+pub mod stats;

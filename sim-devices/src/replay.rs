@@ -31,7 +31,6 @@ use std::io::{Read, Write};
 
 use ndarray::Array3;
 use rand::SeedableRng;
-use rand_distr::{Distribution, Poisson};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -563,11 +562,7 @@ impl Replay {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(spec.seed);
             for v in cube.iter_mut() {
                 let mean = *v * scale;
-                *v = if mean > 0.0 {
-                    Poisson::new(mean).map_or(0.0, |d| d.sample(&mut rng))
-                } else {
-                    0.0
-                };
+                *v = allphotons_recon::stats::poisson(mean, &mut rng);
             }
         }
         Ok(cube)

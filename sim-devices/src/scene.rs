@@ -29,7 +29,6 @@
 use allphotons_recon::localize::synth::{render, FloorClutter, Scene, Tag};
 use allphotons_recon::localize::{Background, LocalizeError, Vec3, Wall};
 use rand::SeedableRng;
-use rand_distr::{Distribution, Poisson};
 use thiserror::Error;
 
 use crate::spad::{Frame, Mode};
@@ -351,11 +350,7 @@ impl HiddenScene {
         let data = mean
             .iter()
             .map(|&m| {
-                let k = if m > 0.0 {
-                    Poisson::new(m).map_or(0.0, |d| d.sample(&mut self.rng))
-                } else {
-                    0.0
-                };
+                let k = allphotons_recon::stats::poisson(m, &mut self.rng);
                 k.min(u16::MAX as f64) as u16
             })
             .collect();

@@ -22,7 +22,7 @@
 
 use ndarray::Array3;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Exp1, Normal, Poisson};
+use rand_distr::{Distribution, Exp1, Normal};
 use thiserror::Error;
 
 /// TDC code of a pixel that recorded nothing in a frame.
@@ -445,7 +445,7 @@ impl SimSpad {
                     let r = per_pulse * self.config.rep_rate_hz;
                     let tau = self.config.dead_time_ns * 1e-9;
                     let mean = pulses / self.config.rep_rate_hz * r / (1.0 + r * tau);
-                    let k = Poisson::new(mean).map_or(0.0, |d| d.sample(&mut self.rng));
+                    let k = allphotons_recon::stats::poisson(mean, &mut self.rng);
                     *out = k.min(u16::MAX as f64) as u16;
                 }
             }

@@ -27,7 +27,6 @@ use allphotons_recon::localize::{
 use anyhow::Context;
 use clap::Args;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Poisson};
 
 use allphotons_files::png::{write_points_png, PointSeries};
 
@@ -133,13 +132,7 @@ fn case(
 
 fn draw(mean: &[f64], rng: &mut rand::rngs::StdRng) -> Vec<f64> {
     mean.iter()
-        .map(|&m| {
-            if m > 0.0 {
-                Poisson::new(m).map(|p| p.sample(rng)).unwrap_or(m.round())
-            } else {
-                0.0
-            }
-        })
+        .map(|&m| allphotons_recon::stats::poisson(m, rng))
         .collect()
 }
 

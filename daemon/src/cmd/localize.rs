@@ -491,7 +491,6 @@ fn parse_positions(s: &str) -> anyhow::Result<Vec<Vec3>> {
 /// Writes a synthetic tag folder; returns the true tags (intensities at the photon budget).
 pub fn write_synth_tags(a: &SynthTagsArgs) -> anyhow::Result<Vec<Tag>> {
     use rand::{Rng, SeedableRng};
-    use rand_distr::{Distribution, Poisson};
     if !(a.photons.is_finite() && a.photons > 0.0) {
         anyhow::bail!("--photons must be > 0, got {}", a.photons);
     }
@@ -572,9 +571,7 @@ pub fn write_synth_tags(a: &SynthTagsArgs) -> anyhow::Result<Vec<Tag>> {
         .iter()
         .map(|&m| {
             if m > 0.0 {
-                Poisson::new(m)
-                    .map(|p| p.sample(&mut rng))
-                    .unwrap_or(m.round())
+                allphotons_recon::stats::poisson(m, &mut rng)
             } else {
                 0.0
             }

@@ -142,7 +142,6 @@ pub fn misfit_test(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
-    use rand_distr::{Distribution, Poisson};
 
     #[test]
     fn normal_quantile_inverts_the_tail() {
@@ -184,13 +183,7 @@ mod tests {
         let s = counts / photons as f64;
         sample
             .iter()
-            .map(|&k| {
-                if k > 0.0 {
-                    Poisson::new(s * k).unwrap().sample(rng)
-                } else {
-                    0.0
-                }
-            })
+            .map(|&k| crate::stats::poisson(s * k, rng))
             .collect()
     }
 
@@ -211,7 +204,7 @@ mod tests {
         for _ in 0..2000 {
             let b: Vec<f64> = m
                 .iter()
-                .map(|&v| Poisson::new(v).unwrap().sample(&mut rng))
+                .map(|&v| crate::stats::poisson(v, &mut rng))
                 .collect();
             flags += usize::from(misfit_test(&b, &m, 1.0, [1.0, 1.0], alpha).biased);
         }
@@ -317,13 +310,7 @@ mod tests {
             }
             let b: Vec<f64> = lambda
                 .iter()
-                .map(|&l| {
-                    if l > 0.0 {
-                        Poisson::new(s * l).unwrap().sample(&mut rng)
-                    } else {
-                        0.0
-                    }
-                })
+                .map(|&l| crate::stats::poisson(s * l, &mut rng))
                 .collect();
             with += usize::from(misfit_test(&b, &m, phi, [a1, a2], alpha).biased);
             without += usize::from(misfit_test(&b, &m, phi, [1.0, 1.0], alpha).biased);

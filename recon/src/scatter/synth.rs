@@ -2,7 +2,6 @@
 //! model with Poisson noise at a chosen photon budget plus dark counts.
 
 use rand::Rng;
-use rand_distr::{Distribution, Poisson};
 
 use super::model::Forward;
 use super::transfer::Component;
@@ -129,14 +128,5 @@ pub fn expected_counts(forward: &Forward, mask: &[f64], spec: &SynthSpec) -> Vec
 
 /// A Poisson draw of the expected counts.
 pub fn poisson_draw<R: Rng + ?Sized>(expected: &[f64], rng: &mut R) -> Vec<f64> {
-    expected
-        .iter()
-        .map(|&m| {
-            if m <= 0.0 {
-                0.0
-            } else {
-                Poisson::new(m).map(|d| d.sample(rng)).unwrap_or(m.round())
-            }
-        })
-        .collect()
+    crate::stats::poisson_draws(expected, rng)
 }
