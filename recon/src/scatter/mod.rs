@@ -33,6 +33,6 @@ pub use pipeline::{
     reconstruct, Background, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
     StreamEstimate, StreamState, Streaming, TargetSolver,
 };
-pub use target::Weights;
+pub use target::{NoiseCheck, WeightChoice, Weights};
 pub mod illum;
 pub mod synth;

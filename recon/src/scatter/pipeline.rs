@@ -12,7 +12,10 @@ use super::estimate::{
 use super::metrics::normalise;
 use super::misfit::{misfit_test, MisfitTest};
 use super::model::{Forward, ModelKind};
-use super::target::{admm, admm_weights, tikhonov, AdmmState, LinearProblem, Weights};
+use super::target::{
+    admm, admm_checked, admm_weights, tikhonov, tikhonov_checked, AdmmState, LinearProblem,
+    WeightChoice, Weights,
+};
 use super::transfer::Need;
 
 /// Errors of the reconstruction.
@@ -251,6 +254,9 @@ pub struct Reconstruction {
     pub curves: (Vec<f64>, Vec<f64>),
     /// Total photons in the histogram.
     pub photons: f64,
+    /// How the mask's regularisation weights were chosen in the last T update, with the
+    /// noise check of that solve (see [`WeightChoice`]); `None` if the solve had none.
+    pub weights_chosen: Option<WeightChoice>,
     /// Why the result should not be trusted (empty when it can be).
     pub low_confidence: Vec<String>,
 }
@@ -310,7 +316,11 @@ fn mu_a_estimates(
     (naive, closed, model, chosen)
 }
 
-/// The T update for fixed optical properties.
+/// The T update for fixed optical properties. `u` is the model response at the current T
+/// (for the counting noise's variance, `phi (a u + floor)`); `check`: whether fixed weights
+/// get a [`WeightChoice`] with their noise check too (a discrepancy rule always does, starting
+/// its search at `start`).
+#[allow(clippy::too_many_arguments)]
 fn update_target(
     forward: &Forward,
     b: &[f64],
@@ -319,7 +329,10 @@ fn update_target(
     settings: &Settings,
     state: Option<AdmmState>,
     iterations: Option<usize>,
-) -> (Vec<f64>, Option<AdmmState>) {
+    u: &[f64],
+    check: bool,
+    start: Option<f64>,
+) -> (Vec<f64>, Option<AdmmState>, Option<WeightChoice>) {
     let p = forward.pieces_for(fit.mu_a, fit.mu_s_prime, Need::VALUE);
     let offset = forward.offset(&p);
     let a = if fit.amplitude.abs() > 0.0 {
@@ -333,14 +346,51 @@ fn update_target(
         .zip(&offset)
         .map(|(bi, oi)| (bi - floor) / a - oi)
         .collect();
-    let problem = LinearProblem::new(forward, &p, &rhs);
+    let mut problem = LinearProblem::new(forward, &p, &rhs);
+    let phi = dispersion(settings.count_dispersion);
+    let checked = check || settings.weights.from_data();
+    if checked {
+        // the counts' variance about the current model, in the rhs's units
+        let var: Vec<f64> = if u.len() == b.len() {
+            u.iter()
+                .map(|ui| phi * (fit.amplitude * ui + floor).max(0.0) / (a * a))
+                .collect()
+        } else {
+            b.iter().map(|bi| phi * bi / (a * a)).collect()
+        };
+        problem = problem.with_variance(&var);
+    }
     match settings.target {
-        TargetSolver::Tikhonov => (tikhonov(&problem, settings.weights), None),
+        TargetSolver::Tikhonov if checked => {
+            let (v, c) = tikhonov_checked(&problem, settings.weights, start);
+            (v, None, c)
+        }
+        TargetSolver::Tikhonov => (tikhonov(&problem, settings.weights), None, None),
+        TargetSolver::Admm { iterations: it } if checked => {
+            let (v, st, c) = admm_checked(
+                &problem,
+                settings.weights,
+                t,
+                state,
+                iterations.unwrap_or(it),
+                start,
+            );
+            (v, Some(st), c)
+        }
         TargetSolver::Admm { iterations: it } => {
             let w = admm_weights(&problem, settings.weights);
             let (v, st) = admm(&problem, w, t, state, iterations.unwrap_or(it));
-            (v, Some(st))
+            (v, Some(st), None)
         }
+    }
+}
+
+/// A dispersion as the noise models take it: at least 1, 1 if not finite.
+fn dispersion(phi: f64) -> f64 {
+    if phi.is_finite() {
+        phi.max(1.0)
+    } else {
+        1.0
     }
 }
 
@@ -436,7 +486,9 @@ pub fn reconstruct(
         converged: false,
     };
     let mut state = None;
-    for _ in 0..settings.alternations.max(1) {
+    let mut choice: Option<WeightChoice> = None;
+    let rounds = settings.alternations.max(1);
+    for round in 0..rounds {
         follow_the_mask(forward, &mut t, &mut state);
         fit = match settings.medium {
             MediumSolver::RmsProp(o) => {
@@ -482,9 +534,31 @@ pub fn reconstruct(
         fit.background_per_bin = vp.background;
         history.push(mu_s);
         iterations.push(fit.iterations);
-        let (nt, st) = update_target(forward, b, &fit, &t, settings, state, None);
+        let last = settled || round + 1 == rounds;
+        // a data-driven rule searches its scale in the first and the last round and keeps it
+        // in between (T changes little there)
+        let round_settings = match choice {
+            Some(c) if settings.weights.from_data() && !last => Settings {
+                weights: settings.weights.at_scale(c.scale),
+                ..settings.clone()
+            },
+            _ => settings.clone(),
+        };
+        let (nt, st, c) = update_target(
+            forward,
+            b,
+            &fit,
+            &t,
+            &round_settings,
+            state,
+            None,
+            &vp.u,
+            last,
+            choice.map(|c| c.scale),
+        );
         t = nt;
         state = st;
+        choice = c.or(choice);
         if settled {
             break;
         }
@@ -585,6 +659,7 @@ pub fn reconstruct(
         closed_form: closed,
         curves: (curve, model_curve),
         photons,
+        weights_chosen: choice,
         low_confidence: low,
     })
 }
@@ -753,7 +828,7 @@ impl<'a> Streaming<'a> {
             },
             ..self.settings.clone()
         };
-        let (t, st) = update_target(
+        let (t, st, _) = update_target(
             f,
             b,
             &fit,
@@ -761,6 +836,9 @@ impl<'a> Streaming<'a> {
             &settings,
             state.admm.take(),
             Some(self.admm_per_step),
+            &vp.u,
+            false,
+            None,
         );
         let mut low = Vec::new();
         if photons < self.settings.min_photons {
