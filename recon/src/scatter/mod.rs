@@ -30,7 +30,8 @@ pub mod target;
 
 pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
-    reconstruct, Background, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
+    medium_sigmas, reconstruct, Background, MediumSolver, MuAMode, MuASource, RecError,
+    Reconstruction, Settings,
     StreamEstimate, StreamState, Streaming, TargetSolver,
 };
 pub use target::{NoiseCheck, WeightChoice, Weights};

@@ -7,7 +7,8 @@
 use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm};
 use super::estimate::{
     evidence_sigma, fit_medium_lm_with_floor, fit_mu_s_rmsprop_with_floor, late_slope,
-    linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit, RmsProp, SlopeFit,
+    linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, varpro_gradient, Lm, MediumFit,
+    RmsProp, SlopeFit,
 };
 use super::metrics::normalise;
 use super::misfit::{misfit_test, MisfitTest};
@@ -16,7 +17,7 @@ use super::target::{
     admm, admm_checked, admm_weights, tikhonov, tikhonov_checked, AdmmState, LinearProblem,
     WeightChoice, Weights,
 };
-use super::transfer::Need;
+use super::transfer::{Component, Need};
 
 /// Errors of the reconstruction.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -162,6 +163,9 @@ pub struct Settings {
     /// The constant floor beside the scattered light (off in the thesis's algorithm and, for
     /// now, by default).
     pub background: Background,
+    /// A parameter whose 1-sigma interval is wider than this fraction of its value is named
+    /// in the low-confidence reasons (0.5: an interval wider than 50 %).
+    pub max_relative_sigma: f64,
 }
 
 impl Settings {
@@ -182,6 +186,7 @@ impl Settings {
             count_variance_coefficients: [1.0, 1.0],
             misfit_false_alarm: 1e-3,
             background: Background::Off,
+            max_relative_sigma: 0.5,
         }
     }
 }
@@ -214,6 +219,11 @@ pub struct Reconstruction {
     pub mu_a_model_corrected: Option<f64>,
     /// mu_s', 1/mm.
     pub mu_s_prime: f64,
+    /// 1-sigma uncertainty of `mu_s_prime` from the counting noise, 1/mm (see
+    /// [`medium_sigmas`]).
+    pub mu_s_prime_sigma_per_mm: f64,
+    /// 1-sigma uncertainty of `mu_a` from the counting noise, 1/mm (see [`medium_sigmas`]).
+    pub mu_a_sigma_per_mm: f64,
     /// mu_s' after each round.
     pub mu_s_history: Vec<f64>,
     /// Source amplitude.
@@ -606,6 +616,33 @@ pub fn reconstruct(
             test.statistic, test.dispersion, test.z, test.false_alarm
         ));
     }
+    let joint = matches!(settings.medium, MediumSolver::Lm(Lm { fit_mu_a: true, .. }));
+    let mu_a_source = match (&slope, joint) {
+        (Some(s), false) => MuASource::Slope {
+            fit: s,
+            mode: settings.mu_a_mode,
+        },
+        _ => MuASource::Joint,
+    };
+    let (sigma_s, sigma_a) = medium_sigmas(
+        forward,
+        &t,
+        b,
+        mu_a,
+        mu_s,
+        bg,
+        settings.count_dispersion,
+        mu_a_source,
+    );
+    for (name, value, sigma) in [("mu_s'", mu_s, sigma_s), ("mu_a", mu_a, sigma_a)] {
+        if !(sigma.is_finite() && sigma <= settings.max_relative_sigma * value.abs()) {
+            low.push(format!(
+                "{name} = {value:.4} +- {sigma:.4}/mm: the counting noise leaves it uncertain by \
+                 more than {:.0} % of its value",
+                100.0 * settings.max_relative_sigma
+            ));
+        }
+    }
     if bg && vp.evidence == 0 {
         low.push(
             "background: the window has no bins before the first arrivals, so the floor rests \
@@ -643,6 +680,8 @@ pub fn reconstruct(
         mu_a_closed_form_corrected: closed_corr,
         mu_a_model_corrected: model_corr,
         mu_s_prime: mu_s,
+        mu_s_prime_sigma_per_mm: sigma_s,
+        mu_a_sigma_per_mm: sigma_a,
         mu_s_history: history,
         amplitude: vp.amplitude,
         background_per_bin: vp.background,
@@ -662,6 +701,141 @@ pub fn reconstruct(
         weights_chosen: choice,
         low_confidence: low,
     })
+}
+
+/// Where the schedule's mu_a comes from, for [`medium_sigmas`].
+#[derive(Clone, Copy, Debug)]
+#[non_exhaustive]
+pub enum MuASource<'a> {
+    /// Fitted jointly with mu_s' by least squares (LM with `fit_mu_a`).
+    Joint,
+    /// From the late slope of the pixel-summed curve (the slope fit's bins and weights), by
+    /// the given estimate.
+    Slope {
+        /// The slope fit the estimate used.
+        fit: &'a SlopeFit,
+        /// The estimate.
+        mode: MuAMode,
+    },
+}
+
+/// 1-sigma uncertainties of (mu_s', mu_a) from the counting noise, the mask T held at its
+/// estimate, the amplitude (and a free floor) profiled.
+///
+/// The estimates solve estimating equations: mu_s' the least-squares equation
+/// `psi_s = J_s^T (b - m) = 0` (J the derivatives of the model with the linear parameters
+/// projected out, as in the variable-projection fit), mu_a either the same equation in mu_a
+/// (`Joint`) or `psi_a = mu_a - h(mu_s', slope(b)) = 0` (`Slope`: the late-slope estimate,
+/// whose slope is a weighted least-squares fit of ln of the pixel-summed counts). Linearised,
+/// `M d theta = G^T d b` with `M = -d psi / d theta` and `G = d psi / d b`, so the covariance is
+/// the sandwich `M^-1 G^T C G M^-T` with `C = diag(phi m)` the counts' covariance about the
+/// model (phi the dispersion; 1 for a camera). For the Poisson maximum-likelihood estimate the
+/// sandwich would reduce to the inverse Fisher information; here the estimators are least
+/// squares, so it is the sandwich that describes them. Correlations between bins of replayed
+/// counts are not included (their dispersion is). NaN where the equations are singular.
+#[allow(clippy::too_many_arguments)]
+pub fn medium_sigmas(
+    forward: &Forward,
+    t: &[f64],
+    b: &[f64],
+    mu_a: f64,
+    mu_s_prime: f64,
+    background: bool,
+    dispersion: f64,
+    source: MuASource<'_>,
+) -> (f64, f64) {
+    let phi = self::dispersion(dispersion);
+    let vp = varpro(forward, t, b, mu_a, mu_s_prime, Need::ALL, background);
+    let npix = forward.grid().pixels();
+    let (_, du_s) = varpro_gradient(forward, &vp, t, Component::DMuSp);
+    let (_, du_a) = varpro_gradient(forward, &vp, t, Component::DMuA);
+    // J = a (I - Pi) du, Pi the projector onto u (and the constant when the floor is free)
+    let uu: f64 = vp.u.iter().map(|x| x * x).sum::<f64>().max(1e-300);
+    let (u1, nb) = (vp.u.iter().sum::<f64>(), vp.u.len() as f64);
+    let project = |du: &[f64]| -> Vec<f64> {
+        let ud: f64 = vp.u.iter().zip(du).map(|(a, d)| a * d).sum();
+        let (c, c1) = if vp.floor_free {
+            let d1: f64 = du.iter().sum();
+            let det = (uu * nb - u1 * u1).max(1e-300);
+            ((nb * ud - u1 * d1) / det, (uu * d1 - u1 * ud) / det)
+        } else {
+            (ud / uu, 0.0)
+        };
+        du.iter()
+            .zip(&vp.u)
+            .map(|(d, u)| vp.amplitude * (d - c * u - c1))
+            .collect()
+    };
+    let js = project(&du_s);
+    let ja = project(&du_a);
+    let var: Vec<f64> = vp
+        .u
+        .iter()
+        .map(|u| phi * (vp.amplitude * u + vp.background).max(0.0))
+        .collect();
+    let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>();
+    let cdot = |x: &[f64], y: &[f64]| {
+        x.iter()
+            .zip(y)
+            .zip(&var)
+            .map(|((a, b), v)| a * b * v)
+            .sum::<f64>()
+    };
+    // rows of G (d psi / d b) and M (-d psi / d theta), theta = (mu_s', mu_a)
+    let (g2, m): (Vec<f64>, [[f64; 2]; 2]) = match source {
+        MuASource::Joint => (
+            ja.clone(),
+            [[dot(&js, &js), dot(&js, &ja)], [dot(&ja, &js), dot(&ja, &ja)]],
+        ),
+        MuASource::Slope { fit, mode } => {
+            let bin_ps = forward.grid().bin_ps;
+            let w = &fit.weights;
+            let ws: f64 = w.iter().sum();
+            let tm = w.iter().enumerate().map(|(i, wi)| wi * i as f64).sum::<f64>() / ws;
+            let sxx: f64 = w
+                .iter()
+                .enumerate()
+                .map(|(i, wi)| wi * (i as f64 - tm).powi(2))
+                .sum();
+            // mu_a = h(mu_s', slope): d h / d slope = -1 / c; d h / d mu_s' by differences
+            let c = forward.optics(0.0, mu_s_prime).c;
+            let h = |s: f64| mu_a_estimates(forward, fit, s, t, mode).3;
+            let ds = 1e-3 * mu_s_prime;
+            let h_s = (h(mu_s_prime + ds) - h(mu_s_prime - ds)) / (2.0 * ds);
+            // d slope / d c_t = (t - tm) / (sxx bin_ps) in the fit's bins (weights = counts)
+            let mut k = vec![0.0; b.len()];
+            for (tb, wi) in w.iter().enumerate() {
+                if *wi > 0.0 && sxx > 0.0 {
+                    let v = -(tb as f64 - tm) / (sxx * bin_ps * c);
+                    k[tb * npix..(tb + 1) * npix].iter_mut().for_each(|x| *x = v);
+                }
+            }
+            (k, [[dot(&js, &js), dot(&js, &ja)], [-h_s, 1.0]])
+        }
+    };
+    let bmat = [
+        [cdot(&js, &js), cdot(&js, &g2)],
+        [cdot(&g2, &js), cdot(&g2, &g2)],
+    ];
+    let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+    if !(det.is_finite() && det.abs() > 0.0) {
+        return (f64::NAN, f64::NAN);
+    }
+    let mi = [
+        [m[1][1] / det, -m[0][1] / det],
+        [-m[1][0] / det, m[0][0] / det],
+    ];
+    // cov = Mi B Mi^T
+    let mut cov = [[0.0; 2]; 2];
+    for (i, row) in cov.iter_mut().enumerate() {
+        for (j, cij) in row.iter_mut().enumerate() {
+            *cij = (0..2)
+                .flat_map(|p| (0..2).map(move |q| (p, q)))
+                .map(|(p, q)| mi[i][p] * bmat[p][q] * mi[j][q])
+                .sum();
+        }
+    }
+    (cov[0][0].max(0.0).sqrt(), cov[1][1].max(0.0).sqrt())
 }
 
 /// State of the streaming reconstructor between photon batches.
