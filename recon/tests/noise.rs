@@ -264,7 +264,11 @@ fn discrepancy_weights_meet_the_low_count_bound() {
         let [r3, d3, t3] = at(3e4);
         let [r5, d5, _] = at(1e5);
         let ok = r4 >= d4 && r4 >= t4 && r3 >= d3 && r3 >= t3 && r5 >= d5;
-        println!("{}: bound {}", rule.name(), if ok { "met" } else { "missed" });
+        println!(
+            "{}: bound {}",
+            rule.name(),
+            if ok { "met" } else { "missed" }
+        );
         assert!(ok, "{}", rule.name());
     }
 }

@@ -31,8 +31,7 @@ pub mod target;
 pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
     medium_sigmas, reconstruct, Background, MediumSolver, MuAMode, MuASource, RecError,
-    Reconstruction, Settings,
-    StreamEstimate, StreamState, Streaming, TargetSolver,
+    Reconstruction, Settings, StreamEstimate, StreamState, Streaming, TargetSolver,
 };
 pub use target::{NoiseCheck, WeightChoice, Weights};
 pub mod illum;

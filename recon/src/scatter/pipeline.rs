@@ -768,11 +768,10 @@ pub fn medium_sigmas(
     };
     let js = project(&du_s);
     let ja = project(&du_a);
-    let var: Vec<f64> = vp
-        .u
-        .iter()
-        .map(|u| phi * (vp.amplitude * u + vp.background).max(0.0))
-        .collect();
+    let var: Vec<f64> =
+        vp.u.iter()
+            .map(|u| phi * (vp.amplitude * u + vp.background).max(0.0))
+            .collect();
     let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>();
     let cdot = |x: &[f64], y: &[f64]| {
         x.iter()
@@ -785,13 +784,21 @@ pub fn medium_sigmas(
     let (g2, m): (Vec<f64>, [[f64; 2]; 2]) = match source {
         MuASource::Joint => (
             ja.clone(),
-            [[dot(&js, &js), dot(&js, &ja)], [dot(&ja, &js), dot(&ja, &ja)]],
+            [
+                [dot(&js, &js), dot(&js, &ja)],
+                [dot(&ja, &js), dot(&ja, &ja)],
+            ],
         ),
         MuASource::Slope { fit, mode } => {
             let bin_ps = forward.grid().bin_ps;
             let w = &fit.weights;
             let ws: f64 = w.iter().sum();
-            let tm = w.iter().enumerate().map(|(i, wi)| wi * i as f64).sum::<f64>() / ws;
+            let tm = w
+                .iter()
+                .enumerate()
+                .map(|(i, wi)| wi * i as f64)
+                .sum::<f64>()
+                / ws;
             let sxx: f64 = w
                 .iter()
                 .enumerate()
@@ -807,7 +814,9 @@ pub fn medium_sigmas(
             for (tb, wi) in w.iter().enumerate() {
                 if *wi > 0.0 && sxx > 0.0 {
                     let v = -(tb as f64 - tm) / (sxx * bin_ps * c);
-                    k[tb * npix..(tb + 1) * npix].iter_mut().for_each(|x| *x = v);
+                    k[tb * npix..(tb + 1) * npix]
+                        .iter_mut()
+                        .for_each(|x| *x = v);
                 }
             }
             (k, [[dot(&js, &js), dot(&js, &ja)], [-h_s, 1.0]])

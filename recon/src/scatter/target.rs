@@ -9,6 +9,13 @@
 //! lambda_1 at which T = 0 solves the L1 problem), the Tikhonov lambda as a fraction of
 //! ||P^T P||_2, and rho balancing rho G^T G against P^T P. Rescaling the data or the operator
 //! leaves the relative solution unchanged.
+//!
+//! The data-driven rules ([`Weights::Discrepancy`], [`Weights::Sure`]) scale the relative
+//! fractions by one common factor chosen from the counting noise: for a problem that knows the
+//! variance of its samples ([`LinearProblem::with_variance`]) each solve gets a [`NoiseCheck`]
+//! (its residual and degrees of freedom by Hutchinson probes) and the scale is searched on
+//! ln(scale) within [`SCALE_RANGE`] (ARCHITECTURE.md, "Regularisation that follows the noise",
+//! has the reasons and the numbers).
 
 use rustfft::num_complex::Complex64;
 
@@ -126,8 +133,8 @@ impl Weights {
         match self {
             Weights::Discrepancy { l1, tv, tikhonov } | Weights::Sure { l1, tv, tikhonov } => {
                 Weights::Relative {
-                l1: l1 * scale,
-                tv: tv * scale,
+                    l1: l1 * scale,
+                    tv: tv * scale,
                     tikhonov: tikhonov * scale,
                 }
             }
@@ -389,7 +396,6 @@ impl NoiseCheck {
     }
 }
 
-
 /// Hutchinson probes per [`NoiseCheck`] (the same at every weight).
 const NOISE_PROBES: usize = 3;
 
@@ -468,14 +474,14 @@ pub fn tikhonov_checked(
         (v, check)
     };
     let (v, choice) = match weights.rule().filter(|_| problem.variance.is_some()) {
-            Some(rule) => match choose_scale(rule, start.unwrap_or(1.0), eval) {
-                Some((v, c)) => (v, Some(c)),
-                None => (tikhonov_solve(problem, lambda, &problem.rhs), None),
-            },
-            None => {
-                let (v, check) = eval(1.0);
-                (v, check.map(WeightChoice::fixed))
-            }
+        Some(rule) => match choose_scale(rule, start.unwrap_or(1.0), eval) {
+            Some((v, c)) => (v, Some(c)),
+            None => (tikhonov_solve(problem, lambda, &problem.rhs), None),
+        },
+        None => {
+            let (v, check) = eval(1.0);
+            (v, check.map(WeightChoice::fixed))
+        }
     };
     (problem.unscale(v), choice)
 }
@@ -697,14 +703,14 @@ pub fn admm_checked(
         (st, check)
     };
     let (st, choice) = match weights.rule().filter(|_| problem.variance.is_some()) {
-            Some(rule) => match choose_scale(rule, start.unwrap_or(1.0), &eval) {
-                Some((st, c)) => (st, Some(c)),
-                None => (eval(1.0).0, None),
-            },
-            None => {
-                let (st, check) = eval(1.0);
-                (st, check.map(WeightChoice::fixed))
-            }
+        Some(rule) => match choose_scale(rule, start.unwrap_or(1.0), &eval) {
+            Some((st, c)) => (st, Some(c)),
+            None => (eval(1.0).0, None),
+        },
+        None => {
+            let (st, check) = eval(1.0);
+            (st, check.map(WeightChoice::fixed))
+        }
     };
     (problem.unscale(st.v.clone()), st, choice)
 }
@@ -813,7 +819,12 @@ fn choose_scale<S>(
                 .enumerate()
                 .filter(|(_, t)| value(rule, &t.2) <= 0.0)
                 .max_by(|x, y| x.1 .0.total_cmp(&y.1 .0))
-                .or_else(|| tried.iter().enumerate().min_by(|x, y| x.1 .0.total_cmp(&y.1 .0)))
+                .or_else(|| {
+                    tried
+                        .iter()
+                        .enumerate()
+                        .min_by(|x, y| x.1 .0.total_cmp(&y.1 .0))
+                })
                 .map(|(i, _)| i)?;
             finish(tried, best, met)
         }
@@ -827,11 +838,7 @@ fn choose_scale<S>(
                 ((x0 - step).max(lo), x0, x0 + step, -1.0)
             };
             loop {
-                let (fa, fm, fb) = (
-                    at(a, &mut tried)?,
-                    at(m, &mut tried)?,
-                    at(b, &mut tried)?,
-                );
+                let (fa, fm, fb) = (at(a, &mut tried)?, at(m, &mut tried)?, at(b, &mut tried)?);
                 if fm <= fa && fm <= fb {
                     break;
                 }
