@@ -30,9 +30,9 @@ pub mod target;
 
 pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
-    reconstruct, Background, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
-    StreamEstimate, StreamState, Streaming, TargetSolver,
+    medium_sigmas, reconstruct, Background, MediumSolver, MuAMode, MuASource, RecError,
+    Reconstruction, Settings, StreamEstimate, StreamState, Streaming, TargetSolver,
 };
-pub use target::Weights;
+pub use target::{NoiseCheck, WeightChoice, Weights};
 pub mod illum;
 pub mod synth;
