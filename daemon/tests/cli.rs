@@ -580,6 +580,14 @@ fn a_background_floor_is_fitted_and_reported_when_asked() {
     let c = recon(&clean, &[]);
     assert_eq!(c["background"], "off");
     assert_eq!(c["background_per_bin"], 0.0);
+    // The 1-sigma intervals are reported; at 1e6 photons mu_s' is known to a few percent.
+    let (mus, sigma) = (
+        c["mu_s_prime_per_mm"].as_f64().unwrap(),
+        c["mu_s_prime_sigma_per_mm"].as_f64().unwrap(),
+    );
+    assert!(sigma > 0.0 && sigma < 0.05 * mus, "mu_s' {mus} +- {sigma}");
+    assert!(c["mu_a_sigma_per_mm"].as_f64().unwrap() > 0.0);
+    assert_eq!(c["settings"]["weights"], "relative");
     let v = recon(&floored, &["--background", "uniform"]);
     assert_eq!(v["background"], "uniform");
     let got = v["background_per_bin"].as_f64().unwrap();
@@ -616,6 +624,14 @@ fn a_background_floor_is_fitted_and_reported_when_asked() {
     );
     let v = recon(&clean, &["--model", "perforated-sheet"]);
     assert_eq!(v["model"], "perforated-sheet");
+    let v = recon(&clean, &["--weights", "discrepancy", "--l1", "2e-3"]);
+    assert_eq!(v["settings"]["weights"], "discrepancy");
+    assert_eq!(v["weights_chosen"]["rule"], "discrepancy");
+    assert!(
+        v["weights_chosen"]["scale"].as_f64().unwrap() >= 1.0,
+        "{}",
+        v["weights_chosen"]
+    );
     let o = allphotons(&["recon", clean.to_str().unwrap(), "--background", "grey"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--background"), "{}", stderr(&o));

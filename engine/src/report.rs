@@ -31,7 +31,8 @@ fn describe_settings(s: &Settings) -> serde_json::Value {
         "target_solver": match s.target { TargetSolver::Admm { .. } => "admm", TargetSolver::Tikhonov => "tikhonov", _ => "other" },
         "admm_iterations": match s.target { TargetSolver::Admm { iterations } => Some(iterations), _ => None },
         "mu_a_estimate": s.mu_a_mode.name(),
-        "weights": format!("{:?}", s.weights),
+        "weights": s.weights.name(),
+        "weights_detail": format!("{:?}", s.weights),
         "alternations": s.alternations,
         "mu_s_initial_per_mm": s.mu_s_initial,
         "misfit_false_alarm": s.misfit_false_alarm,
@@ -143,10 +144,19 @@ pub fn run_recon(
         400,
     )?;
     let (model_name, kernel_name) = model.names();
+    let finite = |v: f64| v.is_finite().then_some(v);
     let result = json!({
         "folder": m.dir.display().to_string(),
         "mu_a_per_mm": rec.mu_a,
         "mu_s_prime_per_mm": rec.mu_s_prime,
+        "mu_s_prime_sigma_per_mm": finite(rec.mu_s_prime_sigma_per_mm),
+        "mu_a_sigma_per_mm": finite(rec.mu_a_sigma_per_mm),
+        "weights_chosen": rec.weights_chosen.as_ref().map(|w| json!({
+            "rule": settings.weights.name(),
+            "scale": w.scale,
+            "met": w.met,
+            "evaluations": w.evaluations,
+        })),
         "kernel": kernel_name,
         "model": model_name,
         "image_pairs": rec.image_pairs,

@@ -150,6 +150,11 @@ pub enum WeightsArg {
     Relative,
     /// The thesis's absolute values in the JAX reference's normalisation.
     Thesis,
+    /// The relative fractions times one scale chosen so that the misfit matches the expected
+    /// counting noise (the discrepancy principle).
+    Discrepancy,
+    /// The relative fractions times one scale chosen by the least estimated risk (SURE).
+    Sure,
 }
 
 /// Method settings on the command line; unset flags come from the preset.
@@ -244,19 +249,43 @@ impl MethodFlags {
             s.weights = match w {
                 WeightsArg::Thesis => Weights::Thesis,
                 WeightsArg::Relative => Weights::relative_default(),
+                WeightsArg::Discrepancy => Weights::discrepancy_default(),
+                WeightsArg::Sure => Weights::sure_default(),
             };
         }
         if self.l1.is_some() || self.tv.is_some() || self.tikhonov.is_some() {
-            let Weights::Relative { l1, tv, tikhonov } = (match s.weights {
-                Weights::Thesis => Weights::relative_default(),
-                w => w,
-            }) else {
-                anyhow::bail!("--l1/--tv/--tikhonov need relative weights");
+            // The fractions of the relative weights, or of the rule that scales them.
+            let pick = |l1: f64, tv: f64, tikhonov: f64| {
+                (
+                    self.l1.unwrap_or(l1),
+                    self.tv.unwrap_or(tv),
+                    self.tikhonov.unwrap_or(tikhonov),
+                )
             };
-            s.weights = Weights::Relative {
-                l1: self.l1.unwrap_or(l1),
-                tv: self.tv.unwrap_or(tv),
-                tikhonov: self.tikhonov.unwrap_or(tikhonov),
+            s.weights = match s.weights {
+                Weights::Thesis => match Weights::relative_default() {
+                    Weights::Relative { l1, tv, tikhonov } => {
+                        let (l1, tv, tikhonov) = pick(l1, tv, tikhonov);
+                        Weights::Relative { l1, tv, tikhonov }
+                    }
+                    _ => unreachable!("relative_default is relative"),
+                },
+                Weights::Relative { l1, tv, tikhonov } => {
+                    let (l1, tv, tikhonov) = pick(l1, tv, tikhonov);
+                    Weights::Relative { l1, tv, tikhonov }
+                }
+                Weights::Discrepancy { l1, tv, tikhonov } => {
+                    let (l1, tv, tikhonov) = pick(l1, tv, tikhonov);
+                    Weights::Discrepancy { l1, tv, tikhonov }
+                }
+                Weights::Sure { l1, tv, tikhonov } => {
+                    let (l1, tv, tikhonov) = pick(l1, tv, tikhonov);
+                    Weights::Sure { l1, tv, tikhonov }
+                }
+                other => anyhow::bail!(
+                    "--l1/--tv/--tikhonov do not apply to {} weights",
+                    other.name()
+                ),
             };
         }
         for (name, v) in [
