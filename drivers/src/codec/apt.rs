@@ -45,6 +45,83 @@ pub mod id {
     pub const MOT_GET_DCSTATUSUPDATE: u16 = 0x0491;
     /// Status keepalive acknowledgement (short).
     pub const MOT_ACK_DCSTATUSUPDATE: u16 = 0x0492;
+    /// Disconnect notice (short).
+    pub const HW_DISCONNECT: u16 = 0x0002;
+    /// Ask whether a rack bay is occupied (short, p1 = bay index from 0).
+    pub const RACK_REQ_BAYUSED: u16 = 0x0060;
+    /// Bay occupancy (short, p1 = bay index, p2 = 0x01 occupied / 0x02 empty).
+    pub const RACK_GET_BAYUSED: u16 = 0x0061;
+    /// Enable or disable a channel (short, p1 = channel, p2 = 0x01 enable / 0x02 disable).
+    pub const MOD_SET_CHANENABLESTATE: u16 = 0x0210;
+    /// Request a channel's enable state (short, p1 = channel).
+    pub const MOD_REQ_CHANENABLESTATE: u16 = 0x0211;
+    /// Channel enable state (short, p1 = channel, p2 = 0x01 enabled / 0x02 disabled).
+    pub const MOD_GET_CHANENABLESTATE: u16 = 0x0212;
+    /// Identify: flash the front-panel LED (short, p1 = channel).
+    pub const MOD_IDENTIFY: u16 = 0x0223;
+    /// Set the encoder counter (long(6): chan u16, count i32).
+    pub const MOT_SET_ENCCOUNTER: u16 = 0x0409;
+    /// Request the encoder counter (short).
+    pub const MOT_REQ_ENCCOUNTER: u16 = 0x040A;
+    /// Encoder counter (long(6): chan u16, count i32).
+    pub const MOT_GET_ENCCOUNTER: u16 = 0x040B;
+    /// Set the position counter (long(6): chan u16, position i32).
+    pub const MOT_SET_POSCOUNTER: u16 = 0x0410;
+    /// Request the position counter (short).
+    pub const MOT_REQ_POSCOUNTER: u16 = 0x0411;
+    /// Position counter (long(6): chan u16, position i32).
+    pub const MOT_GET_POSCOUNTER: u16 = 0x0412;
+    /// Set velocity parameters (long(14): chan u16, min velocity i32, acceleration i32, max
+    /// velocity i32).
+    pub const MOT_SET_VELPARAMS: u16 = 0x0413;
+    /// Request velocity parameters (short).
+    pub const MOT_REQ_VELPARAMS: u16 = 0x0414;
+    /// Velocity parameters (long(14), as the SET).
+    pub const MOT_GET_VELPARAMS: u16 = 0x0415;
+    /// Set jog parameters (long(22): chan u16, mode u16, step i32, min velocity i32,
+    /// acceleration i32, max velocity i32, stop mode u16).
+    pub const MOT_SET_JOGPARAMS: u16 = 0x0416;
+    /// Request jog parameters (short).
+    pub const MOT_REQ_JOGPARAMS: u16 = 0x0417;
+    /// Jog parameters (long(22), as the SET).
+    pub const MOT_GET_JOGPARAMS: u16 = 0x0418;
+    /// Request status bits (short).
+    pub const MOT_REQ_STATUSBITS: u16 = 0x0429;
+    /// Status bits (long(6): chan u16, status u32).
+    pub const MOT_GET_STATUSBITS: u16 = 0x042A;
+    /// Set general move parameters (long(6): chan u16, backlash i32).
+    pub const MOT_SET_GENMOVEPARAMS: u16 = 0x043A;
+    /// Request general move parameters (short).
+    pub const MOT_REQ_GENMOVEPARAMS: u16 = 0x043B;
+    /// General move parameters (long(6), as the SET).
+    pub const MOT_GET_GENMOVEPARAMS: u16 = 0x043C;
+    /// Set home parameters (long(14): chan u16, direction u16, limit switch u16, velocity i32,
+    /// offset i32).
+    pub const MOT_SET_HOMEPARAMS: u16 = 0x0440;
+    /// Request home parameters (short).
+    pub const MOT_REQ_HOMEPARAMS: u16 = 0x0441;
+    /// Home parameters (long(14), as the SET).
+    pub const MOT_GET_HOMEPARAMS: u16 = 0x0442;
+    /// Set the distance of a short-form relative move (long(6): chan u16, distance i32).
+    pub const MOT_SET_MOVERELPARAMS: u16 = 0x0445;
+    /// Request the relative-move distance (short).
+    pub const MOT_REQ_MOVERELPARAMS: u16 = 0x0446;
+    /// Relative-move distance (long(6)).
+    pub const MOT_GET_MOVERELPARAMS: u16 = 0x0447;
+    /// Set the target of a short-form absolute move (long(6): chan u16, position i32).
+    pub const MOT_SET_MOVEABSPARAMS: u16 = 0x0450;
+    /// Request the absolute-move target (short).
+    pub const MOT_REQ_MOVEABSPARAMS: u16 = 0x0451;
+    /// Absolute-move target (long(6)).
+    pub const MOT_GET_MOVEABSPARAMS: u16 = 0x0452;
+    /// Move at the set velocity until stopped (short, p2 = direction).
+    pub const MOT_MOVE_VELOCITY: u16 = 0x0457;
+    /// Jog (short, p2 = direction 1 / 2).
+    pub const MOT_MOVE_JOG: u16 = 0x046A;
+    /// Request a status update (short).
+    pub const MOT_REQ_STATUSUPDATE: u16 = 0x0480;
+    /// Status update (long(14): chan u16, position i32, encoder count i32, status u32).
+    pub const MOT_GET_STATUSUPDATE: u16 = 0x0481;
 }
 
 /// Status bits (B.6 [C]): any hardware limit switch (the direction naming disagrees between

@@ -1,15 +1,36 @@
-//! Thorlabs APT emulator over the simulated stage ([`super::stage::StageModel`])
-//! (`reference/hardware.md` B).
+//! Thorlabs APT emulator over the simulated stage ([`super::stage::StageModel`]): what a
+//! KDC101 (one axis) or a BBD20x rack (more axes) answers, so the project's driver and
+//! third-party clients (pylablib's `KinesisMotor`, thorlabs_apt_device's `KDC101` / `BBD20x`)
+//! can drive it. `docs/apt-emulator.md` lists every message, payload and default value with
+//! its public source.
 //!
-//! One axis is a standalone unit at 0x50 (KDC101-like); more axes are bays 0x21, 0x22, ... of
-//! a rack controller, channel 1 each (B.3 [C2]: "rack systems use dest 0x20 + channel").
-//! Served: HW_REQ_INFO -> HW_GET_INFO; MOT_MOVE_HOME -> MOT_MOVE_HOMED when homing ends;
-//! MOT_MOVE_ABSOLUTE / MOT_MOVE_RELATIVE -> MOT_MOVE_COMPLETED (long form with the DC status)
-//! when the move ends, after distance / velocity; MOT_MOVE_STOP -> MOT_MOVE_STOPPED;
-//! MOT_REQ_DCSTATUSUPDATE -> MOT_GET_DCSTATUSUPDATE with position, moving / homing / homed
-//! bits; update-message start/stop and status acknowledgements are accepted silently; other
-//! messages are ignored, as controllers ignore what they do not know [I].
+//! Endpoints, for any number of axes n (the emulator answers more addresses than any one real
+//! controller, so a client set up for either kind finds it):
+//! - 0x50, the standalone USB unit: the first axis, channel ident 1, as a K-cube answers.
+//!   With n > 1 this is the first axis of the rack seen as a standalone unit; its
+//!   HW_GET_INFO is the rack's (same serial, model, n channels), since it is one device.
+//! - 0x11, the rack controller / motherboard: HW_GET_INFO, bay occupancy, update messages;
+//!   channel messages with channel ident k reach axis k (1..=n) and are answered with ident k.
+//! - 0x21 + i, bay i: axis i, channel ident 1, as a card in a BBD/BSC rack answers.
+//!
+//! Served: HW_REQ_INFO -> HW_GET_INFO; RACK_REQ_BAYUSED -> RACK_GET_BAYUSED;
+//! HW_START_UPDATEMSGS / HW_STOP_UPDATEMSGS (while started, an unsolicited
+//! MOT_GET_DCSTATUSUPDATE every 100 ms from each started endpoint, through [`Protocol::tick`]);
+//! MOD_SET / REQ -> GET_CHANENABLESTATE (a disabled channel ignores motion commands and
+//! reports the enabled bit clear); MOT_REQ_STATUSBITS, MOT_REQ_STATUSUPDATE,
+//! MOT_REQ_DCSTATUSUPDATE, MOT_REQ_POSCOUNTER, MOT_REQ_ENCCOUNTER -> their GETs; SET / REQ ->
+//! GET of velocity, jog, home, general-move, relative-move and absolute-move parameters (a
+//! SET is stored and read back; the maximum velocity also sets the axis's speed);
+//! MOT_SET_POSCOUNTER / MOT_SET_ENCCOUNTER (a counter offset, cleared by homing);
+//! MOT_MOVE_HOME -> MOT_MOVE_HOMED when homing ends; MOT_MOVE_ABSOLUTE / MOT_MOVE_RELATIVE
+//! (long form, or short form with the stored parameters), MOT_MOVE_JOG and
+//! MOT_MOVE_VELOCITY -> MOT_MOVE_COMPLETED (long form with the DC status) when the move ends,
+//! after distance / velocity; MOT_MOVE_STOP -> MOT_MOVE_STOPPED. Completions go out from the
+//! endpoint and channel ident that commanded the motion. Status acknowledgements, identify
+//! and disconnect are accepted silently; other messages are ignored, as controllers ignore
+//! what they do not know.
 
+use std::collections::BTreeSet;
 use std::time::Duration;
 
 use allphotons_drivers::codec::apt::{self, id, AptFramer, Body, DcStatus, HwInfo, Message};
@@ -21,7 +42,7 @@ use super::{Fault, Faults, Output, Protocol};
 /// Controller parameters.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AptConfig {
-    /// Encoder counts per mm (B.8: 34 554.96 for a KDC101 with a Z8 motor).
+    /// Encoder counts per mm (34 554.96 for a KDC101 with a Z8 motor).
     pub counts_per_mm: f64,
     /// Serial number reported in HW_GET_INFO.
     pub serial: u32,
@@ -36,17 +57,88 @@ impl Default for AptConfig {
     }
 }
 
-/// The destination byte of `axis` in a stage of `axes` axes.
+/// The destination byte the project's driver uses for `axis` in a stage of `axes` axes: the
+/// standalone unit for one axis, else the axis's bay.
 pub fn address(axes: usize, axis: usize) -> u8 {
     if axes <= 1 {
         apt::USB_UNIT
     } else {
-        0x21 + axis as u8
+        BAY0 + axis as u8
     }
 }
 
-/// Channel enabled (B.6): set in every status this emulator reports.
+/// The rack controller / motherboard endpoint.
+pub const RACK: u8 = 0x11;
+/// The first bay's endpoint (bay i is `BAY0 + i`).
+pub const BAY0: u8 = 0x21;
+/// The period of the unsolicited status updates after HW_START_UPDATEMSGS (10 Hz).
+pub const UPDATE_PERIOD: Duration = Duration::from_millis(100);
+
+/// Channel enabled: set in every status of an enabled channel.
 const STATUS_ENABLED: u32 = 0x8000_0000;
+/// The acceleration the parameters report, mm/s^2 (a Z8-class figure; the model moves at
+/// constant speed and does not use it).
+const ACCEL_MM_S2: f64 = 1.5;
+/// The jog step the parameters report at first, mm.
+const JOG_STEP_MM: f64 = 0.1;
+
+/// What a destination byte reaches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Endpoint {
+    /// 0x50: the first axis as a standalone unit.
+    Unit,
+    /// 0x11: the rack, channels by ident.
+    Rack,
+    /// 0x21 + i: bay i.
+    Bay(usize),
+}
+
+impl Endpoint {
+    fn byte(self) -> u8 {
+        match self {
+            Endpoint::Unit => apt::USB_UNIT,
+            Endpoint::Rack => RACK,
+            Endpoint::Bay(i) => BAY0 + i as u8,
+        }
+    }
+}
+
+/// One axis's controller state, in device units.
+#[derive(Debug, Clone, PartialEq)]
+struct AxisState {
+    enabled: bool,
+    /// Velocity parameters: min velocity, acceleration, max velocity.
+    vel: [i32; 3],
+    /// Jog parameters: mode (1 continuous, 2 step), step, min velocity, acceleration, max
+    /// velocity, stop mode (1 immediate, 2 profiled).
+    jog: (u16, [i32; 4], u16),
+    /// Home parameters: direction, limit switch, velocity, offset.
+    home: (u16, u16, i32, i32),
+    backlash: i32,
+    rel_distance: i32,
+    abs_position: i32,
+    /// Added to the counted position (MOT_SET_POSCOUNTER); homing clears it.
+    offset: i32,
+    /// The endpoint and channel ident of the last motion command: its completion goes there.
+    origin: (u8, u16),
+}
+
+fn i32_at(p: &[u8], i: usize) -> i32 {
+    i32::from_le_bytes([p[i], p[i + 1], p[i + 2], p[i + 3]])
+}
+
+fn u16_at(p: &[u8], i: usize) -> u16 {
+    u16::from_le_bytes([p[i], p[i + 1]])
+}
+
+/// A payload: the channel word, then the fields.
+fn payload(chan: u16, fields: &[&[u8]]) -> Vec<u8> {
+    let mut p = chan.to_le_bytes().to_vec();
+    for f in fields {
+        p.extend_from_slice(f);
+    }
+    p
+}
 
 /// The APT emulator.
 #[derive(Debug)]
@@ -56,6 +148,11 @@ pub struct AptEmulator {
     faults: Faults,
     /// A fault to apply to each axis's next completion message.
     completion_fault: Vec<Option<Fault>>,
+    axes: Vec<AxisState>,
+    /// Endpoints whose periodic status updates are on.
+    updates: BTreeSet<u8>,
+    /// When the next periodic update is due.
+    next_update: Duration,
     rx: RxBuffer,
 }
 
@@ -63,18 +160,69 @@ impl AptEmulator {
     /// An emulator driving `stage` (keep a clone to watch it), with `faults`.
     pub fn new(cfg: AptConfig, stage: StageModel, faults: Faults) -> Self {
         let n = stage.axes();
-        AptEmulator {
+        let mut e = AptEmulator {
             cfg,
             stage,
             faults,
             completion_fault: vec![None; n],
+            axes: Vec::with_capacity(n),
+            updates: BTreeSet::new(),
+            next_update: Duration::ZERO,
             rx: RxBuffer::new(),
+        };
+        for axis in 0..n {
+            let mm_s = e.stage.velocity_mm_s(axis).unwrap_or(1.0);
+            let (v, a) = (e.velocity_units(mm_s), e.accel_units(ACCEL_MM_S2));
+            let st = AxisState {
+                enabled: true,
+                vel: [0, a, v],
+                jog: (2, [e.counts(JOG_STEP_MM), 0, a, v], 2),
+                // Towards the reverse limit switch, at the move speed, no offset (the model's
+                // home is 0 mm).
+                home: (2, 1, v, 0),
+                backlash: 0,
+                rel_distance: 0,
+                abs_position: 0,
+                offset: 0,
+                origin: (address(n, axis), 1),
+            };
+            e.axes.push(st);
+        }
+        e
+    }
+
+    fn endpoint(&self, dest: u8) -> Option<Endpoint> {
+        match dest {
+            apt::USB_UNIT => Some(Endpoint::Unit),
+            RACK => Some(Endpoint::Rack),
+            d if d >= BAY0 && usize::from(d - BAY0) < self.stage.axes() => {
+                Some(Endpoint::Bay(usize::from(d - BAY0)))
+            }
+            _ => None,
         }
     }
 
-    fn axis_of(&self, dest: u8) -> Option<usize> {
-        let n = self.stage.axes();
-        (0..n).find(|&a| address(n, a) == dest)
+    /// The axis a channel message to `ep` with channel ident `chan` reaches, and the ident
+    /// its replies carry.
+    fn target(&self, ep: Endpoint, chan: u16) -> Option<(usize, u16)> {
+        match ep {
+            Endpoint::Unit => Some((0, 1)),
+            Endpoint::Bay(i) => Some((i, 1)),
+            Endpoint::Rack => {
+                let k = usize::from(chan);
+                (1..=self.stage.axes())
+                    .contains(&k)
+                    .then_some((k - 1, chan))
+            }
+        }
+    }
+
+    /// The (axis, channel ident) pairs an endpoint's periodic updates report.
+    fn reported_by(&self, ep: Endpoint) -> Vec<(usize, u16)> {
+        match ep {
+            Endpoint::Rack => (0..self.stage.axes()).map(|a| (a, a as u16 + 1)).collect(),
+            other => self.target(other, 1).into_iter().collect(),
+        }
     }
 
     fn counts(&self, mm: f64) -> i32 {
@@ -85,22 +233,62 @@ impl AptEmulator {
         f64::from(counts) / self.cfg.counts_per_mm
     }
 
-    fn status(&self, axis: usize, now: Duration) -> DcStatus {
+    /// The controller's time unit for velocity and acceleration: 2048 / 6e6 s for a KDC101,
+    /// 102.4 us for a BBD rack (velocity = counts/s x T x 65536, acceleration = counts/s^2 x
+    /// T^2 x 65536; pylablib `_calculate_scale`).
+    fn time_unit_s(&self) -> f64 {
+        if self.stage.axes() <= 1 {
+            2048.0 / 6e6
+        } else {
+            102.4e-6
+        }
+    }
+
+    fn velocity_units(&self, mm_s: f64) -> i32 {
+        let t = self.time_unit_s();
+        (mm_s * self.cfg.counts_per_mm * t * 65536.0).round() as i32
+    }
+
+    fn accel_units(&self, mm_s2: f64) -> i32 {
+        let t = self.time_unit_s();
+        (mm_s2 * self.cfg.counts_per_mm * t * t * 65536.0).round() as i32
+    }
+
+    fn velocity_mm_s(&self, units: i32) -> f64 {
+        let t = self.time_unit_s();
+        f64::from(units) / (self.cfg.counts_per_mm * t * 65536.0)
+    }
+
+    /// The counted position of `axis` (with the counter offset).
+    fn position(&self, axis: usize, now: Duration) -> i32 {
         let pos = self.stage.position_mm(axis, now).unwrap_or(0.0);
-        let mut bits = STATUS_ENABLED;
-        if self.stage.homed(axis).unwrap_or(false) {
+        self.counts(pos).wrapping_add(self.axes[axis].offset)
+    }
+
+    fn status_bits(&self, axis: usize, now: Duration) -> u32 {
+        let mut bits = 0;
+        if self.axes[axis].enabled {
+            bits |= STATUS_ENABLED;
+        }
+        let motion = self.stage.moving(axis, now).ok().flatten();
+        // Homing clears the homed bit until it ends, so "wait until homed" waits for it.
+        if self.stage.homed(axis).unwrap_or(false) && motion != Some(Completion::Homed) {
             bits |= apt::STATUS_HOMED;
         }
-        match self.stage.moving(axis, now).ok().flatten() {
+        match motion {
             Some(Completion::Homed) => bits |= apt::STATUS_HOMING | 0x20,
             Some(_) => bits |= 0x10,
             None => {}
         }
+        bits
+    }
+
+    fn status(&self, axis: usize, chan: u16, now: Duration) -> DcStatus {
         DcStatus {
-            channel: 1,
-            position: self.counts(pos),
+            channel: chan,
+            position: self.position(axis, now),
             velocity: 0,
-            status: bits,
+            status: self.status_bits(axis, now),
         }
     }
 
@@ -127,43 +315,238 @@ impl AptEmulator {
         }
     }
 
-    /// Carries out one message to `axis`; returns the immediate reply, if the message has one.
-    fn execute(&mut self, m: &Message, axis: usize, now: Duration) -> Option<Message> {
-        let chan_i32 = |b: &Body| match b {
-            Body::Long(p) if p.len() == 6 => Some(i32::from_le_bytes([p[2], p[3], p[4], p[5]])),
+    /// Carries out one message to `ep`; returns the immediate reply, if the message has one,
+    /// and the axis it reached, if any.
+    fn execute(
+        &mut self,
+        m: &Message,
+        ep: Endpoint,
+        now: Duration,
+    ) -> (Option<Message>, Option<usize>) {
+        match (m.id, &m.body) {
+            (id::HW_REQ_INFO, _) => {
+                let info = Body::Long(self.info().to_payload());
+                (Some(Self::to_host(m, id::HW_GET_INFO, info)), None)
+            }
+            (id::RACK_REQ_BAYUSED, Body::Short(bay, _)) => {
+                let used = if usize::from(*bay) < self.stage.axes() {
+                    0x01
+                } else {
+                    0x02
+                };
+                let r = Self::to_host(m, id::RACK_GET_BAYUSED, Body::Short(*bay, used));
+                (Some(r), None)
+            }
+            (id::HW_START_UPDATEMSGS, _) => {
+                if self.updates.is_empty() {
+                    self.next_update = now;
+                }
+                self.updates.insert(ep.byte());
+                (None, None)
+            }
+            (id::HW_STOP_UPDATEMSGS, _) => {
+                self.updates.remove(&ep.byte());
+                (None, None)
+            }
+            (id::MOT_ACK_DCSTATUSUPDATE | id::MOD_IDENTIFY | id::HW_DISCONNECT, _) => (None, None),
+            (_, body) => {
+                let chan = match body {
+                    Body::Short(p1, _) => u16::from(*p1),
+                    Body::Long(p) if p.len() >= 2 => u16_at(p, 0),
+                    Body::Long(_) => return (None, None),
+                };
+                match self.target(ep, chan) {
+                    Some((axis, chan)) => (self.channel(m, ep, axis, chan, now), Some(axis)),
+                    None => (None, None),
+                }
+            }
+        }
+    }
+
+    /// Starts a motion of `axis` commanded through `ep` / `chan`, if the channel is enabled.
+    fn start_motion(
+        &mut self,
+        axis: usize,
+        ep: Endpoint,
+        chan: u16,
+        go: impl FnOnce(&StageModel) -> allphotons_drivers::Result<()>,
+    ) {
+        if self.axes[axis].enabled && go(&self.stage).is_ok() {
+            self.axes[axis].origin = (ep.byte(), chan);
+        }
+    }
+
+    /// A target beyond the travel in the direction of a jog or velocity move (direction 2
+    /// counts up, 1 counts down, as both clients find on a KDC101): the model stops it at
+    /// the end, at the limit switch.
+    fn beyond_travel(&self, direction: u8) -> Option<f64> {
+        let (lo, hi) = self.stage.config().travel_mm;
+        match direction {
+            2 => Some(hi + 1.0),
+            1 => Some(lo - 1.0),
+            _ => None,
+        }
+    }
+
+    /// A channel message to `axis`, answered with channel ident `chan`.
+    fn channel(
+        &mut self,
+        m: &Message,
+        ep: Endpoint,
+        axis: usize,
+        chan: u16,
+        now: Duration,
+    ) -> Option<Message> {
+        let reply = |msg_id, p: Vec<u8>| Some(Self::to_host(m, msg_id, Body::Long(p)));
+        let long = |n: usize| match &m.body {
+            Body::Long(p) if p.len() == n => Some(p.clone()),
             _ => None,
         };
-        match (m.id, &m.body) {
-            (id::HW_REQ_INFO, _) => Some(Self::to_host(
+        let st = self.axes[axis].clone();
+        match m.id {
+            id::MOD_SET_CHANENABLESTATE => {
+                if let Body::Short(_, state @ (1 | 2)) = m.body {
+                    self.axes[axis].enabled = state == 1;
+                }
+                None
+            }
+            id::MOD_REQ_CHANENABLESTATE => Some(Self::to_host(
                 m,
-                id::HW_GET_INFO,
-                Body::Long(self.info().to_payload()),
+                id::MOD_GET_CHANENABLESTATE,
+                Body::Short(chan as u8, if st.enabled { 1 } else { 2 }),
             )),
-            (id::MOT_MOVE_HOME, _) => {
-                let _ = self.stage.home(axis, now);
+            id::MOT_MOVE_HOME => {
+                self.start_motion(axis, ep, chan, |s| s.home(axis, now));
                 None
             }
-            (id::MOT_MOVE_ABSOLUTE, b) => {
-                if let Some(c) = chan_i32(b) {
-                    let _ = self.stage.move_to(axis, self.mm(c), now);
+            id::MOT_MOVE_ABSOLUTE => {
+                let target = long(6).map_or(st.abs_position, |p| i32_at(&p, 2));
+                let mm = self.mm(target.wrapping_sub(st.offset));
+                self.start_motion(axis, ep, chan, |s| s.move_to(axis, mm, now));
+                None
+            }
+            id::MOT_MOVE_RELATIVE => {
+                let d = long(6).map_or(st.rel_distance, |p| i32_at(&p, 2));
+                let mm = self.mm(d);
+                self.start_motion(axis, ep, chan, |s| s.move_by(axis, mm, now));
+                None
+            }
+            id::MOT_MOVE_JOG | id::MOT_MOVE_VELOCITY => {
+                let Body::Short(_, dir) = m.body else {
+                    return None;
+                };
+                let step_mode = m.id == id::MOT_MOVE_JOG && st.jog.0 == 2;
+                if step_mode {
+                    let step = self.mm(st.jog.1[0]).abs();
+                    let mm = match dir {
+                        2 => step,
+                        1 => -step,
+                        _ => return None,
+                    };
+                    self.start_motion(axis, ep, chan, |s| s.move_by(axis, mm, now));
+                } else if let Some(mm) = self.beyond_travel(dir) {
+                    self.start_motion(axis, ep, chan, |s| s.move_to(axis, mm, now));
                 }
                 None
             }
-            (id::MOT_MOVE_RELATIVE, b) => {
-                if let Some(c) = chan_i32(b) {
-                    let _ = self.stage.move_by(axis, self.mm(c), now);
+            id::MOT_MOVE_STOP => {
+                if self.stage.stop(axis, now).is_ok() {
+                    self.axes[axis].origin = (ep.byte(), chan);
                 }
                 None
             }
-            (id::MOT_MOVE_STOP, _) => {
-                let _ = self.stage.stop(axis, now);
-                None
-            }
-            (id::MOT_REQ_DCSTATUSUPDATE, _) => Some(Self::to_host(
-                m,
+            id::MOT_REQ_DCSTATUSUPDATE => reply(
                 id::MOT_GET_DCSTATUSUPDATE,
-                Body::Long(self.status(axis, now).to_payload()),
-            )),
+                self.status(axis, chan, now).to_payload(),
+            ),
+            id::MOT_REQ_STATUSUPDATE => {
+                let pos = self.position(axis, now).to_le_bytes();
+                let bits = self.status_bits(axis, now).to_le_bytes();
+                reply(
+                    id::MOT_GET_STATUSUPDATE,
+                    payload(chan, &[&pos, &pos, &bits]),
+                )
+            }
+            id::MOT_REQ_STATUSBITS => {
+                let bits = self.status_bits(axis, now).to_le_bytes();
+                reply(id::MOT_GET_STATUSBITS, payload(chan, &[&bits]))
+            }
+            id::MOT_REQ_POSCOUNTER | id::MOT_REQ_ENCCOUNTER => {
+                let pos = self.position(axis, now).to_le_bytes();
+                reply(m.id + 1, payload(chan, &[&pos]))
+            }
+            id::MOT_SET_POSCOUNTER | id::MOT_SET_ENCCOUNTER => {
+                if let Some(p) = long(6) {
+                    let here = self.position(axis, now).wrapping_sub(st.offset);
+                    self.axes[axis].offset = i32_at(&p, 2).wrapping_sub(here);
+                }
+                None
+            }
+            id::MOT_SET_VELPARAMS => {
+                if let Some(p) = long(14) {
+                    let vel = [i32_at(&p, 2), i32_at(&p, 6), i32_at(&p, 10)];
+                    if vel[2] > 0 {
+                        let mm_s = self.velocity_mm_s(vel[2]);
+                        let _ = self.stage.set_velocity_mm_s(axis, mm_s);
+                    }
+                    self.axes[axis].vel = vel;
+                }
+                None
+            }
+            id::MOT_REQ_VELPARAMS => {
+                let [a, b, c] = st.vel.map(i32::to_le_bytes);
+                reply(id::MOT_GET_VELPARAMS, payload(chan, &[&a, &b, &c]))
+            }
+            id::MOT_SET_JOGPARAMS => {
+                if let Some(p) = long(22) {
+                    let v = [i32_at(&p, 4), i32_at(&p, 8), i32_at(&p, 12), i32_at(&p, 16)];
+                    self.axes[axis].jog = (u16_at(&p, 2), v, u16_at(&p, 20));
+                }
+                None
+            }
+            id::MOT_REQ_JOGPARAMS => {
+                let (mode, v, stop) = st.jog;
+                let [a, b, c, d] = v.map(i32::to_le_bytes);
+                let f: [&[u8]; 6] = [&mode.to_le_bytes(), &a, &b, &c, &d, &stop.to_le_bytes()];
+                reply(id::MOT_GET_JOGPARAMS, payload(chan, &f))
+            }
+            id::MOT_SET_HOMEPARAMS => {
+                if let Some(p) = long(14) {
+                    self.axes[axis].home =
+                        (u16_at(&p, 2), u16_at(&p, 4), i32_at(&p, 6), i32_at(&p, 10));
+                }
+                None
+            }
+            id::MOT_REQ_HOMEPARAMS => {
+                let (dir, lim, v, off) = st.home;
+                let f: [&[u8]; 4] = [
+                    &dir.to_le_bytes(),
+                    &lim.to_le_bytes(),
+                    &v.to_le_bytes(),
+                    &off.to_le_bytes(),
+                ];
+                reply(id::MOT_GET_HOMEPARAMS, payload(chan, &f))
+            }
+            id::MOT_SET_GENMOVEPARAMS | id::MOT_SET_MOVERELPARAMS | id::MOT_SET_MOVEABSPARAMS => {
+                if let Some(p) = long(6) {
+                    let v = i32_at(&p, 2);
+                    let a = &mut self.axes[axis];
+                    match m.id {
+                        id::MOT_SET_GENMOVEPARAMS => a.backlash = v,
+                        id::MOT_SET_MOVERELPARAMS => a.rel_distance = v,
+                        _ => a.abs_position = v,
+                    }
+                }
+                None
+            }
+            id::MOT_REQ_GENMOVEPARAMS | id::MOT_REQ_MOVERELPARAMS | id::MOT_REQ_MOVEABSPARAMS => {
+                let v = match m.id {
+                    id::MOT_REQ_GENMOVEPARAMS => st.backlash,
+                    id::MOT_REQ_MOVERELPARAMS => st.rel_distance,
+                    _ => st.abs_position,
+                };
+                reply(m.id + 1, payload(chan, &[&v.to_le_bytes()]))
+            }
             _ => None,
         }
     }
@@ -180,13 +563,42 @@ impl AptEmulator {
             _ => b,
         }
     }
+
+    /// The periodic status updates due at `now`.
+    fn updates_due(&mut self, now: Duration) -> Vec<u8> {
+        let mut out = Vec::new();
+        if self.updates.is_empty() || now < self.next_update {
+            return out;
+        }
+        self.next_update = now + UPDATE_PERIOD;
+        for &src in &self.updates {
+            let Some(ep) = self.endpoint(src) else {
+                continue;
+            };
+            for (axis, chan) in self.reported_by(ep) {
+                let m = Message {
+                    id: id::MOT_GET_DCSTATUSUPDATE,
+                    dest: apt::HOST,
+                    src,
+                    body: Body::Long(self.status(axis, chan, now).to_payload()),
+                };
+                out.extend(m.to_bytes());
+            }
+        }
+        out
+    }
 }
 
 /// Messages that start a motion and are answered by a completion message later.
 fn is_motion(msg_id: u16) -> bool {
     matches!(
         msg_id,
-        id::MOT_MOVE_HOME | id::MOT_MOVE_ABSOLUTE | id::MOT_MOVE_RELATIVE | id::MOT_MOVE_STOP
+        id::MOT_MOVE_HOME
+            | id::MOT_MOVE_ABSOLUTE
+            | id::MOT_MOVE_RELATIVE
+            | id::MOT_MOVE_STOP
+            | id::MOT_MOVE_JOG
+            | id::MOT_MOVE_VELOCITY
     )
 }
 
@@ -202,7 +614,7 @@ impl Protocol for AptEmulator {
             let Ok(m) = Message::decode(&frame) else {
                 continue;
             };
-            let Some(axis) = self.axis_of(m.dest) else {
+            let Some(ep) = self.endpoint(m.dest) else {
                 continue;
             };
             let fault = self.faults.take();
@@ -211,13 +623,13 @@ impl Protocol for AptEmulator {
                 break;
             }
             if matches!(fault, Some(Fault::Busy | Fault::Nack)) {
-                // No busy answer in APT: an error report, request not carried out (B.4).
+                // No busy answer in APT: an error report, request not carried out.
                 let r = Self::to_host(&m, id::HW_RESPONSE, Body::Short(0, 0));
                 out.bytes.extend(r.to_bytes());
                 continue;
             }
-            let reply = self.execute(&m, axis, now);
-            if is_motion(m.id) {
+            let (reply, axis) = self.execute(&m, ep, now);
+            if let Some(axis) = axis.filter(|_| is_motion(m.id)) {
                 self.completion_fault[axis] = fault;
             }
             if let Some(r) = reply {
@@ -228,29 +640,35 @@ impl Protocol for AptEmulator {
     }
 
     fn tick(&mut self, now: Duration) -> Vec<u8> {
-        let n = self.stage.axes();
         let mut out = Vec::new();
         for f in self.stage.completions(now) {
-            let dest = address(n, f.axis);
+            let (src, chan) = self.axes[f.axis].origin;
             let msg = |msg_id, body| Message {
                 id: msg_id,
                 dest: apt::HOST,
-                src: dest,
+                src,
                 body,
             };
-            let mut st = self.status(f.axis, now);
-            st.position = self.counts(f.position_mm);
+            if f.kind == Completion::Homed {
+                // Homing sets the reference: the counter reads the model's position again.
+                self.axes[f.axis].offset = 0;
+            }
+            let mut st = self.status(f.axis, chan, now);
+            st.position = self
+                .counts(f.position_mm)
+                .wrapping_add(self.axes[f.axis].offset);
             if f.at_limit {
                 st.status |= apt::STATUS_HW_LIMIT;
             }
             let m = match f.kind {
-                Completion::Homed => msg(id::MOT_MOVE_HOMED, Body::Short(1, 0)),
+                Completion::Homed => msg(id::MOT_MOVE_HOMED, Body::Short(chan as u8, 0)),
                 Completion::Moved => msg(id::MOT_MOVE_COMPLETED, Body::Long(st.to_payload())),
                 Completion::Stopped => msg(id::MOT_MOVE_STOPPED, Body::Long(st.to_payload())),
             };
             let fault = self.completion_fault[f.axis].take();
             out.extend(Self::wire(&m, fault));
         }
+        out.extend(self.updates_due(now));
         out
     }
 }
@@ -344,11 +762,12 @@ mod tests {
         let mut m = apt::move_absolute(1, 34_555);
         m.dest = 0x22;
         e.receive(&m.to_bytes(), S(0.0));
+        // An endpoint that is not there (bay 2 of two) is not answered.
         let mut other = apt::req_info();
-        other.dest = 0x50;
+        other.dest = 0x23;
         assert!(
             e.receive(&other.to_bytes(), S(0.0)).bytes.is_empty(),
-            "no unit at 0x50"
+            "no bay at 0x23"
         );
         let done = decode_all(&e.tick(S(10.0)));
         assert_eq!((done[0].id, done[0].src), (id::MOT_MOVE_COMPLETED, 0x22));
@@ -376,5 +795,465 @@ mod tests {
             e.receive(&apt::req_status(1).to_bytes(), S(50.0))
                 .disconnect
         );
+    }
+
+    /// Bytes from a hex string with spaces.
+    fn hx(s: &str) -> Vec<u8> {
+        s.split_whitespace()
+            .map(|b| u8::from_str_radix(b, 16).unwrap())
+            .collect()
+    }
+
+    /// The reply bytes to one request.
+    fn ask(e: &mut AptEmulator, req: &str, t: f64) -> Vec<u8> {
+        let out = e.receive(&hx(req), S(t));
+        assert!(!out.halted());
+        out.bytes
+    }
+
+    /// HW_GET_INFO's 84-byte payload: serial 27 000 001, `model`, type 16, firmware 3.0.10,
+    /// the notes, 12 reserved bytes, hardware version 1, modification state 0, `channels`.
+    fn info_payload(model: &str, channels: u8) -> String {
+        let mut p = vec![0xC1, 0xFC, 0x9B, 0x01];
+        let mut m = model.as_bytes().to_vec();
+        m.resize(8, 0);
+        p.extend(m);
+        p.extend([0x10, 0x00, 0x0A, 0x00, 0x03, 0x00]);
+        let mut notes = b"allphotons APT emulator".to_vec();
+        notes.resize(48, 0);
+        p.extend(notes);
+        p.extend([0; 12]);
+        p.extend([0x01, 0x00, 0x00, 0x00, channels, 0x00]);
+        p.iter()
+            .map(|b| format!("{b:02X}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    }
+
+    /// Request bytes as pylablib's `KinesisMotor` (kinesis.py: `send_comm` packs `<HBBBB`
+    /// with dest 0x50 and channel 1) and thorlabs_apt_device's `KDC101` (protocol
+    /// functions with dest=EndPoint.USB, chan_ident=1) send them to a KDC101, and the
+    /// replies a KDC101 sends (payload layouts as both clients unpack them): a KDC101-like
+    /// one-axis emulator at power-up, 5 mm = 172 775 counts, not homed, channel enabled.
+    #[test]
+    fn kdc101_byte_table_for_the_requests_of_pylablib_and_thorlabs_apt_device() {
+        let (mut e, _, _) = emu(1);
+        let info = info_payload("KDC101", 1);
+        let table: Vec<(&str, &str, String)> = vec![
+            // HW_REQ_INFO at the unit and at the rack address.
+            (
+                "HW_REQ_INFO @0x50",
+                "05 00 00 00 50 01",
+                format!("06 00 54 00 81 50 {info}"),
+            ),
+            (
+                "HW_REQ_INFO @0x11",
+                "05 00 00 00 11 01",
+                format!("06 00 54 00 81 11 {info}"),
+            ),
+            // pylablib's status request for every model but the MPC: chan 1, status u32.
+            (
+                "MOT_REQ_STATUSBITS",
+                "29 04 01 00 50 01",
+                "2A 04 06 00 81 50 01 00 00 00 00 80".into(),
+            ),
+            // chan, position, encoder count, status.
+            (
+                "MOT_REQ_STATUSUPDATE",
+                "80 04 01 00 50 01",
+                "81 04 0E 00 81 50 01 00 E7 A2 02 00 E7 A2 02 00 00 00 00 80".into(),
+            ),
+            // thorlabs_apt_device's KDC101 polls this: chan, position, velocity i16,
+            // reserved, status.
+            (
+                "MOT_REQ_DCSTATUSUPDATE",
+                "90 04 01 00 50 01",
+                "91 04 0E 00 81 50 01 00 E7 A2 02 00 00 00 00 00 00 00 00 80".into(),
+            ),
+            // pylablib's get_position.
+            (
+                "MOT_REQ_POSCOUNTER",
+                "11 04 01 00 50 01",
+                "12 04 06 00 81 50 01 00 E7 A2 02 00".into(),
+            ),
+            (
+                "MOT_REQ_ENCCOUNTER",
+                "0A 04 01 00 50 01",
+                "0B 04 06 00 81 50 01 00 E7 A2 02 00".into(),
+            ),
+            // A short reply: p1 channel, p2 0x01 enabled.
+            (
+                "MOD_REQ_CHANENABLESTATE",
+                "11 02 01 00 50 01",
+                "12 02 01 01 01 50".into(),
+            ),
+            // min 0, acceleration 1.5 mm/s^2 = 396, max 10 mm/s = 7 729 814 (KDC101:
+            // counts x 2048/6e6 x 65536 per mm/s).
+            (
+                "MOT_REQ_VELPARAMS",
+                "14 04 01 00 50 01",
+                "15 04 0E 00 81 50 01 00 00 00 00 00 8C 01 00 00 96 F2 75 00".into(),
+            ),
+            // step mode (2), 0.1 mm = 3 455, min 0, acceleration, max, profiled stop (2).
+            (
+                "MOT_REQ_JOGPARAMS",
+                "17 04 01 00 50 01",
+                "18 04 16 00 81 50 01 00 02 00 7F 0D 00 00 00 00 00 00 8C 01 00 00 96 F2 75 00 02 00"
+                    .into(),
+            ),
+            // reverse (2), reverse limit switch (1), velocity, offset 0.
+            (
+                "MOT_REQ_HOMEPARAMS",
+                "41 04 01 00 50 01",
+                "42 04 0E 00 81 50 01 00 02 00 01 00 96 F2 75 00 00 00 00 00".into(),
+            ),
+            // backlash 0.
+            (
+                "MOT_REQ_GENMOVEPARAMS",
+                "3B 04 01 00 50 01",
+                "3C 04 06 00 81 50 01 00 00 00 00 00".into(),
+            ),
+            // Accepted silently.
+            ("HW_STOP_UPDATEMSGS", "12 00 00 00 50 01", String::new()),
+            ("MOT_ACK_DCSTATUSUPDATE", "92 04 00 00 50 01", String::new()),
+            ("MOD_IDENTIFY", "23 02 00 00 50 01", String::new()),
+            // Not served: MOT_REQ_LIMSWITCHPARAMS, pylablib's KCube trigger IO request, an ID
+            // no controller has, and a bay a KDC101 does not have.
+            ("MOT_REQ_LIMSWITCHPARAMS", "24 04 01 00 50 01", String::new()),
+            ("MOT_REQ_KCUBETRIGIOCONFIG", "24 05 01 00 50 01", String::new()),
+            ("unknown 0x7777", "77 77 01 00 50 01", String::new()),
+            ("bay 1 of 1", "29 04 01 00 22 01", String::new()),
+        ];
+        for (name, req, reply) in &table {
+            assert_eq!(ask(&mut e, req, 0.0), hx(reply), "{name}: {req}");
+        }
+    }
+
+    #[test]
+    fn set_parameters_are_stored_read_back_and_the_max_velocity_sets_the_move_time() {
+        let (mut e, stage, _) = emu(1);
+        // thorlabs_apt_device's set_velocity_params(acceleration=528, max_velocity=3 864 907)
+        // (2 mm/s^2, 5 mm/s): mot_set_velparams packs `<Hlll` after the header.
+        let set = "13 04 0E 00 D0 01 01 00 00 00 00 00 10 02 00 00 4B F9 3A 00";
+        assert!(ask(&mut e, set, 0.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "14 04 01 00 50 01", 0.0),
+            hx("15 04 0E 00 81 50 01 00 00 00 00 00 10 02 00 00 4B F9 3A 00")
+        );
+        assert!((stage.velocity_mm_s(0).unwrap() - 5.0).abs() < 1e-6);
+        // 5 mm -> 10 mm at 5 mm/s: 1 s.
+        e.receive(&apt::move_absolute(1, 345_550).to_bytes(), S(0.0));
+        assert!(e.tick(S(0.99)).is_empty());
+        assert_eq!(decode_all(&e.tick(S(1.01)))[0].id, id::MOT_MOVE_COMPLETED);
+        // set_jog_params(size=6 911, acceleration=528, max_velocity=3 864 907,
+        // continuous=False, immediate_stop=True): `<HHllllH`.
+        let set =
+            "16 04 16 00 D0 01 01 00 02 00 FF 1A 00 00 00 00 00 00 10 02 00 00 4B F9 3A 00 01 00";
+        assert!(ask(&mut e, set, 1.0).is_empty());
+        let got = ask(&mut e, "17 04 01 00 50 01", 1.0);
+        assert_eq!(got[6..], hx(set)[6..]);
+        assert_eq!(got[..6], hx("18 04 16 00 81 50"));
+        // set_home_params(velocity=3 864 907, offset_distance=0, direction="forward"):
+        // direction 1, limit switch 4, `<HHHll`.
+        let set = "40 04 0E 00 D0 01 01 00 01 00 04 00 4B F9 3A 00 00 00 00 00";
+        assert!(ask(&mut e, set, 1.0).is_empty());
+        let got = ask(&mut e, "41 04 01 00 50 01", 1.0);
+        assert_eq!(got[6..], hx(set)[6..]);
+        // set_move_params(backlash_distance=1 728): `<Hl`.
+        assert!(ask(&mut e, "3A 04 06 00 D0 01 01 00 C0 06 00 00", 1.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "3B 04 01 00 50 01", 1.0),
+            hx("3C 04 06 00 81 50 01 00 C0 06 00 00")
+        );
+        // A SET of the wrong length is ignored.
+        assert!(ask(&mut e, "3A 04 04 00 D0 01 01 00 C0 06", 1.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "3B 04 01 00 50 01", 1.0),
+            hx("3C 04 06 00 81 50 01 00 C0 06 00 00")
+        );
+    }
+
+    #[test]
+    fn short_moves_use_the_stored_targets_and_jogs_step_up_or_down() {
+        let (mut e, _, _) = emu(1);
+        // MOT_SET_MOVEABSPARAMS 20 mm = 691 099, then the short MOT_MOVE_ABSOLUTE.
+        assert!(ask(&mut e, "50 04 06 00 D0 01 01 00 9B 8B 0A 00", 0.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "51 04 01 00 50 01", 0.0),
+            hx("52 04 06 00 81 50 01 00 9B 8B 0A 00")
+        );
+        assert!(ask(&mut e, "53 04 01 00 50 01", 0.0).is_empty());
+        let done = decode_all(&e.tick(S(1.5)));
+        let Body::Long(p) = &done[0].body else {
+            panic!()
+        };
+        assert_eq!(DcStatus::from_payload(p).unwrap().position, 691_099);
+        // MOT_SET_MOVERELPARAMS -1 mm = -34 555, then the short MOT_MOVE_RELATIVE.
+        assert!(ask(&mut e, "45 04 06 00 D0 01 01 00 05 79 FF FF", 2.0).is_empty());
+        assert!(ask(&mut e, "48 04 01 00 50 01", 2.0).is_empty());
+        let done = decode_all(&e.tick(S(2.2)));
+        let Body::Long(p) = &done[0].body else {
+            panic!()
+        };
+        assert_eq!(
+            DcStatus::from_payload(p).unwrap().position,
+            691_099 - 34_555
+        );
+        // MOT_MOVE_JOG, direction 2 (up, as pylablib's jog("+") sends it): one 0.1 mm step.
+        assert!(ask(&mut e, "6A 04 01 02 50 01", 3.0).is_empty());
+        let done = decode_all(&e.tick(S(3.1)));
+        let Body::Long(p) = &done[0].body else {
+            panic!()
+        };
+        assert_eq!(
+            DcStatus::from_payload(p).unwrap().position,
+            691_099 - 34_555 + 3_455
+        );
+        // MOT_MOVE_VELOCITY down: runs to the end of the travel and stops at the limit.
+        assert!(ask(&mut e, "57 04 01 01 50 01", 4.0).is_empty());
+        let st = decode_all(&ask(&mut e, "90 04 01 00 50 01", 4.5));
+        let Body::Long(p) = &st[0].body else { panic!() };
+        assert_ne!(
+            DcStatus::from_payload(p).unwrap().status & apt::STATUS_MOVING,
+            0
+        );
+        let done = decode_all(&e.tick(S(10.0)));
+        let Body::Long(p) = &done[0].body else {
+            panic!()
+        };
+        let st = DcStatus::from_payload(p).unwrap();
+        assert_eq!(st.position, 0);
+        assert_ne!(st.status & apt::STATUS_HW_LIMIT, 0);
+    }
+
+    #[test]
+    fn a_disabled_channel_ignores_motion_and_reports_the_enabled_bit_clear() {
+        let (mut e, stage, _) = emu(1);
+        // thorlabs_apt_device's set_enabled(False): p2 = 0x02.
+        assert!(ask(&mut e, "10 02 01 02 50 01", 0.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "11 02 01 00 50 01", 0.0),
+            hx("12 02 01 02 01 50")
+        );
+        assert_eq!(
+            ask(&mut e, "29 04 01 00 50 01", 0.0),
+            hx("2A 04 06 00 81 50 01 00 00 00 00 00")
+        );
+        assert!(ask(&mut e, "43 04 01 00 50 01", 0.0).is_empty());
+        assert!(
+            e.tick(S(5.0)).is_empty(),
+            "a disabled channel does not home"
+        );
+        assert!(!stage.homed(0).unwrap());
+        assert!(ask(&mut e, "10 02 01 01 50 01", 5.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "11 02 01 00 50 01", 5.0),
+            hx("12 02 01 01 01 50")
+        );
+    }
+
+    #[test]
+    fn homing_clears_the_homed_bit_until_it_ends_and_the_counter_offset() {
+        let (mut e, _, _) = emu(1);
+        e.receive(&apt::home(1).to_bytes(), S(0.0));
+        e.tick(S(1.0));
+        // SET_POSCOUNTER to 1 000 at 0 mm: the counter reads 1 000 more from now on.
+        assert!(ask(&mut e, "10 04 06 00 D0 01 01 00 E8 03 00 00", 1.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "11 04 01 00 50 01", 1.0),
+            hx("12 04 06 00 81 50 01 00 E8 03 00 00")
+        );
+        // An absolute move to counter 35 555 is 1 mm.
+        e.receive(&apt::move_absolute(1, 35_555).to_bytes(), S(1.0));
+        e.tick(S(2.0));
+        assert_eq!(
+            ask(&mut e, "11 04 01 00 50 01", 2.0),
+            hx("12 04 06 00 81 50 01 00 E3 8A 00 00")
+        );
+        // Homed (0x400) and enabled before; homing 0x200 | 0x20 without 0x400 during a
+        // second homing; homed again and the counter back to the model's after it.
+        assert_eq!(
+            ask(&mut e, "29 04 01 00 50 01", 2.0),
+            hx("2A 04 06 00 81 50 01 00 00 04 00 80")
+        );
+        e.receive(&apt::home(1).to_bytes(), S(2.0));
+        assert_eq!(
+            ask(&mut e, "29 04 01 00 50 01", 2.05),
+            hx("2A 04 06 00 81 50 01 00 20 02 00 80")
+        );
+        assert_eq!(decode_all(&e.tick(S(2.2)))[0].id, id::MOT_MOVE_HOMED);
+        assert_eq!(
+            ask(&mut e, "29 04 01 00 50 01", 2.2),
+            hx("2A 04 06 00 81 50 01 00 00 04 00 80")
+        );
+        assert_eq!(
+            ask(&mut e, "11 04 01 00 50 01", 2.2),
+            hx("12 04 06 00 81 50 01 00 00 00 00 00")
+        );
+    }
+
+    #[test]
+    fn update_messages_come_every_100_ms_from_the_started_endpoint_until_stopped() {
+        let (mut e, _, _) = emu(1);
+        assert!(e.tick(S(0.5)).is_empty(), "off at power-up");
+        assert!(ask(&mut e, "11 00 00 00 50 01", 1.0).is_empty());
+        // MOT_GET_DCSTATUSUPDATE to the host (0x81 = 0x01 | long) from 0x50.
+        let want = hx("91 04 0E 00 81 50 01 00 E7 A2 02 00 00 00 00 00 00 00 00 80");
+        assert_eq!(e.tick(S(1.0)), want);
+        assert!(e.tick(S(1.05)).is_empty());
+        assert!(e.tick(S(1.099)).is_empty());
+        assert_eq!(e.tick(S(1.1)), want);
+        assert_eq!(e.tick(S(1.2)), want);
+        // A motion's completion comes before the update of the same tick.
+        e.receive(&apt::home(1).to_bytes(), S(1.2));
+        let out = decode_all(&e.tick(S(1.8)));
+        assert_eq!(
+            out.iter().map(|m| m.id).collect::<Vec<_>>(),
+            [id::MOT_MOVE_HOMED, id::MOT_GET_DCSTATUSUPDATE]
+        );
+        assert!(ask(&mut e, "12 00 00 00 50 01", 2.0).is_empty());
+        assert!(e.tick(S(2.0)).is_empty());
+        assert!(e.tick(S(5.0)).is_empty());
+    }
+
+    /// A BBD202-like rack of two: the rack at 0x11 with channel idents 1 and 2, bays 0x21 and
+    /// 0x22 with ident 1 (thorlabs_apt_device's `BBD202`: bays (0x21, 0x22), channels (1,)),
+    /// and 0x50 as the first axis, as a standalone unit.
+    #[test]
+    fn rack_byte_table_for_the_rack_the_bays_and_the_unit_address() {
+        let (mut e, _, _) = emu(2);
+        let info = info_payload("BBD202", 2);
+        let table: Vec<(&str, &str, String)> = vec![
+            (
+                "HW_REQ_INFO @0x11",
+                "05 00 00 00 11 01",
+                format!("06 00 54 00 81 11 {info}"),
+            ),
+            (
+                "HW_REQ_INFO @0x50",
+                "05 00 00 00 50 01",
+                format!("06 00 54 00 81 50 {info}"),
+            ),
+            (
+                "HW_REQ_INFO @0x21",
+                "05 00 00 00 21 01",
+                format!("06 00 54 00 81 21 {info}"),
+            ),
+            // Bay occupancy (pylablib `_find_bays`): bays 0 and 1 used, 2 empty.
+            (
+                "RACK_REQ_BAYUSED 0",
+                "60 00 00 00 11 01",
+                "61 00 00 01 01 11".into(),
+            ),
+            (
+                "RACK_REQ_BAYUSED 1",
+                "60 00 01 00 11 01",
+                "61 00 01 01 01 11".into(),
+            ),
+            (
+                "RACK_REQ_BAYUSED 2",
+                "60 00 02 00 11 01",
+                "61 00 02 02 01 11".into(),
+            ),
+            // Channel ident 2 at the rack; ident 1 at bay 0x22 (pylablib rack mode: dest
+            // 0x20 + channel, channel 1): the same axis.
+            (
+                "MOT_REQ_STATUSBITS @0x11 chan 2",
+                "29 04 02 00 11 01",
+                "2A 04 06 00 81 11 02 00 00 00 00 80".into(),
+            ),
+            (
+                "MOT_REQ_STATUSBITS @0x22",
+                "29 04 01 00 22 01",
+                "2A 04 06 00 81 22 01 00 00 00 00 80".into(),
+            ),
+            (
+                "MOT_REQ_DCSTATUSUPDATE @0x21",
+                "90 04 01 00 21 01",
+                "91 04 0E 00 81 21 01 00 E7 A2 02 00 00 00 00 00 00 00 00 80".into(),
+            ),
+            (
+                "MOT_REQ_STATUSUPDATE @0x11 chan 1",
+                "80 04 01 00 11 01",
+                "81 04 0E 00 81 11 01 00 E7 A2 02 00 E7 A2 02 00 00 00 00 80".into(),
+            ),
+            (
+                "MOD_REQ_CHANENABLESTATE @0x11 chan 2",
+                "11 02 02 00 11 01",
+                "12 02 02 01 01 11".into(),
+            ),
+            // BBD time unit 102.4 us: 10 mm/s = 2 318 944, 1.5 mm/s^2 = 36.
+            (
+                "MOT_REQ_VELPARAMS @0x22",
+                "14 04 01 00 22 01",
+                "15 04 0E 00 81 22 01 00 00 00 00 00 24 00 00 00 60 62 23 00".into(),
+            ),
+            (
+                "MOT_REQ_STATUSBITS @0x50",
+                "29 04 01 00 50 01",
+                "2A 04 06 00 81 50 01 00 00 00 00 80".into(),
+            ),
+            // No channel 3, no bay 0x23.
+            (
+                "MOT_REQ_STATUSBITS @0x11 chan 3",
+                "29 04 03 00 11 01",
+                String::new(),
+            ),
+            (
+                "MOT_REQ_STATUSBITS @0x23",
+                "29 04 01 00 23 01",
+                String::new(),
+            ),
+        ];
+        for (name, req, reply) in &table {
+            assert_eq!(ask(&mut e, req, 0.0), hx(reply), "{name}: {req}");
+        }
+    }
+
+    #[test]
+    fn rack_motions_complete_where_they_were_commanded_and_updates_come_per_endpoint() {
+        let (mut e, stage, _) = emu(2);
+        // Axis 2 through the rack (channel ident 2): 1 mm = 34 555, completion from 0x11
+        // with ident 2.
+        assert!(ask(&mut e, "53 04 06 00 91 01 02 00 FB 86 00 00", 0.0).is_empty());
+        // Axis 1 through 0x50: completion from 0x50.
+        assert!(ask(&mut e, "43 04 01 00 50 01", 0.0).is_empty());
+        let done = decode_all(&e.tick(S(1.0)));
+        assert_eq!(done.len(), 2);
+        assert_eq!(
+            done[0],
+            Message {
+                id: id::MOT_MOVE_HOMED,
+                dest: 0x01,
+                src: 0x50,
+                body: Body::Short(1, 0)
+            }
+        );
+        assert_eq!((done[1].id, done[1].src), (id::MOT_MOVE_COMPLETED, 0x11));
+        let Body::Long(p) = &done[1].body else {
+            panic!()
+        };
+        assert_eq!(DcStatus::from_payload(p).unwrap().channel, 2);
+        assert!(stage.homed(0).unwrap());
+        assert!((stage.position_mm(1, S(1.0)).unwrap() - 1.0).abs() < 1e-4);
+        // thorlabs_apt_device's BBD202 starts updates at each bay; the rack's start gives
+        // both axes from 0x11 with idents 1 and 2.
+        ask(&mut e, "11 00 00 00 22 01", 2.0);
+        let up = decode_all(&e.tick(S(2.0)));
+        assert_eq!(
+            up.iter().map(|m| (m.id, m.src)).collect::<Vec<_>>(),
+            [(id::MOT_GET_DCSTATUSUPDATE, 0x22)]
+        );
+        ask(&mut e, "11 00 00 00 11 01", 2.05);
+        ask(&mut e, "12 00 00 00 22 01", 2.05);
+        let up = decode_all(&e.tick(S(2.1)));
+        let from: Vec<(u8, u16)> = up
+            .iter()
+            .map(|m| {
+                let Body::Long(p) = &m.body else { panic!() };
+                (m.src, DcStatus::from_payload(p).unwrap().channel)
+            })
+            .collect();
+        assert_eq!(from, [(0x11, 1), (0x11, 2)]);
     }
 }

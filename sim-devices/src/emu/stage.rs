@@ -21,7 +21,8 @@ pub struct StageModelConfig {
     pub axes: usize,
     /// Mechanical travel of every axis, mm: moves beyond it stop at the end (limit switch).
     pub travel_mm: (f64, f64),
-    /// Speed of every move and of homing, mm/s.
+    /// Speed of every move and of homing, mm/s, until an axis is given its own
+    /// ([`StageModel::set_velocity_mm_s`]).
     pub velocity_mm_s: f64,
     /// Where the axes are at power-up (not homed), mm.
     pub start_mm: f64,
@@ -88,6 +89,8 @@ struct Axis {
     /// Position when no motion is pending.
     rest: f64,
     homed: bool,
+    /// Speed of this axis's moves and homing, mm/s.
+    velocity: f64,
     /// The current (or last, not yet reported) motion.
     motion: Option<Motion>,
 }
@@ -108,6 +111,7 @@ impl StageModel {
         let axis = Axis {
             rest: config.start_mm,
             homed: false,
+            velocity: config.velocity_mm_s,
             motion: None,
         };
         StageModel(Arc::new(Mutex::new(StageState {
@@ -184,8 +188,8 @@ impl StageModel {
             ));
         }
         let (lo, hi) = s.config.travel_mm;
-        let v = s.config.velocity_mm_s.max(1e-9);
         let a = &mut s.axes[axis];
+        let v = a.velocity.max(1e-9);
         let from = Self::here(a, now);
         let to = target.clamp(lo, hi);
         let t1 = now + Duration::from_secs_f64((to - from).abs() / v);
@@ -198,6 +202,30 @@ impl StageModel {
             kind,
             at_limit: to != target,
         });
+        Ok(())
+    }
+
+    /// The speed of `axis`'s moves and homing, mm/s (at first the configuration's).
+    pub fn velocity_mm_s(&self, axis: usize) -> Result<f64> {
+        let s = self.lock();
+        Self::check_axis(&s, axis)?;
+        Ok(s.axes[axis].velocity)
+    }
+
+    /// Sets the speed of `axis`'s later moves and homing (a motion under way keeps its
+    /// speed); refuses a speed that is not finite and > 0.
+    pub fn set_velocity_mm_s(&self, axis: usize, mm_s: f64) -> Result<()> {
+        let mut s = self.lock();
+        Self::check_axis(&s, axis)?;
+        if !(mm_s.is_finite() && mm_s > 0.0) {
+            return Err(Error::out_of_range(
+                "simulated stage velocity (mm/s)",
+                mm_s,
+                0.0,
+                f64::INFINITY,
+            ));
+        }
+        s.axes[axis].velocity = mm_s;
         Ok(())
     }
 
@@ -304,6 +332,24 @@ mod tests {
         assert_eq!(done[0].kind, Completion::Stopped);
         assert!((done[0].position_mm - 2.5).abs() < 1e-9);
         assert_eq!(st.position_mm(1, S(9.0)).unwrap(), 2.5);
+    }
+
+    #[test]
+    fn a_per_axis_velocity_sets_the_time_of_later_moves_only() {
+        let st = StageModel::new(StageModelConfig::default());
+        st.move_to(0, 15.0, S(0.0)).unwrap();
+        st.set_velocity_mm_s(0, 5.0).unwrap();
+        // The move under way keeps 10 mm/s: 10 mm in 1 s.
+        assert_eq!(st.completions(S(1.0)).len(), 1);
+        assert_eq!(st.velocity_mm_s(0).unwrap(), 5.0);
+        assert_eq!(st.velocity_mm_s(1).unwrap(), 10.0);
+        // The next one goes at 5 mm/s: 10 mm in 2 s.
+        st.move_to(0, 5.0, S(1.0)).unwrap();
+        assert!(st.completions(S(2.9)).is_empty());
+        assert_eq!(st.completions(S(3.0))[0].position_mm, 5.0);
+        assert!(st.set_velocity_mm_s(0, 0.0).is_err());
+        assert!(st.set_velocity_mm_s(0, f64::NAN).is_err());
+        assert!(st.set_velocity_mm_s(2, 1.0).is_err());
     }
 
     #[test]
