@@ -19,7 +19,7 @@ prints one `ok ...` line per step and exits 0, or prints the failure and exits 1
 ends it with exit 2 after 60 s, so a client waiting for a reply that never comes fails
 instead of hanging. Positions are in encoder counts (the emulator's 34 554.96 per mm).
 
-Needs the clients in a Python environment: scripts/apt-clients.sh makes one in .venv.
+Needs the clients in a Python environment: `scripts/apt-clients.sh --venv` makes one in .venv.
 """
 
 import sys

@@ -5,7 +5,7 @@
 //! in this process).
 //!
 //! The clients are Python packages, so the test needs a Python environment with `pylablib`,
-//! `thorlabs-apt-device` and `pyserial`: `scripts/apt-clients.sh` makes one in `.venv` at
+//! `thorlabs-apt-device` and `pyserial`: `scripts/apt-clients.sh --venv` makes one in `.venv` at
 //! the workspace root (from PyPI). `ALLPHOTONS_APT_PYTHON` names another interpreter. Without
 //! one the test prints a loud SKIPPED banner and passes, so `cargo test` needs only Rust;
 //! `ALLPHOTONS_REQUIRE_APT_CLIENTS=1` turns a skip into a failure.
@@ -66,7 +66,7 @@ fn skip(why: &str) {
     let _ = writeln!(
         std::io::stderr(),
         "\n{bar}\nSKIPPED: the third-party APT client test did not run: {why}.\nMake the \
-         environment with scripts/apt-clients.sh (pylablib, thorlabs-apt-device and pyserial \
+         environment with scripts/apt-clients.sh --venv (pylablib, thorlabs-apt-device and pyserial \
          from PyPI into .venv) or set ALLPHOTONS_APT_PYTHON.\n{bar}\n"
     );
 }

@@ -29,7 +29,8 @@ use super::stop_signal::StopSignal;
 pub enum Device {
     /// NKT SuperK EXTREME + SELECT RF driver (Interbus).
     Nkt,
-    /// Thorlabs APT stage controller.
+    /// Thorlabs APT stage controller: one axis is a KDC101 at 0x50; more are a BBD rack at
+    /// 0x11 (channel idents 1..) with bays 0x21.., and 0x50 answers as the first axis.
     Apt,
     /// Zaber ASCII stage.
     Zaber,
