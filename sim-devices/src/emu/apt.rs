@@ -355,8 +355,26 @@ impl AptEmulator {
                     Body::Long(p) if p.len() >= 2 => u16_at(p, 0),
                     Body::Long(_) => return (None, None),
                 };
-                match self.target(ep, chan) {
-                    Some((axis, chan)) => (self.channel(m, ep, axis, chan, now), Some(axis)),
+                // The enable-state messages name channels 3 and 4 by bit (0x04, 0x08; pylablib
+                // `_p_channel_id`); the reply carries the ident as sent.
+                let enable = matches!(
+                    m.id,
+                    id::MOD_SET_CHANENABLESTATE | id::MOD_REQ_CHANENABLESTATE
+                );
+                let k = match chan {
+                    0x04 if enable => 3,
+                    0x08 if enable => 4,
+                    c => c,
+                };
+                match self.target(ep, k) {
+                    Some((axis, k)) => {
+                        let ident = if enable && ep == Endpoint::Rack {
+                            chan
+                        } else {
+                            k
+                        };
+                        (self.channel(m, ep, axis, ident, now), Some(axis))
+                    }
                     None => (None, None),
                 }
             }
@@ -1208,6 +1226,30 @@ mod tests {
         for (name, req, reply) in &table {
             assert_eq!(ask(&mut e, req, 0.0), hx(reply), "{name}: {req}");
         }
+    }
+
+    #[test]
+    fn rack_enable_state_names_channels_3_and_4_by_bit() {
+        let (mut e, _, _) = emu(4);
+        // Disable channel 3 (ident 0x04) at the rack; channel 4 (0x08) stays enabled.
+        assert!(ask(&mut e, "10 02 04 02 11 01", 0.0).is_empty());
+        assert_eq!(
+            ask(&mut e, "11 02 04 00 11 01", 0.0),
+            hx("12 02 04 02 01 11")
+        );
+        assert_eq!(
+            ask(&mut e, "11 02 08 00 11 01", 0.0),
+            hx("12 02 08 01 01 11")
+        );
+        // The same axis as bay 0x23 (ident 1), and as ident 3 in other messages.
+        assert_eq!(
+            ask(&mut e, "11 02 01 00 23 01", 0.0),
+            hx("12 02 01 02 01 23")
+        );
+        assert_eq!(
+            ask(&mut e, "29 04 03 00 11 01", 0.0),
+            hx("2A 04 06 00 81 11 03 00 00 00 00 00")
+        );
     }
 
     #[test]
