@@ -741,25 +741,7 @@ impl Drop for Emulator {
 }
 
 fn rig_daemon(dir: &Path, laser_port: &str) -> (Child, String, PathBuf) {
-    let rig = dir.join("rig.toml");
-    std::fs::write(
-        &rig,
-        format!(
-            "[devices.spad]\ndriver = \"sim\"\n\
-             [devices.laser]\ndriver = \"superk\"\nport = \"{laser_port}\"\n\
-             [devices.aotf]\ndriver = \"superk-select\"\nbus = \"laser\"\n\
-             [laser]\nwavelength_nm = [500.0, 800.0]\n\
-             [storage]\nfolder = {:?}\n[api]\nlisten = \"127.0.0.1:0\"\n",
-            dir.join("runs").display().to_string()
-        ),
-    )
-    .unwrap();
-    let log = dir.join("serve.log");
-    let mut cmd = Command::new(BIN);
-    cmd.args(["serve", "--config"])
-        .arg(&rig)
-        .args(["--log-format", "json"]);
-    let (child, base) = common::spawn_listening(cmd, &log);
+    let (child, base, log) = common::serve_with_laser_on(dir, laser_port, "");
     (child, base.trim_start_matches("http://").to_owned(), log)
 }
 

@@ -11,7 +11,6 @@
 use allphotons_recon::scatter::synth::{expected_counts, mask, MaskShape, SynthSpec};
 use allphotons_recon::scatter::*;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Poisson};
 
 const COUNTS: f64 = 1e7;
 const PHOTONS: usize = 1_000_000;
@@ -60,13 +59,7 @@ fn replay_like(m: &[f64], photons: usize, counts: f64, rng: &mut impl Rng) -> Ve
     let s = counts / photons as f64;
     sample
         .iter()
-        .map(|&k| {
-            if k > 0.0 {
-                Poisson::new(s * k).unwrap().sample(rng)
-            } else {
-                0.0
-            }
-        })
+        .map(|&k| allphotons_recon::stats::poisson(s * k, rng))
         .collect()
 }
 

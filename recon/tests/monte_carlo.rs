@@ -6,38 +6,8 @@
 use allphotons_recon::scatter::metrics::iou_half_max;
 use allphotons_recon::scatter::*;
 
-/// A little-endian float64 `.npy` of shape (32, 32, 64) = (y, x, t), as `[t][y][x]`.
-fn cube(bytes: &[u8]) -> Vec<f64> {
-    let (ny, nx, nt) = (32, 32, 64);
-    let header = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    let data = &bytes[10 + header..];
-    assert_eq!(data.len(), ny * nx * nt * 8);
-    let v: Vec<f64> = data
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect();
-    let mut out = vec![0.0; v.len()];
-    for y in 0..ny {
-        for x in 0..nx {
-            for t in 0..nt {
-                out[t * ny * nx + y * nx + x] = v[(y * nx + x) * nt + t];
-            }
-        }
-    }
-    out
-}
-
-fn plane(bytes: &[u8]) -> Vec<f64> {
-    let header = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    bytes[10 + header..]
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
-
-const A_HIST: &[u8] = include_bytes!("../../sim-devices/data/slab2x8-a/histogram.npy");
-const A_MASK: &[u8] = include_bytes!("../../sim-devices/data/slab2x8-a/mask.npy");
-const CLEAR_HIST: &[u8] = include_bytes!("../../sim-devices/data/slab2x8-clear/histogram.npy");
+mod common;
+use common::{cube, plane, A_HIST, A_MASK, CLEAR_HIST};
 
 fn scene(model: ModelKind, lateral: Lateral, tsub: usize) -> SlabScene {
     SlabScene {

@@ -10,38 +10,9 @@
 use allphotons_recon::scatter::metrics::iou_half_max;
 use allphotons_recon::scatter::*;
 use rand::SeedableRng;
-use rand_distr::{Distribution, Poisson};
 
-/// A little-endian float64 `.npy` of shape (32, 32, 64) = (y, x, t), as `[t][y][x]`.
-fn cube(bytes: &[u8]) -> Vec<f64> {
-    let (ny, nx, nt) = (32, 32, 64);
-    let header = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    let v: Vec<f64> = bytes[10 + header..]
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect();
-    assert_eq!(v.len(), ny * nx * nt);
-    let mut out = vec![0.0; v.len()];
-    for y in 0..ny {
-        for x in 0..nx {
-            for t in 0..nt {
-                out[t * ny * nx + y * nx + x] = v[(y * nx + x) * nt + t];
-            }
-        }
-    }
-    out
-}
-
-fn plane(bytes: &[u8]) -> Vec<f64> {
-    let header = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    bytes[10 + header..]
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
-
-const A_HIST: &[u8] = include_bytes!("../../sim-devices/data/slab2x8-a/histogram.npy");
-const A_MASK: &[u8] = include_bytes!("../../sim-devices/data/slab2x8-a/mask.npy");
+mod common;
+use common::{cube, plane, A_HIST, A_MASK};
 /// `sensor.replay_effective_photons` of the shipped "A" histogram (1e7 counts).
 const A_EFFECTIVE_PHOTONS: f64 = 999_392.0;
 
@@ -79,15 +50,7 @@ fn expectation(counts: f64) -> Vec<f64> {
 
 fn poisson(e: &[f64], seed: u64) -> Vec<f64> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    e.iter()
-        .map(|&l| {
-            if l > 0.0 {
-                Poisson::new(l).unwrap().sample(&mut rng)
-            } else {
-                0.0
-            }
-        })
-        .collect()
+    allphotons_recon::stats::poisson_draws(e, &mut rng)
 }
 
 /// Coverage of the 1-sigma intervals: 60 Poisson draws of 1e5 counts about the scaled Monte

@@ -31,3 +31,35 @@ pub fn spawn_listening(mut cmd: Command, log: &Path) -> (Child, String) {
         }
     }
 }
+
+/// `allphotons serve --config rig.toml --log-format json` on a rig file in `dir`: the simulated
+/// camera beside a real SuperK driver (with its SELECT on the laser's bus) on `laser_port`
+/// (an emulator's pty), the store in `dir/runs`, an ephemeral loopback port; `extra` goes in
+/// front of the file (a stage, say). Returns the process, its base URL and its log file.
+#[allow(dead_code)] // not every test file starts a daemon on a rig file
+pub fn serve_with_laser_on(
+    dir: &Path,
+    laser_port: &str,
+    extra: &str,
+) -> (Child, String, std::path::PathBuf) {
+    let rig = dir.join("rig.toml");
+    std::fs::write(
+        &rig,
+        format!(
+            "{extra}[devices.spad]\ndriver = \"sim\"\n\
+             [devices.laser]\ndriver = \"superk\"\nport = \"{laser_port}\"\n\
+             [devices.aotf]\ndriver = \"superk-select\"\nbus = \"laser\"\n\
+             [laser]\nwavelength_nm = [500.0, 800.0]\n\
+             [storage]\nfolder = {:?}\n[api]\nlisten = \"127.0.0.1:0\"\n",
+            dir.join("runs").display().to_string()
+        ),
+    )
+    .unwrap();
+    let log = dir.join("serve.log");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_allphotons"));
+    cmd.args(["serve", "--config"])
+        .arg(&rig)
+        .args(["--log-format", "json"]);
+    let (child, base) = spawn_listening(cmd, &log);
+    (child, base, log)
+}
