@@ -636,3 +636,93 @@ fn a_background_floor_is_fitted_and_reported_when_asked() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--background"), "{}", stderr(&o));
 }
+
+/// `--model auto` fits from the simplest candidate up and keeps the first whose model-bias
+/// test passes, listing what it tried; on data the full slab made it stops at the full slab;
+/// on the shipped Monte Carlo slab (a mask photons re-cross, which no candidate is built from)
+/// the choice is consistent with the verdicts and a choice of none is flagged.
+#[test]
+fn the_automatic_model_keeps_the_simplest_candidate_that_passes_and_says_why() {
+    let tmp = tempfile::tempdir().unwrap();
+    let auto = |dir: &Path, out: &Path| -> serde_json::Value {
+        let o = allphotons(&[
+            "recon",
+            dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+            "--model",
+            "auto",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let meas = tmp.path().join("m");
+    synth(&meas, &["--mask", "wedge"]);
+    let v = auto(&meas, &tmp.path().join("r1"));
+    let choice = &v["model_choice"];
+    assert_eq!(choice["kept"], "full-slab/off", "{choice}");
+    assert_eq!(
+        choice["candidates"].as_array().unwrap().len(),
+        1,
+        "{choice}"
+    );
+    assert_eq!(choice["candidates"][0]["biased"], false);
+    assert!(choice["why"].as_str().unwrap().starts_with("the simplest"));
+    assert_eq!(v["model"], "full-slab");
+
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim-devices/data/slab2x8-a");
+    let v = auto(&data, &tmp.path().join("r2"));
+    let choice = &v["model_choice"];
+    let tried = choice["candidates"].as_array().unwrap();
+    assert!(!tried.is_empty() && tried.len() <= 5, "{choice}");
+    for c in tried {
+        assert!(c["statistic"].as_f64().unwrap().is_finite(), "{c}");
+    }
+    let passed: Vec<&serde_json::Value> = tried.iter().filter(|c| c["biased"] == false).collect();
+    match passed.first() {
+        // Stopped at the first that passed: it is the last one tried, and it was kept.
+        Some(first) => {
+            assert_eq!(first, &tried.last().unwrap(), "{choice}");
+            assert_eq!(
+                choice["kept"],
+                format!(
+                    "{}/{}",
+                    first["model"].as_str().unwrap(),
+                    first["background"].as_str().unwrap()
+                )
+            );
+        }
+        // None passed: all five were tried and the result says so.
+        None => {
+            assert_eq!(tried.len(), 5, "{choice}");
+            assert!(
+                v["low_confidence_reasons"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|r| r
+                        .as_str()
+                        .unwrap()
+                        .starts_with("model choice: every candidate failed")),
+                "{}",
+                v["low_confidence_reasons"]
+            );
+        }
+    }
+    // Elsewhere `auto` means nothing and is refused by name.
+    let o = allphotons(&[
+        "synth",
+        "scatter",
+        "--out",
+        tmp.path().join("s").to_str().unwrap(),
+        "--model",
+        "auto",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--model auto chooses among fitted models"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -7,7 +7,8 @@ use std::time::Instant;
 
 use allphotons_files::{folder, npy, png};
 use allphotons_recon::scatter::{
-    reconstruct, Forward, MediumSolver, MisfitTest, Reconstruction, Settings, TargetSolver,
+    reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, Reconstruction,
+    Settings, TargetSolver,
 };
 use allphotons_runstore::RunStore;
 use anyhow::Context;
@@ -62,12 +63,120 @@ pub fn run_recon(
     model: &ReconModel,
     settings: &Settings,
 ) -> anyhow::Result<ReconOutput> {
-    let started = Instant::now();
     let m = folder::load_measurement(folder_path)?;
-    let scene = measurement_scene(&m, model)
+    let f = fit(&m, folder_path, model, settings)?;
+    write_outputs(&m, folder_path, out, model, f, None)
+}
+
+/// The candidates of `--model auto`, simplest first: the full slab, then with a floor, the
+/// thesis model zero-padded, the perforated sheet, and the perforated sheet with a floor.
+pub fn auto_candidates(base: &ReconModel) -> Vec<(ReconModel, Background)> {
+    let with = |model: ModelKind, lateral: Lateral| ReconModel {
+        model,
+        lateral,
+        ..*base
+    };
+    vec![
+        (with(ModelKind::FullSlab, base.lateral), Background::Off),
+        (with(ModelKind::FullSlab, base.lateral), Background::Uniform),
+        (
+            with(ModelKind::Thesis, Lateral::ZeroPadded),
+            Background::Off,
+        ),
+        (
+            with(ModelKind::PerforatedSheet, base.lateral),
+            Background::Off,
+        ),
+        (
+            with(ModelKind::PerforatedSheet, base.lateral),
+            Background::Uniform,
+        ),
+    ]
+}
+
+/// `--model auto`: fits [`auto_candidates`] from the simplest up and keeps the first whose
+/// model-bias test passes (none flagged); when every one is flagged it keeps the one closest
+/// to passing (lowest z) and says so in `low_confidence_reasons`. result.json gets
+/// `model_choice`: every candidate fitted with its statistic, z, verdict and time, the one kept
+/// and why.
+pub fn run_recon_auto(
+    folder_path: &Path,
+    out: &Path,
+    base: &ReconModel,
+    settings: &Settings,
+) -> anyhow::Result<ReconOutput> {
+    let m = folder::load_measurement(folder_path)?;
+    let mut tried = Vec::new();
+    let mut fits = Vec::new();
+    for (model, background) in auto_candidates(base) {
+        let s = Settings {
+            background,
+            ..settings.clone()
+        };
+        let f = fit(&m, folder_path, &model, &s)?;
+        let t = &f.rec.misfit_test;
+        tried.push(json!({
+            "model": model.model.name(),
+            "lateral": format!("{:?}", model.lateral).to_lowercase(),
+            "background": background.name(),
+            "statistic": t.statistic.is_finite().then_some(t.statistic),
+            "z": t.z.is_finite().then_some(t.z),
+            "biased": t.biased,
+            "wall_time_s": f.wall,
+        }));
+        let passed = !t.biased;
+        fits.push((model, f));
+        if passed {
+            break;
+        }
+    }
+    let passing = fits.iter().position(|(_, f)| !f.rec.misfit_test.biased);
+    let kept = passing.unwrap_or_else(|| {
+        (0..fits.len())
+            .min_by(|&a, &b| {
+                let z = |i: usize| fits[i].1.rec.misfit_test.z;
+                z(a).total_cmp(&z(b))
+            })
+            .expect("at least one candidate")
+    });
+    let (model, mut f) = fits.swap_remove(kept);
+    let name = format!("{}/{}", model.model.name(), f.settings.background.name());
+    let why = match passing {
+        Some(_) => format!(
+            "the simplest candidate whose model-bias test passes ({} tried)",
+            tried.len()
+        ),
+        None => {
+            let reason = format!(
+                "model choice: every candidate failed the model-bias test; kept {name}, the \
+                 closest to passing"
+            );
+            f.rec.low_confidence.push(reason);
+            "no candidate passed; the one with the lowest z".to_owned()
+        }
+    };
+    let choice = json!({ "candidates": tried, "kept": name, "why": why });
+    write_outputs(&m, folder_path, out, &model, f, Some(choice))
+}
+
+/// One reconstruction of a loaded measurement, before anything is written.
+struct Fit {
+    forward: Forward,
+    rec: Reconstruction,
+    settings: Settings,
+    wall: f64,
+}
+
+fn fit(
+    m: &folder::Measurement,
+    folder_path: &Path,
+    model: &ReconModel,
+    settings: &Settings,
+) -> anyhow::Result<Fit> {
+    let started = Instant::now();
+    let scene = measurement_scene(m, model)
         .with_context(|| format!("{}", folder_path.join("scene.toml").display()))?;
     let mut settings = settings.clone();
-    let (ny, nx, nt) = m.histogram.dim();
     let b = to_tyx(&m.histogram);
     // The counts' dispersion is a property of the data: 1 for a camera, 1 + counts / N_eff for
     // a histogram redrawn from replay data (scene.toml sensor.replay_effective_photons).
@@ -81,6 +190,30 @@ pub fn run_recon(
     let rec = reconstruct(&forward, &b, &settings)
         .with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
     let wall = started.elapsed().as_secs_f64();
+    Ok(Fit {
+        forward,
+        rec,
+        settings,
+        wall,
+    })
+}
+
+/// Writes result.json (with `extra` as `model_choice` when given), the arrays and the PNGs.
+fn write_outputs(
+    m: &folder::Measurement,
+    folder_path: &Path,
+    out: &Path,
+    model: &ReconModel,
+    f: Fit,
+    model_choice: Option<serde_json::Value>,
+) -> anyhow::Result<ReconOutput> {
+    let Fit {
+        forward,
+        rec,
+        settings,
+        wall,
+    } = f;
+    let (ny, nx, nt) = m.histogram.dim();
     // A folder exported from a run carries export.json: a damaged run log makes the result
     // low-confidence, whatever the fit says.
     let mut low_confidence = rec.low_confidence.clone();
@@ -189,6 +322,10 @@ pub fn run_recon(
         "warnings": m.warnings,
         "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png", "convergence.png"],
     });
+    let mut result = result;
+    if let Some(choice) = model_choice {
+        result["model_choice"] = choice;
+    }
     let text = serde_json::to_string_pretty(&result)?;
     std::fs::write(out.join("result.json"), text + "\n")
         .with_context(|| format!("cannot write {}", out.join("result.json").display()))?;

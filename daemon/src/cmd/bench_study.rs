@@ -842,6 +842,7 @@ fn model_variants() -> Vec<(String, ModelFlags, bool, usize)> {
                     M::Thesis => "thesis-model",
                     M::FullSlab => "full-slab",
                     M::PerforatedSheet => "perforated-sheet",
+                    M::Auto => "auto",
                 },
                 match kernel {
                     K::Thesis => "thesis-kernel",

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use clap::Args;
 
 use super::scatter_setup::{MethodFlags, ModelFlags};
-use allphotons_engine::report::run_recon;
+use allphotons_engine::report::{run_recon, run_recon_auto};
 
 /// Arguments of `recon`.
 #[derive(Debug, Args)]
@@ -26,12 +26,12 @@ pub struct ReconArgs {
 
 /// Runs `recon`.
 pub fn run(args: ReconArgs) -> anyhow::Result<()> {
-    let o = run_recon(
-        &args.folder,
-        &args.out,
-        &args.model.to_model()?,
-        &args.method.settings()?,
-    )?;
+    let settings = args.method.settings()?;
+    let o = if args.model.auto() {
+        run_recon_auto(&args.folder, &args.out, &args.model.auto_base()?, &settings)?
+    } else {
+        run_recon(&args.folder, &args.out, &args.model.to_model()?, &settings)?
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&o.result)?);
     } else {

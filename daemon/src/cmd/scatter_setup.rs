@@ -20,6 +20,10 @@ pub enum ModelArg {
     /// A thin absorbing sheet with holes inside the full slab, every re-crossing of the sheet
     /// plane counted (the mean sheet exactly, the mask's departure from it to first order).
     PerforatedSheet,
+    /// Fit the full slab, then with a floor, the thesis model padded and the perforated sheet
+    /// (with and without a floor), simplest first, and keep the first whose model-bias test
+    /// passes (`recon` only; result.json lists every candidate in `model_choice`).
+    Auto,
 }
 
 /// Kernel boundary condition on the command line.
@@ -63,8 +67,29 @@ pub struct ModelFlags {
 }
 
 impl ModelFlags {
+    /// Whether `--model auto` asks for the automatic choice.
+    pub fn auto(&self) -> bool {
+        self.model == ModelArg::Auto
+    }
+
+    /// The kernel, lateral boundary and sampling these flags give the candidates of
+    /// `--model auto` (the model itself is each candidate's).
+    pub fn auto_base(&self) -> anyhow::Result<ReconModel> {
+        ModelFlags {
+            model: ModelArg::FullSlab,
+            ..self.clone()
+        }
+        .to_model()
+    }
+
     /// The model these flags choose, checked with the flags' names in the messages.
     pub fn to_model(&self) -> anyhow::Result<ReconModel> {
+        if self.auto() {
+            anyhow::bail!(
+                "--model auto chooses among fitted models and applies to `recon` only; name one \
+                 model here (full-slab, thesis or perforated-sheet)"
+            );
+        }
         match (self.image_pairs, self.kernel) {
             (Some(_), KernelArg::Thesis) => anyhow::bail!(
                 "--image-pairs applies to the extrapolated kernel; the thesis kernel is defined \
@@ -95,6 +120,8 @@ fn model_kind(m: ModelArg) -> ModelKind {
         ModelArg::Thesis => ModelKind::Thesis,
         ModelArg::FullSlab => ModelKind::FullSlab,
         ModelArg::PerforatedSheet => ModelKind::PerforatedSheet,
+        // Refused by `to_model` before this is reached; `auto_base` asks for the full slab.
+        ModelArg::Auto => ModelKind::FullSlab,
     }
 }
 
