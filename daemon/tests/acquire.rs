@@ -157,6 +157,15 @@ fn the_demo_acquires_with_live_reconstruction_and_reconstructs_the_exported_run(
     assert!((musp - 1.0).abs() < 0.15, "mu_s' {musp}");
     let iou = v["iou_half_max"].as_f64().unwrap();
     assert!(iou > 0.75, "IoU {iou}");
+    // mu_a is shown beside its truth with both intervals.
+    assert_eq!(v["truth"]["mu_a_per_mm"], 0.01);
+    assert!(v["estimate"]["mu_a_per_mm"].as_f64().unwrap() > 0.0, "{v}");
+    for key in ["mu_s_prime_sigma_per_mm", "mu_a_sigma_per_mm"] {
+        assert!(
+            v["estimate"][key].as_f64().is_some_and(|s| s > 0.0),
+            "{key}: {v}"
+        );
+    }
     assert!(Path::new(v["png"].as_str().unwrap()).is_file());
     assert!(out.join("measurement/histogram.npy").is_file());
     let run = Path::new(v["run_folder"].as_str().unwrap());

@@ -119,6 +119,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let r = run_recon(&meas, &recon_dir, &model, &Settings::default())?;
     let replay = sim::shipped_replay()?;
     let truth_mu_s = replay.header.slab.mu_s_prime();
+    let truth_mu_a = replay.header.slab.mu_a;
+    let (sigma_s, sigma_a) = (r.rec.mu_s_prime_sigma_per_mm, r.rec.mu_a_sigma_per_mm);
     let iou = replay
         .header
         .mask
@@ -135,8 +137,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "acquisition_s": o.progress.elapsed_s,
         "laser_emitting_after": emitting_after,
         "live": {"mu_s_prime_per_mm": live, "updates": o.live.steps},
-        "truth": {"mu_s_prime_per_mm": truth_mu_s},
-        "estimate": {"mu_a_per_mm": r.rec.mu_a, "mu_s_prime_per_mm": r.rec.mu_s_prime},
+        "truth": {"mu_s_prime_per_mm": truth_mu_s, "mu_a_per_mm": truth_mu_a},
+        "estimate": {
+            "mu_a_per_mm": r.rec.mu_a,
+            "mu_a_sigma_per_mm": sigma_a.is_finite().then_some(sigma_a),
+            "mu_s_prime_per_mm": r.rec.mu_s_prime,
+            "mu_s_prime_sigma_per_mm": sigma_s.is_finite().then_some(sigma_s),
+        },
+        "low_confidence_reasons": r.result["low_confidence_reasons"],
         "iou_half_max": iou,
         "recon_wall_time_s": r.result["wall_time_s"],
         "png": recon_dir.join("comparison.png").display().to_string(),
@@ -160,13 +168,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             }
         );
         println!(
-            "reconstructed from the exported run: mu_s' = {:.4} /mm (truth {truth_mu_s}, {:+.1} %), \
-             mu_a = {:.5} /mm, IoU with the mask {}",
+            "reconstructed from the exported run: mu_s' = {:.4} +- {sigma_s:.4} /mm (truth \
+             {truth_mu_s}, {:+.1} %), mu_a = {:.5} +- {sigma_a:.5} /mm (truth {truth_mu_a}, \
+             {:+.1} %), IoU with the mask {}",
             r.rec.mu_s_prime,
             (r.rec.mu_s_prime / truth_mu_s - 1.0) * 100.0,
             r.rec.mu_a,
+            (r.rec.mu_a / truth_mu_a - 1.0) * 100.0,
             iou.map_or("-".to_owned(), |v| format!("{v:.3}"))
         );
+        if let Some(reasons) = r.result["low_confidence_reasons"].as_array() {
+            for reason in reasons.iter().filter_map(|v| v.as_str()) {
+                println!("low confidence: {reason}");
+            }
+        }
         println!("pictures and result.json in {}", recon_dir.display());
     }
     Ok(())
