@@ -198,7 +198,13 @@ fn runs_report_writes_the_fit_and_convergence_figures_of_a_run() {
     assert_eq!(r["run_id"], id);
     assert_eq!(r["photons"].as_f64(), Some(photons));
     let mu_s = r["mu_s_prime_per_mm"].as_f64().unwrap();
-    assert!(mu_s > 0.1 && mu_s < 10.0, "{mu_s}");
+    let sigma = r["mu_s_prime_sigma_per_mm"].as_f64().unwrap();
+    // The report's default full-slab model is known to read this masked slab (truth 1/mm)
+    // 14-17 % high (README, "where it fails"); the run's counting noise adds its own 1-sigma.
+    assert!(
+        sigma > 0.0 && (1.14 - 4.0 * sigma..=1.17 + 4.0 * sigma).contains(&mu_s),
+        "mu_s' {mu_s} +- {sigma}"
+    );
     let dir = store.join(id).join("report");
     let on_disk: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("result.json")).unwrap()).unwrap();

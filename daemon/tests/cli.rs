@@ -353,12 +353,28 @@ fn simulate_mc_prints_json_totals_and_writes_a_measurement_folder() {
     ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
-    // The folder is a valid measurement: the reconstruction's own reader accepts it.
+    // The folder is a valid measurement: it states the simulated slab, and the
+    // reconstruction's own reader loads it and fits all of its counts.
     let scene = std::fs::read_to_string(out.join("scene.toml")).unwrap();
     assert!(
         scene.contains("d1_mm = 2.0") && scene.contains("mu_s_prime_per_mm = 1.0"),
         "{scene}"
     );
+    let fitted = out.with_extension("recon");
+    let o = allphotons(&[
+        "recon",
+        out.to_str().unwrap(),
+        "--out",
+        fitted.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(
+        o.status.success(),
+        "recon of the Monte Carlo folder: {}",
+        stderr(&o)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(r["photons"].as_f64().unwrap() > 0.0, "{r}");
 }
 
 #[test]

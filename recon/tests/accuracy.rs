@@ -173,7 +173,15 @@ fn quality_degrades_smoothly_with_photon_budget() {
                 r.low_confidence
             );
         }
-        // error may fluctuate but must not jump by more than an order of magnitude per step
+        // The error is the model's bias at full counts (the 2 % bound of the accuracy tests)
+        // plus counting noise: within 4 of the fit's own 1-sigma intervals of it at every budget.
+        let sigma = r.mu_s_prime_sigma_per_mm;
+        assert!(
+            sigma.is_finite() && (r.mu_s_prime - MU_S).abs() <= 0.02 * MU_S + 4.0 * sigma,
+            "{photons} photons: mu_s' {} +- {sigma} against {MU_S}",
+            r.mu_s_prime
+        );
+        // and it may fluctuate but must not jump by more than an order of magnitude per step
         assert!(
             err <= (10.0 * prev_err).max(0.05),
             "error jumped to {err} from {prev_err}"

@@ -87,13 +87,12 @@ fn frames_carry_the_simulated_sources_photons_in_the_drivers_format() {
     src.set_rf(true).unwrap();
     src.set_emission(true).unwrap();
     let lit = frames(&mut cam, n);
-    // 50 mW x 0.9 x 1e-3 x 1e-3 x 1000 pulses = 0.045 signal per pixel-frame, at code 1003.
-    let want = 0.045 * (n * 1024) as f64;
-    assert!(
-        at_1ns(&lit) as f64 > 0.8 * want,
-        "{} vs {want}",
-        at_1ns(&lit)
-    );
+    // 50 mW x 0.9 x 1e-3 x 1e-3 x 1000 pulses = 0.045 signal per pixel-frame, at code 1003;
+    // a pixel records at most one photon a frame, so it fires with 1 - e^-0.045, and the count
+    // over n x 1024 pixel-frames is binomial about that (plus dark counts, < 60 above).
+    let want = two_sided_signal_bound(n);
+    let got = at_1ns(&lit) as f64;
+    assert!((want.0..=want.1).contains(&got), "{got} outside {want:?}");
     assert_eq!(cam.dropped_frames(), 0);
 }
 
@@ -207,9 +206,9 @@ fn the_superk_driver_over_the_nkt_emulator_switches_the_light_the_spad_driver_se
     laser.set_amplitude(0, 100.0).unwrap();
     laser.set_rf(true).unwrap();
     laser.set_emission(true).unwrap();
-    let lit = signal(&frames(&mut cam, n));
-    let want = 0.045 * (n * 1024) as f64;
-    assert!(lit as f64 > 0.8 * want, "{lit} vs {want}");
+    let lit = signal(&frames(&mut cam, n)) as f64;
+    let want = two_sided_signal_bound(n);
+    assert!((want.0..=want.1).contains(&lit), "{lit} outside {want:?}");
     // Dropping the driver switches emission and RF off: dark again.
     drop(laser);
     assert!(!optics.emission());
@@ -217,4 +216,14 @@ fn the_superk_driver_over_the_nkt_emulator_switches_the_light_the_spad_driver_se
         signal(&frames(&mut cam, n)) < 60,
         "dark after the driver let go"
     );
+}
+
+/// The range the signal count at code 1003 must fall in for `n` frames of 1024 pixels at
+/// 0.045 expected photons per pixel-frame: the binomial mean of 1 - e^-0.045 per pixel-frame
+/// +- 5 standard deviations, plus up to 60 dark counts.
+fn two_sided_signal_bound(n: usize) -> (f64, f64) {
+    let trials = (n * 1024) as f64;
+    let p = 1.0 - (-0.045f64).exp();
+    let (mean, sd) = (trials * p, (trials * p * (1.0 - p)).sqrt());
+    (mean - 5.0 * sd, mean + 5.0 * sd + 60.0)
 }
