@@ -12,12 +12,14 @@
 
 mod error;
 pub mod limits;
+pub mod registry;
 pub mod rig;
 pub mod scan;
 pub mod scene;
 pub mod tags;
 
 pub use error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
+pub use registry::{DriverInfo, DriverKind, DriverName};
 pub use rig::{parse_rig, RigConfig};
 pub use scan::{parse_scan_plan, ScanPlan};
 pub use scene::{

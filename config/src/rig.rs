@@ -51,6 +51,7 @@ use std::path::{Path, PathBuf};
 use serde::de::DeserializeOwned;
 
 use crate::error::{ConfigError, ConfigErrorKind, ConfigErrors, ConfigWarning};
+use crate::registry::{self, DriverKind, DriverName, Transport};
 use crate::scene::describe;
 use crate::scene::file::Field;
 use file::{
@@ -93,8 +94,8 @@ pub struct Devices {
 /// One device: which driver and how it is reached.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Device {
-    /// Driver name, e.g. `pf32`, `superk`, `apt`, or `sim`.
-    pub driver: String,
+    /// The driver, as registered in [`crate::registry`].
+    pub driver: DriverName,
     /// The connection.
     pub connection: Connection,
 }
@@ -247,39 +248,6 @@ impl RigConfig {
     }
 }
 
-/// Which drivers each device role accepts and the transport each needs.
-const DRIVERS: [(&str, &[(&str, Transport)]); 4] = [
-    ("spad", &[("pf32", Transport::Usb), ("sim", Transport::Sim)]),
-    (
-        "laser",
-        &[("superk", Transport::Serial), ("sim", Transport::Sim)],
-    ),
-    (
-        "aotf",
-        &[
-            ("superk-select", Transport::SerialOrLaserBus),
-            ("lmm5", Transport::Usb),
-            ("sim", Transport::Sim),
-        ],
-    ),
-    (
-        "stage",
-        &[
-            ("apt", Transport::Serial),
-            ("zaber", Transport::Serial),
-            ("sim", Transport::Sim),
-        ],
-    ),
-];
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Transport {
-    Sim,
-    Serial,
-    Usb,
-    SerialOrLaserBus,
-}
-
 /// Parses and validates the text of a `rig.toml`; `source` names the file in messages.
 ///
 /// Every problem is reported at once: TOML syntax (which stops everything else), unknown
@@ -373,7 +341,7 @@ impl Check<'_> {
 
     fn devices_file(&mut self, mut table: toml::Table) -> DevicesFile {
         let mut devices = DevicesFile::default();
-        for (role, _) in DRIVERS {
+        for role in DriverKind::ALL.map(DriverKind::role) {
             let key = format!("devices.{role}");
             let Some(value) = table.remove(role) else {
                 continue;
@@ -477,7 +445,7 @@ impl Check<'_> {
         let aotf = device(self, "aotf", false);
         let stage_device = device(self, "stage", false);
         if let (Ok(Some(aotf)), Ok(Some(laser))) = (&aotf, &laser) {
-            if aotf.connection == Connection::LaserBus && laser.driver != "superk" {
+            if aotf.connection == Connection::LaserBus && laser.driver != DriverName::SuperK {
                 self.push(
                     "devices.aotf.bus",
                     ConfigErrorKind::Conflict,
@@ -541,14 +509,9 @@ impl Check<'_> {
 
     fn device(&mut self, role: &'static str, d: DeviceFile) -> Option<Device> {
         let prefix = format!("devices.{role}");
-        let drivers = DRIVERS
-            .iter()
-            .find(|(r, _)| *r == role)
-            .expect("every role has drivers")
-            .1;
-        let names = drivers
-            .iter()
-            .map(|(n, _)| format!("\"{n}\""))
+        let kind = DriverKind::from_role(role).expect("every role is a driver kind");
+        let names = registry::drivers_of(kind)
+            .map(|d| format!("\"{}\"", d.name))
             .collect::<Vec<_>>()
             .join(", ");
         let name = self.required(
@@ -565,13 +528,15 @@ impl Check<'_> {
         let usb = self.value(&format!("{prefix}.usb"), d.usb, "a string \"bus:address\"");
         let bus = self.value(&format!("{prefix}.bus"), d.bus, "the string \"laser\"");
         let name = name?;
-        let Some(&(_, transport)) = drivers.iter().find(|(n, _)| *n == name) else {
+        let found = DriverName::parse(&name).and_then(|n| registry::lookup(kind, n));
+        let Some(info) = found else {
             self.invalid(
                 &format!("{prefix}.driver"),
                 format!("unknown driver \"{name}\"; expected one of {names}"),
             );
             return None;
         };
+        let transport = info.transport;
         let given: Vec<&str> = [
             ("port", port.is_some()),
             ("usb", usb.is_some()),
@@ -581,12 +546,7 @@ impl Check<'_> {
         .filter(|(_, g)| *g)
         .map(|(k, _)| *k)
         .collect();
-        let allowed: &[&str] = match transport {
-            Transport::Sim => &[],
-            Transport::Serial => &["port"],
-            Transport::Usb => &["usb"],
-            Transport::SerialOrLaserBus => &["port", "bus"],
-        };
+        let allowed = transport.keys();
         let mut ok = true;
         for key in &given {
             if !allowed.contains(key) {
@@ -671,7 +631,7 @@ impl Check<'_> {
             },
         };
         Some(Device {
-            driver: name,
+            driver: info.name,
             connection,
         })
     }

@@ -187,3 +187,65 @@ fn each_crate_knows_less_than_the_one_above_it() {
         );
     }
 }
+
+/// Every `.rs` file under `dir`, recursively.
+fn rust_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = entry.path();
+        if p.is_dir() {
+            rust_files(&p, out);
+        } else if p.extension().is_some_and(|e| e == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+/// The device registry (`allphotons_config::registry`) is the only list of driver names: no
+/// library or binary source outside it spells a real driver's name as a string literal (tests
+/// write rig.toml text with names in it, and the emulators' own labels name protocols, not
+/// drivers; comments are prose). Driver names elsewhere are the typed `DriverName`.
+#[test]
+fn driver_names_live_only_in_the_registry() {
+    use allphotons_config::registry::DriverName;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut files = Vec::new();
+    for krate in [
+        "config",
+        "recon",
+        "drivers",
+        "sim-devices",
+        "files",
+        "runstore",
+        "engine",
+        "service",
+        "daemon",
+    ] {
+        rust_files(&root.join(krate).join("src"), &mut files);
+    }
+    let exempt = |p: &std::path::Path| {
+        let s = p.to_string_lossy().replace('\\', "/");
+        s.ends_with("config/src/registry.rs")
+            || s.ends_with("/tests.rs")
+            || s.contains("/tests/")
+            || s.contains("sim-devices/src/emu/")
+    };
+    let mut found = Vec::new();
+    for f in files.iter().filter(|f| !exempt(f)) {
+        let text = std::fs::read_to_string(f).unwrap();
+        // Stop at a file's unit-test module: it holds rig.toml text like tests/ does.
+        let body = text.split("#[cfg(test)]").next().unwrap_or("");
+        for (i, line) in body.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            for name in DriverName::ALL.into_iter().filter(|n| *n != DriverName::Sim) {
+                if code.contains(&format!("\"{name}\"")) {
+                    found.push(format!("{}:{}: {}", f.display(), i + 1, line.trim()));
+                }
+            }
+        }
+    }
+    assert!(
+        !files.is_empty() && found.is_empty(),
+        "driver names outside the registry:\n{}",
+        found.join("\n")
+    );
+}

@@ -462,6 +462,29 @@ fn devices_lists_without_panicking() {
     }
 }
 
+/// `devices --drivers` prints the registry itself, entry for entry: the table `rig.toml`
+/// validation reads is the one the operator sees.
+#[test]
+fn devices_drivers_prints_the_registry() {
+    use allphotons_config::registry::DRIVERS;
+    let o = allphotons(&["devices", "--drivers", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let printed = v["drivers"].as_array().unwrap();
+    assert_eq!(printed.len(), DRIVERS.len(), "{v}");
+    for (p, d) in printed.iter().zip(DRIVERS) {
+        assert_eq!(p["name"], d.name.as_str(), "{p}");
+        assert_eq!(p["role"], d.kind.role(), "{p}");
+        assert_eq!(p["transport"], d.transport.as_str(), "{p}");
+        assert_eq!(p["served"], d.served, "{p}");
+        assert_eq!(p["usb_ids"].as_array().unwrap().len(), d.usb_ids.len(), "{p}");
+    }
+    let text = allphotons(&["devices", "--drivers"]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert_eq!(text.lines().count(), DRIVERS.len(), "{text}");
+    assert!(text.contains("lmm5") && text.contains("1bdb:0300"), "{text}");
+}
+
 #[test]
 fn simulate_mc_two_layers_and_a_reflectance_histogram_from_the_replay() {
     let tmp = tempfile::tempdir().unwrap();

@@ -17,6 +17,7 @@
 
 use std::time::Duration;
 
+use allphotons_config::registry::DriverName;
 use allphotons_config::rig::{Connection, Device, StageLimits};
 use allphotons_config::RigConfig;
 use allphotons_drivers::codec::apt::Scale;
@@ -36,21 +37,29 @@ pub const APT_COUNTS_PER_MM: f64 = 34_554.96;
 /// Microsteps per mm of the Zaber default (as `allphotons stage`).
 pub const ZABER_COUNTS_PER_MM: f64 = 20_997.375;
 
-/// The devices `serve` cannot drive, each with the reason, before anything is opened.
+/// The devices `serve` cannot drive, each with the reason, before anything is opened. One
+/// `match` per role over the registry's typed [`DriverName`]; a driver the registry marks as
+/// not served (`DriverInfo::served`) is refused here (`registry_and_service_agree`).
 pub fn unsupported(rig: &RigConfig) -> Vec<String> {
     let d = &rig.devices;
     let mut out = Vec::new();
-    if d.spad.driver == "pf32" {
-        out.push(
+    match d.spad.driver {
+        DriverName::Sim => {}
+        DriverName::Pf32 => out.push(
             "devices.spad (driver \"pf32\"): the PF32's link is the vendor's Opal Kelly \
              FrontPanel library, which this build does not link; use driver = \"sim\""
                 .to_owned(),
-        );
+        ),
+        other => out.push(not_served("spad", other)),
+    }
+    match d.laser.driver {
+        DriverName::Sim | DriverName::SuperK => {}
+        other => out.push(not_served("laser", other)),
     }
     if let Some(aotf) = &d.aotf {
-        match (aotf.driver.as_str(), &aotf.connection) {
-            ("superk-select", Connection::LaserBus) | ("sim", _) => {}
-            ("superk-select", _) => out.push(
+        match (aotf.driver, &aotf.connection) {
+            (DriverName::SuperKSelect, Connection::LaserBus) | (DriverName::Sim, _) => {}
+            (DriverName::SuperKSelect, _) => out.push(
                 "devices.aotf (driver \"superk-select\"): a SELECT on a port of its own is not \
                  supported; address it through the laser with bus = \"laser\""
                     .to_owned(),
@@ -60,7 +69,7 @@ pub fn unsupported(rig: &RigConfig) -> Vec<String> {
                  \"superk-select\" with bus = \"laser\" or \"sim\""
             )),
         }
-        if aotf.driver != "sim" && d.laser.driver == "sim" {
+        if aotf.driver != DriverName::Sim && d.laser.driver == DriverName::Sim {
             out.push(
                 "devices.aotf: a real AOTF beside a simulated laser; make both sim or both \
                  SuperK"
@@ -68,7 +77,18 @@ pub fn unsupported(rig: &RigConfig) -> Vec<String> {
             );
         }
     }
+    if let Some(stage) = &d.stage {
+        match stage.driver {
+            DriverName::Sim | DriverName::Apt | DriverName::Zaber => {}
+            other => out.push(not_served("stage", other)),
+        }
+    }
     out
+}
+
+/// A driver the registry accepts for `role` but the service has no constructor for.
+fn not_served(role: &str, driver: DriverName) -> String {
+    format!("devices.{role} (driver \"{driver}\"): not wired into the service yet")
 }
 
 fn port(device: &Device, role: &str) -> anyhow::Result<String> {
@@ -86,7 +106,7 @@ pub fn open_superk(rig: &RigConfig) -> anyhow::Result<SuperK> {
         .devices
         .aotf
         .as_ref()
-        .is_some_and(|a| a.driver == "superk-select");
+        .is_some_and(|a| a.driver == DriverName::SuperKSelect);
     let link = SerialPortLink::open_nkt(&path).with_context(|| {
         format!("devices.laser: cannot open the SuperK's port {path}; check rig.toml's port")
     })?;
@@ -131,8 +151,8 @@ pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<d
         timeout: Duration::from_millis(300),
         attempts: 3,
     };
-    Ok(match device.driver.as_str() {
-        "apt" => {
+    Ok(match device.driver {
+        DriverName::Apt => {
             let link = SerialPortLink::open_apt(&path)
                 .with_context(|| format!("devices.stage: cannot open the APT port {path}"))?;
             // Two bays of a rack controller (hardware.md B.3), channel 1 each.
@@ -149,7 +169,7 @@ pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<d
                     .with_context(|| format!("devices.stage: no APT controller on {path}"))?,
             )
         }
-        "zaber" => {
+        DriverName::Zaber => {
             let link = SerialPortLink::open_zaber(&path)
                 .with_context(|| format!("devices.stage: cannot open the Zaber port {path}"))?;
             let axes = (0..2)
@@ -308,7 +328,53 @@ impl Aotf for MirroredSource {
 mod tests {
     use allphotons_sim_devices::rig::{SimOptics, SourceConfig};
 
+    use allphotons_config::registry::{DriverKind, Transport, DRIVERS};
+
     use super::*;
+
+    /// The registry walked against the service: a driver it marks served is accepted by
+    /// [`unsupported`] (a real AOTF beside the SuperK it needs), every other one refused with
+    /// its role and name.
+    #[test]
+    fn registry_and_service_agree() {
+        for info in DRIVERS {
+            let mut rig = RigConfig::sim();
+            let connection = match info.transport {
+                Transport::Sim => Connection::Sim,
+                Transport::Serial => Connection::Serial("/dev/ttyTEST9".into()),
+                Transport::SerialOrLaserBus => Connection::LaserBus,
+                Transport::Usb | Transport::Hid => Connection::Usb { bus: 1, address: 9 },
+            };
+            let device = Device {
+                driver: info.name,
+                connection,
+            };
+            match info.kind {
+                DriverKind::Camera => rig.devices.spad = device,
+                DriverKind::Laser => rig.devices.laser = device,
+                DriverKind::Aotf => {
+                    if info.name != DriverName::Sim {
+                        rig.devices.laser = Device {
+                            driver: DriverName::SuperK,
+                            connection: Connection::Serial("/dev/ttyTEST8".into()),
+                        };
+                    }
+                    rig.devices.aotf = Some(device);
+                }
+                DriverKind::Stage => rig.devices.stage = Some(device),
+            }
+            let refused = unsupported(&rig);
+            if info.served {
+                assert!(refused.is_empty(), "{info:?}: {refused:?}");
+            } else {
+                let prefix = format!("devices.{} (driver \"{}\")", info.kind.role(), info.name);
+                assert!(
+                    refused.len() == 1 && refused[0].starts_with(&prefix),
+                    "{info:?}: {refused:?}"
+                );
+            }
+        }
+    }
 
     /// A simulated source standing in for the real laser (its optics are the "laser's" state),
     /// mirrored into a second set of optics (the camera's).

@@ -55,7 +55,7 @@ fn a_lab_rig_parses_into_domain_types_with_units_converted() {
     assert_eq!(
         rig.devices.spad,
         Device {
-            driver: "pf32".into(),
+            driver: DriverName::Pf32,
             connection: Connection::Usb { bus: 1, address: 4 }
         }
     );
@@ -109,7 +109,7 @@ fn the_sim_rig_is_valid_and_simulated() {
         rig.devices.stage.as_ref().unwrap(),
     ] {
         assert_eq!(d.connection, Connection::Sim);
-        assert_eq!(d.driver, "sim");
+        assert_eq!(d.driver, DriverName::Sim);
     }
     assert!(rig.api.listen.ip().is_loopback());
     assert_eq!(rig.api.token, None);
@@ -384,4 +384,62 @@ fn the_example_file_is_valid() {
     .unwrap();
     assert_eq!(rig.stage.unwrap().z_mm, [0.0, 25.0]);
     assert_eq!(rig.devices.aotf.unwrap().connection, Connection::LaserBus);
+}
+
+/// The registry walked against validation: every registered driver is accepted for its own
+/// role with a connection of its transport, refused for every other role, and the error for an
+/// unknown name lists exactly the role's registered names.
+#[test]
+fn every_registered_driver_is_accepted_for_its_role_and_only_there() {
+    for info in registry::DRIVERS {
+        for kind in DriverKind::ALL {
+            let role = kind.role();
+            let connection = match info.transport {
+                Transport::Sim => String::new(),
+                Transport::Serial | Transport::SerialOrLaserBus => {
+                    "port = \"/dev/ttyTEST9\"\n".to_owned()
+                }
+                Transport::Usb | Transport::Hid => "usb = \"1:9\"\n".to_owned(),
+            };
+            let mut text = String::new();
+            for other in DriverKind::ALL {
+                if other == kind {
+                    text += &format!(
+                        "[devices.{role}]\ndriver = \"{}\"\n{connection}",
+                        info.name
+                    );
+                } else if other != DriverKind::Aotf {
+                    text += &format!("[devices.{}]\ndriver = \"sim\"\n", other.role());
+                }
+            }
+            text += "[stage]\nx_limits = [0.0, 1.0]\nz_limits = [0.0, 1.0]\n";
+            let result = parse_rig(&text, Path::new("walk.toml"));
+            if kind == info.kind {
+                let rig = result.unwrap_or_else(|e| panic!("{info:?} refused: {e}"));
+                let device = match kind {
+                    DriverKind::Camera => Some(&rig.devices.spad),
+                    DriverKind::Laser => Some(&rig.devices.laser),
+                    DriverKind::Aotf => rig.devices.aotf.as_ref(),
+                    DriverKind::Stage => rig.devices.stage.as_ref(),
+                };
+                assert_eq!(device.map(|d| d.driver), Some(info.name), "{text}");
+            } else if registry::lookup(kind, info.name).is_none() {
+                let e = result.expect_err(&text);
+                let names = registry::drivers_of(kind)
+                    .map(|d| format!("\"{}\"", d.name))
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                let key = format!("devices.{role}.driver");
+                let found = e.errors().iter().find(|e| e.key == key);
+                assert_eq!(
+                    found.map(|e| e.message.clone()),
+                    Some(format!(
+                        "unknown driver \"{}\"; expected one of {names}",
+                        info.name
+                    )),
+                    "{e}"
+                );
+            }
+        }
+    }
 }

@@ -5,6 +5,7 @@
 
 use std::path::PathBuf;
 
+use allphotons_config::registry::{self, DriverKind};
 use allphotons_config::rig::{Connection, Device};
 use allphotons_config::{parse_rig, ConfigErrors, RigConfig};
 use anyhow::Context;
@@ -54,14 +55,24 @@ pub fn run(args: CheckConfigArgs) -> anyhow::Result<()> {
             let warnings = rig.warnings();
             if args.json {
                 let devices: Vec<_> = [
-                    ("spad", Some(&rig.devices.spad)),
-                    ("laser", Some(&rig.devices.laser)),
-                    ("aotf", rig.devices.aotf.as_ref()),
-                    ("stage", rig.devices.stage.as_ref()),
+                    (DriverKind::Camera, Some(&rig.devices.spad)),
+                    (DriverKind::Laser, Some(&rig.devices.laser)),
+                    (DriverKind::Aotf, rig.devices.aotf.as_ref()),
+                    (DriverKind::Stage, rig.devices.stage.as_ref()),
                 ]
                 .into_iter()
-                .filter_map(|(role, d)| {
-                    d.map(|d| json!({ "role": role, "driver": d.driver, "connection": connection(d) }))
+                .filter_map(|(kind, d)| {
+                    d.map(|d| {
+                        let info = registry::lookup(kind, d.driver);
+                        json!({
+                            "role": kind.role(),
+                            "kind": kind.as_str(),
+                            "driver": d.driver.as_str(),
+                            "connection": connection(d),
+                            "served": info.map(|i| i.served),
+                            "summary": info.map(|i| i.summary),
+                        })
+                    })
                 })
                 .collect();
                 let v = json!({

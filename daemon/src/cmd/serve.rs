@@ -16,7 +16,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use allphotons_config::{parse_rig, RigConfig};
+use allphotons_config::{parse_rig, DriverName, RigConfig};
 use allphotons_drivers::device::Instrument;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
@@ -130,7 +130,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(n) = args.sim_disconnect_at_frame {
         sim.faults.disconnect_at_frame(n);
     }
-    let real_laser = rig_config.devices.laser.driver != "sim";
+    let real_laser = rig_config.devices.laser.driver != DriverName::Sim;
     let mut reopen_source = None;
     if real_laser {
         // A real-protocol laser beside the simulated camera: the camera sees the laser's
@@ -155,7 +155,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         );
     }
     let stage = match (&rig_config.devices.stage, &rig_config.stage) {
-        (Some(dev), Some(limits)) if dev.driver != "sim" => {
+        (Some(dev), Some(limits)) if dev.driver != DriverName::Sim => {
             let stage = allphotons_engine::rig::open_stage(dev, limits)?;
             tracing::info!(message = "Stage connected.", device = %stage.describe());
             Some(stage)
@@ -166,7 +166,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     // carries the tag) when the rig's stage is simulated. A hardware stage needs the relay
     // wall's geometry, which rig.toml does not describe yet.
     let (scan, no_scan) = match &rig_config.devices.stage {
-        Some(dev) if dev.driver == "sim" => {
+        Some(dev) if dev.driver == DriverName::Sim => {
             let (devices, optics) = super::scan::sim_devices_and_optics(args.seed)?;
             let make = super::scan::sim_setup(&super::scan::sim_scene()?, &devices);
             let parts = allphotons_service::scans::ScanParts {

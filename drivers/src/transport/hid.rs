@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use hidapi::{HidApi, HidDevice, HidError};
 
-use super::{driver_for_usb, Candidate};
+use super::Candidate;
 use crate::error::{Error, Result};
 use crate::link::HidLink;
 
@@ -57,7 +57,6 @@ pub fn list() -> Result<Vec<Candidate>> {
             transport: "hid",
             location: d.path().to_string_lossy().into_owned(),
             usb_id: Some((d.vendor_id(), d.product_id())),
-            driver: driver_for_usb(d.vendor_id(), d.product_id()),
         })
         .collect())
 }

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use serialport::{ClearBuffer, DataBits, FlowControl, Parity, SerialPort, StopBits};
 
-use super::{driver_for_usb, Candidate};
+use super::Candidate;
 use crate::error::{Error, Result};
 use crate::link::SerialLink;
 
@@ -218,7 +218,6 @@ pub fn list() -> Result<Vec<Candidate>> {
                 transport: "serial",
                 location: p.port_name,
                 usb_id,
-                driver: usb_id.and_then(|(v, p)| driver_for_usb(v, p)),
             }
         })
         .collect())

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use rusb::{Context, DeviceHandle, UsbContext};
 
-use super::{driver_for_usb, Candidate};
+use super::Candidate;
 use crate::error::{Error, Result};
 use crate::link::UsbLink;
 
@@ -83,7 +83,6 @@ pub fn list() -> Result<Vec<Candidate>> {
                 transport: "usb",
                 location: format!("bus {} address {}", d.bus_number(), d.address()),
                 usb_id: Some((vid, pid)),
-                driver: driver_for_usb(vid, pid),
             })
         })
         .collect())
