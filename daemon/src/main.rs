@@ -57,6 +57,9 @@ enum Command {
     Stage(cmd::stage::StageArgs),
     /// Serve an emulated device (nkt, apt, zaber) on a new pty until SIGTERM; prints the path.
     Emulate(cmd::emulate::EmulateArgs),
+    /// Print udev rules (group access, stable /dev/allphotons-* names) for every USB, HID and
+    /// USB-serial device the device registry knows.
+    UdevRules(cmd::udev_rules::UdevRulesArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -78,6 +81,7 @@ fn main() -> std::process::ExitCode {
         Command::Laser(a) => cmd::laser::run_laser(a),
         Command::Aotf(a) => cmd::laser::run_aotf(a),
         Command::Stage(a) => cmd::stage::run(a),
+        Command::UdevRules(a) => cmd::udev_rules::run(a),
         Command::Emulate(a) => cmd::emulate::run(a),
     };
     match result {

@@ -462,6 +462,73 @@ fn devices_lists_without_panicking() {
     }
 }
 
+/// `udev-rules` writes one well-formed rule for every USB/HID id in the registry, in the
+/// subsystem its transport puts the node in, with the group and a stable name; a shared
+/// vendor-wide id gets one rule; a hostile group name is refused.
+#[test]
+fn udev_rules_cover_every_registered_usb_id() {
+    use allphotons_config::registry::{Transport, DRIVERS};
+    let o = allphotons(&["udev-rules", "--group", "lab"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let rules: Vec<&str> = text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .collect();
+    for r in &rules {
+        for token in r.split(", ") {
+            let ok = ["==", "+=", "="].iter().any(|op| {
+                token.split_once(op).is_some_and(|(k, v)| {
+                    !k.is_empty()
+                        && k.chars()
+                            .all(|c| c.is_ascii_alphanumeric() || "{}_".contains(c))
+                        && v.len() >= 2
+                        && v.starts_with('"')
+                        && v.ends_with('"')
+                })
+            });
+            assert!(ok, "malformed token {token:?} in {r}");
+        }
+        assert!(
+            r.contains("GROUP=\"lab\", MODE=\"0660\", SYMLINK+=\"allphotons-"),
+            "{r}"
+        );
+    }
+    let mut expected = Vec::new();
+    for d in DRIVERS {
+        let subsystem = match d.transport {
+            Transport::Usb => "usb",
+            Transport::Hid => "hidraw",
+            Transport::Serial | Transport::SerialOrLaserBus => "tty",
+            Transport::Sim => continue,
+        };
+        for id in d.usb_ids {
+            let mut m = format!(
+                "SUBSYSTEM==\"{subsystem}\", ATTRS{{idVendor}}==\"{:04x}\"",
+                id.vid
+            );
+            if let Some(p) = id.pid {
+                m += &format!(", ATTRS{{idProduct}}==\"{p:04x}\"");
+            }
+            let found: Vec<_> = rules.iter().filter(|r| r.starts_with(&m)).collect();
+            assert!(!found.is_empty(), "no rule for {} {m}", d.name);
+            if !expected.contains(&m) {
+                expected.push(m);
+            }
+        }
+    }
+    // FTDI's vendor-wide id is registered for two stage drivers but ruled once.
+    assert_eq!(rules.len(), expected.len(), "{text}");
+    assert!(text.contains("allphotons-lmm5-%s{serial}"), "{text}");
+    let bad = allphotons(&["udev-rules", "--group", "x\", RUN+=\"/bin/sh"]);
+    assert!(!bad.status.success());
+    assert!(
+        stderr(&bad).contains("a group name is letters, digits, - and _ only"),
+        "{}",
+        stderr(&bad)
+    );
+}
+
 /// `devices --drivers` prints the registry itself, entry for entry: the table `rig.toml`
 /// validation reads is the one the operator sees.
 #[test]
@@ -477,12 +544,19 @@ fn devices_drivers_prints_the_registry() {
         assert_eq!(p["role"], d.kind.role(), "{p}");
         assert_eq!(p["transport"], d.transport.as_str(), "{p}");
         assert_eq!(p["served"], d.served, "{p}");
-        assert_eq!(p["usb_ids"].as_array().unwrap().len(), d.usb_ids.len(), "{p}");
+        assert_eq!(
+            p["usb_ids"].as_array().unwrap().len(),
+            d.usb_ids.len(),
+            "{p}"
+        );
     }
     let text = allphotons(&["devices", "--drivers"]);
     let text = String::from_utf8_lossy(&text.stdout);
     assert_eq!(text.lines().count(), DRIVERS.len(), "{text}");
-    assert!(text.contains("lmm5") && text.contains("1bdb:0300"), "{text}");
+    assert!(
+        text.contains("lmm5") && text.contains("1bdb:0300"),
+        "{text}"
+    );
 }
 
 #[test]

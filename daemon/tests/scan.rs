@@ -167,7 +167,7 @@ fn plans_outside_the_stage_limits_or_with_bad_values_are_refused_before_anything
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
-        e.contains("scan point 1 (60.000, 10.000) mm: axis 0 target 60.000 mm is outside the stage's soft limits [0, 50] mm; nothing was moved"),
+        e.contains("scan point 1 (60, 10) mm: axis 0 target 60 mm is outside the stage's soft limits [0, 50] mm; nothing was moved"),
         "{e}"
     );
     assert!(points_recorded(&tmp.path().join("a")).is_empty());

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use allphotons_config::rig::LaserLimits;
 use allphotons_config::ScanPlan;
 use allphotons_drivers::codec::spad::Mode;
-use allphotons_drivers::device::Instrument;
+use allphotons_drivers::device::{check_targets, Instrument};
 use allphotons_recon::localize::calibration::{fit_rigid, Calibration};
 use allphotons_recon::localize::{localize, Background, HiddenVolume, LocalizeOptions, Vec3, Wall};
 use anyhow::{bail, Context};
@@ -334,38 +334,15 @@ pub fn run_scan(
     Ok(ScanEnd::Complete)
 }
 
-/// Pre-flight: every point inside the stage's soft limits, before anything moves or emits.
+/// Pre-flight: every point inside the stage's soft limits, before anything moves or emits
+/// (the one check, [`check_targets`]).
 fn check_limits(devices: &mut ScanDevices, plan: &ScanPlan) -> anyhow::Result<()> {
     let stage = devices
         .stage
         .as_stage()
         .context("the stage device is not a stage")?;
-    anyhow::ensure!(
-        stage.axes() >= 2,
-        "the stage has {} axis; a scan needs 2",
-        stage.axes()
-    );
-    for axis in 0..2 {
-        let l = stage
-            .limits(axis)
-            .with_context(|| format!("stage axis {axis}: reading the soft limits"))?;
-        if let Some((i, p)) = plan
-            .points_mm
-            .iter()
-            .enumerate()
-            .find(|(_, p)| !(l.min_mm..=l.max_mm).contains(&p[axis]))
-        {
-            bail!(
-                "scan point {i} ({:.3}, {:.3}) mm: axis {axis} target {:.3} mm is outside the stage's soft limits [{}, {}] mm; nothing was moved",
-                p[0],
-                p[1],
-                p[axis],
-                l.min_mm,
-                l.max_mm
-            );
-        }
-    }
-    Ok(())
+    check_targets(&*stage, plan.points_mm.iter().map(|p| &p[..]))
+        .map_err(|e| anyhow::anyhow!("{e}; nothing was moved"))
 }
 
 /// Laser power and wavelength, camera mode and exposure, before the first point.

@@ -15,6 +15,7 @@ use std::thread::JoinHandle;
 
 use allphotons_config::rig::LaserLimits;
 use allphotons_config::ScanPlan;
+use allphotons_drivers::device::{check_targets, TargetRefused};
 use serde::Serialize;
 
 use super::error::ApiError;
@@ -216,34 +217,29 @@ pub fn start(
     })
 }
 
+/// Every point inside the stage's soft limits (the one check, [`check_targets`]): a refusal is
+/// the client's (422, naming the axis's field) unless the stage could not read its limits.
 fn check_limits(devices: &mut ScanDevices, plan: &ScanPlan) -> Result<(), ApiError> {
     let Some(stage) = devices.stage.as_stage() else {
         return Err(ApiError::unavailable(
             "the scan rig's stage device is not a stage",
         ));
     };
-    for axis in 0..stage.axes().min(2) {
-        let l = stage
-            .limits(axis)
-            .map_err(|e| ApiError::unavailable(format!("stage axis {axis}: {e}")))?;
-        if let Some((i, p)) = plan
-            .points_mm
-            .iter()
-            .enumerate()
-            .find(|(_, p)| !(l.min_mm..=l.max_mm).contains(&p[axis]))
-        {
-            return Err(ApiError::new(
+    match check_targets(&*stage, plan.points_mm.iter().map(|p| &p[..])) {
+        Ok(()) => Ok(()),
+        Err(e @ TargetRefused::Unreadable { .. }) => Err(ApiError::unavailable(e.to_string())),
+        Err(e) => {
+            let axis = match &e {
+                TargetRefused::Outside { axis, .. } => *axis,
+                _ => 1,
+            };
+            Err(ApiError::new(
                 axum::http::StatusCode::UNPROCESSABLE_ENTITY,
-                format!(
-                    "scan point {i} ({}, {}) mm: axis {axis} target {} mm is outside the \
-                     stage's soft limits [{}, {}] mm; nothing was changed",
-                    p[0], p[1], p[axis], l.min_mm, l.max_mm
-                ),
+                format!("{e}; nothing was changed"),
             )
-            .field(if axis == 0 { "x_mm" } else { "z_mm" }));
+            .field(if axis == 0 { "x_mm" } else { "z_mm" }))
         }
     }
-    Ok(())
 }
 
 /// A scan folder as the API reports it: the view (state `incomplete` or `complete` from
@@ -334,5 +330,65 @@ fn check_id(id: &str) -> Result<(), ApiError> {
             format!("scan id {id:?}: letters, digits, - and _ only"),
         )
         .field("id"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use allphotons_config::parse_scan_plan;
+    use allphotons_sim_devices::stage::{AxisConfig, SimStage};
+
+    use super::*;
+
+    fn devices(axes: usize) -> ScanDevices {
+        let stage = || Box::new(SimStage::new(vec![AxisConfig::travel_50mm(); axes]).unwrap());
+        ScanDevices {
+            source: stage(),
+            camera: stage(),
+            stage: stage(),
+        }
+    }
+
+    fn plan(x: &str, z: &str) -> ScanPlan {
+        parse_scan_plan(
+            &format!("[scan]\nx_mm = {x}\nz_mm = {z}\n"),
+            Path::new("t.toml"),
+        )
+        .unwrap()
+    }
+
+    /// The service's pre-flight is the one per-axis check: a one-axis stage is not let
+    /// through (its z targets have no axis), a point outside x's limits on it is refused, and
+    /// on two axes each axis's limits hold with the field named.
+    #[test]
+    fn a_one_axis_stage_and_points_outside_any_axis_are_refused() {
+        let refusal = |axes, x, z| {
+            let e = check_limits(&mut devices(axes), &plan(x, z)).unwrap_err();
+            (e.status.as_u16(), e.field.unwrap(), e.message)
+        };
+        assert_eq!(
+            refusal(1, "[10.0, 60.0, 2]", "[10.0, 20.0, 2]"),
+            (
+                422,
+                "z_mm".to_owned(),
+                "scan point 0 (10, 10) mm has 2 coordinate(s) but the stage has 1 axis/axes; \
+                 nothing was changed"
+                    .to_owned()
+            )
+        );
+        assert_eq!(
+            refusal(2, "[10.0, 20.0, 2]", "[10.0, 60.0, 2]"),
+            (
+                422,
+                "z_mm".to_owned(),
+                "scan point 2 (10, 60) mm: axis 1 target 60 mm is outside the stage's soft \
+                 limits [0, 50] mm; nothing was changed"
+                    .to_owned()
+            )
+        );
+        assert!(check_limits(&mut devices(2), &plan("[0.0, 50.0, 3]", "[0.0, 50.0, 3]")).is_ok());
+        assert!(check_limits(&mut devices(3), &plan("[0.0, 50.0, 3]", "[0.0, 50.0, 3]")).is_ok());
     }
 }

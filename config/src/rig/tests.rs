@@ -404,10 +404,7 @@ fn every_registered_driver_is_accepted_for_its_role_and_only_there() {
             let mut text = String::new();
             for other in DriverKind::ALL {
                 if other == kind {
-                    text += &format!(
-                        "[devices.{role}]\ndriver = \"{}\"\n{connection}",
-                        info.name
-                    );
+                    text += &format!("[devices.{role}]\ndriver = \"{}\"\n{connection}", info.name);
                 } else if other != DriverKind::Aotf {
                     text += &format!("[devices.{}]\ndriver = \"sim\"\n", other.role());
                 }

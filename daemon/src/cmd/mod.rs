@@ -24,3 +24,4 @@ pub mod stage;
 pub mod status;
 pub mod stop_signal;
 pub mod synth;
+pub mod udev_rules;

@@ -14,7 +14,7 @@ use allphotons_drivers::codec::apt::{self, Scale};
 use allphotons_drivers::codec::RetryPolicy;
 use allphotons_drivers::device::apt::{AptAxis, AptStage};
 use allphotons_drivers::device::zaber::{ZaberAxis, ZaberStage};
-use allphotons_drivers::device::{SoftLimits, Stage};
+use allphotons_drivers::device::{check_targets, SoftLimits, Stage, TargetRefused};
 use allphotons_drivers::transport::serial::SerialPortLink;
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand, ValueEnum};
@@ -193,20 +193,32 @@ pub fn run(a: StageArgs) -> anyhow::Result<()> {
             "homed"
         }
         StageAction::Move { x_mm, y_mm } => {
-            if y_mm.is_some() && st.axes() < 2 {
-                bail!("stage on {port} has one axis: no y target");
-            }
             let targets: Vec<(usize, f64)> = [Some(x_mm), y_mm]
                 .into_iter()
                 .enumerate()
                 .filter_map(|(i, t)| t.map(|t| (i, t)))
                 .collect();
-            // Every target is checked before anything is sent.
-            for &(axis, t) in &targets {
-                st.limits(axis)?
-                    .check(axis, t)
-                    .with_context(|| ctx(axis, "refused before sending"))?;
-            }
+            // Every target is checked before anything is sent (the one soft-limit check).
+            let point: Vec<f64> = targets.iter().map(|&(_, t)| t).collect();
+            check_targets(&*st, [&point[..]]).map_err(|e| match e {
+                TargetRefused::NoSuchAxis { axes, .. } => anyhow::anyhow!(
+                    "stage on {port} has {axes} axis/axes: no y target; refused before sending"
+                ),
+                TargetRefused::Outside {
+                    coords,
+                    axis,
+                    limits,
+                    ..
+                } => anyhow::Error::new(
+                    limits
+                        .check(axis, coords[axis])
+                        .expect_err("a refused target fails its axis's check"),
+                )
+                .context(ctx(axis, "refused before sending")),
+                TargetRefused::Unreadable { axis, .. } => {
+                    anyhow::anyhow!("{e}").context(ctx(axis, "reading the soft limits"))
+                }
+            })?;
             for &(axis, t) in &targets {
                 st.move_absolute(axis, t)
                     .with_context(|| ctx(axis, "starting the move"))?;

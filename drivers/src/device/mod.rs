@@ -183,6 +183,88 @@ pub trait Stage: Send {
     fn stop(&mut self, axis: usize) -> Result<()>;
 }
 
+/// Why a set of stage targets was refused before anything moved ([`check_targets`]).
+#[derive(Debug, thiserror::Error)]
+pub enum TargetRefused {
+    /// A point has a coordinate for an axis the stage does not have.
+    #[error("{} has {} coordinate(s) but the stage has {axes} axis/axes", point_name(*point, coords), coords.len())]
+    NoSuchAxis {
+        /// Index of the point.
+        point: usize,
+        /// The point's coordinates, mm.
+        coords: Vec<f64>,
+        /// Axes the stage has.
+        axes: usize,
+    },
+    /// A coordinate lies outside its axis's soft limits (or is not finite).
+    #[error("{}: axis {axis} target {} mm is outside the stage's soft limits [{}, {}] mm", point_name(*point, coords), coords[*axis], limits.min_mm, limits.max_mm)]
+    Outside {
+        /// Index of the point.
+        point: usize,
+        /// The point's coordinates, mm.
+        coords: Vec<f64>,
+        /// The axis whose limit it breaks.
+        axis: usize,
+        /// That axis's limits.
+        limits: SoftLimits,
+    },
+    /// The stage could not say what its limits are.
+    #[error("stage axis {axis}: reading the soft limits: {source}")]
+    Unreadable {
+        /// The axis.
+        axis: usize,
+        /// What the driver said.
+        source: Error,
+    },
+}
+
+fn point_name(point: usize, coords: &[f64]) -> String {
+    let c: Vec<String> = coords.iter().map(|c| c.to_string()).collect();
+    format!("scan point {point} ({}) mm", c.join(", "))
+}
+
+/// The one soft-limit check, per axis and for any number of axes, that every caller (the
+/// `stage` command, scans, the service) runs before it sends a move: each point's coordinate
+/// `k` is a target for axis `k`, which must exist and hold it within its soft limits
+/// ([`SoftLimits::check`]; NaN and infinities are outside). The first refusal is returned.
+pub fn check_targets<'a, S: Stage + ?Sized>(
+    stage: &S,
+    points: impl IntoIterator<Item = &'a [f64]>,
+) -> std::result::Result<(), TargetRefused> {
+    let axes = stage.axes();
+    let mut limits: Vec<Option<SoftLimits>> = vec![None; axes];
+    for (point, coords) in points.into_iter().enumerate() {
+        if coords.len() > axes {
+            return Err(TargetRefused::NoSuchAxis {
+                point,
+                coords: coords.to_vec(),
+                axes,
+            });
+        }
+        for (axis, &mm) in coords.iter().enumerate() {
+            let l = match limits[axis] {
+                Some(l) => l,
+                None => {
+                    let l = stage
+                        .limits(axis)
+                        .map_err(|source| TargetRefused::Unreadable { axis, source })?;
+                    limits[axis] = Some(l);
+                    l
+                }
+            };
+            if l.check(axis, mm).is_err() {
+                return Err(TargetRefused::Outside {
+                    point,
+                    coords: coords.to_vec(),
+                    axis,
+                    limits: l,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
 /// A 32 x 32 SPAD camera streaming frames.
 pub trait SpadCamera: Send {
     /// Timing (TCSPC) or counting mode; only while not streaming.
