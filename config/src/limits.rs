@@ -89,6 +89,12 @@ pub const MAX_RUN_ID_CHARS: usize = 64;
 /// Longest `.npy` header (the dictionary after the magic and length), bytes.
 pub const MAX_NPY_HEADER_BYTES: usize = 1 << 16;
 
+/// Most tags a PicoQuant PTU header may hold before `Header_End`.
+pub const MAX_PTU_TAGS: usize = 1 << 16;
+
+/// Largest value one PTU header tag may carry (a string, float array or binary blob), bytes.
+pub const MAX_PTU_TAG_BYTES: u64 = 16 << 20;
+
 /// Most simultaneous HTTP connections for any request; past it the oldest idle one is
 /// closed, or, with none idle, the newcomer may only stop, abort or read the status (on one of
 /// [`RESERVED_CONNECTIONS`] more).
@@ -208,6 +214,8 @@ pub fn all() -> Vec<(&'static str, String)> {
         MAX_RESYNC_CHECKED_BYTES,
         MAX_RUN_ID_CHARS,
         MAX_NPY_HEADER_BYTES,
+        MAX_PTU_TAGS,
+        MAX_PTU_TAG_BYTES,
         MAX_CONNECTIONS,
         RESERVED_CONNECTIONS,
         HEADER_TIMEOUT_S,

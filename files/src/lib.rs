@@ -12,7 +12,8 @@
 //!
 //! - [`folder`]: `load_measurement`, `write_measurement`, `load_mask`;
 //! - [`npy`]: `read_histogram`, `read_array2`, `read_array1`, `write_npy`;
-//! - [`png`]: `write_gray_png`, `write_panels_png`, `write_curves_png`.
+//! - [`png`]: `write_gray_png`, `write_panels_png`, `write_curves_png`;
+//! - [`ptu`]: `PtuReader` (PicoQuant TTTR files: header tags and T2 / T3 records, streamed).
 //!
 //! Errors are [`IoError`]s whose messages name the file (and the key, axis or index) and say
 //! what to do about it.
@@ -21,5 +22,6 @@ mod error;
 pub mod folder;
 pub mod npy;
 pub mod png;
+pub mod ptu;
 
 pub use error::IoError;
