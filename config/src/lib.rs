@@ -23,6 +23,7 @@ pub use registry::{DriverInfo, DriverKind, DriverName};
 pub use rig::{parse_rig, RigConfig};
 pub use scan::{parse_scan_plan, ScanPlan};
 pub use scene::{
-    parse_scatter_scene, Illumination, Irf, MaskOutsideFov, Medium, ScatterScene, Sensor, Truth,
+    parse_scatter_scene, parse_scatter_scene_with_timing, Illumination, Irf, MaskOutsideFov,
+    Medium, ScatterScene, Sensor, Truth,
 };
 pub use tags::{parse_tag_scene, FloorFile, NoiseName, TagScene, TagSceneFile, WallGeometry};

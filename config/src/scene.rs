@@ -236,7 +236,7 @@ fn path_string(path: &Path) -> String {
 /// missing required keys, values of the wrong type, non-finite numbers, non-physical values
 /// and conflicting keys. Warnings are available from [`ScatterScene::warnings`].
 pub fn parse_scatter_scene(text: &str, source: &Path) -> Result<ScatterScene, ConfigErrors> {
-    let mut check = Check {
+    let check = Check {
         file: source,
         errors: Vec::new(),
     };
@@ -244,6 +244,56 @@ pub fn parse_scatter_scene(text: &str, source: &Path) -> Result<ScatterScene, Co
         Ok(table) => table,
         Err(error) => return Err(ConfigErrors(vec![error])),
     };
+    finish_scene(check, table)
+}
+
+/// Parses a `scene.toml` whose time axis comes from the data rather than the user, e.g. an
+/// imported TCSPC file: `sensor.bin_width_ps` and `sensor.t0_ps` are set to the values given.
+/// The text may leave them out; where it states one that differs, that is an error naming the
+/// key (the file's own timing wins, and a silent replacement would hide a mistake).
+pub fn parse_scatter_scene_with_timing(
+    text: &str,
+    source: &Path,
+    bin_width_ps: f64,
+    t0_ps: f64,
+) -> Result<ScatterScene, ConfigErrors> {
+    let mut check = Check {
+        file: source,
+        errors: Vec::new(),
+    };
+    let mut table = match parse_table(text, source) {
+        Ok(table) => table,
+        Err(error) => return Err(ConfigErrors(vec![error])),
+    };
+    let sensor = table
+        .entry("sensor")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let toml::Value::Table(sensor) = sensor {
+        for (key, value) in [("bin_width_ps", bin_width_ps), ("t0_ps", t0_ps)] {
+            if let Some(stated) = sensor.get(key) {
+                let same = match stated {
+                    toml::Value::Float(v) => *v == value,
+                    toml::Value::Integer(v) => *v as f64 == value,
+                    _ => false,
+                };
+                if !same {
+                    check.push(
+                        &format!("sensor.{key}"),
+                        ConfigErrorKind::Conflict,
+                        format!(
+                            "the data set it to {value} ps, the scene states {stated}; remove \
+                             the key (the imported file's timing is used)"
+                        ),
+                    );
+                }
+            }
+            sensor.insert(key.to_owned(), toml::Value::Float(value));
+        }
+    }
+    finish_scene(check, table)
+}
+
+fn finish_scene(mut check: Check<'_>, table: toml::Table) -> Result<ScatterScene, ConfigErrors> {
     let file = check.scene_file(table);
     let defaults = default_scene_file();
     let scene = check.scene(file, defaults);

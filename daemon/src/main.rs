@@ -36,6 +36,9 @@ enum Command {
     /// Synthesise a measurement folder from a forward model with Poisson noise.
     #[command(subcommand)]
     Synth(cmd::synth::SynthCommand),
+    /// Import data from other instruments as a measurement folder (PicoQuant PTU).
+    #[command(subcommand)]
+    Import(cmd::import::ImportCommand),
     /// Run simulations (Monte Carlo photon transport).
     #[command(subcommand)]
     Simulate(cmd::simulate::SimulateCommand),
@@ -73,6 +76,7 @@ fn main() -> std::process::ExitCode {
         Command::Recon(a) => cmd::recon::run(a),
         Command::Localize(a) => cmd::localize::run(a),
         Command::Synth(c) => cmd::synth::run(c),
+        Command::Import(c) => cmd::import::run(c),
         Command::Simulate(c) => cmd::simulate::run(c),
         Command::Bench(c) => cmd::bench::run(c),
         Command::CheckConfig(a) => cmd::check_config::run(a),

@@ -666,3 +666,27 @@ fn every_shipped_scene_stays_valid() {
         }
     }
 }
+
+#[test]
+fn timing_from_the_data_fills_the_sensor_and_refuses_a_different_statement() {
+    let geometry = "[sensor]\npixel_pitch_mm = 1.5\n[medium]\nn = 1.4\nd1_mm = 8.0\nd2_mm = 8.0\n";
+    let scene =
+        parse_scatter_scene_with_timing(geometry, Path::new("s.toml"), 16.0, -250.0).unwrap();
+    assert_eq!(scene.sensor.bin_width_ps, 16.0);
+    assert_eq!(scene.sensor.t0_ps, -250.0);
+    let same = geometry.replace("[sensor]\n", "[sensor]\nbin_width_ps = 16\n");
+    assert!(parse_scatter_scene_with_timing(&same, Path::new("s.toml"), 16.0, -250.0).is_ok());
+    let other = geometry.replace("[sensor]\n", "[sensor]\nbin_width_ps = 50.0\n");
+    let e = parse_scatter_scene_with_timing(&other, Path::new("s.toml"), 16.0, 0.0)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("sensor.bin_width_ps") && e.contains("the data set it to 16 ps"),
+        "{e}"
+    );
+    // Geometry is still required.
+    let e = parse_scatter_scene_with_timing("", Path::new("s.toml"), 16.0, 0.0)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("medium.d1_mm"), "{e}");
+}

@@ -11,6 +11,7 @@ pub mod check_config;
 pub mod demo;
 pub mod devices;
 pub mod emulate;
+pub mod import;
 pub mod laser;
 pub mod localize;
 pub mod recon;
