@@ -355,6 +355,7 @@ impl RunStore {
             counters: Counters::default(),
             recovery: None,
             laser_emitting_after: None,
+            stopped_by: None,
             verified: None,
         };
         manifest::write(&dir, &manifest)?;
@@ -600,6 +601,7 @@ impl RunStore {
                     "parameters",
                     "scene_toml",
                     "laser_emitting_after",
+                    "stopped_by",
                 ]
                 .map(str::to_owned),
             );
@@ -728,6 +730,7 @@ fn skeleton_manifest(id: &str) -> Manifest {
         counters: Counters::default(),
         recovery: None,
         laser_emitting_after: None,
+        stopped_by: None,
         verified: None,
     }
 }

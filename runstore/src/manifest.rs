@@ -162,6 +162,10 @@ pub struct Manifest {
     /// confirmed off; `None`: not read, or not an acquisition run, or recovered after a crash).
     #[serde(default)]
     pub laser_emitting_after: Option<bool>,
+    /// What ended a finished acquisition: `time_limit`, `photon_target` or `precision` (its
+    /// `until` target reached); None for other runs and for runs written before this field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopped_by: Option<String>,
     /// Filled by `RunStore::list` from a scan of the log; never written to `manifest.json`
     /// (ignored when read from it).
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -153,6 +153,11 @@ impl RunWriter {
         self.manifest.laser_emitting_after = emitting;
     }
 
+    /// Records what ended the acquisition (`time_limit`, `photon_target`, `precision`).
+    pub fn set_stopped_by(&mut self, by: Option<String>) {
+        self.manifest.stopped_by = by;
+    }
+
     /// Ends the run: appends the final state change, flushes, and writes the manifest.
     ///
     /// `state` is the state asked for (finished, aborted or failed); a run whose writer fell

@@ -35,6 +35,7 @@ use super::guard::{self, AllowedHosts};
 use super::listener::Peer;
 use super::metrics;
 use super::scans::{self, ScanView};
+use allphotons_engine::acquire::until::Precision;
 use allphotons_engine::acquire::Request;
 use allphotons_runstore::RunStore;
 
@@ -436,6 +437,9 @@ struct StartBody {
     /// Stop early at this many photons in the time window.
     #[serde(default)]
     photon_target: Option<f64>,
+    /// Stop early once the live estimate is this precise, e.g. `mu-s-prime:2%`.
+    #[serde(default)]
+    until: Option<String>,
     /// AOTF wavelength, nm.
     wavelength_nm: f64,
     /// Laser power, percent.
@@ -500,9 +504,17 @@ impl StartBody {
                 ))
             }
         };
+        let until = match &self.until {
+            None => None,
+            Some(text) => Some(
+                text.parse::<Precision>()
+                    .map_err(|e| bad("until", format!("until = {e}; nothing was changed")))?,
+            ),
+        };
         Ok(Request {
             duration: Duration::from_secs_f64(d),
             photon_target,
+            until,
             wavelength_nm: self.wavelength_nm,
             power_percent: self.power_percent,
             exposure: Duration::from_secs_f64(e * 1e-6),

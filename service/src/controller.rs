@@ -174,6 +174,10 @@ pub struct LiveView {
     pub mu_s_prime_per_mm: f64,
     /// mu_a, 1/mm.
     pub mu_a_per_mm: f64,
+    /// 1-sigma counting-noise interval of mu_s', 1/mm.
+    pub mu_s_prime_sigma_per_mm: Option<f64>,
+    /// 1-sigma counting-noise interval of mu_a, 1/mm.
+    pub mu_a_sigma_per_mm: Option<f64>,
     /// Relative misfit.
     pub misfit: f64,
     /// Streaming updates so far.
@@ -209,6 +213,9 @@ pub struct AcquisitionView {
     pub live: Option<LiveView>,
     /// Emission as the laser reported it after the end (null while running or unread).
     pub laser_emitting_after: Option<bool>,
+    /// What ended a finished run: `time_limit`, `photon_target` or `precision` (null while
+    /// running and for runs that did not finish).
+    pub stopped_by: Option<&'static str>,
 }
 
 /// Counters since the service started (the Prometheus metrics).
@@ -564,6 +571,7 @@ fn view(p: &Progress, folder: Option<String>, echo: &serde_json::Value) -> Acqui
         request: echo.clone(),
         live: None,
         laser_emitting_after: None,
+        stopped_by: None,
     }
 }
 
@@ -581,6 +589,8 @@ fn live_view(s: &Snapshot) -> LiveView {
         photons: s.photons,
         mu_s_prime_per_mm: s.mu_s_prime_per_mm,
         mu_a_per_mm: s.mu_a_per_mm,
+        mu_s_prime_sigma_per_mm: s.mu_s_prime_sigma_per_mm,
+        mu_a_sigma_per_mm: s.mu_a_sigma_per_mm,
         misfit: s.misfit,
         updates: s.updates,
     }
@@ -1188,6 +1198,7 @@ impl Controller {
                     request: echo,
                     live: None,
                     laser_emitting_after: None,
+                    stopped_by: None,
                 });
                 v.state = State::Failed.as_str();
                 v.reason = Some(format!("the acquisition thread panicked: {what}"));
@@ -1211,6 +1222,7 @@ impl Controller {
             None => o.laser_emitting_after,
         };
         v.live = o.snapshot.as_ref().map(live_view);
+        v.stopped_by = o.stopped_by.map(|b| b.as_str());
         if let Some(s) = &o.snapshot {
             self.offer_snapshot(run_id.clone(), s);
         }

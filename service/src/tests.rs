@@ -70,6 +70,8 @@ fn the_snapshot_history_keeps_its_ends_and_stays_bounded() {
         photons,
         mu_a_per_mm: 0.01,
         mu_s_prime_per_mm: 1.0 + photons as f64 * 1e-6,
+        mu_s_prime_sigma_per_mm: None,
+        mu_a_sigma_per_mm: None,
         rows: 0,
         cols: 0,
         target: vec![],
@@ -121,7 +123,15 @@ fn request_bodies_are_parsed_strictly_and_name_the_field() {
     assert_eq!(r.photon_target, Some(3_000_000));
     assert_eq!(r.exposure.as_secs_f64(), 100e-6);
     assert_eq!(r.mode, allphotons_drivers::codec::spad::Mode::Counting);
-    let cases: [(&[u8], StatusCode, Option<&str>); 7] = [
+    let r = parse_start(
+        br#"{"duration_s": 60, "wavelength_nm": 628, "power_percent": 40, "until": "mu-s-prime:2%"}"#,
+    )
+    .unwrap();
+    assert_eq!(
+        r.until.map(|u| u.to_string()).as_deref(),
+        Some("mu-s-prime:2%")
+    );
+    let cases: [(&[u8], StatusCode, Option<&str>); 9] = [
         (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "x": 1}"#, StatusCode::BAD_REQUEST, Some("x")),
         (br#"{"duration_s": 1, "wavelength_nm": 628}"#, StatusCode::BAD_REQUEST, Some("power_percent")),
         (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "mode": "fast"}"#, StatusCode::BAD_REQUEST, Some("mode")),
@@ -129,6 +139,8 @@ fn request_bodies_are_parsed_strictly_and_name_the_field() {
         (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "photon_target": 2.5}"#, StatusCode::UNPROCESSABLE_ENTITY, Some("photon_target")),
         (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "exposure_us": -5}"#, StatusCode::UNPROCESSABLE_ENTITY, Some("exposure_us")),
         (b"[1, 2]", StatusCode::BAD_REQUEST, None),
+        (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "until": "mu-s-prime:0%"}"#, StatusCode::UNPROCESSABLE_ENTITY, Some("until")),
+        (br#"{"duration_s": 1, "wavelength_nm": 628, "power_percent": 40, "until": 2}"#, StatusCode::BAD_REQUEST, Some("until")),
     ];
     for (body, status, field) in cases {
         let e = parse_start(body).unwrap_err();
@@ -194,6 +206,7 @@ fn metrics_are_prometheus_text() {
             request: serde_json::Value::Null,
             live: None,
             laser_emitting_after: None,
+            stopped_by: None,
         }),
         totals: Totals {
             acquisitions_started: 2,
@@ -296,6 +309,7 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
     let request = Request {
         duration: Duration::from_secs(20),
         photon_target: None,
+        until: None,
         wavelength_nm: 628.0,
         power_percent: 40.0,
         exposure: Duration::from_micros(50),
@@ -411,6 +425,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
             request: Request {
                 duration: Duration::from_secs(20),
                 photon_target: None,
+                until: None,
                 wavelength_nm: 628.0,
                 power_percent: 40.0,
                 exposure: Duration::from_micros(50),

@@ -20,6 +20,7 @@ use serde_json::json;
 
 use super::scatter_setup::ModelFlags;
 use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::acquire::until::Precision;
 use allphotons_engine::acquire::{Acquisition, Request, State};
 
 /// Arguments of `acquire`.
@@ -42,6 +43,11 @@ pub struct AcquireArgs {
     /// Stop early at this many photons in the time window.
     #[arg(long)]
     pub photons: Option<f64>,
+    /// Stop early once the live estimate is this precise: `mu-s-prime:P%` or `mu-a:P%` (its
+    /// 1-sigma counting-noise interval at most P % of its value); `--seconds` stays the time
+    /// limit, and the manifest's `stopped_by` says which ended the run.
+    #[arg(long, value_name = "QUANTITY:P%", value_parser = parse_until)]
+    pub until: Option<Precision>,
     /// Camera frame period, microseconds.
     #[arg(long, default_value_t = 50.0)]
     pub exposure_us: f64,
@@ -64,6 +70,10 @@ pub struct AcquireArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+fn parse_until(text: &str) -> Result<Precision, String> {
+    text.parse()
 }
 
 /// Runs `acquire`.
@@ -111,6 +121,7 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
     let request = Request {
         duration: Duration::from_secs_f64(args.seconds),
         photon_target,
+        until: args.until,
         wavelength_nm: args.wavelength_nm,
         power_percent: args.power,
         exposure: Duration::from_secs_f64(args.exposure_us * 1e-6),
@@ -134,9 +145,9 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
         }
         last_line = std::time::Instant::now();
         let p = acq.progress();
-        let live = acq.snapshot().map_or("-".to_owned(), |s| {
-            format!("{:.3} /mm", s.mu_s_prime_per_mm)
-        });
+        let live = acq
+            .snapshot()
+            .map_or("-".to_owned(), |s| live_line(&s, args.until));
         let line = format!(
             "{:<10} {:6.2} s  {:.3e} photons  {:.3e} photons/s  {} frames  {} dropped  live mu_s' {live}",
             p.state.as_str(),
@@ -172,6 +183,10 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
         "photons_per_s": o.progress.photons_per_s,
         "mu_s_prime_per_mm": o.snapshot.as_ref().map(|s| s.mu_s_prime_per_mm),
         "mu_a_per_mm": o.snapshot.as_ref().map(|s| s.mu_a_per_mm),
+        "mu_s_prime_sigma_per_mm": o.snapshot.as_ref().and_then(|s| s.mu_s_prime_sigma_per_mm),
+        "mu_a_sigma_per_mm": o.snapshot.as_ref().and_then(|s| s.mu_a_sigma_per_mm),
+        "until": args.until.map(|u| u.to_string()),
+        "stopped_by": o.manifest.as_ref().and_then(|m| m.stopped_by.clone()),
         "misfit": o.snapshot.as_ref().map(|s| s.misfit),
         "live_updates": o.live.steps,
         "live_merged": o.live_merged,
@@ -209,6 +224,21 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The live estimate for the progress line: mu_s' with its interval, and with `--until` the
+/// precision reached against its target.
+fn live_line(s: &allphotons_engine::acquire::live::Snapshot, until: Option<Precision>) -> String {
+    let sigma = s
+        .mu_s_prime_sigma_per_mm
+        .map_or(String::new(), |v| format!(" +- {v:.3}"));
+    let target = until.map_or(String::new(), |u| {
+        let now = u
+            .relative_of(s)
+            .map_or("-".to_owned(), |r| format!("{:.2} %", 100.0 * r));
+        format!("  precision {now} (target {u})")
+    });
+    format!("{:.3}{sigma} /mm{target}", s.mu_s_prime_per_mm)
+}
+
 /// `acquire --server URL`: starts the acquisition on a running daemon, follows it through
 /// `GET /api/status` and prints the same summary as the in-process path.
 fn remote(args: &AcquireArgs) -> anyhow::Result<()> {
@@ -227,6 +257,9 @@ fn remote(args: &AcquireArgs) -> anyhow::Result<()> {
     });
     if let Some(p) = args.photons {
         body["photon_target"] = json!(p);
+    }
+    if let Some(u) = args.until {
+        body["until"] = json!(u.to_string());
     }
     // SIGINT/SIGTERM while following the acquisition abort it on the daemon: the operator's
     // Ctrl-C stops the laser, not only the client. Installed before the start request.

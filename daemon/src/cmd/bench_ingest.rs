@@ -126,6 +126,7 @@ fn request(seconds: f64, exposure: Duration) -> Request {
     Request {
         duration: Duration::from_secs_f64(seconds),
         photon_target: None,
+        until: None,
         wavelength_nm: 628.0,
         power_percent: 100.0,
         exposure,

@@ -74,6 +74,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let request = Request {
         duration: Duration::from_secs_f64(args.seconds),
         photon_target: Some(args.photons as u64),
+        until: None,
         wavelength_nm: 628.0,
         power_percent: args.power,
         exposure: Duration::from_secs_f64(sim::DEFAULT_EXPOSURE_S),

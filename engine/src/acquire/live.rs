@@ -152,6 +152,10 @@ pub struct Snapshot {
     pub mu_a_per_mm: f64,
     /// mu_s', 1/mm.
     pub mu_s_prime_per_mm: f64,
+    /// 1-sigma counting-noise interval of mu_s', 1/mm (None where it cannot be computed).
+    pub mu_s_prime_sigma_per_mm: Option<f64>,
+    /// 1-sigma counting-noise interval of mu_a, 1/mm (None where it cannot be computed).
+    pub mu_a_sigma_per_mm: Option<f64>,
     /// Rows of the target image.
     pub rows: usize,
     /// Columns of the target image.
@@ -234,6 +238,8 @@ pub fn run(setup: LiveSetup, mailbox: &Mailbox<Cumulative>, latest: &Latest) -> 
                         photons: c.photons,
                         mu_a_per_mm: e.mu_a,
                         mu_s_prime_per_mm: e.mu_s_prime,
+                        mu_s_prime_sigma_per_mm: Some(e.mu_s_prime_sigma).filter(|v| v.is_finite()),
+                        mu_a_sigma_per_mm: Some(e.mu_a_sigma).filter(|v| v.is_finite()),
                         rows: ny,
                         cols: nx,
                         target: e.target,

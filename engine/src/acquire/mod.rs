@@ -39,6 +39,7 @@ mod error;
 mod ingest;
 pub mod live;
 pub mod sim;
+pub mod until;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -53,6 +54,7 @@ use serde::Serialize;
 use accumulate::Accumulator;
 pub use error::AcquireError;
 use live::{Cumulative, Latest, LiveCounters, LiveSetup, Mailbox, Snapshot};
+use until::StoppedBy;
 
 use allphotons_runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSettings};
 
@@ -117,6 +119,9 @@ pub struct Request {
     pub duration: Duration,
     /// Stop early once this many photons are in the window.
     pub photon_target: Option<u64>,
+    /// Stop early once the live estimate is this precise ([`until`]; needs the live
+    /// reconstruction).
+    pub until: Option<until::Precision>,
     /// AOTF wavelength, nm.
     pub wavelength_nm: f64,
     /// Laser power setpoint, percent.
@@ -213,6 +218,11 @@ pub struct Outcome {
     pub laser_emitting_after: Option<bool>,
     /// The device whose lost link ended the run (`laser`, `aotf`, `camera`), if one did.
     pub lost_device: Option<&'static str>,
+    /// What ended a finished run (time limit, photon target or precision); None otherwise.
+    pub stopped_by: Option<StoppedBy>,
+    /// With `until`: the photons of the live estimate that met the target and its relative
+    /// interval (the run holds the photons that arrived while it was computed, too).
+    pub precision_met: Option<(u64, f64)>,
     /// The devices, handed back for the next acquisition.
     pub rig: Rig,
 }
@@ -281,6 +291,8 @@ struct Shared {
     cancel: AtomicBool,
     /// Why the session was asked to stop (recorded in the run), when not simply on request.
     cancel_reason: Mutex<Option<String>>,
+    /// The live estimate that met the `until` target: (photons, relative interval).
+    precision_met: Mutex<Option<(u64, f64)>>,
 }
 
 impl Shared {
@@ -367,6 +379,18 @@ fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
             "must be at least 1".into(),
         );
     }
+    if let Some(u) = r.until {
+        if setup.live.is_none() || r.mode != Mode::Timing {
+            return bad(
+                "until",
+                "until precision (%)",
+                100.0 * u.relative,
+                "needs the live reconstruction, which runs in timing (TCSPC) mode on a rig \
+                 with a scene; without it use duration_s or photon_target"
+                    .into(),
+            );
+        }
+    }
     if setup.window.bins == 0 || usize::from(setup.window.zero_code) >= 1024 {
         return bad(
             "window",
@@ -400,6 +424,7 @@ impl Acquisition {
             latest: Arc::new(Mutex::new(None)),
             cancel: AtomicBool::new(false),
             cancel_reason: Mutex::new(None),
+            precision_met: Mutex::new(None),
         }));
         let s = Arc::clone(&shared);
         let thread = std::thread::Builder::new()
@@ -480,7 +505,7 @@ impl Drop for Acquisition {
 
 /// Why the acquiring loop ended.
 enum End {
-    Done,
+    Done(until::StoppedBy),
     Aborted,
     Fault(AcquireError),
 }
@@ -519,6 +544,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         let mut params = serde_json::json!({
             "duration_s": request.duration.as_secs_f64(),
             "photon_target": request.photon_target,
+            "until": request.until.map(|u| u.to_string()),
             "wavelength_nm": request.wavelength_nm,
             "power_percent": request.power_percent,
             "exposure_s": request.exposure.as_secs_f64(),
@@ -563,8 +589,12 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         }
     }
     let mut lost_device = None;
+    let mut stopped_by = None;
     let (mut state, mut run_state, mut reason) = match result {
-        Ok(End::Done) => (State::Finished, RunState::Finished, None),
+        Ok(End::Done(by)) => {
+            stopped_by = Some(by);
+            (State::Finished, RunState::Finished, None)
+        }
         Ok(End::Aborted) => (
             State::Aborted,
             RunState::Aborted,
@@ -604,6 +634,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         }
         folder = Some(store.root().join(writer.run_id()));
         writer.set_laser_emitting_after(laser_emitting_after);
+        writer.set_stopped_by(stopped_by.map(|b| b.as_str().to_owned()));
         match writer.finish(run_state, reason.clone()) {
             Ok(m) => {
                 if m.state == RunState::Failed && state != State::Failed {
@@ -658,6 +689,11 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         live_merged: mailbox.counters().1,
         laser_emitting_after,
         lost_device,
+        stopped_by,
+        precision_met: *shared
+            .precision_met
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()),
         rig,
     }
 }
@@ -784,6 +820,14 @@ fn acquire_loop(
             .photon_target
             .is_some_and(|t| c.photons.load(Ordering::SeqCst) >= t)
     };
+    // The estimate that met the `until` target: (photons it used, its relative interval).
+    let precise_enough = || -> Option<(u64, f64)> {
+        let u = request.until?;
+        let latest = shared.latest.lock().unwrap_or_else(|p| p.into_inner());
+        let s = latest.as_ref()?;
+        let r = u.relative_of(s)?;
+        (r <= u.relative).then_some((s.photons, r))
+    };
     let (end, ingest_cpu, counters) = std::thread::scope(|scope| {
         let ingest = ingest::Ingest::start(scope, camera, acc, plan);
         let counters = Arc::clone(&ingest.counters);
@@ -792,11 +836,29 @@ fn acquire_loop(
             if shared.cancel.load(Ordering::SeqCst) {
                 break End::Aborted;
             }
-            if started.elapsed() >= request.duration || target_reached(&counters) {
-                break End::Done;
+            if target_reached(&counters) {
+                break End::Done(StoppedBy::PhotonTarget);
+            }
+            if let Some((photons, relative)) = precise_enough() {
+                tracing::info!(
+                    message = "Precision reached.",
+                    until = %request.until.expect("checked by precise_enough"),
+                    photons,
+                    relative
+                );
+                *shared
+                    .precision_met
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner()) = Some((photons, relative));
+                break End::Done(StoppedBy::Precision);
+            }
+            if started.elapsed() >= request.duration {
+                break End::Done(StoppedBy::TimeLimit);
             }
             match ingest.next(RECV_WAIT) {
-                Some(ingest::Message::Failed(_)) if target_reached(&counters) => break End::Done,
+                Some(ingest::Message::Failed(_)) if target_reached(&counters) => {
+                    break End::Done(StoppedBy::PhotonTarget)
+                }
                 Some(ingest::Message::Failed(e)) => {
                     break End::Fault(AcquireError::device("camera", "reading frames", e))
                 }
@@ -843,7 +905,7 @@ fn acquire_loop(
             if let ingest::Message::Failed(e) = m {
                 tracing::warn!(message = "Camera error after the end.", error = %e);
             } else if let Err(e) = deliver(m, writer, mailbox) {
-                if matches!(end, End::Done | End::Aborted) {
+                if matches!(end, End::Done(_) | End::Aborted) {
                     end = End::Fault(e.into());
                 }
             }

@@ -43,6 +43,7 @@ fn request(seconds: f64) -> Request {
     Request {
         duration: Duration::from_secs_f64(seconds),
         photon_target: None,
+        until: None,
         wavelength_nm: 628.0,
         power_percent: 100.0,
         exposure: Duration::from_micros(50),
@@ -237,4 +238,102 @@ fn the_emission_guard_switches_off_when_dropped() {
         assert!(r.optics.emission());
     }
     assert!(!r.optics.emission());
+}
+
+/// One acquisition on the simulated rig with the live reconstruction (camera seed `seed`).
+fn live_run(store: &std::path::Path, seed: u64, req: Request) -> Outcome {
+    let rig_config = allphotons_config::RigConfig::sim();
+    let (r, template) = sim::sim_rig(
+        &rig_config,
+        seed,
+        crate::scatter_setup::ReconModel::default(),
+        true,
+        store.to_path_buf(),
+    )
+    .unwrap();
+    let optics = r.optics.clone();
+    let o = Acquisition::start(r.rig, req, template.setup().unwrap())
+        .unwrap()
+        .wait();
+    assert!(!optics.emission());
+    o
+}
+
+/// `until` on the simulated rig, against the offline prediction: a reference run's interval
+/// (2e6 photons) scaled by 1/sqrt(photons) says how many photons a 0.3 % mu_s' interval needs.
+/// Over eight camera seeds, at least 80 % of the runs stop by precision with an interval at
+/// most the target, their estimate within twice the combined interval (target and reference)
+/// of the reference (what calibrated 1-sigma intervals promise in 95 % of runs), and the
+/// estimate that met the target used
+/// within 30 % of the predicted photons. Statistical precision only: the model's bias against
+/// the slab's truth is not in the interval (README).
+#[test]
+fn until_stops_on_the_precision_near_the_predicted_photons() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut reference = request(60.0);
+    reference.photon_target = Some(2_000_000);
+    let o = live_run(tmp.path(), 100, reference);
+    let s = o.snapshot.expect("the reference run has a live estimate");
+    let (mu_ref, sigma_ref) = (s.mu_s_prime_per_mm, s.mu_s_prime_sigma_per_mm.unwrap());
+    let target = 0.003;
+    let predicted = s.photons as f64 * (sigma_ref / mu_ref / target).powi(2);
+    let mut lines = Vec::new();
+    let mut good = 0;
+    let seeds = 1..=8u64;
+    let runs = seeds.clone().count();
+    for seed in seeds {
+        let mut req = request(20.0);
+        req.until = Some(until::Precision {
+            quantity: until::Quantity::MuSPrime,
+            relative: target,
+        });
+        let o = live_run(tmp.path(), seed, req);
+        let m = o.manifest.as_ref().unwrap();
+        let s = o.snapshot.as_ref().unwrap();
+        // The estimate that ended the run, and the final one (the final steps refine it on
+        // the same photons plus those that arrived while it was computed).
+        let (met_photons, relative) = o.precision_met.unwrap_or((0, f64::NAN));
+        let stopped = m.stopped_by.as_deref() == Some("precision");
+        // Both estimates are noisy: the difference's 1-sigma is the two intervals combined.
+        let near = (s.mu_s_prime_per_mm - mu_ref).abs() <= 2.0 * (target * mu_ref).hypot(sigma_ref);
+        let photons_ratio = met_photons as f64 / predicted;
+        let ok = stopped
+            && o.stopped_by == Some(until::StoppedBy::Precision)
+            && relative <= target
+            && near
+            && (photons_ratio - 1.0).abs() <= 0.3;
+        good += usize::from(ok);
+        lines.push(format!(
+            "seed {seed}: stopped by {:?}, mu_s' {:.4} (ref {mu_ref:.4}), +- {:.3} % at {} \
+             photons = {photons_ratio:.2} x predicted {predicted:.0}, run photons {}",
+            m.stopped_by,
+            s.mu_s_prime_per_mm,
+            100.0 * relative,
+            met_photons,
+            o.progress.photons
+        ));
+    }
+    assert!(
+        good * 10 >= runs * 8,
+        "{good}/{runs} runs met the precision near the predicted photons:\n{}",
+        lines.join("\n")
+    );
+}
+
+#[test]
+fn until_without_the_live_reconstruction_is_refused_before_anything_is_touched() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let optics = r.optics.clone();
+    let mut req = request(1.0);
+    req.until = Some("mu-s-prime:2%".parse().unwrap());
+    let s = setup(tmp.path(), &r);
+    let e = Acquisition::start(r.rig, req, s).unwrap_err();
+    assert_eq!(
+        e.error.to_string(),
+        "bad acquisition request: until precision (%) = 2 (needs the live reconstruction, which \
+         runs in timing (TCSPC) mode on a rig with a scene; without it use duration_s or \
+         photon_target)"
+    );
+    assert_eq!(optics.emission_on_count(), 0);
 }

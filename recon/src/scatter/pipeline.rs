@@ -869,6 +869,11 @@ pub struct StreamEstimate {
     pub mu_a: f64,
     /// mu_s', 1/mm.
     pub mu_s_prime: f64,
+    /// 1-sigma uncertainty of `mu_s_prime` from the counting noise, 1/mm ([`medium_sigmas`]
+    /// at this estimate; NaN where the equations are singular).
+    pub mu_s_prime_sigma: f64,
+    /// 1-sigma uncertainty of `mu_a`, 1/mm, likewise.
+    pub mu_a_sigma: f64,
     /// Normalised target.
     pub target: Vec<f64>,
     /// Photons so far.
@@ -1047,9 +1052,34 @@ impl<'a> Streaming<'a> {
             .iter()
             .map(|v| v * vp.amplitude + vp.background * npix as f64)
             .collect();
+        // The counting-noise intervals of the offline result, at the current estimate: what a
+        // precision stop (`acquire --until`) compares with its target.
+        let joint = matches!(
+            self.settings.medium,
+            MediumSolver::Lm(Lm { fit_mu_a: true, .. })
+        );
+        let source = match (&slope, joint) {
+            (Some(s), false) => MuASource::Slope {
+                fit: s,
+                mode: self.settings.mu_a_mode,
+            },
+            _ => MuASource::Joint,
+        };
+        let (mu_s_prime_sigma, mu_a_sigma) = medium_sigmas(
+            f,
+            &state.target,
+            b,
+            fit.mu_a,
+            fit.mu_s_prime,
+            bg,
+            self.settings.count_dispersion,
+            source,
+        );
         let est = StreamEstimate {
             mu_a: fit.mu_a,
             mu_s_prime: fit.mu_s_prime,
+            mu_s_prime_sigma,
+            mu_a_sigma,
             target: normalise(&state.target),
             photons,
             relative_misfit: vp.misfit,

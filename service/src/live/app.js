@@ -18,6 +18,28 @@ const view = { status: null, snapshot: null, scan: null, dirty: new Set(), frame
 let snapshotsSeen = 0;
 let lastRunsKey = "";
 
+// A value with its 1-sigma interval, when the estimate has one.
+function withSigma(v, sigma, digits) {
+  const tail = Number.isFinite(sigma) ? " \u00b1 " + fmt(sigma, digits) : "";
+  return fmt(v, digits) + tail + " /mm";
+}
+
+// The precision an `until` acquisition has reached against its target, e.g.
+// "1.73 % of 2 % (mu-s-prime)", and what ended it once it has.
+function precision(a) {
+  const until = a && a.request && a.request.until;
+  if (!until) return "-";
+  const m = /^(mu-s-prime|mu-a):([0-9.eE+-]+)%$/.exec(until);
+  if (!m) return until;
+  const live = a.live || {};
+  const [v, sd] = m[1] === "mu-a"
+    ? [live.mu_a_per_mm, live.mu_a_sigma_per_mm]
+    : [live.mu_s_prime_per_mm, live.mu_s_prime_sigma_per_mm];
+  const now = Number.isFinite(sd) && v ? fmt((100 * sd) / Math.abs(v), 2) + " %" : "-";
+  const end = a.stopped_by ? " (stopped by " + a.stopped_by.replace("_", " ") + ")" : "";
+  return now + " of " + m[2] + " % (" + m[1] + ")" + end;
+}
+
 function fmt(v, digits) {
   if (v === null || v === undefined || !Number.isFinite(v)) return "-";
   const a = Math.abs(v);
@@ -78,10 +100,11 @@ function renderStatus(s) {
   $("dropped").textContent = a ? fmtInt(a.dropped_frames) : "-";
   $("outside").textContent = a ? fmtInt(a.photons_outside_window) : "-";
   if (a && a.live) {
-    $("mus").textContent = fmt(a.live.mu_s_prime_per_mm, 4) + " /mm";
-    $("mua").textContent = fmt(a.live.mu_a_per_mm, 5) + " /mm";
+    $("mus").textContent = withSigma(a.live.mu_s_prime_per_mm, a.live.mu_s_prime_sigma_per_mm, 4);
+    $("mua").textContent = withSigma(a.live.mu_a_per_mm, a.live.mu_a_sigma_per_mm, 5);
     $("misfit").textContent = fmt(a.live.misfit, 4);
   }
+  $("precision").textContent = precision(a);
   $("start").disabled = s.acquiring || s.scanning || s.service !== "running";
   // Stop emission works on whatever emits: an acquisition, a scan, or a laser left on. It is
   // disabled only when the laser is known to be off and nothing runs.
@@ -299,8 +322,8 @@ function draw() {
     drawHistory();
     const s = view.snapshot;
     if (s) {
-      $("mus").textContent = fmt(s.mu_s_prime_per_mm, 4) + " /mm";
-      $("mua").textContent = fmt(s.mu_a_per_mm, 5) + " /mm";
+      $("mus").textContent = withSigma(s.mu_s_prime_per_mm, s.mu_s_prime_sigma_per_mm, 4);
+      $("mua").textContent = withSigma(s.mu_a_per_mm, s.mu_a_sigma_per_mm, 5);
       $("misfit").textContent = fmt(s.misfit, 4);
       $("low-confidence").textContent = (s.low_confidence || []).join("; ");
     }
