@@ -531,7 +531,7 @@ async fn start(State(state): State<AppState>, body: Bytes) -> Result<Response, A
     let request = body.request()?;
     let echo = serde_json::to_value(&body).expect("the request serialises");
     let started = ask(&state, |reply| Command::Start {
-        request,
+        request: Box::new(request),
         echo,
         reply,
     })

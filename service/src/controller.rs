@@ -61,8 +61,8 @@ pub const RECONNECT_EVERY: Duration = Duration::from_secs(1);
 pub enum Command {
     /// Start an acquisition; `echo` is the request as the API received it.
     Start {
-        /// The engine's request.
-        request: Request,
+        /// The engine's request (boxed: it is the largest command by far).
+        request: Box<Request>,
         /// The request as JSON, reported back in the status.
         echo: serde_json::Value,
         /// The answer.
@@ -605,7 +605,7 @@ impl Controller {
                     echo,
                     reply,
                 }) => {
-                    let answer = self.start(request, echo);
+                    let answer = self.start(*request, echo);
                     let _ = reply.send(answer);
                 }
                 Ok(Command::Abort { reply }) => {

@@ -318,7 +318,7 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
     let start = |request: Request| {
         let (reply, answer) = oneshot::channel();
         tx.send(Command::Start {
-            request,
+            request: Box::new(request),
             echo: serde_json::json!({}),
             reply,
         })
@@ -422,7 +422,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
     let start = || {
         let (reply, answer) = oneshot::channel();
         tx.send(Command::Start {
-            request: Request {
+            request: Box::new(Request {
                 duration: Duration::from_secs(20),
                 photon_target: None,
                 until: None,
@@ -430,7 +430,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
                 power_percent: 40.0,
                 exposure: Duration::from_micros(50),
                 mode: Mode::Timing,
-            },
+            }),
             echo: serde_json::json!({}),
             reply,
         })
