@@ -308,6 +308,17 @@ fn bad_files_and_arguments_are_named_and_write_nothing() {
             import(&write(dir.path(), "short.ptu", truncated), &[]),
             "short.ptu",
         ),
+        (
+            import(
+                &write(
+                    dir.path(),
+                    "kind.ptu",
+                    &Ptu::new().finish(0x0001_0309, 12.5e-9, 4e-12, &records),
+                ),
+                &[],
+            ),
+            "unknown record type 0x00010309",
+        ),
         (import(&ptu, &["--bin-ps", "10"]), "not a whole multiple"),
         (import(&ptu, &["--pixels", "2y2"]), "--pixels"),
         (import(&ptu, &["--channels", "0,1", "--pixels", "1x1"]), "fewer than the 2 channels"),
