@@ -67,6 +67,10 @@ pub enum Transport {
     Hid,
     /// A serial port of its own (`port`) or the laser's Interbus link (`bus = "laser"`).
     SerialOrLaserBus,
+    /// The vendor's C library, opened at run time, finds the device itself: `library` (a path
+    /// or file name; optional, the vendor's name on the loader path by default) and,
+    /// optionally, `usb = "bus:address"` for the conflict check.
+    VendorLibrary,
 }
 
 impl Transport {
@@ -78,10 +82,12 @@ impl Transport {
             Self::Serial => &["port"],
             Self::Usb | Self::Hid => &["usb"],
             Self::SerialOrLaserBus => &["port", "bus"],
+            Self::VendorLibrary => &["library", "usb"],
         }
     }
 
-    /// The transport in words (`sim`, `serial`, `usb`, `hid`, `serial or laser bus`).
+    /// The transport in words (`sim`, `serial`, `usb`, `hid`, `serial or laser bus`, `vendor
+    /// library`).
     pub fn as_str(self) -> &'static str {
         match self {
             Self::Sim => "sim",
@@ -89,6 +95,7 @@ impl Transport {
             Self::Usb => "usb",
             Self::Hid => "hid",
             Self::SerialOrLaserBus => "serial or laser bus",
+            Self::VendorLibrary => "vendor library",
         }
     }
 }
@@ -191,14 +198,14 @@ pub const DRIVERS: &[DriverInfo] = &[
     DriverInfo {
         name: DriverName::Pf32,
         kind: DriverKind::Camera,
-        transport: Transport::Usb,
+        transport: Transport::VendorLibrary,
         usb_ids: &[UsbId {
             vid: 0x151F,
             pid: None,
             note: "spad, Opal Kelly FrontPanel: needs the vendor library",
         }],
-        served: false,
-        summary: "Photon Force PF32 SPAD camera (Opal Kelly FrontPanel link)",
+        served: true,
+        summary: "Photon Force PF32 SPAD camera (through the vendor's PF32_API library)",
     },
     DriverInfo {
         name: DriverName::Sim,

@@ -10,8 +10,9 @@
 //!
 //! ```toml
 //! [devices.spad]
-//! driver = "pf32"          # "pf32" (usb) | "sim"
-//! usb = "1:4"              # bus:address
+//! driver = "pf32"          # "pf32" (the vendor's library) | "sim"
+//! library = "/opt/photonforce/libPF32_API.so"  # optional: default PF32_API.dll / libPF32_API.so
+//! usb = "1:4"              # optional, bus:address, for the conflict check only
 //! [devices.laser]
 //! driver = "superk"        # "superk" (port) | "sim"
 //! port = "/dev/ttyUSB0"
@@ -117,6 +118,25 @@ pub enum Connection {
     },
     /// Through the laser's own link (NKT Interbus), no port of its own.
     LaserBus,
+    /// Through the vendor's C library, opened at run time, which finds the device itself.
+    VendorLibrary {
+        /// The library's path or file name (`.so` or `.dll` alike); `None`: the vendor's own
+        /// name, searched on the loader path.
+        library: Option<String>,
+        /// Where the device sits on USB (bus, address), if given: for the conflict check only.
+        usb: Option<(u8, u8)>,
+    },
+}
+
+/// Whether `name` names a shared library: a file name ending in `.so` (or a versioned
+/// `.so.N`), `.dll` or `.dylib`.
+fn is_shared_library(name: &str) -> bool {
+    let file = name.rsplit(['/', '\\']).next().unwrap_or(name);
+    let lower = file.to_ascii_lowercase();
+    lower.ends_with(".so")
+        || lower.contains(".so.")
+        || lower.ends_with(".dll")
+        || lower.ends_with(".dylib")
 }
 
 /// The unit stage limits are written in.
@@ -527,6 +547,11 @@ impl Check<'_> {
         );
         let usb = self.value(&format!("{prefix}.usb"), d.usb, "a string \"bus:address\"");
         let bus = self.value(&format!("{prefix}.bus"), d.bus, "the string \"laser\"");
+        let library = self.value(
+            &format!("{prefix}.library"),
+            d.library,
+            "a string such as \"/opt/photonforce/libPF32_API.so\"",
+        );
         let name = name?;
         let found = DriverName::parse(&name).and_then(|n| registry::lookup(kind, n));
         let Some(info) = found else {
@@ -541,6 +566,7 @@ impl Check<'_> {
             ("port", port.is_some()),
             ("usb", usb.is_some()),
             ("bus", bus.is_some()),
+            ("library", library.is_some()),
         ]
         .iter()
         .filter(|(_, g)| *g)
@@ -564,6 +590,20 @@ impl Check<'_> {
         }
         if !ok {
             return None;
+        }
+        if transport == Transport::VendorLibrary {
+            let usb = match usb {
+                Some(text) => Some(self.usb_address(&prefix, &text)?),
+                None => None,
+            };
+            let library = match library {
+                Some(text) => Some(self.library(&prefix, &text)?),
+                None => None,
+            };
+            return Some(Device {
+                driver: info.name,
+                connection: Connection::VendorLibrary { library, usb },
+            });
         }
         if given.len() > 1 {
             self.push(
@@ -599,23 +639,8 @@ impl Check<'_> {
                     Connection::Serial(port)
                 }
                 "usb" => {
-                    let text = usb.expect("given");
-                    let parsed = text.split_once(':').and_then(|(b, a)| {
-                        Some((b.trim().parse::<u8>().ok()?, a.trim().parse::<u8>().ok()?))
-                    });
-                    match parsed {
-                        Some((bus, address)) => Connection::Usb { bus, address },
-                        None => {
-                            self.invalid(
-                                &format!("{prefix}.usb"),
-                                format!(
-                                    "expected \"bus:address\" with numbers 0-255 as lsusb \
-                                     shows them (e.g. \"1:4\"), got \"{text}\""
-                                ),
-                            );
-                            return None;
-                        }
-                    }
+                    let (bus, address) = self.usb_address(&prefix, &usb.expect("given"))?;
+                    Connection::Usb { bus, address }
                 }
                 _ => {
                     let text = bus.expect("given");
@@ -636,6 +661,47 @@ impl Check<'_> {
         })
     }
 
+    /// `usb = "bus:address"` of `[devices.<role>]` (`prefix`).
+    fn usb_address(&mut self, prefix: &str, text: &str) -> Option<(u8, u8)> {
+        let parsed = text
+            .split_once(':')
+            .and_then(|(b, a)| Some((b.trim().parse::<u8>().ok()?, a.trim().parse::<u8>().ok()?)));
+        if parsed.is_none() {
+            self.invalid(
+                &format!("{prefix}.usb"),
+                format!(
+                    "expected \"bus:address\" with numbers 0-255 as lsusb shows them (e.g. \
+                     \"1:4\"), got \"{text}\""
+                ),
+            );
+        }
+        parsed
+    }
+
+    /// `library = "..."`: a shared library's path or file name.
+    fn library(&mut self, prefix: &str, text: &str) -> Option<String> {
+        let name = text.trim();
+        let problem = if name.is_empty() {
+            Some("must not be empty; leave it out to use the vendor's library name".to_owned())
+        } else if name.contains('\0') {
+            Some("must not contain a NUL character".to_owned())
+        } else if !is_shared_library(name) {
+            Some(format!(
+                "expected a shared library ending in .so or .dll (e.g. \
+                 \"/opt/photonforce/libPF32_API.so\" or \"PF32_API.dll\"), got \"{name}\""
+            ))
+        } else {
+            None
+        };
+        match problem {
+            Some(p) => {
+                self.invalid(&format!("{prefix}.library"), p);
+                None
+            }
+            None => Some(name.to_owned()),
+        }
+    }
+
     /// Two devices on one serial port or one USB address.
     fn conflicts(&mut self, all: &[(&str, &Result<Option<Device>, ()>)]) {
         let mut seen: BTreeMap<String, &str> = BTreeMap::new();
@@ -643,9 +709,11 @@ impl Check<'_> {
             let Ok(Some(device)) = device else { continue };
             let (resource, key) = match &device.connection {
                 Connection::Serial(port) => (format!("serial port {port}"), "port"),
-                Connection::Usb { bus, address } => {
-                    (format!("USB bus {bus} address {address}"), "usb")
-                }
+                Connection::Usb { bus, address }
+                | Connection::VendorLibrary {
+                    usb: Some((bus, address)),
+                    ..
+                } => (format!("USB bus {bus} address {address}"), "usb"),
                 _ => continue,
             };
             match seen.get(&resource) {

@@ -236,7 +236,10 @@ fn driver_names_live_only_in_the_registry() {
         let body = text.split("#[cfg(test)]").next().unwrap_or("");
         for (i, line) in body.lines().enumerate() {
             let code = line.split("//").next().unwrap_or("");
-            for name in DriverName::ALL.into_iter().filter(|n| *n != DriverName::Sim) {
+            for name in DriverName::ALL
+                .into_iter()
+                .filter(|n| *n != DriverName::Sim)
+            {
                 if code.contains(&format!("\"{name}\"")) {
                     found.push(format!("{}:{}: {}", f.display(), i + 1, line.trim()));
                 }

@@ -477,12 +477,19 @@ fn devices_drivers_prints_the_registry() {
         assert_eq!(p["role"], d.kind.role(), "{p}");
         assert_eq!(p["transport"], d.transport.as_str(), "{p}");
         assert_eq!(p["served"], d.served, "{p}");
-        assert_eq!(p["usb_ids"].as_array().unwrap().len(), d.usb_ids.len(), "{p}");
+        assert_eq!(
+            p["usb_ids"].as_array().unwrap().len(),
+            d.usb_ids.len(),
+            "{p}"
+        );
     }
     let text = allphotons(&["devices", "--drivers"]);
     let text = String::from_utf8_lossy(&text.stdout);
     assert_eq!(text.lines().count(), DRIVERS.len(), "{text}");
-    assert!(text.contains("lmm5") && text.contains("1bdb:0300"), "{text}");
+    assert!(
+        text.contains("lmm5") && text.contains("1bdb:0300"),
+        "{text}"
+    );
 }
 
 #[test]

@@ -11,9 +11,10 @@
 //! The emulator (`allphotons emulate nkt`) runs in its own process, so the camera cannot share
 //! its state directly; the mirror is the laser's state as the laser reports it over the wire.
 //!
-//! The PF32 camera (`driver = "pf32"`) is refused here: its link is an Opal Kelly FrontPanel
-//! module driven only through the vendor's library (hardware.md E.1), which this build does
-//! not link. See ARCHITECTURE.md ("USB addressing") for how the camera is addressed.
+//! The PF32 camera (`driver = "pf32"`) is opened through the vendor's C library at run time
+//! ([`open_pf32`], `allphotons_drivers::device::pf32`): rig.toml's `library`, or the vendor's
+//! library name on the loader path. The simulated library `allphotons-pf32-sim` has the same C
+//! ABI, so the daemon's PF32 path runs in CI through the real loader.
 
 use std::time::Duration;
 
@@ -24,6 +25,7 @@ use allphotons_drivers::codec::apt::Scale;
 use allphotons_drivers::codec::interbus::rf;
 use allphotons_drivers::codec::RetryPolicy;
 use allphotons_drivers::device::apt::{AptAxis, AptStage};
+use allphotons_drivers::device::pf32::{default_library, Pf32};
 use allphotons_drivers::device::superk::{SuperK, SuperKConfig};
 use allphotons_drivers::device::zaber::{ZaberAxis, ZaberStage};
 use allphotons_drivers::device::{Aotf, Instrument, Interlock, Laser, LaserStatus, SoftLimits};
@@ -44,12 +46,7 @@ pub fn unsupported(rig: &RigConfig) -> Vec<String> {
     let d = &rig.devices;
     let mut out = Vec::new();
     match d.spad.driver {
-        DriverName::Sim => {}
-        DriverName::Pf32 => out.push(
-            "devices.spad (driver \"pf32\"): the PF32's link is the vendor's Opal Kelly \
-             FrontPanel library, which this build does not link; use driver = \"sim\""
-                .to_owned(),
-        ),
+        DriverName::Sim | DriverName::Pf32 => {}
         other => out.push(not_served("spad", other)),
     }
     match d.laser.driver {
@@ -96,6 +93,19 @@ fn port(device: &Device, role: &str) -> anyhow::Result<String> {
         Connection::Serial(p) => Ok(p.clone()),
         other => anyhow::bail!("devices.{role}: expected a serial port, got {other:?}"),
     }
+}
+
+/// Opens the PF32 camera of `[devices.spad]` through the vendor's library (rig.toml's
+/// `library`, else [`default_library`] on the loader path). The error names the library, the
+/// symbol or the camera status at fault and what to install.
+pub fn open_pf32(device: &Device) -> anyhow::Result<Pf32> {
+    let library = match &device.connection {
+        Connection::VendorLibrary { library, .. } => {
+            library.clone().unwrap_or_else(default_library)
+        }
+        other => anyhow::bail!("devices.spad: expected the vendor library, got {other:?}"),
+    };
+    Pf32::open(&library).map_err(|e| anyhow::anyhow!("devices.spad: {e}"))
 }
 
 /// Opens the SuperK on its port (arming its watchdog; the RF driver too when the rig's AOTF is
@@ -344,6 +354,10 @@ mod tests {
                 Transport::Serial => Connection::Serial("/dev/ttyTEST9".into()),
                 Transport::SerialOrLaserBus => Connection::LaserBus,
                 Transport::Usb | Transport::Hid => Connection::Usb { bus: 1, address: 9 },
+                Transport::VendorLibrary => Connection::VendorLibrary {
+                    library: Some("/opt/test/libPF32_API.so".into()),
+                    usb: None,
+                },
             };
             let device = Device {
                 driver: info.name,

@@ -35,6 +35,7 @@ pub(crate) struct DeviceFile {
     pub port: Option<Field<String>>,
     pub usb: Option<Field<String>>,
     pub bus: Option<Field<String>>,
+    pub library: Option<Field<String>>,
 }
 
 /// `[stage]`.

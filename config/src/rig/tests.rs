@@ -56,7 +56,10 @@ fn a_lab_rig_parses_into_domain_types_with_units_converted() {
         rig.devices.spad,
         Device {
             driver: DriverName::Pf32,
-            connection: Connection::Usb { bus: 1, address: 4 }
+            connection: Connection::VendorLibrary {
+                library: None,
+                usb: Some((1, 4))
+            }
         }
     );
     assert_eq!(
@@ -400,14 +403,12 @@ fn every_registered_driver_is_accepted_for_its_role_and_only_there() {
                     "port = \"/dev/ttyTEST9\"\n".to_owned()
                 }
                 Transport::Usb | Transport::Hid => "usb = \"1:9\"\n".to_owned(),
+                Transport::VendorLibrary => "library = \"libTEST9.so\"\n".to_owned(),
             };
             let mut text = String::new();
             for other in DriverKind::ALL {
                 if other == kind {
-                    text += &format!(
-                        "[devices.{role}]\ndriver = \"{}\"\n{connection}",
-                        info.name
-                    );
+                    text += &format!("[devices.{role}]\ndriver = \"{}\"\n{connection}", info.name);
                 } else if other != DriverKind::Aotf {
                     text += &format!("[devices.{}]\ndriver = \"sim\"\n", other.role());
                 }
@@ -442,4 +443,70 @@ fn every_registered_driver_is_accepted_for_its_role_and_only_there() {
             }
         }
     }
+}
+
+#[test]
+fn the_pf32_takes_an_optional_shared_library_and_no_other_driver_does() {
+    let rig = |spad: &str| format!("[devices.spad]\n{spad}[devices.laser]\ndriver = \"sim\"\n");
+    let library = |text: &str| match parse(&rig(text)).unwrap().devices.spad.connection {
+        Connection::VendorLibrary { library, usb } => (library, usb),
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(library("driver = \"pf32\"\n"), (None, None));
+    assert_eq!(
+        library("driver = \"pf32\"\nlibrary = \" /opt/pf/libPF32_API.so \"\n"),
+        (Some("/opt/pf/libPF32_API.so".to_owned()), None)
+    );
+    assert_eq!(
+        library("driver = \"pf32\"\nlibrary = 'C:\\PF32\\PF32_API.DLL'\nusb = \"3:2\"\n"),
+        (Some("C:\\PF32\\PF32_API.DLL".to_owned()), Some((3, 2)))
+    );
+    assert_eq!(
+        library("driver = \"pf32\"\nlibrary = \"libPF32_API.so.1\"\n"),
+        (Some("libPF32_API.so.1".to_owned()), None)
+    );
+    assert_eq!(
+        problems(&rig(
+            "driver = \"pf32\"\nlibrary = \"/opt/pf/PF32_API.h\"\n"
+        )),
+        [(
+            "devices.spad.library".to_owned(),
+            "expected a shared library ending in .so or .dll (e.g. \
+             \"/opt/photonforce/libPF32_API.so\" or \"PF32_API.dll\"), got \"/opt/pf/PF32_API.h\""
+                .to_owned()
+        )]
+    );
+    assert_eq!(
+        problems(&rig("driver = \"pf32\"\nlibrary = \"  \"\n")),
+        [(
+            "devices.spad.library".to_owned(),
+            "must not be empty; leave it out to use the vendor's library name".to_owned()
+        )]
+    );
+    assert_eq!(
+        problems(&rig("driver = \"pf32\"\nlibrary = 3\n")),
+        [(
+            "devices.spad.library".to_owned(),
+            "expected a string such as \"/opt/photonforce/libPF32_API.so\", got integer 3"
+                .to_owned()
+        )]
+    );
+    assert_eq!(
+        problems(&rig("driver = \"pf32\"\nport = \"/dev/ttyUSB0\"\n")),
+        [(
+            "devices.spad.port".to_owned(),
+            "not used with driver \"pf32\"; driver \"pf32\" is reached by library or usb"
+                .to_owned()
+        )]
+    );
+    assert_eq!(
+        problems(
+            "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"superk\"\n\
+             port = \"/dev/ttyUSB0\"\nlibrary = \"libPF32_API.so\"\n"
+        ),
+        [(
+            "devices.laser.library".to_owned(),
+            "not used with driver \"superk\"; driver \"superk\" is reached by port".to_owned()
+        )]
+    );
 }

@@ -32,6 +32,19 @@ fn connection(d: &Device) -> String {
         Connection::Serial(port) => format!("serial {port}"),
         Connection::Usb { bus, address } => format!("usb {bus}:{address}"),
         Connection::LaserBus => "on the laser's bus".to_owned(),
+        Connection::VendorLibrary { library, usb } => {
+            let lib = match library {
+                Some(l) => format!("vendor library {l}"),
+                None => format!(
+                    "vendor library {} (the default, on the loader path)",
+                    allphotons_drivers::device::pf32::default_library()
+                ),
+            };
+            match usb {
+                Some((bus, address)) => format!("{lib}, usb {bus}:{address}"),
+                None => lib,
+            }
+        }
         other => format!("{other:?}"),
     }
 }

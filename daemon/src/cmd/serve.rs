@@ -6,11 +6,13 @@
 //! stderr, human-readable or one JSON object per line (`--log-format json`), filtered by
 //! `RUST_LOG` (default `info`).
 //!
-//! Devices come from the rig file (`allphotons_engine::rig`): the SuperK (+ SELECT on its bus) and an APT
-//! or Zaber stage through the real drivers on their serial ports (a lab port or an emulator's
-//! pty), the camera simulated (`driver = "sim"`; beside a real laser it sees the laser's
-//! acknowledged state). What the service cannot drive (the PF32, an LMM5) is refused with the
-//! devices named, before anything is opened.
+//! Devices come from the rig file (`allphotons_engine::rig`): the PF32 camera through the
+//! vendor's library (`driver = "pf32"`, opened first), the SuperK (+ SELECT on its bus) and an
+//! APT or Zaber stage through the real drivers on their serial ports (a lab port or an
+//! emulator's pty); otherwise the camera is simulated (`driver = "sim"`; beside a real laser
+//! it sees the laser's acknowledged state). What the service cannot drive (an LMM5) is refused
+//! with the devices named, before anything is opened. The acquisitions' scene and time window
+//! are those of the simulated rig in either case (rig.toml does not describe the scene yet).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -130,6 +132,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(n) = args.sim_disconnect_at_frame {
         sim.faults.disconnect_at_frame(n);
     }
+    // The PF32 first: a camera that is not there should be named before any port is opened.
+    let pf32 = rig_config.devices.spad.driver == DriverName::Pf32;
+    if pf32 {
+        let camera = allphotons_engine::rig::open_pf32(&rig_config.devices.spad)?;
+        tracing::info!(message = "Camera connected.", device = %camera.describe());
+        sim.rig.camera = Box::new(camera);
+    }
     let real_laser = rig_config.devices.laser.driver != DriverName::Sim;
     let mut reopen_source = None;
     if real_laser {
@@ -203,11 +212,20 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         emission_probe: (!real_laser).then(|| {
             Box::new(move || optics.emission()) as allphotons_service::controller::EmissionProbe
         }),
-        reopen_camera: Some(Box::new(move |attempt| {
-            spec.reopen(&reopen_optics, &faults, attempt)
-                .map(|c| Box::new(c) as Box<dyn allphotons_drivers::device::Instrument>)
-                .map_err(|e| e.to_string())
-        })),
+        reopen_camera: Some(if pf32 {
+            let device = rig_config.devices.spad.clone();
+            Box::new(move |_attempt| {
+                allphotons_engine::rig::open_pf32(&device)
+                    .map(|c| Box::new(c) as Box<dyn Instrument>)
+                    .map_err(|e| format!("{e:#}"))
+            }) as allphotons_service::controller::ReopenCamera
+        } else {
+            Box::new(move |attempt| {
+                spec.reopen(&reopen_optics, &faults, attempt)
+                    .map(|c| Box::new(c) as Box<dyn Instrument>)
+                    .map_err(|e| e.to_string())
+            }) as allphotons_service::controller::ReopenCamera
+        }),
         reopen_source,
         stage,
         scan,

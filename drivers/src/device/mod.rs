@@ -7,6 +7,8 @@
 
 pub mod apt;
 pub mod lmm5;
+#[cfg(feature = "pf32")]
+pub mod pf32;
 pub mod spad;
 pub mod superk;
 pub mod zaber;
