@@ -855,7 +855,7 @@ fn sigterm_during_an_acquisition_finalizes_the_run_with_the_laser_off_within_the
 }
 
 #[test]
-fn a_rig_file_sets_the_address_store_and_limits_and_a_pf32_camera_is_refused() {
+fn a_rig_file_sets_the_address_store_and_limits_and_the_example_pf32_rig_names_the_missing_library() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("lab-runs");
@@ -932,14 +932,17 @@ fn a_rig_file_sets_the_address_store_and_limits_and_a_pf32_camera_is_refused() {
     assert!(!o.status.success());
     assert!(o.stdout.is_empty());
     let err = String::from_utf8_lossy(&o.stderr);
+    // The example's camera is the PF32 through the vendor's library, opened first: on a machine
+    // without the PF32 SDK the library is named, with what to install, before any port is
+    // touched.
+    let lib = allphotons_drivers::device::pf32::default_library();
     assert!(
-        err.contains(
-            "the service cannot drive devices.spad (driver \"pf32\"): the PF32's link is the \
-             vendor's Opal Kelly FrontPanel library, which this build does not link; use driver \
-             = \"sim\"; nothing was opened"
-        ),
+        err.contains(&format!(
+            "devices.spad: cannot load the PF32 library \"{lib}\" ("
+        )),
         "{err}"
     );
+    assert!(err.contains("install Photon Force's PF32 SDK"), "{err}");
 }
 
 #[test]
