@@ -224,8 +224,14 @@ fn the_daemon_acquires_and_reconstructs_through_the_simulated_pf32_library() {
     assert_eq!(m["laser_emitting_after"], false);
     assert_eq!(s["laser_emitting"], false);
     let frames = m["counters"]["frames"].as_u64().unwrap();
-    // 0.5 s of 50 us frames, paced by the library in real time.
-    assert!((9_000..=10_100).contains(&frames), "{frames}");
+    // 0.5 s of 50 us frames, paced by the library in real time: at least 90 % of the
+    // duration's 10 000 frames, and no more than the run's wall time (start to stop, which
+    // includes the stop's latency) holds, plus the two 32-frame batches in flight.
+    let wall_ms = m["stopped_unix_ms"].as_u64().unwrap() - m["started_unix_ms"].as_u64().unwrap();
+    assert!(
+        frames >= 9_000 && frames <= wall_ms * 20 + 64,
+        "{frames} frames in {wall_ms} ms"
+    );
     assert_eq!(m["counters"]["dropped_frames"], 0);
     let photons = m["counters"]["photons"].as_u64().unwrap();
     assert!(photons > 100_000, "{photons}");

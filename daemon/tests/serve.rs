@@ -855,7 +855,8 @@ fn sigterm_during_an_acquisition_finalizes_the_run_with_the_laser_off_within_the
 }
 
 #[test]
-fn a_rig_file_sets_the_address_store_and_limits_and_the_example_pf32_rig_names_the_missing_library() {
+fn a_rig_file_sets_the_address_store_and_limits_and_the_example_pf32_rig_names_the_missing_library()
+{
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("lab-runs");

@@ -25,7 +25,8 @@ pub struct UdevRulesArgs {
 /// The udev subsystem a driver's device node appears in.
 fn subsystem(transport: Transport) -> Option<&'static str> {
     match transport {
-        Transport::Usb => Some("usb"),
+        // A vendor library (Opal Kelly FrontPanel for the PF32) opens the USB device itself.
+        Transport::Usb | Transport::VendorLibrary => Some("usb"),
         Transport::Hid => Some("hidraw"),
         Transport::Serial | Transport::SerialOrLaserBus => Some("tty"),
         Transport::Sim => None,
