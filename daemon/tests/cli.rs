@@ -497,7 +497,7 @@ fn udev_rules_cover_every_registered_usb_id() {
     let mut expected = Vec::new();
     for d in DRIVERS {
         let subsystem = match d.transport {
-            Transport::Usb => "usb",
+            Transport::Usb | Transport::VendorLibrary => "usb",
             Transport::Hid => "hidraw",
             Transport::Serial | Transport::SerialOrLaserBus => "tty",
             Transport::Sim => continue,
