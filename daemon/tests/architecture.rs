@@ -219,6 +219,7 @@ fn driver_names_live_only_in_the_registry() {
         "engine",
         "service",
         "daemon",
+        "pf32-sim",
     ] {
         rust_files(&root.join(krate).join("src"), &mut files);
     }
@@ -236,6 +237,10 @@ fn driver_names_live_only_in_the_registry() {
         let body = text.split("#[cfg(test)]").next().unwrap_or("");
         for (i, line) in body.lines().enumerate() {
             let code = line.split("//").next().unwrap_or("");
+            // A cargo feature of the same name is a build switch, not a driver name.
+            if code.trim_start().starts_with("#[cfg(feature") {
+                continue;
+            }
             for name in DriverName::ALL
                 .into_iter()
                 .filter(|n| *n != DriverName::Sim)

@@ -245,8 +245,13 @@ fn the_daemon_acquires_and_reconstructs_through_the_simulated_pf32_library() {
     assert_eq!(code, 200, "{report}");
     assert_eq!(report["photons"].as_f64(), Some(photons as f64));
     let mu_s = report["mu_s_prime_per_mm"].as_f64().unwrap();
-    // The shipped slab's mu_s' is 1/mm; the live reconstruction's bias is well inside 0.5-2.
-    assert!(mu_s > 0.5 && mu_s < 2.0, "{mu_s}");
+    let sigma = report["mu_s_prime_sigma_per_mm"].as_f64().unwrap();
+    // The shipped slab's mu_s' is 1/mm; the report's full-slab model reads this masked slab
+    // 14-17 % high (README, "where it fails"), the run's counting noise adds its 1-sigma.
+    assert!(
+        sigma > 0.0 && (1.14 - 4.0 * sigma..=1.17 + 4.0 * sigma).contains(&mu_s),
+        "mu_s' {mu_s} +- {sigma}"
+    );
     d.stop();
 }
 

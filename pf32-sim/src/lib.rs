@@ -180,6 +180,26 @@ impl SimPf32 {
         &mut self.camera
     }
 
+    /// Sets the frame period, us; a value the simulated camera refuses (outside 1 us - 10 s)
+    /// leaves the period as it was (`false`).
+    pub fn set_exposure_us(&mut self, us: f64) -> bool {
+        let ok = us.is_finite()
+            && us > 0.0
+            && self
+                .idle()
+                .set_exposure(Duration::from_secs_f64(us * 1e-6))
+                .is_ok();
+        if ok {
+            self.exposure_us = us;
+        }
+        ok
+    }
+
+    /// Switches the 16-byte positional footer after each frame on or off.
+    pub fn set_positional_data(&mut self, on: bool) {
+        self.footer = on;
+    }
+
     /// Words of one frame in the caller's buffer.
     pub fn words_per_frame(&self) -> usize {
         self.rows.count() * SIZE + if self.footer { 8 } else { 0 }
@@ -395,14 +415,7 @@ pub unsafe extern "C" fn setMode(h: *mut c_void, mode: c_int) {
 #[no_mangle]
 pub unsafe extern "C" fn setExposure_us(h: *mut c_void, us: f64) {
     if let Some(c) = camera(h) {
-        if us.is_finite()
-            && us > 0.0
-            && c.idle()
-                .set_exposure(Duration::from_secs_f64(us * 1e-6))
-                .is_ok()
-        {
-            c.exposure_us = us;
-        }
+        c.set_exposure_us(us);
     }
 }
 
@@ -448,7 +461,7 @@ pub unsafe extern "C" fn setRegionsOfInterest(
 #[no_mangle]
 pub unsafe extern "C" fn setEnablePositionalData(h: *mut c_void, on: bool) {
     if let Some(c) = camera(h) {
-        c.footer = on;
+        c.set_positional_data(on);
     }
 }
 

@@ -12,11 +12,17 @@
 //!    50 us exposure, then handed out without pacing, with consecutive frame counters), and on
 //!    full frames (a photon in every pixel, the PF32's worst case): the engine's own limit.
 //!
+//! 4. with `--pf32-library`, the PF32 driver's own cost: the simulated PF32 library's frames
+//!    read in process (the library's work alone) against the same library opened through the
+//!    driver (the dynamic loader, the C calls, the footer's frame-count check and the copy into
+//!    the engine's batch), both free-running at the PF32's 4 us full-frame period; the
+//!    difference per frame against the goal of 10 % of the frame period.
+//!
 //! Latency: each live snapshot records when the oldest and the newest frame first included in
 //! it arrived from the camera ([`allphotons_engine::acquire::live::Snapshot::frame_latency_ms`]); the
 //! histogram goes to the live worker every 100 ms (10 Hz refresh).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use allphotons_config::RigConfig;
@@ -38,6 +44,8 @@ pub const PF32_FRAMES_PER_S: f64 = 250e3;
 pub const GOAL_FACTOR: f64 = 5.0;
 /// Goal: snapshot latency, ms.
 pub const GOAL_LATENCY_MS: f64 = 100.0;
+/// Goal: the PF32 driver's cost per frame, as a share of the full-frame period.
+pub const GOAL_PF32_DRIVER_SHARE: f64 = 0.10;
 
 /// Arguments of `bench ingest`.
 #[derive(Debug, Args, Clone)]
@@ -48,6 +56,11 @@ pub struct BenchIngestArgs {
     /// Work folder (run store of the benchmark's runs; removed afterwards).
     #[arg(long, default_value = "bench-out/ingest")]
     pub out: PathBuf,
+    /// A PF32 library to measure the PF32 driver on (the simulated one:
+    /// target/release/liballphotons_pf32_sim.so after `cargo build --release -p
+    /// allphotons-pf32-sim`); without it that row is not measured.
+    #[arg(long)]
+    pub pf32_library: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -326,6 +339,110 @@ fn read_for(cam: &mut dyn SpadCamera, seconds: f64, run: &str) -> anyhow::Result
     }))
 }
 
+/// Frames per call in the PF32 runs (the engine's own read size).
+const PF32_BATCH: usize = 32;
+
+/// Rounds of the PF32 comparison: the two paths alternate, so a load change on the machine
+/// lands on both; each path's rate is the median of its rounds.
+const PF32_ROUNDS: usize = 6;
+
+/// The PF32 driver's cost over the library it calls (module doc, run 4).
+fn pf32_driver(library: &Path, seconds: f64) -> anyhow::Result<Value> {
+    use allphotons_drivers::device::pf32::Pf32;
+    use allphotons_pf32_sim::{Behaviour, SimPf32};
+    let period_us = 1e6 / PF32_FRAMES_PER_S;
+    // In process: the library's own work (the simulated camera's frames in the vendor's
+    // layout, footer on), the same seed as the loaded library's default.
+    let behaviour = Behaviour {
+        free_running: true,
+        seed: 1,
+        ..Behaviour::default()
+    };
+    let mut direct = SimPf32::new(&behaviour, false).map_err(anyhow::Error::msg)?;
+    direct.set_positional_data(true);
+    anyhow::ensure!(
+        direct.set_exposure_us(period_us),
+        "the simulated PF32 refused a {period_us} us frame period"
+    );
+    let words = direct.words_per_frame();
+    let pixel_words = words - 8;
+    let mut buf = vec![0u16; words * PF32_BATCH];
+    // Through the driver: the library reads its free-running switch when the camera is
+    // constructed; nothing else in this process reads the variable.
+    let name = library
+        .to_str()
+        .with_context(|| format!("--pf32-library {}: not UTF-8", library.display()))?;
+    std::env::set_var("ALLPHOTONS_PF32_SIM_FREE_RUNNING", "1");
+    let opened = Pf32::open(name);
+    std::env::remove_var("ALLPHOTONS_PF32_SIM_FREE_RUNNING");
+    let mut cam = opened?;
+    cam.set_mode(Mode::Timing)?;
+    cam.set_exposure(Duration::from_secs_f64(period_us * 1e-6))?;
+    cam.start()?;
+    let mut batch = FrameBatch::with_capacity(PF32_BATCH);
+    let slice = seconds / PF32_ROUNDS as f64;
+    let (mut rate_direct, mut rate_driver) = (Vec::new(), Vec::new());
+    let (mut photons_direct, mut photons_driver) = ([0u64; 2], [0u64; 2]);
+    for _ in 0..PF32_ROUNDS {
+        let (t, mut frames) = (Instant::now(), 0u64);
+        while t.elapsed().as_secs_f64() < slice {
+            anyhow::ensure!(
+                direct.next_frames(&mut buf, PF32_BATCH),
+                "the simulated PF32 library failed to read frames in process"
+            );
+            frames += PF32_BATCH as u64;
+            photons_direct[0] += buf
+                .chunks_exact(words)
+                .map(|f| f[..pixel_words].iter().filter(|&&v| v != 0).count() as u64)
+                .sum::<u64>();
+        }
+        rate_direct.push(frames as f64 / t.elapsed().as_secs_f64());
+        photons_direct[1] += frames;
+        let (t, mut frames) = (Instant::now(), 0u64);
+        while t.elapsed().as_secs_f64() < slice {
+            frames += cam.read_frames(&mut batch, PF32_BATCH, Duration::from_millis(100))? as u64;
+            photons_driver[0] += batch.pixels().iter().filter(|&&v| v != 0).count() as u64;
+        }
+        rate_driver.push(frames as f64 / t.elapsed().as_secs_f64());
+        photons_driver[1] += frames;
+    }
+    cam.stop()?;
+    let row = |run: &str, rates: &[f64], photons: [u64; 2]| {
+        json!({
+            "run": run,
+            "frames_per_s": quantile(rates, 0.5),
+            "frames_per_s_rounds": rates,
+            "photons_per_frame": photons[0] as f64 / photons[1].max(1) as f64,
+        })
+    };
+    let in_process = row(
+        "simulated PF32 library in process, free-running, 4 us frames",
+        &rate_direct,
+        photons_direct,
+    );
+    let through = row(
+        "PF32 driver through the library, free-running, 4 us frames",
+        &rate_driver,
+        photons_driver,
+    );
+    let fps = |v: &Value| v["frames_per_s"].as_f64().unwrap_or(f64::NAN);
+    let driver_ns = 1e9 / fps(&through) - 1e9 / fps(&in_process);
+    let share = driver_ns / (period_us * 1e3);
+    Ok(json!({
+        "library": name,
+        "rounds": PF32_ROUNDS,
+        "library_in_process": in_process,
+        "through_driver": through,
+        "driver_over_library_frames": fps(&through) / fps(&in_process),
+        "driver_ns_per_frame": driver_ns,
+        "frame_period_ns": period_us * 1e3,
+        "driver_share_of_frame_period": share,
+        "goal_share_of_frame_period": GOAL_PF32_DRIVER_SHARE,
+        "within_goal": share < GOAL_PF32_DRIVER_SHARE,
+        "dropped_frames": cam.dropped_frames(),
+    }))
+}
+
 /// Measures everything; the JSON report.
 pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
     if !(a.seconds.is_finite() && a.seconds > 0.0) {
@@ -373,6 +490,11 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
         Camera::Given(pregen(full)),
         Duration::from_micros(50),
     )?;
+    let pf32 = a
+        .pf32_library
+        .as_deref()
+        .map(|lib| pf32_driver(lib, a.seconds.min(2.0)))
+        .transpose()?;
     let goal_fps = GOAL_FACTOR * PF32_FRAMES_PER_S;
     let goal_pps = goal_fps * PIXELS as f64;
     let ratio = |v: &Value, key: &str, base: f64| v[key].as_f64().unwrap_or(0.0) / base;
@@ -394,6 +516,7 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
         "pregenerated_over_goal_frames": ratio(&sim_frames, "frames_per_s", goal_fps),
         "full_frames_over_goal_frames": ratio(&full_frames, "frames_per_s", goal_fps),
         "full_frames_over_goal_photons": ratio(&full_frames, "photons_per_s", goal_pps),
+        "pf32_driver": pf32,
     }))
 }
 
@@ -479,5 +602,31 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         g(&r, "engine_on_sim_camera_over_camera_alone"),
         g(&r, "free_running_over_camera_alone")
     );
+    let p = &r["pf32_driver"];
+    if p.is_null() {
+        println!(
+            "PF32 driver: not measured (give --pf32-library, e.g. \
+             target/release/liballphotons_pf32_sim.so after `cargo build --release -p allphotons-pf32-sim`)"
+        );
+    } else {
+        for key in ["library_in_process", "through_driver"] {
+            let v = &p[key];
+            println!(
+                "{:<62} {:>10.3e} frames/s ({:.1} photons/frame)",
+                v["run"].as_str().unwrap_or("?"),
+                g(v, "frames_per_s"),
+                g(v, "photons_per_frame")
+            );
+        }
+        println!(
+            "PF32 driver cost: {:.0} ns per frame = {:.1} % of the {:.0} ns frame period (goal < {:.0} %: {}); through the driver / library alone: {:.2}x frames",
+            g(p, "driver_ns_per_frame"),
+            100.0 * g(p, "driver_share_of_frame_period"),
+            g(p, "frame_period_ns"),
+            100.0 * GOAL_PF32_DRIVER_SHARE,
+            if p["within_goal"] == true { "met" } else { "NOT met" },
+            g(p, "driver_over_library_frames"),
+        );
+    }
     Ok(())
 }

@@ -67,6 +67,7 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
     let ingest = measure_ingest(&BenchIngestArgs {
         seconds: a.ingest_seconds,
         out: a.work.join("ingest"),
+        pf32_library: None,
         json: true,
     })?;
     let mc = measure_mc(&BenchMcArgs {

@@ -245,20 +245,9 @@ fn push_frame(
             z: f[7],
         }
     });
-    let dst = batch.push_zeroed(footer);
-    let mut src = words.chunks_exact(SIZE);
-    let mut bad = 0u16;
-    for (r, row) in dst.chunks_exact_mut(SIZE).enumerate() {
-        if format.rows.contains(r) {
-            let s = src.next().expect("the buffer holds every enabled row");
-            for (d, &v) in row.iter_mut().zip(s) {
-                bad |= v;
-                *d = v;
-            }
-        }
-    }
-    if bad >= TDC_CODES as u16 {
-        batch.pop();
+    let pixels = &words[..format.rows.count() * SIZE];
+    // Checked before anything is copied (one pass the compiler vectorises).
+    if pixels.iter().fold(0u16, |a, &v| a | v) >= TDC_CODES as u16 {
         let head: Vec<u8> = words
             .iter()
             .take(16)
@@ -268,6 +257,18 @@ fn push_frame(
             "PF32 16-bit word above the 10-bit TDC range",
             &head,
         ));
+    }
+    if format.rows == RowMask::ALL {
+        // Every row read out: the frame is the buffer's words as they are.
+        batch.push(pixels, footer);
+    } else {
+        let dst = batch.push_zeroed(footer);
+        let mut src = pixels.chunks_exact(SIZE);
+        for (r, row) in dst.chunks_exact_mut(SIZE).enumerate() {
+            if format.rows.contains(r) {
+                row.copy_from_slice(src.next().expect("the buffer holds every enabled row"));
+            }
+        }
     }
     if let Some(f) = footer {
         if let Some(prev) = *last_count {
