@@ -11,7 +11,8 @@ use allphotons_files::folder::load_measurement;
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 
 /// The geometry a PTU file cannot know.
-const GEOMETRY: &str = "[sensor]\npixel_pitch_mm = 1.5\n[medium]\nn = 1.4\nd1_mm = 8.0\nd2_mm = 8.0\n";
+const GEOMETRY: &str =
+    "[sensor]\npixel_pitch_mm = 1.5\n[medium]\nn = 1.4\nd1_mm = 8.0\nd2_mm = 8.0\n";
 
 /// A PTU header under construction.
 struct Ptu(Vec<u8>);
@@ -78,7 +79,10 @@ fn hydra_t3(special: bool, channel: u32, dtime: u32, nsync: u32) -> u32 {
 }
 
 fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).output().expect("allphotons runs")
+    Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("allphotons runs")
 }
 
 fn text(o: &Output) -> String {
@@ -104,19 +108,15 @@ fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
     let want: Vec<Vec<u64>> = (0..4).map(|k| tpsf(k, bins)).collect();
     let mut records = Vec::new();
     let (mut nsync, mut overflows, mut photons) = (0u32, 0u64, 0u64);
-    let mut step = |records: &mut Vec<u32>, by: u32| {
-        nsync += by;
-        if nsync >= 1024 {
-            let wraps = nsync / 1024;
-            records.push(hydra_t3(true, 63, 0, wraps));
-            overflows += 1;
-            nsync %= 1024;
-        }
-    };
     for t in 0..bins {
         for (k, row) in want.iter().enumerate() {
             for n in 0..row[t] {
-                step(&mut records, 1 + (n % 3) as u32);
+                nsync += 1 + (n % 3) as u32;
+                if nsync >= 1024 {
+                    records.push(hydra_t3(true, 63, 0, nsync / 1024));
+                    overflows += 1;
+                    nsync %= 1024;
+                }
                 let dtime = t as u32 * per_bin + (n % u64::from(per_bin)) as u32;
                 records.push(hydra_t3(false, k as u32, dtime, nsync));
                 photons += 1;
@@ -134,9 +134,12 @@ fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
     let ptu = write(
         dir.path(),
         "tpsf.ptu",
-        &Ptu::new()
-            .int("TTResult_SyncRate", 80_000_000)
-            .finish(0x0101_0304, 12.5e-9, 4e-12, &records),
+        &Ptu::new().int("TTResult_SyncRate", 80_000_000).finish(
+            0x0101_0304,
+            12.5e-9,
+            4e-12,
+            &records,
+        ),
     );
     let out = dir.path().join("imported");
     let o = run(&[
@@ -206,8 +209,16 @@ fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
     assert_eq!(s["shape"], serde_json::json!([1, 5, 782]));
     assert_eq!(s["photons_outside_window"], 1);
     let m = load_measurement(&out).unwrap();
-    assert_eq!(m.histogram[[0, 4, 2]], 1.0, "channel 5's photon at 8 units = bin 2");
-    assert_eq!(m.histogram[[0, 0, bins]], 1.0, "the photon just past 64 bins");
+    assert_eq!(
+        m.histogram[[0, 4, 2]],
+        1.0,
+        "channel 5's photon at 8 units = bin 2"
+    );
+    assert_eq!(
+        m.histogram[[0, 0, bins]],
+        1.0,
+        "the photon just past 64 bins"
+    );
 }
 
 #[test]
@@ -243,9 +254,12 @@ fn picoharp_t2_photons_are_timed_from_the_sync_channel() {
     let ptu = write(
         dir.path(),
         "t2.ptu",
-        &Ptu::new()
-            .int("TTResult_SyncRate", 80_000_000)
-            .finish(0x0001_0203, 4e-12, 4e-12, &records),
+        &Ptu::new().int("TTResult_SyncRate", 80_000_000).finish(
+            0x0001_0203,
+            4e-12,
+            4e-12,
+            &records,
+        ),
     );
     let out = dir.path().join("t2");
     let o = run(&[
@@ -321,7 +335,10 @@ fn bad_files_and_arguments_are_named_and_write_nothing() {
         ),
         (import(&ptu, &["--bin-ps", "10"]), "not a whole multiple"),
         (import(&ptu, &["--pixels", "2y2"]), "--pixels"),
-        (import(&ptu, &["--channels", "0,1", "--pixels", "1x1"]), "fewer than the 2 channels"),
+        (
+            import(&ptu, &["--channels", "0,1", "--pixels", "1x1"]),
+            "fewer than the 2 channels",
+        ),
         (import(&ptu, &["--bins", "0"]), "--bins must be at least 1"),
         (
             run(&["import", "ptu", &ptu, "--out", &out_s]),
@@ -329,7 +346,13 @@ fn bad_files_and_arguments_are_named_and_write_nothing() {
         ),
         (
             run(&[
-                "import", "ptu", &ptu, "--out", &out_s, "--scene", &conflicting,
+                "import",
+                "ptu",
+                &ptu,
+                "--out",
+                &out_s,
+                "--scene",
+                &conflicting,
             ]),
             "sensor.bin_width_ps",
         ),
@@ -351,6 +374,13 @@ fn bad_files_and_arguments_are_named_and_write_nothing() {
     std::fs::create_dir(&out).unwrap();
     std::fs::write(out.join("keep.txt"), "data").unwrap();
     let o = import(&ptu, &[]);
-    assert!(!o.status.success() && text(&o).contains("already exists"), "{}", text(&o));
-    assert_eq!(std::fs::read_to_string(out.join("keep.txt")).unwrap(), "data");
+    assert!(
+        !o.status.success() && text(&o).contains("already exists"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("keep.txt")).unwrap(),
+        "data"
+    );
 }

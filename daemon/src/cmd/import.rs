@@ -275,19 +275,16 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
     // Written beside the destination and renamed into place once it reads back, so a failure
     // leaves nothing at --out.
     let partial = partial_dir(&a.out);
-    let written = write_folder(&partial, &scene, histogram.view(), scene_dir, &beside)
-        .and_then(|()| std::fs::rename(&partial, &a.out).with_context(|| {
-            format!("cannot move {} to {}", partial.display(), a.out.display())
-        }));
+    let written =
+        write_folder(&partial, &scene, histogram.view(), scene_dir, &beside).and_then(|()| {
+            std::fs::rename(&partial, &a.out).with_context(|| {
+                format!("cannot move {} to {}", partial.display(), a.out.display())
+            })
+        });
     if let Err(e) = written {
         std::fs::remove_dir_all(&partial).ok();
         return Err(e);
     }
-
-        if let Some(parent) = to.parent() {
-            std::fs::create_dir_all(parent)
-                .with_context(|| format!("cannot create {}", parent.display()))?;
-        }
 
     let summary = serde_json::json!({
         "file": a.file.display().to_string(),
