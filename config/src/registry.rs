@@ -170,7 +170,7 @@ pub struct DriverInfo {
     pub kind: DriverKind,
     /// How it is reached.
     pub transport: Transport,
-    /// USB/HID ids of its device, where known (hardware.md sources in the table).
+    /// USB/HID ids of its device, where known (sources: docs/protocols.md G).
     pub usb_ids: &'static [UsbId],
     /// Whether `allphotons serve` can open it from `rig.toml` today (see `engine::rig`).
     pub served: bool,
@@ -185,8 +185,9 @@ const FTDI_ANY: UsbId = UsbId {
     note: "FTDI serial; check the port",
 };
 
-/// Every driver, by kind. Sources of the ids: FTDI 0x0403:0xFAF0 for Thorlabs APT (hardware.md
-/// B.7 [C, weak]); LMM5 ids (D [C]); Opal Kelly 0x151F for the PF32 (E.1, VID unverified [?]).
+/// Every driver, by kind. Sources of the ids (docs/protocols.md G): FTDI 0x0403:0xFAF0 for
+/// Thorlabs APT (B.7 [C, weak]); LMM5 ids (D [C]); Opal Kelly 0x151F for the PF32 (E.1, VID
+/// unverified [?]).
 pub const DRIVERS: &[DriverInfo] = &[
     DriverInfo {
         name: DriverName::Pf32,

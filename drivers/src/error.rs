@@ -149,7 +149,7 @@ impl From<io::Error> for Error {
     }
 }
 
-/// Bytes as space-separated upper-case hex, the way hardware.md writes telegrams.
+/// Bytes as space-separated upper-case hex, the way docs/protocols.md writes telegrams.
 pub fn hex(bytes: &[u8]) -> String {
     let mut s = String::with_capacity(bytes.len() * 3);
     for (i, b) in bytes.iter().enumerate() {

@@ -307,7 +307,8 @@ impl SerialDevice for FakeSuperK {
         let mut out = Vec::new();
         self.rx.push(bytes);
         while let Some(frame) = self.rx.pop_frame::<InterbusFramer>() {
-            // A damaged request is ignored (a real module may answer CRC error, A.4).
+            // A damaged request is ignored (a real module may answer CRC error, docs/protocols.md
+            // A.4).
             let Ok(t) = Telegram::decode(&frame) else {
                 continue;
             };

@@ -1,4 +1,4 @@
-//! Byte-exact codec tables (every worked telegram and frame of `reference/hardware.md`),
+//! Byte-exact codec tables (every worked telegram and frame of `docs/protocols.md`),
 //! property round trips, and "decoding arbitrary bytes never panics".
 
 use allphotons_drivers::codec::apt::{self, AptFramer, Body, DcStatus, HwInfo, Message, Scale};
@@ -34,7 +34,7 @@ fn write(module: u8, register: u8, data: &[u8]) -> Telegram {
     }
 }
 
-// ---------------------------------------------------------------- NKT Interbus (hardware.md A)
+// -------------------------------------------------------------- NKT Interbus (docs/protocols.md A)
 
 #[test]
 fn crc16_xmodem_check_value() {
@@ -44,7 +44,7 @@ fn crc16_xmodem_check_value() {
 
 #[test]
 fn interbus_worked_telegrams_a12() {
-    // Every row of hardware.md A.12: (telegram, CRC, bytes on the wire).
+    // Every row of docs/protocols.md A.11: (telegram, CRC, bytes on the wire).
     let table: [(Telegram, u16, &str); 6] = [
         (
             write(0x0F, 0x30, &[0x03]),
@@ -127,7 +127,7 @@ fn interbus_commands_encode_the_worked_telegrams() {
 
 #[test]
 fn interbus_expected_replies() {
-    // A.12: WRITE -> dest=A2, src=module, type 03, reg; READ 0x66 -> type 08 + LE u16.
+    // A.11: WRITE -> dest=A2, src=module, type 03, reg; READ 0x66 -> type 08 + LE u16.
     // CRCs computed with the A.5 algorithm.
     let ack = h("0D A2 0F 03 30 48 2F 0A");
     let emission = WriteRegister {
@@ -315,11 +315,11 @@ proptest! {
     }
 }
 
-// ---------------------------------------------------------------- Thorlabs APT (hardware.md B)
+// -------------------------------------------------------------- Thorlabs APT (docs/protocols.md B)
 
 #[test]
 fn apt_worked_frames_b9() {
-    // hardware.md B.9, standalone KDC101 (dest 0x50, source 0x01).
+    // docs/protocols.md B.9, standalone KDC101 (dest 0x50, source 0x01).
     let scale = Scale::kdc101(34_554.96);
     let counts = scale.to_counts(10.0).unwrap();
     assert_eq!(counts, 345_550);
@@ -465,11 +465,11 @@ proptest! {
     }
 }
 
-// ---------------------------------------------------------------- Zaber ASCII (hardware.md C)
+// --------------------------------------------------------------- Zaber ASCII (docs/protocols.md C)
 
 #[test]
 fn zaber_commands_c() {
-    // hardware.md C: `"/1 2 move abs 12345\n"`; (1, "home") -> `"/1 home\n"` (we always
+    // docs/protocols.md C: `"/1 2 move abs 12345\n"`; (1, "home") -> `"/1 home\n"` (we always
     // send the axis, `/1 0 home`, which the protocol defines as the whole device).
     assert_eq!(
         ZCommand::new(1, 2, "move abs 12345").to_bytes(),
@@ -485,7 +485,7 @@ fn zaber_commands_c() {
 
 #[test]
 fn zaber_reply_c() {
-    // hardware.md C: `@01 0 OK IDLE -- 0`.
+    // docs/protocols.md C: `@01 0 OK IDLE -- 0`.
     let r = Reply::decode(b"@01 0 OK IDLE -- 0\r\n").unwrap();
     assert_eq!(
         r,
@@ -590,7 +590,7 @@ proptest! {
     }
 }
 
-// ---------------------------------------------------------------- SPAD frames (hardware.md E)
+// --------------------------------------------------------------- SPAD frames (docs/protocols.md E)
 
 #[test]
 fn spad_frame_layout_16bit_with_footer() {
@@ -748,11 +748,11 @@ proptest! {
     }
 }
 
-// ---------------------------------------------------------------- LMM5 HID (hardware.md D)
+// ------------------------------------------------------------------ LMM5 HID (docs/protocols.md D)
 
 #[test]
 fn lmm5_commands_d() {
-    // hardware.md D: set transmission [0x04, line, i16 BE = 10 x percent]; HID reports start
+    // docs/protocols.md D: set transmission [0x04, line, i16 BE = 10 x percent]; HID reports start
     // with report ID 0x00.
     let table = [
         (Lmm5Command::SetShutter(true), "01 01", 1),

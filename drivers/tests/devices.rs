@@ -597,7 +597,7 @@ fn an_implausible_apt_scale_is_refused_before_anything_is_sent() {
         assert!(dev.lock().unwrap().requests.is_empty(), "{scale:?}: sent");
         assert!(scale.check().is_err());
     }
-    // Every documented scale is plausible (hardware.md B.8; KST101 with ZFS actuators).
+    // Every documented scale is plausible (docs/protocols.md B.8; KST101 with ZST actuators).
     for scale in [
         Scale::kdc101(34_554.96),
         Scale::kdc101(34_304.0),

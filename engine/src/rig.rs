@@ -12,7 +12,7 @@
 //! its state directly; the mirror is the laser's state as the laser reports it over the wire.
 //!
 //! The PF32 camera (`driver = "pf32"`) is refused here: its link is an Opal Kelly FrontPanel
-//! module driven only through the vendor's library (hardware.md E.1), which this build does
+//! module driven only through the vendor's library (docs/protocols.md E.1), which this build does
 //! not link. See ARCHITECTURE.md ("USB addressing") for how the camera is addressed.
 
 use std::time::Duration;
@@ -32,7 +32,7 @@ use allphotons_drivers::Result as DeviceResult;
 use allphotons_sim_devices::rig::SimSource;
 use anyhow::Context;
 
-/// Encoder counts per mm of a KDC101 with a Z8 motor (hardware.md B.8, S-THM).
+/// Encoder counts per mm of a KDC101 with a Z8 motor (docs/protocols.md B.8, S-THM).
 pub const APT_COUNTS_PER_MM: f64 = 34_554.96;
 /// Microsteps per mm of the Zaber default (as `allphotons stage`).
 pub const ZABER_COUNTS_PER_MM: f64 = 20_997.375;
@@ -155,7 +155,7 @@ pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<d
         DriverName::Apt => {
             let link = SerialPortLink::open_apt(&path)
                 .with_context(|| format!("devices.stage: cannot open the APT port {path}"))?;
-            // Two bays of a rack controller (hardware.md B.3), channel 1 each.
+            // Two bays of a rack controller (docs/protocols.md B.3), channel 1 each.
             let axes = (0..2)
                 .map(|i| AptAxis {
                     dest: 0x21 + i as u8,

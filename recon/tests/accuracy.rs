@@ -82,7 +82,8 @@ fn each_model_recovers_medium_and_mask_at_1e7_photons() {
             iou > iou_t && iou > iou_e,
             "{model:?} IoU {iou} not above baselines {iou_t}, {iou_e}"
         );
-        // The naive slope is biased high in a finite slab (physics.md B.4): the correction matters.
+        // The naive slope is biased high in a finite slab (docs/physics-references.md B.4): the
+        // correction matters.
         assert!(r.mu_a_naive > 1.2 * MU_A, "naive {}", r.mu_a_naive);
     }
 }

@@ -1,5 +1,5 @@
-//! Tests of tag localization against physics bounds (Cramer-Rao, physics.md D.4) and direct
-//! evaluation of the forward model (physics.md D.1).
+//! Tests of tag localization against physics bounds (Cramer-Rao, docs/physics-references.md D.4)
+//! and direct evaluation of the forward model (docs/physics-references.md D.1).
 
 use allphotons_recon::localize::crb::cramer_rao;
 use allphotons_recon::localize::merge::{unresolved_within, Z_MERGED};

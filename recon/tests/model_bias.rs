@@ -125,7 +125,7 @@ fn model_bias_flag_scales_with_the_replay_dispersion() {
     assert!(u.low_confidence.iter().any(|l| l.contains("model bias")));
     // Wrong models at the replay's dispersion: the thesis kernel (zero fluence on the physical
     // faces) on index-mismatched data, and mu_a fixed at the naive late slope (eq. 2.16,
-    // 20-30 % high in a finite slab, physics.md B.4).
+    // 20-30 % high in a finite slab, docs/physics-references.md B.4).
     let thesis_kernel = Forward::new(scene(KernelKind::Thesis, ImageTerms::Converged));
     let naive = Settings {
         mu_a_mode: MuAMode::Naive,

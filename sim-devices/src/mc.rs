@@ -23,8 +23,8 @@
 //!   by a random draw whether the photon is reflected internally or leaves, refracted by Snell's
 //!   law (no splitting); the specular reflection at normal incidence on entry,
 //!   `((n - n_outside) / (n + n_outside))^2`, is taken off the launch weight deterministically;
-//! - time of flight is the path inside the slab divided by `c0 / n` (physics.md B.3), per layer
-//!   for a stack.
+//! - time of flight is the path inside the slab divided by `c0 / n` (docs/physics-references.md
+//!   B.3), per layer for a stack.
 //!
 //! Absorption, selected by [`Absorption`]:
 //! - [`Absorption::ImplicitCapture`] (the MCML scheme): every interaction deposits the fraction
@@ -38,7 +38,7 @@
 //! The similarity relation ([`Settings::similarity`]) replaces `(mu_s, g)` by
 //! `(mu_s (1 - g), 0)` before the run: the same reduced scattering coefficient, isotropic
 //! scattering, `1 / (1 - g)` times fewer events; valid deep in the diffusive regime
-//! (physics.md C, "similarity principle").
+//! (docs/physics-references.md C, "similarity principle").
 //!
 //! Photons leaving through the exit face are kept with [`Settings::record_transmitted`], those
 //! leaving through the entry face with [`Settings::record_reflected`].
@@ -129,7 +129,7 @@ impl Slab {
         self.mu_s * (1.0 - self.g)
     }
 
-    /// Speed of light inside, mm/ps (physics.md B.3: v = c0 / n).
+    /// Speed of light inside, mm/ps (docs/physics-references.md B.3: v = c0 / n).
     pub fn speed_mm_per_ps(&self) -> f64 {
         C0_MM_PER_PS / self.n
     }

@@ -523,7 +523,8 @@ impl Replay {
         Ok(())
     }
 
-    /// Time of flight of a stored path through one slab, ps (physics.md B.3: v = c0 / n).
+    /// Time of flight of a stored path through one slab, ps (docs/physics-references.md B.3:
+    /// v = c0 / n).
     pub fn time_ps(&self, path_mm: f64) -> f64 {
         path_mm * self.header.transport.n / C0_MM_PER_PS
     }

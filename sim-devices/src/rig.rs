@@ -145,7 +145,7 @@ impl SimOptics {
     }
 
     /// Time has reached `now`: an armed watchdog (interval > 0) that has not been fed for
-    /// longer than its interval switches emission off, as the SuperK does (hardware.md F.1).
+    /// longer than its interval switches emission off, as the SuperK does (docs/protocols.md F.1).
     /// Returns whether it did so now.
     pub fn tick(&self, now: Duration) -> bool {
         let mut s = self.lock();

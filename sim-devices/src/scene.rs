@@ -2,17 +2,16 @@
 //! the 2-axis stage, seen as an intensity image of the relay wall by the SPAD camera in
 //! photon-counting mode.
 //!
-//! The wall image is the analytic model of `recon::localize` (physics.md D.1), used, not copied:
-//! [`allphotons_recon::localize::synth::render`] gives, per pixel, the tags' direct light
-//! averaged over the pixel footprint and the optional second bounce off a Lambertian floor
-//! ([`FloorClutter`]). Units: a tag emits isotropically `intensity` photons/s/sr per mW of laser
-//! excitation reaching the scene (laser power times the AOTF transmission at the selected
-//! wavelength: the tag's emission follows its excitation, and with emission off the tags are
-//! dark); a pixel counts the fraction `efficiency` of the photons that reach its footprint on the
-//! wall (the wall gain of the model is `efficiency x footprint area`, so the image of one tag
-//! sums to `efficiency x intensity x` the solid angle the wall subtends from the tag). Every
-//! pixel also sees an ambient background (`background_cps`) and dark counts, independent of the
-//! laser.
+//! The wall image is the analytic model of `recon::localize` (docs/physics-references.md D.1),
+//! used, not copied: [`allphotons_recon::localize::synth::render`] gives, per pixel, the tags'
+//! direct light averaged over the pixel footprint and the optional second bounce off a Lambertian
+//! floor ([`FloorClutter`]). Units: a tag emits isotropically `intensity` photons/s/sr per mW of
+//! laser excitation reaching the scene (laser power times the AOTF transmission at the selected
+//! wavelength: the tag's emission follows its excitation, and with emission off the tags are dark);
+//! a pixel counts the fraction `efficiency` of the photons that reach its footprint on the wall
+//! (the wall gain of the model is `efficiency x footprint area`, so the image of one tag sums to
+//! `efficiency x intensity x` the solid angle the wall subtends from the tag). Every pixel also
+//! sees an ambient background (`background_cps`) and dark counts, independent of the laser.
 //!
 //! Counting: a frame of exposure `T` holds per pixel a Poisson count with mean `T r / (1 + r
 //! tau)`, `r` the pixel's total rate and `tau` the dead time (non-paralysable detector, as in

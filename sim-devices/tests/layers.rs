@@ -21,8 +21,8 @@ fn agree(name: &str, a: Estimate, b: Estimate, sigmas: f64) {
     );
 }
 
-/// The MCML slab of physics.md B.5 item 1 with a mismatched index (n = 1.4 in air), so that
-/// both faces reflect: 0.2 mm, mu_a = 1/mm, mu_s = 9/mm, g = 0.75.
+/// The MCML slab of docs/physics-references.md B.5 item 1 with a mismatched index (n = 1.4 in air),
+/// so that both faces reflect: 0.2 mm, mu_a = 1/mm, mu_s = 9/mm, g = 0.75.
 const SLAB: Slab = Slab {
     thickness_mm: 0.2,
     mu_a: 1.0,

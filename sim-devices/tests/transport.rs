@@ -2,8 +2,8 @@
 
 use allphotons_sim_devices::mc::{run, Absorption, Estimate, Outcome, Settings, Slab, Source};
 
-/// physics.md B.5 item 1 (van de Hulst values quoted in MCML, Wang, Jacques, Zheng 1995):
-/// n = 1, mu_a = 10/cm, mu_s = 90/cm, g = 0.75, 0.02 cm, i.e. in mm:
+/// docs/physics-references.md B.5 item 1 (van de Hulst values quoted in MCML, Wang, Jacques, Zheng
+/// 1995): n = 1, mu_a = 10/cm, mu_s = 90/cm, g = 0.75, 0.02 cm, i.e. in mm:
 const MCML_SLAB: Slab = Slab {
     thickness_mm: 0.2,
     mu_a: 1.0,
@@ -12,9 +12,9 @@ const MCML_SLAB: Slab = Slab {
     n: 1.0,
     n_outside: 1.0,
 };
-/// Total diffuse reflectance (physics.md B.5 item 1).
+/// Total diffuse reflectance (docs/physics-references.md B.5 item 1).
 const MCML_R_D: f64 = 0.09739;
-/// Total transmittance, ballistic included (physics.md B.5 item 1).
+/// Total transmittance, ballistic included (docs/physics-references.md B.5 item 1).
 const MCML_T_T: f64 = 0.66096;
 
 fn within(name: &str, got: Estimate, want: f64, sigmas: f64) {
@@ -271,7 +271,8 @@ fn thick_slab_time_resolved_transmittance_follows_extrapolated_diffusion() {
 fn similarity_relation_matches_the_anisotropic_run_on_a_thick_slab() {
     use allphotons_sim_devices::replay::Replay;
     // 10 mm slab, mu_s = 5/mm, g = 0.8 (mu_s' = 1/mm, 10 transport mean free paths), n = 1.4 in
-    // air, pencil beam; the similarity relation (physics.md C) runs mu_s = 1/mm, g = 0.
+    // air, pencil beam; the similarity relation (docs/physics-references.md C) runs mu_s = 1/mm,
+    // g = 0.
     let slab = Slab {
         thickness_mm: 10.0,
         mu_a: 0.01,
@@ -316,7 +317,8 @@ fn similarity_relation_matches_the_anisotropic_run_on_a_thick_slab() {
     println!("mean time of flight: {m_full:.1} ps vs {m_sim:.1} ps");
     // The relation is itself approximate: on this slab 4e5-photon runs put the similarity
     // transmittance 0.6-1.5 % above the g = 0.8 one (0.1008-0.1016 vs 0.1001), so the bound
-    // is 3 standard errors plus 2 % of the value (physics.md B.5 item 6: "a few %").
+    // is 3 standard errors plus 2 % of the value (docs/physics-references.md B.5 item 2:
+    // "a few %").
     let gap = (t_full.value - t_sim.value).abs();
     let allowed = 3.0 * t_full.stderr.hypot(t_sim.stderr) + 0.02 * t_full.value;
     println!(
@@ -326,7 +328,8 @@ fn similarity_relation_matches_the_anisotropic_run_on_a_thick_slab() {
     assert!(gap <= allowed, "T gap {gap} > {allowed}");
     agree("R_d (g = 0.8 vs similarity)", r_full, r_sim, 4.0);
     // At 10 transport mean free paths the similarity relation holds to a few % in the mean
-    // arrival time (physics.md B.5 item 6: a few % in shape after the first ~100 ps).
+    // arrival time (docs/physics-references.md B.5 item 2: a few % in shape after the first
+    // ~100 ps).
     assert!(
         (m_sim / m_full - 1.0).abs() < 0.03,
         "mean time {m_full} vs {m_sim}"

@@ -352,7 +352,8 @@ pub fn measure_mc(a: &BenchMcArgs) -> anyhow::Result<serde_json::Value> {
     let plane = Source::Uniform {
         half_width_mm: 40.0,
     };
-    // The thesis simulation case (physics.md F): 30 mm, mu_s = 20/mm, g = 0.9, mu_a = 0.01/mm, n = 1.
+    // The thesis simulation case (docs/physics-references.md E): 30 mm, mu_s = 20/mm, g = 0.9,
+    // mu_a = 0.01/mm, n = 1.
     let thesis = Slab {
         thickness_mm: 30.0,
         mu_a: 0.01,

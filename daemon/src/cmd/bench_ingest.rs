@@ -32,7 +32,7 @@ use serde_json::{json, Value};
 use allphotons_engine::acquire::sim::sim_rig;
 use allphotons_engine::acquire::{Acquisition, Request, Rig, State};
 
-/// The PF32's full-frame rate, frames/s (hardware.md E.4).
+/// The PF32's full-frame rate, frames/s (docs/protocols.md E.3).
 pub const PF32_FRAMES_PER_S: f64 = 250e3;
 /// Goal: at least this many times the PF32's full-frame rate.
 pub const GOAL_FACTOR: f64 = 5.0;

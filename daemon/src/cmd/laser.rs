@@ -148,7 +148,7 @@ fn print(json_out: bool, v: &Value, text: String) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// How often `laser on` reads the status (>= 4 polls/s, hardware.md F.7).
+/// How often `laser on` reads the status (>= 4 polls/s, docs/protocols.md F.6).
 const POLL: Duration = Duration::from_millis(250);
 
 /// Runs `laser`.

@@ -3,7 +3,7 @@
 //! one or an emulator's pty.
 //!
 //! Axes are x (first) and y (second): APT bays 0x21, 0x22 of a rack controller, channel 1
-//! each, or one standalone unit at 0x50 with `--axes 1` (hardware.md B.3); Zaber device 1,
+//! each, or one standalone unit at 0x50 with `--axes 1` (docs/protocols.md B.3); Zaber device 1,
 //! axes 1 and 2. Soft limits (`--min-mm`, `--max-mm`) are checked before any move is sent;
 //! `home` and `move` wait for the controller's move-complete (APT: MOT_MOVE_HOMED /
 //! MOT_MOVE_COMPLETED; Zaber: polling until IDLE) for at most `--timeout-s`.

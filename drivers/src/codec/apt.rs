@@ -1,5 +1,5 @@
 //! Thorlabs APT / Kinesis binary protocol: the 6-byte header, long messages, and the motion
-//! messages a stage needs (`reference/hardware.md` section B).
+//! messages a stage needs (`docs/protocols.md` section B).
 
 use super::{Command, DecodeError, Framer, Scan};
 use crate::error::{Error, Result};
@@ -415,7 +415,7 @@ pub fn move_relative(channel: u16, counts: i32) -> Message {
     Message::long(id::MOT_MOVE_RELATIVE, chan_i32(channel, counts))
 }
 
-/// MOT_MOVE_STOP: `immediate` sends p2 = 1, else 2 (profiled) (B.4 [C] S-PLK, F.6).
+/// MOT_MOVE_STOP: `immediate` sends p2 = 1, else 2 (profiled) (B.4 [C] S-PLK, F.5).
 pub fn stop(channel: u8, immediate: bool) -> Message {
     Message::short(id::MOT_MOVE_STOP, channel, if immediate { 1 } else { 2 })
 }
@@ -448,8 +448,8 @@ impl Controller {
     /// KDC101: Z6 actuators 24 600, Z8 34 304 or 34 554.96 (B.8 [C] S-PLK, S-THM); the range
     /// is ~30x either way, so it refuses 0, negative and non-finite scales and the unit slips
     /// (counts per um: 34.6; per m: 3.5e7) without refusing an actuator B.8 does not list.
-    /// KST101: the old stepper family 25 600, the new 409 600 (B.8 [C]), ZFS actuators
-    /// 2 008 645.63 (Thorlabs' KST101 manual [I]); same margin.
+    /// KST101: the old stepper family 25 600, the new 409 600, ZST actuators 2 008 645.63, ZFS
+    /// 2 184 533.33 (B.8 [C] S-PLK); same margin.
     pub fn counts_per_mm_range(self) -> [f64; 2] {
         match self {
             Controller::Kdc101 => [1e3, 1e6],

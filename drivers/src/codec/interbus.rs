@@ -1,8 +1,8 @@
 //! NKT Photonics Interbus: telegram framing, byte stuffing, CRC-16, message types and register
 //! reads/writes, plus the SuperK EXTREME and SELECT RF-driver register maps.
 //!
-//! Facts from `reference/hardware.md` section A; each item says whether the source confirms it
-//! (`[C]`, `[C2]`) or it is an inference (`[I]`), as hardware.md does.
+//! Facts from `docs/protocols.md` section A; each item says whether the source confirms it
+//! (`[C]`, `[C2]`) or it is an inference (`[I]`), as that page does.
 
 use super::{Command, DecodeError, Framer, Scan};
 use crate::error::{Error, Result};
@@ -15,7 +15,7 @@ pub const EOT: u8 = 0x0A;
 pub const ESC: u8 = 0x5E;
 /// Most data bytes in one telegram (A.3 [C], QMI rejects more).
 pub const MAX_DATA: usize = 240;
-/// Our host address (A.6: hosts are 0xA1-0xFF [C]; the worked telegrams of A.12 use 0xA2).
+/// Our host address (A.6: hosts are 0xA1-0xFF [C]; the worked telegrams of A.11 use 0xA2).
 pub const HOST: u8 = 0xA2;
 
 /// CRC-16/XMODEM: polynomial 0x1021, init 0, no reflection, no final XOR (A.5 [C2]), over the

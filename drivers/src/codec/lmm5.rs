@@ -1,4 +1,4 @@
-//! LMM5-class AOTF laser combiner over USB HID (`reference/hardware.md` section D, command
+//! LMM5-class AOTF laser combiner over USB HID (`docs/protocols.md` section D, command
 //! set [C] Micro-Manager `SpectralLMM5Interface.cpp`).
 //!
 //! Over HID the command bytes are sent raw, after the report-ID byte 0x00 (D [C] HIDManager

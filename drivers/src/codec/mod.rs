@@ -75,7 +75,7 @@ pub struct RetryPolicy {
 }
 
 impl RetryPolicy {
-    /// hardware.md A.7 [I]: 50-100 ms per request, 3-10 resends (QMI resends up to 10 times
+    /// docs/protocols.md A.7 [I]: 50-100 ms per request, 3-10 resends (QMI resends up to 10 times
     /// after measuring ~1 lost reply per 250 requests [C]).
     pub const NKT: RetryPolicy = RetryPolicy {
         timeout: Duration::from_millis(100),
@@ -169,7 +169,7 @@ pub fn receive<F: Framer, T>(
 }
 
 /// Sends `cmd` and waits for its reply, resending on a missed reply, a corrupted reply or a
-/// busy/CRC-error answer, as the public NKT drivers do (hardware.md A.7).
+/// busy/CRC-error answer, as the public NKT drivers do (docs/protocols.md A.7).
 ///
 /// Frames that decode as [`DecodeError::Unrelated`] are handed to `unsolicited` (an APT
 /// move-completed message arriving during a status request, say) and waiting goes on.

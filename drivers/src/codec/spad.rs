@@ -1,7 +1,7 @@
 //! The SPAD camera's USB bulk frame format and control packets.
 //!
 //! **This is our own documented format, modelled on the public Photon Force PF32 layout**
-//! (`reference/hardware.md` E.4 [C], as consumed by Meta's pando): the PF32's own link is an
+//! (`docs/protocols.md` E.4 [C], as consumed by Meta's pando): the PF32's own link is an
 //! Opal Kelly FrontPanel module reachable only through the vendor library (E.1 [C]/[I]), so
 //! its raw USB protocol is not public. A vendor-library backend would sit behind the same
 //! [`crate::device::SpadCamera`] trait and hand over frames of this layout.

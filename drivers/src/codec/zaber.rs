@@ -1,4 +1,4 @@
-//! Zaber ASCII protocol: commands, replies and warning flags (`reference/hardware.md`
+//! Zaber ASCII protocol: commands, replies and warning flags (`docs/protocols.md`
 //! section C).
 
 use super::{Command, DecodeError, Framer, Scan};

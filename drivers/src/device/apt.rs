@@ -1,4 +1,4 @@
-//! Thorlabs APT stage over a serial link (FTDI virtual COM port, `reference/hardware.md` B).
+//! Thorlabs APT stage over a serial link (FTDI virtual COM port, `docs/protocols.md` B).
 //!
 //! Moves have no reply; completion arrives later as an unsolicited MOT_MOVE_COMPLETED /
 //! MOT_MOVE_HOMED. Such messages that arrive while the driver waits for something else are

@@ -1,4 +1,4 @@
-//! LMM5-class AOTF laser combiner over USB HID (`reference/hardware.md` D).
+//! LMM5-class AOTF laser combiner over USB HID (`docs/protocols.md` D).
 //!
 //! As an [`Aotf`]: one channel per laser line (wavelengths fixed by the lines fitted, given in
 //! the configuration), amplitude = transmission, RF on/off = shutter. Dropping the driver

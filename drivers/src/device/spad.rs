@@ -3,7 +3,7 @@
 //! is an Opal Kelly FrontPanel module).
 //!
 //! Dropped frames are counted from gaps in the footer's frame counter (as pando does,
-//! `reference/hardware.md` E.4 [C]); a disconnect mid-stream is reported as `Disconnected`
+//! `docs/protocols.md` E.4 [C]); a disconnect mid-stream is reported as `Disconnected`
 //! and ends streaming.
 
 use std::fmt;

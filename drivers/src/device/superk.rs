@@ -1,7 +1,7 @@
 //! NKT SuperK EXTREME with a SuperK SELECT RF driver on one Interbus serial link
-//! (`reference/hardware.md` A and F).
+//! (`docs/protocols.md` A and F).
 //!
-//! Safety inside the driver (F [I], DESIGN.md section 6):
+//! Safety inside the driver (F.7 [I], DESIGN.md section 6):
 //! - [`SuperK::connect`] arms the emission watchdog and reads it back before anything else,
 //!   and refuses a laser whose watchdog reads back 0;
 //! - emission on is refused unless the interlock register reads "OK";
@@ -28,7 +28,7 @@ pub struct SuperKConfig {
     pub laser: u8,
     /// RF driver address, if a SELECT is fitted (A.6 [C]: 0x10 + rotary switch).
     pub rf: Option<u8>,
-    /// Watchdog interval in seconds, 1-255 (F [I]: 2-3 s, >= 2 s to ride out lost replies).
+    /// Watchdog interval in seconds, 1-255 (F.7 [I]: 2-3 s, >= 2 s to ride out lost replies, F.6).
     pub watchdog_s: u8,
     /// Per-request timeout and attempts.
     pub policy: RetryPolicy,

@@ -1,4 +1,4 @@
-//! Zaber ASCII stage over a serial link (`reference/hardware.md` C).
+//! Zaber ASCII stage over a serial link (`docs/protocols.md` C).
 //!
 //! Completion is polled: `/d a` until the reply says IDLE (C [C] zproto `poll_until`).
 
@@ -27,7 +27,7 @@ pub struct ZaberAxis {
 
 impl ZaberAxis {
     /// Plausible microsteps (or encoder counts) per mm, `[min, max]`: Zaber's linear stages
-    /// have microsteps of 0.047625 um (20 997.375 per mm, hardware.md C and our rig) to tens
+    /// have microsteps of 0.047625 um (20 997.375 per mm: our rig, docs/protocols.md C [?]) to tens
     /// of nm or a few um; 100 .. 1e7 per mm (10 um .. 0.1 nm) refuses 0, negative and
     /// non-finite scales and unit slips of 1000x [I].
     pub const COUNTS_PER_MM_RANGE: [f64; 2] = [1e2, 1e7];

@@ -85,19 +85,19 @@ impl SerialPortLink {
         Ok(me)
     }
 
-    /// NKT Interbus: 115200 baud (A.2 [C2]), 8N1 without flow control (A.2 [I]).
+    /// NKT Interbus: 115200 baud (docs/protocols.md A.2 [C2]), 8N1 without flow control (A.2 [I]).
     pub fn open_nkt(path: &str) -> Result<Self> {
         Self::open(path, 115_200, false)
     }
 
-    /// Zaber ASCII: 115200 baud, 8N1, no flow control (C [C]).
+    /// Zaber ASCII: 115200 baud, 8N1, no flow control (docs/protocols.md C [C]).
     pub fn open_zaber(path: &str) -> Result<Self> {
         Self::open(path, 115_200, false)
     }
 
-    /// Thorlabs APT on an FTDI port: 115200 8N1 (B.7 [C2]), then the FTDI set-up sequence of
-    /// B.7 [C] (S-THM): wait 50 ms, purge RX and TX, wait 50 ms, RTS/CTS flow control, assert
-    /// RTS.
+    /// Thorlabs APT on an FTDI port: 115200 8N1 (docs/protocols.md B.7 [C2]), then the FTDI set-up
+    /// sequence of B.7 [C] (S-THM): wait 50 ms, purge RX and TX, wait 50 ms, RTS/CTS flow control,
+    /// assert RTS.
     pub fn open_apt(path: &str) -> Result<Self> {
         let mut me = Self::open(path, 115_200, false)?;
         let err = |e| port_error(path, e);

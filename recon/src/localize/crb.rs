@@ -2,9 +2,9 @@
 //!
 //! For independent Poisson pixel counts with means `mu_p(theta)` the Fisher information is
 //! `F_ab = sum_p (d mu_p/d theta_a)(d mu_p/d theta_b) / mu_p` and any unbiased estimator has
-//! `Cov(theta_hat) >= F^-1` (physics.md D.4; Ober, Ram, Ward 2004). The bound is computed from the
-//! same [`TagModel`] the fits use, including the nuisance parameters (intensities, background), so
-//! it is the bound for the estimator that does not know them.
+//! `Cov(theta_hat) >= F^-1` (docs/physics-references.md D.4; Ober, Ram, Ward 2004). The bound is
+//! computed from the same [`TagModel`] the fits use, including the nuisance parameters
+//! (intensities, background), so it is the bound for the estimator that does not know them.
 
 use super::linalg::inverse_spd;
 use super::model::{Background, Brightness, TagModel, Vec3, Wall};

@@ -2,9 +2,9 @@
 //!
 //! Poisson: the cost is half the deviance, `sum_p mu_p - y_p + y_p ln(y_p / mu_p)`, minimised by
 //! Fisher scoring with Marquardt damping: gradient `J^T (1 - y/mu)`, curvature
-//! `F = J^T diag(1/mu) J` (the Poisson Fisher information, physics.md D.4). Least squares: cost
-//! `1/2 sum (mu - y)^2`, Gauss-Newton curvature `J^T J`. Box bounds (tag positions inside the
-//! hidden volume, intensities non-negative) are kept by projecting each trial point.
+//! `F = J^T diag(1/mu) J` (the Poisson Fisher information, docs/physics-references.md D.4). Least
+//! squares: cost `1/2 sum (mu - y)^2`, Gauss-Newton curvature `J^T J`. Box bounds (tag positions
+//! inside the hidden volume, intensities non-negative) are kept by projecting each trial point.
 
 use super::linalg::solve_spd;
 use super::model::TagModel;

@@ -10,12 +10,12 @@
 //! depth and intensity, a background change). The deviance left between the split (K+1-tag)
 //! image and the refitted K-tag image, `D(d)`, is the noncentrality of the likelihood-ratio
 //! statistic between K+1 and K tags: the deviance drop that splitting the tag is expected to
-//! buy. BIC (physics.md D.3, `order.rs`) adds the tag when the drop exceeds the extra
-//! parameters' penalty `dp ln N` (`dp = 4`: position and intensity; 3 with a shared laser-spot
-//! efficiency; `N` pixels), so the separation where `D(d) = dp ln N` is where K selection
-//! starts to separate the pair: below it the expected evidence does not pay for the extra tag.
-//! That separation, found by a bracketing root search (bisection safeguarded) on the model's own
-//! predicted images, is the figure.
+//! buy. BIC (docs/physics-references.md D.3, `order.rs`) adds the tag when the drop exceeds the
+//! extra parameters' penalty `dp ln N` (`dp = 4`: position and intensity; 3 with a shared
+//! laser-spot efficiency; `N` pixels), so the separation where `D(d) = dp ln N` is where K
+//! selection starts to separate the pair: below it the expected evidence does not pay for the extra
+//! tag. That separation, found by a bracketing root search (bisection safeguarded) on the model's
+//! own predicted images, is the figure.
 //!
 //! K selection compares the split with every K-tag model it may choose, so the fit's tags with
 //! each richer background offered compete too, for their own extra penalty: the tag is split

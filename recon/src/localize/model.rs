@@ -1,12 +1,12 @@
 //! Forward model for K tags seen on a relay wall, with its analytic Jacobian.
 //!
-//! Physics (DESIGN.md 4.2, physics.md D.1): a tag at `o` emits isotropically with radiant
-//! intensity `J`; a Lambertian wall point `d` with unit normal `n` receives the irradiance
+//! Physics (DESIGN.md 4.2, docs/physics-references.md D.1): a tag at `o` emits isotropically with
+//! radiant intensity `J`; a Lambertian wall point `d` with unit normal `n` receives the irradiance
 //! `E(d) = J n.(o - d) / |o - d|^3` (zero where `n.(o - d) <= 0`), and the camera pixel looking at
 //! `d` records `gain_d E(d)` (the albedo/pi and the camera's etendue are folded into the per-pixel
 //! gain), plus a background. Images of several tags add. Each pixel averages the kernel over its
-//! footprint on the wall with `S x S` Gauss-Legendre points, because the camera integrates over
-//! the footprint (this matters for tags within a few pixel pitches of the wall).
+//! footprint on the wall with `S x S` Gauss-Legendre points, because the camera integrates over the
+//! footprint (this matters for tags within a few pixel pitches of the wall).
 //!
 //! With the optional laser spot ([`Brightness::LaserSpot`]) a tag's intensity is not free but
 //! follows its excitation: the spot is a small Lambertian patch of the same wall, so by the same
@@ -481,9 +481,9 @@ pub enum Brightness {
 ///
 /// Each cell `q` (area `A`, normal `n_f`) receives `E_q = sum_k J_k n_f.(o_k - q)/|o_k - q|^3`,
 /// re-emits radiance `albedo E_q / pi`, and the wall pixel `d` (normal `n`, gain `g`) records
-/// `g albedo/pi sum_q E_q A cos_f(q -> d) n.(q - d)/|q - d|^3`: the kernel of physics.md D.1
-/// applied twice (light from the floor cell is evaluated at pixel centres; it is smooth on the
-/// wall).
+/// `g albedo/pi sum_q E_q A cos_f(q -> d) n.(q - d)/|q - d|^3`: the kernel of
+/// docs/physics-references.md D.1 applied twice (light from the floor cell is evaluated at pixel
+/// centres; it is smooth on the wall).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FloorPlane {
     /// Centre of the patch, metres.
@@ -578,7 +578,8 @@ impl FloorTransfer {
     }
 }
 
-/// Kernel `g = n.(o-d)/|o-d|^3` (physics.md D.1) and its gradient with respect to `o`.
+/// Kernel `g = n.(o-d)/|o-d|^3` (docs/physics-references.md D.1) and its gradient with respect to
+/// `o`.
 #[inline]
 pub(crate) fn kernel_grad(o: Vec3, d: Vec3, n: Vec3) -> (f64, Vec3) {
     let dx = o[0] - d[0];

@@ -2,16 +2,17 @@
 //! by non-negative least squares ([`nnls_localize`]).
 //!
 //! This is the approach the thesis compares the parametric method against (DESIGN.md 4.2,
-//! physics.md D.2 last item): every voxel centre of the hidden volume is an atom, the image of a
-//! unit tag there (the D.1 kernel times the pixel gain), normalised to unit length. Greedy OMP adds
-//! the atom most correlated with the residual (positive correlations only, since tags emit light),
-//! refits all selected atoms and the background basis by least squares, and the number of atoms is
-//! chosen by BIC. For photon counts the pixels are weighted by `1/sqrt(max(y, 1))` (the Poisson
-//! variance), so the weighted residual sum of squares is a chi-square and BIC is
-//! `chi2 + (4 k + B) ln N` (physics.md D.3: stop when the residual reaches the noise level); for
-//! float images it is the Gaussian `N ln(RSS/N) + (4 k + B) ln N`. Selected atoms in neighbouring voxels
-//! are merged into one tag at their intensity-weighted centroid. Resolution is limited by the
-//! voxel pitch, which is the parametric method's advantage for off-grid tags.
+//! docs/physics-references.md D.2 last item): every voxel centre of the hidden volume is an atom,
+//! the image of a unit tag there (the D.1 kernel times the pixel gain), normalised to unit length.
+//! Greedy OMP adds the atom most correlated with the residual (positive correlations only, since
+//! tags emit light), refits all selected atoms and the background basis by least squares, and the
+//! number of atoms is chosen by BIC. For photon counts the pixels are weighted by
+//! `1/sqrt(max(y, 1))` (the Poisson variance), so the weighted residual sum of squares is a
+//! chi-square and BIC is `chi2 + (4 k + B) ln N` (docs/physics-references.md D.3: stop when the
+//! residual reaches the noise level); for float images it is the Gaussian
+//! `N ln(RSS/N) + (4 k + B) ln N`. Selected atoms in neighbouring voxels are merged into one tag at
+//! their intensity-weighted centroid. Resolution is limited by the voxel pitch, which is the
+//! parametric method's advantage for off-grid tags.
 //!
 //! Both share a weakness the tests show: the atoms are so alike that one deep voxel between two
 //! tags explains most of their light, and at 1e6 photons neither resolves two tags 0.3 m deep at

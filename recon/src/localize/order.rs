@@ -2,12 +2,12 @@
 //!
 //! For every K = 1..`max_tags` the tag model is fitted from several starts seeded from the image
 //! (local maxima of the smoothed image and of the residual of the K-1 fit, with the depth guessed
-//! from the spot width: FWHM ~ 1.533 h, DESIGN.md 4.2 / physics.md D.1), plus random starts in
-//! the hidden volume; on images of 48 x 48 pixels or more the starts run on the 2x2-binned image.
-//! The best start is polished at full resolution with the start background, then (after all K)
-//! refitted with every other candidate background and, when a floor of known geometry is given,
-//! once more with the explicit second-bounce floor term. Every (K, background, floor) model is
-//! scored by the same criterion, BIC (physics.md D.3, Schwarz 1978):
+//! from the spot width: FWHM ~ 1.533 h, DESIGN.md 4.2 / docs/physics-references.md D.1), plus
+//! random starts in the hidden volume; on images of 48 x 48 pixels or more the starts run on the
+//! 2x2-binned image. The best start is polished at full resolution with the start background, then
+//! (after all K) refitted with every other candidate background and, when a floor of known geometry
+//! is given, once more with the explicit second-bounce floor term. Every (K, background, floor)
+//! model is scored by the same criterion, BIC (docs/physics-references.md D.3, Schwarz 1978):
 //! `-2 ln L + p ln N`, evaluated as the Poisson deviance `2 sum (mu - y + y ln(y/mu))` plus
 //! `p ln N` (the deviance differs from `-2 ln L` by a constant that does not depend on the model),
 //! or `N ln(RSS/N) + p ln N` for least squares. The pair with the smallest value wins, so a scene
@@ -16,8 +16,8 @@
 //! (`LmSettings::give_up`); they are reported as not converged.
 //!
 //! Per-tag uncertainty is the square root of the diagonal of the inverse Fisher information at the
-//! estimate, `F = J^T diag(1/mu) J` for Poisson counts (physics.md D.4), `J^T J / sigma^2` with
-//! `sigma^2 = RSS/(N - p)` for least squares.
+//! estimate, `F = J^T diag(1/mu) J` for Poisson counts (docs/physics-references.md D.4),
+//! `J^T J / sigma^2` with `sigma^2 = RSS/(N - p)` for least squares.
 
 use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel, SameBasin};
@@ -245,8 +245,8 @@ fn criterion(noise: NoiseModel, cost: f64, n: usize, p: usize) -> (f64, f64) {
 
 /// The Fisher information of `model` at `theta` (`n_params x n_params`, row-major).
 ///
-/// Poisson: `F = J^T diag(1/mu) J` (physics.md D.4); pixels with a vanishing mean carry no
-/// information. Gaussian: `J^T J / sigma2`.
+/// Poisson: `F = J^T diag(1/mu) J` (docs/physics-references.md D.4); pixels with a vanishing mean
+/// carry no information. Gaussian: `J^T J / sigma2`.
 pub fn fisher_information(
     model: &TagModel,
     theta: &[f64],
@@ -1074,7 +1074,8 @@ impl<'a> Search<'a> {
     }
 
     /// Depth from the half-width of the spot around pixel `p`: for `h/(rho^2 + h^2)^(3/2)` the
-    /// half maximum is at `rho = h sqrt(2^(2/3) - 1) = 0.7664 h` (physics.md D.1 (i)).
+    /// half maximum is at `rho = h sqrt(2^(2/3) - 1) = 0.7664 h`
+    /// (docs/physics-references.md D.1 item 1).
     fn depth_from_width(&self, img: &[f64], p: usize, base: f64) -> f64 {
         let (rows, cols) = (self.wall.rows() as isize, self.wall.cols() as isize);
         let (r0, c0) = ((p as isize) / cols, (p as isize) % cols);

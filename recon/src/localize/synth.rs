@@ -20,7 +20,7 @@ pub struct Tag {
 ///
 /// Each floor patch receives `E_f = J n_f.(o - q)/|o - q|^3` from every tag, reflects radiance
 /// `albedo E_f / pi`, and lights wall point `d` with `L cos(theta_f) cos(theta_w) A / r^2`: the
-/// kernel of physics.md D.1 applied twice.
+/// kernel of docs/physics-references.md D.1 applied twice.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FloorClutter {
     /// Centre of the floor patch, metres.

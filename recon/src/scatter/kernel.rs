@@ -8,7 +8,7 @@
 //!
 //! For a slab of thickness `s` with a source at depth `z_s` the image sources sit at
 //! `z+_m = 2m (s + 2 z_e) + z_s` and `z-_m = 2m (s + 2 z_e) - 2 z_e - z_s`
-//! (Contini et al. 1997, eq. 36; physics.md B.1). The exit flux at `z = s` is
+//! (Contini et al. 1997, eq. 36; docs/physics-references.md B.1). The exit flux at `z = s` is
 //!
 //! `F(t) = f (4 pi D c)^(-1/2) t^(-3/2) exp(-mu_a c t) sum_m [u+ e^(-u+^2/q) - u- e^(-u-^2/q)]`,
 //! `u± = s - z±_m`, with `f = 1/2` (Fick's law) for the extrapolated kernel and `f = 1` for the
@@ -311,8 +311,8 @@ mod tests {
         }
     }
 
-    /// Peak times quoted in physics.md B.1 for the thesis simulation case (30 mm, mu_s' = 2,
-    /// mu_a = 0.01, n = 1): 767 ps with the 4-term zero-boundary kernel, 789 ps with the
+    /// Peak times quoted in docs/physics-references.md B.1 for the thesis simulation case (30 mm,
+    /// mu_s' = 2, mu_a = 0.01, n = 1): 767 ps with the 4-term zero-boundary kernel, 789 ps with the
     /// extrapolated boundary (A = 1).
     #[test]
     fn peak_times_match_reference_values() {

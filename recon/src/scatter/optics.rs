@@ -1,6 +1,6 @@
 //! Optical constants of a homogeneous slab in the diffusion approximation.
 //!
-//! Conventions (DESIGN.md 4.1, physics.md B.1): lengths in mm, times in ps,
+//! Conventions (DESIGN.md 4.1, docs/physics-references.md A): lengths in mm, times in ps,
 //! `D = 1/(3 (mu_a + mu_s'))`, `z0 = 1/mu_s'`, `c = c0/n`, extrapolated boundary `z_e = 2 A D`.
 
 /// Speed of light in vacuum, mm/ps.
@@ -73,7 +73,7 @@ fn fresnel_reflectance(n_rel: f64, theta: f64) -> f64 {
 
 /// The boundary factor A(n) = (1 + R_eff)/(1 - R_eff) from the Fresnel integrals
 /// R_phi = int 2 sin cos R_F, R_j = int 3 sin cos^2 R_F, R_eff = (R_phi + R_j)/(2 - R_phi + R_j)
-/// (Haskell et al., JOSA A 11, 2727, 1994; physics.md B.2: A(1.4) = 2.9485).
+/// (Haskell et al., JOSA A 11, 2727, 1994; docs/physics-references.md B.2: A(1.4) = 2.9485).
 ///
 /// `n_rel` = n_inside / n_outside; A = 1 for index-matched faces.
 pub fn boundary_factor_a(n_rel: f64) -> f64 {
@@ -173,7 +173,7 @@ impl Optics {
 
     /// Asymptotic decay rate of a slab of thickness `s` beyond absorption:
     /// pi^2 D c / (s + 2 z_e)^2, 1/ps (slowest mode of the 1-D diffusion equation between the
-    /// extrapolated boundaries; physics.md B.4).
+    /// extrapolated boundaries; docs/physics-references.md B.4).
     pub fn slab_decay_rate(&self, s: f64) -> f64 {
         let l = s + 2.0 * self.z_e();
         std::f64::consts::PI.powi(2) * self.diffusion() * self.c / (l * l)
@@ -186,7 +186,7 @@ mod tests {
 
     #[test]
     fn boundary_factor_matches_published_table() {
-        // physics.md B.2, integral column.
+        // docs/physics-references.md B.2 (the Fresnel integrals).
         for (n, a) in [(1.33, 2.5154), (1.4, 2.9485), (1.44, 3.2117), (1.5, 3.6279)] {
             let got = boundary_factor_a(n);
             assert!((got - a).abs() < 2e-4, "A({n}) = {got}, table {a}");
@@ -196,7 +196,8 @@ mod tests {
 
     #[test]
     fn derived_quantities_for_the_experiment_case() {
-        // physics.md B.2: n = 1.4, mu_s' = 2.3, mu_a = 0.008 -> D = 0.1444 mm, z_e = 0.852 mm.
+        // docs/physics-references.md B.2: n = 1.4, mu_s' = 2.3, mu_a = 0.008 -> D = 0.1444 mm,
+        // z_e = 0.852 mm.
         let o = Optics::new(0.008, 2.3, 1.4, 1.0, KernelKind::Extrapolated);
         assert!((o.diffusion() - 0.1444).abs() < 1e-4);
         assert!((o.z_e() - 0.852).abs() < 1e-3);

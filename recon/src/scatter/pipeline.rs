@@ -60,7 +60,7 @@ pub enum MediumSolver {
 pub enum MuAMode {
     /// Thesis eq. 2.16: -slope/c (biased high by 20-30 % in finite slabs).
     Naive,
-    /// -slope/c - pi^2 D/(d1 + d2 + 2 z_e)^2 (physics.md B.4).
+    /// -slope/c - pi^2 D/(d1 + d2 + 2 z_e)^2 (docs/physics-references.md B.4).
     ClosedFormCorrected,
     /// Data slope minus the model's own slope at mu_a = 0 over the same bins.
     ModelCorrected,

@@ -726,7 +726,7 @@ mod tests {
     }
 
     #[test]
-    fn hardware_md_b9_frames_home_and_move_a_kdc101_with_completion_after_the_move_time() {
+    fn protocols_md_b9_frames_home_and_move_a_kdc101_with_completion_after_the_move_time() {
         let (mut e, stage, _) = emu(1);
         // HW_REQ_INFO 05 00 00 00 50 01 -> HW_GET_INFO, 84 bytes, from 0x50 to 0x01.
         let out = e.receive(&[0x05, 0x00, 0x00, 0x00, 0x50, 0x01], S(0.0));

@@ -1,5 +1,5 @@
 //! NKT Interbus emulator: a SuperK EXTREME main module and a SuperK SELECT RF driver on one
-//! bus (`reference/hardware.md` A, F), over the simulated source's state
+//! bus (`docs/protocols.md` A, F), over the simulated source's state
 //! ([`crate::rig::SimOptics`]).
 //!
 //! Registers served (A.8-A.10): module type, serial number, status bits and error code on both
@@ -9,7 +9,7 @@
 //! channels 0-7 on the RF driver. Channel 0 is the one the simulated camera sees (its
 //! wavelength and amplitude go to `SimOptics`); channels 1-7 are kept as register contents.
 //!
-//! Behaviour that hardware.md marks as inferred [I]: emission on with the interlock not OK is
+//! Behaviour that docs/protocols.md marks as inferred [I]: emission on with the interlock not OK is
 //! answered NACK; writes to read-only or unknown registers and values out of range are NACKed;
 //! only telegrams addressed to the main module feed the watchdog (F.1); the emulator accepts
 //! any source address (A.6).
@@ -339,7 +339,7 @@ mod tests {
     const S: fn(u64) -> Duration = Duration::from_secs;
 
     #[test]
-    fn the_worked_telegrams_of_hardware_md_a12_are_answered_byte_exactly() {
+    fn the_worked_telegrams_of_protocols_md_a11_are_answered_byte_exactly() {
         let (mut e, optics, _) = emu();
         // emission on: 0D 0F A2 05 30 03 BC E1 0A; reply ACK from 0x0F to 0xA2.
         let on = [0x0D, 0x0F, 0xA2, 0x05, 0x30, 0x03, 0xBC, 0xE1, 0x0A];

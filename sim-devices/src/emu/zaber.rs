@@ -1,12 +1,12 @@
 //! Zaber ASCII emulator over the simulated stage ([`super::stage::StageModel`])
-//! (`reference/hardware.md` C).
+//! (`docs/protocols.md` C).
 //!
 //! Device 1 (or the broadcast address 0) with axes 1..=n; axis 0 addresses the whole device.
 //! Served: the empty command (a status poll), `home`, `move abs N`, `move rel N`, `stop`,
 //! `estop`, `get pos` and `warnings`, in microsteps. Replies carry BUSY while an axis moves
 //! and the `WR` warning (no reference position) until it is homed; unknown commands are
 //! rejected `BADCOMMAND`, bad numbers and targets beyond the travel `BADDATA`, a missing axis
-//! `BADAXIS` (reason words per hardware.md C [I]).
+//! `BADAXIS` (reason words per docs/protocols.md C [I]).
 
 use std::time::Duration;
 
