@@ -22,8 +22,9 @@
 //! - Frames: `getNextFrames_short(handle, uint16_t *data, n, buffered, purge)` writes `n`
 //!   frames of `getEnabledHeight() x getWidth()` 16-bit words (a 10-bit TDC code or a count,
 //!   0 = no photon), each followed, when positional data are on
-//!   (`setEnablePositionalData`), by the 16-byte footer `0x1111, 0x2222, u32 frame count,
-//!   u16 scanner status, u16 x, y, z` (little-endian on the PCs the library runs on). Gaps in
+//!   (`setEnablePositionalData`), by the 16-byte footer `u16 reserved, u16 reserved, u32
+//!   frame count, u16 scanner status, u16 x, y, z` (pando's `FrameFooter`; little-endian on the
+//!   PCs the library runs on [I]; the reserved words are not read). Gaps in
 //!   the frame count are dropped frames ([`SpadCamera::dropped_frames`]); without the footer
 //!   (the feature may need unlocking by the vendor) none can be counted.
 //! - The header's functions report failure as `false` (no error codes); after a failed read
