@@ -3,7 +3,7 @@
 //! `bench recon` times, on the same synthetic 32 x 32 x 64 case (2 x 8 mm slab, "A" mask):
 //! the thesis schedule in-process, allphotons' default schedule in-process, the whole
 //! `allphotons recon` process, one streaming update, and the peak memory. When the JAX
-//! reference (`../shared/reference/python/api_jax.py` by default) runs, it is timed on the same
+//! reference (`api_jax.py`, see [`super::reference`]) runs, it is timed on the same
 //! folder in the same run and the ratio printed.
 
 use std::path::{Path, PathBuf};
@@ -89,9 +89,10 @@ pub struct BenchReconArgs {
     /// Python interpreter with jax for the reference (env ALLPHOTONS_REF_PYTHON, else python3).
     #[arg(long)]
     pub reference_python: Option<String>,
-    /// The JAX reference script.
-    #[arg(long, default_value = "../shared/reference/python/api_jax.py")]
-    pub reference_script: PathBuf,
+    /// The JAX reference script (default: `api_jax.py` in `$ALLPHOTONS_REFERENCE_DIR`; not
+    /// shipped, so without either the reference is not run).
+    #[arg(long)]
+    pub reference_script: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -123,7 +124,7 @@ fn peak_rss_mib() -> Option<f64> {
 
 fn run_reference(
     python: &str,
-    script: &Path,
+    script: Option<&Path>,
     case: &Path,
     out: &Path,
     repeat: usize,
@@ -186,9 +187,10 @@ pub fn measure_recon(a: &BenchReconArgs) -> anyhow::Result<serde_json::Value> {
         );
     });
     let python = super::reference::python(a.reference_python.as_deref());
+    let script = super::reference::script(a.reference_script.as_deref(), "api_jax.py");
     let reference = run_reference(
         &python,
-        &a.reference_script,
+        script.as_deref(),
         &case,
         &a.out.join("ref-out"),
         a.repeat,
@@ -367,7 +369,7 @@ pub fn measure_mc(a: &BenchMcArgs) -> anyhow::Result<serde_json::Value> {
     let python = super::reference::python(a.reference_python.as_deref());
     let peer = super::reference::run_json(
         &python,
-        &a.reference_script,
+        Some(&a.reference_script),
         ["--photons".to_string(), a.reference_photons.to_string()],
     );
     let report = json!({

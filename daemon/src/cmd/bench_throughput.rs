@@ -30,9 +30,10 @@ pub struct ThroughputArgs {
     /// env ALLPHOTONS_REF_PYTHON, else python3.
     #[arg(long)]
     pub reference_python: Option<String>,
-    /// Folder of the Python references.
-    #[arg(long, default_value = "../shared/reference/python")]
-    pub reference_dir: PathBuf,
+    /// Folder of the Python references (`api_jax.py`, `localize_scipy.py`; not shipped); env
+    /// ALLPHOTONS_REFERENCE_DIR.
+    #[arg(long)]
+    pub reference_dir: Option<PathBuf>,
     /// Seconds per ingest run.
     #[arg(long, default_value_t = 3.0)]
     pub ingest_seconds: f64,
@@ -83,7 +84,7 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         out: a.work.join("recon"),
         repeat: 3,
         reference_python: a.reference_python.clone(),
-        reference_script: a.reference_dir.join("api_jax.py"),
+        reference_script: a.reference_dir.as_ref().map(|d| d.join("api_jax.py")),
         json: true,
     })?;
     let (localize, _) = measure_localize(&BenchLocalizeArgs {
@@ -91,7 +92,10 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         repeat: 5,
         pixels: 64,
         reference_python: a.reference_python.clone(),
-        reference_script: a.reference_dir.join("localize_scipy.py"),
+        reference_script: a
+            .reference_dir
+            .as_ref()
+            .map(|d| d.join("localize_scipy.py")),
         case: None,
         json: true,
     })?;
@@ -314,9 +318,10 @@ pub struct BenchAllArgs {
     /// Python for the references (see `bench throughput`).
     #[arg(long)]
     pub reference_python: Option<String>,
-    /// Folder of the Python references.
-    #[arg(long, default_value = "../shared/reference/python")]
-    pub reference_dir: PathBuf,
+    /// Folder of the Python references (`api_jax.py`, `localize_scipy.py`; not shipped); env
+    /// ALLPHOTONS_REFERENCE_DIR.
+    #[arg(long)]
+    pub reference_dir: Option<PathBuf>,
     /// Poisson draws per point of the tag study.
     #[arg(long, default_value_t = 5)]
     pub draws: usize,

@@ -671,9 +671,10 @@ pub struct BenchLocalizeArgs {
     /// Python interpreter for the SciPy reference (env ALLPHOTONS_REF_PYTHON, else python3).
     #[arg(long)]
     pub reference_python: Option<String>,
-    /// The SciPy reference script.
-    #[arg(long, default_value = "../shared/reference/python/localize_scipy.py")]
-    pub reference_script: PathBuf,
+    /// The SciPy reference script (default: `localize_scipy.py` in
+    /// `$ALLPHOTONS_REFERENCE_DIR`; not shipped, so without either the reference is not run).
+    #[arg(long)]
+    pub reference_script: Option<PathBuf>,
     /// Run only this case.
     #[arg(long, value_parser = ["one_tag", "k_up_to_5"])]
     pub case: Option<String>,
@@ -724,7 +725,7 @@ fn rms_error(truth: &[Tag], est: &[Vec3]) -> f64 {
 
 fn run_reference(
     python: &str,
-    script: &Path,
+    script: Option<&Path>,
     case: &Path,
     kmax: usize,
 ) -> Result<(f64, Vec<Vec3>, usize), String> {
@@ -784,6 +785,7 @@ pub fn measure_localize(
 ) -> anyhow::Result<(Vec<serde_json::Value>, Vec<String>)> {
     let mut lines = Vec::new();
     let python = super::reference::python(a.reference_python.as_deref());
+    let script = super::reference::script(a.reference_script.as_deref(), "localize_scipy.py");
     let cases = [
         ("one_tag", 1usize, 1usize, 1e6, "0.05,-0.03,0.3"),
         (
@@ -840,7 +842,7 @@ pub fn measure_localize(
             &truth,
             &r.tags.iter().map(|t| t.position).collect::<Vec<_>>(),
         );
-        let reference = run_reference(&python, &a.reference_script, &dir, kmax);
+        let reference = run_reference(&python, script.as_deref(), &dir, kmax);
         let line = match &reference {
             Ok((rt, rtags, rk)) => {
                 let rerr = rms_error(&truth, rtags);
