@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 use serde_json::{json, Value};
 
 mod common;
+use common::agent;
 
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 const TOKEN: &str = "browser-token-0123456789abcdef";
@@ -62,14 +63,6 @@ fn skip(why: &str) {
          Chromium and its WebDriver (Debian: apt-get install -y chromium chromium-driver; .ci/run \
          does this) or set CHROMEDRIVER and CHROME_BIN.\n{bar}\n"
     );
-}
-
-fn agent() -> ureq::Agent {
-    ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(60)))
-        .build()
-        .into()
 }
 
 fn free_port() -> u16 {

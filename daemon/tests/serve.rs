@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use serde_json::{json, Value};
 
 mod common;
+use common::{agent, call};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -150,22 +151,6 @@ impl Drop for Daemon {
             let _ = self.child.wait();
         }
     }
-}
-
-fn agent() -> ureq::Agent {
-    ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(60)))
-        .build()
-        .into()
-}
-
-fn call(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, Value) {
-    let mut r = r.expect("the daemon answers");
-    let code = r.status().as_u16();
-    let text = r.body_mut().read_to_string().unwrap();
-    let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
-    (code, v)
 }
 
 fn start_body(seconds: f64) -> String {

@@ -63,3 +63,23 @@ pub fn serve_with_laser_on(
     let (child, base) = spawn_listening(cmd, &log);
     (child, base, log)
 }
+
+/// An HTTP agent for the daemon's API: statuses are answers, not errors; one minute per call.
+#[allow(dead_code)] // not every test file calls the API
+pub fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(std::time::Duration::from_secs(60)))
+        .build()
+        .into()
+}
+
+/// The status and the JSON body (or the body as a string) of an API call.
+#[allow(dead_code)] // not every test file calls the API
+pub fn call(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, serde_json::Value) {
+    let mut r = r.expect("the daemon answers");
+    let code = r.status().as_u16();
+    let text = r.body_mut().read_to_string().unwrap();
+    let v = serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text));
+    (code, v)
+}
