@@ -1,4 +1,4 @@
-//! The rig: `rig.toml` (DESIGN.md sections 2 and 6): which driver and connection each device
+//! The rig: `rig.toml` (docs/design.md sections 2 and 6): which driver and connection each device
 //! uses, stage soft limits, laser limits, storage, the control API and live-recon settings.
 //!
 //! [`parse_rig`] turns the file's text into a validated [`RigConfig`] or into [`ConfigErrors`]

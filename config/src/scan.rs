@@ -1,4 +1,4 @@
-//! `scan.toml`: a stage scan plan (DESIGN.md 1: scan automation walks a tag over a grid).
+//! `scan.toml`: a stage scan plan (docs/design.md 1: scan automation walks a tag over a grid).
 //!
 //! ```toml
 //! [scan]

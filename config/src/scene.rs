@@ -1,4 +1,4 @@
-//! The scene of a through-scattering measurement folder: `scene.toml` (DESIGN.md section 5).
+//! The scene of a through-scattering measurement folder: `scene.toml` (docs/design.md section 5).
 //!
 //! [`parse_scatter_scene`] turns the file's text into a validated [`ScatterScene`] or into
 //! [`ConfigErrors`] listing every problem found; [`ScatterScene::to_toml_string`] writes the

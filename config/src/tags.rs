@@ -1,4 +1,4 @@
-//! `scene.toml` of a tag-localization folder (DESIGN.md 5): the relay wall's geometry, optional
+//! `scene.toml` of a tag-localization folder (docs/design.md 5): the relay wall's geometry, optional
 //! localization settings, and the truth written by simulators.
 //!
 //! ```toml
@@ -215,7 +215,9 @@ pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErro
             return Err(ConfigErrors(vec![err(
                 "",
                 kind,
-                format!("{msg}; see the [wall]/[localize]/[truth] keys in DESIGN.md section 5"),
+                format!(
+                    "{msg}; see the [wall]/[localize]/[truth] keys in docs/design.md section 5"
+                ),
             )]));
         }
     };

@@ -447,7 +447,7 @@ fn bench_spad_prints_figures_and_rejects_bad_flags() {
 }
 
 /// Discovery lists what it can and reports what it cannot (no USB access in containers) without
-/// failing or panicking (DESIGN.md 3: rusb's global helpers panic there).
+/// failing or panicking (docs/design.md 3: rusb's global helpers panic there).
 #[test]
 fn devices_lists_without_panicking() {
     let o = allphotons(&["devices", "--json"]);

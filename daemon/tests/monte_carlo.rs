@@ -1,7 +1,7 @@
 //! Reconstruction of Monte Carlo data (not drawn from either forward model): the shipped
 //! replay-derived folders in `sim-devices/data/` (issue 2, "tests on Monte Carlo data").
 //!
-//! Evidence for the model choice (DESIGN.md 4.1): on the mostly opaque "A" mask the thesis's
+//! Evidence for the model choice (docs/design.md 4.1): on the mostly opaque "A" mask the thesis's
 //! two-half-slab model fits best; on the clear slab only the full-slab model is right.
 
 use std::path::{Path, PathBuf};
@@ -83,7 +83,7 @@ fn clear_monte_carlo_slab_needs_the_full_slab_model() {
         "Monte Carlo clear slab: mu_s' full-slab model {mf:.4}, thesis model {mt:.4} (truth 1.0)"
     );
     assert!((mf - 1.0).abs() < 0.03, "full-slab mu_s' {mf}");
-    // DESIGN.md 4.1: the two-half-slab model does not reduce to the full slab
+    // docs/design.md 4.1: the two-half-slab model does not reduce to the full slab
     assert!(
         (mt - 1.0).abs() > 0.10,
         "thesis mu_s' {mt} unexpectedly right"

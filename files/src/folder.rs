@@ -1,4 +1,4 @@
-//! Measurement folders (DESIGN.md section 5): `scene.toml` + `histogram.npy` + the files the
+//! Measurement folders (docs/design.md section 5): `scene.toml` + `histogram.npy` + the files the
 //! scene refers to, and masks as `.npy` or `.png`.
 
 use std::fs;

@@ -541,7 +541,7 @@ impl Replay {
     }
 
     /// Draws a histogram cube of the transmitted photons at `spec.mu_a` (in every layer),
-    /// shape (rows, cols, bins) = (y, x, t) as in DESIGN.md 5.
+    /// shape (rows, cols, bins) = (y, x, t) as in docs/design.md 5.
     pub fn histogram(&self, spec: &HistogramSpec) -> Result<Array3<f64>, ReplayError> {
         self.histogram_of(spec, Face::Exit, &[spec.mu_a])
     }

@@ -1,4 +1,4 @@
-//! The simulated hidden scene of the tag experiments (DESIGN.md 4.2): one or more tags mounted on
+//! The simulated hidden scene of the tag experiments (docs/design.md 4.2): one or more tags mounted on
 //! the 2-axis stage, seen as an intensity image of the relay wall by the SPAD camera in
 //! photon-counting mode.
 //!

@@ -1,4 +1,4 @@
-//! The simulated tag rig (DESIGN.md 4.2): camera counts against the closed-form solid angle of
+//! The simulated tag rig (docs/design.md 4.2): camera counts against the closed-form solid angle of
 //! the wall, and stage moves against the Cramer-Rao bound of the fitted displacement.
 
 use std::time::Duration;

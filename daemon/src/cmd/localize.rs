@@ -1,5 +1,5 @@
 //! `allphotons localize <folder> --out <dir>`: hidden tags from a relay-wall image
-//! (DESIGN.md 4.2 and 5), plus the tag folders of `synth tags` and the `bench localize` figures.
+//! (docs/design.md 4.2 and 5), plus the tag folders of `synth tags` and the `bench localize` figures.
 //!
 //! Reads `image.npy` (rows x columns) and `scene.toml` (`[wall]` points file or planar grid),
 //! runs the parametric method (Poisson maximum likelihood, K and background by BIC) or the OMP

@@ -1,4 +1,4 @@
-//! `allphotons runs list|show|export|report|recover`: the run store on disk (DESIGN.md section 6).
+//! `allphotons runs list|show|export|report|recover`: the run store on disk (docs/design.md section 6).
 //!
 //! Works on the folder given by `--store` (default `runs/`) without a running daemon. The
 //! hidden `fault-append` subcommand is a writer for crash tests: it appends histogram records

@@ -1,7 +1,7 @@
 //! NKT SuperK EXTREME with a SuperK SELECT RF driver on one Interbus serial link
 //! (`docs/protocols.md` A and F).
 //!
-//! Safety inside the driver (F.7 [I], DESIGN.md section 6):
+//! Safety inside the driver (`docs/protocols.md` F.7 [I], `docs/design.md` 6):
 //! - [`SuperK::connect`] arms the emission watchdog and reads it back before anything else,
 //!   and refuses a laser whose watchdog reads back 0;
 //! - emission on is refused unless the interlock register reads "OK";

@@ -1,5 +1,5 @@
 //! The ingest thread: reads the camera and sums its frames into the histogram, one thread per
-//! acquisition (one task per device, STYLE.md).
+//! acquisition (one thread per device, `docs/design.md` 3).
 //!
 //! Reading and summing stay on one thread on purpose: a batch of frames is summed while it is
 //! still in the cache of the core that decoded (or, simulated, drew) it. Handing raw frames to

@@ -15,7 +15,7 @@
 //!    the last histogram increment, and finishes the run as `finished`, `aborted`, `failed`, or
 //!    `interrupted` when the camera's link was lost (the data up to the fault are kept).
 //!
-//! Laser safety (DESIGN.md 6): emission is switched on only inside step 2, and the guard
+//! Laser safety (docs/design.md 6): emission is switched on only inside step 2, and the guard
 //! switches it off when the loop ends for any reason, including an unwinding panic or an early
 //! return (its `Drop`). The laser's own watchdog (armed in step 1 and fed by status reads every
 //! [`STATUS_EVERY`]) covers a killed process.

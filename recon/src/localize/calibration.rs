@@ -1,6 +1,6 @@
 //! Stage-scan calibration: the rigid transform from stage coordinates to the wall frame.
 //!
-//! A stage moves the tag over a grid (thesis figs. 3-9, 3-10, DESIGN.md 1); at each commanded
+//! A stage moves the tag over a grid (thesis figs. 3-9, 3-10, docs/design.md 1); at each commanded
 //! position `p_i` the tag is localized at `q_i`. The rigid transform `q = R p + t` minimising
 //! `sum |R p_i + t - q_i|^2` is found in closed form by Horn's quaternion method (Horn 1987, J. Opt.
 //! Soc. Am. A 4, 629): the rotation is the eigenvector of the largest eigenvalue of a symmetric 4x4

@@ -1,6 +1,6 @@
 //! Localization of hidden tags around a corner from an intensity image of a relay wall.
 //!
-//! The physics is DESIGN.md 4.2 and docs/physics-references.md D: a tag is an isotropic point
+//! The physics is docs/design.md 4.2 and docs/physics-references.md D: a tag is an isotropic point
 //! emitter, the wall is Lambertian, so each tag paints `J n.(o - d)/|o - d|^3` on the wall and the
 //! images of several tags add. The pieces:
 //!

@@ -1,6 +1,6 @@
 //! Forward model for K tags seen on a relay wall, with its analytic Jacobian.
 //!
-//! Physics (DESIGN.md 4.2, docs/physics-references.md D.1): a tag at `o` emits isotropically with
+//! Physics (docs/design.md 4.2, docs/physics-references.md D.1): a tag at `o` emits isotropically with
 //! radiant intensity `J`; a Lambertian wall point `d` with unit normal `n` receives the irradiance
 //! `E(d) = J n.(o - d) / |o - d|^3` (zero where `n.(o - d) <= 0`), and the camera pixel looking at
 //! `d` records `gain_d E(d)` (the albedo/pi and the camera's etendue are folded into the per-pixel

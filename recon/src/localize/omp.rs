@@ -1,7 +1,7 @@
 //! The linear baselines: a voxel-grid dictionary solved by orthogonal matching pursuit (OMP), or
 //! by non-negative least squares ([`nnls_localize`]).
 //!
-//! This is the approach the thesis compares the parametric method against (DESIGN.md 4.2,
+//! This is the approach the thesis compares the parametric method against (docs/design.md 4.2,
 //! docs/physics-references.md D.2 last item): every voxel centre of the hidden volume is an atom,
 //! the image of a unit tag there (the D.1 kernel times the pixel gain), normalised to unit length.
 //! Greedy OMP adds the atom most correlated with the residual (positive correlations only, since

@@ -2,7 +2,7 @@
 //!
 //! For every K = 1..`max_tags` the tag model is fitted from several starts seeded from the image
 //! (local maxima of the smoothed image and of the residual of the K-1 fit, with the depth guessed
-//! from the spot width: FWHM ~ 1.533 h, DESIGN.md 4.2 / docs/physics-references.md D.1), plus
+//! from the spot width: FWHM ~ 1.533 h, docs/design.md 4.2 / docs/physics-references.md D.1), plus
 //! random starts in the hidden volume; on images of 48 x 48 pixels or more the starts run on the
 //! 2x2-binned image. The best start is polished at full resolution with the start background, then
 //! (after all K) refitted with every other candidate background and, when a floor of known geometry

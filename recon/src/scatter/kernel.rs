@@ -13,7 +13,7 @@
 //! `F(t) = f (4 pi D c)^(-1/2) t^(-3/2) exp(-mu_a c t) sum_m [u+ e^(-u+^2/q) - u- e^(-u-^2/q)]`,
 //! `u± = s - z±_m`, with `f = 1/2` (Fick's law) for the extrapolated kernel and `f = 1` for the
 //! thesis kernel (eq. 2.7 as printed, m = 0, -1 only, z_e = 0, z_s = z0). The lateral factor of
-//! eq. 2.7 is taken with rho^2 = x^2 + y^2 (DESIGN.md 4.1, correction 1; Patterson et al. 1989).
+//! eq. 2.7 is taken with rho^2 = x^2 + y^2 (docs/design.md 4.1, correction 1; Patterson et al. 1989).
 //!
 //! The fluence (times c) inside the slab at depth `z` is
 //! `Phi(t) = c (4 pi D c t)^(-1/2) exp(-mu_a c t) sum_m [e^(-(z - z+_m)^2/q) - e^(-(z - z-_m)^2/q)]`.

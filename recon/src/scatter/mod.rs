@@ -1,4 +1,4 @@
-//! Imaging through a scattering slab with a hidden mask (thesis chapter 2, DESIGN.md 4.1).
+//! Imaging through a scattering slab with a hidden mask (thesis chapter 2, docs/design.md 4.1).
 //!
 //! Data flow: [`grid::Grid`] fixes the sampling; [`kernel`] evaluates slab Green's functions;
 //! [`transfer`] turns them into per-frequency time responses; [`model`] assembles the thesis

@@ -10,7 +10,7 @@
 //!   field of view (1 if clear, 0 if opaque).
 //! - **Full slab**: `m(k, t) = H_thesis(k, t) * M_s(t) / H_thesis(0, t)`: the thesis's lateral
 //!   transfer per time bin, with its temporal envelope replaced by the full-slab (thickness
-//!   d1 + d2) exit flux `M_s * irf`. With T = 1 it equals the full slab exactly (DESIGN.md 4.1);
+//!   d1 + d2) exit flux `M_s * irf`. With T = 1 it equals the full slab exactly (docs/design.md 4.1);
 //!   with T = 0 it is dark; it stays linear in T and non-negative. The first-order
 //!   absorbing-sheet (Born) alternative `M_s - alpha [Phi_d1 . (1 - T)] * G_d1` was evaluated
 //!   and rejected: the time-integrated fluence on the mask plane grows relative to the exit flux

@@ -1,6 +1,6 @@
 //! Optical constants of a homogeneous slab in the diffusion approximation.
 //!
-//! Conventions (DESIGN.md 4.1, docs/physics-references.md A): lengths in mm, times in ps,
+//! Conventions (docs/design.md 4.1, docs/physics-references.md A): lengths in mm, times in ps,
 //! `D = 1/(3 (mu_a + mu_s'))`, `z0 = 1/mu_s'`, `c = c0/n`, extrapolated boundary `z_e = 2 A D`.
 
 /// Speed of light in vacuum, mm/ps.
