@@ -236,15 +236,7 @@ fn path_string(path: &Path) -> String {
 /// missing required keys, values of the wrong type, non-finite numbers, non-physical values
 /// and conflicting keys. Warnings are available from [`ScatterScene::warnings`].
 pub fn parse_scatter_scene(text: &str, source: &Path) -> Result<ScatterScene, ConfigErrors> {
-    let check = Check {
-        file: source,
-        errors: Vec::new(),
-    };
-    let table = match parse_table(text, source) {
-        Ok(table) => table,
-        Err(error) => return Err(ConfigErrors(vec![error])),
-    };
-    finish_scene(check, table)
+    parse_scene_with(text, source, |_, _| {})
 }
 
 /// Parses a `scene.toml` whose time axis comes from the data rather than the user, e.g. an
@@ -257,18 +249,14 @@ pub fn parse_scatter_scene_with_timing(
     bin_width_ps: f64,
     t0_ps: f64,
 ) -> Result<ScatterScene, ConfigErrors> {
-    let mut check = Check {
-        file: source,
-        errors: Vec::new(),
-    };
-    let mut table = match parse_table(text, source) {
-        Ok(table) => table,
-        Err(error) => return Err(ConfigErrors(vec![error])),
-    };
-    let sensor = table
-        .entry("sensor")
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-    if let toml::Value::Table(sensor) = sensor {
+    parse_scene_with(text, source, |table, check| {
+        let sensor = table
+            .entry("sensor")
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        // A `sensor` that is not a table is reported by the validation that follows.
+        let toml::Value::Table(sensor) = sensor else {
+            return;
+        };
         for (key, value) in [("bin_width_ps", bin_width_ps), ("t0_ps", t0_ps)] {
             if let Some(stated) = sensor.get(key) {
                 let same = match stated {
@@ -289,7 +277,24 @@ pub fn parse_scatter_scene_with_timing(
             }
             sensor.insert(key.to_owned(), toml::Value::Float(value));
         }
-    }
+    })
+}
+
+/// Parses the TOML, lets `edit` change the table (recording its own problems), then validates.
+fn parse_scene_with(
+    text: &str,
+    source: &Path,
+    edit: impl FnOnce(&mut toml::Table, &mut Check<'_>),
+) -> Result<ScatterScene, ConfigErrors> {
+    let mut check = Check {
+        file: source,
+        errors: Vec::new(),
+    };
+    let mut table = match parse_table(text, source) {
+        Ok(table) => table,
+        Err(error) => return Err(ConfigErrors(vec![error])),
+    };
+    edit(&mut table, &mut check);
     finish_scene(check, table)
 }
 

@@ -93,6 +93,24 @@ fn text(o: &Output) -> String {
     )
 }
 
+/// `import ptu PTU --out OUT --scene SCENE ARGS.. --json`, which must succeed; its summary.
+fn import_json(ptu: &str, out: &Path, scene: &str, args: &[&str]) -> serde_json::Value {
+    let mut all = vec![
+        "import",
+        "ptu",
+        ptu,
+        "--out",
+        out.to_str().unwrap(),
+        "--scene",
+        scene,
+    ];
+    all.extend_from_slice(args);
+    all.push("--json");
+    let o = run(&all);
+    assert!(o.status.success(), "{}", text(&o));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> String {
     let p = dir.join(name);
     std::fs::write(&p, bytes).unwrap();
@@ -142,28 +160,23 @@ fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
         ),
     );
     let out = dir.path().join("imported");
-    let o = run(&[
-        "import",
-        "ptu",
+    let s = import_json(
         &ptu,
-        "--out",
-        out.to_str().unwrap(),
-        "--scene",
+        &out,
         &scene,
-        "--channels",
-        "0,1,2,3",
-        "--pixels",
-        "2x2",
-        "--bin-ps",
-        "16",
-        "--bins",
-        "64",
-        "--t0-ps",
-        "-100",
-        "--json",
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
-    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        &[
+            "--channels",
+            "0,1,2,3",
+            "--pixels",
+            "2x2",
+            "--bin-ps",
+            "16",
+            "--bins",
+            "64",
+            "--t0-ps",
+            "-100",
+        ],
+    );
     assert_eq!(s["record_type"], "HydraHarp v2 T3", "{s}");
     assert_eq!(s["records"], records.len() as u64);
     assert_eq!(s["photons"], photons + 3);
@@ -190,20 +203,7 @@ fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
     // Without --bins the window is the sync period (12.5 ns / 16 ps = 781.25 -> 782 bins),
     // and the photon at dtime 30000 (120 ns) is still outside it.
     let out = dir.path().join("period");
-    let o = run(&[
-        "import",
-        "ptu",
-        &ptu,
-        "--out",
-        out.to_str().unwrap(),
-        "--scene",
-        &scene,
-        "--bin-ps",
-        "16",
-        "--json",
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
-    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s = import_json(&ptu, &out, &scene, &["--bin-ps", "16"]);
     assert_eq!(s["bins"], 782, "{s}");
     // Every channel with photons, ascending, in one row: 0, 1, 2, 3, 5.
     assert_eq!(s["shape"], serde_json::json!([1, 5, 782]));
@@ -262,20 +262,7 @@ fn picoharp_t2_photons_are_timed_from_the_sync_channel() {
         ),
     );
     let out = dir.path().join("t2");
-    let o = run(&[
-        "import",
-        "ptu",
-        &ptu,
-        "--out",
-        out.to_str().unwrap(),
-        "--scene",
-        &scene,
-        "--bin-ps",
-        "16",
-        "--json",
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
-    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s = import_json(&ptu, &out, &scene, &["--bin-ps", "16"]);
     let total: u64 = want.iter().sum();
     assert_eq!(s["record_type"], "PicoHarp T2", "{s}");
     assert_eq!(s["syncs"], total);
@@ -340,6 +327,14 @@ fn bad_files_and_arguments_are_named_and_write_nothing() {
             "fewer than the 2 channels",
         ),
         (import(&ptu, &["--bins", "0"]), "--bins must be at least 1"),
+        (
+            import(&ptu, &["--channels", "0,1,0"]),
+            "names channel 0 twice (entries 1 and 3)",
+        ),
+        (
+            import(&ptu, &["--pixels", "100000x100000", "--bins", "64"]),
+            "above the array limit",
+        ),
         (
             run(&["import", "ptu", &ptu, "--out", &out_s]),
             "needs --scene",

@@ -42,7 +42,9 @@ use std::ffi::{c_char, c_int, c_uint, c_void};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use allphotons_drivers::codec::spad::{FrameBatch, Mode, RowMask, PIXELS, SIZE, TDC_CODES};
+use allphotons_drivers::codec::spad::{
+    FrameBatch, Mode, RowMask, FOOTER_LEN, PIXELS, SIZE, TDC_CODES,
+};
 use allphotons_drivers::device::{Instrument, SpadCamera};
 use allphotons_engine::acquire::sim::{build, shipped_replay};
 use allphotons_sim_devices::rig::{CameraFaults, SimCamera, SimOptics, SimSource};
@@ -53,6 +55,8 @@ pub const LIGHT_POWER_PERCENT: f64 = 40.0;
 pub const LIGHT_WAVELENGTH_NM: f64 = 628.0;
 /// The serial number `getSerialNumber` reports.
 pub const SERIAL: &str = "SIM-PF32-0001";
+/// 16-bit words of the positional footer.
+const FOOTER_WORDS: usize = FOOTER_LEN / 2;
 
 /// `PF32_conn_status`: disconnected.
 const DISCONNECTED: c_int = 0;
@@ -202,7 +206,7 @@ impl SimPf32 {
 
     /// Words of one frame in the caller's buffer.
     pub fn words_per_frame(&self) -> usize {
-        self.rows.count() * SIZE + if self.footer { 8 } else { 0 }
+        self.rows.count() * SIZE + if self.footer { FOOTER_WORDS } else { 0 }
     }
 
     /// Fills `out` with `n` frames (pixels of the enabled rows, disabled columns zero, then
@@ -266,7 +270,7 @@ impl SimPf32 {
                 }
                 if self.footer {
                     let c = f.footer.map_or(0, |f| f.frame_count);
-                    dst[at..at + 8].copy_from_slice(&[
+                    dst[at..at + FOOTER_WORDS].copy_from_slice(&[
                         0x1111,
                         0x2222,
                         c as u16,

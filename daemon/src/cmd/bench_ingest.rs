@@ -365,10 +365,11 @@ fn pf32_driver(library: &Path, seconds: f64) -> anyhow::Result<Value> {
         "the simulated PF32 refused a {period_us} us frame period"
     );
     let words = direct.words_per_frame();
-    let pixel_words = words - 8;
+    let pixel_words = words - allphotons_drivers::codec::spad::FOOTER_LEN / 2; // footer on
     let mut buf = vec![0u16; words * PF32_BATCH];
     // Through the driver: the library reads its free-running switch when the camera is
-    // constructed; nothing else in this process reads the variable.
+    // constructed. `measure` runs this before any engine thread exists, so setting the
+    // variable races with no other thread.
     let name = library
         .to_str()
         .with_context(|| format!("--pf32-library {}: not UTF-8", library.display()))?;
@@ -448,6 +449,12 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
     if !(a.seconds.is_finite() && a.seconds > 0.0) {
         anyhow::bail!("--seconds must be > 0, got {}", a.seconds);
     }
+    // First, while this process has one thread (see `pf32_driver`).
+    let pf32 = a
+        .pf32_library
+        .as_deref()
+        .map(|lib| pf32_driver(lib, a.seconds.min(2.0)))
+        .transpose()?;
     let (alone, pool) = camera_alone(a.seconds.min(2.0))?;
     let on_sim = engine_run(a, "sim", Camera::Paced, Duration::from_micros(1))?;
     let free_running = engine_run(
@@ -490,11 +497,6 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
         Camera::Given(pregen(full)),
         Duration::from_micros(50),
     )?;
-    let pf32 = a
-        .pf32_library
-        .as_deref()
-        .map(|lib| pf32_driver(lib, a.seconds.min(2.0)))
-        .transpose()?;
     let goal_fps = GOAL_FACTOR * PF32_FRAMES_PER_S;
     let goal_pps = goal_fps * PIXELS as f64;
     let ratio = |v: &Value, key: &str, base: f64| v[key].as_f64().unwrap_or(0.0) / base;

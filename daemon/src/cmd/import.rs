@@ -65,6 +65,14 @@ pub struct PtuArgs {
 /// Most bins when neither `--bins` nor the file fixes the window of a T2 histogram.
 const MAX_DEFAULT_T2_BINS: usize = 1 << 16;
 
+/// Most detector channels a record can name: the HydraHarp family's 6-bit channel field (the
+/// PicoHarp's is 4 bits; `docs/ptu.md`).
+const MAX_CHANNELS: usize = 64;
+
+/// Most time bins per channel: every channel a file can hold, at this many bins, stays within
+/// the array limit, so the per-channel counts never need a check of their own while streaming.
+const MAX_BINS: usize = MAX_ARRAY_ELEMENTS / MAX_CHANNELS;
+
 /// Runs `import`.
 pub fn run(command: ImportCommand) -> anyhow::Result<()> {
     match command {
@@ -82,6 +90,19 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
         );
     };
     let shape = a.pixels.as_deref().map(parse_pixels).transpose()?;
+    if let Some(list) = &a.channels {
+        if let Some((i, c)) = list
+            .iter()
+            .enumerate()
+            .find(|(i, c)| list[..*i].contains(c))
+        {
+            anyhow::bail!(
+                "--channels names channel {c} twice (entries {} and {}); each channel is one pixel",
+                list.iter().position(|x| x == c).unwrap_or(0) + 1,
+                i + 1
+            );
+        }
+    }
     if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
         anyhow::bail!(
             "--out {} already exists and is not empty; import writes a new measurement folder \
@@ -108,14 +129,13 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
         );
     }
     let per_bin = per_bin as u64;
-    let max_bins = MAX_ARRAY_ELEMENTS / 64;
     let sync_rate = match header.tag("TTResult_SyncRate").map(|t| &t.value) {
         Some(TagValue::Int(r)) if *r > 0 => Some(*r as f64),
         _ => None,
     };
     let (bins, fixed) = match a.bins {
         Some(0) => anyhow::bail!("--bins must be at least 1"),
-        Some(n) if n > max_bins => anyhow::bail!("--bins {n} is above the limit of {max_bins}"),
+        Some(n) if n > MAX_BINS => anyhow::bail!("--bins {n} is above the limit of {MAX_BINS}"),
         Some(n) => (n, true),
         None if t3 => {
             let period = (header.global_resolution_s / (unit_s * per_bin as f64)).ceil();
@@ -125,11 +145,15 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
         None => match sync_rate {
             Some(rate) => {
                 let period = (1.0 / rate / (unit_s * per_bin as f64)).ceil();
-                ((period as usize).clamp(1, max_bins), true)
+                ((period as usize).clamp(1, MAX_BINS), true)
             }
             None => (MAX_DEFAULT_T2_BINS, false),
         },
     };
+    // A shape the flags fix is checked before the file is read.
+    if let (Some((rows, columns)), true) = (shape, fixed) {
+        check_histogram_size(rows, columns, bins)?;
+    }
     let sync_channel = match (a.sync_channel, header.record_type) {
         (Some(c), _) if t3 => {
             anyhow::bail!("--sync-channel {c}: T3 records time every photon from the sync already")
@@ -188,16 +212,6 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
                     continue;
                 }
                 let bin = bin as usize;
-                if !counts.contains_key(&channel) && (counts.len() + 1) * bins > MAX_ARRAY_ELEMENTS
-                {
-                    anyhow::bail!(
-                        "{}: photons on {} channels x {bins} bins are above the array limit of \
-                         {MAX_ARRAY_ELEMENTS} cells (choose fewer --bins or a wider --bin-ps); \
-                         nothing written",
-                        a.file.display(),
-                        counts.len() + 1
-                    );
-                }
                 let row = counts.entry(channel).or_default();
                 if row.len() <= bin {
                     row.resize(if fixed { bins } else { bin + 1 }, 0);
@@ -230,15 +244,13 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
         );
     }
     let (rows, columns) = shape.unwrap_or((1, channels.len()));
+    check_histogram_size(rows, columns, bins)?;
     if rows * columns < channels.len() {
         anyhow::bail!(
             "--pixels {rows}x{columns} has {} pixels, fewer than the {} channels {channels:?}",
             rows * columns,
             channels.len()
         );
-    }
-    if rows * columns * bins > MAX_ARRAY_ELEMENTS {
-        anyhow::bail!("a {rows} x {columns} x {bins} histogram is above the array limit");
     }
     let mut histogram = Array3::<f64>::zeros((rows, columns, bins));
     let mut mapped = Vec::new();
@@ -357,6 +369,17 @@ struct Summary {
     overflow_wraps: u64,
     markers: u64,
     unknown_events: u64,
+}
+
+/// A `rows x columns x bins` histogram within the array limit.
+fn check_histogram_size(rows: usize, columns: usize, bins: usize) -> anyhow::Result<()> {
+    if rows.saturating_mul(columns).saturating_mul(bins) > MAX_ARRAY_ELEMENTS {
+        anyhow::bail!(
+            "a {rows} x {columns} x {bins} histogram is above the array limit of \
+             {MAX_ARRAY_ELEMENTS} cells (fewer --pixels or --bins, or a wider --bin-ps)"
+        );
+    }
+    Ok(())
 }
 
 /// The folder an import is written into before it is renamed to `out`.
