@@ -1,6 +1,6 @@
 //! The PF32 path end to end through the dynamic loader: the simulated PF32 library
-//! (`allphotons-pf32-sim`, a cdylib with the vendor's C ABI) is built with `$CARGO build`, a
-//! rig file names it (`[devices.spad] driver = "pf32"`, `library = "<path>"`), and `allphotons
+//! (`allphotons-pf32-sim`, a cdylib with the vendor's C ABI, built with this test), a rig
+//! file names it (`[devices.spad] driver = "pf32"`, `library = "<path>"`), and `allphotons
 //! serve --config` opens the camera through it, exactly as it would the vendor's library.
 //! Faults are the library's own (its environment variables): a frame gap, a mid-run failure,
 //! no camera; a missing library and a library without the PF32 symbols are named.
@@ -21,11 +21,20 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 
-/// Builds the simulated library once (the profile this test was built with, so its crates are
-/// reused) and returns the shared library's path, from cargo's own artifact messages.
+/// The simulated library's path. The daemon depends on `allphotons-pf32-sim` (the in-process
+/// baseline of `bench ingest --pf32-library`), so the build of this test already made its
+/// cdylib beside the test binary (`target/<profile>/deps`), with this build's features; only
+/// where it is missing is it built here, with cargo's own artifact messages naming the file.
 fn library() -> &'static Path {
     static LIB: OnceLock<PathBuf> = OnceLock::new();
     LIB.get_or_init(|| {
+        let beside = std::env::current_exe()
+            .ok()
+            .and_then(|exe| exe.parent().map(Path::to_path_buf))
+            .map(|deps| deps.join(shared_library_name()));
+        if let Some(lib) = beside.filter(|p| p.is_file()) {
+            return lib;
+        }
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let profile = if cfg!(debug_assertions) {
             "test"
@@ -66,6 +75,15 @@ fn library() -> &'static Path {
 }
 
 /// `[devices.spad] driver = "pf32"` on `library`, a simulated laser, the store in `dir/runs`.
+/// The simulated library's file name on this platform (`liballphotons_pf32_sim.so`, ...).
+fn shared_library_name() -> String {
+    format!(
+        "{}allphotons_pf32_sim{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    )
+}
+
 fn rig_file(dir: &Path, library: &str) -> PathBuf {
     let rig = dir.join("rig.toml");
     std::fs::write(
