@@ -61,9 +61,9 @@ pub enum Transport {
     Sim,
     /// A serial port: `port`.
     Serial,
-    /// A USB device: `usb = "bus:address"`.
+    /// A USB device: `id = "VID:PID"` (with an optional `serial`) or `usb = "bus:address"`.
     Usb,
-    /// A USB HID device: `usb = "bus:address"`.
+    /// A USB HID device: `id = "VID:PID"` (with an optional `serial`) or `usb = "bus:address"`.
     Hid,
     /// A serial port of its own (`port`) or the laser's Interbus link (`bus = "laser"`).
     SerialOrLaserBus,
@@ -80,7 +80,7 @@ impl Transport {
         match self {
             Self::Sim => &[],
             Self::Serial => &["port"],
-            Self::Usb | Self::Hid => &["usb"],
+            Self::Usb | Self::Hid => &["id", "usb", "serial"],
             Self::SerialOrLaserBus => &["port", "bus"],
             Self::VendorLibrary => &["library", "usb"],
         }
@@ -119,6 +119,8 @@ pub enum DriverName {
     Sim,
     /// The PF32 SPAD camera (Photon Force, Opal Kelly FrontPanel link).
     Pf32,
+    /// A SPAD camera speaking the project's own USB bulk frame format.
+    SpadUsb,
     /// The NKT SuperK EXTREME/FIANIUM laser.
     SuperK,
     /// The NKT SuperK SELECT AOTF (its RF driver).
@@ -133,9 +135,10 @@ pub enum DriverName {
 
 impl DriverName {
     /// Every driver name.
-    pub const ALL: [DriverName; 7] = [
+    pub const ALL: [DriverName; 8] = [
         Self::Sim,
         Self::Pf32,
+        Self::SpadUsb,
         Self::SuperK,
         Self::SuperKSelect,
         Self::Lmm5,
@@ -148,6 +151,7 @@ impl DriverName {
         match self {
             Self::Sim => "sim",
             Self::Pf32 => "pf32",
+            Self::SpadUsb => "spad-usb",
             Self::SuperK => "superk",
             Self::SuperKSelect => "superk-select",
             Self::Lmm5 => "lmm5",
@@ -209,6 +213,14 @@ pub const DRIVERS: &[DriverInfo] = &[
         summary: "Photon Force PF32 SPAD camera (through the vendor's PF32_API library)",
     },
     DriverInfo {
+        name: DriverName::SpadUsb,
+        kind: DriverKind::Camera,
+        transport: Transport::Usb,
+        usb_ids: &[],
+        served: true,
+        summary: "SPAD camera in the project's own USB bulk frame format (docs/protocols.md E), by id or address",
+    },
+    DriverInfo {
         name: DriverName::Sim,
         kind: DriverKind::Camera,
         transport: Transport::Sim,
@@ -256,8 +268,8 @@ pub const DRIVERS: &[DriverInfo] = &[
                 note: "HID",
             },
         ],
-        served: false,
-        summary: "LMM5 AOTF controller (USB HID)",
+        served: true,
+        summary: "LMM5 AOTF laser combiner (USB HID), beside the SuperK",
     },
     DriverInfo {
         name: DriverName::Sim,

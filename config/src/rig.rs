@@ -10,14 +10,17 @@
 //!
 //! ```toml
 //! [devices.spad]
-//! driver = "pf32"          # "pf32" (the vendor's library) | "sim"
+//! driver = "pf32"          # "pf32" (the vendor's library) | "spad-usb" (USB) | "sim"
 //! library = "/opt/photonforce/libPF32_API.so"  # optional: default PF32_API.dll / libPF32_API.so
 //! usb = "1:4"              # optional, bus:address, for the conflict check only
+//!                          # spad-usb and lmm5: id = "VID:PID" (hex) and optional
+//!                          # serial = "...", or usb = "bus:address"; lmm5 also
+//!                          # lines_nm = [640.0, 561.0] (its lines, channel 0 first)
 //! [devices.laser]
 //! driver = "superk"        # "superk" (port) | "sim"
 //! port = "/dev/ttyUSB0"
 //! [devices.aotf]           # optional
-//! driver = "superk-select" # "superk-select" (port, or bus = "laser") | "lmm5" (usb) | "sim"
+//! driver = "superk-select" # "superk-select" (port, or bus = "laser") | "lmm5" (HID) | "sim"
 //! bus = "laser"            # addressed through the laser's own Interbus link
 //! [devices.stage]          # optional
 //! driver = "apt"           # "apt" | "zaber" (port) | "sim"
@@ -93,12 +96,26 @@ pub struct Devices {
 }
 
 /// One device: which driver and how it is reached.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Device {
     /// The driver, as registered in [`crate::registry`].
     pub driver: DriverName,
     /// The connection.
     pub connection: Connection,
+    /// The laser lines fitted to a laser combiner (`lines_nm`, LMM5 only; empty otherwise),
+    /// in the combiner's line order: channel 0 is the first, the line acquisitions use.
+    pub lines_nm: Vec<f64>,
+}
+
+impl Device {
+    /// A device with no laser lines (every driver but the LMM5).
+    pub fn new(driver: DriverName, connection: Connection) -> Self {
+        Self {
+            driver,
+            connection,
+            lines_nm: Vec::new(),
+        }
+    }
 }
 
 /// How a device is reached.
@@ -109,12 +126,21 @@ pub enum Connection {
     Sim,
     /// A serial port, e.g. `/dev/ttyUSB0`.
     Serial(String),
-    /// A USB device by bus number and address.
+    /// A USB device by bus number and address (`usb = "bus:address"`).
     Usb {
         /// Bus number.
         bus: u8,
         /// Device address on the bus.
         address: u8,
+    },
+    /// The first USB device with a vendor:product id and, if given, a serial number
+    /// (`id = "VID:PID"`, `serial = "..."`); without `id`, any of the ids the registry lists
+    /// for the driver. Found again by id after an unplug, whatever address it comes back at.
+    UsbMatch {
+        /// Vendor and product id; `None`: the driver's registered ids.
+        id: Option<(u16, u16)>,
+        /// The device's serial number string, if it must match.
+        serial: Option<String>,
     },
     /// Through the laser's own link (NKT Interbus), no port of its own.
     LaserBus,
@@ -552,6 +578,21 @@ impl Check<'_> {
             d.library,
             "a string such as \"/opt/photonforce/libPF32_API.so\"",
         );
+        let id = self.value(
+            &format!("{prefix}.id"),
+            d.id,
+            "a string \"VID:PID\" in hex, as lsusb shows it",
+        );
+        let serial = self.value(
+            &format!("{prefix}.serial"),
+            d.serial,
+            "a string, the device's USB serial number",
+        );
+        let lines = self.value(
+            &format!("{prefix}.lines_nm"),
+            d.lines_nm,
+            "an array of wavelengths in nm, e.g. [488.0, 561.0, 640.0]",
+        );
         let name = name?;
         let found = DriverName::parse(&name).and_then(|n| registry::lookup(kind, n));
         let Some(info) = found else {
@@ -567,6 +608,8 @@ impl Check<'_> {
             ("usb", usb.is_some()),
             ("bus", bus.is_some()),
             ("library", library.is_some()),
+            ("id", id.is_some()),
+            ("serial", serial.is_some()),
         ]
         .iter()
         .filter(|(_, g)| *g)
@@ -591,6 +634,15 @@ impl Check<'_> {
         if !ok {
             return None;
         }
+        let lines_nm = self.lines_nm(&prefix, info.name, lines)?;
+        if matches!(transport, Transport::Usb | Transport::Hid) {
+            let connection = self.usb_connection(&prefix, info, usb, id, serial)?;
+            return Some(Device {
+                driver: info.name,
+                connection,
+                lines_nm,
+            });
+        }
         if transport == Transport::VendorLibrary {
             let usb = match usb {
                 Some(text) => Some(self.usb_address(&prefix, &text)?),
@@ -600,10 +652,10 @@ impl Check<'_> {
                 Some(text) => Some(self.library(&prefix, &text)?),
                 None => None,
             };
-            return Some(Device {
-                driver: info.name,
-                connection: Connection::VendorLibrary { library, usb },
-            });
+            return Some(Device::new(
+                info.name,
+                Connection::VendorLibrary { library, usb },
+            ));
         }
         if given.len() > 1 {
             self.push(
@@ -616,16 +668,10 @@ impl Check<'_> {
         let connection = match transport {
             Transport::Sim => Connection::Sim,
             _ if given.is_empty() => {
-                let key = allowed[0];
-                let example = if key == "usb" {
-                    "usb = \"1:4\" (bus:address, see lsusb)"
-                } else {
-                    "port = \"/dev/ttyUSB0\""
-                };
                 self.push(
-                    &format!("{prefix}.{key}"),
+                    &format!("{prefix}.{}", allowed[0]),
                     ConfigErrorKind::MissingKey,
-                    format!("missing; driver \"{name}\" needs {example}"),
+                    format!("missing; driver \"{name}\" needs port = \"/dev/ttyUSB0\""),
                 );
                 return None;
             }
@@ -637,10 +683,6 @@ impl Check<'_> {
                         return None;
                     }
                     Connection::Serial(port)
-                }
-                "usb" => {
-                    let (bus, address) = self.usb_address(&prefix, &usb.expect("given"))?;
-                    Connection::Usb { bus, address }
                 }
                 _ => {
                     let text = bus.expect("given");
@@ -655,10 +697,138 @@ impl Check<'_> {
                 }
             },
         };
-        Some(Device {
-            driver: info.name,
-            connection,
-        })
+        Some(Device::new(info.name, connection))
+    }
+
+    /// The connection of a USB or HID device: `usb = "bus:address"`, or `id = "VID:PID"` with
+    /// an optional `serial`, or neither where the registry lists the driver's ids.
+    fn usb_connection(
+        &mut self,
+        prefix: &str,
+        info: &registry::DriverInfo,
+        usb: Option<String>,
+        id: Option<String>,
+        serial: Option<String>,
+    ) -> Option<Connection> {
+        let name = info.name;
+        if usb.is_some() && (id.is_some() || serial.is_some()) {
+            let other = if id.is_some() { "id" } else { "serial" };
+            self.push(
+                &format!("{prefix}.{other}"),
+                ConfigErrorKind::Conflict,
+                format!(
+                    "give either usb = \"bus:address\" or id = \"VID:PID\" (with an optional \
+                     serial), not both"
+                ),
+            );
+            return None;
+        }
+        if let Some(text) = usb {
+            let (bus, address) = self.usb_address(prefix, &text)?;
+            return Some(Connection::Usb { bus, address });
+        }
+        let serial = match serial.map(|s| s.trim().to_owned()) {
+            Some(s) if s.is_empty() || s.contains('\0') => {
+                self.invalid(
+                    &format!("{prefix}.serial"),
+                    "must be the device's serial number (not empty, no NUL); leave it out to \
+                     take the first device with the id",
+                );
+                return None;
+            }
+            other => other,
+        };
+        let id = match id {
+            Some(text) => Some(self.usb_id(prefix, &text)?),
+            None if info.usb_ids.iter().any(|i| i.pid.is_some()) => None,
+            None => {
+                self.push(
+                    &format!("{prefix}.id"),
+                    ConfigErrorKind::MissingKey,
+                    format!(
+                        "missing; driver \"{name}\" has no registered USB id, so it needs \
+                         id = \"VID:PID\" (hex, as lsusb shows it) or usb = \"bus:address\""
+                    ),
+                );
+                return None;
+            }
+        };
+        Some(Connection::UsbMatch { id, serial })
+    }
+
+    /// `id = "VID:PID"`: two hexadecimal 16-bit numbers, as lsusb prints them.
+    fn usb_id(&mut self, prefix: &str, text: &str) -> Option<(u16, u16)> {
+        let hex = |t: &str| {
+            let t = t.trim();
+            let t = t
+                .strip_prefix("0x")
+                .or_else(|| t.strip_prefix("0X"))
+                .unwrap_or(t);
+            (!t.is_empty() && t.len() <= 4)
+                .then(|| u16::from_str_radix(t, 16).ok())
+                .flatten()
+        };
+        let parsed = text
+            .split_once(':')
+            .and_then(|(v, p)| Some((hex(v)?, hex(p)?)));
+        if parsed.is_none() {
+            self.invalid(
+                &format!("{prefix}.id"),
+                format!(
+                    "expected \"VID:PID\", two hexadecimal numbers up to FFFF as lsusb shows \
+                     them (e.g. \"1bdb:0300\"), got \"{text}\""
+                ),
+            );
+        }
+        parsed
+    }
+
+    /// `lines_nm`: required by a laser combiner (the LMM5), refused by every other driver.
+    fn lines_nm(
+        &mut self,
+        prefix: &str,
+        driver: DriverName,
+        lines: Option<Vec<f64>>,
+    ) -> Option<Vec<f64>> {
+        let key = format!("{prefix}.lines_nm");
+        match (driver, lines) {
+            (DriverName::Lmm5, None) => {
+                self.push(
+                    &key,
+                    ConfigErrorKind::MissingKey,
+                    "missing; the LMM5 needs its fitted laser lines in line order, e.g. \
+                     lines_nm = [640.0, 561.0, 488.0] (channel 0, the first, is the line \
+                     acquisitions use)",
+                );
+                None
+            }
+            (DriverName::Lmm5, Some(lines)) => {
+                let bad = lines
+                    .iter()
+                    .find(|&&nm| !(nm.is_finite() && (200.0..=2500.0).contains(&nm)));
+                let problem = if lines.is_empty() || lines.len() > 8 {
+                    Some(format!("expected 1 to 8 lines, got {}", lines.len()))
+                } else {
+                    bad.map(|nm| format!("{nm} nm is not a laser line between 200 and 2500 nm"))
+                };
+                match problem {
+                    Some(p) => {
+                        self.invalid(&key, p);
+                        None
+                    }
+                    None => Some(lines),
+                }
+            }
+            (_, None) => Some(Vec::new()),
+            (other, Some(_)) => {
+                self.push(
+                    &key,
+                    ConfigErrorKind::Conflict,
+                    format!("not used with driver \"{other}\"; only a laser combiner (\"lmm5\") has lines"),
+                );
+                None
+            }
+        }
     }
 
     /// `usb = "bus:address"` of `[devices.<role>]` (`prefix`).
@@ -714,6 +884,18 @@ impl Check<'_> {
                     usb: Some((bus, address)),
                     ..
                 } => (format!("USB bus {bus} address {address}"), "usb"),
+                Connection::UsbMatch {
+                    id: Some((vid, pid)),
+                    serial,
+                } => (
+                    format!(
+                        "USB device {vid:04x}:{pid:04x}{}",
+                        serial
+                            .as_ref()
+                            .map_or(String::new(), |s| format!(" serial {s}"))
+                    ),
+                    "id",
+                ),
                 _ => continue,
             };
             match seen.get(&resource) {

@@ -16,22 +16,30 @@
 //! library name on the loader path. The simulated library `allphotons-pf32-sim` has the same C
 //! ABI, so the daemon's PF32 path runs in CI through the real loader.
 
+use std::sync::Arc;
 use std::time::Duration;
 
-use allphotons_config::registry::DriverName;
+use allphotons_config::registry::{self, DriverKind, DriverName};
 use allphotons_config::rig::{Connection, Device, StageLimits};
 use allphotons_config::RigConfig;
 use allphotons_drivers::codec::apt::Scale;
 use allphotons_drivers::codec::interbus::rf;
+use allphotons_drivers::codec::spad::FrameFormat;
 use allphotons_drivers::codec::RetryPolicy;
 use allphotons_drivers::device::apt::{AptAxis, AptStage};
+use allphotons_drivers::device::lmm5::Lmm5;
 use allphotons_drivers::device::pf32::{default_library, Pf32};
+use allphotons_drivers::device::source::LaserWithAotf;
+use allphotons_drivers::device::spad::SpadUsb;
 use allphotons_drivers::device::superk::{SuperK, SuperKConfig};
 use allphotons_drivers::device::zaber::{ZaberAxis, ZaberStage};
 use allphotons_drivers::device::{Aotf, Instrument, Interlock, Laser, LaserStatus, SoftLimits};
+use allphotons_drivers::link::{HidBus, UsbBus, UsbSelector};
+use allphotons_drivers::transport::hid::SystemHid;
 use allphotons_drivers::transport::serial::SerialPortLink;
+use allphotons_drivers::transport::usb::SystemUsb;
 use allphotons_drivers::Result as DeviceResult;
-use allphotons_sim_devices::rig::SimSource;
+use allphotons_sim_devices::rig::{SimOptics, SimSource};
 use anyhow::Context;
 
 /// Encoder counts per mm of a KDC101 with a Z8 motor (docs/protocols.md B.8, S-THM).
@@ -46,7 +54,7 @@ pub fn unsupported(rig: &RigConfig) -> Vec<String> {
     let d = &rig.devices;
     let mut out = Vec::new();
     match d.spad.driver {
-        DriverName::Sim | DriverName::Pf32 => {}
+        DriverName::Sim | DriverName::Pf32 | DriverName::SpadUsb => {}
         other => out.push(not_served("spad", other)),
     }
     match d.laser.driver {
@@ -55,7 +63,9 @@ pub fn unsupported(rig: &RigConfig) -> Vec<String> {
     }
     if let Some(aotf) = &d.aotf {
         match (aotf.driver, &aotf.connection) {
-            (DriverName::SuperKSelect, Connection::LaserBus) | (DriverName::Sim, _) => {}
+            (DriverName::SuperKSelect, Connection::LaserBus)
+            | (DriverName::Lmm5, _)
+            | (DriverName::Sim, _) => {}
             (DriverName::SuperKSelect, _) => out.push(
                 "devices.aotf (driver \"superk-select\"): a SELECT on a port of its own is not \
                  supported; address it through the laser with bus = \"laser\""
@@ -63,7 +73,7 @@ pub fn unsupported(rig: &RigConfig) -> Vec<String> {
             ),
             (other, _) => out.push(format!(
                 "devices.aotf (driver \"{other}\"): not wired into the service yet; use \
-                 \"superk-select\" with bus = \"laser\" or \"sim\""
+                 \"superk-select\" with bus = \"laser\", \"lmm5\" or \"sim\""
             )),
         }
         if aotf.driver != DriverName::Sim && d.laser.driver == DriverName::Sim {
@@ -93,6 +103,205 @@ fn port(device: &Device, role: &str) -> anyhow::Result<String> {
         Connection::Serial(p) => Ok(p.clone()),
         other => anyhow::bail!("devices.{role}: expected a serial port, got {other:?}"),
     }
+}
+
+/// Where the rig's USB and HID devices are found: the system's USB stack and hidapi
+/// ([`Buses::system`]), or emulated buses whose devices a test unplugs and plugs back in
+/// (`allphotons_sim_devices::emu::plug`). Every open enumerates afresh, so reopening after a
+/// disconnect is how a re-plugged device is picked up.
+#[derive(Clone)]
+pub struct Buses {
+    /// USB bulk devices.
+    pub usb: Arc<dyn UsbBus>,
+    /// USB HID devices.
+    pub hid: Arc<dyn HidBus>,
+}
+
+impl std::fmt::Debug for Buses {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Buses").finish_non_exhaustive()
+    }
+}
+
+impl Buses {
+    /// The machine's own USB and HID devices.
+    pub fn system() -> Self {
+        Self {
+            usb: Arc::new(SystemUsb),
+            hid: Arc::new(SystemHid),
+        }
+    }
+}
+
+/// Reopens a device after its link went down; the attempt number counts from 1.
+pub type Reopen = Box<dyn FnMut(u64) -> Result<Box<dyn Instrument>, String> + Send>;
+
+/// The USB interface the SPAD camera's bulk endpoints sit on (docs/protocols.md E).
+pub const SPAD_USB_INTERFACE: u8 = 0;
+
+/// Which USB device `[devices.<role>]` names: its bus address, or its id (rig.toml's, else
+/// the ids the registry lists for the driver) and serial.
+pub fn usb_selector(device: &Device, kind: DriverKind) -> anyhow::Result<UsbSelector> {
+    let role = kind.role();
+    match &device.connection {
+        Connection::Usb { bus, address } => Ok(UsbSelector::Address {
+            bus: *bus,
+            address: *address,
+        }),
+        Connection::UsbMatch { id, serial } => {
+            let ids = match id {
+                Some(id) => vec![*id],
+                None => registry::lookup(kind, device.driver)
+                    .map(|info| {
+                        info.usb_ids
+                            .iter()
+                            .filter_map(|u| Some((u.vid, u.pid?)))
+                            .collect()
+                    })
+                    .unwrap_or_default(),
+            };
+            if ids.is_empty() {
+                anyhow::bail!(
+                    "devices.{role}: driver \"{}\" has no registered USB id; give id = \"VID:PID\"",
+                    device.driver
+                );
+            }
+            Ok(UsbSelector::Id {
+                ids,
+                serial: serial.clone(),
+            })
+        }
+        other => anyhow::bail!("devices.{role}: expected a USB device, got {other:?}"),
+    }
+}
+
+/// Opens the `spad-usb` camera of `[devices.spad]` on `usb` and sends it the full 16-bit
+/// format with footer (the frame counter that counts dropped frames).
+pub fn open_spad_usb(device: &Device, usb: &dyn UsbBus) -> anyhow::Result<SpadUsb> {
+    let selector = usb_selector(device, DriverKind::Camera)?;
+    let link = usb
+        .open(&selector, SPAD_USB_INTERFACE)
+        .map_err(|e| anyhow::anyhow!("devices.spad: {e}"))?;
+    SpadUsb::connect(link, FrameFormat::FULL16).map_err(|e| {
+        anyhow::anyhow!(
+            "devices.spad: the USB device with {selector} did not take the SPAD frame format: {e}"
+        )
+    })
+}
+
+/// Opens the LMM5 combiner of `[devices.aotf]` on `hid` (its lines from rig.toml's
+/// `lines_nm`); reads its firmware version, so a device that does not answer is refused here.
+pub fn open_lmm5(device: &Device, hid: &dyn HidBus) -> anyhow::Result<Lmm5> {
+    let selector = usb_selector(device, DriverKind::Aotf)?;
+    let link = hid
+        .open(&selector)
+        .map_err(|e| anyhow::anyhow!("devices.aotf: {e}"))?;
+    Lmm5::connect(link, device.lines_nm.clone()).map_err(|e| {
+        anyhow::anyhow!(
+            "devices.aotf: the HID device with {selector} does not answer as an LMM5: {e}"
+        )
+    })
+}
+
+/// The camera `[devices.spad]` names, opened: `None` for the simulated camera (the caller
+/// builds that one).
+pub fn open_camera(device: &Device, buses: &Buses) -> anyhow::Result<Option<Box<dyn Instrument>>> {
+    Ok(match device.driver {
+        DriverName::Sim => None,
+        DriverName::Pf32 => Some(Box::new(open_pf32(device)?)),
+        DriverName::SpadUsb => Some(Box::new(open_spad_usb(device, buses.usb.as_ref())?)),
+        other => anyhow::bail!("devices.spad: driver \"{other}\" is not a camera"),
+    })
+}
+
+/// The real light source of a rig whose laser is not simulated: the SuperK (with its SELECT
+/// when the AOTF is on its bus), or the SuperK beside an LMM5 on HID ([`LaserWithAotf`]).
+pub fn open_real_source(rig: &RigConfig, buses: &Buses) -> anyhow::Result<Box<dyn Instrument>> {
+    let superk = Box::new(open_superk(rig)?);
+    match &rig.devices.aotf {
+        Some(aotf) if aotf.driver == DriverName::Lmm5 => {
+            let lmm5 = open_lmm5(aotf, buses.hid.as_ref())?;
+            let joined = LaserWithAotf::new(superk, Box::new(lmm5))
+                .expect("a SuperK is a laser and an LMM5 an AOTF");
+            Ok(Box::new(joined))
+        }
+        _ => Ok(superk),
+    }
+}
+
+/// The rig's hardware, opened the way `allphotons serve` opens it: each device `rig.toml`
+/// names with a real driver, and how to reopen the camera and the source after their link
+/// went down. Simulated devices are left to the caller (`None`).
+pub struct RigDevices {
+    /// The real camera, if the rig has one.
+    pub camera: Option<Box<dyn Instrument>>,
+    /// Reopens it (a re-plugged camera, found again by id or by its library).
+    pub reopen_camera: Option<Reopen>,
+    /// The real laser (and AOTF), mirrored into `optics` for a simulated camera.
+    pub source: Option<Box<dyn Instrument>>,
+    /// Reopens it.
+    pub reopen_source: Option<Reopen>,
+    /// The real stage with the rig's soft limits.
+    pub stage: Option<Box<dyn Instrument>>,
+}
+
+impl std::fmt::Debug for RigDevices {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RigDevices")
+            .field("camera", &self.camera)
+            .field("source", &self.source)
+            .field("stage", &self.stage)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Opens the hardware of `rig` on `buses`: the camera first (a camera that is not there is
+/// named before any port is opened), then the laser (its acknowledged state mirrored into
+/// `optics`, which a simulated camera sees), then the stage. Call [`unsupported`] first.
+pub fn open_devices(
+    rig: &RigConfig,
+    buses: &Buses,
+    optics: &SimOptics,
+) -> anyhow::Result<RigDevices> {
+    let camera = open_camera(&rig.devices.spad, buses)?;
+    let reopen_camera = camera.is_some().then(|| {
+        let (device, buses) = (rig.devices.spad.clone(), buses.clone());
+        Box::new(move |_attempt: u64| match open_camera(&device, &buses) {
+            Ok(Some(camera)) => Ok(camera),
+            Ok(None) => Err("the camera is simulated".to_owned()),
+            Err(e) => Err(format!("{e:#}")),
+        }) as Reopen
+    });
+    let (source, reopen_source) = if rig.devices.laser.driver == DriverName::Sim {
+        (None, None)
+    } else {
+        let open = {
+            let (rig, buses, optics) = (rig.clone(), buses.clone(), optics.clone());
+            move || -> anyhow::Result<Box<dyn Instrument>> {
+                let real = open_real_source(&rig, &buses)?;
+                Ok(Box::new(MirroredSource::new(
+                    real,
+                    SimSource::new(optics.clone()),
+                )))
+            }
+        };
+        let source = open()?;
+        let reopen = Box::new(move |_attempt: u64| open().map_err(|e| format!("{e:#}"))) as Reopen;
+        (Some(source), Some(reopen))
+    };
+    let stage = match (&rig.devices.stage, &rig.stage) {
+        (Some(dev), Some(limits)) if dev.driver != DriverName::Sim => {
+            Some(open_stage(dev, limits)?)
+        }
+        _ => None,
+    };
+    Ok(RigDevices {
+        camera,
+        reopen_camera,
+        source,
+        reopen_source,
+        stage,
+    })
 }
 
 /// Opens the PF32 camera of `[devices.spad]` through the vendor's library (rig.toml's
@@ -353,25 +562,25 @@ mod tests {
                 Transport::Sim => Connection::Sim,
                 Transport::Serial => Connection::Serial("/dev/ttyTEST9".into()),
                 Transport::SerialOrLaserBus => Connection::LaserBus,
-                Transport::Usb | Transport::Hid => Connection::Usb { bus: 1, address: 9 },
+                Transport::Usb | Transport::Hid => Connection::UsbMatch {
+                    id: Some((0x1209, 0x0001)),
+                    serial: None,
+                },
                 Transport::VendorLibrary => Connection::VendorLibrary {
                     library: Some("/opt/test/libPF32_API.so".into()),
                     usb: None,
                 },
             };
-            let device = Device {
-                driver: info.name,
-                connection,
-            };
+            let device = Device::new(info.name, connection);
             match info.kind {
                 DriverKind::Camera => rig.devices.spad = device,
                 DriverKind::Laser => rig.devices.laser = device,
                 DriverKind::Aotf => {
                     if info.name != DriverName::Sim {
-                        rig.devices.laser = Device {
-                            driver: DriverName::SuperK,
-                            connection: Connection::Serial("/dev/ttyTEST8".into()),
-                        };
+                        rig.devices.laser = Device::new(
+                            DriverName::SuperK,
+                            Connection::Serial("/dev/ttyTEST8".into()),
+                        );
                     }
                     rig.devices.aotf = Some(device);
                 }

@@ -36,6 +36,9 @@ pub(crate) struct DeviceFile {
     pub usb: Option<Field<String>>,
     pub bus: Option<Field<String>>,
     pub library: Option<Field<String>>,
+    pub id: Option<Field<String>>,
+    pub serial: Option<Field<String>>,
+    pub lines_nm: Option<Field<Vec<f64>>>,
 }
 
 /// `[stage]`.

@@ -54,13 +54,13 @@ fn a_lab_rig_parses_into_domain_types_with_units_converted() {
     let rig = parse(LAB).unwrap();
     assert_eq!(
         rig.devices.spad,
-        Device {
-            driver: DriverName::Pf32,
-            connection: Connection::VendorLibrary {
+        Device::new(
+            DriverName::Pf32,
+            Connection::VendorLibrary {
                 library: None,
                 usb: Some((1, 4))
             }
-        }
+        )
     );
     assert_eq!(
         rig.devices.laser.connection,
@@ -204,7 +204,7 @@ refresh_hz = -1.0
     };
     assert_eq!(
         message("devices.spad.driver"),
-        "unknown driver \"pf33\"; expected one of \"pf32\", \"sim\""
+        "unknown driver \"pf33\"; expected one of \"pf32\", \"spad-usb\", \"sim\""
     );
     assert_eq!(
         message("devices.laser.port"),
@@ -246,6 +246,7 @@ port = "/dev/ttyUSB0"
 [devices.aotf]
 driver = "lmm5"
 usb = "2:7"
+lines_nm = [640.0]
 [devices.stage]
 driver = "zaber"
 port = "/dev/ttyUSB0"
@@ -402,7 +403,14 @@ fn every_registered_driver_is_accepted_for_its_role_and_only_there() {
                 Transport::Serial | Transport::SerialOrLaserBus => {
                     "port = \"/dev/ttyTEST9\"\n".to_owned()
                 }
-                Transport::Usb | Transport::Hid => "usb = \"1:9\"\n".to_owned(),
+                Transport::Usb | Transport::Hid => {
+                    let lines = if info.name == DriverName::Lmm5 {
+                        "lines_nm = [640.0]\n"
+                    } else {
+                        ""
+                    };
+                    format!("usb = \"1:9\"\n{lines}")
+                }
                 Transport::VendorLibrary => "library = \"libTEST9.so\"\n".to_owned(),
             };
             let mut text = String::new();
@@ -507,6 +515,128 @@ fn the_pf32_takes_an_optional_shared_library_and_no_other_driver_does() {
         [(
             "devices.laser.library".to_owned(),
             "not used with driver \"superk\"; driver \"superk\" is reached by port".to_owned()
+        )]
+    );
+}
+
+/// A USB camera and an HID combiner named by id (and serial), by address, or (the LMM5) by
+/// the registry's ids alone; every wrong form names its key.
+#[test]
+fn usb_devices_are_named_by_id_serial_or_address_and_the_lmm5_by_its_lines() {
+    let rig = |spad: &str, aotf: &str| {
+        format!(
+            "[devices.spad]\ndriver = \"spad-usb\"\n{spad}[devices.laser]\ndriver = \"superk\"\n\
+             port = \"/dev/ttyUSB0\"\n[devices.aotf]\ndriver = \"lmm5\"\n{aotf}"
+        )
+    };
+    let ok = parse(&rig(
+        "id = \"1209:0Ab1\"\nserial = \" SPAD-0042 \"\n",
+        "lines_nm = [640.0, 561.0]\n",
+    ))
+    .unwrap();
+    assert_eq!(
+        ok.devices.spad.connection,
+        Connection::UsbMatch {
+            id: Some((0x1209, 0x0AB1)),
+            serial: Some("SPAD-0042".into())
+        }
+    );
+    let aotf = ok.devices.aotf.unwrap();
+    assert_eq!(
+        aotf.connection,
+        Connection::UsbMatch {
+            id: None,
+            serial: None
+        }
+    );
+    assert_eq!(aotf.lines_nm, [640.0, 561.0]);
+    assert!(ok.devices.spad.lines_nm.is_empty());
+    let by_address = parse(&rig(
+        "usb = \"3:17\"\n",
+        "id = \"0x1bdb:0x0300\"\nlines_nm = [488.0]\n",
+    ))
+    .unwrap();
+    assert_eq!(
+        by_address.devices.spad.connection,
+        Connection::Usb {
+            bus: 3,
+            address: 17
+        }
+    );
+    let cases: [(&str, &str, &str, &str); 8] = [
+        (
+            "",
+            "lines_nm = [640.0]\n",
+            "devices.spad.id",
+            "missing; driver \"spad-usb\" has no registered USB id, so it needs id = \"VID:PID\" \
+             (hex, as lsusb shows it) or usb = \"bus:address\"",
+        ),
+        (
+            "id = \"1209\"\n",
+            "lines_nm = [640.0]\n",
+            "devices.spad.id",
+            "expected \"VID:PID\", two hexadecimal numbers up to FFFF as lsusb shows them (e.g. \
+             \"1bdb:0300\"), got \"1209\"",
+        ),
+        (
+            "id = \"12091:1\"\n",
+            "lines_nm = [640.0]\n",
+            "devices.spad.id",
+            "expected \"VID:PID\", two hexadecimal numbers up to FFFF as lsusb shows them (e.g. \
+             \"1bdb:0300\"), got \"12091:1\"",
+        ),
+        (
+            "usb = \"1:4\"\nserial = \"X\"\n",
+            "lines_nm = [640.0]\n",
+            "devices.spad.serial",
+            "give either usb = \"bus:address\" or id = \"VID:PID\" (with an optional serial), not both",
+        ),
+        (
+            "id = \"1209:0001\"\nserial = \"\"\n",
+            "lines_nm = [640.0]\n",
+            "devices.spad.serial",
+            "must be the device's serial number (not empty, no NUL); leave it out to take the \
+             first device with the id",
+        ),
+        (
+            "id = \"1209:0001\"\n",
+            "",
+            "devices.aotf.lines_nm",
+            "missing; the LMM5 needs its fitted laser lines in line order, e.g. lines_nm = \
+             [640.0, 561.0, 488.0] (channel 0, the first, is the line acquisitions use)",
+        ),
+        (
+            "id = \"1209:0001\"\n",
+            "lines_nm = [640.0, 1e9]\n",
+            "devices.aotf.lines_nm",
+            "1000000000 nm is not a laser line between 200 and 2500 nm",
+        ),
+        (
+            "id = \"1209:0001\"\nlines_nm = [640.0]\n",
+            "lines_nm = [640.0]\n",
+            "devices.spad.lines_nm",
+            "not used with driver \"spad-usb\"; only a laser combiner (\"lmm5\") has lines",
+        ),
+    ];
+    for (spad, aotf, key, message) in cases {
+        assert_eq!(
+            problems(&rig(spad, aotf)),
+            [(key.to_owned(), message.to_owned())],
+            "{spad} / {aotf}"
+        );
+    }
+    // The same id and serial twice is one device claimed by two roles.
+    let twice = rig(
+        "id = \"1bdb:0300\"\nserial = \"A\"\n",
+        "id = \"1BDB:0300\"\nserial = \"A\"\nlines_nm = [640.0]\n",
+    );
+    assert_eq!(
+        problems(&twice),
+        [(
+            "devices.aotf.id".to_owned(),
+            "USB device 1bdb:0300 serial A is already used by devices.spad; each device needs \
+             its own"
+                .to_owned()
         )]
     );
 }

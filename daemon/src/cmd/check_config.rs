@@ -31,6 +31,22 @@ fn connection(d: &Device) -> String {
         Connection::Sim => "simulated".to_owned(),
         Connection::Serial(port) => format!("serial {port}"),
         Connection::Usb { bus, address } => format!("usb {bus}:{address}"),
+        Connection::UsbMatch { id, serial } => {
+            let id = match id {
+                Some((vid, pid)) => format!("usb id {vid:04x}:{pid:04x}"),
+                None => "usb, any of the driver's registered ids".to_owned(),
+            };
+            let lines = if d.lines_nm.is_empty() {
+                String::new()
+            } else {
+                let nm: Vec<String> = d.lines_nm.iter().map(|l| format!("{l} nm")).collect();
+                format!(", lines {}", nm.join(", "))
+            };
+            match serial {
+                Some(s) => format!("{id} serial {s}{lines}"),
+                None => format!("{id}{lines}"),
+            }
+        }
         Connection::LaserBus => "on the laser's bus".to_owned(),
         Connection::VendorLibrary { library, usb } => {
             let lib = match library {

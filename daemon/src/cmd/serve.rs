@@ -6,12 +6,14 @@
 //! stderr, human-readable or one JSON object per line (`--log-format json`), filtered by
 //! `RUST_LOG` (default `info`).
 //!
-//! Devices come from the rig file (`allphotons_engine::rig`): the PF32 camera through the
-//! vendor's library (`driver = "pf32"`, opened first), the SuperK (+ SELECT on its bus) and an
-//! APT or Zaber stage through the real drivers on their serial ports (a lab port or an
-//! emulator's pty); otherwise the camera is simulated (`driver = "sim"`; beside a real laser
-//! it sees the laser's acknowledged state). What the service cannot drive (an LMM5) is refused
-//! with the devices named, before anything is opened. The acquisitions' scene and time window
+//! Devices come from the rig file (`allphotons_engine::rig::open_devices`): the camera first
+//! (the PF32 through the vendor's library, or a `spad-usb` camera on USB by id or address),
+//! the SuperK (+ SELECT on its bus, or beside an LMM5 on HID) and an APT or Zaber stage
+//! through the real drivers on their serial ports (a lab port or an emulator's pty); otherwise
+//! the camera is simulated (`driver = "sim"`; beside a real laser it sees the laser's
+//! acknowledged state). A camera or laser whose link goes down is reopened every second, which
+//! is how a re-plugged USB device is picked up. What the service cannot drive is refused with
+//! the devices named, before anything is opened. The acquisitions' scene and time window
 //! are those of the simulated rig in either case (rig.toml does not describe the scene yet).
 
 use std::net::SocketAddr;
@@ -24,6 +26,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 
 use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::rig::Buses;
 use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_runstore::RunStore;
 use allphotons_service::{check_listen, controller::Parts, Options};
@@ -132,45 +135,24 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(n) = args.sim_disconnect_at_frame {
         sim.faults.disconnect_at_frame(n);
     }
-    // The PF32 first: a camera that is not there should be named before any port is opened.
-    let pf32 = rig_config.devices.spad.driver == DriverName::Pf32;
-    if pf32 {
-        let camera = allphotons_engine::rig::open_pf32(&rig_config.devices.spad)?;
+    // The hardware rig.toml names (camera first, then laser, then stage), on the machine's
+    // own USB and HID buses; simulated devices stay those of `sim`.
+    let devices = allphotons_engine::rig::open_devices(&rig_config, &Buses::system(), &sim.optics)?;
+    if let Some(camera) = devices.camera {
         tracing::info!(message = "Camera connected.", device = %camera.describe());
-        sim.rig.camera = Box::new(camera);
+        sim.rig.camera = camera;
     }
-    let real_laser = rig_config.devices.laser.driver != DriverName::Sim;
-    let mut reopen_source = None;
-    if real_laser {
+    let real_laser = devices.source.is_some();
+    if let Some(source) = devices.source {
         // A real-protocol laser beside the simulated camera: the camera sees the laser's
         // acknowledged state (allphotons_engine::rig::MirroredSource).
-        let open = {
-            let (rig_config, optics) = (rig_config.clone(), sim.optics.clone());
-            move || -> anyhow::Result<Box<dyn Instrument>> {
-                let superk = allphotons_engine::rig::open_superk(&rig_config)?;
-                let mirror = allphotons_sim_devices::rig::SimSource::new(optics.clone());
-                Ok(Box::new(allphotons_engine::rig::MirroredSource::new(
-                    Box::new(superk),
-                    mirror,
-                )))
-            }
-        };
-        let source = open()?;
         tracing::info!(message = "Laser connected.", device = %source.describe(), watchdog_armed = true);
         sim.rig.source = source;
-        reopen_source = Some(
-            Box::new(move |_attempt: u64| open().map_err(|e| format!("{e:#}")))
-                as allphotons_service::controller::ReopenSource,
-        );
     }
-    let stage = match (&rig_config.devices.stage, &rig_config.stage) {
-        (Some(dev), Some(limits)) if dev.driver != DriverName::Sim => {
-            let stage = allphotons_engine::rig::open_stage(dev, limits)?;
-            tracing::info!(message = "Stage connected.", device = %stage.describe());
-            Some(stage)
-        }
-        _ => None,
-    };
+    let stage = devices.stage;
+    if let Some(stage) = &stage {
+        tracing::info!(message = "Stage connected.", device = %stage.describe());
+    }
     // Scans run on the simulated tag rig (its own source, counting camera and stage, which
     // carries the tag) when the rig's stage is simulated. A hardware stage needs the relay
     // wall's geometry, which rig.toml does not describe yet.
@@ -212,21 +194,14 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         emission_probe: (!real_laser).then(|| {
             Box::new(move || optics.emission()) as allphotons_service::controller::EmissionProbe
         }),
-        reopen_camera: Some(if pf32 {
-            let device = rig_config.devices.spad.clone();
-            Box::new(move |_attempt| {
-                allphotons_engine::rig::open_pf32(&device)
-                    .map(|c| Box::new(c) as Box<dyn Instrument>)
-                    .map_err(|e| format!("{e:#}"))
-            }) as allphotons_service::controller::ReopenCamera
-        } else {
+        reopen_camera: Some(devices.reopen_camera.unwrap_or_else(|| {
             Box::new(move |attempt| {
                 spec.reopen(&reopen_optics, &faults, attempt)
                     .map(|c| Box::new(c) as Box<dyn Instrument>)
                     .map_err(|e| e.to_string())
-            }) as allphotons_service::controller::ReopenCamera
-        }),
-        reopen_source,
+            })
+        })),
+        reopen_source: devices.reopen_source,
         stage,
         scan,
         no_scan,

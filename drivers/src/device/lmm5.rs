@@ -112,6 +112,10 @@ impl Aotf for Lmm5 {
         self.exchange(Lmm5Command::SetShutter(on))?;
         Ok(())
     }
+
+    fn check_link(&mut self) -> Result<()> {
+        self.exchange(Lmm5Command::GetShutter).map(drop)
+    }
 }
 
 impl Instrument for Lmm5 {

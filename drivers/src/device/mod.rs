@@ -9,6 +9,7 @@ pub mod apt;
 pub mod lmm5;
 #[cfg(feature = "pf32")]
 pub mod pf32;
+pub mod source;
 pub mod spad;
 pub mod superk;
 pub mod zaber;
@@ -99,6 +100,11 @@ pub trait Aotf: Send {
     fn set_amplitude(&mut self, channel: usize, percent: f64) -> Result<()>;
     /// Switches RF (or the combiner's shutter) on or off.
     fn set_rf(&mut self, on: bool) -> Result<()>;
+    /// Asks the device something harmless to learn that its link is up (`Disconnected` when
+    /// it is gone). An AOTF on the laser's own link needs no check of its own: the default.
+    fn check_link(&mut self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// Soft travel limits of one axis, in mm, checked before any move is sent.

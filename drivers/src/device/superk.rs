@@ -131,7 +131,7 @@ impl SuperK {
         Ok(())
     }
 
-    fn check_link(&self) -> Result<()> {
+    fn ensure_link(&self) -> Result<()> {
         match &self.lost {
             Some(e) => Err(e.clone()),
             None => Ok(()),
@@ -176,7 +176,7 @@ impl SuperK {
 
     /// READ `register` of `module`.
     pub fn read(&mut self, module: u8, register: u8) -> Result<Vec<u8>> {
-        self.check_link()?;
+        self.ensure_link()?;
         let cmd = ReadRegister {
             module,
             host: self.cfg.host,
@@ -194,7 +194,7 @@ impl SuperK {
 
     /// WRITE `register` of `module`.
     pub fn write(&mut self, module: u8, register: u8, data: Vec<u8>) -> Result<()> {
-        self.check_link()?;
+        self.ensure_link()?;
         let cmd = WriteRegister {
             module,
             host: self.cfg.host,

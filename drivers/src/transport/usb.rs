@@ -9,7 +9,7 @@ use rusb::{Context, DeviceHandle, UsbContext};
 
 use super::Candidate;
 use crate::error::{Error, Result};
-use crate::link::UsbLink;
+use crate::link::{UsbBus, UsbLink, UsbSelector};
 
 fn usb_error(e: rusb::Error) -> Error {
     match e {
@@ -40,22 +40,6 @@ pub struct RusbLink {
     handle: DeviceHandle<Context>,
 }
 
-impl RusbLink {
-    /// Opens the first device with `vid:pid` and claims `interface`.
-    pub fn open(vid: u16, pid: u16, interface: u8) -> Result<Self> {
-        let ctx = context()?;
-        let handle = ctx
-            .open_device_with_vid_pid(vid, pid)
-            .ok_or_else(|| Error::Unavailable {
-                what: format!(
-                    "no USB device {vid:04X}:{pid:04X} found (check cable and permissions)"
-                ),
-            })?;
-        handle.claim_interface(interface).map_err(usb_error)?;
-        Ok(RusbLink { handle })
-    }
-}
-
 impl UsbLink for RusbLink {
     fn bulk_write(&mut self, endpoint: u8, data: &[u8], timeout: Duration) -> Result<usize> {
         self.handle
@@ -68,6 +52,68 @@ impl UsbLink for RusbLink {
             .read_bulk(endpoint, buf, timeout)
             .map_err(usb_error)
     }
+}
+
+/// The system's USB stack as a [`UsbBus`]: every `open` enumerates the devices afresh, so a
+/// device unplugged and plugged back in (at a new address) is found again by its id.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SystemUsb;
+
+impl UsbBus for SystemUsb {
+    fn open(&self, selector: &UsbSelector, interface: u8) -> Result<Box<dyn UsbLink>> {
+        let ctx = context()?;
+        let device = find(&ctx, selector)?.ok_or_else(|| Error::Unavailable {
+            what: format!("no USB device with {selector} found (check cable and permissions)"),
+        })?;
+        let handle = device.open().map_err(|e| Error::Unavailable {
+            what: format!("USB device with {selector} found but not opened ({e}); check permissions (allphotons udev-rules)"),
+        })?;
+        // A kernel driver bound to the interface would refuse the claim; libusb detaches it
+        // where the platform can (Linux).
+        let _ = handle.set_auto_detach_kernel_driver(true);
+        handle.claim_interface(interface).map_err(usb_error)?;
+        Ok(Box::new(RusbLink { handle }))
+    }
+}
+
+/// The device `selector` names among those present now.
+pub(crate) fn find(ctx: &Context, selector: &UsbSelector) -> Result<Option<rusb::Device<Context>>> {
+    let devices = ctx.devices().map_err(usb_error)?;
+    for d in devices.iter() {
+        let hit = match selector {
+            UsbSelector::Address { bus, address } => {
+                d.bus_number() == *bus && d.address() == *address
+            }
+            UsbSelector::Id { .. } => {
+                let Ok(desc) = d.device_descriptor() else {
+                    continue;
+                };
+                selector.matches_id(desc.vendor_id(), desc.product_id(), || {
+                    let h = d.open().ok()?;
+                    h.read_serial_number_string_ascii(&desc).ok()
+                })
+            }
+        };
+        if hit {
+            return Ok(Some(d));
+        }
+    }
+    Ok(None)
+}
+
+/// The vendor id, product id and serial number of the device at `bus`:`address` (for a HID
+/// device named by address, which hidapi cannot open by address).
+pub fn identify(bus: u8, address: u8) -> Result<Option<(u16, u16, Option<String>)>> {
+    let ctx = context()?;
+    let Some(d) = find(&ctx, &UsbSelector::Address { bus, address })? else {
+        return Ok(None);
+    };
+    let desc = d.device_descriptor().map_err(usb_error)?;
+    let serial = d
+        .open()
+        .ok()
+        .and_then(|h| h.read_serial_number_string_ascii(&desc).ok());
+    Ok(Some((desc.vendor_id(), desc.product_id(), serial)))
 }
 
 /// USB devices present with VID:PID and the driver that would claim them.

@@ -16,7 +16,9 @@
 //! take distance / velocity and then report completion.
 //!
 //! [`spad_usb::SpadUsbEmulator`] is the simulated camera behind the drivers' `UsbLink` (no pty:
-//! USB has no pseudo-device), serving [`crate::rig::SimCamera`] frames in the SPAD wire format.
+//! USB has no pseudo-device), serving [`crate::rig::SimCamera`] frames in the SPAD wire format;
+//! [`lmm5::Lmm5Emulator`] is the LMM5 combiner behind the `HidLink`. [`plug`] puts either on
+//! an emulated bus (the drivers' `UsbBus` / `HidBus`) that a test unplugs and plugs back in.
 //!
 //! Faults ([`Faults`]) are aimed at requests by number (the n-th request the device
 //! receives) or at "the next request"; each front end applies them the way its protocol
@@ -26,7 +28,9 @@
 //! `drivers` crate's transport (nothing here names serialport).
 
 pub mod apt;
+pub mod lmm5;
 pub mod nkt;
+pub mod plug;
 pub mod spad_usb;
 pub mod stage;
 pub mod zaber;
