@@ -716,10 +716,8 @@ impl Check<'_> {
             self.push(
                 &format!("{prefix}.{other}"),
                 ConfigErrorKind::Conflict,
-                format!(
-                    "give either usb = \"bus:address\" or id = \"VID:PID\" (with an optional \
-                     serial), not both"
-                ),
+                "give either usb = \"bus:address\" or id = \"VID:PID\" (with an optional \
+                 serial), not both",
             );
             return None;
         }

@@ -277,3 +277,56 @@ fn an_apt_stage_on_its_port_is_opened_through_the_driver_and_scans_with_it_are_r
     let (_, v) = d.call("GET", "/api/scans", None);
     assert_eq!(v["scans"], json!([]));
 }
+
+/// A `spad-usb` camera and an LMM5 that are not plugged in: `serve` names the camera it looked
+/// for (by id and serial) and opens nothing else; an LMM5 beside an answering SuperK is named
+/// by the ids the registry lists for it. (With the devices present the same assembly is driven through the
+/// service's controller on emulated buses: `service/tests/usb_devices.rs`.)
+#[test]
+fn serve_names_the_usb_camera_and_the_hid_combiner_it_could_not_find() {
+    let tmp = tempfile::tempdir().unwrap();
+    let refused = |name: &str, text: &str| {
+        let rig = tmp.path().join(name);
+        std::fs::write(&rig, text).unwrap();
+        let o = Command::new(BIN)
+            .args(["serve", "--listen", "127.0.0.1:0", "--config"])
+            .arg(&rig)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(
+            o.stdout.is_empty(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let err = refused(
+        "spad.toml",
+        "[devices.spad]\ndriver = \"spad-usb\"\nid = \"1209:0001\"\nserial = \"NOT-HERE\"\n\
+         [devices.laser]\ndriver = \"sim\"\n",
+    );
+    // Found nothing, or (a container without USB) no USB stack at all: either way, named.
+    assert!(
+        err.contains("devices.spad: no USB device with id 1209:0001 serial NOT-HERE found")
+            || err.contains("devices.spad: no USB devices available (libusb could not initialise"),
+        "{err}"
+    );
+    // The SuperK answers (the NKT emulator); the combiner beside it is not plugged in.
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let emu = Emulate::start();
+    let err = refused(
+        "lmm5.toml",
+        &format!(
+            "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"superk\"\n\
+             port = \"{}\"\n[devices.aotf]\ndriver = \"lmm5\"\nlines_nm = [640.0]\n",
+            emu.path
+        ),
+    );
+    // hidapi finds no such device, or (no hidraw in a container) no HID stack at all.
+    assert!(
+        err.contains("devices.aotf: no HID device with id 1bdb:0300 or 1428:0300 found")
+            || err.contains("devices.aotf: no HID devices available ("),
+        "{err}"
+    );
+}

@@ -531,6 +531,12 @@ impl Aotf for MirroredSource {
         }
         Ok(())
     }
+    fn check_link(&mut self) -> DeviceResult<()> {
+        self.real
+            .as_aotf()
+            .expect("checked in as_aotf")
+            .check_link()
+    }
     fn set_rf(&mut self, on: bool) -> DeviceResult<()> {
         let result = self.real.as_aotf().expect("checked in as_aotf").set_rf(on);
         if result.is_ok() || !on {

@@ -20,6 +20,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use allphotons_drivers::device::source::LostSource;
 use allphotons_drivers::device::Instrument;
 use serde::Serialize;
 use tokio::sync::{oneshot, watch};
@@ -933,6 +934,14 @@ impl Controller {
             message = "Laser link lost; the service will reopen it every second.",
             why = %why
         );
+        // Let the old drivers go (their drop switches emission off and closes the shutter as
+        // far as the links allow) and free their ports for the reopen: an AOTF lost on its own
+        // leaves the laser's port held otherwise.
+        if self.reopen_source.is_some() {
+            if let Some(rig) = self.rig.as_mut() {
+                rig.source = Box::new(LostSource::new(why.clone()));
+            }
+        }
         self.laser_lost = Some(why);
         self.laser.emitting = None;
         self.laser.interlock = None;
@@ -1000,6 +1009,15 @@ impl Controller {
             Ok(s) => {
                 self.laser.emitting = Some(s.emission);
                 self.laser.interlock = Some(format!("{:?}", s.interlock).to_lowercase());
+                // An AOTF on a link of its own is part of the source: losing it loses the
+                // source (reopened with the laser).
+                if let Some(Err(error)) = rig.source.as_aotf().map(|a| a.check_link()) {
+                    if error.is_disconnect() {
+                        self.lose_laser(format!("its AOTF's link went down while idle: {error}"));
+                    } else {
+                        tracing::warn!(message = "AOTF link check failed.", %error);
+                    }
+                }
             }
             Err(error) if error.is_disconnect() => {
                 self.lose_laser(format!("its link went down while idle: {error}"));
@@ -1250,6 +1268,8 @@ impl Controller {
         let interrupted = o.state == State::Interrupted
             || o.manifest.as_ref().map(|m| m.state) == Some(RunState::Interrupted);
         let run = run_id.as_deref().unwrap_or("-");
+        // The devices are back before a lost one is marked (marking lets its drivers go).
+        self.rig = Some(o.rig);
         match (interrupted, o.lost_device) {
             (true, Some("laser" | "aotf")) => {
                 self.lose_laser(format!("its link was lost in run {run}"));
@@ -1269,7 +1289,6 @@ impl Controller {
             self.laser.emitting = v.laser_emitting_after;
         }
         self.last = Some(v);
-        self.rig = Some(o.rig);
         self.last_laser_poll = None;
         self.publish();
     }

@@ -314,6 +314,10 @@ impl Aotf for SimSource {
         self.optics.lock().amplitude_percent = percent;
         Ok(())
     }
+    fn check_link(&mut self) -> Result<()> {
+        Ok(())
+    }
+
     fn set_rf(&mut self, on: bool) -> Result<()> {
         self.optics.lock().rf = on;
         Ok(())

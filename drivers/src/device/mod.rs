@@ -100,11 +100,10 @@ pub trait Aotf: Send {
     fn set_amplitude(&mut self, channel: usize, percent: f64) -> Result<()>;
     /// Switches RF (or the combiner's shutter) on or off.
     fn set_rf(&mut self, on: bool) -> Result<()>;
-    /// Asks the device something harmless to learn that its link is up (`Disconnected` when
-    /// it is gone). An AOTF on the laser's own link needs no check of its own: the default.
-    fn check_link(&mut self) -> Result<()> {
-        Ok(())
-    }
+    /// Whether its link is up (`Disconnected` when it is gone): an AOTF on a link of its own
+    /// asks the device something harmless; one on the laser's link reports that link. No
+    /// default, so a wrapper cannot forget to pass the question on.
+    fn check_link(&mut self) -> Result<()>;
 }
 
 /// Soft travel limits of one axis, in mm, checked before any move is sent.

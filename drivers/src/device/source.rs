@@ -1,9 +1,10 @@
 //! A light source made of two devices: a laser and an AOTF on links of their own (the SuperK
 //! beside an LMM5 combiner on USB HID), seen by the engine as one [`Instrument`] that is both.
 //!
-//! The laser's status read also checks the AOTF's link ([`Aotf::check_link`]), so an AOTF
-//! unplugged mid-run ends the run the way a lost laser does (emission off, the frames kept),
-//! instead of leaving the laser on behind a shutter whose state nobody knows.
+//! Its [`Aotf::check_link`] asks the AOTF, which the engine does beside every status read
+//! during a run and the service between runs, so an AOTF unplugged mid-run ends the run the
+//! way a lost laser does (emission off, the frames kept) instead of leaving the laser on
+//! behind a shutter whose state nobody knows.
 
 use std::time::Duration;
 
@@ -75,9 +76,7 @@ impl Laser for LaserWithAotf {
         self.laser().watchdog()
     }
     fn status(&mut self) -> Result<LaserStatus> {
-        let status = self.laser().status()?;
-        self.aotf().check_link()?;
-        Ok(status)
+        self.laser().status()
     }
 }
 
@@ -96,5 +95,84 @@ impl Aotf for LaserWithAotf {
     }
     fn check_link(&mut self) -> Result<()> {
         self.aotf().check_link()
+    }
+}
+
+/// What stands in the rig for a light source whose link was lost, once the service has let
+/// the old drivers go (their drop switches emission off and closes the shutter as far as the
+/// links allow, and frees the ports, so the reopen can claim them again): a laser and AOTF
+/// whose every request fails with `Disconnected`.
+#[derive(Debug, Clone)]
+pub struct LostSource {
+    why: String,
+}
+
+impl LostSource {
+    /// Lost because of `why`.
+    pub fn new(why: impl Into<String>) -> Self {
+        Self { why: why.into() }
+    }
+
+    fn err<T>(&self) -> Result<T> {
+        Err(crate::Error::Disconnected {
+            reason: format!("the light source is lost ({})", self.why),
+        })
+    }
+}
+
+impl Instrument for LostSource {
+    fn describe(&self) -> String {
+        format!("lost light source ({})", self.why)
+    }
+    fn as_laser(&mut self) -> Option<&mut dyn Laser> {
+        Some(self)
+    }
+    fn as_aotf(&mut self) -> Option<&mut dyn Aotf> {
+        Some(self)
+    }
+}
+
+impl Laser for LostSource {
+    fn set_emission(&mut self, _on: bool) -> Result<()> {
+        self.err()
+    }
+    fn set_power(&mut self, _percent: f64) -> Result<()> {
+        self.err()
+    }
+    fn power(&mut self) -> Result<f64> {
+        self.err()
+    }
+    fn interlock(&mut self) -> Result<Interlock> {
+        self.err()
+    }
+    fn reset_interlock(&mut self) -> Result<()> {
+        self.err()
+    }
+    fn set_watchdog(&mut self, _interval: Duration) -> Result<()> {
+        self.err()
+    }
+    fn watchdog(&mut self) -> Result<Duration> {
+        self.err()
+    }
+    fn status(&mut self) -> Result<LaserStatus> {
+        self.err()
+    }
+}
+
+impl Aotf for LostSource {
+    fn channels(&self) -> usize {
+        0
+    }
+    fn set_wavelength(&mut self, _channel: usize, _nm: f64) -> Result<()> {
+        self.err()
+    }
+    fn set_amplitude(&mut self, _channel: usize, _percent: f64) -> Result<()> {
+        self.err()
+    }
+    fn set_rf(&mut self, _on: bool) -> Result<()> {
+        self.err()
+    }
+    fn check_link(&mut self) -> Result<()> {
+        self.err()
     }
 }

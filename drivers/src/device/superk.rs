@@ -351,6 +351,10 @@ impl Aotf for SuperK {
         self.write(addr, rf::AMPLITUDE_0 + ch, permille.to_le_bytes().to_vec())
     }
 
+    fn check_link(&mut self) -> Result<()> {
+        self.ensure_link()
+    }
+
     fn set_rf(&mut self, on: bool) -> Result<()> {
         let addr = self.rf_address()?;
         self.write(addr, rf::RF_POWER, vec![u8::from(on)])

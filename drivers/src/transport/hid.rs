@@ -81,11 +81,13 @@ impl HidBus for SystemHid {
                 }
             },
             #[cfg(not(feature = "usb"))]
-            UsbSelector::Address { .. } => return Err(Error::Unsupported {
-                what: format!(
+            UsbSelector::Address { .. } => {
+                return Err(Error::Unsupported {
+                    what: format!(
                     "a HID device by USB address ({selector}) needs the usb feature; name it by id"
                 ),
-            }),
+                })
+            }
         };
         let api = api()?;
         let info = api

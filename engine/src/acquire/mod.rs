@@ -890,6 +890,12 @@ fn acquire_loop(
                         break End::Fault(AcquireError::device("laser", "reading the status", e))
                     }
                 }
+                // An AOTF on a link of its own (an LMM5 on USB HID) can be lost on its own.
+                if let Some(aotf) = guard.source().as_aotf() {
+                    if let Err(e) = aotf.check_link() {
+                        break End::Fault(AcquireError::device("aotf", "checking its link", e));
+                    }
+                }
             }
             publish_progress(shared, &counters, started);
         };

@@ -68,8 +68,7 @@ impl Plug {
 
     /// The device's address now (bus [`BUS`]).
     pub fn address(&self) -> u8 {
-        let g = self.0.generation.load(Ordering::SeqCst) / 2;
-        FIRST_ADDRESS.wrapping_add(g as u8)
+        FIRST_ADDRESS.wrapping_add(self.generation() as u8)
     }
 
     fn generation(&self) -> u64 {
