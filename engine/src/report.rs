@@ -5,10 +5,11 @@
 use std::path::Path;
 use std::time::Instant;
 
+use allphotons_files::provenance::Provenance;
 use allphotons_files::{folder, npy, png};
 use allphotons_recon::scatter::{
     reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, Reconstruction,
-    Settings, TargetSolver,
+    Settings, TargetSolver, Weights,
 };
 use allphotons_runstore::RunStore;
 use anyhow::Context;
@@ -33,11 +34,24 @@ fn describe_settings(s: &Settings) -> serde_json::Value {
         "admm_iterations": match s.target { TargetSolver::Admm { iterations } => Some(iterations), _ => None },
         "mu_a_estimate": s.mu_a_mode.name(),
         "weights": s.weights.name(),
-        "weights_detail": format!("{:?}", s.weights),
+        "weights_detail": weights_detail(&s.weights),
         "alternations": s.alternations,
         "mu_s_initial_per_mm": s.mu_s_initial,
         "misfit_false_alarm": s.misfit_false_alarm,
     })
+}
+
+/// The weights' fractions as numbers: `rule` and, for the relative rules, `l1`, `tv`,
+/// `tikhonov` (the thesis's absolute values have no fractions).
+fn weights_detail(w: &Weights) -> serde_json::Value {
+    match *w {
+        Weights::Relative { l1, tv, tikhonov }
+        | Weights::Discrepancy { l1, tv, tikhonov }
+        | Weights::Sure { l1, tv, tikhonov } => {
+            json!({"rule": w.name(), "l1": l1, "tv": tv, "tikhonov": tikhonov})
+        }
+        _ => json!({"rule": w.name()}),
+    }
 }
 
 /// The model-bias test for result.json.
@@ -117,7 +131,7 @@ pub fn run_recon_auto(
         let t = &f.rec.misfit_test;
         tried.push(json!({
             "model": model.model.name(),
-            "lateral": format!("{:?}", model.lateral).to_lowercase(),
+            "lateral": model.lateral.name(),
             "background": background.name(),
             "statistic": t.statistic.is_finite().then_some(t.statistic),
             "z": t.z.is_finite().then_some(t.z),
@@ -278,7 +292,14 @@ fn write_outputs(
     )?;
     let (model_name, kernel_name) = model.names();
     let finite = |v: f64| v.is_finite().then_some(v);
+    let mut provenance = Provenance::capture();
+    for file in &m.files {
+        provenance.add_input(file)?;
+    }
+    // The truth mask of a simulated folder is not read by the fit but scores it (IoU).
+    provenance.add_inputs_present(&[&m.dir.join("mask.npy")])?;
     let result = json!({
+        "provenance": provenance.to_json(),
         "folder": m.dir.display().to_string(),
         "mu_a_per_mm": rec.mu_a,
         "mu_s_prime_per_mm": rec.mu_s_prime,
@@ -294,7 +315,7 @@ fn write_outputs(
         "model": model_name,
         "image_pairs": rec.image_pairs,
         "image_pairs_setting": model.images()?.describe(),
-        "lateral": format!("{:?}", forward.grid().lateral).to_lowercase(),
+        "lateral": forward.grid().lateral.name(),
         "iterations": rec.iterations,
         "misfit": rec.relative_misfit,
         "misfit_poisson_expected": rec.poisson_misfit,

@@ -31,6 +31,8 @@ pub struct Measurement {
     pub illumination_image: Option<Array2<f64>>,
     /// Legal but unusual findings, each naming its file, for the operator.
     pub warnings: Vec<String>,
+    /// Every file read, in the order read (for the result's provenance).
+    pub files: Vec<PathBuf>,
 }
 
 /// Loads a measurement folder, checking every file it refers to.
@@ -82,9 +84,11 @@ pub fn load_measurement(dir: &Path) -> Result<Measurement, IoError> {
         ));
     }
 
+    let mut files = vec![scene_path.clone(), histogram_path.clone()];
     let irf = match &scene.sensor.irf {
         Irf::File(name) => {
             let path = dir.join(name);
+            files.push(path.clone());
             let irf = read_array1(&path, "IRF")?;
             if irf.sum() <= 0.0 {
                 return Err(IoError::Invalid {
@@ -109,6 +113,7 @@ pub fn load_measurement(dir: &Path) -> Result<Measurement, IoError> {
     let illumination_image = match &scene.illumination {
         Illumination::Image { file } => {
             let path = dir.join(file);
+            files.push(path.clone());
             let image = read_array2(&path, "illumination image")?;
             if image.dim() != (rows, columns) {
                 return Err(IoError::Shape {
@@ -132,6 +137,7 @@ pub fn load_measurement(dir: &Path) -> Result<Measurement, IoError> {
         irf,
         illumination_image,
         warnings,
+        files,
     })
 }
 

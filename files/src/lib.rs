@@ -13,6 +13,8 @@
 //! - [`folder`]: `load_measurement`, `write_measurement`, `load_mask`;
 //! - [`npy`]: `read_histogram`, `read_array2`, `read_array1`, `write_npy`;
 //! - [`png`]: `write_gray_png`, `write_panels_png`, `write_curves_png`;
+//! - [`provenance`]: `Provenance` (software version and commit, UTC time, command line or
+//!   request, input files' SHA-256), written into every result.json and run manifest;
 //! - [`ptu`]: `PtuReader` (PicoQuant TTTR files: header tags and T2 / T3 records, streamed).
 //!
 //! Errors are [`IoError`]s whose messages name the file (and the key, axis or index) and say
@@ -22,6 +24,7 @@ mod error;
 pub mod folder;
 pub mod npy;
 pub mod png;
+pub mod provenance;
 pub mod ptu;
 
 pub use error::IoError;

@@ -11,6 +11,16 @@ pub enum Lateral {
     ZeroPadded,
 }
 
+impl Lateral {
+    /// The name `--lateral` and result.json use: `periodic`, `zero-padded`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Periodic => "periodic",
+            Self::ZeroPadded => "zero-padded",
+        }
+    }
+}
+
 /// What the mask sheet is beyond the field of view (only meaningful with zero padding).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[non_exhaustive]
