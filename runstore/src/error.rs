@@ -122,6 +122,14 @@ pub enum RunStoreError {
         /// Why it stopped.
         reason: String,
     },
+    /// The documents of a run were asked for out of order (a bug in the caller).
+    #[error("{file}: {what}")]
+    DocumentOrder {
+        /// The documents file relative to the store.
+        file: String,
+        /// What was asked.
+        what: String,
+    },
     /// Recovery asked of a run that is not running.
     #[error("run {run_id} is {state}, not running; there is nothing to recover")]
     NotRunning {

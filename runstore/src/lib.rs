@@ -4,7 +4,11 @@
 //! ```text
 //! <store>/<run id>/manifest.json   what the run is and where it stands, replaced atomically
 //! <store>/<run id>/records.log     append-only framed records, each with a CRC-32
+//! <store>/<run id>/documents.jsonl Bluesky event-model documents, one `[name, doc]` a line
 //! ```
+//!
+//! [`documents::DocumentWriter`] writes `documents.jsonl` for whoever composes the documents
+//! (the engine); `recover` ends a killed writer's documents with a `fail` stop.
 //!
 //! - [`RunStore::create`] makes the folder, writes the first manifest (state `running`) and
 //!   starts a [`RunWriter`], whose thread flushes the log at a bounded interval;
@@ -30,6 +34,7 @@
 //! snapshots, and the writer's only thread is its own flusher. Nothing here writes outside the
 //! store's folder or the export destination it is given.
 
+pub mod documents;
 mod error;
 pub mod lock;
 pub mod manifest;
@@ -622,6 +627,14 @@ impl RunStore {
             unknown_fields,
         });
         manifest::write(&dir, &manifest)?;
+        // The documents of a killed writer end with a `fail` stop, as the manifest does.
+        documents::close_interrupted(
+            &dir,
+            &format!(
+                "interrupted: the writer was gone; recovered as {}",
+                manifest.state.as_str()
+            ),
+        )?;
         Ok(RecoverReport { manifest, scan })
     }
 

@@ -46,7 +46,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use allphotons_drivers::codec::spad::{Mode, RowMask};
+use allphotons_drivers::codec::spad::{Mode, RowMask, SIZE};
 use allphotons_drivers::device::{Instrument, Interlock};
 use allphotons_drivers::Error as DeviceError;
 use serde::Serialize;
@@ -56,6 +56,8 @@ pub use error::AcquireError;
 use live::{Cumulative, Latest, LiveCounters, LiveSetup, Mailbox, Snapshot};
 use until::StoppedBy;
 
+use crate::documents::AcquisitionDocuments;
+use allphotons_runstore::documents::DocumentSink;
 use allphotons_runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSettings};
 
 /// How often the laser status is read during acquisition (also feeds its watchdog).
@@ -170,6 +172,9 @@ pub struct Setup {
     pub wavelength_nm: [f64; 2],
     /// The live reconstruction, if wanted (timing mode only).
     pub live: Option<LiveSetup>,
+    /// Receives each event-model document the run writes to `documents.jsonl` (the service's
+    /// `/api/documents`); the file is written either way.
+    pub document_sink: Option<DocumentSink>,
 }
 
 /// What the engine reports while running.
@@ -519,6 +524,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         window,
         increment_interval,
         live,
+        document_sink,
         ..
     } = setup;
     let mailbox: Arc<Mailbox<Cumulative>> = Arc::new(Mailbox::default());
@@ -532,6 +538,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
     });
     let mut acc = Accumulator::new(window, request.mode);
     let mut run_writer = None;
+    let mut docs: Option<AcquisitionDocuments> = None;
     let mut cpu = cpu::ThreadCpu::default();
     let result = (|| -> Result<End, AcquireError> {
         preflight(&mut rig)?;
@@ -559,6 +566,15 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         spec.parameters = params;
         let writer = run_writer.insert(store.create(spec.clone(), writer_settings)?);
         let run_id = writer.run_id().to_owned();
+        docs = AcquisitionDocuments::open(
+            &store.root().join(&run_id),
+            &run_id,
+            &spec,
+            [SIZE, SIZE, acc.window.bins],
+            live_thread.is_some(),
+            document_sink,
+            writer_settings.flush_interval,
+        );
         shared.update(|p| p.run_id = Some(run_id.clone()));
         tracing::info!(message = "Run created.", run_id = %run_id);
         let camera = rig.camera.as_spad_camera().expect("checked in pre-flight");
@@ -574,6 +590,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             &mut acc,
             writer,
             &mailbox,
+            &mut docs,
             increment_interval,
             shared,
         );
@@ -626,10 +643,18 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
     if let Some(mut writer) = run_writer {
         // Data up to the end or the fault are kept.
         if let Some(inc) = acc.take() {
-            if let Err(e) = writer.append(Record::Histogram(inc)) {
-                state = State::Failed;
-                run_state = RunState::Failed;
-                reason = Some(e.to_string());
+            let described = docs.is_some().then(|| inc.clone());
+            match writer.append(Record::Histogram(inc)) {
+                Ok(()) => {
+                    if let (Some(d), Some(inc)) = (docs.as_mut(), described) {
+                        d.increment(&inc);
+                    }
+                }
+                Err(e) => {
+                    state = State::Failed;
+                    run_state = RunState::Failed;
+                    reason = Some(e.to_string());
+                }
             }
         }
         folder = Some(store.root().join(writer.run_id()));
@@ -663,6 +688,25 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
     let live_counters = live_thread
         .map(|t| t.join().unwrap_or_default())
         .unwrap_or_default();
+    if let Some(mut d) = docs {
+        if let Some(s) = shared
+            .latest
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .as_ref()
+        {
+            d.live(s);
+        }
+        let run_state = manifest.as_ref().map_or(
+            match state {
+                State::Finished => RunState::Finished,
+                State::Aborted => RunState::Aborted,
+                _ => RunState::Failed,
+            },
+            |m| m.state,
+        );
+        d.stop(run_state, reason.as_deref());
+    }
     shared.update(|p| p.state = state);
     let progress = shared
         .progress
@@ -790,6 +834,7 @@ fn acquire_loop(
     acc: &mut Accumulator,
     writer: &mut allphotons_runstore::RunWriter,
     mailbox: &Mailbox<Cumulative>,
+    docs: &mut Option<AcquisitionDocuments>,
     increment_interval: Duration,
     shared: &Shared,
 ) -> (End, cpu::ThreadCpu) {
@@ -800,6 +845,9 @@ fn acquire_loop(
     };
     let cpu_start = cpu::thread_cpu_s();
     let started = Instant::now();
+    if let Some(d) = docs.as_mut() {
+        d.emission_on();
+    }
     shared.update(|p| p.state = State::Acquiring);
     tracing::info!(
         message = "Acquiring.",
@@ -863,7 +911,7 @@ fn acquire_loop(
                     break End::Fault(AcquireError::device("camera", "reading frames", e))
                 }
                 Some(m) => {
-                    if let Err(e) = deliver(m, writer, mailbox) {
+                    if let Err(e) = deliver(m, writer, mailbox, docs, shared) {
                         break End::Fault(e.into());
                     }
                 }
@@ -904,7 +952,7 @@ fn acquire_loop(
         for m in left {
             if let ingest::Message::Failed(e) = m {
                 tracing::warn!(message = "Camera error after the end.", error = %e);
-            } else if let Err(e) = deliver(m, writer, mailbox) {
+            } else if let Err(e) = deliver(m, writer, mailbox, docs, shared) {
                 if matches!(end, End::Done(_) | End::Aborted) {
                     end = End::Fault(e.into());
                 }
@@ -921,11 +969,14 @@ fn acquire_loop(
     (end, cpu)
 }
 
-/// Hands an ingest message to the run (and the live worker).
+/// Hands an ingest message to the run (and the live worker), and describes what reached the
+/// run in its documents (with the newest live estimate, when it is new).
 fn deliver(
     m: ingest::Message,
     writer: &mut allphotons_runstore::RunWriter,
     mailbox: &Mailbox<Cumulative>,
+    docs: &mut Option<AcquisitionDocuments>,
+    shared: &Shared,
 ) -> Result<(), allphotons_runstore::RunStoreError> {
     match m {
         ingest::Message::Gap(gap) => {
@@ -934,11 +985,32 @@ fn deliver(
                 missing = gap.missing,
                 after_frame = gap.after_frame
             );
-            writer.append(Record::FrameGap(gap))
+            let missing = gap.missing;
+            writer.append(Record::FrameGap(gap))?;
+            if let Some(d) = docs.as_mut() {
+                d.gap(missing);
+            }
+            Ok(())
         }
         ingest::Message::Increment(inc, cumulative) => {
+            let Some(d) = docs.as_mut() else {
+                writer.append(Record::Histogram(inc))?;
+                mailbox.post_merging(cumulative, Cumulative::merge);
+                return Ok(());
+            };
+            // The record goes to the writer; the event describes it once it was accepted.
+            let described = inc.clone();
             writer.append(Record::Histogram(inc))?;
             mailbox.post_merging(cumulative, Cumulative::merge);
+            d.increment(&described);
+            if let Some(s) = shared
+                .latest
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .as_ref()
+            {
+                d.live(s);
+            }
             Ok(())
         }
         ingest::Message::Failed(_) => Ok(()),

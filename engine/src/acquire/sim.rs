@@ -264,6 +264,7 @@ impl SimTemplate {
             max_power_percent: rig_config.laser.max_power_percent,
             wavelength_nm: rig_config.laser.wavelength_nm,
             live,
+            document_sink: None,
         })
     }
 }

@@ -36,6 +36,7 @@ fn setup(store: &std::path::Path, r: &SimRig) -> Setup {
         max_power_percent: 100.0,
         wavelength_nm: [450.0, 2000.0],
         live: None,
+        document_sink: None,
     }
 }
 
