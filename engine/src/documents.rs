@@ -234,14 +234,16 @@ impl AcquisitionDocuments {
         data.insert("dropped_frames".into(), self.dropped.into());
         let elapsed = self.emission_on.map_or(0.0, |t| t.elapsed().as_secs_f64());
         data.insert("elapsed_s".into(), elapsed.into());
-        let written = w.event("primary", now_s(), data, &[]).and_then(|seq| {
-            w.stream_datum(
+        // The datum first, then the event it completes, as bluesky emits them.
+        let seq = w.next_seq_num("primary").unwrap_or(1);
+        let written = w
+            .stream_datum(
                 &self.resource,
                 "primary",
                 (index, index + 1),
                 (seq, seq + 1),
             )
-        });
+            .and_then(|_| w.event("primary", now_s(), data, &[]));
         if let Err(e) = written {
             give_up("an increment's event", &e);
             self.writer = None;

@@ -29,6 +29,9 @@ use serde::{Deserialize, Serialize};
 use crate::acquire::EmissionGuard;
 use allphotons_files::npy::write_npy;
 use allphotons_files::png::write_points_png;
+use allphotons_runstore::documents::{
+    close_interrupted, now_s, DocumentSink, DocumentWriter, ExitStatus,
+};
 use allphotons_runstore::manifest::write_atomic;
 use allphotons_runstore::unix_ms;
 
@@ -146,6 +149,142 @@ pub struct ScanProgress {
     pub resumed_from: usize,
 }
 
+/// The documents of one call of [`run_scan_with`].
+#[derive(Debug)]
+struct ScanDocuments {
+    writer: DocumentWriter,
+}
+
+impl ScanDocuments {
+    fn open(dir: &Path, setup: &ScanSetup, sink: Option<DocumentSink>) -> Option<Self> {
+        use crate::documents::scalar;
+        let opened = (|| {
+            let mut meta = serde_json::Map::new();
+            let id = dir
+                .file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+            meta.insert("scan_folder".into(), id.into());
+            meta.insert("plan_name".into(), "scan".into());
+            meta.insert("command".into(), "scan".into());
+            meta.insert("plan".into(), serde_json::to_value(&setup.plan)?);
+            let devices: serde_json::Map<String, serde_json::Value> = setup
+                .devices
+                .iter()
+                .map(|(role, id)| (role.clone(), id.clone().into()))
+                .collect();
+            meta.insert("devices".into(), devices.into());
+            meta.insert("resumed_from".into(), read_points(dir)?.len().into());
+            meta.insert(
+                "versions".into(),
+                serde_json::json!({"allphotons": env!("CARGO_PKG_VERSION")}),
+            );
+            let mut w = DocumentWriter::start(dir, meta, sink, Duration::from_millis(200))?;
+            let mut keys = serde_json::Map::new();
+            let (rows, cols) = setup.wall_shape;
+            keys.insert(
+                "image".into(),
+                serde_json::json!({
+                    "source": "camera", "dtype": "array", "dtype_numpy": "<f8",
+                    "shape": [rows, cols], "dims": ["y", "x"], "external": "STREAM:",
+                }),
+            );
+            for k in ["point", "repeat"] {
+                keys.insert(k.into(), scalar("plan", "integer", None));
+            }
+            for k in ["commanded_x_mm", "commanded_z_mm"] {
+                keys.insert(k.into(), scalar("plan", "number", Some("mm")));
+            }
+            for k in ["reached_x_mm", "reached_z_mm"] {
+                keys.insert(k.into(), scalar("stage", "number", Some("mm")));
+            }
+            for k in ["frames", "dropped_frames", "photons"] {
+                keys.insert(k.into(), scalar("camera", "integer", None));
+            }
+            keys.insert("tags".into(), scalar("localize", "integer", None));
+            // null where no tag was found.
+            for k in ["tag_x_m", "tag_y_m", "tag_z_m", "tag_sigma_m"] {
+                keys.insert(k.into(), scalar("localize", "number", Some("m")));
+            }
+            let objects = serde_json::json!({
+                "camera": ["image", "frames", "dropped_frames", "photons"],
+                "stage": ["reached_x_mm", "reached_z_mm"],
+                "localize": ["tags", "tag_x_m", "tag_y_m", "tag_z_m", "tag_sigma_m"],
+                "plan": ["point", "repeat", "commanded_x_mm", "commanded_z_mm"],
+            });
+            let plan = serde_json::to_value(&setup.plan)?;
+            let config =
+                serde_json::json!({"plan": crate::documents::configuration("plan", &plan)});
+            w.descriptor("primary", keys.into(), config, objects)?;
+            anyhow::Ok(w)
+        })();
+        match opened {
+            Ok(writer) => Some(Self { writer }),
+            Err(e) => {
+                crate::documents::give_up("the start of the scan", &format!("{e:#}"));
+                None
+            }
+        }
+    }
+
+    /// The point's image resource, datum and event; false when the documents gave up.
+    fn point(&mut self, name: &str, r: &PointRecord, shape: (usize, usize)) -> bool {
+        let w = &mut self.writer;
+        let written = (|| {
+            let resource = w.stream_resource(
+                "image",
+                crate::documents::NPY_MIMETYPE,
+                &format!("{POINTS_DIR}/{name}.npy"),
+                serde_json::json!({"shape": [shape.0, shape.1], "dtype": "<f8", "frames": 1}),
+            )?;
+            let seq = w.next_seq_num("primary").unwrap_or(1);
+            w.stream_datum(&resource, "primary", (0, 1), (seq, seq + 1))?;
+            let tag = r.tags.first();
+            let at = |a: usize| tag.map_or(serde_json::Value::Null, |t| t.position_m[a].into());
+            let sigma = tag.map_or(serde_json::Value::Null, |t| {
+                t.uncertainty_m
+                    .iter()
+                    .map(|s| s * s)
+                    .sum::<f64>()
+                    .sqrt()
+                    .into()
+            });
+            let data: serde_json::Map<String, serde_json::Value> = [
+                ("point", r.point.into()),
+                ("repeat", r.repeat.into()),
+                ("commanded_x_mm", r.commanded_mm[0].into()),
+                ("commanded_z_mm", r.commanded_mm[1].into()),
+                ("reached_x_mm", r.reached_mm[0].into()),
+                ("reached_z_mm", r.reached_mm[1].into()),
+                ("frames", r.frames.into()),
+                ("dropped_frames", r.dropped_frames.into()),
+                ("photons", r.photons.into()),
+                ("tags", r.tags.len().into()),
+                ("tag_x_m", at(0)),
+                ("tag_y_m", at(1)),
+                ("tag_z_m", at(2)),
+                ("tag_sigma_m", sigma),
+            ]
+            .into_iter()
+            .map(|(k, v)| (k.to_owned(), v))
+            .collect();
+            w.event("primary", now_s(), data, &[])
+        })();
+        match written {
+            Ok(_) => true,
+            Err(e) => {
+                crate::documents::give_up("a scan point's event", &e);
+                false
+            }
+        }
+    }
+
+    fn stop(self, exit: ExitStatus, reason: &str) {
+        if let Err(e) = self.writer.stop(exit, Some(reason)) {
+            crate::documents::give_up("the stop of the scan", &e);
+        }
+    }
+}
+
 const SCAN_FILE: &str = "scan.json";
 const POINTS_DIR: &str = "points";
 
@@ -240,9 +379,56 @@ pub fn run_scan(
     dir: &Path,
     devices: &mut ScanDevices,
     cancel: &AtomicBool,
+    progress: impl FnMut(ScanProgress, &PointRecord),
+) -> anyhow::Result<ScanEnd> {
+    run_scan_with(dir, devices, cancel, None, progress)
+}
+
+/// [`run_scan`], handing each event-model document it writes to `sink` too.
+///
+/// Each call is one Bluesky run appended to the folder's `documents.jsonl`: `start` (the scan
+/// id, plan, devices, where it resumed), stream `primary` with one event per recorded point
+/// and repeat (stage positions, frames, photons, the brightest tag), the point's image
+/// (`points/PPPP-RR.npy`) as a `stream_resource` (`application/x-npy`) and `stream_datum`
+/// before its event, and `stop`: `success` (complete), `abort` (cancelled) or `fail` (an
+/// error, with its text). A run left without a stop by a killed process gets a `fail` stop
+/// when the folder is resumed, before the new start.
+pub fn run_scan_with(
+    dir: &Path,
+    devices: &mut ScanDevices,
+    cancel: &AtomicBool,
+    sink: Option<DocumentSink>,
+    progress: impl FnMut(ScanProgress, &PointRecord),
+) -> anyhow::Result<ScanEnd> {
+    if let Err(e) = close_interrupted(dir, "interrupted: the scan process was gone; resumed") {
+        crate::documents::give_up("the stop of an interrupted scan", &e);
+    }
+    let setup = read_setup(dir);
+    let mut docs = setup
+        .as_ref()
+        .ok()
+        .and_then(|setup| ScanDocuments::open(dir, setup, sink));
+    let result =
+        setup.and_then(|setup| scan_points(dir, &setup, devices, cancel, &mut docs, progress));
+    if let Some(d) = docs {
+        let (exit, reason) = match &result {
+            Ok(ScanEnd::Complete) => (ExitStatus::Success, String::new()),
+            Ok(ScanEnd::Cancelled) => (ExitStatus::Abort, "cancelled".to_owned()),
+            Err(e) => (ExitStatus::Fail, format!("{e:#}")),
+        };
+        d.stop(exit, &reason);
+    }
+    result
+}
+
+fn scan_points(
+    dir: &Path,
+    setup: &ScanSetup,
+    devices: &mut ScanDevices,
+    cancel: &AtomicBool,
+    docs: &mut Option<ScanDocuments>,
     mut progress: impl FnMut(ScanProgress, &PointRecord),
 ) -> anyhow::Result<ScanEnd> {
-    let setup = read_setup(dir)?;
     let plan = &setup.plan;
     let wall = setup.wall()?;
     // Everything the folder says is checked before a device is touched.
@@ -320,6 +506,11 @@ pub fn run_scan(
                 &format!("{name}.json"),
                 &serde_json::to_vec_pretty(&record)?,
             )?;
+            if let Some(d) = docs.as_mut() {
+                if !d.point(&name, &record, setup.wall_shape) {
+                    *docs = None;
+                }
+            }
             count += 1;
             progress(
                 ScanProgress {

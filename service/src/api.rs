@@ -30,6 +30,7 @@ use serde_json::json;
 use tokio::sync::{oneshot, watch};
 
 use super::controller::{Command, Published, SnapshotView, Status};
+use super::documents::DocumentHub;
 use super::error::ApiError;
 use super::guard::{self, AllowedHosts};
 use super::listener::Peer;
@@ -60,6 +61,8 @@ pub struct AppState {
     pub allowed_hosts: AllowedHosts,
     /// Wrong-token attempts per client address (rate limit).
     pub token_failures: Arc<Mutex<TokenFailures>>,
+    /// The event-model documents, live (`/api/documents`).
+    pub documents: DocumentHub,
 }
 
 /// Wrong-token attempts per client address in the current one-minute window: at most
@@ -154,6 +157,7 @@ impl AppState {
             status: published.status,
             snapshot: published.snapshot,
             scan: published.scan,
+            documents: published.documents,
             store,
             token: token.map(Into::into),
             stopping,
@@ -180,6 +184,7 @@ pub fn router(state: AppState) -> Router {
         .route("/api/scans/{id}", get(scan_detail))
         .route("/api/snapshot", get(snapshot))
         .route("/api/events", get(events))
+        .route("/api/documents", get(documents))
         .route("/metrics", get(metrics_text))
         .merge(super::live::routes())
         .fallback(not_found)
@@ -748,6 +753,58 @@ async fn events(
                 }
                 Next::Stop => return None,
             }
+        }
+    });
+    Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10)))
+}
+
+fn document_event(d: &allphotons_runstore::documents::Document) -> Event {
+    Event::default()
+        .event(d.name)
+        .json_data(&d.doc)
+        .expect("a document serialises")
+}
+
+/// `GET /api/documents`: the Bluesky event-model documents of acquisitions and scans as they
+/// are written (`event: start|descriptor|event|stream_resource|stream_datum|stop`, `data:` the
+/// document), the running run's opening documents first; `event: lagged` (`{"missed": n}`)
+/// when this client fell behind. Ends when the service shuts down.
+async fn documents(
+    State(state): State<AppState>,
+) -> Sse<impl Stream<Item = Result<Event, Infallible>>> {
+    let (opening, rx) = state.documents.subscribe();
+    struct DocStream {
+        opening: std::collections::VecDeque<Arc<allphotons_runstore::documents::Document>>,
+        rx: tokio::sync::broadcast::Receiver<Arc<allphotons_runstore::documents::Document>>,
+        stopping: watch::Receiver<bool>,
+    }
+    let s = DocStream {
+        opening: opening.into(),
+        rx,
+        stopping: state.stopping.clone(),
+    };
+    let stream = futures_util::stream::unfold(s, |mut s| async move {
+        use tokio::sync::broadcast::error::RecvError;
+        if let Some(d) = s.opening.pop_front() {
+            return Some((Ok(document_event(&d)), s));
+        }
+        if *s.stopping.borrow() {
+            return None;
+        }
+        let received = tokio::select! {
+            r = s.rx.recv() => r,
+            _ = s.stopping.wait_for(|stop| *stop) => return None,
+        };
+        match received {
+            Ok(d) => Some((Ok(document_event(&d)), s)),
+            Err(RecvError::Lagged(missed)) => {
+                let e = Event::default()
+                    .event("lagged")
+                    .json_data(json!({"missed": missed}))
+                    .expect("a count serialises");
+                Some((Ok(e), s))
+            }
+            Err(RecvError::Closed) => None,
         }
     });
     Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10)))

@@ -31,6 +31,8 @@ use allphotons_engine::acquire::{Acquisition, Progress, Request, Rig, Setup, Sta
 use allphotons_engine::scan::ScanDevices;
 use allphotons_runstore::RunState;
 
+use super::documents::DocumentHub;
+
 /// How often the controller looks at a running acquisition for a new live snapshot.
 pub const TICK: Duration = Duration::from_millis(10);
 /// How often a changing status is published (20 per second).
@@ -417,6 +419,8 @@ pub struct Published {
     pub snapshot: watch::Receiver<Option<Arc<SnapshotView>>>,
     /// The current (or last) scan.
     pub scan: watch::Receiver<Option<Arc<ScanView>>>,
+    /// The event-model documents of acquisitions and scans, live.
+    pub documents: DocumentHub,
 }
 
 struct Current {
@@ -462,6 +466,7 @@ struct Controller {
     scan_running: Option<scans::Running>,
     scan_probe: Option<EmissionProbe>,
     scan_tx: watch::Sender<Option<Arc<ScanView>>>,
+    documents: DocumentHub,
 }
 
 /// Starts the controller thread; it ends after a [`Command::Shutdown`] or when every sender
@@ -513,6 +518,7 @@ pub fn spawn(
         scan_running: None,
         scan_probe: None,
         scan_tx: watch::Sender::new(None),
+        documents: DocumentHub::default(),
     };
     if let Some(sp) = parts.scan {
         c.scan_devices = Some(sp.devices);
@@ -526,6 +532,7 @@ pub fn spawn(
         status: c.status_tx.subscribe(),
         snapshot: c.snapshot_tx.subscribe(),
         scan: c.scan_tx.subscribe(),
+        documents: c.documents.clone(),
     };
     let thread = std::thread::Builder::new()
         .name("rig-controller".into())
@@ -688,7 +695,10 @@ impl Controller {
             ));
         };
         let setup = match (self.parts_setup)() {
-            Ok(s) => s,
+            Ok(mut s) => {
+                s.document_sink = Some(self.documents.sink());
+                s
+            }
             Err(e) => {
                 self.rig = Some(rig);
                 return Err(ApiError::internal(format!(
@@ -1071,7 +1081,13 @@ impl Controller {
             )));
         };
         let setup = make(plan);
-        match scans::start(devices, setup, &self.store_root, laser) {
+        match scans::start(
+            devices,
+            setup,
+            &self.store_root,
+            laser,
+            Some(self.documents.sink()),
+        ) {
             Ok(running) => {
                 let view = running.view();
                 tracing::info!(message = "Scan started.", scan_id = %view.id, points = view.total);

@@ -34,6 +34,7 @@
 
 pub mod api;
 pub mod controller;
+pub mod documents;
 pub mod error;
 pub mod guard;
 pub mod listener;

@@ -20,8 +20,8 @@ use serde::Serialize;
 
 use super::error::ApiError;
 use allphotons_engine::scan::{
-    create_scan, read_points, read_setup, report, run_scan, write_report, PointRecord, ScanDevices,
-    ScanEnd, ScanSetup,
+    create_scan, read_points, read_setup, report, run_scan_with, write_report, PointRecord,
+    ScanDevices, ScanEnd, ScanSetup,
 };
 
 /// Makes the [`ScanSetup`] (wall, hidden volume, devices) of a plan.
@@ -152,6 +152,7 @@ pub fn start(
     setup: ScanSetup,
     store: &Path,
     laser: &LaserLimits,
+    sink: Option<allphotons_runstore::documents::DocumentSink>,
 ) -> Result<Running, (ScanDevices, ApiError)> {
     if let Err(errors) = setup.plan.check_laser(laser, Path::new("request body")) {
         let field = errors
@@ -201,7 +202,7 @@ pub fn start(
     let thread = std::thread::Builder::new()
         .name("scan".into())
         .spawn(move || {
-            let result = run_scan(&dir, &mut devices, &c, |p, r| {
+            let result = run_scan_with(&dir, &mut devices, &c, sink, |p, r| {
                 let mut v = lock(&v);
                 v.done = p.done;
                 v.last_point = Some(r.clone());
