@@ -5,6 +5,7 @@
 
 mod client;
 mod cmd;
+mod logging;
 
 use clap::{Parser, Subcommand};
 
@@ -12,6 +13,10 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "allphotons", version, about)]
 struct Cli {
+    /// Log format on stderr, for every command: one human-readable line or one JSON object per
+    /// event (filtered by RUST_LOG; default `info` for serve, `warn` otherwise).
+    #[arg(long, global = true, value_enum, default_value_t = logging::LogFormat::Human)]
+    log_format: logging::LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -67,6 +72,13 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    allphotons_files::provenance::set_commit(env!("ALLPHOTONS_GIT_COMMIT"));
+    let level = if matches!(cli.command, Command::Serve(_)) {
+        "info"
+    } else {
+        "warn"
+    };
+    logging::init(cli.log_format, level);
     let result: anyhow::Result<()> = match cli.command {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Devices(a) => cmd::devices::run(a),

@@ -93,6 +93,89 @@ fn synth_then_recon_writes_the_documented_outputs() {
         .unwrap()
         .iter()
         .any(|f| f == "convergence.png"));
+    // Provenance: this build's version and commit, a UTC time, the command line and the
+    // SHA-256 of each input file, checked against an independent digest (sha256sum) where the
+    // machine has one.
+    let p = &v["provenance"];
+    assert_eq!(p["software"], "allphotons");
+    assert_eq!(p["version"], env!("CARGO_PKG_VERSION"));
+    // The commit the binary was built from: this checkout's HEAD (cargo built both from it).
+    let head = Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned());
+    assert_eq!(p["commit"], head.as_deref().unwrap_or("unknown"));
+    let utc = p["utc"].as_str().unwrap();
+    assert!(
+        utc.len() == 24 && utc.ends_with('Z') && utc.as_bytes()[10] == b'T',
+        "{utc}"
+    );
+    assert_eq!(p["command"][1], "recon");
+    assert_eq!(p["command"][2], meas.to_str().unwrap());
+    let inputs = p["inputs"].as_array().unwrap();
+    let names: Vec<&str> = inputs
+        .iter()
+        .map(|i| i["path"].as_str().unwrap().rsplit('/').next().unwrap())
+        .collect();
+    assert_eq!(names, ["scene.toml", "histogram.npy", "mask.npy"]);
+    for i in inputs {
+        let path = i["path"].as_str().unwrap();
+        assert_eq!(
+            i["bytes"].as_u64().unwrap(),
+            std::fs::metadata(path).unwrap().len()
+        );
+        if let Ok(o) = Command::new("sha256sum").arg(path).output() {
+            let text = String::from_utf8_lossy(&o.stdout);
+            assert_eq!(
+                i["sha256"].as_str().unwrap(),
+                text.split(' ').next().unwrap()
+            );
+        }
+    }
+    assert!(
+        v["settings"]["weights_detail"]["l1"].as_f64().is_some(),
+        "{}",
+        v["settings"]
+    );
+    assert_eq!(v["lateral"], "periodic");
+}
+
+/// Every command logs through tracing with `--log-format`: with RUST_LOG=info a recon's events
+/// reach stderr as JSON objects, and without RUST_LOG a successful one-shot command logs
+/// nothing below a warning.
+#[test]
+fn every_command_logs_in_the_format_asked_for() {
+    let tmp = tempfile::tempdir().unwrap();
+    let meas = tmp.path().join("m");
+    synth(&meas, &[]);
+    let run = |rust_log: Option<&str>| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_allphotons"));
+        cmd.args(["--log-format", "json", "recon"])
+            .arg(&meas)
+            .arg("--out")
+            .arg(tmp.path().join("r"));
+        match rust_log {
+            Some(level) => cmd.env("RUST_LOG", level),
+            None => cmd.env_remove("RUST_LOG"),
+        };
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        stderr(&o)
+    };
+    let quiet = run(None);
+    assert!(quiet.is_empty(), "{quiet}");
+    let verbose = run(Some("info"));
+    let lines: Vec<serde_json::Value> = verbose
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    assert!(!lines.is_empty(), "no events at RUST_LOG=info");
+    for l in &lines {
+        assert!(l["level"].is_string() && l["fields"].is_object(), "{l}");
+    }
 }
 
 #[test]

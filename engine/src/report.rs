@@ -139,6 +139,14 @@ pub fn run_recon_auto(
             "wall_time_s": f.wall,
         }));
         let passed = !t.biased;
+        tracing::info!(
+            message = "Model candidate fitted.",
+            model = model.model.name(),
+            background = background.name(),
+            z = t.z,
+            biased = t.biased,
+            wall_time_s = f.wall
+        );
         fits.push((model, f));
         if passed {
             break;
@@ -350,6 +358,16 @@ fn write_outputs(
     let text = serde_json::to_string_pretty(&result)?;
     std::fs::write(out.join("result.json"), text + "\n")
         .with_context(|| format!("cannot write {}", out.join("result.json").display()))?;
+    tracing::info!(
+        message = "Reconstruction written.",
+        folder = %m.dir.display(),
+        out = %out.display(),
+        model = model_name,
+        mu_s_prime_per_mm = rec.mu_s_prime,
+        mu_a_per_mm = rec.mu_a,
+        low_confidence = result["low_confidence"].as_bool().unwrap_or(false),
+        wall_time_s = wall
+    );
     Ok(ReconOutput { result, rec })
 }
 

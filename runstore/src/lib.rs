@@ -361,6 +361,7 @@ impl RunStore {
             recovery: None,
             laser_emitting_after: None,
             stopped_by: None,
+            provenance: Some(allphotons_files::provenance::Provenance::capture().to_json()),
             verified: None,
         };
         manifest::write(&dir, &manifest)?;
@@ -744,6 +745,7 @@ fn skeleton_manifest(id: &str) -> Manifest {
         recovery: None,
         laser_emitting_after: None,
         stopped_by: None,
+        provenance: None,
         verified: None,
     }
 }

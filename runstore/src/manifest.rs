@@ -166,6 +166,12 @@ pub struct Manifest {
     /// `until` target reached); None for other runs and for runs written before this field.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stopped_by: Option<String>,
+    /// Where the run came from (`files::provenance`): software version and commit, UTC time of
+    /// the start, the writing process's command line. The rig configuration, the request and
+    /// the scene are recorded in full above, so no input checksums. None for runs written
+    /// before this field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provenance: Option<serde_json::Value>,
     /// Filled by `RunStore::list` from a scan of the log; never written to `manifest.json`
     /// (ignored when read from it).
     #[serde(default, skip_serializing_if = "Option::is_none")]

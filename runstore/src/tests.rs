@@ -333,6 +333,15 @@ fn a_finished_run_has_its_counters_and_state_in_the_manifest() {
         }
     );
     assert_eq!(store.show(&id).unwrap(), m);
+    // Where it came from, read back from manifest.json.
+    let p = m
+        .provenance
+        .as_ref()
+        .expect("a new run records its provenance");
+    assert_eq!(p["software"], "allphotons");
+    assert_eq!(p["version"], env!("CARGO_PKG_VERSION"));
+    assert!(p["utc"].as_str().unwrap().ends_with('Z'));
+    assert!(p["command"].as_array().is_some_and(|c| !c.is_empty()));
     let (runs, problems) = store.list().unwrap();
     assert_eq!((runs.len(), problems.len()), (1, 0));
     let err = store.recover(&id).unwrap_err().to_string();

@@ -3,8 +3,8 @@
 //!
 //! The first line on stdout is `listening on http://ADDR` with the bound address (so
 //! `--listen 127.0.0.1:0` can be used and read back); everything else is tracing logs on
-//! stderr, human-readable or one JSON object per line (`--log-format json`), filtered by
-//! `RUST_LOG` (default `info`).
+//! stderr, human-readable or one JSON object per line (the global `--log-format json`),
+//! filtered by `RUST_LOG` (default `info` for `serve`; see `crate::logging`).
 //!
 //! Devices come from the rig file (`allphotons_engine::rig::open_devices`): the camera first
 //! (the PF32 through the vendor's library, or a `spad-usb` camera on USB by id or address),
@@ -23,22 +23,13 @@ use std::time::Duration;
 use allphotons_config::{parse_rig, DriverName, RigConfig};
 use allphotons_drivers::device::Instrument;
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::Args;
 
 use allphotons_engine::acquire::sim::sim_rig;
 use allphotons_engine::rig::Buses;
 use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_runstore::RunStore;
 use allphotons_service::{check_listen, controller::Parts, Options};
-
-/// Log output format.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum LogFormat {
-    /// One human-readable line per event.
-    Human,
-    /// One JSON object per event.
-    Json,
-}
 
 /// Arguments of `serve`.
 #[derive(Debug, Args)]
@@ -67,9 +58,6 @@ pub struct ServeArgs {
     /// Longest graceful shutdown on SIGINT/SIGTERM, s: abort, laser off, run finalized.
     #[arg(long, default_value_t = 10.0, value_name = "S")]
     pub shutdown_deadline_s: f64,
-    /// Log format on stderr.
-    #[arg(long, value_enum, default_value_t = LogFormat::Human)]
-    pub log_format: LogFormat,
     /// Seed of the simulated camera.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -77,19 +65,6 @@ pub struct ServeArgs {
     /// service then reopens it, as it would a real camera that was replugged).
     #[arg(long, value_name = "N", hide = true)]
     pub sim_disconnect_at_frame: Option<u64>,
-}
-
-fn init_logging(format: LogFormat) {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    // A second subscriber (tests calling `run` twice) is not an error worth stopping for.
-    let _ = match format {
-        LogFormat::Human => builder.try_init(),
-        LogFormat::Json => builder.json().try_init(),
-    };
 }
 
 fn load_rig(args: &ServeArgs) -> anyhow::Result<(RigConfig, String)> {
@@ -107,7 +82,6 @@ fn load_rig(args: &ServeArgs) -> anyhow::Result<(RigConfig, String)> {
 
 /// Runs `serve`.
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    init_logging(args.log_format);
     let (rig_config, rig_name) = load_rig(&args)?;
     let listen = args.listen.unwrap_or(rig_config.api.listen);
     let token = args.token.clone().or_else(|| rig_config.api.token.clone());
