@@ -12,6 +12,8 @@
 //! wavelength_nm = 628
 //! power_percent = 40
 //! max_tags = 1
+//! # until = "tag-mm:1"       # adaptive dwell: count each point in steps of dwell_s until
+//! # max_dwell_s = 10         # every tag's 1-sigma is <= 1 mm on every axis, for at most 10 s
 //! ```
 //!
 //! Grid points are visited row by row (x fastest), in the order a resumed scan relies on.
@@ -57,6 +59,14 @@ pub struct ScanFile {
     /// Most tags a localization may report.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_tags: Option<usize>,
+    /// Adaptive dwell: count each point until every tag's 1-sigma is at most P mm on every
+    /// axis (`"tag-mm:P"`), in steps of `dwell_s`, for at most `max_dwell_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub until: Option<String>,
+    /// Longest counting time per point and repeat of an adaptive scan, seconds (default 20 x
+    /// `dwell_s`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_dwell_s: Option<f64>,
 }
 
 /// A validated scan plan.
@@ -78,6 +88,45 @@ pub struct ScanPlan {
     pub power_percent: f64,
     /// Most tags a localization may report.
     pub max_tags: usize,
+    /// Adaptive dwell, when the plan asks for it (`until = "tag-mm:P"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adaptive: Option<AdaptiveDwell>,
+}
+
+/// A scan whose points each count until their tags are located well enough.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AdaptiveDwell {
+    /// The largest 1-sigma (any tag, any axis) that ends a point's counting, mm.
+    pub tag_mm: f64,
+    /// The longest a point counts, seconds; it ends there whatever the precision.
+    pub max_dwell_s: f64,
+}
+
+impl AdaptiveDwell {
+    /// Parses `until = "tag-mm:P"` (P in mm, positive); the error says what is expected.
+    pub fn parse_until(text: &str) -> Result<f64, String> {
+        let expected = "expected tag-mm:P with P the largest 1-sigma in mm, e.g. tag-mm:1";
+        let Some((name, value)) = text.split_once(':') else {
+            return Err(format!("{text:?}: {expected}"));
+        };
+        if name != "tag-mm" {
+            return Err(format!(
+                "{text:?}: a scan stops its points on tag precision only; {expected}"
+            ));
+        }
+        let mm: f64 = value
+            .trim()
+            .trim_end_matches("mm")
+            .trim()
+            .parse()
+            .map_err(|_| format!("{text:?}: {value:?} is not a number; {expected}"))?;
+        if !(mm.is_finite() && mm > 0.0) {
+            return Err(format!(
+                "{text:?}: the precision must be a positive number of mm, got {mm}"
+            ));
+        }
+        Ok(mm)
+    }
 }
 
 impl ScanPlan {
@@ -192,7 +241,27 @@ impl ScanPlan {
             wavelength_nm: file.wavelength_nm.unwrap_or(628.0),
             power_percent: file.power_percent.unwrap_or(40.0),
             max_tags: file.max_tags.unwrap_or(1),
+            adaptive: None,
         };
+        match (&file.until, file.max_dwell_s) {
+            (Some(text), max) => match AdaptiveDwell::parse_until(text) {
+                Ok(tag_mm) => {
+                    plan.adaptive = Some(AdaptiveDwell {
+                        tag_mm,
+                        max_dwell_s: max.unwrap_or(20.0 * plan.dwell_s),
+                    })
+                }
+                Err(e) => errors.push(err("scan.until", ConfigErrorKind::InvalidValue, e)),
+            },
+            (None, Some(_)) => errors.push(err(
+                "scan.max_dwell_s",
+                ConfigErrorKind::Conflict,
+                "only an adaptive scan (until = \"tag-mm:P\") has a longest dwell; dwell_s is \
+                 every point's counting time"
+                    .into(),
+            )),
+            (None, None) => {}
+        }
         plan.check_settings(count, source, &mut errors);
         if !errors.is_empty() {
             return Err(ConfigErrors(errors));
@@ -376,14 +445,35 @@ impl ScanPlan {
             ));
             return;
         }
+        let mut dwell_ok = dwell_ok;
+        if let Some(a) = self.adaptive {
+            // The step is dwell_s: the longest dwell must hold at least one step.
+            let ok = a.max_dwell_s.is_finite()
+                && a.max_dwell_s >= self.dwell_s
+                && a.max_dwell_s <= limits::MAX_SCAN_DWELL_S;
+            if !ok {
+                errors.push(err(
+                    "scan.max_dwell_s",
+                    format!(
+                        "must be in [dwell_s = {}, {}] s, got {}",
+                        self.dwell_s,
+                        limits::MAX_SCAN_DWELL_S,
+                        a.max_dwell_s
+                    ),
+                ));
+            }
+            dwell_ok &= ok;
+        }
+        // The longest a point can count: the adaptive limit, else the dwell.
+        let longest = self.adaptive.map_or(self.dwell_s, |a| a.max_dwell_s);
         if dwell_ok && settle_ok {
-            let total_s = acquisitions as f64 * (self.dwell_s + self.settle_s);
+            let total_s = acquisitions as f64 * (longest + self.settle_s);
             if !(total_s.is_finite() && total_s <= limits::MAX_SCAN_S) {
                 errors.push(err(
                     "scan.dwell_s",
                     format!(
                         "{n} points x {r} repeats x ({} s dwell + {} s settle) = {:.1} days; a scan may take at most {} days",
-                        self.dwell_s,
+                        longest,
                         self.settle_s,
                         total_s / 86_400.0,
                         limits::MAX_SCAN_S / 86_400.0

@@ -467,3 +467,108 @@ fn scans_through_the_service_refuse_bad_plans_report_progress_abort_and_finish()
         .status();
     assert!(child.wait().unwrap().success());
 }
+
+/// The points of a scan folder, in order.
+fn point_records(dir: &Path) -> Vec<serde_json::Value> {
+    points_recorded(dir)
+        .iter()
+        .map(|n| {
+            serde_json::from_slice(&std::fs::read(dir.join("points").join(n)).unwrap()).unwrap()
+        })
+        .collect()
+}
+
+/// The largest 1-sigma (any tag, any axis) of a point, mm.
+fn worst_sigma_mm(p: &serde_json::Value) -> f64 {
+    p["tags"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|t| t["uncertainty_m"].as_array().unwrap().clone())
+        .map(|s| s.as_f64().unwrap() * 1e3)
+        .fold(0.0, f64::max)
+}
+
+/// `scan --adaptive --until tag-mm:P`: each point counts in steps of the dwell until its tag's
+/// 1-sigma is within P mm on every axis. The Fisher sigma falls as 1/sqrt(photons), so a
+/// fixed-dwell scan of the same points predicts the counting time each needs,
+/// dwell x (sigma / P)^2: the adaptive points stop at precision, within P, at no less than
+/// that time less one step and at most 30 % more than it plus one step. A target that cannot
+/// be met in the longest dwell ends every point at its time limit.
+#[test]
+fn an_adaptive_scan_gives_each_point_the_dwell_its_precision_needs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let line = ["--x-mm", "10,40,2", "--z-mm", "10,40,2"];
+    let scan = |name: &str, extra: &[&str]| {
+        let dir = tmp.path().join(name);
+        let o = Command::new(BIN)
+            .args(["scan", "--sim", "--json"])
+            .args(line)
+            .args(["--dwell-s", "0.05", "--settle-s", "0.01", "--out"])
+            .arg(&dir)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        point_records(&dir)
+    };
+    let fixed = scan("fixed", &[]);
+    let target_mm = 1.0;
+    let adaptive = scan(
+        "adaptive",
+        &["--adaptive", "--until", "tag-mm:1", "--max-dwell-s", "3"],
+    );
+    assert_eq!((fixed.len(), adaptive.len()), (4, 4));
+    for (f, a) in fixed.iter().zip(&adaptive) {
+        assert!(f["stopped_by"].is_null(), "{f}");
+        assert_eq!(f["dwell_s"], 0.05);
+        let needed_s = 0.05 * (worst_sigma_mm(f) / target_mm).powi(2);
+        // The test means something only if the target needs several steps.
+        assert!(needed_s > 0.2, "{needed_s} s");
+        let dwell = a["dwell_s"].as_f64().unwrap();
+        assert_eq!(a["stopped_by"], "precision", "{a}");
+        assert!(worst_sigma_mm(a) <= target_mm, "{a}");
+        assert!(
+            dwell >= needed_s - 0.05 - 1e-9 && dwell <= 1.3 * needed_s + 0.05 + 1e-9,
+            "dwell {dwell} s, needed {needed_s} s"
+        );
+    }
+    let limited = scan(
+        "limited",
+        &[
+            "--adaptive",
+            "--until",
+            "tag-mm:0.01",
+            "--max-dwell-s",
+            "0.15",
+        ],
+    );
+    for p in &limited {
+        assert_eq!(p["stopped_by"], "time_limit", "{p}");
+        assert!((p["dwell_s"].as_f64().unwrap() - 0.15).abs() < 1e-9, "{p}");
+        assert!(worst_sigma_mm(p) > 0.01, "{p}");
+    }
+    // Refused by name before anything moves.
+    for (args, says) in [
+        (vec!["--adaptive"], "--until"),
+        (
+            vec!["--adaptive", "--until", "mu-a:2%"],
+            "scan.until: \"mu-a:2%\": a scan stops its points on tag precision only",
+        ),
+        (
+            vec!["--adaptive", "--until", "tag-mm:1", "--max-dwell-s", "0.01"],
+            "scan.max_dwell_s: must be in [dwell_s = 0.05, 3600] s, got 0.01",
+        ),
+    ] {
+        let o = Command::new(BIN)
+            .args(["scan", "--sim"])
+            .args(line)
+            .args(["--dwell-s", "0.05", "--out"])
+            .arg(tmp.path().join("refused"))
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(says), "{args:?}: {err}");
+    }
+}

@@ -127,6 +127,24 @@ pub struct PointRecord {
     pub tags: Vec<PointTag>,
     /// Start and end, milliseconds since the Unix epoch.
     pub unix_ms: (u64, u64),
+    /// Counting time, seconds (frames x frame period); None in folders written before it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dwell_s: Option<f64>,
+    /// What ended an adaptive point's counting: `precision` (every tag's 1-sigma within the
+    /// plan's `tag-mm`) or `time_limit` (its `max_dwell_s`); None for a fixed dwell.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopped_by: Option<String>,
+}
+
+/// Whether every tag of a localization is located within `tag_mm` (1-sigma, every axis); no
+/// tag is not precise.
+pub fn tags_within(tags: &[PointTag], tag_mm: f64) -> bool {
+    !tags.is_empty()
+        && tags.iter().all(|t| {
+            t.uncertainty_m
+                .iter()
+                .all(|s| s.is_finite() && s * 1e3 <= tag_mm)
+        })
 }
 
 /// How a call of [`run_scan`] ended.
@@ -466,26 +484,46 @@ fn scan_points(
                 continue;
             }
             let started = unix_ms();
-            let Some(counted) = count_photons(devices, plan, cancel)? else {
+            let locate = |image: &[u64]| -> Result<Vec<PointTag>, String> {
+                let image: Vec<f64> = image.iter().map(|&c| c as f64).collect();
+                localize(&wall, &image, &options)
+                    .map(|r| {
+                        r.tags
+                            .iter()
+                            .map(|t| PointTag {
+                                position_m: t.position,
+                                intensity: t.intensity,
+                                uncertainty_m: t.sigma,
+                                low_confidence: t.low_confidence,
+                            })
+                            .collect()
+                    })
+                    .map_err(|e| e.to_string())
+            };
+            // An adaptive point stops when its tags are located well enough.
+            let precise = |image: &[u64]| {
+                plan.adaptive
+                    .is_some_and(|a| locate(image).is_ok_and(|t| tags_within(&t, a.tag_mm)))
+            };
+            let Some(counted) = count_photons(devices, plan, cancel, precise)? else {
                 return Ok(ScanEnd::Cancelled);
             };
             let image: Vec<f64> = counted.image.iter().map(|&c| c as f64).collect();
-            let tags = match localize(&wall, &image, &options) {
-                Ok(r) => r
-                    .tags
-                    .iter()
-                    .map(|t| PointTag {
-                        position_m: t.position,
-                        intensity: t.intensity,
-                        uncertainty_m: t.sigma,
-                        low_confidence: t.low_confidence,
-                    })
-                    .collect(),
+            let tags = match locate(&counted.image) {
+                Ok(tags) => tags,
                 Err(e) => {
                     tracing::warn!(message = "No localization at this point.", point, repeat, error = %e);
                     Vec::new()
                 }
             };
+            let stopped_by = plan.adaptive.map(|_| {
+                if counted.precise {
+                    "precision"
+                } else {
+                    "time_limit"
+                }
+                .to_owned()
+            });
             let record = PointRecord {
                 point,
                 repeat,
@@ -496,6 +534,8 @@ fn scan_points(
                 photons: counted.image.iter().sum(),
                 tags,
                 unix_ms: (started, unix_ms()),
+                dwell_s: Some(counted.frames as f64 * plan.exposure_ms * 1e-3),
+                stopped_by,
             };
             let name = point_name(point, repeat);
             let (rows, cols) = setup.wall_shape;
@@ -603,16 +643,26 @@ struct Counted {
     image: Vec<u64>,
     frames: u64,
     dropped: u64,
+    /// An adaptive point's `precise` check ended it before its longest dwell.
+    precise: bool,
 }
 
-/// Counts for the plan's dwell with emission on; `None` when cancelled (emission is off again
-/// either way).
+/// Counts with emission on for the plan's dwell, or for an adaptive plan in steps of the dwell
+/// until `precise(image)` says so or its longest dwell has passed (emission stays on between
+/// the steps: the check runs on the image so far while the camera streams); `None` when
+/// cancelled (emission is off again either way).
 fn count_photons(
     devices: &mut ScanDevices,
     plan: &ScanPlan,
     cancel: &AtomicBool,
+    mut precise: impl FnMut(&[u64]) -> bool,
 ) -> anyhow::Result<Option<Counted>> {
-    let wanted = (plan.dwell_s / (plan.exposure_ms * 1e-3)).round().max(1.0) as u64;
+    let frames_in = |s: f64| (s / (plan.exposure_ms * 1e-3)).round().max(1.0) as u64;
+    let step = frames_in(plan.dwell_s);
+    let wanted = plan
+        .adaptive
+        .map_or(step, |a| frames_in(a.max_dwell_s).max(step));
+    let mut met = false;
     let frame_timeout = seconds(
         "frame timeout (20 frame periods)",
         (plan.exposure_ms * 1e-3 * 20.0).max(1.0),
@@ -645,6 +695,14 @@ fn count_photons(
                     *a += u64::from(v);
                 }
                 frames += 1;
+                if plan.adaptive.is_some()
+                    && frames % step == 0
+                    && frames < wanted
+                    && precise(&image)
+                {
+                    met = true;
+                    return Ok(true);
+                }
             }
         }
         Ok(true)
@@ -661,6 +719,7 @@ fn count_photons(
         image,
         frames,
         dropped,
+        precise: met,
     }))
 }
 

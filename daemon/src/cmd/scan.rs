@@ -36,7 +36,7 @@ pub struct ScanArgs {
     #[command(flatten)]
     pub daemon: crate::client::DaemonTarget,
     /// Plan file (`[scan]` section); the flags below override nothing when it is given.
-    #[arg(long, conflicts_with_all = ["x_mm", "z_mm", "resume"])]
+    #[arg(long, conflicts_with_all = ["x_mm", "z_mm", "resume", "adaptive"])]
     pub plan: Option<PathBuf>,
     /// Axis-0 grid: first,last,count (mm).
     #[arg(long, value_parser = parse_triple, requires = "z_mm")]
@@ -65,6 +65,17 @@ pub struct ScanArgs {
     /// Most tags per localization.
     #[arg(long)]
     pub max_tags: Option<usize>,
+    /// Adaptive dwell: each point counts in steps of --dwell-s until its tags are located as
+    /// well as --until asks (or --max-dwell-s has passed).
+    #[arg(long, requires = "until")]
+    pub adaptive: bool,
+    /// The precision an adaptive point stops at: `tag-mm:P`, every tag's 1-sigma at most P mm
+    /// on every axis.
+    #[arg(long, value_name = "tag-mm:P", requires = "adaptive")]
+    pub until: Option<String>,
+    /// Longest counting time of an adaptive point, s (default 20 x --dwell-s).
+    #[arg(long, requires = "adaptive")]
+    pub max_dwell_s: Option<f64>,
     /// New scan folder (in-process; the daemon chooses its own under its store).
     #[arg(long, required_unless_present_any = ["resume", "server", "config"])]
     pub out: Option<PathBuf>,
@@ -110,6 +121,8 @@ fn plan_of(a: &ScanArgs) -> anyhow::Result<ScanPlan> {
         wavelength_nm: a.wavelength_nm,
         power_percent: a.power,
         max_tags: a.max_tags,
+        until: a.until.clone(),
+        max_dwell_s: a.max_dwell_s,
     };
     Ok(ScanPlan::validate(file, Path::new("command line"))?)
 }

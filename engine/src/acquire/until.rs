@@ -93,8 +93,9 @@ impl FromStr for Precision {
             "mu-a" => Quantity::MuA,
             "tag-mm" => {
                 return Err(format!(
-                    "{text:?}: a tag precision is for scans (tags are localized per scan point), \
-                     not for a timed acquisition, which reconstructs a slab; {expected}"
+                    "{text:?}: a tag precision is for scans (tags are localized per scan point: \
+                     `scan --adaptive --until tag-mm:P`), not for a timed acquisition, which \
+                     reconstructs a slab; {expected}"
                 ))
             }
             _ => return Err(format!("{text:?}: unknown quantity {name:?}; {expected}")),
