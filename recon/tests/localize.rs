@@ -1032,3 +1032,23 @@ fn possibly_merged_flags_a_capped_pair_and_no_single_tag() {
     }
     println!("single tag, 20 draws: largest merge z {largest:.2}");
 }
+
+/// Early stopping: the forward pass stops at the first K that does not improve the criterion,
+/// so a K-free fit of a one-tag scene (max_tags 5) tries K = 1 and 2 only: at most 16
+/// Levenberg-Marquardt runs where all five K took 44, with K still right. (That every K of
+/// 1..5 is still found is `model_order_is_chosen_correctly_in_95_percent_of_scenes`.)
+#[test]
+fn a_k_free_fit_of_one_tag_stops_after_the_first_k_that_does_not_help() {
+    let w = wall(32);
+    let mut rng = StdRng::seed_from_u64(5);
+    let opts = LocalizeOptions::new(volume());
+    for _ in 0..10 {
+        let truth = random_scene(1, &mut rng);
+        let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, 1e6);
+        let y = poisson(&mean, &mut rng);
+        let r = localize(&w, &y, &opts).unwrap();
+        assert_eq!(r.k(), 1);
+        assert!(r.fits <= 16, "{} fits", r.fits);
+        assert!(r.candidates.iter().all(|c| c.k <= 2), "{:?}", r.candidates);
+    }
+}

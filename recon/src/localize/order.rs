@@ -1,6 +1,8 @@
 //! Parametric localization with model-order selection.
 //!
-//! For every K = 1..`max_tags` the tag model is fitted from several starts seeded from the image
+//! For K = 1, 2, ... up to `max_tags` (stopping after the first K that does not improve the
+//! criterion, so a one-tag scene costs the fits of K = 1 and 2 only) the tag model is fitted
+//! from several starts seeded from the image
 //! (local maxima of the smoothed image and of the residual of the K-1 fit, with the depth guessed
 //! from the spot width: FWHM ~ 1.533 h, docs/design.md 4.2 / docs/physics-references.md D.1), plus
 //! random starts in the hidden volume; on images of 48 x 48 pixels or more the starts run on the
@@ -334,6 +336,12 @@ pub fn localize(
     // Per K, the fit poorer backgrounds start from (the best start, or its full-resolution
     // polish when the starts ran on the binned image).
     let mut starts: Vec<Option<(TagModel, Fit)>> = vec![None; options.max_tags + 1];
+    // Early stop: the forward pass goes on to K + 1 only while K improved the best criterion
+    // so far. An extra tag that explains nothing costs its p ln N penalty (4 ln N, ~33 on
+    // 64 x 64 pixels) against a deviance gain of order chi-square(4), so past the scene's K
+    // the criterion rises; the later passes then cover K up to the one that rose.
+    let mut k_top = options.max_tags;
+    let mut best_forward = f64::INFINITY;
     for k in 1..=options.max_tags {
         let start_model = TagModel::new(seed_wall, k, start_bg, options.brightness, 1)?;
         let mut best_start: Option<Fit> = None;
@@ -358,6 +366,11 @@ pub fn localize(
         let Some(polished) = table[k][start_i].clone() else {
             continue;
         };
+        if polished.criterion >= best_forward {
+            k_top = k;
+            break;
+        }
+        best_forward = polished.criterion;
         if coarse.is_some() {
             // The K+1 starts are seeded on the binned image from this solution.
             let theta = seeder.refit_background(
@@ -387,7 +400,7 @@ pub fn localize(
     // from the start. A candidate that cannot beat the best criterion found so far is given up
     // once that is clear (see `LmSettings::give_up`).
     let n_f = image.len() as f64;
-    for k in 1..=options.max_tags {
+    for k in 1..=k_top {
         let (Some((start_model, start)), Some(first)) =
             (starts[k].clone(), table[k][start_i].clone())
         else {
@@ -423,7 +436,7 @@ pub fn localize(
     // Floor pass: every (K, background) model again with the second-bounce floor term, from
     // its fit with the floor albedo at its least-squares value.
     if let Some(floor) = &options.floor {
-        for k in 1..=options.max_tags {
+        for k in 1..=k_top {
             for i in 0..nbg {
                 let Some(from) = table[k][i].clone() else {
                     continue;
@@ -445,7 +458,7 @@ pub fn localize(
     }
     // Backward pass: drop the tag of the best K solution that costs least, refit with K-1; this
     // removes phantoms that the forward pass kept and finds K-1 solutions it missed.
-    for k in (2..=options.max_tags).rev() {
+    for k in (2..=k_top).rev() {
         let Some(from) = best_of(&table[k]) else {
             continue;
         };
