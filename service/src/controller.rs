@@ -1018,7 +1018,7 @@ impl Controller {
         match laser.status() {
             Ok(s) => {
                 self.laser.emitting = Some(s.emission);
-                self.laser.interlock = Some(format!("{:?}", s.interlock).to_lowercase());
+                self.laser.interlock = Some(s.interlock.describe());
                 // An AOTF on a link of its own is part of the source: losing it loses the
                 // source (reopened with the laser).
                 if let Some(Err(error)) = rig.source.as_aotf().map(|a| a.check_link()) {

@@ -57,6 +57,17 @@ pub enum Interlock {
     },
 }
 
+impl Interlock {
+    /// The status word: `ok`, `needs-reset`, or `open: <the laser's reason>`.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Ok => "ok".to_owned(),
+            Self::NeedsReset => "needs-reset".to_owned(),
+            Self::Open { reason } => format!("open: {reason}"),
+        }
+    }
+}
+
 /// A laser status snapshot.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LaserStatus {
