@@ -156,9 +156,41 @@ fn each_crate_knows_less_than_the_one_above_it() {
         ),
         // The service serves the engine: no command line.
         ("allphotons-service", &["clap", "allphotons-daemon"]),
+        // The studies are built on the engine and the numerics, never on the service or the
+        // command line (their clap structs live in the daemon's `bench` command).
+        (
+            "allphotons-studies",
+            &[
+                "clap",
+                "allphotons-daemon",
+                "allphotons-service",
+                "axum",
+                "hyper",
+                "tokio",
+                "ureq",
+            ],
+        ),
     ];
+    // Nothing below the command line depends on the studies: only `allphotons bench` calls them.
+    let below_the_cli = [
+        "allphotons-config",
+        "allphotons-recon",
+        "allphotons-drivers",
+        "allphotons-sim-devices",
+        "allphotons-files",
+        "allphotons-runstore",
+        "allphotons-engine",
+        "allphotons-service",
+        "allphotons-pf32-sim",
+    ];
+    let studies: &[&str] = &["allphotons-studies"];
+    let forbidden: Vec<(&str, &[&str])> = forbidden
+        .iter()
+        .copied()
+        .chain(below_the_cli.iter().map(|k| (*k, studies)))
+        .collect();
     let mut wrong = Vec::new();
-    for (krate, not) in forbidden {
+    for (krate, not) in &forbidden {
         assert!(
             g.contains_key(*krate),
             "{krate} is not in the workspace graph"
@@ -180,6 +212,7 @@ fn each_crate_knows_less_than_the_one_above_it() {
         "allphotons-service",
         "allphotons-runstore",
         "allphotons-files",
+        "allphotons-studies",
     ] {
         assert!(
             g["allphotons-daemon"].contains(dep),
@@ -218,6 +251,7 @@ fn driver_names_live_only_in_the_registry() {
         "runstore",
         "engine",
         "service",
+        "studies",
         "daemon",
         "pf32-sim",
     ] {

@@ -17,6 +17,7 @@
 //! Emission is on only inside an `EmissionGuard`, which switches it off on every path out.
 
 pub mod acquire;
+pub mod cases;
 pub mod report;
 pub mod rig;
 pub mod scan;

@@ -1,22 +1,12 @@
-//! `allphotons bench ...`: timings printed as figures (never asserted in tests).
-//!
-//! `bench recon` times, on the same synthetic 32 x 32 x 64 case (2 x 8 mm slab, "A" mask):
-//! the thesis schedule in-process, allphotons' default schedule in-process, the whole
-//! `allphotons recon` process, one streaming update, and the peak memory. When the JAX
-//! reference (`api_jax.py`, see [`super::reference`]) runs, it is timed on the same
-//! folder in the same run and the ratio printed.
+//! `allphotons bench ...`: the command line of the bench studies. The studies themselves
+//! (timings printed as figures, never asserted in tests; the accuracy studies that write
+//! docs/bench; the Python reference runs) live in the `allphotons-studies` crate: this module
+//! holds their clap structs, turns each into the study's plain options and calls it.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
-use std::time::Instant;
+use std::path::PathBuf;
 
-use allphotons_recon::scatter::{reconstruct, Forward, Settings, Streaming};
+use allphotons_studies::{ingest, localize, scatter, spad, speed, tags, throughput};
 use clap::{Args, Subcommand};
-use serde_json::json;
-
-use super::synth::{write_scatter, ScatterArgs};
-use allphotons_engine::scatter_setup::{measurement_scene, to_tyx};
-use allphotons_files::folder;
 
 /// What to time.
 #[derive(Debug, Subcommand)]
@@ -24,29 +14,47 @@ pub enum BenchCommand {
     /// Through-scattering reconstruction.
     Recon(BenchReconArgs),
     /// Tag localization: one tag, and K selection up to 5, against the SciPy reference.
-    Localize(super::localize::BenchLocalizeArgs),
+    Localize(BenchLocalizeArgs),
     /// Monte Carlo photon transport: scattering events/s per core and photons/s.
     Mc(BenchMcArgs),
     /// Acquisition engine ingest (frames/s, photons/s, zero drops) and live snapshot latency.
-    Ingest(super::bench_ingest::BenchIngestArgs),
+    Ingest(BenchIngestArgs),
     /// SPAD frame decoding + histogramming, timestamps per second on one core.
-    Spad(super::bench_spad::BenchSpadArgs),
+    Spad(BenchSpadArgs),
     /// Scattering study: error in mu_s', mu_a and the target against compute time (Pareto).
-    ScatterPareto(super::bench_study::ParetoArgs),
+    ScatterPareto(ParetoArgs),
     /// Scattering study: accuracy against photon budget on Monte Carlo replay data.
-    ScatterPhotons(super::bench_study::PhotonsArgs),
+    ScatterPhotons(PhotonsArgs),
     /// Scattering study: model choice (kernel, model, lateral, mu_a) on Monte Carlo data.
-    ScatterModels(super::bench_study::ModelsArgs),
+    ScatterModels(ModelsArgs),
     /// Tag study: parametric vs OMP vs NNLS against time, photons (with the CRB), spacing of
     /// two tags, K selection for 1-5 tags and floor clutter (`--only` picks parts).
-    Tags(super::bench_tags::TagsArgs),
+    Tags(TagsArgs),
     /// All three scattering studies into one folder (docs/bench).
-    AllScatter(super::bench_study::AllArgs),
+    AllScatter(AllArgs),
     /// One table of ingest, Monte Carlo, reconstruction and localization speed, each next to
     /// its reference measured in the same run.
-    Throughput(super::bench_throughput::ThroughputArgs),
+    Throughput(ThroughputArgs),
     /// Every study (scattering, tags, throughput) into one folder (docs/bench).
-    All(super::bench_throughput::BenchAllArgs),
+    All(BenchAllArgs),
+}
+
+/// Runs a `bench` subcommand.
+pub fn run(command: BenchCommand) -> anyhow::Result<()> {
+    match command {
+        BenchCommand::Recon(a) => speed::recon(a.into()),
+        BenchCommand::Localize(a) => localize::bench(a.into()),
+        BenchCommand::Mc(a) => speed::mc(a.into()),
+        BenchCommand::Ingest(a) => ingest::run(a.into()),
+        BenchCommand::Spad(a) => spad::spad(a.into()),
+        BenchCommand::ScatterPareto(a) => scatter::pareto(a.into()),
+        BenchCommand::ScatterPhotons(a) => scatter::photons(a.into()),
+        BenchCommand::ScatterModels(a) => scatter::models(a.into()),
+        BenchCommand::Tags(a) => tags::tags(a.into()),
+        BenchCommand::AllScatter(a) => scatter::all(a.into()),
+        BenchCommand::Throughput(a) => throughput::throughput(a.into()),
+        BenchCommand::All(a) => throughput::all(a.into()),
+    }
 }
 
 /// Arguments of `bench mc`.
@@ -98,359 +106,356 @@ pub struct BenchReconArgs {
     pub json: bool,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
+/// Arguments of `bench ingest`.
+#[derive(Debug, Args, Clone)]
+pub struct BenchIngestArgs {
+    /// Seconds per engine run.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Work folder (run store of the benchmark's runs; removed afterwards).
+    #[arg(long, default_value = "bench-out/ingest")]
+    pub out: PathBuf,
+    /// A PF32 library to measure the PF32 driver on (the simulated one:
+    /// target/release/liballphotons_pf32_sim.so after `cargo build --release -p
+    /// allphotons-pf32-sim`); without it that row is not measured.
+    #[arg(long)]
+    pub pf32_library: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
-fn time_it<F: FnMut()>(repeat: usize, mut f: F) -> f64 {
-    median(
-        (0..repeat.max(1))
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64()
-            })
-            .collect(),
-    )
+/// Arguments of `bench spad`.
+#[derive(Debug, Args)]
+pub struct BenchSpadArgs {
+    /// Frames per pass.
+    #[arg(long, default_value_t = 4096)]
+    pub frames: usize,
+    /// Fraction of pixels with a photon in each frame (0-1).
+    #[arg(long, default_value_t = 1.0)]
+    pub occupancy: f64,
+    /// Passes per figure (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    pub repeat: usize,
+    /// Code distribution: `uniform` over 1-1023 (worst case for the cache) or `pulse` (a
+    /// 20-code-wide Gaussian peak at code 600 with an exponential tail, like a TCSPC decay).
+    #[arg(long, default_value = "pulse")]
+    pub codes: String,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
-fn peak_rss_mib() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
+/// Arguments of `bench scatter-pareto`.
+#[derive(Debug, Args, Clone)]
+pub struct ParetoArgs {
+    /// Output folder (CSV, PNG, markdown; the synthetic case goes to `case/` inside it).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Repetitions per timing (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// Photons of the synthetic case.
+    #[arg(long, default_value_t = 1e7)]
+    pub photons: f64,
+    /// Pixels per side of the synthetic case.
+    #[arg(long, default_value_t = 32)]
+    pub pixels: usize,
+    /// Time bins of the synthetic case.
+    #[arg(long, default_value_t = 64)]
+    pub bins: usize,
+    /// Monte Carlo measurement folder (with mask.npy and a [truth] table).
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
+    pub mc_folder: PathBuf,
+    /// Leave out the Monte Carlo folder.
+    #[arg(long)]
+    pub no_mc: bool,
+    /// Only these methods (comma-separated names from the table; default all).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
 }
 
-fn run_reference(
-    python: &str,
-    script: Option<&Path>,
-    case: &Path,
-    out: &Path,
-    repeat: usize,
-) -> Result<serde_json::Value, String> {
-    let repeat = repeat.to_string();
-    super::reference::run_json(
-        python,
-        script,
-        [
-            case.as_os_str(),
-            "--out".as_ref(),
-            out.as_os_str(),
-            "--repeat".as_ref(),
-            repeat.as_ref(),
-        ],
-    )
+/// Arguments of `bench scatter-photons`.
+#[derive(Debug, Args, Clone)]
+pub struct PhotonsArgs {
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Monte Carlo replay data.
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a/photons.replay")]
+    pub replay: PathBuf,
+    /// Measurement folder whose scene.toml and mask.npy describe the replay data.
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
+    pub folder: PathBuf,
+    /// Expected counts in the whole cube (comma-separated).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "1e7,3e6,1e6,3e5,1e5,3e4,1e4,5e3"
+    )]
+    pub budgets: Vec<f64>,
+    /// Poisson draws per budget (seeds 1..=N).
+    #[arg(long, default_value_t = 1)]
+    pub draws: u64,
+    /// Only these methods (comma-separated; default all).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
 }
 
-/// Measures `bench recon`'s figures; the JSON report.
-pub fn measure_recon(a: &BenchReconArgs) -> anyhow::Result<serde_json::Value> {
-    let case = a.out.join("case");
-    let synth = ScatterArgs::defaults(&case);
-    write_scatter(&synth)?;
-    let m = folder::load_measurement(&case)?;
-    let scene = measurement_scene(&m, &synth.model.to_model()?)?;
-    let b = to_tyx(&m.histogram);
-    let forward = Forward::new(scene);
-    let thesis = time_it(a.repeat, || {
-        reconstruct(&forward, &b, &Settings::thesis()).expect("valid case");
-    });
-    let default = time_it(a.repeat, || {
-        reconstruct(&forward, &b, &Settings::default()).expect("valid case");
-    });
-    // Streaming: warm up on half the photons, then time single updates adding 1 % more each.
-    let s = Streaming::new(&forward, Settings::default());
-    let half: Vec<f64> = b.iter().map(|v| (v * 0.5).floor()).collect();
-    let (mut st, _) = s.step(s.start(), &half)?;
-    let inc: Vec<f64> = b.iter().map(|v| (v * 0.01).floor()).collect();
-    let mut steps = Vec::new();
-    for _ in 0..(5 * a.repeat.max(1)) {
-        let t = Instant::now();
-        let (next, _) = s.step(st, &inc)?;
-        steps.push(t.elapsed().as_secs_f64());
-        st = next;
-    }
-    let stream = median(steps);
-    let exe = std::env::current_exe()?;
-    let rec_out = a.out.join("recon");
-    let process = time_it(a.repeat, || {
-        let st = Command::new(&exe)
-            .arg("recon")
-            .arg(&case)
-            .arg("--out")
-            .arg(&rec_out)
-            .arg("--json")
-            .output();
-        assert!(
-            st.map(|o| o.status.success()).unwrap_or(false),
-            "allphotons recon failed"
-        );
-    });
-    let python = super::reference::python(a.reference_python.as_deref());
-    let script = super::reference::script(a.reference_script.as_deref(), "api_jax.py");
-    let reference = run_reference(
-        &python,
-        script.as_deref(),
-        &case,
-        &a.out.join("ref-out"),
-        a.repeat,
-    );
-    let ref_run = reference
-        .as_ref()
-        .ok()
-        .and_then(|r| r["timing"]["run_s"].as_f64());
-    let report = json!({
-        "case": "32x32x64, 2 x 8 mm slab, mu_s' = 1/mm, n = 1.4, \"A\" mask, 1e7 photons",
-        "thesis_schedule_s": thesis,
-        "default_schedule_s": default,
-        "recon_process_s": process,
-        "streaming_update_s": stream,
-        "peak_rss_mib": peak_rss_mib(),
-        "reference": match &reference { Ok(r) => json!({"run_s": r["timing"]["run_s"], "compile_s": r["timing"]["compile_s"], "mu_s_prime_per_mm": r["mu_s_prime_per_mm"]}), Err(e) => json!({"unavailable": e}) },
-        "reference_run_over_recon_process": ref_run.map(|r| r / process),
-        "reference_run_over_thesis_schedule": ref_run.map(|r| r / thesis),
-    });
-    Ok(report)
+/// Arguments of `bench scatter-models`.
+#[derive(Debug, Args, Clone)]
+pub struct ModelsArgs {
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Monte Carlo folder with the "A" mask.
+    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
+    pub mask_folder: PathBuf,
+    /// Monte Carlo folder of the clear slab (no mask).
+    #[arg(long, default_value = "sim-devices/data/slab2x8-clear")]
+    pub clear_folder: PathBuf,
 }
 
-fn bench_recon(a: BenchReconArgs) -> anyhow::Result<()> {
-    let report = measure_recon(&a)?;
-    let g = |k: &str| report[k].as_f64().unwrap_or(f64::NAN);
-    let (thesis, default, process, stream) = (
-        g("thesis_schedule_s"),
-        g("default_schedule_s"),
-        g("recon_process_s"),
-        g("streaming_update_s"),
-    );
-    let ref_run = report["reference"]["run_s"].as_f64();
-    let reference: Result<(), String> = match report["reference"]["unavailable"].as_str() {
-        Some(e) => Err(e.to_owned()),
-        None => Ok(()),
-    };
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        println!("case: {}", report["case"].as_str().unwrap_or(""));
-        println!(
-            "thesis schedule (RMSProp + ADMM, 3 rounds), in-process: {:.3} s",
-            thesis
-        );
-        println!(
-            "default schedule (LM + ADMM until mu_s settles):        {:.3} s",
-            default
-        );
-        println!(
-            "whole `allphotons recon` process:                        {:.3} s",
-            process
-        );
-        println!(
-            "one streaming update:                                    {:.1} ms",
-            stream * 1e3
-        );
-        if let Some(p) = report["peak_rss_mib"].as_f64() {
-            println!(
-                "peak memory (this process):                              {:.0} MiB",
-                p
-            );
+/// Arguments of `bench all-scatter`.
+#[derive(Debug, Args, Clone)]
+pub struct AllArgs {
+    /// Output folder (docs/bench in the repository).
+    #[arg(long, default_value = "docs/bench")]
+    pub out: PathBuf,
+    /// Repetitions per timing in the Pareto study.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+}
+
+/// Arguments of `bench tags`.
+#[derive(Debug, Args, Clone)]
+pub struct TagsArgs {
+    /// Output folder (docs/bench in the repository).
+    #[arg(long, default_value = "docs/bench")]
+    pub out: PathBuf,
+    /// Poisson draws per point (the photons part uses 4x as many).
+    #[arg(long, default_value_t = 5)]
+    pub draws: usize,
+    /// Parts to run (default all): pareto, photons, spacing, order, clutter.
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+    /// The small, fast subset the CI regression test runs: fewer methods, budgets, spacings
+    /// and scenes (a few seconds).
+    #[arg(long)]
+    pub ci: bool,
+}
+
+/// Arguments of `bench throughput`.
+#[derive(Debug, Args, Clone)]
+pub struct ThroughputArgs {
+    /// Output folder (docs/bench in the repository): throughput.md, throughput.json.
+    #[arg(long, default_value = "docs/bench")]
+    pub out: PathBuf,
+    /// Work folder for the cases (removed afterwards).
+    #[arg(long, default_value = "bench-out/throughput")]
+    pub work: PathBuf,
+    /// Python with jax (recon reference) and scipy + scikit-learn (localization reference);
+    /// env ALLPHOTONS_REF_PYTHON, else python3.
+    #[arg(long)]
+    pub reference_python: Option<String>,
+    /// Folder of the Python references (`api_jax.py`, `localize_scipy.py`; not shipped); env
+    /// ALLPHOTONS_REFERENCE_DIR.
+    #[arg(long)]
+    pub reference_dir: Option<PathBuf>,
+    /// Seconds per ingest run.
+    #[arg(long, default_value_t = 3.0)]
+    pub ingest_seconds: f64,
+    /// Monte Carlo photons (2 x 8 mm slab, all cores).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub mc_photons: u64,
+}
+
+/// Arguments of `bench all`.
+#[derive(Debug, Args, Clone)]
+pub struct BenchAllArgs {
+    /// Output folder (docs/bench in the repository).
+    #[arg(long, default_value = "docs/bench")]
+    pub out: PathBuf,
+    /// Python for the references (see `bench throughput`).
+    #[arg(long)]
+    pub reference_python: Option<String>,
+    /// Folder of the Python references (`api_jax.py`, `localize_scipy.py`; not shipped); env
+    /// ALLPHOTONS_REFERENCE_DIR.
+    #[arg(long)]
+    pub reference_dir: Option<PathBuf>,
+    /// Poisson draws per point of the tag study.
+    #[arg(long, default_value_t = 5)]
+    pub draws: usize,
+}
+/// Arguments of `bench localize`.
+#[derive(Debug, Clone, Args)]
+pub struct BenchLocalizeArgs {
+    /// Work folder for the synthetic cases.
+    #[arg(long, default_value = "bench-out/localize")]
+    pub out: PathBuf,
+    /// Repetitions per figure (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    pub repeat: usize,
+    /// Pixels per side of the benchmark images.
+    #[arg(long, default_value_t = 64)]
+    pub pixels: usize,
+    /// Python interpreter for the SciPy reference (env ALLPHOTONS_REF_PYTHON, else python3).
+    #[arg(long)]
+    pub reference_python: Option<String>,
+    /// The SciPy reference script (default: `localize_scipy.py` in
+    /// `$ALLPHOTONS_REFERENCE_DIR`; not shipped, so without either the reference is not run).
+    #[arg(long)]
+    pub reference_script: Option<PathBuf>,
+    /// Run only this case.
+    #[arg(long, value_parser = ["one_tag", "k_up_to_5"])]
+    pub case: Option<String>,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+// The flags, as the studies' plain options (field for field).
+
+impl From<BenchMcArgs> for speed::McOptions {
+    fn from(a: BenchMcArgs) -> Self {
+        speed::McOptions {
+            photons: a.photons,
+            thesis_photons: a.thesis_photons,
+            threads: a.threads,
+            reference_python: a.reference_python,
+            reference_script: a.reference_script,
+            reference_photons: a.reference_photons,
+            json: a.json,
         }
-        match (&reference, ref_run) {
-            (Ok(_), Some(r)) => {
-                println!(
-                    "JAX reference compiled run:                              {:.3} s",
-                    r
-                );
-                println!(
-                    "reference / recon process: {:.1}x; reference / thesis schedule: {:.1}x",
-                    r / process,
-                    r / thesis
-                );
-            }
-            (Err(e), _) => println!("JAX reference not run: {e}"),
-            _ => println!("JAX reference gave no timing"),
+    }
+}
+
+impl From<BenchReconArgs> for speed::ReconOptions {
+    fn from(a: BenchReconArgs) -> Self {
+        speed::ReconOptions {
+            out: a.out,
+            repeat: a.repeat,
+            reference_python: a.reference_python,
+            reference_script: a.reference_script,
+            json: a.json,
         }
     }
-    Ok(())
 }
 
-/// Runs a `bench` subcommand.
-pub fn run(command: BenchCommand) -> anyhow::Result<()> {
-    match command {
-        BenchCommand::Recon(a) => bench_recon(a),
-        BenchCommand::Localize(a) => super::localize::bench(a),
-        BenchCommand::Mc(a) => bench_mc(a),
-        BenchCommand::Ingest(a) => super::bench_ingest::run(a),
-        BenchCommand::Spad(a) => super::bench_spad::bench_spad(a),
-        BenchCommand::ScatterPareto(a) => super::bench_study::pareto(a),
-        BenchCommand::ScatterPhotons(a) => super::bench_study::photons(a),
-        BenchCommand::ScatterModels(a) => super::bench_study::models(a),
-        BenchCommand::Tags(a) => super::bench_tags::tags(a),
-        BenchCommand::AllScatter(a) => super::bench_study::all(a),
-        BenchCommand::Throughput(a) => super::bench_throughput::throughput(a),
-        BenchCommand::All(a) => super::bench_throughput::all(a),
-    }
-}
-
-/// The figure issue 4 quotes for MCX-CL on the PoCL CPU device of the 2-core development
-/// machine: 4e7 photons through the 2 x 8 mm slab (mu_s' = 1/mm isotropic, n = 1.4, plane
-/// wave) in about 270 s. Printed beside the peer run of the same session.
-const MCXCL_PHOTONS_PER_S: f64 = 4e7 / 270.0;
-
-/// User + system CPU time of this process, s, from `/proc/self/stat` (Linux; clock ticks of
-/// 1/100 s, the kernel's USER_HZ on every Linux platform we build for); `None` elsewhere.
-fn process_cpu_s() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // Fields after the command name, which is in parentheses and may hold spaces.
-    let rest = stat.rsplit_once(')')?.1;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i)?.parse::<f64>().ok();
-    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name.
-    Some((ticks(11)? + ticks(12)?) / 100.0)
-}
-
-/// Measures `bench mc`'s figures; the JSON report.
-pub fn measure_mc(a: &BenchMcArgs) -> anyhow::Result<serde_json::Value> {
-    use allphotons_sim_devices::mc::{run, Absorption, Settings, Slab, Source};
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let time = |slab: &Slab, source: Source, photons: u64, threads: usize, similarity: bool| {
-        let mut s = Settings::new(photons, 1);
-        s.threads = threads;
-        s.absorption = Absorption::White;
-        s.similarity = similarity;
-        let (t, cpu0) = (Instant::now(), process_cpu_s());
-        let o = run(slab, None, source, &s)?;
-        let wall = t.elapsed().as_secs_f64();
-        // CPU time of the process over the run: on a shared machine the wall clock also
-        // counts the time other jobs held the cores, CPU time does not.
-        let cpu = process_cpu_s().zip(cpu0).map(|(b, a)| b - a);
-        let used = if threads == 0 {
-            cores
-        } else {
-            threads.min(cores)
-        };
-        anyhow::Ok(json!({
-            "photons": photons,
-            "threads": used,
-            "wall_s": wall,
-            "photons_per_s": photons as f64 / wall,
-            "scattering_events_per_s": o.scattering_events as f64 / wall,
-            "scattering_events_per_s_per_core": o.scattering_events as f64 / wall / used as f64,
-            "events_per_photon": o.scattering_events as f64 / photons as f64,
-            "cpu_s": cpu,
-            "scattering_events_per_cpu_s": cpu
-                .filter(|c| *c > 0.0)
-                .map(|c| o.scattering_events as f64 / c),
-            "transmittance": o.transmittance.value,
-        }))
-    };
-    // The 2 x 8 mm slab of the issue: 16 mm, mu_s' = 1/mm isotropic, n = 1.4, plane wave.
-    let small = Slab {
-        thickness_mm: 16.0,
-        mu_a: 0.0,
-        mu_s: 1.0,
-        g: 0.0,
-        n: 1.4,
-        n_outside: 1.0,
-    };
-    let plane = Source::Uniform {
-        half_width_mm: 40.0,
-    };
-    // The thesis simulation case (docs/physics-references.md E): 30 mm, mu_s = 20/mm, g = 0.9,
-    // mu_a = 0.01/mm, n = 1.
-    let thesis = Slab {
-        thickness_mm: 30.0,
-        mu_a: 0.01,
-        mu_s: 20.0,
-        g: 0.9,
-        n: 1.0,
-        n_outside: 1.0,
-    };
-    let quarter = (a.photons / 4).max(1);
-    // The peer first, on the idle machine's cores, then ours: the same slab in the same run.
-    let python = super::reference::python(a.reference_python.as_deref());
-    let peer = super::reference::run_json(
-        &python,
-        Some(&a.reference_script),
-        ["--photons".to_string(), a.reference_photons.to_string()],
-    );
-    let report = json!({
-        "cores": cores,
-        "slab_2x8mm": {
-            "one_core": time(&small, plane, quarter, 1, false)?,
-            "all_cores": time(&small, plane, a.photons, a.threads, false)?,
-            "mcx_cl_reported_photons_per_s": MCXCL_PHOTONS_PER_S,
-            "mcx_cl_same_run": match &peer {
-                Ok(v) => v.clone(),
-                Err(e) => json!({"unavailable": e}),
-            },
-        },
-        "thesis_30mm_g0.9": {
-            "one_core": time(&thesis, plane, (a.thesis_photons / 4).max(1), 1, false)?,
-            "all_cores": time(&thesis, plane, a.thesis_photons, a.threads, false)?,
-            "similarity_all_cores": time(&thesis, plane, a.thesis_photons * 10, a.threads, true)?,
-        },
-    });
-    Ok(report)
-}
-
-fn bench_mc(a: BenchMcArgs) -> anyhow::Result<()> {
-    let report = measure_mc(&a)?;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-        return Ok(());
-    }
-    let line = |name: &str, v: &serde_json::Value| {
-        println!(
-            "{name:<44} {:>9.3e} photons/s  {:>9.3e} events/s/core  {:>9.3e} events/CPU-s  {:>7.1} events/photon  ({} threads, {:.2} s)",
-            v["photons_per_s"].as_f64().unwrap_or(0.0),
-            v["scattering_events_per_s_per_core"].as_f64().unwrap_or(0.0),
-            v["scattering_events_per_cpu_s"].as_f64().unwrap_or(f64::NAN),
-            v["events_per_photon"].as_f64().unwrap_or(0.0),
-            v["threads"],
-            v["wall_s"].as_f64().unwrap_or(0.0),
-        )
-    };
-    let s = &report["slab_2x8mm"];
-    line(
-        "2 x 8 mm slab, mu_s' = 1/mm, n = 1.4: 1 core",
-        &s["one_core"],
-    );
-    line("2 x 8 mm slab: all cores", &s["all_cores"]);
-    let ours = s["all_cores"]["photons_per_s"].as_f64().unwrap_or(0.0);
-    let peer = &s["mcx_cl_same_run"];
-    match peer.get("unavailable") {
-        None => {
-            let v = peer;
-            let theirs = v["photons_per_s"].as_f64().unwrap_or(f64::NAN);
-            println!(
-                "{:<44} {:>9.3e} photons/s  (this run, {} photons on {}; allphotons/MCX-CL {:.1}x)",
-                "MCX-CL, same slab, all cores",
-                theirs,
-                v["photons"],
-                v["device"].as_str().unwrap_or("?"),
-                ours / theirs
-            );
+impl From<BenchIngestArgs> for ingest::IngestOptions {
+    fn from(a: BenchIngestArgs) -> Self {
+        ingest::IngestOptions {
+            seconds: a.seconds,
+            out: a.out,
+            pf32_library: a.pf32_library,
+            json: a.json,
         }
-        Some(e) => println!(
-            "{:<44} not run here: {}",
-            "MCX-CL, same slab",
-            e.as_str().unwrap_or("?")
-        ),
     }
-    println!(
-        "{:<44} {:>9.3e} photons/s  (figure quoted in issue 4; allphotons/quoted {:.1}x)",
-        "MCX-CL as quoted, same slab, 2 cores",
-        MCXCL_PHOTONS_PER_S,
-        ours / MCXCL_PHOTONS_PER_S
-    );
-    let t = &report["thesis_30mm_g0.9"];
-    line(
-        "thesis 30 mm, mu_s = 20/mm, g = 0.9: 1 core",
-        &t["one_core"],
-    );
-    line("thesis: all cores", &t["all_cores"]);
-    line(
-        "thesis, similarity (mu_s = 2/mm, g = 0)",
-        &t["similarity_all_cores"],
-    );
-    Ok(())
+}
+
+impl From<BenchSpadArgs> for spad::SpadOptions {
+    fn from(a: BenchSpadArgs) -> Self {
+        spad::SpadOptions {
+            frames: a.frames,
+            occupancy: a.occupancy,
+            repeat: a.repeat,
+            codes: a.codes,
+            json: a.json,
+        }
+    }
+}
+
+impl From<ParetoArgs> for scatter::ParetoOptions {
+    fn from(a: ParetoArgs) -> Self {
+        scatter::ParetoOptions {
+            out: a.out,
+            repeat: a.repeat,
+            photons: a.photons,
+            pixels: a.pixels,
+            bins: a.bins,
+            mc_folder: a.mc_folder,
+            no_mc: a.no_mc,
+            only: a.only,
+        }
+    }
+}
+
+impl From<PhotonsArgs> for scatter::PhotonsOptions {
+    fn from(a: PhotonsArgs) -> Self {
+        scatter::PhotonsOptions {
+            out: a.out,
+            replay: a.replay,
+            folder: a.folder,
+            budgets: a.budgets,
+            draws: a.draws,
+            only: a.only,
+        }
+    }
+}
+
+impl From<ModelsArgs> for scatter::ModelsOptions {
+    fn from(a: ModelsArgs) -> Self {
+        scatter::ModelsOptions {
+            out: a.out,
+            mask_folder: a.mask_folder,
+            clear_folder: a.clear_folder,
+        }
+    }
+}
+
+impl From<AllArgs> for scatter::AllScatterOptions {
+    fn from(a: AllArgs) -> Self {
+        scatter::AllScatterOptions {
+            out: a.out,
+            repeat: a.repeat,
+        }
+    }
+}
+
+impl From<TagsArgs> for tags::TagsOptions {
+    fn from(a: TagsArgs) -> Self {
+        tags::TagsOptions {
+            out: a.out,
+            draws: a.draws,
+            only: a.only,
+            ci: a.ci,
+        }
+    }
+}
+
+impl From<ThroughputArgs> for throughput::ThroughputOptions {
+    fn from(a: ThroughputArgs) -> Self {
+        throughput::ThroughputOptions {
+            out: a.out,
+            work: a.work,
+            reference_python: a.reference_python,
+            reference_dir: a.reference_dir,
+            ingest_seconds: a.ingest_seconds,
+            mc_photons: a.mc_photons,
+        }
+    }
+}
+
+impl From<BenchAllArgs> for throughput::AllOptions {
+    fn from(a: BenchAllArgs) -> Self {
+        throughput::AllOptions {
+            out: a.out,
+            reference_python: a.reference_python,
+            reference_dir: a.reference_dir,
+            draws: a.draws,
+        }
+    }
+}
+impl From<BenchLocalizeArgs> for localize::LocalizeBenchOptions {
+    fn from(a: BenchLocalizeArgs) -> Self {
+        localize::LocalizeBenchOptions {
+            out: a.out,
+            repeat: a.repeat,
+            pixels: a.pixels,
+            reference_python: a.reference_python,
+            reference_script: a.reference_script,
+            case: a.case,
+            json: a.json,
+        }
+    }
 }

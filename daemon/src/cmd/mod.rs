@@ -2,11 +2,6 @@
 
 pub mod acquire;
 pub mod bench;
-pub mod bench_ingest;
-pub mod bench_spad;
-pub mod bench_study;
-pub mod bench_tags;
-pub mod bench_throughput;
 pub mod check_config;
 pub mod demo;
 pub mod devices;
@@ -15,7 +10,6 @@ pub mod import;
 pub mod laser;
 pub mod localize;
 pub mod recon;
-pub mod reference;
 pub mod runs;
 pub mod scan;
 pub mod scatter_setup;

@@ -1,17 +1,13 @@
 //! `allphotons synth ...`: synthetic measurement folders for tests and demos.
 
-use std::path::{Path, PathBuf};
+#[cfg(test)]
+use std::path::Path;
+use std::path::PathBuf;
 
-use allphotons_config::{Illumination, Irf, MaskOutsideFov, Medium, ScatterScene, Sensor, Truth};
-use allphotons_recon::scatter::synth::{expected_counts, mask, poisson_draw, MaskShape, SynthSpec};
-use allphotons_recon::scatter::Forward;
+use allphotons_engine::cases::{write_scatter, write_synth_tags, SynthScatter};
 use clap::{Args, Subcommand};
-use ndarray::Array2;
-use rand::SeedableRng;
 
 use super::scatter_setup::ModelFlags;
-use allphotons_engine::scatter_setup::{from_tyx, slab_scene, ReconModel};
-use allphotons_files::folder;
 
 /// What to synthesise.
 #[derive(Debug, Subcommand)]
@@ -92,7 +88,35 @@ pub struct ScatterArgs {
 }
 
 impl ScatterArgs {
+    /// The folder these flags describe, the model checked with the flags' names.
+    pub fn to_synth(&self) -> anyhow::Result<SynthScatter> {
+        Ok(SynthScatter {
+            out: self.out.clone(),
+            mask: self.mask.clone(),
+            stroke_mm: self.stroke_mm,
+            slit_spacing_mm: self.slit_spacing_mm,
+            photons: self.photons,
+            dark_per_bin: self.dark_per_bin,
+            mu_a: self.mu_a,
+            mu_s_prime: self.mu_s_prime,
+            n: self.n,
+            n_outside: self.n_outside,
+            d1_mm: self.d1_mm,
+            d2_mm: self.d2_mm,
+            pixels: self.pixels,
+            pitch_mm: self.pitch_mm,
+            bins: self.bins,
+            bin_ps: self.bin_ps,
+            t0_ps: self.t0_ps,
+            irf_fwhm_ps: self.irf_fwhm_ps,
+            spot_sigma_mm: self.spot_sigma_mm,
+            seed: self.seed,
+            model: self.model.to_model()?,
+        })
+    }
+
     /// The defaults (a 2 x 8 mm slab, mu_s' = 1/mm, an "A" mask, 1e7 photons) writing to `out`.
+    #[cfg(test)]
     pub fn defaults(out: &Path) -> Self {
         use clap::Parser;
         #[derive(Parser)]
@@ -104,152 +128,36 @@ impl ScatterArgs {
     }
 }
 
-fn check(name: &str, v: f64, ok: bool, what: &str) -> anyhow::Result<()> {
-    if !v.is_finite() || !ok {
-        anyhow::bail!("--{name} {what}, got {v}");
-    }
-    Ok(())
-}
-
-/// Writes a synthetic scatter folder; returns the mask.
-pub fn write_scatter(a: &ScatterArgs) -> anyhow::Result<Vec<f64>> {
-    check("photons", a.photons, a.photons >= 0.0, "must be >= 0")?;
-    check(
-        "dark-per-bin",
-        a.dark_per_bin,
-        a.dark_per_bin >= 0.0,
-        "must be >= 0",
-    )?;
-    check("mu-a", a.mu_a, a.mu_a >= 0.0, "must be >= 0 /mm")?;
-    check(
-        "mu-s-prime",
-        a.mu_s_prime,
-        a.mu_s_prime > 0.0,
-        "must be > 0 /mm",
-    )?;
-    if a.pixels < 2 || a.bins < 4 {
-        anyhow::bail!("--pixels must be >= 2 and --bins >= 4");
-    }
-    let scene = ScatterScene {
-        sensor: Sensor {
-            pixel_pitch_mm: a.pitch_mm,
-            bin_width_ps: a.bin_ps,
-            t0_ps: a.t0_ps,
-            irf: if a.irf_fwhm_ps > 0.0 {
-                Irf::Gaussian {
-                    fwhm_ps: a.irf_fwhm_ps,
-                }
-            } else {
-                Irf::None
-            },
-            // drawn from the model itself: Poisson counts about the exact expectation
-            replay_effective_photons: None,
-            replay_variance_coefficients: None,
-        },
-        medium: Medium {
-            n: a.n,
-            n_outside: a.n_outside,
-            d1_mm: a.d1_mm,
-            d2_mm: a.d2_mm,
-            mask_outside_fov: MaskOutsideFov::Opaque,
-        },
-        illumination: match a.spot_sigma_mm {
-            None => Illumination::Uniform,
-            Some(sigma_mm) => Illumination::Gaussian {
-                sigma_mm,
-                center_mm: None,
-            },
-        },
-        truth: Some(Truth {
-            mu_a_per_mm: Some(a.mu_a),
-            mu_s_prime_per_mm: Some(a.mu_s_prime),
-            mask: Some(PathBuf::from("mask.npy")),
-        }),
-    };
-    // Validate through the same parser the reconstruction uses.
-    allphotons_config::parse_scatter_scene(&scene.to_toml_string(), Path::new("synth scene"))?;
-    let (ny, nx) = (a.pixels, a.pixels);
-    let m: Vec<f64> = match a.mask.as_str() {
-        "a" | "A" => mask(
-            MaskShape::LetterA {
-                stroke_mm: a.stroke_mm,
-            },
-            ny,
-            nx,
-            a.pitch_mm,
-        ),
-        "wedge" => mask(
-            MaskShape::Wedge {
-                stroke_mm: a.stroke_mm,
-            },
-            ny,
-            nx,
-            a.pitch_mm,
-        ),
-        "slits" => mask(
-            MaskShape::TwoSlits {
-                spacing_mm: a.slit_spacing_mm,
-                width_mm: 2.0,
-                length_mm: 10.0,
-            },
-            ny,
-            nx,
-            a.pitch_mm,
-        ),
-        path => {
-            let arr = folder::load_mask(Path::new(path))?;
-            if arr.dim() != (ny, nx) {
-                anyhow::bail!(
-                    "mask {path} has shape {:?}, expected ({ny}, {nx}) to match --pixels",
-                    arr.dim()
-                );
-            }
-            arr.iter().cloned().collect()
-        }
-    };
-    // Synthesise on a finer time grid than reconstruction uses, to avoid the inverse crime.
-    let model = a.model.to_model()?;
-    let fine = ReconModel {
-        tsub: model.tsub.max(8),
-        ..model
-    };
-    let slab = slab_scene(&scene, None, None, (ny, nx, a.bins), &fine)?;
-    let forward = Forward::new(slab);
-    let spec = SynthSpec {
-        mu_a: a.mu_a,
-        mu_s_prime: a.mu_s_prime,
-        photons: a.photons,
-        dark_per_bin: a.dark_per_bin,
-    };
-    let expected = expected_counts(&forward, &m, &spec);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
-    let counts = poisson_draw(&expected, &mut rng);
-    let hist = from_tyx(&counts, ny, nx, a.bins);
-    let mask_arr = Array2::from_shape_vec((ny, nx), m.clone())?;
-    folder::write_measurement(
-        &a.out,
-        &scene,
-        hist.view(),
-        &[("mask.npy", mask_arr.view())],
-    )?;
-    Ok(m)
-}
-
 /// Runs a `synth` subcommand.
 pub fn run(command: SynthCommand) -> anyhow::Result<()> {
     match command {
         SynthCommand::Scatter(a) => {
-            write_scatter(&a)?;
+            write_scatter(&a.to_synth()?)?;
             println!("wrote {}", a.out.display());
             Ok(())
         }
         SynthCommand::Tags(a) => {
-            let truth = super::localize::write_synth_tags(&a)?;
+            let truth = write_synth_tags(&a.clone().into())?;
             for t in &truth {
                 println!("tag at {:?} m, intensity {:.4e}", t.position, t.intensity);
             }
             println!("wrote {}", a.out.display());
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The flags' defaults and the library's are one folder.
+    #[test]
+    fn the_flag_defaults_are_the_library_defaults() {
+        let out = Path::new("case");
+        assert_eq!(
+            ScatterArgs::defaults(out).to_synth().unwrap(),
+            SynthScatter::defaults(out)
+        );
     }
 }

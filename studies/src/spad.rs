@@ -10,31 +10,25 @@
 use std::time::Instant;
 
 use allphotons_drivers::codec::spad::{Footer, Frame, FrameFormat, Histogram, PIXELS};
-use clap::Args;
 use rand::{Rng, SeedableRng};
 use serde_json::json;
 
 /// Goal from the issue: timestamps per second per core.
 const GOAL: f64 = 3e8;
 
-/// Arguments of `bench spad`.
-#[derive(Debug, Args)]
-pub struct BenchSpadArgs {
+/// Options of `bench spad` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpadOptions {
     /// Frames per pass.
-    #[arg(long, default_value_t = 4096)]
     pub frames: usize,
     /// Fraction of pixels with a photon in each frame (0-1).
-    #[arg(long, default_value_t = 1.0)]
     pub occupancy: f64,
     /// Passes per figure (the median is reported).
-    #[arg(long, default_value_t = 5)]
     pub repeat: usize,
     /// Code distribution: `uniform` over 1-1023 (worst case for the cache) or `pulse` (a
     /// 20-code-wide Gaussian peak at code 600 with an exponential tail, like a TCSPC decay).
-    #[arg(long, default_value = "pulse")]
     pub codes: String,
     /// Print JSON.
-    #[arg(long)]
     pub json: bool,
 }
 
@@ -46,7 +40,7 @@ fn median_best(mut v: Vec<f64>) -> (f64, f64) {
 }
 
 /// Runs `bench spad`.
-pub fn bench_spad(a: BenchSpadArgs) -> anyhow::Result<()> {
+pub fn spad(a: SpadOptions) -> anyhow::Result<()> {
     anyhow::ensure!(
         (0.0..=1.0).contains(&a.occupancy),
         "--occupancy must lie in [0, 1], got {}",

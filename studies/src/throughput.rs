@@ -10,35 +10,28 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use clap::Args;
 use serde_json::{json, Value};
 
-use super::bench::{measure_mc, measure_recon, BenchMcArgs, BenchReconArgs};
-use super::bench_ingest::{measure as measure_ingest, BenchIngestArgs};
-use super::localize::{measure_localize, BenchLocalizeArgs};
+use crate::ingest::{measure as measure_ingest, IngestOptions};
+use crate::localize::{measure_localize, LocalizeBenchOptions};
+use crate::speed::{measure_mc, measure_recon, McOptions, ReconOptions};
 
-/// Arguments of `bench throughput`.
-#[derive(Debug, Args, Clone)]
-pub struct ThroughputArgs {
+/// Options of `bench throughput` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ThroughputOptions {
     /// Output folder (docs/bench in the repository): throughput.md, throughput.json.
-    #[arg(long, default_value = "docs/bench")]
     pub out: PathBuf,
     /// Work folder for the cases (removed afterwards).
-    #[arg(long, default_value = "bench-out/throughput")]
     pub work: PathBuf,
     /// Python with jax (recon reference) and scipy + scikit-learn (localization reference);
     /// env ALLPHOTONS_REF_PYTHON, else python3.
-    #[arg(long)]
     pub reference_python: Option<String>,
     /// Folder of the Python references (`api_jax.py`, `localize_scipy.py`; not shipped); env
     /// ALLPHOTONS_REFERENCE_DIR.
-    #[arg(long)]
     pub reference_dir: Option<PathBuf>,
     /// Seconds per ingest run.
-    #[arg(long, default_value_t = 3.0)]
     pub ingest_seconds: f64,
     /// Monte Carlo photons (2 x 8 mm slab, all cores).
-    #[arg(long, default_value_t = 1_000_000)]
     pub mc_photons: u64,
 }
 
@@ -55,7 +48,7 @@ fn sci(v: f64) -> String {
 }
 
 /// Runs `bench throughput`.
-pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
+pub fn throughput(a: ThroughputOptions) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let t0 = Instant::now();
     let load = || {
@@ -65,13 +58,13 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|| "?".into())
     };
     let load_start = load();
-    let ingest = measure_ingest(&BenchIngestArgs {
+    let ingest = measure_ingest(&IngestOptions {
         seconds: a.ingest_seconds,
         out: a.work.join("ingest"),
         pf32_library: None,
         json: true,
     })?;
-    let mc = measure_mc(&BenchMcArgs {
+    let mc = measure_mc(&McOptions {
         photons: a.mc_photons,
         thesis_photons: 20_000,
         threads: 0,
@@ -80,14 +73,14 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         reference_photons: 1_000_000,
         json: true,
     })?;
-    let recon = measure_recon(&BenchReconArgs {
+    let recon = measure_recon(&ReconOptions {
         out: a.work.join("recon"),
         repeat: 3,
         reference_python: a.reference_python.clone(),
         reference_script: a.reference_dir.as_ref().map(|d| d.join("api_jax.py")),
         json: true,
     })?;
-    let (localize, _) = measure_localize(&BenchLocalizeArgs {
+    let (localize, _) = measure_localize(&LocalizeBenchOptions {
         out: a.work.join("localize"),
         repeat: 5,
         pixels: 64,
@@ -309,38 +302,34 @@ pub fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Arguments of `bench all`.
-#[derive(Debug, Args, Clone)]
-pub struct BenchAllArgs {
+/// Options of `bench all` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AllOptions {
     /// Output folder (docs/bench in the repository).
-    #[arg(long, default_value = "docs/bench")]
     pub out: PathBuf,
     /// Python for the references (see `bench throughput`).
-    #[arg(long)]
     pub reference_python: Option<String>,
     /// Folder of the Python references (`api_jax.py`, `localize_scipy.py`; not shipped); env
     /// ALLPHOTONS_REFERENCE_DIR.
-    #[arg(long)]
     pub reference_dir: Option<PathBuf>,
     /// Poisson draws per point of the tag study.
-    #[arg(long, default_value_t = 5)]
     pub draws: usize,
 }
 
 /// Runs `bench all`: the scattering studies, the tag study and the throughput table.
-pub fn all(a: BenchAllArgs) -> anyhow::Result<()> {
+pub fn all(a: AllOptions) -> anyhow::Result<()> {
     let t = Instant::now();
-    super::bench_study::all(super::bench_study::AllArgs {
+    crate::scatter::all(crate::scatter::AllScatterOptions {
         out: a.out.clone(),
         repeat: 3,
     })?;
-    super::bench_tags::tags(super::bench_tags::TagsArgs {
+    crate::tags::tags(crate::tags::TagsOptions {
         out: a.out.clone(),
         draws: a.draws,
         only: vec![],
         ci: false,
     })?;
-    throughput(ThroughputArgs {
+    throughput(ThroughputOptions {
         out: a.out.clone(),
         work: PathBuf::from("bench-out/throughput"),
         reference_python: a.reference_python,

@@ -24,13 +24,13 @@ use allphotons_recon::scatter::metrics::{correlation, iou_half_max};
 use allphotons_recon::scatter::{reconstruct, Forward, MediumSolver, Settings, TargetSolver};
 use allphotons_sim_devices::replay::{Face, HistogramSpec, Replay};
 use anyhow::Context;
-use clap::Args;
 
-use super::scatter_setup::{KernelArg, LateralArg, ModelArg, ModelFlags};
-use super::synth::{write_scatter, ScatterArgs};
+use allphotons_engine::cases::{write_scatter, SynthScatter};
+use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_engine::scatter_setup::{measurement_scene, to_tyx};
 use allphotons_files::folder::{self, Measurement};
 use allphotons_files::png::{write_curves_png, write_points_png, PointSeries};
+use allphotons_recon::scatter::{KernelKind, Lateral, ModelKind};
 
 const BLUE: [u8; 3] = [30, 70, 200];
 const RED: [u8; 3] = [210, 40, 40];
@@ -43,84 +43,61 @@ const GREY: [u8; 3] = [110, 110, 110];
 /// 100 s, 5e3 counts = 50 ms).
 const COUNTS_PER_S: f64 = 1e5;
 
-/// Arguments of `bench scatter-pareto`.
-#[derive(Debug, Args, Clone)]
-pub struct ParetoArgs {
+/// Options of `bench scatter-pareto` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParetoOptions {
     /// Output folder (CSV, PNG, markdown; the synthetic case goes to `case/` inside it).
-    #[arg(long)]
     pub out: PathBuf,
     /// Repetitions per timing (the median is reported).
-    #[arg(long, default_value_t = 3)]
     pub repeat: usize,
     /// Photons of the synthetic case.
-    #[arg(long, default_value_t = 1e7)]
     pub photons: f64,
     /// Pixels per side of the synthetic case.
-    #[arg(long, default_value_t = 32)]
     pub pixels: usize,
     /// Time bins of the synthetic case.
-    #[arg(long, default_value_t = 64)]
     pub bins: usize,
     /// Monte Carlo measurement folder (with mask.npy and a [truth] table).
-    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
     pub mc_folder: PathBuf,
     /// Leave out the Monte Carlo folder.
-    #[arg(long)]
     pub no_mc: bool,
     /// Only these methods (comma-separated names from the table; default all).
-    #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
 }
 
-/// Arguments of `bench scatter-photons`.
-#[derive(Debug, Args, Clone)]
-pub struct PhotonsArgs {
+/// Options of `bench scatter-photons` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhotonsOptions {
     /// Output folder.
-    #[arg(long)]
     pub out: PathBuf,
     /// Monte Carlo replay data.
-    #[arg(long, default_value = "sim-devices/data/slab2x8-a/photons.replay")]
     pub replay: PathBuf,
     /// Measurement folder whose scene.toml and mask.npy describe the replay data.
-    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
     pub folder: PathBuf,
     /// Expected counts in the whole cube (comma-separated).
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "1e7,3e6,1e6,3e5,1e5,3e4,1e4,5e3"
-    )]
     pub budgets: Vec<f64>,
     /// Poisson draws per budget (seeds 1..=N).
-    #[arg(long, default_value_t = 1)]
     pub draws: u64,
     /// Only these methods (comma-separated; default all).
-    #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
 }
 
-/// Arguments of `bench scatter-models`.
-#[derive(Debug, Args, Clone)]
-pub struct ModelsArgs {
+/// Options of `bench scatter-models` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelsOptions {
     /// Output folder.
-    #[arg(long)]
     pub out: PathBuf,
     /// Monte Carlo folder with the "A" mask.
-    #[arg(long, default_value = "sim-devices/data/slab2x8-a")]
     pub mask_folder: PathBuf,
     /// Monte Carlo folder of the clear slab (no mask).
-    #[arg(long, default_value = "sim-devices/data/slab2x8-clear")]
     pub clear_folder: PathBuf,
 }
 
-/// Arguments of `bench all-scatter`.
-#[derive(Debug, Args, Clone)]
-pub struct AllArgs {
+/// Options of `bench all-scatter` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AllScatterOptions {
     /// Output folder (docs/bench in the repository).
-    #[arg(long, default_value = "docs/bench")]
     pub out: PathBuf,
     /// Repetitions per timing in the Pareto study.
-    #[arg(long, default_value_t = 3)]
     pub repeat: usize,
 }
 
@@ -140,13 +117,13 @@ struct Method {
     name: &'static str,
     what: &'static str,
     kind: Kind,
-    flags: ModelFlags,
+    model: ReconModel,
     settings: Settings,
     thesis: bool,
 }
 
-fn flags(model: ModelArg, kernel: KernelArg, lateral: LateralArg) -> ModelFlags {
-    ModelFlags {
+fn flags(model: ModelKind, kernel: KernelKind, lateral: Lateral) -> ReconModel {
+    ReconModel {
         model,
         kernel,
         lateral,
@@ -156,23 +133,23 @@ fn flags(model: ModelArg, kernel: KernelArg, lateral: LateralArg) -> ModelFlags 
 }
 
 /// The default model with the extrapolated kernel's image sum cut to `pairs` pairs.
-fn pairs_flags(pairs: usize) -> ModelFlags {
-    ModelFlags {
+fn pairs_flags(pairs: usize) -> ReconModel {
+    ReconModel {
         image_pairs: Some(pairs),
         ..default_flags()
     }
 }
 
-pub(crate) fn default_flags() -> ModelFlags {
+fn default_flags() -> ReconModel {
     flags(
-        ModelArg::FullSlab,
-        KernelArg::Extrapolated,
-        LateralArg::Periodic,
+        ModelKind::FullSlab,
+        KernelKind::Extrapolated,
+        Lateral::Periodic,
     )
 }
 
-fn thesis_flags() -> ModelFlags {
-    flags(ModelArg::Thesis, KernelArg::Thesis, LateralArg::Periodic)
+fn thesis_flags() -> ReconModel {
+    flags(ModelKind::Thesis, KernelKind::Thesis, Lateral::Periodic)
 }
 
 fn with_admm(iterations: usize) -> Settings {
@@ -185,7 +162,7 @@ fn with_admm(iterations: usize) -> Settings {
 fn method(
     name: &'static str,
     what: &'static str,
-    flags: ModelFlags,
+    model: ReconModel,
     settings: Settings,
     thesis: bool,
 ) -> Method {
@@ -193,16 +170,16 @@ fn method(
         name,
         what,
         kind: Kind::Recon,
-        flags,
+        model,
         settings,
         thesis,
     }
 }
 
 fn pareto_methods() -> Vec<Method> {
-    use KernelArg as K;
-    use LateralArg as L;
-    use ModelArg as M;
+    use KernelKind as K;
+    use Lateral as L;
+    use ModelKind as M;
     let d = Settings::default;
     vec![
         method("thesis", "thesis as printed: RMSProp, naive mu_a, thesis weights, ADMM 50, 3 rounds; thesis model + kernel", thesis_flags(), Settings::thesis(), true),
@@ -212,8 +189,8 @@ fn pareto_methods() -> Vec<Method> {
         method("default-fit-mu-a", "default with LM fitting mu_a jointly", default_flags(), Settings { medium: MediumSolver::Lm(Lm { fit_mu_a: true, ..Lm::default() }), ..d() }, false),
         method("kernel-thesis", "default with the thesis kernel (zero boundary, 4 image terms)", flags(M::FullSlab, K::Thesis, L::Periodic), d(), false),
         method("model-thesis", "default with the thesis two-half-slab model", flags(M::Thesis, K::Extrapolated, L::Periodic), d(), false),
-        method("model-thesis-padded", "default, thesis model, zero-padded lateral", flags(M::Thesis, K::Extrapolated, L::Padded), d(), false),
-        method("padded", "default, zero-padded lateral convolutions", flags(M::FullSlab, K::Extrapolated, L::Padded), d(), false),
+        method("model-thesis-padded", "default, thesis model, zero-padded lateral", flags(M::Thesis, K::Extrapolated, L::ZeroPadded), d(), false),
+        method("padded", "default, zero-padded lateral convolutions", flags(M::FullSlab, K::Extrapolated, L::ZeroPadded), d(), false),
         method("pairs-1", "default with the extrapolated kernel's image sum cut to 1 pair (m = 0)", pairs_flags(1), d(), false),
         method("pairs-2", "default, 2 image pairs (m = 0, 1)", pairs_flags(2), d(), false),
         method("pairs-3", "default, 3 image pairs (m = -1..1)", pairs_flags(3), d(), false),
@@ -332,7 +309,7 @@ fn misfit_noise(b: &[f64]) -> f64 {
 }
 
 fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result<Row> {
-    let scene = measurement_scene(&case.m, &m.flags.to_model()?)?;
+    let scene = measurement_scene(&case.m, &m.model)?;
     let npix = scene.grid.ny * scene.grid.nx;
     let (bin_ps, t0_ps) = (scene.grid.bin_ps, scene.grid.t0_ps);
     let thick = scene.d1_mm + scene.d2_mm;
@@ -494,10 +471,10 @@ fn keep(only: &[String], name: &str) -> bool {
 }
 
 /// `bench scatter-pareto`.
-pub fn pareto(a: ParetoArgs) -> anyhow::Result<()> {
+pub fn pareto(a: ParetoOptions) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let case_dir = a.out.join("case");
-    let mut synth = ScatterArgs::defaults(&case_dir);
+    let mut synth = SynthScatter::defaults(&case_dir);
     synth.photons = a.photons;
     synth.pixels = a.pixels;
     synth.bins = a.bins;
@@ -659,7 +636,7 @@ fn photon_methods() -> Vec<Method> {
 }
 
 /// `bench scatter-photons`.
-pub fn photons(a: PhotonsArgs) -> anyhow::Result<()> {
+pub fn photons(a: PhotonsOptions) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let file = std::fs::File::open(&a.replay)
         .with_context(|| format!("opening {}", a.replay.display()))?;
@@ -818,23 +795,23 @@ fn secs(s: f64) -> String {
 
 /// One model variant of the model-choice study, with its complexity (departures from the
 /// simplest: the thesis model and kernel, periodic lateral, mu_a fixed).
-fn model_variants() -> Vec<(String, ModelFlags, bool, usize)> {
-    use KernelArg as K;
-    use LateralArg as L;
-    use ModelArg as M;
+fn model_variants() -> Vec<(String, ReconModel, bool, usize)> {
+    use KernelKind as K;
+    use Lateral as L;
+    use ModelKind as M;
     let mut v = Vec::new();
     for (model, kernel, lateral) in [
         (M::Thesis, K::Thesis, L::Periodic),
         (M::Thesis, K::Extrapolated, L::Periodic),
         (M::FullSlab, K::Thesis, L::Periodic),
         (M::FullSlab, K::Extrapolated, L::Periodic),
-        (M::Thesis, K::Extrapolated, L::Padded),
-        (M::FullSlab, K::Extrapolated, L::Padded),
+        (M::Thesis, K::Extrapolated, L::ZeroPadded),
+        (M::FullSlab, K::Extrapolated, L::ZeroPadded),
     ] {
         for fit_mu_a in [false, true] {
             let complexity = usize::from(model == M::FullSlab)
                 + usize::from(kernel == K::Extrapolated)
-                + usize::from(lateral == L::Padded)
+                + usize::from(lateral == L::ZeroPadded)
                 + usize::from(fit_mu_a);
             let name = format!(
                 "{}/{}/{}/{}",
@@ -842,15 +819,17 @@ fn model_variants() -> Vec<(String, ModelFlags, bool, usize)> {
                     M::Thesis => "thesis-model",
                     M::FullSlab => "full-slab",
                     M::PerforatedSheet => "perforated-sheet",
-                    M::Auto => "auto",
+                    _ => model.name(),
                 },
                 match kernel {
                     K::Thesis => "thesis-kernel",
                     K::Extrapolated => "extrapolated",
+                    _ => kernel.name(),
                 },
                 match lateral {
                     L::Periodic => "periodic",
-                    L::Padded => "padded",
+                    L::ZeroPadded => "padded",
+                    _ => "other-lateral",
                 },
                 if fit_mu_a {
                     "mu_a-fitted"
@@ -868,12 +847,12 @@ fn model_variants() -> Vec<(String, ModelFlags, bool, usize)> {
 const PAIR_SWEEP: [usize; 8] = [1, 2, 3, 4, 5, 6, 8, 10];
 
 /// The model-choice settings of one variant: the default schedule, mu_a fitted by LM or not.
-fn variant_method(fl: &ModelFlags, fit_mu_a: bool) -> Method {
+fn variant_method(fl: &ReconModel, fit_mu_a: bool) -> Method {
     Method {
         name: "x",
         what: "",
         kind: Kind::Recon,
-        flags: fl.clone(),
+        model: *fl,
         settings: Settings {
             medium: MediumSolver::Lm(Lm {
                 fit_mu_a,
@@ -886,7 +865,7 @@ fn variant_method(fl: &ModelFlags, fit_mu_a: bool) -> Method {
 }
 
 /// `bench scatter-models`.
-pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
+pub fn models(a: ModelsOptions) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let cases = [
         load_case("mc-a-mask", &a.mask_folder)?,
@@ -915,7 +894,7 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
     let mut sweep = Vec::new();
     for c in &cases {
         for pairs in PAIR_SWEEP.iter().map(|&p| Some(p)).chain([None]) {
-            let fl = ModelFlags {
+            let fl = ReconModel {
                 image_pairs: pairs,
                 ..default_flags()
             };
@@ -1095,9 +1074,9 @@ pub fn models(a: ModelsArgs) -> anyhow::Result<()> {
 }
 
 /// `bench all-scatter`: the three studies into one folder.
-pub fn all(a: AllArgs) -> anyhow::Result<()> {
+pub fn all(a: AllScatterOptions) -> anyhow::Result<()> {
     let t = Instant::now();
-    pareto(ParetoArgs {
+    pareto(ParetoOptions {
         out: a.out.clone(),
         repeat: a.repeat,
         photons: 1e7,
@@ -1107,7 +1086,7 @@ pub fn all(a: AllArgs) -> anyhow::Result<()> {
         no_mc: false,
         only: vec![],
     })?;
-    photons(PhotonsArgs {
+    photons(PhotonsOptions {
         out: a.out.clone(),
         replay: PathBuf::from("sim-devices/data/slab2x8-a/photons.replay"),
         folder: PathBuf::from("sim-devices/data/slab2x8-a"),
@@ -1115,7 +1094,7 @@ pub fn all(a: AllArgs) -> anyhow::Result<()> {
         draws: 1,
         only: vec![],
     })?;
-    models(ModelsArgs {
+    models(ModelsOptions {
         out: a.out.clone(),
         mask_folder: PathBuf::from("sim-devices/data/slab2x8-a"),
         clear_folder: PathBuf::from("sim-devices/data/slab2x8-clear"),

@@ -32,11 +32,11 @@ use allphotons_drivers::codec::spad::{
 use allphotons_drivers::device::{Instrument, SpadCamera};
 use allphotons_drivers::Result as DeviceResult;
 use anyhow::Context;
-use clap::Args;
 use serde_json::{json, Value};
 
 use allphotons_engine::acquire::sim::sim_rig;
 use allphotons_engine::acquire::{Acquisition, Request, Rig, State};
+use allphotons_engine::scatter_setup::ReconModel;
 
 /// The PF32's full-frame rate, frames/s (docs/protocols.md E.3).
 pub const PF32_FRAMES_PER_S: f64 = 250e3;
@@ -47,22 +47,18 @@ pub const GOAL_LATENCY_MS: f64 = 100.0;
 /// Goal: the PF32 driver's cost per frame, as a share of the full-frame period.
 pub const GOAL_PF32_DRIVER_SHARE: f64 = 0.10;
 
-/// Arguments of `bench ingest`.
-#[derive(Debug, Args, Clone)]
-pub struct BenchIngestArgs {
+/// Options of `bench ingest` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct IngestOptions {
     /// Seconds per engine run.
-    #[arg(long, default_value_t = 3.0)]
     pub seconds: f64,
     /// Work folder (run store of the benchmark's runs; removed afterwards).
-    #[arg(long, default_value = "bench-out/ingest")]
     pub out: PathBuf,
     /// A PF32 library to measure the PF32 driver on (the simulated one:
     /// target/release/liballphotons_pf32_sim.so after `cargo build --release -p
     /// allphotons-pf32-sim`); without it that row is not measured.
-    #[arg(long)]
     pub pf32_library: Option<PathBuf>,
     /// Print JSON.
-    #[arg(long)]
     pub json: bool,
 }
 
@@ -131,7 +127,7 @@ impl SpadCamera for PregenCamera {
     }
 }
 
-fn store_dir(a: &BenchIngestArgs, name: &str) -> PathBuf {
+fn store_dir(a: &IngestOptions, name: &str) -> PathBuf {
     a.out.join(name)
 }
 
@@ -168,7 +164,7 @@ enum Camera {
 
 /// One engine run on the simulated rig with `camera`.
 fn engine_run(
-    a: &BenchIngestArgs,
+    a: &IngestOptions,
     name: &str,
     camera: Camera,
     exposure: Duration,
@@ -177,7 +173,7 @@ fn engine_run(
     let (sim, template) = sim_rig(
         &RigConfig::sim(),
         1,
-        super::bench_study::default_flags().to_model()?,
+        ReconModel::default(),
         true,
         store.clone(),
     )?;
@@ -269,7 +265,7 @@ fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
     let (mut sim, _) = sim_rig(
         &RigConfig::sim(),
         1,
-        super::bench_study::default_flags().to_model()?,
+        ReconModel::default(),
         false,
         std::env::temp_dir(),
     )?;
@@ -445,7 +441,7 @@ fn pf32_driver(library: &Path, seconds: f64) -> anyhow::Result<Value> {
 }
 
 /// Measures everything; the JSON report.
-pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
+pub fn measure(a: &IngestOptions) -> anyhow::Result<Value> {
     if !(a.seconds.is_finite() && a.seconds > 0.0) {
         anyhow::bail!("--seconds must be > 0, got {}", a.seconds);
     }
@@ -523,7 +519,7 @@ pub fn measure(a: &BenchIngestArgs) -> anyhow::Result<Value> {
 }
 
 /// Runs `bench ingest`.
-pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
+pub fn run(a: IngestOptions) -> anyhow::Result<()> {
     let r = measure(&a)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&r)?);

@@ -25,7 +25,6 @@ use allphotons_recon::localize::{
     localize, Background, FloorPlane, HiddenVolume, LocalizeOptions, NoiseModel, Vec3, Wall,
 };
 use anyhow::Context;
-use clap::Args;
 use rand::{Rng, SeedableRng};
 
 use allphotons_files::png::{write_points_png, PointSeries};
@@ -37,21 +36,17 @@ const ORANGE: [u8; 3] = [230, 130, 0];
 const PURPLE: [u8; 3] = [140, 50, 170];
 const GREY: [u8; 3] = [110, 110, 110];
 
-/// Arguments of `bench tags`.
-#[derive(Debug, Args, Clone)]
-pub struct TagsArgs {
+/// Options of `bench tags` (the flags of the same names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TagsOptions {
     /// Output folder (docs/bench in the repository).
-    #[arg(long, default_value = "docs/bench")]
     pub out: PathBuf,
     /// Poisson draws per point (the photons part uses 4x as many).
-    #[arg(long, default_value_t = 5)]
     pub draws: usize,
     /// Parts to run (default all): pareto, photons, spacing, order, clutter.
-    #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
     /// The small, fast subset the CI regression test runs: fewer methods, budgets, spacings
     /// and scenes (a few seconds).
-    #[arg(long)]
     pub ci: bool,
 }
 
@@ -283,14 +278,14 @@ fn mm(v: f64) -> String {
     }
 }
 
-fn keep(a: &TagsArgs, part: &str) -> bool {
+fn keep(a: &TagsOptions, part: &str) -> bool {
     a.only.is_empty() || a.only.iter().any(|o| o == part)
 }
 
 const ONE_TAG: Vec3 = [0.05, -0.03, 0.3];
 
 /// The whole study; returns the markdown summary.
-pub fn tags(a: TagsArgs) -> anyhow::Result<()> {
+pub fn tags(a: TagsOptions) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let wall = wall()?;
     let draws = a.draws.max(1);
@@ -328,7 +323,7 @@ pub fn tags(a: TagsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn pareto(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+fn pareto(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
     let mut methods = vec![
         Method::Parametric {
             max_tags: 1,
@@ -456,7 +451,7 @@ fn pareto(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::R
     Ok(())
 }
 
-fn photons(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+fn photons(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
     let budgets: &[f64] = if a.ci {
         &[1e6]
     } else {
@@ -588,7 +583,7 @@ struct SpacingCounts {
     resolved: usize,
 }
 
-fn spacing(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+fn spacing(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
     let seps: &[f64] = if a.ci {
         &[0.2]
     } else {
@@ -793,7 +788,7 @@ fn placements(k: usize, rng: &mut rand::rngs::StdRng) -> Vec<Vec3> {
     v
 }
 
-fn order(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+fn order(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
     let kmax = if a.ci { 3 } else { 5 };
     let methods = [
         Method::Parametric {
@@ -910,7 +905,7 @@ fn order(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Re
     Ok(())
 }
 
-fn clutter(a: &TagsArgs, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
+fn clutter(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow::Result<()> {
     let albedos: &[f64] = if a.ci { &[0.5] } else { &[0.0, 0.25, 0.5, 0.8] };
     let floor = |albedo| FloorClutter {
         centre: [0.0, -0.35, 0.5],

@@ -1,0 +1,671 @@
+//! Case folders shared by the command line and the bench studies: synthetic through-scattering
+//! folders (`synth scatter`), synthetic tag folders (`synth tags`), and a tag folder read and
+//! checked for localization (`localize`, `bench localize`). Plain types that know no command
+//! line; the messages name the flags because the values checked are the flags' values.
+
+use std::path::{Path, PathBuf};
+
+use allphotons_config::{
+    parse_tag_scene, Illumination, Irf, MaskOutsideFov, Medium, NoiseName, ScatterScene, Sensor,
+    TagScene, Truth, WallGeometry,
+};
+use allphotons_files::{folder, npy};
+use allphotons_recon::localize::omp::VoxelGrid;
+use allphotons_recon::localize::synth::{render, FloorClutter, Scene, Tag};
+use allphotons_recon::localize::{
+    Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeOptions, NoiseModel,
+    Normals, Vec3, Wall,
+};
+use allphotons_recon::scatter::synth::{expected_counts, mask, poisson_draw, MaskShape, SynthSpec};
+use allphotons_recon::scatter::Forward;
+use anyhow::Context;
+use ndarray::{Array2, Array3};
+use rand::SeedableRng;
+use serde_json::json;
+
+use crate::scatter_setup::{from_tyx, slab_scene, ReconModel};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SynthScatter {
+    /// Output folder.
+    pub out: PathBuf,
+    /// Mask: "a", "wedge", "slits", or a path to a .npy / .png (0 = opaque, 1 = clear).
+    pub mask: String,
+    /// Stroke width of the "a" and "wedge" masks, mm.
+    pub stroke_mm: f64,
+    /// Centre spacing of the "slits" mask, mm (slits are 2 mm x 10 mm as in the thesis).
+    pub slit_spacing_mm: f64,
+    /// Expected signal photons in the whole histogram.
+    pub photons: f64,
+    /// Expected dark counts per pixel per bin.
+    pub dark_per_bin: f64,
+    /// True mu_a, 1/mm.
+    pub mu_a: f64,
+    /// True mu_s', 1/mm.
+    pub mu_s_prime: f64,
+    /// Refractive index of the slab.
+    pub n: f64,
+    /// Refractive index outside.
+    pub n_outside: f64,
+    /// Entry face to mask, mm.
+    pub d1_mm: f64,
+    /// Mask to exit face, mm.
+    pub d2_mm: f64,
+    /// Pixels per side.
+    pub pixels: usize,
+    /// Pixel pitch, mm.
+    pub pitch_mm: f64,
+    /// Time bins.
+    pub bins: usize,
+    /// Bin width, ps.
+    pub bin_ps: f64,
+    /// Leading edge of bin 0, ps.
+    pub t0_ps: f64,
+    /// Gaussian IRF FWHM, ps (0 = none).
+    pub irf_fwhm_ps: f64,
+    /// Gaussian spot illumination of this standard deviation (mm), centred on the field of
+    /// view; uniform illumination when absent.
+    pub spot_sigma_mm: Option<f64>,
+    /// Random seed of the Poisson draw.
+    pub seed: u64,
+    /// The forward model the data are drawn from (on a finer time grid).
+    pub model: ReconModel,
+}
+
+impl SynthScatter {
+    /// The defaults of `synth scatter` (a 2 x 8 mm slab, mu_s' = 1/mm, an "A" mask, 1e7
+    /// photons, the full-slab model with the extrapolated kernel) writing to `out`.
+    pub fn defaults(out: &Path) -> Self {
+        SynthScatter {
+            out: out.to_owned(),
+            mask: "a".into(),
+            stroke_mm: 6.0,
+            slit_spacing_mm: 10.0,
+            photons: 1e7,
+            dark_per_bin: 0.0,
+            mu_a: 0.01,
+            mu_s_prime: 1.0,
+            n: 1.4,
+            n_outside: 1.0,
+            d1_mm: 8.0,
+            d2_mm: 8.0,
+            pixels: 32,
+            pitch_mm: 1.5,
+            bins: 64,
+            bin_ps: 50.0,
+            t0_ps: 0.0,
+            irf_fwhm_ps: 150.0,
+            spot_sigma_mm: None,
+            seed: 1,
+            model: ReconModel::default(),
+        }
+    }
+}
+
+fn check(name: &str, v: f64, ok: bool, what: &str) -> anyhow::Result<()> {
+    if !v.is_finite() || !ok {
+        anyhow::bail!("--{name} {what}, got {v}");
+    }
+    Ok(())
+}
+
+/// Writes a synthetic scatter folder; returns the mask.
+pub fn write_scatter(a: &SynthScatter) -> anyhow::Result<Vec<f64>> {
+    check("photons", a.photons, a.photons >= 0.0, "must be >= 0")?;
+    check(
+        "dark-per-bin",
+        a.dark_per_bin,
+        a.dark_per_bin >= 0.0,
+        "must be >= 0",
+    )?;
+    check("mu-a", a.mu_a, a.mu_a >= 0.0, "must be >= 0 /mm")?;
+    check(
+        "mu-s-prime",
+        a.mu_s_prime,
+        a.mu_s_prime > 0.0,
+        "must be > 0 /mm",
+    )?;
+    if a.pixels < 2 || a.bins < 4 {
+        anyhow::bail!("--pixels must be >= 2 and --bins >= 4");
+    }
+    let scene = ScatterScene {
+        sensor: Sensor {
+            pixel_pitch_mm: a.pitch_mm,
+            bin_width_ps: a.bin_ps,
+            t0_ps: a.t0_ps,
+            irf: if a.irf_fwhm_ps > 0.0 {
+                Irf::Gaussian {
+                    fwhm_ps: a.irf_fwhm_ps,
+                }
+            } else {
+                Irf::None
+            },
+            // drawn from the model itself: Poisson counts about the exact expectation
+            replay_effective_photons: None,
+            replay_variance_coefficients: None,
+        },
+        medium: Medium {
+            n: a.n,
+            n_outside: a.n_outside,
+            d1_mm: a.d1_mm,
+            d2_mm: a.d2_mm,
+            mask_outside_fov: MaskOutsideFov::Opaque,
+        },
+        illumination: match a.spot_sigma_mm {
+            None => Illumination::Uniform,
+            Some(sigma_mm) => Illumination::Gaussian {
+                sigma_mm,
+                center_mm: None,
+            },
+        },
+        truth: Some(Truth {
+            mu_a_per_mm: Some(a.mu_a),
+            mu_s_prime_per_mm: Some(a.mu_s_prime),
+            mask: Some(PathBuf::from("mask.npy")),
+        }),
+    };
+    // Validate through the same parser the reconstruction uses.
+    allphotons_config::parse_scatter_scene(&scene.to_toml_string(), Path::new("synth scene"))?;
+    let (ny, nx) = (a.pixels, a.pixels);
+    let m: Vec<f64> = match a.mask.as_str() {
+        "a" | "A" => mask(
+            MaskShape::LetterA {
+                stroke_mm: a.stroke_mm,
+            },
+            ny,
+            nx,
+            a.pitch_mm,
+        ),
+        "wedge" => mask(
+            MaskShape::Wedge {
+                stroke_mm: a.stroke_mm,
+            },
+            ny,
+            nx,
+            a.pitch_mm,
+        ),
+        "slits" => mask(
+            MaskShape::TwoSlits {
+                spacing_mm: a.slit_spacing_mm,
+                width_mm: 2.0,
+                length_mm: 10.0,
+            },
+            ny,
+            nx,
+            a.pitch_mm,
+        ),
+        path => {
+            let arr = folder::load_mask(Path::new(path))?;
+            if arr.dim() != (ny, nx) {
+                anyhow::bail!(
+                    "mask {path} has shape {:?}, expected ({ny}, {nx}) to match --pixels",
+                    arr.dim()
+                );
+            }
+            arr.iter().cloned().collect()
+        }
+    };
+    // Synthesise on a finer time grid than reconstruction uses, to avoid the inverse crime.
+    let model = a.model;
+    let fine = ReconModel {
+        tsub: model.tsub.max(8),
+        ..model
+    };
+    let slab = slab_scene(&scene, None, None, (ny, nx, a.bins), &fine)?;
+    let forward = Forward::new(slab);
+    let spec = SynthSpec {
+        mu_a: a.mu_a,
+        mu_s_prime: a.mu_s_prime,
+        photons: a.photons,
+        dark_per_bin: a.dark_per_bin,
+    };
+    let expected = expected_counts(&forward, &m, &spec);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
+    let counts = poisson_draw(&expected, &mut rng);
+    let hist = from_tyx(&counts, ny, nx, a.bins);
+    let mask_arr = Array2::from_shape_vec((ny, nx), m.clone())?;
+    folder::write_measurement(
+        &a.out,
+        &scene,
+        hist.view(),
+        &[("mask.npy", mask_arr.view())],
+    )?;
+    Ok(m)
+}
+
+/// A loaded tag folder.
+#[derive(Debug)]
+pub struct TagCase {
+    /// The validated scene.
+    pub scene: TagScene,
+    /// The wall.
+    pub wall: Wall,
+    /// The image, row-major.
+    pub image: Vec<f64>,
+    /// Where tags may be.
+    pub volume: HiddenVolume,
+}
+
+/// Reads `wall_points.npy`: rows x columns x 3 float64, metres (may be negative).
+fn read_wall_points(path: &Path) -> anyhow::Result<Array3<f64>> {
+    let a = npy::read_signed_array3(path, "wall points")?;
+    if a.dim().2 != 3 {
+        anyhow::bail!(
+            "{}: last axis has {} entries; wall points need 3 (x, y, z in metres)",
+            path.display(),
+            a.dim().2
+        );
+    }
+    Ok(a)
+}
+
+/// A default hidden volume: the wall's extent plus half of it on every side laterally, and from
+/// 5 mm to max(1 m, 2 x extent) in front, when the wall normal is along a coordinate axis.
+fn default_volume(wall: &Wall) -> anyhow::Result<HiddenVolume> {
+    let n = wall.mean_normal();
+    let axis = (0..3)
+        .max_by(|&a, &b| n[a].abs().total_cmp(&n[b].abs()))
+        .unwrap_or(2);
+    if n[axis].abs() < 0.99 {
+        anyhow::bail!("the wall normal {n:?} is not along a coordinate axis; give [localize] hidden_volume_min_m and hidden_volume_max_m in scene.toml");
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in wall.points() {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let extent = (0..3)
+        .filter(|a| *a != axis)
+        .map(|a| hi[a] - lo[a])
+        .fold(0.0, f64::max);
+    let (mut min, mut max) = ([0.0; 3], [0.0; 3]);
+    for a in 0..3 {
+        if a == axis {
+            let s = n[axis].signum();
+            let front = if s > 0.0 { hi[a] } else { lo[a] };
+            let (near, far) = (
+                front + s * 0.005,
+                front + s * extent.mul_add(2.0, 0.0).max(1.0),
+            );
+            min[a] = near.min(far);
+            max[a] = near.max(far);
+        } else {
+            let pad = 0.5 * (hi[a] - lo[a]);
+            min[a] = lo[a] - pad;
+            max[a] = hi[a] + pad;
+        }
+    }
+    Ok(HiddenVolume { min, max })
+}
+
+/// Loads and checks a tag folder.
+pub fn load_case(folder: &Path) -> anyhow::Result<TagCase> {
+    let scene_path = folder.join("scene.toml");
+    let text = std::fs::read_to_string(&scene_path).with_context(|| {
+        format!(
+            "{}: cannot read the scene file; a tag folder needs image.npy and scene.toml",
+            scene_path.display()
+        )
+    })?;
+    let scene = parse_tag_scene(&text, &scene_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let image_path = folder.join("image.npy");
+    let image = npy::read_array2(&image_path, "image")?;
+    let (rows, cols) = image.dim();
+    let normal = scene.normal;
+    let wall = match &scene.geometry {
+        WallGeometry::Points(p) => {
+            let path = folder.join(p);
+            let pts = read_wall_points(&path)?;
+            let (r, c, _) = pts.dim();
+            if (r, c) != (rows, cols) {
+                anyhow::bail!(
+                    "{}: wall points are {r} x {c} pixels but {} is {rows} x {cols}; they must match pixel for pixel",
+                    path.display(),
+                    image_path.display()
+                );
+            }
+            let points: Vec<Vec3> = pts
+                .outer_iter()
+                .flat_map(|row| row.outer_iter().map(|p| [p[0], p[1], p[2]]).collect::<Vec<_>>())
+                .collect();
+            Wall::new(rows, cols, points, Normals::Uniform(normal))
+        }
+        WallGeometry::Grid { origin_m, u_step_m, v_step_m } => {
+            Wall::planar(rows, cols, *origin_m, *u_step_m, *v_step_m, normal)
+        }
+        _ => anyhow::bail!("{}: unsupported wall geometry", scene_path.display()),
+    }
+    .with_context(|| format!("{}: [wall]", scene_path.display()))?;
+    let wall = match &scene.gain {
+        Some(g) => {
+            let path = folder.join(g);
+            let gain = npy::read_array2(&path, "gain")?;
+            if gain.dim() != (rows, cols) {
+                anyhow::bail!(
+                    "{}: gain is {:?} but the image is {rows} x {cols}",
+                    path.display(),
+                    gain.dim()
+                );
+            }
+            wall.with_gain(gain.iter().copied().collect())
+                .with_context(|| format!("{}", path.display()))?
+        }
+        None => wall,
+    };
+    let volume = match scene.hidden_volume {
+        Some((min, max)) => HiddenVolume { min, max },
+        None => default_volume(&wall)?,
+    };
+    volume.validate(&wall).with_context(|| {
+        format!(
+            "{}: [localize] hidden_volume_min_m / hidden_volume_max_m",
+            scene_path.display()
+        )
+    })?;
+    Ok(TagCase {
+        scene,
+        wall,
+        image: image.iter().copied().collect(),
+        volume,
+    })
+}
+
+/// Options of the parametric method for a case.
+pub fn options_for(case: &TagCase, max_tags: usize, seed: u64) -> LocalizeOptions {
+    let mut o = LocalizeOptions::new(case.volume);
+    o.max_tags = max_tags;
+    o.seed = seed;
+    o.noise = match case.scene.noise {
+        Some(NoiseName::Gaussian) => NoiseModel::Gaussian,
+        _ => NoiseModel::Poisson,
+    };
+    if let Some(s) = case.scene.subpixel {
+        o.subpixel = s;
+    }
+    o.floor = case.scene.floor.map(|f| FloorPlane {
+        centre: f.centre_m,
+        normal: f.normal,
+        half_size: f.half_size_m,
+        patches: f.patches,
+    });
+    if let Some(s) = case.scene.laser_spot_m {
+        o.brightness = Brightness::LaserSpot {
+            position: s,
+            normal: case.scene.normal,
+        };
+    }
+    o
+}
+
+/// Default OMP grid: the hidden volume at the scene's pitch, or 0.03 m laterally and 0.05 m in
+/// depth, coarsened until the dictionary fits in memory.
+pub fn omp_grid(case: &TagCase) -> VoxelGrid {
+    let mut pitch = case.scene.voxel_pitch_m.unwrap_or([0.03, 0.03, 0.05]);
+    loop {
+        let g = VoxelGrid {
+            volume: case.volume,
+            pitch,
+        };
+        let s = g.shape();
+        if s[0] * s[1] * s[2] * case.wall.len() <= 40_000_000 || case.scene.voxel_pitch_m.is_some()
+        {
+            return g;
+        }
+        pitch = pitch.map(|p| p * 1.25);
+    }
+}
+
+/// One tag of a result.json.
+fn tag_json(t: &allphotons_recon::localize::TagEstimate) -> serde_json::Value {
+    json!({
+        "position_m": t.position,
+        "intensity": t.intensity,
+        "uncertainty_m": t.sigma,
+        "intensity_uncertainty": t.intensity_sigma,
+        "low_confidence": t.low_confidence,
+        "issues": t.issues.iter().map(|i| i.name()).collect::<Vec<_>>(),
+        // How close a second tag could hide inside this one (recon::localize::merge): null
+        // when the tag is too faint to say.
+        "unresolved_within_m": t.unresolved_within,
+        "unresolved_direction": t.unresolved_direction,
+        "merge_z": t.merge_z,
+    })
+}
+
+/// The result.json of a parametric run.
+pub fn parametric_json(r: &Localization, wall_time_s: f64) -> serde_json::Value {
+    json!({
+        "method": "parametric",
+        "noise": r.noise.name(),
+        "k": r.k(),
+        "tags": r.tags.iter().map(tag_json).collect::<Vec<_>>(),
+        "background": { "model": r.background.name(), "coefficients": r.background_coefficients },
+        "spot_efficiency": r.spot_efficiency,
+        "floor_albedo": r.floor_albedo,
+        "criterion": "bic",
+        "criteria": r.candidates.iter().map(|c| json!({
+            "k": c.k, "background": c.background.name(), "floor": c.floor, "n_params": c.n_params,
+            "bic": c.criterion, "misfit": c.misfit, "converged": c.converged,
+        })).collect::<Vec<_>>(),
+        "best_per_k": r.best_per_k().iter().map(|c| json!({"k": c.k, "background": c.background.name(), "bic": c.criterion})).collect::<Vec<_>>(),
+        "fits": r.fits,
+        "iterations": r.iterations,
+        "wall_time_s": wall_time_s,
+    })
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SynthTags {
+    /// Output folder.
+    pub out: PathBuf,
+    /// Number of tags (placed at random, at least 0.15 m apart) unless --positions is given.
+    pub tags: usize,
+    /// Tag positions "x,y,z;x,y,z" in metres (overrides --tags).
+    pub positions: Option<String>,
+    /// Expected photons in the whole image.
+    pub photons: f64,
+    /// Seed of the tag placement and of the Poisson draw.
+    pub seed: u64,
+    /// Constant background as a fraction of the mean tag signal per pixel.
+    pub background: f64,
+    /// Add light that reaches the wall after a bounce off a floor plane.
+    pub clutter: bool,
+    /// Floor albedo of the clutter term.
+    pub clutter_albedo: f64,
+    /// Floor height (y of the floor plane), metres.
+    pub floor_y: f64,
+    /// Pixels per side.
+    pub pixels: usize,
+    /// Side of the square wall patch, metres.
+    pub wall_size: f64,
+    /// Write a planar grid into scene.toml instead of wall_points.npy.
+    pub grid: bool,
+}
+
+fn parse_positions(s: &str) -> anyhow::Result<Vec<Vec3>> {
+    s.split(';')
+        .filter(|p| !p.trim().is_empty())
+        .map(|p| {
+            let v: Vec<f64> = p
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("--positions: {p:?} is not x,y,z"))?;
+            if v.len() != 3 || v.iter().any(|x| !x.is_finite()) {
+                anyhow::bail!("--positions: {p:?} needs three finite numbers x,y,z");
+            }
+            Ok([v[0], v[1], v[2]])
+        })
+        .collect()
+}
+
+/// Writes a synthetic tag folder; returns the true tags (intensities at the photon budget).
+pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
+    use rand::{Rng, SeedableRng};
+    if !(a.photons.is_finite() && a.photons > 0.0) {
+        anyhow::bail!("--photons must be > 0, got {}", a.photons);
+    }
+    if a.pixels < 4 || a.pixels > 512 {
+        anyhow::bail!("--pixels must be 4 to 512, got {}", a.pixels);
+    }
+    if !(a.background >= 0.0 && a.background.is_finite()) {
+        anyhow::bail!("--background must be >= 0, got {}", a.background);
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
+    let half = 0.5 * a.wall_size;
+    let positions = match &a.positions {
+        Some(s) => parse_positions(s)?,
+        None => {
+            if a.tags == 0 || a.tags > 8 {
+                anyhow::bail!("--tags must be 1 to 8, got {}", a.tags);
+            }
+            let mut v: Vec<Vec3> = Vec::new();
+            let mut tries = 0;
+            while v.len() < a.tags {
+                tries += 1;
+                if tries > 100_000 {
+                    anyhow::bail!(
+                        "cannot place {} tags 0.15 m apart on a {} m wall",
+                        a.tags,
+                        a.wall_size
+                    );
+                }
+                let p = [
+                    rng.gen_range(-0.7 * half..0.7 * half),
+                    rng.gen_range(-0.7 * half..0.7 * half),
+                    rng.gen_range(0.15..0.5),
+                ];
+                if v.iter().all(|q| {
+                    ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+                        >= 0.15
+                }) {
+                    v.push(p);
+                }
+            }
+            v
+        }
+    };
+    let n = a.pixels;
+    let pitch = a.wall_size / n as f64;
+    let origin = [-half + 0.5 * pitch, -half + 0.5 * pitch, 0.0];
+    let (u, v, normal) = ([pitch, 0.0, 0.0], [0.0, pitch, 0.0], [0.0, 0.0, 1.0]);
+    let wall = Wall::planar(n, n, origin, u, v, normal)?;
+    let tags: Vec<Tag> = positions
+        .iter()
+        .map(|p| Tag {
+            position: *p,
+            intensity: p[2] * p[2],
+        })
+        .collect();
+    let clutter = a.clutter.then_some(FloorClutter {
+        centre: [0.0, a.floor_y, 0.5],
+        normal: [0.0, 1.0, 0.0],
+        half_size: 0.5,
+        albedo: a.clutter_albedo,
+        patches: 32,
+    });
+    let signal = render(
+        &wall,
+        &Scene {
+            tags: tags.clone(),
+            background: Background::None,
+            background_coefficients: vec![],
+            clutter,
+            subpixel: 4,
+        },
+    )?;
+    let mean_signal = signal.iter().sum::<f64>() / signal.len() as f64;
+    let bg = a.background * mean_signal;
+    let mut mean: Vec<f64> = signal.iter().map(|s| s + bg).collect();
+    let scale = allphotons_recon::localize::synth::scale_to_photons(&mut mean, a.photons)?;
+    let counts: Vec<f64> = mean
+        .iter()
+        .map(|&m| {
+            if m > 0.0 {
+                allphotons_recon::stats::poisson(m, &mut rng)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("{}: cannot create", a.out.display()))?;
+    npy::write_npy(
+        &a.out.join("image.npy"),
+        &Array2::from_shape_vec((n, n), counts)?,
+    )?;
+    let pts: Vec<f64> = wall.points().iter().flatten().copied().collect();
+    let wall_file = if a.grid {
+        allphotons_config::tags::WallFile {
+            origin_m: Some(origin),
+            u_step_m: Some(u),
+            v_step_m: Some(v),
+            normal: Some(normal),
+            ..Default::default()
+        }
+    } else {
+        npy::write_npy(
+            &a.out.join("wall_points.npy"),
+            &Array3::from_shape_vec((n, n, 3), pts)?,
+        )?;
+        allphotons_config::tags::WallFile {
+            points: Some("wall_points.npy".into()),
+            normal: Some(normal),
+            ..Default::default()
+        }
+    };
+    let truth: Vec<Tag> = tags
+        .iter()
+        .map(|t| Tag {
+            position: t.position,
+            intensity: t.intensity * scale,
+        })
+        .collect();
+    let volume = HiddenVolume {
+        min: [-half - 0.1, -half - 0.1, 0.01],
+        max: [half + 0.1, half + 0.1, 1.5],
+    };
+    let file = allphotons_config::TagSceneFile {
+        wall: wall_file,
+        localize: Some(allphotons_config::tags::LocalizeFile {
+            hidden_volume_min_m: Some(volume.min),
+            hidden_volume_max_m: Some(volume.max),
+            // The lab knows its room: the floor that adds the clutter is described, and the
+            // fit decides whether the image supports its second bounce.
+            floor: clutter.map(|c| allphotons_config::FloorFile {
+                centre_m: c.centre,
+                normal: c.normal,
+                half_size_m: c.half_size,
+                patches: c.patches,
+            }),
+            ..Default::default()
+        }),
+        truth: Some(allphotons_config::tags::TruthFile {
+            tags: truth
+                .iter()
+                .map(|t| allphotons_config::tags::TagFile {
+                    position_m: t.position,
+                    intensity: t.intensity,
+                })
+                .collect(),
+            photons: Some(a.photons),
+            background: Some(bg * scale),
+            clutter: Some(a.clutter),
+        }),
+    };
+    let text = allphotons_config::tags::tag_scene_to_toml(&file);
+    std::fs::write(a.out.join("scene.toml"), text)?;
+    // For the SciPy reference, which reads meta.json for the normal and the hidden volume.
+    let meta = json!({
+        "wall": {"normal": normal},
+        "hidden_volume": {"x": [volume.min[0], volume.max[0]], "y": [volume.min[1], volume.max[1]], "z": [0.05, 0.6]},
+    });
+    std::fs::write(
+        a.out.join("meta.json"),
+        serde_json::to_string_pretty(&meta)?,
+    )?;
+    Ok(truth)
+}
