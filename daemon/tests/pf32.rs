@@ -21,10 +21,11 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 
-/// The simulated library's path. The daemon depends on `allphotons-pf32-sim` (the in-process
-/// baseline of `bench ingest --pf32-library`), so the build of this test already made its
-/// cdylib beside the test binary (`target/<profile>/deps`), with this build's features; only
-/// where it is missing is it built here, with cargo's own artifact messages naming the file.
+/// The simulated library's path. The daemon depends, through `allphotons-studies`, on
+/// `allphotons-pf32-sim` (the in-process baseline of `bench ingest --pf32-library`), so the
+/// build of this test already made its cdylib beside the test binary (`target/<profile>/deps`),
+/// with this build's features; only where it is missing is it built here, with cargo's own
+/// artifact messages naming the file.
 fn library() -> &'static Path {
     static LIB: OnceLock<PathBuf> = OnceLock::new();
     LIB.get_or_init(|| {

@@ -669,3 +669,76 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
     )?;
     Ok(truth)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn synth(dir: &Path, positions: &str, grid: bool) -> Vec<Tag> {
+        write_synth_tags(&SynthTags {
+            out: dir.to_owned(),
+            tags: 1,
+            positions: Some(positions.into()),
+            photons: 1e6,
+            seed: 2,
+            background: 0.01,
+            clutter: false,
+            clutter_albedo: 0.5,
+            floor_y: -0.35,
+            pixels: 16,
+            wall_size: 0.6,
+            grid,
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn bad_folders_name_the_problem() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        synth(&case, "0.05,-0.02,0.3", false);
+        // Wall points of the wrong shape.
+        npy::write_npy(
+            &case.join("wall_points.npy"),
+            &Array3::<f64>::zeros((8, 16, 3)),
+        )
+        .unwrap();
+        let e = load_case(&case).unwrap_err().to_string();
+        assert!(
+            e.contains("wall_points.npy") && e.contains("must match"),
+            "{e}"
+        );
+        // NaN in the wall points.
+        let mut pts = Array3::<f64>::zeros((16, 16, 3));
+        pts[[2, 3, 1]] = f64::NAN;
+        npy::write_npy(&case.join("wall_points.npy"), &pts).unwrap();
+        let e = load_case(&case).unwrap_err().to_string();
+        assert!(
+            e.contains("wall points: value NaN at [row 2, column 3, component 1]"),
+            "{e}"
+        );
+        // A hidden volume behind the wall.
+        synth(&case, "0.05,-0.02,0.3", false);
+        let text = std::fs::read_to_string(case.join("scene.toml")).unwrap();
+        let text = text
+            .replace(
+                "hidden_volume_min_m = [-0.4, -0.4, 0.01]",
+                "hidden_volume_min_m = [-0.4, -0.4, -1.0]",
+            )
+            .replace(
+                "hidden_volume_max_m = [0.4, 0.4, 1.5]",
+                "hidden_volume_max_m = [0.4, 0.4, -0.1]",
+            );
+        std::fs::write(case.join("scene.toml"), text).unwrap();
+        let e = format!("{:#}", load_case(&case).unwrap_err());
+        assert!(e.contains("hidden side"), "{e}");
+        // A zero normal.
+        synth(&case, "0.05,-0.02,0.3", false);
+        let text = std::fs::read_to_string(case.join("scene.toml"))
+            .unwrap()
+            .replace("normal = [0.0, 0.0, 1.0]", "normal = [0.0, 0.0, 0.0]");
+        std::fs::write(case.join("scene.toml"), text).unwrap();
+        let e = load_case(&case).unwrap_err().to_string();
+        assert!(e.contains("wall.normal"), "{e}");
+    }
+}
