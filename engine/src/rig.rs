@@ -40,7 +40,106 @@ use allphotons_drivers::transport::serial::SerialPortLink;
 use allphotons_drivers::transport::usb::SystemUsb;
 use allphotons_drivers::Result as DeviceResult;
 use allphotons_sim_devices::rig::{SimOptics, SimSource};
-use anyhow::Context;
+
+/// Why a device of `rig.toml` could not be opened. Each message names the `[devices.<role>]`
+/// table, the port, library or USB device at fault and what to check; a driver's own error is
+/// part of the message (it is not a separate `source`, so `{e}` and `{e:#}` read the same).
+#[derive(Debug, thiserror::Error)]
+pub enum RigError {
+    /// The device's connection is not of the kind its driver needs.
+    #[error("devices.{role}: expected {expected}, got {got}")]
+    Connection {
+        /// The `[devices.<role>]` table.
+        role: String,
+        /// What the driver needs: "a serial port", "a USB device", "the vendor library".
+        expected: &'static str,
+        /// The connection rig.toml gave, as written in the message.
+        got: String,
+    },
+    /// The driver of `[devices.<role>]` is not the kind of device the role needs.
+    #[error("devices.{role}: driver \"{driver}\" is not {what}")]
+    WrongKind {
+        /// The `[devices.<role>]` table.
+        role: &'static str,
+        /// The driver rig.toml names.
+        driver: DriverName,
+        /// What the role needs: "a camera", "a serial stage".
+        what: &'static str,
+    },
+    /// A USB device named by driver without an id, and the registry lists none for it.
+    #[error("devices.{role}: driver \"{driver}\" has no registered USB id; give id = \"VID:PID\"")]
+    NoUsbId {
+        /// The `[devices.<role>]` table.
+        role: &'static str,
+        /// The driver rig.toml names.
+        driver: DriverName,
+    },
+    /// The device's link (USB, HID, the vendor library) could not be opened.
+    #[error("devices.{role}: {error}")]
+    Open {
+        /// The `[devices.<role>]` table.
+        role: &'static str,
+        /// The driver's error.
+        error: allphotons_drivers::Error,
+    },
+    /// The USB camera did not take the SPAD frame format.
+    #[error(
+        "devices.spad: the USB device with {selector} did not take the SPAD frame format: {error}"
+    )]
+    SpadFormat {
+        /// The device, as its selector prints.
+        selector: String,
+        /// The driver's error.
+        error: allphotons_drivers::Error,
+    },
+    /// The HID device does not answer as an LMM5.
+    #[error("devices.aotf: the HID device with {selector} does not answer as an LMM5: {error}")]
+    NotLmm5 {
+        /// The device, as its selector prints.
+        selector: String,
+        /// The driver's error.
+        error: allphotons_drivers::Error,
+    },
+    /// The SuperK's serial port could not be opened.
+    #[error("devices.laser: cannot open the SuperK's port {path}; check rig.toml's port: {error}")]
+    SuperKPort {
+        /// The port.
+        path: String,
+        /// The transport's error.
+        error: allphotons_drivers::Error,
+    },
+    /// The SuperK did not connect (see [`superk_connect_failure`]).
+    #[error("devices.laser: {}", superk_connect_failure(path, error))]
+    SuperKConnect {
+        /// The port.
+        path: String,
+        /// The driver's error.
+        error: allphotons_drivers::Error,
+    },
+    /// The stage's serial port could not be opened.
+    #[error("devices.stage: cannot open the {dialect} port {path}: {error}")]
+    StagePort {
+        /// "APT" or "Zaber".
+        dialect: &'static str,
+        /// The port.
+        path: String,
+        /// The transport's error.
+        error: allphotons_drivers::Error,
+    },
+    /// Nothing on the stage's port answers as its controller.
+    #[error("devices.stage: no {controller} on {path}: {error}")]
+    NoStage {
+        /// "APT controller" or "Zaber device".
+        controller: &'static str,
+        /// The port.
+        path: String,
+        /// The driver's error.
+        error: allphotons_drivers::Error,
+    },
+}
+
+/// What the functions of this module return.
+pub type RigResult<T> = Result<T, RigError>;
 
 /// Encoder counts per mm of a KDC101 with a Z8 motor (docs/protocols.md B.8, S-THM).
 pub const APT_COUNTS_PER_MM: f64 = 34_554.96;
@@ -98,10 +197,14 @@ fn not_served(role: &str, driver: DriverName) -> String {
     format!("devices.{role} (driver \"{driver}\"): not wired into the service yet")
 }
 
-fn port(device: &Device, role: &str) -> anyhow::Result<String> {
+fn port(device: &Device, role: &str) -> RigResult<String> {
     match &device.connection {
         Connection::Serial(p) => Ok(p.clone()),
-        other => anyhow::bail!("devices.{role}: expected a serial port, got {other:?}"),
+        other => Err(RigError::Connection {
+            role: role.to_owned(),
+            expected: "a serial port",
+            got: format!("{other:?}"),
+        }),
     }
 }
 
@@ -141,7 +244,7 @@ pub const SPAD_USB_INTERFACE: u8 = 0;
 
 /// Which USB device `[devices.<role>]` names: its bus address, or its id (rig.toml's, else
 /// the ids the registry lists for the driver) and serial.
-pub fn usb_selector(device: &Device, kind: DriverKind) -> anyhow::Result<UsbSelector> {
+pub fn usb_selector(device: &Device, kind: DriverKind) -> RigResult<UsbSelector> {
     let role = kind.role();
     match &device.connection {
         Connection::Usb { bus, address } => Ok(UsbSelector::Address {
@@ -161,62 +264,74 @@ pub fn usb_selector(device: &Device, kind: DriverKind) -> anyhow::Result<UsbSele
                     .unwrap_or_default(),
             };
             if ids.is_empty() {
-                anyhow::bail!(
-                    "devices.{role}: driver \"{}\" has no registered USB id; give id = \"VID:PID\"",
-                    device.driver
-                );
+                return Err(RigError::NoUsbId {
+                    role,
+                    driver: device.driver,
+                });
             }
             Ok(UsbSelector::Id {
                 ids,
                 serial: serial.clone(),
             })
         }
-        other => anyhow::bail!("devices.{role}: expected a USB device, got {other:?}"),
+        other => Err(RigError::Connection {
+            role: role.to_owned(),
+            expected: "a USB device",
+            got: format!("{other:?}"),
+        }),
     }
 }
 
 /// Opens the `spad-usb` camera of `[devices.spad]` on `usb` and sends it the full 16-bit
 /// format with footer (the frame counter that counts dropped frames).
-pub fn open_spad_usb(device: &Device, usb: &dyn UsbBus) -> anyhow::Result<SpadUsb> {
+pub fn open_spad_usb(device: &Device, usb: &dyn UsbBus) -> RigResult<SpadUsb> {
     let selector = usb_selector(device, DriverKind::Camera)?;
     let link = usb
         .open(&selector, SPAD_USB_INTERFACE)
-        .map_err(|e| anyhow::anyhow!("devices.spad: {e}"))?;
-    SpadUsb::connect(link, FrameFormat::FULL16).map_err(|e| {
-        anyhow::anyhow!(
-            "devices.spad: the USB device with {selector} did not take the SPAD frame format: {e}"
-        )
+        .map_err(|error| RigError::Open {
+            role: "spad",
+            error,
+        })?;
+    SpadUsb::connect(link, FrameFormat::FULL16).map_err(|error| RigError::SpadFormat {
+        selector: selector.to_string(),
+        error,
     })
 }
 
 /// Opens the LMM5 combiner of `[devices.aotf]` on `hid` (its lines from rig.toml's
 /// `lines_nm`); reads its firmware version, so a device that does not answer is refused here.
-pub fn open_lmm5(device: &Device, hid: &dyn HidBus) -> anyhow::Result<Lmm5> {
+pub fn open_lmm5(device: &Device, hid: &dyn HidBus) -> RigResult<Lmm5> {
     let selector = usb_selector(device, DriverKind::Aotf)?;
-    let link = hid
-        .open(&selector)
-        .map_err(|e| anyhow::anyhow!("devices.aotf: {e}"))?;
-    Lmm5::connect(link, device.lines_nm.clone()).map_err(|e| {
-        anyhow::anyhow!(
-            "devices.aotf: the HID device with {selector} does not answer as an LMM5: {e}"
-        )
+    let link = hid.open(&selector).map_err(|error| RigError::Open {
+        role: "aotf",
+        error,
+    })?;
+    Lmm5::connect(link, device.lines_nm.clone()).map_err(|error| RigError::NotLmm5 {
+        selector: selector.to_string(),
+        error,
     })
 }
 
 /// The camera `[devices.spad]` names, opened: `None` for the simulated camera (the caller
 /// builds that one).
-pub fn open_camera(device: &Device, buses: &Buses) -> anyhow::Result<Option<Box<dyn Instrument>>> {
+pub fn open_camera(device: &Device, buses: &Buses) -> RigResult<Option<Box<dyn Instrument>>> {
     Ok(match device.driver {
         DriverName::Sim => None,
         DriverName::Pf32 => Some(Box::new(open_pf32(device)?)),
         DriverName::SpadUsb => Some(Box::new(open_spad_usb(device, buses.usb.as_ref())?)),
-        other => anyhow::bail!("devices.spad: driver \"{other}\" is not a camera"),
+        other => {
+            return Err(RigError::WrongKind {
+                role: "spad",
+                driver: other,
+                what: "a camera",
+            })
+        }
     })
 }
 
 /// The real light source of a rig whose laser is not simulated: the SuperK (with its SELECT
 /// when the AOTF is on its bus), or the SuperK beside an LMM5 on HID ([`LaserWithAotf`]).
-pub fn open_real_source(rig: &RigConfig, buses: &Buses) -> anyhow::Result<Box<dyn Instrument>> {
+pub fn open_real_source(rig: &RigConfig, buses: &Buses) -> RigResult<Box<dyn Instrument>> {
     let superk = Box::new(open_superk(rig)?);
     match &rig.devices.aotf {
         Some(aotf) if aotf.driver == DriverName::Lmm5 => {
@@ -258,11 +373,7 @@ impl std::fmt::Debug for RigDevices {
 /// Opens the hardware of `rig` on `buses`: the camera first (a camera that is not there is
 /// named before any port is opened), then the laser (its acknowledged state mirrored into
 /// `optics`, which a simulated camera sees), then the stage. Call [`unsupported`] first.
-pub fn open_devices(
-    rig: &RigConfig,
-    buses: &Buses,
-    optics: &SimOptics,
-) -> anyhow::Result<RigDevices> {
+pub fn open_devices(rig: &RigConfig, buses: &Buses, optics: &SimOptics) -> RigResult<RigDevices> {
     let camera = open_camera(&rig.devices.spad, buses)?;
     let reopen_camera = camera.is_some().then(|| {
         let (device, buses) = (rig.devices.spad.clone(), buses.clone());
@@ -277,7 +388,7 @@ pub fn open_devices(
     } else {
         let open = {
             let (rig, buses, optics) = (rig.clone(), buses.clone(), optics.clone());
-            move || -> anyhow::Result<Box<dyn Instrument>> {
+            move || -> RigResult<Box<dyn Instrument>> {
                 let real = open_real_source(&rig, &buses)?;
                 Ok(Box::new(MirroredSource::new(
                     real,
@@ -307,34 +418,43 @@ pub fn open_devices(
 /// Opens the PF32 camera of `[devices.spad]` through the vendor's library (rig.toml's
 /// `library`, else [`default_library`] on the loader path). The error names the library, the
 /// symbol or the camera status at fault and what to install.
-pub fn open_pf32(device: &Device) -> anyhow::Result<Pf32> {
+pub fn open_pf32(device: &Device) -> RigResult<Pf32> {
     let library = match &device.connection {
         Connection::VendorLibrary { library, .. } => {
             library.clone().unwrap_or_else(default_library)
         }
-        other => anyhow::bail!("devices.spad: expected the vendor library, got {other:?}"),
+        other => {
+            return Err(RigError::Connection {
+                role: "spad".to_owned(),
+                expected: "the vendor library",
+                got: format!("{other:?}"),
+            })
+        }
     };
-    Pf32::open(&library).map_err(|e| anyhow::anyhow!("devices.spad: {e}"))
+    Pf32::open(&library).map_err(|error| RigError::Open {
+        role: "spad",
+        error,
+    })
 }
 
 /// Opens the SuperK on its port (arming its watchdog; the RF driver too when the rig's AOTF is
 /// the SELECT on the laser's bus).
-pub fn open_superk(rig: &RigConfig) -> anyhow::Result<SuperK> {
+pub fn open_superk(rig: &RigConfig) -> RigResult<SuperK> {
     let path = port(&rig.devices.laser, "laser")?;
     let select = rig
         .devices
         .aotf
         .as_ref()
         .is_some_and(|a| a.driver == DriverName::SuperKSelect);
-    let link = SerialPortLink::open_nkt(&path).with_context(|| {
-        format!("devices.laser: cannot open the SuperK's port {path}; check rig.toml's port")
+    let link = SerialPortLink::open_nkt(&path).map_err(|error| RigError::SuperKPort {
+        path: path.clone(),
+        error,
     })?;
     let cfg = SuperKConfig {
         rf: select.then_some(rf::ADDRESS),
         ..SuperKConfig::default()
     };
-    SuperK::connect(Box::new(link), cfg)
-        .map_err(|e| anyhow::anyhow!("devices.laser: {}", superk_connect_failure(&path, &e)))
+    SuperK::connect(Box::new(link), cfg).map_err(|error| RigError::SuperKConnect { path, error })
 }
 
 /// What a failed SuperK connect means, by the kind of failure: silence is "nobody answering",
@@ -359,7 +479,7 @@ pub fn superk_connect_failure(path: &str, e: &allphotons_drivers::Error) -> Stri
 }
 
 /// Opens the stage on its port with the rig's soft limits (axis 0 = x, axis 1 = z).
-pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<dyn Instrument>> {
+pub fn open_stage(device: &Device, limits: &StageLimits) -> RigResult<Box<dyn Instrument>> {
     let path = port(device, "stage")?;
     let lim = |r: [f64; 2]| SoftLimits {
         min_mm: r[0],
@@ -372,8 +492,11 @@ pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<d
     };
     Ok(match device.driver {
         DriverName::Apt => {
-            let link = SerialPortLink::open_apt(&path)
-                .with_context(|| format!("devices.stage: cannot open the APT port {path}"))?;
+            let link = SerialPortLink::open_apt(&path).map_err(|error| RigError::StagePort {
+                dialect: "APT",
+                path: path.clone(),
+                error,
+            })?;
             // Two bays of a rack controller (docs/protocols.md B.3), channel 1 each.
             let axes = (0..2)
                 .map(|i| AptAxis {
@@ -384,13 +507,21 @@ pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<d
                 })
                 .collect();
             Box::new(
-                AptStage::connect(Box::new(link), axes, policy)
-                    .with_context(|| format!("devices.stage: no APT controller on {path}"))?,
+                AptStage::connect(Box::new(link), axes, policy).map_err(|error| {
+                    RigError::NoStage {
+                        controller: "APT controller",
+                        path: path.clone(),
+                        error,
+                    }
+                })?,
             )
         }
         DriverName::Zaber => {
-            let link = SerialPortLink::open_zaber(&path)
-                .with_context(|| format!("devices.stage: cannot open the Zaber port {path}"))?;
+            let link = SerialPortLink::open_zaber(&path).map_err(|error| RigError::StagePort {
+                dialect: "Zaber",
+                path: path.clone(),
+                error,
+            })?;
             let axes = (0..2)
                 .map(|i| ZaberAxis {
                     device: 1,
@@ -400,11 +531,22 @@ pub fn open_stage(device: &Device, limits: &StageLimits) -> anyhow::Result<Box<d
                 })
                 .collect();
             Box::new(
-                ZaberStage::connect(Box::new(link), axes, policy)
-                    .with_context(|| format!("devices.stage: no Zaber device on {path}"))?,
+                ZaberStage::connect(Box::new(link), axes, policy).map_err(|error| {
+                    RigError::NoStage {
+                        controller: "Zaber device",
+                        path: path.clone(),
+                        error,
+                    }
+                })?,
             )
         }
-        other => anyhow::bail!("devices.stage: driver \"{other}\" is not a serial stage"),
+        other => {
+            return Err(RigError::WrongKind {
+                role: "stage",
+                driver: other,
+                what: "a serial stage",
+            })
+        }
     })
 }
 
