@@ -67,25 +67,47 @@ pub struct Options {
     pub store: RunStore,
 }
 
+/// Why [`check_listen`] refuses an address and token.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ListenError {
+    /// `--token` (or `api.token`) is empty or blank.
+    #[error("--token is empty; give a token of at least 16 random characters")]
+    EmptyToken,
+    /// A non-loopback address without a token.
+    #[error(
+        "refusing to listen on {listen} without a token: a non-loopback address exposes \
+         laser control to the network; pass --token T (or set api.token in rig.toml), or \
+         listen on a loopback address such as 127.0.0.1:7878"
+    )]
+    NoToken {
+        /// The address asked for.
+        listen: SocketAddr,
+    },
+    /// A non-loopback address with a token that is easy to guess.
+    #[error(
+        "refusing to listen on {listen} with a weak token: {why}; anyone on the \
+         network could guess it and switch the laser on"
+    )]
+    WeakToken {
+        /// The address asked for.
+        listen: SocketAddr,
+        /// What is weak about the token (`allphotons_config::limits::token_weakness`).
+        why: String,
+    },
+}
+
 /// Refuses a non-loopback address without a strong token, and an empty token.
-pub fn check_listen(listen: SocketAddr, token: Option<&str>) -> anyhow::Result<()> {
+pub fn check_listen(listen: SocketAddr, token: Option<&str>) -> Result<(), ListenError> {
     if token.is_some_and(|t| t.trim().is_empty()) {
-        anyhow::bail!("--token is empty; give a token of at least 16 random characters");
+        return Err(ListenError::EmptyToken);
     }
     if listen.ip().is_loopback() {
         return Ok(());
     }
     match token {
-        None => anyhow::bail!(
-            "refusing to listen on {listen} without a token: a non-loopback address exposes \
-             laser control to the network; pass --token T (or set api.token in rig.toml), or \
-             listen on a loopback address such as 127.0.0.1:7878"
-        ),
+        None => Err(ListenError::NoToken { listen }),
         Some(t) => match allphotons_config::limits::token_weakness(t) {
-            Some(why) => anyhow::bail!(
-                "refusing to listen on {listen} with a weak token: {why}; anyone on the \
-                 network could guess it and switch the laser on"
-            ),
+            Some(why) => Err(ListenError::WeakToken { listen, why }),
             None => Ok(()),
         },
     }
