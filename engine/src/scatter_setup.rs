@@ -10,6 +10,50 @@ use allphotons_recon::scatter::{
 };
 use ndarray::Array3;
 
+/// Why a scene and a model choice do not make a numerical scene.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SceneError {
+    /// `tsub` outside 1..=64.
+    #[error("the model's fine time samples per bin (tsub) must be between 1 and 64, got {tsub}")]
+    Tsub {
+        /// The value asked for.
+        tsub: usize,
+    },
+    /// An image-pair count with the thesis kernel, which has its own four image terms.
+    #[error(
+        "an image-pair count applies to the extrapolated kernel; the thesis kernel is \
+         defined by its four image terms (m = 0, -1)"
+    )]
+    PairsWithThesisKernel,
+    /// An image-pair count of zero.
+    #[error("the image-pair count must be at least 1, got 0")]
+    NoPairs,
+    /// scene.toml names an illumination image the caller did not load.
+    #[error("scene.toml names illumination.file = {file} but it was not loaded")]
+    IlluminationNotLoaded {
+        /// The file, as scene.toml gives it (quoted).
+        file: String,
+    },
+    /// An illumination this build cannot model.
+    #[error("scene.toml [illumination] {what} is not supported")]
+    IlluminationUnsupported {
+        /// The illumination, as parsed.
+        what: String,
+    },
+    /// scene.toml names an IRF file the caller did not load.
+    #[error("scene.toml names sensor.irf = {file} but it was not loaded")]
+    IrfNotLoaded {
+        /// The file, as scene.toml gives it (quoted).
+        file: String,
+    },
+    /// An IRF this build cannot model.
+    #[error("scene.toml sensor irf {what} is not supported")]
+    IrfUnsupported {
+        /// The IRF, as parsed.
+        what: String,
+    },
+}
+
 /// How the sample is modelled: the forward model, the slab kernel's boundary condition, the
 /// lateral boundary, the fine time sampling and the image sum.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,14 +103,11 @@ impl ReconModel {
     }
 
     /// The image-sum setting, checked against the kernel.
-    pub fn images(&self) -> anyhow::Result<ImageTerms> {
+    pub fn images(&self) -> Result<ImageTerms, SceneError> {
         match (self.image_pairs, self.kernel) {
             (None, _) => Ok(ImageTerms::Converged),
-            (Some(_), KernelKind::Thesis) => anyhow::bail!(
-                "an image-pair count applies to the extrapolated kernel; the thesis kernel is \
-                 defined by its four image terms (m = 0, -1)"
-            ),
-            (Some(0), _) => anyhow::bail!("the image-pair count must be at least 1, got 0"),
+            (Some(_), KernelKind::Thesis) => Err(SceneError::PairsWithThesisKernel),
+            (Some(0), _) => Err(SceneError::NoPairs),
             (Some(p), _) => Ok(ImageTerms::Pairs(p)),
         }
     }
@@ -84,12 +125,9 @@ pub fn slab_scene(
     illumination_image: Option<&[f64]>,
     shape: (usize, usize, usize),
     model: &ReconModel,
-) -> anyhow::Result<SlabScene> {
+) -> Result<SlabScene, SceneError> {
     if model.tsub == 0 || model.tsub > 64 {
-        anyhow::bail!(
-            "the model's fine time samples per bin (tsub) must be between 1 and 64, got {}",
-            model.tsub
-        );
+        return Err(SceneError::Tsub { tsub: model.tsub });
     }
     let (ny, nx, nt) = shape;
     let p = scene.sensor.pixel_pitch_mm;
@@ -105,10 +143,16 @@ pub fn slab_scene(
         Illumination::Image { file } => match illumination_image {
             Some(img) => RecIllumination::Image(img.to_vec()),
             None => {
-                anyhow::bail!("scene.toml names illumination.file = {file:?} but it was not loaded")
+                return Err(SceneError::IlluminationNotLoaded {
+                    file: format!("{file:?}"),
+                })
             }
         },
-        other => anyhow::bail!("scene.toml [illumination] {other:?} is not supported"),
+        other => {
+            return Err(SceneError::IlluminationUnsupported {
+                what: format!("{other:?}"),
+            })
+        }
     };
     let s = &scene.sensor;
     let irf = match (&s.irf, irf) {
@@ -116,9 +160,15 @@ pub fn slab_scene(
         (ConfigIrf::Gaussian { fwhm_ps }, _) => Irf::Gaussian { fwhm_ps: *fwhm_ps },
         (ConfigIrf::File(_), Some(v)) => Irf::Sampled(v.to_vec()),
         (ConfigIrf::File(p), None) => {
-            anyhow::bail!("scene.toml names sensor.irf = {p:?} but it was not loaded")
+            return Err(SceneError::IrfNotLoaded {
+                file: format!("{p:?}"),
+            })
         }
-        (other, _) => anyhow::bail!("scene.toml sensor irf {other:?} is not supported"),
+        (other, _) => {
+            return Err(SceneError::IrfUnsupported {
+                what: format!("{other:?}"),
+            })
+        }
     };
     Ok(SlabScene {
         grid: Grid {
@@ -148,7 +198,7 @@ pub fn slab_scene(
 }
 
 /// The scene of a loaded measurement folder.
-pub fn measurement_scene(m: &Measurement, model: &ReconModel) -> anyhow::Result<SlabScene> {
+pub fn measurement_scene(m: &Measurement, model: &ReconModel) -> Result<SlabScene, SceneError> {
     let irf = m.irf.as_ref().map(|a| a.to_vec());
     let img = m
         .illumination_image
