@@ -46,7 +46,6 @@ pub mod signal;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use tokio::sync::{oneshot, watch};
 
 use crate::signal::Signals;
@@ -113,30 +112,86 @@ pub fn check_listen(listen: SocketAddr, token: Option<&str>) -> Result<(), Liste
     }
 }
 
+/// Why the service did not start, or did not stop cleanly. The I/O error of a step that
+/// failed is part of the message (not a separate `source`), so `{e}` and `{e:#}` read the same.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The address and token were refused.
+    #[error(transparent)]
+    Listen(#[from] ListenError),
+    /// The async runtime did not start.
+    #[error("cannot start the async runtime: {0}")]
+    Runtime(std::io::Error),
+    /// The signal handlers could not be installed.
+    #[error("cannot install the SIGINT/SIGTERM handlers: {0}")]
+    Signals(std::io::Error),
+    /// The address could not be bound.
+    #[error(
+        "cannot listen on {listen}; is another daemon running there? (choose --listen): {error}"
+    )]
+    Bind {
+        /// The address asked for.
+        listen: SocketAddr,
+        /// The bind error.
+        error: std::io::Error,
+    },
+    /// The bound address could not be read back.
+    #[error("reading the bound address: {0}")]
+    BoundAddress(std::io::Error),
+    /// The rig controller's thread did not start.
+    #[error("cannot start the rig controller thread: {0}")]
+    Controller(std::io::Error),
+    /// The `listening on` line could not be written to stdout.
+    #[error("{0}")]
+    Stdout(std::io::Error),
+    /// The HTTP server's task panicked or was cancelled.
+    #[error("the HTTP server task: {0}")]
+    ServerTask(tokio::task::JoinError),
+    /// The HTTP server failed.
+    #[error("the HTTP server: {0}")]
+    Server(std::io::Error),
+    /// The HTTP server ended without being asked to.
+    #[error("the HTTP server stopped by itself")]
+    ServerStopped,
+    /// The acquisition thread did not end within the shutdown deadline.
+    #[error(
+        "shutdown: the acquisition thread ({stuck}) did not end within {deadline_s} s; exiting \
+         without it (the laser's armed watchdog switches emission off; `allphotons runs \
+         recover` rebuilds the run)"
+    )]
+    ShutdownStuck {
+        /// The run and its state, or `-`.
+        stuck: String,
+        /// The deadline, s.
+        deadline_s: f64,
+    },
+    /// The laser still reports emission after the shutdown switched it off.
+    #[error("shutdown: the laser still reports emission after switching it off; check it now")]
+    LaserStillEmitting,
+}
+
 /// Runs the service until SIGINT/SIGTERM; `parts` become the controller.
-pub fn run(options: Options, parts: controller::Parts) -> anyhow::Result<()> {
+pub fn run(options: Options, parts: controller::Parts) -> Result<(), ServiceError> {
     check_listen(options.listen, options.token.as_deref())?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
-        .context("cannot start the async runtime")?;
+        .map_err(ServiceError::Runtime)?;
     runtime.block_on(serve(options, parts))
 }
 
-async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()> {
-    let mut signals = Signals::install().context("cannot install the SIGINT/SIGTERM handlers")?;
+async fn serve(options: Options, parts: controller::Parts) -> Result<(), ServiceError> {
+    let mut signals = Signals::install().map_err(ServiceError::Signals)?;
     let listener = tokio::net::TcpListener::bind(options.listen)
         .await
-        .with_context(|| {
-            format!(
-                "cannot listen on {}; is another daemon running there? (choose --listen)",
-                options.listen
-            )
+        .map_err(|error| ServiceError::Bind {
+            listen: options.listen,
+            error,
         })?;
-    let bound = listener.local_addr().context("reading the bound address")?;
+    let bound = listener.local_addr().map_err(ServiceError::BoundAddress)?;
     let (commands, queue) = std::sync::mpsc::sync_channel(controller::QUEUE);
     let (published, controller_thread) =
-        controller::spawn(parts, queue).context("cannot start the rig controller thread")?;
+        controller::spawn(parts, queue).map_err(ServiceError::Controller)?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let state = api::AppState::new(
         commands.clone(),
@@ -151,8 +206,8 @@ async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()>
     {
         use std::io::Write;
         let mut out = std::io::stdout().lock();
-        writeln!(out, "listening on http://{bound}")?;
-        out.flush()?;
+        writeln!(out, "listening on http://{bound}").map_err(ServiceError::Stdout)?;
+        out.flush().map_err(ServiceError::Stdout)?;
     }
     tracing::info!(
         message = "Listening.",
@@ -164,8 +219,10 @@ async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()>
         s = signals.recv() => s,
         ended = &mut server => {
             let _ = stop_tx.send(true);
-            ended.context("the HTTP server task")?.context("the HTTP server")?;
-            anyhow::bail!("the HTTP server stopped by itself");
+            ended
+                .map_err(ServiceError::ServerTask)?
+                .map_err(ServiceError::Server)?;
+            return Err(ServiceError::ServerStopped);
         }
     };
     let deadline = Instant::now() + options.deadline;
@@ -216,23 +273,19 @@ async fn serve(options: Options, parts: controller::Parts) -> anyhow::Result<()>
                 stuck = %stuck,
                 deadline_s = options.deadline.as_secs_f64()
             );
-            anyhow::bail!(
-                "shutdown: the acquisition thread ({stuck}) did not end within {} s; exiting \
-                 without it (the laser's armed watchdog switches emission off; `allphotons runs \
-                 recover` rebuilds the run)",
-                options.deadline.as_secs_f64()
-            );
+            return Err(ServiceError::ShutdownStuck {
+                stuck,
+                deadline_s: options.deadline.as_secs_f64(),
+            });
         }
     }
     if report.as_ref().and_then(|r| r.laser_emitting_after) == Some(true) {
-        anyhow::bail!(
-            "shutdown: the laser still reports emission after switching it off; check it now"
-        );
+        return Err(ServiceError::LaserStillEmitting);
     }
     match tokio::time::timeout_at(deadline.into(), &mut server).await {
         Ok(ended) => ended
-            .context("the HTTP server task")?
-            .context("the HTTP server")?,
+            .map_err(ServiceError::ServerTask)?
+            .map_err(ServiceError::Server)?,
         Err(_) => tracing::warn!(
             message = "Connections still open at the shutdown deadline; closing them."
         ),

@@ -218,5 +218,5 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         deadline: Duration::from_secs_f64(args.shutdown_deadline_s),
         store,
     };
-    allphotons_service::run(options, parts)
+    Ok(allphotons_service::run(options, parts)?)
 }
