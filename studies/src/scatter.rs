@@ -366,7 +366,7 @@ fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result
                 let img = if m.kind == Kind::TimeAveraged {
                     time_averaged(b, npix)
                 } else {
-                    early_photons(b, npix, m.settings.early_fraction).0
+                    early_photons(b, npix, m.settings.early_fraction).frame
                 };
                 let cf = closed_form(
                     &pixel_sum(b, npix),

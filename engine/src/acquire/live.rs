@@ -109,11 +109,24 @@ impl<T> Mailbox<T> {
         }
     }
 
-    /// (posted, replaced before they were taken).
-    pub fn counters(&self) -> (u64, u64) {
+    /// How many histograms were posted, and how many of them were replaced before they were
+    /// taken.
+    pub fn counters(&self) -> MailboxCounters {
         let s = self.lock();
-        (s.posted, s.replaced)
+        MailboxCounters {
+            posted: s.posted,
+            replaced: s.replaced,
+        }
     }
+}
+
+/// What a [`Mailbox`] has seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MailboxCounters {
+    /// Histograms posted.
+    pub posted: u64,
+    /// Histograms replaced by a newer one before the worker took them (merged).
+    pub replaced: u64,
 }
 
 /// The cumulative histogram as posted by the device session.
@@ -327,7 +340,13 @@ mod tests {
         m.close();
         assert_eq!(m.take(Duration::ZERO), Taken::Value(4));
         assert_eq!(m.take(Duration::ZERO), Taken::Closed);
-        assert_eq!(m.counters(), (4, 2));
+        assert_eq!(
+            m.counters(),
+            MailboxCounters {
+                posted: 4,
+                replaced: 2
+            }
+        );
     }
 
     #[test]

@@ -686,7 +686,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             ..cpu
         },
         live: live_counters,
-        live_merged: mailbox.counters().1,
+        live_merged: mailbox.counters().replaced,
         laser_emitting_after,
         lost_device,
         stopped_by,

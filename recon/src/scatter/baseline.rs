@@ -14,9 +14,18 @@ pub fn time_averaged(data: &[f64], pixels: usize) -> Vec<f64> {
     out
 }
 
+/// The early-photon frame and the gate that made it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EarlyPhotons {
+    /// Counts per pixel summed over the bins up to and including `gate`.
+    pub frame: Vec<f64>,
+    /// The first bin at which the pixel-summed curve reaches the fraction of its maximum.
+    pub gate: usize,
+}
+
 /// Sum of the bins up to and including the first bin at which the pixel-summed curve reaches
 /// `fraction` of its maximum. Returns the frame and that bin.
-pub fn early_photons(data: &[f64], pixels: usize, fraction: f64) -> (Vec<f64>, usize) {
+pub fn early_photons(data: &[f64], pixels: usize, fraction: f64) -> EarlyPhotons {
     let curve = pixel_sum(data, pixels);
     let peak = curve.iter().cloned().fold(0.0, f64::max);
     let gate = curve
@@ -27,7 +36,7 @@ pub fn early_photons(data: &[f64], pixels: usize, fraction: f64) -> (Vec<f64>, u
     for frame in data.chunks(pixels).take(gate + 1) {
         out.iter_mut().zip(frame).for_each(|(o, v)| *o += v);
     }
-    (out, gate)
+    EarlyPhotons { frame: out, gate }
 }
 
 /// Closed-form optical properties from the pixel-summed transmittance curve.

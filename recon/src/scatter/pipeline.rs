@@ -4,7 +4,7 @@
 //! (1) mu_s' (and optionally mu_a) with T fixed, (2) mu_a from the late slope, (3) T with the
 //! optical properties fixed.
 
-use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm};
+use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm, EarlyPhotons};
 use super::estimate::{
     evidence_sigma, fit_medium_lm_with_floor, fit_mu_s_rmsprop_with_floor, late_slope,
     linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, varpro_gradient, Lm, MediumFit,
@@ -450,7 +450,7 @@ pub fn reconstruct(
     let mut low = Vec::new();
     let curve = pixel_sum(b, npix);
     let tavg = normalised_max(&time_averaged(b, npix));
-    let (early, gate) = early_photons(b, npix, settings.early_fraction);
+    let EarlyPhotons { frame: early, gate } = early_photons(b, npix, settings.early_fraction);
     let early = normalised_max(&early);
     let scene = &forward.scene;
     let closed = closed_form(

@@ -292,11 +292,14 @@ impl<'a> LinearProblem<'a> {
     }
 
     /// ||P^T b||_inf and ||P^T P||_2 in the normalised variables.
-    pub fn scales(&self) -> (f64, f64) {
+    pub fn scales(&self) -> ProblemScales {
         let ptb = self.adjoint(&self.rhs);
-        let inf = ptb.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let norm = self.forward.normal_norm(self.pieces) / (self.op_scale * self.op_scale);
-        (inf, norm)
+        let adjoint_inf = ptb.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let normal_norm = self.forward.normal_norm(self.pieces) / (self.op_scale * self.op_scale);
+        ProblemScales {
+            adjoint_inf,
+            normal_norm,
+        }
     }
 
     fn grid_dims(&self) -> (usize, usize) {
@@ -434,10 +437,19 @@ fn laplacian_symbol(ny: usize, nx: usize) -> Vec<f64> {
     s
 }
 
+/// The scales relative weights are taken against, in the normalised variables.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProblemScales {
+    /// ||P^T b||_inf: the L1 and TV weights are fractions of it.
+    pub adjoint_inf: f64,
+    /// ||P^T P||_2: the Tikhonov weight is a fraction of it.
+    pub normal_norm: f64,
+}
+
 /// The Tikhonov lambda of fixed weights (a discrepancy rule at scale 1).
 fn tikhonov_lambda(problem: &LinearProblem<'_>, weights: Weights) -> f64 {
     match weights.at_scale(1.0) {
-        Weights::Relative { tikhonov, .. } => tikhonov * problem.scales().1,
+        Weights::Relative { tikhonov, .. } => tikhonov * problem.scales().normal_norm,
         _ => 0.1,
     }
 }
@@ -515,7 +527,10 @@ pub struct AdmmWeights {
 pub fn admm_weights(problem: &LinearProblem<'_>, weights: Weights) -> AdmmWeights {
     match weights.at_scale(1.0) {
         Weights::Relative { l1, tv, .. } => {
-            let (inf, norm) = problem.scales();
+            let ProblemScales {
+                adjoint_inf: inf,
+                normal_norm: norm,
+            } = problem.scales();
             let (lambda1, lambda2) = (l1 * inf, tv * inf);
             let g2 = lambda1 * lambda1 + 8.0 * lambda2 * lambda2;
             AdmmWeights {
