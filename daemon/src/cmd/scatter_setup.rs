@@ -44,6 +44,25 @@ pub enum LateralArg {
     Padded,
 }
 
+/// The histogram's time axis and IRF (scene.toml's `[sensor]` bin width, t0 and IRF, and the
+/// bin count): the one group of these flags, shared by `synth scatter` and `simulate replay`.
+/// (`simulate mc` keeps its own, whose help says what each means for a Monte Carlo run.)
+#[derive(Clone, Debug, Args)]
+pub struct SensorFlags {
+    /// Time bins.
+    #[arg(long, default_value_t = 64)]
+    pub bins: usize,
+    /// Bin width, ps.
+    #[arg(long, default_value_t = 50.0)]
+    pub bin_ps: f64,
+    /// Leading edge of bin 0, ps.
+    #[arg(long, default_value_t = 0.0)]
+    pub t0_ps: f64,
+    /// Gaussian IRF FWHM, ps (0 = none).
+    #[arg(long, default_value_t = 150.0)]
+    pub irf_fwhm_ps: f64,
+}
+
 /// How the sample is modelled: shared by `recon` and `synth scatter`.
 #[derive(Clone, Debug, Args)]
 pub struct ModelFlags {

@@ -30,6 +30,8 @@ use serde_json::json;
 
 use allphotons_files::folder;
 
+use super::scatter_setup::SensorFlags;
+
 /// What to simulate.
 #[derive(Debug, Subcommand)]
 pub enum SimulateCommand {
@@ -62,18 +64,8 @@ pub struct ReplayArgs {
     /// Pixel pitch, mm (default: the mask's, else 1.5).
     #[arg(long)]
     pub pitch_mm: Option<f64>,
-    /// Time bins.
-    #[arg(long, default_value_t = 64)]
-    pub bins: usize,
-    /// Bin width, ps.
-    #[arg(long, default_value_t = 50.0)]
-    pub bin_ps: f64,
-    /// Leading edge of bin 0, ps.
-    #[arg(long, default_value_t = 0.0)]
-    pub t0_ps: f64,
-    /// Gaussian IRF FWHM, ps (0 = none).
-    #[arg(long, default_value_t = 150.0)]
-    pub irf_fwhm_ps: f64,
+    #[command(flatten)]
+    pub sensor: SensorFlags,
     /// Expected counts in the whole histogram, Poisson (0 = noise-free expectation).
     #[arg(long, default_value_t = 1e7)]
     pub counts: f64,
@@ -605,11 +597,11 @@ pub fn run(command: SimulateCommand) -> anyhow::Result<()> {
                 rows: pixels,
                 cols: pixels,
                 pitch_mm: pitch,
-                bins: r.bins,
-                bin_width_ps: r.bin_ps,
-                t0_ps: r.t0_ps,
+                bins: r.sensor.bins,
+                bin_width_ps: r.sensor.bin_ps,
+                t0_ps: r.sensor.t0_ps,
                 mu_a: mu_a[0],
-                irf_fwhm_ps: r.irf_fwhm_ps,
+                irf_fwhm_ps: r.sensor.irf_fwhm_ps,
                 counts: (r.counts > 0.0).then_some(r.counts),
                 seed: r.seed,
             };

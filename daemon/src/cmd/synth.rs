@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use allphotons_engine::cases::{write_scatter, write_synth_tags, SynthScatter};
 use clap::{Args, Subcommand};
 
-use super::scatter_setup::ModelFlags;
+use super::scatter_setup::{ModelFlags, SensorFlags};
 
 /// What to synthesise.
 #[derive(Debug, Subcommand)]
@@ -64,18 +64,8 @@ pub struct ScatterArgs {
     /// Pixel pitch, mm.
     #[arg(long, default_value_t = 1.5)]
     pub pitch_mm: f64,
-    /// Time bins.
-    #[arg(long, default_value_t = 64)]
-    pub bins: usize,
-    /// Bin width, ps.
-    #[arg(long, default_value_t = 50.0)]
-    pub bin_ps: f64,
-    /// Leading edge of bin 0, ps.
-    #[arg(long, default_value_t = 0.0)]
-    pub t0_ps: f64,
-    /// Gaussian IRF FWHM, ps (0 = none).
-    #[arg(long, default_value_t = 150.0)]
-    pub irf_fwhm_ps: f64,
+    #[command(flatten)]
+    pub sensor: SensorFlags,
     /// Gaussian spot illumination of this standard deviation (mm), centred on the field of
     /// view; uniform illumination when absent.
     #[arg(long)]
@@ -105,10 +95,10 @@ impl ScatterArgs {
             d2_mm: self.d2_mm,
             pixels: self.pixels,
             pitch_mm: self.pitch_mm,
-            bins: self.bins,
-            bin_ps: self.bin_ps,
-            t0_ps: self.t0_ps,
-            irf_fwhm_ps: self.irf_fwhm_ps,
+            bins: self.sensor.bins,
+            bin_ps: self.sensor.bin_ps,
+            t0_ps: self.sensor.t0_ps,
+            irf_fwhm_ps: self.sensor.irf_fwhm_ps,
             spot_sigma_mm: self.spot_sigma_mm,
             seed: self.seed,
             model: self.model.to_model()?,
