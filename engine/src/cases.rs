@@ -485,6 +485,29 @@ pub struct SynthTags {
     pub grid: bool,
 }
 
+impl SynthTags {
+    /// A small case: 16 x 16 pixels over a 0.6 m wall, 1e6 photons, 1 % background, no
+    /// clutter, seed 2, the tags at `positions` ("x,y,z;x,y,z", metres), written to `out`
+    /// (`grid`: a planar grid in scene.toml instead of wall_points.npy). What the command's
+    /// tests and the studies' small checks start from.
+    pub fn small(out: PathBuf, positions: &str, grid: bool) -> Self {
+        Self {
+            out,
+            tags: 1,
+            positions: Some(positions.into()),
+            photons: 1e6,
+            seed: 2,
+            background: 0.01,
+            clutter: false,
+            clutter_albedo: 0.5,
+            floor_y: -0.35,
+            pixels: 16,
+            wall_size: 0.6,
+            grid,
+        }
+    }
+}
+
 fn parse_positions(s: &str) -> anyhow::Result<Vec<Vec3>> {
     s.split(';')
         .filter(|p| !p.trim().is_empty())
@@ -675,21 +698,7 @@ mod tests {
     use super::*;
 
     fn synth(dir: &Path, positions: &str, grid: bool) -> Vec<Tag> {
-        write_synth_tags(&SynthTags {
-            out: dir.to_owned(),
-            tags: 1,
-            positions: Some(positions.into()),
-            photons: 1e6,
-            seed: 2,
-            background: 0.01,
-            clutter: false,
-            clutter_albedo: 0.5,
-            floor_y: -0.35,
-            pixels: 16,
-            wall_size: 0.6,
-            grid,
-        })
-        .unwrap()
+        write_synth_tags(&SynthTags::small(dir.to_owned(), positions, grid)).unwrap()
     }
 
     #[test]

@@ -282,21 +282,7 @@ mod tests {
     use allphotons_recon::localize::Vec3;
 
     fn synth(dir: &Path, positions: &str, grid: bool) -> Vec<Tag> {
-        write_synth_tags(&SynthTags {
-            out: dir.to_owned(),
-            tags: 1,
-            positions: Some(positions.into()),
-            photons: 1e6,
-            seed: 2,
-            background: 0.01,
-            clutter: false,
-            clutter_albedo: 0.5,
-            floor_y: -0.35,
-            pixels: 16,
-            wall_size: 0.6,
-            grid,
-        })
-        .unwrap()
+        write_synth_tags(&SynthTags::small(dir.to_owned(), positions, grid)).unwrap()
     }
 
     /// Parametric localization of `case` into `out`; the parsed `result.json`.
@@ -400,7 +386,15 @@ mod tests {
         let s3 = sigma.iter().map(|s| s * s).sum::<f64>().sqrt();
         // Within 5 standard deviations of the Fisher uncertainty.
         assert!(err < 5.0 * s3, "error {err} vs sigma {s3}");
-        assert_eq!(v["best_per_k"].as_array().unwrap().len(), 3);
+        // K = 1, then K = 2, which did not improve the criterion: the search stopped there
+        // (max_tags 3 is not reached).
+        let per_k: Vec<u64> = v["best_per_k"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["k"].as_u64().unwrap())
+            .collect();
+        assert_eq!(per_k, [1, 2]);
         // The resolution figure: a separation inside the hidden volume, along a unit direction;
         // a single tag is not flagged as merged (false-alarm rate 1.35e-3 per tag).
         let t = &v["tags"][0];

@@ -166,25 +166,31 @@ pub type MakeUsb = Box<dyn Fn() -> Result<Box<dyn UsbLink>> + Send + Sync>;
 /// Makes the device side of a new HID handle.
 pub type MakeHid = Box<dyn Fn() -> Result<Box<dyn HidLink>> + Send + Sync>;
 
-/// A USB bus with one bulk device on it.
-pub struct EmulatedUsbBus {
+/// A bus with one emulated device on it: a USB bulk device ([`EmulatedUsbBus`], `make` a
+/// [`MakeUsb`]) or a HID device ([`EmulatedHidBus`], a [`MakeHid`]).
+pub struct EmulatedBus<M> {
     identity: Identity,
     plug: Plug,
-    make: MakeUsb,
+    make: M,
 }
 
-impl fmt::Debug for EmulatedUsbBus {
+/// A USB bus with one bulk device on it.
+pub type EmulatedUsbBus = EmulatedBus<MakeUsb>;
+/// A HID bus with one device on it.
+pub type EmulatedHidBus = EmulatedBus<MakeHid>;
+
+impl<M> fmt::Debug for EmulatedBus<M> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("EmulatedUsbBus")
+        f.debug_struct("EmulatedBus")
             .field("identity", &self.identity)
             .field("plug", &self.plug)
             .finish_non_exhaustive()
     }
 }
 
-impl EmulatedUsbBus {
+impl<M> EmulatedBus<M> {
     /// The device `identity`, plugged in; each open gets a fresh device side from `make`.
-    pub fn new(identity: Identity, make: MakeUsb) -> Self {
+    pub fn new(identity: Identity, make: M) -> Self {
         Self {
             identity,
             plug: Plug::default(),
@@ -195,62 +201,34 @@ impl EmulatedUsbBus {
     /// The device's plug.
     pub fn plug(&self) -> Plug {
         self.plug.clone()
+    }
+
+    /// A link to the device named by `selector`: the device side from `make`, dying with this
+    /// plugging.
+    fn connect<L>(
+        &self,
+        selector: &UsbSelector,
+        make: impl Fn() -> Result<L>,
+    ) -> Result<Box<Plugged<L>>> {
+        let generation = self.identity.check(&self.plug, selector)?;
+        Ok(Box::new(Plugged {
+            inner: make()?,
+            plug: self.plug.clone(),
+            generation,
+            what: self.identity.what,
+        }))
     }
 }
 
 impl UsbBus for EmulatedUsbBus {
     fn open(&self, selector: &UsbSelector, _interface: u8) -> Result<Box<dyn UsbLink>> {
-        let generation = self.identity.check(&self.plug, selector)?;
-        Ok(Box::new(Plugged {
-            inner: (self.make)()?,
-            plug: self.plug.clone(),
-            generation,
-            what: self.identity.what,
-        }))
-    }
-}
-
-/// A HID bus with one device on it.
-pub struct EmulatedHidBus {
-    identity: Identity,
-    plug: Plug,
-    make: MakeHid,
-}
-
-impl fmt::Debug for EmulatedHidBus {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("EmulatedHidBus")
-            .field("identity", &self.identity)
-            .field("plug", &self.plug)
-            .finish_non_exhaustive()
-    }
-}
-
-impl EmulatedHidBus {
-    /// The device `identity`, plugged in; each open gets a fresh handle from `make`.
-    pub fn new(identity: Identity, make: MakeHid) -> Self {
-        Self {
-            identity,
-            plug: Plug::default(),
-            make,
-        }
-    }
-
-    /// The device's plug.
-    pub fn plug(&self) -> Plug {
-        self.plug.clone()
+        Ok(self.connect(selector, &self.make)?)
     }
 }
 
 impl HidBus for EmulatedHidBus {
     fn open(&self, selector: &UsbSelector) -> Result<Box<dyn HidLink>> {
-        let generation = self.identity.check(&self.plug, selector)?;
-        Ok(Box::new(Plugged {
-            inner: (self.make)()?,
-            plug: self.plug.clone(),
-            generation,
-            what: self.identity.what,
-        }))
+        Ok(self.connect(selector, &self.make)?)
     }
 }
 
