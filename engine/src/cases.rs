@@ -244,6 +244,8 @@ pub struct TagCase {
     pub image: Vec<f64>,
     /// Where tags may be.
     pub volume: HiddenVolume,
+    /// Every file read, in the order read (for the result's provenance).
+    pub files: Vec<PathBuf>,
 }
 
 /// Reads `wall_points.npy`: rows x columns x 3 float64, metres (may be negative).
@@ -314,10 +316,12 @@ pub fn load_case(folder: &Path) -> anyhow::Result<TagCase> {
     let image_path = folder.join("image.npy");
     let image = npy::read_array2(&image_path, "image")?;
     let (rows, cols) = image.dim();
+    let mut files = vec![scene_path.clone(), image_path.clone()];
     let normal = scene.normal;
     let wall = match &scene.geometry {
         WallGeometry::Points(p) => {
             let path = folder.join(p);
+            files.push(path.clone());
             let pts = read_wall_points(&path)?;
             let (r, c, _) = pts.dim();
             if (r, c) != (rows, cols) {
@@ -342,6 +346,7 @@ pub fn load_case(folder: &Path) -> anyhow::Result<TagCase> {
     let wall = match &scene.gain {
         Some(g) => {
             let path = folder.join(g);
+            files.push(path.clone());
             let gain = npy::read_array2(&path, "gain")?;
             if gain.dim() != (rows, cols) {
                 anyhow::bail!(
@@ -370,6 +375,7 @@ pub fn load_case(folder: &Path) -> anyhow::Result<TagCase> {
         wall,
         image: image.iter().copied().collect(),
         volume,
+        files,
     })
 }
 

@@ -500,16 +500,28 @@ fn scan_points(
                     })
                     .map_err(|e| e.to_string())
             };
-            // An adaptive point stops when its tags are located well enough.
+            // An adaptive point stops when its tags are located well enough; the localization
+            // that said so is the point's (the image has not changed since).
+            let mut met: Option<Vec<PointTag>> = None;
             let precise = |image: &[u64]| {
-                plan.adaptive
-                    .is_some_and(|a| locate(image).is_ok_and(|t| tags_within(&t, a.tag_mm)))
+                let Some(a) = plan.adaptive else { return false };
+                match locate(image) {
+                    Ok(tags) if tags_within(&tags, a.tag_mm) => {
+                        met = Some(tags);
+                        true
+                    }
+                    _ => false,
+                }
             };
             let Some(counted) = count_photons(devices, plan, cancel, precise)? else {
                 return Ok(ScanEnd::Cancelled);
             };
             let image: Vec<f64> = counted.image.iter().map(|&c| c as f64).collect();
-            let tags = match locate(&counted.image) {
+            let located = match met.take().filter(|_| counted.precise) {
+                Some(tags) => Ok(tags),
+                None => locate(&counted.image),
+            };
+            let tags = match located {
                 Ok(tags) => tags,
                 Err(e) => {
                     tracing::warn!(message = "No localization at this point.", point, repeat, error = %e);

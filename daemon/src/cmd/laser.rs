@@ -12,7 +12,7 @@ use std::thread;
 use std::time::{Duration, Instant};
 
 use allphotons_drivers::device::superk::{SuperK, SuperKConfig};
-use allphotons_drivers::device::{Aotf, Interlock, Laser, LaserStatus};
+use allphotons_drivers::device::{Aotf, Laser, LaserStatus};
 use allphotons_drivers::transport::serial::SerialPortLink;
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
@@ -110,15 +110,6 @@ fn connect(p: &PortArgs) -> anyhow::Result<SuperK> {
     })
 }
 
-fn interlock_text(i: &Interlock) -> String {
-    match i {
-        Interlock::Ok => "ok".into(),
-        Interlock::NeedsReset => "needs reset".into(),
-        // The driver's text already starts with "open: ..." and names the reason code.
-        Interlock::Open { reason } => reason.clone(),
-    }
-}
-
 fn status_json(port: &str, sk: &mut SuperK, st: &LaserStatus) -> anyhow::Result<Value> {
     let power = sk
         .power()
@@ -130,7 +121,7 @@ fn status_json(port: &str, sk: &mut SuperK, st: &LaserStatus) -> anyhow::Result<
         "port": port,
         "device": allphotons_drivers::device::Instrument::describe(sk),
         "emission": st.emission,
-        "interlock": interlock_text(&st.interlock),
+        "interlock": st.interlock.describe(),
         "error": st.error,
         "status_bits": st.raw,
         "power_percent": power,
@@ -210,7 +201,7 @@ pub fn run_laser(a: LaserArgs) -> anyhow::Result<()> {
                         fault = Some(anyhow::anyhow!(
                             "the laser on {port} switched emission off by itself after {:.2} s (interlock {})",
                             started.elapsed().as_secs_f64(),
-                            interlock_text(&st.interlock)
+                            st.interlock.describe()
                         ));
                         break;
                     }

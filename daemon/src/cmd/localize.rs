@@ -167,12 +167,9 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
     };
     let mut result = result;
     let mut provenance = allphotons_files::provenance::Provenance::capture();
-    let folder = &a.folder;
-    provenance.add_inputs_present(&[
-        &folder.join("scene.toml"),
-        &folder.join("image.npy"),
-        &folder.join("wall_points.npy"),
-    ])?;
+    for file in &case.files {
+        provenance.add_input(file)?;
+    }
     result["provenance"] = provenance.to_json();
     let text = serde_json::to_string_pretty(&result)?;
     let path = a.out.join("result.json");

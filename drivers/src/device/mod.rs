@@ -58,11 +58,13 @@ pub enum Interlock {
 }
 
 impl Interlock {
-    /// The status word: `ok`, `needs-reset`, or `open: <the laser's reason>`.
+    /// The interlock in words: `ok`, `needs reset`, or `open: <reason>` (the SuperK driver's
+    /// reason already starts with `open`, and is not prefixed twice).
     pub fn describe(&self) -> String {
         match self {
             Self::Ok => "ok".to_owned(),
-            Self::NeedsReset => "needs-reset".to_owned(),
+            Self::NeedsReset => "needs reset".to_owned(),
+            Self::Open { reason } if reason.starts_with("open") => reason.clone(),
             Self::Open { reason } => format!("open: {reason}"),
         }
     }

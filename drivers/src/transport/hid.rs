@@ -20,6 +20,8 @@ fn hid_error(e: HidError) -> Error {
             matches!(error.raw_os_error(), Some(EIO | ENXIO | ENODEV))
                 || error.kind() == std::io::ErrorKind::BrokenPipe
         }
+        // hidapi 2.6's linux-native backend reports a hang-up on the hidraw node as
+        // "unexpected poll error (device disconnected)" (src/linux_native.rs, read_timeout).
         HidError::HidApiError { message } => message.contains("disconnected"),
         _ => false,
     };
