@@ -89,3 +89,48 @@ fn clear_monte_carlo_slab_needs_the_full_slab_model() {
         "thesis mu_s' {mt} unexpectedly right"
     );
 }
+
+/// The reconstruction issue's misleading case: a mask present and the full slab forced. The
+/// full slab fits these counts to within their noise with mu_a 1-3x too high (the light that
+/// re-crosses the mask reads as absorption), so the misfit test alone passes them; the
+/// re-crossing test must name mu_a. On the clear slab the same test stays silent.
+#[test]
+fn a_mask_forced_through_the_full_slab_is_flagged_in_mu_a() {
+    let tmp = tempfile::tempdir().unwrap();
+    for case in ["cases/a-16-matched", "cases/slits-20-matched"] {
+        let v = recon(
+            &data(case),
+            &tmp.path().join(case.replace('/', "-")),
+            &["--model", "full-slab"],
+        );
+        let mu_a = v["mu_a_per_mm"].as_f64().unwrap();
+        println!(
+            "{case}, full slab forced: mu_a {mu_a:.4} (truth 0.01), re-crossing test {}",
+            v["recrossing_test"]
+        );
+        // the case misleads: the number is wrong beyond the 25 % ...
+        assert!(mu_a > 1.25 * 0.01, "{case}: mu_a {mu_a} is not wrong here");
+        // ... and it is said so, naming the parameter
+        let moved = v["recrossing_test"]["moved"].as_array().unwrap();
+        assert!(moved.iter().any(|p| p == "mu_a"), "{case}: {moved:?}");
+        let reasons = v["low_confidence_reasons"].as_array().unwrap();
+        assert!(
+            reasons
+                .iter()
+                .any(|r| r.as_str().unwrap().starts_with("model bias in mu_a")),
+            "{case}: {reasons:?}"
+        );
+        assert_eq!(v["low_confidence"], true);
+    }
+    let clear = recon(
+        &data("slab2x8-clear"),
+        &tmp.path().join("clear"),
+        &["--model", "full-slab"],
+    );
+    assert_eq!(
+        clear["recrossing_test"]["moved"],
+        serde_json::json!([]),
+        "clear slab: {}",
+        clear["recrossing_test"]
+    );
+}

@@ -7,8 +7,9 @@ use std::time::Instant;
 
 use allphotons_files::provenance::Provenance;
 use allphotons_files::{folder, npy, png};
+use allphotons_recon::scatter::misfit::normal_upper_quantile;
 use allphotons_recon::scatter::{
-    reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, Reconstruction,
+    reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, RecrossingTest, Reconstruction, RECROSSING_TOLERANCE,
     Settings, TargetSolver, Weights,
 };
 use allphotons_runstore::RunStore;
@@ -70,6 +71,36 @@ pub fn describe_misfit_test(t: &MisfitTest) -> serde_json::Value {
     })
 }
 
+/// The re-crossing test as result.json shows it.
+pub fn describe_recrossing_test(t: &RecrossingTest) -> serde_json::Value {
+    let finite = |v: f64| v.is_finite().then_some(v);
+    json!({
+        "mean_sheet": t.mean_sheet,
+        "mu_s_prime_per_mm": t.mu_s_prime_per_mm,
+        "mu_a_per_mm": t.mu_a_per_mm,
+        "z_mu_s_prime": finite(t.z_mu_s_prime),
+        "z_mu_a": finite(t.z_mu_a),
+        "false_alarm": t.false_alarm,
+        "tolerance": t.tolerance,
+        "moved": t.moved,
+        "biased": t.biased(),
+    })
+}
+
+/// Whether a reconstruction fails either model-bias test (the misfit against the counting
+/// noise, or the re-crossing test).
+fn model_biased(rec: &Reconstruction) -> bool {
+    rec.misfit_test.biased || rec.recrossing_test.as_ref().is_some_and(|r| r.biased())
+}
+
+/// How far a reconstruction is from passing: the largest of its tests' normal scores.
+fn bias_score(rec: &Reconstruction) -> f64 {
+    let recrossing = rec.recrossing_test.as_ref().map_or(f64::NEG_INFINITY, |r| {
+        r.z_mu_s_prime.abs().max(r.z_mu_a.abs())
+    });
+    rec.misfit_test.z.max(recrossing)
+}
+
 /// Loads, reconstructs and writes the outputs.
 pub fn run_recon(
     folder_path: &Path,
@@ -129,22 +160,28 @@ pub fn run_recon_auto(
         };
         let f = fit(&m, folder_path, &model, &s)?;
         let t = &f.rec.misfit_test;
+        let r = f.rec.recrossing_test.as_ref();
+        let biased = model_biased(&f.rec);
         tried.push(json!({
             "model": model.model.name(),
             "lateral": model.lateral.name(),
             "background": background.name(),
             "statistic": t.statistic.is_finite().then_some(t.statistic),
             "z": t.z.is_finite().then_some(t.z),
-            "biased": t.biased,
+            "recrossing_moved": r.map(|r| r.moved.clone()),
+            "mu_s_prime_per_mm": f.rec.mu_s_prime,
+            "mu_a_per_mm": f.rec.mu_a,
+            "biased": biased,
             "wall_time_s": f.wall,
         }));
-        let passed = !t.biased;
+        let passed = !biased;
         tracing::info!(
             message = "Model candidate fitted.",
             model = model.model.name(),
             background = background.name(),
             z = t.z,
-            biased = t.biased,
+            recrossing_moved = ?r.map(|r| &r.moved),
+            biased,
             wall_time_s = f.wall
         );
         fits.push((model, f));
@@ -152,17 +189,19 @@ pub fn run_recon_auto(
             break;
         }
     }
-    let passing = fits.iter().position(|(_, f)| !f.rec.misfit_test.biased);
+    let passing = fits.iter().position(|(_, f)| !model_biased(&f.rec));
     let kept = passing.unwrap_or_else(|| {
         (0..fits.len())
             .min_by(|&a, &b| {
-                let z = |i: usize| fits[i].1.rec.misfit_test.z;
+                let z = |i: usize| bias_score(&fits[i].1.rec);
                 z(a).total_cmp(&z(b))
             })
             .expect("at least one candidate")
     });
+    let dependence = model_dependence(&fits, kept);
     let (model, mut f) = fits.swap_remove(kept);
     let name = format!("{}/{}", model.model.name(), f.settings.background.name());
+    f.rec.low_confidence.extend(dependence);
     let why = match passing {
         Some(_) => format!(
             "the simplest candidate whose model-bias test passes ({} tried)",
@@ -179,6 +218,44 @@ pub fn run_recon_auto(
     };
     let choice = json!({ "candidates": tried, "kept": name, "why": why });
     write_outputs(&m, folder_path, out, &model, f, Some(choice))
+}
+
+/// Where candidates that the counts do not reject (their misfit test passed) disagree with the
+/// one kept on a parameter, by more than its counting noise and the re-crossing test's
+/// tolerance: the counts cannot decide between them, so the kept value rests on the choice of
+/// model. One reason per parameter, naming every disagreeing candidate.
+fn model_dependence(fits: &[(ReconModel, Fit)], kept: usize) -> Vec<String> {
+    let k = &fits[kept].1.rec;
+    let critical = normal_upper_quantile(k.misfit_test.false_alarm / 4.0);
+    let params: [(&str, fn(&Reconstruction) -> (f64, f64), f64); 2] = [
+        ("mu_s'", |r| (r.mu_s_prime, r.mu_s_prime_sigma_per_mm), RECROSSING_TOLERANCE[0]),
+        ("mu_a", |r| (r.mu_a, r.mu_a_sigma_per_mm), RECROSSING_TOLERANCE[1]),
+    ];
+    let mut reasons = Vec::new();
+    for (param, value, tolerance) in params {
+        let (v, sv) = value(k);
+        let others: Vec<String> = fits
+            .iter()
+            .enumerate()
+            .filter(|&(i, (_, f))| i != kept && !f.rec.misfit_test.biased)
+            .filter_map(|(_, (m, f))| {
+                let (o, so) = value(&f.rec);
+                let apart = (v - o).abs() > critical * sv.hypot(so)
+                    && (v - o).abs() > tolerance * v.abs().max(o.abs());
+                apart.then(|| {
+                    format!("{}/{} {o:.4}/mm", m.model.name(), f.settings.background.name())
+                })
+            })
+            .collect();
+        if !others.is_empty() {
+            reasons.push(format!(
+                "model dependence in {param}: the counts fit equally well with {} as with the \
+                 kept {v:.4}/mm, beyond the noise; which model the scene needs decides it",
+                others.join(", ")
+            ));
+        }
+    }
+    reasons
 }
 
 /// One reconstruction of a loaded measurement, before anything is written.
@@ -331,6 +408,8 @@ fn write_outputs(
         "replay_effective_photons": m.scene.sensor.replay_effective_photons,
         "replay_variance_coefficients": m.scene.sensor.replay_variance_coefficients,
         "model_bias_test": describe_misfit_test(&rec.misfit_test),
+        "recrossing_test": rec.recrossing_test.as_ref().map(describe_recrossing_test),
+        "sheet_contrast": rec.sheet_contrast,
         "wall_time_s": wall,
         "mu_a_estimates_per_mm": {
             "naive_slope": rec.mu_a_naive,

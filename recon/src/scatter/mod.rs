@@ -26,13 +26,20 @@ pub mod estimate;
 pub mod metrics;
 pub mod misfit;
 pub mod pipeline;
+pub mod recrossing;
 pub mod target;
+pub mod uncertainty;
 
 pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
-    medium_sigmas, reconstruct, Background, MediumSolver, MuAMode, MuASource, RecError,
-    Reconstruction, Settings, StreamEstimate, StreamState, Streaming, TargetSolver,
+    reconstruct, Background, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
+    StreamEstimate, StreamState, Streaming, TargetSolver,
 };
+pub use recrossing::{
+    recrossing_test, sheet_contrast, FittedMedium, RecrossingTest, RECROSSING_TOLERANCE,
+    SHEET_CONTRAST_LIMIT,
+};
+pub use uncertainty::{medium_sigmas, MuASource};
 pub use target::{NoiseCheck, WeightChoice, Weights};
 pub mod illum;
 pub mod synth;

@@ -7,7 +7,7 @@
 use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm, EarlyPhotons};
 use super::estimate::{
     evidence_sigma, fit_medium_lm_with_floor, fit_mu_s_rmsprop_with_floor, late_slope,
-    linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, varpro_gradient, Lm, MediumFit,
+    linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit,
     RmsProp, SlopeFit,
 };
 use super::metrics::normalise;
@@ -17,7 +17,12 @@ use super::target::{
     admm, admm_checked, admm_weights, tikhonov, tikhonov_checked, AdmmState, LinearProblem,
     WeightChoice, Weights,
 };
-use super::transfer::{Component, Need};
+use super::transfer::Need;
+use super::recrossing::{
+    recrossing_test, sheet_contrast, FittedMedium, RecrossingTest, RECROSSING_TOLERANCE,
+    SHEET_CONTRAST_LIMIT,
+};
+use super::uncertainty::{medium_sigmas, MuASource};
 
 /// Errors of the reconstruction.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -166,6 +171,9 @@ pub struct Settings {
     /// A parameter whose 1-sigma interval is wider than this fraction of its value is named
     /// in the low-confidence reasons (0.5: an interval wider than 50 %).
     pub max_relative_sigma: f64,
+    /// Relative moves `[mu_s', mu_a]` below which the re-crossing test
+    /// ([`recrossing_test`]) names no parameter.
+    pub recrossing_tolerance: [f64; 2],
 }
 
 impl Settings {
@@ -187,6 +195,7 @@ impl Settings {
             misfit_false_alarm: 1e-3,
             background: Background::Off,
             max_relative_sigma: 0.5,
+            recrossing_tolerance: RECROSSING_TOLERANCE,
         }
     }
 }
@@ -245,6 +254,13 @@ pub struct Reconstruction {
     /// the counts while the noise grows like their square root), so above ~5e6 camera counts
     /// the flag also fires when the prior, not the physics, limits the fit.
     pub misfit_test: MisfitTest,
+    /// The re-crossing test ([`recrossing_test`]): the medium refitted with every crossing of
+    /// the mask plane counted; a parameter it moves beyond the noise is named in
+    /// `low_confidence`. `None` for the perforated-sheet model (it counts them already).
+    pub recrossing_test: Option<RecrossingTest>,
+    /// The perforated-sheet model's mask contrast ([`sheet_contrast`]); above
+    /// [`SHEET_CONTRAST_LIMIT`] a reason in `low_confidence`. `None` for the other models.
+    pub sheet_contrast: Option<f64>,
     /// The most image pairs any of the final model's slab Green's functions summed
     /// ([`Forward::image_pairs`]).
     pub image_pairs: usize,
@@ -304,8 +320,9 @@ fn normalised_max(v: &[f64]) -> Vec<f64> {
     }
 }
 
-/// The mu_a estimates from a slope fit.
-fn mu_a_estimates(
+/// The mu_a estimates from a slope fit: (naive, closed-form corrected, model-corrected, the
+/// one `mode` chooses).
+pub(super) fn mu_a_estimates(
     forward: &Forward,
     fit: &SlopeFit,
     mu_s: f64,
@@ -420,18 +437,24 @@ fn floor_slope(
 /// rescaled so that its 99th percentile is 1 (the amplitude is refitted, so the linear models
 /// would not notice; the ADMM warm start is dropped since its variables are in the old scale)
 /// and the model takes the mean of T clamped to [0, 1] as its reference.
+/// T rescaled so that its 99th percentile is 1, as the perforated-sheet model reads it
+/// (fraction of light let through); `None` if it has no positive finite values.
+pub(super) fn fraction_clear(t: &[f64]) -> Option<Vec<f64>> {
+    let mut s: Vec<f64> = t.iter().cloned().filter(|v| v.is_finite()).collect();
+    if s.is_empty() {
+        return None;
+    }
+    s.sort_by(|a, b| a.total_cmp(b));
+    let hi = s[((s.len() - 1) as f64 * 0.99).round() as usize];
+    (hi > 0.0).then(|| t.iter().map(|v| v / hi).collect())
+}
+
 fn follow_the_mask(forward: &Forward, t: &mut [f64], state: &mut Option<AdmmState>) {
     if forward.scene.model != ModelKind::PerforatedSheet {
         return;
     }
-    let mut s: Vec<f64> = t.iter().cloned().filter(|v| v.is_finite()).collect();
-    if s.is_empty() {
-        return;
-    }
-    s.sort_by(|a, b| a.total_cmp(b));
-    let hi = s[((s.len() - 1) as f64 * 0.99).round() as usize];
-    if hi > 0.0 {
-        t.iter_mut().for_each(|v| *v /= hi);
+    if let Some(clear) = fraction_clear(t) {
+        t.copy_from_slice(&clear);
         *state = None;
     }
     let clamped: Vec<f64> = t.iter().map(|v| v.clamp(0.0, 1.0)).collect();
@@ -634,6 +657,51 @@ pub fn reconstruct(
         settings.count_dispersion,
         mu_a_source,
     );
+    let lm = match settings.medium {
+        MediumSolver::Lm(o) => o,
+        MediumSolver::RmsProp(_) => Lm::default(),
+    };
+    let recrossing = recrossing_test(
+        forward,
+        &t,
+        b,
+        FittedMedium {
+            mu_s_prime: mu_s,
+            mu_a,
+            mu_s_prime_sigma: sigma_s,
+            mu_a_sigma: sigma_a,
+            source: mu_a_source,
+        },
+        bg,
+        settings.count_dispersion,
+        &lm,
+        settings.misfit_false_alarm,
+        settings.recrossing_tolerance,
+    );
+    if let Some(r) = recrossing.as_ref().filter(|r| r.biased()) {
+        low.push(format!(
+            "model bias in {}: counting the light that re-crosses the mask (mean sheet {:.2} \
+             clear) moves mu_s' to {:.4}/mm ({:+.1} sigma) and mu_a to {:.4}/mm ({:+.1} sigma); \
+             this model lets light cross the mask once, so its value rests on physics it lacks",
+            r.moved.join(" and "),
+            r.mean_sheet,
+            r.mu_s_prime_per_mm,
+            r.z_mu_s_prime,
+            r.mu_a_per_mm,
+            r.z_mu_a
+        ));
+    }
+    let contrast =
+        (forward.scene.model == ModelKind::PerforatedSheet).then(|| sheet_contrast(forward, &t));
+    if let Some(c) = contrast.filter(|c| !(*c <= SHEET_CONTRAST_LIMIT)) {
+        low.push(format!(
+            "model validity in mu_s' and mu_a: the mask departs from its mean sheet ({:.2} clear) \
+             by {c:.1} x that mean (rms), beyond the {SHEET_CONTRAST_LIMIT} up to which the \
+             perforated-sheet model (first order in that departure) is accurate; on masked-slab \
+             Monte Carlo of this contrast its mu_s' came out 10-19 % high",
+            forward.sheet_reference()
+        ));
+    }
     for (name, value, sigma) in [("mu_s'", mu_s, sigma_s), ("mu_a", mu_a, sigma_a)] {
         if !(sigma.is_finite() && sigma <= settings.max_relative_sigma * value.abs()) {
             low.push(format!(
@@ -689,6 +757,8 @@ pub fn reconstruct(
         relative_misfit: vp.misfit,
         poisson_misfit,
         misfit_test: test,
+        recrossing_test: recrossing,
+        sheet_contrast: contrast,
         image_pairs: forward.image_pairs(mu_a, mu_s),
         iterations,
         target,
@@ -701,150 +771,6 @@ pub fn reconstruct(
         weights_chosen: choice,
         low_confidence: low,
     })
-}
-
-/// Where the schedule's mu_a comes from, for [`medium_sigmas`].
-#[derive(Clone, Copy, Debug)]
-#[non_exhaustive]
-pub enum MuASource<'a> {
-    /// Fitted jointly with mu_s' by least squares (LM with `fit_mu_a`).
-    Joint,
-    /// From the late slope of the pixel-summed curve (the slope fit's bins and weights), by
-    /// the given estimate.
-    Slope {
-        /// The slope fit the estimate used.
-        fit: &'a SlopeFit,
-        /// The estimate.
-        mode: MuAMode,
-    },
-}
-
-/// 1-sigma uncertainties of (mu_s', mu_a) from the counting noise, the mask T held at its
-/// estimate, the amplitude (and a free floor) profiled.
-///
-/// The estimates solve estimating equations: mu_s' the least-squares equation
-/// `psi_s = J_s^T (b - m) = 0` (J the derivatives of the model with the linear parameters
-/// projected out, as in the variable-projection fit), mu_a either the same equation in mu_a
-/// (`Joint`) or `psi_a = mu_a - h(mu_s', slope(b)) = 0` (`Slope`: the late-slope estimate,
-/// whose slope is a weighted least-squares fit of ln of the pixel-summed counts). Linearised,
-/// `M d theta = G^T d b` with `M = -d psi / d theta` and `G = d psi / d b`, so the covariance is
-/// the sandwich `M^-1 G^T C G M^-T` with `C = diag(phi m)` the counts' covariance about the
-/// model (phi the dispersion; 1 for a camera). For the Poisson maximum-likelihood estimate the
-/// sandwich would reduce to the inverse Fisher information; here the estimators are least
-/// squares, so it is the sandwich that describes them. Correlations between bins of replayed
-/// counts are not included (their dispersion is). NaN where the equations are singular.
-#[allow(clippy::too_many_arguments)]
-pub fn medium_sigmas(
-    forward: &Forward,
-    t: &[f64],
-    b: &[f64],
-    mu_a: f64,
-    mu_s_prime: f64,
-    background: bool,
-    dispersion: f64,
-    source: MuASource<'_>,
-) -> (f64, f64) {
-    let phi = self::dispersion(dispersion);
-    let vp = varpro(forward, t, b, mu_a, mu_s_prime, Need::ALL, background);
-    let npix = forward.grid().pixels();
-    let (_, du_s) = varpro_gradient(forward, &vp, t, Component::DMuSp);
-    let (_, du_a) = varpro_gradient(forward, &vp, t, Component::DMuA);
-    // J = a (I - Pi) du, Pi the projector onto u (and the constant when the floor is free)
-    let uu: f64 = vp.u.iter().map(|x| x * x).sum::<f64>().max(1e-300);
-    let (u1, nb) = (vp.u.iter().sum::<f64>(), vp.u.len() as f64);
-    let project = |du: &[f64]| -> Vec<f64> {
-        let ud: f64 = vp.u.iter().zip(du).map(|(a, d)| a * d).sum();
-        let (c, c1) = if vp.floor_free {
-            let d1: f64 = du.iter().sum();
-            let det = (uu * nb - u1 * u1).max(1e-300);
-            ((nb * ud - u1 * d1) / det, (uu * d1 - u1 * ud) / det)
-        } else {
-            (ud / uu, 0.0)
-        };
-        du.iter()
-            .zip(&vp.u)
-            .map(|(d, u)| vp.amplitude * (d - c * u - c1))
-            .collect()
-    };
-    let js = project(&du_s);
-    let ja = project(&du_a);
-    let var: Vec<f64> =
-        vp.u.iter()
-            .map(|u| phi * (vp.amplitude * u + vp.background).max(0.0))
-            .collect();
-    let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>();
-    let cdot = |x: &[f64], y: &[f64]| {
-        x.iter()
-            .zip(y)
-            .zip(&var)
-            .map(|((a, b), v)| a * b * v)
-            .sum::<f64>()
-    };
-    // rows of G (d psi / d b) and M (-d psi / d theta), theta = (mu_s', mu_a)
-    let (g2, m): (Vec<f64>, [[f64; 2]; 2]) = match source {
-        MuASource::Joint => (
-            ja.clone(),
-            [
-                [dot(&js, &js), dot(&js, &ja)],
-                [dot(&ja, &js), dot(&ja, &ja)],
-            ],
-        ),
-        MuASource::Slope { fit, mode } => {
-            let bin_ps = forward.grid().bin_ps;
-            let w = &fit.weights;
-            let ws: f64 = w.iter().sum();
-            let tm = w
-                .iter()
-                .enumerate()
-                .map(|(i, wi)| wi * i as f64)
-                .sum::<f64>()
-                / ws;
-            let sxx: f64 = w
-                .iter()
-                .enumerate()
-                .map(|(i, wi)| wi * (i as f64 - tm).powi(2))
-                .sum();
-            // mu_a = h(mu_s', slope): d h / d slope = -1 / c; d h / d mu_s' by differences
-            let c = forward.optics(0.0, mu_s_prime).c;
-            let h = |s: f64| mu_a_estimates(forward, fit, s, t, mode).3;
-            let ds = 1e-3 * mu_s_prime;
-            let h_s = (h(mu_s_prime + ds) - h(mu_s_prime - ds)) / (2.0 * ds);
-            // d slope / d c_t = (t - tm) / (sxx bin_ps) in the fit's bins (weights = counts)
-            let mut k = vec![0.0; b.len()];
-            for (tb, wi) in w.iter().enumerate() {
-                if *wi > 0.0 && sxx > 0.0 {
-                    let v = -(tb as f64 - tm) / (sxx * bin_ps * c);
-                    k[tb * npix..(tb + 1) * npix]
-                        .iter_mut()
-                        .for_each(|x| *x = v);
-                }
-            }
-            (k, [[dot(&js, &js), dot(&js, &ja)], [-h_s, 1.0]])
-        }
-    };
-    let bmat = [
-        [cdot(&js, &js), cdot(&js, &g2)],
-        [cdot(&g2, &js), cdot(&g2, &g2)],
-    ];
-    let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
-    if !(det.is_finite() && det.abs() > 0.0) {
-        return (f64::NAN, f64::NAN);
-    }
-    let mi = [
-        [m[1][1] / det, -m[0][1] / det],
-        [-m[1][0] / det, m[0][0] / det],
-    ];
-    // cov = Mi B Mi^T
-    let mut cov = [[0.0; 2]; 2];
-    for (i, row) in cov.iter_mut().enumerate() {
-        for (j, cij) in row.iter_mut().enumerate() {
-            *cij = (0..2)
-                .flat_map(|p| (0..2).map(move |q| (p, q)))
-                .map(|(p, q)| mi[i][p] * bmat[p][q] * mi[j][q])
-                .sum();
-        }
-    }
-    (cov[0][0].max(0.0).sqrt(), cov[1][1].max(0.0).sqrt())
 }
 
 /// State of the streaming reconstructor between photon batches.
