@@ -36,7 +36,12 @@ if r["model_bias_test"]["biased"]:
 rc = r.get("recrossing_test")
 if rc and rc["biased"]:
     tests.append("re-crossing (" + ", ".join(rc["moved"]) + ")")
-others = [x for x in r["low_confidence_reasons"] if not x.startswith("model bias")]
+reasons = r["low_confidence_reasons"]
+for kind in ["model dependence", "model validity"]:
+    named = [x[len(kind) + 4:].split(":")[0] for x in reasons if x.startswith(kind + " in ")]
+    if named:
+        tests.append(f"{kind.split()[1]} ({', '.join(named)})")
+others = [x for x in reasons if not x.startswith("model ")]
 if others:
     tests.append(f"{len(others)} other")
 try:

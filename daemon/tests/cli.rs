@@ -834,9 +834,12 @@ fn a_background_floor_is_fitted_and_reported_when_asked() {
 }
 
 /// `--model auto` fits from the simplest candidate up and keeps the first whose model-bias
-/// test passes, listing what it tried; on data the full slab made it stops at the full slab;
-/// on the shipped Monte Carlo slab (a mask photons re-cross, which no candidate is built from)
-/// the choice is consistent with the verdicts and a choice of none is flagged.
+/// test passes, listing what it tried; on data the full slab made of a clear slab it stops at
+/// the full slab; on the full slab's data of a wedge mask (a mask that light crosses once,
+/// which is not physical) the full slab's re-crossing test names what counting the
+/// re-crossings would move; on the shipped Monte Carlo slab (a mask photons re-cross, which no
+/// candidate is built from) the choice is consistent with the verdicts and a choice of none is
+/// flagged.
 #[test]
 fn the_automatic_model_keeps_the_simplest_candidate_that_passes_and_says_why() {
     let tmp = tempfile::tempdir().unwrap();
@@ -853,11 +856,14 @@ fn the_automatic_model_keeps_the_simplest_candidate_that_passes_and_says_why() {
         assert!(o.status.success(), "{}", stderr(&o));
         serde_json::from_slice(&o.stdout).unwrap()
     };
+    let clear = tmp.path().join("clear.npy");
+    ndarray_npy::write_npy(&clear, &ndarray::Array2::<f64>::ones((16, 16))).unwrap();
     let meas = tmp.path().join("m");
-    synth(&meas, &["--mask", "wedge"]);
+    synth(&meas, &["--mask", clear.to_str().unwrap()]);
     let v = auto(&meas, &tmp.path().join("r1"));
     let choice = &v["model_choice"];
     assert_eq!(choice["kept"], "full-slab/off", "{choice}");
+    assert_eq!(v["recrossing_test"]["moved"], serde_json::json!([]), "{v}");
     assert_eq!(
         choice["candidates"].as_array().unwrap().len(),
         1,
@@ -866,6 +872,17 @@ fn the_automatic_model_keeps_the_simplest_candidate_that_passes_and_says_why() {
     assert_eq!(choice["candidates"][0]["biased"], false);
     assert!(choice["why"].as_str().unwrap().starts_with("the simplest"));
     assert_eq!(v["model"], "full-slab");
+
+    let wedge = tmp.path().join("w");
+    synth(&wedge, &["--mask", "wedge"]);
+    let v = auto(&wedge, &tmp.path().join("r3"));
+    let first = &v["model_choice"]["candidates"][0];
+    assert_eq!(first["model"], "full-slab", "{first}");
+    assert_eq!(first["biased"], true, "{first}");
+    assert!(
+        !first["recrossing_moved"].as_array().unwrap().is_empty(),
+        "{first}"
+    );
 
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim-devices/data/slab2x8-a");
     let v = auto(&data, &tmp.path().join("r2"));
