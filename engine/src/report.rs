@@ -113,8 +113,12 @@ pub fn run_recon(
     write_outputs(&m, folder_path, out, model, f, None)
 }
 
-/// The candidates of `--model auto`, simplest first: the full slab, then with a floor, the
-/// thesis model zero-padded, the perforated sheet, and the perforated sheet with a floor.
+/// The candidates of `--model auto`, in the order of the physics they leave out: the full
+/// slab (exact without a mask; light crosses a mask once), then with a floor; the perforated
+/// sheet (every crossing of the mask counted, solved exactly), then with a floor; last the
+/// thesis model zero-padded, whose half slabs absorb every photon that returns to the mask
+/// plane and which does not reduce to the full slab for a clear mask (mu_s' 15 % low on the
+/// clear Monte Carlo slab): kept only where nothing better passes.
 pub fn auto_candidates(base: &ReconModel) -> Vec<(ReconModel, Background)> {
     let with = |model: ModelKind, lateral: Lateral| ReconModel {
         model,
@@ -125,16 +129,16 @@ pub fn auto_candidates(base: &ReconModel) -> Vec<(ReconModel, Background)> {
         (with(ModelKind::FullSlab, base.lateral), Background::Off),
         (with(ModelKind::FullSlab, base.lateral), Background::Uniform),
         (
-            with(ModelKind::Thesis, Lateral::ZeroPadded),
-            Background::Off,
-        ),
-        (
             with(ModelKind::PerforatedSheet, base.lateral),
             Background::Off,
         ),
         (
             with(ModelKind::PerforatedSheet, base.lateral),
             Background::Uniform,
+        ),
+        (
+            with(ModelKind::Thesis, Lateral::ZeroPadded),
+            Background::Off,
         ),
     ]
 }

@@ -18,11 +18,12 @@ pub enum ModelArg {
     /// Thesis lateral transfer with the full-slab temporal envelope (equals the full slab at T = 1).
     FullSlab,
     /// A thin absorbing sheet with holes inside the full slab, every re-crossing of the sheet
-    /// plane counted (the mean sheet exactly, the mask's departure from it to first order).
+    /// plane counted (solved exactly in `recon`: the first-order model about the mean sheet
+    /// corrected each round; the live view keeps the first order).
     PerforatedSheet,
-    /// Fit the full slab, then with a floor, the thesis model padded and the perforated sheet
-    /// (with and without a floor), simplest first, and keep the first whose model-bias test
-    /// passes (`recon` only; result.json lists every candidate in `model_choice`).
+    /// Fit the full slab, then with a floor, the perforated sheet (with and without a floor)
+    /// and last the thesis model padded, and keep the first whose model-bias tests pass
+    /// (`recon` only; result.json lists every candidate in `model_choice`).
     Auto,
 }
 

@@ -105,13 +105,16 @@ pub struct SlabScene {
 pub struct Forward {
     /// The scene.
     pub scene: SlabScene,
-    time: TimeFft,
+    pub(crate) time: TimeFft,
     fft2: Fft2,
     /// The last few evaluations: the schedule asks for the same (mu_a, mu_s') several times
     /// (final LM trial, variable projection, target update).
     cache: Mutex<Vec<CacheEntry>>,
     /// The perforated-sheet model's mean sheet Tm (f64 bits; 1 until set).
     sheet_reference: AtomicU64,
+    /// The perforated-sheet model's correction to exact ([`Forward::sheet_defect`]) and the
+    /// mu_a it was computed at, added to every value response while set; `[t][y][x]`.
+    sheet_defect: Mutex<Option<(Arc<Vec<f64>>, f64)>>,
 }
 
 type CacheEntry = ((u64, u64, u64), Need, Arc<Pieces>);
@@ -176,6 +179,7 @@ impl Forward {
             fft2: Fft2::new(ly, lx),
             cache: Mutex::new(Vec::new()),
             sheet_reference: AtomicU64::new(1f64.to_bits()),
+            sheet_defect: Mutex::new(None),
         }
     }
 
@@ -194,6 +198,63 @@ impl Forward {
             1.0
         };
         self.sheet_reference.store(tm.to_bits(), Ordering::Relaxed);
+    }
+
+    /// What the first-order perforated sheet misses at the mask `t` and (mu_a, mu_s'): the
+    /// exactly solved sheet ([`sheet::exact_exit_flux`]) less the first-order model, each
+    /// taken relative to the uniform mean sheet that the first-order model is exact for,
+    /// `N(z) - N(Tm) - (u(T) - u(Tm))`, so that it vanishes for every uniform sheet (T = 1 and
+    /// T = 0 included) by construction and is second order in `T - Tm`. `[t][y][x]`, before the
+    /// amplitude. `None` unless this is the perforated-sheet model under a plane wave.
+    pub fn sheet_defect(&self, mu_a: f64, mu_s_prime: f64, t: &[f64]) -> Option<Vec<f64>> {
+        if self.scene.model != ModelKind::PerforatedSheet
+            || self.scene.illumination != Illumination::Uniform
+        {
+            return None;
+        }
+        let g = &self.scene.grid;
+        let o = self.optics(mu_a, mu_s_prime);
+        let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
+        let tm = self.sheet_reference();
+        let z = self.source_image(t);
+        let uniform = vec![tm; z.len()];
+        let exact = |z: &[f64]| {
+            sheet::exact_exit_flux(g, &self.time, &self.fft2, o, d1, d2, self.t_end(), z)
+        };
+        let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
+        let first = |z: &[f64]| {
+            let npix = g.pixels();
+            let mut out = vec![0.0; npix * g.nt];
+            self.apply_lateral(&p, Component::Value, z, &mut out);
+            if let Some(base) = &p.base {
+                for (tb, b) in base.iter().enumerate() {
+                    out[tb * npix..(tb + 1) * npix]
+                        .iter_mut()
+                        .for_each(|o| *o += b.v);
+                }
+            }
+            out
+        };
+        let (n_t, n_m, f_t, f_m) = (exact(&z), exact(&uniform), first(&z), first(&uniform));
+        Some(
+            (0..n_t.len())
+                .map(|i| n_t[i] - n_m[i] - (f_t[i] - f_m[i]))
+                .collect(),
+        )
+    }
+
+    /// Sets (or with `None` clears) the correction added to every value response of the
+    /// perforated-sheet model (see [`Forward::sheet_defect`]), computed at `mu_a`; a defect of
+    /// the wrong length is ignored. A response at another mu_a' gets the defect times
+    /// `exp(-(mu_a' - mu_a) c t)` at each bin's centre: every kernel of the sheet carries the
+    /// absorption as `exp(-mu_a c t)`, so the defect does too, up to the weak dependence of D
+    /// and kappa0 on mu_a (which the next round's defect takes up).
+    pub fn set_sheet_defect(&self, defect: Option<Vec<f64>>, mu_a: f64) {
+        let g = &self.scene.grid;
+        let fits = defect
+            .filter(|d| d.len() == g.pixels() * g.nt)
+            .map(|d| (Arc::new(d), mu_a));
+        *self.sheet_defect.lock().expect("sheet defect lock") = fits;
     }
 
     /// The mean of the lateral-domain image z(T) (the sheet beyond the field of view
@@ -228,7 +289,7 @@ impl Forward {
 
     /// The end of the model's fine time axis, ps: every slab Green's function is built for
     /// times up to here.
-    fn t_end(&self) -> f64 {
+    pub(crate) fn t_end(&self) -> f64 {
         let g = &self.scene.grid;
         g.fine_time(g.n_fine() - 1) + g.fine_step()
     }
@@ -524,6 +585,15 @@ impl Forward {
         let mut out = vec![0.0; npix * g.nt];
         let z = self.source_image(t);
         self.apply_lateral(p, which, &z, &mut out);
+        if which == Component::Value {
+            if let Some((d, mu_a)) = self.sheet_defect.lock().expect("sheet defect lock").as_ref() {
+                let c = self.optics(p.mu_a, p.mu_s_prime).c;
+                for (tb, (o, d)) in out.chunks_mut(npix).zip(d.chunks(npix)).enumerate() {
+                    let f = (-(p.mu_a - mu_a) * c * g.bin_centre(tb)).exp();
+                    o.iter_mut().zip(d).for_each(|(o, d)| *o += f * d);
+                }
+            }
+        }
         if let Some(base) = &p.base {
             for (tb, b) in base.iter().enumerate() {
                 let v = match which {

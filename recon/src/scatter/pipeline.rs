@@ -174,6 +174,10 @@ pub struct Settings {
     /// Relative moves `[mu_s', mu_a]` below which the re-crossing test
     /// ([`recrossing_test`]) names no parameter.
     pub recrossing_tolerance: [f64; 2],
+    /// The perforated sheet solved exactly (its first-order model corrected each round by
+    /// [`Forward::sheet_defect`] at the current mask and medium) rather than to first order in
+    /// the mask's departure from its mean sheet.
+    pub exact_sheet: bool,
 }
 
 impl Settings {
@@ -196,6 +200,7 @@ impl Settings {
             background: Background::Off,
             max_relative_sigma: 0.5,
             recrossing_tolerance: RECROSSING_TOLERANCE,
+            exact_sheet: true,
         }
     }
 }
@@ -259,7 +264,8 @@ pub struct Reconstruction {
     /// `low_confidence`. `None` for the perforated-sheet model (it counts them already).
     pub recrossing_test: Option<RecrossingTest>,
     /// The perforated-sheet model's mask contrast ([`sheet_contrast`]); above
-    /// [`SHEET_CONTRAST_LIMIT`] a reason in `low_confidence`. `None` for the other models.
+    /// [`SHEET_CONTRAST_LIMIT`] with the first-order sheet (`Settings::exact_sheet` off) a
+    /// reason in `low_confidence`. `None` for the other models.
     pub sheet_contrast: Option<f64>,
     /// The most image pairs any of the final model's slab Green's functions summed
     /// ([`Forward::image_pairs`]).
@@ -523,6 +529,9 @@ pub fn reconstruct(
     let rounds = settings.alternations.max(1);
     for round in 0..rounds {
         follow_the_mask(forward, &mut t, &mut state);
+        if settings.exact_sheet {
+            forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t), mu_a);
+        }
         fit = match settings.medium {
             MediumSolver::RmsProp(o) => {
                 fit_mu_s_rmsprop_with_floor(forward, &t, b, mu_a, mu_s, &o, bg)
@@ -597,6 +606,9 @@ pub fn reconstruct(
         }
     }
     follow_the_mask(forward, &mut t, &mut state);
+    if settings.exact_sheet {
+        forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t), mu_a);
+    }
     let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE, bg);
     // the curve the result shows is the model plus the floor
     let model_curve: Vec<f64> = pixel_sum(&vp.u, npix)
@@ -693,7 +705,7 @@ pub fn reconstruct(
     }
     let contrast =
         (forward.scene.model == ModelKind::PerforatedSheet).then(|| sheet_contrast(forward, &t));
-    if let Some(c) = contrast.filter(|c| !(*c <= SHEET_CONTRAST_LIMIT)) {
+    if let Some(c) = contrast.filter(|c| !settings.exact_sheet && !(*c <= SHEET_CONTRAST_LIMIT)) {
         low.push(format!(
             "model validity in mu_s' and mu_a: the mask departs from its mean sheet ({:.2} clear) \
              by {c:.1} x that mean (rms), beyond the {SHEET_CONTRAST_LIMIT} up to which the \

@@ -10,12 +10,13 @@
 //! high: the time course alone cannot tell a mask's re-crossings from absorption.
 //!
 //! The thesis's two-half-slab model errs the other way (its half-slab boundary at the mask
-//! plane absorbs every photon that comes back to it) and is not tested here; see
-//! [`recrossing_test`].
+//! plane absorbs every photon that comes back to it, holes or not, so it reads too little
+//! absorption where light re-crosses through the holes); the same refit measures that too.
 //!
 //! What can tell them apart is the mask itself, which the fit has just reconstructed. The
 //! test refits mu_s' and mu_a with the perforated-sheet model ([`super::sheet`]), which counts
-//! every crossing of the mean sheet exactly, with that mask held (rescaled to fraction clear)
+//! every crossing of the sheet (solved exactly for that mask, [`Forward::sheet_defect`], its
+//! correction held through the refit), with that mask held (rescaled to fraction clear)
 //! and the same estimators as the schedule (LM on mu_s', mu_a from the late slope less the
 //! model's own decay, or both jointly). A clear slab gives a mean sheet near 1, where the two
 //! models coincide, so the test is silent; a mask that holds back light moves the refit. A
@@ -101,12 +102,12 @@ const RESOLVED_FRACTION: f64 = 0.25;
 const REFIT_ROUNDS: usize = 4;
 
 /// The re-crossing test of a fit by `forward` (module docs) of the counts `b` with mask `t`
-/// (`forward`'s units), a free floor if `background`, at the counts' `dispersion`. Only the
-/// full-slab model is tested (`None` for the others): it is the one that is exact without a
-/// mask and lacks only the re-crossings. The thesis's two half-slabs err the other way (their
-/// boundary at the mask plane absorbs every photon that returns to it, holes or not), which a
-/// refit about the mean sheet does not measure: on the shipped matched cases the refit moved
-/// its mu_a further from the truth. `None` also where the mask or the refit is not finite. A parameter is named where its move exceeds both the noise (at
+/// (`forward`'s units), a free floor if `background`, at the counts' `dispersion`. `None` for
+/// the perforated-sheet model itself (nothing to compare with) and where the mask or the refit
+/// is not finite. The refit needs the exactly solved sheet: with the first-order sheet alone
+/// the refit of the thesis model's fits moved mu_a further from the truth on the shipped
+/// matched cases (0.0037 against the thesis's 0.0050, truth 0.01), with the exact one it
+/// lands at 0.0101-0.0106 on "A" and wedge. A parameter is named where its move exceeds both the noise (at
 /// `false_alarm`) and its `tolerance` (relative; `[mu_s', mu_a]`).
 #[allow(clippy::too_many_arguments)]
 pub fn recrossing_test(
@@ -120,7 +121,7 @@ pub fn recrossing_test(
     false_alarm: f64,
     tolerance: [f64; 2],
 ) -> Option<RecrossingTest> {
-    if forward.scene.model != ModelKind::FullSlab {
+    if forward.scene.model == ModelKind::PerforatedSheet {
         return None;
     }
     let sheet = Forward::new(SlabScene {
@@ -137,6 +138,8 @@ pub fn recrossing_test(
     let mean_sheet = clear.iter().map(|v| v.clamp(0.0, 1.0)).sum::<f64>() / clear.len() as f64;
     sheet.set_sheet_reference(mean_sheet);
     let (mut mu_s, mut mu_a) = (fitted.mu_s_prime, fitted.mu_a);
+    // the sheet solved exactly for this mask, its defect held through the refit
+    sheet.set_sheet_defect(sheet.sheet_defect(mu_a, mu_s, &ts), mu_a);
     for _ in 0..REFIT_ROUNDS {
         let joint = matches!(fitted.source, MuASource::Joint);
         let opts = Lm {

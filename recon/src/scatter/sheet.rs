@@ -46,7 +46,9 @@
 use super::grid::Grid;
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::Optics;
+use super::fft2::Fft2;
 use super::transfer::{axis_spectra, Need, Spectrum, TimeFft};
+use rustfft::num_complex::Complex64;
 
 /// 4-point Gauss-Legendre nodes and weights on [-1, 1].
 const GL4: [(f64, f64); 4] = [
@@ -177,19 +179,21 @@ fn lateral_weights(
         .collect()
 }
 
-/// The model's pieces: the laterally uniform part per bin and the transfer spectrum of H, for
-/// the mean sheet `tm` (clamped to [0, 1]).
-pub(crate) fn pieces(
-    grid: &Grid,
-    time: &TimeFft,
-    o: Optics,
-    d1: f64,
-    d2: f64,
-    tm: f64,
-    t_end: f64,
-    need: Need,
-) -> (Vec<Grad3>, Spectrum) {
-    let tm = tm.clamp(0.0, 1.0);
+/// The kernels every sheet computation starts from.
+struct Kernels {
+    common: Common,
+    /// kappa0 = 1 / int S dt.
+    kappa0: Grad3,
+    /// The full slab's exit flux for the beam at the fine times.
+    f: Vec<Grad3>,
+    /// The full slab's fluence on the sheet plane for the beam at the fine times.
+    phi_inc: Vec<Grad3>,
+    /// The laterally integrated S cell weights (k = 0).
+    w0: Vec<Grad3>,
+}
+
+/// [`Kernels`] for the mean sheet `tm` (in [0, 1]).
+fn kernels(grid: &Grid, o: Optics, d1: f64, d2: f64, tm: f64, t_end: f64) -> Kernels {
     let s = d1 + d2;
     let nf = grid.n_fine();
     let dt = grid.fine_step();
@@ -228,15 +232,44 @@ pub(crate) fn pieces(
         d_mua: -total.d_mua / (total.v * total.v),
     };
     let c = scale(kappa0, 1.0 - tm);
-    let common = Common {
-        node_w,
-        node_s,
-        node_q,
-        lag_k,
-        lag_q,
-        c,
-        tm,
-    };
+    Kernels {
+        common: Common {
+            node_w,
+            node_s,
+            node_q,
+            lag_k,
+            lag_q,
+            c,
+            tm,
+        },
+        kappa0,
+        f,
+        phi_inc,
+        w0,
+    }
+}
+
+/// The model's pieces: the laterally uniform part per bin and the transfer spectrum of H, for
+/// the mean sheet `tm` (clamped to [0, 1]).
+pub(crate) fn pieces(
+    grid: &Grid,
+    time: &TimeFft,
+    o: Optics,
+    d1: f64,
+    d2: f64,
+    tm: f64,
+    t_end: f64,
+    need: Need,
+) -> (Vec<Grad3>, Spectrum) {
+    let tm = tm.clamp(0.0, 1.0);
+    let Kernels {
+        common,
+        kappa0,
+        f,
+        phi_inc,
+        w0,
+    } = kernels(grid, o, d1, d2, tm, t_end);
+    let c = common.c;
     // mean sheet and the plane source g
     let tf: Vec<Grad3> = f.iter().map(|v| scale(*v, tm)).collect();
     let um = volterra(tm, c, &w0, &tf, need);
@@ -362,6 +395,194 @@ fn spectrum(
         }
     }
     spec
+}
+
+/// The sheet solved exactly for a non-uniform transmission: the exit flux per bin over the
+/// field of view (`[t][y][x]`, before the source amplitude) of the sheet whose lateral-domain
+/// image is `z` (values clamped to [0, 1]), every crossing of the plane meeting the sheet where
+/// it is.
+///
+/// The sink solves `z sigma + kappa0 (1 - z) S (*) sigma = kappa0 (1 - z) phi_inc` (the sheet's
+/// law with `phi_p = phi_inc - S (*) sigma`), stepped in fine time: at step n the history
+/// `sum_{m < n} S_{n-m} (*) sigma_m` is summed per lateral frequency, and the new sink solves
+/// `(E + C_0) sigma_n = phi_inc_n - history` on the pixels that hold light back (z < 1;
+/// `sigma = 0` where the sheet is clear), with `E = z / (kappa0 (1 - z))` and `C_0` the lateral
+/// convolution by the zero-lag cell of S: symmetric, so conjugate gradients (warm-started from
+/// the previous step) with one pair of 2-D FFTs per iteration. The exit flux is
+/// `F - K (*) sigma`, summed per frequency the same way, then binned with the IRF per pixel.
+/// Same kernels, cells and lateral weights as the first-order model, so that its linearisation
+/// about a uniform sheet is that model's H (see [`pieces`]). Plane-wave illumination. Cost on
+/// 32 x 32 periodic x 64 bins at 4 samples per bin: two history sums of `nf^2 / 2` products per
+/// frequency.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn exact_exit_flux(
+    grid: &Grid,
+    time: &TimeFft,
+    fft2: &Fft2,
+    o: Optics,
+    d1: f64,
+    d2: f64,
+    t_end: f64,
+    z: &[f64],
+) -> Vec<f64> {
+    let k = kernels(grid, o, d1, d2, 1.0, t_end);
+    let (ly, lx) = grid.lateral_size();
+    let nl = ly * lx;
+    let nf = grid.n_fine();
+    let dt = grid.fine_step();
+    let kappa0 = k.kappa0.v;
+    let cm = &k.common;
+    // per-frequency S cell weights and K lag weights (the symbols are real and even)
+    let (kx_n, ky_n) = (lx / 2 + 1, ly / 2 + 1);
+    let wx_s = axis_spectra(grid.lateral, grid.nx, lx, grid.pitch_mm, &cm.node_q);
+    let wy_s = axis_spectra(grid.lateral, grid.ny, ly, grid.pitch_mm, &cm.node_q);
+    let wx_k = axis_spectra(grid.lateral, grid.nx, lx, grid.pitch_mm, &cm.lag_q);
+    let wy_k = axis_spectra(grid.lateral, grid.ny, ly, grid.pitch_mm, &cm.lag_q);
+    // layout [lag][frequency]
+    let mut sw = vec![0.0; nf * nl];
+    let mut kw = vec![0.0; nf * nl];
+    for ky in 0..ky_n {
+        for kx in 0..kx_n {
+            let ws = lateral_weights(&cm.node_q, &wx_s, &wy_s, (ky, kx), (ky_n, kx_n));
+            let w = cell_weights(&cm.node_s, &cm.node_w, Some(&ws), nf);
+            let wk = lateral_weights(&cm.lag_q, &wx_k, &wy_k, (ky, kx), (ky_n, kx_n));
+            for y in [ky, (ly - ky) % ly] {
+                for x in [kx, (lx - kx) % lx] {
+                    let i = y * lx + x;
+                    for j in 0..nf {
+                        sw[j * nl + i] = w[j].v;
+                        kw[j * nl + i] = cm.lag_k[j].v * wk[j].v * dt;
+                    }
+                }
+            }
+        }
+    }
+    let zc: Vec<f64> = z.iter().map(|v| v.clamp(0.0, 1.0)).collect();
+    // pixels that hold light back, and E = z / (kappa0 (1 - z)) on them
+    const CLEAR: f64 = 1.0 - 1e-12;
+    let active: Vec<bool> = zc.iter().map(|&v| v < CLEAR).collect();
+    let e: Vec<f64> = zc
+        .iter()
+        .map(|&v| if v < CLEAR { v / (kappa0 * (1.0 - v)) } else { 0.0 })
+        .collect();
+    let zero = Complex64::new(0.0, 0.0);
+    let mut tmp = Vec::new();
+    let mut sig_hat = vec![zero; nf * nl];
+    let mut sigma = vec![0.0; nl];
+    let mut u_lat = vec![0.0; nf * nl];
+    let mut buf = vec![zero; nl];
+    // C_0 applied to x (zero off the active pixels), restricted to them
+    let c0 = &sw[..nl];
+    let apply = |x: &[f64], out: &mut [f64], buf: &mut Vec<Complex64>, tmp: &mut Vec<Complex64>| {
+        for i in 0..nl {
+            buf[i] = Complex64::new(if active[i] { x[i] } else { 0.0 }, 0.0);
+        }
+        fft2.forward(buf, tmp);
+        buf.iter_mut().zip(c0).for_each(|(b, w)| *b *= w);
+        fft2.inverse(buf, tmp);
+        for i in 0..nl {
+            out[i] = if active[i] { buf[i].re + e[i] * x[i] } else { 0.0 };
+        }
+    };
+    let any_active = active.iter().any(|&a| a);
+    for n in 0..nf {
+        // histories of the sink on the plane (S) and at the exit face (K)
+        let mut hs = vec![zero; nl];
+        let mut hk = vec![zero; nl];
+        for m in 0..n {
+            let (s_row, k_row) = (&sw[(n - m) * nl..(n - m + 1) * nl], &kw[(n - m) * nl..(n - m + 1) * nl]);
+            let sm = &sig_hat[m * nl..(m + 1) * nl];
+            for i in 0..nl {
+                hs[i] += sm[i] * s_row[i];
+                hk[i] += sm[i] * k_row[i];
+            }
+        }
+        if any_active {
+            fft2.inverse(&mut hs, &mut tmp);
+            let rhs: Vec<f64> = (0..nl)
+                .map(|i| if active[i] { k.phi_inc[n].v - hs[i].re } else { 0.0 })
+                .collect();
+            conjugate_gradients(&apply, &rhs, &mut sigma, &mut buf, &mut tmp);
+            for i in 0..nl {
+                buf[i] = Complex64::new(sigma[i], 0.0);
+            }
+            fft2.forward(&mut buf, &mut tmp);
+            sig_hat[n * nl..(n + 1) * nl].copy_from_slice(&buf);
+        }
+        // the exit flux: F - K (*) sigma, the zero-lag K term included
+        let s_n = &sig_hat[n * nl..(n + 1) * nl];
+        for i in 0..nl {
+            hk[i] += s_n[i] * kw[i];
+        }
+        fft2.inverse(&mut hk, &mut tmp);
+        for i in 0..nl {
+            u_lat[n * nl + i] = k.f[n].v - hk[i].re;
+        }
+    }
+    // bin each field pixel with the IRF
+    let npix = grid.pixels();
+    let mut out = vec![0.0; grid.nt * npix];
+    let mut series = vec![Grad3::default(); nf];
+    for y in 0..grid.ny {
+        for x in 0..grid.nx {
+            let i = y * lx + x;
+            for (j, s) in series.iter_mut().enumerate() {
+                s.v = u_lat[j * nl + i];
+            }
+            let binned = time.temporal(None, &series);
+            for (t, b) in binned.iter().enumerate().take(grid.nt) {
+                out[t * npix + y * grid.nx + x] = b.v;
+            }
+        }
+    }
+    out
+}
+
+/// Conjugate gradients on the symmetric system `apply(x) = b` from the start in `x`, to a
+/// relative residual of 1e-10 (at most 200 iterations).
+fn conjugate_gradients<A>(
+    apply: &A,
+    b: &[f64],
+    x: &mut [f64],
+    buf: &mut Vec<Complex64>,
+    tmp: &mut Vec<Complex64>,
+) where
+    A: Fn(&[f64], &mut [f64], &mut Vec<Complex64>, &mut Vec<Complex64>),
+{
+    let n = b.len();
+    let dot = |a: &[f64], c: &[f64]| a.iter().zip(c).map(|(p, q)| p * q).sum::<f64>();
+    let bb = dot(b, b);
+    if bb == 0.0 {
+        x.iter_mut().for_each(|v| *v = 0.0);
+        return;
+    }
+    let mut ax = vec![0.0; n];
+    apply(x, &mut ax, buf, tmp);
+    let mut r: Vec<f64> = b.iter().zip(&ax).map(|(p, q)| p - q).collect();
+    let mut p = r.clone();
+    let mut rr = dot(&r, &r);
+    let mut ap = vec![0.0; n];
+    for _ in 0..200 {
+        if rr <= 1e-20 * bb {
+            break;
+        }
+        apply(&p, &mut ap, buf, tmp);
+        let pap = dot(&p, &ap);
+        if !(pap > 0.0) {
+            break;
+        }
+        let alpha = rr / pap;
+        for i in 0..n {
+            x[i] += alpha * p[i];
+            r[i] -= alpha * ap[i];
+        }
+        let rr_new = dot(&r, &r);
+        let beta = rr_new / rr;
+        rr = rr_new;
+        for i in 0..n {
+            p[i] = r[i] + beta * p[i];
+        }
+    }
 }
 
 #[cfg(test)]
@@ -553,5 +774,131 @@ mod consistency {
             assert!(err < 1e-2 * peak, "Tm {tm}: {err} of {peak}");
             assert!((share - tm).abs() < 0.03 * tm, "Tm {tm}: passes {share}");
         }
+    }
+}
+
+#[cfg(test)]
+mod exact_tests {
+    use super::exact_exit_flux;
+    use crate::scatter::grid::{Lateral, Outside};
+    use crate::scatter::model::tests::small_scene;
+    use crate::scatter::model::{Forward, ModelKind};
+    use crate::scatter::optics::KernelKind;
+    use crate::scatter::transfer::Component;
+
+    fn sheet(lateral: Lateral) -> Forward {
+        let mut s = small_scene(
+            ModelKind::PerforatedSheet,
+            KernelKind::Extrapolated,
+            lateral,
+        );
+        s.outside = Outside::Opaque;
+        Forward::new(s)
+    }
+
+    fn peak(v: &[f64]) -> f64 {
+        v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+    }
+
+    fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
+    }
+
+    /// A mask with one opaque bar and a grey corner, on the small scene's 10 x 12 pixels.
+    fn mask(f: &Forward) -> Vec<f64> {
+        let g = f.grid();
+        (0..g.pixels())
+            .map(|i| {
+                let (y, x) = (i / g.nx, i % g.nx);
+                if (4..7).contains(&x) {
+                    0.0
+                } else if y < 3 && x > 8 {
+                    0.5
+                } else {
+                    1.0
+                }
+            })
+            .collect()
+    }
+
+    /// The exact solve against the first-order model's independent route for uniform sheets
+    /// (the mean sheet's exit flux from the Volterra equation in u, which never forms the sink):
+    /// identical at T = 1 (no sink), and for T = 0.5 and T = 0 equal to within the
+    /// discretisation of the two routes (1 % of the clear peak; the first-order model's own
+    /// k = 0 check is 0.4-0.5 %).
+    #[test]
+    fn exact_solve_of_uniform_sheets_matches_the_mean_sheet() {
+        for lateral in [Lateral::Periodic, Lateral::ZeroPadded] {
+            let f = sheet(lateral);
+            let (ly, lx) = f.grid().lateral_size();
+            let (mu_a, mu_s) = (0.01, 1.0);
+            let o = f.optics(mu_a, mu_s);
+            let (d1, d2) = (f.scene.d1_mm, f.scene.d2_mm);
+            let g = f.grid();
+            let ones = vec![1.0; g.pixels()];
+            f.set_sheet_reference(1.0);
+            let clear = f.response(&f.pieces(mu_a, mu_s), Component::Value, &ones);
+            let p = peak(&clear);
+            for tm in [1.0, 0.5, 0.0] {
+                f.set_sheet_reference(tm);
+                let z = vec![tm; ly * lx];
+                let exact = exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z);
+                let pieces = f.pieces(mu_a, mu_s);
+                // the mean sheet's own exit flux: base + tm H_0 in every pixel
+                let n = pieces.spectrum.ly * pieces.spectrum.lx;
+                let base = pieces.base.as_ref().unwrap();
+                let mean: Vec<f64> = (0..g.nt)
+                    .flat_map(|t| {
+                        let v = base[t].v + tm * pieces.spectrum.h[t * n];
+                        std::iter::repeat_n(v, g.pixels())
+                    })
+                    .collect();
+                let err = max_diff(&exact, &mean) / p;
+                // zero-padded, the lateral weights of a finite domain integrate to less than
+                // the infinite sheet's 1 that the mean sheet's route uses (2.3 % at Tm 0.5),
+                // so there only the clear sheet compares; periodic: 0.15 % and 0.43 % measured
+                let bound = match (tm == 1.0, lateral) {
+                    (true, _) => 1e-12,
+                    (false, Lateral::Periodic) => 1e-2,
+                    (false, _) => continue,
+                };
+                assert!(err < bound, "{lateral:?} Tm {tm}: {err:e} of the clear peak");
+            }
+        }
+    }
+
+    /// The defect vanishes for every uniform sheet (so the corrected model keeps T = 1 = the
+    /// full slab and T = 0 = dark exactly), is non-zero for a mask, and is second order in the
+    /// mask's departure from its mean sheet: half the departure, a quarter of the defect.
+    #[test]
+    fn defect_vanishes_for_uniform_sheets_and_is_second_order() {
+        let f = sheet(Lateral::Periodic);
+        let g = f.grid().clone();
+        let (mu_a, mu_s) = (0.01, 1.0);
+        let ones = vec![1.0; g.pixels()];
+        f.set_sheet_reference(1.0);
+        let p = peak(&f.response(&f.pieces(mu_a, mu_s), Component::Value, &ones));
+        for tm in [1.0, 0.0, 0.4] {
+            f.set_sheet_reference(tm);
+            let d = f.sheet_defect(mu_a, mu_s, &vec![tm; g.pixels()]).unwrap();
+            assert!(peak(&d) < 1e-12 * p, "Tm {tm}: {:e}", peak(&d) / p);
+        }
+        let m = mask(&f);
+        let tm = f.mean_sheet(&m);
+        f.set_sheet_reference(tm);
+        let defect = |eps: f64| {
+            let t: Vec<f64> = m.iter().map(|v| tm + eps * (v - tm)).collect();
+            peak(&f.sheet_defect(mu_a, mu_s, &t).unwrap())
+        };
+        let d: Vec<f64> = [1.0, 0.5, 0.25, 0.125].map(defect).to_vec();
+        // the binary bar: the first order misses 30 % of the clear peak (measured 0.30)
+        assert!(d[0] > 0.1 * p, "defect {:e} of the peak", d[0] / p);
+        // ratios 5.5, 4.5, 4.2 measured: higher orders fade, the second remains
+        let ratio = d[2] / d[3];
+        assert!((3.5..4.5).contains(&ratio), "defect ratio {ratio}, defects {d:?}");
+        assert!(d[0] / d[1] > ratio, "defects {d:?}");
     }
 }
