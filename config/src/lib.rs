@@ -26,4 +26,7 @@ pub use scene::{
     parse_scatter_scene, parse_scatter_scene_with_timing, Illumination, Irf, MaskOutsideFov,
     Medium, ScatterScene, Sensor, Truth,
 };
-pub use tags::{parse_tag_scene, FloorFile, NoiseName, TagScene, TagSceneFile, WallGeometry};
+pub use tags::{
+    parse_tag_scene, FloorFile, NoiseName, PerAxis, ReflectorFile, ReflectorSpec, TagScene,
+    TagSceneFile, WallGeometry,
+};

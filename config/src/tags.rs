@@ -19,6 +19,13 @@
 //! normal = [0, 1, 0]           # supports it (same criterion as the number of tags)
 //! half_size_m = 0.5
 //! patches = 32
+//! [[localize.reflector]]       # optional, any number: further reflectors of known geometry
+//! name = "left wall"           # (side walls, a ceiling); one albedo each, fitted; tried
+//! centre_m = [-0.35, 0.0, 0.5] # together with the floor, kept only if the image supports them
+//! normal = [1, 0, 0]
+//! half_size_m = [0.5, 0.4]     # or one number for a square; [along t1, along t2] where
+//! patches = [32, 24]           # t1 = normal x x-axis (x: y-axis when the normal is along x),
+//!                              # t2 = normal x t1: the depth axis first for a wall facing +z
 //! [truth]                      # optional, written by simulators, never read by localization
 //! tags = [{ position_m = [0.05, -0.02, 0.3], intensity = 1.0 }]
 //! ```
@@ -92,6 +99,67 @@ pub struct LocalizeFile {
     /// `[localize.floor]`: a floor (or side wall) of known geometry.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub floor: Option<FloorFile>,
+    /// `[[localize.reflector]]`: further reflectors of known geometry.
+    #[serde(default, rename = "reflector", skip_serializing_if = "Vec::is_empty")]
+    pub reflectors: Vec<ReflectorFile>,
+}
+
+/// One number for both axes of a patch, or one per axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PerAxis<T> {
+    /// The same for both axes.
+    Both(T),
+    /// `[along t1, along t2]`.
+    Each([T; 2]),
+}
+
+impl<T: Copy> PerAxis<T> {
+    /// The two values.
+    pub fn pair(self) -> [T; 2] {
+        match self {
+            PerAxis::Both(v) => [v, v],
+            PerAxis::Each(v) => v,
+        }
+    }
+}
+
+/// `[[localize.reflector]]` as written: a rectangular patch of floor, side wall or ceiling that
+/// may send a second bounce to the relay wall. Every key is optional in the serde layer so that
+/// a missing one is reported with the reflector's index.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReflectorFile {
+    /// Name in results (default `reflector[i]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// Centre of the patch, metres (wall frame).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub centre_m: Option<[f64; 3]>,
+    /// Normal pointing into the room (towards the tags).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normal: Option<[f64; 3]>,
+    /// Half the extent along the patch's two axes (one number: a square), metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub half_size_m: Option<PerAxis<f64>>,
+    /// Cells along each axis in the model (default 32).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub patches: Option<PerAxis<usize>>,
+}
+
+/// A validated reflector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReflectorSpec {
+    /// Name in results.
+    pub name: String,
+    /// Centre, metres.
+    pub centre_m: [f64; 3],
+    /// Normal into the room (as written; non-zero and finite).
+    pub normal: [f64; 3],
+    /// Half extents along the patch's two axes, metres.
+    pub half_size_m: [f64; 2],
+    /// Cells along the patch's two axes.
+    pub patches: [usize; 2],
 }
 
 /// `[localize.floor]`: a square patch of floor or side wall that may send a second bounce to the
@@ -190,6 +258,8 @@ pub struct TagScene {
     pub subpixel: Option<usize>,
     /// The floor whose second bounce the model may include, if given.
     pub floor: Option<FloorFile>,
+    /// Further reflectors (`[[localize.reflector]]`), in file order.
+    pub reflectors: Vec<ReflectorSpec>,
     /// The truth, if written by a simulator.
     pub truth: Option<TruthFile>,
 }
@@ -394,35 +464,74 @@ pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErro
         }
     }
     if let Some(f) = &loc.floor {
-        let l = f.normal.iter().map(|v| v * v).sum::<f64>().sqrt();
-        if !finite3(&f.centre_m) {
+        check_patch(
+            "localize.floor",
+            f.centre_m,
+            f.normal,
+            [f.half_size_m; 2],
+            [f.patches; 2],
+            &mut |key, msg| errors.push(err(&key, ConfigErrorKind::InvalidValue, msg)),
+        );
+    }
+    let mut reflectors = Vec::new();
+    let mut names: Vec<String> = loc.floor.iter().map(|_| "floor".to_string()).collect();
+    for (i, r) in loc.reflectors.iter().enumerate() {
+        let prefix = format!("localize.reflector[{i}]");
+        let mut missing = |key: &str, example: &str| {
             errors.push(err(
-                "localize.floor.centre_m",
+                &format!("{prefix}.{key}"),
+                ConfigErrorKind::MissingKey,
+                format!("every reflector needs `{key}`, e.g. {key} = {example}"),
+            ));
+        };
+        if r.centre_m.is_none() {
+            missing("centre_m", "[0.0, -0.35, 0.5]");
+        }
+        if r.normal.is_none() {
+            missing("normal", "[0, 1, 0]");
+        }
+        if r.half_size_m.is_none() {
+            missing("half_size_m", "0.5");
+        }
+        let name = r.name.clone().unwrap_or_else(|| format!("reflector[{i}]"));
+        if name.trim().is_empty() {
+            errors.push(err(
+                &format!("{prefix}.name"),
                 ConfigErrorKind::InvalidValue,
-                format!("must be finite, got {:?}", f.centre_m),
+                "must not be empty (or leave it out)".into(),
+            ));
+        } else if names.contains(&name) {
+            errors.push(err(
+                &format!("{prefix}.name"),
+                ConfigErrorKind::Conflict,
+                format!(
+                    "{name:?} is used by another reflector (the floor of [localize.floor] is \"floor\"); names must be unique"
+                ),
             ));
         }
-        if !l.is_finite() || l == 0.0 {
-            errors.push(err(
-                "localize.floor.normal",
-                ConfigErrorKind::InvalidValue,
-                format!("must be a finite non-zero vector, got {:?}", f.normal),
-            ));
-        }
-        if !f.half_size_m.is_finite() || f.half_size_m <= 0.0 {
-            errors.push(err(
-                "localize.floor.half_size_m",
-                ConfigErrorKind::InvalidValue,
-                format!("must be > 0 m, got {}", f.half_size_m),
-            ));
-        }
-        if !(1..=256).contains(&f.patches) {
-            errors.push(err(
-                "localize.floor.patches",
-                ConfigErrorKind::InvalidValue,
-                format!("must be 1 to 256 cells per side, got {}", f.patches),
-            ));
-        }
+        names.push(name.clone());
+        let (Some(centre_m), Some(normal), Some(half)) = (r.centre_m, r.normal, r.half_size_m)
+        else {
+            continue;
+        };
+        let spec = ReflectorSpec {
+            name,
+            centre_m,
+            normal,
+            half_size_m: half.pair(),
+            patches: r
+                .patches
+                .map_or([default_floor_patches(); 2], PerAxis::pair),
+        };
+        check_patch(
+            &prefix,
+            spec.centre_m,
+            spec.normal,
+            spec.half_size_m,
+            spec.patches,
+            &mut |key, msg| errors.push(err(&key, ConfigErrorKind::InvalidValue, msg)),
+        );
+        reflectors.push(spec);
     }
     if let Some(t) = &file.truth {
         for (i, tag) in t.tags.iter().enumerate() {
@@ -453,9 +562,57 @@ pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErro
             laser_spot_m: loc.laser_spot_m,
             subpixel: loc.subpixel,
             floor: loc.floor,
+            reflectors,
             truth: file.truth.clone(),
         }),
         _ => Err(ConfigErrors(errors)),
+    }
+}
+
+/// Checks one reflector patch (`[localize.floor]` or `[[localize.reflector]]` entry `prefix`),
+/// reporting each bad key through `bad(key, message)`.
+fn check_patch(
+    prefix: &str,
+    centre: [f64; 3],
+    normal: [f64; 3],
+    half_size: [f64; 2],
+    patches: [usize; 2],
+    bad: &mut dyn FnMut(String, String),
+) {
+    let l = normal.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !finite3(&centre) {
+        bad(
+            format!("{prefix}.centre_m"),
+            format!("must be finite, got {centre:?}"),
+        );
+    }
+    if !l.is_finite() || l == 0.0 {
+        bad(
+            format!("{prefix}.normal"),
+            format!("must be a finite non-zero vector, got {normal:?}"),
+        );
+    }
+    if half_size.iter().any(|h| !h.is_finite() || *h <= 0.0) {
+        let got = if half_size[0] == half_size[1] {
+            format!("{}", half_size[0])
+        } else {
+            format!("{half_size:?}")
+        };
+        bad(
+            format!("{prefix}.half_size_m"),
+            format!("must be > 0 m, got {got}"),
+        );
+    }
+    if patches.iter().any(|p| !(1..=256).contains(p)) {
+        let got = if patches[0] == patches[1] {
+            format!("{}", patches[0])
+        } else {
+            format!("{patches:?}")
+        };
+        bad(
+            format!("{prefix}.patches"),
+            format!("must be 1 to 256 cells per side, got {got}"),
+        );
     }
 }
 
@@ -496,6 +653,68 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("albedo"), "{e}");
+    }
+
+    #[test]
+    fn reflector_list_is_parsed_with_the_floor_and_bad_values_name_their_index() {
+        let base = "[wall]\npoints = \"w.npy\"\nnormal = [0, 0, 1]\n[localize.floor]\ncentre_m = [0, -0.35, 0.5]\nnormal = [0, 1, 0]\nhalf_size_m = 0.5\n";
+        let ok = format!(
+            "{base}[[localize.reflector]]\nname = \"left wall\"\ncentre_m = [-0.35, 0, 0.5]\nnormal = [1, 0, 0]\nhalf_size_m = [0.5, 0.4]\npatches = [32, 24]\n[[localize.reflector]]\ncentre_m = [0, 0.4, 0.5]\nnormal = [0, -1, 0]\nhalf_size_m = 0.3\n"
+        );
+        let s = parse_tag_scene(&ok, Path::new("scene.toml")).unwrap();
+        assert!(s.floor.is_some());
+        assert_eq!(s.reflectors.len(), 2);
+        assert_eq!(s.reflectors[0].name, "left wall");
+        assert_eq!(s.reflectors[0].half_size_m, [0.5, 0.4]);
+        assert_eq!(s.reflectors[0].patches, [32, 24]);
+        assert_eq!(s.reflectors[1].name, "reflector[1]");
+        assert_eq!(s.reflectors[1].half_size_m, [0.3, 0.3]);
+        assert_eq!(s.reflectors[1].patches, [32, 32]);
+        let bad = format!(
+            "{base}[[localize.reflector]]\ncentre_m = [-0.35, 0, 0.5]\nnormal = [1, 0, 0]\nhalf_size_m = 0.5\n[[localize.reflector]]\nname = \"floor\"\ncentre_m = [0, 0.4, nan]\nnormal = [0, 0, 0]\nhalf_size_m = [0.3, -1]\npatches = 0\n[[localize.reflector]]\nnormal = [1, 0, 0]\n"
+        );
+        let e = parse_tag_scene(&bad, Path::new("scene.toml")).unwrap_err();
+        for key in [
+            "localize.reflector[1].name",
+            "localize.reflector[1].centre_m",
+            "localize.reflector[1].normal",
+            "localize.reflector[1].half_size_m",
+            "localize.reflector[1].patches",
+            "localize.reflector[2].centre_m",
+            "localize.reflector[2].half_size_m",
+        ] {
+            assert!(e.mentions_key(key), "{key} missing in {e}");
+        }
+        assert!(!e.mentions_key("localize.reflector[0].normal"), "{e}");
+        let unknown = format!("{base}[[localize.reflector]]\nalbedo = 0.5\n");
+        let e = parse_tag_scene(&unknown, Path::new("scene.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("albedo"), "{e}");
+        // Written and read back.
+        let file = TagSceneFile {
+            wall: WallFile {
+                points: Some("w.npy".into()),
+                normal: Some([0.0, 0.0, 1.0]),
+                ..WallFile::default()
+            },
+            localize: Some(LocalizeFile {
+                reflectors: vec![ReflectorFile {
+                    name: Some("side wall".into()),
+                    centre_m: Some([0.35, 0.0, 0.5]),
+                    normal: Some([-1.0, 0.0, 0.0]),
+                    half_size_m: Some(PerAxis::Both(0.5)),
+                    patches: Some(PerAxis::Each([16, 8])),
+                }],
+                ..LocalizeFile::default()
+            }),
+            truth: None,
+        };
+        let text = tag_scene_to_toml(&file);
+        assert!(text.contains("[[localize.reflector]]"), "{text}");
+        let s = parse_tag_scene(&text, Path::new("x.toml")).unwrap();
+        assert_eq!(s.reflectors[0].patches, [16, 8]);
+        assert_eq!(s.reflectors[0].name, "side wall");
     }
 
     #[test]

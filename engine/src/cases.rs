@@ -11,10 +11,10 @@ use allphotons_config::{
 };
 use allphotons_files::{folder, npy};
 use allphotons_recon::localize::omp::VoxelGrid;
-use allphotons_recon::localize::synth::{render, FloorClutter, Scene, Tag};
+use allphotons_recon::localize::synth::{render, FloorClutter, ReflectorClutter, Scene, Tag};
 use allphotons_recon::localize::{
     Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeOptions, NoiseModel,
-    Normals, Vec3, Wall,
+    Normals, Reflector, Vec3, Wall,
 };
 use allphotons_recon::scatter::synth::{expected_counts, mask, poisson_draw, MaskShape, SynthSpec};
 use allphotons_recon::scatter::Forward;
@@ -397,6 +397,18 @@ pub fn options_for(case: &TagCase, max_tags: usize, seed: u64) -> LocalizeOption
         half_size: f.half_size_m,
         patches: f.patches,
     });
+    o.reflectors = case
+        .scene
+        .reflectors
+        .iter()
+        .map(|r| Reflector {
+            name: r.name.clone(),
+            centre: r.centre_m,
+            normal: r.normal,
+            half_size: r.half_size_m,
+            patches: r.patches,
+        })
+        .collect();
     if let Some(s) = case.scene.laser_spot_m {
         o.brightness = Brightness::LaserSpot {
             position: s,
@@ -451,6 +463,11 @@ pub fn parametric_json(r: &Localization, wall_time_s: f64) -> serde_json::Value 
         "background": { "model": r.background.name(), "coefficients": r.background_coefficients },
         "spot_efficiency": r.spot_efficiency,
         "floor_albedo": r.floor_albedo,
+        // Every reflector of scene.toml ([localize.floor] first, named "floor"), its albedo
+        // null when the chosen model has no second-bounce terms.
+        "reflector_albedos": r.reflector_albedos.iter().map(|a| json!({
+            "name": a.name, "albedo": a.albedo,
+        })).collect::<Vec<_>>(),
         "criterion": "bic",
         "criteria": r.candidates.iter().map(|c| json!({
             "k": c.k, "background": c.background.name(), "floor": c.floor, "n_params": c.n_params,
@@ -483,6 +500,10 @@ pub struct SynthTags {
     pub clutter_albedo: f64,
     /// Floor height (y of the floor plane), metres.
     pub floor_y: f64,
+    /// Add light that reaches the wall after a bounce off a side wall at this x (metres; its
+    /// normal points into the room, its albedo is `clutter_albedo`), described in scene.toml as
+    /// a `[[localize.reflector]]` named "side wall".
+    pub side_wall_x: Option<f64>,
     /// Pixels per side.
     pub pixels: usize,
     /// Side of the square wall patch, metres.
@@ -507,6 +528,7 @@ impl SynthTags {
             clutter: false,
             clutter_albedo: 0.5,
             floor_y: -0.35,
+            side_wall_x: None,
             pixels: 16,
             wall_size: 0.6,
             grid,
@@ -596,6 +618,21 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
         albedo: a.clutter_albedo,
         patches: 32,
     });
+    if let Some(x) = a.side_wall_x {
+        if !(x.is_finite() && x.abs() > half) {
+            anyhow::bail!("--side-wall-x must be outside the wall (|x| > {half} m), got {x}");
+        }
+    }
+    let side_wall = a.side_wall_x.map(|x| ReflectorClutter {
+        reflector: Reflector {
+            name: "side wall".into(),
+            centre: [x, 0.0, 0.5],
+            normal: [-x.signum(), 0.0, 0.0],
+            half_size: [0.5, 0.5],
+            patches: [32, 32],
+        },
+        albedo: a.clutter_albedo,
+    });
     let signal = render(
         &wall,
         &Scene {
@@ -603,6 +640,7 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
             background: Background::None,
             background_coefficients: vec![],
             clutter,
+            reflectors: side_wall.iter().cloned().collect(),
             subpixel: 4,
         },
     )?;
@@ -670,6 +708,16 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
                 half_size_m: c.half_size,
                 patches: c.patches,
             }),
+            reflectors: side_wall
+                .iter()
+                .map(|s| allphotons_config::ReflectorFile {
+                    name: Some(s.reflector.name.clone()),
+                    centre_m: Some(s.reflector.centre),
+                    normal: Some(s.reflector.normal),
+                    half_size_m: Some(allphotons_config::PerAxis::Each(s.reflector.half_size)),
+                    patches: Some(allphotons_config::PerAxis::Each(s.reflector.patches)),
+                })
+                .collect(),
             ..Default::default()
         }),
         truth: Some(allphotons_config::tags::TruthFile {
@@ -682,7 +730,7 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
                 .collect(),
             photons: Some(a.photons),
             background: Some(bg * scale),
-            clutter: Some(a.clutter),
+            clutter: Some(a.clutter || side_wall.is_some()),
         }),
     };
     let text = allphotons_config::tags::tag_scene_to_toml(&file);

@@ -70,6 +70,7 @@ fn scene_at_budget(
             background: Background::None,
             background_coefficients: vec![],
             clutter,
+            reflectors: Vec::new(),
             subpixel: 2,
         },
     )

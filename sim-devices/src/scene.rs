@@ -4,8 +4,8 @@
 //!
 //! The wall image is the analytic model of `recon::localize` (docs/physics-references.md D.1),
 //! used, not copied: [`allphotons_recon::localize::synth::render`] gives, per pixel, the tags'
-//! direct light averaged over the pixel footprint and the optional second bounce off a Lambertian
-//! floor ([`FloorClutter`]). Units: a tag emits isotropically `intensity` photons/s/sr per mW of
+//! direct light averaged over the pixel footprint and the optional second bounces off a Lambertian
+//! floor ([`FloorClutter`]) and further reflectors such as side walls ([`ReflectorClutter`]). Units: a tag emits isotropically `intensity` photons/s/sr per mW of
 //! laser excitation reaching the scene (laser power times the AOTF transmission at the selected
 //! wavelength: the tag's emission follows its excitation, and with emission off the tags are dark);
 //! a pixel counts the fraction `efficiency` of the photons that reach its footprint on the wall
@@ -25,7 +25,7 @@
 //! camera, the stage and the estimator's use of them (noise, rates, displacements), not the
 //! physics of the model.
 
-use allphotons_recon::localize::synth::{render, FloorClutter, Scene, Tag};
+use allphotons_recon::localize::synth::{render, FloorClutter, ReflectorClutter, Scene, Tag};
 use allphotons_recon::localize::{Background, LocalizeError, Vec3, Wall};
 use rand::SeedableRng;
 use thiserror::Error;
@@ -111,6 +111,8 @@ pub struct TagSceneConfig {
     pub mount: Mount,
     /// Optional second bounce off a floor (its albedo scales the relayed light).
     pub floor: Option<FloorClutter>,
+    /// Second bounces off further reflectors (side walls, a ceiling), each with its albedo.
+    pub reflectors: Vec<ReflectorClutter>,
     /// Ambient background per pixel, counts/s.
     pub background_cps: f64,
     /// Dark count rate per pixel, Hz.
@@ -126,7 +128,7 @@ impl TagSceneConfig {
     /// photons/s/sr per mW 0.3 m in front of the wall, carried by a stage whose axis 0 moves
     /// along x and axis 1 along z (depth), with the carriage 25 mm from the wall centre at
     /// axis positions (25, 25) mm, efficiency 0.05, background 20 counts/s, dark 100 Hz,
-    /// dead time 50 ns, no floor.
+    /// dead time 50 ns, no floor or other reflector.
     pub fn example() -> Self {
         let pitch = 0.6 / 32.0;
         let o = -0.3 + 0.5 * pitch;
@@ -149,6 +151,7 @@ impl TagSceneConfig {
                 axis_m_per_mm: vec![[1e-3, 0.0, 0.0], [0.0, 0.0, 1e-3]],
             },
             floor: None,
+            reflectors: Vec::new(),
             background_cps: 20.0,
             dark_count_rate_hz: 100.0,
             dead_time_ns: 50.0,
@@ -264,6 +267,7 @@ impl TagScene {
             background: Background::Constant,
             background_coefficients: vec![self.background_rate()],
             clutter: self.config.floor,
+            reflectors: self.config.reflectors.clone(),
             subpixel: self.config.subpixel,
         };
         Ok(render(&self.wall, &scene)?)

@@ -160,6 +160,7 @@ pub fn measure_localize(
             clutter: false,
             clutter_albedo: 0.5,
             floor_y: -0.35,
+            side_wall_x: None,
             pixels: a.pixels,
             wall_size: 0.6,
             grid: false,

@@ -106,6 +106,7 @@ fn case(
             background: Background::None,
             background_coefficients: vec![],
             clutter,
+            reflectors: Vec::new(),
             subpixel: 4,
         },
     )?;

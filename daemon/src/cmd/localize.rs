@@ -144,6 +144,7 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
                     background: Background::Constant,
                     background_coefficients: r.background_coefficients.clone(),
                     clutter: None,
+                    reflectors: Vec::new(),
                     subpixel: 1,
                 },
             )?;
@@ -242,6 +243,10 @@ pub struct SynthTagsArgs {
     /// Floor height (y of the floor plane), metres.
     #[arg(long, default_value_t = -0.35)]
     pub floor_y: f64,
+    /// Add light that reaches the wall after a bounce off a side wall at this x (metres, outside
+    /// the wall; albedo --clutter-albedo); scene.toml describes it as a [[localize.reflector]].
+    #[arg(long, allow_hyphen_values = true)]
+    pub side_wall_x: Option<f64>,
     /// Pixels per side.
     #[arg(long, default_value_t = 32)]
     pub pixels: usize,
@@ -265,6 +270,7 @@ impl From<SynthTagsArgs> for SynthTags {
             clutter: a.clutter,
             clutter_albedo: a.clutter_albedo,
             floor_y: a.floor_y,
+            side_wall_x: a.side_wall_x,
             pixels: a.pixels,
             wall_size: a.wall_size,
             grid: a.grid,
@@ -324,6 +330,7 @@ mod tests {
             clutter: true,
             clutter_albedo: 0.5,
             floor_y: -0.35,
+            side_wall_x: None,
             pixels: 16,
             wall_size: 0.6,
             grid: false,

@@ -7,9 +7,9 @@
 //! (intensities, background), so it is the bound for the estimator that does not know them.
 
 use super::linalg::inverse_spd;
-use super::model::{Background, Brightness, TagModel, Vec3, Wall};
+use super::model::{Background, Brightness, Reflector, TagModel, Vec3, Wall};
 use super::order::fisher_information;
-use super::synth::Tag;
+use super::synth::{ReflectorClutter, Tag};
 use super::{LocalizeError, NoiseModel};
 
 /// The bound for every tag.
@@ -38,6 +38,21 @@ pub fn cramer_rao(
     coefficients: &[f64],
     subpixel: usize,
 ) -> Result<CramerRao, LocalizeError> {
+    cramer_rao_with_reflectors(wall, tags, background, coefficients, &[], subpixel)
+}
+
+/// [`cramer_rao`] for a scene whose light also reaches the wall by second bounces off
+/// `reflectors` (their albedos free parameters of the model, as in a fit with
+/// [`LocalizeOptions::reflectors`](super::LocalizeOptions::reflectors)): the bound of the
+/// estimator that knows the reflectors' geometry but not their albedos.
+pub fn cramer_rao_with_reflectors(
+    wall: &Wall,
+    tags: &[Tag],
+    background: Background,
+    coefficients: &[f64],
+    reflectors: &[ReflectorClutter],
+    subpixel: usize,
+) -> Result<CramerRao, LocalizeError> {
     if coefficients.len() != background.n_terms() {
         return Err(LocalizeError::ShapeMismatch {
             what: "background coefficients",
@@ -45,12 +60,17 @@ pub fn cramer_rao(
             found: coefficients.len(),
         });
     }
-    let model = TagModel::new(wall, tags.len(), background, Brightness::Free, subpixel)?;
+    let geometry: Vec<Reflector> = reflectors.iter().map(|r| r.reflector.clone()).collect();
+    let mut model = TagModel::new(wall, tags.len(), background, Brightness::Free, subpixel)?;
+    if !geometry.is_empty() {
+        model = model.with_reflectors(wall, &geometry)?;
+    }
     let mut theta = Vec::with_capacity(model.n_params());
     for t in tags {
         theta.extend_from_slice(&t.position);
     }
     theta.extend(tags.iter().map(|t| t.intensity));
+    theta.extend(reflectors.iter().map(|r| r.albedo));
     theta.extend_from_slice(coefficients);
     let np = model.n_params();
     let f = fisher_information(&model, &theta, NoiseModel::Poisson, 1.0);

@@ -221,9 +221,10 @@ pub(crate) struct SplitProbe<'a> {
     w: Vec<f64>,
     /// The fit first, then the fit's tags with each richer background offered.
     alternatives: Vec<Alternative>,
-    /// One tag, no background, free intensity, the fit's footprints (and floor term).
+    /// One tag, no background, free intensity, the fit's footprints (and reflector terms).
     unit: TagModel,
-    floor_albedo: Option<f64>,
+    /// The fit's reflector albedos (empty without reflector terms).
+    albedos: Vec<f64>,
     positions: Vec<Vec3>,
     intensities: Vec<f64>,
     /// `dp ln N`.
@@ -275,8 +276,8 @@ impl<'a> SplitProbe<'a> {
         richer.dedup();
         for bg in richer {
             let mut m = TagModel::new(wall, model.k(), bg, model.brightness(), model.subpixel())?;
-            if let (Some(floor), true) = (&options.floor, model.has_floor()) {
-                m = m.with_floor(wall, floor)?;
+            if model.has_floor() {
+                m = m.with_terms(model.terms().clone())?;
             }
             let off = model.background_offset();
             let mut t = theta[..off].to_vec();
@@ -308,9 +309,9 @@ impl<'a> SplitProbe<'a> {
             Brightness::Free,
             model.subpixel(),
         )?;
-        let floor_albedo = model.floor_offset().map(|f| theta[f]);
-        if let (Some(floor), Some(_)) = (&options.floor, floor_albedo) {
-            unit = unit.with_floor(wall, floor)?;
+        let albedos = model.albedos(theta).to_vec();
+        if model.has_floor() {
+            unit = unit.with_terms(model.terms().clone())?;
         }
         // The K+1 model has one more position, and one more intensity unless brightness is a
         // shared laser-spot efficiency.
@@ -329,7 +330,7 @@ impl<'a> SplitProbe<'a> {
             w,
             alternatives,
             unit,
-            floor_albedo,
+            albedos,
             positions: model.positions(theta),
             intensities: model.intensities(theta),
             penalty: dp as f64 * ln_n,
@@ -343,11 +344,11 @@ impl<'a> SplitProbe<'a> {
         &self.alternatives[0].fisher
     }
 
-    /// The image of one tag at `o` with intensity `j` (with its floor bounce when the model has
-    /// the floor term).
+    /// The image of one tag at `o` with intensity `j` (with its second bounces when the model
+    /// has reflector terms).
     fn tag_image(&self, o: Vec3, j: f64, out: &mut [f64]) {
         let mut theta = vec![o[0], o[1], o[2], j];
-        theta.extend(self.floor_albedo);
+        theta.extend_from_slice(&self.albedos);
         self.unit.evaluate(&theta, out);
     }
 
@@ -414,7 +415,7 @@ impl<'a> SplitProbe<'a> {
         let mut mu = vec![0.0; n];
         let mut gradient = |at: Vec3| -> Vec<f64> {
             let mut theta = vec![at[0], at[1], at[2], j];
-            theta.extend(self.floor_albedo);
+            theta.extend_from_slice(&self.albedos);
             let mut jac = vec![0.0; n * np];
             self.unit.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
             jac.truncate(3 * n);

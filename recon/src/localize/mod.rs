@@ -34,10 +34,13 @@ mod order;
 pub mod synth;
 
 pub use lm::NoiseModel;
-pub use model::{Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3, Wall};
+pub use model::{
+    Background, Brightness, FloorPlane, HiddenVolume, Normals, Reflector, ReflectorTerms, TagModel,
+    Vec3, Wall,
+};
 pub use order::{
     fisher_information, localize, ConfidenceIssue, Localization, LocalizeOptions, OrderCandidate,
-    TagEstimate,
+    ReflectorAlbedo, TagEstimate,
 };
 
 /// What can go wrong in localization, calibration or the bound.

@@ -499,31 +499,82 @@ pub struct FloorPlane {
 impl FloorPlane {
     /// The cell centres, the unit normal and the cell area, or an error for a bad plane.
     pub fn cells(&self) -> Result<(Vec<Vec3>, Vec3, f64), LocalizeError> {
-        let nf = normalised(self.normal).ok_or(LocalizeError::InvalidNormal { index: None })?;
-        if self.patches == 0
-            || !self.half_size.is_finite()
-            || self.half_size <= 0.0
-            || self.centre.iter().any(|v| !v.is_finite())
-        {
-            return Err(LocalizeError::InvalidOption {
-                name: "floor",
-                reason: "needs patches >= 1, a finite centre and half_size > 0".into(),
-            });
+        Reflector::from(*self).cells()
+    }
+}
+
+/// A Lambertian reflector of known geometry (floor, side wall, ceiling) that relays tag light to
+/// the wall: a rectangular patch of a plane, discretised into `patches[0] x patches[1]` cells.
+/// The model adds one explicit second-bounce term per reflector, each with its own free albedo
+/// (the physics of [`FloorPlane`]; a floor is the square reflector named "floor").
+///
+/// The patch spans `centre + a t1 + b t2` with `|a| <= half_size[0]`, `|b| <= half_size[1]`,
+/// where `t1 = normalise(n x h)`, `h` the x axis unless the normal is within 26 degrees of it
+/// (then the y axis), and `t2 = n x t1`. For a relay wall facing +z this makes `t1` the depth
+/// axis (+-z) for floors, ceilings and side walls alike.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reflector {
+    /// Name used in results (e.g. "floor", "left wall").
+    pub name: String,
+    /// Centre of the patch, metres.
+    pub centre: Vec3,
+    /// Normal pointing into the room (towards the tags).
+    pub normal: Vec3,
+    /// Half the extent along `t1` and `t2`, metres.
+    pub half_size: [f64; 2],
+    /// Cells along `t1` and `t2`.
+    pub patches: [usize; 2],
+}
+
+impl From<FloorPlane> for Reflector {
+    fn from(f: FloorPlane) -> Self {
+        Self {
+            name: "floor".into(),
+            centre: f.centre,
+            normal: f.normal,
+            half_size: [f.half_size; 2],
+            patches: [f.patches; 2],
         }
+    }
+}
+
+impl Reflector {
+    /// The in-plane unit axes `t1`, `t2` of a plane with unit normal `nf` (type docs).
+    pub fn axes(nf: Vec3) -> (Vec3, Vec3) {
         let helper = if nf[0].abs() < 0.9 {
             [1.0, 0.0, 0.0]
         } else {
             [0.0, 1.0, 0.0]
         };
         let t1 = normalised(cross(nf, helper)).unwrap_or([1.0, 0.0, 0.0]);
-        let t2 = cross(nf, t1);
-        let m = self.patches;
-        let step = 2.0 * self.half_size / m as f64;
-        let mut cells = Vec::with_capacity(m * m);
-        for i in 0..m {
-            for j in 0..m {
-                let a = -self.half_size + (i as f64 + 0.5) * step;
-                let b = -self.half_size + (j as f64 + 0.5) * step;
+        (t1, cross(nf, t1))
+    }
+
+    /// The cell centres (row-major over `t1`, then `t2`), the unit normal and the cell area, or
+    /// an error for a bad patch.
+    pub fn cells(&self) -> Result<(Vec<Vec3>, Vec3, f64), LocalizeError> {
+        let nf = normalised(self.normal).ok_or(LocalizeError::InvalidNormal { index: None })?;
+        if self.patches.contains(&0)
+            || self.half_size.iter().any(|h| !h.is_finite() || *h <= 0.0)
+            || self.centre.iter().any(|v| !v.is_finite())
+        {
+            return Err(LocalizeError::InvalidOption {
+                name: "reflector",
+                reason: format!(
+                    "{:?} needs patches >= 1, a finite centre and half sizes > 0",
+                    self.name
+                ),
+            });
+        }
+        let (t1, t2) = Self::axes(nf);
+        let [m1, m2] = self.patches;
+        let step1 = 2.0 * self.half_size[0] / m1 as f64;
+        let step2 = 2.0 * self.half_size[1] / m2 as f64;
+        let mut cells = Vec::with_capacity(m1 * m2);
+        for i in 0..m1 {
+            for j in 0..m2 {
+                let a = -self.half_size[0] + (i as f64 + 0.5) * step1;
+                let b = -self.half_size[1] + (j as f64 + 0.5) * step2;
                 cells.push([
                     self.centre[0] + a * t1[0] + b * t2[0],
                     self.centre[1] + a * t1[1] + b * t2[1],
@@ -531,7 +582,7 @@ impl FloorPlane {
                 ]);
             }
         }
-        Ok((cells, nf, step * step))
+        Ok((cells, nf, step1 * step2))
     }
 }
 
@@ -543,8 +594,8 @@ pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
     ]
 }
 
-/// The floor term precomputed for a wall: transfer `T[p][q]` from floor cell `q` to pixel `p`
-/// per unit albedo and unit floor irradiance (gain, `A cos_f / pi` and the wall kernel folded in).
+/// One reflector's term precomputed for a wall: transfer `T[p][q]` from cell `q` to pixel `p`
+/// per unit albedo and unit irradiance (gain, `A cos_f / pi` and the wall kernel folded in).
 #[derive(Debug, Clone)]
 struct FloorTransfer {
     cells: Vec<Vec3>,
@@ -554,8 +605,8 @@ struct FloorTransfer {
 }
 
 impl FloorTransfer {
-    fn new(wall: &Wall, floor: &FloorPlane) -> Result<Self, LocalizeError> {
-        let (cells, nf, area) = floor.cells()?;
+    fn new(wall: &Wall, reflector: &Reflector) -> Result<Self, LocalizeError> {
+        let (cells, nf, area) = reflector.cells()?;
         let q = cells.len();
         let mut transfer = vec![0.0; wall.len() * q];
         for p in 0..wall.len() {
@@ -575,6 +626,38 @@ impl FloorTransfer {
             normal: nf,
             transfer,
         })
+    }
+}
+
+/// The second-bounce terms of a list of reflectors, precomputed for one wall and shared (cheaply
+/// cloned) by every model of a fit.
+#[derive(Debug, Clone, Default)]
+pub struct ReflectorTerms {
+    terms: Arc<Vec<FloorTransfer>>,
+    n_pixels: usize,
+}
+
+impl ReflectorTerms {
+    /// The terms of `reflectors` on `wall` (an error names a bad reflector).
+    pub fn new(wall: &Wall, reflectors: &[Reflector]) -> Result<Self, LocalizeError> {
+        let terms = reflectors
+            .iter()
+            .map(|r| FloorTransfer::new(wall, r))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            terms: Arc::new(terms),
+            n_pixels: wall.len(),
+        })
+    }
+
+    /// Number of reflectors.
+    pub fn len(&self) -> usize {
+        self.terms.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.terms.is_empty()
     }
 }
 
@@ -663,7 +746,8 @@ pub struct TagModel {
     samples: Arc<Footprints>,
     /// Background basis, term-major (`n_terms x P`).
     basis: Vec<f64>,
-    floor: Option<FloorTransfer>,
+    /// Second-bounce terms, one albedo parameter each.
+    reflectors: ReflectorTerms,
 }
 
 impl TagModel {
@@ -708,34 +792,76 @@ impl TagModel {
                 &background.basis_matrix(wall.rows, wall.cols),
                 background.n_terms(),
             ),
-            floor: None,
+            reflectors: ReflectorTerms::default(),
         })
     }
 
     /// Adds the explicit second-bounce term of `floor`, with its albedo as one more parameter
-    /// (placed after the brightness, before the background coefficients).
-    pub fn with_floor(mut self, wall: &Wall, floor: &FloorPlane) -> Result<Self, LocalizeError> {
+    /// (placed after the brightness and any earlier reflector's albedo, before the background
+    /// coefficients).
+    pub fn with_floor(self, wall: &Wall, floor: &FloorPlane) -> Result<Self, LocalizeError> {
+        self.with_reflectors(wall, &[Reflector::from(*floor)])
+    }
+
+    /// Adds one second-bounce term per reflector, each with its albedo as one more parameter
+    /// (after the brightness, in the order given, before the background coefficients).
+    pub fn with_reflectors(
+        self,
+        wall: &Wall,
+        reflectors: &[Reflector],
+    ) -> Result<Self, LocalizeError> {
         if wall.len() != self.n_pixels {
             return Err(LocalizeError::ShapeMismatch {
-                what: "floor wall",
+                what: "reflector wall",
                 expected: self.n_pixels,
                 found: wall.len(),
             });
         }
-        self.floor = Some(FloorTransfer::new(wall, floor)?);
+        let mut terms: Vec<FloorTransfer> = self.reflectors.terms.as_ref().clone();
+        terms.extend(ReflectorTerms::new(wall, reflectors)?.terms.iter().cloned());
+        self.with_terms(ReflectorTerms {
+            terms: Arc::new(terms),
+            n_pixels: wall.len(),
+        })
+    }
+
+    /// The model with these precomputed reflector terms (replacing any it had).
+    pub fn with_terms(mut self, terms: ReflectorTerms) -> Result<Self, LocalizeError> {
+        if !terms.is_empty() && terms.n_pixels != self.n_pixels {
+            return Err(LocalizeError::ShapeMismatch {
+                what: "reflector wall",
+                expected: self.n_pixels,
+                found: terms.n_pixels,
+            });
+        }
+        self.reflectors = terms;
         Ok(self)
     }
 
-    /// Whether the model has the second-bounce floor term.
-    pub fn has_floor(&self) -> bool {
-        self.floor.is_some()
+    /// The model's reflector terms (to give another model of the same wall the same ones).
+    pub fn terms(&self) -> &ReflectorTerms {
+        &self.reflectors
     }
 
-    /// Index of the floor albedo in the parameter vector, if the model has the floor term.
+    /// Whether the model has second-bounce reflector terms (a floor or others).
+    pub fn has_floor(&self) -> bool {
+        !self.reflectors.is_empty()
+    }
+
+    /// Number of reflector terms (albedo parameters).
+    pub fn n_reflectors(&self) -> usize {
+        self.reflectors.len()
+    }
+
+    /// Index of the first reflector albedo in the parameter vector, if the model has any.
     pub fn floor_offset(&self) -> Option<usize> {
-        self.floor
-            .as_ref()
-            .map(|_| 3 * self.k + self.n_brightness())
+        self.has_floor().then(|| 3 * self.k + self.n_brightness())
+    }
+
+    /// The reflector albedos from a parameter vector (empty without reflector terms).
+    pub fn albedos<'t>(&self, theta: &'t [f64]) -> &'t [f64] {
+        let a = 3 * self.k + self.n_brightness();
+        &theta[a..a + self.n_reflectors()]
     }
 
     /// Number of tags.
@@ -778,7 +904,7 @@ impl TagModel {
 
     /// Index of the first background coefficient in the parameter vector.
     pub fn background_offset(&self) -> usize {
-        3 * self.k + self.n_brightness() + usize::from(self.floor.is_some())
+        3 * self.k + self.n_brightness() + self.n_reflectors()
     }
 
     /// Tag positions from a parameter vector.
@@ -855,21 +981,31 @@ impl TagModel {
             }
         }
         let with_grad = jac.is_some();
-        // Floor term: per tag the irradiance of every floor cell (and its gradient), so that
-        // pixel p sees albedo * sum_q T[p][q] (sum_k amp_k kern_kq).
-        let floor = self.floor.as_ref().map(|f| {
-            let q = f.cells.len();
-            let mut kern = vec![0.0; k * q];
-            let mut kern_g = vec![[0.0; 3]; k * q];
-            for j in 0..k {
-                for (c, cell) in f.cells.iter().enumerate() {
-                    let (v, dv) = kernel_grad(positions[j], *cell, f.normal);
-                    kern[j * q + c] = v;
-                    kern_g[j * q + c] = dv;
+        // Reflector terms: per reflector and tag the irradiance of every cell (and its
+        // gradient), so that pixel p sees albedo_r * sum_q T_r[p][q] (sum_k amp_k kern_rkq).
+        let a0 = 3 * k + self.n_brightness();
+        let floors: Vec<_> = self
+            .reflectors
+            .terms
+            .iter()
+            .enumerate()
+            .map(|(r, f)| {
+                let q = f.cells.len();
+                let mut kern = vec![0.0; k * q];
+                let mut kern_g = vec![[0.0; 3]; if with_grad { k * q } else { 0 }];
+                for j in 0..k {
+                    for (c, cell) in f.cells.iter().enumerate() {
+                        let (v, dv) = kernel_grad(positions[j], *cell, f.normal);
+                        kern[j * q + c] = v;
+                        if with_grad {
+                            kern_g[j * q + c] = dv;
+                        }
+                    }
                 }
-            }
-            (f, q, theta[3 * k + self.n_brightness()], kern, kern_g)
-        });
+                (f, q, theta[a0 + r], kern, kern_g)
+            })
+            .collect();
+        let nr = floors.len();
         let s2 = self.subpixel * self.subpixel;
         // Pixels are processed in chunks: per tag the weighted footprint kernel of every sample
         // of the chunk in one vectorisable loop and its sum per pixel, then the floor light, the
@@ -883,7 +1019,8 @@ impl TagModel {
             vec![0.0; if with_grad { k * chunk } else { 0 }],
             vec![0.0; if with_grad { k * chunk } else { 0 }],
         ];
-        let mut floor_light = vec![0.0; if floor.is_some() { k * chunk } else { 0 }];
+        // Per reflector and tag, the light relayed to each pixel of the chunk per unit albedo.
+        let mut floor_light = vec![0.0; nr * k * chunk];
         let mut p0 = 0;
         while p0 < n {
             let p1 = (p0 + chunk).min(n);
@@ -899,23 +1036,28 @@ impl TagModel {
                     sum_groups(&buf.gz[..m * s2], s2, &mut direct_grad[2][c]);
                 }
             }
-            if let Some((f, q, albedo, kern, kern_g)) = &floor {
+            for (r, (f, q, albedo, kern, kern_g)) in floors.iter().enumerate() {
                 for i in 0..m {
                     let p = p0 + i;
                     let t = &f.transfer[p * q..(p + 1) * q];
                     for j in 0..k {
-                        let (kj, kgj) = (&kern[j * q..(j + 1) * q], &kern_g[j * q..(j + 1) * q]);
+                        let kj = &kern[j * q..(j + 1) * q];
                         let mut acc = 0.0;
                         let mut acc_g = [0.0; 3];
-                        for c in 0..*q {
-                            acc += t[c] * kj[c];
-                            if with_grad {
+                        if with_grad {
+                            let kgj = &kern_g[j * q..(j + 1) * q];
+                            for c in 0..*q {
+                                acc += t[c] * kj[c];
                                 acc_g[0] += t[c] * kgj[c][0];
                                 acc_g[1] += t[c] * kgj[c][1];
                                 acc_g[2] += t[c] * kgj[c][2];
                             }
+                        } else {
+                            for c in 0..*q {
+                                acc += t[c] * kj[c];
+                            }
                         }
-                        floor_light[j * chunk + i] = acc;
+                        floor_light[(r * k + j) * chunk + i] = acc;
                         direct[j * chunk + i] += albedo * acc;
                         if with_grad {
                             for a in 0..3 {
@@ -962,11 +1104,12 @@ impl TagModel {
                     }
                 }
             }
-            if floor.is_some() {
-                let o = &mut jac[column(bg0 - 1)];
+            for r in 0..nr {
+                let o = &mut jac[column(a0 + r)];
                 o.iter_mut().for_each(|v| *v = 0.0);
                 for j in 0..k {
-                    axpy(amp[j], &floor_light[j * chunk..j * chunk + m], o);
+                    let c0 = (r * k + j) * chunk;
+                    axpy(amp[j], &floor_light[c0..c0 + m], o);
                 }
             }
             for t in 0..nb {

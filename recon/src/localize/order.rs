@@ -25,8 +25,8 @@ use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel, SameBasin};
 use super::merge::{Resolution, SplitProbe, Z_MERGED};
 use super::model::{
-    kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, TagModel, Vec3,
-    Wall,
+    kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, Reflector,
+    ReflectorTerms, TagModel, Vec3, Wall,
 };
 use super::{check_image, LocalizeError, SplitMix};
 
@@ -61,6 +61,12 @@ pub struct LocalizeOptions {
     /// set, every (K, background) model is also tried with the floor term (albedo free, >= 0),
     /// and the criterion decides whether the image supports it. Default none.
     pub floor: Option<FloorPlane>,
+    /// Further reflectors of known geometry (side walls, a ceiling, or a floor given as a
+    /// rectangle). Together with [`floor`](Self::floor) (first, named "floor") they form the
+    /// model's second-bounce terms, one free albedo (>= 0) each: every (K, background) model is
+    /// also tried with all of them, and the criterion decides whether the image supports them.
+    /// Default none.
+    pub reflectors: Vec<Reflector>,
     /// Whether each tag gets its resolution figure and the merged-tag check
     /// ([`TagEstimate::unresolved_within`], [`ConfidenceIssue::PossiblyMerged`]); they cost a
     /// few refits per tag. Default true.
@@ -83,9 +89,29 @@ impl LocalizeOptions {
             max_relative_sigma: 0.1,
             min_intensity_snr: 5.0,
             floor: None,
+            reflectors: Vec::new(),
             resolution: true,
         }
     }
+
+    /// Every reflector of the model's second-bounce terms, in parameter order: the floor (named
+    /// "floor") first, then [`reflectors`](Self::reflectors).
+    pub fn all_reflectors(&self) -> Vec<Reflector> {
+        self.floor
+            .map(Reflector::from)
+            .into_iter()
+            .chain(self.reflectors.iter().cloned())
+            .collect()
+    }
+}
+
+/// The fitted albedo of one reflector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReflectorAlbedo {
+    /// The reflector's name ("floor" for [`LocalizeOptions::floor`]).
+    pub name: String,
+    /// Its albedo, or `None` when the chosen model has no reflector terms.
+    pub albedo: Option<f64>,
 }
 
 /// Why a tag estimate is flagged low-confidence.
@@ -174,7 +200,7 @@ pub struct OrderCandidate {
     pub k: usize,
     /// Background model.
     pub background: Background,
-    /// Whether the model has the second-bounce floor term.
+    /// Whether the model has the second-bounce terms (the floor and every other reflector).
     pub floor: bool,
     /// Number of free parameters.
     pub n_params: usize,
@@ -200,8 +226,12 @@ pub struct Localization {
     pub background_coefficients: Vec<f64>,
     /// Laser-spot efficiency `eta` when [`Brightness::LaserSpot`] is used.
     pub spot_efficiency: Option<f64>,
-    /// Floor albedo when the chosen model has the second-bounce floor term.
+    /// Floor albedo ([`LocalizeOptions::floor`]) when the chosen model has the second-bounce
+    /// terms.
     pub floor_albedo: Option<f64>,
+    /// Every reflector of [`LocalizeOptions::all_reflectors`] with its albedo (`None` each when
+    /// the chosen model has no second-bounce terms).
+    pub reflector_albedos: Vec<ReflectorAlbedo>,
     /// Every model tried, in order of K then background.
     pub candidates: Vec<OrderCandidate>,
     /// Noise model used.
@@ -318,7 +348,11 @@ pub fn localize(
     // Best polished fit per (K, background), and per K the best of them.
     // Columns: backgrounds, then the same backgrounds with the floor term.
     let nbg = backgrounds.len();
-    let floor_variants = usize::from(options.floor.is_some());
+    let all_reflectors = options.all_reflectors();
+    let terms = (!all_reflectors.is_empty())
+        .then(|| ReflectorTerms::new(wall, &all_reflectors))
+        .transpose()?;
+    let floor_variants = usize::from(terms.is_some());
     let mut table: Vec<Vec<Option<Scored>>> =
         vec![vec![None; nbg * (1 + floor_variants)]; options.max_tags + 1];
     // Multi-start runs use a constant background (dark counts) when it is offered: it is well
@@ -433,9 +467,9 @@ pub fn localize(
             table[k][i] = Scored::new(model, fit, options.noise, image.len());
         }
     }
-    // Floor pass: every (K, background) model again with the second-bounce floor term, from
-    // its fit with the floor albedo at its least-squares value.
-    if let Some(floor) = &options.floor {
+    // Reflector pass: every (K, background) model again with the second-bounce terms of every
+    // reflector, from its fit with the albedos at their least-squares values.
+    if let Some(terms) = &terms {
         for k in 1..=k_top {
             for i in 0..nbg {
                 let Some(from) = table[k][i].clone() else {
@@ -448,7 +482,7 @@ pub fn localize(
                     options.brightness,
                     options.subpixel,
                 )?
-                .with_floor(wall, floor)?;
+                .with_terms(terms.clone())?;
                 let theta0 = search.add_floor(&from, &model);
                 let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
                 let fit = search.run(&model, &theta0, options.max_iterations, give_up);
@@ -468,8 +502,8 @@ pub fn localize(
         let bg = from.model.background();
         let mut model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
         let column = nbg * usize::from(from.model.has_floor());
-        if let (Some(floor), true) = (&options.floor, from.model.has_floor()) {
-            model = model.with_floor(wall, floor)?;
+        if from.model.has_floor() {
+            model = model.with_terms(from.model.terms().clone())?;
         }
         let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
         let fit = search.run(&model, &theta0, options.max_iterations, give_up);
@@ -520,7 +554,18 @@ pub fn localize(
             Brightness::LaserSpot { .. } => Some(fit.theta[3 * model.k()]),
             _ => None,
         },
-        floor_albedo: model.floor_offset().map(|f| fit.theta[f]),
+        floor_albedo: options
+            .floor
+            .and(model.floor_offset())
+            .map(|f| fit.theta[f]),
+        reflector_albedos: all_reflectors
+            .iter()
+            .enumerate()
+            .map(|(i, r)| ReflectorAlbedo {
+                name: r.name.clone(),
+                albedo: model.has_floor().then(|| model.albedos(&fit.theta)[i]),
+            })
+            .collect(),
         candidates,
         noise: options.noise,
         model_image: fit.mu.clone(),
@@ -820,7 +865,7 @@ impl<'a> Search<'a> {
             lo[3 * model.k() + b] = 0.0;
         }
         if let Some(f) = model.floor_offset() {
-            lo[f] = 0.0;
+            lo[f..f + model.n_reflectors()].fill(0.0);
         }
         (lo, hi)
     }
@@ -1014,30 +1059,64 @@ impl<'a> Search<'a> {
         theta
     }
 
-    /// The parameters of `from` (a model without the floor term) in the layout of `model` (the
-    /// same with it), the floor albedo at its weighted least-squares value (>= 0) against the
+    /// The parameters of `from` (a model without reflector terms) in the layout of `model` (the
+    /// same with them), the albedos at their weighted least-squares values (>= 0) against the
     /// residual of `from`.
     fn add_floor(&self, from: &Scored, model: &TagModel) -> Vec<f64> {
         let t = &from.fit.theta;
         let off = from.model.background_offset();
+        let nr = model.n_reflectors();
         let mut theta = Vec::with_capacity(model.n_params());
         theta.extend_from_slice(&t[..off]);
-        theta.push(1.0);
+        theta.extend(std::iter::repeat_n(0.0, nr));
         theta.extend_from_slice(&t[off..]);
         let n = self.y.len();
+        // The light each reflector adds at unit albedo.
         let mut with = vec![0.0; n];
-        model.evaluate(&theta, &mut with);
-        let (mut num, mut den) = (0.0, 0.0);
-        for p in 0..n {
-            let f = with[p] - from.fit.mu[p];
-            let w = match self.options.noise {
+        let cols: Vec<Vec<f64>> = (0..nr)
+            .map(|r| {
+                let mut unit = theta.clone();
+                unit[off + r] = 1.0;
+                model.evaluate(&unit, &mut with);
+                with.iter().zip(&from.fit.mu).map(|(a, b)| a - b).collect()
+            })
+            .collect();
+        let w: Vec<f64> = (0..n)
+            .map(|p| match self.options.noise {
                 NoiseModel::Poisson => 1.0 / self.y[p].max(1.0),
                 NoiseModel::Gaussian => 1.0,
+            })
+            .collect();
+        let resid: Vec<f64> = self
+            .y
+            .iter()
+            .zip(&from.fit.mu)
+            .map(|(y, m)| y - m)
+            .collect();
+        // Non-negative least squares by elimination: solve on the active set, drop negatives.
+        let mut active: Vec<usize> = (0..nr).collect();
+        while !active.is_empty() {
+            let na = active.len();
+            let mut ata = vec![0.0; na * na];
+            let mut atr = vec![0.0; na];
+            for (a, &ra) in active.iter().enumerate() {
+                atr[a] = (0..n).map(|p| w[p] * cols[ra][p] * resid[p]).sum();
+                for (b, &rb) in active.iter().enumerate() {
+                    ata[a * na + b] = (0..n).map(|p| w[p] * cols[ra][p] * cols[rb][p]).sum();
+                }
+            }
+            let Some(x) = solve_spd(&ata, na, &atr) else {
+                break;
             };
-            num += w * f * (self.y[p] - from.fit.mu[p]);
-            den += w * f * f;
+            if x.iter().all(|v| *v >= 0.0) {
+                for (a, &r) in active.iter().enumerate() {
+                    theta[off + r] = x[a];
+                }
+                break;
+            }
+            let worst = (0..na).min_by(|&a, &b| x[a].total_cmp(&x[b])).unwrap_or(0);
+            active.remove(worst);
         }
-        theta[off] = if den > 0.0 { (num / den).max(0.0) } else { 0.0 };
         theta
     }
 
@@ -1047,8 +1126,8 @@ impl<'a> Search<'a> {
         let k = m.k();
         let mut reduced =
             TagModel::new(self.wall, k - 1, m.background(), m.brightness(), 1).ok()?;
-        if let (Some(floor), true) = (&self.options.floor, m.has_floor()) {
-            reduced = reduced.with_floor(self.wall, floor).ok()?;
+        if m.has_floor() {
+            reduced = reduced.with_terms(m.terms().clone()).ok()?;
         }
         let mut mu = vec![0.0; self.y.len()];
         let mut best: Option<(f64, Vec<f64>)> = None;
@@ -1064,9 +1143,7 @@ impl<'a> Search<'a> {
                 }
                 Brightness::LaserSpot { .. } => theta.push(t[3 * k]),
             }
-            if let Some(f) = m.floor_offset() {
-                theta.push(t[f]);
-            }
+            theta.extend_from_slice(m.albedos(t));
             theta.extend_from_slice(m.background_coefficients(t));
             reduced.evaluate(&theta, &mut mu);
             let c = lm::cost(self.options.noise, self.y, &mu);

@@ -1,10 +1,11 @@
-//! Noiseless rendering of tag scenes: the tags' direct light, a smooth background and an optional
-//! second bounce off a floor plane (the usual model mismatch in real rooms).
+//! Noiseless rendering of tag scenes: the tags' direct light, a smooth background and second
+//! bounces off a floor plane and any number of other reflectors (side walls, a ceiling: the usual
+//! model mismatch in real rooms).
 //!
 //! Noise is not drawn here (no RNG in `recon`): callers draw Poisson counts from the mean image,
 //! after scaling it to a photon budget with [`scale_to_photons`].
 
-use super::model::{dot, kernel, sub, Background, Brightness, TagModel, Vec3, Wall};
+use super::model::{dot, kernel, sub, Background, Brightness, Reflector, TagModel, Vec3, Wall};
 use super::LocalizeError;
 
 /// A tag: position (metres) and radiant intensity in image units.
@@ -35,6 +36,30 @@ pub struct FloorClutter {
     pub patches: usize,
 }
 
+/// A reflector of the scene (floor, side wall, ceiling: a rectangular patch) with its albedo.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReflectorClutter {
+    /// Geometry and discretisation.
+    pub reflector: Reflector,
+    /// Albedo (0..1).
+    pub albedo: f64,
+}
+
+impl From<FloorClutter> for ReflectorClutter {
+    fn from(f: FloorClutter) -> Self {
+        Self {
+            reflector: Reflector {
+                name: "floor".into(),
+                centre: f.centre,
+                normal: f.normal,
+                half_size: [f.half_size; 2],
+                patches: [f.patches; 2],
+            },
+            albedo: f.albedo,
+        }
+    }
+}
+
 /// A scene to render.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
@@ -44,8 +69,10 @@ pub struct Scene {
     pub background: Background,
     /// Its coefficients (length `background.n_terms()`).
     pub background_coefficients: Vec<f64>,
-    /// Optional second-bounce clutter.
+    /// Optional second-bounce clutter off a floor.
     pub clutter: Option<FloorClutter>,
+    /// Second bounces off further reflectors, each added to the image.
+    pub reflectors: Vec<ReflectorClutter>,
     /// Footprint points per pixel axis (1..=4).
     pub subpixel: usize,
 }
@@ -74,8 +101,9 @@ pub fn render(wall: &Wall, scene: &Scene) -> Result<Vec<f64>, LocalizeError> {
     theta.extend_from_slice(&scene.background_coefficients);
     let mut mu = vec![0.0; wall.len()];
     model.evaluate(&theta, &mut mu);
-    if let Some(c) = &scene.clutter {
-        let clutter = second_bounce(wall, &scene.tags, c)?;
+    let floor = scene.clutter.map(ReflectorClutter::from);
+    for c in floor.iter().chain(&scene.reflectors) {
+        let clutter = reflector_bounce(wall, &scene.tags, c)?;
         for (m, c) in mu.iter_mut().zip(clutter) {
             *m += c;
         }
@@ -89,81 +117,52 @@ pub fn second_bounce(
     tags: &[Tag],
     floor: &FloorClutter,
 ) -> Result<Vec<f64>, LocalizeError> {
-    let nf = {
-        let l = dot(floor.normal, floor.normal).sqrt();
-        if l == 0.0 || !l.is_finite() {
-            return Err(LocalizeError::InvalidNormal { index: None });
-        }
-        [
-            floor.normal[0] / l,
-            floor.normal[1] / l,
-            floor.normal[2] / l,
-        ]
-    };
-    if floor.patches == 0
-        || floor.half_size.is_nan()
-        || floor.half_size <= 0.0
-        || !(0.0..=1.0).contains(&floor.albedo)
-    {
+    reflector_bounce(wall, tags, &ReflectorClutter::from(*floor))
+}
+
+/// The second-bounce image of one reflector alone (pixel centres; it is smooth on the wall).
+///
+/// Each cell `q` (area `A`, normal `n_f`) receives `E_q = sum_k J_k n_f.(o_k - q)/|o_k - q|^3`,
+/// reflects radiance `albedo E_q / pi`, and lights wall point `d` with
+/// `(albedo E_q / pi) A cos(theta_f) n.(q - d)/|q - d|^3`: the kernel of
+/// docs/physics-references.md D.1 applied twice.
+pub fn reflector_bounce(
+    wall: &Wall,
+    tags: &[Tag],
+    clutter: &ReflectorClutter,
+) -> Result<Vec<f64>, LocalizeError> {
+    if !(0.0..=1.0).contains(&clutter.albedo) {
         return Err(LocalizeError::InvalidOption {
             name: "clutter",
-            reason: "needs patches >= 1, half_size > 0 and albedo in 0..1".into(),
+            reason: format!(
+                "albedo of {:?} must be in 0..1, got {}",
+                clutter.reflector.name, clutter.albedo
+            ),
         });
     }
-    // Two unit vectors spanning the floor.
-    let helper = if nf[0].abs() < 0.9 {
-        [1.0, 0.0, 0.0]
-    } else {
-        [0.0, 1.0, 0.0]
-    };
-    let t1 = {
-        let c = [
-            nf[1] * helper[2] - nf[2] * helper[1],
-            nf[2] * helper[0] - nf[0] * helper[2],
-            nf[0] * helper[1] - nf[1] * helper[0],
-        ];
-        let l = dot(c, c).sqrt();
-        [c[0] / l, c[1] / l, c[2] / l]
-    };
-    let t2 = [
-        nf[1] * t1[2] - nf[2] * t1[1],
-        nf[2] * t1[0] - nf[0] * t1[2],
-        nf[0] * t1[1] - nf[1] * t1[0],
-    ];
-    let m = floor.patches;
-    let step = 2.0 * floor.half_size / m as f64;
-    let area = step * step;
+    let (cells, nf, area) = clutter.reflector.cells()?;
     let mut out = vec![0.0; wall.len()];
-    for i in 0..m {
-        for j in 0..m {
-            let a = -floor.half_size + (i as f64 + 0.5) * step;
-            let b = -floor.half_size + (j as f64 + 0.5) * step;
-            let q = [
-                floor.centre[0] + a * t1[0] + b * t2[0],
-                floor.centre[1] + a * t1[1] + b * t2[1],
-                floor.centre[2] + a * t1[2] + b * t2[2],
-            ];
-            let e_floor: f64 = tags
-                .iter()
-                .map(|t| t.intensity * kernel(t.position, q, nf))
-                .sum();
-            if e_floor <= 0.0 {
+    for q in cells {
+        let e_floor: f64 = tags
+            .iter()
+            .map(|t| t.intensity * kernel(t.position, q, nf))
+            .sum();
+        if e_floor <= 0.0 {
+            continue;
+        }
+        // The patch as a Lambertian emitter: intensity towards d is
+        // (albedo E / pi) A cos(theta_f); the wall then receives it through the D.1 kernel.
+        let radiance = clutter.albedo * e_floor / std::f64::consts::PI;
+        for (p, o) in out.iter_mut().enumerate() {
+            let d = wall.points()[p];
+            let v = sub(d, q);
+            let r = dot(v, v).sqrt();
+            let cos_f = dot(nf, v) / r;
+            if cos_f <= 0.0 {
                 continue;
             }
-            // The patch as a Lambertian emitter: intensity towards d is
-            // (albedo E / pi) A cos(theta_f); the wall then receives it through the D.1 kernel.
-            let radiance = floor.albedo * e_floor / std::f64::consts::PI;
-            for (p, o) in out.iter_mut().enumerate() {
-                let d = wall.points()[p];
-                let v = sub(d, q);
-                let r = dot(v, v).sqrt();
-                let cos_f = dot(nf, v) / r;
-                if cos_f <= 0.0 {
-                    continue;
-                }
-                let intensity = radiance * area * cos_f;
-                *o += wall.gain()[p] * intensity * kernel(q, d, wall.normals()[p]);
-            }
+            let intensity = radiance * area * cos_f;
+            *o += wall.gain()[p] * intensity * kernel(q, d, wall.normals()[p]);
         }
     }
     Ok(out)
