@@ -1,16 +1,17 @@
 //! Tests of tag localization against physics bounds (Cramer-Rao, docs/physics-references.md D.4)
 //! and direct evaluation of the forward model (docs/physics-references.md D.1).
 
-use allphotons_recon::localize::crb::cramer_rao;
+use allphotons_recon::localize::crb::{cramer_rao, cramer_rao_with_reflectors};
 use allphotons_recon::localize::merge::{unresolved_within, Z_MERGED};
 use allphotons_recon::localize::model::TagModel;
 use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{
-    render, scale_to_photons, second_bounce, FloorClutter, Scene, Tag,
+    reflector_bounce, render, scale_to_photons, second_bounce, FloorClutter, ReflectorClutter,
+    Scene, Tag,
 };
 use allphotons_recon::localize::{
     localize, Background, Brightness, ConfidenceIssue, FloorPlane, HiddenVolume, LocalizeError,
-    LocalizeOptions, NoiseModel, Normals, Vec3, Wall,
+    LocalizeOptions, NoiseModel, Normals, Reflector, Vec3, Wall,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -1051,5 +1052,202 @@ fn a_k_free_fit_of_one_tag_stops_after_the_first_k_that_does_not_help() {
         assert_eq!(r.k(), 1);
         assert!(r.fits <= 16, "{} fits", r.fits);
         assert!(r.candidates.iter().all(|c| c.k <= 2), "{:?}", r.candidates);
+    }
+}
+
+/// The room of the reflector tests: the floor of the clutter scenes and a side wall 0.35 m to
+/// the left of the wall centre (normal +x), both 1 m square, albedo 0.5, 16 x 16 cells (the
+/// fits discretise them as the renderer does, see `floor_term_explains_second_bounce_...`).
+fn room() -> Vec<ReflectorClutter> {
+    let mut floor = ReflectorClutter::from(floor_clutter());
+    floor.reflector.patches = [16, 16];
+    let side = ReflectorClutter {
+        reflector: Reflector {
+            name: "left wall".into(),
+            centre: [-0.35, 0.0, 0.5],
+            normal: [1.0, 0.0, 0.0],
+            half_size: [0.5, 0.5],
+            patches: [16, 16],
+        },
+        albedo: 0.5,
+    };
+    vec![floor, side]
+}
+
+/// Mean image of `tags` with second bounces off `reflectors` plus a constant background of
+/// `bg_fraction` of the mean signal, at `photons`; returns the image, the tags at that scale and
+/// the background.
+fn room_at_budget(
+    w: &Wall,
+    tags: &[Tag],
+    reflectors: &[ReflectorClutter],
+    bg_fraction: f64,
+    photons: f64,
+) -> (Vec<f64>, Vec<Tag>, f64) {
+    let signal = render(
+        w,
+        &Scene {
+            tags: tags.to_vec(),
+            background: Background::None,
+            background_coefficients: vec![],
+            clutter: None,
+            reflectors: reflectors.to_vec(),
+            subpixel: 2,
+        },
+    )
+    .unwrap();
+    let mean_signal = signal.iter().sum::<f64>() / signal.len() as f64;
+    let bg = bg_fraction * mean_signal;
+    let mut img: Vec<f64> = signal.iter().map(|s| s + bg).collect();
+    let f = scale_to_photons(&mut img, photons).unwrap();
+    let tags = tags
+        .iter()
+        .map(|t| Tag {
+            position: t.position,
+            intensity: t.intensity * f,
+        })
+        .collect();
+    (img, tags, bg * f)
+}
+
+/// Two reflectors in one model: the model less its reflector-free self is the sum of the
+/// renderer's second bounces of each (same discretisation), and the Jacobian (both albedo
+/// columns included) matches central differences.
+#[test]
+fn reflector_terms_match_the_rendered_bounces_and_their_jacobian() {
+    let w = curved_wall(7, 8);
+    let tags = [
+        Tag {
+            position: [0.05, -0.02, 0.12],
+            intensity: 2.0,
+        },
+        Tag {
+            position: [-0.1, 0.07, 0.35],
+            intensity: 0.7,
+        },
+    ];
+    let mut room = room();
+    room[1].albedo = 0.3;
+    room[1].reflector.half_size = [0.5, 0.3];
+    room[1].reflector.patches = [20, 12];
+    let geometry: Vec<Reflector> = room.iter().map(|r| r.reflector.clone()).collect();
+    let with = TagModel::new(&w, 2, Background::None, Brightness::Free, 1)
+        .unwrap()
+        .with_reflectors(&w, &geometry)
+        .unwrap();
+    assert_eq!(with.n_reflectors(), 2);
+    let without = TagModel::new(&w, 2, Background::None, Brightness::Free, 1).unwrap();
+    let mut theta: Vec<f64> = tags.iter().flat_map(|t| t.position).collect();
+    theta.extend(tags.iter().map(|t| t.intensity));
+    let mut direct = vec![0.0; w.len()];
+    without.evaluate(&theta, &mut direct);
+    theta.extend(room.iter().map(|r| r.albedo));
+    let mut total = vec![0.0; w.len()];
+    with.evaluate(&theta, &mut total);
+    let rendered: Vec<Vec<f64>> = room
+        .iter()
+        .map(|r| reflector_bounce(&w, &tags, r).unwrap())
+        .collect();
+    let scale = rendered[1].iter().copied().fold(0.0, f64::max);
+    assert!(scale > 0.0);
+    let worst = (0..w.len())
+        .map(|p| (total[p] - direct[p] - rendered[0][p] - rendered[1][p]).abs() / scale)
+        .fold(0.0, f64::max);
+    println!("two reflector terms vs rendered bounces: worst relative difference {worst:.2e}");
+    assert!(worst < 1e-12, "{worst}");
+
+    let model = TagModel::new(&w, 2, Background::Linear, Brightness::Free, 2)
+        .unwrap()
+        .with_reflectors(&w, &geometry)
+        .unwrap();
+    let mut theta = vec![0.05, -0.02, 0.12, -0.1, 0.07, 0.35, 2.0, 0.7, 0.4, 0.3];
+    theta.extend_from_slice(&[3.0, 0.5, -0.2]);
+    let np = model.n_params();
+    assert_eq!(theta.len(), np);
+    assert_eq!(model.floor_offset(), Some(8));
+    assert_eq!(model.background_offset(), 10);
+    let n = w.len();
+    let mut mu = vec![0.0; n];
+    let mut jac = vec![0.0; n * np];
+    model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
+    let (mut plus, mut minus) = (vec![0.0; n], vec![0.0; n]);
+    let mut worst = 0.0f64;
+    for a in 0..np {
+        let h = if a < 6 {
+            1e-6
+        } else {
+            1e-3 * theta[a].abs().max(1.0)
+        };
+        let mut t = theta.clone();
+        t[a] += h;
+        model.evaluate(&t, &mut plus);
+        t[a] -= 2.0 * h;
+        model.evaluate(&t, &mut minus);
+        let scale = (0..n).map(|p| jac[a * n + p].abs()).fold(0.0, f64::max);
+        assert!(scale > 0.0, "parameter {a} has an all-zero Jacobian column");
+        for p in 0..n {
+            let fd = (plus[p] - minus[p]) / (2.0 * h);
+            worst = worst.max((fd - jac[a * n + p]).abs() / scale);
+        }
+    }
+    println!("two reflectors: Jacobian vs central differences, worst relative error {worst:.2e}");
+    assert!(worst < 1e-6, "{worst}");
+}
+
+/// Issue 17: a room with a floor and a side wall, both described as reflectors (their albedos
+/// fitted). At 1e6 photons, for 1 and 2 tags, K is right in at least 80 % of draws and the
+/// position errors stay within 1.5 sqrt(CRB).
+///
+/// Bound: the Cramer-Rao bound of the model the fit uses (the tags, both albedos and the
+/// constant background free; `cramer_rao_with_reflectors`). The error statistic is the RMS over
+/// draws and tags of `|error| / sqrt(CRB)` (the 3-D bound of that tag in that scene), which is 1
+/// for an efficient estimator; with 3 degrees of freedom per tag and 12 or more tags its
+/// sampling spread is about `sqrt(2/30)/2 = 13 %`, so 1.5 leaves about four standard
+/// deviations. On 16 x 16 pixels (the reflector terms cost `P x Q` per tag and evaluation).
+#[test]
+fn floor_and_side_wall_reflectors_keep_k_and_the_crb() {
+    let w = wall(16);
+    let room = room();
+    let mut opts = LocalizeOptions::new(volume());
+    opts.reflectors = room.iter().map(|r| r.reflector.clone()).collect();
+    let mut rng = StdRng::seed_from_u64(17);
+    let draws = 10;
+    for k in [1, 2] {
+        let (mut right, mut sq, mut n_tags) = (0, 0.0, 0);
+        let t0 = std::time::Instant::now();
+        for _ in 0..draws {
+            let truth = random_scene(k, &mut rng);
+            let (mean, tags, bg) = room_at_budget(&w, &truth, &room, 0.01, 1e6);
+            let crb = cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2)
+                .unwrap();
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            let albedos: Vec<Option<f64>> = r.reflector_albedos.iter().map(|a| a.albedo).collect();
+            if r.k() != k {
+                println!(
+                    "K = {k}: chose {} ({:?}), albedos {albedos:?}",
+                    r.k(),
+                    r.tags.iter().map(|t| t.position).collect::<Vec<_>>()
+                );
+                continue;
+            }
+            right += 1;
+            for (t, b) in truth.iter().zip(&crb.rms_3d) {
+                let e = r
+                    .tags
+                    .iter()
+                    .map(|est| dist(est.position, t.position))
+                    .fold(f64::INFINITY, f64::min);
+                sq += (e / b).powi(2);
+                n_tags += 1;
+            }
+        }
+        let ratio = (sq / n_tags.max(1) as f64).sqrt();
+        println!(
+            "floor + side wall, {k} tag(s) at 1e6 photons: K right in {right}/{draws}, RMS error / sqrt(CRB) {ratio:.3} over {n_tags} tags, {:.0} ms per fit",
+            t0.elapsed().as_secs_f64() * 1e3 / draws as f64
+        );
+        assert!(5 * right >= 4 * draws, "K right in {right}/{draws}");
+        assert!(ratio <= 1.5, "RMS error / sqrt(CRB) = {ratio}");
     }
 }

@@ -352,6 +352,40 @@ mod tests {
         assert!(err < 0.01, "tag error {err} m");
     }
 
+    /// A room with a floor and a side wall (`synth tags --clutter --side-wall-x`): scene.toml
+    /// describes both, the fit keeps one tag and reports both albedos by name.
+    #[test]
+    fn floor_and_side_wall_case_reports_both_albedos() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        let truth = write_synth_tags(&SynthTags {
+            clutter: true,
+            side_wall_x: Some(-0.35),
+            photons: 1e7,
+            seed: 4,
+            ..SynthTags::small(case.clone(), "0.0,0.05,0.3", false)
+        })
+        .unwrap();
+        let scene = std::fs::read_to_string(case.join("scene.toml")).unwrap();
+        assert!(scene.contains("[localize.floor]"), "{scene}");
+        assert!(scene.contains("[[localize.reflector]]"), "{scene}");
+        let v = localize_case(&case, &tmp.path().join("out"));
+        assert_eq!(v["k"], 1, "{v}");
+        let albedos = v["reflector_albedos"].as_array().unwrap();
+        assert_eq!(albedos.len(), 2, "{v}");
+        assert_eq!(
+            (albedos[0]["name"].as_str(), albedos[1]["name"].as_str()),
+            (Some("floor"), Some("side wall"))
+        );
+        for a in albedos {
+            let albedo = a["albedo"].as_f64().expect("reflector terms chosen");
+            assert!((albedo - 0.5).abs() < 0.1, "albedo {albedo}");
+        }
+        assert_eq!(v["floor_albedo"], albedos[0]["albedo"]);
+        let err = first_tag_error(&v, truth[0].position);
+        assert!(err < 0.01, "tag error {err} m");
+    }
+
     #[test]
     fn the_human_line_names_the_figure_and_the_issues() {
         let t = json!({

@@ -992,13 +992,16 @@ impl TagModel {
             .map(|(r, f)| {
                 let q = f.cells.len();
                 let mut kern = vec![0.0; k * q];
-                let mut kern_g = vec![[0.0; 3]; if with_grad { k * q } else { 0 }];
+                let g = if with_grad { k * q } else { 0 };
+                let mut kern_g = [vec![0.0; g], vec![0.0; g], vec![0.0; g]];
                 for j in 0..k {
                     for (c, cell) in f.cells.iter().enumerate() {
                         let (v, dv) = kernel_grad(positions[j], *cell, f.normal);
                         kern[j * q + c] = v;
                         if with_grad {
-                            kern_g[j * q + c] = dv;
+                            for a in 0..3 {
+                                kern_g[a][j * q + c] = dv[a];
+                            }
                         }
                     }
                 }
@@ -1042,21 +1045,21 @@ impl TagModel {
                     let t = &f.transfer[p * q..(p + 1) * q];
                     for j in 0..k {
                         let kj = &kern[j * q..(j + 1) * q];
-                        let mut acc = 0.0;
-                        let mut acc_g = [0.0; 3];
-                        if with_grad {
-                            let kgj = &kern_g[j * q..(j + 1) * q];
-                            for c in 0..*q {
-                                acc += t[c] * kj[c];
-                                acc_g[0] += t[c] * kgj[c][0];
-                                acc_g[1] += t[c] * kgj[c][1];
-                                acc_g[2] += t[c] * kgj[c][2];
-                            }
+                        let (acc, acc_g) = if with_grad {
+                            let s = j * q..(j + 1) * q;
+                            let d = dot4(
+                                t,
+                                [
+                                    kj,
+                                    &kern_g[0][s.clone()],
+                                    &kern_g[1][s.clone()],
+                                    &kern_g[2][s],
+                                ],
+                            );
+                            (d[0], [d[1], d[2], d[3]])
                         } else {
-                            for c in 0..*q {
-                                acc += t[c] * kj[c];
-                            }
-                        }
+                            (dot_slices(t, kj), [0.0; 3])
+                        };
                         floor_light[(r * k + j) * chunk + i] = acc;
                         direct[j * chunk + i] += albedo * acc;
                         if with_grad {
@@ -1118,6 +1121,54 @@ impl TagModel {
             p0 = p1;
         }
     }
+}
+
+/// Lanes of the dot products below: independent partial sums, so the loop is not bound by the
+/// latency of one chain of additions and vectorises.
+const LANES: usize = 8;
+
+/// `sum_i t_i x_i` over two slices, in [`LANES`] partial sums.
+fn dot_slices(t: &[f64], x: &[f64]) -> f64 {
+    let mut acc = [0.0; LANES];
+    let (tc, xc) = (t.chunks_exact(LANES), x.chunks_exact(LANES));
+    let tail: f64 = tc
+        .remainder()
+        .iter()
+        .zip(xc.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    for (a, b) in tc.zip(xc) {
+        for l in 0..LANES {
+            acc[l] += a[l] * b[l];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// `sum_i t_i x_ci` for four vectors `x_c` at once (one pass over `t`), in [`LANES`] partial
+/// sums each.
+fn dot4(t: &[f64], x: [&[f64]; 4]) -> [f64; 4] {
+    let mut acc = [[0.0; LANES]; 4];
+    let n = t.len() / LANES * LANES;
+    for i in (0..n).step_by(LANES) {
+        let tt = &t[i..i + LANES];
+        for c in 0..4 {
+            let xx = &x[c][i..i + LANES];
+            for l in 0..LANES {
+                acc[c][l] += tt[l] * xx[l];
+            }
+        }
+    }
+    let mut out = [0.0; 4];
+    for c in 0..4 {
+        out[c] = acc[c].iter().sum::<f64>()
+            + t[n..]
+                .iter()
+                .zip(&x[c][n..])
+                .map(|(a, b)| a * b)
+                .sum::<f64>();
+    }
+    out
 }
 
 /// `out += a x`.
