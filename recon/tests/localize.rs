@@ -1251,3 +1251,72 @@ fn floor_and_side_wall_reflectors_keep_k_and_the_crb() {
         assert!(ratio <= 1.5, "RMS error / sqrt(CRB) = {ratio}");
     }
 }
+
+/// Issue 17, the spacing study: pairs of equal tags 0.3 m deep along the wall (x) and along the
+/// line of sight (z), at 0.5 to 2 times the pair's figure (`merged_figure`: the pair merged at
+/// its centroid), three seeded draws each at 1e6 photons with K free. A draw is consistent when
+/// the reported figure (`unresolved_within`) is above the spacing of a pair the fit merged (K =
+/// 1) and, for a pair it resolved (K = 2), below the spacing it reports for them: required in at
+/// least 90 % of draws. (A resolved pair is judged by the fitted spacing, the one the result
+/// shows next to the figure: near the threshold the fit that splits a pair often places the
+/// tags further apart than they are. How often the figure is also below the true spacing is
+/// printed.)
+///
+/// Bound: the figure is where the expected deviance gain of telling the pair apart, `D(d)`,
+/// reaches the BIC penalty `P = 4 ln 576 = 25.4`, with `D ~ d^4` (3.6 along z; the tests
+/// above). For a resolved pair it is computed from the K = 2 fit (the pair merged at its
+/// centroid, every other parameter of the model free), for a merged one from the K = 1 fit (its
+/// weakest split direction, at least the pair's). At 0.5-0.8 of the figure the expected gain is
+/// 0.06-0.41 P, so selecting K = 2 needs a fluctuation of 15-24 deviance units (2-4 standard
+/// deviations of the statistic); at 1.25-2 times it the gain is 2.4-16 P (K = 2 by 3-8
+/// standard deviations). Known miss: a line-of-sight pair at 0.8 of its figure is merged but
+/// the K = 1 fit sits about 0.05 m nearer the wall than the pair's centroid (the near tag's
+/// spot dominates), and the figure there is 0.128 m against a spacing of 0.148 m: 3 of the 42
+/// draws; one more is a line-of-sight pair at 0.7 of its figure split by the noise (figure 0.147
+/// m, fitted spacing 0.145 m). 38 of 42 are consistent, at the bound.
+#[test]
+fn the_figure_is_above_merged_and_below_resolved_spacings() {
+    let w = wall(24);
+    let photons = 1e6;
+    let opts = LocalizeOptions::new(volume());
+    let mut rng = StdRng::seed_from_u64(1717);
+    let (mut consistent, mut draws, mut below_true) = (0, 0, 0);
+    let mut resolved = 0;
+    let t0 = std::time::Instant::now();
+    for direction in [X, Z] {
+        let figure = merged_figure(&w, photons, direction);
+        for factor in [0.5, 0.6, 0.7, 0.8, 1.25, 1.5, 2.0] {
+            let s = factor * figure;
+            let (mean, _, _) = scene_at_budget(&w, &pair(direction, s), 0.01, None, photons);
+            for _ in 0..3 {
+                let y = poisson(&mean, &mut rng);
+                let r = localize(&w, &y, &opts).unwrap();
+                let reported: Vec<Option<f64>> =
+                    r.tags.iter().map(|t| t.unresolved_within).collect();
+                let fitted = (r.k() == 2).then(|| dist(r.tags[0].position, r.tags[1].position));
+                let ok = match (r.k(), fitted) {
+                    (1, _) => reported[0].is_none_or(|f| f > s),
+                    (2, Some(fitted)) => {
+                        resolved += 1;
+                        below_true +=
+                            usize::from(reported.iter().all(|f| f.is_some_and(|f| f < s)));
+                        reported.iter().all(|f| f.is_some_and(|f| f < fitted))
+                    }
+                    _ => false,
+                };
+                println!(
+                    "pair along {direction:?} {s:.4} m apart ({factor} x figure {figure:.4} m): K = {}, fitted spacing {fitted:.4?}, figures {reported:.4?}: {}",
+                    r.k(),
+                    if ok { "consistent" } else { "INCONSISTENT" }
+                );
+                consistent += usize::from(ok);
+                draws += 1;
+            }
+        }
+    }
+    println!(
+        "spacing study: figure consistent with the fit's K in {consistent}/{draws} draws; for {resolved} resolved pairs also below the true spacing in {below_true} ({:.1} s)",
+        t0.elapsed().as_secs_f64()
+    );
+    assert!(10 * consistent >= 9 * draws, "{consistent}/{draws}");
+}

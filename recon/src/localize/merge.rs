@@ -56,7 +56,7 @@
 
 use super::linalg::solve_spd;
 use super::lm::{self, NoiseModel};
-use super::model::{dot, norm, Background, Brightness, TagModel, Vec3, Wall};
+use super::model::{dot, norm, sub, Background, Brightness, TagModel, Vec3, Wall};
 use super::order::LocalizeOptions;
 use super::synth::Tag;
 use super::LocalizeError;
@@ -189,10 +189,12 @@ impl Templates {
         }
     }
 
-    /// The leading-order figure along `u`: `D = (d^4/64) Q(u)` equals the penalty.
-    fn leading_figure(&self, u: Vec3, penalty: f64) -> Option<f64> {
-        let q = self.q(u);
-        (q > 0.0 && q.is_finite()).then(|| (64.0 * penalty / q).powf(0.25))
+    /// The leading-order figure along `u` for a split giving the fraction `w` of the light to
+    /// one half: `D = (w (1 - w) / 2)^2 d^4 Q(u)` (`d^4/64` for equal halves) equals the
+    /// penalty.
+    fn leading_figure(&self, u: Vec3, penalty: f64, w: f64) -> Option<f64> {
+        let q = self.q(u) * (0.5 * w * (1.0 - w)).powi(2);
+        (q > 0.0 && q.is_finite()).then(|| (penalty / q).powf(0.25))
     }
 }
 
@@ -231,6 +233,8 @@ pub(crate) struct SplitProbe<'a> {
     penalty: f64,
     /// Largest separation followed.
     limit: f64,
+    /// Fraction of the tag's light given to the half split along `+u` (1/2: equal halves).
+    weight: f64,
 }
 
 impl<'a> SplitProbe<'a> {
@@ -335,6 +339,7 @@ impl<'a> SplitProbe<'a> {
             intensities: model.intensities(theta),
             penalty: dp as f64 * ln_n,
             limit,
+            weight: 0.5,
         })
     }
 
@@ -362,19 +367,23 @@ impl<'a> SplitProbe<'a> {
         self.wall.clearance(self.positions[tag]).max(1e-4)
     }
 
-    /// `s(d)` for tag `tag` split along unit `u`; `whole` is the tag's own image.
+    /// `s(d)`: the tag of position and intensity `centre` split along unit `u`, less `whole`,
+    /// the fitted tag's own image.
     fn split_change(
         &self,
-        tag: usize,
+        centre: (Vec3, f64),
         u: Vec3,
         d: f64,
         whole: &[f64],
         scratch: &mut [f64],
         out: &mut [f64],
     ) {
-        let (o, j) = (self.positions[tag], self.intensities[tag]);
-        self.tag_image(Self::shifted(o, 0.5 * d, u), 0.5 * j, out);
-        self.tag_image(Self::shifted(o, -0.5 * d, u), 0.5 * j, scratch);
+        let (o, j) = centre;
+        // The halves keep the tag's light and centroid: `w J` at `o + (1 - w) d u`, `(1 - w) J`
+        // at `o - w d u`.
+        let w = self.weight;
+        self.tag_image(Self::shifted(o, (1.0 - w) * d, u), w * j, out);
+        self.tag_image(Self::shifted(o, -w * d, u), (1.0 - w) * j, scratch);
         for (v, (a, w)) in out.iter_mut().zip(scratch.iter().zip(whole)) {
             *v += a - w;
         }
@@ -565,13 +574,14 @@ impl<'a> SplitProbe<'a> {
         // (d'/d)^2 (the split changes the image by ~d^2).
         let mut offset = vec![0.0; alt.model.n_params()];
         let mut last_d: Option<f64> = None;
+        let centre = (self.positions[tag], self.intensities[tag]);
         let mut deviance_at = |d: f64| {
             if let Some(l) = last_d {
                 let f = (d / l).powi(2);
                 offset.iter_mut().for_each(|v| *v *= f);
             }
             last_d = Some(d);
-            self.split_change(tag, u, d, &whole, &mut scratch, &mut s);
+            self.split_change(centre, u, d, &whole, &mut scratch, &mut s);
             self.deviance(alt, &s, &mut offset)
         };
         let dmax = self.max_separation(tag, u);
@@ -642,7 +652,7 @@ impl<'a> SplitProbe<'a> {
     fn figure(&self, tag: usize, u: Vec3, competitors: &[(usize, Templates, f64)]) -> Option<f64> {
         let mut best: Option<(usize, f64)> = None;
         for (i, t, budget) in competitors {
-            let d = t.leading_figure(u, *budget)?;
+            let d = t.leading_figure(u, *budget, self.weight)?;
             if best.is_none_or(|b| d > b.1) {
                 best = Some((*i, d));
             }
@@ -661,6 +671,12 @@ impl<'a> SplitProbe<'a> {
     /// The figure of `tag` along the direction the data constrain least and, given the fit's
     /// residual `y - mu`, the merge statistic.
     pub(crate) fn assess(&self, tag: usize, residual: Option<&[f64]>) -> Resolution {
+        self.assess_with(tag, residual, true)
+    }
+
+    /// [`assess`](Self::assess), computing the figure only when `with_figure` (the merge
+    /// statistic needs only its direction).
+    fn assess_with(&self, tag: usize, residual: Option<&[f64]>, with_figure: bool) -> Resolution {
         let none = Resolution {
             within: None,
             direction: None,
@@ -674,7 +690,9 @@ impl<'a> SplitProbe<'a> {
         let mut weakest: Option<(Vec3, f64)> = None;
         for (_, t, budget) in &competitors {
             let u = t.weakest();
-            let d = t.leading_figure(u, *budget).unwrap_or(f64::INFINITY);
+            let d = t
+                .leading_figure(u, *budget, self.weight)
+                .unwrap_or(f64::INFINITY);
             if weakest.is_none_or(|w| d > w.1) {
                 weakest = Some((u, d));
             }
@@ -682,7 +700,11 @@ impl<'a> SplitProbe<'a> {
         let Some((u, _)) = weakest else {
             return none;
         };
-        let within = self.figure(tag, u, &competitors);
+        let within = if with_figure {
+            self.figure(tag, u, &competitors)
+        } else {
+            None
+        };
         // The check's templates are projected off the richest alternative: what any background
         // offered could explain is not evidence of a merge.
         let merge_z = residual.and_then(|r| {
@@ -718,6 +740,120 @@ impl<'a> SplitProbe<'a> {
             merge_z,
         }
     }
+}
+
+/// The resolution figure of every tag of a fit (`model` at `theta`, its probe `probe`) and,
+/// given the residual, the merge statistic (module docs, "Neighbours").
+///
+/// A tag alone (K = 1, or a shared laser-spot efficiency) gets the figure of its own split
+/// along the direction the data constrain least. A tag with neighbours gets the separation at
+/// which it and its nearest neighbour would no longer be told apart: the pair merged into one
+/// tag (their light at their centroid, every other parameter of the K-tag model as fitted), the
+/// merged model's split along the pair's axis with the pair's intensity ratio, every parameter
+/// of the (K-1)-tag model free in the refit.
+pub(crate) fn resolutions(
+    wall: &Wall,
+    model: &TagModel,
+    theta: &[f64],
+    probe: &SplitProbe<'_>,
+    sigma2: f64,
+    options: &LocalizeOptions,
+    residual: Option<&[f64]>,
+) -> Result<Vec<Resolution>, LocalizeError> {
+    let k = model.k();
+    let with_neighbours = k >= 2 && matches!(model.brightness(), Brightness::Free);
+    if !with_neighbours {
+        return Ok((0..k).map(|j| probe.assess(j, residual)).collect());
+    }
+    let positions = model.positions(theta);
+    let mut pairs: Vec<((usize, usize), Option<(f64, Vec3)>)> = Vec::new();
+    let mut out = Vec::with_capacity(k);
+    for j in 0..k {
+        let i = (0..k)
+            .filter(|&i| i != j)
+            .min_by(|&a, &b| {
+                norm(sub(positions[a], positions[j]))
+                    .total_cmp(&norm(sub(positions[b], positions[j])))
+            })
+            .unwrap_or(j);
+        let key = (i.min(j), i.max(j));
+        let pair = match pairs.iter().find(|p| p.0 == key) {
+            Some(p) => p.1,
+            None => {
+                let f = pair_figure(wall, model, theta, sigma2, options, key.0, key.1)?;
+                pairs.push((key, f));
+                f
+            }
+        };
+        let own = probe.assess_with(j, residual, false);
+        out.push(Resolution {
+            within: pair.map(|p| p.0),
+            direction: pair.map(|p| p.1).or(own.direction),
+            merge_z: own.merge_z,
+        });
+    }
+    Ok(out)
+}
+
+/// The separation along their axis at which tags `a` and `b` of the fit would merge: their
+/// light and centroid as one tag of the (K-1)-tag model (everything else as fitted), split
+/// along the axis with their intensity ratio until the expected deviance of the split reaches
+/// the penalty of the extra tag (module docs). With the axis (sign convention of
+/// [`Templates::weakest`]); `None` when the split never gets there.
+fn pair_figure(
+    wall: &Wall,
+    model: &TagModel,
+    theta: &[f64],
+    sigma2: f64,
+    options: &LocalizeOptions,
+    a: usize,
+    b: usize,
+) -> Result<Option<(f64, Vec3)>, LocalizeError> {
+    let k = model.k();
+    let positions = model.positions(theta);
+    let intensities = model.intensities(theta);
+    let (ja, jb) = (intensities[a].max(0.0), intensities[b].max(0.0));
+    let total = ja + jb;
+    let axis = sub(positions[a], positions[b]);
+    let spacing = norm(axis);
+    if !(total > 0.0 && spacing > 0.0 && spacing.is_finite()) {
+        return Ok(None);
+    }
+    let u = [axis[0] / spacing, axis[1] / spacing, axis[2] / spacing];
+    let centroid = [
+        (ja * positions[a][0] + jb * positions[b][0]) / total,
+        (ja * positions[a][1] + jb * positions[b][1]) / total,
+        (ja * positions[a][2] + jb * positions[b][2]) / total,
+    ];
+    let mut merged = TagModel::new(
+        wall,
+        k - 1,
+        model.background(),
+        Brightness::Free,
+        model.subpixel(),
+    )?;
+    if model.has_floor() {
+        merged = merged.with_terms(model.terms().clone())?;
+    }
+    let others: Vec<usize> = (0..k).filter(|&t| t != a && t != b).collect();
+    let mut m = Vec::with_capacity(merged.n_params());
+    for &t in &others {
+        m.extend_from_slice(&positions[t]);
+    }
+    m.extend_from_slice(&centroid);
+    m.extend(others.iter().map(|&t| intensities[t]));
+    m.push(total);
+    m.extend_from_slice(model.albedos(theta));
+    m.extend_from_slice(model.background_coefficients(theta));
+    let mut probe = SplitProbe::new(wall, &merged, &m, sigma2, options)?;
+    // Tag `a` is the half along +u: the fraction ja / total of the light.
+    probe.weight = ja / total;
+    let along = probe.along(k - 2, u);
+    let c = (0..3)
+        .max_by(|&i, &j| u[i].abs().total_cmp(&u[j].abs()))
+        .unwrap_or(2);
+    let u = if u[c] < 0.0 { [-u[0], -u[1], -u[2]] } else { u };
+    Ok(along.map(|d| (d, u)))
 }
 
 /// The resolution figure of every tag of a known scene with Poisson counts, as
@@ -774,10 +910,13 @@ pub fn unresolved_within(
     let mut poisson = options.clone();
     poisson.noise = NoiseModel::Poisson;
     let probe = SplitProbe::new(wall, &model, &theta, 1.0, &poisson)?;
-    Ok((0..tags.len())
-        .map(|j| match u {
-            Some(u) => probe.along(j, u),
-            None => probe.assess(j, None).within,
-        })
-        .collect())
+    match u {
+        Some(u) => Ok((0..tags.len()).map(|j| probe.along(j, u)).collect()),
+        None => Ok(
+            resolutions(wall, &model, &theta, &probe, 1.0, &poisson, None)?
+                .into_iter()
+                .map(|r| r.within)
+                .collect(),
+        ),
+    }
 }

@@ -23,7 +23,7 @@
 
 use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel, SameBasin};
-use super::merge::{Resolution, SplitProbe, Z_MERGED};
+use super::merge::{resolutions, Resolution, SplitProbe, Z_MERGED};
 use super::model::{
     kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, Reflector,
     ReflectorTerms, TagModel, Vec3, Wall,
@@ -689,6 +689,20 @@ fn tag_estimates(
     let poor_fit =
         options.noise == NoiseModel::Poisson && 2.0 * fit.cost > dof + 5.0 * (2.0 * dof).sqrt();
     let residual: Vec<f64> = image.iter().zip(&fit.mu).map(|(y, m)| y - m).collect();
+    let resolutions = options
+        .resolution
+        .then(|| {
+            resolutions(
+                wall,
+                model,
+                &fit.theta,
+                &probe,
+                sigma2,
+                options,
+                Some(&residual),
+            )
+        })
+        .transpose()?;
     Ok((0..model.k())
         .map(|j| {
             let o = positions[j];
@@ -748,15 +762,14 @@ fn tag_estimates(
             {
                 issues.push(ConfidenceIssue::WeakIntensity);
             }
-            let resolution = if options.resolution {
-                probe.assess(j, Some(&residual))
-            } else {
+            let resolution = resolutions.as_ref().map_or(
                 Resolution {
                     within: None,
                     direction: None,
                     merge_z: None,
-                }
-            };
+                },
+                |r| r[j],
+            );
             if resolution.merge_z.is_some_and(|z| z > Z_MERGED) {
                 issues.push(ConfidenceIssue::PossiblyMerged);
             }
