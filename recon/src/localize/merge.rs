@@ -41,6 +41,29 @@
 //! in front of the wall and within the hidden volume's diagonal; when its deviance stays below
 //! the penalty that far there is no figure (the tag is too faint to say).
 //!
+//! **Neighbours.** A tag of a fit with K >= 2 tags (free intensities) does not report its own
+//! split: for a pair the fit resolved, the question is how close the two could come before K
+//! selection merges them, and a split along the line of sight of one of them answers another
+//! one (issue 17: 0.56-0.68 m reported for a pair resolved 0.2 m apart). Its figure is the
+//! separation at which it and its nearest neighbour become indistinguishable, computed from the
+//! full K-tag model with every other parameter free: the pair (`o_a`, `J_a`; `o_b`, `J_b`) is
+//! merged into one tag of light `J_a + J_b` at its centroid `(J_a o_a + J_b o_b)/(J_a + J_b)`
+//! in the (K-1)-tag model (the other tags, background and albedos as fitted), and that tag is
+//! split along the pair's axis with the pair's intensity ratio (the fraction `w = J_a/(J_a +
+//! J_b)` at `+(1 - w) d`, the rest at `-w d`; to leading order `D = (w (1 - w)/2)^2 d^4 Q(u)`),
+//! so that the split at the fitted spacing is the fitted pair. The refit of the (K-1)-tag model
+//! to each split image moves every parameter (the neighbours', the merged tag's, the background)
+//! in the Fisher metric of the whole model: the tag's position with the others marginalised.
+//! The separation where the deviance left reaches `dp ln N` is the figure, and the reported
+//! direction is the pair's axis. A pair the fit resolved at spacing `s` had a deviance gain
+//! above the penalty, so its figure is below `s` unless the noise split it (the spacing study
+//! in `recon/tests/localize.rs`); a pair it merged leaves one tag whose own figure, along its
+//! weakest direction, is above the pair's spacing. Known miss: a pair along the line of sight
+//! just below its figure is fitted as one tag nearer the wall than the pair's centroid (the near
+//! tag's spot dominates), whose figure is smaller than the pair's (0.128 m against 0.148 m at
+//! 0.8 of the figure, 0.3 m deep on 24 x 24 pixels at 1e6 photons). With a shared laser-spot
+//! efficiency each tag keeps its own split.
+//!
 //! **The check.** A merged pair leaves the shape of `P_perp T_u` in the residual `r = y - mu`
 //! of the fit. Its matched filter `z_u = <r, w P_perp T_u> / sqrt(Q(u))` is a standard normal
 //! under the one-tag hypothesis (the residual's covariance is `diag(mu) = w^-1` projected off

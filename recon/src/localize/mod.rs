@@ -6,17 +6,19 @@
 //!
 //! - [`model`]: the forward model for K tags on arbitrary wall geometry (per-pixel points,
 //!   normals and gain, pixel-footprint integration, smooth background, optional laser-spot
-//!   brightness) with its analytic Jacobian;
+//!   brightness, one second-bounce term per known [`Reflector`] with its albedo) with its
+//!   analytic Jacobian;
 //! - [`localize()`]: parametric localization, Poisson maximum likelihood (or least squares for
 //!   calibrated float images) by Levenberg-Marquardt, multi-start from the image, with K and the
 //!   background chosen together by BIC, and per-tag uncertainty from the Fisher information;
 //! - [`omp`]: the linear baseline, a voxel dictionary solved by orthogonal matching pursuit;
 //! - [`crb`]: the Cramer-Rao bound for a scene and photon budget from the same model;
-//! - [`merge`]: how close a second tag could hide inside each fitted one (the resolution figure
-//!   every [`TagEstimate`] carries) and the `possibly_merged` check;
+//! - [`merge`]: how close a second tag could hide inside each fitted one, or how close it and its
+//!   nearest neighbour could come before they merge (the resolution figure every
+//!   [`TagEstimate`] carries), and the `possibly_merged` check;
 //! - [`calibration`]: the rigid stage-to-wall transform from a stage scan;
-//! - [`synth`]: noiseless scene rendering (tags, background, floor second-bounce clutter) for
-//!   tests and the `synth` command; noise is drawn by the caller.
+//! - [`synth`]: noiseless scene rendering (tags, background, second-bounce clutter off a floor
+//!   and further reflectors) for tests and the `synth` command; noise is drawn by the caller.
 //!
 //! Nothing here does I/O or panics on bad data: problems come back as [`LocalizeError`] or as
 //! flags on the result (e.g. [`TagEstimate::low_confidence`]).

@@ -7,9 +7,10 @@
 //! from the spot width: FWHM ~ 1.533 h, docs/design.md 4.2 / docs/physics-references.md D.1), plus
 //! random starts in the hidden volume; on images of 48 x 48 pixels or more the starts run on the
 //! 2x2-binned image. The best start is polished at full resolution with the start background, then
-//! (after all K) refitted with every other candidate background and, when a floor of known geometry
-//! is given, once more with the explicit second-bounce floor term. Every (K, background, floor)
-//! model is scored by the same criterion, BIC (docs/physics-references.md D.3, Schwarz 1978):
+//! (after all K) refitted with every other candidate background and, when reflectors of known
+//! geometry are given (a floor, side walls, a ceiling), once more with their explicit second-bounce
+//! terms, one free albedo per reflector, all of them together (the albedos' non-negative
+//! least-squares values start the fit). Every (K, background, reflectors) model is scored by the same criterion, BIC (docs/physics-references.md D.3, Schwarz 1978):
 //! `-2 ln L + p ln N`, evaluated as the Poisson deviance `2 sum (mu - y + y ln(y/mu))` plus
 //! `p ln N` (the deviance differs from `-2 ln L` by a constant that does not depend on the model),
 //! or `N ln(RSS/N) + p ln N` for least squares. The pair with the smallest value wins, so a scene
@@ -174,13 +175,17 @@ pub struct TagEstimate {
     /// pair of equal tags sharing this tag's light is not expected to be separated by K
     /// selection at this photon budget and background (the expected deviance of the split stays
     /// below the BIC penalty of the extra tag, against every background offered; the `merge`
-    /// module docs), along the direction the data constrain least for a split. `None` when the
-    /// split along it never reaches the penalty in front of the wall and within the hidden
-    /// volume's diagonal (the tag is too faint to say), or the Fisher information is singular.
+    /// module docs), along the direction the data constrain least for a split. In a fit with
+    /// several tags (free intensities) it is the neighbour's figure instead: the separation at
+    /// which this tag and its nearest neighbour would merge, along their axis, from the full
+    /// K-tag model with every other parameter free (the `merge` module docs, "Neighbours").
+    /// `None` when the split never reaches the penalty in front of the wall and within the
+    /// hidden volume's diagonal (the tag is too faint to say), or the Fisher information is
+    /// singular.
     pub unresolved_within: Option<f64>,
     /// The split direction (unit, wall frame, largest component positive) of
-    /// [`unresolved_within`](Self::unresolved_within): for a tag in front of a planar wall about
-    /// the wall normal, the line of sight.
+    /// [`unresolved_within`](Self::unresolved_within): for a tag alone in front of a planar wall
+    /// about the wall normal, the line of sight; with neighbours, the axis to the nearest one.
     pub unresolved_direction: Option<Vec3>,
     /// The merge statistic: the largest one-sided z of the residual against this tag's split
     /// templates (a standard normal for a single tag); above
