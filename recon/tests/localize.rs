@@ -1255,12 +1255,12 @@ fn floor_and_side_wall_reflectors_keep_k_and_the_crb() {
 /// Issue 17, the spacing study: pairs of equal tags 0.3 m deep along the wall (x) and along the
 /// line of sight (z), at 0.5 to 2 times the pair's figure (`merged_figure`: the pair merged at
 /// its centroid), three seeded draws each at 1e6 photons with K free. A draw is consistent when
-/// the reported figure (`unresolved_within`) is above the spacing of a pair the fit merged (K =
-/// 1) and, for a pair it resolved (K = 2), below the spacing it reports for them: required in at
-/// least 90 % of draws. (A resolved pair is judged by the fitted spacing, the one the result
-/// shows next to the figure: near the threshold the fit that splits a pair often places the
-/// tags further apart than they are. How often the figure is also below the true spacing is
-/// printed.)
+/// the reported figure (`unresolved_within`) is above the spacing of a pair the fit merged
+/// (K = 1) and, for a pair it resolved (K = 2), below the spacing it reports for them:
+/// required in at least 90 % of draws. (A resolved pair is judged by the fitted spacing, the
+/// one the result shows next to the figure: near the threshold the fit that splits a pair often
+/// places the tags further apart than they are. How often the figure is also below the true
+/// spacing is printed.)
 ///
 /// Bound: the figure is where the expected deviance gain of telling the pair apart, `D(d)`,
 /// reaches the BIC penalty `P = 4 ln 576 = 25.4`, with `D ~ d^4` (3.6 along z; the tests

@@ -789,7 +789,8 @@ pub(crate) fn resolutions(
         return Ok((0..k).map(|j| probe.assess(j, residual)).collect());
     }
     let positions = model.positions(theta);
-    let mut pairs: Vec<((usize, usize), Option<(f64, Vec3)>)> = Vec::new();
+    // Per pair of tags (lower index first), its figure and axis.
+    let mut pairs: Vec<((usize, usize), PairFigure)> = Vec::new();
     let mut out = Vec::with_capacity(k);
     for j in 0..k {
         let i = (0..k)
@@ -818,6 +819,9 @@ pub(crate) fn resolutions(
     Ok(out)
 }
 
+/// A pair's figure and axis, `None` when the split never reaches the penalty.
+type PairFigure = Option<(f64, Vec3)>;
+
 /// The separation along their axis at which tags `a` and `b` of the fit would merge: their
 /// light and centroid as one tag of the (K-1)-tag model (everything else as fitted), split
 /// along the axis with their intensity ratio until the expected deviance of the split reaches
@@ -831,7 +835,7 @@ fn pair_figure(
     options: &LocalizeOptions,
     a: usize,
     b: usize,
-) -> Result<Option<(f64, Vec3)>, LocalizeError> {
+) -> Result<PairFigure, LocalizeError> {
     let k = model.k();
     let positions = model.positions(theta);
     let intensities = model.intensities(theta);
