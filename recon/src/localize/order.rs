@@ -10,7 +10,8 @@
 //! (after all K) refitted with every other candidate background and, when reflectors of known
 //! geometry are given (a floor, side walls, a ceiling), once more with their explicit second-bounce
 //! terms, one free albedo per reflector, all of them together (the albedos' non-negative
-//! least-squares values start the fit). Every (K, background, reflectors) model is scored by the same criterion, BIC (docs/physics-references.md D.3, Schwarz 1978):
+//! least-squares values start the fit). Every (K, background, reflectors) model is scored by the
+//! same criterion, BIC (docs/physics-references.md D.3, Schwarz 1978):
 //! `-2 ln L + p ln N`, evaluated as the Poisson deviance `2 sum (mu - y + y ln(y/mu))` plus
 //! `p ln N` (the deviance differs from `-2 ln L` by a constant that does not depend on the model),
 //! or `N ln(RSS/N) + p ln N` for least squares. The pair with the smallest value wins, so a scene
