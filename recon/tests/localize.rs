@@ -1320,3 +1320,41 @@ fn the_figure_is_above_merged_and_below_resolved_spacings() {
     );
     assert!(10 * consistent >= 9 * draws, "{consistent}/{draws}");
 }
+
+/// Issue 17: K selection's false-alarm rate, calibrated by simulation: on null scenes of K = 1
+/// and K = 2 random tags (24 x 24 pixels, 1e6 photons, 1 % background, K free up to 5), how
+/// often K + 1 or more tags are chosen. Measured: 0 of 200 fits for each K (so below 1.5 % per
+/// fit at 95 % confidence; the statement in the `order` module docs and README); this test runs
+/// 100 per K.
+///
+/// Bound: BIC adds a tag when the deviance drops by more than its penalty `4 ln 576 = 25.4`.
+/// Under the null the drop of the best extra tag is the largest of chi-square(4) statistics over
+/// the positions the extra tag can take, `P(chi2_4 > 25.4) = 4.2e-5` each; they are correlated
+/// over a spot width (about 1.5 times the depth, most of the 0.6 m wall), so there are at most
+/// some 50 independent positions and the rate is about 2e-3 per fit: 0.2 expected in 100
+/// fits, and 3 or more has probability 1e-3.
+#[test]
+fn k_selection_false_alarms_on_null_scenes_are_rare() {
+    let w = wall(24);
+    let opts = LocalizeOptions {
+        resolution: false,
+        ..LocalizeOptions::new(volume())
+    };
+    let draws = 100;
+    let mut rng = StdRng::seed_from_u64(4242);
+    for k in [1, 2] {
+        let (mut over, mut under) = (0, 0);
+        for _ in 0..draws {
+            let truth = random_scene(k, &mut rng);
+            let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, 1e6);
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            over += usize::from(r.k() > k);
+            under += usize::from(r.k() < k);
+        }
+        println!(
+            "null scenes of {k} tag(s): K + 1 or more chosen in {over}/{draws} fits (fewer in {under})"
+        );
+        assert!(over <= 2, "{over}/{draws} false alarms");
+    }
+}

@@ -19,6 +19,13 @@
 //! clearly cannot beat the best start or the best criterion so far are given up early
 //! (`LmSettings::give_up`); they are reported as not converged.
 //!
+//! False alarms (an extra tag on a scene of K tags), calibrated by simulation: on null scenes of
+//! one and two random tags (24 x 24 pixels, 1e6 photons, 1 % background, K free up to 5) K + 1 or
+//! more was chosen in 0 of 200 fits each, so the rate is below 1.5 % per fit at 95 % confidence;
+//! the penalty `4 ln N` (25.4 there) puts it near 2e-3 (`recon/tests/localize.rs`,
+//! `k_selection_false_alarms_on_null_scenes_are_rare`). Merges (too few tags) are the other
+//! side, which the resolution figure describes.
+//!
 //! Per-tag uncertainty is the square root of the diagonal of the inverse Fisher information at the
 //! estimate, `F = J^T diag(1/mu) J` for Poisson counts (docs/physics-references.md D.4),
 //! `J^T J / sigma^2` with `sigma^2 = RSS/(N - p)` for least squares.
