@@ -1148,15 +1148,19 @@ fn dot_slices(t: &[f64], x: &[f64]) -> f64 {
 /// `sum_i t_i x_ci` for four vectors `x_c` at once (one pass over `t`), in [`LANES`] partial
 /// sums each.
 fn dot4(t: &[f64], x: [&[f64]; 4]) -> [f64; 4] {
-    let mut acc = [[0.0; LANES]; 4];
-    let n = t.len() / LANES * LANES;
-    for i in (0..n).step_by(LANES) {
-        let tt = &t[i..i + LANES];
-        for c in 0..4 {
-            let xx = &x[c][i..i + LANES];
-            for l in 0..LANES {
-                acc[c][l] += tt[l] * xx[l];
-            }
+    // Four lanes per product: sixteen partial sums fit the vector registers.
+    const L4: usize = 4;
+    let mut acc = [[0.0; L4]; 4];
+    let n = t.len() / L4 * L4;
+    let (x0, x1, x2, x3) = (&x[0][..n], &x[1][..n], &x[2][..n], &x[3][..n]);
+    for (i, tt) in t[..n].chunks_exact(L4).enumerate() {
+        let r = i * L4..i * L4 + L4;
+        let (a, b, c, d) = (&x0[r.clone()], &x1[r.clone()], &x2[r.clone()], &x3[r]);
+        for l in 0..L4 {
+            acc[0][l] += tt[l] * a[l];
+            acc[1][l] += tt[l] * b[l];
+            acc[2][l] += tt[l] * c[l];
+            acc[3][l] += tt[l] * d[l];
         }
     }
     let mut out = [0.0; 4];
