@@ -396,6 +396,56 @@ mod tests {
         assert_eq!(e, SceneError::Axes { needed: 3, got: 2 });
     }
 
+    /// A floor and a side wall each add their second bounce (the renderer's, per reflector), and
+    /// a bad reflector is refused when the scene is built.
+    #[test]
+    fn reflectors_add_their_second_bounces() {
+        use allphotons_recon::localize::synth::reflector_bounce;
+        use allphotons_recon::localize::Reflector;
+        let bare = TagScene::new(TagSceneConfig::example()).unwrap();
+        let floor = FloorClutter {
+            centre: [0.0, -0.35, 0.5],
+            normal: [0.0, 1.0, 0.0],
+            half_size: 0.5,
+            albedo: 0.4,
+            patches: 8,
+        };
+        let side = ReflectorClutter {
+            reflector: Reflector {
+                name: "left wall".into(),
+                centre: [-0.35, 0.0, 0.5],
+                normal: [1.0, 0.0, 0.0],
+                half_size: [0.5, 0.3],
+                patches: [8, 6],
+            },
+            albedo: 0.6,
+        };
+        let mut c = TagSceneConfig::example();
+        c.floor = Some(floor);
+        c.reflectors = vec![side.clone()];
+        let room = TagScene::new(c).unwrap();
+        let stage = [25.0, 25.0];
+        let (a, b) = (
+            bare.rate(&stage, 1.0).unwrap(),
+            room.rate(&stage, 1.0).unwrap(),
+        );
+        let tags = bare.tags_at(&stage, 1.0);
+        let f = reflector_bounce(bare.wall(), &tags, &floor.into()).unwrap();
+        let g = reflector_bounce(bare.wall(), &tags, &side).unwrap();
+        assert!(g.iter().sum::<f64>() > 0.0 && f.iter().sum::<f64>() > 0.0);
+        for p in 0..a.len() {
+            assert!(
+                (b[p] - a[p] - f[p] - g[p]).abs() <= 1e-12 * b[p],
+                "pixel {p}"
+            );
+        }
+        let mut c = TagSceneConfig::example();
+        let mut bad = side;
+        bad.reflector.half_size = [0.5, -1.0];
+        c.reflectors = vec![bad];
+        assert!(TagScene::new(c).is_err());
+    }
+
     #[test]
     fn tags_follow_the_mount() {
         let s = TagScene::new(TagSceneConfig::example()).unwrap();
