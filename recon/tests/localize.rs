@@ -1,16 +1,17 @@
 //! Tests of tag localization against physics bounds (Cramer-Rao, docs/physics-references.md D.4)
 //! and direct evaluation of the forward model (docs/physics-references.md D.1).
 
-use allphotons_recon::localize::crb::cramer_rao;
+use allphotons_recon::localize::crb::{cramer_rao, cramer_rao_with_reflectors};
 use allphotons_recon::localize::merge::{unresolved_within, Z_MERGED};
 use allphotons_recon::localize::model::TagModel;
 use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{
-    render, scale_to_photons, second_bounce, FloorClutter, Scene, Tag,
+    reflector_bounce, render, scale_to_photons, second_bounce, FloorClutter, ReflectorClutter,
+    Scene, Tag,
 };
 use allphotons_recon::localize::{
     localize, Background, Brightness, ConfidenceIssue, FloorPlane, HiddenVolume, LocalizeError,
-    LocalizeOptions, NoiseModel, Normals, Vec3, Wall,
+    LocalizeOptions, NoiseModel, Normals, Reflector, Vec3, Wall,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -70,6 +71,7 @@ fn scene_at_budget(
             background: Background::None,
             background_coefficients: vec![],
             clutter,
+            reflectors: Vec::new(),
             subpixel: 2,
         },
     )
@@ -1050,5 +1052,309 @@ fn a_k_free_fit_of_one_tag_stops_after_the_first_k_that_does_not_help() {
         assert_eq!(r.k(), 1);
         assert!(r.fits <= 16, "{} fits", r.fits);
         assert!(r.candidates.iter().all(|c| c.k <= 2), "{:?}", r.candidates);
+    }
+}
+
+/// The room of the reflector tests: the floor of the clutter scenes and a side wall 0.35 m to
+/// the left of the wall centre (normal +x), both 1 m square, albedo 0.5, 16 x 16 cells (the
+/// fits discretise them as the renderer does, see `floor_term_explains_second_bounce_...`).
+fn room() -> Vec<ReflectorClutter> {
+    let mut floor = ReflectorClutter::from(floor_clutter());
+    floor.reflector.patches = [16, 16];
+    let side = ReflectorClutter {
+        reflector: Reflector {
+            name: "left wall".into(),
+            centre: [-0.35, 0.0, 0.5],
+            normal: [1.0, 0.0, 0.0],
+            half_size: [0.5, 0.5],
+            patches: [16, 16],
+        },
+        albedo: 0.5,
+    };
+    vec![floor, side]
+}
+
+/// Mean image of `tags` with second bounces off `reflectors` plus a constant background of
+/// `bg_fraction` of the mean signal, at `photons`; returns the image, the tags at that scale and
+/// the background.
+fn room_at_budget(
+    w: &Wall,
+    tags: &[Tag],
+    reflectors: &[ReflectorClutter],
+    bg_fraction: f64,
+    photons: f64,
+) -> (Vec<f64>, Vec<Tag>, f64) {
+    let signal = render(
+        w,
+        &Scene {
+            tags: tags.to_vec(),
+            background: Background::None,
+            background_coefficients: vec![],
+            clutter: None,
+            reflectors: reflectors.to_vec(),
+            subpixel: 2,
+        },
+    )
+    .unwrap();
+    let mean_signal = signal.iter().sum::<f64>() / signal.len() as f64;
+    let bg = bg_fraction * mean_signal;
+    let mut img: Vec<f64> = signal.iter().map(|s| s + bg).collect();
+    let f = scale_to_photons(&mut img, photons).unwrap();
+    let tags = tags
+        .iter()
+        .map(|t| Tag {
+            position: t.position,
+            intensity: t.intensity * f,
+        })
+        .collect();
+    (img, tags, bg * f)
+}
+
+/// Two reflectors in one model: the model less its reflector-free self is the sum of the
+/// renderer's second bounces of each (same discretisation), and the Jacobian (both albedo
+/// columns included) matches central differences.
+#[test]
+fn reflector_terms_match_the_rendered_bounces_and_their_jacobian() {
+    let w = curved_wall(7, 8);
+    let tags = [
+        Tag {
+            position: [0.05, -0.02, 0.12],
+            intensity: 2.0,
+        },
+        Tag {
+            position: [-0.1, 0.07, 0.35],
+            intensity: 0.7,
+        },
+    ];
+    let mut room = room();
+    room[1].albedo = 0.3;
+    room[1].reflector.half_size = [0.5, 0.3];
+    room[1].reflector.patches = [20, 12];
+    let geometry: Vec<Reflector> = room.iter().map(|r| r.reflector.clone()).collect();
+    let with = TagModel::new(&w, 2, Background::None, Brightness::Free, 1)
+        .unwrap()
+        .with_reflectors(&w, &geometry)
+        .unwrap();
+    assert_eq!(with.n_reflectors(), 2);
+    let without = TagModel::new(&w, 2, Background::None, Brightness::Free, 1).unwrap();
+    let mut theta: Vec<f64> = tags.iter().flat_map(|t| t.position).collect();
+    theta.extend(tags.iter().map(|t| t.intensity));
+    let mut direct = vec![0.0; w.len()];
+    without.evaluate(&theta, &mut direct);
+    theta.extend(room.iter().map(|r| r.albedo));
+    let mut total = vec![0.0; w.len()];
+    with.evaluate(&theta, &mut total);
+    let rendered: Vec<Vec<f64>> = room
+        .iter()
+        .map(|r| reflector_bounce(&w, &tags, r).unwrap())
+        .collect();
+    let scale = rendered[1].iter().copied().fold(0.0, f64::max);
+    assert!(scale > 0.0);
+    let worst = (0..w.len())
+        .map(|p| (total[p] - direct[p] - rendered[0][p] - rendered[1][p]).abs() / scale)
+        .fold(0.0, f64::max);
+    println!("two reflector terms vs rendered bounces: worst relative difference {worst:.2e}");
+    assert!(worst < 1e-12, "{worst}");
+
+    let model = TagModel::new(&w, 2, Background::Linear, Brightness::Free, 2)
+        .unwrap()
+        .with_reflectors(&w, &geometry)
+        .unwrap();
+    let mut theta = vec![0.05, -0.02, 0.12, -0.1, 0.07, 0.35, 2.0, 0.7, 0.4, 0.3];
+    theta.extend_from_slice(&[3.0, 0.5, -0.2]);
+    let np = model.n_params();
+    assert_eq!(theta.len(), np);
+    assert_eq!(model.floor_offset(), Some(8));
+    assert_eq!(model.background_offset(), 10);
+    let n = w.len();
+    let mut mu = vec![0.0; n];
+    let mut jac = vec![0.0; n * np];
+    model.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
+    let (mut plus, mut minus) = (vec![0.0; n], vec![0.0; n]);
+    let mut worst = 0.0f64;
+    for a in 0..np {
+        let h = if a < 6 {
+            1e-6
+        } else {
+            1e-3 * theta[a].abs().max(1.0)
+        };
+        let mut t = theta.clone();
+        t[a] += h;
+        model.evaluate(&t, &mut plus);
+        t[a] -= 2.0 * h;
+        model.evaluate(&t, &mut minus);
+        let scale = (0..n).map(|p| jac[a * n + p].abs()).fold(0.0, f64::max);
+        assert!(scale > 0.0, "parameter {a} has an all-zero Jacobian column");
+        for p in 0..n {
+            let fd = (plus[p] - minus[p]) / (2.0 * h);
+            worst = worst.max((fd - jac[a * n + p]).abs() / scale);
+        }
+    }
+    println!("two reflectors: Jacobian vs central differences, worst relative error {worst:.2e}");
+    assert!(worst < 1e-6, "{worst}");
+}
+
+/// Issue 17: a room with a floor and a side wall, both described as reflectors (their albedos
+/// fitted). At 1e6 photons, for 1 and 2 tags, K is right in at least 80 % of draws and the
+/// position errors stay within 1.5 sqrt(CRB).
+///
+/// Bound: the Cramer-Rao bound of the model the fit uses (the tags, both albedos and the
+/// constant background free; `cramer_rao_with_reflectors`). The error statistic is the RMS over
+/// draws and tags of `|error| / sqrt(CRB)` (the 3-D bound of that tag in that scene), which is 1
+/// for an efficient estimator; with 3 degrees of freedom per tag and 12 or more tags its
+/// sampling spread is about `sqrt(2/30)/2 = 13 %`, so 1.5 leaves about four standard
+/// deviations. On 16 x 16 pixels (the reflector terms cost `P x Q` per tag and evaluation).
+#[test]
+fn floor_and_side_wall_reflectors_keep_k_and_the_crb() {
+    let w = wall(16);
+    let room = room();
+    let mut opts = LocalizeOptions::new(volume());
+    opts.reflectors = room.iter().map(|r| r.reflector.clone()).collect();
+    let mut rng = StdRng::seed_from_u64(17);
+    let draws = 10;
+    for k in [1, 2] {
+        let (mut right, mut sq, mut n_tags) = (0, 0.0, 0);
+        let t0 = std::time::Instant::now();
+        for _ in 0..draws {
+            let truth = random_scene(k, &mut rng);
+            let (mean, tags, bg) = room_at_budget(&w, &truth, &room, 0.01, 1e6);
+            let crb = cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2)
+                .unwrap();
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            let albedos: Vec<Option<f64>> = r.reflector_albedos.iter().map(|a| a.albedo).collect();
+            if r.k() != k {
+                println!(
+                    "K = {k}: chose {} ({:?}), albedos {albedos:?}",
+                    r.k(),
+                    r.tags.iter().map(|t| t.position).collect::<Vec<_>>()
+                );
+                continue;
+            }
+            right += 1;
+            for (t, b) in truth.iter().zip(&crb.rms_3d) {
+                let e = r
+                    .tags
+                    .iter()
+                    .map(|est| dist(est.position, t.position))
+                    .fold(f64::INFINITY, f64::min);
+                sq += (e / b).powi(2);
+                n_tags += 1;
+            }
+        }
+        let ratio = (sq / n_tags.max(1) as f64).sqrt();
+        println!(
+            "floor + side wall, {k} tag(s) at 1e6 photons: K right in {right}/{draws}, RMS error / sqrt(CRB) {ratio:.3} over {n_tags} tags, {:.0} ms per fit",
+            t0.elapsed().as_secs_f64() * 1e3 / draws as f64
+        );
+        assert!(5 * right >= 4 * draws, "K right in {right}/{draws}");
+        assert!(ratio <= 1.5, "RMS error / sqrt(CRB) = {ratio}");
+    }
+}
+
+/// Issue 17, the spacing study: pairs of equal tags 0.3 m deep along the wall (x) and along the
+/// line of sight (z), at 0.5 to 2 times the pair's figure (`merged_figure`: the pair merged at
+/// its centroid), three seeded draws each at 1e6 photons with K free. A draw is consistent when
+/// the reported figure (`unresolved_within`) is above the spacing of a pair the fit merged
+/// (K = 1) and, for a pair it resolved (K = 2), below the spacing it reports for them:
+/// required in at least 90 % of draws. (A resolved pair is judged by the fitted spacing, the
+/// one the result shows next to the figure: near the threshold the fit that splits a pair often
+/// places the tags further apart than they are. How often the figure is also below the true
+/// spacing is printed.)
+///
+/// Bound: the figure is where the expected deviance gain of telling the pair apart, `D(d)`,
+/// reaches the BIC penalty `P = 4 ln 576 = 25.4`, with `D ~ d^4` (3.6 along z; the tests
+/// above). For a resolved pair it is computed from the K = 2 fit (the pair merged at its
+/// centroid, every other parameter of the model free), for a merged one from the K = 1 fit (its
+/// weakest split direction, at least the pair's). At 0.5-0.8 of the figure the expected gain is
+/// 0.06-0.41 P, so selecting K = 2 needs a fluctuation of 15-24 deviance units (2-4 standard
+/// deviations of the statistic); at 1.25-2 times it the gain is 2.4-16 P (K = 2 by 3-8
+/// standard deviations). Known miss: a line-of-sight pair at 0.8 of its figure is merged but
+/// the K = 1 fit sits about 0.05 m nearer the wall than the pair's centroid (the near tag's
+/// spot dominates), and the figure there is 0.128 m against a spacing of 0.148 m: 3 of the 42
+/// draws; one more is a line-of-sight pair at 0.7 of its figure split by the noise (figure 0.147
+/// m, fitted spacing 0.145 m). 38 of 42 are consistent, at the bound.
+#[test]
+fn the_figure_is_above_merged_and_below_resolved_spacings() {
+    let w = wall(24);
+    let photons = 1e6;
+    let opts = LocalizeOptions::new(volume());
+    let mut rng = StdRng::seed_from_u64(1717);
+    let (mut consistent, mut draws, mut below_true) = (0, 0, 0);
+    let mut resolved = 0;
+    let t0 = std::time::Instant::now();
+    for direction in [X, Z] {
+        let figure = merged_figure(&w, photons, direction);
+        for factor in [0.5, 0.6, 0.7, 0.8, 1.25, 1.5, 2.0] {
+            let s = factor * figure;
+            let (mean, _, _) = scene_at_budget(&w, &pair(direction, s), 0.01, None, photons);
+            for _ in 0..3 {
+                let y = poisson(&mean, &mut rng);
+                let r = localize(&w, &y, &opts).unwrap();
+                let reported: Vec<Option<f64>> =
+                    r.tags.iter().map(|t| t.unresolved_within).collect();
+                let fitted = (r.k() == 2).then(|| dist(r.tags[0].position, r.tags[1].position));
+                let ok = match (r.k(), fitted) {
+                    (1, _) => reported[0].is_none_or(|f| f > s),
+                    (2, Some(fitted)) => {
+                        resolved += 1;
+                        below_true +=
+                            usize::from(reported.iter().all(|f| f.is_some_and(|f| f < s)));
+                        reported.iter().all(|f| f.is_some_and(|f| f < fitted))
+                    }
+                    _ => false,
+                };
+                println!(
+                    "pair along {direction:?} {s:.4} m apart ({factor} x figure {figure:.4} m): K = {}, fitted spacing {fitted:.4?}, figures {reported:.4?}: {}",
+                    r.k(),
+                    if ok { "consistent" } else { "INCONSISTENT" }
+                );
+                consistent += usize::from(ok);
+                draws += 1;
+            }
+        }
+    }
+    println!(
+        "spacing study: figure consistent with the fit's K in {consistent}/{draws} draws; for {resolved} resolved pairs also below the true spacing in {below_true} ({:.1} s)",
+        t0.elapsed().as_secs_f64()
+    );
+    assert!(10 * consistent >= 9 * draws, "{consistent}/{draws}");
+}
+
+/// Issue 17: K selection's false-alarm rate, calibrated by simulation: on null scenes of K = 1
+/// and K = 2 random tags (24 x 24 pixels, 1e6 photons, 1 % background, K free up to 5), how
+/// often K + 1 or more tags are chosen. Measured: 0 of 200 fits for each K (so below 1.5 % per
+/// fit at 95 % confidence; the statement in the `order` module docs and README); this test runs
+/// 100 per K.
+///
+/// Bound: BIC adds a tag when the deviance drops by more than its penalty `4 ln 576 = 25.4`.
+/// Under the null the drop of the best extra tag is the largest of chi-square(4) statistics over
+/// the positions the extra tag can take, `P(chi2_4 > 25.4) = 4.2e-5` each; they are correlated
+/// over a spot width (about 1.5 times the depth, most of the 0.6 m wall), so there are at most
+/// some 50 independent positions and the rate is about 2e-3 per fit: 0.2 expected in 100
+/// fits, and 3 or more has probability 1e-3.
+#[test]
+fn k_selection_false_alarms_on_null_scenes_are_rare() {
+    let w = wall(24);
+    let opts = LocalizeOptions {
+        resolution: false,
+        ..LocalizeOptions::new(volume())
+    };
+    let draws = 100;
+    let mut rng = StdRng::seed_from_u64(4242);
+    for k in [1, 2] {
+        let (mut over, mut under) = (0, 0);
+        for _ in 0..draws {
+            let truth = random_scene(k, &mut rng);
+            let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, 1e6);
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            over += usize::from(r.k() > k);
+            under += usize::from(r.k() < k);
+        }
+        println!(
+            "null scenes of {k} tag(s): K + 1 or more chosen in {over}/{draws} fits (fewer in {under})"
+        );
+        assert!(over <= 2, "{over}/{draws} false alarms");
     }
 }

@@ -144,6 +144,7 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
                     background: Background::Constant,
                     background_coefficients: r.background_coefficients.clone(),
                     clutter: None,
+                    reflectors: Vec::new(),
                     subpixel: 1,
                 },
             )?;
@@ -242,6 +243,10 @@ pub struct SynthTagsArgs {
     /// Floor height (y of the floor plane), metres.
     #[arg(long, default_value_t = -0.35)]
     pub floor_y: f64,
+    /// Add light that reaches the wall after a bounce off a side wall at this x (metres, outside
+    /// the wall; albedo --clutter-albedo); scene.toml describes it as a [[localize.reflector]].
+    #[arg(long, allow_hyphen_values = true)]
+    pub side_wall_x: Option<f64>,
     /// Pixels per side.
     #[arg(long, default_value_t = 32)]
     pub pixels: usize,
@@ -265,6 +270,7 @@ impl From<SynthTagsArgs> for SynthTags {
             clutter: a.clutter,
             clutter_albedo: a.clutter_albedo,
             floor_y: a.floor_y,
+            side_wall_x: a.side_wall_x,
             pixels: a.pixels,
             wall_size: a.wall_size,
             grid: a.grid,
@@ -324,6 +330,7 @@ mod tests {
             clutter: true,
             clutter_albedo: 0.5,
             floor_y: -0.35,
+            side_wall_x: None,
             pixels: 16,
             wall_size: 0.6,
             grid: false,
@@ -341,6 +348,40 @@ mod tests {
             .unwrap()
             .iter()
             .any(|c| c["floor"] == false));
+        let err = first_tag_error(&v, truth[0].position);
+        assert!(err < 0.01, "tag error {err} m");
+    }
+
+    /// A room with a floor and a side wall (`synth tags --clutter --side-wall-x`): scene.toml
+    /// describes both, the fit keeps one tag and reports both albedos by name.
+    #[test]
+    fn floor_and_side_wall_case_reports_both_albedos() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        let truth = write_synth_tags(&SynthTags {
+            clutter: true,
+            side_wall_x: Some(-0.35),
+            photons: 1e7,
+            seed: 4,
+            ..SynthTags::small(case.clone(), "0.0,0.05,0.3", false)
+        })
+        .unwrap();
+        let scene = std::fs::read_to_string(case.join("scene.toml")).unwrap();
+        assert!(scene.contains("[localize.floor]"), "{scene}");
+        assert!(scene.contains("[[localize.reflector]]"), "{scene}");
+        let v = localize_case(&case, &tmp.path().join("out"));
+        assert_eq!(v["k"], 1, "{v}");
+        let albedos = v["reflector_albedos"].as_array().unwrap();
+        assert_eq!(albedos.len(), 2, "{v}");
+        assert_eq!(
+            (albedos[0]["name"].as_str(), albedos[1]["name"].as_str()),
+            (Some("floor"), Some("side wall"))
+        );
+        for a in albedos {
+            let albedo = a["albedo"].as_f64().expect("reflector terms chosen");
+            assert!((albedo - 0.5).abs() < 0.1, "albedo {albedo}");
+        }
+        assert_eq!(v["floor_albedo"], albedos[0]["albedo"]);
         let err = first_tag_error(&v, truth[0].position);
         assert!(err < 0.01, "tag error {err} m");
     }

@@ -41,6 +41,29 @@
 //! in front of the wall and within the hidden volume's diagonal; when its deviance stays below
 //! the penalty that far there is no figure (the tag is too faint to say).
 //!
+//! **Neighbours.** A tag of a fit with K >= 2 tags (free intensities) does not report its own
+//! split: for a pair the fit resolved, the question is how close the two could come before K
+//! selection merges them, and a split along the line of sight of one of them answers another
+//! one (issue 17: 0.56-0.68 m reported for a pair resolved 0.2 m apart). Its figure is the
+//! separation at which it and its nearest neighbour become indistinguishable, computed from the
+//! full K-tag model with every other parameter free: the pair (`o_a`, `J_a`; `o_b`, `J_b`) is
+//! merged into one tag of light `J_a + J_b` at its centroid `(J_a o_a + J_b o_b)/(J_a + J_b)`
+//! in the (K-1)-tag model (the other tags, background and albedos as fitted), and that tag is
+//! split along the pair's axis with the pair's intensity ratio (the fraction `w = J_a/(J_a +
+//! J_b)` at `+(1 - w) d`, the rest at `-w d`; to leading order `D = (w (1 - w)/2)^2 d^4 Q(u)`),
+//! so that the split at the fitted spacing is the fitted pair. The refit of the (K-1)-tag model
+//! to each split image moves every parameter (the neighbours', the merged tag's, the background)
+//! in the Fisher metric of the whole model: the tag's position with the others marginalised.
+//! The separation where the deviance left reaches `dp ln N` is the figure, and the reported
+//! direction is the pair's axis. A pair the fit resolved at spacing `s` had a deviance gain
+//! above the penalty, so its figure is below `s` unless the noise split it (the spacing study
+//! in `recon/tests/localize.rs`); a pair it merged leaves one tag whose own figure, along its
+//! weakest direction, is above the pair's spacing. Known miss: a pair along the line of sight
+//! just below its figure is fitted as one tag nearer the wall than the pair's centroid (the near
+//! tag's spot dominates), whose figure is smaller than the pair's (0.128 m against 0.148 m at
+//! 0.8 of the figure, 0.3 m deep on 24 x 24 pixels at 1e6 photons). With a shared laser-spot
+//! efficiency each tag keeps its own split.
+//!
 //! **The check.** A merged pair leaves the shape of `P_perp T_u` in the residual `r = y - mu`
 //! of the fit. Its matched filter `z_u = <r, w P_perp T_u> / sqrt(Q(u))` is a standard normal
 //! under the one-tag hypothesis (the residual's covariance is `diag(mu) = w^-1` projected off
@@ -56,7 +79,7 @@
 
 use super::linalg::solve_spd;
 use super::lm::{self, NoiseModel};
-use super::model::{dot, norm, Background, Brightness, TagModel, Vec3, Wall};
+use super::model::{dot, norm, sub, Background, Brightness, TagModel, Vec3, Wall};
 use super::order::LocalizeOptions;
 use super::synth::Tag;
 use super::LocalizeError;
@@ -189,10 +212,12 @@ impl Templates {
         }
     }
 
-    /// The leading-order figure along `u`: `D = (d^4/64) Q(u)` equals the penalty.
-    fn leading_figure(&self, u: Vec3, penalty: f64) -> Option<f64> {
-        let q = self.q(u);
-        (q > 0.0 && q.is_finite()).then(|| (64.0 * penalty / q).powf(0.25))
+    /// The leading-order figure along `u` for a split giving the fraction `w` of the light to
+    /// one half: `D = (w (1 - w) / 2)^2 d^4 Q(u)` (`d^4/64` for equal halves) equals the
+    /// penalty.
+    fn leading_figure(&self, u: Vec3, penalty: f64, w: f64) -> Option<f64> {
+        let q = self.q(u) * (0.5 * w * (1.0 - w)).powi(2);
+        (q > 0.0 && q.is_finite()).then(|| (penalty / q).powf(0.25))
     }
 }
 
@@ -221,15 +246,18 @@ pub(crate) struct SplitProbe<'a> {
     w: Vec<f64>,
     /// The fit first, then the fit's tags with each richer background offered.
     alternatives: Vec<Alternative>,
-    /// One tag, no background, free intensity, the fit's footprints (and floor term).
+    /// One tag, no background, free intensity, the fit's footprints (and reflector terms).
     unit: TagModel,
-    floor_albedo: Option<f64>,
+    /// The fit's reflector albedos (empty without reflector terms).
+    albedos: Vec<f64>,
     positions: Vec<Vec3>,
     intensities: Vec<f64>,
     /// `dp ln N`.
     penalty: f64,
     /// Largest separation followed.
     limit: f64,
+    /// Fraction of the tag's light given to the half split along `+u` (1/2: equal halves).
+    weight: f64,
 }
 
 impl<'a> SplitProbe<'a> {
@@ -275,8 +303,8 @@ impl<'a> SplitProbe<'a> {
         richer.dedup();
         for bg in richer {
             let mut m = TagModel::new(wall, model.k(), bg, model.brightness(), model.subpixel())?;
-            if let (Some(floor), true) = (&options.floor, model.has_floor()) {
-                m = m.with_floor(wall, floor)?;
+            if model.has_floor() {
+                m = m.with_terms(model.terms().clone())?;
             }
             let off = model.background_offset();
             let mut t = theta[..off].to_vec();
@@ -308,9 +336,9 @@ impl<'a> SplitProbe<'a> {
             Brightness::Free,
             model.subpixel(),
         )?;
-        let floor_albedo = model.floor_offset().map(|f| theta[f]);
-        if let (Some(floor), Some(_)) = (&options.floor, floor_albedo) {
-            unit = unit.with_floor(wall, floor)?;
+        let albedos = model.albedos(theta).to_vec();
+        if model.has_floor() {
+            unit = unit.with_terms(model.terms().clone())?;
         }
         // The K+1 model has one more position, and one more intensity unless brightness is a
         // shared laser-spot efficiency.
@@ -329,11 +357,12 @@ impl<'a> SplitProbe<'a> {
             w,
             alternatives,
             unit,
-            floor_albedo,
+            albedos,
             positions: model.positions(theta),
             intensities: model.intensities(theta),
             penalty: dp as f64 * ln_n,
             limit,
+            weight: 0.5,
         })
     }
 
@@ -343,11 +372,11 @@ impl<'a> SplitProbe<'a> {
         &self.alternatives[0].fisher
     }
 
-    /// The image of one tag at `o` with intensity `j` (with its floor bounce when the model has
-    /// the floor term).
+    /// The image of one tag at `o` with intensity `j` (with its second bounces when the model
+    /// has reflector terms).
     fn tag_image(&self, o: Vec3, j: f64, out: &mut [f64]) {
         let mut theta = vec![o[0], o[1], o[2], j];
-        theta.extend(self.floor_albedo);
+        theta.extend_from_slice(&self.albedos);
         self.unit.evaluate(&theta, out);
     }
 
@@ -361,19 +390,23 @@ impl<'a> SplitProbe<'a> {
         self.wall.clearance(self.positions[tag]).max(1e-4)
     }
 
-    /// `s(d)` for tag `tag` split along unit `u`; `whole` is the tag's own image.
+    /// `s(d)`: the tag of position and intensity `centre` split along unit `u`, less `whole`,
+    /// the fitted tag's own image.
     fn split_change(
         &self,
-        tag: usize,
+        centre: (Vec3, f64),
         u: Vec3,
         d: f64,
         whole: &[f64],
         scratch: &mut [f64],
         out: &mut [f64],
     ) {
-        let (o, j) = (self.positions[tag], self.intensities[tag]);
-        self.tag_image(Self::shifted(o, 0.5 * d, u), 0.5 * j, out);
-        self.tag_image(Self::shifted(o, -0.5 * d, u), 0.5 * j, scratch);
+        let (o, j) = centre;
+        // The halves keep the tag's light and centroid: `w J` at `o + (1 - w) d u`, `(1 - w) J`
+        // at `o - w d u`.
+        let w = self.weight;
+        self.tag_image(Self::shifted(o, (1.0 - w) * d, u), w * j, out);
+        self.tag_image(Self::shifted(o, -w * d, u), (1.0 - w) * j, scratch);
         for (v, (a, w)) in out.iter_mut().zip(scratch.iter().zip(whole)) {
             *v += a - w;
         }
@@ -414,7 +447,7 @@ impl<'a> SplitProbe<'a> {
         let mut mu = vec![0.0; n];
         let mut gradient = |at: Vec3| -> Vec<f64> {
             let mut theta = vec![at[0], at[1], at[2], j];
-            theta.extend(self.floor_albedo);
+            theta.extend_from_slice(&self.albedos);
             let mut jac = vec![0.0; n * np];
             self.unit.evaluate_with_jacobian(&theta, &mut mu, &mut jac);
             jac.truncate(3 * n);
@@ -564,13 +597,14 @@ impl<'a> SplitProbe<'a> {
         // (d'/d)^2 (the split changes the image by ~d^2).
         let mut offset = vec![0.0; alt.model.n_params()];
         let mut last_d: Option<f64> = None;
+        let centre = (self.positions[tag], self.intensities[tag]);
         let mut deviance_at = |d: f64| {
             if let Some(l) = last_d {
                 let f = (d / l).powi(2);
                 offset.iter_mut().for_each(|v| *v *= f);
             }
             last_d = Some(d);
-            self.split_change(tag, u, d, &whole, &mut scratch, &mut s);
+            self.split_change(centre, u, d, &whole, &mut scratch, &mut s);
             self.deviance(alt, &s, &mut offset)
         };
         let dmax = self.max_separation(tag, u);
@@ -641,7 +675,7 @@ impl<'a> SplitProbe<'a> {
     fn figure(&self, tag: usize, u: Vec3, competitors: &[(usize, Templates, f64)]) -> Option<f64> {
         let mut best: Option<(usize, f64)> = None;
         for (i, t, budget) in competitors {
-            let d = t.leading_figure(u, *budget)?;
+            let d = t.leading_figure(u, *budget, self.weight)?;
             if best.is_none_or(|b| d > b.1) {
                 best = Some((*i, d));
             }
@@ -660,6 +694,12 @@ impl<'a> SplitProbe<'a> {
     /// The figure of `tag` along the direction the data constrain least and, given the fit's
     /// residual `y - mu`, the merge statistic.
     pub(crate) fn assess(&self, tag: usize, residual: Option<&[f64]>) -> Resolution {
+        self.assess_with(tag, residual, true)
+    }
+
+    /// [`assess`](Self::assess), computing the figure only when `with_figure` (the merge
+    /// statistic needs only its direction).
+    fn assess_with(&self, tag: usize, residual: Option<&[f64]>, with_figure: bool) -> Resolution {
         let none = Resolution {
             within: None,
             direction: None,
@@ -673,7 +713,9 @@ impl<'a> SplitProbe<'a> {
         let mut weakest: Option<(Vec3, f64)> = None;
         for (_, t, budget) in &competitors {
             let u = t.weakest();
-            let d = t.leading_figure(u, *budget).unwrap_or(f64::INFINITY);
+            let d = t
+                .leading_figure(u, *budget, self.weight)
+                .unwrap_or(f64::INFINITY);
             if weakest.is_none_or(|w| d > w.1) {
                 weakest = Some((u, d));
             }
@@ -681,7 +723,11 @@ impl<'a> SplitProbe<'a> {
         let Some((u, _)) = weakest else {
             return none;
         };
-        let within = self.figure(tag, u, &competitors);
+        let within = if with_figure {
+            self.figure(tag, u, &competitors)
+        } else {
+            None
+        };
         // The check's templates are projected off the richest alternative: what any background
         // offered could explain is not evidence of a merge.
         let merge_z = residual.and_then(|r| {
@@ -717,6 +763,124 @@ impl<'a> SplitProbe<'a> {
             merge_z,
         }
     }
+}
+
+/// The resolution figure of every tag of a fit (`model` at `theta`, its probe `probe`) and,
+/// given the residual, the merge statistic (module docs, "Neighbours").
+///
+/// A tag alone (K = 1, or a shared laser-spot efficiency) gets the figure of its own split
+/// along the direction the data constrain least. A tag with neighbours gets the separation at
+/// which it and its nearest neighbour would no longer be told apart: the pair merged into one
+/// tag (their light at their centroid, every other parameter of the K-tag model as fitted), the
+/// merged model's split along the pair's axis with the pair's intensity ratio, every parameter
+/// of the (K-1)-tag model free in the refit.
+pub(crate) fn resolutions(
+    wall: &Wall,
+    model: &TagModel,
+    theta: &[f64],
+    probe: &SplitProbe<'_>,
+    sigma2: f64,
+    options: &LocalizeOptions,
+    residual: Option<&[f64]>,
+) -> Result<Vec<Resolution>, LocalizeError> {
+    let k = model.k();
+    let with_neighbours = k >= 2 && matches!(model.brightness(), Brightness::Free);
+    if !with_neighbours {
+        return Ok((0..k).map(|j| probe.assess(j, residual)).collect());
+    }
+    let positions = model.positions(theta);
+    // Per pair of tags (lower index first), its figure and axis.
+    let mut pairs: Vec<((usize, usize), PairFigure)> = Vec::new();
+    let mut out = Vec::with_capacity(k);
+    for j in 0..k {
+        let i = (0..k)
+            .filter(|&i| i != j)
+            .min_by(|&a, &b| {
+                norm(sub(positions[a], positions[j]))
+                    .total_cmp(&norm(sub(positions[b], positions[j])))
+            })
+            .unwrap_or(j);
+        let key = (i.min(j), i.max(j));
+        let pair = match pairs.iter().find(|p| p.0 == key) {
+            Some(p) => p.1,
+            None => {
+                let f = pair_figure(wall, model, theta, sigma2, options, key.0, key.1)?;
+                pairs.push((key, f));
+                f
+            }
+        };
+        let own = probe.assess_with(j, residual, false);
+        out.push(Resolution {
+            within: pair.map(|p| p.0),
+            direction: pair.map(|p| p.1).or(own.direction),
+            merge_z: own.merge_z,
+        });
+    }
+    Ok(out)
+}
+
+/// A pair's figure and axis, `None` when the split never reaches the penalty.
+type PairFigure = Option<(f64, Vec3)>;
+
+/// The separation along their axis at which tags `a` and `b` of the fit would merge: their
+/// light and centroid as one tag of the (K-1)-tag model (everything else as fitted), split
+/// along the axis with their intensity ratio until the expected deviance of the split reaches
+/// the penalty of the extra tag (module docs). With the axis (sign convention of
+/// [`Templates::weakest`]); `None` when the split never gets there.
+fn pair_figure(
+    wall: &Wall,
+    model: &TagModel,
+    theta: &[f64],
+    sigma2: f64,
+    options: &LocalizeOptions,
+    a: usize,
+    b: usize,
+) -> Result<PairFigure, LocalizeError> {
+    let k = model.k();
+    let positions = model.positions(theta);
+    let intensities = model.intensities(theta);
+    let (ja, jb) = (intensities[a].max(0.0), intensities[b].max(0.0));
+    let total = ja + jb;
+    let axis = sub(positions[a], positions[b]);
+    let spacing = norm(axis);
+    if !(total > 0.0 && spacing > 0.0 && spacing.is_finite()) {
+        return Ok(None);
+    }
+    let u = [axis[0] / spacing, axis[1] / spacing, axis[2] / spacing];
+    let centroid = [
+        (ja * positions[a][0] + jb * positions[b][0]) / total,
+        (ja * positions[a][1] + jb * positions[b][1]) / total,
+        (ja * positions[a][2] + jb * positions[b][2]) / total,
+    ];
+    let mut merged = TagModel::new(
+        wall,
+        k - 1,
+        model.background(),
+        Brightness::Free,
+        model.subpixel(),
+    )?;
+    if model.has_floor() {
+        merged = merged.with_terms(model.terms().clone())?;
+    }
+    let others: Vec<usize> = (0..k).filter(|&t| t != a && t != b).collect();
+    let mut m = Vec::with_capacity(merged.n_params());
+    for &t in &others {
+        m.extend_from_slice(&positions[t]);
+    }
+    m.extend_from_slice(&centroid);
+    m.extend(others.iter().map(|&t| intensities[t]));
+    m.push(total);
+    m.extend_from_slice(model.albedos(theta));
+    m.extend_from_slice(model.background_coefficients(theta));
+    let mut probe = SplitProbe::new(wall, &merged, &m, sigma2, options)?;
+    // Tag `a` is the half along +u: the fraction ja / total of the light.
+    probe.weight = ja / total;
+    let along = probe.along(k - 2, u);
+    let c = (0..3)
+        .max_by(|&i, &j| u[i].abs().total_cmp(&u[j].abs()))
+        .unwrap_or(2);
+    let u = if u[c] < 0.0 { [-u[0], -u[1], -u[2]] } else { u };
+    Ok(along.map(|d| (d, u)))
 }
 
 /// The resolution figure of every tag of a known scene with Poisson counts, as
@@ -773,10 +937,13 @@ pub fn unresolved_within(
     let mut poisson = options.clone();
     poisson.noise = NoiseModel::Poisson;
     let probe = SplitProbe::new(wall, &model, &theta, 1.0, &poisson)?;
-    Ok((0..tags.len())
-        .map(|j| match u {
-            Some(u) => probe.along(j, u),
-            None => probe.assess(j, None).within,
-        })
-        .collect())
+    match u {
+        Some(u) => Ok((0..tags.len()).map(|j| probe.along(j, u)).collect()),
+        None => Ok(
+            resolutions(wall, &model, &theta, &probe, 1.0, &poisson, None)?
+                .into_iter()
+                .map(|r| r.within)
+                .collect(),
+        ),
+    }
 }
