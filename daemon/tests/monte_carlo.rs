@@ -115,9 +115,10 @@ fn a_mask_forced_through_the_full_slab_is_flagged_in_mu_a() {
         assert!(moved.iter().any(|p| p == "mu_a"), "{case}: {moved:?}");
         let reasons = v["low_confidence_reasons"].as_array().unwrap();
         assert!(
-            reasons
-                .iter()
-                .any(|r| r.as_str().unwrap().starts_with("model bias in mu_a")),
+            reasons.iter().any(|r| {
+                let r = r.as_str().unwrap();
+                r.starts_with("model bias in") && r.split(':').next().unwrap().contains("mu_a")
+            }),
             "{case}: {reasons:?}"
         );
         assert_eq!(v["low_confidence"], true);
