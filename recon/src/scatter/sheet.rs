@@ -425,6 +425,23 @@ pub(crate) fn exact_exit_flux(
     t_end: f64,
     z: &[f64],
 ) -> Vec<f64> {
+    solve_sheet(grid, time, fft2, o, d1, d2, t_end, z, true)
+}
+
+/// [`exact_exit_flux`]; `scalar_if_uniform`: solve a uniform sheet by the scalar k = 0
+/// recursion (the same equations, one frequency) instead of the lateral steps.
+#[allow(clippy::too_many_arguments)]
+fn solve_sheet(
+    grid: &Grid,
+    time: &TimeFft,
+    fft2: &Fft2,
+    o: Optics,
+    d1: f64,
+    d2: f64,
+    t_end: f64,
+    z: &[f64],
+    scalar_if_uniform: bool,
+) -> Vec<f64> {
     let k = kernels(grid, o, d1, d2, 1.0, t_end);
     let (ly, lx) = grid.lateral_size();
     let nl = ly * lx;
@@ -460,6 +477,28 @@ pub(crate) fn exact_exit_flux(
     let zc: Vec<f64> = z.iter().map(|v| v.clamp(0.0, 1.0)).collect();
     // pixels that hold light back, and E = z / (kappa0 (1 - z)) on them
     const CLEAR: f64 = 1.0 - 1e-12;
+    let npix = grid.pixels();
+    if scalar_if_uniform && zc.iter().all(|&v| v == zc[0]) {
+        // a uniform sheet: the sink is uniform too, so only k = 0 carries it and the steps
+        // are scalar (the same equations as below at k = 0)
+        let v = zc[0];
+        let mut sig = vec![0.0; nf];
+        let mut series = vec![Grad3::default(); nf];
+        for n in 0..nf {
+            let hist: f64 = (0..n).map(|m| sw[(n - m) * nl] * sig[m]).sum();
+            if v < CLEAR {
+                sig[n] = (k.phi_inc[n].v - hist) / (v / (kappa0 * (1.0 - v)) + sw[0]);
+            }
+            let out: f64 = (0..=n).map(|m| kw[(n - m) * nl] * sig[m]).sum();
+            series[n].v = k.f[n].v - out;
+        }
+        let binned = time.temporal(None, &series);
+        return binned
+            .iter()
+            .take(grid.nt)
+            .flat_map(|b| std::iter::repeat_n(b.v, npix))
+            .collect();
+    }
     let active: Vec<bool> = zc.iter().map(|&v| v < CLEAR).collect();
     let e: Vec<f64> = zc
         .iter()
@@ -495,6 +534,9 @@ pub(crate) fn exact_exit_flux(
         }
     };
     let any_active = active.iter().any(|&a| a);
+    // the system's diagonal (E plus C_0's centre, the mean of its symbol): the preconditioner
+    let centre = c0.iter().sum::<f64>() / nl as f64;
+    let diag: Vec<f64> = e.iter().map(|e| e + centre).collect();
     for n in 0..nf {
         // histories of the sink on the plane (S) and at the exit face (K)
         let mut hs = vec![zero; nl];
@@ -521,7 +563,7 @@ pub(crate) fn exact_exit_flux(
                     }
                 })
                 .collect();
-            conjugate_gradients(&apply, &rhs, &mut sigma, &mut buf, &mut tmp);
+            conjugate_gradients(&apply, &diag, &rhs, &mut sigma, &mut buf, &mut tmp);
             for i in 0..nl {
                 buf[i] = Complex64::new(sigma[i], 0.0);
             }
@@ -539,7 +581,6 @@ pub(crate) fn exact_exit_flux(
         }
     }
     // bin each field pixel with the IRF
-    let npix = grid.pixels();
     let mut out = vec![0.0; grid.nt * npix];
     let mut series = vec![Grad3::default(); nf];
     for y in 0..grid.ny {
@@ -557,10 +598,11 @@ pub(crate) fn exact_exit_flux(
     out
 }
 
-/// Conjugate gradients on the symmetric system `apply(x) = b` from the start in `x`, to a
-/// relative residual of 1e-10 (at most 200 iterations).
+/// Conjugate gradients on the symmetric system `apply(x) = b`, preconditioned by its diagonal
+/// `diag`, from the start in `x`, to a relative residual of 1e-10 (at most 200 iterations).
 fn conjugate_gradients<A>(
     apply: &A,
+    diag: &[f64],
     b: &[f64],
     x: &mut [f64],
     buf: &mut Vec<Complex64>,
@@ -578,11 +620,18 @@ fn conjugate_gradients<A>(
     let mut ax = vec![0.0; n];
     apply(x, &mut ax, buf, tmp);
     let mut r: Vec<f64> = b.iter().zip(&ax).map(|(p, q)| p - q).collect();
-    let mut p = r.clone();
-    let mut rr = dot(&r, &r);
+    let precondition = |r: &[f64]| -> Vec<f64> {
+        r.iter()
+            .zip(diag)
+            .map(|(r, d)| if *d > 0.0 { r / d } else { *r })
+            .collect()
+    };
+    let mut zv = precondition(&r);
+    let mut p = zv.clone();
+    let mut rz = dot(&r, &zv);
     let mut ap = vec![0.0; n];
     for _ in 0..200 {
-        if rr <= 1e-20 * bb {
+        if dot(&r, &r) <= 1e-20 * bb {
             break;
         }
         apply(&p, &mut ap, buf, tmp);
@@ -590,16 +639,17 @@ fn conjugate_gradients<A>(
         if !(pap > 0.0) {
             break;
         }
-        let alpha = rr / pap;
+        let alpha = rz / pap;
         for i in 0..n {
             x[i] += alpha * p[i];
             r[i] -= alpha * ap[i];
         }
-        let rr_new = dot(&r, &r);
-        let beta = rr_new / rr;
-        rr = rr_new;
+        zv = precondition(&r);
+        let rz_new = dot(&r, &zv);
+        let beta = rz_new / rz;
+        rz = rz_new;
         for i in 0..n {
-            p[i] = r[i] + beta * p[i];
+            p[i] = zv[i] + beta * p[i];
         }
     }
 }
@@ -798,7 +848,7 @@ mod consistency {
 
 #[cfg(test)]
 mod exact_tests {
-    use super::exact_exit_flux;
+    use super::{exact_exit_flux, solve_sheet};
     use crate::scatter::grid::{Lateral, Outside};
     use crate::scatter::model::tests::small_scene;
     use crate::scatter::model::{Forward, ModelKind};
@@ -865,6 +915,10 @@ mod exact_tests {
                 f.set_sheet_reference(tm);
                 let z = vec![tm; ly * lx];
                 let exact = exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z);
+                // the lateral steps give the scalar recursion's numbers for a uniform sheet
+                let stepped = solve_sheet(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z, false);
+                let steps = max_diff(&exact, &stepped) / p;
+                assert!(steps < 1e-9, "{lateral:?} Tm {tm}: steps {steps:e}");
                 let pieces = f.pieces(mu_a, mu_s);
                 // the mean sheet's own exit flux: base + tm H_0 in every pixel
                 let n = pieces.spectrum.ly * pieces.spectrum.lx;
