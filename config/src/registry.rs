@@ -71,6 +71,9 @@ pub enum Transport {
     /// or file name; optional, the vendor's name on the loader path by default) and,
     /// optionally, `usb = "bus:address"` for the conflict check.
     VendorLibrary,
+    /// A file the driver reads, `path` (relative to the rig file's folder): the PTU replay
+    /// camera.
+    File,
 }
 
 impl Transport {
@@ -83,6 +86,7 @@ impl Transport {
             Self::Usb | Self::Hid => &["id", "usb", "serial"],
             Self::SerialOrLaserBus => &["port", "bus"],
             Self::VendorLibrary => &["library", "usb"],
+            Self::File => &["path"],
         }
     }
 
@@ -96,6 +100,7 @@ impl Transport {
             Self::Hid => "hid",
             Self::SerialOrLaserBus => "serial or laser bus",
             Self::VendorLibrary => "vendor library",
+            Self::File => "file",
         }
     }
 }
@@ -131,11 +136,13 @@ pub enum DriverName {
     Apt,
     /// Zaber ASCII stages.
     Zaber,
+    /// A PicoQuant PTU file replayed as the SPAD camera, paced by its records' time tags.
+    PtuReplay,
 }
 
 impl DriverName {
     /// Every driver name.
-    pub const ALL: [DriverName; 8] = [
+    pub const ALL: [DriverName; 9] = [
         Self::Sim,
         Self::Pf32,
         Self::SpadUsb,
@@ -144,6 +151,7 @@ impl DriverName {
         Self::Lmm5,
         Self::Apt,
         Self::Zaber,
+        Self::PtuReplay,
     ];
 
     /// The name as `rig.toml` writes it.
@@ -157,6 +165,7 @@ impl DriverName {
             Self::Lmm5 => "lmm5",
             Self::Apt => "apt",
             Self::Zaber => "zaber",
+            Self::PtuReplay => "ptu-replay",
         }
     }
 
@@ -227,6 +236,14 @@ pub const DRIVERS: &[DriverInfo] = &[
         usb_ids: &[],
         served: true,
         summary: "simulated TCSPC SPAD camera",
+    },
+    DriverInfo {
+        name: DriverName::PtuReplay,
+        kind: DriverKind::Camera,
+        transport: Transport::File,
+        usb_ids: &[],
+        served: true,
+        summary: "a PicoQuant PTU file (T2 or T3 records) replayed as the camera, paced by its own time tags (docs/ptu.md)",
     },
     DriverInfo {
         name: DriverName::SuperK,

@@ -10,12 +10,22 @@
 //!
 //! ```toml
 //! [devices.spad]
-//! driver = "pf32"          # "pf32" (the vendor's library) | "spad-usb" (USB) | "sim"
+//! driver = "pf32"          # "pf32" (the vendor's library) | "spad-usb" (USB) | "ptu-replay" | "sim"
 //! library = "/opt/photonforce/libPF32_API.so"  # optional: default PF32_API.dll / libPF32_API.so
 //! usb = "1:4"              # optional, bus:address, for the conflict check only
 //!                          # spad-usb and lmm5: id = "VID:PID" (hex) and optional
 //!                          # serial = "...", or usb = "bus:address"; lmm5 also
 //!                          # lines_nm = [640.0, 561.0] (its lines, channel 0 first)
+//!                          # or, a PicoQuant file replayed as the camera (docs/ptu.md):
+//!                          # driver = "ptu-replay"
+//!                          # path = "run.ptu"     # relative to this file's folder
+//!                          # channels = [0, 1]    # optional: channel field of pixel 0, 1, ...
+//!                          #                      # (row-major); default pixel = channel
+//!                          # bin_ps = 4.0         # optional: ps per TDC code, a whole
+//!                          #                      # multiple of the file's resolution
+//!                          # zero_code = 1023     # optional: code of nanotime 0 (counts down)
+//!                          # speed = 1.0          # optional: 1 = paced by the records' time
+//!                          # sync_channel = 0     # optional, T2 files: the sync's channel
 //! [devices.laser]
 //! driver = "superk"        # "superk" (port) | "sim"
 //! port = "/dev/ttyUSB0"
@@ -62,6 +72,9 @@ use file::{
     ApiFile, DeviceFile, DevicesFile, LaserFile, ReconFile, RigFile, StageFile, StorageFile,
 };
 
+/// Pixels of the 32 x 32 SPAD sensor: the most channels a replay maps.
+const SENSOR_PIXELS: usize = 32 * 32;
+
 /// Defaults for optional keys, compiled in from the checked-in file.
 const DEFAULT_TOML: &str = include_str!("../rig-default.toml");
 
@@ -105,17 +118,41 @@ pub struct Device {
     /// The laser lines fitted to a laser combiner (`lines_nm`, LMM5 only; empty otherwise),
     /// in the combiner's line order: channel 0 is the first, the line acquisitions use.
     pub lines_nm: Vec<f64>,
+    /// How a replayed PTU file becomes camera frames (`ptu-replay` only; `None` otherwise).
+    pub replay: Option<ReplayMapping>,
 }
 
 impl Device {
-    /// A device with no laser lines (every driver but the LMM5).
+    /// A device with no laser lines and no replay mapping (every driver but the LMM5 and the
+    /// PTU replay camera).
     pub fn new(driver: DriverName, connection: Connection) -> Self {
         Self {
             driver,
             connection,
             lines_nm: Vec::new(),
+            replay: None,
         }
     }
+}
+
+/// How the `ptu-replay` camera turns a PTU file's records into frames (`docs/ptu.md`,
+/// "Replay"): the keys of its `[devices.spad]` beside `path`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayMapping {
+    /// `channels`: the record channel field of each pixel, pixel 0 first (row-major on the
+    /// 32 x 32 sensor); `None`: pixel = channel field.
+    pub channels: Option<Vec<u8>>,
+    /// `bin_ps`: the time of one TDC code step, ps; a whole multiple of the file's
+    /// resolution, checked when the file is opened. `None`: the file's resolution.
+    pub bin_ps: Option<f64>,
+    /// `zero_code`: the TDC code of a photon at nanotime 0 (codes count down: code =
+    /// zero_code - nanotime / bin_ps). Default 1023, the served time window's.
+    pub zero_code: u16,
+    /// `speed`: replay speed, records' time per wall-clock time (1 = real time).
+    pub speed: f64,
+    /// `sync_channel`: T2 files, the channel whose records are syncs (default: PicoHarp T2
+    /// channel 0; the HydraHarp family marks syncs with special records).
+    pub sync_channel: Option<u8>,
 }
 
 /// How a device is reached.
@@ -144,6 +181,9 @@ pub enum Connection {
     },
     /// Through the laser's own link (NKT Interbus), no port of its own.
     LaserBus,
+    /// A file the driver reads (the PTU replay camera), resolved against the rig file's
+    /// folder when relative.
+    File(PathBuf),
     /// Through the vendor's C library, opened at run time, which finds the device itself.
     VendorLibrary {
         /// The library's path or file name (`.so` or `.dll` alike); `None`: the vendor's own
@@ -329,6 +369,15 @@ pub fn parse_rig(text: &str, source: &Path) -> Result<RigConfig, ConfigErrors> {
         Some(rig) if check.errors.is_empty() => Ok(rig),
         _ => Err(ConfigErrors(check.errors)),
     }
+}
+
+/// The replay camera's keys as read, before checking.
+struct ReplayKeys {
+    channels: Option<Vec<i64>>,
+    bin_ps: Option<f64>,
+    zero_code: Option<i64>,
+    speed: Option<f64>,
+    sync_channel: Option<i64>,
 }
 
 struct Check<'a> {
@@ -593,6 +642,26 @@ impl Check<'_> {
             d.lines_nm,
             "an array of wavelengths in nm, e.g. [488.0, 561.0, 640.0]",
         );
+        let path = self.value(
+            &format!("{prefix}.path"),
+            d.path,
+            "a string, the file's path",
+        );
+        let replay_keys = ReplayKeys {
+            channels: self.value(
+                &format!("{prefix}.channels"),
+                d.channels,
+                "an array of channel numbers, e.g. [0, 1, 2]",
+            ),
+            bin_ps: self.value(&format!("{prefix}.bin_ps"), d.bin_ps, "a number of ps"),
+            zero_code: self.value(&format!("{prefix}.zero_code"), d.zero_code, "an integer"),
+            speed: self.value(&format!("{prefix}.speed"), d.speed, "a number"),
+            sync_channel: self.value(
+                &format!("{prefix}.sync_channel"),
+                d.sync_channel,
+                "an integer",
+            ),
+        };
         let name = name?;
         let found = DriverName::parse(&name).and_then(|n| registry::lookup(kind, n));
         let Some(info) = found else {
@@ -610,6 +679,7 @@ impl Check<'_> {
             ("library", library.is_some()),
             ("id", id.is_some()),
             ("serial", serial.is_some()),
+            ("path", path.is_some()),
         ]
         .iter()
         .filter(|(_, g)| *g)
@@ -635,12 +705,36 @@ impl Check<'_> {
             return None;
         }
         let lines_nm = self.lines_nm(&prefix, info.name, lines)?;
+        let replay = self.replay(&prefix, info.name, replay_keys)?;
+        if transport == Transport::File {
+            let Some(text) = path.map(|p| p.trim().to_owned()).filter(|p| !p.is_empty()) else {
+                self.push(
+                    &format!("{prefix}.path"),
+                    ConfigErrorKind::MissingKey,
+                    format!("missing; driver \"{name}\" needs path = \"FILE.ptu\""),
+                );
+                return None;
+            };
+            let file = Path::new(&text);
+            let path = if file.is_absolute() {
+                file.to_owned()
+            } else {
+                self.file.parent().unwrap_or(Path::new("")).join(file)
+            };
+            return Some(Device {
+                driver: info.name,
+                connection: Connection::File(path),
+                lines_nm,
+                replay,
+            });
+        }
         if matches!(transport, Transport::Usb | Transport::Hid) {
             let connection = self.usb_connection(&prefix, info, usb, id, serial)?;
             return Some(Device {
                 driver: info.name,
                 connection,
                 lines_nm,
+                replay,
             });
         }
         if transport == Transport::VendorLibrary {
@@ -779,6 +873,121 @@ impl Check<'_> {
             );
         }
         parsed
+    }
+
+    /// The replay mapping keys: checked for the PTU replay camera (defaults filled in),
+    /// refused by every other driver.
+    fn replay(
+        &mut self,
+        prefix: &str,
+        driver: DriverName,
+        keys: ReplayKeys,
+    ) -> Option<Option<ReplayMapping>> {
+        if driver != DriverName::PtuReplay {
+            let given = [
+                ("channels", keys.channels.is_some()),
+                ("bin_ps", keys.bin_ps.is_some()),
+                ("zero_code", keys.zero_code.is_some()),
+                ("speed", keys.speed.is_some()),
+                ("sync_channel", keys.sync_channel.is_some()),
+            ];
+            let mut ok = true;
+            for (key, _) in given.iter().filter(|(_, g)| *g) {
+                ok = false;
+                self.push(
+                    &format!("{prefix}.{key}"),
+                    ConfigErrorKind::Conflict,
+                    format!(
+                        "not used with driver \"{driver}\"; only the PTU replay camera \
+                         (\"{}\") maps file records to pixels",
+                        DriverName::PtuReplay
+                    ),
+                );
+            }
+            return ok.then_some(None);
+        }
+        let mut ok = true;
+        let channels = match keys.channels {
+            None => None,
+            Some(list) => {
+                let problem = if list.is_empty() || list.len() > SENSOR_PIXELS {
+                    Some(format!(
+                        "expected 1 to {} channels (one per pixel), got {}",
+                        SENSOR_PIXELS,
+                        list.len()
+                    ))
+                } else if let Some(c) = list.iter().find(|c| !(0..64).contains(*c)) {
+                    Some(format!(
+                        "channel {c} is not a record channel field (0 to 63)"
+                    ))
+                } else {
+                    list.iter()
+                        .enumerate()
+                        .find(|(i, c)| list[..*i].contains(c))
+                        .map(|(i, c)| format!("channel {c} is named twice (pixels {} and {i}); each channel is one pixel", list.iter().position(|x| x == c).unwrap_or(0)))
+                };
+                match problem {
+                    Some(p) => {
+                        self.invalid(&format!("{prefix}.channels"), p);
+                        ok = false;
+                        None
+                    }
+                    None => Some(list.iter().map(|&c| c as u8).collect()),
+                }
+            }
+        };
+        if let Some(b) = keys.bin_ps {
+            if !(b.is_finite() && b > 0.0) {
+                self.invalid(
+                    &format!("{prefix}.bin_ps"),
+                    format!("must be a time > 0 ps, got {b}"),
+                );
+                ok = false;
+            }
+        }
+        let zero_code = match keys.zero_code {
+            None => 1023,
+            Some(z) if (1..=1023).contains(&z) => z as u16,
+            Some(z) => {
+                self.invalid(
+                    &format!("{prefix}.zero_code"),
+                    format!("must be a 10-bit TDC code 1 to 1023, got {z}"),
+                );
+                ok = false;
+                1023
+            }
+        };
+        let speed = match keys.speed {
+            None => 1.0,
+            Some(s) if s.is_finite() && s > 0.0 && s <= 1e9 => s,
+            Some(s) => {
+                self.invalid(
+                    &format!("{prefix}.speed"),
+                    format!("must be > 0 and at most 1e9 (1 = real time), got {s}"),
+                );
+                ok = false;
+                1.0
+            }
+        };
+        let sync_channel = match keys.sync_channel {
+            None => None,
+            Some(c) if (0..64).contains(&c) => Some(c as u8),
+            Some(c) => {
+                self.invalid(
+                    &format!("{prefix}.sync_channel"),
+                    format!("channel {c} is not a record channel field (0 to 63)"),
+                );
+                ok = false;
+                None
+            }
+        };
+        ok.then_some(Some(ReplayMapping {
+            channels,
+            bin_ps: keys.bin_ps,
+            zero_code,
+            speed,
+            sync_channel,
+        }))
     }
 
     /// `lines_nm`: required by a laser combiner (the LMM5), refused by every other driver.

@@ -89,6 +89,13 @@ pub enum Error {
         /// What is missing and what to check.
         what: String,
     },
+    /// A recorded stream (a replayed file) has no more frames: the end of the data, not a
+    /// fault. The engine ends a run on it as finished (`stopped_by` `end_of_data`).
+    #[error("end of data: {what}")]
+    EndOfData {
+        /// What ended, e.g. the file and how many records it held.
+        what: String,
+    },
     /// Any other transport failure.
     #[error("I/O error: {message}")]
     Io {

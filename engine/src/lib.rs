@@ -19,6 +19,7 @@
 pub mod acquire;
 pub mod cases;
 pub mod documents;
+pub mod ptu_replay;
 pub mod report;
 pub mod rig;
 pub mod scan;

@@ -15,6 +15,9 @@
 //! ([`open_pf32`], `allphotons_drivers::device::pf32`): rig.toml's `library`, or the vendor's
 //! library name on the loader path. The simulated library `allphotons-pf32-sim` has the same C
 //! ABI, so the daemon's PF32 path runs in CI through the real loader.
+//!
+//! The PTU replay camera (`driver = "ptu-replay"`, [`open_ptu_replay`]) streams a PicoQuant
+//! file's records as the camera's frames ([`crate::ptu_replay`]).
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -40,6 +43,8 @@ use allphotons_drivers::transport::serial::SerialPortLink;
 use allphotons_drivers::transport::usb::SystemUsb;
 use allphotons_drivers::Result as DeviceResult;
 use allphotons_sim_devices::rig::{SimOptics, SimSource};
+
+use crate::ptu_replay::PtuReplay;
 
 /// Why a device of `rig.toml` could not be opened. Each message names the `[devices.<role>]`
 /// table, the port, library or USB device at fault and what to check; a driver's own error is
@@ -153,7 +158,7 @@ pub fn unsupported(rig: &RigConfig) -> Vec<String> {
     let d = &rig.devices;
     let mut out = Vec::new();
     match d.spad.driver {
-        DriverName::Sim | DriverName::Pf32 | DriverName::SpadUsb => {}
+        DriverName::Sim | DriverName::Pf32 | DriverName::SpadUsb | DriverName::PtuReplay => {}
         other => out.push(not_served("spad", other)),
     }
     match d.laser.driver {
@@ -319,6 +324,7 @@ pub fn open_camera(device: &Device, buses: &Buses) -> RigResult<Option<Box<dyn I
         DriverName::Sim => None,
         DriverName::Pf32 => Some(Box::new(open_pf32(device)?)),
         DriverName::SpadUsb => Some(Box::new(open_spad_usb(device, buses.usb.as_ref())?)),
+        DriverName::PtuReplay => Some(Box::new(open_ptu_replay(device)?)),
         other => {
             return Err(RigError::WrongKind {
                 role: "spad",
@@ -326,6 +332,23 @@ pub fn open_camera(device: &Device, buses: &Buses) -> RigResult<Option<Box<dyn I
                 what: "a camera",
             })
         }
+    })
+}
+
+/// Opens the PTU replay camera of `[devices.spad]` (`path` and the mapping keys): the file's
+/// header is read and checked against the mapping here, so a damaged file is named before the
+/// service starts (`crate::ptu_replay`).
+pub fn open_ptu_replay(device: &Device) -> RigResult<PtuReplay> {
+    let (Connection::File(path), Some(mapping)) = (&device.connection, &device.replay) else {
+        return Err(RigError::Connection {
+            role: "spad".to_owned(),
+            expected: "a file (path = \"FILE.ptu\")",
+            got: format!("{:?}", device.connection),
+        });
+    };
+    PtuReplay::open(path, mapping).map_err(|error| RigError::Open {
+        role: "spad",
+        error,
     })
 }
 
@@ -718,6 +741,7 @@ mod tests {
                     library: Some("/opt/test/libPF32_API.so".into()),
                     usb: None,
                 },
+                Transport::File => Connection::File("/data/test.ptu".into()),
             };
             let device = Device::new(info.name, connection);
             match info.kind {

@@ -39,6 +39,12 @@ pub(crate) struct DeviceFile {
     pub id: Option<Field<String>>,
     pub serial: Option<Field<String>>,
     pub lines_nm: Option<Field<Vec<f64>>>,
+    pub path: Option<Field<String>>,
+    pub channels: Option<Field<Vec<i64>>>,
+    pub bin_ps: Option<Field<f64>>,
+    pub zero_code: Option<Field<i64>>,
+    pub speed: Option<Field<f64>>,
+    pub sync_channel: Option<Field<i64>>,
 }
 
 /// `[stage]`.

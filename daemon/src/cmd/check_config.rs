@@ -61,6 +61,7 @@ fn connection(d: &Device) -> String {
                 None => lib,
             }
         }
+        Connection::File(path) => format!("file {}", path.display()),
         other => format!("{other:?}"),
     }
 }

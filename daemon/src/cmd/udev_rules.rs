@@ -29,7 +29,8 @@ fn subsystem(transport: Transport) -> Option<&'static str> {
         Transport::Usb | Transport::VendorLibrary => Some("usb"),
         Transport::Hid => Some("hidraw"),
         Transport::Serial | Transport::SerialOrLaserBus => Some("tty"),
-        Transport::Sim => None,
+        // A replayed file is no device node.
+        Transport::Sim | Transport::File => None,
     }
 }
 

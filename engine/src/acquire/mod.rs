@@ -907,6 +907,10 @@ fn acquire_loop(
                 Some(ingest::Message::Failed(_)) if target_reached(&counters) => {
                     break End::Done(StoppedBy::PhotonTarget)
                 }
+                Some(ingest::Message::Failed(DeviceError::EndOfData { what })) => {
+                    tracing::info!(message = "The camera's data ended.", what = %what);
+                    break End::Done(StoppedBy::EndOfData);
+                }
                 Some(ingest::Message::Failed(e)) => {
                     break End::Fault(AcquireError::device("camera", "reading frames", e))
                 }

@@ -128,6 +128,8 @@ pub enum StoppedBy {
     PhotonTarget,
     /// Its `until` precision was reached.
     Precision,
+    /// The camera's recorded data ended (a replayed file's last record).
+    EndOfData,
 }
 
 impl StoppedBy {
@@ -137,6 +139,7 @@ impl StoppedBy {
             Self::TimeLimit => "time_limit",
             Self::PhotonTarget => "photon_target",
             Self::Precision => "precision",
+            Self::EndOfData => "end_of_data",
         }
     }
 }
