@@ -230,20 +230,20 @@ pub const DRIVERS: &[DriverInfo] = &[
         summary: "SPAD camera in the project's own USB bulk frame format (docs/protocols.md E), by id or address",
     },
     DriverInfo {
-        name: DriverName::Sim,
-        kind: DriverKind::Camera,
-        transport: Transport::Sim,
-        usb_ids: &[],
-        served: true,
-        summary: "simulated TCSPC SPAD camera",
-    },
-    DriverInfo {
         name: DriverName::PtuReplay,
         kind: DriverKind::Camera,
         transport: Transport::File,
         usb_ids: &[],
         served: true,
         summary: "a PicoQuant PTU file (T2 or T3 records) replayed as the camera, paced by its own time tags (docs/ptu.md)",
+    },
+    DriverInfo {
+        name: DriverName::Sim,
+        kind: DriverKind::Camera,
+        transport: Transport::Sim,
+        usb_ids: &[],
+        served: true,
+        summary: "simulated TCSPC SPAD camera",
     },
     DriverInfo {
         name: DriverName::SuperK,

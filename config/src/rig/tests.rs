@@ -1,6 +1,6 @@
 //! `rig.toml` validation: every bad key named, conflicts, the API token rule, the sim rig.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use super::*;
 
@@ -204,7 +204,7 @@ refresh_hz = -1.0
     };
     assert_eq!(
         message("devices.spad.driver"),
-        "unknown driver \"pf33\"; expected one of \"pf32\", \"spad-usb\", \"sim\""
+        "unknown driver \"pf33\"; expected one of \"pf32\", \"spad-usb\", \"ptu-replay\", \"sim\""
     );
     assert_eq!(
         message("devices.laser.port"),
@@ -412,6 +412,7 @@ fn every_registered_driver_is_accepted_for_its_role_and_only_there() {
                     format!("usb = \"1:9\"\n{lines}")
                 }
                 Transport::VendorLibrary => "library = \"libTEST9.so\"\n".to_owned(),
+                Transport::File => "path = \"test9.ptu\"\n".to_owned(),
             };
             let mut text = String::new();
             for other in DriverKind::ALL {
@@ -638,5 +639,116 @@ fn usb_devices_are_named_by_id_serial_or_address_and_the_lmm5_by_its_lines() {
              its own"
                 .to_owned()
         )]
+    );
+}
+
+#[test]
+fn the_ptu_replay_takes_a_path_and_its_mapping_keys_and_no_other_driver_does() {
+    let rig = |spad: &str| format!("[devices.spad]\n{spad}[devices.laser]\ndriver = \"sim\"\n");
+    // Defaults: pixel = channel, the file's resolution, code 1023 at nanotime 0, real time;
+    // a relative path is the rig file's neighbour.
+    let r = parse_rig(
+        &rig("driver = \"ptu-replay\"\npath = \"data/a.ptu\"\n"),
+        Path::new("/lab/rigs/rig.toml"),
+    )
+    .unwrap();
+    assert_eq!(r.devices.spad.driver, DriverName::PtuReplay);
+    assert_eq!(
+        r.devices.spad.connection,
+        Connection::File(PathBuf::from("/lab/rigs/data/a.ptu"))
+    );
+    assert_eq!(
+        r.devices.spad.replay,
+        Some(ReplayMapping {
+            channels: None,
+            bin_ps: None,
+            zero_code: 1023,
+            speed: 1.0,
+            sync_channel: None,
+        })
+    );
+    let r = parse(&rig(
+        "driver = \"ptu-replay\"\npath = \"/data/b.ptu\"\nchannels = [3, 0]\nbin_ps = 16.0\n\
+         zero_code = 900\nspeed = 10.0\nsync_channel = 2\n",
+    ))
+    .unwrap();
+    assert_eq!(r.devices.spad.connection, Connection::File("/data/b.ptu".into()));
+    assert_eq!(
+        r.devices.spad.replay,
+        Some(ReplayMapping {
+            channels: Some(vec![3, 0]),
+            bin_ps: Some(16.0),
+            zero_code: 900,
+            speed: 10.0,
+            sync_channel: Some(2),
+        })
+    );
+    assert_eq!(
+        problems(&rig("driver = \"ptu-replay\"\n")),
+        [(
+            "devices.spad.path".to_owned(),
+            "missing; driver \"ptu-replay\" needs path = \"FILE.ptu\"".to_owned()
+        )]
+    );
+    assert_eq!(
+        problems(&rig(
+            "driver = \"ptu-replay\"\npath = \"a.ptu\"\nchannels = [1, 64, 1]\nbin_ps = -1.0\n\
+             zero_code = 1024\nspeed = 0.0\nsync_channel = 70\n"
+        )),
+        [
+            (
+                "devices.spad.channels".to_owned(),
+                "channel 64 is not a record channel field (0 to 63)".to_owned()
+            ),
+            (
+                "devices.spad.bin_ps".to_owned(),
+                "must be a time > 0 ps, got -1".to_owned()
+            ),
+            (
+                "devices.spad.zero_code".to_owned(),
+                "must be a 10-bit TDC code 1 to 1023, got 1024".to_owned()
+            ),
+            (
+                "devices.spad.speed".to_owned(),
+                "must be > 0 and at most 1e9 (1 = real time), got 0".to_owned()
+            ),
+            (
+                "devices.spad.sync_channel".to_owned(),
+                "channel 70 is not a record channel field (0 to 63)".to_owned()
+            ),
+        ]
+    );
+    let twice = problems(&rig(
+        "driver = \"ptu-replay\"\npath = \"a.ptu\"\nchannels = [1, 2, 1]\n",
+    ));
+    assert_eq!(
+        twice[0].1,
+        "channel 1 is named twice (pixels 0 and 2); each channel is one pixel"
+    );
+    // The mapping keys and path belong to the replay alone.
+    let other = problems(&rig("driver = \"sim\"\npath = \"a.ptu\"\n"));
+    assert_eq!(
+        other,
+        [(
+            "devices.spad.path".to_owned(),
+            "not used with driver \"sim\"; a simulated device takes no connection".to_owned()
+        )]
+    );
+    assert_eq!(
+        problems(&rig("driver = \"sim\"\nspeed = 2.0\nchannels = [0]\n")),
+        [
+            (
+                "devices.spad.channels".to_owned(),
+                "not used with driver \"sim\"; only the PTU replay camera (\"ptu-replay\") maps \
+                 file records to pixels"
+                    .to_owned()
+            ),
+            (
+                "devices.spad.speed".to_owned(),
+                "not used with driver \"sim\"; only the PTU replay camera (\"ptu-replay\") maps \
+                 file records to pixels"
+                    .to_owned()
+            ),
+        ]
     );
 }
