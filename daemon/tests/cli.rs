@@ -583,7 +583,7 @@ fn udev_rules_cover_every_registered_usb_id() {
             Transport::Usb | Transport::VendorLibrary => "usb",
             Transport::Hid => "hidraw",
             Transport::Serial | Transport::SerialOrLaserBus => "tty",
-            Transport::Sim => continue,
+            Transport::Sim | Transport::File => continue,
         };
         for id in d.usb_ids {
             let mut m = format!(

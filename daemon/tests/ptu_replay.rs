@@ -29,7 +29,8 @@ const GEOMETRY: &str =
 
 /// A hand-built PTU file: the header tags, `Header_End`, the records (little-endian u32).
 fn ptu(code: u32, claimed: usize, global_s: f64, res_s: f64, records: &[u32]) -> Vec<u8> {
-    let mut b = b"PQTTTR\0\01.0.00\0\0".to_vec();
+    let mut b = b"PQTTTR\0\0".to_vec();
+    b.extend_from_slice(b"1.0.00\0\0");
     let mut tag = |name: &str, kind: u32, value: u64| {
         let mut id = [0u8; 32];
         id[..name.len()].copy_from_slice(name.as_bytes());

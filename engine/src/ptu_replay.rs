@@ -507,7 +507,8 @@ mod tests {
         res_s: f64,
         records: &[u32],
     ) -> Vec<u8> {
-        let mut b = b"PQTTTR\0\01.0.00\0\0".to_vec();
+        let mut b = b"PQTTTR\0\0".to_vec();
+        b.extend_from_slice(b"1.0.00\0\0");
         let mut tag = |name: &str, kind: u32, value: u64| {
             let mut id = [0u8; 32];
             id[..name.len()].copy_from_slice(name.as_bytes());

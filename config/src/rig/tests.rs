@@ -672,7 +672,10 @@ fn the_ptu_replay_takes_a_path_and_its_mapping_keys_and_no_other_driver_does() {
          zero_code = 900\nspeed = 10.0\nsync_channel = 2\n",
     ))
     .unwrap();
-    assert_eq!(r.devices.spad.connection, Connection::File("/data/b.ptu".into()));
+    assert_eq!(
+        r.devices.spad.connection,
+        Connection::File("/data/b.ptu".into())
+    );
     assert_eq!(
         r.devices.spad.replay,
         Some(ReplayMapping {
