@@ -667,6 +667,50 @@ mod tests {
     }
 
     #[test]
+    fn picoharp_t2_photons_are_timed_from_the_last_sync() {
+        // PicoHarp T2: channel 4 bits, time tag 28 (4 ps units here); channel 0 is the sync;
+        // channel 15 with low bits 0 is an overflow of 210 698 240 units.
+        let ph = |channel: u32, t: u32| (channel << 28) | t;
+        let records = [
+            ph(1, 50), // before the first sync: no nanotime
+            ph(0, 1000),
+            ph(1, 1040),
+            ph(2, 1100),
+            ph(0, 2_000_000),
+            ph(1, 2_000_007),
+            ph(15, 0),
+            ph(0, 5),
+            ph(3, 5 + 1023), // nanotime 1023: past code 1
+            ph(3, 5 + 1022),
+        ];
+        let (_dir, path) = write(&ptu(0x0001_0203, records.len(), 4e-12, 4e-12, &records));
+        let mut camera = PtuReplay::open(&path, &mapping(None, None, 1.0)).unwrap();
+        camera.start().unwrap();
+        let (counts, _, _, end) = drain(&mut camera);
+        assert!(matches!(end, DeviceError::EndOfData { .. }), "{end}");
+        let mut expected = vec![0u32; PIXELS * TDC_CODES];
+        expected[TDC_CODES + 1023 - 40] += 1;
+        expected[2 * TDC_CODES + 1023 - 100] += 1;
+        expected[TDC_CODES + 1023 - 7] += 1;
+        expected[3 * TDC_CODES + 1] += 1;
+        assert_eq!(counts, expected);
+        assert_eq!(
+            (
+                camera.before_first_sync(),
+                camera.beyond_codes(),
+                camera.unmapped()
+            ),
+            (1, 1, 0)
+        );
+        // T3 files time photons from the sync already: a sync channel is refused.
+        let (_dir, t3) = write(&ptu(0x0001_0303, 0, 1e-6, 4e-12, &[]));
+        let mut m = mapping(None, None, 1.0);
+        m.sync_channel = Some(0);
+        let e = PtuReplay::open(&t3, &m).unwrap_err().to_string();
+        assert!(e.contains("sync_channel 0 is for T2 files"), "{e}");
+    }
+
+    #[test]
     fn damaged_files_name_the_file_and_the_byte_offset() {
         // An undefined special record (channel 20) after two photons: they are delivered, then
         // the reader's error.
