@@ -143,11 +143,13 @@ impl PtuReplay {
                 ),
             });
         }
-        if !(header.global_resolution_s.is_finite() && header.global_resolution_s > 0.0) {
+        // A sync period (T3) or time-tag unit (T2) of more than a second is no TCSPC file;
+        // refusing it also keeps every record's time within what a Duration holds.
+        if !(header.global_resolution_s > 0.0 && header.global_resolution_s <= 1.0) {
             return Err(DeviceError::Unavailable {
                 what: format!(
-                    "PTU replay: {}: MeasDesc_GlobalResolution is {} s; the records cannot be \
-                     paced without a time unit",
+                    "PTU replay: {}: MeasDesc_GlobalResolution is {} s, not a time unit in \
+                     (0, 1] s; the records cannot be paced",
                     path.display(),
                     header.global_resolution_s
                 ),
@@ -329,7 +331,9 @@ impl PtuReplay {
                 frame_end
             }
         };
-        s.ready = Some(Duration::from_secs_f64((due_s / speed).max(0.0)));
+        // Never panics on a time the file makes absurd: such a frame is simply never due.
+        s.ready =
+            Some(Duration::try_from_secs_f64((due_s / speed).max(0.0)).unwrap_or(Duration::MAX));
         self.stream = Some(s);
     }
 }
@@ -744,6 +748,15 @@ mod tests {
                 && e.contains(
                     "claims 3 records (12 bytes) but only 4 bytes follow Header_End at byte offset"
                 ),
+            "{e}"
+        );
+        // A time unit no TCSPC file has (10 s per sync) is refused before any record is read.
+        let (_dir, slow) = write(&ptu(0x0001_0303, 1, 10.0, 4e-12, &[pico(0, 1, 1)]));
+        let e = PtuReplay::open(&slow, &mapping(None, None, 1.0))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("MeasDesc_GlobalResolution is 10 s, not a time unit in (0, 1] s"),
             "{e}"
         );
         // A file that shrinks after start: the record where it ends is named.
