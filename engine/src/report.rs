@@ -9,8 +9,8 @@ use allphotons_files::provenance::Provenance;
 use allphotons_files::{folder, npy, png};
 use allphotons_recon::scatter::misfit::normal_upper_quantile;
 use allphotons_recon::scatter::{
-    reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, Reconstruction,
-    RecrossingTest, Settings, TargetSolver, Weights, RECROSSING_TOLERANCE,
+    reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, RecrossingTest, Reconstruction, RECROSSING_TOLERANCE,
+    Settings, TargetSolver, Weights,
 };
 use allphotons_runstore::RunStore;
 use anyhow::Context;
@@ -232,16 +232,8 @@ fn model_dependence(fits: &[(ReconModel, Fit)], kept: usize) -> Vec<String> {
     let k = &fits[kept].1.rec;
     let critical = normal_upper_quantile(k.misfit_test.false_alarm / 4.0);
     let params: [(&str, fn(&Reconstruction) -> (f64, f64), f64); 2] = [
-        (
-            "mu_s'",
-            |r| (r.mu_s_prime, r.mu_s_prime_sigma_per_mm),
-            RECROSSING_TOLERANCE[0],
-        ),
-        (
-            "mu_a",
-            |r| (r.mu_a, r.mu_a_sigma_per_mm),
-            RECROSSING_TOLERANCE[1],
-        ),
+        ("mu_s'", |r| (r.mu_s_prime, r.mu_s_prime_sigma_per_mm), RECROSSING_TOLERANCE[0]),
+        ("mu_a", |r| (r.mu_a, r.mu_a_sigma_per_mm), RECROSSING_TOLERANCE[1]),
     ];
     let mut reasons = Vec::new();
     for (param, value, tolerance) in params {
@@ -255,11 +247,7 @@ fn model_dependence(fits: &[(ReconModel, Fit)], kept: usize) -> Vec<String> {
                 let apart = (v - o).abs() > critical * sv.hypot(so)
                     && (v - o).abs() > tolerance * v.abs().max(o.abs());
                 apart.then(|| {
-                    format!(
-                        "{}/{} {o:.4}/mm",
-                        m.model.name(),
-                        f.settings.background.name()
-                    )
+                    format!("{}/{} {o:.4}/mm", m.model.name(), f.settings.background.name())
                 })
             })
             .collect();

@@ -39,7 +39,7 @@ pub use recrossing::{
     recrossing_test, sheet_contrast, FittedMedium, RecrossingTest, RECROSSING_TOLERANCE,
     SHEET_CONTRAST_LIMIT,
 };
-pub use target::{NoiseCheck, WeightChoice, Weights};
 pub use uncertainty::{medium_sigmas, MuASource};
+pub use target::{NoiseCheck, WeightChoice, Weights};
 pub mod illum;
 pub mod synth;

@@ -586,12 +586,7 @@ impl Forward {
         let z = self.source_image(t);
         self.apply_lateral(p, which, &z, &mut out);
         if which == Component::Value {
-            if let Some((d, mu_a)) = self
-                .sheet_defect
-                .lock()
-                .expect("sheet defect lock")
-                .as_ref()
-            {
+            if let Some((d, mu_a)) = self.sheet_defect.lock().expect("sheet defect lock").as_ref() {
                 let c = self.optics(p.mu_a, p.mu_s_prime).c;
                 for (tb, (o, d)) in out.chunks_mut(npix).zip(d.chunks(npix)).enumerate() {
                     let f = (-(p.mu_a - mu_a) * c * g.bin_centre(tb)).exp();

@@ -7,20 +7,21 @@
 use super::baseline::{closed_form, early_photons, time_averaged, ClosedForm, EarlyPhotons};
 use super::estimate::{
     evidence_sigma, fit_medium_lm_with_floor, fit_mu_s_rmsprop_with_floor, late_slope,
-    linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit, RmsProp, SlopeFit,
+    linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit,
+    RmsProp, SlopeFit,
 };
 use super::metrics::normalise;
 use super::misfit::{misfit_test, MisfitTest};
 use super::model::{Forward, ModelKind};
-use super::recrossing::{
-    recrossing_test, sheet_contrast, FittedMedium, RecrossingTest, RECROSSING_TOLERANCE,
-    SHEET_CONTRAST_LIMIT,
-};
 use super::target::{
     admm, admm_checked, admm_weights, tikhonov, tikhonov_checked, AdmmState, LinearProblem,
     WeightChoice, Weights,
 };
 use super::transfer::Need;
+use super::recrossing::{
+    recrossing_test, sheet_contrast, FittedMedium, RecrossingTest, RECROSSING_TOLERANCE,
+    SHEET_CONTRAST_LIMIT,
+};
 use super::uncertainty::{medium_sigmas, MuASource};
 
 /// Errors of the reconstruction.

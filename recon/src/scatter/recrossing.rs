@@ -130,12 +130,7 @@ pub fn recrossing_test(
     });
     let ts = fraction_clear(t)?;
     let g = forward.grid();
-    let resolved = smoothed(
-        &ts,
-        g.ny,
-        g.nx,
-        RESOLVED_FRACTION * forward.scene.d2_mm / g.pitch_mm,
-    );
+    let resolved = smoothed(&ts, g.ny, g.nx, RESOLVED_FRACTION * forward.scene.d2_mm / g.pitch_mm);
     // the mean over the camera's field, where the light that reaches the camera crosses the
     // sheet, not over the lateral domain (a zero-padded domain adds as much opaque sheet again
     // around the field, which the light reaching the camera barely meets)

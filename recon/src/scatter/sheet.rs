@@ -43,10 +43,10 @@
 //! solved by forward substitution, with derivatives in mu_s' and mu_a by differentiating the
 //! substitution (forward mode), so they are exact for the discrete model.
 
-use super::fft2::Fft2;
 use super::grid::Grid;
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::Optics;
+use super::fft2::Fft2;
 use super::transfer::{axis_spectra, Need, Spectrum, TimeFft};
 use rustfft::num_complex::Complex64;
 
@@ -463,13 +463,7 @@ pub(crate) fn exact_exit_flux(
     let active: Vec<bool> = zc.iter().map(|&v| v < CLEAR).collect();
     let e: Vec<f64> = zc
         .iter()
-        .map(|&v| {
-            if v < CLEAR {
-                v / (kappa0 * (1.0 - v))
-            } else {
-                0.0
-            }
-        })
+        .map(|&v| if v < CLEAR { v / (kappa0 * (1.0 - v)) } else { 0.0 })
         .collect();
     let zero = Complex64::new(0.0, 0.0);
     let mut tmp = Vec::new();
@@ -487,11 +481,7 @@ pub(crate) fn exact_exit_flux(
         buf.iter_mut().zip(c0).for_each(|(b, w)| *b *= w);
         fft2.inverse(buf, tmp);
         for i in 0..nl {
-            out[i] = if active[i] {
-                buf[i].re + e[i] * x[i]
-            } else {
-                0.0
-            };
+            out[i] = if active[i] { buf[i].re + e[i] * x[i] } else { 0.0 };
         }
     };
     let any_active = active.iter().any(|&a| a);
@@ -500,10 +490,7 @@ pub(crate) fn exact_exit_flux(
         let mut hs = vec![zero; nl];
         let mut hk = vec![zero; nl];
         for m in 0..n {
-            let (s_row, k_row) = (
-                &sw[(n - m) * nl..(n - m + 1) * nl],
-                &kw[(n - m) * nl..(n - m + 1) * nl],
-            );
+            let (s_row, k_row) = (&sw[(n - m) * nl..(n - m + 1) * nl], &kw[(n - m) * nl..(n - m + 1) * nl]);
             let sm = &sig_hat[m * nl..(m + 1) * nl];
             for i in 0..nl {
                 hs[i] += sm[i] * s_row[i];
@@ -513,13 +500,7 @@ pub(crate) fn exact_exit_flux(
         if any_active {
             fft2.inverse(&mut hs, &mut tmp);
             let rhs: Vec<f64> = (0..nl)
-                .map(|i| {
-                    if active[i] {
-                        k.phi_inc[n].v - hs[i].re
-                    } else {
-                        0.0
-                    }
-                })
+                .map(|i| if active[i] { k.phi_inc[n].v - hs[i].re } else { 0.0 })
                 .collect();
             conjugate_gradients(&apply, &rhs, &mut sigma, &mut buf, &mut tmp);
             for i in 0..nl {
@@ -884,10 +865,7 @@ mod exact_tests {
                     (false, Lateral::Periodic) => 1e-2,
                     (false, _) => continue,
                 };
-                assert!(
-                    err < bound,
-                    "{lateral:?} Tm {tm}: {err:e} of the clear peak"
-                );
+                assert!(err < bound, "{lateral:?} Tm {tm}: {err:e} of the clear peak");
             }
         }
     }
@@ -920,10 +898,7 @@ mod exact_tests {
         assert!(d[0] > 0.1 * p, "defect {:e} of the peak", d[0] / p);
         // ratios 5.5, 4.5, 4.2 measured: higher orders fade, the second remains
         let ratio = d[2] / d[3];
-        assert!(
-            (3.5..4.5).contains(&ratio),
-            "defect ratio {ratio}, defects {d:?}"
-        );
+        assert!((3.5..4.5).contains(&ratio), "defect ratio {ratio}, defects {d:?}");
         assert!(d[0] / d[1] > ratio, "defects {d:?}");
     }
 }
