@@ -750,6 +750,16 @@ mod tests {
                 ),
             "{e}"
         );
+        // An unknown record type in the header: refused on open, the tag's offset named.
+        let (_dir, unknown) = write(&ptu(0x0001_0309, 0, 1e-6, 4e-12, &[]));
+        let e = PtuReplay::open(&unknown, &mapping(None, None, 1.0))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&unknown.display().to_string())
+                && e.contains("TTResultFormat_TTTRRecType at byte offset 16 holds the unknown record type 0x00010309"),
+            "{e}"
+        );
         // A time unit no TCSPC file has (10 s per sync) is refused before any record is read.
         let (_dir, slow) = write(&ptu(0x0001_0303, 1, 10.0, 4e-12, &[pico(0, 1, 1)]));
         let e = PtuReplay::open(&slow, &mapping(None, None, 1.0))
