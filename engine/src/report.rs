@@ -228,10 +228,13 @@ pub fn run_recon_auto(
 /// one kept on a parameter, by more than its counting noise and the re-crossing test's
 /// tolerance: the counts cannot decide between them, so the kept value rests on the choice of
 /// model. One reason per parameter, naming every disagreeing candidate.
+/// A parameter of a reconstruction with its 1-sigma, 1/mm.
+type ValueAndSigma = fn(&Reconstruction) -> (f64, f64);
+
 fn model_dependence(fits: &[(ReconModel, Fit)], kept: usize) -> Vec<String> {
     let k = &fits[kept].1.rec;
     let critical = normal_upper_quantile(k.misfit_test.false_alarm / 4.0);
-    let params: [(&str, fn(&Reconstruction) -> (f64, f64), f64); 2] = [
+    let params: [(&str, ValueAndSigma, f64); 2] = [
         (
             "mu_s'",
             |r| (r.mu_s_prime, r.mu_s_prime_sigma_per_mm),

@@ -704,7 +704,9 @@ pub fn reconstruct(
     }
     let contrast =
         (forward.scene.model == ModelKind::PerforatedSheet).then(|| sheet_contrast(forward, &t));
-    if let Some(c) = contrast.filter(|c| !settings.exact_sheet && !(*c <= SHEET_CONTRAST_LIMIT)) {
+    if let Some(c) =
+        contrast.filter(|c| !settings.exact_sheet && (c.is_nan() || *c > SHEET_CONTRAST_LIMIT))
+    {
         low.push(format!(
             "model validity in mu_s' and mu_a: the mask departs from its mean sheet ({:.2} clear) \
              by {c:.1} x that mean (rms), beyond the {SHEET_CONTRAST_LIMIT} up to which the \

@@ -213,7 +213,7 @@ fn slope_mu_a(sheet: &Forward, fit: &SlopeFit, mu_s: f64, t: &[f64], mode: MuAMo
 /// output the weighted mean of the pixels inside the grid (no wrap, no zero padding); `t`
 /// itself for `sigma` below 0.3 pixels.
 fn smoothed(t: &[f64], ny: usize, nx: usize, sigma: f64) -> Vec<f64> {
-    if !(sigma >= 0.3) || t.len() != ny * nx {
+    if sigma.is_nan() || sigma < 0.3 || t.len() != ny * nx {
         return t.to_vec();
     }
     let reach = (3.0 * sigma).ceil() as isize;

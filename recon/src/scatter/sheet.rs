@@ -636,7 +636,7 @@ fn conjugate_gradients<A>(
         }
         apply(&p, &mut ap, buf, tmp);
         let pap = dot(&p, &ap);
-        if !(pap > 0.0) {
+        if pap.is_nan() || pap <= 0.0 {
             break;
         }
         let alpha = rz / pap;
