@@ -403,6 +403,26 @@ impl Default for Lm {
     }
 }
 
+/// `a (I - P) du`: a derivative of the model response `u` with the linear parameters projected
+/// out (P the projector onto `u`, and onto the constant where the floor is free), times the
+/// amplitude `a`: the Jacobian column of the variable-projection residual (up to its sign).
+pub(crate) fn project_out_linear(vp: &VarPro, du: &[f64]) -> Vec<f64> {
+    let uu: f64 = vp.u.iter().map(|x| x * x).sum::<f64>().max(1e-300);
+    let (u1, nb) = (vp.u.iter().sum::<f64>(), vp.u.len() as f64);
+    let ud: f64 = vp.u.iter().zip(du).map(|(a, d)| a * d).sum();
+    let (c, c1) = if vp.floor_free {
+        let d1: f64 = du.iter().sum();
+        let det = (uu * nb - u1 * u1).max(1e-300);
+        ((nb * ud - u1 * d1) / det, (uu * d1 - u1 * ud) / det)
+    } else {
+        (ud / uu, 0.0)
+    };
+    du.iter()
+        .zip(&vp.u)
+        .map(|(d, u)| vp.amplitude * (d - c * u - c1))
+        .collect()
+}
+
 /// Gauss-Newton / Levenberg-Marquardt on (ln mu_s', ln mu_a) with the amplitude eliminated
 /// (Kaufman's Jacobian of the projected residual).
 pub fn fit_medium_lm(
@@ -436,23 +456,11 @@ pub fn fit_medium_lm_with_floor(
     let mut it = 0;
     while it < opts.max_iterations {
         it += 1;
-        let uu: f64 = vp.u.iter().map(|x| x * x).sum::<f64>().max(1e-300);
-        let (u1, nb) = (vp.u.iter().sum::<f64>(), vp.u.len() as f64);
-        let floor_free = vp.floor_free;
+        // J = -(I - P) A du * scale, P the projector onto u (and the constant, if free)
         let project = |du: Vec<f64>, scale: f64| -> Vec<f64> {
-            // J = -(I - P) A du * scale, P the projector onto u (and the constant, if free)
-            let ud: f64 = vp.u.iter().zip(&du).map(|(a, d)| a * d).sum::<f64>();
-            let (c, c1) = if floor_free {
-                let d1: f64 = du.iter().sum();
-                let det = (uu * nb - u1 * u1).max(1e-300);
-                ((nb * ud - u1 * d1) / det, (uu * d1 - u1 * ud) / det)
-            } else {
-                (ud / uu, 0.0)
-            };
-            du.iter()
-                .zip(&vp.u)
-                .map(|(d, a)| -vp.amplitude * (d - c * a - c1) * scale)
-                .collect()
+            let mut j = project_out_linear(&vp, &du);
+            j.iter_mut().for_each(|x| *x *= -scale);
+            j
         };
         let (_, ds) = varpro_gradient(forward, &vp, t, Component::DMuSp);
         let js = project(ds, musp);

@@ -219,7 +219,7 @@ impl Forward {
         let z = self.source_image(t);
         let uniform = vec![tm; z.len()];
         let exact = |z: &[f64]| {
-            sheet::exact_exit_flux(g, &self.time, &self.fft2, o, d1, d2, self.t_end(), z)
+            sheet::exact_exit_flux(g, &self.time, &self.fft2, o, d1, d2, self.t_end(), z, true)
         };
         let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
         let first = |z: &[f64]| {

@@ -414,24 +414,11 @@ fn spectrum(
 /// about a uniform sheet is that model's H (see [`pieces`]). Plane-wave illumination. Cost on
 /// 32 x 32 periodic x 64 bins at 4 samples per bin: two history sums of `nf^2 / 2` products per
 /// frequency.
+///
+/// `scalar_if_uniform`: solve a uniform sheet by the scalar k = 0 recursion (the same
+/// equations, one frequency) instead of the lateral steps (which the tests hold to it).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn exact_exit_flux(
-    grid: &Grid,
-    time: &TimeFft,
-    fft2: &Fft2,
-    o: Optics,
-    d1: f64,
-    d2: f64,
-    t_end: f64,
-    z: &[f64],
-) -> Vec<f64> {
-    solve_sheet(grid, time, fft2, o, d1, d2, t_end, z, true)
-}
-
-/// [`exact_exit_flux`]; `scalar_if_uniform`: solve a uniform sheet by the scalar k = 0
-/// recursion (the same equations, one frequency) instead of the lateral steps.
-#[allow(clippy::too_many_arguments)]
-fn solve_sheet(
     grid: &Grid,
     time: &TimeFft,
     fft2: &Fft2,
@@ -848,7 +835,7 @@ mod consistency {
 
 #[cfg(test)]
 mod exact_tests {
-    use super::{exact_exit_flux, solve_sheet};
+    use super::exact_exit_flux;
     use crate::scatter::grid::{Lateral, Outside};
     use crate::scatter::model::tests::small_scene;
     use crate::scatter::model::{Forward, ModelKind};
@@ -914,9 +901,9 @@ mod exact_tests {
             for tm in [1.0, 0.5, 0.0] {
                 f.set_sheet_reference(tm);
                 let z = vec![tm; ly * lx];
-                let exact = exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z);
+                let exact = exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z, true);
                 // the lateral steps give the scalar recursion's numbers for a uniform sheet
-                let stepped = solve_sheet(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z, false);
+                let stepped = exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z, false);
                 let steps = max_diff(&exact, &stepped) / p;
                 assert!(steps < 1e-9, "{lateral:?} Tm {tm}: steps {steps:e}");
                 let pieces = f.pieces(mu_a, mu_s);

@@ -7,7 +7,7 @@
 //! sensitivities to every count; with the counts' covariance `C` about the model, the
 //! covariance of any linear combination `w . d theta` is `(w I) C (w I)^T`.
 
-use super::estimate::{varpro, varpro_gradient, SlopeFit};
+use super::estimate::{project_out_linear, varpro, varpro_gradient, SlopeFit};
 use super::model::Forward;
 use super::pipeline::{mu_a_estimates, MuAMode};
 use super::transfer::{Component, Need};
@@ -63,23 +63,7 @@ impl<'a> Linearised<'a> {
         let vp = varpro(forward, t, b, mu_a, mu_s_prime, Need::ALL, background);
         let (_, du_s) = varpro_gradient(forward, &vp, t, Component::DMuSp);
         let (_, du_a) = varpro_gradient(forward, &vp, t, Component::DMuA);
-        // J = a (I - Pi) du, Pi the projector onto u (and the constant when the floor is free)
-        let uu: f64 = vp.u.iter().map(|x| x * x).sum::<f64>().max(1e-300);
-        let (u1, nb) = (vp.u.iter().sum::<f64>(), vp.u.len() as f64);
-        let project = |du: &[f64]| -> Vec<f64> {
-            let ud = dot(&vp.u, du);
-            let (c, c1) = if vp.floor_free {
-                let d1: f64 = du.iter().sum();
-                let det = (uu * nb - u1 * u1).max(1e-300);
-                ((nb * ud - u1 * d1) / det, (uu * d1 - u1 * ud) / det)
-            } else {
-                (ud / uu, 0.0)
-            };
-            du.iter()
-                .zip(&vp.u)
-                .map(|(d, u)| vp.amplitude * (d - c * u - c1))
-                .collect()
-        };
+        let project = |du: &[f64]| project_out_linear(&vp, du);
         let js = project(&du_s);
         let ja = project(&du_a);
         let var =
