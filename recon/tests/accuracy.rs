@@ -163,9 +163,20 @@ fn quality_degrades_smoothly_with_photon_budget() {
             // default relative L1/TV weights) leaves ~5 % excess misfit there, ~4 sigma. The
             // excess grows like the counts and the noise like their square root, so at 5e4
             // counts and below (the other budgets here) it is far inside the noise.
+            // The re-crossing test fires at every budget here, and must: these counts are drawn
+            // from the full slab itself, a mask that light crosses once, which no real mask is;
+            // counting the re-crossings of this mostly opaque mask would move mu_a far.
+            let recrossing = |l: &String| l.contains("re-crosses the mask");
+            assert!(
+                r.recrossing_test.as_ref().is_some_and(|t| t.moved.contains(&"mu_a"))
+                    && r.low_confidence.iter().any(recrossing),
+                "{photons} photons: the re-crossing test did not name mu_a: {:?}",
+                r.recrossing_test
+            );
             let other: Vec<&String> = r
                 .low_confidence
                 .iter()
+                .filter(|l| !recrossing(l))
                 .filter(|l| !(photons >= 5e6 && l.starts_with("model bias")))
                 .collect();
             assert!(
