@@ -168,7 +168,9 @@ fn quality_degrades_smoothly_with_photon_budget() {
             // counting the re-crossings of this mostly opaque mask would move mu_a far.
             let recrossing = |l: &String| l.contains("re-crosses the mask");
             assert!(
-                r.recrossing_test.as_ref().is_some_and(|t| t.moved.contains(&"mu_a"))
+                r.recrossing_test
+                    .as_ref()
+                    .is_some_and(|t| t.moved.contains(&"mu_a"))
                     && r.low_confidence.iter().any(recrossing),
                 "{photons} photons: the re-crossing test did not name mu_a: {:?}",
                 r.recrossing_test

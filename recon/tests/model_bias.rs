@@ -109,8 +109,13 @@ fn model_bias_flag_scales_with_the_replay_dispersion() {
     );
     assert!((0.93..=1.06).contains(&t.statistic), "{t:?}");
     assert!(!t.biased && t.p_value > 1e-3, "{t:?}");
+    // The misfit test's own reason (these counts come from the full slab with a mostly opaque
+    // mask, a mask light crosses once, so the re-crossing test names mu_a here by design:
+    // `recon/tests/accuracy.rs` asserts that).
     assert!(
-        !r.low_confidence.iter().any(|l| l.contains("model bias")),
+        !r.low_confidence
+            .iter()
+            .any(|l| l.starts_with("model bias: misfit")),
         "{:?}",
         r.low_confidence
     );
@@ -122,7 +127,10 @@ fn model_bias_flag_scales_with_the_replay_dispersion() {
     );
     assert!(tu.biased && tu.z > 100.0, "{tu:?}");
     assert!((tu.statistic / phi - t.statistic).abs() < 1e-9 * t.statistic);
-    assert!(u.low_confidence.iter().any(|l| l.contains("model bias")));
+    assert!(u
+        .low_confidence
+        .iter()
+        .any(|l| l.starts_with("model bias: misfit")));
     // Wrong models at the replay's dispersion: the thesis kernel (zero fluence on the physical
     // faces) on index-mismatched data, and mu_a fixed at the naive late slope (eq. 2.16,
     // 20-30 % high in a finite slab, docs/physics-references.md B.4).
@@ -142,7 +150,10 @@ fn model_bias_flag_scales_with_the_replay_dispersion() {
             tw.statistic, tw.z, w.mu_s_prime, w.mu_a
         );
         assert!(tw.biased && tw.z > 3.09, "{name}: {tw:?}");
-        assert!(w.low_confidence.iter().any(|l| l.contains("model bias")));
+        assert!(w
+            .low_confidence
+            .iter()
+            .any(|l| l.starts_with("model bias: misfit")));
     }
 }
 

@@ -903,7 +903,8 @@ mod exact_tests {
                 let z = vec![tm; ly * lx];
                 let exact = exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z, true);
                 // the lateral steps give the scalar recursion's numbers for a uniform sheet
-                let stepped = exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z, false);
+                let stepped =
+                    exact_exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &z, false);
                 let steps = max_diff(&exact, &stepped) / p;
                 assert!(steps < 1e-9, "{lateral:?} Tm {tm}: steps {steps:e}");
                 let pieces = f.pieces(mu_a, mu_s);
