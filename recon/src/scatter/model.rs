@@ -200,7 +200,10 @@ impl Forward {
         self.sheet_reference.store(tm.to_bits(), Ordering::Relaxed);
     }
 
-    /// What the first-order perforated sheet misses at the mask `t` and (mu_a, mu_s'): the
+    /// What the first-order perforated sheet misses at the mask `t` and (mu_a, mu_s'), for
+    /// defect correction (the solvers apply the cheap first-order operator to data corrected by
+    /// the exact model's defect, recomputed each round: Stetter, "The defect correction
+    /// principle and discretization methods", Numer. Math. 29, 425-443, 1978): the
     /// exactly solved sheet ([`sheet::exact_exit_flux`]) less the first-order model, each
     /// taken relative to the uniform mean sheet that the first-order model is exact for,
     /// `N(z) - N(Tm) - (u(T) - u(Tm))`, so that it vanishes for every uniform sheet (T = 1 and

@@ -418,7 +418,7 @@ fn update_target(
 }
 
 /// A dispersion as the noise models take it: at least 1, 1 if not finite.
-fn dispersion(phi: f64) -> f64 {
+pub(super) fn dispersion(phi: f64) -> f64 {
     if phi.is_finite() {
         phi.max(1.0)
     } else {

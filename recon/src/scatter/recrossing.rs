@@ -93,12 +93,13 @@ pub struct FittedMedium<'a> {
 /// structure in T much finer than a quarter of it is the noise's and the prior's, not the
 /// mask's. The mean sheet is read from T smoothed at that scale (Gaussian sigma), so that a
 /// clear slab's pixel noise does not read as opacity: on the shipped clear Monte Carlo slab at
-/// 1e5 counts the mean sheet is 0.61 unsmoothed and about 0.8 smoothed, while a mask "A"
+/// 1e5 counts the mean sheet is 0.61 unsmoothed and 0.75 smoothed, while a mask "A"
 /// reads 0.23 and 0.27.
 const RESOLVED_FRACTION: f64 = 0.25;
 
-/// Rounds of (LM on mu_s', mu_a from the slope) in the refit; the start is the tested fit,
-/// so a few suffice (on the masked Monte Carlo cases the third round moves mu_s' by < 0.1 %).
+/// Rounds of (LM on mu_s', mu_a from the slope) in the refit, which starts from the tested fit.
+/// Not tuned by a convergence study: four rounds, as the first rounds of the schedule move
+/// mu_s' most; the refit's last change is not checked.
 const REFIT_ROUNDS: usize = 4;
 
 /// The re-crossing test of a fit by `forward` (module docs) of the counts `b` with mask `t`
@@ -248,11 +249,12 @@ fn smoothed(t: &[f64], ny: usize, nx: usize, sigma: f64) -> Vec<f64> {
 }
 
 /// Above this rms departure of the mask from its mean sheet, as a fraction of the mean sheet,
-/// the perforated-sheet model's result is flagged: the model is exact for the mean sheet and
-/// first order in the departure, so the terms it drops grow with the departure relative to
-/// the mean; at 0.5 the first dropped term is a quarter of the kept one for a departure of
-/// that size. On the shipped masked-slab Monte Carlo cases (binary masks, contrast 1-4) its
-/// mu_s' came out 10-19 % high.
+/// a first-order perforated-sheet result is flagged. The model is exact for the mean sheet and
+/// first order in the departure, so what it drops grows with the departure over the mean; the
+/// limit 0.5 is a chosen threshold, not derived: measured, binary masks have contrast 1-4, and
+/// there the first-order sheet's mu_s' came out 7-19 % high on the shipped masked-slab Monte
+/// Carlo cases, and its defect (what the exact sheet adds) falls by 4.2-5.5x per halving of the
+/// departure (`sheet::exact_tests`).
 pub const SHEET_CONTRAST_LIMIT: f64 = 0.5;
 
 /// The rms departure of the mask `t` (the model's fraction-clear units, clamped to [0, 1];

@@ -9,7 +9,7 @@
 
 use super::estimate::{project_out_linear, varpro, varpro_gradient, SlopeFit};
 use super::model::Forward;
-use super::pipeline::{mu_a_estimates, MuAMode};
+use super::pipeline::{self, mu_a_estimates, MuAMode};
 use super::transfer::{Component, Need};
 
 /// Where the schedule's mu_a comes from, for [`medium_sigmas`].
@@ -55,11 +55,7 @@ impl<'a> Linearised<'a> {
         background: bool,
         dispersion: f64,
     ) -> Self {
-        let phi = if dispersion.is_finite() {
-            dispersion.max(1.0)
-        } else {
-            1.0
-        };
+        let phi = pipeline::dispersion(dispersion);
         let vp = varpro(forward, t, b, mu_a, mu_s_prime, Need::ALL, background);
         let (_, du_s) = varpro_gradient(forward, &vp, t, Component::DMuSp);
         let (_, du_a) = varpro_gradient(forward, &vp, t, Component::DMuA);
