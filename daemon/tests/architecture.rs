@@ -141,10 +141,12 @@ fn each_crate_knows_less_than_the_one_above_it() {
                 "clap",
             ],
         ),
-        // The engine runs the rig: no HTTP, no async runtime, no command line.
+        // The engine runs the rig: no HTTP, no async runtime, no command line; and its errors
+        // are typed (thiserror enums per module), so `anyhow` stays with the command line.
         (
             "allphotons-engine",
             &[
+                "anyhow",
                 "axum",
                 "hyper",
                 "tokio",

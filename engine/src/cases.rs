@@ -6,24 +6,132 @@
 use std::path::{Path, PathBuf};
 
 use allphotons_config::{
-    parse_tag_scene, Illumination, Irf, MaskOutsideFov, Medium, NoiseName, ScatterScene, Sensor,
-    TagScene, Truth, WallGeometry,
+    parse_tag_scene, ConfigErrors, Illumination, Irf, MaskOutsideFov, Medium, NoiseName,
+    ScatterScene, Sensor, TagScene, Truth, WallGeometry,
 };
-use allphotons_files::{folder, npy};
+use allphotons_files::{folder, npy, IoError};
 use allphotons_recon::localize::omp::VoxelGrid;
 use allphotons_recon::localize::synth::{render, FloorClutter, ReflectorClutter, Scene, Tag};
 use allphotons_recon::localize::{
-    Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeOptions, NoiseModel,
-    Normals, Reflector, Vec3, Wall,
+    Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeError, LocalizeOptions,
+    NoiseModel, Normals, Reflector, Vec3, Wall,
 };
 use allphotons_recon::scatter::synth::{expected_counts, mask, poisson_draw, MaskShape, SynthSpec};
 use allphotons_recon::scatter::Forward;
-use anyhow::Context;
 use ndarray::{Array2, Array3};
 use rand::SeedableRng;
 use serde_json::json;
 
-use crate::scatter_setup::{from_tyx, slab_scene, ReconModel};
+use crate::scatter_setup::{from_tyx, slab_scene, ReconModel, SceneError};
+
+/// Why a case folder could not be written or read. Each message names the flag (for the
+/// values of [`SynthScatter`] and [`SynthTags`], which are the flags' values), the file or the
+/// `scene.toml` key at fault; a cause is part of the message (not a `source`).
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CaseError {
+    /// A parameter is out of range; the message names its flag and the value.
+    #[error("{message}")]
+    Flag {
+        /// The flag, without its dashes (`photons`, `positions`, `side-wall-x`).
+        flag: &'static str,
+        /// What is wrong, as the operator reads it.
+        message: String,
+    },
+    /// The mask file does not have the folder's pixel grid.
+    #[error("mask {path} has shape {shape:?}, expected {expected:?} to match --pixels")]
+    MaskShape {
+        /// The mask file, as given.
+        path: String,
+        /// Its shape.
+        shape: (usize, usize),
+        /// The shape `--pixels` asks for.
+        expected: (usize, usize),
+    },
+    /// A scene (the one synthesised, or a tag folder's `scene.toml`) does not validate; each
+    /// problem names the file and key.
+    #[error("{0}")]
+    Scene(ConfigErrors),
+    /// The scene and model do not make a numerical scene.
+    #[error("{0}")]
+    Model(#[from] SceneError),
+    /// A file could not be read or written (the files crate's error names it).
+    #[error("{0}")]
+    File(#[from] IoError),
+    /// The localization model refused the wall, tags or image.
+    #[error("{0}")]
+    Localize(#[from] LocalizeError),
+    /// An array does not have the shape it was built for.
+    #[error("{0}")]
+    Shape(#[from] ndarray::ShapeError),
+    /// A tag folder's `scene.toml` could not be read.
+    #[error(
+        "{}: cannot read the scene file; a tag folder needs image.npy and scene.toml: {error}",
+        path.display()
+    )]
+    SceneFile {
+        /// `scene.toml`.
+        path: PathBuf,
+        /// The operating system's error.
+        error: std::io::Error,
+    },
+    /// A file of a tag folder does not fit the others.
+    #[error("{}: {message}", path.display())]
+    Folder {
+        /// The file at fault.
+        path: PathBuf,
+        /// What does not fit.
+        message: String,
+    },
+    /// A `scene.toml` table the localization model refuses.
+    #[error("{}: {key}: {error}", path.display())]
+    SceneKey {
+        /// `scene.toml`.
+        path: PathBuf,
+        /// The table or keys: `[wall]`, `[localize] hidden_volume_min_m / ...`.
+        key: &'static str,
+        /// The model's error.
+        error: LocalizeError,
+    },
+    /// The gain file the model refuses.
+    #[error("{}: {error}", path.display())]
+    Gain {
+        /// The gain file.
+        path: PathBuf,
+        /// The model's error.
+        error: LocalizeError,
+    },
+    /// No hidden volume is given and none follows from the wall.
+    #[error(
+        "the wall normal {normal:?} is not along a coordinate axis; give [localize] \
+         hidden_volume_min_m and hidden_volume_max_m in scene.toml"
+    )]
+    NoDefaultVolume {
+        /// The wall's mean normal.
+        normal: Vec3,
+    },
+    /// The output folder could not be created.
+    #[error("{}: cannot create: {error}", path.display())]
+    Create {
+        /// The folder.
+        path: PathBuf,
+        /// The operating system's error.
+        error: std::io::Error,
+    },
+    /// A file of the output folder could not be written.
+    #[error("{0}")]
+    Write(#[from] std::io::Error),
+    /// A JSON document could not be encoded.
+    #[error("{0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// What the functions of this module return.
+pub type CaseResult<T> = Result<T, CaseError>;
+
+fn flag(flag: &'static str, message: String) -> CaseError {
+    CaseError::Flag { flag, message }
+}
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct SynthScatter {
@@ -102,15 +210,15 @@ impl SynthScatter {
     }
 }
 
-fn check(name: &str, v: f64, ok: bool, what: &str) -> anyhow::Result<()> {
+fn check(name: &'static str, v: f64, ok: bool, what: &str) -> CaseResult<()> {
     if !v.is_finite() || !ok {
-        anyhow::bail!("--{name} {what}, got {v}");
+        return Err(flag(name, format!("--{name} {what}, got {v}")));
     }
     Ok(())
 }
 
 /// Writes a synthetic scatter folder; returns the mask.
-pub fn write_scatter(a: &SynthScatter) -> anyhow::Result<Vec<f64>> {
+pub fn write_scatter(a: &SynthScatter) -> CaseResult<Vec<f64>> {
     check("photons", a.photons, a.photons >= 0.0, "must be >= 0")?;
     check(
         "dark-per-bin",
@@ -126,7 +234,10 @@ pub fn write_scatter(a: &SynthScatter) -> anyhow::Result<Vec<f64>> {
         "must be > 0 /mm",
     )?;
     if a.pixels < 2 || a.bins < 4 {
-        anyhow::bail!("--pixels must be >= 2 and --bins >= 4");
+        return Err(flag(
+            "pixels",
+            "--pixels must be >= 2 and --bins >= 4".to_owned(),
+        ));
     }
     let scene = ScatterScene {
         sensor: Sensor {
@@ -165,7 +276,8 @@ pub fn write_scatter(a: &SynthScatter) -> anyhow::Result<Vec<f64>> {
         }),
     };
     // Validate through the same parser the reconstruction uses.
-    allphotons_config::parse_scatter_scene(&scene.to_toml_string(), Path::new("synth scene"))?;
+    allphotons_config::parse_scatter_scene(&scene.to_toml_string(), Path::new("synth scene"))
+        .map_err(CaseError::Scene)?;
     let (ny, nx) = (a.pixels, a.pixels);
     let m: Vec<f64> = match a.mask.as_str() {
         "a" | "A" => mask(
@@ -197,10 +309,11 @@ pub fn write_scatter(a: &SynthScatter) -> anyhow::Result<Vec<f64>> {
         path => {
             let arr = folder::load_mask(Path::new(path))?;
             if arr.dim() != (ny, nx) {
-                anyhow::bail!(
-                    "mask {path} has shape {:?}, expected ({ny}, {nx}) to match --pixels",
-                    arr.dim()
-                );
+                return Err(CaseError::MaskShape {
+                    path: path.to_owned(),
+                    shape: arr.dim(),
+                    expected: (ny, nx),
+                });
             }
             arr.iter().cloned().collect()
         }
@@ -249,27 +362,29 @@ pub struct TagCase {
 }
 
 /// Reads `wall_points.npy`: rows x columns x 3 float64, metres (may be negative).
-fn read_wall_points(path: &Path) -> anyhow::Result<Array3<f64>> {
+fn read_wall_points(path: &Path) -> CaseResult<Array3<f64>> {
     let a = npy::read_signed_array3(path, "wall points")?;
     if a.dim().2 != 3 {
-        anyhow::bail!(
-            "{}: last axis has {} entries; wall points need 3 (x, y, z in metres)",
-            path.display(),
-            a.dim().2
-        );
+        return Err(CaseError::Folder {
+            path: path.to_owned(),
+            message: format!(
+                "last axis has {} entries; wall points need 3 (x, y, z in metres)",
+                a.dim().2
+            ),
+        });
     }
     Ok(a)
 }
 
 /// A default hidden volume: the wall's extent plus half of it on every side laterally, and from
 /// 5 mm to max(1 m, 2 x extent) in front, when the wall normal is along a coordinate axis.
-fn default_volume(wall: &Wall) -> anyhow::Result<HiddenVolume> {
+fn default_volume(wall: &Wall) -> CaseResult<HiddenVolume> {
     let n = wall.mean_normal();
     let axis = (0..3)
         .max_by(|&a, &b| n[a].abs().total_cmp(&n[b].abs()))
         .unwrap_or(2);
     if n[axis].abs() < 0.99 {
-        anyhow::bail!("the wall normal {n:?} is not along a coordinate axis; give [localize] hidden_volume_min_m and hidden_volume_max_m in scene.toml");
+        return Err(CaseError::NoDefaultVolume { normal: n });
     }
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
@@ -304,15 +419,18 @@ fn default_volume(wall: &Wall) -> anyhow::Result<HiddenVolume> {
 }
 
 /// Loads and checks a tag folder.
-pub fn load_case(folder: &Path) -> anyhow::Result<TagCase> {
+pub fn load_case(folder: &Path) -> CaseResult<TagCase> {
     let scene_path = folder.join("scene.toml");
-    let text = std::fs::read_to_string(&scene_path).with_context(|| {
-        format!(
-            "{}: cannot read the scene file; a tag folder needs image.npy and scene.toml",
-            scene_path.display()
-        )
-    })?;
-    let scene = parse_tag_scene(&text, &scene_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let text = match std::fs::read_to_string(&scene_path) {
+        Ok(text) => text,
+        Err(error) => {
+            return Err(CaseError::SceneFile {
+                path: scene_path,
+                error,
+            })
+        }
+    };
+    let scene = parse_tag_scene(&text, &scene_path).map_err(CaseError::Scene)?;
     let image_path = folder.join("image.npy");
     let image = npy::read_array2(&image_path, "image")?;
     let (rows, cols) = image.dim();
@@ -325,38 +443,55 @@ pub fn load_case(folder: &Path) -> anyhow::Result<TagCase> {
             let pts = read_wall_points(&path)?;
             let (r, c, _) = pts.dim();
             if (r, c) != (rows, cols) {
-                anyhow::bail!(
-                    "{}: wall points are {r} x {c} pixels but {} is {rows} x {cols}; they must match pixel for pixel",
-                    path.display(),
-                    image_path.display()
-                );
+                return Err(CaseError::Folder {
+                    message: format!(
+                        "wall points are {r} x {c} pixels but {} is {rows} x {cols}; they must \
+                         match pixel for pixel",
+                        image_path.display()
+                    ),
+                    path,
+                });
             }
             let points: Vec<Vec3> = pts
                 .outer_iter()
-                .flat_map(|row| row.outer_iter().map(|p| [p[0], p[1], p[2]]).collect::<Vec<_>>())
+                .flat_map(|row| {
+                    row.outer_iter()
+                        .map(|p| [p[0], p[1], p[2]])
+                        .collect::<Vec<_>>()
+                })
                 .collect();
             Wall::new(rows, cols, points, Normals::Uniform(normal))
         }
-        WallGeometry::Grid { origin_m, u_step_m, v_step_m } => {
-            Wall::planar(rows, cols, *origin_m, *u_step_m, *v_step_m, normal)
+        WallGeometry::Grid {
+            origin_m,
+            u_step_m,
+            v_step_m,
+        } => Wall::planar(rows, cols, *origin_m, *u_step_m, *v_step_m, normal),
+        _ => {
+            return Err(CaseError::Folder {
+                path: scene_path,
+                message: "unsupported wall geometry".to_owned(),
+            })
         }
-        _ => anyhow::bail!("{}: unsupported wall geometry", scene_path.display()),
     }
-    .with_context(|| format!("{}: [wall]", scene_path.display()))?;
+    .map_err(|error| CaseError::SceneKey {
+        path: scene_path.clone(),
+        key: "[wall]",
+        error,
+    })?;
     let wall = match &scene.gain {
         Some(g) => {
             let path = folder.join(g);
             files.push(path.clone());
             let gain = npy::read_array2(&path, "gain")?;
             if gain.dim() != (rows, cols) {
-                anyhow::bail!(
-                    "{}: gain is {:?} but the image is {rows} x {cols}",
-                    path.display(),
-                    gain.dim()
-                );
+                return Err(CaseError::Folder {
+                    message: format!("gain is {:?} but the image is {rows} x {cols}", gain.dim()),
+                    path,
+                });
             }
             wall.with_gain(gain.iter().copied().collect())
-                .with_context(|| format!("{}", path.display()))?
+                .map_err(|error| CaseError::Gain { path, error })?
         }
         None => wall,
     };
@@ -364,12 +499,13 @@ pub fn load_case(folder: &Path) -> anyhow::Result<TagCase> {
         Some((min, max)) => HiddenVolume { min, max },
         None => default_volume(&wall)?,
     };
-    volume.validate(&wall).with_context(|| {
-        format!(
-            "{}: [localize] hidden_volume_min_m / hidden_volume_max_m",
-            scene_path.display()
-        )
-    })?;
+    if let Err(error) = volume.validate(&wall) {
+        return Err(CaseError::SceneKey {
+            path: scene_path,
+            key: "[localize] hidden_volume_min_m / hidden_volume_max_m",
+            error,
+        });
+    }
     Ok(TagCase {
         scene,
         wall,
@@ -536,7 +672,7 @@ impl SynthTags {
     }
 }
 
-fn parse_positions(s: &str) -> anyhow::Result<Vec<Vec3>> {
+fn parse_positions(s: &str) -> CaseResult<Vec<Vec3>> {
     s.split(';')
         .filter(|p| !p.trim().is_empty())
         .map(|p| {
@@ -544,9 +680,12 @@ fn parse_positions(s: &str) -> anyhow::Result<Vec<Vec3>> {
                 .split(',')
                 .map(|x| x.trim().parse::<f64>())
                 .collect::<Result<_, _>>()
-                .with_context(|| format!("--positions: {p:?} is not x,y,z"))?;
+                .map_err(|e| flag("positions", format!("--positions: {p:?} is not x,y,z: {e}")))?;
             if v.len() != 3 || v.iter().any(|x| !x.is_finite()) {
-                anyhow::bail!("--positions: {p:?} needs three finite numbers x,y,z");
+                return Err(flag(
+                    "positions",
+                    format!("--positions: {p:?} needs three finite numbers x,y,z"),
+                ));
             }
             Ok([v[0], v[1], v[2]])
         })
@@ -554,16 +693,25 @@ fn parse_positions(s: &str) -> anyhow::Result<Vec<Vec3>> {
 }
 
 /// Writes a synthetic tag folder; returns the true tags (intensities at the photon budget).
-pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
+pub fn write_synth_tags(a: &SynthTags) -> CaseResult<Vec<Tag>> {
     use rand::{Rng, SeedableRng};
     if !(a.photons.is_finite() && a.photons > 0.0) {
-        anyhow::bail!("--photons must be > 0, got {}", a.photons);
+        return Err(flag(
+            "photons",
+            format!("--photons must be > 0, got {}", a.photons),
+        ));
     }
     if a.pixels < 4 || a.pixels > 512 {
-        anyhow::bail!("--pixels must be 4 to 512, got {}", a.pixels);
+        return Err(flag(
+            "pixels",
+            format!("--pixels must be 4 to 512, got {}", a.pixels),
+        ));
     }
     if !(a.background >= 0.0 && a.background.is_finite()) {
-        anyhow::bail!("--background must be >= 0, got {}", a.background);
+        return Err(flag(
+            "background",
+            format!("--background must be >= 0, got {}", a.background),
+        ));
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
     let half = 0.5 * a.wall_size;
@@ -571,18 +719,23 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
         Some(s) => parse_positions(s)?,
         None => {
             if a.tags == 0 || a.tags > 8 {
-                anyhow::bail!("--tags must be 1 to 8, got {}", a.tags);
+                return Err(flag(
+                    "tags",
+                    format!("--tags must be 1 to 8, got {}", a.tags),
+                ));
             }
             let mut v: Vec<Vec3> = Vec::new();
             let mut tries = 0;
             while v.len() < a.tags {
                 tries += 1;
                 if tries > 100_000 {
-                    anyhow::bail!(
-                        "cannot place {} tags 0.15 m apart on a {} m wall",
-                        a.tags,
-                        a.wall_size
-                    );
+                    return Err(flag(
+                        "tags",
+                        format!(
+                            "cannot place {} tags 0.15 m apart on a {} m wall",
+                            a.tags, a.wall_size
+                        ),
+                    ));
                 }
                 let p = [
                     rng.gen_range(-0.7 * half..0.7 * half),
@@ -620,7 +773,10 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
     });
     if let Some(x) = a.side_wall_x {
         if !(x.is_finite() && x.abs() > half) {
-            anyhow::bail!("--side-wall-x must be outside the wall (|x| > {half} m), got {x}");
+            return Err(flag(
+                "side-wall-x",
+                format!("--side-wall-x must be outside the wall (|x| > {half} m), got {x}"),
+            ));
         }
     }
     let side_wall = a.side_wall_x.map(|x| ReflectorClutter {
@@ -658,8 +814,10 @@ pub fn write_synth_tags(a: &SynthTags) -> anyhow::Result<Vec<Tag>> {
             }
         })
         .collect();
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("{}: cannot create", a.out.display()))?;
+    std::fs::create_dir_all(&a.out).map_err(|error| CaseError::Create {
+        path: a.out.clone(),
+        error,
+    })?;
     npy::write_npy(
         &a.out.join("image.npy"),
         &Array2::from_shape_vec((n, n), counts)?,

@@ -15,9 +15,15 @@
 //! through `runstore` and `files`, physics through `recon`; it knows no HTTP, no async runtime
 //! and no command line (no axum, tokio or clap in its dependencies; a test checks this).
 //! Emission is on only inside an `EmissionGuard`, which switches it off on every path out.
+//!
+//! Errors are typed per module (`acquire::AcquireError`, `scan::ScanError`,
+//! `cases::CaseError`, `report::ReportError`, `rig::RigError`, `scatter_setup::SceneError`);
+//! a cause is part of the message, never a separate `source`, so `{e}` and `{e:#}` read the
+//! same whether a caller formats the error itself or through `anyhow`.
 
 pub mod acquire;
 pub mod cases;
+mod chain;
 pub mod documents;
 pub mod ptu_replay;
 pub mod report;

@@ -2,22 +2,84 @@
 //! the PNGs (what `allphotons recon` prints), and a run's report (export the run, then
 //! reconstruct it; `runs report ID` and `GET /api/runs/{id}/report/{file}`).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use allphotons_files::provenance::Provenance;
-use allphotons_files::{folder, npy, png};
+use allphotons_files::{folder, npy, png, IoError};
 use allphotons_recon::scatter::misfit::normal_upper_quantile;
 use allphotons_recon::scatter::{
-    reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, Reconstruction,
-    RecrossingTest, Settings, TargetSolver, Weights, RECROSSING_TOLERANCE,
+    reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, RecError,
+    Reconstruction, RecrossingTest, Settings, TargetSolver, Weights, RECROSSING_TOLERANCE,
 };
-use allphotons_runstore::RunStore;
-use anyhow::Context;
+use allphotons_runstore::{RunStore, RunStoreError};
 use ndarray::Array2;
 use serde_json::json;
 
-use crate::scatter_setup::{measurement_scene, to_tyx, ReconModel};
+use crate::chain::Chain;
+use crate::scatter_setup::{measurement_scene, to_tyx, ReconModel, SceneError};
+
+/// Why a reconstruction or a run's report could not be made. Each message names the folder,
+/// file or run at fault; a cause is part of the message (not a `source`).
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ReportError {
+    /// A file could not be read or written (the files crate's error names it).
+    #[error("{0}")]
+    File(#[from] IoError),
+    /// The folder's scene and the model do not make a numerical scene.
+    #[error("{}: {error}", path.display())]
+    Scene {
+        /// The folder's `scene.toml`.
+        path: PathBuf,
+        /// Why.
+        error: SceneError,
+    },
+    /// The model's settings are inconsistent.
+    #[error("{0}")]
+    Model(#[from] SceneError),
+    /// The reconstruction refused the histogram.
+    #[error("{}: {error}", path.display())]
+    Reconstruct {
+        /// The folder's `histogram.npy`.
+        path: PathBuf,
+        /// Why.
+        error: RecError,
+    },
+    /// The output folder could not be created.
+    #[error("cannot create the output folder {}: {error}", path.display())]
+    CreateOutput {
+        /// The folder.
+        path: PathBuf,
+        /// The operating system's error.
+        error: std::io::Error,
+    },
+    /// `result.json` could not be written.
+    #[error("cannot write {}: {error}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The operating system's error.
+        error: std::io::Error,
+    },
+    /// The result document could not be encoded.
+    #[error("{0}")]
+    Encode(#[from] serde_json::Error),
+    /// The run could not be exported from the store.
+    #[error("{}", Chain(.0))]
+    Store(#[from] RunStoreError),
+    /// The exported run could not be reconstructed.
+    #[error("reconstructing run {id} for its report: {error}")]
+    Run {
+        /// The run.
+        id: String,
+        /// Why.
+        error: Box<ReportError>,
+    },
+}
+
+/// What the functions of this module return.
+pub type ReportResult<T> = Result<T, ReportError>;
 
 /// What a finished reconstruction wrote.
 #[derive(Debug)]
@@ -107,7 +169,7 @@ pub fn run_recon(
     out: &Path,
     model: &ReconModel,
     settings: &Settings,
-) -> anyhow::Result<ReconOutput> {
+) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
     let f = fit(&m, folder_path, model, settings)?;
     write_outputs(&m, folder_path, out, model, f, None)
@@ -153,7 +215,7 @@ pub fn run_recon_auto(
     out: &Path,
     base: &ReconModel,
     settings: &Settings,
-) -> anyhow::Result<ReconOutput> {
+) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
     let mut tried = Vec::new();
     let mut fits = Vec::new();
@@ -290,10 +352,12 @@ fn fit(
     folder_path: &Path,
     model: &ReconModel,
     settings: &Settings,
-) -> anyhow::Result<Fit> {
+) -> ReportResult<Fit> {
     let started = Instant::now();
-    let scene = measurement_scene(m, model)
-        .with_context(|| format!("{}", folder_path.join("scene.toml").display()))?;
+    let scene = measurement_scene(m, model).map_err(|error| ReportError::Scene {
+        path: folder_path.join("scene.toml"),
+        error,
+    })?;
     let mut settings = settings.clone();
     let b = to_tyx(&m.histogram);
     // The counts' dispersion is a property of the data: 1 for a camera, 1 + counts / N_eff for
@@ -305,8 +369,10 @@ fn fit(
         .replay_variance_coefficients
         .unwrap_or([1.0, 1.0]);
     let forward = Forward::new(scene);
-    let rec = reconstruct(&forward, &b, &settings)
-        .with_context(|| format!("{}", folder_path.join("histogram.npy").display()))?;
+    let rec = reconstruct(&forward, &b, &settings).map_err(|error| ReportError::Reconstruct {
+        path: folder_path.join("histogram.npy"),
+        error,
+    })?;
     let wall = started.elapsed().as_secs_f64();
     Ok(Fit {
         forward,
@@ -324,7 +390,7 @@ fn write_outputs(
     model: &ReconModel,
     f: Fit,
     model_choice: Option<serde_json::Value>,
-) -> anyhow::Result<ReconOutput> {
+) -> ReportResult<ReconOutput> {
     let Fit {
         forward,
         rec,
@@ -340,8 +406,10 @@ fn write_outputs(
         Ok(None) => {}
         Err(why) => low_confidence.push(format!("the run's export note is unusable: {why}")),
     }
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("cannot create the output folder {}", out.display()))?;
+    std::fs::create_dir_all(out).map_err(|error| ReportError::CreateOutput {
+        path: out.to_owned(),
+        error,
+    })?;
     let img = |v: &[f64]| Array2::from_shape_vec((ny, nx), v.to_vec()).expect("grid shape");
     npy::write_npy(&out.join("target.npy"), &img(&rec.target))?;
     npy::write_npy(&out.join("target_raw.npy"), &img(&rec.target_raw))?;
@@ -454,8 +522,10 @@ fn write_outputs(
         result["model_choice"] = choice;
     }
     let text = serde_json::to_string_pretty(&result)?;
-    std::fs::write(out.join("result.json"), text + "\n")
-        .with_context(|| format!("cannot write {}", out.join("result.json").display()))?;
+    std::fs::write(out.join("result.json"), text + "\n").map_err(|error| ReportError::Write {
+        path: out.join("result.json"),
+        error,
+    })?;
     tracing::info!(
         message = "Reconstruction written.",
         folder = %m.dir.display(),
@@ -480,15 +550,18 @@ pub fn write_report(
     out: &Path,
     model: &ReconModel,
     settings: &Settings,
-) -> anyhow::Result<serde_json::Value> {
+) -> ReportResult<serde_json::Value> {
     store.export(id, out, None)?;
-    let o = run_recon(out, out, model, settings)
-        .with_context(|| format!("reconstructing run {id} for its report"))?;
+    let o = run_recon(out, out, model, settings).map_err(|error| ReportError::Run {
+        id: id.to_owned(),
+        error: Box::new(error),
+    })?;
     let mut result = o.result;
     result["run_id"] = json!(id);
     let path = out.join("result.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&result)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
+    if let Err(error) = std::fs::write(&path, serde_json::to_string_pretty(&result)? + "\n") {
+        return Err(ReportError::Write { path, error });
+    }
     Ok(result)
 }
 

@@ -17,16 +17,20 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use allphotons_config::rig::LaserLimits;
-use allphotons_config::ScanPlan;
+use allphotons_config::{ConfigErrors, ScanPlan};
 use allphotons_drivers::codec::spad::Mode;
-use allphotons_drivers::device::{check_targets, Instrument};
+use allphotons_drivers::device::{check_targets, Instrument, TargetRefused};
+use allphotons_files::IoError;
 use allphotons_recon::localize::calibration::{fit_rigid, Calibration};
-use allphotons_recon::localize::{localize, Background, HiddenVolume, LocalizeOptions, Vec3, Wall};
-use anyhow::{bail, Context};
+use allphotons_recon::localize::{
+    localize, Background, HiddenVolume, LocalizeError, LocalizeOptions, Vec3, Wall,
+};
+use allphotons_runstore::RunStoreError;
 use ndarray::Array2;
 use serde::{Deserialize, Serialize};
 
-use crate::acquire::EmissionGuard;
+use crate::acquire::{AcquireError, EmissionGuard};
+use crate::chain::Chain;
 use allphotons_files::npy::write_npy;
 use allphotons_files::png::write_points_png;
 use allphotons_runstore::documents::{
@@ -34,6 +38,158 @@ use allphotons_runstore::documents::{
 };
 use allphotons_runstore::manifest::write_atomic;
 use allphotons_runstore::unix_ms;
+
+/// Why a scan could not be created, read, run or reported. Each message names the file,
+/// field or device at fault; a cause is part of the message (not a `source`), so `{e}` and
+/// `{e:#}` read the same.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ScanError {
+    /// The folder given for a new scan already holds one.
+    #[error(
+        "{}: already holds a scan; resume it with `allphotons scan --resume {}` or choose \
+         another --out",
+        dir.display(),
+        dir.display()
+    )]
+    Exists {
+        /// The folder.
+        dir: PathBuf,
+    },
+    /// `scan.json` could not be read.
+    #[error("{}: cannot read; is {} a scan folder?: {error}", path.display(), dir.display())]
+    NotAScan {
+        /// `scan.json`.
+        path: PathBuf,
+        /// The folder given as a scan.
+        dir: PathBuf,
+        /// The operating system's error.
+        error: std::io::Error,
+    },
+    /// A file or folder of the scan could not be created, listed, read or written.
+    #[error("{}: {what}: {error}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// What was being done: `cannot create the scan folder`, `cannot list`, ...
+        what: &'static str,
+        /// The operating system's error.
+        error: std::io::Error,
+    },
+    /// An entry of the points folder could not be read while listing it.
+    #[error("{error}")]
+    Entry {
+        /// The points folder.
+        dir: PathBuf,
+        /// The operating system's error.
+        error: std::io::Error,
+    },
+    /// `scan.json` or a point record does not parse.
+    #[error("{}: {what}: {error}", path.display())]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// `not a valid scan file` or `not a valid point record`.
+        what: &'static str,
+        /// The parser's error (line and column).
+        error: serde_json::Error,
+    },
+    /// A record could not be encoded as JSON.
+    #[error("{0}")]
+    Encode(#[from] serde_json::Error),
+    /// The plan of `scan.json` is out of bounds (each problem names the file and key).
+    #[error("{0}")]
+    Plan(ConfigErrors),
+    /// `scan.json`'s `move_timeout_s` is out of range.
+    #[error("{}: move_timeout_s must be in (0, 3600] s, got {value}", path.display())]
+    MoveTimeout {
+        /// `scan.json`.
+        path: PathBuf,
+        /// The value it holds.
+        value: f64,
+    },
+    /// `scan.json` names a background model localization does not know.
+    #[error(
+        "scan.json: unknown background model {name:?}; use none, constant, linear or quadratic"
+    )]
+    UnknownBackground {
+        /// The name as written.
+        name: String,
+    },
+    /// A time that is not a duration (negative, not finite, too long).
+    #[error("{what} = {value} s: {error}")]
+    Seconds {
+        /// The setting it comes from.
+        what: &'static str,
+        /// Its value, seconds.
+        value: f64,
+        /// Why it is not a duration.
+        error: std::time::TryFromFloatSecsError,
+    },
+    /// The plan's power or wavelength is outside the rig's `[laser]` limits.
+    #[error("{0}; nothing was created")]
+    Laser(ConfigErrors),
+    /// A point is outside the stage's soft limits.
+    #[error("{0}; nothing was moved")]
+    SoftLimits(TargetRefused),
+    /// A device of the scan is not the kind its role needs.
+    #[error("{0}")]
+    WrongDevice(&'static str),
+    /// A device call failed.
+    #[error("{action}: {error}")]
+    Device {
+        /// What the scan was doing, with the device: `laser: setting power`, `stage axis 1:
+        /// homing`, ...
+        action: String,
+        /// The driver's error.
+        error: allphotons_drivers::Error,
+    },
+    /// Emission could not be switched on or off.
+    #[error("{}", Chain(.0))]
+    Emission(#[from] AcquireError),
+    /// The camera delivered too few frames before the point's deadline.
+    #[error("camera: {frames} of {wanted} frames before the deadline")]
+    Deadline {
+        /// Frames read.
+        frames: u64,
+        /// Frames the point needs.
+        wanted: u64,
+    },
+    /// The wall of `scan.json` is not a wall.
+    #[error("{0}")]
+    Wall(LocalizeError),
+    /// A point's image could not be shaped as the wall.
+    #[error("{0}")]
+    Shape(#[from] ndarray::ShapeError),
+    /// A point record or `scan.json` could not be written.
+    #[error("{}", Chain(.0))]
+    Store(#[from] RunStoreError),
+    /// A point's image or the report's picture could not be written.
+    #[error("{0}")]
+    File(#[from] IoError),
+    /// Too few points have a localization for the stage calibration.
+    #[error(
+        "{}: {found} points with a localization; the stage calibration needs at least 3",
+        dir.display()
+    )]
+    TooFewPoints {
+        /// The scan folder.
+        dir: PathBuf,
+        /// Points with a localization.
+        found: usize,
+    },
+    /// The rigid stage -> wall fit failed.
+    #[error("stage calibration: {0}")]
+    Calibration(LocalizeError),
+}
+
+/// What the functions of this module return.
+pub type ScanResult<T> = Result<T, ScanError>;
+
+fn device(action: impl Into<String>) -> impl FnOnce(allphotons_drivers::Error) -> ScanError {
+    let action = action.into();
+    move |error| ScanError::Device { action, error }
+}
 
 /// The devices a scan drives.
 #[derive(Debug)]
@@ -69,27 +225,26 @@ pub struct ScanSetup {
 }
 
 impl ScanSetup {
-    fn backgrounds(&self) -> anyhow::Result<Vec<Background>> {
+    fn backgrounds(&self) -> ScanResult<Vec<Background>> {
         self.backgrounds
             .iter()
             .map(|name| {
                 Background::ALL
                     .into_iter()
                     .find(|b| b.name() == name)
-                    .with_context(|| {
-                        format!("scan.json: unknown background model {name:?}; use none, constant, linear or quadratic")
-                    })
+                    .ok_or_else(|| ScanError::UnknownBackground { name: name.clone() })
             })
             .collect()
     }
 
-    fn wall(&self) -> anyhow::Result<Wall> {
-        Ok(Wall::new(
+    fn wall(&self) -> ScanResult<Wall> {
+        Wall::new(
             self.wall_shape.0,
             self.wall_shape.1,
             self.wall_points_m.clone(),
             allphotons_recon::localize::Normals::Uniform(self.wall_normal),
-        )?)
+        )
+        .map_err(ScanError::Wall)
     }
 }
 
@@ -233,7 +388,7 @@ impl ScanDocuments {
             let config =
                 serde_json::json!({"plan": crate::documents::configuration("plan", &plan)});
             w.descriptor("primary", keys.into(), config, objects)?;
-            anyhow::Ok(w)
+            Ok::<_, ScanError>(w)
         })();
         match opened {
             Ok(writer) => Some(Self { writer }),
@@ -311,48 +466,62 @@ fn point_name(point: usize, repeat: usize) -> String {
 }
 
 /// Creates a scan folder with its `scan.json`; refuses a folder that already holds a scan.
-pub fn create_scan(dir: &Path, setup: &ScanSetup) -> anyhow::Result<()> {
+pub fn create_scan(dir: &Path, setup: &ScanSetup) -> ScanResult<()> {
     if dir.join(SCAN_FILE).exists() {
-        bail!(
-            "{}: already holds a scan; resume it with `allphotons scan --resume {}` or choose another --out",
-            dir.display(),
-            dir.display()
-        );
+        return Err(ScanError::Exists {
+            dir: dir.to_owned(),
+        });
     }
-    std::fs::create_dir_all(dir.join(POINTS_DIR))
-        .with_context(|| format!("{}: cannot create the scan folder", dir.display()))?;
+    std::fs::create_dir_all(dir.join(POINTS_DIR)).map_err(|error| ScanError::Io {
+        path: dir.to_owned(),
+        what: "cannot create the scan folder",
+        error,
+    })?;
     let bytes = serde_json::to_vec_pretty(setup)?;
     write_atomic(dir, SCAN_FILE, &bytes)?;
     Ok(())
 }
 
 /// Reads the setup of a scan folder.
-pub fn read_setup(dir: &Path) -> anyhow::Result<ScanSetup> {
+pub fn read_setup(dir: &Path) -> ScanResult<ScanSetup> {
     let path = dir.join(SCAN_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "{}: cannot read; is {} a scan folder?",
-            path.display(),
-            dir.display()
-        )
-    })?;
-    let setup: ScanSetup = serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a valid scan file", path.display()))?;
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(error) => {
+            return Err(ScanError::NotAScan {
+                path,
+                dir: dir.to_owned(),
+                error,
+            })
+        }
+    };
+    let setup: ScanSetup = match serde_json::from_str(&text) {
+        Ok(setup) => setup,
+        Err(error) => {
+            return Err(ScanError::Json {
+                path,
+                what: "not a valid scan file",
+                error,
+            })
+        }
+    };
     // A folder's plan is checked like a new one: every count, time and setting bounded.
-    setup.plan.check(&path)?;
+    setup.plan.check(&path).map_err(ScanError::Plan)?;
     let t = setup.move_timeout_s;
-    anyhow::ensure!(
-        t.is_finite() && t > 0.0 && t <= 3_600.0,
-        "{}: move_timeout_s must be in (0, 3600] s, got {t}",
-        path.display()
-    );
+    if !(t.is_finite() && t > 0.0 && t <= 3_600.0) {
+        return Err(ScanError::MoveTimeout { path, value: t });
+    }
     Ok(setup)
 }
 
 /// Seconds as a `Duration`, refusing what `Duration::from_secs_f64` would panic on
 /// (negative, non-finite, beyond `Duration::MAX`).
-fn seconds(what: &str, s: f64) -> anyhow::Result<Duration> {
-    Duration::try_from_secs_f64(s).map_err(|e| anyhow::anyhow!("{what} = {s} s: {e}"))
+fn seconds(what: &'static str, s: f64) -> ScanResult<Duration> {
+    Duration::try_from_secs_f64(s).map_err(|error| ScanError::Seconds {
+        what,
+        value: s,
+        error,
+    })
 }
 
 /// Pre-flight of a new scan, before its folder is created and before anything moves or emits:
@@ -363,28 +532,54 @@ pub fn preflight(
     plan: &ScanPlan,
     laser: &LaserLimits,
     source: &Path,
-) -> anyhow::Result<()> {
-    plan.check_laser(laser, source)
-        .map_err(|e| anyhow::anyhow!("{e}; nothing was created"))?;
+) -> ScanResult<()> {
+    plan.check_laser(laser, source).map_err(ScanError::Laser)?;
     check_limits(devices, plan)
 }
 
 /// The recorded points of a scan folder, in plan order. A JSON that does not parse is an error
 /// naming it (points are written atomically, so it is not a torn write).
-pub fn read_points(dir: &Path) -> anyhow::Result<Vec<PointRecord>> {
+pub fn read_points(dir: &Path) -> ScanResult<Vec<PointRecord>> {
     let mut out = Vec::new();
     let points = dir.join(POINTS_DIR);
-    let entries =
-        std::fs::read_dir(&points).with_context(|| format!("{}: cannot list", points.display()))?;
+    let entries = match std::fs::read_dir(&points) {
+        Ok(entries) => entries,
+        Err(error) => {
+            return Err(ScanError::Io {
+                path: points,
+                what: "cannot list",
+                error,
+            })
+        }
+    };
     for e in entries {
-        let path = e?.path();
+        let path = e
+            .map_err(|error| ScanError::Entry {
+                dir: points.clone(),
+                error,
+            })?
+            .path();
         if path.extension().is_some_and(|x| x == "json") {
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("{}: cannot read", path.display()))?;
-            out.push(
-                serde_json::from_str::<PointRecord>(&text)
-                    .with_context(|| format!("{}: not a valid point record", path.display()))?,
-            );
+            let text = match std::fs::read_to_string(&path) {
+                Ok(text) => text,
+                Err(error) => {
+                    return Err(ScanError::Io {
+                        path,
+                        what: "cannot read",
+                        error,
+                    })
+                }
+            };
+            match serde_json::from_str::<PointRecord>(&text) {
+                Ok(record) => out.push(record),
+                Err(error) => {
+                    return Err(ScanError::Json {
+                        path,
+                        what: "not a valid point record",
+                        error,
+                    })
+                }
+            }
         }
     }
     out.sort_by_key(|p| (p.point, p.repeat));
@@ -398,7 +593,7 @@ pub fn run_scan(
     devices: &mut ScanDevices,
     cancel: &AtomicBool,
     progress: impl FnMut(ScanProgress, &PointRecord),
-) -> anyhow::Result<ScanEnd> {
+) -> ScanResult<ScanEnd> {
     run_scan_with(dir, devices, cancel, None, progress)
 }
 
@@ -417,7 +612,7 @@ pub fn run_scan_with(
     cancel: &AtomicBool,
     sink: Option<DocumentSink>,
     progress: impl FnMut(ScanProgress, &PointRecord),
-) -> anyhow::Result<ScanEnd> {
+) -> ScanResult<ScanEnd> {
     if let Err(e) = close_interrupted(dir, "interrupted: the scan process was gone; resumed") {
         crate::documents::give_up("the stop of an interrupted scan", &e);
     }
@@ -446,7 +641,7 @@ fn scan_points(
     cancel: &AtomicBool,
     docs: &mut Option<ScanDocuments>,
     mut progress: impl FnMut(ScanProgress, &PointRecord),
-) -> anyhow::Result<ScanEnd> {
+) -> ScanResult<ScanEnd> {
     let plan = &setup.plan;
     let wall = setup.wall()?;
     // Everything the folder says is checked before a device is touched.
@@ -579,74 +774,72 @@ fn scan_points(
 
 /// Pre-flight: every point inside the stage's soft limits, before anything moves or emits
 /// (the one check, [`check_targets`]).
-fn check_limits(devices: &mut ScanDevices, plan: &ScanPlan) -> anyhow::Result<()> {
+fn check_limits(devices: &mut ScanDevices, plan: &ScanPlan) -> ScanResult<()> {
     let stage = devices
         .stage
         .as_stage()
-        .context("the stage device is not a stage")?;
-    check_targets(&*stage, plan.points_mm.iter().map(|p| &p[..]))
-        .map_err(|e| anyhow::anyhow!("{e}; nothing was moved"))
+        .ok_or(ScanError::WrongDevice("the stage device is not a stage"))?;
+    check_targets(&*stage, plan.points_mm.iter().map(|p| &p[..])).map_err(ScanError::SoftLimits)
 }
 
 /// Laser power and wavelength, camera mode and exposure, before the first point.
-fn prepare(
-    devices: &mut ScanDevices,
-    plan: &ScanPlan,
-    home_timeout: Duration,
-) -> anyhow::Result<()> {
+fn prepare(devices: &mut ScanDevices, plan: &ScanPlan, home_timeout: Duration) -> ScanResult<()> {
     let laser = devices
         .source
         .as_laser()
-        .context("the source is not a laser")?;
+        .ok_or(ScanError::WrongDevice("the source is not a laser"))?;
     laser
         .set_power(plan.power_percent)
-        .context("laser: setting power")?;
+        .map_err(device("laser: setting power"))?;
     if let Some(aotf) = devices.source.as_aotf() {
         aotf.set_wavelength(0, plan.wavelength_nm)
-            .context("aotf: setting the wavelength")?;
+            .map_err(device("aotf: setting the wavelength"))?;
         aotf.set_amplitude(0, 100.0)
-            .context("aotf: setting the amplitude")?;
+            .map_err(device("aotf: setting the amplitude"))?;
     }
     let camera = devices
         .camera
         .as_spad_camera()
-        .context("the camera device is not a SPAD camera")?;
+        .ok_or(ScanError::WrongDevice(
+            "the camera device is not a SPAD camera",
+        ))?;
     camera
         .set_mode(Mode::Counting)
-        .context("camera: counting mode")?;
+        .map_err(device("camera: counting mode"))?;
     camera
         .set_exposure(seconds("scan.exposure_ms / 1000", plan.exposure_ms * 1e-3)?)
-        .context("camera: exposure")?;
+        .map_err(device("camera: exposure"))?;
     // Home every axis used: after a start or a crash the stage's position is not known.
     let stage = devices
         .stage
         .as_stage()
-        .context("the stage device is not a stage")?;
+        .ok_or(ScanError::WrongDevice("the stage device is not a stage"))?;
     for axis in 0..2 {
         stage
             .home(axis, home_timeout)
-            .with_context(|| format!("stage axis {axis}: homing"))?;
+            .map_err(device(format!("stage axis {axis}: homing")))?;
     }
     Ok(())
 }
 
 /// Moves both axes and waits for move-complete; returns the positions reached.
-fn move_to(
-    devices: &mut ScanDevices,
-    target: [f64; 2],
-    timeout: Duration,
-) -> anyhow::Result<[f64; 2]> {
-    let stage = devices.stage.as_stage().context("not a stage")?;
+fn move_to(devices: &mut ScanDevices, target: [f64; 2], timeout: Duration) -> ScanResult<[f64; 2]> {
+    let stage = devices
+        .stage
+        .as_stage()
+        .ok_or(ScanError::WrongDevice("not a stage"))?;
     for (axis, mm) in target.iter().enumerate() {
         stage
             .move_absolute(axis, *mm)
-            .with_context(|| format!("stage axis {axis}: move to {mm} mm"))?;
+            .map_err(device(format!("stage axis {axis}: move to {mm} mm")))?;
     }
     let mut reached = [0.0; 2];
     for (axis, r) in reached.iter_mut().enumerate() {
         *r = stage
             .wait_move_complete(axis, timeout)
-            .with_context(|| format!("stage axis {axis}: waiting for move-complete"))?;
+            .map_err(device(format!(
+                "stage axis {axis}: waiting for move-complete"
+            )))?;
     }
     Ok(reached)
 }
@@ -668,7 +861,7 @@ fn count_photons(
     plan: &ScanPlan,
     cancel: &AtomicBool,
     mut precise: impl FnMut(&[u64]) -> bool,
-) -> anyhow::Result<Option<Counted>> {
+) -> ScanResult<Option<Counted>> {
     let frames_in = |s: f64| (s / (plan.exposure_ms * 1e-3)).round().max(1.0) as u64;
     let step = frames_in(plan.dwell_s);
     let wanted = plan
@@ -680,25 +873,28 @@ fn count_photons(
         (plan.exposure_ms * 1e-3 * 20.0).max(1.0),
     )?;
     // Source and camera are separate fields: the guard holds the one, the loop the other.
-    let camera = devices.camera.as_spad_camera().context("not a camera")?;
+    let camera = devices
+        .camera
+        .as_spad_camera()
+        .ok_or(ScanError::WrongDevice("not a camera"))?;
     let dropped_before = camera.dropped_frames();
     let mut guard = EmissionGuard::switch_on(devices.source.as_mut())?;
-    camera.start().context("camera: start")?;
+    camera.start().map_err(device("camera: start"))?;
     let mut image = vec![0u64; 0];
     let mut frames = 0;
     let deadline = Instant::now()
         + frame_timeout.saturating_mul(u32::try_from(wanted).unwrap_or(u32::MAX).max(1));
-    let result = (|| -> anyhow::Result<bool> {
+    let result = (|| -> ScanResult<bool> {
         while frames < wanted {
             if cancel.load(Ordering::SeqCst) {
                 return Ok(false);
             }
             if Instant::now() > deadline {
-                bail!("camera: {frames} of {wanted} frames before the deadline");
+                return Err(ScanError::Deadline { frames, wanted });
             }
             let batch = camera
                 .next_frames((wanted - frames) as usize, frame_timeout)
-                .context("camera: reading frames")?;
+                .map_err(device("camera: reading frames"))?;
             for f in batch.iter().take((wanted - frames) as usize) {
                 if image.is_empty() {
                     image = vec![0; f.pixels.len()];
@@ -726,7 +922,7 @@ fn count_photons(
     let dropped = camera.dropped_frames() - dropped_before;
     off?;
     let finished = result?;
-    stopped.context("camera: stop")?;
+    stopped.map_err(device("camera: stop"))?;
     Ok(finished.then_some(Counted {
         image,
         frames,
@@ -779,7 +975,7 @@ fn stage_point(mm: [f64; 2]) -> Vec3 {
 }
 
 /// Builds the report from the recorded points.
-pub fn report(dir: &Path) -> anyhow::Result<ScanReport> {
+pub fn report(dir: &Path) -> ScanResult<ScanReport> {
     let records = read_points(dir)?;
     let mut by_point: std::collections::BTreeMap<usize, Vec<&PointRecord>> = Default::default();
     for r in &records {
@@ -805,11 +1001,10 @@ pub fn report(dir: &Path) -> anyhow::Result<ScanReport> {
         rows.push((*point, recs[0].commanded_mm, mean, var.sqrt()));
     }
     if rows.len() < 3 {
-        bail!(
-            "{}: {} points with a localization; the stage calibration needs at least 3",
-            dir.display(),
-            rows.len()
-        );
+        return Err(ScanError::TooFewPoints {
+            dir: dir.to_owned(),
+            found: rows.len(),
+        });
     }
     let stage: Vec<Vec3> = rows.iter().map(|r| stage_point(r.1)).collect();
     let est: Vec<Vec3> = rows.iter().map(|r| r.2).collect();
@@ -818,7 +1013,7 @@ pub fn report(dir: &Path) -> anyhow::Result<ScanReport> {
         errors,
         rms,
         ..
-    } = fit_rigid(&stage, &est).context("stage calibration")?;
+    } = fit_rigid(&stage, &est).map_err(ScanError::Calibration)?;
     let points: Vec<ReportPoint> = rows
         .iter()
         .zip(&errors)
@@ -846,10 +1041,15 @@ pub fn report(dir: &Path) -> anyhow::Result<ScanReport> {
 
 /// Writes `report.json`, `report.md` (a table) and `report.png` (estimates and commanded
 /// positions through the fitted transform, x against z, like thesis fig. 3-10).
-pub fn write_report(dir: &Path, report: &ScanReport) -> anyhow::Result<Vec<PathBuf>> {
+pub fn write_report(dir: &Path, report: &ScanReport) -> ScanResult<Vec<PathBuf>> {
     let json = dir.join("report.json");
-    std::fs::write(&json, serde_json::to_vec_pretty(report)?)
-        .with_context(|| format!("{}: cannot write", json.display()))?;
+    if let Err(error) = std::fs::write(&json, serde_json::to_vec_pretty(report)?) {
+        return Err(ScanError::Io {
+            path: json,
+            what: "cannot write",
+            error,
+        });
+    }
     let mut md = String::from(
         "| point | commanded x, z (mm) | estimate x, y, z (mm) | predicted x, y, z (mm) | error (mm) | sigma (mm) |\n|---:|---|---|---|---:|---:|\n",
     );
@@ -875,7 +1075,13 @@ pub fn write_report(dir: &Path, report: &ScanReport) -> anyhow::Result<Vec<PathB
         report.points.len() + report.missing.len()
     ));
     let md_path = dir.join("report.md");
-    std::fs::write(&md_path, md).with_context(|| format!("{}: cannot write", md_path.display()))?;
+    if let Err(error) = std::fs::write(&md_path, md) {
+        return Err(ScanError::Io {
+            path: md_path,
+            what: "cannot write",
+            error,
+        });
+    }
     let est: Vec<(f64, f64)> = report
         .points
         .iter()

@@ -2,7 +2,10 @@
 
 use allphotons_drivers::Error as DeviceError;
 
+use allphotons_config::ConfigErrors;
 use allphotons_runstore::RunStoreError;
+
+use crate::scatter_setup::SceneError;
 
 /// What can stop an acquisition from starting or make it fail.
 #[derive(Debug, thiserror::Error)]
@@ -55,6 +58,12 @@ pub enum AcquireError {
     /// The simulated rig could not be built.
     #[error("simulated rig: {0}")]
     Sim(String),
+    /// The simulated rig's built-in scene does not validate (each problem names the key).
+    #[error("{0}")]
+    Scene(ConfigErrors),
+    /// The live reconstruction's numerical scene could not be built.
+    #[error("{0}")]
+    LiveScene(#[from] SceneError),
 }
 
 impl AcquireError {

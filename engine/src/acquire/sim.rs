@@ -187,14 +187,14 @@ pub fn sim_rig(
     model: ReconModel,
     live: bool,
     store: PathBuf,
-) -> anyhow::Result<(SimRig, SimTemplate)> {
+) -> Result<(SimRig, SimTemplate), AcquireError> {
     let replay = shipped_replay()?;
     let sim_rig = build(&replay, seed)?;
     let scene = parse_scatter_scene(
         &sim_rig.scene_toml,
         std::path::Path::new("<built-in sim scene>"),
     )
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    .map_err(AcquireError::Scene)?;
     let template = SimTemplate {
         rig_config: rig_config.clone(),
         store,
@@ -222,7 +222,7 @@ impl SimTemplate {
     }
 
     /// The setup of one acquisition (a fresh live reconstruction each time).
-    pub fn setup(&self) -> anyhow::Result<Setup> {
+    pub fn setup(&self) -> Result<Setup, AcquireError> {
         let live = if self.live {
             let slab = slab_scene(
                 &self.scene,
