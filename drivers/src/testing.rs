@@ -9,10 +9,12 @@
 //! - [`UsbScript`] / [`HidScript`] are expected-operation queues: the link panics on any
 //!   operation it was not told to expect.
 //!
-//! These models do just enough of each protocol to test the drivers, on their own clock and
-//! without sleeping. The full emulators (real-time watchdog and move times, driven by the
-//! simulated devices' state, served on a pty, `allphotons emulate`) are
-//! `allphotons_sim_devices::emu`; `drivers` cannot use them, since sim-devices depends on it.
+//! The SuperK's protocol is one state machine, [`SuperKMachine`], that the fake here
+//! runs on a clock advanced by hand ([`FakeSuperK`]) and the real-time emulator of
+//! `allphotons_sim_devices::emu::nkt` runs over the simulated optics, served on a pty
+//! (`allphotons emulate nkt`): both answer every telegram alike. The APT and Zaber fakes still
+//! do just enough of their protocols to test the drivers, beside their emulators
+//! (`allphotons_sim_devices::emu::{apt, zaber}`).
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::{self, Read, Write};
@@ -20,13 +22,12 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
 use crate::codec::apt::{self, id, AptFramer, Body, DcStatus, HwInfo, Message};
-use crate::codec::interbus::{
-    generic, rf, superk, InterbusFramer, InterlockState, MsgType, Telegram,
-};
+use crate::codec::interbus::{InterlockState, MsgType, Telegram};
 use crate::codec::zaber::{AxisStatus, Reply, ReplyFlag, Warning, ZCommand, ZaberFramer};
 use crate::codec::RxBuffer;
 use crate::error::{hex, Error, Result};
 use crate::link::{HidLink, SerialLink, UsbLink};
+use crate::model::superk::{BenchLaser, Handling, SuperKMachine, SuperKUnit};
 
 /// A fault to inject into the handling of one request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -126,30 +127,19 @@ impl<D: SerialDevice> SerialLink for FakeSerialLink<D> {
 
 // ------------------------------------------------------------------------------ SuperK
 
-/// A SuperK EXTREME main module and a SELECT RF driver on one Interbus.
-///
-/// Emission on is NACKed while the interlock is not OK [I: the real module's answer is not
-/// documented]; the watchdog drops emission after its interval without telegrams to the main
-/// module, on the model's own clock ([`FakeSuperK::advance`]).
+/// A SuperK EXTREME main module and a SELECT RF driver on one Interbus: the
+/// [`SuperKMachine`] over a [`BenchLaser`], answering at once on a clock advanced by hand
+/// ([`FakeSuperK::advance`]), with a queue of [`Fault`]s, one per request to the unit.
 #[derive(Debug)]
 pub struct FakeSuperK {
-    /// Main module address.
-    pub laser: u8,
-    /// RF driver address.
-    pub rf: u8,
-    /// Register contents by (module, register).
-    pub registers: BTreeMap<(u8, u8), Vec<u8>>,
-    /// Interlock state.
-    pub interlock: InterlockState,
-    /// Faults for the next requests, one each.
+    /// The machine and its state.
+    pub machine: SuperKMachine<BenchLaser>,
+    /// Faults for the next requests to the unit, one each.
     pub faults: VecDeque<Fault>,
     /// Cable in.
     pub connected: bool,
-    /// Every request received, in order.
+    /// Every request received, in order (to any address).
     pub requests: Vec<Telegram>,
-    now: Duration,
-    last_traffic: Duration,
-    rx: RxBuffer,
 }
 
 impl Default for FakeSuperK {
@@ -161,170 +151,72 @@ impl Default for FakeSuperK {
 impl FakeSuperK {
     /// Emission off, watchdog disabled, interlock OK, a 500-900 nm crystal.
     pub fn new() -> Self {
-        let (l, r) = (superk::ADDRESS, rf::ADDRESS);
-        let mut registers = BTreeMap::new();
-        registers.insert((l, generic::MODULE_TYPE), vec![0x60]);
-        registers.insert((l, superk::EMISSION), vec![0]);
-        registers.insert((l, superk::WATCHDOG), vec![0]);
-        registers.insert((l, superk::POWER), vec![0, 0]);
-        registers.insert((r, generic::MODULE_TYPE), vec![0x66]);
-        registers.insert((r, rf::RF_POWER), vec![0]);
-        registers.insert((r, rf::MIN_WAVELENGTH), 500_000u32.to_le_bytes().to_vec());
-        registers.insert((r, rf::MAX_WAVELENGTH), 900_000u32.to_le_bytes().to_vec());
-        for ch in 0..rf::CHANNELS as u8 {
-            registers.insert((r, rf::WAVELENGTH_0 + ch), vec![0; 4]);
-            registers.insert((r, rf::AMPLITUDE_0 + ch), vec![0; 2]);
-        }
+        Self::with_unit(SuperKUnit::default())
+    }
+
+    /// A fake of `unit` (other module types, no watchdog register, another crystal).
+    pub fn with_unit(unit: SuperKUnit) -> Self {
         FakeSuperK {
-            laser: l,
-            rf: r,
-            registers,
-            interlock: InterlockState::Ok,
+            machine: SuperKMachine::new(unit, BenchLaser::default()),
             faults: VecDeque::new(),
             connected: true,
             requests: Vec::new(),
-            now: Duration::ZERO,
-            last_traffic: Duration::ZERO,
-            rx: RxBuffer::new(),
         }
     }
 
-    /// Emission register reads "on".
+    /// Emission is on.
     pub fn emission(&self) -> bool {
-        self.registers.get(&(self.laser, superk::EMISSION)) == Some(&vec![superk::EMISSION_ON])
+        self.machine.state.emission
     }
 
-    /// RF power register reads "on".
+    /// The SELECT's RF is on.
     pub fn rf_on(&self) -> bool {
-        self.registers.get(&(self.rf, rf::RF_POWER)) == Some(&vec![1])
+        self.machine.state.rf
     }
 
-    /// A register's bytes.
-    pub fn register(&self, module: u8, register: u8) -> Option<&[u8]> {
-        self.registers.get(&(module, register)).map(Vec::as_slice)
+    /// What a READ of the register answers (`None`: NACK).
+    pub fn register(&self, module: u8, register: u8) -> Option<Vec<u8>> {
+        self.machine.read(module, register)
+    }
+
+    /// Sets the interlock as the hardware would: not OK stops emission.
+    pub fn set_interlock(&mut self, interlock: InterlockState) {
+        if interlock != InterlockState::Ok {
+            self.machine.state.emission = false;
+        }
+        self.machine.state.interlock = interlock;
     }
 
     /// Advances the model's clock; a starved watchdog switches emission off.
     pub fn advance(&mut self, dt: Duration) {
-        self.now += dt;
-        let wd = self
-            .register(self.laser, superk::WATCHDOG)
-            .and_then(|b| b.first().copied())
-            .unwrap_or(0);
-        if wd > 0 && self.now - self.last_traffic > Duration::from_secs(u64::from(wd)) {
-            self.registers
-                .insert((self.laser, superk::EMISSION), vec![0]);
-        }
-    }
-
-    fn status_bits(&self, module: u8) -> u16 {
-        if module == self.laser {
-            (u16::from(self.emission()) * superk::STATUS_EMISSION)
-                | (u16::from(self.interlock != InterlockState::Ok) * superk::STATUS_INTERLOCK_OFF)
-        } else {
-            u16::from(self.rf_on())
-        }
-    }
-
-    fn handle(&mut self, t: &Telegram) -> Option<(Telegram, bool)> {
-        if t.dest != self.laser && t.dest != self.rf {
-            return None; // nobody at that address
-        }
-        if t.dest == self.laser {
-            self.last_traffic = self.now;
-        }
-        let reply = |kind: MsgType, data: Vec<u8>| Telegram {
-            dest: t.src,
-            src: t.dest,
-            kind,
-            register: t.register,
-            data,
-        };
-        match self.faults.pop_front() {
-            Some(Fault::Busy) => return Some((reply(MsgType::Busy, vec![]), false)),
-            Some(Fault::CrcError) => return Some((reply(MsgType::CrcError, vec![]), false)),
-            Some(Fault::Nack) => return Some((reply(MsgType::Nack, vec![]), false)),
-            Some(Fault::Disconnect) => {
-                self.connected = false;
-                return None;
-            }
-            Some(f @ (Fault::DropReply | Fault::CorruptReply)) => {
-                let r = self.execute(t, reply);
-                return (f == Fault::CorruptReply).then_some((r, true));
-            }
-            Some(Fault::Pass) | None => {}
-        }
-        Some((self.execute(t, reply), false))
-    }
-
-    fn execute(&mut self, t: &Telegram, reply: impl Fn(MsgType, Vec<u8>) -> Telegram) -> Telegram {
-        let key = (t.dest, t.register);
-        match t.kind {
-            MsgType::Read => {
-                let data = if t.register == generic::STATUS {
-                    Some(self.status_bits(t.dest).to_le_bytes().to_vec())
-                } else if t.dest == self.laser && t.register == superk::INTERLOCK {
-                    Some(self.interlock.to_register().to_le_bytes().to_vec())
-                } else {
-                    self.registers.get(&key).cloned()
-                };
-                match data {
-                    Some(d) => reply(MsgType::Datagram, d),
-                    None => reply(MsgType::Nack, vec![]),
-                }
-            }
-            MsgType::Write => {
-                if t.dest == self.laser && t.register == superk::INTERLOCK {
-                    let v = t.data.iter().any(|&b| b != 0);
-                    if v && self.interlock == InterlockState::WaitingForReset {
-                        self.interlock = InterlockState::Ok;
-                    } else if !v {
-                        self.interlock = InterlockState::WaitingForReset;
-                        self.registers
-                            .insert((self.laser, superk::EMISSION), vec![0]);
-                    }
-                    return reply(MsgType::Ack, vec![]);
-                }
-                if key == (self.laser, superk::EMISSION)
-                    && t.data.first() != Some(&0)
-                    && self.interlock != InterlockState::Ok
-                {
-                    return reply(MsgType::Nack, vec![]);
-                }
-                if !self.registers.contains_key(&key) {
-                    return reply(MsgType::Nack, vec![]);
-                }
-                self.registers.insert(key, t.data.clone());
-                reply(MsgType::Ack, vec![])
-            }
-            _ => reply(MsgType::Nack, vec![]),
-        }
+        self.machine.state.advance(dt);
     }
 }
 
 impl SerialDevice for FakeSuperK {
     fn receive(&mut self, bytes: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();
-        self.rx.push(bytes);
-        while let Some(frame) = self.rx.pop_frame::<InterbusFramer>() {
-            // A damaged request is ignored (a real module may answer CRC error, docs/protocols.md
-            // A.4).
-            let Ok(t) = Telegram::decode(&frame) else {
-                continue;
-            };
+        self.machine.push(bytes);
+        while let Some(t) = self.machine.next_request() {
             self.requests.push(t.clone());
-            if let Some((r, corrupt)) = self.handle(&t) {
-                let mut wire = r.to_bytes();
-                if corrupt {
-                    // Flip the last CRC byte (just before EOT); keep it clear of 0A/0D/5E.
-                    let i = wire.len() - 2;
-                    wire[i] ^= 0x01;
-                    if matches!(wire[i], 0x0A | 0x0D | 0x5E) {
-                        wire[i] ^= 0x03;
-                    }
-                }
-                out.extend(wire);
+            if !self.machine.addressed(&t) {
+                continue; // nobody at that address
             }
+            let handling = match self.faults.pop_front() {
+                Some(Fault::Busy) => Handling::Refuse(MsgType::Busy),
+                Some(Fault::CrcError) => Handling::Refuse(MsgType::CrcError),
+                Some(Fault::Nack) => Handling::Refuse(MsgType::Nack),
+                Some(Fault::DropReply) => Handling::DropReply,
+                Some(Fault::CorruptReply) => Handling::CorruptReply,
+                Some(Fault::Disconnect) => {
+                    self.connected = false;
+                    self.machine.clear_input();
+                    break;
+                }
+                Some(Fault::Pass) | None => Handling::Answer,
+            };
+            let now = self.machine.state.now;
+            out.extend(self.machine.answer(&t, now, handling));
         }
         out
     }

@@ -19,6 +19,7 @@ use allphotons_drivers::device::{
     check_reached, position_tolerance_mm, Aotf, Instrument, Interlock, Laser, SoftLimits,
     SpadCamera, Stage,
 };
+use allphotons_drivers::model::superk::SuperKUnit;
 use allphotons_drivers::testing::{
     fake_serial, FakeApt, FakeSuperK, FakeZaber, Fault, HidScript, UsbScript,
 };
@@ -83,7 +84,7 @@ fn superk_connect_arms_watchdog_first_and_leaves_emission_alone() {
     );
     assert_eq!(
         dev.lock().unwrap().register(0x0F, superk::WATCHDOG),
-        Some(&[3u8][..])
+        Some(vec![3u8])
     );
     assert!(!dev.lock().unwrap().emission());
     assert_eq!(laser.crystal_range_nm(), Some((500.0, 900.0)));
@@ -91,8 +92,10 @@ fn superk_connect_arms_watchdog_first_and_leaves_emission_alone() {
 
 #[test]
 fn superk_connect_refuses_a_laser_that_will_not_arm() {
-    let mut fake = FakeSuperK::new();
-    fake.registers.remove(&(0x0F, superk::WATCHDOG));
+    let fake = FakeSuperK::with_unit(SuperKUnit {
+        watchdog_register: false,
+        ..SuperKUnit::default()
+    });
     let (link, _dev) = fake_serial(fake);
     assert_eq!(
         SuperK::connect(Box::new(link), SuperKConfig::default()).unwrap_err(),
@@ -100,8 +103,10 @@ fn superk_connect_refuses_a_laser_that_will_not_arm() {
             reason: "module 0x0F answered NACK to register 0x36".into()
         }
     );
-    let mut fake = FakeSuperK::new();
-    fake.registers.insert((0x0F, 0x61), vec![0x74]);
+    let fake = FakeSuperK::with_unit(SuperKUnit {
+        laser_type: 0x74,
+        ..SuperKUnit::default()
+    });
     let (link, _dev) = fake_serial(fake);
     assert_eq!(
         SuperK::connect(Box::new(link), SuperKConfig::default()).unwrap_err(),
@@ -145,7 +150,7 @@ fn superk_power_and_watchdog() {
     laser.set_power(42.5).unwrap();
     assert_eq!(
         dev.lock().unwrap().register(0x0F, superk::POWER),
-        Some(&[0xA9u8, 0x01][..])
+        Some(vec![0xA9u8, 0x01])
     );
     assert_eq!(laser.power().unwrap(), 42.5);
     let n = count(&dev);
@@ -175,7 +180,10 @@ fn superk_select_wavelength_amplitude_rf() {
     assert_eq!(sent[2], write(0x10, 0xB0, &500u16.to_le_bytes()));
     let d = dev.lock().unwrap();
     assert!(d.rf_on());
-    assert_eq!(d.register(0x10, 0x90), Some(&628_000u32.to_le_bytes()[..]));
+    assert_eq!(
+        d.register(0x10, 0x90),
+        Some(628_000u32.to_le_bytes().to_vec())
+    );
     drop(d);
     assert_eq!(
         laser.set_wavelength(1, 1000.0).unwrap_err(),
@@ -190,7 +198,9 @@ fn superk_select_wavelength_amplitude_rf() {
 #[test]
 fn superk_interlock_open_refuses_emission() {
     let (mut laser, dev) = superk();
-    dev.lock().unwrap().interlock = InterlockState::Open { reason: 2 };
+    dev.lock()
+        .unwrap()
+        .set_interlock(InterlockState::Open { reason: 2 });
     let n = count(&dev);
     assert_eq!(
         laser.set_emission(true).unwrap_err(),
@@ -200,7 +210,9 @@ fn superk_interlock_open_refuses_emission() {
     );
     assert_eq!(requests_since(&dev, n), vec![read(0x0F, superk::INTERLOCK)]);
     assert!(!dev.lock().unwrap().emission());
-    dev.lock().unwrap().interlock = InterlockState::WaitingForReset;
+    dev.lock()
+        .unwrap()
+        .set_interlock(InterlockState::WaitingForReset);
     assert_eq!(laser.interlock().unwrap(), Interlock::NeedsReset);
     assert!(matches!(
         laser.set_emission(true),
@@ -234,7 +246,7 @@ fn superk_retries_dropped_corrupt_busy_and_crc_error_replies() {
         );
         assert_eq!(
             dev.lock().unwrap().register(0x0F, superk::POWER),
-            Some(&[100u8, 0][..])
+            Some(vec![100u8, 0])
         );
     }
 }
@@ -869,7 +881,7 @@ fn superk_over_a_pty_end_to_end() {
     let mut laser = SuperK::connect(Box::new(link), SuperKConfig::default()).unwrap();
     assert_eq!(
         dev.lock().unwrap().register(0x0F, superk::WATCHDOG),
-        Some(&[3u8][..])
+        Some(vec![3u8])
     );
     laser.set_wavelength(0, 628.0).unwrap();
     dev.lock().unwrap().faults.push_back(Fault::CorruptReply);
@@ -880,7 +892,10 @@ fn superk_over_a_pty_end_to_end() {
     drop(laser);
     let d = dev.lock().unwrap();
     assert!(!d.emission());
-    assert_eq!(d.register(0x10, 0x90), Some(&628_000u32.to_le_bytes()[..]));
+    assert_eq!(
+        d.register(0x10, 0x90),
+        Some(628_000u32.to_le_bytes().to_vec())
+    );
     drop(d);
     drop(server);
 }

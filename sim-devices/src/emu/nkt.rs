@@ -2,26 +2,20 @@
 //! bus (`docs/protocols.md` A, F), over the simulated source's state
 //! ([`crate::rig::SimOptics`]).
 //!
-//! Registers served (A.8-A.10): module type, serial number, status bits and error code on both
-//! modules; emission (0 = off, 3 = on), interlock (read-back per A.9, write > 0 resets a
-//! closed interlock, write 0 switches the relays off), watchdog interval and power setpoint on
-//! the main module; RF power, the crystal's wavelength range and wavelength / amplitude of
-//! channels 0-7 on the RF driver. Channel 0 is the one the simulated camera sees (its
-//! wavelength and amplitude go to `SimOptics`); channels 1-7 are kept as register contents.
-//!
-//! Behaviour that docs/protocols.md marks as inferred [I]: emission on with the interlock not OK is
-//! answered NACK; writes to read-only or unknown registers and values out of range are NACKed;
-//! only telegrams addressed to the main module feed the watchdog (F.1); the emulator accepts
-//! any source address (A.6).
+//! The protocol is the drivers' state machine, [`allphotons_drivers::model::superk`], the same
+//! one the drivers' `FakeSuperK` runs: every register, refusal and fault reply is its. What this
+//! module adds is the state it runs over ([`OpticsLaser`]: emission, interlock, watchdog, power,
+//! RF and channel 0 are the [`SimOptics`] the simulated camera sees, through [`SimSource`]'s
+//! `Laser`/`Aotf`), the real-time clock of [`super::Emulator`] (the watchdog trips on
+//! [`Protocol::tick`]) and the emulator's fault plan ([`Faults`]: a stall or a disconnect
+//! halts the bytes received, the others become the machine's [`Handling`]). Channel 0 is the
+//! one the simulated camera sees; channels 1-7 are register contents of the machine.
 
-use std::collections::BTreeMap;
 use std::time::Duration;
 
-use allphotons_drivers::codec::interbus::{
-    generic, le_u16, le_u32, rf, superk, InterbusFramer, InterlockState, MsgType, Telegram,
-};
-use allphotons_drivers::codec::RxBuffer;
+use allphotons_drivers::codec::interbus::{rf, superk, InterlockState, MsgType};
 use allphotons_drivers::device::{Aotf, Interlock, Laser};
+use allphotons_drivers::model::superk::{Handling, SuperKMachine, SuperKState, SuperKUnit};
 
 use super::{Fault, Faults, Output, Protocol};
 use crate::rig::{SimOptics, SimSource};
@@ -48,16 +42,17 @@ impl Default for NktConfig {
     }
 }
 
-/// The SuperK + SELECT emulator.
-#[derive(Debug)]
-pub struct SuperKEmulator {
-    cfg: NktConfig,
-    optics: SimOptics,
-    source: SimSource,
-    faults: Faults,
-    /// RF-driver channel registers (wavelength pm, amplitude 0.1 %), as written.
-    channels: BTreeMap<u8, (u32, u16)>,
-    rx: RxBuffer,
+impl NktConfig {
+    /// The bus unit the machine serves.
+    fn unit(&self) -> SuperKUnit {
+        let (lo, hi) = self.crystal_nm;
+        SuperKUnit {
+            laser: self.laser,
+            rf: self.rf,
+            crystal_pm: ((lo * 1e3).round() as u32, (hi * 1e3).round() as u32),
+            ..SuperKUnit::default()
+        }
+    }
 }
 
 /// The interlock read-back code for an open interlock's reason text (A.9 MSB codes).
@@ -84,194 +79,81 @@ fn interlock_state(i: &Interlock) -> InterlockState {
     }
 }
 
+/// The SuperK machine's state as the simulated rig holds it: [`SimOptics`], changed through
+/// the simulated source's `Laser` and `Aotf` (so their range checks and the emission count
+/// apply) and read from its snapshot.
+#[derive(Debug)]
+pub struct OpticsLaser {
+    optics: SimOptics,
+    source: SimSource,
+}
+
+impl SuperKState for OpticsLaser {
+    fn emission(&self) -> bool {
+        self.optics.emission()
+    }
+    fn set_emission(&mut self, on: bool) -> bool {
+        self.source.set_emission(on).is_ok()
+    }
+    fn interlock(&self) -> InterlockState {
+        interlock_state(&self.optics.snapshot().interlock)
+    }
+    fn relays_off(&mut self) {
+        self.optics.interlock_relays_off();
+    }
+    fn reset_interlock(&mut self) {
+        // The simulated source's reset only clears "waiting for reset" and never fails.
+        let _ = self.source.reset_interlock();
+    }
+    fn watchdog(&self) -> Duration {
+        self.optics.snapshot().watchdog
+    }
+    fn set_watchdog(&mut self, interval: Duration) {
+        // Setting the simulated watchdog never fails.
+        let _ = self.source.set_watchdog(interval);
+    }
+    fn feed_watchdog(&mut self, now: Duration) {
+        self.optics.feed_watchdog(now);
+    }
+    fn power_permille(&self) -> u16 {
+        (self.optics.snapshot().power_percent * 10.0).round() as u16
+    }
+    fn set_power_permille(&mut self, permille: u16) -> bool {
+        self.source.set_power(f64::from(permille) / 10.0).is_ok()
+    }
+    fn rf(&self) -> bool {
+        self.optics.snapshot().rf
+    }
+    fn set_rf(&mut self, on: bool) -> bool {
+        self.source.set_rf(on).is_ok()
+    }
+    fn set_wavelength_0(&mut self, pm: u32) -> bool {
+        self.source.set_wavelength(0, f64::from(pm) / 1e3).is_ok()
+    }
+    fn set_amplitude_0(&mut self, permille: u16) -> bool {
+        self.source
+            .set_amplitude(0, f64::from(permille) / 10.0)
+            .is_ok()
+    }
+}
+
+/// The SuperK + SELECT emulator.
+#[derive(Debug)]
+pub struct SuperKEmulator {
+    machine: SuperKMachine<OpticsLaser>,
+    faults: Faults,
+}
+
 impl SuperKEmulator {
     /// An emulator driving `optics` (keep a clone to watch the laser), with `faults`.
     pub fn new(cfg: NktConfig, optics: SimOptics, faults: Faults) -> Self {
-        SuperKEmulator {
-            cfg,
+        let state = OpticsLaser {
             source: SimSource::new(optics.clone()),
             optics,
+        };
+        SuperKEmulator {
+            machine: SuperKMachine::new(cfg.unit(), state),
             faults,
-            channels: (0..rf::CHANNELS as u8).map(|c| (c, (0, 0))).collect(),
-            rx: RxBuffer::new(),
-        }
-    }
-
-    fn crystal_pm(&self) -> (u32, u32) {
-        let (lo, hi) = self.cfg.crystal_nm;
-        ((lo * 1e3).round() as u32, (hi * 1e3).round() as u32)
-    }
-
-    fn status_bits(&self, module: u8) -> u16 {
-        let s = self.optics.snapshot();
-        if module == self.cfg.laser {
-            let mut bits = u16::from(s.emission) * superk::STATUS_EMISSION;
-            match s.interlock {
-                Interlock::Ok => {}
-                Interlock::NeedsReset => bits |= superk::STATUS_INTERLOCK_OFF,
-                Interlock::Open { .. } => {
-                    bits |= superk::STATUS_INTERLOCK_OFF | superk::STATUS_INTERLOCK_LOOP
-                }
-            }
-            bits
-        } else {
-            u16::from(s.rf)
-        }
-    }
-
-    /// The register's content, or `None` if there is no such readable register.
-    fn read(&self, module: u8, register: u8) -> Option<Vec<u8>> {
-        let s = self.optics.snapshot();
-        let laser = module == self.cfg.laser;
-        Some(match register {
-            generic::MODULE_TYPE => vec![if laser { 0x60 } else { 0x66 }],
-            generic::SERIAL_NUMBER => if laser { "EMU-SK-0001" } else { "EMU-RF-0001" }
-                .as_bytes()
-                .to_vec(),
-            generic::STATUS => self.status_bits(module).to_le_bytes().to_vec(),
-            generic::ERROR_CODE => vec![0],
-            superk::EMISSION if laser => {
-                vec![if s.emission { superk::EMISSION_ON } else { 0 }]
-            }
-            superk::INTERLOCK if laser => interlock_state(&s.interlock)
-                .to_register()
-                .to_le_bytes()
-                .to_vec(),
-            superk::WATCHDOG if laser => vec![s.watchdog.as_secs().min(255) as u8],
-            superk::POWER if laser => ((s.power_percent * 10.0).round() as u16)
-                .to_le_bytes()
-                .to_vec(),
-            rf::RF_POWER if !laser => vec![u8::from(s.rf)],
-            rf::MIN_WAVELENGTH if !laser => self.crystal_pm().0.to_le_bytes().to_vec(),
-            rf::MAX_WAVELENGTH if !laser => self.crystal_pm().1.to_le_bytes().to_vec(),
-            r if !laser && (rf::WAVELENGTH_0..rf::WAVELENGTH_0 + 8).contains(&r) => self.channels
-                [&(r - rf::WAVELENGTH_0)]
-                .0
-                .to_le_bytes()
-                .to_vec(),
-            r if !laser && (rf::AMPLITUDE_0..rf::AMPLITUDE_0 + 8).contains(&r) => self.channels
-                [&(r - rf::AMPLITUDE_0)]
-                .1
-                .to_le_bytes()
-                .to_vec(),
-            _ => return None,
-        })
-    }
-
-    /// Carries out a WRITE; `false` means NACK.
-    fn write(&mut self, module: u8, register: u8, data: &[u8]) -> bool {
-        let laser = module == self.cfg.laser;
-        match register {
-            superk::EMISSION if laser => match data {
-                [superk::EMISSION_ON] => self.source.set_emission(true).is_ok(),
-                [0] => self.source.set_emission(false).is_ok(),
-                _ => false,
-            },
-            superk::INTERLOCK if laser => match le_u16(data) {
-                Some(0) => {
-                    self.optics.interlock_relays_off();
-                    true
-                }
-                // A reset only clears "waiting for reset"; an open chain stays open (A.9 [C]).
-                Some(_) => self.source.reset_interlock().is_ok(),
-                None => false,
-            },
-            superk::WATCHDOG if laser => match data {
-                [s] => self
-                    .source
-                    .set_watchdog(Duration::from_secs(u64::from(*s)))
-                    .is_ok(),
-                _ => false,
-            },
-            superk::POWER if laser => match le_u16(data) {
-                Some(p) if p <= 1000 => self.source.set_power(f64::from(p) / 10.0).is_ok(),
-                _ => false,
-            },
-            rf::RF_POWER if !laser => match data {
-                [v @ (0 | 1)] => self.source.set_rf(*v == 1).is_ok(),
-                _ => false,
-            },
-            r if !laser && (rf::WAVELENGTH_0..rf::WAVELENGTH_0 + 8).contains(&r) => {
-                let ch = r - rf::WAVELENGTH_0;
-                let (lo, hi) = self.crystal_pm();
-                match le_u32(data) {
-                    Some(pm) if (lo..=hi).contains(&pm) => {
-                        if ch == 0 && self.source.set_wavelength(0, f64::from(pm) / 1e3).is_err() {
-                            return false;
-                        }
-                        if let Some(c) = self.channels.get_mut(&ch) {
-                            c.0 = pm;
-                        }
-                        true
-                    }
-                    _ => false,
-                }
-            }
-            r if !laser && (rf::AMPLITUDE_0..rf::AMPLITUDE_0 + 8).contains(&r) => {
-                let ch = r - rf::AMPLITUDE_0;
-                match le_u16(data) {
-                    Some(a) if a <= 1000 => {
-                        if ch == 0 && self.source.set_amplitude(0, f64::from(a) / 10.0).is_err() {
-                            return false;
-                        }
-                        if let Some(c) = self.channels.get_mut(&ch) {
-                            c.1 = a;
-                        }
-                        true
-                    }
-                    _ => false,
-                }
-            }
-            _ => false,
-        }
-    }
-
-    fn execute(&mut self, t: &Telegram) -> (MsgType, Vec<u8>) {
-        match t.kind {
-            MsgType::Read => match self.read(t.dest, t.register) {
-                Some(d) => (MsgType::Datagram, d),
-                None => (MsgType::Nack, vec![]),
-            },
-            MsgType::Write if self.write(t.dest, t.register, &t.data) => (MsgType::Ack, vec![]),
-            _ => (MsgType::Nack, vec![]),
-        }
-    }
-
-    /// Handles one telegram; returns its reply bytes (empty for none).
-    fn handle(&mut self, t: &Telegram, now: Duration, out: &mut Output) -> Vec<u8> {
-        let fault = self.faults.take();
-        if !out.apply(fault) {
-            return Vec::new();
-        }
-        if t.dest == self.cfg.laser {
-            self.optics.feed_watchdog(now);
-        }
-        let (kind, data) = match fault {
-            Some(Fault::Busy) => (MsgType::Busy, vec![]),
-            Some(Fault::Nack) => (MsgType::Nack, vec![]),
-            _ => self.execute(t),
-        };
-        let reply = Telegram {
-            dest: t.src,
-            src: t.dest,
-            kind,
-            register: t.register,
-            data,
-        };
-        let mut wire = reply.to_bytes();
-        match fault {
-            Some(Fault::DropReply) => Vec::new(),
-            Some(Fault::CorruptReply) => {
-                // Flip the CRC's low byte (just before EOT), keeping it clear of the framing
-                // bytes so the damage shows as a CRC mismatch and not as a framing error.
-                let i = wire.len() - 2;
-                wire[i] ^= 0x01;
-                if matches!(wire[i], 0x0A | 0x0D | 0x5E) {
-                    wire[i] ^= 0x03;
-                }
-                wire
-            }
-            _ => wire,
         }
     }
 }
@@ -283,27 +165,32 @@ impl Protocol for SuperKEmulator {
 
     fn receive(&mut self, bytes: &[u8], now: Duration) -> Output {
         let mut out = Output::default();
-        self.rx.push(bytes);
-        while let Some(frame) = self.rx.pop_frame::<InterbusFramer>() {
-            // A damaged request is ignored, as a module that cannot read it does (A.7).
-            let Ok(t) = Telegram::decode(&frame) else {
-                continue;
-            };
-            if t.dest != self.cfg.laser && t.dest != self.cfg.rf {
+        self.machine.push(bytes);
+        while let Some(t) = self.machine.next_request() {
+            if !self.machine.addressed(&t) {
                 continue; // nobody at that address
             }
-            let reply = self.handle(&t, now, &mut out);
-            out.bytes.extend(reply);
-            if out.halted() {
-                self.rx.clear();
+            let fault = self.faults.take();
+            if !out.apply(fault) {
+                // A stall or a disconnect: this request and the rest of the bytes are lost
+                // (and feed no watchdog).
+                self.machine.clear_input();
                 break;
             }
+            let handling = match fault {
+                Some(Fault::Busy) => Handling::Refuse(MsgType::Busy),
+                Some(Fault::Nack) => Handling::Refuse(MsgType::Nack),
+                Some(Fault::DropReply) => Handling::DropReply,
+                Some(Fault::CorruptReply) => Handling::CorruptReply,
+                _ => Handling::Answer,
+            };
+            out.bytes.extend(self.machine.answer(&t, now, handling));
         }
         out
     }
 
     fn tick(&mut self, now: Duration) -> Vec<u8> {
-        self.optics.tick(now);
+        self.machine.state.optics.tick(now);
         Vec::new()
     }
 }
@@ -312,7 +199,7 @@ impl Protocol for SuperKEmulator {
 mod tests {
     use super::*;
     use crate::rig::SourceConfig;
-    use allphotons_drivers::codec::interbus::HOST;
+    use allphotons_drivers::codec::interbus::{generic, Telegram, HOST};
 
     fn emu() -> (SuperKEmulator, SimOptics, Faults) {
         let optics = SimOptics::new(SourceConfig::default());
@@ -491,5 +378,122 @@ mod tests {
         let out = e.receive(&on, S(0));
         assert!(out.disconnect && out.bytes.is_empty());
         assert_eq!(faults.requests(), 6);
+    }
+
+    /// The fake the drivers are tested against and this emulator are one machine: the same
+    /// telegrams, faults and interlock states get the same bytes back.
+    #[test]
+    fn the_drivers_fake_and_the_emulator_answer_every_telegram_alike() {
+        use allphotons_drivers::testing::{FakeSuperK, Fault as FakeFault, SerialDevice};
+        let (mut e, optics, faults) = emu();
+        let mut fake = FakeSuperK::new();
+        let (l, r) = (superk::ADDRESS, rf::ADDRESS);
+        let script: Vec<(Vec<u8>, Option<(Fault, FakeFault)>)> = vec![
+            (tg(l, MsgType::Read, generic::MODULE_TYPE, &[]), None),
+            (tg(r, MsgType::Read, generic::SERIAL_NUMBER, &[]), None),
+            (tg(l, MsgType::Write, superk::WATCHDOG, &[2]), None),
+            (tg(l, MsgType::Read, superk::WATCHDOG, &[]), None),
+            (tg(l, MsgType::Write, superk::EMISSION, &[3]), None),
+            (tg(l, MsgType::Write, superk::EMISSION, &[1]), None),
+            (tg(l, MsgType::Read, generic::STATUS, &[]), None),
+            (
+                tg(l, MsgType::Write, superk::POWER, &400u16.to_le_bytes()),
+                None,
+            ),
+            (
+                tg(l, MsgType::Write, superk::POWER, &1001u16.to_le_bytes()),
+                None,
+            ),
+            (tg(l, MsgType::Read, superk::POWER, &[]), None),
+            (tg(l, MsgType::Write, generic::MODULE_TYPE, &[1]), None),
+            (tg(l, MsgType::Read, 0x99, &[]), None),
+            (tg(r, MsgType::Write, rf::RF_POWER, &[1]), None),
+            (
+                tg(
+                    r,
+                    MsgType::Write,
+                    rf::WAVELENGTH_0 + 3,
+                    &700_000u32.to_le_bytes(),
+                ),
+                None,
+            ),
+            (
+                tg(
+                    r,
+                    MsgType::Write,
+                    rf::WAVELENGTH_0,
+                    &950_000u32.to_le_bytes(),
+                ),
+                None,
+            ),
+            (tg(r, MsgType::Read, rf::WAVELENGTH_0 + 3, &[]), None),
+            (
+                tg(r, MsgType::Write, rf::AMPLITUDE_0, &500u16.to_le_bytes()),
+                None,
+            ),
+            (tg(r, MsgType::Read, rf::MAX_WAVELENGTH, &[]), None),
+            (tg(0x20, MsgType::Read, generic::STATUS, &[]), None),
+            (
+                tg(l, MsgType::Write, superk::POWER, &100u16.to_le_bytes()),
+                Some((Fault::Busy, FakeFault::Busy)),
+            ),
+            (
+                tg(l, MsgType::Read, superk::POWER, &[]),
+                Some((Fault::Nack, FakeFault::Nack)),
+            ),
+            (
+                tg(l, MsgType::Write, superk::POWER, &200u16.to_le_bytes()),
+                Some((Fault::DropReply, FakeFault::DropReply)),
+            ),
+            (
+                tg(l, MsgType::Read, superk::POWER, &[]),
+                Some((Fault::CorruptReply, FakeFault::CorruptReply)),
+            ),
+            (tg(l, MsgType::Write, superk::INTERLOCK, &[0, 0]), None),
+            (tg(l, MsgType::Read, generic::STATUS, &[]), None),
+            (tg(l, MsgType::Read, superk::INTERLOCK, &[]), None),
+            (tg(l, MsgType::Write, superk::EMISSION, &[3]), None),
+            (tg(l, MsgType::Write, superk::INTERLOCK, &[1, 0]), None),
+            (tg(l, MsgType::Write, superk::EMISSION, &[3]), None),
+        ];
+        for (i, (request, fault)) in script.iter().enumerate() {
+            if let Some((emu_fault, fake_fault)) = fault {
+                faults.next(*emu_fault);
+                fake.faults.push_back(*fake_fault);
+            }
+            let emulated = e.receive(request, S(0)).bytes;
+            assert_eq!(fake.receive(request), emulated, "request {i}");
+            assert_eq!(fake.emission(), optics.emission(), "request {i}");
+        }
+        // An open circuit reads alike (A.9: low byte 0, high byte 2 for the door; status
+        // "interlock off" and "loop open"), and NACKs emission on alike.
+        optics.set_interlock(Interlock::Open {
+            reason: "door switch".into(),
+        });
+        fake.set_interlock(InterlockState::Open { reason: 2 });
+        for request in [
+            tg(l, MsgType::Read, superk::INTERLOCK, &[]),
+            tg(l, MsgType::Read, generic::STATUS, &[]),
+            tg(l, MsgType::Write, superk::INTERLOCK, &[1, 0]),
+            tg(l, MsgType::Write, superk::EMISSION, &[3]),
+        ] {
+            assert_eq!(fake.receive(&request), e.receive(&request, S(0)).bytes);
+        }
+        assert!(!fake.emission() && !optics.emission());
+        // The watchdog (2 s, last fed at 0) trips on both clocks alike.
+        optics.set_interlock(Interlock::Ok);
+        fake.set_interlock(InterlockState::Ok);
+        let on = tg(l, MsgType::Write, superk::EMISSION, &[3]);
+        assert_eq!(fake.receive(&on), e.receive(&on, S(0)).bytes);
+        assert!(fake.emission() && optics.emission());
+        fake.advance(S(2));
+        e.tick(S(2));
+        assert!(
+            fake.emission() && optics.emission(),
+            "2 s is within the interval"
+        );
+        fake.advance(S(1));
+        e.tick(S(3));
+        assert!(!fake.emission() && !optics.emission());
     }
 }
