@@ -388,7 +388,9 @@ mod tests {
         let (mut e, optics, faults) = emu();
         let mut fake = FakeSuperK::new();
         let (l, r) = (superk::ADDRESS, rf::ADDRESS);
-        let script: Vec<(Vec<u8>, Option<(Fault, FakeFault)>)> = vec![
+        // Each request, with the fault aimed at it (the emulator's and the fake's name for it).
+        type Step = (Vec<u8>, Option<(Fault, FakeFault)>);
+        let script: Vec<Step> = vec![
             (tg(l, MsgType::Read, generic::MODULE_TYPE, &[]), None),
             (tg(r, MsgType::Read, generic::SERIAL_NUMBER, &[]), None),
             (tg(l, MsgType::Write, superk::WATCHDOG, &[2]), None),
