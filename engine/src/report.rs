@@ -414,8 +414,12 @@ fn write_outputs(
     npy::write_npy(&out.join("target.npy"), &img(&rec.target))?;
     npy::write_npy(&out.join("target_raw.npy"), &img(&rec.target_raw))?;
     npy::write_npy(&out.join("time_averaged.npy"), &img(&rec.time_averaged))?;
-    npy::write_npy(&out.join("early.npy"), &img(&rec.early.0))?;
-    let (t, ta, e) = (img(&rec.target), img(&rec.time_averaged), img(&rec.early.0));
+    npy::write_npy(&out.join("early.npy"), &img(&rec.early.frame))?;
+    let (t, ta, e) = (
+        img(&rec.target),
+        img(&rec.time_averaged),
+        img(&rec.early.frame),
+    );
     png::write_gray_png(&out.join("target.png"), t.view(), 8)?;
     png::write_panels_png(
         &out.join("comparison.png"),
@@ -433,8 +437,8 @@ fn write_outputs(
         &out.join("curve.png"),
         &times,
         &[
-            ("data", &rec.curves.0, [30, 30, 30]),
-            ("model fit", &rec.curves.1, [200, 40, 40]),
+            ("data", &rec.curves.data, [30, 30, 30]),
+            ("model fit", &rec.curves.model, [200, 40, 40]),
         ],
         true,
         640,
@@ -510,7 +514,7 @@ fn write_outputs(
         "background_per_bin": rec.background_per_bin,
         "background_sigma_per_bin": rec.background_sigma_per_bin,
         "photons": rec.photons,
-        "early_gate_last_bin": rec.early.1,
+        "early_gate_last_bin": rec.early.gate,
         "low_confidence": !low_confidence.is_empty(),
         "low_confidence_reasons": low_confidence,
         "settings": describe_settings(&settings),

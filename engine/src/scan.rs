@@ -974,6 +974,15 @@ fn stage_point(mm: [f64; 2]) -> Vec3 {
     [mm[0] * 1e-3, 0.0, mm[1] * 1e-3]
 }
 
+/// A point with a localization: its brightest tag averaged over the repeats.
+struct Located {
+    point: usize,
+    commanded_mm: [f64; 2],
+    estimate_m: Vec3,
+    /// 3-D Fisher uncertainty of the mean, metres.
+    sigma_m: f64,
+}
+
 /// Builds the report from the recorded points.
 pub fn report(dir: &Path) -> ScanResult<ScanReport> {
     let records = read_points(dir)?;
@@ -998,7 +1007,12 @@ pub fn report(dir: &Path) -> ScanResult<ScanReport> {
             }
             var += t.uncertainty_m.iter().map(|s| s * s).sum::<f64>() / (n * n);
         }
-        rows.push((*point, recs[0].commanded_mm, mean, var.sqrt()));
+        rows.push(Located {
+            point: *point,
+            commanded_mm: recs[0].commanded_mm,
+            estimate_m: mean,
+            sigma_m: var.sqrt(),
+        });
     }
     if rows.len() < 3 {
         return Err(ScanError::TooFewPoints {
@@ -1006,8 +1020,8 @@ pub fn report(dir: &Path) -> ScanResult<ScanReport> {
             found: rows.len(),
         });
     }
-    let stage: Vec<Vec3> = rows.iter().map(|r| stage_point(r.1)).collect();
-    let est: Vec<Vec3> = rows.iter().map(|r| r.2).collect();
+    let stage: Vec<Vec3> = rows.iter().map(|r| stage_point(r.commanded_mm)).collect();
+    let est: Vec<Vec3> = rows.iter().map(|r| r.estimate_m).collect();
     let Calibration {
         transform,
         errors,
@@ -1018,12 +1032,12 @@ pub fn report(dir: &Path) -> ScanResult<ScanReport> {
         .iter()
         .zip(&errors)
         .map(|(r, e)| ReportPoint {
-            point: r.0,
-            commanded_mm: r.1,
-            estimate_m: r.2,
-            predicted_m: transform.apply(stage_point(r.1)),
+            point: r.point,
+            commanded_mm: r.commanded_mm,
+            estimate_m: r.estimate_m,
+            predicted_m: transform.apply(stage_point(r.commanded_mm)),
             error_m: *e,
-            uncertainty_m: r.3,
+            uncertainty_m: r.sigma_m,
         })
         .collect();
     let rms_uncertainty_m =

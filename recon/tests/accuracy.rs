@@ -58,7 +58,7 @@ fn each_model_recovers_medium_and_mask_at_1e7_photons() {
         let iou = iou_half_max(&r.target, &m);
         let (iou_t, iou_e) = (
             iou_half_max(&r.time_averaged, &m),
-            iou_half_max(&r.early.0, &m),
+            iou_half_max(&r.early.frame, &m),
         );
         let mua = r.mu_a_model_corrected.unwrap();
         println!(
@@ -68,7 +68,7 @@ fn each_model_recovers_medium_and_mask_at_1e7_photons() {
             r.mu_a_naive,
             correlation(&r.target, &m),
             correlation(&r.time_averaged, &m),
-            correlation(&r.early.0, &m)
+            correlation(&r.early.frame, &m)
         );
         // Issue bounds: mu_s' within 2 %, corrected mu_a within 5 %, IoU >= 0.8, beats baselines.
         assert!(
@@ -343,7 +343,7 @@ fn gaussian_spot_illumination_recovers_medium_and_mask() {
     let iou = iou_half_max(&r.target, &m);
     let (iou_t, iou_e) = (
         iou_half_max(&r.time_averaged, &m),
-        iou_half_max(&r.early.0, &m),
+        iou_half_max(&r.early.frame, &m),
     );
     println!(
         "Gaussian spot: mu_s' {:.4}, IoU {iou:.3} (time-averaged {iou_t:.3}, early {iou_e:.3})",

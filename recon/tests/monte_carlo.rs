@@ -124,7 +124,7 @@ fn a_uniform_floor_is_fitted_jointly_on_monte_carlo_slabs() {
             assert!(df.abs() < 0.05, "{name} {share}: floor {df}");
             assert!(r.background_sigma_per_bin > 0.0);
             // the curve shown is the model plus the floor
-            let first = r.curves.1[0];
+            let first = r.curves.model[0];
             let floor_curve = r.background_per_bin * 1024.0;
             assert!(
                 (first - floor_curve).abs() < 1e-3 * floor_curve,

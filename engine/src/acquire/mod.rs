@@ -35,6 +35,7 @@
 
 mod accumulate;
 pub mod cpu;
+mod documents;
 mod error;
 mod ingest;
 pub mod live;
@@ -56,9 +57,9 @@ pub use error::AcquireError;
 use live::{Cumulative, Latest, LiveCounters, LiveSetup, Mailbox, Snapshot};
 use until::StoppedBy;
 
-use crate::documents::AcquisitionDocuments;
 use allphotons_runstore::documents::DocumentSink;
 use allphotons_runstore::{Manifest, Record, RunSpec, RunState, RunStore, WriterSettings};
+use documents::AcquisitionDocuments;
 
 /// How often the laser status is read during acquisition (also feeds its watchdog).
 pub const STATUS_EVERY: Duration = Duration::from_millis(250);

@@ -32,7 +32,7 @@ pub mod uncertainty;
 
 pub use misfit::{misfit_test, MisfitTest};
 pub use pipeline::{
-    reconstruct, Background, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
+    reconstruct, Background, Curves, MediumSolver, MuAMode, RecError, Reconstruction, Settings,
     StreamEstimate, StreamState, Streaming, TargetSolver,
 };
 pub use recrossing::{

@@ -219,6 +219,15 @@ impl Default for Settings {
     }
 }
 
+/// The pixel-summed curves of a reconstruction, per time bin.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Curves {
+    /// The data.
+    pub data: Vec<f64>,
+    /// The model at the estimate (plus the floor, when fitted).
+    pub model: Vec<f64>,
+}
+
 /// Everything a reconstruction reports.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Reconstruction {
@@ -277,12 +286,12 @@ pub struct Reconstruction {
     pub target_raw: Vec<f64>,
     /// Time-averaged frame, normalised.
     pub time_averaged: Vec<f64>,
-    /// Early-photon frame, normalised, and its gate bin.
-    pub early: (Vec<f64>, usize),
+    /// Early-photon frame, normalised (`frame`), and its gate bin (`gate`).
+    pub early: EarlyPhotons,
     /// Closed-form (Patterson) optical properties.
     pub closed_form: Option<ClosedForm>,
     /// Pixel-summed data and model curves.
-    pub curves: (Vec<f64>, Vec<f64>),
+    pub curves: Curves,
     /// Total photons in the histogram.
     pub photons: f64,
     /// How the mask's regularisation weights were chosen in the last T update, with the
@@ -777,9 +786,12 @@ pub fn reconstruct(
         target,
         target_raw: t,
         time_averaged: tavg,
-        early: (early, gate),
+        early: EarlyPhotons { frame: early, gate },
         closed_form: closed,
-        curves: (curve, model_curve),
+        curves: Curves {
+            data: curve,
+            model: model_curve,
+        },
         photons,
         weights_chosen: choice,
         low_confidence: low,
