@@ -14,6 +14,8 @@
 //! noise = "poisson"            # "poisson" (counts) | "gaussian" (calibrated float images)
 //! laser_spot_m = [0.0, 0.0, 0.0]   # optional: tag brightness follows the spot distance
 //! subpixel = 2
+//! learned_reflectors = 2       # optional: floor, ceiling or side walls nobody described,
+//!                              # learned from the image (pose and albedo; 0 = off, the default)
 //! [localize.floor]             # optional: a floor or side wall whose second bounce may light
 //! centre_m = [0.0, -0.35, 0.5] # the wall; the fit tries it and keeps it only if the image
 //! normal = [0, 1, 0]           # supports it (same criterion as the number of tags)
@@ -96,6 +98,10 @@ pub struct LocalizeFile {
     /// Footprint points per pixel axis, 1..=4.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub subpixel: Option<usize>,
+    /// Most reflectors of unknown pose the fit may learn (0 to 4; 0, the default, turns the room
+    /// search off).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learned_reflectors: Option<usize>,
     /// `[localize.floor]`: a floor (or side wall) of known geometry.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub floor: Option<FloorFile>,
@@ -256,6 +262,8 @@ pub struct TagScene {
     pub laser_spot_m: Option<[f64; 3]>,
     /// Footprint points per pixel axis, if given.
     pub subpixel: Option<usize>,
+    /// Most reflectors of unknown pose the fit may learn, if given.
+    pub learned_reflectors: Option<usize>,
     /// The floor whose second bounce the model may include, if given.
     pub floor: Option<FloorFile>,
     /// Further reflectors (`[[localize.reflector]]`), in file order.
@@ -463,6 +471,15 @@ pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErro
             ));
         }
     }
+    if let Some(n) = loc.learned_reflectors {
+        if n > 4 {
+            errors.push(err(
+                "localize.learned_reflectors",
+                ConfigErrorKind::InvalidValue,
+                format!("must be 0 to 4 (one per edge of the wall), got {n}"),
+            ));
+        }
+    }
     if let Some(f) = &loc.floor {
         check_patch(
             "localize.floor",
@@ -561,6 +578,7 @@ pub fn parse_tag_scene(text: &str, source: &Path) -> Result<TagScene, ConfigErro
             noise,
             laser_spot_m: loc.laser_spot_m,
             subpixel: loc.subpixel,
+            learned_reflectors: loc.learned_reflectors,
             floor: loc.floor,
             reflectors,
             truth: file.truth.clone(),

@@ -391,6 +391,9 @@ pub fn options_for(case: &TagCase, max_tags: usize, seed: u64) -> LocalizeOption
     if let Some(s) = case.scene.subpixel {
         o.subpixel = s;
     }
+    if let Some(n) = case.scene.learned_reflectors {
+        o.learned_reflectors = n;
+    }
     o.floor = case.scene.floor.map(|f| FloorPlane {
         centre: f.centre_m,
         normal: f.normal,
@@ -468,9 +471,17 @@ pub fn parametric_json(r: &Localization, wall_time_s: f64) -> serde_json::Value 
         "reflector_albedos": r.reflector_albedos.iter().map(|a| json!({
             "name": a.name, "albedo": a.albedo,
         })).collect::<Vec<_>>(),
+        // Reflectors of unknown pose the room search learned (`[localize] learned_reflectors`):
+        // which edge of the wall, how far beyond its outermost pixel centres, the albedo.
+        "learned_reflectors": r.learned_reflectors.iter().map(|l| json!({
+            "side": l.side.name(), "offset_m": l.offset_m, "albedo": l.albedo,
+            "centre_m": l.reflector.centre, "normal": l.reflector.normal,
+            "half_size_m": l.reflector.half_size,
+        })).collect::<Vec<_>>(),
         "criterion": "bic",
         "criteria": r.candidates.iter().map(|c| json!({
-            "k": c.k, "background": c.background.name(), "floor": c.floor, "n_params": c.n_params,
+            "k": c.k, "background": c.background.name(), "floor": c.floor,
+            "learned_reflectors": c.learned_reflectors, "n_params": c.n_params,
             "bic": c.criterion, "misfit": c.misfit, "converged": c.converged,
         })).collect::<Vec<_>>(),
         "best_per_k": r.best_per_k().iter().map(|c| json!({"k": c.k, "background": c.background.name(), "bic": c.criterion})).collect::<Vec<_>>(),

@@ -33,6 +33,7 @@ pub mod merge;
 pub mod model;
 pub mod omp;
 mod order;
+pub mod room;
 pub mod synth;
 
 pub use lm::NoiseModel;
@@ -44,6 +45,7 @@ pub use order::{
     fisher_information, localize, ConfidenceIssue, Localization, LocalizeOptions, OrderCandidate,
     ReflectorAlbedo, TagEstimate,
 };
+pub use room::{LearnedReflector, RoomSide};
 
 /// What can go wrong in localization, calibration or the bound.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

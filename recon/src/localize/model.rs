@@ -594,6 +594,82 @@ pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
     ]
 }
 
+/// How the transfer from a reflector cell to a wall point is integrated: at the cell's centre,
+/// or, near the point (closer than [`NEAR_CELLS`](Self::NEAR_CELLS) cell sizes, where the
+/// kernel's `r^-3` varies within the cell), by the midpoint rule on `m x m` sub-cells, `m`
+/// growing as the point nears (up to [`MAX_SUBDIVISION`](Self::MAX_SUBDIVISION)), so the
+/// transfer follows the plane rather than its cell centres. The model and the scene renderer
+/// both use it.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct CellLayout {
+    t1: Vec3,
+    t2: Vec3,
+    step: [f64; 2],
+    area: f64,
+}
+
+impl CellLayout {
+    /// Most sub-cells per axis of a cell near a point.
+    pub(crate) const MAX_SUBDIVISION: usize = 8;
+
+    /// A cell closer to a point than this many cell sizes is integrated over sub-cells.
+    pub(crate) const NEAR_CELLS: f64 = 3.0;
+
+    pub(crate) fn new(reflector: &Reflector, nf: Vec3) -> Self {
+        let (t1, t2) = Reflector::axes(nf);
+        let step = [
+            2.0 * reflector.half_size[0] / reflector.patches[0] as f64,
+            2.0 * reflector.half_size[1] / reflector.patches[1] as f64,
+        ];
+        Self {
+            t1,
+            t2,
+            step,
+            area: step[0] * step[1],
+        }
+    }
+
+    /// The elements (position, area) of the cell centred at `cell` as seen from `d`.
+    pub(crate) fn elements(&self, cell: Vec3, d: Vec3) -> impl Iterator<Item = (Vec3, f64)> {
+        let size = self.step[0].max(self.step[1]);
+        let r = norm(sub(d, cell));
+        let m = if r < Self::NEAR_CELLS * size {
+            ((Self::NEAR_CELLS * size / r.max(1e-9)).ceil() as usize)
+                .clamp(2, Self::MAX_SUBDIVISION)
+        } else {
+            1
+        };
+        let layout = *self;
+        (0..m * m).map(move |ij| {
+            let (i, j) = (ij / m, ij % m);
+            let a = ((i as f64 + 0.5) / m as f64 - 0.5) * layout.step[0];
+            let b = ((j as f64 + 0.5) / m as f64 - 0.5) * layout.step[1];
+            (
+                [
+                    cell[0] + a * layout.t1[0] + b * layout.t2[0],
+                    cell[1] + a * layout.t1[1] + b * layout.t2[1],
+                    cell[2] + a * layout.t1[2] + b * layout.t2[2],
+                ],
+                layout.area / (m * m) as f64,
+            )
+        })
+    }
+}
+
+/// Light from a Lambertian element at `x` (area `a`, normal `nf`) per unit albedo and unit
+/// irradiance, recorded by wall pixel `p`: `g a cos_f / pi` times the wall kernel.
+pub(crate) fn lambertian_transfer(wall: &Wall, p: usize, x: Vec3, nf: Vec3, a: f64) -> f64 {
+    let d = wall.points[p];
+    let v = sub(d, x);
+    let r = norm(v);
+    let cos_f = dot(nf, v) / r;
+    if cos_f > 0.0 {
+        wall.gain[p] * a * cos_f / std::f64::consts::PI * kernel(x, d, wall.normals[p])
+    } else {
+        0.0
+    }
+}
+
 /// One reflector's term precomputed for a wall: transfer `T[p][q]` from cell `q` to pixel `p`
 /// per unit albedo and unit irradiance (gain, `A cos_f / pi` and the wall kernel folded in).
 #[derive(Debug, Clone)]
@@ -606,19 +682,17 @@ struct FloorTransfer {
 
 impl FloorTransfer {
     fn new(wall: &Wall, reflector: &Reflector) -> Result<Self, LocalizeError> {
-        let (cells, nf, area) = reflector.cells()?;
+        let (cells, nf, _) = reflector.cells()?;
+        let layout = CellLayout::new(reflector, nf);
         let q = cells.len();
         let mut transfer = vec![0.0; wall.len() * q];
         for p in 0..wall.len() {
             let d = wall.points[p];
             for (c, cell) in cells.iter().enumerate() {
-                let v = sub(d, *cell);
-                let r = norm(v);
-                let cos_f = dot(nf, v) / r;
-                if cos_f > 0.0 {
-                    transfer[p * q + c] = wall.gain[p] * area * cos_f / std::f64::consts::PI
-                        * kernel(*cell, d, wall.normals[p]);
-                }
+                transfer[p * q + c] = layout
+                    .elements(*cell, d)
+                    .map(|(x, a)| lambertian_transfer(wall, p, x, nf, a))
+                    .sum();
             }
         }
         Ok(Self {
@@ -633,7 +707,7 @@ impl FloorTransfer {
 /// cloned) by every model of a fit.
 #[derive(Debug, Clone, Default)]
 pub struct ReflectorTerms {
-    terms: Arc<Vec<FloorTransfer>>,
+    terms: Arc<Vec<Arc<FloorTransfer>>>,
     n_pixels: usize,
 }
 
@@ -642,7 +716,7 @@ impl ReflectorTerms {
     pub fn new(wall: &Wall, reflectors: &[Reflector]) -> Result<Self, LocalizeError> {
         let terms = reflectors
             .iter()
-            .map(|r| FloorTransfer::new(wall, r))
+            .map(|r| FloorTransfer::new(wall, r).map(Arc::new))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
             terms: Arc::new(terms),
@@ -653,6 +727,30 @@ impl ReflectorTerms {
     /// Number of reflectors.
     pub fn len(&self) -> usize {
         self.terms.len()
+    }
+
+    /// These terms followed by `more`'s (the same wall), in that order.
+    pub fn concat(&self, more: &[&ReflectorTerms]) -> Result<Self, LocalizeError> {
+        let mut terms: Vec<Arc<FloorTransfer>> = self.terms.as_ref().clone();
+        let mut n_pixels = self.n_pixels;
+        for m in more {
+            if m.is_empty() {
+                continue;
+            }
+            if !terms.is_empty() && m.n_pixels != n_pixels {
+                return Err(LocalizeError::ShapeMismatch {
+                    what: "reflector wall",
+                    expected: n_pixels,
+                    found: m.n_pixels,
+                });
+            }
+            n_pixels = m.n_pixels;
+            terms.extend(m.terms.iter().cloned());
+        }
+        Ok(Self {
+            terms: Arc::new(terms),
+            n_pixels,
+        })
     }
 
     /// Whether there are none.
@@ -817,7 +915,7 @@ impl TagModel {
                 found: wall.len(),
             });
         }
-        let mut terms: Vec<FloorTransfer> = self.reflectors.terms.as_ref().clone();
+        let mut terms: Vec<Arc<FloorTransfer>> = self.reflectors.terms.as_ref().clone();
         terms.extend(ReflectorTerms::new(wall, reflectors)?.terms.iter().cloned());
         self.with_terms(ReflectorTerms {
             terms: Arc::new(terms),

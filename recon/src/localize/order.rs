@@ -37,6 +37,7 @@ use super::model::{
     kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, Reflector,
     ReflectorTerms, TagModel, Vec3, Wall,
 };
+use super::room::{self, LearnedReflector, RoomFrame, RoomSide};
 use super::{check_image, LocalizeError, SplitMix};
 
 /// Settings of [`localize`].
@@ -80,6 +81,11 @@ pub struct LocalizeOptions {
     /// ([`TagEstimate::unresolved_within`], [`ConfidenceIssue::PossiblyMerged`]); they cost a
     /// few refits per tag. Default true.
     pub resolution: bool,
+    /// Most reflectors of unknown pose the room search may add (module `room`): planes beyond
+    /// the wall's edges whose offset and albedo are fitted, each kept only where the criterion
+    /// prefers it; for a room nobody described. 0 (the default) turns the search off: it costs
+    /// seconds per image (the module docs), so it is asked for.
+    pub learned_reflectors: usize,
 }
 
 impl LocalizeOptions {
@@ -100,6 +106,7 @@ impl LocalizeOptions {
             floor: None,
             reflectors: Vec::new(),
             resolution: true,
+            learned_reflectors: 0,
         }
     }
 
@@ -215,6 +222,9 @@ pub struct OrderCandidate {
     pub background: Background,
     /// Whether the model has the second-bounce terms (the floor and every other reflector).
     pub floor: bool,
+    /// Reflectors of unknown pose the model learned (module `room`); their offsets count
+    /// in [`n_params`](Self::n_params).
+    pub learned_reflectors: usize,
     /// Number of free parameters.
     pub n_params: usize,
     /// BIC (smaller is better); for Poisson up to a model-independent constant.
@@ -245,6 +255,9 @@ pub struct Localization {
     /// Every reflector of [`LocalizeOptions::all_reflectors`] with its albedo (`None` each when
     /// the chosen model has no second-bounce terms).
     pub reflector_albedos: Vec<ReflectorAlbedo>,
+    /// The reflectors of unknown pose the chosen model learned from the image (module `room`),
+    /// with their offsets and albedos; empty when it learned none.
+    pub learned_reflectors: Vec<LearnedReflector>,
     /// Every model tried, in order of K then background.
     pub candidates: Vec<OrderCandidate>,
     /// Noise model used.
@@ -366,8 +379,10 @@ pub fn localize(
         .then(|| ReflectorTerms::new(wall, &all_reflectors))
         .transpose()?;
     let floor_variants = usize::from(terms.is_some());
+    // Then the same backgrounds with reflectors the room search learned.
+    let room_column = nbg * (1 + floor_variants);
     let mut table: Vec<Vec<Option<Scored>>> =
-        vec![vec![None; nbg * (1 + floor_variants)]; options.max_tags + 1];
+        vec![vec![None; room_column + nbg]; options.max_tags + 1];
     // Multi-start runs use a constant background (dark counts) when it is offered: it is well
     // conditioned, whereas a far tag and a quadratic background can trade off along a long
     // valley.
@@ -503,6 +518,52 @@ pub fn localize(
             }
         }
     }
+    // Room pass: where the best model of a K does not explain the image, reflectors of unknown
+    // pose beyond the wall's edges (module `room`), each kept only while the criterion improves.
+    if options.learned_reflectors > 0 {
+        let frame = RoomFrame::new(wall, &options.volume);
+        // The screened planes, per side and grid offset, computed once.
+        let grid: Vec<Vec<ReflectorTerms>> = RoomSide::ALL
+            .iter()
+            .map(|&side| {
+                room::OFFSETS_M
+                    .iter()
+                    .map(|&o| {
+                        ReflectorTerms::new(wall, &[frame.plane(side, o, room::Cells::Screen)])
+                    })
+                    .collect::<Result<Vec<_>, _>>()
+            })
+            .collect::<Result<_, _>>()?;
+        // A room's light is what phantom tags stand in for, so the scene has no more tags than
+        // the best model without a learned room.
+        let k_room = table
+            .iter()
+            .filter_map(|row| best_of(row))
+            .min_by(|a, b| a.criterion.total_cmp(&b.criterion))
+            .map_or(0, |b| b.model.k());
+        for k in 1..=k_room.min(k_top) {
+            // From the start background's fit (a constant floor: the room's light, not a smooth
+            // background, is to explain the rest).
+            let froms: Vec<Scored> = table[k][start_i].iter().cloned().collect();
+            for from in froms {
+                for scored in
+                    search.learn_room(&from, &frame, &grid, options.learned_reflectors, &table)?
+                {
+                    let i = backgrounds
+                        .iter()
+                        .position(|b| *b == scored.model.background())
+                        .unwrap_or(0);
+                    let slot = &mut table[k][room_column + i];
+                    if slot
+                        .as_ref()
+                        .is_none_or(|old| scored.criterion < old.criterion)
+                    {
+                        *slot = Some(scored);
+                    }
+                }
+            }
+        }
+    }
     // Backward pass: drop the tag of the best K solution that costs least, refit with K-1; this
     // removes phantoms that the forward pass kept and finds K-1 solutions it missed.
     for k in (2..=k_top).rev() {
@@ -514,14 +575,23 @@ pub fn localize(
         };
         let bg = from.model.background();
         let mut model = TagModel::new(wall, k - 1, bg, options.brightness, options.subpixel)?;
-        let column = nbg * usize::from(from.model.has_floor());
+        let column = if from.learned.is_empty() {
+            nbg * usize::from(from.model.has_floor())
+        } else {
+            room_column
+        };
         if from.model.has_floor() {
             model = model.with_terms(from.model.terms().clone())?;
         }
-        let give_up = give_up_cost(&table, options.noise, n_f, model.n_params());
+        let give_up = give_up_cost(
+            &table,
+            options.noise,
+            n_f,
+            model.n_params() + from.learned.len(),
+        );
         let fit = search.run(&model, &theta0, options.max_iterations, give_up);
         if let (Some(new), Some(i)) = (
-            Scored::new(model, fit, options.noise, image.len()),
+            Scored::with_learned(model, fit, options.noise, image.len(), from.learned.clone()),
             backgrounds
                 .iter()
                 .position(|b| *b == bg)
@@ -541,8 +611,9 @@ pub fn localize(
             candidates.push(OrderCandidate {
                 k: s.model.k(),
                 background: s.model.background(),
-                floor: s.model.has_floor(),
-                n_params: s.model.n_params(),
+                floor: s.has_known_reflectors(),
+                learned_reflectors: s.learned.len(),
+                n_params: s.n_params(),
                 criterion: s.criterion,
                 misfit: s.misfit,
                 converged: s.fit.converged,
@@ -554,7 +625,21 @@ pub fn localize(
         .iter()
         .filter_map(|row| best_of(row))
         .min_by(|a, b| a.criterion.total_cmp(&b.criterion));
-    let Scored { model, fit, .. } = best.ok_or(LocalizeError::NoFit)?;
+    let best = best.ok_or(LocalizeError::NoFit)?;
+    let known = best.has_known_reflectors();
+    let learned_reflectors: Vec<LearnedReflector> = {
+        let albedos = best.model.albedos(&best.fit.theta);
+        let first = albedos.len() - best.learned.len();
+        best.learned
+            .iter()
+            .zip(&albedos[first..])
+            .map(|(l, a)| LearnedReflector {
+                albedo: *a,
+                ..l.clone()
+            })
+            .collect()
+    };
+    let Scored { model, fit, .. } = best;
     let tags = tag_estimates(wall, image, &model, &fit, options)?;
     let mut order: Vec<usize> = (0..tags.len()).collect();
     order.sort_by(|&a, &b| tags[b].intensity.total_cmp(&tags[a].intensity));
@@ -570,15 +655,17 @@ pub fn localize(
         floor_albedo: options
             .floor
             .and(model.floor_offset())
+            .filter(|_| known)
             .map(|f| fit.theta[f]),
         reflector_albedos: all_reflectors
             .iter()
             .enumerate()
             .map(|(i, r)| ReflectorAlbedo {
                 name: r.name.clone(),
-                albedo: model.has_floor().then(|| model.albedos(&fit.theta)[i]),
+                albedo: known.then(|| model.albedos(&fit.theta)[i]),
             })
             .collect(),
+        learned_reflectors,
         candidates,
         noise: options.noise,
         model_image: fit.mu.clone(),
@@ -594,22 +681,58 @@ struct Scored {
     fit: Fit,
     criterion: f64,
     misfit: f64,
+    /// The reflectors of unknown pose among the model's reflector terms (the last ones), their
+    /// albedos not yet filled in; their offsets are parameters of the criterion.
+    learned: Vec<LearnedReflector>,
 }
 
 impl Scored {
     fn new(model: TagModel, fit: Fit, noise: NoiseModel, n: usize) -> Option<Self> {
+        Self::with_learned(model, fit, noise, n, Vec::new())
+    }
+
+    fn with_learned(
+        model: TagModel,
+        fit: Fit,
+        noise: NoiseModel,
+        n: usize,
+        learned: Vec<LearnedReflector>,
+    ) -> Option<Self> {
         if !fit.cost.is_finite() {
             return None;
         }
-        let (criterion, misfit) = self::criterion(noise, fit.cost, n, model.n_params());
+        let p = model.n_params() + learned.len();
+        let (criterion, misfit) = self::criterion(noise, fit.cost, n, p);
         Some(Self {
             model,
             fit,
             criterion,
             misfit,
+            learned,
         })
     }
+
+    /// Free parameters, a learned reflector's offset included.
+    fn n_params(&self) -> usize {
+        self.model.n_params() + self.learned.len()
+    }
+
+    /// Whether the model holds the terms of the known reflectors (all of them, first).
+    fn has_known_reflectors(&self) -> bool {
+        self.model.n_reflectors() > self.learned.len()
+    }
 }
+
+/// The room search fits a plane in full when holding the tag positions already lowers the
+/// deviance by this much per plane (a chi-square unit: the positions, free, then gain more, as
+/// they no longer need to carry the plane's light).
+const ROOM_SCREEN_GAIN: f64 = 1.0;
+
+/// The most transfer values (8 bytes each) the room search keeps in its plane cache.
+const ROOM_CACHE_VALUES: usize = 1 << 24;
+
+/// Rounds of the room search's turns (offsets by line search, then the rest by a full fit).
+const ROOM_ROUNDS: usize = 5;
 
 /// Images at least this many pixels on both sides run their multi-starts on the 2x2-binned
 /// image.
@@ -825,6 +948,8 @@ struct Search<'a> {
     iterations: usize,
     /// Default depth when the width of a spot cannot be read.
     default_depth: f64,
+    /// The room search's planes built so far (side, offset bits): a line search revisits them.
+    planes: std::cell::RefCell<std::collections::HashMap<(RoomSide, u64), ReflectorTerms>>,
 }
 
 impl<'a> Search<'a> {
@@ -842,6 +967,7 @@ impl<'a> Search<'a> {
             fits: 0,
             iterations: 0,
             default_depth: wall.clearance(c).max(1e-3),
+            planes: Default::default(),
         })
     }
 
@@ -1085,13 +1211,13 @@ impl<'a> Search<'a> {
         theta
     }
 
-    /// The parameters of `from` (a model without reflector terms) in the layout of `model` (the
-    /// same with them), the albedos at their weighted least-squares values (>= 0) against the
-    /// residual of `from`.
+    /// The parameters of `from` in the layout of `model` (the same with further reflector terms
+    /// after those `from` has), the new albedos at their weighted least-squares values (>= 0)
+    /// against the residual of `from`.
     fn add_floor(&self, from: &Scored, model: &TagModel) -> Vec<f64> {
         let t = &from.fit.theta;
         let off = from.model.background_offset();
-        let nr = model.n_reflectors();
+        let nr = model.n_reflectors() - from.model.n_reflectors();
         let mut theta = Vec::with_capacity(model.n_params());
         theta.extend_from_slice(&t[..off]);
         theta.extend(std::iter::repeat_n(0.0, nr));
@@ -1144,6 +1270,291 @@ impl<'a> Search<'a> {
             active.remove(worst);
         }
         theta
+    }
+
+    /// The room search's screen: `base` with reflector terms `terms` (its own first), its
+    /// parameters `theta` in that layout, the tag positions held and the linear parameters
+    /// refitted by weighted least squares (intensities and albedos >= 0). The second bounce is
+    /// the product of an intensity and an albedo, so the two groups are solved by turns (each
+    /// with the background), three times. Returns the cost, the model and its parameters.
+    fn screen(
+        &self,
+        base: &TagModel,
+        terms: ReflectorTerms,
+        theta: &[f64],
+    ) -> Result<(f64, TagModel, Vec<f64>), LocalizeError> {
+        let model = base.clone().with_terms(terms)?;
+        let mut t = theta.to_vec();
+        let b0 = 3 * model.k();
+        let a0 = b0 + model.n_brightness();
+        let g0 = model.background_offset();
+        let np = model.n_params();
+        let albedos_and_background: Vec<usize> = (a0..np).collect();
+        let brightness_and_background: Vec<usize> = (b0..a0).chain(g0..np).collect();
+        for _ in 0..3 {
+            self.solve_linear(&model, &mut t, &albedos_and_background, g0);
+            self.solve_linear(&model, &mut t, &brightness_and_background, g0);
+        }
+        let mut mu = vec![0.0; self.y.len()];
+        model.evaluate(&t, &mut mu);
+        Ok((lm::cost(self.options.noise, self.y, &mu), model, t))
+    }
+
+    /// `base`'s reflector terms followed by learned planes beyond `sides` at `offsets`.
+    fn learned_terms(
+        &self,
+        base: &TagModel,
+        frame: &RoomFrame,
+        sides: &[RoomSide],
+        offsets: &[f64],
+    ) -> Result<(ReflectorTerms, Vec<Reflector>), LocalizeError> {
+        let planes: Vec<Reflector> = sides
+            .iter()
+            .zip(offsets)
+            .map(|(s, o)| frame.plane(*s, *o, room::Cells::Fit))
+            .collect();
+        let mut built = Vec::with_capacity(planes.len());
+        for ((side, offset), plane) in sides.iter().zip(offsets).zip(&planes) {
+            let key = (*side, offset.to_bits());
+            let cached = self.planes.borrow().get(&key).cloned();
+            let terms = match cached {
+                Some(t) => t,
+                None => {
+                    let t = ReflectorTerms::new(self.wall, std::slice::from_ref(plane))?;
+                    let mut cache = self.planes.borrow_mut();
+                    // Bounded: each plane holds pixels x cells transfer values.
+                    if (cache.len() + 1) * self.wall.len() * plane.patches[0] * plane.patches[1]
+                        > ROOM_CACHE_VALUES
+                    {
+                        cache.clear();
+                    }
+                    cache.insert(key, t.clone());
+                    t
+                }
+            };
+            built.push(terms);
+        }
+        let refs: Vec<&ReflectorTerms> = built.iter().collect();
+        Ok((base.terms().concat(&refs)?, planes))
+    }
+
+    /// The offset of learned plane `j` (of `sides` at `offsets`) that screens best with the tag
+    /// positions of `theta` held: the grid of [`room::OFFSETS_M`], then golden section between
+    /// the best point's neighbours. Returns it and its cost.
+    fn refine_offset(
+        &self,
+        base: &TagModel,
+        frame: &RoomFrame,
+        sides: &[RoomSide],
+        offsets: &[f64],
+        j: usize,
+        theta: &[f64],
+    ) -> Result<(f64, f64), LocalizeError> {
+        let mut failed = None;
+        let mut trial = offsets.to_vec();
+        let cost_at = |o: f64| {
+            trial[j] = o;
+            match self
+                .learned_terms(base, frame, sides, &trial)
+                .and_then(|(terms, _)| self.screen(base, terms, theta))
+            {
+                Ok((c, ..)) => c,
+                Err(e) => {
+                    failed = Some(e);
+                    f64::INFINITY
+                }
+            }
+        };
+        let grid = &room::OFFSETS_M;
+        let mut cost_at = cost_at;
+        let costs: Vec<f64> = grid.iter().map(|&o| cost_at(o)).collect();
+        let i = (0..grid.len())
+            .min_by(|&a, &b| costs[a].total_cmp(&costs[b]))
+            .unwrap_or(0);
+        let lo = if i == 0 { 0.5 * grid[0] } else { grid[i - 1] };
+        let hi = grid.get(i + 1).copied().unwrap_or(2.0 * grid[i]);
+        let (o, c) = room::golden_section(&mut cost_at, lo, hi, 8);
+        match failed {
+            Some(e) => Err(e),
+            None if c < costs[i] => Ok((o, c)),
+            None => Ok((grid[i], costs[i])),
+        }
+    }
+
+    /// Sets the parameters `group` of `theta` (on which `model` is affine with the others held)
+    /// to their weighted least-squares values (weights `1 / max(y, 1)` for Poisson counts),
+    /// those below index `free_from` kept >= 0 by dropping the most negative and solving again.
+    /// Leaves `theta` as it was when the normal equations are singular.
+    fn solve_linear(&self, model: &TagModel, theta: &mut [f64], group: &[usize], free_from: usize) {
+        let n = self.y.len();
+        let mut zero = theta.to_vec();
+        group.iter().for_each(|&g| zero[g] = 0.0);
+        let mut base = vec![0.0; n];
+        model.evaluate(&zero, &mut base);
+        let mut cols = vec![0.0; group.len() * n];
+        for (c, &g) in group.iter().enumerate() {
+            let mut unit = zero.clone();
+            unit[g] = 1.0;
+            let col = &mut cols[c * n..(c + 1) * n];
+            model.evaluate(&unit, col);
+            col.iter_mut().zip(&base).for_each(|(v, b)| *v -= b);
+        }
+        let w: Vec<f64> = (0..n)
+            .map(|p| match self.options.noise {
+                NoiseModel::Poisson => 1.0 / self.y[p].max(1.0),
+                NoiseModel::Gaussian => 1.0,
+            })
+            .collect();
+        let r: Vec<f64> = (0..n).map(|p| self.y[p] - base[p]).collect();
+        let mut active: Vec<usize> = (0..group.len()).collect();
+        while !active.is_empty() {
+            let na = active.len();
+            let mut ata = vec![0.0; na * na];
+            let mut atr = vec![0.0; na];
+            for (a, &ca) in active.iter().enumerate() {
+                let xa = &cols[ca * n..(ca + 1) * n];
+                atr[a] = (0..n).map(|p| w[p] * xa[p] * r[p]).sum();
+                for (b, &cb) in active.iter().enumerate().skip(a) {
+                    let xb = &cols[cb * n..(cb + 1) * n];
+                    let v: f64 = (0..n).map(|p| w[p] * xa[p] * xb[p]).sum();
+                    ata[a * na + b] = v;
+                    ata[b * na + a] = v;
+                }
+            }
+            let Some(x) = solve_spd(&ata, na, &atr) else {
+                return;
+            };
+            let worst = (0..na)
+                .filter(|&a| group[active[a]] < free_from && x[a] < 0.0)
+                .min_by(|&a, &b| x[a].total_cmp(&x[b]));
+            match worst {
+                Some(a) => {
+                    active.remove(a);
+                }
+                None => {
+                    group.iter().for_each(|&g| theta[g] = 0.0);
+                    for (a, &c) in active.iter().enumerate() {
+                        theta[group[c]] = x[a];
+                    }
+                    return;
+                }
+            }
+        }
+    }
+
+    /// The room search from `from` (module `room`): every free edge at every grid offset is
+    /// screened alone with the tag positions held (the precomputed coarse planes of `grid`),
+    /// then every pair of free edges at their best offsets. For the best single plane and the
+    /// best pair the offsets (a line search each, positions held) and everything else (a full
+    /// fit) are fitted by turns until no offset moves by a millimetre ([`ROOM_ROUNDS`] at
+    /// most); from the single plane's fit a second plane is searched the same way. Returns the
+    /// fits that improve `from`'s criterion.
+    fn learn_room(
+        &mut self,
+        from: &Scored,
+        frame: &RoomFrame,
+        grid: &[Vec<ReflectorTerms>],
+        max: usize,
+        table: &[Vec<Option<Scored>>],
+    ) -> Result<Vec<Scored>, LocalizeError> {
+        let n = self.y.len();
+        let base = &from.model;
+        // `from`'s parameters with `m` new albedos (0) after its own.
+        let with_albedos = |m: usize| {
+            let mut t = from.fit.theta.clone();
+            let at = base.background_offset();
+            t.splice(at..at, std::iter::repeat_n(0.0, m));
+            t
+        };
+        let sides = RoomSide::ALL;
+        let offsets = &room::OFFSETS_M;
+        // Screens: every free edge at every grid offset alone; then every pair of free edges,
+        // each at its best offset alone. (cost, [(side, offset index)]).
+        let theta1 = with_albedos(1);
+        let used = |s: usize| from.learned.iter().any(|l| l.side == sides[s]);
+        let mut per_side: Vec<(f64, usize, usize)> = Vec::new();
+        for s1 in (0..sides.len()).filter(|&s| !used(s)) {
+            let mut best: Option<(f64, usize, usize)> = None;
+            for o1 in 0..offsets.len() {
+                let terms = base.terms().concat(&[&grid[s1][o1]])?;
+                let (cost, ..) = self.screen(base, terms, &theta1)?;
+                if best.is_none_or(|(c, ..)| cost < c) {
+                    best = Some((cost, s1, o1));
+                }
+            }
+            per_side.extend(best);
+        }
+        let mut candidates: Vec<(f64, Vec<(usize, usize)>)> = Vec::new();
+        if let Some(&(c, s1, o1)) = per_side.iter().min_by(|a, b| a.0.total_cmp(&b.0)) {
+            candidates.push((c, vec![(s1, o1)]));
+        }
+        if max >= 2 {
+            let theta2 = with_albedos(2);
+            let mut pair: Option<(f64, Vec<(usize, usize)>)> = None;
+            for (i, &(_, s1, o1)) in per_side.iter().enumerate() {
+                for &(_, s2, o2) in &per_side[i + 1..] {
+                    let terms = base.terms().concat(&[&grid[s1][o1], &grid[s2][o2]])?;
+                    let (cost, ..) = self.screen(base, terms, &theta2)?;
+                    if pair.as_ref().is_none_or(|(c, _)| cost < *c) {
+                        pair = Some((cost, vec![(s1, o1), (s2, o2)]));
+                    }
+                }
+            }
+            candidates.extend(pair);
+        }
+        let mut out = Vec::new();
+        for (screened, chosen) in candidates {
+            // The full fit is tried when holding the tag positions already gains something
+            // (`ROOM_SCREEN_GAIN` per plane); the criterion judges what it then reaches.
+            if 2.0 * (from.fit.cost - screened) < ROOM_SCREEN_GAIN * chosen.len() as f64 {
+                continue;
+            }
+            let these: Vec<RoomSide> = chosen.iter().map(|&(s, _)| sides[s]).collect();
+            let mut at: Vec<f64> = chosen.iter().map(|&(_, o)| offsets[o]).collect();
+            let mut theta = with_albedos(chosen.len());
+            let mut fitted: Option<Scored> = None;
+            for round in 0..ROOM_ROUNDS {
+                let before = at.clone();
+                for j in 0..these.len() {
+                    at[j] = self.refine_offset(base, frame, &these, &at, j, &theta)?.0;
+                }
+                // Converged: no offset moved by a millimetre since the last full fit.
+                if round > 0 && before.iter().zip(&at).all(|(a, b)| (a - b).abs() < 1e-3) {
+                    break;
+                }
+                let (terms, planes) = self.learned_terms(base, frame, &these, &at)?;
+                let (_, model, theta0) = self.screen(base, terms, &theta)?;
+                let mut learned = from.learned.clone();
+                learned.extend(these.iter().zip(&at).zip(planes).map(
+                    |((side, offset), reflector)| LearnedReflector {
+                        side: *side,
+                        offset_m: *offset,
+                        reflector,
+                        albedo: 0.0,
+                    },
+                ));
+                let p = model.n_params() + learned.len();
+                let give_up = give_up_cost(table, self.options.noise, n as f64, p);
+                let fit = self.run(&model, &theta0, self.options.max_iterations, give_up);
+                let Some(next) = Scored::with_learned(model, fit, self.options.noise, n, learned)
+                else {
+                    break;
+                };
+                theta = next.fit.theta.clone();
+                if fitted.as_ref().is_none_or(|f| next.criterion < f.criterion) {
+                    fitted = Some(next);
+                }
+            }
+            if let Some(next) = fitted.filter(|f| f.criterion < from.criterion) {
+                // From a single plane's fit, a second one by the same search (its positions no
+                // longer carry that plane's light).
+                if chosen.len() == 1 && max >= 2 {
+                    out.extend(self.learn_room(&next, frame, grid, max - 1, table)?);
+                }
+                out.push(next);
+            }
+        }
+        Ok(out)
     }
 
     /// The parameters of `from` without the tag whose removal raises the cost least.

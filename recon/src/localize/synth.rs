@@ -5,7 +5,10 @@
 //! Noise is not drawn here (no RNG in `recon`): callers draw Poisson counts from the mean image,
 //! after scaling it to a photon budget with [`scale_to_photons`].
 
-use super::model::{dot, kernel, sub, Background, Brightness, Reflector, TagModel, Vec3, Wall};
+use super::model::{
+    kernel, lambertian_transfer, Background, Brightness, CellLayout, Reflector, TagModel, Vec3,
+    Wall,
+};
 use super::LocalizeError;
 
 /// A tag: position (metres) and radiant intensity in image units.
@@ -140,7 +143,8 @@ pub fn reflector_bounce(
             ),
         });
     }
-    let (cells, nf, area) = clutter.reflector.cells()?;
+    let (cells, nf, _) = clutter.reflector.cells()?;
+    let layout = CellLayout::new(&clutter.reflector, nf);
     let mut out = vec![0.0; wall.len()];
     for q in cells {
         let e_floor: f64 = tags
@@ -150,19 +154,17 @@ pub fn reflector_bounce(
         if e_floor <= 0.0 {
             continue;
         }
-        // The patch as a Lambertian emitter: intensity towards d is
-        // (albedo E / pi) A cos(theta_f); the wall then receives it through the D.1 kernel.
-        let radiance = clutter.albedo * e_floor / std::f64::consts::PI;
+        // The patch as a Lambertian emitter of radiance albedo E / pi (the irradiance taken at
+        // the cell's centre); each wall pixel receives it through the D.1 kernel, integrated
+        // over sub-cells near the pixel (`CellLayout`).
+        let radiance = clutter.albedo * e_floor;
         for (p, o) in out.iter_mut().enumerate() {
             let d = wall.points()[p];
-            let v = sub(d, q);
-            let r = dot(v, v).sqrt();
-            let cos_f = dot(nf, v) / r;
-            if cos_f <= 0.0 {
-                continue;
-            }
-            let intensity = radiance * area * cos_f;
-            *o += wall.gain()[p] * intensity * kernel(q, d, wall.normals()[p]);
+            *o += radiance
+                * layout
+                    .elements(q, d)
+                    .map(|(x, a)| lambertian_transfer(wall, p, x, nf, a))
+                    .sum::<f64>();
         }
     }
     Ok(out)

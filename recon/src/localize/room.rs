@@ -1,0 +1,250 @@
+//! Reflectors of unknown pose, learned from the image: the room a user has not described.
+//!
+//! A floor, ceiling or side wall relays tag light to the relay wall (the second bounce of
+//! [`Reflector`]). When scene.toml does not describe it, that light is explained by phantom tags
+//! (the clutter lies outside every smooth [`Background`](super::Background): it is brightest at
+//! the wall's edge nearest the reflector and falls off as `1/r^2` or faster), so K comes out too
+//! high. The room search adds such reflectors itself, each a plane perpendicular to the relay
+//! wall beyond one of its four edges (floor below, ceiling above, side walls left and right)
+//! at an unknown offset from that edge, with a free albedo: two parameters per reflector, the
+//! offset counted in the criterion's penalty like any other parameter. The model of one is the
+//! known reflector's, so the physics and the Jacobian are those of
+//! [`Reflector`] (module `model`).
+//!
+//! The search (in `order`, when
+//! [`LocalizeOptions::learned_reflectors`](super::LocalizeOptions) allows it) runs for every K
+//! up to the best model's, from the fit with a constant background: every edge at every offset
+//! of [`OFFSETS_M`] is screened with the tag positions held (coarse cells; the intensities,
+//! albedo and background by least squares), then pairs of edges; for the best single plane and
+//! the best pair the offsets (a golden-section line search each) and everything else (a full
+//! Levenberg-Marquardt fit) are fitted by turns. From the single plane's fit a second plane is
+//! searched the same way. The BIC of `order` compares these models with every other one, the
+//! offsets counted as parameters, so a room is learned only when the image supports it.
+//!
+//! What this does not cover, stated: reflectors that are not perpendicular to the relay wall,
+//! ones that end within the hidden volume, and bounces beyond the second. The planes extend
+//! from the wall to the hidden volume's far depth and across the wall's extent plus a third of
+//! that depth on each side.
+
+use super::model::{HiddenVolume, Reflector, Vec3, Wall};
+
+/// Offsets (metres) of the screened planes beyond the wall's edge: geometric, about 2x apart,
+/// from nearly touching the edge to a room twice as wide as a typical relay wall.
+pub const OFFSETS_M: [f64; 6] = [0.01, 0.025, 0.05, 0.1, 0.2, 0.4];
+
+/// The planes run from the wall to this many times the hidden volume's far depth, and past the
+/// wall's sides by [`MARGIN_FACTOR`] of that: beyond where the tags' light reaches, as a room's
+/// floor and walls do (their far edges then barely matter; a patch whose edges lie inside the
+/// light is what this does not model).
+pub const DEPTH_FACTOR: f64 = 2.0;
+
+/// See [`DEPTH_FACTOR`].
+pub const MARGIN_FACTOR: f64 = 0.5;
+
+/// Cells of a screened plane along (depth, the edge): coarse, for choosing among 24 planes.
+pub(crate) const SCREEN_PATCHES: [usize; 2] = [8, 6];
+
+/// Cell size (metres) of a learned plane in the refinement and the full fit, along (depth, the
+/// edge). Measured on the undescribed-room test (16 x 16 pixels, floor and side wall 0.07 m
+/// beyond the edge pixels): 19 x 30 cm cells left the tag errors at 2.5 sqrt(CRB), 10 x 15 cm
+/// at 1.7; the transfer near a pixel is integrated over sub-cells either way (module `model`).
+pub(crate) const FIT_CELL_M: [f64; 2] = [0.10, 0.15];
+
+/// Which cells a plane gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Cells {
+    /// [`SCREEN_PATCHES`].
+    Screen,
+    /// [`FIT_CELL_M`].
+    Fit,
+}
+
+/// Which edge of the relay wall a learned reflector lies beyond.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[non_exhaustive]
+pub enum RoomSide {
+    /// Below the wall's lowest pixel (-y): a floor.
+    Floor,
+    /// Above the wall's highest pixel (+y): a ceiling.
+    Ceiling,
+    /// Beyond the wall's left edge (-x).
+    LeftWall,
+    /// Beyond the wall's right edge (+x).
+    RightWall,
+}
+
+impl RoomSide {
+    /// Every side, in search order.
+    pub const ALL: [RoomSide; 4] = [
+        RoomSide::Floor,
+        RoomSide::Ceiling,
+        RoomSide::LeftWall,
+        RoomSide::RightWall,
+    ];
+
+    /// Name used in results.
+    pub fn name(self) -> &'static str {
+        match self {
+            RoomSide::Floor => "floor",
+            RoomSide::Ceiling => "ceiling",
+            RoomSide::LeftWall => "left wall",
+            RoomSide::RightWall => "right wall",
+        }
+    }
+}
+
+/// A reflector the room search learned: where it is and its albedo.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnedReflector {
+    /// Which edge of the wall it lies beyond.
+    pub side: RoomSide,
+    /// Its distance beyond the wall's outermost pixel centre on that edge, metres.
+    pub offset_m: f64,
+    /// The plane as the model used it.
+    pub reflector: Reflector,
+    /// Its fitted albedo (in the wall gain's units, as the known reflectors').
+    pub albedo: f64,
+}
+
+/// The extent of the relay wall and the hidden volume's depth, from which the candidate planes
+/// are placed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct RoomFrame {
+    min: [f64; 2],
+    max: [f64; 2],
+    depth: f64,
+}
+
+impl RoomFrame {
+    pub(crate) fn new(wall: &Wall, volume: &HiddenVolume) -> Self {
+        let mut min = [f64::INFINITY; 2];
+        let mut max = [f64::NEG_INFINITY; 2];
+        for p in wall.points() {
+            for a in 0..2 {
+                min[a] = min[a].min(p[a]);
+                max[a] = max[a].max(p[a]);
+            }
+        }
+        Self {
+            min,
+            max,
+            depth: DEPTH_FACTOR * volume.max[2].max(1e-3),
+        }
+    }
+
+    /// The plane beyond `side` at `offset` metres, with the cells of `patches`.
+    pub(crate) fn plane(&self, side: RoomSide, offset: f64, patches: Cells) -> Reflector {
+        let centre_of = |a: usize| 0.5 * (self.min[a] + self.max[a]);
+        let half_of = |a: usize| 0.5 * (self.max[a] - self.min[a]) + MARGIN_FACTOR * self.depth;
+        let z = 0.5 * self.depth;
+        let (centre, normal, along): (Vec3, Vec3, usize) = match side {
+            RoomSide::Floor => ([centre_of(0), self.min[1] - offset, z], [0.0, 1.0, 0.0], 0),
+            RoomSide::Ceiling => ([centre_of(0), self.max[1] + offset, z], [0.0, -1.0, 0.0], 0),
+            RoomSide::LeftWall => ([self.min[0] - offset, centre_of(1), z], [1.0, 0.0, 0.0], 1),
+            RoomSide::RightWall => ([self.max[0] + offset, centre_of(1), z], [-1.0, 0.0, 0.0], 1),
+        };
+        // For a wall facing +z, `Reflector::axes` makes t1 the depth axis for all four.
+        let half_size = [0.5 * self.depth, half_of(along)];
+        let patches = match patches {
+            Cells::Screen => SCREEN_PATCHES,
+            Cells::Fit => [
+                (2.0 * half_size[0] / FIT_CELL_M[0]).ceil() as usize,
+                (2.0 * half_size[1] / FIT_CELL_M[1]).ceil() as usize,
+            ],
+        };
+        Reflector {
+            name: format!("learned {} ({:.3} m beyond the wall)", side.name(), offset),
+            centre,
+            normal,
+            half_size,
+            patches,
+        }
+    }
+}
+
+/// The golden-section minimum of `f` on `[a, b]` after `steps` shrinks (the interval falls by
+/// 0.618 a step), with the best value seen.
+pub(crate) fn golden_section(
+    mut f: impl FnMut(f64) -> f64,
+    mut a: f64,
+    mut b: f64,
+    steps: usize,
+) -> (f64, f64) {
+    let r = 0.5 * (5f64.sqrt() - 1.0);
+    let mut c = b - r * (b - a);
+    let mut d = a + r * (b - a);
+    let (mut fc, mut fd) = (f(c), f(d));
+    for _ in 0..steps {
+        if fc < fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - r * (b - a);
+            fc = f(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + r * (b - a);
+            fd = f(d);
+        }
+    }
+    if fc < fd {
+        (c, fc)
+    } else {
+        (d, fd)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn wall() -> Wall {
+        Wall::planar(
+            4,
+            4,
+            [-0.3, -0.3, 0.0],
+            [0.2, 0.0, 0.0],
+            [0.0, 0.2, 0.0],
+            [0.0, 0.0, 1.0],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn planes_lie_beyond_each_edge_facing_the_room_with_depth_first() {
+        let volume = HiddenVolume {
+            min: [-0.4, -0.4, 0.01],
+            max: [0.4, 0.4, 1.5],
+        };
+        let frame = RoomFrame::new(&wall(), &volume);
+        let floor = frame.plane(RoomSide::Floor, 0.05, Cells::Screen);
+        let close = |a: [f64; 3], b: [f64; 3]| (0..3).all(|i| (a[i] - b[i]).abs() < 1e-12);
+        assert!(close(floor.centre, [0.0, -0.35, 1.5]), "{:?}", floor.centre);
+        assert_eq!(floor.normal, [0.0, 1.0, 0.0]);
+        assert!((floor.half_size[0] - 1.5).abs() < 1e-12);
+        assert!((floor.half_size[1] - 1.8).abs() < 1e-12);
+        assert_eq!(floor.patches, SCREEN_PATCHES);
+        let fit = frame.plane(RoomSide::Floor, 0.05, Cells::Fit);
+        assert_eq!(fit.patches, [30, 24]);
+        let right = frame.plane(RoomSide::RightWall, 0.1, Cells::Screen);
+        assert!((right.centre[0] - 0.4).abs() < 1e-12);
+        assert_eq!(right.normal, [-1.0, 0.0, 0.0]);
+        // Every cell is in front of the wall, between it and the far depth.
+        for side in RoomSide::ALL {
+            let (cells, nf, _) = frame.plane(side, 0.02, Cells::Fit).cells().unwrap();
+            assert!(cells.iter().all(|c| c[2] > 0.0 && c[2] < 3.0), "{side:?}");
+            // The normal points at the wall's centre.
+            let to_centre: f64 = (0..2).map(|a| -cells[0][a] * nf[a]).sum();
+            assert!(to_centre > 0.0, "{side:?}");
+        }
+    }
+
+    #[test]
+    fn golden_section_finds_a_parabola_minimum() {
+        let (x, fx) = golden_section(|x| (x - 0.037).powi(2) + 1.0, 0.01, 0.1, 30);
+        assert!((x - 0.037).abs() < 1e-5, "{x}");
+        assert!((fx - 1.0).abs() < 1e-9);
+    }
+}
