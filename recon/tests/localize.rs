@@ -1,7 +1,9 @@
 //! Tests of tag localization against physics bounds (Cramer-Rao, docs/physics-references.md D.4)
 //! and direct evaluation of the forward model (docs/physics-references.md D.1).
 
-use allphotons_recon::localize::crb::{cramer_rao, cramer_rao_with_reflectors};
+use allphotons_recon::localize::crb::{
+    cramer_rao, cramer_rao_with_reflectors, cramer_rao_with_unknown_reflectors,
+};
 use allphotons_recon::localize::merge::{unresolved_within, Z_MERGED};
 use allphotons_recon::localize::model::TagModel;
 use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
@@ -11,7 +13,7 @@ use allphotons_recon::localize::synth::{
 };
 use allphotons_recon::localize::{
     localize, Background, Brightness, ConfidenceIssue, FloorPlane, HiddenVolume, LocalizeError,
-    LocalizeOptions, NoiseModel, Normals, Reflector, Vec3, Wall,
+    LocalizeOptions, NoiseModel, Normals, Reflector, RoomSide, Vec3, Wall,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -1074,6 +1076,35 @@ fn room() -> Vec<ReflectorClutter> {
     vec![floor, side]
 }
 
+/// A room whose floor and left wall (0.35 m from the wall's centre: 0.069 m beyond its outermost
+/// pixel centres) extend 2 m deep and 1 m to each side, beyond where the tags' light reaches, as
+/// a room's do.
+fn big_room() -> Vec<ReflectorClutter> {
+    // 5 cm cells, rendered at their centres.
+    let patches = 40;
+    let floor = ReflectorClutter {
+        reflector: Reflector {
+            name: "floor".into(),
+            centre: [0.0, -0.35, 1.0],
+            normal: [0.0, 1.0, 0.0],
+            half_size: [1.0, 1.0],
+            patches: [patches, patches],
+        },
+        albedo: 0.5,
+    };
+    let side = ReflectorClutter {
+        reflector: Reflector {
+            name: "left wall".into(),
+            centre: [-0.35, 0.0, 1.0],
+            normal: [1.0, 0.0, 0.0],
+            half_size: [1.0, 1.0],
+            patches: [patches, patches],
+        },
+        albedo: 0.5,
+    };
+    vec![floor, side]
+}
+
 /// Mean image of `tags` with second bounces off `reflectors` plus a constant background of
 /// `bg_fraction` of the mean signal, at `photons`; returns the image, the tags at that scale and
 /// the background.
@@ -1250,6 +1281,169 @@ fn floor_and_side_wall_reflectors_keep_k_and_the_crb() {
         assert!(5 * right >= 4 * draws, "K right in {right}/{draws}");
         assert!(ratio <= 1.5, "RMS error / sqrt(CRB) = {ratio}");
     }
+}
+
+/// The undescribed-room study: `draws` scenes of `k` random tags in a room whose floor and
+/// left wall the options do not describe, localized with the room search on. Returns how many
+/// chose K right and the RMS over those tags of `|error| / sqrt(CRB)`, the bound of the problem
+/// as posed: tags, the room's albedos and offsets all unknown
+/// (`cramer_rao_with_unknown_reflectors`; the bound with the room known is printed beside it).
+fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
+    let w = wall(16);
+    let room = big_room();
+    let opts = LocalizeOptions {
+        learned_reflectors: 2,
+        ..LocalizeOptions::new(volume())
+    };
+    let mut rng = StdRng::seed_from_u64(seed);
+    let (mut right, mut sq, mut n_tags) = (0, 0.0, 0);
+    let t0 = std::time::Instant::now();
+    for _ in 0..draws {
+        let truth = random_scene(k, &mut rng);
+        let (mean, tags, bg) = room_at_budget(&w, &truth, &room, 0.01, 1e6);
+        let crb =
+            cramer_rao_with_unknown_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2)
+                .unwrap();
+        let known =
+            cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2).unwrap();
+        let y = poisson(&mean, &mut rng);
+        let r = localize(&w, &y, &opts).unwrap();
+        let rooms: Vec<String> = r
+            .learned_reflectors
+            .iter()
+            .map(|l| {
+                format!(
+                    "{} {:.3} m albedo {:.3}",
+                    l.side.name(),
+                    l.offset_m,
+                    l.albedo
+                )
+            })
+            .collect();
+        if r.k() != k {
+            println!("K = {k}: chose {}, learned {rooms:?}", r.k());
+            continue;
+        }
+        right += 1;
+        let mut ratios = Vec::new();
+        for (t, b) in truth.iter().zip(&crb.rms_3d) {
+            let e = r
+                .tags
+                .iter()
+                .map(|est| dist(est.position, t.position))
+                .fold(f64::INFINITY, f64::min);
+            ratios.push(e / b);
+            sq += (e / b).powi(2);
+            n_tags += 1;
+        }
+        println!(
+            "K = {k}: right, error / sqrt(CRB) {ratios:.2?} (sqrt(CRB) {:.2?} mm; {:.2?} mm with the room known), learned {rooms:?}",
+            crb.rms_3d.iter().map(|b| b * 1e3).collect::<Vec<_>>(),
+            known.rms_3d.iter().map(|b| b * 1e3).collect::<Vec<_>>()
+        );
+    }
+    let ratio = (sq / n_tags.max(1) as f64).sqrt();
+    println!(
+        "undescribed floor + side wall, {k} tag(s) at 1e6 photons: K right in {right}/{draws}, RMS error / sqrt(CRB) {ratio:.3} over {n_tags} tags, {:.0} ms per fit",
+        t0.elapsed().as_secs_f64() * 1e3 / draws as f64
+    );
+    (right, ratio)
+}
+
+/// Issue 17, the room search's mechanism (`recon::localize::room`): a floor nobody described
+/// (0.069 m beyond the edge pixels' centres, 2 m deep, albedo 0.5) under one tag at 1e6
+/// photons. Without the search the floor's light is taken for more tags; with it
+/// (`learned_reflectors = 1`) the floor is learned on the right edge, its offset within 3 of its
+/// Cramer-Rao standard deviations, and
+/// K is 1 with the error within 2 sqrt(CRB) of the problem as posed (the floor's albedo and
+/// offset unknown: `cramer_rao_with_unknown_reflectors`). And on the same tag without a room
+/// the search learns nothing (the criterion's penalty, an albedo and an offset per plane).
+#[test]
+fn a_floor_nobody_described_is_learned_and_a_bare_room_learns_none() {
+    let w = wall(16);
+    let floor: Vec<ReflectorClutter> = big_room().into_iter().take(1).collect();
+    let truth = vec![Tag {
+        position: [0.05, -0.02, 0.3],
+        intensity: 0.09,
+    }];
+    let (mean, tags, bg) = room_at_budget(&w, &truth, &floor, 0.01, 1e6);
+    let mut rng = StdRng::seed_from_u64(2017);
+    let y = poisson(&mean, &mut rng);
+    let plain = localize(&w, &y, &LocalizeOptions::new(volume())).unwrap();
+    let opts = LocalizeOptions {
+        learned_reflectors: 1,
+        ..LocalizeOptions::new(volume())
+    };
+    let r = localize(&w, &y, &opts).unwrap();
+    let crb = cramer_rao_with_unknown_reflectors(&w, &tags, Background::Constant, &[bg], &floor, 2)
+        .unwrap();
+    // Not knowing where the floor is can only lose information.
+    let known =
+        cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &floor, 2).unwrap();
+    assert!(
+        crb.rms_3d[0] >= known.rms_3d[0],
+        "{:?} {:?}",
+        crb.rms_3d,
+        known.rms_3d
+    );
+    let e = dist(r.tags[0].position, truth[0].position);
+    println!(
+        "floor only: without the search K = {}; with it K = {}, learned {:?}, error {:.2} mm = {:.2} sqrt(CRB)",
+        plain.k(),
+        r.k(),
+        r.learned_reflectors.iter().map(|l| (l.side, l.offset_m, l.albedo)).collect::<Vec<_>>(),
+        e * 1e3,
+        e / crb.rms_3d[0]
+    );
+    assert!(
+        plain.k() > 1,
+        "without the room search the floor reads as tags"
+    );
+    assert_eq!(r.k(), 1);
+    assert_eq!(r.learned_reflectors.len(), 1);
+    let l = &r.learned_reflectors[0];
+    assert_eq!(l.side, RoomSide::Floor);
+    // The offset within 3 standard deviations of its bound (the last parameter of the bound's
+    // covariance).
+    let np = (crb.covariance.len() as f64).sqrt().round() as usize;
+    let sigma_offset = crb.covariance[np * np - 1].sqrt();
+    assert!(
+        (l.offset_m - 0.06875).abs() < 3.0 * sigma_offset,
+        "offset {} against 0.069 +- {sigma_offset}",
+        l.offset_m
+    );
+    assert!(
+        e <= 2.0 * crb.rms_3d[0],
+        "error {e} against sqrt(CRB) {}",
+        crb.rms_3d[0]
+    );
+    // No room: the same tag, no floor.
+    let (mean, _, _) = room_at_budget(&w, &truth, &[], 0.01, 1e6);
+    let y = poisson(&mean, &mut rng);
+    let bare = localize(&w, &y, &opts).unwrap();
+    assert_eq!(bare.k(), 1);
+    assert!(
+        bare.learned_reflectors.is_empty(),
+        "{:?}",
+        bare.learned_reflectors
+    );
+}
+
+/// The issue's undescribed-room study: a floor and a left wall nobody described, 10 scenes each
+/// of 1 and 2 tags at 1e6 photons, the room search on (`learned_reflectors = 2`); the issue's
+/// bound is K right in 80 % and errors within 2 sqrt(CRB) (the bound of the problem as posed).
+/// About 2 minutes on 2 cores, so not in the suite:
+/// `cargo test -p allphotons-recon --test localize -- --ignored --nocapture`.
+/// NOT MET, measured: 1 tag K right 6/10, RMS error 1.52 sqrt(CRB); the misses choose a second,
+/// phantom tag, the room search's fit from K = 1 ending in a poorer minimum (its offsets are
+/// fitted by turns with the rest, not jointly).
+#[test]
+#[ignore = "the undescribed-room study (20 localizations with the room search, ~2 min): run with --ignored"]
+fn undescribed_room_study_of_one_and_two_tags() {
+    let (one, r1) = undescribed_room_study(1, 10, 1718);
+    let (two, r2) = undescribed_room_study(2, 10, 1719);
+    assert!(one >= 8 && r1 <= 2.0, "1 tag: K right {one}/10, {r1}");
+    assert!(two >= 8 && r2 <= 2.0, "2 tags: K right {two}/10, {r2}");
 }
 
 /// Issue 17, the spacing study: pairs of equal tags 0.3 m deep along the wall (x) and along the
