@@ -79,6 +79,15 @@ pub const MAX_SMALL_FILE_BYTES: u64 = 16 << 20;
 /// Largest payload one run record may declare, bytes; a larger length field is corruption.
 pub const MAX_RECORD_PAYLOAD_BYTES: u32 = 64 << 20;
 
+/// Most detections a photon-mode run keeps (about 9 bytes each in its log, so at most about
+/// 0.9 GB); the acquisition ends (`stopped_by` `detection_cap`) once it has them, and an
+/// export reads no more.
+pub const MAX_RUN_DETECTIONS: u64 = 100_000_000;
+
+/// Most detections in one photon record: an increment is taken early when its photons reach
+/// it, so a record stays far below [`MAX_RECORD_PAYLOAD_BYTES`] (at most 9 bytes a photon).
+pub const MAX_BATCH_DETECTIONS: usize = 1 << 22;
+
 /// Most bytes a damaged run log's resynchronisation may checksum while it looks for the next
 /// valid record; past this the rest of the log is reported damaged without further search.
 pub const MAX_RESYNC_CHECKED_BYTES: u64 = 1 << 32;
@@ -211,6 +220,8 @@ pub fn all() -> Vec<(&'static str, String)> {
         MAX_ARRAY_ELEMENTS,
         MAX_SMALL_FILE_BYTES,
         MAX_RECORD_PAYLOAD_BYTES,
+        MAX_RUN_DETECTIONS,
+        MAX_BATCH_DETECTIONS,
         MAX_RESYNC_CHECKED_BYTES,
         MAX_RUN_ID_CHARS,
         MAX_NPY_HEADER_BYTES,

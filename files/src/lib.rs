@@ -15,6 +15,10 @@
 //! - [`png`]: `write_gray_png`, `write_panels_png`, `write_curves_png`;
 //! - [`provenance`]: `Provenance` (software version and commit, UTC time, command line or
 //!   request, input files' SHA-256), written into every result.json and run manifest;
+//! - [`hdf5`]: `Tree`, a small HDF5 writer (groups, n-D datasets, attributes) over the
+//!   pure-Rust `hdf5-writer` crate;
+//! - [`nexus`]: `write_nexus` (a measurement, its rig and its reconstruction as NeXus/HDF5);
+//! - [`photon_hdf5`]: `write_photon_hdf5` (a photon-mode run as Photon-HDF5 0.5);
 //! - [`ptu`]: `PtuReader` (PicoQuant TTTR files: header tags and T2 / T3 records, streamed).
 //!
 //! Errors are [`IoError`]s whose messages name the file (and the key, axis or index) and say
@@ -22,7 +26,10 @@
 
 mod error;
 pub mod folder;
+pub mod hdf5;
+pub mod nexus;
 pub mod npy;
+pub mod photon_hdf5;
 pub mod png;
 pub mod provenance;
 pub mod ptu;

@@ -159,6 +159,46 @@ pub enum RunStoreError {
     /// Export without a scene.
     #[error("run {0} has no scene.toml in its manifest; pass one with --scene FILE")]
     NoScene(String),
+    /// A run whose manifest lacks what an export needs.
+    #[error("{file}: {what}")]
+    Invalid {
+        /// The manifest relative to the store.
+        file: String,
+        /// What is missing or wrong.
+        what: String,
+    },
+    /// A Photon-HDF5 export of a run that kept no photons.
+    #[error(
+        "run {0} kept no photons (it was not acquired in photon mode: `acquire --photon-mode`, \
+         or `photon_mode: true` in POST /api/acquisitions); export it as npy or nexus instead"
+    )]
+    NoPhotons(String),
+    /// Photon batches of different sensors or TDCs in one run.
+    #[error(
+        "run {run_id}: record {index} is a photon batch of a {found:?} (rows, columns, codes) \
+         sensor but earlier batches have {expected:?}; the run cannot be exported as one file"
+    )]
+    PhotonShapeMismatch {
+        /// The run.
+        run_id: String,
+        /// Index of the first record that disagrees.
+        index: u64,
+        /// The shape of the first batch.
+        expected: (u32, u32, u32),
+        /// This batch's shape.
+        found: (u32, u32, u32),
+    },
+    /// More photons than an export holds in memory.
+    #[error(
+        "run {run_id} holds more than {limit} photons, the most an export reads \
+         (limits::MAX_RUN_DETECTIONS)"
+    )]
+    TooManyPhotons {
+        /// The run.
+        run_id: String,
+        /// The limit.
+        limit: u64,
+    },
     /// The scene to export is invalid.
     #[error("{0}")]
     Scene(ConfigErrors),

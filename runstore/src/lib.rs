@@ -23,7 +23,11 @@
 //!   the README's "Measurement folder" (`histogram.npy` + `scene.toml`), so `allphotons recon` and NumPy read
 //!   any run, finished or recovered, and writes `export.json`: photons exported against the
 //!   manifest's count, the log's damage, and low-confidence reasons that `recon` carries into
-//!   `result.json`.
+//!   `result.json`;
+//! - [`RunStore::export_nexus`] writes the same histogram as one NeXus/HDF5 file with the rig,
+//!   the scene and the per-record series; [`RunStore::photons`] reads a photon-mode run's
+//!   detections ([`record::PhotonBatch`]) and [`RunStore::export_photon_hdf5`] writes them as
+//!   Photon-HDF5.
 //!
 //! Run ids are names, never paths: [`validate_run_id`] checks every id an entry point is given,
 //! and a manifest whose `run_id` is not its folder's name is refused (issue 13).
@@ -46,7 +50,9 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use allphotons_config::limits::{MAX_ARRAY_ELEMENTS, MAX_RUN_ID_CHARS, MAX_SMALL_FILE_BYTES};
+use allphotons_config::limits::{
+    MAX_ARRAY_ELEMENTS, MAX_RUN_DETECTIONS, MAX_RUN_ID_CHARS, MAX_SMALL_FILE_BYTES,
+};
 use allphotons_config::parse_scatter_scene;
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
@@ -650,6 +656,211 @@ impl RunStore {
         out: &Path,
         scene_toml: Option<(&str, &Path)>,
     ) -> Result<ExportReport, RunStoreError> {
+        let s = self.sum(id, scene_toml)?;
+        allphotons_files::folder::write_measurement(out, &s.scene, s.histogram.view(), &[])?;
+        let note_path = out.join(EXPORT_NOTE_FILE);
+        let text = serde_json::to_string_pretty(&s.note).expect("the note serialises") + "\n";
+        fs::write(&note_path, text).map_err(|e| RunStoreError::write(out, &note_path, e))?;
+        Ok(s.report(out))
+    }
+
+    /// Writes the run as one NeXus/HDF5 file `out` ([`allphotons_files::nexus`]): the same
+    /// histogram as [`Self::export`] bin for bin, with SI axes, the rig and the scene from the
+    /// manifest, one entry per histogram record, and the export note as `/entry/export_note`.
+    pub fn export_nexus(
+        &self,
+        id: &str,
+        out: &Path,
+        scene_toml: Option<(&str, &Path)>,
+    ) -> Result<ExportReport, RunStoreError> {
+        use allphotons_files::nexus::{write_nexus, NexusFile};
+        let s = self.sum(id, scene_toml)?;
+        let m = &s.manifest;
+        let iso = |ms: u64| {
+            allphotons_files::provenance::utc_rfc3339(UNIX_EPOCH + Duration::from_millis(ms))
+        };
+        let mut provenance = allphotons_files::provenance::Provenance::capture().to_json();
+        provenance["run_provenance"] = m.provenance.clone().unwrap_or(serde_json::Value::Null);
+        let file = NexusFile {
+            title: format!("run {}", m.run_id),
+            counts: s.histogram.view(),
+            scene: &s.scene,
+            instrument: instrument_of(m),
+            increments: Some(s.increments.clone()),
+            result: None,
+            start_time: (m.started_unix_ms > 0).then(|| iso(m.started_unix_ms)),
+            end_time: m.stopped_unix_ms.map(iso),
+            provenance,
+            export_note: Some(serde_json::to_string(&s.note).expect("the note serialises")),
+        };
+        write_nexus(out, &file)?;
+        Ok(s.report(out))
+    }
+
+    /// Every photon a photon-mode run kept ([`record::PhotonBatch`] records), in log order.
+    /// A run without photon records is refused ([`RunStoreError::NoPhotons`]); more than
+    /// [`MAX_RUN_DETECTIONS`] photons are refused while reading, before more is kept.
+    pub fn photons(&self, id: &str) -> Result<RunPhotons, RunStoreError> {
+        let dir = self.run_dir(id)?;
+        let manifest = manifest::read(&dir)?;
+        let mut p = RunPhotons {
+            rows: 0,
+            cols: 0,
+            codes: 0,
+            frame: Vec::new(),
+            pixel: Vec::new(),
+            code: Vec::new(),
+            flags: Vec::new(),
+            histogram_photons: 0,
+            batches: 0,
+            manifest,
+            scan: ScanReport::default(),
+        };
+        let mut shape = None;
+        let mut problem = None;
+        let mut index = 0u64;
+        let run_id = p.manifest.run_id.clone();
+        p.scan = self.scan(id, |r| {
+            match &r {
+                Record::Histogram(h) => p.histogram_photons += h.photons(),
+                Record::Photons(b) if problem.is_none() => {
+                    let this = (b.rows, b.cols, b.codes);
+                    match shape {
+                        None => shape = Some(this),
+                        Some(s) if s != this => {
+                            problem = Some(RunStoreError::PhotonShapeMismatch {
+                                run_id: run_id.clone(),
+                                index,
+                                expected: s,
+                                found: this,
+                            });
+                        }
+                        Some(_) => {}
+                    }
+                    if p.pixel.len() as u64 + b.len() as u64 > MAX_RUN_DETECTIONS {
+                        problem = Some(RunStoreError::TooManyPhotons {
+                            run_id: run_id.clone(),
+                            limit: MAX_RUN_DETECTIONS,
+                        });
+                    }
+                    if problem.is_none() {
+                        p.frame
+                            .extend(b.frame.iter().map(|&f| b.first_frame + u64::from(f)));
+                        p.pixel.extend_from_slice(&b.pixel);
+                        p.code.extend_from_slice(&b.code);
+                        p.flags.extend_from_slice(&b.flags);
+                        p.batches += 1;
+                    }
+                }
+                _ => {}
+            }
+            index += 1;
+        })?;
+        if let Some(e) = problem {
+            return Err(e);
+        }
+        let Some((rows, cols, codes)) = shape else {
+            return Err(RunStoreError::NoPhotons(run_id));
+        };
+        (p.rows, p.cols, p.codes) = (rows, cols, codes);
+        Ok(p)
+    }
+
+    /// Writes a photon-mode run as a Photon-HDF5 file `out` ([`allphotons_files::photon_hdf5`]).
+    /// The frame period, the excitation wavelength and the histogram window come from the
+    /// manifest's parameters, one TDC code's width from its scene (`sensor.bin_width_ps`: a
+    /// code is a histogram bin), the laser's repetition rate from `options` or the parameters'
+    /// `laser_repetition_rate_hz`.
+    pub fn export_photon_hdf5(
+        &self,
+        id: &str,
+        out: &Path,
+        options: &PhotonExportOptions,
+    ) -> Result<PhotonExportReport, RunStoreError> {
+        use allphotons_files::photon_hdf5::{write_photon_hdf5, PhotonData};
+        let p = self.photons(id)?;
+        let m = &p.manifest;
+        let invalid = |what: &str| RunStoreError::Invalid {
+            file: format!("{}/{}", m.run_id, manifest::MANIFEST_FILE),
+            what: what.to_owned(),
+        };
+        let scene = match &m.scene_toml {
+            Some(text) => parse_scatter_scene(
+                text,
+                &Path::new(&m.run_id)
+                    .join(manifest::MANIFEST_FILE)
+                    .join("scene_toml"),
+            )
+            .map_err(RunStoreError::Scene)?,
+            None => return Err(RunStoreError::NoScene(m.run_id.clone())),
+        };
+        let params = &m.parameters;
+        let exposure_s = params["exposure_s"]
+            .as_f64()
+            .filter(|e| e.is_finite() && *e > 0.0)
+            .ok_or_else(|| invalid("parameters.exposure_s (the frame period) is missing"))?;
+        let rep_rate = options
+            .laser_repetition_rate_hz
+            .or_else(|| params["laser_repetition_rate_hz"].as_f64())
+            .ok_or_else(|| {
+                invalid(
+                    "parameters.laser_repetition_rate_hz is missing (the rig did not record \
+                     its laser's repetition rate); give it with --laser-rep-rate-hz",
+                )
+            })?;
+        let window = (
+            params["time_window"]["zero_code"].as_u64().unwrap_or(0) as u16,
+            params["time_window"]["bins"].as_u64().unwrap_or(0) as u32,
+        );
+        let rows = u16::try_from(p.rows).map_err(|_| invalid("photon batch rows"))?;
+        let cols = u16::try_from(p.cols).map_err(|_| invalid("photon batch columns"))?;
+        let codes = u16::try_from(p.codes.min(u32::from(u16::MAX)))
+            .map_err(|_| invalid("photon batch codes"))?;
+        let timestamps: Vec<i64> = p.frame.iter().map(|&f| f as i64).collect();
+        let provenance = allphotons_files::provenance::Provenance::capture();
+        let utc = provenance.utc.clone();
+        let frames = m.counters.frames + m.counters.dropped_frames;
+        let data = PhotonData {
+            description: format!(
+                "allphotons photon-mode run {}: every detection of a {} x {} SPAD array \
+                 (timestamps count camera frames, nanotimes TDC codes)",
+                m.run_id, p.rows, p.cols
+            ),
+            run_id: m.run_id.clone(),
+            timestamps: &timestamps,
+            timestamps_unit_s: exposure_s,
+            codes: &p.code,
+            tcspc_unit_s: scene.sensor.bin_width_ps * 1e-12,
+            tcspc_num_bins: codes,
+            detectors: &p.pixel,
+            flags: &p.flags,
+            rows,
+            cols,
+            window,
+            laser_repetition_rate_hz: rep_rate,
+            excitation_wavelength_m: params["wavelength_nm"].as_f64().map(|w| w * 1e-9),
+            acquisition_duration_s: frames as f64 * exposure_s,
+            author: options.author.clone(),
+            creation_time: utc.get(..19).unwrap_or(&utc).replace('T', " "),
+            filename: out
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            software_version: provenance.version.clone(),
+            provenance: provenance.to_json(),
+        };
+        write_photon_hdf5(out, &data)?;
+        Ok(PhotonExportReport {
+            out: out.to_owned(),
+            photons: p.pixel.len() as u64,
+            batches: p.batches,
+            histogram_photons: p.histogram_photons,
+            scan: p.scan,
+        })
+    }
+
+    /// The run's histogram records summed (the common part of the exports).
+    fn sum(&self, id: &str, scene_toml: Option<(&str, &Path)>) -> Result<Summed, RunStoreError> {
         let dir = self.run_dir(id)?;
         let manifest = manifest::read(&dir)?;
         let scene = match scene_toml {
@@ -672,6 +883,7 @@ impl RunStore {
         let mut photons = 0u64;
         let mut mismatch = None;
         let mut index = 0u64;
+        let mut increments = allphotons_files::nexus::Increments::default();
         let scan = self.scan(id, |r| {
             if let Record::Histogram(h) = &r {
                 let this = (h.rows, h.cols, h.bins);
@@ -692,6 +904,9 @@ impl RunStore {
                     h.add_into(&mut flat);
                     photons += h.photons();
                     histogram_records += 1;
+                    increments.first_frame.push(h.first_frame);
+                    increments.frames.push(h.frames);
+                    increments.photons.push(h.photons());
                 }
             }
             index += 1;
@@ -711,19 +926,110 @@ impl RunStore {
         let histogram =
             Array3::from_shape_vec(dims, flat).expect("the buffer has rows * cols * bins cells");
         let note = export_note(&manifest, &scan, photons, histogram_records);
-        allphotons_files::folder::write_measurement(out, &scene, histogram.view(), &[])?;
-        let note_path = out.join(EXPORT_NOTE_FILE);
-        let text = serde_json::to_string_pretty(&note).expect("the note serialises") + "\n";
-        fs::write(&note_path, text).map_err(|e| RunStoreError::write(out, &note_path, e))?;
-        Ok(ExportReport {
-            out: out.to_owned(),
-            shape: dims,
+        Ok(Summed {
+            manifest,
+            scene,
+            histogram,
             photons,
             histogram_records,
+            increments,
             scan,
             note,
         })
     }
+}
+
+/// A run's histogram records summed, ready to be written in either format.
+struct Summed {
+    manifest: Manifest,
+    scene: allphotons_config::ScatterScene,
+    histogram: Array3<f64>,
+    photons: u64,
+    histogram_records: u64,
+    increments: allphotons_files::nexus::Increments,
+    scan: ScanReport,
+    note: ExportNote,
+}
+
+impl Summed {
+    fn report(self, out: &Path) -> ExportReport {
+        let (r, c, b) = self.histogram.dim();
+        ExportReport {
+            out: out.to_owned(),
+            shape: (r, c, b),
+            photons: self.photons,
+            histogram_records: self.histogram_records,
+            scan: self.scan,
+            note: self.note,
+        }
+    }
+}
+
+/// The rig as the manifest records it: device identities and the acquisition's parameters.
+fn instrument_of(m: &Manifest) -> allphotons_files::nexus::Instrument {
+    let p = &m.parameters;
+    allphotons_files::nexus::Instrument {
+        devices: m
+            .devices
+            .iter()
+            .map(|(r, i)| (r.clone(), i.clone()))
+            .collect(),
+        wavelength_nm: p["wavelength_nm"].as_f64(),
+        power_percent: p["power_percent"].as_f64(),
+        exposure_s: p["exposure_s"].as_f64(),
+        mode: p["mode"].as_str().map(str::to_owned),
+    }
+}
+
+/// Every photon of a photon-mode run ([`RunStore::photons`]).
+#[derive(Debug, Clone)]
+pub struct RunPhotons {
+    /// Sensor rows.
+    pub rows: u32,
+    /// Sensor columns.
+    pub cols: u32,
+    /// TDC codes.
+    pub codes: u32,
+    /// Each photon's frame (device frame counter).
+    pub frame: Vec<u64>,
+    /// Each photon's pixel, `row * cols + col`.
+    pub pixel: Vec<u16>,
+    /// Each photon's TDC code.
+    pub code: Vec<u16>,
+    /// The marker flags of each photon's frame.
+    pub flags: Vec<u16>,
+    /// Photons in the run's histogram records (those inside the time window).
+    pub histogram_photons: u64,
+    /// Photon records read.
+    pub batches: u64,
+    /// The run's manifest.
+    pub manifest: Manifest,
+    /// The scan of the log.
+    pub scan: ScanReport,
+}
+
+/// Options of [`RunStore::export_photon_hdf5`].
+#[derive(Debug, Clone, Default)]
+pub struct PhotonExportOptions {
+    /// The laser's repetition rate, Hz, when the manifest does not record it (or to override).
+    pub laser_repetition_rate_hz: Option<f64>,
+    /// `/identity/author`.
+    pub author: String,
+}
+
+/// What [`RunStore::export_photon_hdf5`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhotonExportReport {
+    /// The file.
+    pub out: PathBuf,
+    /// Photons written.
+    pub photons: u64,
+    /// Photon records read.
+    pub batches: u64,
+    /// Photons in the run's histogram (inside its time window).
+    pub histogram_photons: u64,
+    /// The scan of the log.
+    pub scan: ScanReport,
 }
 
 /// A manifest for a run whose `manifest.json` is unusable: the id, placeholders for the rest.

@@ -65,6 +65,9 @@ pub struct Counters {
     pub photons: u64,
     /// Frames lost according to the device frame counter.
     pub dropped_frames: u64,
+    /// Detections kept photon by photon (photon-mode runs; 0 otherwise).
+    #[serde(default)]
+    pub detections: u64,
 }
 
 impl Counters {
@@ -77,6 +80,7 @@ impl Counters {
                 self.photons += h.photons();
             }
             super::Record::FrameGap(g) => self.dropped_frames += g.missing,
+            super::Record::Photons(p) => self.detections += p.len() as u64,
             _ => {}
         }
     }

@@ -51,6 +51,91 @@ pub enum Record {
     Stage(StagePosition),
     /// A tag localization at a scan point.
     Localization(LocalizationResult),
+    /// Every detection of some frames, kept beside their histogram increment (photon mode).
+    Photons(PhotonBatch),
+}
+
+/// Every detection of some frames (photon mode): one entry per photon, in frame order, the
+/// frames of the histogram increment appended right after it. A detection of the 32 x 32 SPAD
+/// camera is (frame, pixel, TDC code): each pixel holds at most one photon per frame. The
+/// columns are parallel arrays (MessagePack packs the small integers of each into one to three
+/// bytes, about 8 bytes per photon on disk).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PhotonBatch {
+    /// Device frame counter of the first frame included (the increment's `first_frame`).
+    pub first_frame: u64,
+    /// Number of frames included.
+    pub frames: u64,
+    /// Sensor rows.
+    pub rows: u32,
+    /// Sensor columns.
+    pub cols: u32,
+    /// TDC codes the camera has (every code is below it).
+    pub codes: u32,
+    /// Each photon's frame, as the frame counter's distance from `first_frame` (a dropped
+    /// frame leaves a gap in it).
+    pub frame: Vec<u32>,
+    /// Each photon's pixel, `row * cols + col`.
+    pub pixel: Vec<u16>,
+    /// Each photon's TDC code as the camera gave it (reverse start-stop; 0 is never a photon).
+    pub code: Vec<u16>,
+    /// The marker flags of each photon's frame (the footer's scanner-status word).
+    pub flags: Vec<u16>,
+}
+
+impl PhotonBatch {
+    /// Photons in the batch.
+    pub fn len(&self) -> usize {
+        self.pixel.len()
+    }
+
+    /// Whether the batch holds no photon.
+    pub fn is_empty(&self) -> bool {
+        self.pixel.is_empty()
+    }
+
+    /// Checks that the columns agree and every value fits the sensor and the TDC.
+    pub fn check(&self) -> Result<(), RecordError> {
+        let bad = |problem: String| RecordError::BadPhotons { problem };
+        let n = self.pixel.len();
+        if self.frame.len() != n || self.code.len() != n || self.flags.len() != n {
+            return Err(bad(format!(
+                "{n} pixels but {} frames, {} codes and {} flags",
+                self.frame.len(),
+                self.code.len(),
+                self.flags.len()
+            )));
+        }
+        let pixels = u64::from(self.rows) * u64::from(self.cols);
+        if pixels == 0 || pixels > 1 << 16 || self.codes == 0 || self.codes > 1 << 16 {
+            return Err(bad(format!(
+                "a {} x {} sensor with {} TDC codes (1 to 65536 pixels and codes)",
+                self.rows, self.cols, self.codes
+            )));
+        }
+        if let Some(i) = (0..n).find(|&i| u64::from(self.pixel[i]) >= pixels) {
+            return Err(bad(format!(
+                "photon {i}: pixel {} is not below {pixels}",
+                self.pixel[i]
+            )));
+        }
+        if let Some(i) =
+            (0..n).find(|&i| self.code[i] == 0 || u32::from(self.code[i]) >= self.codes)
+        {
+            return Err(bad(format!(
+                "photon {i}: TDC code {} is not in 1..{}",
+                self.code[i], self.codes
+            )));
+        }
+        if let Some(i) = (1..n).find(|&i| self.frame[i] < self.frame[i - 1]) {
+            return Err(bad(format!(
+                "photon {i}: frame {} comes after frame {}",
+                self.frame[i],
+                self.frame[i - 1]
+            )));
+        }
+        Ok(())
+    }
 }
 
 /// Counts added to the (rows, columns, bins) histogram by one or more frames.
@@ -149,6 +234,12 @@ pub enum RecordError {
         /// What does not fit.
         problem: String,
     },
+    /// A photon batch whose columns disagree or hold values outside the sensor or the TDC.
+    #[error("photon batch: {problem}")]
+    BadPhotons {
+        /// What does not fit.
+        problem: String,
+    },
     /// The encoded payload exceeds [`MAX_PAYLOAD`].
     #[error("record payload of {0} bytes exceeds the 64 MiB limit; send smaller increments")]
     TooLarge(usize),
@@ -229,6 +320,7 @@ impl Record {
             Record::State(_) => 3,
             Record::Stage(_) => 4,
             Record::Localization(_) => 5,
+            Record::Photons(_) => 6,
         }
     }
 
@@ -236,6 +328,7 @@ impl Record {
     pub fn check(&self) -> Result<(), RecordError> {
         match self {
             Record::Histogram(h) => h.check(),
+            Record::Photons(p) => p.check(),
             _ => Ok(()),
         }
     }
@@ -249,6 +342,7 @@ impl Record {
             Record::State(r) => rmp_serde::to_vec_named(r),
             Record::Stage(r) => rmp_serde::to_vec_named(r),
             Record::Localization(r) => rmp_serde::to_vec_named(r),
+            Record::Photons(r) => rmp_serde::to_vec_named(r),
         }
         .map_err(|e| RecordError::Encode(e.to_string()))?;
         let len = u32::try_from(payload.len())
@@ -281,6 +375,7 @@ impl Record {
             3 => Record::State(rmp_serde::from_slice(payload).map_err(e)?),
             4 => Record::Stage(rmp_serde::from_slice(payload).map_err(e)?),
             5 => Record::Localization(rmp_serde::from_slice(payload).map_err(e)?),
+            6 => Record::Photons(rmp_serde::from_slice(payload).map_err(e)?),
             other => return Err(format!("unknown record kind {other}")),
         };
         record.check().map_err(|e| e.to_string())?;
@@ -358,6 +453,7 @@ impl Damage {
             Some(3) => "a state change",
             Some(4) => "a stage position",
             Some(5) => "a localization result",
+            Some(6) => "a photon batch (its detections are lost; the histogram keeps them)",
             _ => "records of unknown kind",
         }
     }

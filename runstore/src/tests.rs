@@ -7,8 +7,8 @@ use std::sync::mpsc;
 use super::error::in_store;
 use super::manifest::{MANIFEST_FILE, MANIFEST_TMP};
 use super::record::{
-    scan_bytes, Counts, FrameGap, HistogramIncrement, LocalizationResult, StagePosition,
-    StateChange, StopReason, TagEstimate,
+    scan_bytes, Counts, FrameGap, HistogramIncrement, LocalizationResult, PhotonBatch,
+    StagePosition, StateChange, StopReason, TagEstimate,
 };
 use super::*;
 
@@ -329,7 +329,8 @@ fn a_finished_run_has_its_counters_and_state_in_the_manifest() {
             records: 10,
             frames: 50,
             photons,
-            dropped_frames: 3
+            dropped_frames: 3,
+            detections: 0,
         }
     );
     assert_eq!(store.show(&id).unwrap(), m);
@@ -955,3 +956,141 @@ static SMALL_RUN: std::sync::LazyLock<SmallRun> = std::sync::LazyLock::new(|| {
     let manifest = fs::read(dir.join(MANIFEST_FILE)).unwrap();
     (id, log, manifest, all)
 });
+
+/// The detections behind [`histogram`]`(i)` in photon mode: a (2, 3) sensor with 8 TDC codes,
+/// one photon per count of the increment's cells, bin `b` from code `7 - b` (reverse
+/// start-stop), spread over the increment's frames.
+fn photon_batch(i: u64) -> Record {
+    let Record::Histogram(h) = histogram(i) else {
+        unreachable!("histogram() makes histograms")
+    };
+    let mut cells = vec![0u32; 24];
+    match &h.counts {
+        Counts::Dense(v) => cells.copy_from_slice(v),
+        Counts::Sparse(v) => v.iter().for_each(|&(c, n)| cells[c as usize] += n),
+    }
+    let mut b = PhotonBatch {
+        first_frame: h.first_frame,
+        frames: h.frames,
+        rows: 2,
+        cols: 3,
+        codes: 8,
+        frame: Vec::new(),
+        pixel: Vec::new(),
+        code: Vec::new(),
+        flags: Vec::new(),
+    };
+    for (cell, &n) in cells.iter().enumerate() {
+        for _ in 0..n {
+            b.pixel.push((cell / 4) as u16);
+            b.code.push(7 - (cell % 4) as u16);
+            b.flags.push(u16::from(cell == 5));
+        }
+    }
+    b.frame = (0..b.pixel.len() as u32).map(|k| k % 10).collect();
+    b.frame.sort_unstable();
+    Record::Photons(b)
+}
+
+#[test]
+fn photon_batches_survive_a_torn_tail_and_a_nexus_export_equals_the_npy_bin_for_bin() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let id = writer.run_id().to_owned();
+    let dir = writer.dir().to_owned();
+    let all: Vec<Record> = (0..5).flat_map(|i| [histogram(i), photon_batch(i)]).collect();
+    for r in &all {
+        writer.append(r.clone()).unwrap();
+    }
+    // A crash while the last photon batch was being written.
+    drop(writer);
+    let log_path = dir.join(LOG_FILE);
+    let full = fs::read(&log_path).unwrap();
+    let (_, starts) = encode_all(&all);
+    fs::write(&log_path, &full[..starts[all.len() - 1] + 17]).unwrap();
+    let report = store.recover(&id).unwrap();
+    let kept = &all[..all.len() - 1];
+    let mut expected = Counters::default();
+    kept.iter().for_each(|r| expected.add(r));
+    assert!(report.scan.torn_tail.is_some() && report.scan.damaged.is_empty());
+    assert_eq!(report.manifest.counters, expected);
+    let detections: usize = kept
+        .iter()
+        .map(|r| match r {
+            Record::Photons(b) => b.len(),
+            _ => 0,
+        })
+        .sum();
+    assert_eq!(expected.detections, detections as u64);
+
+    // The photons read back: four whole batches, absolute frames, the histogram's photons
+    // (all five increments) in the log beside them.
+    let p = store.photons(&id).unwrap();
+    assert_eq!((p.rows, p.cols, p.codes, p.batches), (2, 3, 8, 4));
+    assert_eq!(p.pixel.len(), detections);
+    assert_eq!(p.histogram_photons, expected.photons);
+    let Record::Photons(b3) = &kept[7] else {
+        panic!("record 7 is the fourth batch")
+    };
+    let tail = p.frame.len() - b3.len();
+    assert_eq!(p.frame[tail], 30 + u64::from(b3.frame[0]));
+    assert!(p.flags.contains(&1));
+
+    // NeXus against npy, bin for bin, read back with an independent HDF5 reader.
+    let npy = tmp.path().join("npy");
+    store.export(&id, &npy, None).unwrap();
+    let nxs = tmp.path().join("run.nxs");
+    let r = store.export_nexus(&id, &nxs, None).unwrap();
+    assert_eq!(r.photons, expected.photons);
+    let m = allphotons_files::folder::load_measurement(&npy).unwrap();
+    let h = hdf5_rust::Hdf5File::open(&nxs).unwrap();
+    let (shape, bits) = h.read_f64("entry/data/counts").unwrap();
+    assert_eq!(shape, vec![2, 3, 4]);
+    let counts: Vec<f64> = bits.into_iter().map(f64::from_bits).collect();
+    assert_eq!(counts, m.histogram.iter().copied().collect::<Vec<_>>());
+    assert_eq!(
+        h.read_u64("entry/increments/value").unwrap().1,
+        (0..5)
+            .map(|i| match histogram(i) {
+                Record::Histogram(h) => h.photons(),
+                _ => 0,
+            })
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(h.read_attr_str("entry/data/t", "units").unwrap(), "s");
+}
+
+#[test]
+fn bad_photon_batches_are_refused_and_a_histogram_run_has_no_photons() {
+    let Record::Photons(good) = photon_batch(1) else {
+        unreachable!()
+    };
+    for (change, says) in [
+        (
+            (|b: &mut PhotonBatch| b.pixel[0] = 6) as fn(&mut PhotonBatch),
+            "photon batch: photon 0: pixel 6 is not below 6",
+        ),
+        (|b| b.code[1] = 0, "photon 1: TDC code 0 is not in 1..8"),
+        (|b| b.code[1] = 8, "photon 1: TDC code 8 is not in 1..8"),
+        (|b| { b.flags.pop(); }, "pixels but"),
+        (|b| b.frame[1] = 9, "photon 2: frame 2 comes after frame 9"),
+        (|b| b.rows = 0, "a 0 x 3 sensor"),
+    ] {
+        let mut b = good.clone();
+        change(&mut b);
+        let e = Record::Photons(b).encode().unwrap_err().to_string();
+        assert!(e.contains(says), "{e}");
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let (id, _, _) = finished_run(&store, 2);
+    let e = store.photons(&id).unwrap_err().to_string();
+    assert!(e.starts_with(&format!("run {id} kept no photons")), "{e}");
+    let e = store
+        .export_photon_hdf5(&id, &tmp.path().join("p.h5"), &PhotonExportOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("kept no photons"), "{e}");
+    assert!(!tmp.path().join("p.h5").exists());
+}
