@@ -497,3 +497,51 @@ pub fn write_report(
 pub fn default_report() -> (ReconModel, Settings) {
     (ReconModel::default(), Settings::default())
 }
+
+/// `recon --format nexus`: the measurement in `folder` and its reconstruction `o` as one
+/// NeXus/HDF5 file `path` (`allphotons_files::nexus`; `/entry/result` holds mu_s' and mu_a in
+/// 1/m with their one-sigma `_errors`, the background, the target image and the model), next
+/// to result.json. The rig is unknown to a measurement folder; a run's own export
+/// (`runs export ID --format nexus`) carries it.
+pub fn write_result_nexus(folder_path: &Path, path: &Path, o: &ReconOutput) -> anyhow::Result<()> {
+    use allphotons_files::nexus::{write_nexus, Instrument, NexusFile, ReconResult};
+    let m = folder::load_measurement(folder_path)?;
+    let (ny, nx, _) = m.histogram.dim();
+    let rec = &o.rec;
+    let target = Array2::from_shape_vec((ny, nx), rec.target.clone()).context("target shape")?;
+    let finite = |v: f64| v.is_finite().then_some(v);
+    let reasons = o.result["low_confidence_reasons"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_owned)).collect())
+        .unwrap_or_default();
+    let background = o.result["background"].as_str().unwrap_or("off").to_owned();
+    let file = NexusFile {
+        title: format!("reconstruction of {}", folder_path.display()),
+        counts: m.histogram.view(),
+        scene: &m.scene,
+        instrument: Instrument::default(),
+        increments: None,
+        result: Some(ReconResult {
+            mu_s_prime_per_mm: rec.mu_s_prime,
+            mu_s_prime_sigma_per_mm: finite(rec.mu_s_prime_sigma_per_mm),
+            mu_a_per_mm: rec.mu_a,
+            mu_a_sigma_per_mm: finite(rec.mu_a_sigma_per_mm),
+            background_per_bin: (background != "off").then(|| {
+                (
+                    rec.background_per_bin,
+                    finite(rec.background_sigma_per_bin),
+                )
+            }),
+            background,
+            target: target.view(),
+            model: o.result["model"].as_str().unwrap_or("").to_owned(),
+            low_confidence_reasons: reasons,
+        }),
+        start_time: None,
+        end_time: None,
+        provenance: o.result["provenance"].clone(),
+        export_note: None,
+    };
+    write_nexus(path, &file)?;
+    Ok(())
+}

@@ -455,6 +455,10 @@ struct StartBody {
     /// `tcspc` (timing) or `counting` (photon counting).
     #[serde(default)]
     mode: ModeName,
+    /// Keep every detection beside the histogram (`runs export ID --format photon-hdf5`);
+    /// timing mode only.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    photon_mode: bool,
 }
 
 fn default_exposure_us() -> f64 {
@@ -509,6 +513,14 @@ impl StartBody {
                 ))
             }
         };
+        if self.photon_mode && matches!(self.mode, ModeName::Counting) {
+            return Err(bad(
+                "photon_mode",
+                "photon_mode = true needs mode \"tcspc\": photon mode keeps each detection's TDC \
+                 code, and a counting-mode pixel value is a count; nothing was changed"
+                    .to_owned(),
+            ));
+        }
         let until = match &self.until {
             None => None,
             Some(text) => Some(
@@ -527,6 +539,7 @@ impl StartBody {
                 ModeName::Tcspc => Mode::Timing,
                 ModeName::Counting => Mode::Counting,
             },
+            photon_mode: self.photon_mode,
         })
     }
 }

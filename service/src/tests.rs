@@ -314,6 +314,7 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
         power_percent: 40.0,
         exposure: Duration::from_micros(50),
         mode: Mode::Timing,
+        photon_mode: false,
     };
     let start = |request: Request| {
         let (reply, answer) = oneshot::channel();
@@ -430,6 +431,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
                 power_percent: 40.0,
                 exposure: Duration::from_micros(50),
                 mode: Mode::Timing,
+        photon_mode: false,
             }),
             echo: serde_json::json!({}),
             reply,

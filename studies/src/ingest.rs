@@ -140,6 +140,7 @@ fn request(seconds: f64, exposure: Duration) -> Request {
         power_percent: 100.0,
         exposure,
         mode: Mode::Timing,
+        photon_mode: false,
     }
 }
 

@@ -51,6 +51,12 @@ pub struct AcquireArgs {
     /// Camera frame period, microseconds.
     #[arg(long, default_value_t = 50.0)]
     pub exposure_us: f64,
+    /// Photon mode: keep every detection (frame, pixel, TDC code, marker flags) in the run
+    /// beside the histogram, for `runs export ID --format photon-hdf5`; at most
+    /// 100,000,000 detections (limits::MAX_RUN_DETECTIONS), after which the run ends with
+    /// `stopped_by` `detection_cap`.
+    #[arg(long)]
+    pub photon_mode: bool,
     /// Run store folder (default: the rig's storage folder; --sim only).
     #[arg(long)]
     pub store: Option<PathBuf>,
@@ -126,6 +132,7 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
         power_percent: args.power,
         exposure: Duration::from_secs_f64(args.exposure_us * 1e-6),
         mode: Mode::Timing,
+        photon_mode: args.photon_mode,
     };
     let acq = match Acquisition::start(sim_rig.rig, request, setup) {
         Ok(a) => a,
@@ -260,6 +267,9 @@ fn remote(args: &AcquireArgs) -> anyhow::Result<()> {
     }
     if let Some(u) = args.until {
         body["until"] = json!(u.to_string());
+    }
+    if args.photon_mode {
+        body["photon_mode"] = json!(true);
     }
     // SIGINT/SIGTERM while following the acquisition abort it on the daemon: the operator's
     // Ctrl-C stops the laser, not only the client. Installed before the start request.

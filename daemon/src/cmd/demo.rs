@@ -79,6 +79,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         power_percent: args.power,
         exposure: Duration::from_secs_f64(sim::DEFAULT_EXPOSURE_S),
         mode: Mode::Timing,
+        photon_mode: false,
     };
     if !args.json {
         println!(

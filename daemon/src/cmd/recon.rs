@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use clap::Args;
 
 use super::scatter_setup::{MethodFlags, ModelFlags};
-use allphotons_engine::report::{run_recon, run_recon_auto};
+use allphotons_engine::report::{run_recon, run_recon_auto, write_result_nexus};
 
 /// Arguments of `recon`.
 #[derive(Debug, Args)]
@@ -22,7 +22,23 @@ pub struct ReconArgs {
     /// Print result.json to stdout instead of a summary.
     #[arg(long)]
     pub json: bool,
+    /// `npy` (the default: result.json, target.npy and the PNGs) or `nexus` (the same, and
+    /// `result.nxs`: the measurement and the result as one NeXus/HDF5 file).
+    #[arg(long, value_enum, default_value_t = ReconFormat::Npy)]
+    pub format: ReconFormat,
 }
+
+/// What `recon` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReconFormat {
+    /// result.json, the `.npy` images and the PNGs.
+    Npy,
+    /// The same, and `result.nxs` (NeXus/HDF5).
+    Nexus,
+}
+
+/// The NeXus file `recon --format nexus` writes into its output folder.
+pub const RESULT_NEXUS_FILE: &str = "result.nxs";
 
 /// Runs `recon`.
 pub fn run(args: ReconArgs) -> anyhow::Result<()> {
@@ -32,6 +48,9 @@ pub fn run(args: ReconArgs) -> anyhow::Result<()> {
     } else {
         run_recon(&args.folder, &args.out, &args.model.to_model()?, &settings)?
     };
+    if args.format == ReconFormat::Nexus {
+        write_result_nexus(&args.folder, &args.out.join(RESULT_NEXUS_FILE), &o)?;
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&o.result)?);
     } else {
@@ -58,6 +77,9 @@ pub fn run(args: ReconArgs) -> anyhow::Result<()> {
             }
         );
         println!("wrote {}", args.out.join("result.json").display());
+        if args.format == ReconFormat::Nexus {
+            println!("wrote {}", args.out.join(RESULT_NEXUS_FILE).display());
+        }
     }
     Ok(())
 }

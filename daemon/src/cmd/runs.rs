@@ -48,16 +48,26 @@ pub enum RunsCommand {
         /// The run id.
         id: String,
     },
-    /// Write a run as a measurement folder (histogram.npy + scene.toml).
+    /// Write a run as a measurement folder (histogram.npy + scene.toml), a NeXus/HDF5 file
+    /// (`--format nexus`) or, for a photon-mode run, a Photon-HDF5 file (`--format photon-hdf5`).
     Export {
         /// The run id.
         id: String,
-        /// The measurement folder to write.
+        /// The measurement folder to write (`npy`), or the file (`nexus`, `photon-hdf5`).
         #[arg(long)]
         out: PathBuf,
-        /// A scene.toml to use instead of the one recorded in the manifest.
+        /// A scene.toml to use instead of the one recorded in the manifest (`npy`, `nexus`).
         #[arg(long)]
         scene: Option<PathBuf>,
+        /// `npy` (the measurement folder, the default), `nexus` (the histogram with SI axes,
+        /// the rig, the scene and the per-record series in one HDF5 file) or `photon-hdf5`
+        /// (every detection of a photon-mode run, Photon-HDF5 0.5).
+        #[arg(long, value_enum, default_value_t = ExportFormat::Npy)]
+        format: ExportFormat,
+        /// The laser's repetition rate, Hz, for `photon-hdf5` when the run does not record it
+        /// (`parameters.laser_repetition_rate_hz`).
+        #[arg(long)]
+        laser_rep_rate_hz: Option<f64>,
     },
     /// Write a run's report: the run exported as a measurement folder and reconstructed, with
     /// result.json and the figures (curve.png: the pixel-summed time curve with the model fit;
@@ -90,6 +100,17 @@ pub enum RunsCommand {
     },
 }
 
+/// The formats of `runs export`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// A measurement folder: histogram.npy, scene.toml, export.json.
+    Npy,
+    /// One NeXus/HDF5 file.
+    Nexus,
+    /// One Photon-HDF5 file (photon-mode runs only).
+    PhotonHdf5,
+}
+
 /// Runs a `runs` subcommand.
 pub fn run(args: RunsArgs) -> anyhow::Result<()> {
     if args.daemon.named() {
@@ -107,7 +128,61 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        RunsCommand::Export { id, out, scene } => {
+        RunsCommand::Export {
+            id,
+            out,
+            scene,
+            format: ExportFormat::PhotonHdf5,
+            laser_rep_rate_hz,
+        } => {
+            if scene.is_some() {
+                anyhow::bail!(
+                    "--scene is for --format npy and nexus; a Photon-HDF5 export takes the TDC's \
+                     code width from the run's own scene"
+                );
+            }
+            if let Some(r) = laser_rep_rate_hz.filter(|r| !(r.is_finite() && *r > 0.0)) {
+                anyhow::bail!("--laser-rep-rate-hz = {r} must be positive and finite");
+            }
+            let options = allphotons_runstore::PhotonExportOptions {
+                laser_repetition_rate_hz: laser_rep_rate_hz,
+                author: std::env::var("USER").unwrap_or_else(|_| "unknown".to_owned()),
+            };
+            let r = store.export_photon_hdf5(&id, &out, &options)?;
+            if args.json {
+                let v = json!({
+                    "run_id": id,
+                    "format": "photon-hdf5",
+                    "out": r.out,
+                    "photons": r.photons,
+                    "photon_records": r.batches,
+                    "histogram_photons": r.histogram_photons,
+                    "scan": scan_json(&r.scan),
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "exported run {id} to {} (Photon-HDF5): {} photons from {} records; {} of \
+                     them inside the histogram's time window",
+                    r.out.display(),
+                    r.photons,
+                    r.batches,
+                    r.histogram_photons
+                );
+                print_scan(&r.scan);
+            }
+            Ok(())
+        }
+        RunsCommand::Export {
+            id,
+            out,
+            scene,
+            format,
+            laser_rep_rate_hz,
+        } => {
+            if laser_rep_rate_hz.is_some() {
+                anyhow::bail!("--laser-rep-rate-hz is for --format photon-hdf5");
+            }
             let text = match &scene {
                 Some(path) => Some(
                     std::fs::read_to_string(path)
@@ -116,11 +191,21 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                 None => None,
             };
             let override_scene = text.as_deref().zip(scene.as_deref());
-            let report = store.export(&id, &out, override_scene)?;
+            let report = if format == ExportFormat::Nexus {
+                store.export_nexus(&id, &out, override_scene)?
+            } else {
+                store.export(&id, &out, override_scene)?
+            };
+            let format_name = if format == ExportFormat::Nexus {
+                "nexus"
+            } else {
+                "npy"
+            };
             let (rows, cols, bins) = report.shape;
             if args.json {
                 let v = json!({
                     "run_id": id,
+                    "format": format_name,
                     "out": report.out,
                     "shape": [rows, cols, bins],
                     "photons": report.photons,

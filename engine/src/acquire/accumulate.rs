@@ -18,10 +18,11 @@
 
 use std::time::Instant;
 
-use allphotons_drivers::codec::spad::{FrameRef, Mode, RowMask, PIXELS, SIZE};
+use allphotons_config::limits::MAX_BATCH_DETECTIONS;
+use allphotons_drivers::codec::spad::{FrameRef, Mode, RowMask, PIXELS, SIZE, TDC_CODES};
 
 use super::TimeWindow;
-use allphotons_runstore::record::{Counts, FrameGap, HistogramIncrement};
+use allphotons_runstore::record::{Counts, FrameGap, HistogramIncrement, PhotonBatch};
 
 /// Pixels per kernel chunk (32 bytes of 16-bit values).
 const LANES: usize = 16;
@@ -49,6 +50,10 @@ pub(super) struct Accumulator {
     pub(super) oldest_unposted: Option<Instant>,
     /// When the newest frame arrived.
     pub(super) newest_frame: Option<Instant>,
+    /// Photon mode: the detections of the pending increment.
+    photon_batch: Option<PhotonBatch>,
+    /// Photon mode: detections kept so far.
+    pub(super) detections: u64,
 }
 
 impl Accumulator {
@@ -72,7 +77,21 @@ impl Accumulator {
             last_fill: 0,
             oldest_unposted: None,
             newest_frame: None,
+            photon_batch: None,
+            detections: 0,
         }
+    }
+
+    /// Photon mode: keeps every detection from now on (timing mode frames only).
+    pub(super) fn keep_photons(&mut self) {
+        self.photon_batch = Some(empty_batch());
+    }
+
+    /// Whether the pending increment holds [`MAX_BATCH_DETECTIONS`] photons (take it now).
+    pub(super) fn photons_full(&self) -> bool {
+        self.photon_batch
+            .as_ref()
+            .is_some_and(|b| b.len() >= MAX_BATCH_DETECTIONS)
     }
 
     fn cells(&self) -> usize {
@@ -101,8 +120,8 @@ impl Accumulator {
         if counter.is_some() {
             self.last_counter = counter;
         }
-        let first = counter.map_or(self.frames, u64::from);
-        self.first_frame.get_or_insert(first);
+        let this = counter.map_or(self.frames, u64::from);
+        let first = *self.first_frame.get_or_insert(this);
         let Some(pixels) = frame.pixels.get(..PIXELS) else {
             // A frame is always PIXELS long (FrameBatch, Frame); a short one adds nothing.
             return gap;
@@ -115,6 +134,15 @@ impl Accumulator {
                     add_lanes
                 };
                 let sums = kernel(&mut self.increment, pixels, rows, self.window);
+                if let Some(batch) = self.photon_batch.as_mut() {
+                    // The frame counter's distance from the increment's first frame (u32
+                    // arithmetic, as the counter wraps).
+                    let offset = (this as u32).wrapping_sub(first as u32);
+                    let flags = frame.footer.map_or(0, |f| f.scanner_status);
+                    let before = batch.len();
+                    keep_detections(batch, pixels, rows, offset, flags);
+                    self.detections += (batch.len() - before) as u64;
+                }
                 self.last_fill = sums.fired;
                 self.photons += sums.inside;
                 self.outside += sums.fired as u64 - sums.inside;
@@ -127,8 +155,9 @@ impl Accumulator {
         gap
     }
 
-    /// Takes the pending increment as a record (None if no frame since the last one).
-    pub(super) fn take(&mut self) -> Option<HistogramIncrement> {
+    /// Takes the pending increment as a record, with its detections in photon mode (None if
+    /// no frame since the last one).
+    pub(super) fn take(&mut self) -> Option<(HistogramIncrement, Option<PhotonBatch>)> {
         if self.increment_frames == 0 {
             return None;
         }
@@ -162,7 +191,47 @@ impl Accumulator {
             counts,
         };
         self.increment_frames = 0;
-        Some(inc)
+        let photons = self.photon_batch.as_mut().map(|b| {
+            let mut taken = std::mem::replace(b, empty_batch());
+            taken.first_frame = inc.first_frame;
+            taken.frames = inc.frames;
+            taken
+        });
+        Some((inc, photons))
+    }
+}
+
+fn empty_batch() -> PhotonBatch {
+    PhotonBatch {
+        first_frame: 0,
+        frames: 0,
+        rows: SIZE as u32,
+        cols: SIZE as u32,
+        codes: TDC_CODES as u32,
+        frame: Vec::new(),
+        pixel: Vec::new(),
+        code: Vec::new(),
+        flags: Vec::new(),
+    }
+}
+
+/// Photon mode: appends every photon of a timing-mode frame in enabled rows (pixel value
+/// non-zero: its TDC code), inside the histogram's window or not. A value beyond the TDC's
+/// [`TDC_CODES`] is no code the 10-bit firmware sends and is not kept (the histogram counts it
+/// outside its window, as any code past its bins).
+fn keep_detections(batch: &mut PhotonBatch, pixels: &[u16], rows: RowMask, frame: u32, flags: u16) {
+    for (c, chunk) in pixels.chunks_exact(LANES).enumerate() {
+        if chunk.iter().fold(0, |a, &v| a | v) == 0 || !chunk_enabled(rows, c) {
+            continue;
+        }
+        for (j, &v) in chunk.iter().enumerate() {
+            if v != 0 && usize::from(v) < TDC_CODES {
+                batch.frame.push(frame);
+                batch.pixel.push((c * LANES + j) as u16);
+                batch.code.push(v);
+                batch.flags.push(flags);
+            }
+        }
     }
 }
 
@@ -399,7 +468,8 @@ mod tests {
             }]
         );
         assert_eq!((acc.photons, acc.outside, acc.dropped), (kept, outside, 3));
-        let inc = acc.take().expect("frames were added");
+        let (inc, photons) = acc.take().expect("frames were added");
+        assert!(photons.is_none(), "no photons kept outside photon mode");
         assert_eq!((inc.first_frame, inc.frames), (0, 30));
         let dense = match inc.counts {
             Counts::Dense(d) => d,

@@ -26,7 +26,7 @@ use allphotons_drivers::Error as DeviceError;
 
 use super::accumulate::Accumulator;
 use super::live::Cumulative;
-use allphotons_runstore::record::{FrameGap, HistogramIncrement};
+use allphotons_runstore::record::{FrameGap, HistogramIncrement, PhotonBatch};
 
 /// Messages in flight from the ingest thread to the session.
 const QUEUE: usize = 64;
@@ -36,8 +36,9 @@ const QUEUE: usize = 64;
 pub(super) enum Message {
     /// The frame counter jumped.
     Gap(FrameGap),
-    /// The increment since the last one, and the cumulative histogram including it.
-    Increment(HistogramIncrement, Cumulative),
+    /// The increment since the last one, its detections (photon mode), and the cumulative
+    /// histogram including it.
+    Increment(HistogramIncrement, Option<PhotonBatch>, Cumulative),
     /// The camera failed (or kept timing out); the thread has stopped reading.
     Failed(DeviceError),
 }
@@ -49,6 +50,8 @@ pub(super) struct Counters {
     pub(super) photons: AtomicU64,
     pub(super) outside: AtomicU64,
     pub(super) dropped: AtomicU64,
+    /// Detections kept (photon mode).
+    pub(super) detections: AtomicU64,
 }
 
 /// How the ingest thread reads.
@@ -66,6 +69,8 @@ pub(super) struct Plan {
     pub(super) increment_interval: Duration,
     /// Stop reading once this many photons are in (the session then ends the run).
     pub(super) photon_target: Option<u64>,
+    /// Photon mode: stop reading once this many detections are kept.
+    pub(super) max_detections: Option<u64>,
 }
 
 /// The session's end of a running ingest thread.
@@ -161,6 +166,7 @@ fn run(
                 counters.photons.store(acc.photons, Ordering::SeqCst);
                 counters.outside.store(acc.outside, Ordering::SeqCst);
                 counters.dropped.store(acc.dropped, Ordering::SeqCst);
+                counters.detections.store(acc.detections, Ordering::SeqCst);
             }
             Err(DeviceError::Timeout { .. }) if timeouts < plan.max_timeouts => timeouts += 1,
             Err(e) => {
@@ -168,7 +174,7 @@ fn run(
                 return;
             }
         }
-        if last_increment.elapsed() >= plan.increment_interval {
+        if last_increment.elapsed() >= plan.increment_interval || acc.photons_full() {
             last_increment = Instant::now();
             if let Some(m) = increment(acc) {
                 if tx.send(m).is_err() {
@@ -176,7 +182,9 @@ fn run(
                 }
             }
         }
-        if plan.photon_target.is_some_and(|t| acc.photons >= t) {
+        if plan.photon_target.is_some_and(|t| acc.photons >= t)
+            || plan.max_detections.is_some_and(|m| acc.detections >= m)
+        {
             return;
         }
     }
@@ -184,7 +192,7 @@ fn run(
 
 /// Takes the pending increment with the cumulative histogram after it.
 fn increment(acc: &mut Accumulator) -> Option<Message> {
-    let inc = acc.take()?;
+    let (inc, photons) = acc.take()?;
     let cumulative = Cumulative {
         histogram: Arc::new(acc.cumulative.clone()),
         photons: acc.photons,
@@ -192,5 +200,5 @@ fn increment(acc: &mut Accumulator) -> Option<Message> {
         oldest_frame: acc.oldest_unposted.take(),
         newest_frame: acc.newest_frame,
     };
-    Some(Message::Increment(inc, cumulative))
+    Some(Message::Increment(inc, photons, cumulative))
 }

@@ -26,6 +26,12 @@
 //!   smaller). If the writer's queue is full the run fails loudly ([`allphotons_runstore`]).
 //! - dropped frames: gaps in the frame counter become `FrameGap` records, summed in the
 //!   manifest's `dropped_frames`.
+//! - photon mode ([`Request::photon_mode`]): every detection of the increment's frames
+//!   (frame, pixel, TDC code, the frame's marker flags; one photon per pixel and frame at most)
+//!   is appended as a `Photons` record right after its histogram record, through the same
+//!   lossless writer, so a crash or `runs recover` treats both alike. An increment is taken
+//!   early when its photons reach `limits::MAX_BATCH_DETECTIONS`, and the acquisition ends
+//!   (`detection_cap`) at [`Setup::max_detections`].
 //! - live reconstruction: the cumulative histogram goes to [`live`]'s newest-only mailbox after
 //!   every increment; the worker thread never blocks the device session.
 //!
@@ -132,6 +138,9 @@ pub struct Request {
     pub exposure: Duration,
     /// TCSPC (timing) or photon counting.
     pub mode: Mode,
+    /// Photon mode: keep every detection (frame, pixel, TDC code, the frame's marker flags)
+    /// in the run beside the histogram (timing mode only; at most [`Setup::max_detections`]).
+    pub photon_mode: bool,
 }
 
 /// The rig's devices for one acquisition: the source has the laser (and the AOTF), the camera
@@ -175,6 +184,10 @@ pub struct Setup {
     /// Receives each event-model document the run writes to `documents.jsonl` (the service's
     /// `/api/documents`); the file is written either way.
     pub document_sink: Option<DocumentSink>,
+    /// Photon mode: the acquisition ends (`stopped_by` `detection_cap`) once the run holds
+    /// this many detections (normally [`allphotons_config::limits::MAX_RUN_DETECTIONS`]); it
+    /// may exceed it by one camera read (at most 32 frames of 1024 pixels).
+    pub max_detections: u64,
 }
 
 /// What the engine reports while running.
@@ -376,6 +389,24 @@ fn check_request(r: &Request, setup: &Setup) -> Result<(), AcquireError> {
             format!("must be in (0, {d}] (the duration)"),
         );
     }
+    if r.photon_mode && r.mode != Mode::Timing {
+        return bad(
+            "photon_mode",
+            "photon mode",
+            1.0,
+            "keeps TDC codes, so it needs timing (TCSPC) mode; a counting-mode pixel value is a \
+             count, not a detection"
+                .into(),
+        );
+    }
+    if r.photon_mode && setup.max_detections == 0 {
+        return bad(
+            "photon_mode",
+            "detection cap",
+            0.0,
+            "must be at least 1".into(),
+        );
+    }
     if r.photon_target == Some(0) {
         return bad(
             "photon_target",
@@ -525,6 +556,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         increment_interval,
         live,
         document_sink,
+        max_detections,
         ..
     } = setup;
     let mailbox: Arc<Mailbox<Cumulative>> = Arc::new(Mailbox::default());
@@ -537,6 +569,9 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             .expect("the OS can start a thread")
     });
     let mut acc = Accumulator::new(window, request.mode);
+    if request.photon_mode {
+        acc.keep_photons();
+    }
     let mut run_writer = None;
     let mut docs: Option<AcquisitionDocuments> = None;
     let mut cpu = cpu::ThreadCpu::default();
@@ -557,6 +592,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             "exposure_s": request.exposure.as_secs_f64(),
             "mode": match request.mode { Mode::Timing => "tcspc", _ => "counting" },
             "time_window": {"zero_code": window.zero_code, "bins": acc.window.bins},
+            "photon_mode": request.photon_mode,
         });
         if let (Some(obj), serde_json::Value::Object(extra)) =
             (params.as_object_mut(), spec.parameters.take())
@@ -592,6 +628,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             &mailbox,
             &mut docs,
             increment_interval,
+            max_detections,
             shared,
         );
         cpu = loop_cpu;
@@ -642,9 +679,13 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
     let mut folder = None;
     if let Some(mut writer) = run_writer {
         // Data up to the end or the fault are kept.
-        if let Some(inc) = acc.take() {
+        if let Some((inc, photons)) = acc.take() {
             let described = docs.is_some().then(|| inc.clone());
-            match writer.append(Record::Histogram(inc)) {
+            let appended = writer.append(Record::Histogram(inc)).and_then(|()| match photons {
+                Some(p) => writer.append(Record::Photons(p)),
+                None => Ok(()),
+            });
+            match appended {
                 Ok(()) => {
                     if let (Some(d), Some(inc)) = (docs.as_mut(), described) {
                         d.increment(&inc);
@@ -836,6 +877,7 @@ fn acquire_loop(
     mailbox: &Mailbox<Cumulative>,
     docs: &mut Option<AcquisitionDocuments>,
     increment_interval: Duration,
+    max_detections: u64,
     shared: &Shared,
 ) -> (End, cpu::ThreadCpu) {
     let camera = camera.as_spad_camera().expect("checked in pre-flight");
@@ -862,6 +904,10 @@ fn acquire_loop(
         max_timeouts: MAX_TIMEOUTS,
         increment_interval,
         photon_target: request.photon_target,
+        max_detections: request.photon_mode.then_some(max_detections),
+    };
+    let cap_reached = |c: &ingest::Counters| {
+        request.photon_mode && c.detections.load(Ordering::SeqCst) >= max_detections
     };
     let target_reached = |c: &ingest::Counters| {
         request
@@ -887,6 +933,13 @@ fn acquire_loop(
             if target_reached(&counters) {
                 break End::Done(StoppedBy::PhotonTarget);
             }
+            if cap_reached(&counters) {
+                tracing::warn!(
+                    message = "Photon mode detection cap reached; the acquisition ends.",
+                    max_detections
+                );
+                break End::Done(StoppedBy::DetectionCap);
+            }
             if let Some((photons, relative)) = precise_enough() {
                 tracing::info!(
                     message = "Precision reached.",
@@ -906,6 +959,9 @@ fn acquire_loop(
             match ingest.next(RECV_WAIT) {
                 Some(ingest::Message::Failed(_)) if target_reached(&counters) => {
                     break End::Done(StoppedBy::PhotonTarget)
+                }
+                Some(ingest::Message::Failed(_)) if cap_reached(&counters) => {
+                    break End::Done(StoppedBy::DetectionCap)
                 }
                 Some(ingest::Message::Failed(DeviceError::EndOfData { what })) => {
                     tracing::info!(message = "The camera's data ended.", what = %what);
@@ -1002,15 +1058,21 @@ fn deliver(
             }
             Ok(())
         }
-        ingest::Message::Increment(inc, cumulative) => {
+        ingest::Message::Increment(inc, photons, cumulative) => {
             let Some(d) = docs.as_mut() else {
                 writer.append(Record::Histogram(inc))?;
+                if let Some(p) = photons {
+                    writer.append(Record::Photons(p))?;
+                }
                 mailbox.post_merging(cumulative, Cumulative::merge);
                 return Ok(());
             };
             // The record goes to the writer; the event describes it once it was accepted.
             let described = inc.clone();
             writer.append(Record::Histogram(inc))?;
+            if let Some(p) = photons {
+                writer.append(Record::Photons(p))?;
+            }
             mailbox.post_merging(cumulative, Cumulative::merge);
             d.increment(&described);
             if let Some(s) = shared

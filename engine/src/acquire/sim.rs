@@ -256,7 +256,9 @@ impl SimTemplate {
                     "sim": {"replay": "slab2x8-a", "seed": self.seed},
                 }),
                 devices: Default::default(),
-                parameters: json!({}),
+                // The pulse rate the simulated camera's light model runs at (a Photon-HDF5
+                // export of a photon-mode run needs it).
+                parameters: json!({"laser_repetition_rate_hz": REP_RATE_HZ}),
                 scene_toml: Some(self.scene_toml.clone()),
             },
             window: self.window,
@@ -265,6 +267,7 @@ impl SimTemplate {
             wavelength_nm: rig_config.laser.wavelength_nm,
             live,
             document_sink: None,
+            max_detections: allphotons_config::limits::MAX_RUN_DETECTIONS,
         })
     }
 }

@@ -37,6 +37,7 @@ fn setup(store: &std::path::Path, r: &SimRig) -> Setup {
         wavelength_nm: [450.0, 2000.0],
         live: None,
         document_sink: None,
+        max_detections: allphotons_config::limits::MAX_RUN_DETECTIONS,
     }
 }
 
@@ -49,6 +50,7 @@ fn request(seconds: f64) -> Request {
         power_percent: 100.0,
         exposure: Duration::from_micros(50),
         mode: Mode::Timing,
+        photon_mode: false,
     }
 }
 
@@ -337,4 +339,58 @@ fn until_without_the_live_reconstruction_is_refused_before_anything_is_touched()
          photon_target)"
     );
     assert_eq!(optics.emission_on_count(), 0);
+}
+
+#[test]
+fn photon_mode_keeps_every_detection_beside_the_histogram_and_stops_at_its_cap() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let optics = r.optics.clone();
+    let window = r.window;
+    let mut s = setup(tmp.path(), &r);
+    s.max_detections = 30_000;
+    let mut req = request(10.0);
+    req.photon_mode = true;
+    let o = Acquisition::start(r.rig, req, s).unwrap().wait();
+    assert_eq!(o.state, State::Finished, "{:?}", o.reason);
+    assert_eq!(o.stopped_by, Some(StoppedBy::DetectionCap));
+    assert!(!optics.emission());
+    let m = o.manifest.unwrap();
+    assert_eq!(m.stopped_by.as_deref(), Some("detection_cap"));
+    assert_eq!(m.parameters["photon_mode"], true);
+    // The cap is checked after each camera read: at most one read (32 frames) more.
+    let d = m.counters.detections;
+    assert!((30_000..30_000 + 32 * 1024).contains(&d), "{d}");
+    // Each detection kept is a photon the camera gave: those whose code falls in the window
+    // are exactly the histogram's photons, the rest its photons outside the window.
+    let p = RunStore::new(tmp.path()).photons(&m.run_id).unwrap();
+    assert_eq!(p.pixel.len() as u64, d);
+    let inside = p
+        .code
+        .iter()
+        .filter(|&&c| {
+            let b = i32::from(window.zero_code) - i32::from(c);
+            (0..window.bins as i32).contains(&b)
+        })
+        .count() as u64;
+    assert_eq!(inside, m.counters.photons);
+    assert_eq!(p.histogram_photons, m.counters.photons);
+    assert_eq!(d - inside, o.progress.photons_outside);
+    assert!(p.frame.windows(2).all(|w| w[0] <= w[1]), "frames in order");
+}
+
+#[test]
+fn photon_mode_in_counting_mode_is_refused_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig();
+    let s = setup(tmp.path(), &r);
+    let mut req = request(1.0);
+    req.photon_mode = true;
+    req.mode = Mode::Counting;
+    let e = Acquisition::start(r.rig, req, s).unwrap_err().error;
+    assert!(
+        matches!(e, AcquireError::BadRequest { field: "photon_mode", .. }),
+        "{e}"
+    );
+    assert!(e.to_string().contains("timing (TCSPC) mode"), "{e}");
 }

@@ -130,6 +130,8 @@ pub enum StoppedBy {
     Precision,
     /// The camera's recorded data ended (a replayed file's last record).
     EndOfData,
+    /// Photon mode kept as many detections as a run may hold (`Setup::max_detections`).
+    DetectionCap,
 }
 
 impl StoppedBy {
@@ -140,6 +142,7 @@ impl StoppedBy {
             Self::PhotonTarget => "photon_target",
             Self::Precision => "precision",
             Self::EndOfData => "end_of_data",
+            Self::DetectionCap => "detection_cap",
         }
     }
 }
