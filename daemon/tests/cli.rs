@@ -47,9 +47,39 @@ fn synth_then_recon_writes_the_documented_outputs() {
         "--out",
         out.to_str().unwrap(),
         "--json",
+        "--format",
+        "nexus",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // `--format nexus`: the folder's histogram bin for bin and the result in SI units, read
+    // back with a pure-Rust HDF5 reader independent of the writer.
+    let nxs = hdf5_rust::Hdf5File::open(out.join("result.nxs")).unwrap();
+    let f64s = |name: &str| -> Vec<f64> {
+        let (_, bits) = nxs.read_f64(name).unwrap();
+        bits.into_iter().map(f64::from_bits).collect()
+    };
+    let m = allphotons_files::folder::load_measurement(&meas).unwrap();
+    assert_eq!(
+        f64s("entry/data/counts"),
+        m.histogram.iter().copied().collect::<Vec<_>>()
+    );
+    let mu = f64s("entry/result/mu_s_prime")[0];
+    let want = v["mu_s_prime_per_mm"].as_f64().unwrap() * 1e3;
+    assert!((mu - want).abs() <= 1e-12 * want, "{mu} 1/m against {want}");
+    assert_eq!(
+        nxs.read_attr_str("entry/result/mu_a", "units").unwrap(),
+        "1/m"
+    );
+    let (ny, nx, _) = m.histogram.dim();
+    assert_eq!(
+        nxs.dataset_shape("entry/result/target").unwrap(),
+        vec![ny, nx]
+    );
+    if let Some(sigma) = v["mu_s_prime_sigma_per_mm"].as_f64() {
+        let got = f64s("entry/result/mu_s_prime_errors")[0];
+        assert!((got - sigma * 1e3).abs() <= 1e-12 * got, "{got}");
+    }
     for key in [
         "mu_a_per_mm",
         "mu_s_prime_per_mm",

@@ -512,7 +512,11 @@ pub fn write_result_nexus(folder_path: &Path, path: &Path, o: &ReconOutput) -> a
     let finite = |v: f64| v.is_finite().then_some(v);
     let reasons = o.result["low_confidence_reasons"]
         .as_array()
-        .map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_owned)).collect())
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_str().map(str::to_owned))
+                .collect()
+        })
         .unwrap_or_default();
     let background = o.result["background"].as_str().unwrap_or("off").to_owned();
     let file = NexusFile {
@@ -526,12 +530,8 @@ pub fn write_result_nexus(folder_path: &Path, path: &Path, o: &ReconOutput) -> a
             mu_s_prime_sigma_per_mm: finite(rec.mu_s_prime_sigma_per_mm),
             mu_a_per_mm: rec.mu_a,
             mu_a_sigma_per_mm: finite(rec.mu_a_sigma_per_mm),
-            background_per_bin: (background != "off").then(|| {
-                (
-                    rec.background_per_bin,
-                    finite(rec.background_sigma_per_bin),
-                )
-            }),
+            background_per_bin: (background != "off")
+                .then(|| (rec.background_per_bin, finite(rec.background_sigma_per_bin))),
             background,
             target: target.view(),
             model: o.result["model"].as_str().unwrap_or("").to_owned(),

@@ -11,7 +11,7 @@
 
 use std::path::Path;
 
-use hdf5_writer::{AttributeBuilder, DatasetBuilder, Hdf5Builder, H5WriteElement, WriteOptions};
+use hdf5_writer::{AttributeBuilder, DatasetBuilder, H5WriteElement, Hdf5Builder, WriteOptions};
 
 use crate::IoError;
 
@@ -41,7 +41,9 @@ impl Attr {
     fn build(&self, name: &str) -> Result<AttributeBuilder, String> {
         Ok(match self {
             Attr::Str(s) => AttributeBuilder::fixed_string(name, s),
-            Attr::Strs(v) => AttributeBuilder::fixed_string_vector(name, v).map_err(|e| e.to_string())?,
+            Attr::Strs(v) => {
+                AttributeBuilder::fixed_string_vector(name, v).map_err(|e| e.to_string())?
+            }
             Attr::F64(x) => AttributeBuilder::scalar(name, *x).map_err(|e| e.to_string())?,
             Attr::I64(x) => AttributeBuilder::scalar(name, *x).map_err(|e| e.to_string())?,
         })

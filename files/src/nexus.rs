@@ -167,7 +167,11 @@ pub fn write_nexus(path: &Path, file: &NexusFile<'_>) -> Result<(), IoError> {
     );
     let command: Vec<String> = p["command"]
         .as_array()
-        .map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_owned)).collect())
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_str().map(str::to_owned))
+                .collect()
+        })
         .unwrap_or_default();
     t.string("entry/command", &command.join(" "), &[]);
     if let Some(start) = &file.start_time {
@@ -236,7 +240,10 @@ pub fn write_nexus(path: &Path, file: &NexusFile<'_>) -> Result<(), IoError> {
         &times,
         &[
             s("units", "s"),
-            s("long_name", "time-bin centre after the pulse enters the slab"),
+            s(
+                "long_name",
+                "time-bin centre after the pulse enters the slab",
+            ),
         ],
     );
 
@@ -255,14 +262,26 @@ pub fn write_nexus(path: &Path, file: &NexusFile<'_>) -> Result<(), IoError> {
         &identity("camera").unwrap_or_else(|| "SPAD camera (not recorded)".to_owned()),
         &[],
     );
-    t.scalar("entry/instrument/detector/x_pixel_size", pitch_m, &units("m"));
-    t.scalar("entry/instrument/detector/y_pixel_size", pitch_m, &units("m"));
+    t.scalar(
+        "entry/instrument/detector/x_pixel_size",
+        pitch_m,
+        &units("m"),
+    );
+    t.scalar(
+        "entry/instrument/detector/y_pixel_size",
+        pitch_m,
+        &units("m"),
+    );
     t.scalar(
         "entry/instrument/detector/time_bin_width",
         sensor.bin_width_ps * PS,
         &units("s"),
     );
-    t.scalar("entry/instrument/detector/t0", sensor.t0_ps * PS, &units("s"));
+    t.scalar(
+        "entry/instrument/detector/t0",
+        sensor.t0_ps * PS,
+        &units("s"),
+    );
     if let Some(e) = inst.exposure_s {
         t.scalar("entry/instrument/detector/frame_time", e, &units("s"));
     }
@@ -299,7 +318,11 @@ pub fn write_nexus(path: &Path, file: &NexusFile<'_>) -> Result<(), IoError> {
     // The sample: the slab and its mask sheet.
     let m = &file.scene.medium;
     t.group("entry/sample", &class("NXsample"));
-    t.string("entry/sample/name", "scattering slab with a mask sheet", &[]);
+    t.string(
+        "entry/sample/name",
+        "scattering slab with a mask sheet",
+        &[],
+    );
     t.scalar(
         "entry/sample/thickness",
         (m.d1_mm + m.d2_mm) * MM,
@@ -327,14 +350,20 @@ pub fn write_nexus(path: &Path, file: &NexusFile<'_>) -> Result<(), IoError> {
             &times,
             &[
                 s("units", "s"),
-                s("long_name", "first frame of the record, from the run's first frame"),
+                s(
+                    "long_name",
+                    "first frame of the record, from the run's first frame",
+                ),
             ],
         );
         t.dataset(
             "entry/increments/value",
             &[n],
             &inc.photons,
-            &[s("units", "counts"), s("long_name", "photons in the record")],
+            &[
+                s("units", "counts"),
+                s("long_name", "photons in the record"),
+            ],
         );
         t.dataset("entry/increments/first_frame", &[n], &inc.first_frame, &[]);
         t.dataset("entry/increments/frames", &[n], &inc.frames, &[]);
@@ -474,7 +503,10 @@ mod tests {
             assert!((got - want).abs() < 1e-15, "{x:?}");
         }
         let t = axis("entry/data/t");
-        assert!((t[0] - 125e-12).abs() < 1e-24 && (t[4] - 325e-12).abs() < 1e-24, "{t:?}");
+        assert!(
+            (t[0] - 125e-12).abs() < 1e-24 && (t[4] - 325e-12).abs() < 1e-24,
+            "{t:?}"
+        );
         assert_eq!(h.read_attr_str("entry/data/t", "units").unwrap(), "s");
         assert_eq!(h.read_attr_str("entry/data/x", "units").unwrap(), "m");
         assert_eq!(axis("entry/sample/thickness"), vec![0.025]);

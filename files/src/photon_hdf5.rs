@@ -267,11 +267,19 @@ pub fn write_photon_hdf5(path: &Path, d: &PhotonData<'_>) -> Result<(), IoError>
     );
 
     // /setup
-    t.group("setup", &group_meta("Information about the experimental setup."));
+    t.group(
+        "setup",
+        &group_meta("Information about the experimental setup."),
+    );
     let int = |t: &mut Tree, name: &str, v: i64, descr: &str| {
         t.scalar(&format!("setup/{name}"), v, &scalar_meta(descr));
     };
-    int(&mut t, "num_pixels", i64::from(pixels), "Total number of detector pixels.");
+    int(
+        &mut t,
+        "num_pixels",
+        i64::from(pixels),
+        "Total number of detector pixels.",
+    );
     int(
         &mut t,
         "num_spots",
@@ -381,9 +389,16 @@ pub fn write_photon_hdf5(path: &Path, d: &PhotonData<'_>) -> Result<(), IoError>
     );
 
     // /identity and /provenance
-    t.group("identity", &group_meta("Information about the Photon-HDF5 data file."));
+    t.group(
+        "identity",
+        &group_meta("Information about the Photon-HDF5 data file."),
+    );
     for (name, value, descr) in [
-        ("author", d.author.as_str(), "Author of the current data file."),
+        (
+            "author",
+            d.author.as_str(),
+            "Author of the current data file.",
+        ),
         (
             "creation_time",
             d.creation_time.as_str(),
@@ -419,7 +434,10 @@ pub fn write_photon_hdf5(path: &Path, d: &PhotonData<'_>) -> Result<(), IoError>
     ] {
         t.string(&format!("identity/{name}"), value, &scalar_meta(descr));
     }
-    t.group("provenance", &group_meta("Information about the original data file."));
+    t.group(
+        "provenance",
+        &group_meta("Information about the original data file."),
+    );
     t.string(
         "provenance/filename",
         &format!("{}/records.log", d.run_id),
@@ -461,7 +479,12 @@ pub fn write_photon_hdf5(path: &Path, d: &PhotonData<'_>) -> Result<(), IoError>
 mod tests {
     use super::*;
 
-    fn data<'a>(ts: &'a [i64], codes: &'a [u16], det: &'a [u16], flags: &'a [u16]) -> PhotonData<'a> {
+    fn data<'a>(
+        ts: &'a [i64],
+        codes: &'a [u16],
+        det: &'a [u16],
+        flags: &'a [u16],
+    ) -> PhotonData<'a> {
         PhotonData {
             description: "test".into(),
             run_id: "20261224-100000-000".into(),
@@ -490,16 +513,33 @@ mod tests {
     fn photons_read_back_with_forward_nanotimes_and_per_pixel_counts() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("p.h5");
-        let (ts, codes, det, flags) = ([0i64, 0, 3], [600u16, 1, 1023], [5u16, 1023, 5], [0u16, 0, 2]);
+        let (ts, codes, det, flags) = (
+            [0i64, 0, 3],
+            [600u16, 1, 1023],
+            [5u16, 1023, 5],
+            [0u16, 0, 2],
+        );
         write_photon_hdf5(&path, &data(&ts, &codes, &det, &flags)).unwrap();
         let h = hdf5_rust::Hdf5File::open(&path).unwrap();
         assert_eq!(h.read_i64("photon_data/timestamps").unwrap().1, ts.to_vec());
-        assert_eq!(h.read_u16("photon_data/nanotimes").unwrap().1, vec![423, 1022, 0]);
+        assert_eq!(
+            h.read_u16("photon_data/nanotimes").unwrap().1,
+            vec![423, 1022, 0]
+        );
         assert_eq!(h.read_u16("photon_data/detectors").unwrap().1, det.to_vec());
         let counts = h.read_i64("setup/detectors/counts").unwrap().1;
-        assert_eq!((counts.len(), counts[5], counts[1023], counts.iter().sum::<i64>()), (1024, 2, 1, 3));
         assert_eq!(
-            h.read_attr_str("photon_data/timestamps_specs/timestamps_unit", "TITLE").unwrap(),
+            (
+                counts.len(),
+                counts[5],
+                counts[1023],
+                counts.iter().sum::<i64>()
+            ),
+            (1024, 2, 1, 3)
+        );
+        assert_eq!(
+            h.read_attr_str("photon_data/timestamps_specs/timestamps_unit", "TITLE")
+                .unwrap(),
             "Value of 1-unit timestamp-increment in seconds."
         );
     }
@@ -509,11 +549,22 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("p.h5");
         let e = write_photon_hdf5(&path, &data(&[0, 1], &[3, 4], &[1, 1024], &[0, 0])).unwrap_err();
-        assert!(e.to_string().contains("photon 1: pixel 1024 is not below 1024"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("photon 1: pixel 1024 is not below 1024"),
+            "{e}"
+        );
         let e = write_photon_hdf5(&path, &data(&[0], &[1024], &[1], &[0])).unwrap_err();
-        assert!(e.to_string().contains("photon 0: TDC code 1024 is not below 1024"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("photon 0: TDC code 1024 is not below 1024"),
+            "{e}"
+        );
         let e = write_photon_hdf5(&path, &data(&[0], &[1, 2], &[1], &[0])).unwrap_err();
-        assert!(e.to_string().contains("1 timestamps but 2 nanotimes"), "{e}");
+        assert!(
+            e.to_string().contains("1 timestamps but 2 nanotimes"),
+            "{e}"
+        );
         assert!(!path.exists());
     }
 }

@@ -999,7 +999,9 @@ fn photon_batches_survive_a_torn_tail_and_a_nexus_export_equals_the_npy_bin_for_
     let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
     let id = writer.run_id().to_owned();
     let dir = writer.dir().to_owned();
-    let all: Vec<Record> = (0..5).flat_map(|i| [histogram(i), photon_batch(i)]).collect();
+    let all: Vec<Record> = (0..5)
+        .flat_map(|i| [histogram(i), photon_batch(i)])
+        .collect();
     for r in &all {
         writer.append(r.clone()).unwrap();
     }
@@ -1073,7 +1075,12 @@ fn bad_photon_batches_are_refused_and_a_histogram_run_has_no_photons() {
         ),
         (|b| b.code[1] = 0, "photon 1: TDC code 0 is not in 1..8"),
         (|b| b.code[1] = 8, "photon 1: TDC code 8 is not in 1..8"),
-        (|b| { b.flags.pop(); }, "pixels but"),
+        (
+            |b| {
+                b.flags.pop();
+            },
+            "pixels but",
+        ),
         (|b| b.frame[1] = 9, "photon 2: frame 2 comes after frame 9"),
         (|b| b.rows = 0, "a 0 x 3 sensor"),
     ] {
@@ -1088,7 +1095,11 @@ fn bad_photon_batches_are_refused_and_a_histogram_run_has_no_photons() {
     let e = store.photons(&id).unwrap_err().to_string();
     assert!(e.starts_with(&format!("run {id} kept no photons")), "{e}");
     let e = store
-        .export_photon_hdf5(&id, &tmp.path().join("p.h5"), &PhotonExportOptions::default())
+        .export_photon_hdf5(
+            &id,
+            &tmp.path().join("p.h5"),
+            &PhotonExportOptions::default(),
+        )
         .unwrap_err()
         .to_string();
     assert!(e.contains("kept no photons"), "{e}");

@@ -431,7 +431,7 @@ fn a_lost_camera_is_reopened_before_the_next_acquisition() {
                 power_percent: 40.0,
                 exposure: Duration::from_micros(50),
                 mode: Mode::Timing,
-        photon_mode: false,
+                photon_mode: false,
             }),
             echo: serde_json::json!({}),
             reply,

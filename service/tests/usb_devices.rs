@@ -117,7 +117,7 @@ fn start(tx: &SyncSender<Command>, seconds: f64, wavelength_nm: f64) -> Result<S
             power_percent: 40.0,
             exposure: Duration::from_micros(50),
             mode: Mode::Timing,
-        photon_mode: false,
+            photon_mode: false,
         }),
         echo: serde_json::json!({}),
         reply,

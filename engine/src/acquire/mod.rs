@@ -681,10 +681,12 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         // Data up to the end or the fault are kept.
         if let Some((inc, photons)) = acc.take() {
             let described = docs.is_some().then(|| inc.clone());
-            let appended = writer.append(Record::Histogram(inc)).and_then(|()| match photons {
-                Some(p) => writer.append(Record::Photons(p)),
-                None => Ok(()),
-            });
+            let appended = writer
+                .append(Record::Histogram(inc))
+                .and_then(|()| match photons {
+                    Some(p) => writer.append(Record::Photons(p)),
+                    None => Ok(()),
+                });
             match appended {
                 Ok(()) => {
                     if let (Some(d), Some(inc)) = (docs.as_mut(), described) {

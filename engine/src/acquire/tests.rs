@@ -389,7 +389,13 @@ fn photon_mode_in_counting_mode_is_refused_by_name() {
     req.mode = Mode::Counting;
     let e = Acquisition::start(r.rig, req, s).unwrap_err().error;
     assert!(
-        matches!(e, AcquireError::BadRequest { field: "photon_mode", .. }),
+        matches!(
+            e,
+            AcquireError::BadRequest {
+                field: "photon_mode",
+                ..
+            }
+        ),
         "{e}"
     );
     assert!(e.to_string().contains("timing (TCSPC) mode"), "{e}");
