@@ -964,7 +964,7 @@ fn photon_batch(i: u64) -> Record {
     let Record::Histogram(h) = histogram(i) else {
         unreachable!("histogram() makes histograms")
     };
-    let mut cells = vec![0u32; 24];
+    let mut cells = [0u32; 24];
     match &h.counts {
         Counts::Dense(v) => cells.copy_from_slice(v),
         Counts::Sparse(v) => v.iter().for_each(|&(c, n)| cells[c as usize] += n),
