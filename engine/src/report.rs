@@ -5,8 +5,9 @@
 use std::path::Path;
 use std::time::Instant;
 
+use allphotons_files::chart::{self, Axis, Chart, Marker, Panel, Series};
 use allphotons_files::provenance::Provenance;
-use allphotons_files::{folder, npy, png};
+use allphotons_files::{folder, npy};
 use allphotons_recon::scatter::misfit::normal_upper_quantile;
 use allphotons_recon::scatter::{
     reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, Reconstruction,
@@ -348,52 +349,65 @@ fn write_outputs(
     npy::write_npy(&out.join("time_averaged.npy"), &img(&rec.time_averaged))?;
     npy::write_npy(&out.join("early.npy"), &img(&rec.early.0))?;
     let (t, ta, e) = (img(&rec.target), img(&rec.time_averaged), img(&rec.early.0));
-    png::write_gray_png(&out.join("target.png"), t.view(), 8)?;
-    png::write_panels_png(
+    let target = Panel {
+        title: "target",
+        image: t.view(),
+        unit: "T, normalised (1st-99th percentile)",
+    };
+    chart::write_panels(&out.join("target.png"), std::slice::from_ref(&target), 8)?;
+    chart::write_panels(
         &out.join("comparison.png"),
         &[
-            ("target", t.view()),
-            ("time-averaged", ta.view()),
-            ("early photons", e.view()),
+            target.clone(),
+            Panel {
+                title: "time-averaged",
+                image: ta.view(),
+                unit: "counts per pixel (all bins)",
+            },
+            Panel {
+                title: "early photons",
+                image: e.view(),
+                unit: "counts per pixel (early gate)",
+            },
         ],
         8,
     )?;
     let times: Vec<f64> = (0..nt)
         .map(|i| forward.grid().bin_centre(i) / 1000.0)
         .collect();
-    png::write_curves_png(
-        &out.join("curve.png"),
-        &times,
-        &[
-            ("data", &rec.curves.0, [30, 30, 30]),
-            ("model fit", &rec.curves.1, [200, 40, 40]),
-        ],
-        true,
-        640,
+    let curve = |ys: &[f64]| times.iter().copied().zip(ys.iter().copied()).collect();
+    Chart::new(
+        Axis::linear("time (ns)"),
+        Axis::log("counts per bin (all pixels)"),
+        720,
         400,
-    )?;
+    )
+    .with(Series {
+        marker: None,
+        ..Series::line("data", curve(&rec.curves.0), [30, 30, 30], Marker::nth(0))
+    })
+    .with(Series::line(
+        "model fit",
+        curve(&rec.curves.1),
+        [200, 40, 40],
+        Marker::nth(1),
+    ))
+    .write(&out.join("curve.png"))?;
     // mu_s' convergence: the estimate after each mu_s' / T alternation round.
-    let rounds: Vec<f64> = (1..=rec.mu_s_history.len()).map(|r| r as f64).collect();
-    png::write_points_png(
-        &out.join("convergence.png"),
-        &[(
-            "mu_s' (1/mm) per round",
-            &rounds
-                .iter()
-                .copied()
-                .zip(rec.mu_s_history.iter().copied())
-                .collect::<Vec<_>>(),
-            [40, 80, 190],
-            true,
-        )],
-        false,
-        false,
-        "alternation round",
-        "mu_s', 1/mm",
-        false,
-        640,
+    let rounds = (1..=rec.mu_s_history.len()).map(|r| r as f64);
+    Chart::new(
+        Axis::linear("alternation round"),
+        Axis::linear("mu_s' (1/mm)"),
+        720,
         400,
-    )?;
+    )
+    .with(Series::line(
+        "mu_s' after the round",
+        rounds.zip(rec.mu_s_history.iter().copied()).collect(),
+        [40, 80, 190],
+        Marker::nth(0),
+    ))
+    .write(&out.join("convergence.png"))?;
     let (model_name, kernel_name) = model.names();
     let finite = |v: f64| v.is_finite().then_some(v);
     let mut provenance = Provenance::capture();

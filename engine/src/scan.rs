@@ -27,8 +27,8 @@ use ndarray::Array2;
 use serde::{Deserialize, Serialize};
 
 use crate::acquire::EmissionGuard;
+use allphotons_files::chart::{Axis, Chart, Marker, Series};
 use allphotons_files::npy::write_npy;
-use allphotons_files::png::write_points_png;
 use allphotons_runstore::documents::{
     close_interrupted, now_s, DocumentSink, DocumentWriter, ExitStatus,
 };
@@ -887,19 +887,25 @@ pub fn write_report(dir: &Path, report: &ScanReport) -> anyhow::Result<Vec<PathB
         .map(|p| (p.predicted_m[0] * 1e3, p.predicted_m[2] * 1e3))
         .collect();
     let png = dir.join("report.png");
-    write_points_png(
-        &png,
-        &[
-            ("commanded (fitted transform)", &pred, [40, 90, 200], true),
-            ("estimated", &est, [210, 60, 40], false),
-        ],
-        false,
-        false,
-        "x (mm, wall frame)",
-        "z, depth (mm)",
-        true,
-        640,
-        480,
-    )?;
+    let mut chart = Chart::new(
+        Axis::linear("x, wall frame (mm)"),
+        Axis::linear("z, depth (mm)"),
+        800,
+        520,
+    )
+    .with(Series::points(
+        "commanded (fitted transform)",
+        pred,
+        [40, 90, 200],
+        Marker::FilledSquare,
+    ))
+    .with(Series::points(
+        "estimated",
+        est,
+        [210, 60, 40],
+        Marker::OpenCircle,
+    ));
+    chart.numbered = true;
+    chart.write(&png)?;
     Ok(vec![json, md_path, png])
 }

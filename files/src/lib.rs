@@ -12,7 +12,8 @@
 //!
 //! - [`folder`]: `load_measurement`, `write_measurement`, `load_mask`;
 //! - [`npy`]: `read_histogram`, `read_array2`, `read_array1`, `write_npy`;
-//! - [`png`]: `write_gray_png`, `write_panels_png`, `write_curves_png`;
+//! - [`chart`]: `Chart` (scatter and line charts), `write_panels` (images with colour bars),
+//!   each as PNG and SVG, text in the embedded DejaVu Sans;
 //! - [`provenance`]: `Provenance` (software version and commit, UTC time, command line or
 //!   request, input files' SHA-256), written into every result.json and run manifest;
 //! - [`ptu`]: `PtuReader` (PicoQuant TTTR files: header tags and T2 / T3 records, streamed).
@@ -20,10 +21,10 @@
 //! Errors are [`IoError`]s whose messages name the file (and the key, axis or index) and say
 //! what to do about it.
 
+pub mod chart;
 mod error;
 pub mod folder;
 pub mod npy;
-pub mod png;
 pub mod provenance;
 pub mod ptu;
 

@@ -9,11 +9,13 @@
 //! subset and the format of `bench scatter-pareto`'s outputs; no lab command depends on this
 //! crate.
 
+pub mod charts;
 pub mod ingest;
 pub mod localize;
 pub mod reference;
 pub mod scatter;
 pub mod spad;
 pub mod speed;
+pub mod table;
 pub mod tags;
 pub mod throughput;

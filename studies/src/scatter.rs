@@ -28,9 +28,11 @@ use anyhow::Context;
 use allphotons_engine::cases::{write_scatter, SynthScatter};
 use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_engine::scatter_setup::{measurement_scene, to_tyx};
+use allphotons_files::chart::{Axis, Chart, Marker, Series};
 use allphotons_files::folder::{self, Measurement};
-use allphotons_files::png::{write_curves_png, write_points_png, PointSeries};
 use allphotons_recon::scatter::{KernelKind, Lateral, ModelKind};
+
+use crate::table::{Cell, Row as TableRow, StudyTable};
 
 const BLUE: [u8; 3] = [30, 70, 200];
 const RED: [u8; 3] = [210, 40, 40];
@@ -100,9 +102,6 @@ pub struct AllScatterOptions {
     /// Repetitions per timing in the Pareto study.
     pub repeat: usize,
 }
-
-/// A scatter-plot series before it is borrowed as a [`PointSeries`].
-type OwnedSeries = (String, Vec<(f64, f64)>, [u8; 3], bool);
 
 /// What a method computes.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -396,37 +395,210 @@ fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result
     Ok(row)
 }
 
-const CSV_HEADER: &str = "case,method,photons,wall_s,mu_s_prime,mu_a,mu_s_prime_rel_err,mu_a_rel_err,iou,correlation,misfit_over_poisson,misfit_noise,low_confidence,image_pairs,count_dispersion,bias_statistic,bias_sigma,bias_z,model_bias";
+/// The columns of the scatter studies' CSVs (`pareto.csv`, `photons.csv`, `models.csv`) and
+/// the units of their values.
+const COLUMNS: [(&str, &str); 19] = [
+    ("case", ""),
+    ("method", ""),
+    ("photons", "counts"),
+    ("wall_s", "s"),
+    ("mu_s_prime", "1/mm"),
+    ("mu_a", "1/mm"),
+    ("mu_s_prime_rel_err", ""),
+    ("mu_a_rel_err", ""),
+    ("iou", ""),
+    ("correlation", ""),
+    ("misfit_over_poisson", ""),
+    ("misfit_noise", ""),
+    ("low_confidence", ""),
+    ("image_pairs", ""),
+    ("count_dispersion", ""),
+    ("bias_statistic", ""),
+    ("bias_sigma", ""),
+    ("bias_z", ""),
+    ("model_bias", ""),
+];
 
-fn csv(rows: &[Row]) -> String {
-    let mut s = String::from(CSV_HEADER);
-    s.push('\n');
+/// The rows as the study table behind the CSV, the markdown tables and the charts.
+fn table(rows: &[Row]) -> StudyTable {
+    let mut t = StudyTable::new(&COLUMNS);
+    let num = |v: f64, digits: usize| Cell::num(v, format!("{v:.digits$}"));
     for r in rows {
-        let _ = writeln!(
-            s,
-            "{},{},{:.0},{:.4},{:.5},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},\"{}\",{},{:.3},{:.5},{:.5},{:.2},{}",
-            r.case,
-            r.method,
-            r.photons,
-            r.wall_s,
-            r.mu_s,
-            r.mu_a,
-            r.mu_s_err,
-            r.mu_a_err,
-            r.iou,
-            r.corr,
-            r.misfit_ratio,
-            r.misfit_noise,
-            r.flags.replace('"', "'"),
-            r.image_pairs,
-            r.dispersion,
-            r.bias_statistic,
-            r.bias_sigma,
-            r.bias_z,
-            r.biased
-        );
+        t.push(vec![
+            Cell::text(&r.case),
+            Cell::text(&r.method),
+            num(r.photons, 0),
+            num(r.wall_s, 4),
+            num(r.mu_s, 5),
+            num(r.mu_a, 6),
+            num(r.mu_s_err, 4),
+            num(r.mu_a_err, 4),
+            num(r.iou, 4),
+            num(r.corr, 4),
+            num(r.misfit_ratio, 4),
+            num(r.misfit_noise, 4),
+            Cell::quoted(&r.flags),
+            Cell::num(r.image_pairs as f64, r.image_pairs.to_string()),
+            num(r.dispersion, 3),
+            num(r.bias_statistic, 5),
+            num(r.bias_sigma, 5),
+            num(r.bias_z, 2),
+            Cell::text(r.biased.to_string()),
+        ]);
     }
-    s
+    t
+}
+
+/// "statistic (z)" of the model-bias test of a table row, or "-" for the baselines.
+fn bias_of(r: &TableRow<'_>) -> String {
+    let (s, z) = (r.value("bias_statistic"), r.value("bias_z"));
+    if s.is_finite() {
+        format!("{s:.3} ({z:.1})")
+    } else {
+        "-".to_string()
+    }
+}
+
+/// The names of the thesis-settings methods of the Pareto study.
+fn thesis_methods() -> Vec<&'static str> {
+    pareto_methods()
+        .into_iter()
+        .filter(|m| m.thesis)
+        .map(|m| m.name)
+        .collect()
+}
+
+/// The distinct values of a text column, in order of first appearance.
+fn distinct(t: &StudyTable, column: &str) -> Vec<String> {
+    let mut v: Vec<String> = Vec::new();
+    for r in t.rows() {
+        if !v.iter().any(|x| x == r.text(column)) {
+            v.push(r.text(column).to_owned());
+        }
+    }
+    v
+}
+
+/// `pareto_mu_s.png` and `pareto_target.png` (with their SVGs) from the Pareto table: error
+/// against wall time per case, thesis settings apart.
+pub(crate) fn pareto_charts(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
+    let thesis = thesis_methods();
+    let cases = distinct(t, "case");
+    let chart = |file: &str, metric: &dyn Fn(&TableRow<'_>) -> f64, title: &str| {
+        let mut c = Chart::new(Axis::log("wall time (s)"), Axis::log(title), 800, 440);
+        // Other methods as crosses (x synthetic, + Monte Carlo), thesis settings as squares
+        // (filled synthetic, open Monte Carlo).
+        let markers = [
+            [Marker::Cross, Marker::FilledSquare],
+            [Marker::Plus, Marker::OpenSquare],
+        ];
+        for ((case, colour), shapes) in cases.iter().zip([BLUE, RED]).zip(markers) {
+            for (is_thesis, marker) in [false, true].into_iter().zip(shapes) {
+                let pts: Vec<(f64, f64)> = t
+                    .rows()
+                    .filter(|r| {
+                        r.text("case") == case && thesis.contains(&r.text("method")) == is_thesis
+                    })
+                    .map(|r| (r.value("wall_s"), metric(&r)))
+                    .collect();
+                let name = format!("{case}{}", if is_thesis { " thesis" } else { "" });
+                let colour = if is_thesis { darker(colour) } else { colour };
+                c = c.with(Series::points(name, pts, colour, marker));
+            }
+        }
+        c.write(&out.join(file))
+    };
+    chart(
+        "pareto_mu_s.png",
+        &|r| r.value("mu_s_prime_rel_err").max(1e-4),
+        "mu_s' relative error",
+    )?;
+    chart(
+        "pareto_target.png",
+        &|r| (1.0 - r.value("iou")).max(1e-3),
+        "1 - IoU (target)",
+    )?;
+    Ok(())
+}
+
+/// `photons_mu_s.png` and `photons_iou.png` from the photon-budget table: the median over
+/// draws per method against log10 of the acquisition time.
+pub(crate) fn photons_charts(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
+    let mut budgets: Vec<f64> = Vec::new();
+    for r in t.rows() {
+        let p = r.value("photons");
+        if !budgets.contains(&p) {
+            budgets.push(p);
+        }
+    }
+    let methods = distinct(t, "method");
+    let colours = [BLUE, GREEN, RED, GREY, ORANGE, PURPLE];
+    let draw = |file: &str, metric: &dyn Fn(&TableRow<'_>) -> f64, y: Axis| {
+        let mut c = Chart::new(
+            Axis::linear(format!(
+                "log10 acquisition time at {COUNTS_PER_S:.0e} counts/s (log10 s)"
+            )),
+            y,
+            800,
+            400,
+        );
+        for (k, (m, colour)) in methods.iter().zip(colours.iter().cycle()).enumerate() {
+            let pts = budgets
+                .iter()
+                .map(|&bud| {
+                    let v: Vec<f64> = t
+                        .rows()
+                        .filter(|r| r.text("method") == m && r.value("photons") == bud)
+                        .map(|r| metric(&r))
+                        .collect();
+                    let y = if v.is_empty() { f64::NAN } else { median(v) };
+                    ((bud / COUNTS_PER_S).log10(), y)
+                })
+                .collect();
+            c = c.with(Series::line(m.as_str(), pts, *colour, Marker::nth(k)));
+        }
+        c.write(&out.join(file))
+    };
+    draw(
+        "photons_mu_s.png",
+        &|r| r.value("mu_s_prime_rel_err").max(1e-4),
+        Axis::log("mu_s' relative error"),
+    )?;
+    draw(
+        "photons_iou.png",
+        &|r| r.value("iou"),
+        Axis::linear("IoU at half maximum (against the mask)"),
+    )?;
+    Ok(())
+}
+
+/// `models.png` from the model-choice table: each variant's mu_s' error against its misfit,
+/// one series per case, numbered by the variant's row in its case's table (the image-pair
+/// sweep left out).
+pub(crate) fn models_chart(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
+    let variant = |r: &TableRow<'_>| !r.text("method").contains("/pairs-");
+    let mut c = Chart::new(
+        Axis::log("misfit / counting noise (1 = a right model)"),
+        Axis::log("mu_s' relative error"),
+        800,
+        440,
+    );
+    for (k, (case, colour)) in distinct(t, "case").iter().zip([BLUE, RED]).enumerate() {
+        let pts = t
+            .rows()
+            .filter(|r| r.text("case") == case && variant(r))
+            .map(|r| {
+                (
+                    r.value("bias_statistic"),
+                    r.value("mu_s_prime_rel_err").max(1e-4),
+                )
+            })
+            .collect();
+        c = c.with(Series::points(case.as_str(), pts, colour, Marker::nth(k)));
+    }
+    c.numbered = true;
+    c.write(&out.join("models.png"))?;
+    Ok(())
 }
 
 /// "statistic (z)" of the model-bias test, or "-" for the baselines.
@@ -503,54 +675,9 @@ pub fn pareto(a: ParetoOptions) -> anyhow::Result<()> {
         }
     }
     std::fs::remove_dir_all(&case_dir).ok();
-    write(&a.out.join("pareto.csv"), &csv(&rows))?;
-    // Charts: error vs time per case; thesis settings as filled squares.
-    let chart = |file: &str, metric: &dyn Fn(&Row) -> f64, title: &str| -> anyhow::Result<()> {
-        let mut pts: Vec<OwnedSeries> = Vec::new();
-        for (c, colour) in cases.iter().zip([BLUE, RED]) {
-            for thesis in [false, true] {
-                let v: Vec<(f64, f64)> = rows
-                    .iter()
-                    .zip(methods.iter().cycle())
-                    .filter(|(r, m)| r.case == c.name && m.thesis == thesis)
-                    .map(|(r, _)| (r.wall_s, metric(r)))
-                    .collect();
-                let name = format!("{}{}", c.name, if thesis { " thesis" } else { "" });
-                pts.push((
-                    name,
-                    v,
-                    if thesis { darker(colour) } else { colour },
-                    thesis,
-                ));
-            }
-        }
-        let series: Vec<PointSeries<'_>> = pts
-            .iter()
-            .map(|(n, v, c, t)| (n.as_str(), v.as_slice(), *c, *t))
-            .collect();
-        write_points_png(
-            &a.out.join(file),
-            &series,
-            true,
-            true,
-            "wall time s",
-            title,
-            false,
-            640,
-            400,
-        )?;
-        Ok(())
-    };
-    chart(
-        "pareto_mu_s.png",
-        &|r| r.mu_s_err.max(1e-4),
-        "mu_s' relative error",
-    )?;
-    chart(
-        "pareto_target.png",
-        &|r| (1.0 - r.iou).max(1e-3),
-        "1 - IoU (target)",
-    )?;
+    let t = table(&rows);
+    t.write_csv(&a.out.join("pareto.csv"))?;
+    pareto_charts(&t, &a.out)?;
     // Markdown.
     let mut md = String::from(
         "# Speed against accuracy, scattering (`allphotons bench scatter-pareto`)\n\n",
@@ -562,39 +689,44 @@ pub fn pareto(a: ParetoOptions) -> anyhow::Result<()> {
         a.pixels, a.pixels, a.bins, a.photons, a.mc_folder.display(), machine_note(), a.repeat.max(1)
     );
     md.push_str("![mu_s' error against time](pareto_mu_s.png)\n![target error against time](pareto_target.png)\n\n");
-    md.push_str("Charts: log-log, x = wall time (s); blue = synthetic, red = Monte Carlo; filled squares = thesis settings, crosses = the others. ");
+    md.push_str("Charts: log-log, x = wall time (s); blue = synthetic, red = Monte Carlo; squares = thesis settings (filled: synthetic, open: Monte Carlo), crosses = the others (x: synthetic, +: Monte Carlo). ");
     md.push_str("Bottom left is better; a point is on the Pareto front when no other point on the same case is both faster and more accurate.\n\n");
     md.push_str("Model-bias test: each reconstruction's misfit sum (b - m)^2 over what counting noise gives a right model, dispersion x sum m, with the counts' dispersion 1 for the synthetic Poisson draw and 1 + counts / N_eff for the Monte Carlo replay data (N_eff, the effective photons behind the histogram, and the variance coefficients of its noise are recorded in its scene.toml); z is its normal score and the flag (in \"flags\") is raised at z > 3.09 (false-alarm rate 1e-3). \"pairs\" = image-source pairs the model's slab Green's functions summed (the most over d1, d2 and d1 + d2; converged to 1e-12 unless the method cuts it).\n\n");
-    md.push_str("| case | method | time s | mu_s' | mu_s' err | mu_a | mu_a err | IoU | corr | front | pairs | misfit / noise (z) | flags |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
-    for r in &rows {
-        let front = !rows.iter().any(|o| {
-            o.case == r.case
-                && o.wall_s < r.wall_s
-                && (o.mu_s_err <= r.mu_s_err || !r.mu_s_err.is_finite())
-                && o.iou >= r.iou
-        });
-        let _ = writeln!(
-            md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-            r.case,
-            r.method,
-            f(r.wall_s, 3),
-            f(r.mu_s, 3),
-            pct(r.mu_s_err),
-            f(r.mu_a, 4),
-            pct(r.mu_a_err),
-            f(r.iou, 3),
-            f(r.corr, 3),
-            if front { "yes" } else { "" },
-            if r.image_pairs > 0 {
-                r.image_pairs.to_string()
-            } else {
-                "-".to_string()
-            },
-            bias(r),
-            r.flags
-        );
-    }
+    // On the Pareto front: no other method on the same case is faster with both a smaller
+    // (or equal) mu_s' error and a larger (or equal) IoU.
+    let front = |r: &TableRow<'_>| {
+        let err = r.value("mu_s_prime_rel_err");
+        !t.rows().any(|o| {
+            o.text("case") == r.text("case")
+                && o.value("wall_s") < r.value("wall_s")
+                && (o.value("mu_s_prime_rel_err") <= err || !err.is_finite())
+                && o.value("iou") >= r.value("iou")
+        })
+    };
+    let text = |c: &'static str| move |r: &TableRow<'_>| r.text(c).to_owned();
+    let fixed = |c: &'static str, d: usize| move |r: &TableRow<'_>| f(r.value(c), d);
+    let percent = |c: &'static str| move |r: &TableRow<'_>| pct(r.value(c));
+    md.push_str(&t.markdown(
+        &[
+            ("case", &text("case")),
+            ("method", &text("method")),
+            ("time s", &fixed("wall_s", 3)),
+            ("mu_s'", &fixed("mu_s_prime", 3)),
+            ("mu_s' err", &percent("mu_s_prime_rel_err")),
+            ("mu_a", &fixed("mu_a", 4)),
+            ("mu_a err", &percent("mu_a_rel_err")),
+            ("IoU", &fixed("iou", 3)),
+            ("corr", &fixed("correlation", 3)),
+            ("front", &|r| if front(r) { "yes" } else { "" }.to_owned()),
+            ("pairs", &|r| match r.value("image_pairs") {
+                p if p > 0.0 => r.text("image_pairs").to_owned(),
+                _ => "-".to_string(),
+            }),
+            ("misfit / noise (z)", &bias_of),
+            ("flags", &text("low_confidence")),
+        ],
+        |_| true,
+    ));
     md.push_str("\nMethods:\n\n");
     for m in &methods {
         let _ = writeln!(
@@ -692,49 +824,9 @@ pub fn photons(a: PhotonsOptions) -> anyhow::Result<()> {
             }
         }
     }
-    write(&a.out.join("photons.csv"), &csv(&rows))?;
-    let x: Vec<f64> = a
-        .budgets
-        .iter()
-        .map(|b| (b / COUNTS_PER_S).log10())
-        .collect();
-    let colours = [BLUE, GREEN, RED, GREY, ORANGE, PURPLE];
-    let series = |metric: &dyn Fn(&Row) -> f64| -> Vec<(String, Vec<f64>, [u8; 3])> {
-        methods
-            .iter()
-            .zip(colours)
-            .map(|(m, c)| {
-                let ys = a
-                    .budgets
-                    .iter()
-                    .map(|&bud| {
-                        let v: Vec<f64> = rows
-                            .iter()
-                            .filter(|r| r.method == m.name && r.photons == bud)
-                            .map(metric)
-                            .collect();
-                        if v.is_empty() {
-                            f64::NAN
-                        } else {
-                            median(v)
-                        }
-                    })
-                    .collect();
-                (m.name.to_string(), ys, c)
-            })
-            .collect()
-    };
-    let draw =
-        |file: &str, s: Vec<(String, Vec<f64>, [u8; 3])>, log_y: bool| -> anyhow::Result<()> {
-            let curves: Vec<(&str, &[f64], [u8; 3])> = s
-                .iter()
-                .map(|(n, v, c)| (n.as_str(), v.as_slice(), *c))
-                .collect();
-            write_curves_png(&a.out.join(file), &x, &curves, log_y, 640, 360)?;
-            Ok(())
-        };
-    draw("photons_mu_s.png", series(&|r| r.mu_s_err.max(1e-4)), true)?;
-    draw("photons_iou.png", series(&|r| r.iou), false)?;
+    let t = table(&rows);
+    t.write_csv(&a.out.join("photons.csv"))?;
+    photons_charts(&t, &a.out)?;
     let mut md =
         String::from("# Accuracy against photons (`allphotons bench scatter-photons`)\n\n");
     let _ = writeln!(
@@ -759,24 +851,28 @@ pub fn photons(a: PhotonsOptions) -> anyhow::Result<()> {
     md.push_str("![mu_s' error against photons](photons_mu_s.png)\n![IoU against photons](photons_iou.png)\n\n");
     md.push_str("Charts: x = log10 of the acquisition time in seconds (-1.3 = 50 ms, 2 = 100 s); top: mu_s' relative error (log), bottom: IoU at half maximum against the mask. ");
     md.push_str("Baselines get mu_s' from the closed form (Patterson peak time).\n\n");
-    md.push_str("| counts | time | method | mu_s' | mu_s' err | mu_a err | IoU | corr | dispersion | misfit / noise (z) | low-confidence flags |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
-    for r in &rows {
-        let _ = writeln!(
-            md,
-            "| {:.0e} | {} | {} | {} | {} | {} | {} | {} | {:.3} | {} | {} |",
-            r.photons,
-            secs(r.photons / COUNTS_PER_S),
-            r.method,
-            f(r.mu_s, 3),
-            pct(r.mu_s_err),
-            pct(r.mu_a_err),
-            f(r.iou, 3),
-            f(r.corr, 3),
-            r.dispersion,
-            bias(r),
-            r.flags
-        );
-    }
+    let fixed = |c: &'static str, d: usize| move |r: &TableRow<'_>| f(r.value(c), d);
+    let percent = |c: &'static str| move |r: &TableRow<'_>| pct(r.value(c));
+    md.push_str(&t.markdown(
+        &[
+            ("counts", &|r| format!("{:.0e}", r.value("photons"))),
+            ("time", &|r| secs(r.value("photons") / COUNTS_PER_S)),
+            ("method", &|r| r.text("method").to_owned()),
+            ("mu_s'", &fixed("mu_s_prime", 3)),
+            ("mu_s' err", &percent("mu_s_prime_rel_err")),
+            ("mu_a err", &percent("mu_a_rel_err")),
+            ("IoU", &fixed("iou", 3)),
+            ("corr", &fixed("correlation", 3)),
+            ("dispersion", &|r| {
+                format!("{:.3}", r.value("count_dispersion"))
+            }),
+            ("misfit / noise (z)", &bias_of),
+            ("low-confidence flags", &|r| {
+                r.text("low_confidence").to_owned()
+            }),
+        ],
+        |_| true,
+    ));
     write(&a.out.join("photons.md"), &md)?;
     println!(
         "wrote {} (photons.csv, photons_mu_s.png, photons_iou.png, photons.md)",
@@ -914,7 +1010,8 @@ pub fn models(a: ModelsOptions) -> anyhow::Result<()> {
         }
     }
     let all: Vec<Row> = rows.iter().chain(&sweep).cloned().collect();
-    write(&a.out.join("models.csv"), &csv(&all))?;
+    let t = table(&all);
+    t.write_csv(&a.out.join("models.csv"))?;
     let mut md =
         String::from("# Model choice on Monte Carlo data (`allphotons bench scatter-models`)\n\n");
     md.push_str("Cases: **mc-a-mask** = `sim-devices/data/slab2x8-a` (\"A\" mask, 25 % clear), **mc-clear** = `sim-devices/data/slab2x8-clear` (no mask); both 2 x 8 mm, mu_s' = 1/mm, mu_a = 0.01/mm, n = 1.4 in air (index mismatch), 1e7 counts. ");
@@ -925,9 +1022,10 @@ pub fn models(a: ModelsOptions) -> anyhow::Result<()> {
     md.push_str("A Poisson test (dispersion 1) would flag every model here, the exact expectation included. ");
     md.push_str("The chosen model is the simplest (fewest departures from thesis model, thesis kernel, periodic lateral, mu_a fixed) that is not flagged; ties go to the smaller misfit. ");
     md.push_str("The statistic judges the fit as made, mask prior included: on 1e7 Poisson counts drawn from the fitted model itself the default L1/TV weights leave about 5 % excess (0.5 % of the noise here, dispersion 5-11).\n\n");
-    let mut pts: Vec<OwnedSeries> = Vec::new();
     let mut verdicts = Vec::new();
-    for (c, colour) in cases.iter().zip([BLUE, RED]) {
+    let fixed = |c: &'static str, d: usize| move |r: &TableRow<'_>| f(r.value(c), d);
+    let percent = |c: &'static str| move |r: &TableRow<'_>| pct(r.value(c));
+    for c in &cases {
         let idx: Vec<usize> = (0..rows.len())
             .filter(|&i| rows[i].case == c.name)
             .collect();
@@ -960,23 +1058,22 @@ pub fn models(a: ModelsOptions) -> anyhow::Result<()> {
             c.mc_detected.map_or("-".to_string(), |d| format!("{:.1}", 1.0 + photons / d)),
             rows[idx[0]].bias_sigma,
         );
-        md.push_str("| variant | complexity | mu_s' | mu_s' err | mu_a | mu_a err | IoU | misfit / noise (z) | within noise |\n|---|---|---|---|---|---|---|---|---|\n");
-        for &i in &idx {
-            let r = &rows[i];
-            let _ = writeln!(
-                md,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-                r.method,
-                complexity[i],
-                f(r.mu_s, 3),
-                pct(r.mu_s_err),
-                f(r.mu_a, 4),
-                pct(r.mu_a_err),
-                f(r.iou, 3),
-                bias(r),
-                if within.contains(&i) { "yes" } else { "" }
-            );
-        }
+        md.push_str(&t.markdown(
+            &[
+                ("variant", &|r| r.text("method").to_owned()),
+                ("complexity", &|r| complexity[r.index].to_string()),
+                ("mu_s'", &fixed("mu_s_prime", 3)),
+                ("mu_s' err", &percent("mu_s_prime_rel_err")),
+                ("mu_a", &fixed("mu_a", 4)),
+                ("mu_a err", &percent("mu_a_rel_err")),
+                ("IoU", &fixed("iou", 3)),
+                ("misfit / noise (z)", &bias_of),
+                ("within noise", &|r| {
+                    if within.contains(&r.index) { "yes" } else { "" }.to_owned()
+                }),
+            ],
+            |r| idx.contains(&r.index),
+        ));
         let verdict = match (simplest, best) {
             (Some(i), _) => format!(
                 "Simplest variant within the noise: **{}** (misfit / noise {}, mu_s' error {}, mu_a error {}).",
@@ -996,11 +1093,6 @@ pub fn models(a: ModelsOptions) -> anyhow::Result<()> {
         };
         let _ = writeln!(md, "\n{verdict}\n");
         verdicts.push(format!("{}: {verdict}", c.name));
-        let v: Vec<(f64, f64)> = idx
-            .iter()
-            .map(|&i| (rows[i].bias_statistic, rows[i].mu_s_err.max(1e-4)))
-            .collect();
-        pts.push((c.name.clone(), v, colour, false));
     }
     // The image-pair table.
     md.push_str("## Number of image pairs\n\n");
@@ -1017,23 +1109,31 @@ pub fn models(a: ModelsOptions) -> anyhow::Result<()> {
             .find(|&k| idx[k..].iter().all(|&j| close(&sweep[j])))
             .map(|k| &sweep[idx[k]]);
         let _ = writeln!(md, "### {}\n", c.name);
-        md.push_str("| image pairs | mu_s' | mu_s' err | mu_a | mu_a err | IoU | misfit / noise (z) | delta vs converged | within noise |\n|---|---|---|---|---|---|---|---|---|\n");
-        for &i in &idx {
-            let r = &sweep[i];
-            let _ = writeln!(
-                md,
-                "| {} | {} | {} | {} | {} | {} | {} | {:+.4} | {} |",
-                r.image_pairs,
-                f(r.mu_s, 3),
-                pct(r.mu_s_err),
-                f(r.mu_a, 4),
-                pct(r.mu_a_err),
-                f(r.iou, 3),
-                bias(r),
-                r.bias_statistic - conv.bias_statistic,
-                if r.biased { "" } else { "yes" }
-            );
-        }
+        // The sweep's rows follow the variants' in the table.
+        let in_sweep: Vec<usize> = idx.iter().map(|i| rows.len() + i).collect();
+        md.push_str(&t.markdown(
+            &[
+                ("image pairs", &|r| r.text("image_pairs").to_owned()),
+                ("mu_s'", &fixed("mu_s_prime", 3)),
+                ("mu_s' err", &percent("mu_s_prime_rel_err")),
+                ("mu_a", &fixed("mu_a", 4)),
+                ("mu_a err", &percent("mu_a_rel_err")),
+                ("IoU", &fixed("iou", 3)),
+                ("misfit / noise (z)", &bias_of),
+                ("delta vs converged", &|r| {
+                    format!("{:+.4}", r.value("bias_statistic") - conv.bias_statistic)
+                }),
+                ("within noise", &|r| {
+                    if r.text("model_bias") == "true" {
+                        ""
+                    } else {
+                        "yes"
+                    }
+                    .to_owned()
+                }),
+            ],
+            |r| in_sweep.contains(&r.index),
+        ));
         let line = match enough {
             Some(r) if r.image_pairs < conv.image_pairs => format!(
                 "{} image pairs are enough here (sd of the statistic {:.4}); fewer move the fit by more than the noise.",
@@ -1044,21 +1144,7 @@ pub fn models(a: ModelsOptions) -> anyhow::Result<()> {
         let _ = writeln!(md, "\n{line}\n");
         verdicts.push(format!("{}: {line}", c.name));
     }
-    let series: Vec<PointSeries<'_>> = pts
-        .iter()
-        .map(|(n, v, c, t)| (n.as_str(), v.as_slice(), *c, *t))
-        .collect();
-    write_points_png(
-        &a.out.join("models.png"),
-        &series,
-        true,
-        true,
-        "misfit / counting noise",
-        "mu_s' relative error",
-        true,
-        640,
-        400,
-    )?;
+    models_chart(&t, &a.out)?;
     md.push_str("![mu_s' error against misfit](models.png)\n\nChart: each point is one variant (number = its row in the case's table, counting from 0); x = misfit over the counting noise (1 = a right model), y = mu_s' relative error; blue = A mask, red = clear slab. ");
     md.push_str("A model within the noise but with mu_s' far off means the data cannot tell the models apart at this photon count; a model far from 1 is missing physics.\n\n");
     md.push_str("## Summary\n\n");

@@ -27,13 +27,13 @@ use allphotons_recon::localize::{
 use anyhow::Context;
 use rand::{Rng, SeedableRng};
 
-use allphotons_files::png::{write_points_png, PointSeries};
+use allphotons_files::chart::{Axis, Chart, Marker, Series};
+
+use crate::table::{Cell, Row, StudyTable};
 
 const BLUE: [u8; 3] = [30, 70, 200];
 const RED: [u8; 3] = [210, 40, 40];
 const GREEN: [u8; 3] = [20, 150, 60];
-const ORANGE: [u8; 3] = [230, 130, 0];
-const PURPLE: [u8; 3] = [140, 50, 170];
 const GREY: [u8; 3] = [110, 110, 110];
 
 /// Options of `bench tags` (the flags of the same names).
@@ -259,15 +259,256 @@ fn write(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
-/// A chart series: name, points, colour, filled markers.
-type Series = (String, Vec<(f64, f64)>, [u8; 3], bool);
+/// A number cell written with `text`.
+fn num(value: f64, text: String) -> Cell {
+    Cell::num(value, text)
+}
 
-fn points_png(path: &Path, series: &[Series], log_x: bool, x: &str, y: &str) -> anyhow::Result<()> {
-    let s: Vec<PointSeries<'_>> = series
-        .iter()
-        .map(|(n, v, c, f)| (n.as_str(), v.as_slice(), *c, *f))
-        .collect();
-    write_points_png(path, &s, log_x, true, x, y, false, 640, 400)?;
+/// The rows of `t` whose method name starts with `prefix`, as (x, y) of two columns, y kept
+/// above `floor` (a zero error still shows on a log axis).
+fn by_method(t: &StudyTable, prefix: &str, x: &str, y: &str, floor: f64) -> Vec<(f64, f64)> {
+    t.series(x, y, |r| r.text("method").starts_with(prefix))
+        .into_iter()
+        .map(|(a, b)| (a, b.max(floor)))
+        .collect()
+}
+
+/// The points sorted by x (for a line).
+fn sorted(mut v: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
+    v.sort_by(|a, b| a.0.total_cmp(&b.0));
+    v
+}
+
+/// The count behind a fraction of `draws` (the CSV keeps the fraction).
+fn count(r: &Row<'_>, column: &str, draws: usize) -> usize {
+    (r.value(column) * draws as f64).round() as usize
+}
+
+/// The chart of a tags part: 800 x 440 pixels, y the 3-D RMS error in metres on a log axis
+/// unless given.
+fn tags_chart(x: Axis, y: Axis) -> Chart {
+    Chart::new(x, y, 800, 440)
+}
+
+/// The columns of `tags_order.csv`.
+const ORDER_COLUMNS: [(&str, &str); 11] = [
+    ("k_true", ""),
+    ("draw", ""),
+    ("method", ""),
+    ("k_chosen", ""),
+    ("rms_error_m", "m"),
+    ("time_s", "s"),
+    ("bic_k1", ""),
+    ("bic_k2", ""),
+    ("bic_k3", ""),
+    ("bic_k4", ""),
+    ("bic_k5", ""),
+];
+
+const GREY_LINE: [u8; 3] = [120, 120, 120];
+
+/// The sqrt(CRB) of the one-tag scene of the Pareto part (3-D, metres): a property of the
+/// scene, not of the draws, so the chart can be drawn again from the CSV.
+pub(crate) fn one_tag_crb() -> anyhow::Result<f64> {
+    let wall = wall()?;
+    let c = case(&wall, &[ONE_TAG], 1e6, None)?;
+    Ok(cramer_rao(&wall, &c.tags, Background::Constant, &[c.background], 2)?.rms_3d[0])
+}
+
+/// `tags_pareto.png`: error against time per method family, beside sqrt(CRB).
+pub(crate) fn pareto_chart(t: &StudyTable, crb: f64, out: &Path) -> anyhow::Result<()> {
+    let pts = |prefix| {
+        by_method(t, prefix, "time_s", "rms_error_m", 1e-5)
+            .into_iter()
+            .map(|(x, y)| (x.max(1e-5), y))
+            .collect()
+    };
+    let crb_line = sorted(
+        t.rows()
+            .map(|r| (r.value("time_s").max(1e-5), crb))
+            .collect(),
+    );
+    tags_chart(
+        Axis::log("time per localization (s)"),
+        Axis::log("3-D RMS error (m)"),
+    )
+    .with(Series::points(
+        "parametric",
+        pts("parametric"),
+        BLUE,
+        Marker::FilledCircle,
+    ))
+    .with(Series::points(
+        "OMP (pitch 10/6/4/2 cm)",
+        pts("OMP"),
+        RED,
+        Marker::Cross,
+    ))
+    .with(Series::points(
+        "NNLS (pitch 10/6/4/2 cm)",
+        pts("NNLS"),
+        GREEN,
+        Marker::OpenSquare,
+    ))
+    .with(Series {
+        marker: None,
+        ..Series::line("sqrt(CRB)", crb_line, GREY_LINE, Marker::Plus)
+    })
+    .write(&out.join("tags_pareto.png"))?;
+    Ok(())
+}
+
+/// `tags_photons.png`: error against photons beside sqrt(CRB) and twice it.
+pub(crate) fn photons_chart(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
+    let crb = sorted(by_method(t, "parametric", "photons", "sqrt_crb_m", 0.0));
+    let two = crb.iter().map(|(x, y)| (*x, 2.0 * y)).collect();
+    tags_chart(
+        Axis::log("photons (counts)"),
+        Axis::log("3-D RMS error (m)"),
+    )
+    .with(Series::points(
+        "parametric",
+        by_method(t, "parametric", "photons", "rms_error_m", 1e-6),
+        BLUE,
+        Marker::FilledCircle,
+    ))
+    .with(Series::points(
+        "OMP 4 cm",
+        by_method(t, "OMP", "photons", "rms_error_m", 1e-6),
+        RED,
+        Marker::Cross,
+    ))
+    .with(Series::line("sqrt(CRB)", crb, GREY_LINE, Marker::Plus))
+    .with(Series::line("2 sqrt(CRB)", two, GREY, Marker::OpenDiamond))
+    .write(&out.join("tags_photons.png"))?;
+    Ok(())
+}
+
+/// `tags_spacing.png`: two tags' error against their separation.
+pub(crate) fn spacing_chart(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
+    let pts = |prefix| by_method(t, prefix, "separation_m", "rms_error_m", 1e-5);
+    let crb = sorted(
+        by_method(t, "parametric", "separation_m", "sqrt_crb_m", 0.0)
+            .into_iter()
+            .filter(|p| p.1.is_finite())
+            .collect(),
+    );
+    tags_chart(Axis::log("separation (m)"), Axis::log("3-D RMS error (m)"))
+        .with(Series::points(
+            "parametric K<=3",
+            pts("parametric"),
+            BLUE,
+            Marker::FilledCircle,
+        ))
+        .with(Series::points("OMP 4 cm", pts("OMP"), RED, Marker::Cross))
+        .with(Series::points(
+            "NNLS 4 cm",
+            pts("NNLS"),
+            GREEN,
+            Marker::OpenSquare,
+        ))
+        .with(Series::line(
+            "sqrt(CRB), two tags",
+            crb,
+            GREY_LINE,
+            Marker::Plus,
+        ))
+        .write(&out.join("tags_spacing.png"))?;
+    Ok(())
+}
+
+/// Per (true K, method), in the CSV's order: the scenes with K chosen right and the K chosen
+/// in each scene.
+fn order_summary(t: &StudyTable) -> Vec<(usize, String, usize, Vec<usize>)> {
+    let mut v: Vec<(usize, String, usize, Vec<usize>)> = Vec::new();
+    for r in t.rows() {
+        let (k, chosen) = (r.value("k_true") as usize, r.value("k_chosen") as usize);
+        let method = r.text("method");
+        let at = match v.iter().position(|e| e.0 == k && e.1 == method) {
+            Some(i) => i,
+            None => {
+                v.push((k, method.to_owned(), 0, Vec::new()));
+                v.len() - 1
+            }
+        };
+        v[at].2 += usize::from(chosen == k);
+        v[at].3.push(chosen);
+    }
+    v
+}
+
+/// `tags_order.png`: the fraction of scenes with K chosen right against the true K. The
+/// voxel methods often coincide; their markers (cross inside open square) show both.
+pub(crate) fn order_chart(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
+    let summary = order_summary(t);
+    let pts = |prefix: &str| -> Vec<(f64, f64)> {
+        summary
+            .iter()
+            .filter(|s| s.1.starts_with(prefix))
+            .map(|s| (s.0 as f64, s.2 as f64 / s.3.len() as f64))
+            .collect()
+    };
+    let mut c = tags_chart(
+        Axis::linear("true number of tags (count)"),
+        Axis::linear("scenes with K chosen right (fraction)"),
+    )
+    .with(Series::points(
+        "parametric + BIC",
+        pts("parametric"),
+        BLUE,
+        Marker::FilledCircle,
+    ))
+    .with(Series::points(
+        "OMP 4 cm + BIC",
+        pts("OMP"),
+        RED,
+        Marker::Cross,
+    ));
+    if summary.iter().any(|s| s.1.starts_with("NNLS")) {
+        c = c.with(Series::points(
+            "NNLS 4 cm + BIC",
+            pts("NNLS"),
+            GREEN,
+            Marker::OpenSquare,
+        ));
+    }
+    c.write(&out.join("tags_order.png"))?;
+    Ok(())
+}
+
+/// `tags_clutter.png`: error against the floor's albedo, fitted without and with the floor.
+pub(crate) fn clutter_chart(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
+    let without = |r: &Row<'_>| !r.text("method").ends_with("+floor");
+    let crb = sorted(t.series("albedo", "sqrt_crb_m", without));
+    let err = |floor: bool| {
+        t.series("albedo", "rms_error_m", |r| without(r) != floor)
+            .into_iter()
+            .map(|(x, y)| (x, y.max(1e-5)))
+            .collect()
+    };
+    tags_chart(
+        Axis::linear("floor albedo (fraction)"),
+        Axis::log("3-D RMS error (m)"),
+    )
+    .with(Series::points(
+        "without floor term",
+        err(false),
+        RED,
+        Marker::Cross,
+    ))
+    .with(Series::points(
+        "with floor term",
+        err(true),
+        BLUE,
+        Marker::OpenCircle,
+    ))
+    .with(Series::line(
+        "sqrt(CRB), no clutter model",
+        crb,
+        GREY_LINE,
+        Marker::Plus,
+    ))
+    .write(&out.join("tags_clutter.png"))?;
     Ok(())
 }
 
@@ -357,8 +598,13 @@ fn pareto(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow
     let crb = cramer_rao(wall, &c.tags, Background::Constant, &[c.background], 2)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(11);
     let images: Vec<Vec<f64>> = (0..draws).map(|_| draw(&c.mean, &mut rng)).collect();
-    let mut csv = String::from("method,build_s,time_s,rms_error_m,k_correct_fraction\n");
-    let mut rows = Vec::new();
+    let mut t = StudyTable::new(&[
+        ("method", ""),
+        ("build_s", "s"),
+        ("time_s", "s"),
+        ("rms_error_m", "m"),
+        ("k_correct_fraction", ""),
+    ]);
     for m in &methods {
         let b = bind(wall, m, None)?;
         let (mut d2, mut times, mut kok) = (Vec::new(), Vec::new(), 0);
@@ -369,85 +615,43 @@ fn pareto(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow
             kok += usize::from(f.k == 1);
         }
         times.sort_by(f64::total_cmp);
-        let t = times[times.len() / 2];
+        let time = times[times.len() / 2];
         let e = rms(&d2);
         eprintln!(
             "tags pareto {:<22} {:>8.4} s  RMS {} mm",
             m.name(),
-            t,
+            time,
             mm(e)
         );
-        let _ = writeln!(
-            csv,
-            "{},{:.4},{:.5},{:.6e},{:.2}",
-            m.name(),
-            b.build_s,
-            t,
-            e,
-            kok as f64 / draws as f64
-        );
-        rows.push((m.clone(), b.build_s, t, e, kok));
+        let fraction = kok as f64 / draws as f64;
+        t.push(vec![
+            Cell::text(m.name()),
+            num(b.build_s, format!("{:.4}", b.build_s)),
+            num(time, format!("{time:.5}")),
+            num(e, format!("{e:.6e}")),
+            num(fraction, format!("{fraction:.2}")),
+        ]);
     }
-    write(&a.out.join("tags_pareto.csv"), &csv)?;
-    let series = |pick: &dyn Fn(&Method) -> bool, name: &str, colour, filled| {
-        (
-            name.to_owned(),
-            rows.iter()
-                .filter(|r| pick(&r.0))
-                .map(|r| (r.2.max(1e-5), r.3.max(1e-5)))
-                .collect::<Vec<_>>(),
-            colour,
-            filled,
-        )
-    };
-    let crb_pts: Vec<(f64, f64)> = rows
-        .iter()
-        .map(|r| (r.2.max(1e-5), crb.rms_3d[0]))
-        .collect();
-    points_png(
-        &a.out.join("tags_pareto.png"),
-        &[
-            series(
-                &|m| matches!(m, Method::Parametric { .. }),
-                "parametric",
-                BLUE,
-                true,
-            ),
-            series(
-                &|m| matches!(m, Method::Omp { .. }),
-                "OMP (pitch 10/6/4/2 cm)",
-                RED,
-                false,
-            ),
-            series(
-                &|m| matches!(m, Method::Nnls { .. }),
-                "NNLS (pitch 10/6/4/2 cm)",
-                GREEN,
-                false,
-            ),
-            ("sqrt(CRB)".into(), crb_pts, GREY, false),
-        ],
-        true,
-        "time s",
-        "3-D RMS error m",
-    )?;
+    t.write_csv(&a.out.join("tags_pareto.csv"))?;
+    pareto_chart(&t, crb.rms_3d[0], &a.out)?;
     let _ = writeln!(
         md,
-        "## Error against time (`tags_pareto.csv`, `tags_pareto.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons; sqrt(CRB) = {} mm (3-D). The voxel methods choose up to 3 atoms/tags by BIC.\n\n![tags: error against time](tags_pareto.png)\n\n| method | dictionary s | time s | RMS error mm | K = 1 |\n|---|---|---|---|---|",
+        "## Error against time (`tags_pareto.csv`, `tags_pareto.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons; sqrt(CRB) = {} mm (3-D). The voxel methods choose up to 3 atoms/tags by BIC.\n\n![tags: error against time](tags_pareto.png)\n",
         ONE_TAG[0], ONE_TAG[1], ONE_TAG[2], mm(crb.rms_3d[0])
     );
-    for (m, bs, t, e, k) in &rows {
-        let _ = writeln!(
-            md,
-            "| {} | {:.3} | {:.4} | {} | {}/{} |",
-            m.name(),
-            bs,
-            t,
-            mm(*e),
-            k,
-            draws
-        );
-    }
+    md.push('\n');
+    md.push_str(&t.markdown(
+        &[
+            ("method", &|r| r.text("method").to_owned()),
+            ("dictionary s", &|r| format!("{:.3}", r.value("build_s"))),
+            ("time s", &|r| format!("{:.4}", r.value("time_s"))),
+            ("RMS error mm", &|r| mm(r.value("rms_error_m"))),
+            ("K = 1", &|r| {
+                format!("{}/{draws}", count(r, "k_correct_fraction", draws))
+            }),
+        ],
+        |_| true,
+    ));
     md.push('\n');
     Ok(())
 }
@@ -472,9 +676,14 @@ fn photons(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
         .iter()
         .map(|m| bind(wall, m, None))
         .collect::<anyhow::Result<_>>()?;
-    let mut csv =
-        String::from("photons,method,rms_error_m,sqrt_crb_m,ratio_to_crb,k_correct_fraction\n");
-    let mut table = Vec::new();
+    let mut t = StudyTable::new(&[
+        ("photons", "counts"),
+        ("method", ""),
+        ("rms_error_m", "m"),
+        ("sqrt_crb_m", "m"),
+        ("ratio_to_crb", ""),
+        ("k_correct_fraction", ""),
+    ]);
     let mut rng = rand::rngs::StdRng::seed_from_u64(12);
     for &p in budgets {
         let c = case(wall, &[ONE_TAG], p, None)?;
@@ -494,56 +703,40 @@ fn photons(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
                 mm(e),
                 mm(crb)
             );
-            let _ = writeln!(
-                csv,
-                "{p:e},{},{e:.6e},{crb:.6e},{:.3},{:.2}",
-                b.method.name(),
-                e / crb,
-                kok as f64 / draws as f64
-            );
-            table.push((p, b.method.name(), e, crb, kok));
+            let (ratio, fraction) = (e / crb, kok as f64 / draws as f64);
+            t.push(vec![
+                num(p, format!("{p:e}")),
+                Cell::text(b.method.name()),
+                num(e, format!("{e:.6e}")),
+                num(crb, format!("{crb:.6e}")),
+                num(ratio, format!("{ratio:.3}")),
+                num(fraction, format!("{fraction:.2}")),
+            ]);
         }
     }
-    write(&a.out.join("tags_photons.csv"), &csv)?;
-    let pick = |name: &str| -> Vec<(f64, f64)> {
-        table
-            .iter()
-            .filter(|r| r.1 == name)
-            .map(|r| (r.0, r.2.max(1e-6)))
-            .collect()
-    };
-    let crb_pts: Vec<(f64, f64)> = table
-        .iter()
-        .filter(|r| r.1 == methods[0].name())
-        .map(|r| (r.0, r.3))
-        .collect();
-    let two: Vec<(f64, f64)> = crb_pts.iter().map(|(x, y)| (*x, 2.0 * y)).collect();
-    points_png(
-        &a.out.join("tags_photons.png"),
-        &[
-            ("parametric".into(), pick(&methods[0].name()), BLUE, true),
-            ("OMP 4 cm".into(), pick(&methods[1].name()), RED, false),
-            ("sqrt(CRB)".into(), crb_pts, GREY, true),
-            ("2 sqrt(CRB)".into(), two, GREY, false),
-        ],
-        true,
-        "photons",
-        "3-D RMS error m",
-    )?;
+    t.write_csv(&a.out.join("tags_photons.csv"))?;
+    photons_chart(&t, &a.out)?;
     let _ = writeln!(
         md,
-        "## Error against photons (`tags_photons.csv`, `tags_photons.png`)\n\nOne tag at ({}, {}, {}) m, {draws} draws per budget.\n\n![tags: error against photons](tags_photons.png)\n\n| photons | method | RMS error mm | sqrt(CRB) mm | ratio | K = 1 |\n|---|---|---|---|---|---|",
+        "## Error against photons (`tags_photons.csv`, `tags_photons.png`)\n\nOne tag at ({}, {}, {}) m, {draws} draws per budget.\n\n![tags: error against photons](tags_photons.png)\n",
         ONE_TAG[0], ONE_TAG[1], ONE_TAG[2]
     );
-    for (p, n, e, c, k) in &table {
-        let _ = writeln!(
-            md,
-            "| {p:.0e} | {n} | {} | {} | {:.2} | {k}/{draws} |",
-            mm(*e),
-            mm(*c),
-            e / c
-        );
-    }
+    md.push('\n');
+    md.push_str(&t.markdown(
+        &[
+            ("photons", &|r| format!("{:.0e}", r.value("photons"))),
+            ("method", &|r| r.text("method").to_owned()),
+            ("RMS error mm", &|r| mm(r.value("rms_error_m"))),
+            ("sqrt(CRB) mm", &|r| mm(r.value("sqrt_crb_m"))),
+            ("ratio", &|r| {
+                format!("{:.2}", r.value("rms_error_m") / r.value("sqrt_crb_m"))
+            }),
+            ("K = 1", &|r| {
+                format!("{}/{draws}", count(r, "k_correct_fraction", draws))
+            }),
+        ],
+        |_| true,
+    ));
     md.push('\n');
     Ok(())
 }
@@ -613,10 +806,16 @@ fn spacing(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
     // The computed figure along the separation axis, and along the weakest direction.
     let figure_x = merged_figure(wall, centre, photons, Some([1.0, 0.0, 0.0]))?;
     let figure_weakest = merged_figure(wall, centre, photons, None)?;
-    let mut csv = String::from(
-        "separation_m,method,rms_error_m,sqrt_crb_m,resolved_fraction,k_mean,unresolved_within_x_m,reported_unresolved_within_m\n",
-    );
-    let mut table = Vec::new();
+    let mut t = StudyTable::new(&[
+        ("separation_m", "m"),
+        ("method", ""),
+        ("rms_error_m", "m"),
+        ("sqrt_crb_m", "m"),
+        ("resolved_fraction", ""),
+        ("k_mean", ""),
+        ("unresolved_within_x_m", "m"),
+        ("reported_unresolved_within_m", "m"),
+    ]);
     // Per separation, the parametric draws with K = 1, with K = 2 and resolved.
     let mut k_counts: Vec<SpacingCounts> = Vec::new();
     let mut rng = rand::rngs::StdRng::seed_from_u64(13);
@@ -666,15 +865,18 @@ fn spacing(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
                 b.method.name(),
                 mm(e)
             );
-            let _ = writeln!(
-                csv,
-                "{s},{},{e:.6e},{crb:.6e},{:.2},{:.2},{},{}",
-                b.method.name(),
-                resolved as f64 / draws as f64,
-                ks as f64 / draws as f64,
-                figure_x.map_or(String::new(), |v| format!("{v:.6e}")),
-                reported.map_or(String::new(), |v| format!("{v:.6e}")),
-            );
+            let (fraction, k_mean) = (resolved as f64 / draws as f64, ks as f64 / draws as f64);
+            let metres = |v: Option<f64>| v.map_or(Cell::empty(), |v| num(v, format!("{v:.6e}")));
+            t.push(vec![
+                num(s, format!("{s}")),
+                Cell::text(b.method.name()),
+                num(e, format!("{e:.6e}")),
+                num(crb, format!("{crb:.6e}")),
+                num(fraction, format!("{fraction:.2}")),
+                num(k_mean, format!("{k_mean:.2}")),
+                metres(figure_x),
+                metres(reported),
+            ]);
             if matches!(b.method, Method::Parametric { .. }) {
                 k_counts.push(SpacingCounts {
                     separation: s,
@@ -683,59 +885,30 @@ fn spacing(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
                     resolved,
                 });
             }
-            table.push((
-                s,
-                b.method.name(),
-                e,
-                crb,
-                resolved,
-                ks as f64 / draws as f64,
-            ));
         }
     }
-    write(&a.out.join("tags_spacing.csv"), &csv)?;
-    let pick = |name: &str| -> Vec<(f64, f64)> {
-        table
-            .iter()
-            .filter(|r| r.1 == name)
-            .map(|r| (r.0, r.2.max(1e-5)))
-            .collect()
-    };
-    let crb_pts: Vec<(f64, f64)> = table
-        .iter()
-        .filter(|r| r.1 == methods[0].name() && r.3.is_finite())
-        .map(|r| (r.0, r.3))
-        .collect();
-    points_png(
-        &a.out.join("tags_spacing.png"),
-        &[
-            (
-                "parametric K<=3".into(),
-                pick(&methods[0].name()),
-                BLUE,
-                true,
-            ),
-            ("OMP 4 cm".into(), pick(&methods[1].name()), RED, false),
-            ("NNLS 4 cm".into(), pick(&methods[2].name()), GREEN, false),
-            ("sqrt(CRB), two tags".into(), crb_pts, GREY, false),
-        ],
-        true,
-        "separation m",
-        "3-D RMS error m",
-    )?;
+    t.write_csv(&a.out.join("tags_spacing.csv"))?;
+    spacing_chart(&t, &a.out)?;
     let _ = writeln!(
         md,
-        "## Two tags against their spacing (`tags_spacing.csv`, `tags_spacing.png`)\n\nTwo equal tags at 0.3 m depth, separated along x, {photons:e} photons. Resolved = K = 2 and each true tag has its own estimate within half the separation. `unresolved_within_x_m` is the computed figure below; `reported_unresolved_within_m` the median over draws of the brightest tag's `unresolved_within_m` in `result.json` (along the direction the data constrain least).\n\n![tags: error against spacing](tags_spacing.png)\n\n| separation cm | method | RMS error mm | sqrt(CRB) mm | resolved | mean K |\n|---|---|---|---|---|---|"
+        "## Two tags against their spacing (`tags_spacing.csv`, `tags_spacing.png`)\n\nTwo equal tags at 0.3 m depth, separated along x, {photons:e} photons. Resolved = K = 2 and each true tag has its own estimate within half the separation. `unresolved_within_x_m` is the computed figure below; `reported_unresolved_within_m` the median over draws of the brightest tag's `unresolved_within_m` in `result.json` (along the direction the data constrain least).\n\n![tags: error against spacing](tags_spacing.png)\n"
     );
-    for (s, n, e, c, r, k) in &table {
-        let _ = writeln!(
-            md,
-            "| {:.1} | {n} | {} | {} | {r}/{draws} | {k:.1} |",
-            s * 100.0,
-            mm(*e),
-            mm(*c)
-        );
-    }
+    md.push('\n');
+    md.push_str(&t.markdown(
+        &[
+            ("separation cm", &|r| {
+                format!("{:.1}", r.value("separation_m") * 100.0)
+            }),
+            ("method", &|r| r.text("method").to_owned()),
+            ("RMS error mm", &|r| mm(r.value("rms_error_m"))),
+            ("sqrt(CRB) mm", &|r| mm(r.value("sqrt_crb_m"))),
+            ("resolved", &|r| {
+                format!("{}/{draws}", count(r, "resolved_fraction", draws))
+            }),
+            ("mean K", &|r| format!("{:.1}", r.value("k_mean"))),
+        ],
+        |_| true,
+    ));
     let cm =
         |v: Option<f64>, none: &str| v.map_or(none.to_owned(), |v| format!("{:.1} cm", v * 100.0));
     let faint = "no figure (too faint to say)";
@@ -816,10 +989,7 @@ fn order(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow:
         .map(|m| bind(wall, m, None))
         .collect::<anyhow::Result<_>>()?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(14);
-    let mut csv = String::from(
-        "k_true,draw,method,k_chosen,rms_error_m,time_s,bic_k1,bic_k2,bic_k3,bic_k4,bic_k5\n",
-    );
-    let mut summary = Vec::new();
+    let mut t = StudyTable::new(&ORDER_COLUMNS);
     let mut example = Vec::new();
     for k in 1..=kmax {
         let mut correct = vec![0usize; bound.len()];
@@ -832,22 +1002,21 @@ fn order(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow:
                 let e = rms(&nearest_d2(&c.tags, &f.positions));
                 correct[j] += usize::from(f.k == k);
                 chosen[j].push(f.k);
-                let bic: Vec<String> = (1..=5)
-                    .map(|kk| {
-                        f.criteria
-                            .iter()
-                            .find(|c| c.0 == kk)
-                            .map_or(String::new(), |c| format!("{:.1}", c.1))
-                    })
-                    .collect();
-                let _ = writeln!(
-                    csv,
-                    "{k},{d},{},{},{e:.6e},{:.4},{}",
-                    b.method.name(),
-                    f.k,
-                    f.seconds,
-                    bic.join(",")
-                );
+                let mut cells = vec![
+                    Cell::text(k.to_string()),
+                    Cell::text(d.to_string()),
+                    Cell::text(b.method.name()),
+                    Cell::text(f.k.to_string()),
+                    num(e, format!("{e:.6e}")),
+                    num(f.seconds, format!("{:.4}", f.seconds)),
+                ];
+                cells.extend((1..=5).map(|kk| {
+                    f.criteria
+                        .iter()
+                        .find(|c| c.0 == kk)
+                        .map_or(Cell::empty(), |c| num(c.1, format!("{:.1}", c.1)))
+                }));
+                t.push(cells);
                 if d == 0 && j == 0 {
                     example.push((k, f.criteria.clone()));
                 }
@@ -860,35 +1029,15 @@ fn order(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow:
                 correct[j],
                 chosen[j]
             );
-            summary.push((k, b.method.name(), correct[j], chosen[j].clone()));
         }
     }
-    write(&a.out.join("tags_order.csv"), &csv)?;
-    let pts = |j: usize| -> Vec<(f64, f64)> {
-        summary
-            .iter()
-            .filter(|s| s.1 == methods[j].name())
-            .map(|s| (s.0 as f64, (s.2 as f64 / draws as f64).max(0.01)))
-            .collect()
-    };
-    points_png(
-        &a.out.join("tags_order.png"),
-        &[
-            ("parametric + BIC".into(), pts(0), BLUE, true),
-            ("OMP 4 cm + BIC".into(), pts(1), RED, false),
-        ]
-        .into_iter()
-        .chain((methods.len() > 2).then(|| ("NNLS 4 cm + BIC".to_owned(), pts(2), GREEN, false)))
-        .collect::<Vec<_>>(),
-        false,
-        "true number of tags",
-        "fraction with K chosen right",
-    )?;
+    t.write_csv(&a.out.join("tags_order.csv"))?;
+    order_chart(&t, &a.out)?;
     let _ = writeln!(
         md,
         "## K selection for 1-5 tags (`tags_order.csv`, `tags_order.png`)\n\nTags placed at random (|x|, |y| < 0.2 m, depth 0.15-0.5 m, at least 0.15 m apart), 1e7 photons, {draws} scenes per K, K chosen by BIC from 1 to {kmax}.\n\n![tags: K selection](tags_order.png)\n\n| true K | method | right | chosen K per scene |\n|---|---|---|---|"
     );
-    for (k, n, c, ch) in &summary {
+    for (k, n, c, ch) in order_summary(&t) {
         let _ = writeln!(md, "| {k} | {n} | {c}/{draws} | {ch:?} |");
     }
     md.push_str("\nBIC (Poisson deviance + p ln N, smaller is better) of the parametric fit per K, first scene of each true K:\n\n| true K | K=1 | K=2 | K=3 | K=4 | K=5 |\n|---|---|---|---|---|---|\n");
@@ -936,8 +1085,14 @@ fn clutter(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
         .map(|m| bind(wall, m, Some(plane)))
         .collect::<anyhow::Result<_>>()?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(15);
-    let mut csv = String::from("albedo,method,rms_error_m,sqrt_crb_m,k_correct_fraction,time_s\n");
-    let mut table = Vec::new();
+    let mut t = StudyTable::new(&[
+        ("albedo", ""),
+        ("method", ""),
+        ("rms_error_m", "m"),
+        ("sqrt_crb_m", "m"),
+        ("k_correct_fraction", ""),
+        ("time_s", "s"),
+    ]);
     for &al in albedos {
         let c = case(wall, &[ONE_TAG], 1e6, (al > 0.0).then(|| floor(al)))?;
         let crb = cramer_rao(wall, &c.tags, Background::Constant, &[c.background], 2)?.rms_3d[0];
@@ -951,69 +1106,44 @@ fn clutter(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
                 times.push(f.seconds);
             }
             times.sort_by(f64::total_cmp);
-            let (e, t) = (rms(&d2), times[times.len() / 2]);
+            let (e, time) = (rms(&d2), times[times.len() / 2]);
             eprintln!(
                 "tags clutter {al:.2} {:<24} RMS {} mm, K=1 {kok}/{draws}",
                 b.method.name(),
                 mm(e)
             );
-            let _ = writeln!(
-                csv,
-                "{al},{},{e:.6e},{crb:.6e},{:.2},{t:.4}",
-                b.method.name(),
-                kok as f64 / draws as f64
-            );
-            table.push((al, b.method.name(), e, crb, kok, t));
+            let fraction = kok as f64 / draws as f64;
+            t.push(vec![
+                num(al, format!("{al}")),
+                Cell::text(b.method.name()),
+                num(e, format!("{e:.6e}")),
+                num(crb, format!("{crb:.6e}")),
+                num(fraction, format!("{fraction:.2}")),
+                num(time, format!("{time:.4}")),
+            ]);
         }
     }
-    write(&a.out.join("tags_clutter.csv"), &csv)?;
-    let pick = |name: &str| -> Vec<(f64, f64)> {
-        table
-            .iter()
-            .filter(|r| r.1 == name)
-            .map(|r| (r.0, r.2.max(1e-5)))
-            .collect()
-    };
-    let crb_pts: Vec<(f64, f64)> = table
-        .iter()
-        .filter(|r| r.1 == methods[0].name())
-        .map(|r| (r.0, r.3))
-        .collect();
-    points_png(
-        &a.out.join("tags_clutter.png"),
-        &[
-            (
-                "without floor term".into(),
-                pick(&methods[0].name()),
-                RED,
-                false,
-            ),
-            (
-                "with floor term".into(),
-                pick(&methods[1].name()),
-                BLUE,
-                true,
-            ),
-            ("sqrt(CRB), no clutter model".into(), crb_pts, GREY, false),
-        ],
-        false,
-        "floor albedo",
-        "3-D RMS error m",
-    )?;
+    t.write_csv(&a.out.join("tags_clutter.csv"))?;
+    clutter_chart(&t, &a.out)?;
     let _ = writeln!(
         md,
-        "## Clutter: a floor's second bounce (`tags_clutter.csv`, `tags_clutter.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons, a floor plane y = -0.35 m (1 m square, 32 x 32 patches) lighting the wall by a second bounce; fitted with K <= 3 without and with the floor term (known geometry, albedo fitted).\n\n![tags: clutter](tags_clutter.png)\n\n| floor albedo | method | RMS error mm | sqrt(CRB) mm | K = 1 | time s |\n|---|---|---|---|---|---|",
+        "## Clutter: a floor's second bounce (`tags_clutter.csv`, `tags_clutter.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons, a floor plane y = -0.35 m (1 m square, 32 x 32 patches) lighting the wall by a second bounce; fitted with K <= 3 without and with the floor term (known geometry, albedo fitted).\n\n![tags: clutter](tags_clutter.png)\n",
         ONE_TAG[0], ONE_TAG[1], ONE_TAG[2]
     );
-    for (al, n, e, c, k, t) in &table {
-        let _ = writeln!(
-            md,
-            "| {al:.2} | {n} | {} | {} | {k}/{draws} | {t:.3} |",
-            mm(*e),
-            mm(*c)
-        );
-    }
     md.push('\n');
-    let _ = (ORANGE, PURPLE);
+    md.push_str(&t.markdown(
+        &[
+            ("floor albedo", &|r| format!("{:.2}", r.value("albedo"))),
+            ("method", &|r| r.text("method").to_owned()),
+            ("RMS error mm", &|r| mm(r.value("rms_error_m"))),
+            ("sqrt(CRB) mm", &|r| mm(r.value("sqrt_crb_m"))),
+            ("K = 1", &|r| {
+                format!("{}/{draws}", count(r, "k_correct_fraction", draws))
+            }),
+            ("time s", &|r| format!("{:.3}", r.value("time_s"))),
+        ],
+        |_| true,
+    ));
+    md.push('\n');
     Ok(())
 }

@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use allphotons_studies::{ingest, localize, scatter, spad, speed, tags, throughput};
+use allphotons_studies::{charts, ingest, localize, scatter, spad, speed, tags, throughput};
 use clap::{Args, Subcommand};
 
 /// What to time.
@@ -37,6 +37,18 @@ pub enum BenchCommand {
     Throughput(ThroughputArgs),
     /// Every study (scattering, tags, throughput) into one folder (docs/bench).
     All(BenchAllArgs),
+    /// Draws the accuracy studies' charts again from their CSVs in a folder (docs/bench),
+    /// without running the studies: PNG and SVG for every study CSV found.
+    Charts(ChartsArgs),
+}
+
+/// Arguments of `bench charts`.
+#[derive(Debug, Args)]
+pub struct ChartsArgs {
+    /// Folder holding the study CSVs (pareto.csv, photons.csv, models.csv, tags_*.csv); the
+    /// charts are written beside them.
+    #[arg(long, default_value = "docs/bench")]
+    pub dir: PathBuf,
 }
 
 /// Runs a `bench` subcommand.
@@ -54,6 +66,15 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::AllScatter(a) => scatter::all(a.into()),
         BenchCommand::Throughput(a) => throughput::throughput(a.into()),
         BenchCommand::All(a) => throughput::all(a.into()),
+        BenchCommand::Charts(a) => {
+            let written = charts::charts(&a.dir)?;
+            println!(
+                "drew {} charts (PNG and SVG) in {}",
+                written.len(),
+                a.dir.display()
+            );
+            Ok(())
+        }
     }
 }
 

@@ -21,7 +21,7 @@ use serde_json::json;
 use allphotons_engine::cases::{
     load_case, omp_grid, options_for, parametric_json, SynthTags, TagCase,
 };
-use allphotons_files::png;
+use allphotons_files::chart::{self, Panel};
 
 /// Which method localizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -95,12 +95,17 @@ fn write_png(out: &Path, case: &TagCase, model: &[f64]) -> anyhow::Result<()> {
     let m = Array2::from_shape_vec((r, c), model.to_vec())?;
     let res = &img - &m;
     let scale = (256 / r.max(c)).clamp(1, 8) as u32;
-    png::write_panels_png(
+    let panel = |title, image| Panel {
+        title,
+        image,
+        unit: "counts per pixel",
+    };
+    chart::write_panels(
         &out.join("localize.png"),
         &[
-            ("image", img.view()),
-            ("model", m.view()),
-            ("residual", res.view()),
+            panel("image", img.view()),
+            panel("model", m.view()),
+            panel("residual (image - model)", res.view()),
         ],
         scale,
     )?;
