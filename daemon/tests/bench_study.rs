@@ -40,6 +40,27 @@ fn scatter_pareto_writes_csv_png_and_markdown() {
     }
     let md = std::fs::read_to_string(tmp.path().join("pareto.md")).unwrap();
     assert!(md.contains("| synthetic | default |"), "{md}");
+    // The charts again from the CSV alone (PNG and SVG).
+    for png in ["pareto_mu_s.png", "pareto_target.png"] {
+        std::fs::remove_file(tmp.path().join(png)).unwrap();
+        std::fs::remove_file(tmp.path().join(png).with_extension("svg")).unwrap();
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
+        .args(["bench", "charts", "--dir", tmp.path().to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).starts_with("drew 2 charts"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    for png in ["pareto_mu_s.png", "pareto_target.png"] {
+        let bytes = std::fs::read(tmp.path().join(png)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{png}");
+        let svg = std::fs::read_to_string(tmp.path().join(png).with_extension("svg")).unwrap();
+        assert!(svg.contains("wall time (s)"), "{png}: {svg}");
+    }
 }
 
 /// Column `name` of a CSV's rows where `filter` holds.

@@ -352,7 +352,7 @@ fn write_outputs(
     let target = Panel {
         title: "target",
         image: t.view(),
-        unit: "T, normalised (1st-99th percentile)",
+        unit: "T (relative)",
     };
     chart::write_panels(&out.join("target.png"), std::slice::from_ref(&target), 8)?;
     chart::write_panels(
@@ -362,12 +362,12 @@ fn write_outputs(
             Panel {
                 title: "time-averaged",
                 image: ta.view(),
-                unit: "counts per pixel (all bins)",
+                unit: "counts / max (all bins)",
             },
             Panel {
                 title: "early photons",
                 image: e.view(),
-                unit: "counts per pixel (early gate)",
+                unit: "counts / max (early gate)",
             },
         ],
         8,

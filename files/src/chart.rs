@@ -46,7 +46,7 @@ const MAX_PANEL_VALUES: usize = 1 << 16;
 pub enum Marker {
     /// A filled circle of radius 3.
     FilledCircle,
-    /// A filled square, 7 pixels wide.
+    /// A filled square, 9 pixels wide.
     FilledSquare,
     /// A diagonal cross, 9 pixels wide.
     Cross,
@@ -85,8 +85,8 @@ impl Marker {
     /// Half the marker's width in pixels.
     fn half(self) -> i32 {
         match self {
-            Marker::FilledCircle | Marker::FilledSquare => 3,
-            Marker::Cross => 4,
+            Marker::FilledCircle => 3,
+            Marker::FilledSquare | Marker::Cross => 4,
             Marker::OpenSquare => 5,
             Marker::OpenTriangle | Marker::Plus => 6,
             Marker::OpenDiamond => 7,
@@ -304,7 +304,7 @@ impl Chart {
             .draw()
             .map_err(|e| e.to_string())?;
         let usable = |v: f64, log: bool| v.is_finite() && (!log || v > 0.0);
-        for s in &self.series {
+        for (index, s) in self.series.iter().enumerate() {
             let colour = rgb(s.colour);
             if s.line {
                 // One line per run of usable points.
@@ -341,7 +341,9 @@ impl Chart {
                         EmptyElement::at(p)
                             + Text::new(
                                 k.to_string(),
-                                (half + 2, -half - 12),
+                                // Above right for even series, below right for odd ones,
+                                // so two series' numbers at one point stay apart.
+                                (half + 2, if index % 2 == 0 { -half - 14 } else { half }),
                                 (FAMILY, TICK_SIZE).into_font().color(&colour),
                             )
                     }))
@@ -402,10 +404,10 @@ pub struct Panel<'a> {
 }
 
 /// Pixel sizes of one panel column: image, its axes' label areas and its colour bar.
-const PANEL_LEFT: u32 = 64;
+const PANEL_LEFT: u32 = 72;
 const PANEL_TOP: u32 = 34;
 const PANEL_BOTTOM: u32 = 52;
-const BAR_WIDTH: u32 = 150;
+const BAR_WIDTH: u32 = 140;
 
 /// Writes the images side by side, each in gray from its own minimum (black) to its maximum
 /// (white) with a colour bar of that scale, as a PNG at `path` and an SVG beside it. Each
@@ -522,8 +524,9 @@ fn draw_panel<DB: DrawingBackend>(
     let mut chart = ChartBuilder::on(&image_area)
         .caption(p.title, (FAMILY, TITLE_SIZE))
         .margin_top(6)
+        .margin_left(8)
         .x_label_area_size(PANEL_BOTTOM - 6)
-        .y_label_area_size(PANEL_LEFT)
+        .y_label_area_size(PANEL_LEFT - 8)
         .build_cartesian_2d(
             Scale::with_ticks(0.0, nx, x_ticks.iter().map(|&t| t + 0.5).collect()),
             Scale::with_ticks(0.0, ny, y_ticks.iter().map(|&t| ny - t - 0.5).collect()),
@@ -563,9 +566,9 @@ fn draw_panel<DB: DrawingBackend>(
     let mut bar = ChartBuilder::on(&bar_area)
         .margin_top(PANEL_TOP)
         .margin_bottom(PANEL_BOTTOM)
-        .margin_right(16)
+        .margin_right(34)
         .y_label_area_size(0)
-        .right_y_label_area_size(BAR_WIDTH - 10 - 18 - 16)
+        .right_y_label_area_size(BAR_WIDTH - 10 - 18 - 34)
         .build_cartesian_2d(0.0..1.0, Scale::with_ticks(lo, hi, ticks))
         .map_err(|e| e.to_string())?;
     bar.configure_mesh()
@@ -1200,7 +1203,8 @@ mod tests {
         let numeric = all.iter().filter(|t| t.2.parse::<f64>().is_ok()).count();
         assert!(numeric >= 2 * 3 * 3, "{numeric} tick labels");
         // One rectangle per value (plus the bar's 64 steps), the NaN one red.
-        assert_eq!(svg.matches("<rect").count() > 20 + 720 + 2 * 64, true);
+        let rects = svg.matches("<rect").count();
+        assert!(rects > 20 + 720 + 2 * 64, "{rects} rectangles");
         assert!(svg.contains("fill=\"#DC1E1E\""), "the NaN value drawn red");
         let (w, h, rgb) = decode(&path);
         let side = |n: u32| (n * 8).max(160);

@@ -75,6 +75,9 @@ pub struct StudyTable {
     rows: Vec<Vec<Cell>>,
 }
 
+/// How a markdown column writes a row's cell.
+pub type CellText<'f> = dyn Fn(&Row<'_>) -> String + 'f;
+
 /// One row of a [`StudyTable`], read by column name.
 #[derive(Clone, Copy, Debug)]
 pub struct Row<'a> {
@@ -245,7 +248,7 @@ impl StudyTable {
     /// A markdown table of the rows where `keep` holds: one column per (heading, cell text).
     pub fn markdown(
         &self,
-        columns: &[(&str, &dyn Fn(&Row<'_>) -> String)],
+        columns: &[(&str, &CellText<'_>)],
         keep: impl Fn(&Row<'_>) -> bool,
     ) -> String {
         let mut s = String::from("|");
