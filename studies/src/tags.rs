@@ -639,7 +639,6 @@ fn pareto(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyhow
         "## Error against time (`tags_pareto.csv`, `tags_pareto.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons; sqrt(CRB) = {} mm (3-D). The voxel methods choose up to 3 atoms/tags by BIC.\n\n![tags: error against time](tags_pareto.png)\n",
         ONE_TAG[0], ONE_TAG[1], ONE_TAG[2], mm(crb.rms_3d[0])
     );
-    md.push('\n');
     md.push_str(&t.markdown(
         &[
             ("method", &|r| r.text("method").to_owned()),
@@ -721,7 +720,6 @@ fn photons(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
         "## Error against photons (`tags_photons.csv`, `tags_photons.png`)\n\nOne tag at ({}, {}, {}) m, {draws} draws per budget.\n\n![tags: error against photons](tags_photons.png)\n",
         ONE_TAG[0], ONE_TAG[1], ONE_TAG[2]
     );
-    md.push('\n');
     md.push_str(&t.markdown(
         &[
             ("photons", &|r| format!("{:.0e}", r.value("photons"))),
@@ -893,7 +891,6 @@ fn spacing(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
         md,
         "## Two tags against their spacing (`tags_spacing.csv`, `tags_spacing.png`)\n\nTwo equal tags at 0.3 m depth, separated along x, {photons:e} photons. Resolved = K = 2 and each true tag has its own estimate within half the separation. `unresolved_within_x_m` is the computed figure below; `reported_unresolved_within_m` the median over draws of the brightest tag's `unresolved_within_m` in `result.json` (along the direction the data constrain least).\n\n![tags: error against spacing](tags_spacing.png)\n"
     );
-    md.push('\n');
     md.push_str(&t.markdown(
         &[
             ("separation cm", &|r| {
@@ -1130,7 +1127,6 @@ fn clutter(a: &TagsOptions, wall: &Wall, draws: usize, md: &mut String) -> anyho
         "## Clutter: a floor's second bounce (`tags_clutter.csv`, `tags_clutter.png`)\n\nOne tag at ({}, {}, {}) m, 1e6 photons, a floor plane y = -0.35 m (1 m square, 32 x 32 patches) lighting the wall by a second bounce; fitted with K <= 3 without and with the floor term (known geometry, albedo fitted).\n\n![tags: clutter](tags_clutter.png)\n",
         ONE_TAG[0], ONE_TAG[1], ONE_TAG[2]
     );
-    md.push('\n');
     md.push_str(&t.markdown(
         &[
             ("floor albedo", &|r| format!("{:.2}", r.value("albedo"))),
