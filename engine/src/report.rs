@@ -5,8 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use allphotons_files::chart::{self, Axis, Chart, Marker, Panel, Series};
 use allphotons_files::provenance::Provenance;
-use allphotons_files::{folder, npy, png, IoError};
+use allphotons_files::{folder, npy, IoError};
 use allphotons_recon::scatter::misfit::normal_upper_quantile;
 use allphotons_recon::scatter::{
     reconstruct, Background, Forward, Lateral, MediumSolver, MisfitTest, ModelKind, RecError,
@@ -45,6 +46,19 @@ pub enum ReportError {
         path: PathBuf,
         /// Why.
         error: RecError,
+    },
+    /// A result array does not have the histogram's pixels (an internal fault, reported rather
+    /// than written wrong).
+    #[error("the reconstructed {what} has {found} values, not {rows} x {cols}")]
+    ResultShape {
+        /// Which array.
+        what: &'static str,
+        /// Its length.
+        found: usize,
+        /// The histogram's rows.
+        rows: usize,
+        /// Its columns.
+        cols: usize,
     },
     /// The output folder could not be created.
     #[error("cannot create the output folder {}: {error}", path.display())]
@@ -420,52 +434,70 @@ fn write_outputs(
         img(&rec.time_averaged),
         img(&rec.early.frame),
     );
-    png::write_gray_png(&out.join("target.png"), t.view(), 8)?;
-    png::write_panels_png(
+    let target = Panel {
+        title: "target",
+        image: t.view(),
+        unit: "T (relative)",
+    };
+    chart::write_panels(&out.join("target.png"), std::slice::from_ref(&target), 8)?;
+    chart::write_panels(
         &out.join("comparison.png"),
         &[
-            ("target", t.view()),
-            ("time-averaged", ta.view()),
-            ("early photons", e.view()),
+            target.clone(),
+            Panel {
+                title: "time-averaged",
+                image: ta.view(),
+                unit: "counts / max (all bins)",
+            },
+            Panel {
+                title: "early photons",
+                image: e.view(),
+                unit: "counts / max (early gate)",
+            },
         ],
         8,
     )?;
     let times: Vec<f64> = (0..nt)
         .map(|i| forward.grid().bin_centre(i) / 1000.0)
         .collect();
-    png::write_curves_png(
-        &out.join("curve.png"),
-        &times,
-        &[
-            ("data", &rec.curves.data, [30, 30, 30]),
-            ("model fit", &rec.curves.model, [200, 40, 40]),
-        ],
-        true,
-        640,
+    let curve = |ys: &[f64]| times.iter().copied().zip(ys.iter().copied()).collect();
+    Chart::new(
+        Axis::linear("time (ns)"),
+        Axis::log("counts per bin (all pixels)"),
+        720,
         400,
-    )?;
+    )
+    .with(Series {
+        marker: None,
+        ..Series::line(
+            "data",
+            curve(&rec.curves.data),
+            [30, 30, 30],
+            Marker::nth(0),
+        )
+    })
+    .with(Series::line(
+        "model fit",
+        curve(&rec.curves.model),
+        [200, 40, 40],
+        Marker::nth(1),
+    ))
+    .write(&out.join("curve.png"))?;
     // mu_s' convergence: the estimate after each mu_s' / T alternation round.
-    let rounds: Vec<f64> = (1..=rec.mu_s_history.len()).map(|r| r as f64).collect();
-    png::write_points_png(
-        &out.join("convergence.png"),
-        &[(
-            "mu_s' (1/mm) per round",
-            &rounds
-                .iter()
-                .copied()
-                .zip(rec.mu_s_history.iter().copied())
-                .collect::<Vec<_>>(),
-            [40, 80, 190],
-            true,
-        )],
-        false,
-        false,
-        "alternation round",
-        "mu_s', 1/mm",
-        false,
-        640,
+    let rounds = (1..=rec.mu_s_history.len()).map(|r| r as f64);
+    Chart::new(
+        Axis::linear("alternation round"),
+        Axis::linear("mu_s' (1/mm)"),
+        720,
         400,
-    )?;
+    )
+    .with(Series::line(
+        "mu_s' after the round",
+        rounds.zip(rec.mu_s_history.iter().copied()).collect(),
+        [40, 80, 190],
+        Marker::nth(0),
+    ))
+    .write(&out.join("convergence.png"))?;
     let (model_name, kernel_name) = model.names();
     let finite = |v: f64| v.is_finite().then_some(v);
     let mut provenance = Provenance::capture();
@@ -580,12 +612,23 @@ pub fn default_report() -> (ReconModel, Settings) {
 /// 1/m with their one-sigma `_errors`, the background, the target image and the model), next
 /// to result.json. The rig is unknown to a measurement folder; a run's own export
 /// (`runs export ID --format nexus`) carries it.
-pub fn write_result_nexus(folder_path: &Path, path: &Path, o: &ReconOutput) -> anyhow::Result<()> {
+pub fn write_result_nexus(
+    folder_path: &Path,
+    path: &Path,
+    o: &ReconOutput,
+) -> Result<(), ReportError> {
     use allphotons_files::nexus::{write_nexus, Instrument, NexusFile, ReconResult};
     let m = folder::load_measurement(folder_path)?;
     let (ny, nx, _) = m.histogram.dim();
     let rec = &o.rec;
-    let target = Array2::from_shape_vec((ny, nx), rec.target.clone()).context("target shape")?;
+    let target = Array2::from_shape_vec((ny, nx), rec.target.clone()).map_err(|_| {
+        ReportError::ResultShape {
+            what: "target",
+            found: rec.target.len(),
+            rows: ny,
+            cols: nx,
+        }
+    })?;
     let finite = |v: f64| v.is_finite().then_some(v);
     let reasons = o.result["low_confidence_reasons"]
         .as_array()

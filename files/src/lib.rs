@@ -12,7 +12,8 @@
 //!
 //! - [`folder`]: `load_measurement`, `write_measurement`, `load_mask`;
 //! - [`npy`]: `read_histogram`, `read_array2`, `read_array1`, `write_npy`;
-//! - [`png`]: `write_gray_png`, `write_panels_png`, `write_curves_png`;
+//! - [`chart`]: `Chart` (scatter and line charts), `write_panels` (images with colour bars),
+//!   each as PNG and SVG, text in the embedded DejaVu Sans;
 //! - [`provenance`]: `Provenance` (software version and commit, UTC time, command line or
 //!   request, input files' SHA-256), written into every result.json and run manifest;
 //! - [`hdf5`]: `Tree`, a small HDF5 writer (groups, n-D datasets, attributes) over the
@@ -24,13 +25,13 @@
 //! Errors are [`IoError`]s whose messages name the file (and the key, axis or index) and say
 //! what to do about it.
 
+pub mod chart;
 mod error;
 pub mod folder;
 pub mod hdf5;
 pub mod nexus;
 pub mod npy;
 pub mod photon_hdf5;
-pub mod png;
 pub mod provenance;
 pub mod ptu;
 
