@@ -1434,9 +1434,9 @@ fn a_floor_nobody_described_is_learned_and_a_bare_room_learns_none() {
 /// bound is K right in 80 % and errors within 2 sqrt(CRB) (the bound of the problem as posed).
 /// About 2 minutes on 2 cores, so not in the suite:
 /// `cargo test -p allphotons-recon --test localize -- --ignored --nocapture`.
-/// NOT MET, measured: 1 tag K right 6/10, RMS error 1.52 sqrt(CRB); the misses choose a second,
-/// phantom tag, the room search's fit from K = 1 ending in a poorer minimum (its offsets are
-/// fitted by turns with the rest, not jointly).
+/// Measured: 2 tags K right 8/10, RMS error 1.94 sqrt(CRB) (met); 1 tag K right 7/10 (NOT MET),
+/// 1.40 sqrt(CRB); the misses choose a second, phantom tag, the room search's fits ending in
+/// poorer minima (its offsets are fitted by turns with the rest, not jointly).
 #[test]
 #[ignore = "the undescribed-room study (20 localizations with the room search, ~2 min): run with --ignored"]
 fn undescribed_room_study_of_one_and_two_tags() {

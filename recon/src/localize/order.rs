@@ -544,7 +544,28 @@ pub fn localize(
         for k in 1..=k_room.min(k_top) {
             // From the start background's fit (a constant floor: the room's light, not a smooth
             // background, is to explain the rest).
-            let froms: Vec<Scored> = table[k][start_i].iter().cloned().collect();
+            let mut froms: Vec<Scored> = table[k][start_i].iter().cloned().collect();
+            // And from the K + 1 fit less the tag that costs least, the phantom that stood in
+            // for the room's light: the tags it leaves were fitted with that light accounted
+            // for, where the K fit's carry its bias.
+            if let Some(more) = table.get(k + 1).and_then(|row| row[start_i].as_ref()) {
+                if let Some(theta) = search.best_drop(more) {
+                    let model =
+                        TagModel::new(wall, k, start_bg, options.brightness, options.subpixel)?;
+                    let mut mu = vec![0.0; image.len()];
+                    model.evaluate(&theta, &mut mu);
+                    let cost = lm::cost(options.noise, image, &mu);
+                    let fit = Fit {
+                        theta,
+                        mu,
+                        cost,
+                        iterations: 0,
+                        converged: true,
+                        gave_up: false,
+                    };
+                    froms.extend(Scored::new(model, fit, options.noise, image.len()));
+                }
+            }
             for from in froms {
                 for scored in
                     search.learn_room(&from, &frame, &grid, options.learned_reflectors, &table)?

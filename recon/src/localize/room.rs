@@ -13,7 +13,8 @@
 //!
 //! The search (in `order`, when
 //! [`LocalizeOptions::learned_reflectors`](super::LocalizeOptions) allows it) runs for every K
-//! up to the best model's, from the fit with a constant background: every edge at every offset
+//! up to the best model's, from the fit with a constant background and from the K + 1 fit less
+//! its cheapest tag (the phantom that stood in for the room's light): every edge at every offset
 //! of [`OFFSETS_M`] is screened with the tag positions held (coarse cells; the intensities,
 //! albedo and background by least squares), then pairs of edges; for the best single plane and
 //! the best pair the offsets (a golden-section line search each) and everything else (a full
