@@ -439,18 +439,7 @@ pub fn localize(
                 &start_model,
                 &convert_background(&polished.model, &polished.fit.theta, &start_model),
             );
-            let mut mu = vec![0.0; seed_image.len()];
-            start_model.evaluate(&theta, &mut mu);
-            let cost = lm::cost(options.noise, seed_image, &mu);
-            let fit = Fit {
-                theta,
-                mu,
-                cost,
-                iterations: 0,
-                converged: true,
-                gave_up: false,
-            };
-            prev = Scored::new(start_model, fit, options.noise, seed_image.len());
+            prev = Scored::unfitted(start_model, theta, seed_image, options.noise);
             starts[k] = Some((polished.model, polished.fit));
         } else {
             prev = Some(polished);
@@ -552,18 +541,7 @@ pub fn localize(
                 if let Some(theta) = search.best_drop(more) {
                     let model =
                         TagModel::new(wall, k, start_bg, options.brightness, options.subpixel)?;
-                    let mut mu = vec![0.0; image.len()];
-                    model.evaluate(&theta, &mut mu);
-                    let cost = lm::cost(options.noise, image, &mu);
-                    let fit = Fit {
-                        theta,
-                        mu,
-                        cost,
-                        iterations: 0,
-                        converged: true,
-                        gave_up: false,
-                    };
-                    froms.extend(Scored::new(model, fit, options.noise, image.len()));
+                    froms.extend(Scored::unfitted(model, theta, image, options.noise));
                 }
             }
             for from in froms {
@@ -710,6 +688,22 @@ struct Scored {
 impl Scored {
     fn new(model: TagModel, fit: Fit, noise: NoiseModel, n: usize) -> Option<Self> {
         Self::with_learned(model, fit, noise, n, Vec::new())
+    }
+
+    /// `model` at `theta` scored on `y` as it stands, without a fit.
+    fn unfitted(model: TagModel, theta: Vec<f64>, y: &[f64], noise: NoiseModel) -> Option<Self> {
+        let mut mu = vec![0.0; y.len()];
+        model.evaluate(&theta, &mut mu);
+        let cost = lm::cost(noise, y, &mu);
+        let fit = Fit {
+            theta,
+            mu,
+            cost,
+            iterations: 0,
+            converged: true,
+            gave_up: false,
+        };
+        Self::new(model, fit, noise, y.len())
     }
 
     fn with_learned(
@@ -1243,53 +1237,10 @@ impl<'a> Search<'a> {
         theta.extend_from_slice(&t[..off]);
         theta.extend(std::iter::repeat_n(0.0, nr));
         theta.extend_from_slice(&t[off..]);
-        let n = self.y.len();
-        // The light each reflector adds at unit albedo.
-        let mut with = vec![0.0; n];
-        let cols: Vec<Vec<f64>> = (0..nr)
-            .map(|r| {
-                let mut unit = theta.clone();
-                unit[off + r] = 1.0;
-                model.evaluate(&unit, &mut with);
-                with.iter().zip(&from.fit.mu).map(|(a, b)| a - b).collect()
-            })
-            .collect();
-        let w: Vec<f64> = (0..n)
-            .map(|p| match self.options.noise {
-                NoiseModel::Poisson => 1.0 / self.y[p].max(1.0),
-                NoiseModel::Gaussian => 1.0,
-            })
-            .collect();
-        let resid: Vec<f64> = self
-            .y
-            .iter()
-            .zip(&from.fit.mu)
-            .map(|(y, m)| y - m)
-            .collect();
-        // Non-negative least squares by elimination: solve on the active set, drop negatives.
-        let mut active: Vec<usize> = (0..nr).collect();
-        while !active.is_empty() {
-            let na = active.len();
-            let mut ata = vec![0.0; na * na];
-            let mut atr = vec![0.0; na];
-            for (a, &ra) in active.iter().enumerate() {
-                atr[a] = (0..n).map(|p| w[p] * cols[ra][p] * resid[p]).sum();
-                for (b, &rb) in active.iter().enumerate() {
-                    ata[a * na + b] = (0..n).map(|p| w[p] * cols[ra][p] * cols[rb][p]).sum();
-                }
-            }
-            let Some(x) = solve_spd(&ata, na, &atr) else {
-                break;
-            };
-            if x.iter().all(|v| *v >= 0.0) {
-                for (a, &r) in active.iter().enumerate() {
-                    theta[off + r] = x[a];
-                }
-                break;
-            }
-            let worst = (0..na).min_by(|&a, &b| x[a].total_cmp(&x[b])).unwrap_or(0);
-            active.remove(worst);
-        }
+        // Non-negative weighted least squares on the new albedos alone (the model is affine in
+        // them with everything else held).
+        let new: Vec<usize> = (off..off + nr).collect();
+        self.solve_linear(model, &mut theta, &new, model.background_offset());
         theta
     }
 

@@ -46,9 +46,10 @@ pub const MARGIN_FACTOR: f64 = 0.5;
 pub(crate) const SCREEN_PATCHES: [usize; 2] = [8, 6];
 
 /// Cell size (metres) of a learned plane in the refinement and the full fit, along (depth, the
-/// edge). Measured on the undescribed-room test (16 x 16 pixels, floor and side wall 0.07 m
-/// beyond the edge pixels): 19 x 30 cm cells left the tag errors at 2.5 sqrt(CRB), 10 x 15 cm
-/// at 1.7; the transfer near a pixel is integrated over sub-cells either way (module `model`).
+/// edge). Chosen on the undescribed-room study (16 x 16 pixels, floor and side wall 0.07 m
+/// beyond the edge pixels, rendered then at 5 cm cell centres, three rounds of turns): 19 x 30
+/// cm cells left the one-tag errors at 2.5 sqrt(CRB) of the room-unknown bound, 10 x 15 cm at
+/// 2.2; the transfer near a pixel is integrated over sub-cells either way (module `model`).
 pub(crate) const FIT_CELL_M: [f64; 2] = [0.10, 0.15];
 
 /// Which cells a plane gets.
