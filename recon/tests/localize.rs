@@ -1432,11 +1432,10 @@ fn a_floor_nobody_described_is_learned_and_a_bare_room_learns_none() {
 /// The undescribed-room study: a floor and a left wall nobody described, 10 scenes each
 /// of 1 and 2 tags at 1e6 photons, the room search on (`learned_reflectors = 2`); the issue's
 /// bound is K right in 80 % and errors within 2 sqrt(CRB) (the bound of the problem as posed).
-/// About 2 minutes on 2 cores, so not in the suite:
-/// `cargo test -p allphotons-recon --test localize -- --ignored --nocapture`.
-/// Measured: 2 tags K right 8/10, RMS error 1.94 sqrt(CRB) (met); 1 tag K right 7/10 (NOT MET),
-/// 1.40 sqrt(CRB); the misses choose a second, phantom tag, the room search's fits ending in
-/// poorer minima (its offsets are fitted by turns with the rest, not jointly).
+/// About 1.5 minutes on 2 cores, so not in the suite:
+/// `cargo test -p allphotons-recon --release --test localize -- --ignored --nocapture`.
+/// Measured: 1 tag K right 9/10, RMS error 1.83 sqrt(CRB); 2 tags K right 10/10, 1.50
+/// sqrt(CRB) (both bounds met). The one miss chooses a second, phantom tag.
 #[test]
 #[ignore = "the undescribed-room study (20 localizations with the room search, ~2 min): run with --ignored"]
 fn undescribed_room_study_of_one_and_two_tags() {
@@ -1551,4 +1550,44 @@ fn k_selection_false_alarms_on_null_scenes_are_rare() {
         );
         assert!(over <= 2, "{over}/{draws} false alarms");
     }
+}
+
+/// The room search's false alarms: 20 scenes of one random tag in a bare room (no reflector
+/// rendered, a 1 % floor of light), 1e6 photons, the search on (`learned_reflectors = 2`): how
+/// often it learns a plane that is not there or miscounts the tags. Measured 0 of 20 (below
+/// 14 % per image at 95 % confidence); the bound allows one.
+#[test]
+fn room_search_false_alarms_in_bare_rooms() {
+    let w = wall(16);
+    let opts = LocalizeOptions {
+        learned_reflectors: 2,
+        ..LocalizeOptions::new(volume())
+    };
+    let mut rng = StdRng::seed_from_u64(4242);
+    let draws = 20;
+    let mut alarms = 0;
+    for _ in 0..draws {
+        let truth = random_scene(1, &mut rng);
+        let (mean, _, _) = room_at_budget(&w, &truth, &[], 0.01, 1e6);
+        let y = poisson(&mean, &mut rng);
+        let r = localize(&w, &y, &opts).unwrap();
+        let learned: Vec<String> = r
+            .learned_reflectors
+            .iter()
+            .map(|l| {
+                format!(
+                    "{} {:.3} m albedo {:.3}",
+                    l.side.name(),
+                    l.offset_m,
+                    l.albedo
+                )
+            })
+            .collect();
+        println!("K = {}, learned {learned:?}", r.k());
+        if !learned.is_empty() || r.k() != 1 {
+            alarms += 1;
+        }
+    }
+    println!("bare rooms: {alarms}/{draws} learned a plane or chose K != 1");
+    assert!(alarms <= 1, "{alarms}/{draws}");
 }

@@ -594,12 +594,13 @@ pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
     ]
 }
 
-/// How the transfer from a reflector cell to a wall point is integrated: at the cell's centre,
-/// or, near the point (closer than [`NEAR_CELLS`](Self::NEAR_CELLS) cell sizes, where the
-/// kernel's `r^-3` varies within the cell), by the midpoint rule on `m x m` sub-cells, `m`
-/// growing as the point nears (up to [`MAX_SUBDIVISION`](Self::MAX_SUBDIVISION)), so the
-/// transfer follows the plane rather than its cell centres. The model and the scene renderer
-/// both use it.
+/// How the transfer from a reflector cell to a wall point is integrated: at the cell's centre
+/// far from the point, and near it (closer than [`NEAR_CELLS`](Self::NEAR_CELLS) cell sizes,
+/// where the kernel's `r^-3` varies within the cell) exactly, by the point's form factor to the
+/// cell ([`transfer`](Self::transfer)); a near cell that straddles the point's horizon by the
+/// midpoint rule on `m x m` sub-cells, `m` growing as the point nears (up to
+/// [`MAX_SUBDIVISION`](Self::MAX_SUBDIVISION)). So the transfer follows the plane rather than its
+/// cell centres. The model and the scene renderer both use it.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct CellLayout {
     t1: Vec3,
@@ -612,7 +613,8 @@ impl CellLayout {
     /// Most sub-cells per axis of a cell near a point.
     pub(crate) const MAX_SUBDIVISION: usize = 8;
 
-    /// A cell closer to a point than this many cell sizes is integrated over sub-cells.
+    /// A cell closer to a point than this many cell sizes is integrated exactly (or over
+    /// sub-cells where it straddles the point's horizon).
     pub(crate) const NEAR_CELLS: f64 = 3.0;
 
     pub(crate) fn new(reflector: &Reflector, nf: Vec3) -> Self {
@@ -627,6 +629,77 @@ impl CellLayout {
             step,
             area: step[0] * step[1],
         }
+    }
+
+    /// The transfer from the cell centred at `cell` (unit normal `nf`) to wall pixel `p` per
+    /// unit albedo and unit irradiance: [`lambertian_transfer`] integrated over the cell. Far
+    /// from the pixel the cell's centre stands for it; near it, when the whole cell lies in
+    /// front of the pixel, the integral is exact: it is the pixel's differential form factor to
+    /// the cell (times its gain), `(1 / 2 pi) sum_i theta_i n.g_i` over the cell's four edges
+    /// (Lambert's contour integral: `theta_i` the angle the edge subtends at the pixel, `g_i`
+    /// the unit normal of the plane through the pixel and the edge). A cell that straddles the
+    /// pixel's horizon is integrated over sub-cells ([`elements`](Self::elements)).
+    pub(crate) fn transfer(&self, wall: &Wall, p: usize, cell: Vec3, nf: Vec3) -> f64 {
+        let d = wall.points[p];
+        let size = self.step[0].max(self.step[1]);
+        if norm(sub(d, cell)) >= Self::NEAR_CELLS * size {
+            return lambertian_transfer(wall, p, cell, nf, self.area);
+        }
+        match self.form_factor(d, wall.normals[p], cell, nf) {
+            Some(f) => wall.gain[p] * f,
+            None => self
+                .elements(cell, d)
+                .map(|(x, a)| lambertian_transfer(wall, p, x, nf, a))
+                .sum(),
+        }
+    }
+
+    /// The form factor from a point `d` with unit normal `n` to the cell centred at `cell`, or
+    /// `None` when the cell straddles the point's horizon (the contour integral then needs the
+    /// cell clipped).
+    fn form_factor(&self, d: Vec3, n: Vec3, cell: Vec3, nf: Vec3) -> Option<f64> {
+        // Seen from behind, the cell sends nothing (as `lambertian_transfer`'s cos_f <= 0).
+        if dot(nf, sub(d, cell)) <= 0.0 {
+            return Some(0.0);
+        }
+        let (h1, h2) = (0.5 * self.step[0], 0.5 * self.step[1]);
+        let corner = |a: f64, b: f64| {
+            let x = [
+                cell[0] + a * self.t1[0] + b * self.t2[0],
+                cell[1] + a * self.t1[1] + b * self.t2[1],
+                cell[2] + a * self.t1[2] + b * self.t2[2],
+            ];
+            sub(x, d)
+        };
+        let rel = [
+            corner(-h1, -h2),
+            corner(h1, -h2),
+            corner(h1, h2),
+            corner(-h1, h2),
+        ];
+        // A corner within rounding of the pixel's plane (a room plane that starts at the wall)
+        // counts as on it.
+        let tolerance = 1e-12 * self.step[0].max(self.step[1]);
+        let heights = rel.map(|v| dot(n, v));
+        if heights.iter().all(|h| *h <= tolerance) {
+            return Some(0.0);
+        }
+        if heights.iter().any(|h| *h < -tolerance) {
+            return None;
+        }
+        let mut sum = 0.0;
+        for i in 0..4 {
+            let (a, b) = (rel[i], rel[(i + 1) % 4]);
+            let c = cross(a, b);
+            let s = norm(c);
+            if s <= 0.0 {
+                // The pixel lies on the edge's line: the edge subtends no angle.
+                continue;
+            }
+            let theta = s.atan2(dot(a, b));
+            sum += theta * dot(n, c) / s;
+        }
+        Some(sum.abs() / (2.0 * std::f64::consts::PI))
     }
 
     /// The elements (position, area) of the cell centred at `cell` as seen from `d`.
@@ -687,12 +760,8 @@ impl FloorTransfer {
         let q = cells.len();
         let mut transfer = vec![0.0; wall.len() * q];
         for p in 0..wall.len() {
-            let d = wall.points[p];
             for (c, cell) in cells.iter().enumerate() {
-                transfer[p * q + c] = layout
-                    .elements(*cell, d)
-                    .map(|(x, a)| lambertian_transfer(wall, p, x, nf, a))
-                    .sum();
+                transfer[p * q + c] = layout.transfer(wall, p, *cell, nf);
             }
         }
         Ok(Self {
@@ -1415,5 +1484,94 @@ impl Footprints {
             gy[i] = ny[i] * inv3 - f * dy;
             gz[i] = nz[i] * inv3 - f * dz;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One pixel at the origin facing `n`, gain 1 (a 1 x 1 wall).
+    fn point_wall(n: Vec3) -> Wall {
+        Wall::new(1, 1, vec![[0.0; 3]], Normals::Uniform(n)).unwrap()
+    }
+
+    /// The midpoint rule on `m x m` sub-cells, for reference.
+    fn midpoint(layout: &CellLayout, wall: &Wall, cell: Vec3, nf: Vec3, m: usize) -> f64 {
+        let mut sum = 0.0;
+        for i in 0..m {
+            for j in 0..m {
+                let a = ((i as f64 + 0.5) / m as f64 - 0.5) * layout.step[0];
+                let b = ((j as f64 + 0.5) / m as f64 - 0.5) * layout.step[1];
+                let x = [
+                    cell[0] + a * layout.t1[0] + b * layout.t2[0],
+                    cell[1] + a * layout.t1[1] + b * layout.t2[1],
+                    cell[2] + a * layout.t1[2] + b * layout.t2[2],
+                ];
+                sum += lambertian_transfer(wall, 0, x, nf, layout.area / (m * m) as f64);
+            }
+        }
+        sum
+    }
+
+    fn one_cell(centre: Vec3, normal: Vec3, half_size: [f64; 2]) -> (Reflector, CellLayout, Vec3) {
+        let r = Reflector {
+            name: "cell".into(),
+            centre,
+            normal,
+            half_size,
+            patches: [1, 1],
+        };
+        let (_, nf, _) = r.cells().unwrap();
+        let layout = CellLayout::new(&r, nf);
+        (r, layout, nf)
+    }
+
+    /// The point below the corner of a parallel rectangle a x b at height c: the closed form
+    /// of the differential form factor (Siegel and Howell, Thermal Radiation Heat Transfer,
+    /// configuration "differential area to a parallel rectangle, normal through a corner").
+    #[test]
+    fn the_near_cell_transfer_is_the_closed_form_form_factor() {
+        let (a, b, c) = (0.12_f64, 0.08_f64, 0.05_f64);
+        let wall = point_wall([0.0, 0.0, 1.0]);
+        // The cell faces the point (normal -z) with one corner straight above it; for that
+        // normal the first in-plane axis is -y and the second -x (`Reflector::axes`).
+        let centre = [b / 2.0, a / 2.0, c];
+        let (_, layout, nf) = one_cell(centre, [0.0, 0.0, -1.0], [a / 2.0, b / 2.0]);
+        let got = layout.transfer(&wall, 0, centre, nf);
+        let (x, y) = (a / c, b / c);
+        let (sx, sy) = ((1.0 + x * x).sqrt(), (1.0 + y * y).sqrt());
+        let want = ((x / sx) * (y / sx).atan() + (y / sy) * (x / sy).atan())
+            / (2.0 * std::f64::consts::PI);
+        assert!((got - want).abs() < 1e-12 * want, "{got} vs {want}");
+    }
+
+    /// A cell perpendicular to the wall beside a pixel (the floor under a wall's bottom edge),
+    /// at several distances: the exact transfer agrees with a 400 x 400 midpoint rule, and the
+    /// sub-cells of `elements` are off by far more.
+    #[test]
+    fn the_near_cell_transfer_follows_a_fine_midpoint_rule() {
+        let wall = point_wall([0.0, 0.0, 1.0]);
+        for (dy, dz) in [(0.01, 0.0), (0.03, 0.05), (0.1, 0.2)] {
+            // A floor cell (normal +y), 15 x 10 cm, its near edge at the wall plane (z = 0).
+            let centre = [0.02, -dy, dz + 0.075];
+            let (_, layout, nf) = one_cell(centre, [0.0, 1.0, 0.0], [0.075, 0.05]);
+            let got = layout.transfer(&wall, 0, centre, nf);
+            let fine = midpoint(&layout, &wall, centre, nf, 400);
+            let sub: f64 = layout
+                .elements(centre, [0.0; 3])
+                .map(|(x, a)| lambertian_transfer(&wall, 0, x, nf, a))
+                .sum();
+            let (exact, coarse) = ((got - fine).abs() / fine, (sub - fine).abs() / fine);
+            // Measured: 7e-5 / 4e-6 / 5e-7 exact against 13 % / 4 % / 2 % by sub-cells (the
+            // 400 x 400 reference itself is good to about 1e-4 one centimetre from the cell).
+            assert!(exact < 1e-4, "at {dy}, {dz}: {got} vs {fine}");
+            assert!(coarse > 10.0 * exact, "at {dy}, {dz}: {sub} vs {fine}");
+        }
+        // A cell seen from behind sends nothing; one behind the pixel's plane neither.
+        let (_, layout, nf) = one_cell([0.0, 0.05, 0.1], [0.0, 1.0, 0.0], [0.05, 0.05]);
+        assert_eq!(layout.transfer(&wall, 0, [0.0, 0.05, 0.1], nf), 0.0);
+        let (_, layout, nf) = one_cell([0.0, -0.05, -0.2], [0.0, 1.0, 0.0], [0.05, 0.05]);
+        assert_eq!(layout.transfer(&wall, 0, [0.0, -0.05, -0.2], nf), 0.0);
     }
 }

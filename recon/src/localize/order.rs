@@ -545,9 +545,42 @@ pub fn localize(
                 }
             }
             for from in froms {
-                for scored in
-                    search.learn_room(&from, &frame, &grid, options.learned_reflectors, &table)?
-                {
+                let learned =
+                    search.learn_room(&from, &frame, &grid, options.learned_reflectors, &table)?;
+                // The room was searched over a constant floor; with the room's light accounted
+                // for, the image may need another background (often none at all): each learned
+                // room refitted with every other background, the planes where they were found.
+                let mut rooms = Vec::with_capacity(learned.len() * backgrounds.len());
+                for scored in learned {
+                    for &bg in backgrounds
+                        .iter()
+                        .filter(|b| **b != scored.model.background())
+                    {
+                        let model =
+                            TagModel::new(wall, k, bg, options.brightness, options.subpixel)?
+                                .with_terms(scored.model.terms().clone())?;
+                        let at = scored.model.background_offset();
+                        let mut theta = scored.fit.theta[..at].to_vec();
+                        theta.extend(std::iter::repeat_n(0.0, bg.n_terms()));
+                        let theta0 = search.refit_background(&model, &theta);
+                        let give_up = give_up_cost(
+                            &table,
+                            options.noise,
+                            n_f,
+                            model.n_params() + scored.learned.len(),
+                        );
+                        let fit = search.run(&model, &theta0, options.max_iterations, give_up);
+                        rooms.extend(Scored::with_learned(
+                            model,
+                            fit,
+                            options.noise,
+                            image.len(),
+                            scored.learned.clone(),
+                        ));
+                    }
+                    rooms.push(scored);
+                }
+                for scored in rooms {
                     let i = backgrounds
                         .iter()
                         .position(|b| *b == scored.model.background())
@@ -718,6 +751,7 @@ impl Scored {
         }
         let p = model.n_params() + learned.len();
         let (criterion, misfit) = self::criterion(noise, fit.cost, n, p);
+        let criterion = criterion + room_choice_penalty(learned.len());
         Some(Self {
             model,
             fit,
@@ -738,6 +772,18 @@ impl Scored {
     }
 }
 
+/// What the criterion adds for a model with `m` learned planes: `2 ln C(4, m)`, the prior
+/// weight of one choice of sides among the wall's four edges (BIC with a uniform prior over the
+/// choices of sides, so that "one plane somewhere" weighs as much as any one plain model). The
+/// search tries every edge; without this the best of four noise fits competes with a single
+/// smooth background. (A bare room's noise then fits a far plane better than the linear
+/// background by less than one unit in some draws.)
+fn room_choice_penalty(m: usize) -> f64 {
+    let sides = room::RoomSide::ALL.len();
+    let choices: usize = (0..m).map(|i| sides - i).product::<usize>() / (1..=m).product::<usize>();
+    2.0 * (choices.max(1) as f64).ln()
+}
+
 /// The room search fits a plane in full when holding the tag positions already lowers the
 /// deviance by this much per plane (a chi-square unit: the positions, free, then gain more, as
 /// they no longer need to carry the plane's light).
@@ -748,6 +794,13 @@ const ROOM_CACHE_VALUES: usize = 1 << 24;
 
 /// Rounds of the room search's turns (offsets by line search, then the rest by a full fit).
 const ROOM_ROUNDS: usize = 5;
+
+/// How precisely a learned plane's offset is searched, metres: the millimetre by which the
+/// rounds of the room search judge it settled.
+const OFFSET_TOLERANCE_M: f64 = 1e-3;
+
+/// Most new offsets (each a plane's transfer built anew) one line search of an offset tries.
+const OFFSET_EVALUATIONS: usize = 6;
 
 /// Images at least this many pixels on both sides run their multi-starts on the 2x2-binned
 /// image.
@@ -951,6 +1004,138 @@ fn convert_background(from: &TagModel, theta: &[f64], to: &TagModel) -> Vec<f64>
     let b_from = from.background_coefficients(theta);
     out[n0..n0 + shared].copy_from_slice(&b_from[..shared]);
     out
+}
+
+/// The pieces of a model whose tag positions are held: it is then bilinear in the brightness
+/// parameters `beta` and the albedos `a`, `mu = sum_i beta_i (U_i + sum_r a_r V_ir) + sum_t
+/// c_t B_t`, each piece evaluated by the model itself (so they are its terms exactly, up to
+/// rounding). The room search's screens solve for `beta`, `a` and `c` by turns on these.
+struct LinearImages {
+    n: usize,
+    /// First brightness, albedo and background index in the parameter vector.
+    b0: usize,
+    a0: usize,
+    g0: usize,
+    /// `U_i`, `n_brightness x P`.
+    direct: Vec<f64>,
+    /// `V_ir` at `(i * n_reflectors + r) * P`.
+    relayed: Vec<f64>,
+    /// `B_t`, `n_background x P`.
+    basis: Vec<f64>,
+}
+
+impl LinearImages {
+    /// The pieces of `model` at the tag positions of `theta`.
+    fn new(model: &TagModel, theta: &[f64]) -> Self {
+        let n = model.n_pixels();
+        let b0 = 3 * model.k();
+        let nbeta = model.n_brightness();
+        let a0 = b0 + nbeta;
+        let nr = model.n_reflectors();
+        let g0 = model.background_offset();
+        let ng = model.n_params() - g0;
+        let mut unit = theta.to_vec();
+        unit[b0..].iter_mut().for_each(|v| *v = 0.0);
+        let mut direct = vec![0.0; nbeta * n];
+        let mut relayed = vec![0.0; nbeta * nr * n];
+        let mut basis = vec![0.0; ng * n];
+        for i in 0..nbeta {
+            unit[b0 + i] = 1.0;
+            let u = &mut direct[i * n..(i + 1) * n];
+            model.evaluate(&unit, u);
+            for r in 0..nr {
+                unit[a0 + r] = 1.0;
+                let v = &mut relayed[(i * nr + r) * n..(i * nr + r + 1) * n];
+                model.evaluate(&unit, v);
+                v.iter_mut().zip(&*u).for_each(|(v, u)| *v -= u);
+                unit[a0 + r] = 0.0;
+            }
+            unit[b0 + i] = 0.0;
+        }
+        for t in 0..ng {
+            unit[g0 + t] = 1.0;
+            model.evaluate(&unit, &mut basis[t * n..(t + 1) * n]);
+            unit[g0 + t] = 0.0;
+        }
+        Self {
+            n,
+            b0,
+            a0,
+            g0,
+            direct,
+            relayed,
+            basis,
+        }
+    }
+
+    fn n_reflectors(&self) -> usize {
+        self.g0 - self.a0
+    }
+
+    /// `sum_r a_r V_ir + U_i`: the image per unit of brightness parameter `i`.
+    fn per_brightness(&self, theta: &[f64], i: usize, out: &mut [f64]) {
+        let (n, nr) = (self.n, self.n_reflectors());
+        out.copy_from_slice(&self.direct[i * n..(i + 1) * n]);
+        for r in 0..nr {
+            let v = &self.relayed[(i * nr + r) * n..(i * nr + r + 1) * n];
+            out.iter_mut()
+                .zip(v)
+                .for_each(|(o, v)| *o += theta[self.a0 + r] * v);
+        }
+    }
+
+    /// The mean image at `theta` (its positions those the pieces were made at).
+    fn mean(&self, theta: &[f64]) -> Vec<f64> {
+        let n = self.n;
+        let mut mu = vec![0.0; n];
+        let mut col = vec![0.0; n];
+        for i in 0..self.a0 - self.b0 {
+            self.per_brightness(theta, i, &mut col);
+            mu.iter_mut()
+                .zip(&col)
+                .for_each(|(m, c)| *m += theta[self.b0 + i] * c);
+        }
+        for (t, b) in self.basis.chunks_exact(n).enumerate() {
+            mu.iter_mut()
+                .zip(b)
+                .for_each(|(m, b)| *m += theta[self.g0 + t] * b);
+        }
+        mu
+    }
+
+    /// The image with the parameters `group` at zero and its change per unit of each of them
+    /// (`group.len() x P`), for a group on which the image is affine: background terms with
+    /// either brightness or albedo parameters, not both.
+    fn columns(&self, theta: &[f64], group: &[usize]) -> (Vec<f64>, Vec<f64>) {
+        let n = self.n;
+        let nr = self.n_reflectors();
+        debug_assert!(
+            !(group.iter().any(|g| (self.b0..self.a0).contains(g))
+                && group.iter().any(|g| (self.a0..self.g0).contains(g))),
+            "brightness and albedos together are not affine"
+        );
+        let mut zero = theta.to_vec();
+        group.iter().for_each(|&g| zero[g] = 0.0);
+        let base = self.mean(&zero);
+        let mut cols = vec![0.0; group.len() * n];
+        for (c, &g) in group.iter().enumerate() {
+            let col = &mut cols[c * n..(c + 1) * n];
+            if g < self.a0 {
+                self.per_brightness(&zero, g - self.b0, col);
+            } else if g < self.g0 {
+                let r = g - self.a0;
+                for i in 0..self.a0 - self.b0 {
+                    let v = &self.relayed[(i * nr + r) * n..(i * nr + r + 1) * n];
+                    col.iter_mut()
+                        .zip(v)
+                        .for_each(|(o, v)| *o += zero[self.b0 + i] * v);
+                }
+            } else {
+                col.copy_from_slice(&self.basis[(g - self.g0) * n..(g - self.g0 + 1) * n]);
+            }
+        }
+        (base, cols)
+    }
 }
 
 /// State shared by all fits of one image: the data, bounds and seeding helpers.
@@ -1248,7 +1433,9 @@ impl<'a> Search<'a> {
     /// parameters `theta` in that layout, the tag positions held and the linear parameters
     /// refitted by weighted least squares (intensities and albedos >= 0). The second bounce is
     /// the product of an intensity and an albedo, so the two groups are solved by turns (each
-    /// with the background), three times. Returns the cost, the model and its parameters.
+    /// with the background), three times. With the positions held the model is bilinear in the
+    /// two groups, so its pieces ([`LinearImages`]) are evaluated once and every solve works on
+    /// their combinations. Returns the cost, the model and its parameters.
     fn screen(
         &self,
         base: &TagModel,
@@ -1257,6 +1444,7 @@ impl<'a> Search<'a> {
     ) -> Result<(f64, TagModel, Vec<f64>), LocalizeError> {
         let model = base.clone().with_terms(terms)?;
         let mut t = theta.to_vec();
+        let images = LinearImages::new(&model, &t);
         let b0 = 3 * model.k();
         let a0 = b0 + model.n_brightness();
         let g0 = model.background_offset();
@@ -1264,11 +1452,12 @@ impl<'a> Search<'a> {
         let albedos_and_background: Vec<usize> = (a0..np).collect();
         let brightness_and_background: Vec<usize> = (b0..a0).chain(g0..np).collect();
         for _ in 0..3 {
-            self.solve_linear(&model, &mut t, &albedos_and_background, g0);
-            self.solve_linear(&model, &mut t, &brightness_and_background, g0);
+            let (zero, cols) = images.columns(&t, &albedos_and_background);
+            self.solve_columns(&zero, &cols, &mut t, &albedos_and_background, g0);
+            let (zero, cols) = images.columns(&t, &brightness_and_background);
+            self.solve_columns(&zero, &cols, &mut t, &brightness_and_background, g0);
         }
-        let mut mu = vec![0.0; self.y.len()];
-        model.evaluate(&t, &mut mu);
+        let mu = images.mean(&t);
         Ok((lm::cost(self.options.noise, self.y, &mu), model, t))
     }
 
@@ -1311,8 +1500,9 @@ impl<'a> Search<'a> {
     }
 
     /// The offset of learned plane `j` (of `sides` at `offsets`) that screens best with the tag
-    /// positions of `theta` held: the grid of [`room::OFFSETS_M`], then golden section between
-    /// the best point's neighbours. Returns it and its cost.
+    /// positions of `theta` held: the grid of [`room::OFFSETS_M`], then a parabolic line search
+    /// between the best point's neighbours ([`room::parabolic_minimum`], to
+    /// [`OFFSET_TOLERANCE_M`]). Returns it and its cost.
     fn refine_offset(
         &self,
         base: &TagModel,
@@ -1343,13 +1533,40 @@ impl<'a> Search<'a> {
         let i = (0..grid.len())
             .min_by(|&a, &b| costs[a].total_cmp(&costs[b]))
             .unwrap_or(0);
-        let lo = if i == 0 { 0.5 * grid[0] } else { grid[i - 1] };
-        let hi = grid.get(i + 1).copied().unwrap_or(2.0 * grid[i]);
-        let (o, c) = room::golden_section(&mut cost_at, lo, hi, 8);
+        // The bracket: the best grid point's neighbours (half the first offset below the
+        // grid; none above it: the grid's last offset is the widest room searched).
+        let lo = match i {
+            0 => (0.5 * grid[0], cost_at(0.5 * grid[0])),
+            _ => (grid[i - 1], costs[i - 1]),
+        };
+        let Some(&above) = grid.get(i + 1) else {
+            return match failed {
+                Some(e) => Err(e),
+                None => Ok((grid[i], costs[i])),
+            };
+        };
+        let hi = (above, costs[i + 1]);
+        let best = (grid[i], costs[i]);
+        let (o, c) = if lo.1 < best.1 || hi.1 < best.1 {
+            // The minimum is at a bracket's end: that end.
+            if lo.1 < hi.1 {
+                lo
+            } else {
+                hi
+            }
+        } else {
+            room::parabolic_minimum(
+                &mut cost_at,
+                lo,
+                best,
+                hi,
+                OFFSET_TOLERANCE_M,
+                OFFSET_EVALUATIONS,
+            )
+        };
         match failed {
             Some(e) => Err(e),
-            None if c < costs[i] => Ok((o, c)),
-            None => Ok((grid[i], costs[i])),
+            None => Ok((o, c)),
         }
     }
 
@@ -1371,6 +1588,20 @@ impl<'a> Search<'a> {
             model.evaluate(&unit, col);
             col.iter_mut().zip(&base).for_each(|(v, b)| *v -= b);
         }
+        self.solve_columns(&base, &cols, theta, group, free_from);
+    }
+
+    /// [`solve_linear`](Self::solve_linear) on the model's value `base` with `group` at zero
+    /// and its columns `cols` (`group.len() x P`, the image's change per unit of each).
+    fn solve_columns(
+        &self,
+        base: &[f64],
+        cols: &[f64],
+        theta: &mut [f64],
+        group: &[usize],
+        free_from: usize,
+    ) {
+        let n = self.y.len();
         let w: Vec<f64> = (0..n)
             .map(|p| match self.options.noise {
                 NoiseModel::Poisson => 1.0 / self.y[p].max(1.0),
@@ -1416,7 +1647,7 @@ impl<'a> Search<'a> {
 
     /// The room search from `from` (module `room`): every free edge at every grid offset is
     /// screened alone with the tag positions held (the precomputed coarse planes of `grid`),
-    /// then every pair of free edges at their best offsets. For the best single plane and the
+    /// then every pair of free edges at every pair of grid offsets. For the best single plane and the
     /// best pair the offsets (a line search each, positions held) and everything else (a full
     /// fit) are fitted by turns until no offset moves by a millimetre ([`ROOM_ROUNDS`] at
     /// most); from the single plane's fit a second plane is searched the same way. Returns the
@@ -1441,7 +1672,7 @@ impl<'a> Search<'a> {
         let sides = RoomSide::ALL;
         let offsets = &room::OFFSETS_M;
         // Screens: every free edge at every grid offset alone; then every pair of free edges,
-        // each at its best offset alone. (cost, [(side, offset index)]).
+        // at every pair of offsets. (cost, [(side, offset index)]).
         let theta1 = with_albedos(1);
         let used = |s: usize| from.learned.iter().any(|l| l.side == sides[s]);
         let mut per_side: Vec<(f64, usize, usize)> = Vec::new();
@@ -1462,13 +1693,20 @@ impl<'a> Search<'a> {
         }
         if max >= 2 {
             let theta2 = with_albedos(2);
+            // Every pair of free edges at every pair of grid offsets: a single plane's best
+            // offset is bent by the light of a second one, so the pair is screened on its own
+            // grid (the screens are cheap: cached coarse planes, linear solves).
             let mut pair: Option<(f64, Vec<(usize, usize)>)> = None;
-            for (i, &(_, s1, o1)) in per_side.iter().enumerate() {
-                for &(_, s2, o2) in &per_side[i + 1..] {
-                    let terms = base.terms().concat(&[&grid[s1][o1], &grid[s2][o2]])?;
-                    let (cost, ..) = self.screen(base, terms, &theta2)?;
-                    if pair.as_ref().is_none_or(|(c, _)| cost < *c) {
-                        pair = Some((cost, vec![(s1, o1), (s2, o2)]));
+            for (i, &(_, s1, _)) in per_side.iter().enumerate() {
+                for &(_, s2, _) in &per_side[i + 1..] {
+                    for o1 in 0..offsets.len() {
+                        for o2 in 0..offsets.len() {
+                            let terms = base.terms().concat(&[&grid[s1][o1], &grid[s2][o2]])?;
+                            let (cost, ..) = self.screen(base, terms, &theta2)?;
+                            if pair.as_ref().is_none_or(|(c, _)| cost < *c) {
+                                pair = Some((cost, vec![(s1, o1), (s2, o2)]));
+                            }
+                        }
                     }
                 }
             }
@@ -1485,10 +1723,16 @@ impl<'a> Search<'a> {
             let mut at: Vec<f64> = chosen.iter().map(|&(_, o)| offsets[o]).collect();
             let mut theta = with_albedos(chosen.len());
             let mut fitted: Option<Scored> = None;
-            for round in 0..ROOM_ROUNDS {
+            'rounds: for round in 0..ROOM_ROUNDS {
                 let before = at.clone();
                 for j in 0..these.len() {
                     at[j] = self.refine_offset(base, frame, &these, &at, j, &theta)?.0;
+                    // A plane whose best offset is the widest searched is not located: its
+                    // light is a smooth field that a background can be as well, not a wall.
+                    if at[j] >= room::OFFSETS_M[room::OFFSETS_M.len() - 1] {
+                        fitted = None;
+                        break 'rounds;
+                    }
                 }
                 // Converged: no offset moved by a millimetre since the last full fit.
                 if round > 0 && before.iter().zip(&at).all(|(a, b)| (a - b).abs() < 1e-3) {

@@ -17,10 +17,11 @@
 //! its cheapest tag (the phantom that stood in for the room's light): every edge at every offset
 //! of [`OFFSETS_M`] is screened with the tag positions held (coarse cells; the intensities,
 //! albedo and background by least squares), then pairs of edges; for the best single plane and
-//! the best pair the offsets (a golden-section line search each) and everything else (a full
+//! the best pair the offsets (a parabolic line search each) and everything else (a full
 //! Levenberg-Marquardt fit) are fitted by turns. From the single plane's fit a second plane is
 //! searched the same way. The BIC of `order` compares these models with every other one, the
-//! offsets counted as parameters, so a room is learned only when the image supports it.
+//! offsets counted as parameters and the choice of edges weighed by a uniform prior over them
+//! (`2 ln C(4, m)` for `m` planes), so a room is learned only when the image supports it.
 //!
 //! What this does not cover, stated: reflectors that are not perpendicular to the relay wall,
 //! ones that end within the hidden volume, and bounces beyond the second. The planes extend
@@ -49,7 +50,8 @@ pub(crate) const SCREEN_PATCHES: [usize; 2] = [8, 6];
 /// edge). Chosen on the undescribed-room study (16 x 16 pixels, floor and side wall 0.07 m
 /// beyond the edge pixels, rendered then at 5 cm cell centres, three rounds of turns): 19 x 30
 /// cm cells left the one-tag errors at 2.5 sqrt(CRB) of the room-unknown bound, 10 x 15 cm at
-/// 2.2; the transfer near a pixel is integrated over sub-cells either way (module `model`).
+/// 2.2; the transfer near a pixel was integrated over sub-cells either way (now exactly, module
+/// `model`, `CellLayout::transfer`).
 pub(crate) const FIT_CELL_M: [f64; 2] = [0.10, 0.15];
 
 /// Which cells a plane gets.
@@ -164,38 +166,65 @@ impl RoomFrame {
     }
 }
 
-/// The golden-section minimum of `f` on `[a, b]` after `steps` shrinks (the interval falls by
-/// 0.618 a step), with the best value seen.
-pub(crate) fn golden_section(
+/// The minimum of `f` inside the bracket `a < b < c` (`fb` no greater than `fa`, `fc`), by
+/// successive parabolic interpolation through the best three points, a golden-section step into
+/// the larger side wherever the parabola's vertex falls outside the bracket; stops when a point
+/// `tolerance` from the best, towards the vertex, is no better, when the bracket is narrower
+/// than twice `tolerance`, or after `evaluations` calls of `f`. Returns the best point and its value. (Each call of `f` is a plane's transfer
+/// built anew, so calls are what this saves: a smooth minimum takes three or four.)
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn parabolic_minimum(
     mut f: impl FnMut(f64) -> f64,
-    mut a: f64,
-    mut b: f64,
-    steps: usize,
+    (mut a, mut fa): (f64, f64),
+    (mut b, mut fb): (f64, f64),
+    (mut c, mut fc): (f64, f64),
+    tolerance: f64,
+    evaluations: usize,
 ) -> (f64, f64) {
-    let r = 0.5 * (5f64.sqrt() - 1.0);
-    let mut c = b - r * (b - a);
-    let mut d = a + r * (b - a);
-    let (mut fc, mut fd) = (f(c), f(d));
-    for _ in 0..steps {
-        if fc < fd {
-            b = d;
-            d = c;
-            fd = fc;
-            c = b - r * (b - a);
-            fc = f(c);
+    const GOLDEN: f64 = 0.381_966_011_250_105_1;
+    for _ in 0..evaluations {
+        if c - a < 2.0 * tolerance {
+            break;
+        }
+        let (p, q) = ((b - a) * (fb - fc), (b - c) * (fb - fa));
+        let denominator = 2.0 * (p - q);
+        // Negative for a bracket (`fb` below both ends); zero when the three are collinear.
+        let vertex = if denominator < 0.0 {
+            Some(b - ((b - a) * p - (b - c) * q) / denominator)
         } else {
-            a = c;
-            c = d;
-            fc = fd;
-            d = a + r * (b - a);
-            fd = f(d);
+            None
+        };
+        // A vertex closer to `b` than the tolerance is stepped to that distance: if even that
+        // point is no better, `b` is within the tolerance of the minimum.
+        let (x, last) = match vertex {
+            Some(x) if x > a + tolerance && x < c - tolerance => {
+                if (x - b).abs() < tolerance {
+                    (b + tolerance.copysign(x - b), true)
+                } else {
+                    (x, false)
+                }
+            }
+            _ if b - a > c - b => (b - GOLDEN * (b - a), false),
+            _ => (b + GOLDEN * (c - b), false),
+        };
+        let fx = f(x);
+        if last && fx >= fb {
+            break;
+        }
+        if fx < fb {
+            if x < b {
+                (c, fc) = (b, fb);
+            } else {
+                (a, fa) = (b, fb);
+            }
+            (b, fb) = (x, fx);
+        } else if x < b {
+            (a, fa) = (x, fx);
+        } else {
+            (c, fc) = (x, fx);
         }
     }
-    if fc < fd {
-        (c, fc)
-    } else {
-        (d, fd)
-    }
+    (b, fb)
 }
 
 #[cfg(test)]
@@ -244,9 +273,47 @@ mod tests {
     }
 
     #[test]
-    fn golden_section_finds_a_parabola_minimum() {
-        let (x, fx) = golden_section(|x| (x - 0.037).powi(2) + 1.0, 0.01, 0.1, 30);
-        assert!((x - 0.037).abs() < 1e-5, "{x}");
-        assert!((fx - 1.0).abs() < 1e-9);
+    fn the_parabolic_line_search_finds_a_smooth_minimum_in_few_calls() {
+        // An exact parabola: one vertex step lands on it.
+        let f = |x: f64| (x - 0.037).powi(2) + 1.0;
+        let mut calls = 0;
+        let (x, fx) = parabolic_minimum(
+            |x| {
+                calls += 1;
+                f(x)
+            },
+            (0.01, f(0.01)),
+            (0.05, f(0.05)),
+            (0.1, f(0.1)),
+            1e-4,
+            8,
+        );
+        assert!((x - 0.037).abs() < 1e-9, "{x}");
+        assert!((fx - 1.0).abs() < 1e-12);
+        assert!(calls <= 3, "{calls} calls");
+        // A skewed minimum (not a parabola) to a tenth of a millimetre within eight calls.
+        let g = |x: f64| (x / 0.061).ln().powi(2) + 0.3 * x;
+        let truth = {
+            // g'(x) = 2 ln(x / 0.061) / x + 0.3 = 0 by bisection.
+            let (mut lo, mut hi) = (0.01_f64, 0.061_f64);
+            for _ in 0..200 {
+                let m = 0.5 * (lo + hi);
+                if 2.0 * (m / 0.061).ln() / m + 0.3 < 0.0 {
+                    lo = m;
+                } else {
+                    hi = m;
+                }
+            }
+            0.5 * (lo + hi)
+        };
+        let (x, _) = parabolic_minimum(
+            g,
+            (0.025, g(0.025)),
+            (0.05, g(0.05)),
+            (0.2, g(0.2)),
+            1e-4,
+            8,
+        );
+        assert!((x - truth).abs() < 1e-4, "{x} vs {truth}");
     }
 }

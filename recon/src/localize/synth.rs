@@ -5,10 +5,7 @@
 //! Noise is not drawn here (no RNG in `recon`): callers draw Poisson counts from the mean image,
 //! after scaling it to a photon budget with [`scale_to_photons`].
 
-use super::model::{
-    kernel, lambertian_transfer, Background, Brightness, CellLayout, Reflector, TagModel, Vec3,
-    Wall,
-};
+use super::model::{kernel, Background, Brightness, CellLayout, Reflector, TagModel, Vec3, Wall};
 use super::LocalizeError;
 
 /// A tag: position (metres) and radiant intensity in image units.
@@ -156,15 +153,10 @@ pub fn reflector_bounce(
         }
         // The patch as a Lambertian emitter of radiance albedo E / pi (the irradiance taken at
         // the cell's centre); each wall pixel receives it through the D.1 kernel, integrated
-        // over sub-cells near the pixel (`CellLayout`).
+        // over the cell near the pixel (`CellLayout::transfer`).
         let radiance = clutter.albedo * e_floor;
         for (p, o) in out.iter_mut().enumerate() {
-            let d = wall.points()[p];
-            *o += radiance
-                * layout
-                    .elements(q, d)
-                    .map(|(x, a)| lambertian_transfer(wall, p, x, nf, a))
-                    .sum::<f64>();
+            *o += radiance * layout.transfer(wall, p, q, nf);
         }
     }
     Ok(out)
