@@ -1104,7 +1104,7 @@ impl TagModel {
     /// # Panics
     /// If `theta` or `mu` have the wrong length.
     pub fn evaluate(&self, theta: &[f64], mu: &mut [f64]) {
-        self.eval_impl(theta, mu, None);
+        self.eval_impl(theta, mu, None, None);
     }
 
     /// The mean image and its Jacobian `d mu_p / d theta_a`, parameter-major
@@ -1114,10 +1114,36 @@ impl TagModel {
     /// # Panics
     /// If a slice has the wrong length.
     pub fn evaluate_with_jacobian(&self, theta: &[f64], mu: &mut [f64], jac: &mut [f64]) {
-        self.eval_impl(theta, mu, Some(jac));
+        self.eval_impl(theta, mu, Some(jac), None);
     }
 
-    fn eval_impl(&self, theta: &[f64], mu: &mut [f64], mut jac: Option<&mut [f64]>) {
+    /// The model's pieces at the tag positions of `theta`: per tag, its direct image at unit
+    /// intensity (`direct`, `K x P`) and the light it relays to the wall through each reflector
+    /// at unit intensity and albedo (`relayed`, `(r * K + j) x P`), so that the mean image is
+    /// `sum_j J_j (direct_j + sum_r a_r relayed_rj) + background`. One evaluation's work.
+    pub(crate) fn pieces(&self, theta: &[f64]) -> Pieces {
+        let n = self.n_pixels;
+        let mut pieces = Pieces {
+            direct: vec![0.0; self.k * n],
+            relayed: vec![0.0; self.n_reflectors() * self.k * n],
+        };
+        let mut mu = vec![0.0; n];
+        self.eval_impl(theta, &mut mu, None, Some(&mut pieces));
+        pieces
+    }
+
+    /// The background basis, term-major (`n_terms x P`): the image of each coefficient at 1.
+    pub(crate) fn background_basis(&self) -> &[f64] {
+        &self.basis
+    }
+
+    fn eval_impl(
+        &self,
+        theta: &[f64],
+        mu: &mut [f64],
+        mut jac: Option<&mut [f64]>,
+        mut pieces: Option<&mut Pieces>,
+    ) {
         let np = self.n_params();
         let n = self.n_pixels;
         assert_eq!(theta.len(), np, "parameter vector length");
@@ -1206,6 +1232,12 @@ impl TagModel {
                     sum_groups(&buf.gz[..m * s2], s2, &mut direct_grad[2][c]);
                 }
             }
+            if let Some(pc) = pieces.as_deref_mut() {
+                for j in 0..k {
+                    pc.direct[j * n + p0..j * n + p1]
+                        .copy_from_slice(&direct[j * chunk..j * chunk + m]);
+                }
+            }
             for (r, (f, q, albedo, kern, kern_g)) in floors.iter().enumerate() {
                 for i in 0..m {
                     let p = p0 + i;
@@ -1235,6 +1267,12 @@ impl TagModel {
                             }
                         }
                     }
+                }
+            }
+            if let Some(pc) = pieces.as_deref_mut() {
+                for rj in 0..nr * k {
+                    pc.relayed[rj * n + p0..rj * n + p1]
+                        .copy_from_slice(&floor_light[rj * chunk..rj * chunk + m]);
                 }
             }
             let out = &mut mu[p0..p1];
@@ -1288,6 +1326,14 @@ impl TagModel {
             p0 = p1;
         }
     }
+}
+
+/// A model's pieces at held tag positions ([`TagModel::pieces`]).
+pub(crate) struct Pieces {
+    /// Per tag its direct image at unit intensity, `K x P`.
+    pub(crate) direct: Vec<f64>,
+    /// Per reflector and tag the relayed image at unit intensity and albedo, at `(r * K + j) * P`.
+    pub(crate) relayed: Vec<f64>,
 }
 
 /// Lanes of the dot products below: independent partial sums, so the loop is not bound by the

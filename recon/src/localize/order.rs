@@ -34,8 +34,8 @@ use super::linalg::{inverse_spd, solve_spd};
 use super::lm::{self, Fit, LmSettings, NoiseModel, SameBasin};
 use super::merge::{resolutions, Resolution, SplitProbe, Z_MERGED};
 use super::model::{
-    kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals, Reflector,
-    ReflectorTerms, TagModel, Vec3, Wall,
+    kernel, kernel_grad, norm, Background, Brightness, FloorPlane, HiddenVolume, Normals,
+    Reflector, ReflectorTerms, TagModel, Vec3, Wall,
 };
 use super::room::{self, LearnedReflector, RoomFrame, RoomSide};
 use super::{check_image, LocalizeError, SplitMix};
@@ -1008,8 +1008,9 @@ fn convert_background(from: &TagModel, theta: &[f64], to: &TagModel) -> Vec<f64>
 
 /// The pieces of a model whose tag positions are held: it is then bilinear in the brightness
 /// parameters `beta` and the albedos `a`, `mu = sum_i beta_i (U_i + sum_r a_r V_ir) + sum_t
-/// c_t B_t`, each piece evaluated by the model itself (so they are its terms exactly, up to
-/// rounding). The room search's screens solve for `beta`, `a` and `c` by turns on these.
+/// c_t B_t`, the pieces the model's own evaluation computes ([`TagModel::pieces`], one
+/// evaluation's work), so they are its terms exactly up to rounding. The room search's screens
+/// solve for `beta`, `a` and `c` by turns on these.
 struct LinearImages {
     n: usize,
     /// First brightness, albedo and background index in the parameter vector.
@@ -1028,34 +1029,40 @@ impl LinearImages {
     /// The pieces of `model` at the tag positions of `theta`.
     fn new(model: &TagModel, theta: &[f64]) -> Self {
         let n = model.n_pixels();
-        let b0 = 3 * model.k();
-        let nbeta = model.n_brightness();
-        let a0 = b0 + nbeta;
+        let k = model.k();
+        let b0 = 3 * k;
+        let a0 = b0 + model.n_brightness();
         let nr = model.n_reflectors();
         let g0 = model.background_offset();
-        let ng = model.n_params() - g0;
-        let mut unit = theta.to_vec();
-        unit[b0..].iter_mut().for_each(|v| *v = 0.0);
-        let mut direct = vec![0.0; nbeta * n];
-        let mut relayed = vec![0.0; nbeta * nr * n];
-        let mut basis = vec![0.0; ng * n];
-        for i in 0..nbeta {
-            unit[b0 + i] = 1.0;
-            let u = &mut direct[i * n..(i + 1) * n];
-            model.evaluate(&unit, u);
-            for r in 0..nr {
-                unit[a0 + r] = 1.0;
-                let v = &mut relayed[(i * nr + r) * n..(i * nr + r + 1) * n];
-                model.evaluate(&unit, v);
-                v.iter_mut().zip(&*u).for_each(|(v, u)| *v -= u);
-                unit[a0 + r] = 0.0;
+        let pieces = model.pieces(theta);
+        // Per brightness parameter: a tag's own (free intensities), or every tag's through its
+        // excitation by the laser spot (one efficiency).
+        let weights: Vec<Vec<f64>> = match model.brightness() {
+            Brightness::Free => (0..k)
+                .map(|j| (0..k).map(|i| f64::from(u8::from(i == j))).collect())
+                .collect(),
+            Brightness::LaserSpot { position, normal } => vec![model
+                .positions(theta)
+                .iter()
+                .map(|o| kernel(*o, position, normal))
+                .collect()],
+        };
+        let combine = |images: &[f64], w: &[f64]| {
+            let mut out = vec![0.0; n];
+            for (j, &c) in w.iter().enumerate().filter(|(_, c)| **c != 0.0) {
+                out.iter_mut()
+                    .zip(&images[j * n..(j + 1) * n])
+                    .for_each(|(o, v)| *o += c * v);
             }
-            unit[b0 + i] = 0.0;
-        }
-        for t in 0..ng {
-            unit[g0 + t] = 1.0;
-            model.evaluate(&unit, &mut basis[t * n..(t + 1) * n]);
-            unit[g0 + t] = 0.0;
+            out
+        };
+        let mut direct = Vec::with_capacity(weights.len() * n);
+        let mut relayed = Vec::with_capacity(weights.len() * nr * n);
+        for w in &weights {
+            direct.extend(combine(&pieces.direct, w));
+            for r in 0..nr {
+                relayed.extend(combine(&pieces.relayed[r * k * n..(r + 1) * k * n], w));
+            }
         }
         Self {
             n,
@@ -1064,7 +1071,7 @@ impl LinearImages {
             g0,
             direct,
             relayed,
-            basis,
+            basis: model.background_basis().to_vec(),
         }
     }
 
