@@ -117,6 +117,67 @@ fn read_file(dir: &Path) -> Vec<(String, Value)> {
         .collect()
 }
 
+/// Every datum's rows of the HDF5 file its resource names, against the run's log: row by row
+/// exactly the counts of the log's histogram record that increment is, and the event's
+/// `photons` and `first_frame`. Returns the increments checked.
+fn check_datums_against_the_log(dir: &Path, docs: &[(String, Value)]) -> usize {
+    use allphotons_runstore::record::{Counts, Record};
+    let mut records = Vec::new();
+    let log = std::fs::File::open(dir.join("records.log")).unwrap();
+    allphotons_runstore::record::scan(BufReader::new(log), |r| {
+        if let Record::Histogram(h) = r {
+            records.push(h);
+        }
+    })
+    .unwrap();
+    let mut files = std::collections::BTreeMap::new();
+    let mut checked = 0;
+    for (i, (name, datum)) in docs.iter().enumerate() {
+        if name != "stream_datum" {
+            continue;
+        }
+        let resource = docs
+            .iter()
+            .find(|(n, d)| n == "stream_resource" && d["uid"] == datum["stream_resource"])
+            .map(|(_, d)| d)
+            .expect("the datum's resource");
+        let uri = resource["uri"].as_str().unwrap().to_owned();
+        let (dims, counts) = files.entry(uri.clone()).or_insert_with(|| {
+            let h = hdf5_rust::Hdf5File::open(dir.join(&uri)).unwrap();
+            let dataset = resource["parameters"]["dataset"].as_str().unwrap();
+            h.read_u32(dataset.trim_start_matches('/')).unwrap()
+        });
+        assert_eq!(dims[1..], [32, 32, 64], "{uri}");
+        let cells = 32 * 32 * 64;
+        let event = &docs[i + 1].1;
+        let (start, stop) = (
+            datum["indices"]["start"].as_u64().unwrap() as usize,
+            datum["indices"]["stop"].as_u64().unwrap() as usize,
+        );
+        assert_eq!(stop, start + 1);
+        assert!(stop <= dims[0], "{uri}: rows {start}..{stop} of {}", dims[0]);
+        let row = &counts[start * cells..stop * cells];
+        // The increment the event is: the log's histogram record number first_increment + row.
+        let n = resource["parameters"]["first_increment"].as_u64().unwrap() as usize + start;
+        let record = &records[n];
+        let mut expected = vec![0u32; cells];
+        match &record.counts {
+            Counts::Dense(v) => expected.copy_from_slice(v),
+            Counts::Sparse(v) => v.iter().for_each(|&(i, c)| expected[i as usize] += c),
+        }
+        assert!(
+            row == &expected[..],
+            "{uri} row {start} differs from histogram record {n}"
+        );
+        let sum: u64 = row.iter().map(|&c| u64::from(c)).sum();
+        assert_eq!(event["data"]["photons"], sum, "datum {i}");
+        assert_eq!(event["data"]["first_frame"], record.first_frame);
+        checked += 1;
+    }
+    assert_eq!(checked, records.len(), "one datum per increment in the log");
+    checked
+}
+
 /// The structure one run's documents must have; returns the stop document.
 fn check_structure(docs: &[(String, Value)], run_id: &str) -> Value {
     let names: Vec<&str> = docs.iter().map(|(n, _)| n.as_str()).collect();
@@ -155,10 +216,20 @@ fn check_structure(docs: &[(String, Value)], run_id: &str) -> Value {
         json!([32, 32, 64])
     );
     assert_eq!(docs[2].1["name"], "live");
+    // One resource per increments file (a short run has one): the run folder's HDF5 file.
     assert_eq!(names[3], "stream_resource");
-    let resource = &docs[3].1;
-    assert_eq!(resource["uri"], "records.log");
-    assert_eq!(resource["mimetype"], "application/x-allphotons-records");
+    let resources: Vec<&Value> = docs
+        .iter()
+        .filter(|(n, _)| n == "stream_resource")
+        .map(|(_, d)| d)
+        .collect();
+    assert_eq!(resources.len(), 1, "a short run's increments fit one file");
+    let resource = resources[0];
+    assert_eq!(resource["uri"], "increments-0000.h5");
+    assert_eq!(resource["mimetype"], "application/x-hdf5");
+    assert_eq!(resource["data_key"], "histogram");
+    assert_eq!(resource["parameters"]["dataset"], "/increments/counts");
+    assert_eq!(resource["parameters"]["first_increment"], 0);
     assert_eq!(resource["run_start"], start_uid);
     let mut counts: std::collections::BTreeMap<String, u64> = Default::default();
     let mut datums = 0;
@@ -206,11 +277,14 @@ fn event_model_python() -> Result<PathBuf, String> {
         return Err(format!("no Python environment at {}", py.display()));
     }
     let out = Command::new(&py)
-        .args(["-c", "import event_model"])
+        .args(["-c", "import event_model, h5py"])
         .output()
         .map_err(|e| format!("cannot run {}: {e}", py.display()))?;
     if !out.status.success() {
-        return Err(format!("{} cannot import event_model", py.display()));
+        return Err(format!(
+            "{} cannot import event_model and h5py",
+            py.display()
+        ));
     }
     Ok(py)
 }
@@ -247,6 +321,9 @@ fn validate_with_event_model(files: &[PathBuf]) {
         "event-model schema check failed:\n{text}"
     );
     assert_eq!(text.matches("ok ").count(), files.len(), "{text}");
+    // The HDF5 resources were opened and every datum read (a run has at least one increment).
+    assert_eq!(text.matches("datums read").count(), files.len(), "{text}");
+    assert!(!text.contains(" 0 datums read"), "{text}");
 }
 
 #[test]
@@ -306,6 +383,7 @@ fn acquisitions_write_event_model_documents_and_stream_them_live() {
         // The live stream carries exactly the documents of the file, in its order.
         assert_eq!(live, &on_disk[..], "{id}");
         let stop = check_structure(&on_disk, id);
+        assert!(check_datums_against_the_log(dir, &on_disk) >= 1);
         if id == &finished_id {
             assert_eq!(stop["exit_status"], "success", "{stop}");
         } else {

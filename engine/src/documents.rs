@@ -8,8 +8,6 @@ use allphotons_runstore::documents::{now_s, ExitStatus};
 use allphotons_runstore::RunState;
 use serde_json::{json, Map, Value};
 
-/// The resource mimetype of histogram increments kept as run-log records.
-pub const RECORDS_MIMETYPE: &str = "application/x-allphotons-records";
 /// The resource mimetype of a `.npy` file (scan point images).
 pub const NPY_MIMETYPE: &str = "application/x-npy";
 

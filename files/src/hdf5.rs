@@ -11,7 +11,10 @@
 
 use std::path::Path;
 
-use hdf5_writer::{AttributeBuilder, DatasetBuilder, H5WriteElement, Hdf5Builder, WriteOptions};
+use hdf5_writer::{
+    AttributeBuilder, DatasetBuilder, FilterDescription, H5WriteElement, Hdf5Builder,
+    WriteOptions, FILTER_DEFLATE, FILTER_SHUFFLE,
+};
 
 use crate::IoError;
 
@@ -112,6 +115,43 @@ impl Tree {
         let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
         self.with(|b| {
             let mut d = DatasetBuilder::typed_data(path, shape, data).map_err(|e| e.to_string())?;
+            for (name, value) in attrs {
+                d = d.attribute(value.build(name)?);
+            }
+            Ok(b.dataset(d))
+        });
+        self
+    }
+
+    /// A chunked dataset of `shape` (row-major `data`), each chunk `chunk` cells along each
+    /// axis, stored through the shuffle and deflate filters (zlib level 4): what h5py, libhdf5
+    /// and `hdf5-rust` read without plugins. For arrays that are mostly zeros (histogram
+    /// increments), where a contiguous layout would store every empty cell.
+    pub fn compressed_dataset<T: Element>(
+        &mut self,
+        path: &str,
+        shape: &[usize],
+        chunk: &[usize],
+        data: &[T],
+        attrs: &[(String, Attr)],
+    ) -> &mut Self {
+        let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+        let chunk: Vec<u64> = chunk.iter().map(|&d| d as u64).collect();
+        let element = std::mem::size_of::<T>() as u32;
+        self.with(|b| {
+            let mut d = DatasetBuilder::typed_data(path, shape, data)
+                .map_err(|e| e.to_string())?
+                .chunked(chunk)
+                .filter(FilterDescription {
+                    id: FILTER_SHUFFLE,
+                    name: None,
+                    client_data: vec![element],
+                })
+                .filter(FilterDescription {
+                    id: FILTER_DEFLATE,
+                    name: None,
+                    client_data: vec![4],
+                });
             for (name, value) in attrs {
                 d = d.attribute(value.build(name)?);
             }

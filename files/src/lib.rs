@@ -18,6 +18,8 @@
 //!   request, input files' SHA-256), written into every result.json and run manifest;
 //! - [`hdf5`]: `Tree`, a small HDF5 writer (groups, n-D datasets, attributes) over the
 //!   pure-Rust `hdf5-writer` crate;
+//! - [`increments`]: `write_increments` (a run's histogram increments, one HDF5 file per block,
+//!   the files its event-model documents reference);
 //! - [`nexus`]: `write_nexus` (a measurement, its rig and its reconstruction as NeXus/HDF5);
 //! - [`photon_hdf5`]: `write_photon_hdf5` (a photon-mode run as Photon-HDF5 0.5);
 //! - [`ptu`]: `PtuReader` (PicoQuant TTTR files: header tags and T2 / T3 records, streamed).
@@ -29,6 +31,7 @@ pub mod chart;
 mod error;
 pub mod folder;
 pub mod hdf5;
+pub mod increments;
 pub mod nexus;
 pub mod npy;
 pub mod photon_hdf5;

@@ -5,6 +5,8 @@
 //! <store>/<run id>/manifest.json   what the run is and where it stands, replaced atomically
 //! <store>/<run id>/records.log     append-only framed records, each with a CRC-32
 //! <store>/<run id>/documents.jsonl Bluesky event-model documents, one `[name, doc]` a line
+//! <store>/<run id>/increments-NNNN.h5 the histogram increments as HDF5, written at the end
+//!                                  (and by `recover`), referenced by the documents
 //! ```
 //!
 //! [`documents::DocumentWriter`] writes `documents.jsonl` for whoever composes the documents
@@ -39,6 +41,7 @@
 //! store's folder or the export destination it is given.
 
 pub mod documents;
+pub mod increments;
 mod error;
 pub mod lock;
 pub mod manifest;
@@ -184,6 +187,8 @@ pub struct RecoverReport {
     pub manifest: Manifest,
     /// The scan of the log.
     pub scan: ScanReport,
+    /// The increments' HDF5 files written from the recovered records.
+    pub increments: increments::IncrementFiles,
 }
 
 /// What `export` wrote.
@@ -634,15 +639,27 @@ impl RunStore {
             unknown_fields,
         });
         manifest::write(&dir, &manifest)?;
-        // The documents of a killed writer end with a `fail` stop, as the manifest does.
+        // The increments' HDF5 files from the records that survived (the writer never got to
+        // write them, or wrote them before a crash that came later).
+        let files = increments::write_files(&dir, id)?;
+        // The documents of a killed writer end with a `fail` stop, as the manifest does; its
+        // reason says how many increments the files hold (datums past them, written for
+        // records the crash lost, address no row).
         documents::close_interrupted(
             &dir,
             &format!(
-                "interrupted: the writer was gone; recovered as {}",
-                manifest.state.as_str()
+                "interrupted: the writer was gone; recovered as {}; {} increments recovered \
+                 into {} HDF5 file(s)",
+                manifest.state.as_str(),
+                files.increments,
+                files.files.len()
             ),
         )?;
-        Ok(RecoverReport { manifest, scan })
+        Ok(RecoverReport {
+            manifest,
+            scan,
+            increments: files,
+        })
     }
 
     /// Writes the run's summed histogram and scene as a measurement folder in `out`, with
@@ -804,8 +821,11 @@ impl RunStore {
             .or_else(|| params["laser_repetition_rate_hz"].as_f64())
             .ok_or_else(|| {
                 invalid(
-                    "parameters.laser_repetition_rate_hz is missing (the rig did not record \
-                     its laser's repetition rate); give it with --laser-rep-rate-hz",
+                    "parameters.laser_repetition_rate_hz is missing: the laser's repetition \
+                     rate is unknown for this run (its rig file states no [laser] \
+                     repetition_rate_hz and the drivers read none from the devices, or the PTU \
+                     file it was imported from has no TTResult_SyncRate); give it with \
+                     --laser-rep-rate-hz",
                 )
             })?;
         let window = (

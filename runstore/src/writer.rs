@@ -132,6 +132,38 @@ impl RunWriter {
         }
     }
 
+    /// Queues a record for the log, waiting while the queue is full (a producer that may
+    /// wait for the disk, such as a file import; a camera uses [`Self::append`]).
+    pub fn append_waiting(&mut self, record: Record) -> Result<(), RunStoreError> {
+        let run_id = self.manifest.run_id.clone();
+        if let Some(reason) = &self.failure {
+            return Err(RunStoreError::WriterFailed {
+                run_id,
+                reason: reason.clone(),
+            });
+        }
+        record.check().map_err(|error| RunStoreError::Record {
+            run_id: run_id.clone(),
+            error,
+        })?;
+        let tx = self.tx.as_ref().expect("the sender lives until finish");
+        if tx.send(record).is_err() {
+            let reason = match self.join() {
+                Err(e) => e.to_string(),
+                Ok(_) => "the writer thread ended early".to_owned(),
+            };
+            self.failure = Some(reason.clone());
+            return Err(RunStoreError::WriterFailed { run_id, reason });
+        }
+        Ok(())
+    }
+
+    /// Replaces the manifest's provenance (written by [`Self::finish`]), e.g. with the input
+    /// files' checksums.
+    pub fn set_provenance(&mut self, provenance: serde_json::Value) {
+        self.manifest.provenance = Some(provenance);
+    }
+
     fn join(&mut self) -> Result<Counters, RunStoreError> {
         self.tx = None;
         match self.thread.take() {
@@ -158,7 +190,8 @@ impl RunWriter {
         self.manifest.stopped_by = by;
     }
 
-    /// Ends the run: appends the final state change, flushes, and writes the manifest.
+    /// Ends the run: appends the final state change, flushes, writes the increments' HDF5
+    /// files ([`crate::increments`]) and the manifest.
     ///
     /// `state` is the state asked for (finished, aborted or failed); a run whose writer fell
     /// behind or failed ends as failed regardless, with the reason in the manifest.
@@ -188,6 +221,14 @@ impl RunWriter {
                 manifest.state = state;
                 manifest.reason = reason;
                 manifest.counters = counters;
+                // The log is complete: the increments' HDF5 files the documents reference.
+                if let Err(e) = crate::increments::write_files(&self.dir, &manifest.run_id) {
+                    manifest.state = RunState::Failed;
+                    manifest.reason = Some(format!(
+                        "the increments' HDF5 files were not written (the log holds the \
+                         data): {e}"
+                    ));
+                }
             }
             Err(error) => {
                 manifest.state = RunState::Failed;

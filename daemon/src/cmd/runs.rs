@@ -262,6 +262,13 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                     "state": m.state,
                     "counters": m.counters,
                     "scan": scan_json(&report.scan),
+                    "increments_files": report
+                        .increments
+                        .files
+                        .iter()
+                        .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
+                        .collect::<Vec<_>>(),
+                    "increments": report.increments.increments,
                 });
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
@@ -276,6 +283,11 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                     m.counters.dropped_frames
                 );
                 print_scan(&report.scan);
+                println!(
+                    "{} increments written to {} HDF5 file(s) (increments-NNNN.h5)",
+                    report.increments.increments,
+                    report.increments.files.len()
+                );
             }
             Ok(())
         }

@@ -8,13 +8,15 @@
 //! - stream `primary`, one event per histogram increment appended to the run log: the
 //!   increment's frames and photons, the run's totals so far, dropped frames and the seconds
 //!   since emission went on; the increment itself (`histogram`, rows x columns x bins, the
-//!   (y, x, t) layout of `histogram.npy`) is external: one `stream_resource` names the run's
-//!   `records.log` and one `stream_datum` per event gives the increment's index among the
-//!   log's histogram records. The run store keeps increments as framed records, not `.npy`
-//!   files, and the project has no HDF5 writer, so the resource's mimetype is the project's
-//!   own `application/x-allphotons-records`; `allphotons runs export` sums them into
-//!   `histogram.npy`;
-//! - stream `live`, one event per new live estimate (mu_s', mu_a with their 1-sigma where
+//!   (y, x, t) layout of `histogram.npy`) is external: it is row `n % R` of the HDF5 file
+//!   `increments-NNNN.h5` number `n / R` in the run folder (`R` =
+//!   [`allphotons_runstore::increments::rows_per_file`] of the shape, so no file holds more
+//!   than 2^24 counts). Each file gets one `stream_resource` (mimetype `application/x-hdf5`,
+//!   `parameters.dataset` `/increments/counts`) before its first increment's datum, and each
+//!   event one `stream_datum` with its row. The run store writes the files when the run ends
+//!   (and `runs recover` from the records that survived a crash): its HDF5 writer encodes a
+//!   whole file at once, and the crash-safe copy of each increment is its log record;
+////! - stream `live`, one event per new live estimate (mu_s', mu_a with their 1-sigma where
 //!   known, misfit, the photons the estimate used), when the live reconstruction runs;
 //! - `stop`: `success` (finished), `abort` (aborted) or `fail` (failed, interrupted), the
 //!   reason, the events per stream.
@@ -31,13 +33,21 @@ use allphotons_runstore::{RunSpec, RunState};
 use serde_json::{json, Map, Value};
 
 use super::live::Snapshot;
-use crate::documents::{configuration, exit_status, give_up, scalar, RECORDS_MIMETYPE};
+use allphotons_runstore::increments;
 
-/// The documents of one acquisition.
+use crate::documents::{configuration, exit_status, give_up, scalar};
+
+/// The documents of one acquisition (or of a run imported from a file, which has no live
+/// stream).
 #[derive(Debug)]
-pub(crate) struct AcquisitionDocuments {
+pub struct AcquisitionDocuments {
     writer: Option<DocumentWriter>,
+    /// The stream resource of the current increments file.
     resource: String,
+    /// Increments per file.
+    per_file: u64,
+    /// (rows, columns, bins).
+    shape: [usize; 3],
     /// Histogram records described so far (the index of the next one in the log).
     histograms: u64,
     frames: u64,
@@ -48,10 +58,14 @@ pub(crate) struct AcquisitionDocuments {
 }
 
 impl AcquisitionDocuments {
-    /// Writes `start`, the descriptors and the histogram resource into the run folder `dir`.
-    pub(crate) fn open(
+    /// Writes `start` and the descriptors into the run folder `dir`; `command` is the start's
+    /// `command` (`acquire`, or `import ptu` for a run imported from a file) and names its
+    /// `plan_name` (`acquisition` for `acquire`, else the command).
+    #[allow(clippy::too_many_arguments)]
+    pub fn open(
         dir: &Path,
         run_id: &str,
+        command: &str,
         spec: &RunSpec,
         shape: [usize; 3],
         live: bool,
@@ -61,8 +75,13 @@ impl AcquisitionDocuments {
         let opened = (|| {
             let mut meta = Map::new();
             meta.insert("run_id".into(), run_id.into());
-            meta.insert("plan_name".into(), "acquisition".into());
-            meta.insert("command".into(), "acquire".into());
+            let plan = if command == "acquire" {
+                "acquisition"
+            } else {
+                command
+            };
+            meta.insert("plan_name".into(), plan.into());
+            meta.insert("command".into(), command.into());
             meta.insert(
                 "rig".into(),
                 spec.config.get("rig").cloned().unwrap_or(Value::Null),
@@ -121,26 +140,14 @@ impl AcquisitionDocuments {
                 let objects = json!({"live": keys.keys().cloned().collect::<Vec<_>>()});
                 w.descriptor("live", Value::Object(keys), json!({}), objects)?;
             }
-            let resource = w.stream_resource(
-                "histogram",
-                RECORDS_MIMETYPE,
-                allphotons_runstore::LOG_FILE,
-                json!({
-                    "format": "APR1 framed records (allphotons run log, format 1)",
-                    "record_kind": "histogram",
-                    "index": "the n-th valid histogram record of the log, from 0",
-                    "layout": ["y", "x", "t"],
-                    "shape": shape,
-                    "dtype": "<u4",
-                    "export": format!("allphotons runs export {run_id} --out DIR sums them into DIR/histogram.npy"),
-                }),
-            )?;
-            Ok::<_, allphotons_runstore::RunStoreError>((w, resource))
+            Ok::<_, allphotons_runstore::RunStoreError>(w)
         })();
         match opened {
-            Ok((w, resource)) => Some(Self {
+            Ok(w) => Some(Self {
                 writer: Some(w),
-                resource,
+                resource: String::new(),
+                per_file: increments::rows_per_file(shape.iter().product::<usize>() as u64),
+                shape,
                 histograms: 0,
                 frames: 0,
                 photons: 0,
@@ -156,17 +163,17 @@ impl AcquisitionDocuments {
     }
 
     /// Emission went on: `elapsed_s` counts from now.
-    pub(crate) fn emission_on(&mut self) {
+    pub fn emission_on(&mut self) {
         self.emission_on.get_or_insert_with(Instant::now);
     }
 
     /// Frames the camera lost.
-    pub(crate) fn gap(&mut self, missing: u64) {
+    pub fn gap(&mut self, missing: u64) {
         self.dropped += missing;
     }
 
     /// One histogram increment appended to the log: its event and its datum.
-    pub(crate) fn increment(&mut self, inc: &HistogramIncrement) {
+    pub fn increment(&mut self, inc: &HistogramIncrement) {
         let photons = inc.photons();
         self.frames += inc.frames;
         self.photons += photons;
@@ -184,15 +191,35 @@ impl AcquisitionDocuments {
         data.insert("dropped_frames".into(), self.dropped.into());
         let elapsed = self.emission_on.map_or(0.0, |t| t.elapsed().as_secs_f64());
         data.insert("elapsed_s".into(), elapsed.into());
-        // The datum first, then the event it completes, as bluesky emits them.
-        let seq = w.next_seq_num("primary").unwrap_or(1);
-        let written = w
-            .stream_datum(
-                &self.resource,
-                "primary",
-                (index, index + 1),
-                (seq, seq + 1),
+        // The file's resource before its first row, then the datum, then the event it
+        // completes, as bluesky emits them.
+        let (file, row) = (index / self.per_file, index % self.per_file);
+        let [ny, nx, nt] = self.shape;
+        let resource = if row == 0 {
+            w.stream_resource(
+                "histogram",
+                increments::MIMETYPE,
+                &increments::file_name(file),
+                json!({
+                    "dataset": allphotons_files::increments::COUNTS_DATASET,
+                    "chunk_shape": [1, ny, nx, nt],
+                    "dims": ["increment", "y", "x", "t"],
+                    "dtype_numpy": "<u4",
+                    "first_increment": index,
+                    "swmr": false,
+                    "written": "when the run ends (runs recover writes it for a run whose \
+                                writer was killed)",
+                }),
             )
+            .map(|uid| self.resource = uid)
+        } else {
+            Ok(())
+        };
+        let seq = w.next_seq_num("primary").unwrap_or(1);
+        let written = resource
+            .and_then(|()| {
+                w.stream_datum(&self.resource, "primary", (row, row + 1), (seq, seq + 1))
+            })
             .and_then(|_| w.event("primary", now_s(), data, &[]));
         if let Err(e) = written {
             give_up("an increment's event", &e);
@@ -233,7 +260,7 @@ impl AcquisitionDocuments {
     }
 
     /// The stop document.
-    pub(crate) fn stop(mut self, state: RunState, reason: Option<&str>) {
+    pub fn stop(mut self, state: RunState, reason: Option<&str>) {
         if let Some(w) = self.writer.take() {
             if let Err(e) = w.stop(exit_status(state), reason) {
                 give_up("the stop of the run", &e);

@@ -41,7 +41,7 @@
 
 mod accumulate;
 pub mod cpu;
-mod documents;
+pub mod documents;
 mod error;
 mod ingest;
 pub mod live;
@@ -606,6 +606,7 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         docs = AcquisitionDocuments::open(
             &store.root().join(&run_id),
             &run_id,
+            "acquire",
             &spec,
             [SIZE, SIZE, acc.window.bins],
             live_thread.is_some(),
