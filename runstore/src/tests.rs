@@ -1105,3 +1105,97 @@ fn bad_photon_batches_are_refused_and_a_histogram_run_has_no_photons() {
     assert!(e.contains("kept no photons"), "{e}");
     assert!(!tmp.path().join("p.h5").exists());
 }
+
+/// The dense counts of each histogram record of `records`.
+fn dense_rows(records: &[Record]) -> Vec<Vec<u32>> {
+    records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Histogram(h) => {
+                let mut row = vec![0u32; h.cells() as usize];
+                match &h.counts {
+                    Counts::Dense(v) => row.copy_from_slice(v),
+                    Counts::Sparse(v) => v.iter().for_each(|&(i, c)| row[i as usize] += c),
+                }
+                Some(row)
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn a_finished_run_writes_its_increments_as_hdf5_and_recovery_rewrites_them_from_the_log() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    // Finished: one file, row n the n-th histogram record.
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let dir = writer.dir().to_owned();
+    let all = records(5);
+    for r in &all {
+        writer.append(r.clone()).unwrap();
+    }
+    writer.finish(RunState::Finished, None).unwrap();
+    let h = hdf5_rust::Hdf5File::open(dir.join("increments-0000.h5")).unwrap();
+    let (dims, counts) = h.read_u32("increments/counts").unwrap();
+    assert_eq!(dims, vec![5, 2, 3, 4]);
+    let rows = dense_rows(&all);
+    assert_eq!(counts, rows.concat());
+    assert_eq!(
+        h.read_u64("increments/first_frame").unwrap().1,
+        vec![0, 10, 20, 30, 40]
+    );
+    assert!(!dir.join("increments-0001.h5").exists());
+
+    // Killed: the writer never wrote the files; the log is cut inside the last record.
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
+    for r in &all {
+        writer.append(r.clone()).unwrap();
+    }
+    drop(writer);
+    assert!(!dir.join("increments-0000.h5").exists(), "no files before the end");
+    // A stale file (from a crash in an earlier recovery, say) is replaced, not kept.
+    fs::write(dir.join("increments-0003.h5"), b"stale").unwrap();
+    let log_path = dir.join(LOG_FILE);
+    let full = fs::read(&log_path).unwrap();
+    let (_, starts) = encode_all(&all);
+    fs::write(&log_path, &full[..starts[all.len() - 1] + 3]).unwrap();
+    let report = store.recover(&id).unwrap();
+    assert_eq!(report.increments.increments, 4);
+    assert_eq!(report.increments.files, vec![dir.join("increments-0000.h5")]);
+    assert!(!dir.join("increments-0003.h5").exists());
+    let h = hdf5_rust::Hdf5File::open(dir.join("increments-0000.h5")).unwrap();
+    let (dims, counts) = h.read_u32("increments/counts").unwrap();
+    assert_eq!(dims, vec![4, 2, 3, 4]);
+    assert_eq!(counts, rows[..4].concat());
+}
+
+#[test]
+fn increments_split_into_files_of_at_most_the_cell_budget() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    let mut writer = store.create(spec(), WriterSettings::default()).unwrap();
+    let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
+    let all = records(7);
+    for r in &all {
+        writer.append(r.clone()).unwrap();
+    }
+    drop(writer);
+    // 24 cells an increment, 72 cells a file: three increments a file, files of 3, 3, 1.
+    assert_eq!(increments::rows_per_file(24), increments::INCREMENT_FILE_CELLS / 24);
+    let files = increments::write_files_with(&dir, &id, 72).unwrap();
+    assert_eq!(files.increments, 7);
+    assert_eq!(files.files.len(), 3);
+    let rows = dense_rows(&all);
+    for (f, range) in [(0, 0..3), (1, 3..6), (2, 6..7)] {
+        let h = hdf5_rust::Hdf5File::open(dir.join(increments::file_name(f))).unwrap();
+        let (dims, counts) = h.read_u32("increments/counts").unwrap();
+        assert_eq!(dims[0], range.len(), "file {f}");
+        assert_eq!(counts, rows[range.clone()].concat(), "file {f}");
+        assert_eq!(
+            h.read_u64("increments/first_frame").unwrap().1[0],
+            range.start as u64 * 10
+        );
+    }
+}
