@@ -42,6 +42,7 @@
 //! [laser]
 //! max_power_percent = 60.0
 //! wavelength_nm = [500.0, 800.0]
+//! repetition_rate_hz = 78e6  # optional: the pulse rate, recorded in each run's manifest
 //! [storage]
 //! folder = "runs"
 //! flush_interval_ms = 200
@@ -234,6 +235,9 @@ impl StageLimits {
     }
 }
 
+/// The highest pulse repetition rate a rig file may state, Hz (well above any TCSPC laser's).
+const MAX_REPETITION_RATE_HZ: f64 = 1e10;
+
 /// Laser limits, enforced on every request.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LaserLimits {
@@ -241,6 +245,9 @@ pub struct LaserLimits {
     pub max_power_percent: f64,
     /// `[min, max]` wavelength allowed, nm.
     pub wavelength_nm: [f64; 2],
+    /// The laser's pulse repetition rate, Hz, when the rig file states it (`[laser]
+    /// repetition_rate_hz`); every run records it (a Photon-HDF5 export needs it).
+    pub repetition_rate_hz: Option<f64>,
 }
 
 /// Run storage.
@@ -1188,9 +1195,30 @@ impl Check<'_> {
             }
             ok
         });
+        let rate = self.value(
+            "laser.repetition_rate_hz",
+            l.repetition_rate_hz.or(d.repetition_rate_hz),
+            "a number",
+        );
+        let rate_ok = match rate {
+            Some(r) if !(r.is_finite() && r > 0.0 && r <= MAX_REPETITION_RATE_HZ) => {
+                self.invalid(
+                    "laser.repetition_rate_hz",
+                    format!(
+                        "must be in (0, {MAX_REPETITION_RATE_HZ:e}] Hz (the pulse rate), got {r}"
+                    ),
+                );
+                false
+            }
+            _ => true,
+        };
+        if !rate_ok {
+            return None;
+        }
         Some(LaserLimits {
             max_power_percent: power?,
             wavelength_nm: wl?,
+            repetition_rate_hz: rate,
         })
     }
 

@@ -676,6 +676,7 @@ mod bounds {
         let rig = crate::rig::LaserLimits {
             max_power_percent: 60.0,
             wavelength_nm: [500.0, 800.0],
+            repetition_rate_hz: None,
         };
         let e = p.check_laser(&rig, Path::new("s.toml")).unwrap_err();
         assert!(e.mentions_key("scan.power_percent"), "{e}");

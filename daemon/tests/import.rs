@@ -117,10 +117,11 @@ fn write(dir: &Path, name: &str, bytes: &[u8]) -> String {
     p.to_str().unwrap().to_owned()
 }
 
-#[test]
-fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = write(dir.path(), "scene.toml", GEOMETRY.as_bytes());
+/// A HydraHarp v2 T3 file: 4 channels drawn from [`tpsf`] (64 bins of 4 dtime units at 4 ps,
+/// 80 MHz sync), overflows of 1 wrap, two photons past the window, one on channel 5, two
+/// markers and an overflow of 3000 wraps. Returns the file, the per-channel counts drawn,
+/// the records, the photons in the window and the overflow records before the last.
+fn hydra_t3_file(dir: &Path) -> (String, Vec<Vec<u64>>, Vec<u32>, u64, u64) {
     // 4 ps dtime unit, 80 MHz sync; 16 ps bins are 4 dtime units; 2 x 2 pixels, 64 bins.
     let (bins, per_bin) = (64usize, 4u32);
     let want: Vec<Vec<u64>> = (0..4).map(|k| tpsf(k, bins)).collect();
@@ -150,7 +151,7 @@ fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
     records.push(hydra_t3(true, 4, 0, nsync));
     records.push(hydra_t3(true, 63, 0, 3000));
     let ptu = write(
-        dir.path(),
+        dir,
         "tpsf.ptu",
         &Ptu::new().int("TTResult_SyncRate", 80_000_000).finish(
             0x0101_0304,
@@ -159,6 +160,15 @@ fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
             &records,
         ),
     );
+    (ptu, want, records, photons, overflows)
+}
+
+#[test]
+fn hydraharp_t3_records_become_the_histogram_they_were_drawn_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = write(dir.path(), "scene.toml", GEOMETRY.as_bytes());
+    let bins = 64;
+    let (ptu, want, records, photons, overflows) = hydra_t3_file(dir.path());
     let out = dir.path().join("imported");
     let s = import_json(
         &ptu,
@@ -378,4 +388,194 @@ fn bad_files_and_arguments_are_named_and_write_nothing() {
         std::fs::read_to_string(out.join("keep.txt")).unwrap(),
         "data"
     );
+}
+
+fn python_with(modules: &str) -> Option<std::path::PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let py = std::env::var_os("ALLPHOTONS_HDF5_PYTHON")
+        .map_or_else(|| root.join(".venv/bin/python"), std::path::PathBuf::from);
+    let ok = Command::new(&py)
+        .env("NUMBA_DISABLE_JIT", "1")
+        .args(["-c", &format!("import {modules}")])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    ok.then_some(py)
+}
+
+#[test]
+fn a_ptu_file_imports_into_the_run_store_as_a_photon_mode_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = write(dir.path(), "scene.toml", GEOMETRY.as_bytes());
+    let (ptu, want, _, photons, _) = hydra_t3_file(dir.path());
+    let store = dir.path().join("runs");
+    let store_s = store.to_str().unwrap();
+    let out = dir.path().join("folder");
+    let flags = [
+        "--channels",
+        "0,1,2,3",
+        "--pixels",
+        "2x2",
+        "--bin-ps",
+        "16",
+        "--bins",
+        "64",
+        "--store",
+        store_s,
+    ];
+    let s = import_json(&ptu, &out, &scene, &flags);
+    let id = s["run_id"].as_str().expect("a run id").to_owned();
+    // Every photon on a listed channel is a detection: the window's and the two past it (a T3
+    // file's dtime range always has a code), not channel 5's.
+    assert_eq!(s["run_detections"], photons + 2, "{s}");
+    assert_eq!(s["photons_without_a_code"], 0);
+    assert_eq!(s["laser_repetition_rate_hz"], 80e6);
+
+    let runs = |args: &[&str]| {
+        let mut all = vec!["runs", "--store", store_s];
+        all.extend_from_slice(args);
+        let o = run(&all);
+        assert!(o.status.success(), "{}", text(&o));
+        o
+    };
+    let m: serde_json::Value = serde_json::from_slice(&runs(&["show", &id, "--json"]).stdout).unwrap();
+    assert_eq!(m["state"], "finished", "{m}");
+    assert_eq!(m["stopped_by"], "end_of_data");
+    assert_eq!(m["counters"]["photons"], photons);
+    assert_eq!(m["counters"]["detections"], photons + 2);
+    assert_eq!(m["parameters"]["laser_repetition_rate_hz"], 80e6);
+    assert_eq!(m["parameters"]["time_window"]["bins"], 64);
+    // The provenance names the PTU file and the scene with their checksums.
+    let inputs = m["provenance"]["inputs"].as_array().unwrap();
+    assert_eq!(inputs.len(), 2, "{m}");
+    assert!(inputs[0]["path"].as_str().unwrap().ends_with("tpsf.ptu"));
+    assert_eq!(inputs[0]["sha256"].as_str().unwrap().len(), 64);
+
+    // The run's histogram is the measurement folder's, bin for bin, and the records'.
+    let exported = dir.path().join("exported");
+    runs(&["export", &id, "--out", exported.to_str().unwrap()]);
+    let folder = load_measurement(&out).unwrap();
+    let from_run = load_measurement(&exported).unwrap();
+    assert_eq!(from_run.histogram, folder.histogram);
+    assert_eq!(from_run.scene.sensor.bin_width_ps, 16.0);
+    for (k, row) in want.iter().enumerate() {
+        for (t, &n) in row.iter().enumerate() {
+            assert_eq!(from_run.histogram[[k / 2, k % 2, t]], n as f64, "pixel {k}, bin {t}");
+        }
+    }
+    // The documents name the increments' HDF5 file, which holds the histogram too.
+    let run_dir = store.join(&id);
+    let docs = std::fs::read_to_string(run_dir.join("documents.jsonl")).unwrap();
+    assert!(docs.contains("\"command\":\"import ptu\""), "{docs}");
+    assert!(docs.contains("increments-0000.h5"));
+    let h = hdf5_rust::Hdf5File::open(run_dir.join("increments-0000.h5")).unwrap();
+    let (dims, counts) = h.read_u32("increments/counts").unwrap();
+    assert_eq!(dims[1..], [2, 2, 64]);
+    let total: u64 = counts.iter().map(|&c| u64::from(c)).sum();
+    assert_eq!(total, photons);
+
+    // Photon-HDF5 and NeXus exports work on it; h5py and phconvert check them where present.
+    let ph = dir.path().join("run.h5");
+    let nexus = dir.path().join("run.nxs");
+    runs(&["export", &id, "--format", "photon-hdf5", "--out", ph.to_str().unwrap()]);
+    runs(&["export", &id, "--format", "nexus", "--out", nexus.to_str().unwrap()]);
+    let p = hdf5_rust::Hdf5File::open(&ph).unwrap();
+    assert_eq!(
+        p.read_i64("photon_data/timestamps").unwrap().1.len() as u64,
+        photons + 2
+    );
+    match python_with("h5py, phconvert") {
+        Some(py) => {
+            let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+            let o = Command::new(py)
+                .env("NUMBA_DISABLE_JIT", "1")
+                .arg(root.join("scripts/check_hdf5.py"))
+                .arg("--npy")
+                .arg(&exported)
+                .arg("--nexus")
+                .arg(&nexus)
+                .arg("--photon-hdf5")
+                .arg(&ph)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", text(&o));
+            assert!(text(&o).contains("ok photon-hdf5"), "{}", text(&o));
+        }
+        None if std::env::var_os("ALLPHOTONS_REQUIRE_HDF5_CHECK").is_some_and(|v| v == "1") => {
+            panic!("ALLPHOTONS_REQUIRE_HDF5_CHECK=1 but no Python with h5py and phconvert")
+        }
+        None => eprintln!(
+            "SKIPPED: phconvert's validation of the imported run's Photon-HDF5 (no .venv with \
+             h5py and phconvert; scripts/apt-clients.sh --venv makes it)"
+        ),
+    }
+
+    // An unknown record type and a truncated file are refused before a run is made.
+    let mut bad = std::fs::read(&ptu).unwrap();
+    let at = bad
+        .windows(26)
+        .position(|w| w == b"TTResultFormat_TTTRRecType")
+        .unwrap();
+    bad[at + 40..at + 48].copy_from_slice(&0x0001_0399u64.to_le_bytes());
+    let unknown = write(dir.path(), "unknown.ptu", &bad);
+    let good = std::fs::read(&ptu).unwrap();
+    let truncated = write(dir.path(), "truncated.ptu", &good[..good.len() - 6]);
+    for (file, says) in [(&unknown, "record type"), (&truncated, "truncated.ptu")] {
+        let o = run(&[
+            "import", "ptu", file, "--scene", &scene, "--store", store_s, "--bins", "64",
+        ]);
+        assert!(!o.status.success());
+        assert!(text(&o).contains(says), "{}", text(&o));
+    }
+    let runs_now = std::fs::read_dir(&store).unwrap().count();
+    assert_eq!(runs_now, 1, "no run for the refused files");
+}
+
+#[test]
+fn a_run_from_a_file_without_a_sync_rate_needs_the_rate_given_at_export() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = write(dir.path(), "scene.toml", GEOMETRY.as_bytes());
+    // PicoHarp T2 without TTResult_SyncRate: syncs on channel 0, photons on channel 1.
+    let t2 = |channel: u32, time: u32| (channel << 28) | time;
+    let mut records = Vec::new();
+    for k in 0..50u32 {
+        records.push(t2(0, 10_000 * k));
+        records.push(t2(1, 10_000 * k + 5 + k % 7));
+    }
+    let ptu = write(
+        dir.path(),
+        "t2.ptu",
+        &Ptu::new().finish(0x0001_0203, 4e-12, 4e-12, &records),
+    );
+    let store = dir.path().join("runs");
+    let store_s = store.to_str().unwrap();
+    let o = run(&[
+        "import", "ptu", &ptu, "--scene", &scene, "--store", store_s, "--bins", "16", "--json",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(s["out"].is_null(), "no folder without --out: {s}");
+    assert!(s["laser_repetition_rate_hz"].is_null(), "{s}");
+    let id = s["run_id"].as_str().unwrap();
+    let h5 = dir.path().join("t2.h5");
+    let export = |extra: &[&str]| {
+        let mut all = vec![
+            "runs", "--store", store_s, "export", id, "--format", "photon-hdf5", "--out",
+        ];
+        all.push(h5.to_str().unwrap());
+        all.extend_from_slice(extra);
+        run(&all)
+    };
+    // Unknown: the error says so and names the flag; nothing is written.
+    let o = export(&[]);
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(t.contains("repetition rate is unknown"), "{t}");
+    assert!(t.contains("--laser-rep-rate-hz"), "{t}");
+    assert!(!h5.exists());
+    let o = export(&["--laser-rep-rate-hz", "25e6"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let p = hdf5_rust::Hdf5File::open(&h5).unwrap();
+    let (_, rate) = p.read_f64("photon_data/measurement_specs/laser_repetition_rate").unwrap();
+    assert_eq!(f64::from_bits(rate[0]), 25e6);
+    assert_eq!(p.read_i64("photon_data/timestamps").unwrap().1.len(), 50);
 }

@@ -62,6 +62,7 @@ pub(crate) struct StageFile {
 pub(crate) struct LaserFile {
     pub max_power_percent: Option<Field<f64>>,
     pub wavelength_nm: Option<Field<[f64; 2]>>,
+    pub repetition_rate_hz: Option<Field<f64>>,
 }
 
 /// `[storage]`.

@@ -24,6 +24,7 @@ z_limits = [-1000.0, 25000.0]
 [laser]
 max_power_percent = 60.0
 wavelength_nm = [500.0, 800.0]
+repetition_rate_hz = 78e6
 [storage]
 folder = "/data/runs"
 flush_interval_ms = 100
@@ -79,7 +80,8 @@ fn a_lab_rig_parses_into_domain_types_with_units_converted() {
         rig.laser,
         LaserLimits {
             max_power_percent: 60.0,
-            wavelength_nm: [500.0, 800.0]
+            wavelength_nm: [500.0, 800.0],
+            repetition_rate_hz: Some(78e6),
         }
     );
     assert_eq!(
@@ -160,6 +162,7 @@ z_limit = [0.0, 1.0]
 [laser]
 max_power_percent = 140.0
 wavelength_nm = "628"
+repetition_rate_hz = -80e6
 [storage]
 flush_interval_ms = 0
 writer_capacity = "many"
@@ -187,6 +190,7 @@ refresh_hz = -1.0
             "stage.x_limits",
             "laser.max_power_percent",
             "laser.wavelength_nm",
+            "laser.repetition_rate_hz",
             "storage.flush_interval_ms",
             "storage.writer_capacity",
             "api.listen",
@@ -221,6 +225,10 @@ refresh_hz = -1.0
     assert_eq!(
         message("laser.wavelength_nm"),
         "expected an array [min, max], got string \"628\""
+    );
+    assert_eq!(
+        message("laser.repetition_rate_hz"),
+        "must be in (0, 1e10] Hz (the pulse rate), got -80000000"
     );
     assert_eq!(
         message("api.listen"),

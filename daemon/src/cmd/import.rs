@@ -28,8 +28,14 @@ pub struct PtuArgs {
     /// The .ptu file.
     pub file: PathBuf,
     /// Output measurement folder.
+    #[arg(long, required_unless_present = "store")]
+    pub out: Option<PathBuf>,
+    /// Also (or instead of --out) import the file into this run store as a photon-mode run:
+    /// every photon on a listed channel as a detection (frame = the sync count of T3 records,
+    /// the time tag of T2 records), the histogram as increments, so `runs export ID` (npy,
+    /// nexus, photon-hdf5) reads it like an acquisition.
     #[arg(long)]
-    pub out: PathBuf,
+    pub store: Option<PathBuf>,
     /// A scene.toml with the geometry the file cannot know: sensor.pixel_pitch_mm, [medium]
     /// (n, d1_mm, d2_mm), [illumination]; sensor.bin_width_ps and t0_ps come from the file.
     #[arg(long)]
@@ -103,12 +109,14 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
             );
         }
     }
-    if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
-        anyhow::bail!(
-            "--out {} already exists and is not empty; import writes a new measurement folder \
-             (remove it or name another)",
-            a.out.display()
-        );
+    if let Some(out) = &a.out {
+        if out.exists() && std::fs::read_dir(out).map_or(true, |mut d| d.next().is_some()) {
+            anyhow::bail!(
+                "--out {} already exists and is not empty; import writes a new measurement \
+                 folder (remove it or name another)",
+                out.display()
+            );
+        }
     }
     let mut reader = PtuReader::open(&a.file)?;
     let header = reader.header().clone();
@@ -284,23 +292,81 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
     if let Illumination::Image { file } = &scene.illumination {
         beside.push(file.clone());
     }
-    // Written beside the destination and renamed into place once it reads back, so a failure
-    // leaves nothing at --out.
-    let partial = partial_dir(&a.out);
-    let written =
-        write_folder(&partial, &scene, histogram.view(), scene_dir, &beside).and_then(|()| {
-            std::fs::rename(&partial, &a.out).with_context(|| {
-                format!("cannot move {} to {}", partial.display(), a.out.display())
-            })
-        });
-    if let Err(e) = written {
-        std::fs::remove_dir_all(&partial).ok();
-        return Err(e);
+    let sync_rate_hz = match (t3, sync_rate) {
+        (_, Some(rate)) => Some(rate),
+        (true, None) => Some(1.0 / header.global_resolution_s),
+        (false, None) => None,
+    };
+    // The run first (it may be refused for reasons the folder is not), then the folder.
+    let run = match &a.store {
+        Some(store) => {
+            if !beside.is_empty() {
+                anyhow::bail!(
+                    "--store: the scene {} names {} beside it, which a run cannot carry (its \
+                     manifest keeps the scene's text only); import to --out, or give a scene \
+                     without files and export the run with `runs export ID --scene`",
+                    scene_path.display(),
+                    beside
+                        .iter()
+                        .map(|f| f.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+            let plan = RunPlan {
+                store,
+                t3,
+                per_bin,
+                bins,
+                rows,
+                columns,
+                channels: &channels,
+                sync_channel,
+                scene: &scene,
+                unit_s,
+                bin_ps,
+                t0_ps,
+                sync_rate_hz,
+                frame_s: header.global_resolution_s,
+                dtime_range: header.record_type.dtime_range(),
+            };
+            let run = import_run(a, &header, &plan)?;
+            // The run's histogram is the folder's, count for count.
+            if run.histogram_photons != histogrammed {
+                anyhow::bail!(
+                    "{}: the run {} holds {} photons in its histogram, the import {histogrammed}",
+                    a.file.display(),
+                    run.run_id,
+                    run.histogram_photons
+                );
+            }
+            Some(run)
+        }
+        None => None,
+    };
+    if let Some(out) = &a.out {
+        // Written beside the destination and renamed into place once it reads back, so a
+        // failure leaves nothing at --out.
+        let partial = partial_dir(out);
+        let written = write_folder(&partial, &scene, histogram.view(), scene_dir, &beside)
+            .and_then(|()| {
+                std::fs::rename(&partial, out).with_context(|| {
+                    format!("cannot move {} to {}", partial.display(), out.display())
+                })
+            });
+        if let Err(e) = written {
+            std::fs::remove_dir_all(&partial).ok();
+            return Err(e);
+        }
     }
 
     let summary = serde_json::json!({
         "file": a.file.display().to_string(),
-        "out": a.out.display().to_string(),
+        "out": a.out.as_ref().map(|o| o.display().to_string()),
+        "run_id": run.as_ref().map(|r| r.run_id.clone()),
+        "run_detections": run.as_ref().map(|r| r.detections),
+        "photons_without_a_code": run.as_ref().map(|r| r.without_code),
+        "laser_repetition_rate_hz": sync_rate_hz,
         "version": header.version,
         "record_type": header.record_type.name(),
         "record_type_code": format!("0x{:08x}", header.record_type.code()),
@@ -353,7 +419,26 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
             "channels {} -> histogram {rows} x {columns} x {bins} bins of {bin_ps} ps",
             list.join(", ")
         );
-        println!("wrote {}", a.out.display());
+        if let Some(out) = &a.out {
+            println!("wrote {}", out.display());
+        }
+        if let Some(r) = &run {
+            println!(
+                "run {} in {}: {} detections, {} histogram increments{}",
+                r.run_id,
+                a.store.as_deref().unwrap_or(Path::new(".")).display(),
+                r.detections,
+                r.increments,
+                if r.without_code > 0 {
+                    format!(
+                        " ({} photons past the last TDC code, not kept as detections)",
+                        r.without_code
+                    )
+                } else {
+                    String::new()
+                }
+            );
+        }
     }
     Ok(())
 }
@@ -433,4 +518,281 @@ fn parse_pixels(text: &str) -> anyhow::Result<(usize, usize)> {
         Some((r, c)) if r >= 1 && c >= 1 => Ok((r, c)),
         _ => anyhow::bail!("--pixels {text:?}: expected ROWSxCOLUMNS, e.g. 2x2"),
     }
+}
+
+/// What the run import needs to know from the first pass.
+struct RunPlan<'a> {
+    store: &'a Path,
+    t3: bool,
+    /// File units (dtime or time-tag units) per bin.
+    per_bin: u64,
+    bins: usize,
+    rows: usize,
+    columns: usize,
+    channels: &'a [u8],
+    sync_channel: Option<u8>,
+    scene: &'a allphotons_config::ScatterScene,
+    /// The nanotime unit, s.
+    unit_s: f64,
+    bin_ps: f64,
+    t0_ps: f64,
+    /// The laser's repetition rate (the sync rate) when the file gives it.
+    sync_rate_hz: Option<f64>,
+    /// The time of one frame (the unit of `time`): the sync period (T3) or the time-tag unit
+    /// (T2), s.
+    frame_s: f64,
+    /// T3: the dtime field's range in file units; T2: 0.
+    dtime_range: u32,
+}
+
+/// What the run import wrote.
+struct ImportedRun {
+    run_id: String,
+    detections: u64,
+    increments: u64,
+    histogram_photons: u64,
+    /// Photons on listed channels whose nanotime is past the last TDC code (T2 files only: a
+    /// T3 file's dtime range always fits), counted, not kept.
+    without_code: u64,
+}
+
+/// Photons per record pair (a photon batch and its histogram increment).
+const RUN_BATCH_PHOTONS: usize = 1 << 18;
+
+/// The second pass: the file's records as a photon-mode run in `plan.store`. A photon's
+/// frame is its record's time (T3: the sync count; T2: the time tag), its TDC code
+/// `zero_code - bin` (codes count down as the camera's do; `zero_code` covers the dtime range
+/// of a T3 file and 65 535 bins of a T2 file), its pixel its channel's place in
+/// `plan.channels`. Each batch of photons is one photon record and one histogram increment of
+/// the photons inside the window, so the run's histogram is the import's, bin for bin.
+fn import_run(
+    a: &PtuArgs,
+    header: &allphotons_files::ptu::PtuHeader,
+    plan: &RunPlan<'_>,
+) -> anyhow::Result<ImportedRun> {
+    use allphotons_runstore::record::{Counts, HistogramIncrement, PhotonBatch, Record};
+    use allphotons_runstore::{RunSpec, RunState, RunStore, WriterSettings};
+
+    const MAX_CODE: u64 = (1 << 16) - 1;
+    let bins = plan.bins as u64;
+    if bins > MAX_CODE {
+        anyhow::bail!(
+            "--store: a photon-mode run gives each photon a 16-bit TDC code, so at most \
+             {MAX_CODE} bins; this import has {bins} (a smaller --bins or a wider --bin-ps)"
+        );
+    }
+    let zero_code = if plan.t3 {
+        bins.max(u64::from(plan.dtime_range).div_ceil(plan.per_bin))
+            .min(MAX_CODE)
+    } else {
+        MAX_CODE
+    };
+    // The histogram's shape is the folder's.
+    let (rows, cols) = (plan.rows, plan.columns);
+    let name = a
+        .file
+        .file_name()
+        .map_or_else(|| a.file.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let parameters = serde_json::json!({
+        "source": "import ptu",
+        "mode": "tcspc",
+        "photon_mode": true,
+        "file": a.file.display().to_string(),
+        "record_type": header.record_type.name(),
+        "exposure_s": plan.frame_s,
+        "frame": if plan.t3 { "one sync period (the records' nsync count)" } else { "one time-tag unit (MeasDesc_GlobalResolution)" },
+        "laser_repetition_rate_hz": plan.sync_rate_hz,
+        "time_window": {"zero_code": zero_code, "bins": bins},
+        "bin_ps": plan.bin_ps,
+        "resolution_ps": plan.unit_s * 1e12,
+        "t0_ps": plan.t0_ps,
+        "channels": plan.channels,
+        "sync_channel": plan.sync_channel,
+    });
+    let spec = RunSpec {
+        config: serde_json::json!({"rig": format!("PTU file {name} (import ptu)")}),
+        devices: [(
+            "camera".to_owned(),
+            format!("{} (PTU file {name})", header.record_type.name()),
+        )]
+        .into_iter()
+        .collect(),
+        parameters,
+        scene_toml: Some(plan.scene.to_toml_string()),
+    };
+    let store = RunStore::new(plan.store);
+    let mut writer = store.create(spec.clone(), WriterSettings::default())?;
+    let run_id = writer.run_id().to_owned();
+    let mut provenance = allphotons_files::provenance::Provenance::capture();
+    provenance.add_input(&a.file)?;
+    if let Some(scene) = &a.scene {
+        provenance.add_input(scene)?;
+    }
+    writer.set_provenance(provenance.to_json());
+    let dir = store.root().join(&run_id);
+    let shape = [rows, cols, plan.bins];
+    let mut docs = allphotons_engine::acquire::documents::AcquisitionDocuments::open(
+        &dir,
+        &run_id,
+        "import ptu",
+        &spec,
+        shape,
+        false,
+        None,
+        std::time::Duration::from_secs(1),
+    );
+    let mut pixel_of = [None::<u16>; 256];
+    for (k, &c) in plan.channels.iter().enumerate() {
+        pixel_of[usize::from(c)] = Some(k as u16);
+    }
+    let mut out = ImportedRun {
+        run_id: run_id.clone(),
+        detections: 0,
+        increments: 0,
+        histogram_photons: 0,
+        without_code: 0,
+    };
+    let empty_batch = |first_frame: u64| PhotonBatch {
+        first_frame,
+        frames: 0,
+        rows: rows as u32,
+        cols: cols as u32,
+        codes: (zero_code + 1) as u32,
+        frame: Vec::new(),
+        pixel: Vec::new(),
+        code: Vec::new(),
+        flags: Vec::new(),
+    };
+    let mut batch = empty_batch(0);
+    let mut sparse: Vec<(u32, u32)> = Vec::new();
+    let mut last_time = 0u64;
+    let mut last_sync: Option<u64> = None;
+    // Appends the batch (ending at frame `end`) and its increment.
+    let mut flush = |batch: &mut PhotonBatch,
+                     sparse: &mut Vec<(u32, u32)>,
+                     end: u64,
+                     out: &mut ImportedRun,
+                     writer: &mut allphotons_runstore::RunWriter|
+     -> anyhow::Result<()> {
+        let frames = end.saturating_sub(batch.first_frame);
+        if frames == 0 && batch.pixel.is_empty() {
+            return Ok(());
+        }
+        batch.frames = frames;
+        let inc = HistogramIncrement {
+            first_frame: batch.first_frame,
+            frames,
+            rows: rows as u32,
+            cols: cols as u32,
+            bins: plan.bins as u32,
+            counts: Counts::Sparse(std::mem::take(sparse)),
+        };
+        out.histogram_photons += inc.photons();
+        out.detections += batch.pixel.len() as u64;
+        out.increments += 1;
+        let next = empty_batch(end);
+        let full = std::mem::replace(batch, next);
+        if !full.pixel.is_empty() {
+            writer.append_waiting(Record::Photons(full))?;
+        }
+        writer.append_waiting(Record::Histogram(inc.clone()))?;
+        if let Some(d) = docs.as_mut() {
+            d.increment(&inc);
+        }
+        Ok(())
+    };
+    let mut reader = PtuReader::open(&a.file)?;
+    let mut failure = None;
+    for event in &mut reader {
+        let event = match event {
+            Ok(e) => e,
+            Err(e) => {
+                failure = Some(anyhow::Error::from(e));
+                break;
+            }
+        };
+        let (channel, time, dtime) = match event {
+            Event::Photon { channel, time, .. } if !plan.t3 && Some(channel) == plan.sync_channel => {
+                last_sync = Some(time);
+                last_time = last_time.max(time);
+                continue;
+            }
+            Event::Sync { time } => {
+                last_sync = Some(time);
+                last_time = last_time.max(time);
+                continue;
+            }
+            Event::Marker { time, .. } => {
+                last_time = last_time.max(time);
+                continue;
+            }
+            Event::Photon {
+                channel,
+                time,
+                dtime,
+            } => (channel, time, dtime),
+            _ => continue,
+        };
+        last_time = last_time.max(time);
+        let Some(pixel) = pixel_of[usize::from(channel)] else {
+            continue;
+        };
+        let nanotime = if plan.t3 {
+            u64::from(dtime)
+        } else {
+            match last_sync.and_then(|sync| time.checked_sub(sync)) {
+                Some(since) => since,
+                None => continue,
+            }
+        };
+        let bin = nanotime / plan.per_bin;
+        if bin >= zero_code {
+            out.without_code += 1;
+            continue;
+        }
+        let offset = time.saturating_sub(batch.first_frame);
+        if batch.pixel.len() >= RUN_BATCH_PHOTONS || offset > u64::from(u32::MAX) {
+            if let Err(e) = flush(&mut batch, &mut sparse, time, &mut out, &mut writer) {
+                failure = Some(e);
+                break;
+            }
+        }
+        let offset = time.saturating_sub(batch.first_frame);
+        batch.frame.push(offset as u32);
+        batch.pixel.push(pixel);
+        batch.code.push((zero_code - bin) as u16);
+        batch.flags.push(0);
+        if bin < bins {
+            sparse.push(((u64::from(pixel) * bins + bin) as u32, 1));
+        }
+    }
+    if failure.is_none() {
+        if let Err(e) = flush(&mut batch, &mut sparse, last_time + 1, &mut out, &mut writer) {
+            failure = Some(e);
+        }
+    }
+    let (state, reason) = match &failure {
+        None => (RunState::Finished, None),
+        Some(e) => (RunState::Failed, Some(format!("{e:#}"))),
+    };
+    writer.set_stopped_by(Some("end_of_data".to_owned()));
+    let finished = writer.finish(state, reason.clone());
+    if let Some(d) = docs {
+        d.stop(
+            finished.as_ref().map_or(RunState::Failed, |m| m.state),
+            reason.as_deref(),
+        );
+    }
+    let manifest = finished?;
+    if let Some(e) = failure {
+        return Err(e.context(format!("importing into run {run_id} (left as failed)")));
+    }
+    if manifest.state != RunState::Finished {
+        anyhow::bail!(
+            "run {run_id} ended {}: {}",
+            manifest.state.as_str(),
+            manifest.reason.unwrap_or_default()
+        );
+    }
+    Ok(out)
 }

@@ -165,6 +165,20 @@ pub fn build(replay: &Replay, seed: u64) -> Result<SimRig, AcquireError> {
     })
 }
 
+/// The laser's repetition rate a run on this rig records: `[laser] repetition_rate_hz` of the
+/// rig file; else, when the camera and the laser are both simulated, the simulated camera's
+/// pulse rate; else none (a hardware laser or camera whose rate the rig file does not state:
+/// the drivers read no repetition rate from the devices).
+pub fn repetition_rate_hz(rig_config: &RigConfig) -> Option<f64> {
+    use allphotons_config::DriverName;
+    let simulated = rig_config.devices.spad.driver == DriverName::Sim
+        && rig_config.devices.laser.driver == DriverName::Sim;
+    rig_config
+        .laser
+        .repetition_rate_hz
+        .or(simulated.then_some(REP_RATE_HZ))
+}
+
 /// What every acquisition on the built-in simulated rig needs besides the devices: shared by
 /// `acquire --sim` (one acquisition) and `serve --sim` (one [`Setup`] per acquisition).
 #[derive(Debug, Clone)]
@@ -256,9 +270,13 @@ impl SimTemplate {
                     "sim": {"replay": "slab2x8-a", "seed": self.seed},
                 }),
                 devices: Default::default(),
-                // The pulse rate the simulated camera's light model runs at (a Photon-HDF5
-                // export of a photon-mode run needs it).
-                parameters: json!({"laser_repetition_rate_hz": REP_RATE_HZ}),
+                // The laser's pulse rate (a Photon-HDF5 export of a photon-mode run needs
+                // it): as the rig file states it, else the simulated camera's light model's
+                // when camera and laser are both simulated, else unknown (not recorded).
+                parameters: match repetition_rate_hz(rig_config) {
+                    Some(rate) => json!({"laser_repetition_rate_hz": rate}),
+                    None => json!({}),
+                },
                 scene_toml: Some(self.scene_toml.clone()),
             },
             window: self.window,
@@ -269,5 +287,28 @@ impl SimTemplate {
             document_sink: None,
             max_detections: allphotons_config::limits::MAX_RUN_DETECTIONS,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rig(devices: &str, laser: &str) -> RigConfig {
+        let text = format!("{devices}[laser]\nmax_power_percent = 60.0\nwavelength_nm = [500.0, 800.0]\n{laser}");
+        allphotons_config::parse_rig(&text, std::path::Path::new("rig.toml")).unwrap()
+    }
+
+    #[test]
+    fn the_repetition_rate_is_the_rig_files_else_the_simulations_else_unknown() {
+        let sim = "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"sim\"\n";
+        let superk =
+            "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"superk\"\nport = \"/dev/ttyUSB0\"\n";
+        assert_eq!(repetition_rate_hz(&rig(sim, "")), Some(REP_RATE_HZ));
+        // A hardware laser whose rate the rig file does not state: unknown, not the sim's.
+        assert_eq!(repetition_rate_hz(&rig(superk, "")), None);
+        let stated = "repetition_rate_hz = 78e6\n";
+        assert_eq!(repetition_rate_hz(&rig(superk, stated)), Some(78e6));
+        assert_eq!(repetition_rate_hz(&rig(sim, stated)), Some(78e6));
     }
 }
