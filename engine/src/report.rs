@@ -486,7 +486,7 @@ fn write_outputs(
     // mu_s' convergence: the estimate after each mu_s' / T alternation round.
     let rounds = (1..=rec.mu_s_history.len()).map(|r| r as f64);
     Chart::new(
-        Axis::linear("alternation round"),
+        Axis::count("alternation round"),
         Axis::linear("mu_s' (1/mm)"),
         720,
         400,
@@ -551,7 +551,7 @@ fn write_outputs(
         "low_confidence_reasons": low_confidence,
         "settings": describe_settings(&settings),
         "warnings": m.warnings,
-        "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png", "convergence.png"],
+        "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png", "convergence.png", "target.svg", "comparison.svg", "curve.svg", "convergence.svg"],
     });
     let mut result = result;
     if let Some(choice) = model_choice {

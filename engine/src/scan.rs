@@ -1127,5 +1127,6 @@ pub fn write_report(dir: &Path, report: &ScanReport) -> ScanResult<Vec<PathBuf>>
     ));
     chart.numbered = true;
     chart.write(&png)?;
-    Ok(vec![json, md_path, png])
+    let svg = allphotons_files::chart::svg_path(&png);
+    Ok(vec![json, md_path, png, svg])
 }

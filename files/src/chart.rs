@@ -148,6 +148,9 @@ pub struct Axis {
     pub title: String,
     /// Logarithmic axis.
     pub log: bool,
+    /// A linear axis of whole numbers (counts, rounds): ticks only at integers, at least one
+    /// apart, so no label reads 2.5.
+    pub integer: bool,
 }
 
 impl Axis {
@@ -156,6 +159,15 @@ impl Axis {
         Axis {
             title: title.into(),
             log: false,
+            integer: false,
+        }
+    }
+
+    /// A linear axis of whole numbers (a count of tags, a round): ticks at integers only.
+    pub fn count(title: impl Into<String>) -> Self {
+        Axis {
+            integer: true,
+            ..Axis::linear(title)
         }
     }
 
@@ -164,6 +176,7 @@ impl Axis {
         Axis {
             title: title.into(),
             log: true,
+            integer: false,
         }
     }
 }
@@ -268,7 +281,7 @@ impl Chart {
                 }
             }
         }
-        (Scale::fit(&xs, self.x.log), Scale::fit(&ys, self.y.log))
+        (Scale::fit_axis(&xs, &self.x), Scale::fit_axis(&ys, &self.y))
     }
 
     /// Draws the chart; returns where its parts went.
@@ -629,6 +642,20 @@ impl Scale {
         }
     }
 
+    /// [`Self::fit`] for `axis`: on a count axis ([`Axis::count`]) the range spans at least
+    /// three integers and the ticks are integers at least one apart.
+    fn fit_axis(values: &[f64], axis: &Axis) -> Scale {
+        let mut scale = Self::fit(values, axis.log);
+        if axis.integer && !axis.log {
+            let mid = 0.5 * (scale.lo + scale.hi);
+            if scale.hi - scale.lo < 2.2 {
+                (scale.lo, scale.hi) = (mid - 1.1, mid + 1.1);
+            }
+            scale.ticks = whole_ticks(scale.lo, scale.hi);
+        }
+        scale
+    }
+
     /// The range that holds `values` with a margin, and at least three ticks inside it.
     fn fit(values: &[f64], log: bool) -> Scale {
         let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
@@ -716,6 +743,22 @@ fn linear_ticks(a: f64, b: f64) -> Vec<f64> {
             let p = 10f64.powi(digits);
             (v * p).round() / p
         })
+        .collect()
+}
+
+/// [`linear_ticks`] for whole numbers: steps of 1, 2, 5, 10, ... (never below 1), so every
+/// tick is an integer.
+fn whole_ticks(a: f64, b: f64) -> Vec<f64> {
+    let ticks = linear_ticks(a, b);
+    let step = match ticks.as_slice() {
+        [t0, t1, ..] => t1 - t0,
+        _ => 1.0,
+    };
+    if step >= 1.0 {
+        return ticks;
+    }
+    ((a.ceil() as i64)..=(b.floor() as i64))
+        .map(|k| k as f64)
         .collect()
 }
 
@@ -1018,6 +1061,39 @@ mod tests {
             .filter(|t| t.0 < f64::from(layout.plot.0))
             .count();
         (x, y)
+    }
+
+    #[test]
+    fn a_count_axis_labels_whole_numbers_only() {
+        let dir = tempfile::tempdir().unwrap();
+        // Three tag counts: a plain linear axis would tick every 0.5 (1, 1.5, 2, 2.5, 3).
+        for (xs, n) in [(vec![1.0, 2.0, 3.0], 3), (vec![4.0, 4.0], 3), (vec![0.0, 60.0], 4)] {
+            let path = dir.path().join(format!("count-{n}-{}.png", xs.len()));
+            let pts: Vec<(f64, f64)> = xs.iter().map(|&x| (x, 0.5 * x + 0.1)).collect();
+            let chart = Chart::new(
+                Axis::count("true number of tags (count)"),
+                Axis::linear("fraction right (fraction)"),
+                640,
+                400,
+            )
+            .with(Series::points("right", pts, RED, Marker::nth(0)));
+            let layout = chart.write(&path).unwrap();
+            let svg = std::fs::read_to_string(svg_path(&path)).unwrap();
+            let labels: Vec<String> = texts(&svg)
+                .into_iter()
+                .filter(|t| !t.3 && t.1 > f64::from(layout.plot.3) && t.2.parse::<f64>().is_ok())
+                .map(|t| t.2)
+                .collect();
+            assert!(labels.len() >= n, "{xs:?}: x labels {labels:?}");
+            for l in &labels {
+                let v: f64 = l.parse().unwrap();
+                assert!(v.fract() == 0.0 && !l.contains('.'), "{xs:?}: label {l} on a count axis");
+            }
+            // The plain axis of the first case does show half steps (what the count axis fixes).
+            if n == 3 && xs.len() == 3 {
+                assert!(linear_ticks(0.9, 3.1).contains(&2.5));
+            }
+        }
     }
 
     const RED: [u8; 3] = [220, 30, 30];

@@ -3,7 +3,8 @@
 //! is missing, exactly as `allphotons runs report ID` does with its default flags: the run
 //! exported as a measurement folder (`histogram.npy`, `scene.toml`) and reconstructed
 //! (`result.json`, `curve.png` with the pixel-summed time curve and the model fit,
-//! `convergence.png` with mu_s' per round, `comparison.png`, `target.png`).
+//! `convergence.png` with mu_s' per round, `comparison.png`, `target.png`, and each chart as
+//! SVG too: `curve.svg`, `convergence.svg`, `comparison.svg`, `target.svg`).
 //!
 //! The report is built on `spawn_blocking` in a temporary folder beside the run and renamed
 //! into place, so a reader never sees half a report and two requests at once cost two builds
@@ -23,12 +24,18 @@ use allphotons_engine::report::{default_report, write_report, REPORT_DIR};
 use allphotons_runstore::{RunState, RunStore};
 
 /// The files a report folder serves, with their content types.
-pub const FILES: [(&str, &str); 7] = [
+/// Only these names are served (an exact match): a path, `..`, an encoded slash or any other
+/// file of the folder is a 404.
+pub const FILES: [(&str, &str); 11] = [
     ("result.json", "application/json"),
     ("curve.png", "image/png"),
     ("convergence.png", "image/png"),
     ("comparison.png", "image/png"),
     ("target.png", "image/png"),
+    ("curve.svg", "image/svg+xml"),
+    ("convergence.svg", "image/svg+xml"),
+    ("comparison.svg", "image/svg+xml"),
+    ("target.svg", "image/svg+xml"),
     ("histogram.npy", "application/octet-stream"),
     ("scene.toml", "text/plain; charset=utf-8"),
 ];

@@ -449,7 +449,7 @@ pub(crate) fn order_chart(t: &StudyTable, out: &Path) -> anyhow::Result<()> {
             .collect()
     };
     let mut c = tags_chart(
-        Axis::linear("true number of tags (count)"),
+        Axis::count("true number of tags (count)"),
         Axis::linear("scenes with K chosen right (fraction)"),
     )
     .with(Series::points(

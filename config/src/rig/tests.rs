@@ -239,7 +239,7 @@ refresh_hz = -1.0
         shown.starts_with("rig.toml: devices.laser.prot: unknown key;"),
         "{shown}"
     );
-    assert_eq!(shown.lines().count(), 17);
+    assert_eq!(shown.lines().count(), 18);
 }
 
 #[test]
