@@ -355,6 +355,49 @@ fn an_acquisition_over_http_streams_growing_photon_counts_and_abort_switches_the
     }
     let (code, v) = d.get(&format!("/api/runs/{run_id}/report/records.log"));
     assert_eq!(code, 404, "{v}");
+    // Each chart as SVG too, listed in result.json's files and served beside the PNGs.
+    let listed: Vec<&str> = report["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    for figure in ["curve.svg", "convergence.svg", "comparison.svg", "target.svg"] {
+        assert!(listed.contains(&figure), "{figure} in {listed:?}");
+        let png = figure.replace(".svg", ".png");
+        assert!(listed.contains(&png.as_str()), "{png} in {listed:?}");
+        let mut r = agent()
+            .get(&d.url(&format!("/api/runs/{run_id}/report/{figure}")))
+            .call()
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{figure}");
+        assert_eq!(r.headers()["content-type"], "image/svg+xml");
+        let text = r.body_mut().read_to_string().unwrap();
+        assert!(text.contains("<svg"), "{figure}: {}", &text[..text.len().min(200)]);
+        assert_eq!(
+            text.as_bytes(),
+            std::fs::read(folder.join("report").join(figure)).unwrap(),
+            "{figure} is the file on disk"
+        );
+    }
+    // Hostile names: only the listed names are served, nothing above the report folder.
+    for hostile in [
+        "..%2Fmanifest.json",
+        "..%2F..%2F..%2Fetc%2Fpasswd",
+        "%2e%2e%2fmanifest.json",
+        "curve.svg%00.png",
+        "%2Fetc%2Fpasswd",
+        "report%2Fcurve.svg",
+        "curve.SVG",
+        "..",
+    ] {
+        let (code, v) = d.get(&format!("/api/runs/{run_id}/report/{hostile}"));
+        assert_eq!(code, 404, "{hostile}: {v}");
+        assert!(
+            !v.to_string().contains("\"run_id\""),
+            "{hostile} served a manifest: {v}"
+        );
+    }
 
     // Abort with nothing running changes nothing.
     let (code, v) = d.post("/api/acquisitions/current/abort", "");
