@@ -155,7 +155,11 @@ fn check_datums_against_the_log(dir: &Path, docs: &[(String, Value)]) -> usize {
             datum["indices"]["stop"].as_u64().unwrap() as usize,
         );
         assert_eq!(stop, start + 1);
-        assert!(stop <= dims[0], "{uri}: rows {start}..{stop} of {}", dims[0]);
+        assert!(
+            stop <= dims[0],
+            "{uri}: rows {start}..{stop} of {}",
+            dims[0]
+        );
         let row = &counts[start * cells..stop * cells];
         // The increment the event is: the log's histogram record number first_increment + row.
         let n = resource["parameters"]["first_increment"].as_u64().unwrap() as usize + start;

@@ -437,7 +437,8 @@ fn a_ptu_file_imports_into_the_run_store_as_a_photon_mode_run() {
         assert!(o.status.success(), "{}", text(&o));
         o
     };
-    let m: serde_json::Value = serde_json::from_slice(&runs(&["show", &id, "--json"]).stdout).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_slice(&runs(&["show", &id, "--json"]).stdout).unwrap();
     assert_eq!(m["state"], "finished", "{m}");
     assert_eq!(m["stopped_by"], "end_of_data");
     assert_eq!(m["counters"]["photons"], photons);
@@ -459,7 +460,11 @@ fn a_ptu_file_imports_into_the_run_store_as_a_photon_mode_run() {
     assert_eq!(from_run.scene.sensor.bin_width_ps, 16.0);
     for (k, row) in want.iter().enumerate() {
         for (t, &n) in row.iter().enumerate() {
-            assert_eq!(from_run.histogram[[k / 2, k % 2, t]], n as f64, "pixel {k}, bin {t}");
+            assert_eq!(
+                from_run.histogram[[k / 2, k % 2, t]],
+                n as f64,
+                "pixel {k}, bin {t}"
+            );
         }
     }
     // The documents name the increments' HDF5 file, which holds the histogram too.
@@ -476,8 +481,22 @@ fn a_ptu_file_imports_into_the_run_store_as_a_photon_mode_run() {
     // Photon-HDF5 and NeXus exports work on it; h5py and phconvert check them where present.
     let ph = dir.path().join("run.h5");
     let nexus = dir.path().join("run.nxs");
-    runs(&["export", &id, "--format", "photon-hdf5", "--out", ph.to_str().unwrap()]);
-    runs(&["export", &id, "--format", "nexus", "--out", nexus.to_str().unwrap()]);
+    runs(&[
+        "export",
+        &id,
+        "--format",
+        "photon-hdf5",
+        "--out",
+        ph.to_str().unwrap(),
+    ]);
+    runs(&[
+        "export",
+        &id,
+        "--format",
+        "nexus",
+        "--out",
+        nexus.to_str().unwrap(),
+    ]);
     let p = hdf5_rust::Hdf5File::open(&ph).unwrap();
     assert_eq!(
         p.read_i64("photon_data/timestamps").unwrap().1.len() as u64,
@@ -559,7 +578,14 @@ fn a_run_from_a_file_without_a_sync_rate_needs_the_rate_given_at_export() {
     let h5 = dir.path().join("t2.h5");
     let export = |extra: &[&str]| {
         let mut all = vec![
-            "runs", "--store", store_s, "export", id, "--format", "photon-hdf5", "--out",
+            "runs",
+            "--store",
+            store_s,
+            "export",
+            id,
+            "--format",
+            "photon-hdf5",
+            "--out",
         ];
         all.push(h5.to_str().unwrap());
         all.extend_from_slice(extra);
@@ -575,7 +601,9 @@ fn a_run_from_a_file_without_a_sync_rate_needs_the_rate_given_at_export() {
     let o = export(&["--laser-rep-rate-hz", "25e6"]);
     assert!(o.status.success(), "{}", text(&o));
     let p = hdf5_rust::Hdf5File::open(&h5).unwrap();
-    let (_, rate) = p.read_f64("photon_data/measurement_specs/laser_repetition_rate").unwrap();
+    let (_, rate) = p
+        .read_f64("photon_data/measurement_specs/laser_repetition_rate")
+        .unwrap();
     assert_eq!(f64::from_bits(rate[0]), 25e6);
     assert_eq!(p.read_i64("photon_data/timestamps").unwrap().1.len(), 50);
 }

@@ -362,7 +362,12 @@ fn an_acquisition_over_http_streams_growing_photon_counts_and_abort_switches_the
         .iter()
         .filter_map(Value::as_str)
         .collect();
-    for figure in ["curve.svg", "convergence.svg", "comparison.svg", "target.svg"] {
+    for figure in [
+        "curve.svg",
+        "convergence.svg",
+        "comparison.svg",
+        "target.svg",
+    ] {
         assert!(listed.contains(&figure), "{figure} in {listed:?}");
         let png = figure.replace(".svg", ".png");
         assert!(listed.contains(&png.as_str()), "{png} in {listed:?}");
@@ -373,7 +378,11 @@ fn an_acquisition_over_http_streams_growing_photon_counts_and_abort_switches_the
         assert_eq!(r.status().as_u16(), 200, "{figure}");
         assert_eq!(r.headers()["content-type"], "image/svg+xml");
         let text = r.body_mut().read_to_string().unwrap();
-        assert!(text.contains("<svg"), "{figure}: {}", &text[..text.len().min(200)]);
+        assert!(
+            text.contains("<svg"),
+            "{figure}: {}",
+            &text[..text.len().min(200)]
+        );
         assert_eq!(
             text.as_bytes(),
             std::fs::read(folder.join("report").join(figure)).unwrap(),

@@ -1055,9 +1055,15 @@ pub fn report(dir: &Path) -> ScanResult<ScanReport> {
 
 /// Writes `report.json`, `report.md` (a table) and `report.png` (estimates and commanded
 /// positions through the fitted transform, x against z, like thesis fig. 3-10).
+/// `report.json` carries the provenance (version, commit, UTC time, the command line, and
+/// `scan.json`, the plan and setup, with its SHA-256).
 pub fn write_report(dir: &Path, report: &ScanReport) -> ScanResult<Vec<PathBuf>> {
     let json = dir.join("report.json");
-    if let Err(error) = std::fs::write(&json, serde_json::to_vec_pretty(report)?) {
+    let mut provenance = allphotons_files::provenance::Provenance::capture();
+    provenance.add_input(&dir.join(SCAN_FILE))?;
+    let mut value = serde_json::to_value(report)?;
+    value["provenance"] = provenance.to_json();
+    if let Err(error) = std::fs::write(&json, serde_json::to_vec_pretty(&value)?) {
         return Err(ScanError::Io {
             path: json,
             what: "cannot write",

@@ -1067,7 +1067,11 @@ mod tests {
     fn a_count_axis_labels_whole_numbers_only() {
         let dir = tempfile::tempdir().unwrap();
         // Three tag counts: a plain linear axis would tick every 0.5 (1, 1.5, 2, 2.5, 3).
-        for (xs, n) in [(vec![1.0, 2.0, 3.0], 3), (vec![4.0, 4.0], 3), (vec![0.0, 60.0], 4)] {
+        for (xs, n) in [
+            (vec![1.0, 2.0, 3.0], 3),
+            (vec![4.0, 4.0], 3),
+            (vec![0.0, 60.0], 4),
+        ] {
             let path = dir.path().join(format!("count-{n}-{}.png", xs.len()));
             let pts: Vec<(f64, f64)> = xs.iter().map(|&x| (x, 0.5 * x + 0.1)).collect();
             let chart = Chart::new(
@@ -1087,7 +1091,10 @@ mod tests {
             assert!(labels.len() >= n, "{xs:?}: x labels {labels:?}");
             for l in &labels {
                 let v: f64 = l.parse().unwrap();
-                assert!(v.fract() == 0.0 && !l.contains('.'), "{xs:?}: label {l} on a count axis");
+                assert!(
+                    v.fract() == 0.0 && !l.contains('.'),
+                    "{xs:?}: label {l} on a count axis"
+                );
             }
             // The plain axis of the first case does show half steps (what the count axis fixes).
             if n == 3 && xs.len() == 3 {

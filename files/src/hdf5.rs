@@ -12,8 +12,8 @@
 use std::path::Path;
 
 use hdf5_writer::{
-    AttributeBuilder, DatasetBuilder, FilterDescription, H5WriteElement, Hdf5Builder,
-    WriteOptions, FILTER_DEFLATE, FILTER_SHUFFLE,
+    AttributeBuilder, DatasetBuilder, FilterDescription, H5WriteElement, Hdf5Builder, WriteOptions,
+    FILTER_DEFLATE, FILTER_SHUFFLE,
 };
 
 use crate::IoError;

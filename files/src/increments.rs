@@ -135,7 +135,10 @@ mod tests {
             h.read_u64("increments/first_frame").unwrap().1,
             vec![100, 200, 300]
         );
-        assert_eq!(h.read_attr_str("increments/counts", "units").unwrap(), "counts");
+        assert_eq!(
+            h.read_attr_str("increments/counts", "units").unwrap(),
+            "counts"
+        );
         // A block whose arrays disagree is refused, naming the file.
         let bad = IncrementBlock {
             photons: vec![1],

@@ -58,8 +58,7 @@ pub(crate) fn write_files_with(
     let store = manifest::store_of(dir);
     remove_old(dir, store)?;
     let log = dir.join(LOG_FILE);
-    let file =
-        std::fs::File::open(&log).map_err(|e| RunStoreError::read(store, &log, e))?;
+    let file = std::fs::File::open(&log).map_err(|e| RunStoreError::read(store, &log, e))?;
     let mut out = IncrementFiles::default();
     let mut block = IncrementBlock {
         run_id: run_id.to_owned(),
@@ -89,7 +88,7 @@ pub(crate) fn write_files_with(
         }
         if let Record::Histogram(h) = &r {
             let shape = (h.rows as usize, h.cols as usize, h.bins as usize);
-            if block.len() == 0 && out.increments == 0 {
+            if block.is_empty() && out.increments == 0 {
                 if let Err(e) = h.check() {
                     problem = Some(RunStoreError::Invalid {
                         file: format!("{run_id}/{LOG_FILE}"),

@@ -41,8 +41,8 @@
 //! store's folder or the export destination it is given.
 
 pub mod documents;
-pub mod increments;
 mod error;
+pub mod increments;
 pub mod lock;
 pub mod manifest;
 pub mod record;
@@ -160,6 +160,9 @@ pub struct RunSpec {
     pub parameters: serde_json::Value,
     /// The measurement `scene.toml` text for export, if known.
     pub scene_toml: Option<String>,
+    /// The manifest's provenance (`allphotons_files::provenance`: with the request that
+    /// started the run, the input files' checksums); `None`: this process, now.
+    pub provenance: Option<serde_json::Value>,
 }
 
 /// Writer settings.
@@ -355,26 +358,29 @@ impl RunStore {
         };
         // The lock comes first: from the manifest on, the run is never without its writer.
         let lock = lock::hold_for_writer(&dir)?;
-        let manifest = Manifest {
-            format: manifest::FORMAT_VERSION,
-            run_id,
-            state: RunState::Running,
-            reason: None,
-            software_version: env!("CARGO_PKG_VERSION").to_owned(),
-            started_unix_ms: started,
-            stopped_unix_ms: None,
-            flush_interval_ms: settings.flush_interval.as_millis() as u64,
-            config: spec.config,
-            devices: spec.devices,
-            parameters: spec.parameters,
-            scene_toml: spec.scene_toml,
-            counters: Counters::default(),
-            recovery: None,
-            laser_emitting_after: None,
-            stopped_by: None,
-            provenance: Some(allphotons_files::provenance::Provenance::capture().to_json()),
-            verified: None,
-        };
+        let manifest =
+            Manifest {
+                format: manifest::FORMAT_VERSION,
+                run_id,
+                state: RunState::Running,
+                reason: None,
+                software_version: env!("CARGO_PKG_VERSION").to_owned(),
+                started_unix_ms: started,
+                stopped_unix_ms: None,
+                flush_interval_ms: settings.flush_interval.as_millis() as u64,
+                config: spec.config,
+                devices: spec.devices,
+                parameters: spec.parameters,
+                scene_toml: spec.scene_toml,
+                counters: Counters::default(),
+                recovery: None,
+                laser_emitting_after: None,
+                stopped_by: None,
+                provenance: Some(spec.provenance.unwrap_or_else(|| {
+                    allphotons_files::provenance::Provenance::capture().to_json()
+                })),
+                verified: None,
+            };
         manifest::write(&dir, &manifest)?;
         let log_path = dir.join(LOG_FILE);
         let log = fs::OpenOptions::new()

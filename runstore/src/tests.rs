@@ -78,6 +78,7 @@ fn spec() -> RunSpec {
         devices: [("spad".to_owned(), "sim-spad#0".to_owned())].into(),
         parameters: serde_json::json!({ "seconds": 0.5, "wavelength_nm": 628.0 }),
         scene_toml: Some(SCENE.to_owned()),
+        provenance: None,
     }
 }
 
@@ -1154,7 +1155,10 @@ fn a_finished_run_writes_its_increments_as_hdf5_and_recovery_rewrites_them_from_
         writer.append(r.clone()).unwrap();
     }
     drop(writer);
-    assert!(!dir.join("increments-0000.h5").exists(), "no files before the end");
+    assert!(
+        !dir.join("increments-0000.h5").exists(),
+        "no files before the end"
+    );
     // A stale file (from a crash in an earlier recovery, say) is replaced, not kept.
     fs::write(dir.join("increments-0003.h5"), b"stale").unwrap();
     let log_path = dir.join(LOG_FILE);
@@ -1163,7 +1167,10 @@ fn a_finished_run_writes_its_increments_as_hdf5_and_recovery_rewrites_them_from_
     fs::write(&log_path, &full[..starts[all.len() - 1] + 3]).unwrap();
     let report = store.recover(&id).unwrap();
     assert_eq!(report.increments.increments, 4);
-    assert_eq!(report.increments.files, vec![dir.join("increments-0000.h5")]);
+    assert_eq!(
+        report.increments.files,
+        vec![dir.join("increments-0000.h5")]
+    );
     assert!(!dir.join("increments-0003.h5").exists());
     let h = hdf5_rust::Hdf5File::open(dir.join("increments-0000.h5")).unwrap();
     let (dims, counts) = h.read_u32("increments/counts").unwrap();
@@ -1183,7 +1190,10 @@ fn increments_split_into_files_of_at_most_the_cell_budget() {
     }
     drop(writer);
     // 24 cells an increment, 72 cells a file: three increments a file, files of 3, 3, 1.
-    assert_eq!(increments::rows_per_file(24), increments::INCREMENT_FILE_CELLS / 24);
+    assert_eq!(
+        increments::rows_per_file(24),
+        increments::INCREMENT_FILE_CELLS / 24
+    );
     let files = increments::write_files_with(&dir, &id, 72).unwrap();
     assert_eq!(files.increments, 7);
     assert_eq!(files.files.len(), 3);

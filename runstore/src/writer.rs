@@ -158,12 +158,6 @@ impl RunWriter {
         Ok(())
     }
 
-    /// Replaces the manifest's provenance (written by [`Self::finish`]), e.g. with the input
-    /// files' checksums.
-    pub fn set_provenance(&mut self, provenance: serde_json::Value) {
-        self.manifest.provenance = Some(provenance);
-    }
-
     fn join(&mut self) -> Result<Counters, RunStoreError> {
         self.tx = None;
         match self.thread.take() {
@@ -233,6 +227,9 @@ impl RunWriter {
             Err(error) => {
                 manifest.state = RunState::Failed;
                 manifest.reason = Some(error.to_string());
+                // What reached the log still gets its increments files (the documents name
+                // them); a log that cannot be read leaves none, as the reason says why.
+                let _ = crate::increments::write_files(&self.dir, &manifest.run_id);
                 manifest::write(&self.dir, &manifest)?;
                 return Err(error);
             }

@@ -589,10 +589,10 @@ fn import_run(
     };
     // The histogram's shape is the folder's.
     let (rows, cols) = (plan.rows, plan.columns);
-    let name = a
-        .file
-        .file_name()
-        .map_or_else(|| a.file.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let name = a.file.file_name().map_or_else(
+        || a.file.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
     let parameters = serde_json::json!({
         "source": "import ptu",
         "mode": "tcspc",
@@ -609,6 +609,11 @@ fn import_run(
         "channels": plan.channels,
         "sync_channel": plan.sync_channel,
     });
+    let mut provenance = allphotons_files::provenance::Provenance::capture();
+    provenance.add_input(&a.file)?;
+    if let Some(scene) = &a.scene {
+        provenance.add_input(scene)?;
+    }
     let spec = RunSpec {
         config: serde_json::json!({"rig": format!("PTU file {name} (import ptu)")}),
         devices: [(
@@ -619,16 +624,11 @@ fn import_run(
         .collect(),
         parameters,
         scene_toml: Some(plan.scene.to_toml_string()),
+        provenance: Some(provenance.to_json()),
     };
     let store = RunStore::new(plan.store);
     let mut writer = store.create(spec.clone(), WriterSettings::default())?;
     let run_id = writer.run_id().to_owned();
-    let mut provenance = allphotons_files::provenance::Provenance::capture();
-    provenance.add_input(&a.file)?;
-    if let Some(scene) = &a.scene {
-        provenance.add_input(scene)?;
-    }
-    writer.set_provenance(provenance.to_json());
     let dir = store.root().join(&run_id);
     let shape = [rows, cols, plan.bins];
     let mut docs = allphotons_engine::acquire::documents::AcquisitionDocuments::open(
@@ -712,7 +712,9 @@ fn import_run(
             }
         };
         let (channel, time, dtime) = match event {
-            Event::Photon { channel, time, .. } if !plan.t3 && Some(channel) == plan.sync_channel => {
+            Event::Photon { channel, time, .. }
+                if !plan.t3 && Some(channel) == plan.sync_channel =>
+            {
                 last_sync = Some(time);
                 last_time = last_time.max(time);
                 continue;
@@ -767,7 +769,13 @@ fn import_run(
         }
     }
     if failure.is_none() {
-        if let Err(e) = flush(&mut batch, &mut sparse, last_time + 1, &mut out, &mut writer) {
+        if let Err(e) = flush(
+            &mut batch,
+            &mut sparse,
+            last_time + 1,
+            &mut out,
+            &mut writer,
+        ) {
             failure = Some(e);
         }
     }

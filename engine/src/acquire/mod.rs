@@ -595,6 +595,13 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             "time_window": {"zero_code": window.zero_code, "bins": acc.window.bins},
             "photon_mode": request.photon_mode,
         });
+        // The provenance names the request that started the run (the command line alone
+        // does not, for a run started through the API).
+        spec.provenance.get_or_insert_with(|| {
+            allphotons_files::provenance::Provenance::capture()
+                .with_request(params.clone())
+                .to_json()
+        });
         if let (Some(obj), serde_json::Value::Object(extra)) =
             (params.as_object_mut(), spec.parameters.take())
         {

@@ -278,6 +278,7 @@ impl SimTemplate {
                     None => json!({}),
                 },
                 scene_toml: Some(self.scene_toml.clone()),
+                provenance: None,
             },
             window: self.window,
             increment_interval: Duration::from_millis(100),
@@ -295,7 +296,9 @@ mod tests {
     use super::*;
 
     fn rig(devices: &str, laser: &str) -> RigConfig {
-        let text = format!("{devices}[laser]\nmax_power_percent = 60.0\nwavelength_nm = [500.0, 800.0]\n{laser}");
+        let text = format!(
+            "{devices}[laser]\nmax_power_percent = 60.0\nwavelength_nm = [500.0, 800.0]\n{laser}"
+        );
         allphotons_config::parse_rig(&text, std::path::Path::new("rig.toml")).unwrap()
     }
 

@@ -28,6 +28,7 @@ fn setup(store: &std::path::Path, r: &SimRig) -> Setup {
             capacity: 1024,
         },
         spec: RunSpec {
+            provenance: None,
             scene_toml: Some(r.scene_toml.clone()),
             ..RunSpec::default()
         },
