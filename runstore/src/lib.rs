@@ -5,6 +5,8 @@
 //! <store>/<run id>/manifest.json   what the run is and where it stands, replaced atomically
 //! <store>/<run id>/records.log     append-only framed records, each with a CRC-32
 //! <store>/<run id>/documents.jsonl Bluesky event-model documents, one `[name, doc]` a line
+//! <store>/<run id>/increments-NNNN.h5 the histogram increments as HDF5, written at the end
+//!                                  (and by `recover`), referenced by the documents
 //! ```
 //!
 //! [`documents::DocumentWriter`] writes `documents.jsonl` for whoever composes the documents
@@ -40,6 +42,7 @@
 
 pub mod documents;
 mod error;
+pub mod increments;
 pub mod lock;
 pub mod manifest;
 pub mod record;
@@ -157,6 +160,9 @@ pub struct RunSpec {
     pub parameters: serde_json::Value,
     /// The measurement `scene.toml` text for export, if known.
     pub scene_toml: Option<String>,
+    /// The manifest's provenance (`allphotons_files::provenance`: with the request that
+    /// started the run, the input files' checksums); `None`: this process, now.
+    pub provenance: Option<serde_json::Value>,
 }
 
 /// Writer settings.
@@ -184,6 +190,8 @@ pub struct RecoverReport {
     pub manifest: Manifest,
     /// The scan of the log.
     pub scan: ScanReport,
+    /// The increments' HDF5 files written from the recovered records.
+    pub increments: increments::IncrementFiles,
 }
 
 /// What `export` wrote.
@@ -350,26 +358,29 @@ impl RunStore {
         };
         // The lock comes first: from the manifest on, the run is never without its writer.
         let lock = lock::hold_for_writer(&dir)?;
-        let manifest = Manifest {
-            format: manifest::FORMAT_VERSION,
-            run_id,
-            state: RunState::Running,
-            reason: None,
-            software_version: env!("CARGO_PKG_VERSION").to_owned(),
-            started_unix_ms: started,
-            stopped_unix_ms: None,
-            flush_interval_ms: settings.flush_interval.as_millis() as u64,
-            config: spec.config,
-            devices: spec.devices,
-            parameters: spec.parameters,
-            scene_toml: spec.scene_toml,
-            counters: Counters::default(),
-            recovery: None,
-            laser_emitting_after: None,
-            stopped_by: None,
-            provenance: Some(allphotons_files::provenance::Provenance::capture().to_json()),
-            verified: None,
-        };
+        let manifest =
+            Manifest {
+                format: manifest::FORMAT_VERSION,
+                run_id,
+                state: RunState::Running,
+                reason: None,
+                software_version: env!("CARGO_PKG_VERSION").to_owned(),
+                started_unix_ms: started,
+                stopped_unix_ms: None,
+                flush_interval_ms: settings.flush_interval.as_millis() as u64,
+                config: spec.config,
+                devices: spec.devices,
+                parameters: spec.parameters,
+                scene_toml: spec.scene_toml,
+                counters: Counters::default(),
+                recovery: None,
+                laser_emitting_after: None,
+                stopped_by: None,
+                provenance: Some(spec.provenance.unwrap_or_else(|| {
+                    allphotons_files::provenance::Provenance::capture().to_json()
+                })),
+                verified: None,
+            };
         manifest::write(&dir, &manifest)?;
         let log_path = dir.join(LOG_FILE);
         let log = fs::OpenOptions::new()
@@ -634,15 +645,27 @@ impl RunStore {
             unknown_fields,
         });
         manifest::write(&dir, &manifest)?;
-        // The documents of a killed writer end with a `fail` stop, as the manifest does.
+        // The increments' HDF5 files from the records that survived (the writer never got to
+        // write them, or wrote them before a crash that came later).
+        let files = increments::write_files(&dir, id)?;
+        // The documents of a killed writer end with a `fail` stop, as the manifest does; its
+        // reason says how many increments the files hold (datums past them, written for
+        // records the crash lost, address no row).
         documents::close_interrupted(
             &dir,
             &format!(
-                "interrupted: the writer was gone; recovered as {}",
-                manifest.state.as_str()
+                "interrupted: the writer was gone; recovered as {}; {} increments recovered \
+                 into {} HDF5 file(s)",
+                manifest.state.as_str(),
+                files.increments,
+                files.files.len()
             ),
         )?;
-        Ok(RecoverReport { manifest, scan })
+        Ok(RecoverReport {
+            manifest,
+            scan,
+            increments: files,
+        })
     }
 
     /// Writes the run's summed histogram and scene as a measurement folder in `out`, with
@@ -804,8 +827,11 @@ impl RunStore {
             .or_else(|| params["laser_repetition_rate_hz"].as_f64())
             .ok_or_else(|| {
                 invalid(
-                    "parameters.laser_repetition_rate_hz is missing (the rig did not record \
-                     its laser's repetition rate); give it with --laser-rep-rate-hz",
+                    "parameters.laser_repetition_rate_hz is missing: the laser's repetition \
+                     rate is unknown for this run (its rig file states no [laser] \
+                     repetition_rate_hz and the drivers read none from the devices, or the PTU \
+                     file it was imported from has no TTResult_SyncRate); give it with \
+                     --laser-rep-rate-hz",
                 )
             })?;
         let window = (
