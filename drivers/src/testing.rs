@@ -21,13 +21,15 @@ use std::io::{self, Read, Write};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
-use crate::codec::apt::{self, id, AptFramer, Body, DcStatus, HwInfo, Message};
+use crate::codec::apt::Message;
 use crate::codec::interbus::{InterlockState, MsgType, Telegram};
-use crate::codec::zaber::{AxisStatus, Reply, ReplyFlag, Warning, ZCommand, ZaberFramer};
-use crate::codec::RxBuffer;
+use crate::codec::zaber::ZCommand;
 use crate::error::{hex, Error, Result};
 use crate::link::{HidLink, SerialLink, UsbLink};
+use crate::model::apt::{self, AptMachine, AptUnit};
+use crate::model::stage::{StageModel, StageModelConfig};
 use crate::model::superk::{BenchLaser, Handling, SuperKMachine, SuperKUnit};
+use crate::model::zaber::{self, ZaberAxes, ZaberMachine};
 
 /// A fault to inject into the handling of one request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -227,35 +229,39 @@ impl SerialDevice for FakeSuperK {
 
 // ------------------------------------------------------------------------------ APT
 
-/// One channel of a [`FakeApt`].
+/// One channel of a [`FakeApt`], as the machine left it after the last request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct FakeAptChannel {
-    /// Position in counts.
+    /// Position in counts (the position counter).
     pub position: i32,
     /// Homed since power-up.
     pub homed: bool,
 }
 
-/// A standalone APT controller (KDC101-like, dest 0x50): moves complete at once and send
-/// MOT_MOVE_COMPLETED (long form) / MOT_MOVE_HOMED.
+/// An APT controller: the [`AptMachine`] (a KDC101 at 0x50 for one channel; the rack at 0x11
+/// and its bays 0x21 + i as well) over a stage on a clock that jumps to the end of every
+/// motion, so moves complete at once and MOT_MOVE_COMPLETED (long form) / MOT_MOVE_HOMED /
+/// MOT_MOVE_STOPPED follow the request's own reply; with a queue of [`Fault`]s, one per
+/// request to the controller.
 #[derive(Debug)]
 pub struct FakeApt {
-    /// Address (0x50).
-    pub address: u8,
-    /// Channels by ident.
+    /// Each channel by ident (1..=n) after the last request: a read-back for tests.
     pub channels: BTreeMap<u8, FakeAptChannel>,
-    /// Hardware info returned for HW_REQ_INFO.
-    pub info: HwInfo,
     /// End of travel in counts (a hardware limit switch): a move beyond it stops there and
-    /// still reports MOT_MOVE_COMPLETED, as a real controller does. `None`: no end.
+    /// still reports MOT_MOVE_COMPLETED (with the limit bit), as a real controller does.
+    /// `None`: no end.
     pub max_position: Option<i32>,
-    /// Faults for the next requests ([`Fault::DropReply`] also drops completion messages).
+    /// Faults for the next requests ([`Fault::DropReply`] and [`Fault::CorruptReply`] also
+    /// hit the completion message of a motion they start).
     pub faults: VecDeque<Fault>,
     /// Cable in.
     pub connected: bool,
     /// Every request received, in order.
     pub requests: Vec<Message>,
-    rx: RxBuffer,
+    /// The machine and its stage.
+    pub machine: AptMachine,
+    /// The fake's clock.
+    pub now: Duration,
 }
 
 impl Default for FakeApt {
@@ -265,121 +271,84 @@ impl Default for FakeApt {
 }
 
 impl FakeApt {
-    /// One channel (ident 1), at 0, not homed.
+    /// One channel (ident 1), at 0, not homed: a KDC101 with a Z8 scale (34 554.96 counts/mm)
+    /// at 10 mm/s.
     pub fn new() -> Self {
-        FakeApt {
-            address: apt::USB_UNIT,
-            channels: BTreeMap::from([(1, FakeAptChannel::default())]),
-            info: HwInfo {
-                serial: 27_000_001,
-                model: "KDC101".into(),
-                hw_type: 16,
-                firmware: (3, 0, 10),
-                notes: "fake".into(),
-                hw_version: 1,
-                mod_state: 0,
-                channels: 1,
-            },
+        Self::with_channels(1)
+    }
+
+    /// `n` channels (idents 1..=n; a BBD202-like rack for n > 1), at 0, not homed.
+    pub fn with_channels(n: usize) -> Self {
+        let stage = StageModel::new(StageModelConfig {
+            axes: n,
+            travel_mm: (f64::NEG_INFINITY, f64::INFINITY),
+            start_mm: 0.0,
+            ..StageModelConfig::default()
+        });
+        let unit = AptUnit {
+            notes: "fake".into(),
+            ..AptUnit::default()
+        };
+        let mut fake = FakeApt {
+            channels: BTreeMap::new(),
             max_position: None,
             faults: VecDeque::new(),
             connected: true,
             requests: Vec::new(),
-            rx: RxBuffer::new(),
-        }
+            machine: AptMachine::new(unit, stage),
+            now: Duration::ZERO,
+        };
+        fake.read_back();
+        fake
     }
 
-    fn status(&self, ch: u8) -> DcStatus {
-        let c = self.channels.get(&ch).copied().unwrap_or_default();
-        DcStatus {
-            channel: u16::from(ch),
-            position: c.position,
-            velocity: 0,
-            status: 0x8000_0000 | if c.homed { apt::STATUS_HOMED } else { 0 },
-        }
-    }
-
-    fn handle(&mut self, m: &Message) -> Vec<Message> {
-        let to_host = |id: u16, body: Body| Message {
-            id,
-            dest: m.src,
-            src: m.dest,
-            body,
-        };
-        let chan_pos = |b: &Body| match b {
-            Body::Long(p) if p.len() == 6 => Some((
-                u16::from_le_bytes([p[0], p[1]]) as u8,
-                i32::from_le_bytes([p[2], p[3], p[4], p[5]]),
-            )),
-            _ => None,
-        };
-        match (m.id, &m.body) {
-            (id::HW_REQ_INFO, _) => {
-                vec![to_host(id::HW_GET_INFO, Body::Long(self.info.to_payload()))]
-            }
-            (id::MOT_MOVE_HOME, Body::Short(ch, _)) => {
-                let c = self.channels.entry(*ch).or_default();
-                c.position = 0;
-                c.homed = true;
-                vec![to_host(id::MOT_MOVE_HOMED, Body::Short(*ch, 0))]
-            }
-            (id::MOT_MOVE_ABSOLUTE | id::MOT_MOVE_RELATIVE, b) => match chan_pos(b) {
-                Some((ch, v)) => {
-                    let end = self.max_position.unwrap_or(i32::MAX);
-                    let c = self.channels.entry(ch).or_default();
-                    c.position = if m.id == id::MOT_MOVE_ABSOLUTE {
-                        v
-                    } else {
-                        c.position.wrapping_add(v)
-                    }
-                    .min(end);
-                    vec![to_host(
-                        id::MOT_MOVE_COMPLETED,
-                        Body::Long(self.status(ch).to_payload()),
-                    )]
-                }
-                None => vec![],
-            },
-            (id::MOT_MOVE_STOP, Body::Short(ch, _)) => {
-                vec![to_host(
-                    id::MOT_MOVE_STOPPED,
-                    Body::Long(self.status(*ch).to_payload()),
-                )]
-            }
-            (id::MOT_REQ_DCSTATUSUPDATE, Body::Short(ch, _)) => {
-                vec![to_host(
-                    id::MOT_GET_DCSTATUSUPDATE,
-                    Body::Long(self.status(*ch).to_payload()),
-                )]
-            }
-            _ => vec![],
-        }
+    fn read_back(&mut self) {
+        let stage = &self.machine.stage;
+        self.channels = (0..stage.axes())
+            .map(|axis| {
+                let ch = FakeAptChannel {
+                    position: self.machine.position(axis, self.now),
+                    homed: stage.homed(axis).unwrap_or(false),
+                };
+                (axis as u8 + 1, ch)
+            })
+            .collect();
     }
 }
 
 impl SerialDevice for FakeApt {
     fn receive(&mut self, bytes: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();
-        self.rx.push(bytes);
-        while let Some(frame) = self.rx.pop_frame::<AptFramer>() {
-            let Ok(m) = Message::decode(&frame) else {
-                continue;
-            };
+        let k = self.machine.counts_per_mm();
+        let end = self
+            .max_position
+            .map_or(f64::INFINITY, |c| f64::from(c) / k);
+        self.machine.stage.set_travel_mm((f64::NEG_INFINITY, end));
+        self.machine.push(bytes);
+        while let Some(m) = self.machine.next_request() {
             self.requests.push(m.clone());
-            if m.dest != self.address {
+            if !self.machine.addressed(&m) {
                 continue;
             }
-            let fault = self.faults.pop_front();
-            if fault == Some(Fault::Disconnect) {
-                self.connected = false;
-                return out;
-            }
-            let replies = self.handle(&m);
-            if fault != Some(Fault::DropReply) {
-                for r in replies {
-                    r.encode(&mut out).unwrap_or_default();
+            let handling = match self.faults.pop_front() {
+                Some(Fault::Disconnect) => {
+                    self.connected = false;
+                    self.machine.clear_input();
+                    break;
                 }
+                Some(Fault::Busy | Fault::Nack) => apt::Handling::Refuse,
+                Some(Fault::DropReply) => apt::Handling::DropReply,
+                Some(Fault::CorruptReply) => apt::Handling::CorruptReply,
+                Some(Fault::Pass | Fault::CrcError) | None => apt::Handling::Answer,
+            };
+            out.extend(self.machine.answer(&m, self.now, handling));
+            // Moves complete at once: the clock jumps to the end of the motion.
+            if let Some(t) = self.machine.stage.settles_at() {
+                self.now = self.now.max(t);
             }
+            out.extend(self.machine.tick(self.now));
         }
+        self.read_back();
         out
     }
     fn connected(&self) -> bool {
@@ -392,15 +361,20 @@ impl SerialDevice for FakeApt {
 /// One axis of a [`FakeZaber`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct FakeZaberAxis {
-    /// Position in microsteps.
+    /// Position in microsteps (a move gets there at once; BUSY lasts for the polls).
     pub position: i64,
-    /// Homed since power-up (else the `WR` warning shows).
+    /// Homed since power-up (else the `WR` warning shows): set when a homing's polls are
+    /// over, as the emulator sets it when the homing move ends.
     pub homed: bool,
     /// Polls left that still answer BUSY.
     pub busy_polls: u32,
+    /// The motion under way is a homing.
+    pub homing: bool,
 }
 
-/// A Zaber ASCII device: every motion reports BUSY for `busy_polls_per_move` polls, then IDLE.
+/// A Zaber ASCII device: the [`ZaberMachine`] over axes in microsteps on a clock of status
+/// polls (every motion reports BUSY for `busy_polls_per_move` polls, then IDLE), with a queue
+/// of [`Fault`]s, one per command to the device.
 #[derive(Debug)]
 pub struct FakeZaber {
     /// Device address.
@@ -409,114 +383,126 @@ pub struct FakeZaber {
     pub axes: Vec<FakeZaberAxis>,
     /// BUSY polls after each motion command.
     pub busy_polls_per_move: u32,
-    /// End of travel in microsteps (every axis): a move beyond it stops there and the axis
-    /// goes IDLE, as at a limit. `None`: no end.
+    /// A hardware limit (every axis), microsteps: a move beyond it stops there and the axis
+    /// goes IDLE short of its target. `None`: no limit.
     pub max_position: Option<i64>,
+    /// The axes' range, microsteps: a target outside is refused `BADDATA` (the emulator's
+    /// range is its stage's travel). `None`: any target.
+    pub range: Option<(i64, i64)>,
     /// Faults for the next requests.
     pub faults: VecDeque<Fault>,
     /// Cable in.
     pub connected: bool,
     /// Every command received, in order.
     pub requests: Vec<ZCommand>,
-    rx: RxBuffer,
+    machine: ZaberMachine,
+}
+
+/// The fake's axes as the machine sees them: microsteps on a clock of polls.
+struct PolledAxes<'a> {
+    axes: &'a mut [FakeZaberAxis],
+    busy_polls_per_move: u32,
+    max_position: Option<i64>,
+    range: Option<(i64, i64)>,
+}
+
+impl ZaberAxes for PolledAxes<'_> {
+    fn axes(&self) -> usize {
+        self.axes.len()
+    }
+    fn position(&self, axis: usize, _now: Duration) -> i64 {
+        self.axes[axis].position
+    }
+    fn busy(&self, axis: usize, _now: Duration) -> bool {
+        self.axes[axis].busy_polls > 0
+    }
+    fn homed(&self, axis: usize) -> bool {
+        self.axes[axis].homed
+    }
+    fn in_range(&self, _axis: usize, target: i64) -> bool {
+        self.range
+            .is_none_or(|(lo, hi)| (lo..=hi).contains(&target))
+    }
+    fn settle(&mut self, _now: Duration) {
+        for a in self
+            .axes
+            .iter_mut()
+            .filter(|a| a.busy_polls == 0 && a.homing)
+        {
+            a.homing = false;
+            a.homed = true;
+        }
+    }
+    fn home(&mut self, axis: usize, _now: Duration) {
+        let a = &mut self.axes[axis];
+        a.position = 0;
+        a.homed = false;
+        a.homing = true;
+        a.busy_polls = self.busy_polls_per_move;
+    }
+    fn move_to(&mut self, axis: usize, target: i64, _now: Duration) {
+        let a = &mut self.axes[axis];
+        a.position = target.min(self.max_position.unwrap_or(i64::MAX));
+        a.homing = false;
+        a.busy_polls = self.busy_polls_per_move;
+    }
+    fn stop(&mut self, axis: usize, _now: Duration) {
+        let a = &mut self.axes[axis];
+        a.homing = false;
+        a.busy_polls = 0;
+    }
+    fn polled(&mut self, axis: usize, _now: Duration) {
+        let a = &mut self.axes[axis];
+        a.busy_polls = a.busy_polls.saturating_sub(1);
+    }
 }
 
 impl FakeZaber {
-    /// Device 1 with `axes` axes at 0, not homed.
+    /// Device 1 with `axes` axes at 0, not homed, no range, no limit.
     pub fn new(axes: usize) -> Self {
         FakeZaber {
             device: 1,
             axes: vec![FakeZaberAxis::default(); axes],
             busy_polls_per_move: 2,
             max_position: None,
+            range: None,
             faults: VecDeque::new(),
             connected: true,
             requests: Vec::new(),
-            rx: RxBuffer::new(),
+            machine: ZaberMachine::new(1),
         }
-    }
-
-    fn handle(&mut self, c: &ZCommand) -> Reply {
-        let n = self.axes.len();
-        let mut reply = Reply {
-            device: self.device,
-            axis: c.axis,
-            flag: ReplyFlag::Ok,
-            status: AxisStatus::Idle,
-            warning: None,
-            data: "0".into(),
-        };
-        let Some(ax) = (c.axis as usize).checked_sub(1).filter(|&i| i < n) else {
-            reply.flag = ReplyFlag::Rejected;
-            reply.data = "BADAXIS".into();
-            return reply;
-        };
-        let busy = self.busy_polls_per_move;
-        let end = self.max_position.unwrap_or(i64::MAX);
-        let a = &mut self.axes[ax];
-        let words: Vec<&str> = c.text.split_whitespace().collect();
-        let arg = |i: usize| words.get(i).and_then(|w| w.parse::<i64>().ok());
-        match words.as_slice() {
-            [] => {}
-            ["home"] => {
-                a.position = 0;
-                a.homed = true;
-                a.busy_polls = busy;
-            }
-            ["move", "abs", _] | ["move", "rel", _] => match arg(2) {
-                Some(v) => {
-                    a.position = if words[1] == "abs" { v } else { a.position + v }.min(end);
-                    a.busy_polls = busy;
-                }
-                None => {
-                    reply.flag = ReplyFlag::Rejected;
-                    reply.data = "BADDATA".into();
-                }
-            },
-            ["get", "pos"] => reply.data = a.position.to_string(),
-            ["stop"] => a.busy_polls = 0,
-            _ => {
-                reply.flag = ReplyFlag::Rejected;
-                reply.data = "BADCOMMAND".into();
-            }
-        }
-        if a.busy_polls > 0 {
-            reply.status = AxisStatus::Busy;
-            if words.is_empty() {
-                a.busy_polls -= 1;
-            }
-        }
-        if !a.homed {
-            reply.warning = Some(Warning(*b"WR"));
-        }
-        reply
     }
 }
 
 impl SerialDevice for FakeZaber {
     fn receive(&mut self, bytes: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();
-        self.rx.push(bytes);
-        while let Some(line) = self.rx.pop_frame::<ZaberFramer>() {
-            let Ok(c) = ZCommand::parse(&line) else {
-                continue;
-            };
+        self.machine.device = self.device;
+        self.machine.push(bytes);
+        while let Some(c) = self.machine.next_request() {
             self.requests.push(c.clone());
-            if c.device != 0 && c.device != self.device {
+            if !self.machine.addressed(&c) {
                 continue;
             }
-            let fault = self.faults.pop_front();
-            if fault == Some(Fault::Disconnect) {
-                self.connected = false;
-                return out;
-            }
-            let mut wire = self.handle(&c).to_bytes();
-            match fault {
-                Some(Fault::DropReply) => continue,
-                Some(Fault::CorruptReply) => wire[0] = b'?',
-                _ => {}
-            }
-            out.extend(wire);
+            let handling = match self.faults.pop_front() {
+                Some(Fault::Disconnect) => {
+                    self.connected = false;
+                    self.machine.clear_input();
+                    return out;
+                }
+                Some(Fault::Busy | Fault::Nack) => zaber::Handling::Refuse,
+                Some(Fault::DropReply) => zaber::Handling::DropReply,
+                Some(Fault::CorruptReply) => zaber::Handling::CorruptReply,
+                Some(Fault::Pass | Fault::CrcError) | None => zaber::Handling::Answer,
+            };
+            let mut axes = PolledAxes {
+                axes: &mut self.axes,
+                busy_polls_per_move: self.busy_polls_per_move,
+                max_position: self.max_position,
+                range: self.range,
+            };
+            // The fake's clock is its polls: no time passes.
+            out.extend(self.machine.answer(&mut axes, &c, Duration::ZERO, handling));
         }
         out
     }

@@ -9,5 +9,12 @@
 //! `docs/protocols.md`.
 //!
 //! - [`superk`]: the SuperK EXTREME main module and the SELECT RF driver on NKT Interbus.
+//! - [`apt`]: a Thorlabs APT controller (a K-cube, or a rack with bays) over [`stage`].
+//! - [`zaber`]: a Zaber ASCII device over axes in microsteps ([`stage`] for the emulator).
+//! - [`stage`]: the translation stage the motion controllers drive: positions in mm, moves
+//!   that take distance / velocity, homing, stop, completion events.
 
+pub mod apt;
+pub mod stage;
 pub mod superk;
+pub mod zaber;

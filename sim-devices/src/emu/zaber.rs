@@ -1,5 +1,6 @@
 //! Zaber ASCII emulator over the simulated stage ([`super::stage::StageModel`])
-//! (`docs/protocols.md` C).
+//! (`docs/protocols.md` C): the drivers' Zaber machine (`allphotons_drivers::model::zaber`),
+//! the one the drivers' `FakeZaber` runs, here on the emulator's clock and fault plan.
 //!
 //! Device 1 (or the broadcast address 0) with axes 1..=n; axis 0 addresses the whole device.
 //! Served: the empty command (a status poll), `home`, `move abs N`, `move rel N`, `stop`,
@@ -10,13 +11,13 @@
 
 use std::time::Duration;
 
-use allphotons_drivers::codec::zaber::{
-    lrc, AxisStatus, Reply, ReplyFlag, Warning, ZCommand, ZaberFramer,
-};
-use allphotons_drivers::codec::RxBuffer;
+use allphotons_drivers::model::zaber::{Handling, StageAxes, ZaberMachine};
 
 use super::stage::StageModel;
 use super::{Fault, Faults, Output, Protocol};
+
+#[cfg(test)]
+use allphotons_drivers::codec::zaber::Reply;
 
 /// Device parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -36,120 +37,25 @@ impl Default for ZaberConfig {
     }
 }
 
-fn reject(why: &str, reply: &mut Reply) {
-    reply.flag = ReplyFlag::Rejected;
-    reply.data = why.into();
-}
-
-/// The Zaber ASCII emulator.
+/// The Zaber ASCII emulator: the drivers' [`ZaberMachine`] over the stage on the emulator's
+/// clock, with the emulator's fault plan.
 #[derive(Debug)]
 pub struct ZaberEmulator {
-    cfg: ZaberConfig,
-    stage: StageModel,
+    machine: ZaberMachine,
+    axes: StageAxes,
     faults: Faults,
-    rx: RxBuffer,
 }
 
 impl ZaberEmulator {
     /// An emulator driving `stage` (keep a clone to watch it), with `faults`.
     pub fn new(cfg: ZaberConfig, stage: StageModel, faults: Faults) -> Self {
         ZaberEmulator {
-            cfg,
-            stage,
-            faults,
-            rx: RxBuffer::new(),
-        }
-    }
-
-    fn steps(&self, mm: f64) -> i64 {
-        (mm * self.cfg.microsteps_per_mm).round() as i64
-    }
-
-    fn handle(&mut self, c: &ZCommand, now: Duration) -> Reply {
-        let n = self.stage.axes();
-        let mut reply = Reply {
-            device: self.cfg.device,
-            axis: c.axis,
-            flag: ReplyFlag::Ok,
-            status: AxisStatus::Idle,
-            warning: None,
-            data: "0".into(),
-        };
-        let axes: Vec<usize> = match c.axis {
-            0 => (0..n).collect(),
-            a if usize::from(a) <= n => vec![usize::from(a) - 1],
-            _ => {
-                reply.flag = ReplyFlag::Rejected;
-                reply.data = "BADAXIS".into();
-                return reply;
-            }
-        };
-        let words: Vec<&str> = c.text.split_whitespace().collect();
-        let (lo, hi) = self.stage.config().travel_mm;
-        match words.as_slice() {
-            [] | ["warnings"] => {}
-            ["home"] => axes.iter().for_each(|&a| {
-                let _ = self.stage.home(a, now);
-            }),
-            ["stop"] | ["estop"] => axes.iter().for_each(|&a| {
-                let _ = self.stage.stop(a, now);
-            }),
-            ["get", "pos"] => {
-                let pos: Vec<String> = axes
-                    .iter()
-                    .map(|&a| {
-                        self.steps(self.stage.position_mm(a, now).unwrap_or(0.0))
-                            .to_string()
-                    })
-                    .collect();
-                reply.data = pos.join(" ");
-            }
-            ["move", how @ ("abs" | "rel"), v] if axes.len() == 1 => match v.parse::<i64>() {
-                Ok(v) => {
-                    let a = axes[0];
-                    let mm = v as f64 / self.cfg.microsteps_per_mm;
-                    let here = self.stage.position_mm(a, now).unwrap_or(0.0);
-                    let target = if *how == "abs" { mm } else { here + mm };
-                    if target < lo || target > hi {
-                        reject("BADDATA", &mut reply);
-                    } else {
-                        let _ = self.stage.move_to(a, target, now);
-                    }
-                }
-                Err(_) => reject("BADDATA", &mut reply),
+            machine: ZaberMachine::new(cfg.device),
+            axes: StageAxes {
+                stage,
+                microsteps_per_mm: cfg.microsteps_per_mm,
             },
-            ["move", ..] if axes.len() != 1 => reject("BADAXIS", &mut reply),
-            _ => reject("BADCOMMAND", &mut reply),
-        }
-        let busy = axes
-            .iter()
-            .any(|&a| self.stage.moving(a, now).ok().flatten().is_some());
-        if busy {
-            reply.status = AxisStatus::Busy;
-        }
-        let unhomed = axes.iter().any(|&a| !self.stage.homed(a).unwrap_or(false));
-        if unhomed {
-            reply.warning = Some(Warning(*b"WR"));
-        }
-        if words == ["warnings"] {
-            reply.data = if unhomed { "01 WR".into() } else { "00".into() };
-        }
-        reply
-    }
-
-    fn wire(reply: &Reply, fault: Option<Fault>) -> Vec<u8> {
-        let b = reply.to_bytes();
-        match fault {
-            Some(Fault::DropReply) => Vec::new(),
-            Some(Fault::CorruptReply) => {
-                // A checksum that does not match the body (C: optional `:CC`, LRC).
-                let body = &b[1..b.len() - 2];
-                let bad = lrc(body) ^ 0x01;
-                let mut v = b[..b.len() - 2].to_vec();
-                v.extend(format!(":{bad:02X}\r\n").bytes());
-                v
-            }
-            _ => b,
+            faults,
         }
     }
 }
@@ -161,42 +67,31 @@ impl Protocol for ZaberEmulator {
 
     fn receive(&mut self, bytes: &[u8], now: Duration) -> Output {
         let mut out = Output::default();
-        // Settle motions that have ended, so a poll after the end says homed.
-        self.stage.completions(now);
-        self.rx.push(bytes);
-        while let Some(line) = self.rx.pop_frame::<ZaberFramer>() {
-            let Ok(c) = ZCommand::parse(&line) else {
-                continue;
-            };
-            if c.device != 0 && c.device != self.cfg.device {
+        self.machine.push(bytes);
+        while let Some(c) = self.machine.next_request() {
+            if !self.machine.addressed(&c) {
                 continue;
             }
             let fault = self.faults.take();
             if !out.apply(fault) {
-                self.rx.clear();
+                self.machine.clear_input();
                 break;
             }
-            let reply = if matches!(fault, Some(Fault::Busy | Fault::Nack)) {
-                // Not carried out: "the command cannot be processed right now" [I].
-                Reply {
-                    device: self.cfg.device,
-                    axis: c.axis,
-                    flag: ReplyFlag::Rejected,
-                    status: AxisStatus::Busy,
-                    warning: None,
-                    data: "AGAIN".into(),
-                }
-            } else {
-                self.handle(&c, now)
+            let handling = match fault {
+                Some(Fault::Busy | Fault::Nack) => Handling::Refuse,
+                Some(Fault::DropReply) => Handling::DropReply,
+                Some(Fault::CorruptReply) => Handling::CorruptReply,
+                _ => Handling::Answer,
             };
-            out.bytes.extend(Self::wire(&reply, fault));
+            out.bytes
+                .extend(self.machine.answer(&mut self.axes, &c, now, handling));
         }
         out
     }
 
     fn tick(&mut self, now: Duration) -> Vec<u8> {
         // Completion is polled in ASCII; ended motions only update the homed state.
-        self.stage.completions(now);
+        self.axes.stage.completions(now);
         Vec::new()
     }
 }
