@@ -251,6 +251,8 @@ pub struct FakeApt {
     /// still reports MOT_MOVE_COMPLETED (with the limit bit), as a real controller does.
     /// `None`: no end.
     pub max_position: Option<i32>,
+    /// The other end of travel in counts, as [`FakeApt::max_position`]. `None`: no end.
+    pub min_position: Option<i32>,
     /// Faults for the next requests ([`Fault::DropReply`] and [`Fault::CorruptReply`] also
     /// hit the completion message of a motion they start).
     pub faults: VecDeque<Fault>,
@@ -279,19 +281,25 @@ impl FakeApt {
 
     /// `n` channels (idents 1..=n; a BBD202-like rack for n > 1), at 0, not homed.
     pub fn with_channels(n: usize) -> Self {
+        let unit = AptUnit {
+            notes: "fake".into(),
+            ..AptUnit::default()
+        };
+        Self::with_unit(unit, n)
+    }
+
+    /// A controller of `unit` with `n` channels at 0 (at 10 mm/s), not homed.
+    pub fn with_unit(unit: AptUnit, n: usize) -> Self {
         let stage = StageModel::new(StageModelConfig {
             axes: n,
             travel_mm: (f64::NEG_INFINITY, f64::INFINITY),
             start_mm: 0.0,
             ..StageModelConfig::default()
         });
-        let unit = AptUnit {
-            notes: "fake".into(),
-            ..AptUnit::default()
-        };
         let mut fake = FakeApt {
             channels: BTreeMap::new(),
             max_position: None,
+            min_position: None,
             faults: VecDeque::new(),
             connected: true,
             requests: Vec::new(),

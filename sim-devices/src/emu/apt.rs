@@ -725,4 +725,136 @@ mod tests {
             .collect();
         assert_eq!(from, [(0x11, 1), (0x11, 2)]);
     }
+
+    /// The fake the drivers are tested against and this emulator are one machine: the same
+    /// messages to the unit, the rack and the bays, with faults, limits, homing, a disabled
+    /// channel and update messages, get the same bytes back, the emulator on its clock at the
+    /// times the fake's clock jumps to.
+    #[test]
+    fn the_drivers_fake_and_the_emulator_answer_every_message_alike() {
+        use allphotons_drivers::model::apt::AptUnit;
+        use allphotons_drivers::testing::{FakeApt, Fault as FakeFault, SerialDevice};
+        let stage = StageModel::new(StageModelConfig {
+            axes: 2,
+            start_mm: 0.0,
+            ..StageModelConfig::default()
+        });
+        let faults = Faults::none();
+        let mut e = AptEmulator::new(AptConfig::default(), stage.clone(), faults.clone());
+        let mut fake = FakeApt::with_unit(AptUnit::default(), 2);
+        // The emulator's travel, 0-50 mm, as limit switches in counts.
+        fake.min_position = Some(0);
+        fake.max_position = Some(1_727_748);
+        type Step = (&'static str, Option<(Fault, FakeFault)>);
+        let script: Vec<Step> = vec![
+            ("05 00 00 00 50 01", None),
+            ("05 00 00 00 11 01", None),
+            ("60 00 01 00 11 01", None),
+            ("60 00 02 00 11 01", None),
+            ("29 04 01 00 21 01", None),
+            // Home axis 1 at 0x50 (already at 0: homed at once), then 10 mm on bay 0x22.
+            ("43 04 01 00 50 01", None),
+            ("53 04 06 00 A2 01 01 00 CE 45 05 00", None),
+            ("90 04 01 00 22 01", None),
+            // Axis 2 through the rack, velocity move up: stops at the 50 mm limit.
+            ("57 04 02 02 11 01", None),
+            ("80 04 02 00 11 01", None),
+            ("29 04 02 00 11 01", None),
+            // Parameters: 5 mm/s set and read back, a 1 mm relative move at that speed.
+            (
+                "13 04 0E 00 D0 01 01 00 00 00 00 00 24 00 00 00 30 B1 11 00",
+                None,
+            ),
+            ("14 04 01 00 50 01", None),
+            ("48 04 06 00 D0 01 01 00 FB 86 00 00", None),
+            ("11 04 01 00 50 01", None),
+            // A disabled bay ignores homing; enabled again it homes.
+            ("10 02 01 02 21 01", None),
+            ("11 02 01 00 21 01", None),
+            ("43 04 01 00 21 01", None),
+            ("29 04 01 00 21 01", None),
+            ("10 02 01 01 21 01", None),
+            ("43 04 01 00 21 01", None),
+            // A counter offset, read back (the homings at the end clear it).
+            ("10 04 06 00 D0 01 01 00 E8 03 00 00", None),
+            ("11 04 01 00 50 01", None),
+            // A jog step down on bay 0x22, then a stop.
+            ("6A 04 01 01 22 01", None),
+            ("65 04 01 02 22 01", None),
+            ("41 04 01 00 22 01", None),
+            // Unknown messages, a missing bay and channel: no answer.
+            ("77 77 01 00 50 01", None),
+            ("29 04 01 00 23 01", None),
+            ("29 04 03 00 11 01", None),
+            // Faults: an error report instead of a status; a move whose reply and completion
+            // are lost; a damaged status reply.
+            ("29 04 01 00 50 01", Some((Fault::Busy, FakeFault::Busy))),
+            (
+                "53 04 06 00 D0 01 01 00 9B 8B 0A 00",
+                Some((Fault::DropReply, FakeFault::DropReply)),
+            ),
+            (
+                "90 04 01 00 50 01",
+                Some((Fault::CorruptReply, FakeFault::CorruptReply)),
+            ),
+            ("90 04 01 00 50 01", None),
+            // Update messages from 0x50 while a homing runs, then off.
+            ("11 00 00 00 50 01", None),
+            ("43 04 01 00 50 01", None),
+            ("12 00 00 00 50 01", None),
+            ("43 04 01 00 50 01", None),
+        ];
+        let mut replies = Vec::new();
+        for (i, (req, fault)) in script.iter().enumerate() {
+            if let Some((emu_fault, fake_fault)) = fault {
+                faults.next(*emu_fault);
+                fake.faults.push_back(*fake_fault);
+            }
+            let t0 = fake.now;
+            let faked = fake.receive(&hx(req));
+            let mut emulated = e.receive(&hx(req), t0).bytes;
+            emulated.extend(e.tick(fake.now));
+            assert_eq!(faked, emulated, "request {i}: {req}");
+            replies.push(faked);
+        }
+        // The script went through motions that took time on the emulator's clock.
+        let ids = |i: usize| {
+            decode_all(&replies[i])
+                .iter()
+                .map(|m| m.id)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(ids(6), [id::MOT_MOVE_COMPLETED]);
+        let Body::Long(p) = &decode_all(&replies[8])[0].body else {
+            panic!("{:?}", replies[8])
+        };
+        let at_limit = DcStatus::from_payload(p).unwrap();
+        assert_eq!(at_limit.position, 1_727_748);
+        assert_ne!(at_limit.status & apt::STATUS_HW_LIMIT, 0);
+        assert_eq!(
+            ids(17),
+            Vec::<u16>::new(),
+            "a disabled channel does not home"
+        );
+        assert_eq!(ids(20), [id::MOT_MOVE_HOMED]);
+        assert_eq!(ids(24), [id::MOT_MOVE_STOPPED]);
+        assert_eq!(ids(29), [id::HW_RESPONSE]);
+        assert!(replies[30].is_empty());
+        assert_eq!(
+            ids(34),
+            [id::MOT_MOVE_HOMED, id::MOT_GET_DCSTATUSUPDATE],
+            "the completion, then the update due"
+        );
+        assert_eq!(ids(36), [id::MOT_MOVE_HOMED]);
+        assert!(fake.now > S(5.0), "{:?}", fake.now);
+        for axis in 0..2 {
+            let mm = stage.position_mm(axis, fake.now).unwrap();
+            assert_eq!(
+                fake.channels[&(axis as u8 + 1)].position,
+                (mm * 34_554.96).round() as i32,
+                "axis {axis}"
+            );
+        }
+        assert!((stage.position_mm(1, fake.now).unwrap() - 49.9).abs() < 1e-4);
+    }
 }

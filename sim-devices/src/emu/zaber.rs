@@ -199,4 +199,101 @@ mod tests {
         faults.next(Fault::Disconnect);
         assert!(e.receive(b"/1 1\n", S(3.0)).disconnect);
     }
+
+    /// The fake the drivers are tested against and this emulator are one machine: the same
+    /// commands, with faults, rejections, the range, homing and stops, get the same bytes
+    /// back, the emulator polled at times within and after each motion, the fake on its clock
+    /// of one BUSY poll per motion.
+    #[test]
+    fn the_drivers_fake_and_the_emulator_answer_every_command_alike() {
+        use allphotons_drivers::testing::{FakeZaber, Fault as FakeFault, SerialDevice};
+        let (mut e, stage, faults) = emu();
+        let mut fake = FakeZaber::new(2);
+        fake.busy_polls_per_move = 1;
+        // The emulator's stage: 0-50 mm, both axes powered up at 5 mm.
+        fake.range = Some((0, 1_049_868));
+        for a in &mut fake.axes {
+            a.position = 104_987;
+        }
+        type Step = (&'static str, f64, Option<(Fault, FakeFault)>);
+        let script: Vec<Step> = vec![
+            ("/1 1\n", 0.0, None),
+            ("/1 1 home\n", 0.0, None),
+            ("/1 1\n", 0.1, None),
+            ("/1 1\n", 0.6, None),
+            ("/1 1 get pos\n", 0.6, None),
+            // 10 mm at 10 mm/s: BUSY at 1.0 s, IDLE at 1.7 s.
+            ("/1 1 move abs 209974\r\n", 0.6, None),
+            ("/1 1\n", 1.0, None),
+            ("/1 1\n", 1.7, None),
+            ("/1 1 get pos\n", 1.7, None),
+            ("/1 1 move rel 20997\n", 1.7, None),
+            ("/1 1\n", 1.75, None),
+            ("/1 1\n", 1.9, None),
+            ("/1 1 get pos\n", 1.9, None),
+            // The range: beyond it is refused and nothing moves; its end is a target (39 mm: 3.9 s).
+            ("/1 1 move abs 1049869\n", 2.0, None),
+            ("/1 1 move abs 1049868\n", 2.0, None),
+            ("/1 1\n", 2.5, None),
+            ("/1 1 move rel -99999999\n", 6.0, None),
+            ("/1 1 move abs x\n", 6.0, None),
+            ("/1 1 fly\n", 6.0, None),
+            ("/1 3 home\n", 6.0, None),
+            ("/1 0 move abs 5\n", 6.0, None),
+            ("/1 0 get pos\n", 6.0, None),
+            ("/1 2 warnings\n", 6.0, None),
+            ("/1 1 warnings\n", 6.0, None),
+            ("/2 1\n", 6.0, None),
+            ("garbage\n", 6.0, None),
+            ("/0 1\n", 6.0, None),
+            // A homing stopped halfway leaves no reference.
+            ("/1 2 home\n", 6.0, None),
+            ("/1 2 stop\n", 6.1, None),
+            ("/1 2\n", 6.2, None),
+            ("/1 2 home\n", 6.2, None),
+            ("/1 0 estop\n", 6.3, None),
+            ("/1 0\n", 6.4, None),
+            // Faults: refused and not carried out; a lost reply; a damaged checksum.
+            ("/1 2 home\n", 7.0, Some((Fault::Busy, FakeFault::Busy))),
+            ("/1 2\n", 7.0, None),
+            (
+                "/1 1 get pos\n",
+                7.0,
+                Some((Fault::DropReply, FakeFault::DropReply)),
+            ),
+            (
+                "/1 1\n",
+                7.0,
+                Some((Fault::CorruptReply, FakeFault::CorruptReply)),
+            ),
+            ("/1 1 get pos\n", 7.0, Some((Fault::Nack, FakeFault::Nack))),
+            ("/1 1 get pos\n", 7.0, None),
+        ];
+        let mut replies = Vec::new();
+        for (i, (line, t, fault)) in script.iter().enumerate() {
+            if let Some((emu_fault, fake_fault)) = fault {
+                faults.next(*emu_fault);
+                fake.faults.push_back(*fake_fault);
+            }
+            let emulated = send(&mut e, line, *t);
+            let faked = String::from_utf8(fake.receive(line.as_bytes())).unwrap();
+            assert_eq!(faked, emulated, "command {i}: {line:?} at {t} s");
+            replies.push(faked);
+        }
+        // The script's replies are the ones the protocol gives (C), not two alike mistakes.
+        assert_eq!(replies[2], "@01 1 OK BUSY WR 0\r\n");
+        assert_eq!(replies[3], "@01 1 OK IDLE -- 0\r\n");
+        assert_eq!(replies[12], "@01 1 OK IDLE -- 230971\r\n");
+        assert_eq!(replies[13], "@01 1 RJ IDLE -- BADDATA\r\n");
+        assert_eq!(replies[14], "@01 1 OK BUSY -- 0\r\n");
+        assert_eq!(replies[21], "@01 0 OK IDLE WR 1049868 104987\r\n");
+        assert_eq!(replies[24], "");
+        assert_eq!(replies[29], "@01 2 OK IDLE WR 0\r\n");
+        assert_eq!(replies[33], "@01 2 RJ BUSY -- AGAIN\r\n");
+        assert_eq!(replies[34], "@01 2 OK IDLE WR 0\r\n");
+        assert!(Reply::decode(replies[36].as_bytes()).is_err());
+        assert_eq!(replies[38], "@01 1 OK IDLE -- 1049868\r\n");
+        assert!(!stage.homed(1).unwrap() && !fake.axes[1].homed);
+        assert!(stage.homed(0).unwrap() && fake.axes[0].homed);
+    }
 }
