@@ -1,4 +1,7 @@
-//! A simulated multi-axis translation stage behind the `drivers` crate's `Stage` trait.
+//! A simulated multi-axis translation stage behind the `drivers` crate's `Stage` trait: the
+//! drivers' stage model (`allphotons_drivers::model::stage`, the one the APT and Zaber
+//! emulators and fakes drive) on a real-time clock, with soft limits and the homing
+//! requirement on top.
 //!
 //! Each axis has soft limits, a homing requirement, and a trapezoidal velocity profile
 //! (acceleration `a` up to the velocity `v`, cruise, deceleration), so a move of `D` mm takes
@@ -17,10 +20,12 @@
 //! carriage position through it at the time of every frame, and tests read it while the stage
 //! itself has moved to the daemon's device thread.
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use allphotons_drivers::device::{Instrument, SoftLimits, Stage};
+use allphotons_drivers::model::stage::{self, AxisMechanics, StageModel};
 use allphotons_drivers::{Error, Result};
 
 /// One axis.
@@ -55,33 +60,31 @@ impl AxisConfig {
 
     /// Duration of a move of `distance_mm` (trapezoidal profile; see the module docs), s.
     pub fn move_time_s(&self, distance_mm: f64) -> f64 {
-        let d = distance_mm.abs();
-        let (v, a) = (self.velocity_mm_s, self.acceleration_mm_s2);
-        if d >= v * v / a {
-            d / v + v / a
-        } else {
-            2.0 * (d / a).sqrt()
-        }
+        stage::move_time_s(
+            distance_mm,
+            self.velocity_mm_s,
+            Some(self.acceleration_mm_s2),
+        )
     }
 
     /// Distance covered `t` seconds into a move of `distance_mm` (clamped to the move).
+    #[cfg(test)]
     fn covered(&self, distance_mm: f64, t: f64) -> f64 {
-        let d = distance_mm.abs();
-        let a = self.acceleration_mm_s2;
-        let total = self.move_time_s(d);
-        let t = t.clamp(0.0, total);
-        // Peak speed: the cruise velocity, or lower on a short (triangular) move.
-        let vp = self.velocity_mm_s.min((d * a).sqrt());
-        let ta = vp / a;
-        let s = if t <= ta {
-            0.5 * a * t * t
-        } else if t <= total - ta {
-            0.5 * a * ta * ta + vp * (t - ta)
-        } else {
-            let r = total - t;
-            d - 0.5 * a * r * r
-        };
-        s.min(d) * distance_mm.signum()
+        stage::covered_mm(
+            distance_mm,
+            t,
+            self.velocity_mm_s,
+            Some(self.acceleration_mm_s2),
+        )
+    }
+
+    fn mechanics(&self) -> AxisMechanics {
+        AxisMechanics {
+            velocity_mm_s: self.velocity_mm_s,
+            acceleration_mm_s2: Some(self.acceleration_mm_s2),
+            home_mm: self.home_mm,
+            start_mm: self.power_up_mm,
+        }
     }
 
     fn validate(&self, axis: usize) -> Result<()> {
@@ -110,101 +113,46 @@ impl AxisConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy)]
-struct Motion {
-    from: f64,
-    to: f64,
-    started: Instant,
-    duration: Duration,
-    /// A homing move: the axis counts as homed once it ends.
-    homing: bool,
-}
-
-#[derive(Debug)]
-struct AxisState {
-    config: AxisConfig,
-    homed: bool,
-    /// Position when idle (or where the current move started from).
-    position: f64,
-    motion: Option<Motion>,
-}
-
-impl AxisState {
-    /// Where the carriage is at `now`; finishes a move that has ended.
-    fn settle(&mut self, now: Instant) -> f64 {
-        if let Some(m) = self.motion {
-            let t = now.saturating_duration_since(m.started);
-            if t >= m.duration {
-                self.finish(m);
-            } else {
-                return m.from + self.config.covered(m.to - m.from, t.as_secs_f64());
-            }
-        }
-        self.position
-    }
-
-    fn finish(&mut self, m: Motion) {
-        self.position = m.to;
-        self.motion = None;
-        self.homed |= m.homing;
-    }
-
-    fn start(&mut self, target: f64, homing: bool) {
-        let now = Instant::now();
-        let here = self.settle(now);
-        self.position = here;
-        self.motion = Some(Motion {
-            from: here,
-            to: target,
-            started: now,
-            duration: Duration::from_secs_f64(self.config.move_time_s(target - here)),
-            homing,
-        });
-    }
-}
-
-#[derive(Debug)]
-struct StageState {
-    axes: Vec<AxisState>,
-    moves_started: u64,
-}
-
 /// Shared view of a simulated stage's state; cloning shares it.
 #[derive(Debug, Clone)]
-pub struct StageHandle(Arc<Mutex<StageState>>);
+pub struct StageHandle {
+    model: StageModel,
+    /// The model's clock: time since the stage was made.
+    epoch: Instant,
+    moves_started: Arc<AtomicU64>,
+}
 
 impl StageHandle {
-    fn lock(&self) -> MutexGuard<'_, StageState> {
-        // A panicked holder leaves plain numbers behind; they are still the state.
-        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    fn now(&self) -> Duration {
+        self.epoch.elapsed()
     }
 
     /// Where every axis is now, mm.
     pub fn positions(&self) -> Vec<f64> {
-        let now = Instant::now();
-        self.lock().axes.iter_mut().map(|a| a.settle(now)).collect()
+        let now = self.now();
+        (0..self.model.axes())
+            .map(|a| self.model.settle(a, now).unwrap_or(f64::NAN))
+            .collect()
     }
 
     /// Whether any axis is moving now.
     pub fn moving(&self) -> bool {
-        let now = Instant::now();
-        let mut s = self.lock();
-        s.axes.iter_mut().any(|a| {
-            a.settle(now);
-            a.motion.is_some()
-        })
+        let now = self.now();
+        (0..self.model.axes()).any(|a| self.model.moving(a, now).ok().flatten().is_some())
     }
 
     /// Moves started so far (homing included), for tests that check nothing was sent.
     pub fn moves_started(&self) -> u64 {
-        self.lock().moves_started
+        self.moves_started.load(Ordering::Relaxed)
     }
 }
 
-/// The simulated stage.
+/// The simulated stage: the drivers' stage model on a real-time clock, with soft limits and
+/// the homing requirement of a controller after power-up.
 #[derive(Debug)]
 pub struct SimStage {
     state: StageHandle,
+    axes: Vec<AxisConfig>,
 }
 
 impl SimStage {
@@ -218,20 +166,16 @@ impl SimStage {
         for (i, a) in axes.iter().enumerate() {
             a.validate(i)?;
         }
-        let axes = axes
-            .into_iter()
-            .map(|config| AxisState {
-                config,
-                homed: false,
-                position: config.power_up_mm,
-                motion: None,
-            })
-            .collect();
+        let mechanics: Vec<AxisMechanics> = axes.iter().map(AxisConfig::mechanics).collect();
+        // No mechanical end: the soft limits, checked before a move starts, bound it.
+        let model = StageModel::with_axes((f64::NEG_INFINITY, f64::INFINITY), &mechanics);
         Ok(Self {
-            state: StageHandle(Arc::new(Mutex::new(StageState {
-                axes,
-                moves_started: 0,
-            }))),
+            state: StageHandle {
+                model,
+                epoch: Instant::now(),
+                moves_started: Arc::new(AtomicU64::new(0)),
+            },
+            axes,
         })
     }
 
@@ -245,48 +189,45 @@ impl SimStage {
         self.state.clone()
     }
 
-    fn check_axis(&self, s: &StageState, axis: usize) -> Result<()> {
-        if axis < s.axes.len() {
+    fn check_axis(&self, axis: usize) -> Result<()> {
+        if axis < self.axes.len() {
             Ok(())
         } else {
             Err(Error::out_of_range(
                 "stage axis",
                 axis as f64,
                 0.0,
-                (s.axes.len() - 1) as f64,
+                (self.axes.len() - 1) as f64,
             ))
         }
     }
 
     fn start_move(&mut self, axis: usize, target: impl FnOnce(f64) -> f64) -> Result<()> {
-        let mut s = self.state.lock();
-        self.check_axis(&s, axis)?;
-        let ax = &mut s.axes[axis];
-        let here = ax.settle(Instant::now());
-        if !ax.homed {
+        self.check_axis(axis)?;
+        let model = &self.state.model;
+        let now = self.state.now();
+        let here = model.settle(axis, now)?;
+        if !model.homed(axis)? {
             return Err(Error::Rejected {
                 reason: format!("stage axis {axis} is not homed; home it first (and wait for the homing move to end)"),
             });
         }
         let to = target(here);
-        ax.config.limits.check(axis, to)?;
-        ax.start(to, false);
-        s.moves_started += 1;
+        self.axes[axis].limits.check(axis, to)?;
+        model.move_to(axis, to, now)?;
+        self.state.moves_started.fetch_add(1, Ordering::Relaxed);
         Ok(())
     }
 
     /// Waits for the motion of `axis` to end (at most `timeout`); returns the position.
     fn wait(&mut self, axis: usize, timeout: Duration) -> Result<f64> {
-        let remaining = {
-            let mut s = self.state.lock();
-            self.check_axis(&s, axis)?;
-            let now = Instant::now();
-            let ax = &mut s.axes[axis];
-            ax.settle(now);
-            ax.motion
-                .map(|m| (m.started + m.duration).saturating_duration_since(now))
-        };
-        if let Some(r) = remaining {
+        self.check_axis(axis)?;
+        let model = &self.state.model;
+        let now = self.state.now();
+        model.settle(axis, now)?;
+        let end = model.motion_end(axis)?;
+        if let Some(end) = end {
+            let r = end.saturating_sub(now);
             if r > timeout {
                 std::thread::sleep(timeout);
                 return Err(Error::Timeout {
@@ -296,37 +237,25 @@ impl SimStage {
             }
             std::thread::sleep(r);
         }
-        let mut s = self.state.lock();
-        let ax = &mut s.axes[axis];
-        // The sleep may end a hair early on some clocks: the move is over, settle it.
-        if let Some(m) = ax.motion {
-            ax.finish(m);
-        }
-        Ok(ax.position)
+        // The sleep may end a hair early on some clocks: the move is over, settle it there.
+        model.settle(axis, end.map_or(now, |e| e.max(self.state.now())))
     }
 }
 
 impl Stage for SimStage {
     fn axes(&self) -> usize {
-        self.state.lock().axes.len()
+        self.axes.len()
     }
 
     fn limits(&self, axis: usize) -> Result<SoftLimits> {
-        let s = self.state.lock();
-        self.check_axis(&s, axis)?;
-        Ok(s.axes[axis].config.limits)
+        self.check_axis(axis)?;
+        Ok(self.axes[axis].limits)
     }
 
     fn home(&mut self, axis: usize, timeout: Duration) -> Result<()> {
-        {
-            let mut s = self.state.lock();
-            self.check_axis(&s, axis)?;
-            let ax = &mut s.axes[axis];
-            let home = ax.config.home_mm;
-            ax.homed = false;
-            ax.start(home, true);
-            s.moves_started += 1;
-        }
+        self.check_axis(axis)?;
+        self.state.model.home(axis, self.state.now())?;
+        self.state.moves_started.fetch_add(1, Ordering::Relaxed);
         self.wait(axis, timeout).map(|_| ())
     }
 
@@ -343,19 +272,16 @@ impl Stage for SimStage {
     }
 
     fn position(&mut self, axis: usize) -> Result<f64> {
-        let mut s = self.state.lock();
-        self.check_axis(&s, axis)?;
-        Ok(s.axes[axis].settle(Instant::now()))
+        self.check_axis(axis)?;
+        self.state.model.settle(axis, self.state.now())
     }
 
     fn stop(&mut self, axis: usize) -> Result<()> {
-        let mut s = self.state.lock();
-        self.check_axis(&s, axis)?;
-        let ax = &mut s.axes[axis];
+        self.check_axis(axis)?;
         // A stopped homing move leaves the axis un-homed.
-        ax.position = ax.settle(Instant::now());
-        ax.motion = None;
-        Ok(())
+        let now = self.state.now();
+        self.state.model.stop(axis, now)?;
+        self.state.model.settle(axis, now).map(|_| ())
     }
 }
 

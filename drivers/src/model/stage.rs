@@ -9,6 +9,13 @@
 //! [`StageModel`] shares it, so a test can watch the stage an emulator drives.
 //!
 //! The protocol machines convert mm to their device units; the model knows only mm.
+//!
+//! The simulated rig's stage (`allphotons_sim_devices::stage::SimStage`, behind the drivers'
+//! `Stage` trait) is this model too, on a real-time clock, with per-axis mechanics
+//! ([`StageModel::with_axes`]): a trapezoidal velocity profile (acceleration `a` up to the
+//! velocity `v`, cruise, deceleration), so a move of `D` mm takes `D / v + v / a` seconds when
+//! it reaches cruise speed (`D >= v^2 / a`) and `2 sqrt(D / a)` otherwise
+//! ([`move_time_s`]). Without an acceleration a move runs at `v` throughout (`D / v`).
 
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -29,6 +36,61 @@ pub struct StageModelConfig {
     pub start_mm: f64,
 }
 
+/// One axis's own mechanics ([`StageModel::with_axes`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisMechanics {
+    /// Cruise velocity, mm/s (> 0).
+    pub velocity_mm_s: f64,
+    /// Acceleration and deceleration, mm/s^2; `None`: the velocity at once.
+    pub acceleration_mm_s2: Option<f64>,
+    /// Where homing takes the axis, mm.
+    pub home_mm: f64,
+    /// Where the axis is at power-up (not homed), mm.
+    pub start_mm: f64,
+}
+
+/// Duration of a move of `distance_mm` at `velocity_mm_s` with `acceleration_mm_s2` (`None`:
+/// at the velocity throughout), s.
+pub fn move_time_s(distance_mm: f64, velocity_mm_s: f64, acceleration_mm_s2: Option<f64>) -> f64 {
+    let d = distance_mm.abs();
+    let v = velocity_mm_s;
+    match acceleration_mm_s2 {
+        None => d / v,
+        Some(a) if d >= v * v / a => d / v + v / a,
+        Some(a) => 2.0 * (d / a).sqrt(),
+    }
+}
+
+/// Distance covered `t` seconds into a move of `distance_mm` (clamped to the move), signed as
+/// the move, with the profile of [`move_time_s`].
+pub fn covered_mm(
+    distance_mm: f64,
+    t: f64,
+    velocity_mm_s: f64,
+    acceleration_mm_s2: Option<f64>,
+) -> f64 {
+    let d = distance_mm.abs();
+    let total = move_time_s(d, velocity_mm_s, acceleration_mm_s2);
+    let t = t.clamp(0.0, total);
+    let s = match acceleration_mm_s2 {
+        None => velocity_mm_s * t,
+        Some(a) => {
+            // Peak speed: the cruise velocity, or lower on a short (triangular) move.
+            let vp = velocity_mm_s.min((d * a).sqrt());
+            let ta = vp / a;
+            if t <= ta {
+                0.5 * a * t * t
+            } else if t <= total - ta {
+                0.5 * a * ta * ta + vp * (t - ta)
+            } else {
+                let r = total - t;
+                d - 0.5 * a * r * r
+            }
+        }
+    };
+    s.min(d) * distance_mm.signum()
+}
+
 impl Default for StageModelConfig {
     /// Two axes, 0-50 mm travel (an MTS50-like stage), 10 mm/s, powered up at 5 mm.
     fn default() -> Self {
@@ -46,7 +108,8 @@ impl Default for StageModelConfig {
 pub enum Completion {
     /// A move reached its target.
     Moved,
-    /// Homing reached the home position (0 mm) and set the reference.
+    /// Homing reached the home position (0 mm unless the axis has its own) and set the
+    /// reference.
     Homed,
     /// A stop command ended the motion early.
     Stopped,
@@ -73,6 +136,9 @@ struct Motion {
     t1: Duration,
     kind: Completion,
     at_limit: bool,
+    /// The profile's velocity and acceleration (`None`: constant speed).
+    velocity: f64,
+    acceleration: Option<f64>,
 }
 
 impl Motion {
@@ -80,8 +146,16 @@ impl Motion {
         if now >= self.t1 || self.t1 <= self.t0 {
             return self.to;
         }
-        let f = (now - self.t0).as_secs_f64() / (self.t1 - self.t0).as_secs_f64();
-        self.from + (self.to - self.from) * f
+        let dt = (now - self.t0).as_secs_f64();
+        match self.acceleration {
+            None => {
+                let f = dt / (self.t1 - self.t0).as_secs_f64();
+                self.from + (self.to - self.from) * f
+            }
+            Some(_) => {
+                self.from + covered_mm(self.to - self.from, dt, self.velocity, self.acceleration)
+            }
+        }
     }
 }
 
@@ -92,6 +166,10 @@ struct Axis {
     homed: bool,
     /// Speed of this axis's moves and homing, mm/s.
     velocity: f64,
+    /// Acceleration of its moves, mm/s^2 (`None`: constant speed).
+    acceleration: Option<f64>,
+    /// Where homing takes it, mm.
+    home: f64,
     /// The current (or last, not yet reported) motion.
     motion: Option<Motion>,
 }
@@ -109,16 +187,36 @@ pub struct StageModel(Arc<Mutex<StageState>>);
 impl StageModel {
     /// A stage at `config.start_mm` on every axis, not homed.
     pub fn new(config: StageModelConfig) -> Self {
-        let axis = Axis {
-            rest: config.start_mm,
-            homed: false,
-            velocity: config.velocity_mm_s,
-            motion: None,
+        let axis = AxisMechanics {
+            velocity_mm_s: config.velocity_mm_s,
+            acceleration_mm_s2: None,
+            home_mm: 0.0,
+            start_mm: config.start_mm,
         };
-        StageModel(Arc::new(Mutex::new(StageState {
-            axes: vec![axis; config.axes],
-            config,
-        })))
+        let axes = vec![axis; config.axes];
+        Self::with_axes(config.travel_mm, &axes)
+    }
+
+    /// A stage of `axes`, each with its own mechanics, within `travel_mm`, not homed.
+    pub fn with_axes(travel_mm: (f64, f64), axes: &[AxisMechanics]) -> Self {
+        let config = StageModelConfig {
+            axes: axes.len(),
+            travel_mm,
+            velocity_mm_s: axes.first().map_or(0.0, |a| a.velocity_mm_s),
+            start_mm: axes.first().map_or(0.0, |a| a.start_mm),
+        };
+        let axes = axes
+            .iter()
+            .map(|m| Axis {
+                rest: m.start_mm,
+                homed: false,
+                velocity: m.velocity_mm_s,
+                acceleration: m.acceleration_mm_s2,
+                home: m.home_mm,
+                motion: None,
+            })
+            .collect();
+        StageModel(Arc::new(Mutex::new(StageState { config, axes })))
     }
 
     fn lock(&self) -> MutexGuard<'_, StageState> {
@@ -199,8 +297,12 @@ impl StageModel {
         let v = a.velocity.max(1e-9);
         let from = Self::here(a, now);
         let to = target.clamp(lo, hi);
-        let t1 = now + Duration::from_secs_f64((to - from).abs() / v);
+        let t1 = now + Duration::from_secs_f64(move_time_s(to - from, v, a.acceleration));
         a.rest = from;
+        // Homing drops the reference until it ends.
+        if kind == Completion::Homed {
+            a.homed = false;
+        }
         a.motion = Some(Motion {
             from,
             to,
@@ -208,6 +310,8 @@ impl StageModel {
             t1,
             kind,
             at_limit: to != target,
+            velocity: v,
+            acceleration: a.acceleration,
         });
         Ok(())
     }
@@ -248,9 +352,15 @@ impl StageModel {
         self.move_to(axis, here + mm, now)
     }
 
-    /// Starts homing `axis`: it travels to 0 mm and is homed when it arrives.
+    /// Starts homing `axis`: it loses its reference, travels to its home position (0 mm
+    /// unless [`StageModel::with_axes`] gave it another) and is homed when it arrives.
     pub fn home(&self, axis: usize, now: Duration) -> Result<()> {
-        self.start(axis, 0.0, Completion::Homed, now)
+        let home = {
+            let s = self.lock();
+            Self::check_axis(&s, axis)?;
+            s.axes[axis].home
+        };
+        self.start(axis, home, Completion::Homed, now)
     }
 
     /// Stops `axis` where it is at `now`; a motion under way ends as [`Completion::Stopped`].
@@ -266,6 +376,8 @@ impl StageModel {
             t1: now,
             kind: Completion::Stopped,
             at_limit: false,
+            velocity: a.velocity,
+            acceleration: a.acceleration,
         });
         Ok(())
     }
@@ -278,6 +390,27 @@ impl StageModel {
             .iter()
             .filter_map(|a| a.motion.map(|m| m.t1))
             .max()
+    }
+
+    /// When `axis`'s motion ends (`None`: none pending).
+    pub fn motion_end(&self, axis: usize) -> Result<Option<Duration>> {
+        let s = self.lock();
+        Self::check_axis(&s, axis)?;
+        Ok(s.axes[axis].motion.map(|m| m.t1))
+    }
+
+    /// Settles `axis` alone at `now`: a motion that has ended by then is over (reported by
+    /// nobody); returns where the axis is.
+    pub fn settle(&self, axis: usize, now: Duration) -> Result<f64> {
+        let mut s = self.lock();
+        Self::check_axis(&s, axis)?;
+        let a = &mut s.axes[axis];
+        if let Some(m) = a.motion.filter(|m| now >= m.t1) {
+            a.rest = m.to;
+            a.motion = None;
+            a.homed |= m.kind == Completion::Homed;
+        }
+        Ok(Self::here(a, now))
     }
 
     /// Motions that have ended by `now`, each reported once.
@@ -381,5 +514,38 @@ mod tests {
             Err(Error::OutOfRange { .. })
         ));
         assert!(st.move_to(0, f64::NAN, S(0.0)).is_err());
+    }
+
+    #[test]
+    fn per_axis_mechanics_a_trapezoid_a_home_position_and_homing_drops_the_reference() {
+        let axis = AxisMechanics {
+            velocity_mm_s: 10.0,
+            acceleration_mm_s2: Some(100.0),
+            home_mm: 0.25,
+            start_mm: 0.0,
+        };
+        let st = StageModel::with_axes((f64::NEG_INFINITY, f64::INFINITY), &[axis]);
+        let ends_at = |t: f64| (st.motion_end(0).unwrap().unwrap().as_secs_f64() - t).abs() < 1e-9;
+        // Homing to 0.25 mm: triangular, 2 sqrt(0.25 / 100) = 0.1 s.
+        st.home(0, S(0.0)).unwrap();
+        assert!(ends_at(0.1));
+        assert!((st.position_mm(0, S(0.05)).unwrap() - 0.125).abs() < 1e-9);
+        assert!(!st.homed(0).unwrap());
+        assert_eq!(st.settle(0, S(0.1)).unwrap(), 0.25);
+        assert!(st.homed(0).unwrap());
+        // 10 mm at 10 mm/s, 100 mm/s^2: 1 s + 0.1 s; 0.5 mm in the first 0.1 s, then cruise.
+        st.move_to(0, 10.25, S(1.0)).unwrap();
+        assert!(ends_at(2.1));
+        assert!((st.position_mm(0, S(1.1)).unwrap() - 0.75).abs() < 1e-9);
+        assert!((st.position_mm(0, S(1.6)).unwrap() - 5.75).abs() < 1e-9);
+        assert_eq!(st.settle(0, S(2.1)).unwrap(), 10.25);
+        // A second homing drops the reference until it ends; stopped, it leaves none.
+        st.home(0, S(3.0)).unwrap();
+        assert!(!st.homed(0).unwrap());
+        st.stop(0, S(3.5)).unwrap();
+        st.settle(0, S(3.5)).unwrap();
+        assert!(!st.homed(0).unwrap());
+        assert!(st.completions(S(4.0)).is_empty(), "settled, not reported");
+        assert!(move_time_s(5.0, 10.0, None) == 0.5 && covered_mm(-5.0, 0.25, 10.0, None) == -2.5);
     }
 }
