@@ -198,8 +198,8 @@ impl FakeSuperK {
 impl SerialDevice for FakeSuperK {
     fn receive(&mut self, bytes: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();
-        self.machine.push(bytes);
-        while let Some(t) = self.machine.next_request() {
+        self.machine.inbox.push(bytes);
+        while let Some(t) = self.machine.inbox.next_request() {
             self.requests.push(t.clone());
             if !self.machine.addressed(&t) {
                 continue; // nobody at that address
@@ -212,7 +212,7 @@ impl SerialDevice for FakeSuperK {
                 Some(Fault::CorruptReply) => Handling::CorruptReply,
                 Some(Fault::Disconnect) => {
                     self.connected = false;
-                    self.machine.clear_input();
+                    self.machine.inbox.clear();
                     break;
                 }
                 Some(Fault::Pass) | None => Handling::Answer,
@@ -332,8 +332,8 @@ impl SerialDevice for FakeApt {
             .max_position
             .map_or(f64::INFINITY, |c| f64::from(c) / k);
         self.machine.stage.set_travel_mm((f64::NEG_INFINITY, end));
-        self.machine.push(bytes);
-        while let Some(m) = self.machine.next_request() {
+        self.machine.inbox.push(bytes);
+        while let Some(m) = self.machine.inbox.next_request() {
             self.requests.push(m.clone());
             if !self.machine.addressed(&m) {
                 continue;
@@ -341,7 +341,7 @@ impl SerialDevice for FakeApt {
             let handling = match self.faults.pop_front() {
                 Some(Fault::Disconnect) => {
                     self.connected = false;
-                    self.machine.clear_input();
+                    self.machine.inbox.clear();
                     break;
                 }
                 Some(Fault::Busy | Fault::Nack) => apt::Handling::Refuse,
@@ -486,8 +486,8 @@ impl SerialDevice for FakeZaber {
     fn receive(&mut self, bytes: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();
         self.machine.device = self.device;
-        self.machine.push(bytes);
-        while let Some(c) = self.machine.next_request() {
+        self.machine.inbox.push(bytes);
+        while let Some(c) = self.machine.inbox.next_request() {
             self.requests.push(c.clone());
             if !self.machine.addressed(&c) {
                 continue;
@@ -495,7 +495,7 @@ impl SerialDevice for FakeZaber {
             let handling = match self.faults.pop_front() {
                 Some(Fault::Disconnect) => {
                     self.connected = false;
-                    self.machine.clear_input();
+                    self.machine.inbox.clear();
                     return out;
                 }
                 Some(Fault::Busy | Fault::Nack) => zaber::Handling::Refuse,
@@ -711,7 +711,11 @@ pub fn serve_on_pty<D: SerialDevice>(
 ) -> Result<(PtyServer, crate::transport::serial::SerialPortLink)> {
     use std::sync::atomic::{AtomicBool, Ordering};
 
-    let (mut master, slave, path) = crate::transport::serial::pty_pair()?;
+    let crate::transport::serial::PtyPair {
+        mut master,
+        slave,
+        path,
+    } = crate::transport::serial::pty_pair()?;
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     master.set_timeout(Duration::from_millis(5))?;

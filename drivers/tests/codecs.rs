@@ -1,7 +1,9 @@
 //! Byte-exact codec tables (every worked telegram and frame of `docs/protocols.md`),
 //! property round trips, and "decoding arbitrary bytes never panics".
 
-use allphotons_drivers::codec::apt::{self, AptFramer, Body, DcStatus, HwInfo, Message, Scale};
+use allphotons_drivers::codec::apt::{
+    self, AptFramer, Body, DcStatus, FirmwareVersion, HwInfo, Message, Scale,
+};
 use allphotons_drivers::codec::interbus::{
     crc16, rf, superk, InterbusFramer, InterlockState, MsgType, ReadRegister, Telegram,
     WriteRegister, HOST,
@@ -380,7 +382,11 @@ fn apt_hw_info_b5() {
         serial: 27_000_123,
         model: "KDC101".into(),
         hw_type: 16,
-        firmware: (3, 0, 10),
+        firmware: FirmwareVersion {
+            major: 3,
+            interim: 0,
+            minor: 10,
+        },
         notes: "DC servo".into(),
         hw_version: 1,
         mod_state: 0,

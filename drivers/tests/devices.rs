@@ -11,7 +11,7 @@ use allphotons_drivers::codec::spad::{
 };
 use allphotons_drivers::codec::RetryPolicy;
 use allphotons_drivers::device::apt::{AptAxis, AptStage};
-use allphotons_drivers::device::lmm5::Lmm5;
+use allphotons_drivers::device::lmm5::{Lmm5, Lmm5Firmware};
 use allphotons_drivers::device::spad::SpadUsb;
 use allphotons_drivers::device::superk::{SuperK, SuperKConfig};
 use allphotons_drivers::device::zaber::{ZaberAxis, ZaberStage};
@@ -846,7 +846,13 @@ fn lmm5_transmission_shutter_and_drop_closes_shutter() {
     let script = HidScript::new();
     script.expect(&h("00 14"), Ok(h("14 01 1E")));
     let mut lmm5 = Lmm5::connect(Box::new(script.link()), vec![488.0, 561.0]).unwrap();
-    assert_eq!(lmm5.firmware(), (1, 30));
+    assert_eq!(
+        lmm5.firmware(),
+        Lmm5Firmware {
+            major: 1,
+            minor: 30
+        }
+    );
     script
         .expect(&h("00 04 01 01 F4"), Ok(h("04 00 00")))
         .expect(&h("00 01 01"), Ok(h("01")))

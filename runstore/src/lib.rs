@@ -283,6 +283,15 @@ impl std::fmt::Display for MarkedRuns {
 /// Run folders with valid ids (id, path) and a problem for each folder whose name is not one.
 type RunFolders = (Vec<(String, PathBuf)>, Vec<RunStoreError>);
 
+/// What [`RunStore::list`] finds: the runs, and the folders that are not readable runs.
+#[derive(Debug)]
+pub struct RunList {
+    /// Every run's manifest, oldest first, verified against its log.
+    pub runs: Vec<Manifest>,
+    /// Folders without a readable manifest, each as its error.
+    pub problems: Vec<RunStoreError>,
+}
+
 /// A folder of run folders.
 #[derive(Debug, Clone)]
 pub struct RunStore {
@@ -420,8 +429,8 @@ impl RunStore {
 
     /// Every run's manifest, oldest first, each with [`Manifest::verified`] filled from a scan
     /// of its log (totals of the valid records, damage, whether a `running` run's writer is
-    /// alive); folders without a readable manifest are reported as errors in the second list.
-    pub fn list(&self) -> Result<(Vec<Manifest>, Vec<RunStoreError>), RunStoreError> {
+    /// alive); folders without a readable manifest are reported in [`RunList::problems`].
+    pub fn list(&self) -> Result<RunList, RunStoreError> {
         let (folders, mut problems) = self.run_folders()?;
         let mut runs = Vec::new();
         for (_, dir) in folders {
@@ -433,7 +442,7 @@ impl RunStore {
                 Err(e) => problems.push(e),
             }
         }
-        Ok((runs, problems))
+        Ok(RunList { runs, problems })
     }
 
     /// Scans the log of the run in `dir` against its manifest.

@@ -343,7 +343,7 @@ fn a_finished_run_has_its_counters_and_state_in_the_manifest() {
     assert_eq!(p["version"], env!("CARGO_PKG_VERSION"));
     assert!(p["utc"].as_str().unwrap().ends_with('Z'));
     assert!(p["command"].as_array().is_some_and(|c| !c.is_empty()));
-    let (runs, problems) = store.list().unwrap();
+    let RunList { runs, problems } = store.list().unwrap();
     assert_eq!((runs.len(), problems.len()), (1, 0));
     let err = store.recover(&id).unwrap_err().to_string();
     assert_eq!(
@@ -580,7 +580,7 @@ fn run_ids_are_names_and_a_manifest_must_carry_its_folders_name() {
         )
     );
     assert!(store.export(&id, &dir.join("out"), None).is_err());
-    let (runs, problems) = store.list().unwrap();
+    let RunList { runs, problems } = store.list().unwrap();
     assert_eq!((runs.len(), problems.len()), (0, 1));
     for bad in ["../x", "..", "a/../b"] {
         assert!(matches!(store.show(bad), Err(RunStoreError::BadId(_))));
@@ -636,7 +636,7 @@ fn one_flipped_byte_costs_one_record_and_export_and_list_say_so() {
         "{reason}"
     );
 
-    let (runs, problems) = store.list().unwrap();
+    let RunList { runs, problems } = store.list().unwrap();
     assert!(problems.is_empty());
     let v = runs[0].verified.clone().unwrap();
     assert_eq!(v.counters.photons, recovered);
@@ -660,7 +660,7 @@ fn a_clean_export_is_not_low_confidence() {
     let note = store.export(&id, &out, None).unwrap().note;
     assert_eq!(note.photons, photons.iter().sum::<u64>());
     assert!(note.low_confidence_reasons.is_empty(), "{note:?}");
-    let (runs, _) = store.list().unwrap();
+    let RunList { runs, .. } = store.list().unwrap();
     let v = runs[0].verified.clone().unwrap();
     assert!(v.matches_manifest);
     assert_eq!(v.status, "finished");
@@ -738,7 +738,7 @@ fn a_live_writer_locks_its_run_against_recovery() {
             std::process::id()
         )
     );
-    let (runs, _) = store.list().unwrap();
+    let RunList { runs, .. } = store.list().unwrap();
     let v = runs[0].verified.clone().unwrap();
     assert_eq!((v.writer_alive, v.status.as_str()), (Some(true), "running"));
     // mark_interrupted_runs leaves a live run alone.
@@ -746,7 +746,7 @@ fn a_live_writer_locks_its_run_against_recovery() {
     assert_eq!(store.show(&id).unwrap().state, RunState::Running);
     // The writer dies without finishing: the run shows as interrupted, unchanged on disk.
     drop(writer);
-    let (runs, _) = store.list().unwrap();
+    let RunList { runs, .. } = store.list().unwrap();
     assert_eq!(runs[0].state, RunState::Running);
     let v = runs[0].verified.clone().unwrap();
     assert_eq!(
@@ -917,7 +917,7 @@ fn check_damaged_run(mutations: &[Mutation]) -> Result<(), proptest::test_runner
         }
         Err(e) => proptest::prop_assert!(names_file(&e), "{}", e),
     }
-    let (runs, problems) = store.list().unwrap();
+    let RunList { runs, problems } = store.list().unwrap();
     for m in &runs {
         let v = m.verified.as_ref().unwrap();
         proptest::prop_assert_eq!(v.counters.photons, valid_photons);

@@ -582,10 +582,11 @@ async fn stop_emission(State(state): State<AppState>) -> Result<Response, ApiErr
 
 async fn runs(State(state): State<AppState>) -> Result<Response, ApiError> {
     let store = state.store.clone();
-    let (runs, problems) = tokio::task::spawn_blocking(move || store.list())
-        .await
-        .map_err(|e| ApiError::internal(format!("listing runs: {e}")))?
-        .map_err(|e| ApiError::from_store(&e))?;
+    let allphotons_runstore::RunList { runs, problems } =
+        tokio::task::spawn_blocking(move || store.list())
+            .await
+            .map_err(|e| ApiError::internal(format!("listing runs: {e}")))?
+            .map_err(|e| ApiError::from_store(&e))?;
     let problems: Vec<String> = problems.iter().map(ToString::to_string).collect();
     Ok(Json(json!({ "runs": runs, "problems": problems })).into_response())
 }

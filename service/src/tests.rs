@@ -8,7 +8,22 @@ use super::check_listen;
 use super::controller::{AcquisitionView, LaserView, Status, Totals};
 use super::error::ApiError;
 use super::metrics;
+use allphotons_engine::acquire::sim::{sim_rig, LiveRecon, SimRig, SimTemplate};
 use allphotons_engine::acquire::AcquireError;
+use allphotons_engine::scatter_setup::ReconModel;
+
+/// The built-in simulated rig (camera seed 1) without live reconstruction, its runs in
+/// `store`.
+fn sim_without_live(store: &std::path::Path) -> (SimRig, SimTemplate) {
+    sim_rig(
+        &allphotons_config::RigConfig::sim(),
+        1,
+        ReconModel::default(),
+        LiveRecon::Off,
+        store.to_owned(),
+    )
+    .unwrap()
+}
 
 #[test]
 fn only_loopback_may_listen_without_a_token() {
@@ -260,20 +275,15 @@ fn metrics_are_prometheus_text() {
 fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_down_safely() {
     use std::time::{Duration, Instant};
 
-    use allphotons_config::RigConfig;
     use allphotons_drivers::codec::spad::Mode;
     use tokio::sync::oneshot;
 
     use super::controller::{spawn, Command, Parts, QUEUE};
     use allphotons_engine::acquire::Request;
-    use allphotons_engine::scatter_setup::ReconModel;
 
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("runs");
-    let model = ReconModel::default();
-    let (sim, template) =
-        allphotons_engine::acquire::sim::sim_rig(&RigConfig::sim(), 1, model, false, store.clone())
-            .unwrap();
+    let (sim, template) = sim_without_live(&store);
     let optics = sim.optics.clone();
     let parts = Parts {
         rig: sim.rig,
@@ -377,21 +387,16 @@ fn the_controller_reports_the_laser_from_its_status_and_the_engine_and_shuts_dow
 fn a_lost_camera_is_reopened_before_the_next_acquisition() {
     use std::time::{Duration, Instant};
 
-    use allphotons_config::RigConfig;
     use allphotons_drivers::codec::spad::Mode;
     use allphotons_drivers::device::Instrument;
     use tokio::sync::oneshot;
 
     use super::controller::{spawn, Command, Parts, QUEUE, RECONNECT_EVERY};
     use allphotons_engine::acquire::Request;
-    use allphotons_engine::scatter_setup::ReconModel;
 
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("runs");
-    let model = ReconModel::default();
-    let (sim, template) =
-        allphotons_engine::acquire::sim::sim_rig(&RigConfig::sim(), 1, model, false, store.clone())
-            .unwrap();
+    let (sim, template) = sim_without_live(&store);
     sim.faults.disconnect_at_frame(2000);
     let (spec, optics, faults) = (
         sim.camera_spec.clone(),

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use allphotons_config::{parse_rig, RigConfig};
 use allphotons_drivers::codec::spad::Mode;
 use allphotons_drivers::link::{HidLink, UsbLink};
-use allphotons_engine::acquire::sim::{sim_rig, SimRig, SimTemplate};
+use allphotons_engine::acquire::sim::{sim_rig, LiveRecon, SimRig, SimTemplate};
 use allphotons_engine::acquire::Request;
 use allphotons_engine::rig::{open_devices, Buses, RigDevices};
 use allphotons_engine::scatter_setup::ReconModel;
@@ -45,7 +45,14 @@ fn rig(text: &str) -> RigConfig {
 
 /// The simulated rig for `config` (its scene, store and, for a sim camera, the camera).
 fn sim(config: &RigConfig, store: &Path) -> (SimRig, SimTemplate) {
-    sim_rig(config, 1, ReconModel::default(), false, store.to_owned()).unwrap()
+    sim_rig(
+        config,
+        1,
+        ReconModel::default(),
+        LiveRecon::Off,
+        store.to_owned(),
+    )
+    .unwrap()
 }
 
 /// A USB bus with the simulated camera behind the SPAD frame format on it, serial `serial`.

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use allphotons_sim_devices::emu::apt::{AptConfig, AptEmulator};
 use allphotons_sim_devices::emu::stage::{StageModel, StageModelConfig};
-use allphotons_sim_devices::emu::{Emulator, Faults};
+use allphotons_sim_devices::emu::{Emulator, Faults, Traffic};
 
 /// pty pair creation is not thread-safe: one emulator at a time.
 static PTY: Mutex<()> = Mutex::new(());
@@ -97,7 +97,10 @@ fn drive(py: &Path, axes: usize, client: &str) -> String {
         String::from_utf8_lossy(&out.stderr)
     );
     let took = started.elapsed();
-    let (rx, tx) = emu.traffic();
+    let Traffic {
+        received: rx,
+        sent: tx,
+    } = emu.traffic();
     let _ = writeln!(
         std::io::stderr(),
         "--- {client} on {axes} axis(es): exit {:?} in {:.1} s, {} requests, {rx} bytes in, \

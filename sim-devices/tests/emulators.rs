@@ -93,12 +93,12 @@ fn superk_sets_power_wavelength_amplitude_and_switches_emission() {
     assert!(!sk.status().unwrap().emission);
     assert!(!optics.emission());
     // Out of the crystal's range: refused by the driver, nothing sent.
-    let (before, _) = emu.traffic();
+    let before = emu.traffic().received;
     assert!(matches!(
         sk.set_wavelength(0, 950.0),
         Err(Error::OutOfRange { .. })
     ));
-    assert_eq!(emu.traffic().0, before);
+    assert_eq!(emu.traffic().received, before);
     sk.set_emission(true).unwrap();
     drop(sk);
     let s = optics.snapshot();
@@ -268,12 +268,12 @@ fn apt_homes_and_moves_both_axes_with_move_complete() {
     st.move_relative(0, -2.5).unwrap();
     assert!((st.wait_move_complete(0, WAIT).unwrap() - 10.0).abs() < 1e-4);
     // Soft limits: refused before anything is sent.
-    let (sent, _) = emu.traffic();
+    let sent = emu.traffic().received;
     assert!(matches!(
         st.move_absolute(1, 46.0),
         Err(Error::OutOfRange { .. })
     ));
-    assert_eq!(emu.traffic().0, sent);
+    assert_eq!(emu.traffic().received, sent);
 }
 
 #[test]

@@ -34,7 +34,7 @@ use allphotons_drivers::Result as DeviceResult;
 use anyhow::Context;
 use serde_json::{json, Value};
 
-use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::acquire::sim::{sim_rig, LiveRecon};
 use allphotons_engine::acquire::{Acquisition, Request, Rig, State};
 use allphotons_engine::scatter_setup::ReconModel;
 
@@ -175,7 +175,7 @@ fn engine_run(
         &RigConfig::sim(),
         1,
         ReconModel::default(),
-        true,
+        LiveRecon::On,
         store.clone(),
     )?;
     let camera = match camera {
@@ -267,7 +267,7 @@ fn camera_alone(seconds: f64) -> anyhow::Result<(Value, Vec<Frame>)> {
         &RigConfig::sim(),
         1,
         ReconModel::default(),
-        false,
+        LiveRecon::Off,
         std::env::temp_dir(),
     )?;
     let on = |source: &mut dyn Instrument, on: bool| -> anyhow::Result<()> {

@@ -19,7 +19,7 @@ use clap::Args;
 use serde_json::json;
 
 use super::scatter_setup::ModelFlags;
-use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::acquire::sim::{sim_rig, LiveRecon};
 use allphotons_engine::acquire::until::Precision;
 use allphotons_engine::acquire::{Acquisition, Request, State};
 
@@ -105,7 +105,7 @@ pub fn run(args: AcquireArgs) -> anyhow::Result<()> {
         &rig_config,
         args.seed,
         args.model.to_model()?,
-        !args.no_live,
+        LiveRecon::on_if(!args.no_live),
         store,
     )?;
     if let Some(n) = args.sim_drop_every {

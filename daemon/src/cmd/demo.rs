@@ -21,7 +21,7 @@ use anyhow::Context;
 use clap::Args;
 use serde_json::json;
 
-use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::acquire::sim::{sim_rig, LiveRecon};
 use allphotons_engine::acquire::{sim, Acquisition, Request, State};
 use allphotons_engine::report::run_recon;
 use allphotons_engine::scatter_setup::ReconModel;
@@ -69,7 +69,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     };
     let store = args.out.join("runs");
     let rig_config = RigConfig::sim();
-    let (rig, template) = sim_rig(&rig_config, 1, model, true, store.clone())?;
+    let (rig, template) = sim_rig(&rig_config, 1, model, LiveRecon::On, store.clone())?;
     let optics = rig.optics.clone();
     let request = Request {
         duration: Duration::from_secs_f64(args.seconds),

@@ -18,7 +18,7 @@ use allphotons_engine::report::{write_report, REPORT_DIR};
 
 use allphotons_runstore::record::{Counts, HistogramIncrement};
 use allphotons_runstore::{
-    Manifest, Record, RunSpec, RunState, RunStore, ScanReport, WriterSettings,
+    Manifest, Record, RunList, RunSpec, RunState, RunStore, ScanReport, WriterSettings,
 };
 
 /// Arguments of `runs`.
@@ -353,7 +353,7 @@ fn remote(args: &RunsArgs) -> anyhow::Result<()> {
 }
 
 fn list(store: &RunStore, json: bool) -> anyhow::Result<()> {
-    let (runs, problems) = store.list()?;
+    let RunList { runs, problems } = store.list()?;
     let problems: Vec<String> = problems.iter().map(ToString::to_string).collect();
     print_list(&runs, &problems, json)
 }

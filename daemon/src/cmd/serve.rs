@@ -25,7 +25,7 @@ use allphotons_drivers::device::Instrument;
 use anyhow::Context;
 use clap::Args;
 
-use allphotons_engine::acquire::sim::sim_rig;
+use allphotons_engine::acquire::sim::{sim_rig, LiveRecon};
 use allphotons_engine::rig::Buses;
 use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_runstore::RunStore;
@@ -104,7 +104,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .store
         .clone()
         .unwrap_or_else(|| rig_config.storage.folder.clone());
-    let (mut sim, template) = sim_rig(&rig_config, args.seed, model, true, store_root.clone())?;
+    let (mut sim, template) = sim_rig(
+        &rig_config,
+        args.seed,
+        model,
+        LiveRecon::On,
+        store_root.clone(),
+    )?;
     let template = template.with_rig_name(rig_name.clone());
     if let Some(n) = args.sim_disconnect_at_frame {
         sim.faults.disconnect_at_frame(n);

@@ -317,6 +317,23 @@ impl DcStatus {
     }
 }
 
+/// A controller's firmware version, major.interim.minor (B.5: stored minor first).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FirmwareVersion {
+    /// Major version.
+    pub major: u8,
+    /// Interim version.
+    pub interim: u8,
+    /// Minor version.
+    pub minor: u8,
+}
+
+impl std::fmt::Display for FirmwareVersion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}.{}.{}", self.major, self.interim, self.minor)
+    }
+}
+
 /// HW_GET_INFO payload, 84 bytes (B.5 [C2]).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct HwInfo {
@@ -326,8 +343,8 @@ pub struct HwInfo {
     pub model: String,
     /// Hardware type.
     pub hw_type: u16,
-    /// Firmware version (major, interim, minor).
-    pub firmware: (u8, u8, u8),
+    /// Firmware version.
+    pub firmware: FirmwareVersion,
     /// Notes (ASCII, NUL padding removed).
     pub notes: String,
     /// Hardware version.
@@ -364,7 +381,11 @@ impl HwInfo {
             model: ascii(&p[4..12]),
             hw_type: u16_at(12),
             // Stored reversed: minor, interim, major, unused (B.5 [C2]).
-            firmware: (p[16], p[15], p[14]),
+            firmware: FirmwareVersion {
+                major: p[16],
+                interim: p[15],
+                minor: p[14],
+            },
             notes: ascii(&p[18..66]),
             hw_version: u16_at(78),
             mod_state: u16_at(80),
@@ -378,7 +399,8 @@ impl HwInfo {
         p.extend_from_slice(&self.serial.to_le_bytes());
         p.extend_from_slice(&padded(&self.model, 8));
         p.extend_from_slice(&self.hw_type.to_le_bytes());
-        p.extend_from_slice(&[self.firmware.2, self.firmware.1, self.firmware.0, 0]);
+        let f = self.firmware;
+        p.extend_from_slice(&[f.minor, f.interim, f.major, 0]);
         p.extend_from_slice(&padded(&self.notes, 48));
         p.extend_from_slice(&[0; 12]);
         p.extend_from_slice(&self.hw_version.to_le_bytes());

@@ -19,7 +19,16 @@ pub const REPLY_TIMEOUT: Duration = Duration::from_millis(100);
 pub struct Lmm5 {
     link: Box<dyn HidLink>,
     lines_nm: Vec<f64>,
-    firmware: (u8, u8),
+    firmware: Lmm5Firmware,
+}
+
+/// The combiner's firmware version, major.minor ([`Lmm5::firmware`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Lmm5Firmware {
+    /// Major version.
+    pub major: u8,
+    /// Minor version.
+    pub minor: u8,
 }
 
 impl fmt::Debug for Lmm5 {
@@ -37,16 +46,16 @@ impl Lmm5 {
         let mut me = Lmm5 {
             link,
             lines_nm,
-            firmware: (0, 0),
+            firmware: Lmm5Firmware::default(),
         };
         if let Lmm5Reply::Firmware(a, b) = me.exchange(Lmm5Command::FirmwareVersion)? {
-            me.firmware = (a, b);
+            me.firmware = Lmm5Firmware { major: a, minor: b };
         }
         Ok(me)
     }
 
-    /// Firmware (major, minor).
-    pub fn firmware(&self) -> (u8, u8) {
+    /// The firmware version read at connect.
+    pub fn firmware(&self) -> Lmm5Firmware {
         self.firmware
     }
 
@@ -122,8 +131,8 @@ impl Instrument for Lmm5 {
     fn describe(&self) -> String {
         format!(
             "LMM5 combiner fw {}.{} ({} lines)",
-            self.firmware.0,
-            self.firmware.1,
+            self.firmware.major,
+            self.firmware.minor,
             self.lines_nm.len()
         )
     }

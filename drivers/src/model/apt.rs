@@ -39,9 +39,9 @@
 use std::collections::BTreeSet;
 use std::time::Duration;
 
-use crate::codec::apt::{self, id, AptFramer, Body, DcStatus, HwInfo, Message};
-use crate::codec::RxBuffer;
+use crate::codec::apt::{self, id, Body, DcStatus, FirmwareVersion, HwInfo, Message};
 use crate::model::stage::{Completion, StageModel};
+use crate::model::Inbox;
 
 /// What a controller is: its scale and what HW_GET_INFO says (the model is a KDC101 for one
 /// axis, a BBD202 rack for more).
@@ -176,7 +176,8 @@ pub struct AptMachine {
     updates: BTreeSet<u8>,
     /// When the next periodic update is due.
     next_update: Duration,
-    rx: RxBuffer,
+    /// Messages received (one that does not decode is skipped).
+    pub inbox: Inbox<Message>,
 }
 
 impl AptMachine {
@@ -191,7 +192,7 @@ impl AptMachine {
             axes: Vec::with_capacity(n),
             updates: BTreeSet::new(),
             next_update: Duration::ZERO,
-            rx: RxBuffer::new(),
+            inbox: Inbox::new(),
         };
         for axis in 0..n {
             let mm_s = e.stage.velocity_mm_s(axis).unwrap_or(1.0);
@@ -326,7 +327,11 @@ impl AptMachine {
             serial: self.cfg.serial,
             model: if n <= 1 { "KDC101" } else { "BBD202" }.into(),
             hw_type: 16,
-            firmware: (3, 0, 10),
+            firmware: FirmwareVersion {
+                major: 3,
+                interim: 0,
+                minor: 10,
+            },
             notes: self.cfg.notes.clone(),
             hw_version: 1,
             mod_state: 0,
@@ -649,26 +654,6 @@ fn is_motion(msg_id: u16) -> bool {
 }
 
 impl AptMachine {
-    /// Takes bytes from the bus.
-    pub fn push(&mut self, bytes: &[u8]) {
-        self.rx.push(bytes);
-    }
-
-    /// The next whole message received; one that does not decode is skipped.
-    pub fn next_request(&mut self) -> Option<Message> {
-        while let Some(frame) = self.rx.pop_frame::<AptFramer>() {
-            if let Ok(m) = Message::decode(&frame) {
-                return Some(m);
-            }
-        }
-        None
-    }
-
-    /// Drops what is left of the bytes received (after a stall or an unplugged cable).
-    pub fn clear_input(&mut self) {
-        self.rx.clear();
-    }
-
     /// Whether an endpoint of this controller answers `m` (B.3: the unit, the rack, a bay).
     pub fn addressed(&self, m: &Message) -> bool {
         self.endpoint(m.dest).is_some()

@@ -18,3 +18,84 @@ pub mod apt;
 pub mod stage;
 pub mod superk;
 pub mod zaber;
+
+use std::marker::PhantomData;
+
+use crate::codec::apt::{AptFramer, Message};
+use crate::codec::interbus::{InterbusFramer, Telegram};
+use crate::codec::zaber::{ZCommand, ZaberFramer};
+use crate::codec::{Framer, RxBuffer};
+
+/// A request a device model reads off its bus: how the bus is cut into frames and how a frame
+/// decodes.
+pub trait Request: Sized {
+    /// The bus's framing.
+    type Framer: Framer;
+    /// The request in `frame`; `None`: a frame the device cannot read.
+    fn decode(frame: &[u8]) -> Option<Self>;
+}
+
+impl Request for Telegram {
+    type Framer = InterbusFramer;
+    fn decode(frame: &[u8]) -> Option<Self> {
+        Telegram::decode(frame).ok()
+    }
+}
+
+impl Request for Message {
+    type Framer = AptFramer;
+    fn decode(frame: &[u8]) -> Option<Self> {
+        Message::decode(frame).ok()
+    }
+}
+
+impl Request for ZCommand {
+    type Framer = ZaberFramer;
+    fn decode(frame: &[u8]) -> Option<Self> {
+        ZCommand::parse(frame).ok()
+    }
+}
+
+/// The bytes a device model has received, read as requests `R`: a frame that does not decode
+/// is skipped, as a device ignores what it cannot read.
+#[derive(Debug)]
+pub struct Inbox<R> {
+    rx: RxBuffer,
+    kind: PhantomData<fn() -> R>,
+}
+
+impl<R: Request> Inbox<R> {
+    /// Nothing received.
+    pub fn new() -> Self {
+        Inbox {
+            rx: RxBuffer::new(),
+            kind: PhantomData,
+        }
+    }
+
+    /// Takes bytes from the bus.
+    pub fn push(&mut self, bytes: &[u8]) {
+        self.rx.push(bytes);
+    }
+
+    /// The next whole request received, skipping frames that do not decode.
+    pub fn next_request(&mut self) -> Option<R> {
+        while let Some(frame) = self.rx.pop_frame::<R::Framer>() {
+            if let Some(r) = R::decode(&frame) {
+                return Some(r);
+            }
+        }
+        None
+    }
+
+    /// Drops what is left of the bytes received (after a stall or an unplugged cable).
+    pub fn clear(&mut self) {
+        self.rx.clear();
+    }
+}
+
+impl<R: Request> Default for Inbox<R> {
+    fn default() -> Self {
+        Self::new()
+    }
+}

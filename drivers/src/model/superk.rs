@@ -27,9 +27,9 @@
 use std::time::Duration;
 
 use crate::codec::interbus::{
-    generic, le_u16, le_u32, rf, superk, InterbusFramer, InterlockState, MsgType, Telegram,
+    generic, le_u16, le_u32, rf, superk, InterlockState, MsgType, Telegram,
 };
-use crate::codec::RxBuffer;
+use crate::model::Inbox;
 
 /// The device state behind a [`SuperKMachine`]: what the laser and the SELECT do, as the
 /// light and the safety chain see it. Setters return `false` when the device refuses.
@@ -120,7 +120,9 @@ pub struct SuperKMachine<S> {
     pub state: S,
     /// RF-driver channel registers (wavelength pm, amplitude 0.1 %), as written.
     channels: [(u32, u16); rf::CHANNELS],
-    rx: RxBuffer,
+    /// Telegrams received (a damaged one is skipped, as a module that cannot read a
+    /// request ignores it, A.7).
+    pub inbox: Inbox<Telegram>,
 }
 
 /// The main module's and the RF driver's serial numbers (register `0x65`).
@@ -133,29 +135,8 @@ impl<S: SuperKState> SuperKMachine<S> {
             unit,
             state,
             channels: [(0, 0); rf::CHANNELS],
-            rx: RxBuffer::new(),
+            inbox: Inbox::new(),
         }
-    }
-
-    /// Takes bytes from the bus.
-    pub fn push(&mut self, bytes: &[u8]) {
-        self.rx.push(bytes);
-    }
-
-    /// The next whole telegram received; a damaged one is skipped, as a module that cannot
-    /// read a request ignores it (A.7).
-    pub fn next_request(&mut self) -> Option<Telegram> {
-        while let Some(frame) = self.rx.pop_frame::<InterbusFramer>() {
-            if let Ok(t) = Telegram::decode(&frame) {
-                return Some(t);
-            }
-        }
-        None
-    }
-
-    /// Drops what is left of the bytes received (after a stall or an unplugged cable).
-    pub fn clear_input(&mut self) {
-        self.rx.clear();
     }
 
     /// Whether a module of the unit answers `t` (nobody answers any other address).

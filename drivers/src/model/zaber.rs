@@ -18,9 +18,9 @@
 
 use std::time::Duration;
 
-use crate::codec::zaber::{lrc, AxisStatus, Reply, ReplyFlag, Warning, ZCommand, ZaberFramer};
-use crate::codec::RxBuffer;
+use crate::codec::zaber::{lrc, AxisStatus, Reply, ReplyFlag, Warning, ZCommand};
 use crate::model::stage::StageModel;
+use crate::model::Inbox;
 
 /// The axes behind a [`ZaberMachine`], in microsteps; `axis` is 0-based and below
 /// [`ZaberAxes::axes`].
@@ -66,7 +66,8 @@ pub enum Handling {
 pub struct ZaberMachine {
     /// Device address (1-99).
     pub device: u8,
-    rx: RxBuffer,
+    /// Commands received (a line that does not parse is skipped).
+    pub inbox: Inbox<ZCommand>,
 }
 
 impl ZaberMachine {
@@ -74,28 +75,8 @@ impl ZaberMachine {
     pub fn new(device: u8) -> Self {
         ZaberMachine {
             device,
-            rx: RxBuffer::new(),
+            inbox: Inbox::new(),
         }
-    }
-
-    /// Takes bytes from the bus.
-    pub fn push(&mut self, bytes: &[u8]) {
-        self.rx.push(bytes);
-    }
-
-    /// The next whole command received; a line that does not parse is skipped.
-    pub fn next_request(&mut self) -> Option<ZCommand> {
-        while let Some(line) = self.rx.pop_frame::<ZaberFramer>() {
-            if let Ok(c) = ZCommand::parse(&line) {
-                return Some(c);
-            }
-        }
-        None
-    }
-
-    /// Drops what is left of the bytes received (after a stall or an unplugged cable).
-    pub fn clear_input(&mut self) {
-        self.rx.clear();
     }
 
     /// Whether this device answers `c` (its address or the broadcast address 0).

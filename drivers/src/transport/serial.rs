@@ -126,14 +126,25 @@ impl Drop for SerialPortLink {
     }
 }
 
-/// A new pseudo-terminal pair, as `(master, slave, path)`: the master side (what an emulator
-/// serves on), the slave side (keep it open while serving, so that the master never reads EIO
-/// between clients) and the slave's path (what a client opens, like any serial port).
+/// The two sides of a pseudo-terminal ([`pty_pair`]).
+#[cfg(unix)]
+#[derive(Debug)]
+pub struct PtyPair {
+    /// The master side: what an emulator serves on.
+    pub master: SerialPortLink,
+    /// The slave side: keep it open while serving, so that the master never reads EIO between
+    /// clients.
+    pub slave: SerialPortLink,
+    /// The slave's path: what a client opens, like any serial port.
+    pub path: String,
+}
+
+/// A new pseudo-terminal pair.
 ///
 /// Pair creation is serialised through a process-wide lock: serialport notes that it is not
 /// thread-safe.
 #[cfg(unix)]
-pub fn pty_pair() -> Result<(SerialPortLink, SerialPortLink, String)> {
+pub fn pty_pair() -> Result<PtyPair> {
     static PAIR: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let pair = {
         let _guard = PAIR.lock().unwrap_or_else(|p| p.into_inner());
@@ -144,11 +155,11 @@ pub fn pty_pair() -> Result<(SerialPortLink, SerialPortLink, String)> {
         message: format!("cannot create a pseudo-terminal pair: {e}"),
     })?;
     let path = slave.name().unwrap_or_default();
-    Ok((
-        SerialPortLink::new(Box::new(master)),
-        SerialPortLink::new(Box::new(slave)),
+    Ok(PtyPair {
+        master: SerialPortLink::new(Box::new(master)),
+        slave: SerialPortLink::new(Box::new(slave)),
         path,
-    ))
+    })
 }
 
 /// Whether `path` names a pseudo-terminal's slave side (Linux devpts).

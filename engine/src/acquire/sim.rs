@@ -175,9 +175,29 @@ pub struct SimTemplate {
     scene_toml: String,
     window: TimeWindow,
     model: ReconModel,
-    live: bool,
+    live: LiveRecon,
     seed: u64,
     rig_name: String,
+}
+
+/// Whether the acquisitions of a [`sim_rig`] reconstruct while they run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LiveRecon {
+    /// Each acquisition runs a fresh live reconstruction.
+    On,
+    /// No live reconstruction.
+    Off,
+}
+
+impl LiveRecon {
+    /// [`LiveRecon::On`] for `true` (a command line's "live unless --no-live").
+    pub fn on_if(on: bool) -> Self {
+        if on {
+            LiveRecon::On
+        } else {
+            LiveRecon::Off
+        }
+    }
 }
 
 /// Builds the simulated rig (camera seed `seed`) and the template of its acquisitions.
@@ -185,7 +205,7 @@ pub fn sim_rig(
     rig_config: &RigConfig,
     seed: u64,
     model: ReconModel,
-    live: bool,
+    live: LiveRecon,
     store: PathBuf,
 ) -> Result<(SimRig, SimTemplate), AcquireError> {
     let replay = shipped_replay()?;
@@ -223,7 +243,7 @@ impl SimTemplate {
 
     /// The setup of one acquisition (a fresh live reconstruction each time).
     pub fn setup(&self) -> Result<Setup, AcquireError> {
-        let live = if self.live {
+        let live = if self.live == LiveRecon::On {
             let slab = slab_scene(
                 &self.scene,
                 None,

@@ -9,7 +9,7 @@ use allphotons_sim_devices::replay::Replay;
 
 use super::sim::{self, SimRig};
 use super::*;
-use allphotons_runstore::{RunSpec, RunState, RunStore, WriterSettings};
+use allphotons_runstore::{RunList, RunSpec, RunState, RunStore, WriterSettings};
 
 fn replay() -> &'static Replay {
     static REPLAY: std::sync::OnceLock<Replay> = std::sync::OnceLock::new();
@@ -123,7 +123,7 @@ fn dropping_a_running_acquisition_aborts_it_and_switches_emission_off() {
     wait_for_photons(&a, &optics);
     drop(a);
     assert!(!optics.emission());
-    let (runs, _) = RunStore::new(tmp.path()).list().unwrap();
+    let RunList { runs, .. } = RunStore::new(tmp.path()).list().unwrap();
     assert_eq!(runs.len(), 1);
     assert_eq!(runs[0].state, RunState::Aborted);
 }
@@ -205,7 +205,7 @@ fn an_open_interlock_fails_the_pre_flight_before_any_emission() {
     );
     assert_eq!(optics.emission_on_count(), 0);
     assert!(o.manifest.is_none(), "no run before the pre-flight passes");
-    assert_eq!(RunStore::new(tmp.path()).list().unwrap().0.len(), 0);
+    assert_eq!(RunStore::new(tmp.path()).list().unwrap().runs.len(), 0);
 }
 
 #[test]
@@ -230,7 +230,7 @@ fn bad_requests_are_refused_and_touch_no_device() {
     assert_eq!(r.optics.power_percent(), 0.0);
     assert_eq!(r.optics.emission_on_count(), 0);
     assert!(!tmp.path().join("x").exists());
-    assert_eq!(RunStore::new(tmp.path()).list().unwrap().0.len(), 0);
+    assert_eq!(RunStore::new(tmp.path()).list().unwrap().runs.len(), 0);
 }
 
 #[test]
@@ -250,7 +250,7 @@ fn live_run(store: &std::path::Path, seed: u64, req: Request) -> Outcome {
         &rig_config,
         seed,
         crate::scatter_setup::ReconModel::default(),
-        true,
+        sim::LiveRecon::On,
         store.to_path_buf(),
     )
     .unwrap();

@@ -40,13 +40,26 @@ impl Quantity {
         }
     }
 
-    /// (value, 1-sigma) of this quantity in a snapshot, 1/mm.
-    pub fn of(self, s: &Snapshot) -> (f64, Option<f64>) {
-        match self {
+    /// This quantity's value and 1-sigma in a snapshot.
+    pub fn of(self, s: &Snapshot) -> Reading {
+        let (value_per_mm, sigma_per_mm) = match self {
             Self::MuSPrime => (s.mu_s_prime_per_mm, s.mu_s_prime_sigma_per_mm),
             Self::MuA => (s.mu_a_per_mm, s.mu_a_sigma_per_mm),
+        };
+        Reading {
+            value_per_mm,
+            sigma_per_mm,
         }
     }
+}
+
+/// A quantity as a snapshot estimates it ([`Quantity::of`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// The estimate, 1/mm.
+    pub value_per_mm: f64,
+    /// Its 1-sigma, 1/mm (`None`: not available).
+    pub sigma_per_mm: Option<f64>,
 }
 
 /// A target precision: the 1-sigma interval of `quantity` at most `relative` of its value.
@@ -61,7 +74,10 @@ pub struct Precision {
 impl Precision {
     /// The relative precision of `s` if it counts ([`MIN_UPDATES`], a finite interval).
     pub fn relative_of(&self, s: &Snapshot) -> Option<f64> {
-        let (value, sigma) = self.quantity.of(s);
+        let Reading {
+            value_per_mm: value,
+            sigma_per_mm: sigma,
+        } = self.quantity.of(s);
         let sigma = sigma?;
         let r = sigma / value.abs();
         (s.updates >= MIN_UPDATES && r.is_finite() && sigma > 0.0).then_some(r)

@@ -498,7 +498,7 @@ pub struct FloorPlane {
 
 impl FloorPlane {
     /// The cell centres, the unit normal and the cell area, or an error for a bad plane.
-    pub fn cells(&self) -> Result<(Vec<Vec3>, Vec3, f64), LocalizeError> {
+    pub fn cells(&self) -> Result<ReflectorCells, LocalizeError> {
         Reflector::from(*self).cells()
     }
 }
@@ -552,7 +552,7 @@ impl Reflector {
 
     /// The cell centres (row-major over `t1`, then `t2`), the unit normal and the cell area, or
     /// an error for a bad patch.
-    pub fn cells(&self) -> Result<(Vec<Vec3>, Vec3, f64), LocalizeError> {
+    pub fn cells(&self) -> Result<ReflectorCells, LocalizeError> {
         let nf = normalised(self.normal).ok_or(LocalizeError::InvalidNormal { index: None })?;
         if self.patches.contains(&0)
             || self.half_size.iter().any(|h| !h.is_finite() || *h <= 0.0)
@@ -582,8 +582,23 @@ impl Reflector {
                 ]);
             }
         }
-        Ok((cells, nf, step1 * step2))
+        Ok(ReflectorCells {
+            centres: cells,
+            normal: nf,
+            area_m2: step1 * step2,
+        })
     }
+}
+
+/// A reflector cut into cells ([`Reflector::cells`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReflectorCells {
+    /// The cell centres, metres.
+    pub centres: Vec<Vec3>,
+    /// The unit normal, pointing into the room.
+    pub normal: Vec3,
+    /// The area of one cell, m^2.
+    pub area_m2: f64,
 }
 
 pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
@@ -682,7 +697,11 @@ struct FloorTransfer {
 
 impl FloorTransfer {
     fn new(wall: &Wall, reflector: &Reflector) -> Result<Self, LocalizeError> {
-        let (cells, nf, _) = reflector.cells()?;
+        let ReflectorCells {
+            centres: cells,
+            normal: nf,
+            ..
+        } = reflector.cells()?;
         let layout = CellLayout::new(reflector, nf);
         let q = cells.len();
         let mut transfer = vec![0.0; wall.len() * q];

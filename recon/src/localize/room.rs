@@ -200,6 +200,7 @@ pub(crate) fn golden_section(
 
 #[cfg(test)]
 mod tests {
+    use super::super::model::ReflectorCells;
     use super::*;
 
     fn wall() -> Wall {
@@ -235,7 +236,11 @@ mod tests {
         assert_eq!(right.normal, [-1.0, 0.0, 0.0]);
         // Every cell is in front of the wall, between it and the far depth.
         for side in RoomSide::ALL {
-            let (cells, nf, _) = frame.plane(side, 0.02, Cells::Fit).cells().unwrap();
+            let ReflectorCells {
+                centres: cells,
+                normal: nf,
+                ..
+            } = frame.plane(side, 0.02, Cells::Fit).cells().unwrap();
             assert!(cells.iter().all(|c| c[2] > 0.0 && c[2] < 3.0), "{side:?}");
             // The normal points at the wall's centre.
             let to_centre: f64 = (0..2).map(|a| -cells[0][a] * nf[a]).sum();

@@ -6,8 +6,8 @@
 //! after scaling it to a photon budget with [`scale_to_photons`].
 
 use super::model::{
-    kernel, lambertian_transfer, Background, Brightness, CellLayout, Reflector, TagModel, Vec3,
-    Wall,
+    kernel, lambertian_transfer, Background, Brightness, CellLayout, Reflector, ReflectorCells,
+    TagModel, Vec3, Wall,
 };
 use super::LocalizeError;
 
@@ -143,7 +143,11 @@ pub fn reflector_bounce(
             ),
         });
     }
-    let (cells, nf, _) = clutter.reflector.cells()?;
+    let ReflectorCells {
+        centres: cells,
+        normal: nf,
+        ..
+    } = clutter.reflector.cells()?;
     let layout = CellLayout::new(&clutter.reflector, nf);
     let mut out = vec![0.0; wall.len()];
     for q in cells {

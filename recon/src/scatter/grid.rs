@@ -70,18 +70,37 @@ pub struct Grid {
     pub irf: Irf,
 }
 
+/// A discrete IRF on the fine time grid ([`Grid::irf_taps`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct IrfTaps {
+    /// Taps on each side of lag 0: `taps[i]` is lag `i - half`.
+    pub half: usize,
+    /// The taps, `2 half + 1` of them, unit sum.
+    pub taps: Vec<f64>,
+}
+
+impl IrfTaps {
+    /// No IRF: one tap of 1 at lag 0.
+    fn identity() -> Self {
+        IrfTaps {
+            half: 0,
+            taps: vec![1.0],
+        }
+    }
+}
+
 impl Grid {
     /// Fine time step, ps.
     pub fn fine_step(&self) -> f64 {
         self.bin_ps / self.tsub as f64
     }
 
-    /// Discrete IRF on fine lags `-half..=half`, unit sum (empty for no IRF).
-    pub fn irf_taps(&self) -> (usize, Vec<f64>) {
+    /// Discrete IRF on fine lags `-half..=half`, unit sum (one tap of 1 for no IRF).
+    pub fn irf_taps(&self) -> IrfTaps {
         let dt = self.fine_step();
         match &self.irf {
-            Irf::None => (0, vec![1.0]),
-            Irf::Gaussian { fwhm_ps } if *fwhm_ps <= 0.0 => (0, vec![1.0]),
+            Irf::None => IrfTaps::identity(),
+            Irf::Gaussian { fwhm_ps } if *fwhm_ps <= 0.0 => IrfTaps::identity(),
             Irf::Gaussian { fwhm_ps } => {
                 let sigma = fwhm_ps / (8.0 * 2f64.ln()).sqrt();
                 let half = ((4.0 * sigma) / dt).ceil() as usize;
@@ -93,7 +112,7 @@ impl Grid {
                     .collect();
                 let s: f64 = taps.iter().sum();
                 taps.iter_mut().for_each(|v| *v /= s);
-                (half, taps)
+                IrfTaps { half, taps }
             }
             Irf::Sampled(bins) => {
                 // Piecewise-constant upsampling to the fine grid, then centre on the centroid.
@@ -103,7 +122,7 @@ impl Grid {
                     .collect();
                 let s: f64 = fine.iter().sum();
                 if s <= 0.0 {
-                    return (0, vec![1.0]);
+                    return IrfTaps::identity();
                 }
                 let centroid = fine
                     .iter()
@@ -117,7 +136,7 @@ impl Grid {
                 for (i, v) in fine.iter().enumerate() {
                     taps[i + half - c] = v / s;
                 }
-                (half, taps)
+                IrfTaps { half, taps }
             }
         }
     }
@@ -126,7 +145,7 @@ impl Grid {
     /// and after the last bin so the IRF sees the light that follows the window.
     pub fn padding_samples(&self) -> (usize, usize) {
         let dt = self.fine_step();
-        let (half, _) = self.irf_taps();
+        let half = self.irf_taps().half;
         let pre = if self.t0_ps > 0.0 {
             (self.t0_ps / dt).ceil() as usize
         } else {

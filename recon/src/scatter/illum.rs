@@ -13,7 +13,7 @@ use rustfft::num_complex::Complex64;
 use rustfft::{Fft, FftPlanner};
 
 use super::fft2::Fft2;
-use super::grid::{Grid, Lateral};
+use super::grid::{Grid, IrfTaps, Lateral};
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::Optics;
 use super::transfer::{axis_spectra, Component, Need, TimeFft};
@@ -196,7 +196,7 @@ pub fn build(
     let mut planner = FftPlanner::new();
     let fft_t = planner.plan_fft_forward(lt);
     let ifft_t = planner.plan_fft_inverse(lt);
-    let (half, taps) = grid.irf_taps();
+    let IrfTaps { half, taps } = grid.irf_taps();
     let mut irf = vec![Complex64::new(0.0, 0.0); lt];
     for (i, v) in taps.iter().enumerate() {
         let lag = i as isize - half as isize;

@@ -228,15 +228,27 @@ impl SlabGreen {
     }
 }
 
+/// A pixel's weight and its derivative in the Gaussian's width ([`pixel_weight`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PixelWeight {
+    /// The fraction of the Gaussian in the pixel.
+    pub weight: f64,
+    /// Its derivative in q.
+    pub d_dq: f64,
+}
+
 /// Fraction of a unit-integral 1-D Gaussian exp(-x^2/q)/sqrt(pi q) that falls in the pixel
 /// `[(l - 1/2) p, (l + 1/2) p]`, and its derivative in q.
-pub fn pixel_weight(l: f64, pitch: f64, q: f64) -> (f64, f64) {
+pub fn pixel_weight(l: f64, pitch: f64, q: f64) -> PixelWeight {
     let sq = q.sqrt();
     let (ap, am) = ((l + 0.5) * pitch, (l - 0.5) * pitch);
     let w = 0.5 * (libm::erf(ap / sq) - libm::erf(am / sq));
     let k = -0.5 / std::f64::consts::PI.sqrt() * q.powf(-1.5);
     let dw = k * (ap * (-ap * ap / q).exp() - am * (-am * am / q).exp());
-    (w, dw)
+    PixelWeight {
+        weight: w,
+        d_dq: dw,
+    }
 }
 
 #[cfg(test)]
@@ -473,11 +485,14 @@ mod tests {
     #[test]
     fn pixel_weights_sum_to_one_and_differentiate() {
         let q = 7.3;
-        let s: f64 = (-40..=40).map(|l| pixel_weight(l as f64, 1.5, q).0).sum();
+        let s: f64 = (-40..=40)
+            .map(|l| pixel_weight(l as f64, 1.5, q).weight)
+            .sum();
         assert!((s - 1.0).abs() < 1e-12);
         let h = 1e-6;
-        let (_, dw) = pixel_weight(2.0, 1.5, q);
-        let fdw = (pixel_weight(2.0, 1.5, q + h).0 - pixel_weight(2.0, 1.5, q - h).0) / (2.0 * h);
+        let dw = pixel_weight(2.0, 1.5, q).d_dq;
+        let fdw = (pixel_weight(2.0, 1.5, q + h).weight - pixel_weight(2.0, 1.5, q - h).weight)
+            / (2.0 * h);
         assert!(close(dw, fdw, 1e-6));
     }
 }

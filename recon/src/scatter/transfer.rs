@@ -10,7 +10,7 @@ use std::sync::Arc;
 use realfft::num_complex::Complex64;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 
-use super::grid::{Grid, Lateral};
+use super::grid::{Grid, IrfTaps, Lateral};
 use super::kernel::{pixel_weight, Grad3};
 
 /// Real FFT plans and the IRF spectrum for one grid.
@@ -101,7 +101,7 @@ impl TimeFft {
     /// Plans for `grid`.
     pub fn new(grid: &Grid) -> Self {
         let n_fine = grid.n_fine();
-        let (half, taps) = grid.irf_taps();
+        let IrfTaps { half, taps } = grid.irf_taps();
         let len = fast_len(2 * n_fine + 2 * half + 1);
         let mut planner = RealFftPlanner::<f64>::new();
         let r2c = planner.plan_fft_forward(len);
@@ -412,7 +412,10 @@ pub(crate) fn axis_spectrum(
 /// pixel edges.
 fn direct_spectrum(reach: usize, l: usize, pitch: f64, q: f64, row: &mut [(f64, f64)]) {
     let w: Vec<(f64, f64)> = (0..=reach)
-        .map(|lag| pixel_weight(lag as f64, pitch, q))
+        .map(|lag| {
+            let p = pixel_weight(lag as f64, pitch, q);
+            (p.weight, p.d_dq)
+        })
         .collect();
     for (k, r) in row.iter_mut().enumerate() {
         let mut acc = w[0];
@@ -438,9 +441,9 @@ pub(crate) fn periodic_images_spectrum(l: usize, pitch: f64, q: f64, row: &mut [
             };
             let mut acc = (0.0, 0.0);
             for p in -reach..=reach {
-                let (a, b) = pixel_weight(lag + (p * l as i64) as f64, pitch, q);
-                acc.0 += a;
-                acc.1 += b;
+                let w = pixel_weight(lag + (p * l as i64) as f64, pitch, q);
+                acc.0 += w.weight;
+                acc.1 += w.d_dq;
             }
             acc
         })

@@ -47,6 +47,15 @@ use allphotons_drivers::link::SerialLink;
 use allphotons_drivers::transport::serial::SerialPortLink;
 use allphotons_drivers::Result;
 
+/// Bytes an [`Emulator`] has received from and sent to the host ([`Emulator::traffic`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Traffic {
+    /// Bytes received from the host.
+    pub received: u64,
+    /// Bytes sent to the host.
+    pub sent: u64,
+}
+
 /// A fault injected into the handling of one request.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[non_exhaustive]
@@ -291,7 +300,11 @@ const POLL: Duration = Duration::from_millis(2);
 impl Emulator {
     /// Creates a pty and serves `protocol` on its master side.
     pub fn spawn(mut protocol: impl Protocol) -> Result<Self> {
-        let (mut master, slave, path) = allphotons_drivers::transport::serial::pty_pair()?;
+        let allphotons_drivers::transport::serial::PtyPair {
+            mut master,
+            slave,
+            path,
+        } = allphotons_drivers::transport::serial::pty_pair()?;
         master.set_timeout(POLL)?;
         let name = protocol.name();
         let stop = Arc::new(AtomicBool::new(false));
@@ -340,9 +353,12 @@ impl Emulator {
     }
 
     /// Bytes received from and sent to the host so far.
-    pub fn traffic(&self) -> (u64, u64) {
+    pub fn traffic(&self) -> Traffic {
         let s = self.lock();
-        (s.bytes_in, s.bytes_out)
+        Traffic {
+            received: s.bytes_in,
+            sent: s.bytes_out,
+        }
     }
 
     /// Stops serving and closes the pty.

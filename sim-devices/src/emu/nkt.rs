@@ -165,8 +165,8 @@ impl Protocol for SuperKEmulator {
 
     fn receive(&mut self, bytes: &[u8], now: Duration) -> Output {
         let mut out = Output::default();
-        self.machine.push(bytes);
-        while let Some(t) = self.machine.next_request() {
+        self.machine.inbox.push(bytes);
+        while let Some(t) = self.machine.inbox.next_request() {
             if !self.machine.addressed(&t) {
                 continue; // nobody at that address
             }
@@ -174,7 +174,7 @@ impl Protocol for SuperKEmulator {
             if !out.apply(fault) {
                 // A stall or a disconnect: this request and the rest of the bytes are lost
                 // (and feed no watchdog).
-                self.machine.clear_input();
+                self.machine.inbox.clear();
                 break;
             }
             let handling = match fault {

@@ -67,14 +67,14 @@ impl Protocol for ZaberEmulator {
 
     fn receive(&mut self, bytes: &[u8], now: Duration) -> Output {
         let mut out = Output::default();
-        self.machine.push(bytes);
-        while let Some(c) = self.machine.next_request() {
+        self.machine.inbox.push(bytes);
+        while let Some(c) = self.machine.inbox.next_request() {
             if !self.machine.addressed(&c) {
                 continue;
             }
             let fault = self.faults.take();
             if !out.apply(fault) {
-                self.machine.clear_input();
+                self.machine.inbox.clear();
                 break;
             }
             let handling = match fault {
