@@ -66,19 +66,11 @@ impl Default for AptUnit {
     }
 }
 
-/// How one request is handled, as the wrapper's fault plan decides.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Handling {
-    /// Carry it out and answer.
-    Answer,
-    /// Carry it out and lose its reply (and a motion's completion message).
-    DropReply,
-    /// Carry it out and damage its reply's (and a motion's completion's) message ID: APT has
-    /// no checksum, so the frame answers nothing.
-    CorruptReply,
-    /// Refuse without carrying out: an HW_RESPONSE error report (APT has no busy answer).
-    Refuse,
-}
+/// How one request is handled ([`super::Handling`]); on APT, a dropped or damaged reply also
+/// hits the completion message of a motion the request starts, a damaged one has its message
+/// ID changed (APT has no checksum, so the frame answers nothing), and a refusal is an
+/// HW_RESPONSE error report (APT has no busy answer).
+pub use super::Handling;
 
 /// The destination byte the project's driver uses for `axis` in a stage of `axes` axes: the
 /// standalone unit for one axis, else the axis's bay.

@@ -99,3 +99,18 @@ impl<R: Request> Default for Inbox<R> {
         Self::new()
     }
 }
+
+/// How a motion controller's machine ([`apt`], [`zaber`]) handles one request, as the fault
+/// plan of the fake or emulator that runs it decides (each protocol's module says what a
+/// damaged reply and a refusal are there).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Handling {
+    /// Carry it out and answer.
+    Answer,
+    /// Carry it out and send no reply.
+    DropReply,
+    /// Carry it out and damage the reply.
+    CorruptReply,
+    /// Refuse without carrying it out.
+    Refuse,
+}

@@ -48,18 +48,10 @@ pub trait ZaberAxes {
     fn polled(&mut self, _axis: usize, _now: Duration) {}
 }
 
-/// How one command is handled, as the wrapper's fault plan decides.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Handling {
-    /// Carry it out and answer.
-    Answer,
-    /// Carry it out and send no reply.
-    DropReply,
-    /// Carry it out and send the reply with a checksum that does not match it.
-    CorruptReply,
-    /// Answer `RJ BUSY -- AGAIN` without carrying it out ("cannot be processed now" [I]).
-    Refuse,
-}
+/// How one command is handled ([`super::Handling`]); on Zaber, a damaged reply carries a
+/// checksum that does not match it, and a refusal is `RJ BUSY -- AGAIN` ("cannot be processed
+/// now" [I]).
+pub use super::Handling;
 
 /// The Zaber device on one bus.
 #[derive(Debug)]
