@@ -5,7 +5,9 @@
 //! Noise is not drawn here (no RNG in `recon`): callers draw Poisson counts from the mean image,
 //! after scaling it to a photon budget with [`scale_to_photons`].
 
-use super::model::{kernel, Background, Brightness, CellLayout, Reflector, TagModel, Vec3, Wall};
+use super::model::{
+    kernel, Background, Brightness, CellLayout, Reflector, ReflectorCells, TagModel, Vec3, Wall,
+};
 use super::LocalizeError;
 
 /// A tag: position (metres) and radiant intensity in image units.
@@ -140,7 +142,11 @@ pub fn reflector_bounce(
             ),
         });
     }
-    let (cells, nf, _) = clutter.reflector.cells()?;
+    let ReflectorCells {
+        centres: cells,
+        normal: nf,
+        ..
+    } = clutter.reflector.cells()?;
     let layout = CellLayout::new(&clutter.reflector, nf);
     let mut out = vec![0.0; wall.len()];
     for q in cells {

@@ -1,5 +1,6 @@
 //! Zaber ASCII emulator over the simulated stage ([`super::stage::StageModel`])
-//! (`docs/protocols.md` C).
+//! (`docs/protocols.md` C): the drivers' Zaber machine (`allphotons_drivers::model::zaber`),
+//! the one the drivers' `FakeZaber` runs, here on the emulator's clock and fault plan.
 //!
 //! Device 1 (or the broadcast address 0) with axes 1..=n; axis 0 addresses the whole device.
 //! Served: the empty command (a status poll), `home`, `move abs N`, `move rel N`, `stop`,
@@ -10,13 +11,13 @@
 
 use std::time::Duration;
 
-use allphotons_drivers::codec::zaber::{
-    lrc, AxisStatus, Reply, ReplyFlag, Warning, ZCommand, ZaberFramer,
-};
-use allphotons_drivers::codec::RxBuffer;
+use allphotons_drivers::model::zaber::{Handling, StageAxes, ZaberMachine};
 
 use super::stage::StageModel;
 use super::{Fault, Faults, Output, Protocol};
+
+#[cfg(test)]
+use allphotons_drivers::codec::zaber::Reply;
 
 /// Device parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -36,120 +37,25 @@ impl Default for ZaberConfig {
     }
 }
 
-fn reject(why: &str, reply: &mut Reply) {
-    reply.flag = ReplyFlag::Rejected;
-    reply.data = why.into();
-}
-
-/// The Zaber ASCII emulator.
+/// The Zaber ASCII emulator: the drivers' [`ZaberMachine`] over the stage on the emulator's
+/// clock, with the emulator's fault plan.
 #[derive(Debug)]
 pub struct ZaberEmulator {
-    cfg: ZaberConfig,
-    stage: StageModel,
+    machine: ZaberMachine,
+    axes: StageAxes,
     faults: Faults,
-    rx: RxBuffer,
 }
 
 impl ZaberEmulator {
     /// An emulator driving `stage` (keep a clone to watch it), with `faults`.
     pub fn new(cfg: ZaberConfig, stage: StageModel, faults: Faults) -> Self {
         ZaberEmulator {
-            cfg,
-            stage,
-            faults,
-            rx: RxBuffer::new(),
-        }
-    }
-
-    fn steps(&self, mm: f64) -> i64 {
-        (mm * self.cfg.microsteps_per_mm).round() as i64
-    }
-
-    fn handle(&mut self, c: &ZCommand, now: Duration) -> Reply {
-        let n = self.stage.axes();
-        let mut reply = Reply {
-            device: self.cfg.device,
-            axis: c.axis,
-            flag: ReplyFlag::Ok,
-            status: AxisStatus::Idle,
-            warning: None,
-            data: "0".into(),
-        };
-        let axes: Vec<usize> = match c.axis {
-            0 => (0..n).collect(),
-            a if usize::from(a) <= n => vec![usize::from(a) - 1],
-            _ => {
-                reply.flag = ReplyFlag::Rejected;
-                reply.data = "BADAXIS".into();
-                return reply;
-            }
-        };
-        let words: Vec<&str> = c.text.split_whitespace().collect();
-        let (lo, hi) = self.stage.config().travel_mm;
-        match words.as_slice() {
-            [] | ["warnings"] => {}
-            ["home"] => axes.iter().for_each(|&a| {
-                let _ = self.stage.home(a, now);
-            }),
-            ["stop"] | ["estop"] => axes.iter().for_each(|&a| {
-                let _ = self.stage.stop(a, now);
-            }),
-            ["get", "pos"] => {
-                let pos: Vec<String> = axes
-                    .iter()
-                    .map(|&a| {
-                        self.steps(self.stage.position_mm(a, now).unwrap_or(0.0))
-                            .to_string()
-                    })
-                    .collect();
-                reply.data = pos.join(" ");
-            }
-            ["move", how @ ("abs" | "rel"), v] if axes.len() == 1 => match v.parse::<i64>() {
-                Ok(v) => {
-                    let a = axes[0];
-                    let mm = v as f64 / self.cfg.microsteps_per_mm;
-                    let here = self.stage.position_mm(a, now).unwrap_or(0.0);
-                    let target = if *how == "abs" { mm } else { here + mm };
-                    if target < lo || target > hi {
-                        reject("BADDATA", &mut reply);
-                    } else {
-                        let _ = self.stage.move_to(a, target, now);
-                    }
-                }
-                Err(_) => reject("BADDATA", &mut reply),
+            machine: ZaberMachine::new(cfg.device),
+            axes: StageAxes {
+                stage,
+                microsteps_per_mm: cfg.microsteps_per_mm,
             },
-            ["move", ..] if axes.len() != 1 => reject("BADAXIS", &mut reply),
-            _ => reject("BADCOMMAND", &mut reply),
-        }
-        let busy = axes
-            .iter()
-            .any(|&a| self.stage.moving(a, now).ok().flatten().is_some());
-        if busy {
-            reply.status = AxisStatus::Busy;
-        }
-        let unhomed = axes.iter().any(|&a| !self.stage.homed(a).unwrap_or(false));
-        if unhomed {
-            reply.warning = Some(Warning(*b"WR"));
-        }
-        if words == ["warnings"] {
-            reply.data = if unhomed { "01 WR".into() } else { "00".into() };
-        }
-        reply
-    }
-
-    fn wire(reply: &Reply, fault: Option<Fault>) -> Vec<u8> {
-        let b = reply.to_bytes();
-        match fault {
-            Some(Fault::DropReply) => Vec::new(),
-            Some(Fault::CorruptReply) => {
-                // A checksum that does not match the body (C: optional `:CC`, LRC).
-                let body = &b[1..b.len() - 2];
-                let bad = lrc(body) ^ 0x01;
-                let mut v = b[..b.len() - 2].to_vec();
-                v.extend(format!(":{bad:02X}\r\n").bytes());
-                v
-            }
-            _ => b,
+            faults,
         }
     }
 }
@@ -161,42 +67,31 @@ impl Protocol for ZaberEmulator {
 
     fn receive(&mut self, bytes: &[u8], now: Duration) -> Output {
         let mut out = Output::default();
-        // Settle motions that have ended, so a poll after the end says homed.
-        self.stage.completions(now);
-        self.rx.push(bytes);
-        while let Some(line) = self.rx.pop_frame::<ZaberFramer>() {
-            let Ok(c) = ZCommand::parse(&line) else {
-                continue;
-            };
-            if c.device != 0 && c.device != self.cfg.device {
+        self.machine.inbox.push(bytes);
+        while let Some(c) = self.machine.inbox.next_request() {
+            if !self.machine.addressed(&c) {
                 continue;
             }
             let fault = self.faults.take();
             if !out.apply(fault) {
-                self.rx.clear();
+                self.machine.inbox.clear();
                 break;
             }
-            let reply = if matches!(fault, Some(Fault::Busy | Fault::Nack)) {
-                // Not carried out: "the command cannot be processed right now" [I].
-                Reply {
-                    device: self.cfg.device,
-                    axis: c.axis,
-                    flag: ReplyFlag::Rejected,
-                    status: AxisStatus::Busy,
-                    warning: None,
-                    data: "AGAIN".into(),
-                }
-            } else {
-                self.handle(&c, now)
+            let handling = match fault {
+                Some(Fault::Busy | Fault::Nack) => Handling::Refuse,
+                Some(Fault::DropReply) => Handling::DropReply,
+                Some(Fault::CorruptReply) => Handling::CorruptReply,
+                _ => Handling::Answer,
             };
-            out.bytes.extend(Self::wire(&reply, fault));
+            out.bytes
+                .extend(self.machine.answer(&mut self.axes, &c, now, handling));
         }
         out
     }
 
     fn tick(&mut self, now: Duration) -> Vec<u8> {
         // Completion is polled in ASCII; ended motions only update the homed state.
-        self.stage.completions(now);
+        self.axes.stage.completions(now);
         Vec::new()
     }
 }
@@ -303,5 +198,102 @@ mod tests {
         assert_eq!((out.stall, out.bytes.len()), (Some(S(1.0)), 0));
         faults.next(Fault::Disconnect);
         assert!(e.receive(b"/1 1\n", S(3.0)).disconnect);
+    }
+
+    /// The fake the drivers are tested against and this emulator are one machine: the same
+    /// commands, with faults, rejections, the range, homing and stops, get the same bytes
+    /// back, the emulator polled at times within and after each motion, the fake on its clock
+    /// of one BUSY poll per motion.
+    #[test]
+    fn the_drivers_fake_and_the_emulator_answer_every_command_alike() {
+        use allphotons_drivers::testing::{FakeZaber, Fault as FakeFault, SerialDevice};
+        let (mut e, stage, faults) = emu();
+        let mut fake = FakeZaber::new(2);
+        fake.busy_polls_per_move = 1;
+        // The emulator's stage: 0-50 mm, both axes powered up at 5 mm.
+        fake.range = Some((0, 1_049_868));
+        for a in &mut fake.axes {
+            a.position = 104_987;
+        }
+        type Step = (&'static str, f64, Option<(Fault, FakeFault)>);
+        let script: Vec<Step> = vec![
+            ("/1 1\n", 0.0, None),
+            ("/1 1 home\n", 0.0, None),
+            ("/1 1\n", 0.1, None),
+            ("/1 1\n", 0.6, None),
+            ("/1 1 get pos\n", 0.6, None),
+            // 10 mm at 10 mm/s: BUSY at 1.0 s, IDLE at 1.7 s.
+            ("/1 1 move abs 209974\r\n", 0.6, None),
+            ("/1 1\n", 1.0, None),
+            ("/1 1\n", 1.7, None),
+            ("/1 1 get pos\n", 1.7, None),
+            ("/1 1 move rel 20997\n", 1.7, None),
+            ("/1 1\n", 1.75, None),
+            ("/1 1\n", 1.9, None),
+            ("/1 1 get pos\n", 1.9, None),
+            // The range: beyond it is refused and nothing moves; its end is a target (39 mm: 3.9 s).
+            ("/1 1 move abs 1049869\n", 2.0, None),
+            ("/1 1 move abs 1049868\n", 2.0, None),
+            ("/1 1\n", 2.5, None),
+            ("/1 1 move rel -99999999\n", 6.0, None),
+            ("/1 1 move abs x\n", 6.0, None),
+            ("/1 1 fly\n", 6.0, None),
+            ("/1 3 home\n", 6.0, None),
+            ("/1 0 move abs 5\n", 6.0, None),
+            ("/1 0 get pos\n", 6.0, None),
+            ("/1 2 warnings\n", 6.0, None),
+            ("/1 1 warnings\n", 6.0, None),
+            ("/2 1\n", 6.0, None),
+            ("garbage\n", 6.0, None),
+            ("/0 1\n", 6.0, None),
+            // A homing stopped halfway leaves no reference.
+            ("/1 2 home\n", 6.0, None),
+            ("/1 2 stop\n", 6.1, None),
+            ("/1 2\n", 6.2, None),
+            ("/1 2 home\n", 6.2, None),
+            ("/1 0 estop\n", 6.3, None),
+            ("/1 0\n", 6.4, None),
+            // Faults: refused and not carried out; a lost reply; a damaged checksum.
+            ("/1 2 home\n", 7.0, Some((Fault::Busy, FakeFault::Busy))),
+            ("/1 2\n", 7.0, None),
+            (
+                "/1 1 get pos\n",
+                7.0,
+                Some((Fault::DropReply, FakeFault::DropReply)),
+            ),
+            (
+                "/1 1\n",
+                7.0,
+                Some((Fault::CorruptReply, FakeFault::CorruptReply)),
+            ),
+            ("/1 1 get pos\n", 7.0, Some((Fault::Nack, FakeFault::Nack))),
+            ("/1 1 get pos\n", 7.0, None),
+        ];
+        let mut replies = Vec::new();
+        for (i, (line, t, fault)) in script.iter().enumerate() {
+            if let Some((emu_fault, fake_fault)) = fault {
+                faults.next(*emu_fault);
+                fake.faults.push_back(*fake_fault);
+            }
+            let emulated = send(&mut e, line, *t);
+            let faked = String::from_utf8(fake.receive(line.as_bytes())).unwrap();
+            assert_eq!(faked, emulated, "command {i}: {line:?} at {t} s");
+            replies.push(faked);
+        }
+        // The script's replies are the ones the protocol gives (C), not two alike mistakes.
+        assert_eq!(replies[2], "@01 1 OK BUSY WR 0\r\n");
+        assert_eq!(replies[3], "@01 1 OK IDLE -- 0\r\n");
+        assert_eq!(replies[12], "@01 1 OK IDLE -- 230971\r\n");
+        assert_eq!(replies[13], "@01 1 RJ IDLE -- BADDATA\r\n");
+        assert_eq!(replies[14], "@01 1 OK BUSY -- 0\r\n");
+        assert_eq!(replies[21], "@01 0 OK IDLE WR 1049868 104987\r\n");
+        assert_eq!(replies[24], "");
+        assert_eq!(replies[29], "@01 2 OK IDLE WR 0\r\n");
+        assert_eq!(replies[33], "@01 2 RJ BUSY -- AGAIN\r\n");
+        assert_eq!(replies[34], "@01 2 OK IDLE WR 0\r\n");
+        assert!(Reply::decode(replies[36].as_bytes()).is_err());
+        assert_eq!(replies[38], "@01 1 OK IDLE -- 1049868\r\n");
+        assert!(!stage.homed(1).unwrap() && !fake.axes[1].homed);
+        assert!(stage.homed(0).unwrap() && fake.axes[0].homed);
     }
 }
