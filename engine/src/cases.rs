@@ -10,11 +10,11 @@ use allphotons_config::{
     ScatterScene, Sensor, TagScene, Truth, WallGeometry,
 };
 use allphotons_files::{folder, npy, IoError};
-use allphotons_recon::localize::omp::VoxelGrid;
+use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{render, FloorClutter, ReflectorClutter, Scene, Tag};
 use allphotons_recon::localize::{
-    Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeError, LocalizeOptions,
-    NoiseModel, Normals, Reflector, Vec3, Wall,
+    localize, Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeError,
+    LocalizeOptions, NoiseModel, Normals, Reflector, Vec3, Wall,
 };
 use allphotons_recon::scatter::synth::{expected_counts, mask, poisson_draw, MaskShape, SynthSpec};
 use allphotons_recon::scatter::Forward;
@@ -61,6 +61,9 @@ pub enum CaseError {
     /// The localization model refused the wall, tags or image.
     #[error("{0}")]
     Localize(#[from] LocalizeError),
+    /// The parametric localization failed on a case that loaded.
+    #[error("localization failed: {0}")]
+    Localization(LocalizeError),
     /// An array does not have the shape it was built for.
     #[error("{0}")]
     Shape(#[from] ndarray::ShapeError),
@@ -433,8 +436,38 @@ pub fn load_case(folder: &Path) -> CaseResult<TagCase> {
     let scene = parse_tag_scene(&text, &scene_path).map_err(CaseError::Scene)?;
     let image_path = folder.join("image.npy");
     let image = npy::read_array2(&image_path, "image")?;
+    let files = vec![scene_path.clone(), image_path.clone()];
+    complete_case(folder, scene, scene_path, image, &image_path, files)
+}
+
+/// A tag case given in memory (the Python package's `localize`): the scene's text, with
+/// `scene_path` naming it in messages (the file it came from, or a stand-in), and the image
+/// (rows x columns) named `image_name` in messages, checked as a folder's `image.npy` is;
+/// files the scene names (wall points, gain) are read relative to `dir`. `files` lists what was
+/// read from disk (the scene's file first, when it came from one).
+pub fn case_from_parts(
+    dir: &Path,
+    scene_text: &str,
+    scene_path: &Path,
+    image: Array2<f64>,
+    image_name: &Path,
+    files: Vec<PathBuf>,
+) -> CaseResult<TagCase> {
+    let scene = parse_tag_scene(scene_text, scene_path).map_err(CaseError::Scene)?;
+    npy::check_array2(image_name, "image", &image)?;
+    complete_case(dir, scene, scene_path.to_owned(), image, image_name, files)
+}
+
+/// The wall, gain and hidden volume of a tag case whose scene and image are read.
+fn complete_case(
+    folder: &Path,
+    scene: TagScene,
+    scene_path: PathBuf,
+    image: Array2<f64>,
+    image_path: &Path,
+    mut files: Vec<PathBuf>,
+) -> CaseResult<TagCase> {
     let (rows, cols) = image.dim();
-    let mut files = vec![scene_path.clone(), image_path.clone()];
     let normal = scene.normal;
     let wall = match &scene.geometry {
         WallGeometry::Points(p) => {
@@ -625,6 +658,116 @@ pub fn parametric_json(r: &Localization, wall_time_s: f64) -> serde_json::Value 
         "iterations": r.iterations,
         "wall_time_s": wall_time_s,
     })
+}
+
+/// Which method localizes (`localize --method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LocalizeMethod {
+    /// Continuous Poisson maximum likelihood (Levenberg-Marquardt), K by BIC.
+    Parametric,
+    /// Voxel dictionary with orthogonal matching pursuit (the linear baseline).
+    Omp,
+    /// Voxel dictionary with non-negative least squares, neighbouring voxels merged into tags
+    /// and their number chosen by BIC (a second linear baseline).
+    Nnls,
+}
+
+impl LocalizeMethod {
+    /// Every method, in the order the command line lists them.
+    pub const ALL: [LocalizeMethod; 3] = [
+        LocalizeMethod::Parametric,
+        LocalizeMethod::Omp,
+        LocalizeMethod::Nnls,
+    ];
+
+    /// The name result.json's `method` and `localize --method` use.
+    pub fn name(self) -> &'static str {
+        match self {
+            LocalizeMethod::Parametric => "parametric",
+            LocalizeMethod::Omp => "omp",
+            LocalizeMethod::Nnls => "nnls",
+        }
+    }
+
+    /// The method of a name given by [`LocalizeMethod::name`].
+    pub fn from_name(name: &str) -> Option<LocalizeMethod> {
+        Self::ALL.into_iter().find(|m| m.name() == name)
+    }
+}
+
+/// A localization of a case: the result document (result.json less its `provenance`) and the
+/// model image (row-major, the image's pixels).
+#[derive(Debug, Clone)]
+pub struct Localized {
+    /// The result document.
+    pub result: serde_json::Value,
+    /// The fitted model's image, row-major.
+    pub model: Vec<f64>,
+}
+
+/// Localizes the tags of `case` with `method`, trying at most `max_tags` tags, random starts
+/// from `seed`: what `allphotons localize` writes as result.json (and the Python package's
+/// `localize` returns), with `wall_time_s` counted from `started`.
+pub fn localize_case(
+    case: &TagCase,
+    method: LocalizeMethod,
+    max_tags: usize,
+    seed: u64,
+    started: std::time::Instant,
+) -> CaseResult<Localized> {
+    match method {
+        LocalizeMethod::Parametric => {
+            let opts = options_for(case, max_tags, seed);
+            let r = localize(&case.wall, &case.image, &opts).map_err(CaseError::Localization)?;
+            Ok(Localized {
+                result: parametric_json(&r, started.elapsed().as_secs_f64()),
+                model: r.model_image.clone(),
+            })
+        }
+        LocalizeMethod::Omp | LocalizeMethod::Nnls => {
+            let grid = omp_grid(case);
+            let dict = VoxelDictionary::new(&case.wall, &grid, Background::Constant, 1)?;
+            let noise = options_for(case, max_tags, seed).noise;
+            let r = match method {
+                LocalizeMethod::Omp => omp_localize(&dict, &case.image, max_tags, noise)?,
+                _ => nnls_localize(&dict, &case.image, max_tags, noise)?,
+            };
+            let model = render(
+                &case.wall,
+                &Scene {
+                    tags: r
+                        .tags
+                        .iter()
+                        .map(|t| Tag {
+                            position: t.position,
+                            intensity: t.intensity,
+                        })
+                        .collect(),
+                    background: Background::Constant,
+                    background_coefficients: r.background_coefficients.clone(),
+                    clutter: None,
+                    reflectors: Vec::new(),
+                    subpixel: 1,
+                },
+            )?;
+            let counted = match method {
+                LocalizeMethod::Omp => "atoms",
+                _ => "tags",
+            };
+            let result = json!({
+                "method": method.name(),
+                "k": r.tags.len(),
+                "atoms": r.atoms,
+                "voxel_pitch_m": grid.pitch,
+                "tags": r.tags.iter().map(|t| json!({"position_m": t.position, "intensity": t.intensity, "atoms": t.atoms, "uncertainty_m": grid.pitch.map(|p| p / 12f64.sqrt()), "low_confidence": false})).collect::<Vec<_>>(),
+                "criterion": "bic",
+                "criteria": r.criteria.iter().map(|(k, b)| json!({counted: k, "bic": b})).collect::<Vec<_>>(),
+                "background": { "model": "constant", "coefficients": r.background_coefficients },
+                "wall_time_s": started.elapsed().as_secs_f64(),
+            });
+            Ok(Localized { result, model })
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]

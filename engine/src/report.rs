@@ -177,6 +177,24 @@ fn bias_score(rec: &Reconstruction) -> f64 {
     rec.misfit_test.z.max(recrossing)
 }
 
+/// Where a measurement's scene and histogram came from: named in the errors of a fit (a
+/// folder's `scene.toml` and `histogram.npy`, or the stand-ins of an in-memory measurement).
+#[derive(Debug, Clone, Copy)]
+pub struct Sources<'a> {
+    /// The scene's file (or what stands for it).
+    pub scene: &'a Path,
+    /// The histogram's file (or what stands for it).
+    pub histogram: &'a Path,
+}
+
+/// A measurement folder's sources: its `scene.toml` and `histogram.npy`.
+fn folder_sources(folder_path: &Path) -> (PathBuf, PathBuf) {
+    (
+        folder_path.join(folder::SCENE_FILE),
+        folder_path.join(folder::HISTOGRAM_FILE),
+    )
+}
+
 /// Loads, reconstructs and writes the outputs.
 pub fn run_recon(
     folder_path: &Path,
@@ -185,8 +203,9 @@ pub fn run_recon(
     settings: &Settings,
 ) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
-    let f = fit(&m, folder_path, model, settings)?;
-    write_outputs(&m, folder_path, out, model, f, None)
+    let (scene, histogram) = folder_sources(folder_path);
+    let f = fit_measurement(&m, Sources { scene: &scene, histogram: &histogram }, model, settings)?;
+    write_outputs(&m, folder_path, out, f)
 }
 
 /// The candidates of `--model auto`, in the order of the physics they leave out: the full
@@ -219,11 +238,8 @@ pub fn auto_candidates(base: &ReconModel) -> Vec<(ReconModel, Background)> {
     ]
 }
 
-/// `--model auto`: fits [`auto_candidates`] from the simplest up and keeps the first whose
-/// model-bias test passes (none flagged); when every one is flagged it keeps the one closest
-/// to passing (lowest z) and says so in `low_confidence_reasons`. result.json gets
-/// `model_choice`: every candidate fitted with its statistic, z, verdict and time, the one kept
-/// and why.
+/// `--model auto` on a measurement folder: [`fit_measurement_auto`], then the outputs written
+/// as [`run_recon`] writes them.
 pub fn run_recon_auto(
     folder_path: &Path,
     out: &Path,
@@ -231,6 +247,22 @@ pub fn run_recon_auto(
     settings: &Settings,
 ) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
+    let (scene, histogram) = folder_sources(folder_path);
+    let f = fit_measurement_auto(&m, Sources { scene: &scene, histogram: &histogram }, base, settings)?;
+    write_outputs(&m, folder_path, out, f)
+}
+
+/// `--model auto`: fits [`auto_candidates`] from the simplest up and keeps the first whose
+/// model-bias test passes (none flagged); when every one is flagged it keeps the one closest
+/// to passing (lowest z) and says so in `low_confidence_reasons`. The result document gets
+/// `model_choice`: every candidate fitted with its statistic, z, verdict and time, the one kept
+/// and why.
+pub fn fit_measurement_auto(
+    m: &folder::Measurement,
+    src: Sources<'_>,
+    base: &ReconModel,
+    settings: &Settings,
+) -> ReportResult<Fitted> {
     let mut tried = Vec::new();
     let mut fits = Vec::new();
     for (model, background) in auto_candidates(base) {
@@ -238,7 +270,7 @@ pub fn run_recon_auto(
             background,
             ..settings.clone()
         };
-        let f = fit(&m, folder_path, &model, &s)?;
+        let f = fit_measurement(m, src, &model, &s)?;
         let t = &f.rec.misfit_test;
         let r = f.rec.recrossing_test.as_ref();
         let biased = model_biased(&f.rec);
@@ -296,8 +328,8 @@ pub fn run_recon_auto(
             "no candidate passed; the one with the lowest z".to_owned()
         }
     };
-    let choice = json!({ "candidates": tried, "kept": name, "why": why });
-    write_outputs(&m, folder_path, out, &model, f, Some(choice))
+    f.model_choice = Some(json!({ "candidates": tried, "kept": name, "why": why }));
+    Ok(f)
 }
 
 /// Where candidates that the counts do not reject (their misfit test passed) disagree with the
@@ -307,7 +339,7 @@ pub fn run_recon_auto(
 /// A parameter of a reconstruction with its 1-sigma, 1/mm.
 type ValueAndSigma = fn(&Reconstruction) -> (f64, f64);
 
-fn model_dependence(fits: &[(ReconModel, Fit)], kept: usize) -> Vec<String> {
+fn model_dependence(fits: &[(ReconModel, Fitted)], kept: usize) -> Vec<String> {
     let k = &fits[kept].1.rec;
     let critical = normal_upper_quantile(k.misfit_test.false_alarm / 4.0);
     let params: [(&str, ValueAndSigma, f64); 2] = [
@@ -353,23 +385,31 @@ fn model_dependence(fits: &[(ReconModel, Fit)], kept: usize) -> Vec<String> {
     reasons
 }
 
-/// One reconstruction of a loaded measurement, before anything is written.
-struct Fit {
+/// One reconstruction of a loaded measurement, before anything is written: what result.json
+/// is made from ([`result_document`], [`result_images`]), by `recon` and by the Python package
+/// alike.
+#[derive(Debug)]
+pub struct Fitted {
     forward: Forward,
-    rec: Reconstruction,
+    /// The reconstruction.
+    pub rec: Reconstruction,
     settings: Settings,
     wall: f64,
+    model: ReconModel,
+    model_choice: Option<serde_json::Value>,
 }
 
-fn fit(
+/// Reconstructs a loaded measurement with one model; `src` names its scene and histogram in
+/// the errors.
+pub fn fit_measurement(
     m: &folder::Measurement,
-    folder_path: &Path,
+    src: Sources<'_>,
     model: &ReconModel,
     settings: &Settings,
-) -> ReportResult<Fit> {
+) -> ReportResult<Fitted> {
     let started = Instant::now();
     let scene = measurement_scene(m, model).map_err(|error| ReportError::Scene {
-        path: folder_path.join("scene.toml"),
+        path: src.scene.to_owned(),
         error,
     })?;
     let mut settings = settings.clone();
@@ -384,128 +424,87 @@ fn fit(
         .unwrap_or([1.0, 1.0]);
     let forward = Forward::new(scene);
     let rec = reconstruct(&forward, &b, &settings).map_err(|error| ReportError::Reconstruct {
-        path: folder_path.join("histogram.npy"),
+        path: src.histogram.to_owned(),
         error,
     })?;
     let wall = started.elapsed().as_secs_f64();
-    Ok(Fit {
+    Ok(Fitted {
         forward,
         rec,
         settings,
         wall,
+        model: *model,
+        model_choice: None,
     })
 }
 
-/// Writes result.json (with `extra` as `model_choice` when given), the arrays and the PNGs.
-fn write_outputs(
+/// The images of a reconstruction as result.json's `files` hold them (rows x columns):
+/// `target`, `target_raw`, `time_averaged` and `early`.
+#[derive(Debug, Clone)]
+pub struct ResultImages {
+    /// The reconstructed target (`target.npy`).
+    pub target: Array2<f64>,
+    /// The target before its last projection (`target_raw.npy`).
+    pub target_raw: Array2<f64>,
+    /// Photons per pixel over every bin (`time_averaged.npy`).
+    pub time_averaged: Array2<f64>,
+    /// Photons per pixel in the early gate (`early.npy`).
+    pub early: Array2<f64>,
+}
+
+/// The images of `f` on `m`'s pixel grid.
+pub fn result_images(m: &folder::Measurement, f: &Fitted) -> ReportResult<ResultImages> {
+    let (ny, nx, _) = m.histogram.dim();
+    let img = |what: &'static str, v: &[f64]| {
+        Array2::from_shape_vec((ny, nx), v.to_vec()).map_err(|_| ReportError::ResultShape {
+            what,
+            found: v.len(),
+            rows: ny,
+            cols: nx,
+        })
+    };
+    Ok(ResultImages {
+        target: img("target", &f.rec.target)?,
+        target_raw: img("raw target", &f.rec.target_raw)?,
+        time_averaged: img("time-averaged image", &f.rec.time_averaged)?,
+        early: img("early-photon image", &f.rec.early.frame)?,
+    })
+}
+
+/// The files [`run_recon`] writes beside result.json (its `files`).
+pub const RESULT_FILES: [&str; 8] = [
+    "target.npy",
+    "target_raw.npy",
+    "time_averaged.npy",
+    "early.npy",
+    "target.png",
+    "comparison.png",
+    "curve.png",
+    "convergence.png",
+];
+
+/// The result document (result.json) of `f` on `m`: `extra_low_confidence` joins the fit's own
+/// reasons (a run's export note), `files` lists what was written beside it.
+pub fn result_document(
     m: &folder::Measurement,
-    folder_path: &Path,
-    out: &Path,
-    model: &ReconModel,
-    f: Fit,
-    model_choice: Option<serde_json::Value>,
-) -> ReportResult<ReconOutput> {
-    let Fit {
+    f: &Fitted,
+    extra_low_confidence: &[String],
+    provenance: &Provenance,
+    files: &[&str],
+) -> ReportResult<serde_json::Value> {
+    let Fitted {
         forward,
         rec,
         settings,
         wall,
+        model,
+        model_choice,
     } = f;
-    let (ny, nx, nt) = m.histogram.dim();
-    // A folder exported from a run carries export.json: a damaged run log makes the result
-    // low-confidence, whatever the fit says.
+    let wall = *wall;
     let mut low_confidence = rec.low_confidence.clone();
-    match allphotons_runstore::ExportNote::read(folder_path) {
-        Ok(Some(note)) => low_confidence.extend(note.low_confidence_reasons),
-        Ok(None) => {}
-        Err(why) => low_confidence.push(format!("the run's export note is unusable: {why}")),
-    }
-    std::fs::create_dir_all(out).map_err(|error| ReportError::CreateOutput {
-        path: out.to_owned(),
-        error,
-    })?;
-    let img = |v: &[f64]| Array2::from_shape_vec((ny, nx), v.to_vec()).expect("grid shape");
-    npy::write_npy(&out.join("target.npy"), &img(&rec.target))?;
-    npy::write_npy(&out.join("target_raw.npy"), &img(&rec.target_raw))?;
-    npy::write_npy(&out.join("time_averaged.npy"), &img(&rec.time_averaged))?;
-    npy::write_npy(&out.join("early.npy"), &img(&rec.early.frame))?;
-    let (t, ta, e) = (
-        img(&rec.target),
-        img(&rec.time_averaged),
-        img(&rec.early.frame),
-    );
-    let target = Panel {
-        title: "target",
-        image: t.view(),
-        unit: "T (relative)",
-    };
-    chart::write_panels(&out.join("target.png"), std::slice::from_ref(&target), 8)?;
-    chart::write_panels(
-        &out.join("comparison.png"),
-        &[
-            target.clone(),
-            Panel {
-                title: "time-averaged",
-                image: ta.view(),
-                unit: "counts / max (all bins)",
-            },
-            Panel {
-                title: "early photons",
-                image: e.view(),
-                unit: "counts / max (early gate)",
-            },
-        ],
-        8,
-    )?;
-    let times: Vec<f64> = (0..nt)
-        .map(|i| forward.grid().bin_centre(i) / 1000.0)
-        .collect();
-    let curve = |ys: &[f64]| times.iter().copied().zip(ys.iter().copied()).collect();
-    Chart::new(
-        Axis::linear("time (ns)"),
-        Axis::log("counts per bin (all pixels)"),
-        720,
-        400,
-    )
-    .with(Series {
-        marker: None,
-        ..Series::line(
-            "data",
-            curve(&rec.curves.data),
-            [30, 30, 30],
-            Marker::nth(0),
-        )
-    })
-    .with(Series::line(
-        "model fit",
-        curve(&rec.curves.model),
-        [200, 40, 40],
-        Marker::nth(1),
-    ))
-    .write(&out.join("curve.png"))?;
-    // mu_s' convergence: the estimate after each mu_s' / T alternation round.
-    let rounds = (1..=rec.mu_s_history.len()).map(|r| r as f64);
-    Chart::new(
-        Axis::linear("alternation round"),
-        Axis::linear("mu_s' (1/mm)"),
-        720,
-        400,
-    )
-    .with(Series::line(
-        "mu_s' after the round",
-        rounds.zip(rec.mu_s_history.iter().copied()).collect(),
-        [40, 80, 190],
-        Marker::nth(0),
-    ))
-    .write(&out.join("convergence.png"))?;
+    low_confidence.extend(extra_low_confidence.iter().cloned());
     let (model_name, kernel_name) = model.names();
     let finite = |v: f64| v.is_finite().then_some(v);
-    let mut provenance = Provenance::capture();
-    for file in &m.files {
-        provenance.add_input(file)?;
-    }
-    // The truth mask of a simulated folder is not read by the fit but scores it (IoU).
-    provenance.add_inputs_present(&[&m.dir.join("mask.npy")])?;
     let result = json!({
         "provenance": provenance.to_json(),
         "folder": m.dir.display().to_string(),
@@ -551,12 +550,114 @@ fn write_outputs(
         "low_confidence_reasons": low_confidence,
         "settings": describe_settings(&settings),
         "warnings": m.warnings,
-        "files": ["target.npy", "target_raw.npy", "time_averaged.npy", "early.npy", "target.png", "comparison.png", "curve.png", "convergence.png"],
+        "files": files,
     });
     let mut result = result;
     if let Some(choice) = model_choice {
-        result["model_choice"] = choice;
+        result["model_choice"] = choice.clone();
     }
+    Ok(result)
+}
+
+/// Writes result.json (with the model choice of `--model auto` when there was one), the arrays
+/// and the PNGs.
+fn write_outputs(
+    m: &folder::Measurement,
+    folder_path: &Path,
+    out: &Path,
+    f: Fitted,
+) -> ReportResult<ReconOutput> {
+    let nt = m.histogram.dim().2;
+    // A folder exported from a run carries export.json: a damaged run log makes the result
+    // low-confidence, whatever the fit says.
+    let mut export_reasons = Vec::new();
+    match allphotons_runstore::ExportNote::read(folder_path) {
+        Ok(Some(note)) => export_reasons.extend(note.low_confidence_reasons),
+        Ok(None) => {}
+        Err(why) => export_reasons.push(format!("the run's export note is unusable: {why}")),
+    }
+    std::fs::create_dir_all(out).map_err(|error| ReportError::CreateOutput {
+        path: out.to_owned(),
+        error,
+    })?;
+    let images = result_images(m, &f)?;
+    npy::write_npy(&out.join("target.npy"), &images.target)?;
+    npy::write_npy(&out.join("target_raw.npy"), &images.target_raw)?;
+    npy::write_npy(&out.join("time_averaged.npy"), &images.time_averaged)?;
+    npy::write_npy(&out.join("early.npy"), &images.early)?;
+    let (t, ta, e) = (&images.target, &images.time_averaged, &images.early);
+    let target = Panel {
+        title: "target",
+        image: t.view(),
+        unit: "T (relative)",
+    };
+    chart::write_panels(&out.join("target.png"), std::slice::from_ref(&target), 8)?;
+    chart::write_panels(
+        &out.join("comparison.png"),
+        &[
+            target.clone(),
+            Panel {
+                title: "time-averaged",
+                image: ta.view(),
+                unit: "counts / max (all bins)",
+            },
+            Panel {
+                title: "early photons",
+                image: e.view(),
+                unit: "counts / max (early gate)",
+            },
+        ],
+        8,
+    )?;
+    let (forward, rec) = (&f.forward, &f.rec);
+    let times: Vec<f64> = (0..nt)
+        .map(|i| forward.grid().bin_centre(i) / 1000.0)
+        .collect();
+    let curve = |ys: &[f64]| times.iter().copied().zip(ys.iter().copied()).collect();
+    Chart::new(
+        Axis::linear("time (ns)"),
+        Axis::log("counts per bin (all pixels)"),
+        720,
+        400,
+    )
+    .with(Series {
+        marker: None,
+        ..Series::line(
+            "data",
+            curve(&rec.curves.data),
+            [30, 30, 30],
+            Marker::nth(0),
+        )
+    })
+    .with(Series::line(
+        "model fit",
+        curve(&rec.curves.model),
+        [200, 40, 40],
+        Marker::nth(1),
+    ))
+    .write(&out.join("curve.png"))?;
+    // mu_s' convergence: the estimate after each mu_s' / T alternation round.
+    let rounds = (1..=rec.mu_s_history.len()).map(|r| r as f64);
+    Chart::new(
+        Axis::linear("alternation round"),
+        Axis::linear("mu_s' (1/mm)"),
+        720,
+        400,
+    )
+    .with(Series::line(
+        "mu_s' after the round",
+        rounds.zip(rec.mu_s_history.iter().copied()).collect(),
+        [40, 80, 190],
+        Marker::nth(0),
+    ))
+    .write(&out.join("convergence.png"))?;
+    let mut provenance = Provenance::capture();
+    for file in &m.files {
+        provenance.add_input(file)?;
+    }
+    // The truth mask of a simulated folder is not read by the fit but scores it (IoU).
+    provenance.add_inputs_present(&[&m.dir.join("mask.npy")])?;
+    let result = result_document(m, &f, &export_reasons, &provenance, &RESULT_FILES)?;
     let text = serde_json::to_string_pretty(&result)?;
     std::fs::write(out.join("result.json"), text + "\n").map_err(|error| ReportError::Write {
         path: out.join("result.json"),
@@ -566,13 +667,13 @@ fn write_outputs(
         message = "Reconstruction written.",
         folder = %m.dir.display(),
         out = %out.display(),
-        model = model_name,
-        mu_s_prime_per_mm = rec.mu_s_prime,
-        mu_a_per_mm = rec.mu_a,
+        model = f.model.names().0,
+        mu_s_prime_per_mm = f.rec.mu_s_prime,
+        mu_a_per_mm = f.rec.mu_a,
         low_confidence = result["low_confidence"].as_bool().unwrap_or(false),
-        wall_time_s = wall
+        wall_time_s = f.wall
     );
-    Ok(ReconOutput { result, rec })
+    Ok(ReconOutput { result, rec: f.rec })
 }
 
 /// The report folder inside a run's folder.

@@ -67,15 +67,46 @@ pub fn load_measurement(dir: &Path) -> Result<Measurement, IoError> {
              next to histogram.npy",
         )
     })?;
+    let histogram_path = dir.join(HISTOGRAM_FILE);
     let scene = parse_scatter_scene(&text, &scene_path).map_err(IoError::Scene)?;
+    let histogram = read_histogram(&histogram_path)?;
+    let files = vec![scene_path.clone(), histogram_path.clone()];
+    complete(dir, scene, &scene_path, histogram, &histogram_path, files)
+}
+
+/// A measurement given in memory (the Python package's `reconstruct`): the scene's text, with
+/// `scene_path` naming it in messages (the file it came from, or a stand-in), and a histogram
+/// (rows, columns, time bins) named `histogram_name` in messages, checked as a folder's are;
+/// files the scene names (IRF, illumination image) are read relative to `dir`. `files` lists
+/// what was read from disk (the scene's file first, when it came from one).
+pub fn measurement_from_parts(
+    dir: &Path,
+    scene_text: &str,
+    scene_path: &Path,
+    histogram: Array3<f64>,
+    histogram_name: &Path,
+    files: Vec<PathBuf>,
+) -> Result<Measurement, IoError> {
+    let scene = parse_scatter_scene(scene_text, scene_path).map_err(IoError::Scene)?;
+    super::npy::check_histogram(histogram_name, &histogram)?;
+    complete(dir, scene, scene_path, histogram, histogram_name, files)
+}
+
+/// The checks and files after the scene and histogram: the warnings, the IRF and the
+/// illumination image the scene names (relative to `dir`).
+fn complete(
+    dir: &Path,
+    scene: ScatterScene,
+    scene_path: &Path,
+    histogram: Array3<f64>,
+    histogram_path: &Path,
+    mut files: Vec<PathBuf>,
+) -> Result<Measurement, IoError> {
     let mut warnings: Vec<String> = scene
         .warnings()
         .iter()
         .map(|w| format!("{}: {w}", scene_path.display()))
         .collect();
-
-    let histogram_path = dir.join(HISTOGRAM_FILE);
-    let histogram = read_histogram(&histogram_path)?;
     let (rows, columns, bins) = histogram.dim();
     if histogram.sum() == 0.0 {
         warnings.push(format!(
@@ -84,7 +115,6 @@ pub fn load_measurement(dir: &Path) -> Result<Measurement, IoError> {
         ));
     }
 
-    let mut files = vec![scene_path.clone(), histogram_path.clone()];
     let irf = match &scene.sensor.irf {
         Irf::File(name) => {
             let path = dir.join(name);

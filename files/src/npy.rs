@@ -33,6 +33,23 @@ pub fn read_histogram(path: &Path) -> Result<Array3<f64>, IoError> {
     Ok(array)
 }
 
+/// Checks a histogram given in memory (rows, columns, time bins) as [`read_histogram`] checks
+/// a file's: finite, non-negative counts; `name` stands for the file in messages.
+pub fn check_histogram(name: &Path, histogram: &Array3<f64>) -> Result<(), IoError> {
+    check_values(
+        name,
+        "histogram",
+        histogram.view().into_dyn(),
+        &["row", "column", "bin"],
+    )
+}
+
+/// Checks a 2-D array given in memory (rows, columns) as [`read_array2`] checks a file's:
+/// finite, non-negative values; `name` stands for the file in messages.
+pub fn check_array2(name: &Path, what: &str, array: &Array2<f64>) -> Result<(), IoError> {
+    check_values(name, what, array.view().into_dyn(), &["row", "column"])
+}
+
 /// Reads a 2-D array (rows, columns) of finite, non-negative values; `what` names it in
 /// messages, e.g. `illumination image` or `mask`.
 pub fn read_array2(path: &Path, what: &str) -> Result<Array2<f64>, IoError> {

@@ -108,6 +108,16 @@ impl Provenance {
         Ok(())
     }
 
+    /// Records an input given in memory rather than as a file (an array handed to the Python
+    /// package), under `name`, with its size and the SHA-256 of `bytes`.
+    pub fn add_bytes(&mut self, name: &str, bytes: &[u8]) {
+        self.inputs.push(InputFile {
+            path: name.to_owned(),
+            bytes: bytes.len() as u64,
+            sha256: hex(&Sha256::digest(bytes)),
+        });
+    }
+
     /// Records every one of `paths` that exists (a measurement folder's optional files).
     pub fn add_inputs_present(&mut self, paths: &[&Path]) -> Result<(), IoError> {
         for p in paths {

@@ -10,16 +10,12 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary};
-use allphotons_recon::localize::synth::{render, Scene, Tag};
-use allphotons_recon::localize::{localize, Background};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use ndarray::Array2;
-use serde_json::json;
 
 use allphotons_engine::cases::{
-    load_case, omp_grid, options_for, parametric_json, SynthTags, TagCase,
+    load_case, localize_case, LocalizeMethod, Localized, SynthTags, TagCase,
 };
 use allphotons_files::chart::{self, Panel};
 
@@ -118,59 +114,12 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
     let case = load_case(&a.folder)?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("{}: cannot create the output folder", a.out.display()))?;
-    let (result, model) = match a.method {
-        Method::Parametric => {
-            let opts = options_for(&case, a.max_tags, a.seed);
-            let r = localize(&case.wall, &case.image, &opts).context("localization failed")?;
-            (
-                parametric_json(&r, t0.elapsed().as_secs_f64()),
-                r.model_image.clone(),
-            )
-        }
-        Method::Omp | Method::Nnls => {
-            let grid = omp_grid(&case);
-            let dict = VoxelDictionary::new(&case.wall, &grid, Background::Constant, 1)?;
-            let noise = options_for(&case, a.max_tags, a.seed).noise;
-            let r = match a.method {
-                Method::Omp => omp_localize(&dict, &case.image, a.max_tags, noise)?,
-                _ => nnls_localize(&dict, &case.image, a.max_tags, noise)?,
-            };
-            let model = render(
-                &case.wall,
-                &Scene {
-                    tags: r
-                        .tags
-                        .iter()
-                        .map(|t| Tag {
-                            position: t.position,
-                            intensity: t.intensity,
-                        })
-                        .collect(),
-                    background: Background::Constant,
-                    background_coefficients: r.background_coefficients.clone(),
-                    clutter: None,
-                    reflectors: Vec::new(),
-                    subpixel: 1,
-                },
-            )?;
-            let (method, counted) = match a.method {
-                Method::Omp => ("omp", "atoms"),
-                _ => ("nnls", "tags"),
-            };
-            let j = json!({
-                "method": method,
-                "k": r.tags.len(),
-                "atoms": r.atoms,
-                "voxel_pitch_m": grid.pitch,
-                "tags": r.tags.iter().map(|t| json!({"position_m": t.position, "intensity": t.intensity, "atoms": t.atoms, "uncertainty_m": grid.pitch.map(|p| p / 12f64.sqrt()), "low_confidence": false})).collect::<Vec<_>>(),
-                "criterion": "bic",
-                "criteria": r.criteria.iter().map(|(k, b)| json!({counted: k, "bic": b})).collect::<Vec<_>>(),
-                "background": { "model": "constant", "coefficients": r.background_coefficients },
-                "wall_time_s": t0.elapsed().as_secs_f64(),
-            });
-            (j, model)
-        }
+    let method = match a.method {
+        Method::Parametric => LocalizeMethod::Parametric,
+        Method::Omp => LocalizeMethod::Omp,
+        Method::Nnls => LocalizeMethod::Nnls,
     };
+    let Localized { result, model } = localize_case(&case, method, a.max_tags, a.seed, t0)?;
     let mut result = result;
     let mut provenance = allphotons_files::provenance::Provenance::capture();
     for file in &case.files {
