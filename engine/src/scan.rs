@@ -465,6 +465,15 @@ fn point_name(point: usize, repeat: usize) -> String {
     format!("{point:04}-{repeat:02}")
 }
 
+/// The counted image of a point and repeat in scan folder `dir` (`points/PPPP-RR.npy`).
+pub fn point_image_path(dir: &Path, point: usize, repeat: usize) -> PathBuf {
+    dir.join(POINTS_DIR)
+        .join(format!("{}.npy", point_name(point, repeat)))
+}
+
+/// The report file a complete scan holds (`report.json`).
+pub const REPORT_FILE: &str = "report.json";
+
 /// Creates a scan folder with its `scan.json`; refuses a folder that already holds a scan.
 pub fn create_scan(dir: &Path, setup: &ScanSetup) -> ScanResult<()> {
     if dir.join(SCAN_FILE).exists() {
@@ -1056,7 +1065,7 @@ pub fn report(dir: &Path) -> ScanResult<ScanReport> {
 /// Writes `report.json`, `report.md` (a table) and `report.png` (estimates and commanded
 /// positions through the fitted transform, x against z, like thesis fig. 3-10).
 pub fn write_report(dir: &Path, report: &ScanReport) -> ScanResult<Vec<PathBuf>> {
-    let json = dir.join("report.json");
+    let json = dir.join(REPORT_FILE);
     if let Err(error) = std::fs::write(&json, serde_json::to_vec_pretty(report)?) {
         return Err(ScanError::Io {
             path: json,

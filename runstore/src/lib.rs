@@ -664,6 +664,19 @@ impl RunStore {
         Ok(s.report(out))
     }
 
+    /// The run's summed histogram in memory, exactly as [`Self::export`] writes it, with the
+    /// manifest, the photons summed and the export note (the Python package's `load_run`).
+    pub fn histogram(&self, id: &str) -> Result<RunHistogram, RunStoreError> {
+        let s = self.sum(id, None)?;
+        Ok(RunHistogram {
+            manifest: s.manifest,
+            histogram: s.histogram,
+            photons: s.photons,
+            histogram_records: s.histogram_records,
+            note: s.note,
+        })
+    }
+
     /// Writes the run as one NeXus/HDF5 file `out` ([`allphotons_files::nexus`]): the same
     /// histogram as [`Self::export`] bin for bin, with SI axes, the rig and the scene from the
     /// manifest, one entry per histogram record, and the export note as `/entry/export_note`.
@@ -940,6 +953,21 @@ impl RunStore {
 }
 
 /// A run's histogram records summed, ready to be written in either format.
+/// A run's summed histogram ([`RunStore::histogram`]).
+#[derive(Debug, Clone)]
+pub struct RunHistogram {
+    /// The run's manifest.
+    pub manifest: Manifest,
+    /// The summed counts, (rows, columns, time bins).
+    pub histogram: Array3<f64>,
+    /// The photons summed.
+    pub photons: u64,
+    /// The histogram records summed.
+    pub histogram_records: u64,
+    /// What `export.json` would say: photons against the manifest, damage, reasons.
+    pub note: ExportNote,
+}
+
 struct Summed {
     manifest: Manifest,
     scene: allphotons_config::ScatterScene,
