@@ -172,6 +172,23 @@ fn each_crate_knows_less_than_the_one_above_it() {
                 "ureq",
             ],
         ),
+        // The Python package is a door into the engine beside the command line: no command
+        // line, service or daemon, no async or HTTP crates (its daemon client is pure Python),
+        // no studies.
+        (
+            "allphotons-python",
+            &[
+                "clap",
+                "anyhow",
+                "allphotons-daemon",
+                "allphotons-service",
+                "allphotons-studies",
+                "axum",
+                "hyper",
+                "tokio",
+                "ureq",
+            ],
+        ),
     ];
     // Nothing below the command line depends on the studies: only `allphotons bench` calls them.
     let below_the_cli = [
@@ -186,10 +203,18 @@ fn each_crate_knows_less_than_the_one_above_it() {
         "allphotons-pf32-sim",
     ];
     let studies: &[&str] = &["allphotons-studies"];
+    // No other crate depends on the Python package, nor on PyO3: Python stays in python/.
+    let python: &[&str] = &["allphotons-python", "pyo3", "numpy"];
     let forbidden: Vec<(&str, &[&str])> = forbidden
         .iter()
         .copied()
         .chain(below_the_cli.iter().map(|k| (*k, studies)))
+        .chain(
+            below_the_cli
+                .iter()
+                .chain(&["allphotons-studies", "allphotons-daemon"])
+                .map(|k| (*k, python)),
+        )
         .collect();
     let mut wrong = Vec::new();
     for (krate, not) in &forbidden {
