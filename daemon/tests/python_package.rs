@@ -106,7 +106,13 @@ fn fresh_env(tmp: &Path, wheel: &Path) -> Result<PathBuf, String> {
     }
     let py = env.join("bin/python");
     let o = Command::new(&py)
-        .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+        .args([
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+        ])
         .arg(wheel)
         .output()
         .map_err(|e| format!("cannot run {}: {e}", py.display()))?;
@@ -123,10 +129,8 @@ fn fresh_env(tmp: &Path, wheel: &Path) -> Result<PathBuf, String> {
 #[test]
 fn the_wheel_in_a_fresh_environment_reconstructs_localizes_loads_and_drives_the_daemon_as_the_cli_does(
 ) {
-    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!(
-        "python-package-{}",
-        std::process::id()
-    ));
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("python-package-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
     let ready = wheel(&tmp).and_then(|w| fresh_env(&tmp, &w).map(|py| (w, py)));
     let (wheel, py) = match ready {

@@ -204,7 +204,15 @@ pub fn run_recon(
 ) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
     let (scene, histogram) = folder_sources(folder_path);
-    let f = fit_measurement(&m, Sources { scene: &scene, histogram: &histogram }, model, settings)?;
+    let f = fit_measurement(
+        &m,
+        Sources {
+            scene: &scene,
+            histogram: &histogram,
+        },
+        model,
+        settings,
+    )?;
     write_outputs(&m, folder_path, out, f)
 }
 
@@ -248,7 +256,15 @@ pub fn run_recon_auto(
 ) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
     let (scene, histogram) = folder_sources(folder_path);
-    let f = fit_measurement_auto(&m, Sources { scene: &scene, histogram: &histogram }, base, settings)?;
+    let f = fit_measurement_auto(
+        &m,
+        Sources {
+            scene: &scene,
+            histogram: &histogram,
+        },
+        base,
+        settings,
+    )?;
     write_outputs(&m, folder_path, out, f)
 }
 

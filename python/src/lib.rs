@@ -19,8 +19,8 @@ use allphotons_engine::report::{
 use allphotons_engine::scan::{point_image_path, read_points, read_setup, REPORT_FILE};
 use allphotons_engine::scatter_setup::ReconModel;
 use allphotons_files::folder::measurement_from_parts;
-use allphotons_files::provenance::Provenance;
 use allphotons_files::npy;
+use allphotons_files::provenance::Provenance;
 use allphotons_recon::scatter::{Background, ModelKind, Settings, Weights};
 use allphotons_runstore::RunStore;
 use ndarray::{Array2, Array3};
@@ -78,10 +78,7 @@ fn to_py<'py>(py: Python<'py>, v: &Value) -> PyResult<Bound<'py, PyAny>> {
             } else if let Some(u) = n.as_u64() {
                 u.into_pyobject(py)?.into_any()
             } else {
-                n.as_f64()
-                    .unwrap_or(f64::NAN)
-                    .into_pyobject(py)?
-                    .into_any()
+                n.as_f64().unwrap_or(f64::NAN).into_pyobject(py)?.into_any()
             }
         }
         Value::String(s) => s.into_pyobject(py)?.into_any(),
@@ -130,7 +127,9 @@ fn settings_for(background: Option<&str>, weights: Option<&str>) -> PyResult<Set
     let mut s = Settings::default();
     if let Some(b) = background {
         s.background = Background::from_name(b).ok_or_else(|| {
-            fail(format!("background: unknown floor {b:?}; one of off, uniform"))
+            fail(format!(
+                "background: unknown floor {b:?}; one of off, uniform"
+            ))
         })?;
     }
     if let Some(w) = weights {
@@ -253,7 +252,8 @@ fn localize<'py>(
                 files,
             )
             .map_err(|e| e.to_string())?;
-            let l = localize_case(&case, which, max_tags, seed, started).map_err(|e| e.to_string())?;
+            let l =
+                localize_case(&case, which, max_tags, seed, started).map_err(|e| e.to_string())?;
             let mut result = l.result;
             let mut provenance = Provenance::capture().with_request(request);
             for file in &case.files {
