@@ -69,7 +69,7 @@ fn wheel(tmp: &Path) -> Result<PathBuf, String> {
         .unwrap_or_else(|| PathBuf::from("maturin"));
     let out_dir = tmp.join("wheel");
     let o = Command::new(&maturin)
-        .args(["build", "--profile", "test", "--locked", "--out"])
+        .args(["build", "--profile", "dev", "--locked", "--out"])
         .arg(&out_dir)
         .current_dir(root().join("python"))
         .output()

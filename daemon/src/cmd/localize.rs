@@ -236,7 +236,9 @@ impl From<SynthTagsArgs> for SynthTags {
 mod tests {
     use super::*;
     use allphotons_engine::cases::write_synth_tags;
+    use allphotons_recon::localize::synth::Tag;
     use allphotons_recon::localize::Vec3;
+    use serde_json::json;
 
     fn synth(dir: &Path, positions: &str, grid: bool) -> Vec<Tag> {
         write_synth_tags(&SynthTags::small(dir.to_owned(), positions, grid)).unwrap()
