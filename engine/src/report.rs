@@ -564,7 +564,7 @@ pub fn result_document(
         "early_gate_last_bin": rec.early.gate,
         "low_confidence": !low_confidence.is_empty(),
         "low_confidence_reasons": low_confidence,
-        "settings": describe_settings(&settings),
+        "settings": describe_settings(settings),
         "warnings": m.warnings,
         "files": files,
     });
