@@ -465,6 +465,15 @@ fn point_name(point: usize, repeat: usize) -> String {
     format!("{point:04}-{repeat:02}")
 }
 
+/// The counted image of a point and repeat in scan folder `dir` (`points/PPPP-RR.npy`).
+pub fn point_image_path(dir: &Path, point: usize, repeat: usize) -> PathBuf {
+    dir.join(POINTS_DIR)
+        .join(format!("{}.npy", point_name(point, repeat)))
+}
+
+/// The report file a complete scan holds (`report.json`).
+pub const REPORT_FILE: &str = "report.json";
+
 /// Creates a scan folder with its `scan.json`; refuses a folder that already holds a scan.
 pub fn create_scan(dir: &Path, setup: &ScanSetup) -> ScanResult<()> {
     if dir.join(SCAN_FILE).exists() {
@@ -1058,7 +1067,7 @@ pub fn report(dir: &Path) -> ScanResult<ScanReport> {
 /// `report.json` carries the provenance (version, commit, UTC time, the command line, and
 /// `scan.json`, the plan and setup, with its SHA-256).
 pub fn write_report(dir: &Path, report: &ScanReport) -> ScanResult<Vec<PathBuf>> {
-    let json = dir.join("report.json");
+    let json = dir.join(REPORT_FILE);
     let mut provenance = allphotons_files::provenance::Provenance::capture();
     provenance.add_input(&dir.join(SCAN_FILE))?;
     let mut value = serde_json::to_value(report)?;
