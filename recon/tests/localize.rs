@@ -1283,6 +1283,21 @@ fn floor_and_side_wall_reflectors_keep_k_and_the_crb() {
     }
 }
 
+/// The planes a fit learned, for the studies' printouts.
+fn learned_planes(r: &allphotons_recon::localize::Localization) -> Vec<String> {
+    r.learned_reflectors
+        .iter()
+        .map(|l| {
+            format!(
+                "{} {:.3} m albedo {:.3}",
+                l.side.name(),
+                l.offset_m,
+                l.albedo
+            )
+        })
+        .collect()
+}
+
 /// The undescribed-room study: `draws` scenes of `k` random tags in a room whose floor and
 /// left wall the options do not describe, localized with the room search on. Returns how many
 /// chose K right and the RMS over those tags of `|error| / sqrt(CRB)`, the bound of the problem
@@ -1308,18 +1323,7 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
             cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2).unwrap();
         let y = poisson(&mean, &mut rng);
         let r = localize(&w, &y, &opts).unwrap();
-        let rooms: Vec<String> = r
-            .learned_reflectors
-            .iter()
-            .map(|l| {
-                format!(
-                    "{} {:.3} m albedo {:.3}",
-                    l.side.name(),
-                    l.offset_m,
-                    l.albedo
-                )
-            })
-            .collect();
+        let rooms = learned_planes(&r);
         if r.k() != k {
             println!("K = {k}: chose {}, learned {rooms:?}", r.k());
             continue;
@@ -1571,18 +1575,7 @@ fn room_search_false_alarms_in_bare_rooms() {
         let (mean, _, _) = room_at_budget(&w, &truth, &[], 0.01, 1e6);
         let y = poisson(&mean, &mut rng);
         let r = localize(&w, &y, &opts).unwrap();
-        let learned: Vec<String> = r
-            .learned_reflectors
-            .iter()
-            .map(|l| {
-                format!(
-                    "{} {:.3} m albedo {:.3}",
-                    l.side.name(),
-                    l.offset_m,
-                    l.albedo
-                )
-            })
-            .collect();
+        let learned = learned_planes(&r);
         println!("K = {}, learned {learned:?}", r.k());
         if !learned.is_empty() || r.k() != 1 {
             alarms += 1;

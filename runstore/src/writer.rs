@@ -99,17 +99,7 @@ impl RunWriter {
     /// [`RunStoreError::WriterFailed`] when the writer thread stopped (disk error); after
     /// either, the run is failed and every later append fails too.
     pub fn append(&mut self, record: Record) -> Result<(), RunStoreError> {
-        let run_id = self.manifest.run_id.clone();
-        if let Some(reason) = &self.failure {
-            return Err(RunStoreError::WriterFailed {
-                run_id,
-                reason: reason.clone(),
-            });
-        }
-        record.check().map_err(|error| RunStoreError::Record {
-            run_id: run_id.clone(),
-            error,
-        })?;
+        let run_id = self.admit(&record)?;
         let tx = self.tx.as_ref().expect("the sender lives until finish");
         match tx.try_send(record) {
             Ok(()) => Ok(()),
@@ -135,6 +125,22 @@ impl RunWriter {
     /// Queues a record for the log, waiting while the queue is full (a producer that may
     /// wait for the disk, such as a file import; a camera uses [`Self::append`]).
     pub fn append_waiting(&mut self, record: Record) -> Result<(), RunStoreError> {
+        let run_id = self.admit(&record)?;
+        let tx = self.tx.as_ref().expect("the sender lives until finish");
+        if tx.send(record).is_err() {
+            let reason = match self.join() {
+                Err(e) => e.to_string(),
+                Ok(_) => "the writer thread ended early".to_owned(),
+            };
+            self.failure = Some(reason.clone());
+            return Err(RunStoreError::WriterFailed { run_id, reason });
+        }
+        Ok(())
+    }
+
+    /// The run's id if `record` may be queued: the writer has not failed and the record is
+    /// well formed (the same checks for both ways of queueing).
+    fn admit(&self, record: &Record) -> Result<String, RunStoreError> {
         let run_id = self.manifest.run_id.clone();
         if let Some(reason) = &self.failure {
             return Err(RunStoreError::WriterFailed {
@@ -146,16 +152,7 @@ impl RunWriter {
             run_id: run_id.clone(),
             error,
         })?;
-        let tx = self.tx.as_ref().expect("the sender lives until finish");
-        if tx.send(record).is_err() {
-            let reason = match self.join() {
-                Err(e) => e.to_string(),
-                Ok(_) => "the writer thread ended early".to_owned(),
-            };
-            self.failure = Some(reason.clone());
-            return Err(RunStoreError::WriterFailed { run_id, reason });
-        }
-        Ok(())
+        Ok(run_id)
     }
 
     fn join(&mut self) -> Result<Counters, RunStoreError> {
