@@ -8,7 +8,9 @@
 //! in the status).
 //!
 //! The wheel is `ALLPHOTONS_PYTHON_WHEEL` (a `.whl` file, or a folder holding one: `.ci/run`
-//! builds it into `target/wheels`), else it is built here with maturin (`ALLPHOTONS_MATURIN`,
+//! builds it into `target/wheels` while the other tests run, and names in
+//! `ALLPHOTONS_PYTHON_WHEEL_STATUS` the file its build's exit status lands in, which this test
+//! waits for), else it is built here with maturin (`ALLPHOTONS_MATURIN`,
 //! `.venv/bin/maturin` or `maturin` on the PATH). The fresh environment is made by
 //! `ALLPHOTONS_PACKAGE_PYTHON` (default `python3`) with `-m venv`, and pip installs the wheel
 //! and NumPy into it. Where any of that is missing the test prints a SKIPPED banner;
@@ -47,9 +49,50 @@ fn wheel_in(dir: &Path) -> Option<PathBuf> {
         .max_by_key(|p| p.metadata().and_then(|m| m.modified()).ok())
 }
 
+/// Most time to wait for a wheel another process is building (`.ci/run` builds it while the
+/// other tests run).
+const WHEEL_BUILD_WAIT: std::time::Duration = std::time::Duration::from_secs(900);
+
+/// Where `ALLPHOTONS_PYTHON_WHEEL_STATUS` names a file that the build of the given wheel writes
+/// its exit status to when it ends, waits for it; a failed or unfinished build panics with its
+/// log (`ALLPHOTONS_PYTHON_WHEEL_LOG`).
+fn wait_for_wheel_build() {
+    let Some(status) = std::env::var_os("ALLPHOTONS_PYTHON_WHEEL_STATUS").map(PathBuf::from) else {
+        return;
+    };
+    let log = || {
+        std::env::var_os("ALLPHOTONS_PYTHON_WHEEL_LOG")
+            .and_then(|p| std::fs::read_to_string(p).ok())
+            .unwrap_or_default()
+    };
+    let started = std::time::Instant::now();
+    loop {
+        if let Ok(rc) = std::fs::read_to_string(&status) {
+            if rc.trim() == "0" {
+                return;
+            }
+            panic!(
+                "the wheel's build failed (exit status {}):\n{}",
+                rc.trim(),
+                log()
+            );
+        }
+        if started.elapsed() > WHEEL_BUILD_WAIT {
+            panic!(
+                "the wheel's build did not end within {:?} ({} not written):\n{}",
+                WHEEL_BUILD_WAIT,
+                status.display(),
+                log()
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_secs(2));
+    }
+}
+
 /// The wheel to install: the one given, or one built now with maturin.
 fn wheel(tmp: &Path) -> Result<PathBuf, String> {
     if let Some(given) = std::env::var_os("ALLPHOTONS_PYTHON_WHEEL").map(PathBuf::from) {
+        wait_for_wheel_build();
         if given.is_file() {
             return Ok(given);
         }
