@@ -773,11 +773,13 @@ impl Scored {
 }
 
 /// What the criterion adds for a model with `m` learned planes: `2 ln C(4, m)`, the prior
-/// weight of one choice of sides among the wall's four edges (BIC with a uniform prior over the
-/// choices of sides, so that "one plane somewhere" weighs as much as any one plain model). The
+/// weight of one choice of sides among the wall's four edges. BIC approximates `-2 ln p(y | M)`;
+/// with model priors the quantity compared is `-2 ln p(y | M) - 2 ln p(M)` (Kass and Raftery,
+/// "Bayes factors", J. Am. Stat. Assoc. 90, 773-795, 1995), here with a uniform prior over the
+/// choices of sides, so that "one plane somewhere" weighs as much as any one plain model. The
 /// search tries every edge; without this the best of four noise fits competes with a single
-/// smooth background. (A bare room's noise then fits a far plane better than the linear
-/// background by less than one unit in some draws.)
+/// smooth background. (Measured without it: in one bare-room draw of 21 a far plane beat the
+/// linear background by 0.7.)
 fn room_choice_penalty(m: usize) -> f64 {
     let sides = room::RoomSide::ALL.len();
     let choices: usize = (0..m).map(|i| sides - i).product::<usize>() / (1..=m).product::<usize>();
