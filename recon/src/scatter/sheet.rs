@@ -90,6 +90,73 @@ struct Common {
     tm: f64,
 }
 
+/// A series of [`Grad3`] split into its three components, each as a contiguous slice: the
+/// convolutions below are dot products of such slices, which the compiler keeps in vector
+/// registers (an array of `Grad3` interleaves them and serialises the sums).
+struct Columns {
+    v: Vec<f64>,
+    d_musp: Vec<f64>,
+    d_mua: Vec<f64>,
+}
+
+impl Columns {
+    fn zeros(n: usize) -> Self {
+        Columns {
+            v: vec![0.0; n],
+            d_musp: vec![0.0; n],
+            d_mua: vec![0.0; n],
+        }
+    }
+
+    fn of<'a>(a: impl Iterator<Item = &'a Grad3> + Clone) -> Self {
+        Columns {
+            v: a.clone().map(|g| g.v).collect(),
+            d_musp: a.clone().map(|g| g.d_musp).collect(),
+            d_mua: a.map(|g| g.d_mua).collect(),
+        }
+    }
+
+    /// The series reversed: element `j` of the result is `a[a.len() - 1 - j]`, so that the
+    /// lags `i - m` of a convolution run forward with `m`.
+    fn reversed(a: &[Grad3]) -> Self {
+        Self::of(a.iter().rev())
+    }
+}
+
+/// `sum_j a_j b_j` over the common length, in eight independent partial sums.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let tail: f64 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// The sums `sum_j k_j x_j` of a series and its derivatives (product rule) over slices of a
+/// reversed kernel `k` and the series `x`, of equal length; derivatives only where `need` asks.
+fn dot3(k: (&[f64], &[f64], &[f64]), x: (&[f64], &[f64], &[f64]), need: Need) -> Grad3 {
+    Grad3 {
+        v: dot(k.0, x.0),
+        d_musp: if need.mu_s_prime {
+            dot(k.1, x.0) + dot(k.0, x.1)
+        } else {
+            0.0
+        },
+        d_mua: if need.mu_a {
+            dot(k.2, x.0) + dot(k.0, x.2)
+        } else {
+            0.0
+        },
+    }
+}
+
 /// Solves `tm x_n + c sum_{m <= n} w_{n-m} x_m = b_n` by forward substitution, with the
 /// derivatives of `x` from those of `c`, `w` and `b` (only those in `need`).
 fn volterra(tm: f64, c: Grad3, w: &[Grad3], b: &[Grad3], need: Need) -> Vec<Grad3> {
@@ -99,34 +166,36 @@ fn volterra(tm: f64, c: Grad3, w: &[Grad3], b: &[Grad3], need: Need) -> Vec<Grad
     if diag == 0.0 {
         return x;
     }
+    // the lags 1..n of w reversed: wr[j] = w[n - j] for j in 1..=n (wr[0] unused), so the
+    // history of step i, sum_{m < i} w_{i-m} x_m, is wr[n - i..n] against x[..i]
+    let mut padded = w[..n].to_vec();
+    padded.push(Grad3::default());
+    let wr = Columns::reversed(&padded);
+    let mut xs = Columns::zeros(n);
     for i in 0..n {
-        let (mut s, mut ss, mut sa) = (0.0, 0.0, 0.0);
-        for m in 0..i {
-            let wk = w[i - m];
-            let xm = x[m];
-            s += wk.v * xm.v;
-            if need.mu_s_prime {
-                ss += wk.d_musp * xm.v + wk.v * xm.d_musp;
-            }
-            if need.mu_a {
-                sa += wk.d_mua * xm.v + wk.v * xm.d_mua;
-            }
-        }
-        let v = (b[i].v - c.v * s) / diag;
+        let lo = n - i;
+        let h = dot3(
+            (&wr.v[lo..n], &wr.d_musp[lo..n], &wr.d_mua[lo..n]),
+            (&xs.v[..i], &xs.d_musp[..i], &xs.d_mua[..i]),
+            need,
+        );
+        let v = (b[i].v - c.v * h.v) / diag;
         // d/dp of tm x_i + c (w0 x_i + s) = b_i
         let mut g = Grad3 {
             v,
             ..Grad3::default()
         };
+        let full = h.v + w[0].v * v;
         if need.mu_s_prime {
-            let full = s + w[0].v * v;
-            g.d_musp = (b[i].d_musp - c.d_musp * full - c.v * (ss + w[0].d_musp * v)) / diag;
+            g.d_musp = (b[i].d_musp - c.d_musp * full - c.v * (h.d_musp + w[0].d_musp * v)) / diag;
         }
         if need.mu_a {
-            let full = s + w[0].v * v;
-            g.d_mua = (b[i].d_mua - c.d_mua * full - c.v * (sa + w[0].d_mua * v)) / diag;
+            g.d_mua = (b[i].d_mua - c.d_mua * full - c.v * (h.d_mua + w[0].d_mua * v)) / diag;
         }
         x[i] = g;
+        xs.v[i] = g.v;
+        xs.d_musp[i] = g.d_musp;
+        xs.d_mua[i] = g.d_mua;
     }
     x
 }
@@ -134,26 +203,20 @@ fn volterra(tm: f64, c: Grad3, w: &[Grad3], b: &[Grad3], need: Need) -> Vec<Grad
 /// `dt sum_{m <= n} k_{n-m} y_m` (kernel at lags, y at absolute times).
 fn causal_conv(k: &[Grad3], y: &[Grad3], dt: f64, need: Need) -> Vec<Grad3> {
     let n = y.len();
-    let mut out = vec![Grad3::default(); n];
-    for (i, o) in out.iter_mut().enumerate() {
-        let (mut s, mut ss, mut sa) = (0.0, 0.0, 0.0);
-        for m in 0..=i {
-            let (kk, ym) = (k[i - m], y[m]);
-            s += kk.v * ym.v;
-            if need.mu_s_prime {
-                ss += kk.d_musp * ym.v + kk.v * ym.d_musp;
-            }
-            if need.mu_a {
-                sa += kk.d_mua * ym.v + kk.v * ym.d_mua;
-            }
-        }
-        *o = Grad3 {
-            v: s * dt,
-            d_musp: ss * dt,
-            d_mua: sa * dt,
-        };
-    }
-    out
+    // kr[j] = k[n - 1 - j]: the sum of step i is kr[n - 1 - i..n] against y[..=i]
+    let kr = Columns::reversed(&k[..n]);
+    let ys = Columns::of(y.iter());
+    (0..n)
+        .map(|i| {
+            let lo = n - 1 - i;
+            let s = dot3(
+                (&kr.v[lo..n], &kr.d_musp[lo..n], &kr.d_mua[lo..n]),
+                (&ys.v[..=i], &ys.d_musp[..=i], &ys.d_mua[..=i]),
+                need,
+            );
+            scale(s, dt)
+        })
+        .collect()
 }
 
 /// The lateral weights W_k(q) = W_x(kx; q) W_y(ky; q) of the samples `q`, with derivatives.
