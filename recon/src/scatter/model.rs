@@ -521,16 +521,25 @@ impl Forward {
         self.fft2.forward(&mut zh, &mut tmp);
         let mut buf = vec![Complex64::new(0.0, 0.0); ly * lx];
         let npix = g.pixels();
-        for t in 0..g.nt {
-            let h = p.spectrum.bin(which, t);
+        // Two bins per inverse transform: z is real and each bin's spectrum real and even, so
+        // both responses are real and ride in the real and imaginary parts.
+        for t in (0..g.nt).step_by(2) {
+            let h0 = p.spectrum.bin(which, t);
+            let h1 = (t + 1 < g.nt).then(|| p.spectrum.bin(which, t + 1));
             for i in 0..ly * lx {
-                buf[i] = zh[i] * h[i];
+                buf[i] = zh[i] * Complex64::new(h0[i], h1.map_or(0.0, |h| h[i]));
             }
             self.fft2.inverse(&mut buf, &mut tmp);
-            let o = &mut out[t * npix..(t + 1) * npix];
-            for y in 0..g.ny {
-                for x in 0..g.nx {
-                    o[y * g.nx + x] = buf[y * lx + x].re;
+            for (k, part) in [(t, false), (t + 1, true)] {
+                if k >= g.nt {
+                    break;
+                }
+                let o = &mut out[k * npix..(k + 1) * npix];
+                for y in 0..g.ny {
+                    for x in 0..g.nx {
+                        let v = buf[y * lx + x];
+                        o[y * g.nx + x] = if part { v.im } else { v.re };
+                    }
                 }
             }
         }
@@ -557,18 +566,38 @@ impl Forward {
         let mut acc = vec![Complex64::new(0.0, 0.0); ly * lx];
         let mut buf = vec![Complex64::new(0.0, 0.0); ly * lx];
         let mut tmp = Vec::new();
-        for t in 0..g.nt {
-            buf.iter_mut().for_each(|v| *v = Complex64::new(0.0, 0.0));
-            let bt = &b[t * npix..(t + 1) * npix];
+        // Two real bins per forward transform (b_t + i b_t+1), separated by the conjugate
+        // symmetry of a real image's spectrum: B_t(k) = (Z(k) + conj Z(-k)) / 2 and
+        // B_t+1(k) = (Z(k) - conj Z(-k)) / 2i.
+        let mirror: Vec<usize> = (0..ly)
+            .flat_map(|y| (0..lx).map(move |x| ((ly - y) % ly) * lx + (lx - x) % lx))
+            .collect();
+        let zero = Complex64::new(0.0, 0.0);
+        for t in (0..g.nt).step_by(2) {
+            buf.iter_mut().for_each(|v| *v = zero);
+            let b0 = &b[t * npix..(t + 1) * npix];
+            let b1 = (t + 1 < g.nt).then(|| &b[(t + 1) * npix..(t + 2) * npix]);
             for y in 0..g.ny {
                 for x in 0..g.nx {
-                    buf[y * lx + x] = Complex64::new(bt[y * g.nx + x], 0.0);
+                    let j = y * g.nx + x;
+                    buf[y * lx + x] = Complex64::new(b0[j], b1.map_or(0.0, |b1| b1[j]));
                 }
             }
             self.fft2.forward(&mut buf, &mut tmp);
-            let h = p.spectrum.bin(which, t);
-            for i in 0..ly * lx {
-                acc[i] += buf[i] * h[i];
+            let h0 = p.spectrum.bin(which, t);
+            match (t + 1 < g.nt).then(|| p.spectrum.bin(which, t + 1)) {
+                Some(h1) => {
+                    for i in 0..ly * lx {
+                        let (z, zm) = (buf[i], buf[mirror[i]].conj());
+                        let (p0, p1) = ((z + zm) * 0.5, (z - zm) * Complex64::new(0.0, -0.5));
+                        acc[i] += p0 * h0[i] + p1 * h1[i];
+                    }
+                }
+                None => {
+                    for i in 0..ly * lx {
+                        acc[i] += buf[i] * h0[i];
+                    }
+                }
             }
         }
         self.fft2.inverse(&mut acc, &mut tmp);

@@ -587,21 +587,36 @@ pub(crate) fn exact_exit_flux(
     // the system's diagonal (E plus C_0's centre, the mean of its symbol): the preconditioner
     let centre = c0.iter().sum::<f64>() / nl as f64;
     let diag: Vec<f64> = e.iter().map(|e| e + centre).collect();
+    // The sink is real and S, K have real even symbols, so the histories are Hermitian:
+    // they are summed on the frequency rows 0..=ly/2 and the other rows are their conjugates.
+    let half = (ly / 2 + 1) * lx;
+    let mirror = |h: &mut [Complex64]| {
+        for y in ly / 2 + 1..ly {
+            for x in 0..lx {
+                h[y * lx + x] = h[((ly - y) % ly) * lx + (lx - x) % lx].conj();
+            }
+        }
+    };
     for n in 0..nf {
         // histories of the sink on the plane (S) and at the exit face (K)
         let mut hs = vec![zero; nl];
         let mut hk = vec![zero; nl];
         for m in 0..n {
-            let (s_row, k_row) = (
-                &sw[(n - m) * nl..(n - m + 1) * nl],
-                &kw[(n - m) * nl..(n - m + 1) * nl],
-            );
-            let sm = &sig_hat[m * nl..(m + 1) * nl];
-            for i in 0..nl {
-                hs[i] += sm[i] * s_row[i];
-                hk[i] += sm[i] * k_row[i];
+            let lag = (n - m) * nl;
+            let (s_row, k_row) = (&sw[lag..lag + half], &kw[lag..lag + half]);
+            let sm = &sig_hat[m * nl..m * nl + half];
+            for (((hs, hk), sm), (s, k)) in hs
+                .iter_mut()
+                .zip(hk.iter_mut())
+                .zip(sm)
+                .zip(s_row.iter().zip(k_row))
+            {
+                *hs += sm * s;
+                *hk += sm * k;
             }
         }
+        mirror(&mut hs);
+        mirror(&mut hk);
         if any_active {
             fft2.inverse(&mut hs, &mut tmp);
             let rhs: Vec<f64> = (0..nl)

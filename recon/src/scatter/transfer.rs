@@ -417,15 +417,23 @@ fn direct_spectrum(reach: usize, l: usize, pitch: f64, q: f64, row: &mut [(f64, 
             (p.weight, p.d_dq)
         })
         .collect();
+    let cos = cos_table(l);
     for (k, r) in row.iter_mut().enumerate() {
         let mut acc = w[0];
         for (lag, wl) in w.iter().enumerate().skip(1) {
-            let c = 2.0 * (2.0 * std::f64::consts::PI * (k * lag) as f64 / l as f64).cos();
+            let c = 2.0 * cos[(k * lag) % l];
             acc.0 += c * wl.0;
             acc.1 += c * wl.1;
         }
         *r = acc;
     }
+}
+
+/// `cos(2 pi m / l)` for `m` in `0..l`: the DFT's phases, which only depend on `k lag mod l`.
+fn cos_table(l: usize) -> Vec<f64> {
+    (0..l)
+        .map(|m| (2.0 * std::f64::consts::PI * m as f64 / l as f64).cos())
+        .collect()
 }
 
 /// Brute force: pixel weights summed over periodic images, then the DFT (reference and
@@ -448,10 +456,11 @@ pub(crate) fn periodic_images_spectrum(l: usize, pitch: f64, q: f64, row: &mut [
             acc
         })
         .collect();
+    let cos = cos_table(l);
     for (k, r) in row.iter_mut().enumerate() {
         let mut acc = (0.0, 0.0);
         for (x, wx) in w.iter().enumerate() {
-            let c = (2.0 * std::f64::consts::PI * (k * x) as f64 / l as f64).cos();
+            let c = cos[(k * x) % l];
             acc.0 += c * wx.0;
             acc.1 += c * wx.1;
         }
