@@ -41,7 +41,9 @@ for kind in ["model dependence", "model validity"]:
     named = [x[len(kind) + 4:].split(":")[0] for x in reasons if x.startswith(kind + " in ")]
     if named:
         tests.append(f"{kind.split()[1]} ({', '.join(named)})")
-others = [x for x in reasons if not x.startswith("model ")]
+if any(x.startswith("mu_s' did not settle") for x in reasons):
+    tests.append("unsettled")
+others = [x for x in reasons if not x.startswith(("model ", "mu_s' did not settle"))]
 if others:
     tests.append(f"{len(others)} other")
 try:

@@ -130,6 +130,44 @@ fn converges_from_every_initial_mu_s() {
     assert!((hi - lo) / lo < 0.01, "spread {lo}..{hi}");
 }
 
+/// An alternation cut before mu_s' settles says so; one that settles does not.
+#[test]
+fn an_alternation_cut_before_it_settles_is_named() {
+    let (b, _) = case(ModelKind::FullSlab, 8.0, 1e7, 3);
+    let f = Forward::new(scene(ModelKind::FullSlab, 8.0, 4));
+    let unsettled = |r: &Reconstruction| {
+        r.low_confidence
+            .iter()
+            .any(|m| m.starts_with("mu_s' did not settle"))
+    };
+    let cut = reconstruct(
+        &f,
+        &b,
+        &Settings {
+            mu_s_initial: 3.0,
+            alternations: 2,
+            ..Settings::default()
+        },
+    )
+    .unwrap();
+    let h = &cut.mu_s_history;
+    println!(
+        "cut after 2 rounds from 3.0/mm: {h:?}; {:?}",
+        cut.low_confidence
+    );
+    assert_eq!(h.len(), 2);
+    assert!(
+        (h[1] / h[0] - 1.0).abs() > 1e-3,
+        "the case must move in round 2: {h:?}"
+    );
+    assert!(unsettled(&cut), "{:?}", cut.low_confidence);
+    let full = reconstruct(&f, &b, &Settings::default()).unwrap();
+    let h = &full.mu_s_history;
+    println!("default schedule: {h:?}; {:?}", full.low_confidence);
+    assert!(h.len() < Settings::default().alternations, "{h:?}");
+    assert!(!unsettled(&full), "{:?}", full.low_confidence);
+}
+
 /// Photon budgets spanning the thesis's 100 s to 50 ms (factor 2000).
 #[test]
 fn quality_degrades_smoothly_with_photon_budget() {

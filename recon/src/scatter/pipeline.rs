@@ -204,6 +204,15 @@ impl Settings {
     }
 }
 
+/// The relative move of mu_s' in the schedule's last round, where the schedule asks to settle
+/// (a tolerance) and ran more than one round; `None` otherwise.
+fn unsettled_step(history: &[f64], settings: &Settings) -> Option<f64> {
+    match history {
+        [.., prev, last] if settings.alternation_tolerance > 0.0 => Some(last / prev - 1.0),
+        _ => None,
+    }
+}
+
 impl Default for Settings {
     /// allphotons' choice: LM on mu_s' with the model-corrected mu_a, ADMM with relative weights,
     /// alternating until mu_s' moves by less than 0.1 % (at most 10 rounds).
@@ -535,6 +544,7 @@ pub fn reconstruct(
     let mut state = None;
     let mut choice: Option<WeightChoice> = None;
     let rounds = settings.alternations.max(1);
+    let mut settled_in_time = false;
     for round in 0..rounds {
         follow_the_mask(forward, &mut t, &mut state);
         if settings.exact_sheet {
@@ -610,6 +620,7 @@ pub fn reconstruct(
         state = st;
         choice = c.or(choice);
         if settled {
+            settled_in_time = true;
             break;
         }
     }
@@ -748,6 +759,16 @@ pub fn reconstruct(
     }
     if !fit.converged {
         low.push("the mu_s' solver stopped at its iteration cap".to_string());
+    }
+    if let Some(step) = unsettled_step(&history, settings).filter(|_| !settled_in_time) {
+        low.push(format!(
+            "mu_s' did not settle: it still moved {:+.2} % in the last of {} rounds (the \
+             schedule stops below {:.2} %), so the value depends on where the alternation \
+             stopped",
+            100.0 * step,
+            history.len(),
+            100.0 * settings.alternation_tolerance
+        ));
     }
     if !(0.03..=90.0).contains(&mu_s) {
         low.push(format!(
