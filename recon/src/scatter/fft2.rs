@@ -36,35 +36,67 @@ impl Fft2 {
         }
     }
 
-    fn run(&self, data: &mut [Complex64], inverse: bool, tmp: &mut Vec<Complex64>) {
-        let (r, c) = (self.rows, self.cols);
-        let (rf, cf) = if inverse {
-            (&self.row_inv, &self.col_inv)
-        } else {
-            (&self.row_fwd, &self.col_fwd)
-        };
-        // one buffer for the transposed image and the transforms' scratch, kept by the caller
-        let scratch = rf
+    /// The buffer for the transposed image and the transforms' scratch, kept by the caller.
+    fn buffers<'a>(
+        &self,
+        tmp: &'a mut Vec<Complex64>,
+    ) -> (&'a mut [Complex64], &'a mut [Complex64]) {
+        let scratch = self
+            .row_fwd
             .get_inplace_scratch_len()
-            .max(cf.get_inplace_scratch_len());
-        tmp.resize(r * c + scratch, Complex64::new(0.0, 0.0));
-        let (cols, scratch) = tmp.split_at_mut(r * c);
-        rf.process_with_scratch(data, scratch);
+            .max(self.col_fwd.get_inplace_scratch_len())
+            .max(self.row_inv.get_inplace_scratch_len())
+            .max(self.col_inv.get_inplace_scratch_len());
+        tmp.resize(self.rows * self.cols + scratch, Complex64::new(0.0, 0.0));
+        tmp.split_at_mut(self.rows * self.cols)
+    }
+
+    /// In-place forward transform of an image whose rows from `nonzero_rows` on are zero (their
+    /// row transforms are zero and skipped).
+    pub fn forward_top(
+        &self,
+        data: &mut [Complex64],
+        tmp: &mut Vec<Complex64>,
+        nonzero_rows: usize,
+    ) {
+        let (r, c) = (self.rows, self.cols);
+        let (cols, scratch) = self.buffers(tmp);
+        self.row_fwd
+            .process_with_scratch(&mut data[..nonzero_rows.min(r) * c], scratch);
         transpose(data, cols, r, c);
-        cf.process_with_scratch(cols, scratch);
+        self.col_fwd.process_with_scratch(cols, scratch);
         transpose(cols, data, c, r);
+    }
+
+    /// In-place inverse transform, normalised, of which only the rows before `rows_needed` are
+    /// computed (the columns are transformed first, then only those rows; later rows are left
+    /// half-transformed).
+    pub fn inverse_top(
+        &self,
+        data: &mut [Complex64],
+        tmp: &mut Vec<Complex64>,
+        rows_needed: usize,
+    ) {
+        let (r, c) = (self.rows, self.cols);
+        let keep = rows_needed.min(r) * c;
+        let (cols, scratch) = self.buffers(tmp);
+        transpose(data, cols, r, c);
+        self.col_inv.process_with_scratch(cols, scratch);
+        transpose(cols, data, c, r);
+        self.row_inv
+            .process_with_scratch(&mut data[..keep], scratch);
+        let s = 1.0 / (r * c) as f64;
+        data[..keep].iter_mut().for_each(|v| *v *= s);
     }
 
     /// In-place forward transform.
     pub fn forward(&self, data: &mut [Complex64], tmp: &mut Vec<Complex64>) {
-        self.run(data, false, tmp);
+        self.forward_top(data, tmp, self.rows);
     }
 
     /// In-place inverse transform, normalised (inverse(forward(x)) = x).
     pub fn inverse(&self, data: &mut [Complex64], tmp: &mut Vec<Complex64>) {
-        self.run(data, true, tmp);
-        let s = 1.0 / (self.rows * self.cols) as f64;
-        data.iter_mut().for_each(|v| *v *= s);
+        self.inverse_top(data, tmp, self.rows);
     }
 }
 
@@ -112,6 +144,23 @@ mod tests {
         }
         f.inverse(&mut y, &mut tmp);
         for (a, b) in x.iter().zip(&y) {
+            assert!((a - b).norm() < 1e-14);
+        }
+        // an image that is zero from row 4 on, transformed with those rows skipped, and only
+        // its first 4 rows brought back
+        let mut top = x.clone();
+        top[4 * c..]
+            .iter_mut()
+            .for_each(|v| *v = Complex64::new(0.0, 0.0));
+        let mut full = top.clone();
+        f.forward(&mut full, &mut tmp);
+        let mut part = top.clone();
+        f.forward_top(&mut part, &mut tmp, 4);
+        for (a, b) in full.iter().zip(&part) {
+            assert!((a - b).norm() < 1e-12);
+        }
+        f.inverse_top(&mut part, &mut tmp, 4);
+        for (a, b) in top[..4 * c].iter().zip(&part[..4 * c]) {
             assert!((a - b).norm() < 1e-14);
         }
     }

@@ -529,7 +529,7 @@ impl Forward {
             for i in 0..ly * lx {
                 buf[i] = zh[i] * Complex64::new(h0[i], h1.map_or(0.0, |h| h[i]));
             }
-            self.fft2.inverse(&mut buf, &mut tmp);
+            self.fft2.inverse_top(&mut buf, &mut tmp, g.ny);
             for (k, part) in [(t, false), (t + 1, true)] {
                 if k >= g.nt {
                     break;
@@ -583,7 +583,7 @@ impl Forward {
                     buf[y * lx + x] = Complex64::new(b0[j], b1.map_or(0.0, |b1| b1[j]));
                 }
             }
-            self.fft2.forward(&mut buf, &mut tmp);
+            self.fft2.forward_top(&mut buf, &mut tmp, g.ny);
             let h0 = p.spectrum.bin(which, t);
             match (t + 1 < g.nt).then(|| p.spectrum.bin(which, t + 1)) {
                 Some(h1) => {
