@@ -1313,6 +1313,7 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
     let mut rng = StdRng::seed_from_u64(seed);
     let (mut right, mut sq, mut n_tags) = (0, 0.0, 0);
     let t0 = std::time::Instant::now();
+    let mut localizing = std::time::Duration::ZERO;
     for _ in 0..draws {
         let truth = random_scene(k, &mut rng);
         let (mean, tags, bg) = room_at_budget(&w, &truth, &room, 0.01, 1e6);
@@ -1322,7 +1323,9 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
         let known =
             cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2).unwrap();
         let y = poisson(&mean, &mut rng);
+        let t = std::time::Instant::now();
         let r = localize(&w, &y, &opts).unwrap();
+        localizing += t.elapsed();
         let rooms = learned_planes(&r);
         if r.k() != k {
             println!("K = {k}: chose {}, learned {rooms:?}", r.k());
@@ -1348,8 +1351,9 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
     }
     let ratio = (sq / n_tags.max(1) as f64).sqrt();
     println!(
-        "undescribed floor + side wall, {k} tag(s) at 1e6 photons: K right in {right}/{draws}, RMS error / sqrt(CRB) {ratio:.3} over {n_tags} tags, {:.0} ms per fit",
-        t0.elapsed().as_secs_f64() * 1e3 / draws as f64
+        "undescribed floor + side wall, {k} tag(s) at 1e6 photons: K right in {right}/{draws}, RMS error / sqrt(CRB) {ratio:.3} over {n_tags} tags, {:.0} ms per scene ({:.0} ms of it in `localize`; the rest renders the scene and its bounds)",
+        t0.elapsed().as_secs_f64() * 1e3 / draws as f64,
+        localizing.as_secs_f64() * 1e3 / draws as f64
     );
     (right, ratio)
 }

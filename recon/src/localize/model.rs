@@ -656,10 +656,53 @@ impl CellLayout {
     /// pixel's horizon is integrated over sub-cells ([`elements`](Self::elements)).
     pub(crate) fn transfer(&self, wall: &Wall, p: usize, cell: Vec3, nf: Vec3) -> f64 {
         let d = wall.points[p];
-        let size = self.step[0].max(self.step[1]);
-        if norm(sub(d, cell)) >= Self::NEAR_CELLS * size {
+        let v = sub(d, cell);
+        if dot(v, v) >= self.near_r2() {
             return lambertian_transfer(wall, p, cell, nf, self.area);
         }
+        self.near_transfer(wall, p, cell, nf)
+    }
+
+    /// The squared distance below which a cell is near a point (see [`transfer`](Self::transfer)).
+    fn near_r2(&self) -> f64 {
+        let near = Self::NEAR_CELLS * self.step[0].max(self.step[1]);
+        near * near
+    }
+
+    /// [`transfer`](Self::transfer) from every cell of `cells` to pixel `p`, into `out`: the
+    /// same values, the far cells in one loop without branches.
+    pub(crate) fn transfer_row(
+        &self,
+        wall: &Wall,
+        p: usize,
+        cells: &[Vec3],
+        nf: Vec3,
+        out: &mut [f64],
+    ) {
+        let d = wall.points[p];
+        let n = wall.normals[p];
+        let scale = wall.gain[p] * self.area / std::f64::consts::PI;
+        let near_r2 = self.near_r2();
+        let mut any_near = false;
+        for (o, cell) in out.iter_mut().zip(cells) {
+            let v = sub(d, *cell);
+            let r2 = dot(v, v);
+            any_near |= r2 < near_r2;
+            *o = far_transfer(scale, v, r2, nf, n);
+        }
+        if any_near {
+            for (o, cell) in out.iter_mut().zip(cells) {
+                let v = sub(d, *cell);
+                if dot(v, v) < near_r2 {
+                    *o = self.near_transfer(wall, p, *cell, nf);
+                }
+            }
+        }
+    }
+
+    /// [`transfer`](Self::transfer) for a cell near the pixel.
+    fn near_transfer(&self, wall: &Wall, p: usize, cell: Vec3, nf: Vec3) -> f64 {
+        let d = wall.points[p];
         match self.form_factor(d, wall.normals[p], cell, nf) {
             Some(f) => wall.gain[p] * f,
             None => self
@@ -747,12 +790,26 @@ impl CellLayout {
 /// Light from a Lambertian element at `x` (area `a`, normal `nf`) per unit albedo and unit
 /// irradiance, recorded by wall pixel `p`: `g a cos_f / pi` times the wall kernel.
 pub(crate) fn lambertian_transfer(wall: &Wall, p: usize, x: Vec3, nf: Vec3, a: f64) -> f64 {
-    let d = wall.points[p];
-    let v = sub(d, x);
-    let r = norm(v);
-    let cos_f = dot(nf, v) / r;
-    if cos_f > 0.0 {
-        wall.gain[p] * a * cos_f / std::f64::consts::PI * kernel(x, d, wall.normals[p])
+    let v = sub(wall.points[p], x);
+    far_transfer(
+        wall.gain[p] * a / std::f64::consts::PI,
+        v,
+        dot(v, v),
+        nf,
+        wall.normals[p],
+    )
+}
+
+/// [`lambertian_transfer`] from the element's offset `v = d - x` to the wall point and its
+/// square `r2`, `scale = g a / pi`: `cos_f` is `nf.v / r` and the wall kernel `-n.v / r^3`,
+/// so their product is `(nf.v)(-n.v) / r2^2`, with no square root. Zero where either cosine
+/// is not positive (the element seen from behind, or behind the wall point).
+#[inline]
+fn far_transfer(scale: f64, v: Vec3, r2: f64, nf: Vec3, n: Vec3) -> f64 {
+    let cos_f = dot(nf, v);
+    let cos_w = -dot(n, v);
+    if cos_f > 0.0 && cos_w > 0.0 {
+        scale * cos_f * cos_w / (r2 * r2)
     } else {
         0.0
     }
@@ -778,10 +835,8 @@ impl FloorTransfer {
         let layout = CellLayout::new(reflector, nf);
         let q = cells.len();
         let mut transfer = vec![0.0; wall.len() * q];
-        for p in 0..wall.len() {
-            for (c, cell) in cells.iter().enumerate() {
-                transfer[p * q + c] = layout.transfer(wall, p, *cell, nf);
-            }
+        for (p, row) in transfer.chunks_exact_mut(q.max(1)).enumerate() {
+            layout.transfer_row(wall, p, &cells, nf, row);
         }
         Ok(Self {
             cells,
@@ -1638,5 +1693,55 @@ mod tests {
         assert_eq!(layout.transfer(&wall, 0, [0.0, 0.05, 0.1], nf), 0.0);
         let (_, layout, nf) = one_cell([0.0, -0.05, -0.2], [0.0, 1.0, 0.0], [0.05, 0.05]);
         assert_eq!(layout.transfer(&wall, 0, [0.0, -0.05, -0.2], nf), 0.0);
+    }
+
+    /// A row of transfers (`transfer_row`, what a reflector's precomputed term is built from)
+    /// is the per-cell [`CellLayout::transfer`] of every cell, near (exact and sub-cell) and far
+    /// alike, to rounding.
+    #[test]
+    fn a_row_of_transfers_is_the_transfer_of_each_cell() {
+        let wall = Wall::planar(
+            6,
+            5,
+            [-0.25, -0.2, 0.0],
+            [0.1, 0.0, 0.0],
+            [0.0, 0.1, 0.0],
+            [0.0, 0.0, 1.0],
+        )
+        .unwrap();
+        // A floor starting at the wall plane (cells straddling some pixels' horizon, near
+        // cells, far cells) and one seen partly from behind.
+        for (centre, normal) in [
+            ([0.0, -0.3, 0.6], [0.0, 1.0, 0.0]),
+            ([0.2, 0.0, 0.4], [-1.0, 0.0, 0.0]),
+        ] {
+            let reflector = Reflector {
+                name: "floor".into(),
+                centre,
+                normal,
+                half_size: [0.6, 0.5],
+                patches: [12, 10],
+            };
+            let ReflectorCells {
+                centres,
+                normal: nf,
+                ..
+            } = reflector.cells().unwrap();
+            let layout = CellLayout::new(&reflector, nf);
+            let mut row = vec![0.0; centres.len()];
+            let mut lit = 0;
+            for p in 0..wall.len() {
+                layout.transfer_row(&wall, p, &centres, nf, &mut row);
+                for (c, got) in centres.iter().zip(&row) {
+                    let want = layout.transfer(&wall, p, *c, nf);
+                    assert!(
+                        (got - want).abs() <= 1e-14 * want.abs(),
+                        "pixel {p}: {got} vs {want}"
+                    );
+                }
+                lit += usize::from(row.iter().any(|v| *v > 0.0));
+            }
+            assert!(lit > 0, "no pixel sees the reflector");
+        }
     }
 }
