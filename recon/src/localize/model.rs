@@ -670,12 +670,13 @@ impl CellLayout {
     }
 
     /// [`transfer`](Self::transfer) from every cell of `cells` to pixel `p`, into `out`: the
-    /// same values, the far cells in one loop without branches.
+    /// same values, the far cells in one loop without branches over the cells' coordinates
+    /// `columns` (x, y and z of `cells`, so that the loop is vectorised), then the near ones.
     pub(crate) fn transfer_row(
         &self,
         wall: &Wall,
         p: usize,
-        cells: &[Vec3],
+        (cells, columns): (&[Vec3], [&[f64]; 3]),
         nf: Vec3,
         out: &mut [f64],
     ) {
@@ -683,14 +684,18 @@ impl CellLayout {
         let n = wall.normals[p];
         let scale = wall.gain[p] * self.area / std::f64::consts::PI;
         let near_r2 = self.near_r2();
-        let mut any_near = false;
-        for (o, cell) in out.iter_mut().zip(cells) {
-            let v = sub(d, *cell);
+        let [xs, ys, zs] = columns;
+        let mut near = 0usize;
+        for (((o, x), y), z) in out.iter_mut().zip(xs).zip(ys).zip(zs) {
+            let v = [d[0] - x, d[1] - y, d[2] - z];
             let r2 = dot(v, v);
-            any_near |= r2 < near_r2;
-            *o = far_transfer(scale, v, r2, nf, n);
+            near += usize::from(r2 < near_r2);
+            // `far_transfer`, written for the vectoriser: both arms computed, one selected.
+            let (cos_f, cos_w) = (dot(nf, v), -dot(n, v));
+            let t = scale * cos_f * cos_w / (r2 * r2);
+            *o = if cos_f > 0.0 && cos_w > 0.0 { t } else { 0.0 };
         }
-        if any_near {
+        if near > 0 {
             for (o, cell) in out.iter_mut().zip(cells) {
                 let v = sub(d, *cell);
                 if dot(v, v) < near_r2 {
@@ -834,9 +839,11 @@ impl FloorTransfer {
         } = reflector.cells()?;
         let layout = CellLayout::new(reflector, nf);
         let q = cells.len();
+        let columns: [Vec<f64>; 3] = std::array::from_fn(|a| cells.iter().map(|c| c[a]).collect());
+        let columns = [&columns[0][..], &columns[1][..], &columns[2][..]];
         let mut transfer = vec![0.0; wall.len() * q];
         for (p, row) in transfer.chunks_exact_mut(q.max(1)).enumerate() {
-            layout.transfer_row(wall, p, &cells, nf, row);
+            layout.transfer_row(wall, p, (&cells, columns), nf, row);
         }
         Ok(Self {
             cells,
@@ -1729,9 +1736,12 @@ mod tests {
             } = reflector.cells().unwrap();
             let layout = CellLayout::new(&reflector, nf);
             let mut row = vec![0.0; centres.len()];
+            let columns: [Vec<f64>; 3] =
+                std::array::from_fn(|a| centres.iter().map(|c| c[a]).collect());
+            let columns = [&columns[0][..], &columns[1][..], &columns[2][..]];
             let mut lit = 0;
             for p in 0..wall.len() {
-                layout.transfer_row(&wall, p, &centres, nf, &mut row);
+                layout.transfer_row(&wall, p, (&centres, columns), nf, &mut row);
                 for (c, got) in centres.iter().zip(&row) {
                     let want = layout.transfer(&wall, p, *c, nf);
                     assert!(

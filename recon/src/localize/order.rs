@@ -550,37 +550,10 @@ pub fn localize(
                 // The room was searched over a constant floor; with the room's light accounted
                 // for, the image may need another background (often none at all): each learned
                 // room refitted with every other background, the planes where they were found.
-                let mut rooms = Vec::with_capacity(learned.len() * backgrounds.len());
-                for scored in learned {
-                    for &bg in backgrounds
-                        .iter()
-                        .filter(|b| **b != scored.model.background())
-                    {
-                        let model =
-                            TagModel::new(wall, k, bg, options.brightness, options.subpixel)?
-                                .with_terms(scored.model.terms().clone())?;
-                        let at = scored.model.background_offset();
-                        let mut theta = scored.fit.theta[..at].to_vec();
-                        theta.extend(std::iter::repeat_n(0.0, bg.n_terms()));
-                        let theta0 = search.refit_background(&model, &theta);
-                        let give_up = give_up_cost(
-                            &table,
-                            options.noise,
-                            n_f,
-                            model.n_params() + scored.learned.len(),
-                        );
-                        let fit = search.run(&model, &theta0, options.max_iterations, give_up);
-                        rooms.extend(Scored::with_learned(
-                            model,
-                            fit,
-                            options.noise,
-                            image.len(),
-                            scored.learned.clone(),
-                        ));
-                    }
-                    rooms.push(scored);
-                }
-                for scored in rooms {
+                // Each room enters the table before its refits, so that they are given up
+                // against it; a poorer background (nested: the cost cannot fall) is not fitted
+                // when even the room's cost with its fewer parameters cannot win.
+                let keep = |table: &mut Vec<Vec<Option<Scored>>>, scored: Scored| {
                     let i = backgrounds
                         .iter()
                         .position(|b| *b == scored.model.background())
@@ -591,6 +564,41 @@ pub fn localize(
                         .is_none_or(|old| scored.criterion < old.criterion)
                     {
                         *slot = Some(scored);
+                    }
+                };
+                for scored in learned {
+                    keep(&mut table, scored.clone());
+                    for &bg in backgrounds
+                        .iter()
+                        .filter(|b| **b != scored.model.background())
+                    {
+                        let model =
+                            TagModel::new(wall, k, bg, options.brightness, options.subpixel)?
+                                .with_terms(scored.model.terms().clone())?;
+                        let p = model.n_params() + scored.learned.len();
+                        let extra = room_choice_penalty(scored.learned.len());
+                        if bg < scored.model.background()
+                            && !scored.fit.gave_up
+                            && criterion(options.noise, scored.fit.cost, image.len(), p).0 + extra
+                                >= best_criterion(&table)
+                        {
+                            continue;
+                        }
+                        let at = scored.model.background_offset();
+                        let mut theta = scored.fit.theta[..at].to_vec();
+                        theta.extend(std::iter::repeat_n(0.0, bg.n_terms()));
+                        let theta0 = search.refit_background(&model, &theta);
+                        let give_up = give_up_cost_with(&table, options.noise, n_f, p, extra);
+                        let fit = search.run(&model, &theta0, options.max_iterations, give_up);
+                        if let Some(refit) = Scored::with_learned(
+                            model,
+                            fit,
+                            options.noise,
+                            image.len(),
+                            scored.learned.clone(),
+                        ) {
+                            keep(&mut table, refit);
+                        }
                     }
                 }
             }
@@ -847,17 +855,34 @@ fn bin2(wall: &Wall, image: &[f64]) -> Result<(Wall, Vec<f64>), LocalizeError> {
 /// The cost above which a model with `p` parameters cannot beat the best criterion in `table`
 /// (infinity while the table is empty).
 fn give_up_cost(table: &[Vec<Option<Scored>>], noise: NoiseModel, n: f64, p: usize) -> f64 {
-    let best = table
-        .iter()
-        .flatten()
-        .flatten()
-        .map(|s| s.criterion)
-        .fold(f64::INFINITY, f64::min);
+    give_up_cost_with(table, noise, n, p, 0.0)
+}
+
+/// [`give_up_cost`] for a model whose criterion adds `extra` to BIC's (a learned room's prior
+/// over its edges, [`room_choice_penalty`]).
+fn give_up_cost_with(
+    table: &[Vec<Option<Scored>>],
+    noise: NoiseModel,
+    n: f64,
+    p: usize,
+    extra: f64,
+) -> f64 {
+    let best = best_criterion(table) - extra;
     match noise {
         NoiseModel::Poisson => 0.5 * (best - p as f64 * n.ln()),
         // N ln(RSS/N) + p ln N < best  <=>  RSS < N exp((best - p ln N)/N); cost = RSS/2.
         NoiseModel::Gaussian => 0.5 * n * ((best - p as f64 * n.ln()) / n).exp(),
     }
+}
+
+/// The best criterion in the table so far.
+fn best_criterion(table: &[Vec<Option<Scored>>]) -> f64 {
+    table
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|s| s.criterion)
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn best_of(row: &[Option<Scored>]) -> Option<Scored> {
@@ -1759,7 +1784,8 @@ impl<'a> Search<'a> {
                     },
                 ));
                 let p = model.n_params() + learned.len();
-                let give_up = give_up_cost(table, self.options.noise, n as f64, p);
+                let extra = room_choice_penalty(learned.len());
+                let give_up = give_up_cost_with(table, self.options.noise, n as f64, p, extra);
                 let fit = self.run(&model, &theta0, self.options.max_iterations, give_up);
                 let Some(next) = Scored::with_learned(model, fit, self.options.noise, n, learned)
                 else {
