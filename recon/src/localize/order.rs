@@ -1537,6 +1537,14 @@ impl<'a> Search<'a> {
     /// positions of `theta` held: the grid of [`room::OFFSETS_M`], then a parabolic line search
     /// between the best point's neighbours ([`room::parabolic_minimum`], to
     /// [`OFFSET_TOLERANCE_M`]). Returns it and its cost.
+    ///
+    /// With `warm` (a later round of the turns, `offsets[j]` the last round's offset, its plane
+    /// cached) the search starts there instead: the points [`OFFSET_TOLERANCE_M`] on either side
+    /// (two planes built), stepping downhill while the cost falls; the offset is settled when
+    /// neither side is better, which is what a round after the last full fit usually finds (so
+    /// the rounds' convergence check costs two planes, not a line search over the grid). The
+    /// grid search runs when the steps leave the grid.
+    #[allow(clippy::too_many_arguments)]
     fn refine_offset(
         &self,
         base: &TagModel,
@@ -1545,7 +1553,13 @@ impl<'a> Search<'a> {
         offsets: &[f64],
         j: usize,
         theta: &[f64],
+        warm: bool,
     ) -> Result<(f64, f64), LocalizeError> {
+        if warm {
+            if let Some(found) = self.refine_offset_from(base, frame, sides, offsets, j, theta)? {
+                return Ok(found);
+            }
+        }
         let mut failed = None;
         let mut trial = offsets.to_vec();
         let cost_at = |o: f64| {
@@ -1602,6 +1616,74 @@ impl<'a> Search<'a> {
             Some(e) => Err(e),
             None => Ok((o, c)),
         }
+    }
+
+    /// [`refine_offset`](Self::refine_offset)'s warm start from `offsets[j]`; `None` when the
+    /// downhill steps leave the grid (the grid search then decides).
+    fn refine_offset_from(
+        &self,
+        base: &TagModel,
+        frame: &RoomFrame,
+        sides: &[RoomSide],
+        offsets: &[f64],
+        j: usize,
+        theta: &[f64],
+    ) -> Result<Option<(f64, f64)>, LocalizeError> {
+        let grid = &room::OFFSETS_M;
+        let (lowest, widest) = (0.5 * grid[0], grid[grid.len() - 1]);
+        let mut trial = offsets.to_vec();
+        let mut cost_at = |o: f64| -> Result<(f64, f64), LocalizeError> {
+            trial[j] = o;
+            let (terms, _) = self.learned_terms(base, frame, sides, &trial)?;
+            Ok((o, self.screen(base, terms, theta)?.0))
+        };
+        let h = OFFSET_TOLERANCE_M;
+        let here = offsets[j];
+        if here - h < lowest || here + h > widest {
+            return Ok(None);
+        }
+        let mid = cost_at(here)?;
+        let (lo, hi) = (cost_at(here - h)?, cost_at(here + h)?);
+        if mid.1 <= lo.1 && mid.1 <= hi.1 {
+            return Ok(Some(mid));
+        }
+        // Downhill: steps growing by the golden ratio until the cost rises again, then the
+        // parabolic search inside that bracket.
+        let sign = if lo.1 < hi.1 { -1.0 } else { 1.0 };
+        let (mut a, mut b) = (mid, if sign < 0.0 { lo } else { hi });
+        let mut step = h;
+        for _ in 0..OFFSET_EVALUATIONS {
+            step *= 1.618_033_988_749_895;
+            let x = b.0 + sign * step;
+            if x < lowest || x > widest {
+                return Ok(None);
+            }
+            let c = cost_at(x)?;
+            if c.1 >= b.1 {
+                let (l, r) = if sign < 0.0 { (c, a) } else { (a, c) };
+                let mut failed = None;
+                let found = room::parabolic_minimum(
+                    |o| match cost_at(o) {
+                        Ok((_, c)) => c,
+                        Err(e) => {
+                            failed = Some(e);
+                            f64::INFINITY
+                        }
+                    },
+                    l,
+                    b,
+                    r,
+                    OFFSET_TOLERANCE_M,
+                    OFFSET_EVALUATIONS,
+                );
+                return match failed {
+                    Some(e) => Err(e),
+                    None => Ok(Some(found)),
+                };
+            }
+            (a, b) = (b, c);
+        }
+        Ok(None)
     }
 
     /// Sets the parameters `group` of `theta` (on which `model` is affine with the others held)
@@ -1760,7 +1842,9 @@ impl<'a> Search<'a> {
             'rounds: for round in 0..ROOM_ROUNDS {
                 let before = at.clone();
                 for j in 0..these.len() {
-                    at[j] = self.refine_offset(base, frame, &these, &at, j, &theta)?.0;
+                    at[j] = self
+                        .refine_offset(base, frame, &these, &at, j, &theta, round > 0)?
+                        .0;
                     // A plane whose best offset is the widest searched is not located: its
                     // light is a smooth field that a background can be as well, not a wall.
                     if at[j] >= room::OFFSETS_M[room::OFFSETS_M.len() - 1] {
