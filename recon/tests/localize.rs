@@ -1440,12 +1440,14 @@ fn a_floor_nobody_described_is_learned_and_a_bare_room_learns_none() {
 /// The undescribed-room study: a floor and a left wall nobody described, 10 scenes each
 /// of 1 and 2 tags at 1e6 photons, the room search on (`learned_reflectors = 2`); the issue's
 /// bound is K right in 80 % and errors within 2 sqrt(CRB) (the bound of the problem as posed).
-/// About 1.5 minutes on 2 cores, so not in the suite:
-/// `cargo test -p allphotons-recon --release --test localize -- --ignored --nocapture`.
-/// Measured: 1 tag K right 9/10, RMS error 1.83 sqrt(CRB); 2 tags K right 10/10, 1.50
-/// sqrt(CRB) (both bounds met). The one miss chooses a second, phantom tag.
+/// About 15-20 s on 2 loaded cores (it also renders each scene and computes its bounds), so not
+/// in the suite: `cargo test -p allphotons-recon --release --test localize -- --ignored --nocapture`.
+/// Measured: 1 tag K right 9/10, RMS error 1.80 sqrt(CRB); 2 tags K right 10/10, 1.49
+/// sqrt(CRB) (both bounds met), 0.53 and 0.73 s of `localize` per scene at load 4-4.4 (2.1
+/// and 2.2 s before the transfer rows and the warm line search, same run conditions). The one
+/// miss chooses a second, phantom tag.
 #[test]
-#[ignore = "the undescribed-room study (20 localizations with the room search, ~2 min): run with --ignored"]
+#[ignore = "the undescribed-room study (20 localizations with the room search, ~20 s): run with --ignored"]
 fn undescribed_room_study_of_one_and_two_tags() {
     let (one, r1) = undescribed_room_study(1, 10, 1718);
     let (two, r2) = undescribed_room_study(2, 10, 1719);

@@ -134,8 +134,12 @@ pub fn measure_localize(
     let mut lines = Vec::new();
     let python = crate::reference::python(a.reference_python.as_deref());
     let script = crate::reference::script(a.reference_script.as_deref(), "localize_scipy.py");
+    // One tag with K fixed at 1; the same tag with K free (up to 5, the `localize` default:
+    // early stopping ends the forward pass once K = 2 does not improve the criterion); three
+    // tags with K up to 5.
     let cases = [
         ("one_tag", 1usize, 1usize, 1e6, "0.05,-0.03,0.3"),
+        ("one_tag_k_free", 1, 5, 1e6, "0.05,-0.03,0.3"),
         (
             "k_up_to_5",
             3,

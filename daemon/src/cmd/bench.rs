@@ -328,7 +328,7 @@ pub struct BenchLocalizeArgs {
     #[arg(long)]
     pub reference_script: Option<PathBuf>,
     /// Run only this case.
-    #[arg(long, value_parser = ["one_tag", "k_up_to_5"])]
+    #[arg(long, value_parser = ["one_tag", "one_tag_k_free", "k_up_to_5"])]
     pub case: Option<String>,
     /// Print JSON.
     #[arg(long)]

@@ -84,7 +84,9 @@ pub struct LocalizeOptions {
     /// Most reflectors of unknown pose the room search may add (module `room`): planes beyond
     /// the wall's edges whose offset and albedo are fitted, each kept only where the criterion
     /// prefers it; for a room nobody described. 0 (the default) turns the search off: it costs
-    /// seconds per image (the module docs), so it is asked for.
+    /// 0.5-0.8 s on a 16 x 16 image of a room and 20-30 times a plain fit's time on a clear
+    /// scene (0.1 s at 16 x 16, 0.8 s at 64 x 64 pixels, measured on two loaded cores), so it is
+    /// asked for.
     pub learned_reflectors: usize,
 }
 

@@ -17,7 +17,8 @@
 //! its cheapest tag (the phantom that stood in for the room's light): every edge at every offset
 //! of [`OFFSETS_M`] is screened with the tag positions held (coarse cells; the intensities,
 //! albedo and background by least squares), then pairs of edges; for the best single plane and
-//! the best pair the offsets (a parabolic line search each) and everything else (a full
+//! the best pair the offsets (a parabolic line search each; in later rounds from the last
+//! round's offset, a millimetre either side first) and everything else (a full
 //! Levenberg-Marquardt fit) are fitted by turns. From the single plane's fit a second plane is
 //! searched the same way. The BIC of `order` compares these models with every other one, the
 //! offsets counted as parameters and the choice of edges weighed by a uniform prior over them
