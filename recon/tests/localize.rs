@@ -1443,9 +1443,9 @@ fn a_floor_nobody_described_is_learned_and_a_bare_room_learns_none() {
 /// About 15-20 s on 2 loaded cores (it also renders each scene and computes its bounds), so not
 /// in the suite: `cargo test -p allphotons-recon --release --test localize -- --ignored --nocapture`.
 /// Measured: 1 tag K right 9/10, RMS error 1.80 sqrt(CRB); 2 tags K right 10/10, 1.49
-/// sqrt(CRB) (both bounds met), 0.53 and 0.73 s of `localize` per scene at load 4-4.4 (2.1
-/// and 2.2 s before the transfer rows and the warm line search, same run conditions). The one
-/// miss chooses a second, phantom tag.
+/// sqrt(CRB) (both bounds met), 0.53 and 0.73 s of `localize` per scene at load 4-4.4, 0.85-1.16
+/// s at load 5.5 (2.1-2.4 s before the transfer rows and the warm line search, same
+/// conditions). The one miss chooses a second, phantom tag.
 #[test]
 #[ignore = "the undescribed-room study (20 localizations with the room search, ~20 s): run with --ignored"]
 fn undescribed_room_study_of_one_and_two_tags() {
