@@ -1313,6 +1313,7 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
     let mut rng = StdRng::seed_from_u64(seed);
     let (mut right, mut sq, mut n_tags) = (0, 0.0, 0);
     let t0 = std::time::Instant::now();
+    let mut localizing = std::time::Duration::ZERO;
     for _ in 0..draws {
         let truth = random_scene(k, &mut rng);
         let (mean, tags, bg) = room_at_budget(&w, &truth, &room, 0.01, 1e6);
@@ -1322,7 +1323,9 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
         let known =
             cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2).unwrap();
         let y = poisson(&mean, &mut rng);
+        let t = std::time::Instant::now();
         let r = localize(&w, &y, &opts).unwrap();
+        localizing += t.elapsed();
         let rooms = learned_planes(&r);
         if r.k() != k {
             println!("K = {k}: chose {}, learned {rooms:?}", r.k());
@@ -1348,8 +1351,9 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
     }
     let ratio = (sq / n_tags.max(1) as f64).sqrt();
     println!(
-        "undescribed floor + side wall, {k} tag(s) at 1e6 photons: K right in {right}/{draws}, RMS error / sqrt(CRB) {ratio:.3} over {n_tags} tags, {:.0} ms per fit",
-        t0.elapsed().as_secs_f64() * 1e3 / draws as f64
+        "undescribed floor + side wall, {k} tag(s) at 1e6 photons: K right in {right}/{draws}, RMS error / sqrt(CRB) {ratio:.3} over {n_tags} tags, {:.0} ms per scene ({:.0} ms of it in `localize`; the rest renders the scene and its bounds)",
+        t0.elapsed().as_secs_f64() * 1e3 / draws as f64,
+        localizing.as_secs_f64() * 1e3 / draws as f64
     );
     (right, ratio)
 }
@@ -1436,12 +1440,14 @@ fn a_floor_nobody_described_is_learned_and_a_bare_room_learns_none() {
 /// The undescribed-room study: a floor and a left wall nobody described, 10 scenes each
 /// of 1 and 2 tags at 1e6 photons, the room search on (`learned_reflectors = 2`); the issue's
 /// bound is K right in 80 % and errors within 2 sqrt(CRB) (the bound of the problem as posed).
-/// About 1.5 minutes on 2 cores, so not in the suite:
-/// `cargo test -p allphotons-recon --release --test localize -- --ignored --nocapture`.
-/// Measured: 1 tag K right 9/10, RMS error 1.83 sqrt(CRB); 2 tags K right 10/10, 1.50
-/// sqrt(CRB) (both bounds met). The one miss chooses a second, phantom tag.
+/// About 15-20 s on 2 loaded cores (it also renders each scene and computes its bounds), so not
+/// in the suite: `cargo test -p allphotons-recon --release --test localize -- --ignored --nocapture`.
+/// Measured: 1 tag K right 9/10, RMS error 1.80 sqrt(CRB); 2 tags K right 10/10, 1.49
+/// sqrt(CRB) (both bounds met), 0.53 and 0.73 s of `localize` per scene at load 4-4.4, 0.85-1.16
+/// s at load 5.5 (2.1-2.4 s before the transfer rows and the warm line search, same
+/// conditions). The one miss chooses a second, phantom tag.
 #[test]
-#[ignore = "the undescribed-room study (20 localizations with the room search, ~2 min): run with --ignored"]
+#[ignore = "the undescribed-room study (20 localizations with the room search, ~20 s): run with --ignored"]
 fn undescribed_room_study_of_one_and_two_tags() {
     let (one, r1) = undescribed_room_study(1, 10, 1718);
     let (two, r2) = undescribed_room_study(2, 10, 1719);

@@ -84,7 +84,9 @@ pub struct LocalizeOptions {
     /// Most reflectors of unknown pose the room search may add (module `room`): planes beyond
     /// the wall's edges whose offset and albedo are fitted, each kept only where the criterion
     /// prefers it; for a room nobody described. 0 (the default) turns the search off: it costs
-    /// seconds per image (the module docs), so it is asked for.
+    /// 0.5-0.8 s on a 16 x 16 image of a room and 20-30 times a plain fit's time on a clear
+    /// scene (0.1 s at 16 x 16, 0.8 s at 64 x 64 pixels, measured on two loaded cores), so it is
+    /// asked for.
     pub learned_reflectors: usize,
 }
 
@@ -550,37 +552,10 @@ pub fn localize(
                 // The room was searched over a constant floor; with the room's light accounted
                 // for, the image may need another background (often none at all): each learned
                 // room refitted with every other background, the planes where they were found.
-                let mut rooms = Vec::with_capacity(learned.len() * backgrounds.len());
-                for scored in learned {
-                    for &bg in backgrounds
-                        .iter()
-                        .filter(|b| **b != scored.model.background())
-                    {
-                        let model =
-                            TagModel::new(wall, k, bg, options.brightness, options.subpixel)?
-                                .with_terms(scored.model.terms().clone())?;
-                        let at = scored.model.background_offset();
-                        let mut theta = scored.fit.theta[..at].to_vec();
-                        theta.extend(std::iter::repeat_n(0.0, bg.n_terms()));
-                        let theta0 = search.refit_background(&model, &theta);
-                        let give_up = give_up_cost(
-                            &table,
-                            options.noise,
-                            n_f,
-                            model.n_params() + scored.learned.len(),
-                        );
-                        let fit = search.run(&model, &theta0, options.max_iterations, give_up);
-                        rooms.extend(Scored::with_learned(
-                            model,
-                            fit,
-                            options.noise,
-                            image.len(),
-                            scored.learned.clone(),
-                        ));
-                    }
-                    rooms.push(scored);
-                }
-                for scored in rooms {
+                // Each room enters the table before its refits, so that they are given up
+                // against it; a poorer background (nested: the cost cannot fall) is not fitted
+                // when even the room's cost with its fewer parameters cannot win.
+                let keep = |table: &mut Vec<Vec<Option<Scored>>>, scored: Scored| {
                     let i = backgrounds
                         .iter()
                         .position(|b| *b == scored.model.background())
@@ -591,6 +566,41 @@ pub fn localize(
                         .is_none_or(|old| scored.criterion < old.criterion)
                     {
                         *slot = Some(scored);
+                    }
+                };
+                for scored in learned {
+                    keep(&mut table, scored.clone());
+                    for &bg in backgrounds
+                        .iter()
+                        .filter(|b| **b != scored.model.background())
+                    {
+                        let model =
+                            TagModel::new(wall, k, bg, options.brightness, options.subpixel)?
+                                .with_terms(scored.model.terms().clone())?;
+                        let p = model.n_params() + scored.learned.len();
+                        let extra = room_choice_penalty(scored.learned.len());
+                        if bg < scored.model.background()
+                            && !scored.fit.gave_up
+                            && criterion(options.noise, scored.fit.cost, image.len(), p).0 + extra
+                                >= best_criterion(&table)
+                        {
+                            continue;
+                        }
+                        let at = scored.model.background_offset();
+                        let mut theta = scored.fit.theta[..at].to_vec();
+                        theta.extend(std::iter::repeat_n(0.0, bg.n_terms()));
+                        let theta0 = search.refit_background(&model, &theta);
+                        let give_up = give_up_cost_with(&table, options.noise, n_f, p, extra);
+                        let fit = search.run(&model, &theta0, options.max_iterations, give_up);
+                        if let Some(refit) = Scored::with_learned(
+                            model,
+                            fit,
+                            options.noise,
+                            image.len(),
+                            scored.learned.clone(),
+                        ) {
+                            keep(&mut table, refit);
+                        }
                     }
                 }
             }
@@ -847,17 +857,34 @@ fn bin2(wall: &Wall, image: &[f64]) -> Result<(Wall, Vec<f64>), LocalizeError> {
 /// The cost above which a model with `p` parameters cannot beat the best criterion in `table`
 /// (infinity while the table is empty).
 fn give_up_cost(table: &[Vec<Option<Scored>>], noise: NoiseModel, n: f64, p: usize) -> f64 {
-    let best = table
-        .iter()
-        .flatten()
-        .flatten()
-        .map(|s| s.criterion)
-        .fold(f64::INFINITY, f64::min);
+    give_up_cost_with(table, noise, n, p, 0.0)
+}
+
+/// [`give_up_cost`] for a model whose criterion adds `extra` to BIC's (a learned room's prior
+/// over its edges, [`room_choice_penalty`]).
+fn give_up_cost_with(
+    table: &[Vec<Option<Scored>>],
+    noise: NoiseModel,
+    n: f64,
+    p: usize,
+    extra: f64,
+) -> f64 {
+    let best = best_criterion(table) - extra;
     match noise {
         NoiseModel::Poisson => 0.5 * (best - p as f64 * n.ln()),
         // N ln(RSS/N) + p ln N < best  <=>  RSS < N exp((best - p ln N)/N); cost = RSS/2.
         NoiseModel::Gaussian => 0.5 * n * ((best - p as f64 * n.ln()) / n).exp(),
     }
+}
+
+/// The best criterion in the table so far.
+fn best_criterion(table: &[Vec<Option<Scored>>]) -> f64 {
+    table
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|s| s.criterion)
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn best_of(row: &[Option<Scored>]) -> Option<Scored> {
@@ -1512,6 +1539,14 @@ impl<'a> Search<'a> {
     /// positions of `theta` held: the grid of [`room::OFFSETS_M`], then a parabolic line search
     /// between the best point's neighbours ([`room::parabolic_minimum`], to
     /// [`OFFSET_TOLERANCE_M`]). Returns it and its cost.
+    ///
+    /// With `warm` (a later round of the turns, `offsets[j]` the last round's offset, its plane
+    /// cached) the search starts there instead: the points [`OFFSET_TOLERANCE_M`] on either side
+    /// (two planes built), stepping downhill while the cost falls; the offset is settled when
+    /// neither side is better, which is what a round after the last full fit usually finds (so
+    /// the rounds' convergence check costs two planes, not a line search over the grid). The
+    /// grid search runs when the steps leave the grid.
+    #[allow(clippy::too_many_arguments)]
     fn refine_offset(
         &self,
         base: &TagModel,
@@ -1520,7 +1555,13 @@ impl<'a> Search<'a> {
         offsets: &[f64],
         j: usize,
         theta: &[f64],
+        warm: bool,
     ) -> Result<(f64, f64), LocalizeError> {
+        if warm {
+            if let Some(found) = self.refine_offset_from(base, frame, sides, offsets, j, theta)? {
+                return Ok(found);
+            }
+        }
         let mut failed = None;
         let mut trial = offsets.to_vec();
         let cost_at = |o: f64| {
@@ -1577,6 +1618,74 @@ impl<'a> Search<'a> {
             Some(e) => Err(e),
             None => Ok((o, c)),
         }
+    }
+
+    /// [`refine_offset`](Self::refine_offset)'s warm start from `offsets[j]`; `None` when the
+    /// downhill steps leave the grid (the grid search then decides).
+    fn refine_offset_from(
+        &self,
+        base: &TagModel,
+        frame: &RoomFrame,
+        sides: &[RoomSide],
+        offsets: &[f64],
+        j: usize,
+        theta: &[f64],
+    ) -> Result<Option<(f64, f64)>, LocalizeError> {
+        let grid = &room::OFFSETS_M;
+        let (lowest, widest) = (0.5 * grid[0], grid[grid.len() - 1]);
+        let mut trial = offsets.to_vec();
+        let mut cost_at = |o: f64| -> Result<(f64, f64), LocalizeError> {
+            trial[j] = o;
+            let (terms, _) = self.learned_terms(base, frame, sides, &trial)?;
+            Ok((o, self.screen(base, terms, theta)?.0))
+        };
+        let h = OFFSET_TOLERANCE_M;
+        let here = offsets[j];
+        if here - h < lowest || here + h > widest {
+            return Ok(None);
+        }
+        let mid = cost_at(here)?;
+        let (lo, hi) = (cost_at(here - h)?, cost_at(here + h)?);
+        if mid.1 <= lo.1 && mid.1 <= hi.1 {
+            return Ok(Some(mid));
+        }
+        // Downhill: steps growing by the golden ratio until the cost rises again, then the
+        // parabolic search inside that bracket.
+        let sign = if lo.1 < hi.1 { -1.0 } else { 1.0 };
+        let (mut a, mut b) = (mid, if sign < 0.0 { lo } else { hi });
+        let mut step = h;
+        for _ in 0..OFFSET_EVALUATIONS {
+            step *= 1.618_033_988_749_895;
+            let x = b.0 + sign * step;
+            if x < lowest || x > widest {
+                return Ok(None);
+            }
+            let c = cost_at(x)?;
+            if c.1 >= b.1 {
+                let (l, r) = if sign < 0.0 { (c, a) } else { (a, c) };
+                let mut failed = None;
+                let found = room::parabolic_minimum(
+                    |o| match cost_at(o) {
+                        Ok((_, c)) => c,
+                        Err(e) => {
+                            failed = Some(e);
+                            f64::INFINITY
+                        }
+                    },
+                    l,
+                    b,
+                    r,
+                    OFFSET_TOLERANCE_M,
+                    OFFSET_EVALUATIONS,
+                );
+                return match failed {
+                    Some(e) => Err(e),
+                    None => Ok(Some(found)),
+                };
+            }
+            (a, b) = (b, c);
+        }
+        Ok(None)
     }
 
     /// Sets the parameters `group` of `theta` (on which `model` is affine with the others held)
@@ -1735,7 +1844,9 @@ impl<'a> Search<'a> {
             'rounds: for round in 0..ROOM_ROUNDS {
                 let before = at.clone();
                 for j in 0..these.len() {
-                    at[j] = self.refine_offset(base, frame, &these, &at, j, &theta)?.0;
+                    at[j] = self
+                        .refine_offset(base, frame, &these, &at, j, &theta, round > 0)?
+                        .0;
                     // A plane whose best offset is the widest searched is not located: its
                     // light is a smooth field that a background can be as well, not a wall.
                     if at[j] >= room::OFFSETS_M[room::OFFSETS_M.len() - 1] {
@@ -1759,7 +1870,8 @@ impl<'a> Search<'a> {
                     },
                 ));
                 let p = model.n_params() + learned.len();
-                let give_up = give_up_cost(table, self.options.noise, n as f64, p);
+                let extra = room_choice_penalty(learned.len());
+                let give_up = give_up_cost_with(table, self.options.noise, n as f64, p, extra);
                 let fit = self.run(&model, &theta0, self.options.max_iterations, give_up);
                 let Some(next) = Scored::with_learned(model, fit, self.options.noise, n, learned)
                 else {
