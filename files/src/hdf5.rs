@@ -186,6 +186,16 @@ impl Tree {
     /// Encodes the tree into `path` (written beside it first, then renamed into place, so a
     /// reader never sees half a file).
     pub fn write(self, path: &Path) -> Result<(), IoError> {
+        self.write_as(path, false)
+    }
+
+    /// As [`Tree::write`], and durable when it returns: the file is fsynced before the rename
+    /// and its folder after it, so after a crash the name holds the whole file or is absent.
+    pub fn write_durable(self, path: &Path) -> Result<(), IoError> {
+        self.write_as(path, true)
+    }
+
+    fn write_as(self, path: &Path, durable: bool) -> Result<(), IoError> {
         let fail = |error: String| IoError::Write {
             path: path.to_owned(),
             error,
@@ -204,7 +214,22 @@ impl Tree {
         let mut tmp = path.as_os_str().to_owned();
         tmp.push(".partial");
         let tmp = std::path::PathBuf::from(tmp);
-        std::fs::write(&tmp, &bytes).map_err(|e| fail(e.to_string()))?;
-        std::fs::rename(&tmp, path).map_err(|e| fail(e.to_string()))
+        if !durable {
+            std::fs::write(&tmp, &bytes).map_err(|e| fail(e.to_string()))?;
+            return std::fs::rename(&tmp, path).map_err(|e| fail(e.to_string()));
+        }
+        let mut file = std::fs::File::create(&tmp).map_err(|e| fail(e.to_string()))?;
+        std::io::Write::write_all(&mut file, &bytes)
+            .and_then(|()| file.sync_all())
+            .map_err(|e| fail(e.to_string()))?;
+        drop(file);
+        std::fs::rename(&tmp, path).map_err(|e| fail(e.to_string()))?;
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        std::fs::File::open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(|e| fail(format!("cannot sync the folder {}: {e}", dir.display())))
     }
 }

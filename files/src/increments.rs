@@ -55,7 +55,13 @@ impl IncrementBlock {
     }
 }
 
-/// Writes `block` as the file `path` (see the module docs).
+/// The eight bytes every HDF5 file starts with (its superblock signature at offset 0, where
+/// this writer puts it).
+pub const HDF5_SIGNATURE: [u8; 8] = *b"\x89HDF\r\n\x1a\n";
+
+/// Writes `block` as the file `path` (see the module docs), durably: written under a
+/// temporary name, fsynced, renamed into place and the folder fsynced, so after a crash
+/// `path` holds the whole block or does not exist.
 pub fn write_increments(path: &Path, block: &IncrementBlock) -> Result<(), IoError> {
     let (rows, cols, bins) = block.shape;
     let n = block.len();
@@ -100,7 +106,7 @@ pub fn write_increments(path: &Path, block: &IncrementBlock) -> Result<(), IoErr
         &block.photons,
         &[s("units", "counts")],
     );
-    t.write(path)
+    t.write_durable(path)
 }
 
 #[cfg(test)]

@@ -347,6 +347,18 @@ impl RunStore {
         settings: WriterSettings,
         gate: Option<std::sync::mpsc::Receiver<()>>,
     ) -> Result<RunWriter, RunStoreError> {
+        self.create_with(spec, settings, gate, increments::INCREMENT_FILE_CELLS)
+    }
+
+    /// [`Self::create_gated`] with increments files of at most `file_cells` counts (tests:
+    /// files of a few increments).
+    fn create_with(
+        &self,
+        spec: RunSpec,
+        settings: WriterSettings,
+        gate: Option<std::sync::mpsc::Receiver<()>>,
+        file_cells: u64,
+    ) -> Result<RunWriter, RunStoreError> {
         let root = &self.root;
         fs::create_dir_all(root).map_err(|e| RunStoreError::write(root, root, e))?;
         let started = unix_ms();
@@ -406,6 +418,7 @@ impl RunStore {
             settings.flush_interval,
             settings.capacity.max(1),
             gate,
+            file_cells,
         ))
     }
 
@@ -551,7 +564,16 @@ impl RunStore {
     /// folder name (the run id): the start time from the id, everything the log does not hold
     /// as placeholders named in `recovery.unknown_fields`; the old file is kept as
     /// `manifest.json.damaged`. The log is left untouched.
+    ///
+    /// The increments files the writer closed during the run are kept where the log holds
+    /// their blocks whole; only the rest (the block that was open, anything missing or
+    /// stale) is written from the log's valid records ([`increments`]).
     pub fn recover(&self, id: &str) -> Result<RecoverReport, RunStoreError> {
+        self.recover_with(id, increments::INCREMENT_FILE_CELLS)
+    }
+
+    /// [`Self::recover`] for increments files of `file_cells` counts (tests).
+    fn recover_with(&self, id: &str, file_cells: u64) -> Result<RecoverReport, RunStoreError> {
         let dir = self.run_dir(id)?;
         let _lock = lock::hold_for_repair(&dir)?;
         let (mut manifest, rebuilt_because) = match manifest::read(&dir) {
@@ -656,7 +678,7 @@ impl RunStore {
         manifest::write(&dir, &manifest)?;
         // The increments' HDF5 files from the records that survived (the writer never got to
         // write them, or wrote them before a crash that came later).
-        let files = increments::write_files(&dir, id)?;
+        let files = increments::write_files_with(&dir, id, file_cells)?;
         // The documents of a killed writer end with a `fail` stop, as the manifest does; its
         // reason says how many increments the files hold (datums past them, written for
         // records the crash lost, address no row).
@@ -664,10 +686,11 @@ impl RunStore {
             &dir,
             &format!(
                 "interrupted: the writer was gone; recovered as {}; {} increments recovered \
-                 into {} HDF5 file(s)",
+                 into {} HDF5 file(s) ({} closed during the run, kept)",
                 manifest.state.as_str(),
                 files.increments,
-                files.files.len()
+                files.files.len(),
+                files.kept.len()
             ),
         )?;
         Ok(RecoverReport {

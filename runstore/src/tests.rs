@@ -1209,3 +1209,73 @@ fn increments_split_into_files_of_at_most_the_cell_budget() {
         );
     }
 }
+
+#[test]
+fn increments_files_close_as_the_run_goes_and_recovery_writes_only_the_open_one() {
+    use std::os::unix::fs::MetadataExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let store = RunStore::new(tmp.path().join("runs"));
+    // 24 cells an increment, 72 cells a file: a file closes after every third increment.
+    let mut writer = store
+        .create_with(spec(), WriterSettings::default(), None, 72)
+        .unwrap();
+    let (id, dir) = (writer.run_id().to_owned(), writer.dir().to_owned());
+    let all = records(8);
+    let rows = dense_rows(&all);
+    for r in &all[..4 + 6] {
+        writer.append(r.clone()).unwrap();
+    }
+    // The run is still open: the two whole blocks' files appear, readable, one row per
+    // increment; the third block has no file yet and nothing is left under a temporary name.
+    let file = |f: u64| dir.join(increments::file_name(f));
+    let t = std::time::Instant::now();
+    while !file(1).exists() {
+        assert!(t.elapsed() < Duration::from_secs(10), "no second file");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    for (f, range) in [(0, 0..3), (1, 3..6)] {
+        let h = hdf5_rust::Hdf5File::open(file(f)).unwrap();
+        let (dims, counts) = h.read_u32("increments/counts").unwrap();
+        assert_eq!(dims, vec![3, 2, 3, 4], "file {f}");
+        assert_eq!(counts, rows[range.clone()].concat(), "file {f}");
+        assert_eq!(
+            h.read_u64("increments/first_frame").unwrap().1,
+            range.map(|i| i as u64 * 10).collect::<Vec<_>>(),
+            "file {f}"
+        );
+    }
+    assert!(!file(2).exists());
+    let partial = |f: u64| dir.join(format!("{}.partial", increments::file_name(f)));
+    assert!(!partial(0).exists() && !partial(1).exists());
+    let inodes = [0, 1].map(|f| fs::metadata(file(f)).unwrap().ino());
+    // Two more increments (the open block), then the writer is killed; the log is cut
+    // inside the last record, so the crash loses it.
+    writer.append(all[10].clone()).unwrap();
+    writer.append(all[11].clone()).unwrap();
+    drop(writer);
+    assert!(!file(2).exists(), "the open block is in memory only");
+    let log_path = dir.join(LOG_FILE);
+    let full = fs::read(&log_path).unwrap();
+    let (_, starts) = encode_all(&all);
+    fs::write(&log_path, &full[..starts[all.len() - 1] + 3]).unwrap();
+    let report = store.recover_with(&id, 72).unwrap();
+    assert_eq!(report.increments.increments, 7);
+    assert_eq!(report.increments.files, vec![file(0), file(1), file(2)]);
+    assert_eq!(report.increments.kept, vec![file(0), file(1)]);
+    // The closed files were kept as they were (not rewritten: the same inodes), and only the
+    // open block was written, from the log: the one increment before the cut.
+    assert_eq!(inodes, [0, 1].map(|f| fs::metadata(file(f)).unwrap().ino()));
+    let h = hdf5_rust::Hdf5File::open(file(2)).unwrap();
+    let (dims, counts) = h.read_u32("increments/counts").unwrap();
+    assert_eq!(dims, vec![1, 2, 3, 4]);
+    assert_eq!(counts, rows[6]);
+    assert_eq!(h.read_u64("increments/first_frame").unwrap().1, vec![60]);
+    // A closed file that is damaged (not HDF5) is written again from the log; the whole
+    // block's file stays, the partial block's is rewritten.
+    fs::write(file(1), b"torn").unwrap();
+    let files = increments::write_files_with(&dir, &id, 72).unwrap();
+    assert_eq!(files.kept, vec![file(0)]);
+    assert_eq!(files.files.len(), 3);
+    let h = hdf5_rust::Hdf5File::open(file(1)).unwrap();
+    assert_eq!(h.read_u32("increments/counts").unwrap().1, rows[3..6].concat());
+}

@@ -8,6 +8,10 @@
 //! Backpressure policy: lossless. When the channel is full the writer does not keep up, and
 //! `append` returns [`RunStoreError::WriterBehind`]; the run is then marked failed at finish.
 //! The caller must stop the acquisition; nothing is ever dropped silently.
+//!
+//! Increments files: each whole block of histogram increments is flushed to the log and then
+//! handed to [`Segments`], which writes its `increments-NNNN.h5` while the run goes on
+//! ([`crate::increments`]); `finish` writes the last, open block.
 
 use std::fs::File;
 use std::io::Write;
@@ -18,6 +22,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use super::increments::Segments;
 use super::manifest::{self, Counters, Manifest, RunState};
 use super::record::{Record, StateChange};
 use super::{unix_ms, RunStoreError};
@@ -35,6 +40,9 @@ pub struct RunWriter {
     thread: Option<JoinHandle<Result<Counters, RunStoreError>>>,
     durable: Arc<AtomicU64>,
     failure: Option<String>,
+    /// Counts per increments file ([`crate::increments::INCREMENT_FILE_CELLS`]; smaller in
+    /// tests).
+    file_cells: u64,
     /// `writer.lock`, locked while this writer lives (see `lock.rs`).
     _lock: File,
 }
@@ -49,12 +57,14 @@ impl RunWriter {
         flush_interval: Duration,
         capacity: usize,
         gate: Option<mpsc::Receiver<()>>,
+        file_cells: u64,
     ) -> Self {
         let (tx, rx) = mpsc::sync_channel::<Record>(capacity);
         let durable = Arc::new(AtomicU64::new(0));
         let thread_durable = Arc::clone(&durable);
         let log_path = dir.join(super::LOG_FILE);
         let run_id = manifest.run_id.clone();
+        let segments = Segments::new(&dir, &run_id, file_cells);
         let thread = std::thread::Builder::new()
             .name(format!("run-writer {}", manifest.run_id))
             .spawn(move || {
@@ -62,7 +72,15 @@ impl RunWriter {
                 if let Some(gate) = gate {
                     let _ = gate.recv();
                 }
-                write_loop(log, &log_path, &run_id, rx, flush_interval, &thread_durable)
+                write_loop(
+                    log,
+                    &log_path,
+                    &run_id,
+                    rx,
+                    flush_interval,
+                    &thread_durable,
+                    segments,
+                )
             })
             .expect("the OS can start a thread");
         Self {
@@ -73,6 +91,7 @@ impl RunWriter {
             thread: Some(thread),
             durable,
             failure: None,
+            file_cells,
             _lock: lock,
         }
     }
@@ -182,7 +201,8 @@ impl RunWriter {
     }
 
     /// Ends the run: appends the final state change, flushes, writes the increments' HDF5
-    /// files ([`crate::increments`]) and the manifest.
+    /// files the run did not close as it went ([`crate::increments`]: the open block) and the
+    /// manifest.
     ///
     /// `state` is the state asked for (finished, aborted or failed); a run whose writer fell
     /// behind or failed ends as failed regardless, with the reason in the manifest.
@@ -213,7 +233,11 @@ impl RunWriter {
                 manifest.reason = reason;
                 manifest.counters = counters;
                 // The log is complete: the increments' HDF5 files the documents reference.
-                if let Err(e) = crate::increments::write_files(&self.dir, &manifest.run_id) {
+                if let Err(e) = crate::increments::write_files_with(
+                    &self.dir,
+                    &manifest.run_id,
+                    self.file_cells,
+                ) {
                     manifest.state = RunState::Failed;
                     manifest.reason = Some(format!(
                         "the increments' HDF5 files were not written (the log holds the \
@@ -226,7 +250,11 @@ impl RunWriter {
                 manifest.reason = Some(error.to_string());
                 // What reached the log still gets its increments files (the documents name
                 // them); a log that cannot be read leaves none, as the reason says why.
-                let _ = crate::increments::write_files(&self.dir, &manifest.run_id);
+                let _ = crate::increments::write_files_with(
+                    &self.dir,
+                    &manifest.run_id,
+                    self.file_cells,
+                );
                 manifest::write(&self.dir, &manifest)?;
                 return Err(error);
             }
@@ -253,6 +281,7 @@ fn write_loop(
     rx: mpsc::Receiver<Record>,
     flush_interval: Duration,
     durable: &AtomicU64,
+    mut segments: Segments,
 ) -> Result<Counters, RunStoreError> {
     let mut counters = Counters::default();
     let mut buffer = Vec::new();
@@ -293,10 +322,19 @@ fn write_loop(
                 counters.add(&record);
                 pending += 1;
                 deadline.get_or_insert_with(|| Instant::now() + flush_interval);
+                // A whole block of increments: its file once the log holds every row of it.
+                if let Record::Histogram(h) = &record {
+                    if segments.push(h) {
+                        flush(&mut buffer, &mut pending)?;
+                        deadline = None;
+                        segments.close();
+                    }
+                }
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => {
                 flush(&mut buffer, &mut pending)?;
+                segments.join();
                 return Ok(counters);
             }
         }

@@ -284,9 +284,12 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                 );
                 print_scan(&report.scan);
                 println!(
-                    "{} increments written to {} HDF5 file(s) (increments-NNNN.h5)",
+                    "{} increments in {} HDF5 file(s) (increments-NNNN.h5): {} closed during \
+                     the run kept, {} written from the log",
                     report.increments.increments,
-                    report.increments.files.len()
+                    report.increments.files.len(),
+                    report.increments.kept.len(),
+                    report.increments.files.len() - report.increments.kept.len()
                 );
             }
             Ok(())
