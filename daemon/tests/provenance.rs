@@ -1,13 +1,19 @@
 //! Provenance over every writer of result.json, a report or a run manifest (issue 18, item 7):
-//! `recon`, `localize`, `acquire` (the run manifest, with the request), `scan` (report.json)
-//! and `import ptu --store` (the run manifest) each record the software and its version, the
-//! commit, a UTC time, the command line (and for a run the request), each input file with
-//! its size and SHA-256, and settings as structured values, never Rust debug text.
+//! `recon`, `localize`, `acquire` (the run manifest, with the request), a run that `serve
+//! --config rig.toml` starts for `POST /api/acquisitions`, `scan` (report.json) and `import ptu
+//! --store` (the run manifest) each record the software and its version, the commit, a UTC
+//! time, the command line (and for a run the request), each input file with its size and
+//! SHA-256 (checked here against `sha256sum`'s, an implementation of its own), and settings as
+//! structured values, never Rust debug text. A run on the built-in rig says so
+//! (`provenance.rig.source` `built-in`, no inputs); a run on a rig file lists that file.
 
 use std::path::Path;
 use std::process::{Command, Output};
+use std::time::{Duration, Instant};
 
-use serde_json::Value;
+use serde_json::{json, Value};
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 
@@ -63,6 +69,7 @@ fn check(what: &str, p: &Value, subcommand: &str, inputs: &[&str]) {
                 std::fs::metadata(path).ok().map(|m| m.len()),
                 "{what}: {path}"
             );
+            assert_eq!(sha, common::sha256sum(Path::new(path)), "{what}: {path}'s SHA-256");
             path.rsplit('/').next().unwrap()
         })
         .collect();
@@ -154,6 +161,35 @@ fn every_writer_records_version_commit_time_command_inputs_and_structured_settin
     assert_eq!(request["wavelength_nm"], 628.0, "{request}");
     assert_eq!(request["power_percent"], 50.0, "{request}");
     structured("acquire parameters", &m["parameters"]);
+    // The built-in rig read no file: said so, not left as an unexplained empty list.
+    let p = &m["provenance"];
+    assert_eq!(
+        p["rig"],
+        json!({"source": "built-in", "name": "built-in sim"}),
+        "{p}"
+    );
+    assert_eq!(p["scene"]["source"], "built-in", "{p}");
+    assert_eq!(p["inputs"], json!([]), "{p}");
+
+    // serve --config rig.toml: a run started through the API lists the rig file as loaded.
+    let rig = t.join("rig.toml");
+    std::fs::write(
+        &rig,
+        format!(
+            "[devices.spad]\ndriver = \"sim\"\n[devices.laser]\ndriver = \"sim\"\n\
+             [storage]\nfolder = {:?}\n[api]\nlisten = \"127.0.0.1:0\"\n",
+            s(&t.join("served"))
+        ),
+    )
+    .unwrap();
+    let m = served_run(&rig, &t.join("serve.log"));
+    check("served manifest", &m["provenance"], "serve", &["rig.toml"]);
+    let p = &m["provenance"];
+    assert_eq!(p["rig"]["source"], "file", "{p}");
+    assert_eq!(p["rig"]["path"], s(&rig), "{p}");
+    assert_eq!(p["rig"]["sha256"], common::sha256sum(&rig).as_str(), "{p}");
+    assert_eq!(p["request"]["wavelength_nm"], 628.0, "{p}");
+    assert_eq!(p["inputs"].as_array().map(Vec::len), Some(1), "{p}");
 
     // scan: report.json, with scan.json (the plan) as its input.
     let scan = t.join("scan");
@@ -212,6 +248,45 @@ fn every_writer_records_version_commit_time_command_inputs_and_structured_settin
         &["t2.ptu", "scene.toml"],
     );
     structured("import parameters", &m["parameters"]);
+}
+
+/// Starts `serve --config rig`, runs a 0.3 s acquisition through `POST /api/acquisitions`
+/// until it finishes, stops the daemon and returns the run's manifest.
+fn served_run(rig: &Path, log: &Path) -> Value {
+    let mut cmd = Command::new(BIN);
+    cmd.args(["serve", "--config"]).arg(rig);
+    let (mut child, base) = common::spawn_listening(cmd, log);
+    let agent = common::agent();
+    let body = json!({"duration_s": 0.3, "wavelength_nm": 628.0, "power_percent": 40.0});
+    let (code, started) = common::call(
+        agent
+            .post(&format!("{base}/api/acquisitions"))
+            .header("Content-Type", "application/json")
+            .send(body.to_string()),
+    );
+    let folder = started["folder"].as_str().map(str::to_owned);
+    let t = Instant::now();
+    let done = code == 201
+        && loop {
+            let (_, st) = common::call(agent.get(&format!("{base}/api/status")).call());
+            if st["acquisition"]["run_id"] == started["run_id"]
+                && st["acquisition"]["state"] == "finished"
+            {
+                break true;
+            }
+            if t.elapsed() > Duration::from_secs(30) {
+                break false;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(
+        done,
+        "{code} {started}; log: {}",
+        std::fs::read_to_string(log).unwrap_or_default()
+    );
+    read_json(&Path::new(&folder.unwrap()).join("manifest.json"))
 }
 
 /// A PicoHarp T2 file (PicoQuant's tagged header, records as little-endian u32): syncs on

@@ -190,6 +190,23 @@ impl Drop for Daemon {
     }
 }
 
+/// The manifest's input files, (path, SHA-256), each checked for its size on disk.
+fn replay_inputs(m: &Value) -> Vec<(PathBuf, String)> {
+    m["provenance"]["inputs"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no inputs: {m}"))
+        .iter()
+        .map(|i| {
+            let path = PathBuf::from(i["path"].as_str().unwrap());
+            assert_eq!(
+                i["bytes"].as_u64(),
+                Some(std::fs::metadata(&path).unwrap().len())
+            );
+            (path, i["sha256"].as_str().unwrap().to_owned())
+        })
+        .collect()
+}
+
 #[test]
 fn a_replayed_file_gives_the_run_the_histogram_import_gives_it() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
@@ -237,6 +254,17 @@ fn a_replayed_file_gives_the_run_the_histogram_import_gives_it() {
     assert_eq!(s["laser_emitting"], false);
     assert_eq!(m["counters"]["photons"].as_u64(), Some(in_window), "{m}");
     assert_eq!(m["counters"]["dropped_frames"], 0);
+    // The file's sync rate (T3: one over MeasDesc_GlobalResolution, 1 us) is the run's
+    // repetition rate; the file and the rig file are its inputs, with their SHA-256.
+    assert_eq!(m["parameters"]["laser_repetition_rate_hz"], 1e6, "{m}");
+    assert_eq!(
+        replay_inputs(&m),
+        [
+            (dir.join("rig.toml"), common::sha256sum(&dir.join("rig.toml"))),
+            (file.clone(), common::sha256sum(&file)),
+        ],
+        "{m}"
+    );
     // Paced by the records' own time (speed 1): the run lasts at least until the last photon.
     let wall_s = (m["stopped_unix_ms"].as_u64().unwrap() - m["started_unix_ms"].as_u64().unwrap())
         as f64
@@ -278,6 +306,8 @@ fn a_file_damaged_between_runs_fails_its_run_with_the_offset_named_and_the_laser
     let d = Daemon::start(dir);
     let (_, m) = d.acquire(20.0, "finished");
     assert_eq!(m["counters"]["photons"].as_u64(), Some(2), "{m}");
+    let good_sha = common::sha256sum(&file);
+    assert_eq!(replay_inputs(&m)[1], (file.clone(), good_sha.clone()), "{m}");
 
     // An undefined special record (channel 20) as record 2: the two photons before it reach
     // the run, which fails naming the file and the record's offset.
@@ -303,6 +333,10 @@ fn a_file_damaged_between_runs_fails_its_run_with_the_offset_named_and_the_laser
     assert_eq!(m["laser_emitting_after"], false);
     assert_eq!(s["laser_emitting"], false);
     assert_eq!(m["counters"]["photons"].as_u64(), Some(2), "{m}");
+    // Each run records the file as it replayed it: the damaged one's checksum, not the first.
+    let bad_sha = common::sha256sum(&file);
+    assert_ne!(bad_sha, good_sha);
+    assert_eq!(replay_inputs(&m)[1], (file.clone(), bad_sha), "{m}");
 
     // Truncated: the header claims 4 records, 3 follow; refused when the run starts it.
     std::fs::write(&file, &bytes[..bytes.len() - 4]).unwrap();

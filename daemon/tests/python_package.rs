@@ -2,7 +2,9 @@
 //! into a fresh virtual environment, then `python/tests/check_package.py` run with that
 //! environment's interpreter against this binary: `reconstruct` equals `allphotons recon`'s
 //! result.json and target.npy to 1e-12 (scene as a path and as text), `localize` equals
-//! `allphotons localize`'s tags to 1e-12, `load_run` equals `runs export` bin for bin,
+//! `allphotons localize`'s tags to 1e-12, `load_run` equals `runs export` bin for bin (and for
+//! a photon-mode run returns its detections as NumPy arrays, as many as `runs export --format
+//! photon-hdf5` writes, those in the time window rebuilding the histogram bin for bin),
 //! `load_scan` holds every point of a `scan --sim` with its image and the report, and the client
 //! drives `serve --sim` (an acquisition, snapshots with growing photons, abort with the laser off
 //! in the status).

@@ -41,6 +41,48 @@ pub struct InputFile {
     pub sha256: String,
 }
 
+impl InputFile {
+    /// Reads the file at `path` and records its size and SHA-256.
+    pub fn read(path: &Path) -> Result<Self, IoError> {
+        let fail = |error: std::io::Error| IoError::Read {
+            path: path.to_owned(),
+            error,
+        };
+        let mut file = std::fs::File::open(path).map_err(fail)?;
+        let mut hash = Sha256::new();
+        let mut buf = vec![0u8; 1 << 16];
+        let mut bytes = 0u64;
+        loop {
+            let n = file.read(&mut buf).map_err(fail)?;
+            if n == 0 {
+                break;
+            }
+            hash.update(&buf[..n]);
+            bytes += n as u64;
+        }
+        Ok(Self {
+            path: path.display().to_string(),
+            bytes,
+            sha256: hex(&hash.finalize()),
+        })
+    }
+
+    /// An input already read into memory (a rig file as it was loaded): `path` names it,
+    /// with the size and SHA-256 of `bytes`.
+    pub fn from_bytes(path: &str, bytes: &[u8]) -> Self {
+        Self {
+            path: path.to_owned(),
+            bytes: bytes.len() as u64,
+            sha256: hex(&Sha256::digest(bytes)),
+        }
+    }
+
+    /// The JSON object listed in `provenance.inputs`.
+    pub fn to_json(&self) -> Value {
+        json!({"path": self.path, "bytes": self.bytes, "sha256": self.sha256})
+    }
+}
+
 /// The provenance of one result or run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Provenance {
@@ -84,38 +126,14 @@ impl Provenance {
 
     /// Reads `path` and records its size and SHA-256.
     pub fn add_input(&mut self, path: &Path) -> Result<(), IoError> {
-        let fail = |error: std::io::Error| IoError::Read {
-            path: path.to_owned(),
-            error,
-        };
-        let mut file = std::fs::File::open(path).map_err(fail)?;
-        let mut hash = Sha256::new();
-        let mut buf = vec![0u8; 1 << 16];
-        let mut bytes = 0u64;
-        loop {
-            let n = file.read(&mut buf).map_err(fail)?;
-            if n == 0 {
-                break;
-            }
-            hash.update(&buf[..n]);
-            bytes += n as u64;
-        }
-        self.inputs.push(InputFile {
-            path: path.display().to_string(),
-            bytes,
-            sha256: hex(&hash.finalize()),
-        });
+        self.inputs.push(InputFile::read(path)?);
         Ok(())
     }
 
     /// Records an input given in memory rather than as a file (an array handed to the Python
     /// package), under `name`, with its size and the SHA-256 of `bytes`.
     pub fn add_bytes(&mut self, name: &str, bytes: &[u8]) {
-        self.inputs.push(InputFile {
-            path: name.to_owned(),
-            bytes: bytes.len() as u64,
-            sha256: hex(&Sha256::digest(bytes)),
-        });
+        self.inputs.push(InputFile::from_bytes(name, bytes));
     }
 
     /// Records every one of `paths` that exists (a measurement folder's optional files).
@@ -137,11 +155,7 @@ impl Provenance {
             "utc": self.utc,
             "command": self.command,
             "request": self.request,
-            "inputs": self.inputs.iter().map(|i| json!({
-                "path": i.path,
-                "bytes": i.bytes,
-                "sha256": i.sha256,
-            })).collect::<Vec<_>>(),
+            "inputs": self.inputs.iter().map(InputFile::to_json).collect::<Vec<_>>(),
         })
     }
 }

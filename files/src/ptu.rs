@@ -248,6 +248,19 @@ impl PtuHeader {
     pub fn tag(&self, name: &str) -> Option<&Tag> {
         self.tags.iter().find(|t| t.name == name)
     }
+
+    /// The sync (laser pulse) rate, Hz, where the file gives it: `TTResult_SyncRate` when it
+    /// is a positive integer, else for T3 files one over the sync period
+    /// (`MeasDesc_GlobalResolution`); T2 files without the tag: unknown.
+    pub fn sync_rate_hz(&self) -> Option<f64> {
+        match self.tag("TTResult_SyncRate").map(|t| &t.value) {
+            Some(TagValue::Int(r)) if *r > 0 => Some(*r as f64),
+            _ if self.record_type.is_t3() && self.global_resolution_s > 0.0 => {
+                Some(1.0 / self.global_resolution_s)
+            }
+            _ => None,
+        }
+    }
 }
 
 /// One decoded record.

@@ -292,11 +292,7 @@ fn run_ptu(a: &PtuArgs) -> anyhow::Result<()> {
     if let Illumination::Image { file } = &scene.illumination {
         beside.push(file.clone());
     }
-    let sync_rate_hz = match (t3, sync_rate) {
-        (_, Some(rate)) => Some(rate),
-        (true, None) => Some(1.0 / header.global_resolution_s),
-        (false, None) => None,
-    };
+    let sync_rate_hz = header.sync_rate_hz();
     // The run first (it may be refused for reasons the folder is not), then the folder.
     let run = match &a.store {
         Some(store) => {

@@ -67,22 +67,23 @@ pub struct ServeArgs {
     pub sim_disconnect_at_frame: Option<u64>,
 }
 
-fn load_rig(args: &ServeArgs) -> anyhow::Result<(RigConfig, String)> {
+/// The rig, its name, and the rig file's text as it was read (`None`: built in).
+fn load_rig(args: &ServeArgs) -> anyhow::Result<(RigConfig, String, Option<String>)> {
     match (&args.config, args.sim) {
         (Some(path), false) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read the rig file {}", path.display()))?;
             let rig = parse_rig(&text, path).map_err(|e| anyhow::anyhow!("{e}"))?;
-            Ok((rig, path.display().to_string()))
+            Ok((rig, path.display().to_string(), Some(text)))
         }
-        (None, true) => Ok((RigConfig::sim(), "built-in sim".to_owned())),
+        (None, true) => Ok((RigConfig::sim(), "built-in sim".to_owned(), None)),
         _ => anyhow::bail!("serve needs a rig: pass --sim or --config rig.toml"),
     }
 }
 
 /// Runs `serve`.
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let (rig_config, rig_name) = load_rig(&args)?;
+    let (rig_config, rig_name, rig_text) = load_rig(&args)?;
     let listen = args.listen.unwrap_or(rig_config.api.listen);
     let token = args.token.clone().or_else(|| rig_config.api.token.clone());
     check_listen(listen, token.as_deref())?;
@@ -111,7 +112,11 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         LiveRecon::On,
         store_root.clone(),
     )?;
-    let template = template.with_rig_name(rig_name.clone());
+    let mut template = template.with_rig_name(rig_name.clone());
+    // Each run's provenance lists the rig file as it was read here.
+    if let (Some(path), Some(text)) = (&args.config, &rig_text) {
+        template = template.with_rig_file(path, text.as_bytes());
+    }
     if let Some(n) = args.sim_disconnect_at_frame {
         sim.faults.disconnect_at_frame(n);
     }

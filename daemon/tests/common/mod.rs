@@ -83,3 +83,18 @@ pub fn call(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, s
     let v = serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text));
     (code, v)
 }
+
+/// The SHA-256 of `path` (lower-case hex) as coreutils' `sha256sum` computes it: an
+/// implementation independent of the one the provenance is written with.
+#[allow(dead_code)] // not every test file checks checksums
+pub fn sha256sum(path: &Path) -> String {
+    let o = Command::new("sha256sum")
+        .arg(path)
+        .output()
+        .expect("sha256sum runs");
+    assert!(o.status.success(), "sha256sum {}", path.display());
+    let out = String::from_utf8(o.stdout).unwrap();
+    let sum = out.split_whitespace().next().unwrap_or_default().to_owned();
+    assert_eq!(sum.len(), 64, "sha256sum printed {out:?}");
+    sum
+}

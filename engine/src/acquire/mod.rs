@@ -596,12 +596,14 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
             "photon_mode": request.photon_mode,
         });
         // The provenance names the request that started the run (the command line alone
-        // does not, for a run started through the API).
-        spec.provenance.get_or_insert_with(|| {
-            allphotons_files::provenance::Provenance::capture()
-                .with_request(params.clone())
-                .to_json()
-        });
+        // does not, for a run started through the API); a setup's own provenance (its inputs)
+        // gets the request too.
+        let provenance = spec
+            .provenance
+            .get_or_insert_with(|| allphotons_files::provenance::Provenance::capture().to_json());
+        if provenance.get("request").is_none_or(serde_json::Value::is_null) {
+            provenance["request"] = params.clone();
+        }
         if let (Some(obj), serde_json::Value::Object(extra)) =
             (params.as_object_mut(), spec.parameters.take())
         {

@@ -11,7 +11,10 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
+use allphotons_config::rig::Connection;
 use allphotons_config::{parse_scatter_scene, RigConfig};
+use allphotons_files::provenance::{InputFile, Provenance};
+use allphotons_files::ptu::PtuReader;
 use allphotons_recon::scatter::{Forward, Settings};
 use allphotons_runstore::{RunSpec, RunStore, WriterSettings};
 use allphotons_sim_devices::replay::{HistogramSpec, Replay};
@@ -192,6 +195,8 @@ pub struct SimTemplate {
     live: LiveRecon,
     seed: u64,
     rig_name: String,
+    /// The rig file as it was loaded (`None`: the built-in rig).
+    rig_file: Option<InputFile>,
 }
 
 /// Whether the acquisitions of a [`sim_rig`] reconstruct while they run.
@@ -239,6 +244,7 @@ pub fn sim_rig(
         live,
         seed,
         rig_name: "built-in sim".to_owned(),
+        rig_file: None,
     };
     Ok((sim_rig, template))
 }
@@ -248,6 +254,50 @@ impl SimTemplate {
     pub fn with_rig_name(mut self, name: impl Into<String>) -> Self {
         self.rig_name = name.into();
         self
+    }
+
+    /// Records the rig file the rig came from, as it was read (`bytes`), in each run's
+    /// provenance (its path, size and SHA-256 among the inputs, and `provenance.rig`); without
+    /// it a run's provenance says the rig is built in.
+    pub fn with_rig_file(mut self, path: &std::path::Path, bytes: &[u8]) -> Self {
+        self.rig_file = Some(InputFile::from_bytes(&path.display().to_string(), bytes));
+        self
+    }
+
+    /// The run's provenance: this process now, the inputs it depends on (the rig file as it
+    /// was loaded, a replayed PTU file as it is now, since each run replays it from the start)
+    /// and, as structured values, where the rig and the scene came from (`rig`, `scene`:
+    /// `source` `file` or `built-in`). A PTU file that cannot be read is listed under
+    /// `unreadable_inputs` (the camera then fails the run, naming it).
+    fn provenance(&self, replayed: Option<&std::path::Path>) -> serde_json::Value {
+        let mut p = Provenance::capture();
+        p.inputs.extend(self.rig_file.clone());
+        let mut unreadable = Vec::new();
+        if let Some(path) = replayed {
+            match InputFile::read(path) {
+                Ok(f) => p.inputs.push(f),
+                Err(e) => unreadable.push(json!({"path": path.display().to_string(), "error": e.to_string()})),
+            }
+        }
+        let mut v = p.to_json();
+        v["rig"] = match &self.rig_file {
+            Some(f) => json!({"source": "file", "name": self.rig_name, "path": f.path, "sha256": f.sha256}),
+            None => json!({"source": "built-in", "name": self.rig_name}),
+        };
+        v["scene"] = json!({"source": "built-in", "name": "slab2x8-a", "what": "the simulated rig's scene (the shipped Monte Carlo replay's), for every rig (rig.toml does not describe the scene)"});
+        if !unreadable.is_empty() {
+            v["unreadable_inputs"] = json!(unreadable);
+        }
+        v
+    }
+
+    /// The PTU file of a `ptu-replay` camera, if the rig has one.
+    fn replayed_file(&self) -> Option<&std::path::Path> {
+        let spad = &self.rig_config.devices.spad;
+        match (&spad.driver, &spad.connection) {
+            (allphotons_config::DriverName::PtuReplay, Connection::File(path)) => Some(path.as_path()),
+            _ => None,
+        }
     }
 
     /// The run store.
@@ -275,6 +325,13 @@ impl SimTemplate {
         };
         let rig_config = &self.rig_config;
         let (model, kernel) = self.model.names();
+        let replayed = self.replayed_file();
+        // A replayed file's photons came at its sync rate: that is the run's repetition rate
+        // (read from the file as it is now), else the rig file's.
+        let rate = replayed
+            .and_then(|path| PtuReader::open(path).ok())
+            .and_then(|r| r.header().sync_rate_hz())
+            .or_else(|| repetition_rate_hz(rig_config));
         Ok(Setup {
             store: self.store(),
             writer: WriterSettings {
@@ -293,12 +350,13 @@ impl SimTemplate {
                 // The laser's pulse rate (a Photon-HDF5 export of a photon-mode run needs
                 // it): as the rig file states it, else the simulated camera's light model's
                 // when camera and laser are both simulated, else unknown (not recorded).
-                parameters: match repetition_rate_hz(rig_config) {
+                // A replayed PTU file's sync rate comes first.
+                parameters: match rate {
                     Some(rate) => json!({"laser_repetition_rate_hz": rate}),
                     None => json!({}),
                 },
                 scene_toml: Some(self.scene_toml.clone()),
-                provenance: None,
+                provenance: Some(self.provenance(replayed)),
             },
             window: self.window,
             increment_interval: Duration::from_millis(100),
