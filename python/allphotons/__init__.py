@@ -110,8 +110,15 @@ def load_run(path_or_id, store="runs"):
     store: the store's folder (``--store``, default ``runs``) when an id is given.
 
     Returns a dict: ``run_id``, ``manifest`` (``manifest.json`` as a dict), ``histogram``
-    (rows, columns, time bins) float64, ``photons``, ``histogram_records`` and
-    ``export_note`` (what ``export.json`` says: photons against the manifest, damage).
+    (rows, columns, time bins) float64, ``photons``, ``histogram_records``,
+    ``export_note`` (what ``export.json`` says: photons against the manifest, damage) and
+    ``detections``: for a photon-mode run (``acquire --photon-mode``, ``import ptu --store``)
+    every detection as read by the reader ``runs export --format photon-hdf5`` uses, a dict of
+    parallel NumPy arrays ``pixel`` (uint16, ``row * cols + column``), ``code`` (uint16, the
+    TDC code), ``frame`` (uint64, the device frame counter) and ``flags`` (uint16, the frame's
+    marker flags), with ``rows``, ``cols``, ``codes``, ``count``, ``records`` (photon records
+    read) and ``in_window`` (the photons of the histogram records); None for a run without
+    detections.
     """
     p = Path(path_or_id)
     if (p / "manifest.json").is_file() or (p / "records.log").is_file():

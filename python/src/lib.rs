@@ -22,7 +22,7 @@ use allphotons_files::folder::measurement_from_parts;
 use allphotons_files::npy;
 use allphotons_files::provenance::Provenance;
 use allphotons_recon::scatter::{Background, ModelKind, Settings, Weights};
-use allphotons_runstore::RunStore;
+use allphotons_runstore::{RunStore, RunStoreError};
 use ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::create_exception;
@@ -270,11 +270,22 @@ fn localize<'py>(
     Ok(d)
 }
 
-/// `allphotons.load_run`: run `id` of the store at `store`, summed as `runs export` sums it.
+/// `allphotons.load_run`: run `id` of the store at `store`, summed as `runs export` sums it,
+/// and a photon-mode run's detections as `runs export --format photon-hdf5` reads them
+/// (`RunStore::photons`, the one reader of photon records), else `detections` None.
 #[pyfunction]
 fn load_run<'py>(py: Python<'py>, store: PathBuf, id: String) -> PyResult<Bound<'py, PyDict>> {
-    let run = py
-        .allow_threads(|| RunStore::new(store).histogram(&id))
+    let (run, photons) = py
+        .allow_threads(|| {
+            let store = RunStore::new(store);
+            let run = store.histogram(&id)?;
+            let photons = match store.photons(&id) {
+                Ok(p) => Some(p),
+                Err(RunStoreError::NoPhotons(_)) => None,
+                Err(e) => return Err(e),
+            };
+            Ok::<_, RunStoreError>((run, photons))
+        })
         .map_err(fail)?;
     let d = PyDict::new(py);
     d.set_item("run_id", &run.manifest.run_id)?;
@@ -285,6 +296,23 @@ fn load_run<'py>(py: Python<'py>, store: PathBuf, id: String) -> PyResult<Bound<
     let note = serde_json::to_value(&run.note).map_err(fail)?;
     d.set_item("export_note", to_py(py, &note)?)?;
     d.set_item("histogram", run.histogram.into_pyarray(py))?;
+    match photons {
+        None => d.set_item("detections", py.None())?,
+        Some(p) => {
+            let det = PyDict::new(py);
+            det.set_item("rows", p.rows)?;
+            det.set_item("cols", p.cols)?;
+            det.set_item("codes", p.codes)?;
+            det.set_item("count", p.pixel.len())?;
+            det.set_item("records", p.batches)?;
+            det.set_item("in_window", p.histogram_photons)?;
+            det.set_item("pixel", p.pixel.into_pyarray(py))?;
+            det.set_item("code", p.code.into_pyarray(py))?;
+            det.set_item("frame", p.frame.into_pyarray(py))?;
+            det.set_item("flags", p.flags.into_pyarray(py))?;
+            d.set_item("detections", det)?;
+        }
+    }
     Ok(d)
 }
 

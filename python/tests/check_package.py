@@ -7,7 +7,10 @@ runs this with its interpreter):
                as a path and as text; a histogram with a NaN is refused naming the bin
   localize     the package's localize on image.npy equals `allphotons localize`'s tags to 1e-12
   load_run     a run of `acquire --sim` loads with the histogram of `runs export` bin for bin
-               and the manifest's photons
+               and the manifest's photons (and no detections); a run of `acquire --sim
+               --photon-mode` loads with its detections as NumPy arrays, as many (and as many
+               records, and in-window photons) as `runs export --format photon-hdf5` writes,
+               frames in order, those inside the time window rebuilding the histogram bin for bin
   load_scan    a 6-point `scan --sim` loads with both points, their images and the report
   client       against `serve --sim`: an acquisition started, live snapshots of that run with
                growing photons, abort: the run aborted, the laser off in the status
@@ -119,8 +122,39 @@ def check_load_run(bin_, work):
         assert r["histogram"].shape == exported.shape
         assert np.array_equal(r["histogram"], exported), "load_run and runs export differ"
         assert r["photons"] == r["manifest"]["counters"]["photons"] == int(exported.sum())
+    assert r["detections"] is None, "a run without photon mode has no detections"
     print(f"ok load_run: {run_id}, {r['photons']} photons, histogram {r['histogram'].shape} equal to "
           f"`runs export` bin for bin")
+
+
+def check_load_run_detections(bin_, work):
+    store = work / "runs"
+    v = json.loads(run(bin_, "acquire", "--sim", "--seconds", "0.3", "--photon-mode", "--wavelength-nm", "628",
+                       "--power", "100", "--store", store, "--no-live", "--json"))
+    run_id = v["run_id"]
+    e = json.loads(run(bin_, "runs", "--store", store, "--json", "export", run_id, "--format", "photon-hdf5",
+                       "--out", work / "photons.h5"))
+    r = allphotons.load_run(run_id, store=store)
+    d = r["detections"]
+    assert d is not None, "a photon-mode run has detections"
+    n = d["count"]
+    assert n > 0 and n == e["photons"], f"{n} detections, the export {e['photons']}"
+    assert d["records"] == e["photon_records"] and d["in_window"] == e["histogram_photons"]
+    assert r["manifest"]["counters"]["detections"] == n
+    for key, dtype in (("pixel", np.uint16), ("code", np.uint16), ("frame", np.uint64), ("flags", np.uint16)):
+        assert d[key].dtype == dtype and d[key].shape == (n,), f"{key}: {d[key].dtype} {d[key].shape}"
+    assert (d["rows"], d["cols"]) == (32, 32) and d["pixel"].max() < 32 * 32
+    assert np.all(np.diff(d["frame"].astype(np.int64)) >= 0), "frames in order"
+    # The detections inside the run's time window rebuild its histogram bin for bin.
+    window = r["manifest"]["parameters"]["time_window"]
+    b = window["zero_code"] - d["code"].astype(np.int64)
+    inside = (b >= 0) & (b < window["bins"])
+    rebuilt = np.zeros(r["histogram"].shape)
+    np.add.at(rebuilt, (d["pixel"][inside] // d["cols"], d["pixel"][inside] % d["cols"], b[inside]), 1)
+    assert np.array_equal(rebuilt, r["histogram"]), "the detections in the window are not the histogram"
+    assert int(inside.sum()) == d["in_window"] == r["photons"]
+    print(f"ok load_run detections: {run_id}, {n} detections in {d['records']} records as the Photon-HDF5 "
+          f"export counts them, {int(inside.sum())} in the window rebuilding the histogram bin for bin")
 
 
 def check_load_scan(bin_, work):
@@ -187,6 +221,7 @@ def main():
     check_reconstruct(a.bin, a.work)
     check_localize(a.bin, a.work)
     check_load_run(a.bin, a.work)
+    check_load_run_detections(a.bin, a.work)
     check_load_scan(a.bin, a.work)
     check_client(a.bin, a.work)
     print("ok all")
