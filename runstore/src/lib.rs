@@ -5,8 +5,9 @@
 //! <store>/<run id>/manifest.json   what the run is and where it stands, replaced atomically
 //! <store>/<run id>/records.log     append-only framed records, each with a CRC-32
 //! <store>/<run id>/documents.jsonl Bluesky event-model documents, one `[name, doc]` a line
-//! <store>/<run id>/increments-NNNN.h5 the histogram increments as HDF5, written at the end
-//!                                  (and by `recover`), referenced by the documents
+//! <store>/<run id>/increments-NNNN.h5 the histogram increments as HDF5, each closed as the run
+//!                                  goes (the open one at the end, or by `recover`),
+//!                                  referenced by the documents
 //! ```
 //!
 //! [`documents::DocumentWriter`] writes `documents.jsonl` for whoever composes the documents

@@ -13,10 +13,11 @@
 //!   [`allphotons_runstore::increments::rows_per_file`] of the shape, so no file holds more
 //!   than 2^24 counts). Each file gets one `stream_resource` (mimetype `application/x-hdf5`,
 //!   `parameters.dataset` `/increments/counts`) before its first increment's datum, and each
-//!   event one `stream_datum` with its row. The run store writes the files when the run ends
-//!   (and `runs recover` from the records that survived a crash): its HDF5 writer encodes a
+//!   event one `stream_datum` with its row. The run store closes each file as the run goes,
+//!   once the log holds its last increment (the open one at the end, and `runs recover`
+//!   writes what a crash left open from the records that survived): its HDF5 writer encodes a
 //!   whole file at once, and the crash-safe copy of each increment is its log record;
-////! - stream `live`, one event per new live estimate (mu_s', mu_a with their 1-sigma where
+//! - stream `live`, one event per new live estimate (mu_s', mu_a with their 1-sigma where
 //!   known, misfit, the photons the estimate used), when the live reconstruction runs;
 //! - `stop`: `success` (finished), `abort` (aborted) or `fail` (failed, interrupted), the
 //!   reason, the events per stream.
