@@ -1258,7 +1258,10 @@ fn increments_files_close_as_the_run_goes_and_recovery_writes_only_the_open_one(
     let full = fs::read(&log_path).unwrap();
     let (_, starts) = encode_all(&all);
     fs::write(&log_path, &full[..starts[all.len() - 1] + 3]).unwrap();
+    // A kill in the middle of closing the next file would leave its temporary file behind.
+    fs::write(partial(2), b"half a file").unwrap();
     let report = store.recover_with(&id, 72).unwrap();
+    assert!(!partial(2).exists());
     assert_eq!(report.increments.increments, 7);
     assert_eq!(report.increments.files, vec![file(0), file(1), file(2)]);
     assert_eq!(report.increments.kept, vec![file(0), file(1)]);
@@ -1277,5 +1280,8 @@ fn increments_files_close_as_the_run_goes_and_recovery_writes_only_the_open_one(
     assert_eq!(files.kept, vec![file(0)]);
     assert_eq!(files.files.len(), 3);
     let h = hdf5_rust::Hdf5File::open(file(1)).unwrap();
-    assert_eq!(h.read_u32("increments/counts").unwrap().1, rows[3..6].concat());
+    assert_eq!(
+        h.read_u32("increments/counts").unwrap().1,
+        rows[3..6].concat()
+    );
 }
