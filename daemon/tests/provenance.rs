@@ -69,7 +69,11 @@ fn check(what: &str, p: &Value, subcommand: &str, inputs: &[&str]) {
                 std::fs::metadata(path).ok().map(|m| m.len()),
                 "{what}: {path}"
             );
-            assert_eq!(sha, common::sha256sum(Path::new(path)), "{what}: {path}'s SHA-256");
+            assert_eq!(
+                sha,
+                common::sha256sum(Path::new(path)),
+                "{what}: {path}'s SHA-256"
+            );
             path.rsplit('/').next().unwrap()
         })
         .collect();

@@ -260,7 +260,10 @@ fn a_replayed_file_gives_the_run_the_histogram_import_gives_it() {
     assert_eq!(
         replay_inputs(&m),
         [
-            (dir.join("rig.toml"), common::sha256sum(&dir.join("rig.toml"))),
+            (
+                dir.join("rig.toml"),
+                common::sha256sum(&dir.join("rig.toml"))
+            ),
             (file.clone(), common::sha256sum(&file)),
         ],
         "{m}"
@@ -307,7 +310,11 @@ fn a_file_damaged_between_runs_fails_its_run_with_the_offset_named_and_the_laser
     let (_, m) = d.acquire(20.0, "finished");
     assert_eq!(m["counters"]["photons"].as_u64(), Some(2), "{m}");
     let good_sha = common::sha256sum(&file);
-    assert_eq!(replay_inputs(&m)[1], (file.clone(), good_sha.clone()), "{m}");
+    assert_eq!(
+        replay_inputs(&m)[1],
+        (file.clone(), good_sha.clone()),
+        "{m}"
+    );
 
     // An undefined special record (channel 20) as record 2: the two photons before it reach
     // the run, which fails naming the file and the record's offset.

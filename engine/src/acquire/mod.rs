@@ -601,7 +601,10 @@ fn session(mut rig: Rig, request: Request, setup: Setup, shared: &Shared) -> Out
         let provenance = spec
             .provenance
             .get_or_insert_with(|| allphotons_files::provenance::Provenance::capture().to_json());
-        if provenance.get("request").is_none_or(serde_json::Value::is_null) {
+        if provenance
+            .get("request")
+            .is_none_or(serde_json::Value::is_null)
+        {
             provenance["request"] = params.clone();
         }
         if let (Some(obj), serde_json::Value::Object(extra)) =

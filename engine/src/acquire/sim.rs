@@ -276,12 +276,15 @@ impl SimTemplate {
         if let Some(path) = replayed {
             match InputFile::read(path) {
                 Ok(f) => p.inputs.push(f),
-                Err(e) => unreadable.push(json!({"path": path.display().to_string(), "error": e.to_string()})),
+                Err(e) => unreadable
+                    .push(json!({"path": path.display().to_string(), "error": e.to_string()})),
             }
         }
         let mut v = p.to_json();
         v["rig"] = match &self.rig_file {
-            Some(f) => json!({"source": "file", "name": self.rig_name, "path": f.path, "sha256": f.sha256}),
+            Some(f) => {
+                json!({"source": "file", "name": self.rig_name, "path": f.path, "sha256": f.sha256})
+            }
             None => json!({"source": "built-in", "name": self.rig_name}),
         };
         v["scene"] = json!({"source": "built-in", "name": "slab2x8-a", "what": "the simulated rig's scene (the shipped Monte Carlo replay's), for every rig (rig.toml does not describe the scene)"});
@@ -295,7 +298,9 @@ impl SimTemplate {
     fn replayed_file(&self) -> Option<&std::path::Path> {
         let spad = &self.rig_config.devices.spad;
         match (&spad.driver, &spad.connection) {
-            (allphotons_config::DriverName::PtuReplay, Connection::File(path)) => Some(path.as_path()),
+            (allphotons_config::DriverName::PtuReplay, Connection::File(path)) => {
+                Some(path.as_path())
+            }
             _ => None,
         }
     }
