@@ -69,6 +69,12 @@ fn a_sigkilled_writer_keeps_every_record_it_reported_durable() {
         "runs", "--store", store_arg, "recover", &id, "--json",
     ]));
     assert_eq!(rec["state"], "interrupted");
+    // Its increments (24 cells each) fill less than one file, which only recovery writes.
+    assert_eq!(
+        rec["increments_files"],
+        serde_json::json!(["increments-0000.h5"])
+    );
+    assert_eq!(rec["increments_kept"], serde_json::json!([]));
     let records = rec["counters"]["records"].as_u64().unwrap();
     assert!(
         records >= durable,

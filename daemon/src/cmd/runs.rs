@@ -269,6 +269,13 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                         .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
                         .collect::<Vec<_>>(),
                     "increments": report.increments.increments,
+                    // The files the writer closed during the run, kept as they were.
+                    "increments_kept": report
+                        .increments
+                        .kept
+                        .iter()
+                        .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
+                        .collect::<Vec<_>>(),
                 });
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
