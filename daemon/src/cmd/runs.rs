@@ -269,6 +269,13 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                         .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
                         .collect::<Vec<_>>(),
                     "increments": report.increments.increments,
+                    // The files the writer closed during the run, kept as they were.
+                    "increments_kept": report
+                        .increments
+                        .kept
+                        .iter()
+                        .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
+                        .collect::<Vec<_>>(),
                 });
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
@@ -284,9 +291,12 @@ pub fn run(args: RunsArgs) -> anyhow::Result<()> {
                 );
                 print_scan(&report.scan);
                 println!(
-                    "{} increments written to {} HDF5 file(s) (increments-NNNN.h5)",
+                    "{} increments in {} HDF5 file(s) (increments-NNNN.h5): {} closed during \
+                     the run kept, {} written from the log",
                     report.increments.increments,
-                    report.increments.files.len()
+                    report.increments.files.len(),
+                    report.increments.kept.len(),
+                    report.increments.files.len() - report.increments.kept.len()
                 );
             }
             Ok(())
