@@ -128,6 +128,13 @@ def run_tad(port, kind, axes):
         cls = {1: tad.BBD201, 2: tad.BBD202, 3: tad.BBD203}[axes]
         dev = cls(serial_port=port, home=True)
         bays = list(range(axes))
+    # thorlabs_apt_device 0.3.8 reads in its event loop until a read times out (its port
+    # timeout, 0.1 s), and only then runs the commands and keepalives queued behind the reads.
+    # A controller that sends its status updates every 100 ms (two bays: two at a time) can
+    # land every read inside that timeout and starve the loop: seen against the emulator as
+    # 12 s without a byte from the client, then every queued message at once, and a move
+    # that "never arrives". A timeout well under the update period lets the loop run.
+    dev._port.timeout = 0.02
     try:
         for b in bays:
             st = dev.status_[b][0]
