@@ -296,24 +296,8 @@ fn served_run(rig: &Path, log: &Path) -> Value {
 /// A PicoHarp T2 file (PicoQuant's tagged header, records as little-endian u32): syncs on
 /// channel 0, one photon on channel 1 after each.
 fn picoharp_t2() -> Vec<u8> {
-    let mut b = b"PQTTTR\0\0".to_vec();
-    b.extend_from_slice(b"1.0.00\0\0");
-    let mut tag = |name: &str, kind: u32, value: u64| {
-        let mut id = [0u8; 32];
-        id[..name.len()].copy_from_slice(name.as_bytes());
-        b.extend_from_slice(&id);
-        b.extend_from_slice(&(-1i32).to_le_bytes());
-        b.extend_from_slice(&kind.to_le_bytes());
-        b.extend_from_slice(&value.to_le_bytes());
-    };
-    tag("TTResultFormat_TTTRRecType", 0x1000_0008, 0x0001_0203);
-    tag("TTResult_NumberOfRecords", 0x1000_0008, 40);
-    tag("MeasDesc_GlobalResolution", 0x2000_0008, 4e-12f64.to_bits());
-    tag("MeasDesc_Resolution", 0x2000_0008, 4e-12f64.to_bits());
-    tag("Header_End", 0xFFFF_0008, 0);
-    for k in 0..20u32 {
-        b.extend_from_slice(&(10_000 * k).to_le_bytes());
-        b.extend_from_slice(&((1 << 28) | (10_000 * k + 3 + k % 5)).to_le_bytes());
-    }
-    b
+    let records: Vec<u32> = (0..20u32)
+        .flat_map(|k| [10_000 * k, (1 << 28) | (10_000 * k + 3 + k % 5)])
+        .collect();
+    common::ptu_file(0x0001_0203, 40, 4e-12, 4e-12, &records)
 }

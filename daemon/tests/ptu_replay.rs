@@ -17,7 +17,7 @@ use allphotons_files::folder::load_measurement;
 use serde_json::{json, Value};
 
 mod common;
-use common::{agent, call};
+use common::{agent, call, ptu_file as ptu};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -26,29 +26,6 @@ const BIN: &str = env!("CARGO_BIN_EXE_allphotons");
 /// The geometry a PTU file cannot know (for `import ptu`).
 const GEOMETRY: &str =
     "[sensor]\npixel_pitch_mm = 1.5\n[medium]\nn = 1.4\nd1_mm = 8.0\nd2_mm = 8.0\n";
-
-/// A hand-built PTU file: the header tags, `Header_End`, the records (little-endian u32).
-fn ptu(code: u32, claimed: usize, global_s: f64, res_s: f64, records: &[u32]) -> Vec<u8> {
-    let mut b = b"PQTTTR\0\0".to_vec();
-    b.extend_from_slice(b"1.0.00\0\0");
-    let mut tag = |name: &str, kind: u32, value: u64| {
-        let mut id = [0u8; 32];
-        id[..name.len()].copy_from_slice(name.as_bytes());
-        b.extend_from_slice(&id);
-        b.extend_from_slice(&(-1i32).to_le_bytes());
-        b.extend_from_slice(&kind.to_le_bytes());
-        b.extend_from_slice(&value.to_le_bytes());
-    };
-    tag("TTResultFormat_TTTRRecType", 0x1000_0008, u64::from(code));
-    tag("TTResult_NumberOfRecords", 0x1000_0008, claimed as u64);
-    tag("MeasDesc_GlobalResolution", 0x2000_0008, global_s.to_bits());
-    tag("MeasDesc_Resolution", 0x2000_0008, res_s.to_bits());
-    tag("Header_End", 0xFFFF_0008, 0);
-    for r in records {
-        b.extend_from_slice(&r.to_le_bytes());
-    }
-    b
-}
 
 /// HydraHarp record format 2, T3: special bit 31, channel 25-30, dtime 10-24, nsync 0-9.
 fn hydra(special: bool, channel: u32, dtime: u32, nsync: u32) -> u32 {

@@ -98,3 +98,29 @@ pub fn sha256sum(path: &Path) -> String {
     assert_eq!(sum.len(), 64, "sha256sum printed {out:?}");
     sum
 }
+
+/// A hand-built PTU file (PicoQuant's tagged header, independent of the reader under test):
+/// the record type `code`, `claimed` records in the header, the two resolutions, `Header_End`,
+/// then `records` as little-endian u32.
+#[allow(dead_code)] // not every test file writes PTU files
+pub fn ptu_file(code: u32, claimed: usize, global_s: f64, res_s: f64, records: &[u32]) -> Vec<u8> {
+    let mut b = b"PQTTTR\0\0".to_vec();
+    b.extend_from_slice(b"1.0.00\0\0");
+    let mut tag = |name: &str, kind: u32, value: u64| {
+        let mut id = [0u8; 32];
+        id[..name.len()].copy_from_slice(name.as_bytes());
+        b.extend_from_slice(&id);
+        b.extend_from_slice(&(-1i32).to_le_bytes());
+        b.extend_from_slice(&kind.to_le_bytes());
+        b.extend_from_slice(&value.to_le_bytes());
+    };
+    tag("TTResultFormat_TTTRRecType", 0x1000_0008, u64::from(code));
+    tag("TTResult_NumberOfRecords", 0x1000_0008, claimed as u64);
+    tag("MeasDesc_GlobalResolution", 0x2000_0008, global_s.to_bits());
+    tag("MeasDesc_Resolution", 0x2000_0008, res_s.to_bits());
+    tag("Header_End", 0xFFFF_0008, 0);
+    for r in records {
+        b.extend_from_slice(&r.to_le_bytes());
+    }
+    b
+}
