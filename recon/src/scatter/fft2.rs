@@ -100,6 +100,12 @@ impl Fft2 {
     }
 }
 
+/// The index of frequency `(-y, -x)` on a `rows x cols` grid (row-major): where a real image's
+/// spectrum holds the conjugate of the value at `(y, x)`.
+pub fn conjugate_index(rows: usize, cols: usize, y: usize, x: usize) -> usize {
+    ((rows - y) % rows) * cols + (cols - x) % cols
+}
+
 /// `to[x * rows + y] = from[y * cols + x]`, in tiles that stay in the first-level cache.
 fn transpose(from: &[Complex64], to: &mut [Complex64], rows: usize, cols: usize) {
     const TILE: usize = 8;

@@ -30,7 +30,7 @@ use std::sync::{Arc, Mutex};
 
 use realfft::num_complex::Complex64;
 
-use super::fft2::Fft2;
+use super::fft2::{conjugate_index, Fft2};
 use super::grid::{Grid, Lateral, Outside};
 use super::illum::{self, IllumPieces, Illumination};
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
@@ -570,7 +570,7 @@ impl Forward {
         // symmetry of a real image's spectrum: B_t(k) = (Z(k) + conj Z(-k)) / 2 and
         // B_t+1(k) = (Z(k) - conj Z(-k)) / 2i.
         let mirror: Vec<usize> = (0..ly)
-            .flat_map(|y| (0..lx).map(move |x| ((ly - y) % ly) * lx + (lx - x) % lx))
+            .flat_map(|y| (0..lx).map(move |x| conjugate_index(ly, lx, y, x)))
             .collect();
         let zero = Complex64::new(0.0, 0.0);
         for t in (0..g.nt).step_by(2) {

@@ -204,11 +204,22 @@ impl Settings {
     }
 }
 
-/// The relative move of mu_s' in the schedule's last round, where the schedule asks to settle
-/// (a tolerance) and ran more than one round; `None` otherwise.
+/// Whether mu_s' moved from `prev` to `now` by less than the schedule's tolerance: the
+/// alternation's stopping rule.
+fn moved_within_tolerance(prev: f64, now: f64, settings: &Settings) -> bool {
+    (now - prev).abs() < settings.alternation_tolerance * prev
+}
+
+/// The relative move of mu_s' in the schedule's last round where the schedule asks to settle
+/// (a tolerance), ran more than one round and that round did not settle; `None` otherwise.
 fn unsettled_step(history: &[f64], settings: &Settings) -> Option<f64> {
     match history {
-        [.., prev, last] if settings.alternation_tolerance > 0.0 => Some(last / prev - 1.0),
+        [.., prev, last]
+            if settings.alternation_tolerance > 0.0
+                && !moved_within_tolerance(*prev, *last, settings) =>
+        {
+            Some(last / prev - 1.0)
+        }
         _ => None,
     }
 }
@@ -544,7 +555,6 @@ pub fn reconstruct(
     let mut state = None;
     let mut choice: Option<WeightChoice> = None;
     let rounds = settings.alternations.max(1);
-    let mut settled_in_time = false;
     for round in 0..rounds {
         follow_the_mask(forward, &mut t, &mut state);
         if settings.exact_sheet {
@@ -588,7 +598,7 @@ pub fn reconstruct(
         fit.mu_a = mu_a;
         let settled = history
             .last()
-            .is_some_and(|&prev: &f64| (mu_s - prev).abs() < settings.alternation_tolerance * prev);
+            .is_some_and(|&prev| moved_within_tolerance(prev, mu_s, settings));
         let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE, bg);
         fit.amplitude = vp.amplitude;
         fit.background_per_bin = vp.background;
@@ -620,7 +630,6 @@ pub fn reconstruct(
         state = st;
         choice = c.or(choice);
         if settled {
-            settled_in_time = true;
             break;
         }
     }
@@ -760,7 +769,7 @@ pub fn reconstruct(
     if !fit.converged {
         low.push("the mu_s' solver stopped at its iteration cap".to_string());
     }
-    if let Some(step) = unsettled_step(&history, settings).filter(|_| !settled_in_time) {
+    if let Some(step) = unsettled_step(&history, settings) {
         low.push(format!(
             "mu_s' did not settle: it still moved {:+.2} % in the last of {} rounds (the \
              schedule stops below {:.2} %), so the value depends on where the alternation \

@@ -43,7 +43,7 @@
 //! solved by forward substitution, with derivatives in mu_s' and mu_a by differentiating the
 //! substitution (forward mode), so they are exact for the discrete model.
 
-use super::fft2::Fft2;
+use super::fft2::{conjugate_index, Fft2};
 use super::grid::Grid;
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::Optics;
@@ -593,7 +593,7 @@ pub(crate) fn exact_exit_flux(
     let mirror = |h: &mut [Complex64]| {
         for y in ly / 2 + 1..ly {
             for x in 0..lx {
-                h[y * lx + x] = h[((ly - y) % ly) * lx + (lx - x) % lx].conj();
+                h[y * lx + x] = h[conjugate_index(ly, lx, y, x)].conj();
             }
         }
     };
