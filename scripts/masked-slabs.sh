@@ -6,14 +6,21 @@
 # the clear part of mask.npy, and the kept fit's time. Needs Python 3 with NumPy for the IoU
 # (PYTHON picks the interpreter; without NumPy that column reads "-").
 #
-#   scripts/masked-slabs.sh [--model NAME] [CASE ...]
+# With --known-mask every case's own mask.npy is held in place of the target (`recon
+# --known-mask`): the medium fitted with the mask known, so what is left is the model's error.
+#
+# RECON_ARGS adds flags to every `recon` (e.g. RECON_ARGS="--alternations 30").
+#
+#   scripts/masked-slabs.sh [--model NAME] [--known-mask] [CASE ...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin=${ALLPHOTONS_BIN:-target/release/allphotons}
 [ -x "$bin" ] || cargo build --release -p allphotons-daemon
 py=${PYTHON:-python3}
 model=auto
+known=0
 if [ "${1:-}" = --model ]; then model=$2; shift 2; fi
+if [ "${1:-}" = --known-mask ]; then known=1; shift; fi
 cases=("$@")
 [ ${#cases[@]} -gt 0 ] || cases=($(ls sim-devices/data/cases))
 out=$(mktemp -d)
@@ -22,7 +29,10 @@ echo "| case | model kept | mu_s' error | mu_a error | flagged by | IoU (half ma
 echo "|---|---|---|---|---|---|---|"
 for name in "${cases[@]}"; do
   dir=sim-devices/data/cases/$name
-  "$bin" recon "$dir" --out "$out/$name" --model "$model" >/dev/null
+  extra=()
+  [ $known = 1 ] && extra=(--known-mask "$dir/mask.npy")
+  # shellcheck disable=SC2086
+  "$bin" recon "$dir" --out "$out/$name" --model "$model" "${extra[@]}" ${RECON_ARGS:-} >/dev/null
   "$py" - "$dir" "$out/$name" <<'PY'
 import json, sys, tomllib
 case, res = sys.argv[1], sys.argv[2]

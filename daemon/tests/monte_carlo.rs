@@ -135,3 +135,84 @@ fn a_mask_forced_through_the_full_slab_is_flagged_in_mu_a() {
         clear["recrossing_test"]
     );
 }
+
+/// A mask known beforehand (`recon --known-mask`, a phantom built to a design) is held in place
+/// of the target, so what is left between the fitted medium and the truth is the model's own
+/// error, not the reconstructed mask's. On the index-matched "A" slab the full slab, given the
+/// very mask the Monte Carlo used, still puts mu_a at more than twice the truth (the light that
+/// re-crosses the mask read as absorption: physics the model lacks), and its re-crossing test
+/// names mu_a. The mask file is listed among the inputs with its checksum; a mask of another
+/// shape, or with a value that is not a fraction clear, is refused naming the file, before
+/// anything is written.
+#[test]
+fn a_known_mask_is_held_and_leaves_the_model_its_own_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let folder = data("cases/a-16-matched");
+    let known = tmp.path().join("design.npy");
+    std::fs::copy(folder.join("mask.npy"), &known).unwrap();
+    let out = tmp.path().join("full");
+    let v = recon(
+        &folder,
+        &out,
+        &[
+            "--model",
+            "full-slab",
+            "--known-mask",
+            known.to_str().unwrap(),
+        ],
+    );
+    let mask = read_f64_npy(&known);
+    assert_eq!(read_f64_npy(&out.join("target.npy")), mask);
+    assert_eq!(v["known_mask"], known.to_str().unwrap());
+    let inputs = v["provenance"]["inputs"].as_array().unwrap();
+    let sha = |path: &Path| {
+        inputs
+            .iter()
+            .find(|i| i["path"] == path.to_str().unwrap())
+            .map(|i| i["sha256"].clone())
+    };
+    assert!(sha(&known).is_some(), "{inputs:?}");
+    assert_eq!(sha(&known), sha(&folder.join("mask.npy")), "{inputs:?}");
+    let mu_a = v["mu_a_per_mm"].as_f64().unwrap();
+    println!(
+        "a-16-matched, full slab with the mask known: mu_s' {:.4}, mu_a {mu_a:.4} (truth 1, \
+         0.01), re-crossing test {}",
+        v["mu_s_prime_per_mm"], v["recrossing_test"]
+    );
+    assert!(
+        mu_a > 2.0 * 0.01,
+        "mu_a {mu_a}: the full slab's error is not there"
+    );
+    let moved = v["recrossing_test"]["moved"].as_array().unwrap();
+    assert!(moved.iter().any(|p| p == "mu_a"), "{moved:?}");
+
+    let refused = |mask: Array2<f64>, name: &str| {
+        let path = tmp.path().join(name);
+        ndarray_npy::write_npy(&path, &mask).unwrap();
+        let out = tmp.path().join(format!("{name}-out"));
+        let o = Command::new(env!("CARGO_BIN_EXE_allphotons"))
+            .args([
+                "recon",
+                folder.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .args(["--known-mask", path.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(!out.join("result.json").exists());
+        let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(stderr.contains(path.to_str().unwrap()), "{stderr}");
+        stderr
+    };
+    let short = refused(Array2::ones((31, 32)), "short.npy");
+    assert!(
+        short.contains("the known mask is 31 x 32, the measurement has 32 x 32 pixels"),
+        "{short}"
+    );
+    let mut bright = Array2::ones((32, 32));
+    bright[[3, 4]] = 1.5;
+    let bright = refused(bright, "bright.npy");
+    assert!(bright.contains("[0, 1]"), "{bright}");
+}

@@ -47,6 +47,23 @@ pub enum ReportError {
         /// Why.
         error: RecError,
     },
+    /// A known mask does not have the measurement's pixels.
+    #[error(
+        "{}: the known mask is {} x {}, the measurement has {rows} x {cols} pixels",
+        path.display(),
+        found.0,
+        found.1
+    )]
+    KnownMaskShape {
+        /// The mask's file.
+        path: PathBuf,
+        /// Its rows and columns.
+        found: (usize, usize),
+        /// The histogram's rows.
+        rows: usize,
+        /// Its columns.
+        cols: usize,
+    },
     /// A result array does not have the histogram's pixels (an internal fault, reported rather
     /// than written wrong).
     #[error("the reconstructed {what} has {found} values, not {rows} x {cols}")]
@@ -201,8 +218,10 @@ pub fn run_recon(
     out: &Path,
     model: &ReconModel,
     settings: &Settings,
+    known_mask: Option<&Path>,
 ) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
+    let settings = with_known_mask(&m, settings, known_mask)?;
     let (scene, histogram) = folder_sources(folder_path);
     let f = fit_measurement(
         &m,
@@ -211,9 +230,34 @@ pub fn run_recon(
             histogram: &histogram,
         },
         model,
-        settings,
+        &settings,
     )?;
-    write_outputs(&m, folder_path, out, f)
+    write_outputs(&m, folder_path, out, f, known_mask)
+}
+
+/// `settings` with the mask in `known_mask` (a `.npy` or PNG of fraction clear, the
+/// measurement's rows x columns) held in place of the reconstructed target
+/// ([`Settings::known_mask`]); `settings` as they are without one.
+fn with_known_mask(
+    m: &folder::Measurement,
+    settings: &Settings,
+    known_mask: Option<&Path>,
+) -> ReportResult<Settings> {
+    let mut settings = settings.clone();
+    if let Some(path) = known_mask {
+        let mask = folder::load_mask(path)?;
+        let (rows, cols, _) = m.histogram.dim();
+        if mask.dim() != (rows, cols) {
+            return Err(ReportError::KnownMaskShape {
+                path: path.to_owned(),
+                found: mask.dim(),
+                rows,
+                cols,
+            });
+        }
+        settings.known_mask = Some(mask.iter().copied().collect());
+    }
+    Ok(settings)
 }
 
 /// The candidates of `--model auto`, in the order of the physics they leave out: the full
@@ -253,8 +297,10 @@ pub fn run_recon_auto(
     out: &Path,
     base: &ReconModel,
     settings: &Settings,
+    known_mask: Option<&Path>,
 ) -> ReportResult<ReconOutput> {
     let m = folder::load_measurement(folder_path)?;
+    let settings = with_known_mask(&m, settings, known_mask)?;
     let (scene, histogram) = folder_sources(folder_path);
     let f = fit_measurement_auto(
         &m,
@@ -263,9 +309,9 @@ pub fn run_recon_auto(
             histogram: &histogram,
         },
         base,
-        settings,
+        &settings,
     )?;
-    write_outputs(&m, folder_path, out, f)
+    write_outputs(&m, folder_path, out, f, known_mask)
 }
 
 /// `--model auto`: fits [`auto_candidates`] from the simplest up and keeps the first whose
@@ -586,6 +632,7 @@ fn write_outputs(
     folder_path: &Path,
     out: &Path,
     f: Fitted,
+    known_mask: Option<&Path>,
 ) -> ReportResult<ReconOutput> {
     let nt = m.histogram.dim().2;
     // A folder exported from a run carries export.json: a damaged run log makes the result
@@ -677,7 +724,12 @@ fn write_outputs(
     }
     // The truth mask of a simulated folder is not read by the fit but scores it (IoU).
     provenance.add_inputs_present(&[&m.dir.join("mask.npy")])?;
-    let result = result_document(m, &f, &export_reasons, &provenance, &RESULT_FILES)?;
+    if let Some(path) = known_mask {
+        provenance.add_input(path)?;
+    }
+    let mut result = result_document(m, &f, &export_reasons, &provenance, &RESULT_FILES)?;
+    // held in place of the target: the fit reconstructed the medium only
+    result["known_mask"] = json!(known_mask.map(|p| p.display().to_string()));
     let text = serde_json::to_string_pretty(&result)?;
     std::fs::write(out.join("result.json"), text + "\n").map_err(|error| ReportError::Write {
         path: out.join("result.json"),
@@ -709,7 +761,7 @@ pub fn write_report(
     settings: &Settings,
 ) -> ReportResult<serde_json::Value> {
     store.export(id, out, None)?;
-    let o = run_recon(out, out, model, settings).map_err(|error| ReportError::Run {
+    let o = run_recon(out, out, model, settings, None).map_err(|error| ReportError::Run {
         id: id.to_owned(),
         error: Box::new(error),
     })?;

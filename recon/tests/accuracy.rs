@@ -335,6 +335,29 @@ fn bad_histograms_are_rejected_with_values_not_panics() {
         reconstruct(&f, &vec![0.0; n], &Settings::default()).unwrap_err(),
         RecError::Empty
     );
+    // a known mask must be the field's shape and a fraction clear everywhere
+    let known = |mask: Vec<f64>| Settings {
+        known_mask: Some(mask),
+        ..Settings::default()
+    };
+    assert_eq!(
+        reconstruct(&f, &vec![1.0; n], &known(vec![1.0; 31 * 32])).unwrap_err(),
+        RecError::KnownMaskShape {
+            expected: 32 * 32,
+            got: 31 * 32
+        }
+    );
+    let mut mask = vec![1.0; 32 * 32];
+    mask[40] = f64::NAN;
+    assert!(matches!(
+        reconstruct(&f, &vec![1.0; n], &known(mask.clone())),
+        Err(RecError::KnownMaskValue { index: 40, .. })
+    ));
+    mask[40] = 1.5;
+    assert!(matches!(
+        reconstruct(&f, &vec![1.0; n], &known(mask)),
+        Err(RecError::KnownMaskValue { index: 40, .. })
+    ));
 }
 
 #[test]

@@ -118,7 +118,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .export(&manifest.run_id, &meas, None)
         .with_context(|| format!("exporting run {}", manifest.run_id))?;
     let recon_dir = args.out.join("recon");
-    let r = run_recon(&meas, &recon_dir, &model, &Settings::default())?;
+    let r = run_recon(&meas, &recon_dir, &model, &Settings::default(), None)?;
     let replay = sim::shipped_replay()?;
     let truth_mu_s = replay.header.slab.mu_s_prime();
     let truth_mu_a = replay.header.slab.mu_a;

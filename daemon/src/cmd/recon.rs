@@ -26,6 +26,11 @@ pub struct ReconArgs {
     /// `result.nxs`: the measurement and the result as one NeXus/HDF5 file).
     #[arg(long, value_enum, default_value_t = ReconFormat::Npy)]
     pub format: ReconFormat,
+    /// A mask known beforehand (a phantom built to a design; `.npy` or PNG, fraction clear
+    /// per pixel, the measurement's rows x columns): held in place of the target, so only the
+    /// medium is fitted; result.json's `known_mask` names it.
+    #[arg(long)]
+    pub known_mask: Option<PathBuf>,
 }
 
 /// What `recon` writes.
@@ -44,9 +49,21 @@ pub const RESULT_NEXUS_FILE: &str = "result.nxs";
 pub fn run(args: ReconArgs) -> anyhow::Result<()> {
     let settings = args.method.settings()?;
     let o = if args.model.auto() {
-        run_recon_auto(&args.folder, &args.out, &args.model.auto_base()?, &settings)?
+        run_recon_auto(
+            &args.folder,
+            &args.out,
+            &args.model.auto_base()?,
+            &settings,
+            args.known_mask.as_deref(),
+        )?
     } else {
-        run_recon(&args.folder, &args.out, &args.model.to_model()?, &settings)?
+        run_recon(
+            &args.folder,
+            &args.out,
+            &args.model.to_model()?,
+            &settings,
+            args.known_mask.as_deref(),
+        )?
     };
     if args.format == ReconFormat::Nexus {
         write_result_nexus(&args.folder, &args.out.join(RESULT_NEXUS_FILE), &o)?;

@@ -46,6 +46,22 @@ pub enum RecError {
     /// No photons at all.
     #[error("histogram holds no photons: nothing to reconstruct")]
     Empty,
+    /// A known mask ([`Settings::known_mask`]) does not have the field's shape.
+    #[error("known mask has {got} values, the field needs {expected} (rows x columns)")]
+    KnownMaskShape {
+        /// Values expected.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// A known mask's value is not a fraction clear.
+    #[error("known mask value {index} is {value}: a fraction clear must lie in [0, 1]")]
+    KnownMaskValue {
+        /// Flat index in the `[y][x]` layout.
+        index: usize,
+        /// The value.
+        value: f64,
+    },
 }
 
 /// Which solver estimates mu_s'.
@@ -177,6 +193,12 @@ pub struct Settings {
     /// [`Forward::sheet_defect`] at the current mask and medium) rather than to first order in
     /// the mask's departure from its mean sheet.
     pub exact_sheet: bool,
+    /// A mask known beforehand (a phantom built to a design), fraction clear per camera pixel
+    /// in `[y][x]` order: held as T in every round instead of being reconstructed, so only the
+    /// medium is fitted (`None`: T is reconstructed). With the mask known, what is left between
+    /// the fitted medium and the truth is the model's own error. Read by [`reconstruct`]; the
+    /// live [`Streaming`] fit always reconstructs T.
+    pub known_mask: Option<Vec<f64>>,
 }
 
 impl Settings {
@@ -200,6 +222,7 @@ impl Settings {
             max_relative_sigma: 0.5,
             recrossing_tolerance: RECROSSING_TOLERANCE,
             exact_sheet: true,
+            known_mask: None,
         }
     }
 }
@@ -319,6 +342,25 @@ pub struct Reconstruction {
     pub weights_chosen: Option<WeightChoice>,
     /// Why the result should not be trusted (empty when it can be).
     pub low_confidence: Vec<String>,
+}
+
+/// Checks a known mask against the field: `[y][x]`, every value a fraction clear.
+fn check_known_mask<'m>(forward: &Forward, mask: &'m [f64]) -> Result<&'m [f64], RecError> {
+    let expected = forward.grid().pixels();
+    if mask.len() != expected {
+        return Err(RecError::KnownMaskShape {
+            expected,
+            got: mask.len(),
+        });
+    }
+    match mask
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !(0.0..=1.0).contains(*v))
+    {
+        Some((index, &value)) => Err(RecError::KnownMaskValue { index, value }),
+        None => Ok(mask),
+    }
 }
 
 /// Checks a `[t][y][x]` histogram against the grid.
@@ -483,11 +525,13 @@ pub(super) fn fraction_clear(t: &[f64]) -> Option<Vec<f64>> {
     (hi > 0.0).then(|| t.iter().map(|v| v / hi).collect())
 }
 
-fn follow_the_mask(forward: &Forward, t: &mut [f64], state: &mut Option<AdmmState>) {
+/// Before a round: a known mask is held as it is (already fraction clear); a reconstructed one
+/// is rescaled to fraction clear ([`fraction_clear`]); either sets the model's mean sheet.
+fn follow_the_mask(forward: &Forward, t: &mut [f64], state: &mut Option<AdmmState>, known: bool) {
     if forward.scene.model != ModelKind::PerforatedSheet {
         return;
     }
-    if let Some(clear) = fraction_clear(t) {
+    if let Some(clear) = fraction_clear(t).filter(|_| !known) {
         t.copy_from_slice(&clear);
         *state = None;
     }
@@ -530,11 +574,14 @@ pub fn reconstruct(
         low.push("too few late bins above the noise for the mu_a slope".to_string());
     }
     // T starts as the time-averaged frame of the light (the floor's first estimate taken off)
-    let mut t = if bg {
-        let light: Vec<f64> = b.iter().map(|v| (v - floor).max(0.0)).collect();
-        normalised_max(&time_averaged(&light, npix))
-    } else {
-        tavg.clone()
+    let known = settings.known_mask.is_some();
+    let mut t = match &settings.known_mask {
+        Some(m) => check_known_mask(forward, m)?.to_vec(),
+        None if bg => {
+            let light: Vec<f64> = b.iter().map(|v| (v - floor).max(0.0)).collect();
+            normalised_max(&time_averaged(&light, npix))
+        }
+        None => tavg.clone(),
     };
     let mut mu_s = settings.mu_s_initial;
     let (mut naive, mut closed_corr, mut model_corr, mut mu_a) = match &slope {
@@ -556,7 +603,7 @@ pub fn reconstruct(
     let mut choice: Option<WeightChoice> = None;
     let rounds = settings.alternations.max(1);
     for round in 0..rounds {
-        follow_the_mask(forward, &mut t, &mut state);
+        follow_the_mask(forward, &mut t, &mut state, known);
         if settings.exact_sheet {
             forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t), mu_a);
         }
@@ -614,26 +661,29 @@ pub fn reconstruct(
             },
             _ => settings.clone(),
         };
-        let (nt, st, c) = update_target(
-            forward,
-            b,
-            &fit,
-            &t,
-            &round_settings,
-            state,
-            None,
-            &vp.u,
-            last,
-            choice.map(|c| c.scale),
-        );
-        t = nt;
-        state = st;
-        choice = c.or(choice);
+        // a known mask is held: only the medium is fitted
+        if !known {
+            let (nt, st, c) = update_target(
+                forward,
+                b,
+                &fit,
+                &t,
+                &round_settings,
+                state,
+                None,
+                &vp.u,
+                last,
+                choice.map(|c| c.scale),
+            );
+            t = nt;
+            state = st;
+            choice = c.or(choice);
+        }
         if settled {
             break;
         }
     }
-    follow_the_mask(forward, &mut t, &mut state);
+    follow_the_mask(forward, &mut t, &mut state, known);
     if settings.exact_sheet {
         forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t), mu_a);
     }
@@ -943,7 +993,7 @@ impl<'a> Streaming<'a> {
             let light: Vec<f64> = b.iter().map(|v| (v - floor0).max(0.0)).collect();
             state.target = normalised_max(&time_averaged(&light, npix));
         }
-        follow_the_mask(f, &mut state.target, &mut state.admm);
+        follow_the_mask(f, &mut state.target, &mut state.admm, false);
         let bin_ps = f.grid().bin_ps;
         let slope = floor_slope(&curve, floor0, npix, bin_ps, &self.settings);
         let (mu_a0, mu_s0) = match &prev {
