@@ -11,8 +11,10 @@ stream, each stream_datum after its stream_resource and its descriptor, and the 
 num_events equal to the events of each stream. Every stream_resource of mimetype
 application/x-hdf5 is opened with h5py (its uri relative to the documents' folder, its
 parameters' dataset) and every stream_datum on it is read: its rows must exist, have the shape
-the descriptor's data key gives, and sum to the `photons` of the event it completes (whose
-`first_frame` must equal the file's `first_frame` there). Prints `ok FILE: N runs, M
+the descriptor's data key gives, and sum to the `photons` of the event it completes (a run's
+increment: the event's `first_frame` must equal the file's `first_frame` there; a scan point:
+the resource's point and repeat must be the event's, and the row must equal the point's `.npy`
+copy that the resource's `parameters.npy` names, dtype, shape and every byte). Prints `ok FILE: N runs, M
 documents, K datums read` and exits non-zero naming the first problem.
 """
 import json
@@ -102,10 +104,22 @@ def check_datum(path, number, datum, event):
         row = event["seq_num"] - doc["seq_nums"]["start"] + start
         block = data[row]
         assert list(block.shape) == key["shape"], f"{where}: row shape {block.shape}, the descriptor says {key['shape']}"
-        total = int(block.sum(dtype="uint64"))
+        total = int(block.sum(dtype="float64" if block.dtype.kind == "f" else "uint64"))
         assert total == event["data"]["photons"], f"{where}: row {row} of {file} sums to {total}, its event (line {number}) has {event['data']['photons']} photons"
-        first = int(f["increments/first_frame"][row])
-        assert first == event["data"]["first_frame"], f"{where}: first_frame {first} in {file}, {event['data']['first_frame']} in the event"
+        if "first_frame" in event["data"]:
+            first = int(f["increments/first_frame"][row])
+            assert first == event["data"]["first_frame"], f"{where}: first_frame {first} in {file}, {event['data']['first_frame']} in the event"
+        npy = resource["parameters"].get("npy")
+        if npy is not None:
+            # A scan point: the resource names its point and its .npy copy, which must be the
+            # same image bit for bit.
+            import numpy
+
+            for k in ("point", "repeat"):
+                assert resource["parameters"][k] == event["data"][k], f"{where}: the resource is {k} {resource['parameters'][k]}, its event (line {number}) {event['data'][k]}"
+            copy = numpy.load(os.path.join(os.path.dirname(os.path.abspath(path)), npy))
+            assert copy.dtype == block.dtype and copy.shape == block.shape, f"{where}: {npy} is {copy.dtype} {copy.shape}, row {row} of {file} {block.dtype} {block.shape}"
+            assert copy.tobytes() == block.tobytes(), f"{where}: row {row} of {file} differs from {npy}"
     return 1
 
 

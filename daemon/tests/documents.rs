@@ -397,3 +397,90 @@ fn acquisitions_write_event_model_documents_and_stream_them_live() {
     }
     validate_with_event_model(&files.map(|f| f.join("documents.jsonl")));
 }
+
+/// A scan's documents: one run (start, the `primary` descriptor, per recorded point its
+/// resource, datum and event, a `success` stop), each point's image external in its HDF5 file
+/// `points/PPPP-RR.h5`, and every datum resolving (with the pure-Rust `hdf5-rust` reader) to
+/// the image of the point its event is, bit for bit the point's `.npy`. Then event-model's
+/// validators and `check_documents.py`'s h5py read of the same datums.
+#[test]
+fn scans_write_event_model_documents_whose_datums_are_the_point_images_in_hdf5() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("scan");
+    let out = Command::new(BIN)
+        .args(["scan", "--sim", "--x-mm", "10,40,3", "--z-mm", "10,20,2"])
+        .args(["--dwell-s", "0.05", "--settle-s", "0.02", "--json", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "scan failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let docs = read_file(&dir);
+    let names: Vec<&str> = docs.iter().map(|(n, _)| n.as_str()).collect();
+    let mut expected = vec!["start", "descriptor"];
+    for _ in 0..6 {
+        expected.extend(["stream_resource", "stream_datum", "event"]);
+    }
+    expected.push("stop");
+    assert_eq!(names, expected);
+    let start_uid = &docs[0].1["uid"];
+    assert_eq!(docs[0].1["plan_name"], "scan");
+    let descriptor = &docs[1].1;
+    let key = &descriptor["data_keys"]["image"];
+    assert_eq!(key["external"], "STREAM:");
+    let shape: Vec<usize> = key["shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    assert_eq!(shape.len(), 2, "{key}");
+    let cells = shape[0] * shape[1];
+    let mut seen = std::collections::BTreeSet::new();
+    for (i, seq) in (2..docs.len() - 1).step_by(3).zip(1u64..) {
+        let (resource, datum, event) = (&docs[i].1, &docs[i + 1].1, &docs[i + 2].1);
+        assert_eq!(resource["run_start"], *start_uid);
+        assert_eq!(resource["mimetype"], "application/x-hdf5");
+        assert_eq!(resource["data_key"], "image");
+        assert_eq!(resource["parameters"]["dataset"], "/point/image");
+        let (point, repeat) = (
+            event["data"]["point"].as_u64().unwrap() as usize,
+            event["data"]["repeat"].as_u64().unwrap() as usize,
+        );
+        assert!(seen.insert((point, repeat)), "point {point} twice");
+        let name = format!("{point:04}-{repeat:02}");
+        assert_eq!(resource["uri"], format!("points/{name}.h5"));
+        assert_eq!(resource["parameters"]["npy"], format!("points/{name}.npy"));
+        assert_eq!(datum["stream_resource"], resource["uid"]);
+        assert_eq!(datum["descriptor"], descriptor["uid"]);
+        assert_eq!(datum["seq_nums"], json!({"start": seq, "stop": seq + 1}));
+        assert_eq!(datum["indices"], json!({"start": 0, "stop": 1}));
+        assert_eq!(event["seq_num"], seq);
+        assert!(event["data"].get("image").is_none(), "external, not inline");
+        // The datum's row of the HDF5 file is the point's .npy image, every bit.
+        let h = hdf5_rust::Hdf5File::open(dir.join(resource["uri"].as_str().unwrap())).unwrap();
+        let dataset = resource["parameters"]["dataset"].as_str().unwrap();
+        let (dims, bits) = h.read_f64(dataset.trim_start_matches('/')).unwrap();
+        assert_eq!(dims, [1, shape[0], shape[1]], "{name}");
+        let npy = allphotons_files::npy::read_array2(
+            &dir.join("points").join(format!("{name}.npy")),
+            "point image",
+        )
+        .unwrap();
+        assert_eq!(npy.dim(), (shape[0], shape[1]));
+        let row = &bits[..cells];
+        let want: Vec<u64> = npy.iter().map(|v| v.to_bits()).collect();
+        assert!(row == &want[..], "{name}.h5 differs from {name}.npy");
+        let photons: f64 = row.iter().map(|&b| f64::from_bits(b)).sum();
+        assert!(photons > 0.0, "{name}: an empty image");
+        assert_eq!(event["data"]["photons"].as_f64().unwrap(), photons, "{name}");
+    }
+    assert_eq!(seen.len(), 6);
+    let stop = &docs.last().unwrap().1;
+    assert_eq!(stop["exit_status"], "success", "{stop}");
+    assert_eq!(stop["num_events"], json!({"primary": 6}));
+    validate_with_event_model(&[dir.join("documents.jsonl")]);
+}

@@ -34,6 +34,23 @@ fn points_recorded(dir: &Path) -> Vec<String> {
     v
 }
 
+/// The point `stem` (`PPPP-RR`) of the scan in `dir` has its image in `points/STEM.h5`
+/// (dataset `/point/image`, one row), read with the pure-Rust `hdf5-rust` reader, equal to
+/// `points/STEM.npy` bit for bit.
+fn assert_hdf5_image_is_the_npy(dir: &Path, stem: &str) {
+    let points = dir.join("points");
+    let h = hdf5_rust::Hdf5File::open(points.join(format!("{stem}.h5")))
+        .unwrap_or_else(|e| panic!("{stem}.h5: {e}"));
+    let (dims, bits) = h.read_f64("point/image").unwrap();
+    let npy =
+        allphotons_files::npy::read_array2(&points.join(format!("{stem}.npy")), "point image")
+            .unwrap();
+    assert_eq!(dims, [1, npy.nrows(), npy.ncols()], "{stem}");
+    let want: Vec<u64> = npy.iter().map(|v| v.to_bits()).collect();
+    assert!(bits == want, "{stem}.h5 differs from {stem}.npy");
+    assert!(npy.sum() > 0.0, "{stem}: an empty image");
+}
+
 #[test]
 fn killed_scan_resumes_without_repeats_and_its_error_is_within_the_cramer_rao_bound() {
     let tmp = tempfile::tempdir().unwrap();
@@ -69,8 +86,18 @@ fn killed_scan_resumes_without_repeats_and_its_error_is_within_the_cramer_rao_bo
         "{} points at the kill",
         before.len()
     );
+    // Every recorded point has its HDF5 image (written durably before the record, which
+    // commits the point), equal to its .npy bit for bit: the kill lost at most the point it
+    // interrupted.
+    for name in &before {
+        assert_hdf5_image_is_the_npy(&dir, name.trim_end_matches(".json"));
+    }
     let kept: Vec<Vec<u8>> = before
         .iter()
+        .flat_map(|n| {
+            let stem = n.trim_end_matches(".json");
+            [n.clone(), format!("{stem}.h5")]
+        })
         .map(|n| std::fs::read(dir.join("points").join(n)).unwrap())
         .collect();
     let out = Command::new(BIN)
@@ -92,12 +119,19 @@ fn killed_scan_resumes_without_repeats_and_its_error_is_within_the_cramer_rao_bo
     );
     let after = points_recorded(&dir);
     assert_eq!(after.len(), 16, "{after:?}");
-    for (name, bytes) in before.iter().zip(&kept) {
+    let kept_names = before.iter().flat_map(|n| {
+        let stem = n.trim_end_matches(".json");
+        [n.clone(), format!("{stem}.h5")]
+    });
+    for (name, bytes) in kept_names.zip(&kept) {
         assert_eq!(
-            &std::fs::read(dir.join("points").join(name)).unwrap(),
+            &std::fs::read(dir.join("points").join(&name)).unwrap(),
             bytes,
             "{name} was rewritten"
         );
+    }
+    for name in &after {
+        assert_hdf5_image_is_the_npy(&dir, name.trim_end_matches(".json"));
     }
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["points"].as_array().unwrap().len(), 16);

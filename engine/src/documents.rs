@@ -8,8 +8,13 @@ use allphotons_runstore::documents::{now_s, ExitStatus};
 use allphotons_runstore::RunState;
 use serde_json::{json, Map, Value};
 
-/// The resource mimetype of a `.npy` file (scan point images).
+/// The resource mimetype of a `.npy` file (the scan point images' `.npy` copies, which the
+/// documents no longer name: they reference the HDF5 copies, [`HDF5_MIMETYPE`]).
 pub const NPY_MIMETYPE: &str = "application/x-npy";
+
+/// The resource mimetype of an HDF5 file: a run's increments files and a scan's point image
+/// files (the one value both use, [`allphotons_runstore::increments::MIMETYPE`]).
+pub const HDF5_MIMETYPE: &str = allphotons_runstore::increments::MIMETYPE;
 
 /// How a run state reads as a stop document's `exit_status`.
 pub fn exit_status(state: RunState) -> ExitStatus {

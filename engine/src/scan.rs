@@ -3,7 +3,8 @@
 //!
 //! A scan folder holds `scan.json` (the plan, the devices, the localization setup), one
 //! `points/PPPP-RR.json` per finished point and repeat (with its image in
-//! `points/PPPP-RR.npy`), and at the end `report.json`, `report.md` and `report.png`. A point's
+//! `points/PPPP-RR.npy` and, for the event-model documents, the same image in the HDF5 file
+//! `points/PPPP-RR.h5`, written durably before the record), and at the end `report.json`, `report.md` and `report.png`. A point's
 //! JSON is written last, atomically (temp file, fsync, rename), so it is the commit marker: a
 //! scan killed at any moment is resumed by [`run_scan`] on the same folder at the first point
 //! without one, and no finished point is acquired twice.
@@ -33,6 +34,7 @@ use crate::acquire::{AcquireError, EmissionGuard};
 use crate::chain::Chain;
 use allphotons_files::chart::{Axis, Chart, Marker, Series};
 use allphotons_files::npy::write_npy;
+use allphotons_files::point_image::{write_point_image, PointImage, IMAGE_DATASET};
 use allphotons_runstore::documents::{
     close_interrupted, now_s, DocumentSink, DocumentWriter, ExitStatus,
 };
@@ -405,9 +407,19 @@ impl ScanDocuments {
         let written = (|| {
             let resource = w.stream_resource(
                 "image",
-                crate::documents::NPY_MIMETYPE,
-                &format!("{POINTS_DIR}/{name}.npy"),
-                serde_json::json!({"shape": [shape.0, shape.1], "dtype": "<f8", "frames": 1}),
+                crate::documents::HDF5_MIMETYPE,
+                &format!("{POINTS_DIR}/{name}.{POINT_HDF5_EXT}"),
+                serde_json::json!({
+                    "dataset": IMAGE_DATASET,
+                    "chunk_shape": [1, shape.0, shape.1],
+                    "dims": ["point", "y", "x"],
+                    "dtype_numpy": "<f8",
+                    "point": r.point,
+                    "repeat": r.repeat,
+                    "npy": format!("{POINTS_DIR}/{name}.npy"),
+                    "swmr": false,
+                    "written": "before the point's record, durably (one file per point)",
+                }),
             )?;
             let seq = w.next_seq_num("primary").unwrap_or(1);
             w.stream_datum(&resource, "primary", (0, 1), (seq, seq + 1))?;
@@ -469,6 +481,20 @@ fn point_name(point: usize, repeat: usize) -> String {
 pub fn point_image_path(dir: &Path, point: usize, repeat: usize) -> PathBuf {
     dir.join(POINTS_DIR)
         .join(format!("{}.npy", point_name(point, repeat)))
+}
+
+/// The extension of a point's HDF5 image file.
+const POINT_HDF5_EXT: &str = "h5";
+
+/// The counted image of a point and repeat in scan folder `dir` as HDF5 (`points/PPPP-RR.h5`,
+/// [`allphotons_files::point_image`]: the same values as [`point_image_path`]'s `.npy`), the
+/// file the scan's event-model documents reference. Points recorded before scans wrote it
+/// have none.
+pub fn point_hdf5_path(dir: &Path, point: usize, repeat: usize) -> PathBuf {
+    dir.join(POINTS_DIR).join(format!(
+        "{}.{POINT_HDF5_EXT}",
+        point_name(point, repeat)
+    ))
 }
 
 /// The report file a complete scan holds (`report.json`).
@@ -611,7 +637,8 @@ pub fn run_scan(
 /// Each call is one Bluesky run appended to the folder's `documents.jsonl`: `start` (the scan
 /// id, plan, devices, where it resumed), stream `primary` with one event per recorded point
 /// and repeat (stage positions, frames, photons, the brightest tag), the point's image
-/// (`points/PPPP-RR.npy`) as a `stream_resource` (`application/x-npy`) and `stream_datum`
+/// (`points/PPPP-RR.h5`, dataset `/point/image`, row 0: the values of `points/PPPP-RR.npy`) as a
+/// `stream_resource` (`application/x-hdf5`, as a run's increments files) and `stream_datum`
 /// before its event, and `stop`: `success` (complete), `abort` (cancelled) or `fail` (an
 /// error, with its text). A run left without a stop by a killed process gets a `fail` stop
 /// when the folder is resumed, before the new start.
@@ -755,6 +782,20 @@ fn scan_points(
             };
             let name = point_name(point, repeat);
             let (rows, cols) = setup.wall_shape;
+            write_point_image(
+                &point_hdf5_path(dir, point, repeat),
+                &PointImage {
+                    scan: dir
+                        .file_name()
+                        .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
+                    point,
+                    repeat,
+                    shape: (rows, cols),
+                    image: image.clone(),
+                    commanded_mm: target,
+                    reached_mm: reached,
+                },
+            )?;
             let img = Array2::from_shape_vec((rows, cols), image)?;
             write_npy(&dir.join(POINTS_DIR).join(format!("{name}.npy")), &img)?;
             write_atomic(

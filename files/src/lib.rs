@@ -20,6 +20,8 @@
 //!   pure-Rust `hdf5-writer` crate;
 //! - [`increments`]: `write_increments` (a run's histogram increments, one HDF5 file per block,
 //!   the files its event-model documents reference);
+//! - [`point_image`]: `write_point_image` (a scan point's image as an HDF5 file beside its
+//!   `.npy`, the file the scan's event-model documents reference);
 //! - [`nexus`]: `write_nexus` (a measurement, its rig and its reconstruction as NeXus/HDF5);
 //! - [`photon_hdf5`]: `write_photon_hdf5` (a photon-mode run as Photon-HDF5 0.5);
 //! - [`ptu`]: `PtuReader` (PicoQuant TTTR files: header tags and T2 / T3 records, streamed).
@@ -35,6 +37,7 @@ pub mod increments;
 pub mod nexus;
 pub mod npy;
 pub mod photon_hdf5;
+pub mod point_image;
 pub mod provenance;
 pub mod ptu;
 
