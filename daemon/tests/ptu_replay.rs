@@ -336,10 +336,34 @@ fn a_file_damaged_between_runs_fails_its_run_with_the_offset_named_and_the_laser
     );
     assert_eq!(m["laser_emitting_after"], false);
     assert_eq!(s["laser_emitting"], false);
+    // Gone between runs: the run's provenance cannot hash it, so it lists the file under
+    // `unreadable_inputs` with the reason (and only the rig among the inputs), and the
+    // camera fails the run naming it, with the laser off.
+    std::fs::remove_file(&file).unwrap();
+    let (s, m) = d.acquire(20.0, "failed");
+    let reason = s["acquisition"]["reason"].as_str().unwrap().to_owned();
+    assert!(
+        reason.contains("camera: starting the stream")
+            && reason.contains(&file.display().to_string()),
+        "{reason}"
+    );
+    assert_eq!(m["laser_emitting_after"], false);
+    assert_eq!(s["laser_emitting"], false);
+    let unreadable = m["provenance"]["unreadable_inputs"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no unreadable_inputs: {m}"));
+    assert_eq!(unreadable.len(), 1, "{m}");
+    assert_eq!(unreadable[0]["path"], file.display().to_string(), "{m}");
+    let why = unreadable[0]["error"].as_str().unwrap();
+    assert!(why.contains(&file.display().to_string()), "{why}");
+    let inputs = replay_inputs(&m);
+    assert_eq!(inputs.len(), 1, "only the rig file: {m}");
+    assert_eq!(inputs[0].0, dir.join("rig.toml"), "{m}");
     // Nothing is left running: the next run on a mended file works.
     std::fs::write(&file, ptu(0x0101_0304, 2, 1e-6, 4e-12, &good)).unwrap();
     let (_, m) = d.acquire(20.0, "finished");
     assert_eq!(m["stopped_by"], "end_of_data");
+    assert!(m["provenance"].get("unreadable_inputs").is_none(), "{m}");
     d.stop();
 
     // A damaged file named at start-up: serve refuses, naming it.
