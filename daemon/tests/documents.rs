@@ -476,7 +476,11 @@ fn scans_write_event_model_documents_whose_datums_are_the_point_images_in_hdf5()
         assert!(row == &want[..], "{name}.h5 differs from {name}.npy");
         let photons: f64 = row.iter().map(|&b| f64::from_bits(b)).sum();
         assert!(photons > 0.0, "{name}: an empty image");
-        assert_eq!(event["data"]["photons"].as_f64().unwrap(), photons, "{name}");
+        assert_eq!(
+            event["data"]["photons"].as_f64().unwrap(),
+            photons,
+            "{name}"
+        );
     }
     assert_eq!(seen.len(), 6);
     let stop = &docs.last().unwrap().1;

@@ -491,10 +491,8 @@ const POINT_HDF5_EXT: &str = "h5";
 /// file the scan's event-model documents reference. Points recorded before scans wrote it
 /// have none.
 pub fn point_hdf5_path(dir: &Path, point: usize, repeat: usize) -> PathBuf {
-    dir.join(POINTS_DIR).join(format!(
-        "{}.{POINT_HDF5_EXT}",
-        point_name(point, repeat)
-    ))
+    dir.join(POINTS_DIR)
+        .join(format!("{}.{POINT_HDF5_EXT}", point_name(point, repeat)))
 }
 
 /// The report file a complete scan holds (`report.json`).

@@ -127,11 +127,11 @@ mod tests {
         assert_eq!(reached, vec![10.001, 20.499]);
         assert_eq!(h.read_attr_str("point/image", "units").unwrap(), "counts");
         // An image whose length disagrees with its shape is refused, naming the file.
-        let bad = PointImage {
-            shape: (3, 3),
-            ..p
-        };
+        let bad = PointImage { shape: (3, 3), ..p };
         let e = write_point_image(&path, &bad).unwrap_err().to_string();
-        assert!(e.contains("0003-01.h5") && e.contains("6 image values"), "{e}");
+        assert!(
+            e.contains("0003-01.h5") && e.contains("6 image values"),
+            "{e}"
+        );
     }
 }
