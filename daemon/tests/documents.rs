@@ -454,6 +454,10 @@ fn scans_write_event_model_documents_whose_datums_are_the_point_images_in_hdf5()
         let name = format!("{point:04}-{repeat:02}");
         assert_eq!(resource["uri"], format!("points/{name}.h5"));
         assert_eq!(resource["parameters"]["npy"], format!("points/{name}.npy"));
+        // The keys the `.npy` resource had, kept.
+        assert_eq!(resource["parameters"]["shape"], json!(shape));
+        assert_eq!(resource["parameters"]["dtype"], "<f8");
+        assert_eq!(resource["parameters"]["frames"], 1);
         assert_eq!(datum["stream_resource"], resource["uid"]);
         assert_eq!(datum["descriptor"], descriptor["uid"]);
         assert_eq!(datum["seq_nums"], json!({"start": seq, "stop": seq + 1}));

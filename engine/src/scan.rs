@@ -4,10 +4,10 @@
 //! A scan folder holds `scan.json` (the plan, the devices, the localization setup), one
 //! `points/PPPP-RR.json` per finished point and repeat (with its image in
 //! `points/PPPP-RR.npy` and, for the event-model documents, the same image in the HDF5 file
-//! `points/PPPP-RR.h5`, written durably before the record), and at the end `report.json`, `report.md` and `report.png`. A point's
-//! JSON is written last, atomically (temp file, fsync, rename), so it is the commit marker: a
-//! scan killed at any moment is resumed by [`run_scan`] on the same folder at the first point
-//! without one, and no finished point is acquired twice.
+//! `points/PPPP-RR.h5`, written durably before the record), and at the end `report.json`,
+//! `report.md` and `report.png`. A point's JSON is written last, atomically (temp file, fsync,
+//! rename), so it is the commit marker: a scan killed at any moment is resumed by [`run_scan`]
+//! on the same folder at the first point without one, and no finished point is acquired twice.
 //!
 //! Emission is on only while a point is counting, through [`EmissionGuard`]: off at the end of
 //! every point, on cancel, on any error (the guard's drop), so a stage move never happens with
@@ -409,7 +409,12 @@ impl ScanDocuments {
                 "image",
                 crate::documents::HDF5_MIMETYPE,
                 &format!("{POINTS_DIR}/{name}.{POINT_HDF5_EXT}"),
+                // `shape`, `dtype` and `frames` as the `.npy` resource had them, for readers of
+                // earlier scans' documents.
                 serde_json::json!({
+                    "shape": [shape.0, shape.1],
+                    "dtype": "<f8",
+                    "frames": 1,
                     "dataset": IMAGE_DATASET,
                     "chunk_shape": [1, shape.0, shape.1],
                     "dims": ["point", "y", "x"],
