@@ -13,6 +13,7 @@
 //! shape per series: later series get larger open shapes, so series whose points coincide
 //! both show. Images are drawn with row 0 at the top, as NumPy shows them.
 
+use std::fmt::Write as _;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -400,7 +401,11 @@ impl Chart {
 
 impl Drawing for Chart {
     type Out = Layout;
-    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<Layout, String> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        _: Pass,
+    ) -> Result<Layout, String> {
         self.draw_chart(root)
     }
 }
@@ -468,67 +473,190 @@ pub fn write_panels(path: &Path, panels: &[Panel<'_>], scale: u32) -> Result<(),
         .map(|(w, _)| PANEL_LEFT + w + BAR_WIDTH)
         .sum();
     let height = columns.iter().map(|(_, h)| *h).max().unwrap_or(160) + PANEL_TOP + PANEL_BOTTOM;
+    let rasters = panels.iter().map(|p| Raster::of(p.image)).collect();
     render(
         path,
         width,
         height,
         &Panels {
             panels,
+            rasters,
             columns,
             height,
         },
     )
+    .map(|_| ())
 }
 
-/// The panels of [`write_panels`] with each one's image size in pixels.
+/// The panels of [`write_panels`] with each one's image size in pixels and its gray levels.
 struct Panels<'a, 'b> {
     panels: &'a [Panel<'b>],
+    rasters: Vec<Raster>,
     columns: Vec<(u32, u32)>,
     height: u32,
 }
 
-impl Drawing for Panels<'_, '_> {
-    type Out = ();
-    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
-        root.fill(&WHITE).map_err(|e| e.to_string())?;
-        let mut x0 = 0;
-        for (p, (w, h)) in self.panels.iter().zip(&self.columns) {
-            let area = root
-                .clone()
-                .shrink((x0, 0), (PANEL_LEFT + w + BAR_WIDTH, self.height));
-            draw_panel(&area, p, *w, *h)?;
-            x0 += PANEL_LEFT + w + BAR_WIDTH;
+/// A panel's values as colours, computed once for both pictures: gray from the finite
+/// minimum (black) to the maximum (white), non-finite values red.
+struct Raster {
+    /// The gray scale's ends.
+    lo: f64,
+    hi: f64,
+    rows: usize,
+    cols: usize,
+    /// RGB, one pixel per value, row 0 first.
+    rgb: Vec<u8>,
+}
+
+/// The colour of a non-finite value.
+const NOT_FINITE: [u8; 3] = [220, 30, 30];
+
+impl Raster {
+    fn of(image: ArrayView2<'_, f64>) -> Raster {
+        let (rows, cols) = image.dim();
+        let lo = image
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(f64::INFINITY, f64::min);
+        let hi = image
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = match (lo.is_finite(), hi > lo) {
+            (true, true) => (lo, hi),
+            (true, false) => (
+                lo - 0.5 * lo.abs().max(1e-12),
+                lo + 0.5 * lo.abs().max(1e-12),
+            ),
+            (false, _) => (0.0, 1.0),
+        };
+        let mut raster = Raster {
+            lo,
+            hi,
+            rows,
+            cols,
+            rgb: Vec::with_capacity(rows * cols * 3),
+        };
+        for &v in image {
+            let c = raster.colour(v);
+            raster.rgb.extend_from_slice(&c);
         }
-        root.present().map_err(|e| e.to_string())
+        raster
+    }
+
+    /// The colour of value `v` on this panel's scale.
+    fn colour(&self, v: f64) -> [u8; 3] {
+        if v.is_finite() {
+            let g = ((v - self.lo) / (self.hi - self.lo) * 255.0)
+                .round()
+                .clamp(0.0, 255.0) as u8;
+            [g, g, g]
+        } else {
+            NOT_FINITE
+        }
+    }
+
+    /// The value at (`r`, `c`) as drawn.
+    fn at(&self, r: usize, c: usize) -> RGBColor {
+        let i = 3 * (r * self.cols + c);
+        RGBColor(self.rgb[i], self.rgb[i + 1], self.rgb[i + 2])
+    }
+
+    /// This raster as a PNG file's bytes, one pixel per value.
+    fn png(&self) -> Result<Vec<u8>, String> {
+        let mut bytes = Vec::new();
+        {
+            let mut encoder = ::png::Encoder::new(&mut bytes, self.cols as u32, self.rows as u32);
+            encoder.set_depth(::png::BitDepth::Eight);
+            encoder.set_color(::png::ColorType::Rgb);
+            let mut writer = encoder.write_header().map_err(|e| e.to_string())?;
+            writer
+                .write_image_data(&self.rgb)
+                .map_err(|e| e.to_string())?;
+            writer.finish().map_err(|e| e.to_string())?;
+        }
+        Ok(bytes)
     }
 }
 
+impl Drawing for Panels<'_, '_> {
+    /// Where each panel's image went: (x0, y0, x1, y1) in pixels.
+    type Out = Vec<(i32, i32, i32, i32)>;
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        pass: Pass,
+    ) -> Result<Self::Out, String> {
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let mut x0 = 0;
+        let mut placed = Vec::with_capacity(self.panels.len());
+        for ((p, raster), (w, h)) in self.panels.iter().zip(&self.rasters).zip(&self.columns) {
+            let area = root
+                .clone()
+                .shrink((x0, 0), (PANEL_LEFT + w + BAR_WIDTH, self.height));
+            placed.push(draw_panel(&area, p, raster, *w, *h, pass)?);
+            x0 += PANEL_LEFT + w + BAR_WIDTH;
+        }
+        root.present().map_err(|e| e.to_string())?;
+        Ok(placed)
+    }
+
+    /// Each panel's image as one embedded PNG (one pixel per value, scaled without smoothing
+    /// to the plotting rectangle), where the bitmap draws one rectangle per value: the same
+    /// picture at a 16th of the SVG's size for 64 x 64 values.
+    fn svg_images(&self, out: &Self::Out) -> Result<String, String> {
+        let mut text = String::new();
+        for (raster, &(x0, y0, x1, y1)) in self.rasters.iter().zip(out) {
+            let png = raster.png()?;
+            let _ = write!(
+                text,
+                "<image x=\"{x0}\" y=\"{y0}\" width=\"{}\" height=\"{}\" preserveAspectRatio=\"none\" image-rendering=\"optimizeSpeed\" style=\"image-rendering:pixelated\" href=\"data:image/png;base64,",
+                x1 - x0,
+                y1 - y0
+            );
+            base64_into(&png, &mut text);
+            text.push_str("\"/>\n");
+        }
+        Ok(text)
+    }
+}
+
+/// Appends `bytes` in base64 (RFC 4648, with padding) to `out`.
+fn base64_into(bytes: &[u8], out: &mut String) {
+    const ALPHABET: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    out.reserve(bytes.len().div_ceil(3) * 4);
+    for chunk in bytes.chunks(3) {
+        let b = [
+            chunk[0],
+            chunk.get(1).copied().unwrap_or(0),
+            chunk.get(2).copied().unwrap_or(0),
+        ];
+        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+        for k in 0..4 {
+            if k <= chunk.len() {
+                out.push(char::from(ALPHABET[(n >> (18 - 6 * k)) as usize & 63]));
+            } else {
+                out.push('=');
+            }
+        }
+    }
+}
+
+/// Draws one panel: its image (on the bitmap; the SVG embeds it afterwards), axes and colour
+/// bar. Returns where the image went, (x0, y0, x1, y1) in pixels.
 fn draw_panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     p: &Panel<'_>,
+    raster: &Raster,
     w: u32,
     h: u32,
-) -> Result<(), String> {
-    let (rows, cols) = p.image.dim();
-    let finite: Vec<f64> = p.image.iter().copied().filter(|v| v.is_finite()).collect();
-    let lo = finite.iter().copied().fold(f64::INFINITY, f64::min);
-    let hi = finite.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let (lo, hi) = match (lo.is_finite(), hi > lo) {
-        (true, true) => (lo, hi),
-        (true, false) => (
-            lo - 0.5 * lo.abs().max(1e-12),
-            lo + 0.5 * lo.abs().max(1e-12),
-        ),
-        (false, _) => (0.0, 1.0),
-    };
-    let gray = |v: f64| -> RGBColor {
-        if v.is_finite() {
-            let g = ((v - lo) / (hi - lo) * 255.0).round().clamp(0.0, 255.0) as u8;
-            RGBColor(g, g, g)
-        } else {
-            RGBColor(220, 30, 30)
-        }
-    };
+    pass: Pass,
+) -> Result<(i32, i32, i32, i32), String> {
+    let (rows, cols) = (raster.rows, raster.cols);
+    let (lo, hi) = (raster.lo, raster.hi);
+    let gray = |v: f64| -> RGBColor { rgb(raster.colour(v)) };
     let (image_area, bar_area) = area.split_horizontally(PANEL_LEFT + w);
     let image_area = image_area.shrink((0, 0), (PANEL_LEFT + w, h + PANEL_TOP + PANEL_BOTTOM));
     let (nx, ny) = (cols as f64, rows as f64);
@@ -556,12 +684,20 @@ fn draw_panel<DB: DrawingBackend>(
         .y_label_formatter(&|v| format!("{:.0}", ny - v - 0.5))
         .draw()
         .map_err(|e| e.to_string())?;
-    chart
-        .draw_series(p.image.indexed_iter().map(|((r, c), &v)| {
-            let (x, y) = (c as f64, ny - r as f64);
-            Rectangle::new([(x, y - 1.0), (x + 1.0, y)], gray(v).filled())
-        }))
-        .map_err(|e| e.to_string())?;
+    let (x0, y0) = chart.backend_coord(&(0.0, ny));
+    let (x1, y1) = chart.backend_coord(&(nx, 0.0));
+    if pass == Pass::Bitmap {
+        chart
+            .draw_series(
+                (0..rows)
+                    .flat_map(|r| (0..cols).map(move |c| (r, c)))
+                    .map(|(r, c)| {
+                        let (x, y) = (c as f64, ny - r as f64);
+                        Rectangle::new([(x, y - 1.0), (x + 1.0, y)], raster.at(r, c).filled())
+                    }),
+            )
+            .map_err(|e| e.to_string())?;
+    }
     // The colour bar: the gray scale against the values, with its own ticks.
     let bar_area = bar_area.shrink((10, 0), (BAR_WIDTH - 10, h + PANEL_TOP + PANEL_BOTTOM));
     let values = Scale::fit(&[lo, hi], false);
@@ -605,7 +741,7 @@ fn draw_panel<DB: DrawingBackend>(
         BLACK.stroke_width(1),
     )))
     .map_err(|e| e.to_string())?;
-    Ok(())
+    Ok((x0, y0, x1, y1))
 }
 
 /// Ticks at whole pixels: 0, a round step, and so on below `n`.
@@ -898,11 +1034,30 @@ fn register_font() {
     });
 }
 
+/// Which picture a [`Drawing`] is drawn onto.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Pass {
+    /// The SVG: raster content is left out of the drawing and embedded afterwards by
+    /// [`Drawing::svg_images`].
+    Svg,
+    /// The PNG's RGB bitmap: everything is drawn.
+    Bitmap,
+}
+
 /// Something drawn the same way on every backend.
 trait Drawing {
     /// What a drawing tells about itself (the same on every backend).
     type Out;
-    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<Self::Out, String>;
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        pass: Pass,
+    ) -> Result<Self::Out, String>;
+    /// SVG elements that end the SVG pass's document: the raster content the pass left out,
+    /// placed where `out` says it went.
+    fn svg_images(&self, _out: &Self::Out) -> Result<String, String> {
+        Ok(String::new())
+    }
 }
 
 /// Draws `what` onto an SVG and an RGB bitmap of `width` x `height` pixels, and writes the PNG
@@ -920,14 +1075,26 @@ fn render<D: Drawing>(path: &Path, width: u32, height: u32, what: &D) -> Result<
     let mut text = String::new();
     let out = {
         let root = SVGBackend::with_string(&mut text, (width, height)).into_drawing_area();
-        what.draw(&root)
+        what.draw(&root, Pass::Svg)
             .map_err(|e| IoError::writing(svg.clone(), e))?
     };
+    let images = what
+        .svg_images(&out)
+        .map_err(|e| IoError::writing(svg.clone(), e))?;
+    if !images.is_empty() {
+        let Some(end) = text.rfind("</svg>") else {
+            return Err(IoError::writing(
+                svg,
+                "the SVG backend wrote no closing tag",
+            ));
+        };
+        text.insert_str(end, &images);
+    }
     std::fs::write(&svg, text).map_err(|e| IoError::writing(svg.clone(), e))?;
     let mut rgb = vec![255u8; pixels as usize * 3];
     {
         let root = BitMapBackend::with_buffer(&mut rgb, (width, height)).into_drawing_area();
-        what.draw(&root)
+        what.draw(&root, Pass::Bitmap)
             .map_err(|e| IoError::writing(path.to_owned(), e))?;
     }
     let file = File::create(path).map_err(|e| IoError::writing(path.to_owned(), e))?;
@@ -1250,6 +1417,141 @@ mod tests {
         );
     }
 
+    /// Decodes base64 (RFC 4648, padded), written apart from the encoder.
+    fn unbase64(text: &str) -> Vec<u8> {
+        let value = |c: u8| match c {
+            b'A'..=b'Z' => u32::from(c - b'A'),
+            b'a'..=b'z' => u32::from(c - b'a') + 26,
+            b'0'..=b'9' => u32::from(c - b'0') + 52,
+            b'+' => 62,
+            b'/' => 63,
+            _ => panic!("{:?} is not base64", char::from(c)),
+        };
+        assert_eq!(text.len() % 4, 0, "padded to whole quads");
+        let mut out = Vec::new();
+        for quad in text.as_bytes().chunks(4) {
+            let pad = quad.iter().filter(|&&c| c == b'=').count();
+            let n = quad[..4 - pad]
+                .iter()
+                .fold(0u32, |n, &c| (n << 6) | value(c))
+                << (6 * pad);
+            out.extend_from_slice(&n.to_be_bytes()[1..4 - pad]);
+        }
+        out
+    }
+
+    /// The SVG's `<image>` elements: (x, y, width, height) and the embedded PNG decoded as
+    /// (width, height, RGB pixels).
+    #[allow(clippy::type_complexity)] // reason: one test helper's tuple, named in its doc
+    fn embedded_images(svg: &str) -> Vec<((f64, f64, f64, f64), (u32, u32, Vec<u8>))> {
+        let mut out = Vec::new();
+        for chunk in svg.split("<image ").skip(1) {
+            let attrs = chunk.split("/>").next().unwrap();
+            let place = (
+                attr(attrs, "x"),
+                attr(attrs, "y"),
+                attr(attrs, "width"),
+                attr(attrs, "height"),
+            );
+            let href = attrs.split(" href=\"").nth(1).unwrap();
+            let data = href.split('"').next().unwrap();
+            let data = data
+                .strip_prefix("data:image/png;base64,")
+                .expect("a PNG data URI");
+            let bytes = unbase64(data);
+            let decoder = ::png::Decoder::new(std::io::Cursor::new(bytes));
+            let mut reader = decoder.read_info().unwrap();
+            let mut buffer = vec![0; reader.output_buffer_size()];
+            let info = reader.next_frame(&mut buffer).unwrap();
+            assert_eq!(info.color_type, ::png::ColorType::Rgb);
+            buffer.truncate(info.buffer_size());
+            out.push((place, (info.width, info.height, buffer)));
+        }
+        out
+    }
+
+    #[test]
+    fn base64_matches_the_rfc_4648_vectors() {
+        for (plain, coded) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foob", "Zm9vYg=="),
+            ("fooba", "Zm9vYmE="),
+            ("foobar", "Zm9vYmFy"),
+        ] {
+            let mut out = String::new();
+            base64_into(plain.as_bytes(), &mut out);
+            assert_eq!(out, coded, "{plain:?}");
+            assert_eq!(unbase64(coded), plain.as_bytes(), "{coded:?}");
+        }
+        let all: Vec<u8> = (0..=255).collect();
+        let mut out = String::new();
+        base64_into(&all, &mut out);
+        assert_eq!(unbase64(&out), all);
+    }
+
+    /// The SVG draws each image panel as one embedded PNG: one pixel per value in the gray of
+    /// that value on the panel's own scale, placed over the plotting rectangle, and the PNG
+    /// chart shows the same colour at the centre of every value's cell.
+    #[test]
+    fn each_svg_image_panel_is_one_embedded_png_of_its_values() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.png");
+        let a = Array2::from_shape_fn((64, 64), |(r, c)| {
+            ((r as f64 - 20.0).powi(2) + (c as f64 - 40.0).powi(2)).sqrt() - 7.5
+        });
+        let mut b = Array2::from_shape_fn((7, 11), |(r, c)| (3 * r) as f64 - c as f64);
+        b[[2, 3]] = f64::INFINITY;
+        b[[6, 0]] = f64::NAN;
+        let panels = [
+            Panel {
+                title: "image",
+                image: a.view(),
+                unit: "counts per pixel",
+            },
+            Panel {
+                title: "residual",
+                image: b.view(),
+                unit: "counts per pixel",
+            },
+        ];
+        write_panels(&path, &panels, 4).unwrap();
+        let svg = std::fs::read_to_string(svg_path(&path)).unwrap();
+        let images = embedded_images(&svg);
+        assert_eq!(images.len(), panels.len(), "one <image> per panel");
+        // Only the colour bars' steps and outlines remain as rectangles.
+        let rects = svg.matches("<rect").count();
+        assert!(rects < panels.len() * (64 + 8), "{rects} rectangles");
+        let (pw, ph, png) = decode(&path);
+        let mut right_of = 0.0;
+        for (p, ((x, y, w, h), (cols, rows, rgb))) in panels.iter().zip(&images) {
+            let (nr, nc) = p.image.dim();
+            assert_eq!((*rows as usize, *cols as usize), (nr, nc), "{}", p.title);
+            let finite = || p.image.iter().copied().filter(|v| v.is_finite());
+            let lo = finite().fold(f64::INFINITY, f64::min);
+            let hi = finite().fold(f64::NEG_INFINITY, f64::max);
+            // The image lies right of the previous panel, inside the picture.
+            assert!(*x > right_of && x + w <= f64::from(pw) && y + h <= f64::from(ph));
+            right_of = x + w;
+            for ((r, c), &v) in p.image.indexed_iter() {
+                let want = if v.is_finite() {
+                    let g = (255.0 * (v - lo) / (hi - lo)).round() as u8;
+                    [g, g, g]
+                } else {
+                    [220, 30, 30]
+                };
+                let i = 3 * (r * nc + c);
+                assert_eq!(rgb[i..i + 3], want, "{} value ({r}, {c}) = {v}", p.title);
+                let px = (x + (c as f64 + 0.5) * w / nc as f64) as usize;
+                let py = (y + (r as f64 + 0.5) * h / nr as f64) as usize;
+                let j = 3 * (py * pw as usize + px);
+                assert_eq!(png[j..j + 3], want, "{} PNG at ({px}, {py})", p.title);
+            }
+        }
+    }
+
     #[test]
     fn panels_have_titles_axes_and_colour_bars() {
         let dir = tempfile::tempdir().unwrap();
@@ -1285,10 +1587,19 @@ mod tests {
         // Per panel: column, row and colour-bar ticks, at least three each.
         let numeric = all.iter().filter(|t| t.2.parse::<f64>().is_ok()).count();
         assert!(numeric >= 2 * 3 * 3, "{numeric} tick labels");
-        // One rectangle per value (plus the bar's 64 steps), the NaN one red.
+        // Each image one embedded PNG with a pixel per value, the NaN one red; the bars'
+        // 64 steps each as rectangles.
+        let images = embedded_images(&svg);
+        assert_eq!(images.len(), 2, "one <image> per panel");
+        assert_eq!((images[0].1 .0, images[0].1 .1), (5, 4));
+        assert_eq!((images[1].1 .0, images[1].1 .1), (30, 24));
+        assert_eq!(
+            &images[1].1 .2[..3],
+            &[220, 30, 30],
+            "the NaN value drawn red"
+        );
         let rects = svg.matches("<rect").count();
-        assert!(rects > 20 + 720 + 2 * 64, "{rects} rectangles");
-        assert!(svg.contains("fill=\"#DC1E1E\""), "the NaN value drawn red");
+        assert!(rects > 2 * 64, "{rects} rectangles");
         let (w, h, rgb) = decode(&path);
         let side = |n: u32| (n * 8).max(160);
         assert_eq!(
