@@ -13,7 +13,7 @@ use allphotons_files::{folder, npy, IoError};
 use allphotons_recon::localize::omp::{nnls_localize, omp_localize, VoxelDictionary, VoxelGrid};
 use allphotons_recon::localize::synth::{render, FloorClutter, ReflectorClutter, Scene, Tag};
 use allphotons_recon::localize::{
-    localize, Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeError,
+    select, Background, Brightness, FloorPlane, HiddenVolume, Localization, LocalizeError,
     LocalizeOptions, NoiseModel, Normals, Reflector, Vec3, Wall,
 };
 use allphotons_recon::scatter::synth::{expected_counts, mask, poisson_draw, MaskShape, SynthSpec};
@@ -715,14 +715,44 @@ pub fn localize_case(
     seed: u64,
     started: std::time::Instant,
 ) -> CaseResult<Localized> {
+    localize_case_beside(case, method, max_tags, seed, started, |_| ()).map(|(l, ())| l)
+}
+
+/// [`localize_case`], and `beside` called with the model image as soon as it is known: for the
+/// parametric method on a second thread while the per-tag estimates (uncertainties and
+/// resolution figures, a few refits per tag) are computed, so that drawing the model costs
+/// no wall time of its own where a second core is free. Returns what `beside` returned.
+pub fn localize_case_beside<R: Send>(
+    case: &TagCase,
+    method: LocalizeMethod,
+    max_tags: usize,
+    seed: u64,
+    started: std::time::Instant,
+    beside: impl FnOnce(&[f64]) -> R + Send,
+) -> CaseResult<(Localized, R)> {
     match method {
         LocalizeMethod::Parametric => {
             let opts = options_for(case, max_tags, seed);
-            let r = localize(&case.wall, &case.image, &opts).map_err(CaseError::Localization)?;
-            Ok(Localized {
-                result: parametric_json(&r, started.elapsed().as_secs_f64()),
-                model: r.model_image.clone(),
-            })
+            let selected =
+                select(&case.wall, &case.image, &opts).map_err(CaseError::Localization)?;
+            let model = selected.model_image().to_vec();
+            let (r, beside) = std::thread::scope(|s| {
+                let drawn = s.spawn(|| beside(&model));
+                let r = selected.finish();
+                // A panic in `beside` is the caller's own; pass it on.
+                let drawn = drawn
+                    .join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+                (r, drawn)
+            });
+            let r = r.map_err(CaseError::Localization)?;
+            Ok((
+                Localized {
+                    result: parametric_json(&r, started.elapsed().as_secs_f64()),
+                    model,
+                },
+                beside,
+            ))
         }
         LocalizeMethod::Omp | LocalizeMethod::Nnls => {
             let grid = omp_grid(case);
@@ -765,7 +795,8 @@ pub fn localize_case(
                 "background": { "model": "constant", "coefficients": r.background_coefficients },
                 "wall_time_s": started.elapsed().as_secs_f64(),
             });
-            Ok(Localized { result, model })
+            let beside = beside(&model);
+            Ok((Localized { result, model }, beside))
         }
     }
 }

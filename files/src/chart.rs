@@ -11,7 +11,9 @@
 //! least three labelled per axis, decades and their 2 and 5 multiples on log axes), a legend
 //! in a strip to the right of the plotting area (so it never covers data), and one marker
 //! shape per series: later series get larger open shapes, so series whose points coincide
-//! both show. Images are drawn with row 0 at the top, as NumPy shows them.
+//! both show. Images are drawn with row 0 at the top, as NumPy shows them: in the PNG as a
+//! rectangle per value, in the SVG as one embedded PNG of a pixel per value scaled over the
+//! same rectangle without smoothing (axes, ticks, titles and colour bar stay vector elements).
 
 use std::fmt::Write as _;
 use std::fs::File;

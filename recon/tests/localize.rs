@@ -632,8 +632,29 @@ fn public_types_are_send_and_sync() {
     check::<TagModel>();
     check::<LocalizeOptions>();
     check::<allphotons_recon::localize::Localization>();
+    check::<allphotons_recon::localize::Selected<'static>>();
     check::<VoxelDictionary>();
     check::<LocalizeError>();
+}
+
+/// `localize` is `select` then `finish`: the selected model's image is the result's, before
+/// its per-tag estimates are computed, and finishing gives the same result.
+#[test]
+fn select_then_finish_is_localize() {
+    let w = wall(16);
+    let opts = LocalizeOptions::new(volume());
+    let mut rng = StdRng::seed_from_u64(5);
+    for k in 1..=2 {
+        let truth = random_scene(k, &mut rng);
+        let (mean, _, _) = scene_at_budget(&w, &truth, 0.01, None, 1e6);
+        let y = poisson(&mean, &mut rng);
+        let whole = localize(&w, &y, &opts).unwrap();
+        let selected = allphotons_recon::localize::select(&w, &y, &opts).unwrap();
+        assert_eq!(selected.model_image(), whole.model_image.as_slice());
+        let finished = selected.finish().unwrap();
+        assert_eq!(finished, whole, "K = {k}");
+        assert!(finished.tags.iter().all(|t| t.unresolved_within.is_some()));
+    }
 }
 
 /// Images of 48 x 48 pixels or more run their multi-starts on the 2x2-binned image; the

@@ -15,7 +15,7 @@ use clap::{Args, ValueEnum};
 use ndarray::Array2;
 
 use allphotons_engine::cases::{
-    load_case, localize_case, LocalizeMethod, Localized, SynthTags, TagCase,
+    load_case, localize_case_beside, LocalizeMethod, Localized, SynthTags, TagCase,
 };
 use allphotons_files::chart::{self, Panel};
 
@@ -119,7 +119,12 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
         Method::Omp => LocalizeMethod::Omp,
         Method::Nnls => LocalizeMethod::Nnls,
     };
-    let Localized { result, model } = localize_case(&case, method, a.max_tags, a.seed, t0)?;
+    // The charts are drawn beside the per-tag estimates, once the model image is known.
+    let (Localized { result, .. }, drawn) =
+        localize_case_beside(&case, method, a.max_tags, a.seed, t0, |model| {
+            write_png(&a.out, &case, model)
+        })?;
+    drawn?;
     let mut result = result;
     let mut provenance = allphotons_files::provenance::Provenance::capture();
     for file in &case.files {
@@ -129,7 +134,6 @@ pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(&result)?;
     let path = a.out.join("result.json");
     std::fs::write(&path, &text).with_context(|| format!("{}: cannot write", path.display()))?;
-    write_png(&a.out, &case, &model)?;
     if a.json {
         println!("{text}");
     } else {

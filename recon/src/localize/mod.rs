@@ -42,8 +42,8 @@ pub use model::{
     Vec3, Wall,
 };
 pub use order::{
-    fisher_information, localize, ConfidenceIssue, Localization, LocalizeOptions, OrderCandidate,
-    ReflectorAlbedo, TagEstimate,
+    fisher_information, localize, select, ConfidenceIssue, Localization, LocalizeOptions,
+    OrderCandidate, ReflectorAlbedo, Selected, TagEstimate,
 };
 pub use room::{LearnedReflector, RoomSide};
 

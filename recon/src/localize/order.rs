@@ -345,6 +345,35 @@ pub fn localize(
     image: &[f64],
     options: &LocalizeOptions,
 ) -> Result<Localization, LocalizeError> {
+    select(wall, image, options)?.finish()
+}
+
+/// The model [`select`] chose, before its per-tag estimates: its model image is known, the
+/// uncertainties, resolution figures and confidence flags are what [`Selected::finish`]
+/// computes (a few refits per tag). Split so that a caller can use the model image, for
+/// example to draw it, while the estimates are computed.
+#[derive(Debug)]
+pub struct Selected<'a> {
+    wall: &'a Wall,
+    image: &'a [f64],
+    options: &'a LocalizeOptions,
+    all_reflectors: Vec<Reflector>,
+    model: TagModel,
+    fit: Fit,
+    known: bool,
+    learned_reflectors: Vec<LearnedReflector>,
+    candidates: Vec<OrderCandidate>,
+    fits: usize,
+    iterations: usize,
+}
+
+/// The first step of [`localize`]: tries K = 1..=`max_tags` with every background and
+/// chooses the model with the smallest criterion; [`Selected::finish`] gives its tags.
+pub fn select<'a>(
+    wall: &'a Wall,
+    image: &'a [f64],
+    options: &'a LocalizeOptions,
+) -> Result<Selected<'a>, LocalizeError> {
     check_image(wall, image, options.noise)?;
     options.volume.validate(wall)?;
     if !(1..=10).contains(&options.max_tags) {
@@ -682,38 +711,77 @@ pub fn localize(
             .collect()
     };
     let Scored { model, fit, .. } = best;
-    let tags = tag_estimates(wall, image, &model, &fit, options)?;
-    let mut order: Vec<usize> = (0..tags.len()).collect();
-    order.sort_by(|&a, &b| tags[b].intensity.total_cmp(&tags[a].intensity));
-    let tags = order.into_iter().map(|i| tags[i].clone()).collect();
-    Ok(Localization {
-        tags,
-        background: model.background(),
-        background_coefficients: model.background_coefficients(&fit.theta).to_vec(),
-        spot_efficiency: match model.brightness() {
-            Brightness::LaserSpot { .. } => Some(fit.theta[3 * model.k()]),
-            _ => None,
-        },
-        floor_albedo: options
-            .floor
-            .and(model.floor_offset())
-            .filter(|_| known)
-            .map(|f| fit.theta[f]),
-        reflector_albedos: all_reflectors
-            .iter()
-            .enumerate()
-            .map(|(i, r)| ReflectorAlbedo {
-                name: r.name.clone(),
-                albedo: known.then(|| model.albedos(&fit.theta)[i]),
-            })
-            .collect(),
+    Ok(Selected {
+        wall,
+        image,
+        options,
+        all_reflectors,
+        model,
+        fit,
+        known,
         learned_reflectors,
         candidates,
-        noise: options.noise,
-        model_image: fit.mu.clone(),
         fits: search.fits + seeder.fits,
         iterations: search.iterations + seeder.iterations,
     })
+}
+
+impl Selected<'_> {
+    /// The chosen model's image (expected counts per pixel), as
+    /// [`Localization::model_image`] will hold it.
+    pub fn model_image(&self) -> &[f64] {
+        &self.fit.mu
+    }
+
+    /// The second step of [`localize`]: the chosen model's tags with their uncertainties,
+    /// resolution figures and confidence flags, brightest first.
+    pub fn finish(self) -> Result<Localization, LocalizeError> {
+        let Selected {
+            wall,
+            image,
+            options,
+            all_reflectors,
+            model,
+            fit,
+            known,
+            learned_reflectors,
+            candidates,
+            fits,
+            iterations,
+        } = self;
+        let tags = tag_estimates(wall, image, &model, &fit, options)?;
+        let mut order: Vec<usize> = (0..tags.len()).collect();
+        order.sort_by(|&a, &b| tags[b].intensity.total_cmp(&tags[a].intensity));
+        let tags = order.into_iter().map(|i| tags[i].clone()).collect();
+        Ok(Localization {
+            tags,
+            background: model.background(),
+            background_coefficients: model.background_coefficients(&fit.theta).to_vec(),
+            spot_efficiency: match model.brightness() {
+                Brightness::LaserSpot { .. } => Some(fit.theta[3 * model.k()]),
+                _ => None,
+            },
+            floor_albedo: options
+                .floor
+                .and(model.floor_offset())
+                .filter(|_| known)
+                .map(|f| fit.theta[f]),
+            reflector_albedos: all_reflectors
+                .iter()
+                .enumerate()
+                .map(|(i, r)| ReflectorAlbedo {
+                    name: r.name.clone(),
+                    albedo: known.then(|| model.albedos(&fit.theta)[i]),
+                })
+                .collect(),
+            learned_reflectors,
+            candidates,
+            noise: options.noise,
+            model_image: fit.mu,
+            fits,
+            iterations,
+        })
+    }
 }
 
 /// A polished fit with its criterion.
