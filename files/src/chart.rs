@@ -607,7 +607,7 @@ impl Drawing for Panels<'_, '_> {
 
     /// Each panel's image as one embedded PNG (one pixel per value, scaled without smoothing
     /// to the plotting rectangle), where the bitmap draws one rectangle per value: the same
-    /// picture at a 16th of the SVG's size for 64 x 64 values.
+    /// picture in about a 14th of the SVG for three 64 x 64 panels (77 kB against 1.1 MB).
     fn svg_images(&self, out: &Self::Out) -> Result<String, String> {
         let mut text = String::new();
         for (raster, &(x0, y0, x1, y1)) in self.rasters.iter().zip(out) {
