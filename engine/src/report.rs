@@ -598,6 +598,9 @@ pub fn result_document(
         "model_bias_test": describe_misfit_test(&rec.misfit_test),
         "recrossing_test": rec.recrossing_test.as_ref().map(describe_recrossing_test),
         "sheet_contrast": rec.sheet_contrast,
+        // The file of a mask held in place of the target (`recon --known-mask`; the writer of
+        // the result folder names it), `null` where the target was reconstructed.
+        "known_mask": null,
         "wall_time_s": wall,
         "mu_a_estimates_per_mm": {
             "naive_slope": rec.mu_a_naive,
@@ -728,8 +731,9 @@ fn write_outputs(
         provenance.add_input(path)?;
     }
     let mut result = result_document(m, &f, &export_reasons, &provenance, &RESULT_FILES)?;
-    // held in place of the target: the fit reconstructed the medium only
-    result["known_mask"] = json!(known_mask.map(|p| p.display().to_string()));
+    if let Some(path) = known_mask {
+        result["known_mask"] = json!(path.display().to_string());
+    }
     let text = serde_json::to_string_pretty(&result)?;
     std::fs::write(out.join("result.json"), text + "\n").map_err(|error| ReportError::Write {
         path: out.join("result.json"),
