@@ -652,17 +652,17 @@ pub fn reconstruct(
         history.push(mu_s);
         iterations.push(fit.iterations);
         let last = settled || round + 1 == rounds;
-        // a data-driven rule searches its scale in the first and the last round and keeps it
-        // in between (T changes little there)
-        let round_settings = match choice {
-            Some(c) if settings.weights.from_data() && !last => Settings {
-                weights: settings.weights.at_scale(c.scale),
-                ..settings.clone()
-            },
-            _ => settings.clone(),
-        };
         // a known mask is held: only the medium is fitted
         if !known {
+            // a data-driven rule searches its scale in the first and the last round and keeps
+            // it in between (T changes little there)
+            let round_settings = match choice {
+                Some(c) if settings.weights.from_data() && !last => Settings {
+                    weights: settings.weights.at_scale(c.scale),
+                    ..settings.clone()
+                },
+                _ => settings.clone(),
+            };
             let (nt, st, c) = update_target(
                 forward,
                 b,
