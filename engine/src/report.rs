@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use allphotons_config::MaskOutsideFov;
 use allphotons_files::chart::{self, Axis, Chart, Marker, Panel, Series};
 use allphotons_files::provenance::Provenance;
 use allphotons_files::{folder, npy, IoError};
@@ -262,27 +263,28 @@ fn with_known_mask(
 
 /// The candidates of `--model auto`, in the order of the physics they leave out: the full
 /// slab (exact without a mask; light crosses a mask once), then with a floor; the perforated
-/// sheet (every crossing of the mask counted, solved exactly), then with a floor; last the
+/// sheet (every crossing of the mask counted, solved exactly), then with a floor, zero-padded
+/// where scene.toml says the mask is opaque beyond the field (`outside_opaque`: periodic, the
+/// mask would repeat there, and light would come back round through its clear parts); last the
 /// thesis model zero-padded, whose half slabs absorb every photon that returns to the mask
 /// plane and which does not reduce to the full slab for a clear mask (mu_s' 15 % low on the
 /// clear Monte Carlo slab): kept only where nothing better passes.
-pub fn auto_candidates(base: &ReconModel) -> Vec<(ReconModel, Background)> {
+pub fn auto_candidates(base: &ReconModel, outside_opaque: bool) -> Vec<(ReconModel, Background)> {
     let with = |model: ModelKind, lateral: Lateral| ReconModel {
         model,
         lateral,
         ..*base
     };
+    let sheet = if outside_opaque {
+        Lateral::ZeroPadded
+    } else {
+        base.lateral
+    };
     vec![
         (with(ModelKind::FullSlab, base.lateral), Background::Off),
         (with(ModelKind::FullSlab, base.lateral), Background::Uniform),
-        (
-            with(ModelKind::PerforatedSheet, base.lateral),
-            Background::Off,
-        ),
-        (
-            with(ModelKind::PerforatedSheet, base.lateral),
-            Background::Uniform,
-        ),
+        (with(ModelKind::PerforatedSheet, sheet), Background::Off),
+        (with(ModelKind::PerforatedSheet, sheet), Background::Uniform),
         (
             with(ModelKind::Thesis, Lateral::ZeroPadded),
             Background::Off,
@@ -327,7 +329,8 @@ pub fn fit_measurement_auto(
 ) -> ReportResult<Fitted> {
     let mut tried = Vec::new();
     let mut fits = Vec::new();
-    for (model, background) in auto_candidates(base) {
+    let outside_opaque = m.scene.medium.mask_outside_fov != MaskOutsideFov::Clear;
+    for (model, background) in auto_candidates(base, outside_opaque) {
         let s = Settings {
             background,
             ..settings.clone()

@@ -11,10 +11,12 @@ pub mod optics;
 
 pub use kernel::{Grad3, SlabGreen, SourceDepth};
 pub use optics::{boundary_factor_a, ImageTerms, KernelKind, Optics, C0_MM_PER_PS};
+mod black_sheet;
 pub mod fft2;
 pub mod grid;
 pub mod model;
 pub mod sheet;
+
 pub mod transfer;
 
 pub use grid::{Grid, Irf, Lateral, Outside};

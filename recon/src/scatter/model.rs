@@ -35,8 +35,8 @@ use super::grid::{Grid, Lateral, Outside};
 use super::illum::{self, IllumPieces, Illumination};
 use super::kernel::{Grad3, SlabGreen, SourceDepth};
 use super::optics::{ImageTerms, KernelKind, Optics};
-use super::sheet;
 use super::transfer::{Component, Need, SampledKernel, Spectrum, TimeFft};
+use super::{black_sheet, sheet};
 
 /// Which forward model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -203,12 +203,15 @@ impl Forward {
     /// What the first-order perforated sheet misses at the mask `t` and (mu_a, mu_s'), for
     /// defect correction (the solvers apply the cheap first-order operator to data corrected by
     /// the exact model's defect, recomputed each round: Stetter, "The defect correction
-    /// principle and discretization methods", Numer. Math. 29, 425-443, 1978): the
-    /// exactly solved sheet ([`sheet::exact_exit_flux`]) less the first-order model, each
-    /// taken relative to the uniform mean sheet that the first-order model is exact for,
-    /// `N(z) - N(Tm) - (u(T) - u(Tm))`, so that it vanishes for every uniform sheet (T = 1 and
-    /// T = 0 included) by construction and is second order in `T - Tm`. `[t][y][x]`, before the
-    /// amplitude. `None` unless this is the perforated-sheet model under a plane wave.
+    /// principle and discretization methods", Numer. Math. 29, 425-443, 1978): the exactly
+    /// solved black sheet ([`black_sheet::exit_flux`], each face of the opaque parts a black
+    /// surface), its clear sheet's discretisation divided out per bin
+    /// ([`black_sheet::clear_ratio`]), less the first-order model, so that the corrected model
+    /// at `t` is the black sheet's. It vanishes at T = 1 (both the full slab, to rounding) and
+    /// at T = 0 (both dark). A grey uniform sheet is not the same in the two: the first-order
+    /// law's grey is a sink proportional to the plane's fluence, the black sheet's passes that
+    /// fraction of the partial currents. `[t][y][x]`, before the amplitude. `None` unless this
+    /// is the perforated-sheet model under a plane wave.
     pub fn sheet_defect(&self, mu_a: f64, mu_s_prime: f64, t: &[f64]) -> Option<Vec<f64>> {
         if self.scene.model != ModelKind::PerforatedSheet
             || self.scene.illumination != Illumination::Uniform
@@ -218,30 +221,26 @@ impl Forward {
         let g = &self.scene.grid;
         let o = self.optics(mu_a, mu_s_prime);
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
-        let tm = self.sheet_reference();
         let z = self.source_image(t);
-        let uniform = vec![tm; z.len()];
-        let exact = |z: &[f64]| {
-            sheet::exact_exit_flux(g, &self.time, &self.fft2, o, d1, d2, self.t_end(), z, true)
-        };
+        let exact = black_sheet::exit_flux(g, &self.time, &self.fft2, o, d1, d2, self.t_end(), &z);
+        let ratio = black_sheet::clear_ratio(g, &self.time, o, d1, d2, self.t_end());
         let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
-        let first = |z: &[f64]| {
-            let npix = g.pixels();
-            let mut out = vec![0.0; npix * g.nt];
-            self.apply_lateral(&p, Component::Value, z, &mut out);
-            if let Some(base) = &p.base {
-                for (tb, b) in base.iter().enumerate() {
-                    out[tb * npix..(tb + 1) * npix]
-                        .iter_mut()
-                        .for_each(|o| *o += b.v);
-                }
+        let npix = g.pixels();
+        let mut first = vec![0.0; npix * g.nt];
+        self.apply_lateral(&p, Component::Value, &z, &mut first);
+        if let Some(base) = &p.base {
+            for (tb, b) in base.iter().enumerate() {
+                first[tb * npix..(tb + 1) * npix]
+                    .iter_mut()
+                    .for_each(|o| *o += b.v);
             }
-            out
-        };
-        let (n_t, n_m, f_t, f_m) = (exact(&z), exact(&uniform), first(&z), first(&uniform));
+        }
         Some(
-            (0..n_t.len())
-                .map(|i| n_t[i] - n_m[i] - (f_t[i] - f_m[i]))
+            exact
+                .iter()
+                .zip(&first)
+                .enumerate()
+                .map(|(i, (n, f))| n * ratio[i / npix] - f)
                 .collect(),
         )
     }
