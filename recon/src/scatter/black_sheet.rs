@@ -51,6 +51,7 @@ use super::fft2::Fft2;
 use super::grid::Grid;
 use super::kernel::{Grad3, SlabGreen, SourceDepth, IMAGE_TOLERANCE};
 use super::optics::Optics;
+use super::sheet::dot;
 use super::transfer::{axis_spectra, TimeFft};
 use rustfft::num_complex::Complex64;
 
@@ -235,59 +236,166 @@ fn kernels(grid: &Grid, o: &Optics, d1: f64, d2: f64, t_end: f64) -> Kernels {
     }
 }
 
-/// Dense LU with partial pivoting of the row-major `n x n` matrix `a`, in place; the pivots.
-fn lu(a: &mut [f64], n: usize) -> Vec<usize> {
-    let mut piv: Vec<usize> = (0..n).collect();
-    for k in 0..n {
-        let p = (k..n)
-            .max_by(|&i, &j| a[i * n + k].abs().total_cmp(&a[j * n + k].abs()))
-            .unwrap_or(k);
-        if p != k {
-            for j in 0..n {
-                a.swap(k * n + j, p * n + j);
+/// The zero-lag system of one time step, `M x = rhs` with the currents of the pixels that pass
+/// light interleaved (`x[2r]` = a, `x[2r + 1]` = b of the r-th such pixel in row-major order),
+/// factored once per solve of the sheet by LU with partial pivoting: banded where the pixels'
+/// coupling (the zero-lag kernels, truncated where they fall below 1e-13 of their centre) keeps
+/// to a band (a zero-padded domain whose sheet is opaque beyond the field), dense otherwise.
+/// The system is not diagonally dominant (at high lateral frequencies its two laws nearly
+/// coincide), hence the pivoting.
+struct StepSystem {
+    n: usize,
+    /// Lower bandwidth (`n - 1` when dense); the factor's upper bandwidth is twice it.
+    kl: usize,
+    /// Rows of `U`, each its columns `i - kl ..= i + 2 kl` (clipped to `0..n` by the loops).
+    u: Vec<f64>,
+    /// Multipliers of `L`, `kl` per row.
+    l: Vec<f64>,
+    piv: Vec<usize>,
+}
+
+impl StepSystem {
+    fn width(&self) -> usize {
+        3 * self.kl + 1
+    }
+
+    fn at(&mut self, i: usize, j: usize) -> &mut f64 {
+        let w = self.width();
+        &mut self.u[i * w + j + self.kl - i]
+    }
+
+    fn get(&self, i: usize, j: usize) -> f64 {
+        self.u[i * self.width() + j + self.kl - i]
+    }
+
+    /// Builds and factors the system for the transmissions `tz` of the pixels `active`, with
+    /// the zero-lag kernels `cl`, `cu` (real space, `ly x lx` periodic offsets).
+    fn new(active: &[usize], tz: &[f64], cl: &[f64], cu: &[f64], (ly, lx): (usize, usize)) -> Self {
+        let peak = cl.iter().chain(cu).fold(0.0f64, |m, v| m.max(v.abs()));
+        let wrap = |d: usize, n: usize| d.min(n - d);
+        let (mut ry, mut rx) = (0, 0);
+        for (o, (a, b)) in cl.iter().zip(cu).enumerate() {
+            if a.abs().max(b.abs()) > 1e-13 * peak {
+                ry = ry.max(wrap(o / lx, ly));
+                rx = rx.max(wrap(o % lx, lx));
             }
-            piv.swap(k, p);
         }
-        let d = a[k * n + k];
-        if d == 0.0 {
-            continue;
+        let mut rank = vec![usize::MAX; ly * lx];
+        for (r, &i) in active.iter().enumerate() {
+            rank[i] = r;
         }
-        let (top, bottom) = a.split_at_mut((k + 1) * n);
-        let rk = &top[k * n + k + 1..k * n + n];
-        for row in bottom.chunks_exact_mut(n) {
-            let f = row[k] / d;
-            row[k] = f;
-            if f != 0.0 {
-                for (x, y) in row[k + 1..].iter_mut().zip(rk) {
-                    *x -= f * y;
+        let (ry, rx) = (ry.min(ly / 2) as isize, rx.min(lx / 2) as isize);
+        // the coupled pairs: (row rank, column rank, offset of the kernels)
+        let mut pairs = Vec::new();
+        for (r, &i) in active.iter().enumerate() {
+            let (yi, xi) = ((i / lx) as isize, (i % lx) as isize);
+            for dy in -ry..=ry {
+                for dx in -rx..=rx {
+                    let y = (yi + dy).rem_euclid(ly as isize) as usize;
+                    let x = (xi + dx).rem_euclid(lx as isize) as usize;
+                    let c = rank[y * lx + x];
+                    if c != usize::MAX {
+                        let off = ((yi as usize + ly - y) % ly) * lx + (xi as usize + lx - x) % lx;
+                        pairs.push((r, c, off));
+                    }
+                }
+            }
+        }
+        let n = 2 * active.len();
+        let spread = pairs
+            .iter()
+            .map(|&(r, c, _)| r.abs_diff(c))
+            .max()
+            .unwrap_or(0);
+        let band = 2 * spread + 1;
+        // banded LU costs about n kl (2 kl) operations, dense n^3 / 3
+        let kl = if (n as f64) * 2.0 * (band as f64).powi(2) < (n as f64).powi(3) / 3.0 {
+            band.min(n.saturating_sub(1))
+        } else {
+            n.saturating_sub(1)
+        };
+        let mut sys = StepSystem {
+            n,
+            kl,
+            u: vec![0.0; n * (3 * kl + 1)],
+            l: vec![0.0; n * kl],
+            piv: vec![0; n],
+        };
+        // row 2r: b's law, T (a - C_L a) + b = T (beam/2 + history); row 2r + 1: a's law,
+        // a + T (b - C_U b) = T history
+        for &(r, c, off) in &pairs {
+            let t = tz[active[r]];
+            *sys.at(2 * r, 2 * c) -= t * cl[off];
+            *sys.at(2 * r + 1, 2 * c + 1) -= t * cu[off];
+        }
+        for (r, &i) in active.iter().enumerate() {
+            let t = tz[i];
+            *sys.at(2 * r, 2 * r) += t;
+            *sys.at(2 * r, 2 * r + 1) += 1.0;
+            *sys.at(2 * r + 1, 2 * r) += 1.0;
+            *sys.at(2 * r + 1, 2 * r + 1) += t;
+        }
+        sys.factor();
+        sys
+    }
+
+    fn factor(&mut self) {
+        let (n, kl) = (self.n, self.kl);
+        for k in 0..n {
+            let last = (k + kl).min(n - 1);
+            let p = (k..=last)
+                .max_by(|&i, &j| self.get(i, k).abs().total_cmp(&self.get(j, k).abs()))
+                .unwrap_or(k);
+            self.piv[k] = p;
+            let right = (k + 2 * kl).min(n - 1);
+            if p != k {
+                for j in k..=right {
+                    let (a, b) = (self.get(k, j), self.get(p, j));
+                    *self.at(k, j) = b;
+                    *self.at(p, j) = a;
+                }
+            }
+            let d = self.get(k, k);
+            if d == 0.0 {
+                continue;
+            }
+            let w = self.width();
+            for i in k + 1..=last {
+                let f = self.get(i, k) / d;
+                self.l[k * kl + i - k - 1] = f;
+                if f != 0.0 {
+                    // row i's columns k + 1 ..= right, from row k's
+                    let (top, bottom) = self.u.split_at_mut(i * w);
+                    let src = &top[k * w + kl + 1..k * w + kl + 1 + (right - k)];
+                    let dst = &mut bottom[k + 1 + kl - i..k + 1 + kl - i + (right - k)];
+                    for (x, y) in dst.iter_mut().zip(src) {
+                        *x -= f * y;
+                    }
                 }
             }
         }
     }
-    piv
-}
 
-/// Solves `A x = b` with [`lu`]'s factors.
-fn lu_solve(a: &[f64], piv: &[usize], n: usize, b: &[f64]) -> Vec<f64> {
-    let mut x: Vec<f64> = piv.iter().map(|&p| b[p]).collect();
-    for i in 0..n {
-        let s: f64 = a[i * n..i * n + i]
-            .iter()
-            .zip(&x[..i])
-            .map(|(p, q)| p * q)
-            .sum();
-        x[i] -= s;
+    fn solve(&self, b: &mut [f64]) {
+        let (n, kl) = (self.n, self.kl);
+        for k in 0..n {
+            b.swap(k, self.piv[k]);
+            let bk = b[k];
+            let last = (k + kl).min(n - 1);
+            let l = &self.l[k * kl..k * kl + last - k];
+            for (x, f) in b[k + 1..=last].iter_mut().zip(l) {
+                *x -= f * bk;
+            }
+        }
+        let w = self.width();
+        for i in (0..n).rev() {
+            let right = (i + 2 * kl).min(n - 1);
+            let row = &self.u[i * w + kl + 1..i * w + kl + 1 + (right - i)];
+            let s = dot(row, &b[i + 1..=right]);
+            let d = self.get(i, i);
+            b[i] = if d != 0.0 { (b[i] - s) / d } else { 0.0 };
+        }
     }
-    for i in (0..n).rev() {
-        let s: f64 = a[i * n + i + 1..i * n + n]
-            .iter()
-            .zip(&x[i + 1..])
-            .map(|(p, q)| p * q)
-            .sum();
-        let d = a[i * n + i];
-        x[i] = if d != 0.0 { (x[i] - s) / d } else { 0.0 };
-    }
-    x
 }
 
 /// The exit flux per bin over the field of view (`[t][y][x]`, before the source amplitude) of
@@ -347,27 +455,7 @@ pub(crate) fn exit_flux(
         buf.iter().map(|c| c.re).collect()
     };
     let (cl, cu) = (real_kernel(&wl[..nl]), real_kernel(&wu[..nl]));
-    let offset = |i: usize, j: usize| {
-        let (yi, xi, yj, xj) = (i / lx, i % lx, j / lx, j % lx);
-        ((yi + ly - yj) % ly) * lx + (xi + lx - xj) % lx
-    };
-    // unknowns: a on the active pixels, then b; rows: b's law, then a's law, with the
-    // zero-lag terms on the left
-    let n2 = 2 * na;
-    let mut m = vec![0.0; n2 * n2];
-    for (r, &i) in active.iter().enumerate() {
-        let t = tz[i];
-        for (c, &j) in active.iter().enumerate() {
-            let l = offset(i, j);
-            m[r * n2 + c] = -t * cl[l];
-            m[(na + r) * n2 + na + c] = -t * cu[l];
-        }
-        m[r * n2 + r] += t;
-        m[r * n2 + na + r] += 1.0;
-        m[(na + r) * n2 + r] += 1.0;
-        m[(na + r) * n2 + na + r] += t;
-    }
-    let piv = lu(&mut m, n2);
+    let system = StepSystem::new(&active, &tz, &cl, &cu, (ly, lx));
     // histories are Hermitian (real currents, real even symbols): summed on rows 0..=ly/2
     let half = (ly / 2 + 1) * lx;
     let mirror = |h: &mut [Complex64]| {
@@ -402,16 +490,16 @@ pub(crate) fn exit_flux(
         if na > 0 {
             fft2.inverse(&mut hl, &mut tmp);
             fft2.inverse(&mut hu, &mut tmp);
-            let mut rhs = vec![0.0; n2];
+            let mut x = vec![0.0; 2 * na];
             for (r, &i) in active.iter().enumerate() {
-                rhs[r] = tz[i] * (0.5 * k.beam[n] + hl[i].re);
-                rhs[na + r] = tz[i] * hu[i].re;
+                x[2 * r] = tz[i] * (0.5 * k.beam[n] + hl[i].re);
+                x[2 * r + 1] = tz[i] * hu[i].re;
             }
-            let x = lu_solve(&m, &piv, n2, &rhs);
-            for (dest, part) in [(&mut a_hat, &x[..na]), (&mut b_hat, &x[na..])] {
+            system.solve(&mut x);
+            for (dest, part) in [(&mut a_hat, 0), (&mut b_hat, 1)] {
                 buf.iter_mut().for_each(|v| *v = zero);
                 for (r, &i) in active.iter().enumerate() {
-                    buf[i] = Complex64::new(part[r], 0.0);
+                    buf[i] = Complex64::new(x[2 * r + part], 0.0);
                 }
                 fft2.forward(&mut buf, &mut tmp);
                 dest[n * nl..(n + 1) * nl].copy_from_slice(&buf);

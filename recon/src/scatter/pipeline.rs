@@ -9,6 +9,7 @@ use super::estimate::{
     evidence_sigma, fit_medium_lm_with_floor, fit_mu_s_rmsprop_with_floor, late_slope,
     linear_sigmas, mu_a_model_corrected, pixel_sum, varpro, Lm, MediumFit, RmsProp, SlopeFit,
 };
+use super::grid::{Lateral, Outside};
 use super::metrics::normalise;
 use super::misfit::{misfit_test, MisfitTest};
 use super::model::{Forward, ModelKind};
@@ -62,6 +63,15 @@ pub enum RecError {
         /// The value.
         value: f64,
     },
+    /// The exactly solved sheet on a zero-padded domain with the sheet clear beyond the field:
+    /// every pixel of the domain passes light and couples to its neighbours across the
+    /// domain's edges, a system per time step too large to factor.
+    #[error(
+        "the exactly solved perforated sheet, zero-padded, needs the mask opaque beyond the field \
+         (scene.toml's medium.mask_outside_fov = \"opaque\"); clear beyond it, use periodic \
+         lateral convolutions"
+    )]
+    ExactSheetClearOutside,
 }
 
 /// Which solver estimates mu_s'.
@@ -546,6 +556,13 @@ pub fn reconstruct(
     settings: &Settings,
 ) -> Result<Reconstruction, RecError> {
     let photons = check_histogram(forward, b)?;
+    if settings.exact_sheet
+        && forward.scene.model == ModelKind::PerforatedSheet
+        && forward.grid().lateral == Lateral::ZeroPadded
+        && forward.scene.outside == Outside::Clear
+    {
+        return Err(RecError::ExactSheetClearOutside);
+    }
     let g = forward.grid().clone();
     let npix = g.pixels();
     let mut low = Vec::new();

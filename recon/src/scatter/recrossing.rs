@@ -35,6 +35,7 @@
 //! the shipped masked cases the full slab's mu_a moves by 50-150 %, far beyond it.
 
 use super::estimate::{fit_medium_lm_with_floor, Lm, SlopeFit};
+use super::grid::{Lateral, Outside};
 use super::misfit::normal_upper_quantile;
 use super::model::{Forward, ModelKind, SlabScene};
 use super::pipeline::{fraction_clear, mu_a_estimates, MuAMode};
@@ -125,10 +126,16 @@ pub fn recrossing_test(
     if forward.scene.model == ModelKind::PerforatedSheet {
         return None;
     }
-    let sheet = Forward::new(SlabScene {
+    let mut scene = SlabScene {
         model: ModelKind::PerforatedSheet,
         ..forward.scene.clone()
-    });
+    };
+    // the exact sheet zero-padded needs the sheet opaque beyond the field (a clear one couples
+    // the whole domain, `RecError::ExactSheetClearOutside`): clear beyond it, periodic
+    if scene.grid.lateral == Lateral::ZeroPadded && scene.outside == Outside::Clear {
+        scene.grid.lateral = Lateral::Periodic;
+    }
+    let sheet = Forward::new(scene);
     let ts = fraction_clear(t)?;
     let g = forward.grid();
     let resolved = smoothed(

@@ -122,7 +122,7 @@ impl Columns {
 }
 
 /// `sum_j a_j b_j` over the common length, in eight independent partial sums.
-fn dot(a: &[f64], b: &[f64]) -> f64 {
+pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0.0; 8];
