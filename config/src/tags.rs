@@ -15,7 +15,8 @@
 //! laser_spot_m = [0.0, 0.0, 0.0]   # optional: tag brightness follows the spot distance
 //! subpixel = 2
 //! learned_reflectors = 2       # optional: floor, ceiling or side walls nobody described,
-//!                              # learned from the image (pose and albedo; 0 = off, the default)
+//!                              # learned from the image (pose and albedo); 0 = off; unset with
+//!                              # no reflector described: the room gate decides (the default)
 //! [localize.floor]             # optional: a floor or side wall whose second bounce may light
 //! centre_m = [0.0, -0.35, 0.5] # the wall; the fit tries it and keeps it only if the image
 //! normal = [0, 1, 0]           # supports it (same criterion as the number of tags)
@@ -98,8 +99,10 @@ pub struct LocalizeFile {
     /// Footprint points per pixel axis, 1..=4.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub subpixel: Option<usize>,
-    /// Most reflectors of unknown pose the fit may learn (0 to 4; 0, the default, turns the room
-    /// search off).
+    /// Most reflectors of unknown pose the fit may learn (0 to 4; 0 turns the room search off).
+    /// Unset, with no reflector described (`[localize.floor]`, `[[localize.reflector]]`), a
+    /// cheap screen of the image, the room gate, decides whether the search runs (with up to
+    /// two planes); unset beside described reflectors, it does not run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learned_reflectors: Option<usize>,
     /// `[localize.floor]`: a floor (or side wall) of known geometry.

@@ -560,8 +560,13 @@ pub fn options_for(case: &TagCase, max_tags: usize, seed: u64) -> LocalizeOption
     if let Some(s) = case.scene.subpixel {
         o.subpixel = s;
     }
-    if let Some(n) = case.scene.learned_reflectors {
-        o.learned_reflectors = n;
+    // The room search: as asked for, or, where scene.toml neither asks nor describes a
+    // reflector, as the room gate decides.
+    match case.scene.learned_reflectors {
+        Some(n) => o.learned_reflectors = n,
+        None => {
+            o.room_gate = case.scene.floor.is_none() && case.scene.reflectors.is_empty();
+        }
     }
     o.floor = case.scene.floor.map(|f| FloorPlane {
         centre: f.centre_m,
@@ -647,6 +652,18 @@ pub fn parametric_json(r: &Localization, wall_time_s: f64) -> serde_json::Value 
             "centre_m": l.reflector.centre, "normal": l.reflector.normal,
             "half_size_m": l.reflector.half_size,
         })).collect::<Vec<_>>(),
+        // The room gate (scene.toml without reflectors or `learned_reflectors`): whether it
+        // ran, its statistics against their thresholds, whether it fired (the room search
+        // then ran) and the plane that gained most.
+        "room_gate": match &r.room_gate {
+            Some(g) => json!({
+                "ran": true, "fired": g.fired,
+                "statistic": g.statistic, "threshold": g.threshold,
+                "added": g.added, "added_threshold": g.added_threshold,
+                "side": g.side.map(|s| s.name()), "offset_m": g.offset_m,
+            }),
+            None => json!({ "ran": false }),
+        },
         "criterion": "bic",
         "criteria": r.candidates.iter().map(|c| json!({
             "k": c.k, "background": c.background.name(), "floor": c.floor,

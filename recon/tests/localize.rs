@@ -1325,12 +1325,26 @@ fn learned_planes(r: &allphotons_recon::localize::Localization) -> Vec<String> {
 /// as posed: tags, the room's albedos and offsets all unknown
 /// (`cramer_rao_with_unknown_reflectors`; the bound with the room known is printed beside it).
 fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
+    undescribed_room_study_with(
+        k,
+        draws,
+        seed,
+        &LocalizeOptions {
+            learned_reflectors: 2,
+            ..LocalizeOptions::new(volume())
+        },
+    )
+}
+
+/// [`undescribed_room_study`] with the options `opts`.
+fn undescribed_room_study_with(
+    k: usize,
+    draws: usize,
+    seed: u64,
+    opts: &LocalizeOptions,
+) -> (usize, f64) {
     let w = wall(16);
     let room = big_room();
-    let opts = LocalizeOptions {
-        learned_reflectors: 2,
-        ..LocalizeOptions::new(volume())
-    };
     let mut rng = StdRng::seed_from_u64(seed);
     let (mut right, mut sq, mut n_tags) = (0, 0.0, 0);
     let t0 = std::time::Instant::now();
@@ -1345,11 +1359,12 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
             cramer_rao_with_reflectors(&w, &tags, Background::Constant, &[bg], &room, 2).unwrap();
         let y = poisson(&mean, &mut rng);
         let t = std::time::Instant::now();
-        let r = localize(&w, &y, &opts).unwrap();
+        let r = localize(&w, &y, opts).unwrap();
         localizing += t.elapsed();
         let rooms = learned_planes(&r);
+        let gate = r.room_gate.as_ref().map(|g| (g.statistic, g.added, g.fired));
         if r.k() != k {
-            println!("K = {k}: chose {}, learned {rooms:?}", r.k());
+            println!("K = {k}: chose {}, learned {rooms:?}, gate {gate:.1?}", r.k());
             continue;
         }
         right += 1;
@@ -1365,7 +1380,7 @@ fn undescribed_room_study(k: usize, draws: usize, seed: u64) -> (usize, f64) {
             n_tags += 1;
         }
         println!(
-            "K = {k}: right, error / sqrt(CRB) {ratios:.2?} (sqrt(CRB) {:.2?} mm; {:.2?} mm with the room known), learned {rooms:?}",
+            "K = {k}: right, error / sqrt(CRB) {ratios:.2?} (sqrt(CRB) {:.2?} mm; {:.2?} mm with the room known), learned {rooms:?}, gate {gate:.1?}",
             crb.rms_3d.iter().map(|b| b * 1e3).collect::<Vec<_>>(),
             known.rms_3d.iter().map(|b| b * 1e3).collect::<Vec<_>>()
         );
@@ -1472,6 +1487,21 @@ fn a_floor_nobody_described_is_learned_and_a_bare_room_learns_none() {
 fn undescribed_room_study_of_one_and_two_tags() {
     let (one, r1) = undescribed_room_study(1, 10, 1718);
     let (two, r2) = undescribed_room_study(2, 10, 1719);
+    assert!(one >= 8 && r1 <= 2.0, "1 tag: K right {one}/10, {r1}");
+    assert!(two >= 8 && r2 <= 2.0, "2 tags: K right {two}/10, {r2}");
+}
+
+/// The undescribed-room study with the command line's default for a scene.toml that describes
+/// no reflector: the room gate on (`room_gate`), the search run only where it fires.
+#[test]
+#[ignore = "the undescribed-room study with the room gate (~20 s): run with --ignored"]
+fn undescribed_room_study_with_the_room_gate() {
+    let opts = LocalizeOptions {
+        room_gate: true,
+        ..LocalizeOptions::new(volume())
+    };
+    let (one, r1) = undescribed_room_study_with(1, 10, 1718, &opts);
+    let (two, r2) = undescribed_room_study_with(2, 10, 1719, &opts);
     assert!(one >= 8 && r1 <= 2.0, "1 tag: K right {one}/10, {r1}");
     assert!(two >= 8 && r2 <= 2.0, "2 tags: K right {two}/10, {r2}");
 }
@@ -1610,4 +1640,55 @@ fn room_search_false_alarms_in_bare_rooms() {
     }
     println!("bare rooms: {alarms}/{draws} learned a plane or chose K != 1");
     assert!(alarms <= 1, "{alarms}/{draws}");
+}
+
+/// The room gate's statistic on `draws` scenes of `k` random tags, `pixels` a side, 1e6
+/// photons, with `reflectors` rendered (none: a clear scene), localized with the default options
+/// and the gate on (`room_gate`). Returns the statistics and the localizations' K.
+fn gate_statistics(
+    pixels: usize,
+    k: usize,
+    reflectors: &[ReflectorClutter],
+    draws: usize,
+    seed: u64,
+) -> Vec<(f64, bool, usize)> {
+    let w = wall(pixels);
+    let opts = LocalizeOptions {
+        room_gate: true,
+        resolution: false,
+        ..LocalizeOptions::new(volume())
+    };
+    let mut rng = StdRng::seed_from_u64(seed);
+    (0..draws)
+        .map(|_| {
+            let truth = random_scene(k, &mut rng);
+            let (mean, _, _) = room_at_budget(&w, &truth, reflectors, 0.01, 1e6);
+            let y = poisson(&mean, &mut rng);
+            let r = localize(&w, &y, &opts).unwrap();
+            let g = r.room_gate.clone().expect("the gate runs when asked for");
+            (g.statistic.unwrap_or(f64::NAN), g.fired, r.k())
+        })
+        .collect()
+}
+
+#[test]
+#[ignore = "calibration printout"]
+fn room_gate_calibration_printout() {
+    for (pixels, k, room, draws) in [
+        (16, 1, false, 100),
+        (16, 2, false, 100),
+        (64, 1, false, 30),
+        (16, 1, true, 10),
+        (16, 2, true, 10),
+    ] {
+        let refl = if room { big_room() } else { Vec::new() };
+        let all = gate_statistics(pixels, k, &refl, draws, 1718 + k as u64);
+        println!("{pixels}px k={k} room={room} near: {:?}", all.iter().filter(|g| g.0 > -100.0).collect::<Vec<_>>());
+        let mut s: Vec<f64> = all
+            .iter()
+            .map(|g| g.0)
+            .collect();
+        s.sort_by(f64::total_cmp);
+        println!("{pixels}px k={k} room={room}: {s:.1?}");
+    }
 }

@@ -43,7 +43,7 @@ pub use model::{
 };
 pub use order::{
     fisher_information, localize, select, ConfidenceIssue, Localization, LocalizeOptions,
-    OrderCandidate, ReflectorAlbedo, Selected, TagEstimate,
+    OrderCandidate, ReflectorAlbedo, RoomGate, Selected, TagEstimate, ROOM_GATE_ADDED_THRESHOLD, ROOM_GATE_THRESHOLD,
 };
 pub use room::{LearnedReflector, RoomSide};
 

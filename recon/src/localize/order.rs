@@ -88,6 +88,13 @@ pub struct LocalizeOptions {
     /// scene (0.1 s at 16 x 16, 0.8 s at 64 x 64 pixels, measured on two loaded cores), so it is
     /// asked for.
     pub learned_reflectors: usize,
+    /// Whether, with [`learned_reflectors`](Self::learned_reflectors) at 0, a cheap screen (the
+    /// room gate, [`RoomGate`]) decides whether the room search runs anyway, with up to two
+    /// planes: it fires when a plane beyond one of the wall's edges explains light that the
+    /// plain best fit's tags, held where they are, do not. The command line sets it when
+    /// scene.toml describes no reflector and says nothing of `learned_reflectors`. Default
+    /// false.
+    pub room_gate: bool,
 }
 
 impl LocalizeOptions {
@@ -109,6 +116,7 @@ impl LocalizeOptions {
             reflectors: Vec::new(),
             resolution: true,
             learned_reflectors: 0,
+            room_gate: false,
         }
     }
 
@@ -240,6 +248,33 @@ pub struct OrderCandidate {
     pub given_up: bool,
 }
 
+/// The room gate's outcome ([`LocalizeOptions::room_gate`]): its statistic against its
+/// threshold, and whether the room search ran for it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RoomGate {
+    /// The fall of `-2 ln L` (the deviance, for Poisson counts) from the plain best fit of K
+    /// tags to K - 1 tags and the coarse plane that best replaces its cheapest tag, on the
+    /// binned image: near zero or positive when that tag is a phantom standing in for a room's
+    /// light, large and negative when it is a tag (see [`ROOM_GATE_THRESHOLD`]). `None` when
+    /// the plain best fit has one tag: there is no phantom to replace.
+    pub statistic: Option<f64>,
+    /// The statistic above which the gate fires ([`ROOM_GATE_THRESHOLD`]).
+    pub threshold: f64,
+    /// The fall of `-2 ln L` from the constant-background fit of the plain best fit's K tags
+    /// to the same tags and the coarse plane that best adds to them, on the binned image: the
+    /// light of a room that the plain best fit took for a smooth background.
+    pub added: Option<f64>,
+    /// The value of [`added`](Self::added) above which the gate fires
+    /// ([`ROOM_GATE_ADDED_THRESHOLD`]).
+    pub added_threshold: f64,
+    /// Whether it fired, so that the room search ran.
+    pub fired: bool,
+    /// The edge and offset (metres) of the plane that gained most.
+    pub side: Option<RoomSide>,
+    /// See [`side`](Self::side).
+    pub offset_m: Option<f64>,
+}
+
 /// The result of [`localize`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Localization {
@@ -260,6 +295,8 @@ pub struct Localization {
     /// The reflectors of unknown pose the chosen model learned from the image (module `room`),
     /// with their offsets and albedos; empty when it learned none.
     pub learned_reflectors: Vec<LearnedReflector>,
+    /// The room gate's outcome when it ran ([`LocalizeOptions::room_gate`]), `None` otherwise.
+    pub room_gate: Option<RoomGate>,
     /// Every model tried, in order of K then background.
     pub candidates: Vec<OrderCandidate>,
     /// Noise model used.
@@ -362,6 +399,7 @@ pub struct Selected<'a> {
     fit: Fit,
     known: bool,
     learned_reflectors: Vec<LearnedReflector>,
+    room_gate: Option<RoomGate>,
     candidates: Vec<OrderCandidate>,
     fits: usize,
     iterations: usize,
@@ -540,7 +578,27 @@ pub fn select<'a>(
     }
     // Room pass: where the best model of a K does not explain the image, reflectors of unknown
     // pose beyond the wall's edges (module `room`), each kept only while the criterion improves.
-    if options.learned_reflectors > 0 {
+    // With the search not asked for, the room gate may ask for it (two planes at most).
+    let mut gate = None;
+    let mut room_max = options.learned_reflectors;
+    if room_max == 0 && options.room_gate {
+        // The plain best fit: no reflector terms (the gate's planes are on the binned wall).
+        let best = table
+            .iter()
+            .flatten()
+            .flatten()
+            .filter(|s| !s.model.has_floor() && s.learned.is_empty())
+            .min_by(|a, b| a.criterion.total_cmp(&b.criterion));
+        if let Some(best) = best {
+            let start = table[best.model.k()][start_i].as_ref();
+            let g = room_gate(wall, image, options, best, start)?;
+            if g.fired {
+                room_max = 2;
+            }
+            gate = Some(g);
+        }
+    }
+    if room_max > 0 {
         let frame = RoomFrame::new(wall, &options.volume);
         // The screened planes, per side and grid offset, computed once.
         let grid: Vec<Vec<ReflectorTerms>> = RoomSide::ALL
@@ -577,7 +635,7 @@ pub fn select<'a>(
             }
             for from in froms {
                 let learned =
-                    search.learn_room(&from, &frame, &grid, options.learned_reflectors, &table)?;
+                    search.learn_room(&from, &frame, &grid, room_max, &table)?;
                 // The room was searched over a constant floor; with the room's light accounted
                 // for, the image may need another background (often none at all): each learned
                 // room refitted with every other background, the planes where they were found.
@@ -720,6 +778,7 @@ pub fn select<'a>(
         fit,
         known,
         learned_reflectors,
+        room_gate: gate,
         candidates,
         fits: search.fits + seeder.fits,
         iterations: search.iterations + seeder.iterations,
@@ -745,6 +804,7 @@ impl Selected<'_> {
             fit,
             known,
             learned_reflectors,
+            room_gate,
             candidates,
             fits,
             iterations,
@@ -775,6 +835,7 @@ impl Selected<'_> {
                 })
                 .collect(),
             learned_reflectors,
+            room_gate,
             candidates,
             noise: options.noise,
             model_image: fit.mu,
@@ -862,6 +923,161 @@ fn room_choice_penalty(m: usize) -> f64 {
     let sides = room::RoomSide::ALL.len();
     let choices: usize = (0..m).map(|i| sides - i).product::<usize>() / (1..=m).product::<usize>();
     2.0 * (choices.max(1) as f64).ln()
+}
+
+/// The room gate fires when its statistic exceeds this many deviance units. Calibrated by
+/// simulation on clear scenes (see the module docs, "The room gate").
+pub const ROOM_GATE_THRESHOLD: f64 = -60.0;
+
+/// The room gate also fires when its second statistic, [`RoomGate::added`], exceeds this.
+pub const ROOM_GATE_ADDED_THRESHOLD: f64 = 12.0;
+
+/// Levenberg-Marquardt iterations of the room gate's fits.
+const GATE_ITERATIONS: usize = 30;
+
+/// The room gate bins the image 2x2 until a side is below this many pixels (64 x 64 pixels
+/// become 16 x 16).
+const GATE_BIN_PIXELS: usize = 32;
+
+/// The room gate ([`LocalizeOptions::room_gate`]): whether a plane beyond one of the wall's
+/// edges explains light that `best`, the plain best fit, leaves unexplained. On the image
+/// binned below [`GATE_BIN_PIXELS`] a side, with `best`'s tag positions held (and, for K >= 2,
+/// those of `best` less its cheapest tag, the phantom that may stand in for a room's light),
+/// each of the planes of [`room::GATE_OFFSETS_M`] beyond each edge ([`room::GATE_PATCHES`]
+/// cells) is screened: intensities, albedo and background by least squares
+/// ([`Search::screen`]). The statistic is the largest fall of `-2 ln L` from the held fit of
+/// `best`'s K tags without a plane to a held fit with one.
+fn room_gate(
+    wall: &Wall,
+    image: &[f64],
+    options: &LocalizeOptions,
+    best: &Scored,
+    start: Option<&Scored>,
+) -> Result<RoomGate, LocalizeError> {
+    let mut binned: Option<(Wall, Vec<f64>)> = None;
+    loop {
+        let (w, y) = match &binned {
+            Some((w, y)) => (w, y.as_slice()),
+            None => (wall, image),
+        };
+        if w.rows() < GATE_BIN_PIXELS || w.cols() < GATE_BIN_PIXELS {
+            break;
+        }
+        let next = bin2(w, y)?;
+        binned = Some(next);
+    }
+    let (gate_wall, gate_image) = match &binned {
+        Some((w, y)) => (w, y.as_slice()),
+        None => (wall, image),
+    };
+    let n = gate_image.len();
+    let mut gate = Search::new(gate_wall, gate_image, options)?;
+    let frame = RoomFrame::new(wall, &options.volume);
+    let mut planes = Vec::with_capacity(RoomSide::ALL.len() * room::GATE_OFFSETS_M.len());
+    for side in RoomSide::ALL {
+        for offset in room::GATE_OFFSETS_M {
+            let plane = frame.plane(side, offset, room::Cells::Gate);
+            planes.push((side, offset, ReflectorTerms::new(gate_wall, &[plane])?));
+        }
+    }
+    let k = best.model.k();
+    // `k` tags at the positions (and brightness) of `theta`'s first entries, held, with
+    // `background`; the brightness and background by least squares. Returns the model, its
+    // parameters and its criterion without a penalty (`-2 ln L` up to a constant).
+    let held = |gate: &Search<'_>,
+                k: usize,
+                background: Background,
+                theta: &[f64]|
+     -> Result<(TagModel, Vec<f64>, f64), LocalizeError> {
+        let model = TagModel::new(gate_wall, k, background, options.brightness, 1)?;
+        let mut t = theta[..3 * k + model.n_brightness()].to_vec();
+        t.extend(std::iter::repeat_n(0.0, background.n_terms()));
+        let images = LinearImages::new(&model, &t);
+        let group: Vec<usize> = (3 * k..model.n_params()).collect();
+        let (zero, cols) = images.columns(&t, &group);
+        gate.solve_columns(&zero, &cols, &mut t, &group, model.background_offset());
+        let cost = lm::cost(options.noise, gate_image, &images.mean(&t));
+        Ok((model, t, criterion(options.noise, cost, n, 0).0))
+    };
+    // The same, then fitted on the binned image as the plane's models are (so that the
+    // statistics measure the plane, not the binning).
+    let fitted = |gate: &mut Search<'_>,
+                  k: usize,
+                  background: Background,
+                  theta: &[f64]|
+     -> Result<f64, LocalizeError> {
+        let (model, t, _) = held(gate, k, background, theta)?;
+        let fit = gate.run(&model, &t, GATE_ITERATIONS, f64::INFINITY);
+        Ok(criterion(options.noise, fit.cost, n, 0).0)
+    };
+    let mut tried: Vec<(TagModel, Vec<f64>, f64)> = Vec::new();
+    // Added: the plane beside the tags of the constant-background fit of `best`'s K (a room's
+    // light that a smooth background absorbed in `best`).
+    if let Some(start) = start {
+        let (model, theta, _) = held(&gate, k, start.model.background(), &start.fit.theta)?;
+        let plain = fitted(&mut gate, k, start.model.background(), &start.fit.theta)?;
+        tried.push((model, theta, plain));
+    }
+    // Replaced: each tag of `best` in turn replaced by the plane.
+    let mut replaced_from = tried.len();
+    if k >= 2 {
+        let plain = fitted(&mut gate, k, best.model.background(), &best.fit.theta)?;
+        let t = &best.fit.theta;
+        for drop in 0..k {
+            let mut theta = Vec::with_capacity(4 * k);
+            for j in (0..k).filter(|j| *j != drop) {
+                theta.extend_from_slice(&t[3 * j..3 * j + 3]);
+            }
+            match options.brightness {
+                Brightness::Free => theta.extend((0..k).filter(|j| *j != drop).map(|j| t[3 * k + j])),
+                Brightness::LaserSpot { .. } => theta.push(t[3 * k]),
+            }
+            let (model, theta, _) = held(&gate, k - 1, best.model.background(), &theta)?;
+            tried.push((model, theta, plain));
+        }
+    } else {
+        replaced_from = usize::MAX;
+    }
+    let mut added: Option<(f64, RoomSide, f64)> = None;
+    let mut replaced: Option<(f64, RoomSide, f64)> = None;
+    for (i, (model, mut theta, plain)) in tried.into_iter().enumerate() {
+        theta.insert(model.background_offset(), 0.0);
+        // The plane that screens best from these positions, then everything but its offset
+        // fitted (a few iterations on the binned image: the tags were fitted without the
+        // plane's light, and move once it is the plane's).
+        let mut screened: Option<(f64, RoomSide, f64, TagModel, Vec<f64>)> = None;
+        for (side, offset, terms) in &planes {
+            let terms = model.terms().concat(&[terms])?;
+            let (cost, with, t) = gate.screen(&model, terms, &theta)?;
+            if cost.is_finite() && screened.as_ref().is_none_or(|s| cost < s.0) {
+                screened = Some((cost, *side, *offset, with, t));
+            }
+        }
+        let Some((_, side, offset, with, t)) = screened else {
+            continue;
+        };
+        let fit = gate.run(&with, &t, GATE_ITERATIONS, f64::INFINITY);
+        let gain = plain - criterion(options.noise, fit.cost, n, 0).0;
+        if !gain.is_finite() {
+            continue;
+        }
+        let slot = if i >= replaced_from { &mut replaced } else { &mut added };
+        if slot.is_none_or(|(g, ..)| gain > g) {
+            *slot = Some((gain, side, offset));
+        }
+    }
+    let fired_added = added.is_some_and(|a| a.0 > ROOM_GATE_ADDED_THRESHOLD);
+    let fired_replaced = replaced.is_some_and(|r| r.0 > ROOM_GATE_THRESHOLD);
+    let top = if fired_replaced || (!fired_added && replaced.is_some()) { replaced } else { added };
+    Ok(RoomGate {
+        statistic: replaced.map(|r| r.0),
+        threshold: ROOM_GATE_THRESHOLD,
+        added: added.map(|a| a.0),
+        added_threshold: ROOM_GATE_ADDED_THRESHOLD,
+        fired: fired_added || fired_replaced,
+        side: top.map(|t| t.1),
+        offset_m: top.map(|t| t.2),
+    })
 }
 
 /// The room search fits a plane in full when holding the tag positions already lowers the

@@ -47,6 +47,15 @@ pub const MARGIN_FACTOR: f64 = 0.5;
 /// Cells of a screened plane along (depth, the edge): coarse, for choosing among 24 planes.
 pub(crate) const SCREEN_PATCHES: [usize; 2] = [8, 6];
 
+/// Offsets (metres) of the room gate's planes (`order`'s `room_gate`): three of
+/// [`OFFSETS_M`]'s six, one per factor of about three, enough to tell a plane's light (brightest
+/// at one edge, falling off away from it) from a tag's spot.
+pub const GATE_OFFSETS_M: [f64; 3] = [0.025, 0.1, 0.4];
+
+/// Cells of a room gate's plane along (depth, the edge): coarser than [`SCREEN_PATCHES`], as
+/// the gate only asks whether any plane explains light the tags do not.
+pub(crate) const GATE_PATCHES: [usize; 2] = [12, 8];
+
 /// Cell size (metres) of a learned plane in the refinement and the full fit, along (depth, the
 /// edge). Chosen on the undescribed-room study (16 x 16 pixels, floor and side wall 0.07 m
 /// beyond the edge pixels, rendered then at 5 cm cell centres, three rounds of turns): 19 x 30
@@ -60,6 +69,8 @@ pub(crate) const FIT_CELL_M: [f64; 2] = [0.10, 0.15];
 pub(crate) enum Cells {
     /// [`SCREEN_PATCHES`].
     Screen,
+    /// [`GATE_PATCHES`].
+    Gate,
     /// [`FIT_CELL_M`].
     Fit,
 }
@@ -152,6 +163,7 @@ impl RoomFrame {
         let half_size = [0.5 * self.depth, half_of(along)];
         let patches = match patches {
             Cells::Screen => SCREEN_PATCHES,
+            Cells::Gate => GATE_PATCHES,
             Cells::Fit => [
                 (2.0 * half_size[0] / FIT_CELL_M[0]).ceil() as usize,
                 (2.0 * half_size[1] / FIT_CELL_M[1]).ceil() as usize,
