@@ -1644,14 +1644,15 @@ fn room_search_false_alarms_in_bare_rooms() {
 
 /// The room gate's statistic on `draws` scenes of `k` random tags, `pixels` a side, 1e6
 /// photons, with `reflectors` rendered (none: a clear scene), localized with the default options
-/// and the gate on (`room_gate`). Returns the statistics and the localizations' K.
+/// and the gate on (`room_gate`). Returns per scene the gate's `statistic`, its `added`, whether
+/// it fired and the localization's K.
 fn gate_statistics(
     pixels: usize,
     k: usize,
     reflectors: &[ReflectorClutter],
     draws: usize,
     seed: u64,
-) -> Vec<(f64, bool, usize)> {
+) -> Vec<(Option<f64>, Option<f64>, bool, usize)> {
     let w = wall(pixels);
     let opts = LocalizeOptions {
         room_gate: true,
@@ -1666,14 +1667,22 @@ fn gate_statistics(
             let y = poisson(&mean, &mut rng);
             let r = localize(&w, &y, &opts).unwrap();
             let g = r.room_gate.clone().expect("the gate runs when asked for");
-            (g.statistic.unwrap_or(f64::NAN), g.fired, r.k())
+            (g.statistic, g.added, g.fired, r.k())
         })
         .collect()
 }
 
+/// The room gate's calibration printout: its statistics on clear scenes of 1 and 2 tags
+/// (16 x 16 and 64 x 64 pixels) and on the undescribed room (`big_room`), at 1e6 photons. Not
+/// in the suite (it prints, the bounds are held by the tests below):
+/// `cargo test -p allphotons-recon --release --test localize room_gate_statistics -- --ignored --nocapture`.
+/// Measured (the seeds below): `added` at most 10.1 (1 tag, 16 px), 11.9 (2 tags, 16 px), 5.0
+/// (1 tag, 64 px); replacing a tag of a clear two-tag scene cost 76.5 or more except where the
+/// plain fit chose a phantom third tag (23.1); in the rooms, 10-50 where the plain fit had a
+/// phantom.
 #[test]
-#[ignore = "calibration printout"]
-fn room_gate_calibration_printout() {
+#[ignore = "the room gate's calibration printout (~15 s): run with --ignored"]
+fn room_gate_statistics_on_clear_scenes_and_rooms() {
     for (pixels, k, room, draws) in [
         (16, 1, false, 100),
         (16, 2, false, 100),
@@ -1681,14 +1690,69 @@ fn room_gate_calibration_printout() {
         (16, 1, true, 10),
         (16, 2, true, 10),
     ] {
-        let refl = if room { big_room() } else { Vec::new() };
-        let all = gate_statistics(pixels, k, &refl, draws, 1718 + k as u64);
-        println!("{pixels}px k={k} room={room} near: {:?}", all.iter().filter(|g| g.0 > -100.0).collect::<Vec<_>>());
-        let mut s: Vec<f64> = all
-            .iter()
-            .map(|g| g.0)
-            .collect();
-        s.sort_by(f64::total_cmp);
-        println!("{pixels}px k={k} room={room}: {s:.1?}");
+        let reflectors = if room { big_room() } else { Vec::new() };
+        let all = gate_statistics(pixels, k, &reflectors, draws, 1718 + k as u64);
+        let mut added: Vec<f64> = all.iter().filter_map(|g| g.1).collect();
+        added.sort_by(f64::total_cmp);
+        let mut replaced: Vec<f64> = all.iter().filter_map(|g| g.0).collect();
+        replaced.sort_by(f64::total_cmp);
+        let fired = all.iter().filter(|g| g.2).count();
+        println!(
+            "{pixels} px, {k} tag(s), room {room}: fired {fired}/{draws}; largest added {:.1?}; largest replaced {:.1?}",
+            &added[added.len().saturating_sub(5)..],
+            &replaced[replaced.len().saturating_sub(5)..]
+        );
     }
+}
+
+/// Issue 17, the room gate's false alarms: on clear scenes (no reflector rendered, 1 % floor of
+/// light) of 1 and 2 random tags, 16 x 16 pixels, 1e6 photons, 100 each, how often it fires
+/// (the full room search then runs, at 20-30 plain fits' cost). The stated rate is 2 % per
+/// scene (module `order`, "The room gate"); the bound allows 5 of 100 (`P(X >= 6) = 1.6 %` at
+/// 2 %). Measured: 0/100 for one tag, 1/100 for two (a plain fit that chose a phantom third
+/// tag).
+#[test]
+fn the_room_gate_rarely_fires_on_clear_scenes() {
+    for k in [1, 2] {
+        let gates = gate_statistics(16, k, &[], 100, 1718 + k as u64);
+        let fired = gates.iter().filter(|g| g.2).count();
+        println!("clear scenes of {k} tag(s): the room gate fired in {fired}/100");
+        assert!(fired <= 5, "{fired}/100");
+    }
+}
+
+/// The room gate on the floor nobody described (the scene of
+/// `a_floor_nobody_described_is_learned_and_a_bare_room_learns_none`): it fires, the search it
+/// starts learns the floor and K is 1, with the error within 2 sqrt(CRB) of the problem as posed.
+#[test]
+fn the_room_gate_fires_on_a_floor_nobody_described() {
+    let w = wall(16);
+    let floor: Vec<ReflectorClutter> = big_room().into_iter().take(1).collect();
+    let truth = vec![Tag {
+        position: [0.05, -0.02, 0.3],
+        intensity: 0.09,
+    }];
+    let (mean, tags, bg) = room_at_budget(&w, &truth, &floor, 0.01, 1e6);
+    let mut rng = StdRng::seed_from_u64(2017);
+    let y = poisson(&mean, &mut rng);
+    let opts = LocalizeOptions {
+        room_gate: true,
+        ..LocalizeOptions::new(volume())
+    };
+    let r = localize(&w, &y, &opts).unwrap();
+    let gate = r.room_gate.clone().unwrap();
+    let crb = cramer_rao_with_unknown_reflectors(&w, &tags, Background::Constant, &[bg], &floor, 2)
+        .unwrap();
+    let e = dist(r.tags[0].position, truth[0].position);
+    println!(
+        "floor only, the gate: {gate:?}; K = {}, learned {:?}, error {:.2} sqrt(CRB)",
+        r.k(),
+        learned_planes(&r),
+        e / crb.rms_3d[0]
+    );
+    assert!(gate.fired);
+    assert_eq!(r.k(), 1);
+    assert_eq!(r.learned_reflectors.len(), 1);
+    assert_eq!(r.learned_reflectors[0].side, RoomSide::Floor);
+    assert!(e <= 2.0 * crb.rms_3d[0], "error {e} against {}", crb.rms_3d[0]);
 }

@@ -622,6 +622,9 @@ pub(crate) struct CellLayout {
     t2: Vec3,
     step: [f64; 2],
     area: f64,
+    /// Cell sizes within which a cell is near a point ([`NEAR_CELLS`](Self::NEAR_CELLS)
+    /// unless [`with_near`](Self::with_near) says otherwise).
+    near_cells: f64,
 }
 
 impl CellLayout {
@@ -643,7 +646,15 @@ impl CellLayout {
             t2,
             step,
             area: step[0] * step[1],
+            near_cells: Self::NEAR_CELLS,
         }
+    }
+
+    /// The layout with cells near a point only within `cells` cell sizes (fewer exact form
+    /// factors, the cheaper and the rougher): for screens that only compare planes.
+    pub(crate) fn with_near(mut self, cells: f64) -> Self {
+        self.near_cells = cells;
+        self
     }
 
     /// The transfer from the cell centred at `cell` (unit normal `nf`) to wall pixel `p` per
@@ -665,7 +676,7 @@ impl CellLayout {
 
     /// The squared distance below which a cell is near a point (see [`transfer`](Self::transfer)).
     fn near_r2(&self) -> f64 {
-        let near = Self::NEAR_CELLS * self.step[0].max(self.step[1]);
+        let near = self.near_cells * self.step[0].max(self.step[1]);
         near * near
     }
 
@@ -831,13 +842,13 @@ struct FloorTransfer {
 }
 
 impl FloorTransfer {
-    fn new(wall: &Wall, reflector: &Reflector) -> Result<Self, LocalizeError> {
+    fn new(wall: &Wall, reflector: &Reflector, near_cells: f64) -> Result<Self, LocalizeError> {
         let ReflectorCells {
             centres: cells,
             normal: nf,
             ..
         } = reflector.cells()?;
-        let layout = CellLayout::new(reflector, nf);
+        let layout = CellLayout::new(reflector, nf).with_near(near_cells);
         let q = cells.len();
         let columns: [Vec<f64>; 3] = std::array::from_fn(|a| cells.iter().map(|c| c[a]).collect());
         let columns = [&columns[0][..], &columns[1][..], &columns[2][..]];
@@ -864,9 +875,20 @@ pub struct ReflectorTerms {
 impl ReflectorTerms {
     /// The terms of `reflectors` on `wall` (an error names a bad reflector).
     pub fn new(wall: &Wall, reflectors: &[Reflector]) -> Result<Self, LocalizeError> {
+        Self::with_near(wall, reflectors, CellLayout::NEAR_CELLS)
+    }
+
+    /// [`new`](Self::new) with the transfer integrated exactly only within `near_cells` cell
+    /// sizes of a pixel (the cell's centre standing for it beyond): the room gate's rough,
+    /// cheaper planes.
+    pub(crate) fn with_near(
+        wall: &Wall,
+        reflectors: &[Reflector],
+        near_cells: f64,
+    ) -> Result<Self, LocalizeError> {
         let terms = reflectors
             .iter()
-            .map(|r| FloorTransfer::new(wall, r).map(Arc::new))
+            .map(|r| FloorTransfer::new(wall, r, near_cells).map(Arc::new))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
             terms: Arc::new(terms),

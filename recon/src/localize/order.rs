@@ -26,6 +26,32 @@
 //! `k_selection_false_alarms_on_null_scenes_are_rare`). Merges (too few tags) are the other
 //! side, which the resolution figure describes.
 //!
+//! The room gate ([`LocalizeOptions::room_gate`], the command line's default where scene.toml
+//! describes no reflector): the room search (module `room`) costs 20-30 plain fits, so a screen
+//! decides whether it runs. Residuals cannot tell a room from tags (phantom tags absorb a room's
+//! light), so the screen fits planes' shapes: on the image binned 2x2 until a side is below 32
+//! pixels (64 x 64 becomes 16 x 16), 12 coarse planes (4 edges x [`room::GATE_OFFSETS_M`],
+//! [`room::GATE_PATCHES`] cells, the transfer exact only within one cell of a pixel) are each
+//! screened with the tag positions held ([`Search::screen`]) and the best is fitted with
+//! everything but its offset ([`GATE_ITERATIONS`] Levenberg-Marquardt iterations on the binned
+//! image). Two statistics, each a fall of `-2 ln L` against the same model without the plane
+//! fitted the same way: `added`, the plane beside the tags of the constant-background fit of the
+//! plain best K (a room's light that a smooth background took), and `statistic`, the plane in
+//! place of each tag of the plain best fit in turn (for K >= 2: is a tag a phantom of a room).
+//! It fires on either ([`ROOM_GATE_ADDED_THRESHOLD`], [`ROOM_GATE_THRESHOLD`]) and the search
+//! then runs with up to two planes. Calibrated by simulation (16 x 16 and 64 x 64 pixels, 1e6
+//! photons, 1 % background; `recon/tests/localize.rs`, `room_gate_statistics_on_clear_scenes_
+//! and_rooms` prints them): on 230 clear scenes of one or two tags `added` was at most 11.9;
+//! replacing a real tag cost 76 or more. The test `the_room_gate_rarely_fires_on_clear_scenes`
+//! holds the rate on clear scenes of 1 and 2 tags to the stated 2 % (it fires on 0 of 100 and
+//! 1 of 100, the one a plain fit with a phantom). On the undescribed-room study (floor and left
+//! wall, 16 x 16 pixels, 1e6 photons) it fires in 9 of 10 one-tag scenes and 7 of 10 two-tag
+//! ones: K right in 8/10 and 10/10, RMS error 1.89 and 1.31 sqrt(CRB) (the search always on:
+//! 9/10 and 10/10, 1.80 and 1.49). It costs about 3 ms on a 64 x 64 image of one tag (12 % of
+//! the K-free fit there). Stated, not covered: its thresholds are calibrated at 1e6 photons;
+//! at higher budgets a phantom's replacement cost grows with the light and the `statistic` test
+//! misses more (the `added` one does not depend on the budget under the null).
+//!
 //! Per-tag uncertainty is the square root of the diagonal of the inverse Fisher information at the
 //! estimate, `F = J^T diag(1/mu) J` for Poisson counts (docs/physics-references.md D.4),
 //! `J^T J / sigma^2` with `sigma^2 = RSS/(N - p)` for least squares.
@@ -925,12 +951,23 @@ fn room_choice_penalty(m: usize) -> f64 {
     2.0 * (choices.max(1) as f64).ln()
 }
 
-/// The room gate fires when its statistic exceeds this many deviance units. Calibrated by
-/// simulation on clear scenes (see the module docs, "The room gate").
+/// The room gate fires when [`RoomGate::statistic`] exceeds this (deviance units; negative: a
+/// plane in a tag's place may cost up to 60 units more than the tag at this screen's
+/// resolution, as the full search's finer planes, fitted offsets and full-resolution fits gain
+/// back). Calibrated by simulation at 1e6 photons (module docs, "The room gate"): replacing a
+/// real tag of a clear scene cost 76 or more in 330 scenes (the two above it were phantoms of
+/// plain fits that chose K + 1); replacing the cheapest tag of an undescribed room's plain fit
+/// cost 5-50 where the gate fired on it, 82 in the one phantom it missed.
 pub const ROOM_GATE_THRESHOLD: f64 = -60.0;
 
-/// The room gate also fires when its second statistic, [`RoomGate::added`], exceeds this.
+/// The room gate also fires when [`RoomGate::added`] exceeds this (deviance units): for a
+/// plane's one-sided albedo, `P(chi2_1 > 12) / 2 = 2.7e-4` per plane, below 3.2e-3 over the
+/// gate's 12 (Bonferroni); on clear scenes (module docs) the largest of 230 was 11.9.
 pub const ROOM_GATE_ADDED_THRESHOLD: f64 = 12.0;
+
+/// The room gate's planes integrate the transfer exactly only within this many cell sizes of
+/// a pixel (the models' 3), their centres standing for them beyond.
+const GATE_NEAR_CELLS: f64 = 1.0;
 
 /// Levenberg-Marquardt iterations of the room gate's fits.
 const GATE_ITERATIONS: usize = 30;
@@ -977,7 +1014,8 @@ fn room_gate(
     for side in RoomSide::ALL {
         for offset in room::GATE_OFFSETS_M {
             let plane = frame.plane(side, offset, room::Cells::Gate);
-            planes.push((side, offset, ReflectorTerms::new(gate_wall, &[plane])?));
+            let terms = ReflectorTerms::with_near(gate_wall, &[plane], GATE_NEAR_CELLS)?;
+            planes.push((side, offset, terms));
         }
     }
     let k = best.model.k();
