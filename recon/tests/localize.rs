@@ -1362,9 +1362,15 @@ fn undescribed_room_study_with(
         let r = localize(&w, &y, opts).unwrap();
         localizing += t.elapsed();
         let rooms = learned_planes(&r);
-        let gate = r.room_gate.as_ref().map(|g| (g.statistic, g.added, g.fired));
+        let gate = r
+            .room_gate
+            .as_ref()
+            .map(|g| (g.statistic, g.added, g.fired));
         if r.k() != k {
-            println!("K = {k}: chose {}, learned {rooms:?}, gate {gate:.1?}", r.k());
+            println!(
+                "K = {k}: chose {}, learned {rooms:?}, gate {gate:.1?}",
+                r.k()
+            );
             continue;
         }
         right += 1;
@@ -1754,5 +1760,9 @@ fn the_room_gate_fires_on_a_floor_nobody_described() {
     assert_eq!(r.k(), 1);
     assert_eq!(r.learned_reflectors.len(), 1);
     assert_eq!(r.learned_reflectors[0].side, RoomSide::Floor);
-    assert!(e <= 2.0 * crb.rms_3d[0], "error {e} against {}", crb.rms_3d[0]);
+    assert!(
+        e <= 2.0 * crb.rms_3d[0],
+        "error {e} against {}",
+        crb.rms_3d[0]
+    );
 }

@@ -43,7 +43,8 @@ pub use model::{
 };
 pub use order::{
     fisher_information, localize, select, ConfidenceIssue, Localization, LocalizeOptions,
-    OrderCandidate, ReflectorAlbedo, RoomGate, Selected, TagEstimate, ROOM_GATE_ADDED_THRESHOLD, ROOM_GATE_THRESHOLD,
+    OrderCandidate, ReflectorAlbedo, RoomGate, Selected, TagEstimate, ROOM_GATE_ADDED_THRESHOLD,
+    ROOM_GATE_THRESHOLD,
 };
 pub use room::{LearnedReflector, RoomSide};
 

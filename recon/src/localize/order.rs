@@ -109,10 +109,10 @@ pub struct LocalizeOptions {
     pub resolution: bool,
     /// Most reflectors of unknown pose the room search may add (module `room`): planes beyond
     /// the wall's edges whose offset and albedo are fitted, each kept only where the criterion
-    /// prefers it; for a room nobody described. 0 (the default) turns the search off: it costs
-    /// 0.5-0.8 s on a 16 x 16 image of a room and 20-30 times a plain fit's time on a clear
-    /// scene (0.1 s at 16 x 16, 0.8 s at 64 x 64 pixels, measured on two loaded cores), so it is
-    /// asked for.
+    /// prefers it; for a room nobody described. 0 (the default) turns the search off unless
+    /// [`room_gate`](Self::room_gate) fires: it costs 0.5-0.8 s on a 16 x 16 image of a room and
+    /// 20-30 times a plain fit's time on a clear scene (0.1 s at 16 x 16, 0.8 s at 64 x 64
+    /// pixels, measured on two loaded cores), so it is asked for or gated.
     pub learned_reflectors: usize,
     /// Whether, with [`learned_reflectors`](Self::learned_reflectors) at 0, a cheap screen (the
     /// room gate, [`RoomGate`]) decides whether the room search runs anyway, with up to two
@@ -660,8 +660,7 @@ pub fn select<'a>(
                 }
             }
             for from in froms {
-                let learned =
-                    search.learn_room(&from, &frame, &grid, room_max, &table)?;
+                let learned = search.learn_room(&from, &frame, &grid, room_max, &table)?;
                 // The room was searched over a constant floor; with the room's light accounted
                 // for, the image may need another background (often none at all): each learned
                 // room refitted with every other background, the planes where they were found.
@@ -1067,7 +1066,9 @@ fn room_gate(
                 theta.extend_from_slice(&t[3 * j..3 * j + 3]);
             }
             match options.brightness {
-                Brightness::Free => theta.extend((0..k).filter(|j| *j != drop).map(|j| t[3 * k + j])),
+                Brightness::Free => {
+                    theta.extend((0..k).filter(|j| *j != drop).map(|j| t[3 * k + j]))
+                }
                 Brightness::LaserSpot { .. } => theta.push(t[3 * k]),
             }
             let (model, theta, _) = held(&gate, k - 1, best.model.background(), &theta)?;
@@ -1099,14 +1100,22 @@ fn room_gate(
         if !gain.is_finite() {
             continue;
         }
-        let slot = if i >= replaced_from { &mut replaced } else { &mut added };
+        let slot = if i >= replaced_from {
+            &mut replaced
+        } else {
+            &mut added
+        };
         if slot.is_none_or(|(g, ..)| gain > g) {
             *slot = Some((gain, side, offset));
         }
     }
     let fired_added = added.is_some_and(|a| a.0 > ROOM_GATE_ADDED_THRESHOLD);
     let fired_replaced = replaced.is_some_and(|r| r.0 > ROOM_GATE_THRESHOLD);
-    let top = if fired_replaced || (!fired_added && replaced.is_some()) { replaced } else { added };
+    let top = if fired_replaced || (!fired_added && replaced.is_some()) {
+        replaced
+    } else {
+        added
+    };
     Ok(RoomGate {
         statistic: replaced.map(|r| r.0),
         threshold: ROOM_GATE_THRESHOLD,

@@ -12,7 +12,8 @@
 //! [`Reflector`] (module `model`).
 //!
 //! The search (in `order`, when
-//! [`LocalizeOptions::learned_reflectors`](super::LocalizeOptions) allows it) runs for every K
+//! [`LocalizeOptions::learned_reflectors`](super::LocalizeOptions) allows it, or when the room
+//! gate fires: `order`'s module docs, "The room gate") runs for every K
 //! up to the best model's, from the fit with a constant background and from the K + 1 fit less
 //! its cheapest tag (the phantom that stood in for the room's light): every edge at every offset
 //! of [`OFFSETS_M`] is screened with the tag positions held (coarse cells; the intensities,
