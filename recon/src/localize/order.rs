@@ -40,15 +40,16 @@
 //! place of each tag of the plain best fit in turn (for K >= 2: is a tag a phantom of a room).
 //! It fires on either ([`ROOM_GATE_ADDED_THRESHOLD`], [`ROOM_GATE_THRESHOLD`]) and the search
 //! then runs with up to two planes. Calibrated by simulation (16 x 16 and 64 x 64 pixels, 1e6
-//! photons, 1 % background; `recon/tests/localize.rs`, `room_gate_statistics_on_clear_scenes_
-//! and_rooms` prints them): on 230 clear scenes of one or two tags `added` was at most 11.9;
+//! photons, 1 % background; the ignored `room_gate_statistics_on_clear_scenes_and_rooms` in
+//! `recon/tests/localize.rs` prints them): on 230 clear scenes of one or two tags `added` was at most 11.9;
 //! replacing a real tag cost 76 or more. The test `the_room_gate_rarely_fires_on_clear_scenes`
 //! holds the rate on clear scenes of 1 and 2 tags to the stated 2 % (it fires on 0 of 100 and
 //! 1 of 100, the one a plain fit with a phantom). On the undescribed-room study (floor and left
 //! wall, 16 x 16 pixels, 1e6 photons) it fires in 9 of 10 one-tag scenes and 7 of 10 two-tag
 //! ones: K right in 8/10 and 10/10, RMS error 1.89 and 1.31 sqrt(CRB) (the search always on:
-//! 9/10 and 10/10, 1.80 and 1.49). It costs about 3 ms on a 64 x 64 image of one tag (12 % of
-//! the K-free fit there). Stated, not covered: its thresholds are calibrated at 1e6 photons;
+//! 9/10 and 10/10, 1.80 and 1.49). It costs about 3 ms on a 64 x 64 image of one tag (its
+//! planes 2.4 ms), a tenth of the K-free fit there, and 1.10x on the whole `localize` process
+//! (docs/bench/tags.md). Stated, not covered: its thresholds are calibrated at 1e6 photons;
 //! at higher budgets a phantom's replacement cost grows with the light and the `statistic` test
 //! misses more (the `added` one does not depend on the budget under the null).
 //!
