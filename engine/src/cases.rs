@@ -1164,4 +1164,30 @@ mod tests {
         let e = load_case(&case).unwrap_err().to_string();
         assert!(e.contains("wall.normal"), "{e}");
     }
+
+    /// The room search's three settings: `learned_reflectors` unset with no reflector described
+    /// turns the room gate on; `= 0` turns the search off; `= N` runs it always; unset beside
+    /// a described reflector neither.
+    #[test]
+    fn learned_reflectors_unset_with_no_reflector_is_the_room_gate() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        synth(&case, "0.05,-0.02,0.3", false);
+        let text = std::fs::read_to_string(case.join("scene.toml")).unwrap();
+        let with = |extra: &str| {
+            let edited = text.replace(
+                "hidden_volume_max_m = [0.4, 0.4, 1.5]",
+                &format!("hidden_volume_max_m = [0.4, 0.4, 1.5]\n{extra}"),
+            );
+            assert_ne!(edited, text, "the key is added");
+            std::fs::write(case.join("scene.toml"), edited).unwrap();
+            let o = options_for(&load_case(&case).unwrap(), 5, 0);
+            (o.learned_reflectors, o.room_gate)
+        };
+        assert_eq!(with(""), (0, true));
+        assert_eq!(with("learned_reflectors = 0"), (0, false));
+        assert_eq!(with("learned_reflectors = 2"), (2, false));
+        let floor = "[localize.floor]\ncentre_m = [0.0, -0.35, 0.5]\nnormal = [0, 1, 0]\nhalf_size_m = 0.5\npatches = 8";
+        assert_eq!(with(floor), (0, false));
+    }
 }
