@@ -1498,7 +1498,11 @@ fn undescribed_room_study_of_one_and_two_tags() {
 }
 
 /// The undescribed-room study with the command line's default for a scene.toml that describes
-/// no reflector: the room gate on (`room_gate`), the search run only where it fires.
+/// no reflector: the room gate on (`room_gate`), the search run only where it fires. Measured:
+/// the gate fired in 9/10 one-tag and 7/10 two-tag scenes; K right 8/10, RMS error 1.89
+/// sqrt(CRB); 10/10, 1.31 (both bounds met; the one-tag scenes are at the K bound). Of the two
+/// one-tag misses, one is a phantom the gate missed (its `statistic` -82 against -60), one a
+/// phantom the search it started did not remove.
 #[test]
 #[ignore = "the undescribed-room study with the room gate (~20 s): run with --ignored"]
 fn undescribed_room_study_with_the_room_gate() {
