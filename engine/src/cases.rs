@@ -560,8 +560,13 @@ pub fn options_for(case: &TagCase, max_tags: usize, seed: u64) -> LocalizeOption
     if let Some(s) = case.scene.subpixel {
         o.subpixel = s;
     }
-    if let Some(n) = case.scene.learned_reflectors {
-        o.learned_reflectors = n;
+    // The room search: as asked for, or, where scene.toml neither asks nor describes a
+    // reflector, as the room gate decides.
+    match case.scene.learned_reflectors {
+        Some(n) => o.learned_reflectors = n,
+        None => {
+            o.room_gate = case.scene.floor.is_none() && case.scene.reflectors.is_empty();
+        }
     }
     o.floor = case.scene.floor.map(|f| FloorPlane {
         centre: f.centre_m,
@@ -647,6 +652,18 @@ pub fn parametric_json(r: &Localization, wall_time_s: f64) -> serde_json::Value 
             "centre_m": l.reflector.centre, "normal": l.reflector.normal,
             "half_size_m": l.reflector.half_size,
         })).collect::<Vec<_>>(),
+        // The room gate (scene.toml without reflectors or `learned_reflectors`): whether it
+        // ran, its statistics against their thresholds, whether it fired (the room search
+        // then ran) and the plane that gained most.
+        "room_gate": match &r.room_gate {
+            Some(g) => json!({
+                "ran": true, "fired": g.fired,
+                "statistic": g.statistic, "threshold": g.threshold,
+                "added": g.added, "added_threshold": g.added_threshold,
+                "side": g.side.map(|s| s.name()), "offset_m": g.offset_m,
+            }),
+            None => json!({ "ran": false }),
+        },
         "criterion": "bic",
         "criteria": r.candidates.iter().map(|c| json!({
             "k": c.k, "background": c.background.name(), "floor": c.floor,
@@ -1146,5 +1163,31 @@ mod tests {
         std::fs::write(case.join("scene.toml"), text).unwrap();
         let e = load_case(&case).unwrap_err().to_string();
         assert!(e.contains("wall.normal"), "{e}");
+    }
+
+    /// The room search's three settings: `learned_reflectors` unset with no reflector described
+    /// turns the room gate on; `= 0` turns the search off; `= N` runs it always; unset beside
+    /// a described reflector neither.
+    #[test]
+    fn learned_reflectors_unset_with_no_reflector_is_the_room_gate() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        synth(&case, "0.05,-0.02,0.3", false);
+        let text = std::fs::read_to_string(case.join("scene.toml")).unwrap();
+        let with = |extra: &str| {
+            let edited = text.replace(
+                "hidden_volume_max_m = [0.4, 0.4, 1.5]",
+                &format!("hidden_volume_max_m = [0.4, 0.4, 1.5]\n{extra}"),
+            );
+            assert_ne!(edited, text, "the key is added");
+            std::fs::write(case.join("scene.toml"), edited).unwrap();
+            let o = options_for(&load_case(&case).unwrap(), 5, 0);
+            (o.learned_reflectors, o.room_gate)
+        };
+        assert_eq!(with(""), (0, true));
+        assert_eq!(with("learned_reflectors = 0"), (0, false));
+        assert_eq!(with("learned_reflectors = 2"), (2, false));
+        let floor = "[localize.floor]\ncentre_m = [0.0, -0.35, 0.5]\nnormal = [0, 1, 0]\nhalf_size_m = 0.5\npatches = 8";
+        assert_eq!(with(floor), (0, false));
     }
 }
