@@ -867,9 +867,7 @@ fn a_background_floor_is_fitted_and_reported_when_asked() {
 /// test passes, listing what it tried; on data the full slab made of a clear slab it stops at
 /// the full slab; on the full slab's data of a wedge mask (a mask that light crosses once,
 /// which is not physical) the full slab's re-crossing test names what counting the
-/// re-crossings would move; on the shipped Monte Carlo slab (a mask photons re-cross, which no
-/// candidate is built from) the choice is consistent with the verdicts and a choice of none is
-/// flagged.
+/// re-crossings would move.
 #[test]
 fn the_automatic_model_keeps_the_simplest_candidate_that_passes_and_says_why() {
     let tmp = tempfile::tempdir().unwrap();
@@ -914,45 +912,8 @@ fn the_automatic_model_keeps_the_simplest_candidate_that_passes_and_says_why() {
         "{first}"
     );
 
-    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim-devices/data/slab2x8-a");
-    let v = auto(&data, &tmp.path().join("r2"));
-    let choice = &v["model_choice"];
-    let tried = choice["candidates"].as_array().unwrap();
-    assert!(!tried.is_empty() && tried.len() <= 5, "{choice}");
-    for c in tried {
-        assert!(c["statistic"].as_f64().unwrap().is_finite(), "{c}");
-    }
-    let passed: Vec<&serde_json::Value> = tried.iter().filter(|c| c["biased"] == false).collect();
-    match passed.first() {
-        // Stopped at the first that passed: it is the last one tried, and it was kept.
-        Some(first) => {
-            assert_eq!(first, &tried.last().unwrap(), "{choice}");
-            assert_eq!(
-                choice["kept"],
-                format!(
-                    "{}/{}",
-                    first["model"].as_str().unwrap(),
-                    first["background"].as_str().unwrap()
-                )
-            );
-        }
-        // None passed: all five were tried and the result says so.
-        None => {
-            assert_eq!(tried.len(), 5, "{choice}");
-            assert!(
-                v["low_confidence_reasons"]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .any(|r| r
-                        .as_str()
-                        .unwrap()
-                        .starts_with("model choice: every candidate failed")),
-                "{}",
-                v["low_confidence_reasons"]
-            );
-        }
-    }
+    // On the Monte Carlo slab (a mask photons re-cross, which no candidate is built from):
+    // daemon/tests/monte_carlo.rs, `the_automatic_model_holds_on_a_masked_monte_carlo_slab`.
     // Elsewhere `auto` means nothing and is refused by name.
     let o = allphotons(&[
         "synth",

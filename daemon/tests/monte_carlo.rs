@@ -136,6 +136,70 @@ fn a_mask_forced_through_the_full_slab_is_flagged_in_mu_a() {
     );
 }
 
+/// The reconstruction issue's masked-slab bound on the shipped Monte Carlo slab ("A" mask at
+/// 8 mm in 16 mm, n = 1.4 in air, opaque beyond the field; made by the project's own walker,
+/// which shares nothing with the diffusion models): `--model auto` fits from the simplest
+/// candidate up, stops at the first whose misfit passes, says so, and that candidate (the
+/// exactly solved black sheet, zero-padded) holds mu_s' within 8 % and mu_a within 25 % of the
+/// truth, with no model test flagging it, and a target at least as sharp as the full slab's.
+/// Measured: mu_s' +0.5 %, mu_a -18 %.
+#[test]
+fn the_automatic_model_holds_on_a_masked_monte_carlo_slab() {
+    let tmp = tempfile::tempdir().unwrap();
+    let folder = data("slab2x8-a");
+    let v = recon(&folder, &tmp.path().join("auto"), &["--model", "auto"]);
+    let choice = &v["model_choice"];
+    let tried = choice["candidates"].as_array().unwrap();
+    assert!(!tried.is_empty() && tried.len() <= 5, "{choice}");
+    for c in tried {
+        assert!(c["statistic"].as_f64().unwrap().is_finite(), "{c}");
+    }
+    // stopped at the first that passed: the last one tried, and the one kept
+    let last = tried.last().unwrap();
+    assert_eq!(last["biased"], false, "{choice}");
+    assert!(
+        tried[..tried.len() - 1].iter().all(|c| c["biased"] == true),
+        "{choice}"
+    );
+    assert_eq!(
+        choice["kept"],
+        format!(
+            "{}/{}",
+            last["model"].as_str().unwrap(),
+            last["background"].as_str().unwrap()
+        )
+    );
+    assert_eq!(v["model"], "perforated-sheet", "{choice}");
+    assert_eq!(v["lateral"], "zero-padded", "{choice}");
+    let (musp, mua) = (
+        v["mu_s_prime_per_mm"].as_f64().unwrap(),
+        v["mu_a_per_mm"].as_f64().unwrap(),
+    );
+    let full = recon(&folder, &tmp.path().join("full"), &["--model", "full-slab"]);
+    let truth = read_f64_npy(&folder.join("mask.npy"));
+    let target = |dir: &str| read_f64_npy(&tmp.path().join(dir).join("target.npy"));
+    let (i_auto, i_full) = (iou(&target("auto"), &truth), iou(&target("full"), &truth));
+    println!(
+        "slab2x8-a, --model auto: kept {}, mu_s' {musp:.4}, mu_a {mua:.5} (truth 1, 0.01), IoU \
+         {i_auto:.3} (full slab {i_full:.3}, its mu_a {:.5}), reasons {}",
+        choice["kept"], full["mu_a_per_mm"], v["low_confidence_reasons"]
+    );
+    assert!((musp - 1.0).abs() < 0.08, "mu_s' {musp}");
+    assert!((mua - 0.01).abs() < 0.25 * 0.01, "mu_a {mua}");
+    // no test of the model flags it (the schedule may still say it had not quite settled)
+    let reasons = v["low_confidence_reasons"].as_array().unwrap();
+    assert!(
+        reasons
+            .iter()
+            .all(|r| !r.as_str().unwrap().starts_with("model ")),
+        "{reasons:?}"
+    );
+    assert!(
+        i_auto >= i_full,
+        "IoU {i_auto} against the full slab's {i_full}"
+    );
+}
+
 /// A mask known beforehand (`recon --known-mask`, a phantom built to a design) is held in place
 /// of the target, so what is left between the fitted medium and the truth is the model's own
 /// error, not the reconstructed mask's. On the index-matched "A" slab the full slab, given the
