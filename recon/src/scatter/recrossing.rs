@@ -16,7 +16,8 @@
 //! What can tell them apart is the mask itself, which the fit has just reconstructed. The
 //! test refits mu_s' and mu_a with the perforated-sheet model ([`super::sheet`]), which counts
 //! every crossing of the sheet (solved exactly for that mask, [`Forward::sheet_defect`], its
-//! correction held through the refit), with that mask held (rescaled to fraction clear)
+//! correction held through the refit), with that mask held (rescaled to fraction clear and made
+//! binary at a half: the exact sheet meets a grey value at every crossing)
 //! and the same estimators as the schedule (LM on mu_s', mu_a from the late slope less the
 //! model's own decay, or both jointly). A clear slab gives a mean sheet near 1, where the two
 //! models coincide, so the test is silent; a mask that holds back light moves the refit. A
@@ -150,6 +151,15 @@ pub fn recrossing_test(
     let clear = fraction_clear(&resolved)?;
     let mean_sheet = clear.iter().map(|v| v.clamp(0.0, 1.0)).sum::<f64>() / clear.len() as f64;
     sheet.set_sheet_reference(mean_sheet);
+    // The mask held is the reconstruction made binary at half its 99th percentile, clear or
+    // opaque, as the masks this test is for are: the exact sheet meets a grey value at every
+    // crossing of the plane, so a clear slab's T (0.6-1.0 of its 99th percentile, the noise's
+    // and the prior's) held as it is would read as an absorbing sheet (on the clear Monte
+    // Carlo slab it moved mu_s' by 4.7 % and mu_a by 21 %).
+    let ts: Vec<f64> = ts
+        .iter()
+        .map(|&v| if v >= 0.5 { 1.0 } else { 0.0 })
+        .collect();
     let (mut mu_s, mut mu_a) = (fitted.mu_s_prime, fitted.mu_a);
     // the sheet solved exactly for this mask, its defect held through the refit
     sheet.set_sheet_defect(sheet.sheet_defect(mu_a, mu_s, &ts), mu_a);
