@@ -51,17 +51,9 @@ use super::fft2::Fft2;
 use super::grid::Grid;
 use super::kernel::{Grad3, SlabGreen, SourceDepth, IMAGE_TOLERANCE};
 use super::optics::Optics;
-use super::sheet::dot;
+use super::sheet::{dot, lag_cell_nodes};
 use super::transfer::{axis_spectra, TimeFft};
 use rustfft::num_complex::Complex64;
-
-/// 4-point Gauss-Legendre nodes and weights on [-1, 1].
-const GL4: [(f64, f64); 4] = [
-    (-0.861_136_311_594_052_6, 0.347_854_845_137_453_9),
-    (-0.339_981_043_584_856_3, 0.652_145_154_862_546_1),
-    (0.339_981_043_584_856_3, 0.652_145_154_862_546_1),
-    (0.861_136_311_594_052_6, 0.347_854_845_137_453_9),
-];
 
 /// The laterally integrated 1-D kernel of a half slab `[0, len]` with its sheet-plane face at
 /// `len` (`plane_at_len`) or at 0, and an extrapolated outer face `ze` beyond the other face.
@@ -208,20 +200,18 @@ fn kernels(grid: &Grid, o: &Optics, d1: f64, d2: f64, t_end: f64) -> Kernels {
     let lower = HalfSlab::new(o, d1, true, d1, t_end);
     let upper = HalfSlab::new(o, d2, false, 0.0, t_end);
     let q = |t: f64| Grad3::constant(4.0 * o.diffusion() * o.c * t);
-    let (mut node_q, mut node_l, mut node_u) = (Vec::new(), Vec::new(), Vec::new());
-    for j in 0..nf {
-        // nodes in sqrt(t) over the lag cell [(j - 1/2) dt, (j + 1/2) dt], the first from 0
-        let a = ((j as f64 - 0.5) * dt).max(0.0).sqrt();
-        let b = ((j as f64 + 0.5) * dt).sqrt();
-        let (mid, half) = (0.5 * (a + b), 0.5 * (b - a));
-        for (x, w) in GL4 {
-            let sq = mid + half * x;
-            let (t, w) = (sq * sq, w * half * 2.0 * sq);
-            node_q.push(q(t));
-            node_l.push(w * lower.fluence(d1, t));
-            node_u.push(w * upper.fluence(0.0, t));
-        }
-    }
+    let (node_t, node_w) = lag_cell_nodes(nf, dt);
+    let node_q = node_t.iter().map(|&t| q(t)).collect();
+    let node_l = node_t
+        .iter()
+        .zip(&node_w)
+        .map(|(&t, w)| w * lower.fluence(d1, t))
+        .collect();
+    let node_u = node_t
+        .iter()
+        .zip(&node_w)
+        .map(|(&t, w)| w * upper.fluence(0.0, t))
+        .collect();
     Kernels {
         beam: (0..nf)
             .map(|j| lower_beam.fluence(d1, grid.fine_time(j)))

@@ -56,6 +56,24 @@ const GL4: [(f64, f64); 4] = [
     (0.861_136_311_594_052_6, 0.347_854_845_137_453_9),
 ];
 
+/// Quadrature of the lag cells `[(j - 1/2) dt, (j + 1/2) dt]` (the first from 0), `j < nf`,
+/// for kernels with a `t^(-1/2)` singularity at zero lag: 4-point Gauss-Legendre in sqrt(t),
+/// which makes the integrand smooth. The node times and weights (`dt = 2 s ds`), four a cell.
+pub(super) fn lag_cell_nodes(nf: usize, dt: f64) -> (Vec<f64>, Vec<f64>) {
+    let (mut node_t, mut node_w) = (Vec::with_capacity(4 * nf), Vec::with_capacity(4 * nf));
+    for j in 0..nf {
+        let a = ((j as f64 - 0.5) * dt).max(0.0).sqrt();
+        let b = ((j as f64 + 0.5) * dt).sqrt();
+        let (mid, half) = (0.5 * (a + b), 0.5 * (b - a));
+        for (x, w) in GL4 {
+            let sq = mid + half * x;
+            node_t.push(sq * sq);
+            node_w.push(w * half * 2.0 * sq);
+        }
+    }
+    (node_t, node_w)
+}
+
 fn mul(a: Grad3, b: Grad3) -> Grad3 {
     Grad3 {
         v: a.v * b.v,
@@ -264,17 +282,7 @@ fn kernels(grid: &Grid, o: Optics, d1: f64, d2: f64, tm: f64, t_end: f64) -> Ker
     let f: Vec<Grad3> = abs_t.iter().map(|&t| beam.exit_flux(t)).collect();
     let phi_inc: Vec<Grad3> = abs_t.iter().map(|&t| beam.fluence(d1, t)).collect();
     // S cell integrals: nodes in sqrt(t)
-    let (mut node_t, mut node_w) = (Vec::with_capacity(4 * nf), Vec::with_capacity(4 * nf));
-    for j in 0..nf {
-        let a = ((j as f64 - 0.5) * dt).max(0.0).sqrt();
-        let b = ((j as f64 + 0.5) * dt).sqrt();
-        let (mid, half) = (0.5 * (a + b), 0.5 * (b - a));
-        for (x, w) in GL4 {
-            let sq = mid + half * x;
-            node_t.push(sq * sq);
-            node_w.push(w * half * 2.0 * sq); // dt = 2 s ds
-        }
-    }
+    let (node_t, node_w) = lag_cell_nodes(nf, dt);
     let node_s: Vec<Grad3> = node_t.iter().map(|&t| plane.fluence(d1, t)).collect();
     let node_q: Vec<Grad3> = node_t.iter().map(|&t| plane.q(t)).collect();
     let lag_t: Vec<f64> = (0..nf).map(|j| j as f64 * dt).collect();
