@@ -89,7 +89,7 @@ impl HalfSlab {
     }
 
     /// Distance of depth `z` from the sheet plane.
-    fn from_plane(&self, z: f64) -> f64 {
+    fn distance_from_plane(&self, z: f64) -> f64 {
         if self.plane_at_len {
             self.len - z
         } else {
@@ -153,7 +153,7 @@ impl HalfSlab {
             .map(|(p, sign)| sign * (-(z - p) * (z - p) / q).exp())
             .sum::<f64>()
             / (std::f64::consts::PI * q).sqrt();
-        let x = self.from_plane(z) + self.from_plane(self.zs);
+        let x = self.distance_from_plane(z) + self.distance_from_plane(self.zs);
         let reflection = self.robin_reflection(x, q).0;
         self.c * (-self.mu_a * self.c * t).exp() * (images + reflection)
     }
@@ -172,7 +172,7 @@ impl HalfSlab {
             .sum::<f64>()
             / (std::f64::consts::PI * q).sqrt();
         // x = z + zs grows with z when the plane is at 0
-        let x = self.from_plane(z) + self.from_plane(self.zs);
+        let x = self.distance_from_plane(z) + self.distance_from_plane(self.zs);
         let dx_dz = if self.plane_at_len { -1.0 } else { 1.0 };
         let reflection = -self.robin_reflection(x, q).1 * dx_dz;
         self.d * self.c * (-self.mu_a * self.c * t).exp() * (images + reflection)
