@@ -445,7 +445,13 @@ pub(crate) fn exit_flux(
         buf.iter().map(|c| c.re).collect()
     };
     let (cl, cu) = (real_kernel(&wl[..nl]), real_kernel(&wu[..nl]));
-    let system = StepSystem::new(&active, &tz, &cl, &cu, (ly, lx));
+    // A sheet uniform over the whole domain (the clear sheet, a clear slab's mask made binary)
+    // is shift-invariant: its step system is solved per lateral frequency, 2 x 2 each.
+    let uniform = (na == nl && tz.iter().all(|&v| v == tz[0])).then_some(tz[0]);
+    let system = match uniform {
+        Some(_) => None,
+        None => Some(StepSystem::new(&active, &tz, &cl, &cu, (ly, lx))),
+    };
     // histories are Hermitian (real currents, real even symbols): summed on rows 0..=ly/2
     let half = (ly / 2 + 1) * lx;
     let mirror = |h: &mut [Complex64]| {
@@ -477,7 +483,26 @@ pub(crate) fn exit_flux(
         mirror(&mut hl);
         mirror(&mut hu);
         mirror(&mut hf);
-        if na > 0 {
+        if let Some(t) = uniform {
+            // t (1 - cl(k)) a + b = t (beam/2 + hl), a + t (1 - cu(k)) b = t hu, per k (the
+            // forward transform is unnormalised: a constant c is c nl at k = 0)
+            let a_n = &mut a_hat[n * nl..(n + 1) * nl];
+            let b_n = &mut b_hat[n * nl..(n + 1) * nl];
+            for i in 0..nl {
+                let beam = if i == 0 {
+                    0.5 * k.beam[n] * nl as f64
+                } else {
+                    0.0
+                };
+                let (e, f) = ((hl[i] + beam) * t, hu[i] * t);
+                let (p, q, r, s) = (t * (1.0 - wl[i]), 1.0, 1.0, t * (1.0 - wu[i]));
+                let det = p * s - q * r;
+                if det != 0.0 {
+                    a_n[i] = (e * s - f * q) / det;
+                    b_n[i] = (f * p - e * r) / det;
+                }
+            }
+        } else if let (Some(system), true) = (&system, na > 0) {
             fft2.inverse(&mut hl, &mut tmp);
             fft2.inverse(&mut hu, &mut tmp);
             let mut x = vec![0.0; 2 * na];
@@ -729,5 +754,24 @@ mod tests {
             );
         }
         assert!(sum(&half, 0) < sum(&half, g.nx - 1));
+    }
+
+    /// The pixels' step system (LU) against the per-frequency solve of a uniform sheet: a
+    /// clear sheet with one pixel a millionth less clear is the clear sheet within 1e-5 of the
+    /// peak (the two routes share only the kernels and histories).
+    #[test]
+    fn the_step_system_agrees_with_the_uniform_solve() {
+        let f = scene(1.0, 2);
+        let g = f.grid();
+        let (ly, lx) = g.lateral_size();
+        let o = f.optics(0.01, 1.0);
+        let (d1, d2) = (f.scene.d1_mm, f.scene.d2_mm);
+        let ones = vec![1.0; ly * lx];
+        let mut nearly = ones.clone();
+        nearly[lx + 3] = 1.0 - 1e-6;
+        let uniform = exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &ones);
+        let system = exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &nearly);
+        let err = peak_error(&system, &uniform);
+        assert!(err < 1e-5, "{err:e}");
     }
 }

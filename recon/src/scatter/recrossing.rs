@@ -148,18 +148,18 @@ pub fn recrossing_test(
     // the mean over the camera's field, where the light that reaches the camera crosses the
     // sheet, not over the lateral domain (a zero-padded domain adds as much opaque sheet again
     // around the field, which the light reaching the camera barely meets)
-    let clear = fraction_clear(&resolved)?;
-    let mean_sheet = clear.iter().map(|v| v.clamp(0.0, 1.0)).sum::<f64>() / clear.len() as f64;
-    sheet.set_sheet_reference(mean_sheet);
-    // The mask held is the reconstruction made binary at half its 99th percentile, clear or
-    // opaque, as the masks this test is for are: the exact sheet meets a grey value at every
-    // crossing of the plane, so a clear slab's T (0.6-1.0 of its 99th percentile, the noise's
-    // and the prior's) held as it is would read as an absorbing sheet (on the clear Monte
-    // Carlo slab it moved mu_s' by 4.7 % and mu_a by 21 %).
-    let ts: Vec<f64> = ts
+    // The mask held is the smoothed reconstruction made binary at half its 99th percentile,
+    // clear or opaque, as the masks this test is for are: the exact sheet meets a grey value at
+    // every crossing of the plane, so a clear slab's T (0.6-1.0 of its 99th percentile, the
+    // noise's and the prior's) held as it is would read as an absorbing sheet (on the clear
+    // Monte Carlo slab it moved mu_s' by 4.7 % and mu_a by 21 %). Its mean is the first-order
+    // model's reference, so that a mask made all clear is the full slab exactly.
+    let ts: Vec<f64> = fraction_clear(&resolved)?
         .iter()
         .map(|&v| if v >= 0.5 { 1.0 } else { 0.0 })
         .collect();
+    let mean_sheet = ts.iter().sum::<f64>() / ts.len() as f64;
+    sheet.set_sheet_reference(mean_sheet);
     let (mut mu_s, mut mu_a) = (fitted.mu_s_prime, fitted.mu_a);
     // the sheet solved exactly for this mask, its defect held through the refit
     sheet.set_sheet_defect(sheet.sheet_defect(mu_a, mu_s, &ts), mu_a);
