@@ -1020,13 +1020,13 @@ fn room_gate(
     }
     let k = best.model.k();
     // `k` tags at the positions (and brightness) of `theta`'s first entries, held, with
-    // `background`; the brightness and background by least squares. Returns the model, its
-    // parameters and its criterion without a penalty (`-2 ln L` up to a constant).
+    // `background`; the brightness and background by least squares. The model and its
+    // parameters.
     let held = |gate: &Search<'_>,
                 k: usize,
                 background: Background,
                 theta: &[f64]|
-     -> Result<(TagModel, Vec<f64>, f64), LocalizeError> {
+     -> Result<(TagModel, Vec<f64>), LocalizeError> {
         let model = TagModel::new(gate_wall, k, background, options.brightness, 1)?;
         let mut t = theta[..3 * k + model.n_brightness()].to_vec();
         t.extend(std::iter::repeat_n(0.0, background.n_terms()));
@@ -1034,32 +1034,28 @@ fn room_gate(
         let group: Vec<usize> = (3 * k..model.n_params()).collect();
         let (zero, cols) = images.columns(&t, &group);
         gate.solve_columns(&zero, &cols, &mut t, &group, model.background_offset());
-        let cost = lm::cost(options.noise, gate_image, &images.mean(&t));
-        Ok((model, t, criterion(options.noise, cost, n, 0).0))
+        Ok((model, t))
     };
-    // The same, then fitted on the binned image as the plane's models are (so that the
-    // statistics measure the plane, not the binning).
-    let fitted = |gate: &mut Search<'_>,
-                  k: usize,
-                  background: Background,
-                  theta: &[f64]|
-     -> Result<f64, LocalizeError> {
-        let (model, t, _) = held(gate, k, background, theta)?;
-        let fit = gate.run(&model, &t, GATE_ITERATIONS, f64::INFINITY);
-        Ok(criterion(options.noise, fit.cost, n, 0).0)
+    // A held model fitted on the binned image as the plane's models are (so that the
+    // statistics measure the plane, not the binning): its criterion without a penalty
+    // (`-2 ln L` up to a constant).
+    let fitted = |gate: &mut Search<'_>, model: &TagModel, t: &[f64]| -> f64 {
+        let fit = gate.run(model, t, GATE_ITERATIONS, f64::INFINITY);
+        criterion(options.noise, fit.cost, n, 0).0
     };
     let mut tried: Vec<(TagModel, Vec<f64>, f64)> = Vec::new();
     // Added: the plane beside the tags of the constant-background fit of `best`'s K (a room's
     // light that a smooth background absorbed in `best`).
     if let Some(start) = start {
-        let (model, theta, _) = held(&gate, k, start.model.background(), &start.fit.theta)?;
-        let plain = fitted(&mut gate, k, start.model.background(), &start.fit.theta)?;
+        let (model, theta) = held(&gate, k, start.model.background(), &start.fit.theta)?;
+        let plain = fitted(&mut gate, &model, &theta);
         tried.push((model, theta, plain));
     }
     // Replaced: each tag of `best` in turn replaced by the plane.
     let mut replaced_from = tried.len();
     if k >= 2 {
-        let plain = fitted(&mut gate, k, best.model.background(), &best.fit.theta)?;
+        let (model, theta) = held(&gate, k, best.model.background(), &best.fit.theta)?;
+        let plain = fitted(&mut gate, &model, &theta);
         let t = &best.fit.theta;
         for drop in 0..k {
             let mut theta = Vec::with_capacity(4 * k);
@@ -1072,7 +1068,7 @@ fn room_gate(
                 }
                 Brightness::LaserSpot { .. } => theta.push(t[3 * k]),
             }
-            let (model, theta, _) = held(&gate, k - 1, best.model.background(), &theta)?;
+            let (model, theta) = held(&gate, k - 1, best.model.background(), &theta)?;
             tried.push((model, theta, plain));
         }
     } else {

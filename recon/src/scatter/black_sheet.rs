@@ -133,6 +133,8 @@ impl HalfSlab {
             0.5 * (h * x + 0.25 * h * h * q).exp() * libm::erfc(v)
         } else {
             // exp(h x + h^2 q/4 - v^2) = exp(-x^2/q); erfc(v) exp(v^2) by its asymptotic series
+            // (Abramowitz and Stegun, Handbook of Mathematical Functions, 7.1.23), three terms:
+            // relative error below 15/(8 v^6) < 1e-8 at v >= 25
             let r = 1.0 / (v * v);
             0.5 * e * (1.0 - 0.5 * r + 0.75 * r * r) / (v * std::f64::consts::PI.sqrt())
         };

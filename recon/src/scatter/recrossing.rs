@@ -270,8 +270,9 @@ fn smoothed(t: &[f64], ny: usize, nx: usize, sigma: f64) -> Vec<f64> {
 /// first order in the departure, so what it drops grows with the departure over the mean; the
 /// limit 0.5 is a chosen threshold, not derived: measured, binary masks have contrast 1-4, and
 /// there the first-order sheet's mu_s' came out 7-19 % high on the shipped masked-slab Monte
-/// Carlo cases, and its defect (what the exact sheet adds) falls by 4.2-5.5x per halving of the
-/// departure (`sheet::exact_tests`).
+/// Carlo cases, and its defect against the exact solve of its own law (the zero-fluence sheet,
+/// since replaced by the black sheet, module `black_sheet`) fell by 4.2-5.5x per halving of the
+/// departure (measured by that solve's test, removed with it).
 pub const SHEET_CONTRAST_LIMIT: f64 = 0.5;
 
 /// The rms departure of the mask `t` (the model's fraction-clear units, clamped to [0, 1];
