@@ -392,10 +392,71 @@ impl StepSystem {
 
 /// The exit flux per bin over the field of view (`[t][y][x]`, before the source amplitude) of
 /// the black sheet whose lateral-domain image is `z` (values clamped to [0, 1]).
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn exit_flux(
     grid: &Grid,
     time: &TimeFft,
+    fft2: &Fft2,
+    o: Optics,
+    d1: f64,
+    d2: f64,
+    t_end: f64,
+    z: &[f64],
+) -> Vec<f64> {
+    let fine = exit_flux_fine(grid, fft2, o, d1, d2, t_end, z);
+    binned(grid, time, &fine, 0.0, o.c).0
+}
+
+/// The binned exit flux (`[t][y][x]`, the IRF applied) of a fine-time exit flux `[fine][y][x]`
+/// ([`exit_flux_fine`]) with the absorption changed by `d_mu_a`: every kernel of the sheet
+/// carries it as `exp(-mu_a c t)`, so that is the flux times `exp(-d_mu_a c t)` at each fine
+/// time before the IRF (up to D's weak dependence on mu_a), and its derivative in mu_a, the
+/// flux times `-c t exp(-d_mu_a c t)`.
+pub(crate) fn binned(
+    grid: &Grid,
+    time: &TimeFft,
+    fine: &[f64],
+    d_mu_a: f64,
+    c: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    let npix = grid.pixels();
+    let nf = grid.n_fine();
+    let weights: Vec<(f64, f64)> = (0..nf)
+        .map(|j| {
+            let t = grid.fine_time(j);
+            let e = (-d_mu_a * c * t).exp();
+            (e, -c * t * e)
+        })
+        .collect();
+    let mut value = vec![0.0; grid.nt * npix];
+    let mut d_mua = vec![0.0; grid.nt * npix];
+    let mut series = vec![Grad3::default(); nf];
+    for i in 0..npix {
+        for (j, s) in series.iter_mut().enumerate() {
+            let f = fine[j * npix + i];
+            s.v = f * weights[j].0;
+            s.d_mua = f * weights[j].1;
+        }
+        for (t, b) in time
+            .temporal(None, &series)
+            .iter()
+            .enumerate()
+            .take(grid.nt)
+        {
+            value[t * npix + i] = b.v;
+            d_mua[t * npix + i] = b.d_mua;
+        }
+    }
+    (value, d_mua)
+}
+
+/// The exit flux of the black sheet whose lateral-domain image is `z` (values clamped to
+/// [0, 1]) at the grid's fine times, before the IRF and the binning, over the field of view
+/// (`[fine][y][x]`, before the source amplitude): [`binned`] bins it.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn exit_flux_fine(
+    grid: &Grid,
     fft2: &Fft2,
     o: Optics,
     d1: f64,
@@ -533,21 +594,11 @@ pub(crate) fn exit_flux(
         }
     }
     let npix = grid.pixels();
-    let mut out = vec![0.0; grid.nt * npix];
-    let mut series = vec![Grad3::default(); nf];
-    for y in 0..grid.ny {
-        for x in 0..grid.nx {
-            let i = y * lx + x;
-            for (j, s) in series.iter_mut().enumerate() {
-                s.v = u_lat[j * nl + i];
-            }
-            for (t, b) in time
-                .temporal(None, &series)
-                .iter()
-                .enumerate()
-                .take(grid.nt)
-            {
-                out[t * npix + y * grid.nx + x] = b.v;
+    let mut out = vec![0.0; nf * npix];
+    for j in 0..nf {
+        for y in 0..grid.ny {
+            for x in 0..grid.nx {
+                out[j * npix + y * grid.nx + x] = u_lat[j * nl + y * lx + x];
             }
         }
     }
@@ -775,5 +826,60 @@ mod tests {
         let system = exit_flux(g, &f.time, f.fft2(), o, d1, d2, f.t_end(), &nearly);
         let err = peak_error(&system, &uniform);
         assert!(err < 1e-5, "{err:e}");
+    }
+
+    /// A held exact sheet answers at another mu_a as the sheet solved there, up to D's weak
+    /// dependence on mu_a, and its mu_a derivative is its value's. From mu_a 0.005 to 0.015
+    /// (D 1 % smaller) the held sheet is 2.2 % of the peak from the one solved there, which is
+    /// what 1 % of D moves on the rising edge; the defect alone scaled by exp(-mu_a c t), as
+    /// the sheet was held before, was 12.6 % off (the first-order sheet's kappa0 depends on
+    /// mu_a through the window's integral), and the held exact sheet scaled per bin rather
+    /// than per fine time before the IRF 7.7 %.
+    #[test]
+    fn a_held_sheet_follows_mu_a_as_the_solved_sheet() {
+        let f = scene(1.4, 2);
+        let g = f.grid();
+        let npix = g.pixels();
+        let t: Vec<f64> = (0..npix)
+            .map(|i| if (i % g.nx) < g.nx / 3 { 0.0 } else { 1.0 })
+            .collect();
+        f.set_sheet_reference(f.mean_sheet(&t));
+        let (held_mu_a, mu_a, mu_s) = (0.005, 0.015, 1.0);
+        let held = f.sheet_defect(held_mu_a, mu_s, &t).expect("a sheet");
+        let solved = f.sheet_defect(mu_a, mu_s, &t).expect("a sheet");
+        let p = f.pieces(mu_a, mu_s);
+        f.set_sheet_defect(Some(solved));
+        let exact = f.response(&p, Component::Value, &t);
+        f.set_sheet_defect(Some(held.clone()));
+        let answered = f.response(&p, Component::Value, &t);
+        let err = peak_error(&answered, &exact);
+        // the defect scaled alone, as the sheet was held before
+        f.set_sheet_defect(None);
+        let first = f.response(&p, Component::Value, &t);
+        let c = f.optics(mu_a, mu_s).c;
+        let scaled: Vec<f64> = first
+            .iter()
+            .zip(held.defect.iter())
+            .enumerate()
+            .map(|(i, (u, d))| u + d * (-(mu_a - held_mu_a) * c * g.bin_centre(i / npix)).exp())
+            .collect();
+        let old = peak_error(&scaled, &exact);
+        assert!(
+            err < 0.03 && old > 5.0 * err,
+            "held {err:.2e}, defect scaled {old:.2e}"
+        );
+        // d/d mu_a against a central difference of the held sheet's value
+        f.set_sheet_defect(Some(held));
+        let h = 1e-5;
+        let at = |m: f64| f.response(&f.pieces(m, mu_s), Component::Value, &t);
+        let (up, down) = (at(mu_a + h), at(mu_a - h));
+        let fd: Vec<f64> = up
+            .iter()
+            .zip(&down)
+            .map(|(u, d)| (u - d) / (2.0 * h))
+            .collect();
+        let d = f.response(&f.pieces(mu_a, mu_s), Component::DMuA, &t);
+        let derr = peak_error(&d, &fd);
+        assert!(derr < 1e-5, "d/d mu_a {derr:.2e}");
     }
 }

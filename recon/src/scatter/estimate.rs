@@ -531,17 +531,74 @@ pub fn fit_medium_lm_with_floor(
     }
 }
 
-/// mu_a corrected by the model's own decay: the data slope minus the slope of the model at
-/// mu_a = 0 over the same bins and weights (exact for these kernels, whose mu_a dependence is
-/// exp(-mu_a c t) up to the weak dependence of D on mu_a).
+/// mu_a corrected by the model's own decay: the mu_a at which the model's late slope over the
+/// data's bins and weights equals the data's. Newton steps from `start` (derivative `-c`: the
+/// kernels carry mu_a as `exp(-mu_a c t)`), at most [`MU_A_SLOPE_STEPS`], until a step is
+/// below 1e-4 of mu_a. From 0 the first step is the data slope less the model's at mu_a = 0;
+/// the kernels' D = 1/(3 (mu_s' + mu_a)) depends on mu_a too, so the model's slope is not
+/// that at 0 less `mu_a c`, and the steps after take that up (on the project's 8 mm clear
+/// Monte Carlo slab, index-matched, the first step alone read 5 % below the converged value).
+/// A start near the answer (the last round's mu_a) saves evaluations.
 pub fn mu_a_model_corrected(
     forward: &Forward,
     t: &[f64],
     mu_s_prime: f64,
     fit: &SlopeFit,
+    start: f64,
 ) -> Option<f64> {
-    let s = forward.pixel_sum_curve(0.0, mu_s_prime, t);
-    let model_slope = weighted_slope(&s, &fit.weights, forward.grid().bin_ps)?;
+    let bin = forward.grid().bin_ps;
+    let slope_at = |mu_a: f64| {
+        let s = forward.pixel_sum_curve(mu_a, mu_s_prime, t);
+        weighted_slope(&s, &fit.weights, bin)
+    };
     let c = forward.optics(0.0, mu_s_prime).c;
-    Some(((model_slope - fit.slope_per_ps) / c).max(0.0))
+    let mut mu_a = start.max(0.0);
+    for _ in 0..MU_A_SLOPE_STEPS {
+        let next = (mu_a + (slope_at(mu_a)? - fit.slope_per_ps) / c).max(0.0);
+        let step = (next - mu_a).abs();
+        mu_a = next;
+        if mu_a <= 0.0 || step <= 1e-4 * mu_a {
+            break;
+        }
+    }
+    Some(mu_a)
+}
+
+/// Newton steps of [`mu_a_model_corrected`] at most.
+pub const MU_A_SLOPE_STEPS: usize = 4;
+
+#[cfg(test)]
+mod tests {
+    use super::{late_slope, mu_a_model_corrected, pixel_sum, weighted_slope};
+    use crate::scatter::grid::Lateral;
+    use crate::scatter::model::tests::small_scene;
+    use crate::scatter::model::{Forward, ModelKind};
+    use crate::scatter::optics::KernelKind;
+
+    /// On the model's own noiseless curve the model-corrected mu_a is the mu_a that made it:
+    /// the Newton steps take up D's dependence on mu_a, which leaves the first step (the data
+    /// slope less the model's at mu_a = 0) measurably low.
+    #[test]
+    fn the_model_corrected_mu_a_is_the_models_own() {
+        let f = Forward::new(small_scene(
+            ModelKind::FullSlab,
+            KernelKind::Extrapolated,
+            Lateral::Periodic,
+        ));
+        let (mu_a, mu_s) = (0.01, 1.0);
+        let t = vec![1.0; f.grid().pixels()];
+        let b = f.response(&f.pieces(mu_a, mu_s), crate::scatter::Component::Value, &t);
+        let curve = pixel_sum(&b, f.grid().pixels());
+        let fit = late_slope(&curve, f.grid().bin_ps, 0.01, 0.3).expect("a late slope");
+        let got = mu_a_model_corrected(&f, &t, mu_s, &fit, 0.0).expect("an estimate");
+        let at_zero = f.pixel_sum_curve(0.0, mu_s, &t);
+        let c = f.optics(0.0, mu_s).c;
+        let first = (weighted_slope(&at_zero, &fit.weights, f.grid().bin_ps).unwrap()
+            - fit.slope_per_ps)
+            / c;
+        assert!(
+            (got / mu_a - 1.0).abs() < 1e-3 && (first / mu_a - 1.0).abs() > 5e-3,
+            "converged {got:.6}, first step {first:.6}"
+        );
+    }
 }

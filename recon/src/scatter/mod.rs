@@ -21,7 +21,7 @@ pub mod transfer;
 
 pub use grid::{Grid, Irf, Lateral, Outside};
 pub use illum::Illumination;
-pub use model::{Forward, ModelKind, Pieces, SlabScene};
+pub use model::{Forward, ModelKind, Pieces, SheetDefect, SlabScene};
 pub use transfer::{Component, Need};
 pub mod baseline;
 pub mod estimate;

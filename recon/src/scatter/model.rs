@@ -112,9 +112,27 @@ pub struct Forward {
     cache: Mutex<Vec<CacheEntry>>,
     /// The perforated-sheet model's mean sheet Tm (f64 bits; 1 until set).
     sheet_reference: AtomicU64,
-    /// The perforated-sheet model's correction to exact ([`Forward::sheet_defect`]) and the
-    /// mu_a it was computed at, added to every value response while set; `[t][y][x]`.
-    sheet_defect: Mutex<Option<(Arc<Vec<f64>>, f64)>>,
+    /// The perforated-sheet model's correction to exact ([`Forward::sheet_defect`]), added to
+    /// every value response while set.
+    sheet_defect: Mutex<Option<SheetDefect>>,
+}
+
+/// The exactly solved perforated sheet at one mask and medium, held by the [`Forward`] so that
+/// the cheap first-order operator answers with the exact model there
+/// ([`Forward::sheet_defect`]). Layouts `[t][y][x]`.
+#[derive(Debug, Clone)]
+pub struct SheetDefect {
+    /// The exact model less the first-order model, at `mu_a`.
+    pub(crate) defect: Arc<Vec<f64>>,
+    /// The black sheet's exit flux at the fine times, before the IRF (`[fine][y][x]`).
+    fine: Arc<Vec<f64>>,
+    /// Per bin, the clear sheet's discretisation divided out ([`black_sheet::clear_ratio`]).
+    ratio: Arc<Vec<f64>>,
+    /// The lateral-domain image z(T) of the mask it was solved for.
+    z: Arc<Vec<f64>>,
+    /// The mu_a and mu_s' it was solved at.
+    mu_a: f64,
+    mu_s_prime: f64,
 }
 
 type CacheEntry = ((u64, u64, u64), Need, Arc<Pieces>);
@@ -212,7 +230,7 @@ impl Forward {
     /// law's grey is a sink proportional to the plane's fluence, the black sheet's passes that
     /// fraction of the partial currents. `[t][y][x]`, before the amplitude. `None` unless this
     /// is the perforated-sheet model under a plane wave.
-    pub fn sheet_defect(&self, mu_a: f64, mu_s_prime: f64, t: &[f64]) -> Option<Vec<f64>> {
+    pub fn sheet_defect(&self, mu_a: f64, mu_s_prime: f64, t: &[f64]) -> Option<SheetDefect> {
         if self.scene.model != ModelKind::PerforatedSheet
             || self.scene.illumination != Illumination::Uniform
         {
@@ -222,7 +240,8 @@ impl Forward {
         let o = self.optics(mu_a, mu_s_prime);
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
         let z = self.source_image(t);
-        let exact = black_sheet::exit_flux(g, &self.time, &self.fft2, o, d1, d2, self.t_end(), &z);
+        let fine = black_sheet::exit_flux_fine(g, &self.fft2, o, d1, d2, self.t_end(), &z);
+        let exact = black_sheet::binned(g, &self.time, &fine, 0.0, o.c).0;
         let ratio = black_sheet::clear_ratio(g, &self.time, o, d1, d2, self.t_end());
         let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
         let npix = g.pixels();
@@ -235,27 +254,38 @@ impl Forward {
                     .for_each(|o| *o += b.v);
             }
         }
-        Some(
-            exact
-                .iter()
-                .zip(&first)
-                .enumerate()
-                .map(|(i, (n, f))| n * ratio[i / npix] - f)
-                .collect(),
-        )
+        let exact: Vec<f64> = exact
+            .iter()
+            .enumerate()
+            .map(|(i, n)| n * ratio[i / npix])
+            .collect();
+        let defect = exact.iter().zip(&first).map(|(e, f)| e - f).collect();
+        Some(SheetDefect {
+            defect: Arc::new(defect),
+            fine: Arc::new(fine),
+            ratio: Arc::new(ratio),
+            z: Arc::new(z),
+            mu_a,
+            mu_s_prime,
+        })
     }
 
-    /// Sets (or with `None` clears) the correction added to every value response of the
-    /// perforated-sheet model (see [`Forward::sheet_defect`]), computed at `mu_a`; a defect of
-    /// the wrong length is ignored. A response at another mu_a' gets the defect times
-    /// `exp(-(mu_a' - mu_a) c t)` at each bin's centre: every kernel of the sheet carries the
-    /// absorption as `exp(-mu_a c t)`, so the defect does too, up to the weak dependence of D
-    /// and kappa0 on mu_a (which the next round's defect takes up).
-    pub fn set_sheet_defect(&self, defect: Option<Vec<f64>>, mu_a: f64) {
+    /// Sets (or with `None` clears) the exact sheet held by the perforated-sheet model (see
+    /// [`Forward::sheet_defect`]); one of the wrong shape is ignored. While it is held, a value
+    /// response at the mu_a it was solved at is the first-order model plus its defect. At
+    /// another mu_a' the correction is the held exact sheet with its absorption changed at
+    /// each fine time before the IRF ([`black_sheet::binned`]) less the first-order model of
+    /// the held mask at mu_a', both at the held mu_s' (the correction is held in mu_s', as the
+    /// defect is). Scaling the defect alone would not do: the first-order sheet's `kappa0`
+    /// depends on mu_a through the window's integral, and on the masked-slab Monte Carlo the
+    /// model-corrected mu_a read 17 % low for it. The mu_a derivative is that response's.
+    pub fn set_sheet_defect(&self, defect: Option<SheetDefect>) {
         let g = &self.scene.grid;
-        let fits = defect
-            .filter(|d| d.len() == g.pixels() * g.nt)
-            .map(|d| (Arc::new(d), mu_a));
+        let fits = defect.filter(|d| {
+            d.defect.len() == g.pixels() * g.nt
+                && d.fine.len() == g.pixels() * g.n_fine()
+                && d.ratio.len() == g.nt
+        });
         *self.sheet_defect.lock().expect("sheet defect lock") = fits;
     }
 
@@ -616,19 +646,9 @@ impl Forward {
         let mut out = vec![0.0; npix * g.nt];
         let z = self.source_image(t);
         self.apply_lateral(p, which, &z, &mut out);
-        if which == Component::Value {
-            if let Some((d, mu_a)) = self
-                .sheet_defect
-                .lock()
-                .expect("sheet defect lock")
-                .as_ref()
-            {
-                let c = self.optics(p.mu_a, p.mu_s_prime).c;
-                for (tb, (o, d)) in out.chunks_mut(npix).zip(d.chunks(npix)).enumerate() {
-                    let f = (-(p.mu_a - mu_a) * c * g.bin_centre(tb)).exp();
-                    o.iter_mut().zip(d).for_each(|(o, d)| *o += f * d);
-                }
-            }
+        let held = self.sheet_defect.lock().expect("sheet defect lock").clone();
+        if let Some(h) = held.filter(|_| which != Component::DMuSp) {
+            self.add_held_sheet(p, which, &h, &mut out);
         }
         if let Some(base) = &p.base {
             for (tb, b) in base.iter().enumerate() {
@@ -643,6 +663,53 @@ impl Forward {
             }
         }
         out
+    }
+
+    /// Adds the held exact sheet's correction to a value or mu_a-derivative response (see
+    /// [`Forward::set_sheet_defect`]): the defect where `p` is at the held mu_a; at another
+    /// mu_a', the held exact model scaled to mu_a' less the first-order model of the held mask
+    /// at mu_a' and the held mu_s' (the correction, like the defect, is held in mu_s'), or the
+    /// mu_a derivative of that.
+    fn add_held_sheet(&self, p: &Pieces, which: Component, h: &SheetDefect, out: &mut [f64]) {
+        if which == Component::Value && p.mu_a == h.mu_a {
+            out.iter_mut()
+                .zip(h.defect.iter())
+                .for_each(|(o, d)| *o += d);
+            return;
+        }
+        let g = &self.scene.grid;
+        let npix = g.pixels();
+        let need = match which {
+            Component::DMuA => Need {
+                mu_s_prime: false,
+                mu_a: true,
+            },
+            _ => Need::VALUE,
+        };
+        let ph = self.pieces_for(p.mu_a, h.mu_s_prime, need);
+        let mut first = vec![0.0; npix * g.nt];
+        self.apply_lateral(&ph, which, &h.z, &mut first);
+        let c = self.optics(p.mu_a, h.mu_s_prime).c;
+        let (value, d_mua) = black_sheet::binned(g, &self.time, &h.fine, p.mu_a - h.mu_a, c);
+        let exact = if which == Component::DMuA {
+            d_mua
+        } else {
+            value
+        };
+        for tb in 0..g.nt {
+            let base = ph.base.as_ref().map_or(0.0, |b| match which {
+                Component::DMuA => b[tb].d_mua,
+                _ => b[tb].v,
+            });
+            let range = tb * npix..(tb + 1) * npix;
+            for ((o, e), f) in out[range.clone()]
+                .iter_mut()
+                .zip(&exact[range.clone()])
+                .zip(&first[range])
+            {
+                *o += h.ratio[tb] * e - f - base;
+            }
+        }
     }
 
     /// The constant part of u for the linear T solve: u(T) = offset + s L[embed T].

@@ -245,16 +245,52 @@ fn moved_within_tolerance(prev: f64, now: f64, settings: &Settings) -> bool {
 
 /// The relative move of mu_s' in the schedule's last round where the schedule asks to settle
 /// (a tolerance), ran more than one round and that round did not settle; `None` otherwise.
-fn unsettled_step(history: &[f64], settings: &Settings) -> Option<f64> {
-    match history {
-        [.., prev, last]
+/// `starts` holds where each round began (the last round's result, or where the alternation
+/// jumped to: [`secant_jump`]).
+fn unsettled_step(history: &[f64], starts: &[f64], settings: &Settings) -> Option<f64> {
+    match (history, starts) {
+        ([_, .., last], [.., start])
             if settings.alternation_tolerance > 0.0
-                && !moved_within_tolerance(*prev, *last, settings) =>
+                && !moved_within_tolerance(*start, *last, settings) =>
         {
-            Some(last / prev - 1.0)
+            Some(last / start - 1.0)
         }
         _ => None,
     }
+}
+
+/// Whether the medium solver fits mu_a jointly with mu_s' (rather than by the late slope).
+fn joint_mu_a(settings: &Settings) -> bool {
+    matches!(settings.medium, MediumSolver::Lm(Lm { fit_mu_a: true, .. }))
+}
+
+/// Largest relative jump of [`secant_jump`].
+const SECANT_MAX_JUMP: f64 = 0.05;
+
+/// Where the alternation jumps to from its last two rounds, or `None` to go on from the last
+/// result. Each round maps the mu_s' it starts at to the one its fit ends at, `x = Phi(s)`;
+/// held fixed across a round, the exact sheet's defect (and the target) follow mu_s' one
+/// round late, so the rounds close on the fixed point `Phi(s) = s` only linearly (on the
+/// masked-slab Monte Carlo with the mask known, each move was 0.82x the one before, and ten
+/// rounds stopped 1.5 % short). The secant step on the residual `f(s) = Phi(s) - s` is taken
+/// when the last two residuals have the same sign, the last is the smaller, and the secant's
+/// contraction `1 + f'` is in (0, 0.95): the jump at most 20x the last move and never more
+/// than [`SECANT_MAX_JUMP`] of mu_s' from the last result.
+fn secant_jump(starts: &[f64], history: &[f64]) -> Option<f64> {
+    let ([.., s0, s1], [.., x0, x1]) = (starts, history) else {
+        return None;
+    };
+    let (f0, f1) = (x0 - s0, x1 - s1);
+    if f0 * f1 <= 0.0 || f1.abs() >= f0.abs() || s1 == s0 {
+        return None;
+    }
+    let slope = (f1 - f0) / (s1 - s0);
+    let contraction = 1.0 + slope;
+    if !(contraction > 0.0 && contraction < 0.95) {
+        return None;
+    }
+    let root = s1 - f1 / slope;
+    Some(x1 + (root - x1).clamp(-SECANT_MAX_JUMP * x1, SECANT_MAX_JUMP * x1))
 }
 
 impl Default for Settings {
@@ -414,13 +450,18 @@ pub(super) fn mu_a_estimates(
     mu_s: f64,
     t: &[f64],
     mode: MuAMode,
+    start: f64,
 ) -> (f64, f64, Option<f64>, f64) {
     let s = &forward.scene;
     let o = forward.optics(0.0, mu_s);
     let naive = (-fit.slope_per_ps / o.c).max(0.0);
     let o2 = forward.optics(naive, mu_s);
     let closed = (naive - o2.slab_decay_rate(s.d1_mm + s.d2_mm) / o.c).max(0.0);
-    let model = mu_a_model_corrected(forward, t, mu_s, fit);
+    let model = match mode {
+        MuAMode::ModelCorrected => mu_a_model_corrected(forward, t, mu_s, fit, start),
+        // reported beside the chosen one: from the naive value, as no start is better known
+        _ => mu_a_model_corrected(forward, t, mu_s, fit, naive),
+    };
     let chosen = match mode {
         MuAMode::Naive => naive,
         MuAMode::ClosedFormCorrected => closed,
@@ -602,10 +643,11 @@ pub fn reconstruct(
     };
     let mut mu_s = settings.mu_s_initial;
     let (mut naive, mut closed_corr, mut model_corr, mut mu_a) = match &slope {
-        Some(s) => mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode),
+        Some(s) => mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, 0.0),
         None => (0.0, 0.0, None, 0.0),
     };
     let mut history = Vec::new();
+    let mut starts = Vec::new();
     let mut iterations = Vec::new();
     let mut fit = MediumFit {
         mu_a,
@@ -621,8 +663,9 @@ pub fn reconstruct(
     let rounds = settings.alternations.max(1);
     for round in 0..rounds {
         follow_the_mask(forward, &mut t, &mut state, known);
+        starts.push(mu_s);
         if settings.exact_sheet {
-            forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t), mu_a);
+            forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t));
         }
         fit = match settings.medium {
             MediumSolver::RmsProp(o) => {
@@ -654,15 +697,13 @@ pub fn reconstruct(
         }
         if let Some(s) = &slope {
             (naive, closed_corr, model_corr, mu_a) =
-                mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode);
+                mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, mu_a);
         }
-        if matches!(settings.medium, MediumSolver::Lm(Lm { fit_mu_a: true, .. })) {
+        if joint_mu_a(settings) {
             mu_a = fit.mu_a;
         }
         fit.mu_a = mu_a;
-        let settled = history
-            .last()
-            .is_some_and(|&prev| moved_within_tolerance(prev, mu_s, settings));
+        let settled = round > 0 && moved_within_tolerance(starts[round], mu_s, settings);
         let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE, bg);
         fit.amplitude = vp.amplitude;
         fit.background_per_bin = vp.background;
@@ -699,10 +740,19 @@ pub fn reconstruct(
         if settled {
             break;
         }
+        // the exact sheet's defect lags the rounds most: the next round starts at the secant's
+        // fixed point, mu_a following by its slope
+        if let (true, Some(jump)) = (settings.exact_sheet, secant_jump(&starts, &history)) {
+            mu_s = jump;
+            if let (Some(s), false) = (&slope, joint_mu_a(settings)) {
+                (naive, closed_corr, model_corr, mu_a) =
+                    mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, mu_a);
+            }
+        }
     }
     follow_the_mask(forward, &mut t, &mut state, known);
     if settings.exact_sheet {
-        forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t), mu_a);
+        forward.set_sheet_defect(forward.sheet_defect(mu_a, mu_s, &t));
     }
     let vp = varpro(forward, &t, b, mu_a, mu_s, Need::VALUE, bg);
     // the curve the result shows is the model plus the floor
@@ -836,7 +886,7 @@ pub fn reconstruct(
     if !fit.converged {
         low.push("the mu_s' solver stopped at its iteration cap".to_string());
     }
-    if let Some(step) = unsettled_step(&history, settings) {
+    if let Some(step) = unsettled_step(&history, &starts, settings) {
         low.push(format!(
             "mu_s' did not settle: it still moved {:+.2} % in the last of {} rounds (the \
              schedule stops below {:.2} %), so the value depends on where the alternation \
@@ -1019,7 +1069,9 @@ impl<'a> Streaming<'a> {
                 let mu_s = self.settings.mu_s_initial;
                 let mu_a = slope
                     .as_ref()
-                    .map(|s| mu_a_estimates(f, s, mu_s, &state.target, MuAMode::ModelCorrected).3)
+                    .map(|s| {
+                        mu_a_estimates(f, s, mu_s, &state.target, MuAMode::ModelCorrected, 0.0).3
+                    })
                     .unwrap_or(0.005);
                 (mu_a, mu_s)
             }
@@ -1044,8 +1096,8 @@ impl<'a> Streaming<'a> {
         };
         // mu_a follows the current mu_s' and T through the model-corrected slope
         if let Some(s) = &slope {
-            fit.mu_a =
-                mu_a_estimates(f, s, fit.mu_s_prime, &state.target, self.settings.mu_a_mode).3;
+            let mode = self.settings.mu_a_mode;
+            fit.mu_a = mu_a_estimates(f, s, fit.mu_s_prime, &state.target, mode, fit.mu_a).3;
         }
         let vp = varpro(
             f,
@@ -1138,5 +1190,44 @@ impl<'a> Streaming<'a> {
         };
         state.fit = Some(fit);
         Ok((state, Some(est)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::secant_jump;
+
+    /// A round that contracts linearly onto its fixed point: one secant step lands on it; a
+    /// residual that changes sign or grows, or a contraction near 1, takes no jump, and the
+    /// jump is capped.
+    #[test]
+    fn the_secant_jump_lands_on_a_linear_fixed_point_and_keeps_its_guards() {
+        let (fixed, r) = (1.02, 0.8);
+        let phi = |s: f64| fixed + r * (s - fixed);
+        let starts = [0.95, phi(0.95)];
+        let history = [phi(starts[0]), phi(starts[1])];
+        let jump = secant_jump(&starts, &history).expect("a jump");
+        assert!((jump - fixed).abs() < 1e-12, "{jump}");
+        // oscillating (the residual changes sign), growing, and too slow to trust
+        let osc = |s: f64| fixed - 0.5 * (s - fixed);
+        assert_eq!(
+            secant_jump(&[0.95, osc(0.95)], &[osc(0.95), osc(osc(0.95))]),
+            None
+        );
+        let grow = |s: f64| fixed + 1.2 * (s - fixed);
+        assert_eq!(
+            secant_jump(&[0.95, grow(0.95)], &[grow(0.95), grow(grow(0.95))]),
+            None
+        );
+        let slow = |s: f64| fixed + 0.97 * (s - fixed);
+        assert_eq!(
+            secant_jump(&[0.95, slow(0.95)], &[slow(0.95), slow(slow(0.95))]),
+            None
+        );
+        // far from the fixed point the jump stops at 5 % of mu_s'
+        let far = |s: f64| 2.0 + 0.9 * (s - 2.0);
+        let capped = secant_jump(&[1.0, far(1.0)], &[far(1.0), far(far(1.0))]).expect("a jump");
+        assert!((capped / far(far(1.0)) - 1.05).abs() < 1e-12, "{capped}");
+        assert_eq!(secant_jump(&[1.0], &[1.01]), None);
     }
 }

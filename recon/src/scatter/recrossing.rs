@@ -162,7 +162,7 @@ pub fn recrossing_test(
     sheet.set_sheet_reference(mean_sheet);
     let (mut mu_s, mut mu_a) = (fitted.mu_s_prime, fitted.mu_a);
     // the sheet solved exactly for this mask, its defect held through the refit
-    sheet.set_sheet_defect(sheet.sheet_defect(mu_a, mu_s, &ts), mu_a);
+    sheet.set_sheet_defect(sheet.sheet_defect(mu_a, mu_s, &ts));
     for _ in 0..REFIT_ROUNDS {
         let joint = matches!(fitted.source, MuASource::Joint);
         let opts = Lm {
@@ -173,7 +173,7 @@ pub fn recrossing_test(
         mu_s = fit.mu_s_prime;
         mu_a = match fitted.source {
             MuASource::Joint => fit.mu_a,
-            MuASource::Slope { fit, mode } => slope_mu_a(&sheet, fit, mu_s, &ts, mode),
+            MuASource::Slope { fit, mode } => slope_mu_a(&sheet, fit, mu_s, &ts, mode, mu_a),
         };
     }
     if !(mu_s.is_finite() && mu_a.is_finite()) {
@@ -223,8 +223,15 @@ pub fn recrossing_test(
     })
 }
 
-fn slope_mu_a(sheet: &Forward, fit: &SlopeFit, mu_s: f64, t: &[f64], mode: MuAMode) -> f64 {
-    mu_a_estimates(sheet, fit, mu_s, t, mode).3
+fn slope_mu_a(
+    sheet: &Forward,
+    fit: &SlopeFit,
+    mu_s: f64,
+    t: &[f64],
+    mode: MuAMode,
+    start: f64,
+) -> f64 {
+    mu_a_estimates(sheet, fit, mu_s, t, mode, start).3
 }
 
 /// `t` (`ny` x `nx`, row-major) convolved with a Gaussian of `sigma` pixels, separably, each

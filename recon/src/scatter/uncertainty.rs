@@ -34,6 +34,7 @@ pub enum MuASource<'a> {
 struct Linearised<'a> {
     forward: &'a Forward,
     t: &'a [f64],
+    mu_a: f64,
     mu_s_prime: f64,
     js: Vec<f64>,
     ja: Vec<f64>,
@@ -69,6 +70,7 @@ impl<'a> Linearised<'a> {
         Linearised {
             forward,
             t,
+            mu_a,
             mu_s_prime,
             js,
             ja,
@@ -97,6 +99,7 @@ impl<'a> Linearised<'a> {
             ),
             MuASource::Slope { fit, mode } => {
                 let (forward, t, mu_s_prime) = (self.forward, self.t, self.mu_s_prime);
+                let mu_a = self.mu_a;
                 let npix = forward.grid().pixels();
                 let bin_ps = forward.grid().bin_ps;
                 let w = &fit.weights;
@@ -114,7 +117,7 @@ impl<'a> Linearised<'a> {
                     .sum();
                 // mu_a = h(mu_s', slope): d h / d slope = -1 / c; d h / d mu_s' by differences
                 let c = forward.optics(0.0, mu_s_prime).c;
-                let h = |s: f64| mu_a_estimates(forward, fit, s, t, mode).3;
+                let h = |s: f64| mu_a_estimates(forward, fit, s, t, mode, mu_a).3;
                 let ds = 1e-3 * mu_s_prime;
                 let h_s = (h(mu_s_prime + ds) - h(mu_s_prime - ds)) / (2.0 * ds);
                 // d slope / d c_t = (t - tm) / (sxx bin_ps) in the fit's bins (weights = counts)
