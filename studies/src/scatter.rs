@@ -21,13 +21,16 @@ use std::time::Instant;
 use allphotons_recon::scatter::baseline::{closed_form, early_photons, time_averaged};
 use allphotons_recon::scatter::estimate::{pixel_sum, Lm, RmsProp};
 use allphotons_recon::scatter::metrics::{correlation, iou_half_max};
-use allphotons_recon::scatter::{reconstruct, Forward, MediumSolver, Settings, TargetSolver};
+use allphotons_recon::scatter::{
+    reconstruct, Background, Forward, MediumSolver, Reconstruction, Settings, TargetSolver,
+};
 use allphotons_sim_devices::replay::{Face, HistogramSpec, Replay};
 use anyhow::Context;
 
 use allphotons_engine::cases::{write_scatter, SynthScatter};
+use allphotons_engine::report::{fit_measurement_auto, Sources};
 use allphotons_engine::scatter_setup::ReconModel;
-use allphotons_engine::scatter_setup::{measurement_scene, to_tyx};
+use allphotons_engine::scatter_setup::{from_tyx, measurement_scene, to_tyx};
 use allphotons_files::chart::{Axis, Chart, Marker, Series};
 use allphotons_files::folder::{self, Measurement};
 use allphotons_recon::scatter::{KernelKind, Lateral, ModelKind};
@@ -107,6 +110,9 @@ pub struct AllScatterOptions {
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Kind {
     Recon,
+    /// `--model auto`: the candidates from the simplest up, the first that passes kept (the
+    /// method's model is the base the candidates take their kernel and lateral from).
+    Auto,
     TimeAveraged,
     Early,
 }
@@ -198,6 +204,9 @@ fn pareto_methods() -> Vec<Method> {
         method("admm-10", "default with 10 ADMM iterations per update", default_flags(), with_admm(10), false),
         method("admm-200", "default with 200 ADMM iterations per update", default_flags(), with_admm(200), false),
         method("tikhonov", "default with Tikhonov for T", default_flags(), Settings { target: TargetSolver::Tikhonov, ..d() }, false),
+        method("background", "default with a uniform floor fitted jointly (`--background uniform`)", default_flags(), Settings { background: Background::Uniform, ..d() }, false),
+        method("perforated-sheet", "the perforated sheet solved exactly as a black sheet (every crossing of the mask), zero-padded (the cases' masks are opaque beyond the field)", flags(M::PerforatedSheet, K::Extrapolated, L::ZeroPadded), d(), false),
+        Method { kind: Kind::Auto, ..method("auto", "`--model auto`: full slab, then with a floor, the perforated sheet (without and with), the thesis model padded; the first whose model-bias tests pass kept", default_flags(), d(), false) },
         method("thesis-tikhonov", "thesis as printed, Tikhonov for T", thesis_flags(), Settings { target: TargetSolver::Tikhonov, ..Settings::thesis() }, true),
         Method { kind: Kind::TimeAveraged, ..method("time-averaged", "time-averaged frame; mu_s', mu_a from the closed form (Patterson)", default_flags(), d(), false) },
         Method { kind: Kind::Early, ..method("early-photons", "early-photon gate at 10 % of the peak; mu_s', mu_a from the closed form", default_flags(), d(), false) },
@@ -341,6 +350,19 @@ fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result
         ..m.settings.clone()
     };
     let mut image = Vec::new();
+    // the row's figures from a reconstruction; its target is the image
+    let take = |row: &mut Row, r: Reconstruction| -> Vec<f64> {
+        row.mu_s = r.mu_s_prime;
+        row.mu_a = r.mu_a;
+        row.misfit_ratio = r.relative_misfit / r.poisson_misfit;
+        row.flags = r.low_confidence.join("; ");
+        row.image_pairs = r.image_pairs;
+        row.bias_statistic = r.misfit_test.statistic;
+        row.bias_sigma = r.misfit_test.sigma;
+        row.bias_z = r.misfit_test.z;
+        row.biased = r.misfit_test.biased;
+        r.target
+    };
     for _ in 0..repeat.max(1) {
         let t = Instant::now();
         match m.kind {
@@ -349,16 +371,25 @@ fn evaluate(case: &Case, b: &[f64], m: &Method, repeat: usize) -> anyhow::Result
                 let forward = Forward::new(scene.clone());
                 let r = reconstruct(&forward, b, &settings)?;
                 times.push(t.elapsed().as_secs_f64());
-                row.mu_s = r.mu_s_prime;
-                row.mu_a = r.mu_a;
-                row.misfit_ratio = r.relative_misfit / r.poisson_misfit;
-                row.flags = r.low_confidence.join("; ");
-                row.image_pairs = r.image_pairs;
-                row.bias_statistic = r.misfit_test.statistic;
-                row.bias_sigma = r.misfit_test.sigma;
-                row.bias_z = r.misfit_test.z;
-                row.biased = r.misfit_test.biased;
-                image = r.target;
+                image = take(&mut row, r);
+            }
+            Kind::Auto => {
+                // the measurement with these counts (a budget's draw in the photons study)
+                let mut measured = case.m.clone();
+                let (ny, nx, nt) = case.m.histogram.dim();
+                measured.histogram = from_tyx(b, ny, nx, nt);
+                let dir = &case.m.dir;
+                let (scene_file, histogram_file) = (
+                    dir.join(folder::SCENE_FILE),
+                    dir.join(folder::HISTOGRAM_FILE),
+                );
+                let sources = Sources {
+                    scene: &scene_file,
+                    histogram: &histogram_file,
+                };
+                let fitted = fit_measurement_auto(&measured, sources, &m.model, &settings)?;
+                times.push(t.elapsed().as_secs_f64());
+                image = take(&mut row, fitted.rec);
             }
             Kind::TimeAveraged | Kind::Early => {
                 let forward = Forward::new(scene.clone());
@@ -760,6 +791,7 @@ fn photon_methods() -> Vec<Method> {
     };
     vec![
         pick("default"),
+        pick("auto"),
         pick("model-thesis-padded"),
         pick("thesis"),
         pick("time-averaged"),

@@ -536,8 +536,9 @@ pub fn fit_medium_lm_with_floor(
 /// kernels carry mu_a as `exp(-mu_a c t)`), at most [`MU_A_SLOPE_STEPS`], until a step is
 /// below 1e-4 of mu_a. From 0 the first step is the data slope less the model's at mu_a = 0;
 /// the kernels' D = 1/(3 (mu_s' + mu_a)) depends on mu_a too, so the model's slope is not
-/// that at 0 less `mu_a c`, and the steps after take that up (on the project's 8 mm clear
-/// Monte Carlo slab, index-matched, the first step alone read 5 % below the converged value).
+/// that at 0 less `mu_a c`, and the steps after take that up (with the masked Monte Carlo
+/// case a-16-matched's own mask and medium held in the exact sheet, the first step read
+/// 0.0090/mm and the model's own value is 0.0094/mm, the truth 0.01/mm).
 /// A start near the answer (the last round's mu_a) saves evaluations.
 pub fn mu_a_model_corrected(
     forward: &Forward,
