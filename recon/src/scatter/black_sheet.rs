@@ -52,7 +52,7 @@ use super::grid::Grid;
 use super::kernel::{Grad3, SlabGreen, SourceDepth, IMAGE_TOLERANCE};
 use super::optics::Optics;
 use super::sheet::{dot, lag_cell_nodes};
-use super::transfer::{axis_spectra, TimeFft};
+use super::transfer::{axis_spectra, Component, TimeFft};
 use rustfft::num_complex::Complex64;
 
 /// The laterally integrated 1-D kernel of a half slab `[0, len]` with its sheet-plane face at
@@ -405,50 +405,50 @@ pub(crate) fn exit_flux(
     z: &[f64],
 ) -> Vec<f64> {
     let fine = exit_flux_fine(grid, fft2, o, d1, d2, t_end, z);
-    binned(grid, time, &fine, 0.0, o.c).0
+    binned(grid, time, &fine, 0.0, o.c, Component::Value)
 }
 
 /// The binned exit flux (`[t][y][x]`, the IRF applied) of a fine-time exit flux `[fine][y][x]`
 /// ([`exit_flux_fine`]) with the absorption changed by `d_mu_a`: every kernel of the sheet
 /// carries it as `exp(-mu_a c t)`, so that is the flux times `exp(-d_mu_a c t)` at each fine
-/// time before the IRF (up to D's weak dependence on mu_a), and its derivative in mu_a, the
-/// flux times `-c t exp(-d_mu_a c t)`.
+/// time before the IRF (up to D's weak dependence on mu_a); or, for [`Component::DMuA`], its
+/// derivative in mu_a, the flux times `-c t exp(-d_mu_a c t)`. (No mu_s' derivative: the
+/// caller holds the exact sheet in mu_s'.)
 pub(crate) fn binned(
     grid: &Grid,
     time: &TimeFft,
     fine: &[f64],
     d_mu_a: f64,
     c: f64,
-) -> (Vec<f64>, Vec<f64>) {
+    which: Component,
+) -> Vec<f64> {
     let npix = grid.pixels();
     let nf = grid.n_fine();
-    let weights: Vec<(f64, f64)> = (0..nf)
+    let weights: Vec<f64> = (0..nf)
         .map(|j| {
             let t = grid.fine_time(j);
             let e = (-d_mu_a * c * t).exp();
-            (e, -c * t * e)
+            if which == Component::DMuA {
+                -c * t * e
+            } else {
+                e
+            }
         })
         .collect();
-    let mut value = vec![0.0; grid.nt * npix];
-    let mut d_mua = vec![0.0; grid.nt * npix];
-    let mut series = vec![Grad3::default(); nf];
+    let mut out = vec![0.0; grid.nt * npix];
+    let mut series = vec![0.0; nf];
+    let mut bins = vec![0.0; grid.nt];
+    let mut scratch = Vec::new();
     for i in 0..npix {
         for (j, s) in series.iter_mut().enumerate() {
-            let f = fine[j * npix + i];
-            s.v = f * weights[j].0;
-            s.d_mua = f * weights[j].1;
+            *s = fine[j * npix + i] * weights[j];
         }
-        for (t, b) in time
-            .temporal(None, &series)
-            .iter()
-            .enumerate()
-            .take(grid.nt)
-        {
-            value[t * npix + i] = b.v;
-            d_mua[t * npix + i] = b.d_mua;
+        time.temporal_value(&series, &mut scratch, &mut bins);
+        for (t, b) in bins.iter().enumerate() {
+            out[t * npix + i] = *b;
         }
     }
-    (value, d_mua)
+    out
 }
 
 /// The exit flux of the black sheet whose lateral-domain image is `z` (values clamped to

@@ -532,20 +532,21 @@ pub fn fit_medium_lm_with_floor(
 }
 
 /// mu_a corrected by the model's own decay: the mu_a at which the model's late slope over the
-/// data's bins and weights equals the data's. Newton steps from `start` (derivative `-c`: the
-/// kernels carry mu_a as `exp(-mu_a c t)`), at most [`MU_A_SLOPE_STEPS`], until a step is
-/// below 1e-4 of mu_a. From 0 the first step is the data slope less the model's at mu_a = 0;
-/// the kernels' D = 1/(3 (mu_s' + mu_a)) depends on mu_a too, so the model's slope is not
-/// that at 0 less `mu_a c`, and the steps after take that up (with the masked Monte Carlo
+/// data's bins and weights equals the data's, by Newton steps (derivative `-c`: the kernels
+/// carry mu_a as `exp(-mu_a c t)`). Without a `start`, from 0, at most [`MU_A_SLOPE_STEPS`]
+/// until a step is below 1e-4 of mu_a: the first step is the data slope less the model's at
+/// mu_a = 0, and as the kernels' D = 1/(3 (mu_s' + mu_a)) depends on mu_a too the model's slope
+/// is not that at 0 less `mu_a c`, which the steps after take up (with the masked Monte Carlo
 /// case a-16-matched's own mask and medium held in the exact sheet, the first step read
-/// 0.0090/mm and the model's own value is 0.0094/mm, the truth 0.01/mm).
-/// A start near the answer (the last round's mu_a) saves evaluations.
+/// 0.0090/mm and the model's own value is 0.0094/mm, the truth 0.01/mm). From a `start` (the
+/// last round's mu_a), one step: the caller's rounds iterate it, and each evaluation of the
+/// exact sheet's model away from the mu_a it was solved at costs two first-order evaluations.
 pub fn mu_a_model_corrected(
     forward: &Forward,
     t: &[f64],
     mu_s_prime: f64,
     fit: &SlopeFit,
-    start: f64,
+    start: Option<f64>,
 ) -> Option<f64> {
     let bin = forward.grid().bin_ps;
     let slope_at = |mu_a: f64| {
@@ -553,8 +554,11 @@ pub fn mu_a_model_corrected(
         weighted_slope(&s, &fit.weights, bin)
     };
     let c = forward.optics(0.0, mu_s_prime).c;
-    let mut mu_a = start.max(0.0);
-    for _ in 0..MU_A_SLOPE_STEPS {
+    let (mut mu_a, steps) = match start {
+        Some(s) => (s.max(0.0), 1),
+        None => (0.0, MU_A_SLOPE_STEPS),
+    };
+    for _ in 0..steps {
         let next = (mu_a + (slope_at(mu_a)? - fit.slope_per_ps) / c).max(0.0);
         let step = (next - mu_a).abs();
         mu_a = next;
@@ -565,7 +569,7 @@ pub fn mu_a_model_corrected(
     Some(mu_a)
 }
 
-/// Newton steps of [`mu_a_model_corrected`] at most.
+/// Newton steps of [`mu_a_model_corrected`] from 0 at most.
 pub const MU_A_SLOPE_STEPS: usize = 4;
 
 #[cfg(test)]
@@ -591,7 +595,7 @@ mod tests {
         let b = f.response(&f.pieces(mu_a, mu_s), crate::scatter::Component::Value, &t);
         let curve = pixel_sum(&b, f.grid().pixels());
         let fit = late_slope(&curve, f.grid().bin_ps, 0.01, 0.3).expect("a late slope");
-        let got = mu_a_model_corrected(&f, &t, mu_s, &fit, 0.0).expect("an estimate");
+        let got = mu_a_model_corrected(&f, &t, mu_s, &fit, None).expect("an estimate");
         let at_zero = f.pixel_sum_curve(0.0, mu_s, &t);
         let c = f.optics(0.0, mu_s).c;
         let first = (weighted_slope(&at_zero, &fit.weights, f.grid().bin_ps).unwrap()

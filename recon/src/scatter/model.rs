@@ -241,7 +241,7 @@ impl Forward {
         let (d1, d2) = (self.scene.d1_mm, self.scene.d2_mm);
         let z = self.source_image(t);
         let fine = black_sheet::exit_flux_fine(g, &self.fft2, o, d1, d2, self.t_end(), &z);
-        let exact = black_sheet::binned(g, &self.time, &fine, 0.0, o.c).0;
+        let exact = black_sheet::binned(g, &self.time, &fine, 0.0, o.c, Component::Value);
         let ratio = black_sheet::clear_ratio(g, &self.time, o, d1, d2, self.t_end());
         let p = self.pieces_for(mu_a, mu_s_prime, Need::VALUE);
         let npix = g.pixels();
@@ -690,12 +690,7 @@ impl Forward {
         let mut first = vec![0.0; npix * g.nt];
         self.apply_lateral(&ph, which, &h.z, &mut first);
         let c = self.optics(p.mu_a, h.mu_s_prime).c;
-        let (value, d_mua) = black_sheet::binned(g, &self.time, &h.fine, p.mu_a - h.mu_a, c);
-        let exact = if which == Component::DMuA {
-            d_mua
-        } else {
-            value
-        };
+        let exact = black_sheet::binned(g, &self.time, &h.fine, p.mu_a - h.mu_a, c, which);
         for tb in 0..g.nt {
             let base = ph.base.as_ref().map_or(0.0, |b| match which {
                 Component::DMuA => b[tb].d_mua,

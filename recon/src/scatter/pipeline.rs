@@ -450,7 +450,7 @@ pub(super) fn mu_a_estimates(
     mu_s: f64,
     t: &[f64],
     mode: MuAMode,
-    start: f64,
+    start: Option<f64>,
 ) -> (f64, f64, Option<f64>, f64) {
     let s = &forward.scene;
     let o = forward.optics(0.0, mu_s);
@@ -459,8 +459,8 @@ pub(super) fn mu_a_estimates(
     let closed = (naive - o2.slab_decay_rate(s.d1_mm + s.d2_mm) / o.c).max(0.0);
     let model = match mode {
         MuAMode::ModelCorrected => mu_a_model_corrected(forward, t, mu_s, fit, start),
-        // reported beside the chosen one: from the naive value, as no start is better known
-        _ => mu_a_model_corrected(forward, t, mu_s, fit, naive),
+        // reported beside the chosen one
+        _ => mu_a_model_corrected(forward, t, mu_s, fit, None),
     };
     let chosen = match mode {
         MuAMode::Naive => naive,
@@ -643,7 +643,7 @@ pub fn reconstruct(
     };
     let mut mu_s = settings.mu_s_initial;
     let (mut naive, mut closed_corr, mut model_corr, mut mu_a) = match &slope {
-        Some(s) => mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, 0.0),
+        Some(s) => mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, None),
         None => (0.0, 0.0, None, 0.0),
     };
     let mut history = Vec::new();
@@ -697,7 +697,7 @@ pub fn reconstruct(
         }
         if let Some(s) = &slope {
             (naive, closed_corr, model_corr, mu_a) =
-                mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, mu_a);
+                mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, Some(mu_a));
         }
         if joint_mu_a(settings) {
             mu_a = fit.mu_a;
@@ -746,7 +746,7 @@ pub fn reconstruct(
             mu_s = jump;
             if let (Some(s), false) = (&slope, joint_mu_a(settings)) {
                 (naive, closed_corr, model_corr, mu_a) =
-                    mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, mu_a);
+                    mu_a_estimates(forward, s, mu_s, &t, settings.mu_a_mode, Some(mu_a));
             }
         }
     }
@@ -1070,7 +1070,7 @@ impl<'a> Streaming<'a> {
                 let mu_a = slope
                     .as_ref()
                     .map(|s| {
-                        mu_a_estimates(f, s, mu_s, &state.target, MuAMode::ModelCorrected, 0.0).3
+                        mu_a_estimates(f, s, mu_s, &state.target, MuAMode::ModelCorrected, None).3
                     })
                     .unwrap_or(0.005);
                 (mu_a, mu_s)
@@ -1097,7 +1097,7 @@ impl<'a> Streaming<'a> {
         // mu_a follows the current mu_s' and T through the model-corrected slope
         if let Some(s) = &slope {
             let mode = self.settings.mu_a_mode;
-            fit.mu_a = mu_a_estimates(f, s, fit.mu_s_prime, &state.target, mode, fit.mu_a).3;
+            fit.mu_a = mu_a_estimates(f, s, fit.mu_s_prime, &state.target, mode, Some(fit.mu_a)).3;
         }
         let vp = varpro(
             f,

@@ -173,7 +173,7 @@ pub fn recrossing_test(
         mu_s = fit.mu_s_prime;
         mu_a = match fitted.source {
             MuASource::Joint => fit.mu_a,
-            MuASource::Slope { fit, mode } => slope_mu_a(&sheet, fit, mu_s, &ts, mode, mu_a),
+            MuASource::Slope { fit, mode } => slope_mu_a(&sheet, fit, mu_s, &ts, mode, Some(mu_a)),
         };
     }
     if !(mu_s.is_finite() && mu_a.is_finite()) {
@@ -229,7 +229,7 @@ fn slope_mu_a(
     mu_s: f64,
     t: &[f64],
     mode: MuAMode,
-    start: f64,
+    start: Option<f64>,
 ) -> f64 {
     mu_a_estimates(sheet, fit, mu_s, t, mode, start).3
 }

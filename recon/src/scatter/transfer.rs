@@ -183,6 +183,15 @@ impl TimeFft {
         }
     }
 
+    /// Binned response `kernel * irf` of one real series sampled at absolute times (the value
+    /// of [`TimeFft::temporal`] without a source, one transform each way), written into `out`
+    /// (`nt` bins); `scratch` is kept by the caller.
+    pub fn temporal_value(&self, kernel: &[f64], scratch: &mut Vec<f64>, out: &mut [f64]) {
+        let mut s = self.spectrum_of(kernel, scratch);
+        s.iter_mut().zip(&self.irf_spec).for_each(|(x, r)| *x *= r);
+        self.binned(&mut s, scratch, out);
+    }
+
     /// Binned response of a laterally integrated chain `[source *] kernel * irf`.
     ///
     /// With a source, `kernel` is sampled at lags `j dt` and `source` at absolute times; without
