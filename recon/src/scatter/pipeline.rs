@@ -740,9 +740,12 @@ pub fn reconstruct(
         if settled {
             break;
         }
-        // the exact sheet's defect lags the rounds most: the next round starts at the secant's
-        // fixed point, mu_a following by its slope
-        if let (true, Some(jump)) = (settings.exact_sheet, secant_jump(&starts, &history)) {
+        // the exact sheet's defect lags the rounds: the next round starts at the secant's fixed
+        // point, mu_a following by its slope (a schedule of fixed rounds, the thesis's, runs
+        // as printed)
+        let holds_sheet = settings.exact_sheet && forward.scene.model == ModelKind::PerforatedSheet;
+        let settles = settings.alternation_tolerance > 0.0;
+        if let (true, Some(jump)) = (holds_sheet && settles, secant_jump(&starts, &history)) {
             mu_s = jump;
             if let (Some(s), false) = (&slope, joint_mu_a(settings)) {
                 (naive, closed_corr, model_corr, mu_a) =
