@@ -390,24 +390,6 @@ impl StepSystem {
     }
 }
 
-/// The exit flux per bin over the field of view (`[t][y][x]`, before the source amplitude) of
-/// the black sheet whose lateral-domain image is `z` (values clamped to [0, 1]).
-#[cfg(test)]
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn exit_flux(
-    grid: &Grid,
-    time: &TimeFft,
-    fft2: &Fft2,
-    o: Optics,
-    d1: f64,
-    d2: f64,
-    t_end: f64,
-    z: &[f64],
-) -> Vec<f64> {
-    let fine = exit_flux_fine(grid, fft2, o, d1, d2, t_end, z);
-    binned(grid, time, &fine, 0.0, o.c, Component::Value)
-}
-
 /// The binned exit flux (`[t][y][x]`, the IRF applied) of a fine-time exit flux `[fine][y][x]`
 /// ([`exit_flux_fine`]) with the absorption changed by `d_mu_a`: every kernel of the sheet
 /// carries it as `exp(-mu_a c t)`, so that is the flux times `exp(-d_mu_a c t)` at each fine
@@ -660,12 +642,33 @@ pub(crate) fn clear_ratio(
 
 #[cfg(test)]
 mod tests {
-    use super::{clear_ratio, exit_flux};
+    use super::{binned, clear_ratio, exit_flux_fine};
+    use crate::scatter::fft2::Fft2;
+    use crate::scatter::grid::Grid;
     use crate::scatter::grid::{Lateral, Outside};
     use crate::scatter::model::tests::small_scene;
     use crate::scatter::model::{Forward, ModelKind};
     use crate::scatter::optics::KernelKind;
+    use crate::scatter::optics::Optics;
     use crate::scatter::transfer::Component;
+    use crate::scatter::transfer::TimeFft;
+
+    /// The exit flux per bin over the field of view (`[t][y][x]`, before the source
+    /// amplitude) of the black sheet whose lateral-domain image is `z`.
+    #[allow(clippy::too_many_arguments)]
+    fn exit_flux(
+        grid: &Grid,
+        time: &TimeFft,
+        fft2: &Fft2,
+        o: Optics,
+        d1: f64,
+        d2: f64,
+        t_end: f64,
+        z: &[f64],
+    ) -> Vec<f64> {
+        let fine = exit_flux_fine(grid, fft2, o, d1, d2, t_end, z);
+        binned(grid, time, &fine, 0.0, o.c, Component::Value)
+    }
 
     fn scene(n_outside: f64, tsub: usize) -> Forward {
         let mut s = small_scene(

@@ -582,7 +582,8 @@ mod tests {
 
     /// On the model's own noiseless curve the model-corrected mu_a is the mu_a that made it:
     /// the Newton steps take up D's dependence on mu_a, which leaves the first step (the data
-    /// slope less the model's at mu_a = 0) measurably low.
+    /// slope less the model's at mu_a = 0) measurably low (here the first step reads 0.009926
+    /// for 0.01, the converged estimate 0.010000).
     #[test]
     fn the_model_corrected_mu_a_is_the_models_own() {
         let f = Forward::new(small_scene(
@@ -601,6 +602,7 @@ mod tests {
         let first = (weighted_slope(&at_zero, &fit.weights, f.grid().bin_ps).unwrap()
             - fit.slope_per_ps)
             / c;
+        println!("converged {got:.6}, first step {first:.6}");
         assert!(
             (got / mu_a - 1.0).abs() < 1e-3 && (first / mu_a - 1.0).abs() > 5e-3,
             "converged {got:.6}, first step {first:.6}"

@@ -271,8 +271,9 @@ const SECANT_MAX_JUMP: f64 = 0.05;
 /// result. Each round maps the mu_s' it starts at to the one its fit ends at, `x = Phi(s)`;
 /// held fixed across a round, the exact sheet's defect (and the target) follow mu_s' one
 /// round late, so the rounds close on the fixed point `Phi(s) = s` only linearly (on the
-/// masked-slab Monte Carlo with the mask known, each move was 0.82x the one before, and ten
-/// rounds stopped 1.5 % short). The secant step on the residual `f(s) = Phi(s) - s` is taken
+/// masked-slab Monte Carlo with the mask known, a-16-matched, each move was 0.82x the one
+/// before and the tenth round still moved mu_s' by 0.24 %; with the jump it settled in 5
+/// rounds). The secant step on the residual `f(s) = Phi(s) - s` is taken
 /// when the last two residuals have the same sign, the last is the smaller, and the secant's
 /// contraction `1 + f'` is in (0, 0.95): the jump at most 20x the last move and never more
 /// than [`SECANT_MAX_JUMP`] of mu_s' from the last result.
@@ -442,8 +443,19 @@ fn normalised_max(v: &[f64]) -> Vec<f64> {
     }
 }
 
-/// The mu_a estimates from a slope fit: (naive, closed-form corrected, model-corrected, the
-/// one `mode` chooses).
+/// The naive and closed-form corrected mu_a of a slope fit (cheap: no model evaluation).
+fn slope_mu_a(forward: &Forward, fit: &SlopeFit, mu_s: f64) -> (f64, f64) {
+    let s = &forward.scene;
+    let o = forward.optics(0.0, mu_s);
+    let naive = (-fit.slope_per_ps / o.c).max(0.0);
+    let o2 = forward.optics(naive, mu_s);
+    let closed = (naive - o2.slab_decay_rate(s.d1_mm + s.d2_mm) / o.c).max(0.0);
+    (naive, closed)
+}
+
+/// The mu_a estimates from a slope fit, all three reported: (naive, closed-form corrected,
+/// model-corrected, the one `mode` chooses). The model-corrected one runs from `start` where
+/// `mode` chooses it, from 0 where it is only reported.
 pub(super) fn mu_a_estimates(
     forward: &Forward,
     fit: &SlopeFit,
@@ -452,14 +464,9 @@ pub(super) fn mu_a_estimates(
     mode: MuAMode,
     start: Option<f64>,
 ) -> (f64, f64, Option<f64>, f64) {
-    let s = &forward.scene;
-    let o = forward.optics(0.0, mu_s);
-    let naive = (-fit.slope_per_ps / o.c).max(0.0);
-    let o2 = forward.optics(naive, mu_s);
-    let closed = (naive - o2.slab_decay_rate(s.d1_mm + s.d2_mm) / o.c).max(0.0);
+    let (naive, closed) = slope_mu_a(forward, fit, mu_s);
     let model = match mode {
         MuAMode::ModelCorrected => mu_a_model_corrected(forward, t, mu_s, fit, start),
-        // reported beside the chosen one
         _ => mu_a_model_corrected(forward, t, mu_s, fit, None),
     };
     let chosen = match mode {
@@ -468,6 +475,27 @@ pub(super) fn mu_a_estimates(
         MuAMode::ModelCorrected => model.unwrap_or(closed),
     };
     (naive, closed, model, chosen)
+}
+
+/// The mu_a that `mode` chooses from a slope fit, where only it is wanted (the re-crossing
+/// refit, the uncertainty's differences, the live fit): the model is evaluated only when
+/// `mode` is the model-corrected estimate, from `start`.
+pub(super) fn chosen_mu_a(
+    forward: &Forward,
+    fit: &SlopeFit,
+    mu_s: f64,
+    t: &[f64],
+    mode: MuAMode,
+    start: Option<f64>,
+) -> f64 {
+    let (naive, closed) = slope_mu_a(forward, fit, mu_s);
+    match mode {
+        MuAMode::Naive => naive,
+        MuAMode::ClosedFormCorrected => closed,
+        MuAMode::ModelCorrected => {
+            mu_a_model_corrected(forward, t, mu_s, fit, start).unwrap_or(closed)
+        }
+    }
 }
 
 /// The T update for fixed optical properties. `u` is the model response at the current T
@@ -1072,9 +1100,7 @@ impl<'a> Streaming<'a> {
                 let mu_s = self.settings.mu_s_initial;
                 let mu_a = slope
                     .as_ref()
-                    .map(|s| {
-                        mu_a_estimates(f, s, mu_s, &state.target, MuAMode::ModelCorrected, None).3
-                    })
+                    .map(|s| chosen_mu_a(f, s, mu_s, &state.target, MuAMode::ModelCorrected, None))
                     .unwrap_or(0.005);
                 (mu_a, mu_s)
             }
@@ -1100,7 +1126,7 @@ impl<'a> Streaming<'a> {
         // mu_a follows the current mu_s' and T through the model-corrected slope
         if let Some(s) = &slope {
             let mode = self.settings.mu_a_mode;
-            fit.mu_a = mu_a_estimates(f, s, fit.mu_s_prime, &state.target, mode, Some(fit.mu_a)).3;
+            fit.mu_a = chosen_mu_a(f, s, fit.mu_s_prime, &state.target, mode, Some(fit.mu_a));
         }
         let vp = varpro(
             f,

@@ -35,11 +35,11 @@
 //! mu_a 25 %): a model dependence below it does not put the value outside that accuracy. On
 //! the shipped masked cases the full slab's mu_a moves by 50-150 %, far beyond it.
 
-use super::estimate::{fit_medium_lm_with_floor, Lm, SlopeFit};
+use super::estimate::{fit_medium_lm_with_floor, Lm};
 use super::grid::{Lateral, Outside};
 use super::misfit::normal_upper_quantile;
 use super::model::{Forward, ModelKind, SlabScene};
-use super::pipeline::{fraction_clear, mu_a_estimates, MuAMode};
+use super::pipeline::{chosen_mu_a, fraction_clear};
 use super::uncertainty::{medium_sigmas, MuASource};
 
 /// The default tolerance of [`recrossing_test`]: half the promised accuracy on masked slabs.
@@ -173,7 +173,7 @@ pub fn recrossing_test(
         mu_s = fit.mu_s_prime;
         mu_a = match fitted.source {
             MuASource::Joint => fit.mu_a,
-            MuASource::Slope { fit, mode } => slope_mu_a(&sheet, fit, mu_s, &ts, mode, Some(mu_a)),
+            MuASource::Slope { fit, mode } => chosen_mu_a(&sheet, fit, mu_s, &ts, mode, Some(mu_a)),
         };
     }
     if !(mu_s.is_finite() && mu_a.is_finite()) {
@@ -221,17 +221,6 @@ pub fn recrossing_test(
         tolerance,
         moved,
     })
-}
-
-fn slope_mu_a(
-    sheet: &Forward,
-    fit: &SlopeFit,
-    mu_s: f64,
-    t: &[f64],
-    mode: MuAMode,
-    start: Option<f64>,
-) -> f64 {
-    mu_a_estimates(sheet, fit, mu_s, t, mode, start).3
 }
 
 /// `t` (`ny` x `nx`, row-major) convolved with a Gaussian of `sigma` pixels, separably, each

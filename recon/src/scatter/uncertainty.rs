@@ -9,7 +9,7 @@
 
 use super::estimate::{project_out_linear, varpro, varpro_gradient, SlopeFit};
 use super::model::Forward;
-use super::pipeline::{self, mu_a_estimates, MuAMode};
+use super::pipeline::{self, chosen_mu_a, MuAMode};
 use super::transfer::{Component, Need};
 
 /// Where the schedule's mu_a comes from, for [`medium_sigmas`].
@@ -117,7 +117,7 @@ impl<'a> Linearised<'a> {
                     .sum();
                 // mu_a = h(mu_s', slope): d h / d slope = -1 / c; d h / d mu_s' by differences
                 let c = forward.optics(0.0, mu_s_prime).c;
-                let h = |s: f64| mu_a_estimates(forward, fit, s, t, mode, Some(mu_a)).3;
+                let h = |s: f64| chosen_mu_a(forward, fit, s, t, mode, Some(mu_a));
                 let ds = 1e-3 * mu_s_prime;
                 let h_s = (h(mu_s_prime + ds) - h(mu_s_prime - ds)) / (2.0 * ds);
                 // d slope / d c_t = (t - tm) / (sxx bin_ps) in the fit's bins (weights = counts)
